@@ -1,0 +1,281 @@
+"""Values that cross module borders: frozen, slotted, units in the field names.
+
+Theory of operation
+-------------------
+Adapters (MAVLink reader, camera, tlog/MCAP readers) turn foreign objects into the events below and
+stamp each one *once* with the companion clock (`recv_us`, integer microseconds).  Where the autopilot
+gives its own time (`time_boot_ms` / `time_usec`) it is kept beside as `boot_us`; mapping the two is
+the job of :mod:`onboard.core.timebase`.  The core never reads a clock.
+
+Frames carry their *capture* time `t_us` on the companion clock.
+
+Conventions (DESIGN.md): world frame NED in metres about an origin fix; body frame FRD; angles in
+radians inside the core; pixel (x right, y down) with the origin at the top-left pixel's centre.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal, Union
+
+import numpy as np
+
+# --------------------------------------------------------------------------------------------
+# Camera
+
+
+@dataclass(frozen=True, slots=True)
+class CameraModel:
+    """Pinhole camera, nadir-mounted.
+
+    `mount_yaw_rad` is the direction of image-up, clockwise from vehicle forward seen from above
+    (0: image-up is forward; pi: image-up is backward).
+    """
+
+    width_px: int
+    height_px: int
+    fx_px: float
+    fy_px: float
+    cx_px: float
+    cy_px: float
+    mount_yaw_rad: float = 0.0
+    fps: float = 15.0
+
+    def __post_init__(self) -> None:
+        if self.width_px <= 0 or self.height_px <= 0:
+            raise ValueError(f"camera size must be positive, got {self.width_px}x{self.height_px}")
+        if not (self.fx_px > 0 and self.fy_px > 0):
+            raise ValueError(f"focal lengths must be positive, got fx={self.fx_px} fy={self.fy_px}")
+        if not (self.fps > 0):
+            raise ValueError(f"fps must be positive, got {self.fps}")
+
+    @classmethod
+    def from_sensor(
+        cls,
+        *,
+        width_px: int,
+        height_px: int,
+        focal_length_mm: float,
+        sensor_width_mm: float,
+        sensor_height_mm: float,
+        mount_yaw_deg: float = 0.0,
+        fps: float = 15.0,
+    ) -> "CameraModel":
+        """Intrinsics from lens and sensor size (thesis eq. 4.3: FOV_W = atan(W_sensor / 2f))."""
+        fx = focal_length_mm * width_px / sensor_width_mm
+        fy = focal_length_mm * height_px / sensor_height_mm
+        return cls(
+            width_px=int(width_px),
+            height_px=int(height_px),
+            fx_px=float(fx),
+            fy_px=float(fy),
+            cx_px=(width_px - 1) / 2.0,
+            cy_px=(height_px - 1) / 2.0,
+            mount_yaw_rad=math.radians(mount_yaw_deg),
+            fps=float(fps),
+        )
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array(
+            [[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]]
+        )
+
+    @property
+    def frame_period_us(self) -> int:
+        return int(round(1e6 / self.fps))
+
+
+# --------------------------------------------------------------------------------------------
+# Telemetry events (as the adapters produce them)
+
+
+@dataclass(frozen=True, slots=True)
+class AttitudeSample:
+    """MAVLink ATTITUDE (or ATTITUDE_QUATERNION converted to Euler ZYX)."""
+
+    recv_us: int
+    boot_us: int | None
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+
+
+@dataclass(frozen=True, slots=True)
+class PositionSample:
+    """A position fix.
+
+    `source` is "fused" for GLOBAL_POSITION_INT (the autopilot's EKF output) and "gps" for
+    GPS_RAW_INT.  `alt_m` is altitude above mean sea level; `relative_alt_m` is height above home
+    when the message carries it.  `h_acc_m` is the horizontal accuracy when reported.
+    """
+
+    recv_us: int
+    boot_us: int | None
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+    relative_alt_m: float | None
+    source: Literal["fused", "gps"]
+    fix_type: int = 3
+    h_acc_m: float | None = None
+    vn_m_s: float | None = None
+    ve_m_s: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class RangeSample:
+    """Downward DISTANCE_SENSOR reading (height above the ground directly below)."""
+
+    recv_us: int
+    boot_us: int | None
+    distance_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class AltitudeSample:
+    """Barometric/AMSL altitude without a position (VFR_HUD.alt)."""
+
+    recv_us: int
+    boot_us: int | None
+    alt_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class HomeSample:
+    """HOME_POSITION: the take-off reference."""
+
+    recv_us: int
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class ClockSample:
+    """A pair of clocks seen together: SYSTEM_TIME or TIMESYNC (boot_us on the autopilot's clock
+    observed at companion time recv_us)."""
+
+    recv_us: int
+    boot_us: int
+
+
+TelemetryEvent = Union[
+    AttitudeSample, PositionSample, RangeSample, AltitudeSample, HomeSample, ClockSample
+]
+
+
+# --------------------------------------------------------------------------------------------
+# Frames and commands
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Frame:
+    """One camera frame; `image` is HxWx3 uint8 BGR (or HxW gray), never modified by the core."""
+
+    index: int
+    t_us: int
+    image: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class Box:
+    """Axis-aligned box in pixels: top-left corner (x_px, y_px) and size."""
+
+    x_px: float
+    y_px: float
+    w_px: float
+    h_px: float
+
+    @property
+    def cx_px(self) -> float:
+        return self.x_px + self.w_px / 2.0
+
+    @property
+    def cy_px(self) -> float:
+        return self.y_px + self.h_px / 2.0
+
+    @property
+    def area_px2(self) -> float:
+        return max(self.w_px, 0.0) * max(self.h_px, 0.0)
+
+    def as_list(self) -> list[float]:
+        return [round(self.x_px, 2), round(self.y_px, 2), round(self.w_px, 2), round(self.h_px, 2)]
+
+    @classmethod
+    def centred(cls, cx_px: float, cy_px: float, w_px: float, h_px: float) -> "Box":
+        return cls(cx_px - w_px / 2.0, cy_px - h_px / 2.0, w_px, h_px)
+
+    def is_finite(self) -> bool:
+        return all(math.isfinite(v) for v in (self.x_px, self.y_px, self.w_px, self.h_px))
+
+
+@dataclass(frozen=True, slots=True)
+class SelectTarget:
+    """Operator picks a target: box in pixels of the frame with `frame_index` (or the next one)."""
+
+    box: Box
+    frame_index: int | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class StopTracking:
+    pass
+
+
+Command = Union[SelectTarget, StopTracking]
+
+
+# --------------------------------------------------------------------------------------------
+# Pose and results
+
+
+@dataclass(frozen=True, slots=True)
+class Pose:
+    """Vehicle pose at one companion time.
+
+    `north_m`, `east_m` in the local NED frame about the origin; `height_m` above the ground
+    (take-off level).  `issues` lists why this pose is degraded (empty when all inputs were fresh).
+    """
+
+    t_us: int
+    north_m: float
+    east_m: float
+    height_m: float
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+    issues: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True, slots=True)
+class FrameResult:
+    """One line of results.jsonl (DESIGN.md contract)."""
+
+    frame: int
+    t_us: int
+    prev_from_cur: tuple[float, ...] | None
+    track: Box | None
+    score: float | None
+    window: Box | None
+    objects: tuple[Box, ...]
+    ms: float
+    status: str
+    pose: Pose | None = None
+    mask: np.ndarray | None = field(default=None, compare=False, repr=False)
+
+    def to_json_dict(self) -> dict:
+        return {
+            "frame": self.frame,
+            "t_us": self.t_us,
+            "prev_from_cur": None
+            if self.prev_from_cur is None
+            else [float(f"{v:.9g}") for v in self.prev_from_cur],
+            "track": None if self.track is None else self.track.as_list(),
+            "score": None if self.score is None else round(float(self.score), 4),
+            "window": None if self.window is None else self.window.as_list(),
+            "objects": [b.as_list() for b in self.objects],
+            "ms": round(float(self.ms), 3),
+            "status": self.status,
+        }
