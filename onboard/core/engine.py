@@ -1,0 +1,213 @@
+"""The one door into the core: ``Engine.feed(event) -> [FrameResult]``.
+
+Theory of operation
+-------------------
+Live and replay call the engine the same way, so the same events in the same order give the same
+results (which is what makes a replay the golden test).  Per frame:
+
+1. the pose at the frame's capture time (``sync.TelemetrySync.pose_at``), with its issues;
+2. the ego-motion ``prev_from_cur`` from the previous frame's pose (geometry, similarity or attitude
+   mode) — telemetry only, or refined by gradient DFT registration within the GPS error bound
+   (registration.py, Method 2 of the thesis);
+3. the background model warped by that motion and updated (background.py) → foreground objects;
+4. the target tracker's corrected search window and region-covariance search (tracking.py).
+
+What the frame budget allows is given by a :class:`WorkPlan`; anything skipped or stale is named in
+the result's ``status``.  The engine never reads a clock: ``FrameResult.ms`` is filled in by the
+caller.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .geometry import EgoMode, ground_sampling_distance_m, prev_from_cur
+from .sync import SyncConfig, TelemetrySync
+from .types import Box, CameraModel, Frame, FrameResult, Pose, SelectTarget, StopTracking
+
+
+@dataclass(frozen=True, slots=True)
+class WorkPlan:
+    """What the frame budget allows for one frame."""
+
+    segment: bool = True
+    refine: bool = True
+
+
+@dataclass(frozen=True, slots=True)
+class EngineConfig:
+    ego_mode: EgoMode = "attitude"
+    correction: bool = True
+    segment: bool = True
+    refine: bool = True
+    gps_error_m: float = 2.5
+    sync: SyncConfig = field(default_factory=SyncConfig)
+    tracker: object | None = None  # tracking.TrackerConfig; None = its defaults
+    background: object | None = None  # background.BackgroundConfig; None = its defaults
+
+
+def validate_roi(box: Box, camera: CameraModel) -> str | None:
+    """Why a target box cannot be tracked, or None if it can."""
+    if not box.is_finite():
+        return "ROI has a non-finite coordinate"
+    if box.w_px < 4 or box.h_px < 4:
+        return f"ROI {box.w_px:g}x{box.h_px:g} px is too small (at least 4x4)"
+    if box.w_px > camera.width_px / 2 or box.h_px > camera.height_px / 2:
+        return f"ROI {box.w_px:g}x{box.h_px:g} px is larger than half the image"
+    if box.x_px < 0 or box.y_px < 0 or box.x_px + box.w_px > camera.width_px or (
+        box.y_px + box.h_px > camera.height_px
+    ):
+        return (
+            f"ROI {box.as_list()} is not inside the {camera.width_px}x{camera.height_px} image"
+        )
+    return None
+
+
+class Engine:
+    """Owns all learned state of one flight: telemetry sync, tracker, background model."""
+
+    def __init__(self, camera: CameraModel, config: EngineConfig = EngineConfig()) -> None:
+        from .tracking import TargetTracker, TrackerConfig
+
+        self.camera = camera
+        self.config = config
+        self.sync = TelemetrySync(config.sync)
+        self.tracker = TargetTracker(camera, config.tracker or TrackerConfig())
+        self._background = None
+        self._pending: SelectTarget | StopTracking | None = None
+        self._prev_pose: Pose | None = None
+        self._prev_image: np.ndarray | None = None
+        self._prev_index: int | None = None
+        self.frames = 0
+
+    # ------------------------------------------------------------------------------- events
+
+    def feed(self, event: object) -> list[FrameResult]:
+        if isinstance(event, Frame):
+            return [self.process_frame(event)]
+        if isinstance(event, (SelectTarget, StopTracking)):
+            self._pending = event
+            return []
+        self.sync.add(event)  # type: ignore[arg-type]
+        return []
+
+    def report_corrupt_frame(self, index: int, t_us: int, reason: str) -> FrameResult:
+        """A frame that could not be decoded: reported, and the next frame starts a fresh pair."""
+        self._prev_image = None
+        self._prev_pose = None
+        return FrameResult(
+            frame=index, t_us=t_us, prev_from_cur=None, track=None, score=None, window=None,
+            objects=(), ms=0.0, status=f"corrupt frame: {reason}",
+        )
+
+    # ------------------------------------------------------------------------------- frames
+
+    def _background_model(self):
+        if self._background is None:
+            from .background import BackgroundConfig, BackgroundModel
+
+            self._background = BackgroundModel(
+                self.camera.height_px, self.camera.width_px,
+                self.config.background or BackgroundConfig(),
+            )
+        return self._background
+
+    def _apply_command(self, frame: Frame, image: np.ndarray, issues: list[str]) -> bool:
+        """Start/stop the tracker if a command is due at this frame; True if it started."""
+        cmd = self._pending
+        if cmd is None:
+            return False
+        if isinstance(cmd, StopTracking):
+            self._pending = None
+            self.tracker.stop()
+            return False
+        if cmd.frame_index is not None and frame.index < cmd.frame_index:
+            return False
+        self._pending = None
+        why = validate_roi(cmd.box, self.camera)
+        if why is not None:
+            issues.append(f"target refused: {why}")
+            return False
+        self.tracker.start(image, cmd.box)
+        return True
+
+    def process_frame(self, frame: Frame, plan: WorkPlan = WorkPlan()) -> FrameResult:
+        cfg = self.config
+        image = frame.image
+        issues: list[str] = []
+        if image.shape[0] != self.camera.height_px or image.shape[1] != self.camera.width_px:
+            return self.report_corrupt_frame(
+                frame.index, frame.t_us,
+                f"size {image.shape[1]}x{image.shape[0]} is not the camera's "
+                f"{self.camera.width_px}x{self.camera.height_px}",
+            )
+        estimate = self.sync.pose_at(frame.t_us)
+        issues.extend(estimate.issues)
+        pose = estimate.pose
+
+        ego: np.ndarray | None = None
+        if pose is not None and self._prev_pose is not None:
+            ego = prev_from_cur(self.camera, self._prev_pose, pose, cfg.ego_mode)
+        elif self._prev_image is not None and pose is None:
+            issues.append("no ego-motion")
+
+        mask = None
+        objects: tuple[Box, ...] = ()
+        segment = cfg.segment and plan.segment
+        if ego is not None and self._prev_image is not None and cfg.refine and segment:
+            if plan.refine:
+                from .registration import refine_translation
+
+                bound_px = cfg.gps_error_m / ground_sampling_distance_m(self.camera, pose.height_m)
+                refinement = refine_translation(self._prev_image, image, ego, bound_px=bound_px)
+                ego = refinement.prev_from_cur
+                if not refinement.accepted:
+                    issues.append(f"refinement rejected: {refinement.reason}")
+            else:
+                issues.append("refinement skipped (budget)")
+        if cfg.segment:
+            if segment:
+                model = self._background_model()
+                if self._prev_image is not None and ego is None:
+                    model.reset()  # a model warped by an unknown motion would flood the mask
+                mask = model.update(image, ego)
+                from .blobs import objects_from_mask
+
+                objects = tuple(objects_from_mask(mask))
+            else:
+                issues.append("background skipped (budget)")
+                if self._background is not None:
+                    self._background.reset()
+
+        track = score = window = None
+        started = self._apply_command(frame, image, issues)
+        if started:
+            track, score, window = self.tracker.box, 1.0, None
+        elif self.tracker.active:
+            step = self.tracker.step(
+                image, ego if self._prev_image is not None else None,
+                foreground=mask, corrected=cfg.correction,
+            )
+            track, score, window = step.box, step.score, step.window
+            if step.status != "ok":
+                issues.append(f"tracker: {step.status}")
+
+        self._prev_image = image
+        self._prev_pose = pose
+        self._prev_index = frame.index
+        self.frames += 1
+        return FrameResult(
+            frame=frame.index,
+            t_us=frame.t_us,
+            prev_from_cur=None if ego is None else tuple(float(v) for v in ego.reshape(-1)),
+            track=track,
+            score=score,
+            window=window,
+            objects=objects,
+            ms=0.0,
+            status="ok" if not issues else "; ".join(issues),
+            pose=pose,
+            mask=mask,
+        )

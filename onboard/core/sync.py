@@ -1,0 +1,398 @@
+"""Telemetry buffers and the vehicle pose at a frame's capture time.
+
+Theory of operation
+-------------------
+Samples arrive as core events (types.py), each stamped with its companion receive time and, where
+the autopilot gives it, its own boot time.  Boot times are mapped onto the companion clock by the
+:class:`~onboard.core.timebase.ClockMapper` *when the sample is added* (causal, so live and replay
+agree), falling back to the receive time where a message has no autopilot time.
+
+``pose_at(t_us)`` then answers, for one capture time:
+
+* attitude — spherical linear interpolation between the two samples around t (or, as the thesis
+  does in Sec. 4.4.1, the latest sample at or before t: ``attitude="latest"``);
+* horizontal position — a constant-velocity Kalman filter over the fixes (filterpy's textbook
+  ``predict``/``update``), one filter per source; the state at the last fix before t is predicted to t.
+  With ``smooth=True`` (post-flight) the filtered states are first passed through the
+  Rauch–Tung–Striebel smoother and t is interpolated between the smoothed states around it.
+  The fused estimate (GLOBAL_POSITION_INT) is preferred; raw GPS (GPS_RAW_INT) is the fallback;
+* height above take-off — GLOBAL_POSITION_INT.relative_alt, else a downward rangefinder, else an
+  altitude (VFR_HUD, GPS) minus the home or take-off altitude (DESIGN.md order), interpolated.
+
+Every reason a pose is not fresh is listed in ``PoseEstimate.issues`` (never silently replaced).
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import pymap3d
+from filterpy.common import Q_discrete_white_noise
+from filterpy.kalman import predict, rts_smoother, update
+from scipy.spatial.transform import Rotation, Slerp
+
+from .timebase import ClockMapper, TimebaseConfig
+from .types import (
+    AltitudeSample,
+    AttitudeSample,
+    ClockSample,
+    HomeSample,
+    Pose,
+    PositionSample,
+    RangeSample,
+    TelemetryEvent,
+)
+
+
+@dataclass(frozen=True, slots=True)
+class SyncConfig:
+    attitude: Literal["slerp", "latest"] = "slerp"
+    position_source: Literal["auto", "fused", "gps"] = "auto"
+    smooth: bool = False
+    stale_attitude_us: int = 100_000
+    stale_position_us: int = 1_000_000
+    stale_height_us: int = 1_000_000
+    fused_sigma_m: float = 0.3
+    gps_sigma_m: float = 1.5
+    velocity_sigma_m_s: float = 0.3
+    accel_sigma_m_s2: float = 2.0
+    min_fix_type: int = 3
+    history_s: float = 120.0
+    timebase: TimebaseConfig = TimebaseConfig()
+
+
+@dataclass(frozen=True, slots=True)
+class PoseEstimate:
+    pose: Pose | None
+    issues: tuple[str, ...]
+
+
+class _PositionFilter:
+    """Constant-velocity Kalman filter over north/east fixes, keeping its history for look-ups."""
+
+    def __init__(self, sigma_m: float, velocity_sigma_m_s: float, accel_sigma_m_s2: float) -> None:
+        self._r_pos = sigma_m**2
+        self._r_vel = velocity_sigma_m_s**2
+        self._q_var = accel_sigma_m_s2**2
+        self.t_us: list[int] = []
+        self.xs: list[np.ndarray] = []
+        self.ps: list[np.ndarray] = []
+        self.fs: list[np.ndarray] = []
+        self.qs: list[np.ndarray] = []
+        self.rejected_out_of_order = 0
+        self._smoothed: tuple[np.ndarray, np.ndarray] | None = None
+
+    def _transition(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+        f = np.array(
+            [[1.0, 0.0, dt_s, 0.0], [0.0, 1.0, 0.0, dt_s], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+        )
+        q = Q_discrete_white_noise(dim=2, dt=max(dt_s, 1e-6), var=self._q_var, block_size=2,
+                                   order_by_dim=False)
+        return f, q
+
+    def add(self, t_us: int, north_m: float, east_m: float, vel: tuple[float, float] | None,
+            sigma_m: float | None) -> None:
+        if self.t_us and t_us <= self.t_us[-1]:
+            self.rejected_out_of_order += 1
+            return
+        r_pos = self._r_pos if sigma_m is None else max(sigma_m, 0.05) ** 2
+        if not self.t_us:
+            x = np.array([north_m, east_m, 0.0, 0.0])
+            p = np.diag([r_pos, r_pos, 25.0, 25.0])
+            f, q = self._transition(0.0)
+        else:
+            f, q = self._transition((t_us - self.t_us[-1]) * 1e-6)
+            x, p = predict(self.xs[-1], self.ps[-1], f, q)
+        if vel is None:
+            h = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0]])
+            x, p = update(x, p, np.array([north_m, east_m]), np.diag([r_pos, r_pos]), h)
+        else:
+            h = np.eye(4)
+            z = np.array([north_m, east_m, vel[0], vel[1]])
+            x, p = update(x, p, z, np.diag([r_pos, r_pos, self._r_vel, self._r_vel]), h)
+        self.t_us.append(t_us)
+        self.xs.append(x)
+        self.ps.append(p)
+        self.fs.append(f)
+        self.qs.append(q)
+        self._smoothed = None
+
+    def trim_before(self, t_us: int) -> None:
+        k = bisect.bisect_left(self.t_us, t_us)
+        if k > 1:
+            k -= 1  # keep one state before the horizon to predict from
+            del self.t_us[:k], self.xs[:k], self.ps[:k], self.fs[:k], self.qs[:k]
+            self._smoothed = None
+
+    def at(self, t_us: int, smooth: bool) -> tuple[float, float, int] | None:
+        """(north, east, age_us) at t, or None before the first fix."""
+        if not self.t_us:
+            return None
+        k = bisect.bisect_right(self.t_us, t_us) - 1
+        if k < 0:
+            return None
+        if smooth and len(self.xs) > 1:
+            if self._smoothed is None:
+                xs, ps, _, _ = rts_smoother(np.array(self.xs), np.array(self.ps),
+                                            np.array(self.fs), np.array(self.qs))
+                self._smoothed = (xs, ps)
+            xs = self._smoothed[0]
+            x0 = xs[k]
+            dt0 = (t_us - self.t_us[k]) * 1e-6
+            if k + 1 < len(self.t_us):
+                # Hermite-like blend of the two smoothed states around t
+                x1 = xs[k + 1]
+                span = (self.t_us[k + 1] - self.t_us[k]) * 1e-6
+                a = dt0 / span
+                fwd = x0[:2] + x0[2:] * dt0
+                bwd = x1[:2] - x1[2:] * (span - dt0)
+                ne = (1.0 - a) * fwd + a * bwd
+                return float(ne[0]), float(ne[1]), 0
+            ne = x0[:2] + x0[2:] * dt0
+            return float(ne[0]), float(ne[1]), int(t_us - self.t_us[k])
+        x = self.xs[k]
+        dt = (t_us - self.t_us[k]) * 1e-6
+        return float(x[0] + x[2] * dt), float(x[1] + x[3] * dt), int(t_us - self.t_us[k])
+
+
+class _Series:
+    """A scalar time series with linear interpolation (heights)."""
+
+    def __init__(self) -> None:
+        self.t_us: list[int] = []
+        self.v: list[float] = []
+
+    def add(self, t_us: int, value: float) -> None:
+        k = bisect.bisect_right(self.t_us, t_us)
+        if k > 0 and self.t_us[k - 1] == t_us:
+            return  # duplicate
+        self.t_us.insert(k, t_us)
+        self.v.insert(k, value)
+
+    def trim_before(self, t_us: int) -> None:
+        k = bisect.bisect_left(self.t_us, t_us)
+        if k > 1:
+            del self.t_us[: k - 1], self.v[: k - 1]
+
+    def at(self, t_us: int) -> tuple[float, int] | None:
+        """(value, distance to the nearest sample in µs), None when empty."""
+        if not self.t_us:
+            return None
+        k = bisect.bisect_right(self.t_us, t_us)
+        if k == 0:
+            return self.v[0], self.t_us[0] - t_us
+        if k == len(self.t_us):
+            return self.v[-1], t_us - self.t_us[-1]
+        t0, t1 = self.t_us[k - 1], self.t_us[k]
+        a = (t_us - t0) / (t1 - t0)
+        return (1 - a) * self.v[k - 1] + a * self.v[k], 0
+
+
+class TelemetrySync:
+    """Owns the telemetry buffers; ``add`` events, ask ``pose_at`` capture times."""
+
+    def __init__(self, config: SyncConfig = SyncConfig()) -> None:
+        self.config = config
+        self.clock = ClockMapper(config.timebase)
+        self._att_t: list[int] = []
+        self._att_q: list[np.ndarray] = []
+        self._filters = {
+            "fused": _PositionFilter(config.fused_sigma_m, config.velocity_sigma_m_s,
+                                     config.accel_sigma_m_s2),
+            "gps": _PositionFilter(config.gps_sigma_m, 1e3, config.accel_sigma_m_s2),
+        }
+        self._heights = {"relative": _Series(), "range": _Series(), "altitude": _Series(),
+                         "gps_altitude": _Series()}
+        self._origin: tuple[float, float, float] | None = None
+        self._home_alt_m: float | None = None
+        self._takeoff_alt_m: float | None = None
+        self._takeoff_gps_alt_m: float | None = None
+        self.counts = {"attitude": 0, "fused": 0, "gps": 0, "range": 0, "altitude": 0,
+                       "home": 0, "clock": 0, "rejected": 0}
+        self._latest_t_us = 0
+
+    # -------------------------------------------------------------------------------- input
+
+    def _stamp(self, recv_us: int, boot_us: int | None) -> int:
+        if boot_us is None:
+            return recv_us
+        self.clock.observe(recv_us, boot_us)
+        return self.clock.to_companion(boot_us)
+
+    @property
+    def origin(self) -> tuple[float, float, float] | None:
+        """(lat_deg, lon_deg, alt_m) of the local NED origin once known."""
+        return self._origin
+
+    def add(self, event: TelemetryEvent) -> None:
+        if isinstance(event, AttitudeSample):
+            self._add_attitude(event)
+        elif isinstance(event, PositionSample):
+            self._add_position(event)
+        elif isinstance(event, RangeSample):
+            if math.isfinite(event.distance_m) and event.distance_m > 0:
+                self._heights["range"].add(self._stamp(event.recv_us, event.boot_us), event.distance_m)
+                self.counts["range"] += 1
+            else:
+                self.counts["rejected"] += 1
+        elif isinstance(event, AltitudeSample):
+            if not math.isfinite(event.alt_m):
+                self.counts["rejected"] += 1
+                return
+            if self._takeoff_alt_m is None:
+                self._takeoff_alt_m = event.alt_m
+            self._heights["altitude"].add(self._stamp(event.recv_us, event.boot_us), event.alt_m)
+            self.counts["altitude"] += 1
+        elif isinstance(event, HomeSample):
+            self.counts["home"] += 1
+            self._home_alt_m = event.alt_m
+            if self._origin is None:
+                self._origin = (event.lat_deg, event.lon_deg, event.alt_m)
+        elif isinstance(event, ClockSample):
+            self.counts["clock"] += 1
+            self.clock.observe(event.recv_us, event.boot_us)
+        self._latest_t_us = max(self._latest_t_us, getattr(event, "recv_us", 0))
+        self._trim()
+
+    def _add_attitude(self, s: AttitudeSample) -> None:
+        if not all(math.isfinite(v) for v in (s.roll_rad, s.pitch_rad, s.yaw_rad)):
+            self.counts["rejected"] += 1
+            return
+        t = self._stamp(s.recv_us, s.boot_us)
+        q = Rotation.from_euler("ZYX", [s.yaw_rad, s.pitch_rad, s.roll_rad]).as_quat()
+        k = bisect.bisect_right(self._att_t, t)
+        if k > 0 and self._att_t[k - 1] == t:
+            return  # duplicate packet
+        self._att_t.insert(k, t)
+        self._att_q.insert(k, q)
+        self.counts["attitude"] += 1
+
+    def _add_position(self, s: PositionSample) -> None:
+        if s.fix_type < self.config.min_fix_type or not (
+            math.isfinite(s.lat_deg) and math.isfinite(s.lon_deg) and math.isfinite(s.alt_m)
+        ) or (s.lat_deg == 0.0 and s.lon_deg == 0.0):
+            self.counts["rejected"] += 1
+            return
+        if self._origin is None:
+            self._origin = (s.lat_deg, s.lon_deg, s.alt_m)
+        lat0, lon0, alt0 = self._origin
+        north_m, east_m, _ = pymap3d.geodetic2ned(s.lat_deg, s.lon_deg, alt0, lat0, lon0, alt0)
+        t = self._stamp(s.recv_us, s.boot_us)
+        vel = None
+        if s.vn_m_s is not None and s.ve_m_s is not None and math.isfinite(s.vn_m_s) and math.isfinite(
+            s.ve_m_s
+        ):
+            vel = (s.vn_m_s, s.ve_m_s)
+        self._filters[s.source].add(t, float(north_m), float(east_m), vel, s.h_acc_m)
+        self.counts[s.source] += 1
+        if s.source == "fused" and s.relative_alt_m is not None and math.isfinite(s.relative_alt_m):
+            self._heights["relative"].add(t, s.relative_alt_m)
+        if s.source == "gps":
+            if self._takeoff_gps_alt_m is None:
+                self._takeoff_gps_alt_m = s.alt_m
+            self._heights["gps_altitude"].add(t, s.alt_m)
+
+    def _trim(self) -> None:
+        if self.config.smooth:
+            return  # post-flight: keep the whole flight for the smoother
+        horizon = self._latest_t_us - int(self.config.history_s * 1e6)
+        if horizon <= 0:
+            return
+        k = bisect.bisect_left(self._att_t, horizon)
+        if k > 1000:
+            del self._att_t[: k - 1], self._att_q[: k - 1]
+            for f in self._filters.values():
+                f.trim_before(horizon)
+            for series in self._heights.values():
+                series.trim_before(horizon)
+
+    # ------------------------------------------------------------------------------- queries
+
+    def attitude_at(self, t_us: int) -> tuple[tuple[float, float, float] | None, list[str]]:
+        """(roll, pitch, yaw) at t and the issues found."""
+        issues: list[str] = []
+        if not self._att_t:
+            return None, ["no attitude"]
+        k = bisect.bisect_right(self._att_t, t_us)
+        if k == 0:
+            gap = self._att_t[0] - t_us
+            if gap > self.config.stale_attitude_us:
+                return None, [f"no attitude before frame ({gap / 1000:.0f} ms)"]
+            q = self._att_q[0]
+        elif self.config.attitude == "latest" or k == len(self._att_t):
+            q = self._att_q[k - 1]
+            age = t_us - self._att_t[k - 1]
+            if age > self.config.stale_attitude_us:
+                issues.append(f"stale attitude ({age / 1000:.0f} ms)")
+        else:
+            t0, t1 = self._att_t[k - 1], self._att_t[k]
+            if t1 - t0 > 2 * self.config.stale_attitude_us:
+                issues.append(f"attitude gap ({(t1 - t0) / 1000:.0f} ms)")
+            slerp = Slerp([0.0, float(t1 - t0)], Rotation.from_quat([self._att_q[k - 1], self._att_q[k]]))
+            q = slerp([float(t_us - t0)]).as_quat()[0]
+        yaw, pitch, roll = Rotation.from_quat(q).as_euler("ZYX")
+        return (float(roll), float(pitch), float(yaw)), issues
+
+    def position_at(self, t_us: int) -> tuple[tuple[float, float] | None, list[str]]:
+        cfg = self.config
+        order = {"auto": ("fused", "gps"), "fused": ("fused",), "gps": ("gps",)}[cfg.position_source]
+        fallback_issue: list[str] = []
+        best = None
+        for source in order:
+            found = self._filters[source].at(t_us, cfg.smooth)
+            if found is None:
+                continue
+            north, east, age = found
+            if age <= cfg.stale_position_us:
+                if source != order[0] and self._filters[order[0]].t_us:
+                    fallback_issue.append(f"position from {source} ({order[0]} stale)")
+                return (north, east), fallback_issue
+            if best is None:
+                best = (north, east, age, source)
+        if best is None:
+            return None, ["no position"]
+        return (best[0], best[1]), [f"stale position ({best[2] / 1000:.0f} ms, {best[3]})"]
+
+    def height_at(self, t_us: int) -> tuple[float | None, list[str]]:
+        cfg = self.config
+        candidates: list[tuple[str, _Series, float]] = [
+            ("relative", self._heights["relative"], 0.0),
+            ("range", self._heights["range"], 0.0),
+        ]
+        ref = self._home_alt_m if self._home_alt_m is not None else self._takeoff_alt_m
+        if ref is not None:
+            candidates.append(("altitude", self._heights["altitude"], ref))
+        gps_ref = self._home_alt_m if self._home_alt_m is not None else self._takeoff_gps_alt_m
+        if gps_ref is not None:
+            candidates.append(("gps altitude", self._heights["gps_altitude"], gps_ref))
+        stale: tuple[float, int, str] | None = None
+        for name, series, base in candidates:
+            found = series.at(t_us)
+            if found is None:
+                continue
+            value, age = found
+            if age <= cfg.stale_height_us:
+                return value - base, []
+            if stale is None:
+                stale = (value - base, age, name)
+        if stale is None:
+            return None, ["no height"]
+        return stale[0], [f"stale height ({stale[1] / 1000:.0f} ms, {stale[2]})"]
+
+    def pose_at(self, t_us: int) -> PoseEstimate:
+        att, issues = self.attitude_at(t_us)
+        pos, pos_issues = self.position_at(t_us)
+        height, h_issues = self.height_at(t_us)
+        issues = issues + pos_issues + h_issues
+        if height is not None and not height > 0.5:
+            issues.append(f"height {height:.1f} m too low for ground geometry")
+            height = None
+        if att is None or pos is None or height is None:
+            return PoseEstimate(None, tuple(issues))
+        roll, pitch, yaw = att
+        pose = Pose(t_us, pos[0], pos[1], height, roll, pitch, yaw, tuple(issues))
+        return PoseEstimate(pose, tuple(issues))

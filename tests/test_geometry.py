@@ -1,0 +1,127 @@
+"""Known answers for the ego-motion (DESIGN.md conventions, thesis eqs. 4.3-4.12 with slips fixed)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from onboard.core.geometry import (
+    apply_homography,
+    ground_sampling_distance_m,
+    image_from_ground,
+    prev_from_cur,
+    rotation_body_from_camera,
+    rotation_ned_from_body,
+    wrap_angle_rad,
+)
+from onboard.core.types import CameraModel, Pose
+
+
+def camera(mount_deg: float = 0.0) -> CameraModel:
+    return CameraModel.from_sensor(width_px=752, height_px=480, focal_length_mm=3.5,
+                                   sensor_width_mm=4.512, sensor_height_mm=2.88,
+                                   mount_yaw_deg=mount_deg, fps=15)
+
+
+def pose(n=0.0, e=0.0, h=10.0, roll=0.0, pitch=0.0, yaw=0.0) -> Pose:
+    return Pose(0, n, e, h, roll, pitch, yaw)
+
+
+CENTRE = lambda cam: np.array([[cam.cx_px, cam.cy_px]])  # noqa: E731
+
+
+@pytest.mark.parametrize("mode", ["similarity", "attitude"])
+def test_identity_when_nothing_moves(mode):
+    cam = camera()
+    h = prev_from_cur(cam, pose(yaw=1.0), pose(yaw=1.0), mode)
+    np.testing.assert_allclose(h, np.eye(3), atol=1e-12)
+
+
+@pytest.mark.parametrize("mode", ["similarity", "attitude"])
+def test_one_metre_north_at_ten_metres(mode):
+    cam = camera()
+    h = prev_from_cur(cam, pose(h=10.0), pose(n=1.0, h=10.0), mode)
+    # image-up is forward = north: the current centre was fy/10 px above the previous centre
+    got = apply_homography(h, CENTRE(cam))[0]
+    np.testing.assert_allclose(got, [cam.cx_px, cam.cy_px - cam.fy_px / 10.0], atol=1e-9)
+
+
+@pytest.mark.parametrize("mode", ["similarity", "attitude"])
+def test_one_metre_east_facing_east(mode):
+    cam = camera()
+    yaw = math.pi / 2  # nose east: image-up is east
+    h = prev_from_cur(cam, pose(yaw=yaw), pose(e=1.0, yaw=yaw), mode)
+    got = apply_homography(h, CENTRE(cam))[0]
+    np.testing.assert_allclose(got, [cam.cx_px, cam.cy_px - cam.fy_px / 10.0], atol=1e-9)
+
+
+@pytest.mark.parametrize("mode", ["similarity", "attitude"])
+def test_pure_90_degree_yaw_rotates_about_principal_point(mode):
+    cam = camera()
+    h = prev_from_cur(cam, pose(yaw=0.0), pose(yaw=math.pi / 2), mode)
+    np.testing.assert_allclose(apply_homography(h, CENTRE(cam))[0], [cam.cx_px, cam.cy_px], atol=1e-9)
+    # After turning right by 90°, the ground that is now image-up (east) was image-right before.
+    got = apply_homography(h, np.array([[cam.cx_px, cam.cy_px - 100.0]]))[0]
+    np.testing.assert_allclose(got, [cam.cx_px + 100.0, cam.cy_px], atol=1e-6)
+
+
+@pytest.mark.parametrize("mode", ["similarity", "attitude"])
+def test_ten_percent_climb_scales_about_principal_point(mode):
+    cam = camera()
+    h = prev_from_cur(cam, pose(h=10.0), pose(h=11.0), mode)
+    # objects shrink when climbing: a current offset is 1.1x larger in the previous frame
+    got = apply_homography(h, np.array([[cam.cx_px + 100.0, cam.cy_px + 50.0]]))[0]
+    np.testing.assert_allclose(got, [cam.cx_px + 110.0, cam.cy_px + 55.0], atol=1e-9)
+
+
+@pytest.mark.parametrize("mount_deg", [0.0, 180.0, 37.0, -90.0])
+def test_similarity_equals_untilted_homography_for_any_mount(mount_deg):
+    cam = camera(mount_deg)
+    prev, cur = pose(1.0, 2.0, 12.0, yaw=0.3), pose(2.2, 1.5, 13.1, yaw=0.3 + math.radians(41))
+    np.testing.assert_allclose(prev_from_cur(cam, prev, cur, "similarity"),
+                               prev_from_cur(cam, prev, cur, "attitude"), atol=1e-9)
+
+
+def test_mount_180_reverses_translation():
+    h0 = prev_from_cur(camera(0), pose(), pose(n=1.0), "similarity")
+    h180 = prev_from_cur(camera(180), pose(), pose(n=1.0), "similarity")
+    assert h0[1, 2] == pytest.approx(-h180[1, 2])
+    assert h0[1, 2] < 0
+
+
+def test_ground_point_projects_consistently():
+    cam = camera()
+    p = pose(3.0, -2.0, 15.0, roll=0.05, pitch=-0.03, yaw=2.0)
+    c = pose(3.5, -1.0, 14.0, roll=-0.02, pitch=0.06, yaw=2.2)
+    ground = np.array([4.0, -1.5, 1.0])
+    hp, hc = image_from_ground(cam, p), image_from_ground(cam, c)
+    xp = (hp @ ground)[:2] / (hp @ ground)[2]
+    xc = (hc @ ground)[:2] / (hc @ ground)[2]
+    np.testing.assert_allclose(apply_homography(prev_from_cur(cam, p, c, "attitude"), [xc])[0], xp,
+                               atol=1e-8)
+
+
+def test_tilt_moves_footprint_by_h_tan_tilt():
+    cam = camera()
+    # pitching nose-up by 5° looks forward: the nadir point moves back (down the image)
+    h = image_from_ground(cam, pose(h=10.0, pitch=math.radians(5)))
+    x = h @ np.array([0.0, 0.0, 1.0])
+    assert x[1] / x[2] - cam.cy_px == pytest.approx(cam.fy_px * math.tan(math.radians(5)), rel=1e-9)
+
+
+def test_rotations_are_orthonormal():
+    r = rotation_ned_from_body(0.1, -0.2, 2.5) @ rotation_body_from_camera(1.0)
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(r) == pytest.approx(1.0)
+
+
+def test_wrap_and_gsd():
+    assert wrap_angle_rad(math.radians(350) - math.radians(10)) == pytest.approx(math.radians(-20))
+    assert wrap_angle_rad(math.radians(-350)) == pytest.approx(math.radians(10))
+    cam = camera()
+    assert ground_sampling_distance_m(cam, 10.0) == pytest.approx(10.0 / cam.fx_px)
+
+
+def test_bad_height_is_refused():
+    with pytest.raises(ValueError, match="height"):
+        prev_from_cur(camera(), pose(h=0.0), pose(), "attitude")

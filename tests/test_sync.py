@@ -1,0 +1,167 @@
+"""Sync with known clocks: clock offset/drift, attitude interpolation, GPS Kalman filter, heights."""
+
+import math
+
+import numpy as np
+import pymap3d
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from onboard.core.sync import SyncConfig, TelemetrySync
+from onboard.core.timebase import ClockMapper
+from onboard.core.types import AltitudeSample, AttitudeSample, HomeSample, PositionSample, RangeSample
+
+LAT0, LON0, ALT0 = 48.08, 11.28, 560.0
+OFFSET_US = 1_760_000_000_000_000
+
+
+@given(
+    offset=st.integers(min_value=-10**15, max_value=10**16),
+    drift_ppm=st.floats(min_value=-100, max_value=100),
+    seed=st.integers(0, 2**31 - 1),
+)
+@settings(max_examples=40, deadline=None)
+def test_clock_mapper_recovers_offset_and_drift(offset, drift_ppm, seed):
+    rng = np.random.default_rng(seed)
+    m = ClockMapper()
+    boots = np.arange(0, 40_000_000, 10_000)  # 100 Hz for 40 s
+    for b in boots:
+        latency = int(rng.exponential(3000)) + 200  # >= 0, a few ms
+        m.observe(int(b + offset + drift_ppm * 1e-6 * b) + latency, int(b))
+    b = 39_000_000
+    truth = b + offset + drift_ppm * 1e-6 * b
+    assert abs(m.to_companion(b) - truth) < 1500  # within the minimum latency spread
+
+
+def test_clock_mapper_restarts_on_autopilot_reboot():
+    m = ClockMapper()
+    for b in range(0, 5_000_000, 10_000):
+        m.observe(b + 1_000_000_000 + 500, b)
+    # autopilot reboots: boot time restarts at 0, companion time goes on
+    for b in range(0, 3_000_000, 10_000):
+        m.observe(b + 1_006_000_000 + 500, b)
+    assert m.resets == 1
+    assert abs(m.to_companion(2_000_000) - (2_000_000 + 1_006_000_000)) < 1000
+
+
+def test_clock_mapper_follows_a_companion_step_backwards():
+    m = ClockMapper()
+    for b in range(0, 5_000_000, 10_000):
+        m.observe(b + 2_000_000_000 + 300, b)
+    for b in range(5_000_000, 8_000_000, 10_000):
+        m.observe(b + 1_990_000_000 + 300, b)  # NTP stepped the companion clock back by 10 s
+    assert m.resets >= 1
+    assert abs(m.to_companion(7_000_000) - (7_000_000 + 1_990_000_000)) < 1000
+
+
+def geodetic(north_m, east_m):
+    lat, lon, _ = pymap3d.ned2geodetic(north_m, east_m, 0.0, LAT0, LON0, ALT0)
+    return lat, lon
+
+
+def feed_flight(sync, *, vn=2.0, ve=-1.0, yaw_rate=0.5, seconds=10.0, gps_noise=0.0, seed=0,
+                fused=True, latency_us=0):
+    rng = np.random.default_rng(seed)
+    sync.add(HomeSample(OFFSET_US, LAT0, LON0, ALT0))
+    events = []
+    for k in range(int(seconds * 100)):
+        t = k * 10_000
+        events.append(AttitudeSample(OFFSET_US + t + latency_us, t, 0.0, 0.0,
+                                     math.remainder(yaw_rate * t * 1e-6, 2 * math.pi)))
+    rate = 10 if fused else 5
+    for k in range(int(seconds * rate)):
+        t = k * (1_000_000 // rate)
+        n, e = vn * t * 1e-6 + rng.normal(0, gps_noise), ve * t * 1e-6 + rng.normal(0, gps_noise)
+        lat, lon = geodetic(n, e)
+        h = 10.0 + 0.1 * t * 1e-6
+        if fused:
+            events.append(PositionSample(OFFSET_US + t + latency_us, t, lat, lon, ALT0 + h, h, "fused",
+                                         vn_m_s=vn, ve_m_s=ve))
+        else:
+            events.append(PositionSample(OFFSET_US + t + latency_us, t, lat, lon, ALT0 + h, None, "gps"))
+            events.append(AltitudeSample(OFFSET_US + t + latency_us, None, ALT0 + h))
+    events.sort(key=lambda ev: ev.recv_us)
+    for ev in events:
+        sync.add(ev)
+
+
+def test_pose_between_fixes_is_interpolated():
+    sync = TelemetrySync()
+    feed_flight(sync)
+    t = 5_033_000  # between fixes and attitude samples
+    est = sync.pose_at(OFFSET_US + t)
+    assert est.issues == ()
+    p = est.pose
+    assert p.north_m == pytest.approx(2.0 * t * 1e-6, abs=0.01)
+    assert p.east_m == pytest.approx(-1.0 * t * 1e-6, abs=0.01)
+    assert p.height_m == pytest.approx(10.0 + 0.1 * t * 1e-6, abs=0.01)
+    assert p.yaw_rad == pytest.approx(math.remainder(0.5 * t * 1e-6, 2 * math.pi), abs=1e-4)
+
+
+def test_slerp_beats_latest_sample_under_fast_yaw():
+    truth = math.remainder(2.0 * 3.0069, 2 * math.pi)
+    errors = {}
+    for mode in ("slerp", "latest"):
+        sync = TelemetrySync(SyncConfig(attitude=mode))
+        feed_flight(sync, yaw_rate=2.0, seconds=4.0)
+        yaw = sync.pose_at(OFFSET_US + 3_006_900).pose.yaw_rad
+        errors[mode] = abs(math.remainder(yaw - truth, 2 * math.pi))
+    assert errors["slerp"] < 1e-4
+    assert errors["latest"] > 10 * errors["slerp"]
+
+
+def test_yaw_interpolates_across_the_wrap():
+    sync = TelemetrySync()
+    sync.add(AttitudeSample(100, None, 0.0, 0.0, math.radians(179)))
+    sync.add(AttitudeSample(200, None, 0.0, 0.0, math.radians(-179)))
+    roll, pitch, yaw = sync.attitude_at(150)[0]
+    assert abs(math.remainder(yaw - math.pi, 2 * math.pi)) < 1e-9
+
+
+def test_kalman_filter_reduces_gps_noise_and_smoother_reduces_it_more():
+    errors = {}
+    for smooth in (False, True):
+        sync = TelemetrySync(SyncConfig(smooth=smooth, position_source="gps"))
+        feed_flight(sync, fused=False, gps_noise=1.5, seconds=20.0, seed=3)
+        errs = []
+        for t in range(2_000_000, 19_000_000, 66_667):
+            p = sync.pose_at(OFFSET_US + t).pose
+            errs.append(math.hypot(p.north_m - 2.0 * t * 1e-6, p.east_m + 1.0 * t * 1e-6))
+        errors[smooth] = float(np.median(errs))
+    assert errors[False] < 1.5 * 0.8  # better than a raw fix
+    assert errors[True] < errors[False]
+
+
+def test_missing_and_stale_telemetry_is_reported():
+    sync = TelemetrySync()
+    est = sync.pose_at(1000)
+    assert est.pose is None
+    assert "no attitude" in est.issues and "no position" in est.issues
+    feed_flight(sync, seconds=2.0)
+    est = sync.pose_at(OFFSET_US + 5_000_000)  # 3 s after the last sample
+    assert est.pose is not None
+    assert any("stale attitude" in i for i in est.issues)
+    assert any("stale position" in i for i in est.issues)
+
+
+def test_height_sources_in_design_order():
+    sync = TelemetrySync()
+    sync.add(AttitudeSample(0, None, 0, 0, 0))
+    lat, lon = geodetic(0, 0)
+    sync.add(HomeSample(0, LAT0, LON0, ALT0))
+    sync.add(PositionSample(10, None, lat, lon, ALT0 + 30, None, "gps"))
+    sync.add(AltitudeSample(10, None, ALT0 + 20.0))
+    assert sync.height_at(10)[0] == pytest.approx(20.0)  # baro minus home
+    sync.add(RangeSample(10, None, 15.0))
+    assert sync.height_at(10)[0] == pytest.approx(15.0)  # rangefinder beats altitude
+    sync.add(PositionSample(10, None, lat, lon, ALT0 + 12, 12.0, "fused"))
+    assert sync.height_at(10)[0] == pytest.approx(12.0)  # relative_alt beats all
+
+
+def test_bad_samples_are_rejected_not_used():
+    sync = TelemetrySync()
+    sync.add(AttitudeSample(0, None, float("nan"), 0, 0))
+    sync.add(PositionSample(0, None, 0.0, 0.0, 0.0, None, "gps", fix_type=0))
+    assert sync.counts["rejected"] == 2
+    assert sync.pose_at(0).pose is None
