@@ -1,0 +1,189 @@
+"""tlog framing and reading: round trips, damage (garbage, truncation, bad CRC), and two real logs."""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as apm
+
+from onboard.adapters.tlog import FramingStats, iter_tlog_packets, read_tlog, write_tlog
+from onboard.core.types import AttitudeSample, ClockSample, PositionSample, RangeSample
+from onboard.errors import UserError
+
+SHARED = Path(__file__).resolve().parents[1] / ".." / "shared"
+REAL = SHARED / "data" / "real"
+T0 = 1_700_000_000_000_000
+
+
+def _packets(n: int = 10, *, sysid: int = 1) -> list[tuple[int, bytes]]:
+    """n x (ATTITUDE, GLOBAL_POSITION_INT) at 10 Hz, MAVLink 1 and 2 mixed."""
+    mav = apm.MAVLink(None, srcSystem=sysid, srcComponent=1)
+    out = []
+    for i in range(n):
+        a = mav.attitude_encode(1000 + 100 * i, 0.0, 0.0, 0.01 * i, 0, 0, 0)
+        p = mav.global_position_int_encode(1000 + 100 * i, 473_977_420 + i, 85_455_940, 500_000, 12_000, 0, 0, 0, 0)
+        out.append((T0 + 100_000 * i, bytes(a.pack(mav, force_mavlink1=(i % 2 == 0)))))
+        out.append((T0 + 100_000 * i + 500, bytes(p.pack(mav))))
+    return out
+
+
+def _write(path: Path, records) -> Path:
+    write_tlog(path, records)
+    return path
+
+
+def test_round_trip_records_and_events(tmp_path):
+    recs = _packets(10)
+    path = _write(tmp_path / "a.tlog", recs)
+    assert list(iter_tlog_packets(path)) == recs
+    t = read_tlog(path)
+    assert t.stats.clean and t.stats.records == 20 and t.stats.packets == 20
+    assert t.message_counts == {"ATTITUDE": 10, "GLOBAL_POSITION_INT": 10}
+    assert len(t.events_of(AttitudeSample)) == 10 and len(t.events_of(PositionSample)) == 10
+    assert t.first_recv_us == T0 and t.last_recv_us == T0 + 900_500
+    assert t.rate_hz("ATTITUDE") == pytest.approx(10 / 0.9005)
+    assert t.system_id == 1
+
+
+def test_events_sorted_by_receive_time_stably(tmp_path):
+    recs = _packets(3)
+    # a ground station wrote the 3rd record with an earlier time, and two records share a time
+    recs[2] = (T0 - 5, recs[2][1])
+    recs[4] = (recs[3][0], recs[4][1])
+    t = read_tlog(_write(tmp_path / "b.tlog", recs))
+    times = [e.recv_us for e in t.events]
+    assert times == sorted(times) and times[0] == T0 - 5
+    same = [e for e in t.events if e.recv_us == recs[3][0]]
+    assert [type(e) for e in same] == [PositionSample, AttitudeSample]  # file order kept
+
+
+def test_truncated_last_record(tmp_path):
+    recs = _packets(5)
+    path = tmp_path / "c.tlog"
+    write_tlog(path, recs)
+    data = path.read_bytes()
+    path.write_bytes(data[:-7])
+    t = read_tlog(path)
+    assert t.stats.truncated_tail_bytes == 8 + len(recs[-1][1]) - 7
+    assert t.stats.records == 9 and t.stats.bad_crc == 0 and t.stats.skipped_bytes == 0
+
+
+def test_garbage_between_records_is_skipped_and_counted(tmp_path):
+    recs = _packets(6)
+    blob = b"".join(struct.pack(">Q", ts) + pkt for ts, pkt in recs[:5])
+    # garbage with magic bytes and a plausible timestamp inside, to tempt the resync
+    garbage = b"\xfe\x00\xfd\x07" + struct.pack(">Q", T0) + b"\xfd\xff\xff\x00junk"
+    blob += garbage + b"".join(struct.pack(">Q", ts) + pkt for ts, pkt in recs[5:])
+    path = tmp_path / "d.tlog"
+    path.write_bytes(blob)
+    stats = FramingStats()
+    got = list(iter_tlog_packets(path, stats))
+    assert got == recs
+    assert stats.skipped_bytes == len(garbage) and stats.resyncs == 1
+    t = read_tlog(path)
+    assert t.stats.records == 12 and t.stats.skipped_bytes == len(garbage)
+    assert t.stats.bad_crc == 0 and t.stats.bad_data == 0 and len(t.events) == 12
+
+
+def test_corrupt_payload_byte_is_a_bad_crc_not_an_exception(tmp_path):
+    recs = _packets(4)
+    ts, pkt = recs[3]
+    broken = bytearray(pkt)
+    broken[12] ^= 0x55
+    recs[3] = (ts, bytes(broken))
+    t = read_tlog(_write(tmp_path / "e.tlog", recs))
+    assert t.stats.bad_crc == 1 and t.stats.records == 8 and len(t.events) == 7
+
+
+def test_signed_mavlink2_packets_are_framed(tmp_path):
+    mav = apm.MAVLink(None, srcSystem=1, srcComponent=1)
+    mav.signing.secret_key = bytes(range(32))
+    mav.signing.sign_outgoing = True
+    mav.signing.timestamp = 1
+    pkt = bytes(mav.attitude_encode(5, 0.1, 0.2, 0.3, 0, 0, 0).pack(mav))
+    assert pkt[2] & 0x01  # signed flag
+    recs = [(T0, pkt), *_packets(2)]
+    t = read_tlog(_write(tmp_path / "s.tlog", recs))
+    assert t.stats.clean and t.message_counts["ATTITUDE"] == 3
+
+
+def test_other_systems_give_no_events(tmp_path):
+    gcs = apm.MAVLink(None, srcSystem=255, srcComponent=190)
+    other = [(T0 + 1, bytes(gcs.heartbeat_encode(6, 8, 0, 0, 0).pack(gcs)))]
+    intruder = _packets(2, sysid=7)  # another vehicle's positions must not mix in
+    t = read_tlog(_write(tmp_path / "f.tlog", _packets(5) + other + intruder))
+    assert t.system_id == 1 and t.other_system_messages == 5
+    assert len(t.events) == 10
+    assert read_tlog(tmp_path / "f.tlog", system_id=7).system_id == 7
+    assert len(read_tlog(tmp_path / "f.tlog", system_id=7).events) == 4
+
+
+def test_missing_and_empty_files(tmp_path):
+    with pytest.raises(UserError, match="not found"):
+        read_tlog(tmp_path / "nope.tlog")
+    (tmp_path / "empty.tlog").write_bytes(b"")
+    t = read_tlog(tmp_path / "empty.tlog")
+    assert t.events == () and t.first_recv_us is None and t.duration_s == 0.0
+    (tmp_path / "junk.tlog").write_bytes(bytes(range(256)) * 4)
+    j = read_tlog(tmp_path / "junk.tlog")
+    assert j.events == () and j.stats.skipped_bytes + j.stats.truncated_tail_bytes == 1024
+
+
+# --------------------------------------------------------------------------------------------
+# real logs (CanberraUAV, ../shared/data/real)
+
+
+def _real(name: str):
+    path = REAL / name / "flight.tlog"
+    if not path.is_file():
+        pytest.skip(f"real data not found at {path} (../shared is absent in a fresh clone)")
+    return read_tlog(path)
+
+
+@pytest.fixture(scope="module")
+def cuav2016():
+    return _real("cuav-2016-11-12")
+
+
+@pytest.fixture(scope="module")
+def cuav2018():
+    return _real("cuav-2018-08-05")
+
+
+def test_real_2016_quadplane_log(cuav2016):
+    t = cuav2016
+    assert t.stats.clean and t.stats.unknown == 0 and t.stats.records == 32078
+    assert t.duration_s == pytest.approx(132.09, abs=0.01)
+    assert t.rate_hz("ATTITUDE") == pytest.approx(8.24, abs=0.05)
+    assert t.rate_hz("GLOBAL_POSITION_INT") == pytest.approx(8.31, abs=0.05)
+    assert t.rate_hz("GPS_RAW_INT") == pytest.approx(8.55, abs=0.05)
+    assert t.message_counts.get("DISTANCE_SENSOR", 0) == 0 and t.message_counts["RANGEFINDER"] == 1089
+    assert len(t.events_of(RangeSample)) == 1089
+    gps = [e for e in t.events_of(PositionSample) if e.source == "gps"]
+    assert {e.fix_type for e in gps} == {3, 4} and all(e.boot_us is not None for e in gps)
+    fused = [e for e in t.events_of(PositionSample) if e.source == "fused"]
+    assert all(-35.37 < e.lat_deg < -35.35 and 149.16 < e.lon_deg < 149.17 for e in fused)
+    assert t.system_id == 2 and t.other_system_messages == 588  # two ground stations (254, 255)
+
+
+def test_real_2018_log_clocks_agree(cuav2018):
+    t = cuav2018
+    assert t.stats.clean and t.stats.records == 19205
+    assert t.rate_hz("ATTITUDE") == pytest.approx(3.26, abs=0.05)
+    assert t.rate_hz("GLOBAL_POSITION_INT") == pytest.approx(3.65, abs=0.05)
+    assert t.rate_hz("GPS_RAW_INT") == pytest.approx(3.96, abs=0.05)
+    assert "HOME_POSITION" not in t.message_counts and t.message_counts["TIMESYNC"] == 19
+    clocks = t.events_of(ClockSample)
+    assert len(clocks) == t.message_counts["SYSTEM_TIME"] + 19
+    # SYSTEM_TIME and the autopilot's TIMESYNC requests see the same clock: the lower envelope of
+    # receive - boot agrees within a few tens of milliseconds.
+    # (SYSTEM_TIME has millisecond resolution, these TIMESYNC requests carry microseconds.)
+    by_ms = [c for c in clocks if c.boot_us % 1000 == 0]
+    assert len(by_ms) == t.message_counts["SYSTEM_TIME"]
+    st_off = min(c.recv_us - c.boot_us for c in by_ms)
+    ts_off = min(c.recv_us - c.boot_us for c in clocks if c.boot_us % 1000 != 0)
+    assert abs(st_off - ts_off) < 50_000
+    h = [e.relative_alt_m for e in t.events_of(PositionSample) if e.source == "fused"]
+    assert max(h) > 70  # the README's ~81 m AGL survey leg
