@@ -1,0 +1,204 @@
+"""`generate`: write one synthetic flight in the external-recording layout plus exact ground truth.
+
+Theory of operation
+-------------------
+Truth first, then observations of it.  A trajectory (scripted or a real log segment) gives the true
+pose at any instant; pedestrians walk on the ground; each frame is the ground texture warped by the
+true pose at the frame's capture time (:mod:`.render`), the pedestrians painted on top
+(:mod:`.walkers`), then camera gain and noise.  Telemetry observes the same trajectory with its own
+rates, errors and clocks (:mod:`.telemetry`).  Ground truth is written from the truth itself:
+
+* ``gt/ego.csv`` — ``prev_from_cur`` between the TRUE poses (``attitude`` mode, exact for this flat
+  world), row 0 the identity;
+* ``gt/boxes.csv`` — per frame and object the axis-aligned box of the projected footprint
+  (id 0 = target, clipped to the image), ``visible`` 1 when at least one pixel is drawn;
+* ``gt/masks.npz`` — ``labels`` frames×H×W uint8, label = id + 1 (0 background), exactly the
+  pixels painted for that object (later-painted objects occlude; the target is painted last);
+* ``gt/meta.json`` — config, rig, imagery, clocks, home and the true per-frame poses and walks.
+
+Random streams are split per subsystem (trajectory, walkers, camera noise, telemetry, clocks), so
+e.g. ``gps_only`` changes the telemetry but not the images.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import asdict
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from onboard.core.geometry import prev_from_cur
+
+from .config import DEFAULT_IMAGERY, DEFAULT_LOG, RIGS, SimConfig, SimSummary
+from .render import load_texture, render_ground
+from .telemetry import Clock, Home, TelemetryErrors, build_packets, write_tlog
+from .trajectory import from_dataflash, scripted
+from .walkers import draw_walker, simulate_walkers
+
+NOMINAL_HOME = Home(41.0, -81.5, 300.0)  # a nominal take-off point (the imagery is not geo-referenced)
+T0_UNIX_US = 1_760_000_000_000_000
+TELEMETRY_LEAD_S = 1.5  # telemetry starts this long before the first frame …
+TELEMETRY_TAIL_S = 0.5  # … and ends this long after the last
+
+
+def generate(out_dir: Path, config: SimConfig) -> SimSummary:
+    """Write the flight to `out_dir` (created; our files in it are overwritten)."""
+    out_dir = Path(out_dir)
+    streams = [np.random.default_rng(s) for s in np.random.SeedSequence(config.seed).spawn(6)]
+    rng_traj, rng_walk, rng_noise, rng_tel, rng_clock, rng_frames = streams
+    rig = RIGS[config.rig]
+    camera = rig.camera(config.mount_yaw_deg)
+
+    log_seg = None
+    if config.scenario == "log":
+        log_path = Path(config.log_path) if config.log_path is not None else DEFAULT_LOG
+        if not log_path.is_file():
+            raise ValueError(f"log scenario needs the ArduCopter log, not found: {log_path}")
+        traj, log_seg = from_dataflash(log_path, config.log_start_s, config.seconds, config.height_m)
+        home = Home(log_seg.home_lat_deg, log_seg.home_lon_deg, log_seg.home_alt_m)
+    else:
+        traj = scripted(config.scenario, config.seconds, config.height_m, rng_traj)
+        home = NOMINAL_HOME
+
+    imagery = Path(config.imagery) if config.imagery is not None else DEFAULT_IMAGERY
+    texture = load_texture(imagery, config.texture_m_per_px)
+
+    clock = Clock(
+        t0_unix_us=T0_UNIX_US + int(rng_clock.integers(0, 86_400_000_000)),
+        boot_us_at_t0=int(rng_clock.integers(60_000_000, 600_000_000)),
+        drift_ppm=config.clock_drift_ppm,
+    )
+    n_frames = max(1, int(math.floor(config.seconds * rig.fps)))
+    frame_t_s = np.arange(n_frames) / rig.fps + rng_frames.normal(0.0, 200e-6, n_frames)
+    frame_t_s[0] = 0.0
+    frame_t_us = [clock.companion_us(float(t)) for t in frame_t_s]
+
+    walkers = simulate_walkers(
+        rng_walk, (-TELEMETRY_LEAD_S, config.seconds + 1.0),
+        lambda t: (float(np.interp(t, traj.t_s, traj.north_m)), float(np.interp(t, traj.t_s, traj.east_m))),
+        config.n_distractors, anchor_t_s=config.seconds / 2.0)
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "gt").mkdir(exist_ok=True)
+    writer = None
+    if config.png:
+        (out_dir / "frames").mkdir(exist_ok=True)
+    else:
+        writer = cv2.VideoWriter(str(out_dir / "video.avi"), cv2.VideoWriter_fourcc(*config.video_codec),
+                                 rig.fps, (camera.width_px, camera.height_px))
+        if not writer.isOpened():
+            raise RuntimeError(f"OpenCV cannot open a {config.video_codec} AVI writer")
+        if config.video_codec == "MJPG":
+            writer.set(cv2.VIDEOWRITER_PROP_QUALITY, 95)
+
+    labels = np.zeros((n_frames, camera.height_px, camera.width_px), dtype=np.uint8)
+    poses = []
+    box_rows = []
+    target_visible = 0
+    draw_order = sorted(walkers, key=lambda w: -w.id)  # target (id 0) last: never occluded
+    for k in range(n_frames):
+        t_s = float(frame_t_s[k])
+        pose = traj.pose(t_s, frame_t_us[k])
+        poses.append(pose)
+        ground, img_from_ground = render_ground(camera, pose, texture)
+        img = ground.astype(np.float32)
+        drawn = {w.id: draw_walker(img, labels[k], w, t_s, img_from_ground) for w in draw_order}
+        for wid in sorted(drawn):
+            d = drawn[wid]
+            visible = int(bool((labels[k] == wid + 1).any())) if d.visible else 0
+            box_rows.append((k, wid, *(round(v, 3) for v in d.box), visible))
+            target_visible += int(wid == 0 and visible)
+        gain = 1.0 + config.brightness_change * _smoothstep(k / max(n_frames - 1, 1))
+        img *= np.float32(gain)
+        if config.noise_grey > 0:
+            img += rng_noise.standard_normal(img.shape, dtype=np.float32) * np.float32(config.noise_grey)
+        frame = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+        if writer is not None:
+            writer.write(frame)
+        else:
+            cv2.imwrite(str(out_dir / "frames" / f"{k:06d}.png"), frame)
+    if writer is not None:
+        writer.release()
+
+    with open(out_dir / "frames.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["frame", "t_us"])
+        w.writerows(enumerate(frame_t_us))
+
+    packets = build_packets(
+        traj, clock, home, -TELEMETRY_LEAD_S, config.seconds + TELEMETRY_TAIL_S, rng_tel,
+        TelemetryErrors(config.attitude_noise_deg, config.gps_error_m, config.fused_error_m),
+        config.gps_only)
+    write_tlog(out_dir / "telemetry.tlog", packets)
+
+    (out_dir / "camera.toml").write_text(
+        f"# {rig.name} rig of the synthetic flight (onboard sim)\n"
+        f"width = {rig.width_px}\nheight = {rig.height_px}\n"
+        f"focal_length_mm = {rig.focal_length_mm}\nsensor_width_mm = {rig.sensor_width_mm}\n"
+        f"sensor_height_mm = {rig.sensor_height_mm}\nmount_yaw_deg = {float(config.mount_yaw_deg)}\n"
+        f"fps = {rig.fps}\n")
+
+    with open(out_dir / "gt" / "boxes.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["frame", "id", "x", "y", "w", "h", "visible"])
+        w.writerows(box_rows)
+
+    with open(out_dir / "gt" / "ego.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["frame"] + [f"h{i}" for i in range(9)])
+        w.writerow([0] + [repr(float(v)) for v in np.eye(3).ravel()])
+        for k in range(1, n_frames):
+            h = prev_from_cur(camera, poses[k - 1], poses[k], "attitude")
+            w.writerow([k] + [repr(float(v)) for v in h.ravel()])
+
+    np.savez_compressed(out_dir / "gt" / "masks.npz", labels=labels)
+
+    meta = {
+        "scenario": config.scenario,
+        "rig": {"name": rig.name, "width": rig.width_px, "height": rig.height_px,
+                "focal_length_mm": rig.focal_length_mm, "sensor_width_mm": rig.sensor_width_mm,
+                "sensor_height_mm": rig.sensor_height_mm, "fps": rig.fps,
+                "fx_px": camera.fx_px, "fy_px": camera.fy_px, "cx_px": camera.cx_px, "cy_px": camera.cy_px,
+                "mount_yaw_deg": float(config.mount_yaw_deg)},
+        "seed": config.seed,
+        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in _config_dict(config).items()},
+        "imagery": {"path": texture.source, "texture_m_per_px": texture.m_per_px,
+                    "texture_size_px": [int(texture.image_bgr.shape[1]), int(texture.image_bgr.shape[0])],
+                    "placement": "texture centre at NED origin (home), texture-up = north, mirrored beyond"},
+        "clock": {"t0_unix_us": clock.t0_unix_us, "boot_us_at_t0": clock.boot_us_at_t0,
+                  "drift_ppm": clock.drift_ppm, "offset_us_at_t0": clock.offset_us_at_t0,
+                  "relation": "boot_us = boot_us_at_t0 + (t_us - t0_unix_us) * (1 + drift_ppm * 1e-6)",
+                  "send_delay_ms": {"GPS_RAW_INT": 40, "ATTITUDE": 1, "other": "1-2"},
+                  "link_latency": "3 ms + exponential(mean 1.5 ms), in order at 921600 baud"},
+        "home": {"lat_deg": home.lat_deg, "lon_deg": home.lon_deg, "alt_m": home.alt_m},
+        "labels": "masks.npz labels: 0 background, id + 1 for object id (id 0 = target, id 1 dressed alike)",
+        "frames": [{"frame": k, "t_us": p.t_us, "north_m": p.north_m, "east_m": p.east_m,
+                    "height_m": p.height_m, "roll_rad": p.roll_rad, "pitch_rad": p.pitch_rad,
+                    "yaw_rad": p.yaw_rad} for k, p in enumerate(poses)],
+        "objects": [{"id": w.id, "shoulder_m": w.shoulder_m, "depth_m": w.depth_m,
+                     "shirt_bgr": list(w.shirt_bgr), "hair_bgr": list(w.hair_bgr),
+                     "track": [[round(v, 4) for v in w.state(float(t))] for t in frame_t_s]}
+                    for w in walkers],
+        "objects_track_fields": ["north_m", "east_m", "heading_rad (walking direction, cw from north)"],
+        "log": None if log_seg is None else asdict(log_seg),
+    }
+    (out_dir / "gt" / "meta.json").write_text(json.dumps(meta, indent=1))
+
+    return SimSummary(
+        out_dir=out_dir, scenario=config.scenario, rig=rig.name, n_frames=n_frames,
+        seconds=float(config.seconds), n_packets=len(packets), n_objects=len(walkers),
+        target_visible_frames=target_visible, clock_offset_us=clock.offset_us_at_t0,
+        imagery=texture.source)
+
+
+def _smoothstep(x: float) -> float:
+    x = min(max(x, 0.0), 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def _config_dict(config: SimConfig) -> dict:
+    return {name: getattr(config, name) for name in config.__dataclass_fields__}
