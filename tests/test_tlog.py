@@ -178,12 +178,12 @@ def test_real_2018_log_clocks_agree(cuav2018):
     clocks = t.events_of(ClockSample)
     assert len(clocks) == t.message_counts["SYSTEM_TIME"] + 19
     # SYSTEM_TIME and the autopilot's TIMESYNC requests see the same clock: the lower envelope of
-    # receive - boot agrees within a few tens of milliseconds.
+    # receive - boot agrees within a few milliseconds.
     # (SYSTEM_TIME has millisecond resolution, these TIMESYNC requests carry microseconds.)
     by_ms = [c for c in clocks if c.boot_us % 1000 == 0]
     assert len(by_ms) == t.message_counts["SYSTEM_TIME"]
     st_off = min(c.recv_us - c.boot_us for c in by_ms)
     ts_off = min(c.recv_us - c.boot_us for c in clocks if c.boot_us % 1000 != 0)
-    assert abs(st_off - ts_off) < 50_000
+    assert abs(st_off - ts_off) < 5_000  # measured: 0.5 ms
     h = [e.relative_alt_m for e in t.events_of(PositionSample) if e.source == "fused"]
     assert max(h) > 70  # the README's ~81 m AGL survey leg

@@ -1,0 +1,394 @@
+"""External recordings (DESIGN.md "Contract: external recording"): folder -> camera, frames, telemetry.
+
+Theory of operation
+-------------------
+``load_recording(folder)`` checks everything that can be checked before the first frame is decoded
+and raises :class:`onboard.errors.UserError` naming the problem: missing files, camera.toml keys and
+values, frames.csv header / integers / order, the number of frames against the rows of frames.csv
+(never silently dropped: the message says how many frames have no time, or how many rows no frame),
+an unreadable video, a frame size that disagrees with camera.toml, a tlog without attitude or position,
+frame times that do not overlap the telemetry at all (usually a unit slip).
+
+``iter_frames(recording)`` then decodes lazily, pairing the k-th image with the k-th row of
+frames.csv.  A single undecodable frame (a corrupt JPEG in an MJPG stream, an unreadable PNG) does not
+end the replay: it is yielded as :class:`CorruptFrame` so the engine can report that frame as
+degraded.  A video that turns out to hold *more* frames than frames.csv (its header lied at load)
+raises UserError when the surplus is met.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator, Literal
+
+import cv2
+import numpy as np
+
+from onboard.core.types import AttitudeSample, CameraModel, Frame, PositionSample
+from onboard.errors import UserError
+
+from .tlog import TlogContents, read_tlog
+
+FRAMES_CSV = "frames.csv"
+TELEMETRY = "telemetry.tlog"
+CAMERA_TOML = "camera.toml"
+FRAMES_DIR = "frames"
+# Frame times may lie this far outside the telemetry span before we call it a mismatch.
+TIME_OVERLAP_SLACK_US = 60_000_000
+# Consecutive undecodable frames after which a video is taken to have ended.
+_MAX_CONSECUTIVE_FAILURES = 16
+
+
+@dataclass(frozen=True, slots=True)
+class CorruptFrame:
+    """A frame whose image could not be decoded; `reason` says why (reported as the frame's status)."""
+
+    index: int
+    t_us: int
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class VideoSource:
+    """Where the images come from: one video file or a folder of PNGs."""
+
+    kind: Literal["video", "frames"]
+    path: Path
+    frame_count: int
+    width_px: int
+    height_px: int
+
+    def describe(self) -> str:
+        what = self.path.name if self.kind == "video" else f"{self.path.name}/NNNNNN.png"
+        return f"{what}: {self.frame_count} frames {self.width_px}x{self.height_px}"
+
+
+@dataclass(frozen=True, slots=True)
+class Recording:
+    folder: Path
+    camera: CameraModel
+    frame_times_us: tuple[int, ...]
+    telemetry: TlogContents
+    video: VideoSource
+    first_frame: int = 0
+
+    @property
+    def frame_count(self) -> int:
+        return len(self.frame_times_us)
+
+
+# --------------------------------------------------------------------------------------------
+# camera.toml
+
+_INT_KEYS = ("width", "height")
+_SENSOR_KEYS = ("focal_length_mm", "sensor_width_mm", "sensor_height_mm")
+_PIXEL_KEYS = ("fx", "fy")
+_OPTIONAL_PIXEL_KEYS = ("cx", "cy")
+_REQUIRED = ("width", "height", "mount_yaw_deg", "fps")
+_KNOWN = frozenset(_REQUIRED + _SENSOR_KEYS + _PIXEL_KEYS + _OPTIONAL_PIXEL_KEYS)
+
+
+def _number(where: str, key: str, value: object, *, positive: bool) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise UserError(f"{where}: {key} must be a number, got {value!r}")
+    v = float(value)
+    if not math.isfinite(v) or (positive and v <= 0):
+        raise UserError(f"{where}: {key} must be a {'positive' if positive else 'finite'} number, got {value!r}")
+    return v
+
+
+def load_camera_toml(path: Path | str) -> CameraModel:
+    """camera.toml -> CameraModel.
+
+    Keys: ``width``, ``height`` (pixels, integers), ``mount_yaw_deg``, ``fps``, and either
+    ``focal_length_mm`` + ``sensor_width_mm`` + ``sensor_height_mm`` (thesis eq. 4.3) or ``fx``, ``fy``
+    (pixels) with optional ``cx``, ``cy`` (default: the image centre, (W-1)/2, (H-1)/2).  An unknown
+    key, a missing one or a wrong value is a UserError naming it.
+    """
+    p = Path(path)
+    where = p.name
+    if not p.is_file():
+        raise UserError(f"camera file not found: {p}")
+    try:
+        with open(p, "rb") as fh:
+            doc = tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise UserError(f"{where}: not valid TOML: {exc}") from exc
+    except OSError as exc:
+        raise UserError(f"cannot read {p}: {exc.strerror or exc}") from exc
+    unknown = sorted(set(doc) - _KNOWN)
+    if unknown:
+        raise UserError(f"{where}: unknown key {', '.join(unknown)} (known: {', '.join(sorted(_KNOWN))})")
+    missing = [k for k in _REQUIRED if k not in doc]
+    if missing:
+        raise UserError(f"{where}: missing key {', '.join(missing)}")
+    for k in _INT_KEYS:
+        v = doc[k]
+        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+            raise UserError(f"{where}: {k} must be a positive integer (pixels), got {v!r}")
+    width, height = int(doc["width"]), int(doc["height"])
+    mount = _number(where, "mount_yaw_deg", doc["mount_yaw_deg"], positive=False)
+    fps = _number(where, "fps", doc["fps"], positive=True)
+    has_sensor = [k for k in _SENSOR_KEYS if k in doc]
+    has_pixel = [k for k in _PIXEL_KEYS + _OPTIONAL_PIXEL_KEYS if k in doc]
+    if has_sensor and has_pixel:
+        raise UserError(
+            f"{where}: give either {', '.join(_SENSOR_KEYS)} or fx, fy[, cx, cy], not both"
+            f" (found {', '.join(has_sensor + has_pixel)})"
+        )
+    if has_sensor:
+        absent = [k for k in _SENSOR_KEYS if k not in doc]
+        if absent:
+            raise UserError(f"{where}: missing key {', '.join(absent)}")
+        vals = {k: _number(where, k, doc[k], positive=True) for k in _SENSOR_KEYS}
+        return CameraModel.from_sensor(
+            width_px=width, height_px=height, mount_yaw_deg=mount, fps=fps, **vals
+        )
+    if not has_pixel:
+        raise UserError(f"{where}: missing intrinsics: give {', '.join(_SENSOR_KEYS)} or fx, fy")
+    absent = [k for k in _PIXEL_KEYS if k not in doc]
+    if absent:
+        raise UserError(f"{where}: missing key {', '.join(absent)}")
+    fx = _number(where, "fx", doc["fx"], positive=True)
+    fy = _number(where, "fy", doc["fy"], positive=True)
+    cx = _number(where, "cx", doc["cx"], positive=False) if "cx" in doc else (width - 1) / 2.0
+    cy = _number(where, "cy", doc["cy"], positive=False) if "cy" in doc else (height - 1) / 2.0
+    return CameraModel(
+        width_px=width, height_px=height, fx_px=fx, fy_px=fy, cx_px=cx, cy_px=cy,
+        mount_yaw_rad=math.radians(mount), fps=fps,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# frames.csv
+
+
+def load_frame_times(path: Path) -> tuple[int, tuple[int, ...]]:
+    """frames.csv -> (first frame number, capture times).  Frames must count up by one; times must be
+    integers (µs) and strictly increasing."""
+    if not path.is_file():
+        raise UserError(f"missing {path.name} in {path.parent}")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UserError(f"cannot read {path}: {exc}") from exc
+    rows = list(csv.reader(text.splitlines()))
+    if not rows or [c.strip() for c in rows[0]] != ["frame", "t_us"]:
+        got = ",".join(rows[0]) if rows else "an empty file"
+        raise UserError(f"{path.name}: header must be 'frame,t_us', got {got!r}")
+    first = None
+    times: list[int] = []
+    for lineno, row in enumerate(rows[1:], start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) != 2:
+            raise UserError(f"{path.name} line {lineno}: expected 2 columns 'frame,t_us', got {len(row)}")
+        try:
+            frame, t_us = int(row[0].strip()), int(row[1].strip())
+        except ValueError:
+            raise UserError(
+                f"{path.name} line {lineno}: frame and t_us must be integers (microseconds), got {','.join(row)!r}"
+            ) from None
+        if first is None:
+            first = frame
+        expected = first + len(times)
+        if frame != expected:
+            raise UserError(f"{path.name} line {lineno}: frame {frame} out of order (expected {expected})")
+        if times and t_us <= times[-1]:
+            what = "duplicate" if t_us == times[-1] else "out-of-order"
+            raise UserError(
+                f"{path.name} line {lineno}: {what} time t_us={t_us} for frame {frame}"
+                f" (previous frame at {times[-1]}); times must strictly increase"
+            )
+        times.append(t_us)
+    if not times:
+        raise UserError(f"{path.name}: no frames listed")
+    return int(first or 0), tuple(times)
+
+
+# --------------------------------------------------------------------------------------------
+# images
+
+
+def _find_video(folder: Path) -> Path | None:
+    cands = sorted(p for p in folder.glob("video.*") if p.is_file())
+    if len(cands) > 1:
+        raise UserError(f"{folder}: more than one video file ({', '.join(p.name for p in cands)}); keep one")
+    return cands[0] if cands else None
+
+
+def _png_path(folder: Path, frame: int) -> Path:
+    return folder / FRAMES_DIR / f"{frame:06d}.png"
+
+
+def _count_mismatch(n_images: int, n_times: int, source: str) -> str:
+    if n_images > n_times:
+        return (
+            f"{source} has {n_images} frames but {FRAMES_CSV} lists {n_times}:"
+            f" {n_images - n_times} frames have no time"
+        )
+    return (
+        f"{source} has {n_images} frames but {FRAMES_CSV} lists {n_times}:"
+        f" {n_times - n_images} rows have no frame"
+    )
+
+
+def _probe_video(path: Path) -> tuple[int, int, int]:
+    """(frame count, width, height); the count from the container, else by reading through."""
+    cap = cv2.VideoCapture(str(path))
+    try:
+        if not cap.isOpened():
+            raise UserError(f"cannot open video {path.name}: OpenCV does not read it (wrong format or corrupt)")
+        image = None
+        for _ in range(_MAX_CONSECUTIVE_FAILURES):
+            ok, img = cap.read()
+            if ok and img is not None:
+                image = img
+                break
+        if image is None:
+            raise UserError(f"cannot decode video {path.name}: no frame could be read")
+        count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    finally:
+        cap.release()
+    if count <= 0:  # container gives no count (raw streams): count by grabbing
+        cap = cv2.VideoCapture(str(path))
+        count = 0
+        while cap.grab():
+            count += 1
+        cap.release()
+    return count, int(image.shape[1]), int(image.shape[0])
+
+
+def _probe_frames_dir(folder: Path, first: int, n: int) -> tuple[int, int, int]:
+    d = folder / FRAMES_DIR
+    pngs = sorted(d.glob("*.png"))
+    listed = {_png_path(folder, first + k).name for k in range(n)}
+    names = {p.name for p in pngs}
+    extra, missing = sorted(names - listed), sorted(listed - names)
+    if extra or missing:
+        parts = [_count_mismatch(len(pngs), n, f"{FRAMES_DIR}/")]
+        if missing:
+            parts.append(f"missing {', '.join(missing[:3])}{' …' if len(missing) > 3 else ''}")
+        if extra:
+            parts.append(f"not in {FRAMES_CSV}: {', '.join(extra[:3])}{' …' if len(extra) > 3 else ''}")
+        raise UserError("; ".join(parts))
+    for k in range(n):
+        img = cv2.imread(str(_png_path(folder, first + k)), cv2.IMREAD_UNCHANGED)
+        if img is not None:
+            return n, int(img.shape[1]), int(img.shape[0])
+    raise UserError(f"cannot decode any image in {d}")
+
+
+# --------------------------------------------------------------------------------------------
+# the recording
+
+
+def _check_telemetry(tlog: TlogContents, name: str) -> None:
+    if not any(isinstance(e, AttitudeSample) for e in tlog.events):
+        raise UserError(f"{name}: no attitude (ATTITUDE or ATTITUDE_QUATERNION) messages")
+    if not any(isinstance(e, PositionSample) and e.fix_type >= 3 for e in tlog.events):
+        has_any = any(isinstance(e, PositionSample) for e in tlog.events)
+        why = "only GPS_RAW_INT without a 3D fix" if has_any else "no GLOBAL_POSITION_INT or GPS_RAW_INT messages"
+        raise UserError(f"{name}: no position ({why})")
+
+
+def load_recording(folder: Path | str) -> Recording:
+    """Open and check a recording folder (DESIGN.md contract); UserError names any problem."""
+    f = Path(folder)
+    if not f.is_dir():
+        raise UserError(f"recording folder not found: {f}")
+    missing = [n for n in (FRAMES_CSV, TELEMETRY, CAMERA_TOML) if not (f / n).is_file()]
+    video = _find_video(f)
+    has_frames_dir = (f / FRAMES_DIR).is_dir()
+    if video is None and not has_frames_dir:
+        missing.append(f"video.* or {FRAMES_DIR}/")
+    if missing:
+        raise UserError(f"recording {f}: missing {', '.join(missing)}")
+    camera = load_camera_toml(f / CAMERA_TOML)
+    first, times = load_frame_times(f / FRAMES_CSV)
+    if video is not None:
+        count, w, h = _probe_video(video)
+        source = VideoSource("video", video, count, w, h)
+    else:
+        count, w, h = _probe_frames_dir(f, first, len(times))
+        source = VideoSource("frames", f / FRAMES_DIR, count, w, h)
+    if count != len(times):
+        raise UserError(_count_mismatch(count, len(times), source.path.name))
+    if (w, h) != (camera.width_px, camera.height_px):
+        raise UserError(
+            f"{source.path.name} frames are {w}x{h} but {CAMERA_TOML} says {camera.width_px}x{camera.height_px}"
+        )
+    tlog = read_tlog(f / TELEMETRY)
+    if not tlog.events:
+        raise UserError(f"{TELEMETRY}: no telemetry messages could be read ({tlog.stats.records} records)")
+    _check_telemetry(tlog, TELEMETRY)
+    lo, hi = tlog.first_recv_us, tlog.last_recv_us
+    assert lo is not None and hi is not None
+    if times[-1] < lo - TIME_OVERLAP_SLACK_US or times[0] > hi + TIME_OVERLAP_SLACK_US:
+        raise UserError(
+            f"{FRAMES_CSV} times {times[0]}..{times[-1]} do not overlap {TELEMETRY} times {lo}..{hi}"
+            " (both must be companion Unix microseconds)"
+        )
+    return Recording(folder=f, camera=camera, frame_times_us=times, telemetry=tlog, video=source, first_frame=first)
+
+
+def iter_frames(recording: Recording) -> Iterator[Frame | CorruptFrame]:
+    """Decoded frames in order, each with its frames.csv time; undecodable ones as CorruptFrame."""
+    if recording.video.kind == "frames":
+        yield from _iter_pngs(recording)
+    else:
+        yield from _iter_video(recording)
+
+
+def _iter_pngs(rec: Recording) -> Iterator[Frame | CorruptFrame]:
+    for k, t_us in enumerate(rec.frame_times_us):
+        idx = rec.first_frame + k
+        path = _png_path(rec.folder, idx)
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if img is None:
+            yield CorruptFrame(idx, t_us, f"cannot decode {FRAMES_DIR}/{path.name}")
+        elif (img.shape[1], img.shape[0]) != (rec.camera.width_px, rec.camera.height_px):
+            yield CorruptFrame(idx, t_us, f"{FRAMES_DIR}/{path.name} is {img.shape[1]}x{img.shape[0]}")
+        else:
+            yield Frame(idx, t_us, img)
+
+
+def _iter_video(rec: Recording) -> Iterator[Frame | CorruptFrame]:
+    cap = cv2.VideoCapture(str(rec.video.path))
+    if not cap.isOpened():
+        raise UserError(f"cannot open video {rec.video.path.name}")
+    times = rec.frame_times_us
+    n = len(times)
+    try:
+        k = 0
+        pending: list[int] = []  # positions that failed to decode; corrupt if a later one decodes
+        while True:
+            ok, img = cap.read()
+            if not ok or img is None:
+                pending.append(k)
+                k += 1
+                if len(pending) >= _MAX_CONSECUTIVE_FAILURES or k >= n + _MAX_CONSECUTIVE_FAILURES:
+                    break
+                continue
+            if k >= n:
+                raise UserError(
+                    f"{rec.video.path.name} holds more frames than {FRAMES_CSV} lists ({n}):"
+                    f" frame {rec.first_frame + k} and later have no time"
+                )
+            for j in pending:
+                yield CorruptFrame(rec.first_frame + j, times[j], f"cannot decode video frame {j}")
+            pending.clear()
+            if (img.shape[1], img.shape[0]) != (rec.camera.width_px, rec.camera.height_px):
+                yield CorruptFrame(rec.first_frame + k, times[k], f"video frame {k} is {img.shape[1]}x{img.shape[0]}")
+            else:
+                yield Frame(rec.first_frame + k, times[k], np.ascontiguousarray(img))
+            k += 1
+        # Rows whose frame never decoded (the end of a damaged file): reported, never dropped.
+        for j in range(pending[0] if pending else k, n):
+            yield CorruptFrame(rec.first_frame + j, times[j], f"cannot decode video frame {j} (video ended early)")
+    finally:
+        cap.release()

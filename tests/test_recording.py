@@ -1,0 +1,264 @@
+"""Recording folders: happy paths (PNG frames, MJPG video), corrupt frames, and every bad-input message."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as apm
+
+from onboard.adapters.recording import (
+    CorruptFrame,
+    iter_frames,
+    load_camera_toml,
+    load_recording,
+)
+from onboard.adapters.tlog import write_tlog
+from onboard.core.types import Frame
+from onboard.errors import UserError
+
+W, H, N = 64, 48, 6
+T0 = 1_700_000_000_000_000
+CAMERA = f"width = {W}\nheight = {H}\nfocal_length_mm = 3.5\nsensor_width_mm = 4.512\nsensor_height_mm = 2.88\nmount_yaw_deg = 180.0\nfps = 10\n"
+
+
+def _image(k: int) -> np.ndarray:
+    img = np.full((H, W, 3), 20 + 35 * k, np.uint8)
+    img[5:15, 5 + k : 20 + k] = 255  # something that moves, so frames differ in content too
+    return img
+
+
+def _tlog(path: Path, *, attitude: bool = True, position: bool = True, seconds: float = 1.0) -> None:
+    mav = apm.MAVLink(None, srcSystem=1, srcComponent=1)
+    recs = []
+    for i in range(int(seconds * 10) + 5):
+        t = T0 - 200_000 + 100_000 * i
+        if attitude:
+            recs.append((t, bytes(mav.attitude_encode(100 * i, 0, 0, 0.1, 0, 0, 0).pack(mav))))
+        if position:
+            recs.append((t + 10, bytes(mav.global_position_int_encode(100 * i, 473_977_420, 85_455_940, 500_000, 12_000, 0, 0, 0, 0).pack(mav))))
+        recs.append((t + 20, bytes(mav.vfr_hud_encode(0, 0, 0, 0, 500.0, 0).pack(mav))))
+    write_tlog(path, recs)
+
+
+def make_recording(root: Path, *, kind: str = "png", n_frames: int = N, n_rows: int = N) -> Path:
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "camera.toml").write_text(CAMERA)
+    rows = ["frame,t_us"] + [f"{k},{T0 + 100_000 * k}" for k in range(n_rows)]
+    (root / "frames.csv").write_text("\n".join(rows) + "\n")
+    _tlog(root / "telemetry.tlog")
+    if kind == "png":
+        (root / "frames").mkdir(exist_ok=True)
+        for k in range(n_frames):
+            cv2.imwrite(str(root / "frames" / f"{k:06d}.png"), _image(k))
+    else:
+        w = cv2.VideoWriter(str(root / "video.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (W, H))
+        assert w.isOpened()
+        for k in range(n_frames):
+            w.write(_image(k))
+        w.release()
+    return root
+
+
+def _err(folder: Path) -> str:
+    with pytest.raises(UserError) as ei:
+        load_recording(folder)
+    return str(ei.value)
+
+
+# --------------------------------------------------------------------------------------------
+# happy paths
+
+
+def test_png_recording_pairs_each_image_with_its_time(tmp_path):
+    rec = load_recording(make_recording(tmp_path / "r"))
+    assert rec.video.kind == "frames" and rec.video.frame_count == N
+    assert rec.frame_times_us == tuple(T0 + 100_000 * k for k in range(N))
+    assert rec.camera.width_px == W and rec.camera.fx_px == pytest.approx(3.5 * W / 4.512)
+    assert rec.camera.mount_yaw_rad == pytest.approx(math.pi) and rec.camera.fps == 10
+    frames = list(iter_frames(rec))
+    assert all(isinstance(f, Frame) for f in frames)
+    assert [(f.index, f.t_us) for f in frames] == [(k, T0 + 100_000 * k) for k in range(N)]
+    for k, f in enumerate(frames):
+        np.testing.assert_array_equal(f.image, _image(k))  # PNG is lossless
+
+
+def test_mjpg_video_recording(tmp_path):
+    rec = load_recording(make_recording(tmp_path / "r", kind="avi"))
+    assert rec.video.kind == "video" and rec.video.describe() == f"video.avi: {N} frames {W}x{H}"
+    frames = list(iter_frames(rec))
+    assert [f.t_us for f in frames] == list(rec.frame_times_us)
+    means = [float(f.image[30:, :].mean()) for f in frames]
+    assert means == pytest.approx([20 + 35 * k for k in range(N)], abs=3)  # lossy but the right frame
+
+
+def test_corrupt_frame_in_the_middle_of_a_video_is_flagged(tmp_path):
+    root = make_recording(tmp_path / "r", kind="avi")
+    data = bytearray((root / "video.avi").read_bytes())
+    soi = [i for i in range(len(data) - 1) if data[i] == 0xFF and data[i + 1] == 0xD8]
+    assert len(soi) == N
+    # Wreck all of frame 3's JPEG (up to the next AVI chunk header, 8 bytes before the next SOI).
+    # A lightly damaged JPEG is concealed by the decoder and comes back as a (grey) image instead.
+    data[soi[3] : soi[4] - 8] = bytes(soi[4] - 8 - soi[3])
+    (root / "video.avi").write_bytes(bytes(data))
+    frames = list(iter_frames(load_recording(root)))
+    assert len(frames) == N
+    bad = [f for f in frames if isinstance(f, CorruptFrame)]
+    assert bad == [CorruptFrame(3, T0 + 300_000, "cannot decode video frame 3")]
+    assert [f.index for f in frames] == list(range(N))
+
+
+def test_corrupt_png_is_flagged(tmp_path):
+    root = make_recording(tmp_path / "r")
+    (root / "frames" / "000002.png").write_bytes(b"\x89PNG not really")
+    frames = list(iter_frames(load_recording(root)))
+    assert isinstance(frames[2], CorruptFrame) and frames[2].t_us == T0 + 200_000
+    assert "000002.png" in frames[2].reason
+    assert sum(isinstance(f, Frame) for f in frames) == N - 1
+
+
+def test_camera_toml_with_pixel_intrinsics(tmp_path):
+    p = tmp_path / "camera.toml"
+    p.write_text("width = 640\nheight = 480\nfx = 500\nfy = 510.5\nmount_yaw_deg = 0\nfps = 15\n")
+    cam = load_camera_toml(p)
+    assert (cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px) == (500.0, 510.5, 319.5, 239.5)
+    p.write_text("width = 640\nheight = 480\nfx = 500\nfy = 500\ncx = 300\ncy = 200.5\nmount_yaw_deg = 90\nfps = 15\n")
+    cam = load_camera_toml(p)
+    assert (cam.cx_px, cam.cy_px) == (300.0, 200.5) and cam.mount_yaw_rad == pytest.approx(math.pi / 2)
+
+
+def test_reads_a_synthetic_flight(tmp_path):
+    flight = pytest.importorskip("onboard.sim.flight", reason="synthetic flight generator not present")
+    from onboard.sim.config import SimConfig
+
+    flight.generate(tmp_path / "sim", SimConfig(seconds=0.5))
+    rec = load_recording(tmp_path / "sim")
+    frames = list(iter_frames(rec))
+    assert len(frames) == rec.frame_count > 0 and all(isinstance(f, Frame) for f in frames)
+    assert rec.telemetry.stats.clean
+    assert frames[0].image.shape == (rec.camera.height_px, rec.camera.width_px, 3)
+
+
+# --------------------------------------------------------------------------------------------
+# bad input: each message names the problem
+
+
+def test_missing_folder_and_files(tmp_path):
+    assert "recording folder not found" in _err(tmp_path / "nope")
+    (tmp_path / "empty").mkdir()
+    msg = _err(tmp_path / "empty")
+    for name in ("frames.csv", "telemetry.tlog", "camera.toml", "video.*"):
+        assert name in msg
+    root = make_recording(tmp_path / "r")
+    (root / "telemetry.tlog").unlink()
+    assert _err(root) == f"recording {root}: missing telemetry.tlog"
+
+
+def test_unreadable_video(tmp_path):
+    root = make_recording(tmp_path / "r", kind="avi")
+    (root / "video.avi").write_bytes(b"this is not a video" * 50)
+    assert "video.avi" in _err(root) and "OpenCV" in _err(root)
+
+
+def test_two_videos_are_ambiguous(tmp_path):
+    root = make_recording(tmp_path / "r", kind="avi")
+    (root / "video.mp4").write_bytes(b"x")
+    assert "more than one video file (video.avi, video.mp4)" in _err(root)
+
+
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ("frame,time\n0,1\n", "header must be 'frame,t_us', got 'frame,time'"),
+        ("", "header must be 'frame,t_us', got 'an empty file'"),
+        ("frame,t_us\n", "no frames listed"),
+        ("frame,t_us\n0,1.5e15\n", "line 2: frame and t_us must be integers"),
+        ("frame,t_us\n0,10\n1,20,30\n", "line 3: expected 2 columns"),
+        ("frame,t_us\n0,10\n1,5\n", "line 3: out-of-order time t_us=5 for frame 1"),
+        ("frame,t_us\n0,10\n1,10\n", "line 3: duplicate time t_us=10 for frame 1"),
+        ("frame,t_us\n0,10\n2,20\n", "line 3: frame 2 out of order (expected 1)"),
+    ],
+)
+def test_bad_frames_csv(tmp_path, text, expected):
+    root = make_recording(tmp_path / "r")
+    (root / "frames.csv").write_text(text)
+    msg = _err(root)
+    assert "frames.csv" in msg and expected in msg
+
+
+def test_frames_csv_shorter_than_video_says_how_many_have_no_time(tmp_path):
+    root = make_recording(tmp_path / "r", kind="avi", n_rows=N - 2)
+    assert _err(root) == f"video.avi has {N} frames but frames.csv lists {N - 2}: 2 frames have no time"
+
+
+def test_video_shorter_than_frames_csv(tmp_path):
+    root = make_recording(tmp_path / "r", kind="avi", n_frames=N - 1)
+    assert _err(root) == f"video.avi has {N - 1} frames but frames.csv lists {N}: 1 rows have no frame"
+
+
+def test_png_count_mismatch_names_the_files(tmp_path):
+    root = make_recording(tmp_path / "r", n_frames=N - 1)
+    msg = _err(root)
+    assert f"1 rows have no frame" in msg and f"missing {N - 1:06d}.png" in msg
+    root2 = make_recording(tmp_path / "r2", n_rows=N - 1)
+    msg2 = _err(root2)
+    assert "1 frames have no time" in msg2 and f"not in frames.csv: {N - 1:06d}.png" in msg2
+
+
+def test_frame_size_must_match_camera(tmp_path):
+    root = make_recording(tmp_path / "r")
+    (root / "camera.toml").write_text(CAMERA.replace(f"width = {W}", "width = 640"))
+    assert _err(root) == f"frames frames are {W}x{H} but camera.toml says 640x{H}"
+
+
+def test_tlog_without_position_or_attitude(tmp_path):
+    root = make_recording(tmp_path / "r")
+    _tlog(root / "telemetry.tlog", position=False)
+    assert _err(root) == "telemetry.tlog: no position (no GLOBAL_POSITION_INT or GPS_RAW_INT messages)"
+    _tlog(root / "telemetry.tlog", attitude=False)
+    assert _err(root) == "telemetry.tlog: no attitude (ATTITUDE or ATTITUDE_QUATERNION) messages"
+    (root / "telemetry.tlog").write_bytes(b"\x00" * 100)
+    assert "telemetry.tlog: no telemetry messages could be read" in _err(root)
+
+
+def test_frame_times_must_overlap_telemetry(tmp_path):
+    root = make_recording(tmp_path / "r")
+    # milliseconds instead of microseconds: a classic slip
+    rows = ["frame,t_us"] + [f"{k},{T0 // 1000 + 100 * k}" for k in range(N)]
+    (root / "frames.csv").write_text("\n".join(rows) + "\n")
+    assert "do not overlap telemetry.tlog times" in _err(root)
+
+
+@pytest.mark.parametrize(
+    "edit, expected",
+    [
+        (lambda s: s + "exposure = 3\n", "unknown key exposure"),
+        (lambda s: s.replace("fps = 10", "fps = 'fast'"), "fps must be a number, got 'fast'"),
+        (lambda s: s.replace("fps = 10", "fps = 0"), "fps must be a positive number, got 0"),
+        (lambda s: s.replace(f"width = {W}", "width = -3"), "width must be a positive integer (pixels), got -3"),
+        (lambda s: s.replace(f"width = {W}", "width = 64.5"), "width must be a positive integer (pixels), got 64.5"),
+        (lambda s: s.replace("mount_yaw_deg = 180.0\n", ""), "missing key mount_yaw_deg"),
+        (lambda s: s.replace("sensor_height_mm = 2.88\n", ""), "missing key sensor_height_mm"),
+        (lambda s: s + "fx = 500\n", "give either focal_length_mm"),
+        (lambda s: s.replace("focal_length_mm = 3.5", "focal_length_mm = nan"), "focal_length_mm must be a positive number"),
+        (lambda s: s + "[camera\n", "not valid TOML"),
+    ],
+)
+def test_camera_toml_errors_name_the_key(tmp_path, edit, expected):
+    root = make_recording(tmp_path / "r")
+    (root / "camera.toml").write_text(edit(CAMERA))
+    msg = _err(root)
+    assert msg.startswith("camera.toml: ") and expected in msg
+
+
+def test_camera_toml_without_intrinsics(tmp_path):
+    p = tmp_path / "camera.toml"
+    p.write_text("width = 64\nheight = 48\nmount_yaw_deg = 0\nfps = 10\n")
+    with pytest.raises(UserError, match="missing intrinsics"):
+        load_camera_toml(p)
+    p.write_text("width = 64\nheight = 48\nfx = 50\nmount_yaw_deg = 0\nfps = 10\n")
+    with pytest.raises(UserError, match="missing key fy"):
+        load_camera_toml(p)
