@@ -6,6 +6,8 @@ import struct
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as apm
 
 from onboard.adapters.tlog import FramingStats, iter_tlog_packets, read_tlog, write_tlog
@@ -187,3 +189,25 @@ def test_real_2018_log_clocks_agree(cuav2018):
     assert abs(st_off - ts_off) < 5_000  # measured: 0.5 ms
     h = [e.relative_alt_m for e in t.events_of(PositionSample) if e.source == "fused"]
     assert max(h) > 70  # the README's ~81 m AGL survey leg
+
+
+# --------------------------------------------------------------------------------------------
+# property: any damage is accounted for byte by byte, and never raises
+
+_RECS = _packets(4)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.binary(max_size=300), st.integers(0, len(_RECS)), st.integers(0, 40))
+def test_damage_is_accounted_for(tmp_path_factory, garbage, where, cut):
+    blob = b"".join(struct.pack(">Q", ts) + pkt for ts, pkt in _RECS[:where])
+    blob += garbage + b"".join(struct.pack(">Q", ts) + pkt for ts, pkt in _RECS[where:])
+    blob = blob[: len(blob) - cut]
+    path = tmp_path_factory.mktemp("p") / "x.tlog"
+    path.write_bytes(blob)
+    stats = FramingStats()
+    got = list(iter_tlog_packets(path, stats))
+    assert sum(8 + len(p) for _, p in got) + stats.skipped_bytes + stats.truncated_tail_bytes == len(blob)
+    read_tlog(path)  # decodes whatever was framed without raising
+    if not garbage and not cut:
+        assert got == _RECS
