@@ -1,0 +1,469 @@
+"""The live MAVLink link: bytes on a serial port / UDP / TCP <-> pymavlink's codec, signing, streams.
+
+Theory of operation
+-------------------
+:class:`MavlinkLink` owns one transport at a time and reconnects after a loss (`reconnect_s`).
+Bytes go through the shared sans-I/O :class:`~onboard.adapters.mavlink_decode.MavlinkStreamDecoder`
+(dialect ``common``), whose pymavlink ``MAVLink`` object also packs what we send, so sequence numbers
+and the signing state are one.  No ``mavutil`` connection factory and no wall-clock polling: reads are
+event-driven (asyncio for sockets, one blocking reader thread for a serial port).
+
+**One time base.**  Every chunk of bytes is stamped ONCE, on receipt, with the companion clock
+:func:`companion_now_us` = ``time.time_ns() // 1000`` (Unix microseconds, integer); every message it
+completes carries that stamp as ``recv_us``.  A serial chunk is stamped in the reader thread right after
+``read`` returns, before it is queued to the loop.  Camera frames use the same clock at grab.
+
+**Signing** (MAVLink 2, https://mavlink.io/en/guide/message_signing.html).  With a 32-byte key, all we
+send is signed, and a command (COMMAND_LONG, COMMAND_INT, SETUP_SIGNING, PARAM_SET)
+is only accepted when correctly signed; telemetry may stay unsigned (an autopilot's serial port
+usually is).  Refusals are counted by kind: unsigned, wrong key (signature mismatch) and replayed
+(good signature, timestamp not newer than the last one of that stream, or a new stream more than one
+minute behind our timestamp).  We check the signature *before* pymavlink updates the stream
+timestamp, so a forged packet cannot push a stream's timestamp ahead (pymavlink's own order would let
+it).  The signing timestamp and the per-stream timestamps are saved in the state directory
+(``signing.json``) every 10 s and on exit, so they survive restarts and a packet recorded before a
+restart is still a replay after it.
+
+**Streams.**  On the first HEARTBEAT of an autopilot (and again every 30 s in case it rebooted) the
+link asks for ATTITUDE at `attitude_hz`, GLOBAL_POSITION_INT at `position_hz`, GPS_RAW_INT and
+SYSTEM_TIME with MAV_CMD_SET_MESSAGE_INTERVAL, plus REQUEST_DATA_STREAM for autopilots that ignore it.
+
+**Telemetry sources.**  :class:`TelemetrySource` is the seam: an async iterator of
+``(recv_us, event)``.  :class:`LinkTelemetry` is fed by this link; :class:`MavsdkTelemetry` reads the
+same events through MAVSDK (4.x, ``mavsdk.asyncio``) for setups where MAVSDK already owns the port.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import json
+import logging
+import os
+import threading
+import time
+from collections import deque
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, AsyncIterator, Callable, Protocol
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from onboard.adapters.mavlink_decode import MavlinkStreamDecoder, event_from_message
+from onboard.config import MavlinkConfig
+from onboard.core.types import AttitudeSample, PositionSample, TelemetryEvent
+
+log = logging.getLogger(__name__)
+
+SIGNED_ONLY = frozenset({
+    mavlink.MAVLINK_MSG_ID_COMMAND_LONG, mavlink.MAVLINK_MSG_ID_COMMAND_INT,
+    mavlink.MAVLINK_MSG_ID_SETUP_SIGNING,
+    mavlink.MAVLINK_MSG_ID_PARAM_SET,
+})
+SIGNING_EPOCH_S = 1420070400  # MAVLink signing timestamps count 10 µs units from 2015-01-01
+UDP_PEER_TIMEOUT_US = 10_000_000
+STREAM_REQUEST_EVERY_US = 30_000_000
+
+
+def companion_now_us() -> int:
+    """THE companion clock of this process: Unix time in integer microseconds."""
+    return time.time_ns() // 1000
+
+
+# --------------------------------------------------------------------------------------------
+# Signing
+
+
+@dataclass(slots=True)
+class LinkStats:
+    connects: int = 0
+    bytes_in: int = 0
+    messages_in: int = 0
+    sent: int = 0
+    send_dropped: int = 0  # nothing to send to (not connected, no peer yet)
+    refused_unsigned: int = 0
+    refused_bad_signature: int = 0
+    refused_replay: int = 0
+
+    @property
+    def refused(self) -> int:
+        return self.refused_unsigned + self.refused_bad_signature + self.refused_replay
+
+
+class SigningGuard:
+    """Sets up pymavlink's signing on `codec` and classifies/counts what it refuses."""
+
+    def __init__(self, codec: Any, key: bytes, *, link_id: int, state_file: Path | None,
+                 stats: LinkStats, now_us: Callable[[], int] = companion_now_us) -> None:
+        if len(key) != 32:
+            raise ValueError("a MAVLink signing key is 32 bytes")
+        self.codec, self.key, self.state_file, self.stats = codec, key, state_file, stats
+        s = codec.signing
+        s.secret_key = key
+        s.sign_outgoing = True
+        s.link_id = link_id
+        s.allow_unsigned_callback = self._allow_unsigned
+        now_ts = max(0, (now_us() // 1_000_000 - SIGNING_EPOCH_S)) * 100_000
+        saved_ts, streams = self._load()
+        # never go back: a timestamp at or below one already used would be a replay of ourselves
+        s.timestamp = max(now_ts, saved_ts + 1)
+        s.stream_timestamps = streams
+        self._pymavlink_check = codec.check_signature
+        codec.check_signature = self._check_signature  # instance attribute: our check runs first
+
+    def _allow_unsigned(self, _mav: Any, msg_id: int) -> bool:
+        if msg_id in SIGNED_ONLY:
+            self.stats.refused_unsigned += 1
+            return False
+        return True
+
+    def _check_signature(self, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+        digest = hashlib.sha256(self.key + bytes(msgbuf[:-6])).digest()[:6]
+        if digest != bytes(msgbuf[-6:]):
+            self._count_refusal(msgbuf, "refused_bad_signature")
+            return False
+        if not self._pymavlink_check(msgbuf, src_system, src_component):
+            self._count_refusal(msgbuf, "refused_replay")
+            return False
+        return True
+
+    def _count_refusal(self, msgbuf: bytearray, counter: str) -> None:
+        # only commands count as refused: a badly signed telemetry packet is still accepted as unsigned
+        msg_id = msgbuf[7] | (msgbuf[8] << 8) | (msgbuf[9] << 16)
+        if msg_id in SIGNED_ONLY:
+            setattr(self.stats, counter, getattr(self.stats, counter) + 1)
+            # pymavlink will ask allow_unsigned next; do not count this packet twice
+            self.stats.refused_unsigned -= 1
+
+    def _load(self) -> tuple[int, dict]:
+        if self.state_file is None or not self.state_file.exists():
+            return 0, {}
+        try:
+            doc = json.loads(self.state_file.read_text())
+            streams = {tuple(int(v) for v in k.split(",")): int(t) for k, t in doc.get("streams", {}).items()}
+            return int(doc.get("timestamp", 0)), streams
+        except (OSError, ValueError, AttributeError) as exc:
+            log.warning("ignoring unreadable signing state %s: %s", self.state_file, exc)
+            return 0, {}
+
+    def save(self) -> None:
+        if self.state_file is None:
+            return
+        s = self.codec.signing
+        doc = {"timestamp": int(s.timestamp),
+               "streams": {",".join(map(str, k)): int(t) for k, t in s.stream_timestamps.items()}}
+        self.state_file.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.state_file.with_suffix(".tmp")
+        tmp.write_text(json.dumps(doc))
+        os.replace(tmp, self.state_file)  # atomic: a crash leaves the old or the new file
+
+
+# --------------------------------------------------------------------------------------------
+# Transports (each: async context, `send(bytes)`, chunks pushed to a callback)
+
+
+class _UdpProtocol(asyncio.DatagramProtocol):
+    def __init__(self, on_data: Callable[[bytes, Any, int], None]) -> None:
+        self.on_data = on_data
+        self.lost: asyncio.Future = asyncio.get_running_loop().create_future()
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        self.on_data(data, addr, companion_now_us())  # stamped once, here
+
+    def error_received(self, exc: Exception) -> None:  # ICMP port unreachable etc.: keep going
+        log.debug("udp error: %s", exc)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if not self.lost.done():
+            self.lost.set_result(exc)
+
+
+class MavlinkLink:
+    """One MAVLink endpoint (serial, udpin, udpout, tcp) with signing, stamping and reconnection."""
+
+    def __init__(self, config: MavlinkConfig, *, on_message: Callable[[Any, int], None],
+                 key: bytes | None = None, state_dir: Path | None = None) -> None:
+        self.config = config
+        self.on_message = on_message
+        self.stats = LinkStats()
+        self.decoder = MavlinkStreamDecoder(mavlink)
+        self.mav = self.decoder.codec
+        self.mav.srcSystem = config.system_id
+        self.mav.srcComponent = config.component_id
+        self.signing = None if key is None else SigningGuard(
+            self.mav, key, link_id=config.signing_link_id,
+            state_file=None if state_dir is None else Path(state_dir) / "signing.json", stats=self.stats)
+        self._send_raw: Callable[[bytes], bool] | None = None
+        self._peers: dict[Any, int] = {}
+        self._autopilot: tuple[int, int] | None = None
+        self._last_request_us = 0
+        self.connected = asyncio.Event()
+
+    # ------------------------------------------------------------------------------- sending
+
+    def encode(self, msg: Any) -> bytes:
+        buf = bytes(msg.pack(self.mav))  # signs when signing is on
+        self.mav.seq = (self.mav.seq + 1) % 256
+        return buf
+
+    def send(self, msg: Any) -> bool:
+        """Pack and send now; False (and counted) when there is no one to send to."""
+        if self._send_raw is None:
+            self.stats.send_dropped += 1
+            return False
+        ok = self._send_raw(self.encode(msg))
+        if ok:
+            self.stats.sent += 1
+        else:
+            self.stats.send_dropped += 1
+        return ok
+
+    # ------------------------------------------------------------------------------- receiving
+
+    def feed(self, data: bytes, recv_us: int) -> None:
+        """Bytes from the transport, already stamped: decode, dispatch, and watch for the autopilot."""
+        self.stats.bytes_in += len(data)
+        for msg, t_us in self.decoder.feed(data, recv_us):
+            self.stats.messages_in += 1
+            if msg.get_type() == "HEARTBEAT" and msg.type not in (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_CAMERA) \
+                    and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
+                self._on_autopilot(msg.get_srcSystem(), msg.get_srcComponent(), t_us)
+            self.on_message(msg, t_us)
+
+    def _on_autopilot(self, sysid: int, compid: int, now_us: int) -> None:
+        first = self._autopilot is None
+        self._autopilot = (sysid, compid)
+        if self.config.request_streams and (first or now_us - self._last_request_us > STREAM_REQUEST_EVERY_US):
+            self._last_request_us = now_us
+            self.request_streams(sysid, compid)
+
+    def request_streams(self, sysid: int, compid: int) -> None:
+        c = self.config
+        for msg_id, hz in ((mavlink.MAVLINK_MSG_ID_ATTITUDE, c.attitude_hz),
+                           (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, c.position_hz),
+                           (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, c.gps_hz),
+                           (mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, c.system_time_hz)):
+            self.send(mavlink.MAVLink_command_long_message(
+                sysid, compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 1e6 / hz, 0, 0, 0, 0, 0))
+        # fallback for autopilots without SET_MESSAGE_INTERVAL (rates are whole Hz)
+        for stream, hz in ((mavlink.MAV_DATA_STREAM_EXTRA1, c.attitude_hz),
+                           (mavlink.MAV_DATA_STREAM_POSITION, c.position_hz),
+                           (mavlink.MAV_DATA_STREAM_EXTENDED_STATUS, c.gps_hz)):
+            self.send(mavlink.MAVLink_request_data_stream_message(sysid, compid, stream, max(1, round(hz)), 1))
+
+    # ------------------------------------------------------------------------------- running
+
+    async def run(self) -> None:
+        """Connect, read until the link is lost, wait `reconnect_s`, repeat (until cancelled)."""
+        saver = asyncio.create_task(self._save_signing_periodically()) if self.signing else None
+        try:
+            while True:
+                try:
+                    await self._run_once()
+                except (OSError, EOFError) as exc:
+                    log.warning("mavlink %s lost: %s", self.config.connection, exc)
+                finally:
+                    self._send_raw = None
+                    self.connected.clear()
+                await asyncio.sleep(self.config.reconnect_s)
+        finally:
+            if saver:
+                saver.cancel()
+            if self.signing:
+                self.signing.save()
+
+    async def _save_signing_periodically(self) -> None:
+        while True:
+            await asyncio.sleep(10.0)
+            self.signing.save()
+
+    async def _run_once(self) -> None:
+        t = self.config.transport
+        self.stats.connects += 1
+        if t in ("udpin", "udpout"):
+            await self._run_udp(listen=(t == "udpin"))
+        elif t == "tcp":
+            await self._run_tcp()
+        else:
+            await self._run_serial()
+
+    async def _run_udp(self, *, listen: bool) -> None:
+        loop = asyncio.get_running_loop()
+        host, port = self.config.endpoint()
+        fixed = None if listen else (host, port)
+
+        def on_data(data: bytes, addr: Any, recv_us: int) -> None:
+            self._peers[addr] = recv_us
+            self.feed(data, recv_us)
+
+        kw = {"local_addr": (host, port)} if listen else {"local_addr": ("0.0.0.0" if host != "127.0.0.1" else "127.0.0.1", 0)}
+        transport, proto = await loop.create_datagram_endpoint(lambda: _UdpProtocol(on_data), **kw)
+
+        def send_raw(buf: bytes) -> bool:
+            if fixed is not None:
+                transport.sendto(buf, fixed)
+                return True
+            now = companion_now_us()
+            peers = [a for a, t in self._peers.items() if now - t < UDP_PEER_TIMEOUT_US]
+            for a in peers:
+                transport.sendto(buf, a)
+            return bool(peers)
+
+        self._send_raw = send_raw
+        self.connected.set()
+        try:
+            await proto.lost
+        finally:
+            transport.close()
+
+    async def _run_tcp(self) -> None:
+        host, port = self.config.endpoint()
+        reader, writer = await asyncio.open_connection(host, port)
+
+        def send_raw(buf: bytes) -> bool:
+            if writer.is_closing():
+                return False
+            writer.write(buf)
+            return True
+
+        self._send_raw = send_raw
+        self.connected.set()
+        try:
+            while True:
+                data = await reader.read(4096)
+                if not data:
+                    raise EOFError("tcp peer closed")
+                self.feed(data, companion_now_us())
+        finally:
+            writer.close()
+
+    async def _run_serial(self) -> None:
+        import serial  # pyserial: only needed for a serial link
+
+        loop = asyncio.get_running_loop()
+        port = await asyncio.to_thread(serial.Serial, self.config.device(), self.config.baud, timeout=0.2)
+        lost: asyncio.Future = loop.create_future()
+        stop = threading.Event()
+        lock = threading.Lock()
+
+        def reader() -> None:
+            try:
+                while not stop.is_set():
+                    data = port.read(max(1, port.in_waiting))
+                    if data:
+                        recv_us = companion_now_us()  # stamped once, in the reader thread
+                        loop.call_soon_threadsafe(self.feed, data, recv_us)
+            except (OSError, serial.SerialException) as exc:
+                loop.call_soon_threadsafe(lambda: lost.done() or lost.set_exception(OSError(str(exc))))
+
+        def send_raw(buf: bytes) -> bool:
+            try:
+                with lock:
+                    port.write(buf)
+                return True
+            except (OSError, serial.SerialException):
+                return False
+
+        thread = threading.Thread(target=reader, name="mavlink-serial", daemon=True)
+        thread.start()
+        self._send_raw = send_raw
+        self.connected.set()
+        try:
+            await lost
+        finally:
+            stop.set()
+            await asyncio.to_thread(thread.join, 1.0)
+            port.close()
+
+
+# --------------------------------------------------------------------------------------------
+# Telemetry sources
+
+
+class TelemetrySource(Protocol):
+    """Async iterator of (recv_us, event): companion-clock receive time and a core telemetry event."""
+
+    def __aiter__(self) -> AsyncIterator[tuple[int, TelemetryEvent]]: ...
+
+
+class LinkTelemetry:
+    """Telemetry events from a MavlinkLink's messages (via the shared ``event_from_message``).
+
+    Bounded: when the consumer falls behind by `maxlen` events the oldest are dropped and counted."""
+
+    def __init__(self, maxlen: int = 20_000) -> None:
+        self._queue: deque[tuple[int, TelemetryEvent]] = deque(maxlen=maxlen)
+        self._ready = asyncio.Event()
+        self.dropped = 0
+
+    def on_message(self, msg: Any, recv_us: int) -> None:
+        event = event_from_message(msg, recv_us)
+        if event is None:
+            return
+        if len(self._queue) == self._queue.maxlen:
+            self.dropped += 1
+        self._queue.append((recv_us, event))
+        self._ready.set()
+
+    def drain(self) -> list[tuple[int, TelemetryEvent]]:
+        items = list(self._queue)
+        self._queue.clear()
+        self._ready.clear()
+        return items
+
+    async def __aiter__(self) -> AsyncIterator[tuple[int, TelemetryEvent]]:
+        while True:
+            await self._ready.wait()
+            for item in self.drain():
+                yield item
+
+
+class MavsdkTelemetry:
+    """Attitude and position through MAVSDK (``mavsdk.asyncio``, 4.x), stamped on receipt.
+
+    MAVSDK hides the autopilot's own times, so `boot_us` is None; the sync places these samples by
+    their receive time alone."""
+
+    def __init__(self, url: str, *, timeout_s: float = 10.0, maxlen: int = 20_000) -> None:
+        self.url, self.timeout_s = url, timeout_s
+        self._queue: asyncio.Queue = asyncio.Queue(maxsize=maxlen)
+        self.dropped = 0
+
+    def _put(self, event: TelemetryEvent) -> None:
+        if self._queue.full():
+            self._queue.get_nowait()
+            self.dropped += 1
+        self._queue.put_nowait((event.recv_us, event))
+
+    async def _attitude(self, tel: Any) -> None:
+        import math
+
+        async for a in tel.attitude_euler():
+            self._put(AttitudeSample(companion_now_us(), None, math.radians(a.roll_deg),
+                                     math.radians(a.pitch_deg), math.radians(a.yaw_deg)))
+
+    async def _position(self, tel: Any) -> None:
+        async for p in tel.position():
+            self._put(PositionSample(companion_now_us(), None, p.latitude_deg, p.longitude_deg,
+                                     p.absolute_altitude_m, p.relative_altitude_m, "fused"))
+
+    async def __aiter__(self) -> AsyncIterator[tuple[int, TelemetryEvent]]:
+        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+        from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+        config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
+        async with Mavsdk(config) as sdk:
+            await sdk.add_any_connection(self.url)
+            system = await sdk.first_autopilot(timeout_s=self.timeout_s)
+            if system is None:
+                raise ConnectionError(f"mavsdk: no autopilot on {self.url} within {self.timeout_s:g} s")
+            tel = TelemetryAsync(system)
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(self._attitude(tel))
+                tg.create_task(self._position(tel))
+                while True:
+                    yield await self._queue.get()
+
+
+def stats_dict(stats: LinkStats) -> dict:
+    return {**asdict(stats), "refused": stats.refused}

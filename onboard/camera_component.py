@@ -1,0 +1,338 @@
+"""The service as a standard MAVLink camera component: a sans-I/O state machine.
+
+Theory of operation
+-------------------
+``CameraComponent`` has no sockets and no clock.  The link adapter hands it every decoded message with
+the companion time (``receive(msg, now_us)``) and calls ``tick(now_us)`` a few times a second; both
+return an :class:`Outcome`: MAVLink messages to send (pymavlink message objects, packed by the link)
+and commands for the engine (:class:`~onboard.core.types.SelectTarget` / ``StopTracking``).  The
+engine's results come back through ``on_result(result)``, which updates the tracking status.
+
+Protocol (MAVLink camera protocol v2, https://mavlink.io/en/services/camera.html):
+
+* HEARTBEAT, MAV_TYPE_CAMERA, MAV_AUTOPILOT_INVALID, from (vehicle system id, component 100), at
+  `heartbeat_hz` from ``tick``.  The service runs ``tick`` on the event loop while compute runs in
+  a worker thread, so compute cannot starve it.
+* COMMAND_LONG / COMMAND_INT addressed to us (our system id or 0, our component or 0):
+
+  ========================================  ==============================================
+  MAV_CMD_REQUEST_MESSAGE(CAMERA_INFORMATION) ACCEPTED, then CAMERA_INFORMATION with
+                                              CAMERA_CAP_FLAGS_HAS_TRACKING_POINT|_RECTANGLE
+  MAV_CMD_REQUEST_MESSAGE(CAMERA_TRACKING_    ACCEPTED, then the status now
+  IMAGE_STATUS)
+  MAV_CMD_REQUEST_MESSAGE(HEARTBEAT)          ACCEPTED, then a HEARTBEAT
+  MAV_CMD_REQUEST_MESSAGE(other)              DENIED (we do not provide that message)
+  MAV_CMD_REQUEST_CAMERA_INFORMATION (old)    ACCEPTED, then CAMERA_INFORMATION
+  MAV_CMD_SET_MESSAGE_INTERVAL(275, us)       ACCEPTED; streams status every `us` (-1 stops,
+                                              0 = default 5 Hz; below 10 ms is raised to 10 ms)
+  MAV_CMD_SET_MESSAGE_INTERVAL(other)         DENIED
+  MAV_CMD_CAMERA_TRACK_RECTANGLE(x1,y1,x2,y2) ACCEPTED and SelectTarget, or DENIED (bad ROI)
+  MAV_CMD_CAMERA_TRACK_POINT(x,y,radius)      ACCEPTED and SelectTarget, or DENIED (bad ROI)
+  MAV_CMD_CAMERA_STOP_TRACKING                ACCEPTED and StopTracking
+  anything else addressed to us               UNSUPPORTED
+  ========================================  ==============================================
+
+  Why DENIED for a bad ROI: the MAVLink spec defines MAV_RESULT_DENIED as "the command is supported
+  but one or more parameter values are invalid" and FAILED as "valid, but execution failed" — a zero,
+  negative, NaN, outside-the-image or absurdly large (more than `max_roi_fraction` of the image in
+  either direction, default one half, the engine's own limit) region is an invalid parameter.
+  FAILED is kept for a valid command the service cannot carry out now (no camera frame seen yet).
+
+* CAMERA_TRACKING_IMAGE_STATUS: tracking_status IDLE/ACTIVE/ERROR (ERROR when the last result lost
+  the target), mode NONE/POINT/RECTANGLE, target_data IN_STATUS, coordinates normalised 0..1, NaN
+  for whatever is unknown (point fields in rectangle mode and vice versa, everything when idle).
+
+Normalised image coordinates: 0 is the image's left/top *edge*, 1 its right/bottom edge; with the
+pixel-centre convention of DESIGN.md, x_px = x_norm·W − 0.5.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from onboard.core.types import Box, Command, FrameResult, SelectTarget, StopTracking
+
+TRACKING_STATUS_ID = mavlink.MAVLINK_MSG_ID_CAMERA_TRACKING_IMAGE_STATUS
+CAMERA_INFORMATION_ID = mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION
+DEFAULT_STATUS_INTERVAL_US = 200_000
+MIN_STATUS_INTERVAL_US = 10_000
+NAN = float("nan")
+
+
+@dataclass(slots=True)
+class Outcome:
+    """What one input caused: messages to send and commands for the engine."""
+
+    messages: list[Any] = field(default_factory=list)
+    commands: list[Command] = field(default_factory=list)
+
+    def extend(self, other: "Outcome") -> None:
+        self.messages.extend(other.messages)
+        self.commands.extend(other.commands)
+
+
+@dataclass(slots=True)
+class ComponentStats:
+    commands_accepted: int = 0
+    commands_denied: int = 0
+    commands_unsupported: int = 0
+    commands_failed: int = 0
+    status_sent: int = 0
+    heartbeats_sent: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class CameraIdentity:
+    vendor: str = "teletrack"
+    model: str = "teletrack onboard"
+    firmware_version: int = 0x00010000
+    focal_length_mm: float = NAN
+    sensor_width_mm: float = NAN
+    sensor_height_mm: float = NAN
+
+
+def _fixed_bytes(text: str, n: int) -> list[int]:
+    data = text.encode("utf-8")[:n]
+    return list(data) + [0] * (n - len(data))
+
+
+class CameraComponent:
+    """MAVLink camera-protocol logic; no I/O.  Times are companion microseconds given by the caller."""
+
+    def __init__(
+        self,
+        *,
+        system_id: int,
+        width_px: int,
+        height_px: int,
+        start_us: int,
+        component_id: int = mavlink.MAV_COMP_ID_CAMERA,
+        heartbeat_hz: float = 1.0,
+        identity: CameraIdentity = CameraIdentity(),
+        max_roi_fraction: float = 0.5,
+        min_roi_px: float = 4.0,
+    ) -> None:
+        self.system_id = system_id
+        self.component_id = component_id
+        self.width_px = width_px
+        self.height_px = height_px
+        self.start_us = start_us
+        self.heartbeat_period_us = int(round(1e6 / heartbeat_hz))
+        self.identity = identity
+        self.max_roi_fraction = max_roi_fraction
+        self.min_roi_px = min_roi_px
+        self.stats = ComponentStats()
+        self.frames_seen = 0
+        self.status_interval_us: int | None = None  # None: not streaming
+        self._next_status_us = 0
+        self._next_heartbeat_us = start_us
+        # tracking state as the ground sees it
+        self.mode = mavlink.CAMERA_TRACKING_MODE_NONE
+        self.lost = False
+        self._point: tuple[float, float, float] | None = None  # normalised x, y, radius
+        self._rect: tuple[float, float, float, float] | None = None  # normalised x1, y1, x2, y2
+
+    # ------------------------------------------------------------------------------- inputs
+
+    def tick(self, now_us: int) -> Outcome:
+        """Periodic duties: heartbeat and the streamed tracking status."""
+        out = Outcome()
+        if now_us >= self._next_heartbeat_us:
+            out.messages.append(self.heartbeat())
+            # schedule from the due time, not from now, so a late tick does not drift the rate
+            self._next_heartbeat_us = max(self._next_heartbeat_us + self.heartbeat_period_us,
+                                          now_us - self.heartbeat_period_us // 2)
+        if self.status_interval_us is not None and now_us >= self._next_status_us:
+            out.messages.append(self.tracking_status())
+            self._next_status_us = max(self._next_status_us + self.status_interval_us, now_us)
+        return out
+
+    def receive(self, msg: Any, now_us: int) -> Outcome:
+        """One decoded message from the link (already signature-checked by the link)."""
+        mtype = msg.get_type()
+        if mtype not in ("COMMAND_LONG", "COMMAND_INT"):
+            return Outcome()
+        if msg.target_system not in (0, self.system_id) or msg.target_component not in (0, self.component_id):
+            return Outcome()
+        if mtype == "COMMAND_LONG":
+            p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+        else:  # COMMAND_INT: x, y are int32 (scaled) positions; params 1-4 are what we use
+            p = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
+        broadcast = msg.target_component == 0
+        out = self._command(int(msg.command), p, now_us)
+        if broadcast and out.messages and out.messages[0].get_type() == "COMMAND_ACK" and (
+            out.messages[0].result == mavlink.MAV_RESULT_UNSUPPORTED
+        ):
+            return Outcome()  # a broadcast we do not handle is not ours to refuse
+        src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
+        for m in out.messages:
+            if m.get_type() == "COMMAND_ACK":
+                m.target_system, m.target_component = src_sys, src_comp
+        return out
+
+    def on_frame(self) -> None:
+        self.frames_seen += 1
+
+    def on_result(self, result: FrameResult) -> None:
+        """Update what CAMERA_TRACKING_IMAGE_STATUS reports from the engine's newest result."""
+        self.frames_seen = max(self.frames_seen, 1)
+        if self.mode == mavlink.CAMERA_TRACKING_MODE_NONE:
+            return
+        if result.track is None or not result.track.is_finite():
+            self.lost = True
+            return
+        self.lost = False
+        b = result.track
+        x1, y1 = (b.x_px + 0.5) / self.width_px, (b.y_px + 0.5) / self.height_px
+        x2, y2 = x1 + b.w_px / self.width_px, y1 + b.h_px / self.height_px
+        if self.mode == mavlink.CAMERA_TRACKING_MODE_POINT and self._point is not None:
+            self._point = ((x1 + x2) / 2, (y1 + y2) / 2, self._point[2])
+        else:
+            self._rect = (x1, y1, x2, y2)
+
+    # ------------------------------------------------------------------------------- outputs
+
+    def heartbeat(self) -> Any:
+        self.stats.heartbeats_sent += 1
+        state = mavlink.MAV_STATE_ACTIVE if self.frames_seen else mavlink.MAV_STATE_STANDBY
+        return mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_CAMERA, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, state, 3)
+
+    def camera_information(self, now_us: int) -> Any:
+        ident = self.identity
+        flags = (mavlink.CAMERA_CAP_FLAGS_HAS_TRACKING_POINT
+                 | mavlink.CAMERA_CAP_FLAGS_HAS_TRACKING_RECTANGLE)
+        return mavlink.MAVLink_camera_information_message(
+            self._boot_ms(now_us), _fixed_bytes(ident.vendor, 32), _fixed_bytes(ident.model, 32),
+            ident.firmware_version, ident.focal_length_mm, ident.sensor_width_mm, ident.sensor_height_mm,
+            self.width_px, self.height_px, 0, flags, 0, b"", 0, 0)
+
+    def tracking_status(self) -> Any:
+        self.stats.status_sent += 1
+        if self.mode == mavlink.CAMERA_TRACKING_MODE_NONE:
+            status = mavlink.CAMERA_TRACKING_STATUS_FLAGS_IDLE
+            target_data = 0
+        else:
+            status = (mavlink.CAMERA_TRACKING_STATUS_FLAGS_ERROR if self.lost
+                      else mavlink.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE)
+            target_data = mavlink.CAMERA_TRACKING_TARGET_DATA_IN_STATUS
+        px, py, pr = self._point if (self._point and self.mode == mavlink.CAMERA_TRACKING_MODE_POINT
+                                     and not self.lost) else (NAN, NAN, NAN)
+        rx1, ry1, rx2, ry2 = self._rect if (self._rect and self.mode == mavlink.CAMERA_TRACKING_MODE_RECTANGLE
+                                            and not self.lost) else (NAN, NAN, NAN, NAN)
+        return mavlink.MAVLink_camera_tracking_image_status_message(
+            status, self.mode, target_data, px, py, pr, rx1, ry1, rx2, ry2, 0)
+
+    # ------------------------------------------------------------------------------- commands
+
+    def _ack(self, command: int, result: int) -> Any:
+        counter = {mavlink.MAV_RESULT_ACCEPTED: "commands_accepted", mavlink.MAV_RESULT_DENIED: "commands_denied",
+                   mavlink.MAV_RESULT_UNSUPPORTED: "commands_unsupported"}.get(result, "commands_failed")
+        setattr(self.stats, counter, getattr(self.stats, counter) + 1)
+        return mavlink.MAVLink_command_ack_message(command, result, 0, 0, 0, 0)
+
+    def _command(self, cmd: int, p: tuple[float, ...], now_us: int) -> Outcome:
+        out = Outcome()
+        if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            reply = self._requested(p[0], now_us)
+            out.messages.append(self._ack(cmd, mavlink.MAV_RESULT_DENIED if reply is None
+                                          else mavlink.MAV_RESULT_ACCEPTED))
+            if reply is not None:
+                out.messages.append(reply)
+        elif cmd == mavlink.MAV_CMD_REQUEST_CAMERA_INFORMATION:
+            out.messages += [self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED), self.camera_information(now_us)]
+        elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            ok = _is_int(p[0]) and int(p[0]) == TRACKING_STATUS_ID and math.isfinite(p[1])
+            if ok:
+                interval = int(p[1])
+                if interval < 0:
+                    self.status_interval_us = None
+                else:
+                    self.status_interval_us = max(interval or DEFAULT_STATUS_INTERVAL_US,
+                                                  MIN_STATUS_INTERVAL_US)
+                    self._next_status_us = now_us
+            out.messages.append(self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED))
+        elif cmd == mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE:
+            box = self._rect_box(p[0], p[1], p[2], p[3])
+            out.extend(self._select(cmd, box, mavlink.CAMERA_TRACKING_MODE_RECTANGLE,
+                                    rect=(p[0], p[1], p[2], p[3])))
+        elif cmd == mavlink.MAV_CMD_CAMERA_TRACK_POINT:
+            box = self._point_box(p[0], p[1], p[2])
+            out.extend(self._select(cmd, box, mavlink.CAMERA_TRACKING_MODE_POINT, point=(p[0], p[1], p[2])))
+        elif cmd == mavlink.MAV_CMD_CAMERA_STOP_TRACKING:
+            self.mode = mavlink.CAMERA_TRACKING_MODE_NONE
+            self._point = self._rect = None
+            self.lost = False
+            out.messages.append(self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED))
+            out.commands.append(StopTracking())
+        else:
+            out.messages.append(self._ack(cmd, mavlink.MAV_RESULT_UNSUPPORTED))
+        return out
+
+    def _select(self, cmd: int, box: Box | None, mode: int, *, rect=None, point=None) -> Outcome:
+        out = Outcome()
+        if box is None:
+            out.messages.append(self._ack(cmd, mavlink.MAV_RESULT_DENIED))
+            return out
+        self.mode, self.lost = mode, False
+        self._rect = tuple(float(v) for v in rect) if rect else None
+        self._point = tuple(float(v) for v in point) if point else None
+        out.messages.append(self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED))
+        out.commands.append(SelectTarget(box))
+        return out
+
+    def _requested(self, msg_id: float, now_us: int) -> Any | None:
+        if not _is_int(msg_id):
+            return None
+        if int(msg_id) == CAMERA_INFORMATION_ID:
+            return self.camera_information(now_us)
+        if int(msg_id) == TRACKING_STATUS_ID:
+            return self.tracking_status()
+        if int(msg_id) == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            return self.heartbeat()
+        return None
+
+    # ------------------------------------------------------------------------------- ROI checks
+
+    def roi_problem(self, x1: float, y1: float, x2: float, y2: float) -> str | None:
+        """Why a normalised rectangle is refused, or None."""
+        vals = (x1, y1, x2, y2)
+        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in vals):
+            return "non-finite coordinate"
+        if min(vals) < 0.0 or max(vals) > 1.0:
+            return "outside the image (coordinates must be in 0..1)"
+        w_px, h_px = (x2 - x1) * self.width_px, (y2 - y1) * self.height_px
+        if w_px <= 0 or h_px <= 0:
+            return "empty or inverted rectangle"
+        if w_px < self.min_roi_px or h_px < self.min_roi_px:
+            return f"too small ({w_px:.1f}x{h_px:.1f} px)"
+        if (x2 - x1) > self.max_roi_fraction or (y2 - y1) > self.max_roi_fraction:
+            return "larger than the trackable size"
+        return None
+
+    def _rect_box(self, x1: float, y1: float, x2: float, y2: float) -> Box | None:
+        if self.roi_problem(x1, y1, x2, y2) is not None:
+            return None
+        return Box(x1 * self.width_px - 0.5, y1 * self.height_px - 0.5,
+                   (x2 - x1) * self.width_px, (y2 - y1) * self.height_px)
+
+    def _point_box(self, x: float, y: float, radius: float) -> Box | None:
+        """A point with a radius (normalised to the image width; 0 = one pixel) → a square box,
+        at least `min_roi_px` wide, which must lie inside the image."""
+        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (x, y, radius)) or radius < 0:
+            return None
+        half_w = max(radius * self.width_px, self.min_roi_px / 2) / self.width_px
+        half_h = half_w * self.width_px / self.height_px
+        x1, y1, x2, y2 = x - half_w, y - half_h, x + half_w, y + half_h
+        return self._rect_box(x1, y1, x2, y2)
+
+    def _boot_ms(self, now_us: int) -> int:
+        return max(0, (now_us - self.start_us) // 1000) & 0xFFFFFFFF
+
+
+def _is_int(v: float) -> bool:
+    return isinstance(v, (int, float)) and math.isfinite(v) and float(v).is_integer()

@@ -1,0 +1,392 @@
+"""The on-board service's one TOML config, loaded once into frozen dataclasses and checked at load.
+
+Theory of operation
+-------------------
+``load_config(path)`` parses the file with :mod:`tomllib` and builds a :class:`ServiceConfig`, one
+frozen dataclass per section (STYLE.md habit 7).  Every key is checked against its section's fields and
+every value against the field's type and range; the first problem is raised as a
+:class:`~onboard.errors.UserError` whose message names file, section, key, expectation and value::
+
+    onboard.toml: [mavlink] baud: expected a positive integer, got "fast"
+
+Sections: ``[mavlink]`` (link to the autopilot / router, signing), ``[camera]`` (capture and
+intrinsics), ``[sync]`` / ``[tracker]`` / ``[background]`` / ``[engine]`` (the core's own config
+dataclasses, filled field by field), ``[budget]`` (frame-budget policy), ``[downlink]`` (results to
+the ground over UDP), ``[log]`` (MCAP log and state directories).  Every section is optional.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from onboard.core.types import CameraModel
+from onboard.errors import UserError
+
+# --------------------------------------------------------------------------------------------
+# Sections
+
+
+@dataclass(frozen=True, slots=True)
+class MavlinkConfig:
+    """Where the autopilot's MAVLink is and who we are on it.
+
+    `connection`: ``serial:/dev/serial0`` (with `baud`), ``udpin:HOST:PORT`` (listen, reply to every
+    peer heard, e.g. a mavlink-router endpoint), ``udpout:HOST:PORT`` (send to a fixed peer) or
+    ``tcp:HOST:PORT`` (client).  `system_id` is the vehicle's system id (a camera component shares it);
+    `component_id` 100 is MAV_COMP_ID_CAMERA.  `source` "pymavlink" reads telemetry from the same link;
+    "mavsdk" reads it through MAVSDK from `mavsdk_url` while commands still use the link.
+    """
+
+    connection: str = "serial:/dev/serial0"
+    baud: int = 921600
+    system_id: int = 1
+    component_id: int = 100
+    source: Literal["pymavlink", "mavsdk"] = "pymavlink"
+    mavsdk_url: str = "udpin://0.0.0.0:14540"
+    request_streams: bool = True
+    attitude_hz: float = 100.0
+    position_hz: float = 10.0
+    gps_hz: float = 5.0
+    system_time_hz: float = 1.0
+    reconnect_s: float = 1.0
+    heartbeat_hz: float = 1.0
+    signing_key: str = ""  # 64 hex digits, or empty
+    signing_key_file: str = ""  # file holding 64 hex digits (or 32 raw bytes), or empty
+    signing_link_id: int = 0
+
+    @property
+    def transport(self) -> str:
+        return self.connection.split(":", 1)[0]
+
+    def endpoint(self) -> tuple[str, int]:
+        """(host, port) of a udpin/udpout/tcp connection."""
+        _, rest = self.connection.split(":", 1)
+        host, port = rest.rsplit(":", 1)
+        return host, int(port)
+
+    def device(self) -> str:
+        return self.connection.split(":", 1)[1]
+
+    def key_bytes(self, base: Path | None = None) -> bytes | None:
+        """The 32-byte signing key, or None when signing is off."""
+        if self.signing_key:
+            return bytes.fromhex(self.signing_key)
+        if self.signing_key_file:
+            p = Path(self.signing_key_file)
+            if base is not None and not p.is_absolute():
+                p = base / p
+            try:
+                raw = p.read_bytes()
+            except OSError as exc:
+                raise UserError(f"[mavlink] signing_key_file: cannot read {p}: {exc.strerror}") from None
+            return _parse_key_file(raw, p)
+        return None
+
+
+@dataclass(frozen=True, slots=True)
+class CameraSection:
+    """Capture source and intrinsics.  `source`: device index ("0"), a file, an RTSP URL or a
+    GStreamer pipeline (contains "!").  Intrinsics from lens+sensor or fx/fy/cx/cy (fx > 0 wins)."""
+
+    source: str = "0"
+    width: int = 640
+    height: int = 480
+    fps: float = 15.0
+    focal_length_mm: float = 3.5
+    sensor_width_mm: float = 3.68
+    sensor_height_mm: float = 2.76
+    fx: float = 0.0
+    fy: float = 0.0
+    cx: float = -1.0
+    cy: float = -1.0
+    mount_yaw_deg: float = 0.0
+    reconnect_s: float = 1.0
+    pace: bool = True  # files: deliver at `fps` like a live camera (else as fast as they decode)
+    loop: bool = False  # files: start again at the end
+
+    def model(self) -> CameraModel:
+        if self.fx > 0:
+            fy = self.fy if self.fy > 0 else self.fx
+            cx = self.cx if self.cx >= 0 else (self.width - 1) / 2.0
+            cy = self.cy if self.cy >= 0 else (self.height - 1) / 2.0
+            return CameraModel(self.width, self.height, self.fx, fy, cx, cy,
+                               math.radians(self.mount_yaw_deg), self.fps)
+        return CameraModel.from_sensor(
+            width_px=self.width, height_px=self.height, focal_length_mm=self.focal_length_mm,
+            sensor_width_mm=self.sensor_width_mm, sensor_height_mm=self.sensor_height_mm,
+            mount_yaw_deg=self.mount_yaw_deg, fps=self.fps)
+
+
+@dataclass(frozen=True, slots=True)
+class BudgetSection:
+    """Frame-budget policy (see onboard.core.budget).  `period_ms` 0 = one camera frame period."""
+
+    period_ms: float = 0.0
+    headroom: float = 0.9  # plan to use at most this share of the period
+    ema_alpha: float = 0.2  # weight of the newest compute time in the running estimates
+
+
+@dataclass(frozen=True, slots=True)
+class DownlinkSection:
+    enabled: bool = False
+    host: str = "127.0.0.1"
+    port: int = 14600
+
+
+@dataclass(frozen=True, slots=True)
+class LogSection:
+    dir: str = "logs"  # MCAP output
+    mcap: bool = True
+    state_dir: str = "state"  # signing timestamps survive restarts here
+    results_jsonl: str = ""  # optional: also write results.jsonl lines here
+
+
+@dataclass(frozen=True, slots=True)
+class ServiceConfig:
+    mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
+    camera: CameraSection = field(default_factory=CameraSection)
+    budget: BudgetSection = field(default_factory=BudgetSection)
+    downlink: DownlinkSection = field(default_factory=DownlinkSection)
+    log: LogSection = field(default_factory=LogSection)
+    # the core's own sections, kept as checked key/value pairs; engine_config() builds EngineConfig
+    sync: tuple[tuple[str, Any], ...] = ()
+    tracker: tuple[tuple[str, Any], ...] = ()
+    background: tuple[tuple[str, Any], ...] = ()
+    engine: tuple[tuple[str, Any], ...] = ()
+    base_dir: str = "."  # folder of the config file: relative paths in it are relative to this
+
+    def path(self, p: str) -> Path:
+        q = Path(p)
+        return q if q.is_absolute() else Path(self.base_dir) / q
+
+    def engine_config(self) -> Any:
+        """The core's EngineConfig with [engine], [sync], [tracker], [background] applied."""
+        from onboard.core.engine import EngineConfig
+
+        kw: dict[str, Any] = dict(self.engine)
+        for name, items, cls in (("sync", self.sync, _sync_cls()), ("tracker", self.tracker, _tracker_cls()),
+                                 ("background", self.background, _background_cls())):
+            if items and cls is not None:
+                kw[name] = _build(cls, dict(items), f"[{name}]", "")
+        return EngineConfig(**kw)
+
+
+# --------------------------------------------------------------------------------------------
+# Loading and checking
+
+
+def load_config(path: str | Path) -> ServiceConfig:
+    """Read and check `path`; raises UserError naming the first problem."""
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise UserError(f"{p}: cannot read config: {exc.strerror}") from None
+    try:
+        doc = tomllib.loads(raw.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise UserError(f"{p.name}: not valid TOML: {exc}") from None
+    return config_from_dict(doc, name=p.name, base_dir=str(p.resolve().parent))
+
+
+def config_from_dict(doc: dict[str, Any], *, name: str = "config", base_dir: str = ".") -> ServiceConfig:
+    sections = {"mavlink": MavlinkConfig, "camera": CameraSection, "budget": BudgetSection,
+                "downlink": DownlinkSection, "log": LogSection}
+    core = {"sync": _sync_cls, "tracker": _tracker_cls, "background": _background_cls,
+            "engine": _engine_cls}
+    kw: dict[str, Any] = {"base_dir": base_dir}
+    for key, value in doc.items():
+        if key not in sections and key not in core:
+            known = ", ".join(f"[{k}]" for k in [*sections, *core])
+            raise UserError(f"{name}: unknown section [{key}] (known: {known})")
+        if not isinstance(value, dict):
+            raise UserError(f"{name}: [{key}] must be a table, got {_show(value)}")
+        if key in sections:
+            kw[key] = _build(sections[key], value, f"[{key}]", name)
+        else:
+            cls = core[key]()
+            if cls is not None:
+                # check now (names, types, ranges); keep the pairs so the engine is built later
+                _build(cls, value, f"[{key}]", name)
+            kw[key] = tuple(sorted(value.items()))
+    cfg = ServiceConfig(**kw)
+    _check_semantics(cfg, name)
+    return cfg
+
+
+def _check_semantics(cfg: ServiceConfig, name: str) -> None:
+    m = cfg.mavlink
+    where = f"{name}: [mavlink]"
+    if m.transport not in ("serial", "udpin", "udpout", "tcp"):
+        raise UserError(f'{where} connection: expected "serial:DEV", "udpin:HOST:PORT", '
+                        f'"udpout:HOST:PORT" or "tcp:HOST:PORT", got {_show(m.connection)}')
+    if m.transport != "serial":
+        try:
+            host, port = m.endpoint()
+        except ValueError:
+            raise UserError(f"{where} connection: expected HOST:PORT after {m.transport}:, "
+                            f"got {_show(m.connection)}") from None
+        if not (0 < port < 65536) or not host:
+            raise UserError(f"{where} connection: port must be 1..65535, got {_show(m.connection)}")
+    if not (1 <= m.system_id <= 255):
+        raise UserError(f"{where} system_id: expected 1..255, got {m.system_id}")
+    if not (1 <= m.component_id <= 255):
+        raise UserError(f"{where} component_id: expected 1..255, got {m.component_id}")
+    if not (0 <= m.signing_link_id <= 255):
+        raise UserError(f"{where} signing_link_id: expected 0..255, got {m.signing_link_id}")
+    if m.signing_key:
+        try:
+            key = bytes.fromhex(m.signing_key)
+        except ValueError:
+            key = b""
+        if len(key) != 32:
+            raise UserError(f"{where} signing_key: expected 64 hex digits (32 bytes), got "
+                            f"{len(m.signing_key)} characters")
+        if m.signing_key_file:
+            raise UserError(f"{where}: give signing_key or signing_key_file, not both")
+    for k in ("attitude_hz", "position_hz", "gps_hz", "system_time_hz", "heartbeat_hz", "reconnect_s"):
+        if not getattr(m, k) > 0:
+            raise UserError(f"{where} {k}: expected a positive number, got {getattr(m, k)}")
+    c = cfg.camera
+    try:
+        c.model()
+    except ValueError as exc:
+        raise UserError(f"{name}: [camera]: {exc}") from None
+    if not c.reconnect_s > 0:
+        raise UserError(f"{name}: [camera] reconnect_s: expected a positive number, got {c.reconnect_s}")
+    b = cfg.budget
+    if b.period_ms < 0:
+        raise UserError(f"{name}: [budget] period_ms: expected >= 0, got {b.period_ms}")
+    if not 0 < b.headroom <= 1:
+        raise UserError(f"{name}: [budget] headroom: expected a number in (0, 1], got {b.headroom}")
+    if not 0 < b.ema_alpha <= 1:
+        raise UserError(f"{name}: [budget] ema_alpha: expected a number in (0, 1], got {b.ema_alpha}")
+    if not (0 < cfg.downlink.port < 65536):
+        raise UserError(f"{name}: [downlink] port: expected 1..65535, got {cfg.downlink.port}")
+
+
+def _build(cls: type, table: dict[str, Any], section: str, name: str) -> Any:
+    """cls(**table) with every key and value checked against cls's fields (recursing into
+    nested dataclass fields given as sub-tables)."""
+    prefix = f"{name}: {section}" if name else section
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kw: dict[str, Any] = {}
+    for key, value in table.items():
+        if key not in fields or key == "base_dir":
+            known = ", ".join(k for k in fields)
+            raise UserError(f"{prefix}: unknown key {key!r} (known: {known})")
+        kw[key] = _check_value(hints[key], value, f"{prefix} {key}", f"{section[:-1]}.{key}]")
+    try:
+        return cls(**kw)
+    except (ValueError, TypeError) as exc:
+        raise UserError(f"{prefix}: {exc}") from None
+
+
+def _check_value(tp: Any, value: Any, where: str, sub_section: str) -> Any:
+    origin = typing.get_origin(tp)
+    if origin is Literal:
+        allowed = typing.get_args(tp)
+        if value not in allowed:
+            raise UserError(f"{where}: expected one of {', '.join(_show(a) for a in allowed)}, "
+                            f"got {_show(value)}")
+        return value
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1:
+            return _check_value(args[0], value, where, sub_section)
+        return value  # e.g. `object | None`: the core checks it
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise UserError(f"{where}: expected a table, got {_show(value)}")
+        return _build(tp, value, sub_section, where.split(":")[0] if ":" in where else "")
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise UserError(f"{where}: expected true or false, got {_show(value)}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise UserError(f"{where}: expected {_int_word(where)}, got {_show(value)}")
+        if _wants_positive(where) and value <= 0:
+            raise UserError(f"{where}: expected {_int_word(where)}, got {_show(value)}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise UserError(f"{where}: expected a number, got {_show(value)}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise UserError(f"{where}: expected a string, got {_show(value)}")
+        return value
+    return value
+
+
+# integer fields that must be > 0 (ids and ports have their own range checks)
+_POSITIVE_INTS = {"baud", "width", "height"}
+
+
+def _wants_positive(where: str) -> bool:
+    return where.rsplit(" ", 1)[-1] in _POSITIVE_INTS
+
+
+def _int_word(where: str) -> str:
+    return "a positive integer" if _wants_positive(where) else "an integer"
+
+
+def _show(value: Any) -> str:
+    if isinstance(value, str):
+        return '"' + value.replace('"', '\\"') + '"'
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, dict):
+        return "a table"
+    if isinstance(value, list):
+        return "an array"
+    return repr(value)
+
+
+def _parse_key_file(raw: bytes, p: Path) -> bytes:
+    text = raw.strip()
+    try:
+        key = bytes.fromhex(text.decode("ascii"))
+    except (UnicodeDecodeError, ValueError):
+        key = raw if len(raw) == 32 else b""
+    if len(key) != 32:
+        raise UserError(f"[mavlink] signing_key_file: {p} must hold 64 hex digits or 32 raw bytes")
+    return key
+
+
+def _sync_cls() -> type | None:
+    from onboard.core.sync import SyncConfig
+
+    return SyncConfig
+
+
+def _background_cls() -> type | None:
+    from onboard.core.background import BackgroundConfig
+
+    return BackgroundConfig
+
+
+def _tracker_cls() -> type | None:
+    try:
+        from onboard.core.tracking import TrackerConfig  # written in parallel; may not exist yet
+    except ImportError:
+        return None
+    return TrackerConfig
+
+
+def _engine_cls() -> type | None:
+    """[engine]: EngineConfig's scalar knobs (ego_mode, correction, segment, refine, gps_error_m)."""
+    from onboard.core.engine import EngineConfig
+
+    scalar = [f for f in dataclasses.fields(EngineConfig) if f.name not in ("sync", "tracker", "background")]
+    hints = typing.get_type_hints(EngineConfig)
+    return dataclasses.make_dataclass(
+        "EngineSection", [(f.name, hints[f.name], field(default=f.default)) for f in scalar], frozen=True)

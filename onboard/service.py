@@ -1,0 +1,383 @@
+"""The live on-board service: one asyncio process under one TaskGroup, compute in one worker thread.
+
+Theory of operation
+-------------------
+Tasks (all under one ``asyncio.TaskGroup``; any failure ends them all and is re-raised):
+
+* **link** — :class:`~onboard.adapters.mavlink.MavlinkLink`: reads the autopilot/router, stamps every
+  chunk once on the companion clock, hands each message to the camera component (commands) and to the
+  telemetry buffer (``event_from_message``), and sends what the component answers.
+* **duties** — ticks the sans-I/O :class:`~onboard.camera_component.CameraComponent` every 20 ms:
+  HEARTBEAT at 1 Hz and the CAMERA_TRACKING_IMAGE_STATUS stream.  It runs on the event loop, never
+  behind compute, so compute cannot starve the heartbeat.
+* **camera** — a capture thread (:mod:`onboard.adapters.camera`) fills a newest-frame slot.
+* **process** — takes the newest frame; drains the telemetry events (in arrival order) and the
+  operator's commands received since the last frame; asks the frame budget
+  (:mod:`onboard.core.budget`) for a WorkPlan; runs ``engine.feed(event)`` for each event then
+  ``engine.process_frame(frame, plan)`` in ONE worker thread (a single-thread executor: the engine is
+  single-threaded); publishes the result (tracking status, downlink, log).  Frames that arrived
+  meanwhile were replaced in the slot, never queued; the result's status says how many were dropped
+  and what the budget skipped.  Latency is capture (``frame.t_us``, stamped at grab) to result sent.
+* **mavsdk** (optional) — telemetry from MAVSDK instead of the link.
+* **stopper** — ends the group when `stop` is set or the camera is exhausted.
+
+systemd: ``READY=1`` after the first processed frame and ``WATCHDOG=1`` only after processed frames
+(rate-limited to twice per watchdog period), so a camera or engine that stalls gets the unit restarted.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+import logging
+import os
+import socket
+import statistics
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Protocol
+
+from onboard.adapters.camera import CameraReader, FrameSource, NewestFrameSlot
+from onboard.adapters.mavlink import LinkTelemetry, MavlinkLink, MavsdkTelemetry, companion_now_us
+from onboard.camera_component import CameraComponent
+from onboard.config import ServiceConfig
+from onboard.core.budget import FrameBudget
+from onboard.core.types import Command, FrameResult
+
+log = logging.getLogger("onboard.service")
+TICK_S = 0.02
+
+
+# --------------------------------------------------------------------------------------------
+# Seams
+
+
+class ResultSink(Protocol):
+    """Where results go besides the tracking status (downlink, results.jsonl)."""
+
+    def send(self, result: FrameResult) -> None: ...
+
+
+class ServiceLog(Protocol):
+    """SEAM for the MCAP logger (onboard/adapters/mcap_log.py, owned by another engineer): lossless
+    inputs, with a counter.  Until it exists :class:`NullLog` stands in."""
+
+    def log_mavlink(self, packet: bytes, recv_us: int) -> None: ...
+
+    def log_result(self, result: FrameResult) -> None: ...
+
+    def log_command(self, command: Command, recv_us: int) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class NullLog:
+    def log_mavlink(self, packet: bytes, recv_us: int) -> None:
+        pass
+
+    def log_result(self, result: FrameResult) -> None:
+        pass
+
+    def log_command(self, command: Command, recv_us: int) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+class JsonlSink:
+    """results.jsonl lines (DESIGN.md schema) appended to a file."""
+
+    def __init__(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = path.open("w", encoding="utf-8")
+
+    def send(self, result: FrameResult) -> None:
+        self._f.write(json.dumps(result.to_json_dict()) + "\n")
+        self._f.flush()
+
+    def close(self) -> None:
+        self._f.close()
+
+
+# --------------------------------------------------------------------------------------------
+# sd_notify (no dependency: one datagram to $NOTIFY_SOCKET)
+
+
+def sd_notify(state: str, *, env: dict[str, str] | None = None) -> bool:
+    """Send `state` (e.g. "READY=1") to systemd; False when not run by systemd (no NOTIFY_SOCKET)."""
+    addr = (env if env is not None else os.environ).get("NOTIFY_SOCKET")
+    if not addr:
+        return False
+    if addr.startswith("@"):  # abstract namespace
+        addr = "\0" + addr[1:]
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+        try:
+            s.sendto(state.encode(), addr)
+        except OSError as exc:
+            log.warning("sd_notify %s failed: %s", state, exc)
+            return False
+    return True
+
+
+class Watchdog:
+    """READY=1 once, WATCHDOG=1 at most twice per WatchdogSec — called only when a frame was processed."""
+
+    def __init__(self, env: dict[str, str] | None = None) -> None:
+        self.env = env if env is not None else dict(os.environ)
+        wd_us = int(self.env.get("WATCHDOG_USEC", "0") or 0)
+        self.min_gap_us = wd_us // 2 if wd_us > 0 else 1_000_000
+        self.ready = False
+        self._last_us = 0
+        self.pings = 0
+
+    def frame_done(self, now_us: int) -> None:
+        if not self.ready:
+            self.ready = True
+            sd_notify("READY=1\nSTATUS=processing frames", env=self.env)
+        if now_us - self._last_us >= self.min_gap_us:
+            self._last_us = now_us
+            if sd_notify("WATCHDOG=1", env=self.env):
+                self.pings += 1
+
+
+# --------------------------------------------------------------------------------------------
+# Summary
+
+
+@dataclass(frozen=True, slots=True)
+class ServiceSummary:
+    frames: int
+    budget_misses: int
+    dropped_frames: int
+    latency_p50_ms: float | None
+    latency_p99_ms: float | None
+    compute_p50_ms: float | None
+    background_skipped: int
+    commands_accepted: int
+    commands_denied: int
+    commands_refused_signing: int
+    heartbeats_sent: int
+    status_sent: int
+    telemetry_events: int
+    first_heartbeat_s: float | None
+
+
+def _pct(values: list[float], q: float) -> float | None:
+    if not values:
+        return None
+    if len(values) == 1:
+        return values[0]
+    return statistics.quantiles(values, n=100, method="inclusive")[int(q) - 1]
+
+
+# --------------------------------------------------------------------------------------------
+# The service
+
+
+class _Stopped(Exception):
+    pass
+
+
+class Service:
+    def __init__(self, config: ServiceConfig, *, engine_factory: Callable[[Any], Any] | None = None,
+                 frame_source: Callable[[NewestFrameSlot], FrameSource] | None = None,
+                 sinks: tuple[ResultSink, ...] = (), service_log: ServiceLog | None = None,
+                 watchdog: Watchdog | None = None) -> None:
+        self.config = config
+        self.camera = config.camera.model()
+        self.engine_factory = engine_factory or self._default_engine
+        self.frame_source_factory = frame_source or (lambda slot: CameraReader(config.camera, slot))
+        self.sinks = list(sinks)
+        self.log = service_log or NullLog()
+        self.watchdog = watchdog or Watchdog()
+        self.start_us = companion_now_us()
+        self.component = CameraComponent(
+            system_id=config.mavlink.system_id, component_id=config.mavlink.component_id,
+            width_px=self.camera.width_px, height_px=self.camera.height_px, start_us=self.start_us,
+            heartbeat_hz=config.mavlink.heartbeat_hz)
+        self.telemetry = LinkTelemetry()
+        key = config.mavlink.key_bytes(Path(config.base_dir))
+        self.link = MavlinkLink(config.mavlink, on_message=self._on_message, key=key,
+                                state_dir=config.path(config.log.state_dir))
+        b = config.budget
+        period_us = int(b.period_ms * 1000) if b.period_ms > 0 else self.camera.frame_period_us
+        self.budget = FrameBudget(period_us, headroom=b.headroom, ema_alpha=b.ema_alpha)
+        self._commands: list[Command] = []
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="engine")
+        self._engine: Any = None
+        self.latencies_ms: list[float] = []
+        self.compute_ms: list[float] = []
+        self.frames = 0
+        self.background_skipped = 0
+        self.telemetry_events = 0
+        self.first_heartbeat_s: float | None = None
+        self._dropped_seen = 0
+        self.slot: NewestFrameSlot | None = None
+
+    def _default_engine(self, camera: Any) -> Any:
+        from onboard.core.engine import Engine
+
+        return Engine(camera, self.config.engine_config())
+
+    # ------------------------------------------------------------------------------- link side
+
+    def _send(self, messages: list[Any]) -> None:
+        for m in messages:
+            if self.link.send(m) and m.get_type() == "HEARTBEAT" and self.first_heartbeat_s is None:
+                self.first_heartbeat_s = (companion_now_us() - self.start_us) / 1e6
+
+    def _on_message(self, msg: Any, recv_us: int) -> None:
+        self.log.log_mavlink(bytes(msg.get_msgbuf()), recv_us)
+        if self.config.mavlink.source == "pymavlink":
+            self.telemetry.on_message(msg, recv_us)
+        out = self.component.receive(msg, recv_us)
+        for c in out.commands:
+            self.log.log_command(c, recv_us)
+        self._commands.extend(out.commands)
+        self._send(out.messages)
+        if self.first_heartbeat_s is None:
+            # a new peer: say who we are now rather than at the next 1 Hz tick
+            self._send([self.component.heartbeat()])
+
+    async def _duties(self) -> None:
+        while True:
+            self._send(self.component.tick(companion_now_us()).messages)
+            await asyncio.sleep(TICK_S)
+
+    async def _mavsdk(self) -> None:
+        source = MavsdkTelemetry(self.config.mavlink.mavsdk_url)
+        async for recv_us, event in source:
+            self.telemetry._queue.append((recv_us, event))
+
+    # ------------------------------------------------------------------------------- compute side
+
+    def _work(self, events: list[Any], frame: Any, plan: Any) -> tuple[FrameResult, int]:
+        """In the worker thread: the engine's whole life is on this one thread."""
+        if self._engine is None:
+            self._engine = self.engine_factory(self.camera)
+        t0 = time.perf_counter_ns()
+        for e in events:
+            self._engine.feed(e)
+        result = self._engine.process_frame(frame, plan)
+        return result, (time.perf_counter_ns() - t0) // 1000
+
+    async def _process(self) -> None:
+        loop = asyncio.get_running_loop()
+        assert self.slot is not None
+        while True:
+            frame = await self.slot.get()
+            if frame is None:
+                return  # camera exhausted (a file without loop)
+            events = [e for _, e in self.telemetry.drain()] + self._commands
+            self.telemetry_events += len(events) - len(self._commands)
+            self._commands = []
+            decision = self.budget.plan()
+            result, compute_us = await loop.run_in_executor(self._executor, self._work, events, frame, decision.plan)
+            self.budget.record(decision.plan, compute_us)
+            notes = [n for n in decision.notes if n not in result.status]
+            dropped = self.slot.dropped - self._dropped_seen
+            self._dropped_seen = self.slot.dropped
+            if dropped:
+                notes.append(f"{dropped} frame{'s' if dropped > 1 else ''} dropped (late)")
+            if not decision.plan.segment:
+                self.background_skipped += 1
+            status = result.status if not notes else "; ".join(
+                ([] if result.status == "ok" else [result.status]) + notes)
+            result = dataclasses.replace(result, ms=compute_us / 1000.0, status=status)
+            self.component.on_result(result)
+            for sink in self.sinks:
+                sink.send(result)
+            self.log.log_result(result)
+            sent_us = companion_now_us()
+            latency_ms = (sent_us - frame.t_us) / 1000.0
+            self.latencies_ms.append(latency_ms)
+            self.compute_ms.append(compute_us / 1000.0)
+            self.frames += 1
+            self.watchdog.frame_done(sent_us)
+            log.debug("frame %d latency %.1f ms compute %.1f ms status %s",
+                      result.frame, latency_ms, compute_us / 1000.0, status)
+            if self.frames % 100 == 0:
+                log.info("%d frames, latency p50 %.1f ms, %d budget misses, %d dropped",
+                         self.frames, _pct(self.latencies_ms[-100:], 50), self.budget.stats.misses,
+                         self.slot.dropped)
+
+    # ------------------------------------------------------------------------------- running
+
+    async def run(self, stop: asyncio.Event) -> ServiceSummary:
+        loop = asyncio.get_running_loop()
+        self.slot = NewestFrameSlot(loop)
+        source = self.frame_source_factory(self.slot)
+        camera_done = asyncio.Event()
+
+        async def process() -> None:
+            try:
+                await self._process()
+            finally:
+                camera_done.set()
+
+        async def stopper() -> None:
+            waits = [asyncio.create_task(stop.wait()), asyncio.create_task(camera_done.wait())]
+            try:
+                await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                for w in waits:
+                    w.cancel()
+            raise _Stopped
+
+        source.start()
+        try:
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(self.link.run(), name="link")
+                tg.create_task(self._duties(), name="duties")
+                tg.create_task(process(), name="process")
+                if self.config.mavlink.source == "mavsdk":
+                    tg.create_task(self._mavsdk(), name="mavsdk")
+                tg.create_task(stopper(), name="stopper")
+        except* _Stopped:
+            pass
+        finally:
+            await asyncio.to_thread(source.stop)
+            self._executor.shutdown(wait=True)
+            self.log.close()
+            for sink in self.sinks:
+                close = getattr(sink, "close", None)
+                if close:
+                    close()
+        return self.summary()
+
+    def summary(self) -> ServiceSummary:
+        st = self.component.stats
+        return ServiceSummary(
+            frames=self.frames, budget_misses=self.budget.stats.misses,
+            dropped_frames=0 if self.slot is None else self.slot.dropped,
+            latency_p50_ms=_pct(self.latencies_ms, 50), latency_p99_ms=_pct(self.latencies_ms, 99),
+            compute_p50_ms=_pct(self.compute_ms, 50), background_skipped=self.background_skipped,
+            commands_accepted=st.commands_accepted, commands_denied=st.commands_denied,
+            commands_refused_signing=self.link.stats.refused, heartbeats_sent=st.heartbeats_sent,
+            status_sent=st.status_sent, telemetry_events=self.telemetry_events,
+            first_heartbeat_s=self.first_heartbeat_s)
+
+
+async def run_service(config: ServiceConfig, *, stop: asyncio.Event,
+                      engine_factory: Callable[[Any], Any] | None = None,
+                      frame_source: Callable[[NewestFrameSlot], FrameSource] | None = None,
+                      sinks: tuple[ResultSink, ...] = (), service_log: ServiceLog | None = None,
+                      watchdog: Watchdog | None = None,
+                      started: Callable[[Service], None] | None = None) -> ServiceSummary:
+    """Run the live service until `stop` is set (or a file camera ends); return its summary.
+
+    `engine_factory(camera)` defaults to the core Engine with the config's engine sections;
+    `frame_source(slot)` to the OpenCV CameraReader; `started(service)` is called once everything is
+    built (tests and the demo use it to reach counters)."""
+    sinks = tuple(sinks)
+    if config.log.results_jsonl:
+        sinks = sinks + (JsonlSink(config.path(config.log.results_jsonl)),)
+    service = Service(config, engine_factory=engine_factory, frame_source=frame_source, sinks=sinks,
+                      service_log=service_log, watchdog=watchdog)
+    if started is not None:
+        started(service)
+    return await service.run(stop)

@@ -1,0 +1,123 @@
+"""The MAVLink camera component as a sans-I/O state machine: messages in -> messages + commands out."""
+
+import math
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from onboard.camera_component import CameraComponent
+from onboard.core.types import SelectTarget, StopTracking
+
+W, H = 640, 480
+
+
+def _component() -> CameraComponent:
+    return CameraComponent(system_id=1, width_px=W, height_px=H, start_us=1_000_000)
+
+
+def _gcs() -> mavlink.MAVLink:
+    return mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+
+
+def _wire(msg, sender=None):
+    """Encode and decode through pymavlink, as over a real link (so types and ids are real)."""
+    mav = sender or _gcs()
+    return mavlink.MAVLink(None).decode(bytearray(msg.pack(mav)))
+
+
+def _cmd(command, *params, target_component=100):
+    p = list(params) + [0.0] * (7 - len(params))
+    return _wire(mavlink.MAVLink_command_long_message(1, target_component, command, 0, *p))
+
+
+def test_heartbeat_is_a_camera_at_1hz():
+    c = _component()
+    beats = [m for t in range(1_000_000, 4_000_001, 20_000) for m in c.tick(t).messages]
+    assert len(beats) == 4  # t = 1, 2, 3, 4 s
+    hb = _wire(beats[0], mavlink.MAVLink(None, srcSystem=1, srcComponent=100))
+    assert (hb.type, hb.autopilot, hb.get_srcComponent()) == (mavlink.MAV_TYPE_CAMERA, mavlink.MAV_AUTOPILOT_INVALID, 100)
+
+
+def test_request_camera_information_advertises_tracking():
+    c = _component()
+    out = c.receive(_cmd(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION), 2_000_000)
+    ack, info = out.messages
+    assert (ack.command, ack.result, ack.target_system, ack.target_component) == (
+        mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAV_RESULT_ACCEPTED, 255, 190)
+    info = _wire(info)
+    assert info.flags & mavlink.CAMERA_CAP_FLAGS_HAS_TRACKING_RECTANGLE
+    assert info.flags & mavlink.CAMERA_CAP_FLAGS_HAS_TRACKING_POINT
+    assert (info.resolution_h, info.resolution_v, info.time_boot_ms) == (W, H, 1000)
+    out = c.receive(_cmd(mavlink.MAV_CMD_REQUEST_MESSAGE, 12345), 2_000_000)
+    assert out.messages[0].result == mavlink.MAV_RESULT_DENIED and len(out.messages) == 1
+
+
+def test_track_rectangle_selects_a_pixel_box_and_acks():
+    c = _component()
+    out = c.receive(_cmd(mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, 0.25, 0.5, 0.3, 0.55), 0)
+    assert out.messages[0].result == mavlink.MAV_RESULT_ACCEPTED
+    (sel,) = out.commands
+    assert isinstance(sel, SelectTarget)
+    assert sel.box.x_px == pytest.approx(0.25 * W - 0.5) and sel.box.y_px == pytest.approx(0.5 * H - 0.5)
+    assert sel.box.w_px == pytest.approx(0.05 * W) and sel.box.h_px == pytest.approx(0.05 * H)
+    st = _wire(c.tracking_status())
+    assert st.tracking_status == mavlink.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE
+    assert st.tracking_mode == mavlink.CAMERA_TRACKING_MODE_RECTANGLE
+    assert st.rec_top_x == pytest.approx(0.25) and st.rec_bottom_y == pytest.approx(0.55)
+    assert math.isnan(st.point_x) and math.isnan(st.radius)
+
+
+@pytest.mark.parametrize("roi", [
+    (0.2, 0.2, 0.2, 0.3),            # zero width
+    (0.3, 0.3, 0.2, 0.4),            # inverted (negative width)
+    (float("nan"), 0.2, 0.3, 0.3),   # NaN
+    (0.9, 0.9, 1.2, 1.1),            # outside the image
+    (-0.1, 0.1, 0.1, 0.2),           # negative coordinate
+    (0.0, 0.0, 1.0, 1.0),            # absurdly large (whole image)
+    (0.5, 0.5, 0.501, 0.501),        # below 4 px
+])
+def test_bad_rectangles_are_denied_without_a_command(roi):
+    c = _component()
+    out = c.receive(_cmd(mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, *roi), 0)
+    assert [m.result for m in out.messages] == [mavlink.MAV_RESULT_DENIED]
+    assert out.commands == [] and c.stats.commands_denied == 1
+    assert _wire(c.tracking_status()).tracking_status == mavlink.CAMERA_TRACKING_STATUS_FLAGS_IDLE
+
+
+def test_track_point_and_stop():
+    c = _component()
+    out = c.receive(_cmd(mavlink.MAV_CMD_CAMERA_TRACK_POINT, 0.5, 0.5, 0.02), 0)
+    (sel,) = out.commands
+    assert sel.box.w_px == pytest.approx(2 * 0.02 * W) and sel.box.cx_px == pytest.approx(0.5 * W - 0.5)
+    st = _wire(c.tracking_status())
+    assert (st.tracking_mode, st.point_x, st.radius) == (mavlink.CAMERA_TRACKING_MODE_POINT, 0.5, pytest.approx(0.02))
+    assert math.isnan(st.rec_top_x)
+    assert c.receive(_cmd(mavlink.MAV_CMD_CAMERA_TRACK_POINT, 0.5, 0.5, -1.0), 0).messages[0].result == \
+        mavlink.MAV_RESULT_DENIED
+    out = c.receive(_cmd(mavlink.MAV_CMD_CAMERA_STOP_TRACKING), 0)
+    assert out.commands == [StopTracking()] and out.messages[0].result == mavlink.MAV_RESULT_ACCEPTED
+    assert c.tracking_status().tracking_mode == mavlink.CAMERA_TRACKING_MODE_NONE
+
+
+def test_status_stream_at_requested_interval_and_stop():
+    c = _component()
+    out = c.receive(_cmd(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_CAMERA_TRACKING_IMAGE_STATUS,
+                         100_000), 10_000_000)
+    assert out.messages[0].result == mavlink.MAV_RESULT_ACCEPTED
+    n = sum(m.get_type() == "CAMERA_TRACKING_IMAGE_STATUS"
+            for t in range(10_000_000, 11_000_000, 20_000) for m in c.tick(t).messages)
+    assert n == 10  # 1 s at 10 Hz
+    c.receive(_cmd(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_CAMERA_TRACKING_IMAGE_STATUS, -1), 0)
+    assert not any(m.get_type() == "CAMERA_TRACKING_IMAGE_STATUS"
+                   for t in range(11_000_000, 12_000_000, 20_000) for m in c.tick(t).messages)
+    out = c.receive(_cmd(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, 1000), 0)
+    assert out.messages[0].result == mavlink.MAV_RESULT_DENIED
+
+
+def test_addressing_and_unsupported_commands():
+    c = _component()
+    assert c.receive(_cmd(mavlink.MAV_CMD_CAMERA_STOP_TRACKING, target_component=1), 0).messages == []
+    out = c.receive(_cmd(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1), 0)
+    assert out.messages[0].result == mavlink.MAV_RESULT_UNSUPPORTED
+    # a broadcast we do not handle is silently ignored (it was meant for someone else)
+    assert c.receive(_cmd(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, target_component=0), 0).messages == []

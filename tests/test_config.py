@@ -1,0 +1,83 @@
+"""The service config: checked at load, errors name file, section, key and value."""
+
+from pathlib import Path
+
+import pytest
+
+from onboard.config import ServiceConfig, config_from_dict, load_config
+from onboard.errors import UserError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _err(doc: dict) -> str:
+    with pytest.raises(UserError) as e:
+        config_from_dict(doc, name="onboard.toml")
+    return str(e.value)
+
+
+def test_wrong_value_names_file_section_key_and_value():
+    assert _err({"mavlink": {"baud": "fast"}}) == (
+        'onboard.toml: [mavlink] baud: expected a positive integer, got "fast"')
+    assert _err({"mavlink": {"baud": 0}}) == "onboard.toml: [mavlink] baud: expected a positive integer, got 0"
+    assert "expected true or false" in _err({"mavlink": {"request_streams": "yes"}})
+    assert 'expected one of "pymavlink", "mavsdk", got "dronekit"' in _err({"mavlink": {"source": "dronekit"}})
+
+
+def test_unknown_key_and_section_are_named():
+    msg = _err({"mavlink": {"baudrate": 57600}})
+    assert msg.startswith("onboard.toml: [mavlink]: unknown key 'baudrate'") and "baud" in msg
+    assert _err({"camrea": {}}).startswith("onboard.toml: unknown section [camrea]")
+
+
+def test_core_sections_are_checked_against_the_core_dataclasses():
+    assert _err({"sync": {"stale_attitude_us": "x"}}) == (
+        'onboard.toml: [sync] stale_attitude_us: expected an integer, got "x"')
+    assert _err({"sync": {"timebase": {"bucket_us": 1.5}}}) == (
+        "onboard.toml: [sync.timebase] bucket_us: expected an integer, got 1.5")
+    assert "learning_rate must be in (0, 1]" in _err({"background": {"learning_rate": 3.0}})
+    cfg = config_from_dict({"engine": {"ego_mode": "similarity"}, "background": {"n_components": 2},
+                            "sync": {"stale_attitude_us": 50_000}})
+    ec = cfg.engine_config()
+    assert (ec.ego_mode, ec.background.n_components, ec.sync.stale_attitude_us) == ("similarity", 2, 50_000)
+
+
+def test_connection_and_signing_key_checks():
+    assert "connection" in _err({"mavlink": {"connection": "bluetooth:x"}})
+    assert "port must be 1..65535" in _err({"mavlink": {"connection": "udpin:0.0.0.0:70000"}})
+    assert "64 hex digits" in _err({"mavlink": {"signing_key": "abcd"}})
+    key = "ab" * 32
+    cfg = config_from_dict({"mavlink": {"signing_key": key, "connection": "udpin:127.0.0.1:14550"}})
+    assert cfg.mavlink.key_bytes() == bytes.fromhex(key)
+    assert cfg.mavlink.endpoint() == ("127.0.0.1", 14550)
+
+
+def test_key_file_relative_to_config(tmp_path):
+    (tmp_path / "sign.key").write_text("cd" * 32 + "\n")
+    (tmp_path / "onboard.toml").write_text('[mavlink]\nsigning_key_file = "sign.key"\n')
+    cfg = load_config(tmp_path / "onboard.toml")
+    assert cfg.mavlink.key_bytes(Path(cfg.base_dir)) == bytes.fromhex("cd" * 32)
+
+
+def test_bad_toml_and_missing_file(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text("[mavlink\n")
+    with pytest.raises(UserError, match="bad.toml: not valid TOML"):
+        load_config(p)
+    with pytest.raises(UserError, match="cannot read config"):
+        load_config(tmp_path / "nope.toml")
+
+
+def test_example_config_loads_and_check_config_cli(capsys):
+    cfg = load_config(ROOT / "systemd" / "onboard.example.toml")
+    assert isinstance(cfg, ServiceConfig)
+    assert (cfg.mavlink.baud, cfg.mavlink.component_id, cfg.camera.fps) == (921600, 100, 15.0)
+    import argparse
+
+    from onboard import service_cli
+
+    parser = argparse.ArgumentParser()
+    service_cli.add_parser(parser.add_subparsers())
+    args = parser.parse_args(["check-config", str(ROOT / "systemd" / "onboard.example.toml")])
+    assert args.func(args) == 0
+    assert "ok" in capsys.readouterr().out
