@@ -1,0 +1,239 @@
+"""Golden replay: live engine + MCAP log, then replay from the log gives the same results; a log cut
+at any byte still replays up to its last complete chunk."""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import math
+
+import numpy as np
+import pytest
+from mcap.records import Chunk, Message
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.reader import make_reader
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from onboard.adapters.mavlink_decode import MavlinkStreamDecoder, event_from_message
+from onboard.adapters.mcap_log import McapLogger, frame_for_engine_and_log
+from onboard.adapters.mcap_replay import (
+    ReplayFrame,
+    feed_engine,
+    iter_engine_inputs,
+    read_flight_mcap,
+    replay_mcap,
+    result_mismatches,
+)
+from onboard.adapters.recording import CorruptFrame
+from onboard.core.engine import Engine, EngineConfig, WorkPlan
+from onboard.core.types import AttitudeSample, Box, CameraModel, Frame, SelectTarget, StopTracking
+
+CAMERA = CameraModel.from_sensor(
+    width_px=160, height_px=120, focal_length_mm=3.5, sensor_width_mm=4.8, sensor_height_mm=3.6, fps=10.0
+)
+T0_US = 1_760_000_000_000_000
+LAT0, LON0 = 47.3977, 8.5456
+
+
+def _textured(rng: np.random.Generator) -> np.ndarray:
+    """Ground texture: smooth random blobs (so JPEG keeps structure) plus a moving bright square."""
+    small = rng.integers(0, 255, (15, 20, 3), dtype=np.uint8)
+    import cv2
+
+    return cv2.resize(small, (CAMERA.width_px, CAMERA.height_px), interpolation=cv2.INTER_CUBIC)
+
+
+def _flight_inputs(n_frames: int = 12, seed: int = 1):
+    """A live input stream: MAVLink packet bytes (ATTITUDE 50 Hz, GLOBAL_POSITION_INT 10 Hz,
+    SYSTEM_TIME 1 Hz) interleaved with frames at 10 fps, one SelectTarget, one StopTracking, one
+    corrupt frame and one frame with a reduced budget plan."""
+    rng = np.random.default_rng(seed)
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    boot0_ms = 5_000
+    items = []
+    base = _textured(rng)
+    for step in range(n_frames * 5 + 1):  # 20 ms steps
+        t_us = T0_US + step * 20_000
+        boot_ms = boot0_ms + step * 20
+        yaw = 0.2 + 0.01 * step
+        pkts = [mav.attitude_encode(boot_ms, 0.01, -0.02, yaw, 0.0, 0.0, 0.5).pack(mav)]
+        if step % 5 == 0:
+            north = 0.05 * step
+            lat = int(round((LAT0 + north / 111_320.0) * 1e7))
+            pkts.append(
+                mav.global_position_int_encode(boot_ms, lat, int(LON0 * 1e7), 500_000, 15_000, 250, 0, 0, 0).pack(mav)
+            )
+        if step % 50 == 0:
+            pkts.append(mav.system_time_encode(t_us, boot_ms).pack(mav))
+        blob = b"".join(pkts)
+        # the serial reader hands over arbitrary chunks: split one read mid-packet
+        if step == 7:
+            items += [("mav", blob[:11], t_us), ("mav", blob[11:], t_us + 300)]
+        else:
+            items.append(("mav", blob, t_us))
+        if step % 5 == 2:
+            k = step // 5
+            img = np.roll(base, shift=(k, 2 * k), axis=(0, 1)).copy()
+            img[40:55, 60 + 2 * k : 75 + 2 * k] = 250
+            if k == 3:
+                items.append(("cmd", SelectTarget(Box(60.0 + 2 * k, 40.0, 15.0, 15.0)), t_us + 1000))
+            if k == 9:
+                items.append(("cmd", StopTracking(), t_us + 1000))
+            if k == 6:
+                items.append(("corrupt", (k, t_us + 5_000, "corrupt frame: truncated JPEG"), t_us + 5_000))
+            else:
+                plan = WorkPlan(segment=False) if k == 4 else None
+                items.append(("frame", (k, img, plan), t_us + 5_000))
+    return items
+
+
+def _run_live(items, out) -> tuple[list, McapLogger]:
+    """What the service does: log each input right before feeding it, then log the result."""
+    engine = Engine(CAMERA, EngineConfig())
+    decoder = MavlinkStreamDecoder()
+    logger = McapLogger(out, camera=CAMERA, config={"engine": {"ego_mode": "attitude"}}, chunk_size=4096)
+    results = []
+    for kind, payload, t_us in items:
+        if kind == "mav":
+            logger.log_mavlink(payload, t_us)
+            for m, t in decoder.feed(payload, t_us):
+                ev = event_from_message(m, t)
+                if ev is not None:
+                    engine.feed(ev)
+            continue
+        if kind == "cmd":
+            logger.log_command(payload, t_us)
+            engine.feed(payload)
+            continue
+        if kind == "corrupt":
+            logger.log_corrupt_frame(*payload)
+            out_results = [engine.report_corrupt_frame(*payload)]
+        else:
+            index, raw, plan = payload
+            image, jpeg = frame_for_engine_and_log(raw)
+            frame = Frame(index=index, t_us=t_us, image=image)
+            logger.log_frame(frame, jpeg, plan=plan)
+            out_results = [engine.process_frame(frame, plan)] if plan else engine.feed(frame)
+        for r in out_results:
+            r = dataclasses.replace(r, ms=1.5)
+            logger.log_result(r, lat_deg=LAT0, lon_deg=LON0)
+            results.append(r)
+    return results, logger
+
+
+def _engine_factory(camera, config):
+    assert config == {"engine": {"ego_mode": "attitude"}}
+    return Engine(camera, EngineConfig())
+
+
+@pytest.fixture(scope="module")
+def golden(tmp_path_factory):
+    path = tmp_path_factory.mktemp("flight") / "flight.mcap"
+    live, logger = _run_live(_flight_inputs(), path)
+    logger.close()
+    return path, live
+
+
+def test_replay_reproduces_live_results(golden):
+    path, live = golden
+    replayed = replay_mcap(path, engine_factory=_engine_factory)
+    flight = read_flight_mcap(path)
+    assert flight.complete and flight.camera == CAMERA
+    assert len(live) == 12 and len(flight.results) == 12
+    # the stream is not trivial: poses, a tracked target, a reduced plan and a corrupt frame
+    assert sum(r.prev_from_cur is not None for r in live) >= 8
+    assert sum(r.track is not None for r in live) >= 3
+    assert any("corrupt" in r.status for r in live)
+    live_d = [{k: v for k, v in r.to_json_dict().items() if k != "ms"} for r in live]
+    rep_d = [{k: v for k, v in r.to_json_dict().items() if k != "ms"} for r in replayed]
+    assert rep_d == live_d
+    assert result_mismatches(replayed, list(flight.results)) == []
+    assert [r.pose for r in replayed] == [r.pose for r in live]
+
+
+def test_inputs_come_back_in_live_order(golden):
+    path, _ = golden
+    items = list(iter_engine_inputs(path))
+    frames = [i for i in items if isinstance(i, ReplayFrame)]
+    assert [f.frame.index for f in frames] == [0, 1, 2, 3, 4, 5, 7, 8, 9, 10, 11]
+    assert all(f.pixels_match for f in frames)
+    assert [f.plan for f in frames if f.plan] == [{"segment": False, "refine": True}]
+    assert [type(i) for i in items if isinstance(i, (SelectTarget, StopTracking, CorruptFrame))] == [
+        SelectTarget, CorruptFrame, StopTracking,
+    ]
+    # the packet split across two reads decodes once, at the second read
+    att = [i for i in items if isinstance(i, AttitudeSample)]
+    assert len(att) == 12 * 5 + 1
+    assert att[7].recv_us == T0_US + 7 * 20_000 + 300
+
+
+def test_mismatch_is_reported(golden):
+    path, live = golden
+    flight = read_flight_mcap(path)
+    wrong = [dataclasses.replace(live[2], status="tampered")] + live[3:]
+    problems = result_mismatches(wrong, list(flight.results)[2:])
+    assert problems == ["frame 2: status differ"]
+
+
+def _chunk_ends_and_inputs(data: bytes) -> list[tuple[int, int]]:
+    """(end offset, input seqs complete so far) for every chunk of a complete log."""
+    reader = make_reader(io.BytesIO(data))
+    out = []
+    for ci in sorted(reader.get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset):
+        rec = next(StreamReader(io.BytesIO(data[ci.chunk_start_offset :]), skip_magic=True, emit_chunks=True).records)
+        assert isinstance(rec, Chunk)
+        seqs = {m.sequence for m in breakup_chunk(rec) if isinstance(m, Message) and m.channel_id in INPUT_CH}
+        out.append((ci.chunk_start_offset + ci.chunk_length, seqs))
+    return out
+
+
+INPUT_CH: set[int] = set()
+
+
+def test_truncated_log_replays_up_to_last_complete_chunk(golden, tmp_path):
+    path, _ = golden
+    data = path.read_bytes()
+    reader = make_reader(io.BytesIO(data))
+    summary = reader.get_summary()
+    INPUT_CH.clear()
+    INPUT_CH.update(
+        cid for cid, ch in summary.channels.items()
+        if ch.topic in ("/camera/frame", "/mavlink/raw", "/engine/telemetry", "/operator/command")
+    )
+    chunks = _chunk_ends_and_inputs(data)
+    assert len(chunks) >= 8
+    total = read_flight_mcap(path).input_count
+    cut_file = tmp_path / "cut.mcap"
+    rng = np.random.default_rng(0)
+    offsets = sorted(set(rng.integers(0, len(data), 60).tolist()) | {0, 7, 8, 30, len(data) - 1})
+    for off in offsets:
+        cut_file.write_bytes(data[:off])
+        flight = read_flight_mcap(cut_file)  # never raises
+        n_inputs = sum(1 for _ in iter_engine_inputs(cut_file))
+        complete = set().union(*[s for end, s in chunks if end <= off]) if off else set()
+        assert not flight.complete
+        assert flight.input_count >= len(complete), off
+        assert flight.input_count <= total
+        assert n_inputs >= 0
+    # a cut just before the footer loses nothing
+    cut_file.write_bytes(data[: chunks[-1][0]])
+    assert read_flight_mcap(cut_file).input_count == total
+    assert math.isclose(len(read_flight_mcap(cut_file).results), 12)
+
+
+def test_replay_of_truncated_log_matches_live_prefix(golden, tmp_path):
+    path, live = golden
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    replayed = replay_mcap(cut, engine_factory=_engine_factory)
+    assert 3 <= len(replayed) < len(live)
+    strip = lambda r: {k: v for k, v in r.to_json_dict().items() if k != "ms"}  # noqa: E731
+    assert [strip(r) for r in replayed] == [strip(r) for r in live[: len(replayed)]]
+
+
+def test_missing_log_is_a_user_error(tmp_path):
+    from onboard.errors import UserError
+
+    with pytest.raises(UserError, match="no such MCAP log"):
+        read_flight_mcap(tmp_path / "nope.mcap")
