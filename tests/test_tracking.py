@@ -2,7 +2,7 @@
 
 A textured ground image is viewed by the thesis's camera (752×480, 3.5 mm) from a known trajectory
 (cv2.warpPerspective of the ground through the plane-induced homography); a small two-coloured
-"person" (0.45 m × 0.26 m, about 26×15 px from 10 m) walks on the ground and is drawn with the scene's
+"person" (an ellipse 0.45 m × 0.26 m, about 26×15 px from 10 m) walks on the ground and is drawn with the scene's
 rotation.  The ego-motion handed to the tracker is the exact prev_from_cur of the two poses.
 """
 
@@ -72,7 +72,7 @@ def fly(
     climb_m_s: float = 0.0,
     walk_m_s: float = 0.26,
     walk_heading_rad: float = 0.8,
-    start_ne_m: tuple[float, float] = (1.0, 2.2),
+    start_ne_m: tuple[float, float] = (1.2, 3.0),
     body_heading_rad: float = math.pi / 2,  # long axis east = along image x at yaw 0
     body_bgr: tuple[int, int, int] = (40, 30, 200),
     head_bgr: tuple[int, int, int] = (30, 60, 90),
@@ -119,13 +119,12 @@ def fly(
 
 
 def _rect_ne(n_m: float, e_m: float, length_m: float, width_m: float, heading: float, ahead_m: float = 0.0) -> np.ndarray:
+    """A person's footprint: the ellipse (32-gon) of the given length and width, turned to heading."""
     c, s = math.cos(heading), math.sin(heading)
     n_m, e_m = n_m + c * ahead_m, e_m + s * ahead_m
-    pts = []
-    for dl, dw in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
-        a, b = dl * length_m / 2, dw * width_m / 2
-        pts.append((n_m + c * a - s * b, e_m + s * a + c * b))
-    return np.array(pts)
+    t = np.linspace(0.0, 2.0 * math.pi, 32, endpoint=False)
+    a, b = np.cos(t) * length_m / 2, np.sin(t) * width_m / 2
+    return np.column_stack((n_m + c * a - s * b, e_m + s * a + c * b))
 
 
 def run(flight: Flight, *, corrected: bool = True, use_masks: bool = False, config: TrackerConfig | None = None) -> tuple[np.ndarray, list[TrackStep]]:
@@ -206,3 +205,25 @@ def test_on_real_imagery() -> None:
     base, _ = run(flight, corrected=False)
     assert np.mean(ious > 0.5) >= 0.9, ious.round(2)
     assert np.mean(base > 0.5) < np.mean(ious > 0.5)
+
+
+def test_foreground_mask_rescues_a_low_contrast_target() -> None:
+    """Measured choice: a brownish target on brownish ground, 1.4 m/s walk, sensor noise.
+
+    The covariance alone slides onto the ground texture; the (noisy) foreground mask keeps it on.
+    """
+    flight = fly(
+        generated_texture(3), n=45, walk_m_s=1.4, walk_heading_rad=-2.5, start_ne_m=(0.5, 1.5),
+        body_bgr=(70, 95, 120), head_bgr=(50, 80, 95), noise_sigma=4.0,
+    )
+    rng = np.random.default_rng(0)
+    noisy = []
+    for m in flight.masks:  # a background model's mask: blobby and speckled
+        m = cv2.dilate(m, np.ones((5, 5), np.uint8))
+        m[rng.random(m.shape) < 0.01] = 255
+        noisy.append(m)
+    flight.masks = noisy
+    with_mask, _ = run(flight, use_masks=True)
+    without, _ = run(flight)
+    assert np.mean(with_mask > 0.5) >= 0.9, with_mask.round(2)
+    assert np.mean(without > 0.5) < 0.6, without.round(2)

@@ -16,6 +16,7 @@ from onboard.core.window import (
     local_similarity,
     overlap,
     rotated_aabb,
+    rotated_ellipse_aabb,
     search_window,
 )
 
@@ -103,6 +104,8 @@ def test_search_window_rotated_aabb_and_baseline() -> None:
     assert rotated_aabb(24.0, 14.0, 0.0) == pytest.approx((24.0, 14.0))
     w45, h45 = rotated_aabb(24.0, 14.0, math.pi / 4)
     assert w45 == pytest.approx(38.0 / math.sqrt(2)) and h45 == pytest.approx(w45)
+    assert rotated_ellipse_aabb(24.0, 14.0, math.pi / 2) == pytest.approx((14.0, 24.0))
+    assert rotated_ellipse_aabb(24.0, 14.0, math.pi / 4) == pytest.approx((math.sqrt(386.0), math.sqrt(386.0)))
     box = Box(1.0, 2.0, 3.0, 4.0)
     assert correct_box_uncorrected(box, np.eye(3)).box == box
     assert overlap(Box(0, 0, 10, 10), Box(5, 0, 10, 10)) == pytest.approx(1 / 3)

@@ -20,7 +20,8 @@ Each ``step``:
    with two priors added to ρ: a Mahalanobis penalty from the Kalman innovation covariance (the
    plain search drifts onto ground texture, DESIGN.md) and, when the background model supplies a
    foreground mask, a bonus for the fraction of moving pixels in the candidate.
-5. **Report** the axis-aligned box of the rotated footprint (24×14 becomes 14×24 after 90° yaw),
+5. **Report** the axis-aligned box of the rotated footprint (24×14 becomes 14×24 after 90° yaw;
+   in between, the extent of the box's inscribed ellipse — people seen from above — by default),
    the window's axis-aligned extent, and score = exp(-ρ/ρ0).  Good matches update the filter and
    the model (affine-invariant mean of the last T models with the first one kept as an anchor);
    poor ones coast on the prediction and leave the model alone.
@@ -50,7 +51,7 @@ from .covariance import (
     search,
 )
 from .types import Box, CameraModel
-from .window import local_similarity, rotated_aabb
+from .window import local_similarity, rotated_aabb, rotated_ellipse_aabb
 
 _MARGIN_PX = 2  # extra patch border so the Sobel derivatives of the window are not border-made
 
@@ -74,12 +75,15 @@ class TrackerConfig:
     anchor_weight: float = 0.3  # weight of the first (operator-selected) model in that mean
     eps: float = 1e-4  # regularisation ε·I of the covariances
     motion_prior: bool = True  # Kalman prediction of the target's own walk
-    motion_weight: float = 0.25  # penalty per unit squared Mahalanobis distance to the prediction
+    motion_weight: float = 0.05  # penalty per unit squared Mahalanobis distance to the prediction
     max_target_speed_m_s: float = 2.5  # bound on the walk (DESIGN.md)
     nominal_height_m: float = 10.0  # height used for that bound when the step gives none
     accel_var_px2: float = 0.5  # process noise of the constant-velocity model, px²/frame⁴
     meas_sigma_px: float = 1.5  # measurement noise of a good covariance match
     foreground_weight: float = 1.5  # bonus per unit foreground fraction in a candidate
+    # Shape assumed for the reported axis-aligned box of the turned footprint: "ellipse" (the box's
+    # inscribed ellipse, fits people seen from above) or "rectangle" (exact for box-like targets).
+    footprint: str = "ellipse"
 
     def __post_init__(self) -> None:
         if not self.window_factor > 1.0:
@@ -91,6 +95,8 @@ class TrackerConfig:
             raise ValueError("stride_px, model_history and lost_after_frames must be >= 1")
         if not (0.0 <= self.anchor_weight < 1.0):
             raise ValueError(f"anchor_weight must be in [0, 1), got {self.anchor_weight}")
+        if self.footprint not in ("ellipse", "rectangle"):
+            raise ValueError(f"footprint must be 'ellipse' or 'rectangle', got {self.footprint!r}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -225,7 +231,8 @@ class TargetTracker:
                 self._active = False
                 status = "lost: low score for too long"
         self._bound_speed(height_m)
-        w, h = rotated_aabb(self._size[0], self._size[1], self._theta)
+        extent = rotated_ellipse_aabb if cfg.footprint == "ellipse" else rotated_aabb
+        w, h = extent(self._size[0], self._size[1], self._theta)
         box = Box.centred(float(self._x[0]), float(self._x[2]), w, h)
         return TrackStep(box=box, score=score, window=window, status="; ".join([status, *notes]))
 

@@ -100,6 +100,16 @@ def rotated_aabb(w_px: float, h_px: float, angle_rad: float) -> tuple[float, flo
     return w_px * c + h_px * s, w_px * s + h_px * c
 
 
+def rotated_ellipse_aabb(w_px: float, h_px: float, angle_rad: float) -> tuple[float, float]:
+    """Axis-aligned extent (w, h) of the ellipse inscribed in a w×h box, turned by `angle_rad`.
+
+    A person seen from above is closer to an ellipse than to a rectangle; at 45° the rectangle
+    model inflates a 24×14 box to 27×27 where the ellipse model gives 20×20.
+    """
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    return math.hypot(w_px * c, h_px * s), math.hypot(w_px * s, h_px * c)
+
+
 def containment(roi: Box, window: Box) -> float:
     """C-measure of eq. 4.15: the fraction of the ROI's area inside the window."""
     ix = max(0.0, min(roi.x_px + roi.w_px, window.x_px + window.w_px) - max(roi.x_px, window.x_px))
