@@ -1,0 +1,314 @@
+"""The classical workflow Method 2 is compared with (thesis Sec. 4.4.3), and the measurements.
+
+Theory of operation
+-------------------
+Classical moving-object detection from a moving camera: match feature points between consecutive
+frames (ORB or SIFT), fit a homography with RANSAC, warp every frame onto a reference frame
+(full-frame warp, the expensive part), run a fixed-camera background subtractor (OpenCV MOG2) on the
+stabilised frames and warp its mask back.  When the current frame leaves the reference frame the
+reference is re-anchored and MOG2 restarts.
+
+`synthetic_sequence` renders a nadir camera moving over an image with a few walking "pedestrians"
+(dark ellipses ~25×15 px) and returns frames, true `prev_from_cur` and label masks; `measure()` runs
+the timing, MSSIM and F1 figures reported for issue 3 (``python -m onboard.baselines``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+
+FeatureMethod = Literal["orb", "sift"]
+
+
+def _gray_u8(image: np.ndarray) -> np.ndarray:
+    img = np.asarray(image)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
+
+
+def feature_homography(
+    prev: np.ndarray, cur: np.ndarray, method: FeatureMethod = "orb", *, n_features: int = 1000
+) -> np.ndarray | None:
+    """prev_from_cur by feature matching (ratio test) + RANSAC, or None with < 8 inliers."""
+    if method == "orb":
+        det = cv2.ORB_create(nfeatures=n_features)
+        norm = cv2.NORM_HAMMING
+    elif method == "sift":
+        det = cv2.SIFT_create(nfeatures=n_features)
+        norm = cv2.NORM_L2
+    else:
+        raise ValueError(f"method must be 'orb' or 'sift', got {method!r}")
+    kp_p, des_p = det.detectAndCompute(_gray_u8(prev), None)
+    kp_c, des_c = det.detectAndCompute(_gray_u8(cur), None)
+    if des_p is None or des_c is None or len(kp_p) < 8 or len(kp_c) < 8:
+        return None
+    pairs = cv2.BFMatcher(norm).knnMatch(des_c, des_p, k=2)
+    good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < 0.75 * p[1].distance]
+    if len(good) < 8:
+        return None
+    src = np.float32([kp_c[m.queryIdx].pt for m in good])
+    dst = np.float32([kp_p[m.trainIdx].pt for m in good])
+    h, inliers = cv2.findHomography(src, dst, cv2.RANSAC, 3.0)
+    if h is None or inliers is None or int(inliers.sum()) < 8:
+        return None
+    return h / h[2, 2]
+
+
+class ClassicalWorkflow:
+    """Feature registration -> full-frame warp onto a reference -> MOG2 -> mask back."""
+
+    def __init__(self, method: FeatureMethod = "orb", *, min_overlap: float = 0.6) -> None:
+        self.method = method
+        self.min_overlap = min_overlap
+        self._prev: np.ndarray | None = None
+        self._ref_from_cur = np.eye(3)
+        self._mog: cv2.BackgroundSubtractorMOG2 | None = None
+        self.last_prev_from_cur: np.ndarray | None = None
+
+    def _restart(self) -> None:
+        self._ref_from_cur = np.eye(3)
+        self._mog = cv2.createBackgroundSubtractorMOG2(history=20, varThreshold=16, detectShadows=False)
+
+    def step(self, image: np.ndarray) -> np.ndarray:
+        h_img, w_img = image.shape[:2]
+        if self._prev is None:
+            self._restart()
+        else:
+            h = feature_homography(self._prev, image, self.method)
+            self.last_prev_from_cur = h
+            if h is None:
+                self._restart()
+            else:
+                self._ref_from_cur = self._ref_from_cur @ h
+                corners = np.array([[0, 0], [w_img, 0], [w_img, h_img], [0, h_img]], np.float32)
+                warped = cv2.perspectiveTransform(corners[None], self._ref_from_cur)[0]
+                overlap = cv2.contourArea(warped) / float(w_img * h_img)
+                if not self.min_overlap <= overlap <= 1.0 / self.min_overlap or not (
+                    np.all(warped.min(axis=0) > -0.5 * w_img) and np.all(warped.max(axis=0) < 1.5 * w_img)
+                ):
+                    self._restart()
+        self._prev = image
+        cur_from_ref = np.linalg.inv(self._ref_from_cur)
+        stab = cv2.warpPerspective(image, cur_from_ref, (w_img, h_img), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+        assert self._mog is not None
+        mask_ref = self._mog.apply(stab)
+        mask = cv2.warpPerspective(mask_ref, self._ref_from_cur, (w_img, h_img), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP)
+        return np.where(mask > 127, np.uint8(255), np.uint8(0))
+
+
+# --------------------------------------------------------------------------------------------
+# Synthetic sequences (ground truth for tests and measurements)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class SyntheticSequence:
+    frames: tuple[np.ndarray, ...]
+    prev_from_cur: tuple[np.ndarray | None, ...]   # true ego-motion (None for frame 0)
+    labels: tuple[np.ndarray, ...]                  # uint8 label masks, 0 = background
+
+
+def texture(height_px: int, width_px: int, *, seed: int = 0, rich: bool = True) -> np.ndarray:
+    """A cv2-generated ground texture: multi-scale blurred noise (rich) or one soft scale (poor)."""
+    rng = np.random.default_rng(seed)
+    img = np.zeros((height_px, width_px, 3), np.float32)
+    scales = (2.0, 6.0, 18.0) if rich else (25.0,)
+    for s in scales:
+        noise = rng.normal(0.0, 1.0, (height_px, width_px, 3)).astype(np.float32)
+        blur = cv2.GaussianBlur(noise, (0, 0), s)
+        img += blur / (blur.std() + 1e-6) * (40.0 if rich else 12.0)
+    img += np.array([90.0, 120.0, 110.0], np.float32)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def synthetic_sequence(
+    world: np.ndarray,
+    *,
+    n_frames: int,
+    size_px: tuple[int, int] = (256, 256),
+    velocity_px: tuple[float, float] = (1.0, 0.5),
+    yaw_rate_rad: float = 0.004,
+    scale_rate: float = 0.0,
+    n_walkers: int = 3,
+    walker_speed_px: float = 1.5,
+    noise_std: float = 2.0,
+    seed: int = 1,
+) -> SyntheticSequence:
+    """Render frames of a camera over `world` (BGR); walkers move in world coordinates.
+
+    Camera k maps its pixel u to world as world_from_cur_k = T(c_k)·R(ψ_k)·s_k·T(−u0).
+    """
+    rng = np.random.default_rng(seed)
+    w_px, h_px = size_px
+    wh, ww = world.shape[:2]
+    u0 = np.array([(w_px - 1) / 2.0, (h_px - 1) / 2.0])
+    start = np.array([ww / 2.0, wh / 2.0]) - np.array(velocity_px) * n_frames / 2.0
+    walkers = [
+        (np.array(start) + rng.uniform(-0.3, 0.3, 2) * np.array([w_px, h_px]),
+         rng.uniform(0, 2 * math.pi), rng.uniform(0, math.pi))
+        for _ in range(n_walkers)
+    ]
+    frames, egos, labels = [], [], []
+    prev_world_from = None
+    for k in range(n_frames):
+        c = start + np.array(velocity_px) * k
+        psi = yaw_rate_rad * k
+        s = 1.0 + scale_rate * k
+        rot = np.array([[math.cos(psi), -math.sin(psi)], [math.sin(psi), math.cos(psi)]]) * s
+        m = np.eye(3)
+        m[:2, :2] = rot
+        m[:2, 2] = c - rot @ u0
+        canvas = world.copy()
+        lab = np.zeros(world.shape[:2], np.uint8)
+        for i, (p0, heading, axis) in enumerate(walkers):
+            # Walk along a heading plus the camera's drift, so they stay in view.
+            p = p0 + np.array(velocity_px) * k + walker_speed_px * k * np.array([math.cos(heading), math.sin(heading)])
+            centre = (int(round(p[0])), int(round(p[1])))
+            ang = math.degrees(axis)
+            cv2.ellipse(canvas, centre, (12, 7), ang, 0, 360, (30, 25, 160 + 20 * i), -1)
+            cv2.ellipse(lab, centre, (12, 7), ang, 0, 360, i + 1, -1)
+        frame = cv2.warpPerspective(canvas, m, size_px, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                    borderMode=cv2.BORDER_REFLECT)
+        if noise_std > 0:
+            frame = np.clip(frame + rng.normal(0, noise_std, frame.shape), 0, 255).astype(np.uint8)
+        labels.append(cv2.warpPerspective(lab, m, size_px, flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP))
+        frames.append(frame)
+        egos.append(None if prev_world_from is None else np.linalg.inv(prev_world_from) @ m)
+        prev_world_from = m
+    return SyntheticSequence(tuple(frames), tuple(egos), tuple(labels))
+
+
+# --------------------------------------------------------------------------------------------
+# Measurements (issue 3): python -m onboard.baselines [--shared ../shared]
+
+
+def _load_world(path: Path, target_px: int = 1400) -> np.ndarray | None:
+    img = cv2.imread(str(path))
+    if img is None:
+        return None
+    scale = target_px / max(img.shape[:2])
+    if scale < 1:
+        img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    return img
+
+
+def _median_ms(fn, n: int) -> float:
+    ts = []
+    for _ in range(n):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts) * 1e3)
+
+
+def measure(shared: Path | None = None, *, n_frames: int = 40, gps_error_px: float = 3.0) -> dict:
+    """Timing (one core), MSSIM table and F1 — the figures of issue 3.  Returns a dict and prints."""
+    from onboard.core.background import BackgroundConfig, BackgroundModel
+    from onboard.core.registration import refine_translation, translation
+    from onboard.core.similarity import registration_mssim, segmentation_scores
+
+    cv2.setNumThreads(1)
+    shared = shared or Path(__file__).resolve().parents[1] / ".." / "shared"
+    imagery = shared / "data" / "imagery"
+    out: dict = {"timing_ms": {}, "mssim": {}, "f1": {}}
+    rng = np.random.default_rng(7)
+
+    # --- timing at 512x512 and 752x480
+    world = _load_world(imagery / "odm-seneca-IMG_0474.jpg") if imagery.exists() else None
+    if world is None:
+        world = texture(1400, 1400)
+    for size in ((512, 512), (752, 480)):
+        seq = synthetic_sequence(world, n_frames=12, size_px=size, velocity_px=(2.0, 1.0))
+        res = {}
+        for interp in ("nearest", "linear"):
+            model = BackgroundModel(size[1], size[0], BackgroundConfig(interpolation=interp))
+            model.update(seq.frames[0], None)
+            i = [1]
+
+            def bg_step() -> None:
+                k = i[0] % (len(seq.frames) - 1) + 1
+                model.update(seq.frames[k], seq.prev_from_cur[k])
+                i[0] += 1
+            res[f"background_{interp}"] = _median_ms(bg_step, 30)
+        for crop in (128, 256, None):
+            res[f"refine_crop{crop}"] = _median_ms(
+                lambda: refine_translation(seq.frames[3], seq.frames[4],
+                                           seq.prev_from_cur[4] @ translation(3.0, -2.0),
+                                           bound_px=30.0, crop_px=crop), 20)
+        for method in ("orb", "sift"):
+            wf = ClassicalWorkflow(method)
+            wf.step(seq.frames[0])
+            j = [1]
+
+            def cl_step() -> None:
+                wf.step(seq.frames[j[0] % len(seq.frames)])
+                j[0] += 1
+            res[f"classical_{method}"] = _median_ms(cl_step, 15)
+        res["method2_total_nearest_crop256"] = res["background_nearest"] + res["refine_crop256"]
+        out["timing_ms"][f"{size[0]}x{size[1]}"] = res
+
+    # --- MSSIM table (Table 4.3 style) on the real imagery
+    names = {"seneca": "odm-seneca-IMG_0474.jpg", "caliterra": "odm-caliterra-IMG_9354.jpg",
+             "aukerman": "odm-aukerman-mosaic.png"}
+    for label, fname in names.items():
+        w = _load_world(imagery / fname, 1200) if imagery.exists() else None
+        if w is None:
+            continue
+        seq = synthetic_sequence(w, n_frames=n_frames // 2, size_px=(512, 512), velocity_px=(4.0, 2.0),
+                                 yaw_rate_rad=0.01, n_walkers=2, noise_std=2.0)
+        rows: dict[str, list[float]] = {k: [] for k in (
+            "truth", "telemetry", "tel+dft_colour", "tel+dft_gradient", "orb", "orb+dft_gradient",
+            "sift", "sift+dft_gradient")}
+        for k in range(1, len(seq.frames)):
+            prev, cur, true = seq.frames[k - 1], seq.frames[k], seq.prev_from_cur[k]
+            err = rng.normal(0.0, gps_error_px, 2)
+            tel = true @ translation(*err)
+            cands = {"truth": true, "telemetry": tel}
+            cands["tel+dft_colour"] = refine_translation(prev, cur, tel, bound_px=25, on="colour").prev_from_cur
+            cands["tel+dft_gradient"] = refine_translation(prev, cur, tel, bound_px=25).prev_from_cur
+            for method in ("orb", "sift"):
+                h = feature_homography(prev, cur, method)
+                cands[method] = h
+                cands[f"{method}+dft_gradient"] = None if h is None else refine_translation(
+                    prev, cur, h, bound_px=25).prev_from_cur
+            for key, h in cands.items():
+                rows[key].append(float("nan") if h is None else registration_mssim(prev, cur, h))
+        out["mssim"][label] = {k: float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
+                               for k, v in rows.items()}
+        out["mssim"][label]["feature_failures"] = {m: int(np.isnan(rows[m]).sum()) for m in ("orb", "sift")}
+
+    # --- F1 after a 30-frame warm-up: hover and slow transit
+    for label, vel, yaw in (("hover", (0.0, 0.0), 0.0), ("slow_transit", (1.5, 0.8), 0.004)):
+        seq = synthetic_sequence(world, n_frames=30 + n_frames, size_px=(512, 512), velocity_px=vel,
+                                 yaw_rate_rad=yaw, n_walkers=4)
+        model = BackgroundModel(512, 512)
+        wf = ClassicalWorkflow("orb")
+        f_m2, f_cl = [], []
+        for k, frame in enumerate(seq.frames):
+            h = seq.prev_from_cur[k]
+            if h is not None:
+                tel = h @ translation(*rng.normal(0.0, gps_error_px, 2))
+                h = refine_translation(seq.frames[k - 1], frame, tel, bound_px=25).prev_from_cur
+            mask = model.update(frame, h)
+            mask_cl = wf.step(frame)
+            if k >= 30:
+                f_m2.append(segmentation_scores(mask, seq.labels[k]))
+                f_cl.append(segmentation_scores(mask_cl, seq.labels[k]))
+        out["f1"][label] = {
+            "method2_prf": tuple(float(v) for v in np.mean(f_m2, axis=0)),
+            "classical_orb_prf": tuple(float(v) for v in np.mean(f_cl, axis=0)),
+        }
+    return out
+
+
+if __name__ == "__main__":  # pragma: no cover - manual measurement entry point
+    import json
+    import sys
+
+    arg = Path(sys.argv[1]) if len(sys.argv) > 1 else None
+    print(json.dumps(measure(arg), indent=2))

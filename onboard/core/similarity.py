@@ -1,0 +1,73 @@
+"""Figures of merit for registration and segmentation (thesis Sec. 4.4.3, Table 4.3).
+
+Theory of operation
+-------------------
+Registration quality is the mean structural similarity (MSSIM, Wang et al.) between the current frame
+and the previous frame warped onto it by `prev_from_cur` — the thesis chose MSSIM for its sensitivity
+to small translations, rotations and scalings.  Only the overlap is scored: pixels of the current
+frame whose source lies outside the previous frame (and a margin of half the SSIM window around
+them) are excluded, so a large motion is not rewarded or punished for the empty border.
+
+Segmentation is scored per pixel against a ground-truth label image (0 = background, i > 0 = object
+i): precision, recall and F1 of the foreground.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from skimage.metrics import structural_similarity
+
+SSIM_WINDOW_PX = 7
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    return img.astype(np.float64)
+
+
+def registration_mssim(
+    prev_image: np.ndarray, cur_image: np.ndarray, prev_from_cur: np.ndarray
+) -> float:
+    """Mean SSIM of `prev_image` warped onto `cur_image` over the valid overlap (luminance).
+
+    Returns nan when the overlap is empty.
+    """
+    prev_g, cur_g = _gray(prev_image), _gray(cur_image)
+    h, w = cur_g.shape
+    m = np.asarray(prev_from_cur, dtype=np.float64).reshape(3, 3)
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    warped = cv2.warpPerspective(prev_g, m, (w, h), flags=flags, borderMode=cv2.BORDER_REPLICATE)
+    valid = cv2.warpPerspective(
+        np.ones(prev_g.shape, np.uint8), m, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_CONSTANT,
+    )
+    # Drop the band where an SSIM window straddles the border of the overlap.
+    valid = cv2.erode(valid, np.ones((SSIM_WINDOW_PX, SSIM_WINDOW_PX), np.uint8))
+    if not valid.any():
+        return float("nan")
+    _, ssim_map = structural_similarity(
+        cur_g, warped, win_size=SSIM_WINDOW_PX, data_range=255.0, full=True
+    )
+    return float(ssim_map[valid > 0].mean())
+
+
+def segmentation_scores(pred_mask: np.ndarray, gt_labels: np.ndarray) -> tuple[float, float, float]:
+    """Pixel precision, recall and F1 of a foreground mask against ground-truth labels.
+
+    Conventions for empty sets: precision is 1 when nothing is predicted, recall is 1 when there is
+    no ground-truth foreground; F1 is their harmonic mean (0 when both are 0).
+    """
+    pred = np.asarray(pred_mask) > 0
+    gt = np.asarray(gt_labels) > 0
+    if pred.shape != gt.shape:
+        raise ValueError(f"mask {pred.shape} and labels {gt.shape} differ in shape")
+    tp = int(np.count_nonzero(pred & gt))
+    n_pred = int(np.count_nonzero(pred))
+    n_gt = int(np.count_nonzero(gt))
+    precision = tp / n_pred if n_pred else 1.0
+    recall = tp / n_gt if n_gt else 1.0
+    f1 = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
+    return precision, recall, f1

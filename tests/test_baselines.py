@@ -1,0 +1,40 @@
+"""Classical baseline: feature homography + full-frame warp + MOG2 (thesis Sec. 4.4.3)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from onboard.baselines import ClassicalWorkflow, feature_homography, synthetic_sequence, texture
+from onboard.core.similarity import segmentation_scores
+
+WORLD = texture(700, 700, seed=11)
+
+
+@pytest.mark.parametrize("method", ["orb", "sift"])
+def test_feature_homography_recovers_similarity_on_rich_texture(method):
+    seq = synthetic_sequence(WORLD, n_frames=2, size_px=(256, 256), velocity_px=(5.0, -3.0),
+                             yaw_rate_rad=0.02, n_walkers=0, noise_std=1.0)
+    h = feature_homography(seq.frames[0], seq.frames[1], method)
+    assert h is not None
+    pts = np.array([[20.0, 20.0, 1.0], [230.0, 40.0, 1.0], [128.0, 200.0, 1.0]])
+    a, b = pts @ h.T, pts @ seq.prev_from_cur[1].T
+    err = np.linalg.norm(a[:, :2] / a[:, 2:] - b[:, :2] / b[:, 2:], axis=1)
+    assert err.max() < 1.0
+
+
+def test_feature_homography_fails_on_flat_ground():
+    flat = np.full((128, 128, 3), 100, np.uint8)
+    assert feature_homography(flat, flat, "orb") is None
+
+
+def test_classical_workflow_segments_walkers_on_rich_texture():
+    seq = synthetic_sequence(WORLD, n_frames=40, size_px=(192, 192), velocity_px=(1.0, 0.5))
+    wf = ClassicalWorkflow("orb")
+    scores = []
+    for k, frame in enumerate(seq.frames):
+        mask = wf.step(frame)
+        assert mask.shape == frame.shape[:2] and set(np.unique(mask)) <= {0, 255}
+        if k >= 30:
+            scores.append(segmentation_scores(mask, seq.labels[k]))
+    assert np.mean(scores, axis=0)[1] > 0.1   # it finds some of them (weak: MOG2 history 20)

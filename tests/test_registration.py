@@ -1,0 +1,104 @@
+"""DFT translation refinement of the telemetry ego-motion and MSSIM (thesis Sec. 4.3.2, 4.4.3)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from skimage.registration import phase_cross_correlation
+
+from onboard.baselines import synthetic_sequence, texture
+from onboard.core.registration import dft_register, refine_translation, translation
+from onboard.core.similarity import registration_mssim
+
+SHARED = Path(__file__).resolve().parents[1] / ".." / "shared"
+SENECA = SHARED / "data" / "imagery" / "odm-seneca-IMG_0474.jpg"
+
+
+def _pair(world, *, yaw=0.01, size=(320, 320)):
+    seq = synthetic_sequence(world, n_frames=2, size_px=size, velocity_px=(4.0, 2.0),
+                             yaw_rate_rad=yaw, n_walkers=1, noise_std=1.0)
+    return seq.frames[0], seq.frames[1], seq.prev_from_cur[1]
+
+
+def _seneca():
+    if not SENECA.exists():
+        pytest.skip(f"real imagery not found at {SENECA} (../shared/data absent)")
+    img = cv2.imread(str(SENECA))
+    return cv2.resize(img, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA)[:700, :900]
+
+
+def _residual_px(h_est, h_true, size=(320, 320)):
+    pts = np.array([[x, y, 1.0] for x in (0, size[0] - 1) for y in (0, size[1] - 1)])
+    a = pts @ h_est.T
+    b = pts @ h_true.T
+    return float(np.max(np.linalg.norm(a[:, :2] / a[:, 2:] - b[:, :2] / b[:, 2:], axis=1)))
+
+
+def test_dft_register_equals_skimage():
+    rng = np.random.default_rng(0)
+    a = cv2.GaussianBlur(rng.random((128, 128)).astype(np.float32), (0, 0), 2)
+    b = np.roll(a, (3, -5), axis=(0, 1))
+    b = cv2.warpAffine(b, np.float32([[1, 0, 0.37], [0, 1, -0.21]]), (128, 128))
+    ours, ratio = dft_register(a, b, upsample=20)
+    ref, _, _ = phase_cross_correlation(a, b, upsample_factor=20, normalization="phase")
+    np.testing.assert_allclose(ours, ref, atol=1e-9)
+    assert ratio > 10
+
+
+@pytest.mark.parametrize("on", ["gradient", "colour"])
+def test_recovers_known_gps_error(on):
+    prev, cur, true = _pair(texture(800, 800, seed=5))
+    tel = true @ translation(3.4, -2.1)   # GPS-like translation error
+    assert _residual_px(tel, true) > 3.9
+    ref = refine_translation(prev, cur, tel, bound_px=20.0, on=on)
+    assert ref.accepted and ref.reason == "refined"
+    assert _residual_px(ref.prev_from_cur, true) < 0.5
+    assert registration_mssim(prev, cur, ref.prev_from_cur) > registration_mssim(prev, cur, tel) + 0.05
+
+
+def test_error_beyond_bound_is_rejected_and_telemetry_kept():
+    prev, cur, true = _pair(texture(800, 800, seed=6))
+    tel = true @ translation(40.0, 0.0)
+    ref = refine_translation(prev, cur, tel, bound_px=20.0)
+    assert not ref.accepted and ref.reason == "beyond-bound" and ref.suspect
+    assert abs(ref.shift_px[0] + 40.0) < 1.0   # measured, but not applied
+    np.testing.assert_array_equal(ref.prev_from_cur, tel)
+
+
+def test_glitch_without_overlap_is_suspect():
+    prev, cur, true = _pair(texture(800, 800, seed=6))
+    ref = refine_translation(prev, cur, true @ translation(900.0, 0.0), bound_px=20.0)
+    assert not ref.accepted and ref.reason == "no-overlap" and ref.suspect
+
+
+def test_gradient_survives_brightness_change():
+    prev, cur, true = _pair(texture(800, 800, seed=7))
+    cur = np.clip(cur.astype(np.float32) * 1.5 + 20, 0, 255).astype(np.uint8)
+    tel = true @ translation(-2.6, 3.1)
+    ref = refine_translation(prev, cur, tel, bound_px=20.0, on="gradient")
+    assert ref.accepted and _residual_px(ref.prev_from_cur, true) < 0.5
+
+
+def test_flat_image_is_not_refined():
+    flat = np.full((200, 200, 3), 128, np.uint8)
+    ref = refine_translation(flat, flat, np.eye(3), bound_px=20.0)
+    assert not ref.accepted and ref.reason == "flat"
+
+
+def test_seneca_poor_texture_refinement():
+    world = _seneca()
+    prev, cur, true = _pair(world)
+    tel = true @ translation(3.4, 2.0)
+    ref = refine_translation(prev, cur, tel, bound_px=25.0)
+    assert ref.accepted and _residual_px(ref.prev_from_cur, true) < 0.5
+
+
+def test_mssim_prefers_true_transform_and_ignores_border():
+    prev, cur, true = _pair(texture(800, 800, seed=8))
+    good = registration_mssim(prev, cur, true)
+    bad = registration_mssim(prev, cur, true @ translation(2.0, 0.0))
+    assert good > 0.9 and bad < good - 0.1
+    assert np.isnan(registration_mssim(prev, cur, translation(5000.0, 0.0)))
