@@ -1,0 +1,154 @@
+"""The MAVLink link over real UDP sockets on 127.0.0.1: stamping, stream requests, signing."""
+
+import asyncio
+import socket
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from onboard.adapters.mavlink import MavlinkLink, companion_now_us
+from onboard.config import MavlinkConfig
+
+KEY = bytes(range(32))
+PEERS: list = []
+
+
+def teardown_function():
+    while PEERS:
+        PEERS.pop().sock.close()
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Peer:
+    """A plain UDP peer with its own pymavlink codec (optionally signing)."""
+
+    def __init__(self, port: int, *, key: bytes | None = None, sysid: int = 255, compid: int = 190):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.setblocking(False)
+        self.addr = ("127.0.0.1", port)
+        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self.rx = mavlink.MAVLink(None)
+        if key is not None:
+            self.mav.signing.secret_key = key
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.timestamp = (companion_now_us() // 1_000_000 - 1420070400) * 100_000
+        self.sent: list[bytes] = []
+        PEERS.append(self)
+
+    def send(self, msg) -> bytes:
+        buf = bytes(msg.pack(self.mav))
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.sock.sendto(buf, self.addr)
+        self.sent.append(buf)
+        return buf
+
+    def resend(self, buf: bytes) -> None:
+        self.sock.sendto(buf, self.addr)
+
+    def received(self) -> list:
+        out = []
+        while True:
+            try:
+                data = self.sock.recv(4096)
+            except BlockingIOError:
+                return out
+            out += self.rx.parse_buffer(data) or []
+
+
+def _stop_cmd():
+    return mavlink.MAVLink_command_long_message(1, 100, mavlink.MAV_CMD_CAMERA_STOP_TRACKING, 0, 0, 0, 0, 0, 0, 0, 0)
+
+
+async def _until(pred, timeout_s=3.0):
+    async with asyncio.timeout(timeout_s):
+        while not pred():
+            await asyncio.sleep(0.01)
+
+
+async def _cancel(task):
+    task.cancel()
+    try:
+        await task
+    except asyncio.CancelledError:
+        pass
+
+
+def _run_link(port, got, **kw):
+    cfg = MavlinkConfig(connection=f"udpin:127.0.0.1:{port}", **kw.pop("cfg", {}))
+    return MavlinkLink(cfg, on_message=lambda m, t: got.append((m, t)), **kw)
+
+
+def test_stamps_once_on_receipt_and_requests_streams():
+    async def main():
+        port, got = _free_port(), []
+        link = _run_link(port, got)
+        task = asyncio.create_task(link.run())
+        await link.connected.wait()
+        ap = Peer(port, sysid=1, compid=1)
+        before = companion_now_us()
+        ap.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                                  0, 0, 4, 3))
+        ap.send(mavlink.MAVLink_attitude_message(1234, 0.1, -0.2, 1.5, 0, 0, 0))
+        await _until(lambda: len(got) == 2)
+        after = companion_now_us()
+        await asyncio.sleep(0.05)
+        await _cancel(task)
+        assert all(before <= t <= after for _, t in got)
+        assert got[1][0].get_type() == "ATTITUDE"
+        reqs = [m for m in ap.received() if m.get_type() == "COMMAND_LONG"]
+        asked = {int(m.param1): m.param2 for m in reqs if m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL}
+        assert asked[mavlink.MAVLINK_MSG_ID_ATTITUDE] == 10_000  # 100 Hz
+        assert asked[mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT] == 100_000  # 10 Hz
+        assert {mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME} <= set(asked)
+        assert all((m.target_system, m.target_component) == (1, 1) for m in reqs)
+
+    asyncio.run(main())
+
+
+def test_signing_refuses_unsigned_wrong_key_and_replay_across_restart(tmp_path):
+    async def main():
+        port = _free_port()
+        got: list = []
+        link = _run_link(port, got, key=KEY, state_dir=tmp_path)
+        task = asyncio.create_task(link.run())
+        await link.connected.wait()
+        good, unsigned, wrong = Peer(port, key=KEY), Peer(port), Peer(port, key=bytes(32))
+        signed_buf = good.send(_stop_cmd())
+        await _until(lambda: len(got) == 1)
+        unsigned.send(_stop_cmd())
+        wrong.send(_stop_cmd())
+        good.resend(signed_buf)  # replay
+        unsigned.send(mavlink.MAVLink_attitude_message(1, 0, 0, 0, 0, 0, 0))  # telemetry may be unsigned
+        await _until(lambda: len(got) == 2)
+        await asyncio.sleep(0.1)
+        s = link.stats
+        assert (s.refused_unsigned, s.refused_bad_signature, s.refused_replay) == (1, 1, 1)
+        assert [m.get_type() for m, _ in got] == ["COMMAND_LONG", "ATTITUDE"]
+        # what we send back is signed with our key
+        link.send(mavlink.MAVLink_heartbeat_message(30, 8, 0, 0, 4, 3))
+        await asyncio.sleep(0.05)
+        good.rx.signing.secret_key = KEY
+        assert any(m.get_type() == "HEARTBEAT" for m in good.received())
+        assert good.rx.signing.goodsig_count >= 1
+        await _cancel(task)
+        assert (tmp_path / "signing.json").exists()
+
+        # restart: the same packet is still a replay; a fresh signed one is accepted
+        got2: list = []
+        link2 = _run_link(port, got2, key=KEY, state_dir=tmp_path)
+        task2 = asyncio.create_task(link2.run())
+        await link2.connected.wait()
+        good.resend(signed_buf)
+        good.send(_stop_cmd())
+        await _until(lambda: len(got2) == 1)
+        await asyncio.sleep(0.05)
+        await _cancel(task2)
+        assert link2.stats.refused_replay == 1
+        assert link2.mav.signing.timestamp > link.mav.signing.timestamp - 1
+
+    asyncio.run(main())

@@ -1,0 +1,186 @@
+"""The live service end to end on loopback, against a MAVLink client that is not ours (MAVProxy),
+plus the frame-budget policy."""
+
+import asyncio
+import hashlib
+import os
+import shutil
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from onboard.config import config_from_dict
+from onboard.core.budget import SKIP_BACKGROUND, SKIP_REFINE, FrameBudget
+from onboard.core.engine import WorkPlan
+from onboard.service import Watchdog, run_service, sd_notify
+
+PASSPHRASE = "teletrack-test"
+KEY_HEX = hashlib.sha256(PASSPHRASE.encode()).hexdigest()  # MAVProxy's passphrase -> key rule
+
+
+# ------------------------------------------------------------------------------------ budget
+
+
+def test_budget_thins_background_before_the_tracker():
+    b = FrameBudget(66_667)
+    assert b.plan().plan == WorkPlan()  # unmeasured: assume it fits
+    b.record(WorkPlan(), 90_000)  # full frame too slow
+    d = b.plan()
+    assert d.plan == WorkPlan(segment=True, refine=False) and d.notes == (SKIP_REFINE,)
+    b.record(d.plan, 80_000)  # still too slow without registration
+    b.record(WorkPlan(segment=False, refine=False), 10_000)
+    plans = []
+    for _ in range(4):  # lean + tracker-only fit two periods: every other frame
+        d = b.plan()
+        plans.append(d.plan.segment)
+        b.record(d.plan, 80_000 if d.plan.segment else 10_000)
+    assert plans == [True, False, True, False]
+    b.record(WorkPlan(segment=True, refine=False), 200_000)
+    b.record(WorkPlan(segment=True, refine=False), 200_000)
+    d = b.plan()
+    assert d.plan.segment is False and d.notes == (SKIP_BACKGROUND,)
+    assert b.stats.misses == 6  # 90, 80, 80, 80, 200, 200 ms against 66.7 ms
+
+
+# ------------------------------------------------------------------------------------ sd_notify
+
+
+def test_sd_notify_datagrams(tmp_path):
+    path = str(tmp_path / "notify")
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as srv:
+        srv.bind(path)
+        srv.settimeout(2)
+        env = {"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "2000000"}
+        wd = Watchdog(env)
+        wd.frame_done(10_000_000)
+        wd.frame_done(10_100_000)  # within half the watchdog period: no ping
+        wd.frame_done(11_100_000)
+        msgs = [srv.recv(100).decode() for _ in range(3)]
+    assert msgs[0].startswith("READY=1") and msgs[1:] == ["WATCHDOG=1", "WATCHDOG=1"]
+    assert sd_notify("READY=1", env={}) is False
+
+
+# ------------------------------------------------------------------------------------ live, MAVProxy
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _video(path: Path, n: int = 30, w: int = 160, h: int = 120) -> None:
+    rng = np.random.default_rng(0)
+    ground = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+    ground = cv2.GaussianBlur(ground, (5, 5), 0)
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 15, (w, h))
+    for k in range(n):
+        img = ground.copy()
+        cv2.rectangle(img, (40 + k, 50), (52 + k, 58), (255, 255, 255), -1)
+        out.write(img)
+    out.release()
+
+
+MAVPROXY = shutil.which("mavproxy.py", path=os.path.dirname(sys.executable)) or shutil.which("mavproxy.py")
+
+
+@pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy not installed (pip install MAVProxy)")
+def test_mavproxy_discovers_camera_and_drives_tracking_with_signed_commands(tmp_path):
+    _video(tmp_path / "video.avi")
+    svc_port, gcs_port = _free_port(), _free_port()
+    cfg = config_from_dict({
+        "mavlink": {"connection": f"udpin:127.0.0.1:{svc_port}", "signing_key": KEY_HEX,
+                    "request_streams": False},
+        "camera": {"source": str(tmp_path / "video.avi"), "width": 160, "height": 120, "fps": 15.0,
+                   "loop": True},
+        "log": {"state_dir": str(tmp_path / "state"), "results_jsonl": str(tmp_path / "results.jsonl")},
+    }, base_dir=str(tmp_path))
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gcs.bind(("127.0.0.1", gcs_port))
+    gcs.setblocking(False)
+    rx = mavlink.MAVLink(None)  # MAVProxy forwards our signed packets; the GCS just reads them
+    tx = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    proc = subprocess.Popen(
+        [sys.executable, MAVPROXY, f"--master=udpout:127.0.0.1:{svc_port}", f"--out=udpout:127.0.0.1:{gcs_port}",
+         "--non-interactive", "--no-state", "--default-modules=signing", f"--cmd=signing key {PASSPHRASE}"],
+        cwd=tmp_path, env={**os.environ, "MAVLINK20": "1"}, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    seen: dict[str, list] = {}
+    services = []
+
+    async def main():
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        svc_task = asyncio.create_task(run_service(cfg, stop=stop, started=services.append))
+        mavproxy_addr = None
+
+        async def pump(until, timeout_s):
+            nonlocal mavproxy_addr
+            async with asyncio.timeout(timeout_s):
+                while not until():
+                    try:
+                        data, addr = gcs.recvfrom(65536)
+                    except BlockingIOError:
+                        await asyncio.sleep(0.01)
+                        continue
+                    mavproxy_addr = addr
+                    for m in rx.parse_buffer(data) or []:
+                        if m.get_srcComponent() == 100 or m.get_type() == "COMMAND_ACK":
+                            seen.setdefault(m.get_type(), []).append(m)
+
+        def send(msg):
+            buf = bytes(msg.pack(tx))
+            tx.seq = (tx.seq + 1) % 256
+            gcs.sendto(buf, mavproxy_addr)
+
+        def cmd(command, *p):
+            p = list(p) + [0.0] * (7 - len(p))
+            send(mavlink.MAVLink_command_long_message(1, 100, command, 0, *p))
+
+        try:
+            # discovery: a camera heartbeat from (1, 100) through MAVProxy (its start takes seconds)
+            await pump(lambda: any(h.type == mavlink.MAV_TYPE_CAMERA for h in seen.get("HEARTBEAT", [])), 40)
+            cmd(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION)
+            cmd(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_CAMERA_TRACKING_IMAGE_STATUS, 100_000)
+            cmd(mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, 40 / 160, 50 / 120, 53 / 160, 59 / 120)
+            await pump(lambda: len(seen.get("COMMAND_ACK", [])) >= 3 and "CAMERA_INFORMATION" in seen and any(
+                s.tracking_mode == mavlink.CAMERA_TRACKING_MODE_RECTANGLE
+                for s in seen.get("CAMERA_TRACKING_IMAGE_STATUS", [])), 15)
+            # unsigned, straight to the service (around MAVProxy): refused and counted, no ack
+            direct = mavlink.MAVLink(None, srcSystem=255, srcComponent=191)
+            buf = bytes(mavlink.MAVLink_command_long_message(1, 100, mavlink.MAV_CMD_CAMERA_STOP_TRACKING, 0,
+                                                             0, 0, 0, 0, 0, 0, 0).pack(direct))
+            gcs.sendto(buf, ("127.0.0.1", svc_port))
+            n_status = len(seen["CAMERA_TRACKING_IMAGE_STATUS"])
+            await pump(lambda: len(seen["CAMERA_TRACKING_IMAGE_STATUS"]) >= n_status + 5, 10)
+        finally:
+            stop.set()
+        return await asyncio.wait_for(svc_task, 20)
+
+    try:
+        summary = asyncio.run(main())
+    finally:
+        proc.terminate()
+        proc.wait(10)
+        gcs.close()
+    acks = {a.command: a.result for a in seen["COMMAND_ACK"]}
+    assert acks[mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE] == mavlink.MAV_RESULT_ACCEPTED
+    assert acks[mavlink.MAV_CMD_REQUEST_MESSAGE] == mavlink.MAV_RESULT_ACCEPTED
+    assert mavlink.MAV_CMD_CAMERA_STOP_TRACKING not in acks  # the unsigned one got no answer
+    info = seen["CAMERA_INFORMATION"][0]
+    assert info.flags & mavlink.CAMERA_CAP_FLAGS_HAS_TRACKING_RECTANGLE
+    st = [s for s in seen["CAMERA_TRACKING_IMAGE_STATUS"] if s.tracking_mode == mavlink.CAMERA_TRACKING_MODE_RECTANGLE]
+    assert st[-1].tracking_status in (mavlink.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE, mavlink.CAMERA_TRACKING_STATUS_FLAGS_ERROR)
+    assert np.isnan(st[-1].point_x)
+    link = services[0].link
+    assert link.stats.refused_unsigned == 1 and link.mav.signing.goodsig_count >= 3
+    assert summary.first_heartbeat_s is not None and summary.first_heartbeat_s < 3.0
+    assert summary.frames > 0 and summary.latency_p50_ms is not None and summary.commands_accepted >= 3
+    lines = (tmp_path / "results.jsonl").read_text().splitlines()
+    assert len(lines) == summary.frames
+    assert (tmp_path / "state" / "signing.json").exists()
