@@ -164,10 +164,11 @@ def from_dataflash(path: Path, start_s: float, seconds: float, height_m: float,
     att: list[tuple[float, float, float, float]] = []
     takeoff_s: float | None = None
     end_s = math.inf
-    while True:
-        m = log.recv_match(type=["GPS", "ATT", "EV", "MODE"])
-        if m is None:
-            break
+    try:
+        records = _read_records(log)
+    finally:
+        log.close()
+    for m in records:
         ty, ts = m.get_type(), float(m._timestamp)
         if ty == "EV" and m.Id == 28 and takeoff_s is None:  # NOT_LANDED
             takeoff_s = ts
@@ -202,3 +203,12 @@ def from_dataflash(path: Path, start_s: float, seconds: float, height_m: float,
     yaw = CubicSpline(ta, np.unwrap(np.radians(a[:, 3])))(t)
     seg = LogSegment(str(path), t0, float(home[1]), float(home[2]), float(home[3]), offset)
     return Trajectory(t, north, east, height, roll, pitch, yaw), seg
+
+
+def _read_records(log) -> list:
+    out = []
+    while True:
+        m = log.recv_match(type=["GPS", "ATT", "EV", "MODE"])
+        if m is None:
+            return out
+        out.append(m)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from onboard.core.geometry import apply_homography
@@ -149,6 +150,12 @@ def _walk(rng, t, t0_idx, nadir_at, r0_m, a0_rad, keep_m):
     return north, east, heading_out
 
 
+def _ccw(poly: np.ndarray) -> np.ndarray:
+    """Vertices in the order cv2.intersectConvexConvex expects (positive shoelace area)."""
+    area2 = np.sum(poly[:, 0] * np.roll(poly[:, 1], -1) - np.roll(poly[:, 0], -1) * poly[:, 1])
+    return poly if area2 > 0 else poly[::-1]
+
+
 @dataclass(frozen=True, slots=True)
 class Drawn:
     """One object in one frame: its box (clipped to the image), visibility and pixel count."""
@@ -166,11 +173,18 @@ def draw_walker(
     poly = apply_homography(img_from_ground, walker.footprint_ground(t_s))
     x0, y0 = poly.min(axis=0)
     x1, y1 = poly.max(axis=0)
-    bx0, by0 = max(x0, -0.5), max(y0, -0.5)
-    bx1, by1 = min(x1, w_img - 0.5), min(y1, h_img - 0.5)
-    box = (float(x0), float(y0), float(x1 - x0), float(y1 - y0))
-    if bx1 <= bx0 or by1 <= by0:
-        return Drawn(box, False, 0)
+    unclipped = (float(x0), float(y0), float(x1 - x0), float(y1 - y0))
+    if x1 <= -0.5 or y1 <= -0.5 or x0 >= w_img - 0.5 or y0 >= h_img - 0.5:
+        return Drawn(unclipped, False, 0)
+    # The box of what is inside the image: the footprint clipped to the image's extent.
+    frame_rect = np.array([[-0.5, -0.5], [w_img - 0.5, -0.5], [w_img - 0.5, h_img - 0.5], [-0.5, h_img - 0.5]],
+                          dtype=np.float32)
+    area, clipped = cv2.intersectConvexConvex(_ccw(poly).astype(np.float32), frame_rect)
+    if clipped is None or area <= 0.0:
+        return Drawn(unclipped, False, 0)
+    clipped = clipped.reshape(-1, 2).astype(float)
+    bx0, by0 = clipped.min(axis=0)
+    bx1, by1 = clipped.max(axis=0)
     box = (float(bx0), float(by0), float(bx1 - bx0), float(by1 - by0))
     ix0, iy0 = int(math.ceil(bx0)), int(math.ceil(by0))
     ix1, iy1 = int(math.floor(bx1)), int(math.floor(by1))

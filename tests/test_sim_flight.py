@@ -1,0 +1,366 @@
+"""Synthetic flights: the written layout parses, and the ground truth is exact.
+
+Every test here runs on the bundled CC0 imagery (no ../shared needed) except the log scenario.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import struct
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+
+from onboard.errors import UserError
+from onboard.sim import SimConfig, generate
+from onboard.sim import cli as sim_cli
+
+SHARED = Path(__file__).resolve().parents[1] / ".." / "shared"
+LOG = SHARED / "data" / "flights" / "arducopter-log171.bin"
+
+
+# ------------------------------------------------------------------------------------ helpers
+
+
+def read_tlog(path: Path) -> list[tuple[int, object]]:
+    """(recv_us, message) for each packet: 8-byte big-endian time, then one MAVLink 2 packet."""
+    data = path.read_bytes()
+    mav = mavlink2.MAVLink(None)
+    out, i = [], 0
+    while i < len(data):
+        (recv_us,) = struct.unpack(">Q", data[i:i + 8])
+        i += 8
+        assert data[i] == 0xFD, f"no MAVLink 2 magic at byte {i}"
+        n = 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+        out.append((recv_us, mav.decode(bytearray(data[i:i + n]))))
+        i += n
+    return out
+
+
+def read_frames(folder: Path) -> list[np.ndarray]:
+    if (folder / "frames").is_dir():
+        return [cv2.imread(str(p)) for p in sorted((folder / "frames").glob("*.png"))]
+    cap = cv2.VideoCapture(str(folder / "video.avi"))
+    frames = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        frames.append(f)
+    cap.release()
+    return frames
+
+
+def read_csv(path: Path) -> tuple[list[str], list[list[str]]]:
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    return rows[0], rows[1:]
+
+
+def boxes_by_frame(folder: Path) -> dict[tuple[int, int], tuple[float, float, float, float, int]]:
+    header, rows = read_csv(folder / "gt" / "boxes.csv")
+    assert header == ["frame", "id", "x", "y", "w", "h", "visible"]
+    return {(int(r[0]), int(r[1])): (float(r[2]), float(r[3]), float(r[4]), float(r[5]), int(r[6]))
+            for r in rows}
+
+
+def ego_rows(folder: Path) -> dict[int, np.ndarray]:
+    header, rows = read_csv(folder / "gt" / "ego.csv")
+    assert header == ["frame"] + [f"h{i}" for i in range(9)]
+    return {int(r[0]): np.array([float(v) for v in r[1:]]).reshape(3, 3) for r in rows}
+
+
+@pytest.fixture(scope="module")
+def flights(tmp_path_factory) -> dict[str, Path]:
+    base = tmp_path_factory.mktemp("sim")
+    specs = {
+        "hover-yaw": SimConfig(scenario="hover-yaw", seconds=4.0, seed=5),
+        "transit": SimConfig(scenario="transit", seconds=2.0, seed=2),
+        "hover0": SimConfig(scenario="hover", seconds=1.0, seed=9, mount_yaw_deg=0.0, png=True),
+        "hover180": SimConfig(scenario="hover", seconds=1.0, seed=9, mount_yaw_deg=180.0, png=True),
+        "climb512": SimConfig(scenario="climb", rig="512x512", seconds=2.0, seed=4, gps_only=True,
+                              brightness_change=0.2),
+    }
+    for name, cfg in specs.items():
+        generate(base / name, cfg)
+    return {name: base / name for name in specs}
+
+
+# ------------------------------------------------------------------------------------ layout
+
+
+@pytest.mark.parametrize("name", ["hover-yaw", "hover0", "climb512"])
+def test_layout_parses(flights, name):
+    folder = flights[name]
+    meta = json.loads((folder / "gt" / "meta.json").read_text())
+    header, rows = read_csv(folder / "frames.csv")
+    assert header == ["frame", "t_us"]
+    idx = [int(r[0]) for r in rows]
+    t_us = np.array([int(r[1]) for r in rows])
+    assert idx == list(range(len(rows)))
+    assert np.all(np.diff(t_us) > 0)
+    fps = meta["rig"]["fps"]
+    assert np.allclose(np.diff(t_us), 1e6 / fps, atol=2000)  # capture jitter well under a period
+    assert t_us[0] > 1.7e15  # companion Unix microseconds
+    frames = read_frames(folder)
+    assert len(frames) == len(rows)
+    assert frames[0].shape == (meta["rig"]["height"], meta["rig"]["width"], 3)
+    cam = (folder / "camera.toml").read_text()
+    for key in ("width", "height", "focal_length_mm", "sensor_width_mm", "sensor_height_mm",
+                "mount_yaw_deg", "fps"):
+        assert f"\n{key} = " in cam
+    labels = np.load(folder / "gt" / "masks.npz")["labels"]
+    assert labels.shape == (len(rows), frames[0].shape[0], frames[0].shape[1])
+    assert labels.dtype == np.uint8
+    assert len(ego_rows(folder)) == len(rows)
+
+
+def test_video_is_lossless_and_noisy(flights):
+    """FFV1 round-trips: re-decoding twice gives identical frames; the camera noise is present."""
+    a, b = read_frames(flights["hover-yaw"]), read_frames(flights["hover-yaw"])
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    # Noise: high-pass residual of a frame has a std of about the configured 2 grey levels.
+    g = a[0].astype(np.float32)
+    resid = g - cv2.GaussianBlur(g, (0, 0), 1.0)
+    assert 0.8 < float(np.median(np.abs(resid))) < 6.0
+
+
+def test_tlog_rates_clock_and_content(flights):
+    folder = flights["hover-yaw"]
+    meta = json.loads((folder / "gt" / "meta.json").read_text())
+    packets = read_tlog(folder / "telemetry.tlog")
+    recv = np.array([r for r, _ in packets])
+    assert np.all(np.diff(recv) > 0)
+    span_s = (recv[-1] - recv[0]) / 1e6
+    counts: dict[str, int] = {}
+    for _, m in packets:
+        counts[m.get_type()] = counts.get(m.get_type(), 0) + 1
+    rates = {k: v / span_s for k, v in counts.items()}
+    assert 90 < rates["ATTITUDE"] < 110
+    assert 4.0 < rates["GPS_RAW_INT"] < 6.0
+    assert 9.0 < rates["GLOBAL_POSITION_INT"] < 11.0
+    assert 4.0 < rates["VFR_HUD"] < 6.0
+    assert 0.6 < rates["SYSTEM_TIME"] < 1.4
+    assert counts["HOME_POSITION"] == 1
+
+    clock = meta["clock"]
+
+    def companion_of_boot_us(boot_us):
+        return clock["t0_unix_us"] + (boot_us - clock["boot_us_at_t0"]) / (1 + clock["drift_ppm"] * 1e-6)
+
+    # Latency: receive time after the sample instant, by a few milliseconds (GPS ~40 ms later).
+    att = [(r, m) for r, m in packets if m.get_type() == "ATTITUDE"]
+    lat_ms = np.array([(r - companion_of_boot_us(m.time_boot_ms * 1000)) / 1e3 for r, m in att])
+    assert lat_ms.min() >= 0.0 and 2.0 < np.median(lat_ms) < 10.0 and lat_ms.max() < 30.0
+    gps = [(r, m) for r, m in packets if m.get_type() == "GPS_RAW_INT"]
+    gps_lat_ms = np.array([(r - companion_of_boot_us(m.time_usec)) / 1e3 for r, m in gps])
+    assert 35.0 < np.median(gps_lat_ms) < 60.0
+    # The boot clock is far behind the companion clock (offset in meta is the truth).
+    assert abs(clock["offset_us_at_t0"] - (clock["t0_unix_us"] - clock["boot_us_at_t0"])) == 0
+    st = [m for _, m in packets if m.get_type() == "SYSTEM_TIME"]
+    for m in st:
+        assert abs(m.time_unix_usec - companion_of_boot_us(m.time_boot_ms * 1000)) < 5000
+
+    # Content: attitude near each frame equals the true pose within noise + 5 ms of motion.
+    poses = meta["frames"]
+    att_t = np.array([companion_of_boot_us(m.time_boot_ms * 1000) for _, m in att])
+    for p in poses[::5]:
+        j = int(np.argmin(np.abs(att_t - p["t_us"])))
+        m = att[j][1]
+        assert abs(math.degrees(m.roll - p["roll_rad"])) < 1.5
+        assert abs(math.degrees(m.pitch - p["pitch_rad"])) < 1.5
+        d_yaw = (m.yaw - p["yaw_rad"] + math.pi) % (2 * math.pi) - math.pi
+        assert abs(math.degrees(d_yaw)) < 3.0
+    # Fused relative altitude within decimetres of the true height.
+    gpi = [m for _, m in packets if m.get_type() == "GLOBAL_POSITION_INT"]
+    true_h = np.mean([p["height_m"] for p in poses])
+    assert abs(np.mean([m.relative_alt for m in gpi]) / 1000 - true_h) < 0.5
+
+
+def test_gps_only_omits_fused_position(flights):
+    types = {m.get_type() for _, m in read_tlog(flights["climb512"] / "telemetry.tlog")}
+    assert "GLOBAL_POSITION_INT" not in types
+    assert {"GPS_RAW_INT", "VFR_HUD", "HOME_POSITION", "ATTITUDE", "SYSTEM_TIME"} <= types
+
+
+# ------------------------------------------------------------------------------------ ground truth
+
+
+@pytest.mark.parametrize("name", ["hover-yaw", "transit", "climb512", "hover180"])
+def test_boxes_match_masks(flights, name):
+    folder = flights[name]
+    labels = np.load(folder / "gt" / "masks.npz")["labels"]
+    boxes = boxes_by_frame(folder)
+    n_checked = 0
+    for (k, oid), (x, y, w, h, visible) in boxes.items():
+        ys, xs = np.nonzero(labels[k] == oid + 1)
+        assert visible == int(xs.size > 0)
+        if not visible:
+            continue
+        # A pixel is painted when its centre lies inside the footprint, so the painted centres lie
+        # inside the box and reach close to each of its sides (within a pixel, plus a little at the
+        # footprint's pointed ends, where the row nearest the tip may hold no pixel centre).
+        mx0, mx1, my0, my1 = xs.min(), xs.max(), ys.min(), ys.max()
+        assert mx0 >= x - 1e-6 and my0 >= y - 1e-6
+        assert mx1 <= x + w + 1e-6 and my1 <= y + h + 1e-6
+        if oid == 0:  # the target is painted last, so never occluded: its mask fills its box
+            assert max(mx0 - x, my0 - y, x + w - mx1, y + h - my1) < 1.5
+            if x > 0 and y > 0 and x + w < labels.shape[2] - 1 and y + h < labels.shape[1] - 1:
+                # Wholly inside: an ellipse fills pi/4 of its box upright, ~0.7 of it at 45°.
+                assert 0.6 < xs.size / (w * h) < 0.85
+            n_checked += 1
+    assert n_checked > 0
+    # A person from 12 m through the 752x480 rig's 3.5 mm lens is about 25x15 px.
+    if name == "hover-yaw":
+        sizes = np.array([(b[2], b[3]) for (k, i), b in boxes.items() if i == 0 and b[4]])
+        assert 20 < np.max(sizes) < 34 and 11 < np.min(sizes) < 20
+
+
+def _align_error(prev: np.ndarray, cur: np.ndarray, prev_from_cur: np.ndarray, exclude: np.ndarray):
+    """Mean |prev − warp(cur)| over the overlap, with and without the ego-motion."""
+    h, w = prev.shape[:2]
+    g_prev, g_cur = (cv2.cvtColor(i, cv2.COLOR_BGR2GRAY).astype(np.float32) for i in (prev, cur))
+    # WARP_INVERSE_MAP: dst(p) = src(M·p) with M = cur_from_prev, i.e. cur seen in prev's pixels.
+    m = np.linalg.inv(prev_from_cur)
+    warped = cv2.warpPerspective(g_cur, m, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    valid = cv2.warpPerspective(np.ones((h, w), np.uint8), m, (w, h),
+                                flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
+    valid = cv2.erode(valid.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    valid &= ~exclude
+    return float(np.mean(np.abs(g_prev - warped)[valid])), float(np.mean(np.abs(g_prev - g_cur)[valid]))
+
+
+@pytest.mark.parametrize("name", ["hover-yaw", "transit", "climb512", "hover180"])
+def test_gt_ego_aligns_consecutive_frames(flights, name):
+    folder = flights[name]
+    frames = read_frames(folder)
+    ego = ego_rows(folder)
+    labels = np.load(folder / "gt" / "masks.npz")["labels"]
+    assert np.allclose(ego[0], np.eye(3))
+    kernel = np.ones((9, 9), np.uint8)
+    ratios = []
+    for k in range(1, len(frames), max(1, len(frames) // 6)):
+        movers = cv2.dilate(((labels[k - 1] > 0) | (labels[k] > 0)).astype(np.uint8), kernel) > 0
+        err, err_identity = _align_error(frames[k - 1], frames[k], ego[k], movers)
+        # Two frames' noise (σ 2 each) and linear resampling: ~2.5 grey levels on average.
+        assert err < 4.0, f"frame {k}: aligned error {err:.2f}"
+        ratios.append(err / err_identity)
+    if name in ("hover-yaw", "transit"):  # the ground moves a lot there: ego-motion removes most of it
+        assert np.median(ratios) < 0.5
+
+
+def test_ninety_degrees_of_yaw_swap_the_target_box_aspect(flights):
+    """Shoulders across the image -> wide box; shoulders along it -> tall box (24x14 <-> 14x24)."""
+    folder = flights["hover-yaw"]
+    meta = json.loads((folder / "gt" / "meta.json").read_text())
+    boxes = boxes_by_frame(folder)
+    mount = math.radians(meta["rig"]["mount_yaw_deg"])
+    target = next(o for o in meta["objects"] if o["id"] == 0)
+    wide, tall = [], []
+    for k, p in enumerate(meta["frames"]):
+        x, y, w, h, visible = boxes[(k, 0)]
+        if not visible:
+            continue
+        heading = target["track"][k][2]
+        # Angle of the shoulder axis from image-up (ground headings minus the image-up heading).
+        rel = heading + math.pi / 2 - p["yaw_rad"] - mount
+        if abs(math.sin(rel)) > 0.95:
+            wide.append(w / h)
+        elif abs(math.cos(rel)) > 0.95:
+            tall.append(h / w)
+    assert wide and tall, "the yaw swings should show the target both ways"
+    assert min(wide) > 1.3 and min(tall) > 1.3
+
+
+def test_mount_180_is_the_same_flight_turned_half_round(flights):
+    a, b = flights["hover0"], flights["hover180"]
+    fa, fb = read_frames(a), read_frames(b)
+    h, w = fa[0].shape[:2]
+    for x, y in zip(fa, fb):
+        # Principal point at the image centre: a half turn is a flip of both axes (noise differs).
+        diff = np.abs(x.astype(np.float32) - np.flip(y, axis=(0, 1)).astype(np.float32))
+        assert float(np.median(diff)) < 4.0
+    ba, bb = boxes_by_frame(a), boxes_by_frame(b)
+    for key, (x, y, bw, bh, vis) in ba.items():
+        if vis and x > 0 and y > 0 and x + bw < w - 1 and y + bh < h - 1:
+            x2, y2, bw2, bh2, vis2 = bb[key]
+            assert vis2 == 1
+            assert abs((w - 1 - x - bw) - x2) < 0.01 and abs((h - 1 - y - bh) - y2) < 0.01
+            assert abs(bw - bw2) < 0.01 and abs(bh - bh2) < 0.01
+    assert "mount_yaw_deg = 180.0" in (b / "camera.toml").read_text()
+
+
+def test_deterministic_for_a_seed(tmp_path):
+    cfg = SimConfig(scenario="hover-yaw", seconds=0.5, seed=11, png=True)
+    generate(tmp_path / "a", cfg)
+    generate(tmp_path / "b", cfg)
+    generate(tmp_path / "c", SimConfig(scenario="hover-yaw", seconds=0.5, seed=12, png=True))
+    for rel in ("telemetry.tlog", "frames.csv", "gt/boxes.csv", "gt/ego.csv", "frames/000003.png"):
+        assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes(), rel
+    assert (tmp_path / "a" / "telemetry.tlog").read_bytes() != (tmp_path / "c" / "telemetry.tlog").read_bytes()
+    la = np.load(tmp_path / "a" / "gt" / "masks.npz")["labels"]
+    lb = np.load(tmp_path / "b" / "gt" / "masks.npz")["labels"]
+    assert np.array_equal(la, lb)
+
+
+def test_brightness_change_brightens_the_scene(flights):
+    frames = read_frames(flights["climb512"])
+    # 20 % gain over the flight; the climb (+10–20 % height) barely changes the mean colour.
+    ratio = frames[-1].mean() / frames[0].mean()
+    assert 1.12 < ratio < 1.28
+
+
+def test_dressed_alike_distractor(flights):
+    meta = json.loads((flights["hover-yaw"] / "gt" / "meta.json").read_text())
+    objs = {o["id"]: o for o in meta["objects"]}
+    assert objs[1]["shirt_bgr"] == objs[0]["shirt_bgr"] and objs[1]["hair_bgr"] == objs[0]["hair_bgr"]
+    speeds = []
+    for o in objs.values():
+        tr = np.array(o["track"])
+        speeds.append(np.hypot(*np.diff(tr[:, :2], axis=0).T).max() * meta["rig"]["fps"])
+    assert max(speeds) < 2.5 * 1.2  # <= 2.5 m/s (frame jitter tolerance)
+
+
+# ------------------------------------------------------------------------------------ real log, CLI
+
+
+def test_log_scenario(tmp_path):
+    if not LOG.is_file():
+        pytest.skip(f"real ArduCopter log not present at {LOG} (../shared/data is not in this checkout)")
+    generate(tmp_path / "log", SimConfig(scenario="log", seconds=1.0, seed=1))
+    meta = json.loads((tmp_path / "log" / "gt" / "meta.json").read_text())
+    heights = np.array([p["height_m"] for p in meta["frames"]])
+    assert abs(heights.mean() - 12.0) < 0.5
+    moved = np.hypot(meta["frames"][-1]["north_m"] - meta["frames"][0]["north_m"],
+                     meta["frames"][-1]["east_m"] - meta["frames"][0]["east_m"])
+    assert 0.0 < moved < 15.0  # a real vehicle, at most ~11 m/s in this log
+    assert meta["log"]["home_lat_deg"] == pytest.approx(-35.36, abs=0.01)
+
+
+def _parser():
+    p = argparse.ArgumentParser(prog="onboard")
+    sim_cli.add_parser(p.add_subparsers(dest="cmd", required=True))
+    return p
+
+
+def test_cli_writes_a_flight_and_refuses_bad_input(tmp_path, capsys):
+    args = _parser().parse_args(["sim", str(tmp_path / "f"), "--scenario", "hover", "--seconds", "0.5",
+                                 "--rig", "512x512", "--mount-yaw-deg", "180", "--png"])
+    assert args.func(args) == 0
+    line = capsys.readouterr().out.strip()
+    assert line.startswith("sim hover 512x512: 4 frames") and "\n" not in line
+    again = _parser().parse_args(["sim", str(tmp_path / "f")])
+    with pytest.raises(UserError, match="not empty"):
+        again.func(again)
+    bad = _parser().parse_args(["sim", str(tmp_path / "g"), "--imagery", str(tmp_path / "none.jpg")])
+    with pytest.raises(UserError, match="imagery not found"):
+        bad.func(bad)
+    neg = _parser().parse_args(["sim", str(tmp_path / "h"), "--seconds", "-1"])
+    with pytest.raises(UserError, match="seconds"):
+        neg.func(neg)
