@@ -62,8 +62,11 @@ class ResultSink(Protocol):
 
 
 class ServiceLog(Protocol):
-    """SEAM for the MCAP logger (onboard/adapters/mcap_log.py, owned by another engineer): lossless
-    inputs, with a counter.  Until it exists :class:`NullLog` stands in."""
+    """The flight log (``onboard.adapters.mcap_log.McapLogger`` when [log] mcap = true, else
+    :class:`NullLog`).  Inputs are logged in the worker thread, right before the engine gets them, in
+    the order it gets them (raw MAVLink packets, then commands, then the frame)."""
+
+    def log_frame(self, frame: Any, jpeg: bytes, *, plan: Any = None) -> None: ...
 
     def log_mavlink(self, packet: bytes, recv_us: int) -> None: ...
 
@@ -75,6 +78,9 @@ class ServiceLog(Protocol):
 
 
 class NullLog:
+    def log_frame(self, frame: Any, jpeg: bytes, *, plan: Any = None) -> None:
+        pass
+
     def log_mavlink(self, packet: bytes, recv_us: int) -> None:
         pass
 
@@ -86,6 +92,24 @@ class NullLog:
 
     def close(self) -> None:
         pass
+
+
+class DownlinkSink:
+    """Results to the ground over UDP (onboard.adapters.downlink, latest wins), with latency."""
+
+    def __init__(self, host: str, port: int) -> None:
+        from onboard.adapters.downlink import Downlink
+
+        self.downlink = Downlink((host, port))
+
+    def send(self, result: FrameResult, *, latency_ms: float | None = None,
+             budget_flags: tuple[str, ...] = ()) -> None:
+        from onboard.wire import result_message
+
+        self.downlink.publish_result(result_message(result, budget_flags=budget_flags, latency_ms=latency_ms))
+
+    def close(self) -> None:
+        self.downlink.close()
 
 
 class JsonlSink:
@@ -206,7 +230,18 @@ class Service:
         b = config.budget
         period_us = int(b.period_ms * 1000) if b.period_ms > 0 else self.camera.frame_period_us
         self.budget = FrameBudget(period_us, headroom=b.headroom, ema_alpha=b.ema_alpha)
-        self._commands: list[Command] = []
+        self._commands: list[tuple[Command, int]] = []
+        self._raw: list[tuple[bytes, int]] = []
+        self.mcap = service_log is None and config.log.mcap
+        if self.mcap:
+            from onboard.adapters.mcap_log import McapLogger
+
+            stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime(self.start_us / 1e6))
+            self.log = McapLogger(config.path(config.log.dir) / f"flight-{stamp}.mcap", camera=self.camera,
+                                  config={"mavlink": config.mavlink.connection, "camera": config.camera.source})
+        elif service_log is not None:
+            self.mcap = True
+        self.downlink = DownlinkSink(config.downlink.host, config.downlink.port) if config.downlink.enabled else None
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="engine")
         self._engine: Any = None
         self.latencies_ms: list[float] = []
@@ -231,13 +266,12 @@ class Service:
                 self.first_heartbeat_s = (companion_now_us() - self.start_us) / 1e6
 
     def _on_message(self, msg: Any, recv_us: int) -> None:
-        self.log.log_mavlink(bytes(msg.get_msgbuf()), recv_us)
         if self.config.mavlink.source == "pymavlink":
             self.telemetry.on_message(msg, recv_us)
+            if self.mcap:
+                self._raw.append((bytes(msg.get_msgbuf()), recv_us))  # logged in the worker, in order
         out = self.component.receive(msg, recv_us)
-        for c in out.commands:
-            self.log.log_command(c, recv_us)
-        self._commands.extend(out.commands)
+        self._commands.extend((c, recv_us) for c in out.commands)
         self._send(out.messages)
         if self.first_heartbeat_s is None:
             # a new peer: say who we are now rather than at the next 1 Hz tick
@@ -255,13 +289,26 @@ class Service:
 
     # ------------------------------------------------------------------------------- compute side
 
-    def _work(self, events: list[Any], frame: Any, plan: Any) -> tuple[FrameResult, int]:
-        """In the worker thread: the engine's whole life is on this one thread."""
+    def _work(self, raw: list[tuple[bytes, int]], events: list[Any], commands: list[tuple[Command, int]],
+              frame: Any, plan: Any) -> tuple[FrameResult, int]:
+        """In the worker thread: the engine's whole life is on this one thread.  Inputs are logged
+        right before the engine gets them, in the same order, so a replay of the log is exact."""
         if self._engine is None:
             self._engine = self.engine_factory(self.camera)
         t0 = time.perf_counter_ns()
+        for packet, recv_us in raw:
+            self.log.log_mavlink(packet, recv_us)
         for e in events:
             self._engine.feed(e)
+        for c, recv_us in commands:
+            self.log.log_command(c, recv_us)
+            self._engine.feed(c)
+        if self.mcap:
+            from onboard.adapters.mcap_log import frame_for_engine_and_log
+
+            image, jpeg = frame_for_engine_and_log(frame.image)  # the engine sees what the log holds
+            frame = dataclasses.replace(frame, image=image)
+            self.log.log_frame(frame, jpeg, plan=plan)
         result = self._engine.process_frame(frame, plan)
         return result, (time.perf_counter_ns() - t0) // 1000
 
@@ -272,11 +319,13 @@ class Service:
             frame = await self.slot.get()
             if frame is None:
                 return  # camera exhausted (a file without loop)
-            events = [e for _, e in self.telemetry.drain()] + self._commands
-            self.telemetry_events += len(events) - len(self._commands)
-            self._commands = []
+            events = [e for _, e in self.telemetry.drain()]
+            raw, self._raw = self._raw, []
+            commands, self._commands = self._commands, []
+            self.telemetry_events += len(events)
             decision = self.budget.plan()
-            result, compute_us = await loop.run_in_executor(self._executor, self._work, events, frame, decision.plan)
+            result, compute_us = await loop.run_in_executor(
+                self._executor, self._work, raw, events, commands, frame, decision.plan)
             self.budget.record(decision.plan, compute_us)
             notes = [n for n in decision.notes if n not in result.status]
             dropped = self.slot.dropped - self._dropped_seen
@@ -291,6 +340,9 @@ class Service:
             self.component.on_result(result)
             for sink in self.sinks:
                 sink.send(result)
+            if self.downlink is not None:
+                self.downlink.send(result, latency_ms=(companion_now_us() - frame.t_us) / 1000.0,
+                                   budget_flags=tuple(decision.notes))
             self.log.log_result(result)
             sent_us = companion_now_us()
             latency_ms = (sent_us - frame.t_us) / 1000.0
@@ -334,6 +386,9 @@ class Service:
                 tg.create_task(self.link.run(), name="link")
                 tg.create_task(self._duties(), name="duties")
                 tg.create_task(process(), name="process")
+                if self.downlink is not None:
+                    await self.downlink.downlink.start()
+                    tg.create_task(self.downlink.downlink.run(), name="downlink")
                 if self.config.mavlink.source == "mavsdk":
                     tg.create_task(self._mavsdk(), name="mavsdk")
                 tg.create_task(stopper(), name="stopper")
@@ -343,6 +398,8 @@ class Service:
             await asyncio.to_thread(source.stop)
             self._executor.shutdown(wait=True)
             self.log.close()
+            if self.downlink is not None:
+                self.downlink.close()
             for sink in self.sinks:
                 close = getattr(sink, "close", None)
                 if close:

@@ -93,12 +93,16 @@ MAVPROXY = shutil.which("mavproxy.py", path=os.path.dirname(sys.executable)) or 
 @pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy not installed (pip install MAVProxy)")
 def test_mavproxy_discovers_camera_and_drives_tracking_with_signed_commands(tmp_path):
     _video(tmp_path / "video.avi")
-    svc_port, gcs_port = _free_port(), _free_port()
+    svc_port, gcs_port, dl_port = _free_port(), _free_port(), _free_port()
+    ground = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the downlink's receiver
+    ground.bind(("127.0.0.1", dl_port))
+    ground.settimeout(0.5)
     cfg = config_from_dict({
         "mavlink": {"connection": f"udpin:127.0.0.1:{svc_port}", "signing_key": KEY_HEX,
                     "request_streams": False},
         "camera": {"source": str(tmp_path / "video.avi"), "width": 160, "height": 120, "fps": 15.0,
                    "loop": True},
+        "downlink": {"enabled": True, "port": dl_port},
         "log": {"state_dir": str(tmp_path / "state"), "results_jsonl": str(tmp_path / "results.jsonl")},
     }, base_dir=str(tmp_path))
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -164,10 +168,17 @@ def test_mavproxy_discovers_camera_and_drives_tracking_with_signed_commands(tmp_
 
     try:
         summary = asyncio.run(main())
+    print("summary", summary)
     finally:
         proc.terminate()
         proc.wait(10)
         gcs.close()
+    try:
+        datagram = ground.recv(65536)
+    finally:
+        ground.close()
+    assert len(datagram) > 0  # results went down the ground link too
+    assert list((tmp_path / "logs").glob("flight-*.mcap"))  # and into the MCAP log
     acks = {a.command: a.result for a in seen["COMMAND_ACK"]}
     assert acks[mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE] == mavlink.MAV_RESULT_ACCEPTED
     assert acks[mavlink.MAV_CMD_REQUEST_MESSAGE] == mavlink.MAV_RESULT_ACCEPTED
