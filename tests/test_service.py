@@ -168,7 +168,7 @@ def test_mavproxy_discovers_camera_and_drives_tracking_with_signed_commands(tmp_
 
     try:
         summary = asyncio.run(main())
-    print("summary", summary)
+        print("summary", summary)  # figures for the report (pytest -s)
     finally:
         proc.terminate()
         proc.wait(10)
