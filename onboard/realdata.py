@@ -1,0 +1,579 @@
+"""Telemetry ego-motion checked on real frames (the cuav sets in ../shared/data/real).
+
+Theory of operation
+-------------------
+The public CanberraUAV sets give nadir frames of a real QuadPlane together with its MAVLink telemetry
+log, but two things needed to predict the ego-motion are not published:
+
+* the *time offset* between the camera clock (frame time = UTC in the file name) and the tlog's
+  receive times (the ground station's clock) — a few tenths of a second, which at 10–20 m/s is
+  tens of pixels;
+* the *camera mount* (which way image-up points on the airframe).
+
+Both are estimated **from the images**: for a candidate (offset, mount yaw, height source) every
+frame gets the pose ``TelemetrySync.pose_at(t_frame + offset)``, each consecutive pair gets the
+telemetry ego-motion ``prev_from_cur`` (geometry.py, attitude mode: the plane-induced homography with
+roll and pitch; similarity mode: the thesis's eq. 4.12) and the previous frame warped onto the current
+one is scored by MSSIM (similarity.py, thesis Sec. 4.4.3).  The candidate with the highest mean
+attitude-mode MSSIM wins: a coarse grid over offset × the four right-angle mounts, then a coordinate
+refinement of offset (±0.2 s) and mount yaw (±10°).  Because the parameters are fitted on the very
+pairs that are scored, :func:`realcheck` also does a two-fold *hold-out*: fit on the first half of
+the pairs, score the second half, and the other way round.  The baseline is identity (no motion
+model).
+
+Frames are loaded once: grey, contrast-stretched (1–99 %), downscaled (``scale``, INTER_AREA) and
+undistorted with the published 5-coefficient model through a cached ``cv2.initUndistortRectifyMap``
+at the working size (the coefficients act on normalised coordinates, so they hold at any scale), so
+the pinhole model of geometry.py applies.  Optional flat-fielding (``flatten=True``) divides out a
+heavy blur of each frame: the Pi camera's vignetting is fixed in the image and otherwise rewards the
+identity.
+
+This is an offline tool (it reads files), so it lives outside ``onboard/core``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime as dt
+import json
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Literal, Sequence
+
+import cv2
+import numpy as np
+
+from onboard.adapters.tlog import read_tlog
+from onboard.core.geometry import prev_from_cur
+from onboard.core.similarity import registration_mssim
+from onboard.core.sync import SyncConfig, TelemetrySync
+from onboard.core.types import (
+    AltitudeSample,
+    CameraModel,
+    Pose,
+    PositionSample,
+    RangeSample,
+    TelemetryEvent,
+)
+from onboard.errors import UserError
+
+HeightSource = Literal["relative", "range", "altitude"]
+HEIGHT_SOURCES: tuple[HeightSource, ...] = ("relative", "range", "altitude")
+
+_FRAME_NAME = re.compile(r"(\d{14})(\d{2})Z\.(?:jpe?g|png)$", re.IGNORECASE)
+# Which published intrinsics fit which frame size (cuav/data/).
+_PARAMS_BY_SIZE = {
+    (1640, 1232): "PiCamV2_params_half.json",
+    (3280, 2464): "PiCamV2_params.json",
+    (1280, 960): "ChameleonArecort_params.json",
+}
+
+
+# ------------------------------------------------------------------------------------- values
+
+
+@dataclass(frozen=True, slots=True)
+class EgoParams:
+    """What the images have to tell us: t_tlog = t_camera + offset_s; the mount; the height source."""
+
+    offset_s: float
+    mount_yaw_deg: float
+    height_source: HeightSource = "relative"
+
+
+@dataclass(frozen=True, slots=True)
+class PairScore:
+    """MSSIM of frame `index - 1` warped onto frame `index` by each motion model (nan: no pose)."""
+
+    index: int
+    dt_s: float
+    identity: float
+    similarity: float
+    attitude: float
+    issues: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class RealDataset:
+    """Frames of one cuav set, ready to score, and its telemetry events.
+
+    `images` are grey float32 in [0, 255], undistorted, at `camera`'s size (the working scale);
+    `t_us` the frame times from the file names (camera clock, Unix µs).
+    """
+
+    name: str
+    paths: tuple[Path, ...]
+    t_us: tuple[int, ...]
+    images: tuple[np.ndarray, ...]
+    camera: CameraModel
+    scale: float
+    events: tuple[TelemetryEvent, ...]
+    distortion: tuple[float, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class RealCheckReport:
+    """Everything :func:`realcheck` found on one dataset."""
+
+    dataset: str
+    params: EgoParams
+    pairs: tuple[PairScore, ...]
+    height_sources: dict[str, float]
+    holdout: tuple[dict, ...]
+    scale: float
+    flatten: bool
+    skipped_pairs: tuple[int, ...] = ()
+
+    def mean(self, model: str) -> float:
+        vals = [getattr(p, model) for p in self.pairs]
+        vals = [v for v in vals if math.isfinite(v)]
+        return float(np.mean(vals)) if vals else float("nan")
+
+    def wins(self, model: str) -> int:
+        """Pairs where `model` beats identity."""
+        return sum(1 for p in self.pairs if getattr(p, model) > p.identity)
+
+    def to_json_dict(self) -> dict:
+        return {
+            "dataset": self.dataset,
+            "params": dataclasses.asdict(self.params),
+            "scale": self.scale,
+            "flatten": self.flatten,
+            "mean": {m: round(self.mean(m), 4) for m in ("identity", "similarity", "attitude")},
+            "wins_over_identity": {m: self.wins(m) for m in ("similarity", "attitude")},
+            "pairs": [
+                {"index": p.index, "dt_s": round(p.dt_s, 3), "identity": round(p.identity, 4),
+                 "similarity": round(p.similarity, 4), "attitude": round(p.attitude, 4),
+                 "issues": list(p.issues)}
+                for p in self.pairs
+            ],
+            "height_sources": {k: (round(v, 4) if math.isfinite(v) else "absent from the log")
+                               for k, v in self.height_sources.items()},
+            "holdout": list(self.holdout),
+            "skipped_pairs": {"pairs": list(self.skipped_pairs),
+                              "why": f"frames more than {MAX_PAIR_GAP_S} s apart"},
+            "note": "offset and mount are estimated from the same images that are scored; "
+                    "see 'holdout' for a fit on one half scored on the other",
+        }
+
+
+# ------------------------------------------------------------------------------------ loading
+
+
+def frame_time_us(name: str) -> int:
+    """Capture time from a cuav file name: UTC ``YYYYMMDDhhmmss`` + hundredths, then ``Z``."""
+    m = _FRAME_NAME.search(name)
+    if m is None:
+        raise UserError(f"frame name {name!r} has no YYYYMMDDhhmmssccZ time stamp")
+    t = dt.datetime.strptime(m.group(1), "%Y%m%d%H%M%S").replace(tzinfo=dt.timezone.utc)
+    return int(round(t.timestamp())) * 1_000_000 + int(m.group(2)) * 10_000
+
+
+def load_camera_params(path: Path) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """(K, D, width, height) from a cuav camera-params JSON."""
+    try:
+        doc = json.loads(Path(path).read_text())
+        k = np.array(doc["K"], dtype=np.float64).reshape(3, 3)
+        d = np.array(doc["D"], dtype=np.float64).ravel()
+        return k, d, int(doc["xresolution"]), int(doc["yresolution"])
+    except FileNotFoundError:
+        raise UserError(f"camera parameters not found: {path}") from None
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise UserError(f"camera parameters {path} are not a cuav params file: {exc}") from None
+
+
+_UNDISTORT_MAPS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _undistort_maps(k: np.ndarray, d: np.ndarray, size: tuple[int, int]):
+    key = (k.tobytes(), d.tobytes(), size)
+    if key not in _UNDISTORT_MAPS:
+        _UNDISTORT_MAPS[key] = cv2.initUndistortRectifyMap(k, d, None, k, size, cv2.CV_16SC2)
+    return _UNDISTORT_MAPS[key]
+
+
+def _scaled_k(k: np.ndarray, scale: float) -> np.ndarray:
+    # Pixel centres: x_small = (x + 0.5)·s − 0.5.
+    ks = k.copy()
+    ks[0, 0] *= scale
+    ks[1, 1] *= scale
+    ks[0, 2] = (k[0, 2] + 0.5) * scale - 0.5
+    ks[1, 2] = (k[1, 2] + 0.5) * scale - 0.5
+    return ks
+
+
+def _stretch(grey: np.ndarray) -> np.ndarray:
+    """Linear stretch of the 1–99 % range to 0–255: the frames are dark (mean ≈ 30 of 255), and SSIM
+    with data_range 255 would otherwise score everything as 'similar' through its constants."""
+    lo, hi = np.percentile(grey, (1.0, 99.0))
+    return np.clip((grey - lo) * (255.0 / max(hi - lo, 1.0)), 0.0, 255.0).astype(np.float32)
+
+
+def _flatten(grey: np.ndarray) -> np.ndarray:
+    """Divide out a heavy blur (vignetting and exposure fall-off, fixed in the image)."""
+    sigma = max(grey.shape) / 12.0
+    low = cv2.GaussianBlur(grey, (0, 0), sigma)
+    return grey / np.maximum(low, 1.0) * float(np.mean(low))
+
+
+def _find_params(root: Path, width: int, height: int) -> Path:
+    name = _PARAMS_BY_SIZE.get((width, height))
+    if name is None:
+        raise UserError(f"no published camera parameters for {width}x{height} frames in {root}; "
+                        "pass --camera-params")
+    return root.resolve().parent / "camera-params" / name
+
+
+def load_dataset(
+    root: Path | str,
+    *,
+    camera_params: Path | str | None = None,
+    scale: float = 0.25,
+    flatten: bool = False,
+    tlog: bool = True,
+) -> RealDataset:
+    """Frames (sorted by time), intrinsics at the working `scale` and the tlog events of a cuav set.
+
+    `camera_params` defaults to ``<root>/../camera-params/<by frame size>.json``.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise UserError(f"dataset folder not found: {root}")
+    if not 0.05 <= scale <= 1.0:
+        raise UserError(f"scale must be in [0.05, 1], got {scale}")
+    found = sorted(
+        (frame_time_us(p.name), p) for p in root.iterdir() if _FRAME_NAME.search(p.name)
+    )
+    if len(found) < 2:
+        raise UserError(f"{root}: fewer than two frames named YYYYMMDDhhmmssccZ.jpg/png")
+    first = cv2.imread(str(found[0][1]), cv2.IMREAD_GRAYSCALE)
+    if first is None:
+        raise UserError(f"cannot read frame {found[0][1]}")
+    h_full, w_full = first.shape
+    params_path = Path(camera_params) if camera_params else _find_params(root, w_full, h_full)
+    k, d, w_cal, h_cal = load_camera_params(params_path)
+    if (w_cal, h_cal) != (w_full, h_full):
+        raise UserError(f"camera parameters {params_path} are for {w_cal}x{h_cal}, "
+                        f"frames are {w_full}x{h_full}")
+    size = (int(round(w_full * scale)), int(round(h_full * scale)))
+    ks = _scaled_k(k, scale)
+    map1, map2 = _undistort_maps(ks, d, size)
+    images = []
+    for _, p in found:
+        grey = first if p == found[0][1] else cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        if grey is None or grey.shape != (h_full, w_full):
+            raise UserError(f"cannot read frame {p} (or its size differs from the first frame)")
+        small = cv2.resize(grey, size, interpolation=cv2.INTER_AREA).astype(np.float32)
+        small = cv2.remap(small, map1, map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        if flatten:
+            small = _flatten(small)
+        images.append(_stretch(small))
+    camera = CameraModel(width_px=size[0], height_px=size[1], fx_px=float(ks[0, 0]),
+                         fy_px=float(ks[1, 1]), cx_px=float(ks[0, 2]), cy_px=float(ks[1, 2]))
+    events: tuple[TelemetryEvent, ...] = ()
+    if tlog:
+        log = root / "flight.tlog"
+        if not log.is_file():
+            raise UserError(f"{root} has no flight.tlog (telemetry); frames-only sets cannot be "
+                            "checked against telemetry")
+        events = read_tlog(log).events
+    return RealDataset(
+        name=root.name, paths=tuple(p for _, p in found), t_us=tuple(t for t, _ in found),
+        images=tuple(images), camera=camera, scale=scale, events=events,
+        distortion=tuple(float(v) for v in d),
+    )
+
+
+# ---------------------------------------------------------------------------------- telemetry
+
+
+def _events_for(events: Sequence[TelemetryEvent], source: HeightSource) -> list[TelemetryEvent]:
+    """The events with the other height sources removed, so the sync's fallback order picks `source`."""
+    out: list[TelemetryEvent] = []
+    for e in events:
+        if isinstance(e, PositionSample) and source != "relative" and e.relative_alt_m is not None:
+            out.append(dataclasses.replace(e, relative_alt_m=None))
+        elif isinstance(e, RangeSample) and source != "range":
+            continue
+        elif isinstance(e, AltitudeSample) and source != "altitude":
+            continue
+        else:
+            out.append(e)
+    return out
+
+
+def available_height_sources(events: Sequence[TelemetryEvent]) -> tuple[HeightSource, ...]:
+    """The height sources the log actually has (the sync would otherwise fall back silently)."""
+    have: list[HeightSource] = []
+    if any(isinstance(e, PositionSample) and e.relative_alt_m is not None for e in events):
+        have.append("relative")
+    if any(isinstance(e, RangeSample) for e in events):
+        have.append("range")
+    if any(isinstance(e, AltitudeSample) for e in events):
+        have.append("altitude")
+    return tuple(have)
+
+
+class PoseSource:
+    """One TelemetrySync per height source over a dataset's events; poses at camera time + offset."""
+
+    def __init__(self, events: Sequence[TelemetryEvent], config: SyncConfig | None = None) -> None:
+        self._events = tuple(events)
+        self._config = config if config is not None else SyncConfig(smooth=True)
+        self._syncs: dict[str, TelemetrySync] = {}
+        self._cache: dict[tuple[str, int], tuple[Pose | None, tuple[str, ...]]] = {}
+
+    def _sync(self, source: HeightSource) -> TelemetrySync:
+        if source not in self._syncs:
+            sync = TelemetrySync(self._config)
+            for e in _events_for(self._events, source):
+                sync.add(e)
+            self._syncs[source] = sync
+        return self._syncs[source]
+
+    def pose(self, t_camera_us: int, offset_s: float, source: HeightSource):
+        t = int(t_camera_us + round(offset_s * 1e6))
+        key = (source, t)
+        if key not in self._cache:
+            est = self._sync(source).pose_at(t)
+            self._cache[key] = (est.pose, est.issues)
+        return self._cache[key]
+
+
+# -------------------------------------------------------------------------------------- scores
+
+
+def _with_mount(camera: CameraModel, mount_yaw_deg: float) -> CameraModel:
+    return dataclasses.replace(camera, mount_yaw_rad=math.radians(mount_yaw_deg))
+
+
+def score_pair(
+    ds: RealDataset, poses: PoseSource, k: int, params: EgoParams,
+    modes: Sequence[str] = ("identity", "similarity", "attitude"),
+) -> PairScore:
+    """MSSIM of frame k-1 warped onto frame k by each model in `modes` (others nan)."""
+    prev_img, cur_img = ds.images[k - 1], ds.images[k]
+    cam = _with_mount(ds.camera, params.mount_yaw_deg)
+    prev, i_prev = poses.pose(ds.t_us[k - 1], params.offset_s, params.height_source)
+    cur, i_cur = poses.pose(ds.t_us[k], params.offset_s, params.height_source)
+    scores = {"identity": math.nan, "similarity": math.nan, "attitude": math.nan}
+    issues = tuple(sorted(set(i_prev) | set(i_cur)))
+    for mode in modes:
+        if mode == "identity":
+            scores[mode] = registration_mssim(prev_img, cur_img, np.eye(3))
+        elif prev is not None and cur is not None:
+            h = prev_from_cur(cam, prev, cur, mode)  # type: ignore[arg-type]
+            scores[mode] = registration_mssim(prev_img, cur_img, h)
+    return PairScore(k, (ds.t_us[k] - ds.t_us[k - 1]) * 1e-6, scores["identity"],
+                     scores["similarity"], scores["attitude"], issues)
+
+
+#: Pairs further apart than this are not scored: at climb-out speeds the frames no longer overlap
+#: (cuav-2016-11-12 has a 2.4 s gap), and a fit would then reward any wrong warp that keeps overlap.
+MAX_PAIR_GAP_S = 1.5
+
+
+def usable_pairs(ds: RealDataset, max_gap_s: float = MAX_PAIR_GAP_S) -> list[int]:
+    """Indices k of the pairs (k-1, k) close enough in time to be scored."""
+    return [k for k in range(1, len(ds.t_us)) if (ds.t_us[k] - ds.t_us[k - 1]) * 1e-6 <= max_gap_s]
+
+
+def _mean_attitude(ds: RealDataset, poses: PoseSource, pairs: Sequence[int], p: EgoParams) -> float:
+    vals = [score_pair(ds, poses, k, p, modes=("attitude",)).attitude for k in pairs]
+    vals = [v if math.isfinite(v) else 0.0 for v in vals]  # a missing pose scores as no overlap
+    return float(np.mean(vals))
+
+
+def downscaled(ds: RealDataset, levels: int) -> RealDataset:
+    """The dataset `levels` pyramid steps (×0.5 each, cv2.pyrDown) smaller: a wider basin and a
+    cheaper MSSIM for the coarse stages of the fit."""
+    if levels <= 0:
+        return ds
+    images = list(ds.images)
+    cam = ds.camera
+    for _ in range(levels):
+        images = [cv2.pyrDown(im) for im in images]
+        h, w = images[0].shape
+        cam = dataclasses.replace(cam, width_px=w, height_px=h, fx_px=cam.fx_px / 2,
+                                  fy_px=cam.fy_px / 2, cx_px=(cam.cx_px + 0.5) / 2 - 0.5,
+                                  cy_px=(cam.cy_px + 0.5) / 2 - 0.5)
+    return dataclasses.replace(ds, images=tuple(images), camera=cam, scale=ds.scale / 2**levels)
+
+
+def _refine(objective: Callable[[EgoParams], float], best: EgoParams, best_val: float, *,
+            offset_half_s: float, offset_step_s: float, mount_half_deg: float,
+            mount_step_deg: float, rounds: int) -> tuple[EgoParams, float]:
+    """Coordinate search: offset on a fine grid around the best, then the mount, `rounds` times."""
+    for _ in range(rounds):
+        start = best
+        n = int(round(offset_half_s / offset_step_s))
+        centre = best.offset_s
+        for i in range(-n, n + 1):
+            p = dataclasses.replace(best, offset_s=round(centre + i * offset_step_s, 4))
+            v = objective(p)
+            if v > best_val:
+                best, best_val = p, v
+        n = int(round(mount_half_deg / mount_step_deg))
+        centre = best.mount_yaw_deg
+        for i in range(-n, n + 1):
+            p = dataclasses.replace(best, mount_yaw_deg=round((centre + i * mount_step_deg) % 360.0, 3))
+            v = objective(p)
+            if v > best_val:
+                best, best_val = p, v
+        if best == start:
+            break
+    return best, best_val
+
+
+def fit_ego_params(
+    ds: RealDataset,
+    poses: PoseSource,
+    pairs: Sequence[int] | None = None,
+    *,
+    height_source: HeightSource = "relative",
+    offsets_s: Sequence[float] = tuple(np.round(np.arange(-1.5, 1.5001, 0.1), 3)),
+    mounts_deg: Sequence[float] = (0.0, 90.0, 180.0, 270.0),
+    coarse_levels: int = 2,
+    refine_levels: int = 1,
+    final: bool = False,
+    rounds: int = 2,
+) -> tuple[EgoParams, float]:
+    """Offset and mount yaw maximising the mean attitude-mode MSSIM over `pairs` (default all).
+
+    Coarse to fine, because MSSIM only rewards an alignment within a few pixels: a grid of
+    `offsets_s` × `mounts_deg` on the dataset `coarse_levels` pyramid steps down, then a coordinate
+    refinement (offset ±0.2 s by 0.02 s, mount ±10° by 1°) `refine_levels` down, and with `final` a
+    last one (±0.04 s by 0.01 s, ±2° by 0.5°) at the working scale.  Returns the parameters and their
+    mean MSSIM at the last stage's scale.
+    """
+    pairs = usable_pairs(ds) if pairs is None else list(pairs)
+
+    def objective_at(level_ds: RealDataset) -> Callable[[EgoParams], float]:
+        return lambda p: _mean_attitude(level_ds, poses, pairs, p)
+
+    coarse = objective_at(downscaled(ds, coarse_levels))
+    best, best_val = EgoParams(0.0, 0.0, height_source), -math.inf
+    for m in mounts_deg:
+        for o in offsets_s:
+            p = EgoParams(float(o), float(m), height_source)
+            v = coarse(p)
+            if v > best_val:
+                best, best_val = p, v
+    refine = objective_at(downscaled(ds, refine_levels))
+    best, best_val = _refine(refine, best, refine(best), offset_half_s=0.2, offset_step_s=0.02,
+                             mount_half_deg=10.0, mount_step_deg=1.0, rounds=rounds)
+    if final:
+        full = objective_at(ds)
+        best, best_val = _refine(full, best, full(best), offset_half_s=0.04, offset_step_s=0.01,
+                                 mount_half_deg=2.0, mount_step_deg=0.5, rounds=1)
+    return best, best_val
+
+
+def realcheck(
+    root: Path | str,
+    *,
+    camera_params: Path | str | None = None,
+    scale: float = 0.25,
+    flatten: bool = False,
+    holdout: bool = True,
+    height_sources: Sequence[HeightSource] = HEIGHT_SOURCES,
+    fit_kwargs: dict | None = None,
+) -> RealCheckReport:
+    """Fit offset + mount (per height source), keep the best, score every pair; two-fold hold-out."""
+    ds = load_dataset(root, camera_params=camera_params, scale=scale, flatten=flatten)
+    poses = PoseSource(ds.events)
+    fit_kwargs = dict(fit_kwargs or {})
+    fits: dict[str, tuple[EgoParams, float]] = {}
+    have = available_height_sources(ds.events)
+    for source in height_sources:
+        if source in have:
+            fits[source] = fit_ego_params(ds, poses, height_source=source, **fit_kwargs)
+    if not fits:
+        raise UserError(f"{root}: the telemetry has none of the height sources {list(height_sources)}")
+    best_source = max(fits, key=lambda s: fits[s][1])
+    params = fits[best_source][0]
+    usable = usable_pairs(ds)
+    skipped = tuple(k for k in range(1, len(ds.images)) if k not in usable)
+    pairs = tuple(score_pair(ds, poses, k, params) for k in usable)
+    folds: list[dict] = []
+    n = len(usable)
+    if holdout and n >= 4:
+        halves = (usable[: n // 2], usable[n // 2 :])
+        for fit_on, test_on in (halves, halves[::-1]):
+            p, _ = fit_ego_params(ds, poses, fit_on, height_source=params.height_source, **fit_kwargs)
+            scored = [score_pair(ds, poses, k, p) for k in test_on]
+            folds.append({
+                "fit_pairs": fit_on, "test_pairs": test_on,
+                "params": dataclasses.asdict(p),
+                "test_mean": {m: round(float(np.nanmean([getattr(s, m) for s in scored])), 4)
+                              for m in ("identity", "similarity", "attitude")},
+                "test_wins_attitude": sum(1 for s in scored if s.attitude > s.identity),
+            })
+    return RealCheckReport(
+        dataset=ds.name, params=params, pairs=pairs,
+        height_sources={s: (fits[s][1] if s in fits else math.nan) for s in height_sources},
+        holdout=tuple(folds),
+        scale=scale, flatten=flatten, skipped_pairs=skipped,
+    )
+
+
+# ------------------------------------------------------------------------------------------ CLI
+
+
+def format_report(r: RealCheckReport) -> str:
+    lines = [
+        f"{r.dataset}: offset {r.params.offset_s:+.2f} s (tlog = camera + offset), mount yaw "
+        f"{r.params.mount_yaw_deg:.1f}°, height from {r.params.height_source} "
+        f"(scale {r.scale}, flatten {r.flatten})",
+        "  pair   dt_s  identity  similarity  attitude",
+    ]
+    for p in r.pairs:
+        lines.append(f"  {p.index - 1:2d}-{p.index:<2d} {p.dt_s:5.2f}   {p.identity:7.4f}   "
+                     f"{p.similarity:9.4f}  {p.attitude:8.4f}")
+    lines.append(f"  mean          {r.mean('identity'):7.4f}   {r.mean('similarity'):9.4f}  "
+                 f"{r.mean('attitude'):8.4f}   (attitude beats identity on {r.wins('attitude')}/"
+                 f"{len(r.pairs)} pairs, similarity on {r.wins('similarity')})")
+    if r.skipped_pairs:
+        lines.append(f"  not scored (frames > {MAX_PAIR_GAP_S} s apart): pairs "
+                     + ", ".join(f"{k - 1}-{k}" for k in r.skipped_pairs))
+    lines.append("  fit mean MSSIM by height source: " + ", ".join(
+        f"{k} {v:.4f}" if math.isfinite(v) else f"{k} absent" for k, v in r.height_sources.items()))
+    for f in r.holdout:
+        tm = f["test_mean"]
+        lines.append(
+            f"  hold-out: fit on pairs {f['fit_pairs'][0]}..{f['fit_pairs'][-1]} -> offset "
+            f"{f['params']['offset_s']:+.2f} s mount {f['params']['mount_yaw_deg']:.1f}°; on pairs "
+            f"{f['test_pairs'][0]}..{f['test_pairs'][-1]}: identity {tm['identity']:.4f} "
+            f"similarity {tm['similarity']:.4f} attitude {tm['attitude']:.4f} "
+            f"(attitude wins {f['test_wins_attitude']}/{len(f['test_pairs'])})")
+    lines.append("  note: offset and mount are estimated from these same images (see hold-out)")
+    return "\n".join(lines)
+
+
+def _run(args: argparse.Namespace) -> int:
+    report = realcheck(args.dataset_dir, camera_params=args.camera_params, scale=args.scale,
+                       flatten=args.flatten, holdout=not args.no_holdout)
+    print(json.dumps(report.to_json_dict(), indent=1) if args.json else format_report(report))
+    return 0
+
+
+def add_parser(subparsers) -> None:
+    """Register ``onboard realcheck DATASET_DIR [--camera-params JSON] [--json]``."""
+    p = subparsers.add_parser(
+        "realcheck",
+        help="score the telemetry ego-motion on a real cuav set (MSSIM vs no motion model)",
+        description="Estimate the camera-telemetry time offset and the camera mount from the "
+                    "images, then report per-pair MSSIM of the previous frame warped onto the current "
+                    "one: identity, similarity (thesis eq. 4.12) and full attitude.",
+    )
+    p.add_argument("dataset_dir", type=Path, help="folder with YYYYMMDDhhmmssccZ frames and flight.tlog")
+    p.add_argument("--camera-params", type=Path, default=None,
+                   help="cuav camera params JSON (default: ../camera-params/ by frame size)")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--scale", type=float, default=0.25, help="working scale of the frames (0.25)")
+    p.add_argument("--flatten", action="store_true", help="divide out vignetting before scoring")
+    p.add_argument("--no-holdout", action="store_true", help="skip the two-fold hold-out fit")
+    p.set_defaults(func=_run)

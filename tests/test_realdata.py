@@ -1,0 +1,116 @@
+"""Telemetry ego-motion against real cuav frames (../shared/data/real); skipped where that is absent."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from onboard.errors import UserError
+from onboard.realdata import (
+    EgoParams,
+    PoseSource,
+    available_height_sources,
+    fit_ego_params,
+    frame_time_us,
+    load_camera_params,
+    load_dataset,
+    score_pair,
+    usable_pairs,
+)
+
+SHARED = Path(__file__).resolve().parents[1] / ".." / "shared"
+REAL = SHARED / "data" / "real"
+
+
+def _need(name: str) -> Path:
+    path = REAL / name
+    if not (path / "flight.tlog").is_file():
+        pytest.skip(f"real data {path} is absent (it lives in ../shared next to the project)")
+    return path
+
+
+def test_frame_time_from_cuav_name():
+    # 2018-08-05 01:00:44.80 UTC
+    assert frame_time_us("2018080501004480Z.jpg") == 1533430844_800_000
+    assert frame_time_us("raw2016111223465120Z.png") - frame_time_us("exif2016111223464876Z.png") \
+        == 2_440_000
+    with pytest.raises(UserError, match="time stamp"):
+        frame_time_us("frame_0001.png")
+
+
+def test_camera_params_errors_are_user_errors(tmp_path):
+    with pytest.raises(UserError, match="not found"):
+        load_camera_params(tmp_path / "missing.json")
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"K": [1, 2]}')
+    with pytest.raises(UserError, match="not a cuav params file"):
+        load_camera_params(bad)
+
+
+@pytest.fixture(scope="module")
+def pi_2018():
+    ds = load_dataset(_need("cuav-2018-08-05"), scale=0.25)
+    poses = PoseSource(ds.events)
+    params, fit_val = fit_ego_params(ds, poses, height_source="relative")
+    return ds, poses, params, fit_val
+
+
+def test_2018_attitude_ego_beats_identity(pi_2018):
+    ds, poses, params, _ = pi_2018
+    assert len(ds.images) == 18 and ds.camera.width_px == 410
+    # Estimated from the images: a few tenths of a second, and image-up along the airframe's nose.
+    assert -0.6 <= params.offset_s <= -0.1, params
+    assert min(params.mount_yaw_deg, 360.0 - params.mount_yaw_deg) <= 10.0, params
+    scores = [score_pair(ds, poses, k, params) for k in usable_pairs(ds)]
+    assert len(scores) == 17
+    identity = np.array([s.identity for s in scores])
+    attitude = np.array([s.attitude for s in scores])
+    assert np.all(np.isfinite(attitude))
+    # Measured 0.336 vs 0.248 and 13/17 pairs at scale 0.25.
+    assert attitude.mean() > identity.mean() + 0.05
+    assert int(np.sum(attitude > identity)) >= 11
+
+
+def test_2018_attitude_beats_similarity_mode(pi_2018):
+    # The QuadPlane banks: the source's roll/pitch-blind similarity barely beats identity here.
+    ds, poses, params, _ = pi_2018
+    scores = [score_pair(ds, poses, k, params) for k in usable_pairs(ds)]
+    assert np.mean([s.attitude for s in scores]) > np.mean([s.similarity for s in scores]) + 0.04
+
+
+def test_2018_holdout_first_half_fit_scores_second_half(pi_2018):
+    ds, poses, _, _ = pi_2018
+    pairs = usable_pairs(ds)
+    fit_on, test_on = pairs[: len(pairs) // 2], pairs[len(pairs) // 2 :]
+    params, _ = fit_ego_params(ds, poses, fit_on, height_source="relative",
+                               offsets_s=tuple(np.round(np.arange(-1.0, 1.0001, 0.1), 3)))
+    scores = [score_pair(ds, poses, k, params, modes=("identity", "attitude")) for k in test_on]
+    assert np.mean([s.attitude for s in scores]) > np.mean([s.identity for s in scores]) + 0.02
+
+
+def test_2018_log_has_no_rangefinder_and_starts_airborne(pi_2018):
+    ds, poses, params, fit_val = pi_2018
+    assert available_height_sources(ds.events) == ("relative", "altitude")
+    # VFR_HUD altitude minus the first one (the log starts in the air, no HOME_POSITION) is useless.
+    alt = EgoParams(params.offset_s, params.mount_yaw_deg, "altitude")
+    pose, _ = poses.pose(ds.t_us[0], alt.offset_s, "altitude")
+    rel, _ = poses.pose(ds.t_us[0], params.offset_s, "relative")
+    assert pose is not None and rel is not None
+    assert pose.height_m < 20.0 < 70.0 < rel.height_m
+
+
+def test_2016_climb_out_attitude_ego_beats_identity():
+    ds = load_dataset(_need("cuav-2016-11-12"), scale=0.25)
+    poses = PoseSource(ds.events)
+    pairs = usable_pairs(ds)
+    assert pairs == [2, 3, 4]  # frames 0 and 1 are 2.44 s apart: no overlap at climb-out speed
+    params, _ = fit_ego_params(ds, poses, height_source="relative")
+    scores = [score_pair(ds, poses, k, params) for k in pairs]
+    identity = np.array([s.identity for s in scores])
+    attitude = np.array([s.attitude for s in scores])
+    assert all(math.isfinite(a) for a in attitude)
+    assert attitude.mean() > identity.mean() + 0.05
+    assert int(np.sum(attitude > identity)) >= 2
