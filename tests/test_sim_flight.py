@@ -121,12 +121,16 @@ def test_layout_parses(flights, name):
     assert len(ego_rows(folder)) == len(rows)
 
 
-def test_video_is_lossless_and_noisy(flights):
-    """FFV1 round-trips: re-decoding twice gives identical frames; the camera noise is present."""
-    a, b = read_frames(flights["hover-yaw"]), read_frames(flights["hover-yaw"])
-    assert all(np.array_equal(x, y) for x, y in zip(a, b))
-    # Noise: high-pass residual of a frame has a std of about the configured 2 grey levels.
-    g = a[0].astype(np.float32)
+def test_video_is_lossless_and_noisy(tmp_path):
+    """FFV1 video decodes to exactly the PNG frames of the same flight; camera noise is present."""
+    cfg = dict(scenario="transit", seconds=0.4, seed=3)
+    generate(tmp_path / "v", SimConfig(**cfg))
+    generate(tmp_path / "p", SimConfig(**cfg, png=True))
+    video, png = read_frames(tmp_path / "v"), read_frames(tmp_path / "p")
+    assert len(video) == len(png) == 6
+    assert all(np.array_equal(x, y) for x, y in zip(video, png))
+    # Noise: the high-pass residual of a frame is a couple of grey levels (configured σ = 2).
+    g = video[0].astype(np.float32)
     resid = g - cv2.GaussianBlur(g, (0, 0), 1.0)
     assert 0.8 < float(np.median(np.abs(resid))) < 6.0
 

@@ -14,7 +14,8 @@ rates, errors and clocks (:mod:`.telemetry`).  Ground truth is written from the 
   (id 0 = target, clipped to the image), ``visible`` 1 when at least one pixel is drawn;
 * ``gt/masks.npz`` — ``labels`` frames×H×W uint8, label = id + 1 (0 background), exactly the
   pixels painted for that object (later-painted objects occlude; the target is painted last);
-* ``gt/meta.json`` — config, rig, imagery, clocks, home and the true per-frame poses and walks.
+* ``gt/meta.json`` — config, rig, imagery, clocks, home and the true per-frame poses (yaw unwrapped,
+  radians) and walks.
 
 Random streams are split per subsystem (trajectory, walkers, camera noise, telemetry, clocks), so
 e.g. ``gps_only`` changes the telemetry but not the images.

@@ -17,8 +17,8 @@ been transferred at 921600 baud).  The tlog stores each packet after its 8-byte 
 time in companion Unix µs, as MAVProxy/QGroundControl write them.
 
 Errors: ATTITUDE white noise (``attitude_noise_deg``); GPS_RAW_INT a first-order Gauss–Markov
-wander (σ ``gps_error_m`` per horizontal axis, τ 20 s) plus 0.15 m white; GLOBAL_POSITION_INT the
-autopilot's fused estimate, a smaller wander (σ ``fused_error_m``, τ 5 s) with relative_alt from the
+wander (horizontal RMS ``gps_error_m``, τ 20 s) plus 0.15 m white per axis; GLOBAL_POSITION_INT the
+autopilot's fused estimate, a smaller wander (horizontal RMS ``fused_error_m``, τ 5 s) with relative_alt from the
 baro (σ 0.1 m) and velocities in cm/s; VFR_HUD baro altitude AMSL (σ 0.3 m wander + 0.1 m white).
 """
 
@@ -146,8 +146,9 @@ def build_packets(
     ts, boot_ms = _schedule(clock, t_lo_s, t_hi_s, 200, rng)
     s = traj.at(ts)
     n = ts.size
-    en = _gauss_markov(rng, n, 0.2, errors.gps_error_m, 20.0) + rng.normal(0, 0.15, n)
-    ee = _gauss_markov(rng, n, 0.2, errors.gps_error_m, 20.0) + rng.normal(0, 0.15, n)
+    sd = errors.gps_error_m / math.sqrt(2.0)  # per axis, so gps_error_m is the horizontal RMS
+    en = _gauss_markov(rng, n, 0.2, sd, 20.0) + rng.normal(0, 0.15, n)
+    ee = _gauss_markov(rng, n, 0.2, sd, 20.0) + rng.normal(0, 0.15, n)
     eu = _gauss_markov(rng, n, 0.2, 1.5 * errors.gps_error_m, 20.0) + rng.normal(0, 0.3, n)
     lat, lon, alt = _geodetic(home, s["north_m"] + en, s["east_m"] + ee, s["height_m"] + eu)
     for i, (t, b) in enumerate(zip(ts, boot_ms)):
@@ -164,8 +165,9 @@ def build_packets(
         ts, boot_ms = _schedule(clock, t_lo_s, t_hi_s, 100, rng)
         s = traj.at(ts)
         n = ts.size
-        en = _gauss_markov(rng, n, 0.1, errors.fused_error_m, 5.0) + rng.normal(0, 0.03, n)
-        ee = _gauss_markov(rng, n, 0.1, errors.fused_error_m, 5.0) + rng.normal(0, 0.03, n)
+        sd = errors.fused_error_m / math.sqrt(2.0)
+        en = _gauss_markov(rng, n, 0.1, sd, 5.0) + rng.normal(0, 0.03, n)
+        ee = _gauss_markov(rng, n, 0.1, sd, 5.0) + rng.normal(0, 0.03, n)
         eh = _gauss_markov(rng, n, 0.1, 0.1, 10.0) + rng.normal(0, 0.03, n)
         rel = s["height_m"] + eh
         lat, lon, alt = _geodetic(home, s["north_m"] + en, s["east_m"] + ee, rel)
