@@ -1,0 +1,256 @@
+"""MAVLink camera-tracking commands from the ground: validated, optionally signed, acknowledged.
+
+Theory of operation
+-------------------
+:func:`validate_rectangle` / :func:`validate_point` are the server-side gate for everything the web
+page sends: every coordinate must be a finite number inside 0..1 and a rectangle must not be empty.
+They raise :class:`CommandError` naming the problem; the web server turns that into HTTP 400 and the
+command is never sent.
+
+:class:`CommandSender` owns a pymavlink codec ``MAVLink(None)`` (MAVLink 2) as the ground station's
+identity (system 255, component 190 = MAV_COMP_ID_MISSIONPLANNER) and builds COMMAND_LONG packets for
+
+* MAV_CMD_CAMERA_TRACK_RECTANGLE (param1..4 = top-left x, y, bottom-right x, y, normalised 0..1),
+* MAV_CMD_CAMERA_TRACK_POINT (param1, 2 = x, y; param3 = radius, normalised to the image width),
+* MAV_CMD_CAMERA_STOP_TRACKING,
+
+addressed to the vehicle's system id and the camera component (100).  With a key, outgoing packets
+are signed (``mav.signing``: secret key, link id, timestamp in 10 µs units since 2015-01-01, as
+pymavlink's ``mavutil.setup_signing`` sets it) and incoming packets must carry a valid signature.
+
+It has no socket and reads no clock: ``send`` takes a ``transmit(bytes)`` callable and waits on an
+asyncio future that :meth:`CommandSender.on_message` resolves when the matching COMMAND_ACK arrives;
+unanswered commands are re-sent (``confirmation`` incremented, as the MAVLink command protocol asks)
+up to ``retries`` times, then reported as ``"timeout"``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from pymavlink.dialects.v20 import common as mavlink
+
+CAMERA_COMPONENT_ID = mavlink.MAV_COMP_ID_CAMERA  # 100
+GCS_SYSTEM_ID = 255
+GCS_COMPONENT_ID = mavlink.MAV_COMP_ID_MISSIONPLANNER  # 190
+SIGNING_EPOCH_UNIX_S = 1420070400  # 2015-01-01, the MAVLink 2 signing time origin
+
+RESULT_NAMES = {
+    mavlink.MAV_RESULT_ACCEPTED: "accepted",
+    mavlink.MAV_RESULT_TEMPORARILY_REJECTED: "temporarily rejected",
+    mavlink.MAV_RESULT_DENIED: "denied",
+    mavlink.MAV_RESULT_UNSUPPORTED: "unsupported",
+    mavlink.MAV_RESULT_FAILED: "failed",
+    mavlink.MAV_RESULT_IN_PROGRESS: "in progress",
+    getattr(mavlink, "MAV_RESULT_CANCELLED", 6): "cancelled",
+}
+COMMAND_NAMES = {
+    mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE: "track_rectangle",
+    mavlink.MAV_CMD_CAMERA_TRACK_POINT: "track_point",
+    mavlink.MAV_CMD_CAMERA_STOP_TRACKING: "stop_tracking",
+}
+
+
+class CommandError(ValueError):
+    """A command the page asked for that must not be sent (the message says why)."""
+
+
+def _coordinate(name: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise CommandError(f"{name} must be a number, got {v!r}")
+    f = float(v)
+    if not math.isfinite(f):
+        raise CommandError(f"{name} must be finite, got {v!r}")
+    if not 0.0 <= f <= 1.0:
+        raise CommandError(f"{name} must be inside 0..1, got {f:g}")
+    return f
+
+
+def validate_rectangle(x1: Any, y1: Any, x2: Any, y2: Any) -> tuple[float, float, float, float]:
+    """Normalised (top-left, bottom-right) rectangle; corners may come in any order."""
+    a, b, c, d = (_coordinate(n, v) for n, v in (("x1", x1), ("y1", y1), ("x2", x2), ("y2", y2)))
+    left, right = min(a, c), max(a, c)
+    top, bottom = min(b, d), max(b, d)
+    if right - left <= 0.0 or bottom - top <= 0.0:
+        raise CommandError(
+            f"rectangle is empty ({right - left:g} x {bottom - top:g} of the image)"
+        )
+    return left, top, right, bottom
+
+
+def validate_point(x: Any, y: Any, radius: Any = 0.0) -> tuple[float, float, float]:
+    px, py = _coordinate("x", x), _coordinate("y", y)
+    r = _coordinate("radius", radius)
+    return px, py, r
+
+
+def parse_key(text: str) -> bytes:
+    """A 32-byte signing key from 64 hex digits."""
+    t = text.strip()
+    try:
+        key = bytes.fromhex(t)
+    except ValueError:
+        raise CommandError("signing key must be 64 hex digits") from None
+    if len(key) != 32:
+        raise CommandError(f"signing key must be 32 bytes (64 hex digits), got {len(key)} bytes")
+    return key
+
+
+def read_key_file(data: bytes) -> bytes:
+    """A key file holds 64 hex digits (whitespace allowed) or 32 raw bytes."""
+    if len(data) == 32:
+        try:
+            return parse_key(data.decode("ascii"))
+        except (UnicodeDecodeError, CommandError):
+            return bytes(data)
+    try:
+        return parse_key(data.decode("ascii"))
+    except UnicodeDecodeError:
+        raise CommandError("signing key file must hold 64 hex digits or 32 raw bytes") from None
+
+
+def signing_timestamp(unix_s: float) -> int:
+    """MAVLink 2 signing timestamp (10 µs units since 2015-01-01) for a wall-clock time."""
+    return int(max(0.0, unix_s - SIGNING_EPOCH_UNIX_S) * 100_000)
+
+
+@dataclass(frozen=True, slots=True)
+class AckResult:
+    command: int
+    name: str
+    result: str  # one of RESULT_NAMES values, or "timeout"
+    attempts: int
+    result_code: int | None = None
+
+    @property
+    def accepted(self) -> bool:
+        return self.result == "accepted"
+
+
+class CommandSender:
+    """Builds, signs and acknowledges camera-tracking commands (see module docstring)."""
+
+    def __init__(
+        self,
+        *,
+        target_system: int,
+        target_component: int = CAMERA_COMPONENT_ID,
+        key: bytes | None = None,
+        initial_timestamp: int = 0,
+        link_id: int = 0,
+        system_id: int = GCS_SYSTEM_ID,
+        component_id: int = GCS_COMPONENT_ID,
+        ack_timeout_s: float = 1.0,
+        retries: int = 2,
+    ) -> None:
+        self.target_system = target_system
+        self.target_component = target_component
+        self.ack_timeout_s = ack_timeout_s
+        self.retries = retries
+        self.mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self.mav.robust_parsing = True
+        self.signed = key is not None
+        if key is not None:
+            if len(key) != 32:
+                raise CommandError("signing key must be 32 bytes")
+            self.mav.signing.secret_key = bytes(key)
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.link_id = link_id
+            self.mav.signing.timestamp = initial_timestamp
+            self.mav.signing.allow_unsigned_callback = None  # unsigned packets are rejected
+        self._waiting: dict[int, asyncio.Future] = {}
+        self.rejected = 0  # packets dropped for a bad/missing signature or CRC
+        self.acks = 0
+
+    # ---------------------------------------------------------------------------- encoding
+
+    def pack(self, msg: Any) -> bytes:
+        return msg.pack(self.mav)
+
+    def command_long(self, command: int, params: tuple[float, ...], confirmation: int = 0) -> bytes:
+        p = list(params) + [0.0] * (7 - len(params))
+        msg = mavlink.MAVLink_command_long_message(
+            self.target_system, self.target_component, command, confirmation, *p[:7])
+        return self.pack(msg)
+
+    def heartbeat(self) -> bytes:
+        return self.pack(mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3))
+
+    def request_message(self, message_id: int) -> bytes:
+        return self.command_long(mavlink.MAV_CMD_REQUEST_MESSAGE, (float(message_id),))
+
+    def set_message_interval(self, message_id: int, interval_us: int) -> bytes:
+        return self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                 (float(message_id), float(interval_us)))
+
+    # ---------------------------------------------------------------------------- decoding
+
+    def parse(self, data: bytes) -> list[Any]:
+        """Decode one datagram; packets with a bad CRC or signature are counted and dropped."""
+        out: list[Any] = []
+        chunk: bytes = bytes(data)
+        for _ in range(len(data) + 1):
+            try:
+                msgs = self.mav.parse_buffer(chunk)
+            except mavlink.MAVError:
+                self.rejected += 1
+                chunk = b""
+                continue
+            if msgs:
+                out.extend(msgs)
+            break
+        return [m for m in out if m.get_type() != "BAD_DATA"]
+
+    def on_message(self, msg: Any) -> AckResult | None:
+        """Feed a decoded message; a COMMAND_ACK from the camera resolves the waiting command."""
+        if msg.get_type() != "COMMAND_ACK":
+            return None
+        if msg.get_srcSystem() != self.target_system or msg.get_srcComponent() != self.target_component:
+            return None
+        fut = self._waiting.get(int(msg.command))
+        self.acks += 1
+        if msg.result == mavlink.MAV_RESULT_IN_PROGRESS:
+            return None  # keep waiting for the final answer
+        if fut is not None and not fut.done():
+            fut.set_result(int(msg.result))
+        return None
+
+    # ---------------------------------------------------------------------------- commands
+
+    async def send(self, command: int, params: tuple[float, ...],
+                   transmit: Callable[[bytes], None]) -> AckResult:
+        """Send a command and wait for its COMMAND_ACK (re-sending on silence)."""
+        name = COMMAND_NAMES.get(command, str(command))
+        loop = asyncio.get_running_loop()
+        old = self._waiting.get(command)
+        if old is not None and not old.done():
+            old.cancel()  # a newer command of the same kind supersedes the old one
+        fut = loop.create_future()
+        self._waiting[command] = fut
+        try:
+            for attempt in range(self.retries + 1):
+                transmit(self.command_long(command, params, confirmation=attempt))
+                try:
+                    code = await asyncio.wait_for(asyncio.shield(fut), self.ack_timeout_s)
+                except asyncio.TimeoutError:
+                    continue
+                return AckResult(command, name, RESULT_NAMES.get(code, f"result {code}"), attempt + 1, code)
+            return AckResult(command, name, "timeout", self.retries + 1)
+        finally:
+            if self._waiting.get(command) is fut:
+                del self._waiting[command]
+
+    async def track_rectangle(self, x1, y1, x2, y2, transmit) -> AckResult:
+        rect = validate_rectangle(x1, y1, x2, y2)
+        return await self.send(mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, rect, transmit)
+
+    async def track_point(self, x, y, radius, transmit) -> AckResult:
+        pt = validate_point(x, y, radius)
+        return await self.send(mavlink.MAV_CMD_CAMERA_TRACK_POINT, pt, transmit)
+
+    async def stop_tracking(self, transmit) -> AckResult:
+        return await self.send(mavlink.MAV_CMD_CAMERA_STOP_TRACKING, (), transmit)

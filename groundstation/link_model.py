@@ -1,0 +1,281 @@
+"""A pure model of what the operator sees: link health, the newest results, vehicle telemetry, alarms.
+
+Theory of operation
+-------------------
+No sockets and no clock.  The receiver hands every decoded downlink message and every piece of vehicle
+telemetry to :class:`LinkModel` together with the ground station's monotonic time in seconds
+(``now_s``); the web server asks for :meth:`LinkModel.snapshot` (a JSON-ready dict) at the time it
+renders.  Everything time-dependent (age of the last packet, the link-lost alarm, frame rate) is a
+function of that ``now_s``, so tests drive the model with made-up times and get exact answers.
+
+Alarms (``snapshot()["alarms"]``, each ``{"kind", "text"}``):
+
+* ``link``      — no datagram for more than ``lost_after_s`` (1.5 s), or none ever;
+* ``degraded``  — the newest result's status is not ``"ok"`` (the onboard says why);
+* ``log``       — the onboard reports its MCAP log in trouble;
+* ``vehicle``   — a vehicle endpoint is configured and nothing heard from it for ``lost_after_s``.
+
+The link-lost alarm clears by itself with the next valid datagram.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field, replace
+
+from onboard.wire import LinkStats, PreviewMessage, ResultMessage, StatusMessage
+
+LINK_LOST_AFTER_S = 1.5
+RATE_WINDOW_S = 2.0
+LOSS_WINDOW_S = 5.0
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleTelemetry:
+    """What the vehicle's own MAVLink told us (None: not sent)."""
+
+    altitude_m: float | None = None  # above home (GLOBAL_POSITION_INT.relative_alt)
+    yaw_deg: float | None = None
+    lat_deg: float | None = None
+    lon_deg: float | None = None
+    gps_fix: int | None = None  # GPS_RAW_INT.fix_type (3 = 3D)
+    satellites: int | None = None
+    battery_pct: float | None = None
+    battery_v: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class CameraTracking:
+    """CAMERA_TRACKING_IMAGE_STATUS as plain values (normalised rectangle, NaN -> None)."""
+
+    status: str  # "idle" | "active" | "error"
+    mode: str  # "none" | "point" | "rectangle"
+    rect: tuple[float, float, float, float] | None = None
+    point: tuple[float, float] | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class CommandRecord:
+    """The last command the operator sent and what became of it."""
+
+    name: str  # "track_rectangle" | "track_point" | "stop_tracking"
+    params: tuple[float, ...]
+    result: str  # "pending", "accepted", "denied", "unsupported", "failed", "timeout", ...
+    sent_s: float
+    done_s: float | None = None
+    attempts: int = 1
+
+
+def _finite_or_none(v: float | None) -> float | None:
+    return None if v is None or not math.isfinite(v) else float(v)
+
+
+@dataclass(slots=True)
+class LinkModel:
+    """Link and track state of one session (see module docstring)."""
+
+    lost_after_s: float = LINK_LOST_AFTER_S
+    vehicle_configured: bool = False
+    commands_enabled: bool = False
+    signing: bool = False
+    image_size: tuple[int, int] | None = None  # (width, height) of the onboard camera, when known
+    result: ResultMessage | None = None
+    status: StatusMessage | None = None
+    preview: PreviewMessage | None = None
+    preview_s: float | None = None
+    stats: LinkStats = field(default_factory=LinkStats)
+    vehicle: VehicleTelemetry = field(default_factory=VehicleTelemetry)
+    tracking: CameraTracking | None = None
+    command: CommandRecord | None = None
+    last_packet_s: float | None = None
+    last_vehicle_s: float | None = None
+    results_received: int = 0
+    degraded_received: int = 0
+    _result_times: deque = field(default_factory=lambda: deque(maxlen=512))
+    _loss_history: deque = field(default_factory=lambda: deque(maxlen=256))
+
+    # ---------------------------------------------------------------------------- inputs
+
+    def on_datagram(self, now_s: float, stats: LinkStats) -> None:
+        """Any datagram arrived (valid or not); `stats` is the decoder's running count."""
+        self.stats = replace(stats)
+        self._loss_history.append((now_s, stats.lost, stats.received - stats.bad - stats.duplicates))
+
+    def on_message(self, msg: ResultMessage | PreviewMessage | StatusMessage, now_s: float) -> None:
+        """A valid downlink message: it proves the link is alive."""
+        self.last_packet_s = now_s
+        if isinstance(msg, ResultMessage):
+            # a reordered older result must not replace the newest one on screen
+            if self.result is None or msg.frame >= self.result.frame or msg.frame < self.result.frame - 1000:
+                self.result = msg
+            self.results_received += 1
+            if msg.status != "ok":
+                self.degraded_received += 1
+            self._result_times.append(now_s)
+        elif isinstance(msg, PreviewMessage):
+            self.preview, self.preview_s = msg, now_s
+        elif isinstance(msg, StatusMessage):
+            self.status = msg
+
+    def on_vehicle(self, now_s: float, **fields: float | int | None) -> None:
+        """Vehicle telemetry fields (names of :class:`VehicleTelemetry`)."""
+        self.last_vehicle_s = now_s
+        if fields:
+            self.vehicle = replace(self.vehicle, **fields)
+
+    def on_tracking(self, tracking: CameraTracking, now_s: float) -> None:
+        self.last_vehicle_s = now_s
+        self.tracking = tracking
+
+    def on_command(self, record: CommandRecord) -> None:
+        self.command = record
+
+    def on_image_size(self, width_px: int, height_px: int) -> None:
+        if width_px > 0 and height_px > 0:
+            self.image_size = (int(width_px), int(height_px))
+
+    # ---------------------------------------------------------------------------- derived
+
+    def age_s(self, now_s: float) -> float | None:
+        return None if self.last_packet_s is None else max(0.0, now_s - self.last_packet_s)
+
+    def link_lost(self, now_s: float) -> bool:
+        age = self.age_s(now_s)
+        return age is None or age > self.lost_after_s
+
+    def fps(self, now_s: float) -> float:
+        """Results per second over the last RATE_WINDOW_S seconds of arrivals."""
+        times = [t for t in self._result_times if now_s - t <= RATE_WINDOW_S]
+        if len(times) < 2:
+            return 0.0
+        span = times[-1] - times[0]
+        return (len(times) - 1) / span if span > 0 else 0.0
+
+    def recent_loss(self, now_s: float) -> float | None:
+        """Fraction of datagrams lost over the last LOSS_WINDOW_S seconds (None: too few)."""
+        hist = [h for h in self._loss_history if now_s - h[0] <= LOSS_WINDOW_S]
+        if len(hist) < 2:
+            return None
+        lost = hist[-1][1] - hist[0][1]
+        got = hist[-1][2] - hist[0][2]
+        total = lost + got
+        return max(0.0, lost / total) if total > 0 else None
+
+    def alarms(self, now_s: float) -> list[dict]:
+        out: list[dict] = []
+        age = self.age_s(now_s)
+        if age is None:
+            out.append({"kind": "link", "text": "LINK LOST: nothing received from the onboard yet"})
+        elif age > self.lost_after_s:
+            out.append({"kind": "link", "text": f"LINK LOST: no packet for {age:.1f} s"})
+        if self.result is not None and self.result.status != "ok" and not self.link_lost(now_s):
+            out.append({"kind": "degraded", "text": f"DEGRADED frame {self.result.frame}: {self.result.status}"})
+        if self.status is not None and self.status.log_alarm:
+            out.append({"kind": "log", "text": f"LOG: {self.status.log_state} ({self.status.log_dropped} dropped)"})
+        if self.vehicle_configured and (
+            self.last_vehicle_s is None or now_s - self.last_vehicle_s > self.lost_after_s
+        ):
+            out.append({"kind": "vehicle", "text": "VEHICLE LINK: no MAVLink heard from the vehicle"})
+        return out
+
+    def tracking_state(self) -> str:
+        if self.tracking is not None and self.tracking.status != "idle":
+            return "tracking" if self.tracking.status == "active" else "lost"
+        if self.result is None:
+            return "unknown"
+        return "tracking" if self.result.track is not None else "idle"
+
+    def snapshot(self, now_s: float) -> dict:
+        """Everything the page shows, JSON-ready (no NaN)."""
+        r = self.result
+        s = self.status
+        age = self.age_s(now_s)
+        st = self.stats
+        expected = st.received - st.bad - st.duplicates + st.lost  # distinct sequence numbers
+        return {
+            "mode": "live",
+            "now_s": now_s,
+            "link": {
+                "lost": self.link_lost(now_s),
+                "age_s": None if age is None else round(age, 3),
+                "received": st.received,
+                "bad": st.bad,
+                "lost_datagrams": st.lost,
+                "reordered": st.reordered,
+                "duplicates": st.duplicates,
+                "restarts": st.restarts,
+                "loss": round(st.lost / expected, 4) if expected > 0 else 0.0,
+                "recent_loss": self.recent_loss(now_s),
+                "previews": st.previews,
+                "previews_incomplete": st.previews_incomplete,
+            },
+            "result": None if r is None else result_dict(r),
+            "results_received": self.results_received,
+            "degraded_received": self.degraded_received,
+            "fps": round(self.fps(now_s), 2),
+            "onboard": None if s is None else {
+                "fps": _finite_or_none(s.fps),
+                "budget_misses": s.budget_misses,
+                "dropped_frames": s.dropped_frames,
+                "log_state": s.log_state,
+                "log_alarm": s.log_alarm,
+                "log_dropped": s.log_dropped,
+            },
+            "preview": None if self.preview is None else {
+                "frame": self.preview.frame, "t_us": self.preview.t_us, "bytes": len(self.preview.jpeg),
+            },
+            "image_size": None if self.image_size is None else list(self.image_size),
+            "tracking_state": self.tracking_state(),
+            "camera_tracking": None if self.tracking is None else {
+                "status": self.tracking.status, "mode": self.tracking.mode,
+                "rect": None if self.tracking.rect is None else list(self.tracking.rect),
+                "point": None if self.tracking.point is None else list(self.tracking.point),
+            },
+            "vehicle": {
+                "configured": self.vehicle_configured,
+                "age_s": None if self.last_vehicle_s is None else round(now_s - self.last_vehicle_s, 3),
+                "altitude_m": _finite_or_none(self.vehicle.altitude_m),
+                "yaw_deg": _finite_or_none(self.vehicle.yaw_deg),
+                "lat_deg": _finite_or_none(self.vehicle.lat_deg),
+                "lon_deg": _finite_or_none(self.vehicle.lon_deg),
+                "gps_fix": self.vehicle.gps_fix,
+                "satellites": self.vehicle.satellites,
+                "battery_pct": _finite_or_none(self.vehicle.battery_pct),
+                "battery_v": _finite_or_none(self.vehicle.battery_v),
+            },
+            "commands": {"enabled": self.commands_enabled, "signing": self.signing},
+            "command": None if self.command is None else {
+                "name": self.command.name,
+                "params": [_finite_or_none(p) for p in self.command.params],
+                "result": self.command.result,
+                "attempts": self.command.attempts,
+                "age_s": round(now_s - self.command.sent_s, 3),
+            },
+            "alarms": self.alarms(now_s),
+        }
+
+
+def result_dict(r: ResultMessage) -> dict:
+    """A result as the page draws it (boxes [x, y, w, h] in full-resolution pixels)."""
+
+    def box(b):
+        return None if b is None or not all(v is not None and math.isfinite(v) for v in b) else list(b)
+
+    return {
+        "frame": r.frame,
+        "t_us": r.t_us,
+        "track": box(r.track),
+        "score": _finite_or_none(r.score),
+        "window": box(r.window),
+        "objects": [b for b in (box(o) for o in r.objects) if b is not None],
+        "objects_dropped": r.objects_dropped,
+        "ms": _finite_or_none(r.ms),
+        "status": r.status,
+        "height_m": _finite_or_none(r.height_m),
+        "yaw_deg": None if r.yaw_rad is None or not math.isfinite(r.yaw_rad) else round(math.degrees(r.yaw_rad), 2),
+        "lat_deg": _finite_or_none(r.lat_deg),
+        "lon_deg": _finite_or_none(r.lon_deg),
+        "budget_flags": list(r.budget_flags),
+        "latency_ms": _finite_or_none(r.latency_ms),
+    }

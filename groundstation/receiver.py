@@ -1,0 +1,227 @@
+"""The ground station's only socket code: the UDP downlink receiver and the MAVLink vehicle link.
+
+Theory of operation
+-------------------
+Both are thin asyncio datagram shells around sans-I/O codecs:
+
+* :class:`DownlinkReceiver` feeds every datagram to :class:`onboard.wire.WireDecoder` (which counts and
+  drops garbage, duplicates and CRC failures, tracks loss and reordering, reassembles previews) and
+  hands the decoded messages to the :class:`~groundstation.link_model.LinkModel` with the monotonic
+  receive time.  Nothing a datagram contains can raise out of it.
+* :class:`VehicleLink` carries MAVLink to the vehicle (``udpout:HOST:PORT`` sends to a fixed peer,
+  ``udpin:HOST:PORT`` listens and answers whoever spoke last), parses with the
+  :class:`~groundstation.commands.CommandSender`'s codec (signature-checked when a key is set),
+  resolves COMMAND_ACKs, and turns vehicle telemetry into plain values for the model (pymavlink
+  types stop here).  It sends a GCS HEARTBEAT once a second and asks the camera for
+  CAMERA_INFORMATION (image size) and a 5 Hz CAMERA_TRACKING_IMAGE_STATUS stream until it answers.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from onboard.wire import WireDecoder
+
+from .commands import CommandSender
+from .link_model import CameraTracking, LinkModel
+
+Clock = Callable[[], float]
+
+
+class DownlinkReceiver(asyncio.DatagramProtocol):
+    """Onboard results / preview / status datagrams -> decoder -> model."""
+
+    def __init__(self, model: LinkModel, clock: Clock = time.monotonic) -> None:
+        self.model = model
+        self.clock = clock
+        self.decoder = WireDecoder()
+        self.transport: asyncio.DatagramTransport | None = None
+
+    def connection_made(self, transport) -> None:  # type: ignore[override]
+        self.transport = transport
+
+    def datagram_received(self, data: bytes, addr) -> None:  # type: ignore[override]
+        now = self.clock()
+        for msg in self.decoder.feed(data):
+            self.model.on_message(msg, now)
+        self.model.on_datagram(now, self.decoder.stats)
+
+    def error_received(self, exc: Exception) -> None:  # type: ignore[override]
+        pass  # ICMP errors on UDP are not the receiver's business; loss shows in the model
+
+    @property
+    def port(self) -> int:
+        assert self.transport is not None
+        return self.transport.get_extra_info("sockname")[1]
+
+
+async def open_downlink(model: LinkModel, host: str, port: int,
+                        clock: Clock = time.monotonic) -> DownlinkReceiver:
+    loop = asyncio.get_running_loop()
+    _, proto = await loop.create_datagram_endpoint(
+        lambda: DownlinkReceiver(model, clock), local_addr=(host, port))
+    return proto  # type: ignore[return-value]
+
+
+@dataclass(frozen=True, slots=True)
+class Endpoint:
+    mode: str  # "udpin" | "udpout"
+    host: str
+    port: int
+
+    @classmethod
+    def parse(cls, text: str) -> "Endpoint":
+        """``udpout:HOST:PORT`` (default when no prefix) or ``udpin:HOST:PORT``."""
+        mode, rest = "udpout", text
+        if ":" in text and text.split(":", 1)[0] in ("udpin", "udpout", "udp"):
+            mode, rest = text.split(":", 1)
+            mode = "udpout" if mode == "udp" else mode
+        host, sep, port_s = rest.rpartition(":")
+        if not sep or not host:
+            raise ValueError(f"vehicle endpoint must be [udpin:|udpout:]HOST:PORT, got {text!r}")
+        try:
+            port = int(port_s)
+        except ValueError:
+            raise ValueError(f"vehicle endpoint port must be a number, got {text!r}") from None
+        if not 0 < port < 65536:
+            raise ValueError(f"vehicle endpoint port must be 1..65535, got {port}")
+        return cls(mode, host, port)
+
+
+_TRACK_STATUS = {
+    mavlink.CAMERA_TRACKING_STATUS_FLAGS_IDLE: "idle",
+    mavlink.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE: "active",
+    mavlink.CAMERA_TRACKING_STATUS_FLAGS_ERROR: "error",
+}
+_TRACK_MODE = {
+    mavlink.CAMERA_TRACKING_MODE_NONE: "none",
+    mavlink.CAMERA_TRACKING_MODE_POINT: "point",
+    mavlink.CAMERA_TRACKING_MODE_RECTANGLE: "rectangle",
+}
+
+
+def _num(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
+
+
+def vehicle_fields(msg: Any) -> dict | None:
+    """Telemetry fields for the model from one vehicle message (None: nothing for us)."""
+    t = msg.get_type()
+    if t == "GLOBAL_POSITION_INT":
+        return {"altitude_m": msg.relative_alt / 1000.0, "lat_deg": msg.lat / 1e7, "lon_deg": msg.lon / 1e7,
+                **({"yaw_deg": msg.hdg / 100.0} if msg.hdg != 65535 else {})}
+    if t == "ATTITUDE":
+        return {"yaw_deg": math.degrees(msg.yaw) % 360.0}
+    if t == "GPS_RAW_INT":
+        return {"gps_fix": int(msg.fix_type),
+                **({"satellites": int(msg.satellites_visible)} if msg.satellites_visible != 255 else {})}
+    if t == "SYS_STATUS":
+        out: dict = {}
+        if msg.battery_remaining >= 0:
+            out["battery_pct"] = float(msg.battery_remaining)
+        if msg.voltage_battery != 65535:
+            out["battery_v"] = msg.voltage_battery / 1000.0
+        return out
+    if t == "BATTERY_STATUS":
+        return {"battery_pct": float(msg.battery_remaining)} if msg.battery_remaining >= 0 else {}
+    if t == "HEARTBEAT":
+        return {}
+    return None
+
+
+def tracking_from(msg: Any) -> CameraTracking:
+    rect = tuple(_num(v) for v in (msg.rec_top_x, msg.rec_top_y, msg.rec_bottom_x, msg.rec_bottom_y))
+    point = tuple(_num(v) for v in (msg.point_x, msg.point_y))
+    return CameraTracking(
+        status=_TRACK_STATUS.get(msg.tracking_status, "error"),
+        mode=_TRACK_MODE.get(msg.tracking_mode, "none"),
+        rect=None if None in rect else rect,  # type: ignore[arg-type]
+        point=None if None in point else point,  # type: ignore[arg-type]
+    )
+
+
+class VehicleLink(asyncio.DatagramProtocol):
+    """MAVLink over UDP to the vehicle's camera component (see module docstring)."""
+
+    def __init__(self, model: LinkModel, sender: CommandSender, endpoint: Endpoint,
+                 clock: Clock = time.monotonic) -> None:
+        self.model = model
+        self.sender = sender
+        self.endpoint = endpoint
+        self.clock = clock
+        self.transport: asyncio.DatagramTransport | None = None
+        self.peer: tuple[str, int] | None = (
+            (endpoint.host, endpoint.port) if endpoint.mode == "udpout" else None)
+        self.camera_heard = False
+        self.status_streaming = False
+        self.sent = 0
+
+    # ---------------------------------------------------------------------------- asyncio
+
+    def connection_made(self, transport) -> None:  # type: ignore[override]
+        self.transport = transport
+
+    def datagram_received(self, data: bytes, addr) -> None:  # type: ignore[override]
+        if self.endpoint.mode == "udpin":
+            self.peer = addr
+        now = self.clock()
+        for msg in self.sender.parse(data):
+            self._handle(msg, now)
+
+    def error_received(self, exc: Exception) -> None:  # type: ignore[override]
+        pass  # the peer is not listening (yet): the vehicle alarm shows it
+
+    def transmit(self, data: bytes) -> None:
+        if self.transport is None or self.peer is None or self.transport.is_closing():
+            return
+        self.transport.sendto(data, self.peer)
+        self.sent += 1
+
+    # ---------------------------------------------------------------------------- messages
+
+    def _handle(self, msg: Any, now: float) -> None:
+        if msg.get_srcSystem() != self.sender.target_system:
+            return
+        self.sender.on_message(msg)
+        t = msg.get_type()
+        if msg.get_srcComponent() == self.sender.target_component:
+            self.camera_heard = True
+            if t == "CAMERA_TRACKING_IMAGE_STATUS":
+                self.status_streaming = True
+                self.model.on_tracking(tracking_from(msg), now)
+                return
+            if t == "CAMERA_INFORMATION":
+                self.model.on_image_size(msg.resolution_h, msg.resolution_v)
+        fields = vehicle_fields(msg)
+        if fields is not None:
+            self.model.on_vehicle(now, **fields)
+
+    async def run(self, period_s: float = 1.0) -> None:
+        """Heartbeat, and ask the camera for its size and tracking stream until it answers."""
+        while True:
+            self.transmit(self.sender.heartbeat())
+            if self.model.image_size is None:
+                self.transmit(self.sender.request_message(mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION))
+            if not self.status_streaming:
+                self.transmit(self.sender.set_message_interval(
+                    mavlink.MAVLINK_MSG_ID_CAMERA_TRACKING_IMAGE_STATUS, 200_000))
+            await asyncio.sleep(period_s)
+
+
+async def open_vehicle_link(model: LinkModel, sender: CommandSender, endpoint: Endpoint,
+                            clock: Clock = time.monotonic) -> VehicleLink:
+    loop = asyncio.get_running_loop()
+    if endpoint.mode == "udpin":
+        _, proto = await loop.create_datagram_endpoint(
+            lambda: VehicleLink(model, sender, endpoint, clock), local_addr=(endpoint.host, endpoint.port))
+    else:
+        _, proto = await loop.create_datagram_endpoint(
+            lambda: VehicleLink(model, sender, endpoint, clock),
+            local_addr=("127.0.0.1" if endpoint.host in ("127.0.0.1", "localhost") else "0.0.0.0", 0))
+    return proto  # type: ignore[return-value]

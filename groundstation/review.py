@@ -1,0 +1,224 @@
+"""Post-flight review of an MCAP flight log: the live page over a recorded flight, with a timeline.
+
+Theory of operation
+-------------------
+:func:`load_review` reads a log written by :mod:`onboard.adapters.mcap_log` once, up front: the
+logged results and camera come from :func:`onboard.adapters.mcap_replay.read_flight_mcap` (the
+project's reader: rotations, truncated tails); the frame JPEGs (``/camera/image``, paired with
+``/camera/frame`` by their shared engine-input sequence number) and the WorkPlan each frame got are
+read with the same tolerant ``StreamReader`` pass, keeping at most ``max_image_bytes`` of JPEG (when a
+long flight exceeds it, every k-th frame is kept and the page shows the nearest earlier one).
+
+:class:`ReviewBackend` serves it: ``GET /api/review/meta`` (frame list, image size and the per-frame
+series the page plots: score, window containment, compute time, latency when logged, budget skips,
+degraded frames), ``GET /api/review/frame?i=N`` (one frame's result, page format) and ``GET
+/api/review/preview.jpg?i=N``.
+
+Window containment of frame k is area(track ∩ window) / area(track): the fraction of the reported
+target box inside the corrected search window (1 while the target is where the window expected it).
+"""
+
+from __future__ import annotations
+
+import bisect
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from onboard.errors import UserError
+
+from .web import HttpError, Request, Response, error_response, json_response
+
+DEFAULT_MAX_IMAGE_BYTES = 256 * 1024 * 1024
+
+
+def _box(b) -> list[float] | None:
+    if b is None or len(b) != 4 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in b):
+        return None
+    return [float(v) for v in b]
+
+
+def containment(track: list[float] | None, window: list[float] | None) -> float | None:
+    """area(track ∩ window) / area(track), or None when either is missing."""
+    if track is None or window is None or track[2] <= 0 or track[3] <= 0:
+        return None
+    ix = max(0.0, min(track[0] + track[2], window[0] + window[2]) - max(track[0], window[0]))
+    iy = max(0.0, min(track[1] + track[3], window[1] + window[3]) - max(track[1], window[1]))
+    return round(ix * iy / (track[2] * track[3]), 4)
+
+
+def _num(v) -> float | None:
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else None
+
+
+def page_result(d: dict) -> dict:
+    """A logged results line in the page's result format (see link_model.result_dict)."""
+    pose = d.get("pose") or {}
+    yaw = _num(pose.get("yaw_rad"))
+    return {
+        "frame": d.get("frame"),
+        "t_us": d.get("t_us"),
+        "track": _box(d.get("track")),
+        "score": _num(d.get("score")),
+        "window": _box(d.get("window")),
+        "objects": [b for b in (_box(o) for o in d.get("objects") or []) if b is not None],
+        "objects_dropped": 0,
+        "ms": _num(d.get("ms")),
+        "status": str(d.get("status", "")),
+        "height_m": _num(pose.get("height_m")),
+        "yaw_deg": None if yaw is None else round(math.degrees(yaw), 2),
+        "lat_deg": None,
+        "lon_deg": None,
+        "budget_flags": [],
+        "latency_ms": _num(d.get("latency_ms")),
+    }
+
+
+@dataclass(slots=True)
+class ReviewFlight:
+    path: Path
+    results: list[dict]  # page format, frame order
+    image_size: tuple[int, int] | None
+    images: dict[int, bytes] = field(default_factory=dict)  # frame index -> JPEG
+    plans: dict[int, dict | None] = field(default_factory=dict)
+    complete: bool = True
+    image_stride: int = 1
+
+    @property
+    def frames(self) -> list[int]:
+        return [r["frame"] for r in self.results]
+
+    def result_at(self, frame: int) -> dict | None:
+        frames = self.frames
+        i = bisect.bisect_right(frames, frame) - 1
+        return self.results[i] if i >= 0 else None
+
+    def image_at(self, frame: int) -> tuple[int, bytes] | None:
+        keys = sorted(self.images)
+        i = bisect.bisect_right(keys, frame) - 1
+        return (keys[i], self.images[keys[i]]) if i >= 0 else None
+
+    def series(self) -> dict:
+        budget = []
+        for r in self.results:
+            plan = self.plans.get(r["frame"])
+            skipped = plan is not None and not all(plan.values())
+            budget.append(1 if skipped or "budget" in r["status"] else 0)
+        return {
+            "frame": self.frames,
+            "t_s": [None if r["t_us"] is None else (r["t_us"] - self.results[0]["t_us"]) / 1e6 for r in self.results],
+            "score": [r["score"] for r in self.results],
+            "containment": [containment(r["track"], r["window"]) for r in self.results],
+            "ms": [r["ms"] for r in self.results],
+            "latency_ms": [r["latency_ms"] for r in self.results],
+            "budget": budget,
+            "degraded": [0 if r["status"] == "ok" else 1 for r in self.results],
+        }
+
+
+def load_review(path: Path | str, *, max_image_bytes: int = DEFAULT_MAX_IMAGE_BYTES) -> ReviewFlight:
+    """Results, camera size, frame JPEGs and plans of a flight log (raises UserError)."""
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+
+    from onboard.adapters.mcap_log import TOPIC_FRAME, TOPIC_IMAGE
+    from onboard.adapters.mcap_replay import read_flight_mcap
+
+    path = Path(path)
+    flight = read_flight_mcap(path)  # raises UserError for a missing file
+    if not flight.results:
+        raise UserError(f"{path}: no /results in this MCAP log (is it a teletrack flight log?)")
+    results = sorted((page_result(d) for d in flight.results), key=lambda r: r["frame"])
+    size = None if flight.camera is None else (flight.camera.width_px, flight.camera.height_px)
+    review = ReviewFlight(path, results, size, complete=flight.complete)
+
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+
+    jpeg_by_seq: dict[int, bytes] = {}
+    kept_bytes = 0
+    for file in flight.files:
+        channels: dict[int, str] = {}
+        try:
+            with open(file, "rb") as f:
+                for rec in StreamReader(f, validate_crcs=True, record_size_limit=1 << 30).records:
+                    if isinstance(rec, Channel):
+                        channels[rec.id] = rec.topic
+                    elif isinstance(rec, Message):
+                        topic = channels.get(rec.channel_id)
+                        if topic == TOPIC_IMAGE:
+                            img = CompressedImage()
+                            img.ParseFromString(rec.data)
+                            jpeg_by_seq = {rec.sequence: bytes(img.data)}
+                        elif topic == TOPIC_FRAME:
+                            info = json.loads(rec.data)
+                            index = int(info["index"])
+                            review.plans[index] = info.get("plan")
+                            jpeg = jpeg_by_seq.pop(rec.sequence, None)
+                            if jpeg is None or index % review.image_stride:
+                                continue
+                            review.images[index] = jpeg
+                            kept_bytes += len(jpeg)
+                            while kept_bytes > max_image_bytes and len(review.images) > 1:
+                                # too long a flight for memory: keep every other remaining frame
+                                review.image_stride *= 2
+                                for k in [k for k in review.images if k % review.image_stride]:
+                                    kept_bytes -= len(review.images.pop(k))
+        except OSError as e:
+            raise UserError(f"cannot read {file}: {e}") from None
+        except Exception:  # noqa: BLE001 - a damaged tail ends the log there (as mcap_replay does)
+            pass
+    return review
+
+
+class ReviewBackend:
+    """``groundstation review``: the recorded flight behind the same page."""
+
+    def __init__(self, flight: ReviewFlight) -> None:
+        self.flight = flight
+
+    def meta(self) -> dict:
+        f = self.flight
+        return {
+            "mode": "review",
+            "file": f.path.name,
+            "complete": f.complete,
+            "frames": len(f.results),
+            "first_frame": f.frames[0],
+            "last_frame": f.frames[-1],
+            "images": len(f.images),
+            "image_stride": f.image_stride,
+            "image_size": None if f.image_size is None else list(f.image_size),
+            "series": f.series(),
+        }
+
+    async def handle(self, request: Request) -> Response | None:
+        if request.method != "GET":
+            return error_response(405, "review is read-only")
+        f = self.flight
+        if request.path == "/api/state":
+            return json_response({"mode": "review", "file": f.path.name, "frames": len(f.results)})
+        if request.path == "/api/review/meta":
+            return json_response(self.meta())
+        if request.path == "/api/review/frame":
+            frame = request.number("i")
+            r = f.result_at(frame)
+            if r is None:
+                raise HttpError(404, f"no frame at or before {frame}")
+            img = f.image_at(frame)
+            return json_response({
+                "mode": "review",
+                "index": frame,
+                "result": r,
+                "preview": None if img is None else {"frame": img[0], "bytes": len(img[1])},
+                "image_size": None if f.image_size is None else list(f.image_size),
+                "containment": containment(r["track"], r["window"]),
+                "plan": f.plans.get(r["frame"]),
+            })
+        if request.path == "/api/review/preview.jpg":
+            img = f.image_at(request.number("i"))
+            if img is None:
+                raise HttpError(404, "no image at or before that frame")
+            return Response(200, img[1], "image/jpeg", {"X-Frame-Index": str(img[0]),
+                                                         "Cache-Control": "private, max-age=3600"})
+        return None

@@ -1,0 +1,268 @@
+// teletrack ground station page: one canvas (preview + overlays), a panel, commands, review timeline.
+// Plain JS, no build step.  Live: state arrives by Server-Sent Events (/api/events).
+// Review: /api/review/meta once, then /api/review/frame?i=N while scrubbing.
+"use strict";
+
+const token = new URLSearchParams(location.search).get("token");
+const api = (path, params = {}) => {
+  const q = new URLSearchParams(params);
+  if (token) q.set("token", token);
+  const s = q.toString();
+  return path + (s ? "?" + s : "");
+};
+const $ = (id) => document.getElementById(id);
+const canvas = $("preview");
+const ctx = canvas.getContext("2d");
+const fmt = (v, d = 1, unit = "") => (v === null || v === undefined ? "–" : Number(v).toFixed(d) + unit);
+
+let mode = null;          // "live" | "review"
+let image = null;         // the preview Image drawn under the overlays
+let imageFrame = null;
+let last = null;          // last state / frame answer
+let drag = null;          // {x0, y0, x1, y1} in canvas pixels while selecting
+let review = null;        // review meta
+
+// ------------------------------------------------------------------------------------ drawing
+
+function imageSize(state) {
+  if (state && state.image_size) return state.image_size;
+  if (image && image.naturalWidth) return [image.naturalWidth, image.naturalHeight];
+  return [canvas.width, canvas.height];
+}
+
+function strokeBox(b, colour, dash = []) {
+  if (!b) return;
+  ctx.setLineDash(dash);
+  ctx.strokeStyle = colour;
+  ctx.lineWidth = Math.max(1.5, canvas.width / 400);
+  // boxes are [x, y, w, h] with x, y the top-left pixel's centre: its edge is half a pixel out
+  ctx.strokeRect(b[0] + 0.5, b[1] + 0.5, b[2], b[3]);
+  ctx.setLineDash([]);
+}
+
+function draw() {
+  const [w, h] = imageSize(last);
+  if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
+  ctx.fillStyle = "#000";
+  ctx.fillRect(0, 0, w, h);
+  if (image && image.complete && image.naturalWidth) ctx.drawImage(image, 0, 0, w, h);
+  const r = last && last.result;
+  if (r) {
+    for (const o of r.objects || []) strokeBox(o, "#0cf", [4, 3]);
+    strokeBox(r.window, "#fc0", [8, 4]);
+    strokeBox(r.track, "#0f0");
+  }
+  const ct = last && last.camera_tracking;
+  if (ct && ct.rect && !(r && r.track)) {
+    strokeBox([ct.rect[0] * w - 0.5, ct.rect[1] * h - 0.5, (ct.rect[2] - ct.rect[0]) * w, (ct.rect[3] - ct.rect[1]) * h], "#0a0", [2, 2]);
+  }
+  if (drag) {
+    ctx.strokeStyle = "#f33"; ctx.lineWidth = 2;
+    ctx.strokeRect(Math.min(drag.x0, drag.x1), Math.min(drag.y0, drag.y1), Math.abs(drag.x1 - drag.x0), Math.abs(drag.y1 - drag.y0));
+  }
+}
+
+function loadImage(url, frame) {
+  const img = new Image();
+  img.onload = () => { image = img; imageFrame = frame; draw(); };
+  img.src = url;
+}
+
+// ------------------------------------------------------------------------------------ panel
+
+function setText(id, text, cls) {
+  const el = $(id);
+  el.textContent = text;
+  if (cls !== undefined) el.className = cls;
+}
+
+function renderPanel(s) {
+  const r = s.result;
+  setText("tracking-state", s.tracking_state || (r && r.track ? "tracking" : "idle"),
+          (s.tracking_state === "lost") ? "bad" : (s.tracking_state === "tracking" ? "ok" : ""));
+  setText("score", r ? fmt(r.score, 3) : "–");
+  setText("track-box", r && r.track ? r.track.map((v) => v.toFixed(0)).join(", ") : "");
+  setText("frame", r ? String(r.frame) : "–");
+  setText("status", r ? r.status : "–", r && r.status !== "ok" ? "warn" : "ok");
+  setText("ms", r ? fmt(r.ms, 1, " ms") : "–");
+  setText("latency", r ? fmt(r.latency_ms, 0, " ms") : "–");
+  setText("alt", r && r.height_m !== null ? fmt(r.height_m, 1, " m") :
+          (s.vehicle ? fmt(s.vehicle.altitude_m, 1, " m") : "–"));
+  setText("yaw", r && r.yaw_deg !== null ? fmt(r.yaw_deg, 1, "°") :
+          (s.vehicle ? fmt(s.vehicle.yaw_deg, 1, "°") : "–"));
+  if (s.mode !== "live") return;
+  const onboard = s.onboard;
+  setText("fps", fmt(s.fps, 1, " fps") + (onboard && onboard.fps !== null ? ` (onboard ${fmt(onboard.fps, 1)})` : ""));
+  setText("budget", onboard ? `${onboard.budget_misses} (dropped ${onboard.dropped_frames})` :
+          (r && r.budget_flags.length ? r.budget_flags.join(", ") : "–"));
+  const L = s.link;
+  setText("age", L.age_s === null ? "never" : fmt(L.age_s, 2, " s"), L.lost ? "bad" : "ok");
+  setText("loss", `${(100 * L.loss).toFixed(1)} % (${L.lost_datagrams} lost, ${L.bad} bad, ${L.duplicates} dup, ${L.reordered} late)`,
+          L.loss > 0.05 ? "warn" : "");
+  const v = s.vehicle;
+  setText("gps", v.gps_fix === null ? "–" : `fix ${v.gps_fix}` + (v.satellites !== null ? `, ${v.satellites} sats` : ""));
+  setText("battery", v.battery_pct === null && v.battery_v === null ? "–" :
+          [v.battery_pct !== null ? `${v.battery_pct.toFixed(0)} %` : null, v.battery_v !== null ? `${v.battery_v.toFixed(2)} V` : null].filter(Boolean).join(", "));
+  setText("cmd-link", s.commands.enabled ? (s.commands.signing ? "enabled, signed" : "enabled, unsigned") : "off (no --vehicle)");
+  const alarms = s.alarms || [];
+  const el = $("alarm");
+  el.textContent = alarms.map((a) => a.text).join("  •  ");
+  el.classList.toggle("hidden", alarms.length === 0);
+  el.dataset.kinds = alarms.map((a) => a.kind).join(",");
+  if (s.command) showAck(s.command.name, s.command.result);
+}
+
+function showAck(name, result) {
+  const el = $("ack");
+  el.textContent = `${name.replace("_", " ")}: ${result}`;
+  el.className = "ack " + (result === "accepted" ? "accepted" : result === "pending" ? "pending" : "bad");
+}
+
+// ------------------------------------------------------------------------------------ live
+
+function onLiveState(s) {
+  last = s;
+  renderPanel(s);
+  if (s.preview && s.preview.frame !== imageFrame) loadImage(api("/api/preview.jpg", { f: s.preview.frame }), s.preview.frame);
+  draw();
+}
+
+async function post(path, body) {
+  const res = await fetch(api(path), { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
+  let data = {};
+  try { data = await res.json(); } catch (e) { /* empty */ }
+  if (!res.ok) { showAck(path.split("/").pop(), data.error || `HTTP ${res.status}`); return; }
+  showAck(data.command, data.result);
+}
+
+function canvasPoint(ev) {
+  const rect = canvas.getBoundingClientRect();
+  return [(ev.clientX - rect.left) / rect.width * canvas.width, (ev.clientY - rect.top) / rect.height * canvas.height];
+}
+
+canvas.addEventListener("pointerdown", (ev) => {
+  if (mode !== "live") return;
+  const [x, y] = canvasPoint(ev);
+  drag = { x0: x, y0: y, x1: x, y1: y };
+  canvas.setPointerCapture(ev.pointerId);
+});
+canvas.addEventListener("pointermove", (ev) => {
+  if (!drag) return;
+  [drag.x1, drag.y1] = canvasPoint(ev);
+  draw();
+});
+canvas.addEventListener("pointerup", (ev) => {
+  if (!drag) return;
+  [drag.x1, drag.y1] = canvasPoint(ev);
+  const d = drag; drag = null;
+  const W = canvas.width, H = canvas.height;
+  const clamp = (v) => Math.min(1, Math.max(0, v));
+  showAck("command", "pending");
+  if (Math.abs(d.x1 - d.x0) < 4 && Math.abs(d.y1 - d.y0) < 4) {
+    post("/api/track/point", { x: clamp(d.x0 / W), y: clamp(d.y0 / H), radius: 0.02 });
+  } else {
+    post("/api/track/rectangle", {
+      x1: clamp(Math.min(d.x0, d.x1) / W), y1: clamp(Math.min(d.y0, d.y1) / H),
+      x2: clamp(Math.max(d.x0, d.x1) / W), y2: clamp(Math.max(d.y0, d.y1) / H),
+    });
+  }
+  draw();
+});
+$("stop").addEventListener("click", () => { showAck("stop_tracking", "pending"); post("/api/stop", {}); });
+
+function startLive() {
+  const es = new EventSource(api("/api/events"));
+  es.onmessage = (ev) => onLiveState(JSON.parse(ev.data));
+  es.onerror = () => {
+    const el = $("alarm");
+    el.textContent = "GROUND STATION SERVER UNREACHABLE";
+    el.classList.remove("hidden");
+  };
+}
+
+// ------------------------------------------------------------------------------------ review
+
+function plot(el, values, cursor) {
+  const c = el.getContext("2d"), w = el.width, h = el.height;
+  c.fillStyle = "#000"; c.fillRect(0, 0, w, h);
+  const nums = values.filter((v) => v !== null);
+  c.fillStyle = "#888"; c.font = "11px sans-serif";
+  if (!nums.length) { c.fillText(el.dataset.label + ": not logged", 4, 12); return; }
+  let lo = Math.min(0, ...nums), hi = Math.max(...nums);
+  if (hi <= lo) hi = lo + 1;
+  c.strokeStyle = "#6cf"; c.lineWidth = 1; c.beginPath();
+  let pen = false;
+  values.forEach((v, i) => {
+    if (v === null) { pen = false; return; }
+    const x = values.length > 1 ? i / (values.length - 1) * w : w / 2, y = h - 2 - (v - lo) / (hi - lo) * (h - 16);
+    if (pen) c.lineTo(x, y); else c.moveTo(x, y);
+    pen = true;
+  });
+  c.stroke();
+  c.fillText(`${el.dataset.label} (max ${hi.toFixed(2)})`, 4, 12);
+  if (cursor !== null) {
+    const x = values.length > 1 ? cursor / (values.length - 1) * w : w / 2;
+    c.strokeStyle = "#f33"; c.beginPath(); c.moveTo(x, 0); c.lineTo(x, h); c.stroke();
+  }
+}
+
+function drawPlots(pos) {
+  for (const el of document.querySelectorAll(".plot")) {
+    const key = el.dataset.series;
+    let vals = review.series[key];
+    if (key === "budget") vals = vals.map((v, i) => v + 0.5 * review.series.degraded[i]);
+    plot(el, vals, pos);
+  }
+}
+
+let reviewToken = 0;
+async function showReviewFrame(pos) {
+  const frame = review.series.frame[pos];
+  const mine = ++reviewToken;
+  const res = await fetch(api("/api/review/frame", { i: frame }));
+  if (!res.ok || mine !== reviewToken) return;
+  const f = await res.json();
+  last = f;
+  renderPanel(f);
+  setText("fps", "–"); setText("budget", review.series.budget[pos] ? "skipped (budget)" : "–");
+  $("frame-label").textContent = `frame ${frame} (${pos + 1}/${review.frames})  t = ${fmt(review.series.t_s[pos], 2, " s")}`;
+  if (f.preview && f.preview.frame !== imageFrame) loadImage(api("/api/review/preview.jpg", { i: f.preview.frame }), f.preview.frame);
+  draw();
+  drawPlots(pos);
+  document.body.dataset.reviewFrame = String(frame);
+}
+
+async function startReview() {
+  review = await (await fetch(api("/api/review/meta"))).json();
+  for (const el of document.querySelectorAll(".live-only")) el.classList.add("hidden");
+  for (const el of document.querySelectorAll(".review-only")) el.classList.remove("hidden");
+  const tl = $("timeline");
+  tl.max = String(review.frames - 1);
+  tl.addEventListener("input", () => showReviewFrame(Number(tl.value)));
+  let timer = null;
+  $("play").addEventListener("click", () => {
+    if (timer) { clearInterval(timer); timer = null; $("play").textContent = "▶"; return; }
+    $("play").textContent = "❚❚";
+    timer = setInterval(() => {
+      const next = (Number(tl.value) + 1) % review.frames;
+      tl.value = String(next);
+      showReviewFrame(next);
+    }, 100);
+  });
+  $("mode").textContent = `review: ${review.file}` + (review.complete ? "" : " (truncated log)");
+  showReviewFrame(0);
+}
+
+// ------------------------------------------------------------------------------------ start
+
+(async () => {
+  const res = await fetch(api("/api/state"));
+  if (res.status === 401) { $("mode").textContent = "access token missing or wrong (open the URL with ?token=…)"; return; }
+  const s = await res.json();
+  mode = s.mode;
+  document.body.dataset.mode = mode;
+  if (mode === "review") { startReview(); return; }
+  $("mode").textContent = "live";
+  onLiveState(s);
+  startLive();
+})();

@@ -1,0 +1,153 @@
+"""Ground-station receiver over real UDP sockets on 127.0.0.1, observed through the HTTP state endpoint:
+loss, reordering, duplicates, garbage, preview reassembly, link-loss alarm and its recovery."""
+
+from __future__ import annotations
+
+import http.client
+import json
+import random
+import socket
+import time
+import zlib
+
+import pytest
+
+from groundstation.cli import open_live_station
+from gs_loopback import StationThread
+from onboard.wire import (PreviewMessage, ResultMessage, StatusMessage, encode_preview, encode_result,
+                          encode_status)
+
+
+def _result(frame: int, *, status: str = "ok", track=(100.0, 80.0, 24.0, 16.0)) -> ResultMessage:
+    return ResultMessage(frame=frame, t_us=1_000_000 + frame * 66_666, prev_from_cur=None, track=track,
+                         score=0.8, window=(88.0, 72.0, 48.0, 32.0), objects=((10.0, 10.0, 5.0, 5.0),),
+                         ms=12.5, status=status, height_m=12.0, yaw_rad=0.5, latency_ms=40.0)
+
+
+@pytest.fixture
+def station():
+    loop = StationThread()
+    st = loop.call(open_live_station(listen=("127.0.0.1", 0), http=("127.0.0.1", 0)))
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        yield loop, st, sock
+    finally:
+        sock.close()
+        loop.call(st.close())
+        loop.stop()
+
+
+def _get(st, path: str):
+    c = http.client.HTTPConnection("127.0.0.1", st.server.port, timeout=5)
+    try:
+        c.request("GET", path)
+        r = c.getresponse()
+        return r.status, r.read(), dict(r.getheaders())
+    finally:
+        c.close()
+
+
+def _state(st) -> dict:
+    status, body, _ = _get(st, "/api/state")
+    assert status == 200
+    return json.loads(body)
+
+
+def _wait(st, pred, timeout_s: float = 5.0) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        s = _state(st)
+        if pred(s) or time.monotonic() > deadline:
+            return s
+        time.sleep(0.02)
+
+
+def test_loss_reorder_duplicates_and_garbage(station):
+    _, st, sock = station
+    addr = ("127.0.0.1", st.downlink.port)
+    rng = random.Random(5)
+    seqs = list(range(100))
+    lost = {7, 8, 30, 55, 56, 57, 90}
+    sent = [s for s in seqs if s not in lost]
+    # reorder: swap a few neighbours (seq 20 arrives after 21, etc.)
+    for i in (20, 40, 70):
+        j = sent.index(i)
+        sent[j], sent[j + 1] = sent[j + 1], sent[j]
+    dups = [12, 33, 64, 64]
+    garbage = [b"", b"TT", bytes(rng.getrandbits(8) for _ in range(300)), b"\x00" * 1300]
+    good = encode_result(_result(3), 3)
+    corrupt = bytearray(good)
+    corrupt[20] ^= 0xFF  # CRC no longer matches
+    garbage += [bytes(corrupt), good[:-1]]
+    for s in sent:
+        sock.sendto(encode_result(_result(s), s), addr)
+        if s in dups:
+            sock.sendto(encode_result(_result(s), s), addr)
+            if s == 64:
+                sock.sendto(encode_result(_result(s), s), addr)
+        if s == 50:
+            for g in garbage:
+                if g:
+                    sock.sendto(g, addr)
+    sock.sendto(encode_status(StatusMessage(t_us=5, fps=14.8, budget_misses=3, dropped_frames=2,
+                                            log_state="recording", log_alarm=False), 100), addr)
+    n_datagrams = len(sent) + 4 + len([g for g in garbage if g]) + 1
+    s = _wait(st, lambda s: s["link"]["received"] >= n_datagrams)
+    link = s["link"]
+    assert link["received"] == n_datagrams
+    assert s["results_received"] == len(sent)
+    assert link["lost_datagrams"] == len(lost)
+    assert link["duplicates"] == 4
+    assert link["bad"] == len([g for g in garbage if g])
+    assert link["reordered"] == 3
+    assert link["loss"] == pytest.approx(len(lost) / 101, abs=1e-3)
+    assert s["result"]["frame"] == 99  # the newest frame stays on screen despite reordering
+    assert s["result"]["track"] == [100.0, 80.0, 24.0, 16.0]
+    assert s["onboard"]["budget_misses"] == 3 and s["onboard"]["fps"] == pytest.approx(14.8)
+    assert not link["lost"] and [a["kind"] for a in s["alarms"]] == []
+
+
+def test_preview_reassembly_survives_lost_fragments(station):
+    _, st, sock = station
+    addr = ("127.0.0.1", st.downlink.port)
+    rng = random.Random(1)
+    first = bytes(rng.getrandbits(8) for _ in range(5000))
+    second = bytes(rng.getrandbits(8) for _ in range(7000))
+    f1 = encode_preview(PreviewMessage(1, 10, first), 0)
+    f2 = encode_preview(PreviewMessage(2, 20, second), len(f1))
+    for d in f1[1:]:  # fragment 0 of frame 1 lost: frame 1 never completes
+        sock.sendto(d, addr)
+    for d in reversed(f2):  # frame 2's fragments arrive in reverse order, one twice
+        sock.sendto(d, addr)
+    sock.sendto(f2[1], addr)
+    s = _wait(st, lambda s: s["preview"] is not None)
+    assert s["preview"]["frame"] == 2
+    status, body, headers = _get(st, "/api/preview.jpg")
+    assert status == 200 and body == second and headers["X-Frame-Index"] == "2"
+    assert zlib.crc32(body) == zlib.crc32(second)
+    assert s["link"]["previews_incomplete"] == 1
+
+
+def test_link_loss_alarm_and_recovery(station):
+    _, st, sock = station
+    addr = ("127.0.0.1", st.downlink.port)
+    s = _state(st)
+    assert [a["kind"] for a in s["alarms"]] == ["link"]  # nothing heard yet
+    for seq in range(5):
+        sock.sendto(encode_result(_result(seq), seq), addr)
+        time.sleep(0.02)
+    last_sent = time.monotonic()
+    s = _wait(st, lambda s: not s["link"]["lost"])
+    assert s["alarms"] == [] and s["link"]["age_s"] < 1.5
+    # silence: the alarm must come within 2 s of the last packet
+    s = _wait(st, lambda s: s["link"]["lost"], timeout_s=2.0)
+    assert s["link"]["lost"], f"no link alarm 2 s after the last packet: {s['link']}"
+    assert time.monotonic() - last_sent <= 2.0 + 0.5  # (the poll itself may take a moment)
+    assert "LINK LOST" in s["alarms"][0]["text"] and s["link"]["age_s"] > 1.5
+    # recovery by itself with the next packet (same sender, next sequence number)
+    sock.sendto(encode_result(_result(5, status="stale attitude (180 ms)"), 5), addr)
+    s = _wait(st, lambda s: not s["link"]["lost"])
+    assert not s["link"]["lost"]
+    assert [a["kind"] for a in s["alarms"]] == ["degraded"]
+    assert "stale attitude" in s["alarms"][0]["text"]
+    assert s["link"]["lost_datagrams"] == 0
