@@ -53,6 +53,7 @@ from onboard.core.sync import SyncConfig, TelemetrySync
 from onboard.core.types import (
     AltitudeSample,
     CameraModel,
+    ClockSample,
     Pose,
     PositionSample,
     RangeSample,
@@ -82,6 +83,7 @@ class EgoParams:
     offset_s: float
     mount_yaw_deg: float
     height_source: HeightSource = "relative"
+    clock: Literal["boot", "recv"] = "boot"
 
 
 @dataclass(frozen=True, slots=True)
@@ -320,7 +322,14 @@ def available_height_sources(events: Sequence[TelemetryEvent]) -> tuple[HeightSo
 class PoseSource:
     """One TelemetrySync per height source over a dataset's events; poses at camera time + offset."""
 
-    def __init__(self, events: Sequence[TelemetryEvent], config: SyncConfig | None = None) -> None:
+    def __init__(self, events: Sequence[TelemetryEvent], config: SyncConfig | None = None, *,
+                 clock: Literal["boot", "recv"] = "boot") -> None:
+        # clock="recv" drops the autopilot times so the sync stamps samples by receive time: a check
+        # of the boot->receive clock mapping (in cuav-2016-11-12 it lands ~3.5 s before receipt).
+        if clock == "recv":
+            events = [dataclasses.replace(e, boot_us=None) if getattr(e, "boot_us", None) is not None
+                      and not isinstance(e, ClockSample) else e for e in events
+                      if not isinstance(e, ClockSample)]
         self._events = tuple(events)
         self._config = config if config is not None else SyncConfig(smooth=True)
         self._syncs: dict[str, TelemetrySync] = {}
@@ -480,21 +489,27 @@ def realcheck(
     flatten: bool = False,
     holdout: bool = True,
     height_sources: Sequence[HeightSource] = HEIGHT_SOURCES,
+    clocks: Sequence[Literal["boot", "recv"]] = ("boot", "recv"),
     fit_kwargs: dict | None = None,
 ) -> RealCheckReport:
-    """Fit offset + mount (per height source), keep the best, score every pair; two-fold hold-out."""
+    """Fit offset + mount per (height source, telemetry clock), keep the best, score every pair;
+    two-fold hold-out.  Clock "boot": samples on the autopilot time mapped by the sync's
+    ClockMapper; "recv": on the ground station's receive time (jittery, but immune to a mapping
+    error)."""
     ds = load_dataset(root, camera_params=camera_params, scale=scale, flatten=flatten)
-    poses = PoseSource(ds.events)
+    sources = {c: PoseSource(ds.events, clock=c) for c in clocks}
     fit_kwargs = dict(fit_kwargs or {})
     fits: dict[str, tuple[EgoParams, float]] = {}
     have = available_height_sources(ds.events)
-    for source in height_sources:
-        if source in have:
-            fits[source] = fit_ego_params(ds, poses, height_source=source, **fit_kwargs)
+    for clock in clocks:
+        for source in height_sources:
+            if source in have:
+                p, v = fit_ego_params(ds, sources[clock], height_source=source, **fit_kwargs)
+                fits[f"{source}/{clock}"] = (dataclasses.replace(p, clock=clock), v)
     if not fits:
         raise UserError(f"{root}: the telemetry has none of the height sources {list(height_sources)}")
-    best_source = max(fits, key=lambda s: fits[s][1])
-    params = fits[best_source][0]
+    params = fits[max(fits, key=lambda s: fits[s][1])][0]
+    poses = sources[params.clock]
     usable = usable_pairs(ds)
     skipped = tuple(k for k in range(1, len(ds.images)) if k not in usable)
     pairs = tuple(score_pair(ds, poses, k, params) for k in usable)
@@ -504,6 +519,7 @@ def realcheck(
         halves = (usable[: n // 2], usable[n // 2 :])
         for fit_on, test_on in (halves, halves[::-1]):
             p, _ = fit_ego_params(ds, poses, fit_on, height_source=params.height_source, **fit_kwargs)
+            p = dataclasses.replace(p, clock=params.clock)
             scored = [score_pair(ds, poses, k, p) for k in test_on]
             folds.append({
                 "fit_pairs": fit_on, "test_pairs": test_on,
@@ -514,7 +530,8 @@ def realcheck(
             })
     return RealCheckReport(
         dataset=ds.name, params=params, pairs=pairs,
-        height_sources={s: (fits[s][1] if s in fits else math.nan) for s in height_sources},
+        height_sources={f"{s}/{c}": (fits[f"{s}/{c}"][1] if f"{s}/{c}" in fits else math.nan)
+                        for c in clocks for s in height_sources},
         holdout=tuple(folds),
         scale=scale, flatten=flatten, skipped_pairs=skipped,
     )
@@ -526,7 +543,8 @@ def realcheck(
 def format_report(r: RealCheckReport) -> str:
     lines = [
         f"{r.dataset}: offset {r.params.offset_s:+.2f} s (tlog = camera + offset), mount yaw "
-        f"{r.params.mount_yaw_deg:.1f}°, height from {r.params.height_source} "
+        f"{r.params.mount_yaw_deg:.1f}°, height from {r.params.height_source}, telemetry clock "
+        f"{r.params.clock} "
         f"(scale {r.scale}, flatten {r.flatten})",
         "  pair   dt_s  identity  similarity  attitude",
     ]
@@ -539,7 +557,7 @@ def format_report(r: RealCheckReport) -> str:
     if r.skipped_pairs:
         lines.append(f"  not scored (frames > {MAX_PAIR_GAP_S} s apart): pairs "
                      + ", ".join(f"{k - 1}-{k}" for k in r.skipped_pairs))
-    lines.append("  fit mean MSSIM by height source: " + ", ".join(
+    lines.append("  fit mean MSSIM (coarse-to-fine, at scale/2) by height source/clock: " + ", ".join(
         f"{k} {v:.4f}" if math.isfinite(v) else f"{k} absent" for k, v in r.height_sources.items()))
     for f in r.holdout:
         tm = f["test_mean"]

@@ -104,10 +104,13 @@ def test_2018_log_has_no_rangefinder_and_starts_airborne(pi_2018):
 
 def test_2016_climb_out_attitude_ego_beats_identity():
     ds = load_dataset(_need("cuav-2016-11-12"), scale=0.25)
-    poses = PoseSource(ds.events)
+    # The sync's boot->companion mapping lands ~3.5 s before receipt in this log (its recv-boot
+    # differences span 461 s), so the telemetry is taken on receive times here.
+    poses = PoseSource(ds.events, clock="recv")
     pairs = usable_pairs(ds)
     assert pairs == [2, 3, 4]  # frames 0 and 1 are 2.44 s apart: no overlap at climb-out speed
     params, _ = fit_ego_params(ds, poses, height_source="relative")
+    assert abs(params.offset_s) <= 0.3 and min(params.mount_yaw_deg, 360 - params.mount_yaw_deg) <= 10
     scores = [score_pair(ds, poses, k, params) for k in pairs]
     identity = np.array([s.identity for s in scores])
     attitude = np.array([s.attitude for s in scores])
