@@ -114,24 +114,24 @@ class Engine:
             )
         return self._background
 
-    def _apply_command(self, frame: Frame, image: np.ndarray, issues: list[str]) -> bool:
-        """Start/stop the tracker if a command is due at this frame; True if it started."""
+    def _apply_command(self, frame: Frame, image: np.ndarray, issues: list[str]) -> Box | None:
+        """Start/stop the tracker if a command is due at this frame; the new target's box if started."""
         cmd = self._pending
         if cmd is None:
-            return False
+            return None
         if isinstance(cmd, StopTracking):
             self._pending = None
             self.tracker.stop()
-            return False
+            return None
         if cmd.frame_index is not None and frame.index < cmd.frame_index:
-            return False
+            return None
         self._pending = None
         why = validate_roi(cmd.box, self.camera)
         if why is not None:
             issues.append(f"target refused: {why}")
-            return False
+            return None
         self.tracker.start(image, cmd.box)
-        return True
+        return cmd.box
 
     def process_frame(self, frame: Frame, plan: WorkPlan = WorkPlan()) -> FrameResult:
         cfg = self.config
@@ -155,6 +155,7 @@ class Engine:
 
         mask = None
         objects: tuple[Box, ...] = ()
+        hold = False
         segment = cfg.segment and plan.segment
         if ego is not None and self._prev_image is not None and cfg.refine and segment:
             if plan.refine:
@@ -163,6 +164,9 @@ class Engine:
                 bound_px = cfg.gps_error_m / ground_sampling_distance_m(self.camera, pose.height_m)
                 refinement = refine_translation(self._prev_image, image, ego, bound_px=bound_px)
                 ego = refinement.prev_from_cur
+                # a shift beyond the GPS bound means the telemetry (or the image) is wrong: classify
+                # with the model but do not let this frame teach it
+                hold = refinement.suspect
                 if not refinement.accepted:
                     issues.append(f"refinement rejected: {refinement.reason}")
             else:
@@ -172,7 +176,7 @@ class Engine:
                 model = self._background_model()
                 if self._prev_image is not None and ego is None:
                     model.reset()  # a model warped by an unknown motion would flood the mask
-                mask = model.update(image, ego)
+                mask = model.update(image, ego, hold=hold)
                 from .blobs import objects_from_mask
 
                 objects = tuple(objects_from_mask(mask))
@@ -183,12 +187,13 @@ class Engine:
 
         track = score = window = None
         started = self._apply_command(frame, image, issues)
-        if started:
-            track, score, window = self.tracker.box, 1.0, None
+        if started is not None:
+            track, score, window = started, 1.0, None
         elif self.tracker.active:
             step = self.tracker.step(
                 image, ego if self._prev_image is not None else None,
                 foreground=mask, corrected=cfg.correction,
+                height_m=None if pose is None else pose.height_m,
             )
             track, score, window = step.box, step.score, step.window
             if step.status != "ok":

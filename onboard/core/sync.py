@@ -50,7 +50,9 @@ from .types import (
 
 @dataclass(frozen=True, slots=True)
 class SyncConfig:
-    attitude: Literal["slerp", "latest"] = "slerp"
+    attitude: Literal["fit", "slerp", "latest"] = "fit"
+    attitude_fit_us: int = 150_000
+    attitude_fit_order: int = 2
     position_source: Literal["auto", "fused", "gps"] = "auto"
     smooth: bool = False
     stale_attitude_us: int = 100_000
@@ -334,8 +336,30 @@ class TelemetrySync:
                 issues.append(f"attitude gap ({(t1 - t0) / 1000:.0f} ms)")
             slerp = Slerp([0.0, float(t1 - t0)], Rotation.from_quat([self._att_q[k - 1], self._att_q[k]]))
             q = slerp([float(t_us - t0)]).as_quat()[0]
+            if self.config.attitude == "fit":
+                q = self._local_fit(t_us, q)
         yaw, pitch, roll = Rotation.from_quat(q).as_euler("ZYX")
         return (float(roll), float(pitch), float(yaw)), issues
+
+    def _local_fit(self, t_us: int, q_ref: np.ndarray) -> np.ndarray:
+        """Least-squares line through the attitude samples within ±attitude_fit_us of t.
+
+        Attitude samples carry independent sensor noise (~0.25° at 100 Hz); a frame-to-frame
+        ego-motion from two single samples inherits √2 of it (several pixels at 10 m).  Fitting a
+        line on the rotation vectors relative to the slerped estimate averages the noise down while
+        following a steady turn exactly.
+        """
+        w = self.config.attitude_fit_us
+        lo = bisect.bisect_left(self._att_t, t_us - w)
+        hi = bisect.bisect_right(self._att_t, t_us + w)
+        if hi - lo < 2 * (self.config.attitude_fit_order + 1):
+            return q_ref
+        ref = Rotation.from_quat(q_ref)
+        rel = (ref.inv() * Rotation.from_quat(np.array(self._att_q[lo:hi]))).as_rotvec()
+        dt = (np.array(self._att_t[lo:hi], dtype=float) - t_us) * 1e-6
+        design = np.vander(dt, self.config.attitude_fit_order + 1, increasing=True)
+        coef, *_ = np.linalg.lstsq(design, rel, rcond=None)
+        return (ref * Rotation.from_rotvec(coef[0])).as_quat()
 
     def position_at(self, t_us: int) -> tuple[tuple[float, float] | None, list[str]]:
         cfg = self.config

@@ -1,0 +1,83 @@
+"""`onboard bench`: per-frame cost of the pipeline's stages, against the budget and the baselines.
+
+Everything is measured on one core (``cv2.setNumThreads(1)``) over a generated synthetic flight, so
+the figures are comparable between machines as ratios: the frame period (the budget) and, for
+segmentation, the classical workflow (ORB registration + full-frame warp + MOG2) run side by side.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("bench", help="per-frame time of sync + ego + tracker (+ segmentation)")
+    p.add_argument("--seconds", type=float, default=6.0, help="length of the synthetic flight")
+    p.add_argument("--no-segment", action="store_true", help="skip the background-model figures")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=run)
+
+
+def _stats(ms: list[float]) -> dict:
+    a = np.asarray(ms)
+    return {"median_ms": float(np.median(a)), "p95_ms": float(np.percentile(a, 95)), "frames": len(a)}
+
+
+def bench_tracking(recording: Path) -> dict:
+    """sync + ego-motion + tracker per frame, as the engine runs them with segmentation off."""
+    from .adapters.recording import iter_frames, load_recording
+    from .core.engine import Engine, EngineConfig
+    from .core.types import Frame, SelectTarget
+    from .demo import target_roi
+    from .replay import DEFAULT_LOOKAHEAD_US, merged_events
+
+    rec = load_recording(recording)
+    engine = Engine(rec.camera, EngineConfig(segment=False, refine=False))
+    engine.feed(SelectTarget(target_roi(recording), frame_index=0))
+    ms: list[float] = []
+    for ev in merged_events(rec.telemetry.events, iter_frames(rec), lookahead_us=DEFAULT_LOOKAHEAD_US):
+        start = time.perf_counter()
+        engine.feed(ev)
+        if isinstance(ev, Frame):
+            ms.append((time.perf_counter() - start) * 1e3)
+    out = _stats(ms[1:])
+    out["budget_ms"] = 1e3 / rec.camera.fps
+    out["budget_ratio"] = out["median_ms"] / out["budget_ms"]
+    return out
+
+
+def run(args) -> int:
+    import cv2
+
+    from .sim import SimConfig, generate
+
+    cv2.setNumThreads(1)
+    report: dict = {}
+    with tempfile.TemporaryDirectory(prefix="teletrack-bench-") as tmp:
+        rec = Path(tmp) / "flight-752"
+        generate(rec, SimConfig(scenario="hover-yaw", rig="752x480", seconds=args.seconds, seed=7))
+        report["tracking_752x480"] = bench_tracking(rec)
+        if not args.no_segment:
+            from .baselines import measure_segmentation
+
+            for rig in ("512x512", "752x480"):
+                seg_rec = Path(tmp) / f"flight-seg-{rig}"
+                generate(seg_rec, SimConfig(scenario="transit", rig=rig, seconds=args.seconds, seed=8))
+                report[f"segmentation_{rig}"] = measure_segmentation(seg_rec)
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    t = report["tracking_752x480"]
+    print(f"sync + ego + tracker @752x480, one core: median {t['median_ms']:.2f} ms, "
+          f"p95 {t['p95_ms']:.2f} ms over {t['frames']} frames; budget {t['budget_ms']:.1f} ms "
+          f"(median = {t['budget_ratio']:.2f} x budget)")
+    for key, seg in report.items():
+        if key.startswith("segmentation_"):
+            print(f"{key}: " + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
+                                         for k, v in seg.items()))
+    return 0

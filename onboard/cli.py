@@ -1,0 +1,118 @@
+"""`onboard run | check-config | replay | eval | sim | demo | bench`.
+
+Each feature module registers its own verb (``add_parser(subparsers)``); this module only builds
+the parser and turns a :class:`~onboard.errors.UserError` into one clear line and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .errors import UserError
+
+
+def _replay_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "replay", help="run the pipeline over a recording folder or a flight MCAP",
+        description="Replay an external recording (DESIGN.md layout) or an onboard MCAP log.",
+    )
+    p.add_argument("recording", type=Path, help="recording folder or FLIGHT.mcap")
+    p.add_argument("--roi", help="target box X,Y,W,H in pixels of --roi-frame")
+    p.add_argument("--roi-frame", type=int, default=0, help="frame index the ROI refers to (default 0)")
+    p.add_argument("--ego", choices=("similarity", "attitude"), default="attitude",
+                   help="ego-motion model: the thesis's similarity or the full-attitude homography")
+    p.add_argument("--no-correction", action="store_true",
+                   help="baseline: same tracker, search window not corrected by the ego-motion")
+    p.add_argument("--attitude", choices=("slerp", "latest"), default="slerp",
+                   help="attitude at the frame time: interpolated or the latest sample (thesis)")
+    p.add_argument("--position", choices=("auto", "fused", "gps"), default="auto",
+                   help="position source (auto: fused estimate, raw GPS as fallback)")
+    p.add_argument("--smooth", action="store_true", help="RTS-smooth the position (post-flight)")
+    seg = p.add_mutually_exclusive_group()
+    seg.add_argument("--segment", dest="segment", action="store_true", default=True,
+                     help="run the background model (default)")
+    seg.add_argument("--no-segment", dest="segment", action="store_false",
+                     help="skip the background model and its refinement")
+    p.add_argument("--no-refine", action="store_true", help="telemetry-only ego-motion (no DFT)")
+    p.add_argument("--masks", type=Path, help="write foreground masks as DIR/NNNNNN.png")
+    p.add_argument("--out", type=Path, required=True, help="results.jsonl to write")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run_replay)
+
+
+def engine_config_from_args(args):
+    from .core.engine import EngineConfig
+    from .core.sync import SyncConfig
+
+    return EngineConfig(
+        ego_mode=args.ego,
+        correction=not args.no_correction,
+        segment=args.segment,
+        refine=not args.no_refine,
+        sync=SyncConfig(attitude=args.attitude, position_source=args.position, smooth=args.smooth),
+    )
+
+
+def _run_replay(args) -> int:
+    from .replay import ReplayOptions, parse_roi, replay_recording, write_mask, write_results
+
+    options = ReplayOptions(
+        roi=parse_roi(args.roi) if args.roi else None,
+        roi_frame=args.roi_frame,
+        engine=engine_config_from_args(args),
+    )
+    on_result = None
+    if args.masks is not None:
+        args.masks.mkdir(parents=True, exist_ok=True)
+        on_result = lambda r: write_mask(args.masks, r)  # noqa: E731
+    progress = not args.no_progress and sys.stderr.isatty()
+    if args.recording.suffix == ".mcap":
+        from .adapters.mcap_replay import replay_mcap_file
+
+        results = replay_mcap_file(args.recording, options, on_result=on_result, progress=progress)
+    else:
+        if not args.recording.is_dir():
+            raise UserError(f"recording {args.recording} is not a folder (nor a .mcap file)")
+        results = replay_recording(args.recording, options, on_result=on_result, progress=progress)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    write_results(args.out, results)
+    degraded = sum(1 for r in results if r.status != "ok")
+    print(f"{len(results)} frames -> {args.out} ({degraded} degraded)")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="onboard",
+        description="teletrack on-board processing: telemetry-corrected tracking and segmentation",
+    )
+    sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
+    from . import bench, demo, evaluate, service_cli
+    from .sim import cli as sim_cli
+
+    service_cli.add_parser(sub)
+    _replay_parser(sub)
+    evaluate.add_parser(sub)
+    sim_cli.add_parser(sub)
+    demo.add_parser(sub)
+    bench.add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except UserError as exc:
+        print(f"onboard: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("onboard: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

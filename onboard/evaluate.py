@@ -1,0 +1,206 @@
+"""`onboard eval`: the thesis's figures (Tables 4.1, 4.2; Sec. 2.4.1.8) against ground truth.
+
+* Perfect-tracker window (Table 4.1): the ground-truth box of frame t-1 gives a search window twice
+  its size; the window is carried to frame t by the *system's* ego-motion (the results'
+  ``prev_from_cur``) and compared with frame t's ground truth: overlap J (eq. 4.14) with the window
+  the ground truth implies, containment C (eq. 4.15) of the ground-truth box.  The same without
+  correction (the window stays put) is reported beside it.
+* Tracker (Table 4.2): overlap O_k (eq. 2.1) of the tracked box with the ground truth and PASCAL
+  (eq. 2.2, O_k > 0.5), over the frames from the target's selection on where it is visible; the
+  Δ-factor is PASCAL over the baseline's PASCAL.
+* Ego reprojection error: per frame, the mean distance in pixels between a grid of current-frame
+  pixels mapped by the estimated and by the true ``prev_from_cur``; median and p95 over frames.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .core.geometry import apply_homography
+from .core.types import Box, CameraModel
+from .core.window import containment, correct_box, overlap, search_window
+from .errors import UserError
+from .replay import read_results
+
+
+@dataclass(frozen=True, slots=True)
+class GroundTruth:
+    boxes: dict[int, Box]  # target (id 0) per frame where visible
+    ego: dict[int, np.ndarray]
+    frames: int
+
+
+def load_ground_truth(recording: Path, *, target_id: int = 0) -> GroundTruth:
+    gt = recording / "gt"
+    path = gt / "boxes.csv"
+    if not path.is_file():
+        raise UserError(f"{recording} has no ground truth ({path} is missing)")
+    boxes: dict[int, Box] = {}
+    frames = 0
+    with open(path, newline="") as fh:
+        reader = csv.DictReader(fh)
+        need = {"frame", "id", "x", "y", "w", "h", "visible"}
+        if not need <= set(reader.fieldnames or ()):
+            raise UserError(f"{path}: header must be frame,id,x,y,w,h,visible")
+        for row in reader:
+            k = int(row["frame"])
+            frames = max(frames, k + 1)
+            if int(row["id"]) == target_id and int(row["visible"]):
+                boxes[k] = Box(float(row["x"]), float(row["y"]), float(row["w"]), float(row["h"]))
+    ego: dict[int, np.ndarray] = {}
+    ego_path = gt / "ego.csv"
+    if ego_path.is_file():
+        with open(ego_path, newline="") as fh:
+            for row in csv.DictReader(fh):
+                ego[int(row["frame"])] = np.array([float(row[f"h{i}"]) for i in range(9)]).reshape(3, 3)
+    return GroundTruth(boxes, ego, frames)
+
+
+def _box(v) -> Box | None:
+    return None if v is None else Box(*map(float, v))
+
+
+def ego_errors_px(results: list[dict], gt: GroundTruth, camera: CameraModel) -> list[float]:
+    xs = np.linspace(0, camera.width_px - 1, 9)
+    ys = np.linspace(0, camera.height_px - 1, 7)
+    grid = np.array([(x, y) for y in ys for x in xs])
+    errs = []
+    for r in results:
+        k = r["frame"]
+        if r.get("prev_from_cur") is None or k not in gt.ego:
+            continue
+        est = np.array(r["prev_from_cur"], dtype=float).reshape(3, 3)
+        d = apply_homography(est, grid) - apply_homography(gt.ego[k], grid)
+        errs.append(float(np.mean(np.hypot(d[:, 0], d[:, 1]))))
+    return errs
+
+
+def window_figures(results: list[dict], gt: GroundTruth) -> dict:
+    by_frame = {r["frame"]: r for r in results}
+    j_c, c_c, j_u, c_u = [], [], [], []
+    for k, box in gt.boxes.items():
+        prev = gt.boxes.get(k - 1)
+        r = by_frame.get(k)
+        if prev is None or r is None:
+            continue
+        window_prev = search_window(prev)
+        window_truth = search_window(box)
+        ego = r.get("prev_from_cur")
+        corrected = window_prev if ego is None else correct_box(
+            window_prev, np.array(ego, dtype=float).reshape(3, 3)).box
+        j_c.append(overlap(corrected, window_truth))
+        c_c.append(containment(box, corrected))
+        j_u.append(overlap(window_prev, window_truth))
+        c_u.append(containment(box, window_prev))
+    return {
+        "frames": len(j_c),
+        "J": _mean(j_c), "C": _mean(c_c), "C_min": min(c_c) if c_c else None,
+        "J_uncorrected": _mean(j_u), "C_uncorrected": _mean(c_u),
+    }
+
+
+def tracker_figures(results: list[dict], gt: GroundTruth) -> dict:
+    started = [r["frame"] for r in results if r.get("track") is not None]
+    if not started:
+        return {"frames": 0, "overlap": None, "pascal": None}
+    first = min(started)
+    overlaps = []
+    for r in results:
+        k = r["frame"]
+        if k < first or k not in gt.boxes:
+            continue
+        track = _box(r.get("track"))
+        overlaps.append(0.0 if track is None else overlap(track, gt.boxes[k]))
+    arr = np.array(overlaps)
+    return {
+        "frames": len(overlaps),
+        "overlap": float(arr.mean()) if len(arr) else None,
+        "overlap_sd": float(arr.std()) if len(arr) else None,
+        "pascal": float((arr > 0.5).mean()) if len(arr) else None,
+    }
+
+
+def _mean(v: list[float]) -> float | None:
+    return float(np.mean(v)) if v else None
+
+
+def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = None) -> dict:
+    from .adapters.recording import load_camera_toml
+
+    gt = load_ground_truth(recording)
+    camera = load_camera_toml(recording / "camera.toml")
+    results = read_results(results_path)
+    errs = ego_errors_px(results, gt, camera)
+    degraded = sum(1 for r in results if r.get("status") != "ok")
+    report = {
+        "recording": str(recording),
+        "frames": len(results),
+        "degraded_frames": degraded,
+        "ego_px": {
+            "frames": len(errs),
+            "median": float(np.median(errs)) if errs else None,
+            "p95": float(np.percentile(errs, 95)) if errs else None,
+        },
+        "window": window_figures(results, gt),
+        "tracker": tracker_figures(results, gt),
+    }
+    if baseline_path is not None:
+        base = tracker_figures(read_results(baseline_path), gt)
+        report["baseline_tracker"] = base
+        p, b = report["tracker"]["pascal"], base["pascal"]
+        report["delta"] = None if p is None or not b else p / b
+    return report
+
+
+def format_report(report: dict) -> str:
+    def f(v, pct=False):
+        if v is None:
+            return "—"
+        return f"{100 * v:.1f} %" if pct else f"{v:.3f}"
+
+    lines = [f"recording {report['recording']}: {report['frames']} frames "
+             f"({report['degraded_frames']} degraded)"]
+    e = report["ego_px"]
+    lines.append(f"  ego reprojection error   median {f(e['median'])} px   p95 {f(e['p95'])} px   "
+                 f"({e['frames']} frames)")
+    w = report["window"]
+    lines.append(f"  perfect-tracker window   J {f(w['J'], True)}   C {f(w['C'], True)}   "
+                 f"(uncorrected: J {f(w['J_uncorrected'], True)}   C {f(w['C_uncorrected'], True)})")
+    t = report["tracker"]
+    lines.append(f"  tracker                  overlap {f(t['overlap'], True)}   "
+                 f"PASCAL {f(t['pascal'], True)}   ({t['frames']} frames)")
+    if "baseline_tracker" in report:
+        b = report["baseline_tracker"]
+        lines.append(f"  baseline                 overlap {f(b['overlap'], True)}   "
+                     f"PASCAL {f(b['pascal'], True)}   Δ {f(report['delta'])}")
+    return "\n".join(lines)
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("eval", help="figures of a results file against a recording's ground truth")
+    p.add_argument("recording", type=Path)
+    p.add_argument("results", type=Path)
+    p.add_argument("--baseline", type=Path, help="results of the baseline (e.g. --no-correction)")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    p.set_defaults(func=_run)
+
+
+def _run(args) -> int:
+    report = evaluate(args.recording, args.results, args.baseline)
+    if args.json:
+        print(json.dumps(report, indent=2, allow_nan=False, default=_json_default))
+    else:
+        print(format_report(report))
+    return 0
+
+
+def _json_default(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return asdict(v) if hasattr(v, "__dataclass_fields__") else str(v)

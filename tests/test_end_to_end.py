@@ -1,0 +1,84 @@
+"""A short synthetic flight through replay and eval, with asserted figures (issue 2 done-when)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from onboard.core.engine import EngineConfig
+from onboard.demo import target_roi
+from onboard.evaluate import evaluate
+from onboard.replay import ReplayOptions, replay_recording, write_results
+from onboard.sim import SimConfig, generate
+
+
+@pytest.fixture(scope="module")
+def hover_yaw(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("flights") / "hover-yaw"
+    generate(out, SimConfig(scenario="hover-yaw", seconds=4.0, seed=11))
+    return out
+
+
+def run(recording: Path, out: Path, **engine) -> dict:
+    options = ReplayOptions(roi=target_roi(recording), roi_frame=0,
+                            engine=EngineConfig(**engine))
+    results = replay_recording(recording, options)
+    write_results(out, results)
+    return [r.to_json_dict() for r in results]
+
+
+def test_hover_yaw_corrected_beats_baseline(hover_yaw, tmp_path):
+    res = run(hover_yaw, tmp_path / "corr.jsonl")
+    run(hover_yaw, tmp_path / "base.jsonl", correction=False)
+    assert len(res) == len(list((hover_yaw / "frames.csv").read_text().splitlines())) - 1
+    assert [r["frame"] for r in res] == list(range(len(res)))
+    report = evaluate(hover_yaw, tmp_path / "corr.jsonl", tmp_path / "base.jsonl")
+    assert report["ego_px"]["median"] <= 1.5
+    assert report["ego_px"]["p95"] <= 4.0
+    assert report["window"]["C"] >= 0.995
+    assert report["window"]["C"] >= report["window"]["C_uncorrected"]
+    assert report["tracker"]["pascal"] >= 0.8
+    assert report["delta"] >= 1.5
+
+
+def test_telemetry_only_ego_motion(hover_yaw, tmp_path):
+    """Without the image refinement the ego-motion is telemetry alone: still within a few pixels."""
+    run(hover_yaw, tmp_path / "tel.jsonl", segment=False)
+    report = evaluate(hover_yaw, tmp_path / "tel.jsonl")
+    assert report["ego_px"]["median"] <= 2.5
+    assert report["ego_px"]["p95"] <= 5.0
+    assert report["window"]["C"] >= 0.99
+
+
+def test_results_follow_the_schema(hover_yaw, tmp_path):
+    res = run(hover_yaw, tmp_path / "r.jsonl", segment=False)
+    keys = {"frame", "t_us", "prev_from_cur", "track", "score", "window", "objects", "ms", "status"}
+    for r in res:
+        assert set(r) == keys
+        assert r["prev_from_cur"] is None or len(r["prev_from_cur"]) == 9
+        assert isinstance(r["status"], str)
+    # every line of the file is one JSON object, in frame order
+    lines = (tmp_path / "r.jsonl").read_text().splitlines()
+    assert [json.loads(l)["frame"] for l in lines] == [r["frame"] for r in res]
+
+
+def test_replay_is_deterministic(hover_yaw, tmp_path):
+    a = run(hover_yaw, tmp_path / "a.jsonl")
+    b = run(hover_yaw, tmp_path / "b.jsonl")
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "ms"} for r in rows]  # noqa: E731
+    assert strip(a) == strip(b)
+
+
+def test_cli_replay_and_eval(hover_yaw, tmp_path):
+    roi = ",".join(str(v) for v in target_roi(hover_yaw).as_list())
+    out = tmp_path / "cli.jsonl"
+    cmd = [sys.executable, "-m", "onboard.cli", "replay", str(hover_yaw), "--roi", roi,
+           "--no-segment", "--out", str(out)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    done = subprocess.run([sys.executable, "-m", "onboard.cli", "eval", str(hover_yaw), str(out),
+                           "--json"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout)["tracker"]["frames"] > 0
