@@ -190,20 +190,15 @@ class CommandSender:
     # ---------------------------------------------------------------------------- decoding
 
     def parse(self, data: bytes) -> list[Any]:
-        """Decode one datagram; packets with a bad CRC or signature are counted and dropped."""
+        """Decode one datagram; garbage and packets with a bad CRC or signature are counted in
+        `rejected` and dropped (robust parsing: the codec resynchronises on the next start byte)."""
         out: list[Any] = []
-        chunk: bytes = bytes(data)
-        for _ in range(len(data) + 1):
-            try:
-                msgs = self.mav.parse_buffer(chunk)
-            except mavlink.MAVError:
+        for m in self.mav.parse_buffer(bytes(data)) or []:
+            if m.get_type() == "BAD_DATA":
                 self.rejected += 1
-                chunk = b""
-                continue
-            if msgs:
-                out.extend(msgs)
-            break
-        return [m for m in out if m.get_type() != "BAD_DATA"]
+            else:
+                out.append(m)
+        return out
 
     def on_message(self, msg: Any) -> AckResult | None:
         """Feed a decoded message; a COMMAND_ACK from the camera resolves the waiting command."""

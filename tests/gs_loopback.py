@@ -116,10 +116,14 @@ class LoopbackOnboard:
         self.results: list = []
         self.select_frames: list[int] = []
         self.paused = False  # True: stop sending downlink datagrams (link-loss tests)
+        self.hold = False  # True: the flight waits before its next frame (the operator's frozen
+        #                    frame); the last result and preview are re-sent so the link stays up
         self.mav_transport = None
         self.mav_port = 0
         self.peer = None
         self._pending: list = []
+        self._last_result = None
+        self.last_frame: int | None = None
         self._executor = ThreadPoolExecutor(max_workers=1)
         self._udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.done = asyncio.Event()
@@ -187,6 +191,10 @@ class LoopbackOnboard:
                 if not isinstance(ev, Frame):
                     self.engine.feed(ev)
                     continue
+                while self.hold:
+                    if self._last_result is not None:  # fresh sequence numbers: not duplicates
+                        self._send([self.encoder.result(self._last_result)])
+                    await asyncio.sleep(0.2)
                 tick = time.monotonic()
                 commands, self._pending = self._pending, []
                 for c in commands:
@@ -198,8 +206,9 @@ class LoopbackOnboard:
                 self.component.on_result(result)
                 ok, jpeg = cv2.imencode(".jpg", ev.image, [cv2.IMWRITE_JPEG_QUALITY, self.preview_quality])
                 latency_ms = (time.monotonic() - tick) * 1e3
-                self._send([self.encoder.result(result_message(result, latency_ms=latency_ms,
-                                                               lat_deg=47.4, lon_deg=8.5))])
+                self.last_frame = ev.index
+                self._last_result = result_message(result, latency_ms=latency_ms, lat_deg=47.4, lon_deg=8.5)
+                self._send([self.encoder.result(self._last_result)])
                 self._send(self.encoder.preview(PreviewMessage(ev.index, ev.t_us, jpeg.tobytes())))
                 if tick - last_status > 0.5:
                     last_status = tick

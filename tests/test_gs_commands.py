@@ -1,0 +1,204 @@
+"""Commands from the page to the vehicle: server-side validation, MAVLink 2 signing, COMMAND_ACK.
+
+The vehicle side is the real sans-I/O CameraComponent behind a UDP socket on 127.0.0.1
+(tests/gs_loopback.py)."""
+
+from __future__ import annotations
+
+import asyncio
+import http.client
+import json
+import math
+import time
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from groundstation.cli import open_live_station
+from groundstation.commands import (CommandError, CommandSender, parse_key, read_key_file,
+                                    validate_point, validate_rectangle)
+from gs_loopback import LoopbackOnboard, StationThread
+from onboard.core.types import CameraModel, SelectTarget, StopTracking
+
+KEY = bytes(range(32))
+TRACKING_COMMANDS = (mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, mavlink.MAV_CMD_CAMERA_TRACK_POINT,
+                     mavlink.MAV_CMD_CAMERA_STOP_TRACKING)
+
+
+def _tracking_acks(onboard) -> list:
+    return [a for a in onboard.acks_out if a[0] in TRACKING_COMMANDS]
+CAMERA = CameraModel(width_px=752, height_px=480, fx_px=584.0, fy_px=584.0, cx_px=375.5, cy_px=239.5)
+
+
+# ------------------------------------------------------------------------------------ pure
+
+
+@pytest.mark.parametrize("args, why", [
+    ((0.1, 0.1, 0.1, 0.3), "empty"),
+    ((0.1, 0.2, 0.3, 0.2), "empty"),
+    ((float("nan"), 0.1, 0.2, 0.2), "finite"),
+    ((0.1, float("inf"), 0.2, 0.2), "finite"),
+    ((-0.01, 0.1, 0.2, 0.2), "inside 0..1"),
+    ((0.1, 0.1, 1.2, 0.2), "inside 0..1"),
+    (("0.1", 0.1, 0.2, 0.2), "number"),
+    ((None, 0.1, 0.2, 0.2), "number"),
+    ((True, 0.1, 0.2, 0.2), "number"),
+])
+def test_rectangle_validation_refuses(args, why):
+    with pytest.raises(CommandError, match=why):
+        validate_rectangle(*args)
+
+
+def test_rectangle_corners_are_ordered_and_point_checked():
+    assert validate_rectangle(0.6, 0.7, 0.4, 0.2) == (0.4, 0.2, 0.6, 0.7)
+    assert validate_point(0.5, 0.25, 0.02) == (0.5, 0.25, 0.02)
+    with pytest.raises(CommandError, match="inside 0..1"):
+        validate_point(0.5, 1.5)
+
+
+def test_keys():
+    assert parse_key(KEY.hex()) == KEY
+    assert read_key_file((KEY.hex() + "\n").encode()) == KEY
+    assert read_key_file(KEY) == KEY
+    with pytest.raises(CommandError, match="64 hex"):
+        parse_key("abc")
+    with pytest.raises(CommandError, match="32 bytes"):
+        parse_key("00" * 16)
+
+
+def test_signed_command_carries_a_valid_signature():
+    sender = CommandSender(target_system=3, key=KEY, initial_timestamp=1000, link_id=4)
+    data = sender.command_long(mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, (0.1, 0.2, 0.3, 0.4))
+    assert data[0] == 0xFD and data[2] & mavlink.MAVLINK_IFLAG_SIGNED
+    good = mavlink.MAVLink(None)
+    good.signing.secret_key = KEY
+    msg = good.parse_buffer(data)[0]
+    assert (msg.command, msg.target_system, msg.target_component) == (
+        mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, 3, 100)
+    assert (msg.param1, msg.param2, msg.param3, msg.param4) == pytest.approx((0.1, 0.2, 0.3, 0.4))
+    wrong = mavlink.MAVLink(None)
+    wrong.signing.secret_key = bytes(32)
+    with pytest.raises(mavlink.MAVError, match="signature"):
+        wrong.parse_buffer(data)
+
+
+def test_unsigned_reply_is_rejected_when_signing():
+    sender = CommandSender(target_system=1, key=KEY, initial_timestamp=1000)
+    plain = mavlink.MAVLink(None, srcSystem=1, srcComponent=100)
+    ack = mavlink.MAVLink_command_ack_message(mavlink.MAV_CMD_CAMERA_STOP_TRACKING, 0, 0, 0, 0, 0)
+    assert sender.parse(ack.pack(plain)) == []
+    assert sender.rejected == 1
+
+
+# ------------------------------------------------------------------------------------ over UDP
+
+
+def _post(port: int, path: str, body, content_type: str = "application/json"):
+    c = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    try:
+        data = body if isinstance(body, bytes) else json.dumps(body).encode()
+        c.request("POST", path, body=data, headers={"Content-Type": content_type})
+        r = c.getresponse()
+        return r.status, json.loads(r.read() or b"{}")
+    finally:
+        c.close()
+
+
+def _state(port: int) -> dict:
+    c = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+    try:
+        c.request("GET", "/api/state")
+        return json.loads(c.getresponse().read())
+    finally:
+        c.close()
+
+
+@pytest.fixture
+def link():
+    """Ground station (signed) + the onboard camera component responder."""
+    loop = StationThread()
+    objs = {}
+
+    async def up(ground_key, onboard_key):
+        onboard = LoopbackOnboard([], CAMERA, ground_port=9, key=onboard_key)
+        await onboard.open()
+        duties = asyncio.create_task(onboard._duties())
+        st = await open_live_station(listen=("127.0.0.1", 0), http=("127.0.0.1", 0),
+                                     vehicle=f"udpout:127.0.0.1:{onboard.mav_port}", key=ground_key)
+        st.sender.ack_timeout_s = 0.3
+        objs.update(onboard=onboard, st=st, duties=duties)
+        return onboard, st
+
+    try:
+        yield lambda ground_key=KEY, onboard_key=KEY: loop.call(up(ground_key, onboard_key))
+    finally:
+        async def down():
+            objs["duties"].cancel()
+            await objs["st"].close()
+            objs["onboard"].close()
+        if objs:
+            loop.call(down())
+        loop.stop()
+
+
+def test_rectangle_point_stop_are_acked_signed(link):
+    onboard, st = link()
+    port = st.server.port
+    status, r = _post(port, "/api/track/rectangle", {"x1": 0.5, "y1": 0.5, "x2": 0.55, "y2": 0.56})
+    assert status == 200 and r["result"] == "accepted" and r["accepted"]
+    cmd = onboard._pending[-1]
+    assert isinstance(cmd, SelectTarget)
+    # normalised edges -> pixel-centre box (camera_component: x_px = x_norm * W - 0.5)
+    assert (cmd.box.x_px, cmd.box.y_px) == pytest.approx((0.5 * 752 - 0.5, 0.5 * 480 - 0.5))
+    assert (cmd.box.w_px, cmd.box.h_px) == pytest.approx((0.05 * 752, 0.06 * 480))
+    status, r = _post(port, "/api/track/point", {"x": 0.3, "y": 0.4, "radius": 0.02})
+    assert status == 200 and r["result"] == "accepted"
+    status, r = _post(port, "/api/stop", {})
+    assert status == 200 and r["result"] == "accepted"
+    assert isinstance(onboard._pending[-1], StopTracking)
+    # too large for the tracker: the component answers DENIED and the page is told so
+    status, r = _post(port, "/api/track/rectangle", {"x1": 0.0, "y1": 0.0, "x2": 0.9, "y2": 0.9})
+    assert status == 200 and r["result"] == "denied"
+    assert onboard.rejected == 0 and onboard.mav.signing.goodsig_count >= 4
+    assert st.sender.mav.signing.goodsig_count >= 4  # the acks came back signed too
+    # the link also learned the camera's size and streams its tracking status
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline:
+        s = _state(port)
+        if s["image_size"] and s["camera_tracking"]:
+            break
+        time.sleep(0.05)
+    assert s["image_size"] == [752, 480]
+    assert s["camera_tracking"]["status"] == "idle"
+    assert s["command"]["name"] == "track_rectangle" and s["command"]["result"] == "denied"
+    assert s["commands"] == {"enabled": True, "signing": True}
+
+
+def test_wrong_key_times_out_and_nothing_reaches_the_engine(link):
+    onboard, st = link(ground_key=bytes(32))
+    status, r = _post(st.server.port, "/api/track/rectangle", {"x1": 0.5, "y1": 0.5, "x2": 0.55, "y2": 0.56})
+    assert status == 200 and r["result"] == "timeout" and r["attempts"] == 3
+    assert onboard._pending == [] and onboard.rejected >= 3
+
+
+@pytest.mark.parametrize("path, body, status, why", [
+    ("/api/track/rectangle", {"x1": 0.1, "y1": 0.1, "x2": 0.1, "y2": 0.3}, 400, "empty"),
+    ("/api/track/rectangle", b'{"x1": NaN, "y1": 0.1, "x2": 0.2, "y2": 0.3}', 400, "finite"),
+    ("/api/track/rectangle", b'{"x1": 1e999, "y1": 0.1, "x2": 0.2, "y2": 0.3}', 400, "finite"),
+    ("/api/track/rectangle", {"x1": 0.1, "y1": 0.1, "x2": 1.5, "y2": 0.3}, 400, "inside 0..1"),
+    ("/api/track/rectangle", {"x1": 0.1, "y1": 0.1}, 400, "number"),
+    ("/api/track/rectangle", [0.1, 0.1, 0.2, 0.2], 400, "object"),
+    ("/api/track/point", {"x": -1, "y": 0.5}, 400, "inside 0..1"),
+    ("/api/track/rectangle", b"not json", 400, "JSON"),
+])
+def test_page_commands_are_validated_server_side(link, path, body, status, why):
+    onboard, st = link()
+    got, r = _post(st.server.port, path, body)
+    assert got == status and why in r["error"]
+    assert onboard._pending == [] and _tracking_acks(onboard) == []
+
+
+def test_commands_need_json_content_type(link):
+    onboard, st = link()
+    got, r = _post(st.server.port, "/api/stop", b"{}", content_type="application/x-www-form-urlencoded")
+    assert got == 415 and _tracking_acks(onboard) == []

@@ -1,0 +1,132 @@
+"""The ground-station web server: binding rules, token, Host check, static files, limits, CLI errors."""
+
+from __future__ import annotations
+
+import http.client
+import json
+import subprocess
+import sys
+
+import pytest
+
+from groundstation.cli import main, open_live_station
+from groundstation.web import BindError, check_bind
+from gs_loopback import StationThread
+from onboard.errors import UserError
+
+
+def test_bind_rules():
+    check_bind("127.0.0.1", None)
+    check_bind("::1", None)
+    check_bind("localhost", None)
+    for host in ("0.0.0.0", "192.168.1.5", "::"):
+        with pytest.raises(BindError, match="without --token"):
+            check_bind(host, None)
+    with pytest.raises(BindError, match="at least 8"):
+        check_bind("0.0.0.0", "short")
+    check_bind("0.0.0.0", "long-enough-token")
+
+
+def test_cli_refuses_open_bind_without_token_and_bad_input(capsys):
+    assert main(["run", "--http", "0.0.0.0:8080", "--listen", "127.0.0.1:0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "without --token" in err[0] and err[0].startswith("groundstation: error:")
+    for argv, why in ([["run", "--listen", "127.0.0.1:x"], "--listen"],
+                      [["run", "--vehicle", "udpout:nohost", "--http", "127.0.0.1:0", "--listen", "127.0.0.1:0"], "--vehicle"],
+                      [["run", "--signing-key", "zz", "--vehicle", "udpout:127.0.0.1:9"], "hex"],
+                      [["run", "--signing-key", "00" * 32, "--signing-key-file", "k"], "not allowed"],
+                      [["run", "--image-size", "big"], "WxH"],
+                      [["review", "/nonexistent/flight.mcap"], "no such MCAP"],
+                      [["fly"], "invalid choice"]):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and why in err[0], (argv, err)
+
+
+def test_console_script_prints_no_traceback():
+    p = subprocess.run([sys.executable, "-m", "groundstation.cli", "run", "--http", "10.0.0.1:80"],
+                       capture_output=True, text=True, timeout=30)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert p.stderr.strip().startswith("groundstation: error: --http: refusing")
+
+
+@pytest.fixture
+def server():
+    loop = StationThread()
+    st = loop.call(open_live_station(listen=("127.0.0.1", 0), http=("127.0.0.1", 0), token="s3cret-token"))
+    try:
+        yield st
+    finally:
+        loop.call(st.close())
+        loop.stop()
+
+
+def _request(port, method, path, *, headers=None, body=None):
+    c = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+    try:
+        c.request(method, path, body=body, headers=headers or {})
+        r = c.getresponse()
+        return r.status, r.read(), dict(r.getheaders())
+    finally:
+        c.close()
+
+
+def test_token_is_required_when_configured(server):
+    port = server.server.port
+    assert _request(port, "GET", "/api/state")[0] == 401
+    assert _request(port, "GET", "/api/state?token=wrong")[0] == 401
+    status, body, _ = _request(port, "GET", "/api/state?token=s3cret-token")
+    assert status == 200 and json.loads(body)["mode"] == "live"
+    assert _request(port, "GET", "/api/state", headers={"Authorization": "Bearer s3cret-token"})[0] == 200
+    assert _request(port, "POST", "/api/stop", headers={"Content-Type": "application/json"}, body=b"{}")[0] == 401
+    assert server.server.url.endswith("/?token=s3cret-token")
+
+
+def test_host_header_static_files_and_limits(server):
+    port = server.server.port
+    auth = {"X-Token": "s3cret-token"}
+    status, body, headers = _request(port, "GET", "/")
+    assert status == 200 and b"<canvas id=\"preview\"" in body
+    assert "default-src 'self'" in headers["Content-Security-Policy"]
+    assert _request(port, "GET", "/static/app.js")[0] == 200
+    assert _request(port, "GET", "/static/style.css")[0] == 200
+    for bad in ("/static/../web.py", "/static/%2e%2e/web.py", "/static/.hidden.js", "/web.py", "/static/nope.js"):
+        assert _request(port, "GET", bad)[0] == 404, bad
+    # DNS rebinding: a foreign Host on a loopback bind is refused
+    assert _request(port, "GET", "/api/state", headers={"Host": "evil.example:8080", **auth})[0] == 421
+    assert _request(port, "GET", "/api/state", headers={"Host": f"localhost:{port}", **auth})[0] == 200
+    # no vehicle link: commands are validated, then refused with a reason
+    status, body, _ = _request(port, "POST", "/api/track/rectangle",
+                               headers={"Content-Type": "application/json", **auth},
+                               body=json.dumps({"x1": 0.1, "y1": 0.1, "x2": 0.2, "y2": 0.2}))
+    assert status == 503 and "--vehicle" in json.loads(body)["error"]
+    status, body, _ = _request(port, "POST", "/api/track/rectangle",
+                               headers={"Content-Type": "application/json", **auth}, body=b"x" * 20000)
+    assert status == 413
+    assert _request(port, "GET", "/api/track/rectangle", headers=auth)[0] == 405
+    assert _request(port, "GET", "/api/preview.jpg", headers=auth)[0] == 404
+    assert _request(port, "GET", "/api/nothing", headers=auth)[0] == 404
+
+
+def test_server_survives_malformed_requests(server):
+    import socket
+
+    port = server.server.port
+    for raw in (b"GARBAGE\r\n\r\n", b"GET / HTTP/2\r\n\r\n", b"GET / HTTP/1.1\r\nbad header\r\n\r\n",
+                b"POST /api/stop HTTP/1.1\r\nContent-Length: -5\r\n\r\n", b"\xff\xfe\r\n\r\n"):
+        with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
+            s.sendall(raw)
+            reply = s.recv(4096)
+            assert reply.startswith(b"HTTP/1.1 4"), (raw, reply[:40])
+    assert _request(port, "GET", "/api/state?token=s3cret-token")[0] == 200
+
+
+def test_open_live_station_errors():
+    loop = StationThread()
+    try:
+        with pytest.raises(UserError, match="without --token"):
+            loop.call(open_live_station(listen=("127.0.0.1", 0), http=("0.0.0.0", 0)))
+        with pytest.raises(UserError, match="needs --vehicle"):
+            loop.call(open_live_station(listen=("127.0.0.1", 0), http=("127.0.0.1", 0), key=bytes(32)))
+    finally:
+        loop.stop()
