@@ -1,0 +1,182 @@
+"""Post-flight review: a real MCAP flight log (onboard.adapters.mcap_log over a short sim flight through
+the Engine) opened by the ground station and scrubbed through its HTTP endpoints, and in the browser."""
+
+from __future__ import annotations
+
+import http.client
+import json
+import shutil
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from groundstation.cli import main
+from groundstation.review import ReviewBackend, containment, load_review
+from groundstation.web import WebServer
+from gs_loopback import StationThread, load_gt_boxes, sim_events
+from onboard.adapters.mcap_log import McapLogger, frame_for_engine_and_log
+from onboard.core.engine import Engine, WorkPlan
+from onboard.core.types import Box, Frame, SelectTarget
+
+ROI_FRAME = 3
+
+
+@pytest.fixture(scope="module")
+def flight_log(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("gs_review")
+    events, camera = sim_events(folder / "sim", scenario="hover", seconds=2.0, seed=2)
+    gt = load_gt_boxes(folder / "sim", 0)
+    path = folder / "flight.mcap"
+    engine = Engine(camera)
+    jpegs: dict[int, bytes] = {}
+    results = []
+    with McapLogger(path, camera=camera) as log:
+        for ev in events:
+            if not isinstance(ev, Frame):
+                log.log_telemetry(ev)
+                engine.feed(ev)
+                continue
+            if ev.index == ROI_FRAME:
+                cmd = SelectTarget(Box(*gt[ROI_FRAME]), frame_index=ROI_FRAME)
+                log.log_command(cmd, ev.t_us)
+                engine.feed(cmd)
+            image, jpeg = frame_for_engine_and_log(ev.image)
+            frame = Frame(ev.index, ev.t_us, image)
+            plan = WorkPlan(segment=ev.index % 5 != 4)  # every fifth frame: background skipped (budget)
+            log.log_frame(frame, jpeg, plan=plan)
+            result = replace(engine.process_frame(frame, plan), ms=5.0 + ev.index)
+            log.log_result(result)
+            jpegs[ev.index] = jpeg
+            results.append(result)
+    return path, results, jpegs, camera
+
+
+def test_load_review_reads_results_images_and_plans(flight_log):
+    path, results, jpegs, camera = flight_log
+    f = load_review(path)
+    assert f.frames == [r.frame for r in results]
+    assert f.image_size == (camera.width_px, camera.height_px)
+    assert f.images == jpegs and f.complete
+    s = f.series()
+    assert s["score"][:ROI_FRAME] == [None] * ROI_FRAME
+    assert all(isinstance(v, float) for v in s["score"][ROI_FRAME:])
+    assert s["budget"] == [1 if r.frame % 5 == 4 else 0 for r in results]
+    assert s["ms"] == [5.0 + r.frame for r in results]
+    c = [v for v in s["containment"] if v is not None]
+    # (the selection frame itself has no search window yet)
+    assert len(c) >= len(results) - ROI_FRAME - 1 and all(0.0 <= v <= 1.0 for v in c)
+    assert np.median(c) > 0.9  # the window is corrected onto the target
+
+
+def test_containment():
+    assert containment([0, 0, 10, 10], [0, 0, 20, 20]) == 1.0
+    assert containment([15, 0, 10, 10], [0, 0, 20, 20]) == 0.5
+    assert containment([30, 0, 10, 10], [0, 0, 20, 20]) == 0.0
+    assert containment(None, [0, 0, 1, 1]) is None
+
+
+def test_long_flights_keep_every_kth_image_and_truncated_logs_open(flight_log, tmp_path):
+    path, results, jpegs, _ = flight_log
+    biggest = max(len(j) for j in jpegs.values())
+    f = load_review(path, max_image_bytes=biggest * 8)
+    assert f.image_stride > 1 and len(f.images) <= 8
+    assert all(k % f.image_stride == 0 for k in f.images)
+    k, jpeg = f.image_at(results[-1].frame)
+    assert k <= results[-1].frame and jpeg == jpegs[k]
+    cut = tmp_path / "cut.mcap"
+    data = path.read_bytes()
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    g = load_review(cut)
+    assert not g.complete and 0 < len(g.results) < len(results)
+    assert g.results == load_review(path).results[: len(g.results)]
+
+
+@pytest.fixture
+def review_server(flight_log):
+    loop = StationThread()
+    server = WebServer(ReviewBackend(load_review(flight_log[0])), host="127.0.0.1", port=0)
+    loop.call(server.start())
+    try:
+        yield server
+    finally:
+        loop.call(server.close())
+        loop.stop()
+
+
+def _get(port, path):
+    c = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+    try:
+        c.request("GET", path)
+        r = c.getresponse()
+        return r.status, r.read(), dict(r.getheaders())
+    finally:
+        c.close()
+
+
+def test_review_endpoints_scrub_through_the_flight(review_server, flight_log):
+    _, results, jpegs, camera = flight_log
+    port = review_server.port
+    status, body, _ = _get(port, "/api/state")
+    assert status == 200 and json.loads(body)["mode"] == "review"
+    meta = json.loads(_get(port, "/api/review/meta")[1])
+    assert meta["frames"] == len(results) and meta["image_size"] == [752, 480]
+    assert meta["series"]["frame"] == [r.frame for r in results]
+    for r in results[::4] + results[-1:]:
+        status, body, _ = _get(port, f"/api/review/frame?i={r.frame}")
+        assert status == 200
+        got = json.loads(body)
+        assert got["result"]["frame"] == r.frame
+        assert got["result"]["track"] == (None if r.track is None else r.track.as_list())
+        assert got["result"]["status"] == r.status
+        assert got["preview"]["frame"] == r.frame
+        assert got["plan"]["segment"] == (r.frame % 5 != 4)
+        status, jpeg, headers = _get(port, f"/api/review/preview.jpg?i={r.frame}")
+        assert status == 200 and jpeg == jpegs[r.frame] and headers["Content-Type"] == "image/jpeg"
+        img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+        assert img.shape[:2] == (camera.height_px, camera.width_px)
+    # beyond the end: the last frame; before the start or malformed: refused
+    assert json.loads(_get(port, "/api/review/frame?i=100000")[1])["result"]["frame"] == results[-1].frame
+    assert _get(port, "/api/review/frame?i=-1")[0] == 404
+    assert _get(port, "/api/review/frame?i=abc")[0] == 400
+    assert _get(port, "/api/track/rectangle")[0] == 404
+
+
+def test_cli_review_rejects_a_file_that_is_not_a_flight_log(tmp_path, capsys):
+    bad = tmp_path / "notes.mcap"
+    bad.write_bytes(b"not an mcap at all")
+    assert main(["review", str(bad), "--http", "127.0.0.1:0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("groundstation: error:") and "no /results" in err[0]
+
+
+def test_review_page_in_the_browser(review_server, flight_log):
+    from test_gs_browser import ARTIFACTS, BROWSER_ARGS, CHROMIUM, _playwright
+
+    sync_playwright = _playwright()
+    _, results, _, _ = flight_log
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=BROWSER_ARGS, timeout=20_000)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 800}, bypass_csp=True)
+            page.goto(f"http://127.0.0.1:{review_server.port}/", timeout=10_000)
+            page.wait_for_function("document.body.dataset.reviewFrame === '0'", timeout=5_000)
+            assert page.locator("#timeline").get_attribute("max") == str(len(results) - 1)
+            last = results[-1]
+            page.locator("#timeline").fill(str(len(results) - 1))  # scrub to the end
+            page.wait_for_function(f"document.body.dataset.reviewFrame === '{last.frame}'", timeout=5_000)
+            assert page.locator("#frame").inner_text() == str(last.frame)
+            assert page.locator("#track-box").inner_text() == ", ".join(f"{v:.0f}" for v in last.track.as_list())
+            assert page.locator("#plots").is_visible() and not page.locator("#stop").is_visible()
+            # the score plot has drawn a line (non-black pixels beyond the label)
+            lit = page.evaluate("""() => { const c = document.getElementById('plot-score');
+                const d = c.getContext('2d').getImageData(0, 20, c.width, c.height - 20).data;
+                let n = 0; for (let i = 0; i < d.length; i += 4) if (d[i + 2] > 100) n++; return n; }""")
+            assert lit > 50
+            ARTIFACTS.mkdir(exist_ok=True)
+            page.screenshot(path=str(ARTIFACTS / "gs_browser_review.png"))
+        finally:
+            browser.close()
