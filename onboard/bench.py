@@ -33,12 +33,13 @@ def bench_tracking(recording: Path) -> dict:
     from .adapters.recording import iter_frames, load_recording
     from .core.engine import Engine, EngineConfig
     from .core.types import Frame, SelectTarget
-    from .demo import target_roi
+    from .evaluate import operator_pick
     from .replay import DEFAULT_LOOKAHEAD_US, merged_events
 
     rec = load_recording(recording)
     engine = Engine(rec.camera, EngineConfig(segment=False, refine=False))
-    engine.feed(SelectTarget(target_roi(recording), frame_index=0))
+    pick_frame, pick_box = operator_pick(recording)
+    engine.feed(SelectTarget(pick_box, frame_index=pick_frame))
     ms: list[float] = []
     for ev in merged_events(rec.telemetry.events, iter_frames(rec), lookahead_us=DEFAULT_LOOKAHEAD_US):
         start = time.perf_counter()

@@ -89,7 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="teletrack on-board processing: telemetry-corrected tracking and segmentation",
     )
     sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
-    from . import bench, demo, evaluate, service_cli
+    from . import bench, demo, evaluate, realdata, service_cli
     from .sim import cli as sim_cli
 
     service_cli.add_parser(sub)
@@ -98,6 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim_cli.add_parser(sub)
     demo.add_parser(sub)
     bench.add_parser(sub)
+    realdata.add_parser(sub)
     return parser
 
 

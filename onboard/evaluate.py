@@ -62,6 +62,22 @@ def load_ground_truth(recording: Path, *, target_id: int = 0) -> GroundTruth:
     return GroundTruth(boxes, ego, frames)
 
 
+def operator_pick(recording: Path, *, margin_px: float = 2.0) -> tuple[int, Box]:
+    """(frame, box) an operator would pick: the first frame whose target box lies wholly inside the
+    image (with a margin), so a synthetic flight can be scored like a real one."""
+    from .adapters.recording import load_camera_toml
+
+    camera = load_camera_toml(recording / "camera.toml")
+    gt = load_ground_truth(recording)
+    for k in sorted(gt.boxes):
+        b = gt.boxes[k]
+        if (b.x_px >= margin_px and b.y_px >= margin_px and b.w_px >= 4 and b.h_px >= 4
+                and b.x_px + b.w_px <= camera.width_px - margin_px
+                and b.y_px + b.h_px <= camera.height_px - margin_px):
+            return k, b
+    raise UserError(f"{recording}: the target is never wholly inside the image")
+
+
 def _box(v) -> Box | None:
     return None if v is None else Box(*map(float, v))
 

@@ -8,8 +8,7 @@ from pathlib import Path
 import pytest
 
 from onboard.core.engine import EngineConfig
-from onboard.demo import target_roi
-from onboard.evaluate import evaluate
+from onboard.evaluate import evaluate, operator_pick
 from onboard.replay import ReplayOptions, replay_recording, write_results
 from onboard.sim import SimConfig, generate
 
@@ -22,7 +21,8 @@ def hover_yaw(tmp_path_factory) -> Path:
 
 
 def run(recording: Path, out: Path, **engine) -> dict:
-    options = ReplayOptions(roi=target_roi(recording), roi_frame=0,
+    frame, box = operator_pick(recording)
+    options = ReplayOptions(roi=box, roi_frame=frame,
                             engine=EngineConfig(**engine))
     results = replay_recording(recording, options)
     write_results(out, results)
@@ -72,10 +72,11 @@ def test_replay_is_deterministic(hover_yaw, tmp_path):
 
 
 def test_cli_replay_and_eval(hover_yaw, tmp_path):
-    roi = ",".join(str(v) for v in target_roi(hover_yaw).as_list())
+    frame, box = operator_pick(hover_yaw)
+    roi = ",".join(str(v) for v in box.as_list())
     out = tmp_path / "cli.jsonl"
     cmd = [sys.executable, "-m", "onboard.cli", "replay", str(hover_yaw), "--roi", roi,
-           "--no-segment", "--out", str(out)]
+           "--roi-frame", str(frame), "--no-segment", "--out", str(out)]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     done = subprocess.run([sys.executable, "-m", "onboard.cli", "eval", str(hover_yaw), str(out),

@@ -1,0 +1,101 @@
+"""Bad input to `onboard replay` gives one clear line naming the problem and exit 2, never a traceback."""
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from onboard.adapters.tlog import iter_tlog_packets, write_tlog
+from onboard.sim import SimConfig, generate
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("cli") / "flight"
+    generate(out, SimConfig(scenario="hover", seconds=1.0, seed=5, rig="512x512", n_distractors=0))
+    return out
+
+
+def replay(rec: Path, tmp_path: Path, *extra: str) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "onboard.cli", "replay", str(rec), "--out", str(tmp_path / "r.jsonl"),
+           "--no-progress", *extra]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+
+
+def broken(flight: Path, tmp_path: Path, change) -> Path:
+    rec = tmp_path / "broken"
+    shutil.copytree(flight, rec)
+    change(rec)
+    return rec
+
+
+def drop_messages(rec: Path, names: set[str]) -> None:
+    from pymavlink.dialects.v20 import common
+
+    mav = common.MAVLink(None)
+    keep = []
+    for recv_us, pkt in iter_tlog_packets(rec / "telemetry.tlog"):
+        msgs = mav.parse_buffer(pkt) or []
+        if not any(m.get_type() in names for m in msgs):
+            keep.append((recv_us, pkt))
+    write_tlog(rec / "telemetry.tlog", keep)
+
+
+def reorder_frames(rec: Path) -> None:
+    lines = (rec / "frames.csv").read_text().splitlines()
+    lines[2], lines[3] = lines[3], lines[2]
+    (rec / "frames.csv").write_text("\n".join(lines) + "\n")
+
+
+def shorten_frames(rec: Path) -> None:
+    lines = (rec / "frames.csv").read_text().splitlines()
+    (rec / "frames.csv").write_text("\n".join(lines[:-3]) + "\n")
+
+
+CASES = {
+    "missing camera.toml": (lambda r: (r / "camera.toml").unlink(), "camera.toml"),
+    "missing frames.csv": (lambda r: (r / "frames.csv").unlink(), "frames.csv"),
+    "missing telemetry": (lambda r: (r / "telemetry.tlog").unlink(), "telemetry.tlog"),
+    "missing video": (lambda r: (r / "video.avi").unlink(), "video"),
+    "unreadable video": (lambda r: (r / "video.avi").write_bytes(b"not a video" * 100), "video"),
+    "no position": (lambda r: drop_messages(r, {"GLOBAL_POSITION_INT", "GPS_RAW_INT"}), "position"),
+    "no attitude": (lambda r: drop_messages(r, {"ATTITUDE"}), "attitude"),
+    "frames out of order": (reorder_frames, "frames.csv"),
+    "frames.csv shorter than video": (shorten_frames, "frames.csv"),
+    "bad camera value": (lambda r: (r / "camera.toml").write_text(
+        (r / "camera.toml").read_text().replace("fps = ", "fps = -")), "fps"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_broken_recording_is_named(flight, tmp_path, case):
+    change, word = CASES[case]
+    done = replay(broken(flight, tmp_path, change), tmp_path)
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert "Traceback" not in done.stderr
+    lines = [l for l in done.stderr.splitlines() if l.strip()]
+    assert len(lines) == 1 and lines[0].startswith("onboard: error:"), done.stderr
+    assert word.lower() in lines[0].lower(), lines[0]
+
+
+@pytest.mark.parametrize("roi,word", [("0,0,0,0", "small"), ("500,500,20,20", "inside"),
+                                      ("-5,10,20,20", "inside"), ("nan,1,20,20", "finite"),
+                                      ("1,2,3", "X,Y,W,H"), ("10,10,400,400", "larger")])
+def test_bad_roi_is_refused(flight, tmp_path, roi, word):
+    done = replay(flight, tmp_path, f"--roi={roi}")
+    assert done.returncode == 2
+    assert "Traceback" not in done.stderr
+    assert word.lower() in done.stderr.lower(), done.stderr
+
+
+def test_roi_frame_outside_recording(flight, tmp_path):
+    done = replay(flight, tmp_path, "--roi", "10,10,20,20", "--roi-frame", "999")
+    assert done.returncode == 2 and "roi-frame" in done.stderr
+
+
+def test_good_recording_replays(flight, tmp_path):
+    done = replay(flight, tmp_path, "--roi", "200,200,20,12")
+    assert done.returncode == 0, done.stderr
+    assert len((tmp_path / "r.jsonl").read_text().splitlines()) == 8
