@@ -123,6 +123,7 @@ class LoopbackOnboard:
         self.peer = None
         self._pending: list = []
         self._last_result = None
+        self.holding = False  # the flight is waiting in `hold` (last_frame is the frozen frame)
         self.last_frame: int | None = None
         self._executor = ThreadPoolExecutor(max_workers=1)
         self._udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -192,9 +193,11 @@ class LoopbackOnboard:
                     self.engine.feed(ev)
                     continue
                 while self.hold:
+                    self.holding = True
                     if self._last_result is not None:  # fresh sequence numbers: not duplicates
                         self._send([self.encoder.result(self._last_result)])
                     await asyncio.sleep(0.2)
+                self.holding = False
                 tick = time.monotonic()
                 commands, self._pending = self._pending, []
                 for c in commands:

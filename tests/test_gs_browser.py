@@ -85,6 +85,7 @@ def test_drag_select_acked_and_tracked(flight):
                 # would draw on a moving picture; freezing makes the test's drag land on the target)
                 _wait_until(lambda: onboard.last_frame is not None and onboard.last_frame >= 4, 15, "frames")
                 onboard.hold = True
+                _wait_until(lambda: onboard.holding, 5, "the flight to hold")
                 k = onboard.last_frame
                 page.wait_for_function(f"document.getElementById('frame').textContent === '{k}'", timeout=5_000)
                 page.wait_for_function("document.getElementById('cmd-link').textContent.includes('signed')",
