@@ -1,0 +1,95 @@
+"""The pure link model: made-up times in, exact figures out (no sockets, no clock)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from groundstation.link_model import CameraTracking, LinkModel
+from groundstation.receiver import Endpoint, tracking_from, vehicle_fields
+from onboard.wire import LinkStats, ResultMessage, StatusMessage
+
+
+def _r(frame: int, status: str = "ok", track=(1.0, 2.0, 3.0, 4.0)) -> ResultMessage:
+    return ResultMessage(frame=frame, t_us=frame, prev_from_cur=None, track=track, score=float("nan"),
+                         window=None, objects=((0.0, 0.0, float("inf"), 1.0), (1.0, 1.0, 2.0, 2.0)),
+                         ms=3.0, status=status, yaw_rad=math.pi / 2)
+
+
+def test_link_lost_after_threshold_and_recovers():
+    m = LinkModel()
+    assert m.link_lost(0.0) and m.alarms(0.0)[0]["kind"] == "link"
+    m.on_message(_r(0), 10.0)
+    assert not m.link_lost(11.5) and m.alarms(11.5) == []
+    assert m.link_lost(11.51)
+    assert m.alarms(12.0) == [{"kind": "link", "text": "LINK LOST: no packet for 2.0 s"}]
+    m.on_message(_r(1), 12.0)
+    assert not m.link_lost(12.0)
+
+
+def test_fps_over_window_and_degraded_alarm():
+    m = LinkModel()
+    for i in range(31):
+        m.on_message(_r(i), 100.0 + i / 15)
+    assert m.fps(102.0) == pytest.approx(15.0)
+    assert m.fps(110.0) == 0.0  # nothing in the last two seconds
+    m.on_message(_r(31, "stale attitude (180 ms)"), 102.1)
+    kinds = [a["kind"] for a in m.alarms(102.1)]
+    assert kinds == ["degraded"] and m.degraded_received == 1
+    # a late (reordered) older result does not replace the newest on screen
+    m.on_message(_r(20), 102.2)
+    assert m.result.frame == 31
+
+
+def test_snapshot_is_json_clean():
+    import json
+
+    m = LinkModel(vehicle_configured=True)
+    m.on_message(_r(5), 1.0)
+    m.on_message(StatusMessage(t_us=1, fps=float("nan"), budget_misses=2, dropped_frames=1,
+                               log_state="stopped: disk full", log_alarm=True, log_dropped=7), 1.0)
+    m.on_datagram(1.0, LinkStats(received=12, bad=1, lost=2, duplicates=1))
+    s = m.snapshot(1.2)
+    json.dumps(s, allow_nan=False)
+    assert s["result"]["score"] is None and s["result"]["yaw_deg"] == 90.0
+    assert s["result"]["objects"] == [[1.0, 1.0, 2.0, 2.0]]  # the non-finite box is not drawn
+    assert s["link"]["loss"] == pytest.approx(2 / 12, abs=1e-4)  # 10 distinct arrived, 2 lost
+    assert [a["kind"] for a in s["alarms"]] == ["log", "vehicle"]
+    assert s["onboard"]["fps"] is None
+
+
+def test_recent_loss_window():
+    m = LinkModel()
+    m.on_datagram(0.0, LinkStats(received=100, lost=50))
+    m.on_datagram(10.0, LinkStats(received=200, lost=50))
+    m.on_datagram(12.0, LinkStats(received=290, lost=60))
+    assert m.recent_loss(12.0) == pytest.approx(10 / 100)  # the 10 s sample is inside 5 s
+    assert m.recent_loss(30.0) is None
+
+
+def test_vehicle_messages_to_plain_values():
+    gpi = mavlink.MAVLink_global_position_int_message(0, 473977420, 85455940, 500000, 12345, 0, 0, 0, 9000)
+    assert vehicle_fields(gpi) == {"altitude_m": 12.345, "lat_deg": pytest.approx(47.397742),
+                                   "lon_deg": pytest.approx(8.545594), "yaw_deg": 90.0}
+    gps = mavlink.MAVLink_gps_raw_int_message(0, 3, 0, 0, 0, 0, 0, 0, 0, 11)
+    assert vehicle_fields(gps) == {"gps_fix": 3, "satellites": 11}
+    sys = mavlink.MAVLink_sys_status_message(0, 0, 0, 0, 15800, -1, 76, 0, 0, 0, 0, 0, 0)
+    assert vehicle_fields(sys) == {"battery_pct": 76.0, "battery_v": 15.8}
+    unknown = mavlink.MAVLink_sys_status_message(0, 0, 0, 0, 65535, -1, -1, 0, 0, 0, 0, 0, 0)
+    assert vehicle_fields(unknown) == {}
+    st = mavlink.MAVLink_camera_tracking_image_status_message(
+        mavlink.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE, mavlink.CAMERA_TRACKING_MODE_RECTANGLE, 1,
+        float("nan"), float("nan"), float("nan"), 0.1, 0.2, 0.3, 0.4, 0)
+    t = tracking_from(st)
+    assert t == CameraTracking("active", "rectangle", pytest.approx((0.1, 0.2, 0.3, 0.4)), None)
+
+
+def test_endpoints():
+    assert Endpoint.parse("udpout:127.0.0.1:14550") == Endpoint("udpout", "127.0.0.1", 14550)
+    assert Endpoint.parse("udpin:0.0.0.0:14551") == Endpoint("udpin", "0.0.0.0", 14551)
+    assert Endpoint.parse("127.0.0.1:5760") == Endpoint("udpout", "127.0.0.1", 5760)
+    for bad in ("udpout:host", "udpin:h:0", "udpin:h:99999", ":14550", "h:p"):
+        with pytest.raises(ValueError):
+            Endpoint.parse(bad)
