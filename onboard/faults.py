@@ -1,0 +1,771 @@
+"""Fault injection and abuse: what the service does when telemetry, camera, input or disk go wrong.
+
+Theory of operation
+-------------------
+Every fault is one function returning a :class:`FaultRow`: the fault tried, what the service did,
+what was lost, the figures measured, and whether that matched the goal (nothing lost but the frames
+during the outage, every dropped frame or packet counted).  ``run_faults(long=False)`` runs them all;
+``onboard faults --report FILE`` writes the Markdown table (docs/faults.md holds one from a real run).
+
+Three rigs, all on this machine and loopback 127.0.0.1 only:
+
+* **flight** (:class:`HoverFlight`) — a simulated autopilot's MAVLink 2 bytes (ATTITUDE,
+  GLOBAL_POSITION_INT, SYSTEM_TIME; noise free, so every error is the fault's) and frames of a
+  textured ground seen from 12 m by a 160x120 camera flying north at 1 m/s (the true ego-motion is a
+  known translation).  Telemetry faults edit the packet list (drop, offset, reorder, duplicate,
+  delay, restart boot time, step the companion clock) and the bytes go through the live path
+  (``MavlinkStreamDecoder`` → ``event_from_message`` → ``Engine``) in simulated time, so a 10 s
+  dropout takes a fraction of a second.
+* **live** — the real ``run_service`` with a simulated autopilot over TCP / a pty serial pair /
+  UDP and a synthetic camera thread, in real time (outages compressed in the short form, the real
+  30 s with ``--long``).
+* **abuse** — random and mutated packets through the MAVLink parser path (``MavlinkLink.feed`` →
+  camera component + telemetry) and the ground-link ``WireDecoder``; bad ROIs; bad configs; signing;
+  secrets in the log; the systemd unit; truncated MCAP; disk full; SIGTERM/SIGKILL of a real
+  ``onboard run`` subprocess; and (``--long``) a one-hour accelerated soak.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import math
+import os
+import random
+import statistics
+import struct
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import cv2
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from onboard.core.types import CameraModel, Frame, FrameResult
+
+# --------------------------------------------------------------------------------------------
+# Report rows
+
+
+@dataclass(frozen=True, slots=True)
+class FaultRow:
+    """One fault tried: what the service did, what was lost, the figures, and the verdict."""
+
+    group: str
+    fault: str
+    did: str
+    lost: str
+    ok: bool
+    figures: dict = field(default_factory=dict)
+
+
+def render_table(rows: Iterable[FaultRow], *, title: str = "Fault injection report") -> str:
+    rows = list(rows)
+    lines = [f"# {title}", "",
+             f"{sum(r.ok for r in rows)} of {len(rows)} faults handled as intended "
+             "(goal: nothing lost but the frames during the outage; every drop counted).", "",
+             "| group | fault | what the service did | what was lost | ok |",
+             "|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r.group} | {r.fault} | {r.did} | {r.lost} | {'yes' if r.ok else '**NO**'} |")
+    return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------------------------
+# The flight rig: a hover-transit with known ego-motion
+
+CAMERA = CameraModel(width_px=160, height_px=120, fx_px=150.0, fy_px=150.0, cx_px=79.5, cy_px=59.5, fps=15.0)
+HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_M = 41.0, -81.5, 300.0
+M_PER_DEG_LAT = 111_050.0  # only used to turn a glitch in metres into degrees (a few % is fine)
+
+
+def _texture(seed: int = 0, size: int = 1200) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    t = rng.integers(0, 255, (size // 4, size // 4), dtype=np.uint8)
+    t = cv2.resize(t, (size, size), interpolation=cv2.INTER_CUBIC)
+    return cv2.GaussianBlur(t, (5, 5), 0)
+
+
+@dataclass(frozen=True, slots=True)
+class Packet:
+    """One MAVLink packet as the companion receives it."""
+
+    recv_us: int
+    data: bytes
+    kind: str  # ATTITUDE, GLOBAL_POSITION_INT, SYSTEM_TIME, HEARTBEAT
+
+
+class HoverFlight:
+    """A camera flying north at `speed_m_s`, 12 m up, yaw 0 (image-up = north): the ground moves
+    down the image by speed/GSD px/s, so the true prev_from_cur is a pure translation."""
+
+    def __init__(self, *, t0_us: int = 1_760_000_000_000_000, boot0_us: int = 600_000_000,
+                 speed_m_s: float = 1.0, height_m: float = 12.0, camera: CameraModel = CAMERA,
+                 seed: int = 0) -> None:
+        self.t0_us, self.boot0_us = t0_us, boot0_us
+        self.speed_m_s, self.height_m, self.camera = speed_m_s, height_m, camera
+        self.gsd_m = height_m / camera.fx_px
+        self.texture = _texture(seed)
+        self.rng = np.random.default_rng(seed + 1)
+
+    def north_m(self, t_s: float) -> float:
+        return self.speed_m_s * t_s
+
+    def true_shift_px(self, t_prev_s: float, t_cur_s: float) -> tuple[float, float]:
+        """(dx, dy): prev pixel = cur pixel + (dx, dy)."""
+        return 0.0, -(self.north_m(t_cur_s) - self.north_m(t_prev_s)) / self.gsd_m
+
+    def image(self, t_s: float, noise: float = 2.0) -> np.ndarray:
+        h, w = self.camera.height_px, self.camera.width_px
+        c = self.texture.shape[0] / 2
+        centre = (c, c - self.north_m(t_s) / self.gsd_m)
+        img = cv2.getRectSubPix(self.texture, (w, h), centre)
+        if noise:
+            img = np.clip(img + self.rng.normal(0, noise, img.shape), 0, 255).astype(np.uint8)
+        return img
+
+    def packets(self, seconds: float, *, start_s: float = -1.0, mav: Any = None) -> list[Packet]:
+        """Telemetry from `start_s` to `seconds`: ATTITUDE 50 Hz, GLOBAL_POSITION_INT 10 Hz,
+        SYSTEM_TIME 1 Hz, HEARTBEAT 1 Hz; received 3 ms after their sample."""
+        mav = mav or mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        out: list[Packet] = []
+
+        def pack(msg: Any) -> bytes:
+            buf = bytes(msg.pack(mav))
+            mav.seq = (mav.seq + 1) % 256
+            return buf
+
+        n_att = int((seconds - start_s) * 50)
+        for k in range(n_att + 1):
+            t_s = start_s + k / 50
+            boot_ms = (self.boot0_us + int(t_s * 1e6)) // 1000
+            recv = self.t0_us + int(t_s * 1e6) + 3000
+            out.append(Packet(recv, pack(mavlink.MAVLink_attitude_message(boot_ms, 0.0, 0.0, 0.0, 0, 0, 0)),
+                              "ATTITUDE"))
+            if k % 5 == 0:
+                lat = HOME_LAT_DEG + self.north_m(t_s) / M_PER_DEG_LAT
+                out.append(Packet(recv + 200, pack(mavlink.MAVLink_global_position_int_message(
+                    boot_ms, int(round(lat * 1e7)), int(round(HOME_LON_DEG * 1e7)),
+                    int((HOME_ALT_M + self.height_m) * 1000), int(self.height_m * 1000),
+                    int(self.speed_m_s * 100), 0, 0, 0)), "GLOBAL_POSITION_INT"))
+            if k % 50 == 0:
+                out.append(Packet(recv + 400, pack(mavlink.MAVLink_system_time_message(
+                    (self.t0_us + int(t_s * 1e6)), boot_ms)), "SYSTEM_TIME"))
+                out.append(Packet(recv + 500, pack(mavlink.MAVLink_heartbeat_message(
+                    mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3)), "HEARTBEAT"))
+        return out
+
+    def frame_times_s(self, seconds: float) -> list[float]:
+        return [k / self.camera.fps for k in range(int(seconds * self.camera.fps))]
+
+
+def retime(mav: Any, packet: Packet, *, boot_shift_us: int = 0, lat_shift_deg: float = 0.0,
+           recv_shift_us: int = 0) -> Packet:
+    """The same message with its autopilot time / latitude moved (re-packed, so CRCs are right)."""
+    msg = mav.decode(bytearray(packet.data))
+    if boot_shift_us and hasattr(msg, "time_boot_ms"):
+        msg.time_boot_ms = max(0, msg.time_boot_ms + boot_shift_us // 1000)
+    if lat_shift_deg and packet.kind == "GLOBAL_POSITION_INT":
+        msg.lat = int(round(msg.lat + lat_shift_deg * 1e7))
+    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    enc.seq = msg.get_seq()
+    return Packet(packet.recv_us + recv_shift_us, bytes(msg.pack(enc)), packet.kind)
+
+
+@dataclass(frozen=True, slots=True)
+class FlightRun:
+    results: list[FrameResult]
+    frame_times_s: list[float]
+    ego_error_px: list[float | None]  # per frame: |engine shift - true shift|, None without ego-motion
+    decoder_errors: int
+    clock_resets: int
+
+
+def fly(flight: HoverFlight, packets: list[Packet], seconds: float, *,
+        frame_shift_us: Callable[[float], int] = lambda t: 0, lag_us: int = 20_000,
+        corrupt: set[int] = frozenset(), engine_config: Any = None) -> FlightRun:
+    """Feed `packets` (in list order = arrival order) and frames through the live decode path and
+    the Engine, in simulated time: before each frame, every packet that arrived by capture + `lag_us`."""
+    from onboard.adapters.mavlink_decode import MavlinkStreamDecoder, event_from_message
+    from onboard.core.engine import Engine, EngineConfig
+
+    engine = Engine(flight.camera, engine_config or EngineConfig())
+    decoder = MavlinkStreamDecoder(mavlink)
+    times = flight.frame_times_s(seconds)
+    results, errors = [], []
+    i = 0
+    prev_t: float | None = None
+    for k, t_s in enumerate(times):
+        t_us = flight.t0_us + int(t_s * 1e6) + frame_shift_us(t_s)
+        while i < len(packets) and packets[i].recv_us <= t_us + lag_us:
+            for msg, recv_us in decoder.feed(packets[i].data, packets[i].recv_us):
+                ev = event_from_message(msg, recv_us)
+                if ev is not None:
+                    engine.feed(ev)
+            i += 1
+        if k in corrupt:
+            results.append(engine.report_corrupt_frame(k, t_us, "injected"))
+            errors.append(None)
+            prev_t = None
+            continue
+        r = engine.process_frame(Frame(k, t_us, flight.image(t_s)))
+        results.append(r)
+        if r.prev_from_cur is None or prev_t is None:
+            errors.append(None)
+        else:
+            dx, dy = flight.true_shift_px(prev_t, t_s)
+            h = r.prev_from_cur
+            errors.append(math.hypot(h[2] - dx, h[5] - dy))
+        prev_t = t_s
+    return FlightRun(results, times, errors, decoder.stats.errors, engine.sync.clock.resets)
+
+
+# --------------------------------------------------------------------------------------------
+# Telemetry faults (flight rig, simulated time)
+
+SLOW_CAMERA = dataclasses.replace(CAMERA, fps=5.0)  # long outages: staleness is in time, not frames
+
+
+def _window(run: FlightRun, a_s: float, b_s: float) -> list[int]:
+    return [k for k, t in enumerate(run.frame_times_s) if a_s <= t < b_s]
+
+
+def _flagged(run: FlightRun, ks: Iterable[int]) -> int:
+    return sum(run.results[k].status != "ok" for k in ks)
+
+
+def _recovery_s(run: FlightRun, end_s: float, tol_px: float = 0.5) -> float | None:
+    """Time from the fault's end to the first frame from which every frame is ok and within tol."""
+    good_from = None
+    for k in range(len(run.results) - 1, -1, -1):
+        e = run.ego_error_px[k]
+        if run.results[k].status == "ok" and e is not None and e <= tol_px:
+            good_from = k
+        else:
+            break
+    if good_from is None:
+        return None
+    return max(0.0, run.frame_times_s[good_from] - end_s)
+
+
+def _max_err(run: FlightRun, ks: Iterable[int]) -> float:
+    vals = [run.ego_error_px[k] for k in ks if run.ego_error_px[k] is not None]
+    return max(vals) if vals else float("nan")
+
+
+def fault_gps_dropout(outage_s: float = 10.0) -> FaultRow:
+    f = HoverFlight(camera=SLOW_CAMERA)
+    a, b, total = 2.0, 2.0 + outage_s, outage_s + 6.0
+    pk = [p for p in f.packets(total)
+          if not (p.kind == "GLOBAL_POSITION_INT" and f.t0_us + a * 1e6 <= p.recv_us < f.t0_us + b * 1e6)]
+    run = fly(f, pk, total)
+    during = _window(run, a + 1.0, b)  # positions are stale after 1 s (sync.stale_position_us)
+    flagged = _flagged(run, during)
+    rec = _recovery_s(run, b)
+    ok = flagged == len(during) and rec is not None and rec <= 1.0 and _flagged(run, _window(run, 0, a)) == 0
+    sample = next((run.results[k].status for k in during), "")
+    return FaultRow("telemetry", f"GPS dropout {outage_s:g} s",
+                    f"{flagged}/{len(during)} outage frames flagged ({sample!r}); ego-motion predicted "
+                    f"by the position filter (max error {_max_err(run, during):.2f} px); recovered "
+                    f"{rec if rec is None else f'{rec:.1f}'} s after the fix returned",
+                    "no frame; positions only", ok,
+                    {"frames_flagged": flagged, "outage_frames": len(during), "recovery_s": rec,
+                     "max_ego_error_px": _max_err(run, during)})
+
+
+def fault_gps_glitch(jump_m: float = 30.0, dur_s: float = 1.0) -> FaultRow:
+    f = HoverFlight()
+    a, b, total = 2.0, 2.0 + dur_s, 5.0
+    mav = mavlink.MAVLink(None)
+    pk = [retime(mav, p, lat_shift_deg=jump_m / M_PER_DEG_LAT)
+          if p.kind == "GLOBAL_POSITION_INT" and f.t0_us + a * 1e6 <= p.recv_us < f.t0_us + b * 1e6 else p
+          for p in f.packets(total)]
+    run = fly(f, pk, total)
+    ks = _window(run, a, b + 1.5)
+    bad = [k for k in ks if run.ego_error_px[k] is not None and run.ego_error_px[k] > 1.0]
+    unflagged_bad = [k for k in bad if run.results[k].status == "ok"]
+    rec = _recovery_s(run, b)
+    ok = not unflagged_bad and rec is not None and rec <= 2.0
+    statuses = sorted({run.results[k].status for k in ks if run.results[k].status != "ok"})
+    return FaultRow("telemetry", f"GPS glitch {jump_m:g} m for {dur_s:g} s",
+                    f"{_flagged(run, ks)} frames flagged ({'; '.join(statuses)[:90]!r}); max ego error "
+                    f"{_max_err(run, ks):.1f} px, {len(unflagged_bad)} frames > 1 px unflagged; "
+                    f"recovered {rec if rec is None else f'{rec:.1f}'} s after",
+                    f"{len(bad)} frames with > 1 px ego error", ok,
+                    {"frames_over_1px": len(bad), "unflagged_over_1px": len(unflagged_bad),
+                     "max_ego_error_px": _max_err(run, ks), "recovery_s": rec})
+
+
+def fault_packet_disorder(seed: int = 0) -> FaultRow:
+    """Reordered within 30 ms, 5 % duplicated, 5 % delayed 200 ms (arrive late, out of order)."""
+    f = HoverFlight()
+    total = 5.0
+    rnd = random.Random(seed)
+    pk = f.packets(total)
+    out: list[Packet] = []
+    for p in pk:
+        q = Packet(p.recv_us + rnd.randint(0, 30_000), p.data, p.kind)
+        if rnd.random() < 0.05:
+            q = Packet(q.recv_us + 200_000, q.data, q.kind)
+        out.append(q)
+        if rnd.random() < 0.05:
+            out.append(Packet(q.recv_us + rnd.randint(0, 20_000), p.data, p.kind))
+    out.sort(key=lambda p: p.recv_us)
+    run = fly(f, out, total)
+    ks = range(1, len(run.results))
+    flagged = _flagged(run, ks)
+    err = _max_err(run, ks)
+    ok = err < 0.5 and run.decoder_errors == 0
+    return FaultRow("telemetry", "packets reordered (30 ms), 5 % duplicated, 5 % delayed 200 ms",
+                    f"every frame processed, {flagged} flagged; max ego error {err:.2f} px",
+                    "nothing", ok, {"frames_flagged": flagged, "max_ego_error_px": err,
+                                    "duplicates": len(out) - len(pk)})
+
+
+def fault_autopilot_reboot(at_s: float = 2.0) -> FaultRow:
+    f = HoverFlight()
+    total = at_s + 3.0
+    mav = mavlink.MAVLink(None)
+    shift = -(f.boot0_us + int(at_s * 1e6)) + 1_000_000  # boot clock restarts at 1 s
+    pk = [retime(mav, p, boot_shift_us=shift) if p.recv_us >= f.t0_us + at_s * 1e6 else p
+          for p in f.packets(total)]
+    run = fly(f, pk, total)
+    ks = _window(run, at_s, total)
+    rec = _recovery_s(run, at_s)
+    err = _max_err(run, ks)
+    ok = rec is not None and rec <= 1.5 and err < 1.0
+    return FaultRow("telemetry", "autopilot reboot (time_boot_ms restarts)",
+                    f"clock mapper restarted ({run.clock_resets} reset), {_flagged(run, ks)} frames "
+                    f"flagged, max ego error {err:.2f} px, recovered {rec if rec is None else f'{rec:.1f}'} s after",
+                    "nothing", ok, {"clock_resets": run.clock_resets, "max_ego_error_px": err,
+                                    "recovery_s": rec})
+
+
+def fault_clock_step(step_s: float = 2.0, at_s: float = 2.0) -> FaultRow:
+    """The companion clock jumps (NTP/GPS time arriving): receive times and frame times move alike."""
+    f = HoverFlight()
+    total = at_s + 3.0
+    step_us = int(step_s * 1e6)
+    cut = f.t0_us + int(at_s * 1e6)
+    pk = [Packet(p.recv_us + step_us, p.data, p.kind) if p.recv_us >= cut else p for p in f.packets(total)]
+    run = fly(f, pk, total, frame_shift_us=lambda t: step_us if t >= at_s else 0)
+    ks = _window(run, at_s, total)
+    rec = _recovery_s(run, at_s)
+    err = _max_err(run, [k for k in ks if run.frame_times_s[k] > at_s + 0.01])
+    ok = rec is not None and rec <= 1.5
+    return FaultRow("telemetry", f"companion clock step {step_s:+g} s",
+                    f"clock mapper reset {run.clock_resets}x, {_flagged(run, ks)} frames flagged, max ego "
+                    f"error after the step {err:.2f} px, recovered {rec if rec is None else f'{rec:.1f}'} s after",
+                    "nothing", ok, {"clock_resets": run.clock_resets, "max_ego_error_px": err, "recovery_s": rec})
+
+
+# --------------------------------------------------------------------------------------------
+# The live rig: the real run_service, a simulated autopilot and a synthetic camera, in real time
+
+
+class LiveAutopilot:
+    """Sends the HoverFlight's telemetry as MAVLink bytes in real time through `send(bytes)`;
+    `paused` (a threading.Event) stops the stream (the transport decides what a pause means)."""
+
+    def __init__(self, flight: HoverFlight, send: Callable[[bytes], None]) -> None:
+        self.flight, self.send = flight, send
+        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.paused = threading.Event()
+        self.sent = 0
+        self.rx = mavlink.MAVLink(None)  # what the service sent us (heartbeats, acks)
+        self.received: list[Any] = []
+
+    def _pack(self, msg: Any) -> bytes:
+        buf = bytes(msg.pack(self.mav))
+        self.mav.seq = (self.mav.seq + 1) % 256
+        return buf
+
+    def burst(self, k: int) -> bytes:
+        from onboard.adapters.mavlink import companion_now_us
+
+        f = self.flight
+        now_us = companion_now_us()
+        t_s = (now_us - f.t0_us) / 1e6
+        boot_ms = (f.boot0_us + now_us - f.t0_us) // 1000
+        out = [self._pack(mavlink.MAVLink_attitude_message(boot_ms, 0.0, 0.0, 0.0, 0, 0, 0))]
+        if k % 5 == 0:
+            lat = HOME_LAT_DEG + f.north_m(t_s) / M_PER_DEG_LAT
+            out.append(self._pack(mavlink.MAVLink_global_position_int_message(
+                boot_ms, int(round(lat * 1e7)), int(round(HOME_LON_DEG * 1e7)),
+                int((HOME_ALT_M + f.height_m) * 1000), int(f.height_m * 1000), int(f.speed_m_s * 100), 0, 0, 0)))
+        if k % 50 == 0:
+            out.append(self._pack(mavlink.MAVLink_system_time_message(now_us, boot_ms)))
+            out.append(self._pack(mavlink.MAVLink_heartbeat_message(
+                mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3)))
+        return b"".join(out)
+
+    async def run(self) -> None:
+        k = 0
+        while True:
+            if not self.paused.is_set():
+                try:
+                    self.send(self.burst(k))
+                    self.sent += 1
+                except OSError:
+                    pass
+            k += 1
+            await asyncio.sleep(0.02)
+
+    def on_bytes(self, data: bytes) -> None:
+        self.received += self.rx.parse_buffer(data) or []
+
+
+class SyntheticCamera:
+    """A camera thread filling the service's slot with HoverFlight frames at `fps`.
+
+    `script(t_s) -> mode`: "ok", "stall" (nothing), "burst" (twice the rate), or "corrupt:<kind>"
+    (wrong size, garbage bytes, empty, float pixels)."""
+
+    def __init__(self, slot: Any, flight: HoverFlight, *, seconds: float,
+                 script: Callable[[float], str] = lambda t: "ok") -> None:
+        self.slot, self.flight, self.seconds, self.script = slot, flight, seconds, script
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="synthetic-camera", daemon=True)
+        self.produced: dict[str, int] = {}
+        self.index = 0
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+
+    def _image(self, mode: str, t_s: float) -> np.ndarray:
+        h, w = self.flight.camera.height_px, self.flight.camera.width_px
+        if mode == "corrupt:size":
+            return np.zeros((h // 2, w // 2), np.uint8)
+        if mode == "corrupt:garbage":
+            return np.random.default_rng(self.index).integers(0, 255, (h, w), dtype=np.uint8)
+        if mode == "corrupt:empty":
+            return np.zeros((0, 0), np.uint8)
+        if mode == "corrupt:float":
+            return self.flight.image(t_s).astype(np.float32) / 255.0
+        return self.flight.image(t_s)
+
+    def _run(self) -> None:
+        from onboard.adapters.mavlink import companion_now_us
+
+        start = time.monotonic()
+        period = 1.0 / self.flight.camera.fps
+        next_s = start
+        try:
+            while not self._stop.is_set():
+                el = time.monotonic() - start
+                if el >= self.seconds:
+                    return
+                mode = self.script(el)
+                self._stop.wait(max(0.0, next_s - time.monotonic()))
+                next_s += period / 2 if mode == "burst" else period
+                if mode == "stall":
+                    continue
+                t_us = companion_now_us()
+                image = self._image(mode, (t_us - self.flight.t0_us) / 1e6)
+                self.slot.put(Frame(self.index, t_us, image))
+                self.produced[mode] = self.produced.get(mode, 0) + 1
+                self.index += 1
+        finally:
+            self.slot.close()
+
+
+@dataclass(slots=True)
+class LiveRun:
+    summary: Any
+    results: list[FrameResult]
+    service: Any
+    camera: SyntheticCamera | None
+    autopilot: LiveAutopilot
+    extra: dict = field(default_factory=dict)
+
+
+class _Collect:
+    def __init__(self) -> None:
+        self.results: list[FrameResult] = []
+
+    def send(self, result: FrameResult) -> None:
+        self.results.append(result)
+
+
+def _free_port(kind: int = 2) -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _service_config(tmp: Path, connection: str, **mav: Any) -> Any:
+    from onboard.config import config_from_dict
+
+    c = CAMERA
+    return config_from_dict({
+        "mavlink": {"connection": connection, "request_streams": False, "reconnect_s": 0.2, **mav},
+        "camera": {"width": c.width_px, "height": c.height_px, "fx": c.fx_px, "fps": c.fps},
+        "log": {"dir": str(tmp / "logs"), "state_dir": str(tmp / "state"), "mcap": False},
+    }, base_dir=str(tmp))
+
+
+class UdpAutopilotLink:
+    """The autopilot's end of a UDP link (the service listens: udpin)."""
+
+    def __init__(self) -> None:
+        import socket
+
+        self.port = _free_port()
+        self.connection = f"udpin:127.0.0.1:{self.port}"
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.setblocking(False)
+        self.on_bytes: Callable[[bytes], None] = lambda b: None
+
+    async def start(self) -> None:
+        asyncio.get_running_loop().add_reader(self.sock.fileno(), self._read)
+
+    def _read(self) -> None:
+        try:
+            self.on_bytes(self.sock.recv(65536))
+        except OSError:
+            pass
+
+    def send(self, data: bytes) -> None:
+        self.sock.sendto(data, ("127.0.0.1", self.port))
+
+    async def lose(self) -> None:  # a radio out of range: nothing gets through
+        pass
+
+    async def restore(self) -> None:
+        pass
+
+    async def close(self) -> None:
+        asyncio.get_running_loop().remove_reader(self.sock.fileno())
+        self.sock.close()
+
+
+class TcpAutopilotLink:
+    """The autopilot (or a router) as a TCP server; losing the link closes the connection and
+    refuses new ones until it is restored."""
+
+    def __init__(self) -> None:
+        self.port = _free_port(1)
+        self.connection = f"tcp:127.0.0.1:{self.port}"
+        self.server: asyncio.AbstractServer | None = None
+        self.writers: list[asyncio.StreamWriter] = []
+        self.accepted = 0
+        self.on_bytes: Callable[[bytes], None] = lambda b: None
+
+    async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self.accepted += 1
+        self.writers.append(writer)
+        try:
+            while data := await reader.read(4096):
+                self.on_bytes(data)
+        except OSError:
+            pass
+
+    async def start(self) -> None:
+        self.server = await asyncio.start_server(self._client, "127.0.0.1", self.port)
+
+    def send(self, data: bytes) -> None:
+        for w in self.writers:
+            if not w.is_closing():
+                w.write(data)
+
+    async def lose(self) -> None:
+        assert self.server is not None
+        self.server.close()
+        for w in self.writers:
+            w.close()
+        self.writers.clear()
+        await self.server.wait_closed()
+
+    async def restore(self) -> None:
+        await self.start()
+
+    async def close(self) -> None:
+        await self.lose()
+
+
+class PtyAutopilotLink:
+    """A serial port on a pty pair behind a stable symlink (as udev makes /dev/serial0): losing
+    the link closes the master (the device vanishes: reads fail) and removes the symlink;
+    restoring opens a new pty and points the symlink at it."""
+
+    def __init__(self, folder: Path) -> None:
+        self.path = folder / "ttyAP0"
+        self.connection = f"serial:{self.path}"
+        self.master: int | None = None
+        self.on_bytes: Callable[[bytes], None] = lambda b: None
+        self.opened = 0
+
+    async def start(self) -> None:
+        import tty
+
+        master, slave = os.openpty()
+        tty.setraw(slave)
+        name = os.ttyname(slave)
+        os.close(slave)
+        os.set_blocking(master, False)
+        tmp = self.path.with_suffix(".new")
+        tmp.unlink(missing_ok=True)
+        tmp.symlink_to(name)
+        os.replace(tmp, self.path)
+        self.master = master
+        self.opened += 1
+        asyncio.get_running_loop().add_reader(master, self._read)
+
+    def _read(self) -> None:
+        try:
+            self.on_bytes(os.read(self.master, 65536))  # type: ignore[arg-type]
+        except OSError:
+            pass
+
+    def send(self, data: bytes) -> None:
+        if self.master is not None:
+            try:
+                os.write(self.master, data)
+            except (BlockingIOError, OSError):
+                pass
+
+    async def lose(self) -> None:
+        if self.master is not None:
+            asyncio.get_running_loop().remove_reader(self.master)
+            os.close(self.master)
+            self.master = None
+        self.path.unlink(missing_ok=True)
+
+    async def restore(self) -> None:
+        await self.start()
+
+    async def close(self) -> None:
+        await self.lose()
+
+
+def run_live(tmp: Path, link: Any, *, seconds: float, outage: tuple[float, float] | None = None,
+             camera_script: Callable[[float], str] = lambda t: "ok", service_log: Any = None,
+             mav: dict | None = None, frame_source: Callable[[Any], Any] | None = None,
+             during: Callable[[float, Any], None] | None = None) -> LiveRun:
+    """Run the real service for `seconds` against `link`'s simulated autopilot and a synthetic camera;
+    the link is lost during `outage` = (start_s, end_s)."""
+    from onboard.adapters.mavlink import companion_now_us
+    from onboard.service import run_service
+
+    cfg = _service_config(tmp, link.connection, **(mav or {}))
+    collect = _Collect()
+    services: list[Any] = []
+    cams: list[SyntheticCamera] = []
+
+    async def main() -> LiveRun:
+        flight = HoverFlight(t0_us=companion_now_us())
+        ap = LiveAutopilot(flight, link.send)
+        link.on_bytes = ap.on_bytes
+        await link.start()
+        stop = asyncio.Event()
+
+        def source(slot: Any) -> Any:
+            if frame_source is not None:
+                return frame_source(slot)
+            cam = SyntheticCamera(slot, flight, seconds=seconds + 30, script=camera_script)
+            cams.append(cam)
+            return cam
+
+        svc = asyncio.create_task(run_service(cfg, stop=stop, frame_source=source, sinks=(collect,),
+                                              service_log=service_log, started=services.append))
+        ap_task = asyncio.create_task(ap.run())
+        t0 = time.monotonic()
+        lost = False
+        extra: dict = {}
+        try:
+            while (el := time.monotonic() - t0) < seconds:
+                if svc.done():
+                    break
+                if outage and not lost and outage[0] <= el < outage[1]:
+                    lost = True
+                    ap.paused.set()
+                    await link.lose()
+                    extra["lost_at_frame"] = len(collect.results)
+                elif outage and lost and el >= outage[1]:
+                    lost = False
+                    await link.restore()
+                    ap.paused.clear()
+                    extra["restored_at_frame"] = len(collect.results)
+                if during is not None:
+                    during(el, services[0] if services else None)
+                await asyncio.sleep(0.02)
+        finally:
+            stop.set()
+            ap_task.cancel()
+            try:
+                summary = await asyncio.wait_for(svc, 30)
+            finally:
+                await link.close()
+        return LiveRun(summary, collect.results, services[0], cams[0] if cams else None, ap, extra)
+
+    return asyncio.run(main())
+
+
+BUDGET_WORDS = ("(budget)", "dropped (late)")
+
+
+def degraded_by_data(status: str) -> bool:
+    """True when a live frame's status names a data problem (not just what the frame budget skipped
+    on a busy CPU, nor frames replaced in the newest-frame slot)."""
+    return any(p and not any(w in p for w in BUDGET_WORDS) for p in status.split("; ") if p != "ok")
+
+
+def frame_accounting(results: list[FrameResult]) -> tuple[int, int]:
+    """(frames missing between the first and last result, frames the results say were dropped)."""
+    import re
+
+    if not results:
+        return 0, 0
+    missing = results[-1].frame - results[0].frame + 1 - len(results)
+    counted = sum(int(m.group(1)) for r in results[1:]
+                  for m in [re.search(r"(\d+) frames? dropped", r.status)] if m)
+    return missing, counted
+
+
+def _live_outage_row(kind: str, tmp: Path, link: Any, outage_s: float) -> FaultRow:
+    a = 2.0
+    run = run_live(tmp, link, seconds=a + outage_s + 3.0, outage=(a, a + outage_s))
+    res = run.results
+    i0, i1 = run.extra.get("lost_at_frame", 0), run.extra.get("restored_at_frame", len(res))
+    during = res[i0 + 3:i1]  # attitude is stale 100 ms after the last packet
+    flagged = sum(degraded_by_data(r.status) for r in during)
+    after = res[i1:]
+    first_ok = next((k for k, r in enumerate(after) if not degraded_by_data(r.status)), None)
+    rec_s = None if first_ok is None else (after[first_ok].t_us - after[0].t_us) / 1e6 if after else None
+    stats = run.service.link.stats
+    tail_ok = not any(degraded_by_data(r.status) for r in after[-10:]) and len(after) > 10
+    frames_missing, frames_counted = frame_accounting(res)
+    ok = (flagged == len(during) and tail_ok and stats.connects >= (2 if kind != "UDP" else 1)
+          and rec_s is not None and rec_s <= 2.0 and frames_missing == frames_counted)
+    sample = next((r.status for r in during), "")
+    return FaultRow("telemetry", f"{kind} link loss {outage_s:g} s and reconnect",
+                    f"{run.summary.frames} frames processed; {flagged}/{len(during)} during the outage "
+                    f"flagged ({sample[:60]!r}); {stats.connects} connects; ok again {rec_s if rec_s is None else f'{rec_s:.1f}'} s "
+                    f"after the link returned",
+                    f"telemetry of the outage; {frames_missing} frames skipped by the slot, "
+                    f"{frames_counted} counted in results", ok,
+                    {"frames": run.summary.frames, "flagged_during": flagged, "during": len(during),
+                     "connects": stats.connects, "recovery_s": rec_s, "dropped_frames": run.summary.dropped_frames})
+
+
+def fault_tcp_link_loss(tmp: Path, outage_s: float = 2.0) -> FaultRow:
+    return _live_outage_row("TCP", tmp, TcpAutopilotLink(), outage_s)
+
+
+def fault_serial_vanish(tmp: Path, outage_s: float = 2.0) -> FaultRow:
+    return _live_outage_row("serial (pty) device vanishing:", tmp, PtyAutopilotLink(tmp), outage_s)
+
+
+def fault_udp_link_loss(tmp: Path, outage_s: float = 2.0) -> FaultRow:
+    return _live_outage_row("UDP", tmp, UdpAutopilotLink(), outage_s)
