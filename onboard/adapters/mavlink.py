@@ -354,7 +354,10 @@ class MavlinkLink:
                         recv_us = companion_now_us()  # stamped once, in the reader thread
                         loop.call_soon_threadsafe(self.feed, data, recv_us)
             except (OSError, serial.SerialException) as exc:
-                loop.call_soon_threadsafe(lambda: lost.done() or lost.set_exception(OSError(str(exc))))
+                # bind the error now: `exc` is unbound once the except block ends, and the callback
+                # runs later on the loop (a NameError there left a vanished port never reconnected)
+                error = OSError(str(exc))
+                loop.call_soon_threadsafe(lambda: lost.done() or lost.set_exception(error))
 
         def send_raw(buf: bytes) -> bool:
             try:

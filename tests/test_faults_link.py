@@ -1,0 +1,45 @@
+"""Link faults against the real service in real time (outages compressed to 1.5 s; `onboard faults
+--long` does 30 s): TCP loss and reconnect, a serial device (pty) vanishing and reappearing, UDP
+silence.  Every frame in the outage is flagged, the service is ok again within 2 s of the link's
+return, and every frame skipped is counted in the results."""
+
+import logging
+
+import pytest
+
+from onboard import faults
+
+OUTAGE_S = 1.5
+
+
+@pytest.fixture(autouse=True)
+def _quiet_reconnect_warnings(caplog):
+    caplog.set_level(logging.ERROR, logger="onboard.adapters.mavlink")
+
+
+def _check(row):
+    f = row.figures
+    print(row)
+    assert f["during"] >= 10 and f["flagged_during"] == f["during"]
+    assert f["recovery_s"] is not None and f["recovery_s"] <= 2.0
+    assert row.ok, row
+
+
+def test_serial_device_vanishing_and_reappearing_reconnects(tmp_path, caplog):
+    # regression: the serial reader's error callback referenced `exc` after its except block ended
+    # (NameError on the loop), so a vanished port was never reconnected
+    caplog.set_level(logging.ERROR, logger="asyncio")
+    row = faults.fault_serial_vanish(tmp_path, OUTAGE_S)
+    _check(row)
+    assert row.figures["connects"] >= 2
+    assert not [r for r in caplog.records if r.name == "asyncio"], caplog.text
+
+
+def test_tcp_link_loss_and_reconnect(tmp_path):
+    row = faults.fault_tcp_link_loss(tmp_path, OUTAGE_S)
+    _check(row)
+    assert row.figures["connects"] >= 2
+
+
+def test_udp_silence(tmp_path):
+    _check(faults.fault_udp_link_loss(tmp_path, OUTAGE_S))
