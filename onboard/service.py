@@ -206,6 +206,23 @@ class _Stopped(Exception):
     pass
 
 
+def frame_problem(image: Any, camera: Any) -> str | None:
+    """Why a captured image cannot be processed (None if it can): the engine and the JPEG log take
+    8-bit grey or BGR images of the camera's size."""
+    import numpy as np
+
+    if not isinstance(image, np.ndarray):
+        return f"not an image ({type(image).__name__})"
+    if image.dtype != np.uint8:
+        return f"pixels are {image.dtype}, not uint8"
+    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3)):
+        return f"shape {image.shape} is not grey or BGR"
+    if image.shape[0] != camera.height_px or image.shape[1] != camera.width_px:
+        return (f"size {image.shape[1]}x{image.shape[0]} is not the camera's "
+                f"{camera.width_px}x{camera.height_px}")
+    return None
+
+
 class Service:
     def __init__(self, config: ServiceConfig, *, engine_factory: Callable[[Any], Any] | None = None,
                  frame_source: Callable[[NewestFrameSlot], FrameSource] | None = None,
@@ -303,6 +320,15 @@ class Service:
         for c, recv_us in commands:
             self.log.log_command(c, recv_us)
             self._engine.feed(c)
+        why = frame_problem(frame.image, self.camera)
+        if why is not None:
+            # a camera can hand over a broken frame (renegotiated caps, a torn read): report it as
+            # the engine's degraded result and log it as corrupt rather than let it end the service
+            log_corrupt = getattr(self.log, "log_corrupt_frame", None)
+            if log_corrupt is not None:
+                log_corrupt(frame.index, frame.t_us, why)
+            result = self._engine.report_corrupt_frame(frame.index, frame.t_us, why)
+            return result, (time.perf_counter_ns() - t0) // 1000
         if self.mcap:
             from onboard.adapters.mcap_log import frame_for_engine_and_log
 
