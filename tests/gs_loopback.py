@@ -28,7 +28,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from groundstation.commands import signing_timestamp
 from onboard.camera_component import CameraComponent
 from onboard.core.engine import Engine, EngineConfig
-from onboard.core.types import Frame, SelectTarget, StopTracking
+from onboard.core.types import Frame, SelectTarget
 from onboard.wire import PreviewMessage, StatusMessage, WireEncoder, result_message
 
 
@@ -243,5 +243,4 @@ def sim_events(folder: Path, *, scenario: str = "hover", seconds: float = 6.0, s
     return events, rec.camera
 
 
-__all__ = ["LoopbackOnboard", "StationThread", "free_udp_port", "iou", "load_gt_boxes", "sim_events",
-           "StopTracking"]
+__all__ = ["LoopbackOnboard", "StationThread", "free_udp_port", "iou", "load_gt_boxes", "sim_events"]

@@ -11,7 +11,6 @@ tests/artifacts/ (git-ignored).
 from __future__ import annotations
 
 import asyncio
-import shutil
 import statistics
 import time
 from pathlib import Path

@@ -8,7 +8,6 @@ from __future__ import annotations
 import asyncio
 import http.client
 import json
-import math
 import time
 
 import pytest
@@ -202,3 +201,33 @@ def test_commands_need_json_content_type(link):
     onboard, st = link()
     got, r = _post(st.server.port, "/api/stop", b"{}", content_type="application/x-www-form-urlencoded")
     assert got == 415 and _tracking_acks(onboard) == []
+
+
+def test_vehicle_telemetry_over_the_link_reaches_the_page(link):
+    onboard, st = link()
+    port = st.server.port
+    deadline = time.monotonic() + 5
+    while onboard.peer is None and time.monotonic() < deadline:  # the station's heartbeat opens the path
+        time.sleep(0.02)
+    autopilot = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    autopilot.signing.secret_key = KEY
+    autopilot.signing.sign_outgoing = True
+    autopilot.signing.timestamp = onboard.mav.signing.timestamp
+    other = mavlink.MAVLink(None, srcSystem=42, srcComponent=1)  # another vehicle: ignored
+    msgs = [mavlink.MAVLink_global_position_int_message(0, 473977420, 85455940, 500000, 23456, 0, 0, 0, 27000),
+            mavlink.MAVLink_gps_raw_int_message(0, 3, 0, 0, 0, 0, 0, 0, 0, 9),
+            mavlink.MAVLink_sys_status_message(0, 0, 0, 0, 16100, -1, 64, 0, 0, 0, 0, 0, 0)]
+    for m in msgs:
+        onboard.mav_transport.sendto(m.pack(autopilot), onboard.peer)
+    onboard.mav_transport.sendto(
+        mavlink.MAVLink_sys_status_message(0, 0, 0, 0, 9000, -1, 5, 0, 0, 0, 0, 0, 0).pack(other), onboard.peer)
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline:
+        v = _state(port)["vehicle"]
+        if v["battery_pct"] is not None and v["gps_fix"] is not None and v["altitude_m"] is not None:
+            break
+        time.sleep(0.05)
+    assert v["altitude_m"] == pytest.approx(23.456) and v["yaw_deg"] == pytest.approx(270.0)
+    assert (v["gps_fix"], v["satellites"]) == (3, 9)
+    assert (v["battery_pct"], v["battery_v"]) == (64.0, pytest.approx(16.1))
+    assert v["lat_deg"] == pytest.approx(47.397742)

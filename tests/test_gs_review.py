@@ -5,10 +5,7 @@ from __future__ import annotations
 
 import http.client
 import json
-import shutil
-import time
 from dataclasses import replace
-from pathlib import Path
 
 import cv2
 import numpy as np

@@ -21,7 +21,6 @@ import threading
 import time
 from pathlib import Path
 
-import pytest
 
 from groundstation.cli import open_live_station
 from gs_loopback import StationThread, free_udp_port, iou, load_gt_boxes
