@@ -26,6 +26,10 @@ Public API
     iter_engine_inputs(path) -> Iterator[ReplayFrame | CorruptFrame | TelemetryEvent | Command]
     feed_engine(engine, item) -> list[FrameResult]       dispatch one input like the live service
     replay_mcap(path, *, engine_factory) -> list[FrameResult]
+    replay_mcap_file(path, options, *, on_result=None, progress=False) -> list[FrameResult]
+                                                         the CLI's replay: config from the log
+    engine_config_from_log(config, override=None) -> EngineConfig
+    live_status(engine_status, plan, dropped) -> str     the status the live service published
     result_mismatches(replayed, logged) -> list[str]     all fields but "ms"
 """
 
@@ -267,3 +271,147 @@ def result_mismatches(replayed: Sequence[FrameResult], logged: Sequence[dict]) -
             keys = sorted(k for k in a if a[k] != b.get(k))
             problems.append(f"frame {a['frame']}: {', '.join(keys)} differ")
     return problems
+
+
+# --------------------------------------------------------------------------------------------
+# `onboard replay FLIGHT.mcap`: the engine config from the log, the service's status notes
+
+
+ENGINE_SECTIONS = ("engine", "sync", "tracker", "background")
+
+
+def engine_config_from_log(config: dict, override: Any = None, override_default: Any = None) -> Any:
+    """The EngineConfig the live service ran with, from the log's ``config.json``.
+
+    A log whose config holds the service's core sections (``engine``, ``sync``, ``tracker``,
+    ``background``, as key/value tables like the TOML) gets exactly those; an older log without them
+    gets the defaults.  Fields of `override` (the CLI's EngineConfig) that differ from
+    `override_default` (what the CLI gives when no flag is passed; EngineConfig() if None) win, so
+    ``--no-correction`` on a log still gives the baseline while a plain replay is exact."""
+    from onboard.config import config_from_dict
+    from onboard.core.engine import EngineConfig
+
+    sections = {k: dict(config[k]) for k in ENGINE_SECTIONS if isinstance(config.get(k), dict)}
+    try:
+        base = config_from_dict(sections, name="config.json (MCAP log)").engine_config()
+    except UserError as exc:
+        raise UserError(f"MCAP log engine config: {exc}") from None
+    if override is None:
+        return base
+    default = override_default if override_default is not None else EngineConfig()
+    import dataclasses
+
+    changed = {f.name: getattr(override, f.name) for f in dataclasses.fields(override)
+               if getattr(override, f.name) != getattr(default, f.name)}
+    return dataclasses.replace(base, **changed)
+
+
+def live_status(engine_status: str, plan: dict | None, dropped: int) -> str:
+    """The status the live service published for a frame (``onboard.service.Service._process``):
+    the engine's own status, then the budget's notes the engine did not already give, then how many
+    frames the newest-frame slot replaced since the last processed one.  Both come from the log: the
+    WorkPlan is logged with the frame, the drops are the gap in capture indices (the camera numbers
+    every frame it grabs)."""
+    from onboard.core.budget import SKIP_BACKGROUND, SKIP_REFINE
+
+    notes: list[str] = []
+    if plan is not None:
+        if not plan.get("segment", True):
+            notes.append(SKIP_BACKGROUND)
+        elif not plan.get("refine", True):
+            notes.append(SKIP_REFINE)
+    notes = [n for n in notes if n not in engine_status]
+    if dropped > 0:
+        notes.append(f"{dropped} frame{'s' if dropped > 1 else ''} dropped (late)")
+    if not notes:
+        return engine_status
+    return "; ".join(([] if engine_status == "ok" else [engine_status]) + notes)
+
+
+def _cli_default_engine(path: str | Path) -> Any:
+    """The EngineConfig ``onboard replay`` builds when no flag is given (its defaults are not all
+    EngineConfig's: e.g. ``--attitude`` defaults to slerp while the service's sync fits)."""
+    try:
+        from onboard.cli import build_parser, engine_config_from_args
+
+        return engine_config_from_args(build_parser().parse_args(["replay", str(path), "--out", "-"]))
+    except (ImportError, SystemExit, AttributeError):
+        return None
+
+
+def replay_mcap_file(
+    path: str | Path,
+    options: Any,
+    *,
+    on_result: Callable[[FrameResult], None] | None = None,
+    progress: bool = False,
+) -> list[FrameResult]:
+    """`onboard replay FLIGHT.mcap`: the logged inputs through a fresh Engine, results as published.
+
+    The engine config comes from the log (:func:`engine_config_from_log`, CLI changes on top); the
+    status of each result gets the live service's budget and drop notes (:func:`live_status`), so
+    the results equal the logged live ones in every field but ``ms`` (the live process must also run
+    OpenCV single-threaded, ``cv2.setNumThreads(1)``, as :func:`onboard.sim.live.run_live` does).  `options` is a
+    :class:`onboard.replay.ReplayOptions`; with an ROI it is fed as SelectTarget before frame
+    ``roi_frame`` (a replay-time selection: the results then differ from the live ones on purpose)."""
+    import dataclasses
+    import time
+
+    from onboard.core.engine import Engine, validate_roi
+
+    flight = read_flight_mcap(path)
+    if flight.camera is None:
+        raise UserError(f"MCAP log {flight.files[0]} has no camera.json attachment")
+    config = engine_config_from_log(flight.config, getattr(options, "engine", None), _cli_default_engine(path))
+    roi = getattr(options, "roi", None)
+    roi_frame = getattr(options, "roi_frame", 0)
+    if roi is not None:
+        why = validate_roi(roi, flight.camera)
+        if why is not None:
+            raise UserError(why)
+    # OpenCV's own worker threads make the background model's results vary from run to run
+    # (measured: frame 1 of a live flight gave 33, 38 or 64 objects); one thread is reproducible.
+    import cv2
+
+    cv2.setNumThreads(1)
+    engine = Engine(flight.camera, config)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(flight.results) or None, unit="frame", desc=Path(path).name)
+    out: list[FrameResult] = []
+    # The service notes the frames its slot replaced *while* a frame was computed on that frame, so a
+    # frame's drop count is the gap to the next logged frame: hold each result until that is known.
+    pending: list[tuple[FrameResult, dict | None, int]] = []
+
+    def publish(next_index: int | None) -> None:
+        for r, plan, index in pending:
+            dropped = 0 if next_index is None else next_index - index - 1
+            r = dataclasses.replace(r, status=live_status(r.status, plan, dropped))
+            if on_result is not None:
+                on_result(r)
+            out.append(dataclasses.replace(r, mask=None))
+            if bar is not None:
+                bar.update(1)
+        pending.clear()
+
+    try:
+        for item in iter_engine_inputs(flight.files):
+            if not isinstance(item, (ReplayFrame, CorruptFrame)):
+                feed_engine(engine, item)
+                continue
+            index = item.frame.index if isinstance(item, ReplayFrame) else item.index
+            publish(index)
+            if roi is not None and index == roi_frame:
+                engine.feed(SelectTarget(roi, frame_index=index))
+            start = time.perf_counter()
+            results = feed_engine(engine, item)
+            ms = (time.perf_counter() - start) * 1e3
+            plan = item.plan if isinstance(item, ReplayFrame) else None
+            pending.extend((dataclasses.replace(r, ms=ms), plan, index) for r in results)
+        publish(None)
+    finally:
+        if bar is not None:
+            bar.close()
+    return out
