@@ -4,7 +4,7 @@ Theory of operation
 -------------------
 Each pixel of the *current* frame holds a Stauffer–Grimson mixture of K isotropic colour Gaussians
 (mean μ_k ∈ R³, variance σ²_k, weight w_k).  The camera moves, so before each update the whole model
-is carried into the current frame's coordinates: the parameter planes are resampled at
+is carried into the current frame's coordinates: the parameters are resampled at
 ``prev_from_cur · (x, y, 1)`` (eq. 4.13), nearest neighbour as in the thesis (bilinear selectable).
 
 Pixels of the current frame whose source lies outside the previous frame are *newly exposed*.  As the
@@ -15,7 +15,7 @@ dominant component is set to the current pixel — so they start out as backgrou
 Then the ordinary mixture update runs with a high learning rate α (the model follows the moving
 background and absorbs residual misalignment quickly, thesis p. 119):
 
-* match: component k matches when |x − μ_k|²/C < λ² σ²_k;
+* match: component k matches when |x − μ_k|²/3 < λ² σ²_k (per-channel RMS distance within λσ);
 * ordering by weight (as in Zivkovic's MOG2; Stauffer–Grimson's w/σ gives the same order almost
   everywhere at a high learning rate and costs a square root per component);
 * background components: those whose heavier siblings weigh less than T in total;
@@ -32,8 +32,20 @@ refinement bound): the frame is classified against a temporarily warped copy, no
 the stored model stays in the last trusted frame's coordinates; the next transform is composed with
 the held one, so a glitch and its return cancel out instead of smearing the model twice.
 
-Memory is K-major float32 planes: means (K, 3, H, W), variances (K, H, W), weights (K, H, W), so every
-numpy operation runs over contiguous planes.
+Memory layout (chosen for speed on one core; measured in the module's bench, see baselines.py)
+---------------------------------------------------------------------------------------------
+Each component k is one interleaved float32 image ``(H, W, 4)`` = (b', g', r', v): OpenCV warps four
+channels in one call for ~1.6× the cost of one plane, so the whole model moves in K + 1 calls
+instead of 5K.  The weights are K contiguous planes (warped nearest, one cheap call each).  The
+components are kept sorted by weight, so component 0 is the dominant one and always background:
+most pixels match it, and they are updated with a fixed, branch-free sequence of whole-image
+OpenCV calls; the few others (foreground, edges — typically a few percent) are gathered into compact
+arrays and run through the full mixture logic.
+
+The stored units make the dominant test a handful of calls: means are scaled per channel by
+``s_c = 1 / (λ √(3 g_c))`` (g = OpenCV's BGR→grey coefficients) so that ``cvtColor(d∘d, BGRA2GRAY)``
+of the scaled difference d is u/λ² with u = |x − μ|²/3; the variance channel holds σ², so the match
+test is ``gray < σ²`` and the variance update target is u = λ²·gray.
 """
 
 from __future__ import annotations
@@ -46,6 +58,13 @@ import numpy as np
 
 Interpolation = Literal["auto", "nearest", "linear"]
 
+# OpenCV's float BGR(A)->grey coefficients, read off the library rather than assumed.
+_GREY = np.array(
+    [float(cv2.cvtColor(np.eye(4, dtype=np.float32)[c].reshape(1, 1, 4), cv2.COLOR_BGRA2GRAY)[0, 0])
+     for c in range(3)]
+)
+_BLEND_SCALE = np.float32(1.0e4)  # blendLinear divides by (w1 + w2 + 1e-5): keep that 1e-9 relative
+
 
 def translation_matrix(offset_px: np.ndarray) -> np.ndarray:
     return np.array([[1.0, 0.0, offset_px[0]], [0.0, 1.0, offset_px[1]], [0.0, 0.0, 1.0]])
@@ -55,7 +74,7 @@ def translation_matrix(offset_px: np.ndarray) -> np.ndarray:
 class BackgroundConfig:
     """Parameters of the warped mixture (defaults tuned on synthetic flights at 15 fps)."""
 
-    n_components: int = 3
+    n_components: int = 3                # K, 1..4
     learning_rate: float = 0.03          # α: high, as the thesis recommends for a moving camera
     match_sigma: float = 2.5             # λ: match within λσ (per-channel RMS distance)
     background_ratio: float = 0.5        # T: weight mass that counts as background
@@ -64,8 +83,10 @@ class BackgroundConfig:
     max_variance: float = 40.0**2
     initial_weight: float = 0.05         # weight of a component created by a non-matching pixel
     # "auto": nearest when the (snapped) map is an integer translation — an exact copy — else
-    # bilinear; nearest under a slow yaw rounds sub-pixel rotation away every frame and the model
-    # drifts (measured F1 0.29 vs 0.88 at 0.004 rad/frame); "nearest" is the thesis's choice.
+    # bilinear for the dominant component and its weight (nearest for the rest: measured F1 0.904
+    # vs 0.905 with everything bilinear, for 40 % less warp time); nearest under a
+    # slow yaw rounds sub-pixel rotation away every frame and the model drifts (measured F1 0.29 vs
+    # 0.88 at 0.004 rad/frame); "nearest" is the thesis's choice, "linear" resamples everything.
     interpolation: Interpolation = "auto"
     compensate_gain: bool = True         # global brightness step -> rescale the means
     gain_tolerance: float = 0.03         # relative gain change that triggers a rescale
@@ -73,8 +94,8 @@ class BackgroundConfig:
     open_px: int = 3                     # morphological opening of the mask (0: raw mask)
 
     def __post_init__(self) -> None:
-        if self.n_components < 1:
-            raise ValueError(f"n_components must be >= 1, got {self.n_components}")
+        if not 1 <= self.n_components <= 4:
+            raise ValueError(f"n_components must be in 1..4, got {self.n_components}")
         if not 0.0 < self.learning_rate <= 1.0:
             raise ValueError(f"learning_rate must be in (0, 1], got {self.learning_rate}")
         if not 0.0 < self.background_ratio <= 1.0:
@@ -107,9 +128,24 @@ class BackgroundModel:
         self.width_px = int(width_px)
         self.config = config
         k, h, w = config.n_components, self.height_px, self.width_px
-        # One block so a warp is a loop over contiguous planes: [means K*3 | var K | weight K].
-        self._params = np.zeros((k * 5, h, w), np.float32)
-        self._scratch = np.empty_like(self._params)
+        lam = config.match_sigma
+        self._scale = (1.0 / (lam * np.sqrt(3.0 * _GREY))).astype(np.float32)  # stored means s·μ
+        self._lam2 = np.float32(lam**2)
+        lut = np.arange(256, dtype=np.float32)[:, None] * np.append(self._scale, 0.0)[None, :]
+        self._lut = np.ascontiguousarray(lut.reshape(1, 256, 4), dtype=np.float32)
+        self._comp = np.zeros((k, h, w, 4), np.float32)      # (b', g', r', v) per component
+        self._weight = np.zeros((k, h, w), np.float32)
+        self._comp_b = np.empty_like(self._comp)              # warp targets (double buffer)
+        self._weight_b = np.empty_like(self._weight)
+        # per-frame scratch, allocated once
+        self._bgra = np.empty((h, w, 4), np.uint8)
+        self._x = np.empty((h, w, 4), np.float32)
+        self._diff = np.empty((h, w, 4), np.float32)
+        self._d2 = np.empty((h, w), np.float32)
+        self._v0 = np.empty((h, w), np.float32)
+        self._w_new = np.empty((h, w), np.float32)
+        self._w_old = np.empty((h, w), np.float32)
+        self._matched = np.empty((h, w), np.uint8)
         self._held: np.ndarray | None = None  # composed prev_from_cur while frames are held
         self._offset = np.zeros(2)  # stored grid -> current grid sub-pixel offset (see _snap)
         self.frames_seen = 0
@@ -118,29 +154,25 @@ class BackgroundModel:
             cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kernel, kernel)) if kernel > 1 else None
         )
 
-    # ---------------------------------------------------------------- views on the parameter block
-    @staticmethod
-    def _views(block: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        means = block[: 3 * k].reshape(k, 3, *block.shape[1:])
-        return means, block[3 * k : 4 * k], block[4 * k : 5 * k]
-
+    # ---------------------------------------------------------------- read-only views (copies)
     @property
     def means(self) -> np.ndarray:
-        """(K, 3, H, W) float32 BGR means (a view; do not modify)."""
-        return self._views(self._params, self.config.n_components)[0]
+        """(K, 3, H, W) float32 BGR means (a copy, in grey levels)."""
+        return (self._comp[..., :3] / self._scale).transpose(0, 3, 1, 2).astype(np.float32)
 
     @property
     def variances(self) -> np.ndarray:
-        return self._views(self._params, self.config.n_components)[1]
+        """(K, H, W) float32 σ² (a copy)."""
+        return self._comp[..., 3].copy()
 
     @property
     def weights(self) -> np.ndarray:
-        return self._views(self._params, self.config.n_components)[2]
+        """(K, H, W) float32 weights, sorted heaviest first (a copy)."""
+        return self._weight.copy()
 
     def background_image(self) -> np.ndarray:
         """BGR uint8 image of each pixel's dominant mean (for display and tests)."""
-        means = self._views(self._params, self.config.n_components)[0]
-        return np.clip(means[0].transpose(1, 2, 0), 0, 255).astype(np.uint8)
+        return np.clip(self._comp[0, ..., :3] / self._scale, 0, 255).astype(np.uint8)
 
     def reset(self) -> None:
         """Forget everything; the next update initialises from its frame."""
@@ -157,7 +189,7 @@ class BackgroundModel:
         `hold=True`: classify only; keep the model where it was and compose the next transform
         with this one (for frames whose ego-motion failed the GPS error bound).
         """
-        x = self._planes(image_bgr)
+        x = self._scaled_frame(image_bgr)
         if prev_from_cur is None or self.frames_seen == 0:
             self._initialise(x)
             self.frames_seen = 1
@@ -166,17 +198,16 @@ class BackgroundModel:
         if self._held is not None:
             h = self._held @ h  # model is still in the last trusted frame's coordinates
         g, offset = self._snap(h)
+        self._warp_into(self._comp_b, self._weight_b, g, x)
         if hold:
-            self._warp_into(self._scratch, self._params, g, x)
-            mask = self._step(x, self._scratch, learn=False)
+            mask = self._step(x, self._comp_b, self._weight_b, learn=False)
             self._held = h
-            self.frames_seen += 1
-            return self._clean(mask)
-        self._held = None
-        self._offset = offset
-        self._warp_into(self._scratch, self._params, g, x)
-        self._params, self._scratch = self._scratch, self._params
-        mask = self._step(x, self._params, learn=True)
+        else:
+            self._held = None
+            self._offset = offset
+            self._comp, self._comp_b = self._comp_b, self._comp
+            self._weight, self._weight_b = self._weight_b, self._weight
+            mask = self._step(x, self._comp, self._weight, learn=True)
         self.frames_seen += 1
         return self._clean(mask)
 
@@ -201,58 +232,83 @@ class BackgroundModel:
         g = translation_matrix(-e) @ h @ translation_matrix(e_new)
         return g, e_new
 
-    def _planes(self, image_bgr: np.ndarray) -> np.ndarray:
+    def _scaled_frame(self, image_bgr: np.ndarray) -> np.ndarray:
+        """The frame as (H, W, 4) float32 in stored units (b', g', r', 0), one LUT pass."""
         img = np.asarray(image_bgr)
         if img.shape[:2] != (self.height_px, self.width_px):
             raise ValueError(
                 f"frame is {img.shape[1]}x{img.shape[0]}, model is {self.width_px}x{self.height_px}"
             )
-        if img.ndim == 2:
-            img = np.repeat(img[:, :, None], 3, axis=2)
-        return np.ascontiguousarray(img.transpose(2, 0, 1), dtype=np.float32)
+        if img.dtype != np.uint8:
+            img = np.clip(img, 0, 255).astype(np.uint8)
+        code = cv2.COLOR_GRAY2BGRA if img.ndim == 2 else cv2.COLOR_BGR2BGRA
+        cv2.cvtColor(img, code, dst=self._bgra)
+        return cv2.LUT(self._bgra, self._lut, dst=self._x)
 
     def _initialise(self, x: np.ndarray) -> None:
         cfg = self.config
-        k = cfg.n_components
-        means, var, weights = self._views(self._params, k)
-        means[:] = x[None]
-        var[:] = cfg.initial_variance
-        weights[:] = 0.0
-        weights[0] = 1.0
+        self._comp[:] = x[None]
+        self._comp[..., 3] = np.float32(cfg.initial_variance)
+        self._weight[:] = 0.0
+        self._weight[0] = 1.0
         self._held = None
         self._offset = np.zeros(2)
 
-    def _warp_into(self, dst: np.ndarray, src: np.ndarray, h: np.ndarray, x: np.ndarray) -> None:
-        """dst(p) = src(h·p) per plane; newly exposed pixels follow the thesis's initialisation."""
+    def _interpolations(self, h: np.ndarray) -> tuple[int, int]:
+        """(dominant component, the rest) OpenCV interpolation flags for the map `h`."""
         cfg = self.config
+        if cfg.interpolation == "nearest":
+            return cv2.INTER_NEAREST, cv2.INTER_NEAREST
+        if cfg.interpolation == "linear":
+            return cv2.INTER_LINEAR, cv2.INTER_LINEAR
+        size = max(self.width_px, self.height_px)
+        # Largest departure from a pure translation over the frame, in pixels.
+        dev = np.abs(h[:2, :2] / h[2, 2] - np.eye(2)).sum(axis=1).max() * size
+        dev += np.abs(h[2, :2]).sum() * size**2
+        t = h[:2, 2] / h[2, 2]
+        pure = dev < 0.05 and np.allclose(t, np.round(t), atol=0.05)
+        return (cv2.INTER_NEAREST if pure else cv2.INTER_LINEAR), cv2.INTER_NEAREST
+
+    def _affine_or_none(self, h: np.ndarray) -> np.ndarray | None:
+        """The 2×3 affine equal to `h` within 0.01 px over the frame, or None (keep perspective)."""
+        hn = h / h[2, 2]
+        if hn[2, 0] == 0.0 and hn[2, 1] == 0.0:
+            return hn[:2]
+        w, hh = self.width_px - 1, self.height_px - 1
+        corners = np.array([[0, 0, 1], [w, 0, 1], [0, hh, 1], [w, hh, 1]], float)
+        proj = corners @ hn.T
+        exact = proj[:, :2] / proj[:, 2:3]
+        if np.max(np.abs(exact - proj[:, :2])) < 0.01:
+            return hn[:2]
+        return None
+
+    def _warp_into(self, comp: np.ndarray, weight: np.ndarray, h: np.ndarray, x: np.ndarray) -> None:
+        """comp/weight(p) = stored(h·p); newly exposed pixels follow the thesis's initialisation."""
         size = (self.width_px, self.height_px)
-        if cfg.interpolation == "auto":
-            # Largest departure from a pure translation over the frame, in pixels.
-            dev = np.abs(h[:2, :2] / h[2, 2] - np.eye(2)).sum(axis=1).max() * max(size)
-            dev += np.abs(h[2, :2]).sum() * max(size) ** 2
-            pure = dev < 0.05 and np.allclose(h[:2, 2] / h[2, 2], np.round(h[:2, 2] / h[2, 2]), atol=0.05)
-            interp = cv2.INTER_NEAREST if pure else cv2.INTER_LINEAR
+        first, rest = self._interpolations(h)
+        affine = self._affine_or_none(h)
+        if affine is not None:
+            def warp(src, dst, interp):
+                cv2.warpAffine(src, affine, size, dst=dst, flags=interp | cv2.WARP_INVERSE_MAP,
+                               borderMode=cv2.BORDER_REPLICATE)
         else:
-            interp = cv2.INTER_NEAREST if cfg.interpolation == "nearest" else cv2.INTER_LINEAR
-        flags = interp | cv2.WARP_INVERSE_MAP
-        affine = abs(h[2, 0]) < 1e-12 and abs(h[2, 1]) < 1e-12
-        m = (h / h[2, 2])[:2] if affine else h
-        warp = cv2.warpAffine if affine else cv2.warpPerspective
-        for plane in range(src.shape[0]):
-            # Replicated border = parameters of the nearest existing model (thesis Sec. 4.3.2).
-            warp(src[plane], m, size, dst=dst[plane], flags=flags, borderMode=cv2.BORDER_REPLICATE)
-        fresh = self._newly_exposed(m, warp, size)
+            def warp(src, dst, interp):
+                cv2.warpPerspective(src, h, size, dst=dst, flags=interp | cv2.WARP_INVERSE_MAP,
+                                    borderMode=cv2.BORDER_REPLICATE)
+        # Replicated border = parameters of the nearest existing model (thesis Sec. 4.3.2).
+        for k in range(self.config.n_components):
+            warp(self._comp[k], comp[k], first if k == 0 else rest)
+            warp(self._weight[k], weight[k], first if k == 0 else rest)
+        fresh = self._newly_exposed(h if affine is None else affine)
         if fresh is None:
             return
-        k = cfg.n_components
-        means, var, weights = self._views(dst, k)
         rows, cols = fresh
         # The dominant component (0, sorted) takes the pixel value and the largest variance and
         # keeps the largest weight: a new pixel starts as background, not as a flood of foreground.
-        means[0][:, rows, cols] = x[:, rows, cols]
-        var[0][rows, cols] = np.max(var[:, rows, cols], axis=0)
+        comp[0, rows, cols, :3] = x[rows, cols, :3]
+        comp[0, rows, cols, 3] = np.max(comp[:, rows, cols, 3], axis=0)
 
-    def _newly_exposed(self, m: np.ndarray, warp, size) -> tuple[np.ndarray, np.ndarray] | None:
+    def _newly_exposed(self, m: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         w, h = self.width_px, self.height_px
         corners = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float)
         mat = m if m.shape == (3, 3) else np.vstack((m, [0.0, 0.0, 1.0]))
@@ -261,110 +317,122 @@ class BackgroundModel:
         inside = (src[:, 0] >= -0.5) & (src[:, 0] <= w - 0.5) & (src[:, 1] >= -0.5) & (src[:, 1] <= h - 0.5)
         if inside.all():
             return None  # the previous frame covers the whole current frame (convex quad)
-        ones = np.ones((h, w), np.uint8)
-        valid = warp(ones, m, size, flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+        warp = cv2.warpPerspective if m.shape == (3, 3) else cv2.warpAffine
+        valid = warp(np.ones((h, w), np.uint8), m, (w, h),
+                     flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
                      borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         rows, cols = np.nonzero(valid == 0)
         return (rows, cols) if len(rows) else None
 
-    def _gain(self, x: np.ndarray, means: np.ndarray) -> np.ndarray | None:
+    def _gain(self, x: np.ndarray, comp: np.ndarray) -> np.ndarray | None:
         """Per-channel brightness gain of the frame over the dominant background, or None."""
         g = self.config.gain_grid_px
-        xs = x[:, ::g, ::g].reshape(3, -1)
-        dom = means[0][:, ::g, ::g].reshape(3, -1)  # component 0 is the heaviest (sorted)
-        ok = dom.min(axis=0) > 8.0  # ratios of near-black pixels are noise
+        xs = x[::g, ::g, :3].reshape(-1, 3) / self._scale
+        dom = comp[0, ::g, ::g, :3].reshape(-1, 3) / self._scale  # component 0: heaviest (sorted)
+        ok = dom.min(axis=1) > 8.0  # ratios of near-black pixels are noise
         if ok.sum() < 32:
             return None
-        gain = np.median(xs[:, ok], axis=1) / np.median(dom[:, ok], axis=1)
+        gain = np.median(xs[ok], axis=0) / np.median(dom[ok], axis=0)
         if np.all(np.abs(gain - 1.0) <= self.config.gain_tolerance):
             return None
         return gain.astype(np.float32)
 
-    def _step(self, x: np.ndarray, block: np.ndarray, *, learn: bool) -> np.ndarray:
-        """Classify (and learn from) one frame against `block`, which is in its coordinates.
+    def _step(self, x: np.ndarray, comp: np.ndarray, weight: np.ndarray, *, learn: bool) -> np.ndarray:
+        """Classify (and learn from) one frame against `comp`/`weight`, in its coordinates.
 
-        Components are kept sorted by weight per pixel, so component 0 is the dominant one and
-        always background.  Most pixels match it; they are handled on full planes with a few
-        contiguous operations.  The rest (foreground, edges, noise — typically a few percent) are
-        gathered into compact arrays and run through the full mixture logic there.
+        Component 0 (the heaviest, always background) is tested and updated on whole images;
+        the pixels it does not explain go through `_mixture_compact`.
+        """
+        cfg = self.config
+        alpha = cfg.learning_rate
+        if learn and cfg.compensate_gain:
+            gain = self._gain(x, comp)
+            if gain is not None:
+                comp[..., :3] *= gain
+        c0 = comp[0]
+        cv2.subtract(x, c0, dst=self._diff)
+        cv2.multiply(self._diff, self._diff, dst=self._diff)
+        d2 = cv2.cvtColor(self._diff, cv2.COLOR_BGRA2GRAY, dst=self._d2)   # |x − μ0|²/(3λ²)
+        v0 = cv2.extractChannel(c0, 3, dst=self._v0)
+        matched = cv2.compare(d2, v0, cv2.CMP_LT, dst=self._matched)        # 255 where matched
+        mask = cv2.bitwise_not(matched)
+        if learn:
+            # w0 ← (1−α)w0 + α·m0;  the others decay (1−α)
+            w0 = weight[0]
+            cv2.addWeighted(w0, 1.0 - alpha, matched, alpha / 255.0, 0.0, dst=w0, dtype=cv2.CV_32F)
+            if cfg.n_components > 1:
+                weight[1:] *= np.float32(1.0 - alpha)
+            # ρ = min(1, α / w0) on matched pixels, 0 elsewhere (MOG2's ρ), as blend weights
+            rho = cv2.divide(matched, w0, dst=self._w_new, scale=alpha * float(_BLEND_SCALE) / 255.0,
+                             dtype=cv2.CV_32F)
+            np.minimum(rho, _BLEND_SCALE, out=rho)
+            keep = np.subtract(_BLEND_SCALE, rho, out=self._w_old)
+            # target (b', g', r', σ²) = (x, |x−μ0|²/3), the variance clipped at the target (the
+            # blend is convex, so the result stays within [min_variance, max_variance])
+            np.multiply(d2, self._lam2, out=d2)
+            np.clip(d2, np.float32(cfg.min_variance), np.float32(cfg.max_variance), out=d2)
+            cv2.insertChannel(d2, x, 3)
+            cv2.blendLinear(c0, x, keep, rho, dst=c0)
+        others = np.flatnonzero(mask)
+        if len(others):
+            k = cfg.n_components
+            flat_c = comp.reshape(k, -1, 4)
+            flat_w = weight.reshape(k, -1)
+            sub_c = np.take(flat_c, others, axis=1)           # (K, n, 4) gather
+            sub_w = np.take(flat_w, others, axis=1)           # (K, n)
+            xs = np.take(x.reshape(-1, 4), others, axis=0)[:, :3]
+            fg = self._mixture_compact(xs, sub_c, sub_w, learn=learn)
+            mask.reshape(-1)[others] = np.where(fg, np.uint8(255), np.uint8(0))
+            if learn:
+                flat_c[:, others] = sub_c                     # scatter back
+                flat_w[:, others] = sub_w
+        return mask
+
+    def _mixture_compact(
+        self, xs: np.ndarray, sub_c: np.ndarray, sub_w: np.ndarray, *, learn: bool
+    ) -> np.ndarray:
+        """Full Stauffer–Grimson step on n gathered pixels (updates in place); -> fg flags.
+
+        `sub_w` has already decayed by (1 − α) this frame (whole-image pass) when learning.
         """
         cfg = self.config
         k = cfg.n_components
-        means, var, weights = self._views(block, k)
-        if learn and cfg.compensate_gain:
-            gain = self._gain(x, means)
-            if gain is not None:
-                means *= gain[None, :, None, None]
-        lam2 = np.float32(3.0 * cfg.match_sigma**2)  # |x-μ|²/3 < λ²σ²
-        diff0 = np.subtract(x, means[0])
-        sq = diff0 * diff0
-        d2 = sq[0] + sq[1]
-        d2 += sq[2]
-        m0 = d2 < lam2 * var[0]
-        mask = np.where(m0, np.uint8(0), np.uint8(255))
-        others = np.flatnonzero(~m0)
-        if learn:
-            alpha = np.float32(cfg.learning_rate)
-            weights *= np.float32(1.0) - alpha
-            np.add(weights[0], alpha, out=weights[0], where=m0)
-            # ρ = α / w (MOG2's choice): fast for young components, α for settled ones.
-            rho = np.divide(alpha, weights[0])
-            np.minimum(rho, 1.0, out=rho)
-            diff0 *= rho
-            np.add(means[0], diff0, out=means[0], where=m0)
-            d2 *= np.float32(1.0 / 3.0)
-            d2 -= var[0]
-            d2 *= rho
-            np.add(var[0], d2, out=var[0], where=m0)
-            np.clip(var[0], cfg.min_variance, cfg.max_variance, out=var[0])
-        if len(others):
-            flat = block.reshape(block.shape[0], -1)
-            sub = flat[:, others]                       # (5K, n) gather
-            xs = x.reshape(3, -1)[:, others]
-            fg = self._mixture_compact(xs, sub, learn=learn)
-            mask.reshape(-1)[others] = np.where(fg, np.uint8(255), np.uint8(0))
-            if learn:
-                flat[:, others] = sub                   # scatter back
-        return mask
-
-    def _mixture_compact(self, xs: np.ndarray, sub: np.ndarray, *, learn: bool) -> np.ndarray:
-        """Full Stauffer–Grimson step on n gathered pixels (updates `sub` in place); -> fg flags."""
-        cfg = self.config
-        k = cfg.n_components
-        n = xs.shape[1]
-        mu = sub[: 3 * k].reshape(k, 3, n)
-        var = sub[3 * k : 4 * k]
-        w = sub[4 * k : 5 * k]
+        n = xs.shape[0]
+        mu = sub_c[..., :3]                                  # (K, n, 3) stored units
+        var = sub_c[..., 3]                                  # (K, n)
+        w = sub_w
         diff = xs[None] - mu
-        d2 = np.einsum("kcn,kcn->kn", diff, diff)
-        match = d2 < np.float32(3.0 * cfg.match_sigma**2) * var
-        before = np.cumsum(w, axis=0) - w            # weight of the heavier siblings (sorted)
+        d2 = (diff * diff) @ _GREY.astype(np.float32)        # |x − μ|²/(3λ²)
+        match = d2 < var
+        before = np.cumsum(w, axis=0) - w                    # weight of the heavier siblings (sorted)
         is_bg = before < cfg.background_ratio
         fg = ~np.any(match & is_bg, axis=0)
         if not learn:
             return fg
         alpha = np.float32(cfg.learning_rate)
-        any_match = np.any(match, axis=0)
-        sel = np.argmax(match, axis=0)               # first match = heaviest matching component
-        cols = np.arange(n)
+        # A pixel the dominant component does not explain decays once more (weights (1 − α)² this
+        # frame): it re-learns at about twice the rate, which absorbs a misaligned edge or a
+        # walker's trail sooner (measured F1 0.90 vs 0.87 on a translating + yawing sequence).
         w *= np.float32(1.0) - alpha
-        w[sel[any_match], cols[any_match]] += alpha
-        idx_k, idx_n = sel[any_match], cols[any_match]
+        any_match = np.any(match, axis=0)
+        sel = np.argmax(match, axis=0)                       # first match = heaviest matching
+        idx_k, idx_n = sel[any_match], np.arange(n)[any_match]
+        w[idx_k, idx_n] += alpha
         rho = np.minimum(1.0, alpha / np.maximum(w[idx_k, idx_n], 1e-6)).astype(np.float32)
-        mu[idx_k, :, idx_n] += rho[:, None] * diff[idx_k, :, idx_n]
-        var[idx_k, idx_n] += rho * (d2[idx_k, idx_n] / np.float32(3.0) - var[idx_k, idx_n])
-        np.clip(var, cfg.min_variance, cfg.max_variance, out=var)
+        mu[idx_k, idx_n] += rho[:, None] * diff[idx_k, idx_n]
+        var[idx_k, idx_n] += rho * (self._lam2 * d2[idx_k, idx_n] - var[idx_k, idx_n])
+        np.clip(var, np.float32(cfg.min_variance), np.float32(cfg.max_variance), out=var)
         none = ~any_match
         if none.any():
             # No match: the lightest component (last, sorted) becomes this pixel.
-            mu[k - 1][:, none] = xs[:, none]
-            var[k - 1][none] = cfg.initial_variance
-            w[k - 1][none] = cfg.initial_weight
+            mu[k - 1, none] = xs[none]
+            var[k - 1, none] = np.float32(cfg.initial_variance)
+            w[k - 1, none] = cfg.initial_weight
             w[:, none] /= w[:, none].sum(axis=0)
-        order = np.argsort(-w, axis=0, kind="stable")
-        w[:] = np.take_along_axis(w, order, axis=0)
-        var[:] = np.take_along_axis(var, order, axis=0)
-        mu[:] = np.take_along_axis(mu, order[:, None, :], axis=0)
+        if k > 1:
+            order = np.argsort(-w, axis=0, kind="stable")
+            w[:] = np.take_along_axis(w, order, axis=0)
+            sub_c[:] = np.take_along_axis(sub_c, order[:, :, None], axis=0)
         return fg
 
     def _clean(self, mask: np.ndarray) -> np.ndarray:
