@@ -188,7 +188,7 @@ class WebServer:
                 self.requests += 1
                 response = await self._dispatch(request)
                 keep = request.headers.get("connection", "").lower() != "close" and response.stream is None
-                await self._write(writer, response, keep_alive=keep)
+                await self._write(writer, response, keep_alive=keep, head_only=request.method == "HEAD")
                 if response.stream is not None:
                     await response.stream(writer)
                     return
@@ -239,7 +239,8 @@ class WebServer:
         query = {k: v[-1] for k, v in parse_qs(parts.query, keep_blank_values=True).items()}
         return Request(method.upper(), unquote(parts.path), query, headers, body)
 
-    async def _write(self, writer: asyncio.StreamWriter, r: Response, *, keep_alive: bool) -> None:
+    async def _write(self, writer: asyncio.StreamWriter, r: Response, *, keep_alive: bool,
+                     head_only: bool = False) -> None:
         head = [f"HTTP/1.1 {r.status} {_REASONS.get(r.status, 'Status')}",
                 f"Content-Type: {r.content_type}",
                 "X-Content-Type-Options: nosniff",
@@ -253,7 +254,7 @@ class WebServer:
         head.extend(f"{k}: {v}" for k, v in r.headers.items())
         if "Cache-Control" not in r.headers:
             head.append("Cache-Control: no-store")
-        writer.write(("\r\n".join(head) + "\r\n\r\n").encode("latin-1") + r.body)
+        writer.write(("\r\n".join(head) + "\r\n\r\n").encode("latin-1") + (b"" if head_only else r.body))
         await writer.drain()
 
     # ---------------------------------------------------------------------------- dispatch

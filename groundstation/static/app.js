@@ -46,6 +46,10 @@ function draw() {
   ctx.fillStyle = "#000";
   ctx.fillRect(0, 0, w, h);
   if (image && image.complete && image.naturalWidth) ctx.drawImage(image, 0, 0, w, h);
+  else {
+    ctx.fillStyle = "#666"; ctx.font = `${Math.round(h / 24)}px sans-serif`;
+    ctx.fillText("no preview from the onboard yet (overlays only)", w * 0.03, h * 0.06);
+  }
   const r = last && last.result;
   if (r) {
     for (const o of r.objects || []) strokeBox(o, "#0cf", [4, 3]);
