@@ -1,0 +1,40 @@
+"""Load: frames at twice the camera rate (30 fps of 752x480) through the live service on loopback.
+
+The budget must shed background work (and say so in each result's status), never the tracker: every
+frame processed after the selection has a track.  The process stays under 400 MB and the service
+says who it is (first HEARTBEAT) within 3 s of starting."""
+
+import pytest
+
+from onboard.adapters.mcap_replay import read_flight_mcap
+from onboard.core.budget import SKIP_BACKGROUND
+from onboard.sim import SimConfig, generate
+from onboard.sim.live import run_live
+
+
+@pytest.fixture(scope="module")
+def loaded(tmp_path_factory):
+    root = tmp_path_factory.mktemp("load")
+    generate(root / "flight", SimConfig(scenario="hover", seconds=4.0, seed=5))
+    run = run_live(root / "flight", root, speed=2.0, select_after_s=0.5)
+    print(f"\nload 2x: {run.summary}\npeak RSS {run.peak_rss_mb:.0f} MB, {len(run.deliveries)} frames delivered "
+          f"in {run.wall_s:.1f} s")
+    return run
+
+
+def test_budget_sheds_background_and_keeps_tracking_every_frame(loaded):
+    s = loaded.summary
+    results = read_flight_mcap(loaded.mcap_path).results
+    assert len(loaded.deliveries) == 60  # 4 s of 15 fps frames, delivered at 30 fps
+    assert s.frames == len(results) and s.frames + s.dropped_frames == len(loaded.deliveries)
+    assert s.background_skipped > 0
+    assert sum(SKIP_BACKGROUND in r["status"] for r in results) == s.background_skipped
+    assert loaded.selection is not None and loaded.selection.ack_result == 0
+    after = [r for r in results if r["frame"] > loaded.selection.shown_frame + 1]
+    assert len(after) >= 20
+    assert all(r["track"] is not None for r in after)
+
+
+def test_memory_and_start_up(loaded):
+    assert loaded.peak_rss_mb < 400.0
+    assert loaded.summary.first_heartbeat_s is not None and loaded.summary.first_heartbeat_s < 3.0
