@@ -312,3 +312,86 @@ if __name__ == "__main__":  # pragma: no cover - manual measurement entry point
 
     arg = Path(sys.argv[1]) if len(sys.argv) > 1 else None
     print(json.dumps(measure(arg), indent=2))
+
+
+# --------------------------------------------------------------------------------------------
+# Segmentation timing on a recording (called by `onboard bench`)
+
+
+def floor_ms(height_px: int, width_px: int, n_components: int = 3, *, copy_gb_s: float | None = None) -> float:
+    """Memory-traffic floor of one model update: read + write every parameter once (float32).
+
+    Measured with a plain array copy of the model's size on this machine when `copy_gb_s` is None.
+    """
+    n_bytes = (n_components * 5) * height_px * width_px * 4
+    if copy_gb_s is None:
+        src = np.ones(n_bytes // 4, np.float32)
+        dst = np.empty_like(src)
+        t = _median_ms(lambda: np.copyto(dst, src), 9)
+        return t
+    return 2.0 * n_bytes / (copy_gb_s * 1e9) * 1e3
+
+
+def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int | None = None) -> dict:
+    """Per-frame cost (one core) of Method 2 vs the classical ORB workflow on a recording's frames.
+
+    The telemetry ego-motion is the engine's own (segment-off run, see
+    ``segmentation_eval.telemetry_sequence``); then, per frame, `refine_translation` (gradient DFT
+    within the GPS bound) and `BackgroundModel.update` (warp + classify + learn, hold on a suspect
+    refinement) are timed exactly as the engine calls them, and `ClassicalWorkflow("orb")` is timed
+    on the same frames.  F1 figures are pixel F1 against gt/masks.npz after `warmup` frames.
+    """
+    from onboard.core.background import BackgroundModel
+    from onboard.core.registration import refine_translation
+    from onboard.core.similarity import segmentation_scores
+    from onboard.segmentation_eval import load_labels, telemetry_sequence
+
+    cv2.setNumThreads(1)
+    seq = telemetry_sequence(Path(recording), max_frames=max_frames)
+    labels = load_labels(Path(recording))
+    h_px, w_px = seq.frames[0].shape[:2]
+    model = BackgroundModel(h_px, w_px)
+    wf = ClassicalWorkflow("orb")
+    bg_ms, ref_ms, tot_ms, orb_ms = [], [], [], []
+    f_m2, f_cl = [], []
+    for k, frame in enumerate(seq.frames):
+        ego, hold = seq.prev_from_cur[k], False
+        t0 = time.perf_counter()
+        if ego is not None and k > 0 and seq.bound_px[k] is not None:
+            ref = refine_translation(seq.frames[k - 1], frame, ego, bound_px=seq.bound_px[k])
+            ego, hold = ref.prev_from_cur, ref.suspect
+        t1 = time.perf_counter()
+        if k > 0 and ego is None:
+            model.reset()
+        mask = model.update(frame, ego, hold=hold)
+        t2 = time.perf_counter()
+        mask_cl = wf.step(frame)
+        t3 = time.perf_counter()
+        if k > 0:
+            ref_ms.append((t1 - t0) * 1e3)
+            bg_ms.append((t2 - t1) * 1e3)
+            tot_ms.append((t2 - t0) * 1e3)
+            orb_ms.append((t3 - t2) * 1e3)
+        frame_id = seq.indices[k]
+        if frame_id >= warmup and frame_id < labels.shape[0]:
+            f_m2.append(segmentation_scores(mask, labels[frame_id]))
+            f_cl.append(segmentation_scores(mask_cl, labels[frame_id]))
+    total = float(np.median(tot_ms))
+    orb = float(np.median(orb_ms))
+    m2 = np.mean(f_m2, axis=0) if f_m2 else (float("nan"),) * 3
+    cl = np.mean(f_cl, axis=0) if f_cl else (float("nan"),) * 3
+    return {
+        "size": f"{w_px}x{h_px}",
+        "frames": len(tot_ms),
+        "background_median_ms": float(np.median(bg_ms)),
+        "background_p95_ms": float(np.percentile(bg_ms, 95)),
+        "refine_median_ms": float(np.median(ref_ms)),
+        "total_median_ms": total,
+        "classical_orb_median_ms": orb,
+        "ratio_vs_orb": total / orb,
+        "floor_ms": floor_ms(h_px, w_px, model.config.n_components),
+        "precision": float(m2[0]), "recall": float(m2[1]), "f1": float(m2[2]),
+        "classical_precision": float(cl[0]), "classical_recall": float(cl[1]),
+        "classical_f1": float(cl[2]),
+        "scored_frames": len(f_m2),
+    }
