@@ -1133,10 +1133,10 @@ def fault_secrets_in_log(tmp: Path) -> FaultRow:
         handler.close()
     needles = [key_hex.encode(), key_hex.upper().encode(), KEY]
     blobs = {"service.log": (tmp / "service.log").read_bytes(), "flight.mcap": (tmp / "flight.mcap").read_bytes()}
-    with open(tmp / "flight.mcap", "rb") as f:
-        blobs["mcap records"] = b"".join(
-            getattr(r, "data", b"") if isinstance(getattr(r, "data", b""), bytes) else b""
-            for r in StreamReader(f).records) + repr(list(StreamReader(open(tmp / "flight.mcap", "rb")).records)).encode()
+    with open(tmp / "flight.mcap", "rb") as f:  # decompressed: message data, attachments, metadata
+        records = list(StreamReader(f).records)
+    blobs["mcap records"] = b"".join(r.data for r in records if isinstance(getattr(r, "data", None), bytes)) \
+        + repr(records).encode()
     for p in (tmp / "state").glob("*"):
         blobs[f"state/{p.name}"] = p.read_bytes()
     found = [name for name, b in blobs.items() if any(n in b for n in needles)]
@@ -1188,3 +1188,251 @@ def fault_systemd_hardening(tmp: Path) -> FaultRow:
                     + (f"; systemd-analyze security --offline exposure {exposure}" if exposure is not None
                        else "; systemd-analyze security unavailable (parsed the unit)"),
                     "n/a", ok, {"missing": missing, "exposure": exposure})
+
+
+# --------------------------------------------------------------------------------------------
+# Data
+
+
+def _write_flight_log(path: Path, seconds: float = 3.0) -> int:
+    from onboard.adapters.mcap_log import McapLogger, frame_for_engine_and_log
+
+    f = HoverFlight()
+    log = McapLogger(path, camera=CAMERA, chunk_size=16 * 1024, min_free_bytes=0)
+    pk = f.packets(seconds, start_s=0.0)
+    i = 0
+    for k, t_s in enumerate(f.frame_times_s(seconds)):
+        t_us = f.t0_us + int(t_s * 1e6)
+        while i < len(pk) and pk[i].recv_us <= t_us:
+            log.log_mavlink(pk[i].data, pk[i].recv_us)
+            i += 1
+        img, jpeg = frame_for_engine_and_log(f.image(t_s))
+        log.log_frame(Frame(k, t_us, img), jpeg)
+    log.close()
+    return log.state.inputs
+
+
+def fault_truncated_mcap(tmp: Path, cuts: int = 25, seed: int = 3) -> FaultRow:
+    """Cut a flight log at random offsets: replay must give every input of every complete chunk."""
+    from mcap.reader import make_reader
+
+    from onboard.adapters.mcap_replay import read_flight_mcap
+
+    full = tmp / "full.mcap"
+    inputs = _write_flight_log(full)
+    data = full.read_bytes()
+    with open(full, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    # inputs per chunk: the sequence numbers in it (read from the intact file)
+    from mcap.stream_reader import StreamReader
+    from mcap.records import Chunk, Message
+
+    from onboard.adapters.mcap_log import TOPIC_COMMAND, TOPIC_FRAME, TOPIC_MAVLINK, TOPIC_TELEMETRY
+
+    input_ids = {cid for cid, ch in summary.channels.items()
+                 if ch.topic in (TOPIC_FRAME, TOPIC_MAVLINK, TOPIC_TELEMETRY, TOPIC_COMMAND)}
+    per_chunk: list[tuple[int, set[int]]] = []
+    with open(full, "rb") as fh:
+        recs = StreamReader(fh, emit_chunks=True).records
+        chunk_recs = [r for r in recs if isinstance(r, Chunk)]
+    import zstandard
+
+    from mcap.stream_reader import breakup_chunk
+
+    for c, ci in zip(chunk_recs, chunks):
+        raw = zstandard.ZstdDecompressor().decompress(c.data, max_output_size=c.uncompressed_size) \
+            if c.compression == "zstd" else c.data
+        seqs = {m.sequence for m in breakup_chunk(dataclasses.replace(c, data=raw, compression=""))
+                if isinstance(m, Message) and m.channel_id in input_ids}
+        per_chunk.append((ci.chunk_start_offset + ci.chunk_length, seqs))
+    rnd = random.Random(seed)
+    bad = []
+    recovered = []
+    for _ in range(cuts):
+        cut = rnd.randrange(len(data))
+        p = tmp / "cut.mcap"
+        p.write_bytes(data[:cut])
+        try:
+            fl = read_flight_mcap(p)
+        except Exception as exc:  # noqa: BLE001
+            bad.append(f"{cut}: {type(exc).__name__}")
+            continue
+        expected = len(set().union(*[s for end, s in per_chunk if end <= cut])) if per_chunk else 0
+        recovered.append(fl.input_count / max(1, inputs))
+        if fl.input_count < expected:
+            bad.append(f"cut {cut}: {fl.input_count} < {expected}")
+    ok = not bad and len(chunks) > 5
+    return FaultRow("data", f"MCAP truncated at {cuts} random offsets",
+                    f"replay read every input of every complete chunk at each cut ({len(chunks)} chunks, "
+                    f"{inputs} inputs)" + (f"; NOT: {bad[:3]}" if bad else ""),
+                    "the incomplete tail chunk only (≤ 16 kB / 1 s)", ok, {"bad": bad, "chunks": len(chunks)})
+
+
+def fault_disk_full(tmp: Path) -> FaultRow:
+    """Free space falls below the floor mid-flight (injected free-space function): logging stops with
+    an alarm and the drops counted; tracking goes on."""
+    from onboard.adapters.mcap_log import McapLogger
+    from onboard.adapters.mcap_replay import read_flight_mcap
+
+    free = [10**12]
+    log = McapLogger(tmp / "full-disk.mcap", camera=CAMERA, min_free_bytes=100 * 2**20, free_bytes=lambda: free[0])
+
+    def during(el: float, svc: Any) -> None:
+        if el >= 1.5:
+            free[0] = 50 * 2**20
+
+    run = run_live(tmp, UdpAutopilotLink(), seconds=4.0, service_log=log, during=during)
+    st = log.state
+    fl = read_flight_mcap(tmp / "full-disk.mcap")
+    after_alarm = len(run.results) - len(fl.results)
+    ok = st.alarm and st.state.startswith("stopped: free disk") and st.dropped > 0 and after_alarm > 10 and fl.complete
+    return FaultRow("data", "disk full (free space below the 100 MB floor mid-flight)",
+                    f"log finished cleanly and stopped ({st.state!r}, alarm raised); tracking went on: "
+                    f"{after_alarm} frames processed after it",
+                    f"log records after the floor: {st.dropped} counted as dropped", ok,
+                    {"dropped": st.dropped, "frames_after": after_alarm, "state": st.state})
+
+
+# --------------------------------------------------------------------------------------------
+# Soak (--long): an hour of flight through engine + logger, faster than real time
+
+
+def fault_soak(tmp: Path, flight_s: float = 3600.0, fps: float = 5.0) -> FaultRow:
+    """`flight_s` of flight at `fps` (160x120) with 50 Hz telemetry through the live decode path, the
+    Engine and the MCAP logger (rotating every 64 MB); RSS and compute time per tenth of the flight."""
+    from onboard.adapters.mavlink_decode import MavlinkStreamDecoder, event_from_message
+    from onboard.adapters.mcap_log import McapLogger, frame_for_engine_and_log
+    from onboard.core.engine import Engine
+
+    cam = dataclasses.replace(CAMERA, fps=fps)
+    f = HoverFlight(camera=cam, speed_m_s=0.5)
+    engine = Engine(cam)
+    dec = MavlinkStreamDecoder(mavlink)
+    log = McapLogger(tmp / "soak.mcap", camera=cam, rotate_bytes=64 * 2**20, min_free_bytes=0)
+    n = int(flight_s * fps)
+    tenth = max(1, n // 10)
+    rss, p50, p99, ms = [], [], [], []
+    wall0 = time.perf_counter()
+    step_s = 60.0  # telemetry generated a minute at a time (bounded memory)
+    pk: list[Packet] = []
+    pk_end = -1.0
+    i = 0
+    for k in range(n):
+        t_s = k / fps
+        if t_s >= pk_end:
+            pk = f.packets(t_s + step_s, start_s=t_s)
+            pk_end, i = t_s + step_s, 0
+            pk = [p for p in pk if p.recv_us >= f.t0_us + int(t_s * 1e6) - 30_000]
+        t_us = f.t0_us + int(t_s * 1e6)
+        t0 = time.perf_counter()
+        while i < len(pk) and pk[i].recv_us <= t_us + 20_000:
+            log.log_mavlink(pk[i].data, pk[i].recv_us)
+            for msg, r_us in dec.feed(pk[i].data, pk[i].recv_us):
+                ev = event_from_message(msg, r_us)
+                if ev is not None:
+                    engine.feed(ev)
+            i += 1
+        img, jpeg = frame_for_engine_and_log(f.image(t_s))
+        fr = Frame(k, t_us, img)
+        log.log_frame(fr, jpeg)
+        res = engine.process_frame(fr)
+        log.log_result(res)
+        ms.append((time.perf_counter() - t0) * 1000)
+        if (k + 1) % tenth == 0:
+            rss.append(_rss_kb() / 1024)
+            q = statistics.quantiles(ms, n=100)
+            p50.append(q[49])
+            p99.append(q[98])
+            ms.clear()
+    log.close()
+    wall = time.perf_counter() - wall0
+    st = log.state
+    growth = rss[-1] - rss[1] if len(rss) > 2 else 0.0
+    ok = growth < 50 and p50[-1] < 2 * p50[0] and st.dropped == 0
+    return FaultRow("data", f"soak: {flight_s / 3600:g} h of flight at {fps:g} fps in {wall / 60:.1f} min",
+                    f"RSS {rss[0]:.0f} → {rss[-1]:.0f} MB (growth after the first tenth {growth:+.1f} MB); "
+                    f"per-frame p50 {p50[0]:.1f} → {p50[-1]:.1f} ms, p99 {p99[0]:.1f} → {p99[-1]:.1f} ms; "
+                    f"{len(st.files)} log files, {st.bytes_written / 2**20:.0f} MB",
+                    f"nothing ({st.dropped} log drops)", ok,
+                    {"rss_mb": rss, "p50_ms": p50, "p99_ms": p99, "wall_s": wall, "files": len(st.files)})
+
+
+# --------------------------------------------------------------------------------------------
+# Running them all, and the CLI verb
+
+
+def all_faults(tmp: Path, *, long: bool = False) -> list[tuple[str, Callable[[], FaultRow]]]:
+    """(name, thunk) for every fault; `long` gives the real 30 s outages and the one-hour soak."""
+    outage = 30.0 if long else 2.0
+
+    def sub(name: str) -> Path:
+        p = tmp / name
+        p.mkdir(parents=True, exist_ok=True)
+        return p
+
+    items: list[tuple[str, Callable[[], FaultRow]]] = [
+        ("gps-dropout", lambda: fault_gps_dropout(10.0)),
+        ("gps-glitch", lambda: fault_gps_glitch(30.0)),
+        ("packet-disorder", fault_packet_disorder),
+        ("autopilot-reboot", fault_autopilot_reboot),
+        ("clock-step-forward", lambda: fault_clock_step(2.0)),
+        ("clock-step-back", lambda: fault_clock_step(-2.0)),
+        ("tcp-link-loss", lambda: fault_tcp_link_loss(sub("tcp"), outage)),
+        ("udp-link-loss", lambda: fault_udp_link_loss(sub("udp"), outage)),
+        ("serial-vanish", lambda: fault_serial_vanish(sub("pty"), outage)),
+        ("camera", lambda: fault_camera(sub("camera"))),
+        ("fuzz-mavlink", lambda: fault_fuzz_mavlink(100_000, trace=True)),
+        ("fuzz-wire", lambda: fault_fuzz_wire(100_000)),
+        ("bad-rois", fault_bad_rois),
+        ("bad-configs", lambda: fault_bad_configs(sub("config"))),
+        ("signing", lambda: fault_signing(sub("signing"))),
+        ("secrets", lambda: fault_secrets_in_log(sub("secrets"))),
+        ("systemd", lambda: fault_systemd_hardening(sub("systemd"))),
+        ("truncated-mcap", lambda: fault_truncated_mcap(sub("trunc"))),
+        ("disk-full", lambda: fault_disk_full(sub("disk"))),
+    ]
+    if long:
+        items.append(("soak", lambda: fault_soak(sub("soak"))))
+    return items
+
+
+def run_faults(tmp: Path, *, long: bool = False, only: str | None = None,
+               progress: Callable[[str], None] = lambda s: None) -> list[FaultRow]:
+    rows = []
+    for name, thunk in all_faults(tmp, long=long):
+        if only and only not in name:
+            continue
+        progress(name)
+        try:
+            rows.append(thunk())
+        except Exception as exc:  # noqa: BLE001 - a fault that breaks the harness is a finding too
+            rows.append(FaultRow("?", name, f"harness error {type(exc).__name__}: {str(exc)[:100]}", "?", False))
+    return rows
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("faults", help="inject faults and abuse into the service, report the table",
+                              description="Fault injection on loopback: telemetry, camera, input abuse, "
+                                          "security, data.  Exit status 1 when a fault was not handled.")
+    p.add_argument("--report", type=Path, help="write the Markdown table here")
+    p.add_argument("--long", action="store_true", help="real 30 s outages and a one-hour accelerated soak")
+    p.add_argument("--only", help="run only the faults whose name contains this")
+    p.set_defaults(func=_run_cli)
+
+
+def _run_cli(args: argparse.Namespace) -> int:
+    import logging
+    import sys
+    import tempfile
+
+    logging.basicConfig(level=logging.ERROR)
+    with tempfile.TemporaryDirectory(prefix="teletrack-faults-") as d:
+        rows = run_faults(Path(d), long=args.long, only=args.only,
+                          progress=lambda n: print(f"fault: {n}", file=sys.stderr, flush=True))
+    table = render_table(rows, title="Fault injection report" + (" (--long)" if args.long else ""))
+    if args.report:
+        args.report.parent.mkdir(parents=True, exist_ok=True)
+        args.report.write_text(table, encoding="utf-8")
+    print(table)
+    return 0 if all(r.ok for r in rows) else 1
