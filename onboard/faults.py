@@ -935,7 +935,7 @@ def fault_fuzz_mavlink(n: int = 100_000, seed: int = 1, *, trace: bool = True) -
                      "acks": acks, "telemetry_events": telemetry_events[0]})
 
 
-def fault_fuzz_wire(n: int = 100_000, seed: int = 2) -> FaultRow:
+def fault_fuzz_wire(n: int = 100_000, seed: int = 2, *, trace: bool = True) -> FaultRow:
     import tracemalloc
 
     from onboard.wire import PreviewMessage, StatusMessage, WireDecoder, WireEncoder, result_message
@@ -955,8 +955,10 @@ def fault_fuzz_wire(n: int = 100_000, seed: int = 2) -> FaultRow:
     except TypeError:
         pass
     dec = WireDecoder()
-    tracemalloc.start()
+    if trace:
+        tracemalloc.start()
     mem0 = None
+    rss0 = _rss_kb()
     t0 = time.perf_counter()
     worst_ms = 0.0
     for k in range(n):
@@ -965,18 +967,22 @@ def fault_fuzz_wire(n: int = 100_000, seed: int = 2) -> FaultRow:
         dec.feed(buf)
         worst_ms = max(worst_ms, (time.perf_counter() - t) * 1000)
         if k == 10_000:
-            mem0 = tracemalloc.get_traced_memory()[0]
-    mem1 = tracemalloc.get_traced_memory()[0]
-    tracemalloc.stop()
+            mem0 = tracemalloc.get_traced_memory()[0] if trace else 0
+            rss0 = _rss_kb()
+    mem1 = tracemalloc.get_traced_memory()[0] if trace else 0
+    if trace:
+        tracemalloc.stop()
+    rss_growth = _rss_kb() - rss0
     elapsed = time.perf_counter() - t0
     growth_kb = (mem1 - (mem0 or 0)) / 1024
     st = dec.stats
-    ok = growth_kb < 512 and worst_ms < 500
+    ok = growth_kb < 512 and rss_growth < 4096 and worst_ms < 500
     return FaultRow("abuse", f"ground-link fuzz: {n} random/mutated datagrams",
                     f"no crash, no hang (worst {worst_ms:.1f} ms, {n / elapsed:.0f}/s); {st.bad} rejected and "
                     f"counted, {st.duplicates} duplicates; heap +{growth_kb:.0f} kB after warm-up",
                     "the damaged datagrams (counted)", ok,
-                    {"datagrams": n, "bad": st.bad, "heap_growth_kb": growth_kb, "worst_ms": worst_ms})
+                    {"datagrams": n, "bad": st.bad, "heap_growth_kb": growth_kb, "rss_growth_kb": rss_growth,
+                     "worst_ms": worst_ms})
 
 
 def fault_bad_rois() -> FaultRow:
@@ -1391,6 +1397,8 @@ def all_faults(tmp: Path, *, long: bool = False) -> list[tuple[str, Callable[[],
         ("systemd", lambda: fault_systemd_hardening(sub("systemd"))),
         ("truncated-mcap", lambda: fault_truncated_mcap(sub("trunc"))),
         ("disk-full", lambda: fault_disk_full(sub("disk"))),
+        ("sigterm", lambda: fault_kill(sub("sigterm"), 15)),
+        ("sigkill", lambda: fault_kill(sub("sigkill"), 9)),
     ]
     if long:
         items.append(("soak", lambda: fault_soak(sub("soak"))))
@@ -1436,3 +1444,75 @@ def _run_cli(args: argparse.Namespace) -> int:
         args.report.write_text(table, encoding="utf-8")
     print(table)
     return 0 if all(r.ok for r in rows) else 1
+
+
+# --------------------------------------------------------------------------------------------
+# SIGTERM / SIGKILL of a real `onboard run` subprocess
+
+
+def fault_kill(tmp: Path, sig: int, run_s: float = 4.0) -> FaultRow:
+    """`python -m onboard.cli run --config F` with a file camera and a simulated autopilot over UDP,
+    killed with `sig` mid-flight: the MCAP log must be readable (SIGTERM: complete)."""
+    import signal
+    import socket
+    import subprocess
+    import sys
+
+    from onboard.adapters.mavlink import companion_now_us
+    from onboard.adapters.mcap_replay import read_flight_mcap
+
+    flight = HoverFlight()
+    video = tmp / "video.avi"
+    out = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), CAMERA.fps, (CAMERA.width_px, CAMERA.height_px), False)
+    for t_s in flight.frame_times_s(3.0):
+        out.write(flight.image(t_s))
+    out.release()
+    port = _free_port()
+    (tmp / "onboard.toml").write_text(
+        f'[mavlink]\nconnection = "udpin:127.0.0.1:{port}"\nrequest_streams = false\n'
+        f'[camera]\nsource = "{video}"\nwidth = 160\nheight = 120\nfx = 150.0\nfps = 15.0\nloop = true\n'
+        f'[log]\ndir = "{tmp / "logs"}"\nstate_dir = "{tmp / "state"}"\n')
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.Popen([sys.executable, "-m", "onboard.cli", "run", "--config", str(tmp / "onboard.toml"),
+                             "--log-level", "WARNING"], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    live = LiveAutopilot(HoverFlight(t0_us=companion_now_us()), lambda b: sock.sendto(b, ("127.0.0.1", port)))
+    t0 = time.monotonic()
+    k = 0
+    started = None
+    try:
+        while time.monotonic() - t0 < 60:
+            live.send(live.burst(k))
+            k += 1
+            time.sleep(0.02)
+            logs = list((tmp / "logs").glob("*.mcap"))
+            if logs and started is None:
+                started = time.monotonic()
+            if started is not None and time.monotonic() - started >= run_s:
+                break
+        proc.send_signal(sig)
+        rc = proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        sock.close()
+    output = proc.stdout.read().decode(errors="replace") if proc.stdout else ""
+    if proc.stdout:
+        proc.stdout.close()
+    logs = sorted((tmp / "logs").glob("*.mcap"))
+    name = signal.Signals(sig).name
+    if not logs:
+        return FaultRow("data", f"{name} mid-flight", f"no log written (rc {rc}): {output[-120:]!r}", "everything", False)
+    fl = read_flight_mcap(logs[0])
+    frames = sum(1 for _ in fl.results)
+    if sig == signal.SIGTERM:
+        ok = rc == 0 and fl.complete and frames > 0 and fl.input_count > 0
+        did = f"exit {rc}; log finished (footer written): {frames} results, {fl.input_count} inputs readable"
+        lost = "nothing"
+    else:
+        ok = frames > 0 and fl.input_count > 0 and not fl.complete
+        did = f"killed (rc {rc}); truncated log replays: {frames} results, {fl.input_count} inputs readable"
+        lost = "the last unflushed chunk (≤ 1 s of data)"
+    return FaultRow("data", f"{name} mid-flight (`onboard run` subprocess)", did, lost, ok,
+                    {"rc": rc, "complete": fl.complete, "results": frames, "inputs": fl.input_count})

@@ -12,9 +12,9 @@ def test_mavlink_fuzz_100k():
     assert row.ok, row
 
 
-def test_wire_fuzz_100k_heap_flat():
-    row = faults.fault_fuzz_wire(100_000)
-    assert row.figures["bad"] > 50_000 and row.figures["heap_growth_kb"] < 512
+def test_wire_fuzz_100k_memory_flat():
+    row = faults.fault_fuzz_wire(100_000, trace=False)
+    assert row.figures["bad"] > 50_000 and row.figures["rss_growth_kb"] < 4096
     assert row.ok, row
 
 

@@ -26,3 +26,12 @@ def test_faults_verb_writes_the_report(tmp_path, capsys):
     text = out.read_text()
     assert "| abuse | bad ROIs" in text and "| abuse | malformed configs" in text
     assert "2 of 2 faults handled" in text
+
+
+def test_sigterm_and_sigkill_of_onboard_run_leave_a_readable_log(tmp_path):
+    (tmp_path / "term").mkdir()
+    (tmp_path / "kill").mkdir()
+    term = faults.fault_kill(tmp_path / "term", 15, run_s=2.0)
+    assert term.figures["rc"] == 0 and term.figures["complete"] and term.figures["results"] > 0, term
+    kill = faults.fault_kill(tmp_path / "kill", 9, run_s=2.0)
+    assert not kill.figures["complete"] and kill.figures["inputs"] > 0 and kill.figures["results"] > 0, kill
