@@ -25,8 +25,9 @@ def _replay_parser(subparsers) -> None:
                    help="ego-motion model: the thesis's similarity or the full-attitude homography")
     p.add_argument("--no-correction", action="store_true",
                    help="baseline: same tracker, search window not corrected by the ego-motion")
-    p.add_argument("--attitude", choices=("slerp", "latest"), default="slerp",
-                   help="attitude at the frame time: interpolated or the latest sample (thesis)")
+    p.add_argument("--attitude", choices=("fit", "slerp", "latest"), default="fit",
+                   help="attitude at the frame time: local fit over the samples around it (default), "
+                        "interpolated between the two nearest, or the latest sample (the thesis)")
     p.add_argument("--position", choices=("auto", "fused", "gps"), default="auto",
                    help="position source (auto: fused estimate, raw GPS as fallback)")
     p.add_argument("--smooth", action="store_true", help="RTS-smooth the position (post-flight)")

@@ -97,13 +97,21 @@ def ego_errors_px(results: list[dict], gt: GroundTruth, camera: CameraModel) -> 
     return errs
 
 
-def window_figures(results: list[dict], gt: GroundTruth) -> dict:
+def _inside(box: Box, camera: CameraModel, margin_px: float = 1.0) -> bool:
+    return (box.x_px >= margin_px and box.y_px >= margin_px
+            and box.x_px + box.w_px <= camera.width_px - margin_px
+            and box.y_px + box.h_px <= camera.height_px - margin_px)
+
+
+def window_figures(results: list[dict], gt: GroundTruth, camera: CameraModel) -> dict:
+    """Table 4.1 over frame pairs whose target is wholly in view in both frames (a box clipped by
+    the image border is not the target's footprint, so no window can be expected to contain it)."""
     by_frame = {r["frame"]: r for r in results}
     j_c, c_c, j_u, c_u = [], [], [], []
     for k, box in gt.boxes.items():
         prev = gt.boxes.get(k - 1)
         r = by_frame.get(k)
-        if prev is None or r is None:
+        if prev is None or r is None or not (_inside(prev, camera) and _inside(box, camera)):
             continue
         window_prev = search_window(prev)
         window_truth = search_window(box)
@@ -163,7 +171,7 @@ def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = N
             "median": float(np.median(errs)) if errs else None,
             "p95": float(np.percentile(errs, 95)) if errs else None,
         },
-        "window": window_figures(results, gt),
+        "window": window_figures(results, gt, camera),
         "tracker": tracker_figures(results, gt),
     }
     if baseline_path is not None:

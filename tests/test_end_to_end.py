@@ -83,3 +83,29 @@ def test_cli_replay_and_eval(hover_yaw, tmp_path):
                            "--json"], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert json.loads(done.stdout)["tracker"]["frames"] > 0
+
+
+def test_target_picked_on_an_older_frame_is_carried_forward(hover_yaw):
+    """The operator's preview lags the camera: a box drawn on frame k arriving at frame k+6 must
+    track the target, not start on wherever the box now lies."""
+    from onboard.adapters.recording import iter_frames, load_recording
+    from onboard.core.engine import Engine
+    from onboard.core.types import Frame, SelectTarget
+    from onboard.core.window import overlap
+    from onboard.evaluate import load_ground_truth
+    from onboard.replay import merged_events
+
+    rec = load_recording(hover_yaw)
+    gt = load_ground_truth(hover_yaw)
+    pick, box = operator_pick(hover_yaw)
+    late = pick + 6
+    engine = Engine(rec.camera, EngineConfig())
+    overlaps = []
+    for ev in merged_events(rec.telemetry.events, iter_frames(rec), lookahead_us=40_000):
+        if isinstance(ev, Frame) and ev.index == late:
+            engine.feed(SelectTarget(box, frame_index=pick))
+        for r in engine.feed(ev):
+            if r.frame > late and r.frame in gt.boxes and r.track is not None:
+                overlaps.append(overlap(r.track, gt.boxes[r.frame]))
+    assert len(overlaps) > 20
+    assert sum(o > 0.5 for o in overlaps) / len(overlaps) >= 0.8

@@ -19,6 +19,7 @@ caller.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -43,9 +44,23 @@ class EngineConfig:
     segment: bool = True
     refine: bool = True
     gps_error_m: float = 2.5
+    # Frames kept so a target picked on an older frame (the operator's preview lags the camera)
+    # can be started there and carried forward to the current frame.
+    select_history_frames: int = 45
     sync: SyncConfig = field(default_factory=SyncConfig)
     tracker: object | None = None  # tracking.TrackerConfig; None = its defaults
     background: object | None = None  # background.BackgroundConfig; None = its defaults
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class _Past:
+    """What a later target selection needs of an earlier frame."""
+
+    index: int
+    image: np.ndarray
+    ego: np.ndarray | None
+    mask: np.ndarray | None
+    height_m: float | None
 
 
 def validate_roi(box: Box, camera: CameraModel) -> str | None:
@@ -80,6 +95,7 @@ class Engine:
         self._prev_pose: Pose | None = None
         self._prev_image: np.ndarray | None = None
         self._prev_index: int | None = None
+        self._history: deque[_Past] = deque(maxlen=max(config.select_history_frames, 1))
         self.frames = 0
 
     # ------------------------------------------------------------------------------- events
@@ -114,7 +130,9 @@ class Engine:
             )
         return self._background
 
-    def _apply_command(self, frame: Frame, image: np.ndarray, issues: list[str]) -> Box | None:
+    def _apply_command(self, frame: Frame, image: np.ndarray, issues: list[str],
+                       ego: np.ndarray | None, mask: np.ndarray | None,
+                       pose: Pose | None) -> Box | None:
         """Start/stop the tracker if a command is due at this frame; the new target's box if started."""
         cmd = self._pending
         if cmd is None:
@@ -130,8 +148,21 @@ class Engine:
         if why is not None:
             issues.append(f"target refused: {why}")
             return None
-        self.tracker.start(image, cmd.box)
-        return cmd.box
+        past = [p for p in self._history if cmd.frame_index is not None and p.index >= cmd.frame_index]
+        if cmd.frame_index is None or cmd.frame_index >= frame.index:
+            self.tracker.start(image, cmd.box)
+            return cmd.box
+        if not past or past[0].index != cmd.frame_index:
+            issues.append(f"target picked on frame {cmd.frame_index}, no longer held: "
+                          f"applied to frame {frame.index}")
+            self.tracker.start(image, cmd.box)
+            return cmd.box
+        # Start where the operator saw the target and catch up through the frames since.
+        self.tracker.start(past[0].image, cmd.box)
+        for p in past[1:]:
+            self.tracker.step(p.image, p.ego, foreground=p.mask, corrected=self.config.correction,
+                              height_m=p.height_m)
+        return None
 
     def process_frame(self, frame: Frame, plan: WorkPlan = WorkPlan()) -> FrameResult:
         cfg = self.config
@@ -170,7 +201,7 @@ class Engine:
                 if not refinement.accepted:
                     issues.append(f"refinement rejected: {refinement.reason}")
             else:
-                issues.append("refinement skipped (budget)")
+                issues.append("registration skipped (budget)")
         if cfg.segment:
             if segment:
                 model = self._background_model()
@@ -186,7 +217,7 @@ class Engine:
                     self._background.reset()
 
         track = score = window = None
-        started = self._apply_command(frame, image, issues)
+        started = self._apply_command(frame, image, issues, ego, mask, pose)
         if started is not None:
             track, score, window = started, 1.0, None
         elif self.tracker.active:
@@ -199,6 +230,8 @@ class Engine:
             if step.status != "ok":
                 issues.append(f"tracker: {step.status}")
 
+        self._history.append(_Past(frame.index, image, ego, None if mask is None else mask.copy(),
+                                    None if pose is None else pose.height_m))
         self._prev_image = image
         self._prev_pose = pose
         self._prev_index = frame.index

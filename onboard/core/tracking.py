@@ -84,6 +84,14 @@ class TrackerConfig:
     # Shape assumed for the reported axis-aligned box of the turned footprint: "ellipse" (the box's
     # inscribed ellipse, fits people seen from above) or "rectangle" (exact for box-like targets).
     footprint: str = "ellipse"
+    # People seen from above carry their long axis (the shoulders) across their walking direction:
+    # once the ground-compensated walk is clear, turn the footprint to match it (the yaw alone only
+    # explains the vehicle's turns, not the target's own).
+    heading_from_walk: bool = True
+    heading_min_speed_m_s: float = 0.5
+    heading_min_aspect: float = 1.25
+    heading_gain: float = 0.25
+    heading_after_frames: int = 5
 
     def __post_init__(self) -> None:
         if not self.window_factor > 1.0:
@@ -132,7 +140,8 @@ class TargetTracker:
         if not box.is_finite() or box.w_px < 4 or box.h_px < 4:
             raise ValueError(f"target box too small or not finite: {box}")
         self._size = np.array([box.w_px, box.h_px], dtype=float)
-        self._theta = 0.0
+        self._theta = 0.0  # footprint orientation in the image (yaw turns and the target's own)
+        self._good = 0
         patch = self._patch(image, np.array([box.cx_px, box.cy_px]), self._size)
         feats = feature_image(patch)[_MARGIN_PX:-_MARGIN_PX, _MARGIN_PX:-_MARGIN_PX]
         model = region_covariance(feats)
@@ -213,6 +222,7 @@ class TargetTracker:
         z = centre + rot @ (u_best - uc)
         if score >= cfg.min_score:
             self._low = 0
+            self._good += 1
             status = "ok"
             r = np.eye(2) * cfg.meas_sigma_px**2
             if predicted:
@@ -231,6 +241,8 @@ class TargetTracker:
                 self._active = False
                 status = "lost: low score for too long"
         self._bound_speed(height_m)
+        if predicted and cfg.heading_from_walk:
+            self._turn_with_walk(height_m)
         extent = rotated_ellipse_aabb if cfg.footprint == "ellipse" else rotated_aabb
         w, h = extent(self._size[0], self._size[1], self._theta)
         box = Box.centred(float(self._x[0]), float(self._x[2]), w, h)
@@ -309,6 +321,23 @@ class TargetTracker:
         n = len(self._models)
         weights = np.concatenate(([cfg.anchor_weight], np.full(n, (1.0 - cfg.anchor_weight) / n)))
         self._model = riemannian_mean(stack, weights, eps=cfg.eps, iterations=2, init=self._model)
+
+    def _turn_with_walk(self, height_m: float | None) -> None:
+        """Align the footprint's long axis across the walking direction (see TrackerConfig)."""
+        cfg = self.config
+        w, h = self._size
+        if max(w, h) < cfg.heading_min_aspect * min(w, h) or self._good < cfg.heading_after_frames:
+            return
+        hgt = height_m if height_m is not None and height_m > 0 else cfg.nominal_height_m
+        v_min = cfg.heading_min_speed_m_s * self.camera.fy_px / (hgt * self.camera.fps)
+        vx, vy = float(self._x[1]), float(self._x[3])
+        if math.hypot(vx, vy) < v_min:
+            return
+        walk = math.atan2(vy, vx)
+        # the template's x axis lies at θ in the image; the walk runs along its short axis
+        target = walk - math.pi / 2 if w >= h else walk
+        delta = (target - self._theta + math.pi / 2) % math.pi - math.pi / 2  # footprint is symmetric
+        self._theta += cfg.heading_gain * delta
 
     def _bound_speed(self, height_m: float | None) -> None:
         cfg = self.config
