@@ -1409,7 +1409,7 @@ def run_faults(tmp: Path, *, long: bool = False, only: str | None = None,
                progress: Callable[[str], None] = lambda s: None) -> list[FaultRow]:
     rows = []
     for name, thunk in all_faults(tmp, long=long):
-        if only and only not in name:
+        if only and not any(o and o in name for o in only.split(",")):
             continue
         progress(name)
         try:
@@ -1425,7 +1425,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                                           "security, data.  Exit status 1 when a fault was not handled.")
     p.add_argument("--report", type=Path, help="write the Markdown table here")
     p.add_argument("--long", action="store_true", help="real 30 s outages and a one-hour accelerated soak")
-    p.add_argument("--only", help="run only the faults whose name contains this")
+    p.add_argument("--only", help="run only the faults whose name contains one of these (comma-separated)")
     p.set_defaults(func=_run_cli)
 
 
