@@ -34,7 +34,6 @@ import math
 import os
 import random
 import statistics
-import struct
 import threading
 import time
 from dataclasses import dataclass, field
@@ -853,8 +852,6 @@ def _mutate(rnd: random.Random, buf: bytes) -> bytes:
 
 
 def _valid_mavlink(rnd: random.Random, n: int) -> list[bytes]:
-    from onboard.adapters.mavlink import SigningGuard  # noqa: F401 - the link's module loads
-
     mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
     msgs = [
         mavlink.MAVLink_attitude_message(1, 0.1, 0.2, 0.3, 0, 0, 0),
@@ -880,7 +877,7 @@ def fault_fuzz_mavlink(n: int = 100_000, seed: int = 1, *, trace: bool = True) -
     autopilot detection) → CameraComponent.receive + event_from_message."""
     import tracemalloc
 
-    from onboard.adapters.mavlink import LinkTelemetry, MavlinkLink
+    from onboard.adapters.mavlink import MavlinkLink
     from onboard.camera_component import CameraComponent
     from onboard.config import MavlinkConfig
 
@@ -924,7 +921,6 @@ def fault_fuzz_mavlink(n: int = 100_000, seed: int = 1, *, trace: bool = True) -
     st = link.decoder.stats
     growth_kb = (mem1 - (mem0 or 0)) / 1024
     ok = growth_kb < 512 and rss1 - (rss0 or rss1) < 4096 and worst_ms < 500
-    _ = LinkTelemetry  # the live path's queue is bounded separately (maxlen, counted)
     return FaultRow("abuse", f"MAVLink fuzz: {n} random/mutated packets",
                     f"no crash, no hang (worst packet {worst_ms:.1f} ms, {n / elapsed:.0f} packets/s); "
                     f"{st.packets} decoded, {st.bad_crc} bad CRC, {st.bad_data} bad data counted; "
@@ -938,7 +934,7 @@ def fault_fuzz_mavlink(n: int = 100_000, seed: int = 1, *, trace: bool = True) -
 def fault_fuzz_wire(n: int = 100_000, seed: int = 2, *, trace: bool = True) -> FaultRow:
     import tracemalloc
 
-    from onboard.wire import PreviewMessage, StatusMessage, WireDecoder, WireEncoder, result_message
+    from onboard.wire import PreviewMessage, WireDecoder, WireEncoder, result_message
 
     rnd = random.Random(seed)
     enc = WireEncoder()
@@ -948,12 +944,7 @@ def fault_fuzz_wire(n: int = 100_000, seed: int = 2, *, trace: bool = True) -> F
     for k in range(200):
         r = FrameResult(k, 1_760_000_000_000_000 + k, None, Box(1, 2, 3, 4), 0.5, None, (Box(5, 6, 7, 8),), 3.0, "ok")
         valid.append(enc.result(result_message(r)))
-    for fields_ in (dataclasses.fields(StatusMessage),):
-        _ = fields_
-    try:
-        valid += enc.preview(PreviewMessage(7, 1_760_000_000_000_000, bytes(3000)))  # type: ignore[call-arg]
-    except TypeError:
-        pass
+    valid += enc.preview(PreviewMessage(7, 1_760_000_000_000_000, bytes(3000)))  # fragments
     dec = WireDecoder()
     if trace:
         tracemalloc.start()
