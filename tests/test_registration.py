@@ -102,3 +102,33 @@ def test_mssim_prefers_true_transform_and_ignores_border():
     bad = registration_mssim(prev, cur, true @ translation(2.0, 0.0))
     assert good > 0.9 and bad < good - 0.1
     assert np.isnan(registration_mssim(prev, cur, translation(5000.0, 0.0)))
+
+
+def _rotation_about_centre(angle_rad, scale, size=(320, 320)):
+    c = np.array([(size[0] - 1) / 2.0, (size[1] - 1) / 2.0])
+    a = scale * np.array([[np.cos(angle_rad), -np.sin(angle_rad)], [np.sin(angle_rad), np.cos(angle_rad)]])
+    m = np.eye(3)
+    m[:2, :2] = a
+    m[:2, 2] = c - a @ c
+    return m
+
+
+def test_similarity_fit_removes_yaw_and_scale_error():
+    # yaw 3 mrad and altitude ratio 0.4 % off (attitude/altitude noise), plus a GPS shift
+    prev, cur, true = _pair(texture(800, 800, seed=9), size=(448, 448))
+    tel = true @ _rotation_about_centre(0.003, 1.004, (448, 448)) @ translation(2.5, -1.5)
+    thesis = refine_translation(prev, cur, tel, bound_px=20.0, fit="translation")
+    ours = refine_translation(prev, cur, tel, bound_px=20.0)
+    assert ours.accepted and ours.similarity and not thesis.similarity
+    assert _residual_px(thesis.prev_from_cur, true, (448, 448)) > 0.8
+    assert _residual_px(ours.prev_from_cur, true, (448, 448)) < 0.3
+
+
+def test_similarity_fit_falls_back_to_translation_on_flat_corners():
+    prev, cur, true = _pair(texture(800, 800, seed=9), size=(448, 448))
+    prev, cur = prev.copy(), cur.copy()
+    for img in (prev, cur):  # texture only in the middle: corner tiles are flat
+        img[:120], img[-120:], img[:, :120], img[:, -120:] = 100, 100, 100, 100
+    ref = refine_translation(prev, cur, true @ translation(2.0, 1.0), bound_px=20.0)
+    assert ref.accepted and not ref.similarity
+    assert _residual_px(ref.prev_from_cur, true, (448, 448)) < 0.5
