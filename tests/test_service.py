@@ -1,5 +1,5 @@
 """The live service end to end on loopback, against a MAVLink client that is not ours (MAVProxy),
-plus the frame-budget policy."""
+and systemd notification."""
 
 import asyncio
 import hashlib
@@ -16,36 +16,13 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from onboard.config import config_from_dict
-from onboard.core.budget import SKIP_BACKGROUND, SKIP_REFINE, FrameBudget
-from onboard.core.engine import WorkPlan
 from onboard.service import Watchdog, run_service, sd_notify
 
 PASSPHRASE = "teletrack-test"
 KEY_HEX = hashlib.sha256(PASSPHRASE.encode()).hexdigest()  # MAVProxy's passphrase -> key rule
 
 
-# ------------------------------------------------------------------------------------ budget
-
-
-def test_budget_thins_background_before_the_tracker():
-    b = FrameBudget(66_667)
-    assert b.plan().plan == WorkPlan()  # unmeasured: assume it fits
-    b.record(WorkPlan(), 90_000)  # full frame too slow
-    d = b.plan()
-    assert d.plan == WorkPlan(segment=True, refine=False) and d.notes == (SKIP_REFINE,)
-    b.record(d.plan, 80_000)  # still too slow without registration
-    b.record(WorkPlan(segment=False, refine=False), 10_000)
-    plans = []
-    for _ in range(4):  # lean + tracker-only fit two periods: every other frame
-        d = b.plan()
-        plans.append(d.plan.segment)
-        b.record(d.plan, 80_000 if d.plan.segment else 10_000)
-    assert plans == [True, False, True, False]
-    b.record(WorkPlan(segment=True, refine=False), 200_000)
-    b.record(WorkPlan(segment=True, refine=False), 200_000)
-    d = b.plan()
-    assert d.plan.segment is False and d.notes == (SKIP_BACKGROUND,)
-    assert b.stats.misses == 6  # 90, 80, 80, 80, 200, 200 ms against 66.7 ms
+# (the frame-budget policy has its own tests: tests/test_budget.py)
 
 
 # ------------------------------------------------------------------------------------ sd_notify
