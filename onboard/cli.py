@@ -1,4 +1,4 @@
-"""`onboard run | check-config | replay | eval | sim | demo | bench`.
+"""`onboard run | check-config | replay | eval | sim | demo | bench | realcheck | faults`.
 
 Each feature module registers its own verb (``add_parser(subparsers)``); this module only builds
 the parser and turns a :class:`~onboard.errors.UserError` into one clear line and exit status 2.
@@ -90,7 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="teletrack on-board processing: telemetry-corrected tracking and segmentation",
     )
     sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
-    from . import bench, demo, evaluate, realdata, service_cli
+    from . import bench, demo, evaluate, faults, realdata, service_cli
     from .sim import cli as sim_cli
 
     service_cli.add_parser(sub)
@@ -100,6 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_parser(sub)
     bench.add_parser(sub)
     realdata.add_parser(sub)
+    faults.add_parser(sub)
     return parser
 
 

@@ -154,7 +154,8 @@ def _mean(v: list[float]) -> float | None:
     return float(np.mean(v)) if v else None
 
 
-def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = None) -> dict:
+def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = None, *,
+             masks_dir: Path | None = None, registration: bool = False) -> dict:
     from .adapters.recording import load_camera_toml
 
     gt = load_ground_truth(recording)
@@ -174,6 +175,16 @@ def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = N
         "window": window_figures(results, gt, camera),
         "tracker": tracker_figures(results, gt),
     }
+    if masks_dir is not None:
+        from .segmentation_eval import segmentation_figures
+
+        if not masks_dir.is_dir():
+            raise UserError(f"masks folder {masks_dir} does not exist")
+        report["segmentation"] = segmentation_figures(recording, masks_dir)
+    if registration:
+        from .segmentation_eval import registration_figures
+
+        report["registration_mssim"] = registration_figures(recording, results_path)
     if baseline_path is not None:
         base = tracker_figures(read_results(baseline_path), gt)
         report["baseline_tracker"] = base
@@ -199,6 +210,15 @@ def format_report(report: dict) -> str:
     t = report["tracker"]
     lines.append(f"  tracker                  overlap {f(t['overlap'], True)}   "
                  f"PASCAL {f(t['pascal'], True)}   ({t['frames']} frames)")
+    if "segmentation" in report:
+        g = report["segmentation"]
+        lines.append("  segmentation             " + "   ".join(
+            f"{k} {f(v)}" for k, v in g.items() if isinstance(v, float)))
+    if "registration_mssim" in report:
+        lines.append("  registration (mean MSSIM of the warped previous frame)")
+        for k, v in report["registration_mssim"].items():
+            if isinstance(v, (int, float)) and not isinstance(v, bool):
+                lines.append(f"    {k:<28} {f(float(v))}")
     if "baseline_tracker" in report:
         b = report["baseline_tracker"]
         lines.append(f"  baseline                 overlap {f(b['overlap'], True)}   "
@@ -211,12 +231,16 @@ def add_parser(subparsers) -> None:
     p.add_argument("recording", type=Path)
     p.add_argument("results", type=Path)
     p.add_argument("--baseline", type=Path, help="results of the baseline (e.g. --no-correction)")
+    p.add_argument("--masks", type=Path, help="foreground masks written by `onboard replay --masks`")
+    p.add_argument("--registration", action="store_true",
+                   help="also Table 4.3: MSSIM of telemetry, DFT and feature registrations (slow)")
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
     p.set_defaults(func=_run)
 
 
 def _run(args) -> int:
-    report = evaluate(args.recording, args.results, args.baseline)
+    report = evaluate(args.recording, args.results, args.baseline, masks_dir=args.masks,
+                      registration=args.registration)
     if args.json:
         print(json.dumps(report, indent=2, allow_nan=False, default=_json_default))
     else:

@@ -2,8 +2,8 @@
 
 The recording's telemetry and frames are merged on the companion clock exactly as the live service
 sees them: a frame captured at ``t_us`` is processed once every telemetry packet received up to
-``t_us + lookahead_us`` has been fed (the live service waits the same lookahead before it processes
-a frame, so attitude can be interpolated rather than extrapolated).
+``t_us + SyncConfig.lookahead_us`` has been fed (the live service waits the same lookahead before
+it processes a frame, so attitude can be interpolated rather than extrapolated).
 """
 
 from __future__ import annotations
@@ -18,17 +18,17 @@ from typing import Callable, Iterable, Iterator
 import cv2
 
 from .core.engine import Engine, EngineConfig, validate_roi
+from .core.sync import SyncConfig
 from .core.types import Box, Frame, FrameResult, SelectTarget
 from .errors import UserError
 
-DEFAULT_LOOKAHEAD_US = 40000
+DEFAULT_LOOKAHEAD_US = SyncConfig().lookahead_us
 
 
 @dataclass(frozen=True, slots=True)
 class ReplayOptions:
     roi: Box | None = None
     roi_frame: int = 0
-    lookahead_us: int = DEFAULT_LOOKAHEAD_US
     engine: EngineConfig = EngineConfig()
 
 
@@ -88,7 +88,7 @@ def replay_recording(folder: Path, options: ReplayOptions, *,
         bar = tqdm(total=len(recording.frame_times_us), unit="frame", desc=folder.name)
     try:
         events = merged_events(recording.telemetry.events, iter_frames(recording),
-                               lookahead_us=options.lookahead_us)
+                               lookahead_us=options.engine.sync.lookahead_us)
         for ev in events:
             if isinstance(ev, (Frame, CorruptFrame)):
                 if options.roi is not None and ev.index == options.roi_frame:

@@ -101,7 +101,7 @@ def test_target_picked_on_an_older_frame_is_carried_forward(hover_yaw):
     late = pick + 6
     engine = Engine(rec.camera, EngineConfig())
     overlaps = []
-    for ev in merged_events(rec.telemetry.events, iter_frames(rec), lookahead_us=40_000):
+    for ev in merged_events(rec.telemetry.events, iter_frames(rec), lookahead_us=EngineConfig().sync.lookahead_us):
         if isinstance(ev, Frame) and ev.index == late:
             engine.feed(SelectTarget(box, frame_index=pick))
         for r in engine.feed(ev):

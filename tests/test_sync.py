@@ -165,3 +165,37 @@ def test_bad_samples_are_rejected_not_used():
     sync.add(PositionSample(0, None, 0.0, 0.0, 0.0, None, "gps", fix_type=0))
     assert sync.counts["rejected"] == 2
     assert sync.pose_at(0).pose is None
+
+
+def test_gps_glitch_is_gated_out_and_reported():
+    sync = TelemetrySync()
+    feed_flight(sync, seconds=6.0)
+    clean = sync.pose_at(OFFSET_US + 5_950_000).pose
+    sync2 = TelemetrySync()
+    # same flight, but two fused fixes 40 m off at t = 3.0 s and 3.1 s
+    feed = TelemetrySync.add
+
+    def add(ev):
+        if isinstance(ev, PositionSample) and ev.boot_us in (3_000_000, 3_100_000):
+            lat, lon = geodetic(2.0 * ev.boot_us * 1e-6 + 40.0, -1.0 * ev.boot_us * 1e-6)
+            ev = PositionSample(ev.recv_us, ev.boot_us, lat, lon, ev.alt_m, ev.relative_alt_m,
+                                ev.source, vn_m_s=ev.vn_m_s, ve_m_s=ev.ve_m_s)
+        feed(sync2, ev)
+
+    sync2.add = add
+    feed_flight(sync2, seconds=6.0)
+    est = sync2.pose_at(OFFSET_US + 3_150_000)
+    assert any("GPS glitch rejected" in i for i in est.issues)
+    assert est.pose.north_m == pytest.approx(2.0 * 3.15, abs=0.05)  # the glitch did not move it
+    late = sync2.pose_at(OFFSET_US + 5_950_000).pose
+    assert late.north_m == pytest.approx(clean.north_m, abs=1e-6)
+
+
+def test_a_persistent_jump_is_accepted_after_a_few_fixes():
+    sync = TelemetrySync()
+    sync.add(AttitudeSample(0, None, 0, 0, 0))
+    for k in range(30):
+        n = 0.0 if k < 10 else 100.0  # the position really moved (e.g. a new GPS reference)
+        lat, lon = geodetic(n, 0.0)
+        sync.add(PositionSample(k * 100_000, None, lat, lon, ALT0 + 10, 10.0, "fused"))
+    assert sync.pose_at(29 * 100_000).pose.north_m == pytest.approx(100.0, abs=0.5)

@@ -50,9 +50,13 @@ from .types import (
 
 @dataclass(frozen=True, slots=True)
 class SyncConfig:
+    # A frame is processed once telemetry received up to capture + lookahead is in (live: the
+    # service waits that long; replay: the merge orders it so), so the attitude around the capture
+    # time is interpolated, not extrapolated.
+    lookahead_us: int = 20_000
     attitude: Literal["fit", "slerp", "latest"] = "fit"
     attitude_fit_us: int = 150_000
-    attitude_fit_order: int = 2
+    attitude_fit_order: int = 1
     position_source: Literal["auto", "fused", "gps"] = "auto"
     smooth: bool = False
     stale_attitude_us: int = 100_000
@@ -63,6 +67,11 @@ class SyncConfig:
     velocity_sigma_m_s: float = 0.3
     accel_sigma_m_s2: float = 2.0
     min_fix_type: int = 3
+    # A fix whose innovation is beyond this many standard deviations (chi-square on 2 dof:
+    # 5 sigma ~ p 4e-6) is a glitch, not motion: it is rejected and counted.  After
+    # `gate_reset_fixes` rejections in a row the filter restarts on the new fixes (a real jump).
+    gate_sigma: float = 5.0
+    gate_reset_fixes: int = 5
     history_s: float = 120.0
     timebase: TimebaseConfig = TimebaseConfig()
 
@@ -76,7 +85,13 @@ class PoseEstimate:
 class _PositionFilter:
     """Constant-velocity Kalman filter over north/east fixes, keeping its history for look-ups."""
 
-    def __init__(self, sigma_m: float, velocity_sigma_m_s: float, accel_sigma_m_s2: float) -> None:
+    def __init__(self, sigma_m: float, velocity_sigma_m_s: float, accel_sigma_m_s2: float,
+                 gate_sigma: float = 5.0, gate_reset_fixes: int = 5) -> None:
+        self._gate2 = gate_sigma**2
+        self._gate_reset = gate_reset_fixes
+        self.rejected_glitches = 0
+        self._rejected_run = 0
+        self.last_rejection: tuple[int, float] | None = None  # (t_us, jump in metres)
         self._r_pos = sigma_m**2
         self._r_vel = velocity_sigma_m_s**2
         self._q_var = accel_sigma_m_s2**2
@@ -109,6 +124,21 @@ class _PositionFilter:
         else:
             f, q = self._transition((t_us - self.t_us[-1]) * 1e-6)
             x, p = predict(self.xs[-1], self.ps[-1], f, q)
+            innov = np.array([north_m, east_m]) - x[:2]
+            s_pos = p[:2, :2] + np.diag([r_pos, r_pos])
+            d2 = float(innov @ np.linalg.solve(s_pos, innov))
+            if d2 > self._gate2:
+                self._rejected_run += 1
+                if self._rejected_run < self._gate_reset:
+                    self.rejected_glitches += 1
+                    self.last_rejection = (t_us, float(np.hypot(*innov)))
+                    return
+                # persistent: the position really moved (e.g. a GPS reset); start over
+                self.t_us.clear(), self.xs.clear(), self.ps.clear(), self.fs.clear(), self.qs.clear()
+                self._rejected_run = 0
+                self.add(t_us, north_m, east_m, vel, sigma_m)
+                return
+            self._rejected_run = 0
         if vel is None:
             h = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0]])
             x, p = update(x, p, np.array([north_m, east_m]), np.diag([r_pos, r_pos]), h)
@@ -204,8 +234,10 @@ class TelemetrySync:
         self._att_q: list[np.ndarray] = []
         self._filters = {
             "fused": _PositionFilter(config.fused_sigma_m, config.velocity_sigma_m_s,
-                                     config.accel_sigma_m_s2),
-            "gps": _PositionFilter(config.gps_sigma_m, 1e3, config.accel_sigma_m_s2),
+                                     config.accel_sigma_m_s2, config.gate_sigma,
+                                     config.gate_reset_fixes),
+            "gps": _PositionFilter(config.gps_sigma_m, 1e3, config.accel_sigma_m_s2,
+                                   config.gate_sigma, config.gate_reset_fixes),
         }
         self._heights = {"relative": _Series(), "range": _Series(), "altitude": _Series(),
                          "gps_altitude": _Series()}
@@ -222,8 +254,26 @@ class TelemetrySync:
     def _stamp(self, recv_us: int, boot_us: int | None) -> int:
         if boot_us is None:
             return recv_us
-        self.clock.observe(recv_us, boot_us)
+        self._observe(recv_us, boot_us)
         return self.clock.to_companion(boot_us)
+
+    def _observe(self, recv_us: int, boot_us: int) -> None:
+        before = self.clock.companion_steps_us
+        self.clock.observe(recv_us, boot_us)
+        step = self.clock.companion_steps_us - before
+        if step:
+            self._shift_times(step)
+
+    def _shift_times(self, step_us: int) -> None:
+        """The companion clock jumped by `step_us`: move what is buffered onto the new time line
+        (frames are stamped on the same, stepped clock)."""
+        self._att_t = [t + step_us for t in self._att_t]
+        for f in self._filters.values():
+            f.t_us = [t + step_us for t in f.t_us]
+            if f.last_rejection is not None:
+                f.last_rejection = (f.last_rejection[0] + step_us, f.last_rejection[1])
+        for series in self._heights.values():
+            series.t_us = [t + step_us for t in series.t_us]
 
     @property
     def origin(self) -> tuple[float, float, float] | None:
@@ -256,7 +306,7 @@ class TelemetrySync:
                 self._origin = (event.lat_deg, event.lon_deg, event.alt_m)
         elif isinstance(event, ClockSample):
             self.counts["clock"] += 1
-            self.clock.observe(event.recv_us, event.boot_us)
+            self._observe(event.recv_us, event.boot_us)
         self._latest_t_us = max(self._latest_t_us, getattr(event, "recv_us", 0))
         self._trim()
 
@@ -371,6 +421,9 @@ class TelemetrySync:
             if found is None:
                 continue
             north, east, age = found
+            rej = self._filters[source].last_rejection
+            if rej is not None and 0 <= t_us - rej[0] <= cfg.stale_position_us:
+                fallback_issue.append(f"GPS glitch rejected ({rej[1]:.0f} m jump, {source})")
             if age <= cfg.stale_position_us:
                 if source != order[0] and self._filters[order[0]].t_us:
                     fallback_issue.append(f"position from {source} ({order[0]} stale)")

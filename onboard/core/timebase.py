@@ -43,6 +43,9 @@ class ClockMapper:
         self._fit: tuple[float, float, float] | None = None  # (boot_ref, offset_at_ref, drift)
         self.resets = 0
         self.pairs = 0
+        # Sum of the companion-clock steps detected so far (µs): whoever holds times already
+        # mapped shifts them by the change, so old and new samples stay on one time line.
+        self.companion_steps_us = 0
 
     @property
     def ready(self) -> bool:
@@ -54,7 +57,9 @@ class ClockMapper:
             self._restart()  # autopilot rebooted
         diff = recv_us - boot_us
         if self._bucket_diff and diff < self._predict_diff(boot_us) - cfg.step_us:
-            self._restart()  # the companion clock stepped backwards: no latency is negative
+            # the companion clock stepped backwards: no latency is negative
+            self.companion_steps_us += int(round(diff - self._predict_diff(boot_us)))
+            self._restart()
         self.pairs += 1
         self._last_boot_us = boot_us
         bucket = boot_us // cfg.bucket_us
@@ -67,8 +72,10 @@ class ClockMapper:
         if len(self._bucket_diff) >= 2 and self._bucket_diff[-1] - self._bucket_diff[-2] > cfg.step_us:
             # A forward step of the companion clock: a whole bucket whose *minimum* rose by more
             # than any plausible latency (one late packet cannot raise a minimum).  Keep only it.
+            self.companion_steps_us += self._bucket_diff[-1] - self._bucket_diff[-2]
             del self._bucket_ids[:-1], self._bucket_boot[:-1], self._bucket_diff[:-1]
             self.resets += 1
+            self._fit = None
         self._bucket_ids.append(bucket)
         self._bucket_boot.append(boot_us)
         self._bucket_diff.append(diff)
