@@ -63,6 +63,8 @@ _GREY = np.array(
     [float(cv2.cvtColor(np.eye(4, dtype=np.float32)[c].reshape(1, 1, 4), cv2.COLOR_BGRA2GRAY)[0, 0])
      for c in range(3)]
 )
+_AFFINE_TOL_LINEAR = 0.02   # px: warpAffine for the bilinear dominant component only when exact
+_AFFINE_TOL_NEAREST = 0.3   # px: nearest-neighbour planes round to the pixel anyway
 _BLEND_SCALE = np.float32(1.0e4)  # blendLinear divides by (w1 + w2 + 1e-5): keep that 1e-9 relative
 
 
@@ -90,7 +92,7 @@ class BackgroundConfig:
     interpolation: Interpolation = "auto"
     compensate_gain: bool = True         # global brightness step -> rescale the means
     gain_tolerance: float = 0.03         # relative gain change that triggers a rescale
-    gain_grid_px: int = 8                # spacing of the sparse grid the gain is measured on
+    gain_grid_px: int = 16               # spacing of the sparse grid the gain is measured on (1024 px at 512²)
     open_px: int = 3                     # morphological opening of the mask (0: raw mask)
 
     def __post_init__(self) -> None:
@@ -269,60 +271,106 @@ class BackgroundModel:
         pure = dev < 0.05 and np.allclose(t, np.round(t), atol=0.05)
         return (cv2.INTER_NEAREST if pure else cv2.INTER_LINEAR), cv2.INTER_NEAREST
 
-    def _affine_or_none(self, h: np.ndarray) -> np.ndarray | None:
-        """The 2×3 affine equal to `h` within 0.01 px over the frame, or None (keep perspective)."""
+    def _affine_fit(self, h: np.ndarray) -> tuple[np.ndarray, float]:
+        """Least-squares 2×3 affine of the homography `h` over the frame, and its worst error (px).
+
+        The attitude-mode homography between consecutive frames is projective only through the
+        small tilt change; its departure from the best affine is largest at the corners and the
+        centre, where it is measured.
+        """
         hn = h / h[2, 2]
         if hn[2, 0] == 0.0 and hn[2, 1] == 0.0:
-            return hn[:2]
+            return hn[:2].copy(), 0.0
         w, hh = self.width_px - 1, self.height_px - 1
-        corners = np.array([[0, 0, 1], [w, 0, 1], [0, hh, 1], [w, hh, 1]], float)
-        proj = corners @ hn.T
+        pts = np.array([[0, 0], [w, 0], [0, hh], [w, hh], [w / 2, hh / 2]], float)
+        proj = np.c_[pts, np.ones(5)] @ hn.T
         exact = proj[:, :2] / proj[:, 2:3]
-        if np.max(np.abs(exact - proj[:, :2])) < 0.01:
-            return hn[:2]
-        return None
+        design = np.c_[pts, np.ones(5)]
+        sol, *_ = np.linalg.lstsq(design, exact, rcond=None)       # (3, 2)
+        dev = float(np.max(np.hypot(*(design @ sol - exact).T)))
+        return np.ascontiguousarray(sol.T), dev
 
     def _warp_into(self, comp: np.ndarray, weight: np.ndarray, h: np.ndarray, x: np.ndarray) -> None:
-        """comp/weight(p) = stored(h·p); newly exposed pixels follow the thesis's initialisation."""
+        """comp/weight(p) = stored(h·p); newly exposed pixels follow the thesis's initialisation.
+
+        warpAffine is used wherever the best affine is within `_AFFINE_TOL_*` of `h`: for the
+        bilinear dominant component 0.02 px (an exact warp), for the nearest-neighbour planes 0.3 px
+        (they round to the pixel anyway); warpAffine costs about half of warpPerspective on a plane.
+        """
         size = (self.width_px, self.height_px)
         first, rest = self._interpolations(h)
-        affine = self._affine_or_none(h)
-        if affine is not None:
-            def warp(src, dst, interp):
+        affine, dev = self._affine_fit(h)
+
+        def warp(src, dst, interp):
+            tol = _AFFINE_TOL_LINEAR if interp == cv2.INTER_LINEAR else _AFFINE_TOL_NEAREST
+            if dev <= tol:
                 cv2.warpAffine(src, affine, size, dst=dst, flags=interp | cv2.WARP_INVERSE_MAP,
                                borderMode=cv2.BORDER_REPLICATE)
-        else:
-            def warp(src, dst, interp):
+            else:
                 cv2.warpPerspective(src, h, size, dst=dst, flags=interp | cv2.WARP_INVERSE_MAP,
                                     borderMode=cv2.BORDER_REPLICATE)
         # Replicated border = parameters of the nearest existing model (thesis Sec. 4.3.2).
         for k in range(self.config.n_components):
             warp(self._comp[k], comp[k], first if k == 0 else rest)
             warp(self._weight[k], weight[k], first if k == 0 else rest)
-        fresh = self._newly_exposed(h if affine is None else affine)
-        if fresh is None:
-            return
-        rows, cols = fresh
-        # The dominant component (0, sorted) takes the pixel value and the largest variance and
-        # keeps the largest weight: a new pixel starts as background, not as a flood of foreground.
-        comp[0, rows, cols, :3] = x[rows, cols, :3]
-        comp[0, rows, cols, 3] = np.max(comp[:, rows, cols, 3], axis=0)
+        for y0, y1, x0, x1 in self._exposed_strips(h):
+            fresh = self._invalid_in(h, y0, y1, x0, x1)
+            if not fresh.any():
+                continue
+            # The dominant component (0, sorted) takes the pixel value and the largest variance
+            # and keeps the largest weight: a new pixel starts as background, not as foreground.
+            c0 = comp[0, y0:y1, x0:x1]
+            c0[..., :3][fresh] = x[y0:y1, x0:x1, :3][fresh]
+            c0[..., 3][fresh] = np.max(comp[:, y0:y1, x0:x1, 3], axis=0)[fresh]
 
-    def _newly_exposed(self, m: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        w, h = self.width_px, self.height_px
-        corners = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float)
-        mat = m if m.shape == (3, 3) else np.vstack((m, [0.0, 0.0, 1.0]))
-        src = corners @ mat.T
-        src = src[:, :2] / src[:, 2:3]
-        inside = (src[:, 0] >= -0.5) & (src[:, 0] <= w - 0.5) & (src[:, 1] >= -0.5) & (src[:, 1] <= h - 0.5)
-        if inside.all():
-            return None  # the previous frame covers the whole current frame (convex quad)
-        warp = cv2.warpPerspective if m.shape == (3, 3) else cv2.warpAffine
-        valid = warp(np.ones((h, w), np.uint8), m, (w, h),
-                     flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                     borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        rows, cols = np.nonzero(valid == 0)
-        return (rows, cols) if len(rows) else None
+    def _exposed_strips(self, h: np.ndarray) -> list[tuple[int, int, int, int]]:
+        """Border strips (y0, y1, x0, x1) of the current frame that hold every newly exposed pixel.
+
+        The previous frame's outline seen in the current frame is the quad inv(h)·corners; the
+        part of the current frame outside it is a thin band along the borders whose depth from
+        each border is bounded by how far that quad's edge comes in (+1 px for rounding).  The
+        previous frame's outline is convex and its edges are nearly axis-aligned between
+        consecutive frames; a large rotation makes the strips wide and the scan falls back to
+        the whole frame, as it should.
+        """
+        w, hh = self.width_px, self.height_px
+        try:
+            inv = np.linalg.inv(h)
+        except np.linalg.LinAlgError:
+            return [(0, hh, 0, w)]
+        corners = np.array([[-0.5, -0.5, 1], [w - 0.5, -0.5, 1], [-0.5, hh - 0.5, 1],
+                            [w - 0.5, hh - 0.5, 1]], float) @ inv.T
+        if np.any(corners[:, 2] <= 0):
+            return [(0, hh, 0, w)]
+        q = corners[:, :2] / corners[:, 2:3]          # TL, TR, BL, BR of the previous frame
+        top = int(np.ceil(max(q[0, 1], q[1, 1]))) + 1
+        bottom = int(np.floor(min(q[2, 1], q[3, 1]))) - 1
+        left = int(np.ceil(max(q[0, 0], q[2, 0]))) + 1
+        right = int(np.floor(min(q[1, 0], q[3, 0]))) - 1
+        top, left = max(top, 0), max(left, 0)
+        bottom, right = min(bottom, hh), min(right, w)
+        if top >= bottom or left >= right:
+            return [(0, hh, 0, w)]
+        strips = []
+        if top > 0:
+            strips.append((0, top, 0, w))
+        if bottom < hh:
+            strips.append((bottom, hh, 0, w))
+        if left > 0:
+            strips.append((top, bottom, 0, left))
+        if right < w:
+            strips.append((top, bottom, right, w))
+        return strips
+
+    def _invalid_in(self, h: np.ndarray, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
+        """Boolean (y1−y0, x1−x0): current pixels of the strip whose source lies outside prev."""
+        ys, xs = np.mgrid[y0:y1, x0:x1]
+        pts = np.stack((xs.ravel(), ys.ravel(), np.ones(xs.size)), axis=1) @ h.T
+        src = pts[:, :2] / pts[:, 2:3]
+        w, hh = self.width_px, self.height_px
+        # nearest-neighbour source index outside 0..size-1 (what BORDER_CONSTANT would leave empty)
+        out = (src[:, 0] < -0.5) | (src[:, 0] >= w - 0.5) | (src[:, 1] < -0.5) | (src[:, 1] >= hh - 0.5)
+        return out.reshape(ys.shape)
 
     def _gain(self, x: np.ndarray, comp: np.ndarray) -> np.ndarray | None:
         """Per-channel brightness gain of the frame over the dominant background, or None."""
