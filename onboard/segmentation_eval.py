@@ -156,6 +156,8 @@ def registration_table(
     from onboard.core.similarity import registration_mssim
 
     rows: dict[str, list[float]] = {k: [] for k in REGISTRATION_ROWS}
+    # the same, with a failed registration scored as no motion model at all (the identity)
+    fallback: dict[str, list[float]] = {k: [] for k in REGISTRATION_ROWS}
     failures = {k: 0 for k in REGISTRATION_ROWS}
     n = len(frames)
     ks = list(range(1, n))
@@ -177,20 +179,27 @@ def registration_table(
             cands[method] = h
             cands[f"{method}+dft_gradient"] = None if h is None else refine_translation(
                 prev, cur, h, bound_px=bound).prev_from_cur
+        ident = registration_mssim(prev, cur, np.eye(3))
         for key, h in cands.items():
             if h is None:
                 if not (key == "truth" and truth is None):
                     failures[key] += 1
+                    fallback[key].append(ident if math.isfinite(ident) else 0.0)
                 continue
-            v = registration_mssim(prev, cur, h)
+            v = ident if key == "identity" else registration_mssim(prev, cur, h)
             if math.isfinite(v):
                 rows[key].append(v)
+                fallback[key].append(v)
             else:
                 failures[key] += 1
+                fallback[key].append(ident if math.isfinite(ident) else 0.0)
     mean = {k: (float(np.mean(v)) if v else None) for k, v in rows.items()}
+    with_fail = {k: (float(np.mean(v)) if v else None) for k, v in fallback.items()}
     if truth is None:
         mean.pop("truth")
-    return {"mean_mssim": mean, "failures": failures, "pairs": len(ks)}
+        with_fail.pop("truth")
+    return {"mean_mssim": mean, "mean_mssim_failures_as_identity": with_fail,
+            "failures": failures, "pairs": len(ks)}
 
 
 def registration_figures(recording: Path, results_path: Path | None = None, *,
@@ -212,3 +221,132 @@ def registration_figures(recording: Path, results_path: Path | None = None, *,
     # a results file of a refining replay carries the *refined* transform in prev_from_cur
     out["telemetry_source"] = "results" if results_path is not None else "engine (segment off)"
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# Issue 3 figure checks: texture regimes (simulated flights over real photos) and real frames
+
+#: Ground sampling distance of the shared photos (metres of ground per photo pixel).  Seneca:
+#: 3600 px across at 68–73 m AGL ≈ 2.5 cm/px; Caliterra: 4000 px, similar height ≈ 2.5 cm/px;
+#: NEON: 10 cm/px (published); Aukerman: the mosaic is downscaled to ~1000 px, taken as 5 cm/px
+#: (the project's bundled crop of it uses 5 cm/px).
+IMAGERY_M_PER_PX = {
+    "odm-seneca-IMG_0474.jpg": 0.025,
+    "odm-caliterra-IMG_9354.jpg": 0.025,
+    "odm-aukerman-mosaic.png": 0.05,
+    "neon-yell-528000-4978000-crop2.png": 0.10,
+}
+
+
+def fly_over(imagery: Path, out_dir: Path, *, m_per_px: float | None = None,
+             scenario: str = "transit", rig: str = "512x512", seconds: float = 4.0,
+             seed: int = 1) -> Path:
+    """Generate a synthetic flight over the full-resolution photo at its ground sampling distance."""
+    from onboard.sim import SimConfig, generate
+
+    imagery = Path(imagery)
+    if not imagery.is_file():
+        raise UserError(f"imagery not found: {imagery}")
+    gsd = m_per_px if m_per_px is not None else IMAGERY_M_PER_PX.get(imagery.name, 0.05)
+    generate(Path(out_dir), SimConfig(scenario=scenario, rig=rig, seconds=seconds, seed=seed,
+                                      imagery=imagery, texture_m_per_px=gsd))
+    return Path(out_dir)
+
+
+def texture_figures(imagery: Path, work_dir: Path, *, m_per_px: float | None = None,
+                    seconds: float = 4.0, pairs: int | None = 12, segmentation: bool = False,
+                    warmup: int = 30) -> dict:
+    """Registration MSSIM table (and optionally segmentation F1 vs the classical workflow) of a
+    transit flown over `imagery` (issue 3 checks (a) and (b)).
+
+    Returns ``{"imagery", "mean_mssim", "failures", "pairs"}`` plus, with `segmentation`, the
+    `baselines.measure_segmentation` dict under ``"segmentation"`` (F1 after `warmup` frames).
+    """
+    from onboard.baselines import measure_segmentation
+
+    rec = fly_over(imagery, Path(work_dir) / Path(imagery).stem, m_per_px=m_per_px, seconds=seconds)
+    out = registration_figures(rec, pairs=pairs)
+    out["imagery"] = Path(imagery).name
+    if segmentation:
+        out["segmentation"] = measure_segmentation(rec, warmup=warmup)
+    return out
+
+
+def real_figures(dataset_dir: Path, *, scale: float = 0.25, max_frames: int | None = None,
+                 gps_error_m: float = 2.5) -> dict:
+    """Refinement + background model on a real nadir set (issue 3 check (c)).
+
+    Sets with a ``flight.tlog`` get the telemetry ego-motion (offset and mount fitted from the
+    images by `realdata.fit_ego_params`, attitude mode) refined within the GPS bound; sets without
+    one are refined from the identity within a quarter of the frame.  Reports mean MSSIM of the
+    consecutive pairs before and after the refinement, how many refinements were accepted, and the
+    mean foreground fraction of the model's masks (after its first 3 frames).
+    """
+    from onboard.core.background import BackgroundModel
+    from onboard.core.geometry import ground_sampling_distance_m, prev_from_cur
+    from onboard.core.registration import refine_translation
+    from onboard.core.similarity import registration_mssim
+    from onboard.realdata import (PoseSource, _with_mount, fit_ego_params, load_dataset,
+                                  usable_pairs)
+
+    root = Path(dataset_dir)
+    has_tlog = (root / "flight.tlog").is_file()
+    ds = load_dataset(root, scale=scale, tlog=has_tlog)
+    images = [np.clip(im, 0, 255).astype(np.uint8) for im in ds.images]
+    if max_frames is not None:
+        images = images[:max_frames]
+    n = len(images)
+    pairs = [k for k in usable_pairs(ds) if k < n]
+    h_px, w_px = images[0].shape[:2]
+    egos: dict[int, np.ndarray] = {}
+    bounds: dict[int, float] = {}
+    params = None
+    if has_tlog:
+        poses = PoseSource(ds.events)
+        params, _ = fit_ego_params(ds, poses, pairs)
+        cam = _with_mount(ds.camera, params.mount_yaw_deg)
+        for k in pairs:
+            prev, _ = poses.pose(ds.t_us[k - 1], params.offset_s, params.height_source)
+            cur, _ = poses.pose(ds.t_us[k], params.offset_s, params.height_source)
+            if prev is None or cur is None:
+                continue
+            egos[k] = prev_from_cur(cam, prev, cur, "attitude")
+            bounds[k] = gps_error_m / ground_sampling_distance_m(cam, cur.height_m)
+    else:
+        for k in pairs:
+            egos[k] = np.eye(3)
+            bounds[k] = 0.25 * min(h_px, w_px)
+    before, after, reasons = [], [], {}
+    model = BackgroundModel(h_px, w_px)
+    fractions = []
+    for k in range(n):
+        ego = egos.get(k)
+        hold = False
+        if ego is not None:
+            ref = refine_translation(images[k - 1], images[k], ego, bound_px=bounds[k])
+            reasons[ref.reason] = reasons.get(ref.reason, 0) + 1
+            b = registration_mssim(images[k - 1], images[k], ego)
+            a = registration_mssim(images[k - 1], images[k], ref.prev_from_cur)
+            if math.isfinite(a) and math.isfinite(b):
+                before.append(b)
+                after.append(a)
+            ego, hold = ref.prev_from_cur, ref.suspect
+        if k > 0 and ego is None:
+            model.reset()
+        mask = model.update(images[k], ego, hold=hold)
+        if model.frames_seen > 3:
+            fractions.append(float(np.mean(mask > 0)))
+    return {
+        "dataset": ds.name,
+        "frames": n,
+        "size": f"{w_px}x{h_px}",
+        "ego": "telemetry (attitude)" if has_tlog else "identity",
+        "params": None if params is None else {"offset_s": params.offset_s,
+                                               "mount_yaw_deg": params.mount_yaw_deg},
+        "pairs": len(before),
+        "mssim_before": float(np.mean(before)) if before else None,
+        "mssim_after": float(np.mean(after)) if after else None,
+        "refinement": reasons,
+        "foreground_fraction": float(np.mean(fractions)) if fractions else None,
+        "foreground_frames": len(fractions),
+    }

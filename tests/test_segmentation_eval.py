@@ -45,3 +45,47 @@ def test_registration_figures_rank_the_methods(hover):
     assert m["truth"] > 0.9, m
     assert m["tel+dft_gradient"] >= m["telemetry"] - 0.01, m
     assert m["tel+dft_gradient"] > m["identity"] - 0.05, m
+
+
+# ---------------------------------------------------------------- issue 3 figure checks (../shared)
+
+SHARED = Path(__file__).resolve().parents[1] / ".." / "shared"
+IMAGERY = SHARED / "data" / "imagery"
+REAL = SHARED / "data" / "real"
+
+
+def _need(path: Path) -> Path:
+    if not path.exists():
+        pytest.skip(f"{path} not found (../shared/data absent): real imagery/frames needed")
+    return path
+
+
+def test_poor_texture_telemetry_dft_beats_features(tmp_path):
+    from onboard.segmentation_eval import texture_figures
+
+    # Caliterra (construction site, weak texture).  Seneca at its full 2.5 cm/px is textured enough
+    # for SIFT (measured 0.974 vs telemetry+DFT 0.960): not asserted here, reported in the issue.
+    figs = texture_figures(_need(IMAGERY / "odm-caliterra-IMG_9354.jpg"), tmp_path, seconds=5.0, pairs=10)
+    # a failed feature registration (no homography) counts as no alignment at all (the identity)
+    m = figs["mean_mssim_failures_as_identity"]
+    assert m["tel+dft_gradient"] > m["telemetry"], m
+    for feat in ("orb", "sift"):
+        assert m["tel+dft_gradient"] > m[feat], (m, figs["failures"])
+
+
+def test_rich_texture_telemetry_dft_close_to_best(tmp_path):
+    from onboard.segmentation_eval import texture_figures
+
+    figs = texture_figures(_need(IMAGERY / "odm-aukerman-mosaic.png"), tmp_path, seconds=3.0, pairs=5)
+    m = figs["mean_mssim"]
+    best = max(v for k, v in m.items() if v is not None and k not in ("truth", "identity"))
+    assert m["tel+dft_gradient"] >= best - 0.02, m
+
+
+def test_real_frames_without_telemetry_run(tmp_path):
+    from onboard.segmentation_eval import real_figures
+
+    figs = real_figures(_need(REAL / "cuav-2018-08-24"), max_frames=12)
+    assert figs["ego"] == "identity" and figs["pairs"] >= 8
+    assert figs["mssim_after"] >= figs["mssim_before"] - 0.01, figs
+    assert 0.0 <= figs["foreground_fraction"] <= 1.0
