@@ -298,7 +298,16 @@ def dft_register(reference: np.ndarray, moving: np.ndarray, *, upsample: int = 2
     return shifts, peak_ratio
 
 
+_KERNELS: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+
 def _dft_kernel(n: int, region: int, upsample: int, offset: float) -> np.ndarray:
-    freqs = np.fft.fftfreq(n, upsample)
-    arg = (np.arange(region) - offset)[:, None] * freqs[None, :]
-    return np.exp(-2j * np.pi * arg).astype(np.complex64)
+    """exp(−2πi (k − offset) f): the cached offset-free part times a per-call phase vector."""
+    # Pure cache of deterministic arrays per shape (no state that changes results).
+    key = (n, region, upsample)
+    if key not in _KERNELS:
+        freqs = np.fft.fftfreq(n, upsample)
+        base = np.exp(-2j * np.pi * np.arange(region)[:, None] * freqs[None, :])
+        _KERNELS[key] = (freqs, base.astype(np.complex64))
+    freqs, base = _KERNELS[key]
+    return base * np.exp(2j * np.pi * offset * freqs).astype(np.complex64)
