@@ -53,12 +53,12 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-try:  # the native binding: loading libcmavsdk.so can fail on a machine without its runtime libraries
+try:  # mavsdk >= 4 (native binding); 2.x/3.x (gRPC, mavsdk_server) lack mavsdk.plugins -> skip, saying so
     import mavsdk  # noqa: F401
     from mavsdk.plugins.camera_server.camera_server import CameraServer  # noqa: F401
     MAVSDK_PROBLEM = None
 except (ImportError, OSError, AttributeError) as exc:
-    MAVSDK_PROBLEM = f"mavsdk (libcmavsdk) unavailable: {type(exc).__name__}: {exc}"
+    MAVSDK_PROBLEM = f"mavsdk 4.x native binding (libcmavsdk) unavailable: {type(exc).__name__}: {exc}"
 
 from mavsdk_peer import RECT, Gcs, MavsdkCamera, MavsdkGcs, Transcript, free_udp_port  # noqa: E402
 
