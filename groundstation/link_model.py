@@ -117,6 +117,8 @@ class LinkModel:
             self.preview, self.preview_s = msg, now_s
         elif isinstance(msg, StatusMessage):
             self.status = msg
+            if msg.width_px > 0 and msg.height_px > 0:  # the onboard says its image size itself
+                self.on_image_size(msg.width_px, msg.height_px)
 
     def on_vehicle(self, now_s: float, **fields: float | int | None) -> None:
         """Vehicle telemetry fields (names of :class:`VehicleTelemetry`)."""
@@ -221,6 +223,10 @@ class LinkModel:
                 "log_state": s.log_state,
                 "log_alarm": s.log_alarm,
                 "log_dropped": s.log_dropped,
+                "latency_p50_ms": _finite_or_none(s.latency_p50_ms),
+                "latency_p99_ms": _finite_or_none(s.latency_p99_ms),
+                "budget_mode": s.budget_mode,
+                "background_skipped": s.background_skipped,
             },
             "preview": None if self.preview is None else {
                 "frame": self.preview.frame, "t_us": self.preview.t_us, "bytes": len(self.preview.jpeg),

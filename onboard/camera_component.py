@@ -8,6 +8,13 @@ return an :class:`Outcome`: MAVLink messages to send (pymavlink message objects,
 and commands for the engine (:class:`~onboard.core.types.SelectTarget` / ``StopTracking``).  The
 engine's results come back through ``on_result(result)``, which updates the tracking status.
 
+Which frame the operator saw: MAV_CMD_CAMERA_TRACK_RECTANGLE / _POINT carry no frame index, but the
+operator drew on a picture that is older than the frame the engine gets next.  The service tells the
+component which frames went to the ground (``on_preview(index)`` for each PREVIEW published — our
+ground station draws on that — and ``on_result`` for each result); each SelectTarget carries
+``frame_index`` = the last preview's frame, else the last result's frame, else None (nothing shown
+yet: the next frame).  The engine keeps the last frames and starts the tracker on that one.
+
 Protocol (MAVLink camera protocol v2, https://mavlink.io/en/services/camera.html):
 
 * HEARTBEAT, MAV_TYPE_CAMERA, MAV_AUTOPILOT_INVALID, from (vehicle system id, component 100), at
@@ -135,6 +142,8 @@ class CameraComponent:
         self.lost = False
         self._point: tuple[float, float, float] | None = None  # normalised x, y, radius
         self._rect: tuple[float, float, float, float] | None = None  # normalised x1, y1, x2, y2
+        self.last_preview_frame: int | None = None
+        self.last_result_frame: int | None = None
 
     # ------------------------------------------------------------------------------- inputs
 
@@ -177,9 +186,19 @@ class CameraComponent:
     def on_frame(self) -> None:
         self.frames_seen += 1
 
+    def on_preview(self, frame_index: int) -> None:
+        """A PREVIEW of `frame_index` went to the ground: the operator's picture from now on."""
+        self.last_preview_frame = int(frame_index)
+
+    @property
+    def shown_frame(self) -> int | None:
+        """The frame the operator most plausibly drew on (see the module docstring)."""
+        return self.last_preview_frame if self.last_preview_frame is not None else self.last_result_frame
+
     def on_result(self, result: FrameResult) -> None:
         """Update what CAMERA_TRACKING_IMAGE_STATUS reports from the engine's newest result."""
         self.frames_seen = max(self.frames_seen, 1)
+        self.last_result_frame = int(result.frame)
         if self.mode == mavlink.CAMERA_TRACKING_MODE_NONE:
             return
         if result.track is None or not result.track.is_finite():
@@ -282,7 +301,7 @@ class CameraComponent:
         self._rect = tuple(float(v) for v in rect) if rect else None
         self._point = tuple(float(v) for v in point) if point else None
         out.messages.append(self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED))
-        out.commands.append(SelectTarget(box))
+        out.commands.append(SelectTarget(box, frame_index=self.shown_frame))
         return out
 
     def _requested(self, msg_id: float, now_us: int) -> Any | None:

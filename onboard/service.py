@@ -11,15 +11,33 @@ Tasks (all under one ``asyncio.TaskGroup``; any failure ends them all and is re-
   HEARTBEAT at 1 Hz and the CAMERA_TRACKING_IMAGE_STATUS stream.  It runs on the event loop, never
   behind compute, so compute cannot starve the heartbeat.
 * **camera** — a capture thread (:mod:`onboard.adapters.camera`) fills a newest-frame slot.
-* **process** — takes the newest frame; drains the telemetry events (in arrival order) and the
-  operator's commands received since the last frame; asks the frame budget
-  (:mod:`onboard.core.budget`) for a WorkPlan; runs ``engine.feed(event)`` for each event then
-  ``engine.process_frame(frame, plan)`` in ONE worker thread (a single-thread executor: the engine is
-  single-threaded); publishes the result (tracking status, downlink, log).  Frames that arrived
-  meanwhile were replaced in the slot, never queued; the result's status says how many were dropped
-  and what the budget skipped.  Latency is capture (``frame.t_us``, stamped at grab) to result sent.
+* **process** — takes the newest frame captured at ``t``; waits until the companion clock reaches
+  ``t + lookahead`` (``SyncConfig.lookahead_us``, 20 ms by default) so the telemetry *around* the
+  capture time is in and the attitude is interpolated, not extrapolated; takes the telemetry received
+  up to ``t + lookahead`` (in arrival order; later packets wait for the next frame — exactly the merge
+  offline replay does, ``onboard.replay.merged_events``) and the operator's commands; asks the frame
+  budget (:mod:`onboard.core.budget`, allowance ``period − lookahead``) for a WorkPlan; runs
+  ``engine.feed(event)`` for each event then ``engine.process_frame(frame, plan)`` in ONE worker
+  thread (a single-thread executor: the engine is single-threaded); publishes the result (tracking
+  status, downlink, log) and, 2–5 times a second, a PREVIEW of the frame the engine saw.  Frames that
+  arrived meanwhile were replaced in the slot, never queued; the result's status says how many were
+  dropped before it and what the budget skipped (these notes are logged with the frame, so replay
+  gives the same status).  Latency is capture (``frame.t_us``, stamped at grab) to result published;
+  it includes the lookahead, and is logged with each result.
+* **operator's frame** — MAV_CMD_CAMERA_TRACK_RECTANGLE carries no frame index, yet the operator drew
+  the box on an older picture.  The camera component stamps each selection with the frame the
+  operator most plausibly saw: the last PREVIEW published on the downlink (what our ground station
+  shows), else the last result; the engine starts the tracker on that frame and catches up.
 * **mavsdk** (optional) — telemetry from MAVSDK instead of the link.
 * **stopper** — ends the group when `stop` is set or the camera is exhausted.
+
+Compute threads: :func:`single_thread_compute` runs OpenCV and the BLAS single-threaded.  OpenCV's
+worker threads make the background model's results vary from run to run (a live log would not
+replay exactly); OpenBLAS's threads spin against the other work on a 2-core companion and made the DFT
+registration's small matrix products ~10× slower (measured: a full frame 122 ms -> 39 ms median).
+STATUS (about once a second, from the duties task): fps, budget misses, drops, log state, latency,
+what the budget runs now, and the image size (so the ground can scale boxes without
+CAMERA_INFORMATION).
 
 systemd: ``READY=1`` after the first processed frame and ``WATCHDOG=1`` only after processed frames
 (rate-limited to twice per watchdog period), so a camera or engine that stalls gets the unit restarted.
@@ -35,6 +53,7 @@ import os
 import socket
 import statistics
 import time
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,6 +68,62 @@ from onboard.core.types import Command, FrameResult
 
 log = logging.getLogger("onboard.service")
 TICK_S = 0.02
+STATUS_PERIOD_US = 1_000_000
+INBOX_MAX = 20_000  # link messages waiting for their frame (~20 s of 1 kHz telemetry)
+
+_THREAD_LIMITS: list[Any] = []
+
+
+def single_thread_compute() -> None:
+    """OpenCV and the BLAS (OpenBLAS/MKL through threadpoolctl) run on the calling thread only.
+
+    Why: OpenCV's parallel loops make the background model's results differ from run to run, so a
+    live log would not replay exactly (``onboard replay`` runs the same way); and BLAS worker threads
+    busy-wait against the rest of the process on a 2-core companion (the registration's matrix
+    products took ~10× longer).  Process-wide and idempotent."""
+    import cv2
+
+    cv2.setNumThreads(1)
+    if not _THREAD_LIMITS:
+        from threadpoolctl import threadpool_limits
+
+        _THREAD_LIMITS.append(threadpool_limits(limits=1, user_api="blas"))
+
+
+def warm_up_compute(camera: Any, config: Any) -> None:
+    """Run every piece of per-frame work once on synthetic images, on throwaway objects.
+
+    The first frame of each kind pays for lazy imports, FFT plans, kernel caches and first
+    allocations (measured ~100-200 ms against ~40 ms later), which would count as a budget miss and,
+    worse, an estimate the budget must unlearn.  Nothing here touches the flight's engine, so the
+    results (and an exact replay) do not change."""
+    import numpy as np
+
+    from onboard.core.background import BackgroundConfig, BackgroundModel
+    from onboard.core.blobs import objects_from_mask
+    from onboard.core.registration import refine_translation
+    from onboard.core.tracking import TargetTracker, TrackerConfig
+    from onboard.core.types import Box
+
+    h, w = camera.height_px, camera.width_px
+    rng = np.random.default_rng(0)
+    small = rng.integers(0, 255, (max(h // 8, 2), max(w // 8, 2), 3), dtype=np.uint8)
+    import cv2
+
+    a = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+    b = np.roll(a, (2, 3), axis=(0, 1))
+    eye = np.eye(3)
+    for _ in range(2):
+        refine_translation(a, b, eye, bound_px=20.0)
+    model = BackgroundModel(h, w, config.background or BackgroundConfig())
+    mask = model.update(a, None)
+    for img in (b, a):
+        mask = model.update(img, eye)
+    objects_from_mask(mask)
+    tracker = TargetTracker(camera, config.tracker or TrackerConfig())
+    tracker.start(a, Box(w / 2 - 10, h / 2 - 10, 20, 16))
+    for img in (b, a):
+        tracker.step(img, eye, foreground=mask, corrected=True, height_m=10.0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -66,11 +141,11 @@ class ServiceLog(Protocol):
     :class:`NullLog`).  Inputs are logged in the worker thread, right before the engine gets them, in
     the order it gets them (raw MAVLink packets, then commands, then the frame)."""
 
-    def log_frame(self, frame: Any, jpeg: bytes, *, plan: Any = None) -> None: ...
+    def log_frame(self, frame: Any, jpeg: bytes, *, plan: Any = None, notes: tuple[str, ...] = ()) -> None: ...
 
     def log_mavlink(self, packet: bytes, recv_us: int) -> None: ...
 
-    def log_result(self, result: FrameResult) -> None: ...
+    def log_result(self, result: FrameResult, *, latency_ms: float | None = None) -> None: ...
 
     def log_command(self, command: Command, recv_us: int) -> None: ...
 
@@ -78,13 +153,13 @@ class ServiceLog(Protocol):
 
 
 class NullLog:
-    def log_frame(self, frame: Any, jpeg: bytes, *, plan: Any = None) -> None:
+    def log_frame(self, frame: Any, jpeg: bytes, *, plan: Any = None, notes: tuple[str, ...] = ()) -> None:
         pass
 
     def log_mavlink(self, packet: bytes, recv_us: int) -> None:
         pass
 
-    def log_result(self, result: FrameResult) -> None:
+    def log_result(self, result: FrameResult, *, latency_ms: float | None = None) -> None:
         pass
 
     def log_command(self, command: Command, recv_us: int) -> None:
@@ -107,6 +182,21 @@ class DownlinkSink:
         from onboard.wire import result_message
 
         self.downlink.publish_result(result_message(result, budget_flags=budget_flags, latency_ms=latency_ms))
+
+    def wants_preview(self, t_us: int) -> bool:
+        return self.downlink.wants_preview(t_us)
+
+    def send_preview(self, index: int, t_us: int, image: Any, *, before_publish: Callable[[], None]) -> None:
+        """`before_publish` runs once the JPEG is made, before the ground can possibly see it."""
+        from onboard.adapters.downlink import make_preview_jpeg
+        from onboard.wire import PreviewMessage
+
+        jpeg = make_preview_jpeg(image)
+        before_publish()
+        self.downlink.publish_preview(PreviewMessage(frame=index, t_us=t_us, jpeg=jpeg))
+
+    def send_status(self, status: Any) -> None:
+        self.downlink.publish_status(status)
 
     def close(self) -> None:
         self.downlink.close()
@@ -188,6 +278,14 @@ class ServiceSummary:
     status_sent: int
     telemetry_events: int
     first_heartbeat_s: float | None
+    lookahead_ms: float = 0.0
+    full_frames: int = 0  # background + registration
+    no_refine_frames: int = 0  # background without registration
+    tracker_only_frames: int = 0
+    thinned_frames: int = 0  # background frames chosen by thinning (every other frame)
+    previews_sent: int = 0
+    selections_on_past_frames: int = 0  # SelectTarget stamped with the frame the operator saw
+    warm_up_ms: float | None = None
 
 
 def _pct(values: list[float], q: float) -> float | None:
@@ -246,9 +344,18 @@ class Service:
                                 state_dir=config.path(config.log.state_dir))
         b = config.budget
         period_us = int(b.period_ms * 1000) if b.period_ms > 0 else self.camera.frame_period_us
-        self.budget = FrameBudget(period_us, headroom=b.headroom, ema_alpha=b.ema_alpha)
+        self.lookahead_us = int(config.engine_config().sync.lookahead_us)
+        if not 0 <= self.lookahead_us < period_us:
+            from onboard.errors import UserError
+
+            raise UserError(f"[sync] lookahead_us {self.lookahead_us} must be below the frame period "
+                            f"({period_us} us)")
+        self.budget = FrameBudget(period_us, lookahead_us=self.lookahead_us, headroom=b.headroom)
         self._commands: list[tuple[Command, int]] = []
-        self._raw: list[tuple[bytes, int]] = []
+        # link messages in arrival order, each with its raw bytes (for the log) and its telemetry
+        # events: a frame takes the prefix received up to its capture time + lookahead
+        self._inbox: deque[tuple[int, bytes | None, list[Any]]] = deque()
+        self.inbox_dropped = 0
         self.mcap = service_log is None and config.log.mcap
         if self.mcap:
             from onboard.adapters.mcap_log import McapLogger
@@ -269,6 +376,12 @@ class Service:
         self.first_heartbeat_s: float | None = None
         self._dropped_seen = 0
         self.slot: NewestFrameSlot | None = None
+        self.previews_sent = 0
+        self.warm_up_ms: float | None = None
+        self.selections_on_past_frames = 0
+        self._recent: deque[tuple[int, float]] = deque(maxlen=256)  # (sent_us, latency_ms)
+        self._mode = "starting"
+        self._next_status_us = 0
 
     def _default_engine(self, camera: Any) -> Any:
         from onboard.core.engine import Engine
@@ -282,12 +395,23 @@ class Service:
             if self.link.send(m) and m.get_type() == "HEARTBEAT" and self.first_heartbeat_s is None:
                 self.first_heartbeat_s = (companion_now_us() - self.start_us) / 1e6
 
+    def _queue_input(self, recv_us: int, raw: bytes | None, events: list[Any]) -> None:
+        if raw is None and not events:
+            return
+        if len(self._inbox) >= INBOX_MAX:  # compute has stalled for many seconds: oldest go
+            self._inbox.popleft()
+            self.inbox_dropped += 1
+        self._inbox.append((recv_us, raw, events))
+
     def _on_message(self, msg: Any, recv_us: int) -> None:
         if self.config.mavlink.source == "pymavlink":
             self.telemetry.on_message(msg, recv_us)
-            if self.mcap:
-                self._raw.append((bytes(msg.get_msgbuf()), recv_us))  # logged in the worker, in order
+            events = [e for _, e in self.telemetry.drain()]
+            raw = bytes(msg.get_msgbuf()) if self.mcap else None  # logged in the worker, in order
+            self._queue_input(recv_us, raw, events)
         out = self.component.receive(msg, recv_us)
+        self.selections_on_past_frames += sum(
+            1 for c in out.commands if getattr(c, "frame_index", None) is not None)
         self._commands.extend((c, recv_us) for c in out.commands)
         self._send(out.messages)
         if self.first_heartbeat_s is None:
@@ -296,18 +420,51 @@ class Service:
 
     async def _duties(self) -> None:
         while True:
-            self._send(self.component.tick(companion_now_us()).messages)
+            now_us = companion_now_us()
+            self._send(self.component.tick(now_us).messages)
+            if self.downlink is not None and now_us >= self._next_status_us:
+                self._next_status_us = now_us + STATUS_PERIOD_US
+                self.downlink.send_status(self.status_message(now_us))
             await asyncio.sleep(TICK_S)
 
     async def _mavsdk(self) -> None:
         source = MavsdkTelemetry(self.config.mavlink.mavsdk_url)
         async for recv_us, event in source:
-            self.telemetry._queue.append((recv_us, event))
+            self._queue_input(recv_us, None, [event])
+
+    def _take_inputs(self, deadline_us: int) -> tuple[list[tuple[bytes, int]], list[Any]]:
+        """Link inputs received up to `deadline_us`, in arrival order: raw packets and their events."""
+        raw: list[tuple[bytes, int]] = []
+        events: list[Any] = []
+        while self._inbox and self._inbox[0][0] <= deadline_us:
+            recv_us, packet, evs = self._inbox.popleft()
+            if packet is not None:
+                raw.append((packet, recv_us))
+            events.extend(evs)
+        return raw, events
+
+    def status_message(self, now_us: int) -> Any:
+        """The STATUS datagram: rates and counters of the last second, log health, image size."""
+        from onboard.wire import StatusMessage
+
+        recent = [lat for t, lat in self._recent if now_us - t <= STATUS_PERIOD_US]
+        state = getattr(self.log, "state", None)
+        if state is not None:
+            log_state, alarm, log_dropped = state.state, state.alarm, state.dropped
+        else:
+            log_state, alarm, log_dropped = ("recording" if self.mcap else "off"), False, 0
+        return StatusMessage(
+            t_us=now_us, fps=float(len(recent)), budget_misses=self.budget.stats.misses,
+            dropped_frames=0 if self.slot is None else self.slot.dropped, log_state=log_state,
+            log_alarm=bool(alarm), log_dropped=int(log_dropped),
+            latency_p50_ms=_pct(recent, 50), latency_p99_ms=_pct(recent, 99), budget_mode=self._mode,
+            background_skipped=self.background_skipped, width_px=self.camera.width_px,
+            height_px=self.camera.height_px)
 
     # ------------------------------------------------------------------------------- compute side
 
     def _work(self, raw: list[tuple[bytes, int]], events: list[Any], commands: list[tuple[Command, int]],
-              frame: Any, plan: Any) -> tuple[FrameResult, int]:
+              frame: Any, plan: Any, notes: tuple[str, ...]) -> tuple[FrameResult, int, Any]:
         """In the worker thread: the engine's whole life is on this one thread.  Inputs are logged
         right before the engine gets them, in the same order, so a replay of the log is exact."""
         if self._engine is None:
@@ -326,58 +483,90 @@ class Service:
             # the engine's degraded result and log it as corrupt rather than let it end the service
             log_corrupt = getattr(self.log, "log_corrupt_frame", None)
             if log_corrupt is not None:
-                log_corrupt(frame.index, frame.t_us, why)
+                log_corrupt(frame.index, frame.t_us, why, notes=notes)
             result = self._engine.report_corrupt_frame(frame.index, frame.t_us, why)
-            return result, (time.perf_counter_ns() - t0) // 1000
+            return result, (time.perf_counter_ns() - t0) // 1000, None
         if self.mcap:
             from onboard.adapters.mcap_log import frame_for_engine_and_log
 
             image, jpeg = frame_for_engine_and_log(frame.image)  # the engine sees what the log holds
             frame = dataclasses.replace(frame, image=image)
-            self.log.log_frame(frame, jpeg, plan=plan)
+            self.log.log_frame(frame, jpeg, plan=plan, notes=notes)
         result = self._engine.process_frame(frame, plan)
-        return result, (time.perf_counter_ns() - t0) // 1000
+        return result, (time.perf_counter_ns() - t0) // 1000, frame.image
+
+    def _prepare(self) -> None:
+        """In the worker, before the first frame: build the engine and warm the compute up."""
+        if self._engine is None:
+            self._engine = self.engine_factory(self.camera)
+        t0 = time.perf_counter()
+        try:
+            warm_up_compute(self.camera, self.config.engine_config())
+        except Exception as exc:  # noqa: BLE001 - a failed warm-up only costs a slow first frame
+            log.warning("compute warm-up failed (%s: %s); the first frames will be slow",
+                        type(exc).__name__, exc)
+        self.warm_up_ms = (time.perf_counter() - t0) * 1e3
+
+    def _preview(self, index: int, t_us: int, image: Any) -> None:
+        """In the worker, after the result went out: the operator's picture of this frame."""
+        try:
+            # the component learns of the preview before it can reach the ground: a command drawn
+            # on it may arrive (on the loop thread) before this thread runs its next line
+            self.downlink.send_preview(index, t_us, image,  # type: ignore[union-attr]
+                                       before_publish=lambda: self.component.on_preview(index))
+        except ValueError as exc:  # an image cv2 cannot encode: no preview, tracking goes on
+            log.warning("preview of frame %d: %s", index, exc)
+            return
+        self.previews_sent += 1
 
     async def _process(self) -> None:
+        from onboard.core.budget import status_with_notes
+
         loop = asyncio.get_running_loop()
         assert self.slot is not None
         while True:
             frame = await self.slot.get()
             if frame is None:
                 return  # camera exhausted (a file without loop)
-            events = [e for _, e in self.telemetry.drain()]
-            raw, self._raw = self._raw, []
+            dropped = self.slot.dropped - self._dropped_seen  # replaced before this one was taken
+            self._dropped_seen = self.slot.dropped
+            deadline_us = frame.t_us + self.lookahead_us
+            wait_s = (deadline_us - companion_now_us()) / 1e6
+            if wait_s > 0:
+                await asyncio.sleep(wait_s)  # the telemetry around the capture time is still coming
+            raw, events = self._take_inputs(deadline_us)
             commands, self._commands = self._commands, []
             self.telemetry_events += len(events)
             decision = self.budget.plan()
-            result, compute_us = await loop.run_in_executor(
-                self._executor, self._work, raw, events, commands, frame, decision.plan)
-            self.budget.record(decision.plan, compute_us)
-            notes = [n for n in decision.notes if n not in result.status]
-            dropped = self.slot.dropped - self._dropped_seen
-            self._dropped_seen = self.slot.dropped
+            notes = list(decision.notes)
             if dropped:
                 notes.append(f"{dropped} frame{'s' if dropped > 1 else ''} dropped (late)")
+            result, compute_us, seen = await loop.run_in_executor(
+                self._executor, self._work, raw, events, commands, frame, decision.plan, tuple(notes))
+            self.budget.record(decision.plan, compute_us, reason=decision.reason)
+            self._mode = decision.reason if decision.reason != "fits" else (
+                "full" if decision.plan.refine else "no registration")
             if not decision.plan.segment:
                 self.background_skipped += 1
-            status = result.status if not notes else "; ".join(
-                ([] if result.status == "ok" else [result.status]) + notes)
-            result = dataclasses.replace(result, ms=compute_us / 1000.0, status=status)
+            result = dataclasses.replace(result, ms=compute_us / 1000.0,
+                                         status=status_with_notes(result.status, notes))
             self.component.on_result(result)
             for sink in self.sinks:
                 sink.send(result)
-            if self.downlink is not None:
-                self.downlink.send(result, latency_ms=(companion_now_us() - frame.t_us) / 1000.0,
-                                   budget_flags=tuple(decision.notes))
-            self.log.log_result(result)
             sent_us = companion_now_us()
             latency_ms = (sent_us - frame.t_us) / 1000.0
+            if self.downlink is not None:
+                self.downlink.send(result, latency_ms=latency_ms, budget_flags=tuple(decision.notes))
+            self.log.log_result(result, latency_ms=latency_ms)
             self.latencies_ms.append(latency_ms)
+            self._recent.append((sent_us, latency_ms))
             self.compute_ms.append(compute_us / 1000.0)
             self.frames += 1
             self.watchdog.frame_done(sent_us)
+            if seen is not None and self.downlink is not None and self.downlink.wants_preview(frame.t_us):
+                await loop.run_in_executor(self._executor, self._preview, frame.index, frame.t_us, seen)
             log.debug("frame %d latency %.1f ms compute %.1f ms status %s",
-                      result.frame, latency_ms, compute_us / 1000.0, status)
+                      result.frame, latency_ms, compute_us / 1000.0, result.status)
             if self.frames % 100 == 0:
                 log.info("%d frames, latency p50 %.1f ms, %d budget misses, %d dropped",
                          self.frames, _pct(self.latencies_ms[-100:], 50), self.budget.stats.misses,
@@ -386,6 +575,7 @@ class Service:
     # ------------------------------------------------------------------------------- running
 
     async def run(self, stop: asyncio.Event) -> ServiceSummary:
+        single_thread_compute()
         loop = asyncio.get_running_loop()
         self.slot = NewestFrameSlot(loop)
         source = self.frame_source_factory(self.slot)
@@ -393,6 +583,7 @@ class Service:
 
         async def process() -> None:
             try:
+                await loop.run_in_executor(self._executor, self._prepare)
                 await self._process()
             finally:
                 camera_done.set()
@@ -442,7 +633,11 @@ class Service:
             commands_accepted=st.commands_accepted, commands_denied=st.commands_denied,
             commands_refused_signing=self.link.stats.refused, heartbeats_sent=st.heartbeats_sent,
             status_sent=st.status_sent, telemetry_events=self.telemetry_events,
-            first_heartbeat_s=self.first_heartbeat_s)
+            first_heartbeat_s=self.first_heartbeat_s, lookahead_ms=self.lookahead_us / 1000.0,
+            full_frames=self.budget.stats.full, no_refine_frames=self.budget.stats.no_refine,
+            tracker_only_frames=self.budget.stats.tracker_only, thinned_frames=self.budget.stats.thinned,
+            previews_sent=self.previews_sent, selections_on_past_frames=self.selections_on_past_frames,
+            warm_up_ms=self.warm_up_ms)
 
 
 async def run_service(config: ServiceConfig, *, stop: asyncio.Event,

@@ -23,7 +23,9 @@ Kinds
   fragment index u16, fragment count u16).  The receiver reassembles in a bounded buffer; latest
   wins: a completed frame discards every older incomplete one, fragments older than the last
   completed frame are ignored.
-- STATUS: link/health JSON (fps, budget misses, dropped frames, log state and alarm).
+- STATUS: link/health JSON (fps, budget misses, dropped frames, log state and alarm; optional:
+  latency p50/p99 over the last second, what the frame budget runs now, background-skipped frames,
+  and the camera's image size so the ground can scale boxes without CAMERA_INFORMATION).
 
 Public API
     WireEncoder().result(ResultMessage) -> bytes
@@ -109,6 +111,12 @@ class StatusMessage:
     log_state: str  # "recording", "off", "stopped: <why>"
     log_alarm: bool
     log_dropped: int = 0
+    latency_p50_ms: float | None = None  # capture -> result published, over the last second
+    latency_p99_ms: float | None = None
+    budget_mode: str = ""  # "full", "no registration", "thinning", "tracker only"
+    background_skipped: int = 0
+    width_px: int = 0  # camera image size (0: not said)
+    height_px: int = 0
 
 
 Message = Union[ResultMessage, PreviewMessage, StatusMessage]
@@ -228,6 +236,12 @@ def encode_status(msg: StatusMessage, seq: int) -> bytes:
         "log_state": msg.log_state[:200],
         "log_alarm": bool(msg.log_alarm),
         "log_dropped": int(msg.log_dropped),
+        "latency_p50_ms": _finite(msg.latency_p50_ms),
+        "latency_p99_ms": _finite(msg.latency_p99_ms),
+        "budget_mode": msg.budget_mode[:40],
+        "background_skipped": int(msg.background_skipped),
+        "width_px": int(msg.width_px),
+        "height_px": int(msg.height_px),
     }
     return _frame(KIND_STATUS, seq, _json(d))
 
@@ -360,6 +374,12 @@ def _parse_status(d: dict) -> StatusMessage:
         log_state=_str(d["log_state"]),
         log_alarm=bool(d["log_alarm"]),
         log_dropped=_int(d.get("log_dropped", 0)),
+        latency_p50_ms=_opt_float(d.get("latency_p50_ms")),
+        latency_p99_ms=_opt_float(d.get("latency_p99_ms")),
+        budget_mode=_str(d.get("budget_mode", "")),
+        background_skipped=_int(d.get("background_skipped", 0)),
+        width_px=_int(d.get("width_px", 0)),
+        height_px=_int(d.get("height_px", 0)),
     )
 
 

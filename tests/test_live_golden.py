@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from onboard.adapters.mcap_replay import read_flight_mcap
+from onboard.adapters.mcap_replay import iter_engine_inputs, read_flight_mcap
+from onboard.core.types import SelectTarget
 from onboard.sim import SimConfig, generate
 from onboard.sim.live import run_live
 
@@ -26,7 +27,7 @@ def live(tmp_path_factory):
 
 
 def _without_ms(rows):
-    return [{k: v for k, v in r.items() if k not in ("ms", "pose")} for r in rows]
+    return [{k: v for k, v in r.items() if k not in ("ms", "pose", "latency_ms")} for r in rows]
 
 
 def test_live_run_selected_the_target_through_the_camera_component(live):
@@ -51,8 +52,21 @@ def test_cli_replay_of_the_live_log_is_exact(live, tmp_path):
     logged = list(read_flight_mcap(live.mcap_path).results)
     assert len(replayed) == len(logged) == live.summary.frames
     assert _without_ms(replayed) == _without_ms(logged)
-    # the live status notes are there too (budget, drops): the replay reproduced them
-    assert any("budget" in r["status"] for r in logged)
+    # each logged result says its latency (capture -> published), which includes the lookahead
+    lookahead_ms = live.summary.lookahead_ms
+    assert lookahead_ms == 20.0
+    assert all(r["latency_ms"] >= lookahead_ms for r in logged)
+
+
+def test_the_selection_is_stamped_with_the_previewed_frame_and_logged(live):
+    """The operator drew on a preview; the command carries no frame index; the service stamps it with
+    the last preview it sent, the MCAP keeps that, and the engine started the tracker there."""
+    selects = [c for c in iter_engine_inputs(live.mcap_path) if isinstance(c, SelectTarget)]
+    assert len(selects) == 1 and live.summary.selections_on_past_frames == 1
+    assert selects[0].frame_index == live.selection.shown_frame  # the frame of the preview used
+    assert live.summary.previews_sent >= 4  # ~3 fps over 4 s
+    results = {r["frame"]: r for r in read_flight_mcap(live.mcap_path).results}
+    assert results[live.selection.shown_frame]["track"] is None  # picked on it, started later
 
 
 def _chunk_ends(data: bytes) -> list[int]:

@@ -23,12 +23,13 @@ input's own companion time, so the log is deterministic and the Foxglove timelin
 topic                       encoding                 content
 ==========================  ======================  =============================================
 /camera/image               protobuf CompressedImage  JPEG of the frame the engine saw
-/camera/frame               json                      {index, t_us, crc32, plan, corrupt}
+/camera/frame               json                      {index, t_us, crc32, plan, notes, corrupt}
 /mavlink/raw                raw bytes (no schema)     bytes as read from the link; recv_us =
                                                       publish_time // 1000
 /engine/telemetry           json                      a decoded TelemetryEvent (non-MAVLink sources)
 /operator/command           json                      SelectTarget / StopTracking
 /results                    json                      FrameResult.to_json_dict() + pose
+                                                      + latency_ms (capture -> published, live)
 /results/annotations        protobuf ImageAnnotations target, window, objects
 /vehicle/location           protobuf LocationFix      vehicle position when known
 ==========================  ======================  =============================================
@@ -48,12 +49,13 @@ Public API
     frame_for_engine_and_log(image, *, quality=90) -> (engine_image, jpeg_bytes)
     McapLogger(output: path | binary stream, *, camera=None, config=None, rotate_bytes=None,
                rotate_us=None, min_free_bytes=200 MB, flush_interval_us=1_000_000, free_bytes=None)
-      .log_frame(frame, jpeg, *, plan=None)      frame.image is what the engine saw
-      .log_corrupt_frame(index, t_us, reason)
+      .log_frame(frame, jpeg, *, plan=None, notes=())   frame.image is what the engine saw; notes:
+                                                  the service's status notes (budget, drops)
+      .log_corrupt_frame(index, t_us, reason, *, notes=())
       .log_mavlink(data, recv_us)                 raw link bytes, before feeding their events
       .log_telemetry(event)                       a TelemetryEvent from a non-MAVLink source
       .log_command(command, recv_us)
-      .log_result(result, *, lat_deg=None, lon_deg=None, alt_m=None)
+      .log_result(result, *, latency_ms=None, lat_deg=None, lon_deg=None, alt_m=None)
       .flush(); .close(); .state -> LogState
 """
 
@@ -260,22 +262,26 @@ class McapLogger:
             written = self._bytes_done + (self._out.count if self._out else 0)
             return LogState(self._state, self._alarm, self._seq, self._dropped, tuple(self._files), written)
 
-    def log_frame(self, frame: Frame, jpeg: bytes, *, plan: Any = None) -> None:
-        """`frame.image` must be what the engine is fed (the decoded `jpeg`)."""
+    def log_frame(self, frame: Frame, jpeg: bytes, *, plan: Any = None, notes: tuple[str, ...] = ()) -> None:
+        """`frame.image` must be what the engine is fed (the decoded `jpeg`).  `notes`: what the
+        service adds to this frame's status (budget skips, frames dropped before it), so replay
+        publishes the same status without inferring it."""
         t = frame.t_us
         info = {
             "index": int(frame.index),
             "t_us": int(t),
             "crc32": pixels_crc32(frame.image),
             "plan": None if plan is None else {f.name: getattr(plan, f.name) for f in dataclasses.fields(plan)},
+            "notes": [str(n) for n in notes],
             "corrupt": None,
         }
         img = CompressedImage(frame_id="camera", data=bytes(jpeg), format="jpeg")
         _stamp(img, t)
         self._input([(TOPIC_IMAGE, img.SerializeToString()), (TOPIC_FRAME, _dumps(info))], t)
 
-    def log_corrupt_frame(self, index: int, t_us: int, reason: str) -> None:
-        info = {"index": int(index), "t_us": int(t_us), "crc32": None, "plan": None, "corrupt": str(reason)}
+    def log_corrupt_frame(self, index: int, t_us: int, reason: str, *, notes: tuple[str, ...] = ()) -> None:
+        info = {"index": int(index), "t_us": int(t_us), "crc32": None, "plan": None,
+                "notes": [str(n) for n in notes], "corrupt": str(reason)}
         self._input([(TOPIC_FRAME, _dumps(info))], t_us)
 
     def log_mavlink(self, data: bytes, recv_us: int) -> None:
@@ -291,6 +297,7 @@ class McapLogger:
         self,
         result: FrameResult,
         *,
+        latency_ms: float | None = None,
         lat_deg: float | None = None,
         lon_deg: float | None = None,
         alt_m: float | None = None,
@@ -299,6 +306,8 @@ class McapLogger:
         d = result.to_json_dict()
         p = result.pose
         d["pose"] = None if p is None else {f.name: getattr(p, f.name) for f in dataclasses.fields(p)}
+        if latency_ms is not None:
+            d["latency_ms"] = round(float(latency_ms), 3)
         t = result.t_us
         records = [(TOPIC_RESULTS, _dumps(d)), (TOPIC_ANNOTATIONS, _annotations(result).SerializeToString())]
         if lat_deg is not None and lon_deg is not None:

@@ -29,8 +29,8 @@ Public API
     replay_mcap_file(path, options, *, on_result=None, progress=False) -> list[FrameResult]
                                                          the CLI's replay: config from the log
     engine_config_from_log(config, override=None) -> EngineConfig
-    live_status(engine_status, plan, dropped) -> str     the status the live service published
-    result_mismatches(replayed, logged) -> list[str]     all fields but "ms"
+    live_status(engine_status, plan, dropped) -> str     the status of a log without logged notes
+    result_mismatches(replayed, logged) -> list[str]     all fields but "ms" and "latency_ms"
 """
 
 from __future__ import annotations
@@ -62,11 +62,13 @@ from onboard.errors import UserError
 
 @dataclass(frozen=True, slots=True)
 class ReplayFrame:
-    """A logged frame: `plan` is the WorkPlan fields the live engine used (None: plain feed)."""
+    """A logged frame: `plan` is the WorkPlan fields the live engine used (None: plain feed);
+    `notes` the status notes the service added (None: a log from before they were logged)."""
 
     frame: Frame
     plan: dict | None
     pixels_match: bool
+    notes: tuple[str, ...] | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -184,6 +186,17 @@ def _telemetry(d: dict) -> Any:
 
 def iter_engine_inputs(path: str | Path | Sequence[str | Path]) -> Iterator[Any]:
     """Engine inputs in the order the live engine got them (see the module docstring)."""
+    for item, _ in _inputs_with_notes(path):
+        yield item
+
+
+def _notes(info: dict) -> tuple[str, ...] | None:
+    notes = info.get("notes")
+    return None if notes is None else tuple(str(n) for n in notes)
+
+
+def _inputs_with_notes(path: str | Path | Sequence[str | Path]) -> Iterator[tuple[Any, tuple[str, ...] | None]]:
+    """(input, the service's status notes for it): notes only for frames, None where not logged."""
     from onboard.adapters.mavlink_decode import MavlinkStreamDecoder, event_from_message
 
     decoder = MavlinkStreamDecoder()
@@ -209,15 +222,15 @@ def iter_engine_inputs(path: str | Path | Sequence[str | Path]) -> Iterator[Any]
             for m, t in decoder.feed(msg.data, recv_us):
                 ev = event_from_message(m, t)
                 if ev is not None:
-                    yield ev
+                    yield ev, None
         elif topic == TOPIC_TELEMETRY:
-            yield _telemetry(json.loads(msg.data))
+            yield _telemetry(json.loads(msg.data)), None
         elif topic == TOPIC_COMMAND:
-            yield _command(json.loads(msg.data))
+            yield _command(json.loads(msg.data)), None
         elif topic == TOPIC_FRAME:
             info = json.loads(msg.data)
             if info.get("corrupt") is not None:
-                yield CorruptFrame(info["index"], info["t_us"], info["corrupt"])
+                yield CorruptFrame(info["index"], info["t_us"], info["corrupt"]), _notes(info)
                 continue
             if pending_image is None or pending_image[0] != seq:
                 continue  # its image was lost (cannot happen short of a damaged log)
@@ -227,7 +240,8 @@ def iter_engine_inputs(path: str | Path | Sequence[str | Path]) -> Iterator[Any]
                 frame=Frame(index=info["index"], t_us=info["t_us"], image=image),
                 plan=info.get("plan"),
                 pixels_match=info.get("crc32") is None or pixels_crc32(image) == info["crc32"],
-            )
+                notes=_notes(info),
+            ), _notes(info)
 
 
 def feed_engine(engine: Any, item: Any) -> list[FrameResult]:
@@ -266,7 +280,7 @@ def result_mismatches(replayed: Sequence[FrameResult], logged: Sequence[dict]) -
         problems.append(f"{len(replayed)} replayed results, {len(logged)} logged")
     for r, d in zip(replayed, logged):
         a = {k: v for k, v in r.to_json_dict().items() if k != "ms"}
-        b = {k: v for k, v in d.items() if k not in ("ms", "pose")}
+        b = {k: v for k, v in d.items() if k not in ("ms", "pose", "latency_ms")}
         if a != b:
             keys = sorted(k for k in a if a[k] != b.get(k))
             problems.append(f"frame {a['frame']}: {', '.join(keys)} differ")
@@ -307,11 +321,11 @@ def engine_config_from_log(config: dict, override: Any = None, override_default:
 
 
 def live_status(engine_status: str, plan: dict | None, dropped: int) -> str:
-    """The status the live service published for a frame (``onboard.service.Service._process``):
-    the engine's own status, then the budget's notes the engine did not already give, then how many
-    frames the newest-frame slot replaced since the last processed one.  Both come from the log: the
-    WorkPlan is logged with the frame, the drops are the gap in capture indices (the camera numbers
-    every frame it grabs)."""
+    """The status the live service published for a frame, for logs written before the service
+    logged its notes with each frame (newer logs: ``onboard.core.budget.status_with_notes`` with the
+    logged notes).  The budget's notes follow from the logged WorkPlan; the drops are the gap in
+    capture indices (the camera numbers every frame it grabs), as the old service counted them
+    after each frame."""
     from onboard.core.budget import SKIP_BACKGROUND, SKIP_REFINE
 
     notes: list[str] = []
@@ -349,9 +363,10 @@ def replay_mcap_file(
     """`onboard replay FLIGHT.mcap`: the logged inputs through a fresh Engine, results as published.
 
     The engine config comes from the log (:func:`engine_config_from_log`, CLI changes on top); the
-    status of each result gets the live service's budget and drop notes (:func:`live_status`), so
-    the results equal the logged live ones in every field but ``ms`` (the live process must also run
-    OpenCV single-threaded, ``cv2.setNumThreads(1)``, as :func:`onboard.sim.live.run_live` does).  `options` is a
+    status of each result gets the notes the live service logged with its frame (budget skips,
+    frames dropped before it; :func:`live_status` infers them for older logs), so the results equal
+    the logged live ones in every field but ``ms`` (the live process must also run OpenCV
+    single-threaded, as :func:`onboard.service.single_thread_compute` makes it).  `options` is a
     :class:`onboard.replay.ReplayOptions`; with an ROI it is fed as SelectTarget before frame
     ``roi_frame`` (a replay-time selection: the results then differ from the live ones on purpose)."""
     import dataclasses
@@ -371,9 +386,10 @@ def replay_mcap_file(
             raise UserError(why)
     # OpenCV's own worker threads make the background model's results vary from run to run
     # (measured: frame 1 of a live flight gave 33, 38 or 64 objects); one thread is reproducible.
-    import cv2
+    # The BLAS runs single-threaded too, as live (faster on a 2-core companion; same results).
+    from onboard.service import single_thread_compute
 
-    cv2.setNumThreads(1)
+    single_thread_compute()
     engine = Engine(flight.camera, config)
     bar = None
     if progress:
@@ -396,8 +412,10 @@ def replay_mcap_file(
                 bar.update(1)
         pending.clear()
 
+    from onboard.core.budget import status_with_notes
+
     try:
-        for item in iter_engine_inputs(flight.files):
+        for item, notes in _inputs_with_notes(flight.files):
             if not isinstance(item, (ReplayFrame, CorruptFrame)):
                 feed_engine(engine, item)
                 continue
@@ -408,6 +426,15 @@ def replay_mcap_file(
             start = time.perf_counter()
             results = feed_engine(engine, item)
             ms = (time.perf_counter() - start) * 1e3
+            if notes is not None:  # the service logged its notes with the frame: apply them as it did
+                for r in results:
+                    r = dataclasses.replace(r, ms=ms, status=status_with_notes(r.status, notes))
+                    if on_result is not None:
+                        on_result(r)
+                    out.append(dataclasses.replace(r, mask=None))
+                    if bar is not None:
+                        bar.update(1)
+                continue
             plan = item.plan if isinstance(item, ReplayFrame) else None
             pending.extend((dataclasses.replace(r, ms=ms), plan, index) for r in results)
         publish(None)

@@ -21,10 +21,12 @@ with its clock-offset estimator as it would on a vehicle.
   generated frame index, so results map to the ground truth by index; ``deliveries`` records which
   generated frame went out when.  ``speed`` > 1 delivers the frames faster than they were generated
   (a load test: 2.0 turns the 15 fps rig into 30 fps; telemetry still plays in real time).
-* :func:`select_target` is the ground-side operator: it listens on the downlink, waits until a given
-  frame has been shown, and selects the target with a real MAV_CMD_CAMERA_TRACK_RECTANGLE (normalised
-  coordinates of the ground-truth box *of the frame shown at that time*) sent to the service's camera
-  component, then waits for the COMMAND_ACK.
+* :func:`select_target_blocking` is the ground-side operator: it listens on the downlink, waits until
+  a PREVIEW of a frame at or after a given one has arrived (the picture a ground station shows), and
+  selects the target with a real MAV_CMD_CAMERA_TRACK_RECTANGLE: normalised coordinates of the
+  ground-truth box *of the frame in that preview* — not of the frame the camera has now — sent to the
+  service's camera component, then waits for the COMMAND_ACK.  The command carries no frame index;
+  the service stamps it with the last preview it sent, so this exercises the selection-lag path.
 
 Only 127.0.0.1; no hardware.
 """
@@ -286,10 +288,11 @@ def select_target_blocking(service: tuple[str, int], downlink: socket.socket, bo
                            attempts: int = 3) -> Selection:
     """The ground-side step (a plain blocking script: run it in a thread).
 
-    Reads result datagrams from `downlink` (a bound UDP socket) until a frame ≥ `after_frame` with a
-    ground-truth box has been shown, sends MAV_CMD_CAMERA_TRACK_RECTANGLE with that box to the
-    camera component at `service`, and waits for its COMMAND_ACK (resending up to `attempts` times)."""
-    from onboard.wire import ResultMessage, WireDecoder
+    Reads datagrams from `downlink` (a bound UDP socket) until a PREVIEW of a frame ≥ `after_frame`
+    with a ground-truth box has been shown, sends MAV_CMD_CAMERA_TRACK_RECTANGLE with the box of
+    that previewed frame to the camera component at `service`, and waits for its COMMAND_ACK
+    (resending up to `attempts` times).  `results_seen` counts the results received meanwhile."""
+    from onboard.wire import PreviewMessage, ResultMessage, WireDecoder
 
     wire = WireDecoder()
     deadline = time.monotonic() + timeout_s
@@ -302,8 +305,8 @@ def select_target_blocking(service: tuple[str, int], downlink: socket.socket, bo
         for m in wire.feed(data):
             if isinstance(m, ResultMessage):
                 seen += 1
-                if m.frame >= after_frame and m.frame in boxes:
-                    shown = m.frame
+            elif isinstance(m, PreviewMessage) and m.frame >= after_frame and m.frame in boxes:
+                shown = m.frame  # what the operator looks at when drawing the box
     box = boxes[shown]
     rect = rect_norm(box, width_px, height_px)
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -411,9 +414,9 @@ def run_live(folder: Path | str, out_dir: Path | str, *, speed: float = 1.0, sel
     target (ground-truth `boxes`, by generated frame index; loaded from ``gt/boxes.csv`` if None) once
     the frame `select_after_s` into the video is shown; the run ends when the last frame is processed.
     The MCAP log (``out_dir/flight-*.mcap``) records the engine sections in ``config.json``."""
-    import cv2
+    from onboard.service import single_thread_compute
 
-    cv2.setNumThreads(1)  # OpenCV's worker threads make the engine's results irreproducible
+    single_thread_compute()  # OpenCV's worker threads make the engine's results irreproducible
     return asyncio.run(_run_live(Path(folder), Path(out_dir), speed=speed, select_after_s=select_after_s,
                                  lead_s=lead_s, sections=sections or {}, boxes=boxes))
 
