@@ -133,10 +133,12 @@ class _PositionFilter:
                     self.rejected_glitches += 1
                     self.last_rejection = (t_us, float(np.hypot(*innov)))
                     return
-                # persistent: the position really moved (e.g. a GPS reset); start over
-                self.t_us.clear(), self.xs.clear(), self.ps.clear(), self.fs.clear(), self.qs.clear()
+                # persistent: the position really moved (e.g. a GPS reset).  Restart the state on
+                # this fix, keeping the history before it for look-ups of earlier times.
                 self._rejected_run = 0
-                self.add(t_us, north_m, east_m, vel, sigma_m)
+                x = np.array([north_m, east_m, *(vel if vel is not None else (0.0, 0.0))])
+                p = np.diag([r_pos, r_pos, 25.0, 25.0])
+                self._append(t_us, x, p, f, q)
                 return
             self._rejected_run = 0
         if vel is None:
@@ -146,6 +148,9 @@ class _PositionFilter:
             h = np.eye(4)
             z = np.array([north_m, east_m, vel[0], vel[1]])
             x, p = update(x, p, z, np.diag([r_pos, r_pos, self._r_vel, self._r_vel]), h)
+        self._append(t_us, x, p, f, q)
+
+    def _append(self, t_us: int, x: np.ndarray, p: np.ndarray, f: np.ndarray, q: np.ndarray) -> None:
         self.t_us.append(t_us)
         self.xs.append(x)
         self.ps.append(p)
