@@ -140,8 +140,12 @@ def test_real_service_drag_select_in_the_browser(tmp_path):
                                        timeout=15_000)
                 player.paused.set()  # the operator's frozen moment (see the loopback test)
                 assert player.holding.wait(5)
-                m = player.next_frame  # the frame the selection will apply to
-                x, y, w, h = gt[m]
+                m = player.next_frame  # the first frame processed after the selection
+                # the operator draws on the preview the page shows (older than m): the service
+                # stamps the command with that frame and the engine starts the target there
+                shown = json.loads(page.evaluate("() => fetch('/api/state').then(r => r.text())"))["preview"]
+                assert shown is not None and shown["frame"] <= m
+                x, y, w, h = gt[shown["frame"]]
                 box = page.locator("#preview").bounding_box()
                 sx, sy = box["width"] / 752, box["height"] / 480
                 x0, y0 = box["x"] + (x + 0.5) * sx, box["y"] + (y + 0.5) * sy
