@@ -109,3 +109,38 @@ def test_target_picked_on_an_older_frame_is_carried_forward(hover_yaw):
                 overlaps.append(overlap(r.track, gt.boxes[r.frame]))
     assert len(overlaps) > 20
     assert sum(o > 0.5 for o in overlaps) / len(overlaps) >= 0.8
+
+
+@pytest.fixture(scope="module")
+def transit(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("flights") / "transit"
+    generate(out, SimConfig(scenario="transit", seconds=4.0, seed=12))
+    return out
+
+
+def test_full_attitude_beats_the_similarity_on_a_tilting_flight(transit, tmp_path):
+    """The multirotor tilts to accelerate; the thesis's similarity ignores roll and pitch."""
+    errors = {}
+    for mode in ("similarity", "attitude"):
+        run(transit, tmp_path / f"{mode}.jsonl", segment=False, ego_mode=mode)
+        errors[mode] = evaluate(transit, tmp_path / f"{mode}.jsonl")["ego_px"]["median"]
+    assert errors["attitude"] < 0.8 * errors["similarity"], errors
+
+
+def test_mount_180_gives_the_same_figures(tmp_path):
+    rec = tmp_path / "mount180"
+    generate(rec, SimConfig(scenario="hover-yaw", seconds=3.0, seed=11, mount_yaw_deg=180.0))
+    run(rec, tmp_path / "r.jsonl")
+    report = evaluate(rec, tmp_path / "r.jsonl")
+    assert report["ego_px"]["median"] <= 1.5
+    assert report["window"]["C"] >= 0.995
+    assert report["tracker"]["pascal"] >= 0.8
+
+
+def test_correction_never_hurts_a_slow_flight(tmp_path):
+    rec = tmp_path / "hover"
+    generate(rec, SimConfig(scenario="hover", seconds=3.0, seed=13))
+    run(rec, tmp_path / "c.jsonl")
+    run(rec, tmp_path / "b.jsonl", correction=False)
+    report = evaluate(rec, tmp_path / "c.jsonl", tmp_path / "b.jsonl")
+    assert report["tracker"]["pascal"] >= 0.95 * report["baseline_tracker"]["pascal"]
