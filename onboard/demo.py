@@ -7,7 +7,9 @@
    packets over UDP in real time, a simulated camera delivers its frames in real time (stamped at
    delivery), the real service (:func:`onboard.service.run_service`) logs to MCAP and sends results
    down a local UDP port, and a ground-side step selects the target with a real
-   MAV_CMD_CAMERA_TRACK_RECTANGLE (the ground-truth box of the frame shown then) and waits for the ACK.
+   MAV_CMD_CAMERA_TRACK_RECTANGLE (the ground-truth box of the frame in the last PREVIEW it received,
+   older than the camera's current frame: the service stamps the command with that frame and the
+   engine starts the target there) and waits for the ACK.
 3. Figures: the service's own (frames, budget misses, drops, latency capture → result sent, first
    heartbeat, peak RSS) and the tracking figures of ``onboard.evaluate`` against the ground truth,
    for the live results and for a baseline (the same logged inputs replayed without the window
@@ -181,6 +183,9 @@ def run(args) -> int:
               f"p50 {f(s.latency_p50_ms, ' ms')} p99 {f(s.latency_p99_ms, ' ms')}; compute p50 "
               f"{f(s.compute_p50_ms, ' ms')}; first heartbeat {f(s.first_heartbeat_s, ' s')}; "
               f"peak RSS {live.peak_rss_mb:.0f} MB")
+        print(f"budget: full {s.full_frames}, no registration {s.no_refine_frames}, tracker only "
+              f"{s.tracker_only_frames} (thinning chose {s.thinned_frames} background frames); latency "
+              f"includes the {s.lookahead_ms:g} ms telemetry lookahead; {s.previews_sent} previews sent")
         print(format_report(report))
         print(f"MCAP log: {live.mcap_path}")
         print(f"results:  {out / 'results-live.jsonl'} (baseline {out / 'results-baseline.jsonl'})")
