@@ -185,3 +185,13 @@ class FrameBudget:
                 self.stats.full += 1
             else:
                 self.stats.no_refine += 1
+
+
+def status_with_notes(engine_status: str, notes: tuple[str, ...] | list[str]) -> str:
+    """The status the live service publishes: the engine's own, then the service's notes (budget,
+    dropped frames) that the engine did not already give.  Replay applies the logged notes the same
+    way, so both give the same text."""
+    extra = [n for n in notes if n not in engine_status]
+    if not extra:
+        return engine_status
+    return "; ".join(([] if engine_status == "ok" else [engine_status]) + extra)
