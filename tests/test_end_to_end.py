@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from onboard.core.engine import EngineConfig
@@ -144,3 +145,29 @@ def test_correction_never_hurts_a_slow_flight(tmp_path):
     run(rec, tmp_path / "b.jsonl", correction=False)
     report = evaluate(rec, tmp_path / "c.jsonl", tmp_path / "b.jsonl")
     assert report["tracker"]["pascal"] >= 0.95 * report["baseline_tracker"]["pascal"]
+
+
+def test_thinned_background_keeps_its_model(hover_yaw):
+    """The budget's every-other-frame mode: the model is warped across the skipped frame."""
+    from onboard.adapters.recording import iter_frames, load_recording
+    from onboard.core.engine import Engine, WorkPlan
+    from onboard.core.types import Frame
+    from onboard.replay import merged_events
+    from onboard.segmentation_eval import load_labels
+    from onboard.core.similarity import segmentation_scores
+
+    rec = load_recording(hover_yaw)
+    labels = load_labels(hover_yaw)
+    engine = Engine(rec.camera, EngineConfig())
+    f1 = []
+    for ev in merged_events(rec.telemetry.events, iter_frames(rec),
+                            lookahead_us=EngineConfig().sync.lookahead_us):
+        if not isinstance(ev, Frame):
+            engine.feed(ev)
+            continue
+        r = engine.process_frame(ev, WorkPlan(segment=ev.index % 2 == 0))
+        if ev.index % 2 == 1:
+            assert r.mask is None and "background skipped (budget)" in r.status
+        elif ev.index >= 30:
+            f1.append(segmentation_scores(r.mask, labels[ev.index])[2])
+    assert len(f1) >= 10 and float(np.median(f1)) >= 0.5

@@ -96,6 +96,8 @@ class Engine:
         self._prev_image: np.ndarray | None = None
         self._prev_index: int | None = None
         self._history: deque[_Past] = deque(maxlen=max(config.select_history_frames, 1))
+        self._bg_image: np.ndarray | None = None  # the last frame the background model saw
+        self._bg_from_prev: np.ndarray | None = None  # previous frame -> that frame
         self.frames = 0
 
     # ------------------------------------------------------------------------------- events
@@ -113,6 +115,7 @@ class Engine:
         """A frame that could not be decoded: reported, and the next frame starts a fresh pair."""
         self._prev_image = None
         self._prev_pose = None
+        self._bg_from_prev = None  # the motion across the gap is unknown
         return FrameResult(
             frame=index, t_us=t_us, prev_from_cur=None, track=None, score=None, window=None,
             objects=(), ms=0.0, status=f"corrupt frame: {reason}",
@@ -129,6 +132,50 @@ class Engine:
                 self.config.background or BackgroundConfig(),
             )
         return self._background
+
+    def _segment(self, image: np.ndarray, ego: np.ndarray | None, pose: Pose | None,
+                  plan: WorkPlan, issues: list[str]):
+        """Method 2 for one frame: refine the ego-motion, update the warped mixture, find objects.
+
+        The model lives in the coordinates of the last frame it saw.  When the budget skips it on
+        some frames, the motions of those frames are composed (``_bg_from_prev``) so the next
+        frame that has the model is warped from where the model really is, not reset.
+        Returns the frame's ego-motion (refined when the refinement ran), the mask and the boxes.
+        """
+        cfg = self.config
+        model_ego = None
+        if self._bg_image is not None and ego is not None and self._bg_from_prev is not None:
+            model_ego = self._bg_from_prev @ ego
+        if not plan.segment:
+            issues.append("background skipped (budget)")
+            self._bg_from_prev = model_ego
+            return ego, None, ()
+        hold = False
+        if model_ego is not None and cfg.refine:
+            if plan.refine:
+                from .registration import refine_translation
+
+                bound_px = cfg.gps_error_m / ground_sampling_distance_m(self.camera, pose.height_m)
+                refinement = refine_translation(self._bg_image, image, model_ego, bound_px=bound_px)
+                model_ego = refinement.prev_from_cur
+                ego = np.linalg.solve(self._bg_from_prev, model_ego)
+                ego /= ego[2, 2]
+                # a shift beyond the GPS bound means the telemetry (or the image) is wrong: classify
+                # with the model but do not let this frame teach it
+                hold = refinement.suspect
+                if not refinement.accepted:
+                    issues.append(f"refinement rejected: {refinement.reason}")
+            else:
+                issues.append("registration skipped (budget)")
+        model = self._background_model()
+        if self._bg_image is not None and model_ego is None:
+            model.reset()  # a model warped by an unknown motion would flood the mask
+        mask = model.update(image, model_ego, hold=hold)
+        self._bg_image = image
+        self._bg_from_prev = np.eye(3)
+        from .blobs import objects_from_mask
+
+        return ego, mask, tuple(objects_from_mask(mask))
 
     def _apply_command(self, frame: Frame, image: np.ndarray, issues: list[str],
                        ego: np.ndarray | None, mask: np.ndarray | None,
@@ -186,35 +233,8 @@ class Engine:
 
         mask = None
         objects: tuple[Box, ...] = ()
-        hold = False
-        segment = cfg.segment and plan.segment
-        if ego is not None and self._prev_image is not None and cfg.refine and segment:
-            if plan.refine:
-                from .registration import refine_translation
-
-                bound_px = cfg.gps_error_m / ground_sampling_distance_m(self.camera, pose.height_m)
-                refinement = refine_translation(self._prev_image, image, ego, bound_px=bound_px)
-                ego = refinement.prev_from_cur
-                # a shift beyond the GPS bound means the telemetry (or the image) is wrong: classify
-                # with the model but do not let this frame teach it
-                hold = refinement.suspect
-                if not refinement.accepted:
-                    issues.append(f"refinement rejected: {refinement.reason}")
-            else:
-                issues.append("registration skipped (budget)")
         if cfg.segment:
-            if segment:
-                model = self._background_model()
-                if self._prev_image is not None and ego is None:
-                    model.reset()  # a model warped by an unknown motion would flood the mask
-                mask = model.update(image, ego, hold=hold)
-                from .blobs import objects_from_mask
-
-                objects = tuple(objects_from_mask(mask))
-            else:
-                issues.append("background skipped (budget)")
-                if self._background is not None:
-                    self._background.reset()
+            ego, mask, objects = self._segment(image, ego, pose, plan, issues)
 
         track = score = window = None
         started = self._apply_command(frame, image, issues, ego, mask, pose)
