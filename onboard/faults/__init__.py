@@ -1144,7 +1144,7 @@ def fault_secrets_in_log(tmp: Path) -> FaultRow:
                     "nothing", ok, {"found": found, "bytes_searched": sum(len(b) for b in blobs.values())})
 
 
-UNIT = Path(__file__).resolve().parents[1] / "systemd" / "teletrack-onboard.service"
+UNIT = Path(__file__).resolve().parents[2] / "systemd" / "teletrack-onboard.service"
 HARDENING = {"ProtectSystem": "strict", "ProtectHome": "yes", "PrivateTmp": "yes", "NoNewPrivileges": "yes",
              "ProtectKernelTunables": "yes", "ProtectKernelModules": "yes", "ProtectControlGroups": "yes",
              "RestrictSUIDSGID": "yes", "CapabilityBoundingSet": "", "LockPersonality": "yes"}
@@ -1463,7 +1463,7 @@ def fault_kill(tmp: Path, sig: int, run_s: float = 4.0) -> FaultRow:
         f'[mavlink]\nconnection = "udpin:127.0.0.1:{port}"\nrequest_streams = false\n'
         f'[camera]\nsource = "{video}"\nwidth = 160\nheight = 120\nfx = 150.0\nfps = 15.0\nloop = true\n'
         f'[log]\ndir = "{tmp / "logs"}"\nstate_dir = "{tmp / "state"}"\n')
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
     proc = subprocess.Popen([sys.executable, "-m", "onboard.cli", "run", "--config", str(tmp / "onboard.toml"),
                              "--log-level", "WARNING"], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
