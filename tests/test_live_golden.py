@@ -54,7 +54,9 @@ def test_cli_replay_of_the_live_log_is_exact(live, tmp_path):
     assert _without_ms(replayed) == _without_ms(logged)
     # each logged result says its latency (capture -> published), which includes the lookahead
     lookahead_ms = live.summary.lookahead_ms
-    assert lookahead_ms == 20.0
+    from onboard.core.sync import SyncConfig
+
+    assert lookahead_ms == SyncConfig().lookahead_us / 1000
     assert all(r["latency_ms"] >= lookahead_ms for r in logged)
 
 
