@@ -131,13 +131,33 @@ def _register_crop(prev_image, cur_image, m, ox, oy, cw, ch, on, upsample):
     cur = np.asarray(cur_image)[oy : oy + ch, ox : ox + cw]
     a = _prepare(_gray(cur), on)
     b = _prepare(_warped_crop(np.asarray(prev_image), m @ translation(ox, oy), cw, ch), on)
-    if float(a.std()) < 1e-3 or float(b.std()) < 1e-3:
+    if _std(a) < 1e-3 or _std(b) < 1e-3:
         return 0.0, 0.0, 0.0, True
     # A raised-cosine window keeps the crop edges (and the replicated border) from correlating.
     win = _window(ch, cw)
     shift, peak_ratio = dft_register(a * win, b * win, upsample=upsample)
     # moving (warped prev) shifted by `shift` matches reference (cur): cur(u) = W(u - shift).
     return -float(shift[1]), -float(shift[0]), peak_ratio, False
+
+
+def _std(a: np.ndarray) -> float:
+    # cv2.meanStdDev: one pass, ~10x cheaper than ndarray.std on a 256² float32 crop
+    return float(cv2.meanStdDev(a)[1][0, 0])
+
+
+def _downsampled(image: np.ndarray, level: int) -> np.ndarray:
+    """Grey float32 image area-averaged by 2**level (level 0: the grey image itself)."""
+    g = _gray(image)
+    for _ in range(level):
+        hh, ww = g.shape[0] // 2, g.shape[1] // 2
+        g = cv2.resize(g[: 2 * hh, : 2 * ww], (ww, hh), interpolation=cv2.INTER_AREA)
+    return g
+
+
+def _to_level(level: int) -> np.ndarray:
+    """D: full-resolution pixel -> pixel of the 2**level area-downsampled image (centres)."""
+    f = 2.0**level
+    return np.array([[1.0 / f, 0.0, 0.5 / f - 0.5], [0.0, 1.0 / f, 0.5 / f - 0.5], [0.0, 0.0, 1.0]])
 
 
 def _fit_similarity(points: np.ndarray, shifts: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -171,6 +191,7 @@ def refine_translation(
     tile_px: int = 128,
     max_rotation_rad: float = 0.02,
     max_tile_residual_px: float = 0.75,
+    level: int = 0,
 ) -> Refinement:
     """Refine the translation of `prev_from_cur` by DFT registration (Guizar-Sicairos, thesis [85]).
 
@@ -186,6 +207,10 @@ def refine_translation(
     every tile has a clear peak, the fit explains each tile within `max_tile_residual_px` and the
     rotation/scale change is below `max_rotation_rad`; otherwise the translation alone is used.
     ``fit="translation"`` is the thesis's refinement.
+
+    `level`: the central translation step registers both frames area-downsampled by 2**level
+    (grey); `crop_px` stays in full-resolution pixels (the same image area at a quarter of the cost
+    per level) and the shift is mapped back.  The similarity tiles stay at full resolution.
     """
     if on not in ("gradient", "colour"):
         raise ValueError(f"on must be 'gradient' or 'colour', got {on!r}")
@@ -193,16 +218,27 @@ def refine_translation(
         raise ValueError(f"fit must be 'translation' or 'similarity', got {fit!r}")
     if not bound_px >= 0.0:
         raise ValueError(f"bound_px must be non-negative, got {bound_px}")
+    if level < 0:
+        raise ValueError(f"level must be >= 0, got {level}")
     h_tel = np.asarray(prev_from_cur, dtype=np.float64).reshape(3, 3)
     prev_image, cur_image = np.asarray(prev_image), np.asarray(cur_image)
+    full_h, full_w = cur_image.shape[:2]
+    f = 2**level
+    prev_full, cur_full = prev_image, cur_image
+    if level:
+        prev_image, cur_image = _downsampled(prev_image, level), _downsampled(cur_image, level)
+    d = _to_level(level)
+    d_inv = np.linalg.inv(d)
+    h_lvl = d @ h_tel @ d_inv                  # the same map between the downsampled frames
     height, width = cur_image.shape[:2]
-    cw = width if crop_px is None else min(int(crop_px), width)
-    ch = height if crop_px is None else min(int(crop_px), height)
+    cw = width if crop_px is None else min(int(crop_px) // f, width)
+    ch = height if crop_px is None else min(int(crop_px) // f, height)
     ox, oy = _crop_origin(width, cw), _crop_origin(height, ch)
     # Crop pixel u is current pixel u + o, i.e. prev(H·T(o)·u).
-    if _valid_fraction(h_tel @ translation(ox, oy), prev_image.shape[:2], cw, ch) < 0.5:
+    if _valid_fraction(h_lvl @ translation(ox, oy), prev_image.shape[:2], cw, ch) < 0.5:
         return Refinement(h_tel, (0.0, 0.0), False, "no-overlap")
-    dx, dy, peak_ratio, flat = _register_crop(prev_image, cur_image, h_tel, ox, oy, cw, ch, on, upsample)
+    dx, dy, peak_ratio, flat = _register_crop(prev_image, cur_image, h_lvl, ox, oy, cw, ch, on, upsample)
+    dx, dy = dx * f, dy * f                    # D⁻¹·T(d)·D = T(2^level · d)
     if flat:
         return Refinement(h_tel, (0.0, 0.0), False, "flat")
     if peak_ratio < min_peak_ratio:
@@ -210,8 +246,10 @@ def refine_translation(
     if abs(dx) > bound_px or abs(dy) > bound_px:
         return Refinement(h_tel, (dx, dy), False, "beyond-bound", peak_ratio)
     refined = h_tel @ translation(dx, dy)
-    if fit == "similarity" and min(width, height) >= 3 * tile_px:
-        corr = _similarity_step(prev_image, cur_image, refined, width, height, on, upsample,
+    if fit == "similarity" and min(full_w, full_h) >= 3 * tile_px:
+        # full resolution: the tiles set the final accuracy (their fit re-estimates the
+        # translation too); measured, downsampled tiles cost F1 0.997 -> 0.962 on the hover flight
+        corr = _similarity_step(prev_full, cur_full, refined, full_w, full_h, on, upsample,
                                 tile_px, min_peak_ratio, max_rotation_rad, max_tile_residual_px)
         if corr is not None:
             return Refinement(refined @ corr, (dx, dy), True, "refined", peak_ratio, True)
