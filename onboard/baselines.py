@@ -339,7 +339,7 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
     ``segmentation_eval.telemetry_sequence``); then, per frame, `refine_translation` (gradient DFT
     within the GPS bound) and `BackgroundModel.update` (warp + classify + learn, hold on a suspect
     refinement) are timed exactly as the engine calls them, and `ClassicalWorkflow("orb")` is timed
-    on the same frames.  F1 figures are pixel F1 against gt/masks.npz after `warmup` frames.
+    on the same frames in a second pass.  F1 figures are pixel F1 against gt/masks.npz after `warmup` frames.
     """
     from onboard.core.background import BackgroundModel
     from onboard.core.registration import refine_translation
@@ -354,6 +354,8 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
     wf = ClassicalWorkflow("orb")
     bg_ms, ref_ms, tot_ms, orb_ms = [], [], [], []
     f_m2, f_cl = [], []
+    # Two passes over the same frames, not interleaved: run between our frames, ORB would evict
+    # the model (20 MB at 512x512) from the caches and charge us its memory traffic.
     for k, frame in enumerate(seq.frames):
         ego, hold = seq.prev_from_cur[k], False
         t0 = time.perf_counter()
@@ -365,16 +367,21 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
             model.reset()
         mask = model.update(frame, ego, hold=hold)
         t2 = time.perf_counter()
-        mask_cl = wf.step(frame)
-        t3 = time.perf_counter()
         if k > 0:
             ref_ms.append((t1 - t0) * 1e3)
             bg_ms.append((t2 - t1) * 1e3)
             tot_ms.append((t2 - t0) * 1e3)
-            orb_ms.append((t3 - t2) * 1e3)
         frame_id = seq.indices[k]
         if frame_id >= warmup and frame_id < labels.shape[0]:
             f_m2.append(segmentation_scores(mask, labels[frame_id]))
+    for k, frame in enumerate(seq.frames):
+        t2 = time.perf_counter()
+        mask_cl = wf.step(frame)
+        t3 = time.perf_counter()
+        if k > 0:
+            orb_ms.append((t3 - t2) * 1e3)
+        frame_id = seq.indices[k]
+        if frame_id >= warmup and frame_id < labels.shape[0]:
             f_cl.append(segmentation_scores(mask_cl, labels[frame_id]))
     total = float(np.median(tot_ms))
     orb = float(np.median(orb_ms))
