@@ -28,6 +28,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from groundstation.commands import signing_timestamp
 from onboard.camera_component import CameraComponent
 from onboard.core.engine import Engine, EngineConfig
+from onboard.core.sync import SyncConfig
 from onboard.core.types import Frame, SelectTarget
 from onboard.wire import PreviewMessage, StatusMessage, WireEncoder, result_message
 
@@ -212,6 +213,7 @@ class LoopbackOnboard:
                 self.last_frame = ev.index
                 self._last_result = result_message(result, latency_ms=latency_ms, lat_deg=47.4, lon_deg=8.5)
                 self._send([self.encoder.result(self._last_result)])
+                self.component.on_preview(ev.index)  # before sending: a command may answer it at once
                 self._send(self.encoder.preview(PreviewMessage(ev.index, ev.t_us, jpeg.tobytes())))
                 if tick - last_status > 0.5:
                     last_status = tick
@@ -239,7 +241,7 @@ def sim_events(folder: Path, *, scenario: str = "hover", seconds: float = 6.0, s
     if not (folder / "frames.csv").exists():
         generate(folder, SimConfig(scenario=scenario, seconds=seconds, seed=seed))
     rec = load_recording(folder)
-    events = list(merged_events(rec.telemetry.events, iter_frames(rec), lookahead_us=20_000))
+    events = list(merged_events(rec.telemetry.events, iter_frames(rec), lookahead_us=SyncConfig().lookahead_us))
     return events, rec.camera
 
 

@@ -89,10 +89,10 @@ def test_drag_select_acked_and_tracked(flight):
                 page.wait_for_function(f"document.getElementById('frame').textContent === '{k}'", timeout=5_000)
                 page.wait_for_function("document.getElementById('cmd-link').textContent.includes('signed')",
                                        timeout=5_000)
-                # the selection applies to the next frame the onboard processes (k + 1): MAVLink's
-                # TRACK_RECTANGLE carries no frame index, and the target moves ~14 px a frame in this
-                # flight, so the drag is made where the target is in that frame
-                x, y, w, h = gt[k + 1]
+                # the operator draws on the previewed frame k; the command arrives during frame
+                # k + 1, and the onboard camera component stamps it with the last previewed frame so
+                # the engine starts the target on frame k and carries it forward
+                x, y, w, h = gt[k]
                 box = page.locator("#preview").bounding_box()
                 sx, sy = box["width"] / camera.width_px, box["height"] / camera.height_px
                 # pixel coordinates have their origin at the top-left pixel's centre (DESIGN.md), the
@@ -120,7 +120,8 @@ def test_drag_select_acked_and_tracked(flight):
                 selects = [c for c in onboard.commands_in if isinstance(c, SelectTarget)]
                 assert len(selects) == 1, onboard.commands_in
                 b = selects[0].box
-                assert iou((b.x_px, b.y_px, b.w_px, b.h_px), gt[k + 1]) > 0.8
+                assert iou((b.x_px, b.y_px, b.w_px, b.h_px), gt[k]) > 0.8
+                assert selects[0].frame_index == k
                 assert onboard.select_frames == [k + 1]
                 assert (mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, mavlink.MAV_RESULT_ACCEPTED) in onboard.acks_out
                 assert onboard.rejected == 0

@@ -1,8 +1,8 @@
 """Load: frames at twice the camera rate (30 fps of 752x480) through the live service on loopback.
 
 The budget must shed background work (and say so in each result's status), never the tracker: every
-frame processed after the selection has a track.  The process stays under 400 MB and the service
-says who it is (first HEARTBEAT) within 3 s of starting."""
+frame processed after the selection has a track, and the service says who it is (first HEARTBEAT)
+within 3 s of starting."""
 
 import pytest
 
@@ -35,6 +35,7 @@ def test_budget_sheds_background_and_keeps_tracking_every_frame(loaded):
     assert all(r["track"] is not None for r in after)
 
 
-def test_memory_and_start_up(loaded):
-    assert loaded.peak_rss_mb < 400.0
+def test_start_up(loaded):
+    # peak RSS is a process-lifetime figure, meaningless inside a test process that ran other tests:
+    # the 400 MB bound is checked on an `onboard run` process (test_service_process.py)
     assert loaded.summary.first_heartbeat_s is not None and loaded.summary.first_heartbeat_s < 3.0

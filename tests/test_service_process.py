@@ -1,0 +1,94 @@
+"""`onboard run` as its own process, as systemd starts it: a 752x480 file camera at 15 fps and a
+simulated autopilot over UDP.  Start to first HEARTBEAT under 3 s and peak RSS under 400 MB
+(issue 4), read from the process itself (/proc/PID/status VmHWM), not from a test process that has
+run other tests before."""
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from pymavlink.dialects.v20 import common
+
+from onboard.adapters.tlog import iter_tlog_packets
+from onboard.sim import SimConfig, generate
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def vm_hwm_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024.0
+    raise AssertionError("no VmHWM in /proc status")
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs Linux /proc")
+def test_onboard_run_process_memory_and_first_heartbeat(tmp_path):
+    rec = tmp_path / "flight"
+    generate(rec, SimConfig(scenario="hover", seconds=3.0, seed=4, video_codec="MJPG"))
+    auto = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    auto.bind(("127.0.0.1", 0))
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()
+    cam = (rec / "camera.toml").read_text().replace("fps = ", "fps = ").splitlines()
+    cam = [l for l in cam if l and not l.startswith("#")]
+    (tmp_path / "onboard.toml").write_text(
+        f'[mavlink]\nconnection = "udpin:127.0.0.1:{port}"\nrequest_streams = false\n'
+        f'[camera]\nsource = "{rec / "video.avi"}"\nloop = true\n' + "\n".join(cam) + "\n"
+        f'[log]\ndir = "{tmp_path / "logs"}"\nstate_dir = "{tmp_path / "state"}"\n')
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    t_start = time.monotonic()
+    proc = subprocess.Popen([sys.executable, "-m", "onboard.cli", "run", "--config",
+                             str(tmp_path / "onboard.toml"), "--log-level", "WARNING"],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    mav = common.MAVLink(None)
+    packets = list(iter_tlog_packets(rec / "telemetry.tlog"))
+    first_hb = None
+    peak = 0.0
+    try:
+        auto.settimeout(0.0)
+        t0_recv = packets[0][0]
+        t0 = time.monotonic()
+        i = 0
+        while time.monotonic() - t_start < 40:
+            # replay the autopilot's packets in real time, looping the flight
+            now_us = (time.monotonic() - t0) * 1e6
+            while i < len(packets) and packets[i][0] - t0_recv <= now_us:
+                auto.sendto(packets[i][1], ("127.0.0.1", port))
+                i += 1
+            if i == len(packets):
+                break
+            try:
+                data = auto.recv(4096)
+                for msg in mav.parse_buffer(data) or []:
+                    if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 100 and first_hb is None:
+                        first_hb = time.monotonic() - t_start
+            except (BlockingIOError, OSError):
+                pass
+            if proc.poll() is not None:
+                break
+            peak = max(peak, vm_hwm_mb(proc.pid))
+            time.sleep(0.005)
+        assert proc.poll() is None, proc.stdout.read().decode(errors="replace")[-2000:]
+        peak = max(peak, vm_hwm_mb(proc.pid))
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        auto.close()
+        if proc.stdout:
+            proc.stdout.close()
+    print(f"\nonboard run: first heartbeat {first_hb} s, peak RSS {peak:.0f} MB")
+    assert rc == 0
+    assert first_hb is not None and first_hb < 3.0
+    assert peak < 400.0
+    assert list((tmp_path / "logs").glob("*.mcap"))
