@@ -1,8 +1,9 @@
 """`onboard bench`: per-frame cost of the pipeline's stages, against the budget and the baselines.
 
-Everything is measured on one core (``cv2.setNumThreads(1)``) over a generated synthetic flight, so
-the figures are comparable between machines as ratios: the frame period (the budget) and, for
-segmentation, the classical workflow (ORB registration + full-frame warp + MOG2) run side by side.
+Everything is measured on one core (OpenCV and BLAS single-threaded, as the live service runs them)
+over generated synthetic flights, so the figures are comparable between machines as ratios: the
+frame period (the budget) and, for segmentation, the classical workflow (ORB registration +
+full-frame warp + MOG2) run side by side on the same frames, and the memory-traffic floor.
 """
 
 from __future__ import annotations
@@ -53,11 +54,10 @@ def bench_tracking(recording: Path) -> dict:
 
 
 def run(args) -> int:
-    import cv2
-
+    from .service import single_thread_compute
     from .sim import SimConfig, generate
 
-    cv2.setNumThreads(1)
+    single_thread_compute()  # one core: OpenCV and BLAS on this thread, as the live service runs
     report: dict = {}
     with tempfile.TemporaryDirectory(prefix="teletrack-bench-") as tmp:
         rec = Path(tmp) / "flight-752"
@@ -75,10 +75,15 @@ def run(args) -> int:
         return 0
     t = report["tracking_752x480"]
     print(f"sync + ego + tracker @752x480, one core: median {t['median_ms']:.2f} ms, "
-          f"p95 {t['p95_ms']:.2f} ms over {t['frames']} frames; budget {t['budget_ms']:.1f} ms "
-          f"(median = {t['budget_ratio']:.2f} x budget)")
+          f"p95 {t['p95_ms']:.2f} ms over {t['frames']} frames; budget (one frame period) "
+          f"{t['budget_ms']:.1f} ms -> median = {t['budget_ratio']:.2f} x budget")
     for key, seg in report.items():
-        if key.startswith("segmentation_"):
-            print(f"{key}: " + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
-                                         for k, v in seg.items()))
+        if not key.startswith("segmentation_"):
+            continue
+        print(f"background + warp + refinement @{seg['size']}, one core: median "
+              f"{seg['total_median_ms']:.2f} ms (model {seg['background_median_ms']:.2f} ms, "
+              f"refinement {seg['refine_median_ms']:.2f} ms); classical ORB workflow "
+              f"{seg['classical_orb_median_ms']:.2f} ms -> {seg['ratio_vs_orb']:.2f} x ORB; "
+              f"memory floor {seg['floor_ms']:.2f} ms -> {seg['total_median_ms'] / seg['floor_ms']:.1f} x floor; "
+              f"F1 {seg['f1']:.2f} vs classical {seg['classical_f1']:.2f}")
     return 0

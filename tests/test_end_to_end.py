@@ -171,3 +171,15 @@ def test_thinned_background_keeps_its_model(hover_yaw):
         elif ev.index >= 30:
             f1.append(segmentation_scores(r.mask, labels[ev.index])[2])
     assert len(f1) >= 10 and float(np.median(f1)) >= 0.5
+
+
+def test_attitude_fit_beats_slerp_beats_latest_sample(hover_yaw, tmp_path):
+    """Which attitude at the capture time (issue 2): the thesis's latest sample, slerp between the
+    two around it, or the local fit over the samples around it (the default)."""
+    from onboard.core.sync import SyncConfig
+
+    median = {}
+    for mode in ("latest", "slerp", "fit"):
+        run(hover_yaw, tmp_path / f"{mode}.jsonl", segment=False, sync=SyncConfig(attitude=mode))
+        median[mode] = evaluate(hover_yaw, tmp_path / f"{mode}.jsonl")["ego_px"]["median"]
+    assert median["fit"] < median["slerp"] < median["latest"], median
