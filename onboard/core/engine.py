@@ -46,7 +46,7 @@ class EngineConfig:
     gps_error_m: float = 2.5
     # Frames kept so a target picked on an older frame (the operator's preview lags the camera)
     # can be started there and carried forward to the current frame.
-    select_history_frames: int = 45
+    select_history_frames: int = 30  # 2 s at 15 fps; each frame held costs ~1.4 MB at 752x480
     sync: SyncConfig = field(default_factory=SyncConfig)
     tracker: object | None = None  # tracking.TrackerConfig; None = its defaults
     background: object | None = None  # background.BackgroundConfig; None = its defaults
