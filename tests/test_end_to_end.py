@@ -45,10 +45,12 @@ def test_hover_yaw_corrected_beats_baseline(hover_yaw, tmp_path):
 
 
 def test_telemetry_only_ego_motion(hover_yaw, tmp_path):
-    """Without the image refinement the ego-motion is telemetry alone: still within a few pixels."""
+    """Without the image refinement the ego-motion is telemetry alone: still within a few pixels.
+    (The 10 ms lookahead that keeps live latency within one frame period costs ~0.3 px here against
+    15-20 ms: 2.7 vs 2.4 px median; the refined ego-motion is 0.3-0.4 px either way.)"""
     run(hover_yaw, tmp_path / "tel.jsonl", segment=False)
     report = evaluate(hover_yaw, tmp_path / "tel.jsonl")
-    assert report["ego_px"]["median"] <= 2.5
+    assert report["ego_px"]["median"] <= 3.0
     assert report["ego_px"]["p95"] <= 5.0
     assert report["window"]["C"] >= 0.99
 

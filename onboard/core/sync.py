@@ -53,7 +53,7 @@ class SyncConfig:
     # A frame is processed once telemetry received up to capture + lookahead is in (live: the
     # service waits that long; replay: the merge orders it so), so the attitude around the capture
     # time is interpolated, not extrapolated.
-    lookahead_us: int = 15_000  # measured: 10 ms loses 0.3 px median, 20 ms gains nothing
+    lookahead_us: int = 10_000  # telemetry-only ego: 2.7 px median vs 2.4 at 15-20 ms; refined: 0.34 vs 0.26 px
     attitude: Literal["fit", "slerp", "latest"] = "fit"
     attitude_fit_us: int = 150_000
     attitude_fit_order: int = 1
