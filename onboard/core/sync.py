@@ -385,6 +385,10 @@ class TelemetrySync:
             age = t_us - self._att_t[k - 1]
             if age > self.config.stale_attitude_us:
                 issues.append(f"stale attitude ({age / 1000:.0f} ms)")
+            elif self.config.attitude == "fit":
+                # the sample after t has not arrived yet: the line through the recent samples
+                # extrapolates a few ms far better than one noisy sample held
+                q = self._local_fit(t_us, q)
         else:
             t0, t1 = self._att_t[k - 1], self._att_t[k]
             if t1 - t0 > 2 * self.config.stale_attitude_us:
