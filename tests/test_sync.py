@@ -191,11 +191,19 @@ def test_gps_glitch_is_gated_out_and_reported():
     assert late.north_m == pytest.approx(clean.north_m, abs=1e-6)
 
 
-def test_a_persistent_jump_is_accepted_after_a_few_fixes():
-    sync = TelemetrySync()
-    sync.add(AttitudeSample(0, None, 0, 0, 0))
-    for k in range(30):
-        n = 0.0 if k < 10 else 100.0  # the position really moved (e.g. a new GPS reference)
-        lat, lon = geodetic(n, 0.0)
-        sync.add(PositionSample(k * 100_000, None, lat, lon, ALT0 + 10, 10.0, "fused"))
-    assert sync.pose_at(29 * 100_000).pose.north_m == pytest.approx(100.0, abs=0.5)
+def test_a_persistent_jump_is_accepted_after_it_lasts_and_a_short_one_is_not():
+    def fly(jump_fixes: int) -> TelemetrySync:
+        sync = TelemetrySync()
+        sync.add(AttitudeSample(0, None, 0, 0, 0))
+        for k in range(60):
+            n = 100.0 if 10 <= k < 10 + jump_fixes else 0.0
+            lat, lon = geodetic(n, 0.0)
+            sync.add(PositionSample(k * 100_000, None, lat, lon, ALT0 + 10, 10.0, "fused"))
+        return sync
+
+    moved = fly(50)  # the position really moved (e.g. a new GPS reference): taken after 3 s
+    assert moved.pose_at(59 * 100_000).pose.north_m == pytest.approx(100.0, abs=0.5)
+    assert moved.pose_at(30 * 100_000).pose.north_m == pytest.approx(0.0, abs=0.5)
+    glitch = fly(10)  # a 1 s excursion: every fix of it rejected, the track never jumps
+    for k in range(60):
+        assert glitch.pose_at(k * 100_000 + 50_000).pose.north_m == pytest.approx(0.0, abs=0.5)

@@ -69,9 +69,11 @@ class SyncConfig:
     min_fix_type: int = 3
     # A fix whose innovation is beyond this many standard deviations (chi-square on 2 dof:
     # 5 sigma ~ p 4e-6) is a glitch, not motion: it is rejected and counted.  After
-    # `gate_reset_fixes` rejections in a row the filter restarts on the new fixes (a real jump).
+    # `gate_reset_fixes` rejections in a row spanning at least `gate_reset_us` the filter restarts
+    # on the new fixes (a real jump, e.g. a new GPS reference); shorter excursions are glitches.
     gate_sigma: float = 5.0
     gate_reset_fixes: int = 5
+    gate_reset_us: int = 3_000_000
     history_s: float = 120.0
     timebase: TimebaseConfig = TimebaseConfig()
 
@@ -86,7 +88,10 @@ class _PositionFilter:
     """Constant-velocity Kalman filter over north/east fixes, keeping its history for look-ups."""
 
     def __init__(self, sigma_m: float, velocity_sigma_m_s: float, accel_sigma_m_s2: float,
-                 gate_sigma: float = 5.0, gate_reset_fixes: int = 5) -> None:
+                 gate_sigma: float = 5.0, gate_reset_fixes: int = 5,
+                 gate_reset_us: int = 3_000_000) -> None:
+        self._gate_reset_us = gate_reset_us
+        self._rejected_since_us: int | None = None
         self._gate2 = gate_sigma**2
         self._gate_reset = gate_reset_fixes
         self.rejected_glitches = 0
@@ -129,18 +134,23 @@ class _PositionFilter:
             d2 = float(innov @ np.linalg.solve(s_pos, innov))
             if d2 > self._gate2:
                 self._rejected_run += 1
-                if self._rejected_run < self._gate_reset:
+                if self._rejected_since_us is None:
+                    self._rejected_since_us = t_us
+                if (self._rejected_run < self._gate_reset
+                        or t_us - self._rejected_since_us < self._gate_reset_us):
                     self.rejected_glitches += 1
                     self.last_rejection = (t_us, float(np.hypot(*innov)))
                     return
                 # persistent: the position really moved (e.g. a GPS reset).  Restart the state on
                 # this fix, keeping the history before it for look-ups of earlier times.
                 self._rejected_run = 0
+                self._rejected_since_us = None
                 x = np.array([north_m, east_m, *(vel if vel is not None else (0.0, 0.0))])
                 p = np.diag([r_pos, r_pos, 25.0, 25.0])
                 self._append(t_us, x, p, f, q)
                 return
             self._rejected_run = 0
+            self._rejected_since_us = None
         if vel is None:
             h = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0]])
             x, p = update(x, p, np.array([north_m, east_m]), np.diag([r_pos, r_pos]), h)
@@ -240,9 +250,9 @@ class TelemetrySync:
         self._filters = {
             "fused": _PositionFilter(config.fused_sigma_m, config.velocity_sigma_m_s,
                                      config.accel_sigma_m_s2, config.gate_sigma,
-                                     config.gate_reset_fixes),
+                                     config.gate_reset_fixes, config.gate_reset_us),
             "gps": _PositionFilter(config.gps_sigma_m, 1e3, config.accel_sigma_m_s2,
-                                   config.gate_sigma, config.gate_reset_fixes),
+                                   config.gate_sigma, config.gate_reset_fixes, config.gate_reset_us),
         }
         self._heights = {"relative": _Series(), "range": _Series(), "altitude": _Series(),
                          "gps_altitude": _Series()}
@@ -473,7 +483,7 @@ class TelemetrySync:
         att, issues = self.attitude_at(t_us)
         pos, pos_issues = self.position_at(t_us)
         height, h_issues = self.height_at(t_us)
-        issues = issues + pos_issues + h_issues
+        issues = list(dict.fromkeys(issues + pos_issues + h_issues))  # each reason once
         if height is not None and not height > 0.5:
             issues.append(f"height {height:.1f} m too low for ground geometry")
             height = None
