@@ -94,7 +94,6 @@ class Engine:
         self._pending: SelectTarget | StopTracking | None = None
         self._prev_pose: Pose | None = None
         self._prev_image: np.ndarray | None = None
-        self._prev_index: int | None = None
         self._history: deque[_Past] = deque(maxlen=max(config.select_history_frames, 1))
         self._bg_image: np.ndarray | None = None  # the last frame the background model saw
         self._bg_from_prev: np.ndarray | None = None  # previous frame -> that frame
@@ -177,10 +176,13 @@ class Engine:
 
         return ego, mask, tuple(objects_from_mask(mask))
 
-    def _apply_command(self, frame: Frame, image: np.ndarray, issues: list[str],
-                       ego: np.ndarray | None, mask: np.ndarray | None,
-                       pose: Pose | None) -> Box | None:
-        """Start/stop the tracker if a command is due at this frame; the new target's box if started."""
+    def _apply_command(self, frame: Frame, image: np.ndarray, issues: list[str]) -> Box | None:
+        """Start/stop the tracker if a command is due at this frame.
+
+        Returns the operator's box when the target starts on this very frame (the result reports it
+        as the track).  A target picked on an older, still held frame starts there and is carried
+        through the frames since; then None is returned and this frame is tracked like any other.
+        """
         cmd = self._pending
         if cmd is None:
             return None
@@ -237,7 +239,7 @@ class Engine:
             ego, mask, objects = self._segment(image, ego, pose, plan, issues)
 
         track = score = window = None
-        started = self._apply_command(frame, image, issues, ego, mask, pose)
+        started = self._apply_command(frame, image, issues)
         if started is not None:
             track, score, window = started, 1.0, None
         elif self.tracker.active:
@@ -254,7 +256,6 @@ class Engine:
                                     None if pose is None else pose.height_m))
         self._prev_image = image
         self._prev_pose = pose
-        self._prev_index = frame.index
         self.frames += 1
         return FrameResult(
             frame=frame.index,
