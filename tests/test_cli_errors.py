@@ -99,3 +99,13 @@ def test_good_recording_replays(flight, tmp_path):
     done = replay(flight, tmp_path, "--roi", "200,200,20,12")
     assert done.returncode == 0, done.stderr
     assert len((tmp_path / "r.jsonl").read_text().splitlines()) == 8
+
+
+def test_replay_without_flags_is_the_engine_default():
+    """An MCAP replay applies only the flags that differ from EngineConfig(), so the CLI's no-flag
+    configuration must be exactly the engine's default (else a plain replay would not be exact)."""
+    from onboard.cli import build_parser, engine_config_from_args
+    from onboard.core.engine import EngineConfig
+
+    args = build_parser().parse_args(["replay", "flight.mcap", "--out", "r.jsonl"])
+    assert engine_config_from_args(args) == EngineConfig()

@@ -29,7 +29,6 @@ Public API
     replay_mcap_file(path, options, *, on_result=None, progress=False) -> list[FrameResult]
                                                          the CLI's replay: config from the log
     engine_config_from_log(config, override=None) -> EngineConfig
-    live_status(engine_status, plan, dropped) -> str     the status of a log without logged notes
     result_mismatches(replayed, logged) -> list[str]     all fields but "ms" and "latency_ms"
 """
 
@@ -294,13 +293,13 @@ def result_mismatches(replayed: Sequence[FrameResult], logged: Sequence[dict]) -
 ENGINE_SECTIONS = ("engine", "sync", "tracker", "background")
 
 
-def engine_config_from_log(config: dict, override: Any = None, override_default: Any = None) -> Any:
+def engine_config_from_log(config: dict, override: Any = None) -> Any:
     """The EngineConfig the live service ran with, from the log's ``config.json``.
 
     A log whose config holds the service's core sections (``engine``, ``sync``, ``tracker``,
     ``background``, as key/value tables like the TOML) gets exactly those; an older log without them
     gets the defaults.  Fields of `override` (the CLI's EngineConfig) that differ from
-    `override_default` (what the CLI gives when no flag is passed; EngineConfig() if None) win, so
+    EngineConfig() (what the CLI gives when no flag is passed; a test holds the two equal) win, so
     ``--no-correction`` on a log still gives the baseline while a plain replay is exact."""
     from onboard.config import config_from_dict
     from onboard.core.engine import EngineConfig
@@ -312,45 +311,12 @@ def engine_config_from_log(config: dict, override: Any = None, override_default:
         raise UserError(f"MCAP log engine config: {exc}") from None
     if override is None:
         return base
-    default = override_default if override_default is not None else EngineConfig()
+    default = EngineConfig()
     import dataclasses
 
     changed = {f.name: getattr(override, f.name) for f in dataclasses.fields(override)
                if getattr(override, f.name) != getattr(default, f.name)}
     return dataclasses.replace(base, **changed)
-
-
-def live_status(engine_status: str, plan: dict | None, dropped: int) -> str:
-    """The status the live service published for a frame, for logs written before the service
-    logged its notes with each frame (newer logs: ``onboard.core.budget.status_with_notes`` with the
-    logged notes).  The budget's notes follow from the logged WorkPlan; the drops are the gap in
-    capture indices (the camera numbers every frame it grabs), as the old service counted them
-    after each frame."""
-    from onboard.core.budget import SKIP_BACKGROUND, SKIP_REFINE
-
-    notes: list[str] = []
-    if plan is not None:
-        if not plan.get("segment", True):
-            notes.append(SKIP_BACKGROUND)
-        elif not plan.get("refine", True):
-            notes.append(SKIP_REFINE)
-    notes = [n for n in notes if n not in engine_status]
-    if dropped > 0:
-        notes.append(f"{dropped} frame{'s' if dropped > 1 else ''} dropped (late)")
-    if not notes:
-        return engine_status
-    return "; ".join(([] if engine_status == "ok" else [engine_status]) + notes)
-
-
-def _cli_default_engine(path: str | Path) -> Any:
-    """The EngineConfig ``onboard replay`` builds when no flag is given (its defaults are not all
-    EngineConfig's: e.g. ``--attitude`` defaults to slerp while the service's sync fits)."""
-    try:
-        from onboard.cli import build_parser, engine_config_from_args
-
-        return engine_config_from_args(build_parser().parse_args(["replay", str(path), "--out", "-"]))
-    except (ImportError, SystemExit, AttributeError):
-        return None
 
 
 def replay_mcap_file(
@@ -364,7 +330,7 @@ def replay_mcap_file(
 
     The engine config comes from the log (:func:`engine_config_from_log`, CLI changes on top); the
     status of each result gets the notes the live service logged with its frame (budget skips,
-    frames dropped before it; :func:`live_status` infers them for older logs), so the results equal
+    frames dropped before it), so the results equal
     the logged live ones in every field but ``ms`` (the live process must also run OpenCV
     single-threaded, as :func:`onboard.service.single_thread_compute` makes it).  `options` is a
     :class:`onboard.replay.ReplayOptions`; with an ROI it is fed as SelectTarget before frame
@@ -377,7 +343,7 @@ def replay_mcap_file(
     flight = read_flight_mcap(path)
     if flight.camera is None:
         raise UserError(f"MCAP log {flight.files[0]} has no camera.json attachment")
-    config = engine_config_from_log(flight.config, getattr(options, "engine", None), _cli_default_engine(path))
+    config = engine_config_from_log(flight.config, getattr(options, "engine", None))
     roi = getattr(options, "roi", None)
     roi_frame = getattr(options, "roi_frame", 0)
     if roi is not None:
@@ -397,21 +363,6 @@ def replay_mcap_file(
 
         bar = tqdm(total=len(flight.results) or None, unit="frame", desc=Path(path).name)
     out: list[FrameResult] = []
-    # The service notes the frames its slot replaced *while* a frame was computed on that frame, so a
-    # frame's drop count is the gap to the next logged frame: hold each result until that is known.
-    pending: list[tuple[FrameResult, dict | None, int]] = []
-
-    def publish(next_index: int | None) -> None:
-        for r, plan, index in pending:
-            dropped = 0 if next_index is None else next_index - index - 1
-            r = dataclasses.replace(r, status=live_status(r.status, plan, dropped))
-            if on_result is not None:
-                on_result(r)
-            out.append(dataclasses.replace(r, mask=None))
-            if bar is not None:
-                bar.update(1)
-        pending.clear()
-
     from onboard.core.budget import status_with_notes
 
     try:
@@ -420,24 +371,18 @@ def replay_mcap_file(
                 feed_engine(engine, item)
                 continue
             index = item.frame.index if isinstance(item, ReplayFrame) else item.index
-            publish(index)
             if roi is not None and index == roi_frame:
                 engine.feed(SelectTarget(roi, frame_index=index))
             start = time.perf_counter()
             results = feed_engine(engine, item)
             ms = (time.perf_counter() - start) * 1e3
-            if notes is not None:  # the service logged its notes with the frame: apply them as it did
-                for r in results:
-                    r = dataclasses.replace(r, ms=ms, status=status_with_notes(r.status, notes))
-                    if on_result is not None:
-                        on_result(r)
-                    out.append(dataclasses.replace(r, mask=None))
-                    if bar is not None:
-                        bar.update(1)
-                continue
-            plan = item.plan if isinstance(item, ReplayFrame) else None
-            pending.extend((dataclasses.replace(r, ms=ms), plan, index) for r in results)
-        publish(None)
+            for r in results:  # the notes the service logged with the frame, applied as it did
+                r = dataclasses.replace(r, ms=ms, status=status_with_notes(r.status, notes or ()))
+                if on_result is not None:
+                    on_result(r)
+                out.append(dataclasses.replace(r, mask=None))
+                if bar is not None:
+                    bar.update(1)
     finally:
         if bar is not None:
             bar.close()
