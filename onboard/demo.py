@@ -26,7 +26,6 @@ from pathlib import Path
 
 import numpy as np
 
-from .core.types import Box
 
 CONFIG_HASH_FILE = "sim-config.sha256"
 GENERATOR_TAG = "onboard-sim-1"  # bump when the generator's output for the same config changes
@@ -44,16 +43,6 @@ def add_parser(subparsers) -> None:
                    help="deliver frames this many times faster than generated (load test; default 1)")
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
     p.set_defaults(func=run)
-
-
-def target_roi(recording: Path, frame: int = 0) -> Box:
-    """The ground-truth box of the target in `frame` (or its first visible frame)."""
-    from .evaluate import load_ground_truth
-
-    gt = load_ground_truth(recording)
-    if frame not in gt.boxes:
-        frame = min(gt.boxes)
-    return gt.boxes[frame]
 
 
 def config_hash(config) -> str:

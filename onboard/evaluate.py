@@ -71,9 +71,7 @@ def operator_pick(recording: Path, *, margin_px: float = 2.0) -> tuple[int, Box]
     gt = load_ground_truth(recording)
     for k in sorted(gt.boxes):
         b = gt.boxes[k]
-        if (b.x_px >= margin_px and b.y_px >= margin_px and b.w_px >= 4 and b.h_px >= 4
-                and b.x_px + b.w_px <= camera.width_px - margin_px
-                and b.y_px + b.h_px <= camera.height_px - margin_px):
+        if b.w_px >= 4 and b.h_px >= 4 and _inside(b, camera, margin_px):
             return k, b
     raise UserError(f"{recording}: the target is never wholly inside the image")
 
