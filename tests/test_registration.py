@@ -132,3 +132,25 @@ def test_similarity_fit_falls_back_to_translation_on_flat_corners():
     ref = refine_translation(prev, cur, true @ translation(2.0, 1.0), bound_px=20.0)
     assert ref.accepted and not ref.similarity
     assert _residual_px(ref.prev_from_cur, true, (448, 448)) < 0.5
+
+
+def _tilt_homography(tilt_rad, focal_px, size):
+    """K·R_x(δ)·K⁻¹: the image motion of an attitude error δ about the camera's x axis."""
+    c = np.array([(size[0] - 1) / 2.0, (size[1] - 1) / 2.0])
+    k = np.array([[focal_px, 0.0, c[0]], [0.0, focal_px, c[1]], [0.0, 0.0, 1.0]])
+    ca, sa = np.cos(tilt_rad), np.sin(tilt_rad)
+    r = np.array([[1.0, 0.0, 0.0], [0.0, ca, -sa], [0.0, sa, ca]])
+    return k @ r @ np.linalg.inv(k)
+
+
+def test_tile_fit_removes_the_keystone_of_a_tilt_error():
+    # a 0.4° roll/pitch error at 583 px focal length: ~4 px of shift plus ~0.8 px of corner bend
+    # that no translation (nor similarity) can take out
+    size = (448, 448)
+    prev, cur, true = _pair(texture(800, 800, seed=9), size=size)
+    tel = true @ _tilt_homography(np.radians(0.4), 583.0, size) @ translation(1.5, -1.0)
+    thesis = refine_translation(prev, cur, tel, bound_px=20.0, fit="translation")
+    ours = refine_translation(prev, cur, tel, bound_px=20.0)
+    assert thesis.accepted and _residual_px(thesis.prev_from_cur, true, size) > 0.5
+    assert ours.accepted and ours.similarity
+    assert _residual_px(ours.prev_from_cur, true, size) < 0.3

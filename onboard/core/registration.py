@@ -5,14 +5,16 @@ Theory of operation
 GPS is the weak part of the telemetry: a 2.5 m accurate receiver puts the translation of eq. 4.12 off
 by up to 2.5 m / r_c pixels, while attitude and altitude are good.  So only a translation is refined:
 
-1. the previous frame is warped onto the current one with the telemetry `prev_from_cur` — only a
-   central crop is warped (`crop_px`, default 256), which keeps sub-pixel accuracy at a quarter of
-   the cost of the full frame;
-2. both crops become gradient-magnitude images (Sobel), which are nearly invariant to brightness
+1. the previous frame is warped onto the current one with the telemetry `prev_from_cur` — only
+   the regions that are registered are warped, in grey: four `tile_px` tiles near the corners and,
+   when they do not settle it, a central crop (`crop_px`, default 256);
+2. both sides become gradient-magnitude images (Sobel), which are nearly invariant to brightness
    changes (Table 4.3: DFT on gradients beats DFT on colour under a brightness change), or the
    luminance for ``on="colour"`` (the thesis's comparison);
-3. Guizar-Sicairos DFT registration (`skimage.registration.phase_cross_correlation`, upsampled
-   matrix-multiply DFT around the FFT peak) gives the residual shift (dx, dy) to 1/`upsample` px;
+3. Guizar-Sicairos DFT registration (upsampled matrix-multiply DFT around the FFT peak; our own
+   batched implementation, held equal to `skimage.registration.phase_cross_correlation` by a test)
+   gives each region's residual shift (dx, dy) to 1/`upsample` px; the four tile shifts give a
+   small similarity (the yaw and altitude-ratio residual of eq. 4.12 as well as the translation);
 4. the shift is accepted only when |dx| and |dy| are within the GPS error bound (2.5 m / r_c,
    computed by the caller) and the correlation peak stands out of the noise; otherwise the telemetry
    alone is kept (thesis: "the translation correction will solely rely on the GPS").
@@ -126,18 +128,31 @@ def _prepare(a: np.ndarray, on: RegisterOn) -> np.ndarray:
     return a - np.float32(a.mean())
 
 
-def _register_crop(prev_image, cur_image, m, ox, oy, cw, ch, on, upsample):
-    """(dx, dy, peak ratio, flat) of the crop at (ox, oy) of `cur_image` against prev(m·T(o)·u)."""
-    cur = np.asarray(cur_image)[oy : oy + ch, ox : ox + cw]
-    a = _prepare(_gray(cur), on)
-    b = _prepare(_warped_crop(np.asarray(prev_image), m @ translation(ox, oy), cw, ch), on)
-    if _std(a) < 1e-3 or _std(b) < 1e-3:
-        return 0.0, 0.0, 0.0, True
+def _register_crops(prev_gray, cur_gray, m, origins, cw, ch, on, upsample):
+    """Register the cw×ch crops of `cur_gray` at `origins` against prev(m·T(o)·u), all at once.
+
+    -> (shifts (n, 2) as (dx, dy) in crop pixels, with cur(u) = W(u + d) for the warped crop W
+    (see the module docstring's sign note), peak ratios (n,), flat (n,) bool).  One batched DFT
+    registration serves every crop: the Python overhead is paid once, not per tile.
+    """
+    n = len(origins)
+    refs = np.empty((n, ch, cw), np.float32)
+    movs = np.empty((n, ch, cw), np.float32)
+    flat = np.zeros(n, bool)
     # A raised-cosine window keeps the crop edges (and the replicated border) from correlating.
     win = _window(ch, cw)
-    shift, peak_ratio = dft_register(a * win, b * win, upsample=upsample)
+    for i, (ox, oy) in enumerate(origins):
+        a = _prepare(cur_gray[oy : oy + ch, ox : ox + cw], on)
+        b = _prepare(_warped_crop(prev_gray, m @ translation(ox, oy), cw, ch), on)
+        flat[i] = _std(a) < 1e-3 or _std(b) < 1e-3
+        np.multiply(a, win, out=refs[i])
+        np.multiply(b, win, out=movs[i])
+    shifts, ratios = _dft_register_stack(refs, movs, upsample)
     # moving (warped prev) shifted by `shift` matches reference (cur): cur(u) = W(u - shift).
-    return -float(shift[1]), -float(shift[0]), peak_ratio, False
+    out = -shifts[:, ::-1]
+    out[flat] = 0.0
+    ratios[flat] = 0.0
+    return out, ratios, flat
 
 
 def _std(a: np.ndarray) -> float:
@@ -161,19 +176,32 @@ def _to_level(level: int) -> np.ndarray:
 
 
 def _fit_similarity(points: np.ndarray, shifts: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares similarity C with C(p_i) ≈ p_i + d_i about `centre`; -> (3×3 C, residuals px)."""
-    u = points - centre
+    """Least-squares C with C(p_i) ≈ p_i + d_i: a similarity about `centre` plus a keystone.
+
+    -> (3×3 C normalised to C[2,2] = 1, residual per point in px).  The model is
+    [[1+s, −r, tx], [r, 1+s, ty], [g, h, 1]] in coordinates centred on `centre` and scaled by it,
+    fitted linearised (d ≈ s·u + r·J·u + t − u·(g·u_x + h·u_y)); the residuals are of the exact
+    map.  Why the projective row: an attitude error δ about a horizontal axis is the rotation
+    homography K·R(δ)·K⁻¹, which beyond its first-order shift bends the corners by about
+    u_x·u_y·δ/f — 0.5 px at the corners of 512² for the 0.25° noise of one attitude sample.  A
+    plain similarity cannot remove it (measured median ego error 0.32 px on a 512² transit,
+    0.07 px with the keystone).  Four tiles give 8 equations for 6 unknowns: 2 to spare for the
+    residual test.
+    """
+    u = (points - centre) / centre  # scaled: the columns have comparable size
     n = len(u)
-    a = np.zeros((2 * n, 4))
-    a[0::2] = np.c_[u[:, 0], -u[:, 1], np.ones(n), np.zeros(n)]
-    a[1::2] = np.c_[u[:, 1], u[:, 0], np.zeros(n), np.ones(n)]
-    sol, *_ = np.linalg.lstsq(a, shifts.reshape(-1), rcond=None)
-    resid = np.hypot(*(shifts.reshape(-1) - a @ sol).reshape(-1, 2).T)
-    s, r, tx, ty = sol
-    lin = np.array([[1.0 + s, -r], [r, 1.0 + s]])
-    c = np.eye(3)
-    c[:2, :2] = lin
-    c[:2, 2] = centre + np.array([tx, ty]) - lin @ centre
+    ones, zeros = np.ones(n), np.zeros(n)
+    a = np.zeros((2 * n, 6))
+    a[0::2] = np.c_[u[:, 0], -u[:, 1], ones, zeros, -u[:, 0] * u[:, 0], -u[:, 0] * u[:, 1]]
+    a[1::2] = np.c_[u[:, 1], u[:, 0], zeros, ones, -u[:, 0] * u[:, 1], -u[:, 1] * u[:, 1]]
+    sol, *_ = np.linalg.lstsq(a, (shifts / centre).reshape(-1), rcond=None)
+    s, r, tx, ty, g, h = sol
+    scaled = np.array([[1.0 + s, -r, tx], [r, 1.0 + s, ty], [g, h, 1.0]])
+    to_scaled = np.array([[1.0 / centre[0], 0.0, -1.0], [0.0, 1.0 / centre[1], -1.0], [0.0, 0.0, 1.0]])
+    c = np.linalg.inv(to_scaled) @ scaled @ to_scaled
+    c /= c[2, 2]
+    q = np.c_[points, np.ones(n)] @ c.T
+    resid = np.hypot(*(q[:, :2] / q[:, 2:3] - points - shifts).T)
     return c, resid
 
 
@@ -192,6 +220,7 @@ def refine_translation(
     max_rotation_rad: float = 0.02,
     max_tile_residual_px: float = 0.75,
     level: int = 0,
+    passes: int = 1,
 ) -> Refinement:
     """Refine the translation of `prev_from_cur` by DFT registration (Guizar-Sicairos, thesis [85]).
 
@@ -200,13 +229,22 @@ def refine_translation(
     many times the RMS of the correlation surface (a flat or non-overlapping pair has no peak).
 
     ``fit="similarity"`` (default) then registers four `tile_px` tiles near the corners against the
-    translation-refined warp and fits a small rotation + scale + translation to their four shifts
-    (eq. 4.12's Δφ and r_h, refined).  Measured on synthetic 8 fps transits, the translation-only
+    translation-refined warp and fits a small rotation + scale + translation + keystone to their
+    four shifts (eq. 4.12's Δφ and r_h refined, and the tilt error the thesis's similarity leaves
+    out; see `_fit_similarity`).  Measured on synthetic 512×512 flights, the translation-only
     refinement leaves ~1 px mean (2.5 px at the corners) of yaw (≈2.5 mrad) and altitude-ratio
-    (≈3e-3) error that the similarity step reduces to ~0.3 px.  The similarity is kept only when
-    every tile has a clear peak, the fit explains each tile within `max_tile_residual_px` and the
-    rotation/scale change is below `max_rotation_rad`; otherwise the translation alone is used.
-    ``fit="translation"`` is the thesis's refinement.
+    (≈3e-3) error; rotation + scale alone bring it to 0.32 / 0.40 px median (transit / hover),
+    with the keystone 0.07 px.  The fit is kept only when every tile has a clear peak, it explains
+    each tile within `max_tile_residual_px` and the rotation/scale/tilt change is below
+    `max_rotation_rad`; otherwise the translation alone is used.  ``fit="translation"`` is the
+    thesis's refinement.
+
+    With ``fit="similarity"`` and `level` 0 the tiles are tried first, straight against the
+    telemetry: when they agree (the same tests) and the translation they give at the image centre
+    is within the bound, that is the result and the central crop is never registered — half the
+    cost for the same ego error.  Otherwise the central-crop step runs as described above.
+    `passes` > 1 registers the tiles again against the corrected warp (each pass about 1.4 ms at
+    512×512 on one core): measured 0.07 -> 0.04 px median ego error with 2.
 
     `level`: the central translation step registers both frames area-downsampled by 2**level
     (grey); `crop_px` stays in full-resolution pixels (the same image area at a quarter of the cost
@@ -220,63 +258,91 @@ def refine_translation(
         raise ValueError(f"bound_px must be non-negative, got {bound_px}")
     if level < 0:
         raise ValueError(f"level must be >= 0, got {level}")
+    if passes < 1:
+        raise ValueError(f"passes must be >= 1, got {passes}")
     h_tel = np.asarray(prev_from_cur, dtype=np.float64).reshape(3, 3)
-    prev_image, cur_image = np.asarray(prev_image), np.asarray(cur_image)
-    full_h, full_w = cur_image.shape[:2]
+    # Grey once per image: every crop and tile below is cut from these (warping one channel
+    # instead of three, and no per-crop conversion).
+    prev_full, cur_full = _gray(prev_image), _gray(cur_image)
+    full_h, full_w = cur_full.shape[:2]
+    tiles_fit = fit == "similarity" and min(full_w, full_h) >= 3 * tile_px
+    if tiles_fit and level == 0:
+        # Tiles first: the four corner tiles registered against the telemetry measure the
+        # translation as well as the rotation/scale residual, so when they agree the central
+        # crop adds nothing (measured: same ego error) and is skipped.  Any doubt (a weak or
+        # flat tile, a residual over a quarter tile, a fit that does not explain the tiles, a
+        # translation beyond the bound) falls through to the thesis's central-crop step below.
+        fast = _similarity_step(prev_full, cur_full, h_tel, full_w, full_h, on, upsample,
+                                tile_px, min_peak_ratio, max_rotation_rad, max_tile_residual_px)
+        if fast is not None:
+            corr, ratio = fast
+            for _ in range(passes - 1):
+                # again against the corrected warp: the tiles now differ by a shift only, not by
+                # the small rotation and keystone they were fitted for
+                again = _similarity_step(prev_full, cur_full, h_tel @ corr, full_w, full_h, on,
+                                         upsample, tile_px, min_peak_ratio, max_rotation_rad,
+                                         max_tile_residual_px)
+                if again is None:
+                    break
+                corr = corr @ again[0]
+            centre = np.array([(full_w - 1) / 2.0, (full_h - 1) / 2.0, 1.0])
+            dx, dy = (corr @ centre)[:2] - centre[:2]
+            if abs(dx) <= bound_px and abs(dy) <= bound_px:
+                return Refinement(h_tel @ corr, (float(dx), float(dy)), True, "refined",
+                                  ratio, True)
     f = 2**level
-    prev_full, cur_full = prev_image, cur_image
+    prev_lvl, cur_lvl = prev_full, cur_full
     if level:
-        prev_image, cur_image = _downsampled(prev_image, level), _downsampled(cur_image, level)
+        prev_lvl, cur_lvl = _downsampled(prev_full, level), _downsampled(cur_full, level)
     d = _to_level(level)
     d_inv = np.linalg.inv(d)
     h_lvl = d @ h_tel @ d_inv                  # the same map between the downsampled frames
-    height, width = cur_image.shape[:2]
+    height, width = cur_lvl.shape[:2]
     cw = width if crop_px is None else min(int(crop_px) // f, width)
     ch = height if crop_px is None else min(int(crop_px) // f, height)
     ox, oy = _crop_origin(width, cw), _crop_origin(height, ch)
     # Crop pixel u is current pixel u + o, i.e. prev(H·T(o)·u).
-    if _valid_fraction(h_lvl @ translation(ox, oy), prev_image.shape[:2], cw, ch) < 0.5:
+    if _valid_fraction(h_lvl @ translation(ox, oy), prev_lvl.shape[:2], cw, ch) < 0.5:
         return Refinement(h_tel, (0.0, 0.0), False, "no-overlap")
-    dx, dy, peak_ratio, flat = _register_crop(prev_image, cur_image, h_lvl, ox, oy, cw, ch, on, upsample)
-    dx, dy = dx * f, dy * f                    # D⁻¹·T(d)·D = T(2^level · d)
-    if flat:
+    shifts, ratios, flats = _register_crops(prev_lvl, cur_lvl, h_lvl, [(ox, oy)], cw, ch, on,
+                                            upsample)
+    dx, dy, peak_ratio = shifts[0, 0] * f, shifts[0, 1] * f, float(ratios[0])
+    if flats[0]:
         return Refinement(h_tel, (0.0, 0.0), False, "flat")
     if peak_ratio < min_peak_ratio:
         return Refinement(h_tel, (dx, dy), False, "weak-peak", peak_ratio)
     if abs(dx) > bound_px or abs(dy) > bound_px:
         return Refinement(h_tel, (dx, dy), False, "beyond-bound", peak_ratio)
     refined = h_tel @ translation(dx, dy)
-    if fit == "similarity" and min(full_w, full_h) >= 3 * tile_px:
+    if tiles_fit:
         # full resolution: the tiles set the final accuracy (their fit re-estimates the
         # translation too); measured, downsampled tiles cost F1 0.997 -> 0.962 on the hover flight
-        corr = _similarity_step(prev_full, cur_full, refined, full_w, full_h, on, upsample,
+        step = _similarity_step(prev_full, cur_full, refined, full_w, full_h, on, upsample,
                                 tile_px, min_peak_ratio, max_rotation_rad, max_tile_residual_px)
-        if corr is not None:
-            return Refinement(refined @ corr, (dx, dy), True, "refined", peak_ratio, True)
+        if step is not None:
+            return Refinement(refined @ step[0], (dx, dy), True, "refined", peak_ratio, True)
     return Refinement(refined, (dx, dy), True, "refined", peak_ratio)
 
 
-def _similarity_step(prev_image, cur_image, refined, width, height, on, upsample, tile_px,
-                     min_peak_ratio, max_rotation_rad, max_tile_residual_px) -> np.ndarray | None:
-    """Near-identity similarity C (current -> current) so that prev(refined·C·u) = cur(u), or None."""
+def _similarity_step(prev_gray, cur_gray, base, width, height, on, upsample, tile_px,
+                     min_peak_ratio, max_rotation_rad, max_tile_residual_px
+                     ) -> tuple[np.ndarray, float] | None:
+    """Near-identity similarity C (current -> current) so that prev(base·C·u) = cur(u), with the
+    weakest tile's peak ratio; None when the tiles do not agree on one."""
     t = tile_px
     margin = max(4, t // 8)
-    xs = (margin, width - margin - t)
-    ys = (margin, height - margin - t)
-    points, shifts = [], []
-    for oy in ys:
-        for ox in xs:
-            dx, dy, ratio, flat = _register_crop(prev_image, cur_image, refined, ox, oy, t, t, on, upsample)
-            if flat or ratio < min_peak_ratio or max(abs(dx), abs(dy)) > t / 4:
-                return None
-            points.append((ox + (t - 1) / 2.0, oy + (t - 1) / 2.0))
-            shifts.append((dx, dy))
-    centre = np.array([(width - 1) / 2.0, (height - 1) / 2.0])
-    c, resid = _fit_similarity(np.array(points), np.array(shifts), centre)
-    lin = c[:2, :2] - np.eye(2)
-    if np.max(resid) > max_tile_residual_px or np.max(np.abs(lin)) > max_rotation_rad:
+    origins = [(ox, oy) for oy in (margin, height - margin - t) for ox in (margin, width - margin - t)]
+    shifts, ratios, flats = _register_crops(prev_gray, cur_gray, base, origins, t, t, on, upsample)
+    if flats.any() or ratios.min() < min_peak_ratio or np.abs(shifts).max() > t / 4:
         return None
-    return c
+    points = np.array([(ox + (t - 1) / 2.0, oy + (t - 1) / 2.0) for ox, oy in origins])
+    centre = np.array([(width - 1) / 2.0, (height - 1) / 2.0])
+    c, resid = _fit_similarity(points, shifts, centre)
+    # rotation/scale change, and the keystone as the tilt it stands for (g·centre ≈ δ·centre/f)
+    change = max(np.max(np.abs(c[:2, :2] - np.eye(2))), np.max(np.abs(c[2, :2] * centre)))
+    if np.max(resid) > max_tile_residual_px or change > max_rotation_rad:
+        return None
+    return c, float(ratios.min())
 
 
 _WINDOWS: dict[tuple[int, int], np.ndarray] = {}
@@ -295,52 +361,66 @@ def dft_register(reference: np.ndarray, moving: np.ndarray, *, upsample: int = 2
 
     Same algorithm and result as ``skimage.registration.phase_cross_correlation(reference, moving,
     upsample_factor=upsample, normalization="phase")`` (a test holds them equal): FFT peak, then a
-    matrix-multiply DFT upsampled ×`upsample` in a 1.5-pixel neighbourhood.  The images are real, so
-    the cross-power spectrum is Hermitian: real FFTs (half the spectrum) give the same correlation,
-    and the upsampled DFT over the full spectrum equals the real part of the half-spectrum sum with
-    the non-self-conjugate columns counted twice.  complex64, matmul kernels; also returns the
+    matrix-multiply DFT upsampled ×`upsample` in a 1.5-pixel neighbourhood; also returns the
     peak-to-RMS ratio of the correlation surface as a confidence figure.
     Returns ((row, col) shift that registers `moving` onto `reference`, peak ratio).
     """
     ref = np.asarray(reference, np.float32)
     mov = np.asarray(moving, np.float32)
-    fa = sp_fft.rfft2(ref, workers=1)
-    fb = sp_fft.rfft2(mov, workers=1)
+    shifts, ratios = _dft_register_stack(ref[None], mov[None], upsample)
+    return shifts[0], float(ratios[0])
+
+
+def _dft_register_stack(ref: np.ndarray, mov: np.ndarray, upsample: int) -> tuple[np.ndarray, np.ndarray]:
+    """`dft_register` over a stack of n equal-sized pairs (n, H, W) in one set of array calls.
+
+    The images are real, so the cross-power spectrum is Hermitian: real FFTs (half the spectrum)
+    give the same correlation, and the upsampled DFT over the full spectrum equals the real part
+    of the half-spectrum sum with the non-self-conjugate columns counted twice.  complex64,
+    batched matmul kernels: the per-call overhead is paid once for all tiles.
+    -> ((n, 2) (row, col) shifts, (n,) peak ratios).
+    """
+    n, rows, cols = ref.shape
+    fa = sp_fft.rfft2(ref, axes=(-2, -1), workers=1)
+    fb = sp_fft.rfft2(mov, axes=(-2, -1), workers=1)
     prod = fa * fb.conj()
     prod /= np.maximum(np.abs(prod), np.float32(1e-12))
-    corr = sp_fft.irfft2(prod, s=ref.shape, workers=1)
-    peak = np.unravel_index(int(np.argmax(corr)), corr.shape)
-    rms = float(np.sqrt(np.mean(corr * corr)))
-    peak_ratio = float(corr[peak]) / max(rms, 1e-12)
-    shape = np.array(corr.shape, dtype=np.float64)
-    shifts = np.array(peak, dtype=np.float64)
-    shifts[shifts > np.fix(shape / 2)] -= shape[shifts > np.fix(shape / 2)]
+    corr = sp_fft.irfft2(prod, s=(rows, cols), axes=(-2, -1), workers=1).reshape(n, -1)
+    flat_peak = np.argmax(corr, axis=1)
+    peak_val = corr[np.arange(n), flat_peak]
+    rms = np.sqrt(np.einsum("ij,ij->i", corr, corr) / corr.shape[1])
+    ratios = peak_val / np.maximum(rms, 1e-12)
+    shape = np.array([rows, cols], dtype=np.float64)
+    shifts = np.stack([flat_peak // cols, flat_peak % cols], axis=1).astype(np.float64)
+    wrap = shifts > np.fix(shape / 2)
+    shifts[wrap] -= np.broadcast_to(shape, shifts.shape)[wrap]
     if upsample <= 1:
-        return shifts, peak_ratio
+        return shifts, ratios.astype(np.float64)
     region = int(np.ceil(upsample * 1.5))
     dftshift = np.fix(region / 2.0)
     shifts = np.round(shifts * upsample) / upsample
-    offsets = dftshift - shifts * upsample
-    n_cols = ref.shape[1]
-    rows_k = _dft_kernel(corr.shape[0], region, upsample, offsets[0])            # (U, N)
-    cols_k = _dft_kernel(n_cols, region, upsample, offsets[1])[:, : prod.shape[1]]  # (U, M/2+1)
+    offsets = dftshift - shifts * upsample                                     # (n, 2)
+    half = prod.shape[2]
+    rows_k = _dft_kernels(rows, region, upsample, offsets[:, 0])                # (n, U, N)
+    cols_k = _dft_kernels(cols, region, upsample, offsets[:, 1])[:, :, :half]   # (n, U, M/2+1)
     # Columns 1..ceil(M/2)-1 stand for themselves and their conjugate mirror: count them twice.
-    weights = np.full(prod.shape[1], 2.0, np.float32)
+    weights = np.full(half, 2.0, np.float32)
     weights[0] = 1.0
-    if n_cols % 2 == 0:
+    if cols % 2 == 0:
         weights[-1] = 1.0
     # skimage: conj(K_r · conj(P) · K_cᵀ) over the full spectrum, which is real for Hermitian P.
-    up = (rows_k @ (prod.conj() * weights) @ cols_k.T).real
-    best = np.unravel_index(int(np.argmax(np.abs(up))), up.shape)
-    shifts += (np.array(best, dtype=np.float64) - dftshift) / upsample
-    return shifts, peak_ratio
+    up = np.abs((rows_k @ (prod.conj() * weights) @ cols_k.transpose(0, 2, 1)).real)
+    best = np.argmax(up.reshape(n, -1), axis=1)
+    best_rc = np.stack([best // region, best % region], axis=1).astype(np.float64)
+    shifts += (best_rc - dftshift) / upsample
+    return shifts, ratios.astype(np.float64)
 
 
 _KERNELS: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray]] = {}
 
 
-def _dft_kernel(n: int, region: int, upsample: int, offset: float) -> np.ndarray:
-    """exp(−2πi (k − offset) f): the cached offset-free part times a per-call phase vector."""
+def _dft_kernels(n: int, region: int, upsample: int, offsets: np.ndarray) -> np.ndarray:
+    """exp(−2πi (k − offset) f) per offset: the cached offset-free part times a phase vector."""
     # Pure cache of deterministic arrays per shape (no state that changes results).
     key = (n, region, upsample)
     if key not in _KERNELS:
@@ -348,4 +428,5 @@ def _dft_kernel(n: int, region: int, upsample: int, offset: float) -> np.ndarray
         base = np.exp(-2j * np.pi * np.arange(region)[:, None] * freqs[None, :])
         _KERNELS[key] = (freqs, base.astype(np.complex64))
     freqs, base = _KERNELS[key]
-    return base * np.exp(2j * np.pi * offset * freqs).astype(np.complex64)
+    phase = np.exp(2j * np.pi * np.asarray(offsets)[:, None] * freqs[None, :]).astype(np.complex64)
+    return base[None] * phase[:, None, :]
