@@ -67,6 +67,14 @@ def gradient_magnitude(gray: np.ndarray) -> np.ndarray:
     return cv2.magnitude(gx, gy)
 
 
+def _luma(image: np.ndarray) -> np.ndarray:
+    """Grey image in the input's own dtype (uint8 stays uint8: cheaper warps, no float copy)."""
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    return img
+
+
 def _gray(image: np.ndarray) -> np.ndarray:
     img = np.asarray(image)
     if img.ndim == 3:
@@ -112,19 +120,20 @@ def _valid_fraction(m: np.ndarray, src_shape: tuple[int, int], cw: int, ch: int)
 
 
 def _warped_crop(image: np.ndarray, m: np.ndarray, cw: int, ch: int) -> np.ndarray:
-    """Grey float32 crop: crop pixel u = image(m·u), bilinear; only the crop is warped/converted."""
+    """Grey crop: crop pixel u = image(m·u), bilinear; only the crop is warped."""
     affine = _affine_part(m, cw, ch)
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
     if affine is not None:
         out = cv2.warpAffine(image, affine, (cw, ch), flags=flags, borderMode=cv2.BORDER_REPLICATE)
     else:
         out = cv2.warpPerspective(image, m, (cw, ch), flags=flags, borderMode=cv2.BORDER_REPLICATE)
-    return _gray(out)
+    return out
 
 
 def _prepare(a: np.ndarray, on: RegisterOn) -> np.ndarray:
     if on == "gradient":
         return gradient_magnitude(a)
+    a = a.astype(np.float32)
     return a - np.float32(a.mean())
 
 
@@ -263,7 +272,7 @@ def refine_translation(
     h_tel = np.asarray(prev_from_cur, dtype=np.float64).reshape(3, 3)
     # Grey once per image: every crop and tile below is cut from these (warping one channel
     # instead of three, and no per-crop conversion).
-    prev_full, cur_full = _gray(prev_image), _gray(cur_image)
+    prev_full, cur_full = _luma(prev_image), _luma(cur_image)
     full_h, full_w = cur_full.shape[:2]
     tiles_fit = fit == "similarity" and min(full_w, full_h) >= 3 * tile_px
     if tiles_fit and level == 0:
@@ -384,7 +393,11 @@ def _dft_register_stack(ref: np.ndarray, mov: np.ndarray, upsample: int) -> tupl
     fa = sp_fft.rfft2(ref, axes=(-2, -1), workers=1)
     fb = sp_fft.rfft2(mov, axes=(-2, -1), workers=1)
     prod = fa * fb.conj()
-    prod /= np.maximum(np.abs(prod), np.float32(1e-12))
+    # phase normalisation by a real reciprocal: a complex division costs several times more
+    mag = np.abs(prod)
+    np.maximum(mag, np.float32(1e-12), out=mag)
+    np.reciprocal(mag, out=mag)
+    prod *= mag
     corr = sp_fft.irfft2(prod, s=(rows, cols), axes=(-2, -1), workers=1).reshape(n, -1)
     flat_peak = np.argmax(corr, axis=1)
     peak_val = corr[np.arange(n), flat_peak]
@@ -408,8 +421,9 @@ def _dft_register_stack(ref: np.ndarray, mov: np.ndarray, upsample: int) -> tupl
     weights[0] = 1.0
     if cols % 2 == 0:
         weights[-1] = 1.0
-    # skimage: conj(K_r · conj(P) · K_cᵀ) over the full spectrum, which is real for Hermitian P.
-    up = np.abs((rows_k @ (prod.conj() * weights) @ cols_k.transpose(0, 2, 1)).real)
+    # skimage: conj(K_r · conj(P) · K_cᵀ) over the full spectrum, which is real for Hermitian P,
+    # i.e. conj(K_r) · P · conj(K_c)ᵀ: conjugating (and weighting) the small kernels instead of P.
+    up = np.abs((rows_k.conj() @ prod @ (cols_k.conj() * weights).transpose(0, 2, 1)).real)
     best = np.argmax(up.reshape(n, -1), axis=1)
     best_rc = np.stack([best // region, best % region], axis=1).astype(np.float64)
     shifts += (best_rc - dftshift) / upsample
