@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import cv2
+import numba
 import numpy as np
 import pytest
 
 from onboard.baselines import synthetic_sequence, texture
-from onboard.core.background import BackgroundConfig, BackgroundModel
+from onboard.core.background import BackgroundConfig, BackgroundModel, _bilinear4
 from onboard.core.blobs import objects_from_mask
 from onboard.core.similarity import segmentation_scores
 
@@ -123,3 +125,101 @@ def test_config_rejects_bad_values():
         BackgroundConfig(learning_rate=0.0)
     with pytest.raises(ValueError):
         BackgroundConfig(interpolation="cubic")  # type: ignore[arg-type]
+
+
+# ------------------------------------------------------------------ the fused warp against OpenCV
+def _opencv_warped(model: BackgroundModel, frame: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """The model's stored mixture carried into the current frame the straightforward way.
+
+    cv2.warpPerspective of each 4-channel group (replicated border, the interpolation the model
+    picks), then the thesis's initialisation of newly exposed pixels (dominant mean := pixel, its
+    σ² := the largest gathered σ²) — what the fused kernel does per pixel.
+    """
+    g, _ = model._snap(h)
+    g = g / g[2, 2]
+    lin0, lin_rest = model._interpolations(g)
+    k = model.config.n_components
+    hh, ww = model.height_px, model.width_px
+    src = model._model
+    out = np.empty_like(src)
+    for o in range(0, src.shape[2], 4):
+        lin = lin0 if (o == 0 or o >= 4 * k) else lin_rest
+        flags = (cv2.INTER_LINEAR if lin else cv2.INTER_NEAREST) | cv2.WARP_INVERSE_MAP
+        out[..., o:o + 4] = cv2.warpPerspective(np.ascontiguousarray(src[..., o:o + 4]), g, (ww, hh),
+                                                flags=flags, borderMode=cv2.BORDER_REPLICATE)
+    ys, xs = np.mgrid[0:hh, 0:ww].astype(np.float64)
+    p = g @ np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)])
+    sx, sy = (p[0] / p[2]).reshape(hh, ww), (p[1] / p[2]).reshape(hh, ww)
+    new = ~((sx >= -0.5) & (sx < ww - 0.5) & (sy >= -0.5) & (sy < hh - 0.5))
+    out[new, 3] = out[new][:, 3:4 * k:4].max(axis=1)
+    out[new, 0:3] = frame[new]
+    return out
+
+
+@pytest.mark.parametrize("interpolation, n_components", [("nearest", 3), ("auto", 3), ("nearest", 2), ("auto", 4)])
+def test_fused_warp_matches_opencv_reference(interpolation, n_components):
+    """Each frame, a model warped by OpenCV and then updated under the identity (an exact copy for
+    the kernel) must classify and learn like the fused kernel warping by the real map: translation,
+    yaw and a small projective term, newly exposed borders included."""
+    cfg = BackgroundConfig(interpolation=interpolation, n_components=n_components, compensate_gain=False)
+    seq = synthetic_sequence(WORLD, n_frames=10, size_px=(96, 80), velocity_px=(2.3, -1.6), yaw_rate_rad=0.01)
+    tilt = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [2e-5, -3e-5, 1.0]])
+    model = BackgroundModel(80, 96, cfg)
+    checked = 0
+    for k, frame in enumerate(seq.frames):
+        h = None if seq.prev_from_cur[k] is None else seq.prev_from_cur[k] @ tilt
+        if model.frames_seen == 0 or h is None:
+            model.update(frame, h)
+            continue
+        ref = BackgroundModel(80, 96, cfg)
+        ref.update(frame, None)                      # frames_seen = 1, offset 0: identity = copy
+        ref._model[...] = _opencv_warped(model, frame, h)
+        ref_mask = ref.update(frame, np.eye(3))
+        mask = model.update(frame, h)
+        assert np.mean(mask != ref_mask) <= 0.001, (k, np.mean(mask != ref_mask))
+        dm = np.abs(model.means - ref.means)
+        if interpolation == "nearest":
+            assert dm.max() < 1e-3, (k, dm.max())
+        else:  # OpenCV may quantise its bilinear weights; the nearest components must still agree
+            assert np.percentile(dm[0], 99) < 0.5 and dm[1:].max() < 1e-3, (k, np.percentile(dm[0], 99))
+        assert np.abs(model.weights - ref.weights).max() < 2e-3
+        checked += 1
+    assert checked == len(seq.frames) - 1
+
+
+def test_fused_update_is_deterministic_and_hold_keeps_model():
+    seq = synthetic_sequence(WORLD, n_frames=12, size_px=(96, 80), velocity_px=(1.3, 0.7), yaw_rate_rad=0.006)
+    runs = []
+    for _ in range(2):
+        model = BackgroundModel(80, 96)
+        masks = [model.update(f, seq.prev_from_cur[k], hold=(k == 8)) for k, f in enumerate(seq.frames)]
+        runs.append((masks, model.means, model.weights))
+    assert all(np.array_equal(a, b) for a, b in zip(runs[0][0], runs[1][0]))
+    assert np.array_equal(runs[0][1], runs[1][1]) and np.array_equal(runs[0][2], runs[1][2])
+    model = BackgroundModel(80, 96)
+    for k in range(5):
+        model.update(seq.frames[k], seq.prev_from_cur[k])
+    before = (model.means, model.variances, model.weights)
+    model.update(seq.frames[5], seq.prev_from_cur[5], hold=True)
+    after = (model.means, model.variances, model.weights)
+    assert all(np.array_equal(a, b) for a, b in zip(before, after))
+
+
+@numba.njit(cache=False)
+def _blend(flat, offs, w):
+    out = np.empty((offs.shape[0], 4), np.float32)
+    for j in range(offs.shape[0]):
+        q = _bilinear4(flat, offs[j, 0], offs[j, 1], offs[j, 2], offs[j, 3], w[j, 0], w[j, 1], w[j, 2], w[j, 3])
+        out[j, 0], out[j, 1], out[j, 2], out[j, 3] = q
+    return out
+
+
+def test_vector_bilinear_is_bit_for_bit_the_scalar_expression():
+    rng = np.random.default_rng(5)
+    flat = rng.uniform(0, 255, 4096).astype(np.float32)
+    offs = rng.integers(0, 4096 - 4, (500, 4))
+    w = rng.random((500, 4)).astype(np.float32)
+    taps = flat[offs[:, :, None] + np.arange(4)]                      # (500, 4 taps, 4 lanes)
+    a = [w[:, j, None] for j in range(4)]
+    expected = a[0] * taps[:, 0] + a[1] * taps[:, 1] + a[2] * taps[:, 2] + a[3] * taps[:, 3]
+    assert np.array_equal(_blend(flat, offs, w), expected)

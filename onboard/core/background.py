@@ -35,20 +35,32 @@ held one, so a glitch and its return cancel out instead of smearing the model tw
 
 Implementation (one fused pass per frame)
 -----------------------------------------
-The warp, the exposed-pixel initialisation, the gain, the classification and the learning are one
-single-threaded numba kernel (`_mixture_step`) that visits each current pixel once: it computes the
-source position through the 3×3 map (exact projective), gathers the K components there, updates
-them and writes them into the other of two preallocated model buffers (ping-pong: no allocation,
-no intermediate warped copy), plus the mask byte.  The model is pixel-interleaved, ``(H, W, 5K)``
-float32 = (b, g, r, σ², w) per component, so one pixel's mixture is one or two cache lines and the
-gather touches no other memory; a separate image per parameter (what OpenCV's warps want) made the
-old path read and write the model ~4 times per frame.  The kernel is deterministic (no threads, no
-fastmath): the same frames and transforms give the same masks bit for bit.
+The warp, the exposed-pixel initialisation, the classification and the learning are one
+single-threaded numba kernel (`_fused_step`) that visits each current pixel once: it computes the
+source position through the 3×3 map (exact projective, float64), gathers the K components there,
+updates them and writes them into the other of two preallocated model buffers (ping-pong: no
+allocation, no intermediate warped copy), plus the mask byte.  The model is pixel-interleaved,
+``(H, W, 4K+4)`` float32 = K × (b, g, r, σ²), then w_0..w_{K-1} padded to 4 — for K = 3 sixteen
+floats, one 64-byte cache line per pixel (the buffers are 64-byte aligned) — so the gather touches
+no other memory; a separate image per parameter (what OpenCV's warps want) made the old path read
+and write the model ~4 times per frame.  Per row the kernel first computes every pixel's source
+taps (a loop LLVM vectorises), then gathers and updates; a pixel's channels move as 16-byte
+vectors (`_bilinear4`, `_load4`, `_store4`, `_copy4`: numba would not vectorise them itself).
 
-The dominant component (component 0, kept heaviest by sorting) and its weight are resampled
-bilinearly unless the map is an exact integer translation ("auto", see BackgroundConfig); the others
-nearest.  A pixel that matches component 0 takes a short branch (no sort: its order cannot change);
-the rest run the full mixture logic.
+The gain is measured before the pass on the sparse grid only, gathering the dominant mean at the
+grid's source positions exactly as the kernel will (`_grid_gain`, exact medians by selection); the
+kernel rescales the gathered means before it initialises newly exposed pixels, so the new strip
+of a brightness-step frame starts as background too.
+
+Resampling: the source position is clamped to the stored grid (the replicated border = the
+nearest existing model); nearest is the nearer of the bilinear taps (round half up).  The dominant
+component (component 0, kept heaviest by sorting) and the weights are bilinear unless the map is
+an exact integer translation ("auto", see BackgroundConfig); the others nearest.  A pixel that
+matches component 0 takes a short branch on registers (no sort: its order cannot change); the rest
+run the full mixture logic.  No threads, no fastmath, no fused multiply-add: the same frames and
+transforms give the same masks bit for bit.  With the gain off, the masks equal those of the
+OpenCV-warp implementation this replaced (checked on translating and yawing sequences; the test
+suite holds the kernel to a cv2.warpPerspective reference frame by frame).
 """
 
 from __future__ import annotations
@@ -59,11 +71,11 @@ from typing import Literal
 import cv2
 import numba
 import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.extending import intrinsic
 
 Interpolation = Literal["auto", "nearest", "linear"]
-
-_AFFINE_TOL_LINEAR = 0.02   # px: warpAffine for the bilinear dominant component only when exact
-_AFFINE_TOL_NEAREST = 0.3   # px: nearest-neighbour images round to the pixel anyway
 
 
 def translation_matrix(offset_px: np.ndarray) -> np.ndarray:
@@ -120,92 +132,336 @@ class BackgroundConfig:
 _JIT = dict(cache=True, nogil=True, fastmath=False, error_model="numpy", boundscheck=False)
 
 
-@numba.njit(**_JIT)
-def _init_exposed(comp, img, g, strips):
-    """Newly exposed pixels (source outside the previous frame) inside `strips` (n, 4: y0 y1 x0 x1).
+# The per-pixel helpers take scalars and tuples only: an array argument costs an atomic reference
+# count increment and decrement per call (measured: the fused pass at 14 ms instead of ~3 ms).
+@numba.njit(inline="always", **_JIT)
+def _source_px(g, x, y, projective):
+    """Source position g·(x, y, 1) of current pixel (x, y) in the stored grid (eq. 4.13), float64.
 
-    Thesis Sec. 4.3.2: the dominant component takes the pixel value and the largest variance of the
-    nearest existing model (the replicated border of the warp) and keeps its weight, so a new pixel
-    starts out as background.  The source test is the exact projective map, rounded half up as
-    OpenCV's nearest neighbour does.
+    `g` is the normalised map (g[2, 2] = 1) as a 9-tuple, row-major; `projective` False skips the
+    division of an affine map.
     """
-    k_n, hh, ww, _ = comp.shape
-    for s in range(strips.shape[0]):
-        for y in range(strips[s, 0], strips[s, 1]):
-            for x in range(strips[s, 2], strips[s, 3]):
-                den = g[2, 0] * x + g[2, 1] * y + g[2, 2]
-                sx = (g[0, 0] * x + g[0, 1] * y + g[0, 2]) / den
-                sy = (g[1, 0] * x + g[1, 1] * y + g[1, 2]) / den
-                if sx >= -0.5 and sx < ww - 0.5 and sy >= -0.5 and sy < hh - 0.5:
-                    continue
-                vmax = comp[0, y, x, 3]
-                for k in range(1, k_n):
-                    vmax = max(vmax, comp[k, y, x, 3])
+    u = g[0] * x + g[1] * y + g[2]
+    v = g[3] * x + g[4] * y + g[5]
+    if projective:
+        inv = 1.0 / (g[6] * x + g[7] * y + g[8])
+        u *= inv
+        v *= inv
+    return u, v
+
+
+@numba.njit(inline="always", **_JIT)
+def _taps(sx, sy, ww, hh):
+    """Stored-grid taps of the source position (sx, sy): nearest, then the bilinear 2×2.
+
+    -> (ix, iy, x0, y0, x1, y1, a00, a01, a10, a11): the bilinear neighbours and float32
+    weights, and the nearest of them (round half up).  The position is clamped to the grid first,
+    which is OpenCV's replicated border: an outside pixel gets the nearest existing model (thesis
+    Sec. 4.3.2).  A non-finite position (degenerate map) clamps to the origin.
+    """
+    cx = sx if sx > 0.0 else 0.0
+    cy = sy if sy > 0.0 else 0.0
+    cx = min(cx, ww - 1.0)
+    cy = min(cy, hh - 1.0)
+    x0 = int(np.floor(cx))
+    y0 = int(np.floor(cy))
+    fx = cx - x0
+    fy = cy - y0
+    x1 = min(x0 + 1, ww - 1)
+    y1 = min(y0 + 1, hh - 1)
+    ix = x1 if fx >= 0.5 else x0
+    iy = y1 if fy >= 0.5 else y0
+    one = np.float32(1.0)
+    fx32 = np.float32(fx)
+    fy32 = np.float32(fy)
+    return (ix, iy, x0, y0, x1, y1, (one - fx32) * (one - fy32), fx32 * (one - fy32),
+            (one - fx32) * fy32, fx32 * fy32)
+
+
+# Four-float vector helpers.  numba does not let LLVM vectorise a pixel's channels itself (its SLP
+# pass is off by default, and a store to dst may alias the loads from src as far as LLVM knows);
+# written as scalars, moving the 16 floats of a pixel cost ~2.5x the memory traffic (measured 3.1
+# vs 1.2 ms at 512x512).  These emit one 16-byte load or store per group of 4 channels.  The
+# arithmetic lanes are ordinary IEEE float32 multiplies and adds in the scalar expression's order
+# (no fused multiply-add), so results are bit for bit those of the scalar code.
+_F4 = ir.VectorType(ir.FloatType(), 4)
+_LANES = [ir.Constant(ir.IntType(32), c) for c in range(4)]
+
+
+def _vec_ptr(context, builder, array_type, array, offset):
+    data = context.make_array(array_type)(context, builder, array).data
+    return builder.bitcast(builder.gep(data, [offset]), _F4.as_pointer())
+
+
+@intrinsic
+def _load4(typingctx, flat, i):
+    """flat[i:i + 4] of a float32 array as a 4-tuple (one vector load)."""
+    ret = types.UniTuple(types.float32, 4)
+
+    def codegen(context, builder, signature, args):
+        v = builder.load(_vec_ptr(context, builder, signature.args[0], args[0], args[1]), align=4)
+        out = context.get_constant_undef(ret)
+        for c in range(4):
+            out = builder.insert_value(out, builder.extract_element(v, _LANES[c]), c)
+        return out
+
+    return ret(flat, i), codegen
+
+
+@intrinsic
+def _store4(typingctx, flat, i, q0, q1, q2, q3):
+    """flat[i:i + 4] = (q0, q1, q2, q3) (one vector store), each cast to float32 as an array
+    store would."""
+
+    def codegen(context, builder, signature, args):
+        v = ir.Constant(_F4, ir.Undefined)
+        for c in range(4):
+            q = context.cast(builder, args[2 + c], signature.args[2 + c], types.float32)
+            v = builder.insert_element(v, q, _LANES[c])
+        builder.store(v, _vec_ptr(context, builder, signature.args[0], args[0], args[1]), align=4)
+        return context.get_dummy_value()
+
+    return types.void(flat, i, q0, q1, q2, q3), codegen
+
+
+@intrinsic
+def _copy4(typingctx, dst_flat, di, src_flat, si):
+    """dst_flat[di:di + 4] = src_flat[si:si + 4] (one vector load and store)."""
+
+    def codegen(context, builder, signature, args):
+        v = builder.load(_vec_ptr(context, builder, signature.args[2], args[2], args[3]), align=4)
+        builder.store(v, _vec_ptr(context, builder, signature.args[0], args[0], args[1]), align=4)
+        return context.get_dummy_value()
+
+    return types.void(dst_flat, di, src_flat, si), codegen
+
+
+@intrinsic
+def _bilinear4(typingctx, flat, i00, i01, i10, i11, a00, a01, a10, a11):
+    """Bilinear blend of 4 consecutive float32 of `flat` at the element offsets i00..i11:
+    ((a00·p00 + a01·p01) + a10·p10) + a11·p11 per lane -> UniTuple(float32, 4).
+
+    Bit for bit `a00 * p00 + a01 * p01 + a10 * p10 + a11 * p11` in float32, which `_grid_gain`
+    uses (tests/test_background.py holds the two equal).
+    """
+    ret = types.UniTuple(types.float32, 4)
+
+    def codegen(context, builder, signature, args):
+        undef = ir.Constant(_F4, ir.Undefined)
+        zeros = ir.Constant(ir.VectorType(ir.IntType(32), 4), [0] * 4)
+
+        def tap(offset, weight):
+            w = builder.shuffle_vector(builder.insert_element(undef, weight, _LANES[0]), undef, zeros)
+            ptr = _vec_ptr(context, builder, signature.args[0], args[0], offset)
+            return builder.fmul(w, builder.load(ptr, align=4))
+
+        acc = tap(args[1], args[5])
+        for j in range(1, 4):
+            acc = builder.fadd(acc, tap(args[1 + j], args[5 + j]))
+        out = context.get_constant_undef(ret)
+        for c in range(4):
+            out = builder.insert_value(out, builder.extract_element(acc, _LANES[c]), c)
+        return out
+
+    return ret(flat, i00, i01, i10, i11, a00, a01, a10, a11), codegen
+
+
+@numba.njit(**_JIT)
+def _median(a):
+    """Exact median of the 1-D float32 array `a` (mean of the middle two when even), by selection."""
+    n = a.shape[0]
+    part = np.partition(a, n // 2)
+    hi = np.float64(part[n // 2])
+    if n % 2:
+        return hi
+    return 0.5 * (np.float64(part[: n // 2].max()) + hi)
+
+
+@numba.njit(**_JIT)
+def _grid_gain(src, img, g, projective, lin0, step, gain):
+    """Per-channel median(frame) / median(warped dominant mean) on a `step`-px grid; -> samples used.
+
+    The dominant mean is resampled exactly as `_fused_step` will (same taps, a newly exposed pixel
+    counts as its own value), so no full warped copy is needed first.  Pixels whose dominant mean
+    is near black (any channel <= 8) are skipped: their ratios are noise.  `g` (3, 3) normalised
+    map; `gain` (3,) float64 out (untouched when no sample qualifies).  The medians are exact
+    (np.median's even-count rule), by selection.
+    """
+    hh, ww, _ = img.shape
+    gt = (g[0, 0], g[0, 1], g[0, 2], g[1, 0], g[1, 1], g[1, 2], g[2, 0], g[2, 1], g[2, 2])
+    n_max = ((hh + step - 1) // step) * ((ww + step - 1) // step)
+    xs = np.empty((3, n_max), np.float32)
+    dom = np.empty((3, n_max), np.float32)
+    m = np.empty(3, np.float32)
+    n = 0
+    for y in range(0, hh, step):
+        for x in range(0, ww, step):
+            sx, sy = _source_px(gt, x, y, projective)
+            if sx >= -0.5 and sx < ww - 0.5 and sy >= -0.5 and sy < hh - 0.5:
+                ix, iy, x0, y0, x1, y1, a00, a01, a10, a11 = _taps(sx, sy, ww, hh)
                 for c in range(3):
-                    comp[0, y, x, c] = img[y, x, c]
-                comp[0, y, x, 3] = vmax
+                    if lin0:
+                        m[c] = (a00 * src[y0, x0, c] + a01 * src[y0, x1, c]
+                                + a10 * src[y1, x0, c] + a11 * src[y1, x1, c])
+                    else:
+                        m[c] = src[iy, ix, c]
+            else:
+                for c in range(3):
+                    m[c] = np.float32(img[y, x, c])
+            if min(m[0], min(m[1], m[2])) > np.float32(8.0):
+                for c in range(3):
+                    dom[c, n] = m[c]
+                    xs[c, n] = np.float32(img[y, x, c])
+                n += 1
+    if n == 0:
+        return 0
+    for c in range(3):
+        gain[c] = _median(xs[c, :n]) / _median(dom[c, :n])
+    return n
 
 
 @numba.njit(**_JIT)
-def _mixture_step(comp, weight, img, mask, gain, use_gain, learn,
-                  alpha, lam2, ratio_t, var_min, var_max, var_init, w_init):
-    """Classify `img` against the warped model and learn from it in place; -> foreground count.
+def _fused_step(src, dst, img, mask, g, projective, lin0, lin_rest, k_n, gain, use_gain, learn,
+                alpha, lam2, ratio_t, var_min, var_max, var_init, w_init):
+    """One frame: warp `src` by `g`, initialise exposed pixels, classify `img`, learn into `dst`.
 
-    `comp` (K, H, W, 4) float32 = (b, g, r, σ²) per component, `weight` (H, W, 4) float32 =
-    w_0..w_{K-1}, both already in the current frame's coordinates; `img` (H, W, 3) uint8 BGR;
-    `mask` (H, W) uint8 out, 255 = foreground (before the opening).
+    `src`, `dst` (H, W, 4K+4) float32 pixel-interleaved mixtures (K × (b, g, r, σ²), then
+    w_0..w_{K-1}, padding), C-contiguous; `dst` is overwritten everywhere.  `g` (3, 3) float64
+    maps a current pixel to its stored-grid source (eq. 4.13), normalised; `img` (H, W, 3) uint8
+    BGR; `mask` (H, W) uint8 out, 255 = foreground (before the opening).  `learn` False
+    classifies only (dst then holds the warped, gain-corrected model).  -> foreground count.
     """
-    k_n, hh, ww, _ = comp.shape
+    hh, ww, n_ch = dst.shape
+    nw = 4 * k_n  # first weight channel
+    sf = src.reshape(-1)
+    df = dst.reshape(-1)
     decay = np.float32(1.0 - alpha)
     a32 = np.float32(alpha)
+    third = np.float32(1.0 / 3.0)  # a multiply, not a division: ~1 ulp, half the cost
+    g0 = np.float32(gain[0])
+    g1 = np.float32(gain[1])
+    g2 = np.float32(gain[2])
+    hi_x = ww - 0.5
+    hi_y = hh - 0.5
+    gt = (g[0, 0], g[0, 1], g[0, 2], g[1, 0], g[1, 1], g[1, 2], g[2, 0], g[2, 1], g[2, 2])
     u = np.empty(4, np.float32)
+    # per-row taps (see below): flat offsets p00, p01, p10, p11, nearest; weights a00..a11
+    t_00 = np.empty(ww, np.int64)
+    t_01 = np.empty(ww, np.int64)
+    t_10 = np.empty(ww, np.int64)
+    t_11 = np.empty(ww, np.int64)
+    t_nn = np.empty(ww, np.int64)
+    t_a00 = np.empty(ww, np.float32)
+    t_a01 = np.empty(ww, np.float32)
+    t_a10 = np.empty(ww, np.float32)
+    t_a11 = np.empty(ww, np.float32)
+    t_new = np.empty(ww, np.bool_)
     n_fg = 0
     for y in range(hh):
+        # The source positions and taps of a whole row first: a loop with no loads from the
+        # model, which LLVM vectorises (scalar, per pixel, they cost as much as the gather).
         for x in range(ww):
+            sx, sy = _source_px(gt, x, y, projective)
+            ix, iy, x0, y0, x1, y1, a00, a01, a10, a11 = _taps(sx, sy, ww, hh)
+            t_00[x] = (y0 * ww + x0) * n_ch
+            t_01[x] = (y0 * ww + x1) * n_ch
+            t_10[x] = (y1 * ww + x0) * n_ch
+            t_11[x] = (y1 * ww + x1) * n_ch
+            t_nn[x] = (iy * ww + ix) * n_ch
+            t_a00[x] = a00
+            t_a01[x] = a01
+            t_a10[x] = a10
+            t_a11[x] = a11
+            t_new[x] = not (sx >= -0.5 and sx < hi_x and sy >= -0.5 and sy < hi_y)
+        for x in range(ww):
+            p00 = t_00[x]
+            p01 = t_01[x]
+            p10 = t_10[x]
+            p11 = t_11[x]
+            pn = t_nn[x]
+            a00 = t_a00[x]
+            a01 = t_a01[x]
+            a10 = t_a10[x]
+            a11 = t_a11[x]
+            d = (y * ww + x) * n_ch
+            # Component 0 and the 4 weight slots (padded, so always 4) into registers; the
+            # common case below (component 0 explains the pixel) updates them there and stores
+            # each value once.  Components 1..K-1 go straight to dst.
+            if lin0:
+                m0, m1, m2, v0 = _bilinear4(sf, p00, p01, p10, p11, a00, a01, a10, a11)
+                w0, w1, w2, w3 = _bilinear4(sf, p00 + nw, p01 + nw, p10 + nw, p11 + nw,
+                                            a00, a01, a10, a11)
+            else:
+                m0, m1, m2, v0 = _load4(sf, pn)
+                w0, w1, w2, w3 = _load4(sf, pn + nw)
+            for o in range(4, nw, 4):
+                if lin_rest:
+                    q0, q1, q2, q3 = _bilinear4(sf, p00 + o, p01 + o, p10 + o, p11 + o,
+                                                a00, a01, a10, a11)
+                    _store4(df, d + o, q0, q1, q2, q3)
+                else:
+                    _copy4(df, d + o, sf, pn + o)
+                if use_gain:
+                    q0, q1, q2, q3 = _load4(df, d + o)
+                    _store4(df, d + o, q0 * g0, q1 * g1, q2 * g2, q3)
             b = np.float32(img[y, x, 0])
             gr = np.float32(img[y, x, 1])
             r = np.float32(img[y, x, 2])
             if use_gain:
-                for k in range(k_n):
-                    for c in range(3):
-                        comp[k, y, x, c] *= np.float32(gain[c])
-            d0 = b - comp[0, y, x, 0]
-            d1 = gr - comp[0, y, x, 1]
-            d2 = r - comp[0, y, x, 2]
-            u0 = (d0 * d0 + d1 * d1 + d2 * d2) / np.float32(3.0)
-            v0 = comp[0, y, x, 3]
+                m0 *= g0
+                m1 *= g1
+                m2 *= g2
+            if t_new[x]:
+                # newly exposed (thesis Sec. 4.3.2): the nearest model's largest variance and
+                # weights, the dominant mean := the pixel, so it starts out as background.  After
+                # the gain, so a brightness step does not flag the new strip.
+                for o in range(7, nw, 4):
+                    v0 = max(v0, df[d + o])
+                m0, m1, m2 = b, gr, r
+            d0 = b - m0
+            d1 = gr - m1
+            d2 = r - m2
+            u0 = (d0 * d0 + d1 * d1 + d2 * d2) * third
             if u0 < lam2 * v0:
                 # the dominant component (heaviest, always background) explains the pixel; its
                 # weight grows and the others decay, so the order is unchanged
                 mask[y, x] = 0
                 if learn:
-                    w0 = decay * weight[y, x, 0] + a32
-                    weight[y, x, 0] = w0
-                    for k in range(1, k_n):
-                        weight[y, x, k] *= decay
+                    w0 = decay * w0 + a32
+                    if k_n > 1:
+                        w1 *= decay
+                    if k_n > 2:
+                        w2 *= decay
+                    if k_n > 3:
+                        w3 *= decay
                     rho = min(np.float32(1.0), a32 / w0)
-                    comp[0, y, x, 0] += rho * d0
-                    comp[0, y, x, 1] += rho * d1
-                    comp[0, y, x, 2] += rho * d2
-                    comp[0, y, x, 3] = v0 + rho * (min(max(u0, var_min), var_max) - v0)
+                    m0 += rho * d0
+                    m1 += rho * d1
+                    m2 += rho * d2
+                    v0 = v0 + rho * (min(max(u0, var_min), var_max) - v0)
+                _store4(df, d, m0, m1, m2, v0)
+                _store4(df, d + nw, w0, w1, w2, w3)
                 continue
+            _store4(df, d, m0, m1, m2, v0)
+            _store4(df, d + nw, w0, w1, w2, w3)
+            # the full mixture logic, on dst
             if learn:
                 for k in range(k_n):
-                    weight[y, x, k] *= decay
+                    dst[y, x, nw + k] *= decay
             fg = True
             before = np.float32(0.0)
             first = -1
             for k in range(k_n):
-                e0 = b - comp[k, y, x, 0]
-                e1 = gr - comp[k, y, x, 1]
-                e2 = r - comp[k, y, x, 2]
-                u[k] = (e0 * e0 + e1 * e1 + e2 * e2) / np.float32(3.0)
-                hit = k > 0 and u[k] < lam2 * comp[k, y, x, 3]
+                e0 = b - dst[y, x, 4 * k]
+                e1 = gr - dst[y, x, 4 * k + 1]
+                e2 = r - dst[y, x, 4 * k + 2]
+                u[k] = (e0 * e0 + e1 * e1 + e2 * e2) * third
+                hit = k > 0 and u[k] < lam2 * dst[y, x, 4 * k + 3]
                 if hit and before < ratio_t:
                     fg = False
                 if hit and first < 0:
                     first = k
-                before += weight[y, x, k]
+                before += dst[y, x, nw + k]
             if fg:
                 mask[y, x] = 255
                 n_fg += 1
@@ -217,40 +473,41 @@ def _mixture_step(comp, weight, img, mask, gain, use_gain, learn,
             # frame): it re-learns at about twice the rate, which absorbs a misaligned edge or a
             # walker's trail sooner (measured F1 0.90 vs 0.87 on a translating + yawing sequence).
             for k in range(k_n):
-                weight[y, x, k] *= decay
+                dst[y, x, nw + k] *= decay
             if first >= 0:
-                w = weight[y, x, first] + a32
-                weight[y, x, first] = w
+                w = dst[y, x, nw + first] + a32
+                dst[y, x, nw + first] = w
                 rho = min(np.float32(1.0), a32 / max(w, np.float32(1e-6)))
-                comp[first, y, x, 0] += rho * (b - comp[first, y, x, 0])
-                comp[first, y, x, 1] += rho * (gr - comp[first, y, x, 1])
-                comp[first, y, x, 2] += rho * (r - comp[first, y, x, 2])
-                v = comp[first, y, x, 3]
-                comp[first, y, x, 3] = min(max(v + rho * (u[first] - v), var_min), var_max)
+                o = 4 * first
+                dst[y, x, o] += rho * (b - dst[y, x, o])
+                dst[y, x, o + 1] += rho * (gr - dst[y, x, o + 1])
+                dst[y, x, o + 2] += rho * (r - dst[y, x, o + 2])
+                v = dst[y, x, o + 3]
+                dst[y, x, o + 3] = min(max(v + rho * (u[first] - v), var_min), var_max)
             else:
                 # no match: the lightest component (last, sorted) becomes this pixel
-                last = k_n - 1
-                comp[last, y, x, 0] = b
-                comp[last, y, x, 1] = gr
-                comp[last, y, x, 2] = r
-                comp[last, y, x, 3] = var_init
-                weight[y, x, last] = w_init
+                o = 4 * (k_n - 1)
+                dst[y, x, o] = b
+                dst[y, x, o + 1] = gr
+                dst[y, x, o + 2] = r
+                dst[y, x, o + 3] = var_init
+                dst[y, x, nw + k_n - 1] = w_init
                 total = np.float32(0.0)
                 for k in range(k_n):
-                    total += weight[y, x, k]
+                    total += dst[y, x, nw + k]
                 for k in range(k_n):
-                    weight[y, x, k] /= total
+                    dst[y, x, nw + k] /= total
             # stable insertion sort by weight, heaviest first (K <= 4)
             for i in range(1, k_n):
                 j = i
-                while j > 0 and weight[y, x, j - 1] < weight[y, x, j]:
-                    t = weight[y, x, j - 1]
-                    weight[y, x, j - 1] = weight[y, x, j]
-                    weight[y, x, j] = t
-                    for c in range(4):
-                        t = comp[j - 1, y, x, c]
-                        comp[j - 1, y, x, c] = comp[j, y, x, c]
-                        comp[j, y, x, c] = t
+                while j > 0 and dst[y, x, nw + j - 1] < dst[y, x, nw + j]:
+                    t = dst[y, x, nw + j - 1]
+                    dst[y, x, nw + j - 1] = dst[y, x, nw + j]
+                    dst[y, x, nw + j] = t
+                    for c in range(4 * (j - 1), 4 * j):
+                        t = dst[y, x, c]
+                        dst[y, x, c] = dst[y, x, c + 4]
+                        dst[y, x, c + 4] = t
                     j -= 1
     return n_fg
 
@@ -266,6 +523,17 @@ def warm_up() -> None:
     model.update(img, None)
     model.update(img, np.array([[1.0, 0.0, 2.3], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]))
     model.update(img, np.eye(3), hold=True)
+
+
+def _aligned_zeros(shape: tuple[int, ...], align_bytes: int = 64) -> np.ndarray:
+    """C-contiguous float32 zeros whose first element sits on an `align_bytes` boundary.
+
+    With K = 3 a pixel's mixture is 16 floats = 64 bytes: aligned, it is exactly one cache line.
+    """
+    n_bytes = int(np.prod(shape)) * 4
+    raw = np.zeros(n_bytes + align_bytes, np.uint8)
+    skip = (-raw.ctypes.data) % align_bytes
+    return raw[skip:skip + n_bytes].view(np.float32).reshape(shape)
 
 
 class BackgroundModel:
@@ -284,10 +552,10 @@ class BackgroundModel:
         self.width_px = int(width_px)
         self.config = config
         k, h, w = config.n_components, self.height_px, self.width_px
-        self._comp = np.zeros((k, h, w, 4), np.float32)      # (b, g, r, σ²) per component
-        self._weight = np.zeros((h, w, 4), np.float32)       # w_0..w_{K-1} (interleaved)
-        self._comp_b = np.zeros_like(self._comp)             # warp targets (ping-pong)
-        self._weight_b = np.zeros_like(self._weight)
+        # (H, W, 4K+4): K × (b, g, r, σ²), then w_0..w_{K-1} and padding (see the module doc)
+        self._model = _aligned_zeros((h, w, 4 * k + 4))   # the stored (last trusted) model
+        self._spare = _aligned_zeros((h, w, 4 * k + 4))   # the kernel's output (ping-pong)
+        self._gain_out = np.ones(3, np.float64)
         self._mask = np.zeros((h, w), np.uint8)
         self._bgr = np.empty((h, w, 3), np.uint8)             # grey frames are expanded here
         self._no_gain = np.ones(3, np.float64)
@@ -303,22 +571,25 @@ class BackgroundModel:
     @property
     def means(self) -> np.ndarray:
         """(K, 3, H, W) float32 BGR means (a copy, in grey levels)."""
-        return np.ascontiguousarray(self._comp[..., :3].transpose(0, 3, 1, 2))
+        k = self.config.n_components
+        comp = self._model[..., : 4 * k].reshape(self.height_px, self.width_px, k, 4)
+        return np.ascontiguousarray(comp[..., :3].transpose(2, 3, 0, 1))
 
     @property
     def variances(self) -> np.ndarray:
         """(K, H, W) float32 σ² (a copy)."""
-        return self._comp[..., 3].copy()
+        k = self.config.n_components
+        return np.ascontiguousarray(self._model[..., 3 : 4 * k : 4].transpose(2, 0, 1))
 
     @property
     def weights(self) -> np.ndarray:
         """(K, H, W) float32 weights, sorted heaviest first (a copy)."""
         k = self.config.n_components
-        return np.ascontiguousarray(self._weight[..., :k].transpose(2, 0, 1))
+        return np.ascontiguousarray(self._model[..., 4 * k : 5 * k].transpose(2, 0, 1))
 
     def background_image(self) -> np.ndarray:
         """BGR uint8 image of each pixel's dominant mean (for display and tests)."""
-        return np.clip(self._comp[0, ..., :3], 0, 255).astype(np.uint8)
+        return np.clip(self._model[..., :3], 0, 255).astype(np.uint8)
 
     def reset(self) -> None:
         """Forget everything; the next update initialises from its frame."""
@@ -345,24 +616,25 @@ class BackgroundModel:
             h = self._held @ h  # model is still in the last trusted frame's coordinates
         g, offset = self._snap(h)
         g = np.ascontiguousarray(g / g[2, 2])
-        self._warp_into(self._comp_b, self._weight_b, g, img)
+        # an affine map (the similarity mode, and any product of affine maps) skips the division
+        projective = bool(g[2, 0] != 0.0 or g[2, 1] != 0.0)
+        lin0, lin_rest = self._interpolations(g)
         cfg = self.config
         learn = not hold
-        gain = self._gain(img, self._comp_b) if learn and cfg.compensate_gain else None
-        _mixture_step(
-            self._comp_b, self._weight_b, img, self._mask,
-            self._no_gain if gain is None else gain, gain is not None, learn,
+        gain = self._gain(img, g, projective, lin0) if learn and cfg.compensate_gain else None
+        _fused_step(
+            self._model, self._spare, img, self._mask, g, projective, lin0, lin_rest,
+            cfg.n_components, self._no_gain if gain is None else gain, gain is not None, learn,
             float(cfg.learning_rate), float(cfg.match_sigma) ** 2, float(cfg.background_ratio),
             float(cfg.min_variance), float(cfg.max_variance), float(cfg.initial_variance),
             float(cfg.initial_weight),
         )
         if hold:
-            self._held = h
+            self._held = h  # the stored model stays; the spare buffer is scratch
         else:
             self._held = None
             self._offset = offset
-            self._comp, self._comp_b = self._comp_b, self._comp
-            self._weight, self._weight_b = self._weight_b, self._weight
+            self._model, self._spare = self._spare, self._model
         self.frames_seen += 1
         return self._clean(self._mask)
 
@@ -402,127 +674,39 @@ class BackgroundModel:
 
     def _initialise(self, img: np.ndarray) -> None:
         cfg = self.config
-        self._comp[..., :3] = img[None]
-        self._comp[..., 3] = np.float32(cfg.initial_variance)
-        self._weight[:] = 0.0
-        self._weight[..., 0] = 1.0
+        k = cfg.n_components
+        comp = self._model[..., : 4 * k].reshape(self.height_px, self.width_px, k, 4)
+        comp[..., :3] = img[:, :, None, :]
+        comp[..., 3] = np.float32(cfg.initial_variance)
+        self._model[..., 4 * k :] = 0.0
+        self._model[..., 4 * k] = 1.0
         self._held = None
         self._offset = np.zeros(2)
 
-    def _interpolations(self, h: np.ndarray) -> tuple[int, int]:
-        """(dominant component, the rest) OpenCV interpolation flags for the map `h`."""
+    def _interpolations(self, g: np.ndarray) -> tuple[bool, bool]:
+        """(bilinear for component 0 and the weights, bilinear for the rest) for the map `g`."""
         cfg = self.config
         if cfg.interpolation == "nearest":
-            return cv2.INTER_NEAREST, cv2.INTER_NEAREST
+            return False, False
         if cfg.interpolation == "linear":
-            return cv2.INTER_LINEAR, cv2.INTER_LINEAR
+            return True, True
         size = max(self.width_px, self.height_px)
         # Largest departure from a pure translation over the frame, in pixels.
-        dev = np.abs(h[:2, :2] / h[2, 2] - np.eye(2)).sum(axis=1).max() * size
-        dev += np.abs(h[2, :2]).sum() * size**2
-        t = h[:2, 2] / h[2, 2]
+        dev = np.abs(g[:2, :2] / g[2, 2] - np.eye(2)).sum(axis=1).max() * size
+        dev += np.abs(g[2, :2]).sum() * size**2
+        t = g[:2, 2] / g[2, 2]
         pure = dev < 0.05 and np.allclose(t, np.round(t), atol=0.05)
-        return (cv2.INTER_NEAREST if pure else cv2.INTER_LINEAR), cv2.INTER_NEAREST
+        return not pure, False
 
-    def _affine_fit(self, h: np.ndarray) -> tuple[np.ndarray, float]:
-        """Least-squares 2×3 affine of the homography `h` over the frame, and its worst error (px).
-
-        The attitude-mode homography between consecutive frames is projective only through the
-        small tilt change; its departure from the best affine is largest at the corners and the
-        centre, where it is measured.
-        """
-        hn = h / h[2, 2]
-        if hn[2, 0] == 0.0 and hn[2, 1] == 0.0:
-            return hn[:2].copy(), 0.0
-        w, hh = self.width_px - 1, self.height_px - 1
-        pts = np.array([[0, 0], [w, 0], [0, hh], [w, hh], [w / 2, hh / 2]], float)
-        proj = np.c_[pts, np.ones(5)] @ hn.T
-        exact = proj[:, :2] / proj[:, 2:3]
-        design = np.c_[pts, np.ones(5)]
-        sol, *_ = np.linalg.lstsq(design, exact, rcond=None)       # (3, 2)
-        dev = float(np.max(np.hypot(*(design @ sol - exact).T)))
-        return np.ascontiguousarray(sol.T), dev
-
-    def _warp_into(self, comp: np.ndarray, weight: np.ndarray, h: np.ndarray, img: np.ndarray) -> None:
-        """comp/weight(p) = stored(h·p) by OpenCV's vectorised warps (replicated border = the
-        nearest existing model), then the thesis's initialisation of newly exposed pixels.
-
-        warpAffine is used wherever the best affine is within `_AFFINE_TOL_*` of `h`: for the
-        bilinear dominant component 0.02 px (an exact warp), for the nearest-neighbour images 0.3 px
-        (they round to the pixel anyway).  The weights are one 4-channel image resampled like the
-        dominant component (a nearest dominant weight: F1 0.75 vs 0.81 after a held glitch frame,
-        tests/test_background.py).
-        """
-        size = (self.width_px, self.height_px)
-        first, rest = self._interpolations(h)
-        affine, dev = self._affine_fit(h)
-
-        def warp(src, dst, interp):
-            tol = _AFFINE_TOL_LINEAR if interp == cv2.INTER_LINEAR else _AFFINE_TOL_NEAREST
-            if dev <= tol:
-                cv2.warpAffine(src, affine, size, dst=dst, flags=interp | cv2.WARP_INVERSE_MAP,
-                               borderMode=cv2.BORDER_REPLICATE)
-            else:
-                cv2.warpPerspective(src, h, size, dst=dst, flags=interp | cv2.WARP_INVERSE_MAP,
-                                    borderMode=cv2.BORDER_REPLICATE)
-        for k in range(self.config.n_components):
-            warp(self._comp[k], comp[k], first if k == 0 else rest)
-        warp(self._weight, weight, first)
-        strips = np.array(self._exposed_strips(h), np.int64).reshape(-1, 4)
-        if len(strips):
-            _init_exposed(comp, img, h, strips)
-
-    def _exposed_strips(self, h: np.ndarray) -> list[tuple[int, int, int, int]]:
-        """Border strips (y0, y1, x0, x1) of the current frame that hold every newly exposed pixel.
-
-        The previous frame's outline seen in the current frame is the quad inv(h)·corners; the
-        part of the current frame outside it is a thin band along the borders whose depth from
-        each border is bounded by how far that quad's edge comes in (+1 px for rounding).  The
-        previous frame's outline is convex and its edges are nearly axis-aligned between
-        consecutive frames; a large rotation makes the strips wide and the scan falls back to
-        the whole frame, as it should.
-        """
-        w, hh = self.width_px, self.height_px
-        try:
-            inv = np.linalg.inv(h)
-        except np.linalg.LinAlgError:
-            return [(0, hh, 0, w)]
-        corners = np.array([[-0.5, -0.5, 1], [w - 0.5, -0.5, 1], [-0.5, hh - 0.5, 1],
-                            [w - 0.5, hh - 0.5, 1]], float) @ inv.T
-        if np.any(corners[:, 2] <= 0):
-            return [(0, hh, 0, w)]
-        q = corners[:, :2] / corners[:, 2:3]          # TL, TR, BL, BR of the previous frame
-        top = int(np.ceil(max(q[0, 1], q[1, 1]))) + 1
-        bottom = int(np.floor(min(q[2, 1], q[3, 1]))) - 1
-        left = int(np.ceil(max(q[0, 0], q[2, 0]))) + 1
-        right = int(np.floor(min(q[1, 0], q[3, 0]))) - 1
-        top, left = max(top, 0), max(left, 0)
-        bottom, right = min(bottom, hh), min(right, w)
-        if top >= bottom or left >= right:
-            return [(0, hh, 0, w)]
-        strips = []
-        if top > 0:
-            strips.append((0, top, 0, w))
-        if bottom < hh:
-            strips.append((bottom, hh, 0, w))
-        if left > 0:
-            strips.append((top, bottom, 0, left))
-        if right < w:
-            strips.append((top, bottom, right, w))
-        return strips
-
-    def _gain(self, img: np.ndarray, comp: np.ndarray) -> np.ndarray | None:
+    def _gain(self, img: np.ndarray, g: np.ndarray, projective: bool, lin0: bool) -> np.ndarray | None:
         """Per-channel brightness gain of the frame over the warped dominant background, or None."""
-        g = self.config.gain_grid_px
-        xs = img[::g, ::g].reshape(-1, 3).astype(np.float32)
-        dom = comp[0, ::g, ::g, :3].reshape(-1, 3)        # component 0: heaviest (sorted)
-        ok = dom.min(axis=1) > 8.0  # ratios of near-black pixels are noise
-        if ok.sum() < 32:
+        n = _grid_gain(self._model, img, g, projective, lin0, self.config.gain_grid_px,
+                       self._gain_out)
+        if n < 32:
             return None
-        gain = np.median(xs[ok], axis=0) / np.median(dom[ok], axis=0)
-        if np.all(np.abs(gain - 1.0) <= self.config.gain_tolerance):
+        if np.all(np.abs(self._gain_out - 1.0) <= self.config.gain_tolerance):
             return None
-        return np.ascontiguousarray(gain, dtype=np.float64)
+        return self._gain_out
 
     def _clean(self, mask: np.ndarray) -> np.ndarray:
         if self._open_kernel is None:
