@@ -154,3 +154,14 @@ def test_tile_fit_removes_the_keystone_of_a_tilt_error():
     assert thesis.accepted and _residual_px(thesis.prev_from_cur, true, size) > 0.5
     assert ours.accepted and ours.similarity
     assert _residual_px(ours.prev_from_cur, true, size) < 0.3
+
+
+def test_tile_fit_on_a_non_square_frame():
+    # 640x400: the fit's coordinates must be scaled alike on both axes, else a yaw error looks
+    # like a shear the model cannot explain and the fit is refused
+    size = (640, 400)
+    prev, cur, true = _pair(texture(800, 800, seed=9), size=size)
+    tel = true @ _rotation_about_centre(0.006, 1.003, size) @ translation(2.0, -1.0)
+    ref = refine_translation(prev, cur, tel, bound_px=20.0)
+    assert ref.accepted and ref.similarity
+    assert _residual_px(ref.prev_from_cur, true, size) < 0.3

@@ -197,16 +197,20 @@ def _fit_similarity(points: np.ndarray, shifts: np.ndarray, centre: np.ndarray) 
     0.07 px with the keystone).  Four tiles give 8 equations for 6 unknowns: 2 to spare for the
     residual test.
     """
-    u = (points - centre) / centre  # scaled: the columns have comparable size
+    # one scale for both axes: scaling x and y differently would turn the similarity's rotation
+    # into a shear on a non-square frame (measured: ~1 px fit residual on 752×480)
+    scale = float(np.max(centre))
+    u = (points - centre) / scale  # scaled: the columns have comparable size
     n = len(u)
     ones, zeros = np.ones(n), np.zeros(n)
     a = np.zeros((2 * n, 6))
     a[0::2] = np.c_[u[:, 0], -u[:, 1], ones, zeros, -u[:, 0] * u[:, 0], -u[:, 0] * u[:, 1]]
     a[1::2] = np.c_[u[:, 1], u[:, 0], zeros, ones, -u[:, 0] * u[:, 1], -u[:, 1] * u[:, 1]]
-    sol, *_ = np.linalg.lstsq(a, (shifts / centre).reshape(-1), rcond=None)
+    sol, *_ = np.linalg.lstsq(a, (shifts / scale).reshape(-1), rcond=None)
     s, r, tx, ty, g, h = sol
     scaled = np.array([[1.0 + s, -r, tx], [r, 1.0 + s, ty], [g, h, 1.0]])
-    to_scaled = np.array([[1.0 / centre[0], 0.0, -1.0], [0.0, 1.0 / centre[1], -1.0], [0.0, 0.0, 1.0]])
+    to_scaled = np.array([[1.0 / scale, 0.0, -centre[0] / scale],
+                          [0.0, 1.0 / scale, -centre[1] / scale], [0.0, 0.0, 1.0]])
     c = np.linalg.inv(to_scaled) @ scaled @ to_scaled
     c /= c[2, 2]
     q = np.c_[points, np.ones(n)] @ c.T
