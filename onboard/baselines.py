@@ -338,10 +338,16 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
     The telemetry ego-motion is the engine's own (segment-off run, see
     ``segmentation_eval.telemetry_sequence``); then, per frame, `refine_translation` (gradient DFT
     within the GPS bound) and `BackgroundModel.update` (warp + classify + learn, hold on a suspect
-    refinement) are timed exactly as the engine calls them, and `ClassicalWorkflow("orb")` is timed
-    on the same frames in a second pass.  F1 figures are pixel F1 against gt/masks.npz after `warmup` frames.
+    refinement) are timed exactly as the engine calls them, then `segment_mask` (speck removal and
+    object boxes, timed apart: it is the blob stage, not the model), and `ClassicalWorkflow("orb")`
+    is timed on the same frames in a second pass.  Both masks get the same `segment_mask`
+    cleaning before they are scored.  F1 figures are pixel F1 against gt/masks.npz after `warmup`
+    frames, averaged over frames (`f1`) and over all pixels of those frames (`f1_pooled`: a frame
+    with nobody in it and a speck of false alarm scores 0 in the first, next to nothing in the
+    second).
     """
     from onboard.core.background import BackgroundModel
+    from onboard.core.blobs import segment_mask
     from onboard.core.registration import refine_translation
     from onboard.core.similarity import segmentation_scores
     from onboard.segmentation_eval import load_labels, telemetry_sequence
@@ -352,10 +358,11 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
     h_px, w_px = seq.frames[0].shape[:2]
     model = BackgroundModel(h_px, w_px)
     wf = ClassicalWorkflow("orb")
-    bg_ms, ref_ms, tot_ms, orb_ms = [], [], [], []
+    bg_ms, ref_ms, tot_ms, blob_ms, orb_ms = [], [], [], [], []
     f_m2, f_cl = [], []
+    pooled_m2, pooled_cl = np.zeros(3), np.zeros(3)
     # Two passes over the same frames, not interleaved: run between our frames, ORB would evict
-    # the model (20 MB at 512x512) from the caches and charge us its memory traffic.
+    # the model (16 MB at 512x512) from the caches and charge us its memory traffic.
     for k, frame in enumerate(seq.frames):
         ego, hold = seq.prev_from_cur[k], False
         t0 = time.perf_counter()
@@ -365,24 +372,30 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
         t1 = time.perf_counter()
         if k > 0 and ego is None:
             model.reset()
-        mask = model.update(frame, ego, hold=hold)
+        raw = model.update(frame, ego, hold=hold)
         t2 = time.perf_counter()
+        mask, _ = segment_mask(raw)
+        t3 = time.perf_counter()
         if k > 0:
             ref_ms.append((t1 - t0) * 1e3)
             bg_ms.append((t2 - t1) * 1e3)
             tot_ms.append((t2 - t0) * 1e3)
+            blob_ms.append((t3 - t2) * 1e3)
         frame_id = seq.indices[k]
         if frame_id >= warmup and frame_id < labels.shape[0]:
             f_m2.append(segmentation_scores(mask, labels[frame_id]))
+            pooled_m2 += _pixel_counts(mask, labels[frame_id])
     for k, frame in enumerate(seq.frames):
         t2 = time.perf_counter()
         mask_cl = wf.step(frame)
         t3 = time.perf_counter()
         if k > 0:
             orb_ms.append((t3 - t2) * 1e3)
+        mask_cl, _ = segment_mask(mask_cl)
         frame_id = seq.indices[k]
         if frame_id >= warmup and frame_id < labels.shape[0]:
             f_cl.append(segmentation_scores(mask_cl, labels[frame_id]))
+            pooled_cl += _pixel_counts(mask_cl, labels[frame_id])
     total = float(np.median(tot_ms))
     orb = float(np.median(orb_ms))
     m2 = np.mean(f_m2, axis=0) if f_m2 else (float("nan"),) * 3
@@ -394,11 +407,26 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
         "background_p95_ms": float(np.percentile(bg_ms, 95)),
         "refine_median_ms": float(np.median(ref_ms)),
         "total_median_ms": total,
+        "blobs_median_ms": float(np.median(blob_ms)),
         "classical_orb_median_ms": orb,
         "ratio_vs_orb": total / orb,
         "floor_ms": floor_ms(h_px, w_px, model.config.n_components),
         "precision": float(m2[0]), "recall": float(m2[1]), "f1": float(m2[2]),
+        "f1_pooled": _pooled_f1(pooled_m2),
         "classical_precision": float(cl[0]), "classical_recall": float(cl[1]),
         "classical_f1": float(cl[2]),
+        "classical_f1_pooled": _pooled_f1(pooled_cl),
         "scored_frames": len(f_m2),
     }
+
+
+def _pixel_counts(mask: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """(true positives, false positives, false negatives) pixel counts of one frame."""
+    pred, gt = np.asarray(mask) > 0, np.asarray(labels) > 0
+    return np.array([np.count_nonzero(pred & gt), np.count_nonzero(pred & ~gt),
+                     np.count_nonzero(~pred & gt)], float)
+
+
+def _pooled_f1(counts: np.ndarray) -> float:
+    tp, fp, fn = counts
+    return float(2 * tp / (2 * tp + fp + fn)) if tp + fp + fn > 0 else float("nan")

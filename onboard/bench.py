@@ -85,5 +85,7 @@ def run(args) -> int:
               f"refinement {seg['refine_median_ms']:.2f} ms); classical ORB workflow "
               f"{seg['classical_orb_median_ms']:.2f} ms -> {seg['ratio_vs_orb']:.2f} x ORB; "
               f"memory floor {seg['floor_ms']:.2f} ms -> {seg['total_median_ms'] / seg['floor_ms']:.1f} x floor; "
-              f"F1 {seg['f1']:.2f} vs classical {seg['classical_f1']:.2f}")
+              f"then blobs {seg['blobs_median_ms']:.2f} ms; F1 {seg['f1']:.2f} vs classical "
+              f"{seg['classical_f1']:.2f} (pooled over pixels {seg['f1_pooled']:.2f} vs "
+              f"{seg['classical_f1_pooled']:.2f})")
     return 0

@@ -100,7 +100,7 @@ def warm_up_compute(camera: Any, config: Any) -> None:
     import numpy as np
 
     from onboard.core.background import BackgroundConfig, BackgroundModel
-    from onboard.core.blobs import objects_from_mask
+    from onboard.core.blobs import segment_mask
     from onboard.core.registration import refine_translation
     from onboard.core.tracking import TargetTracker, TrackerConfig
     from onboard.core.types import Box
@@ -119,7 +119,7 @@ def warm_up_compute(camera: Any, config: Any) -> None:
     mask = model.update(a, None)
     for img in (b, a):
         mask = model.update(img, eye)
-    objects_from_mask(mask)
+    segment_mask(mask)
     tracker = TargetTracker(camera, config.tracker or TrackerConfig())
     tracker.start(a, Box(w / 2 - 10, h / 2 - 10, 20, 16))
     for img in (b, a):

@@ -9,7 +9,7 @@ import pytest
 
 from onboard.baselines import synthetic_sequence, texture
 from onboard.core.background import BackgroundConfig, BackgroundModel, _bilinear4
-from onboard.core.blobs import objects_from_mask
+from onboard.core.blobs import objects_from_mask, segment_mask
 from onboard.core.similarity import segmentation_scores
 
 WORLD = texture(700, 700, seed=3)
@@ -108,6 +108,19 @@ def test_objects_from_mask_finds_blobs_and_drops_speckle():
     assert len(boxes) == 2
     assert (boxes[0].w_px, boxes[0].h_px) == (30.0, 15.0) or (boxes[0].w_px, boxes[0].h_px) == (15.0, 25.0)
     assert {(b.x_px, b.y_px) for b in boxes} == {(20.0, 10.0), (70.0, 60.0)}
+
+
+def test_segment_mask_drops_specks_from_the_mask_too():
+    mask = np.zeros((100, 120), np.uint8)
+    mask[10:35, 20:35] = 255          # a pedestrian, 375 px
+    mask[10:35, 37:39] = 255          # its arm, 2 px away: joined by the closing, kept
+    mask[60:64, 70:74] = 255          # a 16 px speck
+    mask[90, 5:60] = 255              # a 1 px thin edge
+    clean, boxes = segment_mask(mask, min_area_px=30)
+    assert len(boxes) == 1 and (boxes[0].x_px, boxes[0].w_px) == (20.0, 19.0)
+    assert np.array_equal(clean[:50], mask[:50])      # the kept object, pixel for pixel
+    assert not clean[50:].any()                        # speck and edge gone
+    assert set(np.unique(clean)) <= {0, 255}
 
 
 def test_segmentation_scores_known_values():

@@ -6,6 +6,11 @@ The mixture's mask is speckled by sensor noise and by residual misalignment on s
 closing joins the fragments of one pedestrian (limbs, shadow), connected components label the
 objects, and components smaller than `min_area_px` or thinner than `min_side_px` are dropped.  Boxes
 are axis-aligned in current-frame pixels, top-left corner and size (types.Box).
+
+The dropped components are specks, and they are dropped from the mask as well (`segment_mask`):
+the mask the pipeline reports is the one its objects come from.  A pedestrian is ~190-260 px on
+both rigs; a speck of 5-30 px on a frame with nobody in it otherwise makes the whole frame a false
+alarm (measured transit F1 after the warm-up, 16 flights: min 0.45 -> 0.65, mean 0.83 -> 0.92).
 """
 
 from __future__ import annotations
@@ -16,28 +21,58 @@ import numpy as np
 from .types import Box
 
 
+def segment_mask(
+    mask: np.ndarray,
+    *,
+    min_area_px: int = 30,
+    min_side_px: int = 3,
+    close_px: int = 5,
+    max_objects: int = 64,
+) -> tuple[np.ndarray, tuple[Box, ...]]:
+    """(cleaned mask, boxes) of the foreground `mask` (nonzero = foreground), one labelling pass.
+
+    The cleaned mask (uint8 0/255) keeps the pixels of `mask` that belong to a component (of the
+    closed mask) of at least `min_area_px` pixels and `min_side_px` on each side; the boxes are
+    those components, largest first, at most `max_objects` of them.
+    """
+    raw = np.asarray(mask) > 0
+    m = raw.astype(np.uint8)
+    if close_px > 1:
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (close_px, close_px))
+        m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, kernel)
+    # Grana's block-based labelling: same components and statistics as the default (Spaghetti),
+    # measured 0.37 vs 1.3 ms at 512² single-threaded, where the default's statistics dominate
+    n, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(m, 8, cv2.CV_32S,
+                                                                        cv2.CCL_BBDT)
+    area, width, height = stats[:, cv2.CC_STAT_AREA], stats[:, cv2.CC_STAT_WIDTH], stats[:, cv2.CC_STAT_HEIGHT]
+    keep = (area >= min_area_px) & (np.minimum(width, height) >= min_side_px)
+    keep[0] = False  # the background label
+    kept = np.flatnonzero(keep)
+    clean = np.zeros(raw.shape, np.uint8)
+    if len(kept) <= 16:
+        # a few objects: fill each inside its own box (a full-frame lookup costs ~0.6 ms at 512²)
+        for i in kept:
+            x, y, w, h = (int(v) for v in stats[i, :4])
+            inside = (labels[y : y + h, x : x + w] == i) & raw[y : y + h, x : x + w]
+            clean[y : y + h, x : x + w][inside] = 255
+    else:
+        clean[keep[labels] & raw] = 255
+    order = kept[np.argsort(-area[kept], kind="stable")][:max_objects]
+    boxes = tuple(Box(*(float(v) for v in stats[i, :4])) for i in order)
+    return clean, boxes
+
+
 def objects_from_mask(
     mask: np.ndarray,
     *,
-    min_area_px: int = 40,
+    min_area_px: int = 30,
     min_side_px: int = 3,
     close_px: int = 5,
     max_objects: int = 64,
 ) -> tuple[Box, ...]:
     """Boxes of the connected foreground components of `mask` (nonzero = foreground).
 
-    Components are returned largest first, at most `max_objects` of them.
+    Components are returned largest first, at most `max_objects` of them (see `segment_mask`).
     """
-    m = (np.asarray(mask) > 0).astype(np.uint8)
-    if close_px > 1:
-        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (close_px, close_px))
-        m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, kernel)
-    n, _, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
-    found = []
-    for i in range(1, n):
-        x, y, w, h, area = (int(v) for v in stats[i])
-        if area < min_area_px or min(w, h) < min_side_px:
-            continue
-        found.append((area, Box(float(x), float(y), float(w), float(h))))
-    found.sort(key=lambda item: -item[0])
-    return tuple(box for _, box in found[:max_objects])
+    return segment_mask(mask, min_area_px=min_area_px, min_side_px=min_side_px,
+                        close_px=close_px, max_objects=max_objects)[1]

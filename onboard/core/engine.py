@@ -169,12 +169,13 @@ class Engine:
         model = self._background_model()
         if self._bg_image is not None and model_ego is None:
             model.reset()  # a model warped by an unknown motion would flood the mask
-        mask = model.update(image, model_ego, hold=hold)
+        raw_mask = model.update(image, model_ego, hold=hold)
         self._bg_image = image
         self._bg_from_prev = np.eye(3)
-        from .blobs import objects_from_mask
+        from .blobs import segment_mask
 
-        return ego, mask, tuple(objects_from_mask(mask))
+        mask, objects = segment_mask(raw_mask)
+        return ego, mask, objects
 
     def _apply_command(self, frame: Frame, image: np.ndarray, issues: list[str]) -> Box | None:
         """Start/stop the tracker if a command is due at this frame.
