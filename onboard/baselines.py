@@ -349,7 +349,7 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
     from onboard.core.background import BackgroundModel
     from onboard.core.blobs import segment_mask
     from onboard.core.registration import refine_translation
-    from onboard.core.similarity import segmentation_scores
+    from onboard.core.similarity import pixel_counts, pooled_f1, segmentation_scores
     from onboard.segmentation_eval import load_labels, telemetry_sequence
 
     cv2.setNumThreads(1)
@@ -384,7 +384,7 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
         frame_id = seq.indices[k]
         if frame_id >= warmup and frame_id < labels.shape[0]:
             f_m2.append(segmentation_scores(mask, labels[frame_id]))
-            pooled_m2 += _pixel_counts(mask, labels[frame_id])
+            pooled_m2 += pixel_counts(mask, labels[frame_id])
     for k, frame in enumerate(seq.frames):
         t2 = time.perf_counter()
         mask_cl = wf.step(frame)
@@ -395,7 +395,7 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
         frame_id = seq.indices[k]
         if frame_id >= warmup and frame_id < labels.shape[0]:
             f_cl.append(segmentation_scores(mask_cl, labels[frame_id]))
-            pooled_cl += _pixel_counts(mask_cl, labels[frame_id])
+            pooled_cl += pixel_counts(mask_cl, labels[frame_id])
     total = float(np.median(tot_ms))
     orb = float(np.median(orb_ms))
     m2 = np.mean(f_m2, axis=0) if f_m2 else (float("nan"),) * 3
@@ -412,21 +412,10 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
         "ratio_vs_orb": total / orb,
         "floor_ms": floor_ms(h_px, w_px, model.config.n_components),
         "precision": float(m2[0]), "recall": float(m2[1]), "f1": float(m2[2]),
-        "f1_pooled": _pooled_f1(pooled_m2),
+        "f1_pooled": pooled_f1(pooled_m2),
         "classical_precision": float(cl[0]), "classical_recall": float(cl[1]),
         "classical_f1": float(cl[2]),
-        "classical_f1_pooled": _pooled_f1(pooled_cl),
+        "classical_f1_pooled": pooled_f1(pooled_cl),
         "scored_frames": len(f_m2),
     }
 
-
-def _pixel_counts(mask: np.ndarray, labels: np.ndarray) -> np.ndarray:
-    """(true positives, false positives, false negatives) pixel counts of one frame."""
-    pred, gt = np.asarray(mask) > 0, np.asarray(labels) > 0
-    return np.array([np.count_nonzero(pred & gt), np.count_nonzero(pred & ~gt),
-                     np.count_nonzero(~pred & gt)], float)
-
-
-def _pooled_f1(counts: np.ndarray) -> float:
-    tp, fp, fn = counts
-    return float(2 * tp / (2 * tp + fp + fn)) if tp + fp + fn > 0 else float("nan")

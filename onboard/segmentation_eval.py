@@ -92,25 +92,31 @@ def load_gt_ego(recording: Path) -> dict[int, np.ndarray]:
     return ego
 
 
-def _prf_summary(scores: list[tuple[float, float, float]], frames: int) -> dict:
+def _prf_summary(scores: list[tuple[float, float, float]], counts: np.ndarray, frames: int) -> dict:
+    """Per-frame means of precision/recall/F1, and the F1 of the pixels pooled over the frames."""
     if not scores:
-        return {"precision": None, "recall": None, "f1": None, "frames": 0}
+        return {"precision": None, "recall": None, "f1": None, "f1_pooled": None, "frames": 0}
+    from onboard.core.similarity import pooled_f1
+
     p, r, f = (float(v) for v in np.mean(scores, axis=0))
-    return {"precision": p, "recall": r, "f1": f, "frames": frames}
+    return {"precision": p, "recall": r, "f1": f, "f1_pooled": pooled_f1(counts), "frames": frames}
 
 
 def segmentation_figures(recording: Path, masks_dir: Path, *, warmup: int = 30) -> dict:
     """Pixel precision/recall/F1 of ``DIR/{k:06d}.png`` masks against gt/masks.npz after `warmup`.
 
-    A frame after the warm-up without a mask file counts as missing (reported, not scored).
+    Precision, recall and `f1` are means over frames (`similarity.segmentation_scores`'s
+    conventions for empty frames); `f1_pooled` is the F1 of all scored pixels together
+    (`similarity.pooled_f1`).  A frame after the warm-up without a mask file counts as missing
+    (reported, not scored).
     """
-    from onboard.core.similarity import segmentation_scores
+    from onboard.core.similarity import pixel_counts, segmentation_scores
 
     labels = load_labels(Path(recording))
     masks_dir = Path(masks_dir)
     if not masks_dir.is_dir():
         raise UserError(f"masks folder {masks_dir} does not exist")
-    scores, missing = [], 0
+    scores, missing, counts = [], 0, np.zeros(3)
     for k in range(warmup, labels.shape[0]):
         path = masks_dir / f"{k:06d}.png"
         mask = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) if path.is_file() else None
@@ -121,7 +127,8 @@ def segmentation_figures(recording: Path, masks_dir: Path, *, warmup: int = 30) 
             raise UserError(f"{path} is {mask.shape[1]}x{mask.shape[0]}, labels are "
                             f"{labels.shape[2]}x{labels.shape[1]}")
         scores.append(segmentation_scores(mask, labels[k]))
-    out = _prf_summary(scores, len(scores))
+        counts += pixel_counts(mask, labels[k])
+    out = _prf_summary(scores, counts, len(scores))
     out.update({"warmup": warmup, "missing_masks": missing})
     return out
 

@@ -10,7 +10,7 @@ import pytest
 from onboard.baselines import synthetic_sequence, texture
 from onboard.core.background import BackgroundConfig, BackgroundModel, _bilinear4
 from onboard.core.blobs import objects_from_mask, segment_mask
-from onboard.core.similarity import segmentation_scores
+from onboard.core.similarity import pixel_counts, pooled_f1, segmentation_scores
 
 WORLD = texture(700, 700, seed=3)
 
@@ -131,6 +131,20 @@ def test_segmentation_scores_known_values():
     p, r, f = segmentation_scores(pred, gt)
     assert (p, r) == pytest.approx((0.4, 0.4))
     assert f == pytest.approx(0.4)
+
+
+def test_pooled_f1_weighs_frames_by_their_pixels():
+    gt = np.zeros((10, 10), np.uint8)
+    gt[:, :5] = 1
+    pred = np.zeros((10, 10), np.uint8)
+    pred[:, 3:8] = 255
+    speck = np.zeros((10, 10), np.uint8)
+    speck[0, 0] = 255
+    counts = pixel_counts(pred, gt) + pixel_counts(speck, np.zeros_like(gt))
+    assert tuple(counts) == (20.0, 31.0, 30.0)
+    assert pooled_f1(counts) == pytest.approx(40 / 101)
+    # the per-frame mean would score the speck frame 0 and halve the figure
+    assert segmentation_scores(speck, np.zeros_like(gt))[2] == 0.0
 
 
 def test_config_rejects_bad_values():

@@ -89,3 +89,29 @@ def test_real_frames_without_telemetry_run(tmp_path):
     assert figs["ego"] == "identity" and figs["pairs"] >= 8
     assert figs["mssim_after"] >= figs["mssim_before"] - 0.01, figs
     assert 0.0 <= figs["foreground_fraction"] <= 1.0
+
+
+def test_transit_f1_after_warmup(tmp_path):
+    # the `onboard bench` transit (512x512 at 8 fps, seed 8): the hardest of the 16 transit
+    # flights measured (walkers dressed like the ground, others entering through the exposed strip)
+    rec = tmp_path / "transit"
+    generate(rec, SimConfig(scenario="transit", rig="512x512", seconds=6.0, seed=8))
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    replay_recording(rec, ReplayOptions(engine=EngineConfig()), on_result=lambda r: write_mask(masks, r))
+    figs = segmentation_figures(rec, masks, warmup=30)
+    assert figs["frames"] >= 15 and figs["missing_masks"] == 0
+    assert figs["f1"] >= 0.6, figs
+
+
+def test_poor_texture_segmentation_beats_the_classical_workflow(tmp_path):
+    from onboard.segmentation_eval import texture_figures
+
+    figs = texture_figures(_need(IMAGERY / "odm-seneca-IMG_0474.jpg"), tmp_path, seconds=6.0,
+                           pairs=2, segmentation=True)
+    seg = figs["segmentation"]
+    # pooled over pixels (CDnet's overall F1): the classical workflow floods a few frames
+    assert seg["f1_pooled"] >= 0.6 and seg["f1_pooled"] >= 1.5 * seg["classical_f1_pooled"], seg
+    # per-frame mean: it also counts the frames with nobody in view, which an empty mask gets
+    # right, so the classical workflow scores far higher there (measured 0.88 vs 0.71)
+    assert seg["f1"] >= 0.6 and seg["f1"] > seg["classical_f1"], seg

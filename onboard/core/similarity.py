@@ -71,3 +71,24 @@ def segmentation_scores(pred_mask: np.ndarray, gt_labels: np.ndarray) -> tuple[f
     recall = tp / n_gt if n_gt else 1.0
     f1 = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
     return precision, recall, f1
+
+
+def pixel_counts(pred_mask: np.ndarray, gt_labels: np.ndarray) -> np.ndarray:
+    """(true positive, false positive, false negative) pixel counts of one frame, as floats."""
+    pred = np.asarray(pred_mask) > 0
+    gt = np.asarray(gt_labels) > 0
+    if pred.shape != gt.shape:
+        raise ValueError(f"mask {pred.shape} and labels {gt.shape} differ in shape")
+    return np.array([np.count_nonzero(pred & gt), np.count_nonzero(pred & ~gt),
+                     np.count_nonzero(~pred & gt)], float)
+
+
+def pooled_f1(counts: np.ndarray) -> float:
+    """F1 of (TP, FP, FN) counts summed over a sequence (CDnet's "overall" F-measure).
+
+    Unlike the mean of per-frame F1, a frame with nobody in it weighs by its pixels: a speck of
+    false alarm there costs a few pixels, not a whole frame (and an empty prediction there does
+    not earn a perfect frame).  NaN when there is nothing to score.
+    """
+    tp, fp, fn = (float(v) for v in counts)
+    return 2 * tp / (2 * tp + fp + fn) if tp + fp + fn > 0 else float("nan")
