@@ -158,13 +158,19 @@ def _taps(sx, sy, ww, hh):
     weights, and the nearest of them (round half up).  The position is clamped to the grid first,
     which is OpenCV's replicated border: an outside pixel gets the nearest existing model (thesis
     Sec. 4.3.2).  A non-finite position (degenerate map) clamps to the origin.
+
+    x0 is clamped to ww - 2 (y0 to hh - 2), so x1 = x0 + 1 always (for ww >= 2) and the kernel
+    derives all four taps from one offset: on the last column the fraction is then 1 instead of
+    0 with x1 = x0, which gives the same blend bit for bit (the zero-weight taps add exact zeros;
+    the model is finite).
     """
     cx = sx if sx > 0.0 else 0.0
     cy = sy if sy > 0.0 else 0.0
     cx = min(cx, ww - 1.0)
     cy = min(cy, hh - 1.0)
-    x0 = int(np.floor(cx))
-    y0 = int(np.floor(cy))
+    # cx, cy >= 0: truncation is the floor
+    x0 = min(int(cx), max(ww - 2, 0))
+    y0 = min(int(cy), max(hh - 2, 0))
     fx = cx - x0
     fy = cy - y0
     x1 = min(x0 + 1, ww - 1)
@@ -345,12 +351,13 @@ def _fused_step(src, dst, img, mask, g, projective, lin0, lin_rest, k_n, gain, u
     hi_y = hh - 0.5
     gt = (g[0, 0], g[0, 1], g[0, 2], g[1, 0], g[1, 1], g[1, 2], g[2, 0], g[2, 1], g[2, 2])
     u = np.empty(4, np.float32)
-    # per-row taps (see below): flat offsets p00, p01, p10, p11, nearest; weights a00..a11
-    t_00 = np.empty(ww, np.int64)
-    t_01 = np.empty(ww, np.int64)
-    t_10 = np.empty(ww, np.int64)
-    t_11 = np.empty(ww, np.int64)
-    t_nn = np.empty(ww, np.int64)
+    # per-row taps (see below): flat offset of the top-left bilinear tap and of the nearest one
+    # (int32: LLVM's vector int64 multiply is slow), the bilinear weights, newly exposed or not.
+    # The other three taps are p00 + dx, + dy, + dx + dy (_taps keeps x1 = x0 + 1).
+    dx = n_ch if ww > 1 else 0
+    dy = ww * n_ch if hh > 1 else 0
+    t_00 = np.empty(ww, np.int32)
+    t_nn = np.empty(ww, np.int32)
     t_a00 = np.empty(ww, np.float32)
     t_a01 = np.empty(ww, np.float32)
     t_a10 = np.empty(ww, np.float32)
@@ -364,9 +371,6 @@ def _fused_step(src, dst, img, mask, g, projective, lin0, lin_rest, k_n, gain, u
             sx, sy = _source_px(gt, x, y, projective)
             ix, iy, x0, y0, x1, y1, a00, a01, a10, a11 = _taps(sx, sy, ww, hh)
             t_00[x] = (y0 * ww + x0) * n_ch
-            t_01[x] = (y0 * ww + x1) * n_ch
-            t_10[x] = (y1 * ww + x0) * n_ch
-            t_11[x] = (y1 * ww + x1) * n_ch
             t_nn[x] = (iy * ww + ix) * n_ch
             t_a00[x] = a00
             t_a01[x] = a01
@@ -374,11 +378,11 @@ def _fused_step(src, dst, img, mask, g, projective, lin0, lin_rest, k_n, gain, u
             t_a11[x] = a11
             t_new[x] = not (sx >= -0.5 and sx < hi_x and sy >= -0.5 and sy < hi_y)
         for x in range(ww):
-            p00 = t_00[x]
-            p01 = t_01[x]
-            p10 = t_10[x]
-            p11 = t_11[x]
-            pn = t_nn[x]
+            p00 = np.int64(t_00[x])
+            p01 = p00 + dx
+            p10 = p00 + dy
+            p11 = p10 + dx
+            pn = np.int64(t_nn[x])
             a00 = t_a00[x]
             a01 = t_a01[x]
             a10 = t_a10[x]
