@@ -327,7 +327,7 @@ def _grid_gain(src, img, g, projective, lin0, step, gain):
 
 
 @numba.njit(**_JIT)
-def _fused_step(src, dst, img, mask, g, projective, lin0, lin_rest, k_n, gain, use_gain, learn,
+def _fused_step(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain, use_gain, learn,
                 alpha, lam2, ratio_t, var_min, var_max, var_init, w_init):
     """One frame: warp `src` by `g`, initialise exposed pixels, classify `img`, learn into `dst`.
 
@@ -338,6 +338,10 @@ def _fused_step(src, dst, img, mask, g, projective, lin0, lin_rest, k_n, gain, u
     classifies only (dst then holds the warped, gain-corrected model).  -> foreground count.
     """
     hh, ww, n_ch = dst.shape
+    # K arrives as the length of the tuple `k_tag` (K zeros): a tuple's length is part of its
+    # type, so numba compiles one kernel per K with K a constant, and LLVM unrolls the loops over
+    # the components and drops the `k_n > 1` tests of the common case.
+    k_n = len(k_tag)
     nw = 4 * k_n  # first weight channel
     sf = src.reshape(-1)
     df = dst.reshape(-1)
@@ -520,7 +524,7 @@ def warm_up() -> None:
     """Compile (or load from the cache) the kernels on a tiny model, off the hot path.
 
     The argument types match `BackgroundModel.update`'s calls exactly, so the first real frame
-    pays nothing.
+    pays nothing (for the default K: `_fused_step` is compiled once per K, see `k_tag`).
     """
     model = BackgroundModel(8, 8)
     img = np.zeros((8, 8, 3), np.uint8)
@@ -628,7 +632,7 @@ class BackgroundModel:
         gain = self._gain(img, g, projective, lin0) if learn and cfg.compensate_gain else None
         _fused_step(
             self._model, self._spare, img, self._mask, g, projective, lin0, lin_rest,
-            cfg.n_components, self._no_gain if gain is None else gain, gain is not None, learn,
+            (0,) * cfg.n_components, self._no_gain if gain is None else gain, gain is not None, learn,
             float(cfg.learning_rate), float(cfg.match_sigma) ** 2, float(cfg.background_ratio),
             float(cfg.min_variance), float(cfg.max_variance), float(cfg.initial_variance),
             float(cfg.initial_weight),
