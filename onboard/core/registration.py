@@ -76,10 +76,7 @@ def _luma(image: np.ndarray) -> np.ndarray:
 
 
 def _gray(image: np.ndarray) -> np.ndarray:
-    img = np.asarray(image)
-    if img.ndim == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-    return img.astype(np.float32, copy=False)
+    return _luma(image).astype(np.float32, copy=False)
 
 
 def translation(dx_px: float, dy_px: float) -> np.ndarray:
