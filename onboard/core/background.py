@@ -326,8 +326,8 @@ def _grid_gain(src, img, g, projective, lin0, step, gain):
     return n
 
 
-@numba.njit(**_JIT)
-def _fused_step(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain, use_gain, learn,
+@numba.njit(inline="always", **_JIT)
+def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain, use_gain, learn,
                 alpha, lam2, ratio_t, var_min, var_max, var_init, w_init):
     """One frame: warp `src` by `g`, initialise exposed pixels, classify `img`, learn into `dst`.
 
@@ -520,17 +520,56 @@ def _fused_step(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
     return n_fg
 
 
+
+# `_fused_body` is compiled once per combination of its mode flags, each a constant there: with the
+# flags as runtime values LLVM keeps them on the stack and tests them per pixel, and the loop's
+# register allocation suffers (measured on a 512x512 yawing sequence: kernel 3.55 -> 3.14 ms with
+# lin0, lin_rest, use_gain and learn constant; any one of them alone gains at most 0.2 ms, making
+# `projective` constant too made it slower).  The flags are closure constants of `_specialise`.
+def _specialise(lin0: bool, lin_rest: bool, use_gain: bool, learn: bool):
+    @numba.njit(**_JIT)
+    def step(src, dst, img, mask, g, projective, k_tag, gain, alpha, lam2, ratio_t, var_min,
+             var_max, var_init, w_init):
+        return _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
+                           use_gain, learn, alpha, lam2, ratio_t, var_min, var_max, var_init,
+                           w_init)
+
+    return step
+
+
+_FUSED = {
+    (lin0, lin_rest, use_gain, learn): _specialise(lin0, lin_rest, use_gain, learn)
+    for lin0 in (False, True) for lin_rest in (False, True)
+    for use_gain in (False, True) for learn in (False, True)
+}
+
+
+def _fused_step(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain, use_gain, learn,
+                alpha, lam2, ratio_t, var_min, var_max, var_init, w_init):
+    """`_fused_body` through its specialisation for the mode flags (same arguments)."""
+    return _FUSED[bool(lin0), bool(lin_rest), bool(use_gain), bool(learn)](
+        src, dst, img, mask, g, projective, k_tag, gain, alpha, lam2, ratio_t, var_min, var_max,
+        var_init, w_init)
+
 def warm_up() -> None:
     """Compile (or load from the cache) the kernels on a tiny model, off the hot path.
 
     The argument types match `BackgroundModel.update`'s calls exactly, so the first real frame
-    pays nothing (for the default K: `_fused_step` is compiled once per K, see `k_tag`).
+    pays nothing: for the default K and every specialisation the default interpolation ("auto")
+    can pick (lin_rest False; "linear" compiles its own on first use).
     """
     model = BackgroundModel(8, 8)
     img = np.zeros((8, 8, 3), np.uint8)
     model.update(img, None)
     model.update(img, np.array([[1.0, 0.0, 2.3], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]))
     model.update(img, np.eye(3), hold=True)
+    k_tag = (0,) * model.config.n_components
+    for lin0 in (False, True):
+        for use_gain in (False, True):
+            for learn in (False, True):
+                _fused_step(model._model.copy(), model._spare, img, model._mask, np.eye(3), False,
+                            lin0, False, k_tag, model._no_gain, use_gain, learn, 0.03, 6.25, 0.5,
+                            16.0, 1600.0, 225.0, 0.05)
 
 
 def _aligned_zeros(shape: tuple[int, ...], align_bytes: int = 64) -> np.ndarray:
