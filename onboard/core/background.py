@@ -44,8 +44,11 @@ allocation, no intermediate warped copy), plus the mask byte.  The model is pixe
 floats, one 64-byte cache line per pixel (the buffers are 64-byte aligned) — so the gather touches
 no other memory; a separate image per parameter (what OpenCV's warps want) made the old path read
 and write the model ~4 times per frame.  Per row the kernel first computes every pixel's source
-taps (a loop LLVM vectorises), then gathers and updates; a pixel's channels move as 16-byte
-vectors (`_bilinear4`, `_load4`, `_store4`, `_copy4`: numba would not vectorise them itself).
+taps (a loop LLVM vectorises; one int32 offset per pixel for the four bilinear taps, plus the
+nearest one), then gathers and updates; a pixel's channels move as 16-byte vectors (`_bilinear4`,
+`_load4`, `_store4`, `_copy4`: numba would not vectorise them itself).  The kernel is compiled once
+per K and per combination of its mode flags (interpolations, gain, learn), each a constant there
+(`_specialise`): as runtime flags they cost ~12 % of the pass.
 
 The gain is measured before the pass on the sparse grid only, gathering the dominant mean at the
 grid's source positions exactly as the kernel will (`_grid_gain`, exact medians by selection); the
