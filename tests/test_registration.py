@@ -165,3 +165,19 @@ def test_tile_fit_on_a_non_square_frame():
     ref = refine_translation(prev, cur, tel, bound_px=20.0)
     assert ref.accepted and ref.similarity
     assert _residual_px(ref.prev_from_cur, true, size) < 0.3
+
+
+def test_tile_fit_ignores_a_tile_with_a_moving_object():
+    # a bright car crossing the top-right tile: its peak follows the car, 6 px off the ground's
+    size = (448, 448)
+    prev, cur, true = _pair(texture(800, 800, seed=9), size=size)
+    prev, cur = prev.copy(), cur.copy()
+    car = np.zeros((40, 40, 3), np.uint8)
+    car[::8] = 255
+    car[:, ::8] = 255
+    prev[20:60, 360:400] = car
+    cur[20:60, 366:406] = car
+    tel = true @ _rotation_about_centre(0.003, 1.002, size) @ translation(2.0, 1.0)
+    ref = refine_translation(prev, cur, tel, bound_px=20.0)
+    assert ref.accepted and ref.similarity
+    assert _residual_px(ref.prev_from_cur, true, size) < 0.3

@@ -226,7 +226,7 @@ def refine_translation(
     upsample: int = 20,
     min_peak_ratio: float = 3.0,
     fit: Fit = "similarity",
-    tile_px: int = 128,
+    tile_px: int = 96,
     max_rotation_rad: float = 0.02,
     max_tile_residual_px: float = 0.75,
     level: int = 0,
@@ -244,17 +244,20 @@ def refine_translation(
     out; see `_fit_similarity`).  Measured on synthetic 512×512 flights, the translation-only
     refinement leaves ~1 px mean (2.5 px at the corners) of yaw (≈2.5 mrad) and altitude-ratio
     (≈3e-3) error; rotation + scale alone bring it to 0.32 / 0.40 px median (transit / hover),
-    with the keystone 0.07 px.  The fit is kept only when every tile has a clear peak, it explains
-    each tile within `max_tile_residual_px` and the rotation/scale/tilt change is below
-    `max_rotation_rad`; otherwise the translation alone is used.  ``fit="translation"`` is the
+    with the keystone 0.07 px at 128-px tiles and 0.06 px at the default 96 (nearer the corners,
+    they see more of the rotation and keystone, for 0.56× the pixels: refinement 3.1 -> 2.3 ms,
+    the same Table 4.3 MSSIM; 64-px tiles lose the peak on NEON's trees).  The fit is kept only
+    when every tile has a clear peak, it explains each tile within `max_tile_residual_px` and the
+    rotation/scale/tilt change is below `max_rotation_rad`; otherwise the translation alone is
+    used.  ``fit="translation"`` is the
     thesis's refinement.
 
     With ``fit="similarity"`` and `level` 0 the tiles are tried first, straight against the
     telemetry: when they agree (the same tests) and the translation they give at the image centre
     is within the bound, that is the result and the central crop is never registered — half the
     cost for the same ego error.  Otherwise the central-crop step runs as described above.
-    `passes` > 1 registers the tiles again against the corrected warp (each pass about 1.4 ms at
-    512×512 on one core): measured 0.07 -> 0.04 px median ego error with 2.
+    `passes` > 1 registers the tiles again against the corrected warp (each pass about 1 ms at
+    512×512 on one core): measured 0.07 -> 0.04 px median ego error with 2 (128-px tiles).
 
     `level`: the central translation step registers both frames area-downsampled by 2**level
     (grey); `crop_px` stays in full-resolution pixels (the same image area at a quarter of the cost
@@ -337,22 +340,39 @@ def refine_translation(
 def _similarity_step(prev_gray, cur_gray, base, width, height, on, upsample, tile_px,
                      min_peak_ratio, max_rotation_rad, max_tile_residual_px
                      ) -> tuple[np.ndarray, float] | None:
-    """Near-identity similarity C (current -> current) so that prev(base·C·u) = cur(u), with the
-    weakest tile's peak ratio; None when the tiles do not agree on one."""
+    """Near-identity similarity + keystone C (current -> current) so that prev(base·C·u) = cur(u),
+    with the weakest used tile's peak ratio; None when the tiles do not agree on one.
+
+    Five tiles: the four corners and the centre.  A walker or a car crossing a tile moves its
+    correlation peak (measured: one corner off by 4 px on an Aukerman transit), and four tiles
+    leave only two equations to spare, too few to tell which one is wrong.  With five, a tile with
+    no clear peak is left out, and when all five do not agree the fit is tried without each one in
+    turn; the best that explains its tiles is kept.  At least four tiles must agree.
+    """
     t = tile_px
     margin = max(4, t // 8)
     origins = [(ox, oy) for oy in (margin, height - margin - t) for ox in (margin, width - margin - t)]
+    origins.append(((width - t) // 2, (height - t) // 2))
     shifts, ratios, flats = _register_crops(prev_gray, cur_gray, base, origins, t, t, on, upsample)
-    if flats.any() or ratios.min() < min_peak_ratio or np.abs(shifts).max() > t / 4:
-        return None
+    good = ~flats & (ratios >= min_peak_ratio) & (np.abs(shifts).max(axis=1) <= t / 4)
     points = np.array([(ox + (t - 1) / 2.0, oy + (t - 1) / 2.0) for ox, oy in origins])
     centre = np.array([(width - 1) / 2.0, (height - 1) / 2.0])
-    c, resid = _fit_similarity(points, shifts, centre)
-    # rotation/scale change, and the keystone as the tilt it stands for (g·centre ≈ δ·centre/f)
-    change = max(np.max(np.abs(c[:2, :2] - np.eye(2))), np.max(np.abs(c[2, :2] * centre)))
-    if np.max(resid) > max_tile_residual_px or change > max_rotation_rad:
-        return None
-    return c, float(ratios.min())
+    used = np.flatnonzero(good)
+    subsets = [used]
+    if len(used) == 5:
+        subsets += [np.delete(used, i) for i in range(5)]
+    best = None
+    for sub in subsets if len(used) >= 4 else []:
+        c, resid = _fit_similarity(points[sub], shifts[sub], centre)
+        # rotation/scale change, and the keystone as the tilt it stands for (g·centre ≈ δ·centre/f)
+        change = max(np.max(np.abs(c[:2, :2] - np.eye(2))), np.max(np.abs(c[2, :2] * centre)))
+        worst = float(np.max(resid))
+        if worst <= max_tile_residual_px and change <= max_rotation_rad:
+            if sub is used:
+                return c, float(ratios[sub].min())  # all the good tiles agree
+            if best is None or worst < best[0]:
+                best = (worst, c, float(ratios[sub].min()))
+    return None if best is None else (best[1], best[2])
 
 
 _WINDOWS: dict[tuple[int, int], np.ndarray] = {}
