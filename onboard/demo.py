@@ -139,7 +139,8 @@ def run(args) -> int:
         raise UserError(str(exc)) from None
     made = ensure_flight(recording, config)
     print(f"{'generated' if made else 'reusing'} {args.seconds:g} s '{args.scenario}' flight -> {recording}")
-    print("flying it live on 127.0.0.1: simulated autopilot + camera -> service -> downlink, MCAP log")
+    print("flying it live on 127.0.0.1: simulated autopilot + camera -> service -> downlink, MCAP log"
+          " (a first run compiles the numba kernels first, ~20 s)")
     live = run_live(recording, out, speed=args.speed, select_after_s=args.select_after)
     results = list(read_flight_mcap(live.mcap_path).results)
     _write_jsonl(out / "results-live.jsonl", results)

@@ -100,6 +100,7 @@ def warm_up_compute(camera: Any, config: Any) -> None:
     import numpy as np
 
     from onboard.core.background import BackgroundConfig, BackgroundModel
+    from onboard.core.background import warm_up as warm_up_background
     from onboard.core.blobs import segment_mask
     from onboard.core.registration import refine_translation
     from onboard.core.tracking import TargetTracker, TrackerConfig
@@ -115,6 +116,7 @@ def warm_up_compute(camera: Any, config: Any) -> None:
     eye = np.eye(3)
     for _ in range(2):
         refine_translation(a, b, eye, bound_px=20.0)
+    warm_up_background()  # every kernel specialisation a flight can pick, not only this one's
     model = BackgroundModel(h, w, config.background or BackgroundConfig())
     mask = model.update(a, None)
     for img in (b, a):

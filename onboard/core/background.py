@@ -47,8 +47,9 @@ and write the model ~4 times per frame.  Per row the kernel first computes every
 taps (a loop LLVM vectorises; one int32 offset per pixel for the four bilinear taps, plus the
 nearest one), then gathers and updates; a pixel's channels move as 16-byte vectors (`_bilinear4`,
 `_load4`, `_store4`, `_copy4`: numba would not vectorise them itself).  The kernel is compiled once
-per K and per combination of its mode flags (interpolations, gain, learn), each a constant there
-(`_specialise`): as runtime flags they cost ~12 % of the pass.
+per K; the every-frame mode once more per dominant interpolation with its flags as constants
+(`_specialise`: as runtime flags they cost ~12 % of the pass), the rare modes (a brightness step,
+a held frame) share one generic compilation.
 
 The gain is measured before the pass on the sparse grid only, gathering the dominant mean at the
 grid's source positions exactly as the kernel will (`_grid_gain`, exact medians by selection); the
@@ -524,11 +525,15 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
 
 
 
-# `_fused_body` is compiled once per combination of its mode flags, each a constant there: with the
-# flags as runtime values LLVM keeps them on the stack and tests them per pixel, and the loop's
-# register allocation suffers (measured on a 512x512 yawing sequence: kernel 3.55 -> 3.14 ms with
-# lin0, lin_rest, use_gain and learn constant; any one of them alone gains at most 0.2 ms, making
-# `projective` constant too made it slower).  The flags are closure constants of `_specialise`.
+# The every-frame mode (auto interpolation: lin_rest False; no brightness step: use_gain False;
+# learning: learn True) is compiled once per value of lin0 with the flags as constants: as runtime
+# values LLVM keeps them on the stack and tests them per pixel, and the loop's register allocation
+# suffers (measured on a 512x512 yawing sequence: kernel 3.55 -> 3.14 ms with lin0, lin_rest,
+# use_gain and learn constant; any one of them alone gains at most 0.2 ms, making `projective`
+# constant too made it slower).  The rare frames (a brightness step, a held frame, the "linear"
+# mode) take one generic compilation with runtime flags, ~12 % slower: compiling all eight
+# combinations would cost ~25 s on a first run (a fresh install, an empty numba cache) for frames
+# that come once a minute.
 def _specialise(lin0: bool, lin_rest: bool, use_gain: bool, learn: bool):
     @numba.njit(**_JIT)
     def step(src, dst, img, mask, g, projective, k_tag, gain, alpha, lam2, ratio_t, var_min,
@@ -540,26 +545,32 @@ def _specialise(lin0: bool, lin_rest: bool, use_gain: bool, learn: bool):
     return step
 
 
-_FUSED = {
-    (lin0, lin_rest, use_gain, learn): _specialise(lin0, lin_rest, use_gain, learn)
-    for lin0 in (False, True) for lin_rest in (False, True)
-    for use_gain in (False, True) for learn in (False, True)
-}
+_EVERY_FRAME = {lin0: _specialise(lin0, False, False, True) for lin0 in (False, True)}
+
+
+@numba.njit(**_JIT)
+def _fused_generic(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain, use_gain,
+                   learn, alpha, lam2, ratio_t, var_min, var_max, var_init, w_init):
+    return _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain, use_gain,
+                       learn, alpha, lam2, ratio_t, var_min, var_max, var_init, w_init)
 
 
 def _fused_step(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain, use_gain, learn,
                 alpha, lam2, ratio_t, var_min, var_max, var_init, w_init):
-    """`_fused_body` through its specialisation for the mode flags (same arguments)."""
-    return _FUSED[bool(lin0), bool(lin_rest), bool(use_gain), bool(learn)](
-        src, dst, img, mask, g, projective, k_tag, gain, alpha, lam2, ratio_t, var_min, var_max,
-        var_init, w_init)
+    """`_fused_body` through its every-frame specialisation, or the generic one (same arguments)."""
+    if learn and not use_gain and not lin_rest:
+        return _EVERY_FRAME[bool(lin0)](src, dst, img, mask, g, projective, k_tag, gain, alpha,
+                                        lam2, ratio_t, var_min, var_max, var_init, w_init)
+    return _fused_generic(src, dst, img, mask, g, projective, bool(lin0), bool(lin_rest), k_tag,
+                          gain, bool(use_gain), bool(learn), alpha, lam2, ratio_t, var_min,
+                          var_max, var_init, w_init)
+
 
 def warm_up() -> None:
     """Compile (or load from the cache) the kernels on a tiny model, off the hot path.
 
     The argument types match `BackgroundModel.update`'s calls exactly, so the first real frame
-    pays nothing: for the default K and every specialisation the default interpolation ("auto")
-    can pick (lin_rest False; "linear" compiles its own on first use).
+    pays nothing: for the default K, both every-frame specialisations and the generic kernel.
     """
     model = BackgroundModel(8, 8)
     img = np.zeros((8, 8, 3), np.uint8)
@@ -567,12 +578,10 @@ def warm_up() -> None:
     model.update(img, np.array([[1.0, 0.0, 2.3], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]))
     model.update(img, np.eye(3), hold=True)
     k_tag = (0,) * model.config.n_components
-    for lin0 in (False, True):
-        for use_gain in (False, True):
-            for learn in (False, True):
-                _fused_step(model._model.copy(), model._spare, img, model._mask, np.eye(3), False,
-                            lin0, False, k_tag, model._no_gain, use_gain, learn, 0.03, 6.25, 0.5,
-                            16.0, 1600.0, 225.0, 0.05)
+    for lin0, use_gain, learn in ((False, False, True), (True, False, True), (True, True, True)):
+        _fused_step(model._model.copy(), model._spare, img, model._mask, np.eye(3), False,
+                    lin0, False, k_tag, model._no_gain, use_gain, learn, 0.03, 6.25, 0.5,
+                    16.0, 1600.0, 225.0, 0.05)
 
 
 def _aligned_zeros(shape: tuple[int, ...], align_bytes: int = 64) -> np.ndarray:

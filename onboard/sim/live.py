@@ -442,6 +442,12 @@ async def _run_live(folder: Path, out_dir: Path, *, speed: float, select_after_s
         "mavlink": cfg.mavlink.connection, "camera": cfg.camera.source, "sim": str(folder),
         **{k: dict(v) for k, v in sections.items()}})
 
+    # The kernels first (numba compiles them on a first run, ~20 s, then loads them from its cache
+    # in under a second): a real service starts before take-off, and a flight whose clock ran
+    # during the compile would be mostly dropped frames.  The service's own warm-up is then free.
+    from onboard.service import warm_up_compute
+
+    await asyncio.to_thread(warm_up_compute, camera, cfg.engine_config())
     ground = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the ground station's downlink port
     ground.bind(("127.0.0.1", dl_port))
     t_start = time.monotonic()
