@@ -3,18 +3,20 @@
 Theory of operation
 -------------------
 GPS is the weak part of the telemetry: a 2.5 m accurate receiver puts the translation of eq. 4.12 off
-by up to 2.5 m / r_c pixels, while attitude and altitude are good.  So only a translation is refined:
+by up to 2.5 m / r_c pixels, while attitude and altitude are good.  So the thesis refines only a
+translation; we refine it too, plus the small rotation, scale and tilt residual that one attitude
+sample's noise leaves (a few tenths of a pixel at the corners):
 
 1. the previous frame is warped onto the current one with the telemetry `prev_from_cur` — only
-   the regions that are registered are warped, in grey: four `tile_px` tiles near the corners and,
-   when they do not settle it, a central crop (`crop_px`, default 256);
+   the regions that are registered are warped, in grey: five `tile_px` tiles (the four corners and
+   the centre) and, when they do not settle it, a central crop (`crop_px`, default 256);
 2. both sides become gradient-magnitude images (Sobel), which are nearly invariant to brightness
    changes (Table 4.3: DFT on gradients beats DFT on colour under a brightness change), or the
    luminance for ``on="colour"`` (the thesis's comparison);
 3. Guizar-Sicairos DFT registration (upsampled matrix-multiply DFT around the FFT peak; our own
    batched implementation, held equal to `skimage.registration.phase_cross_correlation` by a test)
-   gives each region's residual shift (dx, dy) to 1/`upsample` px; the four tile shifts give a
-   small similarity (the yaw and altitude-ratio residual of eq. 4.12 as well as the translation);
+   gives each region's residual shift (dx, dy) to 1/`upsample` px; the tile shifts give a small
+   similarity plus keystone (the yaw, altitude-ratio and tilt residual as well as the translation);
 4. the shift is accepted only when |dx| and |dy| are within the GPS error bound (2.5 m / r_c,
    computed by the caller) and the correlation peak stands out of the noise; otherwise the telemetry
    alone is kept (thesis: "the translation correction will solely rely on the GPS").
@@ -238,9 +240,9 @@ def refine_translation(
     None registers the whole frame.  `min_peak_ratio`: the phase-correlation peak must exceed this
     many times the RMS of the correlation surface (a flat or non-overlapping pair has no peak).
 
-    ``fit="similarity"`` (default) then registers four `tile_px` tiles near the corners against the
-    translation-refined warp and fits a small rotation + scale + translation + keystone to their
-    four shifts (eq. 4.12's Δφ and r_h refined, and the tilt error the thesis's similarity leaves
+    ``fit="similarity"`` (default) then registers five `tile_px` tiles (corners and centre) against
+    the translation-refined warp and fits a small rotation + scale + translation + keystone to their
+    shifts (eq. 4.12's Δφ and r_h refined, and the tilt error the thesis's similarity leaves
     out; see `_fit_similarity`).  Measured on synthetic 512×512 flights, the translation-only
     refinement leaves ~1 px mean (2.5 px at the corners) of yaw (≈2.5 mrad) and altitude-ratio
     (≈3e-3) error; rotation + scale alone bring it to 0.32 / 0.40 px median (transit / hover),
@@ -275,15 +277,15 @@ def refine_translation(
         raise ValueError(f"passes must be >= 1, got {passes}")
     h_tel = np.asarray(prev_from_cur, dtype=np.float64).reshape(3, 3)
     # Grey once per image: every crop and tile below is cut from these (warping one channel
-    # instead of three, and no per-crop conversion).
+    # instead of three, no per-crop conversion; uint8 stays uint8).
     prev_full, cur_full = _luma(prev_image), _luma(cur_image)
     full_h, full_w = cur_full.shape[:2]
     tiles_fit = fit == "similarity" and min(full_w, full_h) >= 3 * tile_px
     if tiles_fit and level == 0:
-        # Tiles first: the four corner tiles registered against the telemetry measure the
-        # translation as well as the rotation/scale residual, so when they agree the central
-        # crop adds nothing (measured: same ego error) and is skipped.  Any doubt (a weak or
-        # flat tile, a residual over a quarter tile, a fit that does not explain the tiles, a
+        # Tiles first: the five tiles registered against the telemetry measure the translation
+        # as well as the rotation/scale/keystone residual, so when they agree the central crop
+        # adds nothing (measured: same ego error) and is skipped.  Any doubt (fewer than four
+        # tiles with a clear peak within a quarter tile, no fit that explains them, a
         # translation beyond the bound) falls through to the thesis's central-crop step below.
         fast = _similarity_step(prev_full, cur_full, h_tel, full_w, full_h, on, upsample,
                                 tile_px, min_peak_ratio, max_rotation_rad, max_tile_residual_px)
