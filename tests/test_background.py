@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from onboard.baselines import synthetic_sequence, texture
-from onboard.core.background import BackgroundConfig, BackgroundModel, _bilinear4
+from onboard.core.background import BackgroundConfig, BackgroundModel
+from onboard.core.vec4 import bilinear4
 from onboard.core.blobs import objects_from_mask, segment_mask
 from onboard.core.similarity import pixel_counts, pooled_f1, segmentation_scores
 
@@ -236,7 +237,7 @@ def test_fused_update_is_deterministic_and_hold_keeps_model():
 def _blend(flat, offs, w):
     out = np.empty((offs.shape[0], 4), np.float32)
     for j in range(offs.shape[0]):
-        q = _bilinear4(flat, offs[j, 0], offs[j, 1], offs[j, 2], offs[j, 3], w[j, 0], w[j, 1], w[j, 2], w[j, 3])
+        q = bilinear4(flat, offs[j, 0], offs[j, 1], offs[j, 2], offs[j, 3], w[j, 0], w[j, 1], w[j, 2], w[j, 3])
         out[j, 0], out[j, 1], out[j, 2], out[j, 3] = q
     return out
 

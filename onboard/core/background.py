@@ -45,8 +45,8 @@ floats, one 64-byte cache line per pixel (the buffers are 64-byte aligned) — s
 no other memory; a separate image per parameter (what OpenCV's warps want) made the old path read
 and write the model ~4 times per frame.  Per row the kernel first computes every pixel's source
 taps (a loop LLVM vectorises; one int32 offset per pixel for the four bilinear taps, plus the
-nearest one), then gathers and updates; a pixel's channels move as 16-byte vectors (`_bilinear4`,
-`_load4`, `_store4`, `_copy4`: numba would not vectorise them itself).  The kernel is compiled once
+nearest one), then gathers and updates; a pixel's channels move as 16-byte vectors (`vec4`'s
+`bilinear4`, `load4`, `store4`, `copy4`: numba would not vectorise them itself).  The kernel is compiled once
 per K; the every-frame mode once more per dominant interpolation with its flags as constants
 (`_specialise`: as runtime flags they cost ~12 % of the pass), the rare modes (a brightness step,
 a held frame) share one generic compilation.
@@ -75,9 +75,8 @@ from typing import Literal
 import cv2
 import numba
 import numpy as np
-from llvmlite import ir
-from numba import types
-from numba.extending import intrinsic
+
+from .vec4 import bilinear4, copy4, load4, store4
 
 Interpolation = Literal["auto", "nearest", "linear"]
 
@@ -186,94 +185,6 @@ def _taps(sx, sy, ww, hh):
     fy32 = np.float32(fy)
     return (ix, iy, x0, y0, x1, y1, (one - fx32) * (one - fy32), fx32 * (one - fy32),
             (one - fx32) * fy32, fx32 * fy32)
-
-
-# Four-float vector helpers.  numba does not let LLVM vectorise a pixel's channels itself (its SLP
-# pass is off by default, and a store to dst may alias the loads from src as far as LLVM knows);
-# written as scalars, moving the 16 floats of a pixel cost ~2.5x the memory traffic (measured 3.1
-# vs 1.2 ms at 512x512).  These emit one 16-byte load or store per group of 4 channels.  The
-# arithmetic lanes are ordinary IEEE float32 multiplies and adds in the scalar expression's order
-# (no fused multiply-add), so results are bit for bit those of the scalar code.
-_F4 = ir.VectorType(ir.FloatType(), 4)
-_LANES = [ir.Constant(ir.IntType(32), c) for c in range(4)]
-
-
-def _vec_ptr(context, builder, array_type, array, offset):
-    data = context.make_array(array_type)(context, builder, array).data
-    return builder.bitcast(builder.gep(data, [offset]), _F4.as_pointer())
-
-
-@intrinsic
-def _load4(typingctx, flat, i):
-    """flat[i:i + 4] of a float32 array as a 4-tuple (one vector load)."""
-    ret = types.UniTuple(types.float32, 4)
-
-    def codegen(context, builder, signature, args):
-        v = builder.load(_vec_ptr(context, builder, signature.args[0], args[0], args[1]), align=4)
-        out = context.get_constant_undef(ret)
-        for c in range(4):
-            out = builder.insert_value(out, builder.extract_element(v, _LANES[c]), c)
-        return out
-
-    return ret(flat, i), codegen
-
-
-@intrinsic
-def _store4(typingctx, flat, i, q0, q1, q2, q3):
-    """flat[i:i + 4] = (q0, q1, q2, q3) (one vector store), each cast to float32 as an array
-    store would."""
-
-    def codegen(context, builder, signature, args):
-        v = ir.Constant(_F4, ir.Undefined)
-        for c in range(4):
-            q = context.cast(builder, args[2 + c], signature.args[2 + c], types.float32)
-            v = builder.insert_element(v, q, _LANES[c])
-        builder.store(v, _vec_ptr(context, builder, signature.args[0], args[0], args[1]), align=4)
-        return context.get_dummy_value()
-
-    return types.void(flat, i, q0, q1, q2, q3), codegen
-
-
-@intrinsic
-def _copy4(typingctx, dst_flat, di, src_flat, si):
-    """dst_flat[di:di + 4] = src_flat[si:si + 4] (one vector load and store)."""
-
-    def codegen(context, builder, signature, args):
-        v = builder.load(_vec_ptr(context, builder, signature.args[2], args[2], args[3]), align=4)
-        builder.store(v, _vec_ptr(context, builder, signature.args[0], args[0], args[1]), align=4)
-        return context.get_dummy_value()
-
-    return types.void(dst_flat, di, src_flat, si), codegen
-
-
-@intrinsic
-def _bilinear4(typingctx, flat, i00, i01, i10, i11, a00, a01, a10, a11):
-    """Bilinear blend of 4 consecutive float32 of `flat` at the element offsets i00..i11:
-    ((a00·p00 + a01·p01) + a10·p10) + a11·p11 per lane -> UniTuple(float32, 4).
-
-    Bit for bit `a00 * p00 + a01 * p01 + a10 * p10 + a11 * p11` in float32, which `_grid_gain`
-    uses (tests/test_background.py holds the two equal).
-    """
-    ret = types.UniTuple(types.float32, 4)
-
-    def codegen(context, builder, signature, args):
-        undef = ir.Constant(_F4, ir.Undefined)
-        zeros = ir.Constant(ir.VectorType(ir.IntType(32), 4), [0] * 4)
-
-        def tap(offset, weight):
-            w = builder.shuffle_vector(builder.insert_element(undef, weight, _LANES[0]), undef, zeros)
-            ptr = _vec_ptr(context, builder, signature.args[0], args[0], offset)
-            return builder.fmul(w, builder.load(ptr, align=4))
-
-        acc = tap(args[1], args[5])
-        for j in range(1, 4):
-            acc = builder.fadd(acc, tap(args[1 + j], args[5 + j]))
-        out = context.get_constant_undef(ret)
-        for c in range(4):
-            out = builder.insert_value(out, builder.extract_element(acc, _LANES[c]), c)
-        return out
-
-    return ret(flat, i00, i01, i10, i11, a00, a01, a10, a11), codegen
 
 
 @numba.njit(**_JIT)
@@ -400,22 +311,22 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
             # common case below (component 0 explains the pixel) updates them there and stores
             # each value once.  Components 1..K-1 go straight to dst.
             if lin0:
-                m0, m1, m2, v0 = _bilinear4(sf, p00, p01, p10, p11, a00, a01, a10, a11)
-                w0, w1, w2, w3 = _bilinear4(sf, p00 + nw, p01 + nw, p10 + nw, p11 + nw,
+                m0, m1, m2, v0 = bilinear4(sf, p00, p01, p10, p11, a00, a01, a10, a11)
+                w0, w1, w2, w3 = bilinear4(sf, p00 + nw, p01 + nw, p10 + nw, p11 + nw,
                                             a00, a01, a10, a11)
             else:
-                m0, m1, m2, v0 = _load4(sf, pn)
-                w0, w1, w2, w3 = _load4(sf, pn + nw)
+                m0, m1, m2, v0 = load4(sf, pn)
+                w0, w1, w2, w3 = load4(sf, pn + nw)
             for o in range(4, nw, 4):
                 if lin_rest:
-                    q0, q1, q2, q3 = _bilinear4(sf, p00 + o, p01 + o, p10 + o, p11 + o,
+                    q0, q1, q2, q3 = bilinear4(sf, p00 + o, p01 + o, p10 + o, p11 + o,
                                                 a00, a01, a10, a11)
-                    _store4(df, d + o, q0, q1, q2, q3)
+                    store4(df, d + o, q0, q1, q2, q3)
                 else:
-                    _copy4(df, d + o, sf, pn + o)
+                    copy4(df, d + o, sf, pn + o)
                 if use_gain:
-                    q0, q1, q2, q3 = _load4(df, d + o)
-                    _store4(df, d + o, q0 * g0, q1 * g1, q2 * g2, q3)
+                    q0, q1, q2, q3 = load4(df, d + o)
+                    store4(df, d + o, q0 * g0, q1 * g1, q2 * g2, q3)
             b = np.float32(img[y, x, 0])
             gr = np.float32(img[y, x, 1])
             r = np.float32(img[y, x, 2])
@@ -451,11 +362,11 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
                     m1 += rho * d1
                     m2 += rho * d2
                     v0 = v0 + rho * (min(max(u0, var_min), var_max) - v0)
-                _store4(df, d, m0, m1, m2, v0)
-                _store4(df, d + nw, w0, w1, w2, w3)
+                store4(df, d, m0, m1, m2, v0)
+                store4(df, d + nw, w0, w1, w2, w3)
                 continue
-            _store4(df, d, m0, m1, m2, v0)
-            _store4(df, d + nw, w0, w1, w2, w3)
+            store4(df, d, m0, m1, m2, v0)
+            store4(df, d + nw, w0, w1, w2, w3)
             # the full mixture logic, on dst
             if learn:
                 for k in range(k_n):
