@@ -332,7 +332,8 @@ def floor_ms(height_px: int, width_px: int, n_components: int = 3, *, copy_gb_s:
     return 2.0 * n_bytes / (copy_gb_s * 1e9) * 1e3
 
 
-def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int | None = None) -> dict:
+def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int | None = None,
+                         repeats: int = 1) -> dict:
     """Per-frame cost (one core) of Method 2 vs the classical ORB workflow on a recording's frames.
 
     The telemetry ego-motion is the engine's own (segment-off run, see
@@ -340,29 +341,73 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
     within the GPS bound) and `BackgroundModel.update` (warp + classify + learn, hold on a suspect
     refinement) are timed exactly as the engine calls them, then `segment_mask` (speck removal and
     object boxes, timed apart: it is the blob stage, not the model), and `ClassicalWorkflow("orb")`
-    is timed on the same frames in a second pass.  Both masks get the same `segment_mask`
+    is timed on the same frames in a pass of its own.  Both masks get the same `segment_mask`
     cleaning before they are scored.  F1 figures are pixel F1 against gt/masks.npz after `warmup`
     frames, averaged over frames (`f1`) and over all pixels of those frames (`f1_pooled`: a frame
     with nobody in it and a speck of false alarm scores 0 in the first, next to nothing in the
     second).
+
+    `repeats` > 1 runs both passes that many times, alternating, and keeps each figure's lowest
+    median: on a shared or virtualised machine a neighbour's load only ever adds time, and the
+    alternation lets both sides see the same spells of it.  The masks are the same every time.
     """
-    from onboard.core.background import BackgroundModel
-    from onboard.core.blobs import segment_mask
-    from onboard.core.registration import refine_translation
-    from onboard.core.similarity import pixel_counts, pooled_f1, segmentation_scores
+    from onboard.core.background import BackgroundConfig
     from onboard.segmentation_eval import load_labels, telemetry_sequence
 
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
     cv2.setNumThreads(1)
     seq = telemetry_sequence(Path(recording), max_frames=max_frames)
     labels = load_labels(Path(recording))
     h_px, w_px = seq.frames[0].shape[:2]
-    model = BackgroundModel(h_px, w_px)
-    wf = ClassicalWorkflow("orb")
-    bg_ms, ref_ms, tot_ms, blob_ms, orb_ms = [], [], [], [], []
-    f_m2, f_cl = [], []
-    pooled_m2, pooled_cl = np.zeros(3), np.zeros(3)
-    # Two passes over the same frames, not interleaved: run between our frames, ORB would evict
+    runs, classical = [], []
+    # Separate passes, not interleaved frame by frame: run between our frames, ORB would evict
     # the model (16 MB at 512x512) from the caches and charge us its memory traffic.
+    for _ in range(repeats):
+        runs.append(_method2_pass(seq, labels, warmup))
+        classical.append(_classical_pass(seq, labels, warmup))
+    best = {key: min(float(np.median(r[key])) for r in runs) for key in ("bg", "ref", "tot", "blob")}
+    orb = min(float(np.median(c["orb"])) for c in classical)
+    m2, cl = runs[0], classical[0]
+    mean_m2 = np.mean(m2["scores"], axis=0) if m2["scores"] else (float("nan"),) * 3
+    mean_cl = np.mean(cl["scores"], axis=0) if cl["scores"] else (float("nan"),) * 3
+    return {
+        "size": f"{w_px}x{h_px}",
+        "frames": len(m2["tot"]),
+        "repeats": repeats,
+        "background_median_ms": best["bg"],
+        "background_p95_ms": float(np.percentile(m2["bg"], 95)),
+        "refine_median_ms": best["ref"],
+        "total_median_ms": best["tot"],
+        "blobs_median_ms": best["blob"],
+        "classical_orb_median_ms": orb,
+        "ratio_vs_orb": best["tot"] / orb,
+        "floor_ms": floor_ms(h_px, w_px, BackgroundConfig().n_components),
+        "precision": float(mean_m2[0]), "recall": float(mean_m2[1]), "f1": float(mean_m2[2]),
+        "f1_pooled": _pooled(m2["counts"]),
+        "classical_precision": float(mean_cl[0]), "classical_recall": float(mean_cl[1]),
+        "classical_f1": float(mean_cl[2]),
+        "classical_f1_pooled": _pooled(cl["counts"]),
+        "scored_frames": len(m2["scores"]),
+    }
+
+
+def _pooled(counts: np.ndarray) -> float:
+    from onboard.core.similarity import pooled_f1
+
+    return pooled_f1(counts)
+
+
+def _method2_pass(seq, labels: np.ndarray, warmup: int) -> dict:
+    """One timed pass of refinement + background model (+ blobs) over the frames, scored."""
+    from onboard.core.background import BackgroundModel
+    from onboard.core.blobs import segment_mask
+    from onboard.core.registration import refine_translation
+    from onboard.core.similarity import pixel_counts, segmentation_scores
+
+    h_px, w_px = seq.frames[0].shape[:2]
+    model = BackgroundModel(h_px, w_px)
+    out: dict = {"bg": [], "ref": [], "tot": [], "blob": [], "scores": [], "counts": np.zeros(3)}
     for k, frame in enumerate(seq.frames):
         ego, hold = seq.prev_from_cur[k], False
         t0 = time.perf_counter()
@@ -377,45 +422,33 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
         mask, _ = segment_mask(raw)
         t3 = time.perf_counter()
         if k > 0:
-            ref_ms.append((t1 - t0) * 1e3)
-            bg_ms.append((t2 - t1) * 1e3)
-            tot_ms.append((t2 - t0) * 1e3)
-            blob_ms.append((t3 - t2) * 1e3)
+            out["ref"].append((t1 - t0) * 1e3)
+            out["bg"].append((t2 - t1) * 1e3)
+            out["tot"].append((t2 - t0) * 1e3)
+            out["blob"].append((t3 - t2) * 1e3)
         frame_id = seq.indices[k]
-        if frame_id >= warmup and frame_id < labels.shape[0]:
-            f_m2.append(segmentation_scores(mask, labels[frame_id]))
-            pooled_m2 += pixel_counts(mask, labels[frame_id])
-    for k, frame in enumerate(seq.frames):
-        t2 = time.perf_counter()
-        mask_cl = wf.step(frame)
-        t3 = time.perf_counter()
-        if k > 0:
-            orb_ms.append((t3 - t2) * 1e3)
-        mask_cl, _ = segment_mask(mask_cl)
-        frame_id = seq.indices[k]
-        if frame_id >= warmup and frame_id < labels.shape[0]:
-            f_cl.append(segmentation_scores(mask_cl, labels[frame_id]))
-            pooled_cl += pixel_counts(mask_cl, labels[frame_id])
-    total = float(np.median(tot_ms))
-    orb = float(np.median(orb_ms))
-    m2 = np.mean(f_m2, axis=0) if f_m2 else (float("nan"),) * 3
-    cl = np.mean(f_cl, axis=0) if f_cl else (float("nan"),) * 3
-    return {
-        "size": f"{w_px}x{h_px}",
-        "frames": len(tot_ms),
-        "background_median_ms": float(np.median(bg_ms)),
-        "background_p95_ms": float(np.percentile(bg_ms, 95)),
-        "refine_median_ms": float(np.median(ref_ms)),
-        "total_median_ms": total,
-        "blobs_median_ms": float(np.median(blob_ms)),
-        "classical_orb_median_ms": orb,
-        "ratio_vs_orb": total / orb,
-        "floor_ms": floor_ms(h_px, w_px, model.config.n_components),
-        "precision": float(m2[0]), "recall": float(m2[1]), "f1": float(m2[2]),
-        "f1_pooled": pooled_f1(pooled_m2),
-        "classical_precision": float(cl[0]), "classical_recall": float(cl[1]),
-        "classical_f1": float(cl[2]),
-        "classical_f1_pooled": pooled_f1(pooled_cl),
-        "scored_frames": len(f_m2),
-    }
+        if warmup <= frame_id < labels.shape[0]:
+            out["scores"].append(segmentation_scores(mask, labels[frame_id]))
+            out["counts"] += pixel_counts(mask, labels[frame_id])
+    return out
 
+
+def _classical_pass(seq, labels: np.ndarray, warmup: int) -> dict:
+    """One timed pass of the classical ORB workflow over the frames, scored like ours."""
+    from onboard.core.blobs import segment_mask
+    from onboard.core.similarity import pixel_counts, segmentation_scores
+
+    wf = ClassicalWorkflow("orb")
+    out: dict = {"orb": [], "scores": [], "counts": np.zeros(3)}
+    for k, frame in enumerate(seq.frames):
+        t0 = time.perf_counter()
+        mask = wf.step(frame)
+        t1 = time.perf_counter()
+        if k > 0:
+            out["orb"].append((t1 - t0) * 1e3)
+        mask, _ = segment_mask(mask)
+        frame_id = seq.indices[k]
+        if warmup <= frame_id < labels.shape[0]:
+            out["scores"].append(segmentation_scores(mask, labels[frame_id]))
+            out["counts"] += pixel_counts(mask, labels[frame_id])
+    return out

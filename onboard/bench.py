@@ -3,7 +3,9 @@
 Everything is measured on one core (OpenCV and BLAS single-threaded, as the live service runs them)
 over generated synthetic flights, so the figures are comparable between machines as ratios: the
 frame period (the budget) and, for segmentation, the classical workflow (ORB registration +
-full-frame warp + MOG2) run side by side on the same frames, and the memory-traffic floor.
+full-frame warp + MOG2) run side by side on the same frames, and the memory-traffic floor.  The
+segmentation passes alternate with the baseline's `--repeats` times and keep the lowest medians
+(a shared or virtualised machine's neighbours only ever add time).
 """
 
 from __future__ import annotations
@@ -20,6 +22,9 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser("bench", help="per-frame time of sync + ego + tracker (+ segmentation)")
     p.add_argument("--seconds", type=float, default=6.0, help="length of the synthetic flight")
     p.add_argument("--no-segment", action="store_true", help="skip the background-model figures")
+    p.add_argument("--repeats", type=int, default=3,
+                   help="timed passes of the segmentation figures, alternating with the baseline's; "
+                        "the lowest median is kept (default 3)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=run)
 
@@ -54,8 +59,12 @@ def bench_tracking(recording: Path) -> dict:
 
 
 def run(args) -> int:
+    from .errors import UserError
     from .service import single_thread_compute
     from .sim import SimConfig, generate
+
+    if args.repeats < 1:
+        raise UserError(f"--repeats must be at least 1, got {args.repeats}")
 
     single_thread_compute()  # one core: OpenCV and BLAS on this thread, as the live service runs
     report: dict = {}
@@ -69,7 +78,7 @@ def run(args) -> int:
             for rig in ("512x512", "752x480"):
                 seg_rec = Path(tmp) / f"flight-seg-{rig}"
                 generate(seg_rec, SimConfig(scenario="transit", rig=rig, seconds=args.seconds, seed=8))
-                report[f"segmentation_{rig}"] = measure_segmentation(seg_rec)
+                report[f"segmentation_{rig}"] = measure_segmentation(seg_rec, repeats=args.repeats)
     if args.json:
         print(json.dumps(report, indent=2))
         return 0

@@ -38,3 +38,24 @@ def test_classical_workflow_segments_walkers_on_rich_texture():
         if k >= 30:
             scores.append(segmentation_scores(mask, seq.labels[k]))
     assert np.mean(scores, axis=0)[1] > 0.1   # it finds some of them (weak: MOG2 history 20)
+
+
+def test_bench_verb_reports_every_figure_as_a_ratio():
+    import json
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "onboard.cli", "bench", "--seconds", "2",
+                          "--repeats", "1", "--json"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    assert 0 < report["tracking_752x480"]["budget_ratio"]
+    for rig in ("512x512", "752x480"):
+        seg = report[f"segmentation_{rig}"]
+        assert seg["frames"] > 5 and seg["repeats"] == 1
+        assert seg["total_median_ms"] > seg["refine_median_ms"] > 0
+        assert seg["ratio_vs_orb"] == seg["total_median_ms"] / seg["classical_orb_median_ms"]
+        assert seg["floor_ms"] > 0
+    bad = subprocess.run([sys.executable, "-m", "onboard.cli", "bench", "--repeats", "0"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--repeats" in bad.stderr
