@@ -157,14 +157,21 @@ def fault_kill(tmp: Path, sig: int, run_s: float = 4.0) -> FaultRow:
     t0 = time.monotonic()
     k = 0
     started = None
+    first_size = None
     try:
         while time.monotonic() - t0 < 60:
             live.send(live.burst(k))
             k += 1
             time.sleep(0.02)
             logs = list((tmp / "logs").glob("*.mcap"))
+            # the clock starts once frames are being logged (the file grows past its header; the
+            # worker logs a frame just before processing it), not when the file appears: a first
+            # run compiles the kernels before the first frame, and a signal then finds no results
             if logs and started is None:
-                started = time.monotonic()
+                size = logs[0].stat().st_size
+                first_size = size if first_size is None else first_size
+                if size > first_size:
+                    started = time.monotonic()
             if started is not None and time.monotonic() - started >= run_s:
                 break
         proc.send_signal(sig)
