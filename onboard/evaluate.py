@@ -213,10 +213,13 @@ def format_report(report: dict) -> str:
         lines.append("  segmentation             " + "   ".join(
             f"{k} {f(v)}" for k, v in g.items() if isinstance(v, float)))
     if "registration_mssim" in report:
-        lines.append("  registration (mean MSSIM of the warped previous frame)")
-        for k, v in report["registration_mssim"].items():
-            if isinstance(v, (int, float)) and not isinstance(v, bool):
-                lines.append(f"    {k:<28} {f(float(v))}")
+        reg = report["registration_mssim"]
+        lines.append(f"  registration (Table 4.3: mean MSSIM of the warped previous frame, "
+                     f"{reg['pairs']} pairs; telemetry from {reg['telemetry_source']})")
+        for k, v in reg["mean_mssim"].items():
+            failed = reg["failures"].get(k, 0)
+            note = f"   ({failed} failed; {f(reg['mean_mssim_failures_as_identity'][k])} counting them as no motion)" if failed else ""
+            lines.append(f"    {k:<28} {f(v)}{note}")
     if "baseline_tracker" in report:
         b = report["baseline_tracker"]
         lines.append(f"  baseline                 overlap {f(b['overlap'], True)}   "

@@ -115,3 +115,20 @@ def test_poor_texture_segmentation_beats_the_classical_workflow(tmp_path):
     # per-frame mean: it also counts the frames with nobody in view, which an empty mask gets
     # right, so the classical workflow scores far higher there (measured 0.88 vs 0.71)
     assert seg["f1"] >= 0.6 and seg["f1"] > seg["classical_f1"], seg
+
+
+def test_eval_verb_prints_the_registration_table(hover, tmp_path):
+    import subprocess
+    import sys
+
+    results = tmp_path / "r.jsonl"
+    run = [sys.executable, "-m", "onboard.cli"]
+    assert subprocess.run(run + ["replay", str(hover), "--out", str(results)],
+                          capture_output=True, timeout=300).returncode == 0
+    out = subprocess.run(run + ["eval", str(hover), str(results), "--registration"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    rows = {line.split()[0]: line.split()[1] for line in out.stdout.splitlines()[-9:]}
+    assert set(rows) == {"identity", "truth", "telemetry", "tel+dft_colour", "tel+dft_gradient",
+                         "orb", "orb+dft_gradient", "sift", "sift+dft_gradient"}, out.stdout
+    assert float(rows["tel+dft_gradient"]) > float(rows["identity"])
