@@ -10,7 +10,7 @@ import pytest
 from onboard.baselines import synthetic_sequence, texture
 from onboard.core.background import BackgroundConfig, BackgroundModel
 from onboard.core.vec4 import bilinear4
-from onboard.core.blobs import objects_from_mask, segment_mask
+from onboard.core.blobs import segment_mask
 from onboard.core.similarity import pixel_counts, pooled_f1, segmentation_scores
 
 WORLD = texture(700, 700, seed=3)
@@ -100,12 +100,12 @@ def test_newly_exposed_pixels_are_background():
     assert np.mean(mask[:, -8:] > 0) < 0.05
 
 
-def test_objects_from_mask_finds_blobs_and_drops_speckle():
+def test_segment_mask_finds_blobs_and_drops_speckle():
     mask = np.zeros((100, 120), np.uint8)
     mask[10:35, 20:35] = 255
     mask[60:75, 70:100] = 255
     mask[90, 5] = 255
-    boxes = objects_from_mask(mask, min_area_px=30)
+    _, boxes = segment_mask(mask, min_area_px=30)
     assert len(boxes) == 2
     assert (boxes[0].w_px, boxes[0].h_px) == (30.0, 15.0) or (boxes[0].w_px, boxes[0].h_px) == (15.0, 25.0)
     assert {(b.x_px, b.y_px) for b in boxes} == {(20.0, 10.0), (70.0, 60.0)}

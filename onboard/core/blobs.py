@@ -60,19 +60,3 @@ def segment_mask(
     order = kept[np.argsort(-area[kept], kind="stable")][:max_objects]
     boxes = tuple(Box(*(float(v) for v in stats[i, :4])) for i in order)
     return clean, boxes
-
-
-def objects_from_mask(
-    mask: np.ndarray,
-    *,
-    min_area_px: int = 30,
-    min_side_px: int = 3,
-    close_px: int = 5,
-    max_objects: int = 64,
-) -> tuple[Box, ...]:
-    """Boxes of the connected foreground components of `mask` (nonzero = foreground).
-
-    Components are returned largest first, at most `max_objects` of them (see `segment_mask`).
-    """
-    return segment_mask(mask, min_area_px=min_area_px, min_side_px=min_side_px,
-                        close_px=close_px, max_objects=max_objects)[1]
