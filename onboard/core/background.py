@@ -76,13 +76,10 @@ import cv2
 import numba
 import numpy as np
 
+from .geometry import translation
 from .vec4 import bilinear4, copy4, load4, store4
 
 Interpolation = Literal["auto", "nearest", "linear"]
-
-
-def translation_matrix(offset_px: np.ndarray) -> np.ndarray:
-    return np.array([[1.0, 0.0, offset_px[0]], [0.0, 1.0, offset_px[1]], [0.0, 0.0, 1.0]])
 
 
 @dataclass(frozen=True, slots=True)
@@ -626,7 +623,7 @@ class BackgroundModel:
         e_new = np.linalg.solve(a, n - t + e)
         if not np.all(np.abs(e_new) < 2.0):  # degenerate (huge scale change): do not snap
             return h, np.zeros(2)
-        g = translation_matrix(-e) @ h @ translation_matrix(e_new)
+        g = translation(-e[0], -e[1]) @ h @ translation(e_new[0], e_new[1])
         return g, e_new
 
     def _frame(self, image_bgr: np.ndarray) -> np.ndarray:

@@ -146,3 +146,8 @@ def apply_homography(h: np.ndarray, points_px: np.ndarray) -> np.ndarray:
     homog = np.column_stack((pts, np.ones(len(pts))))
     out = homog @ np.asarray(h, dtype=float).T
     return out[:, :2] / out[:, 2:3]
+
+
+def translation(dx_px: float, dy_px: float) -> np.ndarray:
+    """The 3x3 homography that moves a pixel by (dx, dy)."""
+    return np.array([[1.0, 0.0, dx_px], [0.0, 1.0, dy_px], [0.0, 0.0, 1.0]])

@@ -35,6 +35,8 @@ import cv2
 import numpy as np
 from scipy import fft as sp_fft
 
+from .geometry import translation
+
 RegisterOn = Literal["gradient", "colour"]
 Fit = Literal["translation", "similarity"]
 
@@ -79,10 +81,6 @@ def _luma(image: np.ndarray) -> np.ndarray:
 
 def _gray(image: np.ndarray) -> np.ndarray:
     return _luma(image).astype(np.float32, copy=False)
-
-
-def translation(dx_px: float, dy_px: float) -> np.ndarray:
-    return np.array([[1.0, 0.0, dx_px], [0.0, 1.0, dy_px], [0.0, 0.0, 1.0]])
 
 
 def _crop_origin(size_px: int, crop_px: int) -> int:
