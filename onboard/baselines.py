@@ -352,6 +352,7 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
     alternation lets both sides see the same spells of it.  The masks are the same every time.
     """
     from onboard.core.background import BackgroundConfig
+    from onboard.core.similarity import pooled_f1
     from onboard.segmentation_eval import load_labels, telemetry_sequence
 
     if repeats < 1:
@@ -384,18 +385,21 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
         "ratio_vs_orb": best["tot"] / orb,
         "floor_ms": floor_ms(h_px, w_px, BackgroundConfig().n_components),
         "precision": float(mean_m2[0]), "recall": float(mean_m2[1]), "f1": float(mean_m2[2]),
-        "f1_pooled": _pooled(m2["counts"]),
+        "f1_pooled": pooled_f1(m2["counts"]),
         "classical_precision": float(mean_cl[0]), "classical_recall": float(mean_cl[1]),
         "classical_f1": float(mean_cl[2]),
-        "classical_f1_pooled": _pooled(cl["counts"]),
+        "classical_f1_pooled": pooled_f1(cl["counts"]),
         "scored_frames": len(m2["scores"]),
     }
 
 
-def _pooled(counts: np.ndarray) -> float:
-    from onboard.core.similarity import pooled_f1
+def _score(out: dict, mask: np.ndarray, labels: np.ndarray, frame_id: int, warmup: int) -> None:
+    """Add one frame's per-frame scores and pixel counts to a pass's `out` (after the warm-up)."""
+    from onboard.core.similarity import pixel_counts, segmentation_scores
 
-    return pooled_f1(counts)
+    if warmup <= frame_id < labels.shape[0]:
+        out["scores"].append(segmentation_scores(mask, labels[frame_id]))
+        out["counts"] += pixel_counts(mask, labels[frame_id])
 
 
 def _method2_pass(seq, labels: np.ndarray, warmup: int) -> dict:
@@ -403,7 +407,6 @@ def _method2_pass(seq, labels: np.ndarray, warmup: int) -> dict:
     from onboard.core.background import BackgroundModel
     from onboard.core.blobs import segment_mask
     from onboard.core.registration import refine_translation
-    from onboard.core.similarity import pixel_counts, segmentation_scores
 
     h_px, w_px = seq.frames[0].shape[:2]
     model = BackgroundModel(h_px, w_px)
@@ -426,17 +429,13 @@ def _method2_pass(seq, labels: np.ndarray, warmup: int) -> dict:
             out["bg"].append((t2 - t1) * 1e3)
             out["tot"].append((t2 - t0) * 1e3)
             out["blob"].append((t3 - t2) * 1e3)
-        frame_id = seq.indices[k]
-        if warmup <= frame_id < labels.shape[0]:
-            out["scores"].append(segmentation_scores(mask, labels[frame_id]))
-            out["counts"] += pixel_counts(mask, labels[frame_id])
+        _score(out, mask, labels, seq.indices[k], warmup)
     return out
 
 
 def _classical_pass(seq, labels: np.ndarray, warmup: int) -> dict:
     """One timed pass of the classical ORB workflow over the frames, scored like ours."""
     from onboard.core.blobs import segment_mask
-    from onboard.core.similarity import pixel_counts, segmentation_scores
 
     wf = ClassicalWorkflow("orb")
     out: dict = {"orb": [], "scores": [], "counts": np.zeros(3)}
@@ -447,8 +446,5 @@ def _classical_pass(seq, labels: np.ndarray, warmup: int) -> dict:
         if k > 0:
             out["orb"].append((t1 - t0) * 1e3)
         mask, _ = segment_mask(mask)
-        frame_id = seq.indices[k]
-        if warmup <= frame_id < labels.shape[0]:
-            out["scores"].append(segmentation_scores(mask, labels[frame_id]))
-            out["counts"] += pixel_counts(mask, labels[frame_id])
+        _score(out, mask, labels, seq.indices[k], warmup)
     return out
