@@ -251,3 +251,20 @@ def test_vector_bilinear_is_bit_for_bit_the_scalar_expression():
     a = [w[:, j, None] for j in range(4)]
     expected = a[0] * taps[:, 0] + a[1] * taps[:, 1] + a[2] * taps[:, 2] + a[3] * taps[:, 3]
     assert np.array_equal(_blend(flat, offs, w), expected)
+
+
+def test_warm_up_compiles_every_kernel_a_flight_uses():
+    # a kernel compiled on its first real frame stalls the live service for seconds
+    from onboard.core import background as bg
+
+    bg.warm_up()
+    kernels = [bg._EVERY_FRAME[False], bg._EVERY_FRAME[True], bg._fused_generic, bg._grid_gain]
+    before = [len(k.signatures) for k in kernels]
+    assert all(n >= 1 for n in before), before
+    seq = synthetic_sequence(WORLD, n_frames=4, size_px=(96, 80), velocity_px=(1.3, 0.4),
+                             yaw_rate_rad=0.01, n_walkers=1)
+    model = BackgroundModel(80, 96)
+    for k, frame in enumerate(seq.frames):
+        model.update(frame, seq.prev_from_cur[k], hold=(k == 2))
+    model.update((seq.frames[3] * 0.7).astype(np.uint8), seq.prev_from_cur[1])  # brightness step
+    assert [len(k.signatures) for k in kernels] == before

@@ -477,19 +477,17 @@ def _fused_step(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
 def warm_up() -> None:
     """Compile (or load from the cache) the kernels on a tiny model, off the hot path.
 
-    The argument types match `BackgroundModel.update`'s calls exactly, so the first real frame
-    pays nothing: for the default K, both every-frame specialisations and the generic kernel.
+    The updates below take every path `update` can take with the default config — a translation
+    (nearest: `_snap` makes any translation an integer one), a small rotation with a perspective
+    term (bilinear), a held frame (the generic kernel) — with the argument types of a real frame,
+    so the first real frame pays nothing.
     """
     model = BackgroundModel(8, 8)
     img = np.zeros((8, 8, 3), np.uint8)
     model.update(img, None)
-    model.update(img, np.array([[1.0, 0.0, 2.3], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]))
+    model.update(img, translation(2.3, 0.0))
+    model.update(img, np.array([[1.0, -0.01, 0.3], [0.01, 1.0, 0.0], [1e-4, 0.0, 1.0]]))
     model.update(img, np.eye(3), hold=True)
-    k_tag = (0,) * model.config.n_components
-    for lin0, use_gain, learn in ((False, False, True), (True, False, True), (True, True, True)):
-        _fused_step(model._model.copy(), model._spare, img, model._mask, np.eye(3), False,
-                    lin0, False, k_tag, model._no_gain, use_gain, learn, 0.03, 6.25, 0.5,
-                    16.0, 1600.0, 225.0, 0.05)
 
 
 def _aligned_zeros(shape: tuple[int, ...], align_bytes: int = 64) -> np.ndarray:
