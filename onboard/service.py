@@ -116,8 +116,9 @@ def warm_up_compute(camera: Any, config: Any) -> None:
     eye = np.eye(3)
     for _ in range(2):
         refine_translation(a, b, eye, bound_px=20.0)
-    warm_up_background()  # every kernel specialisation a flight can pick, not only this one's
-    model = BackgroundModel(h, w, config.background or BackgroundConfig())
+    background = config.background or BackgroundConfig()
+    warm_up_background(background)  # every kernel path a flight can take, not only this one's
+    model = BackgroundModel(h, w, background)
     mask = model.update(a, None)
     for img in (b, a):
         mask = model.update(img, eye)

@@ -474,15 +474,15 @@ def _fused_step(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
                           var_max, var_init, w_init)
 
 
-def warm_up() -> None:
-    """Compile (or load from the cache) the kernels on a tiny model, off the hot path.
+def warm_up(config: BackgroundConfig = BackgroundConfig()) -> None:
+    """Compile (or load from the cache) the kernels for `config` on a tiny model, off the hot path.
 
-    The updates below take every path `update` can take with the default config — a translation
+    The updates below take every path `update` can take with that config — a translation
     (nearest: `_snap` makes any translation an integer one), a small rotation with a perspective
     term (bilinear), a held frame (the generic kernel) — with the argument types of a real frame,
     so the first real frame pays nothing.
     """
-    model = BackgroundModel(8, 8)
+    model = BackgroundModel(8, 8, config)
     img = np.zeros((8, 8, 3), np.uint8)
     model.update(img, None)
     model.update(img, translation(2.3, 0.0))
