@@ -92,14 +92,14 @@ def load_gt_ego(recording: Path) -> dict[int, np.ndarray]:
     return ego
 
 
-def _prf_summary(scores: list[tuple[float, float, float]], counts: np.ndarray, frames: int) -> dict:
+def _prf_summary(scores: list[tuple[float, float, float]], counts: np.ndarray) -> dict:
     """Per-frame means of precision/recall/F1, and the F1 of the pixels pooled over the frames."""
     if not scores:
         return {"precision": None, "recall": None, "f1": None, "f1_pooled": None, "frames": 0}
     from onboard.core.similarity import pooled_f1
 
     p, r, f = (float(v) for v in np.mean(scores, axis=0))
-    return {"precision": p, "recall": r, "f1": f, "f1_pooled": pooled_f1(counts), "frames": frames}
+    return {"precision": p, "recall": r, "f1": f, "f1_pooled": pooled_f1(counts), "frames": len(scores)}
 
 
 def segmentation_figures(recording: Path, masks_dir: Path, *, warmup: int = 30) -> dict:
@@ -128,7 +128,7 @@ def segmentation_figures(recording: Path, masks_dir: Path, *, warmup: int = 30) 
                             f"{labels.shape[2]}x{labels.shape[1]}")
         scores.append(segmentation_scores(mask, labels[k]))
         counts += pixel_counts(mask, labels[k])
-    out = _prf_summary(scores, counts, len(scores))
+    out = _prf_summary(scores, counts)
     out.update({"warmup": warmup, "missing_masks": missing})
     return out
 
