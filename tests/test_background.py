@@ -9,7 +9,7 @@ import pytest
 
 from onboard.baselines import synthetic_sequence, texture
 from onboard.core.background import BackgroundConfig, BackgroundModel
-from onboard.core.vec4 import bilinear4
+from onboard.core.vec4 import bilinear4h
 from onboard.core.blobs import segment_mask
 from onboard.core.similarity import pixel_counts, pooled_f1, segmentation_scores
 
@@ -168,7 +168,7 @@ def _opencv_warped(model: BackgroundModel, frame: np.ndarray, h: np.ndarray) -> 
     lin0, lin_rest = model._interpolations(g)
     k = model.config.n_components
     hh, ww = model.height_px, model.width_px
-    src = model._model
+    src = model._model.astype(np.float32)  # halves widen exactly; OpenCV warps float32
     out = np.empty_like(src)
     for o in range(0, src.shape[2], 4):
         lin = lin0 if (o == 0 or o >= 4 * k) else lin_rest
@@ -208,8 +208,12 @@ def test_fused_warp_matches_opencv_reference(interpolation, n_components):
         dm = np.abs(model.means - ref.means)
         if interpolation == "nearest":
             assert dm.max() < 1e-3, (k, dm.max())
-        else:  # OpenCV may quantise its bilinear weights; the nearest components must still agree
-            assert np.percentile(dm[0], 99) < 0.5 and dm[1:].max() < 1e-3, (k, np.percentile(dm[0], 99))
+        else:
+            # OpenCV may quantise its bilinear weights, and its warped model is rounded to halves
+            # before the update, the kernel's once after: the nearest components must still
+            # agree to one half-precision step (2**-10 relative)
+            ulp = np.abs(ref.means[1:]) * 2.0**-10 + 1e-3
+            assert np.percentile(dm[0], 99) < 0.5 and np.all(dm[1:] <= ulp), (k, np.percentile(dm[0], 99))
         assert np.abs(model.weights - ref.weights).max() < 2e-3
         checked += 1
     assert checked == len(seq.frames) - 1
@@ -237,17 +241,18 @@ def test_fused_update_is_deterministic_and_hold_keeps_model():
 def _blend(flat, offs, w):
     out = np.empty((offs.shape[0], 4), np.float32)
     for j in range(offs.shape[0]):
-        q = bilinear4(flat, offs[j, 0], offs[j, 1], offs[j, 2], offs[j, 3], w[j, 0], w[j, 1], w[j, 2], w[j, 3])
+        q = bilinear4h(flat, offs[j, 0], offs[j, 1], offs[j, 2], offs[j, 3], w[j, 0], w[j, 1], w[j, 2], w[j, 3])
         out[j, 0], out[j, 1], out[j, 2], out[j, 3] = q
     return out
 
 
 def test_vector_bilinear_is_bit_for_bit_the_scalar_expression():
     rng = np.random.default_rng(5)
-    flat = rng.uniform(0, 255, 4096).astype(np.float32)
+    halves = rng.uniform(0, 255, 4096).astype(np.float16)
     offs = rng.integers(0, 4096 - 4, (500, 4))
     w = rng.random((500, 4)).astype(np.float32)
-    taps = flat[offs[:, :, None] + np.arange(4)]                      # (500, 4 taps, 4 lanes)
+    taps = halves.astype(np.float32)[offs[:, :, None] + np.arange(4)]  # (500, 4 taps, 4 lanes)
+    flat = halves.view(np.uint16)
     a = [w[:, j, None] for j in range(4)]
     expected = a[0] * taps[:, 0] + a[1] * taps[:, 1] + a[2] * taps[:, 2] + a[3] * taps[:, 3]
     assert np.array_equal(_blend(flat, offs, w), expected)

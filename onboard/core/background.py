@@ -40,13 +40,20 @@ single-threaded numba kernel (`_fused_step`) that visits each current pixel once
 source position through the 3×3 map (exact projective, float64), gathers the K components there,
 updates them and writes them into the other of two preallocated model buffers (ping-pong: no
 allocation, no intermediate warped copy), plus the mask byte.  The model is pixel-interleaved,
-``(H, W, 4K+4)`` float32 = K × (b, g, r, σ²), then w_0..w_{K-1} padded to 4 — for K = 3 sixteen
-floats, one 64-byte cache line per pixel (the buffers are 64-byte aligned) — so the gather touches
-no other memory; a separate image per parameter (what OpenCV's warps want) made the old path read
-and write the model ~4 times per frame.  Per row the kernel first computes every pixel's source
+``(H, W, 4K+4)`` = K × (b, g, r, σ²), then w_0..w_{K-1} padded to 4 — for K = 3 sixteen values —
+so the gather touches no other memory; a separate image per parameter (what OpenCV's warps want)
+made the old path read and write the model ~4 times per frame.  It is *stored* in IEEE half
+precision and computed in float32: 32 bytes per pixel (half a 64-byte line; the buffers are
+64-byte aligned), 16 MB for both buffers at 512x512 instead of 32 MB.  Measured in the bench's
+own loop (refinement between the updates) the pass is ~0.4 ms faster at 512x512 for the same
+masks; alone, with the model hot in the cache, the conversions cost ~0.3 ms more; on a board
+with a small cache and slow memory the halved traffic is what counts.  Half precision holds a
+mean to 1/16–1/8 grey level (an update smaller than that rounds away: the mean settles within
+~2 grey levels of the pixel, well inside the λσ ≥ 10 match), a weight to ~5e-4: F1 on the 19
+synthetic flights of the issue-3 table is unchanged to the third digit.  Per row the kernel first computes every pixel's source
 taps (a loop LLVM vectorises; one int32 offset per pixel for the four bilinear taps, plus the
-nearest one), then gathers and updates; a pixel's channels move as 16-byte vectors (`vec4`'s
-`bilinear4`, `load4`, `store4`, `copy4`: numba would not vectorise them itself).  The kernel is compiled once
+nearest one), then gathers and updates; a pixel's channels move as 4-lane vectors (`vec4`'s
+`bilinear4h`, `load4h`, `store4h`, `copy4h`: numba would not vectorise them itself).  The kernel is compiled once
 per K; the every-frame mode once more per dominant interpolation with its flags as constants
 (`_specialise`: as runtime flags they cost ~12 % of the pass), the rare modes (a brightness step,
 a held frame) share one generic compilation.
@@ -62,9 +69,10 @@ component (component 0, kept heaviest by sorting) and the weights are bilinear u
 an exact integer translation ("auto", see BackgroundConfig); the others nearest.  A pixel that
 matches component 0 takes a short branch on registers (no sort: its order cannot change); the rest
 run the full mixture logic.  No threads, no fastmath, no fused multiply-add: the same frames and
-transforms give the same masks bit for bit.  With the gain off, the masks equal those of the
-OpenCV-warp implementation this replaced (checked on translating and yawing sequences; the test
-suite holds the kernel to a cv2.warpPerspective reference frame by frame).
+transforms give the same masks bit for bit.  With the gain off and float32 storage, the masks
+equalled those of the OpenCV-warp implementation this replaced (checked on translating and yawing
+sequences); the test suite holds the kernel to a cv2.warpPerspective reference frame by frame,
+to one half-precision step.
 """
 
 from __future__ import annotations
@@ -77,7 +85,7 @@ import numba
 import numpy as np
 
 from .geometry import translation
-from .vec4 import bilinear4, copy4, load4, store4
+from .vec4 import bilinear4h, copy4h, load1h, load4h, store4h
 
 Interpolation = Literal["auto", "nearest", "linear"]
 
@@ -206,6 +214,8 @@ def _grid_gain(src, img, g, projective, lin0, step, gain):
     (np.median's even-count rule), by selection.
     """
     hh, ww, _ = img.shape
+    n_ch = src.shape[2]
+    sf = src.reshape(-1)
     gt = (g[0, 0], g[0, 1], g[0, 2], g[1, 0], g[1, 1], g[1, 2], g[2, 0], g[2, 1], g[2, 2])
     n_max = ((hh + step - 1) // step) * ((ww + step - 1) // step)
     xs = np.empty((3, n_max), np.float32)
@@ -219,10 +229,12 @@ def _grid_gain(src, img, g, projective, lin0, step, gain):
                 ix, iy, x0, y0, x1, y1, a00, a01, a10, a11 = _taps(sx, sy, ww, hh)
                 for c in range(3):
                     if lin0:
-                        m[c] = (a00 * src[y0, x0, c] + a01 * src[y0, x1, c]
-                                + a10 * src[y1, x0, c] + a11 * src[y1, x1, c])
+                        m[c] = (a00 * load1h(sf, (y0 * ww + x0) * n_ch + c)
+                                + a01 * load1h(sf, (y0 * ww + x1) * n_ch + c)
+                                + a10 * load1h(sf, (y1 * ww + x0) * n_ch + c)
+                                + a11 * load1h(sf, (y1 * ww + x1) * n_ch + c))
                     else:
-                        m[c] = src[iy, ix, c]
+                        m[c] = load1h(sf, (iy * ww + ix) * n_ch + c)
             else:
                 for c in range(3):
                     m[c] = np.float32(img[y, x, c])
@@ -260,6 +272,15 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
     decay = np.float32(1.0 - alpha)
     a32 = np.float32(alpha)
     third = np.float32(1.0 / 3.0)  # a multiply, not a division: ~1 ulp, half the cost
+    # The thresholds in float32, like the model values they meet: as float64 every comparison
+    # and clamp converted its float32 operand per pixel (measured: the pass 8 % faster, the
+    # same masks on a 512x512 transit).
+    lam2_32 = np.float32(lam2)
+    ratio_t_32 = np.float32(ratio_t)
+    var_min_32 = np.float32(var_min)
+    var_max_32 = np.float32(var_max)
+    var_init_32 = np.float32(var_init)
+    w_init_32 = np.float32(w_init)
     g0 = np.float32(gain[0])
     g1 = np.float32(gain[1])
     g2 = np.float32(gain[2])
@@ -267,6 +288,7 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
     hi_y = hh - 0.5
     gt = (g[0, 0], g[0, 1], g[0, 2], g[1, 0], g[1, 1], g[1, 2], g[2, 0], g[2, 1], g[2, 2])
     u = np.empty(4, np.float32)
+    px = np.empty(n_ch, np.float32)  # the slow path's pixel, widened
     # per-row taps (see below): flat offset of the top-left bilinear tap and of the nearest one
     # (int32: LLVM's vector int64 multiply is slow), the bilinear weights, newly exposed or not.
     # The other three taps are p00 + dx, + dy, + dx + dy (_taps keeps x1 = x0 + 1).
@@ -308,22 +330,26 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
             # common case below (component 0 explains the pixel) updates them there and stores
             # each value once.  Components 1..K-1 go straight to dst.
             if lin0:
-                m0, m1, m2, v0 = bilinear4(sf, p00, p01, p10, p11, a00, a01, a10, a11)
-                w0, w1, w2, w3 = bilinear4(sf, p00 + nw, p01 + nw, p10 + nw, p11 + nw,
+                m0, m1, m2, v0 = bilinear4h(sf, p00, p01, p10, p11, a00, a01, a10, a11)
+                w0, w1, w2, w3 = bilinear4h(sf, p00 + nw, p01 + nw, p10 + nw, p11 + nw,
                                             a00, a01, a10, a11)
             else:
-                m0, m1, m2, v0 = load4(sf, pn)
-                w0, w1, w2, w3 = load4(sf, pn + nw)
+                m0, m1, m2, v0 = load4h(sf, pn)
+                w0, w1, w2, w3 = load4h(sf, pn + nw)
             for o in range(4, nw, 4):
                 if lin_rest:
-                    q0, q1, q2, q3 = bilinear4(sf, p00 + o, p01 + o, p10 + o, p11 + o,
+                    q0, q1, q2, q3 = bilinear4h(sf, p00 + o, p01 + o, p10 + o, p11 + o,
                                                 a00, a01, a10, a11)
-                    store4(df, d + o, q0, q1, q2, q3)
+                    if use_gain:
+                        q0 *= g0
+                        q1 *= g1
+                        q2 *= g2
+                    store4h(df, d + o, q0, q1, q2, q3)
+                elif use_gain:
+                    q0, q1, q2, q3 = load4h(sf, pn + o)
+                    store4h(df, d + o, q0 * g0, q1 * g1, q2 * g2, q3)
                 else:
-                    copy4(df, d + o, sf, pn + o)
-                if use_gain:
-                    q0, q1, q2, q3 = load4(df, d + o)
-                    store4(df, d + o, q0 * g0, q1 * g1, q2 * g2, q3)
+                    copy4h(df, d + o, sf, pn + o)
             b = np.float32(img[y, x, 0])
             gr = np.float32(img[y, x, 1])
             r = np.float32(img[y, x, 2])
@@ -336,13 +362,13 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
                 # weights, the dominant mean := the pixel, so it starts out as background.  After
                 # the gain, so a brightness step does not flag the new strip.
                 for o in range(7, nw, 4):
-                    v0 = max(v0, df[d + o])
+                    v0 = max(v0, load1h(df, d + o))
                 m0, m1, m2 = b, gr, r
             d0 = b - m0
             d1 = gr - m1
             d2 = r - m2
             u0 = (d0 * d0 + d1 * d1 + d2 * d2) * third
-            if u0 < lam2 * v0:
+            if u0 < lam2_32 * v0:
                 # the dominant component (heaviest, always background) explains the pixel; its
                 # weight grows and the others decay, so the order is unchanged
                 mask[y, x] = 0
@@ -358,77 +384,88 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
                     m0 += rho * d0
                     m1 += rho * d1
                     m2 += rho * d2
-                    v0 = v0 + rho * (min(max(u0, var_min), var_max) - v0)
-                store4(df, d, m0, m1, m2, v0)
-                store4(df, d + nw, w0, w1, w2, w3)
+                    v0 = v0 + rho * (min(max(u0, var_min_32), var_max_32) - v0)
+                store4h(df, d, m0, m1, m2, v0)
+                store4h(df, d + nw, w0, w1, w2, w3)
                 continue
-            store4(df, d, m0, m1, m2, v0)
-            store4(df, d + nw, w0, w1, w2, w3)
-            # the full mixture logic, on dst
+            # The full mixture logic, in float32 on the scratch pixel `px` (component 0 and the
+            # weights as gathered, unrounded), stored back as halves once at the end.
+            px[0] = m0
+            px[1] = m1
+            px[2] = m2
+            px[3] = v0
+            for o in range(4, nw, 4):
+                px[o], px[o + 1], px[o + 2], px[o + 3] = load4h(df, d + o)
+            px[nw] = w0
+            px[nw + 1] = w1
+            px[nw + 2] = w2
+            px[nw + 3] = w3
             if learn:
                 for k in range(k_n):
-                    dst[y, x, nw + k] *= decay
+                    px[nw + k] *= decay
             fg = True
             before = np.float32(0.0)
             first = -1
             for k in range(k_n):
-                e0 = b - dst[y, x, 4 * k]
-                e1 = gr - dst[y, x, 4 * k + 1]
-                e2 = r - dst[y, x, 4 * k + 2]
+                e0 = b - px[4 * k]
+                e1 = gr - px[4 * k + 1]
+                e2 = r - px[4 * k + 2]
                 u[k] = (e0 * e0 + e1 * e1 + e2 * e2) * third
-                hit = k > 0 and u[k] < lam2 * dst[y, x, 4 * k + 3]
-                if hit and before < ratio_t:
+                hit = k > 0 and u[k] < lam2_32 * px[4 * k + 3]
+                if hit and before < ratio_t_32:
                     fg = False
                 if hit and first < 0:
                     first = k
-                before += dst[y, x, nw + k]
+                before += px[nw + k]
             if fg:
                 mask[y, x] = 255
                 n_fg += 1
             else:
                 mask[y, x] = 0
-            if not learn:
-                continue
-            # A pixel the dominant component does not explain decays once more ((1 − α)² this
-            # frame): it re-learns at about twice the rate, which absorbs a misaligned edge or a
-            # walker's trail sooner (measured F1 0.90 vs 0.87 on a translating + yawing sequence).
-            for k in range(k_n):
-                dst[y, x, nw + k] *= decay
-            if first >= 0:
-                w = dst[y, x, nw + first] + a32
-                dst[y, x, nw + first] = w
-                rho = min(np.float32(1.0), a32 / max(w, np.float32(1e-6)))
-                o = 4 * first
-                dst[y, x, o] += rho * (b - dst[y, x, o])
-                dst[y, x, o + 1] += rho * (gr - dst[y, x, o + 1])
-                dst[y, x, o + 2] += rho * (r - dst[y, x, o + 2])
-                v = dst[y, x, o + 3]
-                dst[y, x, o + 3] = min(max(v + rho * (u[first] - v), var_min), var_max)
-            else:
-                # no match: the lightest component (last, sorted) becomes this pixel
-                o = 4 * (k_n - 1)
-                dst[y, x, o] = b
-                dst[y, x, o + 1] = gr
-                dst[y, x, o + 2] = r
-                dst[y, x, o + 3] = var_init
-                dst[y, x, nw + k_n - 1] = w_init
-                total = np.float32(0.0)
+            if learn:
+                # A pixel the dominant component does not explain decays once more ((1 − α)²
+                # this frame): it re-learns at about twice the rate, which absorbs a misaligned
+                # edge or a walker's trail sooner (measured F1 0.90 vs 0.87 on a translating +
+                # yawing sequence).
                 for k in range(k_n):
-                    total += dst[y, x, nw + k]
-                for k in range(k_n):
-                    dst[y, x, nw + k] /= total
-            # stable insertion sort by weight, heaviest first (K <= 4)
-            for i in range(1, k_n):
-                j = i
-                while j > 0 and dst[y, x, nw + j - 1] < dst[y, x, nw + j]:
-                    t = dst[y, x, nw + j - 1]
-                    dst[y, x, nw + j - 1] = dst[y, x, nw + j]
-                    dst[y, x, nw + j] = t
-                    for c in range(4 * (j - 1), 4 * j):
-                        t = dst[y, x, c]
-                        dst[y, x, c] = dst[y, x, c + 4]
-                        dst[y, x, c + 4] = t
-                    j -= 1
+                    px[nw + k] *= decay
+                if first >= 0:
+                    w = px[nw + first] + a32
+                    px[nw + first] = w
+                    rho = min(np.float32(1.0), a32 / max(w, np.float32(1e-6)))
+                    o = 4 * first
+                    px[o] += rho * (b - px[o])
+                    px[o + 1] += rho * (gr - px[o + 1])
+                    px[o + 2] += rho * (r - px[o + 2])
+                    v = px[o + 3]
+                    px[o + 3] = min(max(v + rho * (u[first] - v), var_min_32), var_max_32)
+                else:
+                    # no match: the lightest component (last, sorted) becomes this pixel
+                    o = 4 * (k_n - 1)
+                    px[o] = b
+                    px[o + 1] = gr
+                    px[o + 2] = r
+                    px[o + 3] = var_init_32
+                    px[nw + k_n - 1] = w_init_32
+                    total = np.float32(0.0)
+                    for k in range(k_n):
+                        total += px[nw + k]
+                    for k in range(k_n):
+                        px[nw + k] /= total
+                # stable insertion sort by weight, heaviest first (K <= 4)
+                for i in range(1, k_n):
+                    j = i
+                    while j > 0 and px[nw + j - 1] < px[nw + j]:
+                        t = px[nw + j - 1]
+                        px[nw + j - 1] = px[nw + j]
+                        px[nw + j] = t
+                        for c in range(4 * (j - 1), 4 * j):
+                            t = px[c]
+                            px[c] = px[c + 4]
+                            px[c + 4] = t
+                        j -= 1
+            for o in range(0, n_ch, 4):
+                store4h(df, d + o, px[o], px[o + 1], px[o + 2], px[o + 3])
     return n_fg
 
 
@@ -490,15 +527,17 @@ def warm_up(config: BackgroundConfig = BackgroundConfig()) -> None:
     model.update(img, np.eye(3), hold=True)
 
 
-def _aligned_zeros(shape: tuple[int, ...], align_bytes: int = 64) -> np.ndarray:
-    """C-contiguous float32 zeros whose first element sits on an `align_bytes` boundary.
+def _aligned_zeros(shape: tuple[int, ...], dtype=np.float16, align_bytes: int = 64) -> np.ndarray:
+    """C-contiguous zeros whose first element sits on an `align_bytes` boundary.
 
-    With K = 3 a pixel's mixture is 16 floats = 64 bytes: aligned, it is exactly one cache line.
+    With K = 3 a pixel's mixture is 16 halves = 32 bytes: aligned, two pixels share exactly one
+    cache line and no pixel straddles two.
     """
-    n_bytes = int(np.prod(shape)) * 4
+    item = np.dtype(dtype).itemsize
+    n_bytes = int(np.prod(shape)) * item
     raw = np.zeros(n_bytes + align_bytes, np.uint8)
     skip = (-raw.ctypes.data) % align_bytes
-    return raw[skip:skip + n_bytes].view(np.float32).reshape(shape)
+    return raw[skip:skip + n_bytes].view(dtype).reshape(shape)
 
 
 class BackgroundModel:
@@ -517,7 +556,8 @@ class BackgroundModel:
         self.width_px = int(width_px)
         self.config = config
         k, h, w = config.n_components, self.height_px, self.width_px
-        # (H, W, 4K+4): K × (b, g, r, σ²), then w_0..w_{K-1} and padding (see the module doc)
+        # (H, W, 4K+4) float16: K × (b, g, r, σ²), then w_0..w_{K-1} and padding (see the
+        # module doc); the kernels see them as uint16 bit patterns
         self._model = _aligned_zeros((h, w, 4 * k + 4))   # the stored (last trusted) model
         self._spare = _aligned_zeros((h, w, 4 * k + 4))   # the kernel's output (ping-pong)
         self._gain_out = np.ones(3, np.float64)
@@ -538,19 +578,19 @@ class BackgroundModel:
         """(K, 3, H, W) float32 BGR means (a copy, in grey levels)."""
         k = self.config.n_components
         comp = self._model[..., : 4 * k].reshape(self.height_px, self.width_px, k, 4)
-        return np.ascontiguousarray(comp[..., :3].transpose(2, 3, 0, 1))
+        return comp[..., :3].transpose(2, 3, 0, 1).astype(np.float32)
 
     @property
     def variances(self) -> np.ndarray:
         """(K, H, W) float32 σ² (a copy)."""
         k = self.config.n_components
-        return np.ascontiguousarray(self._model[..., 3 : 4 * k : 4].transpose(2, 0, 1))
+        return self._model[..., 3 : 4 * k : 4].transpose(2, 0, 1).astype(np.float32)
 
     @property
     def weights(self) -> np.ndarray:
         """(K, H, W) float32 weights, sorted heaviest first (a copy)."""
         k = self.config.n_components
-        return np.ascontiguousarray(self._model[..., 4 * k : 5 * k].transpose(2, 0, 1))
+        return self._model[..., 4 * k : 5 * k].transpose(2, 0, 1).astype(np.float32)
 
     def background_image(self) -> np.ndarray:
         """BGR uint8 image of each pixel's dominant mean (for display and tests)."""
@@ -588,7 +628,8 @@ class BackgroundModel:
         learn = not hold
         gain = self._gain(img, g, projective, lin0) if learn and cfg.compensate_gain else None
         _fused_step(
-            self._model, self._spare, img, self._mask, g, projective, lin0, lin_rest,
+            self._model.view(np.uint16), self._spare.view(np.uint16), img, self._mask, g,
+            projective, lin0, lin_rest,
             (0,) * cfg.n_components, self._no_gain if gain is None else gain, gain is not None, learn,
             float(cfg.learning_rate), float(cfg.match_sigma) ** 2, float(cfg.background_ratio),
             float(cfg.min_variance), float(cfg.max_variance), float(cfg.initial_variance),
@@ -665,7 +706,7 @@ class BackgroundModel:
 
     def _gain(self, img: np.ndarray, g: np.ndarray, projective: bool, lin0: bool) -> np.ndarray | None:
         """Per-channel brightness gain of the frame over the warped dominant background, or None."""
-        n = _grid_gain(self._model, img, g, projective, lin0, self.config.gain_grid_px,
+        n = _grid_gain(self._model.view(np.uint16), img, g, projective, lin0, self.config.gain_grid_px,
                        self._gain_out)
         if n < 32:
             return None
