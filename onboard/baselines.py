@@ -321,6 +321,8 @@ if __name__ == "__main__":  # pragma: no cover - manual measurement entry point
 def floor_ms(height_px: int, width_px: int, n_components: int = 3, *, copy_gb_s: float | None = None) -> float:
     """Memory-traffic floor of one model update: read + write every parameter once (float32).
 
+    This is issue 3's yardstick (a K = 3 float32 colour model, ~1.4 ms at 512x512); our model
+    stores its parameters in half precision (`background`), so it moves half these bytes.
     Measured with a plain array copy of the model's size on this machine when `copy_gb_s` is None.
     """
     n_bytes = (n_components * 5) * height_px * width_px * 4
