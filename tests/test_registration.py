@@ -181,3 +181,25 @@ def test_tile_fit_ignores_a_tile_with_a_moving_object():
     ref = refine_translation(prev, cur, tel, bound_px=20.0)
     assert ref.accepted and ref.similarity
     assert _residual_px(ref.prev_from_cur, true, size) < 0.3
+
+
+@pytest.mark.parametrize("error", [
+    translation(2.0, -1.5),                                    # the tiles settle it
+    translation(60.0, -40.0),                                  # off the frame: replicated edges
+    np.array([[0.998, -0.05, 6.0], [0.05, 0.998, -4.0], [2e-4, -1.5e-4, 1.0]]),  # perspective
+])
+@pytest.mark.parametrize("level", [0, 1])
+def test_colour_frames_refine_exactly_as_their_grey(error, level):
+    # a colour frame is converted to grey only where the crops and tiles read it: the result must
+    # be that of the whole grey frames, bit for bit (a source box too small would read garbage)
+    prev, cur, true = _pair(texture(800, 800, seed=5))
+    tel = true @ error
+    grey = [cv2.cvtColor(f, cv2.COLOR_BGR2GRAY) for f in (prev, cur)]
+    for kw in ({}, {"on": "colour"}, {"crop_px": None, "fit": "translation"}):
+        a = refine_translation(prev, cur, tel, bound_px=200.0, level=level, **kw)
+        b = refine_translation(*grey, tel, bound_px=200.0, level=level, **kw)
+        assert (a.reason, a.accepted, a.similarity) == (b.reason, b.accepted, b.similarity)
+        np.testing.assert_array_equal(a.prev_from_cur, b.prev_from_cur)
+        np.testing.assert_array_equal(a.shift_px, b.shift_px)
+        # float32 sums whose rounding follows the buffers' alignment: equal to ~1e-6, not bit
+        assert a.peak_ratio == pytest.approx(b.peak_ratio, rel=1e-5)

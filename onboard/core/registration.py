@@ -9,7 +9,8 @@ sample's noise leaves (a few tenths of a pixel at the corners):
 
 1. the previous frame is warped onto the current one with the telemetry `prev_from_cur` — only
    the regions that are registered are warped, in grey: five `tile_px` tiles (the four corners and
-   the centre) and, when they do not settle it, a central crop (`crop_px`, default 256);
+   the centre) and, when they do not settle it, a central crop (`crop_px`, default 256); of a
+   colour frame only the pixels these read are converted to grey;
 2. both sides become gradient-magnitude images (Sobel), which are nearly invariant to brightness
    changes (Table 4.3: DFT on gradients beats DFT on colour under a brightness change), or the
    luminance for ``on="colour"`` (the thesis's comparison);
@@ -28,7 +29,9 @@ cur(u) = W(u + d); hence prev(H·T(d)·u) = cur(u) and the refined transform is 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from collections.abc import Iterator
 from typing import Literal
 
 import cv2
@@ -87,19 +90,62 @@ def _crop_origin(size_px: int, crop_px: int) -> int:
     return max(0, (size_px - crop_px) // 2)
 
 
-def _affine_part(m: np.ndarray, width_px: int, height_px: int, tol_px: float = 0.05) -> np.ndarray | None:
-    """2×3 affine equal to the homography `m` within `tol_px` over a w×h region, else None.
+def _projected_corners(hn: list[list[float]], width_px: int, height_px: int
+                       ) -> list[tuple[float, float, float]]:
+    """(x, y, w) of the w×h region's four corner pixels under the 3×3 `hn` (nested lists).
+
+    Plain floats: four 3-vectors cost less in Python than the call overhead of a numpy product.
+    """
+    (a, b, c), (d, e, f), (g, h, i) = hn
+    w, hh = width_px - 1, height_px - 1
+    return [(a * x + b * y + c, d * x + e * y + f, g * x + h * y + i)
+            for x, y in ((0, 0), (w, 0), (0, hh), (w, hh))]
+
+
+def _affine_part(hn: np.ndarray, corners: list[tuple[float, float, float]], tol_px: float = 0.05
+                 ) -> np.ndarray | None:
+    """2×3 affine equal to the homography `hn` (normalised, hn[2,2] = 1) within `tol_px` at the
+    region's `corners` (`_projected_corners` of `hn`), else None.
 
     warpAffine is several times cheaper than warpPerspective; the attitude-mode homography has
     tiny projective terms between consecutive frames, so the affine is usually exact enough.
     """
-    hn = m / m[2, 2]
     if hn[2, 0] == 0.0 and hn[2, 1] == 0.0:
         return hn[:2]
-    w, h = width_px - 1, height_px - 1
-    corners = np.array([[0, 0, 1], [w, 0, 1], [0, h, 1], [w, h, 1]], float) @ hn.T
-    exact = corners[:, :2] / corners[:, 2:3]
-    return hn[:2] if np.max(np.abs(exact - corners[:, :2])) < tol_px else None
+    for x, y, z in corners:
+        # written as "not below" so that a NaN (or z = 0, an infinite corner) rejects the affine
+        if z == 0.0 or not (abs(x / z - x) < tol_px and abs(y / z - y) < tol_px):
+            return None
+    return hn[:2]
+
+
+def _source_box(corners: list[tuple[float, float, float]], width_px: int, height_px: int
+                ) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1), end-exclusive: the source pixels a bilinear BORDER_REPLICATE warp of
+    the region reads, from its `corners` (`_projected_corners`); the whole image when in doubt.
+
+    The image of a rectangle under a homography that keeps it in front (w > 0 at the corners,
+    hence over all of it: w is affine) is the convex quad of its corners, and the affine part's
+    image the parallelogram of theirs, so the bounding box of both sets bounds every sample.
+    Bilinear reads floor(x) and floor(x) + 1 of a coordinate rounded to 1/32 px: 2 px of padding
+    covers that with room to spare.  Replicated reads land on the clamped coordinate, so the box
+    is clamped into the image, never emptied (a quad wholly outside reads the edge row/column).
+    """
+    xs: list[float] = []
+    ys: list[float] = []
+    for x, y, z in corners:
+        if not z > 0.0:
+            return 0, 0, width_px, height_px
+        xs += (x, x / z)
+        ys += (y, y / z)
+    lo_x, hi_x, lo_y, hi_y = min(xs), max(xs), min(ys), max(ys)
+    if not all(map(math.isfinite, (lo_x, hi_x, lo_y, hi_y))):
+        return 0, 0, width_px, height_px
+    x0 = min(max(math.floor(lo_x) - 2, 0), width_px - 1)
+    y0 = min(max(math.floor(lo_y) - 2, 0), height_px - 1)
+    x1 = max(min(math.floor(hi_x) + 3, width_px), x0 + 1)
+    y1 = max(min(math.floor(hi_y) + 3, height_px), y0 + 1)
+    return x0, y0, x1, y1
 
 
 def _valid_fraction(m: np.ndarray, src_shape: tuple[int, int], cw: int, ch: int) -> float:
@@ -116,9 +162,30 @@ def _valid_fraction(m: np.ndarray, src_shape: tuple[int, int], cw: int, ch: int)
     return float(valid.mean())
 
 
-def _warped_crop(image: np.ndarray, m: np.ndarray, cw: int, ch: int) -> np.ndarray:
-    """Grey crop: crop pixel u = image(m·u), bilinear; only the crop is warped."""
-    affine = _affine_part(m, cw, ch)
+def _warped_crop(image: np.ndarray, m: np.ndarray, cw: int, ch: int,
+                 grey: np.ndarray | None = None) -> np.ndarray:
+    """Grey crop: crop pixel u = grey(image)(m·u), bilinear; only the crop is warped.
+
+    A colour `image` is converted to grey only over the source box the warp reads
+    (`_source_box`), written into `grey` — an uninitialised buffer of the image's height, width
+    and dtype, shared by the crops of one frame — which is then warped with `m` itself: the same
+    matrix, the same image size (the BORDER_REPLICATE edges are the image's), the same pixel
+    values where it reads (cvtColor is per pixel), so the crop is identical to one warped from the
+    whole grey frame.  At 512×512 the five tiles read a fifth of each frame: converting both full
+    frames was ~0.3 ms of the 2.2 ms per call; the tiles and boxes take ~0.1 ms (measured; memory
+    bound on a frame not yet in cache).  A grey `image` is warped as it is.
+    """
+    hn = m / m[2, 2]
+    corners = _projected_corners(hn.tolist(), cw, ch)
+    affine = _affine_part(hn, corners)
+    if image.ndim == 3:
+        assert grey is not None, "a colour image needs the grey buffer"
+        x0, y0, x1, y1 = _source_box(corners, image.shape[1], image.shape[0])
+        box = grey[y0:y1, x0:x1]
+        done = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY, dst=box)
+        if done is not box:  # written elsewhere (a binding that copied): put it in place
+            box[...] = done
+        image = grey
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
     if affine is not None:
         out = cv2.warpAffine(image, affine, (cw, ch), flags=flags, borderMode=cv2.BORDER_REPLICATE)
@@ -134,26 +201,29 @@ def _prepare(a: np.ndarray, on: RegisterOn) -> np.ndarray:
     return a - np.float32(a.mean())
 
 
-def _register_crops(prev_gray, cur_gray, m, origins, cw, ch, on, upsample):
-    """Register the cw×ch crops of `cur_gray` at `origins` against prev(m·T(o)·u), all at once.
+def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample):
+    """Register the cw×ch crops of `cur_image` at `origins` against prev(m·T(o)·u), all at once.
 
+    The images are the frames as given, colour (BGR) or grey: only the crops of the current one
+    and the source boxes of the warped ones are converted to grey (`_warped_crop`), which is
+    pixel for pixel the whole frames' conversion.
     -> (shifts (n, 2) as (dx, dy) in crop pixels, with cur(u) = W(u + d) for the warped crop W
     (see the module docstring's sign note), peak ratios (n,), flat (n,) bool).  One batched DFT
     registration serves every crop: the Python overhead is paid once, not per tile.
     """
     n = len(origins)
-    refs = np.empty((n, ch, cw), np.float32)
-    movs = np.empty((n, ch, cw), np.float32)
+    pairs = np.empty((2, n, ch, cw), np.float32)  # references, then moving: one FFT call
     flat = np.zeros(n, bool)
     # A raised-cosine window keeps the crop edges (and the replicated border) from correlating.
     win = _window(ch, cw)
+    grey = None if prev_image.ndim == 2 else np.empty(prev_image.shape[:2], prev_image.dtype)
     for i, (ox, oy) in enumerate(origins):
-        a = _prepare(cur_gray[oy : oy + ch, ox : ox + cw], on)
-        b = _prepare(_warped_crop(prev_gray, m @ translation(ox, oy), cw, ch), on)
+        a = _prepare(_luma(cur_image[oy : oy + ch, ox : ox + cw]), on)
+        b = _prepare(_warped_crop(prev_image, m @ translation(ox, oy), cw, ch, grey), on)
         flat[i] = _std(a) < 1e-3 or _std(b) < 1e-3
-        np.multiply(a, win, out=refs[i])
-        np.multiply(b, win, out=movs[i])
-    shifts, ratios = _dft_register_stack(refs, movs, upsample)
+        np.multiply(a, win, out=pairs[0, i])
+        np.multiply(b, win, out=pairs[1, i])
+    shifts, ratios = _dft_register_stack(pairs, upsample)
     # moving (warped prev) shifted by `shift` matches reference (cur): cur(u) = W(u - shift).
     out = -shifts[:, ::-1]
     out[flat] = 0.0
@@ -194,25 +264,53 @@ def _fit_similarity(points: np.ndarray, shifts: np.ndarray, centre: np.ndarray) 
     0.07 px with the keystone).  Four tiles give 8 equations for 6 unknowns: 2 to spare for the
     residual test.
     """
-    # one scale for both axes: scaling x and y differently would turn the similarity's rotation
-    # into a shear on a non-square frame (measured: ~1 px fit residual on 752×480)
-    scale = float(np.max(centre))
-    u = (points - centre) / scale  # scaled: the columns have comparable size
-    n = len(u)
-    ones, zeros = np.ones(n), np.zeros(n)
-    a = np.zeros((2 * n, 6))
-    a[0::2] = np.c_[u[:, 0], -u[:, 1], ones, zeros, -u[:, 0] * u[:, 0], -u[:, 0] * u[:, 1]]
-    a[1::2] = np.c_[u[:, 1], u[:, 0], zeros, ones, -u[:, 0] * u[:, 1], -u[:, 1] * u[:, 1]]
-    sol, *_ = np.linalg.lstsq(a, (shifts / scale).reshape(-1), rcond=None)
-    s, r, tx, ty, g, h = sol
+    solve, from_scaled, to_scaled, homogeneous, scale = _similarity_system(points, centre)
+    s, r, tx, ty, g, h = (solve @ (shifts / scale).reshape(-1)).tolist()
     scaled = np.array([[1.0 + s, -r, tx], [r, 1.0 + s, ty], [g, h, 1.0]])
-    to_scaled = np.array([[1.0 / scale, 0.0, -centre[0] / scale],
-                          [0.0, 1.0 / scale, -centre[1] / scale], [0.0, 0.0, 1.0]])
-    c = np.linalg.inv(to_scaled) @ scaled @ to_scaled
+    c = from_scaled @ scaled @ to_scaled
     c /= c[2, 2]
-    q = np.c_[points, np.ones(n)] @ c.T
+    q = homogeneous @ c.T
     resid = np.hypot(*(q[:, :2] / q[:, 2:3] - points - shifts).T)
     return c, resid
+
+
+_SYSTEMS: dict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]] = {}
+
+
+def _similarity_system(points: np.ndarray, centre: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    """The parts of `_fit_similarity` that depend only on the tile geometry, cached.
+
+    -> (lstsq's minimum-norm solution operator of the design matrix (6 × 2n), from_scaled and
+    to_scaled (3×3: scaled coordinates <-> pixels), the points made homogeneous (n × 3), scale).
+    The operator is ``lstsq(a, I, rcond=None)``: lstsq's own solution and cutoff, applied to the
+    shifts by one product — the same fit to rounding (~1e-16) without the design-matrix
+    assembly and lstsq call per fit (~0.1 ms of the five-tile step).  Pure cache of
+    deterministic arrays per geometry (one frame and tile size give six subsets); bounded anyway.
+    """
+    key = points.tobytes() + centre.tobytes()
+    system = _SYSTEMS.get(key)
+    if system is None:
+        # one scale for both axes: scaling x and y differently would turn the similarity's
+        # rotation into a shear on a non-square frame (measured: ~1 px fit residual on 752×480)
+        scale = float(np.max(centre))
+        u = (points - centre) / scale  # scaled: the columns have comparable size
+        n = len(u)
+        ones, zeros = np.ones(n), np.zeros(n)
+        a = np.zeros((2 * n, 6))
+        a[0::2] = np.c_[u[:, 0], -u[:, 1], ones, zeros, -u[:, 0] * u[:, 0], -u[:, 0] * u[:, 1]]
+        a[1::2] = np.c_[u[:, 1], u[:, 0], zeros, ones, -u[:, 0] * u[:, 1], -u[:, 1] * u[:, 1]]
+        solve, *_ = np.linalg.lstsq(a, np.eye(2 * n), rcond=None)
+        to_scaled = np.array([[1.0 / scale, 0.0, -centre[0] / scale],
+                              [0.0, 1.0 / scale, -centre[1] / scale], [0.0, 0.0, 1.0]])
+        if len(_SYSTEMS) >= 256:
+            _SYSTEMS.clear()
+        parts = (solve, np.linalg.inv(to_scaled), to_scaled, np.c_[points, np.ones(n)])
+        for part in parts:
+            part.flags.writeable = False  # shared by every later fit of this geometry
+        system = (*parts, scale)
+        _SYSTEMS[key] = system
+    return system
 
 
 def refine_translation(
@@ -246,7 +344,8 @@ def refine_translation(
     (≈3e-3) error; rotation + scale alone bring it to 0.32 / 0.40 px median (transit / hover),
     with the keystone 0.07 px at 128-px tiles and 0.06 px at the default 96 (nearer the corners,
     they see more of the rotation and keystone, for 0.56× the pixels: refinement 3.1 -> 2.3 ms,
-    the same Table 4.3 MSSIM; 64-px tiles lose the peak on NEON's trees).  The fit is kept only
+    the same Table 4.3 MSSIM; 1.7 ms since, with only the tiles' pixels converted to grey and the
+    per-call glue trimmed; 64-px tiles lose the peak on NEON's trees).  The fit is kept only
     when every tile has a clear peak, it explains each tile within `max_tile_residual_px` and the
     rotation/scale/tilt change is below `max_rotation_rad`; otherwise the translation alone is
     used.  ``fit="translation"`` is the
@@ -274,9 +373,9 @@ def refine_translation(
     if passes < 1:
         raise ValueError(f"passes must be >= 1, got {passes}")
     h_tel = np.asarray(prev_from_cur, dtype=np.float64).reshape(3, 3)
-    # Grey once per image: every crop and tile below is cut from these (warping one channel
-    # instead of three, no per-crop conversion; uint8 stays uint8).
-    prev_full, cur_full = _luma(prev_image), _luma(cur_image)
+    # The frames as given: each crop and tile converts only the pixels it reads to grey (warping
+    # one channel instead of three; uint8 stays uint8), see `_register_crops`.
+    prev_full, cur_full = np.asarray(prev_image), np.asarray(cur_image)
     full_h, full_w = cur_full.shape[:2]
     tiles_fit = fit == "similarity" and min(full_w, full_h) >= 3 * tile_px
     if tiles_fit and level == 0:
@@ -337,7 +436,7 @@ def refine_translation(
     return Refinement(refined, (dx, dy), True, "refined", peak_ratio)
 
 
-def _similarity_step(prev_gray, cur_gray, base, width, height, on, upsample, tile_px,
+def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, tile_px,
                      min_peak_ratio, max_rotation_rad, max_tile_residual_px
                      ) -> tuple[np.ndarray, float] | None:
     """Near-identity similarity + keystone C (current -> current) so that prev(base·C·u) = cur(u),
@@ -353,26 +452,37 @@ def _similarity_step(prev_gray, cur_gray, base, width, height, on, upsample, til
     margin = max(4, t // 8)
     origins = [(ox, oy) for oy in (margin, height - margin - t) for ox in (margin, width - margin - t)]
     origins.append(((width - t) // 2, (height - t) // 2))
-    shifts, ratios, flats = _register_crops(prev_gray, cur_gray, base, origins, t, t, on, upsample)
+    shifts, ratios, flats = _register_crops(prev_image, cur_image, base, origins, t, t, on, upsample)
     good = ~flats & (ratios >= min_peak_ratio) & (np.abs(shifts).max(axis=1) <= t / 4)
     points = np.array([(ox + (t - 1) / 2.0, oy + (t - 1) / 2.0) for ox, oy in origins])
     centre = np.array([(width - 1) / 2.0, (height - 1) / 2.0])
     used = np.flatnonzero(good)
-    subsets = [used]
-    if len(used) == 5:
-        subsets += [np.delete(used, i) for i in range(5)]
+    if len(used) < 4:
+        return None
+    cx, cy = centre.tolist()
     best = None
-    for sub in subsets if len(used) >= 4 else []:
+    # the leave-one-out subsets only when all five do not agree (built on demand: usually not)
+    for sub in _subsets(used):
         c, resid = _fit_similarity(points[sub], shifts[sub], centre)
         # rotation/scale change, and the keystone as the tilt it stands for (g·centre ≈ δ·centre/f)
-        change = max(np.max(np.abs(c[:2, :2] - np.eye(2))), np.max(np.abs(c[2, :2] * centre)))
-        worst = float(np.max(resid))
+        (c00, c01, _), (c10, c11, _), (c20, c21, _) = c.tolist()
+        change = max(abs(c00 - 1.0), abs(c01), abs(c10), abs(c11 - 1.0), abs(c20 * cx),
+                     abs(c21 * cy))
+        worst = float(np.max(resid))  # numpy's max: a NaN residual stays NaN and fails the test
         if worst <= max_tile_residual_px and change <= max_rotation_rad:
             if sub is used:
                 return c, float(ratios[sub].min())  # all the good tiles agree
             if best is None or worst < best[0]:
                 best = (worst, c, float(ratios[sub].min()))
     return None if best is None else (best[1], best[2])
+
+
+def _subsets(used: np.ndarray) -> Iterator[np.ndarray]:
+    """`used` itself, then (five tiles only) `used` without each tile in turn."""
+    yield used
+    if len(used) == 5:
+        for i in range(5):
+            yield np.delete(used, i)
 
 
 _WINDOWS: dict[tuple[int, int], np.ndarray] = {}
@@ -395,25 +505,26 @@ def dft_register(reference: np.ndarray, moving: np.ndarray, *, upsample: int = 2
     peak-to-RMS ratio of the correlation surface as a confidence figure.
     Returns ((row, col) shift that registers `moving` onto `reference`, peak ratio).
     """
-    ref = np.asarray(reference, np.float32)
-    mov = np.asarray(moving, np.float32)
-    shifts, ratios = _dft_register_stack(ref[None], mov[None], upsample)
+    pairs = np.stack([np.asarray(reference, np.float32), np.asarray(moving, np.float32)])
+    shifts, ratios = _dft_register_stack(pairs[:, None], upsample)
     return shifts[0], float(ratios[0])
 
 
-def _dft_register_stack(ref: np.ndarray, mov: np.ndarray, upsample: int) -> tuple[np.ndarray, np.ndarray]:
-    """`dft_register` over a stack of n equal-sized pairs (n, H, W) in one set of array calls.
+def _dft_register_stack(pairs: np.ndarray, upsample: int) -> tuple[np.ndarray, np.ndarray]:
+    """`dft_register` over n equal-sized pairs, (2, n, H, W): references then moving images.
 
     The images are real, so the cross-power spectrum is Hermitian: real FFTs (half the spectrum)
     give the same correlation, and the upsampled DFT over the full spectrum equals the real part
     of the half-spectrum sum with the non-self-conjugate columns counted twice.  complex64,
-    batched matmul kernels: the per-call overhead is paid once for all tiles.
+    batched matmul kernels and one FFT call for both sides: the per-call overhead is paid once
+    for all tiles.
     -> ((n, 2) (row, col) shifts, (n,) peak ratios).
     """
-    n, rows, cols = ref.shape
-    fa = sp_fft.rfft2(ref, axes=(-2, -1), workers=1)
-    fb = sp_fft.rfft2(mov, axes=(-2, -1), workers=1)
-    prod = fa * fb.conj()
+    _, n, rows, cols = pairs.shape
+    spectra = sp_fft.rfft2(pairs, axes=(-2, -1), workers=1)
+    # this very expression, not an in-place product: numpy's complex multiply rounds a·b and
+    # b·a differently (FMA), and above 256 KiB it writes into the conj() temporary
+    prod = spectra[0] * spectra[1].conj()
     # phase normalisation by a real reciprocal: a complex division costs several times more
     mag = np.abs(prod)
     np.maximum(mag, np.float32(1e-12), out=mag)
@@ -423,45 +534,72 @@ def _dft_register_stack(ref: np.ndarray, mov: np.ndarray, upsample: int) -> tupl
     flat_peak = np.argmax(corr, axis=1)
     peak_val = corr[np.arange(n), flat_peak]
     rms = np.sqrt(np.einsum("ij,ij->i", corr, corr) / corr.shape[1])
-    ratios = peak_val / np.maximum(rms, 1e-12)
-    shape = np.array([rows, cols], dtype=np.float64)
-    shifts = np.stack([flat_peak // cols, flat_peak % cols], axis=1).astype(np.float64)
-    wrap = shifts > np.fix(shape / 2)
-    shifts[wrap] -= np.broadcast_to(shape, shifts.shape)[wrap]
+    ratios = (peak_val / np.maximum(rms, 1e-12)).astype(np.float64)
+    # integer peak, wrapped to a signed shift past the half size (skimage's `shifts > fix(N/2)`);
+    # five tiles: plain ints beat a handful of numpy calls on 5-element arrays
+    half_r, half_c = rows // 2, cols // 2
+    peaks = []
+    for p in flat_peak.tolist():
+        r, c = divmod(p, cols)
+        peaks.append((r - rows if r > half_r else r, c - cols if c > half_c else c))
+    shifts = np.array(peaks, np.float64)
     if upsample <= 1:
-        return shifts, ratios.astype(np.float64)
-    region = int(np.ceil(upsample * 1.5))
-    dftshift = np.fix(region / 2.0)
+        return shifts, ratios
+    region = math.ceil(upsample * 1.5)
+    dftshift = float(region // 2)  # np.fix(region / 2), region > 0
     shifts = np.round(shifts * upsample) / upsample
-    offsets = dftshift - shifts * upsample                                     # (n, 2)
-    half = prod.shape[2]
-    rows_k = _dft_kernels(rows, region, upsample, offsets[:, 0])                # (n, U, N)
-    cols_k = _dft_kernels(cols, region, upsample, offsets[:, 1])[:, :, :half]   # (n, U, M/2+1)
-    # Columns 1..ceil(M/2)-1 stand for themselves and their conjugate mirror: count them twice.
-    weights = np.full(half, 2.0, np.float32)
-    weights[0] = 1.0
-    if cols % 2 == 0:
-        weights[-1] = 1.0
+    offsets = dftshift - shifts * upsample                                   # (n, 2)
+    half = cols // 2 + 1
     # skimage: conj(K_r · conj(P) · K_cᵀ) over the full spectrum, which is real for Hermitian P,
     # i.e. conj(K_r) · P · conj(K_c)ᵀ: conjugating (and weighting) the small kernels instead of P.
-    up = np.abs((rows_k.conj() @ prod @ (cols_k.conj() * weights).transpose(0, 2, 1)).real)
+    rows_k = _conj_dft_kernels(rows, region, upsample, offsets[:, 0], rows)   # (n, U, N)
+    cols_k = _conj_dft_kernels(cols, region, upsample, offsets[:, 1], half)   # (n, U, M/2+1)
+    up = np.abs((rows_k @ prod @ cols_k.transpose(0, 2, 1)).real)
     best = np.argmax(up.reshape(n, -1), axis=1)
-    best_rc = np.stack([best // region, best % region], axis=1).astype(np.float64)
+    best_rc = np.array([divmod(b, region) for b in best.tolist()], np.float64)
     shifts += (best_rc - dftshift) / upsample
-    return shifts, ratios.astype(np.float64)
+    return shifts, ratios
 
 
-_KERNELS: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray]] = {}
+_KERNELS: dict[tuple[int, int, int, int], tuple[np.ndarray, np.ndarray]] = {}
+_PHASES: dict[tuple[int, int, int, int, float], np.ndarray] = {}
 
 
-def _dft_kernels(n: int, region: int, upsample: int, offsets: np.ndarray) -> np.ndarray:
-    """exp(−2πi (k − offset) f) per offset: the cached offset-free part times a phase vector."""
+def _conj_dft_kernels(n: int, region: int, upsample: int, offsets: np.ndarray, width: int
+                      ) -> np.ndarray:
+    """conj(exp(−2πi (k − offset) f)) per offset over the first `width` frequencies, weighted 2
+    for the half spectrum's non-self-conjugate columns when `width` < n: the cached offset-free
+    part times a phase vector.
+
+    Bit for bit the conjugate of (offset-free part × phase) over all n frequencies, cut and
+    weighted after: conjugation is exact and commutes with the complex64 product and rounding,
+    a weight of 1 or 2 scales exactly, and the phase is computed elementwise, so one offset's
+    phase is the same alone as in a batch and can be cached: the offsets are integers (the FFT
+    peak's), a few per flight, and their complex exps were ~10 µs of each kernel.
+    """
     # Pure cache of deterministic arrays per shape (no state that changes results).
-    key = (n, region, upsample)
+    key = (n, region, upsample, width)
     if key not in _KERNELS:
         freqs = np.fft.fftfreq(n, upsample)
         base = np.exp(-2j * np.pi * np.arange(region)[:, None] * freqs[None, :])
-        _KERNELS[key] = (freqs, base.astype(np.complex64))
-    freqs, base = _KERNELS[key]
-    phase = np.exp(2j * np.pi * np.asarray(offsets)[:, None] * freqs[None, :]).astype(np.complex64)
-    return base[None] * phase[:, None, :]
+        conj_base = base.astype(np.complex64).conj()[:, :width]
+        if width < n:
+            # Columns 1..ceil(n/2)-1 stand for themselves and their conjugate mirror: twice.
+            weights = np.full(width, 2.0, np.float32)
+            weights[0] = 1.0
+            if n % 2 == 0:
+                weights[-1] = 1.0
+            conj_base = conj_base * weights
+        _KERNELS[key] = (freqs[:width].copy(), np.ascontiguousarray(conj_base))
+    freqs, conj_base = _KERNELS[key]
+    phases = []
+    for offset in np.asarray(offsets, np.float64).tolist():
+        phase = _PHASES.get((*key, offset))
+        if phase is None:
+            phase = np.exp(2j * np.pi * np.array([[offset]]) * freqs[None, :])
+            phase = phase.astype(np.complex64)[0].conj()
+            if len(_PHASES) >= 4096:  # bounded: 4096 × n complex64 (3 MiB at 96 px)
+                _PHASES.clear()
+            _PHASES[(*key, offset)] = phase
+        phases.append(phase)
+    return conj_base[None] * np.stack(phases)[:, None, :]
