@@ -365,7 +365,7 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
     h_px, w_px = seq.frames[0].shape[:2]
     runs, classical = [], []
     # Separate passes, not interleaved frame by frame: run between our frames, ORB would evict
-    # the model (16 MB at 512x512) from the caches and charge us its memory traffic.
+    # the model (8 MB per buffer at 512x512) from the caches and charge us its memory traffic.
     for _ in range(repeats):
         runs.append(_method2_pass(seq, labels, warmup))
         classical.append(_classical_pass(seq, labels, warmup))

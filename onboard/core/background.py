@@ -255,8 +255,8 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
                 alpha, lam2, ratio_t, var_min, var_max, var_init, w_init):
     """One frame: warp `src` by `g`, initialise exposed pixels, classify `img`, learn into `dst`.
 
-    `src`, `dst` (H, W, 4K+4) float32 pixel-interleaved mixtures (K × (b, g, r, σ²), then
-    w_0..w_{K-1}, padding), C-contiguous; `dst` is overwritten everywhere.  `g` (3, 3) float64
+    `src`, `dst` (H, W, 4K+4) pixel-interleaved mixtures (K × (b, g, r, σ²), then
+    w_0..w_{K-1}, padding) as uint16 views of float16 arrays, C-contiguous; `dst` is overwritten everywhere.  `g` (3, 3) float64
     maps a current pixel to its stored-grid source (eq. 4.13), normalised; `img` (H, W, 3) uint8
     BGR; `mask` (H, W) uint8 out, 255 = foreground (before the opening).  `learn` False
     classifies only (dst then holds the warped, gain-corrected model).  -> foreground count.
