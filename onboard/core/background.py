@@ -50,11 +50,11 @@ masks; alone, with the model hot in the cache, the conversions cost ~0.3 ms more
 with a small cache and slow memory the halved traffic is what counts.  Half precision holds a
 mean to 1/16–1/8 grey level (an update smaller than that rounds away: the mean settles within
 ~2 grey levels of the pixel, well inside the λσ ≥ 10 match), a weight to ~5e-4: F1 on the 19
-synthetic flights of the issue-3 table is unchanged to the third digit.  Per row the kernel first computes every pixel's source
-taps (a loop LLVM vectorises; one int32 offset per pixel for the four bilinear taps, plus the
-nearest one), then gathers and updates; a pixel's channels move as 4-lane vectors (`vec4`'s
-`bilinear4h`, `load4h`, `store4h`, `copy4h`: numba would not vectorise them itself).  The kernel is compiled once
-per K; the every-frame mode once more per dominant interpolation with its flags as constants
+synthetic flights of the issue-3 table is unchanged to the third digit.  Per row the kernel first
+computes every pixel's source taps (a loop LLVM vectorises; one int32 offset per pixel for the
+four bilinear taps, plus the nearest one), then gathers and updates; a pixel's channels move as
+4-lane vectors (`vec4`'s `bilinear4h`, `load4h`, `store4h`, `copy4h`: numba would not vectorise
+them itself).  The kernel is compiled once per K; the every-frame mode once more per dominant interpolation with its flags as constants
 (`_specialise`: as runtime flags they cost ~12 % of the pass), the rare modes (a brightness step,
 a held frame) share one generic compilation.
 
@@ -256,8 +256,8 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
     """One frame: warp `src` by `g`, initialise exposed pixels, classify `img`, learn into `dst`.
 
     `src`, `dst` (H, W, 4K+4) pixel-interleaved mixtures (K × (b, g, r, σ²), then
-    w_0..w_{K-1}, padding) as uint16 views of float16 arrays, C-contiguous; `dst` is overwritten everywhere.  `g` (3, 3) float64
-    maps a current pixel to its stored-grid source (eq. 4.13), normalised; `img` (H, W, 3) uint8
+    w_0..w_{K-1}, padding) as uint16 views of float16 arrays, C-contiguous; `dst` is overwritten
+    everywhere.  `g` (3, 3) float64 maps a current pixel to its stored-grid source (eq. 4.13), normalised; `img` (H, W, 3) uint8
     BGR; `mask` (H, W) uint8 out, 255 = foreground (before the opening).  `learn` False
     classifies only (dst then holds the warped, gain-corrected model).  -> foreground count.
     """
@@ -332,14 +332,14 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
             if lin0:
                 m0, m1, m2, v0 = bilinear4h(sf, p00, p01, p10, p11, a00, a01, a10, a11)
                 w0, w1, w2, w3 = bilinear4h(sf, p00 + nw, p01 + nw, p10 + nw, p11 + nw,
-                                            a00, a01, a10, a11)
+                                             a00, a01, a10, a11)
             else:
                 m0, m1, m2, v0 = load4h(sf, pn)
                 w0, w1, w2, w3 = load4h(sf, pn + nw)
             for o in range(4, nw, 4):
                 if lin_rest:
                     q0, q1, q2, q3 = bilinear4h(sf, p00 + o, p01 + o, p10 + o, p11 + o,
-                                                a00, a01, a10, a11)
+                                                 a00, a01, a10, a11)
                     if use_gain:
                         q0 *= g0
                         q1 *= g1
