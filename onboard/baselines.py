@@ -397,11 +397,12 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
 
 def _score(out: dict, mask: np.ndarray, labels: np.ndarray, frame_id: int, warmup: int) -> None:
     """Add one frame's per-frame scores and pixel counts to a pass's `out` (after the warm-up)."""
-    from onboard.core.similarity import pixel_counts, segmentation_scores
+    from onboard.core.similarity import pixel_counts, scores_from_counts
 
     if warmup <= frame_id < labels.shape[0]:
-        out["scores"].append(segmentation_scores(mask, labels[frame_id]))
-        out["counts"] += pixel_counts(mask, labels[frame_id])
+        counts = pixel_counts(mask, labels[frame_id])
+        out["scores"].append(scores_from_counts(counts))
+        out["counts"] += counts
 
 
 def _method2_pass(seq, labels: np.ndarray, warmup: int) -> dict:

@@ -110,7 +110,7 @@ def segmentation_figures(recording: Path, masks_dir: Path, *, warmup: int = 30) 
     (`similarity.pooled_f1`).  A frame after the warm-up without a mask file counts as missing
     (reported, not scored).
     """
-    from onboard.core.similarity import pixel_counts, segmentation_scores
+    from onboard.core.similarity import pixel_counts, scores_from_counts
 
     labels = load_labels(Path(recording))
     masks_dir = Path(masks_dir)
@@ -126,8 +126,9 @@ def segmentation_figures(recording: Path, masks_dir: Path, *, warmup: int = 30) 
         if mask.shape != labels.shape[1:]:
             raise UserError(f"{path} is {mask.shape[1]}x{mask.shape[0]}, labels are "
                             f"{labels.shape[2]}x{labels.shape[1]}")
-        scores.append(segmentation_scores(mask, labels[k]))
-        counts += pixel_counts(mask, labels[k])
+        frame_counts = pixel_counts(mask, labels[k])
+        scores.append(scores_from_counts(frame_counts))
+        counts += frame_counts
     out = _prf_summary(scores, counts)
     out.update({"warmup": warmup, "missing_masks": missing})
     return out

@@ -60,17 +60,7 @@ def segmentation_scores(pred_mask: np.ndarray, gt_labels: np.ndarray) -> tuple[f
     Conventions for empty sets: precision is 1 when nothing is predicted, recall is 1 when there is
     no ground-truth foreground; F1 is their harmonic mean (0 when both are 0).
     """
-    pred = np.asarray(pred_mask) > 0
-    gt = np.asarray(gt_labels) > 0
-    if pred.shape != gt.shape:
-        raise ValueError(f"mask {pred.shape} and labels {gt.shape} differ in shape")
-    tp = int(np.count_nonzero(pred & gt))
-    n_pred = int(np.count_nonzero(pred))
-    n_gt = int(np.count_nonzero(gt))
-    precision = tp / n_pred if n_pred else 1.0
-    recall = tp / n_gt if n_gt else 1.0
-    f1 = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
-    return precision, recall, f1
+    return scores_from_counts(pixel_counts(pred_mask, gt_labels))
 
 
 def pixel_counts(pred_mask: np.ndarray, gt_labels: np.ndarray) -> np.ndarray:
@@ -81,6 +71,15 @@ def pixel_counts(pred_mask: np.ndarray, gt_labels: np.ndarray) -> np.ndarray:
         raise ValueError(f"mask {pred.shape} and labels {gt.shape} differ in shape")
     return np.array([np.count_nonzero(pred & gt), np.count_nonzero(pred & ~gt),
                      np.count_nonzero(~pred & gt)], float)
+
+
+def scores_from_counts(counts: np.ndarray) -> tuple[float, float, float]:
+    """`segmentation_scores` of one frame's (TP, FP, FN) `pixel_counts`."""
+    tp, fp, fn = (float(v) for v in counts)
+    precision = tp / (tp + fp) if tp + fp else 1.0
+    recall = tp / (tp + fn) if tp + fn else 1.0
+    f1 = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
+    return precision, recall, f1
 
 
 def pooled_f1(counts: np.ndarray) -> float:
