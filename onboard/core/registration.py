@@ -348,15 +348,15 @@ def refine_translation(
     per-call glue trimmed; 64-px tiles lose the peak on NEON's trees).  The fit is kept only
     when every tile has a clear peak, it explains each tile within `max_tile_residual_px` and the
     rotation/scale/tilt change is below `max_rotation_rad`; otherwise the translation alone is
-    used.  ``fit="translation"`` is the
-    thesis's refinement.
+    used.  ``fit="translation"`` is the thesis's refinement.
 
     With ``fit="similarity"`` and `level` 0 the tiles are tried first, straight against the
     telemetry: when they agree (the same tests) and the translation they give at the image centre
     is within the bound, that is the result and the central crop is never registered — half the
     cost for the same ego error.  Otherwise the central-crop step runs as described above.
-    `passes` > 1 registers the tiles again against the corrected warp (each pass about 1 ms at
-    512×512 on one core): measured 0.07 -> 0.04 px median ego error with 2 (128-px tiles).
+    `passes` > 1 registers the tiles again against the corrected warp (each pass about 1.7 ms at
+    512×512 on one core, as much as the first): measured 0.07 -> 0.04 px median ego error with 2
+    (128-px tiles); on the Seneca 0474 transit 0.046 -> 0.027 px, MSSIM 0.97049 -> 0.97084.
 
     `level`: the central translation step registers both frames area-downsampled by 2**level
     (grey); `crop_px` stays in full-resolution pixels (the same image area at a quarter of the cost
