@@ -31,7 +31,7 @@ def _ptr(context, builder, array_type, array, offset, element):
     return builder.bitcast(builder.gep(data, [offset]), element.as_pointer())
 
 
-def _widen(builder, context, signature, args, offset):
+def _widen(context, builder, signature, args, offset):
     """<4 x float> of the 4 halves at element `offset` of the flat array args[0]."""
     ptr = _ptr(context, builder, signature.args[0], args[0], offset, _H4)
     return builder.fpext(builder.load(ptr, align=2), _F4)
@@ -61,7 +61,7 @@ def load4h(typingctx, flat, i):
     """flat[i:i + 4] of a half-precision (uint16 bits) array as a float32 4-tuple (one load)."""
 
     def codegen(context, builder, signature, args):
-        return _as_tuple(context, builder, _widen(builder, context, signature, args, args[1]))
+        return _as_tuple(context, builder, _widen(context, builder, signature, args, args[1]))
 
     return types.UniTuple(types.float32, 4)(flat, i), codegen
 
@@ -111,7 +111,7 @@ def bilinear4h(typingctx, flat, i00, i01, i10, i11, a00, a01, a10, a11):
 
         def tap(offset, weight):
             w = builder.shuffle_vector(builder.insert_element(undef, weight, _LANES[0]), undef, zeros)
-            return builder.fmul(w, _widen(builder, context, signature, args, offset))
+            return builder.fmul(w, _widen(context, builder, signature, args, offset))
 
         acc = tap(args[1], args[5])
         for j in range(1, 4):
