@@ -13,6 +13,9 @@ The arithmetic lanes are ordinary IEEE float32 multiplies and adds in the scalar
 (no fused multiply-add), so results are bit for bit those of the scalar code on the widened values
 (tests/test_background.py holds `bilinear4h` to the scalar expression).  Offsets are element
 offsets into a flat uint16 array; no bounds checks.
+
+numba's on-disk cache of the kernels is keyed on `background.py`'s source, not this file's: after
+editing an intrinsic here, touch `background.py` (or clear its __pycache__) so that they recompile.
 """
 
 from __future__ import annotations
