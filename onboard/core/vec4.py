@@ -14,8 +14,9 @@ The arithmetic lanes are ordinary IEEE float32 multiplies and adds in the scalar
 (tests/test_background.py holds `bilinear4h` to the scalar expression).  Offsets are element
 offsets into a flat uint16 array; no bounds checks.
 
-numba's on-disk cache of the kernels is keyed on `background.py`'s source, not this file's: after
-editing an intrinsic here, touch `background.py` (or clear its __pycache__) so that they recompile.
+numba's on-disk cache of the kernels is keyed on a hash of `background.py`'s source, not this
+file's: after editing an intrinsic here, delete ``onboard/core/__pycache__/background.*.nb[ic]``
+so that the kernels recompile (touching `background.py` is not enough).
 """
 
 from __future__ import annotations
