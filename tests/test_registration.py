@@ -203,3 +203,83 @@ def test_colour_frames_refine_exactly_as_their_grey(error, level):
         np.testing.assert_array_equal(a.shift_px, b.shift_px)
         # float32 sums whose rounding follows the buffers' alignment: equal to ~1e-6, not bit
         assert a.peak_ratio == pytest.approx(b.peak_ratio, rel=1e-5)
+
+
+def test_sub_pixel_estimate_is_not_pulled_to_whole_pixels():
+    # A GPS error of 2-3 px with every fraction of a pixel: whitened, the frequencies near Nyquist
+    # (tied to each frame's own pixel grid) pull the sub-pixel peak to a whole pixel; the spectral
+    # weight (band_cpp) keeps the estimate on the scene.
+    size = (448, 448)
+    prev, cur, true = _pair(texture(800, 800, seed=5), size=size)
+    errors = {}
+    for band in (None, 0.25):
+        errors[band] = []
+        for fraction in np.linspace(0.1, 0.9, 9):
+            tel = true @ translation(2.0 + fraction, 1.0 - 0.7 * fraction)
+            ref = refine_translation(prev, cur, tel, bound_px=20.0, band_cpp=band)
+            assert ref.accepted and ref.similarity
+            errors[band].append(_residual_px(ref.prev_from_cur, true, size))
+    assert max(errors[0.25]) < 0.08 and np.mean(errors[0.25]) < 0.05
+    assert np.mean(errors[0.25]) < 0.6 * np.mean(errors[None])
+
+
+def test_five_agreeing_tiles_remove_an_aspect_and_shear_error():
+    # the two affine terms a similarity + keystone cannot express: 0.3 % aspect, 0.2 % shear
+    size = (448, 448)
+    prev, cur, true = _pair(texture(800, 800, seed=9), size=size)
+    c = (size[0] - 1) / 2.0
+    skew = translation(c, c) @ np.array([[1.003, 0.002, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]) @ translation(-c, -c)
+    tel = true @ skew @ translation(1.5, -1.0)
+    assert _residual_px(tel, true, size) > 2.0
+    ref = refine_translation(prev, cur, tel, bound_px=20.0)
+    assert ref.accepted and ref.similarity
+    assert _residual_px(ref.prev_from_cur, true, size) < 0.1
+
+
+def test_fit_homography_is_exact_on_five_points():
+    from onboard.core.registration import _fit_homography, _fit_similarity
+    points = np.array([[60.0, 60.0], [452.0, 60.0], [60.0, 452.0], [452.0, 452.0], [256.0, 256.0]])
+    centre = np.array([255.5, 255.5])
+    h = np.array([[1.004, 0.003, -2.5], [-0.001, 0.997, 3.2], [2e-6, -3e-6, 1.0]])
+    q = np.c_[points, np.ones(5)] @ h.T
+    shifts = q[:, :2] / q[:, 2:] - points
+    c, resid = _fit_homography(points, shifts, centre)
+    assert float(np.max(resid)) < 1e-3
+    np.testing.assert_allclose(c, h / h[2, 2], atol=1e-4)
+    _, resid6 = _fit_similarity(points, shifts, centre)
+    assert float(np.max(resid6)) > 0.3  # the similarity + keystone cannot
+
+
+def test_odd_tile_is_found_by_the_other_four():
+    from onboard.core.registration import _fit_similarity, _odd_tile
+    points = np.array([[60.0, 60.0], [452.0, 60.0], [60.0, 452.0], [452.0, 452.0], [256.0, 256.0]])
+    centre = np.array([255.5, 255.5])
+    rng = np.random.default_rng(1)
+    h = _rotation_about_centre(0.002, 1.001, (512, 512)) @ translation(2.0, -3.0)
+    q = np.c_[points, np.ones(5)] @ h.T
+    clean = q[:, :2] / q[:, 2:] - points + rng.normal(0.0, 0.03, (5, 2))
+    pulled = clean.copy()
+    pulled[4] += (0.55, -0.3)  # a walker in the centre tile: within the 0.75 px the five accept
+    _, resid = _fit_similarity(points, pulled, centre)
+    assert float(np.max(resid)) < 0.75
+    assert _odd_tile(points, pulled, centre, resid) == 4
+    _, resid = _fit_similarity(points, clean, centre)
+    assert _odd_tile(points, clean, centre, resid) is None
+
+
+def test_three_tiles_settle_it_when_cars_cross_two():
+    # two cars, in the top-right and the centre tile: no four tiles agree, and the central crop
+    # would follow the centre car; the three clean tiles still give the ground's motion
+    size = (448, 448)
+    prev, cur, true = _pair(texture(800, 800, seed=9), size=size)
+    prev, cur = prev.copy(), cur.copy()
+    car = np.zeros((40, 40, 3), np.uint8)
+    car[::8] = 255
+    car[:, ::8] = 255
+    for (y, x), (dy, dx) in (((20, 360), (0, 6)), ((200, 200), (5, -4))):
+        prev[y:y + 40, x:x + 40] = car
+        cur[y + dy:y + dy + 40, x + dx:x + dx + 40] = car
+    tel = true @ _rotation_about_centre(0.002, 1.001, size) @ translation(2.0, 1.0)
+    ref = refine_translation(prev, cur, tel, bound_px=20.0)
+    assert ref.accepted and ref.similarity
+    assert _residual_px(ref.prev_from_cur, true, size) < 0.5

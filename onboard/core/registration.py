@@ -16,8 +16,10 @@ sample's noise leaves (a few tenths of a pixel at the corners):
    luminance for ``on="colour"`` (the thesis's comparison);
 3. Guizar-Sicairos DFT registration (upsampled matrix-multiply DFT around the FFT peak; our own
    batched implementation, held equal to `skimage.registration.phase_cross_correlation` by a test)
-   gives each region's residual shift (dx, dy) to 1/`upsample` px; the tile shifts give a small
-   similarity plus keystone (the yaw, altitude-ratio and tilt residual as well as the translation);
+   gives each region's residual shift (dx, dy) to 1/`upsample` px, its sub-pixel step weighted
+   towards the frequencies that move with the scene (`band_cpp`); the tile shifts give a small
+   similarity plus keystone (the yaw, altitude-ratio and tilt residual as well as the
+   translation), and when all five tiles agree, the full homography;
 4. the shift is accepted only when |dx| and |dy| are within the GPS error bound (2.5 m / r_c,
    computed by the caller) and the correlation peak stands out of the noise; otherwise the telemetry
    alone is kept (thesis: "the translation correction will solely rely on the GPS").
@@ -29,6 +31,7 @@ cur(u) = W(u + d); hence prev(H·T(d)·u) = cur(u) and the refined transform is 
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 from collections.abc import Iterator
@@ -201,7 +204,7 @@ def _prepare(a: np.ndarray, on: RegisterOn) -> np.ndarray:
     return a - np.float32(a.mean())
 
 
-def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample):
+def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample, band_cpp=None):
     """Register the cw×ch crops of `cur_image` at `origins` against prev(m·T(o)·u), all at once.
 
     The images are the frames as given, colour (BGR) or grey: only the crops of the current one
@@ -223,7 +226,7 @@ def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample):
         flat[i] = _std(a) < 1e-3 or _std(b) < 1e-3
         np.multiply(a, win, out=pairs[0, i])
         np.multiply(b, win, out=pairs[1, i])
-    shifts, ratios = _dft_register_stack(pairs, upsample)
+    shifts, ratios = _dft_register_stack(pairs, upsample, band_cpp)
     # moving (warped prev) shifted by `shift` matches reference (cur): cur(u) = W(u - shift).
     out = -shifts[:, ::-1]
     out[flat] = 0.0
@@ -251,7 +254,8 @@ def _to_level(level: int) -> np.ndarray:
     return np.array([[1.0 / f, 0.0, 0.5 / f - 0.5], [0.0, 1.0 / f, 0.5 / f - 0.5], [0.0, 0.0, 1.0]])
 
 
-def _fit_similarity(points: np.ndarray, shifts: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _fit_similarity(points: np.ndarray, shifts: np.ndarray, centre: np.ndarray, keystone: bool = True
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares C with C(p_i) ≈ p_i + d_i: a similarity about `centre` plus a keystone.
 
     -> (3×3 C normalised to C[2,2] = 1, residual per point in px).  The model is
@@ -262,10 +266,12 @@ def _fit_similarity(points: np.ndarray, shifts: np.ndarray, centre: np.ndarray) 
     u_x·u_y·δ/f — 0.5 px at the corners of 512² for the 0.25° noise of one attitude sample.  A
     plain similarity cannot remove it (measured median ego error 0.32 px on a 512² transit,
     0.07 px with the keystone).  Four tiles give 8 equations for 6 unknowns: 2 to spare for the
-    residual test.
+    residual test.  ``keystone=False``: the similarity alone (g = h = 0), for three tiles.
     """
-    solve, from_scaled, to_scaled, homogeneous, scale = _similarity_system(points, centre)
-    s, r, tx, ty, g, h = (solve @ (shifts / scale).reshape(-1)).tolist()
+    model = "similarity" if keystone else "plain"
+    solve, from_scaled, to_scaled, homogeneous, scale = _similarity_system(points, centre, model)
+    s, r, tx, ty, *gh = (solve @ (shifts / scale).reshape(-1)).tolist()
+    g, h = gh if keystone else (0.0, 0.0)
     scaled = np.array([[1.0 + s, -r, tx], [r, 1.0 + s, ty], [g, h, 1.0]])
     c = from_scaled @ scaled @ to_scaled
     c /= c[2, 2]
@@ -274,21 +280,53 @@ def _fit_similarity(points: np.ndarray, shifts: np.ndarray, centre: np.ndarray) 
     return c, resid
 
 
+def _fit_homography(points: np.ndarray, shifts: np.ndarray, centre: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares homography C with C(p_i) ≈ p_i + d_i (five or more points): `_fit_similarity`
+    plus the two affine terms it leaves out (an aspect change and a shear).
+
+    Why: with the shifts exact (the true motion at the five tile centres of the Seneca transit),
+    the similarity + keystone leaves 0.019 px median ego error, as large as the tiles' own
+    measurement error; the homography leaves none.  Fitted linearised like `_fit_similarity`,
+    then once more on the exact map's residual (the linearisation drops products of the
+    translation and the projective terms, ~0.01 px on a 3 px correction); C[2,2] = 1.  Five
+    tiles give 10 equations for 8 unknowns: too few spare to find a wrong tile, so the caller
+    decides which tiles agree with the similarity first.
+    """
+    solve, from_scaled, to_scaled, homogeneous, scale = _similarity_system(points, centre, "homography")
+    c = np.eye(3)
+    target = points + shifts
+    for _ in range(2):
+        q = homogeneous @ c.T
+        residual = target - q[:, :2] / q[:, 2:3]
+        a, b, d, e, tx, ty, g, h = (solve @ (residual / scale).reshape(-1)).tolist()
+        scaled = np.array([[1.0 + a, b, tx], [d, 1.0 + e, ty], [g, h, 1.0]])
+        step = from_scaled @ scaled @ to_scaled
+        # the correction is fitted at p_i rather than at C(p_i): off by its own gradient times
+        # the shift, second order
+        c = step @ c
+        c /= c[2, 2]
+    q = homogeneous @ c.T
+    resid = np.hypot(*(q[:, :2] / q[:, 2:3] - target).T)
+    return c, resid
+
+
 _SYSTEMS: dict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]] = {}
 
 
-def _similarity_system(points: np.ndarray, centre: np.ndarray
+def _similarity_system(points: np.ndarray, centre: np.ndarray,
+                       model: Literal["plain", "similarity", "homography"] = "similarity"
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
     """The parts of `_fit_similarity` that depend only on the tile geometry, cached.
 
-    -> (lstsq's minimum-norm solution operator of the design matrix (6 × 2n), from_scaled and
+    -> (lstsq's minimum-norm solution operator of the design matrix (4, 6 or 8 × 2n), from_scaled and
     to_scaled (3×3: scaled coordinates <-> pixels), the points made homogeneous (n × 3), scale).
     The operator is ``lstsq(a, I, rcond=None)``: lstsq's own solution and cutoff, applied to the
     shifts by one product — the same fit to rounding (~1e-16) without the design-matrix
     assembly and lstsq call per fit (~0.1 ms of the five-tile step).  Pure cache of
     deterministic arrays per geometry (one frame and tile size give six subsets); bounded anyway.
     """
-    key = points.tobytes() + centre.tobytes()
+    key = points.tobytes() + centre.tobytes() + model.encode()
     system = _SYSTEMS.get(key)
     if system is None:
         # one scale for both axes: scaling x and y differently would turn the similarity's
@@ -297,9 +335,19 @@ def _similarity_system(points: np.ndarray, centre: np.ndarray
         u = (points - centre) / scale  # scaled: the columns have comparable size
         n = len(u)
         ones, zeros = np.ones(n), np.zeros(n)
-        a = np.zeros((2 * n, 6))
-        a[0::2] = np.c_[u[:, 0], -u[:, 1], ones, zeros, -u[:, 0] * u[:, 0], -u[:, 0] * u[:, 1]]
-        a[1::2] = np.c_[u[:, 1], u[:, 0], zeros, ones, -u[:, 0] * u[:, 1], -u[:, 1] * u[:, 1]]
+        ux, uy = u[:, 0], u[:, 1]
+        if model == "plain":  # s, r, tx, ty
+            a = np.zeros((2 * n, 4))
+            a[0::2] = np.c_[ux, -uy, ones, zeros]
+            a[1::2] = np.c_[uy, ux, zeros, ones]
+        elif model == "similarity":  # s, r, tx, ty, g, h
+            a = np.zeros((2 * n, 6))
+            a[0::2] = np.c_[ux, -uy, ones, zeros, -ux * ux, -ux * uy]
+            a[1::2] = np.c_[uy, ux, zeros, ones, -ux * uy, -uy * uy]
+        else:  # the 2×2 part's four terms, tx, ty, g, h
+            a = np.zeros((2 * n, 8))
+            a[0::2] = np.c_[ux, uy, zeros, zeros, ones, zeros, -ux * ux, -ux * uy]
+            a[1::2] = np.c_[zeros, zeros, ux, uy, zeros, ones, -ux * uy, -uy * uy]
         solve, *_ = np.linalg.lstsq(a, np.eye(2 * n), rcond=None)
         to_scaled = np.array([[1.0 / scale, 0.0, -centre[0] / scale],
                               [0.0, 1.0 / scale, -centre[1] / scale], [0.0, 0.0, 1.0]])
@@ -329,6 +377,7 @@ def refine_translation(
     max_tile_residual_px: float = 0.75,
     level: int = 0,
     passes: int = 1,
+    band_cpp: float | None = 0.25,
 ) -> Refinement:
     """Refine the translation of `prev_from_cur` by DFT registration (Guizar-Sicairos, thesis [85]).
 
@@ -356,7 +405,16 @@ def refine_translation(
     cost for the same ego error.  Otherwise the central-crop step runs as described above.
     `passes` > 1 registers the tiles again against the corrected warp (each pass about 1.7 ms at
     512×512 on one core, as much as the first): measured 0.07 -> 0.04 px median ego error with 2
-    (128-px tiles); on the Seneca 0474 transit 0.046 -> 0.027 px, MSSIM 0.97049 -> 0.97084.
+    (128-px tiles); on the Seneca 0474 transit 0.023 -> 0.0175 px, MSSIM 0.97085 -> 0.97094
+    (a third pass: 0.0174 px, the same MSSIM; SIFT + RANSAC 0.009 px, 0.97099).
+
+    `band_cpp`: the spectral weight of the sub-pixel step, exp(−|f|²/band²) with f in cycles per
+    pixel (see `_dft_register_stack`); None is the plain Guizar-Sicairos estimate.  Measured on the
+    synthetic fly-overs, median ego error before this weight and the five-tile homography -> with
+    both: Seneca 0474 0.046 -> 0.023 px, Seneca 0478 0.068 -> 0.036, NEON 0.080 -> 0.039,
+    Aukerman 0.048 -> 0.035, Caliterra 0.043 -> 0.040.  0.2 is as good on Seneca, 0.3 slightly
+    worse; a smaller band broadens the correlation peak, so that a walker's peak pulls the
+    ground's further (see `_odd_tile`).
 
     `level`: the central translation step registers both frames area-downsampled by 2**level
     (grey); `crop_px` stays in full-resolution pixels (the same image area at a quarter of the cost
@@ -385,7 +443,8 @@ def refine_translation(
         # tiles with a clear peak within a quarter tile, no fit that explains them, a
         # translation beyond the bound) falls through to the thesis's central-crop step below.
         fast = _similarity_step(prev_full, cur_full, h_tel, full_w, full_h, on, upsample,
-                                tile_px, min_peak_ratio, max_rotation_rad, max_tile_residual_px)
+                                tile_px, min_peak_ratio, max_rotation_rad, max_tile_residual_px,
+                                band_cpp)
         if fast is not None:
             corr, ratio = fast
             for _ in range(passes - 1):
@@ -393,7 +452,7 @@ def refine_translation(
                 # the small rotation and keystone they were fitted for
                 again = _similarity_step(prev_full, cur_full, h_tel @ corr, full_w, full_h, on,
                                          upsample, tile_px, min_peak_ratio, max_rotation_rad,
-                                         max_tile_residual_px)
+                                         max_tile_residual_px, band_cpp)
                 if again is None:
                     break
                 corr = corr @ again[0]
@@ -417,7 +476,7 @@ def refine_translation(
     if _valid_fraction(h_lvl @ translation(ox, oy), prev_lvl.shape[:2], cw, ch) < 0.5:
         return Refinement(h_tel, (0.0, 0.0), False, "no-overlap")
     shifts, ratios, flats = _register_crops(prev_lvl, cur_lvl, h_lvl, [(ox, oy)], cw, ch, on,
-                                            upsample)
+                                            upsample, band_cpp)
     dx, dy, peak_ratio = shifts[0, 0] * f, shifts[0, 1] * f, float(ratios[0])
     if flats[0]:
         return Refinement(h_tel, (0.0, 0.0), False, "flat")
@@ -430,14 +489,15 @@ def refine_translation(
         # full resolution: the tiles set the final accuracy (their fit re-estimates the
         # translation too); measured, downsampled tiles cost F1 0.997 -> 0.962 on the hover flight
         step = _similarity_step(prev_full, cur_full, refined, full_w, full_h, on, upsample,
-                                tile_px, min_peak_ratio, max_rotation_rad, max_tile_residual_px)
+                                tile_px, min_peak_ratio, max_rotation_rad, max_tile_residual_px,
+                                band_cpp)
         if step is not None:
             return Refinement(refined @ step[0], (dx, dy), True, "refined", peak_ratio, True)
     return Refinement(refined, (dx, dy), True, "refined", peak_ratio)
 
 
 def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, tile_px,
-                     min_peak_ratio, max_rotation_rad, max_tile_residual_px
+                     min_peak_ratio, max_rotation_rad, max_tile_residual_px, band_cpp=None
                      ) -> tuple[np.ndarray, float] | None:
     """Near-identity similarity + keystone C (current -> current) so that prev(base·C·u) = cur(u),
     with the weakest used tile's peak ratio; None when the tiles do not agree on one.
@@ -446,35 +506,112 @@ def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, t
     correlation peak (measured: one corner off by 4 px on an Aukerman transit), and four tiles
     leave only two equations to spare, too few to tell which one is wrong.  With five, a tile with
     no clear peak is left out, and when all five do not agree the fit is tried without each one in
-    turn; the best that explains its tiles is kept.  At least four tiles must agree.
+    turn; the best that explains its tiles is kept.  When all five do, the result is their
+    homography (`_fit_homography`), the similarity having vouched for them.  When no four agree,
+    three tiles that a plain similarity explains (two equations to spare) are enough, provided no
+    other three contradict them: measured on a Caliterra transit, two frames with walkers in two
+    of the five tiles fell back to the central crop, which a walker also pulled, to 4 px median
+    ego error (the telemetry alone was 3.3-3.8 px off); the three tiles leave 0.3 and 0.5 px
+    (no keystone from three), and the flight's mean MSSIM goes from 0.9488 to 0.9542.
     """
     t = tile_px
     margin = max(4, t // 8)
     origins = [(ox, oy) for oy in (margin, height - margin - t) for ox in (margin, width - margin - t)]
     origins.append(((width - t) // 2, (height - t) // 2))
-    shifts, ratios, flats = _register_crops(prev_image, cur_image, base, origins, t, t, on, upsample)
+    shifts, ratios, flats = _register_crops(prev_image, cur_image, base, origins, t, t, on, upsample,
+                                            band_cpp)
     good = ~flats & (ratios >= min_peak_ratio) & (np.abs(shifts).max(axis=1) <= t / 4)
     points = np.array([(ox + (t - 1) / 2.0, oy + (t - 1) / 2.0) for ox, oy in origins])
     centre = np.array([(width - 1) / 2.0, (height - 1) / 2.0])
     used = np.flatnonzero(good)
-    if len(used) < 4:
+    if len(used) < 3:
         return None
-    cx, cy = centre.tolist()
+
+    def explains(fit: tuple[np.ndarray, np.ndarray]) -> bool:
+        c, resid = fit
+        # numpy's max: a NaN residual stays NaN and fails the test
+        return float(np.max(resid)) <= max_tile_residual_px and _change(c, centre) <= max_rotation_rad
+
     best = None
-    # the leave-one-out subsets only when all five do not agree (built on demand: usually not)
-    for sub in _subsets(used):
-        c, resid = _fit_similarity(points[sub], shifts[sub], centre)
-        # rotation/scale change, and the keystone as the tilt it stands for (g·centre ≈ δ·centre/f)
-        (c00, c01, _), (c10, c11, _), (c20, c21, _) = c.tolist()
-        change = max(abs(c00 - 1.0), abs(c01), abs(c10), abs(c11 - 1.0), abs(c20 * cx),
-                     abs(c21 * cy))
-        worst = float(np.max(resid))  # numpy's max: a NaN residual stays NaN and fails the test
-        if worst <= max_tile_residual_px and change <= max_rotation_rad:
-            if sub is used:
-                return c, float(ratios[sub].min())  # all the good tiles agree
+    if len(used) >= 4:
+        # the leave-one-out subsets only when all five do not agree (built on demand: usually not)
+        for sub in _subsets(used):
+            fit = _fit_similarity(points[sub], shifts[sub], centre)
+            if not explains(fit):
+                continue
+            if sub is used:  # all the good tiles agree
+                if len(sub) == 5:
+                    # five agreeing tiles pin the two affine terms the similarity lacks too
+                    fit8 = _fit_homography(points, shifts, centre)
+                    odd = _odd_tile(points, shifts, centre, fit8[1])
+                    if odd is not None:
+                        four = np.delete(sub, odd)
+                        fit4 = _fit_similarity(points[four], shifts[four], centre)
+                        if explains(fit4):
+                            return fit4[0], float(ratios[four].min())
+                    if explains(fit8):
+                        fit = fit8
+                return fit[0], float(ratios[sub].min())
+            worst = float(np.max(fit[1]))
             if best is None or worst < best[0]:
-                best = (worst, c, float(ratios[sub].min()))
+                best = (worst, fit[0], float(ratios[sub].min()))
+    if best is None:
+        best = _three_tiles(points, shifts, ratios, used, centre, explains, max_tile_residual_px)
     return None if best is None else (best[1], best[2])
+
+
+def _odd_tile(points: np.ndarray, shifts: np.ndarray, centre: np.ndarray, resid: np.ndarray,
+              gate_px: float = 0.25, odd_px: float = 0.5) -> int | None:
+    """The one of five tiles that the other four predict more than `odd_px` wrong, if any; only
+    looked for when `resid`, the five tiles' homography residual, exceeds `gate_px` somewhere
+    (a true aspect or shear error leaves none, and a similarity through four tiles would
+    mispredict the fifth).
+
+    A walker in a tile pulls its sub-pixel peak by a fraction of a pixel, less than the
+    `max_tile_residual_px` that lets the five agree, and the least-squares fit spreads that over
+    all five.  Predicted from the other four by the similarity + keystone, the tile stands out:
+    over 475 frames of 9 synthetic flights the true tile error exceeded 0.25 px six times; the
+    prediction error exceeded 0.5 px once, on that tile (0.64 px true; a Caliterra transit frame
+    whose ego error it takes from 0.18 to 0.05 px), and nowhere else.
+    """
+    if float(np.max(resid)) <= gate_px:
+        return None
+    errors = []
+    for i in range(5):
+        four = np.delete(np.arange(5), i)
+        c, _ = _fit_similarity(points[four], shifts[four], centre)
+        x, y, z = (c @ np.array([points[i, 0], points[i, 1], 1.0])).tolist()
+        errors.append(math.hypot(x / z - points[i, 0] - shifts[i, 0], y / z - points[i, 1] - shifts[i, 1]))
+    worst = int(np.argmax(errors))
+    return worst if errors[worst] > odd_px else None
+
+
+def _change(c: np.ndarray, centre: np.ndarray) -> float:
+    """Largest rotation/scale term of the near-identity `c`, and its keystone as the tilt it stands
+    for (g·centre ≈ δ·centre/f)."""
+    (c00, c01, _), (c10, c11, _), (c20, c21, _) = c.tolist()
+    cx, cy = centre.tolist()
+    return max(abs(c00 - 1.0), abs(c01), abs(c10), abs(c11 - 1.0), abs(c20 * cx), abs(c21 * cy))
+
+
+def _three_tiles(points, shifts, ratios, used, centre, explains, tol_px
+                 ) -> tuple[float, np.ndarray, float] | None:
+    """(worst residual, C, weakest peak ratio) of the three used tiles that a plain similarity
+    explains best, or None when none do or two such triples disagree at the frame centre (by
+    more than `tol_px`: nothing says which is the ground)."""
+    found = []
+    for sub in itertools.combinations(used.tolist(), 3):
+        sub = np.array(sub)
+        fit = _fit_similarity(points[sub], shifts[sub], centre, keystone=False)
+        if explains(fit):
+            found.append((float(np.max(fit[1])), fit[0], float(ratios[sub].min())))
+    if not found:
+        return None
+    centre_h = np.array([*centre, 1.0])
+    at_centre = [(c @ centre_h)[:2] / (c @ centre_h)[2] for _, c, _ in found]
+    if max(float(np.hypot(*(a - at_centre[0]))) for a in at_centre) > tol_px:
+        return None
+    return min(found, key=lambda f: f[0])
 
 
 def _subsets(used: np.ndarray) -> Iterator[np.ndarray]:
@@ -510,7 +647,8 @@ def dft_register(reference: np.ndarray, moving: np.ndarray, *, upsample: int = 2
     return shifts[0], float(ratios[0])
 
 
-def _dft_register_stack(pairs: np.ndarray, upsample: int) -> tuple[np.ndarray, np.ndarray]:
+def _dft_register_stack(pairs: np.ndarray, upsample: int, band_cpp: float | None = None
+                        ) -> tuple[np.ndarray, np.ndarray]:
     """`dft_register` over n equal-sized pairs, (2, n, H, W): references then moving images.
 
     The images are real, so the cross-power spectrum is Hermitian: real FFTs (half the spectrum)
@@ -518,6 +656,19 @@ def _dft_register_stack(pairs: np.ndarray, upsample: int) -> tuple[np.ndarray, n
     of the half-spectrum sum with the non-self-conjugate columns counted twice.  complex64,
     batched matmul kernels and one FFT call for both sides: the per-call overhead is paid once
     for all tiles.
+
+    `band_cpp` (cycles per pixel) weights the whitened cross-power spectrum by the Gaussian
+    exp(−|f|²/band²) in the upsampled (sub-pixel) step only; the integer peak and the peak ratio
+    stay those of the plain phase correlation.  Why: whitening gives every frequency the same say,
+    and near Nyquist a frame's content is tied to its own pixel grid (the sensor's sampling, the
+    warp's interpolation) rather than to the scene, so it pulls the sub-pixel peak towards a whole
+    pixel.  Measured on the five tiles of a 6 s Seneca IMG_0474 transit (512², 47 pairs, upsample
+    100), warping the previous frame by the true motion plus a known fraction of a pixel: the
+    plain estimate is off by +0.05 / +0.07 / 0 / −0.07 px on average at 0.15 / 0.3 / 0.5 / 0.7 px
+    (a pull to the integer, with bilinear and Lanczos warps alike); weighted at 0.25 cycles/px by
+    +0.011 / +0.014 / 0 / −0.013 px (at 0.2: within 0.005 px), for a spread of 0.013-0.018 px per
+    tile instead of 0.011-0.028.  The Gaussian is separable, so it is folded into the two cached
+    DFT kernels: no cost.  None: skimage's estimate (`dft_register`).
     -> ((n, 2) (row, col) shifts, (n,) peak ratios).
     """
     _, n, rows, cols = pairs.shape
@@ -552,8 +703,8 @@ def _dft_register_stack(pairs: np.ndarray, upsample: int) -> tuple[np.ndarray, n
     half = cols // 2 + 1
     # skimage: conj(K_r · conj(P) · K_cᵀ) over the full spectrum, which is real for Hermitian P,
     # i.e. conj(K_r) · P · conj(K_c)ᵀ: conjugating (and weighting) the small kernels instead of P.
-    rows_k = _conj_dft_kernels(rows, region, upsample, offsets[:, 0], rows)   # (n, U, N)
-    cols_k = _conj_dft_kernels(cols, region, upsample, offsets[:, 1], half)   # (n, U, M/2+1)
+    rows_k = _conj_dft_kernels(rows, region, upsample, offsets[:, 0], rows, band_cpp)  # (n, U, N)
+    cols_k = _conj_dft_kernels(cols, region, upsample, offsets[:, 1], half, band_cpp)  # (n, U, M/2+1)
     up = np.abs((rows_k @ prod @ cols_k.transpose(0, 2, 1)).real)
     best = np.argmax(up.reshape(n, -1), axis=1)
     best_rc = np.array([divmod(b, region) for b in best.tolist()], np.float64)
@@ -561,15 +712,16 @@ def _dft_register_stack(pairs: np.ndarray, upsample: int) -> tuple[np.ndarray, n
     return shifts, ratios
 
 
-_KERNELS: dict[tuple[int, int, int, int], tuple[np.ndarray, np.ndarray]] = {}
-_PHASES: dict[tuple[int, int, int, int, float], np.ndarray] = {}
+_KERNELS: dict[tuple[int, int, int, int, float | None], tuple[np.ndarray, np.ndarray]] = {}
+_PHASES: dict[tuple[int, int, int, int, float | None, float], np.ndarray] = {}
 
 
-def _conj_dft_kernels(n: int, region: int, upsample: int, offsets: np.ndarray, width: int
-                      ) -> np.ndarray:
+def _conj_dft_kernels(n: int, region: int, upsample: int, offsets: np.ndarray, width: int,
+                      band_cpp: float | None = None) -> np.ndarray:
     """conj(exp(−2πi (k − offset) f)) per offset over the first `width` frequencies, weighted 2
-    for the half spectrum's non-self-conjugate columns when `width` < n: the cached offset-free
-    part times a phase vector.
+    for the half spectrum's non-self-conjugate columns when `width` < n (and by
+    exp(−f²/band_cpp²) when `band_cpp` is set: one axis's factor of the separable spectral
+    weight, see `_dft_register_stack`): the cached offset-free part times a phase vector.
 
     Bit for bit the conjugate of (offset-free part × phase) over all n frequencies, cut and
     weighted after: conjugation is exact and commutes with the complex64 product and rounding,
@@ -578,11 +730,14 @@ def _conj_dft_kernels(n: int, region: int, upsample: int, offsets: np.ndarray, w
     peak's), a few per flight, and their complex exps were ~10 µs of each kernel.
     """
     # Pure cache of deterministic arrays per shape (no state that changes results).
-    key = (n, region, upsample, width)
+    key = (n, region, upsample, width, band_cpp)
     if key not in _KERNELS:
         freqs = np.fft.fftfreq(n, upsample)
         base = np.exp(-2j * np.pi * np.arange(region)[:, None] * freqs[None, :])
         conj_base = base.astype(np.complex64).conj()[:, :width]
+        if band_cpp is not None:
+            cycles_per_px = np.fft.fftfreq(n)[:width]
+            conj_base = conj_base * np.exp(-(cycles_per_px / band_cpp) ** 2).astype(np.float32)
         if width < n:
             # Columns 1..ceil(n/2)-1 stand for themselves and their conjugate mirror: twice.
             weights = np.full(width, 2.0, np.float32)
