@@ -167,16 +167,23 @@ def test_tile_fit_on_a_non_square_frame():
     assert _residual_px(ref.prev_from_cur, true, size) < 0.3
 
 
-def test_tile_fit_ignores_a_tile_with_a_moving_object():
-    # a bright car crossing the top-right tile: its peak follows the car, 6 px off the ground's
-    size = (448, 448)
+def _pair_with_cars(cars, size=(448, 448)):
+    """`_pair` at `size` with bright 40-px grid 'cars' at (y, x) in prev moving by (dy, dx)."""
     prev, cur, true = _pair(texture(800, 800, seed=9), size=size)
     prev, cur = prev.copy(), cur.copy()
     car = np.zeros((40, 40, 3), np.uint8)
     car[::8] = 255
     car[:, ::8] = 255
-    prev[20:60, 360:400] = car
-    cur[20:60, 366:406] = car
+    for (y, x), (dy, dx) in cars:
+        prev[y:y + 40, x:x + 40] = car
+        cur[y + dy:y + dy + 40, x + dx:x + dx + 40] = car
+    return prev, cur, true
+
+
+def test_tile_fit_ignores_a_tile_with_a_moving_object():
+    # a bright car crossing the top-right tile: its peak follows the car, 6 px off the ground's
+    size = (448, 448)
+    prev, cur, true = _pair_with_cars([((20, 360), (0, 6))], size)
     tel = true @ _rotation_about_centre(0.003, 1.002, size) @ translation(2.0, 1.0)
     ref = refine_translation(prev, cur, tel, bound_px=20.0)
     assert ref.accepted and ref.similarity
@@ -251,7 +258,7 @@ def test_fit_homography_is_exact_on_five_points():
 
 
 def test_odd_tile_is_found_by_the_other_four():
-    from onboard.core.registration import _fit_similarity, _odd_tile
+    from onboard.core.registration import _fit_homography, _fit_similarity, _odd_tile
     points = np.array([[60.0, 60.0], [452.0, 60.0], [60.0, 452.0], [452.0, 452.0], [256.0, 256.0]])
     centre = np.array([255.5, 255.5])
     rng = np.random.default_rng(1)
@@ -260,10 +267,10 @@ def test_odd_tile_is_found_by_the_other_four():
     clean = q[:, :2] / q[:, 2:] - points + rng.normal(0.0, 0.03, (5, 2))
     pulled = clean.copy()
     pulled[4] += (0.55, -0.3)  # a walker in the centre tile: within the 0.75 px the five accept
-    _, resid = _fit_similarity(points, pulled, centre)
-    assert float(np.max(resid)) < 0.75
+    assert float(np.max(_fit_similarity(points, pulled, centre)[1])) < 0.75
+    _, resid = _fit_homography(points, pulled, centre)
     assert _odd_tile(points, pulled, centre, resid) == 4
-    _, resid = _fit_similarity(points, clean, centre)
+    _, resid = _fit_homography(points, clean, centre)
     assert _odd_tile(points, clean, centre, resid) is None
 
 
@@ -271,14 +278,7 @@ def test_three_tiles_settle_it_when_cars_cross_two():
     # two cars, in the top-right and the centre tile: no four tiles agree, and the central crop
     # would follow the centre car; the three clean tiles still give the ground's motion
     size = (448, 448)
-    prev, cur, true = _pair(texture(800, 800, seed=9), size=size)
-    prev, cur = prev.copy(), cur.copy()
-    car = np.zeros((40, 40, 3), np.uint8)
-    car[::8] = 255
-    car[:, ::8] = 255
-    for (y, x), (dy, dx) in (((20, 360), (0, 6)), ((200, 200), (5, -4))):
-        prev[y:y + 40, x:x + 40] = car
-        cur[y + dy:y + dy + 40, x + dx:x + dx + 40] = car
+    prev, cur, true = _pair_with_cars([((20, 360), (0, 6)), ((200, 200), (5, -4))], size)
     tel = true @ _rotation_about_centre(0.002, 1.001, size) @ translation(2.0, 1.0)
     ref = refine_translation(prev, cur, tel, bound_px=20.0)
     assert ref.accepted and ref.similarity
