@@ -274,12 +274,16 @@ def test_odd_tile_is_found_by_the_other_four():
     assert _odd_tile(points, clean, centre, resid) is None
 
 
-def test_three_tiles_settle_it_when_cars_cross_two():
+@pytest.mark.parametrize("tilt_deg", [0.0, 0.3])
+def test_three_tiles_settle_it_when_cars_cross_two(tilt_deg):
     # two cars, in the top-right and the centre tile: no four tiles agree, and the central crop
-    # would follow the centre car; the three clean tiles still give the ground's motion
+    # would follow the centre car; the three clean tiles still give the ground's motion, with the
+    # keystone of an attitude error (three tiles off a line determine it)
     size = (448, 448)
     prev, cur, true = _pair_with_cars([((20, 360), (0, 6)), ((200, 200), (5, -4))], size)
-    tel = true @ _rotation_about_centre(0.002, 1.001, size) @ translation(2.0, 1.0)
+    tel = (true @ _rotation_about_centre(0.002, 1.001, size)
+           @ _tilt_homography(np.radians(tilt_deg), 583.0, size) @ translation(2.0, 1.0))
+    assert _residual_px(tel, true, size) > 2.5
     ref = refine_translation(prev, cur, tel, bound_px=20.0)
     assert ref.accepted and ref.similarity
-    assert _residual_px(ref.prev_from_cur, true, size) < 0.5
+    assert _residual_px(ref.prev_from_cur, true, size) < 0.1

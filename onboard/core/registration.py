@@ -511,8 +511,8 @@ def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, t
     three tiles that a plain similarity explains (two equations to spare) are enough, provided no
     other three contradict them: measured on a Caliterra transit, two frames with walkers in two
     of the five tiles fell back to the central crop, which a walker also pulled, to 4 px median
-    ego error (the telemetry alone was 3.3-3.8 px off); the three tiles leave 0.3 and 0.5 px
-    (no keystone from three), and the flight's mean MSSIM goes from 0.9488 to 0.9542.
+    ego error (the telemetry alone was 3.3-3.8 px off); the three tiles leave 0.065 and 0.062 px
+    (`_three_tiles`), and the flight's mean MSSIM goes from 0.9488 to 0.9547 (truth 0.9548).
     """
     t = tile_px
     margin = max(4, t // 8)
@@ -598,20 +598,33 @@ def _three_tiles(points, shifts, ratios, used, centre, explains, tol_px
                  ) -> tuple[float, np.ndarray, float] | None:
     """(worst residual, C, weakest peak ratio) of the three used tiles that a plain similarity
     explains best, or None when none do or two such triples disagree at the frame centre (by
-    more than `tol_px`: nothing says which is the ground)."""
+    more than `tol_px`: nothing says which is the ground).
+
+    The plain similarity (two equations to spare) tells whether the three agree; C is then their
+    similarity + keystone, which three tiles determine exactly unless they lie on a line (a
+    diagonal through the centre).  Measured on the two Caliterra frames of `_similarity_step`:
+    median ego error 0.35 / 0.52 px with the plain similarity, 0.065 / 0.062 px with the keystone.
+    """
     found = []
     for sub in itertools.combinations(used.tolist(), 3):
         sub = np.array(sub)
         fit = _fit_similarity(points[sub], shifts[sub], centre, keystone=False)
         if explains(fit):
-            found.append((float(np.max(fit[1])), fit[0], float(ratios[sub].min())))
+            found.append((float(np.max(fit[1])), fit[0], float(ratios[sub].min()), sub))
     if not found:
         return None
     centre_h = np.array([*centre, 1.0])
-    at_centre = [(c @ centre_h)[:2] / (c @ centre_h)[2] for _, c, _ in found]
+    at_centre = [(c @ centre_h)[:2] / (c @ centre_h)[2] for _, c, _, _ in found]
     if max(float(np.hypot(*(a - at_centre[0]))) for a in at_centre) > tol_px:
         return None
-    return min(found, key=lambda f: f[0])
+    worst, c, ratio, sub = min(found, key=lambda f: f[0])
+    (ax, ay), (bx, by), (cx, cy) = points[sub].tolist()
+    spread = max(np.ptp(points[sub], axis=0))
+    if abs((bx - ax) * (cy - ay) - (by - ay) * (cx - ax)) > 0.1 * spread**2:  # not on a line
+        keyed = _fit_similarity(points[sub], shifts[sub], centre)
+        if explains(keyed):
+            c = keyed[0]
+    return worst, c, ratio
 
 
 def _subsets(used: np.ndarray) -> Iterator[np.ndarray]:
