@@ -499,8 +499,9 @@ def refine_translation(
 def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, tile_px,
                      min_peak_ratio, max_rotation_rad, max_tile_residual_px, band_cpp=None
                      ) -> tuple[np.ndarray, float] | None:
-    """Near-identity similarity + keystone C (current -> current) so that prev(base·C·u) = cur(u),
-    with the weakest used tile's peak ratio; None when the tiles do not agree on one.
+    """Near-identity similarity + keystone (or homography) C (current -> current) so that
+    prev(base·C·u) = cur(u), with the weakest used tile's peak ratio; None when the tiles do not
+    agree on one.
 
     Five tiles: the four corners and the centre.  A walker or a car crossing a tile moves its
     correlation peak (measured: one corner off by 4 px on an Aukerman transit), and four tiles
