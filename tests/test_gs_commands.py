@@ -160,11 +160,13 @@ def test_rectangle_point_stop_are_acked_signed(link):
     assert status == 200 and r["result"] == "denied"
     assert onboard.rejected == 0 and onboard.mav.signing.goodsig_count >= 4
     assert st.sender.mav.signing.goodsig_count >= 4  # the acks came back signed too
-    # the link also learned the camera's size and streams its tracking status
+    # the link also learned the camera's size and streams its tracking status; a status sent
+    # before the stop reached the component may still be the latest (measured: 'active' on a
+    # loaded CI run), so wait for the one after it
     deadline = time.monotonic() + 5
     while time.monotonic() < deadline:
         s = _state(port)
-        if s["image_size"] and s["camera_tracking"]:
+        if s["image_size"] and s["camera_tracking"] and s["camera_tracking"]["status"] == "idle":
             break
         time.sleep(0.05)
     assert s["image_size"] == [752, 480]
