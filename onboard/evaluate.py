@@ -215,11 +215,15 @@ def format_report(report: dict) -> str:
     if "registration_mssim" in report:
         reg = report["registration_mssim"]
         lines.append(f"  registration (Table 4.3: mean MSSIM of the warped previous frame, "
-                     f"{reg['pairs']} pairs; telemetry from {reg['telemetry_source']})")
+                     f"{reg['pairs']} pairs; telemetry from {reg['telemetry_source']}; "
+                     f"'results' is what the results file reports)")
+
+        def f5(v):  # the methods differ in the fourth decimal on good ground
+            return "—" if v is None else f"{v:.5f}"
         for k, v in reg["mean_mssim"].items():
             failed = reg["failures"].get(k, 0)
-            note = f"   ({failed} failed; {f(reg['mean_mssim_failures_as_identity'][k])} counting them as no motion)" if failed else ""
-            lines.append(f"    {k:<28} {f(v)}{note}")
+            note = f"   ({failed} failed; {f5(reg['mean_mssim_failures_as_identity'][k])} counting them as no motion)" if failed else ""
+            lines.append(f"    {k:<28} {f5(v)}{note}")
     if "baseline_tracker" in report:
         b = report["baseline_tracker"]
         lines.append(f"  baseline                 overlap {f(b['overlap'], True)}   "

@@ -152,21 +152,23 @@ def _results_egos(results_path: Path) -> dict[int, np.ndarray | None]:
 
 def registration_table(
     frames, egos, bounds, *, truth: dict[int, np.ndarray] | None = None,
-    indices=None, pairs: int | None = None,
+    indices=None, pairs: int | None = None, results: list | None = None,
 ) -> dict:
     """Mean MSSIM per registration method over consecutive pairs (nan-free means; failures counted).
 
     `egos[k]` is the telemetry prev_from_cur of frame k (None: no telemetry for that pair),
-    `bounds[k]` the refinement bound in pixels.
+    `bounds[k]` the refinement bound in pixels.  `results[k]`, when given, is the prev_from_cur a
+    results file reports for frame k (refined when the run refined), scored as the row "results".
     """
     from onboard.baselines import feature_homography
     from onboard.core.registration import refine_translation
     from onboard.core.similarity import registration_mssim
 
-    rows: dict[str, list[float]] = {k: [] for k in REGISTRATION_ROWS}
+    names = REGISTRATION_ROWS + (("results",) if results is not None else ())
+    rows: dict[str, list[float]] = {k: [] for k in names}
     # the same, with a failed registration scored as no motion model at all (the identity)
-    fallback: dict[str, list[float]] = {k: [] for k in REGISTRATION_ROWS}
-    failures = {k: 0 for k in REGISTRATION_ROWS}
+    fallback: dict[str, list[float]] = {k: [] for k in names}
+    failures = {k: 0 for k in names}
     n = len(frames)
     ks = list(range(1, n))
     if pairs is not None and len(ks) > pairs:
@@ -187,6 +189,8 @@ def registration_table(
             cands[method] = h
             cands[f"{method}+dft_gradient"] = None if h is None else refine_translation(
                 prev, cur, h, bound_px=bound).prev_from_cur
+        if results is not None:
+            cands["results"] = results[k]
         ident = registration_mssim(prev, cur, np.eye(3))
         for key, h in cands.items():
             if h is None:
@@ -214,20 +218,22 @@ def registration_figures(recording: Path, results_path: Path | None = None, *,
                          pairs: int | None = None) -> dict:
     """Table 4.3-style mean MSSIM of the registrations of a recording's consecutive frames.
 
-    The telemetry transform comes from `results_path` (results.jsonl of a replay) when given,
-    else from a segment-off engine run; `pairs` subsamples the pairs evenly (None: all).
+    The telemetry transform is always the telemetry alone, from a segment-off engine run over the
+    recording; the transform a results file (`results_path`, results.jsonl of a replay) reports
+    is scored as one more row, "results" (a refining replay reports the refined transform, so it
+    stands for telemetry + gradient DFT as flown).  `pairs` subsamples the pairs evenly (None:
+    all).
     """
     recording = Path(recording)
     seq = telemetry_sequence(recording)
-    egos = list(seq.prev_from_cur)
+    reported = None
     if results_path is not None:
         by_frame = _results_egos(Path(results_path))
-        egos = [by_frame.get(i) for i in seq.indices]
+        reported = [by_frame.get(i) for i in seq.indices]
     truth = load_gt_ego(recording) or None
-    out = registration_table(seq.frames, egos, seq.bound_px, truth=truth, indices=seq.indices,
-                             pairs=pairs)
-    # a results file of a refining replay carries the *refined* transform in prev_from_cur
-    out["telemetry_source"] = "results" if results_path is not None else "engine (segment off)"
+    out = registration_table(seq.frames, list(seq.prev_from_cur), seq.bound_px, truth=truth,
+                             indices=seq.indices, pairs=pairs, results=reported)
+    out["telemetry_source"] = "engine (segment off)"
     return out
 
 

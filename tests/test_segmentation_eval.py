@@ -8,7 +8,7 @@ import pytest
 
 from onboard.core.engine import EngineConfig
 from onboard.errors import UserError
-from onboard.replay import ReplayOptions, replay_recording, write_mask
+from onboard.replay import ReplayOptions, replay_recording, write_mask, write_results
 from onboard.segmentation_eval import registration_figures, segmentation_figures
 from onboard.sim import SimConfig, generate
 
@@ -45,6 +45,20 @@ def test_registration_figures_rank_the_methods(hover):
     assert m["truth"] > 0.9, m
     assert m["tel+dft_gradient"] >= m["telemetry"] - 0.01, m
     assert m["tel+dft_gradient"] > m["identity"] - 0.05, m
+
+
+def test_registration_figures_score_a_refining_replay_as_its_own_row(hover, tmp_path):
+    # a refining replay reports the refined transform: it is the "results" row, and the
+    # "telemetry" row stays the telemetry alone (not the replay's refined transform)
+    results = tmp_path / "results.jsonl"
+    write_results(results, replay_recording(hover, ReplayOptions(engine=EngineConfig())))
+    plain = registration_figures(hover, pairs=4)["mean_mssim"]
+    figs = registration_figures(hover, results, pairs=4)
+    m = figs["mean_mssim"]
+    assert m["telemetry"] == plain["telemetry"] and "results" not in plain
+    # the same refinement as the engine ran (results carry the transform rounded for JSON)
+    assert m["results"] == pytest.approx(m["tel+dft_gradient"], abs=1e-6)
+    assert figs["failures"]["results"] == 0
 
 
 # ---------------------------------------------------------------- issue 3 figure checks (../shared)
@@ -128,7 +142,12 @@ def test_eval_verb_prints_the_registration_table(hover, tmp_path):
     out = subprocess.run(run + ["eval", str(hover), str(results), "--registration"],
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
-    rows = {line.split()[0]: line.split()[1] for line in out.stdout.splitlines()[-9:]}
+    rows = {line.split()[0]: line.split()[1] for line in out.stdout.splitlines()[-10:]}
     assert set(rows) == {"identity", "truth", "telemetry", "tel+dft_colour", "tel+dft_gradient",
-                         "orb", "orb+dft_gradient", "sift", "sift+dft_gradient"}, out.stdout
+                         "orb", "orb+dft_gradient", "sift", "sift+dft_gradient", "results"}, out.stdout
     assert float(rows["tel+dft_gradient"]) > float(rows["identity"])
+    # five decimals: the methods differ in the fourth on good ground; the replay refined, so its
+    # transform scores as telemetry + gradient DFT, far above the telemetry alone
+    assert all(len(v.split(".")[1]) == 5 for v in rows.values()), out.stdout
+    assert float(rows["results"]) == pytest.approx(float(rows["tel+dft_gradient"]), abs=2e-5)
+    assert float(rows["telemetry"]) < float(rows["results"])
