@@ -49,14 +49,25 @@ def test_one_spike_does_not_stick():
     assert kinds == ["full"] * 40
 
 
+@pytest.mark.parametrize("spike_frame", [1, 2, 3])
+def test_one_spike_among_the_first_samples_does_not_stick(spike_frame):
+    # the first measured frames of the live demo: one of them over the allowance (a cold cache,
+    # another process) used to shed registration for the next ~17 frames
+    b = FrameBudget(PERIOD_US, lookahead_us=LOOKAHEAD_US)
+    kinds = _fly(b, lambda k, i: 80 if i == spike_frame else 30, 40)
+    assert kinds == ["full"] * 40
+    assert b.stats.misses == 1
+
+
 def test_sheds_registration_then_thins_then_tracker_only():
     b = FrameBudget(PERIOD_US, lookahead_us=LOOKAHEAD_US)
     d = b.plan()
     assert d.plan == FULL and d.notes == ()
     # full does not fit 42 ms, lean does
     kinds = _fly(b, lambda k, i: {"full": 50, "lean": 35, "track": 5}[k], 12)
-    assert kinds[:3] == ["full", "full", "lean"]  # full: warm-up, then measured too slow
-    assert set(kinds[3:]) == {"lean"}
+    # full: warm-up, then three measured samples (the start-up), all too slow
+    assert kinds[:5] == ["full"] * 4 + ["lean"]
+    assert set(kinds[5:]) == {"lean"}
     assert b.plan().notes == (SKIP_REFINE,)
     # neither fits the latency allowance, but full still ends before the next frame: every other frame
     b = FrameBudget(PERIOD_US, lookahead_us=LOOKAHEAD_US)

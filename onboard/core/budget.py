@@ -24,6 +24,9 @@ Estimates must recover from one slow frame (engine warm-up, a CPU spike from ano
 
 * the first sample of each kind is a warm-up (allocations, first background frame) and is not used;
 * the estimate is the median of the last `window` samples of that kind, so one spike does not stick;
+  a kind keeps its work until it has `startup_samples` (3) measured samples, so one spike among the
+  very first does not stick either (measured: with a decision on the first sample alone, 2 of 7
+  demo runs shed registration for frames 3-19 after one early frame over the allowance);
 * an estimate not refreshed for `stale_half_life_frames` frames starts to decay with that
   half-life, so a kind that was too slow once is tried again (probed) after a while: an estimate k
   times the allowance is re-probed about half_life·(1 + log2 k) frames after it was measured (never
@@ -31,7 +34,8 @@ Estimates must recover from one slow frame (engine warm-up, a CPU spike from ano
   half-life).  A probe replaces the stale samples (they describe another load); one that is still
   too slow costs one late frame and refreshes the estimate.
 
-Until a kind has been measured it is assumed to fit (optimism costs at most one late frame).  Each
+Until a kind has `startup_samples` measured samples it is assumed to fit (optimism costs at most
+that many late frames, once).  Each
 plan comes with the notes that go into the frame's ``status`` ("background skipped (budget)",
 "registration skipped (budget)"), so every result says what was left out.  A *miss* is a frame whose
 compute exceeded the latency allowance without headroom (``period − lookahead``).  Pure: the caller
@@ -89,7 +93,7 @@ class FrameBudget:
 
     def __init__(self, period_us: int, *, lookahead_us: int = 0, headroom: float = 0.9,
                  ema_alpha: float | None = None, window: int = 5, warmup_samples: int = 1,
-                 stale_half_life_frames: float = 15.0) -> None:
+                 stale_half_life_frames: float = 15.0, startup_samples: int = 3) -> None:
         if period_us <= 0:
             raise ValueError(f"period_us must be positive, got {period_us}")
         if not 0 <= lookahead_us < period_us:
@@ -102,6 +106,8 @@ class FrameBudget:
             raise ValueError(f"warmup_samples must be >= 0, got {warmup_samples}")
         if not stale_half_life_frames > 0:
             raise ValueError(f"stale_half_life_frames must be positive, got {stale_half_life_frames}")
+        if not 1 <= startup_samples <= window:
+            raise ValueError(f"startup_samples must be in [1, window], got {startup_samples}")
         # ema_alpha is accepted for config compatibility; the median window replaced the running mean
         self.period_us = int(period_us)
         self.lookahead_us = int(lookahead_us)
@@ -109,6 +115,7 @@ class FrameBudget:
         self.window = int(window)
         self.warmup_samples = int(warmup_samples)
         self.half_life_frames = float(stale_half_life_frames)
+        self.startup_samples = int(startup_samples)
         self._kinds: dict[Kind, _KindEstimate] = {k: _KindEstimate(deque(maxlen=self.window))
                                                   for k in (FULL, LEAN, TRACKER)}
         self.stats = BudgetStats()
@@ -136,6 +143,8 @@ class FrameBudget:
         return statistics.median(k.samples) * 0.5 ** (stale / self.half_life_frames)
 
     def _fits(self, kind: Kind, allowance_us: float) -> bool:
+        if self._kinds[kind].seen < self.warmup_samples + self.startup_samples:
+            return True  # still starting up: one early spike must not decide (see module doc)
         est = self.estimate_us(WorkPlan(*kind))
         return est is None or est <= allowance_us
 
