@@ -727,7 +727,7 @@ def _dft_register_stack(pairs: np.ndarray, upsample: int, band_cpp: float | None
 
 
 _KERNELS: dict[tuple[int, int, int, int, float | None], tuple[np.ndarray, np.ndarray]] = {}
-_PHASES: dict[tuple[int, int, int, int, float | None, float], np.ndarray] = {}
+_PHASES: dict[tuple[int, int, int, int, float], np.ndarray] = {}
 
 
 def _conj_dft_kernels(n: int, region: int, upsample: int, offsets: np.ndarray, width: int,
@@ -762,13 +762,14 @@ def _conj_dft_kernels(n: int, region: int, upsample: int, offsets: np.ndarray, w
         _KERNELS[key] = (freqs[:width].copy(), np.ascontiguousarray(conj_base))
     freqs, conj_base = _KERNELS[key]
     phases = []
+    geometry = key[:4]  # the phase does not depend on the spectral weight: one entry for all bands
     for offset in np.asarray(offsets, np.float64).tolist():
-        phase = _PHASES.get((*key, offset))
+        phase = _PHASES.get((*geometry, offset))
         if phase is None:
             phase = np.exp(2j * np.pi * np.array([[offset]]) * freqs[None, :])
             phase = phase.astype(np.complex64)[0].conj()
             if len(_PHASES) >= 4096:  # bounded: 4096 × n complex64 (3 MiB at 96 px)
                 _PHASES.clear()
-            _PHASES[(*key, offset)] = phase
+            _PHASES[(*geometry, offset)] = phase
         phases.append(phase)
     return conj_base[None] * np.stack(phases)[:, None, :]
