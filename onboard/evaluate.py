@@ -192,10 +192,10 @@ def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = N
 
 
 def format_report(report: dict) -> str:
-    def f(v, pct=False):
+    def f(v, pct=False, digits=3):
         if v is None:
             return "—"
-        return f"{100 * v:.1f} %" if pct else f"{v:.3f}"
+        return f"{100 * v:.1f} %" if pct else f"{v:.{digits}f}"
 
     lines = [f"recording {report['recording']}: {report['frames']} frames "
              f"({report['degraded_frames']} degraded)"]
@@ -217,13 +217,11 @@ def format_report(report: dict) -> str:
         lines.append(f"  registration (Table 4.3: mean MSSIM of the warped previous frame, "
                      f"{reg['pairs']} pairs; telemetry from {reg['telemetry_source']}; "
                      f"'results' is what the results file reports)")
-
-        def f5(v):  # the methods differ in the fourth decimal on good ground
-            return "—" if v is None else f"{v:.5f}"
         for k, v in reg["mean_mssim"].items():
+            # five decimals: the methods differ in the fourth on good ground
             failed = reg["failures"].get(k, 0)
-            note = f"   ({failed} failed; {f5(reg['mean_mssim_failures_as_identity'][k])} counting them as no motion)" if failed else ""
-            lines.append(f"    {k:<28} {f5(v)}{note}")
+            note = f"   ({failed} failed; {f(reg['mean_mssim_failures_as_identity'][k], digits=5)} counting them as no motion)" if failed else ""
+            lines.append(f"    {k:<28} {f(v, digits=5)}{note}")
     if "baseline_tracker" in report:
         b = report["baseline_tracker"]
         lines.append(f"  baseline                 overlap {f(b['overlap'], True)}   "
