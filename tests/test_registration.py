@@ -287,3 +287,51 @@ def test_three_tiles_settle_it_when_cars_cross_two(tilt_deg):
     ref = refine_translation(prev, cur, tel, bound_px=20.0)
     assert ref.accepted and ref.similarity
     assert _residual_px(ref.prev_from_cur, true, size) < 0.1
+
+
+def _three_tile_case():
+    from onboard.core.registration import _change
+    # the five tiles of a 752×480 frame and their shifts against the telemetry, as measured on a
+    # transit with walkers in the bottom-left (2) and the centre (4) tile
+    points = np.array([[59.5, 59.5], [691.5, 59.5], [59.5, 419.5], [691.5, 419.5], [375.5, 239.5]])
+    centre = np.array([375.5, 239.5])
+    shifts = np.array([[-1.25, 0.1], [0.4, -3.4], [-0.65, -1.8], [2.25, -2.6], [3.6, -4.95]])
+
+    def explains(fit):
+        c, resid = fit
+        return float(np.max(resid)) <= 0.75 and _change(c, centre) <= 0.02
+    return points, centre, shifts, explains
+
+
+def test_three_tiles_are_not_refused_for_a_triple_that_fits_ten_times_worse():
+    from onboard.core.registration import _fit_similarity, _three_tiles
+    points, centre, shifts, explains = _three_tile_case()
+    ground = np.array([0, 1, 3])
+    _, resid = _fit_similarity(points[ground], shifts[ground], centre, keystone=False)
+    assert float(np.max(resid)) < 0.1
+    # a triple with the bottom-left walker in it also passes the 0.75 px test, at 0.71 px
+    _, resid = _fit_similarity(points[[1, 2, 3]], shifts[[1, 2, 3]], centre, keystone=False)
+    assert 0.5 < float(np.max(resid)) <= 0.75
+    found = _three_tiles(points, shifts, np.full(5, 30.0), np.arange(5), centre, explains, 0.75)
+    assert found is not None
+    worst, c, _ = found
+    assert worst < 0.1
+    q = np.c_[points[ground], np.ones(3)] @ c.T
+    np.testing.assert_allclose(q[:, :2] / q[:, 2:] - points[ground], shifts[ground], atol=0.1)
+
+
+def test_three_tiles_refuse_two_triples_that_fit_alike():
+    from onboard.core.registration import _three_tiles
+    from onboard.core.registration import _fit_similarity
+    points, centre, shifts, explains = _three_tile_case()
+    # the two walkers moving as the ground would if it turned 4 mrad about the top-left tile:
+    # the triple (0, 2, 4) then fits as well as the ground's (0, 1, 3) but puts the frame centre
+    # 1.4 px elsewhere; nothing says which is the ground
+    ground, _ = _fit_similarity(points[[0, 1, 3]], shifts[[0, 1, 3]], centre, keystone=False)
+    x, y = points[0]
+    turn = translation(x, y) @ _rotation_about_centre(0.004, 1.0, (1, 1)) @ translation(-x, -y)
+    q = np.c_[points, np.ones(5)] @ (ground @ turn).T
+    rival = shifts.copy()
+    rival[[2, 4]] = (q[:, :2] / q[:, 2:] - points)[[2, 4]] + [[0.03, -0.02], [-0.02, 0.03]]
+    found = _three_tiles(points, rival, np.full(5, 30.0), np.arange(5), centre, explains, 0.75)
+    assert found is None

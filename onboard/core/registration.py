@@ -601,6 +601,14 @@ def _three_tiles(points, shifts, ratios, used, centre, explains, tol_px
     explains best, or None when none do or two such triples disagree at the frame centre (by
     more than `tol_px`: nothing says which is the ground).
 
+    Only a triple that fits nearly as well as the best (worst residual within 3× the best's, or
+    0.25 px) can contradict it.  Measured on a 752×480 transit (seed 3) with walkers in the
+    centre and one corner tile: the three ground tiles fit to 0.09 px, a triple with a walker in
+    it to 0.71 px, inside the 0.75 px tolerance, so the frame fell back to the central crop, which
+    followed the centre walker: 4.9 px median ego error against the telemetry's 1.7 (the same
+    frame on three grounds, and a second one on Caliterra).  Two chance alignments of walkers
+    that fit to a few hundredths of a pixel, as the ground does, are still refused.
+
     The plain similarity (two equations to spare) tells whether the three agree; C is then their
     similarity + keystone, which three tiles determine exactly unless they lie on a line (a
     diagonal through the centre).  Measured on the two Caliterra frames of `_similarity_step`:
@@ -614,6 +622,8 @@ def _three_tiles(points, shifts, ratios, used, centre, explains, tol_px
             found.append((float(np.max(fit[1])), fit[0], float(ratios[sub].min()), sub))
     if not found:
         return None
+    best_worst = min(f[0] for f in found)
+    found = [f for f in found if f[0] <= max(3.0 * best_worst, 0.25)]
     centre_h = np.array([*centre, 1.0])
     at_centre = [(c @ centre_h)[:2] / (c @ centre_h)[2] for _, c, _, _ in found]
     if max(float(np.hypot(*(a - at_centre[0]))) for a in at_centre) > tol_px:
