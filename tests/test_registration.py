@@ -314,7 +314,8 @@ def test_three_tiles_are_not_refused_for_a_triple_that_fits_ten_times_worse():
     assert 0.5 < float(np.max(resid)) <= 0.75
     found = _three_tiles(points, shifts, np.full(5, 30.0), np.arange(5), centre, explains, 0.75)
     assert found is not None
-    worst, c, _ = found
+    worst, c, _, sub, _ = found
+    assert sorted(sub.tolist()) == [0, 1, 3]
     assert worst < 0.1
     q = np.c_[points[ground], np.ones(3)] @ c.T
     np.testing.assert_allclose(q[:, :2] / q[:, 2:] - points[ground], shifts[ground], atol=0.1)
@@ -335,3 +336,85 @@ def test_three_tiles_refuse_two_triples_that_fit_alike():
     rival[[2, 4]] = (q[:, :2] / q[:, 2:] - points)[[2, 4]] + [[0.03, -0.02], [-0.02, 0.03]]
     found = _three_tiles(points, rival, np.full(5, 30.0), np.arange(5), centre, explains, 0.75)
     assert found is None
+
+
+def _fourier_shifted(image, dx, dy):
+    """`image` moved by (dx, dy) px exactly (a band-limited shift): out(u) = image(u − d)."""
+    spectrum = np.fft.fft2(image)
+    fy = np.fft.fftfreq(image.shape[0])[:, None]
+    fx = np.fft.fftfreq(image.shape[1])[None, :]
+    return np.real(np.fft.ifft2(spectrum * np.exp(-2j * np.pi * (fx * dx + fy * dy)))).astype(np.float32)
+
+
+def test_sub_pixel_peak_is_not_quantised_to_the_upsampled_grid():
+    from onboard.core.registration import _dft_register_stack, _window
+    rng = np.random.default_rng(3)
+    big = cv2.GaussianBlur(rng.normal(0, 40, (256, 256)).astype(np.float32), (0, 0), 0.7)
+    win = _window(96, 96)
+    for dx, dy in [(0.37, -0.213), (1.13, 0.46), (-0.081, 0.29)]:
+        moved = _fourier_shifted(big, dx, dy)
+        pairs = np.stack([big[80:176, 80:176] * win, moved[80:176, 80:176] * win])[:, None]
+        plain, _ = _dft_register_stack(pairs, 20)            # skimage's: on the 0.05 px grid
+        fitted, _ = _dft_register_stack(pairs, 20, 0.25)
+        truth = np.array([-dy, -dx])                         # (row, col) that registers moved
+        np.testing.assert_allclose(plain[0] * 20, np.round(plain[0] * 20), atol=1e-9)
+        assert np.max(np.abs(plain[0] - truth)) > 0.015      # 0.37 -> 0.35, 0.213 -> 0.2 ...
+        assert np.max(np.abs(fitted[0] - truth)) < 0.005
+
+
+def test_a_shift_is_measured_at_the_texture_centroid_and_carried_to_the_tile_centre():
+    from onboard.core.registration import _at_centroids, _fit_homography, _register_crops
+    # texture in the left third of a tile only: the shift is that of the left third
+    rng = np.random.default_rng(5)
+    img = np.full((200, 200), 128, np.uint8)
+    img[50:146, 50:82] = rng.integers(0, 255, (96, 32), np.uint8)
+    _, _, _, at = _register_crops(img, img, np.eye(3), [(50, 50)], 96, 96, "gradient", 20, 0.25)
+    assert -32 < at[0, 0] < -20 and abs(at[0, 1]) < 2  # the window weighs the middle more
+    # shifts measured at the centroids of five tiles under a known homography: the fit at the
+    # tile centres is off, carried to them it is exact
+    points = np.array([[60.0, 60.0], [452.0, 60.0], [60.0, 452.0], [452.0, 452.0], [256.0, 256.0]])
+    offsets = np.array([[-20.0, 8.0], [15.0, -12.0], [9.0, 18.0], [-14.0, -6.0], [11.0, 10.0]])
+    centre = np.array([255.5, 255.5])
+    h = np.array([[1.004, 0.006, -2.5], [-0.005, 0.997, 3.2], [2e-6, -3e-6, 1.0]])
+    q = points + offsets
+    moved = np.c_[q, np.ones(5)] @ h.T
+    shifts = moved[:, :2] / moved[:, 2:] - q
+    c, _ = _fit_homography(points, shifts, centre)
+    at_centres = _residual_px(c, h, (512, 512))
+    assert at_centres > 0.1
+    carried = _at_centroids(c, points, shifts, offsets, np.arange(5), centre, "homography")
+    # carried by the fit's own, slightly wrong, C: the error left is C's error times the offset
+    assert _residual_px(carried, h, (512, 512)) < 0.25 * at_centres
+    again = _at_centroids(carried, points, shifts, offsets, np.arange(5), centre, "homography")
+    assert _residual_px(again, h, (512, 512)) < 0.005
+
+
+def test_the_warped_tile_is_read_at_whole_pixels_whatever_the_telemetry_fraction():
+    from onboard.core.registration import _register_crops
+    # the same frames registered against telemetry off by different fractions of a pixel: the
+    # previous tile is read at whole pixels each time, so the measured motion is the same
+    # (bilinear reads at a fraction would blur and move the tile by a fraction-dependent amount)
+    prev, cur, true = _pair(texture(800, 800, seed=5), size=(448, 448))
+    origins = [(12, 12), (340, 12), (12, 340), (340, 340), (176, 176)]
+    centres = np.array(origins, float) + 47.5
+    measured = []
+    for f in np.linspace(0.0, 0.9, 7):
+        tel = true @ translation(2.0 + f, -1.0 + 0.5 * f)
+        shifts, ratios, flat, _ = _register_crops(prev, cur, tel, origins, 96, 96, "gradient", 20, 0.25)
+        assert not flat.any() and ratios.min() > 10
+        # where each tile centre's match lies in the previous frame
+        p = np.c_[centres + shifts, np.ones(5)] @ tel.T
+        measured.append(p[:, :2] / p[:, 2:])
+    spread = np.ptp(np.array(measured), axis=0)
+    assert float(spread.max()) < 0.005
+
+
+def test_gradient_magnitude_is_the_same_every_call():
+    # cv2.magnitude (with IPP) is not, in the last bit: a replay must reproduce the flight
+    from onboard.core.registration import gradient_magnitude
+    g = np.random.default_rng(0).integers(0, 255, (96, 96), np.uint8)
+    first = gradient_magnitude(g)
+    assert all(np.array_equal(gradient_magnitude(g), first) for _ in range(200))
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1)
+    np.testing.assert_allclose(first, np.hypot(gx, gy), rtol=1e-6)

@@ -16,8 +16,10 @@ sample's noise leaves (a few tenths of a pixel at the corners):
    luminance for ``on="colour"`` (the thesis's comparison);
 3. Guizar-Sicairos DFT registration (upsampled matrix-multiply DFT around the FFT peak; our own
    batched implementation, held equal to `skimage.registration.phase_cross_correlation` by a test)
-   gives each region's residual shift (dx, dy) to 1/`upsample` px, its sub-pixel step weighted
-   towards the frequencies that move with the scene (`band_cpp`); the tile shifts give a small
+   gives each region's residual shift (dx, dy), its sub-pixel step weighted towards the
+   frequencies that move with the scene (`band_cpp`) and read between the 1/`upsample` px samples
+   by a parabola; each previous-frame region is read at whole pixels at its centre, and each
+   tile's shift belongs to its texture's centroid (`_register_crops`); the tile shifts give a small
    similarity plus keystone (the yaw, altitude-ratio and tilt residual as well as the
    translation), and when all five tiles agree, the full homography;
 4. the shift is accepted only when |dx| and |dy| are within the GPS error bound (2.5 m / r_c,
@@ -71,10 +73,19 @@ class Refinement:
 
 
 def gradient_magnitude(gray: np.ndarray) -> np.ndarray:
-    """|∇I| by 3×3 Sobel in float32 (the thesis's gradient image)."""
+    """|∇I| by 3×3 Sobel in float32 (the thesis's gradient image).
+
+    The square root is numpy's, not cv2.magnitude: with IPP (the opencv-python wheels' default)
+    cv2.magnitude gives the same inputs results that differ in the last bit from call to call
+    (measured: 250 of 500 calls on one 96² tile), and the sub-pixel peak fit
+    (`_vertex_offsets`) carries that into the transform, so a replay would not reproduce the
+    flight's results to the bit.  ~4 µs more per 96² tile.
+    """
     gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
-    return cv2.magnitude(gx, gy)
+    np.multiply(gx, gx, out=gx)
+    gx += np.square(gy, out=gy)
+    return np.sqrt(gx, out=gx)
 
 
 def _luma(image: np.ndarray) -> np.ndarray:
@@ -211,8 +222,26 @@ def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample, ban
     and the source boxes of the warped ones are converted to grey (`_warped_crop`), which is
     pixel for pixel the whole frames' conversion.
     -> (shifts (n, 2) as (dx, dy) in crop pixels, with cur(u) = W(u + d) for the warped crop W
-    (see the module docstring's sign note), peak ratios (n,), flat (n,) bool).  One batched DFT
-    registration serves every crop: the Python overhead is paid once, not per tile.
+    (see the module docstring's sign note), peak ratios (n,), flat (n,) bool, and where each
+    shift is measured (n, 2): the offset from the crop centre of the current crop's windowed
+    energy).  One batched DFT registration serves every crop: the Python overhead is paid once.
+
+    Whole-pixel sampling: each previous crop is read at whole source pixels at its centre
+    (`m` shifted by the fraction δ the centre would land on), and δ is put back through `m`
+    after the registration, exactly.  Why: bilinear interpolation at a fraction g of a pixel is a
+    low-pass whose phase is linear in frequency only at g = 0 or ½, so a crop warped to a fraction
+    holds its content slightly off where the warp put it, by an amount that depends on g and on
+    the texture.  Read at whole pixels the crop is a copy at its centre (and off by the residual
+    rotation × distance from it elsewhere).  Measured over 30 synthetic 4 s transits (the five
+    photos of ../shared/data/imagery, 512² and 752×480, seeds 2-4): median ego error −10 % on
+    average (Seneca 0474 512² seed 2: 0.0185 -> 0.0153 px), mean MSSIM up on all 30.
+
+    Where a shift is measured: a crop pair that differs by a small rotation or scale (the residual
+    the tile fit is there to remove) has its correlation peak at the shift of the crop's strong
+    texture, not of its geometric centre.  The energy centroid of the windowed current crop,
+    Σ w²·u / Σ w², is the point the shift belongs to (`_at_centroids`; measured on the same 30
+    transits: median ego error −12 % on average, up to −40 %: Aukerman 752×480 seed 3, 0.0344 ->
+    0.0206 px; mean MSSIM up on 29).
     """
     n = len(origins)
     pairs = np.empty((2, n, ch, cw), np.float32)  # references, then moving: one FFT call
@@ -220,18 +249,48 @@ def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample, ban
     # A raised-cosine window keeps the crop edges (and the replicated border) from correlating.
     win = _window(ch, cw)
     grey = None if prev_image.ndim == 2 else np.empty(prev_image.shape[:2], prev_image.dtype)
+    mx, my = (cw - 1) / 2.0, (ch - 1) / 2.0
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m.tolist()
+    fractions = []
     for i, (ox, oy) in enumerate(origins):
         a = _prepare(_luma(cur_image[oy : oy + ch, ox : ox + cw]), on)
-        b = _prepare(_warped_crop(prev_image, m @ translation(ox, oy), cw, ch, grey), on)
+        # where the crop centre lands in the previous frame, and its fraction of a pixel
+        u, v = ox + mx, oy + my
+        w = m20 * u + m21 * v + m22
+        sx, sy = (m00 * u + m01 * v + m02) / w, (m10 * u + m11 * v + m12) / w
+        fx, fy = sx - round(sx), sy - round(sy)
+        fractions.append((fx, fy))
+        whole = translation(-fx, -fy) @ m @ translation(ox, oy)
+        b = _prepare(_warped_crop(prev_image, whole, cw, ch, grey), on)
         flat[i] = _std(a) < 1e-3 or _std(b) < 1e-3
         np.multiply(a, win, out=pairs[0, i])
         np.multiply(b, win, out=pairs[1, i])
     shifts, ratios = _dft_register_stack(pairs, upsample, band_cpp)
-    # moving (warped prev) shifted by `shift` matches reference (cur): cur(u) = W(u - shift).
-    out = -shifts[:, ::-1]
+    at = np.zeros((n, 2))
+    for i in range(n):
+        # cv2.moments sums in double, row by row: the same centroid whatever the buffer's
+        # alignment (numpy's float32 sums are not, and a replay must reproduce the flight's
+        # transforms to the bit)
+        mo = cv2.moments(cv2.multiply(pairs[0, i], pairs[0, i]))
+        if mo["m00"] > 0.0:
+            at[i] = mo["m10"] / mo["m00"] - mx, mo["m01"] / mo["m00"] - my
+    # moving (warped prev) shifted by `shift` matches reference (cur): cur(u) = W(u - shift),
+    # W read at whole pixels: prev(T(−δ)·m·(p + d')) for the crop centre p, so the shift through
+    # m itself is d = m⁻¹(m(p + d') − δ) − p
+    (i00, i01, i02), (i10, i11, i12), (i20, i21, i22) = np.linalg.inv(m).tolist()
+    out = []
+    for (dx, dy), (ox, oy), (fx, fy) in zip((-shifts[:, ::-1]).tolist(), origins, fractions):
+        u, v = ox + mx + dx, oy + my + dy
+        w = m20 * u + m21 * v + m22
+        sx, sy = (m00 * u + m01 * v + m02) / w - fx, (m10 * u + m11 * v + m12) / w - fy
+        w = i20 * sx + i21 * sy + i22
+        out.append(((i00 * sx + i01 * sy + i02) / w - ox - mx,
+                    (i10 * sx + i11 * sy + i12) / w - oy - my))
+    out = np.array(out)
     out[flat] = 0.0
     ratios[flat] = 0.0
-    return out, ratios, flat
+    at[flat] = 0.0
+    return out, ratios, flat, at
 
 
 def _std(a: np.ndarray) -> float:
@@ -406,7 +465,11 @@ def refine_translation(
     `passes` > 1 registers the tiles again against the corrected warp (each pass about 1.7 ms at
     512×512 on one core, as much as the first): measured 0.07 -> 0.04 px median ego error with 2
     (128-px tiles); on the Seneca 0474 transit 0.023 -> 0.0175 px, MSSIM 0.97085 -> 0.97094
-    (a third pass: 0.0174 px, the same MSSIM; SIFT + RANSAC 0.009 px, 0.97099).
+    (a third pass: 0.0174 px, the same MSSIM; SIFT + RANSAC 0.009 px, 0.97099).  With the
+    whole-pixel reads, the parabola and the centroids (one pass: 0.018 px, 0.97093), a second
+    pass gives −20 % median ego error on average over the 30 transits of `_register_crops`
+    and closes most of the MSSIM gap to SIFT on the twelve Seneca ones (then above SIFT on 4,
+    level on 2, 1-3e-5 below on 6), for ~1.7 ms per frame: not the default.
 
     `band_cpp`: the spectral weight of the sub-pixel step, exp(−|f|²/band²) with f in cycles per
     pixel (see `_dft_register_stack`); None is the plain Guizar-Sicairos estimate.  Measured on the
@@ -475,8 +538,8 @@ def refine_translation(
     # Crop pixel u is current pixel u + o, i.e. prev(H·T(o)·u).
     if _valid_fraction(h_lvl @ translation(ox, oy), prev_lvl.shape[:2], cw, ch) < 0.5:
         return Refinement(h_tel, (0.0, 0.0), False, "no-overlap")
-    shifts, ratios, flats = _register_crops(prev_lvl, cur_lvl, h_lvl, [(ox, oy)], cw, ch, on,
-                                            upsample, band_cpp)
+    shifts, ratios, flats, _ = _register_crops(prev_lvl, cur_lvl, h_lvl, [(ox, oy)], cw, ch, on,
+                                               upsample, band_cpp)
     dx, dy, peak_ratio = shifts[0, 0] * f, shifts[0, 1] * f, float(ratios[0])
     if flats[0]:
         return Refinement(h_tel, (0.0, 0.0), False, "flat")
@@ -519,8 +582,8 @@ def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, t
     margin = max(4, t // 8)
     origins = [(ox, oy) for oy in (margin, height - margin - t) for ox in (margin, width - margin - t)]
     origins.append(((width - t) // 2, (height - t) // 2))
-    shifts, ratios, flats = _register_crops(prev_image, cur_image, base, origins, t, t, on, upsample,
-                                            band_cpp)
+    shifts, ratios, flats, at = _register_crops(prev_image, cur_image, base, origins, t, t, on,
+                                                upsample, band_cpp)
     good = ~flats & (ratios >= min_peak_ratio) & (np.abs(shifts).max(axis=1) <= t / 4)
     points = np.array([(ox + (t - 1) / 2.0, oy + (t - 1) / 2.0) for ox, oy in origins])
     centre = np.array([(width - 1) / 2.0, (height - 1) / 2.0])
@@ -541,6 +604,7 @@ def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, t
             if not explains(fit):
                 continue
             if sub is used:  # all the good tiles agree
+                model = "similarity"
                 if len(sub) == 5:
                     # five agreeing tiles pin the two affine terms the similarity lacks too
                     fit8 = _fit_homography(points, shifts, centre)
@@ -549,16 +613,43 @@ def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, t
                         four = np.delete(sub, odd)
                         fit4 = _fit_similarity(points[four], shifts[four], centre)
                         if explains(fit4):
-                            return fit4[0], float(ratios[four].min())
+                            return (_at_centroids(fit4[0], points, shifts, at, four, centre,
+                                                  "similarity"), float(ratios[four].min()))
                     if explains(fit8):
-                        fit = fit8
-                return fit[0], float(ratios[sub].min())
+                        fit, model = fit8, "homography"
+                return (_at_centroids(fit[0], points, shifts, at, sub, centre, model),
+                        float(ratios[sub].min()))
             worst = float(np.max(fit[1]))
             if best is None or worst < best[0]:
-                best = (worst, fit[0], float(ratios[sub].min()))
+                best = (worst, fit[0], float(ratios[sub].min()), sub, "similarity")
     if best is None:
         best = _three_tiles(points, shifts, ratios, used, centre, explains, max_tile_residual_px)
-    return None if best is None else (best[1], best[2])
+    if best is None:
+        return None
+    _, c, ratio, sub, model = best
+    return _at_centroids(c, points, shifts, at, sub, centre, model), ratio
+
+
+def _at_centroids(c: np.ndarray, points: np.ndarray, shifts: np.ndarray, at: np.ndarray,
+                  sub: np.ndarray, centre: np.ndarray, model: str) -> np.ndarray:
+    """The `model` fit of the tiles `sub` again, each shift taken as measured at its tile's
+    texture centroid (`points` + `at`, see `_register_crops`) rather than at the tile centre.
+
+    The tiles are chosen, and `c` fitted, at the tile centres (whose fit systems are cached per
+    frame geometry: the centroids move every frame, and an uncached system costs ~0.1 ms); `c`
+    then carries each shift from its centroid q to its centre p, d + (C(p) − p) − (C(q) − q).
+    What is left is C's own error carried over the offset: of second order, ~1e-3 px for the
+    0.03 px that a 3 mrad yaw residual puts on a 10 px offset.
+    """
+    p = points[sub]
+    q = p + at[sub]
+    a, t, g = c[:2, :2], c[:2, 2], c[2, :2]
+    kept = (p @ a.T + t) / (p @ g + c[2, 2])[:, None] - p
+    moved = (q @ a.T + t) / (q @ g + c[2, 2])[:, None] - q
+    carried = shifts[sub] + kept - moved
+    if model == "homography":
+        return _fit_homography(p, carried, centre)[0]
+    return _fit_similarity(p, carried, centre, keystone=model == "similarity")[0]
 
 
 def _odd_tile(points: np.ndarray, shifts: np.ndarray, centre: np.ndarray, resid: np.ndarray,
@@ -596,9 +687,9 @@ def _change(c: np.ndarray, centre: np.ndarray) -> float:
 
 
 def _three_tiles(points, shifts, ratios, used, centre, explains, tol_px
-                 ) -> tuple[float, np.ndarray, float] | None:
-    """(worst residual, C, weakest peak ratio) of the three used tiles that a plain similarity
-    explains best, or None when none do or two such triples disagree at the frame centre (by
+                 ) -> tuple[float, np.ndarray, float, np.ndarray, str] | None:
+    """(worst residual, C, weakest peak ratio, the three tiles, C's model) of the three used
+    tiles that a plain similarity explains best, or None when none do or two such triples disagree at the frame centre (by
     more than `tol_px`: nothing says which is the ground).
 
     Only a triple that fits nearly as well as the best (worst residual within 3× the best's, or
@@ -629,13 +720,14 @@ def _three_tiles(points, shifts, ratios, used, centre, explains, tol_px
     if max(float(np.hypot(*(a - at_centre[0]))) for a in at_centre) > tol_px:
         return None
     worst, c, ratio, sub = min(found, key=lambda f: f[0])
+    model = "plain"
     (ax, ay), (bx, by), (cx, cy) = points[sub].tolist()
     spread = max(np.ptp(points[sub], axis=0))
     if abs((bx - ax) * (cy - ay) - (by - ay) * (cx - ax)) > 0.1 * spread**2:  # not on a line
         keyed = _fit_similarity(points[sub], shifts[sub], centre)
         if explains(keyed):
-            c = keyed[0]
-    return worst, c, ratio
+            c, model = keyed[0], "similarity"
+    return worst, c, ratio, sub, model
 
 
 def _subsets(used: np.ndarray) -> Iterator[np.ndarray]:
@@ -732,8 +824,36 @@ def _dft_register_stack(pairs: np.ndarray, upsample: int, band_cpp: float | None
     up = np.abs((rows_k @ prod @ cols_k.transpose(0, 2, 1)).real)
     best = np.argmax(up.reshape(n, -1), axis=1)
     best_rc = np.array([divmod(b, region) for b in best.tolist()], np.float64)
+    if band_cpp is not None:
+        best_rc += _vertex_offsets(up, best_rc.astype(np.intp))
     shifts += (best_rc - dftshift) / upsample
     return shifts, ratios
+
+
+def _vertex_offsets(up: np.ndarray, best_rc: np.ndarray) -> np.ndarray:
+    """(n, 2) sub-sample offsets of the upsampled peaks: the vertex of the parabola through
+    each peak sample and its two neighbours, per axis (0 on the region's edge).
+
+    Why: the upsampled grid is 1/`upsample` px (0.05 px), and the peak sample alone quantises
+    every tile's estimate to it, ±0.025 px per axis, alike for the five tiles of a frame (their
+    shifts are nearly equal), so the fit does not average it out.  The correlation peak is about a
+    pixel wide, so over ±0.05 px it is a parabola to well under 0.001 px.  Measured over 30
+    synthetic transits: median ego error −11 % on average (Seneca 0474 512² seed 3: 0.0278 ->
+    0.0236 px; the 30 transits of `_register_crops`), mean MSSIM up on all 30.
+    """
+    out = np.zeros((len(up), 2))
+    last_r, last_c = up.shape[1] - 1, up.shape[2] - 1
+    for i, (r, c) in enumerate(best_rc.tolist()):  # five tiles: scalars beat fancy indexing
+        peak = float(up[i, r, c])
+        if 0 < r < last_r:
+            left, right = float(up[i, r - 1, c]), float(up[i, r + 1, c])
+            if left + right < 2.0 * peak:
+                out[i, 0] = 0.5 * (left - right) / (left - 2.0 * peak + right)
+        if 0 < c < last_c:
+            left, right = float(up[i, r, c - 1]), float(up[i, r, c + 1])
+            if left + right < 2.0 * peak:
+                out[i, 1] = 0.5 * (left - right) / (left - 2.0 * peak + right)
+    return out
 
 
 _KERNELS: dict[tuple[int, int, int, int, float | None], tuple[np.ndarray, np.ndarray]] = {}
