@@ -428,7 +428,7 @@ def refine_translation(
     bound_px: float,
     on: RegisterOn = "gradient",
     crop_px: int | None = 256,
-    upsample: int = 20,
+    upsample: int = 10,
     min_peak_ratio: float = 3.0,
     fit: Fit = "similarity",
     tile_px: int = 96,
@@ -834,12 +834,14 @@ def _vertex_offsets(up: np.ndarray, best_rc: np.ndarray) -> np.ndarray:
     """(n, 2) sub-sample offsets of the upsampled peaks: the vertex of the parabola through
     each peak sample and its two neighbours, per axis (0 on the region's edge).
 
-    Why: the upsampled grid is 1/`upsample` px (0.05 px), and the peak sample alone quantises
-    every tile's estimate to it, ±0.025 px per axis, alike for the five tiles of a frame (their
-    shifts are nearly equal), so the fit does not average it out.  The correlation peak is about a
-    pixel wide, so over ±0.05 px it is a parabola to well under 0.001 px.  Measured over 30
-    synthetic transits: median ego error −11 % on average (Seneca 0474 512² seed 3: 0.0278 ->
-    0.0236 px; the 30 transits of `_register_crops`), mean MSSIM up on all 30.
+    Why: the upsampled grid is 1/`upsample` px, and the peak sample alone quantises every tile's
+    estimate to it (±0.025 px per axis at upsample 20), alike for the five tiles of a frame (their
+    shifts are nearly equal), so the fit does not average it out.  Measured over 30 synthetic
+    transits (those of `_register_crops`), at upsample 20: median ego error −11 % on average
+    (Seneca 0474 512² seed 3: 0.0278 -> 0.0236 px), mean MSSIM up on all 30.  The correlation
+    peak is about a pixel wide, so a parabola fits it over ±0.1 px as well: with it, upsample 10
+    instead of 20 changes the median ego error by 0.0 % on average (−4 to +3 %) and the mean
+    MSSIM by −2e-7, for 0.17 ms less per frame (15 instead of 30 samples per axis).
     """
     out = np.zeros((len(up), 2))
     last_r, last_c = up.shape[1] - 1, up.shape[2] - 1
