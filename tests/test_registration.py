@@ -418,3 +418,31 @@ def test_gradient_magnitude_is_the_same_every_call():
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0)
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1)
     np.testing.assert_allclose(first, np.hypot(gx, gy), rtol=1e-6)
+
+
+def test_an_altitude_error_of_a_few_percent_is_refined_by_the_tiles():
+    # a barometer 0.23 m off at 10 m: a 2.3 % isotropic scale error, beyond the 2 % that
+    # rotation, shear, aspect and keystone are held to
+    size = (448, 448)
+    prev, cur, true = _pair(texture(800, 800, seed=9), size=size)
+    tel = true @ _rotation_about_centre(0.002, 1.023, size) @ translation(1.5, -1.0)
+    assert _residual_px(tel, true, size) > 9.0
+    ref = refine_translation(prev, cur, tel, bound_px=20.0)
+    assert ref.accepted and ref.similarity
+    # one pass of tiles that differ by 2 px of scale across their 96 px: 0.18 px at the corners
+    # (the central crop's translation alone, which a uniform 2 % cap fell back to: 7.4 px)
+    assert _residual_px(ref.prev_from_cur, true, size) < 0.25
+
+
+def test_change_weighs_scale_loosely_and_aspect_and_keystone_tightly():
+    from onboard.core.registration import _change
+    centre = np.array([255.5, 255.5])
+    # the true corrections of two frames of a transit whose altitude was 2.2-2.4 % off
+    legit = [np.array([[0.98023, -0.01031, 6.57], [0.00405, 0.97606, 8.50], [0.0, -2e-5, 1.0]]),
+             np.array([[1.01906, 0.00622, -6.36], [-0.00061, 1.02099, -7.07], [1e-5, 2e-5, 1.0]])]
+    # what two walkers made up on a Caliterra frame: aspect 0.014, keystone 0.018
+    made_up = np.array([[1.03327, -0.01454, -5.51], [0.01975, 1.005, -8.28], [7e-5, -5e-5, 1.0]])
+    assert all(_change(c, centre) <= 0.02 for c in legit)
+    assert _change(made_up, centre) > 0.02
+    assert _change(_rotation_about_centre(0.03, 1.0, (512, 512)), centre) > 0.02   # a 1.7° yaw
+    assert _change(_rotation_about_centre(0.0, 1.06, (512, 512)), centre) > 0.02   # 6 % scale

@@ -454,9 +454,10 @@ def refine_translation(
     they see more of the rotation and keystone, for 0.56× the pixels: refinement 3.1 -> 2.3 ms,
     the same Table 4.3 MSSIM; 1.7 ms since, with only the tiles' pixels converted to grey and the
     per-call glue trimmed; 64-px tiles lose the peak on NEON's trees).  The fit is kept only
-    when every tile has a clear peak, it explains each tile within `max_tile_residual_px` and the
-    rotation/scale/tilt change is below `max_rotation_rad`; otherwise the translation alone is
-    used.  ``fit="translation"`` is the thesis's refinement.
+    when every tile has a clear peak, it explains each tile within `max_tile_residual_px` and its
+    change is within `max_rotation_rad` as `_change` weighs it (rotation and shear as they are,
+    aspect and keystone twice, the isotropic scale of an altitude error 0.4×); otherwise the
+    translation alone is used.  ``fit="translation"`` is the thesis's refinement.
 
     With ``fit="similarity"`` and `level` 0 the tiles are tried first, straight against the
     telemetry: when they agree (the same tests) and the translation they give at the image centre
@@ -679,11 +680,27 @@ def _odd_tile(points: np.ndarray, shifts: np.ndarray, centre: np.ndarray, resid:
 
 
 def _change(c: np.ndarray, centre: np.ndarray) -> float:
-    """Largest rotation/scale term of the near-identity `c`, and its keystone as the tilt it stands
-    for (g·centre ≈ δ·centre/f)."""
+    """How far the near-identity `c` is from the identity, in units of the rotation limit: its
+    rotation + shear terms as they are, its aspect change and keystone (g·centre ≈ δ·centre/f, the
+    tilt it stands for) twice, its isotropic scale change 0.4×.
+
+    Why the weights: each term has its own physical cause and size.  An altitude-ratio error is an
+    isotropic scale change, and a barometer a few tenths of a metre off at 10 m is several percent:
+    on a synthetic transit two frames needed 2.2-2.4 % and, capped at 2 % like the rest, fell back
+    to the central crop (0.4-2.6 px median ego error; the tiles had them to 0.03 px).  A yaw error
+    is a rotation, a tilt error a keystone of about δ·centre/f; an aspect change has no first-order
+    cause.  Over 4871 frames of 99 synthetic flights the true correction's terms reached scale 0.022,
+    rotation 0.011, keystone 0.0063, aspect 0.0045, shear 0.0052, while the fit that two walkers
+    made up on a Caliterra frame (3.3 px ego error) had aspect 0.014 and keystone 0.018, inside a
+    uniform 0.05 but not inside half of 0.02.  With the default 0.02: scale up to 5 %, rotation
+    and shear 0.02, aspect and keystone 0.01.
+    """
     (c00, c01, _), (c10, c11, _), (c20, c21, _) = c.tolist()
     cx, cy = centre.tolist()
-    return max(abs(c00 - 1.0), abs(c01), abs(c10), abs(c11 - 1.0), abs(c20 * cx), abs(c21 * cy))
+    scale = 0.5 * (c00 + c11) - 1.0
+    aspect = 0.5 * (c00 - c11)
+    return max(0.4 * abs(scale), abs(c01), abs(c10),
+               2.0 * abs(aspect), 2.0 * abs(c20 * cx), 2.0 * abs(c21 * cy))
 
 
 def _three_tiles(points, shifts, ratios, used, centre, explains, tol_px
