@@ -446,3 +446,22 @@ def test_change_weighs_scale_loosely_and_aspect_and_keystone_tightly():
     assert _change(made_up, centre) > 0.02
     assert _change(_rotation_about_centre(0.03, 1.0, (512, 512)), centre) > 0.02   # a 1.7° yaw
     assert _change(_rotation_about_centre(0.0, 1.06, (512, 512)), centre) > 0.02   # 6 % scale
+
+
+@pytest.mark.parametrize("velocity", [(3.0, 100.0), (-95.0, 5.0)])
+def test_tiles_move_in_where_fast_flight_leaves_their_ground_out_of_the_previous_frame(velocity):
+    from onboard.baselines import synthetic_sequence
+    from onboard.core.registration import _inside_previous
+    # ~100 px per frame: a corner tile's ground was mostly outside the previous frame
+    size = (448, 448)
+    seq = synthetic_sequence(texture(1200, 1200, seed=9), n_frames=2, size_px=size,
+                             velocity_px=velocity, yaw_rate_rad=0.01, n_walkers=1, noise_std=1.0)
+    prev, cur, true = seq.frames[0], seq.frames[1], seq.prev_from_cur[1]
+    tel = true @ _rotation_about_centre(0.003, 1.004, size) @ translation(2.0, 1.5)
+    corners = [(12, 12), (340, 12), (12, 340), (340, 340)]
+    moved = [_inside_previous(tel, o, 96, 448, 448, 448, 448) for o in corners]
+    assert sum(m != o for m, o in zip(moved, corners)) == 2     # the two on the leading edge
+    assert _inside_previous(tel, (176, 176), 96, 448, 448, 448, 448) == (176, 176)
+    ref = refine_translation(prev, cur, tel, bound_px=20.0)
+    assert ref.accepted and ref.similarity
+    assert _residual_px(ref.prev_from_cur, true, size) < 0.1   # tiles left in place: 1.07 / 0.15
