@@ -567,7 +567,8 @@ def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, t
     prev(base·C·u) = cur(u), with the weakest used tile's peak ratio; None when the tiles do not
     agree on one.
 
-    Five tiles: the four corners and the centre.  A walker or a car crossing a tile moves its
+    Five tiles: the four corners and the centre (a corner moved in where fast flight leaves its
+    ground out of the previous frame, `_inside_previous`).  A walker or a car crossing a tile moves its
     correlation peak (measured: one corner off by 4 px on an Aukerman transit), and four tiles
     leave only two equations to spare, too few to tell which one is wrong.  With five, a tile with
     no clear peak is left out, and when all five do not agree the fit is tried without each one in
@@ -732,8 +733,9 @@ def _change(c: np.ndarray, centre: np.ndarray) -> float:
 
     Why the weights: each term has its own physical cause and size.  An altitude-ratio error is an
     isotropic scale change, and a barometer a few tenths of a metre off at 10 m is several percent:
-    on a synthetic transit two frames needed 2.2-2.4 % and, capped at 2 % like the rest, fell back
-    to the central crop (0.4-2.6 px median ego error; the tiles had them to 0.03 px).  A yaw error
+    on ten synthetic transits (seed 6) one or two frames each needed 2.2-2.4 % and, capped at 2 %
+    like the rest, fell back to the central crop (0.4-2.6 px median ego error; the tiles had them
+    to 0.03 px).  A yaw error
     is a rotation, a tilt error a keystone of about δ·centre/f; an aspect change has no first-order
     cause.  Over 4871 frames of 99 synthetic flights the true correction's terms reached scale 0.022,
     rotation 0.011, keystone 0.0063, aspect 0.0045, shear 0.0052, while the fit that two walkers
@@ -752,8 +754,8 @@ def _change(c: np.ndarray, centre: np.ndarray) -> float:
 def _three_tiles(points, shifts, ratios, used, centre, explains, tol_px
                  ) -> tuple[float, np.ndarray, float, np.ndarray, str] | None:
     """(worst residual, C, weakest peak ratio, the three tiles, C's model) of the three used
-    tiles that a plain similarity explains best, or None when none do or two such triples disagree at the frame centre (by
-    more than `tol_px`: nothing says which is the ground).
+    tiles that a plain similarity explains best, or None when none do or two such triples
+    disagree at the frame centre (by more than `tol_px`: nothing says which is the ground).
 
     Only a triple that fits nearly as well as the best (worst residual within 3× the best's, or
     0.25 px) can contradict it.  Measured on a 752×480 transit (seed 3) with walkers in the
@@ -968,4 +970,3 @@ def _conj_dft_kernels(n: int, region: int, upsample: int, offsets: np.ndarray, w
             _PHASES[(*geometry, offset)] = phase
         phases.append(phase)
     return conj_base[None] * np.stack(phases)[:, None, :]
-
