@@ -10,6 +10,7 @@ import pytest
 from skimage.registration import phase_cross_correlation
 
 from onboard.baselines import synthetic_sequence, texture
+from onboard.core.geometry import apply_homography
 from onboard.core.registration import dft_register, refine_translation, translation
 from onboard.core.similarity import registration_mssim
 
@@ -248,8 +249,7 @@ def test_fit_homography_is_exact_on_five_points():
     points = np.array([[60.0, 60.0], [452.0, 60.0], [60.0, 452.0], [452.0, 452.0], [256.0, 256.0]])
     centre = np.array([255.5, 255.5])
     h = np.array([[1.004, 0.003, -2.5], [-0.001, 0.997, 3.2], [2e-6, -3e-6, 1.0]])
-    q = np.c_[points, np.ones(5)] @ h.T
-    shifts = q[:, :2] / q[:, 2:] - points
+    shifts = apply_homography(h, points) - points
     c, resid = _fit_homography(points, shifts, centre)
     assert float(np.max(resid)) < 1e-3
     np.testing.assert_allclose(c, h / h[2, 2], atol=1e-4)
@@ -263,8 +263,7 @@ def test_odd_tile_is_found_by_the_other_four():
     centre = np.array([255.5, 255.5])
     rng = np.random.default_rng(1)
     h = _rotation_about_centre(0.002, 1.001, (512, 512)) @ translation(2.0, -3.0)
-    q = np.c_[points, np.ones(5)] @ h.T
-    clean = q[:, :2] / q[:, 2:] - points + rng.normal(0.0, 0.03, (5, 2))
+    clean = apply_homography(h, points) - points + rng.normal(0.0, 0.03, (5, 2))
     pulled = clean.copy()
     pulled[4] += (0.55, -0.3)  # a walker in the centre tile: within the 0.75 px the five accept
     assert float(np.max(_fit_similarity(points, pulled, centre)[1])) < 0.75
@@ -317,8 +316,8 @@ def test_three_tiles_are_not_refused_for_a_triple_that_fits_ten_times_worse():
     worst, c, _, sub, _ = found
     assert sorted(sub.tolist()) == [0, 1, 3]
     assert worst < 0.1
-    q = np.c_[points[ground], np.ones(3)] @ c.T
-    np.testing.assert_allclose(q[:, :2] / q[:, 2:] - points[ground], shifts[ground], atol=0.1)
+    np.testing.assert_allclose(apply_homography(c, points[ground]) - points[ground], shifts[ground],
+                               atol=0.1)
 
 
 def test_three_tiles_refuse_two_triples_that_fit_alike():
@@ -331,9 +330,9 @@ def test_three_tiles_refuse_two_triples_that_fit_alike():
     ground, _ = _fit_similarity(points[[0, 1, 3]], shifts[[0, 1, 3]], centre, keystone=False)
     x, y = points[0]
     turn = translation(x, y) @ _rotation_about_centre(0.004, 1.0, (1, 1)) @ translation(-x, -y)
-    q = np.c_[points, np.ones(5)] @ (ground @ turn).T
     rival = shifts.copy()
-    rival[[2, 4]] = (q[:, :2] / q[:, 2:] - points)[[2, 4]] + [[0.03, -0.02], [-0.02, 0.03]]
+    moved = apply_homography(ground @ turn, points) - points
+    rival[[2, 4]] = moved[[2, 4]] + [[0.03, -0.02], [-0.02, 0.03]]
     found = _three_tiles(points, rival, np.full(5, 30.0), np.arange(5), centre, explains, 0.75)
     assert found is None
 
@@ -377,8 +376,7 @@ def test_a_shift_is_measured_at_the_texture_centroid_and_carried_to_the_tile_cen
     centre = np.array([255.5, 255.5])
     h = np.array([[1.004, 0.006, -2.5], [-0.005, 0.997, 3.2], [2e-6, -3e-6, 1.0]])
     q = points + offsets
-    moved = np.c_[q, np.ones(5)] @ h.T
-    shifts = moved[:, :2] / moved[:, 2:] - q
+    shifts = apply_homography(h, q) - q
     c, _ = _fit_homography(points, shifts, centre)
     at_centres = _residual_px(c, h, (512, 512))
     assert at_centres > 0.1

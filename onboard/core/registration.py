@@ -43,7 +43,7 @@ import cv2
 import numpy as np
 from scipy import fft as sp_fft
 
-from .geometry import translation
+from .geometry import apply_homography, translation
 
 RegisterOn = Literal["gradient", "colour"]
 Fit = Literal["translation", "similarity"]
@@ -102,6 +102,13 @@ def _gray(image: np.ndarray) -> np.ndarray:
 
 def _crop_origin(size_px: int, crop_px: int) -> int:
     return max(0, (size_px - crop_px) // 2)
+
+
+def _through(hn: list[list[float]], x: float, y: float) -> tuple[float, float]:
+    """The pixel (x, y) through the 3×3 `hn` (nested lists), in plain floats (see below)."""
+    (a, b, c), (d, e, f), (g, h, i) = hn
+    w = g * x + h * y + i
+    return (a * x + b * y + c) / w, (d * x + e * y + f) / w
 
 
 def _projected_corners(hn: list[list[float]], width_px: int, height_px: int
@@ -250,14 +257,12 @@ def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample, ban
     win = _window(ch, cw)
     grey = None if prev_image.ndim == 2 else np.empty(prev_image.shape[:2], prev_image.dtype)
     mx, my = (cw - 1) / 2.0, (ch - 1) / 2.0
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m.tolist()
+    m_list = m.tolist()
     fractions = []
     for i, (ox, oy) in enumerate(origins):
         a = _prepare(_luma(cur_image[oy : oy + ch, ox : ox + cw]), on)
         # where the crop centre lands in the previous frame, and its fraction of a pixel
-        u, v = ox + mx, oy + my
-        w = m20 * u + m21 * v + m22
-        sx, sy = (m00 * u + m01 * v + m02) / w, (m10 * u + m11 * v + m12) / w
+        sx, sy = _through(m_list, ox + mx, oy + my)
         fx, fy = sx - round(sx), sy - round(sy)
         fractions.append((fx, fy))
         whole = translation(-fx, -fy) @ m @ translation(ox, oy)
@@ -277,15 +282,12 @@ def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample, ban
     # moving (warped prev) shifted by `shift` matches reference (cur): cur(u) = W(u - shift),
     # W read at whole pixels: prev(T(−δ)·m·(p + d')) for the crop centre p, so the shift through
     # m itself is d = m⁻¹(m(p + d') − δ) − p
-    (i00, i01, i02), (i10, i11, i12), (i20, i21, i22) = np.linalg.inv(m).tolist()
+    m_inv = np.linalg.inv(m).tolist()
     out = []
     for (dx, dy), (ox, oy), (fx, fy) in zip((-shifts[:, ::-1]).tolist(), origins, fractions):
-        u, v = ox + mx + dx, oy + my + dy
-        w = m20 * u + m21 * v + m22
-        sx, sy = (m00 * u + m01 * v + m02) / w - fx, (m10 * u + m11 * v + m12) / w - fy
-        w = i20 * sx + i21 * sy + i22
-        out.append(((i00 * sx + i01 * sy + i02) / w - ox - mx,
-                    (i10 * sx + i11 * sy + i12) / w - oy - my))
+        sx, sy = _through(m_list, ox + mx + dx, oy + my + dy)
+        bx, by = _through(m_inv, sx - fx, sy - fy)
+        out.append((bx - ox - mx, by - oy - my))
     out = np.array(out)
     out[flat] = 0.0
     ratios[flat] = 0.0
@@ -653,16 +655,12 @@ def _inside_previous(base: np.ndarray, origin: tuple[int, int], t: int, width: i
     real-log replays with fast frames (Seneca 0474 0.9547 -> 0.9619); mean ego error −4 %.
     """
     ox, oy = origin
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = base.tolist()
     for step in range(2):  # near-identity maps: the second step takes up what the first left
-        xs, ys = [], []
-        for u in (ox, ox + t - 1):
-            for v in (oy, oy + t - 1):
-                w = m20 * u + m21 * v + m22
-                if not w > 0.0:
-                    return origin
-                xs.append((m00 * u + m01 * v + m02) / w)
-                ys.append((m10 * u + m11 * v + m12) / w)
+        corners = _projected_corners((base @ translation(ox, oy)).tolist(), t, t)
+        if not all(w > 0.0 for _, _, w in corners):
+            return origin
+        xs = [x / w for x, _, w in corners]
+        ys = [y / w for _, y, w in corners]
         below_x, above_x = -min(xs), max(xs) - (prev_w - 1)
         below_y, above_y = -min(ys), max(ys) - (prev_h - 1)
         if not all(map(math.isfinite, (below_x, above_x, below_y, above_y))):
@@ -691,10 +689,7 @@ def _at_centroids(c: np.ndarray, points: np.ndarray, shifts: np.ndarray, at: np.
     """
     p = points[sub]
     q = p + at[sub]
-    a, t, g = c[:2, :2], c[:2, 2], c[2, :2]
-    kept = (p @ a.T + t) / (p @ g + c[2, 2])[:, None] - p
-    moved = (q @ a.T + t) / (q @ g + c[2, 2])[:, None] - q
-    carried = shifts[sub] + kept - moved
+    carried = shifts[sub] + (apply_homography(c, p) - p) - (apply_homography(c, q) - q)
     if model == "homography":
         return _fit_homography(p, carried, centre)[0]
     return _fit_similarity(p, carried, centre, keystone=model == "similarity")[0]
