@@ -82,6 +82,15 @@ class SimPlayer:
                             time.sleep(0.01)
                         start += time.monotonic() - pause_start  # the flight resumes where it was
                         self.holding.clear()
+                    if kind == 1 and self.slot.waiting:
+                        # the service has not taken the last frame yet (a loaded machine: the
+                        # browser shares its cores): the flight waits for it, as for the operator's
+                        # pause, so no frame is replaced unseen and the test does not hang on this
+                        # machine's speed
+                        wait_start = time.monotonic()
+                        while self.slot.waiting and not self._stop.is_set():
+                            time.sleep(0.002)
+                        start += time.monotonic() - wait_start
                     delay = start + (t - t0) / 1e6 - time.monotonic()
                     if delay <= 0:
                         break
@@ -113,6 +122,9 @@ def test_real_service_drag_select_in_the_browser(tmp_path):
         "camera": {"width": 752, "height": 480, "fps": 15.0, "focal_length_mm": 3.5,
                    "sensor_width_mm": 4.512, "sensor_height_mm": 2.88},
         "downlink": {"enabled": True, "port": dl_port},
+        # the whole pipeline on every frame, however loaded the machine (the browser shares its
+        # cores): what is checked here is the operator's selection, the budget policy has its own tests
+        "budget": {"period_ms": 1000.0},
         "log": {"mcap": False, "state_dir": str(tmp_path / "state"),
                 "results_jsonl": str(tmp_path / "results.jsonl")},
     }, base_dir=str(tmp_path))
@@ -142,9 +154,20 @@ def test_real_service_drag_select_in_the_browser(tmp_path):
                 assert player.holding.wait(5)
                 m = player.next_frame  # the first frame processed after the selection
                 # the operator draws on the preview the page shows (older than m): the service
-                # stamps the command with that frame and the engine starts the target there
-                shown = json.loads(page.evaluate("() => fetch('/api/state').then(r => r.text())"))["preview"]
-                assert shown is not None and shown["frame"] <= m
+                # stamps the command with that frame and the engine starts the target there.  A
+                # loaded machine is still working through the frames before m and may publish a
+                # newer preview, and the service stamps a command with the newest preview it sent
+                # (onboard.camera_component): the drawing waits until the station shows that one
+                component = services[0].component
+                deadline = time.monotonic() + 10
+                while True:
+                    shown = json.loads(page.evaluate("() => fetch('/api/state').then(r => r.text())"))["preview"]
+                    if (component.last_result_frame == m - 1 and shown is not None
+                            and shown["frame"] == component.last_preview_frame):
+                        break
+                    assert time.monotonic() < deadline, (shown, component.last_result_frame, m)
+                    time.sleep(0.05)
+                assert shown["frame"] <= m
                 x, y, w, h = gt[shown["frame"]]
                 box = page.locator("#preview").bounding_box()
                 sx, sy = box["width"] / 752, box["height"] / 480

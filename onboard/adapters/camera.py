@@ -64,6 +64,12 @@ class NewestFrameSlot:
             self.put_count += 1
         self._loop.call_soon_threadsafe(self._event.set)
 
+    @property
+    def waiting(self) -> bool:
+        """A frame is in the slot that the consumer has not taken yet (the next put replaces it)."""
+        with self._lock:
+            return self._frame is not None
+
     def close(self) -> None:
         with self._lock:
             self._closed = True
