@@ -14,7 +14,11 @@ identity (system 255, component 190 = MAV_COMP_ID_MISSIONPLANNER) and builds COM
 * MAV_CMD_CAMERA_TRACK_POINT (param1, 2 = x, y; param3 = radius, normalised to the image width),
 * MAV_CMD_CAMERA_STOP_TRACKING,
 
-addressed to the vehicle's system id and the camera component (100).  With a key, outgoing packets
+addressed to the vehicle's system id and the camera component (100).  A teletrack extension: the
+two track commands carry the frame index of the preview the operator drew on, plus one, in param7
+(reserved in both, 0 by default: "not given"), so the onboard starts the target on that frame
+rather than on the newest preview it sent (which may have reached the operator mid-drag, or not
+at all yet).  Other camera components ignore it; an index a float32 cannot hold exactly is left out.  With a key, outgoing packets
 are signed (``mav.signing``: secret key, link id, timestamp in 10 µs units since 2015-01-01, as
 pymavlink's ``mavutil.setup_signing`` sets it) and incoming packets must carry a valid signature.
 
@@ -67,6 +71,18 @@ def _coordinate(name: str, v: Any) -> float:
     if not 0.0 <= f <= 1.0:
         raise CommandError(f"{name} must be inside 0..1, got {f:g}")
     return f
+
+
+#: float32 holds every integer up to 2**24 exactly (12 days of 15 fps frames)
+_MAX_STAMPED_FRAME = 2**24 - 2
+
+
+def with_shown_frame(params: tuple[float, ...], shown_frame: int | None) -> tuple[float, ...]:
+    """Command params with the operator's preview frame in param7 (frame + 1; see the module
+    docstring); unchanged when there is none or it is beyond what param7 holds exactly."""
+    if shown_frame is None or not 0 <= shown_frame <= _MAX_STAMPED_FRAME:
+        return params
+    return tuple(params) + (0.0,) * (6 - len(params)) + (float(shown_frame + 1),)
 
 
 def validate_rectangle(x1: Any, y1: Any, x2: Any, y2: Any) -> tuple[float, float, float, float]:
@@ -239,13 +255,14 @@ class CommandSender:
             if self._waiting.get(command) is fut:
                 del self._waiting[command]
 
-    async def track_rectangle(self, x1, y1, x2, y2, transmit) -> AckResult:
+    async def track_rectangle(self, x1, y1, x2, y2, transmit, shown_frame: int | None = None) -> AckResult:
         rect = validate_rectangle(x1, y1, x2, y2)
-        return await self.send(mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, rect, transmit)
+        return await self.send(mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, with_shown_frame(rect, shown_frame),
+                               transmit)
 
-    async def track_point(self, x, y, radius, transmit) -> AckResult:
+    async def track_point(self, x, y, radius, transmit, shown_frame: int | None = None) -> AckResult:
         pt = validate_point(x, y, radius)
-        return await self.send(mavlink.MAV_CMD_CAMERA_TRACK_POINT, pt, transmit)
+        return await self.send(mavlink.MAV_CMD_CAMERA_TRACK_POINT, with_shown_frame(pt, shown_frame), transmit)
 
     async def stop_tracking(self, transmit) -> AckResult:
         return await self.send(mavlink.MAV_CMD_CAMERA_STOP_TRACKING, (), transmit)

@@ -10,9 +10,10 @@ run``, :class:`groundstation.review.ReviewBackend` for ``groundstation review``)
 
 Live routes: ``GET /api/state`` (the :class:`~groundstation.link_model.LinkModel` snapshot),
 ``GET /api/events`` (the same snapshot as Server-Sent Events, 10 per second), ``GET
-/api/preview.jpg`` (newest preview), ``POST /api/track/rectangle`` ``{x1, y1, x2, y2}``, ``POST
-/api/track/point`` ``{x, y, radius?}``, ``POST /api/stop`` — each command answers with its
-COMMAND_ACK result once the vehicle has answered (or timed out).
+/api/preview.jpg`` (newest preview), ``POST /api/track/rectangle`` ``{x1, y1, x2, y2, frame?}``,
+``POST /api/track/point`` ``{x, y, radius?, frame?}``, ``POST /api/stop`` — each command answers
+with its COMMAND_ACK result once the vehicle has answered (or timed out).  ``frame`` is the index
+of the preview the operator drew on (the page sends it; `commands.with_shown_frame`).
 
 Safety (issue 5):
 
@@ -360,6 +361,9 @@ class LiveBackend:
                 name = "track_point"
             else:
                 params, name = (), "stop_tracking"
+            shown = body.get("frame")  # the preview the operator drew on (None: not said)
+            if shown is not None and (isinstance(shown, bool) or not isinstance(shown, int) or shown < 0):
+                raise CommandError(f"frame must be a preview's frame index (an integer >= 0), got {shown!r}")
         except CommandError as e:
             return error_response(400, str(e))
         if self.sender is None or self.transmit is None:
@@ -367,9 +371,9 @@ class LiveBackend:
         record = CommandRecord(name, params, "pending", self.clock())
         self.model.on_command(record)
         if name == "track_rectangle":
-            ack: AckResult = await self.sender.track_rectangle(*params, self.transmit)
+            ack: AckResult = await self.sender.track_rectangle(*params, self.transmit, shown_frame=shown)
         elif name == "track_point":
-            ack = await self.sender.track_point(*params, self.transmit)
+            ack = await self.sender.track_point(*params, self.transmit, shown_frame=shown)
         else:
             ack = await self.sender.stop_tracking(self.transmit)
         done = replace(record, result=ack.result, done_s=self.clock(), attempts=ack.attempts)

@@ -13,7 +13,14 @@ operator drew on a picture that is older than the frame the engine gets next.  T
 component which frames went to the ground (``on_preview(index)`` for each PREVIEW published — our
 ground station draws on that — and ``on_result`` for each result); each SelectTarget carries
 ``frame_index`` = the last preview's frame, else the last result's frame, else None (nothing shown
-yet: the next frame).  The engine keeps the last frames and starts the tracker on that one.
+yet: the next frame).  The engine keeps the last frames and starts the tracker on that one.  Our
+ground station says which preview it drew on (param7 = frame + 1, reserved in both track commands
+and 0 by default; `groundstation.commands`): a preview sent while the operator was dragging, or
+still on its way, would put the box on a frame the operator never saw (a walker moves ~20 px in
+one preview interval, more than its box: measured, the tracker then learns the ground).  That
+index is used when it names a frame that went to the ground (at most the last preview's or
+result's); anything else (QGroundControl's 0, a NaN, a fraction, a frame not sent) falls back to
+the last preview.
 
 Protocol (MAVLink camera protocol v2, https://mavlink.io/en/services/camera.html):
 
@@ -90,6 +97,7 @@ class ComponentStats:
     commands_failed: int = 0
     status_sent: int = 0
     heartbeats_sent: int = 0
+    selections_stamped: int = 0  # track commands that named the preview they were drawn on
 
 
 @dataclass(frozen=True, slots=True)
@@ -277,11 +285,12 @@ class CameraComponent:
             out.messages.append(self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED))
         elif cmd == mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE:
             box = self._rect_box(p[0], p[1], p[2], p[3])
-            out.extend(self._select(cmd, box, mavlink.CAMERA_TRACKING_MODE_RECTANGLE,
+            out.extend(self._select(cmd, box, mavlink.CAMERA_TRACKING_MODE_RECTANGLE, p[6],
                                     rect=(p[0], p[1], p[2], p[3])))
         elif cmd == mavlink.MAV_CMD_CAMERA_TRACK_POINT:
             box = self._point_box(p[0], p[1], p[2])
-            out.extend(self._select(cmd, box, mavlink.CAMERA_TRACKING_MODE_POINT, point=(p[0], p[1], p[2])))
+            out.extend(self._select(cmd, box, mavlink.CAMERA_TRACKING_MODE_POINT, p[6],
+                                    point=(p[0], p[1], p[2])))
         elif cmd == mavlink.MAV_CMD_CAMERA_STOP_TRACKING:
             self.mode = mavlink.CAMERA_TRACKING_MODE_NONE
             self._point = self._rect = None
@@ -292,7 +301,17 @@ class CameraComponent:
             out.messages.append(self._ack(cmd, mavlink.MAV_RESULT_UNSUPPORTED))
         return out
 
-    def _select(self, cmd: int, box: Box | None, mode: int, *, rect=None, point=None) -> Outcome:
+    def drawn_frame(self, param7: float) -> int | None:
+        """The frame a track command was drawn on: the one its param7 names (frame + 1) when that
+        frame went to the ground, else `shown_frame` (see the module docstring)."""
+        sent = [f for f in (self.last_preview_frame, self.last_result_frame) if f is not None]
+        if _is_int(param7) and param7 >= 1 and sent and param7 - 1 <= max(sent):
+            self.stats.selections_stamped += 1
+            return int(param7) - 1
+        return self.shown_frame
+
+    def _select(self, cmd: int, box: Box | None, mode: int, param7: float, *, rect=None,
+                point=None) -> Outcome:
         out = Outcome()
         if box is None:
             out.messages.append(self._ack(cmd, mavlink.MAV_RESULT_DENIED))
@@ -301,7 +320,7 @@ class CameraComponent:
         self._rect = tuple(float(v) for v in rect) if rect else None
         self._point = tuple(float(v) for v in point) if point else None
         out.messages.append(self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED))
-        out.commands.append(SelectTarget(box, frame_index=self.shown_frame))
+        out.commands.append(SelectTarget(box, frame_index=self.drawn_frame(param7)))
         return out
 
     def _requested(self, msg_id: float, now_us: int) -> Any | None:

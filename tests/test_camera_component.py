@@ -67,6 +67,43 @@ def test_track_rectangle_selects_a_pixel_box_and_acks():
     assert math.isnan(st.point_x) and math.isnan(st.radius)
 
 
+def _sent(c: CameraComponent, results: int, previews: tuple[int, ...]) -> None:
+    """The ground has had results 0..results-1 and the previews of `previews`."""
+    from onboard.core.types import FrameResult
+    for k in range(results):
+        c.on_result(FrameResult(k, k * 66_000, None, None, None, None, (), 1.0, "ok"))
+        if k in previews:
+            c.on_preview(k)
+
+
+def test_a_track_command_names_the_preview_it_was_drawn_on():
+    # our ground station puts the preview's frame + 1 in param7 (reserved, 0 by default)
+    c = _component()
+    _sent(c, 20, previews=(4, 9, 14, 19))
+    rect = (0.25, 0.5, 0.3, 0.55)
+    (sel,) = c.receive(_cmd(mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, *rect, 0, 0, 15.0), 0).commands
+    assert sel.frame_index == 14  # drawn on preview 14, though 19 went out since
+    (sel,) = c.receive(_cmd(mavlink.MAV_CMD_CAMERA_TRACK_POINT, 0.5, 0.5, 0.02, 0, 0, 0, 10.0), 0).commands
+    assert sel.frame_index == 9
+    # the same through COMMAND_INT (param7 is its z)
+    msg = _wire(mavlink.MAVLink_command_int_message(1, 100, 0, mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE,
+                                                     0, 0, *rect, 0, 0, 5.0))
+    (sel,) = c.receive(msg, 0).commands
+    assert sel.frame_index == 4
+    assert c.stats.selections_stamped == 3
+    # QGroundControl's 0, and anything that names no frame the ground has had: the last preview
+    for p7 in (0.0, float("nan"), 14.5, -3.0, 21.0, 1e9):
+        (sel,) = c.receive(_cmd(mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, *rect, 0, 0, p7), 0).commands
+        assert sel.frame_index == 19, p7
+    assert c.stats.selections_stamped == 3 and c.stats.commands_accepted == 9
+
+
+def test_a_track_command_before_anything_was_sent_starts_on_the_next_frame():
+    c = _component()
+    (sel,) = c.receive(_cmd(mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, 0.25, 0.5, 0.3, 0.55, 0, 0, 3.0), 0).commands
+    assert sel.frame_index is None and c.stats.selections_stamped == 0
+
+
 @pytest.mark.parametrize("roi", [
     (0.2, 0.2, 0.2, 0.3),            # zero width
     (0.3, 0.3, 0.2, 0.4),            # inverted (negative width)

@@ -175,6 +175,28 @@ def test_rectangle_point_stop_are_acked_signed(link):
     assert s["commands"] == {"enabled": True, "signing": True}
 
 
+def test_the_page_names_the_preview_it_drew_on(link):
+    from onboard.core.types import FrameResult
+
+    onboard, st = link()
+    for k in range(12):  # what the ground has had: results 0..11, previews 3 and 7
+        onboard.component.on_result(FrameResult(k, k * 66_000, None, None, None, None, (), 1.0, "ok"))
+        if k in (3, 7):
+            onboard.component.on_preview(k)
+    body = {"x1": 0.5, "y1": 0.5, "x2": 0.55, "y2": 0.56}
+    status, r = _post(st.server.port, "/api/track/rectangle", {**body, "frame": 3})
+    assert status == 200 and r["result"] == "accepted"
+    assert onboard._pending[-1].frame_index == 3  # not the newer preview 7
+    status, r = _post(st.server.port, "/api/track/point", {"x": 0.3, "y": 0.4, "radius": 0.02, "frame": 0})
+    assert status == 200 and r["result"] == "accepted" and onboard._pending[-1].frame_index == 0
+    status, r = _post(st.server.port, "/api/track/rectangle", body)  # not said: the last preview
+    assert status == 200 and onboard._pending[-1].frame_index == 7
+    for bad in (-1, 2.5, "3", True):
+        status, r = _post(st.server.port, "/api/track/rectangle", {**body, "frame": bad})
+        assert status == 400 and "frame" in r["error"], bad
+    assert len(onboard._pending) == 3 and onboard.component.stats.selections_stamped == 2
+
+
 def test_wrong_key_times_out_and_nothing_reaches_the_engine(link):
     onboard, st = link(ground_key=bytes(32))
     status, r = _post(st.server.port, "/api/track/rectangle", {"x1": 0.5, "y1": 0.5, "x2": 0.55, "y2": 0.56})

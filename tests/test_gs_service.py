@@ -152,33 +152,46 @@ def test_real_service_drag_select_in_the_browser(tmp_path):
                                        timeout=15_000)
                 player.paused.set()  # the operator's frozen moment (see the loopback test)
                 assert player.holding.wait(5)
-                m = player.next_frame  # the first frame processed after the selection
-                # the operator draws on the preview the page shows (older than m): the service
-                # stamps the command with that frame and the engine starts the target there.  A
-                # loaded machine is still working through the frames before m and may publish a
-                # newer preview, and the service stamps a command with the newest preview it sent
-                # (onboard.camera_component): the drawing waits until the station shows that one
+                held = player.next_frame
+                # the operator draws on the preview the page shows; the page names that frame in
+                # the command and the engine starts the target there.  First the page catches up
+                # with the service (a loaded machine is still working through the frames before
+                # `held`), so the test knows which picture is on screen
                 component = services[0].component
                 deadline = time.monotonic() + 10
                 while True:
-                    shown = json.loads(page.evaluate("() => fetch('/api/state').then(r => r.text())"))["preview"]
-                    if (component.last_result_frame == m - 1 and shown is not None
-                            and shown["frame"] == component.last_preview_frame):
+                    on_screen = page.evaluate("document.getElementById('preview').dataset.frame")
+                    if (component.last_result_frame == held - 1 and on_screen is not None
+                            and int(on_screen) == component.last_preview_frame):
                         break
-                    assert time.monotonic() < deadline, (shown, component.last_result_frame, m)
+                    assert time.monotonic() < deadline, (on_screen, component.last_preview_frame, held)
                     time.sleep(0.05)
-                assert shown["frame"] <= m
-                x, y, w, h = gt[shown["frame"]]
+                shown = int(on_screen)
+                x, y, w, h = gt[shown]
                 box = page.locator("#preview").bounding_box()
                 sx, sy = box["width"] / 752, box["height"] / 480
                 x0, y0 = box["x"] + (x + 0.5) * sx, box["y"] + (y + 0.5) * sy
                 page.mouse.move(x0, y0)
                 page.mouse.down()
-                page.mouse.move(x0 + w * sx, y0 + h * sy, steps=6)
+                page.mouse.move(x0 + w * sx / 2, y0 + h * sy / 2, steps=3)
+                # the flight goes on during the drag: a newer preview reaches the station, and the
+                # page keeps the picture the operator is drawing on
+                player.paused.clear()
+                deadline = time.monotonic() + 5
+                while json.loads(page.evaluate("() => fetch('/api/state').then(r => r.text())"))[
+                        "preview"]["frame"] <= shown:
+                    assert time.monotonic() < deadline, "no newer preview during the drag"
+                    time.sleep(0.02)
+                time.sleep(0.2)  # time for the page to have loaded it, were it to show it
+                assert int(page.evaluate("document.getElementById('preview').dataset.frame")) == shown
+                page.mouse.move(x0 + w * sx, y0 + h * sy, steps=3)
+                released = player.next_frame  # the last frame put may still wait in the slot
                 page.mouse.up()
                 page.wait_for_function(
                     "document.getElementById('ack').textContent.includes('accepted')", timeout=2_000)
-                player.paused.clear()
+                # the held preview is shown once the drag is over
+                page.wait_for_function(f"Number(document.getElementById('preview').dataset.frame) > {shown}",
+                                       timeout=2_000)
                 page.wait_for_function("document.getElementById('track-box').textContent !== ''",
                                        timeout=2_000)
                 page.wait_for_function("document.getElementById('tracking-state').textContent === 'tracking'",
@@ -205,6 +218,10 @@ def test_real_service_drag_select_in_the_browser(tmp_path):
         finally:
             loop.stop()
     lines = [json.loads(s) for s in (tmp_path / "results.jsonl").read_text().splitlines()]
+    # from the first frame the engine saw after the command: started on `shown`, carried through
+    # the frames of the drag
+    m = next(r["frame"] for r in lines if r["track"] is not None)
+    assert shown < released - 1 <= m <= released + 5, (shown, released, m)
     tracked = [r for r in lines if r["frame"] >= m]
     ious = [iou(r["track"], gt[r["frame"]]) for r in tracked if r["track"] and r["frame"] in gt]
     link = services[0].link
@@ -212,6 +229,7 @@ def test_real_service_drag_select_in_the_browser(tmp_path):
           f"{statistics.median(ious):.2f} min {min(ious):.2f}; link {state['link']}; "
           f"signed commands accepted {services[0].component.stats.commands_accepted}; service {summary}")
     assert link.mav.signing.goodsig_count >= 1 and link.stats.refused_unsigned == 0
-    assert tracked and tracked[0]["track"] is not None and len(ious) == len(tracked)
+    assert services[0].component.stats.selections_stamped == 1  # the page named its preview
+    assert len(ious) == len(tracked) > 30  # a track on every frame since
     assert statistics.median(ious) > 0.5
     assert state["camera_tracking"]["mode"] == "rectangle"

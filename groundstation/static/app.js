@@ -66,9 +66,25 @@ function draw() {
   }
 }
 
+let heldImage = null;      // a preview that arrived during a drag: shown when the drag ends
+let loadingFrame = null;
+
+function showImage(img, frame) {
+  image = img; imageFrame = frame;
+  canvas.dataset.frame = String(frame);  // the frame the operator sees (and the commands name)
+  draw();
+}
+
 function loadImage(url, frame) {
+  if (frame === loadingFrame) return;
+  loadingFrame = frame;
   const img = new Image();
-  img.onload = () => { image = img; imageFrame = frame; draw(); };
+  img.onload = () => {
+    if (loadingFrame === frame) loadingFrame = null;
+    // the operator is drawing on the picture on screen: it stays until the drag ends
+    if (drag) heldImage = { img, frame }; else showImage(img, frame);
+  };
+  img.onerror = () => { if (loadingFrame === frame) loadingFrame = null; };
   img.src = url;
 }
 
@@ -161,15 +177,18 @@ canvas.addEventListener("pointerup", (ev) => {
   const d = drag; drag = null;
   const W = canvas.width, H = canvas.height;
   const clamp = (v) => Math.min(1, Math.max(0, v));
+  // the preview drawn on, so the onboard starts the target there (none shown: it decides)
+  const shown = imageFrame === null ? {} : { frame: imageFrame };
   showAck("command", "pending");
   if (Math.abs(d.x1 - d.x0) < 4 && Math.abs(d.y1 - d.y0) < 4) {
-    post("/api/track/point", { x: clamp(d.x0 / W), y: clamp(d.y0 / H), radius: 0.02 });
+    post("/api/track/point", { x: clamp(d.x0 / W), y: clamp(d.y0 / H), radius: 0.02, ...shown });
   } else {
     post("/api/track/rectangle", {
       x1: clamp(Math.min(d.x0, d.x1) / W), y1: clamp(Math.min(d.y0, d.y1) / H),
-      x2: clamp(Math.max(d.x0, d.x1) / W), y2: clamp(Math.max(d.y0, d.y1) / H),
+      x2: clamp(Math.max(d.x0, d.x1) / W), y2: clamp(Math.max(d.y0, d.y1) / H), ...shown,
     });
   }
+  if (heldImage) { showImage(heldImage.img, heldImage.frame); heldImage = null; }
   draw();
 });
 $("stop").addEventListener("click", () => { showAck("stop_tracking", "pending"); post("/api/stop", {}); });
