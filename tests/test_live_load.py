@@ -30,9 +30,15 @@ def test_budget_sheds_background_and_keeps_tracking_every_frame(loaded):
     assert s.background_skipped > 0
     assert sum(SKIP_BACKGROUND in r["status"] for r in results) == s.background_skipped
     assert loaded.selection is not None and loaded.selection.ack_result == 0
-    after = [r for r in results if r["frame"] > loaded.selection.shown_frame + 1]
+    # the command reaches the engine between two frames; on a loaded machine the frames queued
+    # before it may be several (measured: the first track on shown + 1-2 idle, + 1-3 under two CPU
+    # hogs; the test asked for + 2 and failed a clean CI run)
+    first = next(r["frame"] for r in results if r["track"] is not None)
+    assert first <= loaded.selection.shown_frame + 6
+    after = [r for r in results if r["frame"] >= first]
     assert len(after) >= 20
-    assert all(r["track"] is not None for r in after)
+    assert all(r["track"] is not None for r in after), [(r["frame"], r["status"]) for r in after
+                                                       if r["track"] is None]
 
 
 def test_start_up(loaded):
