@@ -36,8 +36,12 @@ def test_live_run_selected_the_target_through_the_camera_component(live):
     assert live.summary.commands_accepted == 1
     results = read_flight_mcap(live.mcap_path).results
     assert len(results) == live.summary.frames >= 40
-    tracked = [r for r in results if r["frame"] > sel.shown_frame + 1]
-    assert tracked and all(r["track"] is not None for r in tracked)
+    # from the first frame the engine saw after the command (a loaded machine may still have had
+    # frames queued before it: see test_live_load)
+    first = next(r["frame"] for r in results if r["track"] is not None)
+    assert sel.shown_frame < first <= sel.shown_frame + 6
+    tracked = [r for r in results if r["frame"] >= first]
+    assert len(tracked) >= 20 and all(r["track"] is not None for r in tracked)
     # every delivered frame is either a result or counted as dropped
     assert len(live.deliveries) == live.summary.frames + live.summary.dropped_frames
     assert live.autopilot.sent > 500 and live.autopilot.stream_requests >= 1

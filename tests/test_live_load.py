@@ -34,7 +34,7 @@ def test_budget_sheds_background_and_keeps_tracking_every_frame(loaded):
     # before it may be several (measured: the first track on shown + 1-2 idle, + 1-3 under two CPU
     # hogs; the test asked for + 2 and failed a clean CI run)
     first = next(r["frame"] for r in results if r["track"] is not None)
-    assert first <= loaded.selection.shown_frame + 6
+    assert loaded.selection.shown_frame < first <= loaded.selection.shown_frame + 6
     after = [r for r in results if r["frame"] >= first]
     assert len(after) >= 20
     assert all(r["track"] is not None for r in after), [(r["frame"], r["status"]) for r in after
