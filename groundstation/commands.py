@@ -18,9 +18,12 @@ addressed to the vehicle's system id and the camera component (100).  A teletrac
 two track commands carry the frame index of the preview the operator drew on, plus one, in param7
 (reserved in both, 0 by default: "not given"), so the onboard starts the target on that frame
 rather than on the newest preview it sent (which may have reached the operator mid-drag, or not
-at all yet).  Other camera components ignore it; an index a float32 cannot hold exactly is left out.  With a key, outgoing packets
-are signed (``mav.signing``: secret key, link id, timestamp in 10 µs units since 2015-01-01, as
-pymavlink's ``mavutil.setup_signing`` sets it) and incoming packets must carry a valid signature.
+at all yet); a camera that does not know the extension ignores a reserved param, and an index a
+float32 cannot hold exactly is left out.
+
+With a key, outgoing packets are signed (``mav.signing``: secret key, link id, timestamp in 10 µs
+units since 2015-01-01, as pymavlink's ``mavutil.setup_signing`` sets it) and incoming packets
+must carry a valid signature.
 
 It has no socket and reads no clock: ``send`` takes a ``transmit(bytes)`` callable and waits on an
 asyncio future that :meth:`CommandSender.on_message` resolves when the matching COMMAND_ACK arrives;
