@@ -227,3 +227,31 @@ def test_foreground_mask_rescues_a_low_contrast_target() -> None:
     without, _ = run(flight)
     assert np.mean(with_mask > 0.5) >= 0.9, with_mask.round(2)
     assert np.mean(without > 0.5) < 0.6, without.round(2)
+
+
+
+def test_dropped_frames_are_predicted_over_the_time_they_span(tmp_path: Path) -> None:
+    """An overloaded service drops frames: the engine tells the tracker how many camera frames each
+    step spans (their indices), so the walk is predicted over that time.  Measured with every other
+    frame of 16 synthetic flights dropped (tracker only, as the budget runs it when loaded):
+    PASCAL 0.83 mean against 0.48 when every step was predicted over one frame interval; this
+    flight 0.95 against 0.00."""
+    from onboard.adapters.recording import iter_frames, load_recording
+    from onboard.core.engine import Engine, EngineConfig
+    from onboard.core.types import SelectTarget
+    from onboard.evaluate import load_ground_truth, operator_pick
+    from onboard.replay import DEFAULT_LOOKAHEAD_US, merged_events
+    from onboard.sim import SimConfig, generate
+
+    generate(tmp_path, SimConfig(scenario="hover-yaw", seconds=8.0, seed=2))
+    rec, gt = load_recording(tmp_path), load_ground_truth(tmp_path)
+    engine = Engine(rec.camera, EngineConfig(segment=False, refine=False))
+    first, _ = operator_pick(tmp_path)
+    pick = min(k for k in gt.boxes if k >= first and k % 2 == 0)
+    engine.feed(SelectTarget(gt.boxes[pick], frame_index=pick))
+    kept = (f for f in iter_frames(rec) if f.index % 2 == 0)
+    ious = [0.0 if r.track is None else overlap(r.track, gt.boxes[r.frame])
+            for ev in merged_events(rec.telemetry.events, kept, lookahead_us=DEFAULT_LOOKAHEAD_US)
+            for r in engine.feed(ev) if r.frame > pick and r.frame in gt.boxes]
+    assert len(ious) >= 40
+    assert np.mean(np.array(ious) > 0.5) >= 0.8, np.round(ious, 2)

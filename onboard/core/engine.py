@@ -209,9 +209,9 @@ class Engine:
             return cmd.box
         # Start where the operator saw the target and catch up through the frames since.
         self.tracker.start(past[0].image, cmd.box)
-        for p in past[1:]:
+        for before, p in zip(past, past[1:]):
             self.tracker.step(p.image, p.ego, foreground=p.mask, corrected=self.config.correction,
-                              height_m=p.height_m)
+                              height_m=p.height_m, frames_elapsed=p.index - before.index)
         return None
 
     def process_frame(self, frame: Frame, plan: WorkPlan = WorkPlan()) -> FrameResult:
@@ -248,6 +248,8 @@ class Engine:
                 image, ego if self._prev_image is not None else None,
                 foreground=mask, corrected=cfg.correction,
                 height_m=None if pose is None else pose.height_m,
+                # camera frames since the last one processed (dropped or corrupt ones between)
+                frames_elapsed=frame.index - self._history[-1].index if self._history else 1,
             )
             track, score, window = step.box, step.score, step.window
             if step.status != "ok":
