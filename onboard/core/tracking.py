@@ -79,8 +79,8 @@ class TrackerConfig:
     max_target_speed_m_s: float = 2.5  # bound on the walk (DESIGN.md)
     nominal_height_m: float = 10.0  # height used for that bound when the step gives none
     accel_var_px2: float = 0.5  # process noise of the constant-velocity model, px²/frame⁴
-    # longest gap (in camera frames) the walk is extrapolated over; beyond it (a stalled camera)
-    # the constant velocity says little and the search starts from this far
+    # longest gap (in camera frames) the walk is extrapolated over: after a longer one (a stalled
+    # camera) a constant velocity says little, so the prediction goes this far and no further
     max_predict_frames: int = 15
     meas_sigma_px: float = 1.5  # measurement noise of a good covariance match
     foreground_weight: float = 1.5  # bonus per unit foreground fraction in a candidate
