@@ -4,11 +4,11 @@ A short ``onboard.sim`` hover flight is played in real time into the service: it
 (the sim's tlog packets, as an autopilot would send them) over UDP to the service's MAVLink port, its
 frames into the service's frame slot, stamped at "capture" like the camera reader does.  The ground
 station listens to the service's downlink and commands it over signed MAVLink; the operator drags the
-target's rectangle in chromium.  Asserted: the signed command is acked and shown, the live box
-appears, and the service's tracked box overlaps the simulator's ground truth.
-
-The service sends results but (not yet) previews, so the page shows the overlays on a black canvas;
-the drag lands by image coordinates (the canvas is sized from the camera's CAMERA_INFORMATION).
+target's rectangle in chromium on the service's preview, while a newer preview arrives.  Asserted:
+the signed command is acked and shown, the page kept the picture being drawn on and named it in the
+command, the live box appears, and the service's tracked box overlaps the simulator's ground truth
+from the first frame after the command on.  The drag lands by image coordinates (the canvas is
+sized from the camera's CAMERA_INFORMATION).
 """
 
 from __future__ import annotations
