@@ -67,8 +67,8 @@ def test_track_rectangle_selects_a_pixel_box_and_acks():
     assert math.isnan(st.point_x) and math.isnan(st.radius)
 
 
-def _sent(c: CameraComponent, results: int, previews: tuple[int, ...]) -> None:
-    """The ground has had results 0..results-1 and the previews of `previews`."""
+def ground_has_had(c: CameraComponent, results: int, previews: tuple[int, ...]) -> None:
+    """Tell `c` the ground has had results 0..results-1 and the previews of `previews`."""
     from onboard.core.types import FrameResult
     for k in range(results):
         c.on_result(FrameResult(k, k * 66_000, None, None, None, None, (), 1.0, "ok"))
@@ -79,7 +79,7 @@ def _sent(c: CameraComponent, results: int, previews: tuple[int, ...]) -> None:
 def test_a_track_command_names_the_preview_it_was_drawn_on():
     # our ground station puts the preview's frame + 1 in param7 (reserved, 0 by default)
     c = _component()
-    _sent(c, 20, previews=(4, 9, 14, 19))
+    ground_has_had(c, 20, previews=(4, 9, 14, 19))
     rect = (0.25, 0.5, 0.3, 0.55)
     (sel,) = c.receive(_cmd(mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, *rect, 0, 0, 15.0), 0).commands
     assert sel.frame_index == 14  # drawn on preview 14, though 19 went out since

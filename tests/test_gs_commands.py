@@ -176,13 +176,10 @@ def test_rectangle_point_stop_are_acked_signed(link):
 
 
 def test_the_page_names_the_preview_it_drew_on(link):
-    from onboard.core.types import FrameResult
+    from test_camera_component import ground_has_had
 
     onboard, st = link()
-    for k in range(12):  # what the ground has had: results 0..11, previews 3 and 7
-        onboard.component.on_result(FrameResult(k, k * 66_000, None, None, None, None, (), 1.0, "ok"))
-        if k in (3, 7):
-            onboard.component.on_preview(k)
+    ground_has_had(onboard.component, 12, previews=(3, 7))
     body = {"x1": 0.5, "y1": 0.5, "x2": 0.55, "y2": 0.56}
     status, r = _post(st.server.port, "/api/track/rectangle", {**body, "frame": 3})
     assert status == 200 and r["result"] == "accepted"

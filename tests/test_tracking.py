@@ -229,7 +229,6 @@ def test_foreground_mask_rescues_a_low_contrast_target() -> None:
     assert np.mean(without > 0.5) < 0.6, without.round(2)
 
 
-
 def test_dropped_frames_are_predicted_over_the_time_they_span(tmp_path: Path) -> None:
     """An overloaded service drops frames: the engine tells the tracker how many camera frames each
     step spans (their indices), so the walk is predicted over that time.  Measured with every other
