@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from onboard.core.settings import BackgroundConfig, EngineConfig, SyncConfig, TrackerConfig
 from onboard.core.types import CameraModel
 from onboard.errors import UserError
 
@@ -165,14 +166,12 @@ class ServiceConfig:
         q = Path(p)
         return q if q.is_absolute() else Path(self.base_dir) / q
 
-    def engine_config(self) -> Any:
+    def engine_config(self) -> EngineConfig:
         """The core's EngineConfig with [engine], [sync], [tracker], [background] applied."""
-        from onboard.core.engine import EngineConfig
-
         kw: dict[str, Any] = dict(self.engine)
-        for name, items, cls in (("sync", self.sync, _sync_cls()), ("tracker", self.tracker, _tracker_cls()),
-                                 ("background", self.background, _background_cls())):
-            if items and cls is not None:
+        for name, items, cls in (("sync", self.sync, SyncConfig), ("tracker", self.tracker, TrackerConfig),
+                                 ("background", self.background, BackgroundConfig)):
+            if items:
                 kw[name] = _build(cls, dict(items), f"[{name}]", "")
         return EngineConfig(**kw)
 
@@ -198,8 +197,8 @@ def load_config(path: str | Path) -> ServiceConfig:
 def config_from_dict(doc: dict[str, Any], *, name: str = "config", base_dir: str = ".") -> ServiceConfig:
     sections = {"mavlink": MavlinkConfig, "camera": CameraSection, "budget": BudgetSection,
                 "downlink": DownlinkSection, "log": LogSection}
-    core = {"sync": _sync_cls, "tracker": _tracker_cls, "background": _background_cls,
-            "engine": _engine_cls}
+    core = {"sync": SyncConfig, "tracker": TrackerConfig, "background": BackgroundConfig,
+            "engine": _engine_section()}
     kw: dict[str, Any] = {"base_dir": base_dir}
     for key, value in doc.items():
         if key not in sections and key not in core:
@@ -210,10 +209,8 @@ def config_from_dict(doc: dict[str, Any], *, name: str = "config", base_dir: str
         if key in sections:
             kw[key] = _build(sections[key], value, f"[{key}]", name)
         else:
-            cls = core[key]()
-            if cls is not None:
-                # check now (names, types, ranges); keep the pairs so the engine is built later
-                _build(cls, value, f"[{key}]", name)
+            # check now (names, types, ranges); keep the pairs so the engine is built later
+            _build(core[key], value, f"[{key}]", name)
             kw[key] = tuple(sorted(value.items()))
     cfg = ServiceConfig(**kw)
     _check_semantics(cfg, name)
@@ -362,30 +359,8 @@ def _parse_key_file(raw: bytes, p: Path) -> bytes:
     return key
 
 
-def _sync_cls() -> type | None:
-    from onboard.core.sync import SyncConfig
-
-    return SyncConfig
-
-
-def _background_cls() -> type | None:
-    from onboard.core.background import BackgroundConfig
-
-    return BackgroundConfig
-
-
-def _tracker_cls() -> type | None:
-    try:
-        from onboard.core.tracking import TrackerConfig  # written in parallel; may not exist yet
-    except ImportError:
-        return None
-    return TrackerConfig
-
-
-def _engine_cls() -> type | None:
+def _engine_section() -> type:
     """[engine]: EngineConfig's scalar knobs (ego_mode, correction, segment, refine, gps_error_m)."""
-    from onboard.core.engine import EngineConfig
-
     scalar = [f for f in dataclasses.fields(EngineConfig) if f.name not in ("sync", "tracker", "background")]
     hints = typing.get_type_hints(EngineConfig)
     return dataclasses.make_dataclass(

@@ -77,60 +77,13 @@ to one half-precision step.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Literal
-
 import cv2
 import numba
 import numpy as np
 
 from .geometry import translation
+from .settings import BackgroundConfig
 from .vec4 import bilinear4h, copy4h, load1h, load4h, store4h
-
-Interpolation = Literal["auto", "nearest", "linear"]
-
-
-@dataclass(frozen=True, slots=True)
-class BackgroundConfig:
-    """Parameters of the warped mixture (defaults tuned on synthetic flights at 15 fps)."""
-
-    n_components: int = 3                # K, 1..4
-    learning_rate: float = 0.03          # α: high, as the thesis recommends for a moving camera
-    match_sigma: float = 2.5             # λ: match within λσ (per-channel RMS distance)
-    background_ratio: float = 0.5        # T: weight mass that counts as background
-    initial_variance: float = 15.0**2    # σ²_init of a new component ("high variance")
-    min_variance: float = 4.0**2         # floor: keeps sensor noise and warp error from flagging
-    max_variance: float = 40.0**2
-    initial_weight: float = 0.05         # weight of a component created by a non-matching pixel
-    # "auto": nearest when the (snapped) map is an integer translation — an exact copy — else
-    # bilinear for the dominant component and its weight (nearest for the rest: measured F1 0.904
-    # vs 0.905 with everything bilinear, for 40 % less warp time); nearest under a
-    # slow yaw rounds sub-pixel rotation away every frame and the model drifts (measured F1 0.29 vs
-    # 0.88 at 0.004 rad/frame); "nearest" is the thesis's choice, "linear" resamples everything.
-    interpolation: Interpolation = "auto"
-    compensate_gain: bool = True         # global brightness step -> rescale the means
-    gain_tolerance: float = 0.03         # relative gain change that triggers a rescale
-    gain_grid_px: int = 16               # spacing of the sparse grid the gain is measured on (1024 px at 512²)
-    open_px: int = 3                     # morphological opening of the mask (0: raw mask)
-
-    def __post_init__(self) -> None:
-        if not 1 <= self.n_components <= 4:
-            raise ValueError(f"n_components must be in 1..4, got {self.n_components}")
-        if not 0.0 < self.learning_rate <= 1.0:
-            raise ValueError(f"learning_rate must be in (0, 1], got {self.learning_rate}")
-        if not 0.0 < self.background_ratio <= 1.0:
-            raise ValueError(f"background_ratio must be in (0, 1], got {self.background_ratio}")
-        if not 0.0 < self.min_variance <= self.initial_variance <= self.max_variance:
-            raise ValueError("need 0 < min_variance <= initial_variance <= max_variance")
-        if self.match_sigma <= 0.0:
-            raise ValueError(f"match_sigma must be positive, got {self.match_sigma}")
-        if self.interpolation not in ("auto", "nearest", "linear"):
-            raise ValueError(
-                f"interpolation must be 'auto', 'nearest' or 'linear', got {self.interpolation!r}"
-            )
-        if self.gain_grid_px < 1 or self.open_px < 0:
-            raise ValueError("gain_grid_px must be >= 1 and open_px >= 0")
-
 
 # ------------------------------------------------------------------------------------ kernels
 # Compiled on first call (cache=True keeps the machine code in __pycache__ next to this file, so

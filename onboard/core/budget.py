@@ -48,7 +48,7 @@ import statistics
 from collections import deque
 from dataclasses import dataclass, field
 
-from .engine import WorkPlan
+from .types import WorkPlan
 
 SKIP_BACKGROUND = "background skipped (budget)"
 SKIP_REFINE = "registration skipped (budget)"

@@ -20,36 +20,14 @@ caller.
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import EgoMode, ground_sampling_distance_m, prev_from_cur
-from .sync import SyncConfig, TelemetrySync
-from .types import Box, CameraModel, Frame, FrameResult, Pose, SelectTarget, StopTracking
-
-
-@dataclass(frozen=True, slots=True)
-class WorkPlan:
-    """What the frame budget allows for one frame."""
-
-    segment: bool = True
-    refine: bool = True
-
-
-@dataclass(frozen=True, slots=True)
-class EngineConfig:
-    ego_mode: EgoMode = "attitude"
-    correction: bool = True
-    segment: bool = True
-    refine: bool = True
-    gps_error_m: float = 2.5
-    # Frames kept so a target picked on an older frame (the operator's preview lags the camera)
-    # can be started there and carried forward to the current frame.
-    select_history_frames: int = 30  # 2 s at 15 fps; each frame held costs ~1.4 MB at 752x480
-    sync: SyncConfig = field(default_factory=SyncConfig)
-    tracker: object | None = None  # tracking.TrackerConfig; None = its defaults
-    background: object | None = None  # background.BackgroundConfig; None = its defaults
+from .geometry import ground_sampling_distance_m, prev_from_cur
+from .settings import EngineConfig
+from .sync import TelemetrySync
+from .types import Box, CameraModel, Frame, FrameResult, Pose, SelectTarget, StopTracking, WorkPlan
 
 
 @dataclass(frozen=True, slots=True, eq=False)

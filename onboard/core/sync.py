@@ -27,7 +27,6 @@ from __future__ import annotations
 import bisect
 import math
 from dataclasses import dataclass
-from typing import Literal
 
 import numpy as np
 import pymap3d
@@ -35,7 +34,8 @@ from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import predict, rts_smoother, update
 from scipy.spatial.transform import Rotation, Slerp
 
-from .timebase import ClockMapper, TimebaseConfig
+from .settings import SyncConfig
+from .timebase import ClockMapper
 from .types import (
     AltitudeSample,
     AttitudeSample,
@@ -46,36 +46,6 @@ from .types import (
     RangeSample,
     TelemetryEvent,
 )
-
-
-@dataclass(frozen=True, slots=True)
-class SyncConfig:
-    # A frame is processed once telemetry received up to capture + lookahead is in (live: the
-    # service waits that long; replay: the merge orders it so), so the attitude around the capture
-    # time is interpolated, not extrapolated.
-    lookahead_us: int = 10_000  # telemetry-only ego: 2.7 px median vs 2.4 at 15-20 ms; refined: 0.34 vs 0.26 px
-    attitude: Literal["fit", "slerp", "latest"] = "fit"
-    attitude_fit_us: int = 150_000
-    attitude_fit_order: int = 1
-    position_source: Literal["auto", "fused", "gps"] = "auto"
-    smooth: bool = False
-    stale_attitude_us: int = 100_000
-    stale_position_us: int = 1_000_000
-    stale_height_us: int = 1_000_000
-    fused_sigma_m: float = 0.3
-    gps_sigma_m: float = 1.5
-    velocity_sigma_m_s: float = 0.3
-    accel_sigma_m_s2: float = 2.0
-    min_fix_type: int = 3
-    # A fix whose innovation is beyond this many standard deviations (chi-square on 2 dof:
-    # 5 sigma ~ p 4e-6) is a glitch, not motion: it is rejected and counted.  After
-    # `gate_reset_fixes` rejections in a row spanning at least `gate_reset_us` the filter restarts
-    # on the new fixes (a real jump, e.g. a new GPS reference); shorter excursions are glitches.
-    gate_sigma: float = 5.0
-    gate_reset_fixes: int = 5
-    gate_reset_us: int = 3_000_000
-    history_s: float = 120.0
-    timebase: TimebaseConfig = TimebaseConfig()
 
 
 @dataclass(frozen=True, slots=True)

@@ -50,65 +50,11 @@ from .covariance import (
     riemannian_mean,
     search,
 )
+from .settings import TrackerConfig
 from .types import Box, CameraModel
 from .window import local_similarity, rotated_aabb, rotated_ellipse_aabb
 
 _MARGIN_PX = 2  # extra patch border so the Sobel derivatives of the window are not border-made
-
-
-@dataclass(frozen=True, slots=True)
-class TrackerConfig:
-    """Tuning of :class:`TargetTracker` (defaults measured on synthetic flights, see tests)."""
-
-    window_factor: float = 2.0  # search window sides / target sides (Sec. 4.4.2)
-    # Relative target sizes tried when the ego-motion is unknown or unused (baseline).  With the
-    # ego-motion the scale comes from the altitude ratio (eq. 4.10) and a scale search only adds a
-    # shrinking bias (measured: mean IoU 0.80 -> 0.97 on the 90° yaw flight without it).
-    scales: tuple[float, ...] = (0.95, 1.0, 1.05)
-    scales_with_ego: tuple[float, ...] = (1.0,)
-    scale_gain: float = 0.3  # smoothing of the size estimate (scale search alone is noisy)
-    stride_px: int = 2  # coarse search stride, refined to 1 px around the best
-    rho0: float = 3.0  # score = exp(-rho / rho0)
-    min_score: float = 0.25  # below it: "low-score", coast on the prediction
-    lost_after_frames: int = 30  # consecutive low-score frames before the track is dropped
-    model_history: int = 10  # T recent models in the Riemannian mean
-    anchor_weight: float = 0.3  # weight of the first (operator-selected) model in that mean
-    eps: float = 1e-4  # regularisation ε·I of the covariances
-    motion_prior: bool = True  # Kalman prediction of the target's own walk
-    motion_weight: float = 0.05  # penalty per unit squared Mahalanobis distance to the prediction
-    max_target_speed_m_s: float = 2.5  # bound on the walk (DESIGN.md)
-    nominal_height_m: float = 10.0  # height used for that bound when the step gives none
-    accel_var_px2: float = 0.5  # process noise of the constant-velocity model, px²/frame⁴
-    # longest gap (in camera frames) the walk is extrapolated over: after a longer one (a stalled
-    # camera) a constant velocity says little, so the prediction goes this far and no further
-    max_predict_frames: int = 15
-    meas_sigma_px: float = 1.5  # measurement noise of a good covariance match
-    foreground_weight: float = 1.5  # bonus per unit foreground fraction in a candidate
-    # Shape assumed for the reported axis-aligned box of the turned footprint: "ellipse" (the box's
-    # inscribed ellipse, fits people seen from above) or "rectangle" (exact for box-like targets).
-    footprint: str = "ellipse"
-    # People seen from above carry their long axis (the shoulders) across their walking direction:
-    # once the ground-compensated walk is clear, turn the footprint to match it (the yaw alone only
-    # explains the vehicle's turns, not the target's own).
-    heading_from_walk: bool = True
-    heading_min_speed_m_s: float = 0.5
-    heading_min_aspect: float = 1.25
-    heading_gain: float = 0.25
-    heading_after_frames: int = 5
-
-    def __post_init__(self) -> None:
-        if not self.window_factor > 1.0:
-            raise ValueError(f"window_factor must exceed 1, got {self.window_factor}")
-        for scales in (self.scales, self.scales_with_ego):
-            if not scales or any(not s > 0 for s in scales):
-                raise ValueError(f"scales must be non-empty and positive, got {scales}")
-        if (self.stride_px < 1 or self.model_history < 1 or self.lost_after_frames < 1
-                or self.max_predict_frames < 1):
-            raise ValueError("stride_px, model_history, lost_after_frames and max_predict_frames must be >= 1")
-        if not (0.0 <= self.anchor_weight < 1.0):
-            raise ValueError(f"anchor_weight must be in [0, 1), got {self.anchor_weight}")
-        if self.footprint not in ("ellipse", "rectangle"):
-            raise ValueError(f"footprint must be 'ellipse' or 'rectangle', got {self.footprint!r}")
 
 
 @dataclass(frozen=True, slots=True)

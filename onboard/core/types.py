@@ -279,3 +279,11 @@ class FrameResult:
             "ms": round(float(self.ms), 3),
             "status": self.status,
         }
+
+
+@dataclass(frozen=True, slots=True)
+class WorkPlan:
+    """What the frame budget allows for one frame."""
+
+    segment: bool = True
+    refine: bool = True
