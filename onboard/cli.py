@@ -84,28 +84,45 @@ def _run_replay(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+# Each verb's parser comes from its own module, imported only when that verb runs (or for the
+# whole list): those modules load the numeric core, and `onboard run` should not wait for
+# replay's, evaluation's and the fault suite's imports (~1.5 s on the 2-core VM) before its link
+# says hello.
+_VERBS: tuple[tuple[tuple[str, ...], str], ...] = (
+    (("run", "check-config"), "onboard.service_cli"),
+    (("replay",), "onboard.cli"),
+    (("eval",), "onboard.evaluate"),
+    (("sim",), "onboard.sim.cli"),
+    (("demo",), "onboard.demo"),
+    (("bench",), "onboard.bench"),
+    (("realcheck",), "onboard.realdata"),
+    (("faults",), "onboard.faults"),
+)
+
+
+def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
+    """The CLI's parser; with `verb` (one of the known verbs) only that verb's module is loaded."""
+    import importlib
+
     parser = argparse.ArgumentParser(
         prog="onboard",
         description="teletrack on-board processing: telemetry-corrected tracking and segmentation",
     )
     sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
-    from . import bench, demo, evaluate, faults, realdata, service_cli
-    from .sim import cli as sim_cli
-
-    service_cli.add_parser(sub)
-    _replay_parser(sub)
-    evaluate.add_parser(sub)
-    sim_cli.add_parser(sub)
-    demo.add_parser(sub)
-    bench.add_parser(sub)
-    realdata.add_parser(sub)
-    faults.add_parser(sub)
+    known = any(verb in names for names, _ in _VERBS)
+    for names, module in _VERBS:
+        if known and verb not in names:
+            continue
+        if module == "onboard.cli":  # replay's parser is this module's own
+            _replay_parser(sub)
+        else:
+            importlib.import_module(module).add_parser(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv[0] if argv else None)
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
