@@ -26,7 +26,9 @@ Protocol (MAVLink camera protocol v2, https://mavlink.io/en/services/camera.html
 
 * HEARTBEAT, MAV_TYPE_CAMERA, MAV_AUTOPILOT_INVALID, from (vehicle system id, component 100), at
   `heartbeat_hz` from ``tick``.  The service runs ``tick`` on the event loop while compute runs in
-  a worker thread, so compute cannot starve it.
+  a worker thread, so compute cannot starve it.  system_status: MAV_STATE_BOOT while `booting`
+  (the service sets it until its engine is loaded and warmed up: the link says hello first),
+  then STANDBY until the first frame, then ACTIVE.
 * COMMAND_LONG / COMMAND_INT addressed to us (our system id or 0, our component or 0):
 
   ========================================  ==============================================
@@ -142,6 +144,7 @@ class CameraComponent:
         self.min_roi_px = min_roi_px
         self.stats = ComponentStats()
         self.frames_seen = 0
+        self.booting = False  # the service's engine is still loading (HEARTBEAT says MAV_STATE_BOOT)
         self.status_interval_us: int | None = None  # None: not streaming
         self._next_status_us = 0
         self._next_heartbeat_us = start_us
@@ -225,7 +228,10 @@ class CameraComponent:
 
     def heartbeat(self) -> Any:
         self.stats.heartbeats_sent += 1
-        state = mavlink.MAV_STATE_ACTIVE if self.frames_seen else mavlink.MAV_STATE_STANDBY
+        if self.booting:
+            state = mavlink.MAV_STATE_BOOT
+        else:
+            state = mavlink.MAV_STATE_ACTIVE if self.frames_seen else mavlink.MAV_STATE_STANDBY
         return mavlink.MAVLink_heartbeat_message(
             mavlink.MAV_TYPE_CAMERA, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, state, 3)
 

@@ -31,6 +31,15 @@ Tasks (all under one ``asyncio.TaskGroup``; any failure ends them all and is re-
 * **mavsdk** (optional) — telemetry from MAVSDK instead of the link.
 * **stopper** — ends the group when `stop` is set or the camera is exhausted.
 
+Start-up: before the tasks start, only the light parts are loaded and built (config, link, camera
+reader, log); the core's settings live apart from its numeric code (``core.settings``) for this.
+The link and the duties then say hello at once (HEARTBEAT with MAV_STATE_BOOT) while the worker
+loads the engine (filterpy and scipy, numba's kernels: ~2 s of imports on a 2-core VM) and warms
+the compute up; then STANDBY, and ACTIVE from the first frame.  Measured on a slow hour of the
+2-core VM (`tests/test_service_process.py`, `onboard run` as its own process): the first HEARTBEAT
+came 3.2 s after the process started when everything was imported first, 0.65-0.69 s in this
+order (with the CLI loading only the verb it runs, `onboard.cli`).
+
 Compute threads: :func:`single_thread_compute` runs OpenCV and the BLAS single-threaded.  OpenCV's
 worker threads make the background model's results vary from run to run (a live log would not
 replay exactly); OpenBLAS's threads spin against the other work on a 2-core companion and made the DFT
@@ -341,6 +350,7 @@ class Service:
             system_id=config.mavlink.system_id, component_id=config.mavlink.component_id,
             width_px=self.camera.width_px, height_px=self.camera.height_px, start_us=self.start_us,
             heartbeat_hz=config.mavlink.heartbeat_hz)
+        self.component.booting = True  # until _prepare has loaded the engine
         self.telemetry = LinkTelemetry()
         key = config.mavlink.key_bytes(Path(config.base_dir))
         self.link = MavlinkLink(config.mavlink, on_message=self._on_message, key=key,
@@ -587,6 +597,7 @@ class Service:
         async def process() -> None:
             try:
                 await loop.run_in_executor(self._executor, self._prepare)
+                self.component.booting = False
                 await self._process()
             finally:
                 camera_done.set()

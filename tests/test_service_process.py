@@ -1,7 +1,11 @@
 """`onboard run` as its own process, as systemd starts it: a 752x480 file camera at 15 fps and a
 simulated autopilot over UDP.  Start to first HEARTBEAT under 3 s and memory in flight under 400 MB
 (issue 4), read from the process itself (/proc/PID/status), not from a test process that has run
-other tests before.  The start-up peak (imports, numba's JIT compile, the warm-up) is printed."""
+other tests before.  The start-up peak (imports, numba's JIT compile, the warm-up) is printed.
+
+What keeps the first HEARTBEAT early on a slow machine is the order, which is checked apart from
+the clock: the component says hello while the engine is still loading (MAV_STATE_BOOT), and only
+later STANDBY/ACTIVE."""
 
 import os
 import signal
@@ -52,31 +56,47 @@ def test_onboard_run_process_memory_and_first_heartbeat(tmp_path):
     mav = common.MAVLink(None)
     packets = list(iter_tlog_packets(rec / "telemetry.tlog"))
     first_hb = None
+    states: list[int] = []  # system_status of our HEARTBEATs, in order (repeats dropped)
     rss_max = anon_max = 0.0
     try:
         auto.settimeout(0.0)
         t0_recv = packets[0][0]
         t0 = time.monotonic()
         i = 0
-        while time.monotonic() - t_start < 40:
-            # replay the autopilot's packets in real time, looping the flight
+        active_at = None
+        ap = common.MAVLink(None, srcSystem=1, srcComponent=1)
+        ap_hb = ap.heartbeat_encode(common.MAV_TYPE_QUADROTOR, common.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                    0, 0, common.MAV_STATE_ACTIVE).pack(ap)
+        next_ap_hb = 0.0
+        # a fresh checkout compiles numba's kernels first (36 s on a slow hour of the 2-core VM)
+        while time.monotonic() - t_start < 150:
+            # replay the autopilot's packets in real time, then wait (if need be) for the frames
             now_us = (time.monotonic() - t0) * 1e6
             while i < len(packets) and packets[i][0] - t0_recv <= now_us:
                 auto.sendto(packets[i][1], ("127.0.0.1", port))
                 i += 1
-            if i == len(packets):
+            if i == len(packets) and time.monotonic() > next_ap_hb:
+                # the flight's packets are out: the autopilot stays on the link, as a real one does
+                auto.sendto(ap_hb, ("127.0.0.1", port))
+                next_ap_hb = time.monotonic() + 1.0
+            if i == len(packets) and active_at is not None and time.monotonic() > active_at + 1.0:
                 break
             try:
                 data = auto.recv(4096)
                 for msg in mav.parse_buffer(data) or []:
-                    if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 100 and first_hb is None:
-                        first_hb = time.monotonic() - t_start
+                    if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 100:
+                        if first_hb is None:
+                            first_hb = time.monotonic() - t_start
+                        if not states or states[-1] != msg.system_status:
+                            states.append(msg.system_status)
+                        if msg.system_status == common.MAV_STATE_ACTIVE and active_at is None:
+                            active_at = time.monotonic()
             except (BlockingIOError, OSError):
                 pass
             if proc.poll() is not None:
                 break
-            if first_hb is not None and time.monotonic() - t_start > first_hb + 1.0:
-                # in flight, past start-up
+            if active_at is not None and time.monotonic() > active_at + 0.5:
+                # in flight (processing frames), past start-up
                 rss_max = max(rss_max, vm_mb(proc.pid, "VmRSS"))
                 anon_max = max(anon_max, vm_mb(proc.pid, "RssAnon"))
             time.sleep(0.005)
@@ -91,10 +111,14 @@ def test_onboard_run_process_memory_and_first_heartbeat(tmp_path):
         auto.close()
         if proc.stdout:
             proc.stdout.close()
-    print(f"\nonboard run: first heartbeat {first_hb} s, RSS in flight <= {rss_max:.0f} MB "
+    print(f"\nonboard run: first heartbeat {first_hb} s, states {states}, RSS in flight <= {rss_max:.0f} MB "
           f"(private {anon_max:.0f} MB), peak incl. start-up {peak:.0f} MB")
     assert rc == 0
     assert first_hb is not None and first_hb < 3.0
+    # hello first, while the engine loads; ACTIVE once frames are processed (the STANDBY between
+    # is often shorter than the 1 s heartbeat period)
+    assert states[0] == common.MAV_STATE_BOOT, states
+    assert common.MAV_STATE_ACTIVE in states and states[-1] == common.MAV_STATE_ACTIVE, states
     # The process's own memory (anonymous pages: heap, arrays, the model, held frames) is what the
     # service controls.  Total RSS adds 150-220 MB of shared-library pages (OpenCV, llvmlite, BLAS)
     # whose resident share depends on the page cache, not on the service: measured 361 vs 431 MB
@@ -102,3 +126,31 @@ def test_onboard_run_process_memory_and_first_heartbeat(tmp_path):
     assert 0 < anon_max < 400.0
     assert rss_max < 600.0
     assert list((tmp_path / "logs").glob("*.mcap"))
+
+
+def test_the_service_is_built_without_loading_the_numeric_core(tmp_path):
+    """What keeps the first HEARTBEAT early, without a clock: `onboard run` parses its verb, loads
+    the shipped example config (with [sync], [background] and [engine] sections) and builds the
+    service, link and component included, before any of the core's heavy imports (filterpy and
+    scipy, numba's kernels), which the worker loads afterwards.  In a fresh interpreter: this test
+    process has imported everything long ago."""
+    code = (
+        "import dataclasses, sys\n"
+        "from onboard.cli import build_parser\n"
+        "args = build_parser('run').parse_args(['run', '--config', sys.argv[1]])\n"
+        "from onboard.config import load_config\n"
+        "from onboard.service import Service\n"
+        "cfg = load_config(args.config)\n"
+        "log = dataclasses.replace(cfg.log, dir=sys.argv[2], state_dir=sys.argv[2])\n"
+        "cfg = dataclasses.replace(cfg, log=log)\n"
+        "Service(cfg)\n"
+        "heavy = ['filterpy', 'numba', 'scipy.spatial', 'scipy.stats', 'onboard.core.engine',\n"
+        "         'onboard.core.sync', 'onboard.core.background', 'onboard.core.registration']\n"
+        "print(' '.join(m for m in heavy if m in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code, str(ROOT / "systemd" / "onboard.example.toml"),
+                          str(tmp_path)],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "", f"loaded before the link is up: {out.stdout.strip()}"

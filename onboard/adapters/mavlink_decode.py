@@ -30,7 +30,6 @@ from types import ModuleType
 from typing import Any, Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as _default_dialect
-from scipy.spatial.transform import Rotation
 
 from onboard.core.types import (
     AltitudeSample,
@@ -195,6 +194,10 @@ def _attitude_quaternion(msg: Any, recv_us: int) -> AttitudeSample | None:
     w, x, y, z = (float(v) for v in q)
     if w * w + x * x + y * y + z * z < 1e-12:
         return None
+    # Imported here, not at the top: scipy.spatial takes ~0.5 s to load, and the live service's
+    # link comes up (and says hello) before that; the core has it loaded by the first frame anyway.
+    from scipy.spatial.transform import Rotation
+
     # scipy wants scalar-last; 'ZYX' intrinsic gives (yaw, pitch, roll) as MAVLink ATTITUDE defines them.
     yaw, pitch, roll = Rotation.from_quat([x, y, z, w]).as_euler("ZYX")
     return AttitudeSample(recv_us, _boot_us_from_ms(msg), float(roll), float(pitch), float(yaw))
