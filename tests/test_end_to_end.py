@@ -175,6 +175,52 @@ def test_thinned_background_keeps_its_model(hover_yaw):
     assert len(f1) >= 10 and float(np.median(f1)) >= 0.5
 
 
+def test_a_frame_after_skipped_background_keeps_its_own_ego_motion():
+    """After the budget skipped the background for a while, the refinement registers the model's
+    old frame, which corrects the telemetry composed over the skipped frames; the frame's own
+    motion must not inherit that composed error (it did: ~30 px after 16 skipped frames of a 2x
+    loaded hover, and the tracker lost its target in `test_live_load`).  It keeps its own
+    telemetry ego-motion instead, and says so.  GPS-only telemetry (no fused position), whose
+    drift over a second of skipped frames is the largest."""
+    from onboard.adapters.recording import iter_frames, load_recording
+    from onboard.core.engine import Engine, WorkPlan
+    from onboard.core.geometry import apply_homography
+    from onboard.core.types import Frame
+    from onboard.replay import merged_events
+    from onboard.segmentation_eval import load_gt_ego
+
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        rec_dir = Path(tmp) / "hover"
+        generate(rec_dir, SimConfig(scenario="hover", seconds=4.0, seed=5, gps_only=True))
+        rec = load_recording(rec_dir)
+        truth = load_gt_ego(rec_dir)
+        engine = Engine(rec.camera, EngineConfig())
+        grid = np.array([(x, y) for x in np.linspace(0, 751, 5) for y in np.linspace(0, 479, 4)])
+        skipped = range(12, 28)
+        errors, after = {}, None
+        for ev in merged_events(rec.telemetry.events, iter_frames(rec),
+                                lookahead_us=EngineConfig().sync.lookahead_us):
+            if not isinstance(ev, Frame):
+                engine.feed(ev)
+                continue
+            r = engine.process_frame(ev, WorkPlan(segment=ev.index not in skipped))
+            if r.prev_from_cur is not None and ev.index in truth:
+                h = np.array(r.prev_from_cur).reshape(3, 3)
+                d = apply_homography(h, grid) - apply_homography(truth[ev.index], grid)
+                errors[ev.index] = float(np.median(np.hypot(d[:, 0], d[:, 1])))
+            if ev.index == skipped[-1] + 1:
+                after = r
+    telemetry_only = [errors[k] for k in skipped if k in errors]
+    assert after is not None and "ego-motion from telemetry (background model 17 frames back)" in after.status
+    print(f"\nafter the gap {errors[after.frame]:.2f} px; skipped frames (telemetry only) median "
+          f"{np.median(telemetry_only):.2f}, max {max(telemetry_only):.2f} px")
+    # measured: 2.4 px against a 3.2 px median (10.4 px max) over the skipped frames; 16.4 px when
+    # the frame's motion was derived through the composed telemetry
+    assert errors[after.frame] <= 2 * np.median(telemetry_only)
+
+
 def test_attitude_fit_beats_slerp_beats_latest_sample(hover_yaw, tmp_path):
     """Which attitude at the capture time (issue 2): the thesis's latest sample, slerp between the
     two around it, or the local fit over the samples around it (the default)."""

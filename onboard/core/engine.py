@@ -75,6 +75,7 @@ class Engine:
         self._history: deque[_Past] = deque(maxlen=max(config.select_history_frames, 1))
         self._bg_image: np.ndarray | None = None  # the last frame the background model saw
         self._bg_from_prev: np.ndarray | None = None  # previous frame -> that frame
+        self._bg_behind = 0  # frames processed since that frame without the model (budget)
         self.frames = 0
 
     # ------------------------------------------------------------------------------- events
@@ -116,7 +117,11 @@ class Engine:
 
         The model lives in the coordinates of the last frame it saw.  When the budget skips it on
         some frames, the motions of those frames are composed (``_bg_from_prev``) so the next
-        frame that has the model is warped from where the model really is, not reset.
+        frame that has the model is warped from where the model really is, not reset.  The
+        refinement then corrects that composed telemetry (model <- current) — but not this frame's
+        own motion, which would carry the telemetry error of every skipped frame: measured, ~30 px
+        after 16 skipped frames of a 2x-loaded hover, and the tracker lost its target.  So such a
+        frame keeps its own telemetry ego-motion (one frame's error) and says so in its status.
         Returns the frame's ego-motion (refined when the refinement ran), the mask and the boxes.
         """
         cfg = self.config
@@ -126,6 +131,7 @@ class Engine:
         if not plan.segment:
             issues.append("background skipped (budget)")
             self._bg_from_prev = model_ego
+            self._bg_behind += 1
             return ego, None, ()
         hold = False
         if model_ego is not None and cfg.refine:
@@ -135,8 +141,12 @@ class Engine:
                 bound_px = cfg.gps_error_m / ground_sampling_distance_m(self.camera, pose.height_m)
                 refinement = refine_translation(self._bg_image, image, model_ego, bound_px=bound_px)
                 model_ego = refinement.prev_from_cur
-                ego = np.linalg.solve(self._bg_from_prev, model_ego)
-                ego /= ego[2, 2]
+                if self._bg_behind == 0:
+                    ego = np.linalg.solve(self._bg_from_prev, model_ego)
+                    ego /= ego[2, 2]
+                else:
+                    issues.append(f"ego-motion from telemetry (background model "
+                                  f"{self._bg_behind + 1} frames back)")
                 # a shift beyond the GPS bound means the telemetry (or the image) is wrong: classify
                 # with the model but do not let this frame teach it
                 hold = refinement.suspect
@@ -150,6 +160,7 @@ class Engine:
         raw_mask = model.update(image, model_ego, hold=hold)
         self._bg_image = image
         self._bg_from_prev = np.eye(3)
+        self._bg_behind = 0
         from .blobs import segment_mask
 
         mask, objects = segment_mask(raw_mask)
