@@ -38,6 +38,18 @@ def test_heartbeat_is_a_camera_at_1hz():
     assert (hb.type, hb.autopilot, hb.get_srcComponent()) == (mavlink.MAV_TYPE_CAMERA, mavlink.MAV_AUTOPILOT_INVALID, 100)
 
 
+def test_heartbeat_says_boot_while_the_engine_loads_then_standby_then_active():
+    from onboard.core.types import FrameResult
+
+    c = _component()
+    c.booting = True  # the service, while its worker loads the engine
+    assert c.heartbeat().system_status == mavlink.MAV_STATE_BOOT
+    c.booting = False
+    assert c.heartbeat().system_status == mavlink.MAV_STATE_STANDBY  # no frame yet
+    c.on_result(FrameResult(0, 66_000, None, None, None, None, (), 1.0, "ok"))
+    assert c.heartbeat().system_status == mavlink.MAV_STATE_ACTIVE
+
+
 def test_request_camera_information_advertises_tracking():
     c = _component()
     out = c.receive(_cmd(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION), 2_000_000)
