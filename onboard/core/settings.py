@@ -2,8 +2,8 @@
 `[engine]` in a service config become.
 
 Why a module of their own: the service checks its config and says hello on the MAVLink link
-before it loads the numeric code (filterpy and scipy, numba's kernels, OpenCV: about 2 s on a
-2-core VM, several on a Raspberry Pi), so these classes import nothing heavy.  Each module that
+before it loads the numeric code (filterpy and scipy, numba's kernels, OpenCV: about 2 s of
+imports on the 2-core dev VM), so these classes import nothing heavy.  Each module that
 uses one re-exports it (``from onboard.core.sync import SyncConfig`` works as before); the
 reasons for the numbers are given here, next to them.
 """
