@@ -159,14 +159,13 @@ class Engine:
 
                 bound_px = cfg.gps_error_m / ground_sampling_distance_m(self.camera, pose.height_m)
                 refinement = refine_translation(self._bg_image, image, model_ego, bound_px=bound_px)
+                composed, model_ego = model_ego, refinement.prev_from_cur
                 if self._bg_behind == 0:
-                    model_ego = refinement.prev_from_cur
                     ego = np.linalg.solve(self._bg_from_prev, model_ego)
                     ego /= ego[2, 2]
                 else:
                     frames = self._bg_behind + 1
-                    ego = _share_of_correction(ego, model_ego, refinement.prev_from_cur, frames)
-                    model_ego = refinement.prev_from_cur
+                    ego = _share_of_correction(ego, composed, model_ego, frames)
                     issues.append(f"ego-motion refined across {frames} frames (background skipped)")
                 # a shift beyond the GPS bound means the telemetry (or the image) is wrong: classify
                 # with the model but do not let this frame teach it
