@@ -18,6 +18,7 @@ the ground over UDP), ``[log]`` (MCAP log and state directories).  Every section
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import tomllib
 import typing
@@ -359,6 +360,7 @@ def _parse_key_file(raw: bytes, p: Path) -> bytes:
     return key
 
 
+@functools.cache  # one class for every config read (a replay reads one per log)
 def _engine_section() -> type:
     """[engine]: EngineConfig's scalar knobs (ego_mode, correction, segment, refine, gps_error_m)."""
     scalar = [f for f in dataclasses.fields(EngineConfig) if f.name not in ("sync", "tracker", "background")]
