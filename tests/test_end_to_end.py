@@ -149,69 +149,62 @@ def test_correction_never_hurts_a_slow_flight(tmp_path):
     assert report["tracker"]["pascal"] >= 0.95 * report["baseline_tracker"]["pascal"]
 
 
-def test_thinned_background_keeps_its_model(hover_yaw):
-    """The budget's every-other-frame mode: the model is warped across the skipped frame."""
+def budgeted_results(recording: Path, segment_on):
+    """The engine over a recording as the live service drives it when the frame budget sheds the
+    background: frame k gets ``WorkPlan(segment=segment_on(k))``.  Yields each frame's result."""
     from onboard.adapters.recording import iter_frames, load_recording
     from onboard.core.engine import Engine, WorkPlan
     from onboard.core.types import Frame
     from onboard.replay import merged_events
+
+    rec = load_recording(recording)
+    engine = Engine(rec.camera, EngineConfig())
+    for ev in merged_events(rec.telemetry.events, iter_frames(rec),
+                            lookahead_us=EngineConfig().sync.lookahead_us):
+        if isinstance(ev, Frame):
+            yield engine.process_frame(ev, WorkPlan(segment=segment_on(ev.index)))
+        else:
+            engine.feed(ev)
+
+
+def test_thinned_background_keeps_its_model(hover_yaw):
+    """The budget's every-other-frame mode: the model is warped across the skipped frame."""
     from onboard.segmentation_eval import load_labels
     from onboard.core.similarity import segmentation_scores
 
-    rec = load_recording(hover_yaw)
     labels = load_labels(hover_yaw)
-    engine = Engine(rec.camera, EngineConfig())
     f1 = []
-    for ev in merged_events(rec.telemetry.events, iter_frames(rec),
-                            lookahead_us=EngineConfig().sync.lookahead_us):
-        if not isinstance(ev, Frame):
-            engine.feed(ev)
-            continue
-        r = engine.process_frame(ev, WorkPlan(segment=ev.index % 2 == 0))
-        if ev.index % 2 == 1:
+    for r in budgeted_results(hover_yaw, lambda k: k % 2 == 0):
+        if r.frame % 2 == 1:
             assert r.mask is None and "background skipped (budget)" in r.status
-        elif ev.index >= 30:
-            f1.append(segmentation_scores(r.mask, labels[ev.index])[2])
+        elif r.frame >= 30:
+            f1.append(segmentation_scores(r.mask, labels[r.frame])[2])
     assert len(f1) >= 10 and float(np.median(f1)) >= 0.5
 
 
-def test_a_frame_after_skipped_background_keeps_its_own_ego_motion():
+def test_a_frame_after_skipped_background_keeps_its_own_ego_motion(tmp_path):
     """After the budget skipped the background for a while, the refinement registers the model's
     old frame, which corrects the telemetry composed over the skipped frames; the frame's own
     motion must not inherit that composed error (it did: ~30 px after 16 skipped frames of a 2x
     loaded hover, and the tracker lost its target in `test_live_load`).  It takes its share of the
     correction instead, and says so.  GPS-only telemetry (no fused position), whose drift over a
     second of skipped frames is the largest."""
-    from onboard.adapters.recording import iter_frames, load_recording
-    from onboard.core.engine import Engine, WorkPlan
     from onboard.core.geometry import apply_homography
-    from onboard.core.types import Frame
-    from onboard.replay import merged_events
     from onboard.segmentation_eval import load_gt_ego
 
-    import tempfile
-
-    with tempfile.TemporaryDirectory() as tmp:
-        rec_dir = Path(tmp) / "hover"
-        generate(rec_dir, SimConfig(scenario="hover", seconds=4.0, seed=5, gps_only=True))
-        rec = load_recording(rec_dir)
-        truth = load_gt_ego(rec_dir)
-        engine = Engine(rec.camera, EngineConfig())
-        grid = np.array([(x, y) for x in np.linspace(0, 751, 5) for y in np.linspace(0, 479, 4)])
-        skipped = range(12, 28)
-        errors, after = {}, None
-        for ev in merged_events(rec.telemetry.events, iter_frames(rec),
-                                lookahead_us=EngineConfig().sync.lookahead_us):
-            if not isinstance(ev, Frame):
-                engine.feed(ev)
-                continue
-            r = engine.process_frame(ev, WorkPlan(segment=ev.index not in skipped))
-            if r.prev_from_cur is not None and ev.index in truth:
-                h = np.array(r.prev_from_cur).reshape(3, 3)
-                d = apply_homography(h, grid) - apply_homography(truth[ev.index], grid)
-                errors[ev.index] = float(np.median(np.hypot(d[:, 0], d[:, 1])))
-            if ev.index == skipped[-1] + 1:
-                after = r
+    rec_dir = tmp_path / "hover"
+    generate(rec_dir, SimConfig(scenario="hover", seconds=4.0, seed=5, gps_only=True))
+    truth = load_gt_ego(rec_dir)
+    grid = np.array([(x, y) for x in np.linspace(0, 751, 5) for y in np.linspace(0, 479, 4)])
+    skipped = range(12, 28)
+    errors, after = {}, None
+    for r in budgeted_results(rec_dir, lambda k: k not in skipped):
+        if r.prev_from_cur is not None and r.frame in truth:
+            h = np.array(r.prev_from_cur).reshape(3, 3)
+            d = apply_homography(h, grid) - apply_homography(truth[r.frame], grid)
+            errors[r.frame] = float(np.median(np.hypot(d[:, 0], d[:, 1])))
+        if r.frame == skipped[-1] + 1:
+            after = r
     telemetry_only = [errors[k] for k in skipped if k in errors]
     assert after is not None and "ego-motion refined across 17 frames (background skipped)" in after.status
     print(f"\nafter the gap {errors[after.frame]:.2f} px; skipped frames (telemetry only) median "
