@@ -186,8 +186,8 @@ def test_a_frame_after_skipped_background_keeps_its_own_ego_motion(tmp_path):
     """After the budget skipped the background for a while, the refinement registers the model's
     old frame, which corrects the telemetry composed over the skipped frames; the frame's own
     motion must not inherit that composed error (it did: ~30 px after 16 skipped frames of a 2x
-    loaded hover, and the tracker lost its target in `test_live_load`).  It takes its share of the
-    correction instead, and says so.  GPS-only telemetry (no fused position), whose drift over a
+    loaded hover, and the tracker lost its target in `test_live_load`).  It keeps its own
+    telemetry ego-motion instead, and says so.  GPS-only telemetry (no fused position), whose drift over a
     second of skipped frames is the largest."""
     from onboard.core.geometry import apply_homography
     from onboard.segmentation_eval import load_gt_ego
@@ -206,11 +206,11 @@ def test_a_frame_after_skipped_background_keeps_its_own_ego_motion(tmp_path):
         if r.frame == skipped[-1] + 1:
             after = r
     telemetry_only = [errors[k] for k in skipped if k in errors]
-    assert after is not None and "ego-motion refined across 17 frames (background skipped)" in after.status
+    assert after is not None and "ego-motion from telemetry (background model 17 frames back)" in after.status
     print(f"\nafter the gap {errors[after.frame]:.2f} px; skipped frames (telemetry only) median "
           f"{np.median(telemetry_only):.2f}, max {max(telemetry_only):.2f} px")
-    # measured: 1.3 px against a 3.2 px median (10.4 px max) over the skipped frames; 16.4 px when
-    # the frame took all of the correction, 2.4 px with none of it (its telemetry alone)
+    # measured: 2.4 px against a 3.2 px median (10.4 px max) over the skipped frames; 16.4 px when
+    # the frame took all of the refinement's correction of the composed telemetry
     assert errors[after.frame] <= 2 * np.median(telemetry_only)
 
 

@@ -58,24 +58,6 @@ def validate_roi(box: Box, camera: CameraModel) -> str | None:
     return None
 
 
-def _share_of_correction(ego: np.ndarray, composed: np.ndarray, refined: np.ndarray,
-                         frames: int) -> np.ndarray:
-    """This frame's `ego` corrected by its share of what the refinement found wrong with the
-    telemetry `composed` over the last `frames` frames (thesis eq. 4.12's translation refinement,
-    spread over the frames it spans).
-
-    The refinement measures C = composed⁻¹ · refined (near the identity: a few pixels and
-    milliradians), the error of the telemetry of all `frames` frames together; this frame takes
-    1/`frames` of it, I + (C − I)/frames.  That is the likeliest split when each frame's telemetry
-    errs independently and alike, and exact for a steady drift.  The earlier frames' motions were
-    already reported; their part of the error stays with them.
-    """
-    c = np.linalg.solve(composed, refined)
-    c /= c[2, 2]
-    out = ego @ (np.eye(3) + (c - np.eye(3)) / frames)
-    return out / out[2, 2]
-
-
 class Engine:
     """Owns all learned state of one flight: telemetry sync, tracker, background model."""
 
@@ -136,11 +118,14 @@ class Engine:
         The model lives in the coordinates of the last frame it saw.  When the budget skips it on
         some frames, the motions of those frames are composed (``_bg_from_prev``) so the next
         frame that has the model is warped from where the model really is, not reset.  The
-        refinement then corrects that composed telemetry (model <- current).  This frame's own
-        motion takes its share of the correction (`_share_of_correction`), not all of it, which
-        would carry the telemetry error of every skipped frame into this one: measured, ~30 px
-        after 16 skipped frames of a 2x-loaded hover, and the tracker lost its target.  Its status
-        says so.
+        refinement then corrects that composed telemetry (model <- current), but this frame's own
+        motion keeps its telemetry (one frame's error) and says so in its status.  Taking the
+        whole correction carries the error of every skipped frame into this one (measured: ~30 px
+        after 16 skipped frames of a 2x-loaded hover; the tracker lost its target).  An equal
+        share of it per frame was better on average over synthetic flights, but not when one
+        skipped frame's telemetry was far off: a stale attitude left 38 px on one frame of a
+        loaded live run, the share put 41 px on the next (its telemetry alone: 4 px) and the
+        tracker lost its target from its first step.
         Returns the frame's ego-motion (refined when the refinement ran), the mask and the boxes.
         """
         cfg = self.config
@@ -159,14 +144,13 @@ class Engine:
 
                 bound_px = cfg.gps_error_m / ground_sampling_distance_m(self.camera, pose.height_m)
                 refinement = refine_translation(self._bg_image, image, model_ego, bound_px=bound_px)
-                composed, model_ego = model_ego, refinement.prev_from_cur
+                model_ego = refinement.prev_from_cur
                 if self._bg_behind == 0:
                     ego = np.linalg.solve(self._bg_from_prev, model_ego)
                     ego /= ego[2, 2]
                 else:
-                    frames = self._bg_behind + 1
-                    ego = _share_of_correction(ego, composed, model_ego, frames)
-                    issues.append(f"ego-motion refined across {frames} frames (background skipped)")
+                    issues.append(f"ego-motion from telemetry (background model "
+                                  f"{self._bg_behind + 1} frames back)")
                 # a shift beyond the GPS bound means the telemetry (or the image) is wrong: classify
                 # with the model but do not let this frame teach it
                 hold = refinement.suspect
