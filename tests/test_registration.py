@@ -168,6 +168,20 @@ def test_tile_fit_on_a_non_square_frame():
     assert _residual_px(ref.prev_from_cur, true, size) < 0.3
 
 
+
+@pytest.mark.parametrize("size", [(256, 256), (160, 128)])
+def test_a_small_frame_gets_smaller_tiles_not_the_translation_alone(size):
+    # a small camera (a 160x128 or 320x256 thermal core, or a downscaled stream): three 96-px
+    # tiles do not fit across it, and the translation alone leaves the yaw and altitude error
+    # (0.4-0.5 px median on a 256² transit); tiles of a third of the short side take it out
+    prev, cur, true = _pair(texture(800, 800, seed=9), size=size)
+    tel = true @ _rotation_about_centre(0.006, 1.004, size) @ translation(1.5, -1.0)
+    thesis = refine_translation(prev, cur, tel, bound_px=20.0, fit="translation")
+    ours = refine_translation(prev, cur, tel, bound_px=20.0)
+    assert _residual_px(thesis.prev_from_cur, true, size) > 0.4
+    assert ours.accepted and ours.similarity
+    assert _residual_px(ours.prev_from_cur, true, size) < 0.15
+
 def _pair_with_cars(cars, size=(448, 448)):
     """`_pair` at `size` with bright 40-px grid 'cars' at (y, x) in prev moving by (dy, dx)."""
     prev, cur, true = _pair(texture(800, 800, seed=9), size=size)
