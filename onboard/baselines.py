@@ -405,6 +405,18 @@ def _score(out: dict, mask: np.ndarray, labels: np.ndarray, frame_id: int, warmu
         out["counts"] += counts
 
 
+def _speck_floors(seq) -> list[int]:
+    """The engine's speck floor at each frame (at the last known r_c, as the engine keeps it)."""
+    from onboard.core.background import BackgroundConfig
+    from onboard.core.blobs import speck_area_px
+
+    floors, gsd = [], None
+    for g in seq.gsd_m:
+        gsd = gsd if g is None else g
+        floors.append(speck_area_px(gsd, BackgroundConfig().min_object_m2))
+    return floors
+
+
 def _method2_pass(seq, labels: np.ndarray, warmup: int) -> dict:
     """One timed pass of refinement + background model (+ blobs) over the frames, scored."""
     from onboard.core.background import BackgroundModel
@@ -414,6 +426,7 @@ def _method2_pass(seq, labels: np.ndarray, warmup: int) -> dict:
     h_px, w_px = seq.frames[0].shape[:2]
     model = BackgroundModel(h_px, w_px)
     out: dict = {"bg": [], "ref": [], "tot": [], "blob": [], "scores": [], "counts": np.zeros(3)}
+    floors = _speck_floors(seq)
     for k, frame in enumerate(seq.frames):
         ego, hold = seq.prev_from_cur[k], False
         t0 = time.perf_counter()
@@ -425,7 +438,7 @@ def _method2_pass(seq, labels: np.ndarray, warmup: int) -> dict:
             model.reset()
         raw = model.update(frame, ego, hold=hold)
         t2 = time.perf_counter()
-        mask, _ = segment_mask(raw)
+        mask, _ = segment_mask(raw, min_area_px=floors[k])
         t3 = time.perf_counter()
         if k > 0:
             out["ref"].append((t1 - t0) * 1e3)
@@ -442,12 +455,13 @@ def _classical_pass(seq, labels: np.ndarray, warmup: int) -> dict:
 
     wf = ClassicalWorkflow("orb")
     out: dict = {"orb": [], "scores": [], "counts": np.zeros(3)}
+    floors = _speck_floors(seq)
     for k, frame in enumerate(seq.frames):
         t0 = time.perf_counter()
         mask = wf.step(frame)
         t1 = time.perf_counter()
         if k > 0:
             out["orb"].append((t1 - t0) * 1e3)
-        mask, _ = segment_mask(mask)
+        mask, _ = segment_mask(mask, min_area_px=floors[k])
         _score(out, mask, labels, seq.indices[k], warmup)
     return out

@@ -39,6 +39,7 @@ class TelemetrySequence:
     prev_from_cur: tuple[np.ndarray | None, ...]
     height_m: tuple[float | None, ...]
     bound_px: tuple[float | None, ...]   # GPS error bound 2.5 m / r_c at each frame
+    gsd_m: tuple[float | None, ...]      # r_c (eq. 4.4) at each frame: the blob stage's speck floor
 
 
 def telemetry_sequence(recording: Path, *, gps_error_m: float = 2.5,
@@ -52,7 +53,7 @@ def telemetry_sequence(recording: Path, *, gps_error_m: float = 2.5,
 
     rec = load_recording(recording)
     engine = Engine(rec.camera, EngineConfig(segment=False, refine=False))
-    frames, idx, egos, heights, bounds = [], [], [], [], []
+    frames, idx, egos, heights, bounds, gsds = [], [], [], [], [], []
     for ev in merged_events(rec.telemetry.events, iter_frames(rec), lookahead_us=DEFAULT_LOOKAHEAD_US):
         if isinstance(ev, CorruptFrame):
             engine.report_corrupt_frame(ev.index, ev.t_us, ev.reason)
@@ -66,10 +67,12 @@ def telemetry_sequence(recording: Path, *, gps_error_m: float = 2.5,
         egos.append(None if r.prev_from_cur is None else np.array(r.prev_from_cur).reshape(3, 3))
         h = None if r.pose is None else r.pose.height_m
         heights.append(h)
-        bounds.append(None if h is None else gps_error_m / ground_sampling_distance_m(rec.camera, h))
+        gsds.append(None if h is None else ground_sampling_distance_m(rec.camera, h))
+        bounds.append(None if h is None else gps_error_m / gsds[-1])
         if max_frames is not None and len(frames) >= max_frames:
             break
-    return TelemetrySequence(tuple(frames), tuple(idx), tuple(egos), tuple(heights), tuple(bounds))
+    return TelemetrySequence(tuple(frames), tuple(idx), tuple(egos), tuple(heights), tuple(bounds),
+                             tuple(gsds))
 
 
 def load_labels(recording: Path) -> np.ndarray:

@@ -124,6 +124,19 @@ def test_segment_mask_drops_specks_from_the_mask_too():
     assert set(np.unique(clean)) <= {0, 255}
 
 
+
+def test_speck_floor_is_an_area_on_the_ground_within_its_pixel_range():
+    from onboard.core.blobs import SPECK_AREA_RANGE_PX, speck_area_px
+
+    lo, hi = SPECK_AREA_RANGE_PX
+    fx_px = 540.54  # the 512² rig
+    assert speck_area_px(12.0 / fx_px, 0.06) == hi            # the rigs' 12 m: as it always was
+    assert speck_area_px(40.0 / fx_px, 0.06) == 11            # a 20-px walker at 40 m survives
+    assert speck_area_px(200.0 / fx_px, 0.06) == lo           # never down to single pixels
+    assert speck_area_px(None, 0.06) == hi                    # no telemetry: the pixel floor
+    assert speck_area_px(float("nan"), 0.06) == hi
+    assert speck_area_px(0.0, 0.06) == hi
+
 def test_segmentation_scores_known_values():
     gt = np.zeros((10, 10), np.uint8)
     gt[:, :5] = 1

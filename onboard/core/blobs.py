@@ -7,13 +7,19 @@ closing joins the fragments of one pedestrian (limbs, shadow), connected compone
 objects, and components smaller than `min_area_px` or thinner than `min_side_px` are dropped.  Boxes
 are axis-aligned in current-frame pixels, top-left corner and size (types.Box).
 
-The dropped components are specks, and they are dropped from the mask as well (`segment_mask`):
-the mask the pipeline reports is the one its objects come from.  A pedestrian is ~190-260 px on
-both rigs; a speck of 5-30 px on a frame with nobody in it otherwise makes the whole frame a false
-alarm (measured transit F1 after the warm-up, 16 flights: min 0.45 -> 0.65, mean 0.83 -> 0.92).
+A pedestrian's size in pixels follows the height flown: ~220 px at 12 m on the 512² rig, 49 at
+25 m, 20 at 40 m, 9 at 60 m (sim walkers, gt/masks.npz medians).  A fixed 30-px speck floor
+drops every walker above ~32 m (measured on 6 s transits, seed 3: F1 0.98 at 25 m, 0 at 40 m),
+and a floor low enough for 40 m lets the specks through at 25 m (7 px: F1 0.86).  So the floor is
+an area on the ground, `min_object_m2` (about half a person seen from above), in pixels at the
+frame's ground sampling distance, within 4..30 px (`speck_area_px`): 30 up to 24 m on the 512²
+rig (nothing changes there), 28 at 25 m (F1 0.98), 11 at 40 m (0.86), 5 at 60 m, where a walker
+is 9 px and hardly tells from noise (0.27: a limit of the camera's resolution, not of the floor).
 """
 
 from __future__ import annotations
+
+import math
 
 import cv2
 import numpy as np
@@ -21,10 +27,23 @@ import numpy as np
 from .types import Box
 
 
+SPECK_AREA_RANGE_PX = (4, 30)
+
+
+def speck_area_px(ground_sampling_distance_m: float | None, min_object_m2: float) -> int:
+    """Smallest component kept, in pixels: `min_object_m2` of ground at r_c (eq. 4.4) metres
+    per pixel, within SPECK_AREA_RANGE_PX; the upper end when r_c is unknown (no telemetry)."""
+    lo, hi = SPECK_AREA_RANGE_PX
+    gsd = ground_sampling_distance_m
+    if gsd is None or not gsd > 0.0 or not math.isfinite(gsd):
+        return hi
+    return int(min(hi, max(lo, round(min_object_m2 / (gsd * gsd)))))
+
+
 def segment_mask(
     mask: np.ndarray,
     *,
-    min_area_px: int = 30,
+    min_area_px: int = SPECK_AREA_RANGE_PX[1],
     min_side_px: int = 3,
     close_px: int = 5,
     max_objects: int = 64,

@@ -76,6 +76,7 @@ class Engine:
         self._bg_image: np.ndarray | None = None  # the last frame the background model saw
         self._bg_from_prev: np.ndarray | None = None  # previous frame -> that frame
         self._bg_behind = 0  # frames processed since that frame without the model (budget)
+        self._gsd_m: float | None = None  # r_c at the last frame with a pose (blob speck floor)
         self.frames = 0
 
     # ------------------------------------------------------------------------------- events
@@ -165,9 +166,13 @@ class Engine:
         self._bg_image = image
         self._bg_from_prev = np.eye(3)
         self._bg_behind = 0
-        from .blobs import segment_mask
+        from .blobs import segment_mask, speck_area_px
 
-        mask, objects = segment_mask(raw_mask)
+        if pose is not None:
+            self._gsd_m = ground_sampling_distance_m(self.camera, pose.height_m)
+        bg_cfg = model.config
+        mask, objects = segment_mask(raw_mask,
+                                     min_area_px=speck_area_px(self._gsd_m, bg_cfg.min_object_m2))
         return ego, mask, objects
 
     def _apply_command(self, frame: Frame, image: np.ndarray, issues: list[str]) -> Box | None:

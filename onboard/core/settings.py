@@ -72,6 +72,8 @@ class BackgroundConfig:
     gain_tolerance: float = 0.03         # relative gain change that triggers a rescale
     gain_grid_px: int = 16               # spacing of the sparse grid the gain is measured on (1024 px at 512²)
     open_px: int = 3                     # morphological opening of the mask (0: raw mask)
+    # components smaller than this on the ground are specks (blobs.speck_area_px: 4..30 px)
+    min_object_m2: float = 0.06
 
     def __post_init__(self) -> None:
         if not 1 <= self.n_components <= 4:
@@ -88,6 +90,8 @@ class BackgroundConfig:
             raise ValueError(
                 f"interpolation must be 'auto', 'nearest' or 'linear', got {self.interpolation!r}"
             )
+        if not self.min_object_m2 >= 0.0:
+            raise ValueError(f"min_object_m2 must be >= 0, got {self.min_object_m2}")
         if self.gain_grid_px < 1 or self.open_px < 0:
             raise ValueError("gain_grid_px must be >= 1 and open_px >= 0")
 
