@@ -79,6 +79,12 @@ def replay_recording(folder: Path, options: ReplayOptions, *,
                 f"--roi-frame {options.roi_frame} is outside the recording's "
                 f"{len(recording.frame_times_us)} frames"
             )
+    # as the live service and the MCAP replay run: OpenCV's worker threads make the background
+    # model's results vary from run to run, and on a 2-core machine they contend with the frame
+    # reader (measured on a 512² hover: 38 ms per frame with them, 20 ms without)
+    from .service import single_thread_compute
+
+    single_thread_compute()
     engine = Engine(camera, options.engine)
     results: list[FrameResult] = []
     bar = None

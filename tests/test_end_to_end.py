@@ -74,6 +74,20 @@ def test_replay_is_deterministic(hover_yaw, tmp_path):
     assert strip(a) == strip(b)
 
 
+
+def test_replay_runs_opencv_on_one_thread_as_the_live_service_does(hover_yaw):
+    # a fresh process: this one may have been made single-threaded by another test already
+    code = ("import sys, cv2; from pathlib import Path; "
+            "from onboard.replay import ReplayOptions, replay_recording; "
+            "before = cv2.getNumThreads(); "
+            "replay_recording(Path(sys.argv[1]), ReplayOptions()); "
+            "print(before, cv2.getNumThreads())")
+    done = subprocess.run([sys.executable, "-c", code, str(hover_yaw)], capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    before, after = (int(v) for v in done.stdout.split())
+    assert after == 1, (before, after)
+
 def test_cli_replay_and_eval(hover_yaw, tmp_path):
     frame, box = operator_pick(hover_yaw)
     roi = ",".join(str(v) for v in box.as_list())
