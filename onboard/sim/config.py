@@ -2,7 +2,8 @@
 
 Two camera rigs follow the thesis's experiments: a 752x480 camera at 15 fps and a 512x512 one at
 8 fps.  Lens and sensor are chosen so that a pedestrian seen from 10–15 m is about 25x15 px, the
-target size the source method was built for (DESIGN.md, "hard parts").
+target size the source method was built for (DESIGN.md, "hard parts").  Three more (640x480 at
+30 fps, 1280x720 at 25 fps, 320x256 at 9 fps) check that the pipeline is not tuned to those two.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from typing import Literal
 from onboard.core.types import CameraModel
 
 Scenario = Literal["hover", "hover-yaw", "transit", "climb", "log"]
-RigName = Literal["752x480", "512x512"]
+RigName = Literal["752x480", "512x512", "640x480", "1280x720", "320x256"]
 
 # FFV1 is lossless and round-trips exactly through opencv-python-headless (~0.5 MB per noisy
 # 752x480 frame); MJPG at quality 95 is ~10x smaller but lossy.
@@ -54,6 +55,13 @@ RIGS: dict[str, Rig] = {
     "752x480": Rig("752x480", 752, 480, 3.5, 4.512, 2.88, 15.0),
     # 4 mm lens on a 512x512 sensor with 7.4 µm pixels: fx ≈ 540 px.
     "512x512": Rig("512x512", 512, 512, 4.0, 3.7888, 3.7888, 8.0),
+    # Cameras beyond the thesis's, to check the pipeline is not tuned to its two frame sizes:
+    # a VGA board camera (3.6 mm on 6 µm pixels: fx = 600 px) at 30 fps, an HD one (4 mm on 4 µm:
+    # fx = 1000 px) at 25 fps, and a frame the size of a small thermal core (4.9 mm on 12 µm:
+    # fx ≈ 408 px; rendered in colour all the same) at 9 fps.
+    "640x480": Rig("640x480", 640, 480, 3.6, 3.84, 2.88, 30.0),
+    "1280x720": Rig("1280x720", 1280, 720, 4.0, 5.12, 2.88, 25.0),
+    "320x256": Rig("320x256", 320, 256, 4.9, 3.84, 3.072, 9.0),
 }
 
 
