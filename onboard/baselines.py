@@ -340,8 +340,9 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
 
     The telemetry ego-motion is the engine's own (segment-off run, see
     ``segmentation_eval.telemetry_sequence``); then, per frame, `refine_translation` (gradient DFT
-    within the GPS bound) and `BackgroundModel.update` (warp + classify + learn, hold on a suspect
-    refinement) are timed exactly as the engine calls them, then `segment_mask` (speck removal and
+    within the GPS bound, its tiles clear of the previous frame's objects) and
+    `BackgroundModel.update` (warp + classify + learn, hold on a suspect refinement) are timed
+    exactly as the engine calls them, then `segment_mask` (speck removal and
     object boxes, timed apart: it is the blob stage, not the model), and `ClassicalWorkflow("orb")`
     is timed on the same frames in a pass of its own.  Both masks get the same `segment_mask`
     cleaning before they are scored.  F1 figures are pixel F1 against gt/masks.npz after `warmup`
@@ -421,24 +422,26 @@ def _method2_pass(seq, labels: np.ndarray, warmup: int) -> dict:
     """One timed pass of refinement + background model (+ blobs) over the frames, scored."""
     from onboard.core.background import BackgroundModel
     from onboard.core.blobs import segment_mask
-    from onboard.core.registration import refine_translation
+    from onboard.core.registration import boxes_in_current, refine_translation
 
     h_px, w_px = seq.frames[0].shape[:2]
     model = BackgroundModel(h_px, w_px)
     out: dict = {"bg": [], "ref": [], "tot": [], "blob": [], "scores": [], "counts": np.zeros(3)}
     floors = _speck_floors(seq)
+    objects: tuple = ()
     for k, frame in enumerate(seq.frames):
         ego, hold = seq.prev_from_cur[k], False
         t0 = time.perf_counter()
         if ego is not None and k > 0 and seq.bound_px[k] is not None:
-            ref = refine_translation(seq.frames[k - 1], frame, ego, bound_px=seq.bound_px[k])
+            ref = refine_translation(seq.frames[k - 1], frame, ego, bound_px=seq.bound_px[k],
+                                     avoid=boxes_in_current(ego, objects))
             ego, hold = ref.prev_from_cur, ref.suspect
         t1 = time.perf_counter()
         if k > 0 and ego is None:
             model.reset()
         raw = model.update(frame, ego, hold=hold)
         t2 = time.perf_counter()
-        mask, _ = segment_mask(raw, min_area_px=floors[k])
+        mask, objects = segment_mask(raw, min_area_px=floors[k])
         t3 = time.perf_counter()
         if k > 0:
             out["ref"].append((t1 - t0) * 1e3)

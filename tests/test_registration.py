@@ -11,6 +11,7 @@ from skimage.registration import phase_cross_correlation
 
 from onboard.baselines import synthetic_sequence, texture
 from onboard.core.geometry import apply_homography
+from onboard.core.types import Box
 from onboard.core.registration import dft_register, refine_translation, translation
 from onboard.core.similarity import registration_mssim
 
@@ -301,6 +302,66 @@ def test_three_tiles_settle_it_when_cars_cross_two(tilt_deg):
     assert ref.accepted and ref.similarity
     assert _residual_px(ref.prev_from_cur, true, size) < 0.1
 
+
+
+@pytest.mark.parametrize("tilt_deg", [0.0, 0.3])
+def test_tiles_keep_clear_of_where_things_moved_on_the_previous_frame(tilt_deg):
+    # cars in the top-left and the centre tile of 640×480 (two walkers on a 30 fps transit): the
+    # four tiles without the centre one fit a similarity + keystone within 0.75 px with the car
+    # in, 2.4 px off at a corner; told where the cars were, the tiles slide off them
+    from onboard.core.registration import boxes_in_current
+
+    size = (640, 480)
+    prev, cur, true = _pair_with_cars([((40, 40), (0, -3)), ((220, 300), (1, 1))], size)
+    tel = (true @ _rotation_about_centre(0.002, 1.001, size)
+           @ _tilt_homography(np.radians(tilt_deg), 583.0, size) @ translation(2.0, 1.0))
+    blind = refine_translation(prev, cur, tel, bound_px=20.0)
+    assert _residual_px(blind.prev_from_cur, true, size) > 1.5
+    # the previous frame's objects, as the engine has them, brought into this frame
+    seen = [Box(40.0, 40.0, 40.0, 40.0), Box(300.0, 220.0, 40.0, 40.0)]
+    ref = refine_translation(prev, cur, tel, bound_px=20.0, avoid=boxes_in_current(tel, seen))
+    assert ref.accepted and ref.similarity
+    assert _residual_px(ref.prev_from_cur, true, size) < 0.1
+
+
+def test_a_tile_slides_inwards_off_a_box_and_stays_when_nothing_is_clear():
+    from onboard.core.registration import _clear_of
+
+    # top-left tile of 640×480 with a box on it: the nearest clear place inwards
+    x, y = _clear_of((12, 12), 96, 640, 480, [(40.0, 40.0, 40.0, 40.0)], 12)
+    assert (x, y) != (12, 12) and x >= 12 and y >= 12
+    assert x >= 40 + 40 + 12 or y >= 40 + 40 + 12      # clear of the padded box
+    assert _clear_of((12, 12), 96, 640, 480, [(400.0, 300.0, 40.0, 40.0)], 12) == (12, 12)
+    assert _clear_of((12, 12), 96, 640, 480, [(0.0, 0.0, 640.0, 480.0)], 12) == (12, 12)
+    # the centre tile may go either way; a corner never outwards past the frame
+    cx, cy = _clear_of((272, 192), 96, 640, 480, [(300.0, 220.0, 40.0, 40.0)], 12)
+    assert (cx, cy) != (272, 192) and 0 <= cx <= 544 and 0 <= cy <= 384
+
+
+def test_boxes_are_brought_into_the_current_frame_by_the_motion():
+    from onboard.core.registration import boxes_in_current
+
+    # the camera moved 5 px right and 2 down: prev(u + (5, 2)) = cur(u), a box moves by (−5, −2)
+    (x, y, w, h), = boxes_in_current(translation(5.0, 2.0), [Box(100.0, 50.0, 20.0, 30.0)])
+    assert (x, y, w, h) == pytest.approx((95.0, 48.0, 20.0, 30.0))
+    assert boxes_in_current(translation(5.0, 2.0), []) == []
+
+
+def test_a_fast_yaw_allows_a_larger_yaw_correction_and_gets_a_second_pass():
+    # 0.15 rad per frame (the start of a fast-yaw hover) with a 0.03 rad telemetry yaw error, as
+    # a capture-time error of a fifth of a frame gives: beyond the 0.02 cap on a still camera,
+    # within it with a quarter of the frame's own yaw allowed; the first pass's tiles differ by
+    # that rotation, which smears their peaks, so they are registered once more
+    size = (448, 448)
+    world = texture(800, 800, seed=9)
+    prev, cur, true = _pair(world, yaw=0.15, size=size)
+    tel = true @ _rotation_about_centre(0.03, 1.0, size) @ translation(2.0, -1.0)
+    ref = refine_translation(prev, cur, tel, bound_px=20.0)
+    assert ref.accepted and ref.similarity
+    assert _residual_px(ref.prev_from_cur, true, size) < 0.1     # one pass: 0.38 px
+    prev, cur, true = _pair(world, yaw=0.0, size=size)
+    tel = true @ _rotation_about_centre(0.03, 1.0, size) @ translation(2.0, -1.0)
+    assert not refine_translation(prev, cur, tel, bound_px=20.0).similarity  # the cap holds
 
 def _three_tile_case():
     from onboard.core.registration import _change

@@ -77,6 +77,7 @@ class Engine:
         self._bg_from_prev: np.ndarray | None = None  # previous frame -> that frame
         self._bg_behind = 0  # frames processed since that frame without the model (budget)
         self._gsd_m: float | None = None  # r_c at the last frame with a pose (blob speck floor)
+        self._bg_objects: tuple[Box, ...] = ()  # the objects found on that frame
         self.frames = 0
 
     # ------------------------------------------------------------------------------- events
@@ -141,10 +142,13 @@ class Engine:
         hold = False
         if model_ego is not None and cfg.refine:
             if plan.refine:
-                from .registration import refine_translation
+                from .registration import boxes_in_current, refine_translation
 
                 bound_px = cfg.gps_error_m / ground_sampling_distance_m(self.camera, pose.height_m)
-                refinement = refine_translation(self._bg_image, image, model_ego, bound_px=bound_px)
+                # the tiles keep clear of where things moved on the model's frame
+                avoid = boxes_in_current(model_ego, self._bg_objects)
+                refinement = refine_translation(self._bg_image, image, model_ego, bound_px=bound_px,
+                                                avoid=avoid)
                 model_ego = refinement.prev_from_cur
                 if self._bg_behind == 0:
                     ego = np.linalg.solve(self._bg_from_prev, model_ego)
@@ -173,6 +177,7 @@ class Engine:
         bg_cfg = model.config
         mask, objects = segment_mask(raw_mask,
                                      min_area_px=speck_area_px(self._gsd_m, bg_cfg.min_object_m2))
+        self._bg_objects = objects
         return ego, mask, objects
 
     def _apply_command(self, frame: Frame, image: np.ndarray, issues: list[str]) -> Box | None:

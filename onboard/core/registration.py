@@ -36,7 +36,7 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from typing import Literal
 
 import cv2
@@ -439,6 +439,7 @@ def refine_translation(
     level: int = 0,
     passes: int = 1,
     band_cpp: float | None = 0.25,
+    avoid: Sequence[tuple[float, float, float, float]] = (),
 ) -> Refinement:
     """Refine the translation of `prev_from_cur` by DFT registration (Guizar-Sicairos, thesis [85]).
 
@@ -458,7 +459,8 @@ def refine_translation(
     per-call glue trimmed; 64-px tiles lose the peak on NEON's trees).  The fit is kept only
     when every tile has a clear peak, it explains each tile within `max_tile_residual_px` and its
     change is within `max_rotation_rad` as `_change` weighs it (rotation and shear as they are,
-    aspect and keystone twice, the isotropic scale of an altitude error 0.4×); otherwise the
+    aspect and keystone twice, the isotropic scale of an altitude error 0.4×; a quarter of the
+    telemetry's own yaw between the frames allowed on top of the rotation); otherwise the
     translation alone is used.  ``fit="translation"`` is the thesis's refinement.  A frame
     narrower than three `tile_px` tiles (a 160×128 or 320×256 thermal core, a downscaled stream)
     gets tiles of a third of its short side, down to 32 px: measured on a 512² transit resized to
@@ -476,7 +478,9 @@ def refine_translation(
     whole-pixel reads, the parabola and the centroids (one pass: 0.018 px, 0.97093), a second
     pass gives −20 % median ego error on average over the 30 transits of `_register_crops`
     and closes most of the MSSIM gap to SIFT on the twelve Seneca ones (then above SIFT on 4,
-    level on 2, 1-3e-5 below on 6), for ~1.7 ms per frame: not the default.
+    level on 2, 1-3e-5 below on 6), for ~1.7 ms per frame: not the default.  With the default 1 a
+    second pass still runs where the first one's correction turns or stretches a tile's edge by
+    over half a pixel (`_turn_and_stretch`).
 
     `band_cpp`: the spectral weight of the sub-pixel step, exp(−|f|²/band²) with f in cycles per
     pixel (see `_dft_register_stack`); None is the plain Guizar-Sicairos estimate.  Measured on the
@@ -485,6 +489,14 @@ def refine_translation(
     Aukerman 0.048 -> 0.035, Caliterra 0.043 -> 0.040.  0.2 is as good on Seneca, 0.3 slightly
     worse; a smaller band broadens the correlation peak, so that a walker's peak pulls the
     ground's further (see `_odd_tile`).
+
+    `avoid`: boxes (x, y, w, h, current-frame pixels) where something moved — the previous
+    frame's objects, brought over by the telemetry; a tile that overlaps one is slid clear of it
+    where it can be (`_clear_of`).  Why: two walkers in two of the five tiles leave three, which
+    determine the similarity + keystone without a spare equation, and a four-tile fit with one
+    walker in it still explains its tiles within 0.75 px; measured on a 640×480 transit at 30 fps
+    (seed 4, two walkers in the top-left and centre tiles for a few seconds), 14 frames over
+    0.3 px ego error (up to 3.4 px at a corner) came from that.
 
     `level`: the central translation step registers both frames area-downsampled by 2**level
     (grey); `crop_px` stays in full-resolution pixels (the same image area at a quarter of the cost
@@ -501,6 +513,12 @@ def refine_translation(
     if passes < 1:
         raise ValueError(f"passes must be >= 1, got {passes}")
     h_tel = np.asarray(prev_from_cur, dtype=np.float64).reshape(3, 3)
+    # A capture-time error of ε makes a yaw rate ω a yaw error ω·ε: at the start of a fast-yaw
+    # hover (0.13-0.19 rad per frame at 15 fps, before the clock sync settles) the five tiles
+    # agreed to 0.1 px on corrections of 0.021-0.029 rad, 11-19 % of the frame's yaw, beyond the
+    # 0.02 cap, and the central crop's translation left 6-9 px.  A quarter of the telemetry's own
+    # yaw is allowed on top; on a slow flight (0.01 rad per frame) that is 0.0025.
+    yaw_allowance = 0.25 * abs(math.atan2(h_tel[1, 0] - h_tel[0, 1], h_tel[0, 0] + h_tel[1, 1]))
     # The frames as given: each crop and tile converts only the pixels it reads to grey (warping
     # one channel instead of three; uint8 stays uint8), see `_register_crops`.
     prev_full, cur_full = np.asarray(prev_image), np.asarray(cur_image)
@@ -515,15 +533,24 @@ def refine_translation(
         # translation beyond the bound) falls through to the thesis's central-crop step below.
         fast = _similarity_step(prev_full, cur_full, h_tel, full_w, full_h, on, upsample,
                                 tile_px, min_peak_ratio, max_rotation_rad, max_tile_residual_px,
-                                band_cpp)
+                                band_cpp, avoid, yaw_allowance)
         if fast is not None:
             corr, ratio = fast
-            for _ in range(passes - 1):
+            extra = passes - 1
+            if extra == 0 and _turn_and_stretch(corr) * tile_px > 1.0:
+                # a correction that turns or stretches a tile's edge by over half a pixel against
+                # its centre smears the tile pair's peak; against the corrected warp the tiles
+                # differ by a shift only (measured on the fast-yaw frames above: 0.08-0.23 px
+                # -> 0.011-0.016 px mean ego error).  On 6 s synthetic flights it runs on 4-17 %
+                # of the frames, mostly for a 1-1.5 % altitude-ratio error (hover 752×480
+                # seed 1: median ego error 0.023 -> 0.017 px), ~1.7 ms each at 512².
+                extra = 1
+            for _ in range(extra):
                 # again against the corrected warp: the tiles now differ by a shift only, not by
                 # the small rotation and keystone they were fitted for
                 again = _similarity_step(prev_full, cur_full, h_tel @ corr, full_w, full_h, on,
                                          upsample, tile_px, min_peak_ratio, max_rotation_rad,
-                                         max_tile_residual_px, band_cpp)
+                                         max_tile_residual_px, band_cpp, avoid, yaw_allowance)
                 if again is None:
                     break
                 corr = corr @ again[0]
@@ -561,15 +588,15 @@ def refine_translation(
         # translation too); measured, downsampled tiles cost F1 0.997 -> 0.962 on the hover flight
         step = _similarity_step(prev_full, cur_full, refined, full_w, full_h, on, upsample,
                                 tile_px, min_peak_ratio, max_rotation_rad, max_tile_residual_px,
-                                band_cpp)
+                                band_cpp, avoid, yaw_allowance)
         if step is not None:
             return Refinement(refined @ step[0], (dx, dy), True, "refined", peak_ratio, True)
     return Refinement(refined, (dx, dy), True, "refined", peak_ratio)
 
 
 def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, tile_px,
-                     min_peak_ratio, max_rotation_rad, max_tile_residual_px, band_cpp=None
-                     ) -> tuple[np.ndarray, float] | None:
+                     min_peak_ratio, max_rotation_rad, max_tile_residual_px, band_cpp=None,
+                     avoid=(), yaw_allowance_rad=0.0) -> tuple[np.ndarray, float] | None:
     """Near-identity similarity + keystone (or homography) C (current -> current) so that
     prev(base·C·u) = cur(u), with the weakest used tile's peak ratio; None when the tiles do not
     agree on one.
@@ -591,6 +618,8 @@ def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, t
     margin = max(4, t // 8)
     origins = [(ox, oy) for oy in (margin, height - margin - t) for ox in (margin, width - margin - t)]
     origins.append(((width - t) // 2, (height - t) // 2))
+    if avoid:
+        origins = [_clear_of(o, t, width, height, avoid, margin) for o in origins]
     prev_h, prev_w = prev_image.shape[:2]
     origins = [_inside_previous(base, o, t, width, height, prev_w, prev_h) for o in origins]
     shifts, ratios, flats, at = _register_crops(prev_image, cur_image, base, origins, t, t, on,
@@ -605,7 +634,8 @@ def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, t
     def explains(fit: tuple[np.ndarray, np.ndarray]) -> bool:
         c, resid = fit
         # numpy's max: a NaN residual stays NaN and fails the test
-        return float(np.max(resid)) <= max_tile_residual_px and _change(c, centre) <= max_rotation_rad
+        return (float(np.max(resid)) <= max_tile_residual_px
+                and _change(c, centre, yaw_allowance_rad) <= max_rotation_rad)
 
     best = None
     if len(used) >= 4:
@@ -639,6 +669,60 @@ def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, t
         return None
     _, c, ratio, sub, model = best
     return _at_centroids(c, points, shifts, at, sub, centre, model), ratio
+
+
+def boxes_in_current(prev_from_cur: np.ndarray, boxes: Sequence) -> list[tuple[float, float, float, float]]:
+    """Previous-frame boxes (anything with x_px, y_px, w_px, h_px) as (x, y, w, h) boxes of the
+    current frame: the bounding box of each one's corners through prev_from_cur⁻¹ (the
+    telemetry's few pixels of error are inside `_clear_of`'s pad)."""
+    if not boxes:
+        return []
+    cur_from_prev = np.linalg.inv(np.asarray(prev_from_cur, dtype=np.float64))
+    out = []
+    for b in list(boxes)[:_MAX_AVOIDED]:
+        x0, y0, x1, y1 = b.x_px, b.y_px, b.x_px + b.w_px, b.y_px + b.h_px
+        q = apply_homography(cur_from_prev, np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1]]))
+        if np.all(np.isfinite(q)):
+            (ax, ay), (bx, by) = q.min(axis=0).tolist(), q.max(axis=0).tolist()
+            out.append((ax, ay, bx - ax, by - ay))
+    return out
+
+
+_MAX_AVOIDED = 16  # the largest objects only: a flooded mask's many boxes leave no tile clear
+
+
+def _clear_of(origin: tuple[int, int], t: int, width: int, height: int,
+              avoid: Sequence[tuple[float, float, float, float]], pad_px: int) -> tuple[int, int]:
+    """`origin` of a t×t tile, slid (by quarter tiles, up to one tile each way, nearest first;
+    a corner tile only inwards) until it keeps `pad_px` clear of every box in `avoid`; unchanged
+    when it already does or when no such place is found.
+
+    The pad covers a walker's step between the frame whose mask gave the box and this one.
+    """
+    boxes = [(x - pad_px, y - pad_px, x + w + pad_px, y + h + pad_px)
+             for x, y, w, h in list(avoid)[:_MAX_AVOIDED]]
+
+    def clear(ox: int, oy: int) -> bool:
+        return all(ox >= x1 or ox + t <= x0 or oy >= y1 or oy + t <= y0 for x0, y0, x1, y1 in boxes)
+
+    ox, oy = origin
+    if clear(ox, oy):
+        return origin
+    step = max(1, t // 4)
+    centre_x, centre_y = (width - t) / 2.0, (height - t) / 2.0
+    # inwards for a corner (towards the frame centre), either way for the centre tile
+    sx = 0 if abs(ox - centre_x) < step else (1 if ox < centre_x else -1)
+    sy = 0 if abs(oy - centre_y) < step else (1 if oy < centre_y else -1)
+    span = range(-4, 5)
+    moves = sorted(((i, j) for i in (span if sx == 0 else range(5))
+                    for j in (span if sy == 0 else range(5)) if (i, j) != (0, 0)),
+                   key=lambda m: (m[0] * m[0] + m[1] * m[1], m))
+    for i, j in moves:
+        nx = ox + (i if sx == 0 else i * sx) * step
+        ny = oy + (j if sy == 0 else j * sy) * step
+        if 0 <= nx <= width - t and 0 <= ny <= height - t and clear(nx, ny):
+            return nx, ny
+    return origin
 
 
 def _inside_previous(base: np.ndarray, origin: tuple[int, int], t: int, width: int, height: int,
@@ -726,7 +810,14 @@ def _odd_tile(points: np.ndarray, shifts: np.ndarray, centre: np.ndarray, resid:
     return worst if errors[worst] > odd_px else None
 
 
-def _change(c: np.ndarray, centre: np.ndarray) -> float:
+def _turn_and_stretch(c: np.ndarray) -> float:
+    """Largest term of the 2×2 part of the near-identity `c` (C[2,2] = 1) minus the identity:
+    how far it turns or stretches a point per pixel from where it is measured."""
+    (c00, c01, _), (c10, c11, _), _ = (c / c[2, 2]).tolist()
+    return max(abs(c00 - 1.0), abs(c01), abs(c10), abs(c11 - 1.0))
+
+
+def _change(c: np.ndarray, centre: np.ndarray, yaw_allowance_rad: float = 0.0) -> float:
     """How far the near-identity `c` is from the identity, in units of the rotation limit: its
     rotation + shear terms as they are, its aspect change and keystone (g·centre ≈ δ·centre/f, the
     tilt it stands for) twice, its isotropic scale change 0.4×.
@@ -742,12 +833,18 @@ def _change(c: np.ndarray, centre: np.ndarray) -> float:
     made up on a Caliterra frame (3.3 px ego error) had aspect 0.014 and keystone 0.018, inside a
     uniform 0.05 but not inside half of 0.02.  With the default 0.02: scale up to 5 %, rotation
     and shear 0.02, aspect and keystone 0.01.
+
+    `yaw_allowance_rad` is taken off the rotation before it is weighed (the shear stays): a
+    capture-time error turns a fast yaw into a yaw error in proportion (`refine_translation`).
+    With none, max(|c01|, |c10|) = |rotation| + |shear| as before.
     """
     (c00, c01, _), (c10, c11, _), (c20, c21, _) = c.tolist()
     cx, cy = centre.tolist()
     scale = 0.5 * (c00 + c11) - 1.0
     aspect = 0.5 * (c00 - c11)
-    return max(0.4 * abs(scale), abs(c01), abs(c10),
+    rotation, shear = 0.5 * (c10 - c01), 0.5 * (c10 + c01)
+    turn = max(0.0, abs(rotation) - yaw_allowance_rad) + abs(shear)
+    return max(0.4 * abs(scale), turn,
                2.0 * abs(aspect), 2.0 * abs(c20 * cx), 2.0 * abs(c21 * cy))
 
 
