@@ -193,7 +193,7 @@ def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = N
 
 def format_report(report: dict) -> str:
     def f(v, pct=False, digits=3):
-        if v is None:
+        if v is None or (isinstance(v, float) and not math.isfinite(v)):
             return "—"
         return f"{100 * v:.1f} %" if pct else f"{v:.{digits}f}"
 
@@ -245,13 +245,25 @@ def _run(args) -> int:
     report = evaluate(args.recording, args.results, args.baseline, masks_dir=args.masks,
                       registration=args.registration)
     if args.json:
-        print(json.dumps(report, indent=2, allow_nan=False, default=_json_default))
+        print(json.dumps(_finite(report), indent=2, allow_nan=False, default=_json_default))
     else:
         print(format_report(report))
     return 0
 
 
+def _finite(v):
+    """The report with every NaN or infinity as None (JSON null): a figure with nothing to score
+    (a pooled F1 over frames with nobody in them) is NaN, which JSON has no word for."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_finite(x) for x in v]
+    if hasattr(v, "__dataclass_fields__"):
+        return _finite(asdict(v))
+    return v
+
+
 def _json_default(v):
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    return asdict(v) if hasattr(v, "__dataclass_fields__") else str(v)
+    return str(v)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -164,3 +165,36 @@ def test_eval_verb_prints_the_registration_table(hover, tmp_path):
     assert all(len(v.split(".")[1]) == 5 for v in rows.values()), out.stdout
     assert float(rows["results"]) == pytest.approx(float(rows["tel+dft_gradient"]), abs=2e-5)
     assert float(rows["telemetry"]) < float(rows["results"])
+
+
+def test_eval_json_of_a_flight_with_nobody_in_view_says_null_not_nan(tmp_path):
+    # every scored frame empty in the truth and in the masks: the pooled F1 has nothing to score
+    # (NaN), which `onboard eval --json` used to crash on (JSON has no NaN)
+    import subprocess
+    import sys
+
+    import cv2
+    import numpy as np
+
+    rec = tmp_path / "rec"
+    generate(rec, SimConfig(scenario="hover", rig="512x512", seconds=4.5, seed=3))
+    with np.load(rec / "gt" / "masks.npz") as data:
+        labels = np.zeros_like(data["labels"])
+    np.savez_compressed(rec / "gt" / "masks.npz", labels=labels)
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    for k in range(labels.shape[0]):
+        cv2.imwrite(str(masks / f"{k:06d}.png"), np.zeros(labels.shape[1:], np.uint8))
+    results = tmp_path / "r.jsonl"
+    run = [sys.executable, "-m", "onboard.cli"]
+    done = subprocess.run(run + ["replay", str(rec), "--no-segment", "--out", str(results)],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    out = subprocess.run(run + ["eval", str(rec), str(results), "--masks", str(masks), "--json"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    seg = json.loads(out.stdout)["segmentation"]
+    assert seg["frames"] > 0 and seg["f1_pooled"] is None, seg
+    text = subprocess.run(run + ["eval", str(rec), str(results), "--masks", str(masks)],
+                          capture_output=True, text=True, timeout=300)
+    assert text.returncode == 0 and "f1_pooled —" in text.stdout, text.stdout
