@@ -37,6 +37,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--scenario", default="hover-yaw", help="sim scenario (default hover-yaw)")
     p.add_argument("--seconds", type=float, default=10.0, help="flight length (default 10 s)")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--rig", default="752x480",
+                   help="sim camera: 752x480 (default), 512x512, 640x480, 1280x720 or 320x256")
     p.add_argument("--select-after", type=float, default=1.0,
                    help="seconds of video before the operator selects the target (default 1)")
     p.add_argument("--speed", type=float, default=1.0,
@@ -134,7 +136,8 @@ def run(args) -> int:
     out: Path = args.out
     recording = out / "flight"
     try:
-        config = SimConfig(scenario=args.scenario, seconds=args.seconds, seed=args.seed)
+        config = SimConfig(scenario=args.scenario, seconds=args.seconds, seed=args.seed,
+                           rig=args.rig)
     except ValueError as exc:
         raise UserError(str(exc)) from None
     made = ensure_flight(recording, config)
@@ -155,6 +158,11 @@ def run(args) -> int:
         "shown_frame": live.selection.shown_frame, "box": live.selection.box.as_list(),
         "ack_result": live.selection.ack_result, "ack_ms": live.selection.ack_ms}
     report["peak_rss_mb"] = live.peak_rss_mb
+    late = [d.late_ms for d in live.deliveries]
+    # the simulated camera decodes its video on this machine: a frame it hands over late is part
+    # of the capture -> result latency, though no real camera would add it
+    report["camera_late_ms"] = {"p50": float(np.percentile(late, 50)) if late else None,
+                                "p99": float(np.percentile(late, 99)) if late else None}
     report["mcap"] = str(live.mcap_path)
     report["autopilot"] = asdict(live.autopilot)
     if args.json:
@@ -176,6 +184,10 @@ def run(args) -> int:
         print(f"budget: full {s.full_frames}, no registration {s.no_refine_frames}, tracker only "
               f"{s.tracker_only_frames} (thinning chose {s.thinned_frames} background frames); latency "
               f"includes the {s.lookahead_ms:g} ms telemetry lookahead; {s.previews_sent} previews sent")
+        cl = report["camera_late_ms"]
+        print(f"sim camera: frames handed over p50 {f(cl['p50'], ' ms')} p99 {f(cl['p99'], ' ms')} "
+              f"after their capture time (it decodes the flight's video on this machine; the "
+              f"latency includes it)")
         print(format_report(report))
         print(f"MCAP log: {live.mcap_path}")
         print(f"results:  {out / 'results-live.jsonl'} (baseline {out / 'results-baseline.jsonl'})")

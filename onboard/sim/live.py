@@ -16,8 +16,8 @@ with its clock-offset estimator as it would on a vehicle.
   recorded rates are what they are), REQUEST_DATA_STREAM is ignored (MAVLink has no reply for it),
   heartbeats and everything else are counted and ignored.
 * :class:`SimCamera` is a ``frame_source`` for :func:`onboard.service.run_service`: a thread decodes
-  frame k ahead of time, waits for its re-timed capture time, stamps it on the companion clock *at
-  delivery* (the capture time) and puts it in the newest-frame slot.  ``Frame.index`` is the
+  frame k ahead of time, waits for its re-timed capture time, stamps it with that time on the
+  companion clock (however late the decoder delivers it) and puts it in the newest-frame slot.  ``Frame.index`` is the
   generated frame index, so results map to the ground truth by index; ``deliveries`` records which
   generated frame went out when.  ``speed`` > 1 delivers the frames faster than they were generated
   (a load test: 2.0 turns the 15 fps rig into 30 fps; telemetry still plays in real time).
@@ -234,9 +234,16 @@ class SimCamera:
                 delay_s = (due_us - companion_now_us()) / 1e6
                 if delay_s > 0 and self._stop.wait(delay_s):
                     return
-                t_us = companion_now_us()  # stamped at delivery: the live capture time
+                # Stamped with its capture time, not its delivery: a camera exposes the frame at
+                # that instant however late the simulator decodes it.  Stamping the delivery put
+                # the decoder's lateness into the capture time: on the 2-core VM a 1280x720 FFV1
+                # frame takes ~31 ms to decode, the live hover-yaw frames went out up to tens of
+                # ms late, and their attitude was taken at the wrong instant (ego median 33 px,
+                # 4.4 px replaying the same flight with its true capture times).
+                now_us = companion_now_us()
+                t_us = due_us
                 self.slot.put(Frame(item.index, t_us, item.image))
-                d = Delivery(item.index, t_us, (t_us - due_us) / 1000.0)
+                d = Delivery(item.index, t_us, (now_us - due_us) / 1000.0)
                 self.deliveries.append(d)
                 if self.on_delivered is not None:
                     self.on_delivered(d)
