@@ -571,10 +571,48 @@ def format_report(r: RealCheckReport) -> str:
     return "\n".join(lines)
 
 
+def format_method2(m: dict) -> str:
+    """The Method 2 lines of the report (`segmentation_eval.real_figures`'s dict)."""
+    def f(v):
+        return "—" if v is None else f"{v:.4f}"
+
+    reasons = ", ".join(f"{k} {v}" for k, v in sorted(m["refinement"].items())) or "none"
+    return "\n".join([
+        f"  Method 2 on {m['frames']} frames ({m['size']}), ego-motion from {m['ego']}:",
+        f"    DFT refinement: mean MSSIM of the warped previous frame {f(m['mssim_before'])} -> "
+        f"{f(m['mssim_after'])} over {m['pairs']} pairs ({reasons})",
+        f"    background model: mean foreground fraction {f(m['foreground_fraction'])} over "
+        f"{m['foreground_frames']} frames (after its first 3)",
+    ])
+
+
 def _run(args: argparse.Namespace) -> int:
-    report = realcheck(args.dataset_dir, camera_params=args.camera_params, scale=args.scale,
+    from onboard.segmentation_eval import real_figures
+
+    root = Path(args.dataset_dir)
+    if not (root / "flight.tlog").is_file():
+        # frames only: nothing to check the telemetry against, but the refinement (from the
+        # identity, within a quarter of the frame) and the background model still run
+        m2 = real_figures(root, scale=args.scale, camera_params=args.camera_params)
+        if args.json:
+            print(json.dumps({"dataset": m2["dataset"], "telemetry": None, "method2": m2}, indent=1))
+        else:
+            print(f"{m2['dataset']}: no flight.tlog, so no telemetry ego-motion to check; "
+                  f"registered from the identity")
+            print(format_method2(m2))
+        return 0
+    report = realcheck(root, camera_params=args.camera_params, scale=args.scale,
                        flatten=args.flatten, holdout=not args.no_holdout)
-    print(json.dumps(report.to_json_dict(), indent=1) if args.json else format_report(report))
+    m2 = None if args.no_method2 else real_figures(root, scale=args.scale,
+                                                    camera_params=args.camera_params)
+    if args.json:
+        doc = report.to_json_dict()
+        doc["method2"] = m2
+        print(json.dumps(doc, indent=1))
+    else:
+        print(format_report(report))
+        if m2 is not None:
+            print(format_method2(m2))
     return 0
 
 
@@ -585,13 +623,18 @@ def add_parser(subparsers) -> None:
         help="score the telemetry ego-motion on a real cuav set (MSSIM vs no motion model)",
         description="Estimate the camera-telemetry time offset and the camera mount from the "
                     "images, then report per-pair MSSIM of the previous frame warped onto the current "
-                    "one: identity, similarity (thesis eq. 4.12) and full attitude.",
+                    "one: identity, similarity (thesis eq. 4.12) and full attitude; then Method 2 "
+                    "(DFT refinement + background model) on the same frames.  A set without "
+                    "flight.tlog gets Method 2 only, registered from the identity.",
     )
-    p.add_argument("dataset_dir", type=Path, help="folder with YYYYMMDDhhmmssccZ frames and flight.tlog")
+    p.add_argument("dataset_dir", type=Path,
+                   help="folder with YYYYMMDDhhmmssccZ frames (and flight.tlog)")
     p.add_argument("--camera-params", type=Path, default=None,
                    help="cuav camera params JSON (default: ../camera-params/ by frame size)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--scale", type=float, default=0.25, help="working scale of the frames (0.25)")
     p.add_argument("--flatten", action="store_true", help="divide out vignetting before scoring")
     p.add_argument("--no-holdout", action="store_true", help="skip the two-fold hold-out fit")
+    p.add_argument("--no-method2", action="store_true",
+                   help="skip Method 2 (DFT refinement + background model) on the frames")
     p.set_defaults(func=_run)

@@ -290,7 +290,7 @@ def texture_figures(imagery: Path, work_dir: Path, *, m_per_px: float | None = N
 
 
 def real_figures(dataset_dir: Path, *, scale: float = 0.25, max_frames: int | None = None,
-                 gps_error_m: float = 2.5) -> dict:
+                 gps_error_m: float = 2.5, camera_params: Path | None = None) -> dict:
     """Refinement + background model on a real nadir set (issue 3 check (c)).
 
     Sets with a ``flight.tlog`` get the telemetry ego-motion (offset and mount fitted from the
@@ -308,7 +308,7 @@ def real_figures(dataset_dir: Path, *, scale: float = 0.25, max_frames: int | No
 
     root = Path(dataset_dir)
     has_tlog = (root / "flight.tlog").is_file()
-    ds = load_dataset(root, scale=scale, tlog=has_tlog)
+    ds = load_dataset(root, scale=scale, tlog=has_tlog, camera_params=camera_params)
     images = [np.clip(im, 0, 255).astype(np.uint8) for im in ds.images]
     if max_frames is not None:
         images = images[:max_frames]

@@ -117,3 +117,25 @@ def test_2016_climb_out_attitude_ego_beats_identity():
     assert all(math.isfinite(a) for a in attitude)
     assert attitude.mean() > identity.mean() + 0.05
     assert int(np.sum(attitude > identity)) >= 2
+
+
+def test_realcheck_of_a_frames_only_set_reports_method_2():
+    # cuav-2018-08-24 has no flight.tlog: nothing to check the telemetry against, but the DFT
+    # refinement (from the identity) and the background model run, and the report gives them
+    import json
+    import subprocess
+    import sys
+
+    path = REAL / "cuav-2018-08-24"
+    if not path.is_dir():
+        pytest.skip(f"real data {path} is absent (it lives in ../shared next to the project)")
+    done = subprocess.run([sys.executable, "-m", "onboard.cli", "realcheck", str(path), "--json"],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    doc = json.loads(done.stdout)
+    m2 = doc["method2"]
+    assert doc["telemetry"] is None and m2["ego"] == "identity"
+    assert m2["pairs"] >= 80 and sum(m2["refinement"].values()) == m2["pairs"]
+    assert m2["refinement"].get("refined", 0) >= 0.8 * m2["pairs"]
+    assert m2["mssim_after"] >= m2["mssim_before"]
+    assert 0.0 <= m2["foreground_fraction"] <= 1.0
