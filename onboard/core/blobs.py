@@ -7,6 +7,12 @@ closing joins the fragments of one pedestrian (limbs, shadow), connected compone
 objects, and components smaller than `min_area_px` or thinner than `min_side_px` are dropped.  Boxes
 are axis-aligned in current-frame pixels, top-left corner and size (types.Box).
 
+The dropped components are specks, and they are dropped from the mask as well (`segment_mask`):
+the mask the pipeline reports is the one its objects come from.  A pedestrian is ~190-260 px on
+both rigs at 12 m; a speck of 5-30 px on a frame with nobody in it otherwise makes the whole frame
+a false alarm (measured transit F1 after the warm-up, 16 flights: min 0.45 -> 0.65, mean 0.83 ->
+0.92).
+
 A pedestrian's size in pixels follows the height flown: ~220 px at 12 m on the 512² rig, 49 at
 25 m, 20 at 40 m, 9 at 60 m (sim walkers, gt/masks.npz medians).  A fixed 30-px speck floor
 drops every walker above ~32 m (measured on 6 s transits, seed 3: F1 0.98 at 25 m, 0 at 40 m),

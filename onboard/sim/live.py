@@ -17,9 +17,9 @@ with its clock-offset estimator as it would on a vehicle.
   heartbeats and everything else are counted and ignored.
 * :class:`SimCamera` is a ``frame_source`` for :func:`onboard.service.run_service`: a thread decodes
   frame k ahead of time, waits for its re-timed capture time, stamps it with that time on the
-  companion clock (however late the decoder delivers it) and puts it in the newest-frame slot.  ``Frame.index`` is the
-  generated frame index, so results map to the ground truth by index; ``deliveries`` records which
-  generated frame went out when.  ``speed`` > 1 delivers the frames faster than they were generated
+  companion clock (however late the decoder delivers it) and puts it in the newest-frame slot.
+  ``Frame.index`` is the generated frame index, so results map to the ground truth by index;
+  ``deliveries`` records which generated frame went out when, and how late.  ``speed`` > 1 delivers the frames faster than they were generated
   (a load test: 2.0 turns the 15 fps rig into 30 fps; telemetry still plays in real time).
 * :func:`select_target_blocking` is the ground-side operator: it listens on the downlink, waits until
   a PREVIEW of a frame at or after a given one has arrived (the picture a ground station shows), and
