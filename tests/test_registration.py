@@ -345,6 +345,7 @@ def test_boxes_are_brought_into_the_current_frame_by_the_motion():
     (x, y, w, h), = boxes_in_current(translation(5.0, 2.0), [Box(100.0, 50.0, 20.0, 30.0)])
     assert (x, y, w, h) == pytest.approx((95.0, 48.0, 20.0, 30.0))
     assert boxes_in_current(translation(5.0, 2.0), []) == []
+    assert boxes_in_current(np.zeros((3, 3)), [Box(100.0, 50.0, 20.0, 30.0)]) == []
 
 
 def test_a_fast_yaw_allows_a_larger_yaw_correction_and_gets_a_second_pass():

@@ -677,7 +677,10 @@ def boxes_in_current(prev_from_cur: np.ndarray, boxes: Sequence) -> list[tuple[f
     telemetry's few pixels of error are inside `_clear_of`'s pad)."""
     if not boxes:
         return []
-    cur_from_prev = np.linalg.inv(np.asarray(prev_from_cur, dtype=np.float64))
+    try:
+        cur_from_prev = np.linalg.inv(np.asarray(prev_from_cur, dtype=np.float64))
+    except np.linalg.LinAlgError:  # a degenerate map: nowhere to bring them (the tiles stay put)
+        return []
     out = []
     for b in list(boxes)[:_MAX_AVOIDED]:
         x0, y0, x1, y1 = b.x_px, b.y_px, b.x_px + b.w_px, b.y_px + b.h_px
