@@ -140,11 +140,13 @@ class Engine:
             self._bg_behind += 1
             return ego, None, ()
         hold = False
+        if pose is not None:
+            self._gsd_m = ground_sampling_distance_m(self.camera, pose.height_m)
         if model_ego is not None and cfg.refine:
             if plan.refine:
                 from .registration import boxes_in_current, refine_translation
 
-                bound_px = cfg.gps_error_m / ground_sampling_distance_m(self.camera, pose.height_m)
+                bound_px = cfg.gps_error_m / self._gsd_m
                 # the tiles keep clear of where things moved on the model's frame
                 avoid = boxes_in_current(model_ego, self._bg_objects)
                 refinement = refine_translation(self._bg_image, image, model_ego, bound_px=bound_px,
@@ -172,8 +174,6 @@ class Engine:
         self._bg_behind = 0
         from .blobs import segment_mask, speck_area_px
 
-        if pose is not None:
-            self._gsd_m = ground_sampling_distance_m(self.camera, pose.height_m)
         bg_cfg = model.config
         mask, objects = segment_mask(raw_mask,
                                      min_area_px=speck_area_px(self._gsd_m, bg_cfg.min_object_m2))

@@ -681,12 +681,14 @@ def boxes_in_current(prev_from_cur: np.ndarray, boxes: Sequence) -> list[tuple[f
         cur_from_prev = np.linalg.inv(np.asarray(prev_from_cur, dtype=np.float64))
     except np.linalg.LinAlgError:  # a degenerate map: nowhere to bring them (the tiles stay put)
         return []
+    corners = [((b.x_px, b.y_px), (b.x_px + b.w_px, b.y_px), (b.x_px, b.y_px + b.h_px),
+                (b.x_px + b.w_px, b.y_px + b.h_px)) for b in list(boxes)[:_MAX_AVOIDED]]
+    # one mapping for all the corners: a numpy call per box costs more than its four points
+    q = apply_homography(cur_from_prev, np.array(corners, dtype=np.float64)).reshape(-1, 4, 2)
     out = []
-    for b in list(boxes)[:_MAX_AVOIDED]:
-        x0, y0, x1, y1 = b.x_px, b.y_px, b.x_px + b.w_px, b.y_px + b.h_px
-        q = apply_homography(cur_from_prev, np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1]]))
-        if np.all(np.isfinite(q)):
-            (ax, ay), (bx, by) = q.min(axis=0).tolist(), q.max(axis=0).tolist()
+    for box_q in q:
+        if np.all(np.isfinite(box_q)):
+            (ax, ay), (bx, by) = box_q.min(axis=0).tolist(), box_q.max(axis=0).tolist()
             out.append((ax, ay, bx - ax, by - ay))
     return out
 
