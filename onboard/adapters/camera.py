@@ -1,11 +1,19 @@
-"""Camera capture on OpenCV: one thread, stamped at grab, newest-frame slot.
+"""Camera capture on OpenCV: one thread, stamped at capture, newest-frame slot.
 
 Theory of operation
 -------------------
 :class:`CameraReader` runs ``cv2.VideoCapture`` in its own thread (capture calls block and hold no
 asyncio loop).  Each frame is stamped with the companion clock
-(:func:`onboard.adapters.mavlink.companion_now_us`) right after ``grab()`` returns — the closest the
-process gets to the capture instant — then decoded with ``retrieve()``.  Frames go into a
+(:func:`onboard.adapters.mavlink.companion_now_us`) at its capture: a V4L2 camera's own buffer
+timestamp where the driver gives a believable one (`driver_capture_us`), else the instant
+``grab()`` returns — then decoded with ``retrieve()``.  Why the driver's: ``grab()`` returns when
+the process gets round to dequeuing the buffer, after the frame has waited in the driver's queue
+for as long as the capture thread was starved (the GIL, a slow decode, a busy core), and the
+attitude is looked up at the stamp — at a 1 rad/s yaw, 10 ms of lateness is 10 mrad of ego-motion
+error, ~5 px at the corners of 640×480 (the same fault the simulator's camera had, see
+`onboard.sim.live`).  A device source is asked for the configured size and rate when it opens;
+what it grants is logged, and a frame of another size is refused by the service with that size
+as its status.  Frames go into a
 :class:`NewestFrameSlot`: it holds one frame, a new one replaces an unconsumed one (latest wins) and
 the replaced ones are counted, so compute never works on a queue of stale frames.
 
@@ -19,6 +27,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -95,6 +104,36 @@ class CameraStats:
     opened: int = 0
     frames: int = 0
     read_failures: int = 0
+    driver_stamped: int = 0   # frames stamped with the driver's buffer timestamp
+    grab_stamped: int = 0     # frames stamped when grab() returned (no believable driver stamp)
+    granted: str = ""         # the mode a device granted, "WxH@fps" ("" for files and streams)
+
+
+#: A driver timestamp older than this when grab() returns is not believed.  A V4L2 queue holds a
+#: few buffers (4 at 30 fps: 133 ms); a stamp a second old is another clock or a stale buffer.
+MAX_DRIVER_AGE_US = 1_000_000
+
+
+def driver_capture_us(pos_msec: float, monotonic_now_us: int, unix_now_us: int, *,
+                      max_age_us: int = MAX_DRIVER_AGE_US) -> int | None:
+    """Companion time (Unix µs) of a V4L2 buffer timestamp, or None when it is not believable.
+
+    OpenCV's V4L2 backend reports the dequeued buffer's timestamp as ``CAP_PROP_POS_MSEC`` (0
+    before the first capture).  Drivers stamp on CLOCK_MONOTONIC (``V4L2_BUF_FLAG_TIMESTAMP_
+    MONOTONIC``, uvcvideo and most others) and a few old ones on the wall clock; the stamp is
+    believed on whichever clock puts it between now and `max_age_us` ago, and carried onto the
+    companion clock by that clock's offset from it now.
+    """
+    if not math.isfinite(pos_msec) or pos_msec <= 0.0:
+        return None
+    stamp_us = round(pos_msec * 1000.0)
+    age_us = monotonic_now_us - stamp_us
+    if 0 <= age_us <= max_age_us:
+        return unix_now_us - age_us
+    age_us = unix_now_us - stamp_us
+    if 0 <= age_us <= max_age_us:
+        return stamp_us
+    return None
 
 
 def open_capture(source: str) -> cv2.VideoCapture:
@@ -107,6 +146,26 @@ def open_capture(source: str) -> cv2.VideoCapture:
 
 def _is_file(source: str) -> bool:
     return not source.strip().isdigit() and "!" not in source and "://" not in source
+
+
+def request_mode(cap: cv2.VideoCapture, config: CameraSection) -> tuple[int, int, float]:
+    """Ask a device for the configured size and frame rate; -> (width, height, fps) it granted.
+
+    Without the request a camera opens in its default mode (often 640×480) whatever the
+    configuration says, and every frame would be refused for its size.
+    """
+    cap.set(cv2.CAP_PROP_FRAME_WIDTH, config.width)
+    cap.set(cv2.CAP_PROP_FRAME_HEIGHT, config.height)
+    cap.set(cv2.CAP_PROP_FPS, config.fps)
+    return (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)),
+            float(cap.get(cv2.CAP_PROP_FPS)))
+
+
+def _backend(cap: cv2.VideoCapture) -> str:
+    try:
+        return cap.getBackendName()
+    except cv2.error:
+        return ""
 
 
 class CameraReader:
@@ -130,7 +189,9 @@ class CameraReader:
     def _run(self) -> None:
         src = self.config.source
         is_file = _is_file(src)
+        is_device = src.strip().isdigit()
         period_s = 1.0 / self.config.fps
+        last_t_us = 0
         try:
             while not self._stop.is_set():
                 cap = open_capture(src)
@@ -140,6 +201,10 @@ class CameraReader:
                     self._stop.wait(self.config.reconnect_s)
                     continue
                 self.stats.opened += 1
+                if is_device:
+                    self._granted(src, request_mode(cap, self.config))
+                # only V4L2's POS_MSEC is a capture clock; a file's or a stream's is its position
+                driver_stamps = _backend(cap) == "V4L2"
                 next_s = time.monotonic()
                 ended = False
                 while not self._stop.is_set():
@@ -152,6 +217,20 @@ class CameraReader:
                         ended = True
                         break
                     t_us = companion_now_us()  # capture time on the companion clock, at grab
+                    driver_us = None
+                    if driver_stamps:
+                        driver_us = driver_capture_us(cap.get(cv2.CAP_PROP_POS_MSEC),
+                                                      time.monotonic_ns() // 1000, t_us)
+                    # a stamp that does not move forward is a repeated or stale buffer's
+                    if driver_us is not None and driver_us > last_t_us:
+                        t_us = driver_us
+                        self.stats.driver_stamped += 1
+                    else:
+                        self.stats.grab_stamped += 1
+                    if last_t_us == 0:
+                        log.info("camera %s: frames stamped %s", src, "by the driver" if driver_us
+                                 is not None else "when grab() returns")
+                    last_t_us = t_us
                     ok, image = cap.retrieve()
                     if not ok or image is None:
                         self.stats.read_failures += 1
@@ -169,3 +248,17 @@ class CameraReader:
                     self._stop.wait(self.config.reconnect_s)
         finally:
             self.slot.close()
+
+    def _granted(self, src: str, mode: tuple[int, int, float]) -> None:
+        width, height, fps = mode
+        self.stats.granted = f"{width}x{height}@{fps:g}"
+        cfg = self.config
+        if (width, height) != (cfg.width, cfg.height):
+            log.warning("camera %s gave %dx%d, not the configured %dx%d: its frames will be "
+                        "refused for their size; set [camera] width and height to a mode it has "
+                        "(v4l2-ctl --list-formats-ext)", src, width, height, cfg.width, cfg.height)
+        elif fps > 0 and abs(fps - cfg.fps) > 0.01 * cfg.fps:
+            log.warning("camera %s runs at %g fps, not the configured %g: the frame budget "
+                        "follows [camera] fps", src, fps, cfg.fps)
+        else:
+            log.info("camera %s: %s", src, self.stats.granted)

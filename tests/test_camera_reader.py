@@ -1,0 +1,124 @@
+"""The OpenCV camera reader: a device is asked for the configured mode, and a frame is stamped at
+its capture (the V4L2 buffer timestamp) rather than when the capture thread got round to it.
+
+There is no camera on the test machine, so a stand-in with ``cv2.VideoCapture``'s interface plays
+a V4L2 device: it "exposes" a frame, lets it wait in the driver's queue, and reports the exposure
+on CLOCK_MONOTONIC through ``CAP_PROP_POS_MSEC`` as OpenCV's V4L2 backend does.
+"""
+
+import asyncio
+import logging
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from onboard.adapters import camera as camera_mod
+from onboard.adapters.camera import CameraReader, NewestFrameSlot, driver_capture_us
+from onboard.adapters.mavlink import companion_now_us
+from onboard.config import CameraSection
+
+QUEUED_S = 0.030  # how long each frame waits in the driver's queue before grab() returns it
+
+
+class StandInDevice:
+    def __init__(self, n_frames: int, *, backend: str = "V4L2", grants=(640, 480, 30.0)) -> None:
+        self.n_frames = n_frames
+        self.backend = backend
+        self.grants = grants
+        self.requested: dict[int, float] = {}
+        self.exposed_us: list[int] = []  # companion time of each frame's exposure
+        self._pos_ms = 0.0
+
+    def isOpened(self) -> bool:
+        return True
+
+    def getBackendName(self) -> str:
+        return self.backend
+
+    def set(self, prop: int, value: float) -> bool:
+        self.requested[prop] = value
+        return True
+
+    def get(self, prop: int) -> float:
+        if prop == cv2.CAP_PROP_POS_MSEC:
+            return self._pos_ms
+        return {cv2.CAP_PROP_FRAME_WIDTH: self.grants[0], cv2.CAP_PROP_FRAME_HEIGHT: self.grants[1],
+                cv2.CAP_PROP_FPS: self.grants[2]}.get(prop, -1.0)
+
+    def grab(self) -> bool:
+        if len(self.exposed_us) >= self.n_frames:
+            time.sleep(0.01)
+            return False
+        self.exposed_us.append(companion_now_us())
+        self._pos_ms = time.monotonic_ns() / 1e6
+        time.sleep(QUEUED_S)
+        return True
+
+    def retrieve(self):
+        return True, np.zeros((self.grants[1], self.grants[0], 3), np.uint8)
+
+    def release(self) -> None:
+        pass
+
+
+def _read(monkeypatch, device: StandInDevice, config: CameraSection) -> tuple[CameraReader, list]:
+    monkeypatch.setattr(camera_mod, "open_capture", lambda source: device)
+    loop = asyncio.new_event_loop()
+    frames = []
+    try:
+        slot = NewestFrameSlot(loop)
+        original_put = slot.put
+        slot.put = lambda frame: (frames.append(frame), original_put(frame))
+        reader = CameraReader(config, slot)
+        reader.start()
+        deadline = time.monotonic() + 10.0
+        while reader.stats.frames < device.n_frames and time.monotonic() < deadline:
+            time.sleep(0.01)
+        reader.stop()
+    finally:
+        loop.close()
+    return reader, frames
+
+
+def test_a_v4l2_frame_is_stamped_at_its_exposure_not_when_grab_returns(monkeypatch):
+    device = StandInDevice(5)
+    reader, frames = _read(monkeypatch, device, CameraSection(source="0", width=640, height=480, fps=30.0))
+    assert len(frames) == 5
+    late_ms = [(f.t_us - e) / 1e3 for f, e in zip(frames, device.exposed_us)]
+    # grab() returned 30 ms after each exposure; the stamps are the exposures, to the clocks' read
+    assert max(abs(v) for v in late_ms) < 5.0, late_ms
+    assert reader.stats.driver_stamped == 5 and reader.stats.grab_stamped == 0
+
+
+def test_a_stream_position_is_not_taken_for_a_capture_time(monkeypatch):
+    # FFmpeg's POS_MSEC of an RTSP stream is its position in the stream: the grab stamp is kept
+    device = StandInDevice(4, backend="FFMPEG")
+    reader, frames = _read(monkeypatch, device, CameraSection(source="0", width=640, height=480, fps=30.0))
+    assert len(frames) == 4
+    assert all(f.t_us - e >= QUEUED_S * 1e6 * 0.9 for f, e in zip(frames, device.exposed_us))
+    assert reader.stats.grab_stamped == 4 and reader.stats.driver_stamped == 0
+
+
+def test_a_device_is_asked_for_the_configured_mode_and_a_refusal_is_said(monkeypatch, caplog):
+    device = StandInDevice(1, grants=(640, 480, 30.0))
+    config = CameraSection(source="0", width=1280, height=720, fps=25.0)
+    with caplog.at_level(logging.WARNING, logger="onboard.adapters.camera"):
+        reader, _ = _read(monkeypatch, device, config)
+    assert device.requested == {cv2.CAP_PROP_FRAME_WIDTH: 1280, cv2.CAP_PROP_FRAME_HEIGHT: 720,
+                                cv2.CAP_PROP_FPS: 25.0}
+    assert reader.stats.granted == "640x480@30"
+    assert any("gave 640x480, not the configured 1280x720" in r.getMessage() for r in caplog.records)
+
+
+@pytest.mark.parametrize("pos_ms, expected", [
+    (0.0, None),                       # OpenCV's 0 before the first capture
+    (float("nan"), None),
+    (99_990.0, 1_700_000_000_000_000 - 10_000),  # CLOCK_MONOTONIC, 10 ms ago
+    (1_700_000_000_000.0 - 20.0, 1_700_000_000_000_000 - 20_000),  # a wall-clock driver, 20 ms ago
+    (100_005.0, None),                 # 5 ms in the future: another clock
+    (98_000.0, None),                  # 2 s old: a stale buffer
+])
+def test_driver_stamps_are_believed_only_between_now_and_a_second_ago(pos_ms, expected):
+    assert driver_capture_us(pos_ms, 100_000_000, 1_700_000_000_000_000) == expected
