@@ -10,7 +10,7 @@ timestamp where the driver gives a believable one (`driver_capture_us`), else th
 the process gets round to dequeuing the buffer, after the frame has waited in the driver's queue
 for as long as the capture thread was starved (the GIL, a slow decode, a busy core), and the
 attitude is looked up at the stamp — at a 1 rad/s yaw, 10 ms of lateness is 10 mrad of ego-motion
-error, ~5 px at the corners of 640×480 (the same fault the simulator's camera had, see
+error, ~4 px at the corners of 640×480 (the same fault the simulator's camera had, see
 `onboard.sim.live`).  A device source is asked for the configured size and rate when it opens;
 what it grants is logged, and a frame of another size is refused by the service with that size
 as its status.  Frames go into a
