@@ -139,6 +139,9 @@ def test_mavproxy_discovers_camera_and_drives_tracking_with_signed_commands(tmp_
             gcs.sendto(buf, ("127.0.0.1", svc_port))
             n_status = len(seen["CAMERA_TRACKING_IMAGE_STATUS"])
             await pump(lambda: len(seen["CAMERA_TRACKING_IMAGE_STATUS"]) >= n_status + 5, 10)
+            # and frames processed: the worker loads the engine and warms the kernels up first
+            # (a few seconds; MAVProxy's start used to cover it), and a fresh checkout compiles them
+            await pump(lambda: services[0].frames >= 3, 90)
         finally:
             stop.set()
         return await asyncio.wait_for(svc_task, 20)
