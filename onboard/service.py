@@ -298,6 +298,9 @@ class ServiceSummary:
     previews_sent: int = 0
     selections_on_past_frames: int = 0  # SelectTarget stamped with the frame the operator saw
     warm_up_ms: float | None = None
+    # stopped while the worker was still building the engine / compiling the kernels: the worker
+    # was left running (`onboard run` then exits without waiting for it)
+    warm_up_abandoned: bool = False
 
 
 def _pct(values: list[float], q: float) -> float | None:
@@ -391,6 +394,8 @@ class Service:
         self.slot: NewestFrameSlot | None = None
         self.previews_sent = 0
         self.warm_up_ms: float | None = None
+        self._preparing = False  # the worker is in _prepare (read by the loop thread on stop)
+        self.warm_up_abandoned = False
         self.selections_on_past_frames = 0
         self._recent: deque[tuple[int, float]] = deque(maxlen=256)  # (sent_us, latency_ms)
         self._mode = "starting"
@@ -510,15 +515,19 @@ class Service:
 
     def _prepare(self) -> None:
         """In the worker, before the first frame: build the engine and warm the compute up."""
-        if self._engine is None:
-            self._engine = self.engine_factory(self.camera)
-        t0 = time.perf_counter()
+        self._preparing = True
         try:
-            warm_up_compute(self.camera, self.config.engine_config())
-        except Exception as exc:  # noqa: BLE001 - a failed warm-up only costs a slow first frame
-            log.warning("compute warm-up failed (%s: %s); the first frames will be slow",
-                        type(exc).__name__, exc)
-        self.warm_up_ms = (time.perf_counter() - t0) * 1e3
+            if self._engine is None:
+                self._engine = self.engine_factory(self.camera)
+            t0 = time.perf_counter()
+            try:
+                warm_up_compute(self.camera, self.config.engine_config())
+            except Exception as exc:  # noqa: BLE001 - a failed warm-up only costs a slow first frame
+                log.warning("compute warm-up failed (%s: %s); the first frames will be slow",
+                            type(exc).__name__, exc)
+            self.warm_up_ms = (time.perf_counter() - t0) * 1e3
+        finally:
+            self._preparing = False
 
     def _preview(self, index: int, t_us: int, image: Any) -> None:
         """In the worker, after the result went out: the operator's picture of this frame."""
@@ -627,7 +636,14 @@ class Service:
             pass
         finally:
             await asyncio.to_thread(source.stop)
-            self._executor.shutdown(wait=True)
+            # A stop during the first start's compile (17-36 s on the 2-core dev VM, minutes on a
+            # small board) does not wait for it: `systemctl stop` would hang that long, and be
+            # killed at TimeoutStopSec.  Nothing the worker does there touches the logs or the
+            # link; numba writes its cache files whole (renamed into place), so the next start
+            # compiles again.
+            abandon = self._preparing
+            self.warm_up_abandoned = abandon
+            self._executor.shutdown(wait=not abandon, cancel_futures=abandon)
             self.log.close()
             if self.downlink is not None:
                 self.downlink.close()
@@ -651,7 +667,7 @@ class Service:
             full_frames=self.budget.stats.full, no_refine_frames=self.budget.stats.no_refine,
             tracker_only_frames=self.budget.stats.tracker_only, thinned_frames=self.budget.stats.thinned,
             previews_sent=self.previews_sent, selections_on_past_frames=self.selections_on_past_frames,
-            warm_up_ms=self.warm_up_ms)
+            warm_up_ms=self.warm_up_ms, warm_up_abandoned=self.warm_up_abandoned)
 
 
 async def run_service(config: ServiceConfig, *, stop: asyncio.Event,

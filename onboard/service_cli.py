@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import os
 import signal
+import sys
 
 from onboard.config import load_config
 
@@ -35,7 +37,7 @@ def _run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     logging.basicConfig(level=args.log_level, format="%(levelname)s %(name)s: %(message)s")
 
-    async def main() -> int:
+    async def main():
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -44,6 +46,16 @@ def _run(args: argparse.Namespace) -> int:
         logging.getLogger("onboard.service").info(
             "stopped: %d frames, %d budget misses, %d dropped, latency p50 %s ms p99 %s ms",
             s.frames, s.budget_misses, s.dropped_frames, s.latency_p50_ms, s.latency_p99_ms)
-        return 0
+        return s
 
-    return asyncio.run(main())
+    summary = asyncio.run(main())
+    if summary.warm_up_abandoned:
+        # the engine worker is still compiling; the interpreter would join it at exit
+        logging.getLogger("onboard.service").warning(
+            "stopped during the first compile of the kernels: not waiting for it (the next start "
+            "compiles them again)")
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
+    return 0

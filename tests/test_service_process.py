@@ -154,3 +154,57 @@ def test_the_service_is_built_without_loading_the_numeric_core(tmp_path):
                          env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip() == "", f"loaded before the link is up: {out.stdout.strip()}"
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs Linux /proc")
+def test_a_stop_during_the_first_compile_does_not_wait_for_it(tmp_path):
+    """systemd stops a unit with SIGTERM and kills it at TimeoutStopSec; a first start compiles
+    numba's kernels for 17-36 s here (minutes on a Raspberry Pi).  Stopped while it compiles
+    (an empty NUMBA_CACHE_DIR: a fresh install), the service exits at once and cleanly."""
+    rec = tmp_path / "flight"
+    generate(rec, SimConfig(scenario="hover", rig="320x256", seconds=1.0, seed=1, video_codec="MJPG"))
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()
+    cam = [l for l in (rec / "camera.toml").read_text().splitlines() if l and not l.startswith("#")]
+    (tmp_path / "onboard.toml").write_text(
+        f'[mavlink]\nconnection = "udpin:127.0.0.1:{port}"\nrequest_streams = false\n'
+        f'[camera]\nsource = "{rec / "video.avi"}"\nloop = true\n' + "\n".join(cam) + "\n"
+        f'[log]\ndir = "{tmp_path / "logs"}"\nstate_dir = "{tmp_path / "state"}"\n')
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    proc = subprocess.Popen([sys.executable, "-m", "onboard.cli", "run", "--config",
+                             str(tmp_path / "onboard.toml"), "--log-level", "INFO"],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    mav = common.MAVLink(None)
+    try:
+        gcs.settimeout(0.2)
+        ping = common.MAVLink(None, srcSystem=255, srcComponent=190)
+        hb = ping.heartbeat_encode(common.MAV_TYPE_GCS, common.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(ping)
+        booting = False
+        deadline = time.monotonic() + 60.0
+        while not booting and time.monotonic() < deadline and proc.poll() is None:
+            gcs.sendto(hb, ("127.0.0.1", port))  # udpin answers the address it last heard from
+            try:
+                for msg in mav.parse_buffer(gcs.recv(4096)) or []:
+                    if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 100:
+                        booting = msg.system_status == common.MAV_STATE_BOOT
+            except OSError:
+                pass
+        assert booting, "no BOOT heartbeat from the service"
+        proc.send_signal(signal.SIGTERM)
+        t0 = time.monotonic()
+        rc = proc.wait(30)
+        took_s = time.monotonic() - t0
+        out = proc.stdout.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        gcs.close()
+        proc.stdout.close()
+    print(f"\nstopped {took_s:.1f} s after SIGTERM")
+    assert rc == 0, out[-2000:]
+    assert "stopped during the first compile" in out, out[-2000:]
+    assert took_s < 10.0, out[-2000:]
