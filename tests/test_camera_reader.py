@@ -92,6 +92,41 @@ def test_a_v4l2_frame_is_stamped_at_its_exposure_not_when_grab_returns(monkeypat
     assert reader.stats.driver_stamped == 5 and reader.stats.grab_stamped == 0
 
 
+class QueuedDevice(StandInDevice):
+    """Frames exposed every `period_s` and handed over `delay_s` later (a queue several frames
+    deep: a starved capture thread); frame `stale` repeats the previous buffer's timestamp."""
+
+    def __init__(self, n_frames: int, *, period_s: float, delay_s: float, stale: int) -> None:
+        super().__init__(n_frames)
+        self.period_s, self.delay_s, self.stale = period_s, delay_s, stale
+        self._t0_mono = time.monotonic() + 0.2
+        self._t0_unix_us = companion_now_us() + 200_000
+
+    def grab(self) -> bool:
+        k = len(self.exposed_us)
+        if k >= self.n_frames:
+            time.sleep(0.01)
+            return False
+        exposed_mono = self._t0_mono + k * self.period_s
+        time.sleep(max(0.0, exposed_mono + self.delay_s - time.monotonic()))
+        self.exposed_us.append(self._t0_unix_us + round(k * self.period_s * 1e6))
+        if k != self.stale:
+            self._pos_ms = exposed_mono * 1e3
+        return True
+
+
+def test_a_stale_buffer_stamp_costs_that_frame_only(monkeypatch):
+    # 30 ms of queue at a 10 ms period: after the stale frame's (late) grab stamp, the next
+    # frames' true stamps are earlier than it, and are still the ones to take
+    device = QueuedDevice(8, period_s=0.010, delay_s=0.030, stale=3)
+    reader, frames = _read(monkeypatch, device, CameraSection(source="0", width=640, height=480, fps=100.0))
+    assert len(frames) == 8
+    assert reader.stats.driver_stamped == 7 and reader.stats.grab_stamped == 1
+    late_ms = [(f.t_us - e) / 1e3 for f, e in zip(frames, device.exposed_us)]
+    assert all(abs(v) < 5.0 for k, v in enumerate(late_ms) if k != 3), late_ms
+    assert late_ms[3] >= 25.0, late_ms
+
+
 def test_a_stream_position_is_not_taken_for_a_capture_time(monkeypatch):
     # FFmpeg's POS_MSEC of an RTSP stream is its position in the stream: the grab stamp is kept
     device = StandInDevice(4, backend="FFMPEG")

@@ -191,7 +191,7 @@ class CameraReader:
         is_file = _is_file(src)
         is_device = src.strip().isdigit()
         period_s = 1.0 / self.config.fps
-        last_t_us = 0
+        last_pos_ms = 0.0
         try:
             while not self._stop.is_set():
                 cap = open_capture(src)
@@ -219,18 +219,23 @@ class CameraReader:
                     t_us = companion_now_us()  # capture time on the companion clock, at grab
                     driver_us = None
                     if driver_stamps:
-                        driver_us = driver_capture_us(cap.get(cv2.CAP_PROP_POS_MSEC),
-                                                      time.monotonic_ns() // 1000, t_us)
-                    # a stamp that does not move forward is a repeated or stale buffer's
-                    if driver_us is not None and driver_us > last_t_us:
+                        # a driver stamp that does not move forward is a repeated or stale
+                        # buffer's: compared with the driver's own last stamp, exactly (against
+                        # the frame before's grab stamp, late when the thread was starved, the
+                        # frames after would fall back one after the other)
+                        pos_ms = cap.get(cv2.CAP_PROP_POS_MSEC)
+                        if pos_ms > last_pos_ms:
+                            driver_us = driver_capture_us(pos_ms, time.monotonic_ns() // 1000, t_us)
+                            if driver_us is not None:
+                                last_pos_ms = pos_ms
+                    if driver_us is not None:
                         t_us = driver_us
                         self.stats.driver_stamped += 1
                     else:
                         self.stats.grab_stamped += 1
-                    if last_t_us == 0:
+                    if self.stats.frames == 0:
                         log.info("camera %s: frames stamped %s", src, "by the driver" if driver_us
                                  is not None else "when grab() returns")
-                    last_t_us = t_us
                     ok, image = cap.retrieve()
                     if not ok or image is None:
                         self.stats.read_failures += 1
