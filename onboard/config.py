@@ -111,6 +111,9 @@ class CameraSection:
     reconnect_s: float = 1.0
     pace: bool = True  # files: deliver at `fps` like a live camera (else as fast as they decode)
     loop: bool = False  # files: start again at the end
+    # devices: the pixel format to ask for, e.g. "MJPG" (a USB camera's 720p at 30 fps is often
+    # MJPG only: uncompressed it does not fit USB 2); "" takes the driver's choice
+    fourcc: str = ""
 
     def model(self) -> CameraModel:
         if self.fx > 0:
@@ -258,6 +261,9 @@ def _check_semantics(cfg: ServiceConfig, name: str) -> None:
         raise UserError(f"{name}: [camera]: {exc}") from None
     if not c.reconnect_s > 0:
         raise UserError(f"{name}: [camera] reconnect_s: expected a positive number, got {c.reconnect_s}")
+    if c.fourcc and (len(c.fourcc) != 4 or not c.fourcc.isascii() or not c.fourcc.isprintable()):
+        raise UserError(f'{name}: [camera] fourcc: expected four characters such as "MJPG" or "YUYV" '
+                        f"(or \"\" for the driver's choice), got {_show(c.fourcc)}")
     b = cfg.budget
     if b.period_ms < 0:
         raise UserError(f"{name}: [budget] period_ms: expected >= 0, got {b.period_ms}")

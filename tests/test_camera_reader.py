@@ -157,3 +157,14 @@ def test_a_device_is_asked_for_the_configured_mode_and_a_refusal_is_said(monkeyp
 ])
 def test_driver_stamps_are_believed_only_between_now_and_a_second_ago(pos_ms, expected):
     assert driver_capture_us(pos_ms, 100_000_000, 1_700_000_000_000_000) == expected
+
+
+def test_the_configured_pixel_format_is_asked_for_first(monkeypatch):
+    device = StandInDevice(1, grants=(1280, 720, 30.0))
+    order = []
+    device.set = lambda prop, value: (order.append(prop), device.requested.__setitem__(prop, value))
+    reader, _ = _read(monkeypatch, device, CameraSection(source="0", width=1280, height=720, fps=30.0,
+                                                         fourcc="MJPG"))
+    assert order[0] == cv2.CAP_PROP_FOURCC
+    assert device.requested[cv2.CAP_PROP_FOURCC] == cv2.VideoWriter_fourcc(*"MJPG")
+    assert reader.stats.granted == "1280x720@30"

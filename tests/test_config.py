@@ -52,6 +52,12 @@ def test_connection_and_signing_key_checks():
     assert cfg.mavlink.endpoint() == ("127.0.0.1", 14550)
 
 
+def test_camera_fourcc_is_four_characters_or_empty():
+    assert 'fourcc: expected four characters such as "MJPG"' in _err({"camera": {"fourcc": "MJPEG"}})
+    assert config_from_dict({"camera": {"fourcc": "MJPG"}}).camera.fourcc == "MJPG"
+    assert config_from_dict({}).camera.fourcc == ""
+
+
 def test_key_file_relative_to_config(tmp_path):
     (tmp_path / "sign.key").write_text("cd" * 32 + "\n")
     (tmp_path / "onboard.toml").write_text('[mavlink]\nsigning_key_file = "sign.key"\n')

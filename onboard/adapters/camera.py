@@ -152,8 +152,11 @@ def request_mode(cap: cv2.VideoCapture, config: CameraSection) -> tuple[int, int
     """Ask a device for the configured size and frame rate; -> (width, height, fps) it granted.
 
     Without the request a camera opens in its default mode (often 640×480) whatever the
-    configuration says, and every frame would be refused for its size.
+    configuration says, and every frame would be refused for its size.  The pixel format
+    (`fourcc`, when set) goes first: the sizes and rates a camera offers depend on it.
     """
+    if config.fourcc:
+        cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*config.fourcc))
     cap.set(cv2.CAP_PROP_FRAME_WIDTH, config.width)
     cap.set(cv2.CAP_PROP_FRAME_HEIGHT, config.height)
     cap.set(cv2.CAP_PROP_FPS, config.fps)
