@@ -136,8 +136,13 @@ def driver_capture_us(pos_msec: float, monotonic_now_us: int, unix_now_us: int, 
     return None
 
 
+def _is_device(source: str) -> bool:
+    """A device index ("0"): a camera to ask for a mode, not a file, stream or pipeline."""
+    return source.strip().isdigit()
+
+
 def open_capture(source: str) -> cv2.VideoCapture:
-    if source.strip().isdigit():
+    if _is_device(source):
         return cv2.VideoCapture(int(source))
     if "!" in source:
         return cv2.VideoCapture(source, cv2.CAP_GSTREAMER)
@@ -145,7 +150,7 @@ def open_capture(source: str) -> cv2.VideoCapture:
 
 
 def _is_file(source: str) -> bool:
-    return not source.strip().isdigit() and "!" not in source and "://" not in source
+    return not _is_device(source) and "!" not in source and "://" not in source
 
 
 def request_mode(cap: cv2.VideoCapture, config: CameraSection) -> tuple[int, int, float]:
@@ -192,7 +197,7 @@ class CameraReader:
     def _run(self) -> None:
         src = self.config.source
         is_file = _is_file(src)
-        is_device = src.strip().isdigit()
+        is_device = _is_device(src)
         period_s = 1.0 / self.config.fps
         last_pos_ms = 0.0
         try:
