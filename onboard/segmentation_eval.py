@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import csv
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -38,8 +38,14 @@ class TelemetrySequence:
     indices: tuple[int, ...]
     prev_from_cur: tuple[np.ndarray | None, ...]
     height_m: tuple[float | None, ...]
-    bound_px: tuple[float | None, ...]   # GPS error bound 2.5 m / r_c at each frame
     gsd_m: tuple[float | None, ...]      # r_c (eq. 4.4) at each frame: the blob stage's speck floor
+    gps_error_m: float
+    # the GPS error bound gps_error_m / r_c at each frame, derived from gsd_m once
+    bound_px: tuple[float | None, ...] = field(init=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "bound_px", tuple(
+            None if g is None else self.gps_error_m / g for g in self.gsd_m))
 
 
 def telemetry_sequence(recording: Path, *, gps_error_m: float = 2.5,
@@ -53,7 +59,7 @@ def telemetry_sequence(recording: Path, *, gps_error_m: float = 2.5,
 
     rec = load_recording(recording)
     engine = Engine(rec.camera, EngineConfig(segment=False, refine=False))
-    frames, idx, egos, heights, bounds, gsds = [], [], [], [], [], []
+    frames, idx, egos, heights, gsds = [], [], [], [], []
     for ev in merged_events(rec.telemetry.events, iter_frames(rec), lookahead_us=DEFAULT_LOOKAHEAD_US):
         if isinstance(ev, CorruptFrame):
             engine.report_corrupt_frame(ev.index, ev.t_us, ev.reason)
@@ -68,11 +74,10 @@ def telemetry_sequence(recording: Path, *, gps_error_m: float = 2.5,
         h = None if r.pose is None else r.pose.height_m
         heights.append(h)
         gsds.append(None if h is None else ground_sampling_distance_m(rec.camera, h))
-        bounds.append(None if h is None else gps_error_m / gsds[-1])
         if max_frames is not None and len(frames) >= max_frames:
             break
-    return TelemetrySequence(tuple(frames), tuple(idx), tuple(egos), tuple(heights), tuple(bounds),
-                             tuple(gsds))
+    return TelemetrySequence(tuple(frames), tuple(idx), tuple(egos), tuple(heights), tuple(gsds),
+                             gps_error_m)
 
 
 def load_labels(recording: Path) -> np.ndarray:
