@@ -342,10 +342,11 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
     ``segmentation_eval.telemetry_sequence``); then, per frame, `refine_translation` (gradient DFT
     within the GPS bound, its tiles clear of the previous frame's objects) and
     `BackgroundModel.update` (warp + classify + learn, hold on a suspect refinement) are timed
-    exactly as the engine calls them, then `segment_mask` (speck removal and
-    object boxes, timed apart: it is the blob stage, not the model), and `ClassicalWorkflow("orb")`
-    is timed on the same frames in a pass of its own.  Both masks get the same `segment_mask`
-    cleaning before they are scored.  F1 figures are pixel F1 against gt/masks.npz after `warmup`
+    exactly as the engine calls them, then `ghosts.foreground_objects` (speck removal, ghosts
+    dropped and absorbed, object boxes; timed apart: it is the blob stage, not the model), and
+    `ClassicalWorkflow("orb")` is timed on the same frames in a pass of its own.  Both masks get
+    the same speck removal (`segment_mask`) before they are scored; the ghost test needs our
+    model, which MOG2 does not expose.  F1 figures are pixel F1 against gt/masks.npz after `warmup`
     frames, averaged over frames (`f1`) and over all pixels of those frames (`f1_pooled`: a frame
     with nobody in it and a speck of false alarm scores 0 in the first, next to nothing in the
     second).
@@ -421,7 +422,7 @@ def _speck_floors(seq) -> list[int]:
 def _method2_pass(seq, labels: np.ndarray, warmup: int) -> dict:
     """One timed pass of refinement + background model (+ blobs) over the frames, scored."""
     from onboard.core.background import BackgroundModel
-    from onboard.core.blobs import segment_mask
+    from onboard.core.ghosts import foreground_objects
     from onboard.core.registration import boxes_in_current, refine_translation
 
     h_px, w_px = seq.frames[0].shape[:2]
@@ -441,7 +442,8 @@ def _method2_pass(seq, labels: np.ndarray, warmup: int) -> dict:
             model.reset()
         raw = model.update(frame, ego, hold=hold)
         t2 = time.perf_counter()
-        mask, objects = segment_mask(raw, min_area_px=floors[k])
+        mask, objects = foreground_objects(model, frame, raw, min_area_px=floors[k],
+                                           learned=not hold)
         t3 = time.perf_counter()
         if k > 0:
             out["ref"].append((t1 - t0) * 1e3)

@@ -36,6 +36,7 @@ def test_core_sections_are_checked_against_the_core_dataclasses():
     assert _err({"sync": {"timebase": {"bucket_us": 1.5}}}) == (
         "onboard.toml: [sync.timebase] bucket_us: expected an integer, got 1.5")
     assert "learning_rate must be in (0, 1]" in _err({"background": {"learning_rate": 3.0}})
+    assert "ghost_ratio must be >= 0 (0: off)" in _err({"background": {"ghost_ratio": -2.0}})
     cfg = config_from_dict({"engine": {"ego_mode": "similarity"}, "background": {"n_components": 2},
                             "sync": {"stale_attitude_us": 50_000}})
     ec = cfg.engine_config()

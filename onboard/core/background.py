@@ -520,6 +520,7 @@ class BackgroundModel:
         self._held: np.ndarray | None = None  # composed prev_from_cur while frames are held
         self._offset = np.zeros(2)  # stored grid -> current grid sub-pixel offset (see _snap)
         self.frames_seen = 0
+        self._learned = False  # the last update taught the model (it is on that frame's grid)
         kernel = config.open_px
         self._open_kernel = (
             cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kernel, kernel)) if kernel > 1 else None
@@ -549,9 +550,39 @@ class BackgroundModel:
         """BGR uint8 image of each pixel's dominant mean (for display and tests)."""
         return np.clip(self._model[..., :3], 0, 255).astype(np.uint8)
 
+    def dominant_bgr(self, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
+        """(y1-y0, x1-x0, 3) float32 dominant means of a window of the current frame (a copy)."""
+        return self._model[y0:y1, x0:x1, :3].astype(np.float32)
+
+    def absorb(self, y0: int, x0: int, region: np.ndarray, image_bgr: np.ndarray) -> None:
+        """Re-initialise the pixels `region` (bool, a window at row y0, column x0 of the current
+        frame) from `image_bgr` (the same window of the frame just learned): one component, the
+        pixel's colour, the initial variance, all the weight — `_initialise`, on those pixels only.
+
+        For a ghost (see `ghosts.drop_ghosts`): the model there has learned something that has
+        left, and the ground it uncovered is what the frame shows.  Only after an update that
+        learned: a held frame's model is still on an earlier frame's grid.
+        """
+        if not self._learned:
+            raise RuntimeError("absorb() needs the model on the current frame's grid "
+                               "(after an update that learned)")
+        region = np.asarray(region, dtype=bool)
+        h, w = region.shape
+        if not (0 <= y0 and 0 <= x0 and y0 + h <= self.height_px and x0 + w <= self.width_px):
+            raise ValueError(f"window {w}x{h} at ({x0}, {y0}) is outside the model")
+        k = self.config.n_components
+        window = self._model[y0 : y0 + h, x0 : x0 + w]
+        pixels = window[region]  # (n, 4K+4) copy
+        pixels[:, :3] = np.asarray(image_bgr)[..., :3][region]
+        pixels[:, 3] = np.float32(self.config.initial_variance)
+        pixels[:, 4 * k :] = 0.0
+        pixels[:, 4 * k] = 1.0
+        window[region] = pixels
+
     def reset(self) -> None:
         """Forget everything; the next update initialises from its frame."""
         self.frames_seen = 0
+        self._learned = False
         self._held = None
         self._offset = np.zeros(2)
 
@@ -568,6 +599,7 @@ class BackgroundModel:
         if prev_from_cur is None or self.frames_seen == 0:
             self._initialise(img)
             self.frames_seen = 1
+            self._learned = True
             return np.zeros((self.height_px, self.width_px), np.uint8)
         h = np.asarray(prev_from_cur, dtype=np.float64).reshape(3, 3)
         if self._held is not None:
@@ -588,6 +620,7 @@ class BackgroundModel:
             float(cfg.min_variance), float(cfg.max_variance), float(cfg.initial_variance),
             float(cfg.initial_weight),
         )
+        self._learned = not hold
         if hold:
             self._held = h  # the stored model stays; the spare buffer is scratch
         else:

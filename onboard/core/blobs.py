@@ -26,6 +26,7 @@ is 9 px and hardly tells from noise (0.27: a limit of the camera's resolution, n
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -46,6 +47,18 @@ def speck_area_px(ground_sampling_distance_m: float | None, min_object_m2: float
     return int(min(hi, max(lo, round(min_object_m2 / (gsd * gsd)))))
 
 
+@dataclass(frozen=True, slots=True, eq=False)
+class Labelled:
+    """The objects of one mask: the cleaned mask, their boxes (largest first), the label image of
+    the closed mask and each box's label in it (what `ghosts.drop_ghosts` needs to see a blob's
+    own pixels when boxes overlap)."""
+
+    mask: np.ndarray
+    boxes: tuple[Box, ...]
+    labels: np.ndarray
+    ids: tuple[int, ...]
+
+
 def segment_mask(
     mask: np.ndarray,
     *,
@@ -60,6 +73,20 @@ def segment_mask(
     closed mask) of at least `min_area_px` pixels and `min_side_px` on each side; the boxes are
     those components, largest first, at most `max_objects` of them.
     """
+    out = label_objects(mask, min_area_px=min_area_px, min_side_px=min_side_px,
+                        close_px=close_px, max_objects=max_objects)
+    return out.mask, out.boxes
+
+
+def label_objects(
+    mask: np.ndarray,
+    *,
+    min_area_px: int = SPECK_AREA_RANGE_PX[1],
+    min_side_px: int = 3,
+    close_px: int = 5,
+    max_objects: int = 64,
+) -> Labelled:
+    """`segment_mask`, with the label image and the boxes' labels kept."""
     raw = np.asarray(mask) > 0
     m = raw.astype(np.uint8)
     if close_px > 1:
@@ -84,4 +111,4 @@ def segment_mask(
         clean[keep[labels] & raw] = 255
     order = kept[np.argsort(-area[kept], kind="stable")][:max_objects]
     boxes = tuple(Box(*(float(v) for v in stats[i, :4])) for i in order)
-    return clean, boxes
+    return Labelled(clean, boxes, labels, tuple(int(i) for i in order))

@@ -9,7 +9,8 @@ results (which is what makes a replay the golden test).  Per frame:
 2. the ego-motion ``prev_from_cur`` from the previous frame's pose (geometry, similarity or attitude
    mode) — telemetry only, or refined by gradient DFT registration within the GPS error bound
    (registration.py, Method 2 of the thesis);
-3. the background model warped by that motion and updated (background.py) → foreground objects;
+3. the background model warped by that motion and updated (background.py) → foreground objects,
+   less the ghosts of things that have left (ghosts.py);
 4. the target tracker's corrected search window and region-covariance search (tracking.py).
 
 What the frame budget allows is given by a :class:`WorkPlan`; anything skipped or stale is named in
@@ -172,11 +173,12 @@ class Engine:
         self._bg_image = image
         self._bg_from_prev = np.eye(3)
         self._bg_behind = 0
-        from .blobs import segment_mask, speck_area_px
+        from .blobs import speck_area_px
+        from .ghosts import foreground_objects
 
-        bg_cfg = model.config
-        mask, objects = segment_mask(raw_mask,
-                                     min_area_px=speck_area_px(self._gsd_m, bg_cfg.min_object_m2))
+        floor_px = speck_area_px(self._gsd_m, model.config.min_object_m2)
+        mask, objects = foreground_objects(model, image, raw_mask, min_area_px=floor_px,
+                                           learned=not hold)
         self._bg_objects = objects
         return ego, mask, objects
 

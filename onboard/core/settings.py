@@ -74,6 +74,9 @@ class BackgroundConfig:
     open_px: int = 3                     # morphological opening of the mask (0: raw mask)
     # components smaller than this on the ground are specks (blobs.speck_area_px: 4..30 px)
     min_object_m2: float = 0.06
+    # a blob is a ghost (something that left, see ghosts.py) when the model's colour under it
+    # differs from the ground around it this many times more than the frame's does; 0: off
+    ghost_ratio: float = 3.0
 
     def __post_init__(self) -> None:
         if not 1 <= self.n_components <= 4:
@@ -90,6 +93,8 @@ class BackgroundConfig:
             raise ValueError(
                 f"interpolation must be 'auto', 'nearest' or 'linear', got {self.interpolation!r}"
             )
+        if not self.ghost_ratio >= 0.0:
+            raise ValueError(f"ghost_ratio must be >= 0 (0: off), got {self.ghost_ratio}")
         if not self.min_object_m2 >= 0.0:
             raise ValueError(f"min_object_m2 must be >= 0, got {self.min_object_m2}")
         if self.gain_grid_px < 1 or self.open_px < 0:
