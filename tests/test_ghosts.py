@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -71,11 +72,14 @@ def test_walkers_learned_in_the_first_frame_leave_no_lasting_ghosts(velocity):
     assert max(fp_frames[-10:]) < 20, fp_frames
 
 
-def test_a_ghost_is_absorbed_so_the_next_frame_does_not_flag_it():
+@pytest.mark.parametrize("grey", [False, True])
+def test_a_ghost_is_absorbed_so_the_next_frame_does_not_flag_it(grey):
     h = w = 96
-    ground = np.clip(WORLD[:h, :w].astype(np.int16), 0, 255).astype(np.uint8)
+    ground = np.ascontiguousarray(WORLD[:h, :w])
     first = ground.copy()
     first[40:56, 40:52] = SHIRT  # a walker stands here in the first frame, then is gone
+    if grey:  # a monochrome camera: the model holds three equal channels
+        ground, first = (cv2.cvtColor(f, cv2.COLOR_BGR2GRAY) for f in (ground, first))
     model = BackgroundModel(h, w)
     model.update(first, None)
     raw = model.update(ground, np.eye(3))
