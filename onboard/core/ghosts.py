@@ -35,9 +35,9 @@ pure ghosts 3.3–31 with ``d_model`` 42–136 (a few at 1.2–2.8 are missed). 
 uncovered part of its own ghost makes one blob of both: the two means mix and the blob is
 mostly kept.  With ratio 1.5 and no contrast floor one walker of a 752×480 hover was absorbed,
 and the model then held its colour where it had stood: a false alarm of 110–150 px for 16 frames
-(F1 0.990 -> 0.974).  Measured over 24 such flights (`ghost_ratio` 3 against 0): transit F1 up on
-10 of 12 and equal on 2 (per frame +0.004 to +0.056, pooled +0.011 to +0.080; the weakest
-0.858 -> 0.876 on that flight, the lowest now 0.869), hover equal to ±0.001 but one (+0.005).
+(F1 0.990 -> 0.974).  Measured over 56 such 8 s flights (seeds 1-8 and 11-16), `ghost_ratio`
+3 against 0: transit F1 per frame up on 24 of 28 (by up to +0.056; pooled +0.080) and equal on
+4, mean 0.936 -> 0.952, the lowest 0.841 -> 0.893; hover equal or up to +0.005.
 """
 
 from __future__ import annotations
