@@ -110,7 +110,7 @@ def warm_up_compute(camera: Any, config: Any) -> None:
 
     from onboard.core.background import BackgroundConfig, BackgroundModel
     from onboard.core.background import warm_up as warm_up_background
-    from onboard.core.blobs import segment_mask
+    from onboard.core.ghosts import foreground_objects
     from onboard.core.registration import refine_translation
     from onboard.core.tracking import TargetTracker, TrackerConfig
     from onboard.core.types import Box
@@ -131,7 +131,7 @@ def warm_up_compute(camera: Any, config: Any) -> None:
     mask = model.update(a, None)
     for img in (b, a):
         mask = model.update(img, eye)
-    segment_mask(mask)
+    foreground_objects(model, a, mask, min_area_px=30, learned=True)  # the blob stage, ghosts too
     tracker = TargetTracker(camera, config.tracker or TrackerConfig())
     tracker.start(a, Box(w / 2 - 10, h / 2 - 10, 20, 16))
     for img in (b, a):

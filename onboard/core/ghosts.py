@@ -37,7 +37,8 @@ mostly kept.  With ratio 1.5 and no contrast floor one walker of a 752×480 hove
 and the model then held its colour where it had stood: a false alarm of 110–150 px for 16 frames
 (F1 0.990 -> 0.974).  Measured over 56 such 8 s flights (seeds 1-8 and 11-16), `ghost_ratio`
 3 against 0: transit F1 per frame up on 24 of 28 (by up to +0.056; pooled +0.080) and equal on
-4, mean 0.936 -> 0.952, the lowest 0.841 -> 0.893; hover equal or up to +0.005.
+4, mean 0.936 -> 0.952, the lowest 0.841 -> 0.893; hover equal or up to +0.005 (seeds 1-8 were
+not looked at when the thresholds were chosen).
 """
 
 from __future__ import annotations
