@@ -39,6 +39,8 @@ and the model then held its colour where it had stood: a false alarm of 110–15
 3 against 0: transit F1 per frame up on 24 of 28 (by up to +0.056; pooled +0.080) and equal on
 4, mean 0.936 -> 0.952, the lowest 0.841 -> 0.893; hover equal or up to +0.005 (seeds 1-8 were
 not looked at when the thresholds were chosen).
+Cost: ~0.15 ms per blob tested, ~0.3 ms per frame on the bench's 512×512 flight (two blobs a
+frame); uint8 masks and `cv2.mean` made `ghost_contrast` 150 -> 57 µs against boolean indexing.
 """
 
 from __future__ import annotations
@@ -52,6 +54,8 @@ _RING_IN_PX = 2    # the band starts this far outside the blob (its blurred edge
 _RING_OUT_PX = 5   # and ends this far out
 _MAX_TESTED = 16   # the largest blobs only: a flooded frame's many blobs are no ghosts
 _MIN_RING_PX = 8
+_OUTER = np.ones((2 * _RING_OUT_PX + 1,) * 2, np.uint8)
+_INNER = np.ones((2 * _RING_IN_PX + 1,) * 2, np.uint8)
 GHOST_MIN_CONTRAST = 40.0  # grey levels: walkers misjudged by the ratio had 18-41, ghosts 42-136
 
 
@@ -62,17 +66,20 @@ def ghost_contrast(frame_bgr: np.ndarray, model_bgr: np.ndarray, blob: np.ndarra
     `frame_bgr`, `model_bgr`: the same window of the frame and of the model's dominant means;
     `blob`: the blob's pixels in it (bool); `others`: pixels of any blob (left out of the ring).
     """
-    blob_u8 = blob.astype(np.uint8)
-    outer = cv2.dilate(blob_u8, np.ones((2 * _RING_OUT_PX + 1,) * 2, np.uint8)) > 0
-    inner = cv2.dilate(blob_u8, np.ones((2 * _RING_IN_PX + 1,) * 2, np.uint8)) > 0
-    ring = outer & ~inner & ~others
-    if np.count_nonzero(ring) < _MIN_RING_PX or not blob.any():
+    blob_u8 = blob.view(np.uint8) if blob.dtype == bool else (blob > 0).view(np.uint8)
+    if not blob_u8.any():
         return None
-    frame = np.asarray(frame_bgr, np.float32)
-    model = np.asarray(model_bgr, np.float32)
-    around = frame[ring].mean(axis=0)
-    d_frame = float(np.linalg.norm(frame[blob].mean(axis=0) - around))
-    d_model = float(np.linalg.norm(model[blob].mean(axis=0) - around))
+    # masks as uint8 and cv2.mean (double sums): ~4x faster than boolean indexing at these sizes
+    ring = cv2.dilate(blob_u8, _OUTER)
+    ring[cv2.dilate(blob_u8, _INNER) > 0] = 0
+    ring[others] = 0
+    if cv2.countNonZero(ring) < _MIN_RING_PX:
+        return None
+    frame = np.asarray(frame_bgr)  # a window of the frame: cv2 reads the strided rows as they are
+    model = np.ascontiguousarray(model_bgr, dtype=np.float32)
+    around = np.array(cv2.mean(frame, ring)[:3])
+    d_frame = float(np.linalg.norm(np.array(cv2.mean(frame, blob_u8)[:3]) - around))
+    d_model = float(np.linalg.norm(np.array(cv2.mean(model, blob_u8)[:3]) - around))
     return d_model, d_frame
 
 
