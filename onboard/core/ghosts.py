@@ -48,7 +48,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .blobs import Labelled
+from .blobs import Labelled, label_objects
 
 _RING_IN_PX = 2    # the band starts this far outside the blob (its blurred edge is neither)
 _RING_OUT_PX = 5   # and ends this far out
@@ -129,8 +129,6 @@ def foreground_objects(model, image_bgr: np.ndarray, raw_mask: np.ndarray, *, mi
     """The blob stage of Method 2, as the engine and the bench run it: (mask, boxes) of the
     model's `raw_mask` for `image_bgr` — specks dropped (`blobs.label_objects`), then, when the
     update `learned` (not a held frame), the ghosts dropped and absorbed (`drop_ghosts`)."""
-    from .blobs import label_objects
-
     objects = label_objects(raw_mask, min_area_px=min_area_px)
     if not learned:
         return objects.mask, objects.boxes
