@@ -442,8 +442,7 @@ def _method2_pass(seq, labels: np.ndarray, warmup: int) -> dict:
             model.reset()
         raw = model.update(frame, ego, hold=hold)
         t2 = time.perf_counter()
-        mask, objects = foreground_objects(model, frame, raw, min_area_px=floors[k],
-                                           learned=not hold)
+        mask, objects = foreground_objects(model, frame, raw, min_area_px=floors[k])
         t3 = time.perf_counter()
         if k > 0:
             out["ref"].append((t1 - t0) * 1e3)

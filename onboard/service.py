@@ -131,7 +131,7 @@ def warm_up_compute(camera: Any, config: Any) -> None:
     mask = model.update(a, None)
     for img in (b, a):
         mask = model.update(img, eye)
-    foreground_objects(model, a, mask, min_area_px=30, learned=True)  # the blob stage, ghosts too
+    foreground_objects(model, a, mask, min_area_px=30)  # the blob stage, ghosts too
     tracker = TargetTracker(camera, config.tracker or TrackerConfig())
     tracker.start(a, Box(w / 2 - 10, h / 2 - 10, 20, 16))
     for img in (b, a):

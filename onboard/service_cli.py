@@ -32,12 +32,12 @@ def _check(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from onboard.service import run_service
+    from onboard.service import ServiceSummary, run_service
 
     cfg = load_config(args.config)
     logging.basicConfig(level=args.log_level, format="%(levelname)s %(name)s: %(message)s")
 
-    async def main():
+    async def main() -> ServiceSummary:
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):

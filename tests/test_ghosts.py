@@ -50,7 +50,7 @@ def _false_and_true_pixels(seq, config):
     counts, per_frame_fp = np.zeros(3), []
     for k, frame in enumerate(seq.frames):
         raw = model.update(frame, seq.prev_from_cur[k])
-        mask, _ = foreground_objects(model, frame, raw, min_area_px=30, learned=True)
+        mask, _ = foreground_objects(model, frame, raw, min_area_px=30)
         if k >= 4:
             c = pixel_counts(mask, seq.labels[k])
             counts += c
@@ -105,7 +105,8 @@ def test_a_held_frame_is_not_absorbed_into():
     # and the blob stage does not try on a held frame
     raw = np.zeros((32, 32), np.uint8)
     raw[8:20, 8:20] = 255
-    mask, boxes = foreground_objects(model, frame, raw, min_area_px=30, learned=False)
+    assert not model.learned
+    mask, boxes = foreground_objects(model, frame, raw, min_area_px=30)
     assert len(boxes) == 1
 
 

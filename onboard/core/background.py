@@ -550,14 +550,21 @@ class BackgroundModel:
         """BGR uint8 image of each pixel's dominant mean (for display and tests)."""
         return np.clip(self._model[..., :3], 0, 255).astype(np.uint8)
 
+    @property
+    def learned(self) -> bool:
+        """Whether the last update taught the model (then it is on that frame's grid); False after
+        a held frame or a reset."""
+        return self._learned
+
     def dominant_bgr(self, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
         """(y1-y0, x1-x0, 3) float32 dominant means of a window of the current frame (a copy)."""
         return self._model[y0:y1, x0:x1, :3].astype(np.float32)
 
     def absorb(self, y0: int, x0: int, region: np.ndarray, image_bgr: np.ndarray) -> None:
         """Re-initialise the pixels `region` (bool, a window at row y0, column x0 of the current
-        frame) from `image_bgr` (the same window of the frame just learned): one component, the
-        pixel's colour, the initial variance, all the weight — `_initialise`, on those pixels only.
+        frame) from `image_bgr` (the same window of the frame just learned): the dominant
+        component takes the pixel's colour, the initial variance and all the weight, the others no
+        weight (their means and variances stay; `_initialise` also sets them to the pixel's).
 
         For a ghost (see `ghosts.drop_ghosts`): the model there has learned something that has
         left, and the ground it uncovered is what the frame shows.  Only after an update that

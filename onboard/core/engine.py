@@ -177,8 +177,7 @@ class Engine:
         from .ghosts import foreground_objects
 
         floor_px = speck_area_px(self._gsd_m, model.config.min_object_m2)
-        mask, objects = foreground_objects(model, image, raw_mask, min_area_px=floor_px,
-                                           learned=not hold)
+        mask, objects = foreground_objects(model, image, raw_mask, min_area_px=floor_px)
         self._bg_objects = objects
         return ego, mask, objects
 

@@ -56,6 +56,7 @@ _MAX_TESTED = 16   # the largest blobs only: a flooded frame's many blobs are no
 _MIN_RING_PX = 8
 _OUTER = np.ones((2 * _RING_OUT_PX + 1,) * 2, np.uint8)
 _INNER = np.ones((2 * _RING_IN_PX + 1,) * 2, np.uint8)
+_EDGE = np.ones((3, 3), np.uint8)
 GHOST_MIN_CONTRAST = 40.0  # grey levels: walkers misjudged by the ratio had 18-41, ghosts 42-136
 
 
@@ -119,18 +120,19 @@ def drop_ghosts(model, image_bgr: np.ndarray, objects: Labelled, *, ghost_ratio:
         ghosts += 1
         mask[y0:y1, x0:x1][blob] = 0
         # a pixel beyond the blob: its blurred edge was learned with the walker too
-        edge = cv2.dilate(blob.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        edge = cv2.dilate(blob.view(np.uint8), _EDGE) > 0
         model.absorb(y0, x0, edge, frame)
     return mask, tuple(kept), ghosts
 
 
-def foreground_objects(model, image_bgr: np.ndarray, raw_mask: np.ndarray, *, min_area_px: int,
-                       learned: bool) -> tuple[np.ndarray, tuple]:
+def foreground_objects(model, image_bgr: np.ndarray, raw_mask: np.ndarray, *,
+                       min_area_px: int) -> tuple[np.ndarray, tuple]:
     """The blob stage of Method 2, as the engine and the bench run it: (mask, boxes) of the
     model's `raw_mask` for `image_bgr` — specks dropped (`blobs.label_objects`), then, when the
-    update `learned` (not a held frame), the ghosts dropped and absorbed (`drop_ghosts`)."""
+    model's update learned (`BackgroundModel.learned`: not a held frame), the ghosts dropped and
+    absorbed (`drop_ghosts`)."""
     objects = label_objects(raw_mask, min_area_px=min_area_px)
-    if not learned:
+    if not model.learned:
         return objects.mask, objects.boxes
     cfg = model.config
     mask, boxes, _ = drop_ghosts(model, image_bgr, objects, ghost_ratio=cfg.ghost_ratio,
