@@ -143,7 +143,9 @@ def test_link_loss_alarm_and_recovery(station):
     s = _wait(st, lambda s: s["link"]["lost"], timeout_s=2.0)
     assert s["link"]["lost"], f"no link alarm 2 s after the last packet: {s['link']}"
     assert time.monotonic() - last_sent <= 2.0 + 0.5  # (the poll itself may take a moment)
-    assert "LINK LOST" in s["alarms"][0]["text"] and s["link"]["age_s"] > 1.5
+    # lost means an age over 1.5 s; the state reports it rounded to the millisecond, so a link
+    # lost at 1.5004 s reads 1.5 (seen once in CI)
+    assert "LINK LOST" in s["alarms"][0]["text"] and s["link"]["age_s"] >= 1.5
     # recovery by itself with the next packet (same sender, next sequence number)
     sock.sendto(encode_result(_result(5, status="stale attitude (180 ms)"), 5), addr)
     s = _wait(st, lambda s: not s["link"]["lost"])
