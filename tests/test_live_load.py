@@ -1,4 +1,5 @@
-"""Load: frames at twice the camera rate (30 fps of 752x480) through the live service on loopback.
+"""Load: frames at twice the camera rate (30 fps of 752x480) through the live service on loopback,
+under a frame budget the full work does not fit.
 
 The budget must shed background work (and say so in each result's status), never the tracker: every
 frame processed after the selection has a track, and the service says who it is (first HEARTBEAT)
@@ -16,7 +17,12 @@ from onboard.sim.live import run_live
 def loaded(tmp_path_factory):
     root = tmp_path_factory.mktemp("load")
     generate(root / "flight", SimConfig(scenario="hover", seconds=4.0, seed=5))
-    run = run_live(root / "flight", root, speed=2.0, select_after_s=0.5)
+    # A budget of 16 ms, not the 33 ms frame period: the full work (17.7 ms median compute on the
+    # 2-core dev VM in a fast hour, ~35 in a slow one) must not fit it on any machine CI runs on,
+    # or nothing is shed and the test checks nothing (at 33 ms it passed on slow hours only);
+    # the tracker-only frames (~8 ms) still do.
+    run = run_live(root / "flight", root, speed=2.0, select_after_s=0.5,
+                   sections={"budget": {"period_ms": 16.0}})
     print(f"\nload 2x: {run.summary}\npeak RSS {run.peak_rss_mb:.0f} MB, {len(run.deliveries)} frames delivered "
           f"in {run.wall_s:.1f} s")
     return run
