@@ -57,7 +57,7 @@ class BackgroundConfig:
     n_components: int = 3                # K, 1..4
     learning_rate: float = 0.03          # α: high, as the thesis recommends for a moving camera
     match_sigma: float = 2.5             # λ: match within λσ (per-channel RMS distance)
-    background_ratio: float = 0.5        # T: weight mass that counts as background
+    background_ratio: float = 0.5        # T: weight mass that counts as background (0.6, 0.7: no gain, README)
     initial_variance: float = 15.0**2    # σ²_init of a new component ("high variance")
     min_variance: float = 4.0**2         # floor: keeps sensor noise and warp error from flagging
     max_variance: float = 40.0**2
