@@ -520,7 +520,6 @@ class BackgroundModel:
         self._held: np.ndarray | None = None  # composed prev_from_cur while frames are held
         self._offset = np.zeros(2)  # stored grid -> current grid sub-pixel offset (see _snap)
         self.frames_seen = 0
-        self._learned = False  # the last update taught the model (it is on that frame's grid)
         kernel = config.open_px
         self._open_kernel = (
             cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kernel, kernel)) if kernel > 1 else None
@@ -554,7 +553,8 @@ class BackgroundModel:
     def learned(self) -> bool:
         """Whether the last update taught the model (then it is on that frame's grid); False after
         a held frame or a reset."""
-        return self._learned
+        # a held update leaves `_held` set; a reset leaves no frame seen
+        return self.frames_seen > 0 and self._held is None
 
     def dominant_bgr(self, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
         """(y1-y0, x1-x0, 3) float32 dominant means of a window of the current frame (a copy)."""
@@ -570,7 +570,7 @@ class BackgroundModel:
         left, and the ground it uncovered is what the frame shows.  Only after an update that
         learned: a held frame's model is still on an earlier frame's grid.
         """
-        if not self._learned:
+        if not self.learned:
             raise RuntimeError("absorb() needs the model on the current frame's grid "
                                "(after an update that learned)")
         region = np.asarray(region, dtype=bool)
@@ -589,7 +589,6 @@ class BackgroundModel:
     def reset(self) -> None:
         """Forget everything; the next update initialises from its frame."""
         self.frames_seen = 0
-        self._learned = False
         self._held = None
         self._offset = np.zeros(2)
 
@@ -606,7 +605,6 @@ class BackgroundModel:
         if prev_from_cur is None or self.frames_seen == 0:
             self._initialise(img)
             self.frames_seen = 1
-            self._learned = True
             return np.zeros((self.height_px, self.width_px), np.uint8)
         h = np.asarray(prev_from_cur, dtype=np.float64).reshape(3, 3)
         if self._held is not None:
@@ -627,7 +625,6 @@ class BackgroundModel:
             float(cfg.min_variance), float(cfg.max_variance), float(cfg.initial_variance),
             float(cfg.initial_weight),
         )
-        self._learned = not hold
         if hold:
             self._held = h  # the stored model stays; the spare buffer is scratch
         else:
