@@ -429,12 +429,65 @@ def test_sub_pixel_peak_is_not_quantised_to_the_upsampled_grid():
     for dx, dy in [(0.37, -0.213), (1.13, 0.46), (-0.081, 0.29)]:
         moved = _fourier_shifted(big, dx, dy)
         pairs = np.stack([big[80:176, 80:176] * win, moved[80:176, 80:176] * win])[:, None]
-        plain, _ = _dft_register_stack(pairs, 20)            # skimage's: on the 0.05 px grid
-        fitted, _ = _dft_register_stack(pairs, 20, 0.25)
+        plain, _, _ = _dft_register_stack(pairs, 20)         # skimage's: on the 0.05 px grid
+        fitted, _, _ = _dft_register_stack(pairs, 20, 0.25)
         truth = np.array([-dy, -dx])                         # (row, col) that registers moved
         np.testing.assert_allclose(plain[0] * 20, np.round(plain[0] * 20), atol=1e-9)
         assert np.max(np.abs(plain[0] - truth)) > 0.015      # 0.37 -> 0.35, 0.213 -> 0.2 ...
         assert np.max(np.abs(fitted[0] - truth)) < 0.005
+
+
+def test_a_tile_with_two_motions_is_told_by_its_two_weightings():
+    # the half-whitened and the whitened sub-pixel estimates of a tile with one motion agree to
+    # a few hundredths of a pixel; with a walker that moves against the ground they blend the
+    # two motions differently, and the tile keeps its whitened estimate
+    from onboard.core.registration import (MAX_WEIGHTING_DISAGREEMENT_PX, _dft_register_stack,
+                                           _window, gradient_magnitude)
+    rng = np.random.default_rng(3)
+    ground = cv2.GaussianBlur(rng.normal(128, 25, (256, 256)).astype(np.float32), (0, 0), 1.0)
+    moved = _fourier_shifted(ground, 0.3, -0.2)
+    win = _window(96, 96)
+    found = {}
+    for walker in (False, True):
+        a, b = ground.copy(), moved.copy()
+        if walker:  # 14 x 30 px, 4 px right and 2 down between the frames
+            a[110:140, 120:134] = 230
+            b[112:142, 124:138] = 230
+        pairs = np.stack([gradient_magnitude(np.clip(x[80:176, 80:176], 0, 255)) * win
+                          for x in (a, b)])[:, None]
+        shifts, _, disagreement = _dft_register_stack(pairs, 10, 0.3, half_whiten=True)
+        whitened, _, none = _dft_register_stack(pairs, 10, 0.3)
+        assert none[0] == 0.0
+        found[walker] = (shifts[0], whitened[0], disagreement[0])
+    shifts, whitened, disagreement = found[False]
+    np.testing.assert_allclose(shifts, [0.2, -0.3], atol=0.03)  # (row, col) = (-dy, -dx)
+    assert disagreement < 0.03 and 0.0 < np.abs(shifts - whitened).max() == disagreement
+    shifts, whitened, disagreement = found[True]
+    assert disagreement > MAX_WEIGHTING_DISAGREEMENT_PX
+    np.testing.assert_array_equal(shifts, whitened)
+
+
+def test_a_walker_in_one_tile_does_not_make_up_a_fit_on_a_snow_transit():
+    # Seneca IMG_0478 752x480 transit (`fly_over`'s defaults), seed 3, frame 45: a walker in a
+    # tile.  Half-whitened, that tile's estimate lets a fit with it pass (0.35 px median error);
+    # the two weightings disagree on it (0.78 px), so it keeps its whitened estimate
+    from onboard.core.geometry import apply_homography
+    from onboard.segmentation_eval import fly_over, load_gt_ego, telemetry_sequence
+    snow = SHARED / "data" / "imagery" / "odm-seneca-IMG_0478.jpg"
+    if not snow.exists():
+        pytest.skip(f"real imagery not found at {snow} (../shared/data absent)")
+    import tempfile
+    with tempfile.TemporaryDirectory() as tmp:
+        rec = fly_over(snow, Path(tmp) / "snow", rig="752x480", seed=3)
+        seq = telemetry_sequence(rec)
+        truth = load_gt_ego(rec)[seq.indices[45]]
+    ref = refine_translation(seq.frames[44], seq.frames[45], seq.prev_from_cur[45],
+                             bound_px=seq.bound_px[45])
+    assert ref.accepted
+    pts = np.array([[x, y] for x in np.linspace(0, 751, 5) for y in np.linspace(0, 479, 5)])
+    err = np.linalg.norm(apply_homography(ref.prev_from_cur, pts) - apply_homography(truth, pts),
+                         axis=1)
+    assert float(np.median(err)) < 0.1
 
 
 def test_a_shift_is_measured_at_the_texture_centroid_and_carried_to_the_tile_centre():
@@ -443,7 +496,7 @@ def test_a_shift_is_measured_at_the_texture_centroid_and_carried_to_the_tile_cen
     rng = np.random.default_rng(5)
     img = np.full((200, 200), 128, np.uint8)
     img[50:146, 50:82] = rng.integers(0, 255, (96, 32), np.uint8)
-    _, _, _, at = _register_crops(img, img, np.eye(3), [(50, 50)], 96, 96, "gradient", 20, 0.25)
+    _, _, _, at, _ = _register_crops(img, img, np.eye(3), [(50, 50)], 96, 96, "gradient", 20, 0.25)
     assert -32 < at[0, 0] < -20 and abs(at[0, 1]) < 2  # the window weighs the middle more
     # shifts measured at the centroids of five tiles under a known homography: the fit at the
     # tile centres is off, carried to them it is exact
@@ -463,24 +516,30 @@ def test_a_shift_is_measured_at_the_texture_centroid_and_carried_to_the_tile_cen
     assert _residual_px(again, h, (512, 512)) < 0.005
 
 
-def test_the_warped_tile_is_read_at_whole_pixels_whatever_the_telemetry_fraction():
+@pytest.mark.parametrize("half_whiten, spread_px", [(False, 0.005), (True, 0.01)])
+def test_the_warped_tile_is_read_at_whole_pixels_whatever_the_telemetry_fraction(half_whiten,
+                                                                                  spread_px):
     from onboard.core.registration import _register_crops
     # the same frames registered against telemetry off by different fractions of a pixel: the
     # previous tile is read at whole pixels each time, so the measured motion is the same
-    # (bilinear reads at a fraction would blur and move the tile by a fraction-dependent amount)
+    # (bilinear reads at a fraction would blur and move the tile by a fraction-dependent amount).
+    # What is left comes from the pair's rotation within the corner tiles, which the
+    # half-whitened weighting feels a little more (0.004 and 0.0065 px; the tiles' own noise on
+    # the shared photos is 0.010-0.030 px)
     prev, cur, true = _pair(texture(800, 800, seed=5), size=(448, 448))
     origins = [(12, 12), (340, 12), (12, 340), (340, 340), (176, 176)]
     centres = np.array(origins, float) + 47.5
     measured = []
     for f in np.linspace(0.0, 0.9, 7):
         tel = true @ translation(2.0 + f, -1.0 + 0.5 * f)
-        shifts, ratios, flat, _ = _register_crops(prev, cur, tel, origins, 96, 96, "gradient", 20, 0.25)
+        shifts, ratios, flat, _, _ = _register_crops(prev, cur, tel, origins, 96, 96, "gradient", 20,
+                                                     0.25, half_whiten=half_whiten)
         assert not flat.any() and ratios.min() > 10
         # where each tile centre's match lies in the previous frame
         p = np.c_[centres + shifts, np.ones(5)] @ tel.T
         measured.append(p[:, :2] / p[:, 2:])
     spread = np.ptp(np.array(measured), axis=0)
-    assert float(spread.max()) < 0.005
+    assert float(spread.max()) < spread_px
 
 
 def test_gradient_magnitude_is_the_same_every_call():
@@ -489,8 +548,8 @@ def test_gradient_magnitude_is_the_same_every_call():
     g = np.random.default_rng(0).integers(0, 255, (96, 96), np.uint8)
     first = gradient_magnitude(g)
     assert all(np.array_equal(gradient_magnitude(g), first) for _ in range(200))
-    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0)
-    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=5)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=5)
     np.testing.assert_allclose(first, np.hypot(gx, gy), rtol=1e-6)
 
 

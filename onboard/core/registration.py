@@ -17,11 +17,12 @@ sample's noise leaves (a few tenths of a pixel at the corners):
 3. Guizar-Sicairos DFT registration (upsampled matrix-multiply DFT around the FFT peak; our own
    batched implementation, held equal to `skimage.registration.phase_cross_correlation` by a test)
    gives each region's residual shift (dx, dy), its sub-pixel step weighted towards the
-   frequencies that move with the scene (`band_cpp`) and read between the 1/`upsample` px samples
-   by a parabola; each previous-frame region is read at whole pixels at its centre, and each
-   tile's shift belongs to its texture's centroid (`_register_crops`); the tile shifts give a small
-   similarity plus keystone (the yaw, altitude-ratio and tilt residual as well as the
-   translation), and when all five tiles agree, the full homography;
+   frequencies that move with the scene (`band_cpp`), for the tiles half-whitened (checked
+   against the whitened step, which a tile holding two motions keeps), and read between the
+   1/`upsample` px samples by a parabola; each previous-frame region is read at whole pixels at
+   its centre, and each tile's shift belongs to its texture's centroid (`_register_crops`); the
+   tile shifts give a small similarity plus keystone (the yaw, altitude-ratio and tilt residual
+   as well as the translation), and when all five tiles agree, the full homography;
 4. the shift is accepted only when |dx| and |dy| are within the GPS error bound (2.5 m / r_c,
    computed by the caller) and the correlation peak stands out of the noise; otherwise the telemetry
    alone is kept (thesis: "the translation correction will solely rely on the GPS").
@@ -48,6 +49,13 @@ from .geometry import apply_homography, translation
 RegisterOn = Literal["gradient", "colour"]
 Fit = Literal["translation", "similarity"]
 
+#: Sobel aperture of `gradient_magnitude`.
+GRADIENT_KSIZE = 5
+#: A tile whose half-whitened and whitened sub-pixel estimates differ by more than this (px, on
+#: either axis) holds more than one motion (a walker on the ground, parallax) and keeps its
+#: whitened estimate; see `_dft_register_stack`.
+MAX_WEIGHTING_DISAGREEMENT_PX = 0.2
+
 
 @dataclass(frozen=True, slots=True, eq=False)
 class Refinement:
@@ -73,7 +81,13 @@ class Refinement:
 
 
 def gradient_magnitude(gray: np.ndarray) -> np.ndarray:
-    """|∇I| by 3×3 Sobel in float32 (the thesis's gradient image).
+    """|∇I| by 5×5 Sobel in float32 (the thesis's gradient image).
+
+    5×5, not 3×3: the wider kernel smooths across the gradient as well, so the magnitude (a
+    non-linear image, whose square doubles the bandwidth) holds less of the content near Nyquist
+    that follows each frame's own pixel grid rather than the scene.  Measured with the tiles'
+    half-whitened sub-pixel step (`_dft_register_stack`) on the 30 synthetic transits of
+    `_register_crops`: see `refine_translation`'s `band_cpp`.
 
     The square root is numpy's, not cv2.magnitude: with IPP (the opencv-python wheels' default)
     cv2.magnitude gives the same inputs results that differ in the last bit from call to call
@@ -81,8 +95,11 @@ def gradient_magnitude(gray: np.ndarray) -> np.ndarray:
     (`_vertex_offsets`) carries that into the transform, so a replay would not reproduce the
     flight's results to the bit.  ~4 µs more per 96² tile.
     """
-    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
+    # float32 in: OpenCV's Sobel from float32 is faster than from uint8 (96², 5×5, both axes:
+    # 10.6 µs against 18.7, the conversion ~2 µs), and exact either way (integer taps and pixels)
+    src = np.asarray(gray, np.float32)
+    gx = cv2.Sobel(src, cv2.CV_32F, 1, 0, ksize=GRADIENT_KSIZE)
+    gy = cv2.Sobel(src, cv2.CV_32F, 0, 1, ksize=GRADIENT_KSIZE)
     np.multiply(gx, gx, out=gx)
     gx += np.square(gy, out=gy)
     return np.sqrt(gx, out=gx)
@@ -222,7 +239,8 @@ def _prepare(a: np.ndarray, on: RegisterOn) -> np.ndarray:
     return a - np.float32(a.mean())
 
 
-def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample, band_cpp=None):
+def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample, band_cpp=None,
+                    half_whiten=False):
     """Register the cw×ch crops of `cur_image` at `origins` against prev(m·T(o)·u), all at once.
 
     The images are the frames as given, colour (BGR) or grey: only the crops of the current one
@@ -231,7 +249,9 @@ def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample, ban
     -> (shifts (n, 2) as (dx, dy) in crop pixels, with cur(u) = W(u + d) for the warped crop W
     (see the module docstring's sign note), peak ratios (n,), flat (n,) bool, and where each
     shift is measured (n, 2): the offset from the crop centre of the current crop's windowed
-    energy).  One batched DFT registration serves every crop: the Python overhead is paid once.
+    energy, and (n,) how far the half-whitened and whitened estimates differ, zeros unless
+    `half_whiten`; see `_dft_register_stack`).  One batched DFT registration serves every crop:
+    the Python overhead is paid once.
 
     Whole-pixel sampling: each previous crop is read at whole source pixels at its centre
     (`m` shifted by the fraction δ the centre would land on), and δ is put back through `m`
@@ -270,7 +290,7 @@ def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample, ban
         flat[i] = _std(a) < 1e-3 or _std(b) < 1e-3
         np.multiply(a, win, out=pairs[0, i])
         np.multiply(b, win, out=pairs[1, i])
-    shifts, ratios = _dft_register_stack(pairs, upsample, band_cpp)
+    shifts, ratios, disagreement = _dft_register_stack(pairs, upsample, band_cpp, half_whiten)
     at = np.zeros((n, 2))
     for i in range(n):
         # cv2.moments sums in double, row by row: the same centroid whatever the buffer's
@@ -292,7 +312,7 @@ def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample, ban
     out[flat] = 0.0
     ratios[flat] = 0.0
     at[flat] = 0.0
-    return out, ratios, flat, at
+    return out, ratios, flat, at, disagreement
 
 
 def _std(a: np.ndarray) -> float:
@@ -438,7 +458,7 @@ def refine_translation(
     max_tile_residual_px: float = 0.75,
     level: int = 0,
     passes: int = 1,
-    band_cpp: float | None = 0.25,
+    band_cpp: float | None = 0.3,
     avoid: Sequence[tuple[float, float, float, float]] = (),
 ) -> Refinement:
     """Refine the translation of `prev_from_cur` by DFT registration (Guizar-Sicairos, thesis [85]).
@@ -486,9 +506,16 @@ def refine_translation(
     pixel (see `_dft_register_stack`); None is the plain Guizar-Sicairos estimate.  Measured on the
     synthetic fly-overs, median ego error before this weight and the five-tile homography -> with
     both: Seneca 0474 0.046 -> 0.023 px, Seneca 0478 0.068 -> 0.036, NEON 0.080 -> 0.039,
-    Aukerman 0.048 -> 0.035, Caliterra 0.043 -> 0.040.  0.2 is as good on Seneca, 0.3 slightly
+    Aukerman 0.048 -> 0.035, Caliterra 0.043 -> 0.040.  0.2 was as good on Seneca, 0.3 slightly
     worse; a smaller band broadens the correlation peak, so that a walker's peak pulls the
-    ground's further (see `_odd_tile`).
+    ground's further (see `_odd_tile`).  Since then the gradient is a 5×5 Sobel and the tiles'
+    sub-pixel step half-whitened, with the whitened one as a check (`_dft_register_stack`);
+    with both, 0.3 does better than 0.25 on NEON, Aukerman and Caliterra and as well on
+    Seneca.  Over the 30 transits of `_register_crops` (4 s, five grounds, 512² and 752×480,
+    seeds 2-4), against the 3×3 whitened step at 0.25: median ego error −15 % on average (−30 %
+    to +1.4 %, lower on 29), mean MSSIM up on 19, within 5e-6 on 6 and 1-6e-5 lower on 5, for
+    ~0.1 ms more per call (median 1.84-1.96 -> 1.95-2.01 ms on a 512² Seneca transit, run
+    alternately; the Sobel now reads float32, which pays for most of the second product).
 
     `avoid`: boxes (x, y, w, h, current-frame pixels) where something moved — the previous
     frame's objects, brought over by the telemetry; a tile that overlaps one is slid clear of it
@@ -573,8 +600,8 @@ def refine_translation(
     # Crop pixel u is current pixel u + o, i.e. prev(H·T(o)·u).
     if _valid_fraction(h_lvl @ translation(ox, oy), prev_lvl.shape[:2], cw, ch) < 0.5:
         return Refinement(h_tel, (0.0, 0.0), False, "no-overlap")
-    shifts, ratios, flats, _ = _register_crops(prev_lvl, cur_lvl, h_lvl, [(ox, oy)], cw, ch, on,
-                                               upsample, band_cpp)
+    shifts, ratios, flats, _, _ = _register_crops(prev_lvl, cur_lvl, h_lvl, [(ox, oy)], cw, ch,
+                                                  on, upsample, band_cpp)
     dx, dy, peak_ratio = shifts[0, 0] * f, shifts[0, 1] * f, float(ratios[0])
     if flats[0]:
         return Refinement(h_tel, (0.0, 0.0), False, "flat")
@@ -622,8 +649,8 @@ def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, t
         origins = [_clear_of(o, t, width, height, avoid, margin) for o in origins]
     prev_h, prev_w = prev_image.shape[:2]
     origins = [_inside_previous(base, o, t, width, height, prev_w, prev_h) for o in origins]
-    shifts, ratios, flats, at = _register_crops(prev_image, cur_image, base, origins, t, t, on,
-                                                upsample, band_cpp)
+    shifts, ratios, flats, at, _ = _register_crops(prev_image, cur_image, base, origins, t, t, on,
+                                                   upsample, band_cpp, half_whiten=True)
     good = ~flats & (ratios >= min_peak_ratio) & (np.abs(shifts).max(axis=1) <= t / 4)
     points = np.array([(ox + (t - 1) / 2.0, oy + (t - 1) / 2.0) for ox, oy in origins])
     centre = np.array([(width - 1) / 2.0, (height - 1) / 2.0])
@@ -926,12 +953,12 @@ def dft_register(reference: np.ndarray, moving: np.ndarray, *, upsample: int = 2
     Returns ((row, col) shift that registers `moving` onto `reference`, peak ratio).
     """
     pairs = np.stack([np.asarray(reference, np.float32), np.asarray(moving, np.float32)])
-    shifts, ratios = _dft_register_stack(pairs[:, None], upsample)
+    shifts, ratios, _ = _dft_register_stack(pairs[:, None], upsample)
     return shifts[0], float(ratios[0])
 
 
-def _dft_register_stack(pairs: np.ndarray, upsample: int, band_cpp: float | None = None
-                        ) -> tuple[np.ndarray, np.ndarray]:
+def _dft_register_stack(pairs: np.ndarray, upsample: int, band_cpp: float | None = None,
+                        half_whiten: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`dft_register` over n equal-sized pairs, (2, n, H, W): references then moving images.
 
     The images are real, so the cross-power spectrum is Hermitian: real FFTs (half the spectrum)
@@ -952,7 +979,28 @@ def _dft_register_stack(pairs: np.ndarray, upsample: int, band_cpp: float | None
     +0.011 / +0.014 / 0 / −0.013 px (at 0.2: within 0.005 px), for a spread of 0.013-0.018 px per
     tile instead of 0.011-0.028.  The Gaussian is separable, so it is folded into the two cached
     DFT kernels: no cost.  None: skimage's estimate (`dft_register`).
-    -> ((n, 2) (row, col) shifts, (n,) peak ratios).
+
+    `half_whiten` (with `band_cpp`): the sub-pixel step divides the cross-power spectrum by the
+    square root of its magnitude instead of the magnitude, so a frequency weighs by √(|A||B|):
+    the frequencies the tile's texture fills count more than those that hold mostly noise, and
+    no single strong one takes over.  Measured per tile at the true motion (the five tiles of 4 s
+    fly-overs, RMS per axis, band 0.25), 3×3 Sobel whitened -> 5×5 half-whitened: Seneca 0474
+    0.0139 -> 0.0103 px, NEON 0.0214 -> 0.0124, Aukerman 0.0182 -> 0.0165, Caliterra 0.0324 ->
+    0.0300 (5×5 whitened alone: 0.0148, 0.0189, 0.0155, 0.0289).  But it weighs a walker's
+    contrast more, so a tile holding a walker and the ground blends the two motions otherwise
+    than the whitened step does, and that blend can sit close enough to the ground's for the tile
+    fit to take it: on one frame of a Seneca IMG_0478 752×480 transit (seed 3, frame 45), 0.35 px
+    median ego error (`tests/test_registration.py`).  So the whitened estimate is computed too
+    (one more small matrix product), and a tile whose two estimates differ by more than
+    `MAX_WEIGHTING_DISAGREEMENT_PX` keeps the whitened one: a tile with one motion gives both
+    alike (median 0.015-0.027 px apart, 90 % within 0.03-0.05 px on the 30 transits of
+    `_register_crops`), the walker's tile of that frame does not (0.78 px).  Leaving such tiles
+    out of the fit instead did as well on the synthetic flights but cost the real frames: with
+    0.1 px, cuav-2018-08-05 MSSIM 0.5533 -> 0.5470 and cuav-2018-08-24 0.2458 -> 0.2398
+    (parallax and JPEG make real tiles disagree more); keeping the whitened estimate at 0.2 px
+    gives 0.5510 and 0.2472.
+    -> ((n, 2) (row, col) shifts, (n,) peak ratios, (n,) the larger per-axis difference between
+    the half-whitened and the whitened sub-pixel estimates, px (zeros without `half_whiten`)).
     """
     _, n, rows, cols = pairs.shape
     spectra = sp_fft.rfft2(pairs, axes=(-2, -1), workers=1)
@@ -962,6 +1010,8 @@ def _dft_register_stack(pairs: np.ndarray, upsample: int, band_cpp: float | None
     # phase normalisation by a real reciprocal: a complex division costs several times more
     mag = np.abs(prod)
     np.maximum(mag, np.float32(1e-12), out=mag)
+    half_whiten = half_whiten and band_cpp is not None and upsample > 1
+    root = np.sqrt(mag) if half_whiten else None
     np.reciprocal(mag, out=mag)
     prod *= mag
     corr = sp_fft.irfft2(prod, s=(rows, cols), axes=(-2, -1), workers=1).reshape(n, -1)
@@ -977,8 +1027,9 @@ def _dft_register_stack(pairs: np.ndarray, upsample: int, band_cpp: float | None
         r, c = divmod(p, cols)
         peaks.append((r - rows if r > half_r else r, c - cols if c > half_c else c))
     shifts = np.array(peaks, np.float64)
+    disagreement = np.zeros(n)
     if upsample <= 1:
-        return shifts, ratios
+        return shifts, ratios, disagreement
     region = math.ceil(upsample * 1.5)
     dftshift = float(region // 2)  # np.fix(region / 2), region > 0
     shifts = np.round(shifts * upsample) / upsample
@@ -988,13 +1039,27 @@ def _dft_register_stack(pairs: np.ndarray, upsample: int, band_cpp: float | None
     # i.e. conj(K_r) · P · conj(K_c)ᵀ: conjugating (and weighting) the small kernels instead of P.
     rows_k = _conj_dft_kernels(rows, region, upsample, offsets[:, 0], rows, band_cpp)  # (n, U, N)
     cols_k = _conj_dft_kernels(cols, region, upsample, offsets[:, 1], half, band_cpp)  # (n, U, M/2+1)
-    up = np.abs((rows_k @ prod @ cols_k.transpose(0, 2, 1)).real)
-    best = np.argmax(up.reshape(n, -1), axis=1)
-    best_rc = np.array([divmod(b, region) for b in best.tolist()], np.float64)
-    if band_cpp is not None:
-        best_rc += _vertex_offsets(up, best_rc.astype(np.intp))
-    shifts += (best_rc - dftshift) / upsample
-    return shifts, ratios
+    cols_t = cols_k.transpose(0, 2, 1)
+
+    def sub_pixel(spectrum: np.ndarray) -> np.ndarray:
+        up = np.abs((rows_k @ spectrum @ cols_t).real)
+        best = np.argmax(up.reshape(n, -1), axis=1)
+        best_rc = np.array([divmod(b, region) for b in best.tolist()], np.float64)
+        if band_cpp is not None:
+            best_rc += _vertex_offsets(up, best_rc.astype(np.intp))
+        return (best_rc - dftshift) / upsample
+
+    whitened = sub_pixel(prod)
+    if half_whiten:
+        prod *= root
+        step = sub_pixel(prod)
+        disagreement = np.abs(step - whitened).max(axis=1)
+        mixed = disagreement > MAX_WEIGHTING_DISAGREEMENT_PX
+        step[mixed] = whitened[mixed]
+    else:
+        step = whitened
+    shifts += step
+    return shifts, ratios, disagreement
 
 
 def _vertex_offsets(up: np.ndarray, best_rc: np.ndarray) -> np.ndarray:
