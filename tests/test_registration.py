@@ -468,7 +468,7 @@ def test_a_tile_with_two_motions_is_told_by_its_two_weightings():
 
 
 def test_a_walker_in_one_tile_does_not_make_up_a_fit_on_a_snow_transit():
-    # Seneca IMG_0478 752x480 transit (`fly_over`'s defaults), seed 3, frame 45: a walker in a
+    # Seneca IMG_0478 752x480 transit flown at 5 cm/px, seed 3, frame 45: a walker in a
     # tile.  Half-whitened, that tile's estimate lets a fit with it pass (0.35 px median error);
     # the two weightings disagree on it (0.78 px), so it keeps its whitened estimate
     from onboard.core.geometry import apply_homography
@@ -478,7 +478,7 @@ def test_a_walker_in_one_tile_does_not_make_up_a_fit_on_a_snow_transit():
         pytest.skip(f"real imagery not found at {snow} (../shared/data absent)")
     import tempfile
     with tempfile.TemporaryDirectory() as tmp:
-        rec = fly_over(snow, Path(tmp) / "snow", rig="752x480", seed=3)
+        rec = fly_over(snow, Path(tmp) / "snow", m_per_px=0.05, rig="752x480", seed=3)
         seq = telemetry_sequence(rec)
         truth = load_gt_ego(rec)[seq.indices[45]]
     ref = refine_translation(seq.frames[44], seq.frames[45], seq.prev_from_cur[45],
