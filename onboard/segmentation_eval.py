@@ -251,8 +251,7 @@ def registration_figures(recording: Path, results_path: Path | None = None, *,
 #: Ground sampling distance of the shared photos (metres of ground per photo pixel).  Seneca
 #: (both photos, one flight): 3600 px across at 68–73 m AGL ≈ 2.5 cm/px; Caliterra: 4000 px,
 #: similar height ≈ 2.5 cm/px; NEON: 10 cm/px (published); Aukerman: the mosaic is downscaled to
-#: ~1000 px, taken as 5 cm/px (the project's bundled crop of it uses 5 cm/px).  IMG_0478 was
-#: missing until 2026-12-17, so earlier figures flew it at the 5 cm/px default.
+#: ~1000 px, taken as 5 cm/px (the project's bundled crop of it uses 5 cm/px).
 IMAGERY_M_PER_PX = {
     "odm-seneca-IMG_0474.jpg": 0.025,
     "odm-seneca-IMG_0478.jpg": 0.025,

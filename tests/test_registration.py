@@ -496,7 +496,7 @@ def test_a_shift_is_measured_at_the_texture_centroid_and_carried_to_the_tile_cen
     rng = np.random.default_rng(5)
     img = np.full((200, 200), 128, np.uint8)
     img[50:146, 50:82] = rng.integers(0, 255, (96, 32), np.uint8)
-    _, _, _, at, _ = _register_crops(img, img, np.eye(3), [(50, 50)], 96, 96, "gradient", 20, 0.25)
+    _, _, _, at = _register_crops(img, img, np.eye(3), [(50, 50)], 96, 96, "gradient", 20, 0.25)
     assert -32 < at[0, 0] < -20 and abs(at[0, 1]) < 2  # the window weighs the middle more
     # shifts measured at the centroids of five tiles under a known homography: the fit at the
     # tile centres is off, carried to them it is exact
@@ -532,8 +532,8 @@ def test_the_warped_tile_is_read_at_whole_pixels_whatever_the_telemetry_fraction
     measured = []
     for f in np.linspace(0.0, 0.9, 7):
         tel = true @ translation(2.0 + f, -1.0 + 0.5 * f)
-        shifts, ratios, flat, _, _ = _register_crops(prev, cur, tel, origins, 96, 96, "gradient", 20,
-                                                     0.25, half_whiten=half_whiten)
+        shifts, ratios, flat, _ = _register_crops(prev, cur, tel, origins, 96, 96, "gradient", 20,
+                                                  0.25, half_whiten=half_whiten)
         assert not flat.any() and ratios.min() > 10
         # where each tile centre's match lies in the previous frame
         p = np.c_[centres + shifts, np.ones(5)] @ tel.T

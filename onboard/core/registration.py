@@ -249,9 +249,8 @@ def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample, ban
     -> (shifts (n, 2) as (dx, dy) in crop pixels, with cur(u) = W(u + d) for the warped crop W
     (see the module docstring's sign note), peak ratios (n,), flat (n,) bool, and where each
     shift is measured (n, 2): the offset from the crop centre of the current crop's windowed
-    energy, and (n,) how far the half-whitened and whitened estimates differ, zeros unless
-    `half_whiten`; see `_dft_register_stack`).  One batched DFT registration serves every crop:
-    the Python overhead is paid once.
+    energy).  `half_whiten`: the half-whitened sub-pixel step, see `_dft_register_stack`.  One
+    batched DFT registration serves every crop: the Python overhead is paid once.
 
     Whole-pixel sampling: each previous crop is read at whole source pixels at its centre
     (`m` shifted by the fraction δ the centre would land on), and δ is put back through `m`
@@ -290,7 +289,7 @@ def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample, ban
         flat[i] = _std(a) < 1e-3 or _std(b) < 1e-3
         np.multiply(a, win, out=pairs[0, i])
         np.multiply(b, win, out=pairs[1, i])
-    shifts, ratios, disagreement = _dft_register_stack(pairs, upsample, band_cpp, half_whiten)
+    shifts, ratios, _ = _dft_register_stack(pairs, upsample, band_cpp, half_whiten)
     at = np.zeros((n, 2))
     for i in range(n):
         # cv2.moments sums in double, row by row: the same centroid whatever the buffer's
@@ -312,7 +311,7 @@ def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample, ban
     out[flat] = 0.0
     ratios[flat] = 0.0
     at[flat] = 0.0
-    return out, ratios, flat, at, disagreement
+    return out, ratios, flat, at
 
 
 def _std(a: np.ndarray) -> float:
@@ -600,8 +599,8 @@ def refine_translation(
     # Crop pixel u is current pixel u + o, i.e. prev(H·T(o)·u).
     if _valid_fraction(h_lvl @ translation(ox, oy), prev_lvl.shape[:2], cw, ch) < 0.5:
         return Refinement(h_tel, (0.0, 0.0), False, "no-overlap")
-    shifts, ratios, flats, _, _ = _register_crops(prev_lvl, cur_lvl, h_lvl, [(ox, oy)], cw, ch,
-                                                  on, upsample, band_cpp)
+    shifts, ratios, flats, _ = _register_crops(prev_lvl, cur_lvl, h_lvl, [(ox, oy)], cw, ch, on,
+                                               upsample, band_cpp)
     dx, dy, peak_ratio = shifts[0, 0] * f, shifts[0, 1] * f, float(ratios[0])
     if flats[0]:
         return Refinement(h_tel, (0.0, 0.0), False, "flat")
@@ -649,8 +648,8 @@ def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, t
         origins = [_clear_of(o, t, width, height, avoid, margin) for o in origins]
     prev_h, prev_w = prev_image.shape[:2]
     origins = [_inside_previous(base, o, t, width, height, prev_w, prev_h) for o in origins]
-    shifts, ratios, flats, at, _ = _register_crops(prev_image, cur_image, base, origins, t, t, on,
-                                                   upsample, band_cpp, half_whiten=True)
+    shifts, ratios, flats, at = _register_crops(prev_image, cur_image, base, origins, t, t, on,
+                                                upsample, band_cpp, half_whiten=True)
     good = ~flats & (ratios >= min_peak_ratio) & (np.abs(shifts).max(axis=1) <= t / 4)
     points = np.array([(ox + (t - 1) / 2.0, oy + (t - 1) / 2.0) for ox, oy in origins])
     centre = np.array([(width - 1) / 2.0, (height - 1) / 2.0])
