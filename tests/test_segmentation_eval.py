@@ -122,7 +122,8 @@ def test_transit_f1_after_warmup(tmp_path):
 
 def test_walkers_seen_from_40_m_are_not_dropped_as_specks(tmp_path):
     # 20 px per walker at 40 m on the 512² rig: a fixed 30-px speck floor dropped all of them
-    # (F1 0 on this flight); the floor in square metres of ground keeps them (0.86 measured)
+    # (F1 0 on this flight); the floor in square metres of ground keeps them (0.95 measured,
+    # precision 1.00, since the renderer low-passes the texture it minifies: 0.83 before)
     rec = tmp_path / "high"
     generate(rec, SimConfig(scenario="transit", rig="512x512", seconds=6.0, seed=3, height_m=40.0))
     masks = tmp_path / "masks"
@@ -131,6 +132,9 @@ def test_walkers_seen_from_40_m_are_not_dropped_as_specks(tmp_path):
     figs = segmentation_figures(rec, masks, warmup=30)
     assert figs["frames"] >= 15 and figs["missing_masks"] == 0
     assert figs["f1"] >= 0.7 and figs["recall"] >= 0.8, figs
+    # and the ground does not twinkle into false alarms (0.78 with a point-sampled texture)
+    assert figs["precision"] >= 0.9, figs
+
 
 def test_poor_texture_segmentation_beats_the_classical_workflow(tmp_path):
     from onboard.segmentation_eval import texture_figures

@@ -368,3 +368,57 @@ def test_cli_writes_a_flight_and_refuses_bad_input(tmp_path, capsys):
     neg = _parser().parse_args(["sim", str(tmp_path / "h"), "--seconds", "-1"])
     with pytest.raises(UserError, match="seconds"):
         neg.func(neg)
+
+
+# ------------------------------------------------------------------------------------ render
+
+
+def _checkerboard_texture(m_per_px: float, size_px: int = 1800):
+    from onboard.sim.render import GroundTexture
+
+    board = ((np.indices((size_px, size_px)).sum(axis=0) % 2) * 255).astype(np.uint8)
+    return GroundTexture(cv2.merge([board] * 3), m_per_px, "checkerboard")
+
+
+def _nadir(height_m: float, north_m: float = 0.0):
+    from onboard.core.types import Pose
+
+    return Pose(t_us=0, north_m=north_m, east_m=0.0, height_m=height_m, roll_rad=0.0,
+                pitch_rad=0.0, yaw_rad=0.3)
+
+
+def test_a_minified_texture_is_low_passed_not_aliased():
+    # A 1-px checkerboard seen at ~3 texture pixels per frame pixel: a camera pixel integrates
+    # it to grey; bilinear point sampling reads moiré that changes with every sub-pixel move,
+    # which a background model takes for motion (the 40 m flights' false alarms)
+    from onboard.sim.config import RIGS
+    from onboard.sim.render import render_ground, texture_px_per_frame_px
+
+    camera = RIGS["512x512"].camera(0.0)
+    texture = _checkerboard_texture(0.01)
+    frames = []
+    for north_m in (0.0, 0.003):  # a third of a texture pixel apart
+        frame, img_from_ground = render_ground(camera, _nadir(16.2, north_m), texture)
+        s = texture_px_per_frame_px(img_from_ground @ texture.ground_from_texture, 512, 512)
+        assert s == pytest.approx(3.0, rel=0.01)
+        frames.append(frame[64:-64, 64:-64].astype(np.float32))
+        assert abs(frames[-1].mean() - 127.5) < 1.0 and frames[-1].std() < 2.0
+    assert np.abs(frames[1] - frames[0]).mean() < 2.0
+    # the unfiltered warp of the same pose, to show the test can fail
+    raw = cv2.warpPerspective(texture.image_bgr, img_from_ground @ texture.ground_from_texture,
+                              (512, 512), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    assert raw[64:-64, 64:-64].std() > 30.0
+
+
+def test_a_magnified_texture_renders_as_a_plain_bilinear_warp():
+    # a frame pixel smaller than a texture pixel (every default flight): no prefilter at all
+    from onboard.sim.config import RIGS
+    from onboard.sim.render import prefilter_sigma_px, render_ground
+
+    camera = RIGS["512x512"].camera(0.0)
+    texture = _checkerboard_texture(0.05, 600)
+    frame, img_from_ground = render_ground(camera, _nadir(12.0), texture)
+    plain = cv2.warpPerspective(texture.image_bgr, img_from_ground @ texture.ground_from_texture,
+                                (512, 512), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    assert np.array_equal(frame, plain)
+    assert prefilter_sigma_px(1.0) == 0.0 and prefilter_sigma_px(3.0) == pytest.approx(2.0**0.5)
