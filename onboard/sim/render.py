@@ -47,7 +47,7 @@ class GroundTexture:
     # Pure cache of the low-passed texture (deterministic in σ; see `render_ground`): the last
     # two, since a flight holds its height (its attitude moves σ between two neighbours) and a
     # climb moves σ slowly.
-    _blurred: dict = field(default_factory=dict, repr=False, compare=False)
+    _blurred: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def ground_from_texture(self) -> np.ndarray:
