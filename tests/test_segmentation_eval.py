@@ -149,6 +149,21 @@ def test_poor_texture_segmentation_beats_the_classical_workflow(tmp_path):
     assert seg["f1"] >= 0.6 and seg["f1"] > seg["classical_f1"], seg
 
 
+def test_poor_texture_from_30_m_is_1_5_times_the_classical_f1(tmp_path):
+    # From 30 m the 2.5 cm/px photo is minified 2.2x (the render low-passes it): the classical
+    # workflow's MOG2 on ORB-stabilised frames misses more there, ours 0.80 against 0.42
+    # (per frame; pooled 0.81 against 0.18), which the 12 m flight above cannot show (ORB 0.71)
+    from onboard.baselines import measure_segmentation
+
+    rec = tmp_path / "seneca30"
+    generate(rec, SimConfig(scenario="transit", rig="512x512", seconds=6.0, seed=1, height_m=30.0,
+                            imagery=_need(IMAGERY / "odm-seneca-IMG_0474.jpg"),
+                            texture_m_per_px=0.025))
+    seg = measure_segmentation(rec)
+    assert seg["f1"] >= 0.6 and seg["f1"] >= 1.5 * seg["classical_f1"], seg
+    assert seg["f1_pooled"] >= 1.5 * seg["classical_f1_pooled"], seg
+
+
 def test_eval_verb_prints_the_registration_table(hover, tmp_path):
     import subprocess
     import sys
