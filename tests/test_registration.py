@@ -490,13 +490,39 @@ def test_a_walker_in_one_tile_does_not_make_up_a_fit_on_a_snow_transit():
     assert float(np.median(err)) < 0.1
 
 
+def test_a_small_walker_in_one_tile_is_left_out_when_the_other_four_agree(tmp_path):
+    # Seneca IMG_0474 from 30 m, 512x512, seed 1: at frames 15, 18 and 19 a walker of ~70 px
+    # (0.8 % of the centre tile) pulls that tile 0.25-0.66 px; the five-tile fit spread it to
+    # 0.07-0.11 px median error.  Its two weightings differ by 0.12-0.29 px (the ground tiles'
+    # by at most 0.04) and the other four agree within 0.05 px, so their fit is used
+    from onboard.core.geometry import apply_homography
+    from onboard.segmentation_eval import load_gt_ego, telemetry_sequence
+    from onboard.sim import SimConfig, generate
+
+    seneca = SHARED / "data" / "imagery" / "odm-seneca-IMG_0474.jpg"
+    if not seneca.exists():
+        pytest.skip(f"real imagery not found at {seneca} (../shared/data absent)")
+    rec = tmp_path / "seneca30"
+    generate(rec, SimConfig(scenario="transit", rig="512x512", seconds=6.0, seed=1, height_m=30.0,
+                            imagery=seneca, texture_m_per_px=0.025))
+    seq, gt = telemetry_sequence(rec), load_gt_ego(rec)
+    pts = np.array([[x, y] for x in np.linspace(0, 511, 5) for y in np.linspace(0, 511, 5)])
+    for k in (15, 18, 19):
+        ref = refine_translation(seq.frames[k - 1], seq.frames[k], seq.prev_from_cur[k],
+                                 bound_px=seq.bound_px[k])
+        assert ref.accepted
+        err = np.linalg.norm(apply_homography(ref.prev_from_cur, pts)
+                             - apply_homography(gt[seq.indices[k]], pts), axis=1)
+        assert float(np.median(err)) < 0.05, (k, float(np.median(err)))
+
+
 def test_a_shift_is_measured_at_the_texture_centroid_and_carried_to_the_tile_centre():
     from onboard.core.registration import _at_centroids, _fit_homography, _register_crops
     # texture in the left third of a tile only: the shift is that of the left third
     rng = np.random.default_rng(5)
     img = np.full((200, 200), 128, np.uint8)
     img[50:146, 50:82] = rng.integers(0, 255, (96, 32), np.uint8)
-    _, _, _, at = _register_crops(img, img, np.eye(3), [(50, 50)], 96, 96, "gradient", 20, 0.25)
+    _, _, _, at, _ = _register_crops(img, img, np.eye(3), [(50, 50)], 96, 96, "gradient", 20, 0.25)
     assert -32 < at[0, 0] < -20 and abs(at[0, 1]) < 2  # the window weighs the middle more
     # shifts measured at the centroids of five tiles under a known homography: the fit at the
     # tile centres is off, carried to them it is exact
@@ -532,7 +558,7 @@ def test_the_warped_tile_is_read_at_whole_pixels_whatever_the_telemetry_fraction
     measured = []
     for f in np.linspace(0.0, 0.9, 7):
         tel = true @ translation(2.0 + f, -1.0 + 0.5 * f)
-        shifts, ratios, flat, _ = _register_crops(prev, cur, tel, origins, 96, 96, "gradient", 20,
+        shifts, ratios, flat, _, _ = _register_crops(prev, cur, tel, origins, 96, 96, "gradient", 20,
                                                   0.25, half_whiten=half_whiten)
         assert not flat.any() and ratios.min() > 10
         # where each tile centre's match lies in the previous frame

@@ -55,6 +55,11 @@ GRADIENT_KSIZE = 5
 #: either axis) holds more than one motion (a walker on the ground, parallax) and keeps its
 #: whitened estimate; see `_dft_register_stack`.
 MAX_WEIGHTING_DISAGREEMENT_PX = 0.2
+#: One tile of five whose two estimates differ by more than this (a walker too small for the
+#: fit to notice) is left out when the other four agree within `FOUR_TILES_AGREE_PX`, which
+#: real frames' parallax never lets them; see `_similarity_step`.
+SUSPECT_WEIGHTING_DISAGREEMENT_PX = 0.1
+FOUR_TILES_AGREE_PX = 0.1
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -249,8 +254,9 @@ def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample, ban
     -> (shifts (n, 2) as (dx, dy) in crop pixels, with cur(u) = W(u + d) for the warped crop W
     (see the module docstring's sign note), peak ratios (n,), flat (n,) bool, and where each
     shift is measured (n, 2): the offset from the crop centre of the current crop's windowed
-    energy).  `half_whiten`: the half-whitened sub-pixel step, see `_dft_register_stack`.  One
-    batched DFT registration serves every crop: the Python overhead is paid once.
+    energy), and the two weightings' disagreement (n,) (`_dft_register_stack`; zeros without
+    `half_whiten`).  `half_whiten`: the half-whitened sub-pixel step, see `_dft_register_stack`.
+    One batched DFT registration serves every crop: the Python overhead is paid once.
 
     Whole-pixel sampling: each previous crop is read at whole source pixels at its centre
     (`m` shifted by the fraction δ the centre would land on), and δ is put back through `m`
@@ -289,7 +295,7 @@ def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample, ban
         flat[i] = _std(a) < 1e-3 or _std(b) < 1e-3
         np.multiply(a, win, out=pairs[0, i])
         np.multiply(b, win, out=pairs[1, i])
-    shifts, ratios, _ = _dft_register_stack(pairs, upsample, band_cpp, half_whiten)
+    shifts, ratios, disagreement = _dft_register_stack(pairs, upsample, band_cpp, half_whiten)
     at = np.zeros((n, 2))
     for i in range(n):
         # cv2.moments sums in double, row by row: the same centroid whatever the buffer's
@@ -311,7 +317,8 @@ def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample, ban
     out[flat] = 0.0
     ratios[flat] = 0.0
     at[flat] = 0.0
-    return out, ratios, flat, at
+    disagreement[flat] = 0.0
+    return out, ratios, flat, at, disagreement
 
 
 def _std(a: np.ndarray) -> float:
@@ -599,8 +606,8 @@ def refine_translation(
     # Crop pixel u is current pixel u + o, i.e. prev(H·T(o)·u).
     if _valid_fraction(h_lvl @ translation(ox, oy), prev_lvl.shape[:2], cw, ch) < 0.5:
         return Refinement(h_tel, (0.0, 0.0), False, "no-overlap")
-    shifts, ratios, flats, _ = _register_crops(prev_lvl, cur_lvl, h_lvl, [(ox, oy)], cw, ch, on,
-                                               upsample, band_cpp)
+    shifts, ratios, flats, _, _ = _register_crops(prev_lvl, cur_lvl, h_lvl, [(ox, oy)], cw, ch,
+                                                  on, upsample, band_cpp)
     dx, dy, peak_ratio = shifts[0, 0] * f, shifts[0, 1] * f, float(ratios[0])
     if flats[0]:
         return Refinement(h_tel, (0.0, 0.0), False, "flat")
@@ -639,6 +646,21 @@ def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, t
     of the five tiles fell back to the central crop, which a walker also pulled, to 4 px median
     ego error (the telemetry alone was 3.3-3.8 px off); the three tiles leave 0.065 and 0.062 px
     (`_three_tiles`), and the flight's mean MSSIM goes from 0.9488 to 0.9547 (truth 0.9548).
+
+    Before all that, a walker too small for the geometry to catch: seen from 30 m a walker is ~70
+    px, 0.8 % of a tile, and pulls that tile by 0.25-0.66 px (Seneca IMG_0474, 512x512, seed 1,
+    frames 15, 18, 19), which the five tiles' homography spreads to 0.07-0.11 px median ego
+    error (MSSIM −2e-3 to −4e-3 on those frames) and `_odd_tile` does not see (0.26-0.57 px from
+    the other four's prediction).  Its two weightings differ by 0.12-0.29 px there, a ground
+    tile's by at most 0.04.  So when exactly one of five tiles differs by more than
+    `SUSPECT_WEIGHTING_DISAGREEMENT_PX` and the other four's similarity + keystone explains them
+    within `FOUR_TILES_AGREE_PX`, that fit is the result.  Both conditions matter: on real frames
+    (parallax, lens distortion, JPEG) the other four agree only to 0.26-1.3 px, and leaving the
+    tile out regardless cost cuav-2018-08-05 0.5510 -> 0.5471 MSSIM; with the agreement test both
+    real sets are unchanged.  Measured over 20 transits from 30 m (the five photos, 512x512 and
+    752x480, seeds 1-2, 6 s): mean MSSIM up on 9 (+1e-5 to +1.4e-4), equal on 11, frames over
+    0.05 px 99 -> 78; over the 30 transits at 12 m of `_register_crops`: up on 2, equal on 28.  At
+    0.06 px instead of 0.1 the 30 m flights gain more but 8 of the 12 m ones lose 1-2e-5.
     """
     t = tile_px
     margin = max(4, t // 8)
@@ -648,8 +670,8 @@ def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, t
         origins = [_clear_of(o, t, width, height, avoid, margin) for o in origins]
     prev_h, prev_w = prev_image.shape[:2]
     origins = [_inside_previous(base, o, t, width, height, prev_w, prev_h) for o in origins]
-    shifts, ratios, flats, at = _register_crops(prev_image, cur_image, base, origins, t, t, on,
-                                                upsample, band_cpp, half_whiten=True)
+    shifts, ratios, flats, at, disagreement = _register_crops(
+        prev_image, cur_image, base, origins, t, t, on, upsample, band_cpp, half_whiten=True)
     good = ~flats & (ratios >= min_peak_ratio) & (np.abs(shifts).max(axis=1) <= t / 4)
     points = np.array([(ox + (t - 1) / 2.0, oy + (t - 1) / 2.0) for ox, oy in origins])
     centre = np.array([(width - 1) / 2.0, (height - 1) / 2.0])
@@ -662,6 +684,17 @@ def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, t
         # numpy's max: a NaN residual stays NaN and fails the test
         return (float(np.max(resid)) <= max_tile_residual_px
                 and _change(c, centre, yaw_allowance_rad) <= max_rotation_rad)
+
+    suspect = disagreement > SUSPECT_WEIGHTING_DISAGREEMENT_PX
+    if len(used) == 5 and int(suspect.sum()) == 1:
+        # A small walker in one tile (a few tenths of a per cent of it) pulls that tile's
+        # estimate by a few tenths of a pixel, which five tiles' fit spreads over all; its two
+        # weightings tell it apart before the geometry can (see the module constants).
+        four = np.flatnonzero(~suspect)
+        fit4 = _fit_similarity(points[four], shifts[four], centre)
+        if float(np.max(fit4[1])) <= FOUR_TILES_AGREE_PX and explains(fit4):
+            return (_at_centroids(fit4[0], points, shifts, at, four, centre, "similarity"),
+                    float(ratios[four].min()))
 
     best = None
     if len(used) >= 4:
