@@ -558,8 +558,8 @@ def test_the_warped_tile_is_read_at_whole_pixels_whatever_the_telemetry_fraction
     measured = []
     for f in np.linspace(0.0, 0.9, 7):
         tel = true @ translation(2.0 + f, -1.0 + 0.5 * f)
-        shifts, ratios, flat, _, _ = _register_crops(prev, cur, tel, origins, 96, 96, "gradient", 20,
-                                                  0.25, half_whiten=half_whiten)
+        shifts, ratios, flat, _, _ = _register_crops(prev, cur, tel, origins, 96, 96, "gradient",
+                                                     20, 0.25, half_whiten=half_whiten)
         assert not flat.any() and ratios.min() > 10
         # where each tile centre's match lies in the previous frame
         p = np.c_[centres + shifts, np.ones(5)] @ tel.T
