@@ -685,16 +685,24 @@ def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, t
         return (float(np.max(resid)) <= max_tile_residual_px
                 and _change(c, centre, yaw_allowance_rad) <= max_rotation_rad)
 
+    def without(tile: int, agree_px: float) -> tuple[np.ndarray, float] | None:
+        """The other four tiles' similarity + keystone (at their centroids) when it explains
+        them within `agree_px` and passes `explains`; five good tiles only."""
+        four = np.delete(np.arange(5), tile)
+        fit4 = _fit_similarity(points[four], shifts[four], centre)
+        if float(np.max(fit4[1])) <= agree_px and explains(fit4):
+            return (_at_centroids(fit4[0], points, shifts, at, four, centre, "similarity"),
+                    float(ratios[four].min()))
+        return None
+
     suspect = disagreement > SUSPECT_WEIGHTING_DISAGREEMENT_PX
     if len(used) == 5 and int(suspect.sum()) == 1:
         # A small walker in one tile (a few tenths of a per cent of it) pulls that tile's
         # estimate by a few tenths of a pixel, which five tiles' fit spreads over all; its two
         # weightings tell it apart before the geometry can (see the module constants).
-        four = np.flatnonzero(~suspect)
-        fit4 = _fit_similarity(points[four], shifts[four], centre)
-        if float(np.max(fit4[1])) <= FOUR_TILES_AGREE_PX and explains(fit4):
-            return (_at_centroids(fit4[0], points, shifts, at, four, centre, "similarity"),
-                    float(ratios[four].min()))
+        found = without(int(np.flatnonzero(suspect)[0]), FOUR_TILES_AGREE_PX)
+        if found is not None:
+            return found
 
     best = None
     if len(used) >= 4:
@@ -710,11 +718,9 @@ def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, t
                     fit8 = _fit_homography(points, shifts, centre)
                     odd = _odd_tile(points, shifts, centre, fit8[1])
                     if odd is not None:
-                        four = np.delete(sub, odd)
-                        fit4 = _fit_similarity(points[four], shifts[four], centre)
-                        if explains(fit4):
-                            return (_at_centroids(fit4[0], points, shifts, at, four, centre,
-                                                  "similarity"), float(ratios[four].min()))
+                        found = without(odd, max_tile_residual_px)
+                        if found is not None:
+                            return found
                     if explains(fit8):
                         fit, model = fit8, "homography"
                 return (_at_centroids(fit[0], points, shifts, at, sub, centre, model),
