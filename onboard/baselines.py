@@ -370,7 +370,8 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
     # the model (8 MB per buffer at 512x512) from the caches and charge us its memory traffic.
     for _ in range(repeats):
         runs.append(_method2_pass(seq, labels, warmup))
-        classical.append(_classical_pass(seq, labels, warmup))
+        classical.append(_classical_pass(zip(seq.indices, seq.frames, _speck_floors(seq)),
+                                         labels, warmup))
     best = {key: min(float(np.median(r[key])) for r in runs) for key in ("bg", "ref", "tot", "blob")}
     orb = min(float(np.median(c["orb"])) for c in classical)
     m2, cl = runs[0], classical[0]
@@ -395,6 +396,44 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
         "classical_f1_pooled": pooled_f1(cl["counts"]),
         "scored_frames": len(m2["scores"]),
     }
+
+
+def classical_figures(recording: Path, *, warmup: int = 30) -> dict:
+    """The classical workflow (`ClassicalWorkflow("orb")`: ORB + RANSAC registration, full-frame
+    warp, OpenCV MOG2) on a recording's frames, scored against gt/masks.npz after `warmup` like
+    ``segmentation_eval.segmentation_figures`` scores our masks, and timed per frame on one core.
+
+    The frames stream through (a long flight is not held in memory).  Its masks get the speck
+    removal ours get, at the engine's floor for each frame (`_speck_floors`' rule).  -> the
+    `_prf_summary` figures plus ``ms_median`` / ``ms_p95`` (the workflow's step; the first frame,
+    which only starts MOG2, is not timed).
+    """
+    from onboard.core.background import BackgroundConfig
+    from onboard.core.blobs import speck_area_px
+    from onboard.segmentation_eval import _prf_summary, load_labels, telemetry_frames
+
+    labels = load_labels(Path(recording))
+    min_object_m2 = BackgroundConfig().min_object_m2
+
+    def frames():
+        gsd = None
+        for k, image, _, _, g in telemetry_frames(Path(recording)):
+            gsd = gsd if g is None else g  # the last known r_c, as the engine keeps it
+            yield k, image, speck_area_px(gsd, min_object_m2)
+
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        out = _classical_pass(frames(), labels, warmup)
+    finally:
+        cv2.setNumThreads(threads)
+    figures = _prf_summary(out["scores"], out["counts"])
+    figures.update({
+        "warmup": warmup,
+        "ms_median": float(np.median(out["orb"])) if out["orb"] else None,
+        "ms_p95": float(np.percentile(out["orb"], 95)) if out["orb"] else None,
+    })
+    return figures
 
 
 def _score(out: dict, mask: np.ndarray, labels: np.ndarray, frame_id: int, warmup: int) -> None:
@@ -453,19 +492,22 @@ def _method2_pass(seq, labels: np.ndarray, warmup: int) -> dict:
     return out
 
 
-def _classical_pass(seq, labels: np.ndarray, warmup: int) -> dict:
-    """One timed pass of the classical ORB workflow over the frames, scored like ours."""
+def _classical_pass(frames, labels: np.ndarray, warmup: int) -> dict:
+    """One timed pass of the classical ORB workflow over `frames`, scored like ours.
+
+    `frames`: (frame index, image, speck floor in pixels) in order; an iterable, so a long
+    recording can stream through.
+    """
     from onboard.core.blobs import segment_mask
 
     wf = ClassicalWorkflow("orb")
     out: dict = {"orb": [], "scores": [], "counts": np.zeros(3)}
-    floors = _speck_floors(seq)
-    for k, frame in enumerate(seq.frames):
+    for n, (k, frame, floor) in enumerate(frames):
         t0 = time.perf_counter()
         mask = wf.step(frame)
         t1 = time.perf_counter()
-        if k > 0:
+        if n > 0:
             out["orb"].append((t1 - t0) * 1e3)
-        mask, _ = segment_mask(mask, min_area_px=floors[k])
-        _score(out, mask, labels, seq.indices[k], warmup)
+        mask, _ = segment_mask(mask, min_area_px=floor)
+        _score(out, mask, labels, k, warmup)
     return out

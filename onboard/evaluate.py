@@ -153,7 +153,11 @@ def _mean(v: list[float]) -> float | None:
 
 
 def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = None, *,
-             masks_dir: Path | None = None, registration: bool = False) -> dict:
+             masks_dir: Path | None = None, registration: bool = False,
+             classical: bool = True) -> dict:
+    """The figures of `results_path` (`onboard replay`'s results) against `recording`'s ground
+    truth; with `masks_dir`, the masks' segmentation figures and, unless `classical` is False,
+    the classical workflow's on the same frames beside them (`baselines.classical_figures`)."""
     from .adapters.recording import load_camera_toml
 
     gt = load_ground_truth(recording)
@@ -179,6 +183,9 @@ def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = N
         if not masks_dir.is_dir():
             raise UserError(f"masks folder {masks_dir} does not exist")
         report["segmentation"] = segmentation_figures(recording, masks_dir)
+        if classical:
+            report["classical"] = _classical_beside(recording, results,
+                                                    report["segmentation"])
     if registration:
         from .segmentation_eval import registration_figures
 
@@ -189,6 +196,26 @@ def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = N
         p, b = report["tracker"]["pascal"], base["pascal"]
         report["delta"] = None if p is None or not b else p / b
     return report
+
+
+def _classical_beside(recording: Path, results: list[dict], ours: dict) -> dict:
+    """The classical workflow's segmentation figures and time on the recording's frames, with
+    ours over its (F1 ratios) and the engine's own per-frame time from the results beside its."""
+    from .baselines import classical_figures
+
+    out = classical_figures(recording, warmup=ours["warmup"])
+
+    def ratio(a, b):
+        ok = a is not None and b is not None and math.isfinite(a) and math.isfinite(b) and b > 0
+        return a / b if ok else None
+
+    out["f1_ratio"] = ratio(ours["f1"], out["f1"])
+    out["f1_pooled_ratio"] = ratio(ours["f1_pooled"], out["f1_pooled"])
+    # the engine's whole step per frame (sync, ego-motion, refinement, model, blobs, tracker) as
+    # the replay timed it; `onboard bench` times model + refinement alone against the workflow
+    ms = [float(r["ms"]) for r in results if r.get("frame", 0) > 0 and r.get("ms") is not None]
+    out["engine_ms_median"] = float(np.median(ms)) if ms else None
+    return out
 
 
 def format_report(report: dict) -> str:
@@ -212,6 +239,15 @@ def format_report(report: dict) -> str:
         g = report["segmentation"]
         lines.append("  segmentation             " + "   ".join(
             f"{k} {f(v)}" for k, v in g.items() if isinstance(v, float)))
+    if "classical" in report:
+        c = report["classical"]
+        lines.append("  classical workflow       " + "   ".join(
+            f"{k} {f(c[k])}" for k in ("precision", "recall", "f1", "f1_pooled"))
+            + "   (ORB + RANSAC, full-frame warp, MOG2; the same frames and speck removal)")
+        lines.append(f"    F1 ours / classical    {f(c['f1_ratio'], digits=2)} x   pooled "
+                     f"{f(c['f1_pooled_ratio'], digits=2)} x   per frame: classical "
+                     f"{f(c['ms_median'], digits=1)} ms (one core, now), engine "
+                     f"{f(c['engine_ms_median'], digits=1)} ms (whole step, as replayed)")
     if "registration_mssim" in report:
         reg = report["registration_mssim"]
         lines.append(f"  registration (Table 4.3: mean MSSIM of the warped previous frame, "
@@ -235,6 +271,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("results", type=Path)
     p.add_argument("--baseline", type=Path, help="results of the baseline (e.g. --no-correction)")
     p.add_argument("--masks", type=Path, help="foreground masks written by `onboard replay --masks`")
+    p.add_argument("--no-classical", dest="classical", action="store_false",
+                   help="with --masks: skip the classical workflow (ORB + MOG2) run beside them")
     p.add_argument("--registration", action="store_true",
                    help="also Table 4.3: MSSIM of telemetry, DFT and feature registrations (slow)")
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
@@ -243,7 +281,7 @@ def add_parser(subparsers) -> None:
 
 def _run(args) -> int:
     report = evaluate(args.recording, args.results, args.baseline, masks_dir=args.masks,
-                      registration=args.registration)
+                      registration=args.registration, classical=args.classical)
     if args.json:
         print(json.dumps(_finite(report), indent=2, allow_nan=False, default=_json_default))
     else:

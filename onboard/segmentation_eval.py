@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -48,9 +49,12 @@ class TelemetrySequence:
             None if g is None else self.gps_error_m / g for g in self.gsd_m))
 
 
-def telemetry_sequence(recording: Path, *, gps_error_m: float = 2.5,
-                       max_frames: int | None = None) -> TelemetrySequence:
-    """Frames and telemetry-only `prev_from_cur` of a recording (segment-off engine run)."""
+def telemetry_frames(recording: Path, *, max_frames: int | None = None
+                     ) -> Iterator[tuple[int, np.ndarray, np.ndarray | None, float | None,
+                                         float | None]]:
+    """(frame index, image, telemetry-only `prev_from_cur`, height in m, r_c in m per pixel
+    (eq. 4.4)) per decoded frame of a recording, streamed: a segment-off engine run, corrupt
+    frames skipped, None where the telemetry has nothing yet."""
     from onboard.adapters.recording import CorruptFrame, iter_frames, load_recording
     from onboard.core.engine import Engine, EngineConfig
     from onboard.core.geometry import ground_sampling_distance_m
@@ -59,7 +63,7 @@ def telemetry_sequence(recording: Path, *, gps_error_m: float = 2.5,
 
     rec = load_recording(recording)
     engine = Engine(rec.camera, EngineConfig(segment=False, refine=False))
-    frames, idx, egos, heights, gsds = [], [], [], [], []
+    n = 0
     for ev in merged_events(rec.telemetry.events, iter_frames(rec), lookahead_us=DEFAULT_LOOKAHEAD_US):
         if isinstance(ev, CorruptFrame):
             engine.report_corrupt_frame(ev.index, ev.t_us, ev.reason)
@@ -68,14 +72,26 @@ def telemetry_sequence(recording: Path, *, gps_error_m: float = 2.5,
         if not isinstance(ev, Frame):
             continue
         r = out[0]
-        frames.append(ev.image)
-        idx.append(ev.index)
-        egos.append(None if r.prev_from_cur is None else np.array(r.prev_from_cur).reshape(3, 3))
+        ego = None if r.prev_from_cur is None else np.array(r.prev_from_cur).reshape(3, 3)
         h = None if r.pose is None else r.pose.height_m
+        gsd = None if h is None else ground_sampling_distance_m(rec.camera, h)
+        yield ev.index, ev.image, ego, h, gsd
+        n += 1
+        if max_frames is not None and n >= max_frames:
+            return
+
+
+def telemetry_sequence(recording: Path, *, gps_error_m: float = 2.5,
+                       max_frames: int | None = None) -> TelemetrySequence:
+    """Frames and telemetry-only `prev_from_cur` of a recording (segment-off engine run), all in
+    memory (`telemetry_frames` streams them)."""
+    frames, idx, egos, heights, gsds = [], [], [], [], []
+    for k, image, ego, h, gsd in telemetry_frames(recording, max_frames=max_frames):
+        frames.append(image)
+        idx.append(k)
+        egos.append(ego)
         heights.append(h)
-        gsds.append(None if h is None else ground_sampling_distance_m(rec.camera, h))
-        if max_frames is not None and len(frames) >= max_frames:
-            break
+        gsds.append(gsd)
     return TelemetrySequence(tuple(frames), tuple(idx), tuple(egos), tuple(heights), tuple(gsds),
                              gps_error_m)
 

@@ -217,3 +217,32 @@ def test_eval_json_of_a_flight_with_nobody_in_view_says_null_not_nan(tmp_path):
     text = subprocess.run(run + ["eval", str(rec), str(results), "--masks", str(masks)],
                           capture_output=True, text=True, timeout=300)
     assert text.returncode == 0 and "f1_pooled —" in text.stdout, text.stdout
+    # the classical workflow runs beside the masks; our pooled F1 has nothing to score, so
+    # neither has the pooled ratio
+    classical = json.loads(out.stdout)["classical"]
+    assert classical["frames"] == seg["frames"] and classical["f1_pooled_ratio"] is None, classical
+    assert "classical workflow" in text.stdout and "F1 ours / classical" in text.stdout, text.stdout
+
+
+def test_eval_runs_the_classical_workflow_beside_the_masks(tmp_path):
+    # `onboard eval --masks` scores the classical workflow (ORB + RANSAC, full-frame warp, MOG2)
+    # on the same frames: the same masks as `onboard bench`'s baseline pass, hence the same F1
+    from onboard.baselines import measure_segmentation
+    from onboard.evaluate import evaluate
+
+    rec = tmp_path / "rec"
+    generate(rec, SimConfig(scenario="transit", rig="512x512", seconds=5.0, seed=2))
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    results = tmp_path / "r.jsonl"
+    write_results(results, replay_recording(rec, ReplayOptions(engine=EngineConfig()),
+                                            on_result=lambda r: write_mask(masks, r)))
+    report = evaluate(rec, results, masks_dir=masks)
+    seg, classical = report["segmentation"], report["classical"]
+    bench = measure_segmentation(rec)
+    assert classical["frames"] == seg["frames"] == bench["scored_frames"] > 0, classical
+    assert classical["f1"] == bench["classical_f1"], (classical, bench)
+    assert classical["f1_pooled"] == bench["classical_f1_pooled"], (classical, bench)
+    assert classical["f1_ratio"] == pytest.approx(seg["f1"] / classical["f1"]), classical
+    assert classical["ms_median"] > 0.0 and classical["engine_ms_median"] > 0.0, classical
+    assert "classical" not in evaluate(rec, results, masks_dir=masks, classical=False)
