@@ -48,6 +48,29 @@ def test_f1_after_warmup_on_warped_texture(velocity, yaw):
     assert f1 >= 0.6, (p, r, f1)
 
 
+def test_fast_start_learns_the_ground_variance_by_the_warm_up_and_sees_a_faint_walker():
+    # Still camera, flat grey ground with N(0, 6²) noise per channel.  At the 30th update the
+    # start-up rate 1/(n+1) has σ0² at the running mean of the squared residuals (measured 48:
+    # 36·(1 + ~1/8) for a running mean's own error, plus 225/31 of the initial variance); at α/w
+    # alone it is still 36 + 0.97^30·(225 − 36) ≈ 112 (measured 120).  A square 24 grey levels
+    # brighter appearing then is beyond 2.5σ of the first (~17 levels), not of the second (~27).
+    rng = np.random.default_rng(5)
+    size, n = 64, 31
+    frames = [np.clip(120.0 + rng.normal(0.0, 6.0, (size, size, 3)), 0, 255).astype(np.uint8)
+              for _ in range(n)]
+    frames[-1][20:30, 20:30] = np.clip(frames[-1][20:30, 20:30].astype(np.int16) + 24, 0, 255)
+    found, variance = {}, {}
+    for fast in (True, False):
+        model = BackgroundModel(size, size, BackgroundConfig(fast_start=fast, open_px=0))
+        for k, frame in enumerate(frames):
+            mask = model.update(frame, None if k == 0 else np.eye(3))
+        found[fast] = float((mask[20:30, 20:30] > 0).mean())
+        variance[fast] = float(np.median(model.variances[0][:16]))  # rows clear of the square
+        assert mask[:16].max() == 0  # no false alarm on the ground either way
+    assert 40.0 < variance[True] < 56.0 and variance[False] > 100.0, variance
+    assert found[True] > 0.95 and found[False] < 0.4, found
+
+
 def test_nearest_neighbour_drifts_under_slow_yaw_auto_does_not():
     seq = synthetic_sequence(WORLD, n_frames=42, size_px=(192, 192), velocity_px=(0, 0), yaw_rate_rad=0.004)
     f_auto = _run(seq)[1][2]
@@ -215,6 +238,7 @@ def test_fused_warp_matches_opencv_reference(interpolation, n_components):
         ref = BackgroundModel(80, 96, cfg)
         ref.update(frame, None)                      # frames_seen = 1, offset 0: identity = copy
         ref._model[...] = _opencv_warped(model, frame, h)
+        ref.frames_seen = model.frames_seen          # the same start-up learning rate
         ref_mask = ref.update(frame, np.eye(3))
         mask = model.update(frame, h)
         assert np.mean(mask != ref_mask) <= 0.001, (k, np.mean(mask != ref_mask))

@@ -22,6 +22,13 @@ background and absorbs residual misalignment quickly, thesis p. 119):
 * background components: those whose heavier siblings weigh less than T in total;
 * foreground: the pixel matches no background component;
 * the heaviest matching component moves towards x with ρ = min(1, α / w_k); weights decay by (1 − α);
+* start-up (`BackgroundConfig.fast_start`): for the first 1/α updates after an initialisation the
+  dominant component learns at ρ = max(min(1, α / w_0), 1/(n+1)) at the n-th update, i.e. its mean
+  and variance are the running mean and variance of the frames so far (KaewTraKulPong and Bowden's
+  start-up for the Stauffer–Grimson mixture).  At α/w alone σ² relaxes from σ²_init with a time
+  constant of 1/α = 33 frames, so for the first ~100 frames after a start or a reset the model
+  is more tolerant than the ground's own variance and misses walkers of low contrast (measured
+  below, README: σ0 ~10 grey levels at frame 40 on snow whose residual is ~4);
 * a pixel that matches nothing replaces its lightest component (μ = x, σ² = σ²_init, w = w_init).
 
 A global brightness step (auto-exposure, cloud) would flag the whole frame for ~1/α frames; the model
@@ -205,7 +212,7 @@ def _grid_gain(src, img, g, projective, lin0, step, gain):
 
 @numba.njit(inline="always", **_JIT)
 def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain, use_gain, learn,
-                alpha, lam2, ratio_t, var_min, var_max, var_init, w_init):
+                alpha, lam2, ratio_t, var_min, var_max, var_init, w_init, rho_floor):
     """One frame: warp `src` by `g`, initialise exposed pixels, classify `img`, learn into `dst`.
 
     `src`, `dst` (H, W, 4K+4) pixel-interleaved mixtures (K × (b, g, r, σ²), then
@@ -234,6 +241,7 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
     var_max_32 = np.float32(var_max)
     var_init_32 = np.float32(var_init)
     w_init_32 = np.float32(w_init)
+    rho_floor_32 = np.float32(rho_floor)
     g0 = np.float32(gain[0])
     g1 = np.float32(gain[1])
     g2 = np.float32(gain[2])
@@ -333,7 +341,7 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
                         w2 *= decay
                     if k_n > 3:
                         w3 *= decay
-                    rho = min(np.float32(1.0), a32 / w0)
+                    rho = max(min(np.float32(1.0), a32 / w0), rho_floor_32)
                     m0 += rho * d0
                     m1 += rho * d1
                     m2 += rho * d2
@@ -435,10 +443,10 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
 def _specialise(lin0: bool, lin_rest: bool, use_gain: bool, learn: bool):
     @numba.njit(**_JIT)
     def step(src, dst, img, mask, g, projective, k_tag, gain, alpha, lam2, ratio_t, var_min,
-             var_max, var_init, w_init):
+             var_max, var_init, w_init, rho_floor):
         return _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
                            use_gain, learn, alpha, lam2, ratio_t, var_min, var_max, var_init,
-                           w_init)
+                           w_init, rho_floor)
 
     return step
 
@@ -448,20 +456,21 @@ _EVERY_FRAME = {lin0: _specialise(lin0, False, False, True) for lin0 in (False, 
 
 @numba.njit(**_JIT)
 def _fused_generic(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain, use_gain,
-                   learn, alpha, lam2, ratio_t, var_min, var_max, var_init, w_init):
+                   learn, alpha, lam2, ratio_t, var_min, var_max, var_init, w_init, rho_floor):
     return _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain, use_gain,
-                       learn, alpha, lam2, ratio_t, var_min, var_max, var_init, w_init)
+                       learn, alpha, lam2, ratio_t, var_min, var_max, var_init, w_init, rho_floor)
 
 
 def _fused_step(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain, use_gain, learn,
-                alpha, lam2, ratio_t, var_min, var_max, var_init, w_init):
+                alpha, lam2, ratio_t, var_min, var_max, var_init, w_init, rho_floor):
     """`_fused_body` through its every-frame specialisation, or the generic one (same arguments)."""
     if learn and not use_gain and not lin_rest:
         return _EVERY_FRAME[bool(lin0)](src, dst, img, mask, g, projective, k_tag, gain, alpha,
-                                        lam2, ratio_t, var_min, var_max, var_init, w_init)
+                                        lam2, ratio_t, var_min, var_max, var_init, w_init,
+                                        rho_floor)
     return _fused_generic(src, dst, img, mask, g, projective, bool(lin0), bool(lin_rest), k_tag,
                           gain, bool(use_gain), bool(learn), alpha, lam2, ratio_t, var_min,
-                          var_max, var_init, w_init)
+                          var_max, var_init, w_init, rho_floor)
 
 
 def warm_up(config: BackgroundConfig = BackgroundConfig()) -> None:
@@ -623,7 +632,7 @@ class BackgroundModel:
             (0,) * cfg.n_components, self._no_gain if gain is None else gain, gain is not None, learn,
             float(cfg.learning_rate), float(cfg.match_sigma) ** 2, float(cfg.background_ratio),
             float(cfg.min_variance), float(cfg.max_variance), float(cfg.initial_variance),
-            float(cfg.initial_weight),
+            float(cfg.initial_weight), self._rho_floor(),
         )
         if hold:
             self._held = h  # the stored model stays; the spare buffer is scratch
@@ -635,6 +644,16 @@ class BackgroundModel:
         return self._clean(self._mask)
 
     # ---------------------------------------------------------------- internals
+    def _rho_floor(self) -> float:
+        """The dominant component's learning rate floor this frame: 1/(n+1) at the n-th update
+        since the model was initialised while that exceeds α (`BackgroundConfig.fast_start`),
+        else 0 (the rate is α/w alone)."""
+        cfg = self.config
+        if not cfg.fast_start:
+            return 0.0
+        rate = 1.0 / (self.frames_seen + 1)
+        return rate if rate > cfg.learning_rate else 0.0
+
     def _snap(self, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Resampling map with an integer translation, and the sub-pixel offset it leaves.
 
