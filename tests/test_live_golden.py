@@ -5,7 +5,6 @@ import json
 import struct
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink

@@ -18,7 +18,6 @@ from onboard.adapters.mavlink_decode import MavlinkStreamDecoder, event_from_mes
 from onboard.adapters.mcap_log import McapLogger, frame_for_engine_and_log
 from onboard.adapters.mcap_replay import (
     ReplayFrame,
-    feed_engine,
     iter_engine_inputs,
     read_flight_mcap,
     replay_mcap,

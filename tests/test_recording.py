@@ -202,7 +202,7 @@ def test_video_shorter_than_frames_csv(tmp_path):
 def test_png_count_mismatch_names_the_files(tmp_path):
     root = make_recording(tmp_path / "r", n_frames=N - 1)
     msg = _err(root)
-    assert f"1 rows have no frame" in msg and f"missing {N - 1:06d}.png" in msg
+    assert "1 rows have no frame" in msg and f"missing {N - 1:06d}.png" in msg
     root2 = make_recording(tmp_path / "r2", n_rows=N - 1)
     msg2 = _err(root2)
     assert "1 frames have no time" in msg2 and f"not in frames.csv: {N - 1:06d}.png" in msg2

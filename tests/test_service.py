@@ -96,7 +96,6 @@ def test_mavproxy_discovers_camera_and_drives_tracking_with_signed_commands(tmp_
 
     async def main():
         stop = asyncio.Event()
-        loop = asyncio.get_running_loop()
         svc_task = asyncio.create_task(run_service(cfg, stop=stop, started=services.append))
         mavproxy_addr = None
 
