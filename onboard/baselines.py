@@ -465,7 +465,7 @@ def _method2_pass(seq, labels: np.ndarray, warmup: int) -> dict:
     from onboard.core.registration import boxes_in_current, refine_translation
 
     h_px, w_px = seq.frames[0].shape[:2]
-    model = BackgroundModel(h_px, w_px)
+    model = BackgroundModel(h_px, w_px, fps=seq.fps)  # as the engine builds it
     out: dict = {"bg": [], "ref": [], "tot": [], "blob": [], "scores": [], "counts": np.zeros(3)}
     floors = _speck_floors(seq)
     objects: tuple = ()

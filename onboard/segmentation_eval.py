@@ -41,6 +41,7 @@ class TelemetrySequence:
     height_m: tuple[float | None, ...]
     gsd_m: tuple[float | None, ...]      # r_c (eq. 4.4) at each frame: the blob stage's speck floor
     gps_error_m: float
+    fps: float | None = None             # the camera's nominal frame rate (camera.toml)
     # the GPS error bound gps_error_m / r_c at each frame, derived from gsd_m once
     bound_px: tuple[float | None, ...] = field(init=False)
 
@@ -92,8 +93,11 @@ def telemetry_sequence(recording: Path, *, gps_error_m: float = 2.5,
         egos.append(ego)
         heights.append(h)
         gsds.append(gsd)
+    from onboard.adapters.recording import load_camera_toml
+
+    fps = load_camera_toml(Path(recording) / "camera.toml").fps
     return TelemetrySequence(tuple(frames), tuple(idx), tuple(egos), tuple(heights), tuple(gsds),
-                             gps_error_m)
+                             gps_error_m, fps)
 
 
 def load_labels(recording: Path) -> np.ndarray:

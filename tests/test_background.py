@@ -61,7 +61,8 @@ def test_fast_start_learns_the_ground_variance_by_the_warm_up_and_sees_a_faint_w
     frames[-1][20:30, 20:30] = np.clip(frames[-1][20:30, 20:30].astype(np.int16) + 24, 0, 255)
     found, variance = {}, {}
     for fast in (True, False):
-        model = BackgroundModel(size, size, BackgroundConfig(fast_start=fast, open_px=0))
+        model = BackgroundModel(size, size, BackgroundConfig(fast_start=fast, open_px=0,
+                                                             learning_rate=0.03))
         for k, frame in enumerate(frames):
             mask = model.update(frame, None if k == 0 else np.eye(3))
         found[fast] = float((mask[20:30, 20:30] > 0).mean())
@@ -69,6 +70,24 @@ def test_fast_start_learns_the_ground_variance_by_the_warm_up_and_sees_a_faint_w
         assert mask[:16].max() == 0  # no false alarm on the ground either way
     assert 40.0 < variance[True] < 56.0 and variance[False] > 100.0, variance
     assert found[True] > 0.95 and found[False] < 0.4, found
+
+
+def test_learning_rate_is_a_time_constant_unless_set_per_frame():
+    cfg = BackgroundConfig(learning_time_s=2.0)
+    assert cfg.alpha(10.0) == pytest.approx(0.05) and cfg.alpha(25.0) == pytest.approx(0.02)
+    assert cfg.alpha(None) == pytest.approx(1.0 / 30.0)  # unknown rate: the reference 15 fps
+    assert cfg.alpha(0.1) == 1.0                           # capped: a frame every 10 s
+    assert BackgroundConfig(learning_rate=0.05).alpha(30.0) == 0.05
+    # the engine's model learns at its camera's rate
+    from onboard.core.engine import Engine, EngineConfig
+    from onboard.core.types import CameraModel
+
+    camera = CameraModel.from_sensor(width_px=64, height_px=48, focal_length_mm=4.0,
+                                     sensor_width_mm=4.0, sensor_height_mm=3.0, fps=8.0)
+    engine = Engine(camera, EngineConfig(background=cfg))
+    assert engine._background_model().alpha == pytest.approx(1.0 / 16.0)
+    with pytest.raises(ValueError, match="learning_time_s"):
+        BackgroundConfig(learning_time_s=0.0)
 
 
 def test_nearest_neighbour_drifts_under_slow_yaw_auto_does_not():

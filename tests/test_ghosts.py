@@ -61,12 +61,13 @@ def _false_and_true_pixels(seq, config):
 @pytest.mark.parametrize("velocity", [(0.0, 0.0), (1.5, 0.8)])
 def test_walkers_learned_in_the_first_frame_leave_no_lasting_ghosts(velocity):
     # the synthetic walkers are in the frame the model is initialised from: as they walk off,
-    # the ground they uncover is flagged until their colour fades (~20 frames at alpha 0.03)
+    # the ground they uncover is flagged until their colour fades (~20 frames at alpha 0.03;
+    # sooner with the fast start and the 1.8 s learning time: ~7400 such pixels, not ~10 000)
     seq = synthetic_sequence(WORLD, n_frames=40, size_px=(192, 192), velocity_px=velocity,
                              walker_speed_px=3.0)
     (tp_on, fp_on, fn_on), fp_frames = _false_and_true_pixels(seq, BackgroundConfig())
     (tp_off, fp_off, fn_off), _ = _false_and_true_pixels(seq, BackgroundConfig(ghost_ratio=0.0))
-    assert fp_off > 8000, fp_off           # the ghosts are there without the test
+    assert fp_off > 6000, fp_off           # the ghosts are there without the test
     assert fp_on < 0.6 * fp_off, (fp_on, fp_off)
     assert tp_on >= 0.97 * tp_off, (tp_on, tp_off)   # and the walkers are not what it drops
     assert max(fp_frames[-10:]) < 20, fp_frames

@@ -109,7 +109,7 @@ def test_real_frames_without_telemetry_run(tmp_path):
 def test_transit_f1_after_warmup(tmp_path):
     # the `onboard bench` transit (512x512 at 8 fps, seed 8): the hardest of the 16 transit
     # flights measured (walkers dressed like the ground, others entering through the exposed
-    # strip); 0.80 measured, 0.67 before the model's fast start (`BackgroundConfig.fast_start`)
+    # strip); 0.87 measured, 0.67 before the model's fast start and learning time (`BackgroundConfig`)
     rec = tmp_path / "transit"
     generate(rec, SimConfig(scenario="transit", rig="512x512", seconds=6.0, seed=8))
     masks = tmp_path / "masks"
@@ -123,8 +123,8 @@ def test_transit_f1_after_warmup(tmp_path):
 def test_walkers_seen_from_40_m_are_not_dropped_as_specks(tmp_path):
     # 20 px per walker at 40 m on the 512² rig: a fixed 30-px speck floor dropped all of them
     # (F1 0 on this flight); the floor in square metres of ground keeps them (0.95 measured,
-    # precision 1.00, since the renderer low-passes the texture it minifies: 0.83 before; 0.945
-    # with the model's fast start)
+    # precision 1.00, since the renderer low-passes the texture it minifies: 0.83 before; 0.95
+    # with the model's fast start and learning time)
     rec = tmp_path / "high"
     generate(rec, SimConfig(scenario="transit", rig="512x512", seconds=6.0, seed=3, height_m=40.0))
     masks = tmp_path / "masks"
@@ -146,15 +146,15 @@ def test_poor_texture_segmentation_beats_the_classical_workflow(tmp_path):
     # pooled over pixels (CDnet's overall F1): the classical workflow floods a few frames
     assert seg["f1_pooled"] >= 0.6 and seg["f1_pooled"] >= 1.5 * seg["classical_f1_pooled"], seg
     # per-frame mean: it also counts the frames with nobody in view, which an empty mask gets
-    # right, so the classical workflow scores far higher there (measured 0.90 vs 0.71)
+    # right, so the classical workflow scores far higher there (measured 0.93 vs 0.71)
     assert seg["f1"] >= 0.6 and seg["f1"] > seg["classical_f1"], seg
 
 
 def test_poor_texture_from_30_m_is_1_5_times_the_classical_f1(tmp_path):
     # From 30 m the 2.5 cm/px photo is minified 2.2x (the render low-passes it): the classical
-    # workflow's MOG2 on ORB-stabilised frames misses more there, ours 0.93 against 0.42
-    # (per frame; pooled 0.93 against 0.18; 0.80 and 0.81 before the model's fast start), which
-    # the 12 m flight above cannot show (ORB 0.71)
+    # workflow's MOG2 on ORB-stabilised frames misses more there, ours 0.94 against 0.42
+    # (per frame; pooled 0.94 against 0.18; 0.80 and 0.81 before the model's fast start and
+    # learning time), which the 12 m flight above cannot show (ORB 0.71)
     from onboard.baselines import measure_segmentation
 
     rec = tmp_path / "seneca30"

@@ -14,7 +14,8 @@ their dominant component is set to the current pixel — so they start out as ba
 flagged.
 
 Then the ordinary mixture update runs with a high learning rate α (the model follows the moving
-background and absorbs residual misalignment quickly, thesis p. 119):
+background and absorbs residual misalignment quickly, thesis p. 119), set per frame from a time
+constant at the camera's frame rate (`BackgroundConfig.alpha`: α = 1/(τ·fps), τ = 1.8 s):
 
 * match: component k matches when |x − μ_k|²/3 < λ² σ²_k (per-channel RMS distance within λσ);
 * ordering by weight (as in Zivkovic's MOG2; Stauffer–Grimson's w/σ gives the same order almost
@@ -26,9 +27,10 @@ background and absorbs residual misalignment quickly, thesis p. 119):
   dominant component learns at ρ = max(min(1, α / w_0), 1/(n+1)) at the n-th update, i.e. its mean
   and variance are the running mean and variance of the frames so far (KaewTraKulPong and Bowden's
   start-up for the Stauffer–Grimson mixture).  At α/w alone σ² relaxes from σ²_init with a time
-  constant of 1/α = 33 frames, so for the first ~100 frames after a start or a reset the model
-  is more tolerant than the ground's own variance and misses walkers of low contrast (measured
-  below, README: σ0 ~10 grey levels at frame 40 on snow whose residual is ~4);
+  constant of 1/α frames (33 at the former fixed α = 0.03), so for the first ~100 frames after
+  a start or a reset the model is more tolerant than the ground's own variance and misses
+  walkers of low contrast (README "Fast start": σ0 ~10 grey levels at frame 40 on snow whose
+  residual is ~4);
 * a pixel that matches nothing replaces its lightest component (μ = x, σ² = σ²_init, w = w_init).
 
 A global brightness step (auto-exposure, cloud) would flag the whole frame for ~1/α frames; the model
@@ -510,13 +512,16 @@ class BackgroundModel:
     """
 
     def __init__(
-        self, height_px: int, width_px: int, config: BackgroundConfig = BackgroundConfig()
+        self, height_px: int, width_px: int, config: BackgroundConfig = BackgroundConfig(),
+        fps: float | None = None,
     ) -> None:
         if height_px <= 0 or width_px <= 0:
             raise ValueError(f"image size must be positive, got {width_px}x{height_px}")
         self.height_px = int(height_px)
         self.width_px = int(width_px)
         self.config = config
+        #: α per frame at the camera's `fps` (`BackgroundConfig.alpha`; None: the reference rate)
+        self.alpha = config.alpha(fps)
         k, h, w = config.n_components, self.height_px, self.width_px
         # (H, W, 4K+4) float16: K × (b, g, r, σ²), then w_0..w_{K-1} and padding (see the
         # module doc); the kernels see them as uint16 bit patterns
@@ -630,7 +635,7 @@ class BackgroundModel:
             self._model.view(np.uint16), self._spare.view(np.uint16), img, self._mask, g,
             projective, lin0, lin_rest,
             (0,) * cfg.n_components, self._no_gain if gain is None else gain, gain is not None, learn,
-            float(cfg.learning_rate), float(cfg.match_sigma) ** 2, float(cfg.background_ratio),
+            self.alpha, float(cfg.match_sigma) ** 2, float(cfg.background_ratio),
             float(cfg.min_variance), float(cfg.max_variance), float(cfg.initial_variance),
             float(cfg.initial_weight), self._rho_floor(),
         )
@@ -652,7 +657,7 @@ class BackgroundModel:
         if not cfg.fast_start:
             return 0.0
         rate = 1.0 / (self.frames_seen + 1)
-        return rate if rate > cfg.learning_rate else 0.0
+        return rate if rate > self.alpha else 0.0
 
     def _snap(self, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Resampling map with an integer translation, and the sub-pixel offset it leaves.

@@ -110,7 +110,7 @@ class Engine:
 
             self._background = BackgroundModel(
                 self.camera.height_px, self.camera.width_px,
-                self.config.background or BackgroundConfig(),
+                self.config.background or BackgroundConfig(), fps=self.camera.fps,
             )
         return self._background
 

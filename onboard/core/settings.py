@@ -49,13 +49,23 @@ class SyncConfig:
 
 Interpolation = Literal["auto", "nearest", "linear"]
 
+#: The frame rate the background model's other defaults were tuned at (the thesis's 752x480
+#: camera); `BackgroundConfig.alpha` assumes it where the rate is unknown.
+REFERENCE_FPS = 15.0
+
 
 @dataclass(frozen=True, slots=True)
 class BackgroundConfig:
     """Parameters of the warped mixture (defaults tuned on synthetic flights at 15 fps)."""
 
     n_components: int = 3                # K, 1..4
-    learning_rate: float = 0.03          # α: high, as the thesis recommends for a moving camera
+    # α, the learning rate per frame: high, as the thesis recommends for a moving camera.  Set as
+    # a time constant τ, α = 1/(τ·fps) at the camera's frame rate (`alpha`), so that the model
+    # forgets at the same pace in seconds at 8 fps as at 30; `learning_rate` sets α per frame
+    # instead.  τ = 1.8 s: α 0.037 at 15 fps, 0.069 at 8, 0.019 at 30 (the former fixed 0.03 was
+    # 2.2 s at 15 fps but 4.2 s at 8 and 1.1 s at 30; measured, README "Learning time").
+    learning_time_s: float = 1.8
+    learning_rate: float | None = None
     match_sigma: float = 2.5             # λ: match within λσ (per-channel RMS distance)
     background_ratio: float = 0.5        # T: weight mass that counts as background (0.6, 0.7: no gain, README)
     initial_variance: float = 15.0**2    # σ²_init of a new component ("high variance")
@@ -83,11 +93,21 @@ class BackgroundConfig:
     # differs from the ground around it this many times more than the frame's does; 0: off
     ghost_ratio: float = 3.0
 
+    def alpha(self, fps: float | None) -> float:
+        """α per frame at `fps` frames per second: `learning_rate` when set, else
+        1/(learning_time_s·fps), at most 1; an unknown rate counts as REFERENCE_FPS."""
+        if self.learning_rate is not None:
+            return float(self.learning_rate)
+        rate = REFERENCE_FPS if fps is None or not fps > 0.0 else float(fps)
+        return min(1.0, 1.0 / (self.learning_time_s * rate))
+
     def __post_init__(self) -> None:
         if not 1 <= self.n_components <= 4:
             raise ValueError(f"n_components must be in 1..4, got {self.n_components}")
-        if not 0.0 < self.learning_rate <= 1.0:
+        if self.learning_rate is not None and not 0.0 < self.learning_rate <= 1.0:
             raise ValueError(f"learning_rate must be in (0, 1], got {self.learning_rate}")
+        if not self.learning_time_s > 0.0:
+            raise ValueError(f"learning_time_s must be positive, got {self.learning_time_s}")
         if not 0.0 < self.background_ratio <= 1.0:
             raise ValueError(f"background_ratio must be in (0, 1], got {self.background_ratio}")
         if not 0.0 < self.min_variance <= self.initial_variance <= self.max_variance:
