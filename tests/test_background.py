@@ -88,6 +88,20 @@ def test_learning_rate_is_a_time_constant_unless_set_per_frame():
     assert engine._background_model().alpha == pytest.approx(1.0 / 16.0)
     with pytest.raises(ValueError, match="learning_time_s"):
         BackgroundConfig(learning_time_s=0.0)
+    # an update after a dropped or budget-skipped frame learns for the time that passed
+    assert cfg.alpha(10.0, elapsed_s=0.3) == pytest.approx(0.15)
+    assert cfg.alpha(10.0, elapsed_s=0.0) == pytest.approx(0.05)    # no usable time: per frame
+    assert BackgroundConfig(learning_rate=0.05).alpha(10.0, elapsed_s=0.3) == 0.05
+    grey = np.full((16, 16, 3), 100, np.uint8)
+    moved = []
+    for elapsed_s in (0.1, 0.3):
+        model = BackgroundModel(16, 16, BackgroundConfig(learning_time_s=2.0, fast_start=False),
+                                fps=10.0)
+        model.update(grey, None)
+        model.update(grey + 10, np.eye(3), elapsed_s=elapsed_s)  # within λσ_init: learned
+        moved.append(float(np.median(model.means[0]) - 100.0))
+    # the mean moves by ρ·10 with ρ = α/w0, w0 = 1: 0.5 and 1.5 grey levels (half-float exact)
+    assert moved == pytest.approx([0.5, 1.5], abs=0.07), moved
 
 
 def test_nearest_neighbour_drifts_under_slow_yaw_auto_does_not():

@@ -117,7 +117,7 @@ def test_transit_f1_after_warmup(tmp_path):
     replay_recording(rec, ReplayOptions(engine=EngineConfig()), on_result=lambda r: write_mask(masks, r))
     figs = segmentation_figures(rec, masks, warmup=30)
     assert figs["frames"] >= 15 and figs["missing_masks"] == 0
-    assert figs["f1"] >= 0.72, figs
+    assert figs["f1"] >= 0.8, figs
 
 
 def test_walkers_seen_from_40_m_are_not_dropped_as_specks(tmp_path):

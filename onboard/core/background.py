@@ -520,6 +520,7 @@ class BackgroundModel:
         self.height_px = int(height_px)
         self.width_px = int(width_px)
         self.config = config
+        self.fps = fps
         #: α per frame at the camera's `fps` (`BackgroundConfig.alpha`; None: the reference rate)
         self.alpha = config.alpha(fps)
         k, h, w = config.n_components, self.height_px, self.width_px
@@ -608,12 +609,16 @@ class BackgroundModel:
 
     # ---------------------------------------------------------------- the per-frame step
     def update(
-        self, image_bgr: np.ndarray, prev_from_cur: np.ndarray | None, *, hold: bool = False
+        self, image_bgr: np.ndarray, prev_from_cur: np.ndarray | None, *, hold: bool = False,
+        elapsed_s: float | None = None,
     ) -> np.ndarray:
         """Warp the model by `prev_from_cur` (current pixel -> previous pixel), classify, learn.
 
         `hold=True`: classify only; keep the model where it was and compose the next transform
-        with this one (for frames whose ego-motion failed the GPS error bound).
+        with this one (for frames whose ego-motion failed the GPS error bound).  `elapsed_s`: the
+        time since the model's previous update, when known; it sets this update's α
+        (`BackgroundConfig.alpha`), so that a frame the budget skipped or the camera dropped does
+        not slow the model's forgetting in seconds.
         """
         img = self._frame(image_bgr)
         if prev_from_cur is None or self.frames_seen == 0:
@@ -630,14 +635,15 @@ class BackgroundModel:
         lin0, lin_rest = self._interpolations(g)
         cfg = self.config
         learn = not hold
+        alpha = cfg.alpha(self.fps, elapsed_s=elapsed_s)
         gain = self._gain(img, g, projective, lin0) if learn and cfg.compensate_gain else None
         _fused_step(
             self._model.view(np.uint16), self._spare.view(np.uint16), img, self._mask, g,
             projective, lin0, lin_rest,
             (0,) * cfg.n_components, self._no_gain if gain is None else gain, gain is not None, learn,
-            self.alpha, float(cfg.match_sigma) ** 2, float(cfg.background_ratio),
+            alpha, float(cfg.match_sigma) ** 2, float(cfg.background_ratio),
             float(cfg.min_variance), float(cfg.max_variance), float(cfg.initial_variance),
-            float(cfg.initial_weight), self._rho_floor(),
+            float(cfg.initial_weight), self._rho_floor(alpha),
         )
         if hold:
             self._held = h  # the stored model stays; the spare buffer is scratch
@@ -649,15 +655,14 @@ class BackgroundModel:
         return self._clean(self._mask)
 
     # ---------------------------------------------------------------- internals
-    def _rho_floor(self) -> float:
-        """The dominant component's learning rate floor this frame: 1/(n+1) at the n-th update
-        since the model was initialised while that exceeds α (`BackgroundConfig.fast_start`),
-        else 0 (the rate is α/w alone)."""
-        cfg = self.config
-        if not cfg.fast_start:
+    def _rho_floor(self, alpha: float) -> float:
+        """The dominant component's learning rate floor this update: 1/(n+1) at the n-th update
+        since the model was initialised while that exceeds this update's `alpha`
+        (`BackgroundConfig.fast_start`), else 0 (the rate is α/w alone)."""
+        if not self.config.fast_start:
             return 0.0
         rate = 1.0 / (self.frames_seen + 1)
-        return rate if rate > self.alpha else 0.0
+        return rate if rate > alpha else 0.0
 
     def _snap(self, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Resampling map with an integer translation, and the sub-pixel offset it leaves.

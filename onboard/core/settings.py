@@ -10,6 +10,7 @@ reasons for the numbers are given here, next to them.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -93,11 +94,15 @@ class BackgroundConfig:
     # differs from the ground around it this many times more than the frame's does; 0: off
     ghost_ratio: float = 3.0
 
-    def alpha(self, fps: float | None) -> float:
-        """α per frame at `fps` frames per second: `learning_rate` when set, else
-        1/(learning_time_s·fps), at most 1; an unknown rate counts as REFERENCE_FPS."""
+    def alpha(self, fps: float | None, *, elapsed_s: float | None = None) -> float:
+        """α of one update: `learning_rate` when set (per frame, whatever the time), else
+        elapsed_s/learning_time_s when the time since the model's previous update is known and
+        positive (a frame the budget or the camera dropped counts), else 1/(learning_time_s·fps);
+        at most 1.  An unknown frame rate counts as REFERENCE_FPS."""
         if self.learning_rate is not None:
             return float(self.learning_rate)
+        if elapsed_s is not None and elapsed_s > 0.0 and math.isfinite(elapsed_s):
+            return min(1.0, elapsed_s / self.learning_time_s)
         rate = REFERENCE_FPS if fps is None or not fps > 0.0 else float(fps)
         return min(1.0, 1.0 / (self.learning_time_s * rate))
 
