@@ -86,6 +86,8 @@ def telemetry_sequence(recording: Path, *, gps_error_m: float = 2.5,
                        max_frames: int | None = None) -> TelemetrySequence:
     """Frames and telemetry-only `prev_from_cur` of a recording (segment-off engine run), all in
     memory (`telemetry_frames` streams them)."""
+    from onboard.adapters.recording import load_camera_toml
+
     frames, idx, egos, heights, gsds = [], [], [], [], []
     for k, image, ego, h, gsd in telemetry_frames(recording, max_frames=max_frames):
         frames.append(image)
@@ -93,8 +95,6 @@ def telemetry_sequence(recording: Path, *, gps_error_m: float = 2.5,
         egos.append(ego)
         heights.append(h)
         gsds.append(gsd)
-    from onboard.adapters.recording import load_camera_toml
-
     fps = load_camera_toml(Path(recording) / "camera.toml").fps
     return TelemetrySequence(tuple(frames), tuple(idx), tuple(egos), tuple(heights), tuple(gsds),
                              gps_error_m, fps)
