@@ -15,8 +15,10 @@ the timing, MSSIM and F1 figures reported for issue 3 (``python -m onboard.basel
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -370,8 +372,8 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
     # the model (8 MB per buffer at 512x512) from the caches and charge us its memory traffic.
     for _ in range(repeats):
         runs.append(_method2_pass(seq, labels, warmup))
-        classical.append(_classical_pass(zip(seq.indices, seq.frames, _speck_floors(seq)),
-                                         labels, warmup))
+        classical.append(_classical_pass(
+            zip(seq.indices, seq.frames, _speck_floors(seq.gsd_m)), labels, warmup))
     best = {key: min(float(np.median(r[key])) for r in runs) for key in ("bg", "ref", "tot", "blob")}
     orb = min(float(np.median(c["orb"])) for c in classical)
     m2, cl = runs[0], classical[0]
@@ -404,27 +406,21 @@ def classical_figures(recording: Path, *, warmup: int = 30) -> dict:
     ``segmentation_eval.segmentation_figures`` scores our masks, and timed per frame on one core.
 
     The frames stream through (a long flight is not held in memory).  Its masks get the speck
-    removal ours get, at the engine's floor for each frame (`_speck_floors`' rule).  -> the
+    removal ours get, at the engine's floor for each frame (`_speck_floors`).  -> the
     `_prf_summary` figures plus ``ms_median`` / ``ms_p95`` (the workflow's step; the first frame,
     which only starts MOG2, is not timed).
     """
-    from onboard.core.background import BackgroundConfig
-    from onboard.core.blobs import speck_area_px
     from onboard.segmentation_eval import _prf_summary, load_labels, telemetry_frames
 
     labels = load_labels(Path(recording))
-    min_object_m2 = BackgroundConfig().min_object_m2
-
-    def frames():
-        gsd = None
-        for k, image, _, _, g in telemetry_frames(Path(recording)):
-            gsd = gsd if g is None else g  # the last known r_c, as the engine keeps it
-            yield k, image, speck_area_px(gsd, min_object_m2)
-
+    # one stream read twice in lockstep (zip takes a row, then its floor): tee holds one row
+    rows, for_floors = itertools.tee(telemetry_frames(Path(recording)))
+    floors = _speck_floors(row[4] for row in for_floors)
+    frames = ((row[0], row[1], floor) for row, floor in zip(rows, floors))
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
-        out = _classical_pass(frames(), labels, warmup)
+        out = _classical_pass(frames, labels, warmup)
     finally:
         cv2.setNumThreads(threads)
     figures = _prf_summary(out["scores"], out["counts"])
@@ -446,16 +442,17 @@ def _score(out: dict, mask: np.ndarray, labels: np.ndarray, frame_id: int, warmu
         out["counts"] += counts
 
 
-def _speck_floors(seq) -> list[int]:
-    """The engine's speck floor at each frame (at the last known r_c, as the engine keeps it)."""
+def _speck_floors(gsds_m: Iterable[float | None]) -> Iterator[int]:
+    """The engine's speck floor at each frame, from each frame's r_c (None where the telemetry
+    has none): at the last known r_c, as the engine keeps it."""
     from onboard.core.background import BackgroundConfig
     from onboard.core.blobs import speck_area_px
 
-    floors, gsd = [], None
-    for g in seq.gsd_m:
+    min_object_m2 = BackgroundConfig().min_object_m2
+    gsd = None
+    for g in gsds_m:
         gsd = gsd if g is None else g
-        floors.append(speck_area_px(gsd, BackgroundConfig().min_object_m2))
-    return floors
+        yield speck_area_px(gsd, min_object_m2)
 
 
 def _method2_pass(seq, labels: np.ndarray, warmup: int) -> dict:
@@ -467,7 +464,7 @@ def _method2_pass(seq, labels: np.ndarray, warmup: int) -> dict:
     h_px, w_px = seq.frames[0].shape[:2]
     model = BackgroundModel(h_px, w_px, fps=seq.fps)  # as the engine builds it
     out: dict = {"bg": [], "ref": [], "tot": [], "blob": [], "scores": [], "counts": np.zeros(3)}
-    floors = _speck_floors(seq)
+    floors = list(_speck_floors(seq.gsd_m))
     objects: tuple = ()
     for k, frame in enumerate(seq.frames):
         ego, hold = seq.prev_from_cur[k], False

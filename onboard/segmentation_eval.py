@@ -50,19 +50,20 @@ class TelemetrySequence:
             None if g is None else self.gps_error_m / g for g in self.gsd_m))
 
 
-def telemetry_frames(recording: Path, *, max_frames: int | None = None
+def telemetry_frames(recording, *, max_frames: int | None = None
                      ) -> Iterator[tuple[int, np.ndarray, np.ndarray | None, float | None,
                                          float | None]]:
     """(frame index, image, telemetry-only `prev_from_cur`, height in m, r_c in m per pixel
-    (eq. 4.4)) per decoded frame of a recording, streamed: a segment-off engine run, corrupt
-    frames skipped, None where the telemetry has nothing yet."""
-    from onboard.adapters.recording import CorruptFrame, iter_frames, load_recording
+    (eq. 4.4)) per decoded frame of a recording (a folder, or one `load_recording` opened),
+    streamed: a segment-off engine run, corrupt frames skipped, None where the telemetry has
+    nothing yet."""
+    from onboard.adapters.recording import CorruptFrame, Recording, iter_frames, load_recording
     from onboard.core.engine import Engine, EngineConfig
     from onboard.core.geometry import ground_sampling_distance_m
     from onboard.core.types import Frame
     from onboard.replay import DEFAULT_LOOKAHEAD_US, merged_events
 
-    rec = load_recording(recording)
+    rec = recording if isinstance(recording, Recording) else load_recording(recording)
     engine = Engine(rec.camera, EngineConfig(segment=False, refine=False))
     n = 0
     for ev in merged_events(rec.telemetry.events, iter_frames(rec), lookahead_us=DEFAULT_LOOKAHEAD_US):
@@ -86,18 +87,18 @@ def telemetry_sequence(recording: Path, *, gps_error_m: float = 2.5,
                        max_frames: int | None = None) -> TelemetrySequence:
     """Frames and telemetry-only `prev_from_cur` of a recording (segment-off engine run), all in
     memory (`telemetry_frames` streams them)."""
-    from onboard.adapters.recording import load_camera_toml
+    from onboard.adapters.recording import load_recording
 
+    rec = load_recording(recording)
     frames, idx, egos, heights, gsds = [], [], [], [], []
-    for k, image, ego, h, gsd in telemetry_frames(recording, max_frames=max_frames):
+    for k, image, ego, h, gsd in telemetry_frames(rec, max_frames=max_frames):
         frames.append(image)
         idx.append(k)
         egos.append(ego)
         heights.append(h)
         gsds.append(gsd)
-    fps = load_camera_toml(Path(recording) / "camera.toml").fps
     return TelemetrySequence(tuple(frames), tuple(idx), tuple(egos), tuple(heights), tuple(gsds),
-                             gps_error_m, fps)
+                             gps_error_m, rec.camera.fps)
 
 
 def load_labels(recording: Path) -> np.ndarray:

@@ -520,9 +520,7 @@ class BackgroundModel:
         self.height_px = int(height_px)
         self.width_px = int(width_px)
         self.config = config
-        self.fps = fps
-        #: α per frame at the camera's `fps` (`BackgroundConfig.alpha`; None: the reference rate)
-        self.alpha = config.alpha(fps)
+        self.fps = fps  # the camera's nominal frame rate (None: the reference rate)
         k, h, w = config.n_components, self.height_px, self.width_px
         # (H, W, 4K+4) float16: K × (b, g, r, σ²), then w_0..w_{K-1} and padding (see the
         # module doc); the kernels see them as uint16 bit patterns
@@ -563,6 +561,12 @@ class BackgroundModel:
     def background_image(self) -> np.ndarray:
         """BGR uint8 image of each pixel's dominant mean (for display and tests)."""
         return np.clip(self._model[..., :3], 0, 255).astype(np.uint8)
+
+    @property
+    def alpha(self) -> float:
+        """α per frame at the camera's nominal rate (`BackgroundConfig.alpha`); an update told
+        the elapsed time learns for that instead."""
+        return self.config.alpha(self.fps)
 
     @property
     def learned(self) -> bool:
