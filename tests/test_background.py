@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from onboard.baselines import synthetic_sequence, texture
-from onboard.core.background import BackgroundConfig, BackgroundModel
+from onboard.core.background import AGE_CAP, BackgroundConfig, BackgroundModel
 from onboard.core.vec4 import bilinear4h
 from onboard.core.blobs import segment_mask
 from onboard.core.similarity import pixel_counts, pooled_f1, segmentation_scores
@@ -69,6 +69,38 @@ def test_fast_start_learns_the_ground_variance_by_the_warm_up_and_sees_a_faint_w
         variance[fast] = float(np.median(model.variances[0][:16]))  # rows clear of the square
         assert mask[:16].max() == 0  # no false alarm on the ground either way
     assert 40.0 < variance[True] < 56.0 and variance[False] > 100.0, variance
+    assert found[True] > 0.95 and found[False] < 0.4, found
+
+
+def test_newly_exposed_ground_starts_up_as_fast_as_the_first_frame():
+    # The camera moves 2 px per frame to the right over flat grey ground with N(0, 6²) noise, so
+    # each update exposes two columns at the right edge, which take the thesis's initial variance
+    # (the nearest model's largest: 15² here).  Counted per pixel, the start-up gives columns
+    # exposed ~14 updates ago the running mean of their squared residuals (measured 57); a
+    # schedule counted from the model's first frame is long over by then, and at α/w they keep
+    # 36 + 0.97^14·(225 − 36) ≈ 160 (measured 165).  A square 28 grey levels brighter there is
+    # beyond 2.5σ of the first (~19 levels), not of the second (~32).
+    rng = np.random.default_rng(7)
+    h, w, n = 48, 64, 41
+    frames = [np.clip(120.0 + rng.normal(0.0, 6.0, (h, w, 3)), 0, 255).astype(np.uint8)
+              for _ in range(n)]
+    square = (slice(18, 28), slice(w - 32, w - 24))  # exposed 12–16 updates before the last
+    frames[-1][square] = np.clip(frames[-1][square].astype(np.int16) + 28, 0, 255)
+    step = np.array([[1.0, 0.0, 2.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    found, variance = {}, {}
+    for fast in (True, False):
+        model = BackgroundModel(h, w, BackgroundConfig(fast_start=fast, open_px=0,
+                                                       learning_rate=0.03))
+        for k, frame in enumerate(frames):
+            mask = model.update(frame, None if k == 0 else step)
+        found[fast] = float((mask[square] > 0).mean())
+        variance[fast] = float(np.median(model.variances[0][:16, w - 32 : w - 24]))
+        assert mask[:16].max() == 0  # no false alarm on the ground either way
+        age = model._model[..., 5 * 3].astype(np.float32)
+        # each pair of columns one update older than the pair to its right, the newest 1
+        for j in range(w // 2):
+            assert np.all(age[:, w - 2 * j - 2 : w - 2 * j] == j + 1), j
+    assert 40.0 < variance[True] < 70.0 and variance[False] > 140.0, variance
     assert found[True] > 0.95 and found[False] < 0.4, found
 
 
@@ -250,6 +282,9 @@ def _opencv_warped(model: BackgroundModel, frame: np.ndarray, h: np.ndarray) -> 
     new = ~((sx >= -0.5) & (sx < ww - 0.5) & (sy >= -0.5) & (sy < hh - 0.5))
     out[new, 3] = out[new][:, 3:4 * k:4].max(axis=1)
     out[new, 0:3] = frame[new]
+    # the kernel gives a pixel it initialises no start-up rate in that update; so old an age
+    # gives the reference's identity update none either (1/1025 is below any α/w here)
+    out[new, 5 * k] = AGE_CAP
     return out
 
 
@@ -270,8 +305,7 @@ def test_fused_warp_matches_opencv_reference(interpolation, n_components):
             continue
         ref = BackgroundModel(80, 96, cfg)
         ref.update(frame, None)                      # frames_seen = 1, offset 0: identity = copy
-        ref._model[...] = _opencv_warped(model, frame, h)
-        ref.frames_seen = model.frames_seen          # the same start-up learning rate
+        ref._model[...] = _opencv_warped(model, frame, h)  # ages included: the same start-up rates
         ref_mask = ref.update(frame, np.eye(3))
         mask = model.update(frame, h)
         assert np.mean(mask != ref_mask) <= 0.001, (k, np.mean(mask != ref_mask))
@@ -281,10 +315,13 @@ def test_fused_warp_matches_opencv_reference(interpolation, n_components):
         else:
             # OpenCV may quantise its bilinear weights, and its warped model is rounded to halves
             # before the update, the kernel's once after: the nearest components must still
-            # agree to one half-precision step (2**-10 relative)
+            # agree to one half-precision step (2**-10 relative), except where that difference
+            # in the dominant tipped its match (then the pixel takes the other branch; as many
+            # as the masks may differ in)
             ulp = np.abs(ref.means[1:]) * 2.0**-10 + 1e-3
-            assert np.percentile(dm[0], 99) < 0.5 and np.all(dm[1:] <= ulp), (k, np.percentile(dm[0], 99))
-        assert np.abs(model.weights - ref.weights).max() < 2e-3
+            off = np.mean((dm[1:] > ulp).any(axis=(0, 1)))
+            assert np.percentile(dm[0], 99) < 0.5 and off <= 0.001, (k, np.percentile(dm[0], 99), off)
+        assert np.mean(np.abs(model.weights - ref.weights).max(axis=0) >= 2e-3) <= 0.001
         checked += 1
     assert checked == len(seq.frames) - 1
 

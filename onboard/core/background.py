@@ -23,14 +23,17 @@ constant at the camera's frame rate (`BackgroundConfig.alpha`: α = 1/(τ·fps),
 * background components: those whose heavier siblings weigh less than T in total;
 * foreground: the pixel matches no background component;
 * the heaviest matching component moves towards x with ρ = min(1, α / w_k); weights decay by (1 − α);
-* start-up (`BackgroundConfig.fast_start`): for the first 1/α updates after an initialisation the
-  dominant component learns at ρ = max(min(1, α / w_0), 1/(n+1)) at the n-th update, i.e. its mean
-  and variance are the running mean and variance of the frames so far (KaewTraKulPong and Bowden's
-  start-up for the Stauffer–Grimson mixture).  At α/w alone σ² relaxes from σ²_init with a time
-  constant of 1/α frames (33 at the former fixed α = 0.03), so for the first ~100 frames after
-  a start or a reset the model is more tolerant than the ground's own variance and misses
-  walkers of low contrast (README "Fast start": σ0 ~10 grey levels at frame 40 on snow whose
-  residual is ~4);
+* start-up (`BackgroundConfig.fast_start`): each pixel counts its updates since it was
+  initialised (its *age*: the first frame, a newly exposed pixel, a ghost re-learned), and its
+  dominant component learns at ρ = max(min(1, α / w_0), 1/(n+1)) at its n-th update, i.e. its mean
+  and variance are the running mean and variance of the frames so far until α/w is the faster
+  rate (KaewTraKulPong and Bowden's start-up for the Stauffer–Grimson mixture).  At α/w alone σ²
+  relaxes from its initial value with a time constant of 1/α frames, so for the first ~3/α
+  frames after a start, a reset or a pixel's exposure the model is more tolerant than the
+  ground's own variance and misses walkers of low contrast (README "Fast start": σ0 ~10 grey
+  levels at frame 40 on snow whose residual is ~4).  A newly exposed pixel takes the largest
+  variance of its nearest neighbour (the thesis's rule), often σ²_init; counted per pixel, the
+  strip a moving camera uncovers settles as fast as the first frame does;
 * a pixel that matches nothing replaces its lightest component (μ = x, σ² = σ²_init, w = w_init).
 
 A global brightness step (auto-exposure, cloud) would flag the whole frame for ~1/α frames; the model
@@ -49,7 +52,8 @@ single-threaded numba kernel (`_fused_step`) that visits each current pixel once
 source position through the 3×3 map (exact projective, float64), gathers the K components there,
 updates them and writes them into the other of two preallocated model buffers (ping-pong: no
 allocation, no intermediate warped copy), plus the mask byte.  The model is pixel-interleaved,
-``(H, W, 4K+4)`` = K × (b, g, r, σ²), then w_0..w_{K-1} padded to 4 — for K = 3 sixteen values —
+``(H, W, 4K+4)`` = K × (b, g, r, σ²), then w_0..w_{K-1} and the pixel's age (channel 5K), padded to
+4 (K = 4 needs a fifth block for the age, ``(H, W, 24)``) — for K = 3 sixteen values —
 so the gather touches no other memory; a separate image per parameter (what OpenCV's warps want)
 made the old path read and write the model ~4 times per frame.  It is *stored* in IEEE half
 precision and computed in float32: 32 bytes per pixel (half a 64-byte line; the buffers are
@@ -93,6 +97,10 @@ import numpy as np
 from .geometry import translation
 from .settings import BackgroundConfig
 from .vec4 import bilinear4h, copy4h, load1h, load4h, store4h
+
+#: A pixel's age (updates since its initialisation) stops counting here: the start-up rate
+#: 1/(n+1) is long below any α by then, and half precision still counts in ones.
+AGE_CAP = 1024.0
 
 # ------------------------------------------------------------------------------------ kernels
 # Compiled on first call (cache=True keeps the machine code in __pycache__ next to this file, so
@@ -214,11 +222,12 @@ def _grid_gain(src, img, g, projective, lin0, step, gain):
 
 @numba.njit(inline="always", **_JIT)
 def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain, use_gain, learn,
-                alpha, lam2, ratio_t, var_min, var_max, var_init, w_init, rho_floor):
+                alpha, lam2, ratio_t, var_min, var_max, var_init, w_init, fast_start):
     """One frame: warp `src` by `g`, initialise exposed pixels, classify `img`, learn into `dst`.
 
-    `src`, `dst` (H, W, 4K+4) pixel-interleaved mixtures (K × (b, g, r, σ²), then
-    w_0..w_{K-1}, padding) as uint16 views of float16 arrays, C-contiguous; `dst` is overwritten
+    `src`, `dst` (H, W, `_channels(K)`) pixel-interleaved mixtures (K × (b, g, r, σ²), then
+    w_0..w_{K-1}, the age, padding) as uint16 views of float16 arrays, C-contiguous; `dst` is
+    overwritten
     everywhere.  `g` (3, 3) float64 maps a current pixel to its stored-grid source (eq. 4.13), normalised; `img` (H, W, 3) uint8
     BGR; `mask` (H, W) uint8 out, 255 = foreground (before the opening).  `learn` False
     classifies only (dst then holds the warped, gain-corrected model).  -> foreground count.
@@ -243,7 +252,10 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
     var_max_32 = np.float32(var_max)
     var_init_32 = np.float32(var_init)
     w_init_32 = np.float32(w_init)
-    rho_floor_32 = np.float32(rho_floor)
+    one = np.float32(1.0)
+    no_floor = np.float32(0.0)
+    age_cap = np.float32(AGE_CAP)
+    young = np.float32(1.0 / alpha - 1.0)
     g0 = np.float32(gain[0])
     g1 = np.float32(gain[1])
     g2 = np.float32(gain[2])
@@ -299,6 +311,20 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
             else:
                 m0, m1, m2, v0 = load4h(sf, pn)
                 w0, w1, w2, w3 = load4h(sf, pn + nw)
+            # the pixel's age (updates since it was initialised) rides in the weight block's
+            # padding lane, w_K (K < 4), or in a block of its own (K = 4), resampled like the
+            # weights
+            if k_n == 1:
+                age = w1
+            elif k_n == 2:
+                age = w2
+            elif k_n == 3:
+                age = w3
+            elif lin0:
+                age, _, _, _ = bilinear4h(sf, p00 + nw + 4, p01 + nw + 4, p10 + nw + 4,
+                                          p11 + nw + 4, a00, a01, a10, a11)
+            else:
+                age = load1h(sf, pn + nw + 4)
             for o in range(4, nw, 4):
                 if lin_rest:
                     q0, q1, q2, q3 = bilinear4h(sf, p00 + o, p01 + o, p10 + o, p11 + o,
@@ -327,6 +353,22 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
                 for o in range(7, nw, 4):
                     v0 = max(v0, load1h(df, d + o))
                 m0, m1, m2 = b, gr, r
+                # initialised now: this update is its first (the whole model's first frame
+                # is not an update at all), so no start-up rate yet
+                floor = no_floor
+                age = one
+            else:
+                # start-up (KaewTraKulPong–Bowden): the n-th update after the pixel's
+                # initialisation learns at least 1/(n+1); from n = 1/α − 1 on α/w0 ≥ α is the
+                # larger, so an old pixel skips the division
+                floor = one / (age + one) if fast_start and age < young else no_floor
+                age = min(age + one, age_cap)
+            if k_n == 1:
+                w1 = age
+            elif k_n == 2:
+                w2 = age
+            elif k_n == 3:
+                w3 = age
             d0 = b - m0
             d1 = gr - m1
             d2 = r - m2
@@ -343,13 +385,15 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
                         w2 *= decay
                     if k_n > 3:
                         w3 *= decay
-                    rho = max(min(np.float32(1.0), a32 / w0), rho_floor_32)
+                    rho = max(min(np.float32(1.0), a32 / w0), floor)
                     m0 += rho * d0
                     m1 += rho * d1
                     m2 += rho * d2
                     v0 = v0 + rho * (min(max(u0, var_min_32), var_max_32) - v0)
                 store4h(df, d, m0, m1, m2, v0)
                 store4h(df, d + nw, w0, w1, w2, w3)
+                if k_n == 4:
+                    store4h(df, d + nw + 4, age, no_floor, no_floor, no_floor)
                 continue
             # The full mixture logic, in float32 on the scratch pixel `px` (component 0 and the
             # weights as gathered, unrounded), stored back as halves once at the end.
@@ -363,6 +407,11 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
             px[nw + 1] = w1
             px[nw + 2] = w2
             px[nw + 3] = w3
+            if k_n == 4:
+                px[nw + 4] = age
+                px[nw + 5] = no_floor
+                px[nw + 6] = no_floor
+                px[nw + 7] = no_floor
             if learn:
                 for k in range(k_n):
                     px[nw + k] *= decay
@@ -445,10 +494,10 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
 def _specialise(lin0: bool, lin_rest: bool, use_gain: bool, learn: bool):
     @numba.njit(**_JIT)
     def step(src, dst, img, mask, g, projective, k_tag, gain, alpha, lam2, ratio_t, var_min,
-             var_max, var_init, w_init, rho_floor):
+             var_max, var_init, w_init, fast_start):
         return _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
                            use_gain, learn, alpha, lam2, ratio_t, var_min, var_max, var_init,
-                           w_init, rho_floor)
+                           w_init, fast_start)
 
     return step
 
@@ -458,21 +507,21 @@ _EVERY_FRAME = {lin0: _specialise(lin0, False, False, True) for lin0 in (False, 
 
 @numba.njit(**_JIT)
 def _fused_generic(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain, use_gain,
-                   learn, alpha, lam2, ratio_t, var_min, var_max, var_init, w_init, rho_floor):
+                   learn, alpha, lam2, ratio_t, var_min, var_max, var_init, w_init, fast_start):
     return _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain, use_gain,
-                       learn, alpha, lam2, ratio_t, var_min, var_max, var_init, w_init, rho_floor)
+                       learn, alpha, lam2, ratio_t, var_min, var_max, var_init, w_init, fast_start)
 
 
 def _fused_step(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain, use_gain, learn,
-                alpha, lam2, ratio_t, var_min, var_max, var_init, w_init, rho_floor):
+                alpha, lam2, ratio_t, var_min, var_max, var_init, w_init, fast_start):
     """`_fused_body` through its every-frame specialisation, or the generic one (same arguments)."""
     if learn and not use_gain and not lin_rest:
         return _EVERY_FRAME[bool(lin0)](src, dst, img, mask, g, projective, k_tag, gain, alpha,
                                         lam2, ratio_t, var_min, var_max, var_init, w_init,
-                                        rho_floor)
+                                        fast_start)
     return _fused_generic(src, dst, img, mask, g, projective, bool(lin0), bool(lin_rest), k_tag,
                           gain, bool(use_gain), bool(learn), alpha, lam2, ratio_t, var_min,
-                          var_max, var_init, w_init, rho_floor)
+                          var_max, var_init, w_init, fast_start)
 
 
 def warm_up(config: BackgroundConfig = BackgroundConfig()) -> None:
@@ -489,6 +538,12 @@ def warm_up(config: BackgroundConfig = BackgroundConfig()) -> None:
     model.update(img, translation(2.3, 0.0))
     model.update(img, np.array([[1.0, -0.01, 0.3], [0.01, 1.0, 0.0], [1e-4, 0.0, 1.0]]))
     model.update(img, np.eye(3), hold=True)
+
+
+def _channels(n_components: int) -> int:
+    """Halves per pixel: K × (b, g, r, σ²), then w_0..w_{K-1} and the pixel's age (channel 5K),
+    padded to a multiple of 4 (16 for K = 3; K = 4 needs a fifth block for the age)."""
+    return 4 * n_components + (4 if n_components < 4 else 8)
 
 
 def _aligned_zeros(shape: tuple[int, ...], dtype=np.float16, align_bytes: int = 64) -> np.ndarray:
@@ -522,10 +577,10 @@ class BackgroundModel:
         self.config = config
         self.fps = fps  # the camera's nominal frame rate (None: the reference rate)
         k, h, w = config.n_components, self.height_px, self.width_px
-        # (H, W, 4K+4) float16: K × (b, g, r, σ²), then w_0..w_{K-1} and padding (see the
-        # module doc); the kernels see them as uint16 bit patterns
-        self._model = _aligned_zeros((h, w, 4 * k + 4))   # the stored (last trusted) model
-        self._spare = _aligned_zeros((h, w, 4 * k + 4))   # the kernel's output (ping-pong)
+        # (H, W, _channels(K)) float16: K × (b, g, r, σ²), then w_0..w_{K-1}, the age and
+        # padding (see the module doc); the kernels see them as uint16 bit patterns
+        self._model = _aligned_zeros((h, w, _channels(k)))   # the stored (last trusted) model
+        self._spare = _aligned_zeros((h, w, _channels(k)))   # the kernel's output (ping-pong)
         self._gain_out = np.ones(3, np.float64)
         self._mask = np.zeros((h, w), np.uint8)
         self._bgr = np.empty((h, w, 3), np.uint8)             # grey frames are expanded here
@@ -598,11 +653,12 @@ class BackgroundModel:
             raise ValueError(f"window {w}x{h} at ({x0}, {y0}) is outside the model")
         k = self.config.n_components
         window = self._model[y0 : y0 + h, x0 : x0 + w]
-        pixels = window[region]  # (n, 4K+4) copy
+        pixels = window[region]  # (n, channels) copy
         pixels[:, :3] = np.asarray(image_bgr)[..., :3][region]
         pixels[:, 3] = np.float32(self.config.initial_variance)
         pixels[:, 4 * k :] = 0.0
         pixels[:, 4 * k] = 1.0
+        pixels[:, 5 * k] = 1.0  # its age: initialised by this frame (see `_initialise`)
         window[region] = pixels
 
     def reset(self) -> None:
@@ -647,7 +703,7 @@ class BackgroundModel:
             (0,) * cfg.n_components, self._no_gain if gain is None else gain, gain is not None, learn,
             alpha, float(cfg.match_sigma) ** 2, float(cfg.background_ratio),
             float(cfg.min_variance), float(cfg.max_variance), float(cfg.initial_variance),
-            float(cfg.initial_weight), self._rho_floor(alpha),
+            float(cfg.initial_weight), bool(cfg.fast_start),
         )
         if hold:
             self._held = h  # the stored model stays; the spare buffer is scratch
@@ -659,15 +715,6 @@ class BackgroundModel:
         return self._clean(self._mask)
 
     # ---------------------------------------------------------------- internals
-    def _rho_floor(self, alpha: float) -> float:
-        """The dominant component's learning rate floor this update: 1/(n+1) at the n-th update
-        since the model was initialised while that exceeds this update's `alpha`
-        (`BackgroundConfig.fast_start`), else 0 (the rate is α/w alone)."""
-        if not self.config.fast_start:
-            return 0.0
-        rate = 1.0 / (self.frames_seen + 1)
-        return rate if rate > alpha else 0.0
-
     def _snap(self, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Resampling map with an integer translation, and the sub-pixel offset it leaves.
 
@@ -709,6 +756,9 @@ class BackgroundModel:
         comp[..., 3] = np.float32(cfg.initial_variance)
         self._model[..., 4 * k :] = 0.0
         self._model[..., 4 * k] = 1.0
+        # every pixel's age (channel 5K): one frame seen, so the next update is its first and
+        # learns at 1/2 (the start-up rate, see the module doc)
+        self._model[..., 5 * k] = 1.0
         self._held = None
         self._offset = np.zeros(2)
 

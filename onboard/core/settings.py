@@ -73,10 +73,11 @@ class BackgroundConfig:
     min_variance: float = 4.0**2         # floor: keeps sensor noise and warp error from flagging
     max_variance: float = 40.0**2
     initial_weight: float = 0.05         # weight of a component created by a non-matching pixel
-    # The first 1/α updates after an initialisation learn the dominant component at 1/(n+1) when
-    # that is faster than α/w: the running mean and variance of the frames seen so far
-    # (KaewTraKulPong and Bowden's start-up), so σ² is the ground's own by the warm-up's end
-    # instead of still relaxing from initial_variance.
+    # A pixel's first updates after its initialisation (the first frame, its exposure by the
+    # moving camera, a ghost re-learned) learn the dominant component at 1/(n+1) at the n-th
+    # when that is faster than α/w: the running mean and variance of the frames seen so far
+    # (KaewTraKulPong and Bowden's start-up), so σ² is the ground's own within a few frames
+    # instead of still relaxing from its initial value for ~3/α.
     fast_start: bool = True
     # "auto": nearest when the (snapped) map is an integer translation — an exact copy — else
     # bilinear for the dominant component and its weight (nearest for the rest: measured F1 0.904
