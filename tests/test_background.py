@@ -72,7 +72,8 @@ def test_fast_start_learns_the_ground_variance_by_the_warm_up_and_sees_a_faint_w
     assert found[True] > 0.95 and found[False] < 0.4, found
 
 
-def test_newly_exposed_ground_starts_up_as_fast_as_the_first_frame():
+@pytest.mark.parametrize("n_components", [2, 3, 4])  # the age in w_K's lane, or its own block
+def test_newly_exposed_ground_starts_up_as_fast_as_the_first_frame(n_components):
     # The camera moves 2 px per frame to the right over flat grey ground with N(0, 6²) noise, so
     # each update exposes two columns at the right edge, which take the thesis's initial variance
     # (the nearest model's largest: 15² here).  Counted per pixel, the start-up gives columns
@@ -90,13 +91,14 @@ def test_newly_exposed_ground_starts_up_as_fast_as_the_first_frame():
     found, variance = {}, {}
     for fast in (True, False):
         model = BackgroundModel(h, w, BackgroundConfig(fast_start=fast, open_px=0,
-                                                       learning_rate=0.03))
+                                                       learning_rate=0.03,
+                                                       n_components=n_components))
         for k, frame in enumerate(frames):
             mask = model.update(frame, None if k == 0 else step)
         found[fast] = float((mask[square] > 0).mean())
         variance[fast] = float(np.median(model.variances[0][:16, w - 32 : w - 24]))
         assert mask[:16].max() == 0  # no false alarm on the ground either way
-        age = model._model[..., 5 * 3].astype(np.float32)
+        age = model._model[..., 5 * n_components].astype(np.float32)
         # each pair of columns one update older than the pair to its right, the newest 1
         for j in range(w // 2):
             assert np.all(age[:, w - 2 * j - 2 : w - 2 * j] == j + 1), j
