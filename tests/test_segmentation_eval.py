@@ -106,6 +106,20 @@ def test_real_frames_without_telemetry_run(tmp_path):
     assert 0.0 <= figs["foreground_fraction"] <= 1.0
 
 
+def test_real_frames_with_telemetry_learn_for_the_time_between_them():
+    # cuav-2018-08-05: 18 real nadir frames 0.7–1 s apart, with no ground truth for what moves;
+    # what the model flags there is likely parallax and JPEG residue.  It learns for the time
+    # between the frames
+    # (α = elapsed/τ ≈ 0.5), as the engine would: measured 0.067 of the pixels; at α per frame
+    # of the reference 15 fps (0.037) it kept 0.27 of them flagged.
+    from onboard.segmentation_eval import real_figures
+
+    figs = real_figures(_need(REAL / "cuav-2018-08-05"))
+    assert figs["ego"] == "telemetry (attitude)" and figs["pairs"] == 17
+    assert figs["mssim_after"] > figs["mssim_before"] + 0.1, figs
+    assert figs["foreground_frames"] == 15 and figs["foreground_fraction"] < 0.15, figs
+
+
 def test_transit_f1_after_warmup(tmp_path):
     # the `onboard bench` transit (512x512 at 8 fps, seed 8): the hardest of the 16 transit
     # flights measured (walkers dressed like the ground, others entering through the exposed
