@@ -129,6 +129,16 @@ def _source_px(g, x, y, projective):
 
 
 @numba.njit(inline="always", **_JIT)
+def _with_age(k_n, age, w1, w2, w3):
+    """Weight lanes 1..3 with `age` in lane K (K < 4: the padding lane after w_{K-1})."""
+    if k_n == 1:
+        return age, w2, w3
+    if k_n == 2:
+        return w1, age, w3
+    return w1, w2, age
+
+
+@numba.njit(inline="always", **_JIT)
 def _taps(sx, sy, ww, hh):
     """Stored-grid taps of the source position (sx, sy): nearest, then the bilinear 2×2.
 
@@ -314,12 +324,8 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
             # the pixel's age (updates since it was initialised) rides in the weight block's
             # padding lane, w_K (K < 4), or in a block of its own (K = 4), resampled like the
             # weights
-            if k_n == 1:
-                age = w1
-            elif k_n == 2:
-                age = w2
-            elif k_n == 3:
-                age = w3
+            if k_n < 4:
+                age = (w1, w2, w3)[k_n - 1]
             elif lin0:
                 age, _, _, _ = bilinear4h(sf, p00 + nw + 4, p01 + nw + 4, p10 + nw + 4,
                                           p11 + nw + 4, a00, a01, a10, a11)
@@ -363,12 +369,8 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
                 # larger, so an old pixel skips the division
                 floor = one / (age + one) if fast_start and age < young else no_floor
                 age = min(age + one, age_cap)
-            if k_n == 1:
-                w1 = age
-            elif k_n == 2:
-                w2 = age
-            elif k_n == 3:
-                w3 = age
+            if k_n < 4:
+                w1, w2, w3 = _with_age(k_n, age, w1, w2, w3)
             d0 = b - m0
             d1 = gr - m1
             d2 = r - m2
