@@ -363,7 +363,6 @@ def real_figures(dataset_dir: Path, *, scale: float = 0.25, max_frames: int | No
     before, after, reasons = [], [], {}
     model = BackgroundModel(h_px, w_px)
     fractions = []
-    learned_t_us = None  # the frame the model last learned, as the engine keeps it
     for k in range(n):
         ego = egos.get(k)
         hold = False
@@ -380,10 +379,7 @@ def real_figures(dataset_dir: Path, *, scale: float = 0.25, max_frames: int | No
             model.reset()
         # these sets' frames are 0.5–1 s apart: α from the time that passed (elapsed/τ), as the
         # engine sets it, not per frame at the reference rate
-        elapsed_s = None if learned_t_us is None else (ds.t_us[k] - learned_t_us) * 1e-6
-        mask = model.update(images[k], ego, hold=hold, elapsed_s=elapsed_s)
-        if model.learned:
-            learned_t_us = ds.t_us[k]
+        mask = model.update(images[k], ego, hold=hold, t_us=ds.t_us[k])
         if model.frames_seen > 3:
             fractions.append(float(np.mean(mask > 0)))
     return {

@@ -131,8 +131,9 @@ def test_learning_rate_is_a_time_constant_unless_set_per_frame():
     for elapsed_s in (0.1, 0.3):
         model = BackgroundModel(16, 16, BackgroundConfig(learning_time_s=2.0, fast_start=False),
                                 fps=10.0)
-        model.update(grey, None)
-        model.update(grey + 10, np.eye(3), elapsed_s=elapsed_s)  # within λσ_init: learned
+        model.update(grey, None, t_us=5_000_000)
+        # within λσ_init: learned
+        model.update(grey + 10, np.eye(3), t_us=5_000_000 + round(elapsed_s * 1e6))
         moved.append(float(np.median(model.means[0]) - 100.0))
     # the mean moves by ρ·10 with ρ = α/w0, w0 = 1: 0.5 and 1.5 grey levels (half-float exact)
     assert moved == pytest.approx([0.5, 1.5], abs=0.07), moved

@@ -548,6 +548,16 @@ def _channels(n_components: int) -> int:
     return 4 * n_components + (4 if n_components < 4 else 8)
 
 
+def _initialised_weights(pixels: np.ndarray, n_components: int) -> None:
+    """Set the weight block of `pixels` (..., channels) as a pixel initialised from a frame has
+    it: all the weight on the dominant component, none on the others, and an age of 1 (one frame
+    seen, so its next update is its first and learns at 1/2: the start-up, see the module doc)."""
+    k = n_components
+    pixels[..., 4 * k :] = 0.0
+    pixels[..., 4 * k] = 1.0
+    pixels[..., 5 * k] = 1.0
+
+
 def _aligned_zeros(shape: tuple[int, ...], dtype=np.float16, align_bytes: int = 64) -> np.ndarray:
     """C-contiguous zeros whose first element sits on an `align_bytes` boundary.
 
@@ -590,6 +600,7 @@ class BackgroundModel:
         self._held: np.ndarray | None = None  # composed prev_from_cur while frames are held
         self._offset = np.zeros(2)  # stored grid -> current grid sub-pixel offset (see _snap)
         self.frames_seen = 0
+        self._learned_t_us: int | None = None  # capture time of the last frame learned
         kernel = config.open_px
         self._open_kernel = (
             cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kernel, kernel)) if kernel > 1 else None
@@ -658,9 +669,7 @@ class BackgroundModel:
         pixels = window[region]  # (n, channels) copy
         pixels[:, :3] = np.asarray(image_bgr)[..., :3][region]
         pixels[:, 3] = np.float32(self.config.initial_variance)
-        pixels[:, 4 * k :] = 0.0
-        pixels[:, 4 * k] = 1.0
-        pixels[:, 5 * k] = 1.0  # its age: initialised by this frame (see `_initialise`)
+        _initialised_weights(pixels, k)
         window[region] = pixels
 
     def reset(self) -> None:
@@ -668,24 +677,26 @@ class BackgroundModel:
         self.frames_seen = 0
         self._held = None
         self._offset = np.zeros(2)
+        self._learned_t_us = None
 
     # ---------------------------------------------------------------- the per-frame step
     def update(
         self, image_bgr: np.ndarray, prev_from_cur: np.ndarray | None, *, hold: bool = False,
-        elapsed_s: float | None = None,
+        t_us: int | None = None,
     ) -> np.ndarray:
         """Warp the model by `prev_from_cur` (current pixel -> previous pixel), classify, learn.
 
         `hold=True`: classify only; keep the model where it was and compose the next transform
-        with this one (for frames whose ego-motion failed the GPS error bound).  `elapsed_s`: the
-        time since the model's previous update, when known; it sets this update's α
-        (`BackgroundConfig.alpha`), so that a frame the budget skipped or the camera dropped does
-        not slow the model's forgetting in seconds.
+        with this one (for frames whose ego-motion failed the GPS error bound).  `t_us`: the
+        frame's capture time, when known; the time since the last frame the model learned sets
+        this update's α (`BackgroundConfig.alpha`), so that a frame the budget skipped or the
+        camera dropped does not slow the model's forgetting in seconds.
         """
         img = self._frame(image_bgr)
         if prev_from_cur is None or self.frames_seen == 0:
             self._initialise(img)
             self.frames_seen = 1
+            self._learned_t_us = t_us
             return np.zeros((self.height_px, self.width_px), np.uint8)
         h = np.asarray(prev_from_cur, dtype=np.float64).reshape(3, 3)
         if self._held is not None:
@@ -697,6 +708,9 @@ class BackgroundModel:
         lin0, lin_rest = self._interpolations(g)
         cfg = self.config
         learn = not hold
+        # a held frame taught nothing: the time runs from the last frame that did
+        elapsed_s = (None if t_us is None or self._learned_t_us is None
+                     else (t_us - self._learned_t_us) * 1e-6)
         alpha = cfg.alpha(self.fps, elapsed_s=elapsed_s)
         gain = self._gain(img, g, projective, lin0) if learn and cfg.compensate_gain else None
         _fused_step(
@@ -712,6 +726,7 @@ class BackgroundModel:
         else:
             self._held = None
             self._offset = offset
+            self._learned_t_us = t_us
             self._model, self._spare = self._spare, self._model
         self.frames_seen += 1
         return self._clean(self._mask)
@@ -756,11 +771,7 @@ class BackgroundModel:
         comp = self._model[..., : 4 * k].reshape(self.height_px, self.width_px, k, 4)
         comp[..., :3] = img[:, :, None, :]
         comp[..., 3] = np.float32(cfg.initial_variance)
-        self._model[..., 4 * k :] = 0.0
-        self._model[..., 4 * k] = 1.0
-        # every pixel's age (channel 5K): one frame seen, so the next update is its first and
-        # learns at 1/2 (the start-up rate, see the module doc)
-        self._model[..., 5 * k] = 1.0
+        _initialised_weights(self._model, k)
         self._held = None
         self._offset = np.zeros(2)
 

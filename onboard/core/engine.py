@@ -77,7 +77,6 @@ class Engine:
         self._bg_image: np.ndarray | None = None  # the last frame the background model saw
         self._bg_from_prev: np.ndarray | None = None  # previous frame -> that frame
         self._bg_behind = 0  # frames processed since that frame without the model (budget)
-        self._bg_t_us: int | None = None  # that frame's capture time
         self._gsd_m: float | None = None  # r_c at the last frame with a pose (blob speck floor)
         self._bg_objects: tuple[Box, ...] = ()  # the objects found on that frame
         self.frames = 0
@@ -170,12 +169,9 @@ class Engine:
         model = self._background_model()
         if self._bg_image is not None and model_ego is None:
             model.reset()  # a model warped by an unknown motion would flood the mask
-        # the time since the model's last frame sets how much it learns (frames skipped count)
-        elapsed_s = None if self._bg_t_us is None else (t_us - self._bg_t_us) * 1e-6
-        raw_mask = model.update(image, model_ego, hold=hold, elapsed_s=elapsed_s)
+        # the time since the model's last learned frame sets how much it learns (frames skipped count)
+        raw_mask = model.update(image, model_ego, hold=hold, t_us=t_us)
         self._bg_image = image
-        if model.learned:  # a held frame taught nothing: the next update's time runs from before it
-            self._bg_t_us = t_us
         self._bg_from_prev = np.eye(3)
         self._bg_behind = 0
         from .blobs import speck_area_px
