@@ -275,7 +275,7 @@ def _opencv_warped(model: BackgroundModel, frame: np.ndarray, h: np.ndarray) -> 
     src = model._model.astype(np.float32)  # halves widen exactly; OpenCV warps float32
     out = np.empty_like(src)
     for o in range(0, src.shape[2], 4):
-        lin = lin0 if (o == 0 or o >= 4 * k) else lin_rest
+        lin = lin0 if o == 0 else lin_rest  # the weights and the age like components 1..K-1
         flags = (cv2.INTER_LINEAR if lin else cv2.INTER_NEAREST) | cv2.WARP_INVERSE_MAP
         out[..., o:o + 4] = cv2.warpPerspective(np.ascontiguousarray(src[..., o:o + 4]), g, (ww, hh),
                                                 flags=flags, borderMode=cv2.BORDER_REPLICATE)

@@ -78,8 +78,9 @@ of a brightness-step frame starts as background too.
 
 Resampling: the source position is clamped to the stored grid (the replicated border = the
 nearest existing model); nearest is the nearer of the bilinear taps (round half up).  The dominant
-component (component 0, kept heaviest by sorting) and the weights are bilinear unless the map is
-an exact integer translation ("auto", see BackgroundConfig); the others nearest.  A pixel that
+component (component 0, kept heaviest by sorting) is bilinear unless the map is an exact integer
+translation ("auto", see BackgroundConfig); the other components, the weights and the age
+nearest.  A pixel that
 matches component 0 takes a short branch on registers (no sort: its order cannot change); the rest
 run the full mixture logic.  No threads, no fastmath, no fused multiply-add: the same frames and
 transforms give the same masks bit for bit.  With the gain off and float32 storage, the masks
@@ -316,17 +317,24 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
             # each value once.  Components 1..K-1 go straight to dst.
             if lin0:
                 m0, m1, m2, v0 = bilinear4h(sf, p00, p01, p10, p11, a00, a01, a10, a11)
+            else:
+                m0, m1, m2, v0 = load4h(sf, pn)
+            # The weights nearest, like components 1..K-1 (bilinear only in the "linear" mode):
+            # blending them gained nothing at 12 m (57 flights: mean F1 0.9593 bilinear, 0.9592
+            # nearest, none by more than 0.0025), lost precision on sharp ground edges from
+            # 25-70 m at 30 fps (README "Weights resampled nearest"), and cost 0.3-0.7 ms of the
+            # pass at 512² in the bench (four taps of a second 4-lane block per pixel).
+            if lin_rest:
                 w0, w1, w2, w3 = bilinear4h(sf, p00 + nw, p01 + nw, p10 + nw, p11 + nw,
                                              a00, a01, a10, a11)
             else:
-                m0, m1, m2, v0 = load4h(sf, pn)
                 w0, w1, w2, w3 = load4h(sf, pn + nw)
             # the pixel's age (updates since it was initialised) rides in the weight block's
             # padding lane, w_K (K < 4), or in a block of its own (K = 4), resampled like the
             # weights
             if k_n < 4:
                 age = (w1, w2, w3)[k_n - 1]
-            elif lin0:
+            elif lin_rest:
                 age, _, _, _ = bilinear4h(sf, p00 + nw + 4, p01 + nw + 4, p10 + nw + 4,
                                           p11 + nw + 4, a00, a01, a10, a11)
             else:
@@ -776,7 +784,8 @@ class BackgroundModel:
         self._offset = np.zeros(2)
 
     def _interpolations(self, g: np.ndarray) -> tuple[bool, bool]:
-        """(bilinear for component 0 and the weights, bilinear for the rest) for the map `g`."""
+        """(bilinear for component 0, bilinear for the rest: the other components, the weights
+        and the age) for the map `g`."""
         cfg = self.config
         if cfg.interpolation == "nearest":
             return False, False

@@ -80,8 +80,9 @@ class BackgroundConfig:
     # instead of still relaxing from its initial value for ~3/α.
     fast_start: bool = True
     # "auto": nearest when the (snapped) map is an integer translation — an exact copy — else
-    # bilinear for the dominant component and its weight (nearest for the rest: measured F1 0.904
-    # vs 0.905 with everything bilinear, for 40 % less warp time); nearest under a
+    # bilinear for the dominant component (nearest for the rest: measured F1 0.904 vs 0.905 with
+    # everything bilinear, for 40 % less warp time; the weights nearest too since 2026-12-18:
+    # F1 the same at 12 m, higher from 25-70 m, the pass 0.3-0.7 ms faster); nearest under a
     # slow yaw rounds sub-pixel rotation away every frame and the model drifts (measured F1 0.29 vs
     # 0.88 at 0.004 rad/frame); "nearest" is the thesis's choice, "linear" resamples everything.
     interpolation: Interpolation = "auto"
