@@ -291,7 +291,8 @@ def _opencv_warped(model: BackgroundModel, frame: np.ndarray, h: np.ndarray) -> 
     return out
 
 
-@pytest.mark.parametrize("interpolation, n_components", [("nearest", 3), ("auto", 3), ("nearest", 2), ("auto", 4)])
+@pytest.mark.parametrize("interpolation, n_components",
+                         [("nearest", 3), ("auto", 3), ("nearest", 2), ("auto", 4), ("linear", 3)])
 def test_fused_warp_matches_opencv_reference(interpolation, n_components):
     """Each frame, a model warped by OpenCV and then updated under the identity (an exact copy for
     the kernel) must classify and learn like the fused kernel warping by the real map: translation,
