@@ -109,9 +109,9 @@ def test_real_frames_without_telemetry_run(tmp_path):
 def test_real_frames_with_telemetry_learn_for_the_time_between_them():
     # cuav-2018-08-05: 18 real nadir frames 0.7–1 s apart, with no ground truth for what moves;
     # what the model flags there is likely parallax and JPEG residue.  It learns for the time
-    # between the frames
-    # (α = elapsed/τ ≈ 0.5), as the engine would: measured 0.067 of the pixels; at α per frame
-    # of the reference 15 fps (0.037) it kept 0.27 of them flagged.
+    # between the frames (α = elapsed/τ ≈ 0.5), as the engine would: measured 0.069 of the
+    # pixels (0.067 before the weights were resampled nearest); at α per frame of the reference
+    # 15 fps (0.037) it kept 0.27 of them flagged.
     from onboard.segmentation_eval import real_figures
 
     figs = real_figures(_need(REAL / "cuav-2018-08-05"))
