@@ -12,7 +12,8 @@ from skimage.registration import phase_cross_correlation
 from onboard.baselines import synthetic_sequence, texture
 from onboard.core.geometry import apply_homography
 from onboard.core.types import Box
-from onboard.core.registration import dft_register, refine_translation, translation
+from onboard.core.dft import dft_register
+from onboard.core.registration import refine_translation, translation
 from onboard.core.similarity import registration_mssim
 
 SHARED = Path(__file__).resolve().parents[1] / ".." / "shared"
@@ -260,20 +261,20 @@ def test_five_agreeing_tiles_remove_an_aspect_and_shear_error():
 
 
 def test_fit_homography_is_exact_on_five_points():
-    from onboard.core.registration import _fit_homography, _fit_similarity
+    from onboard.core.tile_fit import fit_homography, fit_similarity
     points = np.array([[60.0, 60.0], [452.0, 60.0], [60.0, 452.0], [452.0, 452.0], [256.0, 256.0]])
     centre = np.array([255.5, 255.5])
     h = np.array([[1.004, 0.003, -2.5], [-0.001, 0.997, 3.2], [2e-6, -3e-6, 1.0]])
     shifts = apply_homography(h, points) - points
-    c, resid = _fit_homography(points, shifts, centre)
+    c, resid = fit_homography(points, shifts, centre)
     assert float(np.max(resid)) < 1e-3
     np.testing.assert_allclose(c, h / h[2, 2], atol=1e-4)
-    _, resid6 = _fit_similarity(points, shifts, centre)
+    _, resid6 = fit_similarity(points, shifts, centre)
     assert float(np.max(resid6)) > 0.3  # the similarity + keystone cannot
 
 
 def test_odd_tile_is_found_by_the_other_four():
-    from onboard.core.registration import _fit_homography, _fit_similarity, _odd_tile
+    from onboard.core.tile_fit import fit_homography, fit_similarity, odd_tile
     points = np.array([[60.0, 60.0], [452.0, 60.0], [60.0, 452.0], [452.0, 452.0], [256.0, 256.0]])
     centre = np.array([255.5, 255.5])
     rng = np.random.default_rng(1)
@@ -281,11 +282,11 @@ def test_odd_tile_is_found_by_the_other_four():
     clean = apply_homography(h, points) - points + rng.normal(0.0, 0.03, (5, 2))
     pulled = clean.copy()
     pulled[4] += (0.55, -0.3)  # a walker in the centre tile: within the 0.75 px the five accept
-    assert float(np.max(_fit_similarity(points, pulled, centre)[1])) < 0.75
-    _, resid = _fit_homography(points, pulled, centre)
-    assert _odd_tile(points, pulled, centre, resid) == 4
-    _, resid = _fit_homography(points, clean, centre)
-    assert _odd_tile(points, clean, centre, resid) is None
+    assert float(np.max(fit_similarity(points, pulled, centre)[1])) < 0.75
+    _, resid = fit_homography(points, pulled, centre)
+    assert odd_tile(points, pulled, centre, resid) == 4
+    _, resid = fit_homography(points, clean, centre)
+    assert odd_tile(points, clean, centre, resid) is None
 
 
 @pytest.mark.parametrize("tilt_deg", [0.0, 0.3])
@@ -365,7 +366,7 @@ def test_a_fast_yaw_allows_a_larger_yaw_correction_and_gets_a_second_pass():
     assert not refine_translation(prev, cur, tel, bound_px=20.0).similarity  # the cap holds
 
 def _three_tile_case():
-    from onboard.core.registration import _change
+    from onboard.core.tile_fit import weighted_change
     # the five tiles of a 752×480 frame and their shifts against the telemetry, as measured on a
     # transit with walkers in the bottom-left (2) and the centre (4) tile
     points = np.array([[59.5, 59.5], [691.5, 59.5], [59.5, 419.5], [691.5, 419.5], [375.5, 239.5]])
@@ -374,20 +375,20 @@ def _three_tile_case():
 
     def explains(fit):
         c, resid = fit
-        return float(np.max(resid)) <= 0.75 and _change(c, centre) <= 0.02
+        return float(np.max(resid)) <= 0.75 and weighted_change(c, centre) <= 0.02
     return points, centre, shifts, explains
 
 
 def test_three_tiles_are_not_refused_for_a_triple_that_fits_ten_times_worse():
-    from onboard.core.registration import _fit_similarity, _three_tiles
+    from onboard.core.tile_fit import fit_similarity, three_tiles
     points, centre, shifts, explains = _three_tile_case()
     ground = np.array([0, 1, 3])
-    _, resid = _fit_similarity(points[ground], shifts[ground], centre, keystone=False)
+    _, resid = fit_similarity(points[ground], shifts[ground], centre, keystone=False)
     assert float(np.max(resid)) < 0.1
     # a triple with the bottom-left walker in it also passes the 0.75 px test, at 0.71 px
-    _, resid = _fit_similarity(points[[1, 2, 3]], shifts[[1, 2, 3]], centre, keystone=False)
+    _, resid = fit_similarity(points[[1, 2, 3]], shifts[[1, 2, 3]], centre, keystone=False)
     assert 0.5 < float(np.max(resid)) <= 0.75
-    found = _three_tiles(points, shifts, np.full(5, 30.0), np.arange(5), centre, explains, 0.75)
+    found = three_tiles(points, shifts, np.full(5, 30.0), np.arange(5), centre, explains, 0.75)
     assert found is not None
     worst, c, _, sub, _ = found
     assert sorted(sub.tolist()) == [0, 1, 3]
@@ -397,19 +398,18 @@ def test_three_tiles_are_not_refused_for_a_triple_that_fits_ten_times_worse():
 
 
 def test_three_tiles_refuse_two_triples_that_fit_alike():
-    from onboard.core.registration import _three_tiles
-    from onboard.core.registration import _fit_similarity
+    from onboard.core.tile_fit import fit_similarity, three_tiles
     points, centre, shifts, explains = _three_tile_case()
     # the two walkers moving as the ground would if it turned 4 mrad about the top-left tile:
     # the triple (0, 2, 4) then fits as well as the ground's (0, 1, 3) but puts the frame centre
     # 1.4 px elsewhere; nothing says which is the ground
-    ground, _ = _fit_similarity(points[[0, 1, 3]], shifts[[0, 1, 3]], centre, keystone=False)
+    ground, _ = fit_similarity(points[[0, 1, 3]], shifts[[0, 1, 3]], centre, keystone=False)
     x, y = points[0]
     turn = translation(x, y) @ _rotation_about_centre(0.004, 1.0, (1, 1)) @ translation(-x, -y)
     rival = shifts.copy()
     moved = apply_homography(ground @ turn, points) - points
     rival[[2, 4]] = moved[[2, 4]] + [[0.03, -0.02], [-0.02, 0.03]]
-    found = _three_tiles(points, rival, np.full(5, 30.0), np.arange(5), centre, explains, 0.75)
+    found = three_tiles(points, rival, np.full(5, 30.0), np.arange(5), centre, explains, 0.75)
     assert found is None
 
 
@@ -422,15 +422,16 @@ def _fourier_shifted(image, dx, dy):
 
 
 def test_sub_pixel_peak_is_not_quantised_to_the_upsampled_grid():
-    from onboard.core.registration import _dft_register_stack, _window
+    from onboard.core.dft import dft_register_stack
+    from onboard.core.registration import _window
     rng = np.random.default_rng(3)
     big = cv2.GaussianBlur(rng.normal(0, 40, (256, 256)).astype(np.float32), (0, 0), 0.7)
     win = _window(96, 96)
     for dx, dy in [(0.37, -0.213), (1.13, 0.46), (-0.081, 0.29)]:
         moved = _fourier_shifted(big, dx, dy)
         pairs = np.stack([big[80:176, 80:176] * win, moved[80:176, 80:176] * win])[:, None]
-        plain, _, _ = _dft_register_stack(pairs, 20)         # skimage's: on the 0.05 px grid
-        fitted, _, _ = _dft_register_stack(pairs, 20, 0.25)
+        plain, _, _ = dft_register_stack(pairs, 20)         # skimage's: on the 0.05 px grid
+        fitted, _, _ = dft_register_stack(pairs, 20, 0.25)
         truth = np.array([-dy, -dx])                         # (row, col) that registers moved
         np.testing.assert_allclose(plain[0] * 20, np.round(plain[0] * 20), atol=1e-9)
         assert np.max(np.abs(plain[0] - truth)) > 0.015      # 0.37 -> 0.35, 0.213 -> 0.2 ...
@@ -441,8 +442,8 @@ def test_a_tile_with_two_motions_is_told_by_its_two_weightings():
     # the half-whitened and the whitened sub-pixel estimates of a tile with one motion agree to
     # a few hundredths of a pixel; with a walker that moves against the ground they blend the
     # two motions differently, and the tile keeps its whitened estimate
-    from onboard.core.registration import (MAX_WEIGHTING_DISAGREEMENT_PX, _dft_register_stack,
-                                           _window, gradient_magnitude)
+    from onboard.core.dft import MAX_WEIGHTING_DISAGREEMENT_PX, dft_register_stack
+    from onboard.core.registration import _window, gradient_magnitude
     rng = np.random.default_rng(3)
     ground = cv2.GaussianBlur(rng.normal(128, 25, (256, 256)).astype(np.float32), (0, 0), 1.0)
     moved = _fourier_shifted(ground, 0.3, -0.2)
@@ -455,8 +456,8 @@ def test_a_tile_with_two_motions_is_told_by_its_two_weightings():
             b[112:142, 124:138] = 230
         pairs = np.stack([gradient_magnitude(np.clip(x[80:176, 80:176], 0, 255)) * win
                           for x in (a, b)])[:, None]
-        shifts, _, disagreement = _dft_register_stack(pairs, 10, 0.3, half_whiten=True)
-        whitened, _, none = _dft_register_stack(pairs, 10, 0.3)
+        shifts, _, disagreement = dft_register_stack(pairs, 10, 0.3, half_whiten=True)
+        whitened, _, none = dft_register_stack(pairs, 10, 0.3)
         assert none[0] == 0.0
         found[walker] = (shifts[0], whitened[0], disagreement[0])
     shifts, whitened, disagreement = found[False]
@@ -517,7 +518,8 @@ def test_a_small_walker_in_one_tile_is_left_out_when_the_other_four_agree(tmp_pa
 
 
 def test_a_shift_is_measured_at_the_texture_centroid_and_carried_to_the_tile_centre():
-    from onboard.core.registration import _at_centroids, _fit_homography, _register_crops
+    from onboard.core.registration import _register_crops
+    from onboard.core.tile_fit import at_centroids, fit_homography
     # texture in the left third of a tile only: the shift is that of the left third
     rng = np.random.default_rng(5)
     img = np.full((200, 200), 128, np.uint8)
@@ -532,13 +534,13 @@ def test_a_shift_is_measured_at_the_texture_centroid_and_carried_to_the_tile_cen
     h = np.array([[1.004, 0.006, -2.5], [-0.005, 0.997, 3.2], [2e-6, -3e-6, 1.0]])
     q = points + offsets
     shifts = apply_homography(h, q) - q
-    c, _ = _fit_homography(points, shifts, centre)
+    c, _ = fit_homography(points, shifts, centre)
     at_centres = _residual_px(c, h, (512, 512))
     assert at_centres > 0.1
-    carried = _at_centroids(c, points, shifts, offsets, np.arange(5), centre, "homography")
+    carried = at_centroids(c, points, shifts, offsets, np.arange(5), centre, "homography")
     # carried by the fit's own, slightly wrong, C: the error left is C's error times the offset
     assert _residual_px(carried, h, (512, 512)) < 0.25 * at_centres
-    again = _at_centroids(carried, points, shifts, offsets, np.arange(5), centre, "homography")
+    again = at_centroids(carried, points, shifts, offsets, np.arange(5), centre, "homography")
     assert _residual_px(again, h, (512, 512)) < 0.005
 
 
@@ -594,17 +596,17 @@ def test_an_altitude_error_of_a_few_percent_is_refined_by_the_tiles():
 
 
 def test_change_weighs_scale_loosely_and_aspect_and_keystone_tightly():
-    from onboard.core.registration import _change
+    from onboard.core.tile_fit import weighted_change
     centre = np.array([255.5, 255.5])
     # the true corrections of two frames of a transit whose altitude was 2.2-2.4 % off
     legit = [np.array([[0.98023, -0.01031, 6.57], [0.00405, 0.97606, 8.50], [0.0, -2e-5, 1.0]]),
              np.array([[1.01906, 0.00622, -6.36], [-0.00061, 1.02099, -7.07], [1e-5, 2e-5, 1.0]])]
     # what two walkers made up on a Caliterra frame: aspect 0.014, keystone 0.018
     made_up = np.array([[1.03327, -0.01454, -5.51], [0.01975, 1.005, -8.28], [7e-5, -5e-5, 1.0]])
-    assert all(_change(c, centre) <= 0.02 for c in legit)
-    assert _change(made_up, centre) > 0.02
-    assert _change(_rotation_about_centre(0.03, 1.0, (512, 512)), centre) > 0.02   # a 1.7° yaw
-    assert _change(_rotation_about_centre(0.0, 1.06, (512, 512)), centre) > 0.02   # 6 % scale
+    assert all(weighted_change(c, centre) <= 0.02 for c in legit)
+    assert weighted_change(made_up, centre) > 0.02
+    assert weighted_change(_rotation_about_centre(0.03, 1.0, (512, 512)), centre) > 0.02   # a 1.7° yaw
+    assert weighted_change(_rotation_about_centre(0.0, 1.06, (512, 512)), centre) > 0.02   # 6 % scale
 
 
 @pytest.mark.parametrize("velocity", [(3.0, 100.0), (-95.0, 5.0)])

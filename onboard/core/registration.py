@@ -14,15 +14,16 @@ sample's noise leaves (a few tenths of a pixel at the corners):
 2. both sides become gradient-magnitude images (Sobel), which are nearly invariant to brightness
    changes (Table 4.3: DFT on gradients beats DFT on colour under a brightness change), or the
    luminance for ``on="colour"`` (the thesis's comparison);
-3. Guizar-Sicairos DFT registration (upsampled matrix-multiply DFT around the FFT peak; our own
-   batched implementation, held equal to `skimage.registration.phase_cross_correlation` by a test)
+3. Guizar-Sicairos DFT registration (`dft.py`: upsampled matrix-multiply DFT around the FFT peak;
+   our own batched implementation, held equal to `skimage.registration.phase_cross_correlation` by
+   a test)
    gives each region's residual shift (dx, dy), its sub-pixel step weighted towards the
    frequencies that move with the scene (`band_cpp`), for the tiles half-whitened (checked
    against the whitened step, which a tile holding two motions keeps), and read between the
    1/`upsample` px samples by a parabola; each previous-frame region is read at whole pixels at
    its centre, and each tile's shift belongs to its texture's centroid (`_register_crops`); the
    tile shifts give a small similarity plus keystone (the yaw, altitude-ratio and tilt residual
-   as well as the translation), and when all five tiles agree, the full homography;
+   as well as the translation), and when all five tiles agree, the full homography (`tile_fit.py`);
 4. the shift is accepted only when |dx| and |dy| are within the GPS error bound (2.5 m / r_c,
    computed by the caller) and the correlation peak stands out of the noise; otherwise the telemetry
    alone is kept (thesis: "the translation correction will solely rely on the GPS").
@@ -34,27 +35,24 @@ cur(u) = W(u + d); hence prev(H·T(d)·u) = cur(u) and the refined transform is 
 
 from __future__ import annotations
 
-import itertools
 import math
 from dataclasses import dataclass
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from typing import Literal
 
 import cv2
 import numpy as np
-from scipy import fft as sp_fft
 
+from .dft import dft_register_stack
 from .geometry import apply_homography, translation
+from .tile_fit import (at_centroids, fit_homography, fit_similarity, odd_tile, subsets, three_tiles,
+                       turn_and_stretch, weighted_change)
 
 RegisterOn = Literal["gradient", "colour"]
 Fit = Literal["translation", "similarity"]
 
 #: Sobel aperture of `gradient_magnitude`.
 GRADIENT_KSIZE = 5
-#: A tile whose half-whitened and whitened sub-pixel estimates differ by more than this (px, on
-#: either axis) holds more than one motion (a walker on the ground, parallax) and keeps its
-#: whitened estimate; see `_dft_register_stack`.
-MAX_WEIGHTING_DISAGREEMENT_PX = 0.2
 #: One tile of five whose two estimates differ by more than this (a walker too small for the
 #: fit to notice) is left out when the other four agree within `FOUR_TILES_AGREE_PX`, which
 #: real frames' parallax never lets them; see `_similarity_step`.
@@ -91,7 +89,7 @@ def gradient_magnitude(gray: np.ndarray) -> np.ndarray:
     5×5, not 3×3: the wider kernel smooths across the gradient as well, so the magnitude (a
     non-linear image, whose square doubles the bandwidth) holds less of the content near Nyquist
     that follows each frame's own pixel grid rather than the scene.  Measured with the tiles'
-    half-whitened sub-pixel step (`_dft_register_stack`) on the 30 synthetic transits of
+    half-whitened sub-pixel step (`dft_register_stack`) on the 30 synthetic transits of
     `_register_crops`: see `refine_translation`'s `band_cpp`.
 
     The square root is numpy's, not cv2.magnitude: with IPP (the opencv-python wheels' default)
@@ -254,8 +252,8 @@ def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample, ban
     -> (shifts (n, 2) as (dx, dy) in crop pixels, with cur(u) = W(u + d) for the warped crop W
     (see the module docstring's sign note), peak ratios (n,), flat (n,) bool, and where each
     shift is measured (n, 2): the offset from the crop centre of the current crop's windowed
-    energy), and the two weightings' disagreement (n,) (`_dft_register_stack`; zeros without
-    `half_whiten`).  `half_whiten`: the half-whitened sub-pixel step, see `_dft_register_stack`.
+    energy), and the two weightings' disagreement (n,) (`dft_register_stack`; zeros without
+    `half_whiten`).  `half_whiten`: the half-whitened sub-pixel step, see `dft_register_stack`.
     One batched DFT registration serves every crop: the Python overhead is paid once.
 
     Whole-pixel sampling: each previous crop is read at whole source pixels at its centre
@@ -271,7 +269,7 @@ def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample, ban
     Where a shift is measured: a crop pair that differs by a small rotation or scale (the residual
     the tile fit is there to remove) has its correlation peak at the shift of the crop's strong
     texture, not of its geometric centre.  The energy centroid of the windowed current crop,
-    Σ w²·u / Σ w², is the point the shift belongs to (`_at_centroids`; measured on the same 30
+    Σ w²·u / Σ w², is the point the shift belongs to (`at_centroids`; measured on the same 30
     transits: median ego error −12 % on average, up to −40 %: Aukerman 752×480 seed 3, 0.0344 ->
     0.0206 px; mean MSSIM up on 29).
     """
@@ -295,7 +293,7 @@ def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample, ban
         flat[i] = _std(a) < 1e-3 or _std(b) < 1e-3
         np.multiply(a, win, out=pairs[0, i])
         np.multiply(b, win, out=pairs[1, i])
-    shifts, ratios, disagreement = _dft_register_stack(pairs, upsample, band_cpp, half_whiten)
+    shifts, ratios, disagreement = dft_register_stack(pairs, upsample, band_cpp, half_whiten)
     at = np.zeros((n, 2))
     for i in range(n):
         # cv2.moments sums in double, row by row: the same centroid whatever the buffer's
@@ -341,113 +339,6 @@ def _to_level(level: int) -> np.ndarray:
     return np.array([[1.0 / f, 0.0, 0.5 / f - 0.5], [0.0, 1.0 / f, 0.5 / f - 0.5], [0.0, 0.0, 1.0]])
 
 
-def _fit_similarity(points: np.ndarray, shifts: np.ndarray, centre: np.ndarray, keystone: bool = True
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares C with C(p_i) ≈ p_i + d_i: a similarity about `centre` plus a keystone.
-
-    -> (3×3 C normalised to C[2,2] = 1, residual per point in px).  The model is
-    [[1+s, −r, tx], [r, 1+s, ty], [g, h, 1]] in coordinates centred on `centre` and scaled by it,
-    fitted linearised (d ≈ s·u + r·J·u + t − u·(g·u_x + h·u_y)); the residuals are of the exact
-    map.  Why the projective row: an attitude error δ about a horizontal axis is the rotation
-    homography K·R(δ)·K⁻¹, which beyond its first-order shift bends the corners by about
-    u_x·u_y·δ/f — 0.5 px at the corners of 512² for the 0.25° noise of one attitude sample.  A
-    plain similarity cannot remove it (measured median ego error 0.32 px on a 512² transit,
-    0.07 px with the keystone).  Four tiles give 8 equations for 6 unknowns: 2 to spare for the
-    residual test.  ``keystone=False``: the similarity alone (g = h = 0), for three tiles.
-    """
-    model = "similarity" if keystone else "plain"
-    solve, from_scaled, to_scaled, homogeneous, scale = _similarity_system(points, centre, model)
-    s, r, tx, ty, *gh = (solve @ (shifts / scale).reshape(-1)).tolist()
-    g, h = gh if keystone else (0.0, 0.0)
-    scaled = np.array([[1.0 + s, -r, tx], [r, 1.0 + s, ty], [g, h, 1.0]])
-    c = from_scaled @ scaled @ to_scaled
-    c /= c[2, 2]
-    q = homogeneous @ c.T
-    resid = np.hypot(*(q[:, :2] / q[:, 2:3] - points - shifts).T)
-    return c, resid
-
-
-def _fit_homography(points: np.ndarray, shifts: np.ndarray, centre: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares homography C with C(p_i) ≈ p_i + d_i (five or more points): `_fit_similarity`
-    plus the two affine terms it leaves out (an aspect change and a shear).
-
-    Why: with the shifts exact (the true motion at the five tile centres of the Seneca transit),
-    the similarity + keystone leaves 0.019 px median ego error, as large as the tiles' own
-    measurement error; the homography leaves none.  Fitted linearised like `_fit_similarity`,
-    then once more on the exact map's residual (the linearisation drops products of the
-    translation and the projective terms, ~0.01 px on a 3 px correction); C[2,2] = 1.  Five
-    tiles give 10 equations for 8 unknowns: too few spare to find a wrong tile, so the caller
-    decides which tiles agree with the similarity first.
-    """
-    solve, from_scaled, to_scaled, homogeneous, scale = _similarity_system(points, centre, "homography")
-    c = np.eye(3)
-    target = points + shifts
-    for _ in range(2):
-        q = homogeneous @ c.T
-        residual = target - q[:, :2] / q[:, 2:3]
-        a, b, d, e, tx, ty, g, h = (solve @ (residual / scale).reshape(-1)).tolist()
-        scaled = np.array([[1.0 + a, b, tx], [d, 1.0 + e, ty], [g, h, 1.0]])
-        step = from_scaled @ scaled @ to_scaled
-        # the correction is fitted at p_i rather than at C(p_i): off by its own gradient times
-        # the shift, second order
-        c = step @ c
-        c /= c[2, 2]
-    q = homogeneous @ c.T
-    resid = np.hypot(*(q[:, :2] / q[:, 2:3] - target).T)
-    return c, resid
-
-
-_SYSTEMS: dict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]] = {}
-
-
-def _similarity_system(points: np.ndarray, centre: np.ndarray,
-                       model: Literal["plain", "similarity", "homography"] = "similarity"
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
-    """The parts of `_fit_similarity` that depend only on the tile geometry, cached.
-
-    -> (lstsq's minimum-norm solution operator of the design matrix (4, 6 or 8 × 2n), from_scaled and
-    to_scaled (3×3: scaled coordinates <-> pixels), the points made homogeneous (n × 3), scale).
-    The operator is ``lstsq(a, I, rcond=None)``: lstsq's own solution and cutoff, applied to the
-    shifts by one product — the same fit to rounding (~1e-16) without the design-matrix
-    assembly and lstsq call per fit (~0.1 ms of the five-tile step).  Pure cache of
-    deterministic arrays per geometry (one frame and tile size give six subsets); bounded anyway.
-    """
-    key = points.tobytes() + centre.tobytes() + model.encode()
-    system = _SYSTEMS.get(key)
-    if system is None:
-        # one scale for both axes: scaling x and y differently would turn the similarity's
-        # rotation into a shear on a non-square frame (measured: ~1 px fit residual on 752×480)
-        scale = float(np.max(centre))
-        u = (points - centre) / scale  # scaled: the columns have comparable size
-        n = len(u)
-        ones, zeros = np.ones(n), np.zeros(n)
-        ux, uy = u[:, 0], u[:, 1]
-        if model == "plain":  # s, r, tx, ty
-            a = np.zeros((2 * n, 4))
-            a[0::2] = np.c_[ux, -uy, ones, zeros]
-            a[1::2] = np.c_[uy, ux, zeros, ones]
-        elif model == "similarity":  # s, r, tx, ty, g, h
-            a = np.zeros((2 * n, 6))
-            a[0::2] = np.c_[ux, -uy, ones, zeros, -ux * ux, -ux * uy]
-            a[1::2] = np.c_[uy, ux, zeros, ones, -ux * uy, -uy * uy]
-        else:  # the 2×2 part's four terms, tx, ty, g, h
-            a = np.zeros((2 * n, 8))
-            a[0::2] = np.c_[ux, uy, zeros, zeros, ones, zeros, -ux * ux, -ux * uy]
-            a[1::2] = np.c_[zeros, zeros, ux, uy, zeros, ones, -ux * uy, -uy * uy]
-        solve, *_ = np.linalg.lstsq(a, np.eye(2 * n), rcond=None)
-        to_scaled = np.array([[1.0 / scale, 0.0, -centre[0] / scale],
-                              [0.0, 1.0 / scale, -centre[1] / scale], [0.0, 0.0, 1.0]])
-        if len(_SYSTEMS) >= 256:
-            _SYSTEMS.clear()
-        parts = (solve, np.linalg.inv(to_scaled), to_scaled, np.c_[points, np.ones(n)])
-        for part in parts:
-            part.flags.writeable = False  # shared by every later fit of this geometry
-        system = (*parts, scale)
-        _SYSTEMS[key] = system
-    return system
-
-
 def refine_translation(
     prev_image: np.ndarray,
     cur_image: np.ndarray,
@@ -476,7 +367,7 @@ def refine_translation(
     ``fit="similarity"`` (default) then registers five `tile_px` tiles (corners and centre) against
     the translation-refined warp and fits a small rotation + scale + translation + keystone to their
     shifts (eq. 4.12's Δφ and r_h refined, and the tilt error the thesis's similarity leaves
-    out; see `_fit_similarity`).  Measured on synthetic 512×512 flights, the translation-only
+    out; see `fit_similarity`).  Measured on synthetic 512×512 flights, the translation-only
     refinement leaves ~1 px mean (2.5 px at the corners) of yaw (≈2.5 mrad) and altitude-ratio
     (≈3e-3) error; rotation + scale alone bring it to 0.32 / 0.40 px median (transit / hover),
     with the keystone 0.07 px at 128-px tiles and 0.06 px at the default 96 (nearer the corners,
@@ -484,7 +375,7 @@ def refine_translation(
     the same Table 4.3 MSSIM; 1.7 ms since, with only the tiles' pixels converted to grey and the
     per-call glue trimmed; 64-px tiles lose the peak on NEON's trees).  The fit is kept only
     when every tile has a clear peak, it explains each tile within `max_tile_residual_px` and its
-    change is within `max_rotation_rad` as `_change` weighs it (rotation and shear as they are,
+    change is within `max_rotation_rad` as `weighted_change` weighs it (rotation and shear as they are,
     aspect and keystone twice, the isotropic scale of an altitude error 0.4×; a quarter of the
     telemetry's own yaw between the frames allowed on top of the rotation); otherwise the
     translation alone is used.  ``fit="translation"`` is the thesis's refinement.  A frame
@@ -506,16 +397,16 @@ def refine_translation(
     and closes most of the MSSIM gap to SIFT on the twelve Seneca ones (then above SIFT on 4,
     level on 2, 1-3e-5 below on 6), for ~1.7 ms per frame: not the default.  With the default 1 a
     second pass still runs where the first one's correction turns or stretches a tile's edge by
-    over half a pixel (`_turn_and_stretch`).
+    over half a pixel (`turn_and_stretch`).
 
     `band_cpp`: the spectral weight of the sub-pixel step, exp(−|f|²/band²) with f in cycles per
-    pixel (see `_dft_register_stack`); None is the plain Guizar-Sicairos estimate.  Measured on the
+    pixel (see `dft_register_stack`); None is the plain Guizar-Sicairos estimate.  Measured on the
     synthetic fly-overs, median ego error before this weight and the five-tile homography -> with
     both: Seneca 0474 0.046 -> 0.023 px, Seneca 0478 0.068 -> 0.036, NEON 0.080 -> 0.039,
     Aukerman 0.048 -> 0.035, Caliterra 0.043 -> 0.040.  0.2 was as good on Seneca, 0.3 slightly
     worse; a smaller band broadens the correlation peak, so that a walker's peak pulls the
-    ground's further (see `_odd_tile`).  Since then the gradient is a 5×5 Sobel and the tiles'
-    sub-pixel step half-whitened, with the whitened one as a check (`_dft_register_stack`);
+    ground's further (see `odd_tile`).  Since then the gradient is a 5×5 Sobel and the tiles'
+    sub-pixel step half-whitened, with the whitened one as a check (`dft_register_stack`);
     with both, 0.3 does better than 0.25 on NEON, Aukerman and Caliterra and as well on
     Seneca.  Over the 30 transits of `_register_crops` (4 s, five grounds, 512² and 752×480,
     seeds 2-4), against the 3×3 whitened step at 0.25: median ego error −15 % on average (−30 %
@@ -570,7 +461,7 @@ def refine_translation(
         if fast is not None:
             corr, ratio = fast
             extra = passes - 1
-            if extra == 0 and _turn_and_stretch(corr) * tile_px > 1.0:
+            if extra == 0 and turn_and_stretch(corr) * tile_px > 1.0:
                 # a correction that turns or stretches a tile's edge by over half a pixel against
                 # its centre smears the tile pair's peak; against the corrected warp the tiles
                 # differ by a shift only (measured on the fast-yaw frames above: 0.08-0.23 px
@@ -640,17 +531,17 @@ def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, t
     leave only two equations to spare, too few to tell which one is wrong.  With five, a tile with
     no clear peak is left out, and when all five do not agree the fit is tried without each one in
     turn; the best that explains its tiles is kept.  When all five do, the result is their
-    homography (`_fit_homography`), the similarity having vouched for them.  When no four agree,
+    homography (`fit_homography`), the similarity having vouched for them.  When no four agree,
     three tiles that a plain similarity explains (two equations to spare) are enough, provided no
     other three contradict them: measured on a Caliterra transit, two frames with walkers in two
     of the five tiles fell back to the central crop, which a walker also pulled, to 4 px median
     ego error (the telemetry alone was 3.3-3.8 px off); the three tiles leave 0.065 and 0.062 px
-    (`_three_tiles`), and the flight's mean MSSIM goes from 0.9488 to 0.9547 (truth 0.9548).
+    (`three_tiles`), and the flight's mean MSSIM goes from 0.9488 to 0.9547 (truth 0.9548).
 
     Before all that, a walker too small for the geometry to catch: seen from 30 m a walker is ~70
     px, 0.8 % of a tile, and pulls that tile by 0.25-0.66 px (Seneca IMG_0474, 512x512, seed 1,
     frames 15, 18, 19), which the five tiles' homography spreads to 0.07-0.11 px median ego
-    error (MSSIM −2e-3 to −4e-3 on those frames) and `_odd_tile` does not see (0.26-0.57 px from
+    error (MSSIM −2e-3 to −4e-3 on those frames) and `odd_tile` does not see (0.26-0.57 px from
     the other four's prediction).  Its two weightings differ by 0.12-0.29 px there, a ground
     tile's by at most 0.04.  So when exactly one of five tiles differs by more than
     `SUSPECT_WEIGHTING_DISAGREEMENT_PX` and the other four's similarity + keystone explains them
@@ -683,15 +574,15 @@ def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, t
         c, resid = fit
         # numpy's max: a NaN residual stays NaN and fails the test
         return (float(np.max(resid)) <= max_tile_residual_px
-                and _change(c, centre, yaw_allowance_rad) <= max_rotation_rad)
+                and weighted_change(c, centre, yaw_allowance_rad) <= max_rotation_rad)
 
     def without(tile: int, agree_px: float) -> tuple[np.ndarray, float] | None:
         """The other four tiles' similarity + keystone (at their centroids) when it explains
         them within `agree_px` and passes `explains`; five good tiles only."""
         four = np.delete(np.arange(5), tile)
-        fit4 = _fit_similarity(points[four], shifts[four], centre)
+        fit4 = fit_similarity(points[four], shifts[four], centre)
         if float(np.max(fit4[1])) <= agree_px and explains(fit4):
-            return (_at_centroids(fit4[0], points, shifts, at, four, centre, "similarity"),
+            return (at_centroids(fit4[0], points, shifts, at, four, centre, "similarity"),
                     float(ratios[four].min()))
         return None
 
@@ -707,33 +598,33 @@ def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, t
     best = None
     if len(used) >= 4:
         # the leave-one-out subsets only when all five do not agree (built on demand: usually not)
-        for sub in _subsets(used):
-            fit = _fit_similarity(points[sub], shifts[sub], centre)
+        for sub in subsets(used):
+            fit = fit_similarity(points[sub], shifts[sub], centre)
             if not explains(fit):
                 continue
             if sub is used:  # all the good tiles agree
                 model = "similarity"
                 if len(sub) == 5:
                     # five agreeing tiles pin the two affine terms the similarity lacks too
-                    fit8 = _fit_homography(points, shifts, centre)
-                    odd = _odd_tile(points, shifts, centre, fit8[1])
+                    fit8 = fit_homography(points, shifts, centre)
+                    odd = odd_tile(points, shifts, centre, fit8[1])
                     if odd is not None:
                         found = without(odd, max_tile_residual_px)
                         if found is not None:
                             return found
                     if explains(fit8):
                         fit, model = fit8, "homography"
-                return (_at_centroids(fit[0], points, shifts, at, sub, centre, model),
+                return (at_centroids(fit[0], points, shifts, at, sub, centre, model),
                         float(ratios[sub].min()))
             worst = float(np.max(fit[1]))
             if best is None or worst < best[0]:
                 best = (worst, fit[0], float(ratios[sub].min()), sub, "similarity")
     if best is None:
-        best = _three_tiles(points, shifts, ratios, used, centre, explains, max_tile_residual_px)
+        best = three_tiles(points, shifts, ratios, used, centre, explains, max_tile_residual_px)
     if best is None:
         return None
     _, c, ratio, sub, model = best
-    return _at_centroids(c, points, shifts, at, sub, centre, model), ratio
+    return at_centroids(c, points, shifts, at, sub, centre, model), ratio
 
 
 def boxes_in_current(prev_from_cur: np.ndarray, boxes: Sequence) -> list[tuple[float, float, float, float]]:
@@ -835,141 +726,6 @@ def _inside_previous(base: np.ndarray, origin: tuple[int, int], t: int, width: i
     return ox, oy
 
 
-def _at_centroids(c: np.ndarray, points: np.ndarray, shifts: np.ndarray, at: np.ndarray,
-                  sub: np.ndarray, centre: np.ndarray, model: str) -> np.ndarray:
-    """The `model` fit of the tiles `sub` again, each shift taken as measured at its tile's
-    texture centroid (`points` + `at`, see `_register_crops`) rather than at the tile centre.
-
-    The tiles are chosen, and `c` fitted, at the tile centres (whose fit systems are cached per
-    frame geometry: the centroids move every frame, and an uncached system costs ~0.1 ms); `c`
-    then carries each shift from its centroid q to its centre p, d + (C(p) − p) − (C(q) − q).
-    What is left is C's own error carried over the offset: of second order, ~1e-3 px for the
-    0.03 px that a 3 mrad yaw residual puts on a 10 px offset.
-    """
-    p = points[sub]
-    q = p + at[sub]
-    carried = shifts[sub] + (apply_homography(c, p) - p) - (apply_homography(c, q) - q)
-    if model == "homography":
-        return _fit_homography(p, carried, centre)[0]
-    return _fit_similarity(p, carried, centre, keystone=model == "similarity")[0]
-
-
-def _odd_tile(points: np.ndarray, shifts: np.ndarray, centre: np.ndarray, resid: np.ndarray,
-              gate_px: float = 0.25, odd_px: float = 0.5) -> int | None:
-    """The one of five tiles that the other four predict more than `odd_px` wrong, if any; only
-    looked for when `resid`, the five tiles' homography residual, exceeds `gate_px` somewhere
-    (a true aspect or shear error leaves none, and a similarity through four tiles would
-    mispredict the fifth).
-
-    A walker in a tile pulls its sub-pixel peak by a fraction of a pixel, less than the
-    `max_tile_residual_px` that lets the five agree, and the least-squares fit spreads that over
-    all five.  Predicted from the other four by the similarity + keystone, the tile stands out:
-    over 475 frames of 9 synthetic flights the true tile error exceeded 0.25 px six times; the
-    prediction error exceeded 0.5 px once, on that tile (0.64 px true; a Caliterra transit frame
-    whose ego error it takes from 0.18 to 0.05 px), and nowhere else.
-    """
-    if float(np.max(resid)) <= gate_px:
-        return None
-    errors = []
-    for i in range(5):
-        four = np.delete(np.arange(5), i)
-        c, _ = _fit_similarity(points[four], shifts[four], centre)
-        x, y, z = (c @ np.array([points[i, 0], points[i, 1], 1.0])).tolist()
-        errors.append(math.hypot(x / z - points[i, 0] - shifts[i, 0], y / z - points[i, 1] - shifts[i, 1]))
-    worst = int(np.argmax(errors))
-    return worst if errors[worst] > odd_px else None
-
-
-def _turn_and_stretch(c: np.ndarray) -> float:
-    """Largest term of the 2×2 part of the near-identity `c` (C[2,2] = 1) minus the identity:
-    how far it turns or stretches a point per pixel from where it is measured."""
-    (c00, c01, _), (c10, c11, _), _ = (c / c[2, 2]).tolist()
-    return max(abs(c00 - 1.0), abs(c01), abs(c10), abs(c11 - 1.0))
-
-
-def _change(c: np.ndarray, centre: np.ndarray, yaw_allowance_rad: float = 0.0) -> float:
-    """How far the near-identity `c` is from the identity, in units of the rotation limit: its
-    rotation + shear terms as they are, its aspect change and keystone (g·centre ≈ δ·centre/f, the
-    tilt it stands for) twice, its isotropic scale change 0.4×.
-
-    Why the weights: each term has its own physical cause and size.  An altitude-ratio error is an
-    isotropic scale change, and a barometer a few tenths of a metre off at 10 m is several percent:
-    on ten synthetic transits (seed 6) one or two frames each needed 2.2-2.4 % and, capped at 2 %
-    like the rest, fell back to the central crop (0.4-2.6 px median ego error; the tiles had them
-    to 0.03 px).  A yaw error
-    is a rotation, a tilt error a keystone of about δ·centre/f; an aspect change has no first-order
-    cause.  Over 4871 frames of 99 synthetic flights the true correction's terms reached scale 0.022,
-    rotation 0.011, keystone 0.0063, aspect 0.0045, shear 0.0052, while the fit that two walkers
-    made up on a Caliterra frame (3.3 px ego error) had aspect 0.014 and keystone 0.018, inside a
-    uniform 0.05 but not inside half of 0.02.  With the default 0.02: scale up to 5 %, rotation
-    and shear 0.02, aspect and keystone 0.01.
-
-    `yaw_allowance_rad` is taken off the rotation before it is weighed (the shear stays): a
-    capture-time error turns a fast yaw into a yaw error in proportion (`refine_translation`).
-    With none, max(|c01|, |c10|) = |rotation| + |shear| as before.
-    """
-    (c00, c01, _), (c10, c11, _), (c20, c21, _) = c.tolist()
-    cx, cy = centre.tolist()
-    scale = 0.5 * (c00 + c11) - 1.0
-    aspect = 0.5 * (c00 - c11)
-    rotation, shear = 0.5 * (c10 - c01), 0.5 * (c10 + c01)
-    turn = max(0.0, abs(rotation) - yaw_allowance_rad) + abs(shear)
-    return max(0.4 * abs(scale), turn,
-               2.0 * abs(aspect), 2.0 * abs(c20 * cx), 2.0 * abs(c21 * cy))
-
-
-def _three_tiles(points, shifts, ratios, used, centre, explains, tol_px
-                 ) -> tuple[float, np.ndarray, float, np.ndarray, str] | None:
-    """(worst residual, C, weakest peak ratio, the three tiles, C's model) of the three used
-    tiles that a plain similarity explains best, or None when none do or two such triples
-    disagree at the frame centre (by more than `tol_px`: nothing says which is the ground).
-
-    Only a triple that fits nearly as well as the best (worst residual within 3× the best's, or
-    0.25 px) can contradict it.  Measured on a 752×480 transit (seed 3) with walkers in the
-    centre and one corner tile: the three ground tiles fit to 0.09 px, a triple with a walker in
-    it to 0.71 px, inside the 0.75 px tolerance, so the frame fell back to the central crop, which
-    followed the centre walker: 4.9 px median ego error against the telemetry's 1.7 (the same
-    frame on three grounds, and a second one on Caliterra).  Two chance alignments of walkers
-    that fit to a few hundredths of a pixel, as the ground does, are still refused.
-
-    The plain similarity (two equations to spare) tells whether the three agree; C is then their
-    similarity + keystone, which three tiles determine exactly unless they lie on a line (a
-    diagonal through the centre).  Measured on the two Caliterra frames of `_similarity_step`:
-    median ego error 0.35 / 0.52 px with the plain similarity, 0.065 / 0.062 px with the keystone.
-    """
-    found = []
-    for sub in itertools.combinations(used.tolist(), 3):
-        sub = np.array(sub)
-        fit = _fit_similarity(points[sub], shifts[sub], centre, keystone=False)
-        if explains(fit):
-            found.append((float(np.max(fit[1])), fit[0], float(ratios[sub].min()), sub))
-    if not found:
-        return None
-    best_worst = min(f[0] for f in found)
-    found = [f for f in found if f[0] <= max(3.0 * best_worst, 0.25)]
-    centre_h = np.array([*centre, 1.0])
-    at_centre = [(c @ centre_h)[:2] / (c @ centre_h)[2] for _, c, _, _ in found]
-    if max(float(np.hypot(*(a - at_centre[0]))) for a in at_centre) > tol_px:
-        return None
-    worst, c, ratio, sub = min(found, key=lambda f: f[0])
-    model = "plain"
-    (ax, ay), (bx, by), (cx, cy) = points[sub].tolist()
-    spread = max(np.ptp(points[sub], axis=0))
-    if abs((bx - ax) * (cy - ay) - (by - ay) * (cx - ax)) > 0.1 * spread**2:  # not on a line
-        keyed = _fit_similarity(points[sub], shifts[sub], centre)
-        if explains(keyed):
-            c, model = keyed[0], "similarity"
-    return worst, c, ratio, sub, model
-
-
-def _subsets(used: np.ndarray) -> Iterator[np.ndarray]:
-    """`used` itself, then (five tiles only) `used` without each tile in turn."""
-    yield used
-    if len(used) == 5:
-        for i in range(5):
-            yield np.delete(used, i)
-
-
 _WINDOWS: dict[tuple[int, int], np.ndarray] = {}
 
 
@@ -979,199 +735,3 @@ def _window(h: int, w: int) -> np.ndarray:
     if key not in _WINDOWS:
         _WINDOWS[key] = cv2.createHanningWindow((w, h), cv2.CV_32F)
     return _WINDOWS[key]
-
-
-def dft_register(reference: np.ndarray, moving: np.ndarray, *, upsample: int = 20) -> tuple[np.ndarray, float]:
-    """Guizar-Sicairos sub-pixel registration with phase normalisation (thesis [85]).
-
-    Same algorithm and result as ``skimage.registration.phase_cross_correlation(reference, moving,
-    upsample_factor=upsample, normalization="phase")`` (a test holds them equal): FFT peak, then a
-    matrix-multiply DFT upsampled ×`upsample` in a 1.5-pixel neighbourhood; also returns the
-    peak-to-RMS ratio of the correlation surface as a confidence figure.
-    Returns ((row, col) shift that registers `moving` onto `reference`, peak ratio).
-    """
-    pairs = np.stack([np.asarray(reference, np.float32), np.asarray(moving, np.float32)])
-    shifts, ratios, _ = _dft_register_stack(pairs[:, None], upsample)
-    return shifts[0], float(ratios[0])
-
-
-def _dft_register_stack(pairs: np.ndarray, upsample: int, band_cpp: float | None = None,
-                        half_whiten: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`dft_register` over n equal-sized pairs, (2, n, H, W): references then moving images.
-
-    The images are real, so the cross-power spectrum is Hermitian: real FFTs (half the spectrum)
-    give the same correlation, and the upsampled DFT over the full spectrum equals the real part
-    of the half-spectrum sum with the non-self-conjugate columns counted twice.  complex64,
-    batched matmul kernels and one FFT call for both sides: the per-call overhead is paid once
-    for all tiles.
-
-    `band_cpp` (cycles per pixel) weights the whitened cross-power spectrum by the Gaussian
-    exp(−|f|²/band²) in the upsampled (sub-pixel) step only; the integer peak and the peak ratio
-    stay those of the plain phase correlation.  Why: whitening gives every frequency the same say,
-    and near Nyquist a frame's content is tied to its own pixel grid (the sensor's sampling, the
-    warp's interpolation) rather than to the scene, so it pulls the sub-pixel peak towards a whole
-    pixel.  Measured on the five tiles of a 6 s Seneca IMG_0474 transit (512², 47 pairs, upsample
-    100), warping the previous frame by the true motion plus a known fraction of a pixel: the
-    plain estimate is off by +0.05 / +0.07 / 0 / −0.07 px on average at 0.15 / 0.3 / 0.5 / 0.7 px
-    (a pull to the integer, with bilinear and Lanczos warps alike); weighted at 0.25 cycles/px by
-    +0.011 / +0.014 / 0 / −0.013 px (at 0.2: within 0.005 px), for a spread of 0.013-0.018 px per
-    tile instead of 0.011-0.028.  The Gaussian is separable, so it is folded into the two cached
-    DFT kernels: no cost.  None: skimage's estimate (`dft_register`).
-
-    `half_whiten` (with `band_cpp`): the sub-pixel step divides the cross-power spectrum by the
-    square root of its magnitude instead of the magnitude, so a frequency weighs by √(|A||B|):
-    the frequencies the tile's texture fills count more than those that hold mostly noise, and
-    no single strong one takes over.  Measured per tile at the true motion (the five tiles of 4 s
-    fly-overs, RMS per axis, band 0.25), 3×3 Sobel whitened -> 5×5 half-whitened: Seneca 0474
-    0.0139 -> 0.0103 px, NEON 0.0214 -> 0.0124, Aukerman 0.0182 -> 0.0165, Caliterra 0.0324 ->
-    0.0300 (5×5 whitened alone: 0.0148, 0.0189, 0.0155, 0.0289).  But it weighs a walker's
-    contrast more, so a tile holding a walker and the ground blends the two motions otherwise
-    than the whitened step does, and that blend can sit close enough to the ground's for the tile
-    fit to take it: on one frame of a Seneca IMG_0478 752×480 transit (seed 3, frame 45), 0.35 px
-    median ego error (`tests/test_registration.py`).  So the whitened estimate is computed too
-    (one more small matrix product), and a tile whose two estimates differ by more than
-    `MAX_WEIGHTING_DISAGREEMENT_PX` keeps the whitened one: a tile with one motion gives both
-    alike (median 0.015-0.027 px apart, 90 % within 0.03-0.05 px on the 30 transits of
-    `_register_crops`), the walker's tile of that frame does not (0.78 px).  Leaving such tiles
-    out of the fit instead did as well on the synthetic flights but cost the real frames: with
-    0.1 px, cuav-2018-08-05 MSSIM 0.5533 -> 0.5470 and cuav-2018-08-24 0.2458 -> 0.2398
-    (parallax and JPEG make real tiles disagree more); keeping the whitened estimate at 0.2 px
-    gives 0.5510 and 0.2472.
-    -> ((n, 2) (row, col) shifts, (n,) peak ratios, (n,) the larger per-axis difference between
-    the half-whitened and the whitened sub-pixel estimates, px (zeros without `half_whiten`)).
-    """
-    _, n, rows, cols = pairs.shape
-    spectra = sp_fft.rfft2(pairs, axes=(-2, -1), workers=1)
-    # this very expression, not an in-place product: numpy's complex multiply rounds a·b and
-    # b·a differently (FMA), and above 256 KiB it writes into the conj() temporary
-    prod = spectra[0] * spectra[1].conj()
-    # phase normalisation by a real reciprocal: a complex division costs several times more
-    mag = np.abs(prod)
-    np.maximum(mag, np.float32(1e-12), out=mag)
-    half_whiten = half_whiten and band_cpp is not None and upsample > 1
-    root = np.sqrt(mag) if half_whiten else None
-    np.reciprocal(mag, out=mag)
-    prod *= mag
-    corr = sp_fft.irfft2(prod, s=(rows, cols), axes=(-2, -1), workers=1).reshape(n, -1)
-    flat_peak = np.argmax(corr, axis=1)
-    peak_val = corr[np.arange(n), flat_peak]
-    rms = np.sqrt(np.einsum("ij,ij->i", corr, corr) / corr.shape[1])
-    ratios = (peak_val / np.maximum(rms, 1e-12)).astype(np.float64)
-    # integer peak, wrapped to a signed shift past the half size (skimage's `shifts > fix(N/2)`);
-    # five tiles: plain ints beat a handful of numpy calls on 5-element arrays
-    half_r, half_c = rows // 2, cols // 2
-    peaks = []
-    for p in flat_peak.tolist():
-        r, c = divmod(p, cols)
-        peaks.append((r - rows if r > half_r else r, c - cols if c > half_c else c))
-    shifts = np.array(peaks, np.float64)
-    disagreement = np.zeros(n)
-    if upsample <= 1:
-        return shifts, ratios, disagreement
-    region = math.ceil(upsample * 1.5)
-    dftshift = float(region // 2)  # np.fix(region / 2), region > 0
-    shifts = np.round(shifts * upsample) / upsample
-    offsets = dftshift - shifts * upsample                                   # (n, 2)
-    half = cols // 2 + 1
-    # skimage: conj(K_r · conj(P) · K_cᵀ) over the full spectrum, which is real for Hermitian P,
-    # i.e. conj(K_r) · P · conj(K_c)ᵀ: conjugating (and weighting) the small kernels instead of P.
-    rows_k = _conj_dft_kernels(rows, region, upsample, offsets[:, 0], rows, band_cpp)  # (n, U, N)
-    cols_k = _conj_dft_kernels(cols, region, upsample, offsets[:, 1], half, band_cpp)  # (n, U, M/2+1)
-    cols_t = cols_k.transpose(0, 2, 1)
-
-    def sub_pixel(spectrum: np.ndarray) -> np.ndarray:
-        up = np.abs((rows_k @ spectrum @ cols_t).real)
-        best = np.argmax(up.reshape(n, -1), axis=1)
-        best_rc = np.array([divmod(b, region) for b in best.tolist()], np.float64)
-        if band_cpp is not None:
-            best_rc += _vertex_offsets(up, best_rc.astype(np.intp))
-        return (best_rc - dftshift) / upsample
-
-    whitened = sub_pixel(prod)
-    if half_whiten:
-        prod *= root
-        step = sub_pixel(prod)
-        disagreement = np.abs(step - whitened).max(axis=1)
-        mixed = disagreement > MAX_WEIGHTING_DISAGREEMENT_PX
-        step[mixed] = whitened[mixed]
-    else:
-        step = whitened
-    shifts += step
-    return shifts, ratios, disagreement
-
-
-def _vertex_offsets(up: np.ndarray, best_rc: np.ndarray) -> np.ndarray:
-    """(n, 2) sub-sample offsets of the upsampled peaks: the vertex of the parabola through
-    each peak sample and its two neighbours, per axis (0 on the region's edge).
-
-    Why: the upsampled grid is 1/`upsample` px, and the peak sample alone quantises every tile's
-    estimate to it (±0.025 px per axis at upsample 20), alike for the five tiles of a frame (their
-    shifts are nearly equal), so the fit does not average it out.  Measured over 30 synthetic
-    transits (those of `_register_crops`), at upsample 20: median ego error −11 % on average
-    (Seneca 0474 512² seed 3: 0.0278 -> 0.0236 px), mean MSSIM up on all 30.  The correlation
-    peak is about a pixel wide, so a parabola fits it over ±0.1 px as well: with it, upsample 10
-    instead of 20 changes the median ego error by 0.0 % on average (−4 to +3 %) and the mean
-    MSSIM by −2e-7, for 0.17 ms less per frame (15 instead of 30 samples per axis).
-    """
-    out = np.zeros((len(up), 2))
-    last_r, last_c = up.shape[1] - 1, up.shape[2] - 1
-    for i, (r, c) in enumerate(best_rc.tolist()):  # five tiles: scalars beat fancy indexing
-        peak = float(up[i, r, c])
-        if 0 < r < last_r:
-            left, right = float(up[i, r - 1, c]), float(up[i, r + 1, c])
-            if left + right < 2.0 * peak:
-                out[i, 0] = 0.5 * (left - right) / (left - 2.0 * peak + right)
-        if 0 < c < last_c:
-            left, right = float(up[i, r, c - 1]), float(up[i, r, c + 1])
-            if left + right < 2.0 * peak:
-                out[i, 1] = 0.5 * (left - right) / (left - 2.0 * peak + right)
-    return out
-
-
-_KERNELS: dict[tuple[int, int, int, int, float | None], tuple[np.ndarray, np.ndarray]] = {}
-_PHASES: dict[tuple[int, int, int, int, float], np.ndarray] = {}
-
-
-def _conj_dft_kernels(n: int, region: int, upsample: int, offsets: np.ndarray, width: int,
-                      band_cpp: float | None = None) -> np.ndarray:
-    """conj(exp(−2πi (k − offset) f)) per offset over the first `width` frequencies, weighted 2
-    for the half spectrum's non-self-conjugate columns when `width` < n (and by
-    exp(−f²/band_cpp²) when `band_cpp` is set: one axis's factor of the separable spectral
-    weight, see `_dft_register_stack`): the cached offset-free part times a phase vector.
-
-    Bit for bit the conjugate of (offset-free part × phase) over all n frequencies, cut and
-    weighted after: conjugation is exact and commutes with the complex64 product and rounding,
-    a weight of 1 or 2 scales exactly, and the phase is computed elementwise, so one offset's
-    phase is the same alone as in a batch and can be cached: the offsets are integers (the FFT
-    peak's), a few per flight, and their complex exps were ~10 µs of each kernel.
-    """
-    # Pure cache of deterministic arrays per shape (no state that changes results).
-    key = (n, region, upsample, width, band_cpp)
-    if key not in _KERNELS:
-        freqs = np.fft.fftfreq(n, upsample)
-        base = np.exp(-2j * np.pi * np.arange(region)[:, None] * freqs[None, :])
-        conj_base = base.astype(np.complex64).conj()[:, :width]
-        if band_cpp is not None:
-            cycles_per_px = np.fft.fftfreq(n)[:width]
-            conj_base = conj_base * np.exp(-(cycles_per_px / band_cpp) ** 2).astype(np.float32)
-        if width < n:
-            # Columns 1..ceil(n/2)-1 stand for themselves and their conjugate mirror: twice.
-            weights = np.full(width, 2.0, np.float32)
-            weights[0] = 1.0
-            if n % 2 == 0:
-                weights[-1] = 1.0
-            conj_base = conj_base * weights
-        _KERNELS[key] = (freqs[:width].copy(), np.ascontiguousarray(conj_base))
-    freqs, conj_base = _KERNELS[key]
-    phases = []
-    geometry = key[:4]  # the phase does not depend on the spectral weight: one entry for all bands
-    for offset in np.asarray(offsets, np.float64).tolist():
-        phase = _PHASES.get((*geometry, offset))
-        if phase is None:
-            phase = np.exp(2j * np.pi * np.array([[offset]]) * freqs[None, :])
-            phase = phase.astype(np.complex64)[0].conj()
-            if len(_PHASES) >= 4096:  # bounded: 4096 × n complex64 (3 MiB at 96 px)
-                _PHASES.clear()
-            _PHASES[(*geometry, offset)] = phase
-        phases.append(phase)
-    return conj_base[None] * np.stack(phases)[:, None, :]
