@@ -7,14 +7,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from skimage.registration import phase_cross_correlation
 
 from onboard.baselines import synthetic_sequence, texture
 from onboard.core.geometry import apply_homography
 from onboard.core.types import Box
-from onboard.core.dft import dft_register
 from onboard.core.registration import refine_translation, translation
 from onboard.core.similarity import registration_mssim
+
+from homographies import rotation_about_centre
 
 SHARED = Path(__file__).resolve().parents[1] / ".." / "shared"
 SENECA = SHARED / "data" / "imagery" / "odm-seneca-IMG_0474.jpg"
@@ -38,17 +38,6 @@ def _residual_px(h_est, h_true, size=(320, 320)):
     a = pts @ h_est.T
     b = pts @ h_true.T
     return float(np.max(np.linalg.norm(a[:, :2] / a[:, 2:] - b[:, :2] / b[:, 2:], axis=1)))
-
-
-def test_dft_register_equals_skimage():
-    rng = np.random.default_rng(0)
-    a = cv2.GaussianBlur(rng.random((128, 128)).astype(np.float32), (0, 0), 2)
-    b = np.roll(a, (3, -5), axis=(0, 1))
-    b = cv2.warpAffine(b, np.float32([[1, 0, 0.37], [0, 1, -0.21]]), (128, 128))
-    ours, ratio = dft_register(a, b, upsample=20)
-    ref, _, _ = phase_cross_correlation(a, b, upsample_factor=20, normalization="phase")
-    np.testing.assert_allclose(ours, ref, atol=1e-9)
-    assert ratio > 10
 
 
 @pytest.mark.parametrize("on", ["gradient", "colour"])
@@ -107,19 +96,10 @@ def test_mssim_prefers_true_transform_and_ignores_border():
     assert np.isnan(registration_mssim(prev, cur, translation(5000.0, 0.0)))
 
 
-def _rotation_about_centre(angle_rad, scale, size=(320, 320)):
-    c = np.array([(size[0] - 1) / 2.0, (size[1] - 1) / 2.0])
-    a = scale * np.array([[np.cos(angle_rad), -np.sin(angle_rad)], [np.sin(angle_rad), np.cos(angle_rad)]])
-    m = np.eye(3)
-    m[:2, :2] = a
-    m[:2, 2] = c - a @ c
-    return m
-
-
 def test_similarity_fit_removes_yaw_and_scale_error():
     # yaw 3 mrad and altitude ratio 0.4 % off (attitude/altitude noise), plus a GPS shift
     prev, cur, true = _pair(texture(800, 800, seed=9), size=(448, 448))
-    tel = true @ _rotation_about_centre(0.003, 1.004, (448, 448)) @ translation(2.5, -1.5)
+    tel = true @ rotation_about_centre(0.003, 1.004, (448, 448)) @ translation(2.5, -1.5)
     thesis = refine_translation(prev, cur, tel, bound_px=20.0, fit="translation")
     ours = refine_translation(prev, cur, tel, bound_px=20.0)
     assert ours.accepted and ours.similarity and not thesis.similarity
@@ -164,11 +144,10 @@ def test_tile_fit_on_a_non_square_frame():
     # like a shear the model cannot explain and the fit is refused
     size = (640, 400)
     prev, cur, true = _pair(texture(800, 800, seed=9), size=size)
-    tel = true @ _rotation_about_centre(0.006, 1.003, size) @ translation(2.0, -1.0)
+    tel = true @ rotation_about_centre(0.006, 1.003, size) @ translation(2.0, -1.0)
     ref = refine_translation(prev, cur, tel, bound_px=20.0)
     assert ref.accepted and ref.similarity
     assert _residual_px(ref.prev_from_cur, true, size) < 0.3
-
 
 
 @pytest.mark.parametrize("size", [(256, 256), (160, 128)])
@@ -177,7 +156,7 @@ def test_a_small_frame_gets_smaller_tiles_not_the_translation_alone(size):
     # tiles do not fit across it, and the translation alone leaves the yaw and altitude error
     # (0.4-0.5 px median on a 256² transit); tiles of a third of the short side take it out
     prev, cur, true = _pair(texture(800, 800, seed=9), size=size)
-    tel = true @ _rotation_about_centre(0.006, 1.004, size) @ translation(1.5, -1.0)
+    tel = true @ rotation_about_centre(0.006, 1.004, size) @ translation(1.5, -1.0)
     thesis = refine_translation(prev, cur, tel, bound_px=20.0, fit="translation")
     ours = refine_translation(prev, cur, tel, bound_px=20.0)
     assert _residual_px(thesis.prev_from_cur, true, size) > 0.4
@@ -201,7 +180,7 @@ def test_tile_fit_ignores_a_tile_with_a_moving_object():
     # a bright car crossing the top-right tile: its peak follows the car, 6 px off the ground's
     size = (448, 448)
     prev, cur, true = _pair_with_cars([((20, 360), (0, 6))], size)
-    tel = true @ _rotation_about_centre(0.003, 1.002, size) @ translation(2.0, 1.0)
+    tel = true @ rotation_about_centre(0.003, 1.002, size) @ translation(2.0, 1.0)
     ref = refine_translation(prev, cur, tel, bound_px=20.0)
     assert ref.accepted and ref.similarity
     assert _residual_px(ref.prev_from_cur, true, size) < 0.3
@@ -260,35 +239,6 @@ def test_five_agreeing_tiles_remove_an_aspect_and_shear_error():
     assert _residual_px(ref.prev_from_cur, true, size) < 0.1
 
 
-def test_fit_homography_is_exact_on_five_points():
-    from onboard.core.tile_fit import fit_homography, fit_similarity
-    points = np.array([[60.0, 60.0], [452.0, 60.0], [60.0, 452.0], [452.0, 452.0], [256.0, 256.0]])
-    centre = np.array([255.5, 255.5])
-    h = np.array([[1.004, 0.003, -2.5], [-0.001, 0.997, 3.2], [2e-6, -3e-6, 1.0]])
-    shifts = apply_homography(h, points) - points
-    c, resid = fit_homography(points, shifts, centre)
-    assert float(np.max(resid)) < 1e-3
-    np.testing.assert_allclose(c, h / h[2, 2], atol=1e-4)
-    _, resid6 = fit_similarity(points, shifts, centre)
-    assert float(np.max(resid6)) > 0.3  # the similarity + keystone cannot
-
-
-def test_odd_tile_is_found_by_the_other_four():
-    from onboard.core.tile_fit import fit_homography, fit_similarity, odd_tile
-    points = np.array([[60.0, 60.0], [452.0, 60.0], [60.0, 452.0], [452.0, 452.0], [256.0, 256.0]])
-    centre = np.array([255.5, 255.5])
-    rng = np.random.default_rng(1)
-    h = _rotation_about_centre(0.002, 1.001, (512, 512)) @ translation(2.0, -3.0)
-    clean = apply_homography(h, points) - points + rng.normal(0.0, 0.03, (5, 2))
-    pulled = clean.copy()
-    pulled[4] += (0.55, -0.3)  # a walker in the centre tile: within the 0.75 px the five accept
-    assert float(np.max(fit_similarity(points, pulled, centre)[1])) < 0.75
-    _, resid = fit_homography(points, pulled, centre)
-    assert odd_tile(points, pulled, centre, resid) == 4
-    _, resid = fit_homography(points, clean, centre)
-    assert odd_tile(points, clean, centre, resid) is None
-
-
 @pytest.mark.parametrize("tilt_deg", [0.0, 0.3])
 def test_three_tiles_settle_it_when_cars_cross_two(tilt_deg):
     # two cars, in the top-right and the centre tile: no four tiles agree, and the central crop
@@ -296,13 +246,12 @@ def test_three_tiles_settle_it_when_cars_cross_two(tilt_deg):
     # keystone of an attitude error (three tiles off a line determine it)
     size = (448, 448)
     prev, cur, true = _pair_with_cars([((20, 360), (0, 6)), ((200, 200), (5, -4))], size)
-    tel = (true @ _rotation_about_centre(0.002, 1.001, size)
+    tel = (true @ rotation_about_centre(0.002, 1.001, size)
            @ _tilt_homography(np.radians(tilt_deg), 583.0, size) @ translation(2.0, 1.0))
     assert _residual_px(tel, true, size) > 2.5
     ref = refine_translation(prev, cur, tel, bound_px=20.0)
     assert ref.accepted and ref.similarity
     assert _residual_px(ref.prev_from_cur, true, size) < 0.1
-
 
 
 @pytest.mark.parametrize("tilt_deg", [0.0, 0.3])
@@ -314,7 +263,7 @@ def test_tiles_keep_clear_of_where_things_moved_on_the_previous_frame(tilt_deg):
 
     size = (640, 480)
     prev, cur, true = _pair_with_cars([((40, 40), (0, -3)), ((220, 300), (1, 1))], size)
-    tel = (true @ _rotation_about_centre(0.002, 1.001, size)
+    tel = (true @ rotation_about_centre(0.002, 1.001, size)
            @ _tilt_homography(np.radians(tilt_deg), 583.0, size) @ translation(2.0, 1.0))
     blind = refine_translation(prev, cur, tel, bound_px=20.0)
     assert _residual_px(blind.prev_from_cur, true, size) > 1.5
@@ -357,116 +306,13 @@ def test_a_fast_yaw_allows_a_larger_yaw_correction_and_gets_a_second_pass():
     size = (448, 448)
     world = texture(800, 800, seed=9)
     prev, cur, true = _pair(world, yaw=0.15, size=size)
-    tel = true @ _rotation_about_centre(0.03, 1.0, size) @ translation(2.0, -1.0)
+    tel = true @ rotation_about_centre(0.03, 1.0, size) @ translation(2.0, -1.0)
     ref = refine_translation(prev, cur, tel, bound_px=20.0)
     assert ref.accepted and ref.similarity
     assert _residual_px(ref.prev_from_cur, true, size) < 0.1     # one pass: 0.38 px
     prev, cur, true = _pair(world, yaw=0.0, size=size)
-    tel = true @ _rotation_about_centre(0.03, 1.0, size) @ translation(2.0, -1.0)
+    tel = true @ rotation_about_centre(0.03, 1.0, size) @ translation(2.0, -1.0)
     assert not refine_translation(prev, cur, tel, bound_px=20.0).similarity  # the cap holds
-
-def _three_tile_case():
-    from onboard.core.tile_fit import weighted_change
-    # the five tiles of a 752×480 frame and their shifts against the telemetry, as measured on a
-    # transit with walkers in the bottom-left (2) and the centre (4) tile
-    points = np.array([[59.5, 59.5], [691.5, 59.5], [59.5, 419.5], [691.5, 419.5], [375.5, 239.5]])
-    centre = np.array([375.5, 239.5])
-    shifts = np.array([[-1.25, 0.1], [0.4, -3.4], [-0.65, -1.8], [2.25, -2.6], [3.6, -4.95]])
-
-    def explains(fit):
-        c, resid = fit
-        return float(np.max(resid)) <= 0.75 and weighted_change(c, centre) <= 0.02
-    return points, centre, shifts, explains
-
-
-def test_three_tiles_are_not_refused_for_a_triple_that_fits_ten_times_worse():
-    from onboard.core.tile_fit import fit_similarity, three_tiles
-    points, centre, shifts, explains = _three_tile_case()
-    ground = np.array([0, 1, 3])
-    _, resid = fit_similarity(points[ground], shifts[ground], centre, keystone=False)
-    assert float(np.max(resid)) < 0.1
-    # a triple with the bottom-left walker in it also passes the 0.75 px test, at 0.71 px
-    _, resid = fit_similarity(points[[1, 2, 3]], shifts[[1, 2, 3]], centre, keystone=False)
-    assert 0.5 < float(np.max(resid)) <= 0.75
-    found = three_tiles(points, shifts, np.full(5, 30.0), np.arange(5), centre, explains, 0.75)
-    assert found is not None
-    worst, c, _, sub, _ = found
-    assert sorted(sub.tolist()) == [0, 1, 3]
-    assert worst < 0.1
-    np.testing.assert_allclose(apply_homography(c, points[ground]) - points[ground], shifts[ground],
-                               atol=0.1)
-
-
-def test_three_tiles_refuse_two_triples_that_fit_alike():
-    from onboard.core.tile_fit import fit_similarity, three_tiles
-    points, centre, shifts, explains = _three_tile_case()
-    # the two walkers moving as the ground would if it turned 4 mrad about the top-left tile:
-    # the triple (0, 2, 4) then fits as well as the ground's (0, 1, 3) but puts the frame centre
-    # 1.4 px elsewhere; nothing says which is the ground
-    ground, _ = fit_similarity(points[[0, 1, 3]], shifts[[0, 1, 3]], centre, keystone=False)
-    x, y = points[0]
-    turn = translation(x, y) @ _rotation_about_centre(0.004, 1.0, (1, 1)) @ translation(-x, -y)
-    rival = shifts.copy()
-    moved = apply_homography(ground @ turn, points) - points
-    rival[[2, 4]] = moved[[2, 4]] + [[0.03, -0.02], [-0.02, 0.03]]
-    found = three_tiles(points, rival, np.full(5, 30.0), np.arange(5), centre, explains, 0.75)
-    assert found is None
-
-
-def _fourier_shifted(image, dx, dy):
-    """`image` moved by (dx, dy) px exactly (a band-limited shift): out(u) = image(u − d)."""
-    spectrum = np.fft.fft2(image)
-    fy = np.fft.fftfreq(image.shape[0])[:, None]
-    fx = np.fft.fftfreq(image.shape[1])[None, :]
-    return np.real(np.fft.ifft2(spectrum * np.exp(-2j * np.pi * (fx * dx + fy * dy)))).astype(np.float32)
-
-
-def test_sub_pixel_peak_is_not_quantised_to_the_upsampled_grid():
-    from onboard.core.dft import dft_register_stack
-    from onboard.core.registration import _window
-    rng = np.random.default_rng(3)
-    big = cv2.GaussianBlur(rng.normal(0, 40, (256, 256)).astype(np.float32), (0, 0), 0.7)
-    win = _window(96, 96)
-    for dx, dy in [(0.37, -0.213), (1.13, 0.46), (-0.081, 0.29)]:
-        moved = _fourier_shifted(big, dx, dy)
-        pairs = np.stack([big[80:176, 80:176] * win, moved[80:176, 80:176] * win])[:, None]
-        plain, _, _ = dft_register_stack(pairs, 20)         # skimage's: on the 0.05 px grid
-        fitted, _, _ = dft_register_stack(pairs, 20, 0.25)
-        truth = np.array([-dy, -dx])                         # (row, col) that registers moved
-        np.testing.assert_allclose(plain[0] * 20, np.round(plain[0] * 20), atol=1e-9)
-        assert np.max(np.abs(plain[0] - truth)) > 0.015      # 0.37 -> 0.35, 0.213 -> 0.2 ...
-        assert np.max(np.abs(fitted[0] - truth)) < 0.005
-
-
-def test_a_tile_with_two_motions_is_told_by_its_two_weightings():
-    # the half-whitened and the whitened sub-pixel estimates of a tile with one motion agree to
-    # a few hundredths of a pixel; with a walker that moves against the ground they blend the
-    # two motions differently, and the tile keeps its whitened estimate
-    from onboard.core.dft import MAX_WEIGHTING_DISAGREEMENT_PX, dft_register_stack
-    from onboard.core.registration import _window, gradient_magnitude
-    rng = np.random.default_rng(3)
-    ground = cv2.GaussianBlur(rng.normal(128, 25, (256, 256)).astype(np.float32), (0, 0), 1.0)
-    moved = _fourier_shifted(ground, 0.3, -0.2)
-    win = _window(96, 96)
-    found = {}
-    for walker in (False, True):
-        a, b = ground.copy(), moved.copy()
-        if walker:  # 14 x 30 px, 4 px right and 2 down between the frames
-            a[110:140, 120:134] = 230
-            b[112:142, 124:138] = 230
-        pairs = np.stack([gradient_magnitude(np.clip(x[80:176, 80:176], 0, 255)) * win
-                          for x in (a, b)])[:, None]
-        shifts, _, disagreement = dft_register_stack(pairs, 10, 0.3, half_whiten=True)
-        whitened, _, none = dft_register_stack(pairs, 10, 0.3)
-        assert none[0] == 0.0
-        found[walker] = (shifts[0], whitened[0], disagreement[0])
-    shifts, whitened, disagreement = found[False]
-    np.testing.assert_allclose(shifts, [0.2, -0.3], atol=0.03)  # (row, col) = (-dy, -dx)
-    assert disagreement < 0.03 and 0.0 < np.abs(shifts - whitened).max() == disagreement
-    shifts, whitened, disagreement = found[True]
-    assert disagreement > MAX_WEIGHTING_DISAGREEMENT_PX
-    np.testing.assert_array_equal(shifts, whitened)
-
 
 def test_a_walker_in_one_tile_does_not_make_up_a_fit_on_a_snow_transit():
     # Seneca IMG_0478 752x480 transit flown at 5 cm/px, seed 3, frame 45: a walker in a
@@ -586,27 +432,13 @@ def test_an_altitude_error_of_a_few_percent_is_refined_by_the_tiles():
     # rotation, shear, aspect and keystone are held to
     size = (448, 448)
     prev, cur, true = _pair(texture(800, 800, seed=9), size=size)
-    tel = true @ _rotation_about_centre(0.002, 1.023, size) @ translation(1.5, -1.0)
+    tel = true @ rotation_about_centre(0.002, 1.023, size) @ translation(1.5, -1.0)
     assert _residual_px(tel, true, size) > 9.0
     ref = refine_translation(prev, cur, tel, bound_px=20.0)
     assert ref.accepted and ref.similarity
     # one pass of tiles that differ by 2 px of scale across their 96 px: 0.18 px at the corners
     # (the central crop's translation alone, which a uniform 2 % cap fell back to: 7.4 px)
     assert _residual_px(ref.prev_from_cur, true, size) < 0.25
-
-
-def test_change_weighs_scale_loosely_and_aspect_and_keystone_tightly():
-    from onboard.core.tile_fit import weighted_change
-    centre = np.array([255.5, 255.5])
-    # the true corrections of two frames of a transit whose altitude was 2.2-2.4 % off
-    legit = [np.array([[0.98023, -0.01031, 6.57], [0.00405, 0.97606, 8.50], [0.0, -2e-5, 1.0]]),
-             np.array([[1.01906, 0.00622, -6.36], [-0.00061, 1.02099, -7.07], [1e-5, 2e-5, 1.0]])]
-    # what two walkers made up on a Caliterra frame: aspect 0.014, keystone 0.018
-    made_up = np.array([[1.03327, -0.01454, -5.51], [0.01975, 1.005, -8.28], [7e-5, -5e-5, 1.0]])
-    assert all(weighted_change(c, centre) <= 0.02 for c in legit)
-    assert weighted_change(made_up, centre) > 0.02
-    assert weighted_change(_rotation_about_centre(0.03, 1.0, (512, 512)), centre) > 0.02   # a 1.7° yaw
-    assert weighted_change(_rotation_about_centre(0.0, 1.06, (512, 512)), centre) > 0.02   # 6 % scale
 
 
 @pytest.mark.parametrize("velocity", [(3.0, 100.0), (-95.0, 5.0)])
@@ -618,7 +450,7 @@ def test_tiles_move_in_where_fast_flight_leaves_their_ground_out_of_the_previous
     seq = synthetic_sequence(texture(1200, 1200, seed=9), n_frames=2, size_px=size,
                              velocity_px=velocity, yaw_rate_rad=0.01, n_walkers=1, noise_std=1.0)
     prev, cur, true = seq.frames[0], seq.frames[1], seq.prev_from_cur[1]
-    tel = true @ _rotation_about_centre(0.003, 1.004, size) @ translation(2.0, 1.5)
+    tel = true @ rotation_about_centre(0.003, 1.004, size) @ translation(2.0, 1.5)
     corners = [(12, 12), (340, 12), (12, 340), (340, 340)]
     moved = [_inside_previous(tel, o, 96, 448, 448, 448, 448) for o in corners]
     assert sum(m != o for m, o in zip(moved, corners)) == 2     # the two on the leading edge
