@@ -15,9 +15,8 @@ sample's noise leaves (a few tenths of a pixel at the corners):
    changes (Table 4.3: DFT on gradients beats DFT on colour under a brightness change), or the
    luminance for ``on="colour"`` (the thesis's comparison);
 3. Guizar-Sicairos DFT registration (`dft.py`: upsampled matrix-multiply DFT around the FFT peak;
-   our own batched implementation, held equal to `skimage.registration.phase_cross_correlation` by
-   a test)
-   gives each region's residual shift (dx, dy), its sub-pixel step weighted towards the
+   our own batched implementation, held equal to `skimage.registration.phase_cross_correlation`
+   by a test) gives each region's residual shift (dx, dy), its sub-pixel step weighted towards the
    frequencies that move with the scene (`band_cpp`), for the tiles half-whitened (checked
    against the whitened step, which a tile holding two motions keeps), and read between the
    1/`upsample` px samples by a parabola; each previous-frame region is read at whole pixels at
