@@ -6,7 +6,7 @@ Classical moving-object detection from a moving camera: match feature points bet
 frames (ORB or SIFT), fit a homography with RANSAC, warp every frame onto a reference frame
 (full-frame warp, the expensive part), run a fixed-camera background subtractor (OpenCV MOG2) on the
 stabilised frames and warp its mask back.  When the current frame leaves the reference frame the
-reference is re-anchored and MOG2 restarts.
+reference is re-anchored and MOG2 restarts (that frame, which only starts it, detects nothing).
 
 `synthetic_sequence` renders a nadir camera moving over an image with a few walking "pedestrians"
 (dark ellipses ~25×15 px) and returns frames, true `prev_from_cur` and label masks; `measure()` runs
@@ -79,13 +79,15 @@ class ClassicalWorkflow:
 
     def step(self, image: np.ndarray) -> np.ndarray:
         h_img, w_img = image.shape[:2]
-        if self._prev is None:
+        restarted = self._prev is None
+        if restarted:
             self._restart()
         else:
             h = feature_homography(self._prev, image, self.method)
             self.last_prev_from_cur = h
             if h is None:
                 self._restart()
+                restarted = True
             else:
                 self._ref_from_cur = self._ref_from_cur @ h
                 corners = np.array([[0, 0], [w_img, 0], [w_img, h_img], [0, h_img]], np.float32)
@@ -95,11 +97,19 @@ class ClassicalWorkflow:
                     np.all(warped.min(axis=0) > -0.5 * w_img) and np.all(warped.max(axis=0) < 1.5 * w_img)
                 ):
                     self._restart()
+                    restarted = True
         self._prev = image
         cur_from_ref = np.linalg.inv(self._ref_from_cur)
         stab = cv2.warpPerspective(image, cur_from_ref, (w_img, h_img), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
         assert self._mog is not None
         mask_ref = self._mog.apply(stab)
+        if restarted:
+            # MOG2 flags every pixel of the frame that starts it: the model has seen nothing
+            # else yet, so that frame detects nothing.  Scored as MOG2 gives it, each re-anchor
+            # of a transit (every 11-21 frames on a 6 s 512×512 one) was a full-frame false
+            # alarm: the classical workflow's pooled F1 was 0.02-0.05 on 6 s transits over the
+            # Seneca and Caliterra photos (0.36-0.75 since).
+            return np.zeros((h_img, w_img), np.uint8)
         mask = cv2.warpPerspective(mask_ref, self._ref_from_cur, (w_img, h_img), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP)
         return np.where(mask > 127, np.uint8(255), np.uint8(0))
 

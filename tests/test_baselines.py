@@ -40,6 +40,27 @@ def test_classical_workflow_segments_walkers_on_rich_texture():
     assert np.mean(scores, axis=0)[1] > 0.1   # it finds some of them (weak: MOG2 history 20)
 
 
+def test_a_re_anchor_starts_mog2_again_without_flagging_the_whole_frame():
+    # 6 px per frame leaves the reference frame's 60 % overlap within a dozen frames of 192 px
+    seq = synthetic_sequence(WORLD, n_frames=30, size_px=(192, 192), velocity_px=(6.0, 0.0))
+    wf = ClassicalWorkflow("orb")
+    restarts = []
+    start = wf._restart
+
+    def counted():
+        restarts.append(len(fractions))
+        start()
+
+    wf._restart = counted
+    fractions = []
+    for frame in seq.frames:
+        fractions.append(float(np.mean(wf.step(frame) > 0)))
+    assert len(restarts) >= 2 and restarts[0] == 0, restarts
+    # MOG2 flags every pixel of the frame that starts it; that frame detects nothing instead
+    assert all(fractions[k] == 0.0 for k in restarts), (restarts, fractions)
+    assert max(fractions) < 0.5, fractions
+
+
 def test_bench_verb_reports_every_figure_as_a_ratio():
     import json
     import subprocess

@@ -157,10 +157,11 @@ def test_poor_texture_segmentation_beats_the_classical_workflow(tmp_path):
     figs = texture_figures(_need(IMAGERY / "odm-seneca-IMG_0474.jpg"), tmp_path, seconds=6.0,
                            pairs=2, segmentation=True)
     seg = figs["segmentation"]
-    # pooled over pixels (CDnet's overall F1): the classical workflow floods a few frames
+    # pooled over pixels (CDnet's overall F1), measured 0.978 against 0.574 (0.03 when the
+    # classical workflow's re-anchor frames were scored as MOG2's start flags them: everything)
     assert seg["f1_pooled"] >= 0.6 and seg["f1_pooled"] >= 1.5 * seg["classical_f1_pooled"], seg
     # per-frame mean: it also counts the frames with nobody in view, which an empty mask gets
-    # right, so the classical workflow scores far higher there (measured 0.93 vs 0.71)
+    # right, so the classical workflow scores higher there (measured 0.978 against 0.705)
     assert seg["f1"] >= 0.6 and seg["f1"] > seg["classical_f1"], seg
 
 
@@ -168,7 +169,7 @@ def test_poor_texture_from_30_m_is_1_5_times_the_classical_f1(tmp_path):
     # From 30 m the 2.5 cm/px photo is minified 2.2x (the render low-passes it): the classical
     # workflow's MOG2 on ORB-stabilised frames misses more there, ours 0.94 against 0.42
     # (per frame; pooled 0.94 against 0.18; 0.80 and 0.81 before the model's fast start and
-    # learning time), which the 12 m flight above cannot show (ORB 0.71)
+    # learning time), which the 12 m flight above cannot show (0.71 per frame)
     from onboard.baselines import measure_segmentation
 
     rec = tmp_path / "seneca30"
