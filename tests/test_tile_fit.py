@@ -37,6 +37,31 @@ def test_odd_tile_is_found_by_the_other_four():
     assert odd_tile(points, clean, centre, resid) is None
 
 
+def test_a_lone_tile_pulled_less_than_half_a_pixel_is_found_when_the_other_four_agree():
+    # three small walkers seen from 30 m pull the centre tile by 0.2-0.5 px: under the 0.5 px
+    # that the other four's prediction must exceed when they do not agree closely
+    points = np.array([[60.0, 60.0], [452.0, 60.0], [60.0, 452.0], [452.0, 452.0], [256.0, 256.0]])
+    centre = np.array([255.5, 255.5])
+    rng = np.random.default_rng(2)
+    h = rotation_about_centre(0.002, 1.001, (512, 512)) @ translation(2.0, -3.0)
+    clean = apply_homography(h, points) - points + rng.normal(0.0, 0.015, (5, 2))
+    pulled = clean.copy()
+    pulled[4] += (0.3, -0.2)
+    _, resid = fit_homography(points, pulled, centre)
+    assert odd_tile(points, pulled, centre, resid, lone_px=np.inf) is None  # the 0.5 px test alone
+    assert odd_tile(points, pulled, centre, resid) == 4
+    _, resid = fit_homography(points, clean, centre)
+    assert odd_tile(points, clean, centre, resid) is None
+    # tiles that disagree by a few tenths (real frames: parallax, lens, JPEG) say nothing
+    rough = pulled.copy()
+    rough[:4] += rng.normal(0.0, 0.6, (4, 2))
+    agreement = [float(np.max(fit_similarity(points[four], rough[four], centre)[1]))
+                 for four in (np.delete(np.arange(5), i) for i in range(5))]
+    assert min(agreement) > 0.1, agreement
+    _, resid = fit_homography(points, rough, centre)
+    assert odd_tile(points, rough, centre, resid) is None
+
+
 def _three_tile_case():
     # the five tiles of a 752×480 frame and their shifts against the telemetry, as measured on a
     # transit with walkers in the bottom-left (2) and the centre (4) tile

@@ -606,7 +606,7 @@ def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, t
                 if len(sub) == 5:
                     # five agreeing tiles pin the two affine terms the similarity lacks too
                     fit8 = fit_homography(points, shifts, centre)
-                    odd = odd_tile(points, shifts, centre, fit8[1])
+                    odd = odd_tile(points, shifts, centre, fit8[1], agree_px=FOUR_TILES_AGREE_PX)
                     if odd is not None:
                         found = without(odd, max_tile_residual_px)
                         if found is not None:

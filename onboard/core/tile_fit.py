@@ -148,11 +148,13 @@ def at_centroids(c: np.ndarray, points: np.ndarray, shifts: np.ndarray, at: np.n
 
 
 def odd_tile(points: np.ndarray, shifts: np.ndarray, centre: np.ndarray, resid: np.ndarray,
-              gate_px: float = 0.25, odd_px: float = 0.5) -> int | None:
-    """The one of five tiles that the other four predict more than `odd_px` wrong, if any; only
-    looked for when `resid`, the five tiles' homography residual, exceeds `gate_px` somewhere
-    (a true aspect or shear error leaves none, and a similarity through four tiles would
-    mispredict the fifth).
+             gate_px: float = 0.25, odd_px: float = 0.5, agree_px: float = 0.1,
+             lone_px: float = 0.25, contrast: float = 3.0) -> int | None:
+    """The one of five tiles that the other four predict wrong, if any: by more than `odd_px`
+    when `resid`, the five tiles' homography residual, exceeds `gate_px` somewhere (a true aspect
+    or shear error leaves none, and a similarity through four tiles would mispredict the fifth);
+    or, when `resid` exceeds `agree_px`, the only tile predicted more than `lone_px` wrong by four
+    others that agree within `agree_px` and `contrast` times closer than any four that include it.
 
     A walker in a tile pulls its sub-pixel peak by a fraction of a pixel, less than the
     `max_tile_residual_px` that lets the five agree, and the least-squares fit spreads that over
@@ -160,17 +162,38 @@ def odd_tile(points: np.ndarray, shifts: np.ndarray, centre: np.ndarray, resid: 
     over 475 frames of 9 synthetic flights the true tile error exceeded 0.25 px six times; the
     prediction error exceeded 0.5 px once, on that tile (0.64 px true; a Caliterra transit frame
     whose ego error it takes from 0.18 to 0.05 px), and nowhere else.
+
+    The second test is for the walkers seen from 30 m and more: three 8×7 px walkers in the
+    centre tile of a 752×480 transit over IMG_0474 (frames 29-36) pulled it by 0.2-0.5 px, its
+    two weightings by only 0.05-0.07 px apart (`registration`'s suspect test needs 0.1) and the
+    other four's prediction 0.2-0.48 px, under `odd_px`; the four corners agreed within 0.03 px.
+    Over 502 frames of 8 transits, hovers and hover-yaws from 12 and 30 m, a lone tile predicted
+    over 0.25 px off by four that agree within 0.1 px was a tile more than 0.15 px off 51 times
+    and a good one once (0.05 px off, predicted 0.31).  The contrast is for real frames, whose
+    tiles all disagree by a few tenths (parallax, lens, JPEG): by chance four of them agreed within
+    0.1 px on three pairs of cuav-2018-08-05 (mean MSSIM 0.5510 -> 0.5507), but only 1.2-2.8 times
+    closer than the others, where one walker-pulled tile makes every four that include it agree
+    3.9-134 times worse (44 of the 50 synthetic catches above).
     """
-    if float(np.max(resid)) <= gate_px:
+    worst_resid = float(np.max(resid))
+    if worst_resid <= min(gate_px, agree_px):
         return None
-    errors = []
+    errors, agreement = [], []
     for i in range(5):
         four = np.delete(np.arange(5), i)
-        c, _ = fit_similarity(points[four], shifts[four], centre)
+        c, resid4 = fit_similarity(points[four], shifts[four], centre)
         x, y, z = (c @ np.array([points[i, 0], points[i, 1], 1.0])).tolist()
         errors.append(math.hypot(x / z - points[i, 0] - shifts[i, 0], y / z - points[i, 1] - shifts[i, 1]))
-    worst = int(np.argmax(errors))
-    return worst if errors[worst] > odd_px else None
+        agreement.append(float(np.max(resid4)))
+    if worst_resid > gate_px:
+        worst = int(np.argmax(errors))
+        if errors[worst] > odd_px:
+            return worst
+    lone = [i for i in range(5) if errors[i] > lone_px and agreement[i] <= agree_px]
+    if len(lone) != 1:
+        return None
+    others = [a for j, a in enumerate(agreement) if j != lone[0]]
+    return lone[0] if min(others) >= contrast * agreement[lone[0]] else None
 
 
 def turn_and_stretch(c: np.ndarray) -> float:
