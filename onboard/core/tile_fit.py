@@ -168,12 +168,12 @@ def odd_tile(points: np.ndarray, shifts: np.ndarray, centre: np.ndarray, resid: 
     two weightings by only 0.05-0.07 px apart (`registration`'s suspect test needs 0.1) and the
     other four's prediction 0.2-0.48 px, under `odd_px`; the four corners agreed within 0.03 px.
     Over 502 frames of 8 transits, hovers and hover-yaws from 12 and 30 m, a lone tile predicted
-    over 0.25 px off by four that agree within 0.1 px was a tile more than 0.15 px off 51 times
-    and a good one once (0.05 px off, predicted 0.31).  The contrast is for real frames, whose
-    tiles all disagree by a few tenths (parallax, lens, JPEG): by chance four of them agreed within
-    0.1 px on three pairs of cuav-2018-08-05 (mean MSSIM 0.5510 -> 0.5507), but only 1.2-2.8 times
-    closer than the others, where one walker-pulled tile makes every four that include it agree
-    3.9-134 times worse (44 of the 50 synthetic catches above).
+    over 0.25 px off by four that agree within 0.1 px, on a frame whose five-tile residual exceeds
+    0.1 px, was a tile more than 0.15 px off 48 times and never a good one.  The contrast is for
+    real frames, whose tiles all disagree by a few tenths (parallax, lens, JPEG): by chance four
+    of them agreed within 0.1 px on three pairs of cuav-2018-08-05 (mean MSSIM 0.5510 -> 0.5507),
+    but only 1.2-2.8 times closer than the others, where one walker-pulled tile makes every four
+    that include it agree 3.2-134 times worse (43 of those 48).
     """
     worst_resid = float(np.max(resid))
     if worst_resid <= min(gate_px, agree_px):
