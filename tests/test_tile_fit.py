@@ -22,12 +22,18 @@ def test_fit_homography_is_exact_on_five_points():
     assert float(np.max(resid6)) > 0.3  # the similarity + keystone cannot
 
 
-def test_odd_tile_is_found_by_the_other_four():
+def _five_tiles(rng, noise_px):
+    """The five tile centres of a 512² frame, its centre, and their shifts under a small turn,
+    scale and translation, each with `noise_px` of measurement noise."""
     points = np.array([[60.0, 60.0], [452.0, 60.0], [60.0, 452.0], [452.0, 452.0], [256.0, 256.0]])
-    centre = np.array([255.5, 255.5])
-    rng = np.random.default_rng(1)
     h = rotation_about_centre(0.002, 1.001, (512, 512)) @ translation(2.0, -3.0)
-    clean = apply_homography(h, points) - points + rng.normal(0.0, 0.03, (5, 2))
+    shifts = apply_homography(h, points) - points + rng.normal(0.0, noise_px, (5, 2))
+    return points, np.array([255.5, 255.5]), shifts
+
+
+def test_odd_tile_is_found_by_the_other_four():
+    rng = np.random.default_rng(1)
+    points, centre, clean = _five_tiles(rng, 0.03)
     pulled = clean.copy()
     pulled[4] += (0.55, -0.3)  # a walker in the centre tile: within the 0.75 px the five accept
     assert float(np.max(fit_similarity(points, pulled, centre)[1])) < 0.75
@@ -40,11 +46,8 @@ def test_odd_tile_is_found_by_the_other_four():
 def test_a_lone_tile_pulled_less_than_half_a_pixel_is_found_when_the_other_four_agree():
     # three small walkers seen from 30 m pull the centre tile by 0.2-0.5 px: under the 0.5 px
     # that the other four's prediction must exceed when they do not agree closely
-    points = np.array([[60.0, 60.0], [452.0, 60.0], [60.0, 452.0], [452.0, 452.0], [256.0, 256.0]])
-    centre = np.array([255.5, 255.5])
     rng = np.random.default_rng(2)
-    h = rotation_about_centre(0.002, 1.001, (512, 512)) @ translation(2.0, -3.0)
-    clean = apply_homography(h, points) - points + rng.normal(0.0, 0.015, (5, 2))
+    points, centre, clean = _five_tiles(rng, 0.015)
     pulled = clean.copy()
     pulled[4] += (0.3, -0.2)
     _, resid = fit_homography(points, pulled, centre)
