@@ -44,8 +44,8 @@ import numpy as np
 
 from .dft import dft_register_stack
 from .geometry import apply_homography, translation
-from .tile_fit import (at_centroids, fit_homography, fit_similarity, odd_tile, subsets, three_tiles,
-                       turn_and_stretch, weighted_change)
+from .tile_fit import (WITHOUT_TILE, at_centroids, fit_homography, fit_similarity, odd_tile, subsets,
+                       three_tiles, turn_and_stretch, weighted_change)
 
 RegisterOn = Literal["gradient", "colour"]
 Fit = Literal["translation", "similarity"]
@@ -578,7 +578,7 @@ def _similarity_step(prev_image, cur_image, base, width, height, on, upsample, t
     def without(tile: int, agree_px: float) -> tuple[np.ndarray, float] | None:
         """The other four tiles' similarity + keystone (at their centroids) when it explains
         them within `agree_px` and passes `explains`; five good tiles only."""
-        four = np.delete(np.arange(5), tile)
+        four = WITHOUT_TILE[tile]
         fit4 = fit_similarity(points[four], shifts[four], centre)
         if float(np.max(fit4[1])) <= agree_px and explains(fit4):
             return (at_centroids(fit4[0], points, shifts, at, four, centre, "similarity"),

@@ -147,6 +147,14 @@ def at_centroids(c: np.ndarray, points: np.ndarray, shifts: np.ndarray, at: np.n
     return fit_similarity(p, carried, centre, keystone=model == "similarity")[0]
 
 
+#: The four tiles left when tile i of five is left out (np.delete once, not per fit: it was a
+#: third of `odd_tile`'s 0.2 ms, which runs on every frame of a real flight whose five tiles agree).
+WITHOUT_TILE: tuple[np.ndarray, ...] = tuple(np.delete(np.arange(5), i) for i in range(5))
+for _four in WITHOUT_TILE:
+    _four.flags.writeable = False  # shared by every call
+del _four
+
+
 def odd_tile(points: np.ndarray, shifts: np.ndarray, centre: np.ndarray, resid: np.ndarray,
              gate_px: float = 0.25, odd_px: float = 0.5, agree_px: float = 0.1,
              lone_px: float = 0.25, contrast: float = 3.0) -> int | None:
@@ -179,8 +187,7 @@ def odd_tile(points: np.ndarray, shifts: np.ndarray, centre: np.ndarray, resid: 
     if worst_resid <= min(gate_px, agree_px):
         return None
     errors, agreement = [], []
-    for i in range(5):
-        four = np.delete(np.arange(5), i)
+    for i, four in enumerate(WITHOUT_TILE):
         c, resid4 = fit_similarity(points[four], shifts[four], centre)
         x, y, z = (c @ np.array([points[i, 0], points[i, 1], 1.0])).tolist()
         errors.append(math.hypot(x / z - points[i, 0] - shifts[i, 0], y / z - points[i, 1] - shifts[i, 1]))
