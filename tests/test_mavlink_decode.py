@@ -76,13 +76,14 @@ def test_attitude_quaternion_zero_is_dropped():
 
 
 def test_global_position_int_units():
-    e = ev(M.global_position_int_encode(70_600, -353_624_264, 1_491_653_047, 594_460, 12_345, 250, -120, 2, 0))
+    e = ev(M.global_position_int_encode(70_600, -353_624_264, 1_491_653_047, 594_460, 12_345, 250, -120, -80, 0))
     assert isinstance(e, PositionSample) and e.source == "fused"
     assert e.boot_us == 70_600_000
     assert e.lat_deg == pytest.approx(-35.3624264, abs=1e-9)
     assert e.lon_deg == pytest.approx(149.1653047, abs=1e-9)
     assert e.alt_m == pytest.approx(594.46) and e.relative_alt_m == pytest.approx(12.345)
     assert (e.vn_m_s, e.ve_m_s) == pytest.approx((2.5, -1.2))
+    assert e.vd_m_s == pytest.approx(-0.8)  # NED: climbing at 0.8 m/s
 
 
 def test_global_position_int_without_origin_is_none():

@@ -208,7 +208,7 @@ def _global_position_int(msg: Any, recv_us: int) -> PositionSample | None:
     alt_mm, rel_mm = _get(msg, "alt"), _get(msg, "relative_alt")
     if not _latlon_ok(lat, lon) or alt_mm is None:
         return None
-    vx, vy = _get(msg, "vx"), _get(msg, "vy")
+    vx, vy, vz = _get(msg, "vx"), _get(msg, "vy"), _get(msg, "vz")
     return PositionSample(
         recv_us=recv_us,
         boot_us=_boot_us_from_ms(msg),
@@ -221,6 +221,7 @@ def _global_position_int(msg: Any, recv_us: int) -> PositionSample | None:
         h_acc_m=None,
         vn_m_s=None if vx is None else vx * 0.01,
         ve_m_s=None if vy is None else vy * 0.01,
+        vd_m_s=None if vz is None else vz * 0.01,
     )
 
 

@@ -108,7 +108,8 @@ class PositionSample:
 
     `source` is "fused" for GLOBAL_POSITION_INT (the autopilot's EKF output) and "gps" for
     GPS_RAW_INT.  `alt_m` is altitude above mean sea level; `relative_alt_m` is height above home
-    when the message carries it.  `h_acc_m` is the horizontal accuracy when reported.
+    when the message carries it.  `h_acc_m` is the horizontal accuracy when reported; `vd_m_s` is
+    the downward velocity (NED) where the message has one (GLOBAL_POSITION_INT.vz).
     """
 
     recv_us: int
@@ -122,6 +123,7 @@ class PositionSample:
     h_acc_m: float | None = None
     vn_m_s: float | None = None
     ve_m_s: float | None = None
+    vd_m_s: float | None = None
 
 
 @dataclass(frozen=True, slots=True)
