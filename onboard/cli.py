@@ -28,6 +28,9 @@ def _replay_parser(subparsers) -> None:
     p.add_argument("--attitude", choices=("fit", "slerp", "latest"), default="fit",
                    help="attitude at the frame time: local fit over the samples around it (default), "
                         "interpolated between the two nearest, or the latest sample (the thesis)")
+    p.add_argument("--height", choices=("kalman", "latest"), default="kalman",
+                   help="height at the frame time: each source's Kalman filter predicted to it "
+                        "(default), or interpolated with the latest sample held (the thesis)")
     p.add_argument("--position", choices=("auto", "fused", "gps"), default="auto",
                    help="position source (auto: fused estimate, raw GPS as fallback)")
     p.add_argument("--smooth", action="store_true", help="RTS-smooth the position (post-flight)")
@@ -52,7 +55,8 @@ def engine_config_from_args(args):
         correction=not args.no_correction,
         segment=args.segment,
         refine=not args.no_refine,
-        sync=SyncConfig(attitude=args.attitude, position_source=args.position, smooth=args.smooth),
+        sync=SyncConfig(attitude=args.attitude, height=args.height, position_source=args.position,
+                        smooth=args.smooth),
     )
 
 

@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from onboard.adapters.tlog import read_tlog
+from onboard.core.settings import SyncConfig
+from onboard.core.sync import TelemetrySync
+from onboard.core.types import PositionSample
 from onboard.errors import UserError
 from onboard.realdata import (
     EgoParams,
@@ -139,3 +144,40 @@ def test_realcheck_of_a_frames_only_set_reports_method_2():
     assert m2["refinement"].get("refined", 0) >= 0.8 * m2["pairs"]
     assert m2["mssim_after"] >= m2["mssim_before"]
     assert 0.0 <= m2["foreground_fraction"] <= 1.0
+
+
+def _streamed_heights(events, mode: str, times_us, lookahead_us: int = 10_000) -> np.ndarray:
+    """Heights at `times_us` from a sync fed, as live, only what was received by t + lookahead."""
+    sync = TelemetrySync(SyncConfig(height=mode))
+    out, k = [], 0
+    for t in times_us:
+        while k < len(events) and events[k].recv_us <= t + lookahead_us:
+            sync.add(events[k])
+            k += 1
+        out.append(sync.height_at(t)[0])
+    return np.array(out, dtype=float)
+
+
+def test_height_filter_on_the_real_log_steadies_the_frame_to_frame_ratio():
+    """cuav-2018-08-05 climbs and sinks ±4 m around 80 m at up to 2 m/s, relative altitude at
+    3.6 Hz: at 8 frames/s the latest sample held is up to 280 ms stale.  Against the whole log
+    interpolated (what a post-flight look-up has), the filter's h_cur/h_prev — the ego-motion's
+    scale — errs far less."""
+    logged = read_tlog(_need("cuav-2018-08-05") / "flight.tlog").events
+    full = TelemetrySync(SyncConfig(height="latest"))
+    for e in logged:
+        full.add(e)
+    # The log was received over a bursty radio (relative altitude once arrives 1.1 s late): receive
+    # each message 2 ms after it was sent, as a companion on the autopilot's serial port does.
+    events = sorted((dataclasses.replace(e, recv_us=full.clock.to_companion(e.boot_us) + 2_000)
+                     for e in logged if getattr(e, "boot_us", None) is not None),
+                    key=lambda e: e.recv_us)
+    rel = [e.recv_us for e in events if isinstance(e, PositionSample) and e.relative_alt_m is not None]
+    times = [int(t) for t in np.arange(rel[0] + 2_000_000, rel[-1] - 1_000_000, 125_000) + 3_000]
+    truth = np.array([full.height_at(t)[0] for t in times])
+    errs = {}
+    for mode in ("kalman", "latest"):
+        got = _streamed_heights(events, mode, times)
+        errs[mode] = float(np.sqrt(np.mean((got[1:] / got[:-1] - truth[1:] / truth[:-1]) ** 2)))
+    assert errs["latest"] > 0.004  # 0.68 %
+    assert errs["kalman"] < 0.35 * errs["latest"]  # 0.15 %: 0.22x

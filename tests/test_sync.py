@@ -159,6 +159,52 @@ def test_height_sources_in_design_order():
     assert sync.height_at(10)[0] == pytest.approx(12.0)  # relative_alt beats all
 
 
+def _frame_heights(mode, *, climb_m_s, noise_m, vd_noise_m_s=0.05, with_vd=True, seed=0, fps=8.0,
+                   seconds=6.0):
+    """Heights the sync gives at each frame time of a flight whose relative altitude comes at
+    10 Hz, each frame asked once the telemetry up to capture + 10 ms is in (what live and replay
+    see), against the true heights."""
+    rng = np.random.default_rng(seed)
+    sync = TelemetrySync(SyncConfig(height=mode))
+    lat, lon = geodetic(0, 0)
+    samples = [(t, 12.0 + climb_m_s * t * 1e-6 + rng.normal(0, noise_m),
+                -climb_m_s + rng.normal(0, vd_noise_m_s) if with_vd else None)
+               for t in range(0, int(seconds * 1e6), 100_000)]
+    got, truth, k = [], [], 0
+    for i in range(1, int(seconds * fps)):
+        t = int(i * 1e6 / fps) + 3_000  # not on a sample
+        while k < len(samples) and samples[k][0] <= t + 10_000:
+            ts, h, vd = samples[k]
+            sync.add(PositionSample(ts, None, lat, lon, ALT0 + h, h, "fused", vd_m_s=vd))
+            k += 1
+        got.append(sync.height_at(t)[0])
+        truth.append(12.0 + climb_m_s * t * 1e-6)
+    return np.array(got[8:]), np.array(truth[8:])  # after the first second
+
+
+@pytest.mark.parametrize("with_vd", [True, False])
+def test_height_filter_follows_a_climb_the_latest_sample_lags(with_vd):
+    got, truth = _frame_heights("kalman", climb_m_s=2.0, noise_m=0.0, vd_noise_m_s=0.0,
+                                with_vd=with_vd)
+    # a steady climb is what a constant-velocity model predicts (3e-6 m; 1e-5 m when it has had
+    # to learn the rate from the heights alone)
+    assert np.max(np.abs(got - truth)) < 0.001
+    held, _ = _frame_heights("latest", climb_m_s=2.0, noise_m=0.0)
+    # the latest fix is 3-78 ms old at these frame times: 2 m/s of climb
+    assert np.max(np.abs(held - truth)) > 0.1
+
+
+def test_height_filter_steadies_the_frame_to_frame_ratio():
+    """The ego-motion's scale is h_cur / h_prev (eq. 4.12): the filter averages each fix's 3 cm of
+    noise instead of passing it on."""
+    errs = {}
+    for mode in ("kalman", "latest"):
+        got, truth = _frame_heights(mode, climb_m_s=0.5, noise_m=0.03, seed=4)
+        errs[mode] = float(np.sqrt(np.mean((got[1:] / got[:-1] - truth[1:] / truth[:-1]) ** 2)))
+    assert errs["latest"] > 0.002  # 3 cm / 12 m, times about √2
+    assert errs["kalman"] < 0.35 * errs["latest"]  # 0.18x here, 0.13-0.20x over seeds 0-5
+
+
 def test_bad_samples_are_rejected_not_used():
     sync = TelemetrySync()
     sync.add(AttitudeSample(0, None, float("nan"), 0, 0))

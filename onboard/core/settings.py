@@ -27,6 +27,12 @@ class SyncConfig:
     attitude: Literal["fit", "slerp", "latest"] = "fit"
     attitude_fit_us: int = 150_000
     attitude_fit_order: int = 1
+    # Height: a constant-velocity Kalman filter per source, predicted to the frame time (the
+    # sample after it has rarely arrived: relative altitude comes at 3-10 Hz), helped by the
+    # vertical velocity GLOBAL_POSITION_INT carries; or "latest": interpolated, the latest held.
+    height: Literal["kalman", "latest"] = "kalman"
+    height_sigma_m: float = 0.05  # relative altitude, rangefinder, baro; GPS altitude: gps_sigma_m
+    vertical_velocity_sigma_m_s: float = 0.1
     position_source: Literal["auto", "fused", "gps"] = "auto"
     smooth: bool = False
     stale_attitude_us: int = 100_000

@@ -17,7 +17,9 @@ agree), falling back to the receive time where a message has no autopilot time.
   Rauch–Tung–Striebel smoother and t is interpolated between the smoothed states around it.
   The fused estimate (GLOBAL_POSITION_INT) is preferred; raw GPS (GPS_RAW_INT) is the fallback;
 * height above take-off — GLOBAL_POSITION_INT.relative_alt, else a downward rangefinder, else an
-  altitude (VFR_HUD, GPS) minus the home or take-off altitude (DESIGN.md order), interpolated.
+  altitude (VFR_HUD, GPS) minus the home or take-off altitude (DESIGN.md order): each source's
+  constant-velocity Kalman filter (relative altitude's with GLOBAL_POSITION_INT.vz) predicted to t,
+  RTS-smoothed with ``smooth``; ``height="latest"`` interpolates, holding the latest sample.
 
 Every reason a pose is not fresh is listed in ``PoseEstimate.issues`` (never silently replaced).
 """
@@ -54,12 +56,14 @@ class PoseEstimate:
     issues: tuple[str, ...]
 
 
-class _PositionFilter:
-    """Constant-velocity Kalman filter over north/east fixes, keeping its history for look-ups."""
+class _KinematicFilter:
+    """Constant-velocity Kalman filter over `dims`-axis fixes (north/east, or height), keeping its
+    history for look-ups."""
 
     def __init__(self, sigma_m: float, velocity_sigma_m_s: float, accel_sigma_m_s2: float,
                  gate_sigma: float = 5.0, gate_reset_fixes: int = 5,
-                 gate_reset_us: int = 3_000_000) -> None:
+                 gate_reset_us: int = 3_000_000, dims: int = 2) -> None:
+        self._dims = dims
         self._gate_reset_us = gate_reset_us
         self._rejected_since_us: int | None = None
         self._gate2 = gate_sigma**2
@@ -79,28 +83,35 @@ class _PositionFilter:
         self._smoothed: tuple[np.ndarray, np.ndarray] | None = None
 
     def _transition(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
-        f = np.array(
-            [[1.0, 0.0, dt_s, 0.0], [0.0, 1.0, 0.0, dt_s], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
-        )
-        q = Q_discrete_white_noise(dim=2, dt=max(dt_s, 1e-6), var=self._q_var, block_size=2,
+        n = self._dims
+        f = np.eye(2 * n)
+        f[:n, n:] = dt_s * np.eye(n)
+        q = Q_discrete_white_noise(dim=2, dt=max(dt_s, 1e-6), var=self._q_var, block_size=n,
                                    order_by_dim=False)
         return f, q
 
-    def add(self, t_us: int, north_m: float, east_m: float, vel: tuple[float, float] | None,
+    def _initial(self, pos: np.ndarray, vel: tuple[float, ...] | None,
+                 r_pos: float) -> tuple[np.ndarray, np.ndarray]:
+        n = self._dims
+        x = np.concatenate([pos, vel if vel is not None else np.zeros(n)])
+        return x, np.diag([r_pos] * n + [25.0] * n)
+
+    def add(self, t_us: int, pos: tuple[float, ...], vel: tuple[float, ...] | None,
             sigma_m: float | None) -> None:
         if self.t_us and t_us <= self.t_us[-1]:
             self.rejected_out_of_order += 1
             return
+        n = self._dims
+        z_pos = np.asarray(pos, dtype=float)
         r_pos = self._r_pos if sigma_m is None else max(sigma_m, 0.05) ** 2
         if not self.t_us:
-            x = np.array([north_m, east_m, 0.0, 0.0])
-            p = np.diag([r_pos, r_pos, 25.0, 25.0])
+            x, p = self._initial(z_pos, None, r_pos)
             f, q = self._transition(0.0)
         else:
             f, q = self._transition((t_us - self.t_us[-1]) * 1e-6)
             x, p = predict(self.xs[-1], self.ps[-1], f, q)
-            innov = np.array([north_m, east_m]) - x[:2]
-            s_pos = p[:2, :2] + np.diag([r_pos, r_pos])
+            innov = z_pos - x[:n]
+            s_pos = p[:n, :n] + r_pos * np.eye(n)
             d2 = float(innov @ np.linalg.solve(s_pos, innov))
             if d2 > self._gate2:
                 self._rejected_run += 1
@@ -109,25 +120,23 @@ class _PositionFilter:
                 if (self._rejected_run < self._gate_reset
                         or t_us - self._rejected_since_us < self._gate_reset_us):
                     self.rejected_glitches += 1
-                    self.last_rejection = (t_us, float(np.hypot(*innov)))
+                    self.last_rejection = (t_us, float(np.linalg.norm(innov)))
                     return
                 # persistent: the position really moved (e.g. a GPS reset).  Restart the state on
                 # this fix, keeping the history before it for look-ups of earlier times.
                 self._rejected_run = 0
                 self._rejected_since_us = None
-                x = np.array([north_m, east_m, *(vel if vel is not None else (0.0, 0.0))])
-                p = np.diag([r_pos, r_pos, 25.0, 25.0])
+                x, p = self._initial(z_pos, vel, r_pos)
                 self._append(t_us, x, p, f, q)
                 return
             self._rejected_run = 0
             self._rejected_since_us = None
         if vel is None:
-            h = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0]])
-            x, p = update(x, p, np.array([north_m, east_m]), np.diag([r_pos, r_pos]), h)
+            h = np.eye(n, 2 * n)
+            x, p = update(x, p, z_pos, r_pos * np.eye(n), h)
         else:
-            h = np.eye(4)
-            z = np.array([north_m, east_m, vel[0], vel[1]])
-            x, p = update(x, p, z, np.diag([r_pos, r_pos, self._r_vel, self._r_vel]), h)
+            z = np.concatenate([z_pos, vel])
+            x, p = update(x, p, z, np.diag([r_pos] * n + [self._r_vel] * n), np.eye(2 * n))
         self._append(t_us, x, p, f, q)
 
     def _append(self, t_us: int, x: np.ndarray, p: np.ndarray, f: np.ndarray, q: np.ndarray) -> None:
@@ -145,13 +154,15 @@ class _PositionFilter:
             del self.t_us[:k], self.xs[:k], self.ps[:k], self.fs[:k], self.qs[:k]
             self._smoothed = None
 
-    def at(self, t_us: int, smooth: bool) -> tuple[float, float, int] | None:
-        """(north, east, age_us) at t, or None before the first fix."""
+    def at(self, t_us: int, smooth: bool) -> tuple[np.ndarray, int] | None:
+        """(position, age_us) at t, or None before the first fix."""
         if not self.t_us:
             return None
         k = bisect.bisect_right(self.t_us, t_us) - 1
         if k < 0:
             return None
+        n = self._dims
+        dt0 = (t_us - self.t_us[k]) * 1e-6
         if smooth and len(self.xs) > 1:
             if self._smoothed is None:
                 xs, ps, _, _ = rts_smoother(np.array(self.xs), np.array(self.ps),
@@ -159,21 +170,17 @@ class _PositionFilter:
                 self._smoothed = (xs, ps)
             xs = self._smoothed[0]
             x0 = xs[k]
-            dt0 = (t_us - self.t_us[k]) * 1e-6
             if k + 1 < len(self.t_us):
                 # Hermite-like blend of the two smoothed states around t
                 x1 = xs[k + 1]
                 span = (self.t_us[k + 1] - self.t_us[k]) * 1e-6
                 a = dt0 / span
-                fwd = x0[:2] + x0[2:] * dt0
-                bwd = x1[:2] - x1[2:] * (span - dt0)
-                ne = (1.0 - a) * fwd + a * bwd
-                return float(ne[0]), float(ne[1]), 0
-            ne = x0[:2] + x0[2:] * dt0
-            return float(ne[0]), float(ne[1]), int(t_us - self.t_us[k])
+                fwd = x0[:n] + x0[n:] * dt0
+                bwd = x1[:n] - x1[n:] * (span - dt0)
+                return (1.0 - a) * fwd + a * bwd, 0
+            return x0[:n] + x0[n:] * dt0, int(t_us - self.t_us[k])
         x = self.xs[k]
-        dt = (t_us - self.t_us[k]) * 1e-6
-        return float(x[0] + x[2] * dt), float(x[1] + x[3] * dt), int(t_us - self.t_us[k])
+        return x[:n] + x[n:] * dt0, int(t_us - self.t_us[k])
 
 
 class _Series:
@@ -218,14 +225,21 @@ class TelemetrySync:
         self._att_t: list[int] = []
         self._att_q: list[np.ndarray] = []
         self._filters = {
-            "fused": _PositionFilter(config.fused_sigma_m, config.velocity_sigma_m_s,
+            "fused": _KinematicFilter(config.fused_sigma_m, config.velocity_sigma_m_s,
                                      config.accel_sigma_m_s2, config.gate_sigma,
                                      config.gate_reset_fixes, config.gate_reset_us),
-            "gps": _PositionFilter(config.gps_sigma_m, 1e3, config.accel_sigma_m_s2,
+            "gps": _KinematicFilter(config.gps_sigma_m, 1e3, config.accel_sigma_m_s2,
                                    config.gate_sigma, config.gate_reset_fixes, config.gate_reset_us),
         }
         self._heights = {"relative": _Series(), "range": _Series(), "altitude": _Series(),
                          "gps_altitude": _Series()}
+        # No gate: a rangefinder's step over a roof or a baro jump is the height the camera has.
+        self._height_filters = {
+            name: _KinematicFilter(sigma, config.vertical_velocity_sigma_m_s,
+                                   config.accel_sigma_m_s2, gate_sigma=math.inf, dims=1)
+            for name, sigma in (("relative", config.height_sigma_m), ("range", config.height_sigma_m),
+                                ("altitude", config.height_sigma_m), ("gps_altitude", config.gps_sigma_m))
+        }
         self._origin: tuple[float, float, float] | None = None
         self._home_alt_m: float | None = None
         self._takeoff_alt_m: float | None = None
@@ -257,7 +271,7 @@ class TelemetrySync:
             f.t_us = [t + step_us for t in f.t_us]
             if f.last_rejection is not None:
                 f.last_rejection = (f.last_rejection[0] + step_us, f.last_rejection[1])
-        for series in self._heights.values():
+        for series in (*self._heights.values(), *self._height_filters.values()):
             series.t_us = [t + step_us for t in series.t_us]
 
     @property
@@ -272,7 +286,7 @@ class TelemetrySync:
             self._add_position(event)
         elif isinstance(event, RangeSample):
             if math.isfinite(event.distance_m) and event.distance_m > 0:
-                self._heights["range"].add(self._stamp(event.recv_us, event.boot_us), event.distance_m)
+                self._add_height("range", self._stamp(event.recv_us, event.boot_us), event.distance_m)
                 self.counts["range"] += 1
             else:
                 self.counts["rejected"] += 1
@@ -282,7 +296,7 @@ class TelemetrySync:
                 return
             if self._takeoff_alt_m is None:
                 self._takeoff_alt_m = event.alt_m
-            self._heights["altitude"].add(self._stamp(event.recv_us, event.boot_us), event.alt_m)
+            self._add_height("altitude", self._stamp(event.recv_us, event.boot_us), event.alt_m)
             self.counts["altitude"] += 1
         elif isinstance(event, HomeSample):
             self.counts["home"] += 1
@@ -324,14 +338,21 @@ class TelemetrySync:
             s.ve_m_s
         ):
             vel = (s.vn_m_s, s.ve_m_s)
-        self._filters[s.source].add(t, float(north_m), float(east_m), vel, s.h_acc_m)
+        self._filters[s.source].add(t, (float(north_m), float(east_m)), vel, s.h_acc_m)
         self.counts[s.source] += 1
         if s.source == "fused" and s.relative_alt_m is not None and math.isfinite(s.relative_alt_m):
-            self._heights["relative"].add(t, s.relative_alt_m)
+            climb = None if s.vd_m_s is None or not math.isfinite(s.vd_m_s) else -s.vd_m_s
+            self._add_height("relative", t, s.relative_alt_m, climb)
         if s.source == "gps":
             if self._takeoff_gps_alt_m is None:
                 self._takeoff_gps_alt_m = s.alt_m
-            self._heights["gps_altitude"].add(t, s.alt_m)
+            self._add_height("gps_altitude", t, s.alt_m)
+
+    def _add_height(self, source: str, t_us: int, value_m: float,
+                    climb_m_s: float | None = None) -> None:
+        self._heights[source].add(t_us, value_m)
+        self._height_filters[source].add(t_us, (value_m,), None if climb_m_s is None else (climb_m_s,),
+                                         None)
 
     def _trim(self) -> None:
         if self.config.smooth:
@@ -344,7 +365,7 @@ class TelemetrySync:
             del self._att_t[: k - 1], self._att_q[: k - 1]
             for f in self._filters.values():
                 f.trim_before(horizon)
-            for series in self._heights.values():
+            for series in (*self._heights.values(), *self._height_filters.values()):
                 series.trim_before(horizon)
 
     # ------------------------------------------------------------------------------- queries
@@ -409,7 +430,7 @@ class TelemetrySync:
             found = self._filters[source].at(t_us, cfg.smooth)
             if found is None:
                 continue
-            north, east, age = found
+            (north, east), age = (float(found[0][0]), float(found[0][1])), found[1]
             rej = self._filters[source].last_rejection
             if rej is not None and 0 <= t_us - rej[0] <= cfg.stale_position_us:
                 fallback_issue.append(f"GPS glitch rejected ({rej[1]:.0f} m jump, {source})")
@@ -425,22 +446,23 @@ class TelemetrySync:
 
     def height_at(self, t_us: int) -> tuple[float | None, list[str]]:
         cfg = self.config
-        candidates: list[tuple[str, _Series, float]] = [
-            ("relative", self._heights["relative"], 0.0),
-            ("range", self._heights["range"], 0.0),
-        ]
+        candidates: list[tuple[str, str, float]] = [("relative", "relative", 0.0), ("range", "range", 0.0)]
         ref = self._home_alt_m if self._home_alt_m is not None else self._takeoff_alt_m
         if ref is not None:
-            candidates.append(("altitude", self._heights["altitude"], ref))
+            candidates.append(("altitude", "altitude", ref))
         gps_ref = self._home_alt_m if self._home_alt_m is not None else self._takeoff_gps_alt_m
         if gps_ref is not None:
-            candidates.append(("gps altitude", self._heights["gps_altitude"], gps_ref))
+            candidates.append(("gps altitude", "gps_altitude", gps_ref))
         stale: tuple[float, int, str] | None = None
-        for name, series, base in candidates:
-            found = series.at(t_us)
+        for name, key, base in candidates:
+            found = self._heights[key].at(t_us)
             if found is None:
                 continue
             value, age = found
+            if cfg.height == "kalman":
+                filtered = self._height_filters[key].at(t_us, cfg.smooth)
+                if filtered is not None:  # None: t is before the first sample
+                    value, age = float(filtered[0][0]), filtered[1]
             if age <= cfg.stale_height_us:
                 return value - base, []
             if stale is None:
