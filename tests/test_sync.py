@@ -205,6 +205,20 @@ def test_height_filter_steadies_the_frame_to_frame_ratio():
     assert errs["kalman"] < 0.35 * errs["latest"]  # 0.18x here, 0.13-0.20x over seeds 0-5
 
 
+def test_height_filter_takes_a_step_at_once():
+    """A rangefinder passing over a roof (or an EKF altitude reset) steps the height: beyond the
+    gate the filter restarts on the new value, where a constant-velocity filter would overshoot
+    (down to 4.8 m from a 12 -> 6 m step, a second to settle)."""
+    sync = TelemetrySync(SyncConfig(height="kalman"))
+    got = []
+    for i in range(60):
+        t = i * 50_000
+        sync.add(RangeSample(t, None, 12.0 if i < 30 else 6.0))
+        got.append(sync.height_at(t + 20_000)[0])
+    assert got[29] == pytest.approx(12.0, abs=0.01)
+    assert np.max(np.abs(np.array(got[30:]) - 6.0)) < 0.01
+
+
 def test_bad_samples_are_rejected_not_used():
     sync = TelemetrySync()
     sync.add(AttitudeSample(0, None, float("nan"), 0, 0))

@@ -233,10 +233,13 @@ class TelemetrySync:
         }
         self._heights = {"relative": _Series(), "range": _Series(), "altitude": _Series(),
                          "gps_altitude": _Series()}
-        # No gate: a rangefinder's step over a roof or a baro jump is the height the camera has.
+        # A height step (a rangefinder over a roof, an EKF altitude reset) is the height the
+        # camera has: beyond the gate the filter restarts on the new value at once, where a
+        # constant-velocity filter would overshoot (12 -> 6 m: down to 4.8 m, a second to settle).
         self._height_filters = {
             name: _KinematicFilter(sigma, config.vertical_velocity_sigma_m_s,
-                                   config.accel_sigma_m_s2, gate_sigma=math.inf, dims=1)
+                                   config.accel_sigma_m_s2, gate_sigma=config.height_gate_sigma,
+                                   gate_reset_fixes=1, gate_reset_us=0, dims=1)
             for name, sigma in (("relative", config.height_sigma_m), ("range", config.height_sigma_m),
                                 ("altitude", config.height_sigma_m), ("gps_altitude", config.gps_sigma_m))
         }
