@@ -180,4 +180,4 @@ def test_height_filter_on_the_real_log_steadies_the_frame_to_frame_ratio():
         got = _streamed_heights(events, mode, times)
         errs[mode] = float(np.sqrt(np.mean((got[1:] / got[:-1] - truth[1:] / truth[:-1]) ** 2)))
     assert errs["latest"] > 0.004  # 0.68 %
-    assert errs["kalman"] < 0.35 * errs["latest"]  # 0.15 %: 0.22x
+    assert errs["kalman"] < 0.35 * errs["latest"]  # 0.16 %: 0.23x

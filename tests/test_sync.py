@@ -219,6 +219,22 @@ def test_height_filter_takes_a_step_at_once():
     assert np.max(np.abs(np.array(got[30:]) - 6.0)) < 0.01
 
 
+@pytest.mark.parametrize("vd_m_s", [0.0, 2.0])
+def test_a_climb_rate_the_heights_contradict_is_not_used(vd_m_s):
+    """An autopilot that reports vz as 0, or with the sign flipped, in a 2 m/s climb: trusted, the
+    filter was 0.31-0.43 m off; the check leaves it to the heights."""
+    sync = TelemetrySync(SyncConfig(height="kalman"))
+    lat, lon = geodetic(0, 0)
+    errs = []
+    for i in range(100):
+        t = i * 100_000
+        h = 12.0 + 2.0 * t * 1e-6
+        sync.add(PositionSample(t, None, lat, lon, ALT0 + h, h, "fused", vd_m_s=vd_m_s))
+        errs.append(sync.height_at(t + 60_000)[0] - (12.0 + 2.0 * (t + 60_000) * 1e-6))
+    assert np.max(np.abs(errs[20:])) < 0.01
+    assert sync.counts["climb_rejected"] == 100
+
+
 def test_bad_samples_are_rejected_not_used():
     sync = TelemetrySync()
     sync.add(AttitudeSample(0, None, float("nan"), 0, 0))

@@ -247,8 +247,9 @@ class TelemetrySync:
         self._home_alt_m: float | None = None
         self._takeoff_alt_m: float | None = None
         self._takeoff_gps_alt_m: float | None = None
+        self._climbs: list[tuple[int, float]] = []  # (t_us, climb m/s) of the last ~2 s, checked
         self.counts = {"attitude": 0, "fused": 0, "gps": 0, "range": 0, "altitude": 0,
-                       "home": 0, "clock": 0, "rejected": 0}
+                       "home": 0, "clock": 0, "rejected": 0, "climb_rejected": 0}
         self._latest_t_us = 0
 
     # -------------------------------------------------------------------------------- input
@@ -276,6 +277,7 @@ class TelemetrySync:
                 f.last_rejection = (f.last_rejection[0] + step_us, f.last_rejection[1])
         for series in (*self._heights.values(), *self._height_filters.values()):
             series.t_us = [t + step_us for t in series.t_us]
+        self._climbs = [(t + step_us, c) for t, c in self._climbs]
 
     @property
     def origin(self) -> tuple[float, float, float] | None:
@@ -345,11 +347,37 @@ class TelemetrySync:
         self.counts[s.source] += 1
         if s.source == "fused" and s.relative_alt_m is not None and math.isfinite(s.relative_alt_m):
             climb = None if s.vd_m_s is None or not math.isfinite(s.vd_m_s) else -s.vd_m_s
+            if climb is not None and not self._climb_agrees(t, s.relative_alt_m, climb):
+                self.counts["climb_rejected"] += 1
+                climb = None
             self._add_height("relative", t, s.relative_alt_m, climb)
         if s.source == "gps":
             if self._takeoff_gps_alt_m is None:
                 self._takeoff_gps_alt_m = s.alt_m
             self._add_height("gps_altitude", t, s.alt_m)
+
+    def _climb_agrees(self, t_us: int, height_m: float, climb_m_s: float) -> bool:
+        """Whether the reported climb rates of the last second match what the heights did.
+
+        Why: the filter trusts a vertical velocity to 0.1 m/s, so a wrong one (a zero or a flipped
+        sign from an autopilot that fills vz differently) would make it worse than the heights
+        alone (0.3-0.4 m off in a 2 m/s climb, against 0.12 m for the latest sample held).  Over a
+        window the mean climb rate and the heights' difference quotient agree whatever the
+        acceleration; until a second of both is in, the heights go alone.
+        """
+        climbs = self._climbs
+        climbs.append((t_us, climb_m_s))
+        while climbs and climbs[0][0] < t_us - self.config.climb_check_us:
+            climbs.pop(0)
+        heights = self._heights["relative"]
+        k = bisect.bisect_left(heights.t_us, climbs[0][0])
+        if k >= len(heights.t_us) or t_us - heights.t_us[k] < self.config.climb_check_us // 2:
+            return False
+        span_s = (t_us - heights.t_us[k]) * 1e-6
+        implied = (height_m - heights.v[k]) / span_s
+        used = [c for tc, c in climbs if tc > heights.t_us[k]]
+        measured = sum(used) / len(used)
+        return abs(measured - implied) <= 0.3 + 0.2 * abs(implied)
 
     def _add_height(self, source: str, t_us: int, value_m: float,
                     climb_m_s: float | None = None) -> None:
