@@ -352,6 +352,68 @@ class PoseSource:
         return self._cache[key]
 
 
+def streamed_height_figures(events: Sequence[TelemetryEvent], *, fps: float = 8.0,
+                            lookahead_us: int = 10_000, latency_us: int = 2_000,
+                            min_height_m: float = 5.0) -> dict | None:
+    """How well the sync's height keeps the ego-motion's scale h_cur/h_prev (eq. 4.12) live.
+
+    The log is replayed as a companion on the autopilot's serial port receives it (each message
+    `latency_us` after its autopilot time — a radio tlog's receive times are bursty), and the
+    height is asked at `fps` frame times once the telemetry up to t + `lookahead_us` is in, as the
+    service does; the reference is the whole log interpolated, what a post-flight look-up has.
+    Returns the RMS frame-to-frame ratio error per ``SyncConfig.height`` mode over the frame pairs
+    flown above `min_height_m` (on the ground the ratio means nothing), or None where the log has
+    no relative altitude on autopilot time or fewer than 20 such pairs.
+    """
+    # the autopilot-to-companion clock as the whole log gives it (a sync fed it all, as it ends)
+    mapper = TelemetrySync(SyncConfig())
+    for e in events:
+        mapper.add(e)
+    timed = sorted((dataclasses.replace(e, recv_us=mapper.clock.to_companion(e.boot_us) + latency_us)
+                    for e in events if getattr(e, "boot_us", None) is not None),
+                   key=lambda e: e.recv_us)
+    rel = [(e.recv_us, e.relative_alt_m) for e in timed
+           if isinstance(e, PositionSample) and e.relative_alt_m is not None
+           and math.isfinite(e.relative_alt_m)]
+    if len(rel) < 10 or rel[-1][0] - rel[0][0] < 5_000_000:
+        return None
+    rel_t = np.array([t for t, _ in rel], dtype=float)
+    rel_h = np.array([h for _, h in rel], dtype=float)
+    step_us = int(round(1e6 / fps))
+    # after the filter's first seconds, before the log's last; off the samples' own times
+    times = range(rel[0][0] + 2_000_000 + 3_000, rel[-1][0] - 1_000_000, step_us)
+    truth = np.interp(np.array(times, dtype=float), rel_t, rel_h)
+    flown = (truth[1:] > min_height_m) & (truth[:-1] > min_height_m)
+    if flown.sum() < 20:
+        return None
+    out: dict = {"frames": int(flown.sum()) + 1, "fps": fps, "relative_fixes": len(rel)}
+    for mode in ("kalman", "latest"):
+        sync = TelemetrySync(SyncConfig(height=mode))
+        got, k = [], 0
+        for t in times:
+            while k < len(timed) and timed[k].recv_us <= t + lookahead_us:
+                sync.add(timed[k])
+                k += 1
+            got.append(sync.height_at(t)[0])
+        g = np.array(got, dtype=float)
+        cur, prev = np.flatnonzero(flown) + 1, np.flatnonzero(flown)
+        err = g[cur] / g[prev] - truth[cur] / truth[prev]
+        out[f"ratio_rms_{mode}"] = float(np.sqrt(np.nanmean(err**2)))
+        if mode == "kalman":
+            out["climb_rejected"] = sync.counts["climb_rejected"]
+    return out
+
+
+def format_streamed_height(h: dict | None) -> str:
+    if h is None:
+        return ("  live height: the log has no relative altitude on autopilot time flown above "
+                "5 m to replay")
+    return (f"  live height ({h['frames']} frames at {h['fps']:g} fps above 5 m, as received on the "
+            f"autopilot's serial port): frame-to-frame ratio error {100 * h['ratio_rms_kalman']:.2f} % "
+            f"RMS through the filter, {100 * h['ratio_rms_latest']:.2f} % with the latest sample held "
+            f"(climb rate set aside on {h['climb_rejected']} of {h['relative_fixes']} fixes)")
+
+
 # -------------------------------------------------------------------------------------- scores
 
 
@@ -605,12 +667,15 @@ def _run(args: argparse.Namespace) -> int:
                        flatten=args.flatten, holdout=not args.no_holdout)
     m2 = None if args.no_method2 else real_figures(root, scale=args.scale,
                                                     camera_params=args.camera_params)
+    heights = streamed_height_figures(read_tlog(root / "flight.tlog").events)
     if args.json:
         doc = report.to_json_dict()
+        doc["live_height"] = heights
         doc["method2"] = m2
         print(json.dumps(doc, indent=1))
     else:
         print(format_report(report))
+        print(format_streamed_height(heights))
         if m2 is not None:
             print(format_method2(m2))
     return 0

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from pathlib import Path
 
@@ -10,9 +9,6 @@ import numpy as np
 import pytest
 
 from onboard.adapters.tlog import read_tlog
-from onboard.core.settings import SyncConfig
-from onboard.core.sync import TelemetrySync
-from onboard.core.types import PositionSample
 from onboard.errors import UserError
 from onboard.realdata import (
     EgoParams,
@@ -22,7 +18,9 @@ from onboard.realdata import (
     frame_time_us,
     load_camera_params,
     load_dataset,
+    format_streamed_height,
     score_pair,
+    streamed_height_figures,
     usable_pairs,
 )
 
@@ -146,38 +144,26 @@ def test_realcheck_of_a_frames_only_set_reports_method_2():
     assert 0.0 <= m2["foreground_fraction"] <= 1.0
 
 
-def _streamed_heights(events, mode: str, times_us, lookahead_us: int = 10_000) -> np.ndarray:
-    """Heights at `times_us` from a sync fed, as live, only what was received by t + lookahead."""
-    sync = TelemetrySync(SyncConfig(height=mode))
-    out, k = [], 0
-    for t in times_us:
-        while k < len(events) and events[k].recv_us <= t + lookahead_us:
-            sync.add(events[k])
-            k += 1
-        out.append(sync.height_at(t)[0])
-    return np.array(out, dtype=float)
-
-
 def test_height_filter_on_the_real_log_steadies_the_frame_to_frame_ratio():
     """cuav-2018-08-05 climbs and sinks ±4 m around 80 m at up to 2 m/s, relative altitude at
     3.6 Hz: at 8 frames/s the latest sample held is up to 280 ms stale.  Against the whole log
     interpolated (what a post-flight look-up has), the filter's h_cur/h_prev — the ego-motion's
     scale — errs far less."""
-    logged = read_tlog(_need("cuav-2018-08-05") / "flight.tlog").events
-    full = TelemetrySync(SyncConfig(height="latest"))
-    for e in logged:
-        full.add(e)
-    # The log was received over a bursty radio (relative altitude once arrives 1.1 s late): receive
-    # each message 2 ms after it was sent, as a companion on the autopilot's serial port does.
-    events = sorted((dataclasses.replace(e, recv_us=full.clock.to_companion(e.boot_us) + 2_000)
-                     for e in logged if getattr(e, "boot_us", None) is not None),
-                    key=lambda e: e.recv_us)
-    rel = [e.recv_us for e in events if isinstance(e, PositionSample) and e.relative_alt_m is not None]
-    times = [int(t) for t in np.arange(rel[0] + 2_000_000, rel[-1] - 1_000_000, 125_000) + 3_000]
-    truth = np.array([full.height_at(t)[0] for t in times])
-    errs = {}
-    for mode in ("kalman", "latest"):
-        got = _streamed_heights(events, mode, times)
-        errs[mode] = float(np.sqrt(np.mean((got[1:] / got[:-1] - truth[1:] / truth[:-1]) ** 2)))
-    assert errs["latest"] > 0.004  # 0.68 %
-    assert errs["kalman"] < 0.35 * errs["latest"]  # 0.16 %: 0.23x
+    h = streamed_height_figures(read_tlog(_need("cuav-2018-08-05") / "flight.tlog").events)
+    assert h["ratio_rms_latest"] > 0.004  # 0.60 %
+    assert h["ratio_rms_kalman"] < 0.35 * h["ratio_rms_latest"]  # 0.14 %: 0.23x
+    assert h["climb_rejected"] < 0.05 * h["relative_fixes"]  # 10 of 676: the log's vz is sound
+
+
+def test_a_real_log_with_its_climb_rate_sign_flipped_is_caught():
+    """cuav-2016-11-12's autopilot reports vz positive while climbing (NED says down): the check
+    sets it aside, and the heights alone still halve the held sample's error (0.89 % against
+    1.82 % RMS over its climb-out at 1.7 Hz)."""
+    h = streamed_height_figures(read_tlog(_need("cuav-2016-11-12") / "flight.tlog").events)
+    assert h["climb_rejected"] > 100  # 147 of 1098 fixes: all but a few of those in the air
+    assert h["ratio_rms_kalman"] < 0.6 * h["ratio_rms_latest"]
+
+
+def test_realcheck_without_relative_altitude_says_so_for_the_live_height():
+    assert streamed_height_figures([]) is None
+    assert "no relative altitude" in format_streamed_height(None)
