@@ -357,13 +357,14 @@ class TelemetrySync:
             self._add_height("gps_altitude", t, s.alt_m)
 
     def _climb_agrees(self, t_us: int, height_m: float, climb_m_s: float) -> bool:
-        """Whether the reported climb rates of the last second match what the heights did.
+        """Whether the climb rates reported over the last 1-2 s (``climb_check_us``) match what
+        the heights did over the same time.
 
         Why: the filter trusts a vertical velocity to 0.1 m/s, so a wrong one (a zero or a flipped
         sign from an autopilot that fills vz differently) would make it worse than the heights
         alone (0.3-0.4 m off in a 2 m/s climb, against 0.12 m for the latest sample held).  Over a
         window the mean climb rate and the heights' difference quotient agree whatever the
-        acceleration; until a second of both is in, the heights go alone.
+        acceleration; until half the window of both is in, the heights go alone.
         """
         climbs = self._climbs
         climbs.append((t_us, climb_m_s))
