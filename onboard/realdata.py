@@ -128,6 +128,7 @@ class RealCheckReport:
     scale: float
     flatten: bool
     skipped_pairs: tuple[int, ...] = ()
+    live_height: dict | None = None  # `streamed_height_figures`
 
     def mean(self, model: str) -> float:
         vals = [getattr(p, model) for p in self.pairs]
@@ -155,6 +156,7 @@ class RealCheckReport:
             "height_sources": {k: (round(v, 4) if math.isfinite(v) else "absent from the log")
                                for k, v in self.height_sources.items()},
             "holdout": list(self.holdout),
+            "live_height": self.live_height,
             "skipped_pairs": {"pairs": list(self.skipped_pairs),
                               "why": f"frames more than {MAX_PAIR_GAP_S} s apart"},
             "note": "offset and mount are estimated from the same images that are scored; "
@@ -386,7 +388,9 @@ def streamed_height_figures(events: Sequence[TelemetryEvent], *, fps: float = 8.
     flown = (truth[1:] > min_height_m) & (truth[:-1] > min_height_m)
     if flown.sum() < 20:
         return None
-    out: dict = {"frames": int(flown.sum()) + 1, "fps": fps, "relative_fixes": len(rel)}
+    out: dict = {"frames": int(flown.sum()) + 1, "fps": fps, "min_height_m": min_height_m,
+                 "relative_fixes": len(rel)}
+    cur, prev = np.flatnonzero(flown) + 1, np.flatnonzero(flown)
     for mode in ("kalman", "latest"):
         sync = TelemetrySync(SyncConfig(height=mode))
         got, k = [], 0
@@ -396,7 +400,6 @@ def streamed_height_figures(events: Sequence[TelemetryEvent], *, fps: float = 8.
                 k += 1
             got.append(sync.height_at(t)[0])
         g = np.array(got, dtype=float)
-        cur, prev = np.flatnonzero(flown) + 1, np.flatnonzero(flown)
         err = g[cur] / g[prev] - truth[cur] / truth[prev]
         out[f"ratio_rms_{mode}"] = float(np.sqrt(np.nanmean(err**2)))
         if mode == "kalman":
@@ -406,9 +409,10 @@ def streamed_height_figures(events: Sequence[TelemetryEvent], *, fps: float = 8.
 
 def format_streamed_height(h: dict | None) -> str:
     if h is None:
-        return ("  live height: the log has no relative altitude on autopilot time flown above "
-                "5 m to replay")
-    return (f"  live height ({h['frames']} frames at {h['fps']:g} fps above 5 m, as received on the "
+        return ("  live height: the log has no relative altitude on autopilot time over a flight to "
+                "replay")
+    return (f"  live height ({h['frames']} frames at {h['fps']:g} fps above {h['min_height_m']:g} m, "
+            f"as received on the "
             f"autopilot's serial port): frame-to-frame ratio error {100 * h['ratio_rms_kalman']:.2f} % "
             f"RMS through the filter, {100 * h['ratio_rms_latest']:.2f} % with the latest sample held "
             f"(climb rate set aside on {h['climb_rejected']} of {h['relative_fixes']} fixes)")
@@ -596,6 +600,7 @@ def realcheck(
                         for c in clocks for s in height_sources},
         holdout=tuple(folds),
         scale=scale, flatten=flatten, skipped_pairs=skipped,
+        live_height=streamed_height_figures(ds.events),
     )
 
 
@@ -630,6 +635,7 @@ def format_report(r: RealCheckReport) -> str:
             f"similarity {tm['similarity']:.4f} attitude {tm['attitude']:.4f} "
             f"(attitude wins {f['test_wins_attitude']}/{len(f['test_pairs'])})")
     lines.append("  note: offset and mount are estimated from these same images (see hold-out)")
+    lines.append(format_streamed_height(r.live_height))
     return "\n".join(lines)
 
 
@@ -667,15 +673,12 @@ def _run(args: argparse.Namespace) -> int:
                        flatten=args.flatten, holdout=not args.no_holdout)
     m2 = None if args.no_method2 else real_figures(root, scale=args.scale,
                                                     camera_params=args.camera_params)
-    heights = streamed_height_figures(read_tlog(root / "flight.tlog").events)
     if args.json:
         doc = report.to_json_dict()
-        doc["live_height"] = heights
         doc["method2"] = m2
         print(json.dumps(doc, indent=1))
     else:
         print(format_report(report))
-        print(format_streamed_height(heights))
         if m2 is not None:
             print(format_method2(m2))
     return 0
