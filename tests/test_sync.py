@@ -219,6 +219,20 @@ def test_height_filter_takes_a_step_at_once():
     assert np.max(np.abs(np.array(got[30:]) - 6.0)) < 0.01
 
 
+@pytest.mark.parametrize("smooth", [True])
+def test_a_height_step_is_not_smoothed_into_the_heights_before_it(smooth):
+    """Post-flight, or live once the sample after t is in, the states on either side of t are
+    interpolated: not across a step, which has no in-between.  Smoothed across it, the heights of
+    the second before a 12 -> 6 m step came out from 11.9 m down to 6 m."""
+    sync = TelemetrySync(SyncConfig(height="kalman", smooth=smooth))
+    for i in range(60):
+        sync.add(RangeSample(i * 50_000, None, 12.0 if i < 30 else 6.0))
+    before = [sync.height_at(t)[0] for t in range(1_000_000, 1_500_000, 10_000)]
+    after = [sync.height_at(t)[0] for t in range(1_500_000, 2_950_000, 10_000)]
+    assert np.max(np.abs(np.array(before) - 12.0)) < 0.01
+    assert np.max(np.abs(np.array(after) - 6.0)) < 0.01
+
+
 @pytest.mark.parametrize("vd_m_s", [0.0, 2.0])
 def test_a_climb_rate_the_heights_contradict_is_not_used(vd_m_s):
     """An autopilot that reports vz as 0, or with the sign flipped, in a 2 m/s climb: trusted, the
@@ -283,3 +297,30 @@ def test_a_persistent_jump_is_accepted_after_it_lasts_and_a_short_one_is_not():
     glitch = fly(10)  # a 1 s excursion: every fix of it rejected, the track never jumps
     for k in range(60):
         assert glitch.pose_at(k * 100_000 + 50_000).pose.north_m == pytest.approx(0.0, abs=0.5)
+
+
+def _accelerating_fixes(intervals_us, accel_m_s2=2.0, v0_m_s=1.0):
+    """Fused fixes (with their velocity) of a northward run at constant acceleration, at the
+    given intervals: (events, truth(t_us) -> north_m)."""
+    t, events = 0, [HomeSample(OFFSET_US, LAT0, LON0, ALT0)]
+    for dt in intervals_us:
+        t += dt
+        s = t * 1e-6
+        lat, lon = geodetic(v0_m_s * s + 0.5 * accel_m_s2 * s * s, 0.0)
+        events.append(PositionSample(OFFSET_US + t, t, lat, lon, ALT0 + 10.0, 10.0, "fused",
+                                     vn_m_s=v0_m_s + accel_m_s2 * s, ve_m_s=0.0))
+    return events, lambda t_us: v0_m_s * t_us * 1e-6 + 0.5 * accel_m_s2 * (t_us * 1e-6) ** 2
+
+
+def test_smoother_carries_each_interval_by_its_own_length():
+    # Uneven fixes (a dropped one every other interval).  Each RTS step must carry a state by the
+    # interval that follows it; with the preceding interval's length a constant-velocity run
+    # came out up to 7 cm off between the fixes, although every fix and velocity was exact.
+    events, _ = _accelerating_fixes([100_000, 400_000] * 10, accel_m_s2=0.0, v0_m_s=2.0)
+    sync = TelemetrySync(SyncConfig(smooth=True))
+    for ev in events:
+        sync.add(ev)
+    for t_us in range(150_000, 2_500_000, 70_000):
+        north, _ = sync.position_at(OFFSET_US + t_us)[0]
+        assert north == pytest.approx(2.0 * t_us * 1e-6, abs=1e-3)
+

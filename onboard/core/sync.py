@@ -79,6 +79,7 @@ class _KinematicFilter:
         self.ps: list[np.ndarray] = []
         self.fs: list[np.ndarray] = []
         self.qs: list[np.ndarray] = []
+        self.restarts: list[bool] = []  # the state was restarted on this fix, not updated
         self.rejected_out_of_order = 0
         self._smoothed: tuple[np.ndarray, np.ndarray] | None = None
 
@@ -127,7 +128,7 @@ class _KinematicFilter:
                 self._rejected_run = 0
                 self._rejected_since_us = None
                 x, p = self._initial(z_pos, vel, r_pos)
-                self._append(t_us, x, p, f, q)
+                self._append(t_us, x, p, f, q, restart=True)
                 return
             self._rejected_run = 0
             self._rejected_since_us = None
@@ -139,7 +140,9 @@ class _KinematicFilter:
             x, p = update(x, p, z, np.diag([r_pos] * n + [self._r_vel] * n), np.eye(2 * n))
         self._append(t_us, x, p, f, q)
 
-    def _append(self, t_us: int, x: np.ndarray, p: np.ndarray, f: np.ndarray, q: np.ndarray) -> None:
+    def _append(self, t_us: int, x: np.ndarray, p: np.ndarray, f: np.ndarray, q: np.ndarray,
+                restart: bool = False) -> None:
+        self.restarts.append(restart)
         self.t_us.append(t_us)
         self.xs.append(x)
         self.ps.append(p)
@@ -151,7 +154,7 @@ class _KinematicFilter:
         k = bisect.bisect_left(self.t_us, t_us)
         if k > 1:
             k -= 1  # keep one state before the horizon to predict from
-            del self.t_us[:k], self.xs[:k], self.ps[:k], self.fs[:k], self.qs[:k]
+            del self.t_us[:k], self.xs[:k], self.ps[:k], self.fs[:k], self.qs[:k], self.restarts[:k]
             self._smoothed = None
 
     def at(self, t_us: int, smooth: bool) -> tuple[np.ndarray, int] | None:
@@ -163,24 +166,51 @@ class _KinematicFilter:
             return None
         n = self._dims
         dt0 = (t_us - self.t_us[k]) * 1e-6
+        bracketed = k + 1 < len(self.t_us) and not self.restarts[k + 1]
         if smooth and len(self.xs) > 1:
             if self._smoothed is None:
-                xs, ps, _, _ = rts_smoother(np.array(self.xs), np.array(self.ps),
-                                            np.array(self.fs), np.array(self.qs))
-                self._smoothed = (xs, ps)
+                self._smoothed = self._rts(0, len(self.xs))
             xs = self._smoothed[0]
-            x0 = xs[k]
-            if k + 1 < len(self.t_us):
-                # Hermite-like blend of the two smoothed states around t
-                x1 = xs[k + 1]
-                span = (self.t_us[k + 1] - self.t_us[k]) * 1e-6
-                a = dt0 / span
-                fwd = x0[:n] + x0[n:] * dt0
-                bwd = x1[:n] - x1[n:] * (span - dt0)
-                return (1.0 - a) * fwd + a * bwd, 0
-            return x0[:n] + x0[n:] * dt0, int(t_us - self.t_us[k])
+            if bracketed:
+                return self._blend(xs[k], xs[k + 1], k, dt0), 0
+            return xs[k][:n] + xs[k][n:] * dt0, int(t_us - self.t_us[k])
         x = self.xs[k]
         return x[:n] + x[n:] * dt0, int(t_us - self.t_us[k])
+
+    def _rts(self, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
+        """Rauch–Tung–Striebel smoothed states and covariances of fixes lo..hi-1.
+
+        filterpy's ``rts_smoother`` wants ``Fs[k]``, ``Qs[k]`` to carry state k to k + 1, while
+        the history keeps, at each fix, the transition that led *into* it; so they are handed
+        over shifted by one (the last is never read).  Unshifted, each step used the previous
+        interval's length, which only uniform sample rates hide.  A restart (a GPS reset, a
+        rangefinder stepping onto a roof) is a step with no in-between: the runs on either side
+        are smoothed apart, and a time between the two keeps the state before the step.
+        """
+        xs, ps = np.array(self.xs[lo:hi]), np.array(self.ps[lo:hi])
+        cuts = [lo] + [i for i in range(lo + 1, hi) if self.restarts[i]] + [hi]
+        for a, b in zip(cuts, cuts[1:]):
+            if b - a < 2:
+                continue
+            fs = self.fs[a + 1:b] + [self.fs[b - 1]]
+            qs = self.qs[a + 1:b] + [self.qs[b - 1]]
+            xs[a - lo:b - lo], ps[a - lo:b - lo], _, _ = rts_smoother(
+                xs[a - lo:b - lo], ps[a - lo:b - lo], np.array(fs), np.array(qs))
+        return xs, ps
+
+    def _blend(self, x0: np.ndarray, x1: np.ndarray, k: int, dt0_s: float) -> np.ndarray:
+        """Position dt0 after fix k: the cubic Hermite interpolant of the states (position and
+        velocity) at fixes k and k + 1, exact for a constant acceleration, where blending the two
+        states' straight-line extrapolations is a·T²·s(1 − s)/2 off (6 cm mid-way between 2 Hz
+        fixes at 2 m/s²) and weighs their velocity errors twice as much.  The four basis
+        polynomials are written out: scipy's CubicHermiteSpline gives the same for 0.3 ms a call.
+        """
+        n = self._dims
+        span = (self.t_us[k + 1] - self.t_us[k]) * 1e-6
+        s = dt0_s / span
+        s2, s3 = s * s, s * s * s
+        return ((2 * s3 - 3 * s2 + 1) * x0[:n] + (s3 - 2 * s2 + s) * span * x0[n:]
+                + (3 * s2 - 2 * s3) * x1[:n] + (s3 - s2) * span * x1[n:])
 
 
 class _Series:
