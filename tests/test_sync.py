@@ -219,7 +219,7 @@ def test_height_filter_takes_a_step_at_once():
     assert np.max(np.abs(np.array(got[30:]) - 6.0)) < 0.01
 
 
-@pytest.mark.parametrize("smooth", [True])
+@pytest.mark.parametrize("smooth", [False, True])
 def test_a_height_step_is_not_smoothed_into_the_heights_before_it(smooth):
     """Post-flight, or live once the sample after t is in, the states on either side of t are
     interpolated: not across a step, which has no in-between.  Smoothed across it, the heights of
@@ -324,3 +324,21 @@ def test_smoother_carries_each_interval_by_its_own_length():
         north, _ = sync.position_at(OFFSET_US + t_us)[0]
         assert north == pytest.approx(2.0 * t_us * 1e-6, abs=1e-3)
 
+
+def test_live_look_up_uses_the_fix_after_t_once_it_has_arrived():
+    # 2 Hz fixes of an accelerating run, a frame half-way between two of them.  Before the later
+    # fix arrives t is predicted from the earlier state, a constant velocity that falls behind
+    # (a·dt²/2 = 6 cm); once it is in, the two states around t pin it.
+    events, truth = _accelerating_fixes([500_000] * 8)
+    t_us = 2_250_000
+    sync = TelemetrySync()
+    errors = []
+    for ev in events:
+        sync.add(ev)
+        if ev.recv_us - OFFSET_US in (2_000_000, 2_500_000):
+            (north, _), issues = sync.position_at(OFFSET_US + t_us)
+            assert issues == []
+            errors.append(abs(north - truth(t_us)))
+    predicted, bracketed = errors
+    assert predicted > 0.04
+    assert bracketed < 0.01

@@ -158,7 +158,14 @@ class _KinematicFilter:
             self._smoothed = None
 
     def at(self, t_us: int, smooth: bool) -> tuple[np.ndarray, int] | None:
-        """(position, age_us) at t, or None before the first fix."""
+        """(position, age_us) at t, or None before the first fix.
+
+        Live (``smooth=False``) t is usually after the last fix and the state there is predicted
+        to t.  Where the fix after t has already arrived (a fast stream, a frame processed late)
+        one Rauch–Tung–Striebel step carries that fix's evidence back to the state before t and
+        t is blended between the two, as post-flight does over the whole history: predicting
+        from the earlier state alone would ignore a measurement the companion already holds.
+        """
         if not self.t_us:
             return None
         k = bisect.bisect_right(self.t_us, t_us) - 1
@@ -174,6 +181,9 @@ class _KinematicFilter:
             if bracketed:
                 return self._blend(xs[k], xs[k + 1], k, dt0), 0
             return xs[k][:n] + xs[k][n:] * dt0, int(t_us - self.t_us[k])
+        if bracketed:
+            xs, _ = self._rts(k, k + 2)
+            return self._blend(xs[0], xs[1], k, dt0), 0
         x = self.xs[k]
         return x[:n] + x[n:] * dt0, int(t_us - self.t_us[k])
 
