@@ -12,9 +12,11 @@ agree), falling back to the receive time where a message has no autopilot time.
 * attitude — spherical linear interpolation between the two samples around t (or, as the thesis
   does in Sec. 4.4.1, the latest sample at or before t: ``attitude="latest"``);
 * horizontal position — a constant-velocity Kalman filter over the fixes (filterpy's textbook
-  ``predict``/``update``), one filter per source; the state at the last fix before t is predicted to t.
-  With ``smooth=True`` (post-flight) the filtered states are first passed through the
-  Rauch–Tung–Striebel smoother and t is interpolated between the smoothed states around it.
+  ``predict``/``update``), one filter per source; the state at the last fix before t is predicted to t,
+  or, once the fix after t is in, t is the cubic Hermite interpolant of the two states around it
+  (the earlier one RTS-smoothed by the later).  With ``smooth=True`` (post-flight) the whole
+  history is first passed through the Rauch–Tung–Striebel smoother, and t is interpolated between
+  the smoothed states around it.  Neither interpolates across a filter restart (a step).
   The fused estimate (GLOBAL_POSITION_INT) is preferred; raw GPS (GPS_RAW_INT) is the fallback;
 * height above take-off — GLOBAL_POSITION_INT.relative_alt, else a downward rangefinder, else an
   altitude (VFR_HUD, GPS) minus the home or take-off altitude (DESIGN.md order): each source's
