@@ -315,7 +315,7 @@ def _accelerating_fixes(intervals_us, accel_m_s2=2.0, v0_m_s=1.0):
 def test_smoother_carries_each_interval_by_its_own_length():
     # Uneven fixes (a dropped one every other interval).  Each RTS step must carry a state by the
     # interval that follows it; with the preceding interval's length a constant-velocity run
-    # came out up to 7 cm off between the fixes, although every fix and velocity was exact.
+    # came out up to 0.6 m off between the fixes, although every fix and velocity was exact.
     events, _ = _accelerating_fixes([100_000, 400_000] * 10, accel_m_s2=0.0, v0_m_s=2.0)
     sync = TelemetrySync(SyncConfig(smooth=True))
     for ev in events:
