@@ -3,7 +3,8 @@
 The recording's telemetry and frames are merged on the companion clock exactly as the live service
 sees them: a frame captured at ``t_us`` is processed once every telemetry packet received up to
 ``t_us + SyncConfig.lookahead_us`` has been fed (the live service waits the same lookahead before
-it processes a frame, so attitude can be interpolated rather than extrapolated).
+it processes a frame, so attitude can be interpolated rather than extrapolated).  Post-flight
+(``SyncConfig.smooth``, ``onboard replay --smooth``) the telemetry of the next 2 s is fed first.
 """
 
 from __future__ import annotations
@@ -23,6 +24,23 @@ from .core.types import Box, Frame, FrameResult, SelectTarget
 from .errors import UserError
 
 DEFAULT_LOOKAHEAD_US = SyncConfig().lookahead_us
+
+#: Post-flight, telemetry is fed this far past each frame before it is processed: the fixes of the
+#: next 2 s, which is all an RTS estimate at 1-10 Hz fixes draws on.  Not the whole log first:
+#: a companion clock step moves the buffered samples onto the new time line while the frames
+#: before it keep the old one, so only the frames of the 2 s before a step are displaced.
+POST_FLIGHT_LOOKAHEAD_US = 2_000_000
+
+
+def feed_lookahead_us(sync: SyncConfig) -> int:
+    """How far past a frame's capture time the telemetry is fed before the frame is processed.
+
+    Live, and in a plain replay, ``sync.lookahead_us``.  Post-flight (``sync.smooth``) the smoother
+    needs the fixes after each frame as well as before it (fed up to ``t + lookahead`` only, the
+    smoothed state at each frame was the filtered one and ``--smooth`` changed nothing), so
+    :data:`POST_FLIGHT_LOOKAHEAD_US`.
+    """
+    return max(POST_FLIGHT_LOOKAHEAD_US, sync.lookahead_us) if sync.smooth else sync.lookahead_us
 
 
 @dataclass(frozen=True, slots=True)
@@ -94,7 +112,7 @@ def replay_recording(folder: Path, options: ReplayOptions, *,
         bar = tqdm(total=len(recording.frame_times_us), unit="frame", desc=folder.name)
     try:
         events = merged_events(recording.telemetry.events, iter_frames(recording),
-                               lookahead_us=options.engine.sync.lookahead_us)
+                               lookahead_us=feed_lookahead_us(options.engine.sync))
         for ev in events:
             if isinstance(ev, (Frame, CorruptFrame)):
                 if options.roi is not None and ev.index == options.roi_frame:

@@ -55,6 +55,21 @@ def test_telemetry_only_ego_motion(hover_yaw, tmp_path):
     assert report["window"]["C"] >= 0.99
 
 
+def test_post_flight_smoothing_lowers_the_telemetry_only_ego_error(hover_yaw, tmp_path):
+    """`onboard replay --smooth` feeds the telemetry of the 2 s after each frame first, so the RTS
+    smoother has the fixes after it: median 2.37 -> 2.18 px, p95 4.52 -> 3.47 px here.  (Fed up to
+    the 10 ms lookahead only, as live, the smoothed state at a frame was the filtered one and
+    --smooth changed nothing.)"""
+    from onboard.core.sync import SyncConfig
+
+    errs = {}
+    for smooth in (False, True):
+        run(hover_yaw, tmp_path / f"{smooth}.jsonl", segment=False, sync=SyncConfig(smooth=smooth))
+        errs[smooth] = evaluate(hover_yaw, tmp_path / f"{smooth}.jsonl")["ego_px"]
+    assert errs[True]["median"] < 0.96 * errs[False]["median"]
+    assert errs[True]["p95"] < 0.85 * errs[False]["p95"]
+
+
 def test_results_follow_the_schema(hover_yaw, tmp_path):
     res = run(hover_yaw, tmp_path / "r.jsonl", segment=False)
     keys = {"frame", "t_us", "prev_from_cur", "track", "score", "window", "objects", "ms", "status"}

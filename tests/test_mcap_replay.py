@@ -236,3 +236,32 @@ def test_missing_log_is_a_user_error(tmp_path):
 
     with pytest.raises(UserError, match="no such MCAP log"):
         read_flight_mcap(tmp_path / "nope.mcap")
+
+
+def test_post_flight_order_holds_each_frame_until_the_telemetry_after_it_is_in():
+    """`onboard replay FLIGHT.mcap --smooth`: the smoother needs the fixes after a frame, so each
+    frame (and a command behind it) waits until the telemetry received up to its capture time +
+    the lookahead has gone by; telemetry keeps its order, frames and commands theirs."""
+    from onboard.adapters.mcap_replay import _telemetry_ahead
+
+    def att(t_us):
+        return AttitudeSample(t_us, None, 0.0, 0.0, 0.0)
+
+    def frame(i, t_us):
+        return ReplayFrame(Frame(i, t_us, np.zeros((2, 2), np.uint8)), None, True)
+
+    select = SelectTarget(Box(0, 0, 1, 1), frame_index=1)
+    logged = [att(0), frame(0, 10), att(20), frame(1, 30), select, att(40), CorruptFrame(2, 50, "bad"),
+              att(60), att(80), att(100), frame(3, 110), att(120)]
+    got = [item for item, _ in _telemetry_ahead(((x, None) for x in logged), lookahead_us=30)]
+
+    def name(x):
+        if isinstance(x, AttitudeSample):
+            return f"a{x.recv_us}"
+        if isinstance(x, ReplayFrame):
+            return f"f{x.frame.index}"
+        return "sel" if isinstance(x, SelectTarget) else f"c{x.index}"
+
+    # frame 0 (10 + 30 = 40) goes in before the first packet after 40; the command follows frame 1
+    assert [name(x) for x in got] == ["a0", "a20", "a40", "f0", "a60", "f1", "sel", "a80", "c2",
+                                      "a100", "a120", "f3"]

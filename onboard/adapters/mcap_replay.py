@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import json
 import re
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
@@ -319,6 +320,30 @@ def engine_config_from_log(config: dict, override: Any = None) -> Any:
     return dataclasses.replace(base, **changed)
 
 
+def _telemetry_ahead(inputs: Iterator[tuple[Any, Any]], lookahead_us: int) -> Iterator[tuple[Any, Any]]:
+    """The logged inputs with each frame held back until the telemetry received up to its capture
+    time + `lookahead_us` has gone by (post-flight: the smoother needs the fixes after a frame).
+    Commands keep their place among the frames; telemetry keeps its own order."""
+    telemetry_types = tuple(TELEMETRY_TYPES.values())
+    held: deque[tuple[Any, Any]] = deque()
+
+    def deadline_us(item: Any) -> int | None:
+        if isinstance(item, ReplayFrame):
+            return item.frame.t_us + lookahead_us
+        if isinstance(item, CorruptFrame):
+            return item.t_us + lookahead_us
+        return None  # a command: due as soon as the frames before it are
+
+    for entry in inputs:
+        if isinstance(entry[0], telemetry_types):
+            while held and (deadline_us(held[0][0]) or -1) < entry[0].recv_us:
+                yield held.popleft()
+            yield entry
+        else:
+            held.append(entry)
+    yield from held
+
+
 def replay_mcap_file(
     path: str | Path,
     options: Any,
@@ -365,8 +390,13 @@ def replay_mcap_file(
     out: list[FrameResult] = []
     from onboard.core.budget import status_with_notes
 
+    from onboard.replay import feed_lookahead_us
+
+    inputs = _inputs_with_notes(flight.files)
+    if config.sync.smooth:
+        inputs = _telemetry_ahead(inputs, feed_lookahead_us(config.sync))
     try:
-        for item, notes in _inputs_with_notes(flight.files):
+        for item, notes in inputs:
             if not isinstance(item, (ReplayFrame, CorruptFrame)):
                 feed_engine(engine, item)
                 continue
