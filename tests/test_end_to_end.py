@@ -56,18 +56,19 @@ def test_telemetry_only_ego_motion(hover_yaw, tmp_path):
 
 
 def test_post_flight_smoothing_lowers_the_telemetry_only_ego_error(hover_yaw, tmp_path):
-    """`onboard replay --smooth` feeds the telemetry of the 2 s after each frame first, so the RTS
-    smoother has the fixes after it: median 2.37 -> 2.18 px, p95 4.52 -> 3.47 px here.  (Fed up to
-    the 10 ms lookahead only, as live, the smoothed state at a frame was the filtered one and
-    --smooth changed nothing.)"""
+    """`onboard replay --smooth` feeds the telemetry of the 2 s after each frame first: the RTS
+    smoother has the fixes after each frame and the attitude fit the samples after it, through
+    which a quadratic follows the yaw sweeps.  Median 2.37 -> 0.93 px, p95 4.52 -> 1.78 px here
+    (2.18 / 3.47 with the line the live fit uses).  Fed up to the 10 ms lookahead only, as live,
+    --smooth changed nothing."""
     from onboard.core.sync import SyncConfig
 
     errs = {}
     for smooth in (False, True):
         run(hover_yaw, tmp_path / f"{smooth}.jsonl", segment=False, sync=SyncConfig(smooth=smooth))
         errs[smooth] = evaluate(hover_yaw, tmp_path / f"{smooth}.jsonl")["ego_px"]
-    assert errs[True]["median"] < 0.96 * errs[False]["median"]
-    assert errs[True]["p95"] < 0.85 * errs[False]["p95"]
+    assert errs[True]["median"] < 0.5 * errs[False]["median"]
+    assert errs[True]["p95"] < 0.5 * errs[False]["p95"]
 
 
 def test_results_follow_the_schema(hover_yaw, tmp_path):

@@ -99,6 +99,24 @@ def test_pose_between_fixes_is_interpolated():
     assert p.yaw_rad == pytest.approx(math.remainder(0.5 * t * 1e-6, 2 * math.pi), abs=1e-4)
 
 
+@pytest.mark.parametrize("order_two_sided, worst_rad", [(2, 1e-6), (1, 0.012)])
+def test_a_two_sided_attitude_fit_follows_an_accelerating_turn(order_two_sided, worst_rad):
+    """Post-flight the ±150 ms fit window spans both sides of t.  Through a turn accelerating at
+    4 rad/s² a line centred on t is a third of the quadratic term at the window's edge off
+    (2 · 0.15² / 3 = 0.015 rad); the quadratic is exact.  Live (the window ends at t + 10 ms) the
+    line is kept: it extrapolates with less noise."""
+    sync = TelemetrySync(SyncConfig(smooth=True, attitude_fit_order_two_sided=order_two_sided))
+    for k in range(200):
+        t = k * 10_000
+        sync.add(AttitudeSample(t, None, 0.0, 0.0, 0.5 * 4.0 * (t * 1e-6 - 1.0) ** 2 - 0.5))
+    errs = [abs(sync.attitude_at(t)[0][2] - (0.5 * 4.0 * (t * 1e-6 - 1.0) ** 2 - 0.5))
+            for t in range(300_000, 1_700_000, 33_000)]
+    if order_two_sided == 2:
+        assert max(errs) < worst_rad
+    else:
+        assert min(errs) > worst_rad  # every look-up that far off
+
+
 def test_slerp_beats_latest_sample_under_fast_yaw():
     truth = math.remainder(2.0 * 3.0069, 2 * math.pi)
     errors = {}

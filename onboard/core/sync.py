@@ -476,22 +476,30 @@ class TelemetrySync:
         return (float(roll), float(pitch), float(yaw)), issues
 
     def _local_fit(self, t_us: int, q_ref: np.ndarray) -> np.ndarray:
-        """Least-squares line through the attitude samples within ±attitude_fit_us of t.
+        """Least-squares polynomial through the attitude samples within ±attitude_fit_us of t.
 
         Attitude samples carry independent sensor noise (~0.25° at 100 Hz); a frame-to-frame
         ego-motion from two single samples inherits √2 of it (several pixels at 10 m).  Fitting a
         line on the rotation vectors relative to the slerped estimate averages the noise down while
-        following a steady turn exactly.
+        following a steady turn exactly.  Live the window ends a few ms after t and the line
+        extrapolates; where it spans both sides of t (post-flight) a quadratic
+        (``attitude_fit_order_two_sided``) also follows a turn that speeds up or reverses, which
+        the line, centred on t, misses by a third of the turn's quadratic term at the window's edge.
         """
-        w = self.config.attitude_fit_us
+        cfg = self.config
+        w = cfg.attitude_fit_us
         lo = bisect.bisect_left(self._att_t, t_us - w)
         hi = bisect.bisect_right(self._att_t, t_us + w)
-        if hi - lo < 2 * (self.config.attitude_fit_order + 1):
+        order = cfg.attitude_fit_order
+        if (hi > lo and self._att_t[hi - 1] - t_us >= w // 2 and t_us - self._att_t[lo] >= w // 2
+                and hi - lo >= 2 * (cfg.attitude_fit_order_two_sided + 1)):
+            order = cfg.attitude_fit_order_two_sided
+        if hi - lo < 2 * (order + 1):
             return q_ref
         ref = Rotation.from_quat(q_ref)
         rel = (ref.inv() * Rotation.from_quat(np.array(self._att_q[lo:hi]))).as_rotvec()
         dt = (np.array(self._att_t[lo:hi], dtype=float) - t_us) * 1e-6
-        design = np.vander(dt, self.config.attitude_fit_order + 1, increasing=True)
+        design = np.vander(dt, order + 1, increasing=True)
         coef, *_ = np.linalg.lstsq(design, rel, rcond=None)
         return (ref * Rotation.from_rotvec(coef[0])).as_quat()
 
