@@ -63,6 +63,21 @@ def test_cli_replay_of_the_live_log_is_exact(live, tmp_path):
     assert all(r["latency_ms"] >= lookahead_ms for r in logged)
 
 
+def test_post_flight_replay_of_the_live_log_runs_every_frame(live, tmp_path):
+    """`--smooth` holds each logged frame back until the telemetry of the 2 s after it is in: every
+    frame still gets one result, in order, and the ego-motion moves.  (Statuses may differ: a
+    frame that live found its attitude stale can have the samples after it post-flight.)"""
+    out = tmp_path / "s.jsonl"
+    proc = subprocess.run([sys.executable, "-m", "onboard.cli", "replay", str(live.mcap_path), "--out", str(out),
+                           "--no-progress", "--smooth"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    smoothed = [json.loads(line) for line in out.read_text().splitlines()]
+    logged = list(read_flight_mcap(live.mcap_path).results)
+    assert [r["frame"] for r in smoothed] == [r["frame"] for r in logged]
+    moved = sum(r["prev_from_cur"] != s["prev_from_cur"] for r, s in zip(logged, smoothed))
+    assert moved >= len(logged) // 2
+
+
 def test_the_selection_is_stamped_with_the_previewed_frame_and_logged(live):
     """The operator drew on a preview; the command carries no frame index; the service stamps it with
     the last preview it sent, the MCAP keeps that, and the engine started the tracker there."""
