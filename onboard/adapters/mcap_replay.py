@@ -336,7 +336,10 @@ def _telemetry_ahead(inputs: Iterator[tuple[Any, Any]], lookahead_us: int) -> It
 
     for entry in inputs:
         if isinstance(entry[0], telemetry_types):
-            while held and (deadline_us(held[0][0]) or -1) < entry[0].recv_us:
+            while held:
+                due_us = deadline_us(held[0][0])
+                if due_us is not None and due_us >= entry[0].recv_us:
+                    break  # ties go to telemetry, as in replay.merged_events
                 yield held.popleft()
             yield entry
         else:
@@ -389,7 +392,6 @@ def replay_mcap_file(
         bar = tqdm(total=len(flight.results) or None, unit="frame", desc=Path(path).name)
     out: list[FrameResult] = []
     from onboard.core.budget import status_with_notes
-
     from onboard.replay import feed_lookahead_us
 
     inputs = _inputs_with_notes(flight.files)

@@ -27,10 +27,10 @@ class SyncConfig:
     attitude: Literal["fit", "slerp", "latest"] = "fit"
     attitude_fit_us: int = 150_000
     attitude_fit_order: int = 1
-    # Where the window holds samples on both sides of t (post-flight, or the sample after t in), the
-    # fit interpolates and a quadratic follows a yaw sweep without the line's bias (telemetry-only
-    # ego: 3.1 -> 1.4 px median on a 512x512 hover-yaw replayed with --smooth).  Extrapolating, as
-    # live, a line is best (1 < 2 there, the 150 ms window tuned).
+    # Where the window holds samples on both sides of t (post-flight), the fit interpolates and a
+    # quadratic follows a yaw sweep without the line's bias (telemetry-only ego on a 512x512
+    # hover-yaw replayed with --smooth: 3.4 -> 1.4 px median).  Live the window ends 10 ms after t
+    # and the fit extrapolates, where the line is better (3.1 px against 3.4 for a quadratic).
     attitude_fit_order_two_sided: int = 2
     # Height: a constant-velocity Kalman filter per source, predicted to the frame time (the
     # sample after it has rarely arrived: relative altitude comes at 3-10 Hz), helped by the
