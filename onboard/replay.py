@@ -26,7 +26,8 @@ from .errors import UserError
 DEFAULT_LOOKAHEAD_US = SyncConfig().lookahead_us
 
 #: Post-flight, telemetry is fed this far past each frame before it is processed: the fixes of the
-#: next 2 s, which is all an RTS estimate at 1-10 Hz fixes draws on.  Not the whole log first:
+#: next 2 s, nearly all an RTS estimate at 1-10 Hz fixes draws on (within 3 cm of the whole
+#: flight's smoother on 0.3 m noisy fixes, tests/test_sync.py).  Not the whole log first:
 #: a companion clock step moves the buffered samples onto the new time line while the frames
 #: before it keep the old one, so only the frames of the 2 s before a step are displaced.
 POST_FLIGHT_LOOKAHEAD_US = 2_000_000

@@ -58,6 +58,10 @@ class PoseEstimate:
     issues: tuple[str, ...]
 
 
+#: A smoothed look-up with at most this many fixes after it smooths only those (see ``at``).
+_TAIL_SMOOTH_FIXES = 64
+
+
 class _KinematicFilter:
     """Constant-velocity Kalman filter over `dims`-axis fixes (north/east, or height), keeping its
     history for look-ups."""
@@ -177,12 +181,21 @@ class _KinematicFilter:
         dt0 = (t_us - self.t_us[k]) * 1e-6
         bracketed = k + 1 < len(self.t_us) and not self.restarts[k + 1]
         if smooth and len(self.xs) > 1:
-            if self._smoothed is None:
+            # RTS runs backwards: the smoothed states from k on need only the filtered ones from k
+            # on.  A replay adds fixes between frames, so each look-up smooths just the fixes after
+            # its frame (the whole history each time made a 2 min flight 3x slower to replay, and
+            # grew with the square of the length); a look-up far back (realcheck, everything fed
+            # first) smooths the whole history once and keeps it until the next fix.
+            if self._smoothed is not None:
+                xs = self._smoothed[0][k:k + 2]
+            elif len(self.xs) - k <= _TAIL_SMOOTH_FIXES:
+                xs = self._rts(k, len(self.xs))[0][:2]
+            else:
                 self._smoothed = self._rts(0, len(self.xs))
-            xs = self._smoothed[0]
+                xs = self._smoothed[0][k:k + 2]
             if bracketed:
-                return self._blend(xs[k], xs[k + 1], k, dt0), 0
-            return xs[k][:n] + xs[k][n:] * dt0, int(t_us - self.t_us[k])
+                return self._blend(xs[0], xs[1], k, dt0), 0
+            return xs[0][:n] + xs[0][n:] * dt0, int(t_us - self.t_us[k])
         if bracketed:
             xs, _ = self._rts(k, k + 2)
             return self._blend(xs[0], xs[1], k, dt0), 0
