@@ -363,28 +363,25 @@ def test_live_look_up_uses_the_fix_after_t_once_it_has_arrived():
     assert bracketed < 0.01
 
 
-def test_smoothing_only_the_fixes_after_a_frame_gives_the_whole_smoother(monkeypatch):
+def test_smoothing_only_the_fixes_after_a_frame_gives_the_whole_smoother():
     """A post-flight replay adds fixes between frames; each look-up then smooths only the fixes
     after its frame (RTS runs backwards), which must equal smoothing the whole history held; and
     the 2 s of fixes a replay holds past a frame leave it within a few cm of the whole flight's
     smoother (3 cm at worst here, on fixes 0.3 m noisy)."""
-    import onboard.core.sync as sync_module
-
     rng = np.random.default_rng(5)
     events, _ = _accelerating_fixes(rng.integers(60_000, 250_000, 300).tolist())
     noisy = [dataclasses.replace(e, lat_deg=e.lat_deg + rng.normal(0, 3e-6)) if isinstance(e, PositionSample)
              else e for e in events]
 
-    def streamed(tail_fixes):
-        monkeypatch.setattr(sync_module, "_TAIL_SMOOTH_FIXES", tail_fixes)
-        sync, pending, out = TelemetrySync(SyncConfig(smooth=True)), list(noisy), []
-        for t_us in range(1_000_000, 40_000_000, 125_000):
-            while pending and pending[0].recv_us <= OFFSET_US + t_us + 2_000_000:
-                sync.add(pending.pop(0))
-            out.append(sync.position_at(OFFSET_US + t_us)[0])
-        return out
-
-    tail, full = streamed(64), streamed(0)
+    sync, pending, tail, full = TelemetrySync(SyncConfig(smooth=True)), list(noisy), [], []
+    for t_us in range(1_000_000, 40_000_000, 125_000):
+        while pending and pending[0].recv_us <= OFFSET_US + t_us + 2_000_000:
+            sync.add(pending.pop(0))
+        tail.append(sync.position_at(OFFSET_US + t_us)[0])
+        whole_held = sync._filters["fused"]._rts(0, len(sync._filters["fused"].xs))[0]
+        sync._filters["fused"]._smoothed = (0, whole_held)  # as if smoothed from the first fix
+        full.append(sync.position_at(OFFSET_US + t_us)[0])
+        sync._filters["fused"]._smoothed = None
     assert tail == full
     whole = TelemetrySync(SyncConfig(smooth=True))
     for ev in noisy:

@@ -58,10 +58,6 @@ class PoseEstimate:
     issues: tuple[str, ...]
 
 
-#: A smoothed look-up with at most this many fixes after it smooths only those (see ``at``).
-_TAIL_SMOOTH_FIXES = 64
-
-
 class _KinematicFilter:
     """Constant-velocity Kalman filter over `dims`-axis fixes (north/east, or height), keeping its
     history for look-ups."""
@@ -87,7 +83,7 @@ class _KinematicFilter:
         self.qs: list[np.ndarray] = []
         self.restarts: list[bool] = []  # the state was restarted on this fix, not updated
         self.rejected_out_of_order = 0
-        self._smoothed: tuple[np.ndarray, np.ndarray] | None = None
+        self._smoothed: tuple[int, np.ndarray] | None = None  # (first fix, smoothed states from it)
 
     def _transition(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
         n = self._dims
@@ -184,15 +180,12 @@ class _KinematicFilter:
             # RTS runs backwards: the smoothed states from k on need only the filtered ones from k
             # on.  A replay adds fixes between frames, so each look-up smooths just the fixes after
             # its frame (the whole history each time made a 2 min flight 3x slower to replay, and
-            # grew with the square of the length); a look-up far back (realcheck, everything fed
-            # first) smooths the whole history once and keeps it until the next fix.
-            if self._smoothed is not None:
-                xs = self._smoothed[0][k:k + 2]
-            elif len(self.xs) - k <= _TAIL_SMOOTH_FIXES:
-                xs = self._rts(k, len(self.xs))[0][:2]
-            else:
-                self._smoothed = self._rts(0, len(self.xs))
-                xs = self._smoothed[0][k:k + 2]
+            # grew with the square of the length); the states are kept until the next fix, for
+            # look-ups at or after k (realcheck feeds everything first, then asks many times).
+            if self._smoothed is None or self._smoothed[0] > k:
+                self._smoothed = (k, self._rts(k, len(self.xs))[0])
+            first, states = self._smoothed
+            xs = states[k - first:k - first + 2]
             if bracketed:
                 return self._blend(xs[0], xs[1], k, dt0), 0
             return xs[0][:n] + xs[0][n:] * dt0, int(t_us - self.t_us[k])
