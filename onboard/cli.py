@@ -33,7 +33,9 @@ def _replay_parser(subparsers) -> None:
                         "(default), or interpolated with the latest sample held (the thesis)")
     p.add_argument("--position", choices=("auto", "fused", "gps"), default="auto",
                    help="position source (auto: fused estimate, raw GPS as fallback)")
-    p.add_argument("--smooth", action="store_true", help="RTS-smooth the position (post-flight)")
+    p.add_argument("--smooth", action="store_true",
+                   help="post-flight: feed the telemetry of the 2 s after each frame before it, "
+                        "RTS-smooth position and height, fit the attitude across the frame time")
     seg = p.add_mutually_exclusive_group()
     seg.add_argument("--segment", dest="segment", action="store_true", default=True,
                      help="run the background model (default)")

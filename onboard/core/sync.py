@@ -165,8 +165,9 @@ class _KinematicFilter:
         Live (``smooth=False``) t is usually after the last fix and the state there is predicted
         to t.  Where the fix after t has already arrived (a fast stream, a frame processed late)
         one Rauch–Tung–Striebel step carries that fix's evidence back to the state before t and
-        t is blended between the two, as post-flight does over the whole history: predicting
-        from the earlier state alone would ignore a measurement the companion already holds.
+        t is interpolated between the two (cubic Hermite), as post-flight over the smoothed
+        history: predicting from the earlier state alone would ignore a measurement the
+        companion already holds.
         """
         if not self.t_us:
             return None
