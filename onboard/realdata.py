@@ -60,6 +60,7 @@ from onboard.core.types import (
     TelemetryEvent,
 )
 from onboard.errors import UserError
+from onboard.replay import merged_events
 
 HeightSource = Literal["relative", "range", "altitude"]
 HEIGHT_SOURCES: tuple[HeightSource, ...] = ("relative", "range", "altitude")
@@ -354,6 +355,13 @@ class PoseSource:
         return self._cache[key]
 
 
+@dataclass(frozen=True, slots=True)
+class _HeightAsk:
+    """A frame time at which `streamed_height_figures` asks the height (a frame without pixels)."""
+
+    t_us: int
+
+
 def streamed_height_figures(events: Sequence[TelemetryEvent], *, fps: float = 8.0,
                             lookahead_us: int = 10_000, latency_us: int = 2_000,
                             min_height_m: float = 5.0) -> dict | None:
@@ -391,14 +399,17 @@ def streamed_height_figures(events: Sequence[TelemetryEvent], *, fps: float = 8.
     out: dict = {"frames": int(flown.sum()) + 1, "fps": fps, "min_height_m": min_height_m,
                  "relative_fixes": len(rel)}
     cur, prev = np.flatnonzero(flown) + 1, np.flatnonzero(flown)
+    asks = [_HeightAsk(t) for t in times]
     for mode in ("kalman", "latest"):
         sync = TelemetrySync(SyncConfig(height=mode))
-        got, k = [], 0
-        for t in times:
-            while k < len(timed) and timed[k].recv_us <= t + lookahead_us:
-                sync.add(timed[k])
-                k += 1
-            got.append(sync.height_at(t)[0])
+        got = []
+        for item in merged_events(timed, asks, lookahead_us=lookahead_us):  # the service's order
+            if isinstance(item, _HeightAsk):
+                got.append(sync.height_at(item.t_us)[0])
+                if len(got) == len(asks):
+                    break  # the telemetry after the last frame is never fed
+            else:
+                sync.add(item)
         g = np.array(got, dtype=float)
         err = g[cur] / g[prev] - truth[cur] / truth[prev]
         out[f"ratio_rms_{mode}"] = float(np.sqrt(np.nanmean(err**2)))
