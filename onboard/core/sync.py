@@ -498,8 +498,8 @@ class TelemetrySync:
         lo = bisect.bisect_left(self._att_t, t_us - w)
         hi = bisect.bisect_right(self._att_t, t_us + w)
         order = cfg.attitude_fit_order
-        if (hi > lo and self._att_t[hi - 1] - t_us >= w // 2 and t_us - self._att_t[lo] >= w // 2
-                and hi - lo >= 2 * (cfg.attitude_fit_order_two_sided + 1)):
+        if (hi - lo >= 2 * (cfg.attitude_fit_order_two_sided + 1)
+                and self._att_t[hi - 1] - t_us >= w // 2 and t_us - self._att_t[lo] >= w // 2):
             order = cfg.attitude_fit_order_two_sided
         if hi - lo < 2 * (order + 1):
             return q_ref
@@ -519,7 +519,8 @@ class TelemetrySync:
             found = self._filters[source].at(t_us, cfg.smooth)
             if found is None:
                 continue
-            (north, east), age = (float(found[0][0]), float(found[0][1])), found[1]
+            pos, age = found
+            north, east = float(pos[0]), float(pos[1])
             rej = self._filters[source].last_rejection
             if rej is not None and 0 <= t_us - rej[0] <= cfg.stale_position_us:
                 fallback_issue.append(f"GPS glitch rejected ({rej[1]:.0f} m jump, {source})")
