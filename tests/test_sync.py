@@ -373,15 +373,17 @@ def test_smoothing_only_the_fixes_after_a_frame_gives_the_whole_smoother():
     noisy = [dataclasses.replace(e, lat_deg=e.lat_deg + rng.normal(0, 3e-6)) if isinstance(e, PositionSample)
              else e for e in events]
 
-    sync, pending, tail, full = TelemetrySync(SyncConfig(smooth=True)), list(noisy), [], []
+    first_fix_us = next(e.recv_us for e in noisy if isinstance(e, PositionSample))
+    sync, held = TelemetrySync(SyncConfig(smooth=True)), TelemetrySync(SyncConfig(smooth=True))
+    pending, tail, full = list(noisy), [], []
     for t_us in range(1_000_000, 40_000_000, 125_000):
         while pending and pending[0].recv_us <= OFFSET_US + t_us + 2_000_000:
-            sync.add(pending.pop(0))
+            ev = pending.pop(0)
+            sync.add(ev)
+            held.add(ev)
         tail.append(sync.position_at(OFFSET_US + t_us)[0])
-        whole_held = sync._filters["fused"]._rts(0, len(sync._filters["fused"].xs))[0]
-        sync._filters["fused"]._smoothed = (0, whole_held)  # as if smoothed from the first fix
-        full.append(sync.position_at(OFFSET_US + t_us)[0])
-        sync._filters["fused"]._smoothed = None
+        held.position_at(first_fix_us)  # smooths the whole history held, kept for later look-ups
+        full.append(held.position_at(OFFSET_US + t_us)[0])
     assert tail == full
     whole = TelemetrySync(SyncConfig(smooth=True))
     for ev in noisy:
