@@ -300,6 +300,27 @@ def test_gps_glitch_is_gated_out_and_reported():
     assert late.north_m == pytest.approx(clean.north_m, abs=1e-6)
 
 
+def test_post_flight_each_frame_reports_the_glitch_before_it_not_the_latest_one():
+    # Post-flight the fixes of the next 2 s (or the whole log) are in before a frame is asked
+    # for, so "the filter's latest rejection" is a later one: a frame just after the first
+    # glitch lost its status to the second, and a frame before a glitch would report it early.
+    def add_with_glitches(sync, ev):
+        if isinstance(ev, PositionSample) and ev.boot_us in (3_000_000, 4_500_000):
+            lat, lon = geodetic(2.0 * ev.boot_us * 1e-6 + 40.0, -1.0 * ev.boot_us * 1e-6)
+            ev = PositionSample(ev.recv_us, ev.boot_us, lat, lon, ev.alt_m, ev.relative_alt_m,
+                                ev.source, vn_m_s=ev.vn_m_s, ve_m_s=ev.ve_m_s)
+        TelemetrySync.add(sync, ev)
+
+    for config in (SyncConfig(smooth=True), SyncConfig()):
+        sync = TelemetrySync(config)
+        sync.add = lambda ev, sync=sync: add_with_glitches(sync, ev)
+        feed_flight(sync, seconds=6.0)  # the whole flight first, as realcheck and --smooth do
+        assert any("GPS glitch rejected" in i for i in sync.pose_at(OFFSET_US + 3_150_000).issues)
+        assert any("GPS glitch rejected" in i for i in sync.pose_at(OFFSET_US + 4_550_000).issues)
+        assert not any("glitch" in i for i in sync.pose_at(OFFSET_US + 2_950_000).issues)
+        assert not any("glitch" in i for i in sync.pose_at(OFFSET_US + 4_200_000).issues)
+
+
 def test_a_persistent_jump_is_accepted_after_it_lasts_and_a_short_one_is_not():
     def fly(jump_fixes: int) -> TelemetrySync:
         sync = TelemetrySync()

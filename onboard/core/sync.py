@@ -72,7 +72,7 @@ class _KinematicFilter:
         self._gate_reset = gate_reset_fixes
         self.rejected_glitches = 0
         self._rejected_run = 0
-        self.last_rejection: tuple[int, float] | None = None  # (t_us, jump in metres)
+        self.rejections: list[tuple[int, float]] = []  # (t_us, jump in metres) of each glitch
         self._r_pos = sigma_m**2
         self._r_vel = velocity_sigma_m_s**2
         self._q_var = accel_sigma_m_s2**2
@@ -123,7 +123,7 @@ class _KinematicFilter:
                 if (self._rejected_run < self._gate_reset
                         or t_us - self._rejected_since_us < self._gate_reset_us):
                     self.rejected_glitches += 1
-                    self.last_rejection = (t_us, float(np.linalg.norm(innov)))
+                    self.rejections.append((t_us, float(np.linalg.norm(innov))))
                     return
                 # persistent: the position really moved (e.g. a GPS reset).  Restart the state on
                 # this fix, keeping the history before it for look-ups of earlier times.
@@ -158,6 +158,19 @@ class _KinematicFilter:
             k -= 1  # keep one state before the horizon to predict from
             del self.t_us[:k], self.xs[:k], self.ps[:k], self.fs[:k], self.qs[:k], self.restarts[:k]
             self._smoothed = None
+        j = bisect.bisect_left(self.rejections, (t_us,))
+        del self.rejections[:j]
+
+    def rejection_before(self, t_us: int, within_us: int) -> tuple[int, float] | None:
+        """The latest glitch rejected at or before t and no more than `within_us` before it.
+
+        Why not simply the latest: post-flight (and for a frame processed late) the fixes after t
+        are already in, and a later glitch would take the status from the frame it concerns.
+        """
+        k = bisect.bisect_right(self.rejections, (t_us, math.inf)) - 1
+        if k >= 0 and t_us - self.rejections[k][0] <= within_us:
+            return self.rejections[k]
+        return None
 
     def at(self, t_us: int, smooth: bool) -> tuple[np.ndarray, int] | None:
         """(position, age_us) at t, or None before the first fix.
@@ -322,8 +335,7 @@ class TelemetrySync:
         self._att_t = [t + step_us for t in self._att_t]
         for f in self._filters.values():
             f.t_us = [t + step_us for t in f.t_us]
-            if f.last_rejection is not None:
-                f.last_rejection = (f.last_rejection[0] + step_us, f.last_rejection[1])
+            f.rejections = [(t + step_us, jump) for t, jump in f.rejections]
         for series in (*self._heights.values(), *self._height_filters.values()):
             series.t_us = [t + step_us for t in series.t_us]
         self._climbs = [(t + step_us, c) for t, c in self._climbs]
@@ -521,8 +533,8 @@ class TelemetrySync:
                 continue
             pos, age = found
             north, east = float(pos[0]), float(pos[1])
-            rej = self._filters[source].last_rejection
-            if rej is not None and 0 <= t_us - rej[0] <= cfg.stale_position_us:
+            rej = self._filters[source].rejection_before(t_us, cfg.stale_position_us)
+            if rej is not None:
                 fallback_issue.append(f"GPS glitch rejected ({rej[1]:.0f} m jump, {source})")
             if age <= cfg.stale_position_us:
                 if source != order[0] and self._filters[order[0]].t_us:
