@@ -12,6 +12,7 @@ from __future__ import annotations
 import heapq
 import json
 import time
+from collections import deque
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
@@ -27,9 +28,9 @@ DEFAULT_LOOKAHEAD_US = SyncConfig().lookahead_us
 
 #: Post-flight, telemetry is fed this far past each frame before it is processed: the fixes of the
 #: next 2 s, nearly all an RTS estimate at 1-10 Hz fixes draws on (within 3 cm of the whole
-#: flight's smoother on 0.3 m noisy fixes, tests/test_sync.py).  Not the whole log first:
-#: a companion clock step moves the buffered samples onto the new time line while the frames
-#: before it keep the old one, so only the frames of the 2 s before a step are displaced.
+#: flight's smoother on 0.3 m noisy fixes, tests/test_sync.py).  Not the whole log first: every
+#: frame in between would be held in memory (0.75 GB for 2 min of 512² frames at 8 fps).  A
+#: companion clock step stops the lookahead (:func:`telemetry_ahead`).
 POST_FLIGHT_LOOKAHEAD_US = 2_000_000
 
 
@@ -62,11 +63,12 @@ def parse_roi(text: str) -> Box:
     return Box(x, y, w, h)
 
 
-def merged_events(telemetry: Iterable[object], frames: Iterable[object], *,
-                  lookahead_us: int) -> Iterator[object]:
+def merged_events(telemetry: Iterable[object], frames: Iterable[object], *, lookahead_us: int,
+                  clock_step_from: Callable[[object], int | None] | None = None) -> Iterator[object]:
     """Telemetry (sorted by recv_us) and frames (in capture order) in the order the engine sees them.
 
-    Ties go to telemetry, so a packet received exactly at the deadline is used.
+    Ties go to telemetry, so a packet received exactly at the deadline is used.  `clock_step_from`:
+    see :func:`telemetry_ahead`.
     """
 
     def keyed_telemetry():
@@ -75,10 +77,59 @@ def merged_events(telemetry: Iterable[object], frames: Iterable[object], *,
 
     def keyed_frames():
         for i, fr in enumerate(frames):
-            yield (fr.t_us + lookahead_us, 1, i, fr)
+            yield (fr.t_us, 1, i, fr)
 
-    for *_, ev in heapq.merge(keyed_telemetry(), keyed_frames()):
+    # in capture order first (a frame after the telemetry received up to its capture time), then
+    # held back by the lookahead
+    received = heapq.merge(keyed_telemetry(), keyed_frames())
+    for *_, ev in telemetry_ahead(received, lookahead_us,
+                                  telemetry_of=lambda entry: entry[3] if entry[1] == 0 else None,
+                                  capture_us_of=lambda entry: entry[3].t_us,
+                                  clock_step_from=clock_step_from):
         yield ev
+
+
+def telemetry_ahead(entries: Iterable[object], lookahead_us: int, *,
+                    telemetry_of: Callable[[object], object | None],
+                    capture_us_of: Callable[[object], int | None],
+                    clock_step_from: Callable[[object], int | None] | None = None) -> Iterator[object]:
+    """Inputs in the order they were received (telemetry, frames, commands), with each frame held
+    back until the telemetry received up to its capture time + `lookahead_us` has gone by; a
+    command keeps its place among the frames, telemetry its own order, and ties go to telemetry.
+
+    `telemetry_of(entry)` is the telemetry event in an entry (None for a frame or a command),
+    `capture_us_of(entry)` a frame's capture time (None for a command).
+
+    `clock_step_from` (``TelemetrySync.clock_step_from`` of the engine being fed): post-flight,
+    where frames are held for seconds, a companion clock step among the telemetry ahead moves the
+    buffered samples onto the new time line, and a frame captured before the step, stamped on the
+    old one, would be posed that far away (the frames of the 2 s before a step, at
+    ``POST_FLIGHT_LOOKAHEAD_US``).  So before the event that reveals a step, the frames received
+    after telemetry from before it (autopilot time) go first; those received after telemetry
+    from after it are on the new line and stay held.  The generator is lazy: the engine has been
+    fed everything before an event when `clock_step_from` is asked about it.
+    """
+    held: deque[tuple[int | None, object]] = deque()  # (autopilot time of the telemetry before it, entry)
+    boot_us: int | None = None
+    for entry in entries:
+        event = telemetry_of(entry)
+        if event is None:
+            held.append((boot_us, entry))
+            continue
+        if held and clock_step_from is not None:
+            step_boot_us = clock_step_from(event)
+            while held and step_boot_us is not None and (held[0][0] is None or held[0][0] < step_boot_us):
+                yield held.popleft()[1]
+        while held:
+            capture_us = capture_us_of(held[0][1])
+            if capture_us is not None and capture_us + lookahead_us >= event.recv_us:  # type: ignore[attr-defined]
+                break
+            yield held.popleft()[1]
+        if getattr(event, "boot_us", None) is not None:
+            boot_us = event.boot_us  # type: ignore[attr-defined]
+        yield entry
+    for _, entry in held:
+        yield entry
 
 
 def replay_recording(folder: Path, options: ReplayOptions, *,
@@ -112,8 +163,10 @@ def replay_recording(folder: Path, options: ReplayOptions, *,
 
         bar = tqdm(total=len(recording.frame_times_us), unit="frame", desc=folder.name)
     try:
+        sync_config = options.engine.sync
         events = merged_events(recording.telemetry.events, iter_frames(recording),
-                               lookahead_us=feed_lookahead_us(options.engine.sync))
+                               lookahead_us=feed_lookahead_us(sync_config),
+                               clock_step_from=engine.sync.clock_step_from if sync_config.smooth else None)
         for ev in events:
             if isinstance(ev, (Frame, CorruptFrame)):
                 if options.roi is not None and ev.index == options.roi_frame:

@@ -56,6 +56,25 @@ def test_clock_mapper_follows_a_companion_step_backwards():
     assert abs(m.to_companion(7_000_000) - (7_000_000 + 1_990_000_000)) < 1000
 
 
+def test_clock_mapper_says_which_pair_would_step_it_without_changing():
+    m = ClockMapper()
+    for b in range(0, 5_000_000, 10_000):
+        m.observe(b + 2_000_000_000 + 300, b)
+    assert m.step_from(5_000_000 + 2_000_000_000 + 900, 5_000_000) is None  # a late packet
+    assert m.step_from(500 + 2_000_000_000, 0) is None  # a reboot restarts, it does not step
+    assert m.step_from(5_000_000 + 1_990_000_000 + 300, 5_000_000) == 5_000_000  # back 10 s
+    assert m.companion_steps_us == 0 and m.resets == 0
+    for b in range(5_000_000, 6_000_000, 10_000):  # a forward step: seen when its bucket is whole
+        assert m.step_from(b + 2_003_000_000 + 300, b) is None
+        m.observe(b + 2_003_000_000 + 300, b)
+        # meanwhile the stepped pairs are mapped onto the time line before the step
+        assert m.to_companion(b) == b + 2_000_000_000 + 300
+    assert m.companion_steps_us == 0
+    assert m.step_from(6_000_000 + 2_003_000_000 + 300, 6_000_000) == 5_000_000
+    m.observe(6_000_000 + 2_003_000_000 + 300, 6_000_000)
+    assert m.companion_steps_us == 3_000_000
+
+
 def geodetic(north_m, east_m):
     lat, lon, _ = pymap3d.ned2geodetic(north_m, east_m, 0.0, LAT0, LON0, ALT0)
     return lat, lon
@@ -412,3 +431,63 @@ def test_smoothing_only_the_fixes_after_a_frame_gives_the_whole_smoother():
     worst = max(abs(n - whole.position_at(OFFSET_US + t)[0][0])
                 for (n, _), t in zip(tail, range(1_000_000, 40_000_000, 125_000)))
     assert worst < 0.05
+
+
+def _flight_with_clock_step(step_us, at_us=3_000_000, seconds=6.0):
+    """A 0.5 rad/s yaw and a 2 m/s northward run; the companion clock steps by `step_us` at
+    autopilot time `at_us`, moving receive and capture times alike.  Returns the inputs in the
+    order received, as ("t", event) and ("f", Frame) entries, and each frame's boot time."""
+    from onboard.core.types import Frame
+
+    def companion(b):
+        return OFFSET_US + b + (step_us if b >= at_us else 0)
+
+    timed = [(0, 0, ("t", HomeSample(companion(0), LAT0, LON0, ALT0)))]  # (boot, recv, entry)
+    for b in range(0, int(seconds * 1e6), 10_000):
+        recv = companion(b) + 2000
+        timed.append((b, recv, ("t", AttitudeSample(recv, b, 0.0, 0.0, 0.5 * b * 1e-6))))
+        if b % 100_000 == 0:
+            lat, lon = geodetic(2.0 * b * 1e-6, 0.0)
+            timed.append((b, recv, ("t", PositionSample(recv, b, lat, lon, ALT0 + 10.0, 10.0, "fused",
+                                                        vn_m_s=2.0, ve_m_s=0.0))))
+    boot_of = {}
+    for k, b in enumerate(range(62_500, int(seconds * 1e6), 125_000)):
+        boot_of[k] = b
+        timed.append((b, companion(b), ("f", Frame(k, companion(b), np.zeros((2, 2), np.uint8)))))
+    # received in time order on either side of the step, which comes where it happened
+    timed.sort(key=lambda x: (x[0] >= at_us, x[1]))
+    return [entry for *_, entry in timed], boot_of
+
+
+@pytest.mark.parametrize("step_us", [-2_000_000, 800_000])
+def test_post_flight_frames_on_either_side_of_a_clock_step_keep_their_time_line(step_us):
+    # Post-flight each frame waits for the telemetry of the next 2 s.  A companion clock step in
+    # that time moves the buffered telemetry onto the new time line, and the frames captured
+    # before it, stamped on the old one, were posed that far away without a word: 16 frames
+    # 1.0 rad off in yaw for a 2 s step back, 2 frames 0.4 rad off for 0.8 s forward.  They now
+    # go before the packet that reveals the step, and those after the step (a forward step is
+    # only seen a second later) stay held until it is.
+    from onboard.replay import POST_FLIGHT_LOOKAHEAD_US, telemetry_ahead
+
+    at_us = 3_000_000
+    for barrier in (False, True):
+        entries, boot_of = _flight_with_clock_step(step_us, at_us)
+        sync = TelemetrySync(SyncConfig(smooth=True))
+        errors = {}
+        for kind, x in telemetry_ahead(entries, POST_FLIGHT_LOOKAHEAD_US,
+                                       telemetry_of=lambda e: e[1] if e[0] == "t" else None,
+                                       capture_us_of=lambda e: e[1].t_us,
+                                       clock_step_from=sync.clock_step_from if barrier else None):
+            if kind == "t":
+                sync.add(x)
+                continue
+            est = sync.pose_at(x.t_us)
+            assert not est.issues
+            b = boot_of[x.index]
+            errors[b] = abs(math.remainder(est.pose.yaw_rad - 0.5 * b * 1e-6, 2 * math.pi))
+        assert sync.clock.companion_steps_us == step_us
+        assert len(errors) == len(boot_of)
+        if barrier:
+            assert max(errors.values()) < 0.005  # the 2 ms latency is 0.001 rad
+        else:  # what the barrier is for
+            assert max(e for b, e in errors.items() if b < at_us) > 0.3

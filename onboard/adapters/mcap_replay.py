@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import json
 import re
-from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
@@ -320,31 +319,27 @@ def engine_config_from_log(config: dict, override: Any = None) -> Any:
     return dataclasses.replace(base, **changed)
 
 
-def _telemetry_ahead(inputs: Iterator[tuple[Any, Any]], lookahead_us: int) -> Iterator[tuple[Any, Any]]:
-    """The logged inputs with each frame held back until the telemetry received up to its capture
-    time + `lookahead_us` has gone by (post-flight: the smoother needs the fixes after a frame).
-    Commands keep their place among the frames; telemetry keeps its own order."""
-    telemetry_types = tuple(TELEMETRY_TYPES.values())
-    held: deque[tuple[Any, Any]] = deque()
+def _telemetry_ahead(inputs: Iterator[tuple[Any, Any]], lookahead_us: int,
+                     clock_step_from: Callable[[Any], int | None] | None = None) -> Iterator[tuple[Any, Any]]:
+    """The logged inputs (item, notes) with each frame held back until the telemetry received up
+    to its capture time + `lookahead_us` has gone by (post-flight: the smoother needs the fixes
+    after a frame), by :func:`onboard.replay.telemetry_ahead`, the policy a recording's replay
+    follows too."""
+    from onboard.replay import telemetry_ahead
 
-    def deadline_us(item: Any) -> int | None:
+    telemetry_types = tuple(TELEMETRY_TYPES.values())
+
+    def capture_us(entry: tuple[Any, Any]) -> int | None:
+        item = entry[0]
         if isinstance(item, ReplayFrame):
-            return item.frame.t_us + lookahead_us
+            return item.frame.t_us
         if isinstance(item, CorruptFrame):
-            return item.t_us + lookahead_us
+            return item.t_us
         return None  # a command: due as soon as the frames before it are
 
-    for entry in inputs:
-        if isinstance(entry[0], telemetry_types):
-            while held:
-                due_us = deadline_us(held[0][0])
-                if due_us is not None and due_us >= entry[0].recv_us:
-                    break  # ties go to telemetry, as in replay.merged_events
-                yield held.popleft()
-            yield entry
-        else:
-            held.append(entry)
-    yield from held
+    return telemetry_ahead(inputs, lookahead_us,
+                           telemetry_of=lambda entry: entry[0] if isinstance(entry[0], telemetry_types) else None,
+                           capture_us_of=capture_us, clock_step_from=clock_step_from)
 
 
 def replay_mcap_file(
@@ -396,7 +391,7 @@ def replay_mcap_file(
 
     inputs = _inputs_with_notes(flight.files)
     if config.sync.smooth:
-        inputs = _telemetry_ahead(inputs, feed_lookahead_us(config.sync))
+        inputs = _telemetry_ahead(inputs, feed_lookahead_us(config.sync), engine.sync.clock_step_from)
     try:
         for item, notes in inputs:
             if not isinstance(item, (ReplayFrame, CorruptFrame)):

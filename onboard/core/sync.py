@@ -340,6 +340,12 @@ class TelemetrySync:
             series.t_us = [t + step_us for t in series.t_us]
         self._climbs = [(t + step_us, c) for t, c in self._climbs]
 
+    def clock_step_from(self, event: TelemetryEvent) -> int | None:
+        """If adding `event` would detect a companion-clock step, the autopilot time from which
+        the telemetry is on the stepped clock (``ClockMapper.step_from``); else None."""
+        boot_us = getattr(event, "boot_us", None)
+        return None if boot_us is None else self.clock.step_from(event.recv_us, boot_us)
+
     @property
     def origin(self) -> tuple[float, float, float] | None:
         """(lat_deg, lon_deg, alt_m) of the local NED origin once known."""

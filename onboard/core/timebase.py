@@ -53,10 +53,10 @@ class ClockMapper:
 
     def observe(self, recv_us: int, boot_us: int) -> None:
         cfg = self._config
-        if self._last_boot_us is not None and boot_us < self._last_boot_us - cfg.reboot_jump_us:
+        if self._reboots(boot_us):
             self._restart()  # autopilot rebooted
         diff = recv_us - boot_us
-        if self._bucket_diff and diff < self._predict_diff(boot_us) - cfg.step_us:
+        if self._steps_back(diff, boot_us):
             # the companion clock stepped backwards: no latency is negative
             self.companion_steps_us += int(round(diff - self._predict_diff(boot_us)))
             self._restart()
@@ -69,7 +69,7 @@ class ClockMapper:
                 self._bucket_boot[-1] = boot_us
                 self._fit = None
             return
-        if len(self._bucket_diff) >= 2 and self._bucket_diff[-1] - self._bucket_diff[-2] > cfg.step_us:
+        if self._stepped_forward():
             # A forward step of the companion clock: a whole bucket whose *minimum* rose by more
             # than any plausible latency (one late packet cannot raise a minimum).  Keep only it.
             self.companion_steps_us += self._bucket_diff[-1] - self._bucket_diff[-2]
@@ -83,6 +83,31 @@ class ClockMapper:
             del self._bucket_ids[0], self._bucket_boot[0], self._bucket_diff[0]
         self._fit = None
 
+    def step_from(self, recv_us: int, boot_us: int) -> int | None:
+        """If observing this pair would detect a companion-clock step (and so move every time
+        already mapped), the autopilot time from which the pairs came on the stepped clock: this
+        pair's for a step back, the start of the bucket whose minimum rose for a step forward.
+        None otherwise; the mapper is not changed.  Post-flight, the frames captured before it
+        are processed before this pair, on the time line they were stamped on."""
+        if self._reboots(boot_us):
+            return None
+        if self._steps_back(recv_us - boot_us, boot_us):
+            return boot_us
+        bucket_us = self._config.bucket_us
+        if self._bucket_ids and self._bucket_ids[-1] != boot_us // bucket_us and self._stepped_forward():
+            return self._bucket_ids[-1] * bucket_us
+        return None
+
+    def _reboots(self, boot_us: int) -> bool:
+        return self._last_boot_us is not None and boot_us < self._last_boot_us - self._config.reboot_jump_us
+
+    def _steps_back(self, diff_us: int, boot_us: int) -> bool:
+        return bool(self._bucket_diff) and diff_us < self._predict_diff(boot_us) - self._config.step_us
+
+    def _stepped_forward(self) -> bool:
+        return (len(self._bucket_diff) >= 2
+                and self._bucket_diff[-1] - self._bucket_diff[-2] > self._config.step_us)
+
     def _restart(self) -> None:
         self._bucket_ids.clear()
         self._bucket_boot.clear()
@@ -92,8 +117,16 @@ class ClockMapper:
 
     def _ensure_fit(self) -> tuple[float, float, float]:
         if self._fit is None:
-            boots = np.asarray(self._bucket_boot, dtype=float)
-            diffs = np.asarray(self._bucket_diff, dtype=float)
+            n = len(self._bucket_diff)
+            if self._stepped_forward():
+                # The bucket being filled has its minimum that far above the last: a forward step
+                # (confirmed when the bucket is whole) or a late first packet.  Either way it stays
+                # out of the line until then, so what arrives meanwhile is stamped on the time line
+                # the buffers hold, and moved with them if the step is confirmed (with it in, the
+                # line bent between the two, and that second's samples were 0.1-0.2 s off).
+                n -= 1
+            boots = np.asarray(self._bucket_boot[:n], dtype=float)
+            diffs = np.asarray(self._bucket_diff[:n], dtype=float)
             ref = boots[-1]
             if len(boots) >= 3 and boots[-1] - boots[0] > 0:
                 # The envelope minima are near-exact; a least-squares line over them gives the drift.
