@@ -69,32 +69,10 @@ def ensure_flight(recording: Path, config) -> bool:
     return True
 
 
-def relabel(results: list[dict], gt) -> tuple[list[dict], object]:
-    """Results renumbered 0..n-1 in processing order and a ground truth to match: live frame j is
-    generated frame k_j; its true ego-motion is composed over the frames dropped before it
-    (prev_from_cur maps current to previous, so H(k_{j-1} <- k_j) = H_{k_{j-1}+1} ... H_{k_j})."""
-    from .evaluate import GroundTruth
-
-    order = [int(r["frame"]) for r in results]
-    boxes = {j: gt.boxes[k] for j, k in enumerate(order) if k in gt.boxes}
-    ego = {}
-    for j in range(1, len(order)):
-        h = np.eye(3)
-        ok = True
-        for m in range(order[j - 1] + 1, order[j] + 1):
-            if m not in gt.ego:
-                ok = False
-                break
-            h = h @ gt.ego[m]
-        if ok:
-            ego[j] = h
-    return [dict(r, frame=j) for j, r in enumerate(results)], GroundTruth(boxes, ego, len(order))
-
-
 def figures(recording: Path, results: list[dict], baseline: list[dict] | None = None) -> dict:
     """onboard.evaluate's figures for results keyed by generated frame index."""
     from .adapters.recording import load_camera_toml
-    from .evaluate import ego_errors_px, load_ground_truth, tracker_figures, window_figures
+    from .evaluate import ego_errors_px, load_ground_truth, relabel, tracker_figures, window_figures
 
     gt = load_ground_truth(recording)
     camera = load_camera_toml(recording / "camera.toml")

@@ -80,6 +80,28 @@ def _box(v) -> Box | None:
     return None if v is None else Box(*map(float, v))
 
 
+def relabel(results: list[dict], gt: GroundTruth) -> tuple[list[dict], GroundTruth]:
+    """Results renumbered 0..n-1 in processing order and a ground truth to match: processed frame
+    j is recorded frame k_j; its true ego-motion is composed over the frames dropped before it
+    (prev_from_cur maps current to previous, so H(k_{j-1} <- k_j) = H_{k_{j-1}+1} ... H_{k_j}).
+    A replay processes every frame, and this changes nothing; a live run's results (a frame
+    dropped late, a camera stall) span the frames they skipped."""
+    order = [int(r["frame"]) for r in results]
+    boxes = {j: gt.boxes[k] for j, k in enumerate(order) if k in gt.boxes}
+    ego = {}
+    for j in range(1, len(order)):
+        h = np.eye(3)
+        ok = True
+        for m in range(order[j - 1] + 1, order[j] + 1):
+            if m not in gt.ego:
+                ok = False
+                break
+            h = h @ gt.ego[m]
+        if ok:
+            ego[j] = h
+    return [dict(r, frame=j) for j, r in enumerate(results)], GroundTruth(boxes, ego, len(order))
+
+
 def ego_errors_px(results: list[dict], gt: GroundTruth, camera: CameraModel) -> list[float]:
     xs = np.linspace(0, camera.width_px - 1, 9)
     ys = np.linspace(0, camera.height_px - 1, 7)
@@ -163,7 +185,8 @@ def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = N
     gt = load_ground_truth(recording)
     camera = load_camera_toml(recording / "camera.toml")
     results = read_results(results_path)
-    errs = ego_errors_px(results, gt, camera)
+    processed, processed_gt = relabel(results, gt)  # a live run's results skip its dropped frames
+    errs = ego_errors_px(processed, processed_gt, camera)
     degraded = sum(1 for r in results if r.get("status") != "ok")
     report = {
         "recording": str(recording),
@@ -174,8 +197,8 @@ def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = N
             "median": float(np.median(errs)) if errs else None,
             "p95": float(np.percentile(errs, 95)) if errs else None,
         },
-        "window": window_figures(results, gt, camera),
-        "tracker": tracker_figures(results, gt),
+        "window": window_figures(processed, processed_gt, camera),
+        "tracker": tracker_figures(processed, processed_gt),
     }
     if masks_dir is not None:
         from .segmentation_eval import segmentation_figures
@@ -191,7 +214,7 @@ def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = N
 
         report["registration_mssim"] = registration_figures(recording, results_path)
     if baseline_path is not None:
-        base = tracker_figures(read_results(baseline_path), gt)
+        base = tracker_figures(*relabel(read_results(baseline_path), gt))
         report["baseline_tracker"] = base
         p, b = report["tracker"]["pascal"], base["pascal"]
         report["delta"] = None if p is None or not b else p / b

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 
 from onboard.core.types import Box
-from onboard.demo import config_hash, relabel
-from onboard.evaluate import GroundTruth
+from onboard.demo import config_hash
+from onboard.evaluate import GroundTruth, relabel
 from onboard.sim import SimConfig
 
 

@@ -254,3 +254,34 @@ def test_attitude_fit_beats_slerp_beats_latest_sample(hover_yaw, tmp_path):
         run(hover_yaw, tmp_path / f"{mode}.jsonl", segment=False, sync=SyncConfig(attitude=mode))
         median[mode] = evaluate(hover_yaw, tmp_path / f"{mode}.jsonl")["ego_px"]["median"]
     assert median["fit"] < median["slerp"] < median["latest"], median
+
+
+def test_eval_scores_a_run_that_dropped_frames_over_the_frames_it_skipped(hover_yaw, tmp_path):
+    # A live run drops a frame now and then (late, a camera stall): its next result's
+    # prev_from_cur goes back to the last frame it processed.  Scored against gt/ego of one
+    # frame, those frames came out tens of pixels off; `onboard eval` composes the truth over
+    # the skipped frames, as the demo does.
+    from onboard.adapters.recording import iter_frames, load_recording
+    from onboard.core.engine import Engine
+    from onboard.evaluate import ego_errors_px, load_ground_truth
+    from onboard.replay import merged_events, read_results
+
+    rec = load_recording(hover_yaw)
+    reports = {}
+    for name, keep in (("all", lambda k: True), ("dropped", lambda k: k % 5 != 3)):
+        engine = Engine(rec.camera, EngineConfig(segment=False))  # telemetry-only ego-motion
+        kept = (f for f in iter_frames(rec) if keep(f.index))
+        results = [r for ev in merged_events(rec.telemetry.events, kept,
+                                             lookahead_us=EngineConfig().sync.lookahead_us)
+                   for r in engine.feed(ev)]
+        write_results(tmp_path / f"{name}.jsonl", results)
+        reports[name] = evaluate(hover_yaw, tmp_path / f"{name}.jsonl")
+        assert reports[name]["ego_px"]["frames"] == len(results) - 1
+    assert reports["dropped"]["frames"] < 0.85 * reports["all"]["frames"]
+    # over two frames the telemetry's error is about what it is over one (2-3 px here)
+    assert reports["dropped"]["ego_px"]["median"] < 1.3 * reports["all"]["ego_px"]["median"]
+    assert reports["dropped"]["ego_px"]["p95"] < 1.5 * reports["all"]["ego_px"]["p95"]
+    # the one-frame truth, as eval had it: the frames after a drop are far off
+    one_frame = ego_errors_px(read_results(tmp_path / "dropped.jsonl"), load_ground_truth(hover_yaw),
+                              rec.camera)
+    assert max(one_frame) > 5 * reports["dropped"]["ego_px"]["p95"]

@@ -263,3 +263,16 @@ def test_eval_runs_the_classical_workflow_beside_the_masks(tmp_path):
     assert classical["f1_ratio"] == pytest.approx(seg["f1"] / classical["f1"]), classical
     assert classical["ms_median"] > 0.0 and classical["engine_ms_median"] > 0.0, classical
     assert "classical" not in evaluate(rec, results, masks_dir=masks, classical=False)
+
+
+def test_results_transforms_after_a_dropped_frame_are_not_scored_as_one_frame_pairs(tmp_path):
+    from onboard.segmentation_eval import _results_egos
+
+    h = [1.0, 0, 2.0, 0, 1.0, 0, 0, 0, 1.0]
+    rows = [{"frame": 0, "prev_from_cur": None}, {"frame": 1, "prev_from_cur": h},
+            {"frame": 3, "prev_from_cur": h}, {"frame": 4, "prev_from_cur": h}]
+    path = tmp_path / "r.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    egos = _results_egos(path)
+    assert egos[0] is None and egos[3] is None  # frame 3's transform goes back to frame 1
+    assert egos[1][0, 2] == 2.0 and egos[4][0, 2] == 2.0
