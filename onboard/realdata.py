@@ -415,6 +415,7 @@ def streamed_height_figures(events: Sequence[TelemetryEvent], *, fps: float = 8.
         out[f"ratio_rms_{mode}"] = float(np.sqrt(np.nanmean(err**2)))
         if mode == "kalman":
             out["climb_rejected"] = sync.counts["climb_rejected"]
+            out["velocity_rejected"] = sync.counts["velocity_rejected"]
     return out
 
 
@@ -426,7 +427,8 @@ def format_streamed_height(h: dict | None) -> str:
             f"as received on the "
             f"autopilot's serial port): frame-to-frame ratio error {100 * h['ratio_rms_kalman']:.2f} % "
             f"RMS through the filter, {100 * h['ratio_rms_latest']:.2f} % with the latest sample held "
-            f"(climb rate set aside on {h['climb_rejected']} of {h['relative_fixes']} fixes)")
+            f"(climb rate set aside on {h['climb_rejected']} of {h['relative_fixes']} fixes, "
+            f"horizontal velocity on {h['velocity_rejected']})")
 
 
 # -------------------------------------------------------------------------------------- scores

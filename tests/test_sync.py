@@ -287,6 +287,32 @@ def test_a_climb_rate_the_heights_contradict_is_not_used(vd_m_s):
     assert sync.counts["climb_rejected"] == 100
 
 
+@pytest.mark.parametrize("reported", ["zero", "reversed", "true"])
+def test_a_horizontal_velocity_the_fixes_contradict_is_set_aside(reported):
+    # A 5 m/s transit whose GLOBAL_POSITION_INT carries zeros (or the opposite sign) in vx/vy:
+    # trusted to 0.3 m/s, such a velocity put the filtered position 2 m (median) and up to
+    # 4.2 m behind its own exact fixes.  Checked over the last 2 s against what the fixes did,
+    # it is set aside and the fixes go alone.
+    sync = TelemetrySync()
+    sync.add(HomeSample(OFFSET_US, LAT0, LON0, ALT0))
+    v = 5.0
+    for k in range(600):
+        t = k * 10_000
+        sync.add(AttitudeSample(OFFSET_US + t, t, 0.0, 0.0, 0.0))
+        if k % 20 == 0:
+            lat, lon = geodetic(v * t * 1e-6, 0.0)
+            vn = {"zero": 0.0, "reversed": -v, "true": v}[reported]
+            sync.add(PositionSample(OFFSET_US + t, t, lat, lon, ALT0 + 10, 10.0, "fused",
+                                    vn_m_s=vn, ve_m_s=0.0))
+    errors = [abs(sync.pose_at(OFFSET_US + t).pose.north_m - v * t * 1e-6)
+              for t in range(3_000_000, 5_900_000, 70_000)]
+    assert max(errors) < 0.02
+    if reported == "true":  # the first fix's, with nothing to check it against
+        assert sync.counts["velocity_rejected"] == 1
+    else:
+        assert sync.counts["velocity_rejected"] == 30
+
+
 def test_bad_samples_are_rejected_not_used():
     sync = TelemetrySync()
     sync.add(AttitudeSample(0, None, float("nan"), 0, 0))
@@ -381,7 +407,9 @@ def test_smoother_carries_each_interval_by_its_own_length():
         sync.add(ev)
     for t_us in range(150_000, 2_500_000, 70_000):
         north, _ = sync.position_at(OFFSET_US + t_us)[0]
-        assert north == pytest.approx(2.0 * t_us * 1e-6, abs=1e-3)
+        # 4 mm at the start: the first fix's velocity, with nothing to check it against, is
+        # not used (TelemetrySync._velocity_agrees)
+        assert north == pytest.approx(2.0 * t_us * 1e-6, abs=4e-3 if t_us < 200_000 else 2e-3)
 
 
 def test_live_look_up_uses_the_fix_after_t_once_it_has_arrived():
@@ -389,12 +417,12 @@ def test_live_look_up_uses_the_fix_after_t_once_it_has_arrived():
     # fix arrives t is predicted from the earlier state, a constant velocity that falls behind
     # (a·dt²/2 = 6 cm); once it is in, the two states around t pin it.
     events, truth = _accelerating_fixes([500_000] * 8)
-    t_us = 2_250_000
+    t_us = 3_250_000  # the first fix's velocity is not used: 2.4 cm off still at 2.25 s
     sync = TelemetrySync()
     errors = []
     for ev in events:
         sync.add(ev)
-        if ev.recv_us - OFFSET_US in (2_000_000, 2_500_000):
+        if ev.recv_us - OFFSET_US in (3_000_000, 3_500_000):
             (north, _), issues = sync.position_at(OFFSET_US + t_us)
             assert issues == []
             errors.append(abs(north - truth(t_us)))

@@ -40,6 +40,7 @@ class SyncConfig:
     vertical_velocity_sigma_m_s: float = 0.1
     height_gate_sigma: float = 5.0
     climb_check_us: int = 2_000_000  # a reported climb rate is used once it matches the heights over ≥ half this
+    velocity_check_us: int = 2_000_000  # the same for vn/ve against the fused positions
     position_source: Literal["auto", "fused", "gps"] = "auto"
     smooth: bool = False
     stale_attitude_us: int = 100_000

@@ -310,8 +310,11 @@ class TelemetrySync:
         self._takeoff_alt_m: float | None = None
         self._takeoff_gps_alt_m: float | None = None
         self._climbs: list[tuple[int, float]] = []  # (t_us, climb m/s) of the last ~2 s, checked
+        # (t_us, north_m, east_m, reported (vn, ve) or None) of the fused fixes the filter took, last ~2 s
+        self._fused_track: list[tuple[int, float, float, tuple[float, float] | None]] = []
         self.counts = {"attitude": 0, "fused": 0, "gps": 0, "range": 0, "altitude": 0,
-                       "home": 0, "clock": 0, "rejected": 0, "climb_rejected": 0}
+                       "home": 0, "clock": 0, "rejected": 0, "climb_rejected": 0,
+                       "velocity_rejected": 0}
         self._latest_t_us = 0
 
     # -------------------------------------------------------------------------------- input
@@ -339,6 +342,7 @@ class TelemetrySync:
         for series in (*self._heights.values(), *self._height_filters.values()):
             series.t_us = [t + step_us for t in series.t_us]
         self._climbs = [(t + step_us, c) for t, c in self._climbs]
+        self._fused_track = [(t + step_us, n, e, v) for t, n, e, v in self._fused_track]
 
     def clock_step_from(self, event: TelemetryEvent) -> int | None:
         """If adding `event` would detect a companion-clock step, the autopilot time from which
@@ -410,7 +414,17 @@ class TelemetrySync:
             s.ve_m_s
         ):
             vel = (s.vn_m_s, s.ve_m_s)
-        self._filters[s.source].add(t, (float(north_m), float(east_m)), vel, s.h_acc_m)
+        north_m, east_m = float(north_m), float(east_m)
+        reported = vel
+        if s.source == "fused" and vel is not None and not self._velocity_agrees(t, north_m, east_m, vel):
+            self.counts["velocity_rejected"] += 1
+            vel = None
+        position_filter = self._filters[s.source]
+        position_filter.add(t, (north_m, east_m), vel, s.h_acc_m)
+        if s.source == "fused" and position_filter.t_us and position_filter.t_us[-1] == t:
+            if position_filter.restarts[-1]:
+                self._fused_track.clear()  # a real jump: what came before no longer compares
+            self._fused_track.append((t, north_m, east_m, reported))
         self.counts[s.source] += 1
         if s.source == "fused" and s.relative_alt_m is not None and math.isfinite(s.relative_alt_m):
             climb = None if s.vd_m_s is None or not math.isfinite(s.vd_m_s) else -s.vd_m_s
@@ -422,6 +436,52 @@ class TelemetrySync:
             if self._takeoff_gps_alt_m is None:
                 self._takeoff_gps_alt_m = s.alt_m
             self._add_height("gps_altitude", t, s.alt_m)
+
+    def _velocity_agrees(self, t_us: int, north_m: float, east_m: float,
+                         vel: tuple[float, float]) -> bool:
+        """Whether the horizontal velocities reported over the last 1-2 s (``velocity_check_us``)
+        match what the fused positions did over the same time, as `_climb_agrees` checks vz.
+
+        Why: the filter trusts a velocity to 0.3 m/s, so a wrong one drags the positions after
+        it: an autopilot or a bridge that sends zeros in GLOBAL_POSITION_INT's vx/vy put a 5 m/s
+        transit 2 m (median) and up to 4.2 m behind its own fixes, where the fixes alone are
+        exact.  Over the window the velocities' time average (trapezoids) and the positions'
+        difference quotient agree whatever the acceleration.  Over less than half the window
+        (the first second, or after a restart) the fixes' own noise is allowed for on top (√2·σ
+        over the span: a velocity set aside costs little), and the first fix's velocity, with
+        nothing to check it against, is set aside: a reversed one believed there pulled the
+        filter so far that the gate then refused every fix for 2 s (12 m off).  Only fixes the
+        filter took count (a glitch it rejected, or a restart's jump, would make the positions
+        disagree).
+        """
+        window = self.config.velocity_check_us
+        track = self._fused_track
+        while track and track[0][0] < t_us - window:
+            track.pop(0)
+        if not track:
+            # nothing to compare with: the filter starts from the fix alone (a wrong velocity
+            # believed here sets the state's at once, and the gate then refuses the fixes after)
+            return False
+        if t_us == track[0][0]:
+            return True
+        t0, n0, e0, _ = track[0]
+        span_s = (t_us - t0) * 1e-6
+        implied = ((north_m - n0) / span_s, (east_m - e0) / span_s)
+        points = [(t, v) for t, _, _, v in track] + [(t_us, vel)]
+        if all(v is not None for _, v in points):
+            mean = [0.0, 0.0]
+            for (ta, va), (tb, vb) in zip(points, points[1:]):
+                w = (tb - ta) * 1e-6 / span_s / 2
+                mean[0] += w * (va[0] + vb[0])
+                mean[1] += w * (va[1] + vb[1])
+        else:  # some fixes came without one: the plain mean of those that have it
+            given = [v for _, v in points[1:] if v is not None]
+            mean = [sum(v[0] for v in given) / len(given), sum(v[1] for v in given) / len(given)]
+        off = math.hypot(mean[0] - implied[0], mean[1] - implied[1])
+        allowed = 0.5 + 0.2 * math.hypot(*implied)
+        if t_us - t0 < window // 2:
+            allowed += math.sqrt(2.0) * self.config.fused_sigma_m / span_s
+        return off <= allowed
 
     def _climb_agrees(self, t_us: int, height_m: float, climb_m_s: float) -> bool:
         """Whether the climb rates reported over the last 1-2 s (``climb_check_us``) match what
