@@ -56,6 +56,20 @@ def test_clock_mapper_follows_a_companion_step_backwards():
     assert abs(m.to_companion(7_000_000) - (7_000_000 + 1_990_000_000)) < 1000
 
 
+def test_clock_mapper_does_not_read_a_growing_latency_as_clock_drift():
+    # A link whose backlog builds up (a saturated serial port, a radio buffering): the latency
+    # grows from 2 ms to 0.4 s over 20 s, 20 000 ppm.  Unbounded, the line through the bucket
+    # minima took that for the clocks drifting apart and stamped the samples as late as they
+    # arrived (0.35 s at the end); two clocks drift by tens of ppm.
+    m = ClockMapper()
+    offset = 3_000_000_000
+    for b in range(0, 40_000_000, 20_000):
+        latency = 2_000 + min(max(b - 10_000_000, 0), 20_000_000) // 50
+        m.observe(b + offset + latency, b)
+    for b in (20_000_000, 35_000_000):
+        assert abs(m.to_companion(b) - (b + offset)) < 35_000  # ±1000 ppm over the 30 s window
+
+
 def test_clock_mapper_says_which_pair_would_step_it_without_changing():
     m = ClockMapper()
     for b in range(0, 5_000_000, 10_000):

@@ -29,6 +29,10 @@ class TimebaseConfig:
     max_buckets: int = 30
     reboot_jump_us: int = 1_000_000
     step_us: int = 500_000
+    # Two crystals drift apart by tens of ppm and NTP slews a clock by at most 500 ppm; a steeper
+    # line through the minima is the link's latency changing (a backlog building up), which the
+    # unbounded fit stamped into every sample (112 ms late after a 20 s ramp to 0.4 s).
+    max_drift_ppm: float = 1000.0
 
 
 class ClockMapper:
@@ -132,6 +136,8 @@ class ClockMapper:
                 # The envelope minima are near-exact; a least-squares line over them gives the drift.
                 x = boots - ref
                 drift, offset = np.polyfit(x, diffs, 1)
+                limit = self._config.max_drift_ppm * 1e-6
+                drift = min(max(drift, -limit), limit)
                 # keep the line under every minimum (an envelope, not an average)
                 offset += float(np.min(diffs - (offset + drift * x)))
             else:
