@@ -72,25 +72,12 @@ def ensure_flight(recording: Path, config) -> bool:
 def figures(recording: Path, results: list[dict], baseline: list[dict] | None = None) -> dict:
     """onboard.evaluate's figures for results keyed by generated frame index."""
     from .adapters.recording import load_camera_toml
-    from .evaluate import ego_errors_px, load_ground_truth, relabel, tracker_figures, window_figures
+    from .evaluate import add_baseline_tracker, load_ground_truth, results_figures
 
     gt = load_ground_truth(recording)
-    camera = load_camera_toml(recording / "camera.toml")
-    live, live_gt = relabel(results, gt)
-    errs = ego_errors_px(live, live_gt, camera)
-    report = {
-        "frames": len(results),
-        "degraded_frames": sum(1 for r in results if r.get("status") != "ok"),
-        "ego_px": {"frames": len(errs), "median": float(np.median(errs)) if errs else None,
-                   "p95": float(np.percentile(errs, 95)) if errs else None},
-        "window": window_figures(live, live_gt, camera),
-        "tracker": tracker_figures(live, live_gt),
-    }
+    report = results_figures(results, gt, load_camera_toml(recording / "camera.toml"))
     if baseline is not None:
-        base, base_gt = relabel(baseline, gt)
-        report["baseline_tracker"] = tracker_figures(base, base_gt)
-        p, b = report["tracker"]["pascal"], report["baseline_tracker"]["pascal"]
-        report["delta"] = None if p is None or not b else p / b
+        add_baseline_tracker(report, baseline, gt)
     return report
 
 

@@ -185,21 +185,7 @@ def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = N
     gt = load_ground_truth(recording)
     camera = load_camera_toml(recording / "camera.toml")
     results = read_results(results_path)
-    processed, processed_gt = relabel(results, gt)  # a live run's results skip its dropped frames
-    errs = ego_errors_px(processed, processed_gt, camera)
-    degraded = sum(1 for r in results if r.get("status") != "ok")
-    report = {
-        "recording": str(recording),
-        "frames": len(results),
-        "degraded_frames": degraded,
-        "ego_px": {
-            "frames": len(errs),
-            "median": float(np.median(errs)) if errs else None,
-            "p95": float(np.percentile(errs, 95)) if errs else None,
-        },
-        "window": window_figures(processed, processed_gt, camera),
-        "tracker": tracker_figures(processed, processed_gt),
-    }
+    report = {"recording": str(recording), **results_figures(results, gt, camera)}
     if masks_dir is not None:
         from .segmentation_eval import segmentation_figures
 
@@ -214,11 +200,35 @@ def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = N
 
         report["registration_mssim"] = registration_figures(recording, results_path)
     if baseline_path is not None:
-        base = tracker_figures(*relabel(read_results(baseline_path), gt))
-        report["baseline_tracker"] = base
-        p, b = report["tracker"]["pascal"], base["pascal"]
-        report["delta"] = None if p is None or not b else p / b
+        add_baseline_tracker(report, read_results(baseline_path), gt)
     return report
+
+
+def results_figures(results: list[dict], gt: GroundTruth, camera: CameraModel) -> dict:
+    """Frames, degraded frames, ego-motion error, Table 4.1's window and the tracker's figures of
+    `results` against `gt`, over the frames the run processed (:func:`relabel`: a live run's
+    results skip its dropped frames); `onboard eval` and the demo report these."""
+    processed, processed_gt = relabel(results, gt)
+    errs = ego_errors_px(processed, processed_gt, camera)
+    return {
+        "frames": len(results),
+        "degraded_frames": sum(1 for r in results if r.get("status") != "ok"),
+        "ego_px": {
+            "frames": len(errs),
+            "median": float(np.median(errs)) if errs else None,
+            "p95": float(np.percentile(errs, 95)) if errs else None,
+        },
+        "window": window_figures(processed, processed_gt, camera),
+        "tracker": tracker_figures(processed, processed_gt),
+    }
+
+
+def add_baseline_tracker(report: dict, baseline: list[dict], gt: GroundTruth) -> None:
+    """The baseline run's tracker figures into `report`, and PASCAL's ratio of ours to it."""
+    base = tracker_figures(*relabel(baseline, gt))
+    report["baseline_tracker"] = base
+    p, b = report["tracker"]["pascal"], base["pascal"]
+    report["delta"] = None if p is None or not b else p / b
 
 
 def _classical_beside(recording: Path, results: list[dict], ours: dict) -> dict:

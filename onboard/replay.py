@@ -116,9 +116,9 @@ def telemetry_ahead(entries: Iterable[object], lookahead_us: int, *,
         if event is None:
             held.append((boot_us, entry))
             continue
-        if held and clock_step_from is not None:
-            step_boot_us = clock_step_from(event)
-            while held and step_boot_us is not None and (held[0][0] is None or held[0][0] < step_boot_us):
+        step_boot_us = clock_step_from(event) if held and clock_step_from is not None else None
+        if step_boot_us is not None:
+            while held and (held[0][0] is None or held[0][0] < step_boot_us):
                 yield held.popleft()[1]
         while held:
             capture_us = capture_us_of(held[0][1])

@@ -177,8 +177,7 @@ def _results_egos(results_path: Path) -> dict[int, np.ndarray | None]:
     for row in read_results(Path(results_path)):
         k, h = int(row["frame"]), row.get("prev_from_cur")
         # after a frame the run dropped, its transform goes back over two frames, not to k - 1
-        spans_one = previous is not None and previous == k - 1
-        out[k] = None if h is None or not spans_one else np.array(h, float).reshape(3, 3)
+        out[k] = None if h is None or previous != k - 1 else np.array(h, float).reshape(3, 3)
         previous = k
     return out
 
