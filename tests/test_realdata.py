@@ -113,7 +113,7 @@ def test_2016_climb_out_attitude_ego_beats_identity():
     pairs = usable_pairs(ds)
     assert pairs == [2, 3, 4]  # frames 0 and 1 are 2.44 s apart: no overlap at climb-out speed
     params, _ = fit_ego_params(ds, poses, height_source="relative")
-    # The fit searches ±1.5 s.  It lands at -0.40 s (cuav-2018-08-05: -0.34 s); at +0.02 s before
+    # The fit searches ±1.5 s.  It lands at -0.40 s (cuav-2018-08-05: -0.32 s); at +0.02 s before
     # the smoother's transitions were shifted (2026-12-23), which this set's 3 pairs cannot decide.
     assert abs(params.offset_s) <= 0.5 and min(params.mount_yaw_deg, 360 - params.mount_yaw_deg) <= 10
     scores = [score_pair(ds, poses, k, params) for k in pairs]
