@@ -35,7 +35,8 @@ def _replay_parser(subparsers) -> None:
                    help="position source (auto: fused estimate, raw GPS as fallback)")
     p.add_argument("--smooth", action="store_true",
                    help="post-flight: feed the telemetry of the 2 s after each frame before it, "
-                        "RTS-smooth position and height, fit the attitude across the frame time")
+                        "RTS-smooth position and height, fit the attitude across the frame time; "
+                        "a recording's autopilot clock is mapped with the whole log")
     seg = p.add_mutually_exclusive_group()
     seg.add_argument("--segment", dest="segment", action="store_true", default=True,
                      help="run the background model (default)")

@@ -49,7 +49,7 @@ import numpy as np
 from onboard.adapters.tlog import read_tlog
 from onboard.core.geometry import prev_from_cur
 from onboard.core.similarity import registration_mssim
-from onboard.core.sync import SyncConfig, TelemetrySync
+from onboard.core.sync import SyncConfig, TelemetrySync, post_flight_clock
 from onboard.core.types import (
     AltitudeSample,
     CameraModel,
@@ -340,7 +340,9 @@ class PoseSource:
 
     def _sync(self, source: HeightSource) -> TelemetrySync:
         if source not in self._syncs:
-            sync = TelemetrySync(self._config)
+            # the whole log's clock mapping, fitted on every pair it has (post_flight_clock)
+            clock = post_flight_clock(self._events, self._config) if self._config.smooth else None
+            sync = TelemetrySync(self._config, clock=clock)
             for e in _events_for(self._events, source):
                 sync.add(e)
             self._syncs[source] = sync

@@ -4,7 +4,9 @@ The recording's telemetry and frames are merged on the companion clock exactly a
 sees them: a frame captured at ``t_us`` is processed once every telemetry packet received up to
 ``t_us + SyncConfig.lookahead_us`` has been fed (the live service waits the same lookahead before
 it processes a frame, so attitude can be interpolated rather than extrapolated).  Post-flight
-(``SyncConfig.smooth``, ``onboard replay --smooth``) the telemetry of the next 2 s is fed first.
+(``SyncConfig.smooth``, ``onboard replay --smooth``) the telemetry of the next 2 s is fed first,
+and a recording's samples are stamped with the whole log's clock mapping
+(``sync.post_flight_clock``).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from typing import Callable, Iterable, Iterator
 import cv2
 
 from .core.engine import Engine, EngineConfig, validate_roi
-from .core.sync import SyncConfig
+from .core.sync import SyncConfig, post_flight_clock
 from .core.types import Box, Frame, FrameResult, SelectTarget
 from .errors import UserError
 
@@ -155,7 +157,11 @@ def replay_recording(folder: Path, options: ReplayOptions, *,
     from .service import single_thread_compute
 
     single_thread_compute()
-    engine = Engine(camera, options.engine)
+    # Post-flight the clock mapping has the whole log (a ground station's tlog may lag the
+    # autopilot by a backlog that drains, which the online estimate cannot tell from clock steps)
+    clock = (post_flight_clock(recording.telemetry.events, options.engine.sync)
+             if options.engine.sync.smooth else None)
+    engine = Engine(camera, options.engine, clock=clock)
     results: list[FrameResult] = []
     bar = None
     if progress:

@@ -71,6 +71,40 @@ def test_post_flight_smoothing_lowers_the_telemetry_only_ego_error(hover_yaw, tm
     assert errs[True]["p95"] < 0.5 * errs[False]["p95"]
 
 
+def test_post_flight_replay_of_a_tlog_that_lagged_by_a_backlog(hover_yaw, tmp_path):
+    """A ground station's tlog whose first 1.5 s of telemetry arrived in one burst (the radio
+    link came up late), first in, first out.  The online clock mapping stamps those samples up
+    to 1.5 s late until the backlog drains, and a replay posed the frames of those seconds by
+    them: p95 28.9 px, one frame without a position.  Post-flight the whole log's mapping
+    (`sync.post_flight_clock`) has every sample at its autopilot time: p95 2.4 px, against 1.8
+    px for the same flight with a prompt link."""
+    import shutil
+
+    from onboard.adapters.tlog import iter_tlog_packets, write_tlog
+    from onboard.core.sync import SyncConfig
+
+    rec = tmp_path / "lagged"
+    shutil.copytree(hover_yaw, rec)
+    records = list(iter_tlog_packets(rec / "telemetry.tlog"))
+    t0 = records[0][0]
+    lagged, last = [], 0
+    for recv, packet in records:
+        if recv < t0 + 1_500_000:
+            recv = t0 + 1_500_000
+        # the burst passes a packet per millisecond, and what follows queues behind it
+        last = max(recv, last + (1000 if recv < t0 + 3_500_000 else 1))
+        lagged.append((last, packet))
+    write_tlog(rec / "telemetry.tlog", lagged)
+    errs = {}
+    for name, folder in (("prompt", hover_yaw), ("lagged", rec)):
+        out = tmp_path / f"{name}.jsonl"
+        res = run(folder, out, segment=False, sync=SyncConfig(smooth=True))
+        assert all(r["status"] == "ok" for r in res)
+        errs[name] = evaluate(folder, out)["ego_px"]
+    assert errs["lagged"]["p95"] < 1.5 * errs["prompt"]["p95"]
+    assert errs["lagged"]["median"] < 1.2 * errs["prompt"]["median"]
+
+
 def test_results_follow_the_schema(hover_yaw, tmp_path):
     res = run(hover_yaw, tmp_path / "r.jsonl", segment=False)
     keys = {"frame", "t_us", "prev_from_cur", "track", "score", "window", "objects", "ms", "status"}

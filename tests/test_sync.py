@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from onboard.core.sync import SyncConfig, TelemetrySync
-from onboard.core.timebase import ClockMapper
+from onboard.core.timebase import ClockMapper, fit_offline
 from onboard.core.types import AltitudeSample, AttitudeSample, HomeSample, PositionSample, RangeSample
 
 LAT0, LON0, ALT0 = 48.08, 11.28, 560.0
@@ -33,6 +33,25 @@ def test_clock_mapper_recovers_offset_and_drift(offset, drift_ppm, seed):
     b = 39_000_000
     truth = b + offset + drift_ppm * 1e-6 * b
     assert abs(m.to_companion(b) - truth) < 1500  # within the minimum latency spread
+
+
+@given(
+    offset=st.integers(min_value=-10**15, max_value=10**16),
+    drift_ppm=st.floats(min_value=-100, max_value=100),
+    seed=st.integers(0, 2**31 - 1),
+)
+@settings(max_examples=25, deadline=None)
+def test_offline_clock_recovers_offset_and_drift(offset, drift_ppm, seed):
+    rng = np.random.default_rng(seed)
+    pairs = []
+    for b in range(0, 40_000_000, 10_000):
+        latency = int(rng.exponential(3000)) + 200
+        pairs.append((int(b + offset + drift_ppm * 1e-6 * b) + latency, b))
+    m = fit_offline(pairs)
+    assert len(m.segments) == 1 and len(m.segments[0]) == 1
+    line = m.segments[0][0]
+    for b in (0, 20_000_000, 39_000_000):
+        assert abs(b + line.diff_us(b) - (b + offset + drift_ppm * 1e-6 * b)) < 1500
 
 
 def test_clock_mapper_restarts_on_autopilot_reboot():
@@ -87,6 +106,79 @@ def test_clock_mapper_says_which_pair_would_step_it_without_changing():
     assert m.step_from(6_000_000 + 2_003_000_000 + 300, 6_000_000) == 5_000_000
     m.observe(6_000_000 + 2_003_000_000 + 300, 6_000_000)
     assert m.companion_steps_us == 3_000_000
+
+
+def _backlogged_link(seed=1, *, offset=5_000_000_000, stalls=((0, 60_000_000), (75_000_000, 80_000_000))):
+    """(recv, boot) pairs, 10 Hz for 100 s, over a link that stalls (the radio buffers what the
+    autopilot sends) and then passes 200 packets/s first in, first out: each backlog drains at
+    0.95 s per second, as cuav-2016-11-12's tlog does."""
+    rng = np.random.default_rng(seed)
+    pairs, last = [], 0
+    for b in range(0, 100_000_000, 100_000):
+        ready = b
+        for start, end in stalls:
+            if start <= b < end:
+                ready = end
+        recv = max(ready + 5000 + int(rng.exponential(5000)), last + 5000)
+        last = recv
+        pairs.append((offset + recv, b))
+    return pairs, offset
+
+
+def test_offline_clock_maps_a_draining_backlog_that_the_online_mapper_cannot():
+    # A ground station's tlog: the first minute of telemetry arrives in a 3 s burst, another
+    # 5 s stall later.  Online the lower envelope is all the mapper has, and it stamps the first
+    # minute a minute late (it cannot know better until the backlog has drained); the second
+    # stall reads as a companion clock step.  The whole log's bounded-drift line puts every
+    # sample at its autopilot time.
+    pairs, offset = _backlogged_link()
+    online = ClockMapper()
+    err_online = []
+    for recv, boot in pairs:
+        online.observe(recv, boot)
+        err_online.append(online.to_companion(boot) - (boot + offset))
+    assert max(map(abs, err_online)) > 50_000_000  # what the whole log is for
+    assert online.resets >= 1  # the second stall: a false step
+    off = fit_offline(pairs)
+    assert len(off.segments) == 1 and len(off.segments[0]) == 1  # no reboot, no step
+    assert abs(off.segments[0][0].drift) < 5e-6
+    err = []
+    for recv, boot in pairs:
+        off.observe(recv, boot)
+        err.append(off.to_companion(boot) - (boot + offset))
+    assert off.resets == 0 and off.companion_steps_us == 0
+    assert max(map(abs, err)) < 30_000  # the online mapping where it is within 50 ms, else the line
+    assert float(np.median(np.abs(err))) < 6_000  # the link's 5 ms floor
+
+
+def test_offline_clock_keeps_real_steps_and_reboots_as_the_online_mapper_reports_them():
+    # 10 s on, NTP steps the companion clock back 10 s; 10 s later forward 3 s; 10 s later the
+    # autopilot reboots.  Latency 0.2-5 ms.
+    rng = np.random.default_rng(3)
+    pairs, truth = [], []
+    for k, (start, end, offset, boot0) in enumerate(
+            ((0, 10, 2_000_000_000, 0), (10, 20, 1_990_000_000, 0), (20, 30, 1_993_000_000, 0),
+             (30, 40, 1_993_000_000 + 30_000_000, -30_000_000))):
+        for t in range(start * 1_000_000, end * 1_000_000, 20_000):
+            boot = t + boot0
+            pairs.append((boot + offset + 200 + int(rng.exponential(1000)), boot))
+            truth.append(boot + offset)
+    off = fit_offline(pairs)
+    assert [len(seg) for seg in off.segments] == [3, 1]
+    online = ClockMapper()
+    steps = []
+    for (recv, boot), t in zip(pairs, truth):
+        before = off.companion_steps_us
+        assert off.step_from(recv, boot) == (boot if boot in (10_000_000, 20_000_000) else None)
+        off.observe(recv, boot)
+        online.observe(recv, boot)
+        if off.companion_steps_us != before:
+            steps.append((boot, off.companion_steps_us - before))
+        assert abs(off.to_companion(boot) - t) < 2_000
+    assert [b for b, _ in steps] == [10_000_000, 20_000_000]
+    assert abs(steps[0][1] + 10_000_000) < 2_000 and abs(steps[1][1] - 3_000_000) < 2_000
+    assert off.resets == online.resets == 3
+    assert abs(off.companion_steps_us - online.companion_steps_us) < 2_000
 
 
 def geodetic(north_m, east_m):
@@ -501,20 +593,25 @@ def _flight_with_clock_step(step_us, at_us=3_000_000, seconds=6.0):
     return [entry for *_, entry in timed], boot_of
 
 
+@pytest.mark.parametrize("offline", [False, True])
 @pytest.mark.parametrize("step_us", [-2_000_000, 800_000])
-def test_post_flight_frames_on_either_side_of_a_clock_step_keep_their_time_line(step_us):
+def test_post_flight_frames_on_either_side_of_a_clock_step_keep_their_time_line(step_us, offline):
     # Post-flight each frame waits for the telemetry of the next 2 s.  A companion clock step in
     # that time moves the buffered telemetry onto the new time line, and the frames captured
     # before it, stamped on the old one, were posed that far away without a word: 16 frames
     # 1.0 rad off in yaw for a 2 s step back, 2 frames 0.4 rad off for 0.8 s forward.  They now
     # go before the packet that reveals the step, and those after the step (a forward step is
     # only seen a second later) stay held until it is.
+    # `offline`: the samples stamped with the whole log's mapping (sync.post_flight_clock), which
+    # reports the step where the online mapper does.
+    from onboard.core.sync import post_flight_clock
     from onboard.replay import POST_FLIGHT_LOOKAHEAD_US, telemetry_ahead
 
     at_us = 3_000_000
     for barrier in (False, True):
         entries, boot_of = _flight_with_clock_step(step_us, at_us)
-        sync = TelemetrySync(SyncConfig(smooth=True))
+        clock = post_flight_clock([x for kind, x in entries if kind == "t"]) if offline else None
+        sync = TelemetrySync(SyncConfig(smooth=True), clock=clock)
         errors = {}
         for kind, x in telemetry_ahead(entries, POST_FLIGHT_LOOKAHEAD_US,
                                        telemetry_of=lambda e: e[1] if e[0] == "t" else None,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import struct
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -189,6 +190,53 @@ def test_real_2018_log_clocks_agree(cuav2018):
     assert abs(st_off - ts_off) < 5_000  # measured: 0.5 ms
     h = [e.relative_alt_m for e in t.events_of(PositionSample) if e.source == "fused"]
     assert max(h) > 70  # the README's ~81 m AGL survey leg
+
+
+def _stamps(events, clock):
+    """(boot, recv, companion stamp) of every sample with an autopilot time, stamped as the sync
+    stamps them (observe, then map)."""
+    out = []
+    for e in events:
+        if getattr(e, "boot_us", None) is not None:
+            clock.observe(e.recv_us, e.boot_us)
+            out.append((e.boot_us, e.recv_us, clock.to_companion(e.boot_us)))
+    return np.array(out, dtype=float)
+
+
+def test_real_2016_log_lags_by_a_draining_backlog_which_the_whole_log_maps(cuav2016):
+    # This tlog holds 589 s of autopilot time received over 128 s: the first 435 s arrive within
+    # 16 s, and the backlog drains in steps to a prompt link in the last 5 s.  Online the mapper
+    # reads the drain as companion clock steps (11) and squeezes the stamps; the whole log's
+    # bounded-drift line spaces them as the autopilot sent them.
+    from onboard.core.sync import post_flight_clock
+    from onboard.core.timebase import ClockMapper
+
+    online = _stamps(cuav2016.events, ClockMapper())
+    offline_clock = post_flight_clock(cuav2016.events)
+    offline = _stamps(cuav2016.events, offline_clock)
+    boot, recv = offline[:, 0], offline[:, 1]
+    span = boot.max() - boot.min()
+    assert span > 580e6 and recv.max() - recv.min() < 130e6
+    assert len(offline_clock.segments) == 1 and len(offline_clock.segments[0]) == 1
+    assert offline_clock.resets == 0 and offline_clock.companion_steps_us == 0
+    spacing = (offline[:, 2] - boot)  # companion - autopilot time, per sample
+    assert np.ptp(spacing) < 1000e-6 * span + 2 * 50_000  # the drift bound, the online tolerance
+    assert np.ptp(online[:, 2] - boot) > 100e6  # online: hundreds of seconds squeezed
+    # the backlog has drained: the line touches there, the radio's bursts lag up to 0.32 s
+    end = boot > boot.max() - 3e6
+    late = recv[end] - offline[end, 2]
+    assert 0 <= late.min() < 10_000 and late.max() < 400_000 and np.median(late) < 200_000
+
+
+def test_real_2018_log_offline_clock_leaves_the_online_stamps_alone(cuav2018):
+    # A healthy link: the online mapping strays at most 26 ms from the whole log's line, within
+    # the tolerance, so every sample keeps the stamp it had live.
+    from onboard.core.sync import post_flight_clock
+    from onboard.core.timebase import ClockMapper
+
+    online = _stamps(cuav2018.events, ClockMapper())
+    offline = _stamps(cuav2018.events, post_flight_clock(cuav2018.events))
+    assert np.array_equal(online[:, 2], offline[:, 2])
 
 
 # --------------------------------------------------------------------------------------------

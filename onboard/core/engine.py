@@ -28,6 +28,7 @@ import numpy as np
 from .geometry import ground_sampling_distance_m, prev_from_cur
 from .settings import EngineConfig
 from .sync import TelemetrySync
+from .timebase import ClockMapper, OfflineClockMap
 from .types import Box, CameraModel, Frame, FrameResult, Pose, SelectTarget, StopTracking, WorkPlan
 
 
@@ -62,12 +63,15 @@ def validate_roi(box: Box, camera: CameraModel) -> str | None:
 class Engine:
     """Owns all learned state of one flight: telemetry sync, tracker, background model."""
 
-    def __init__(self, camera: CameraModel, config: EngineConfig = EngineConfig()) -> None:
+    def __init__(self, camera: CameraModel, config: EngineConfig = EngineConfig(), *,
+                 clock: ClockMapper | OfflineClockMap | None = None) -> None:
+        """`clock`: the sync's autopilot -> companion mapping (``TelemetrySync``'s `clock`;
+        post-flight, the whole log's)."""
         from .tracking import TargetTracker, TrackerConfig
 
         self.camera = camera
         self.config = config
-        self.sync = TelemetrySync(config.sync)
+        self.sync = TelemetrySync(config.sync, clock=clock)
         self.tracker = TargetTracker(camera, config.tracker or TrackerConfig())
         self._background = None
         self._pending: SelectTarget | StopTracking | None = None

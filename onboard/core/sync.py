@@ -5,7 +5,9 @@ Theory of operation
 Samples arrive as core events (types.py), each stamped with its companion receive time and, where
 the autopilot gives it, its own boot time.  Boot times are mapped onto the companion clock by the
 :class:`~onboard.core.timebase.ClockMapper` *when the sample is added* (causal, so live and replay
-agree), falling back to the receive time where a message has no autopilot time.
+agree), falling back to the receive time where a message has no autopilot time.  Post-flight a
+caller that has the whole log may pass its :func:`~onboard.core.timebase.fit_offline` mapping
+instead (:func:`post_flight_clock`).
 
 ``pose_at(t_us)`` then answers, for one capture time:
 
@@ -39,7 +41,7 @@ from filterpy.kalman import predict, rts_smoother, update
 from scipy.spatial.transform import Rotation, Slerp
 
 from .settings import SyncConfig
-from .timebase import ClockMapper
+from .timebase import ClockMapper, OfflineClockMap, fit_offline
 from .types import (
     AltitudeSample,
     AttitudeSample,
@@ -50,6 +52,13 @@ from .types import (
     RangeSample,
     TelemetryEvent,
 )
+
+
+def post_flight_clock(events, config: SyncConfig = SyncConfig()) -> OfflineClockMap | None:
+    """The whole log's clock mapping (`timebase.fit_offline`) from its events in receive order:
+    every (receive, autopilot) time pair they carry; None when none does."""
+    pairs = [(e.recv_us, e.boot_us) for e in events if getattr(e, "boot_us", None) is not None]
+    return fit_offline(pairs, config.timebase)
 
 
 @dataclass(frozen=True, slots=True)
@@ -281,9 +290,12 @@ class _Series:
 class TelemetrySync:
     """Owns the telemetry buffers; ``add`` events, ask ``pose_at`` capture times."""
 
-    def __init__(self, config: SyncConfig = SyncConfig()) -> None:
+    def __init__(self, config: SyncConfig = SyncConfig(), *,
+                 clock: ClockMapper | OfflineClockMap | None = None) -> None:
+        """`clock`: the autopilot -> companion mapping to stamp samples with (default: a fresh
+        online :class:`ClockMapper`; post-flight, :func:`post_flight_clock` of the whole log)."""
         self.config = config
-        self.clock = ClockMapper(config.timebase)
+        self.clock = clock if clock is not None else ClockMapper(config.timebase)
         self._att_t: list[int] = []
         self._att_q: list[np.ndarray] = []
         self._filters = {

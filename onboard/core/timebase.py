@@ -13,12 +13,21 @@ A reboot of the autopilot (boot time running backwards by more than ``reboot_jum
 the companion clock (the offset moving by more than ``step_us`` at once) restarts the estimate and
 is counted, so frames across it are reported rather than mis-stamped.
 
+Post-flight the whole log is known, and :func:`fit_offline` maps it with hindsight
+(:class:`OfflineClockMap`): one bounded-drift line per stretch between reboots and companion-clock
+steps, under every pair, which bounds the online estimate.  The online estimate alone fails where
+a ground station's receive times lag the autopilot by a backlog that drains (a radio link or a
+log download flushing seconds to minutes of telemetry at once, cuav-2016-11-12): the lower
+envelope then falls by up to a second per second, which no clock drifts; online the mapper stamps
+the backlog as late as it arrived and reads its drain as companion-clock steps.
+
 Pure and deterministic: no clock is read, the same pairs in the same order give the same mapping.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Iterable
 
 import numpy as np
 
@@ -33,6 +42,15 @@ class TimebaseConfig:
     # line through the minima is the link's latency changing (a backlog building up), which the
     # unbounded fit stamped into every sample (112 ms late after a 20 s ramp to 0.4 s).
     max_drift_ppm: float = 1000.0
+    # Post-flight (fit_offline): a bucket whose minimum is within this of the envelope came
+    # through promptly and sets the drift; a step the online mapper reports is kept unless this
+    # many buckets on either side of it do not lie along a line.
+    prompt_us: int = 50_000
+    plateau_buckets: int = 10
+    # Post-flight the online mapping stands within this of the whole log's line: it follows the
+    # link's slow wander (on cuav-2018-08-05 it strays up to 26 ms from the line, and the images
+    # score it higher: 0.354 against 0.340 mean MSSIM), and beyond it is a backlog or a false step.
+    offline_tolerance_us: int = 50_000
 
 
 class ClockMapper:
@@ -154,3 +172,243 @@ class ClockMapper:
         if not self._bucket_diff:
             raise LookupError("no autopilot/companion clock pair observed yet")
         return int(round(boot_us + self._predict_diff(boot_us)))
+
+
+# ------------------------------------------------------------------------------------ post-flight
+
+
+@dataclass(frozen=True, slots=True)
+class ClockLine:
+    """companion - autopilot time over one stretch of a log: ``offset_us + drift·(boot - ref)``."""
+
+    ref_boot_us: int
+    offset_us: float
+    drift: float  # dimensionless (1e-6 = 1 ppm)
+
+    def diff_us(self, boot_us):
+        """At one autopilot time (int) or an array of them."""
+        return self.offset_us + self.drift * (boot_us - self.ref_boot_us)
+
+
+def envelope_line(boot_us: np.ndarray, diff_us: np.ndarray, max_drift: float) -> ClockLine:
+    """The line under every (boot, diff) point, with |drift| <= `max_drift`, highest on average.
+
+    The linear programme of Moon, Skelly and Towsley (1999, "Estimation and removal of clock skew
+    from network delay measurements"): maximise the sum of a + b·x_j subject to a + b·x_j <= y_j,
+    solved by scipy's HiGHS.  Fed one point per bucket (its minimum), so every second of the log
+    weighs the same however many packets it holds.
+    """
+    # here, not at the top: the service loads this module (its config) before the link is up,
+    # and scipy.optimize brings scipy.spatial with it (tests/test_service_process.py)
+    from scipy.optimize import linprog
+
+    x = np.asarray(boot_us, dtype=float)
+    y = np.asarray(diff_us, dtype=float)
+    ref = float(np.median(x))
+    xs = (x - ref) * 1e-6  # seconds from the reference: b in µs per s (ppm) is well scaled
+    if len(x) < 2 or np.ptp(xs) == 0.0:
+        return ClockLine(int(ref), float(np.min(y)), 0.0)
+    limit = max_drift * 1e6
+    y0 = float(np.min(y))  # the programme in µs above the lowest point (offsets reach 1e15 µs)
+    res = linprog(c=[-len(xs), -float(xs.sum())], A_ub=np.column_stack([np.ones_like(xs), xs]),
+                  b_ub=y - y0, bounds=[(None, None), (-limit, limit)], method="highs")
+    if not res.success:  # cannot happen for a finite y (a = 0, b = 0 is feasible), but be safe
+        return ClockLine(int(ref), y0, 0.0)
+    a, b = (float(v) for v in res.x)
+    # HiGHS meets the constraints to its tolerance: put the line exactly under every point
+    a += min(0.0, float(np.min(y - y0 - (a + b * xs))))
+    return ClockLine(int(ref), y0 + a, b * 1e-6)
+
+
+def _bucket_minima(boot_us: np.ndarray, diff_us: np.ndarray, bucket_us: int
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(boot, diff) of the lowest diff in each `bucket_us` of autopilot time, in time order."""
+    order = np.lexsort((diff_us, boot_us // bucket_us))
+    b, d = boot_us[order], diff_us[order]
+    first = np.flatnonzero(np.r_[True, np.diff(b // bucket_us) != 0])
+    return b[first], d[first]
+
+
+def _stretch_line(boot_us: np.ndarray, diff_us: np.ndarray, config: TimebaseConfig) -> ClockLine:
+    """The envelope of one stretch, its drift taken from the buckets that touch it.
+
+    Over the whole stretch the programme is pushed to the drift bound wherever one side of the
+    log lies far above the envelope (a backlog draining: nothing there holds the line down), so
+    the drift is refitted on the buckets within `prompt_us` of that first line, the packets that
+    came through promptly, and the line then lowered under every bucket.
+    """
+    max_drift = config.max_drift_ppm * 1e-6
+    first = envelope_line(boot_us, diff_us, max_drift)
+    gap = diff_us - first.diff_us(boot_us)
+    prompt = gap <= config.prompt_us
+    if prompt.sum() == len(boot_us):
+        return first
+    line = envelope_line(boot_us[prompt], diff_us[prompt], max_drift)
+    low = float(np.min(diff_us - line.diff_us(boot_us)))
+    return ClockLine(line.ref_boot_us, line.offset_us + min(low, 0.0), line.drift)
+
+
+def _along_one_line(boot_us: np.ndarray, diff_us: np.ndarray, config: TimebaseConfig) -> bool | None:
+    """Whether these bucket minima lie along one clock line (within half a step of it); None
+    when there are fewer than 3 to tell."""
+    if len(boot_us) < 3:
+        return None
+    line = envelope_line(boot_us, diff_us, config.max_drift_ppm * 1e-6)
+    return bool(np.max(diff_us - line.diff_us(boot_us)) < config.step_us / 2)
+
+
+def _steps(pairs: np.ndarray, config: TimebaseConfig) -> list[int]:
+    """Indices into `pairs` ((recv, boot) rows of one stretch between reboots, in receive order)
+    where the companion clock stepped: each pair from there on is on the stepped clock.
+
+    The candidates are the steps the online mapper reports, fed the same pairs (it tells a step
+    from a late packet pair by pair, and knows from which pair on it holds).  One is kept unless
+    the `plateau_buckets` of bucket minima on either side of it do not lie along a line: a
+    backlog that drains lowers the minima by more than a step from one second to the next, but
+    steadily, and a stall's burst raises them for a few seconds; a clock step moves a line.  A
+    side with fewer than 3 buckets cannot say (a step soon after a reboot), and the envelopes on
+    the two sides must still differ by half a step where they meet.
+    """
+    online = ClockMapper(config)
+    candidates: list[int] = []
+    for i, (recv_us, boot_us) in enumerate(pairs.tolist()):
+        at = online.step_from(recv_us, boot_us)
+        before = online.companion_steps_us
+        online.observe(recv_us, boot_us)
+        if online.companion_steps_us != before:
+            candidates.append(boot_us if at is None else at)
+    boot = pairs[:, 1]
+    diff = pairs[:, 0] - pairs[:, 1]
+    w = config.plateau_buckets
+    out: list[int] = []
+    start = 0
+    for at in candidates:
+        later = np.flatnonzero(boot[start:] >= at)
+        if not len(later):
+            continue
+        i = start + int(later[0])
+        if i == start:
+            continue
+        lb, ld = _bucket_minima(boot[start:i], diff[start:i], config.bucket_us)
+        rb, rd = _bucket_minima(boot[i:], diff[i:], config.bucket_us)
+        lb, ld, rb, rd = lb[-w:], ld[-w:].astype(float), rb[:w], rd[:w].astype(float)
+        if _along_one_line(lb, ld, config) is False or _along_one_line(rb, rd, config) is False:
+            continue
+        max_drift = config.max_drift_ppm * 1e-6
+        jump = envelope_line(rb, rd, max_drift).diff_us(at) - envelope_line(lb, ld, max_drift).diff_us(at)
+        if abs(jump) < config.step_us / 2:
+            continue
+        out.append(i)
+        start = i
+    return out
+
+
+class OfflineClockMap:
+    """A whole log's clock mapping, used as a :class:`ClockMapper` is (observe, then map).
+
+    `segments`: per stretch between autopilot reboots, the clock lines between companion-clock
+    steps, in order.  Fed the log's pairs in the order they were fitted on (any subset of them),
+    it follows them: a reboot starts the next segment; within a segment the next line takes over
+    at the first pair closer to it than to the current one, which counts a step
+    (`companion_steps_us`, `resets`) as the online mapper reports one, so the sync moves what it
+    holds onto the new time line.
+
+    A sample is stamped as the online mapper, fed the same pairs, stamps it live, wherever that
+    is within `offline_tolerance_us` of the stretch's line, and by the line elsewhere.  The online
+    fit over the last 30 s follows a link's slow wander, which a line over the whole flight does
+    not (on cuav-2018-08-05 it strays up to 26 ms from it, and the images score it higher); what
+    strays further is a backlog or a false step.  So a healthy log keeps its live stamps exactly.
+    """
+
+    def __init__(self, segments: tuple[tuple[ClockLine, ...], ...],
+                 config: TimebaseConfig = TimebaseConfig()) -> None:
+        if not segments or not all(segments):
+            raise ValueError("an offline clock map needs at least one line per segment")
+        self.segments = segments
+        self._config = config
+        self._online = ClockMapper(config)
+        self._segment = 0
+        self._line = 0
+        self._last_boot_us: int | None = None
+        self.resets = 0
+        self.pairs = 0
+        self.companion_steps_us = 0
+
+    @property
+    def ready(self) -> bool:
+        return True
+
+    @property
+    def line(self) -> ClockLine:
+        """The line the next sample is mapped by."""
+        return self.segments[self._segment][self._line]
+
+    def _reboots(self, boot_us: int) -> bool:
+        return self._last_boot_us is not None and boot_us < self._last_boot_us - self._config.reboot_jump_us
+
+    def _next_line(self, recv_us: int, boot_us: int) -> ClockLine | None:
+        lines = self.segments[self._segment]
+        if self._line + 1 >= len(lines):
+            return None
+        diff = recv_us - boot_us
+        cur, nxt = lines[self._line], lines[self._line + 1]
+        return nxt if abs(diff - nxt.diff_us(boot_us)) < abs(diff - cur.diff_us(boot_us)) else None
+
+    def observe(self, recv_us: int, boot_us: int) -> None:
+        if self._reboots(boot_us):
+            self._segment = min(self._segment + 1, len(self.segments) - 1)
+            self._line = 0
+            self.resets += 1
+        else:
+            nxt = self._next_line(recv_us, boot_us)
+            if nxt is not None:
+                self.companion_steps_us += int(round(nxt.diff_us(boot_us) - self.line.diff_us(boot_us)))
+                self._line += 1
+                self.resets += 1
+        self._online.observe(recv_us, boot_us)
+        self.pairs += 1
+        self._last_boot_us = boot_us
+
+    def step_from(self, recv_us: int, boot_us: int) -> int | None:
+        """As :meth:`ClockMapper.step_from`: this pair's autopilot time if it takes the next line."""
+        if self._reboots(boot_us):
+            return None
+        return boot_us if self._next_line(recv_us, boot_us) is not None else None
+
+    def to_companion(self, boot_us: int) -> int:
+        """The online mapper's time (as live) where it is within `offline_tolerance_us` of this
+        stretch's line, else the line's."""
+        hindsight = int(round(boot_us + self.line.diff_us(boot_us)))
+        if not self._online.ready:
+            return hindsight
+        live = self._online.to_companion(boot_us)
+        return live if abs(live - hindsight) <= self._config.offline_tolerance_us else hindsight
+
+
+def fit_offline(pairs: Iterable[tuple[int, int]], config: TimebaseConfig = TimebaseConfig()
+                ) -> OfflineClockMap | None:
+    """The whole log's clock mapping from its (recv_us, boot_us) pairs in receive order.
+
+    Split at the autopilot's reboots (as :class:`ClockMapper` detects them) and at the companion
+    clock's steps (`_steps`), each stretch gets its bucket minima's envelope (`_stretch_line`).
+    None when there is no pair.
+    """
+    segments: list[list[tuple[int, int]]] = []
+    last: int | None = None
+    for recv_us, boot_us in pairs:
+        if last is None or boot_us < last - config.reboot_jump_us:
+            segments.append([])
+        segments[-1].append((int(recv_us), int(boot_us)))
+        last = boot_us
+    if not segments:
+        return None
+    fitted: list[tuple[ClockLine, ...]] = []
+    for seg in segments:
+        a = np.array(seg, dtype=np.int64)
+        bounds = [0, *_steps(a, config), len(a)]
+        lines = []
+        for i, j in zip(bounds, bounds[1:]):
+            boot, diff = _bucket_minima(a[i:j, 1], a[i:j, 0] - a[i:j, 1], config.bucket_us)
+            lines.append(_stretch_line(boot, diff.astype(float), config))
+        fitted.append(tuple(lines))
+    return OfflineClockMap(tuple(fitted), config)
