@@ -23,6 +23,7 @@ import cv2
 
 from .core.engine import Engine, EngineConfig, validate_roi
 from .core.sync import SyncConfig, post_flight_clock
+from .core.timebase import TimebaseConfig
 from .core.types import Box, Frame, FrameResult, SelectTarget
 from .errors import UserError
 
@@ -107,28 +108,38 @@ def telemetry_ahead(entries: Iterable[object], lookahead_us: int, *,
     buffered samples onto the new time line, and a frame captured before the step, stamped on the
     old one, would be posed that far away (the frames of the 2 s before a step, at
     ``POST_FLIGHT_LOOKAHEAD_US``).  So before the event that reveals a step, the frames received
-    after telemetry from before it (autopilot time) go first; those received after telemetry
-    from after it are on the new line and stay held.  The generator is lazy: the engine has been
+    after telemetry from before it (autopilot time, and any from before a reboot) go first;
+    those received after telemetry from after it are on the new line and stay held.  The generator is lazy: the engine has been
     fed everything before an event when `clock_step_from` is asked about it.
     """
-    held: deque[tuple[int | None, object]] = deque()  # (autopilot time of the telemetry before it, entry)
-    boot_us: int | None = None
+    # Autopilot times restart at a reboot, so the telemetry before a held entry is placed by
+    # (reboots seen, autopilot time): a step revealed after a reboot is after everything held
+    # from before it.  (Comparing autopilot times alone, the frames before a reboot that came
+    # within 2 s of a step stayed held, and were posed on the wrong side of it.)
+    reboot_jump_us = TimebaseConfig().reboot_jump_us
+    held: deque[tuple[tuple[int, int] | None, object]] = deque()  # (when the telemetry before it was, entry)
+    last: tuple[int, int] | None = None  # (reboots, autopilot time) of the latest telemetry
     for entry in entries:
         event = telemetry_of(entry)
         if event is None:
-            held.append((boot_us, entry))
+            held.append((last, entry))
             continue
         step_boot_us = clock_step_from(event) if held and clock_step_from is not None else None
         if step_boot_us is not None:
-            while held and (held[0][0] is None or held[0][0] < step_boot_us):
+            step_at = (last[0] if last is not None else 0, step_boot_us)
+            while held and (held[0][0] is None or held[0][0] < step_at):
                 yield held.popleft()[1]
         while held:
             capture_us = capture_us_of(held[0][1])
             if capture_us is not None and capture_us + lookahead_us >= event.recv_us:  # type: ignore[attr-defined]
                 break
             yield held.popleft()[1]
-        if getattr(event, "boot_us", None) is not None:
-            boot_us = event.boot_us  # type: ignore[attr-defined]
+        boot_us = getattr(event, "boot_us", None)
+        if boot_us is not None:
+            reboots = last[0] if last is not None else 0
+            if last is not None and boot_us < last[1] - reboot_jump_us:
+                reboots += 1
+            last = (reboots, boot_us)
         yield entry
     for _, entry in held:
         yield entry

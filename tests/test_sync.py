@@ -567,23 +567,30 @@ def test_smoothing_only_the_fixes_after_a_frame_gives_the_whole_smoother():
     assert worst < 0.05
 
 
-def _flight_with_clock_step(step_us, at_us=3_000_000, seconds=6.0):
+def _flight_with_clock_step(step_us, at_us=3_000_000, seconds=6.0, reboot_at_us=None):
     """A 0.5 rad/s yaw and a 2 m/s northward run; the companion clock steps by `step_us` at
-    autopilot time `at_us`, moving receive and capture times alike.  Returns the inputs in the
-    order received, as ("t", event) and ("f", Frame) entries, and each frame's boot time."""
+    time `at_us` (of the flight, the autopilot's time until it reboots), moving receive and
+    capture times alike.  `reboot_at_us`: the autopilot reboots then (its clock, 100 s in,
+    restarts at 0).  Returns the inputs in the order received, as ("t", event) and ("f", Frame)
+    entries, and each frame's time of the flight."""
     from onboard.core.types import Frame
 
     def companion(b):
         return OFFSET_US + b + (step_us if b >= at_us else 0)
 
-    timed = [(0, 0, ("t", HomeSample(companion(0), LAT0, LON0, ALT0)))]  # (boot, recv, entry)
+    def autopilot(b):
+        if reboot_at_us is None:
+            return b
+        return b - reboot_at_us if b >= reboot_at_us else b + 100_000_000
+
+    timed = [(0, 0, ("t", HomeSample(companion(0), LAT0, LON0, ALT0)))]  # (flight time, recv, entry)
     for b in range(0, int(seconds * 1e6), 10_000):
         recv = companion(b) + 2000
-        timed.append((b, recv, ("t", AttitudeSample(recv, b, 0.0, 0.0, 0.5 * b * 1e-6))))
+        timed.append((b, recv, ("t", AttitudeSample(recv, autopilot(b), 0.0, 0.0, 0.5 * b * 1e-6))))
         if b % 100_000 == 0:
             lat, lon = geodetic(2.0 * b * 1e-6, 0.0)
-            timed.append((b, recv, ("t", PositionSample(recv, b, lat, lon, ALT0 + 10.0, 10.0, "fused",
-                                                        vn_m_s=2.0, ve_m_s=0.0))))
+            timed.append((b, recv, ("t", PositionSample(recv, autopilot(b), lat, lon, ALT0 + 10.0, 10.0,
+                                                        "fused", vn_m_s=2.0, ve_m_s=0.0))))
     boot_of = {}
     for k, b in enumerate(range(62_500, int(seconds * 1e6), 125_000)):
         boot_of[k] = b
@@ -594,14 +601,19 @@ def _flight_with_clock_step(step_us, at_us=3_000_000, seconds=6.0):
 
 
 @pytest.mark.parametrize("offline", [False, True])
-@pytest.mark.parametrize("step_us", [-2_000_000, 800_000])
-def test_post_flight_frames_on_either_side_of_a_clock_step_keep_their_time_line(step_us, offline):
+@pytest.mark.parametrize("step_us, reboot_at_us", [(-2_000_000, None), (800_000, None),
+                                                   (-2_000_000, 2_500_000)])
+def test_post_flight_frames_on_either_side_of_a_clock_step_keep_their_time_line(step_us, reboot_at_us,
+                                                                                offline):
     # Post-flight each frame waits for the telemetry of the next 2 s.  A companion clock step in
     # that time moves the buffered telemetry onto the new time line, and the frames captured
     # before it, stamped on the old one, were posed that far away without a word: 16 frames
     # 1.0 rad off in yaw for a 2 s step back, 2 frames 0.4 rad off for 0.8 s forward.  They now
     # go before the packet that reveals the step, and those after the step (a forward step is
     # only seen a second later) stay held until it is.
+    # `reboot_at_us`: the autopilot rebooted half a second before the step; the frames before
+    # the reboot were compared by autopilot time with the step's, which had restarted, and stayed
+    # held: the 16 frames before the step 1.0 rad off, as without the barrier.
     # `offline`: the samples stamped with the whole log's mapping (sync.post_flight_clock), which
     # reports the step where the online mapper does.
     from onboard.core.sync import post_flight_clock
@@ -609,7 +621,7 @@ def test_post_flight_frames_on_either_side_of_a_clock_step_keep_their_time_line(
 
     at_us = 3_000_000
     for barrier in (False, True):
-        entries, boot_of = _flight_with_clock_step(step_us, at_us)
+        entries, boot_of = _flight_with_clock_step(step_us, at_us, reboot_at_us=reboot_at_us)
         clock = post_flight_clock([x for kind, x in entries if kind == "t"]) if offline else None
         sync = TelemetrySync(SyncConfig(smooth=True), clock=clock)
         errors = {}
