@@ -109,8 +109,9 @@ def telemetry_ahead(entries: Iterable[object], lookahead_us: int, *,
     old one, would be posed that far away (the frames of the 2 s before a step, at
     ``POST_FLIGHT_LOOKAHEAD_US``).  So before the event that reveals a step, the frames received
     after telemetry from before it (autopilot time, and any from before a reboot) go first;
-    those received after telemetry from after it are on the new line and stay held.  The generator is lazy: the engine has been
-    fed everything before an event when `clock_step_from` is asked about it.
+    those received after telemetry from after it are on the new line and stay held.  The
+    generator is lazy: the engine has been fed everything before an event when
+    `clock_step_from` is asked about it.
     """
     # Autopilot times restart at a reboot, so the telemetry before a held entry is placed by
     # (reboots seen, autopilot time): a step revealed after a reboot is after everything held
