@@ -71,13 +71,13 @@ def test_post_flight_smoothing_lowers_the_telemetry_only_ego_error(hover_yaw, tm
     assert errs[True]["p95"] < 0.5 * errs[False]["p95"]
 
 
-def test_post_flight_replay_of_a_tlog_that_lagged_by_a_backlog(hover_yaw, tmp_path):
+def test_post_flight_replay_of_a_tlog_that_lagged_by_a_backlog(hover_yaw, tmp_path, capsys):
     """A ground station's tlog whose first 1.5 s of telemetry arrived in one burst (the radio
     link came up late), first in, first out.  The online clock mapping stamps those samples up
     to 1.5 s late until the backlog drains, and a replay posed the frames of those seconds by
     them: p95 28.9 px, one frame without a position.  Post-flight the whole log's mapping
     (`sync.post_flight_clock`) has every sample at its autopilot time: p95 2.4 px, against 1.8
-    px for the same flight with a prompt link."""
+    px for the same flight with a prompt link.  Replayed as live, the command notes the lag."""
     import shutil
 
     from onboard.adapters.tlog import iter_tlog_packets, write_tlog
@@ -103,6 +103,15 @@ def test_post_flight_replay_of_a_tlog_that_lagged_by_a_backlog(hover_yaw, tmp_pa
         errs[name] = evaluate(folder, out)["ego_px"]
     assert errs["lagged"]["p95"] < 1.5 * errs["prompt"]["p95"]
     assert errs["lagged"]["median"] < 1.2 * errs["prompt"]["median"]
+    # replayed as live (no --smooth), the command says why those frames' poses are off
+    from onboard.cli import main
+
+    for folder, flags, noted in ((rec, [], True), (rec, ["--smooth"], False), (hover_yaw, [], False)):
+        capsys.readouterr()
+        assert main(["replay", str(folder), "--no-segment", "--no-progress",
+                     "--out", str(tmp_path / "cli.jsonl"), *flags]) == 0
+        out = capsys.readouterr().out
+        assert ("note: the telemetry's clock, mapped as live, is 1.50 s off" in out) == noted, out
 
 
 def test_results_follow_the_schema(hover_yaw, tmp_path):

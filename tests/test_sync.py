@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from onboard.core.sync import SyncConfig, TelemetrySync
-from onboard.core.timebase import ClockMapper, fit_offline
+from onboard.core.timebase import ClockMapper, fit_offline, live_clock_strays
 from onboard.core.types import AltitudeSample, AttitudeSample, HomeSample, PositionSample, RangeSample
 
 LAT0, LON0, ALT0 = 48.08, 11.28, 560.0
@@ -149,6 +149,19 @@ def test_offline_clock_maps_a_draining_backlog_that_the_online_mapper_cannot():
     assert off.resets == 0 and off.companion_steps_us == 0
     assert max(map(abs, err)) < 30_000  # the online mapping where it is within 50 ms, else the line
     assert float(np.median(np.abs(err))) < 6_000  # the link's 5 ms floor
+
+
+def test_live_clock_strays_count_a_backlog_and_not_a_clock_step():
+    # What `onboard replay` without --smooth says of a recording: how many samples the live
+    # mapping stamps off the whole log's.  A forward step is confirmed a second late online, and
+    # the samples meanwhile move with the buffers: not counted.
+    n, strays, worst = live_clock_strays(_backlogged_link()[0])
+    assert n == 1000 and strays > 600 and 59e6 < worst < 61e6
+    rng = np.random.default_rng(3)
+    for step_us in (-10_000_000, 3_000_000, 800_000):
+        pairs = [(t + 2_000_000_000 + (step_us if t >= 10_000_000 else 0) + 200
+                  + int(rng.exponential(1000)), t) for t in range(0, 30_000_000, 20_000)]
+        assert live_clock_strays(pairs) == (1500, 0, 0)
 
 
 def test_offline_clock_keeps_real_steps_and_reboots_as_the_online_mapper_reports_them():

@@ -375,6 +375,17 @@ class OfflineClockMap:
             return None
         return boot_us if self._next_line(recv_us, boot_us) is not None else None
 
+    def online_gap_us(self, boot_us: int) -> int | None:
+        """How far the online mapper, fed the same pairs, stamps `boot_us` from this stretch's
+        line, or from the one before when that is nearer (None before its first pair).  The line
+        before: online a forward step is confirmed a second late, and the samples meanwhile,
+        stamped on the old time line, move with the buffers when it is; not an error."""
+        if not self._online.ready:
+            return None
+        live = self._online.to_companion(boot_us)
+        lines = self.segments[self._segment][max(self._line - 1, 0): self._line + 1]
+        return min((live - int(round(boot_us + line.diff_us(boot_us))) for line in lines), key=abs)
+
     def to_companion(self, boot_us: int) -> int:
         """The online mapper's time (as live) where it is within `offline_tolerance_us` of this
         stretch's line, else the line's."""
@@ -412,3 +423,23 @@ def fit_offline(pairs: Iterable[tuple[int, int]], config: TimebaseConfig = Timeb
             lines.append(_stretch_line(boot, diff.astype(float), config))
         fitted.append(tuple(lines))
     return OfflineClockMap(tuple(fitted), config)
+
+
+def live_clock_strays(pairs: Iterable[tuple[int, int]], config: TimebaseConfig = TimebaseConfig()
+                      ) -> tuple[int, int, int]:
+    """(pairs, of them stamped by the online mapper more than `offline_tolerance_us` from the
+    whole log's mapping, the largest such gap in µs) of a log's (recv_us, boot_us) pairs in
+    receive order: what a replay with the online mapping (as live) got wrong by a backlog or a
+    false step, which post-flight (:func:`fit_offline`) mends."""
+    pairs = list(pairs)
+    whole = fit_offline(pairs, config)
+    if whole is None:
+        return 0, 0, 0
+    strays, worst = 0, 0
+    for recv_us, boot_us in pairs:
+        whole.observe(recv_us, boot_us)
+        gap = abs(whole.online_gap_us(boot_us) or 0)
+        if gap > config.offline_tolerance_us:
+            strays += 1
+            worst = max(worst, gap)
+    return len(pairs), strays, worst
