@@ -117,7 +117,7 @@ def telemetry_ahead(entries: Iterable[object], lookahead_us: int, *,
     # (reboots seen, autopilot time): a step revealed after a reboot is after everything held
     # from before it.  (Comparing autopilot times alone, the frames before a reboot that came
     # within 2 s of a step stayed held, and were posed on the wrong side of it.)
-    reboot_jump_us = TimebaseConfig().reboot_jump_us
+    timebase = TimebaseConfig()
     held: deque[tuple[tuple[int, int] | None, object]] = deque()  # (when the telemetry before it was, entry)
     last: tuple[int, int] | None = None  # (reboots, autopilot time) of the latest telemetry
     for entry in entries:
@@ -137,10 +137,10 @@ def telemetry_ahead(entries: Iterable[object], lookahead_us: int, *,
             yield held.popleft()[1]
         boot_us = getattr(event, "boot_us", None)
         if boot_us is not None:
-            reboots = last[0] if last is not None else 0
-            if last is not None and boot_us < last[1] - reboot_jump_us:
-                reboots += 1
-            last = (reboots, boot_us)
+            if last is None:
+                last = (0, boot_us)
+            else:
+                last = (last[0] + timebase.is_reboot(last[1], boot_us), boot_us)
         yield entry
     for _, entry in held:
         yield entry

@@ -52,6 +52,11 @@ class TimebaseConfig:
     # score it higher: 0.354 against 0.340 mean MSSIM), and beyond it is a backlog or a false step.
     offline_tolerance_us: int = 50_000
 
+    def is_reboot(self, last_boot_us: int | None, boot_us: int) -> bool:
+        """Whether autopilot time `boot_us` after `last_boot_us` (None: the first) is a reboot:
+        the autopilot's clock ran back by more than `reboot_jump_us`."""
+        return last_boot_us is not None and boot_us < last_boot_us - self.reboot_jump_us
+
 
 class ClockMapper:
     """Maps autopilot boot time to companion time via the lower envelope of (recv - boot)."""
@@ -121,7 +126,7 @@ class ClockMapper:
         return None
 
     def _reboots(self, boot_us: int) -> bool:
-        return self._last_boot_us is not None and boot_us < self._last_boot_us - self._config.reboot_jump_us
+        return self._config.is_reboot(self._last_boot_us, boot_us)
 
     def _steps_back(self, diff_us: int, boot_us: int) -> bool:
         return bool(self._bucket_diff) and diff_us < self._predict_diff(boot_us) - self._config.step_us
@@ -344,7 +349,7 @@ class OfflineClockMap:
         return self.segments[self._segment][self._line]
 
     def _reboots(self, boot_us: int) -> bool:
-        return self._last_boot_us is not None and boot_us < self._last_boot_us - self._config.reboot_jump_us
+        return self._config.is_reboot(self._last_boot_us, boot_us)
 
     def _next_line(self, recv_us: int, boot_us: int) -> ClockLine | None:
         lines = self.segments[self._segment]
@@ -407,7 +412,7 @@ def fit_offline(pairs: Iterable[tuple[int, int]], config: TimebaseConfig = Timeb
     segments: list[list[tuple[int, int]]] = []
     last: int | None = None
     for recv_us, boot_us in pairs:
-        if last is None or boot_us < last - config.reboot_jump_us:
+        if last is None or config.is_reboot(last, boot_us):
             segments.append([])
         segments[-1].append((int(recv_us), int(boot_us)))
         last = boot_us
