@@ -76,6 +76,7 @@ def _run_replay(args) -> int:
         args.masks.mkdir(parents=True, exist_ok=True)
         on_result = lambda r: write_mask(args.masks, r)  # noqa: E731
     progress = not args.no_progress and sys.stderr.isatty()
+    notes: list[str] = []  # what the replay says of the recording as a whole
     if args.recording.suffix == ".mcap":
         from .adapters.mcap_replay import replay_mcap_file
 
@@ -83,32 +84,15 @@ def _run_replay(args) -> int:
     else:
         if not args.recording.is_dir():
             raise UserError(f"recording {args.recording} is not a folder (nor a .mcap file)")
-        results = replay_recording(args.recording, options, on_result=on_result, progress=progress)
+        results = replay_recording(args.recording, options, on_result=on_result, progress=progress,
+                                   on_note=notes.append)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_results(args.out, results)
     degraded = sum(1 for r in results if r.status != "ok")
     print(f"{len(results)} frames -> {args.out} ({degraded} degraded)")
-    if args.recording.suffix != ".mcap" and not args.smooth:
-        _note_lagging_clock(args.recording)
+    for note in notes:
+        print(note)
     return 0
-
-
-def _note_lagging_clock(folder: Path) -> None:
-    """Say so when the recording's telemetry clock, mapped as live, strays from the whole log's
-    mapping (a ground station's tlog lagging by a backlog): the poses of those frames are off,
-    and --smooth maps the clock with the whole log."""
-    from .adapters.recording import load_recording
-    from .core.timebase import TimebaseConfig, live_clock_strays
-
-    events = load_recording(folder).telemetry.events
-    config = TimebaseConfig()
-    n, strays, worst_us = live_clock_strays(
-        ((e.recv_us, e.boot_us) for e in events if getattr(e, "boot_us", None) is not None), config)
-    if strays:
-        print(f"note: the telemetry's clock, mapped as live, is {worst_us / 1e6:.2f} s off the whole "
-              f"log's mapping at worst ({strays} of {n} samples beyond "
-              f"{config.offline_tolerance_us / 1e3:.0f} ms: the ground station received a backlog "
-              f"late); --smooth maps it with the whole log")
 
 
 # Each verb's parser comes from its own module, imported only when that verb runs (or for the

@@ -22,8 +22,8 @@ from typing import Callable, Iterable, Iterator
 import cv2
 
 from .core.engine import Engine, EngineConfig, validate_roi
-from .core.sync import SyncConfig, post_flight_clock
-from .core.timebase import TimebaseConfig
+from .core.sync import SyncConfig, clock_pairs, post_flight_clock
+from .core.timebase import TimebaseConfig, live_clock_strays
 from .core.types import Box, Frame, FrameResult, SelectTarget
 from .errors import UserError
 
@@ -148,11 +148,20 @@ def telemetry_ahead(entries: Iterable[object], lookahead_us: int, *,
 
 def replay_recording(folder: Path, options: ReplayOptions, *,
                      on_result: Callable[[FrameResult], None] | None = None,
-                     progress: bool = False) -> list[FrameResult]:
-    """Run the engine over an external recording (DESIGN.md layout)."""
+                     progress: bool = False,
+                     on_note: Callable[[str], None] | None = None) -> list[FrameResult]:
+    """Run the engine over an external recording (DESIGN.md layout).
+
+    `on_note`: told, as a sentence, what the operator should know of the recording as a whole:
+    without ``smooth``, that its telemetry clock mapped as live strays from the whole log's
+    mapping (:func:`live_clock_note`)."""
     from .adapters.recording import CorruptFrame, iter_frames, load_recording
 
     recording = load_recording(folder)
+    if on_note is not None and not options.engine.sync.smooth:
+        note = live_clock_note(recording.telemetry.events, options.engine.sync.timebase)
+        if note is not None:
+            on_note(note)
     camera = recording.camera
     if options.roi is not None:
         why = validate_roi(options.roi, camera)
@@ -206,6 +215,19 @@ def replay_recording(folder: Path, options: ReplayOptions, *,
         if bar is not None:
             bar.close()
     return results
+
+
+def live_clock_note(events, config: TimebaseConfig = TimebaseConfig()) -> str | None:
+    """A note when the telemetry's clock, mapped as live, strays from the whole log's mapping (a
+    ground station's tlog lagging by a backlog): the poses of those frames are off, and
+    --smooth maps the clock with the whole log.  None when it does not stray."""
+    n, strays, worst_us = live_clock_strays(clock_pairs(events), config)
+    if not strays:
+        return None
+    return (f"note: the telemetry's clock, mapped as live, is {worst_us / 1e6:.2f} s off the whole "
+            f"log's mapping at worst ({strays} of {n} samples beyond "
+            f"{config.offline_tolerance_us / 1e3:.0f} ms: the ground station received a backlog "
+            f"late); --smooth maps it with the whole log")
 
 
 def write_results(path: Path, results: Iterable[FrameResult]) -> None:

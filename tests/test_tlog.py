@@ -208,7 +208,7 @@ def test_real_2016_log_lags_by_a_draining_backlog_which_the_whole_log_maps(cuav2
     # 16 s, and the backlog drains in steps to a prompt link in the last 5 s.  Online the mapper
     # reads the drain as companion clock steps (11) and squeezes the stamps; the whole log's
     # bounded-drift line spaces them as the autopilot sent them.
-    from onboard.core.sync import post_flight_clock
+    from onboard.core.sync import clock_pairs, post_flight_clock
     from onboard.core.timebase import ClockMapper, live_clock_strays
 
     online = _stamps(cuav2016.events, ClockMapper())
@@ -227,22 +227,20 @@ def test_real_2016_log_lags_by_a_draining_backlog_which_the_whole_log_maps(cuav2
     late = recv[end] - offline[end, 2]
     assert 0 <= late.min() < 10_000 and late.max() < 400_000 and np.median(late) < 200_000
     # what `onboard replay` without --smooth would note: nearly every sample, up to 462 s off
-    n, strays, worst_us = live_clock_strays((e.recv_us, e.boot_us) for e in cuav2016.events
-                                            if getattr(e, "boot_us", None) is not None)
+    n, strays, worst_us = live_clock_strays(clock_pairs(cuav2016.events))
     assert strays > 0.95 * n and worst_us > 400e6
 
 
 def test_real_2018_log_offline_clock_leaves_the_online_stamps_alone(cuav2018):
     # A healthy link: the online mapping strays at most 26 ms from the whole log's line, within
     # the tolerance, so every sample keeps the stamp it had live.
-    from onboard.core.sync import post_flight_clock
+    from onboard.core.sync import clock_pairs, post_flight_clock
     from onboard.core.timebase import ClockMapper, live_clock_strays
 
     online = _stamps(cuav2018.events, ClockMapper())
     offline = _stamps(cuav2018.events, post_flight_clock(cuav2018.events))
     assert np.array_equal(online[:, 2], offline[:, 2])
-    n, strays, _ = live_clock_strays((e.recv_us, e.boot_us) for e in cuav2018.events
-                                     if getattr(e, "boot_us", None) is not None)
+    n, strays, _ = live_clock_strays(clock_pairs(cuav2018.events))
     assert n == len(online) and strays == 0
 
 

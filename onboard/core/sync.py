@@ -54,11 +54,15 @@ from .types import (
 )
 
 
+def clock_pairs(events) -> list[tuple[int, int]]:
+    """The (receive, autopilot) time pairs the events carry, in their order."""
+    return [(e.recv_us, e.boot_us) for e in events if getattr(e, "boot_us", None) is not None]
+
+
 def post_flight_clock(events, config: SyncConfig = SyncConfig()) -> OfflineClockMap | None:
     """The whole log's clock mapping (`timebase.fit_offline`) from its events in receive order:
     every (receive, autopilot) time pair they carry; None when none does."""
-    pairs = [(e.recv_us, e.boot_us) for e in events if getattr(e, "boot_us", None) is not None]
-    return fit_offline(pairs, config.timebase)
+    return fit_offline(clock_pairs(events), config.timebase)
 
 
 @dataclass(frozen=True, slots=True)
