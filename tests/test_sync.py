@@ -17,41 +17,45 @@ LAT0, LON0, ALT0 = 48.08, 11.28, 560.0
 OFFSET_US = 1_760_000_000_000_000
 
 
-@given(
-    offset=st.integers(min_value=-10**15, max_value=10**16),
-    drift_ppm=st.floats(min_value=-100, max_value=100),
-    seed=st.integers(0, 2**31 - 1),
-)
+# a clock pair's offset and drift, and the seed of its link's latencies
+_CLOCKS = dict(offset=st.integers(min_value=-10**15, max_value=10**16),
+               drift_ppm=st.floats(min_value=-100, max_value=100),
+               seed=st.integers(0, 2**31 - 1))
+
+
+def _jittered_pairs(offset, drift_ppm, seed):
+    """(recv, boot) at 100 Hz for 40 s over a link of a few ms' latency, and the true companion
+    time of a boot time."""
+    rng = np.random.default_rng(seed)
+
+    def truth(b):
+        return b + offset + drift_ppm * 1e-6 * b
+
+    pairs = [(int(truth(b)) + int(rng.exponential(3000)) + 200, b)  # latency >= 0, a few ms
+             for b in range(0, 40_000_000, 10_000)]
+    return pairs, truth
+
+
+@given(**_CLOCKS)
 @settings(max_examples=40, deadline=None)
 def test_clock_mapper_recovers_offset_and_drift(offset, drift_ppm, seed):
-    rng = np.random.default_rng(seed)
+    pairs, truth = _jittered_pairs(offset, drift_ppm, seed)
     m = ClockMapper()
-    boots = np.arange(0, 40_000_000, 10_000)  # 100 Hz for 40 s
-    for b in boots:
-        latency = int(rng.exponential(3000)) + 200  # >= 0, a few ms
-        m.observe(int(b + offset + drift_ppm * 1e-6 * b) + latency, int(b))
+    for recv, boot in pairs:
+        m.observe(recv, boot)
     b = 39_000_000
-    truth = b + offset + drift_ppm * 1e-6 * b
-    assert abs(m.to_companion(b) - truth) < 1500  # within the minimum latency spread
+    assert abs(m.to_companion(b) - truth(b)) < 1500  # within the minimum latency spread
 
 
-@given(
-    offset=st.integers(min_value=-10**15, max_value=10**16),
-    drift_ppm=st.floats(min_value=-100, max_value=100),
-    seed=st.integers(0, 2**31 - 1),
-)
+@given(**_CLOCKS)
 @settings(max_examples=25, deadline=None)
 def test_offline_clock_recovers_offset_and_drift(offset, drift_ppm, seed):
-    rng = np.random.default_rng(seed)
-    pairs = []
-    for b in range(0, 40_000_000, 10_000):
-        latency = int(rng.exponential(3000)) + 200
-        pairs.append((int(b + offset + drift_ppm * 1e-6 * b) + latency, b))
+    pairs, truth = _jittered_pairs(offset, drift_ppm, seed)
     m = fit_offline(pairs)
     assert len(m.segments) == 1 and len(m.segments[0]) == 1
     line = m.segments[0][0]
     for b in (0, 20_000_000, 39_000_000):
-        assert abs(b + line.diff_us(b) - (b + offset + drift_ppm * 1e-6 * b)) < 1500
+        assert abs(b + line.diff_us(b) - truth(b)) < 1500
 
 
 def test_clock_mapper_restarts_on_autopilot_reboot():
