@@ -152,18 +152,22 @@ def _taps(sx, sy, ww, hh):
     derives all four taps from one offset: on the last column the fraction is then 1 instead of
     0 with x1 = x0, which gives the same blend bit for bit (the zero-weight taps add exact zeros;
     the model is finite).
+
+    The indices are whole numbers in float64, and the caller converts the offset it builds from
+    them once: AVX2 has no packed conversion between float64 and int64, so the kernel's row loop
+    (`_fused_body`), vectorised by LLVM, converted every index lane by lane when they were ints
+    (measured on a 512×512 transit: the row loop 1.57 -> 1.06 ms, the same masks and model).
     """
     cx = sx if sx > 0.0 else 0.0
     cy = sy if sy > 0.0 else 0.0
     cx = min(cx, ww - 1.0)
     cy = min(cy, hh - 1.0)
-    # cx, cy >= 0: truncation is the floor
-    x0 = min(int(cx), max(ww - 2, 0))
-    y0 = min(int(cy), max(hh - 2, 0))
+    x0 = min(np.floor(cx), max(ww - 2.0, 0.0))
+    y0 = min(np.floor(cy), max(hh - 2.0, 0.0))
     fx = cx - x0
     fy = cy - y0
-    x1 = min(x0 + 1, ww - 1)
-    y1 = min(y0 + 1, hh - 1)
+    x1 = min(x0 + 1.0, ww - 1.0)
+    y1 = min(y0 + 1.0, hh - 1.0)
     ix = x1 if fx >= 0.5 else x0
     iy = y1 if fy >= 0.5 else y0
     one = np.float32(1.0)
@@ -207,7 +211,8 @@ def _grid_gain(src, img, g, projective, lin0, step, gain):
         for x in range(0, ww, step):
             sx, sy = _source_px(gt, x, y, projective)
             if sx >= -0.5 and sx < ww - 0.5 and sy >= -0.5 and sy < hh - 0.5:
-                ix, iy, x0, y0, x1, y1, a00, a01, a10, a11 = _taps(sx, sy, ww, hh)
+                fix, fiy, fx0, fy0, fx1, fy1, a00, a01, a10, a11 = _taps(sx, sy, ww, hh)
+                ix, iy, x0, y0, x1, y1 = int(fix), int(fiy), int(fx0), int(fy0), int(fx1), int(fy1)
                 for c in range(3):
                     if lin0:
                         m[c] = (a00 * load1h(sf, (y0 * ww + x0) * n_ch + c)
@@ -292,10 +297,12 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
         # The source positions and taps of a whole row first: a loop with no loads from the
         # model, which LLVM vectorises (scalar, per pixel, they cost as much as the gather).
         for x in range(ww):
-            sx, sy = _source_px(gt, x, y, projective)
-            ix, iy, x0, y0, x1, y1, a00, a01, a10, a11 = _taps(sx, sy, ww, hh)
-            t_00[x] = (y0 * ww + x0) * n_ch
-            t_nn[x] = (iy * ww + ix) * n_ch
+            # x through int32: int32 -> float64 is one packed conversion, int64 -> float64 one
+            # per lane (as for `_taps`' indices: the row loop 1.06 -> 0.82 ms at 512×512)
+            sx, sy = _source_px(gt, np.float64(np.int32(x)), y, projective)
+            ix, iy, x0, y0, _, _, a00, a01, a10, a11 = _taps(sx, sy, ww, hh)
+            t_00[x] = np.int32((y0 * ww + x0) * n_ch)
+            t_nn[x] = np.int32((iy * ww + ix) * n_ch)
             t_a00[x] = a00
             t_a01[x] = a01
             t_a10[x] = a10
