@@ -330,6 +330,24 @@ def test_fused_warp_matches_opencv_reference(interpolation, n_components):
     assert checked == len(seq.frames) - 1
 
 
+@pytest.mark.parametrize("offset_px", [float("nan"), 1e300, -1e300])
+def test_a_map_whose_sources_are_not_finite_or_far_off_exposes_every_pixel(offset_px):
+    """The kernel's row loop clamps each source position before it builds the int32 offsets of
+    its taps (`_taps`): a degenerate map (NaN) or one that puts every source far outside the
+    previous frame must read inside the model and initialise every pixel from the frame, as a
+    newly exposed one: no foreground, the dominant means the frame's pixels."""
+    rng = np.random.default_rng(11)
+    first = rng.integers(0, 256, (40, 48, 3), dtype=np.uint8)
+    frame = rng.integers(0, 256, (40, 48, 3), dtype=np.uint8)
+    model = BackgroundModel(40, 48, BackgroundConfig(compensate_gain=False))
+    model.update(first, None)
+    mask = model.update(frame, np.array([[1.0, 0.0, offset_px], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]))
+    assert not mask.any()
+    dominant = model.means[0].transpose(1, 2, 0)
+    assert np.array_equal(dominant, frame.astype(np.float32))
+    assert np.isfinite(model.variances).all() and np.isfinite(model.weights).all()
+
+
 def test_fused_update_is_deterministic_and_hold_keeps_model():
     seq = synthetic_sequence(WORLD, n_frames=12, size_px=(96, 80), velocity_px=(1.3, 0.7), yaw_rate_rad=0.006)
     runs = []
