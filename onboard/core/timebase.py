@@ -253,12 +253,12 @@ def _stretch_line(boot_us: np.ndarray, diff_us: np.ndarray, config: TimebaseConf
     return ClockLine(line.ref_boot_us, line.offset_us + min(low, 0.0), line.drift)
 
 
-def _along_one_line(boot_us: np.ndarray, diff_us: np.ndarray, config: TimebaseConfig) -> bool | None:
-    """Whether these bucket minima lie along one clock line (within half a step of it); None
-    when there are fewer than 3 to tell."""
+def _along_one_line(line: ClockLine, boot_us: np.ndarray, diff_us: np.ndarray,
+                    config: TimebaseConfig) -> bool | None:
+    """Whether these bucket minima lie along `line`, their envelope (within half a step of it);
+    None when there are fewer than 3 to tell."""
     if len(boot_us) < 3:
         return None
-    line = envelope_line(boot_us, diff_us, config.max_drift_ppm * 1e-6)
     return bool(np.max(diff_us - line.diff_us(boot_us)) < config.step_us / 2)
 
 
@@ -285,6 +285,7 @@ def _steps(pairs: np.ndarray, config: TimebaseConfig) -> list[int]:
     boot = pairs[:, 1]
     diff = pairs[:, 0] - pairs[:, 1]
     w = config.plateau_buckets
+    max_drift = config.max_drift_ppm * 1e-6
     out: list[int] = []
     start = 0
     for at in candidates:
@@ -297,11 +298,11 @@ def _steps(pairs: np.ndarray, config: TimebaseConfig) -> list[int]:
         lb, ld = _bucket_minima(boot[start:i], diff[start:i], config.bucket_us)
         rb, rd = _bucket_minima(boot[i:], diff[i:], config.bucket_us)
         lb, ld, rb, rd = lb[-w:], ld[-w:].astype(float), rb[:w], rd[:w].astype(float)
-        if _along_one_line(lb, ld, config) is False or _along_one_line(rb, rd, config) is False:
+        left, right = envelope_line(lb, ld, max_drift), envelope_line(rb, rd, max_drift)
+        if (_along_one_line(left, lb, ld, config) is False
+                or _along_one_line(right, rb, rd, config) is False):
             continue
-        max_drift = config.max_drift_ppm * 1e-6
-        jump = envelope_line(rb, rd, max_drift).diff_us(at) - envelope_line(lb, ld, max_drift).diff_us(at)
-        if abs(jump) < config.step_us / 2:
+        if abs(right.diff_us(at) - left.diff_us(at)) < config.step_us / 2:
             continue
         out.append(i)
         start = i
