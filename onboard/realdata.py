@@ -36,6 +36,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime as dt
+import functools
 import json
 import math
 import re
@@ -50,6 +51,7 @@ from onboard.adapters.tlog import read_tlog
 from onboard.core.geometry import prev_from_cur
 from onboard.core.similarity import registration_mssim
 from onboard.core.sync import SyncConfig, TelemetrySync, post_flight_clock
+from onboard.core.timebase import OfflineClockMap
 from onboard.core.types import (
     AltitudeSample,
     CameraModel,
@@ -338,10 +340,18 @@ class PoseSource:
         self._syncs: dict[str, TelemetrySync] = {}
         self._cache: dict[tuple[str, int], tuple[Pose | None, tuple[str, ...]]] = {}
 
+    @functools.cached_property
+    def _whole_log_clock(self) -> OfflineClockMap | None:
+        """The whole log's clock mapping, fitted once on every pair it has (post_flight_clock;
+        0.27 s on cuav-2016-11-12's log) for all the height sources' syncs."""
+        return post_flight_clock(self._events, self._config)
+
     def _sync(self, source: HeightSource) -> TelemetrySync:
         if source not in self._syncs:
-            # the whole log's clock mapping, fitted on every pair it has (post_flight_clock)
-            clock = post_flight_clock(self._events, self._config) if self._config.smooth else None
+            clock = None
+            if self._config.smooth and self._whole_log_clock is not None:
+                # a mapping follows the pairs it is fed: each sync gets its own, on the same lines
+                clock = OfflineClockMap(self._whole_log_clock.segments, self._config.timebase)
             sync = TelemetrySync(self._config, clock=clock)
             for e in _events_for(self._events, source):
                 sync.add(e)
