@@ -67,11 +67,12 @@ def parse_roi(text: str) -> Box:
 
 
 def merged_events(telemetry: Iterable[object], frames: Iterable[object], *, lookahead_us: int,
-                  clock_step_from: Callable[[object], int | None] | None = None) -> Iterator[object]:
+                  clock_step_from: Callable[[object], int | None] | None = None,
+                  timebase: TimebaseConfig = TimebaseConfig()) -> Iterator[object]:
     """Telemetry (sorted by recv_us) and frames (in capture order) in the order the engine sees them.
 
-    Ties go to telemetry, so a packet received exactly at the deadline is used.  `clock_step_from`:
-    see :func:`telemetry_ahead`.
+    Ties go to telemetry, so a packet received exactly at the deadline is used.  `clock_step_from`
+    and `timebase`: see :func:`telemetry_ahead`.
     """
 
     def keyed_telemetry():
@@ -88,14 +89,15 @@ def merged_events(telemetry: Iterable[object], frames: Iterable[object], *, look
     for *_, ev in telemetry_ahead(received, lookahead_us,
                                   telemetry_of=lambda entry: entry[3] if entry[1] == 0 else None,
                                   capture_us_of=lambda entry: entry[3].t_us,
-                                  clock_step_from=clock_step_from):
+                                  clock_step_from=clock_step_from, timebase=timebase):
         yield ev
 
 
 def telemetry_ahead(entries: Iterable[object], lookahead_us: int, *,
                     telemetry_of: Callable[[object], object | None],
                     capture_us_of: Callable[[object], int | None],
-                    clock_step_from: Callable[[object], int | None] | None = None) -> Iterator[object]:
+                    clock_step_from: Callable[[object], int | None] | None = None,
+                    timebase: TimebaseConfig = TimebaseConfig()) -> Iterator[object]:
     """Inputs in the order they were received (telemetry, frames, commands), with each frame held
     back until the telemetry received up to its capture time + `lookahead_us` has gone by; a
     command keeps its place among the frames, telemetry its own order, and ties go to telemetry.
@@ -111,13 +113,13 @@ def telemetry_ahead(entries: Iterable[object], lookahead_us: int, *,
     after telemetry from before it (autopilot time, and any from before a reboot) go first;
     those received after telemetry from after it are on the new line and stay held.  The
     generator is lazy: the engine has been fed everything before an event when
-    `clock_step_from` is asked about it.
+    `clock_step_from` is asked about it.  `timebase`: the engine's clock settings, whose
+    reboot rule (`TimebaseConfig.is_reboot`) counts the autopilot's reboots here.
     """
     # Autopilot times restart at a reboot, so the telemetry before a held entry is placed by
     # (reboots seen, autopilot time): a step revealed after a reboot is after everything held
     # from before it.  (Comparing autopilot times alone, the frames before a reboot that came
     # within 2 s of a step stayed held, and were posed on the wrong side of it.)
-    timebase = TimebaseConfig()
     held: deque[tuple[tuple[int, int] | None, object]] = deque()  # (when the telemetry before it was, entry)
     last: tuple[int, int] | None = None  # (reboots, autopilot time) of the latest telemetry
     for entry in entries:
@@ -193,7 +195,8 @@ def replay_recording(folder: Path, options: ReplayOptions, *,
         sync_config = options.engine.sync
         events = merged_events(recording.telemetry.events, iter_frames(recording),
                                lookahead_us=feed_lookahead_us(sync_config),
-                               clock_step_from=engine.sync.clock_step_from if sync_config.smooth else None)
+                               clock_step_from=engine.sync.clock_step_from if sync_config.smooth else None,
+                               timebase=sync_config.timebase)
         for ev in events:
             if isinstance(ev, (Frame, CorruptFrame)):
                 if options.roi is not None and ev.index == options.roi_frame:

@@ -55,6 +55,7 @@ from onboard.adapters.mcap_log import (
     pixels_crc32,
 )
 from onboard.adapters.recording import CorruptFrame  # the same type the recording reader yields
+from onboard.core.timebase import TimebaseConfig
 from onboard.core.types import Box, CameraModel, Frame, FrameResult, SelectTarget, StopTracking
 from onboard.errors import UserError
 
@@ -320,7 +321,8 @@ def engine_config_from_log(config: dict, override: Any = None) -> Any:
 
 
 def _telemetry_ahead(inputs: Iterator[tuple[Any, Any]], lookahead_us: int,
-                     clock_step_from: Callable[[Any], int | None] | None = None) -> Iterator[tuple[Any, Any]]:
+                     clock_step_from: Callable[[Any], int | None] | None = None,
+                     timebase: TimebaseConfig = TimebaseConfig()) -> Iterator[tuple[Any, Any]]:
     """The logged inputs (item, notes) with each frame held back until the telemetry received up
     to its capture time + `lookahead_us` has gone by (post-flight: the smoother needs the fixes
     after a frame), by :func:`onboard.replay.telemetry_ahead`, the policy a recording's replay
@@ -339,7 +341,8 @@ def _telemetry_ahead(inputs: Iterator[tuple[Any, Any]], lookahead_us: int,
 
     return telemetry_ahead(inputs, lookahead_us,
                            telemetry_of=lambda entry: entry[0] if isinstance(entry[0], telemetry_types) else None,
-                           capture_us_of=capture_us, clock_step_from=clock_step_from)
+                           capture_us_of=capture_us, clock_step_from=clock_step_from,
+                           timebase=timebase)
 
 
 def replay_mcap_file(
@@ -391,7 +394,8 @@ def replay_mcap_file(
 
     inputs = _inputs_with_notes(flight.files)
     if config.sync.smooth:
-        inputs = _telemetry_ahead(inputs, feed_lookahead_us(config.sync), engine.sync.clock_step_from)
+        inputs = _telemetry_ahead(inputs, feed_lookahead_us(config.sync), engine.sync.clock_step_from,
+                                  config.sync.timebase)
     try:
         for item, notes in inputs:
             if not isinstance(item, (ReplayFrame, CorruptFrame)):
