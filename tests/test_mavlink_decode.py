@@ -60,6 +60,16 @@ def test_attitude_nan_is_dropped():
     assert ev(M.attitude_encode(1, math.nan, 0, 0, 0, 0, 0)) is None
 
 
+def test_attitude_body_rates_come_with_the_angles_and_a_nan_rate_drops_only_the_rates():
+    e = ev(M.attitude_encode(1, 0.1, -0.2, 3.0, 0.05, -0.5, 1.25))
+    assert e.body_rates_rad_s == pytest.approx((0.05, -0.5, 1.25), abs=1e-6)
+    x, y, z, w = Rotation.from_euler("ZYX", [0.3, 0.0, 0.0]).as_quat()
+    e = ev(M.attitude_quaternion_encode(1, w, x, y, z, 0.0, 0.0, -0.75))
+    assert e.body_rates_rad_s == pytest.approx((0.0, 0.0, -0.75), abs=1e-6)
+    e = ev(M.attitude_encode(1, 0.1, -0.2, 3.0, 0.0, math.nan, 0.0))
+    assert e.yaw_rad == pytest.approx(3.0) and e.body_rates_rad_s is None
+
+
 def test_attitude_quaternion_matches_zyx_euler_of_geometry():
     roll, pitch, yaw = 0.15, -0.3, 2.6
     x, y, z, w = Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_quat()

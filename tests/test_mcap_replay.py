@@ -265,3 +265,17 @@ def test_post_flight_order_holds_each_frame_until_the_telemetry_after_it_is_in()
     # frame 0 (10 + 30 = 40) goes in before the first packet after 40; the command follows frame 1
     assert [name(x) for x in got] == ["a0", "a20", "a40", "f0", "a60", "f1", "sel", "a80", "c2",
                                       "a100", "a120", "f3"]
+
+
+def test_a_decoded_attitude_keeps_its_body_rates_through_the_log(tmp_path):
+    # MAVSDK's telemetry is logged as decoded events (/engine/telemetry): the rates come back as
+    # the tuple the sync reads, and an event without them stays without
+    path = tmp_path / "rates.mcap"
+    with open(path, "wb") as f:
+        log = McapLogger(f, camera=CAMERA, config={})
+        log.log_telemetry(AttitudeSample(1_000_000, None, 0.1, -0.2, 0.3, (0.01, -0.02, 0.5)))
+        log.log_telemetry(AttitudeSample(1_010_000, None, 0.1, -0.2, 0.3))
+        log.close()
+    att = [i for i in iter_engine_inputs(path) if isinstance(i, AttitudeSample)]
+    assert att == [AttitudeSample(1_000_000, None, 0.1, -0.2, 0.3, (0.01, -0.02, 0.5)),
+                   AttitudeSample(1_010_000, None, 0.1, -0.2, 0.3)]

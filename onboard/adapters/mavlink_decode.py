@@ -179,11 +179,21 @@ def _latlon_ok(lat_e7: int | None, lon_e7: int | None) -> bool:
     return abs(lat_e7) <= 900_000_000 and abs(lon_e7) <= 1_800_000_000
 
 
+def _body_rates(msg: Any) -> tuple[float, float, float] | None:
+    """rollspeed, pitchspeed, yawspeed (ATTITUDE and ATTITUDE_QUATERNION alike), None unless all
+    three are finite: a NaN rate must not reach the attitude interpolation."""
+    rates = _get(msg, "rollspeed"), _get(msg, "pitchspeed"), _get(msg, "yawspeed")
+    if not _finite(*rates):
+        return None
+    return (float(rates[0]), float(rates[1]), float(rates[2]))
+
+
 def _attitude(msg: Any, recv_us: int) -> AttitudeSample | None:
     roll, pitch, yaw = _get(msg, "roll"), _get(msg, "pitch"), _get(msg, "yaw")
     if not _finite(roll, pitch, yaw):
         return None
-    return AttitudeSample(recv_us, _boot_us_from_ms(msg), float(roll), float(pitch), float(yaw))
+    return AttitudeSample(recv_us, _boot_us_from_ms(msg), float(roll), float(pitch), float(yaw),
+                          _body_rates(msg))
 
 
 def _attitude_quaternion(msg: Any, recv_us: int) -> AttitudeSample | None:
@@ -200,7 +210,8 @@ def _attitude_quaternion(msg: Any, recv_us: int) -> AttitudeSample | None:
 
     # scipy wants scalar-last; 'ZYX' intrinsic gives (yaw, pitch, roll) as MAVLink ATTITUDE defines them.
     yaw, pitch, roll = Rotation.from_quat([x, y, z, w]).as_euler("ZYX")
-    return AttitudeSample(recv_us, _boot_us_from_ms(msg), float(roll), float(pitch), float(yaw))
+    return AttitudeSample(recv_us, _boot_us_from_ms(msg), float(roll), float(pitch), float(yaw),
+                          _body_rates(msg))
 
 
 def _global_position_int(msg: Any, recv_us: int) -> PositionSample | None:

@@ -181,6 +181,8 @@ def _command(d: dict) -> SelectTarget | StopTracking:
 def _telemetry(d: dict) -> Any:
     d = dict(d)
     cls = TELEMETRY_TYPES[d.pop("type")]
+    if d.get("body_rates_rad_s") is not None:  # JSON has lists; the frozen event holds a tuple
+        d["body_rates_rad_s"] = tuple(float(v) for v in d["body_rates_rad_s"])
     return cls(**d)
 
 

@@ -93,13 +93,19 @@ class CameraModel:
 
 @dataclass(frozen=True, slots=True)
 class AttitudeSample:
-    """MAVLink ATTITUDE (or ATTITUDE_QUATERNION converted to Euler ZYX)."""
+    """MAVLink ATTITUDE (or ATTITUDE_QUATERNION converted to Euler ZYX).
+
+    `body_rates_rad_s`: the body angular rates (p, q, r) about the forward, right and down axes,
+    ATTITUDE's rollspeed / pitchspeed / yawspeed; None where the source has none (MAVSDK's Euler
+    stream, an old log).
+    """
 
     recv_us: int
     boot_us: int | None
     roll_rad: float
     pitch_rad: float
     yaw_rad: float
+    body_rates_rad_s: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True, slots=True)
