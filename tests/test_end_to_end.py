@@ -57,8 +57,9 @@ def test_telemetry_only_ego_motion(hover_yaw, tmp_path):
 
 def test_post_flight_smoothing_lowers_the_telemetry_only_ego_error(hover_yaw, tmp_path):
     """`onboard replay --smooth` feeds the telemetry of the 2 s after each frame first: the RTS
-    smoother has the fixes after each frame and the attitude fit the samples after it, through
-    which a quadratic follows the yaw sweeps.  Median 2.37 -> 0.93 px, p95 4.52 -> 1.78 px here
+    smoother has the fixes after each frame and the attitude fit the samples after it.  Median
+    1.58 -> 0.93 px, p95 3.07 -> 1.85 px here.  Without the attitude rates (the polynomial fit,
+    through which post-flight a quadratic follows the yaw sweeps) 2.37 -> 0.93 and 4.53 -> 1.78
     (2.18 / 3.47 with the line the live fit uses).  Fed up to the 10 ms lookahead only, as live,
     --smooth changed nothing."""
     from onboard.core.sync import SyncConfig
@@ -67,8 +68,23 @@ def test_post_flight_smoothing_lowers_the_telemetry_only_ego_error(hover_yaw, tm
     for smooth in (False, True):
         run(hover_yaw, tmp_path / f"{smooth}.jsonl", segment=False, sync=SyncConfig(smooth=smooth))
         errs[smooth] = evaluate(hover_yaw, tmp_path / f"{smooth}.jsonl")["ego_px"]
-    assert errs[True]["median"] < 0.5 * errs[False]["median"]
-    assert errs[True]["p95"] < 0.5 * errs[False]["p95"]
+    assert errs[True]["median"] < 0.7 * errs[False]["median"]
+    assert errs[True]["p95"] < 0.7 * errs[False]["p95"]
+
+
+def test_the_attitude_rates_lower_the_live_telemetry_only_ego_error(hover_yaw, tmp_path):
+    """ATTITUDE's body rates carry each sample of the ±0.5 s around a frame to its capture time
+    (`sync.TelemetrySync._gyro_fit`): the turn between two frames is the gyro's, not the
+    difference of two fits of noisy angles.  Live on this hover-yaw: median 2.37 -> 1.58 px,
+    p95 4.53 -> 3.07 px."""
+    from onboard.core.sync import SyncConfig
+
+    errs = {}
+    for rates in (False, True):
+        run(hover_yaw, tmp_path / f"{rates}.jsonl", segment=False, sync=SyncConfig(attitude_rates=rates))
+        errs[rates] = evaluate(hover_yaw, tmp_path / f"{rates}.jsonl")["ego_px"]
+    assert errs[True]["median"] < 0.8 * errs[False]["median"]
+    assert errs[True]["p95"] < 0.8 * errs[False]["p95"]
 
 
 def test_post_flight_replay_of_a_tlog_that_lagged_by_a_backlog(hover_yaw, tmp_path, capsys):

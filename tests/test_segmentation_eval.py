@@ -57,8 +57,11 @@ def test_registration_figures_score_a_refining_replay_as_its_own_row(hover, tmp_
     figs = registration_figures(hover, results, pairs=4)
     m = figs["mean_mssim"]
     assert m["telemetry"] == plain["telemetry"] and "results" not in plain
-    # the same refinement as the engine ran (results carry the transform rounded for JSON)
-    assert m["results"] == pytest.approx(m["tel+dft_gradient"], abs=1e-6)
+    # the same refinement as the engine ran, but for the tiles the engine slides off the previous
+    # frame's objects (1.5e-6 on these four pairs) and the transform rounded for JSON; the
+    # telemetry alone is 0.067 below
+    assert m["results"] == pytest.approx(m["tel+dft_gradient"], abs=1e-5)
+    assert m["results"] > m["telemetry"] + 0.03
     assert figs["failures"]["results"] == 0
 
 

@@ -659,3 +659,122 @@ def test_post_flight_frames_on_either_side_of_a_clock_step_keep_their_time_line(
             assert max(errors.values()) < 0.005  # the 2 ms latency is 0.001 rad
         else:  # what the barrier is for
             assert max(e for b, e in errors.items() if b < at_us) > 0.3
+
+
+def _turning(t_s: float):
+    """A turn that speeds up, with a roll and pitch sway: world_from_body as a scipy Rotation."""
+    from scipy.spatial.transform import Rotation
+
+    yaw = 0.3 * t_s + 0.4 * t_s ** 2
+    return Rotation.from_euler("ZYX", [yaw, 0.1 * math.sin(3.0 * t_s), 0.2 * math.sin(2.0 * t_s)])
+
+
+def _body_rates(t_s: float) -> tuple[float, float, float]:
+    d = 1e-6
+    w = (_turning(t_s - d).inv() * _turning(t_s + d)).as_rotvec() / (2 * d)
+    return (float(w[0]), float(w[1]), float(w[2]))
+
+
+def _sample(t_us: int, angles_noise=(0.0, 0.0, 0.0), rates: bool = True) -> AttitudeSample:
+    yaw, pitch, roll = _turning(t_us * 1e-6).as_euler("ZYX")
+    return AttitudeSample(t_us, None, roll + angles_noise[0], pitch + angles_noise[1],
+                          yaw + angles_noise[2], _body_rates(t_us * 1e-6) if rates else None)
+
+
+def _turn_error_rad(sync: TelemetrySync, t0_us: int, t1_us: int) -> float:
+    """The angle of the error in the turn between two look-ups, as a frame pair's ego-motion sees it."""
+    from scipy.spatial.transform import Rotation
+
+    a0 = Rotation.from_euler("ZYX", sync.attitude_at(t0_us)[0][::-1])
+    a1 = Rotation.from_euler("ZYX", sync.attitude_at(t1_us)[0][::-1])
+    truth = _turning(t0_us * 1e-6).inv() * _turning(t1_us * 1e-6)
+    return float(np.linalg.norm(((a0.inv() * a1).inv() * truth).as_rotvec()))
+
+
+def test_the_rates_carry_a_constant_turn_between_sparse_samples_exactly():
+    """A steady turn about a tilted body axis, sampled at a ground station's 3 Hz: the cubic that
+    keeps each sample's body rate is the turn itself, between the samples and (live) after the
+    last one.  Rates taken on the wrong side of the rotation would bend it off."""
+    from scipy.spatial.transform import Rotation
+
+    axis_rate = np.array([0.3, -0.2, 0.9])
+    r0 = Rotation.from_euler("ZYX", [0.2, 0.1, -0.15])
+    sync = TelemetrySync(SyncConfig(stale_attitude_us=400_000))
+    for k in range(4):
+        t = k * 333_000
+        yaw, pitch, roll = (r0 * Rotation.from_rotvec(axis_rate * t * 1e-6)).as_euler("ZYX")
+        sync.add(AttitudeSample(t, None, roll, pitch, yaw, tuple(axis_rate)))
+    for t in (500_000, 1_100_000):  # between samples; 101 ms after the last
+        got = Rotation.from_euler("ZYX", sync.attitude_at(t)[0][::-1])
+        truth = r0 * Rotation.from_rotvec(axis_rate * t * 1e-6)
+        assert np.linalg.norm((got.inv() * truth).as_rotvec()) < 1e-9
+
+
+def test_the_rates_follow_an_accelerating_turn_between_sparse_samples():
+    errs = {}
+    for rates in (True, False):
+        sync = TelemetrySync(SyncConfig(attitude_rates=rates))
+        for k in range(10):
+            sync.add(_sample(k * 333_000))
+        errs[rates] = max(_turn_error_rad(sync, t, t + 125_000) for t in range(400_000, 2_500_000, 50_000))
+    # measured: 0.36 mrad at worst against 14.9 mrad by slerp
+    assert errs[True] < 0.05 * errs[False]
+
+
+@pytest.mark.parametrize("smooth", [False, True])
+def test_the_gyro_turn_between_frames_is_finer_than_the_fitted_angles(smooth):
+    """100 Hz ATTITUDE with 0.25° of noise per angle and exact rates, frames at 8 fps.  Live each
+    look-up sees the samples up to 10 ms after it."""
+    rng = np.random.default_rng(7)
+    samples = [(k * 10_000, rng.normal(0.0, math.radians(0.25), 3)) for k in range(400)]
+    frames = range(700_000, 3_300_000, 125_000)
+    errs = {}
+    for rates in (True, False):
+        sync = TelemetrySync(SyncConfig(attitude_rates=rates, smooth=smooth))
+        if smooth:
+            for t, noise in samples:
+                sync.add(_sample(t, noise))
+        fed, turns, previous = 0, [], None
+        for t in frames:
+            while not smooth and fed < len(samples) and samples[fed][0] <= t + 10_000:
+                sync.add(_sample(*samples[fed]))
+                fed += 1
+            att = sync.attitude_at(t)[0]
+            if previous is not None:
+                turns.append((previous, att, t))
+            previous = att
+        from scipy.spatial.transform import Rotation
+
+        e = []
+        for a0, a1, t in turns:
+            got = Rotation.from_euler("ZYX", a0[::-1]).inv() * Rotation.from_euler("ZYX", a1[::-1])
+            truth = _turning((t - 125_000) * 1e-6).inv() * _turning(t * 1e-6)
+            e.append(np.linalg.norm((got.inv() * truth).as_rotvec()))
+        errs[rates] = float(np.sqrt(np.mean(np.square(e))))
+    print(f"\nframe-to-frame turn error RMS: {1e3 * errs[True]:.2f} mrad with the rates, "
+          f"{1e3 * errs[False]:.2f} without")
+    assert errs[True] < 0.35 * errs[False]
+
+
+def test_a_sample_without_rates_in_the_window_keeps_the_polynomial_fit():
+    rng = np.random.default_rng(3)
+    noise = [rng.normal(0.0, math.radians(0.25), 3) for _ in range(200)]
+    looks = {}
+    for rates in (True, False):
+        sync = TelemetrySync(SyncConfig(attitude_rates=rates))
+        for k in range(200):
+            sync.add(_sample(k * 10_000, noise[k], rates=k != 100))
+        looks[rates] = sync.attitude_at(1_000_000)[0]
+    assert looks[True] == looks[False]
+
+
+def test_the_gyro_fit_does_not_carry_samples_across_a_gap_in_the_telemetry():
+    # 300 ms of ATTITUDE lost while the vehicle turned 0.3 rad: the rates on either side say
+    # "still", so samples carried across the gap would pull the yaw after it back to 0
+    sync = TelemetrySync()
+    for k in range(300):
+        t = k * 10_000
+        if 1_000_000 < t < 1_300_000:
+            continue
+        sync.add(AttitudeSample(t, None, 0.0, 0.0, 0.3 if t >= 1_300_000 else 0.0, (0.0, 0.0, 0.0)))
+    assert sync.attitude_at(1_500_000)[0][2] == pytest.approx(0.3, abs=1e-9)

@@ -32,6 +32,16 @@ class SyncConfig:
     # hover-yaw replayed with --smooth: 3.4 -> 1.4 px median).  Live the window ends 10 ms after t
     # and the fit extrapolates, where the line is better (3.1 px against 3.4 for a quadratic).
     attitude_fit_order_two_sided: int = 2
+    # Use ATTITUDE's body rates where every sample in the window has them: the turn between the
+    # samples is the gyro's (`TelemetrySync._gyro_fit`), and between sparse samples a cubic that
+    # keeps each sample's rate (`_rate_hermite`).  False: the polynomial / slerp alone.
+    attitude_rates: bool = True
+    # The gyro fit's window, ±: the rates carry each sample to t, so a wider window averages more
+    # angle noise without a polynomial's bias.  Measured on a 6 s Seneca IMG_0474 512x512 transit
+    # at 8 fps (seed 41), the yaw error of the frame-to-frame ego-motion at the frame's corner:
+    # 0.90 px by the polynomial over ±150 ms; by the rates 0.43 px over ±150 ms, 0.26 over ±300,
+    # 0.19 over ±500, 0.18 over ±1000.
+    attitude_gyro_fit_us: int = 500_000
     # Height: a constant-velocity Kalman filter per source, predicted to the frame time (the
     # sample after it has rarely arrived: relative altitude comes at 3-10 Hz), helped by the
     # vertical velocity GLOBAL_POSITION_INT carries; or "latest": interpolated, the latest held.

@@ -11,8 +11,12 @@ instead (:func:`post_flight_clock`).
 
 ``pose_at(t_us)`` then answers, for one capture time:
 
-* attitude — spherical linear interpolation between the two samples around t (or, as the thesis
-  does in Sec. 4.4.1, the latest sample at or before t: ``attitude="latest"``);
+* attitude — by default (``attitude="fit"``) a local fit over the samples around t: with ATTITUDE's
+  body rates, each sample carried to t along the gyro's turn and averaged (`_gyro_fit`), or, where
+  the samples are too sparse for a fit (a ground station's tlog at 2-4 Hz), the cubic between
+  the two around t that keeps each one's rate (`_rate_hermite`); without rates a polynomial,
+  else spherical linear interpolation between the two samples around t (``attitude="slerp"``),
+  or, as the thesis does in Sec. 4.4.1, the latest sample at or before t (``attitude="latest"``);
 * horizontal position — a constant-velocity Kalman filter over the fixes (filterpy's textbook
   ``predict``/``update``), one filter per source; the state at the last fix before t is predicted to t,
   or, once the fix after t is in, t is the cubic Hermite interpolant of the two states around it
@@ -291,6 +295,26 @@ class _Series:
         return (1 - a) * self.v[k - 1] + a * self.v[k], 0
 
 
+def _qmul(a: tuple, b: tuple) -> tuple[float, float, float, float]:
+    """Hamilton product of (x, y, z, w) quaternions, a·b (scipy's order: `a * b`), in plain floats:
+    the gyro fit composes ~30 small turns per frame, where Rotation objects cost ~10 µs each."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz)
+
+
+def _qexp(v: tuple[float, float, float]) -> tuple[float, float, float, float]:
+    """The unit quaternion (x, y, z, w) of rotation vector v (rad)."""
+    angle = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    if angle < 1e-12:
+        return (0.5 * v[0], 0.5 * v[1], 0.5 * v[2], 1.0)
+    f = math.sin(0.5 * angle) / angle
+    return (f * v[0], f * v[1], f * v[2], math.cos(0.5 * angle))
+
+
 class TelemetrySync:
     """Owns the telemetry buffers; ``add`` events, ask ``pose_at`` capture times."""
 
@@ -302,6 +326,7 @@ class TelemetrySync:
         self.clock = clock if clock is not None else ClockMapper(config.timebase)
         self._att_t: list[int] = []
         self._att_q: list[np.ndarray] = []
+        self._att_w: list[tuple[float, float, float] | None] = []  # body rates, where sent
         self._filters = {
             "fused": _KinematicFilter(config.fused_sigma_m, config.velocity_sigma_m_s,
                                      config.accel_sigma_m_s2, config.gate_sigma,
@@ -412,6 +437,8 @@ class TelemetrySync:
             return  # duplicate packet
         self._att_t.insert(k, t)
         self._att_q.insert(k, q)
+        w = s.body_rates_rad_s
+        self._att_w.insert(k, w if w is not None and all(math.isfinite(v) for v in w) else None)
         self.counts["attitude"] += 1
 
     def _add_position(self, s: PositionSample) -> None:
@@ -537,7 +564,7 @@ class TelemetrySync:
             return
         k = bisect.bisect_left(self._att_t, horizon)
         if k > 1000:
-            del self._att_t[: k - 1], self._att_q[: k - 1]
+            del self._att_t[: k - 1], self._att_q[: k - 1], self._att_w[: k - 1]
             for f in self._filters.values():
                 f.trim_before(horizon)
             for series in (*self._heights.values(), *self._height_filters.values()):
@@ -564,7 +591,7 @@ class TelemetrySync:
             elif self.config.attitude == "fit":
                 # the sample after t has not arrived yet: the line through the recent samples
                 # extrapolates a few ms far better than one noisy sample held
-                q = self._local_fit(t_us, q)
+                q = self._local_fit(t_us, q, k)
         else:
             t0, t1 = self._att_t[k - 1], self._att_t[k]
             if t1 - t0 > 2 * self.config.stale_attitude_us:
@@ -572,11 +599,11 @@ class TelemetrySync:
             slerp = Slerp([0.0, float(t1 - t0)], Rotation.from_quat([self._att_q[k - 1], self._att_q[k]]))
             q = slerp([float(t_us - t0)]).as_quat()[0]
             if self.config.attitude == "fit":
-                q = self._local_fit(t_us, q)
+                q = self._local_fit(t_us, q, k)
         yaw, pitch, roll = Rotation.from_quat(q).as_euler("ZYX")
         return (float(roll), float(pitch), float(yaw)), issues
 
-    def _local_fit(self, t_us: int, q_ref: np.ndarray) -> np.ndarray:
+    def _local_fit(self, t_us: int, q_ref: np.ndarray, k: int) -> np.ndarray:
         """Least-squares polynomial through the attitude samples within ±attitude_fit_us of t.
 
         Attitude samples carry independent sensor noise (~0.25° at 100 Hz); a frame-to-frame
@@ -586,6 +613,12 @@ class TelemetrySync:
         extrapolates; where it spans both sides of t (post-flight) a quadratic
         (``attitude_fit_order_two_sided``) also follows a turn that speeds up or reverses, which
         the line, centred on t, misses by a third of the turn's quadratic term at the window's edge.
+
+        With the samples' body rates (``attitude_rates``, ATTITUDE's rollspeed/pitchspeed/yawspeed)
+        the turn between the samples is the rates' instead of a polynomial's: where the window holds
+        enough samples for the polynomial, `_gyro_fit`; where it does not (a ground station's tlog
+        carries ATTITUDE at 2-4 Hz), `_rate_hermite` between the samples around t (`k` is the
+        index of the first sample after t).
         """
         cfg = self.config
         w = cfg.attitude_fit_us
@@ -595,6 +628,14 @@ class TelemetrySync:
         if (hi - lo >= 2 * (cfg.attitude_fit_order_two_sided + 1)
                 and self._att_t[hi - 1] - t_us >= w // 2 and t_us - self._att_t[lo] >= w // 2):
             order = cfg.attitude_fit_order_two_sided
+        enough = hi - lo >= 2 * (cfg.attitude_fit_order + 1)
+        if cfg.attitude_rates:
+            g_lo, g_hi = self._gyro_window(t_us)
+            if (enough and g_hi - g_lo >= hi - lo
+                    and all(r is not None for r in self._att_w[g_lo:g_hi])):
+                return self._gyro_fit(t_us, g_lo, g_hi)
+            if not enough:
+                return self._rate_hermite(t_us, k, q_ref)
         if hi - lo < 2 * (order + 1):
             return q_ref
         ref = Rotation.from_quat(q_ref)
@@ -603,6 +644,97 @@ class TelemetrySync:
         design = np.vander(dt, order + 1, increasing=True)
         coef, *_ = np.linalg.lstsq(design, rel, rcond=None)
         return (ref * Rotation.from_rotvec(coef[0])).as_quat()
+
+    def _gyro_window(self, t_us: int) -> tuple[int, int]:
+        """The samples within ±attitude_gyro_fit_us of t that the rates join to the one nearest t
+        without a gap over half the stale limit: a trapezoid across a dropped stretch of
+        telemetry would carry the samples beyond it off."""
+        cfg = self.config
+        t_att, max_gap = self._att_t, cfg.stale_attitude_us // 2
+        start, end = t_us - cfg.attitude_gyro_fit_us, t_us + cfg.attitude_gyro_fit_us
+        lo = max(0, bisect.bisect_right(t_att, t_us) - 1)
+        if lo + 1 < len(t_att) and t_att[lo + 1] - t_us < t_us - t_att[lo]:
+            lo += 1
+        hi = lo + 1
+        while lo > 0 and t_att[lo - 1] >= start and t_att[lo] - t_att[lo - 1] <= max_gap:
+            lo -= 1
+        while hi < len(t_att) and t_att[hi] <= end and t_att[hi] - t_att[hi - 1] <= max_gap:
+            hi += 1
+        return lo, hi
+
+    def _gyro_fit(self, t_us: int, lo: int, hi: int) -> np.ndarray:
+        """The attitude at t from samples lo..hi-1 and their body rates: each sample, carried to t
+        along the rates' turn, is one estimate of the attitude at t; their mean in the tangent
+        space is the answer.
+
+        Why: a frame's ego-motion is the turn between two capture times, and the difference of two
+        polynomial fits carries both fits' noise (ATTITUDE's angles hold independent noise per
+        sample; live the line's value at its end is the noisiest), where the gyro's turn over an
+        eighth of a second is ten times finer (in the simulator 0.5°/s of rate noise at 100 Hz
+        against 0.25° of angle noise).  The mean needs no order: the rates follow a turn that
+        speeds up or reverses, on either side of t.  Assumes the rates are bias-corrected, as
+        ArduPilot's and PX4's ATTITUDE rates are (the EKF's gyro bias removed).
+        """
+        ts = self._att_t[lo:hi]
+        rates = self._att_w[lo:hi]
+        # G[i]: the body at sample i relative to the body at the window's first sample, by the
+        # trapezoid of the rates (x, y, z, w quaternions, composed on the body side)
+        g = [(0.0, 0.0, 0.0, 1.0)]
+        for i in range(1, len(ts)):
+            dt_s = (ts[i] - ts[i - 1]) * 1e-6
+            w0, w1 = rates[i - 1], rates[i]
+            g.append(_qmul(g[-1], _qexp((0.5 * (w0[0] + w1[0]) * dt_s, 0.5 * (w0[1] + w1[1]) * dt_s,
+                                         0.5 * (w0[2] + w1[2]) * dt_s))))
+        # the body at t relative to the first sample's, the same way from the sample before t
+        j = max(0, min(bisect.bisect_right(ts, t_us) - 1, len(ts) - 1))
+        dt_s = (t_us - ts[j]) * 1e-6
+        w_j = rates[j]
+        if j + 1 < len(ts) and dt_s > 0.0:
+            f = (t_us - ts[j]) / (ts[j + 1] - ts[j])
+            w_t = tuple(a + f * (b - a) for a, b in zip(w_j, rates[j + 1]))
+            w_j = tuple(0.5 * (a + b) for a, b in zip(w_j, w_t))
+        g_t = _qmul(g[j], _qexp((w_j[0] * dt_s, w_j[1] * dt_s, w_j[2] * dt_s)))
+        # each sample's estimate of the attitude at t: q_i · G_i⁻¹ · G(t)
+        g_arr = np.array(g)
+        g_inv = g_arr * np.array([-1.0, -1.0, -1.0, 1.0])
+        est = Rotation.from_quat(np.array(self._att_q[lo:hi])) * Rotation.from_quat(g_inv) \
+            * Rotation.from_quat(g_t)
+        ref = est[len(ts) // 2]
+        mean = (ref.inv() * est).as_rotvec().mean(axis=0)
+        return (ref * Rotation.from_rotvec(mean)).as_quat()
+
+    def _rate_hermite(self, t_us: int, k: int, q_ref: np.ndarray) -> np.ndarray:
+        """Between two sparse samples the cubic on the rotation group that leaves each at its
+        body rate (Kim, Kim & Shin 1995, the Bézier form: control rotations q0·exp(ω0·h/3) and
+        q1·exp(−ω1·h/3), evaluated by De Casteljau's slerps); after the last sample (live, within
+        the stale limit) that sample turned at its rates.  `q_ref` (the slerp or the sample held)
+        where a sample lacks its rates.
+
+        Why: a ground station's tlog has ATTITUDE at 2-4 Hz, and a slerp across 300-500 ms cuts
+        every turn short.  Measured on the real logs, each interior sample predicted from the
+        two around it (600 ms apart) on cuav-2018-08-05: RMS error roll / pitch / yaw 34 / 10 /
+        11 mrad by slerp, 27 / 7 / 4 mrad by this cubic (602 samples).
+        """
+        n = len(self._att_t)
+        if k == n:
+            w = self._att_w[n - 1]
+            if w is None:
+                return q_ref
+            dt_s = (t_us - self._att_t[n - 1]) * 1e-6
+            return np.array(_qmul(tuple(self._att_q[n - 1]),
+                                  _qexp((w[0] * dt_s, w[1] * dt_s, w[2] * dt_s))))
+        if k == 0 or self._att_w[k - 1] is None or self._att_w[k] is None:
+            return q_ref
+        w0, w1 = self._att_w[k - 1], self._att_w[k]
+        t0, t1 = self._att_t[k - 1], self._att_t[k]
+        h_s, s = (t1 - t0) * 1e-6, (t_us - t0) / (t1 - t0)
+        r0, r1 = Rotation.from_quat(self._att_q[k - 1]), Rotation.from_quat(self._att_q[k])
+        points = [r0, r0 * Rotation.from_rotvec(np.array(w0) * (h_s / 3.0)),
+                  r1 * Rotation.from_rotvec(np.array(w1) * (-h_s / 3.0)), r1]
+        while len(points) > 1:
+            points = [a * Rotation.from_rotvec(s * (a.inv() * b).as_rotvec())
+                      for a, b in zip(points[:-1], points[1:])]
+        return points[0].as_quat()
 
     def position_at(self, t_us: int) -> tuple[tuple[float, float] | None, list[str]]:
         cfg = self.config
