@@ -778,3 +778,15 @@ def test_the_gyro_fit_does_not_carry_samples_across_a_gap_in_the_telemetry():
             continue
         sync.add(AttitudeSample(t, None, 0.0, 0.0, 0.3 if t >= 1_300_000 else 0.0, (0.0, 0.0, 0.0)))
     assert sync.attitude_at(1_500_000)[0][2] == pytest.approx(0.3, abs=1e-9)
+
+
+@pytest.mark.parametrize("bad", [1e6, -40.0, math.nan])
+def test_a_corrupt_body_rate_is_counted_and_the_angles_kept_without_it(bad):
+    clean, corrupt = TelemetrySync(), TelemetrySync()
+    for k in range(200):
+        t = k * 10_000
+        rates = (0.0, 0.1, 0.2)
+        clean.add(AttitudeSample(t, None, 0.01, 0.02, 0.2 * t * 1e-6, rates if k != 100 else None))
+        corrupt.add(AttitudeSample(t, None, 0.01, 0.02, 0.2 * t * 1e-6, rates if k != 100 else (0.0, bad, 0.0)))
+    assert corrupt.counts["rates_rejected"] == 1
+    assert corrupt.attitude_at(1_000_000) == clean.attitude_at(1_000_000)

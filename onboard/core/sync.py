@@ -295,6 +295,11 @@ class _Series:
         return (1 - a) * self.v[k - 1] + a * self.v[k], 0
 
 
+#: Body rates beyond this (2000°/s, the full scale of the gyros autopilots carry) are a corrupt
+#: packet's: the sample's angles are used without them.
+MAX_BODY_RATE_RAD_S = 35.0
+
+
 def _qmul(a: tuple, b: tuple) -> tuple[float, float, float, float]:
     """Hamilton product of (x, y, z, w) quaternions, a·b (scipy's order: `a * b`), in plain floats:
     the gyro fit composes ~30 small turns per frame, where Rotation objects cost ~10 µs each."""
@@ -355,7 +360,7 @@ class TelemetrySync:
         self._fused_track: list[tuple[int, float, float, tuple[float, float] | None]] = []
         self.counts = {"attitude": 0, "fused": 0, "gps": 0, "range": 0, "altitude": 0,
                        "home": 0, "clock": 0, "rejected": 0, "climb_rejected": 0,
-                       "velocity_rejected": 0}
+                       "velocity_rejected": 0, "rates_rejected": 0}
         self._latest_t_us = 0
 
     # -------------------------------------------------------------------------------- input
@@ -438,7 +443,10 @@ class TelemetrySync:
         self._att_t.insert(k, t)
         self._att_q.insert(k, q)
         w = s.body_rates_rad_s
-        self._att_w.insert(k, w if w is not None and all(math.isfinite(v) for v in w) else None)
+        if w is not None and not all(abs(v) <= MAX_BODY_RATE_RAD_S for v in w):  # NaN fails too
+            w = None
+            self.counts["rates_rejected"] += 1
+        self._att_w.insert(k, w)
         self.counts["attitude"] += 1
 
     def _add_position(self, s: PositionSample) -> None:
