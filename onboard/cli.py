@@ -28,6 +28,9 @@ def _replay_parser(subparsers) -> None:
     p.add_argument("--attitude", choices=("fit", "slerp", "latest"), default="fit",
                    help="attitude at the frame time: local fit over the samples around it (default), "
                         "interpolated between the two nearest, or the latest sample (the thesis)")
+    p.add_argument("--no-attitude-rates", action="store_true",
+                   help="the local fit without ATTITUDE's body rates (a polynomial through the "
+                        "angles, slerp between sparse samples)")
     p.add_argument("--height", choices=("kalman", "latest"), default="kalman",
                    help="height at the frame time: each source's Kalman filter predicted to it "
                         "(default), or interpolated with the latest sample held (the thesis)")
@@ -59,7 +62,7 @@ def engine_config_from_args(args):
         segment=args.segment,
         refine=not args.no_refine,
         sync=SyncConfig(attitude=args.attitude, height=args.height, position_source=args.position,
-                        smooth=args.smooth),
+                        smooth=args.smooth, attitude_rates=not args.no_attitude_rates),
     )
 
 

@@ -109,3 +109,10 @@ def test_replay_without_flags_is_the_engine_default():
 
     args = build_parser().parse_args(["replay", "flight.mcap", "--out", "r.jsonl"])
     assert engine_config_from_args(args) == EngineConfig()
+
+
+def test_replay_without_the_attitude_rates_reproduces_a_log_recorded_before_them():
+    from onboard.cli import build_parser, engine_config_from_args
+
+    args = build_parser().parse_args(["replay", "flight.mcap", "--out", "r.jsonl", "--no-attitude-rates"])
+    assert engine_config_from_args(args).sync.attitude_rates is False

@@ -81,6 +81,7 @@ def test_mavproxy_discovers_camera_and_drives_tracking_with_signed_commands(tmp_
                    "loop": True},
         "downlink": {"enabled": True, "port": dl_port},
         "log": {"state_dir": str(tmp_path / "state"), "results_jsonl": str(tmp_path / "results.jsonl")},
+        "sync": {"attitude_rates": False},
     }, base_dir=str(tmp_path))
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     gcs.bind(("127.0.0.1", gcs_port))
@@ -157,7 +158,11 @@ def test_mavproxy_discovers_camera_and_drives_tracking_with_signed_commands(tmp_
     finally:
         ground.close()
     assert len(datagram) > 0  # results went down the ground link too
-    assert list((tmp_path / "logs").glob("flight-*.mcap"))  # and into the MCAP log
+    logs = list((tmp_path / "logs").glob("flight-*.mcap"))
+    assert logs  # and into the MCAP log, with the engine it ran, for an exact replay
+    from onboard.adapters.mcap_replay import engine_config_from_log, read_flight_mcap
+
+    assert engine_config_from_log(read_flight_mcap(logs[0]).config).sync.attitude_rates is False
     acks = {a.command: a.result for a in seen["COMMAND_ACK"]}
     assert acks[mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE] == mavlink.MAV_RESULT_ACCEPTED
     assert acks[mavlink.MAV_CMD_REQUEST_MESSAGE] == mavlink.MAV_RESULT_ACCEPTED
