@@ -790,3 +790,19 @@ def test_a_corrupt_body_rate_is_counted_and_the_angles_kept_without_it(bad):
         corrupt.add(AttitudeSample(t, None, 0.01, 0.02, 0.2 * t * 1e-6, rates if k != 100 else (0.0, bad, 0.0)))
     assert corrupt.counts["rates_rejected"] == 1
     assert corrupt.attitude_at(1_000_000) == clean.attitude_at(1_000_000)
+
+
+@given(st.lists(st.floats(-1.0, 1.0), min_size=8, max_size=8), st.floats(0.0, 1.0))
+@settings(max_examples=60, deadline=None)
+def test_the_slerp_between_samples_is_scipys(components, s):
+    from scipy.spatial.transform import Rotation, Slerp
+
+    from onboard.core.sync import _slerp
+
+    q = np.array(components, float).reshape(2, 4)
+    if np.any(np.linalg.norm(q, axis=1) < 0.1):
+        return
+    q /= np.linalg.norm(q, axis=1)[:, None]
+    ours = Rotation.from_quat(_slerp(q[0], q[1], s))
+    theirs = Slerp([0.0, 1.0], Rotation.from_quat(q))([s])[0]
+    assert np.linalg.norm((ours.inv() * theirs).as_rotvec()) < 1e-9

@@ -14,9 +14,10 @@ instead (:func:`post_flight_clock`).
 * attitude — by default (``attitude="fit"``) a local fit over the samples around t: with ATTITUDE's
   body rates, each sample carried to t along the gyro's turn and averaged (`_gyro_fit`), or, where
   the samples are too sparse for a fit (a ground station's tlog at 2-4 Hz), the cubic between
-  the two around t that keeps each one's rate (`_rate_hermite`); without rates a polynomial,
-  else spherical linear interpolation between the two samples around t (``attitude="slerp"``),
-  or, as the thesis does in Sec. 4.4.1, the latest sample at or before t (``attitude="latest"``);
+  the two around t that keeps each one's rate (`_rate_hermite`); without rates a least-squares
+  polynomial (the slerp where too sparse).  ``attitude="slerp"``: spherical linear interpolation
+  between the two samples around t; ``attitude="latest"``: as the thesis does in Sec. 4.4.1, the
+  latest sample at or before t;
 * horizontal position — a constant-velocity Kalman filter over the fixes (filterpy's textbook
   ``predict``/``update``), one filter per source; the state at the last fix before t is predicted to t,
   or, once the fix after t is in, t is the cubic Hermite interpolant of the two states around it
@@ -42,7 +43,7 @@ import numpy as np
 import pymap3d
 from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import predict, rts_smoother, update
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from .settings import SyncConfig
 from .timebase import ClockMapper, OfflineClockMap, fit_offline
@@ -311,6 +312,16 @@ def _qmul(a: tuple, b: tuple) -> tuple[float, float, float, float]:
             aw * bw - ax * bx - ay * by - az * bz)
 
 
+def _qmul_arrays(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """`_qmul` over (n, 4) arrays (or one side a single (4,) quaternion)."""
+    ax, ay, az, aw = np.moveaxis(np.asarray(a, float), -1, 0)
+    bx, by, bz, bw = np.moveaxis(np.asarray(b, float), -1, 0)
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz], axis=-1)
+
+
 def _qexp(v: tuple[float, float, float]) -> tuple[float, float, float, float]:
     """The unit quaternion (x, y, z, w) of rotation vector v (rad)."""
     angle = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
@@ -318,6 +329,27 @@ def _qexp(v: tuple[float, float, float]) -> tuple[float, float, float, float]:
         return (0.5 * v[0], 0.5 * v[1], 0.5 * v[2], 1.0)
     f = math.sin(0.5 * angle) / angle
     return (f * v[0], f * v[1], f * v[2], math.cos(0.5 * angle))
+
+
+def _qlog(q: tuple) -> tuple[float, float, float]:
+    """The rotation vector of unit quaternion q (x, y, z, w), the short way round."""
+    x, y, z, w = q
+    if w < 0.0:
+        x, y, z, w = -x, -y, -z, -w
+    n = math.sqrt(x * x + y * y + z * z)
+    if n < 1e-12:
+        return (2.0 * x, 2.0 * y, 2.0 * z)
+    f = 2.0 * math.atan2(n, w) / n
+    return (f * x, f * y, f * z)
+
+
+def _slerp(q0, q1, s: float) -> np.ndarray:
+    """Spherical linear interpolation from q0 (s = 0) to q1 (s = 1), the short way round: what
+    scipy's Slerp gives, without its ~0.1 ms of set-up per call."""
+    a = tuple(float(v) for v in q0)
+    rel = _qmul((-a[0], -a[1], -a[2], a[3]), tuple(float(v) for v in q1))
+    v = _qlog(rel)
+    return np.array(_qmul(a, _qexp((s * v[0], s * v[1], s * v[2]))))
 
 
 class TelemetrySync:
@@ -604,8 +636,7 @@ class TelemetrySync:
             t0, t1 = self._att_t[k - 1], self._att_t[k]
             if t1 - t0 > 2 * self.config.stale_attitude_us:
                 issues.append(f"attitude gap ({(t1 - t0) / 1000:.0f} ms)")
-            slerp = Slerp([0.0, float(t1 - t0)], Rotation.from_quat([self._att_q[k - 1], self._att_q[k]]))
-            q = slerp([float(t_us - t0)]).as_quat()[0]
+            q = _slerp(self._att_q[k - 1], self._att_q[k], (t_us - t0) / (t1 - t0))
             if self.config.attitude == "fit":
                 q = self._local_fit(t_us, q, k)
         yaw, pitch, roll = Rotation.from_quat(q).as_euler("ZYX")
@@ -702,14 +733,18 @@ class TelemetrySync:
             w_t = tuple(a + f * (b - a) for a, b in zip(w_j, rates[j + 1]))
             w_j = tuple(0.5 * (a + b) for a, b in zip(w_j, w_t))
         g_t = _qmul(g[j], _qexp((w_j[0] * dt_s, w_j[1] * dt_s, w_j[2] * dt_s)))
-        # each sample's estimate of the attitude at t: q_i · G_i⁻¹ · G(t)
-        g_arr = np.array(g)
-        g_inv = g_arr * np.array([-1.0, -1.0, -1.0, 1.0])
-        est = Rotation.from_quat(np.array(self._att_q[lo:hi])) * Rotation.from_quat(g_inv) \
-            * Rotation.from_quat(g_t)
+        # each sample's estimate of the attitude at t: q_i · G_i⁻¹ · G(t), as numpy quaternion
+        # arithmetic (scipy's Rotation costs ~25 µs an operation, more than the whole fit)
+        conj = np.array([-1.0, -1.0, -1.0, 1.0])
+        est = _qmul_arrays(_qmul_arrays(np.array(self._att_q[lo:hi]), np.array(g) * conj),
+                           np.array(g_t))
         ref = est[len(ts) // 2]
-        mean = (ref.inv() * est).as_rotvec().mean(axis=0)
-        return (ref * Rotation.from_rotvec(mean)).as_quat()
+        rel = _qmul_arrays(ref * conj, est)
+        rel *= np.where(rel[:, 3:] < 0.0, -1.0, 1.0)  # the short way round
+        half = np.arctan2(np.linalg.norm(rel[:, :3], axis=1), rel[:, 3])
+        scale = np.where(half > 1e-12, 2.0 * half / np.maximum(np.sin(half), 1e-300), 2.0)
+        mean = (rel[:, :3] * scale[:, None]).mean(axis=0)
+        return np.array(_qmul(tuple(ref), _qexp((mean[0], mean[1], mean[2]))))
 
     def _rate_hermite(self, t_us: int, k: int, q_ref: np.ndarray) -> np.ndarray:
         """Between two sparse samples the cubic on the rotation group that leaves each at its
