@@ -422,3 +422,23 @@ def test_a_magnified_texture_renders_as_a_plain_bilinear_warp():
                                 (512, 512), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     assert np.array_equal(frame, plain)
     assert prefilter_sigma_px(1.0) == 0.0 and prefilter_sigma_px(3.0) == pytest.approx(2.0**0.5)
+
+
+def test_the_attitude_rates_are_the_body_rates_a_gyro_measures():
+    """ATTITUDE's rollspeed/pitchspeed/yawspeed are body rates (p, q, r), not the Euler angles'
+    derivatives: while yawing at ~2 rad/s with a few degrees of tilt the two differ by ~0.05
+    rad/s, which the attitude fit along the rates would integrate into the frame's turn."""
+    from scipy.spatial.transform import Rotation
+
+    from onboard.sim.trajectory import RATE_HZ, scripted
+
+    traj = scripted("hover-yaw", 6.0, 12.0, np.random.default_rng(3))
+    ts = np.linspace(0.5, 5.5, 200)
+    s = traj.at(ts)
+    d = 1.0 / RATE_HZ  # the span of the simulator's own differences
+    a, b = traj.at(ts - d), traj.at(ts + d)
+    rot = lambda x: Rotation.from_euler("ZYX", np.stack([x["yaw_rad"], x["pitch_rad"], x["roll_rad"]], axis=1))
+    body = (rot(a).inv() * rot(b)).as_rotvec() / (2 * d)
+    got = np.stack([s["roll_rate_rad_s"], s["pitch_rate_rad_s"], s["yaw_rate_rad_s"]], axis=1)
+    assert np.abs(body[:, 2]).max() > 1.0  # a real yaw sweep
+    np.testing.assert_allclose(got, body, atol=2e-3)

@@ -50,12 +50,21 @@ class Trajectory:
             for name in ("north_m", "east_m", "height_m", "roll_rad", "pitch_rad", "yaw_rad")
         }
         dt = 1.0 / RATE_HZ
+        d = {}
         for name, src in (("vn_m_s", "north_m"), ("ve_m_s", "east_m"), ("vup_m_s", "height_m"),
-                          ("roll_rate_rad_s", "roll_rad"), ("pitch_rate_rad_s", "pitch_rad"),
-                          ("yaw_rate_rad_s", "yaw_rad")):
+                          ("roll", "roll_rad"), ("pitch", "pitch_rad"), ("yaw", "yaw_rad")):
             arr = getattr(self, src)
-            out[name] = (np.interp(np.asarray(t_s) + dt, self.t_s, arr)
-                         - np.interp(np.asarray(t_s) - dt, self.t_s, arr)) / (2 * dt)
+            d[name] = (np.interp(np.asarray(t_s) + dt, self.t_s, arr)
+                       - np.interp(np.asarray(t_s) - dt, self.t_s, arr)) / (2 * dt)
+        out.update(vn_m_s=d["vn_m_s"], ve_m_s=d["ve_m_s"], vup_m_s=d["vup_m_s"])
+        # MAVLink ATTITUDE's rollspeed/pitchspeed/yawspeed are the gyro's body rates (p, q, r
+        # about forward, right, down), not the Euler angles' derivatives: the ZYX kinematics
+        # p = φ' − ψ'·sinθ, q = θ'·cosφ + ψ'·sinφ·cosθ, r = −θ'·sinφ + ψ'·cosφ·cosθ.  They differ
+        # by ψ'·sinφ: 0.05 rad/s while yawing at 2.4 rad/s with 1° of roll.
+        phi, theta = out["roll_rad"], out["pitch_rad"]
+        out["roll_rate_rad_s"] = d["roll"] - d["yaw"] * np.sin(theta)
+        out["pitch_rate_rad_s"] = d["pitch"] * np.cos(phi) + d["yaw"] * np.sin(phi) * np.cos(theta)
+        out["yaw_rate_rad_s"] = -d["pitch"] * np.sin(phi) + d["yaw"] * np.cos(phi) * np.cos(theta)
         return out
 
     def pose(self, t_s: float, t_us: int) -> Pose:
