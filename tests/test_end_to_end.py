@@ -58,7 +58,7 @@ def test_telemetry_only_ego_motion(hover_yaw, tmp_path):
 def test_post_flight_smoothing_lowers_the_telemetry_only_ego_error(hover_yaw, tmp_path):
     """`onboard replay --smooth` feeds the telemetry of the 2 s after each frame first: the RTS
     smoother has the fixes after each frame and the attitude fit the samples after it.  Median
-    1.58 -> 0.93 px, p95 3.07 -> 1.85 px here.  Without the attitude rates (the polynomial fit,
+    0.50 -> 0.33 px, p95 1.07 -> 0.66 px here.  Without the attitude rates (the polynomial fit,
     through which post-flight a quadratic follows the yaw sweeps) 2.37 -> 0.93 and 4.53 -> 1.78
     (2.18 / 3.47 with the line the live fit uses).  Fed up to the 10 ms lookahead only, as live,
     --smooth changed nothing."""
@@ -68,23 +68,23 @@ def test_post_flight_smoothing_lowers_the_telemetry_only_ego_error(hover_yaw, tm
     for smooth in (False, True):
         run(hover_yaw, tmp_path / f"{smooth}.jsonl", segment=False, sync=SyncConfig(smooth=smooth))
         errs[smooth] = evaluate(hover_yaw, tmp_path / f"{smooth}.jsonl")["ego_px"]
-    assert errs[True]["median"] < 0.7 * errs[False]["median"]
-    assert errs[True]["p95"] < 0.7 * errs[False]["p95"]
+    assert errs[True]["median"] < 0.75 * errs[False]["median"]
+    assert errs[True]["p95"] < 0.75 * errs[False]["p95"]
 
 
 def test_the_attitude_rates_lower_the_live_telemetry_only_ego_error(hover_yaw, tmp_path):
     """ATTITUDE's body rates carry each sample of the ±0.5 s around a frame to its capture time
     (`sync.TelemetrySync._gyro_fit`): the turn between two frames is the gyro's, not the
-    difference of two fits of noisy angles.  Live on this hover-yaw: median 2.37 -> 1.58 px,
-    p95 4.53 -> 3.07 px."""
+    difference of two fits of noisy angles.  Live on this hover-yaw: median 2.37 -> 0.50 px,
+    p95 4.53 -> 1.07 px."""
     from onboard.core.sync import SyncConfig
 
     errs = {}
     for rates in (False, True):
         run(hover_yaw, tmp_path / f"{rates}.jsonl", segment=False, sync=SyncConfig(attitude_rates=rates))
         errs[rates] = evaluate(hover_yaw, tmp_path / f"{rates}.jsonl")["ego_px"]
-    assert errs[True]["median"] < 0.8 * errs[False]["median"]
-    assert errs[True]["p95"] < 0.8 * errs[False]["p95"]
+    assert errs[True]["median"] < 0.4 * errs[False]["median"]
+    assert errs[True]["p95"] < 0.4 * errs[False]["p95"]
 
 
 def test_post_flight_replay_of_a_tlog_that_lagged_by_a_backlog(hover_yaw, tmp_path, capsys):
@@ -92,8 +92,9 @@ def test_post_flight_replay_of_a_tlog_that_lagged_by_a_backlog(hover_yaw, tmp_pa
     link came up late), first in, first out.  The online clock mapping stamps those samples up
     to 1.5 s late until the backlog drains, and a replay posed the frames of those seconds by
     them: p95 28.9 px, one frame without a position.  Post-flight the whole log's mapping
-    (`sync.post_flight_clock`) has every sample at its autopilot time: p95 2.4 px, against 1.8
-    px for the same flight with a prompt link.  Replayed as live, the command notes the lag."""
+    (`sync.post_flight_clock`) has every sample at its autopilot time: p95 0.66 px, as for the
+    same flight with a prompt link (2.4 against 1.8 px without the attitude rates).  Replayed as
+    live, the command notes the lag."""
     import shutil
 
     from onboard.adapters.tlog import iter_tlog_packets, write_tlog
@@ -117,7 +118,9 @@ def test_post_flight_replay_of_a_tlog_that_lagged_by_a_backlog(hover_yaw, tmp_pa
         res = run(folder, out, segment=False, sync=SyncConfig(smooth=True))
         assert all(r["status"] == "ok" for r in res)
         errs[name] = evaluate(folder, out)["ego_px"]
-    assert errs["lagged"]["p95"] < 1.5 * errs["prompt"]["p95"]
+    # the samples the backlog's draining still leaves a few tens of ms off are left out of the
+    # attitude's gyro fit (`sync.TelemetrySync._gyro_fit`): with them, p95 0.80 px
+    assert errs["lagged"]["p95"] < 1.1 * errs["prompt"]["p95"]
     assert errs["lagged"]["median"] < 1.2 * errs["prompt"]["median"]
     # replayed as live (no --smooth), the command says why those frames' poses are off
     from onboard.cli import main

@@ -39,8 +39,8 @@ class SyncConfig:
     # The gyro fit's window, ±: the rates carry each sample to t, so a wider window averages more
     # angle noise without a polynomial's bias.  Measured on a 6 s Seneca IMG_0474 512x512 transit
     # at 8 fps (seed 41), the yaw error of the frame-to-frame ego-motion at the frame's corner:
-    # 0.90 px by the polynomial over ±150 ms; by the rates 0.43 px over ±150 ms, 0.26 over ±300,
-    # 0.19 over ±500, 0.18 over ±1000.
+    # 0.90 px by the polynomial over ±150 ms; by the rates 0.41 px over ±150 ms, 0.22 over ±300,
+    # 0.13 over ±500, 0.10 over ±1000 (twice the samples to carry per look-up).
     attitude_gyro_fit_us: int = 500_000
     # Height: a constant-velocity Kalman filter per source, predicted to the frame time (the
     # sample after it has rarely arrived: relative altitude comes at 3-10 Hz), helped by the

@@ -743,7 +743,14 @@ class TelemetrySync:
         rel *= np.where(rel[:, 3:] < 0.0, -1.0, 1.0)  # the short way round
         half = np.arctan2(np.linalg.norm(rel[:, :3], axis=1), rel[:, 3])
         scale = np.where(half > 1e-12, 2.0 * half / np.maximum(np.sin(half), 1e-300), 2.0)
-        mean = (rel[:, :3] * scale[:, None]).mean(axis=0)
+        vec = rel[:, :3] * scale[:, None]
+        # A sample stamped tens of ms off (a ground station's backlog draining, post-flight) is
+        # carried along the rates from the wrong time: its estimate is off by the turn rate times
+        # that error (80 mrad at 2 rad/s and 40 ms, against 4 mrad of angle noise), so estimates
+        # beyond 4 robust standard deviations of the median are left out of the mean.
+        dev = np.abs(vec - np.median(vec, axis=0)).max(axis=1)
+        keep = dev <= max(4.0 * 1.4826 * float(np.median(dev)), 1e-6)
+        mean = vec[keep].mean(axis=0)
         return np.array(_qmul(tuple(ref), _qexp((mean[0], mean[1], mean[2]))))
 
     def _rate_hermite(self, t_us: int, k: int, q_ref: np.ndarray) -> np.ndarray:
