@@ -55,6 +55,15 @@ def test_telemetry_only_ego_motion(hover_yaw, tmp_path):
     assert report["window"]["C"] >= 0.99
 
 
+def _telemetry_only_ego(recording: Path, tmp_path: Path, **sync) -> dict:
+    """The ego reprojection error of a segment-off replay with these SyncConfig settings."""
+    from onboard.core.sync import SyncConfig
+
+    out = tmp_path / ("-".join(f"{k}={v}" for k, v in sync.items()) + ".jsonl")
+    run(recording, out, segment=False, sync=SyncConfig(**sync))
+    return evaluate(recording, out)["ego_px"]
+
+
 def test_post_flight_smoothing_lowers_the_telemetry_only_ego_error(hover_yaw, tmp_path):
     """`onboard replay --smooth` feeds the telemetry of the 2 s after each frame first: the RTS
     smoother has the fixes after each frame and the attitude fit the samples after it.  Median
@@ -62,12 +71,7 @@ def test_post_flight_smoothing_lowers_the_telemetry_only_ego_error(hover_yaw, tm
     through which post-flight a quadratic follows the yaw sweeps) 2.37 -> 0.93 and 4.53 -> 1.78
     (2.18 / 3.47 with the line the live fit uses).  Fed up to the 10 ms lookahead only, as live,
     --smooth changed nothing."""
-    from onboard.core.sync import SyncConfig
-
-    errs = {}
-    for smooth in (False, True):
-        run(hover_yaw, tmp_path / f"{smooth}.jsonl", segment=False, sync=SyncConfig(smooth=smooth))
-        errs[smooth] = evaluate(hover_yaw, tmp_path / f"{smooth}.jsonl")["ego_px"]
+    errs = {smooth: _telemetry_only_ego(hover_yaw, tmp_path, smooth=smooth) for smooth in (False, True)}
     assert errs[True]["median"] < 0.75 * errs[False]["median"]
     assert errs[True]["p95"] < 0.75 * errs[False]["p95"]
 
@@ -77,12 +81,7 @@ def test_the_attitude_rates_lower_the_live_telemetry_only_ego_error(hover_yaw, t
     (`sync.TelemetrySync._gyro_fit`): the turn between two frames is the gyro's, not the
     difference of two fits of noisy angles.  Live on this hover-yaw: median 2.37 -> 0.50 px,
     p95 4.53 -> 1.07 px."""
-    from onboard.core.sync import SyncConfig
-
-    errs = {}
-    for rates in (False, True):
-        run(hover_yaw, tmp_path / f"{rates}.jsonl", segment=False, sync=SyncConfig(attitude_rates=rates))
-        errs[rates] = evaluate(hover_yaw, tmp_path / f"{rates}.jsonl")["ego_px"]
+    errs = {rates: _telemetry_only_ego(hover_yaw, tmp_path, attitude_rates=rates) for rates in (False, True)}
     assert errs[True]["median"] < 0.4 * errs[False]["median"]
     assert errs[True]["p95"] < 0.4 * errs[False]["p95"]
 

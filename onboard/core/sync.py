@@ -303,7 +303,7 @@ MAX_BODY_RATE_RAD_S = 35.0
 
 def _qmul(a: tuple, b: tuple) -> tuple[float, float, float, float]:
     """Hamilton product of (x, y, z, w) quaternions, a·b (scipy's order: `a * b`), in plain floats:
-    the gyro fit composes ~30 small turns per frame, where Rotation objects cost ~10 µs each."""
+    the gyro fit composes 50-100 small turns per frame, where Rotation objects cost ~10 µs each."""
     ax, ay, az, aw = a
     bx, by, bz, bw = b
     return (aw * bx + ax * bw + ay * bz - az * by,
