@@ -667,14 +667,12 @@ class TelemetrySync:
         if (hi - lo >= 2 * (cfg.attitude_fit_order_two_sided + 1)
                 and self._att_t[hi - 1] - t_us >= w // 2 and t_us - self._att_t[lo] >= w // 2):
             order = cfg.attitude_fit_order_two_sided
-        enough = hi - lo >= 2 * (cfg.attitude_fit_order + 1)
         if cfg.attitude_rates:
-            g_lo, g_hi = self._gyro_window(t_us)
-            if (enough and g_hi - g_lo >= hi - lo
-                    and all(r is not None for r in self._att_w[g_lo:g_hi])):
-                return self._gyro_fit(t_us, g_lo, g_hi)
-            if not enough:
+            if hi - lo < 2 * (cfg.attitude_fit_order + 1):
                 return self._rate_hermite(t_us, k, q_ref)
+            g_lo, g_hi = self._gyro_window(t_us)
+            if g_hi - g_lo >= hi - lo and all(r is not None for r in self._att_w[g_lo:g_hi]):
+                return self._gyro_fit(t_us, g_lo, g_hi)
         if hi - lo < 2 * (order + 1):
             return q_ref
         ref = Rotation.from_quat(q_ref)
@@ -777,14 +775,13 @@ class TelemetrySync:
             return q_ref
         w0, w1 = self._att_w[k - 1], self._att_w[k]
         t0, t1 = self._att_t[k - 1], self._att_t[k]
-        h_s, s = (t1 - t0) * 1e-6, (t_us - t0) / (t1 - t0)
-        r0, r1 = Rotation.from_quat(self._att_q[k - 1]), Rotation.from_quat(self._att_q[k])
-        points = [r0, r0 * Rotation.from_rotvec(np.array(w0) * (h_s / 3.0)),
-                  r1 * Rotation.from_rotvec(np.array(w1) * (-h_s / 3.0)), r1]
+        third_s, s = (t1 - t0) * 1e-6 / 3.0, (t_us - t0) / (t1 - t0)
+        q0, q1 = tuple(self._att_q[k - 1]), tuple(self._att_q[k])
+        points = [q0, _qmul(q0, _qexp((w0[0] * third_s, w0[1] * third_s, w0[2] * third_s))),
+                  _qmul(q1, _qexp((-w1[0] * third_s, -w1[1] * third_s, -w1[2] * third_s))), q1]
         while len(points) > 1:
-            points = [a * Rotation.from_rotvec(s * (a.inv() * b).as_rotvec())
-                      for a, b in zip(points[:-1], points[1:])]
-        return points[0].as_quat()
+            points = [tuple(_slerp(a, b, s)) for a, b in zip(points[:-1], points[1:])]
+        return np.array(points[0])
 
     def position_at(self, t_us: int) -> tuple[tuple[float, float] | None, list[str]]:
         cfg = self.config

@@ -60,7 +60,7 @@ class Trajectory:
         # MAVLink ATTITUDE's rollspeed/pitchspeed/yawspeed are the gyro's body rates (p, q, r
         # about forward, right, down), not the Euler angles' derivatives: the ZYX kinematics
         # p = φ' − ψ'·sinθ, q = θ'·cosφ + ψ'·sinφ·cosθ, r = −θ'·sinφ + ψ'·cosφ·cosθ.  They differ
-        # by ψ'·sinφ: 0.05 rad/s while yawing at 2.4 rad/s with 1° of roll.
+        # by ψ'·sinφ: 0.04 rad/s while yawing at 2.4 rad/s with 1° of roll.
         phi, theta = out["roll_rad"], out["pitch_rad"]
         out["roll_rate_rad_s"] = d["roll"] - d["yaw"] * np.sin(theta)
         out["pitch_rate_rad_s"] = d["pitch"] * np.cos(phi) + d["yaw"] * np.sin(phi) * np.cos(theta)
