@@ -681,12 +681,13 @@ def _sample(t_us: int, angles_noise=(0.0, 0.0, 0.0), rates: bool = True) -> Atti
                           yaw + angles_noise[2], _body_rates(t_us * 1e-6) if rates else None)
 
 
-def _turn_error_rad(sync: TelemetrySync, t0_us: int, t1_us: int) -> float:
-    """The angle of the error in the turn between two look-ups, as a frame pair's ego-motion sees it."""
+def _turn_error_rad(att0, att1, t0_us: int, t1_us: int) -> float:
+    """The angle of the error in the turn between two (roll, pitch, yaw) look-ups at t0 and t1,
+    as a frame pair's ego-motion sees it."""
     from scipy.spatial.transform import Rotation
 
-    a0 = Rotation.from_euler("ZYX", sync.attitude_at(t0_us)[0][::-1])
-    a1 = Rotation.from_euler("ZYX", sync.attitude_at(t1_us)[0][::-1])
+    a0 = Rotation.from_euler("ZYX", att0[::-1])
+    a1 = Rotation.from_euler("ZYX", att1[::-1])
     truth = _turning(t0_us * 1e-6).inv() * _turning(t1_us * 1e-6)
     return float(np.linalg.norm(((a0.inv() * a1).inv() * truth).as_rotvec()))
 
@@ -716,7 +717,9 @@ def test_the_rates_follow_an_accelerating_turn_between_sparse_samples():
         sync = TelemetrySync(SyncConfig(attitude_rates=rates))
         for k in range(10):
             sync.add(_sample(k * 333_000))
-        errs[rates] = max(_turn_error_rad(sync, t, t + 125_000) for t in range(400_000, 2_500_000, 50_000))
+        errs[rates] = max(_turn_error_rad(sync.attitude_at(t)[0], sync.attitude_at(t + 125_000)[0],
+                                          t, t + 125_000)
+                          for t in range(400_000, 2_500_000, 50_000))
     # measured: 0.36 mrad at worst against 14.9 mrad by slerp
     assert errs[True] < 0.05 * errs[False]
 
@@ -743,13 +746,7 @@ def test_the_gyro_turn_between_frames_is_finer_than_the_fitted_angles(smooth):
             if previous is not None:
                 turns.append((previous, att, t))
             previous = att
-        from scipy.spatial.transform import Rotation
-
-        e = []
-        for a0, a1, t in turns:
-            got = Rotation.from_euler("ZYX", a0[::-1]).inv() * Rotation.from_euler("ZYX", a1[::-1])
-            truth = _turning((t - 125_000) * 1e-6).inv() * _turning(t * 1e-6)
-            e.append(np.linalg.norm((got.inv() * truth).as_rotvec()))
+        e = [_turn_error_rad(a0, a1, t - 125_000, t) for a0, a1, t in turns]
         errs[rates] = float(np.sqrt(np.mean(np.square(e))))
     print(f"\nframe-to-frame turn error RMS: {1e3 * errs[True]:.2f} mrad with the rates, "
           f"{1e3 * errs[False]:.2f} without")
