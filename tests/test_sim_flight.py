@@ -426,8 +426,8 @@ def test_a_magnified_texture_renders_as_a_plain_bilinear_warp():
 
 def test_the_attitude_rates_are_the_body_rates_a_gyro_measures():
     """ATTITUDE's rollspeed/pitchspeed/yawspeed are body rates (p, q, r), not the Euler angles'
-    derivatives: while yawing at ~2 rad/s with a few degrees of tilt the two differ by ~0.05
-    rad/s, which the attitude fit along the rates would integrate into the frame's turn."""
+    derivatives: while yawing at ~2 rad/s with a few degrees of tilt the two differ by up to
+    0.11 rad/s, which the attitude fit along the rates would integrate into the frame's turn."""
     from scipy.spatial.transform import Rotation
 
     from onboard.sim.trajectory import RATE_HZ, scripted
