@@ -28,9 +28,10 @@ def _replay_parser(subparsers) -> None:
     p.add_argument("--attitude", choices=("fit", "slerp", "latest"), default="fit",
                    help="attitude at the frame time: local fit over the samples around it (default), "
                         "interpolated between the two nearest, or the latest sample (the thesis)")
-    p.add_argument("--no-attitude-rates", action="store_true",
-                   help="the local fit without ATTITUDE's body rates (a polynomial through the "
-                        "angles, slerp between sparse samples)")
+    p.add_argument("--attitude-rates", action=argparse.BooleanOptionalAction, default=None,
+                   help="the local fit along ATTITUDE's body rates (default; an MCAP log: as it "
+                        "was flown), or without them: a polynomial through the angles, slerp "
+                        "between sparse samples")
     p.add_argument("--height", choices=("kalman", "latest"), default="kalman",
                    help="height at the frame time: each source's Kalman filter predicted to it "
                         "(default), or interpolated with the latest sample held (the thesis)")
@@ -62,7 +63,7 @@ def engine_config_from_args(args):
         segment=args.segment,
         refine=not args.no_refine,
         sync=SyncConfig(attitude=args.attitude, height=args.height, position_source=args.position,
-                        smooth=args.smooth, attitude_rates=not args.no_attitude_rates),
+                        smooth=args.smooth, attitude_rates=args.attitude_rates is not False),
     )
 
 
@@ -73,6 +74,7 @@ def _run_replay(args) -> int:
         roi=parse_roi(args.roi) if args.roi else None,
         roi_frame=args.roi_frame,
         engine=engine_config_from_args(args),
+        attitude_rates=args.attitude_rates,
     )
     on_result = None
     if args.masks is not None:
@@ -83,7 +85,8 @@ def _run_replay(args) -> int:
     if args.recording.suffix == ".mcap":
         from .adapters.mcap_replay import replay_mcap_file
 
-        results = replay_mcap_file(args.recording, options, on_result=on_result, progress=progress)
+        results = replay_mcap_file(args.recording, options, on_result=on_result, progress=progress,
+                                   on_note=notes.append)
     else:
         if not args.recording.is_dir():
             raise UserError(f"recording {args.recording} is not a folder (nor a .mcap file)")

@@ -180,6 +180,22 @@ class ServiceConfig:
         return EngineConfig(**kw)
 
 
+def engine_sections(engine: EngineConfig) -> dict[str, dict[str, Any]]:
+    """`engine` as the core's four sections, ``engine``, ``sync``, ``tracker`` and
+    ``background``, with every field set (JSON-ready; nested configs as sub-tables, None as
+    null): what a flight log records, so that its replay runs the engine the flight ran whatever
+    the defaults of the software that replays it.  ``config_from_dict(engine_sections(e))
+    .engine_config()`` behaves as `e` (a None tracker or background comes back as its defaults,
+    which is what None means)."""
+    core = ("sync", "tracker", "background")
+    return {
+        "engine": {f.name: getattr(engine, f.name) for f in dataclasses.fields(engine) if f.name not in core},
+        "sync": dataclasses.asdict(engine.sync),
+        "tracker": dataclasses.asdict(engine.tracker or TrackerConfig()),
+        "background": dataclasses.asdict(engine.background or BackgroundConfig()),
+    }
+
+
 # --------------------------------------------------------------------------------------------
 # Loading and checking
 
@@ -302,10 +318,22 @@ def _check_value(tp: Any, value: Any, where: str, sub_section: str) -> Any:
                             f"got {_show(value)}")
         return value
     if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        if value is None and type(None) in typing.get_args(tp):
+            return None  # TOML has no null; a log's JSON record (`engine_sections`) has
         args = [a for a in typing.get_args(tp) if a is not type(None)]
         if len(args) == 1:
             return _check_value(args[0], value, where, sub_section)
         return value  # e.g. `object | None`: the core checks it
+    if origin is tuple:
+        # a TOML array or a log's JSON list; the frozen configs hold tuples
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise UserError(f"{where}: expected an array, got {_show(value)}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_check_value(args[0], v, where, sub_section) for v in value)
+        if args and len(args) != len(value):
+            raise UserError(f"{where}: expected an array of {len(args)}, got {len(value)} values")
+        return tuple(_check_value(a, v, where, sub_section) for a, v in zip(args, value)) if args else tuple(value)
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise UserError(f"{where}: expected a table, got {_show(value)}")

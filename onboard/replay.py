@@ -53,6 +53,9 @@ class ReplayOptions:
     roi: Box | None = None
     roi_frame: int = 0
     engine: EngineConfig = EngineConfig()
+    # --attitude-rates / --no-attitude-rates for an MCAP log, whose own record (or age) decides
+    # otherwise (`mcap_replay.engine_config_from_log`); a recording runs `engine` as it is
+    attitude_rates: bool | None = None
 
 
 def parse_roi(text: str) -> Box:

@@ -377,12 +377,13 @@ class Service:
             from onboard.adapters.mcap_log import McapLogger
 
             stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime(self.start_us / 1e6))
-            # the core's sections as configured, so that a replay of the log runs the engine the
-            # flight ran (`mcap_replay.engine_config_from_log`)
+            from onboard.adapters.mcap_replay import engine_record
+
+            # every setting of the core, so that a replay of the log runs the engine the flight
+            # ran whatever the replaying software's defaults (`mcap_replay.engine_config_from_log`)
             self.log = McapLogger(config.path(config.log.dir) / f"flight-{stamp}.mcap", camera=self.camera,
                                   config={"mavlink": config.mavlink.connection, "camera": config.camera.source,
-                                          **{k: dict(getattr(config, k))
-                                             for k in ("engine", "sync", "tracker", "background")}})
+                                          **engine_record(config.engine_config())})
         elif service_log is not None:
             self.mcap = True
         self.downlink = DownlinkSink(config.downlink.host, config.downlink.port) if config.downlink.enabled else None

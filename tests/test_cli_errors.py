@@ -111,8 +111,12 @@ def test_replay_without_flags_is_the_engine_default():
     assert engine_config_from_args(args) == EngineConfig()
 
 
-def test_replay_without_the_attitude_rates_reproduces_a_log_recorded_before_them():
+def test_replay_turns_the_attitude_rates_on_or_off_or_leaves_them_to_the_log():
     from onboard.cli import build_parser, engine_config_from_args
 
-    args = build_parser().parse_args(["replay", "flight.mcap", "--out", "r.jsonl", "--no-attitude-rates"])
-    assert engine_config_from_args(args).sync.attitude_rates is False
+    for flag, rates, told in (("--no-attitude-rates", False, False), ("--attitude-rates", True, True),
+                              (None, True, None)):
+        argv = ["replay", "flight.mcap", "--out", "r.jsonl"] + ([flag] if flag else [])
+        args = build_parser().parse_args(argv)
+        assert engine_config_from_args(args).sync.attitude_rates is rates
+        assert args.attitude_rates is told  # None: an MCAP log's own record decides

@@ -279,3 +279,59 @@ def test_a_decoded_attitude_keeps_its_body_rates_through_the_log(tmp_path):
     att = [i for i in iter_engine_inputs(path) if isinstance(i, AttitudeSample)]
     assert att == [AttitudeSample(1_000_000, None, 0.1, -0.2, 0.3, (0.01, -0.02, 0.5)),
                    AttitudeSample(1_010_000, None, 0.1, -0.2, 0.3)]
+
+
+def _logged_config(tmp_path, config: dict) -> dict:
+    """`config` written as a log's config.json and read back by the replay's reader."""
+    path = tmp_path / "config.mcap"
+    with open(path, "wb") as f:
+        log = McapLogger(f, camera=CAMERA, config=config)
+        log.close()
+    return read_flight_mcap(path).config
+
+
+def test_a_log_records_every_engine_setting_and_its_replay_runs_them_whatever_the_defaults(tmp_path):
+    from onboard.adapters.mcap_replay import engine_config_from_log, engine_record
+    from onboard.config import engine_sections
+    from onboard.core.settings import BackgroundConfig, SyncConfig, TrackerConfig
+
+    flown = EngineConfig(gps_error_m=4.0, sync=SyncConfig(attitude_gyro_fit_us=300_000),
+                         tracker=TrackerConfig(scales=(0.9, 1.0, 1.1)),
+                         background=BackgroundConfig(learning_rate=0.05))
+    config = _logged_config(tmp_path, {"mavlink": "udpin:0.0.0.0:14550", **engine_record(flown)})
+    notes: list[str] = []
+    assert engine_sections(engine_config_from_log(config, on_note=notes.append)) == engine_sections(flown)
+    assert notes == []
+    # a default that changes later does not change the replay: every field is in the record
+    assert config["sync"]["attitude_rates"] is True and config["background"]["learning_rate"] == 0.05
+    # and a CLI flag still changes only its own field
+    over = EngineConfig(sync=SyncConfig(attitude_rates=False))
+    replayed = engine_config_from_log(config, over)
+    assert replayed.sync.attitude_rates is False and replayed.sync.attitude_gyro_fit_us == 300_000
+    assert replayed.gps_error_m == 4.0
+
+
+def test_a_log_from_before_the_complete_record_replays_without_the_attitude_rates(tmp_path):
+    from onboard.adapters.mcap_replay import engine_config_from_log
+    from onboard.core.settings import SyncConfig
+
+    # what the service logged before: the TOML's own keys, or no core section at all
+    for old in ({"mavlink": "udpin:0.0.0.0:14550", "camera": "0"},
+                {"mavlink": "udpin:0.0.0.0:14550", "sync": {"attitude_fit_us": 100_000}}):
+        config = _logged_config(tmp_path, old)
+        notes: list[str] = []
+        replayed = engine_config_from_log(config, on_note=notes.append)
+        assert replayed.sync.attitude_rates is False
+        assert len(notes) == 1 and "--attitude-rates" in notes[0]
+        assert replayed.sync.attitude_fit_us == old.get("sync", {}).get("attitude_fit_us", 150_000)
+        # a CLI sync flag keeps the log's other sync settings (it replaced the whole section)
+        smoothed = engine_config_from_log(config, EngineConfig(sync=SyncConfig(smooth=True)))
+        assert smoothed.sync.smooth and smoothed.sync.attitude_rates is False
+        assert smoothed.sync.attitude_fit_us == replayed.sync.attitude_fit_us
+        # a log from the one build that had the rates but not the record: --attitude-rates
+        notes.clear()
+        assert engine_config_from_log(config, attitude_rates=True, on_note=notes.append).sync.attitude_rates
+        assert notes == []
+    # an old log whose TOML set the flag keeps it
+    config = _logged_config(tmp_path, {"sync": {"attitude_rates": True}})
+    assert engine_config_from_log(config).sync.attitude_rates is True

@@ -162,7 +162,10 @@ def test_mavproxy_discovers_camera_and_drives_tracking_with_signed_commands(tmp_
     assert logs  # and into the MCAP log, with the engine it ran, for an exact replay
     from onboard.adapters.mcap_replay import engine_config_from_log, read_flight_mcap
 
-    assert engine_config_from_log(read_flight_mcap(logs[0]).config).sync.attitude_rates is False
+    logged = read_flight_mcap(logs[0]).config
+    assert logged["engine_record"] == "complete" and logged["sync"]["attitude_rates"] is False
+    assert logged["sync"]["stale_attitude_us"] == 100_000  # a field the TOML left to its default
+    assert engine_config_from_log(logged).sync.attitude_rates is False
     acks = {a.command: a.result for a in seen["COMMAND_ACK"]}
     assert acks[mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE] == mavlink.MAV_RESULT_ACCEPTED
     assert acks[mavlink.MAV_CMD_REQUEST_MESSAGE] == mavlink.MAV_RESULT_ACCEPTED

@@ -34,8 +34,9 @@ topic                       encoding                 content
 /vehicle/location           protobuf LocationFix      vehicle position when known
 ==========================  ======================  =============================================
 
-Attachments ``camera.json`` (the CameraModel) and ``config.json`` open every file; metadata
-``teletrack`` holds the format version.
+Attachments ``camera.json`` (the CameraModel) and ``config.json`` (the link, the camera source and
+every setting of the core: `mcap_replay.engine_record`) open every file; metadata ``teletrack``
+holds the format version and the version of the software that wrote the log.
 
 Durability: chunks are small and a chunk is closed whenever the data time passes one second since the
 last one (``flush_interval_us``), so a power cut loses at most the last second; ``flush()`` does it on
@@ -113,6 +114,16 @@ TELEMETRY_TYPES: dict[str, type] = {
 }
 
 _JSON_SCHEMA_OBJECT = b'{"type": "object"}'
+
+
+def _software_version() -> str:
+    """The installed teletrack's version, for a log's metadata ("unknown" from a bare checkout)."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("teletrack")
+    except metadata.PackageNotFoundError:
+        return "unknown"
 
 
 def frame_for_engine_and_log(image: np.ndarray, *, quality: int = JPEG_QUALITY) -> tuple[np.ndarray, bytes]:
@@ -416,7 +427,8 @@ class McapLogger:
         self._out = _CountingStream(raw)
         w = Writer(self._out, chunk_size=self._chunk_size, compression=CompressionType.ZSTD)  # type: ignore[arg-type]
         w.start(profile="", library="teletrack")
-        w.add_metadata("teletrack", {"format_version": FORMAT_VERSION, "jpeg_quality": str(JPEG_QUALITY),
+        w.add_metadata("teletrack", {"format_version": FORMAT_VERSION, "software_version": _software_version(),
+                                     "jpeg_quality": str(JPEG_QUALITY),
                                      "file_index": str(len(self._files) - 1), "first_seq": str(self._seq)})
         if self._camera is not None:
             w.add_attachment(0, 0, "camera.json", "application/json", _dumps(camera_to_json(self._camera)))

@@ -295,31 +295,83 @@ def result_mismatches(replayed: Sequence[FrameResult], logged: Sequence[dict]) -
 
 ENGINE_SECTIONS = ("engine", "sync", "tracker", "background")
 
+#: config.json's mark of a log that records every field of the core's sections
+#: (`onboard.config.engine_sections`), not only those its TOML set.
+ENGINE_RECORD_KEY, ENGINE_RECORD_COMPLETE = "engine_record", "complete"
 
-def engine_config_from_log(config: dict, override: Any = None) -> Any:
+#: The settings a log without the complete record ran otherwise than today's defaults: every
+#: such log was written by a build before the record, and those builds but the last one
+#: (2026-12-24, which already had them) had no attitude rates.  (section, key) -> value then.
+LEGACY_SETTINGS = {("sync", "attitude_rates"): False}
+
+
+def engine_record(engine: Any) -> dict[str, Any]:
+    """What a flight log's config.json holds of the engine: `engine`'s four sections with every
+    field set, and the mark that says so (see :func:`engine_config_from_log`)."""
+    from onboard.config import engine_sections
+
+    return {**engine_sections(engine), ENGINE_RECORD_KEY: ENGINE_RECORD_COMPLETE}
+
+
+def engine_config_from_log(config: dict, override: Any = None, *,
+                           attitude_rates: bool | None = None,
+                           on_note: Callable[[str], None] | None = None) -> Any:
     """The EngineConfig the live service ran with, from the log's ``config.json``.
 
-    A log whose config holds the service's core sections (``engine``, ``sync``, ``tracker``,
-    ``background``, as key/value tables like the TOML) gets exactly those; an older log without them
-    gets the defaults.  Fields of `override` (the CLI's EngineConfig) that differ from
-    EngineConfig() (what the CLI gives when no flag is passed; a test holds the two equal) win, so
-    ``--no-correction`` on a log still gives the baseline while a plain replay is exact."""
+    A log with the complete record (:func:`engine_record`, logs since 2026-12-24) gets exactly
+    its sections, whatever today's defaults.  An older log gets the sections it holds (a
+    service's TOML as configured, or none) over the defaults, and `LEGACY_SETTINGS` where it
+    does not say: the builds that wrote it ran without the attitude rates (`on_note` is told).
+    Fields of `override` (the CLI's EngineConfig) that differ from EngineConfig() (what the CLI
+    gives when no flag is passed; a test holds the two equal) win, field by field within
+    ``sync``, ``tracker`` and ``background`` too, so ``--no-correction`` on a log still gives the
+    baseline while a plain replay is exact.  `attitude_rates` (the CLI's ``--attitude-rates`` /
+    ``--no-attitude-rates``; None: as the log says) wins over both."""
+    import dataclasses
+
     from onboard.config import config_from_dict
     from onboard.core.engine import EngineConfig
 
     sections = {k: dict(config[k]) for k in ENGINE_SECTIONS if isinstance(config.get(k), dict)}
+    if config.get(ENGINE_RECORD_KEY) != ENGINE_RECORD_COMPLETE:
+        for (section, key), value in LEGACY_SETTINGS.items():
+            if key in sections.get(section, {}):
+                continue
+            sections.setdefault(section, {})[key] = value
+            if on_note is not None and not (key == "attitude_rates" and attitude_rates is not None):
+                on_note(f"the log predates the complete engine record: replayed with [{section}] "
+                        f"{key} = {str(value).lower()}, as the software that wrote it ran"
+                        + (" (a log from a 2026-12-24 build ran with the attitude rates: "
+                           "--attitude-rates)" if key == "attitude_rates" else ""))
     try:
         base = config_from_dict(sections, name="config.json (MCAP log)").engine_config()
     except UserError as exc:
         raise UserError(f"MCAP log engine config: {exc}") from None
-    if override is None:
-        return base
-    default = EngineConfig()
+    if override is not None:
+        base = _changed_over(base, override, EngineConfig())
+    if attitude_rates is not None:
+        base = dataclasses.replace(base, sync=dataclasses.replace(base.sync, attitude_rates=attitude_rates))
+    return base
+
+
+def _changed_over(base: Any, override: Any, default: Any) -> Any:
+    """`base` with each field where `override` differs from `default` taken from `override`;
+    nested configs field by field (a None one in `base` or `default` stands for its defaults)."""
     import dataclasses
 
-    changed = {f.name: getattr(override, f.name) for f in dataclasses.fields(override)
-               if getattr(override, f.name) != getattr(default, f.name)}
-    return dataclasses.replace(base, **changed)
+    changed = {}
+    for f in dataclasses.fields(override):
+        new, old = getattr(override, f.name), getattr(default, f.name)
+        if new == old:
+            continue
+        here = getattr(base, f.name)
+        if new is not None and dataclasses.is_dataclass(new) and not isinstance(new, type):
+            blank = type(new)()
+            changed[f.name] = _changed_over(here if here is not None else blank, new,
+                                            old if old is not None else blank)
+        else:
+            changed[f.name] = new
+    return dataclasses.replace(base, **changed) if changed else base
 
 
 def _telemetry_ahead(inputs: Iterator[tuple[Any, Any]], lookahead_us: int,
@@ -353,6 +405,7 @@ def replay_mcap_file(
     *,
     on_result: Callable[[FrameResult], None] | None = None,
     progress: bool = False,
+    on_note: Callable[[str], None] | None = None,
 ) -> list[FrameResult]:
     """`onboard replay FLIGHT.mcap`: the logged inputs through a fresh Engine, results as published.
 
@@ -362,7 +415,8 @@ def replay_mcap_file(
     the logged live ones in every field but ``ms`` (the live process must also run OpenCV
     single-threaded, as :func:`onboard.service.single_thread_compute` makes it).  `options` is a
     :class:`onboard.replay.ReplayOptions`; with an ROI it is fed as SelectTarget before frame
-    ``roi_frame`` (a replay-time selection: the results then differ from the live ones on purpose)."""
+    ``roi_frame`` (a replay-time selection: the results then differ from the live ones on purpose).
+    `on_note` is told what the replay says of the log as a whole (an old log's engine settings)."""
     import dataclasses
     import time
 
@@ -371,7 +425,9 @@ def replay_mcap_file(
     flight = read_flight_mcap(path)
     if flight.camera is None:
         raise UserError(f"MCAP log {flight.files[0]} has no camera.json attachment")
-    config = engine_config_from_log(flight.config, getattr(options, "engine", None))
+    config = engine_config_from_log(flight.config, getattr(options, "engine", None),
+                                    attitude_rates=getattr(options, "attitude_rates", None),
+                                    on_note=on_note)
     roi = getattr(options, "roi", None)
     roi_frame = getattr(options, "roi_frame", 0)
     if roi is not None:

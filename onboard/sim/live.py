@@ -420,7 +420,7 @@ def run_live(folder: Path | str, out_dir: Path | str, *, speed: float = 1.0, sel
     The autopilot and camera are re-timed to start `lead_s` from now; the operator selects the
     target (ground-truth `boxes`, by generated frame index; loaded from ``gt/boxes.csv`` if None) once
     the frame `select_after_s` into the video is shown; the run ends when the last frame is processed.
-    The MCAP log (``out_dir/flight-*.mcap``) records the engine sections in ``config.json``."""
+    The MCAP log (``out_dir/flight-*.mcap``) records every engine setting in ``config.json``."""
     from onboard.service import single_thread_compute
 
     single_thread_compute()  # OpenCV's worker threads make the engine's results irreproducible
@@ -431,6 +431,7 @@ def run_live(folder: Path | str, out_dir: Path | str, *, speed: float = 1.0, sel
 async def _run_live(folder: Path, out_dir: Path, *, speed: float, select_after_s: float, lead_s: float,
                     sections: dict, boxes: dict[int, Box] | None) -> LiveRun:
     from onboard.adapters.mcap_log import McapLogger
+    from onboard.adapters.mcap_replay import engine_record
     from onboard.service import run_service
 
     if boxes is None:
@@ -447,7 +448,7 @@ async def _run_live(folder: Path, out_dir: Path, *, speed: float, select_after_s
     mcap_path = out_dir / f"flight-{stamp}.mcap"
     logger = McapLogger(mcap_path, camera=camera, config={
         "mavlink": cfg.mavlink.connection, "camera": cfg.camera.source, "sim": str(folder),
-        **{k: dict(v) for k, v in sections.items()}})
+        **engine_record(cfg.engine_config())})
 
     # The kernels first (numba compiles them on a first run, ~20 s, then loads them from its cache
     # in under a second): a real service starts before take-off, and a flight whose clock ran
