@@ -78,6 +78,7 @@ from onboard.core.types import Command, FrameResult
 log = logging.getLogger("onboard.service")
 TICK_S = 0.02
 STATUS_PERIOD_US = 1_000_000
+MAVSDK_RETRY_S = 2.0  # after a MAVSDK telemetry failure (no autopilot within its timeout, an error)
 INBOX_MAX = 20_000  # link messages waiting for their frame (~20 s of 1 kHz telemetry)
 
 _THREAD_LIMITS: list[Any] = []
@@ -394,6 +395,7 @@ class Service:
         self.frames = 0
         self.background_skipped = 0
         self.telemetry_events = 0
+        self.mavsdk_failures = 0  # MAVSDK telemetry connections that failed and were retried
         self.first_heartbeat_s: float | None = None
         self._dropped_seen = 0
         self.slot: NewestFrameSlot | None = None
@@ -451,9 +453,19 @@ class Service:
             await asyncio.sleep(TICK_S)
 
     async def _mavsdk(self) -> None:
-        source = MavsdkTelemetry(self.config.mavlink.mavsdk_url)
-        async for recv_us, event in source:
-            self._queue_input(recv_us, None, [event])
+        """Telemetry through MAVSDK, reconnecting after a failure (no autopilot yet, a dropped
+        link, a MAVSDK error) instead of taking the service down: meanwhile the frames report
+        stale telemetry, which is the visible status."""
+        while True:
+            source = MavsdkTelemetry(self.config.mavlink.mavsdk_url)
+            try:
+                async for recv_us, event in source:
+                    self._queue_input(recv_us, None, [event])
+            except Exception as exc:  # noqa: BLE001 - any MAVSDK failure: say so and retry
+                self.mavsdk_failures += 1
+                log.warning("mavsdk telemetry on %s: %s: %s; retrying in %g s",
+                            self.config.mavlink.mavsdk_url, type(exc).__name__, exc, MAVSDK_RETRY_S)
+            await asyncio.sleep(MAVSDK_RETRY_S)
 
     def _take_inputs(self, deadline_us: int) -> tuple[list[tuple[bytes, int]], list[Any]]:
         """Link inputs received up to `deadline_us`, in arrival order: raw packets and their events."""

@@ -39,6 +39,7 @@ import asyncio
 import hashlib
 import json
 import logging
+import math
 import os
 import threading
 import time
@@ -422,14 +423,20 @@ class LinkTelemetry:
 
 
 class MavsdkTelemetry:
-    """Attitude and position through MAVSDK (``mavsdk.asyncio``, 4.x), stamped on receipt.
+    """Attitude, body rates and position through MAVSDK (``mavsdk.asyncio``, 4.x), stamped on receipt.
 
     MAVSDK hides the autopilot's own times, so `boot_us` is None; the sync places these samples by
-    their receive time alone."""
+    their receive time alone.  MAVSDK splits ATTITUDE into an Euler stream and an angular-velocity
+    stream, each from its own callback, the rates 0.1-0.5 ms after the angles (measured against a
+    50 Hz ATTITUDE peer); so an Euler update waits up to `rates_pair_us` for rates received with
+    it and goes out without them when none come (the sync then fits the angles alone)."""
 
-    def __init__(self, url: str, *, timeout_s: float = 10.0, maxlen: int = 20_000) -> None:
-        self.url, self.timeout_s = url, timeout_s
+    def __init__(self, url: str, *, timeout_s: float = 10.0, maxlen: int = 20_000,
+                 rates_pair_us: int = 5_000) -> None:
+        self.url, self.timeout_s, self.rates_pair_us = url, timeout_s, rates_pair_us
         self._queue: asyncio.Queue = asyncio.Queue(maxsize=maxlen)
+        self._pending: tuple[int, float, float, float] | None = None  # angles waiting for rates
+        self._rates: tuple[int, tuple[float, float, float]] | None = None  # rates waiting for angles
         self.dropped = 0
 
     def _put(self, event: TelemetryEvent) -> None:
@@ -438,15 +445,65 @@ class MavsdkTelemetry:
             self.dropped += 1
         self._queue.put_nowait((event.recv_us, event))
 
-    async def _attitude(self, tel: Any) -> None:
-        import math
+    def _sample(self, angles: tuple[int, float, float, float],
+                rates: tuple[float, float, float] | None) -> AttitudeSample:
+        recv_us, roll_deg, pitch_deg, yaw_deg = angles
+        return AttitudeSample(recv_us, None, math.radians(roll_deg), math.radians(pitch_deg),
+                              math.radians(yaw_deg), rates)
 
-        async for a in tel.attitude_euler():
-            self._put(AttitudeSample(companion_now_us(), None, math.radians(a.roll_deg),
-                                     math.radians(a.pitch_deg), math.radians(a.yaw_deg)))
+    def flush(self, now_us: int | None = None) -> list[AttitudeSample]:
+        """The waiting Euler update without rates (when `now_us` is given: only once it has
+        waited `rates_pair_us`)."""
+        if self._pending is None or (now_us is not None and now_us - self._pending[0] < self.rates_pair_us):
+            return []
+        out, self._pending = [self._sample(self._pending, None)], None
+        return out
+
+    def euler_received(self, recv_us: int, roll_deg: float, pitch_deg: float, yaw_deg: float
+                       ) -> list[AttitudeSample]:
+        """The samples one Euler update releases: a previous one still waiting, and this one if
+        its rates came first."""
+        out = self.flush()
+        angles = (recv_us, roll_deg, pitch_deg, yaw_deg)
+        if self._rates is not None and 0 <= recv_us - self._rates[0] <= self.rates_pair_us:
+            out.append(self._sample(angles, self._rates[1]))
+            self._rates = None
+        else:
+            self._pending = angles
+        return out
+
+    def rates_received(self, recv_us: int, roll_rad_s: float, pitch_rad_s: float, yaw_rad_s: float
+                       ) -> list[AttitudeSample]:
+        """The samples one angular-velocity update releases: the Euler update it belongs to."""
+        rates = (float(roll_rad_s), float(pitch_rad_s), float(yaw_rad_s))
+        finite = all(math.isfinite(r) for r in rates)
+        if self._pending is not None and 0 <= recv_us - self._pending[0] <= self.rates_pair_us:
+            out, self._pending = [self._sample(self._pending, rates if finite else None)], None
+            return out
+        out = self.flush()
+        self._rates = (recv_us, rates) if finite else None
+        return out
+
+    async def _attitude(self, tel: Any) -> None:
+        loop = asyncio.get_running_loop()
+
+        def late() -> None:  # rates that never came: the angles go out alone
+            for sample in self.flush(companion_now_us()):
+                self._put(sample)
+
+        async for a in tel.subscribe_attitude_euler():
+            for sample in self.euler_received(companion_now_us(), a.roll_deg, a.pitch_deg, a.yaw_deg):
+                self._put(sample)
+            if self._pending is not None:
+                loop.call_later(self.rates_pair_us * 1e-6, late)
+
+    async def _rates_stream(self, tel: Any) -> None:
+        async for w in tel.subscribe_attitude_angular_velocity_body():
+            for sample in self.rates_received(companion_now_us(), w.roll_rad_s, w.pitch_rad_s, w.yaw_rad_s):
+                self._put(sample)
 
     async def _position(self, tel: Any) -> None:
-        async for p in tel.position():
+        async for p in tel.subscribe_position():
             self._put(PositionSample(companion_now_us(), None, p.latitude_deg, p.longitude_deg,
                                      p.absolute_altitude_m, p.relative_altitude_m, "fused"))
 
@@ -461,11 +518,23 @@ class MavsdkTelemetry:
             if system is None:
                 raise ConnectionError(f"mavsdk: no autopilot on {self.url} within {self.timeout_s:g} s")
             tel = TelemetryAsync(system)
-            async with asyncio.TaskGroup() as tg:
-                tg.create_task(self._attitude(tel))
-                tg.create_task(self._position(tel))
+            # tasks of its own rather than a TaskGroup around the yield: a consumer that stops
+            # iterating closes this generator at the yield, which a TaskGroup would report as an
+            # error group of GeneratorExit
+            streams = [asyncio.create_task(f(tel)) for f in (self._attitude, self._rates_stream, self._position)]
+            try:
                 while True:
-                    yield await self._queue.get()
+                    get = asyncio.ensure_future(self._queue.get())
+                    done, _ = await asyncio.wait([get, *streams], return_when=asyncio.FIRST_COMPLETED)
+                    if get not in done:
+                        get.cancel()
+                        ended = next(t for t in streams if t in done)
+                        raise ended.exception() or ConnectionError(f"mavsdk: a telemetry stream on {self.url} ended")
+                    yield get.result()
+            finally:
+                for t in streams:
+                    t.cancel()
+                await asyncio.gather(*streams, return_exceptions=True)
 
 
 def stats_dict(stats: LinkStats) -> dict:

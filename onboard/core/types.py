@@ -96,8 +96,8 @@ class AttitudeSample:
     """MAVLink ATTITUDE (or ATTITUDE_QUATERNION converted to Euler ZYX).
 
     `body_rates_rad_s`: the body angular rates (p, q, r) about the forward, right and down axes,
-    ATTITUDE's rollspeed / pitchspeed / yawspeed; None where the source has none (MAVSDK's Euler
-    stream, an old log).
+    ATTITUDE's rollspeed / pitchspeed / yawspeed (through MAVSDK: its angular-velocity stream,
+    paired by receipt); None where the source has none (an old log, a corrupt rate).
     """
 
     recv_us: int
