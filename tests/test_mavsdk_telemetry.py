@@ -160,10 +160,15 @@ def test_the_service_runs_on_mavsdk_telemetry_from_a_real_autopilot_peer(tmp_pat
     assert service.mavsdk_failures == 0
     assert summary.frames > 20 and summary.telemetry_events > 100
     rows = [json.loads(line) for line in (tmp_path / "results.jsonl").read_text().splitlines()]
-    # after MAVSDK's discovery every frame has its ego-motion from the attitude and position
-    moved = [r for r in rows if r["status"] == "ok" and r["prev_from_cur"] is not None]
-    assert len(moved) >= len(rows) - 3
-    print("frames", len(rows), "with ego-motion", len(moved), "statuses", sorted({r["status"] for r in rows}))
+    # from MAVSDK's discovery on (a second or two in, later on a loaded machine) every frame has
+    # its ego-motion from the attitude and position
+    first = next(i for i, r in enumerate(rows) if r["prev_from_cur"] is not None)
+    after = rows[first:]
+    assert len(after) >= 20 and all(r["prev_from_cur"] is not None for r in after)
+    # (a loaded machine may add the budget's notes, never a telemetry one)
+    assert not any(w in r["status"] for r in after for w in ("attitude", "position", "height"))
+    print("frames", len(rows), "from the first with ego-motion", len(after), "statuses",
+          sorted({r["status"] for r in rows}))
 
 
 def test_a_mavsdk_link_that_fails_is_retried_and_the_service_keeps_running(tmp_path, caplog):
