@@ -237,6 +237,10 @@ def config_from_dict(doc: dict[str, Any], *, name: str = "config", base_dir: str
     return cfg
 
 
+#: The connection schemes MAVSDK 4 takes (udp:// and tcp:// are its deprecated spellings).
+_MAVSDK_SCHEMES = ("udpin", "udpout", "tcpin", "tcpout", "serial", "serial_flowcontrol", "udp", "tcp")
+
+
 def _check_semantics(cfg: ServiceConfig, name: str) -> None:
     m = cfg.mavlink
     where = f"{name}: [mavlink]"
@@ -251,6 +255,14 @@ def _check_semantics(cfg: ServiceConfig, name: str) -> None:
                             f"got {_show(m.connection)}") from None
         if not (0 < port < 65536) or not host:
             raise UserError(f"{where} connection: port must be 1..65535, got {_show(m.connection)}")
+    if m.source == "mavsdk":
+        # MAVSDK's own URL syntax, not pymavlink's: "udpin:0.0.0.0:14540" is refused by MAVSDK at
+        # connect time (CONNECTION_URL_INVALID), after the service has started
+        scheme, sep, rest = m.mavsdk_url.partition("://")
+        if not sep or scheme not in _MAVSDK_SCHEMES or not rest:
+            raise UserError(f'{where} mavsdk_url: expected a MAVSDK URL, "udpin://HOST:PORT", '
+                            f'"udpout://HOST:PORT", "tcpin://HOST:PORT", "tcpout://HOST:PORT" or '
+                            f'"serial:///dev/DEV:BAUD", got {_show(m.mavsdk_url)}')
     if not (1 <= m.system_id <= 255):
         raise UserError(f"{where} system_id: expected 1..255, got {m.system_id}")
     if not (1 <= m.component_id <= 255):

@@ -22,6 +22,13 @@ def test_wrong_value_names_file_section_key_and_value():
     assert _err({"mavlink": {"baud": 0}}) == "onboard.toml: [mavlink] baud: expected a positive integer, got 0"
     assert "expected true or false" in _err({"mavlink": {"request_streams": "yes"}})
     assert 'expected one of "pymavlink", "mavsdk", got "dronekit"' in _err({"mavlink": {"source": "dronekit"}})
+    # pymavlink's syntax where MAVSDK's is meant: refused at load, not by MAVSDK after the start
+    assert _err({"mavlink": {"source": "mavsdk", "mavsdk_url": "udpin:0.0.0.0:14540"}}) == (
+        'onboard.toml: [mavlink] mavsdk_url: expected a MAVSDK URL, "udpin://HOST:PORT", '
+        '"udpout://HOST:PORT", "tcpin://HOST:PORT", "tcpout://HOST:PORT" or '
+        '"serial:///dev/DEV:BAUD", got "udpin:0.0.0.0:14540"')
+    for url in ("udpin://0.0.0.0:14540", "serial:///dev/ttyACM0:57600", "tcpout://10.0.0.2:5760"):
+        config_from_dict({"mavlink": {"source": "mavsdk", "mavsdk_url": url}}, name="onboard.toml")
 
 
 def test_unknown_key_and_section_are_named():
