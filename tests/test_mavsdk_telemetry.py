@@ -76,11 +76,16 @@ def test_mavsdk_telemetry_gives_the_attitude_with_its_body_rates_and_the_positio
         peer.join(5)
     a = attitudes[-1]
     assert (a.roll_rad, a.pitch_rad, a.yaw_rad) == pytest.approx((ROLL, PITCH, YAW), abs=1e-5)
-    assert a.boot_us is None  # MAVSDK hides the autopilot's clock: placed by receipt
+    # the autopilot's time of each ATTITUDE (time_boot_ms), for the clock mapping
+    boots = [s.boot_us for s in attitudes]
+    assert all(b is not None and b % 1000 == 0 for b in boots) and boots == sorted(boots)
+    assert 15_000 <= (boots[-1] - boots[0]) / (len(boots) - 1) <= 30_000  # the peer's 50 Hz
+    assert all(p.boot_us is None for p in positions)  # MAVSDK's Position has no time
     # both streams come from the same ATTITUDE: nearly every Euler sample finds its rates
     paired = [s.body_rates_rad_s for s in attitudes if s.body_rates_rad_s is not None]
     assert len(paired) >= 0.8 * len(attitudes)
     assert paired[-1] == pytest.approx(RATES, abs=1e-6)
+    print("attitude samples", len(attitudes), "with rates", len(paired))
     p = positions[-1]
     assert (p.lat_deg, p.lon_deg) == pytest.approx((LAT, LON), abs=1e-6)
     assert p.relative_alt_m == pytest.approx(REL_M, abs=1e-3)
@@ -91,12 +96,12 @@ def test_an_euler_update_takes_the_rates_received_with_it_before_or_after():
     # MAVSDK's order: the angles, then the same ATTITUDE's rates 0.1-0.5 ms later
     assert source.euler_received(1_000_000, 10.0, 0.0, 90.0) == []
     [a] = source.rates_received(1_000_400, 0.1, 0.2, 0.3)
-    assert a.recv_us == 1_000_000 and a.body_rates_rad_s == (0.1, 0.2, 0.3)
+    assert a.recv_us == 1_000_000 and a.body_rates_rad_s == (0.1, 0.2, 0.3) and a.boot_us is None
     assert a.yaw_rad == pytest.approx(math.pi / 2) and a.roll_rad == pytest.approx(math.radians(10.0))
     # the other order pairs too
     assert source.rates_received(1_020_000, 0.4, 0.5, 0.6) == []
-    [b] = source.euler_received(1_020_300, 10.0, 0.0, 90.0)
-    assert b.body_rates_rad_s == (0.4, 0.5, 0.6)
+    [b] = source.euler_received(1_020_300, 10.0, 0.0, 90.0, boot_us=55_000_000)
+    assert b.body_rates_rad_s == (0.4, 0.5, 0.6) and b.boot_us == 55_000_000
     # angles whose rates never come go out alone: after the wait, or with the next angles
     assert source.euler_received(1_040_000, 10.0, 0.0, 90.0) == []
     assert source.flush(1_042_000) == []  # still waiting

@@ -423,19 +423,23 @@ class LinkTelemetry:
 
 
 class MavsdkTelemetry:
-    """Attitude, body rates and position through MAVSDK (``mavsdk.asyncio``, 4.x), stamped on receipt.
+    """Attitude, body rates and position through MAVSDK (``mavsdk.asyncio``, 4.x).
 
-    MAVSDK hides the autopilot's own times, so `boot_us` is None; the sync places these samples by
-    their receive time alone.  MAVSDK splits ATTITUDE into an Euler stream and an angular-velocity
-    stream, each from its own callback, the rates 0.1-0.5 ms after the angles (measured against a
-    50 Hz ATTITUDE peer); so an Euler update waits up to `rates_pair_us` for rates received with
-    it and goes out without them when none come (the sync then fits the angles alone)."""
+    An attitude sample carries the autopilot's time, MAVSDK's ``EulerAngle.timestamp_us`` (the
+    message's time_boot_ms; checked against a peer's), so the sync places it through the clock
+    mapping as it does ATTITUDE read by pymavlink.  A position has none (MAVSDK's Position has no
+    time): its `boot_us` is None and the sync places it by its receive time.
+
+    MAVSDK splits ATTITUDE into an Euler stream and an angular-velocity stream, each from its own
+    callback, the rates 0.1-0.5 ms after the angles (measured against a 50 Hz ATTITUDE peer); so
+    an Euler update waits up to `rates_pair_us` for rates received with it and goes out without
+    them when none come (the sync then fits the angles alone)."""
 
     def __init__(self, url: str, *, timeout_s: float = 10.0, maxlen: int = 20_000,
                  rates_pair_us: int = 5_000) -> None:
         self.url, self.timeout_s, self.rates_pair_us = url, timeout_s, rates_pair_us
         self._queue: asyncio.Queue = asyncio.Queue(maxsize=maxlen)
-        self._pending: tuple[int, float, float, float] | None = None  # angles waiting for rates
+        self._pending: tuple[int, int | None, float, float, float] | None = None  # angles waiting for rates
         self._rates: tuple[int, tuple[float, float, float]] | None = None  # rates waiting for angles
         self.dropped = 0
 
@@ -445,10 +449,10 @@ class MavsdkTelemetry:
             self.dropped += 1
         self._queue.put_nowait((event.recv_us, event))
 
-    def _sample(self, angles: tuple[int, float, float, float],
+    def _sample(self, angles: tuple[int, int | None, float, float, float],
                 rates: tuple[float, float, float] | None) -> AttitudeSample:
-        recv_us, roll_deg, pitch_deg, yaw_deg = angles
-        return AttitudeSample(recv_us, None, math.radians(roll_deg), math.radians(pitch_deg),
+        recv_us, boot_us, roll_deg, pitch_deg, yaw_deg = angles
+        return AttitudeSample(recv_us, boot_us, math.radians(roll_deg), math.radians(pitch_deg),
                               math.radians(yaw_deg), rates)
 
     def flush(self, now_us: int | None = None) -> list[AttitudeSample]:
@@ -459,12 +463,12 @@ class MavsdkTelemetry:
         out, self._pending = [self._sample(self._pending, None)], None
         return out
 
-    def euler_received(self, recv_us: int, roll_deg: float, pitch_deg: float, yaw_deg: float
-                       ) -> list[AttitudeSample]:
+    def euler_received(self, recv_us: int, roll_deg: float, pitch_deg: float, yaw_deg: float,
+                       boot_us: int | None = None) -> list[AttitudeSample]:
         """The samples one Euler update releases: a previous one still waiting, and this one if
-        its rates came first."""
+        its rates came first.  `boot_us`: its autopilot time (None or 0: unknown)."""
         out = self.flush()
-        angles = (recv_us, roll_deg, pitch_deg, yaw_deg)
+        angles = (recv_us, boot_us or None, roll_deg, pitch_deg, yaw_deg)
         if self._rates is not None and 0 <= recv_us - self._rates[0] <= self.rates_pair_us:
             out.append(self._sample(angles, self._rates[1]))
             self._rates = None
@@ -492,7 +496,8 @@ class MavsdkTelemetry:
                 self._put(sample)
 
         async for a in tel.subscribe_attitude_euler():
-            for sample in self.euler_received(companion_now_us(), a.roll_deg, a.pitch_deg, a.yaw_deg):
+            boot_us = int(a.timestamp_us) if a.timestamp_us else None
+            for sample in self.euler_received(companion_now_us(), a.roll_deg, a.pitch_deg, a.yaw_deg, boot_us):
                 self._put(sample)
             if self._pending is not None:
                 loop.call_later(self.rates_pair_us * 1e-6, late)
