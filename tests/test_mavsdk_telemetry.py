@@ -28,6 +28,7 @@ pytestmark = pytest.mark.skipif(MAVSDK_PROBLEM is not None, reason=MAVSDK_PROBLE
 ROLL, PITCH, YAW = 0.10, -0.05, 1.00           # rad
 RATES = (0.02, -0.03, 0.40)                     # rad/s, body
 LAT, LON, ALT_M, REL_M = 47.3977, 8.5456, 488.0, 12.0
+VELOCITY_NED = (1.5, -0.5, 0.25)                # m/s
 
 
 def _autopilot(port: int, stop: threading.Event) -> None:
@@ -43,8 +44,9 @@ def _autopilot(port: int, stop: threading.Event) -> None:
                                     mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0, mavlink.MAV_STATE_ACTIVE)
         link.mav.attitude_send(boot_ms, ROLL, PITCH, YAW, *RATES)
         if k % 5 == 0:
+            vx, vy, vz = (round(v * 100) for v in VELOCITY_NED)  # cm/s
             link.mav.global_position_int_send(boot_ms, int(LAT * 1e7), int(LON * 1e7), int(ALT_M * 1e3),
-                                              int(REL_M * 1e3), 0, 0, 0, int(math.degrees(YAW) * 100))
+                                              int(REL_M * 1e3), vx, vy, vz, int(math.degrees(YAW) * 100))
         k += 1
         time.sleep(0.02)
     link.close()
@@ -89,10 +91,13 @@ def test_mavsdk_telemetry_gives_the_attitude_with_its_body_rates_and_the_positio
     p = positions[-1]
     assert (p.lat_deg, p.lon_deg) == pytest.approx((LAT, LON), abs=1e-6)
     assert p.relative_alt_m == pytest.approx(REL_M, abs=1e-3)
+    # and the velocity MAVSDK hands over separately, paired back (the height filter's climb rate)
+    assert (p.vn_m_s, p.ve_m_s, p.vd_m_s) == pytest.approx(VELOCITY_NED, abs=1e-6)
+    assert sum(q.vd_m_s is not None for q in positions) >= 0.8 * len(positions)
 
 
-def test_an_euler_update_takes_the_rates_received_with_it_before_or_after():
-    source = MavsdkTelemetry("udpin://127.0.0.1:1", rates_pair_us=5_000)
+def test_an_update_takes_its_partner_received_with_it_before_or_after():
+    source = MavsdkTelemetry("udpin://127.0.0.1:1", pair_us=5_000)
     # MAVSDK's order: the angles, then the same ATTITUDE's rates 0.1-0.5 ms later
     assert source.euler_received(1_000_000, 10.0, 0.0, 90.0) == []
     [a] = source.rates_received(1_000_400, 0.1, 0.2, 0.3)
@@ -104,8 +109,8 @@ def test_an_euler_update_takes_the_rates_received_with_it_before_or_after():
     assert b.body_rates_rad_s == (0.4, 0.5, 0.6) and b.boot_us == 55_000_000
     # angles whose rates never come go out alone: after the wait, or with the next angles
     assert source.euler_received(1_040_000, 10.0, 0.0, 90.0) == []
-    assert source.flush(1_042_000) == []  # still waiting
-    [c] = source.flush(1_045_000)
+    assert source.attitude.flush(1_042_000) == []  # still waiting
+    [c] = source.attitude.flush(1_045_000)
     assert c.recv_us == 1_040_000 and c.body_rates_rad_s is None
     source.euler_received(1_060_000, 10.0, 0.0, 90.0)
     [d] = source.euler_received(1_080_000, 11.0, 0.0, 90.0)
@@ -116,6 +121,11 @@ def test_an_euler_update_takes_the_rates_received_with_it_before_or_after():
     assert source.euler_received(1_100_000, 10.0, 0.0, 90.0) == []
     [f] = source.rates_received(1_100_100, float("nan"), 0.2, 0.3)
     assert f.body_rates_rad_s is None
+    # a position and its velocity pair the same way, by themselves
+    assert source.position_received(1_100_200, 47.0, 8.0, 500.0, 12.0) == []
+    [g] = source.velocity_received(1_100_300, 1.0, 2.0, -0.5)
+    assert (g.lat_deg, g.relative_alt_m, g.vn_m_s, g.ve_m_s, g.vd_m_s) == (47.0, 12.0, 1.0, 2.0, -0.5)
+    assert g.boot_us is None and g.source == "fused"
 
 
 def _run_service_for(cfg, seconds: float):

@@ -422,95 +422,140 @@ class LinkTelemetry:
                 yield item
 
 
+class ReceiptPairs:
+    """Two MAVSDK streams that one MAVLink message feeds, paired by receipt: MAVSDK turns ATTITUDE
+    into an Euler and an angular-velocity callback, GLOBAL_POSITION_INT into a position and a
+    velocity one, each pair 0.02-0.5 ms apart (measured against a 50 Hz / 10 Hz peer; the next
+    message is 20-100 ms on).  A main update waits up to `pair_us` for its partner (either may
+    come first) and goes out alone when none comes.  `make(main, partner or None)` builds the
+    event; `recv_us` is the first item of `main`."""
+
+    def __init__(self, pair_us: int, make: Callable[[tuple, Any], TelemetryEvent]) -> None:
+        self.pair_us, self._make = pair_us, make
+        self._main: tuple | None = None                # waiting for its partner
+        self._partner: tuple[int, Any] | None = None   # (recv_us, value) waiting for its main
+
+    def flush(self, now_us: int | None = None) -> list[TelemetryEvent]:
+        """The waiting main update alone (when `now_us` is given: once it has waited `pair_us`)."""
+        if self._main is None or (now_us is not None and now_us - self._main[0] < self.pair_us):
+            return []
+        out, self._main = [self._make(self._main, None)], None
+        return out
+
+    def main(self, item: tuple) -> list[TelemetryEvent]:
+        """The events one main update releases: a previous one still waiting, and this one if
+        its partner came first."""
+        out = self.flush()
+        if self._partner is not None and 0 <= item[0] - self._partner[0] <= self.pair_us:
+            out.append(self._make(item, self._partner[1]))
+            self._partner = None
+        else:
+            self._main = item
+        return out
+
+    def partner(self, recv_us: int, value: Any) -> list[TelemetryEvent]:
+        """The events one partner update releases (`value` None: an unusable one, paired as none)."""
+        if self._main is not None and 0 <= recv_us - self._main[0] <= self.pair_us:
+            out, self._main = [self._make(self._main, value)], None
+            return out
+        out = self.flush()
+        self._partner = None if value is None else (recv_us, value)
+        return out
+
+    @property
+    def waiting(self) -> bool:
+        return self._main is not None
+
+
+def _finite3(a: float, b: float, c: float) -> tuple[float, float, float] | None:
+    v = (float(a), float(b), float(c))
+    return v if all(math.isfinite(x) for x in v) else None
+
+
 class MavsdkTelemetry:
-    """Attitude, body rates and position through MAVSDK (``mavsdk.asyncio``, 4.x).
+    """Attitude, body rates, position and velocity through MAVSDK (``mavsdk.asyncio``, 4.x).
 
     An attitude sample carries the autopilot's time, MAVSDK's ``EulerAngle.timestamp_us`` (the
     message's time_boot_ms; checked against a peer's), so the sync places it through the clock
     mapping as it does ATTITUDE read by pymavlink.  A position has none (MAVSDK's Position has no
     time): its `boot_us` is None and the sync places it by its receive time.
 
-    MAVSDK splits ATTITUDE into an Euler stream and an angular-velocity stream, each from its own
-    callback, the rates 0.1-0.5 ms after the angles (measured against a 50 Hz ATTITUDE peer); so
-    an Euler update waits up to `rates_pair_us` for rates received with it and goes out without
-    them when none come (the sync then fits the angles alone)."""
+    MAVSDK splits ATTITUDE into its Euler angles and its body rates, and GLOBAL_POSITION_INT into
+    the position and the NED velocity, each from its own callback: `ReceiptPairs` puts each pair
+    back together (within `pair_us`; an update whose partner does not come goes out without it,
+    and the sync then fits the angles alone or filters the height without its rate)."""
 
     def __init__(self, url: str, *, timeout_s: float = 10.0, maxlen: int = 20_000,
-                 rates_pair_us: int = 5_000) -> None:
-        self.url, self.timeout_s, self.rates_pair_us = url, timeout_s, rates_pair_us
+                 pair_us: int = 5_000) -> None:
+        self.url, self.timeout_s = url, timeout_s
         self._queue: asyncio.Queue = asyncio.Queue(maxsize=maxlen)
-        self._pending: tuple[int, int | None, float, float, float] | None = None  # angles waiting for rates
-        self._rates: tuple[int, tuple[float, float, float]] | None = None  # rates waiting for angles
+        self.attitude = ReceiptPairs(pair_us, self._attitude_event)
+        self.position = ReceiptPairs(pair_us, self._position_event)
         self.dropped = 0
 
-    def _put(self, event: TelemetryEvent) -> None:
-        if self._queue.full():
-            self._queue.get_nowait()
-            self.dropped += 1
-        self._queue.put_nowait((event.recv_us, event))
+    def _put(self, events: list[TelemetryEvent]) -> None:
+        for event in events:
+            if self._queue.full():
+                self._queue.get_nowait()
+                self.dropped += 1
+            self._queue.put_nowait((event.recv_us, event))
 
-    def _sample(self, angles: tuple[int, int | None, float, float, float],
-                rates: tuple[float, float, float] | None) -> AttitudeSample:
-        recv_us, boot_us, roll_deg, pitch_deg, yaw_deg = angles
+    @staticmethod
+    def _attitude_event(main: tuple, rates: tuple[float, float, float] | None) -> AttitudeSample:
+        recv_us, boot_us, roll_deg, pitch_deg, yaw_deg = main
         return AttitudeSample(recv_us, boot_us, math.radians(roll_deg), math.radians(pitch_deg),
                               math.radians(yaw_deg), rates)
 
-    def flush(self, now_us: int | None = None) -> list[AttitudeSample]:
-        """The waiting Euler update without rates (when `now_us` is given: only once it has
-        waited `rates_pair_us`)."""
-        if self._pending is None or (now_us is not None and now_us - self._pending[0] < self.rates_pair_us):
-            return []
-        out, self._pending = [self._sample(self._pending, None)], None
-        return out
+    @staticmethod
+    def _position_event(main: tuple, velocity: tuple[float, float, float] | None) -> PositionSample:
+        recv_us, lat_deg, lon_deg, alt_m, relative_alt_m = main
+        vn, ve, vd = velocity if velocity is not None else (None, None, None)
+        return PositionSample(recv_us, None, lat_deg, lon_deg, alt_m, relative_alt_m, "fused",
+                              vn_m_s=vn, ve_m_s=ve, vd_m_s=vd)
 
     def euler_received(self, recv_us: int, roll_deg: float, pitch_deg: float, yaw_deg: float,
-                       boot_us: int | None = None) -> list[AttitudeSample]:
-        """The samples one Euler update releases: a previous one still waiting, and this one if
-        its rates came first.  `boot_us`: its autopilot time (None or 0: unknown)."""
-        out = self.flush()
-        angles = (recv_us, boot_us or None, roll_deg, pitch_deg, yaw_deg)
-        if self._rates is not None and 0 <= recv_us - self._rates[0] <= self.rates_pair_us:
-            out.append(self._sample(angles, self._rates[1]))
-            self._rates = None
-        else:
-            self._pending = angles
-        return out
+                       boot_us: int | None = None) -> list[TelemetryEvent]:
+        """One Euler update (`boot_us`: its autopilot time; None or 0: unknown)."""
+        return self.attitude.main((recv_us, boot_us or None, roll_deg, pitch_deg, yaw_deg))
 
     def rates_received(self, recv_us: int, roll_rad_s: float, pitch_rad_s: float, yaw_rad_s: float
-                       ) -> list[AttitudeSample]:
-        """The samples one angular-velocity update releases: the Euler update it belongs to."""
-        rates = (float(roll_rad_s), float(pitch_rad_s), float(yaw_rad_s))
-        finite = all(math.isfinite(r) for r in rates)
-        if self._pending is not None and 0 <= recv_us - self._pending[0] <= self.rates_pair_us:
-            out, self._pending = [self._sample(self._pending, rates if finite else None)], None
-            return out
-        out = self.flush()
-        self._rates = (recv_us, rates) if finite else None
-        return out
+                       ) -> list[TelemetryEvent]:
+        """One angular-velocity update (a non-finite rate: paired as none)."""
+        return self.attitude.partner(recv_us, _finite3(roll_rad_s, pitch_rad_s, yaw_rad_s))
 
-    async def _attitude(self, tel: Any) -> None:
+    def position_received(self, recv_us: int, lat_deg: float, lon_deg: float, alt_m: float,
+                          relative_alt_m: float) -> list[TelemetryEvent]:
+        return self.position.main((recv_us, lat_deg, lon_deg, alt_m, relative_alt_m))
+
+    def velocity_received(self, recv_us: int, north_m_s: float, east_m_s: float, down_m_s: float
+                          ) -> list[TelemetryEvent]:
+        return self.position.partner(recv_us, _finite3(north_m_s, east_m_s, down_m_s))
+
+    async def _stream(self, updates: AsyncIterator[Any], pairs: ReceiptPairs,
+                      received: Callable[[Any], list[TelemetryEvent]]) -> None:
         loop = asyncio.get_running_loop()
 
-        def late() -> None:  # rates that never came: the angles go out alone
-            for sample in self.flush(companion_now_us()):
-                self._put(sample)
+        def late() -> None:  # a partner that never came: the main update goes out alone
+            self._put(pairs.flush(companion_now_us()))
 
-        async for a in tel.subscribe_attitude_euler():
-            boot_us = int(a.timestamp_us) if a.timestamp_us else None
-            for sample in self.euler_received(companion_now_us(), a.roll_deg, a.pitch_deg, a.yaw_deg, boot_us):
-                self._put(sample)
-            if self._pending is not None:
-                loop.call_later(self.rates_pair_us * 1e-6, late)
+        async for update in updates:
+            self._put(received(update))
+            if pairs.waiting:
+                loop.call_later(pairs.pair_us * 1e-6, late)
 
-    async def _rates_stream(self, tel: Any) -> None:
-        async for w in tel.subscribe_attitude_angular_velocity_body():
-            for sample in self.rates_received(companion_now_us(), w.roll_rad_s, w.pitch_rad_s, w.yaw_rad_s):
-                self._put(sample)
-
-    async def _position(self, tel: Any) -> None:
-        async for p in tel.subscribe_position():
-            self._put(PositionSample(companion_now_us(), None, p.latitude_deg, p.longitude_deg,
-                                     p.absolute_altitude_m, p.relative_altitude_m, "fused"))
+    def _streams(self, tel: Any) -> list[Any]:
+        """The four stream readers for TelemetryAsync `tel`."""
+        return [
+            self._stream(tel.subscribe_attitude_euler(), self.attitude, lambda a: self.euler_received(
+                companion_now_us(), a.roll_deg, a.pitch_deg, a.yaw_deg,
+                int(a.timestamp_us) if a.timestamp_us else None)),
+            self._stream(tel.subscribe_attitude_angular_velocity_body(), self.attitude, lambda w: self.rates_received(
+                companion_now_us(), w.roll_rad_s, w.pitch_rad_s, w.yaw_rad_s)),
+            self._stream(tel.subscribe_position(), self.position, lambda p: self.position_received(
+                companion_now_us(), p.latitude_deg, p.longitude_deg, p.absolute_altitude_m, p.relative_altitude_m)),
+            self._stream(tel.subscribe_velocity_ned(), self.position, lambda v: self.velocity_received(
+                companion_now_us(), v.north_m_s, v.east_m_s, v.down_m_s)),
+        ]
 
     async def __aiter__(self) -> AsyncIterator[tuple[int, TelemetryEvent]]:
         from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
@@ -526,7 +571,7 @@ class MavsdkTelemetry:
             # tasks of its own rather than a TaskGroup around the yield: a consumer that stops
             # iterating closes this generator at the yield, which a TaskGroup would report as an
             # error group of GeneratorExit
-            streams = [asyncio.create_task(f(tel)) for f in (self._attitude, self._rates_stream, self._position)]
+            streams = [asyncio.create_task(reader) for reader in self._streams(tel)]
             try:
                 while True:
                     get = asyncio.ensure_future(self._queue.get())
