@@ -215,6 +215,8 @@ BAD_CONFIGS = {
     "section not a table": ({"log": 5}, "log"),
     "bool as int": ({"downlink": {"port": True}}, "port"),
     "core key typo": ({"sync": {"stale_attitude": 5}}, "stale_attitude"),
+    "pymavlink URL for MAVSDK": ({"mavlink": {"source": "mavsdk", "mavsdk_url": "udpin:0.0.0.0:14540"}},
+                                 "mavsdk_url"),
 }
 
 
