@@ -375,11 +375,9 @@ class Service:
         self.inbox_dropped = 0
         self.mcap = service_log is None and config.log.mcap
         if self.mcap:
-            from onboard.adapters.mcap_log import McapLogger
+            from onboard.adapters.mcap_log import McapLogger, engine_record
 
             stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime(self.start_us / 1e6))
-            from onboard.adapters.mcap_replay import engine_record
-
             # every setting of the core, so that a replay of the log runs the engine the flight
             # ran whatever the replaying software's defaults (`mcap_replay.engine_config_from_log`)
             self.log = McapLogger(config.path(config.log.dir) / f"flight-{stamp}.mcap", camera=self.camera,

@@ -291,7 +291,8 @@ def _logged_config(tmp_path, config: dict) -> dict:
 
 
 def test_a_log_records_every_engine_setting_and_its_replay_runs_them_whatever_the_defaults(tmp_path):
-    from onboard.adapters.mcap_replay import engine_config_from_log, engine_record
+    from onboard.adapters.mcap_log import engine_record
+    from onboard.adapters.mcap_replay import engine_config_from_log
     from onboard.config import engine_sections
     from onboard.core.settings import BackgroundConfig, SyncConfig, TrackerConfig
 

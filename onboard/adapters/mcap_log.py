@@ -35,7 +35,7 @@ topic                       encoding                 content
 ==========================  ======================  =============================================
 
 Attachments ``camera.json`` (the CameraModel) and ``config.json`` (the link, the camera source and
-every setting of the core: `mcap_replay.engine_record`) open every file; metadata ``teletrack``
+every setting of the core: `engine_record`) open every file; metadata ``teletrack``
 holds the format version and the version of the software that wrote the log.
 
 Durability: chunks are small and a chunk is closed whenever the data time passes one second since the
@@ -114,6 +114,19 @@ TELEMETRY_TYPES: dict[str, type] = {
 }
 
 _JSON_SCHEMA_OBJECT = b'{"type": "object"}'
+
+
+#: config.json's mark of a log that records every field of the core's sections
+#: (`onboard.config.engine_sections`), not only those its TOML set.
+ENGINE_RECORD_KEY, ENGINE_RECORD_COMPLETE = "engine_record", "complete"
+
+
+def engine_record(engine: Any) -> dict[str, Any]:
+    """What a flight log's config.json holds of the engine: `engine`'s four sections with every
+    field set, and the mark that says so (read back by `mcap_replay.engine_config_from_log`)."""
+    from onboard.config import engine_sections
+
+    return {**engine_sections(engine), ENGINE_RECORD_KEY: ENGINE_RECORD_COMPLETE}
 
 
 def _software_version() -> str:

@@ -44,6 +44,8 @@ from mcap.records import Attachment, Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 
 from onboard.adapters.mcap_log import (
+    ENGINE_RECORD_COMPLETE,
+    ENGINE_RECORD_KEY,
     TELEMETRY_TYPES,
     TOPIC_COMMAND,
     TOPIC_FRAME,
@@ -295,33 +297,16 @@ def result_mismatches(replayed: Sequence[FrameResult], logged: Sequence[dict]) -
 
 ENGINE_SECTIONS = ("engine", "sync", "tracker", "background")
 
-#: config.json's mark of a log that records every field of the core's sections
-#: (`onboard.config.engine_sections`), not only those its TOML set.
-ENGINE_RECORD_KEY, ENGINE_RECORD_COMPLETE = "engine_record", "complete"
-
-#: The settings a log without the complete record ran otherwise than today's defaults: every
-#: such log was written by a build before the record, and those builds but the last one
-#: (2026-12-24, which already had them) had no attitude rates.  (section, key) -> value then.
-LEGACY_SETTINGS = {("sync", "attitude_rates"): False}
-
-
-def engine_record(engine: Any) -> dict[str, Any]:
-    """What a flight log's config.json holds of the engine: `engine`'s four sections with every
-    field set, and the mark that says so (see :func:`engine_config_from_log`)."""
-    from onboard.config import engine_sections
-
-    return {**engine_sections(engine), ENGINE_RECORD_KEY: ENGINE_RECORD_COMPLETE}
-
 
 def engine_config_from_log(config: dict, override: Any = None, *,
                            attitude_rates: bool | None = None,
                            on_note: Callable[[str], None] | None = None) -> Any:
     """The EngineConfig the live service ran with, from the log's ``config.json``.
 
-    A log with the complete record (:func:`engine_record`, logs since 2026-12-24) gets exactly
+    A log with the complete record (`mcap_log.engine_record`, logs since 2026-12-24) gets exactly
     its sections, whatever today's defaults.  An older log gets the sections it holds (a
-    service's TOML as configured, or none) over the defaults, and `LEGACY_SETTINGS` where it
-    does not say: the builds that wrote it ran without the attitude rates (`on_note` is told).
+    service's TOML as configured, or none) over the defaults, and ``attitude_rates = false``
+    where it does not say: the builds that wrote it ran without the rates (`on_note` is told).
     Fields of `override` (the CLI's EngineConfig) that differ from EngineConfig() (what the CLI
     gives when no flag is passed; a test holds the two equal) win, field by field within
     ``sync``, ``tracker`` and ``background`` too, so ``--no-correction`` on a log still gives the
@@ -333,16 +318,15 @@ def engine_config_from_log(config: dict, override: Any = None, *,
     from onboard.core.engine import EngineConfig
 
     sections = {k: dict(config[k]) for k in ENGINE_SECTIONS if isinstance(config.get(k), dict)}
-    if config.get(ENGINE_RECORD_KEY) != ENGINE_RECORD_COMPLETE:
-        for (section, key), value in LEGACY_SETTINGS.items():
-            if key in sections.get(section, {}):
-                continue
-            sections.setdefault(section, {})[key] = value
-            if on_note is not None and not (key == "attitude_rates" and attitude_rates is not None):
-                on_note(f"the log predates the complete engine record: replayed with [{section}] "
-                        f"{key} = {str(value).lower()}, as the software that wrote it ran"
-                        + (" (a log from a 2026-12-24 build ran with the attitude rates: "
-                           "--attitude-rates)" if key == "attitude_rates" else ""))
+    sync = sections.setdefault("sync", {})
+    if config.get(ENGINE_RECORD_KEY) != ENGINE_RECORD_COMPLETE and "attitude_rates" not in sync:
+        # Every log without the record was written by a build before it, and those builds but
+        # the last one (2026-12-24, which already had them) had no attitude rates.
+        sync["attitude_rates"] = False
+        if on_note is not None and attitude_rates is None:
+            on_note("the log predates the complete engine record: replayed with [sync] "
+                    "attitude_rates = false, as the software that wrote it ran (a log from a "
+                    "2026-12-24 build ran with the attitude rates: --attitude-rates)")
     try:
         base = config_from_dict(sections, name="config.json (MCAP log)").engine_config()
     except UserError as exc:

@@ -430,8 +430,7 @@ def run_live(folder: Path | str, out_dir: Path | str, *, speed: float = 1.0, sel
 
 async def _run_live(folder: Path, out_dir: Path, *, speed: float, select_after_s: float, lead_s: float,
                     sections: dict, boxes: dict[int, Box] | None) -> LiveRun:
-    from onboard.adapters.mcap_log import McapLogger
-    from onboard.adapters.mcap_replay import engine_record
+    from onboard.adapters.mcap_log import McapLogger, engine_record
     from onboard.service import run_service
 
     if boxes is None:
