@@ -572,15 +572,20 @@ class MavsdkTelemetry:
             # iterating closes this generator at the yield, which a TaskGroup would report as an
             # error group of GeneratorExit
             streams = [asyncio.create_task(reader) for reader in self._streams(tel)]
+
+            def ended(task: asyncio.Task) -> None:  # wakes the reader below: (None, the task)
+                if self._queue.full():
+                    self._queue.get_nowait()
+                self._queue.put_nowait((None, task))
+
+            for task in streams:
+                task.add_done_callback(ended)
             try:
                 while True:
-                    get = asyncio.ensure_future(self._queue.get())
-                    done, _ = await asyncio.wait([get, *streams], return_when=asyncio.FIRST_COMPLETED)
-                    if get not in done:
-                        get.cancel()
-                        ended = next(t for t in streams if t in done)
-                        raise ended.exception() or ConnectionError(f"mavsdk: a telemetry stream on {self.url} ended")
-                    yield get.result()
+                    recv_us, item = await self._queue.get()
+                    if recv_us is None:
+                        raise item.exception() or ConnectionError(f"mavsdk: a telemetry stream on {self.url} ended")
+                    yield recv_us, item
             finally:
                 for t in streams:
                     t.cancel()
