@@ -146,13 +146,13 @@ def _run_service_for(cfg, seconds: float):
 
 
 def _service_config(tmp_path, mavsdk_url: str):
-    from test_service import _free_port, _video
+    from test_service import _video
 
     from onboard.config import config_from_dict
 
     _video(tmp_path / "video.avi")
     return config_from_dict({
-        "mavlink": {"connection": f"udpin:127.0.0.1:{_free_port()}", "request_streams": False,
+        "mavlink": {"connection": f"udpin:127.0.0.1:{free_udp_port()}", "request_streams": False,
                     "source": "mavsdk", "mavsdk_url": mavsdk_url},
         "camera": {"source": str(tmp_path / "video.avi"), "width": 160, "height": 120, "fps": 15.0,
                    "loop": True},
