@@ -43,6 +43,7 @@ import cv2
 import numpy as np
 
 from .dft import dft_register_stack
+from .gradient import MIN_SIDE_PX, windowed_gradient
 from .geometry import apply_homography, translation
 from .tile_fit import (WITHOUT_TILE, at_centroids, fit_homography, fit_similarity, odd_tile, subsets,
                        three_tiles, turn_and_stretch, weighted_change)
@@ -282,13 +283,20 @@ def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample, ban
     m_list = m.tolist()
     fractions = []
     for i, (ox, oy) in enumerate(origins):
-        a = _prepare(_luma(cur_image[oy : oy + ch, ox : ox + cw]), on)
+        a = _luma(cur_image[oy : oy + ch, ox : ox + cw])
         # where the crop centre lands in the previous frame, and its fraction of a pixel
         sx, sy = _through(m_list, ox + mx, oy + my)
         fx, fy = sx - round(sx), sy - round(sy)
         fractions.append((fx, fy))
         whole = translation(-fx, -fy) @ m @ translation(ox, oy)
-        b = _prepare(_warped_crop(prev_image, whole, cw, ch, grey), on)
+        b = _warped_crop(prev_image, whole, cw, ch, grey)
+        if on == "gradient" and a.dtype == np.uint8 and min(cw, ch) >= MIN_SIDE_PX:
+            # one pass per crop, bit for bit the lines below (`gradient.windowed_gradient`)
+            a_varied = windowed_gradient(a, win, pairs[0, i])
+            b_varied = windowed_gradient(b, win, pairs[1, i])  # both: no buffer left unset
+            flat[i] = not (a_varied and b_varied)
+            continue
+        a, b = _prepare(a, on), _prepare(b, on)
         flat[i] = _std(a) < 1e-3 or _std(b) < 1e-3
         np.multiply(a, win, out=pairs[0, i])
         np.multiply(b, win, out=pairs[1, i])
