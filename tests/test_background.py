@@ -402,3 +402,16 @@ def test_warm_up_compiles_every_kernel_a_flight_uses():
         model.update(frame, seq.prev_from_cur[k], hold=(k == 2))
     model.update((seq.frames[3] * 0.7).astype(np.uint8), seq.prev_from_cur[1])  # brightness step
     assert [len(k.signatures) for k in kernels] == before
+
+
+def test_the_plain_float_helpers_are_numpys_round_and_allclose():
+    # `_snap` and `_interpolations` work on plain floats (cheaper than numpy calls on 2-vectors,
+    # run cold after the kernel); these must give numpy's answers, edge cases included
+    from onboard.core.background import _near_whole, _round_even
+
+    values = [0.0, -0.0, 0.5, 1.5, 2.5, -0.5, -1.5, 0.05, 0.0500001, 0.95, 3.0499999, 3.05,
+              1e6 + 0.05, 1e6 + 0.06, 2.0**53 + 2.0, -7.25, np.nan, np.inf, -np.inf]
+    for v in values:
+        rounded = np.round(np.float64(v))
+        assert np.array_equal(_round_even(v), rounded, equal_nan=True), v
+        assert _near_whole(v) == bool(np.allclose(v, rounded, atol=0.05)), v

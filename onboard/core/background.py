@@ -91,6 +91,8 @@ to one half-precision step.
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numba
 import numpy as np
@@ -557,6 +559,20 @@ def warm_up(config: BackgroundConfig = BackgroundConfig()) -> None:
     model.update(img, np.eye(3), hold=True)
 
 
+def _round_even(v: float) -> float:
+    """np.round of one float: half to even, a non-finite value as it is."""
+    return float(round(v)) if math.isfinite(v) else v
+
+
+def _near_whole(v: float) -> bool:
+    """np.allclose(v, np.round(v), atol=0.05) for one float (its rtol 1e-5, an infinity equal to
+    itself, NaN never close)."""
+    if not math.isfinite(v):
+        return not math.isnan(v)
+    whole = float(round(v))
+    return abs(v - whole) <= 0.05 + 1e-5 * abs(whole)
+
+
 def _channels(n_components: int) -> int:
     """Halves per pixel: K × (b, g, r, σ²), then w_0..w_{K-1} and the pixel's age (channel 5K),
     padded to a multiple of 4 (16 for K = 3; K = 4 needs a fifth block for the age)."""
@@ -759,10 +775,13 @@ class BackgroundModel:
         """
         e = self._offset
         a = h[:2, :2] / h[2, 2]
-        t = h[:2, 2] / h[2, 2]
-        n = np.round(t - e)
-        e_new = np.linalg.solve(a, n - t + e)
-        if not np.all(np.abs(e_new) < 2.0):  # degenerate (huge scale change): do not snap
+        # the 2-vectors in plain floats: the same IEEE operations as numpy's, elementwise, for a
+        # fraction of the calls' cost (each numpy call ~10-25 µs here, run cold after the kernel)
+        (ex, ey), (tx, ty) = e.tolist(), (h[:2, 2] / h[2, 2]).tolist()
+        rhs = [_round_even(tx - ex) - tx + ex, _round_even(ty - ey) - ty + ey]
+        e_new = np.linalg.solve(a, rhs)
+        nx, ny = e_new.tolist()
+        if not (abs(nx) < 2.0 and abs(ny) < 2.0):  # degenerate (huge scale change): do not snap
             return h, np.zeros(2)
         g = translation(-e[0], -e[1]) @ h @ translation(e_new[0], e_new[1])
         return g, e_new
@@ -799,11 +818,15 @@ class BackgroundModel:
         if cfg.interpolation == "linear":
             return True, True
         size = max(self.width_px, self.height_px)
-        # Largest departure from a pure translation over the frame, in pixels.
-        dev = np.abs(g[:2, :2] / g[2, 2] - np.eye(2)).sum(axis=1).max() * size
-        dev += np.abs(g[2, :2]).sum() * size**2
-        t = g[:2, 2] / g[2, 2]
-        pure = dev < 0.05 and np.allclose(t, np.round(t), atol=0.05)
+        # Largest departure from a pure translation over the frame, in pixels (plain floats, as
+        # in `_snap`).
+        (a, b, tx), (c, d, ty), _ = (g / g[2, 2]).tolist()
+        g20, g21 = g[2, 0].item(), g[2, 1].item()
+        rows = (abs(a - 1.0) + abs(b), abs(c) + abs(d - 1.0))
+        if math.isnan(rows[0]) or math.isnan(rows[1]):
+            return True, False  # numpy's max is NaN, and NaN is not below the tolerance
+        dev = max(rows) * size + (abs(g20) + abs(g21)) * size**2
+        pure = dev < 0.05 and _near_whole(tx) and _near_whole(ty)
         return not pure, False
 
     def _gain(self, img: np.ndarray, g: np.ndarray, projective: bool, lin0: bool) -> np.ndarray | None:
