@@ -13,7 +13,8 @@ sample's noise leaves (a few tenths of a pixel at the corners):
    colour frame only the pixels these read are converted to grey;
 2. both sides become gradient-magnitude images (Sobel), which are nearly invariant to brightness
    changes (Table 4.3: DFT on gradients beats DFT on colour under a brightness change), or the
-   luminance for ``on="colour"`` (the thesis's comparison);
+   luminance for ``on="colour"`` (the thesis's comparison); a uint8 crop's gradient and window
+   are one numba pass (`gradient.windowed_gradient`, the same bits as `gradient_magnitude`);
 3. Guizar-Sicairos DFT registration (`dft.py`: upsampled matrix-multiply DFT around the FFT peak;
    our own batched implementation, held equal to `skimage.registration.phase_cross_correlation`
    by a test) gives each region's residual shift (dx, dy), its sub-pixel step weighted towards the
