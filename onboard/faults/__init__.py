@@ -17,8 +17,8 @@ Three rigs, all on this machine and loopback 127.0.0.1 only:
   (``MavlinkStreamDecoder`` → ``event_from_message`` → ``Engine``) in simulated time, so a 10 s
   dropout takes a fraction of a second.
 * **live** — the real ``run_service`` with a simulated autopilot over TCP / a pty serial pair /
-  UDP and a synthetic camera thread, in real time (outages compressed in the short form, the real
-  30 s with ``--long``).
+  UDP (read by the service's own MAVLink link, or by MAVSDK) and a synthetic camera thread, in
+  real time (outages compressed in the short form, the real 30 s with ``--long``).
 * **abuse** — random and mutated packets through the MAVLink parser path (``MavlinkLink.feed`` →
   camera component + telemetry) and the ground-link ``WireDecoder``; bad ROIs; bad configs; signing;
   secrets in the log; the systemd unit; truncated MCAP; disk full; SIGTERM/SIGKILL of a real
@@ -26,10 +26,11 @@ Three rigs, all on this machine and loopback 127.0.0.1 only:
 
 Modules: :mod:`~onboard.faults.report` (rows, table), :mod:`~onboard.faults.suite` (every fault by name,
 ``run_faults``, the CLI verb), the rigs :mod:`~onboard.faults.flight`, :mod:`~onboard.faults.live_rig`
-and :mod:`~onboard.faults.link` (the autopilot's end of UDP/TCP/pty), and the faults by group:
-:mod:`~onboard.faults.telemetry`, link-loss in :mod:`~onboard.faults.link`, :mod:`~onboard.faults.camera`,
-:mod:`~onboard.faults.abuse`, :mod:`~onboard.faults.security`, :mod:`~onboard.faults.data`,
-:mod:`~onboard.faults.soak`.  This package re-exports their public names.
+and :mod:`~onboard.faults.link` (the autopilot's end of UDP/TCP/pty, and of UDP to MAVSDK), and
+the faults by group: :mod:`~onboard.faults.telemetry`, link-loss in :mod:`~onboard.faults.link`,
+:mod:`~onboard.faults.camera`, :mod:`~onboard.faults.abuse`, :mod:`~onboard.faults.security`,
+:mod:`~onboard.faults.data`, :mod:`~onboard.faults.soak`.  This package re-exports their public
+names.
 """
 
 from __future__ import annotations
@@ -43,8 +44,8 @@ from onboard.faults.flight import (
     CAMERA, HOME_ALT_M, HOME_LAT_DEG, HOME_LON_DEG, M_PER_DEG_LAT, FlightRun, HoverFlight, Packet, fly, retime,
 )
 from onboard.faults.link import (
-    PtyAutopilotLink, TcpAutopilotLink, UdpAutopilotLink, fault_serial_vanish, fault_tcp_link_loss,
-    fault_udp_link_loss,
+    MavsdkUdpAutopilotLink, PtyAutopilotLink, TcpAutopilotLink, UdpAutopilotLink, fault_mavsdk_link_loss,
+    fault_serial_vanish, fault_tcp_link_loss, fault_udp_link_loss,
 )
 from onboard.faults.live_rig import (
     BUDGET_WORDS, LiveAutopilot, LiveRun, SyntheticCamera, degraded_by_data, frame_accounting, run_live,
@@ -67,10 +68,11 @@ __all__ = [
     "CAMERA", "HOME_ALT_M", "HOME_LAT_DEG", "HOME_LON_DEG", "M_PER_DEG_LAT", "FlightRun", "HoverFlight",
     "Packet", "fly", "retime", "BUDGET_WORDS", "LiveAutopilot", "LiveRun", "SyntheticCamera",
     "degraded_by_data", "frame_accounting", "run_live", "PtyAutopilotLink", "TcpAutopilotLink",
-    "UdpAutopilotLink",
+    "UdpAutopilotLink", "MavsdkUdpAutopilotLink",
     # faults by group, with their tables
     "SLOW_CAMERA", "fault_gps_dropout", "fault_gps_glitch", "fault_packet_disorder", "fault_autopilot_reboot",
     "fault_clock_step", "fault_tcp_link_loss", "fault_udp_link_loss", "fault_serial_vanish",
+    "fault_mavsdk_link_loss",
     "CORRUPT_KINDS", "fault_camera", "BAD_CONFIGS", "fault_fuzz_mavlink", "fault_fuzz_wire", "fault_bad_rois",
     "fault_bad_configs", "KEY", "UNIT", "HARDENING", "fault_signing", "fault_secrets_in_log",
     "fault_systemd_hardening", "fault_truncated_mcap", "fault_disk_full", "fault_kill", "fault_soak",

@@ -60,6 +60,17 @@ class UdpAutopilotLink:
         self.sock.close()
 
 
+class MavsdkUdpAutopilotLink(UdpAutopilotLink):
+    """The autopilot's end of a UDP link that MAVSDK listens on (`[mavlink] source = "mavsdk"`,
+    `mavsdk_url`): the telemetry goes to MAVSDK's port, and the service's own MAVLink link (its
+    heartbeats and the ground's commands) listens on another one, which nothing sends to here."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.mavsdk_url = f"udpin://127.0.0.1:{self.port}"
+        self.connection = f"udpin:127.0.0.1:{_free_port()}"
+
+
 class TcpAutopilotLink:
     """The autopilot (or a router) as a TCP server; losing the link closes the connection and
     refuses new ones until it is restored."""
@@ -163,9 +174,10 @@ class PtyAutopilotLink:
 # Link-loss faults (live)
 
 
-def _live_outage_row(kind: str, tmp: Path, link: Any, outage_s: float) -> FaultRow:
-    a = 2.0
-    run = run_live(tmp, link, seconds=a + outage_s + 3.0, outage=(a, a + outage_s))
+def _live_outage_row(kind: str, tmp: Path, link: Any, outage_s: float, *, start_s: float = 2.0,
+                     mav: dict | None = None) -> FaultRow:
+    a = start_s
+    run = run_live(tmp, link, seconds=a + outage_s + 3.0, outage=(a, a + outage_s), mav=mav)
     res = run.results
     i0, i1 = run.extra.get("lost_at_frame", 0), run.extra.get("restored_at_frame", len(res))
     during = res[i0 + 3:i1]  # attitude is stale 100 ms after the last packet
@@ -176,17 +188,24 @@ def _live_outage_row(kind: str, tmp: Path, link: Any, outage_s: float) -> FaultR
     stats = run.service.link.stats
     tail_ok = not any(degraded_by_data(r.status) for r in after[-10:]) and len(after) > 10
     frames_missing, frames_counted = frame_accounting(res)
-    ok = (flagged == len(during) and tail_ok and stats.connects >= (2 if kind != "UDP" else 1)
-          and rec_s is not None and rec_s <= 2.0 and frames_missing == frames_counted)
+    # the link's connections (a stream link reconnects: at least two), or for MAVSDK, which keeps
+    # its own, the connections the service had to retry
+    via_mavsdk = mav is not None and mav.get("source") == "mavsdk"
+    link_ok = True if via_mavsdk else stats.connects >= (1 if kind == "UDP" else 2)
+    connects = (f"{run.service.mavsdk_failures} MAVSDK retries" if via_mavsdk
+                else f"{stats.connects} connects")
+    ok = (flagged == len(during) and tail_ok and link_ok and rec_s is not None and rec_s <= 2.0
+          and frames_missing == frames_counted)
     sample = next((r.status for r in during), "")
     return FaultRow("telemetry", f"{kind} link loss {outage_s:g} s and reconnect",
                     f"{run.summary.frames} frames processed; {flagged}/{len(during)} during the outage "
-                    f"flagged ({sample[:60]!r}); {stats.connects} connects; ok again {rec_s if rec_s is None else f'{rec_s:.1f}'} s "
+                    f"flagged ({sample[:60]!r}); {connects}; ok again {rec_s if rec_s is None else f'{rec_s:.1f}'} s "
                     f"after the link returned",
                     f"telemetry of the outage; {frames_missing} frames skipped by the slot, "
                     f"{frames_counted} counted in results", ok,
                     {"frames": run.summary.frames, "flagged_during": flagged, "during": len(during),
-                     "connects": stats.connects, "recovery_s": rec_s, "dropped_frames": run.summary.dropped_frames})
+                     "connects": stats.connects, "recovery_s": rec_s, "dropped_frames": run.summary.dropped_frames,
+                     "mavsdk_failures": run.service.mavsdk_failures})
 
 
 def fault_tcp_link_loss(tmp: Path, outage_s: float = 2.0) -> FaultRow:
@@ -199,3 +218,11 @@ def fault_serial_vanish(tmp: Path, outage_s: float = 2.0) -> FaultRow:
 
 def fault_udp_link_loss(tmp: Path, outage_s: float = 2.0) -> FaultRow:
     return _live_outage_row("UDP", tmp, UdpAutopilotLink(), outage_s)
+
+
+def fault_mavsdk_link_loss(tmp: Path, outage_s: float = 2.0) -> FaultRow:
+    """UDP silence with the telemetry through MAVSDK. The outage starts 4 s in, not 2: MAVSDK
+    first has to discover the autopilot (1-2 s on a loaded machine)."""
+    link = MavsdkUdpAutopilotLink()
+    return _live_outage_row("MAVSDK (UDP)", tmp, link, outage_s, start_s=4.0,
+                            mav={"source": "mavsdk", "mavsdk_url": link.mavsdk_url})

@@ -9,7 +9,9 @@ from typing import Callable
 from onboard.faults.abuse import fault_bad_configs, fault_bad_rois, fault_fuzz_mavlink, fault_fuzz_wire
 from onboard.faults.camera import fault_camera
 from onboard.faults.data import fault_disk_full, fault_kill, fault_truncated_mcap
-from onboard.faults.link import fault_serial_vanish, fault_tcp_link_loss, fault_udp_link_loss
+from onboard.faults.link import (
+    fault_mavsdk_link_loss, fault_serial_vanish, fault_tcp_link_loss, fault_udp_link_loss,
+)
 from onboard.faults.report import FaultRow, render_table
 from onboard.faults.security import fault_secrets_in_log, fault_signing, fault_systemd_hardening
 from onboard.faults.soak import fault_soak
@@ -41,6 +43,7 @@ def all_faults(tmp: Path, *, long: bool = False) -> list[tuple[str, Callable[[],
         ("tcp-link-loss", lambda: fault_tcp_link_loss(sub("tcp"), outage)),
         ("udp-link-loss", lambda: fault_udp_link_loss(sub("udp"), outage)),
         ("serial-vanish", lambda: fault_serial_vanish(sub("pty"), outage)),
+        ("mavsdk-link-loss", lambda: fault_mavsdk_link_loss(sub("mavsdk"), outage)),
         ("camera", lambda: fault_camera(sub("camera"))),
         ("fuzz-mavlink", lambda: fault_fuzz_mavlink(100_000, trace=True)),
         ("fuzz-wire", lambda: fault_fuzz_wire(100_000)),
