@@ -22,6 +22,9 @@ import numpy as np
 # Like the background kernels: cached machine code, no GIL, and no fastmath (bit-exact results).
 _JIT = dict(cache=True, nogil=True, fastmath=False, error_model="numpy", boundscheck=False)
 
+#: The Sobel aperture this pass implements (`registration.GRADIENT_KSIZE` must equal it for the
+#: registration to use the pass).
+SOBEL_KSIZE = 5
 #: The smallest side the kernel takes: reflecting two pixels past an edge needs three inside.
 MIN_SIDE_PX = 3
 
@@ -38,7 +41,7 @@ def _reflect_101(i, n):
 
 @numba.njit(**_JIT)
 def windowed_gradient(tile, window, out):
-    """out = |∇tile| · window, |∇| by the 5×5 Sobel (`registration.GRADIENT_KSIZE`).
+    """out = |∇tile| · window, |∇| by the 5×5 Sobel (`SOBEL_KSIZE`).
 
     `tile` (h, w) uint8, `window` and `out` (h, w) float32, h and w >= `MIN_SIDE_PX`.
     -> True when any gradient is non-zero.  That is the flat-tile test of
@@ -49,8 +52,8 @@ def windowed_gradient(tile, window, out):
 
     Separable: per row, the vertical smoothing [1 4 6 4 1] and derivative [-1 -2 0 2 1] of the
     five source rows, then the horizontal derivative of the first and smoothing of the second
-    (the sign of a derivative does not matter: it is squared).  Two loops per row that LLVM
-    vectorises.
+    (the sign of a derivative does not matter: it is squared): two plain loops per row, ~10 µs
+    for a 96² tile here.
     """
     h, w = tile.shape
     four = np.float32(4.0)

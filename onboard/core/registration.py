@@ -44,7 +44,7 @@ import cv2
 import numpy as np
 
 from .dft import dft_register_stack
-from .gradient import MIN_SIDE_PX, windowed_gradient
+from .gradient import MIN_SIDE_PX, SOBEL_KSIZE, windowed_gradient
 from .geometry import apply_homography, translation
 from .tile_fit import (WITHOUT_TILE, at_centroids, fit_homography, fit_similarity, odd_tile, subsets,
                        three_tiles, turn_and_stretch, weighted_change)
@@ -291,7 +291,8 @@ def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample, ban
         fractions.append((fx, fy))
         whole = translation(-fx, -fy) @ m @ translation(ox, oy)
         b = _warped_crop(prev_image, whole, cw, ch, grey)
-        if on == "gradient" and a.dtype == np.uint8 and min(cw, ch) >= MIN_SIDE_PX:
+        if (on == "gradient" and GRADIENT_KSIZE == SOBEL_KSIZE and a.dtype == np.uint8
+                and min(cw, ch) >= MIN_SIDE_PX):
             # one pass per crop, bit for bit the lines below (`gradient.windowed_gradient`)
             a_varied = windowed_gradient(a, win, pairs[0, i])
             b_varied = windowed_gradient(b, win, pairs[1, i])  # both: no buffer left unset

@@ -188,8 +188,8 @@ def _live_outage_row(kind: str, tmp: Path, link: Any, outage_s: float, *, start_
     stats = run.service.link.stats
     tail_ok = not any(degraded_by_data(r.status) for r in after[-10:]) and len(after) > 10
     frames_missing, frames_counted = frame_accounting(res)
-    # the link's connections (a stream link reconnects: at least two), or for MAVSDK, which keeps
-    # its own, the connections the service had to retry
+    # a stream link must reconnect (at least two connections); MAVSDK keeps its own connection,
+    # so its row reports the service's retries of it and is judged, like UDP, by the frames
     via_mavsdk = mav is not None and mav.get("source") == "mavsdk"
     link_ok = True if via_mavsdk else stats.connects >= (1 if kind == "UDP" else 2)
     connects = (f"{run.service.mavsdk_failures} MAVSDK retries" if via_mavsdk
