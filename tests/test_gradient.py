@@ -47,3 +47,21 @@ def test_alternating_columns_and_a_flat_tile_are_flat_and_a_speck_is_not():
     speck = np.zeros((96, 96), np.uint8)
     speck[40, 50] = 1
     assert windowed_gradient(speck, win, out)
+
+
+def test_a_grey_frame_uses_the_compilation_a_colour_frame_warmed_up():
+    # the service warms the refinement up on colour frames; a mono camera's crops are strided
+    # views of its frame, and must not make the first real frame compile another specialisation
+    import cv2
+
+    from onboard.core.registration import refine_translation
+
+    rng = np.random.default_rng(0)
+    a = cv2.resize(rng.integers(0, 255, (64, 64, 3), np.uint8), (512, 512))
+    b = np.roll(a, (2, 3), axis=(0, 1))
+    refine_translation(a, b, np.eye(3), bound_px=20.0)
+    compiled = len(windowed_gradient.signatures)
+    grey = refine_translation(cv2.cvtColor(a, cv2.COLOR_BGR2GRAY), cv2.cvtColor(b, cv2.COLOR_BGR2GRAY),
+                              np.eye(3), bound_px=20.0)
+    assert grey.accepted
+    assert len(windowed_gradient.signatures) == compiled

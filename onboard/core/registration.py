@@ -293,8 +293,9 @@ def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample, ban
         b = _warped_crop(prev_image, whole, cw, ch, grey)
         if (on == "gradient" and GRADIENT_KSIZE == SOBEL_KSIZE and a.dtype == np.uint8
                 and min(cw, ch) >= MIN_SIDE_PX):
-            # one pass per crop, bit for bit the lines below (`gradient.windowed_gradient`)
-            a_varied = windowed_gradient(a, win, pairs[0, i])
+            # one pass per crop, bit for bit the lines below (`gradient.windowed_gradient`); a
+            # grey frame's crop is a strided view, copied so that one compilation serves all
+            a_varied = windowed_gradient(np.ascontiguousarray(a), win, pairs[0, i])
             b_varied = windowed_gradient(b, win, pairs[1, i])  # both: no buffer left unset
             flat[i] = not (a_varied and b_varied)
             continue
