@@ -180,6 +180,12 @@ class ServiceConfig:
         return EngineConfig(**kw)
 
 
+#: The config sections EngineConfig's nested configs are read from, and all the core's sections
+#: (the [engine] scalars first): what a flight log records (`engine_sections`).
+ENGINE_SUBSECTIONS = ("sync", "tracker", "background")
+ENGINE_SECTIONS = ("engine", *ENGINE_SUBSECTIONS)
+
+
 def engine_sections(engine: EngineConfig) -> dict[str, dict[str, Any]]:
     """`engine` as the core's four sections, ``engine``, ``sync``, ``tracker`` and
     ``background``, with every field set (JSON-ready; nested configs as sub-tables, None as
@@ -187,9 +193,9 @@ def engine_sections(engine: EngineConfig) -> dict[str, dict[str, Any]]:
     the defaults of the software that replays it.  ``config_from_dict(engine_sections(e))
     .engine_config()`` behaves as `e` (a None tracker or background comes back as its defaults,
     which is what None means)."""
-    core = ("sync", "tracker", "background")
     return {
-        "engine": {f.name: getattr(engine, f.name) for f in dataclasses.fields(engine) if f.name not in core},
+        "engine": {f.name: getattr(engine, f.name) for f in dataclasses.fields(engine)
+                   if f.name not in ENGINE_SUBSECTIONS},
         "sync": dataclasses.asdict(engine.sync),
         "tracker": dataclasses.asdict(engine.tracker or TrackerConfig()),
         "background": dataclasses.asdict(engine.background or BackgroundConfig()),
@@ -409,7 +415,7 @@ def _parse_key_file(raw: bytes, p: Path) -> bytes:
 @functools.cache  # one class for every config read (a replay reads one per log)
 def _engine_section() -> type:
     """[engine]: EngineConfig's scalar knobs (ego_mode, correction, segment, refine, gps_error_m)."""
-    scalar = [f for f in dataclasses.fields(EngineConfig) if f.name not in ("sync", "tracker", "background")]
+    scalar = [f for f in dataclasses.fields(EngineConfig) if f.name not in ENGINE_SUBSECTIONS]
     hints = typing.get_type_hints(EngineConfig)
     return dataclasses.make_dataclass(
         "EngineSection", [(f.name, hints[f.name], field(default=f.default)) for f in scalar], frozen=True)

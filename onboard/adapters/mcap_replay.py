@@ -295,9 +295,6 @@ def result_mismatches(replayed: Sequence[FrameResult], logged: Sequence[dict]) -
 # `onboard replay FLIGHT.mcap`: the engine config from the log, the service's status notes
 
 
-ENGINE_SECTIONS = ("engine", "sync", "tracker", "background")
-
-
 def engine_config_from_log(config: dict, override: Any = None, *,
                            attitude_rates: bool | None = None,
                            on_note: Callable[[str], None] | None = None) -> Any:
@@ -314,7 +311,7 @@ def engine_config_from_log(config: dict, override: Any = None, *,
     ``--no-attitude-rates``; None: as the log says) wins over both."""
     import dataclasses
 
-    from onboard.config import config_from_dict
+    from onboard.config import ENGINE_SECTIONS, config_from_dict
     from onboard.core.engine import EngineConfig
 
     sections = {k: dict(config[k]) for k in ENGINE_SECTIONS if isinstance(config.get(k), dict)}
