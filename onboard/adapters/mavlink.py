@@ -472,6 +472,18 @@ def _finite3(a: float, b: float, c: float) -> tuple[float, float, float] | None:
     return v if all(math.isfinite(x) for x in v) else None
 
 
+def mavsdk_telemetry_problem() -> str | None:
+    """Why `MavsdkTelemetry` cannot run here (mavsdk 4.x's native binding, libcmavsdk, missing or
+    unloadable), or None when it can."""
+    import importlib
+
+    try:
+        importlib.import_module("mavsdk.asyncio.plugins.telemetry")
+    except (ImportError, OSError, AttributeError) as exc:
+        return f"mavsdk 4.x native binding (libcmavsdk) unavailable: {type(exc).__name__}: {exc}"
+    return None
+
+
 class MavsdkTelemetry:
     """Attitude, body rates, position and velocity through MAVSDK (``mavsdk.asyncio``, 4.x).
 
@@ -493,12 +505,16 @@ class MavsdkTelemetry:
         self.position = ReceiptPairs(pair_us, self._position_event)
         self.dropped = 0
 
+    def _enqueue(self, item: tuple[int | None, Any]) -> None:
+        """Into the bounded queue, the oldest item making way (counted in `dropped`)."""
+        if self._queue.full():
+            self._queue.get_nowait()
+            self.dropped += 1
+        self._queue.put_nowait(item)
+
     def _put(self, events: list[TelemetryEvent]) -> None:
         for event in events:
-            if self._queue.full():
-                self._queue.get_nowait()
-                self.dropped += 1
-            self._queue.put_nowait((event.recv_us, event))
+            self._enqueue((event.recv_us, event))
 
     @staticmethod
     def _attitude_event(main: tuple, rates: tuple[float, float, float] | None) -> AttitudeSample:
@@ -574,9 +590,7 @@ class MavsdkTelemetry:
             streams = [asyncio.create_task(reader) for reader in self._streams(tel)]
 
             def ended(task: asyncio.Task) -> None:  # wakes the reader below: (None, the task)
-                if self._queue.full():
-                    self._queue.get_nowait()
-                self._queue.put_nowait((None, task))
+                self._enqueue((None, task))
 
             for task in streams:
                 task.add_done_callback(ended)
