@@ -48,10 +48,11 @@ def test_udp_silence(tmp_path):
 def test_udp_silence_with_the_telemetry_through_mavsdk(tmp_path):
     # `[mavlink] source = "mavsdk"`: a real MAVSDK reads the autopilot; the outage is a radio out
     # of range (UDP: nothing gets through), and MAVSDK's stream must carry on when it returns
-    from test_mavsdk_telemetry import MAVSDK_PROBLEM
+    from onboard.adapters.mavlink import mavsdk_telemetry_problem
 
-    if MAVSDK_PROBLEM is not None:
-        pytest.skip(MAVSDK_PROBLEM)
+    problem = mavsdk_telemetry_problem()
+    if problem is not None:
+        pytest.skip(problem)
     row = faults.fault_mavsdk_link_loss(tmp_path, OUTAGE_S)
     _check(row)
     assert row.figures["mavsdk_failures"] == 0

@@ -9,20 +9,14 @@ import threading
 import time
 
 import pytest
-
-try:  # the native binding, as test_mavsdk_interop requires it
-    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: F401
-    MAVSDK_PROBLEM = None
-except (ImportError, OSError, AttributeError) as exc:
-    MAVSDK_PROBLEM = f"mavsdk 4.x native binding (libcmavsdk) unavailable: {type(exc).__name__}: {exc}"
-
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from onboard.adapters.mavlink import MavsdkTelemetry
+from onboard.adapters.mavlink import MavsdkTelemetry, mavsdk_telemetry_problem
 from onboard.core.types import AttitudeSample, PositionSample
 from onboard.sim.live import free_udp_port
 
+MAVSDK_PROBLEM = mavsdk_telemetry_problem()  # the native binding, as test_mavsdk_interop requires it
 pytestmark = pytest.mark.skipif(MAVSDK_PROBLEM is not None, reason=MAVSDK_PROBLEM or "")
 
 ROLL, PITCH, YAW = 0.10, -0.05, 1.00           # rad

@@ -223,14 +223,13 @@ def fault_udp_link_loss(tmp: Path, outage_s: float = 2.0) -> FaultRow:
 def fault_mavsdk_link_loss(tmp: Path, outage_s: float = 2.0) -> FaultRow:
     """UDP silence with the telemetry through MAVSDK. The outage starts 4 s in, not 2: MAVSDK
     first has to discover the autopilot (1-2 s on a loaded machine)."""
-    import importlib
+    from onboard.adapters.mavlink import mavsdk_telemetry_problem
 
-    try:  # the native binding the service's MAVSDK source needs
-        importlib.import_module("mavsdk.asyncio.plugins.telemetry")
-    except (ImportError, OSError, AttributeError) as exc:
+    problem = mavsdk_telemetry_problem()
+    if problem is not None:
         return FaultRow("telemetry", f"MAVSDK (UDP) link loss {outage_s:g} s and reconnect",
-                        f"not run: mavsdk's native binding is unavailable ({type(exc).__name__}: "
-                        f"{str(exc)[:80]}), so `source = \"mavsdk\"` cannot run here either", "?", False)
+                        f"not run: {problem[:120]}, so `source = \"mavsdk\"` cannot run here either",
+                        "?", False)
     link = MavsdkUdpAutopilotLink()
     return _live_outage_row("MAVSDK (UDP)", tmp, link, outage_s, start_s=4.0,
                             mav={"source": "mavsdk", "mavsdk_url": link.mavsdk_url})
