@@ -30,7 +30,7 @@ constant at the camera's frame rate (`BackgroundConfig.alpha`: α = 1/(τ·fps),
   rate (KaewTraKulPong and Bowden's start-up for the Stauffer–Grimson mixture).  At α/w alone σ²
   relaxes from its initial value with a time constant of 1/α frames, so for the first ~3/α
   frames after a start, a reset or a pixel's exposure the model is more tolerant than the
-  ground's own variance and misses walkers of low contrast (README "Fast start": σ0 ~10 grey
+  ground's own variance and misses walkers of low contrast (docs/method2.md "Fast start": σ0 ~10 grey
   levels at frame 40 on snow whose residual is ~4).  A newly exposed pixel takes the largest
   variance of its nearest neighbour (the thesis's rule), often σ²_init; counted per pixel, the
   strip a moving camera uncovers settles as fast as the first frame does;
@@ -331,7 +331,7 @@ def _fused_body(src, dst, img, mask, g, projective, lin0, lin_rest, k_tag, gain,
             # The weights nearest, like components 1..K-1 (bilinear only in the "linear" mode):
             # blending them gained nothing at 12 m (57 flights: mean F1 0.9593 bilinear, 0.9592
             # nearest, none by more than 0.0025), lost precision on sharp ground edges from
-            # 25-70 m at 30 fps (README "Weights resampled nearest"), and cost 0.3-0.7 ms of the
+            # 25-70 m at 30 fps (docs/method2.md "Weights resampled nearest"), and cost 0.3-0.7 ms of the
             # pass at 512² in the bench (four taps of a second 4-lane block per pixel).
             if lin_rest:
                 w0, w1, w2, w3 = bilinear4h(sf, p00 + nw, p01 + nw, p10 + nw, p11 + nw,

@@ -88,11 +88,11 @@ class BackgroundConfig:
     # a time constant τ, α = 1/(τ·fps) at the camera's frame rate (`alpha`), so that the model
     # forgets at the same pace in seconds at 8 fps as at 30; `learning_rate` sets α per frame
     # instead.  τ = 1.8 s: α 0.037 at 15 fps, 0.069 at 8, 0.019 at 30 (the former fixed 0.03 was
-    # 2.2 s at 15 fps but 4.2 s at 8 and 1.1 s at 30; measured, README "Learning time").
+    # 2.2 s at 15 fps but 4.2 s at 8 and 1.1 s at 30; measured, docs/method2.md "Learning time").
     learning_time_s: float = 1.8
     learning_rate: float | None = None
     match_sigma: float = 2.5             # λ: match within λσ (per-channel RMS distance)
-    background_ratio: float = 0.5        # T: weight mass that counts as background (0.6, 0.7: no gain, README)
+    background_ratio: float = 0.5        # T: weight mass that counts as background (0.6, 0.7: no gain, docs/method2.md "Ghosts")
     initial_variance: float = 15.0**2    # σ²_init of a new component ("high variance")
     min_variance: float = 4.0**2         # floor: keeps sensor noise and warp error from flagging
     max_variance: float = 40.0**2
