@@ -11,6 +11,7 @@ segmentation passes alternate with the baseline's `--repeats` times and keep the
 from __future__ import annotations
 
 import json
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -27,6 +28,12 @@ def add_parser(subparsers) -> None:
                         "the lowest median is kept (default 3)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=run)
+
+
+def _stage(text: str) -> None:
+    """One line on stderr as each stage starts: the whole bench takes minutes, and stdout holds
+    only the report (the JSON with --json)."""
+    print(f"bench: {text}", file=sys.stderr, flush=True)
 
 
 def _stats(ms: list[float]) -> dict:
@@ -70,6 +77,7 @@ def run(args) -> int:
     report: dict = {}
     with tempfile.TemporaryDirectory(prefix="teletrack-bench-") as tmp:
         rec = Path(tmp) / "flight-752"
+        _stage(f"sync + ego + tracker: flying a {args.seconds:g} s hover-yaw at 752x480, then timing it")
         generate(rec, SimConfig(scenario="hover-yaw", rig="752x480", seconds=args.seconds, seed=7))
         report["tracking_752x480"] = bench_tracking(rec)
         if not args.no_segment:
@@ -77,6 +85,9 @@ def run(args) -> int:
 
             for rig in ("512x512", "752x480"):
                 seg_rec = Path(tmp) / f"flight-seg-{rig}"
+                _stage(f"segmentation at {rig}: flying a {args.seconds:g} s transit, then "
+                       f"{args.repeats} pass{'' if args.repeats == 1 else 'es'} of Method 2 alternating "
+                       f"with the classical workflow")
                 generate(seg_rec, SimConfig(scenario="transit", rig=rig, seconds=args.seconds, seed=8))
                 report[f"segmentation_{rig}"] = measure_segmentation(seg_rec, repeats=args.repeats)
     if args.json:

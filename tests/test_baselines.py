@@ -70,6 +70,10 @@ def test_bench_verb_reports_every_figure_as_a_ratio():
                           "--repeats", "1", "--json"], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     report = json.loads(out.stdout)
+    # stdout is the report alone; each stage says on stderr that it started
+    assert [line.split(":")[1].strip() for line in out.stderr.splitlines()
+            if line.startswith("bench: ")] == ["sync + ego + tracker", "segmentation at 512x512",
+                                                "segmentation at 752x480"], out.stderr
     assert 0 < report["tracking_752x480"]["budget_ratio"]
     for rig in ("512x512", "752x480"):
         seg = report[f"segmentation_{rig}"]
