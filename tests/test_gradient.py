@@ -65,3 +65,20 @@ def test_a_grey_frame_uses_the_compilation_a_colour_frame_warmed_up():
                               np.eye(3), bound_px=20.0)
     assert grey.accepted
     assert len(windowed_gradient.signatures) == compiled
+
+
+def test_a_float_previous_frame_takes_the_opencv_lines_not_the_pass():
+    # the pass is the OpenCV lines' bits only on uint8 crops: a float previous frame beside a
+    # uint8 current one must not reach it (before, only the current crop's dtype was checked)
+    import cv2
+
+    from onboard.core.registration import refine_translation
+
+    rng = np.random.default_rng(1)
+    a = cv2.resize(rng.integers(0, 255, (64, 64, 3), np.uint8), (512, 512))
+    b = np.roll(a, (2, 3), axis=(0, 1))
+    refine_translation(a, b, np.eye(3), bound_px=20.0)
+    compiled = len(windowed_gradient.signatures)
+    mixed = refine_translation(a.astype(np.float32), b, np.eye(3), bound_px=20.0)
+    assert mixed.accepted
+    assert len(windowed_gradient.signatures) == compiled

@@ -283,6 +283,10 @@ def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample, ban
     mx, my = (cw - 1) / 2.0, (ch - 1) / 2.0
     m_list = m.tolist()
     fractions = []
+    # the one-pass gradient (`gradient.windowed_gradient`) is bit for bit the lines below only
+    # for uint8 crops of its own aperture and size; both crops take the dtype of their frame
+    one_pass = (on == "gradient" and GRADIENT_KSIZE == SOBEL_KSIZE and min(cw, ch) >= MIN_SIDE_PX
+                and cur_image.dtype == np.uint8 and prev_image.dtype == np.uint8)
     for i, (ox, oy) in enumerate(origins):
         a = _luma(cur_image[oy : oy + ch, ox : ox + cw])
         # where the crop centre lands in the previous frame, and its fraction of a pixel
@@ -291,10 +295,8 @@ def _register_crops(prev_image, cur_image, m, origins, cw, ch, on, upsample, ban
         fractions.append((fx, fy))
         whole = translation(-fx, -fy) @ m @ translation(ox, oy)
         b = _warped_crop(prev_image, whole, cw, ch, grey)
-        if (on == "gradient" and GRADIENT_KSIZE == SOBEL_KSIZE and a.dtype == np.uint8
-                and min(cw, ch) >= MIN_SIDE_PX):
-            # one pass per crop, bit for bit the lines below (`gradient.windowed_gradient`); a
-            # grey frame's crop is a strided view, copied so that one compilation serves all
+        if one_pass:
+            # a grey frame's crop is a strided view, copied so that one compilation serves all
             a_varied = windowed_gradient(np.ascontiguousarray(a), win, pairs[0, i])
             b_varied = windowed_gradient(b, win, pairs[1, i])  # both: no buffer left unset
             flat[i] = not (a_varied and b_varied)
