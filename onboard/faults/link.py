@@ -174,6 +174,11 @@ class PtyAutopilotLink:
 # Link-loss faults (live)
 
 
+def _outage_name(kind: str, outage_s: float) -> str:
+    """A link-loss row's name, run or not."""
+    return f"{kind} link loss {outage_s:g} s and reconnect"
+
+
 def _live_outage_row(kind: str, tmp: Path, link: Any, outage_s: float, *, start_s: float = 2.0,
                      mav: dict | None = None) -> FaultRow:
     a = start_s
@@ -197,7 +202,7 @@ def _live_outage_row(kind: str, tmp: Path, link: Any, outage_s: float, *, start_
     ok = (flagged == len(during) and tail_ok and link_ok and rec_s is not None and rec_s <= 2.0
           and frames_missing == frames_counted)
     sample = next((r.status for r in during), "")
-    return FaultRow("telemetry", f"{kind} link loss {outage_s:g} s and reconnect",
+    return FaultRow("telemetry", _outage_name(kind, outage_s),
                     f"{run.summary.frames} frames processed; {flagged}/{len(during)} during the outage "
                     f"flagged ({sample[:60]!r}); {connects}; ok again {rec_s if rec_s is None else f'{rec_s:.1f}'} s "
                     f"after the link returned",
@@ -227,7 +232,7 @@ def fault_mavsdk_link_loss(tmp: Path, outage_s: float = 2.0) -> FaultRow:
 
     problem = mavsdk_telemetry_problem()
     if problem is not None:
-        return FaultRow("telemetry", f"MAVSDK (UDP) link loss {outage_s:g} s and reconnect",
+        return FaultRow("telemetry", _outage_name("MAVSDK (UDP)", outage_s),
                         f"not run: {problem[:120]}, so `source = \"mavsdk\"` cannot run here either",
                         "?", False)
     link = MavsdkUdpAutopilotLink()
