@@ -19,8 +19,12 @@ def _replay_parser(subparsers) -> None:
         description="Replay an external recording (DESIGN.md layout) or an onboard MCAP log.",
     )
     p.add_argument("recording", type=Path, help="recording folder or FLIGHT.mcap")
-    p.add_argument("--roi", help="target box X,Y,W,H in pixels of --roi-frame")
-    p.add_argument("--roi-frame", type=int, default=0, help="frame index the ROI refers to (default 0)")
+    p.add_argument("--roi", help="target box X,Y,W,H in pixels of --roi-frame, or 'gt': the "
+                                 "recording's ground-truth target box (gt/boxes.csv) at --roi-frame, "
+                                 "by default where it first lies wholly in the image")
+    p.add_argument("--roi-frame", type=int, default=None,
+                   help="frame index the ROI refers to (default 0; with --roi gt, the first frame "
+                        "with the whole target in view)")
     p.add_argument("--ego", choices=("similarity", "attitude"), default="attitude",
                    help="ego-motion model: the thesis's similarity or the full-attitude homography")
     p.add_argument("--no-correction", action="store_true",
@@ -67,12 +71,42 @@ def engine_config_from_args(args):
     )
 
 
-def _run_replay(args) -> int:
-    from .replay import ReplayOptions, parse_roi, replay_recording, write_mask, write_results
+def _roi_from_args(args):
+    """(ROI box or None, the frame it refers to) from --roi and --roi-frame.
 
+    ``--roi gt`` is what an analyst scoring a synthetic flight wants: the operator's pick that
+    `onboard eval` assumes (`evaluate.operator_pick`) without copying four numbers out of
+    gt/boxes.csv by hand.
+    """
+    from .replay import parse_roi
+
+    frame = 0 if args.roi_frame is None else args.roi_frame
+    if args.roi is None or args.roi.strip().lower() != "gt":
+        return (parse_roi(args.roi) if args.roi else None), frame
+    if not args.recording.is_dir():
+        raise UserError(f"--roi gt needs a recording folder with ground truth (gt/boxes.csv); "
+                        f"{args.recording} is not one")
+    from .evaluate import load_ground_truth, operator_pick
+
+    if args.roi_frame is None:
+        return operator_pick(args.recording)[::-1]
+    box = load_ground_truth(args.recording).boxes.get(frame)
+    if box is None:
+        raise UserError(f"--roi gt: the target is not in view in frame {frame} of "
+                        f"{args.recording / 'gt' / 'boxes.csv'}")
+    return box, frame
+
+
+def _run_replay(args) -> int:
+    from .replay import ReplayOptions, replay_recording, write_mask, write_results
+
+    roi, roi_frame = _roi_from_args(args)
+    if roi is not None and args.roi is not None and args.roi.strip().lower() == "gt":
+        print(f"ROI from the ground truth: frame {roi_frame}, "
+              f"{','.join(f'{v:g}' for v in roi.as_list())}")
     options = ReplayOptions(
-        roi=parse_roi(args.roi) if args.roi else None,
-        roi_frame=args.roi_frame,
+        roi=roi,
+        roi_frame=roi_frame,
         engine=engine_config_from_args(args),
         attitude_rates=args.attitude_rates,
     )

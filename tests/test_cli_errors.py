@@ -101,6 +101,40 @@ def test_good_recording_replays(flight, tmp_path):
     assert len((tmp_path / "r.jsonl").read_text().splitlines()) == 8
 
 
+def test_roi_gt_tracks_from_the_ground_truths_box(flight, tmp_path):
+    import json
+
+    from onboard.evaluate import load_ground_truth, operator_pick
+
+    done = replay(flight, tmp_path, "--roi", "gt", "--no-segment")
+    assert done.returncode == 0, done.stderr
+    frame, box = operator_pick(flight)
+    assert f"frame {frame}," in done.stdout
+    rows = [json.loads(line) for line in (tmp_path / "r.jsonl").read_text().splitlines()]
+    assert rows[frame]["track"] == pytest.approx(box.as_list(), abs=2.0)  # selected there, then tracked
+    # on a later frame, the box of that frame
+    later = max(load_ground_truth(flight).boxes)
+    done = replay(flight, tmp_path, "--roi", "gt", "--roi-frame", str(later), "--no-segment")
+    assert done.returncode == 0, done.stderr
+    assert f"frame {later}," in done.stdout
+
+
+@pytest.mark.parametrize("where,word", [("no gt", "ground truth"), ("frame 999", "not in view"),
+                                        ("mcap", "recording folder")])
+def test_roi_gt_without_a_box_is_refused(flight, tmp_path, where, word):
+    rec, extra = flight, ()
+    if where == "no gt":
+        rec = broken(flight, tmp_path, lambda r: shutil.rmtree(r / "gt"))
+    elif where == "frame 999":
+        extra = ("--roi-frame", "999")
+    else:
+        rec = tmp_path / "flight.mcap"
+    done = replay(rec, tmp_path, "--roi", "gt", *extra)
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert "Traceback" not in done.stderr
+    assert word in done.stderr, done.stderr
+
+
 def test_replay_without_flags_is_the_engine_default():
     """An MCAP replay applies only the flags that differ from EngineConfig(), so the CLI's no-flag
     configuration must be exactly the engine's default (else a plain replay would not be exact)."""
