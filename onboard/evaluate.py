@@ -152,7 +152,7 @@ def window_figures(results: list[dict], gt: GroundTruth, camera: CameraModel) ->
 def tracker_figures(results: list[dict], gt: GroundTruth) -> dict:
     started = [r["frame"] for r in results if r.get("track") is not None]
     if not started:
-        return {"frames": 0, "overlap": None, "pascal": None}
+        return {"frames": 0, "overlap": None, "pascal": None, "selected": False}
     first = min(started)
     overlaps = []
     for r in results:
@@ -167,6 +167,7 @@ def tracker_figures(results: list[dict], gt: GroundTruth) -> dict:
         "overlap": float(arr.mean()) if len(arr) else None,
         "overlap_sd": float(arr.std()) if len(arr) else None,
         "pascal": float((arr > 0.5).mean()) if len(arr) else None,
+        "selected": True,
     }
 
 
@@ -267,7 +268,9 @@ def format_report(report: dict) -> str:
                  f"(uncorrected: J {f(w['J_uncorrected'], True)}   C {f(w['C_uncorrected'], True)})")
     t = report["tracker"]
     lines.append(f"  tracker                  overlap {f(t['overlap'], True)}   "
-                 f"PASCAL {f(t['pascal'], True)}   ({t['frames']} frames)")
+                 f"PASCAL {f(t['pascal'], True)}   ({t['frames']} frames"
+                 + (": no target was selected; replay with --roi X,Y,W,H or --roi gt)"
+                    if not t.get("selected", True) else ")"))
     if "segmentation" in report:
         g = report["segmentation"]
         lines.append("  segmentation             " + "   ".join(

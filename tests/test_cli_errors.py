@@ -119,6 +119,15 @@ def test_roi_gt_tracks_from_the_ground_truths_box(flight, tmp_path):
     assert f"frame {later}," in done.stdout
 
 
+def test_eval_says_how_to_select_a_target_when_the_results_have_none(flight, tmp_path):
+    assert replay(flight, tmp_path, "--no-segment").returncode == 0
+    done = subprocess.run([sys.executable, "-m", "onboard.cli", "eval", str(flight),
+                           str(tmp_path / "r.jsonl")], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    tracker = next(line for line in done.stdout.splitlines() if line.strip().startswith("tracker"))
+    assert "no target was selected" in tracker and "--roi gt" in tracker, tracker
+
+
 @pytest.mark.parametrize("where,word", [("no gt", "ground truth"), ("frame 999", "not in view"),
                                         ("mcap", "recording folder")])
 def test_roi_gt_without_a_box_is_refused(flight, tmp_path, where, word):
