@@ -186,6 +186,7 @@ def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = N
     gt = load_ground_truth(recording)
     camera = load_camera_toml(recording / "camera.toml")
     results = read_results(results_path)
+    _check_results_fit(recording, results_path, results)
     report = {"recording": str(recording), **results_figures(results, gt, camera)}
     if masks_dir is not None:
         from .segmentation_eval import segmentation_figures
@@ -203,6 +204,23 @@ def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = N
     if baseline_path is not None:
         add_baseline_tracker(report, read_results(baseline_path), gt)
     return report
+
+
+def _check_results_fit(recording: Path, results_path: Path, results: list[dict]) -> None:
+    """Refuse results whose frame numbers the recording does not have: results of another
+    flight would otherwise be scored against this one's truth, pixel errors and all, without a
+    word (the live service numbers its results by the camera's frames, as a replay does)."""
+    from .adapters.recording import FRAMES_CSV, load_frame_times
+
+    if not (recording / FRAMES_CSV).is_file():
+        return
+    first, times = load_frame_times(recording / FRAMES_CSV)
+    last = first + len(times) - 1
+    outside = [int(r["frame"]) for r in results if not first <= int(r["frame"]) <= last]
+    if outside:
+        raise UserError(f"{results_path}: frame {outside[0]} is not in {recording}, whose frames "
+                        f"are {first}..{last} ({len(outside)} results outside them): are these "
+                        f"results of another recording?")
 
 
 def results_figures(results: list[dict], gt: GroundTruth, camera: CameraModel) -> dict:
@@ -274,7 +292,10 @@ def format_report(report: dict) -> str:
     if "segmentation" in report:
         g = report["segmentation"]
         lines.append("  segmentation             " + "   ".join(
-            f"{k} {f(v)}" for k, v in g.items() if isinstance(v, float)))
+            f"{k} {f(g[k])}" for k in ("precision", "recall", "f1", "f1_pooled"))
+            + f"   ({g['frames']} frames after a {g['warmup']}-frame warm-up"
+            + (f"; {g['missing_masks']} without a mask file, not scored)" if g["missing_masks"]
+               else ")"))
     if "classical" in report:
         c = report["classical"]
         lines.append("  classical workflow       " + "   ".join(

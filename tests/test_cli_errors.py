@@ -128,6 +128,34 @@ def test_eval_says_how_to_select_a_target_when_the_results_have_none(flight, tmp
     assert "no target was selected" in tracker and "--roi gt" in tracker, tracker
 
 
+def test_eval_refuses_results_of_another_recording(flight, tmp_path):
+    import json
+
+    rows = [{"frame": k, "t_us": 1_000 * k, "prev_from_cur": None, "track": None, "score": None,
+             "window": None, "objects": [], "ms": 1.0, "status": "ok"} for k in range(40)]
+    (tmp_path / "other.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    done = subprocess.run([sys.executable, "-m", "onboard.cli", "eval", str(flight),
+                           str(tmp_path / "other.jsonl")], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert "Traceback" not in done.stderr
+    assert "frame 8 is not in" in done.stderr and "another recording" in done.stderr, done.stderr
+
+
+def test_eval_counts_frames_without_a_mask_file(tmp_path):
+    """A masks folder that misses frames (the wrong folder, a replay cut short) says so on the
+    segmentation line instead of a blank one."""
+    rec = tmp_path / "seg"
+    generate(rec, SimConfig(scenario="hover", seconds=4.5, seed=5, rig="512x512", n_distractors=0))
+    assert replay(rec, tmp_path, "--no-segment").returncode == 0
+    (tmp_path / "none").mkdir()
+    done = subprocess.run([sys.executable, "-m", "onboard.cli", "eval", str(rec),
+                           str(tmp_path / "r.jsonl"), "--masks", str(tmp_path / "none")],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    line = next(l for l in done.stdout.splitlines() if l.strip().startswith("segmentation"))
+    assert "0 frames after a 30-frame warm-up; 6 without a mask file, not scored" in line, line
+
+
 @pytest.mark.parametrize("where,word", [("no gt", "ground truth"), ("frame 999", "not in view"),
                                         ("mcap", "recording folder")])
 def test_roi_gt_without_a_box_is_refused(flight, tmp_path, where, word):
