@@ -10,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .errors import UserError
+from .errors import UserError, check_writable
 
 
 def _replay_parser(subparsers) -> None:
@@ -110,9 +110,15 @@ def _run_replay(args) -> int:
         engine=engine_config_from_args(args),
         attitude_rates=args.attitude_rates,
     )
+    # where the results and masks go is checked before the replay, which can take minutes
+    check_writable(args.out)
     on_result = None
     if args.masks is not None:
-        args.masks.mkdir(parents=True, exist_ok=True)
+        try:
+            args.masks.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UserError(f"--masks {args.masks}: cannot create the folder ({exc.strerror})") from None
+        check_writable(args.masks / ".teletrack-write-check", remove=True)
         on_result = lambda r: write_mask(args.masks, r)  # noqa: E731
     progress = not args.no_progress and sys.stderr.isatty()
     notes: list[str] = []  # what the replay says of the recording as a whole
@@ -126,7 +132,6 @@ def _run_replay(args) -> int:
             raise UserError(f"recording {args.recording} is not a folder (nor a .mcap file)")
         results = replay_recording(args.recording, options, on_result=on_result, progress=progress,
                                    on_note=notes.append)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     write_results(args.out, results)
     degraded = sum(1 for r in results if r.status != "ok")
     print(f"{len(results)} frames -> {args.out} ({degraded} degraded)")
@@ -179,6 +184,12 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except UserError as exc:
         print(f"onboard: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        if exc.filename is None:
+            raise
+        # a file the verb was told to read or write: one line that names it, as for a UserError
+        print(f"onboard: error: {exc.filename}: {exc.strerror}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("onboard: interrupted", file=sys.stderr)

@@ -95,6 +95,45 @@ def test_roi_frame_outside_recording(flight, tmp_path):
     assert done.returncode == 2 and "roi-frame" in done.stderr
 
 
+@pytest.mark.parametrize("which", ["--out", "--masks"])
+def test_unwritable_output_is_refused_before_the_replay(flight, tmp_path, which):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    cmd = [sys.executable, "-m", "onboard.cli", "replay", str(flight), "--no-progress", "--out",
+           str(blocker / "r.jsonl") if which == "--out" else str(tmp_path / "r.jsonl")]
+    if which == "--masks":
+        cmd += ["--masks", str(blocker / "masks")]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert "Traceback" not in done.stderr
+    lines = [l for l in done.stderr.splitlines() if l.strip()]
+    assert len(lines) == 1 and str(blocker) in lines[0], done.stderr
+    assert "frames ->" not in done.stdout  # refused before replaying, not after
+    assert not (tmp_path / "r.jsonl").exists()
+
+
+def test_fault_suite_refuses_an_unwritable_report_before_it_runs(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    done = subprocess.run([sys.executable, "-m", "onboard.cli", "faults", "--report",
+                           str(blocker / "report.md")], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert "fault:" not in done.stderr  # no fault was run
+    assert done.stderr.strip() == f"onboard: error: cannot write {blocker / 'report.md'}: {blocker} is not a folder"
+
+
+def test_a_file_error_elsewhere_is_one_line_naming_the_file(tmp_path):
+    """The CLI's net for the verbs' other reads and writes: an OSError with a file name is one
+    line that names it, not a traceback."""
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    done = subprocess.run([sys.executable, "-m", "onboard.cli", "sim", str(blocker / "flight"),
+                           "--seconds", "1"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stdout + done.stderr
+    lines = [l for l in done.stderr.splitlines() if l.strip()]
+    assert len(lines) == 1 and lines[0].startswith("onboard: error: ") and str(blocker) in lines[0], lines
+
+
 def test_good_recording_replays(flight, tmp_path):
     done = replay(flight, tmp_path, "--roi", "200,200,20,12")
     assert done.returncode == 0, done.stderr

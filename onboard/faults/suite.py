@@ -91,13 +91,16 @@ def _run_cli(args: argparse.Namespace) -> int:
     import sys
     import tempfile
 
+    from onboard.errors import check_writable
+
     logging.basicConfig(level=logging.ERROR)
+    if args.report:
+        check_writable(args.report)  # before the minutes of the suite, not after
     with tempfile.TemporaryDirectory(prefix="teletrack-faults-") as d:
         rows = run_faults(Path(d), long=args.long, only=args.only,
                           progress=lambda n: print(f"fault: {n}", file=sys.stderr, flush=True))
     table = render_table(rows, title="Fault injection report" + (" (--long)" if args.long else ""))
     if args.report:
-        args.report.parent.mkdir(parents=True, exist_ok=True)
         args.report.write_text(table, encoding="utf-8")
     print(table)
     return 0 if all(r.ok for r in rows) else 1
