@@ -147,7 +147,16 @@ def test_cli_review_rejects_a_file_that_is_not_a_flight_log(tmp_path, capsys):
     bad.write_bytes(b"not an mcap at all")
     assert main(["review", str(bad), "--http", "127.0.0.1:0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("groundstation: error:") and "no /results" in err[0]
+    assert len(err) == 1 and err[0].startswith("groundstation: error:") and "not an MCAP file" in err[0]
+
+
+def test_cli_review_says_a_log_cut_before_its_first_result_is_cut(flight_log, tmp_path, capsys):
+    path = flight_log[0]
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[:4])
+    assert main(["review", str(cut), "--http", "127.0.0.1:0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cut short before its first /results" in err[0], err
 
 
 def test_review_page_in_the_browser(review_server, flight_log):

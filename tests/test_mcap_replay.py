@@ -231,6 +231,41 @@ def test_replay_of_truncated_log_matches_live_prefix(golden, tmp_path):
     assert [strip(r) for r in replayed] == [strip(r) for r in live[: len(replayed)]]
 
 
+def test_a_file_that_is_no_mcap_is_named_as_such(tmp_path):
+    from onboard.errors import UserError
+
+    not_mcap = tmp_path / "flight.mcap"
+    not_mcap.write_bytes(b"RIFF....AVI LIST" * 64)  # a video renamed, say
+    with pytest.raises(UserError, match="is not an MCAP file"):
+        read_flight_mcap(not_mcap)
+
+
+def test_a_cut_log_says_so_in_the_replays_notes(golden, tmp_path):
+    """A truncated log replays what was intact, and the replay says that the tail was lost (it
+    printed the frames alone, as if the flight had ended there); one cut before its camera record
+    is an error that says why, not 'no camera.json attachment'."""
+    from onboard.adapters.mcap_replay import replay_mcap_file
+    from onboard.errors import UserError
+    from onboard.replay import ReplayOptions
+
+    path, live = golden
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    notes: list[str] = []
+    replayed = replay_mcap_file(cut, ReplayOptions(), on_note=notes.append)
+    assert 3 <= len(replayed) < len(live)
+    cut_notes = [n for n in notes if "cut short" in n]
+    assert len(cut_notes) == 1, notes
+    assert f"{len(replayed)} frames, the last frame {replayed[-1].frame}" in cut_notes[0]
+    notes.clear()
+    replay_mcap_file(path, ReplayOptions(), on_note=notes.append)
+    assert not [n for n in notes if "cut short" in n]  # the whole log: no such note
+    cut.write_bytes(data[:5])  # inside the opening magic
+    with pytest.raises(UserError, match="cut short before its camera.json"):
+        replay_mcap_file(cut, ReplayOptions())
+
+
 def test_missing_log_is_a_user_error(tmp_path):
     from onboard.errors import UserError
 

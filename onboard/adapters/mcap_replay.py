@@ -42,6 +42,7 @@ from typing import Any, Callable, Iterator, Sequence
 
 from mcap.records import Attachment, Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
+from mcap.writer import MCAP0_MAGIC
 
 from onboard.adapters.mcap_log import (
     ENGINE_RECORD_COMPLETE,
@@ -112,6 +113,14 @@ def _records(path: Path, scan: _Scan) -> Iterator[Any]:
     """Every record up to the first incomplete/corrupt one; `scan.complete` says if the footer came."""
     try:
         with open(path, "rb") as f:
+            # the opening magic first: a file that is no MCAP at all is named as such, not read
+            # as a log whose records all went missing; a log cut inside its magic (or empty)
+            # is a truncated log like any other
+            head = f.read(len(MCAP0_MAGIC))
+            if not MCAP0_MAGIC.startswith(head):
+                raise UserError(f"{path} is not an MCAP file (it does not start with MCAP's "
+                                f"magic bytes)")
+            f.seek(0)
             intact = False
             try:
                 for rec in StreamReader(f, validate_crcs=True, record_size_limit=1 << 30).records:
@@ -261,6 +270,16 @@ def feed_engine(engine: Any, item: Any) -> list[FrameResult]:
     return engine.feed(item)
 
 
+def _require_camera(flight: McapFlight) -> None:
+    """UserError unless the log carries its camera model, which a replay cannot go without."""
+    if flight.camera is not None:
+        return
+    if not flight.complete:
+        raise UserError(f"MCAP log {flight.files[0]} is cut short before its camera.json "
+                        f"attachment ({flight.files[0].stat().st_size} bytes): nothing to replay")
+    raise UserError(f"MCAP log {flight.files[0]} has no camera.json attachment")
+
+
 def replay_mcap(
     path: str | Path | Sequence[str | Path],
     *,
@@ -268,8 +287,7 @@ def replay_mcap(
 ) -> list[FrameResult]:
     """Replay a logged flight through a fresh engine built by `engine_factory(camera, config)`."""
     flight = read_flight_mcap(path)
-    if flight.camera is None:
-        raise UserError(f"MCAP log {flight.files[0]} has no camera.json attachment")
+    _require_camera(flight)
     engine = engine_factory(flight.camera, flight.config)
     out: list[FrameResult] = []
     for item in iter_engine_inputs(flight.files):
@@ -404,8 +422,7 @@ def replay_mcap_file(
     from onboard.core.engine import Engine, validate_roi
 
     flight = read_flight_mcap(path)
-    if flight.camera is None:
-        raise UserError(f"MCAP log {flight.files[0]} has no camera.json attachment")
+    _require_camera(flight)
     config = engine_config_from_log(flight.config, getattr(options, "engine", None),
                                     attitude_rates=getattr(options, "attitude_rates", None),
                                     on_note=on_note)
@@ -456,4 +473,9 @@ def replay_mcap_file(
     finally:
         if bar is not None:
             bar.close()
+    if on_note is not None and not flight.complete:
+        # not silent: what was lost is the tail after the last intact chunk
+        on_note("the log is cut short (it ends without MCAP's footer: the service was stopped "
+                "hard, the power went or the disk filled): replayed what was intact, "
+                + (f"{len(out)} frames, the last frame {out[-1].frame}" if out else "no frames"))
     return out
