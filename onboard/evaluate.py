@@ -187,6 +187,9 @@ def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = N
     camera = load_camera_toml(recording / "camera.toml")
     results = read_results(results_path)
     _check_results_fit(recording, results_path, results)
+    baseline = None if baseline_path is None else read_results(baseline_path)
+    if baseline is not None:  # checked before the minutes that masks and registration can take
+        _check_results_fit(recording, baseline_path, baseline)
     report = {"recording": str(recording), **results_figures(results, gt, camera)}
     if masks_dir is not None:
         from .segmentation_eval import segmentation_figures
@@ -201,8 +204,8 @@ def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = N
         from .segmentation_eval import registration_figures
 
         report["registration_mssim"] = registration_figures(recording, results_path)
-    if baseline_path is not None:
-        add_baseline_tracker(report, read_results(baseline_path), gt)
+    if baseline is not None:
+        add_baseline_tracker(report, baseline, gt)
     return report
 
 

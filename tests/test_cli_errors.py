@@ -167,14 +167,21 @@ def test_eval_says_how_to_select_a_target_when_the_results_have_none(flight, tmp
     assert "no target was selected" in tracker and "--roi gt" in tracker, tracker
 
 
-def test_eval_refuses_results_of_another_recording(flight, tmp_path):
+@pytest.mark.parametrize("which", ["results", "--baseline"])
+def test_eval_refuses_results_of_another_recording(flight, tmp_path, which):
     import json
 
-    rows = [{"frame": k, "t_us": 1_000 * k, "prev_from_cur": None, "track": None, "score": None,
-             "window": None, "objects": [], "ms": 1.0, "status": "ok"} for k in range(40)]
-    (tmp_path / "other.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
-    done = subprocess.run([sys.executable, "-m", "onboard.cli", "eval", str(flight),
-                           str(tmp_path / "other.jsonl")], capture_output=True, text=True, timeout=120)
+    def rows(n):
+        return "".join(json.dumps({"frame": k, "t_us": 1_000 * k, "prev_from_cur": None,
+                                   "track": None, "score": None, "window": None, "objects": [],
+                                   "ms": 1.0, "status": "ok"}) + "\n" for k in range(n))
+
+    (tmp_path / "other.jsonl").write_text(rows(40))
+    (tmp_path / "own.jsonl").write_text(rows(8))
+    args = ([str(tmp_path / "other.jsonl")] if which == "results" else
+            [str(tmp_path / "own.jsonl"), "--baseline", str(tmp_path / "other.jsonl")])
+    done = subprocess.run([sys.executable, "-m", "onboard.cli", "eval", str(flight), *args],
+                          capture_output=True, text=True, timeout=120)
     assert done.returncode == 2, done.stdout + done.stderr
     assert "Traceback" not in done.stderr
     assert "frame 8 is not in" in done.stderr and "another recording" in done.stderr, done.stderr
