@@ -256,7 +256,35 @@ def read_results(path: Path) -> list[dict]:
             if not line.strip():
                 continue
             try:
-                rows.append(json.loads(line))
+                row = json.loads(line)
             except json.JSONDecodeError as exc:
                 raise UserError(f"{path}:{n}: not a JSON line ({exc.msg})") from None
+            problem = _result_row_problem(row)
+            if problem is not None:
+                raise UserError(f"{path}:{n}: not a results line (DESIGN.md's schema): {problem}")
+            rows.append(row)
     return rows
+
+
+def _result_row_problem(row: object) -> str | None:
+    """What makes `row` no results line, for the fields that the figures read; None if fine.
+    Only `frame` is required, so a hand-made file of transforms alone is scored too."""
+
+    def numbers(v: object, n: int) -> bool:
+        return isinstance(v, list) and len(v) == n and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+
+    if not isinstance(row, dict):
+        return "not a JSON object"
+    frame = row.get("frame")
+    if not isinstance(frame, int) or isinstance(frame, bool):
+        return "'frame' must be the frame's number"
+    for key, n in (("prev_from_cur", 9), ("track", 4), ("window", 4)):
+        if row.get(key) is not None and not numbers(row[key], n):
+            return f"'{key}' must be null or {n} numbers"
+    objects = row.get("objects", [])
+    if not isinstance(objects, list) or not all(numbers(o, 4) for o in objects):
+        return "'objects' must be a list of [x, y, w, h] boxes"
+    if not isinstance(row.get("status", ""), str):
+        return "'status' must be a string"
+    return None

@@ -187,6 +187,21 @@ def test_eval_refuses_results_of_another_recording(flight, tmp_path, which):
     assert "frame 8 is not in" in done.stderr and "another recording" in done.stderr, done.stderr
 
 
+@pytest.mark.parametrize("line,word", [('{"t_us": 1}', "'frame'"), ('{"frame": "7"}', "'frame'"),
+                                       ("[1, 2]", "JSON object"),
+                                       ('{"frame": 1, "track": [1, 2, 3]}', "'track'"),
+                                       ('{"frame": 1, "prev_from_cur": [1, 0, 0]}', "'prev_from_cur'"),
+                                       ('{"frame": 1, "objects": [[1, 2]]}', "'objects'")])
+def test_eval_names_a_results_line_that_breaks_the_schema(flight, tmp_path, line, word):
+    good = '{"frame": 0, "prev_from_cur": null, "track": null, "objects": [], "status": "ok"}'
+    (tmp_path / "bad.jsonl").write_text(good + "\n" + line + "\n")
+    done = subprocess.run([sys.executable, "-m", "onboard.cli", "eval", str(flight),
+                           str(tmp_path / "bad.jsonl")], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert "Traceback" not in done.stderr
+    assert "bad.jsonl:2: not a results line" in done.stderr and word in done.stderr, done.stderr
+
+
 def test_eval_counts_frames_without_a_mask_file(tmp_path):
     """A masks folder that misses frames (the wrong folder, a replay cut short) says so on the
     segmentation line instead of a blank one."""
