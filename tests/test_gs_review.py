@@ -163,7 +163,7 @@ def test_review_page_in_the_browser(review_server, flight_log):
     from test_gs_browser import ARTIFACTS, BROWSER_ARGS, CHROMIUM, _playwright
 
     sync_playwright = _playwright()
-    _, results, _, _ = flight_log
+    _, results, _, camera = flight_log
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=str(CHROMIUM), args=BROWSER_ARGS, timeout=20_000)
         try:
@@ -177,6 +177,11 @@ def test_review_page_in_the_browser(review_server, flight_log):
             assert page.locator("#frame").inner_text() == str(last.frame)
             assert page.locator("#track-box").inner_text() == ", ".join(f"{v:.0f}" for v in last.track.as_list())
             assert page.locator("#plots").is_visible() and not page.locator("#stop").is_visible()
+            # the log's frame rate over the last second, and the budget misses so far
+            fps = float(page.locator("#fps").inner_text().split()[0])
+            assert fps == pytest.approx(camera.fps, rel=0.1), fps
+            skipped = sum(1 for r in results if r.frame % 5 == 4)  # the fixture's budget plans
+            assert page.locator("#budget").inner_text().startswith(f"{skipped} so far"), skipped
             # the score plot has drawn a line (non-black pixels beyond the label)
             lit = page.evaluate("""() => { const c = document.getElementById('plot-score');
                 const d = c.getContext('2d').getImageData(0, 20, c.width, c.height - 20).data;

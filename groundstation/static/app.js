@@ -238,6 +238,16 @@ function drawPlots(pos) {
   }
 }
 
+// The log's own frame rate at `pos`: the results over the second before it (a live page shows
+// the rate it receives; the log knows when each frame was captured).
+function reviewRate(pos) {
+  const t = review.series.t_s;
+  if (t[pos] === null) return null;
+  let i = pos;
+  while (i > 0 && t[i - 1] !== null && t[pos] - t[i - 1] <= 1.0) i--;
+  return pos > i && t[pos] > t[i] ? (pos - i) / (t[pos] - t[i]) : null;
+}
+
 let reviewToken = 0;
 async function showReviewFrame(pos) {
   const frame = review.series.frame[pos];
@@ -247,7 +257,9 @@ async function showReviewFrame(pos) {
   const f = await res.json();
   last = f;
   renderPanel(f);
-  setText("fps", "–"); setText("budget", review.series.budget[pos] ? "skipped (budget)" : "–");
+  const rate = reviewRate(pos), misses = review.series.budget.slice(0, pos + 1).reduce((a, b) => a + b, 0);
+  setText("fps", rate === null ? "–" : fmt(rate, 1, " fps"));
+  setText("budget", `${misses} so far` + (review.series.budget[pos] ? " (this frame skipped)" : ""));
   $("frame-label").textContent = `frame ${frame} (${pos + 1}/${review.frames})  t = ${fmt(review.series.t_s[pos], 2, " s")}`;
   if (f.preview && f.preview.frame !== imageFrame) loadImage(api("/api/review/preview.jpg", { i: f.preview.frame }), f.preview.frame);
   draw();
@@ -262,15 +274,21 @@ async function startReview() {
   const tl = $("timeline");
   tl.max = String(review.frames - 1);
   tl.addEventListener("input", () => showReviewFrame(Number(tl.value)));
+  // Play at the flight's own pace: each step waits the capture-time gap to the next result
+  // (a frame dropped live is a longer wait), within 20-500 ms.
   let timer = null;
+  const step = () => {
+    const next = (Number(tl.value) + 1) % review.frames, after = next + 1, t = review.series.t_s;
+    tl.value = String(next);
+    showReviewFrame(next);
+    const gap = after < review.frames && t[after] !== null && t[next] !== null
+      ? (t[after] - t[next]) * 1000 : 100;
+    timer = setTimeout(step, Math.min(500, Math.max(20, gap)));
+  };
   $("play").addEventListener("click", () => {
-    if (timer) { clearInterval(timer); timer = null; $("play").textContent = "▶"; return; }
+    if (timer) { clearTimeout(timer); timer = null; $("play").textContent = "▶"; return; }
     $("play").textContent = "❚❚";
-    timer = setInterval(() => {
-      const next = (Number(tl.value) + 1) % review.frames;
-      tl.value = String(next);
-      showReviewFrame(next);
-    }, 100);
+    step();
   });
   $("mode").textContent = `review: ${review.file}` + (review.complete ? "" : " (truncated log)");
   showReviewFrame(0);
