@@ -156,4 +156,7 @@ def run(args) -> int:
         print(format_report(report))
         print(f"MCAP log: {live.mcap_path}")
         print(f"results:  {out / 'results-live.jsonl'} (baseline {out / 'results-baseline.jsonl'})")
+        print(f"next: `groundstation review {live.mcap_path}` shows the flight on the operator's "
+              f"page; `onboard replay {live.mcap_path} --out replay.jsonl` gives the same results "
+              f"again")
     return 0

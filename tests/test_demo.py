@@ -38,6 +38,11 @@ def test_demo_flies_live_and_reuses_the_flight(tmp_path):
     assert second.returncode == 0, second.stderr
     assert second.stdout.startswith("reusing 3 s 'hover-yaw'")
     assert "MCAP log:" in second.stdout and "PASCAL" in second.stdout
+    # it ends with what to do next, on the log it wrote
+    nxt = second.stdout.strip().splitlines()[-1]
+    log = second.stdout.split("MCAP log: ")[1].split()[0]
+    assert nxt.startswith("next: `groundstation review ") and f"`onboard replay {log} " in nxt, nxt
+    assert Path(log).is_file()
 
 
 def test_demo_rejects_bad_input_in_one_line(tmp_path):
