@@ -114,10 +114,6 @@ def _run_replay(args) -> int:
     check_writable(args.out)
     on_result = None
     if args.masks is not None:
-        try:
-            args.masks.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise UserError(f"--masks {args.masks}: cannot create the folder ({exc.strerror})") from None
         check_writable(args.masks / ".teletrack-write-check", remove=True)
         on_result = lambda r: write_mask(args.masks, r)  # noqa: E731
     progress = not args.no_progress and sys.stderr.isatty()
@@ -132,6 +128,7 @@ def _run_replay(args) -> int:
             raise UserError(f"recording {args.recording} is not a folder (nor a .mcap file)")
         results = replay_recording(args.recording, options, on_result=on_result, progress=progress,
                                    on_note=notes.append)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     write_results(args.out, results)
     degraded = sum(1 for r in results if r.status != "ok")
     print(f"{len(results)} frames -> {args.out} ({degraded} degraded)")

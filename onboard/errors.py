@@ -11,18 +11,27 @@ def check_writable(path: Path, *, remove: bool = False) -> None:
     """UserError unless `path` can be written (its folder made if need be).
 
     For a verb that runs for minutes before it writes its output (a replay, the fault suite):
-    a path it cannot write is refused before the work, not after it.  An existing file is left as
-    it is until the verb replaces it; a new one is not left behind (nor, with `remove`, an
-    existing one: a probe file in a folder).
+    a path it cannot write is refused before the work, not after it.  The check leaves nothing
+    behind: an existing file stays as it is until the verb replaces it, and a new file (with
+    `remove`, an existing one too: a probe file in a folder) and the folders made for it are
+    removed again, so the verb makes the folders when it writes.
     """
     existed = path.exists()
+    made = [folder for folder in path.parents if not folder.exists()]  # deepest first
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with open(path, "a"):
-            pass
-    except (FileExistsError, NotADirectoryError) as exc:  # a file where a folder must be
-        raise UserError(f"cannot write {path}: {exc.filename} is not a folder") from None
-    except OSError as exc:
-        raise UserError(f"cannot write {path}: {exc.strerror}") from None
-    if remove or not existed:
-        path.unlink(missing_ok=True)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with open(path, "a"):
+                pass
+        except (FileExistsError, NotADirectoryError) as exc:  # a file where a folder must be
+            raise UserError(f"cannot write {path}: {exc.filename} is not a folder") from None
+        except OSError as exc:
+            raise UserError(f"cannot write {path}: {exc.strerror}") from None
+        if remove or not existed:
+            path.unlink(missing_ok=True)
+    finally:
+        for folder in made:
+            try:
+                folder.rmdir()
+            except OSError:  # not made after all, or not empty: leave it
+                break

@@ -243,8 +243,19 @@ def write_results(path: Path, results: Iterable[FrameResult]) -> None:
 
 
 def write_mask(folder: Path, result: FrameResult) -> None:
-    if result.mask is not None:
-        cv2.imwrite(str(folder / f"{result.frame:06d}.png"), result.mask)
+    """The frame's mask as ``folder/{frame:06d}.png`` (DESIGN.md), the folder made with the first
+    mask; UserError when it cannot be written (a full disk: cv2.imwrite only returns False, and
+    the masks after it were lost without a word)."""
+    if result.mask is None:
+        return
+    path = folder / f"{result.frame:06d}.png"
+    if not cv2.imwrite(str(path), result.mask):
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UserError(f"cannot write the mask {path}: {exc.strerror}") from None
+        if not cv2.imwrite(str(path), result.mask):
+            raise UserError(f"cannot write the mask {path}")
 
 
 def read_results(path: Path) -> list[dict]:

@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from onboard.adapters.tlog import iter_tlog_packets, write_tlog
@@ -110,6 +111,31 @@ def test_unwritable_output_is_refused_before_the_replay(flight, tmp_path, which)
     assert len(lines) == 1 and str(blocker) in lines[0], done.stderr
     assert "frames ->" not in done.stdout  # refused before replaying, not after
     assert not (tmp_path / "r.jsonl").exists()
+
+
+def test_a_refused_output_leaves_no_folders_behind(tmp_path):
+    """The check before the replay makes the output's folders to try them, and takes them away
+    again: a replay refused for another reason leaves nothing."""
+    done = subprocess.run([sys.executable, "-m", "onboard.cli", "replay", str(tmp_path / "nope"),
+                           "--out", str(tmp_path / "a" / "b" / "r.jsonl"), "--masks",
+                           str(tmp_path / "c" / "m")], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "not a folder" in done.stderr, done.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_a_mask_that_cannot_be_written_is_an_error_not_a_lost_file(tmp_path):
+    from onboard.core.types import FrameResult
+    from onboard.errors import UserError
+    from onboard.replay import write_mask
+
+    result = FrameResult(frame=3, t_us=0, prev_from_cur=None, track=None, score=None, window=None,
+                         objects=(), ms=1.0, status="ok", mask=np.zeros((4, 4), np.uint8))
+    write_mask(tmp_path / "new" / "masks", result)  # the folder made with the first mask
+    assert (tmp_path / "new" / "masks" / "000003.png").is_file()
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    with pytest.raises(UserError, match="cannot write the mask"):
+        write_mask(blocker / "masks", result)
 
 
 def test_fault_suite_refuses_an_unwritable_report_before_it_runs(tmp_path):
