@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 
 from onboard.core.geometry import prev_from_cur
+from onboard.errors import UserError
 
 from .config import DEFAULT_IMAGERY, DEFAULT_LOG, RIGS, SimConfig, SimSummary
 from .render import load_texture, render_ground
@@ -121,7 +122,9 @@ def generate(out_dir: Path, config: SimConfig) -> SimSummary:
         if writer is not None:
             writer.write(frame)
         else:
-            cv2.imwrite(str(out_dir / "frames" / f"{k:06d}.png"), frame)
+            png = out_dir / "frames" / f"{k:06d}.png"
+            if not cv2.imwrite(str(png), frame):  # it says so only by returning False
+                raise UserError(f"cannot write the frame {png}")
     if writer is not None:
         writer.release()
 
