@@ -36,6 +36,7 @@ from typing import Protocol
 import cv2
 
 from onboard.adapters.mavlink import companion_now_us
+from onboard.adapters.retry_log import RetryWarnings
 from onboard.config import CameraSection
 from onboard.core.types import Frame
 
@@ -200,14 +201,17 @@ class CameraReader:
         is_device = _is_device(src)
         period_s = 1.0 / self.config.fps
         last_pos_ms = 0.0
+        retries = RetryWarnings(log, f"camera {src!r}")
         try:
             while not self._stop.is_set():
                 cap = open_capture(src)
                 if not cap.isOpened():
                     cap.release()
-                    log.warning("camera %r did not open; retrying in %.1f s", src, self.config.reconnect_s)
+                    retries.failed(f"camera {src!r} did not open; retrying every "
+                                   f"{self.config.reconnect_s:g} s")
                     self._stop.wait(self.config.reconnect_s)
                     continue
+                retries.recovered()
                 self.stats.opened += 1
                 if is_device:
                     self._granted(src, request_mode(cap, self.config))

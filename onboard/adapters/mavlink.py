@@ -51,6 +51,7 @@ from typing import Any, AsyncIterator, Callable, Protocol
 from pymavlink.dialects.v20 import common as mavlink
 
 from onboard.adapters.mavlink_decode import MavlinkStreamDecoder, event_from_message
+from onboard.adapters.retry_log import RetryWarnings
 from onboard.config import MavlinkConfig
 from onboard.core.types import AttitudeSample, PositionSample, TelemetryEvent
 
@@ -199,6 +200,7 @@ class MavlinkLink:
         self._autopilot: tuple[int, int] | None = None
         self._last_request_us = 0
         self.connected = asyncio.Event()
+        self._retries = RetryWarnings(log, f"mavlink {config.connection}")
 
     # ------------------------------------------------------------------------------- sending
 
@@ -262,7 +264,7 @@ class MavlinkLink:
                 try:
                     await self._run_once()
                 except (OSError, EOFError) as exc:
-                    log.warning("mavlink %s lost: %s", self.config.connection, exc)
+                    self._retries.failed(f"mavlink {self.config.connection} lost: {exc}")
                 finally:
                     self._send_raw = None
                     self.connected.clear()
@@ -277,6 +279,10 @@ class MavlinkLink:
         while True:
             await asyncio.sleep(10.0)
             self.signing.save()
+
+    def _link_up(self) -> None:
+        self.connected.set()
+        self._retries.recovered()
 
     async def _run_once(self) -> None:
         t = self.config.transport
@@ -311,7 +317,7 @@ class MavlinkLink:
             return bool(peers)
 
         self._send_raw = send_raw
-        self.connected.set()
+        self._link_up()
         try:
             await proto.lost
         finally:
@@ -328,7 +334,7 @@ class MavlinkLink:
             return True
 
         self._send_raw = send_raw
-        self.connected.set()
+        self._link_up()
         try:
             while True:
                 data = await reader.read(4096)
@@ -371,7 +377,7 @@ class MavlinkLink:
         thread = threading.Thread(target=reader, name="mavlink-serial", daemon=True)
         thread.start()
         self._send_raw = send_raw
-        self.connected.set()
+        self._link_up()
         try:
             await lost
         finally:
