@@ -84,10 +84,15 @@ def _key(args) -> bytes | None:
         if args.signing_key:
             return parse_key(args.signing_key)
         if args.signing_key_file:
+            from onboard.config import key_file_problem
+
             try:
                 data = args.signing_key_file.read_bytes()
+                problem = key_file_problem(args.signing_key_file)
             except OSError as e:
                 raise UserError(f"--signing-key-file: {e.strerror}: {args.signing_key_file}") from None
+            if problem is not None:
+                raise UserError(f"--signing-key-file: {problem}")
             return read_key_file(data)
     except CommandError as e:
         raise UserError(str(e)) from None

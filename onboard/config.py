@@ -85,8 +85,11 @@ class MavlinkConfig:
                 p = base / p
             try:
                 raw = p.read_bytes()
+                problem = key_file_problem(p)
             except OSError as exc:
                 raise UserError(f"[mavlink] signing_key_file: cannot read {p}: {exc.strerror}") from None
+            if problem is not None:
+                raise UserError(f"[mavlink] signing_key_file: {problem}")
             return _parse_key_file(raw, p)
         return None
 
@@ -399,6 +402,19 @@ def _show(value: Any) -> str:
     if isinstance(value, list):
         return "an array"
     return repr(value)
+
+
+def key_file_problem(path: Path) -> str | None:
+    """Why the signing key file `path` must not be used, or None: every user may read (or write)
+    it.  Whoever reads the key can sign commands that steer the camera, so a key file open to
+    all is refused, as ssh refuses such a private key.  Raises OSError if it cannot be read."""
+    import stat
+
+    mode = stat.S_IMODE(path.stat().st_mode)
+    if mode & 0o007:
+        return (f"{path} is open to every user (mode {mode:04o}): chmod 600 it (or 640, for the "
+                f"group that runs the service)")
+    return None
 
 
 def _parse_key_file(raw: bytes, p: Path) -> bytes:

@@ -8,6 +8,7 @@ import logging
 import os
 import signal
 import sys
+from pathlib import Path
 
 from onboard.config import load_config
 
@@ -26,7 +27,7 @@ def _check(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)  # raises UserError naming the bad key/value
     cam = cfg.camera.model()
     print(f"{args.config}: ok — mavlink {cfg.mavlink.connection} (system {cfg.mavlink.system_id}, "
-          f"component {cfg.mavlink.component_id}, signing {'on' if cfg.mavlink.key_bytes(None) else 'off'}), "
+          f"component {cfg.mavlink.component_id}, signing {'on' if cfg.mavlink.key_bytes(Path(cfg.base_dir)) else 'off'}), "
           f"camera {cfg.camera.source!r} {cam.width_px}x{cam.height_px} @ {cam.fps:g} fps")
     return 0
 

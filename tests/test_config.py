@@ -68,8 +68,39 @@ def test_camera_fourcc_is_four_characters_or_empty():
 
 def test_key_file_relative_to_config(tmp_path):
     (tmp_path / "sign.key").write_text("cd" * 32 + "\n")
+    (tmp_path / "sign.key").chmod(0o600)
     (tmp_path / "onboard.toml").write_text('[mavlink]\nsigning_key_file = "sign.key"\n')
     cfg = load_config(tmp_path / "onboard.toml")
+    assert cfg.mavlink.key_bytes(Path(cfg.base_dir)) == bytes.fromhex("cd" * 32)
+
+
+def test_check_config_reads_the_key_file_where_the_service_does(tmp_path, monkeypatch, capsys):
+    """A relative signing_key_file is the config folder's, for check-config as for the service
+    (check-config looked for it in the current folder and refused a config the service runs)."""
+    import argparse
+
+    from onboard import service_cli
+
+    (tmp_path / "sign.key").write_text("cd" * 32 + "\n")
+    (tmp_path / "sign.key").chmod(0o600)
+    (tmp_path / "onboard.toml").write_text('[mavlink]\nsigning_key_file = "sign.key"\n')
+    monkeypatch.chdir(tmp_path.parent)
+    parser = argparse.ArgumentParser()
+    service_cli.add_parser(parser.add_subparsers())
+    args = parser.parse_args(["check-config", str(tmp_path / "onboard.toml")])
+    assert args.func(args) == 0
+    assert "signing on" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("mode", [0o644, 0o604, 0o602])
+def test_a_key_file_open_to_every_user_is_refused(tmp_path, mode):
+    (tmp_path / "sign.key").write_text("cd" * 32 + "\n")
+    (tmp_path / "sign.key").chmod(mode)
+    (tmp_path / "onboard.toml").write_text('[mavlink]\nsigning_key_file = "sign.key"\n')
+    cfg = load_config(tmp_path / "onboard.toml")
+    with pytest.raises(UserError, match=f"open to every user \\(mode {mode:04o}\\): chmod 600"):
+        cfg.mavlink.key_bytes(Path(cfg.base_dir))
+    (tmp_path / "sign.key").chmod(0o640)  # the service's group may read it
     assert cfg.mavlink.key_bytes(Path(cfg.base_dir)) == bytes.fromhex("cd" * 32)
 
 

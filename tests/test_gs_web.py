@@ -43,6 +43,15 @@ def test_cli_refuses_open_bind_without_token_and_bad_input(capsys):
         assert len(err) == 1 and why in err[0], (argv, err)
 
 
+def test_cli_refuses_a_signing_key_file_open_to_every_user(tmp_path, capsys):
+    key = tmp_path / "sign.key"
+    key.write_text("ab" * 32 + "\n")
+    key.chmod(0o644)
+    assert main(["run", "--signing-key-file", str(key), "--vehicle", "udpout:127.0.0.1:9"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "open to every user (mode 0644): chmod 600" in err[0], err
+
+
 def test_console_script_prints_no_traceback():
     p = subprocess.run([sys.executable, "-m", "groundstation.cli", "run", "--http", "10.0.0.1:80"],
                        capture_output=True, text=True, timeout=30)
