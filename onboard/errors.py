@@ -8,7 +8,7 @@ class UserError(Exception):
 
 
 def check_writable(path: Path, *, remove: bool = False) -> None:
-    """UserError unless `path` can be written (its folder made if need be).
+    """UserError unless `path` can be written (tried: its folders made, and taken away again).
 
     For a verb that runs for minutes before it writes its output (a replay, the fault suite):
     a path it cannot write is refused before the work, not after it.  The check leaves nothing
