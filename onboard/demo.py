@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shlex
 from dataclasses import asdict
 from pathlib import Path
 
@@ -156,7 +157,7 @@ def run(args) -> int:
         print(format_report(report))
         print(f"MCAP log: {live.mcap_path}")
         print(f"results:  {out / 'results-live.jsonl'} (baseline {out / 'results-baseline.jsonl'})")
-        print(f"next: `groundstation review {live.mcap_path}` shows the flight on the operator's "
-              f"page; `onboard replay {live.mcap_path} --out replay.jsonl` gives the same results "
-              f"again")
+        log = shlex.quote(str(live.mcap_path))
+        print(f"next: `groundstation review {log}` shows the flight on the operator's page; "
+              f"`onboard replay {log} --out replay.jsonl` gives the same results again")
     return 0

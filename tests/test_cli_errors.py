@@ -160,6 +160,25 @@ def test_a_file_error_elsewhere_is_one_line_naming_the_file(tmp_path):
     assert len(lines) == 1 and lines[0].startswith("onboard: error: ") and str(blocker) in lines[0], lines
 
 
+def test_sims_next_commands_run_as_printed(tmp_path):
+    import shlex
+
+    out = tmp_path / "flight"
+    done = subprocess.run([sys.executable, "-m", "onboard.cli", "sim", str(out), "--seconds", "1",
+                           "--rig", "320x256"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    nxt = done.stdout.strip().splitlines()[-1]
+    commands = nxt.split("`")[1::2]
+    assert nxt.startswith("next: ") and [c.split()[:2] for c in commands] == [
+        ["onboard", "replay"], ["onboard", "eval"]], nxt
+    for command in commands:
+        argv = shlex.split(command)
+        ran = subprocess.run([sys.executable, "-m", "onboard.cli", *argv[1:]], capture_output=True,
+                             text=True, timeout=300)
+        assert ran.returncode == 0, (command, ran.stderr)
+    assert "PASCAL" in ran.stdout and "segmentation" in ran.stdout
+
+
 def test_good_recording_replays(flight, tmp_path):
     done = replay(flight, tmp_path, "--roi", "200,200,20,12")
     assert done.returncode == 0, done.stderr

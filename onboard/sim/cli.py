@@ -66,6 +66,11 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UserError(str(exc)) from exc
     print(summary.line())
+    import shlex
+
+    rec, res, masks = (shlex.quote(str(p)) for p in (out, out / "results.jsonl", out / "masks"))
+    print(f"next: `onboard replay {rec} --roi gt --masks {masks} --out {res}`, "
+          f"then `onboard eval {rec} {res} --masks {masks}`")
     return 0
 
 
