@@ -357,8 +357,9 @@ def test_cli_writes_a_flight_and_refuses_bad_input(tmp_path, capsys):
     args = _parser().parse_args(["sim", str(tmp_path / "f"), "--scenario", "hover", "--seconds", "0.5",
                                  "--rig", "512x512", "--mount-yaw-deg", "180", "--png"])
     assert args.func(args) == 0
-    line = capsys.readouterr().out.strip()
-    assert line.startswith("sim hover 512x512: 4 frames") and "\n" not in line
+    line, nxt = capsys.readouterr().out.strip().split("\n")  # the summary, then what to run next
+    assert line.startswith("sim hover 512x512: 4 frames")
+    assert nxt.startswith(f"next: `onboard replay {tmp_path / 'f'} --roi gt")
     again = _parser().parse_args(["sim", str(tmp_path / "f")])
     with pytest.raises(UserError, match="not empty"):
         again.func(again)
