@@ -72,7 +72,8 @@ def engine_config_from_args(args):
 
 
 def _roi_from_args(args):
-    """(ROI box or None, the frame it refers to) from --roi and --roi-frame.
+    """(ROI box or None, the frame it refers to) from --roi and --roi-frame; a box taken from the
+    ground truth is printed, so the run says which it was.
 
     ``--roi gt`` is what an analyst scoring a synthetic flight wants: the operator's pick that
     `onboard eval` assumes (`evaluate.operator_pick`) without copying four numbers out of
@@ -89,11 +90,13 @@ def _roi_from_args(args):
     from .evaluate import load_ground_truth, operator_pick
 
     if args.roi_frame is None:
-        return operator_pick(args.recording)[::-1]
-    box = load_ground_truth(args.recording).boxes.get(frame)
-    if box is None:
-        raise UserError(f"--roi gt: the target is not in view in frame {frame} of "
-                        f"{args.recording / 'gt' / 'boxes.csv'}")
+        frame, box = operator_pick(args.recording)
+    else:
+        box = load_ground_truth(args.recording).boxes.get(frame)
+        if box is None:
+            raise UserError(f"--roi gt: the target is not in view in frame {frame} of "
+                            f"{args.recording / 'gt' / 'boxes.csv'}")
+    print(f"ROI from the ground truth: frame {frame}, {','.join(f'{v:g}' for v in box.as_list())}")
     return box, frame
 
 
@@ -101,9 +104,6 @@ def _run_replay(args) -> int:
     from .replay import ReplayOptions, replay_recording, write_mask, write_results
 
     roi, roi_frame = _roi_from_args(args)
-    if roi is not None and args.roi is not None and args.roi.strip().lower() == "gt":
-        print(f"ROI from the ground truth: frame {roi_frame}, "
-              f"{','.join(f'{v:g}' for v in roi.as_list())}")
     options = ReplayOptions(
         roi=roi,
         roi_frame=roi_frame,
@@ -114,7 +114,7 @@ def _run_replay(args) -> int:
     check_writable(args.out)
     on_result = None
     if args.masks is not None:
-        check_writable(args.masks / ".teletrack-write-check", remove=True)
+        check_writable(args.masks / ".teletrack-write-check")
         on_result = lambda r: write_mask(args.masks, r)  # noqa: E731
     progress = not args.no_progress and sys.stderr.isatty()
     notes: list[str] = []  # what the replay says of the recording as a whole

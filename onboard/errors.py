@@ -7,14 +7,14 @@ class UserError(Exception):
     """Bad input from the user (recording, config, ROI, log): the message names the problem."""
 
 
-def check_writable(path: Path, *, remove: bool = False) -> None:
+def check_writable(path: Path) -> None:
     """UserError unless `path` can be written (tried: its folders made, and taken away again).
 
     For a verb that runs for minutes before it writes its output (a replay, the fault suite):
     a path it cannot write is refused before the work, not after it.  The check leaves nothing
-    behind: an existing file stays as it is until the verb replaces it, and a new file (with
-    `remove`, an existing one too: a probe file in a folder) and the folders made for it are
-    removed again, so the verb makes the folders when it writes.
+    behind: an existing file stays as it is until the verb replaces it, and a new file (a probe
+    in a folder, say) and the folders made for it are removed again, so the verb makes the
+    folders when it writes.
     """
     existed = path.exists()
     made = [folder for folder in path.parents if not folder.exists()]  # deepest first
@@ -27,7 +27,7 @@ def check_writable(path: Path, *, remove: bool = False) -> None:
             raise UserError(f"cannot write {path}: {exc.filename} is not a folder") from None
         except OSError as exc:
             raise UserError(f"cannot write {path}: {exc.strerror}") from None
-        if remove or not existed:
+        if not existed:
             path.unlink(missing_ok=True)
     finally:
         for folder in made:
