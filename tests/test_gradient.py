@@ -49,6 +49,20 @@ def test_alternating_columns_and_a_flat_tile_are_flat_and_a_speck_is_not():
     assert windowed_gradient(speck, win, out)
 
 
+def _warmed_up_on_colour(seed: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """A textured 512² colour pair 2 and 3 px apart, refined once, as the service warms up;
+    -> (previous, current, the pass's compilations after it)."""
+    import cv2
+
+    from onboard.core.registration import refine_translation
+
+    rng = np.random.default_rng(seed)
+    a = cv2.resize(rng.integers(0, 255, (64, 64, 3), np.uint8), (512, 512))
+    b = np.roll(a, (2, 3), axis=(0, 1))
+    refine_translation(a, b, np.eye(3), bound_px=20.0)
+    return a, b, len(windowed_gradient.signatures)
+
+
 def test_a_grey_frame_uses_the_compilation_a_colour_frame_warmed_up():
     # the service warms the refinement up on colour frames; a mono camera's crops are strided
     # views of its frame, and must not make the first real frame compile another specialisation
@@ -56,11 +70,7 @@ def test_a_grey_frame_uses_the_compilation_a_colour_frame_warmed_up():
 
     from onboard.core.registration import refine_translation
 
-    rng = np.random.default_rng(0)
-    a = cv2.resize(rng.integers(0, 255, (64, 64, 3), np.uint8), (512, 512))
-    b = np.roll(a, (2, 3), axis=(0, 1))
-    refine_translation(a, b, np.eye(3), bound_px=20.0)
-    compiled = len(windowed_gradient.signatures)
+    a, b, compiled = _warmed_up_on_colour(0)
     grey = refine_translation(cv2.cvtColor(a, cv2.COLOR_BGR2GRAY), cv2.cvtColor(b, cv2.COLOR_BGR2GRAY),
                               np.eye(3), bound_px=20.0)
     assert grey.accepted
@@ -70,15 +80,9 @@ def test_a_grey_frame_uses_the_compilation_a_colour_frame_warmed_up():
 def test_a_float_previous_frame_takes_the_opencv_lines_not_the_pass():
     # the pass is the OpenCV lines' bits only on uint8 crops: a float previous frame beside a
     # uint8 current one must not reach it (before, only the current crop's dtype was checked)
-    import cv2
-
     from onboard.core.registration import refine_translation
 
-    rng = np.random.default_rng(1)
-    a = cv2.resize(rng.integers(0, 255, (64, 64, 3), np.uint8), (512, 512))
-    b = np.roll(a, (2, 3), axis=(0, 1))
-    refine_translation(a, b, np.eye(3), bound_px=20.0)
-    compiled = len(windowed_gradient.signatures)
+    a, b, compiled = _warmed_up_on_colour(1)
     mixed = refine_translation(a.astype(np.float32), b, np.eye(3), bound_px=20.0)
     assert mixed.accepted
     assert len(windowed_gradient.signatures) == compiled
