@@ -249,6 +249,7 @@ function reviewRate(pos) {
 }
 
 let reviewToken = 0;
+let reviewMissesSoFar = [];  // budget misses up to and including each frame of the log
 async function showReviewFrame(pos) {
   const frame = review.series.frame[pos];
   const mine = ++reviewToken;
@@ -257,7 +258,7 @@ async function showReviewFrame(pos) {
   const f = await res.json();
   last = f;
   renderPanel(f);
-  const rate = reviewRate(pos), misses = review.series.budget.slice(0, pos + 1).reduce((a, b) => a + b, 0);
+  const rate = reviewRate(pos), misses = reviewMissesSoFar[pos];
   setText("fps", rate === null ? "–" : fmt(rate, 1, " fps"));
   setText("budget", `${misses} so far` + (review.series.budget[pos] ? " (this frame skipped)" : ""));
   $("frame-label").textContent = `frame ${frame} (${pos + 1}/${review.frames})  t = ${fmt(review.series.t_s[pos], 2, " s")}`;
@@ -269,6 +270,8 @@ async function showReviewFrame(pos) {
 
 async function startReview() {
   review = await (await fetch(api("/api/review/meta"))).json();
+  let misses = 0;  // once, not a sum over the flight's frames at every frame shown
+  reviewMissesSoFar = review.series.budget.map((v) => (misses += v));
   for (const el of document.querySelectorAll(".live-only")) el.classList.add("hidden");
   for (const el of document.querySelectorAll(".review-only")) el.classList.remove("hidden");
   const tl = $("timeline");

@@ -1,8 +1,10 @@
-"""`onboard sim OUT …`: write a synthetic flight (recording layout + gt/) and print one line."""
+"""`onboard sim OUT …`: write a synthetic flight (recording layout + gt/), print one line on it
+and the commands that score it."""
 
 from __future__ import annotations
 
 import argparse
+import shlex
 from pathlib import Path
 
 from onboard.errors import UserError
@@ -66,8 +68,6 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UserError(str(exc)) from exc
     print(summary.line())
-    import shlex
-
     rec, res, masks = (shlex.quote(str(p)) for p in (out, out / "results.jsonl", out / "masks"))
     print(f"next: `onboard replay {rec} --roi gt --masks {masks} --out {res}`, "
           f"then `onboard eval {rec} {res} --masks {masks}`")
