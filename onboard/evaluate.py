@@ -291,7 +291,7 @@ def format_report(report: dict) -> str:
     lines.append(f"  tracker                  overlap {f(t['overlap'], True)}   "
                  f"PASCAL {f(t['pascal'], True)}   ({t['frames']} frames"
                  + (": no target was selected; replay with --roi X,Y,W,H or --roi gt)"
-                    if not t.get("selected", True) else ")"))
+                    if not t["selected"] else ")"))
     if "segmentation" in report:
         g = report["segmentation"]
         lines.append("  segmentation             " + "   ".join(
