@@ -187,6 +187,10 @@ def _live_outage_row(kind: str, tmp: Path, link: Any, outage_s: float, *, start_
     i0, i1 = run.extra.get("lost_at_frame", 0), run.extra.get("restored_at_frame", len(res))
     during = res[i0 + 3:i1]  # attitude is stale 100 ms after the last packet
     flagged = sum(degraded_by_data(r.status) for r in during)
+    # the outage is judged seen by the capture time its frames span, not by their count: on a
+    # loaded machine the newest-frame slot replaces most frames (counted), and 8 frames can span it
+    span_s = (during[-1].t_us - during[0].t_us) / 1e6 if len(during) >= 2 else 0.0
+    seen = len(during) >= 3 and span_s >= outage_s / 2
     after = res[i1:]
     first_ok = next((k for k, r in enumerate(after) if not degraded_by_data(r.status)), None)
     rec_s = None if first_ok is None else (after[first_ok].t_us - after[0].t_us) / 1e6 if after else None
@@ -199,16 +203,17 @@ def _live_outage_row(kind: str, tmp: Path, link: Any, outage_s: float, *, start_
     link_ok = True if via_mavsdk else stats.connects >= (1 if kind == "UDP" else 2)
     connects = (f"{run.service.mavsdk_failures} MAVSDK retries" if via_mavsdk
                 else f"{stats.connects} connects")
-    ok = (flagged == len(during) and tail_ok and link_ok and rec_s is not None and rec_s <= 2.0
+    ok = (seen and flagged == len(during) and tail_ok and link_ok and rec_s is not None and rec_s <= 2.0
           and frames_missing == frames_counted)
     sample = next((r.status for r in during), "")
     return FaultRow("telemetry", _outage_name(kind, outage_s),
                     f"{run.summary.frames} frames processed; {flagged}/{len(during)} during the outage "
-                    f"flagged ({sample[:60]!r}); {connects}; ok again {rec_s if rec_s is None else f'{rec_s:.1f}'} s "
+                    f"({span_s:.1f} s of it) flagged ({sample[:60]!r}); {connects}; ok again {rec_s if rec_s is None else f'{rec_s:.1f}'} s "
                     f"after the link returned",
                     f"telemetry of the outage; {frames_missing} frames skipped by the slot, "
                     f"{frames_counted} counted in results", ok,
                     {"frames": run.summary.frames, "flagged_during": flagged, "during": len(during),
+                     "during_span_s": span_s,
                      "connects": stats.connects, "recovery_s": rec_s, "dropped_frames": run.summary.dropped_frames,
                      "mavsdk_failures": run.service.mavsdk_failures})
 

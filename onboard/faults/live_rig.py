@@ -161,12 +161,16 @@ def _service_config(tmp: Path, connection: str, **mav: Any) -> Any:
     }, base_dir=str(tmp))
 
 
+FIRST_RESULT_WAIT_S = 60.0
+
+
 def run_live(tmp: Path, link: Any, *, seconds: float, outage: tuple[float, float] | None = None,
              camera_script: Callable[[float], str] = lambda t: "ok", service_log: Any = None,
              mav: dict | None = None, frame_source: Callable[[Any], Any] | None = None,
              during: Callable[[float, Any], None] | None = None) -> LiveRun:
     """Run the real service for `seconds` against `link`'s simulated autopilot and a synthetic camera;
-    the link is lost during `outage` = (start_s, end_s)."""
+    the link is lost during `outage` = (start_s, end_s). With an outage, both it and `seconds` count
+    from the service's first result (at most `FIRST_RESULT_WAIT_S` after the start)."""
     from onboard.adapters.mavlink import companion_now_us
     from onboard.service import run_service
 
@@ -193,11 +197,24 @@ def run_live(tmp: Path, link: Any, *, seconds: float, outage: tuple[float, float
                                               service_log=service_log, started=services.append))
         ap_task = asyncio.create_task(ap.run())
         t0 = time.monotonic()
+        # an outage is timed from the service's first result: before it the service is still
+        # starting (imports, the first compile: seconds on a loaded machine), and an outage it
+        # never saw would test nothing
+        clock0 = None if outage else t0
         lost = False
         extra: dict = {}
         try:
-            while (el := time.monotonic() - t0) < seconds:
-                if svc.done():
+            while True:
+                now = time.monotonic()
+                if clock0 is None and collect.results:
+                    clock0 = now
+                    extra["first_result_s"] = now - t0
+                if svc.done() or (clock0 is None and now - t0 > FIRST_RESULT_WAIT_S):
+                    break
+                if clock0 is None:
+                    await asyncio.sleep(0.02)
+                    continue
+                if (el := now - clock0) >= seconds:
                     break
                 if outage and not lost and outage[0] <= el < outage[1]:
                     lost = True
