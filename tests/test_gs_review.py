@@ -191,3 +191,51 @@ def test_review_page_in_the_browser(review_server, flight_log):
             page.screenshot(path=str(ARTIFACTS / "gs_browser_review.png"))
         finally:
             browser.close()
+
+
+def test_review_plays_at_the_flights_pace_over_a_slow_link(review_server, flight_log):
+    # an analyst reviewing over a VPN: each frame's fetch takes longer than the gap between two
+    # frames, so playback must skip frames to keep the flight's pace, not wait for each one (nor
+    # drop every answer as stale, which froze the page on its first frame)
+    from test_gs_browser import BROWSER_ARGS, CHROMIUM, _playwright
+
+    sync_playwright = _playwright()
+    _, results, _, camera = flight_log
+    latency_ms = 250  # each way: a frame's fetch takes ~0.5 s, 7 frame gaps at 15 fps
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=BROWSER_ARGS, timeout=20_000)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 800}, bypass_csp=True)
+            page.goto(f"http://127.0.0.1:{review_server.port}/", timeout=10_000)
+            page.wait_for_function("document.body.dataset.reviewFrame === '0'", timeout=5_000)
+            cdp = page.context.new_cdp_session(page)
+            cdp.send("Network.enable")
+            cdp.send("Network.emulateNetworkConditions", {
+                "offline": False, "latency": latency_ms, "downloadThroughput": -1, "uploadThroughput": -1})
+            page.evaluate("""() => { window.shownFrames = [];
+                new MutationObserver(() => window.shownFrames.push(document.body.dataset.reviewFrame))
+                    .observe(document.body, { attributes: true, attributeFilter: ['data-review-frame'] }); }""")
+            page.locator("#play").click()
+            page.wait_for_timeout(2_500)
+            page.locator("#play").click()  # pause
+            shown = [int(f) for f in page.evaluate("window.shownFrames")]
+            # the link gone: a scrub says so on the page, and the next frame that arrives clears it
+            cdp.send("Network.emulateNetworkConditions", {
+                "offline": True, "latency": 0, "downloadThroughput": -1, "uploadThroughput": -1})
+            page.locator("#timeline").fill("5")
+            page.wait_for_function("document.getElementById('alarm').textContent === 'REVIEW SERVER UNREACHABLE'",
+                                   timeout=5_000)
+            assert page.locator("#alarm").is_visible()
+            cdp.send("Network.emulateNetworkConditions", {
+                "offline": False, "latency": 0, "downloadThroughput": -1, "uploadThroughput": -1})
+            page.locator("#timeline").fill("6")
+            page.wait_for_function("document.body.dataset.reviewFrame === '6'", timeout=5_000)
+            assert not page.locator("#alarm").is_visible()
+        finally:
+            browser.close()
+    print("shown over the slow link:", shown)
+    # 2.5 s of a 15 fps flight is ~37 frames (the flight has 30: it wraps) in ~5 fetches
+    assert len(shown) >= 3, shown
+    assert len(set(shown)) >= 3, shown
+    played = sum((b - a) % len(results) for a, b in zip([0, *shown], shown))
+    assert played >= 0.6 * 2.5 * camera.fps, (played, shown)

@@ -248,14 +248,43 @@ function reviewRate(pos) {
   return pos > i && t[pos] > t[i] ? (pos - i) / (t[pos] - t[i]) : null;
 }
 
-let reviewToken = 0;
 let reviewMissesSoFar = [];  // budget misses up to and including each frame of the log
-async function showReviewFrame(pos) {
+
+// One frame's fetch at a time, the newest position wanted next: where a fetch takes longer than
+// the flight's frame gap (a slow link), playing and scrubbing skip the frames in between and keep
+// the pace, instead of queueing a fetch per frame or dropping every answer as stale.
+let reviewWanted = null, reviewFetching = false;
+function requestReviewFrame(pos) {
+  reviewWanted = pos;
+  if (reviewFetching) return;
+  reviewFetching = true;
+  (async () => {
+    try {
+      while (reviewWanted !== null) {
+        const next = reviewWanted;
+        reviewWanted = null;
+        const frame = review.series.frame[next];
+        let f = null, problem = null;
+        try {
+          const res = await fetch(api("/api/review/frame", { i: frame }));
+          if (res.ok) f = await res.json();
+          else problem = `REVIEW SERVER: ${res.status} ${res.statusText} for frame ${frame}`;
+        } catch (e) {
+          problem = "REVIEW SERVER UNREACHABLE";
+        }
+        const el = $("alarm");  // the next frame that arrives clears it
+        el.textContent = problem || "";
+        el.classList.toggle("hidden", problem === null);
+        if (f !== null) showReviewFrame(next, f);
+      }
+    } finally {
+      reviewFetching = false;
+    }
+  })();
+}
+
+function showReviewFrame(pos, f) {
   const frame = review.series.frame[pos];
-  const mine = ++reviewToken;
-  const res = await fetch(api("/api/review/frame", { i: frame }));
-  if (!res.ok || mine !== reviewToken) return;
-  const f = await res.json();
   last = f;
   renderPanel(f);
   const rate = reviewRate(pos), misses = reviewMissesSoFar[pos];
@@ -276,14 +305,14 @@ async function startReview() {
   for (const el of document.querySelectorAll(".review-only")) el.classList.remove("hidden");
   const tl = $("timeline");
   tl.max = String(review.frames - 1);
-  tl.addEventListener("input", () => showReviewFrame(Number(tl.value)));
+  tl.addEventListener("input", () => requestReviewFrame(Number(tl.value)));
   // Play at the flight's own pace: each step waits the capture-time gap to the next result
   // (a frame dropped live is a longer wait), within 20-500 ms.
   let timer = null;
   const step = () => {
     const next = (Number(tl.value) + 1) % review.frames, after = next + 1, t = review.series.t_s;
     tl.value = String(next);
-    showReviewFrame(next);
+    requestReviewFrame(next);
     const gap = after < review.frames && t[after] !== null && t[next] !== null
       ? (t[after] - t[next]) * 1000 : 100;
     timer = setTimeout(step, Math.min(500, Math.max(20, gap)));
@@ -294,7 +323,7 @@ async function startReview() {
     step();
   });
   $("mode").textContent = `review: ${review.file}` + (review.complete ? "" : " (truncated log)");
-  showReviewFrame(0);
+  requestReviewFrame(0);
 }
 
 // ------------------------------------------------------------------------------------ start
