@@ -239,3 +239,40 @@ def test_review_plays_at_the_flights_pace_over_a_slow_link(review_server, flight
     assert len(set(shown)) >= 3, shown
     played = sum((b - a) % len(results) for a, b in zip([0, *shown], shown))
     assert played >= 0.6 * 2.5 * camera.fps, (played, shown)
+
+
+def test_review_keeps_the_newer_preview_when_an_older_one_lands_late(review_server, flight_log):
+    # scrubbing over a slow link: frame 10's preview is still on its way when the analyst moves to
+    # frame 12, whose preview lands first; 10's, landing after, must not replace it
+    import re
+
+    from test_gs_browser import BROWSER_ARGS, CHROMIUM, _playwright
+
+    sync_playwright = _playwright()
+    held = []
+
+    def hold_frame_10(route):
+        if re.search(r"[?&]i=10(&|$)", route.request.url) and not held:
+            held.append(route)  # answered below, after frame 12's
+        else:
+            route.continue_()
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=BROWSER_ARGS, timeout=20_000)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 800}, bypass_csp=True)
+            page.route("**/api/review/preview.jpg*", hold_frame_10)
+            page.goto(f"http://127.0.0.1:{review_server.port}/", timeout=10_000)
+            page.wait_for_function("document.getElementById('preview').dataset.frame === '0'", timeout=5_000)
+            page.locator("#timeline").fill("10")
+            page.wait_for_function("document.body.dataset.reviewFrame === '10'", timeout=5_000)
+            page.wait_for_timeout(300)
+            assert len(held) == 1  # frame 10's preview was asked for, and is held
+            page.locator("#timeline").fill("12")
+            page.wait_for_function("document.getElementById('preview').dataset.frame === '12'", timeout=5_000)
+            held[0].continue_()
+            page.wait_for_timeout(500)
+            shown = page.evaluate("document.getElementById('preview').dataset.frame")
+        finally:
+            browser.close()
+    assert shown == "12"

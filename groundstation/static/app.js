@@ -68,9 +68,10 @@ function draw() {
 
 let heldImage = null;      // a preview that arrived during a drag: shown when the drag ends
 let loadingFrame = null;
+let imageRequests = 0, shownRequest = 0;  // previews numbered in the order they were asked for
 
-function showImage(img, frame) {
-  image = img; imageFrame = frame;
+function showImage(img, frame, seq) {
+  image = img; imageFrame = frame; shownRequest = seq;
   canvas.dataset.frame = String(frame);  // the frame the operator sees (and the commands name)
   draw();
 }
@@ -78,11 +79,15 @@ function showImage(img, frame) {
 function loadImage(url, frame) {
   if (frame === loadingFrame) return;
   loadingFrame = frame;
+  const seq = ++imageRequests;
   const img = new Image();
   img.onload = () => {
     if (loadingFrame === frame) loadingFrame = null;
+    // on a slow link several are in flight and can land out of order: one asked for before the
+    // picture on screen (or the one held) would put an older preview back under newer overlays
+    if (seq <= shownRequest || (heldImage && heldImage.seq > seq)) return;
     // the operator is drawing on the picture on screen: it stays until the drag ends
-    if (drag) heldImage = { img, frame }; else showImage(img, frame);
+    if (drag) heldImage = { img, frame, seq }; else showImage(img, frame, seq);
   };
   img.onerror = () => { if (loadingFrame === frame) loadingFrame = null; };
   img.src = url;
@@ -188,7 +193,7 @@ canvas.addEventListener("pointerup", (ev) => {
       x2: clamp(Math.max(d.x0, d.x1) / W), y2: clamp(Math.max(d.y0, d.y1) / H), ...shown,
     });
   }
-  if (heldImage) { showImage(heldImage.img, heldImage.frame); heldImage = null; }
+  if (heldImage) { showImage(heldImage.img, heldImage.frame, heldImage.seq); heldImage = null; }
   draw();
 });
 $("stop").addEventListener("click", () => { showAck("stop_tracking", "pending"); post("/api/stop", {}); });
