@@ -84,7 +84,7 @@ def _key(args) -> bytes | None:
         if args.signing_key:
             return parse_key(args.signing_key)
         if args.signing_key_file:
-            from onboard.config import key_file_problem
+            from onboard.config import KEY_FILE_FORMAT, key_file_problem
 
             try:
                 data = args.signing_key_file.read_bytes()
@@ -93,7 +93,10 @@ def _key(args) -> bytes | None:
                 raise UserError(f"--signing-key-file: {e.strerror}: {args.signing_key_file}") from None
             if problem is not None:
                 raise UserError(f"--signing-key-file: {problem}")
-            return read_key_file(data)
+            try:
+                return read_key_file(data)
+            except CommandError:
+                raise UserError(f"--signing-key-file: {args.signing_key_file} {KEY_FILE_FORMAT}") from None
     except CommandError as e:
         raise UserError(str(e)) from None
     return None

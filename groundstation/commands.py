@@ -119,16 +119,14 @@ def parse_key(text: str) -> bytes:
 
 
 def read_key_file(data: bytes) -> bytes:
-    """A key file holds 64 hex digits (whitespace allowed) or 32 raw bytes."""
-    if len(data) == 32:
-        try:
-            return parse_key(data.decode("ascii"))
-        except (UnicodeDecodeError, CommandError):
-            return bytes(data)
-    try:
-        return parse_key(data.decode("ascii"))
-    except UnicodeDecodeError:
-        raise CommandError("signing key file must hold 64 hex digits or 32 raw bytes") from None
+    """A key file holds 64 hex digits (whitespace allowed) or 32 raw bytes (the service's rule,
+    `onboard.config.key_from_file_bytes`)."""
+    from onboard.config import KEY_FILE_FORMAT, key_from_file_bytes
+
+    key = key_from_file_bytes(data)
+    if key is None:
+        raise CommandError(f"signing key file {KEY_FILE_FORMAT}")
+    return key
 
 
 def signing_timestamp(unix_s: float) -> int:

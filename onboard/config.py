@@ -90,7 +90,10 @@ class MavlinkConfig:
                 raise UserError(f"[mavlink] signing_key_file: cannot read {p}: {exc.strerror}") from None
             if problem is not None:
                 raise UserError(f"[mavlink] signing_key_file: {problem}")
-            return _parse_key_file(raw, p)
+            key = key_from_file_bytes(raw)
+            if key is None:
+                raise UserError(f"[mavlink] signing_key_file: {p} {KEY_FILE_FORMAT}")
+            return key
         return None
 
 
@@ -417,15 +420,19 @@ def key_file_problem(path: Path) -> str | None:
     return None
 
 
-def _parse_key_file(raw: bytes, p: Path) -> bytes:
-    text = raw.strip()
+KEY_FILE_FORMAT = "must hold 64 hex digits or 32 raw bytes"
+
+
+def key_from_file_bytes(raw: bytes) -> bytes | None:
+    """A signing key file's 32-byte key: 64 hex digits (whitespace anywhere allowed) or 32 raw
+    bytes; None when it holds neither.  The one rule for the service and the ground station."""
     try:
-        key = bytes.fromhex(text.decode("ascii"))
+        key = bytes.fromhex(raw.decode("ascii"))
     except (UnicodeDecodeError, ValueError):
-        key = raw if len(raw) == 32 else b""
-    if len(key) != 32:
-        raise UserError(f"[mavlink] signing_key_file: {p} must hold 64 hex digits or 32 raw bytes")
-    return key
+        key = b""
+    if len(key) == 32:
+        return key
+    return bytes(raw) if len(raw) == 32 else None
 
 
 @functools.cache  # one class for every config read (a replay reads one per log)

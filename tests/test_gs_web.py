@@ -52,6 +52,40 @@ def test_cli_refuses_a_signing_key_file_open_to_every_user(tmp_path, capsys):
     assert len(err) == 1 and "open to every user (mode 0644): chmod 600" in err[0], err
 
 
+KEY_FILES = [
+    (("ab" * 32 + "\n").encode(), bytes.fromhex("ab" * 32)),
+    (" ".join(["ab"] * 32).encode() + b"\r\n", bytes.fromhex("ab" * 32)),  # spaced, CRLF
+    (bytes(range(32)), bytes(range(32))),                                  # raw
+    (b"0123456789abcdef" * 2, b"0123456789abcdef" * 2),  # raw bytes that are hex digits too
+    (b"abcd\n", None),                                   # too short
+    (("ab" * 32).encode() + b"\xff", None),              # hex, then a stray byte
+    (b"", None),
+]
+
+
+@pytest.mark.parametrize("content,expected", KEY_FILES,
+                         ids=["hex", "spaced-hex", "raw", "raw-hex-digits", "short", "stray-byte", "empty"])
+def test_the_service_and_the_station_read_a_key_file_alike(tmp_path, capsys, content, expected):
+    # one rule (onboard.config.key_from_file_bytes): the same file gives both ends the same key,
+    # or both refuse it naming the file (the station's message named neither file nor option)
+    from groundstation.cli import _key
+    from onboard.config import config_from_dict
+
+    key = tmp_path / "sign.key"
+    key.write_bytes(content)
+    key.chmod(0o600)
+    cfg = config_from_dict({"mavlink": {"signing_key_file": str(key)}})
+    args = type("Args", (), {"signing_key": None, "signing_key_file": key})()
+    if expected is None:
+        with pytest.raises(UserError, match=f"signing_key_file: {key} must hold 64 hex digits"):
+            cfg.mavlink.key_bytes(tmp_path)
+        with pytest.raises(UserError, match=f"--signing-key-file: {key} must hold 64 hex digits"):
+            _key(args)
+    else:
+        assert cfg.mavlink.key_bytes(tmp_path) == expected
+        assert _key(args) == expected
+
+
 def test_console_script_prints_no_traceback():
     p = subprocess.run([sys.executable, "-m", "groundstation.cli", "run", "--http", "10.0.0.1:80"],
                        capture_output=True, text=True, timeout=30)
