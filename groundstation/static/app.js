@@ -153,7 +153,15 @@ function onLiveState(s) {
 }
 
 async function post(path, body) {
-  const res = await fetch(api(path), { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
+  let res;
+  try {
+    res = await fetch(api(path), { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
+  } catch (e) {
+    // the page's own server gone (or the network between): the operator must know the command
+    // went nowhere, not be left with a box drawn and nothing said
+    showAck(path === "/api/stop" ? "stop_tracking" : path.split("/").pop(), "not sent: ground station server unreachable");
+    return;
+  }
   let data = {};
   try { data = await res.json(); } catch (e) { /* empty */ }
   if (!res.ok) { showAck(path.split("/").pop(), data.error || `HTTP ${res.status}`); return; }
