@@ -3,8 +3,10 @@ the Engine) opened by the ground station and scrubbed through its HTTP endpoints
 
 from __future__ import annotations
 
+import contextlib
 import http.client
 import json
+import re
 from dataclasses import replace
 
 import cv2
@@ -159,80 +161,83 @@ def test_cli_review_says_a_log_cut_before_its_first_result_is_cut(flight_log, tm
     assert len(err) == 1 and "cut short before its first /results" in err[0], err
 
 
-def test_review_page_in_the_browser(review_server, flight_log):
-    from test_gs_browser import ARTIFACTS, BROWSER_ARGS, CHROMIUM, _playwright
+@contextlib.contextmanager
+def _review_page(server, before_load=lambda page: None):
+    """A chromium page on the review server, opened at the log's first frame."""
+    from test_gs_browser import BROWSER_ARGS, CHROMIUM, _playwright
 
-    sync_playwright = _playwright()
-    _, results, _, camera = flight_log
-    with sync_playwright() as p:
+    with _playwright()() as p:
         browser = p.chromium.launch(executable_path=str(CHROMIUM), args=BROWSER_ARGS, timeout=20_000)
         try:
             page = browser.new_page(viewport={"width": 1280, "height": 800}, bypass_csp=True)
-            page.goto(f"http://127.0.0.1:{review_server.port}/", timeout=10_000)
+            before_load(page)
+            page.goto(f"http://127.0.0.1:{server.port}/", timeout=10_000)
             page.wait_for_function("document.body.dataset.reviewFrame === '0'", timeout=5_000)
-            assert page.locator("#timeline").get_attribute("max") == str(len(results) - 1)
-            last = results[-1]
-            page.locator("#timeline").fill(str(len(results) - 1))  # scrub to the end
-            page.wait_for_function(f"document.body.dataset.reviewFrame === '{last.frame}'", timeout=5_000)
-            assert page.locator("#frame").inner_text() == str(last.frame)
-            assert page.locator("#track-box").inner_text() == ", ".join(f"{v:.0f}" for v in last.track.as_list())
-            assert page.locator("#plots").is_visible() and not page.locator("#stop").is_visible()
-            # the log's frame rate over the last second, and the budget misses so far
-            fps = float(page.locator("#fps").inner_text().split()[0])
-            assert fps == pytest.approx(camera.fps, rel=0.1), fps
-            skipped = sum(1 for r in results if r.frame % 5 == 4)  # the fixture's budget plans
-            assert page.locator("#budget").inner_text().startswith(f"{skipped} so far"), skipped
-            # the score plot has drawn a line (non-black pixels beyond the label)
-            lit = page.evaluate("""() => { const c = document.getElementById('plot-score');
-                const d = c.getContext('2d').getImageData(0, 20, c.width, c.height - 20).data;
-                let n = 0; for (let i = 0; i < d.length; i += 4) if (d[i + 2] > 100) n++; return n; }""")
-            assert lit > 50
-            ARTIFACTS.mkdir(exist_ok=True)
-            page.screenshot(path=str(ARTIFACTS / "gs_browser_review.png"))
+            yield page
         finally:
             browser.close()
+
+
+def _network(page, *, offline=False, latency_ms=0):
+    """Chromium's own network emulation (DevTools), for this page from now on."""
+    cdp = getattr(page, "_test_cdp", None)
+    if cdp is None:
+        cdp = page._test_cdp = page.context.new_cdp_session(page)
+        cdp.send("Network.enable")
+    cdp.send("Network.emulateNetworkConditions", {
+        "offline": offline, "latency": latency_ms, "downloadThroughput": -1, "uploadThroughput": -1})
+
+
+def test_review_page_in_the_browser(review_server, flight_log):
+    from test_gs_browser import ARTIFACTS
+
+    _, results, _, camera = flight_log
+    with _review_page(review_server) as page:
+        assert page.locator("#timeline").get_attribute("max") == str(len(results) - 1)
+        last = results[-1]
+        page.locator("#timeline").fill(str(len(results) - 1))  # scrub to the end
+        page.wait_for_function(f"document.body.dataset.reviewFrame === '{last.frame}'", timeout=5_000)
+        assert page.locator("#frame").inner_text() == str(last.frame)
+        assert page.locator("#track-box").inner_text() == ", ".join(f"{v:.0f}" for v in last.track.as_list())
+        assert page.locator("#plots").is_visible() and not page.locator("#stop").is_visible()
+        # the log's frame rate over the last second, and the budget misses so far
+        fps = float(page.locator("#fps").inner_text().split()[0])
+        assert fps == pytest.approx(camera.fps, rel=0.1), fps
+        skipped = sum(1 for r in results if r.frame % 5 == 4)  # the fixture's budget plans
+        assert page.locator("#budget").inner_text().startswith(f"{skipped} so far"), skipped
+        # the score plot has drawn a line (non-black pixels beyond the label)
+        lit = page.evaluate("""() => { const c = document.getElementById('plot-score');
+            const d = c.getContext('2d').getImageData(0, 20, c.width, c.height - 20).data;
+            let n = 0; for (let i = 0; i < d.length; i += 4) if (d[i + 2] > 100) n++; return n; }""")
+        assert lit > 50
+        ARTIFACTS.mkdir(exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "gs_browser_review.png"))
 
 
 def test_review_plays_at_the_flights_pace_over_a_slow_link(review_server, flight_log):
     # an analyst reviewing over a VPN: each frame's fetch takes longer than the gap between two
     # frames, so playback must skip frames to keep the flight's pace, not wait for each one (nor
     # drop every answer as stale, which froze the page on its first frame)
-    from test_gs_browser import BROWSER_ARGS, CHROMIUM, _playwright
-
-    sync_playwright = _playwright()
     _, results, _, camera = flight_log
-    latency_ms = 250  # each way: a frame's fetch takes ~0.5 s, 7 frame gaps at 15 fps
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=BROWSER_ARGS, timeout=20_000)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 800}, bypass_csp=True)
-            page.goto(f"http://127.0.0.1:{review_server.port}/", timeout=10_000)
-            page.wait_for_function("document.body.dataset.reviewFrame === '0'", timeout=5_000)
-            cdp = page.context.new_cdp_session(page)
-            cdp.send("Network.enable")
-            cdp.send("Network.emulateNetworkConditions", {
-                "offline": False, "latency": latency_ms, "downloadThroughput": -1, "uploadThroughput": -1})
-            page.evaluate("""() => { window.shownFrames = [];
-                new MutationObserver(() => window.shownFrames.push(document.body.dataset.reviewFrame))
-                    .observe(document.body, { attributes: true, attributeFilter: ['data-review-frame'] }); }""")
-            page.locator("#play").click()
-            page.wait_for_timeout(2_500)
-            page.locator("#play").click()  # pause
-            shown = [int(f) for f in page.evaluate("window.shownFrames")]
-            # the link gone: a scrub says so on the page, and the next frame that arrives clears it
-            cdp.send("Network.emulateNetworkConditions", {
-                "offline": True, "latency": 0, "downloadThroughput": -1, "uploadThroughput": -1})
-            page.locator("#timeline").fill("5")
-            page.wait_for_function("document.getElementById('alarm').textContent === 'REVIEW SERVER UNREACHABLE'",
-                                   timeout=5_000)
-            assert page.locator("#alarm").is_visible()
-            cdp.send("Network.emulateNetworkConditions", {
-                "offline": False, "latency": 0, "downloadThroughput": -1, "uploadThroughput": -1})
-            page.locator("#timeline").fill("6")
-            page.wait_for_function("document.body.dataset.reviewFrame === '6'", timeout=5_000)
-            assert not page.locator("#alarm").is_visible()
-        finally:
-            browser.close()
+    with _review_page(review_server) as page:
+        _network(page, latency_ms=250)  # each way: a frame's fetch takes ~0.5 s, 7 frame gaps at 15 fps
+        page.evaluate("""() => { window.shownFrames = [];
+            new MutationObserver(() => window.shownFrames.push(document.body.dataset.reviewFrame))
+                .observe(document.body, { attributes: true, attributeFilter: ['data-review-frame'] }); }""")
+        page.locator("#play").click()
+        page.wait_for_timeout(2_500)
+        page.locator("#play").click()  # pause
+        shown = [int(f) for f in page.evaluate("window.shownFrames")]
+        # the link gone: a scrub says so on the page, and the next frame that arrives clears it
+        _network(page, offline=True)
+        page.locator("#timeline").fill("5")
+        page.wait_for_function("document.getElementById('alarm').textContent === 'REVIEW SERVER UNREACHABLE'",
+                               timeout=5_000)
+        assert page.locator("#alarm").is_visible()
+        _network(page)
+        page.locator("#timeline").fill("6")
+        page.wait_for_function("document.body.dataset.reviewFrame === '6'", timeout=5_000)
+        assert not page.locator("#alarm").is_visible()
     print("shown over the slow link:", shown)
     # 2.5 s of a 15 fps flight is ~37 frames (the flight has 30: it wraps) in ~5 fetches
     assert len(shown) >= 3, shown
@@ -244,11 +249,6 @@ def test_review_plays_at_the_flights_pace_over_a_slow_link(review_server, flight
 def test_review_keeps_the_newer_preview_when_an_older_one_lands_late(review_server, flight_log):
     # scrubbing over a slow link: frame 10's preview is still on its way when the analyst moves to
     # frame 12, whose preview lands first; 10's, landing after, must not replace it
-    import re
-
-    from test_gs_browser import BROWSER_ARGS, CHROMIUM, _playwright
-
-    sync_playwright = _playwright()
     held = []
 
     def hold_frame_10(route):
@@ -257,22 +257,16 @@ def test_review_keeps_the_newer_preview_when_an_older_one_lands_late(review_serv
         else:
             route.continue_()
 
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=BROWSER_ARGS, timeout=20_000)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 800}, bypass_csp=True)
-            page.route("**/api/review/preview.jpg*", hold_frame_10)
-            page.goto(f"http://127.0.0.1:{review_server.port}/", timeout=10_000)
-            page.wait_for_function("document.getElementById('preview').dataset.frame === '0'", timeout=5_000)
-            page.locator("#timeline").fill("10")
-            page.wait_for_function("document.body.dataset.reviewFrame === '10'", timeout=5_000)
-            page.wait_for_timeout(300)
-            assert len(held) == 1  # frame 10's preview was asked for, and is held
-            page.locator("#timeline").fill("12")
-            page.wait_for_function("document.getElementById('preview').dataset.frame === '12'", timeout=5_000)
-            held[0].continue_()
-            page.wait_for_timeout(500)
-            shown = page.evaluate("document.getElementById('preview').dataset.frame")
-        finally:
-            browser.close()
+    preview_frame = "document.getElementById('preview').dataset.frame"
+    with _review_page(review_server, lambda page: page.route("**/api/review/preview.jpg*", hold_frame_10)) as page:
+        page.wait_for_function(f"{preview_frame} === '0'", timeout=5_000)
+        page.locator("#timeline").fill("10")
+        page.wait_for_function("document.body.dataset.reviewFrame === '10'", timeout=5_000)
+        page.wait_for_timeout(300)
+        assert len(held) == 1  # frame 10's preview was asked for, and is held
+        page.locator("#timeline").fill("12")
+        page.wait_for_function(f"{preview_frame} === '12'", timeout=5_000)
+        held[0].continue_()
+        page.wait_for_timeout(500)
+        shown = page.evaluate(preview_frame)
     assert shown == "12"
