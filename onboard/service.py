@@ -70,6 +70,7 @@ from typing import Any, Callable, Protocol
 
 from onboard.adapters.camera import CameraReader, FrameSource, NewestFrameSlot
 from onboard.adapters.mavlink import LinkTelemetry, MavlinkLink, MavsdkTelemetry, companion_now_us
+from onboard.adapters.retry_log import RetryWarnings
 from onboard.camera_component import CameraComponent
 from onboard.config import ServiceConfig
 from onboard.core.budget import FrameBudget
@@ -302,6 +303,7 @@ class ServiceSummary:
     # stopped while the worker was still building the engine / compiling the kernels: the worker
     # was left running (`onboard run` then exits without waiting for it)
     warm_up_abandoned: bool = False
+    engine_errors: int = 0  # frames skipped because the engine's work raised (logged, and in their status)
 
 
 def _pct(values: list[float], q: float) -> float | None:
@@ -396,6 +398,8 @@ class Service:
         self.mavsdk_failures = 0  # MAVSDK telemetry connections that failed and were retried
         self.first_heartbeat_s: float | None = None
         self._dropped_seen = 0
+        self._engine_errors_logged: set[str] = set()
+        self._engine_error_repeats = RetryWarnings(log, "engine")
         self.slot: NewestFrameSlot | None = None
         self.previews_sent = 0
         self.warm_up_ms: float | None = None
@@ -526,7 +530,21 @@ class Service:
             frame = dataclasses.replace(frame, image=image)
             self.log.log_frame(frame, jpeg, plan=plan, notes=notes)
         result = self._engine.process_frame(frame, plan)
+        error = getattr(self._engine, "last_error", None)
+        if error is not None:
+            self._log_engine_error(frame.index, error)
         return result, (time.perf_counter_ns() - t0) // 1000, frame.image
+
+    def _log_engine_error(self, index: int, error: Exception) -> None:
+        """The engine skipped a frame whose work raised (its result says so): each kind of error
+        once with its traceback, which is what finding the bug needs; repeats once a minute."""
+        what = f"{type(error).__name__}: {error}"
+        if what not in self._engine_errors_logged and len(self._engine_errors_logged) < 20:
+            self._engine_errors_logged.add(what)
+            log.error("frame %d skipped: the engine raised (the flight goes on)", index,
+                      exc_info=(type(error), error, error.__traceback__))
+        else:
+            self._engine_error_repeats.failed(f"frames skipped: the engine raised {what[:200]}")
 
     def _prepare(self) -> None:
         """In the worker, before the first frame: build the engine and warm the compute up."""
@@ -682,7 +700,8 @@ class Service:
             full_frames=self.budget.stats.full, no_refine_frames=self.budget.stats.no_refine,
             tracker_only_frames=self.budget.stats.tracker_only, thinned_frames=self.budget.stats.thinned,
             previews_sent=self.previews_sent, selections_on_past_frames=self.selections_on_past_frames,
-            warm_up_ms=self.warm_up_ms, warm_up_abandoned=self.warm_up_abandoned)
+            warm_up_ms=self.warm_up_ms, warm_up_abandoned=self.warm_up_abandoned,
+            engine_errors=int(getattr(self._engine, "errors", 0)))
 
 
 async def run_service(config: ServiceConfig, *, stop: asyncio.Event,

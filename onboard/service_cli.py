@@ -45,8 +45,9 @@ def _run(args: argparse.Namespace) -> int:
             loop.add_signal_handler(sig, stop.set)
         s = await run_service(cfg, stop=stop)
         logging.getLogger("onboard.service").info(
-            "stopped: %d frames, %d budget misses, %d dropped, latency p50 %s ms p99 %s ms",
-            s.frames, s.budget_misses, s.dropped_frames, s.latency_p50_ms, s.latency_p99_ms)
+            "stopped: %d frames, %d budget misses, %d dropped, latency p50 %s ms p99 %s ms%s",
+            s.frames, s.budget_misses, s.dropped_frames, s.latency_p50_ms, s.latency_p99_ms,
+            f", {s.engine_errors} skipped by engine errors" if s.engine_errors else "")
         return s
 
     summary = asyncio.run(main())

@@ -84,6 +84,8 @@ class Engine:
         self._gsd_m: float | None = None  # r_c at the last frame with a pose (blob speck floor)
         self._bg_objects: tuple[Box, ...] = ()  # the objects found on that frame
         self.frames = 0
+        self.errors = 0  # frames whose work raised (process_frame)
+        self.last_error: Exception | None = None
 
     # ------------------------------------------------------------------------------- events
 
@@ -97,13 +99,18 @@ class Engine:
         return []
 
     def report_corrupt_frame(self, index: int, t_us: int, reason: str) -> FrameResult:
-        """A frame that could not be decoded: reported, and the next frame starts a fresh pair."""
-        self._prev_image = None
-        self._prev_pose = None
-        self._bg_from_prev = None  # the motion across the gap is unknown
+        """A frame that could not be decoded: reported, and skipped as a frame that the camera's
+        slot dropped is: the next frame pairs with the last good one, its ego-motion spans the gap
+        (the telemetry is there for it) and the tracker is told how many frames passed.  It used
+        to start a fresh pair: the next frame then had no ego-motion, which lost a walking target
+        for good after one torn frame of a 512×512 transit (IoU 0 with the unbroken flight's
+        track from the next frame on), and the background model was reset."""
+        return self._skipped_frame(index, t_us, f"corrupt frame: {reason}")
+
+    def _skipped_frame(self, index: int, t_us: int, status: str) -> FrameResult:
         return FrameResult(
             frame=index, t_us=t_us, prev_from_cur=None, track=None, score=None, window=None,
-            objects=(), ms=0.0, status=f"corrupt frame: {reason}",
+            objects=(), ms=0.0, status=status,
         )
 
     # ------------------------------------------------------------------------------- frames
@@ -173,6 +180,7 @@ class Engine:
         model = self._background_model()
         if self._bg_image is not None and model_ego is None:
             model.reset()  # a model warped by an unknown motion would flood the mask
+            issues.append("background model restarted")  # its objects wait for it to learn again
         # the time since the model's last learned frame sets how much it learns (frames skipped count)
         raw_mask = model.update(image, model_ego, hold=hold, t_us=t_us)
         self._bg_image = image
@@ -224,8 +232,30 @@ class Engine:
         return None
 
     def process_frame(self, frame: Frame, plan: WorkPlan = WorkPlan()) -> FrameResult:
+        """One frame's work: its pose, the ego-motion, Method 2 and the tracker -> its result.
+
+        A frame whose work raises (a bug that some input found) does not end the flight: it is
+        reported with the error in its status and skipped as a corrupt frame is (the next frame
+        pairs with the last good one), and the background model starts again on the next
+        frame, since the raise may have left it between two frames.  The exception stays in
+        `last_error` (None after a frame that went through) for the adapter's log; `errors`
+        counts them.  A replay meets the same exception at the same frame and reports it alike."""
+        self.last_error = None
+        try:
+            return self._process_frame(frame, plan)
+        except Exception as exc:  # noqa: BLE001 - see the docstring
+            self.last_error = exc
+            self.errors += 1
+            self._bg_from_prev = None  # the model's frame is unknown: reset with the next frame
+            first_line = (str(exc).strip().splitlines() or [""])[0][:160]
+            return self._skipped_frame(frame.index, frame.t_us,
+                                       f"engine error ({type(exc).__name__}: {first_line}); frame skipped")
+
+    def _process_frame(self, frame: Frame, plan: WorkPlan) -> FrameResult:
         cfg = self.config
         image = frame.image
+        if image.ndim == 3 and image.shape[2] == 1:
+            image = image[:, :, 0]  # a grey camera's (H, W, 1): the grey path takes (H, W)
         issues: list[str] = []
         if image.shape[0] != self.camera.height_px or image.shape[1] != self.camera.width_px:
             return self.report_corrupt_frame(

@@ -167,7 +167,8 @@ FIRST_RESULT_WAIT_S = 60.0
 def run_live(tmp: Path, link: Any, *, seconds: float, outage: tuple[float, float] | None = None,
              camera_script: Callable[[float], str] = lambda t: "ok", service_log: Any = None,
              mav: dict | None = None, frame_source: Callable[[Any], Any] | None = None,
-             during: Callable[[float, Any], None] | None = None) -> LiveRun:
+             during: Callable[[float, Any], None] | None = None,
+             engine_factory: Callable[[Any], Any] | None = None) -> LiveRun:
     """Run the real service for `seconds` against `link`'s simulated autopilot and a synthetic camera;
     the link is lost during `outage` = (start_s, end_s). With an outage, both it and `seconds` count
     from the service's first result (at most `FIRST_RESULT_WAIT_S` after the start)."""
@@ -194,7 +195,8 @@ def run_live(tmp: Path, link: Any, *, seconds: float, outage: tuple[float, float
             return cam
 
         svc = asyncio.create_task(run_service(cfg, stop=stop, frame_source=source, sinks=(collect,),
-                                              service_log=service_log, started=services.append))
+                                              service_log=service_log, started=services.append,
+                                              engine_factory=engine_factory))
         ap_task = asyncio.create_task(ap.run())
         t0 = time.monotonic()
         # an outage is timed from the service's first result: before it the service is still

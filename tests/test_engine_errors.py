@@ -1,0 +1,159 @@
+"""Frames the engine cannot take do not end the flight nor the track: a grey camera's (H, W, 1)
+images are processed as grey; a corrupt frame, or one whose work raises, is reported skipped and
+the next frame pairs with the last good one."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import pytest
+
+from onboard.adapters.recording import iter_frames, load_recording
+from onboard.core.engine import Engine, EngineConfig
+from onboard.core.types import Frame, SelectTarget
+from onboard.evaluate import operator_pick
+from onboard.replay import DEFAULT_LOOKAHEAD_US, merged_events
+from onboard.sim import SimConfig, generate
+
+
+@pytest.fixture(scope="module")
+def transit(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("flights") / "transit"
+    generate(out, SimConfig(scenario="transit", rig="512x512", seconds=4.0, seed=3))
+    return out
+
+
+def _fly(recording: Path, engine: Engine, image=lambda frame: frame.image, each=lambda r: None) -> list:
+    rec = load_recording(recording)
+    pick_frame, pick_box = operator_pick(recording)
+    engine.feed(SelectTarget(pick_box, frame_index=pick_frame))
+    results = []
+    for ev in merged_events(rec.telemetry.events, iter_frames(rec), lookahead_us=DEFAULT_LOOKAHEAD_US):
+        if isinstance(ev, Frame):
+            ev = Frame(ev.index, ev.t_us, image(ev))
+        for r in engine.feed(ev):
+            each(r)
+            results.append(r)
+    return results
+
+
+def _grey(frame: Frame):
+    return cv2.cvtColor(frame.image, cv2.COLOR_BGR2GRAY)
+
+
+def test_a_grey_camera_with_a_channel_axis_is_processed_as_grey(transit):
+    # the service's frame check lets (H, W, 1) through as grey; Method 2's colour conversion then
+    # raised on it (cv2.error: bad number of channels), which ended the service
+    camera = load_recording(transit).camera
+    flat = _fly(transit, Engine(camera, EngineConfig()), _grey)
+    with_axis = _fly(transit, Engine(camera, EngineConfig()), lambda f: _grey(f)[:, :, None])
+    assert len(with_axis) == len(flat) >= 30
+    assert all(r.status == "ok" for r in flat[1:]), {r.status for r in flat}
+    assert [r.to_json_dict() for r in with_axis] == [r.to_json_dict() for r in flat]
+    assert sum(len(r.objects) for r in with_axis) > 0 and any(r.track for r in with_axis)
+
+
+def test_a_frame_whose_work_raises_is_skipped_and_the_flight_goes_on(transit):
+    camera = load_recording(transit).camera
+    engine = Engine(camera, EngineConfig())
+    segment, bad, calls = engine._segment, 12, []
+
+    def segment_with_a_bug(image, ego, pose, plan, issues, t_us):
+        # a fault injected where a real one surfaced (Method 2's first step), on one frame only
+        calls.append(t_us)
+        if len(calls) == bad + 1:
+            raise ValueError("injected\nsecond line")
+        return segment(image, ego, pose, plan, issues, t_us)
+
+    engine._segment = segment_with_a_bug
+    errors_seen = []
+    results = _fly(transit, engine, each=lambda r: errors_seen.append(engine.last_error))
+    reference = _fly(transit, Engine(camera, EngineConfig()))
+    assert len(results) == len(reference)
+    hit = results[bad]
+    assert hit.status == "engine error (ValueError: injected); frame skipped"
+    assert hit.prev_from_cur is None and hit.track is None and hit.objects == ()
+    assert engine.errors == 1
+    assert [e is not None for e in errors_seen].count(True) == 1 and errors_seen[-1] is None
+    # the next frame pairs with the last good one; the background model starts again, and says so
+    after = results[bad + 1]
+    assert after.prev_from_cur is not None and after.track is not None
+    assert after.status == "background model restarted", after.status
+    assert all(r.status == "ok" and r.prev_from_cur is not None for r in results[bad + 2:]), \
+        {r.status for r in results[bad + 2:]}
+    # the track goes on as in the unbroken flight
+    assert all(_iou(r.track, ref.track) > 0.7 for r, ref in zip(results[bad + 1:], reference[bad + 1:]))
+    assert [r.to_json_dict() for r in results[:bad]] == [r.to_json_dict() for r in reference[:bad]]
+
+
+def _iou(a, b) -> float:
+    ax, ay, aw, ah = a.as_list()
+    bx, by, bw, bh = b.as_list()
+    ix = max(0.0, min(ax + aw, bx + bw) - max(ax, bx))
+    iy = max(0.0, min(ay + ah, by + bh) - max(ay, by))
+    return ix * iy / (aw * ah + bw * bh - ix * iy)
+
+
+def test_one_corrupt_frame_does_not_lose_the_target(transit):
+    # a torn read on a transit: the frame after it started a fresh pair with no ego-motion, the
+    # search window stayed where the walker had been, and the track was lost for good (IoU 0 with
+    # the unbroken flight's from that frame on); the background model was reset as well
+    camera = load_recording(transit).camera
+    reference = _fly(transit, Engine(camera, EngineConfig()))
+    engine = Engine(camera, EngineConfig())
+    process, bad = engine.process_frame, 12
+
+    def torn_at_bad(frame, plan=None):
+        if frame.index == bad:
+            return engine.report_corrupt_frame(frame.index, frame.t_us, "truncated JPEG")
+        return process(frame) if plan is None else process(frame, plan)
+
+    engine.process_frame = torn_at_bad
+    results = _fly(transit, engine)
+    assert results[bad].status == "corrupt frame: truncated JPEG" and results[bad].track is None
+    later = results[bad + 1:]
+    assert all(r.status == "ok" and r.prev_from_cur is not None for r in later), {r.status for r in later}
+    assert min(_iou(r.track, ref.track) for r, ref in zip(later, reference[bad + 1:])) > 0.7
+    # the model was carried across the gap, not restarted: the walkers are still found at once
+    assert all(r.objects for r in later[:3])
+
+
+def test_the_live_service_goes_on_past_an_engine_error_and_logs_its_traceback(tmp_path, caplog):
+    # the real service on loopback (simulated autopilot over UDP, synthetic camera), its engine
+    # with a fault injected on three frames: twice one error, once another
+    import logging
+
+    from onboard.faults.link import UdpAutopilotLink
+    from onboard.faults.live_rig import run_live
+
+    caplog.set_level(logging.INFO, logger="onboard.service")
+    faults = {10: "first bug", 11: "first bug", 20: "second bug"}
+
+    def engine_with_bugs(camera):
+        engine = Engine(camera, EngineConfig())
+        segment, calls = engine._segment, []
+
+        def segment_with_bugs(*args):
+            calls.append(1)
+            if len(calls) in faults:
+                raise RuntimeError(faults[len(calls)])
+            return segment(*args)
+
+        engine._segment = segment_with_bugs
+        return engine
+
+    run = run_live(tmp_path, UdpAutopilotLink(), seconds=4.0, engine_factory=engine_with_bugs)
+    skipped = [r for r in run.results if "engine error" in r.status]
+    assert [r.status.split(";")[0] for r in skipped] == [
+        "engine error (RuntimeError: first bug)", "engine error (RuntimeError: first bug)",
+        "engine error (RuntimeError: second bug)"]
+    assert run.summary.engine_errors == 3
+    after = run.results[run.results.index(skipped[-1]) + 2:]
+    assert len(after) >= 10 and not any("engine error" in r.status for r in after)
+    # each kind once with its traceback; the repeat of the first in one line, without
+    tracebacks = [r for r in caplog.records if r.name == "onboard.service" and r.exc_info]
+    assert [str(r.exc_info[1]) for r in tracebacks] == ["first bug", "second bug"]
+    assert all(r.levelname == "ERROR" and "the engine raised" in r.getMessage() for r in tracebacks)
+    repeats = [r for r in caplog.records if "frames skipped: the engine raised" in r.getMessage()]
+    assert len(repeats) == 1 and "first bug" in repeats[0].getMessage()
