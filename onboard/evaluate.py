@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .core.geometry import apply_homography
-from .core.types import Box, CameraModel
+from .core.types import Box, CameraModel, frame_was_skipped
 from .core.window import containment, correct_box, overlap, search_window
 from .errors import UserError
 from .replay import read_results
@@ -85,14 +85,21 @@ def relabel(results: list[dict], gt: GroundTruth) -> tuple[list[dict], GroundTru
     j is recorded frame k_j; its true ego-motion is composed over the frames dropped before it
     (prev_from_cur maps current to previous, so H(k_{j-1} <- k_j) = H_{k_{j-1}+1} ... H_{k_j}).
     A replay processes every frame, and this changes nothing; a live run's results (a frame
-    dropped late, a camera stall) span the frames they skipped."""
+    dropped late, a camera stall) span the frames they skipped, and so does the frame after one
+    the engine reported and skipped (corrupt, an engine error)."""
     order = [int(r["frame"]) for r in results]
     boxes = {j: gt.boxes[k] for j, k in enumerate(order) if k in gt.boxes}
     ego = {}
+    last_processed = 0
     for j in range(1, len(order)):
         h = np.eye(3)
         ok = True
-        for m in range(order[j - 1] + 1, order[j] + 1):
+        # from the last frame the engine processed: a skipped frame's result holds no motion and
+        # the next frame's spans it (`frame_was_skipped`)
+        i = last_processed
+        if not frame_was_skipped(str(results[j].get("status", ""))):
+            last_processed = j
+        for m in range(order[i] + 1, order[j] + 1):
             if m not in gt.ego:
                 ok = False
                 break

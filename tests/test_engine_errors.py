@@ -117,6 +117,13 @@ def test_one_corrupt_frame_does_not_lose_the_target(transit):
     assert min(_iou(r.track, ref.track) for r, ref in zip(later, reference[bad + 1:])) > 0.7
     # the model was carried across the gap, not restarted: the walkers are still found at once
     assert all(r.objects for r in later[:3])
+    # eval scores the motion after the gap against the truth over both frames it spans
+    from onboard.evaluate import ego_errors_px, load_ground_truth, relabel
+
+    rows = [r.to_json_dict() for r in results]
+    errors = ego_errors_px(*relabel(rows, load_ground_truth(transit)), camera)
+    assert len(errors) == len(results) - 2  # the first frame and the torn one have no motion
+    assert max(errors) < 0.5, sorted(errors)[-3:]
 
 
 def test_the_live_service_goes_on_past_an_engine_error_and_logs_its_traceback(tmp_path, caplog):

@@ -29,7 +29,8 @@ from .geometry import ground_sampling_distance_m, prev_from_cur
 from .settings import EngineConfig
 from .sync import TelemetrySync
 from .timebase import ClockMapper, OfflineClockMap
-from .types import Box, CameraModel, Frame, FrameResult, Pose, SelectTarget, StopTracking, WorkPlan
+from .types import (SKIPPED_FRAME_STATUSES, Box, CameraModel, Frame, FrameResult, Pose, SelectTarget,
+                    StopTracking, WorkPlan)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -105,7 +106,7 @@ class Engine:
         to start a fresh pair: the next frame then had no ego-motion, which lost a walking target
         for good after one torn frame of a 512×512 transit (IoU 0 with the unbroken flight's
         track from the next frame on), and the background model was reset."""
-        return self._skipped_frame(index, t_us, f"corrupt frame: {reason}")
+        return self._skipped_frame(index, t_us, f"{SKIPPED_FRAME_STATUSES[0]}{reason}")
 
     def _skipped_frame(self, index: int, t_us: int, status: str) -> FrameResult:
         return FrameResult(
@@ -248,8 +249,8 @@ class Engine:
             self.errors += 1
             self._bg_from_prev = None  # the model's frame is unknown: reset with the next frame
             first_line = (str(exc).strip().splitlines() or [""])[0][:160]
-            return self._skipped_frame(frame.index, frame.t_us,
-                                       f"engine error ({type(exc).__name__}: {first_line}); frame skipped")
+            return self._skipped_frame(frame.index, frame.t_us, f"{SKIPPED_FRAME_STATUSES[1]}"
+                                       f"{type(exc).__name__}: {first_line}); frame skipped")
 
     def _process_frame(self, frame: Frame, plan: WorkPlan) -> FrameResult:
         cfg = self.config

@@ -257,6 +257,16 @@ class Pose:
     issues: tuple[str, ...] = ()
 
 
+# The statuses of a frame the engine reported and skipped (Engine.report_corrupt_frame, a frame whose
+# work raised): its result holds no motion, and the next frame's motion spans it.
+SKIPPED_FRAME_STATUSES = ("corrupt frame: ", "engine error (")
+
+
+def frame_was_skipped(status: str) -> bool:
+    """True for the result of a frame the engine skipped (see `SKIPPED_FRAME_STATUSES`)."""
+    return status.startswith(SKIPPED_FRAME_STATUSES)
+
+
 @dataclass(frozen=True, slots=True)
 class FrameResult:
     """One line of results.jsonl (DESIGN.md contract)."""
