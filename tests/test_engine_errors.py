@@ -12,6 +12,7 @@ import pytest
 from onboard.adapters.recording import iter_frames, load_recording
 from onboard.core.engine import Engine, EngineConfig
 from onboard.core.types import Frame, SelectTarget
+from onboard.core.window import overlap
 from onboard.evaluate import operator_pick
 from onboard.replay import DEFAULT_LOOKAHEAD_US, merged_events
 from onboard.sim import SimConfig, generate
@@ -83,16 +84,8 @@ def test_a_frame_whose_work_raises_is_skipped_and_the_flight_goes_on(transit):
     assert all(r.status == "ok" and r.prev_from_cur is not None for r in results[bad + 2:]), \
         {r.status for r in results[bad + 2:]}
     # the track goes on as in the unbroken flight
-    assert all(_iou(r.track, ref.track) > 0.7 for r, ref in zip(results[bad + 1:], reference[bad + 1:]))
+    assert all(overlap(r.track, ref.track) > 0.7 for r, ref in zip(results[bad + 1:], reference[bad + 1:]))
     assert [r.to_json_dict() for r in results[:bad]] == [r.to_json_dict() for r in reference[:bad]]
-
-
-def _iou(a, b) -> float:
-    ax, ay, aw, ah = a.as_list()
-    bx, by, bw, bh = b.as_list()
-    ix = max(0.0, min(ax + aw, bx + bw) - max(ax, bx))
-    iy = max(0.0, min(ay + ah, by + bh) - max(ay, by))
-    return ix * iy / (aw * ah + bw * bh - ix * iy)
 
 
 def test_one_corrupt_frame_does_not_lose_the_target(transit):
@@ -114,7 +107,7 @@ def test_one_corrupt_frame_does_not_lose_the_target(transit):
     assert results[bad].status == "corrupt frame: truncated JPEG" and results[bad].track is None
     later = results[bad + 1:]
     assert all(r.status == "ok" and r.prev_from_cur is not None for r in later), {r.status for r in later}
-    assert min(_iou(r.track, ref.track) for r, ref in zip(later, reference[bad + 1:])) > 0.7
+    assert min(overlap(r.track, ref.track) for r, ref in zip(later, reference[bad + 1:])) > 0.7
     # the model was carried across the gap, not restarted: the walkers are still found at once
     assert all(r.objects for r in later[:3])
     # eval scores the motion after the gap against the truth over both frames it spans
