@@ -130,8 +130,14 @@ def _run_replay(args) -> int:
                                    on_note=notes.append)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_results(args.out, results)
+    from .core.types import frame_was_skipped
+
     degraded = sum(1 for r in results if r.status != "ok")
-    print(f"{len(results)} frames -> {args.out} ({degraded} degraded)")
+    skipped = [r.frame for r in results if frame_was_skipped(r.status)]
+    print(f"{len(results)} frames -> {args.out} ({degraded} degraded"
+          + (f"; {len(skipped)} skipped, corrupt or an engine error: frame "
+             f"{', '.join(map(str, skipped[:5]))}{', …' if len(skipped) > 5 else ''}" if skipped else "")
+          + ")")
     for note in notes:
         print(note)
     return 0

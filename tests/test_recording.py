@@ -120,6 +120,17 @@ def test_corrupt_png_is_flagged(tmp_path):
     assert sum(isinstance(f, Frame) for f in frames) == N - 1
 
 
+def test_replay_names_the_frames_it_skipped(tmp_path, capsys):
+    from onboard.cli import main
+
+    root = make_recording(tmp_path / "r")
+    (root / "frames" / "000002.png").write_bytes(b"\x89PNG not really")
+    assert main(["replay", str(root), "--out", str(tmp_path / "res.jsonl"), "--no-progress"]) == 0
+    line = capsys.readouterr().out.splitlines()[0]
+    assert line.startswith(f"{N} frames -> {tmp_path / 'res.jsonl'} (")
+    assert line.endswith("; 1 skipped, corrupt or an engine error: frame 2)"), line
+
+
 def test_camera_toml_with_pixel_intrinsics(tmp_path):
     p = tmp_path / "camera.toml"
     p.write_text("width = 640\nheight = 480\nfx = 500\nfy = 510.5\nmount_yaw_deg = 0\nfps = 15\n")
