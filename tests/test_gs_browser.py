@@ -128,14 +128,18 @@ def test_drag_select_acked_and_tracked(flight):
                 # let the flight run on; the tracked box must stay on the target
                 _wait_until(lambda: onboard.done.is_set() or onboard.last_frame >= k + 20, 20, "tracking frames")
                 page.screenshot(path=str(ARTIFACTS / "gs_browser_tracking.png"))
-                # the page's link to its server gone: a command says it was not sent
-                cdp = page.context.new_cdp_session(page)
-                cdp.send("Network.enable")
-                cdp.send("Network.emulateNetworkConditions", {
-                    "offline": True, "latency": 0, "downloadThroughput": -1, "uploadThroughput": -1})
+                # a command whose POST cannot reach the server (the state stream still flowing, 10
+                # updates a second with the last command's ack) says it was not sent, and keeps
+                # saying it
+                page.route("**/api/stop*", lambda route: route.abort("internetdisconnected"))
                 page.locator("#stop").click()
                 page.wait_for_function("document.getElementById('ack').textContent.includes('not sent')",
                                        timeout=5_000)
+                page.evaluate("""() => { window.stateUpdates = 0;  // each update rewrites #age
+                    new MutationObserver(() => window.stateUpdates++)
+                        .observe(document.getElementById('age'), { childList: true }); }""")
+                page.wait_for_timeout(600)
+                assert page.evaluate("window.stateUpdates") >= 3  # the state kept coming
                 assert page.locator("#ack").inner_text() == (
                     "stop tracking: not sent: ground station server unreachable")
             finally:

@@ -134,8 +134,14 @@ function renderPanel(s) {
   el.textContent = alarms.map((a) => a.text).join("  •  ");
   el.classList.toggle("hidden", alarms.length === 0);
   el.dataset.kinds = alarms.map((a) => a.kind).join(",");
-  if (s.command) showAck(s.command.name, s.command.result);
+  // the server's last command, unless the page failed to send a newer one: that line stays
+  if (s.command && commandKey(s.command) !== unsentOver) { unsentOver = null; showAck(s.command.name, s.command.result); }
 }
+
+// A command the page could not send is newer than the server's last one, which each state update
+// carries: its "not sent" stays until the server reports another command (or the next is sent).
+let unsentOver = null;
+const commandKey = (c) => JSON.stringify(c ? [c.name, c.params, c.result, c.attempts] : null);
 
 function showAck(name, result) {
   const el = $("ack");
@@ -153,12 +159,14 @@ function onLiveState(s) {
 }
 
 async function post(path, body) {
+  unsentOver = null;
   let res;
   try {
     res = await fetch(api(path), { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
   } catch (e) {
     // the page's own server gone (or the network between): the operator must know the command
     // went nowhere, not be left with a box drawn and nothing said
+    unsentOver = commandKey(last && last.command);
     showAck(path === "/api/stop" ? "stop_tracking" : path.split("/").pop(), "not sent: ground station server unreachable");
     return;
   }
