@@ -78,13 +78,13 @@ def _image_size(text: str | None) -> tuple[int, int] | None:
 
 
 def _key(args) -> bytes | None:
-    from .commands import CommandError, parse_key, read_key_file
+    from .commands import CommandError, parse_key
 
     try:
         if args.signing_key:
             return parse_key(args.signing_key)
         if args.signing_key_file:
-            from onboard.config import KEY_FILE_FORMAT, key_file_problem
+            from onboard.config import KEY_FILE_FORMAT, key_file_problem, key_from_file_bytes
 
             try:
                 data = args.signing_key_file.read_bytes()
@@ -93,10 +93,10 @@ def _key(args) -> bytes | None:
                 raise UserError(f"--signing-key-file: {e.strerror}: {args.signing_key_file}") from None
             if problem is not None:
                 raise UserError(f"--signing-key-file: {problem}")
-            try:
-                return read_key_file(data)
-            except CommandError:
-                raise UserError(f"--signing-key-file: {args.signing_key_file} {KEY_FILE_FORMAT}") from None
+            key = key_from_file_bytes(data)
+            if key is None:
+                raise UserError(f"--signing-key-file: {args.signing_key_file} {KEY_FILE_FORMAT}")
+            return key
     except CommandError as e:
         raise UserError(str(e)) from None
     return None

@@ -133,11 +133,12 @@ def _run_replay(args) -> int:
     from .core.types import frame_was_skipped
 
     degraded = sum(1 for r in results if r.status != "ok")
-    skipped = [r.frame for r in results if frame_was_skipped(r.status)]
-    print(f"{len(results)} frames -> {args.out} ({degraded} degraded"
-          + (f"; {len(skipped)} skipped, corrupt or an engine error: frame "
-             f"{', '.join(map(str, skipped[:5]))}{', …' if len(skipped) > 5 else ''}" if skipped else "")
-          + ")")
+    counts = f"{degraded} degraded"
+    skipped = [str(r.frame) for r in results if frame_was_skipped(r.status)]
+    if skipped:
+        shown = ", ".join(skipped[:5]) + (", …" if len(skipped) > 5 else "")
+        counts += f"; {len(skipped)} skipped, corrupt or an engine error: frame {shown}"
+    print(f"{len(results)} frames -> {args.out} ({counts})")
     for note in notes:
         print(note)
     return 0
