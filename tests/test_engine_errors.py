@@ -25,12 +25,14 @@ def transit(tmp_path_factory) -> Path:
     return out
 
 
-def _fly(recording: Path, engine: Engine, image=lambda frame: frame.image, each=lambda r: None) -> list:
+def _fly(recording: Path, engine: Engine, image=lambda frame: frame.image, each=lambda r: None,
+         telemetry=None) -> list:
     rec = load_recording(recording)
+    telemetry = rec.telemetry.events if telemetry is None else telemetry
     pick_frame, pick_box = operator_pick(recording)
     engine.feed(SelectTarget(pick_box, frame_index=pick_frame))
     results = []
-    for ev in merged_events(rec.telemetry.events, iter_frames(rec), lookahead_us=DEFAULT_LOOKAHEAD_US):
+    for ev in merged_events(telemetry, iter_frames(rec), lookahead_us=DEFAULT_LOOKAHEAD_US):
         if isinstance(ev, Frame):
             ev = Frame(ev.index, ev.t_us, image(ev))
         for r in engine.feed(ev):
@@ -157,3 +159,35 @@ def test_the_live_service_goes_on_past_an_engine_error_and_logs_its_traceback(tm
     assert all(r.levelname == "ERROR" and "the engine raised" in r.getMessage() for r in tracebacks)
     repeats = [r for r in caplog.records if "frames skipped: the engine raised" in r.getMessage()]
     assert len(repeats) == 1 and "first bug" in repeats[0].getMessage()
+
+
+@pytest.mark.parametrize("tilt", ["roll 180°", "pitch 80°"])
+def test_a_camera_turned_past_the_horizon_is_reported_not_trusted(transit, tilt):
+    # a flip, or an attitude source gone wrong: at roll 180° every frame was reported "ok", with an
+    # ego-motion from a ground plane the camera could not see
+    import dataclasses
+    import math
+    import re
+
+    from onboard.core.types import AttitudeSample
+
+    rec = load_recording(transit)
+    frame_t_us = [f.t_us for f in iter_frames(rec)]
+    start_us, end_us = frame_t_us[10], frame_t_us[20]
+    turned = {"roll 180°": dict(roll_rad=math.pi), "pitch 80°": dict(pitch_rad=math.radians(80))}[tilt]
+    events = [dataclasses.replace(ev, **turned)
+              if isinstance(ev, AttitudeSample) and start_us <= ev.recv_us <= end_us else ev
+              for ev in rec.telemetry.events]
+    results = _fly(transit, Engine(rec.camera, EngineConfig()), telemetry=events)
+    reference = _fly(transit, Engine(rec.camera, EngineConfig()))
+    inside = results[13:18]
+    if tilt == "roll 180°":
+        # (the transit's own few degrees of pitch and roll come on top)
+        assert all(re.match(r"camera sees no ground \(tilted 1[67]\d° from nadir\); no ego-motion", r.status)
+                   and r.prev_from_cur is None for r in inside), [r.status for r in inside]
+    else:
+        assert all(re.match(r"horizon in view \(camera tilted 8[0-3]° from nadir\): ego-motion wrong"
+                            r" above it$", r.status) and r.prev_from_cur is not None
+                   for r in inside), [r.status for r in inside]
+    assert [r.to_json_dict() for r in results[:9]] == [r.to_json_dict() for r in reference[:9]]
+    assert all(r.status == "ok" for r in results[25:]), [r.status for r in results[25:]]

@@ -7,6 +7,7 @@ import pytest
 
 from onboard.core.geometry import (
     apply_homography,
+    corner_ray_depressions_rad,
     ground_sampling_distance_m,
     image_from_ground,
     prev_from_cur,
@@ -125,3 +126,30 @@ def test_wrap_and_gsd():
 def test_bad_height_is_refused():
     with pytest.raises(ValueError, match="height"):
         prev_from_cur(camera(), pose(h=0.0), pose(), "attitude")
+
+
+def test_the_horizon_enters_the_image_at_its_edge():
+    cam = camera()
+    # the image's outer edge is half a pixel beyond the corner pixels' centres
+    half_w, half_h = (cam.cx_px + 0.5) / cam.fx_px, (cam.cy_px + 0.5) / cam.fy_px
+    half_hfov, half_vfov = math.atan(half_w), math.atan(half_h)
+    level = math.pi / 2 - math.atan(math.hypot(half_w, half_h))
+    np.testing.assert_allclose(corner_ray_depressions_rad(cam, 0.0, 0.0), [level] * 4, atol=1e-12)
+    # nose up until the image's top edge (forward, mount 0) looks along the horizon: corners
+    # (top-left, top-right, bottom-left, bottom-right)
+    top = corner_ray_depressions_rad(cam, 0.0, math.pi / 2 - half_vfov)
+    np.testing.assert_allclose(top[:2], 0.0, atol=1e-12)
+    # the bottom edge's centre looks 2 * half_vfov down; its corners are as far down, half_w aside
+    centre_ray_length = math.hypot(1.0, half_h)
+    down, forward = (centre_ray_length * f(2 * half_vfov) for f in (math.sin, math.cos))
+    np.testing.assert_allclose(top[2:], math.atan2(down, math.hypot(forward, half_w)), atol=1e-12)
+    # rolled right, the left of the image rises (image-right is the vehicle's right at mount 0)
+    side = corner_ray_depressions_rad(cam, math.pi / 2 - half_hfov, 0.0)
+    np.testing.assert_allclose(side[[0, 2]], 0.0, atol=1e-12)
+    assert min(side[[1, 3]]) > 0
+    # the same camera mounted looking backward turns the edge that rises
+    back = corner_ray_depressions_rad(camera(180.0), 0.0, math.pi / 2 - half_vfov)
+    np.testing.assert_allclose(back[2:], 0.0, atol=1e-12)
+    # upside down: every corner as far above the horizon as it was below
+    np.testing.assert_allclose(corner_ray_depressions_rad(cam, math.pi, 0.0), [-level] * 4,
+                               atol=1e-12)

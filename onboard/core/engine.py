@@ -20,12 +20,13 @@ caller.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import ground_sampling_distance_m, prev_from_cur
+from .geometry import corner_ray_depressions_rad, ground_sampling_distance_m, prev_from_cur
 from .settings import EngineConfig
 from .sync import TelemetrySync
 from .timebase import ClockMapper, OfflineClockMap
@@ -232,6 +233,26 @@ class Engine:
                               height_m=p.height_m, frames_elapsed=p.index - before.index)
         return None
 
+    def _ground_in_view(self, pose: Pose | None, issues: list[str]) -> Pose | None:
+        """The pose, or None when the camera sees no ground; a horizon in view is named.
+
+        The ego-motion is the ground plane's homography (Sec. 4.1.1.1), which holds only below the
+        horizon.  A multirotor does not fly so far over, but a flip, a crash or a wrong attitude
+        source can: before this check a flight at roll 180° reported every frame "ok"."""
+        if pose is None:
+            return None
+        depression_rad = corner_ray_depressions_rad(self.camera, pose.roll_rad, pose.pitch_rad)
+        if depression_rad.min() > 0.0:
+            return pose
+        tilt_deg = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(pose.roll_rad)
+                                                      * math.cos(pose.pitch_rad)))))
+        if depression_rad.max() <= 0.0:
+            issues.append(f"camera sees no ground (tilted {tilt_deg:.0f}° from nadir)")
+            return None
+        issues.append(f"horizon in view (camera tilted {tilt_deg:.0f}° from nadir): "
+                      "ego-motion wrong above it")
+        return pose
+
     def process_frame(self, frame: Frame, plan: WorkPlan = WorkPlan()) -> FrameResult:
         """One frame's work: its pose, the ego-motion, Method 2 and the tracker -> its result.
 
@@ -266,7 +287,7 @@ class Engine:
             )
         estimate = self.sync.pose_at(frame.t_us)
         issues.extend(estimate.issues)
-        pose = estimate.pose
+        pose = self._ground_in_view(estimate.pose, issues)
 
         ego: np.ndarray | None = None
         if pose is not None and self._prev_pose is not None:

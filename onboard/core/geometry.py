@@ -101,6 +101,28 @@ def ground_sampling_distance_m(camera: CameraModel, height_m: float) -> float:
     return w_m / camera.width_px
 
 
+def corner_ray_depressions_rad(camera: CameraModel, roll_rad: float, pitch_rad: float) -> np.ndarray:
+    """Angle below the horizon of the rays through the image's four corners (negative: above it).
+
+    The planarity assumption (Sec. 4.1.1.1) holds only for pixels that see the ground: a ray at or
+    above the horizon meets the plane D = 0 behind the camera or never, and the plane-induced
+    homography means nothing there.  The part of the image above the horizon is a half-plane, so it
+    reaches into the image exactly when it holds a corner; the corners therefore say whether the
+    horizon is in view (some negative) and whether any ground is (some positive).  Yaw and the
+    mount turn the view about the vertical and change neither."""
+    r_ned_from_cam = rotation_ned_from_body(roll_rad, pitch_rad, 0.0) @ rotation_body_from_camera(
+        camera.mount_yaw_rad
+    )
+    # the outer corners of the corner pixels (pixel centres are whole numbers: cx = (W - 1) / 2)
+    right_px, bottom_px = camera.width_px - 0.5, camera.height_px - 0.5
+    corners_px = np.array([[-0.5, -0.5], [right_px, -0.5], [-0.5, bottom_px], [right_px, bottom_px]])
+    rays_cam = np.column_stack(((corners_px[:, 0] - camera.cx_px) / camera.fx_px,
+                                (corners_px[:, 1] - camera.cy_px) / camera.fy_px,
+                                np.ones(4)))
+    rays_ned = rays_cam @ r_ned_from_cam.T
+    return np.arctan2(rays_ned[:, 2], np.hypot(rays_ned[:, 0], rays_ned[:, 1]))
+
+
 def prev_from_cur_similarity(camera: CameraModel, prev: Pose, cur: Pose) -> np.ndarray:
     """The thesis's similarity S (eq. 4.12), done right (see the module docstring).
 
