@@ -191,3 +191,39 @@ def test_a_camera_turned_past_the_horizon_is_reported_not_trusted(transit, tilt)
                    for r in inside), [r.status for r in inside]
     assert [r.to_json_dict() for r in results[:9]] == [r.to_json_dict() for r in reference[:9]]
     assert all(r.status == "ok" for r in results[25:]), [r.status for r in results[25:]]
+
+
+@pytest.mark.parametrize("failures", [1, 2])
+def test_a_target_selection_on_a_frame_that_raises_is_kept_for_the_next_one(transit, failures):
+    # the command was taken off the queue before the tracker started, so a raise there lost it:
+    # no track and no word of why; now it is tried once more on the next frame
+    camera = load_recording(transit).camera
+    engine = Engine(camera, EngineConfig())
+    start, calls = engine.tracker.start, []
+
+    def start_with_a_bug(image, box):
+        calls.append(box)
+        if len(calls) <= failures:
+            raise RuntimeError("injected")
+        return start(image, box)
+
+    engine.tracker.start = start_with_a_bug
+    results = _fly(transit, engine)
+    pick_frame, pick_box = operator_pick(transit)
+    hit, after = results[pick_frame], results[pick_frame + 1]
+    assert hit.status == ("engine error (RuntimeError: injected); frame skipped; "
+                          "target selection kept for the next frame")
+    assert len(calls) == 2
+    if failures == 1:
+        # the frame it was picked on was never held: the box starts on the next one, as it does
+        # for a pick older than the held frames
+        assert after.track == pick_box and after.score == 1.0
+        assert after.status == ("background model restarted; target picked on frame "
+                                f"{pick_frame}, no longer held: applied to frame {pick_frame + 1}")
+        assert all(r.track is not None for r in results[pick_frame + 1:])
+    else:
+        assert after.status == ("engine error (RuntimeError: injected); frame skipped; "
+                                "target selection dropped: it failed twice")
+        assert all(r.track is None for r in results)
+        assert all(r.status == "ok" for r in results[pick_frame + 3:]), \
+            {r.status for r in results[pick_frame + 3:]}

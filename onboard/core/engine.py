@@ -77,6 +77,7 @@ class Engine:
         self.tracker = TargetTracker(camera, config.tracker or TrackerConfig())
         self._background = None
         self._pending: SelectTarget | StopTracking | None = None
+        self._retrying: SelectTarget | StopTracking | None = None  # kept after an engine error
         self._prev_pose: Pose | None = None
         self._prev_image: np.ndarray | None = None
         self._history: deque[_Past] = deque(maxlen=max(config.select_history_frames, 1))
@@ -261,17 +262,33 @@ class Engine:
         pairs with the last good one), and the background model starts again on the next
         frame, since the raise may have left it between two frames.  The exception stays in
         `last_error` (None after a frame that went through) for the adapter's log; `errors`
-        counts them.  A replay meets the same exception at the same frame and reports it alike."""
+        counts them.  A replay meets the same exception at the same frame and reports it alike.
+
+        An operator's command that the failed frame had taken is kept for the next frame, once:
+        it used to be lost with the frame, and the operator saw neither a track nor a reason.  If
+        it raises again it is dropped, and the status says so."""
         self.last_error = None
+        command = self._pending
         try:
-            return self._process_frame(frame, plan)
+            result = self._process_frame(frame, plan)
         except Exception as exc:  # noqa: BLE001 - see the docstring
             self.last_error = exc
             self.errors += 1
             self._bg_from_prev = None  # the model's frame is unknown: reset with the next frame
             first_line = (str(exc).strip().splitlines() or [""])[0][:160]
-            return self._skipped_frame(frame.index, frame.t_us, f"{SKIPPED_FRAME_STATUSES[1]}"
-                                       f"{type(exc).__name__}: {first_line}); frame skipped")
+            status = (f"{SKIPPED_FRAME_STATUSES[1]}{type(exc).__name__}: {first_line}); "
+                      "frame skipped")
+            if command is not None and self._pending is None:  # this frame had taken it
+                what = "target selection" if isinstance(command, SelectTarget) else "stop tracking"
+                if command is self._retrying:
+                    self._retrying = None
+                    status += f"; {what} dropped: it failed twice"
+                else:
+                    self._pending = self._retrying = command
+                    status += f"; {what} kept for the next frame"
+            return self._skipped_frame(frame.index, frame.t_us, status)
+        self._retrying = None
+        return result
 
     def _process_frame(self, frame: Frame, plan: WorkPlan) -> FrameResult:
         cfg = self.config
