@@ -26,13 +26,14 @@ def transit(tmp_path_factory) -> Path:
 
 
 def _fly(recording: Path, engine: Engine, image=lambda frame: frame.image, each=lambda r: None,
-         telemetry=None) -> list:
+         telemetry=None, frames=None) -> list:
     rec = load_recording(recording)
     telemetry = rec.telemetry.events if telemetry is None else telemetry
+    frames = iter_frames(rec) if frames is None else frames
     pick_frame, pick_box = operator_pick(recording)
     engine.feed(SelectTarget(pick_box, frame_index=pick_frame))
     results = []
-    for ev in merged_events(telemetry, iter_frames(rec), lookahead_us=DEFAULT_LOOKAHEAD_US):
+    for ev in merged_events(telemetry, frames, lookahead_us=DEFAULT_LOOKAHEAD_US):
         if isinstance(ev, Frame):
             ev = Frame(ev.index, ev.t_us, image(ev))
         for r in engine.feed(ev):
@@ -227,3 +228,17 @@ def test_a_target_selection_on_a_frame_that_raises_is_kept_for_the_next_one(tran
         assert all(r.track is None for r in results)
         assert all(r.status == "ok" for r in results[pick_frame + 3:]), \
             {r.status for r in results[pick_frame + 3:]}
+
+
+def test_a_frame_stamped_before_its_predecessor_says_so(transit):
+    # a camera whose stamps step back, or a companion clock set back mid-flight: the frame was
+    # reported "ok" while its pose was looked up at a time before the previous frame's
+    rec = load_recording(transit)
+    frames = list(iter_frames(rec))
+    frames[12] = Frame(12, frames[11].t_us - 20_000, frames[12].image)
+    frames[20] = Frame(20, frames[19].t_us, frames[20].image)
+    results = _fly(transit, Engine(rec.camera, EngineConfig()), frames=frames)
+    assert results[12].status == "frame stamped 20 ms before the previous one"
+    assert results[20].status == "frame stamped with the previous frame's time"
+    # the check is against the frame before, so the one after a step back is ok again
+    assert {r.status for i, r in enumerate(results) if i not in (12, 20)} == {"ok"}

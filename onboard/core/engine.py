@@ -80,6 +80,7 @@ class Engine:
         self._retrying: SelectTarget | StopTracking | None = None  # kept after an engine error
         self._prev_pose: Pose | None = None
         self._prev_image: np.ndarray | None = None
+        self._prev_t_us: int | None = None  # capture time of the last frame processed
         self._history: deque[_Past] = deque(maxlen=max(config.select_history_frames, 1))
         self._bg_image: np.ndarray | None = None  # the last frame the background model saw
         self._bg_from_prev: np.ndarray | None = None  # previous frame -> that frame
@@ -302,6 +303,12 @@ class Engine:
                 f"size {image.shape[1]}x{image.shape[0]} is not the camera's "
                 f"{self.camera.width_px}x{self.camera.height_px}",
             )
+        if self._prev_t_us is not None and frame.t_us <= self._prev_t_us:
+            # a camera or a companion clock stepped back: the pose is still looked up at the
+            # frame's own time, but its stamp, and so its pose, may be wrong
+            issues.append("frame stamped with the previous frame's time" if frame.t_us == self._prev_t_us
+                          else f"frame stamped {(self._prev_t_us - frame.t_us) / 1000:.0f} ms "
+                          "before the previous one")
         estimate = self.sync.pose_at(frame.t_us)
         issues.extend(estimate.issues)
         pose = self._ground_in_view(estimate.pose, issues)
@@ -337,6 +344,7 @@ class Engine:
                                     None if pose is None else pose.height_m))
         self._prev_image = image
         self._prev_pose = pose
+        self._prev_t_us = frame.t_us
         self.frames += 1
         return FrameResult(
             frame=frame.index,
