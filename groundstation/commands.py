@@ -118,17 +118,6 @@ def parse_key(text: str) -> bytes:
     return key
 
 
-def read_key_file(data: bytes) -> bytes:
-    """A key file holds 64 hex digits (whitespace allowed) or 32 raw bytes (the service's rule,
-    `onboard.config.key_from_file_bytes`)."""
-    from onboard.config import KEY_FILE_FORMAT, key_from_file_bytes
-
-    key = key_from_file_bytes(data)
-    if key is None:
-        raise CommandError(f"signing key file {KEY_FILE_FORMAT}")
-    return key
-
-
 def signing_timestamp(unix_s: float) -> int:
     """MAVLink 2 signing timestamp (10 µs units since 2015-01-01) for a wall-clock time."""
     return int(max(0.0, unix_s - SIGNING_EPOCH_UNIX_S) * 100_000)

@@ -142,6 +142,16 @@ def test_drag_select_acked_and_tracked(flight):
                 assert page.evaluate("window.stateUpdates") >= 3  # the state kept coming
                 assert page.locator("#ack").inner_text() == (
                     "stop tracking: not sent: ground station server unreachable")
+                # one the server refuses is named as the server names it, as on the other path,
+                # and its line stays too (the state updates overwrote it within 0.1 s)
+                page.unroute("**/api/stop*")
+                page.route("**/api/stop*", lambda route: route.fulfill(
+                    status=503, content_type="application/json", body='{"error": "link down"}'))
+                page.locator("#stop").click()
+                page.wait_for_function("document.getElementById('ack').textContent.includes('link down')",
+                                       timeout=5_000)
+                page.wait_for_timeout(300)  # three state updates: the refusal is still shown
+                assert page.locator("#ack").inner_text() == "stop tracking: link down"
             finally:
                 browser.close()
         start = onboard.select_frames[0]

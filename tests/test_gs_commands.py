@@ -14,9 +14,9 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from groundstation.cli import open_live_station
-from groundstation.commands import (CommandError, CommandSender, parse_key, read_key_file,
-                                    validate_point, validate_rectangle)
+from groundstation.commands import CommandError, CommandSender, parse_key, validate_point, validate_rectangle
 from gs_loopback import LoopbackOnboard, StationThread
+from onboard.config import key_from_file_bytes
 from onboard.core.types import CameraModel, SelectTarget, StopTracking
 
 KEY = bytes(range(32))
@@ -57,8 +57,10 @@ def test_rectangle_corners_are_ordered_and_point_checked():
 
 def test_keys():
     assert parse_key(KEY.hex()) == KEY
-    assert read_key_file((KEY.hex() + "\n").encode()) == KEY
-    assert read_key_file(KEY) == KEY
+    # a key file: 64 hex digits (whitespace allowed) or 32 raw bytes, read by the service's rule
+    assert key_from_file_bytes((KEY.hex() + "\n").encode()) == KEY
+    assert key_from_file_bytes(KEY) == KEY
+    assert key_from_file_bytes(b"abc") is None
     with pytest.raises(CommandError, match="64 hex"):
         parse_key("abc")
     with pytest.raises(CommandError, match="32 bytes"):

@@ -138,14 +138,15 @@ function renderPanel(s) {
   if (s.command && commandKey(s.command) !== unsentOver) { unsentOver = null; showAck(s.command.name, s.command.result); }
 }
 
-// A command the page could not send is newer than the server's last one, which each state update
-// carries: its "not sent" stays until the server reports another command (or the next is sent).
+// A command the page could not send, or the server refused, is newer than the server's last one,
+// which each state update carries: its line stays until the server reports another command (or
+// the next is sent).
 let unsentOver = null;
 const commandKey = (c) => JSON.stringify(c ? [c.name, c.params, c.result, c.attempts] : null);
 
 function showAck(name, result) {
   const el = $("ack");
-  el.textContent = `${name.replace("_", " ")}: ${result}`;
+  el.textContent = `${name.replaceAll("_", " ")}: ${result}`;
   el.className = "ack " + (result === "accepted" ? "accepted" : result === "pending" ? "pending" : "bad");
 }
 
@@ -158,6 +159,9 @@ function onLiveState(s) {
   draw();
 }
 
+// the server's name for each command (its acks and state use these), also where a POST fails
+const COMMAND_OF_PATH = { "/api/track/rectangle": "track_rectangle", "/api/track/point": "track_point", "/api/stop": "stop_tracking" };
+
 async function post(path, body) {
   unsentOver = null;
   let res;
@@ -167,12 +171,18 @@ async function post(path, body) {
     // the page's own server gone (or the network between): the operator must know the command
     // went nowhere, not be left with a box drawn and nothing said
     unsentOver = commandKey(last && last.command);
-    showAck(path === "/api/stop" ? "stop_tracking" : path.split("/").pop(), "not sent: ground station server unreachable");
+    showAck(COMMAND_OF_PATH[path], "not sent: ground station server unreachable");
     return;
   }
   let data = {};
   try { data = await res.json(); } catch (e) { /* empty */ }
-  if (!res.ok) { showAck(path.split("/").pop(), data.error || `HTTP ${res.status}`); return; }
+  if (!res.ok) {
+    // refused before it went out (a bad box, no link): kept like an unsent one, or the next state
+    // update, a tenth of a second later, would put the last command's ack over it
+    unsentOver = commandKey(last && last.command);
+    showAck(COMMAND_OF_PATH[path], data.error || `HTTP ${res.status}`);
+    return;
+  }
   showAck(data.command, data.result);
 }
 
