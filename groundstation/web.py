@@ -33,6 +33,7 @@ import asyncio
 import hmac
 import ipaddress
 import json
+import struct
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -41,6 +42,12 @@ from urllib.parse import parse_qs, unquote, urlsplit
 
 from .commands import AckResult, CommandError, CommandSender
 from .link_model import CommandRecord, LinkModel
+
+try:  # Linux: the bytes a TCP socket holds that its peer has not acknowledged (SIOCOUTQ)
+    import fcntl
+    from termios import TIOCOUTQ as _SIOCOUTQ
+except ImportError:  # pragma: no cover - other platforms see asyncio's buffer only
+    fcntl, _SIOCOUTQ = None, None
 
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 MAX_HEADER_BYTES = 16 * 1024
@@ -52,6 +59,19 @@ _REASONS = {200: "OK", 204: "No Content", 400: "Bad Request", 401: "Unauthorized
             404: "Not Found", 405: "Method Not Allowed", 413: "Payload Too Large",
             415: "Unsupported Media Type", 421: "Misdirected Request", 431: "Request Header Fields Too Large",
             500: "Internal Server Error", 503: "Service Unavailable"}
+
+
+def undelivered_bytes(writer: asyncio.StreamWriter) -> int:
+    """Bytes written to this connection that the peer has not yet acknowledged: asyncio's buffer,
+    plus the kernel's send queue where the platform tells it (Linux)."""
+    n = writer.transport.get_write_buffer_size()
+    sock = writer.get_extra_info("socket")
+    if sock is not None and fcntl is not None:
+        try:
+            n += struct.unpack("i", fcntl.ioctl(sock.fileno(), _SIOCOUTQ, b"\0" * 4))[0]
+        except OSError:
+            pass
+    return n
 
 
 class BindError(ValueError):
@@ -339,10 +359,24 @@ class LiveBackend:
         return None
 
     async def _events(self, writer: asyncio.StreamWriter) -> None:
+        """The snapshot, up to 10 times a second, the newest only: one goes out when the one
+        before the last has been delivered.  Written on a timer alone, the snapshots queued behind
+        a slow link in asyncio's buffer and the kernel's (megabytes, with send-buffer autotuning),
+        and a page far from the station showed state seconds old, older the longer it ran (behind
+        a 2 kB/s reader, 4.4 s after 6 s).  Now a slow link gets fewer snapshots, each as fresh as
+        the link allows."""
+        last_bytes = 0
         while not writer.is_closing():
-            data = json.dumps(self.model.snapshot(self.clock()), allow_nan=False, separators=(",", ":"))
-            writer.write(f"data: {data}\n\n".encode())
-            await writer.drain()
+            # two in flight, not one: a receiver that delays its ACK (40 ms on Linux, up to
+            # 200 ms on Windows, but never past a second segment) would otherwise halve the rate
+            # on a link that keeps up
+            if undelivered_bytes(writer) <= last_bytes:
+                data = json.dumps(self.model.snapshot(self.clock()), allow_nan=False,
+                                  separators=(",", ":"))
+                event = f"data: {data}\n\n".encode()
+                writer.write(event)
+                last_bytes = len(event)
+                await writer.drain()
             await asyncio.sleep(SSE_PERIOD_S)
 
     async def _command(self, path: str, request: Request) -> Response:

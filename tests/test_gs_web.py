@@ -173,3 +173,47 @@ def test_open_live_station_errors():
             loop.call(open_live_station(listen=("127.0.0.1", 0), http=("127.0.0.1", 0), key=bytes(32)))
     finally:
         loop.stop()
+
+
+def test_the_state_stream_stays_fresh_behind_a_slow_reader(server):
+    # a browser far from `groundstation run` (a slow link): the 10 snapshots a second used to pile
+    # up in asyncio's and the kernel's buffers, and the page showed state seconds old, older the
+    # longer it ran.  Here a reader takes 2 kB/s of a stream that offers more; the snapshot's
+    # `now_s` is the station's monotonic clock, this process's too.
+    import socket
+    import time
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1024)  # the kernel's floor: ~2 kB
+    sock.connect(("127.0.0.1", server.server.port))
+    sock.sendall(b"GET /api/events?token=s3cret-token HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+    got, ages_s, started = b"", [], time.monotonic()
+    try:
+        while time.monotonic() - started < 6.0:
+            time.sleep(0.05)
+            got += sock.recv(100)
+            while b"\n\n" in got:
+                event, got = got.split(b"\n\n", 1)
+                if b"data: " in event:
+                    snapshot = json.loads(event.split(b"data: ", 1)[1])
+                    ages_s.append((time.monotonic() - started, time.monotonic() - snapshot["now_s"]))
+    finally:
+        sock.close()
+    late = [age for t, age in ages_s if t > 3.0]
+    print(f"state stream behind a 2 kB/s reader: {len(ages_s)} snapshots, ages after 3 s "
+          f"{min(late):.2f}..{max(late):.2f} s")
+    # the old code: 2.5 s at 3 s, 4.4 s at 6 s; the floor here is what the reader's own buffer holds
+    assert len(late) >= 3 and max(late) < 1.5 and late[-1] - late[0] < 0.5, ages_s
+    # a reader that keeps up still gets all ten a second
+    c = http.client.HTTPConnection("127.0.0.1", server.server.port, timeout=5)
+    try:
+        c.request("GET", "/api/events?token=s3cret-token")
+        r, first, count = c.getresponse(), None, 0
+        while count < 21:
+            if r.fp.readline().startswith(b"data: "):
+                count += 1
+                first = time.monotonic() if first is None else first
+        rate_hz = 20 / (time.monotonic() - first)
+    finally:
+        c.close()
+    assert rate_hz > 8.0, rate_hz

@@ -76,4 +76,4 @@ def test_a_missing_camera_is_warned_of_once_not_on_every_retry(tmp_path, caplog)
     finally:
         loop.close()
     warned = [m for m in _warnings(caplog) if "did not open" in m]
-    assert warned == [f"camera {config.source!r} did not open; retrying every 0.05 s"], warned
+    assert warned == [f"camera {config.source!r} did not open (no such file); retrying every 0.05 s"], warned

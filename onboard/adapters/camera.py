@@ -28,6 +28,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -207,7 +208,10 @@ class CameraReader:
                 cap = open_capture(src)
                 if not cap.isOpened():
                     cap.release()
-                    retries.failed(f"camera {src!r} did not open; retrying every "
+                    # a device node comes and goes with its USB cable, so a missing path is
+                    # retried too, but named: "did not open" alone sent users to codecs
+                    why = " (no such file)" if is_file and not os.path.exists(src) else ""
+                    retries.failed(f"camera {src!r} did not open{why}; retrying every "
                                    f"{self.config.reconnect_s:g} s")
                     self._stop.wait(self.config.reconnect_s)
                     continue
