@@ -171,11 +171,20 @@ def run_live(tmp: Path, link: Any, *, seconds: float, outage: tuple[float, float
              engine_factory: Callable[[Any], Any] | None = None) -> LiveRun:
     """Run the real service for `seconds` against `link`'s simulated autopilot and a synthetic camera;
     the link is lost during `outage` = (start_s, end_s). With an outage, both it and `seconds` count
-    from the service's first result (at most `FIRST_RESULT_WAIT_S` after the start)."""
+    from the service's first result (at most `FIRST_RESULT_WAIT_S` after the start).
+
+    The kernels are compiled first, as `onboard demo` does: on a fresh checkout numba compiles
+    them inside the service's start (~20 s), and a fault run alone there (one test file, or
+    `onboard faults` right after an install) spent its seconds compiling and failed, as one live
+    test of each of tests/test_engine_errors.py, test_faults_camera.py, test_faults_data.py and
+    test_faults_security.py did when run alone with numba's cache empty."""
     from onboard.adapters.mavlink import companion_now_us
     from onboard.service import run_service
 
     cfg = _service_config(tmp, link.connection, **(mav or {}))
+    from onboard.service import warm_up_compute
+
+    warm_up_compute(cfg.camera.model(), cfg.engine_config())
     collect = _Collect()
     services: list[Any] = []
     cams: list[SyntheticCamera] = []
