@@ -105,7 +105,7 @@ class SimPlayer:
             self.done.set()
 
 
-def test_real_service_drag_select_in_the_browser(tmp_path):
+def test_real_service_drag_select_in_the_browser(tmp_path, compiled_kernels):
     sync_playwright = _playwright()
     from onboard.config import config_from_dict
     from onboard.service import run_service

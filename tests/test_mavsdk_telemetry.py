@@ -154,7 +154,7 @@ def _service_config(tmp_path, mavsdk_url: str):
     }, base_dir=str(tmp_path))
 
 
-def test_the_service_runs_on_mavsdk_telemetry_from_a_real_autopilot_peer(tmp_path):
+def test_the_service_runs_on_mavsdk_telemetry_from_a_real_autopilot_peer(tmp_path, compiled_kernels):
     import json
 
     port = free_udp_port()
@@ -180,7 +180,7 @@ def test_the_service_runs_on_mavsdk_telemetry_from_a_real_autopilot_peer(tmp_pat
           sorted({r["status"] for r in rows}))
 
 
-def test_a_mavsdk_link_that_fails_is_retried_and_the_service_keeps_running(tmp_path, caplog):
+def test_a_mavsdk_link_that_fails_is_retried_and_the_service_keeps_running(tmp_path, compiled_kernels, caplog):
     # a serial device that is not there: MAVSDK refuses the connection at once
     service, summary = _run_service_for(_service_config(tmp_path, "serial:///dev/teletrack-none:57600"), 3.0)
     assert service.mavsdk_failures >= 1
