@@ -52,7 +52,7 @@ def _wait_until(pred, timeout_s: float, what: str):
         time.sleep(0.02)
 
 
-def test_drag_select_acked_and_tracked(flight):
+def test_drag_select_acked_and_tracked(flight, compiled_kernels):
     sync_playwright = _playwright()
     folder, events, camera = flight
     gt = load_gt_boxes(folder, 0)
