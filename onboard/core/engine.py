@@ -306,9 +306,9 @@ class Engine:
         if self._prev_t_us is not None and frame.t_us <= self._prev_t_us:
             # a camera or a companion clock stepped back: the pose is still looked up at the
             # frame's own time, but its stamp, and so its pose, may be wrong
-            issues.append("frame stamped with the previous frame's time" if frame.t_us == self._prev_t_us
-                          else f"frame stamped {(self._prev_t_us - frame.t_us) / 1000:.0f} ms "
-                          "before the previous one")
+            back_ms = (self._prev_t_us - frame.t_us) / 1000
+            issues.append(f"frame stamped {back_ms:.0f} ms before the previous one" if back_ms > 0
+                          else "frame stamped with the previous frame's time")
         estimate = self.sync.pose_at(frame.t_us)
         issues.extend(estimate.issues)
         pose = self._ground_in_view(estimate.pose, issues)

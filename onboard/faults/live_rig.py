@@ -179,11 +179,9 @@ def run_live(tmp: Path, link: Any, *, seconds: float, outage: tuple[float, float
     test of each of tests/test_engine_errors.py, test_faults_camera.py, test_faults_data.py and
     test_faults_security.py did when run alone with numba's cache empty."""
     from onboard.adapters.mavlink import companion_now_us
-    from onboard.service import run_service
+    from onboard.service import run_service, warm_up_compute
 
     cfg = _service_config(tmp, link.connection, **(mav or {}))
-    from onboard.service import warm_up_compute
-
     warm_up_compute(cfg.camera.model(), cfg.engine_config())
     collect = _Collect()
     services: list[Any] = []
