@@ -58,37 +58,64 @@ def test_a_grey_camera_with_a_channel_axis_is_processed_as_grey(transit):
     assert sum(len(r.objects) for r in with_axis) > 0 and any(r.track for r in with_axis)
 
 
-def test_a_frame_whose_work_raises_is_skipped_and_the_flight_goes_on(transit):
+@pytest.mark.parametrize("where", ["before the model", "inside its update", "after it"])
+def test_a_frame_whose_work_raises_is_skipped_and_the_flight_goes_on(transit, where):
     camera = load_recording(transit).camera
     engine = Engine(camera, EngineConfig())
-    segment, bad, calls = engine._segment, 12, []
+    bad, calls = 12, []
 
-    def segment_with_a_bug(image, ego, pose, plan, issues, t_us):
-        # a fault injected where a real one surfaced (Method 2's first step), on one frame only
-        calls.append(t_us)
-        if len(calls) == bad + 1:
-            raise ValueError("injected\nsecond line")
-        return segment(image, ego, pose, plan, issues, t_us)
+    def with_a_bug(work):
+        def buggy(*args, **kwargs):
+            # a fault injected where a real one could surface, on one frame only
+            calls.append(1)
+            if len(calls) == bad + 1:
+                raise ValueError("injected\nsecond line")
+            return work(*args, **kwargs)
+        return buggy
 
-    engine._segment = segment_with_a_bug
+    if where == "before the model":
+        engine._segment = with_a_bug(engine._segment)  # Method 2's first step
+    elif where == "inside its update":
+        engine._background_model().update = with_a_bug(engine._background_model().update)
+    else:
+        engine.tracker.step = with_a_bug(engine.tracker.step)  # the model has learned the frame
     errors_seen = []
     results = _fly(transit, engine, each=lambda r: errors_seen.append(engine.last_error))
     reference = _fly(transit, Engine(camera, EngineConfig()))
     assert len(results) == len(reference)
-    hit = results[bad]
+    hit = results[bad + (where == "after it")]  # the tracker starts a frame after the model
     assert hit.status == "engine error (ValueError: injected); frame skipped"
     assert hit.prev_from_cur is None and hit.track is None and hit.objects == ()
     assert engine.errors == 1
     assert [e is not None for e in errors_seen].count(True) == 1 and errors_seen[-1] is None
-    # the next frame pairs with the last good one; the background model starts again, and says so
-    after = results[bad + 1]
+    # the next frame pairs with the last good one; the background model starts again only when
+    # the raise may have left it between two frames, and says so; otherwise it is carried over
+    # the skipped frame and the walkers are found at once (before, every raise restarted it)
+    k = results.index(hit) + 1
+    after = results[k]
     assert after.prev_from_cur is not None and after.track is not None
-    assert after.status == "background model restarted", after.status
-    assert all(r.status == "ok" and r.prev_from_cur is not None for r in results[bad + 2:]), \
-        {r.status for r in results[bad + 2:]}
-    # the track goes on as in the unbroken flight
-    assert all(overlap(r.track, ref.track) > 0.7 for r, ref in zip(results[bad + 1:], reference[bad + 1:]))
-    assert [r.to_json_dict() for r in results[:bad]] == [r.to_json_dict() for r in reference[:bad]]
+    def found_as_unbroken(r, ref):  # the share of the unbroken flight's objects found again
+        return sum(max((overlap(a, b) for a in r.objects), default=0.0) for b in ref.objects) / max(
+            len(ref.objects), 1)
+
+    found = [found_as_unbroken(r, ref) for r, ref in zip(results[k:k + 5], reference[k:k + 5])]
+    if where == "inside its update":
+        assert after.status == "background model restarted", after.status
+        assert after.objects == () and reference[k].objects  # (0, then 0.67-0.86 when measured)
+    else:
+        assert after.status == "ok", after.status
+        assert min(found) > 0.8, found  # (0.86-1.0 when measured)
+    assert all(r.status == "ok" and r.prev_from_cur is not None for r in results[k + 1:]), \
+        {r.status for r in results[k + 1:]}
+    # the track goes on as in the unbroken flight, and so does the motion
+    assert all(overlap(r.track, ref.track) > 0.7 for r, ref in zip(results[k:], reference[k:]))
+    assert [r.to_json_dict() for r in results[:k - 1]] == [r.to_json_dict() for r in reference[:k - 1]]
+    from onboard.evaluate import ego_errors_px, load_ground_truth, relabel
+
+    errors = sorted(ego_errors_px(*relabel([r.to_json_dict() for r in results],
+                                           load_ground_truth(transit)), camera))
+    # a restarted model has no frame to refine the next motion against: that one is telemetry's
+    assert errors[-1 - (where == "inside its update")] < 0.5 and errors[-1] < 2.0, errors[-3:]
 
 
 def test_one_corrupt_frame_does_not_lose_the_target(transit):
