@@ -162,6 +162,13 @@ function onLiveState(s) {
 // the server's name for each command (its acks and state use these), also where a POST fails
 const COMMAND_OF_PATH = { "/api/track/rectangle": "track_rectangle", "/api/track/point": "track_point", "/api/stop": "stop_tracking" };
 
+// a command that went nowhere: its line stays over the state updates' last command (unsentOver),
+// or the next update, a tenth of a second later, would put that command's ack over it
+function showFailed(path, why) {
+  unsentOver = commandKey(last && last.command);
+  showAck(COMMAND_OF_PATH[path], why);
+}
+
 async function post(path, body) {
   unsentOver = null;
   let res;
@@ -170,19 +177,13 @@ async function post(path, body) {
   } catch (e) {
     // the page's own server gone (or the network between): the operator must know the command
     // went nowhere, not be left with a box drawn and nothing said
-    unsentOver = commandKey(last && last.command);
-    showAck(COMMAND_OF_PATH[path], "not sent: ground station server unreachable");
+    showFailed(path, "not sent: ground station server unreachable");
     return;
   }
   let data = {};
   try { data = await res.json(); } catch (e) { /* empty */ }
-  if (!res.ok) {
-    // refused before it went out (a bad box, no link): kept like an unsent one, or the next state
-    // update, a tenth of a second later, would put the last command's ack over it
-    unsentOver = commandKey(last && last.command);
-    showAck(COMMAND_OF_PATH[path], data.error || `HTTP ${res.status}`);
-    return;
-  }
+  // refused before it went out (a bad box, no link): kept like an unsent one
+  if (!res.ok) { showFailed(path, data.error || `HTTP ${res.status}`); return; }
   showAck(data.command, data.result);
 }
 
