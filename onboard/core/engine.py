@@ -253,8 +253,8 @@ class Engine:
         depression_rad = corner_ray_depressions_rad(self.camera, pose.roll_rad, pose.pitch_rad)
         if depression_rad.min() > 0.0:
             return pose
-        tilt_deg = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(pose.roll_rad)
-                                                      * math.cos(pose.pitch_rad)))))
+        # the optical axis (body down) from the vertical: cos(tilt) = cos(roll) cos(pitch)
+        tilt_deg = math.degrees(math.acos(math.cos(pose.roll_rad) * math.cos(pose.pitch_rad)))
         if depression_rad.max() <= 0.0:
             issues.append(f"camera sees no ground (tilted {tilt_deg:.0f}° from nadir)")
             return None
