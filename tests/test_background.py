@@ -39,6 +39,34 @@ def test_first_frame_gives_empty_mask_and_counts():
     assert model.frames_seen == 0
 
 
+@pytest.mark.parametrize("hold", [False, True])
+def test_an_update_that_raises_leaves_the_model_as_it_was(hold):
+    # The kernel writes the spare buffer and the update lands after the mask is cleaned, so a
+    # raise at the last step leaves the model whole: the engine carries it over the skipped frame
+    # instead of restarting it.  Before, the buffers had swapped and frames_seen moved first.
+    seq = synthetic_sequence(WORLD, n_frames=8, size_px=(128, 96), velocity_px=(1.5, 0.8))
+    unbroken, broken = BackgroundModel(96, 128), BackgroundModel(96, 128)
+    for k in range(5):
+        unbroken.update(seq.frames[k], seq.prev_from_cur[k])
+        broken.update(seq.frames[k], seq.prev_from_cur[k])
+    state = (broken.means, broken.variances, broken.weights, broken.frames_seen, broken.learned)
+
+    def fails(mask):
+        raise MemoryError("injected")
+
+    broken._clean = fails
+    with pytest.raises(MemoryError):
+        broken.update(seq.frames[5], seq.prev_from_cur[5], hold=hold)
+    del broken._clean
+    after = (broken.means, broken.variances, broken.weights, broken.frames_seen, broken.learned)
+    assert all(np.array_equal(a, b) for a, b in zip(after, state))
+    # frame 5 skipped: frame 6 reaches the model through both motions
+    two = seq.prev_from_cur[5] @ seq.prev_from_cur[6]
+    unbroken_mask = unbroken.update(seq.frames[6], two)
+    assert np.array_equal(broken.update(seq.frames[6], two), unbroken_mask)
+    assert np.array_equal(broken.means, unbroken.means)
+
+
 @pytest.mark.parametrize(
     "velocity, yaw", [((0.0, 0.0), 0.0), ((1.5, 0.8), 0.0), ((1.2, 0.5), 0.004)]
 )

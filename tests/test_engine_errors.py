@@ -76,21 +76,23 @@ def test_a_frame_whose_work_raises_is_skipped_and_the_flight_goes_on(transit, wh
     if where == "before the model":
         engine._segment = with_a_bug(engine._segment)  # Method 2's first step
     elif where == "inside its update":
-        engine._background_model().update = with_a_bug(engine._background_model().update)
+        # after the kernel has run, just before the update lands (the first frame has no cleaning)
+        model = engine._background_model()
+        model._clean = with_a_bug(model._clean)
     else:
         engine.tracker.step = with_a_bug(engine.tracker.step)  # the model has learned the frame
     errors_seen = []
     results = _fly(transit, engine, each=lambda r: errors_seen.append(engine.last_error))
     reference = _fly(transit, Engine(camera, EngineConfig()))
     assert len(results) == len(reference)
-    hit = results[bad + (where == "after it")]  # the tracker starts a frame after the model
+    hit = results[bad + (where != "before the model")]  # these start a frame later
     assert hit.status == "engine error (ValueError: injected); frame skipped"
     assert hit.prev_from_cur is None and hit.track is None and hit.objects == ()
     assert engine.errors == 1
     assert [e is not None for e in errors_seen].count(True) == 1 and errors_seen[-1] is None
-    # the next frame pairs with the last good one; the background model starts again only when
-    # the raise may have left it between two frames, and says so; otherwise it is carried over
-    # the skipped frame and the walkers are found at once (before, every raise restarted it)
+    # the next frame pairs with the last good one; the background model is carried over the
+    # skipped frame (its update is all or nothing) and the walkers are found at once (before,
+    # every raise restarted it, and so did one inside its update)
     k = results.index(hit) + 1
     after = results[k]
     assert after.prev_from_cur is not None and after.track is not None
@@ -99,12 +101,8 @@ def test_a_frame_whose_work_raises_is_skipped_and_the_flight_goes_on(transit, wh
             len(ref.objects), 1)
 
     found = [found_as_unbroken(r, ref) for r, ref in zip(results[k:k + 5], reference[k:k + 5])]
-    if where == "inside its update":
-        assert after.status == "background model restarted", after.status
-        assert after.objects == () and reference[k].objects  # (0, then 0.67-0.86 when measured)
-    else:
-        assert after.status == "ok", after.status
-        assert min(found) > 0.8, found  # (0.86-1.0 when measured)
+    assert after.status == "ok", after.status
+    assert min(found) > 0.8, found  # (0.86-1.0 when measured; 0, then 0.67-0.86 restarted)
     assert all(r.status == "ok" and r.prev_from_cur is not None for r in results[k + 1:]), \
         {r.status for r in results[k + 1:]}
     # the track goes on as in the unbroken flight, and so does the motion
@@ -114,8 +112,7 @@ def test_a_frame_whose_work_raises_is_skipped_and_the_flight_goes_on(transit, wh
 
     errors = sorted(ego_errors_px(*relabel([r.to_json_dict() for r in results],
                                            load_ground_truth(transit)), camera))
-    # a restarted model has no frame to refine the next motion against: that one is telemetry's
-    assert errors[-1 - (where == "inside its update")] < 0.5 and errors[-1] < 2.0, errors[-3:]
+    assert errors[-1] < 0.5, errors[-3:]
 
 
 def test_one_corrupt_frame_does_not_lose_the_target(transit):

@@ -722,9 +722,13 @@ class BackgroundModel:
         frame's capture time, when known; the time since the last frame the model learned sets
         this update's α (`BackgroundConfig.alpha`), so that a frame the budget skipped or the
         camera dropped does not slow the model's forgetting in seconds.
+
+        All or nothing: an update that raises before it lands leaves the model as it was, and
+        `frames_seen` as it was (the engine then keeps the model over the skipped frame).
         """
         img = self._frame(image_bgr)
         if prev_from_cur is None or self.frames_seen == 0:
+            self.frames_seen = 0  # until the model is whole again (a raise in between leaves 0)
             self._initialise(img)
             self.frames_seen = 1
             self._learned_t_us = t_us
@@ -752,6 +756,9 @@ class BackgroundModel:
             float(cfg.min_variance), float(cfg.max_variance), float(cfg.initial_variance),
             float(cfg.initial_weight), bool(cfg.fast_start),
         )
+        mask = self._clean(self._mask)
+        # Nothing above changed the model (the kernel wrote the spare buffer), so a raise there
+        # leaves it whole; the update lands here, where nothing can raise.
         if hold:
             self._held = h  # the stored model stays; the spare buffer is scratch
         else:
@@ -760,7 +767,7 @@ class BackgroundModel:
             self._learned_t_us = t_us
             self._model, self._spare = self._spare, self._model
         self.frames_seen += 1
-        return self._clean(self._mask)
+        return mask
 
     # ---------------------------------------------------------------- internals
     def _snap(self, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

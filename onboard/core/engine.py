@@ -91,6 +91,7 @@ class Engine:
         # "before" its update, "updating", or "updated" (then _bg_frame_ego: the frame's motion)
         self._bg_stage = "before"
         self._bg_frame_ego: np.ndarray | None = None
+        self._bg_seen_before: int | None = None  # the model's frames_seen before its update
         self.frames = 0
         self.errors = 0  # frames whose work raised (process_frame)
         self.last_error: Exception | None = None
@@ -187,9 +188,11 @@ class Engine:
                 issues.append("registration skipped (budget)")
         model = self._background_model()
         self._bg_stage = "updating"
+        self._bg_seen_before = model.frames_seen
         if self._bg_image is not None and model_ego is None:
             model.reset()  # a model warped by an unknown motion would flood the mask
             issues.append("background model restarted")  # its objects wait for it to learn again
+            self._bg_seen_before = None  # a raise now restarts it again, and says so
         # the time since the model's last learned frame sets how much it learns (frames skipped count)
         raw_mask = model.update(image, model_ego, hold=hold, t_us=t_us)
         self._bg_image = image
@@ -306,13 +309,19 @@ class Engine:
         The next frame pairs with the last good one, so the model must be reachable from there.
         A raise before the model's update left the model as it was: its bookkeeping goes back to
         before the frame.  One after it left the model in the skipped frame's coordinates, which
-        the inverse of that frame's motion reaches from the last good one.  Only a raise inside
-        the update (or an update with no motion to carry it) restarts the model on the next frame.
-        Before, every raise did: on a 512×512 transit the next frame then found no objects, and
-        the four after it 67–86 % of those of the unbroken flight (0.86–1.0 now)."""
-        if self._bg_stage == "before":
+        the inverse of that frame's motion reaches from the last good one.  The model's update is
+        all or nothing (`BackgroundModel.update`): a raise inside it left the model as it was,
+        and its `frames_seen` says so.  Only a frame that restarted the model (or an update with no
+        motion to carry it) restarts it again on the next frame.  Before, every raise did: on a
+        512×512 transit the next frame then found no objects, and the four after it 67–86 % of
+        those of the unbroken flight (0.86–1.0 now)."""
+        stage = self._bg_stage
+        if (stage == "updating" and self._background is not None
+                and self._background.frames_seen == self._bg_seen_before):
+            stage = "before"  # the update raised, so it did not land: the model is as it was
+        if stage == "before":
             self._bg_image, self._bg_from_prev, self._bg_behind, self._bg_objects = before
-        elif self._bg_stage == "updated" and self._bg_frame_ego is not None:
+        elif stage == "updated" and self._bg_frame_ego is not None:
             back = np.linalg.inv(self._bg_frame_ego)
             self._bg_from_prev = back / back[2, 2]
         else:
