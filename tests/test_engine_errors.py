@@ -7,6 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import cv2
+import numpy as np
 import pytest
 
 from onboard.adapters.recording import iter_frames, load_recording
@@ -211,9 +212,22 @@ def test_a_camera_turned_past_the_horizon_is_reported_not_trusted(transit, tilt)
         assert all(re.match(r"camera sees no ground \(tilted 1[67]\d° from nadir\); no ego-motion", r.status)
                    and r.prev_from_cur is None for r in inside), [r.status for r in inside]
     else:
-        assert all(re.match(r"horizon in view \(camera tilted 8[0-3]° from nadir\): ego-motion wrong"
-                            r" above it$", r.status) and r.prev_from_cur is not None
-                   for r in inside), [r.status for r in inside]
+        statuses = [re.match(r"horizon in view \(camera tilted 8[0-3]° from nadir, (\d+) % of the "
+                             r"image above it\): ego-motion wrong above it(; \d+ objects above the "
+                             r"horizon dropped)?$", r.status) for r in inside]
+        assert all(statuses) and all(r.prev_from_cur is not None for r in inside), \
+            [r.status for r in inside]
+        # the horizon is a row some way above the centre (32-34 % when measured)
+        assert all(20 <= int(m.group(1)) <= 40 for m in statuses), [r.status for r in inside]
+        # nothing the warp of a ground plane found in the sky is kept: not its foreground, not
+        # its objects (before, both were reported: 16-30 objects a frame there when measured)
+        from onboard.core.geometry import ground_side_px
+
+        for r in inside:
+            a, b, c = ground_side_px(rec.camera, r.pose.roll_rad, r.pose.pitch_rad)
+            v, u = np.mgrid[0:rec.camera.height_px, 0:rec.camera.width_px]
+            assert not r.mask[a * u + b * v + c <= 0].any()
+            assert all(a * o.cx_px + b * o.cy_px + c > 0 for o in r.objects)
     assert [r.to_json_dict() for r in results[:9]] == [r.to_json_dict() for r in reference[:9]]
     assert all(r.status == "ok" for r in results[25:]), [r.status for r in results[25:]]
 

@@ -8,11 +8,13 @@ import pytest
 from onboard.core.geometry import (
     apply_homography,
     corner_ray_depressions_rad,
+    ground_side_px,
     ground_sampling_distance_m,
     image_from_ground,
     prev_from_cur,
     rotation_body_from_camera,
     rotation_ned_from_body,
+    sky_fraction,
     wrap_angle_rad,
 )
 from onboard.core.types import CameraModel, Pose
@@ -153,3 +155,31 @@ def test_the_horizon_enters_the_image_at_its_edge():
     # upside down: every corner as far above the horizon as it was below
     np.testing.assert_allclose(corner_ray_depressions_rad(cam, math.pi, 0.0), [-level] * 4,
                                atol=1e-12)
+
+
+def test_the_share_of_the_image_above_the_horizon():
+    cam = camera()
+    half_vfov = math.atan((cam.cy_px + 0.5) / cam.fy_px)
+    assert sky_fraction(cam, 0.0, 0.0) == 0.0
+    assert sky_fraction(cam, 0.0, math.pi / 2 - half_vfov) == pytest.approx(0.0, abs=1e-12)
+    # the optical axis on the horizon: the line goes through the principal point, the image's centre
+    for roll, pitch in [(0.0, math.pi / 2), (math.pi / 2, 0.0), (-math.pi / 2, 0.0)]:
+        assert sky_fraction(cam, roll, pitch) == pytest.approx(0.5, abs=1e-12)
+    assert sky_fraction(cam, math.pi, 0.0) == pytest.approx(1.0, abs=1e-12)
+    # nose up by θ: the horizon is the row fy·tan(90° − θ) above the centre (mount 0: image-up is
+    # forward), so the share above it is (cy + 0.5 − fy·cot θ) / H
+    theta = math.radians(75.0)
+    row_above_centre = cam.fy_px / math.tan(theta)
+    assert sky_fraction(cam, 0.0, theta) == pytest.approx(
+        (cam.cy_px + 0.5 - row_above_centre) / cam.height_px, abs=1e-12)
+    # the line and the share agree: pixel centres on the sky side, at a tilt both ways
+    roll, pitch = math.radians(50.0), math.radians(55.0)
+    a, b, c = ground_side_px(cam, roll, pitch)
+    v, u = np.mgrid[0:cam.height_px, 0:cam.width_px]
+    counted = np.mean(a * u + b * v + c <= 0.0)
+    assert 0.05 < counted < 0.95
+    assert sky_fraction(cam, roll, pitch) == pytest.approx(counted, abs=2.0 / cam.height_px)
+    # and the centre of a level image looks down; yaw and the mount do not move the line
+    a0, b0, c0 = ground_side_px(cam, 0.0, 0.0)
+    assert a0 * cam.cx_px + b0 * cam.cy_px + c0 == pytest.approx(1.0)
+    assert sky_fraction(camera(180.0), 0.0, theta) == pytest.approx(sky_fraction(cam, 0.0, theta))

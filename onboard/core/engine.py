@@ -26,7 +26,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import corner_ray_depressions_rad, ground_sampling_distance_m, prev_from_cur
+from .geometry import (
+    corner_ray_depressions_rad,
+    ground_sampling_distance_m,
+    ground_side_px,
+    prev_from_cur,
+    sky_fraction,
+)
 from .settings import EngineConfig
 from .sync import TelemetrySync
 from .timebase import ClockMapper, OfflineClockMap
@@ -245,25 +251,45 @@ class Engine:
                               height_m=p.height_m, frames_elapsed=p.index - before.index)
         return None
 
-    def _ground_in_view(self, pose: Pose | None, issues: list[str]) -> Pose | None:
-        """The pose, or None when the camera sees no ground; a horizon in view is named.
+    def _ground_in_view(self, pose: Pose | None, issues: list[str]
+                        ) -> tuple[Pose | None, tuple[float, float, float] | None]:
+        """The pose (None when the camera sees no ground), and the horizon's line
+        (`ground_side_px`) when it is in view, which is named with the share of the image above it.
 
         The ego-motion is the ground plane's homography (Sec. 4.1.1.1), which holds only below the
         horizon.  A multirotor does not fly so far over, but a flip, a crash or a wrong attitude
         source can: before this check a flight at roll 180° reported every frame "ok"."""
         if pose is None:
-            return None
+            return None, None
         depression_rad = corner_ray_depressions_rad(self.camera, pose.roll_rad, pose.pitch_rad)
         if depression_rad.min() > 0.0:
-            return pose
+            return pose, None
         # the optical axis (body down) from the vertical: cos(tilt) = cos(roll) cos(pitch)
         tilt_deg = math.degrees(math.acos(math.cos(pose.roll_rad) * math.cos(pose.pitch_rad)))
         if depression_rad.max() <= 0.0:
             issues.append(f"camera sees no ground (tilted {tilt_deg:.0f}° from nadir)")
-            return None
-        issues.append(f"horizon in view (camera tilted {tilt_deg:.0f}° from nadir): "
-                      "ego-motion wrong above it")
-        return pose
+            return None, None
+        # a sliver in a corner and half the image are not the same warning
+        share = sky_fraction(self.camera, pose.roll_rad, pose.pitch_rad)
+        issues.append(f"horizon in view (camera tilted {tilt_deg:.0f}° from nadir, "
+                      f"{100 * share:.0f} % of the image above it): ego-motion wrong above it")
+        return pose, ground_side_px(self.camera, pose.roll_rad, pose.pitch_rad)
+
+    def _clear_sky(self, sky: tuple[float, float, float], mask: np.ndarray | None,
+                   objects: tuple[Box, ...], issues: list[str]):
+        """The foreground above the horizon cleared, and the objects centred there dropped (said).
+
+        The model was warped there by a ground plane's motion that the sky does not have, so its
+        foreground there is the warp's error, not something that moved."""
+        a, b, c = sky
+        kept = tuple(o for o in objects if a * o.cx_px + b * o.cy_px + c > 0.0)
+        if len(kept) < len(objects):
+            issues.append(f"{len(objects) - len(kept)} objects above the horizon dropped")
+        if mask is not None:
+            rows = np.arange(mask.shape[0], dtype=np.float64)[:, None]
+            cols = np.arange(mask.shape[1], dtype=np.float64)[None, :]
+            mask = np.where(a * cols + b * rows + c > 0.0, mask, 0).astype(mask.dtype)
+        return mask, kept
 
     def process_frame(self, frame: Frame, plan: WorkPlan = WorkPlan()) -> FrameResult:
         """One frame's work: its pose, the ego-motion, Method 2 and the tracker -> its result.
@@ -347,7 +373,7 @@ class Engine:
                           else "frame stamped with the previous frame's time")
         estimate = self.sync.pose_at(frame.t_us)
         issues.extend(estimate.issues)
-        pose = self._ground_in_view(estimate.pose, issues)
+        pose, sky = self._ground_in_view(estimate.pose, issues)
 
         ego: np.ndarray | None = None
         if pose is not None and self._prev_pose is not None:
@@ -359,6 +385,8 @@ class Engine:
         objects: tuple[Box, ...] = ()
         if cfg.segment:
             ego, mask, objects = self._segment(image, ego, pose, plan, issues, frame.t_us)
+            if sky is not None:
+                mask, objects = self._clear_sky(sky, mask, objects, issues)
 
         track = score = window = None
         started = self._apply_command(frame, image, issues)

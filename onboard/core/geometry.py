@@ -101,6 +101,40 @@ def ground_sampling_distance_m(camera: CameraModel, height_m: float) -> float:
     return w_m / camera.width_px
 
 
+def ground_side_px(camera: CameraModel, roll_rad: float, pitch_rad: float) -> tuple[float, float, float]:
+    """(a, b, c) such that the ray through pixel (u, v) points below the horizon iff a·u + b·v + c > 0.
+
+    a·u + b·v + c is the downward (NED) component of the ray K⁻¹·(u, v, 1) turned into NED by the
+    attitude, so the horizon is the image line where it is zero (the image of the plane at
+    infinity's line, Sec. 4.1.1.1).  Yaw and the mount turn the view about the vertical and do not
+    change it."""
+    r_ned_from_cam = rotation_ned_from_body(roll_rad, pitch_rad, 0.0) @ rotation_body_from_camera(
+        camera.mount_yaw_rad
+    )
+    down_x, down_y, down_z = r_ned_from_cam[2].tolist()
+    a, b = down_x / camera.fx_px, down_y / camera.fy_px
+    return a, b, down_z - a * camera.cx_px - b * camera.cy_px
+
+
+def sky_fraction(camera: CameraModel, roll_rad: float, pitch_rad: float) -> float:
+    """The share of the image (its outer edges, half a pixel beyond the corner pixels' centres)
+    whose rays point at or above the horizon: the area of the image rectangle clipped to the sky's
+    half-plane (`ground_side_px`), over the image's area."""
+    a, b, c = ground_side_px(camera, roll_rad, pitch_rad)
+    right_px, bottom_px = camera.width_px - 0.5, camera.height_px - 0.5
+    rect = [(-0.5, -0.5), (right_px, -0.5), (right_px, bottom_px), (-0.5, bottom_px)]
+    sky: list[tuple[float, float]] = []
+    for (u0, v0), (u1, v1) in zip(rect, rect[1:] + rect[:1]):  # clip to a·u + b·v + c <= 0
+        f0, f1 = a * u0 + b * v0 + c, a * u1 + b * v1 + c
+        if f0 <= 0.0:
+            sky.append((u0, v0))
+        if (f0 < 0.0 < f1) or (f1 < 0.0 < f0):
+            t = f0 / (f0 - f1)
+            sky.append((u0 + t * (u1 - u0), v0 + t * (v1 - v0)))
+    twice_area = sum(u0 * v1 - u1 * v0 for (u0, v0), (u1, v1) in zip(sky, sky[1:] + sky[:1]))
+    return abs(twice_area) / 2.0 / (camera.width_px * camera.height_px)
+
+
 def corner_ray_depressions_rad(camera: CameraModel, roll_rad: float, pitch_rad: float) -> np.ndarray:
     """Angle below the horizon of the rays through the image's four corners (negative: above it).
 
