@@ -19,7 +19,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import ipaddress
 import math
+import re
+import string
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -282,6 +285,12 @@ def _check_semantics(cfg: ServiceConfig, name: str) -> None:
     if not (0 <= m.signing_link_id <= 255):
         raise UserError(f"{where} signing_link_id: expected 0..255, got {m.signing_link_id}")
     if m.signing_key:
+        # the key is a secret: name where it goes wrong, never what it holds
+        bad = next((i for i, ch in enumerate(m.signing_key)
+                    if ch not in string.hexdigits and not ch.isspace()), None)
+        if bad is not None:
+            raise UserError(f"{where} signing_key: expected 64 hex digits (32 bytes), character "
+                            f"{bad + 1} is not hexadecimal (the key is not shown)")
         try:
             key = bytes.fromhex(m.signing_key)
         except ValueError:
@@ -295,6 +304,14 @@ def _check_semantics(cfg: ServiceConfig, name: str) -> None:
         if not getattr(m, k) > 0:
             raise UserError(f"{where} {k}: expected a positive number, got {getattr(m, k)}")
     c = cfg.camera
+    if not c.source.strip():
+        raise UserError(f'{name}: [camera] source: expected a device index ("0"), a file, an RTSP URL '
+                        f'or a GStreamer pipeline, got {_show(c.source)}')
+    # named here, not by CameraModel: its messages are in derived pixels (fx=-608.7) or none at all
+    # (a zero sensor size divided by zero); the lens and sensor only count without fx
+    for k in ("fps", *(("focal_length_mm", "sensor_width_mm", "sensor_height_mm") if not c.fx > 0 else ())):
+        if not getattr(c, k) > 0:
+            raise UserError(f"{name}: [camera] {k}: expected a positive number, got {getattr(c, k)}")
     try:
         c.model()
     except ValueError as exc:
@@ -313,6 +330,57 @@ def _check_semantics(cfg: ServiceConfig, name: str) -> None:
         raise UserError(f"{name}: [budget] ema_alpha: expected a number in (0, 1], got {b.ema_alpha}")
     if not (0 < cfg.downlink.port < 65536):
         raise UserError(f"{name}: [downlink] port: expected 1..65535, got {cfg.downlink.port}")
+    if cfg.downlink.enabled and not _is_host(cfg.downlink.host):
+        raise UserError(f"{name}: [downlink] host: expected an IP address or a host name, "
+                        f"got {_show(cfg.downlink.host)}")
+    sync = _build(SyncConfig, dict(cfg.sync), "[sync]", name)  # checked already: no error here
+    _check_signs(sync, f"{name}: [sync]", _SYNC_POSITIVE, _SYNC_NON_NEGATIVE)
+    _check_signs(sync.timebase, f"{name}: [sync.timebase]", _TIMEBASE_POSITIVE, _TIMEBASE_NON_NEGATIVE)
+
+
+# [sync] durations and noise levels that only make sense > 0: a stale limit of 0 calls every
+# sample stale, a history of 0 keeps one sample, a sigma of 0 trusts a sensor absolutely (and its
+# sign is squared away); those >= 0, where 0 is "none" (no lookahead, no fit window, no velocity
+# check, restart at once) but a negative window is nonsense (the climb check then fails on an
+# empty window)
+_SYNC_POSITIVE = ("stale_attitude_us", "stale_position_us", "stale_height_us", "history_s",
+                  "height_sigma_m", "vertical_velocity_sigma_m_s", "fused_sigma_m", "gps_sigma_m",
+                  "velocity_sigma_m_s", "accel_sigma_m_s2")
+_SYNC_NON_NEGATIVE = ("lookahead_us", "attitude_fit_us", "attitude_gyro_fit_us", "climb_check_us",
+                      "velocity_check_us", "gate_reset_us")
+# [sync.timebase]: a bucket of 0 divides by zero, a step of 0 calls every jitter a clock step
+_TIMEBASE_POSITIVE = ("bucket_us", "step_us")
+_TIMEBASE_NON_NEGATIVE = ("reboot_jump_us", "prompt_us", "offline_tolerance_us")
+
+
+def _check_signs(obj: Any, where: str, positive: tuple[str, ...], non_negative: tuple[str, ...]) -> None:
+    for k in positive:
+        v = getattr(obj, k)
+        if not v > 0:
+            word = "a positive integer" if isinstance(v, int) else "a positive number"
+            raise UserError(f"{where} {k}: expected {word}, got {_show(v)}")
+    for k in non_negative:
+        v = getattr(obj, k)
+        if not v >= 0:
+            raise UserError(f"{where} {k}: expected >= 0, got {_show(v)}")
+
+
+_HOST_LABEL = re.compile(r"(?!-)[A-Za-z0-9-]{1,63}(?<!-)")
+
+
+def _is_host(host: str) -> bool:
+    """Whether `host` is an IP address or a plausible host name (RFC 1123 labels), without
+    asking DNS: a check at load must not wait on the network.  An all-digit last label must be
+    an address ("10.0.0.300" is a typo, not a name)."""
+    try:
+        ipaddress.ip_address(host)
+        return True
+    except ValueError:
+        pass
+    name = host[:-1] if host.endswith(".") else host
+    labels = name.split(".")
+    return (0 < len(name) <= 253 and all(_HOST_LABEL.fullmatch(label) for label in labels)
+            and not labels[-1].isdigit())
 
 
 def _build(cls: type, table: dict[str, Any], section: str, name: str) -> Any:

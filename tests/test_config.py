@@ -126,3 +126,61 @@ def test_example_config_loads_and_check_config_cli(capsys):
     args = parser.parse_args(["check-config", str(ROOT / "systemd" / "onboard.example.toml")])
     assert args.func(args) == 0
     assert "ok" in capsys.readouterr().out
+
+
+def test_camera_lens_and_sensor_errors_name_the_key():
+    """A zero sensor size divided by zero in CameraModel.from_sensor (a traceback), and a negative
+    focal length was reported in derived pixels (fx=-608.69...), not as the key the user wrote."""
+    assert _err({"camera": {"sensor_width_mm": 0}}) == (
+        "onboard.toml: [camera] sensor_width_mm: expected a positive number, got 0.0")
+    assert _err({"camera": {"sensor_height_mm": 0}}) == (
+        "onboard.toml: [camera] sensor_height_mm: expected a positive number, got 0.0")
+    assert _err({"camera": {"focal_length_mm": -3.5}}) == (
+        "onboard.toml: [camera] focal_length_mm: expected a positive number, got -3.5")
+    # with fx given the lens and sensor are not used, so not checked
+    assert config_from_dict({"camera": {"fx": 600.0, "sensor_width_mm": 0}}).camera.model().fx_px == 600.0
+
+
+def test_empty_camera_source_is_refused():
+    assert _err({"camera": {"source": ""}}).startswith('onboard.toml: [camera] source: expected a device index')
+    assert "[camera] source" in _err({"camera": {"source": "  "}})
+
+
+@pytest.mark.parametrize("key,value", [("stale_attitude_us", -1), ("stale_attitude_us", 0),
+                                       ("stale_position_us", 0), ("history_s", -1.0), ("gps_sigma_m", 0.0)])
+def test_sync_limits_that_must_be_positive(key, value):
+    """A stale limit of 0 (or less) was accepted: every attitude sample would then be stale."""
+    word = "integer" if isinstance(value, int) else "number"
+    assert _err({"sync": {key: value}}) == (
+        f"onboard.toml: [sync] {key}: expected a positive {word}, got {value!r}")
+
+
+def test_sync_windows_may_be_zero_but_not_negative():
+    assert _err({"sync": {"climb_check_us": -1}}) == "onboard.toml: [sync] climb_check_us: expected >= 0, got -1"
+    assert _err({"sync": {"timebase": {"bucket_us": 0}}}) == (
+        "onboard.toml: [sync.timebase] bucket_us: expected a positive integer, got 0")
+    cfg = config_from_dict({"sync": {"lookahead_us": 0, "attitude_fit_us": 0, "gate_reset_us": 0}})
+    assert cfg.engine_config().sync.lookahead_us == 0
+
+
+@pytest.mark.parametrize("host", ["", "not a host!!", "-bad.example", "a..b", "10.0.0.300", "x" * 64])
+def test_downlink_host_must_be_an_address_or_a_host_name(host):
+    assert _err({"downlink": {"enabled": True, "host": host}}).startswith(
+        "onboard.toml: [downlink] host: expected an IP address or a host name, got ")
+
+
+@pytest.mark.parametrize("host", ["127.0.0.1", "::1", "ground-station", "gcs.local.", "10.0.0.2"])
+def test_downlink_host_accepts_addresses_and_names(host):
+    assert config_from_dict({"downlink": {"enabled": True, "host": host}}).downlink.host == host
+    # a disabled downlink's host is not used, so not checked
+    config_from_dict({"downlink": {"enabled": False, "host": ""}})
+
+
+def test_non_hex_signing_key_says_where_without_showing_it():
+    """A 64-character key that is not hex was reported as "got 64 characters", the right count."""
+    key = "zz11" + "ab" * 30
+    msg = _err({"mavlink": {"signing_key": key}})
+    assert msg == ("onboard.toml: [mavlink] signing_key: expected 64 hex digits (32 bytes), "
+                   "character 1 is not hexadecimal (the key is not shown)")
+    assert key not in msg and "ab" * 4 not in msg
+    assert "character 10 is not hexadecimal" in _err({"mavlink": {"signing_key": "ab" * 4 + "cg" + "ab" * 27}})
