@@ -82,6 +82,9 @@ def _roi_from_args(args):
     from .replay import parse_roi
 
     frame = 0 if args.roi_frame is None else args.roi_frame
+    if args.roi is not None and not args.roi.strip():
+        # an unset shell variable in a script: the replay ran with no target and said nothing
+        raise UserError("--roi is empty: give X,Y,W,H (pixels) or gt")
     if args.roi is None or args.roi.strip().lower() != "gt":
         return (parse_roi(args.roi) if args.roi else None), frame
     if not args.recording.is_dir():
@@ -92,12 +95,47 @@ def _roi_from_args(args):
     if args.roi_frame is None:
         frame, box = operator_pick(args.recording)
     else:
-        box = load_ground_truth(args.recording).boxes.get(frame)
+        boxes = load_ground_truth(args.recording).boxes
+        box = boxes.get(frame)
         if box is None:
+            seen = (f"it is in view in frames {min(boxes)}..{max(boxes)}" if boxes
+                    else "it is never in view")
             raise UserError(f"--roi gt: the target is not in view in frame {frame} of "
-                            f"{args.recording / 'gt' / 'boxes.csv'}")
+                            f"{args.recording / 'gt' / 'boxes.csv'} ({seen})")
     print(f"ROI from the ground truth: frame {frame}, {','.join(f'{v:g}' for v in box.as_list())}")
     return box, frame
+
+
+def _recording_inputs(recording: Path) -> tuple[set[Path], list[Path]]:
+    """(the files, the folders) that a replay of `recording` reads, resolved."""
+    if recording.suffix == ".mcap" or not recording.is_dir():
+        return {recording.resolve()}, []
+    from .adapters.recording import CAMERA_TOML, FRAMES_CSV, FRAMES_DIR, TELEMETRY
+
+    files = {(recording / name).resolve() for name in (CAMERA_TOML, FRAMES_CSV, TELEMETRY)}
+    files |= {p.resolve() for p in recording.glob("video.*")}
+    return files, [(recording / FRAMES_DIR).resolve(), (recording / "gt").resolve()]
+
+
+def refuse_writing_over(recording: Path, out: Path, masks: Path | None) -> None:
+    """UserError when the results or the masks would be written over what the replay reads.
+
+    `--out` is replaced without a question (a results file is rewritten run after run), so
+    `--out flight.mcap` turned a flight's log into 14 kB of JSON lines, and `--out
+    flight/video.avi` its video; masks written into frames/ would replace its images."""
+    files, folders = _recording_inputs(recording)
+    target = out.resolve()
+    inside = [f for f in folders if target == f or f in target.parents]
+    if target in files or inside:
+        raise UserError(f"--out {out} is {'in ' if inside else ''}the recording {recording} "
+                        f"that the replay reads; write the results elsewhere")
+    if out.suffix == ".mcap" and out.exists():
+        raise UserError(f"--out {out} is an MCAP log: results are JSON lines (results.jsonl)")
+    if masks is not None:
+        where = masks.resolve()
+        if where in files or any(where == f or f in where.parents for f in folders):
+            raise UserError(f"--masks {masks} is in the recording {recording} that the replay "
+                            f"reads; write the masks elsewhere")
 
 
 def _run_replay(args) -> int:
@@ -111,6 +149,7 @@ def _run_replay(args) -> int:
         attitude_rates=args.attitude_rates,
     )
     # where the results and masks go is checked before the replay, which can take minutes
+    refuse_writing_over(args.recording, args.out, args.masks)
     check_writable(args.out)
     on_result = None
     if args.masks is not None:
@@ -177,13 +216,16 @@ def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
             _replay_parser(sub)
         else:
             importlib.import_module(module).add_parser(sub)
+    parser.verb_parsers = sub.choices  # type: ignore[attr-defined]  # for main's unknown flags
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(argv[0] if argv else None)
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # the verb's own usage, not the list of verbs that parse_args would print
+        parser.verb_parsers[args.verb].error(f"unrecognized arguments: {' '.join(unknown)}")
     try:
         return int(args.func(args) or 0)
     except UserError as exc:

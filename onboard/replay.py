@@ -259,11 +259,17 @@ def write_mask(folder: Path, result: FrameResult) -> None:
 
 
 def read_results(path: Path) -> list[dict]:
+    if path.is_dir():
+        raise UserError(f"results file {path} is a folder (results are a .jsonl file)")
     if not path.is_file():
         raise UserError(f"results file {path} does not exist")
     rows = []
-    with open(path, encoding="utf-8") as fh:
-        for n, line in enumerate(fh, 1):
+    with open(path, "rb") as fh:
+        for n, raw in enumerate(fh, 1):
+            try:
+                line = raw.decode("utf-8")
+            except UnicodeDecodeError:
+                raise UserError(f"{path}:{n}: not text (results are JSON lines, UTF-8)") from None
             if not line.strip():
                 continue
             try:

@@ -113,6 +113,34 @@ def test_unwritable_output_is_refused_before_the_replay(flight, tmp_path, which)
     assert not (tmp_path / "r.jsonl").exists()
 
 
+@pytest.mark.parametrize("target", ["video", "frames.csv", "a frame", "the log"])
+def test_a_replay_does_not_write_over_what_it_reads(flight, tmp_path, target):
+    # --out is replaced without a question: --out flight.mcap turned a log into JSON lines
+    import shutil
+
+    rec = tmp_path / "rec"
+    shutil.copytree(flight, rec)
+    source, out, flag = rec, None, "--out"
+    if target == "video":
+        out = next(rec.glob("video.*"))
+    elif target == "frames.csv":
+        out = rec / "frames.csv"
+    elif target == "a frame":  # masks are NNNNNN.png, as frames/ holds its images
+        out, flag = rec / "frames", "--masks"
+        out.mkdir(exist_ok=True)
+        (out / "000000.png").write_bytes(b"an image")
+    else:
+        source = out = tmp_path / "flight.mcap"
+        out.write_bytes(b"\x89MCAP0\r\n a log")
+    before = {p: p.read_bytes() for p in (*rec.rglob("*"), out) if p.is_file()}
+    args = [flag, str(out)] if flag == "--out" else ["--out", str(tmp_path / "r.jsonl"), flag, str(out)]
+    done = subprocess.run([sys.executable, "-m", "onboard.cli", "replay", str(source), "--no-progress",
+                           *args], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert "Traceback" not in done.stderr and "elsewhere" in done.stderr, done.stderr
+    assert {p: p.read_bytes() for p in before} == before
+
+
 def test_a_refused_output_leaves_no_folders_behind(tmp_path):
     """The check before the replay makes the output's folders to try them, and takes them away
     again: a replay refused for another reason leaves nothing."""
@@ -230,6 +258,55 @@ def test_eval_refuses_results_of_another_recording(flight, tmp_path, which):
     assert done.returncode == 2, done.stdout + done.stderr
     assert "Traceback" not in done.stderr
     assert "frame 8 is not in" in done.stderr and "another recording" in done.stderr, done.stderr
+
+
+@pytest.mark.parametrize("case,word", [
+    ("empty", "has no results lines"), ("twice", "frame 1 follows frame 2"),
+    ("binary", "not text"), ("a folder", "is a folder"), ("recording missing", "does not exist"),
+    ("recording is a log", "not a recording folder")])
+def test_eval_refuses_what_it_cannot_score_in_one_line(flight, tmp_path, case, word):
+    # an empty file was scored as 0 frames, a frame appended twice out of order was scored with
+    # no motion between (relabel composes none backward), a binary file raised UnicodeDecodeError
+    rec, results = flight, tmp_path / "r.jsonl"
+    line = '{{"frame": {}, "prev_from_cur": null, "track": null, "objects": [], "status": "ok"}}\n'
+    results.write_text({"twice": line.format(0) + line.format(1) + line.format(2) + line.format(1),
+                        "empty": ""}.get(case, line.format(0)))
+    if case == "binary":
+        results.write_bytes(b"\x00\x9f\x92\x96" * 64)
+    elif case == "a folder":
+        results = flight
+    elif case == "recording missing":
+        rec = tmp_path / "nope"
+    elif case == "recording is a log":
+        rec = tmp_path / "flight.mcap"
+        rec.write_bytes(b"\x89MCAP0\r\n")
+    done = subprocess.run([sys.executable, "-m", "onboard.cli", "eval", str(rec), str(results)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stdout + done.stderr
+    lines = [l for l in done.stderr.splitlines() if l.strip()]
+    assert len(lines) == 1 and word in lines[0], done.stderr
+
+
+def test_eval_says_when_the_results_cover_part_of_the_recording(flight, tmp_path):
+    assert replay(flight, tmp_path, "--no-segment").returncode == 0
+    rows = (tmp_path / "r.jsonl").read_text().splitlines()
+    (tmp_path / "part.jsonl").write_text("\n".join(rows[:5]) + "\n")
+    done = subprocess.run([sys.executable, "-m", "onboard.cli", "eval", str(flight),
+                           str(tmp_path / "part.jsonl")], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert f": 5 of its {len(rows)} frames (" in done.stdout.splitlines()[0], done.stdout
+
+
+@pytest.mark.parametrize("args,word", [(("--roi", ""), "--roi is empty"),
+                                       (("--roi", "gt", "--roi-frame", "500"), "in view in frames"),
+                                       (("--bogus",), "usage: onboard replay")])
+def test_replay_flags_that_did_nothing_or_said_too_little(flight, tmp_path, args, word):
+    # --roi "" (an unset shell variable) replayed with no target and rc 0; an unknown flag
+    # printed the list of verbs rather than replay's usage
+    done = replay(flight, tmp_path, *args)
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert word in done.stderr and "Traceback" not in done.stderr, done.stderr
+    assert not (tmp_path / "r.jsonl").exists()
 
 
 @pytest.mark.parametrize("line,word", [('{"t_us": 1}', "'frame'"), ('{"frame": "7"}', "'frame'"),
