@@ -39,6 +39,11 @@ class GroundTruth:
 def load_ground_truth(recording: Path, *, target_id: int = 0) -> GroundTruth:
     gt = recording / "gt"
     path = gt / "boxes.csv"
+    if not recording.exists():
+        raise UserError(f"recording {recording} does not exist")
+    if not recording.is_dir():
+        raise UserError(f"{recording} is not a recording folder: eval scores results against "
+                        f"a folder's ground truth (gt/boxes.csv)")
     if not path.is_file():
         raise UserError(f"{recording} has no ground truth ({path} is missing)")
     boxes: dict[int, Box] = {}
@@ -193,11 +198,12 @@ def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = N
     gt = load_ground_truth(recording)
     camera = load_camera_toml(recording / "camera.toml")
     results = read_results(results_path)
-    _check_results_fit(recording, results_path, results)
+    recording_frames = _check_results_fit(recording, results_path, results)
     baseline = None if baseline_path is None else read_results(baseline_path)
     if baseline is not None:  # checked before the minutes that masks and registration can take
         _check_results_fit(recording, baseline_path, baseline)
-    report = {"recording": str(recording), **results_figures(results, gt, camera)}
+    report = {"recording": str(recording), "recording_frames": recording_frames,
+              **results_figures(results, gt, camera)}
     if masks_dir is not None:
         from .segmentation_eval import segmentation_figures
 
@@ -216,21 +222,32 @@ def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = N
     return report
 
 
-def _check_results_fit(recording: Path, results_path: Path, results: list[dict]) -> None:
+def _check_results_fit(recording: Path, results_path: Path, results: list[dict]) -> int | None:
     """Refuse results whose frame numbers the recording does not have: results of another
     flight would otherwise be scored against this one's truth, pixel errors and all, without a
-    word (the live service numbers its results by the camera's frames, as a replay does)."""
+    word (the live service numbers its results by the camera's frames, as a replay does).  An
+    empty file and frames out of order or twice are refused too.  Returns the recording's
+    number of frames (None without a frames.csv), which the report sets beside the results'."""
     from .adapters.recording import FRAMES_CSV, load_frame_times
 
+    if not results:
+        raise UserError(f"{results_path} has no results lines")
+    frames = [int(r["frame"]) for r in results]
+    # relabel() composes the truth between consecutive results: out of order, it has none
+    for before, after in zip(frames, frames[1:]):
+        if after <= before:
+            raise UserError(f"{results_path}: frame {after} follows frame {before}: a results "
+                            f"file has each frame once, in order")
     if not (recording / FRAMES_CSV).is_file():
-        return
+        return None
     first, times = load_frame_times(recording / FRAMES_CSV)
     last = first + len(times) - 1
-    outside = [int(r["frame"]) for r in results if not first <= int(r["frame"]) <= last]
+    outside = [k for k in frames if not first <= k <= last]
     if outside:
         raise UserError(f"{results_path}: frame {outside[0]} is not in {recording}, whose frames "
                         f"are {first}..{last} ({len(outside)} results outside them): are these "
                         f"results of another recording?")
+    return len(times)
 
 
 def results_figures(results: list[dict], gt: GroundTruth, camera: CameraModel) -> dict:
@@ -286,7 +303,9 @@ def format_report(report: dict) -> str:
             return "—"
         return f"{100 * v:.1f} %" if pct else f"{v:.{digits}f}"
 
-    lines = [f"recording {report['recording']}: {report['frames']} frames "
+    of = (f" of its {report['recording_frames']}" if report.get("recording_frames") is not None
+          and report["recording_frames"] != report["frames"] else "")
+    lines = [f"recording {report['recording']}: {report['frames']}{of} frames "
              f"({report['degraded_frames']} degraded)"]
     e = report["ego_px"]
     lines.append(f"  ego reprojection error   median {f(e['median'])} px   p95 {f(e['p95'])} px   "
@@ -328,7 +347,8 @@ def format_report(report: dict) -> str:
     if "baseline_tracker" in report:
         b = report["baseline_tracker"]
         lines.append(f"  baseline                 overlap {f(b['overlap'], True)}   "
-                     f"PASCAL {f(b['pascal'], True)}   Δ {f(report['delta'])}")
+                     f"PASCAL {f(b['pascal'], True)}   Δ-factor (PASCAL over the "
+                     f"baseline's) {f(report['delta'])}")
     return "\n".join(lines)
 
 
