@@ -324,7 +324,8 @@ def format_report(report: dict) -> str:
             f"{k} {f(g[k])}" for k in ("precision", "recall", "f1", "f1_pooled"))
             + f"   ({g['frames']} frames after a {g['warmup']}-frame warm-up"
             + (f"; {g['missing_masks']} without a mask file, not scored)" if g["missing_masks"]
-               else ")"))
+               else f": the recording has {g['labelled_frames']}, none after it)"
+               if g.get("labelled_frames", g["warmup"] + 1) <= g["warmup"] else ")"))
     if "classical" in report:
         c = report["classical"]
         lines.append("  classical workflow       " + "   ".join(

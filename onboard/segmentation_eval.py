@@ -148,10 +148,11 @@ def segmentation_figures(recording: Path, masks_dir: Path, *, warmup: int = 30) 
     scores, missing, counts = [], 0, np.zeros(3)
     for k in range(warmup, labels.shape[0]):
         path = masks_dir / f"{k:06d}.png"
-        mask = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) if path.is_file() else None
+        mask = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
         if mask is None:
             missing += 1
             continue
+        _check_mask(path, mask)
         if mask.shape != labels.shape[1:]:
             raise UserError(f"{path} is {mask.shape[1]}x{mask.shape[0]}, labels are "
                             f"{labels.shape[2]}x{labels.shape[1]}")
@@ -159,8 +160,20 @@ def segmentation_figures(recording: Path, masks_dir: Path, *, warmup: int = 30) 
         scores.append(scores_from_counts(frame_counts))
         counts += frame_counts
     out = _prf_summary(scores, counts)
-    out.update({"warmup": warmup, "missing_masks": missing})
+    out.update({"warmup": warmup, "missing_masks": missing, "labelled_frames": int(labels.shape[0])})
     return out
+
+
+def _check_mask(path: Path, mask: np.ndarray) -> None:
+    """UserError unless `mask` is one 8-bit channel of 0 and 255 (DESIGN.md's masks): a photo
+    in the folder was read as grey and scored as a mask (f1_pooled 0.035), without a word."""
+    if mask.ndim != 2 or mask.dtype != np.uint8:
+        kind = f"{mask.shape[2]} channels" if mask.ndim == 3 else f"{mask.ndim} dimensions"
+        raise UserError(f"{path} is not a mask: {kind if mask.ndim != 2 else mask.dtype} "
+                        f"(masks are one 8-bit channel of 0 and 255)")
+    other = int(np.count_nonzero((mask != 0) & (mask != 255)))
+    if other:
+        raise UserError(f"{path} is not a mask: {other} pixels are neither 0 nor 255")
 
 
 REGISTRATION_ROWS = (

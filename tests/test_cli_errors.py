@@ -192,10 +192,12 @@ def test_sims_next_commands_run_as_printed(tmp_path):
     import shlex
 
     out = tmp_path / "flight"
-    done = subprocess.run([sys.executable, "-m", "onboard.cli", "sim", str(out), "--seconds", "1",
+    # long enough for frames after eval's 30-frame warm-up, so that the masks are in the commands
+    done = subprocess.run([sys.executable, "-m", "onboard.cli", "sim", str(out), "--seconds", "4",
                            "--rig", "320x256"], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     nxt = done.stdout.strip().splitlines()[-1]
+    assert "--masks" in nxt, nxt
     commands = nxt.split("`")[1::2]
     assert nxt.startswith("next: ") and [c.split()[:2] for c in commands] == [
         ["onboard", "replay"], ["onboard", "eval"]], nxt
@@ -204,7 +206,7 @@ def test_sims_next_commands_run_as_printed(tmp_path):
         ran = subprocess.run([sys.executable, "-m", "onboard.cli", *argv[1:]], capture_output=True,
                              text=True, timeout=300)
         assert ran.returncode == 0, (command, ran.stderr)
-    assert "PASCAL" in ran.stdout and "segmentation" in ran.stdout
+    assert "PASCAL" in ran.stdout and "segmentation" in ran.stdout and "warm-up)" in ran.stdout
 
 
 def test_good_recording_replays(flight, tmp_path):
@@ -337,6 +339,38 @@ def test_eval_counts_frames_without_a_mask_file(tmp_path):
     assert done.returncode == 0, done.stderr
     line = next(l for l in done.stdout.splitlines() if l.strip().startswith("segmentation"))
     assert "0 frames after a 30-frame warm-up; 6 without a mask file, not scored" in line, line
+    # a photo in the folder was read as grey and scored as a mask
+    import cv2
+    import numpy as np
+
+    (tmp_path / "photos").mkdir()
+    photo = np.random.default_rng(1).integers(0, 256, (512, 512, 3), dtype=np.uint8)
+    for k, image in ((30, photo), (31, photo[:, :, 0])):
+        cv2.imwrite(str(tmp_path / "photos" / f"{k:06d}.png"), image)
+        done = subprocess.run([sys.executable, "-m", "onboard.cli", "eval", str(rec),
+                               str(tmp_path / "r.jsonl"), "--masks", str(tmp_path / "photos")],
+                              capture_output=True, text=True, timeout=300)
+        assert done.returncode == 2 and "000030.png is not a mask: " in done.stderr, done.stderr
+        assert ("3 channels" if k == 30 else "neither 0 nor 255") in done.stderr, done.stderr
+        (tmp_path / "photos" / "000030.png").unlink()
+        if k == 30:
+            cv2.imwrite(str(tmp_path / "photos" / "000030.png"), photo[:, :, 0])
+
+
+def test_sim_names_its_flags_and_keeps_the_flight_a_typo_would_replace(tmp_path):
+    out = tmp_path / "flight"
+    generate(out, SimConfig(scenario="hover", seconds=1.0, seed=5, rig="320x256", n_distractors=0))
+    before = sorted(p.name for p in out.iterdir())
+    done = subprocess.run([sys.executable, "-m", "onboard.cli", "sim", str(out), "--overwrite",
+                           "--height-m", "0"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "--height-m must be in [2, 200]" in done.stderr, done.stderr
+    assert sorted(p.name for p in out.iterdir()) == before  # --overwrite had removed it first
+    done = subprocess.run([sys.executable, "-m", "onboard.cli", "sim", str(out), "--overwrite",
+                           "--seconds", "1", "--rig", "320x256"], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    # 9 frames: eval scores no mask of them, so the next steps do not ask for masks
+    assert "--masks" not in done.stdout and "30-frame warm-up" in done.stdout, done.stdout
 
 
 @pytest.mark.parametrize("where,word", [("no gt", "ground truth"), ("frame 999", "not in view"),

@@ -51,27 +51,50 @@ def run(args: argparse.Namespace) -> int:
     out: Path = args.out
     if out.exists() and not out.is_dir():
         raise UserError(f"output {out} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()):
-        if not args.overwrite:
-            raise UserError(f"output folder {out} is not empty (use --overwrite to replace a flight)")
-        _remove_flight(out)
     if args.imagery is not None and not args.imagery.is_file():
         raise UserError(f"imagery not found: {args.imagery}")
-    try:
+    try:  # before --overwrite removes the previous flight: a typo must not cost it
         config = SimConfig(
             scenario=args.scenario, rig=args.rig, seconds=args.seconds, seed=args.seed,
             imagery=args.imagery, texture_m_per_px=args.texture_m_per_px, height_m=args.height_m,
             mount_yaw_deg=args.mount_yaw_deg, png=args.png, video_codec=args.codec,
             gps_only=args.gps_only, brightness_change=args.brightness_change,
             n_distractors=args.distractors, log_path=args.log, log_start_s=args.log_start_s)
+    except ValueError as exc:
+        raise UserError(_as_flags(str(exc))) from None
+    if out.is_dir() and any(out.iterdir()):
+        if not args.overwrite:
+            raise UserError(f"output folder {out} is not empty (use --overwrite to replace a flight)")
+        _remove_flight(out)
+    try:
         summary = generate(out, config)
     except ValueError as exc:
-        raise UserError(str(exc)) from exc
+        raise UserError(_as_flags(str(exc))) from exc
     print(summary.line())
     rec, res, masks = (shlex.quote(str(p)) for p in (out, out / "results.jsonl", out / "masks"))
-    print(f"next: `onboard replay {rec} --roi gt --masks {masks} --out {res}`, "
-          f"then `onboard eval {rec} {res} --masks {masks}`")
+    if summary.n_frames > SEGMENTATION_WARMUP_FRAMES:
+        print(f"next: `onboard replay {rec} --roi gt --masks {masks} --out {res}`, "
+              f"then `onboard eval {rec} {res} --masks {masks}`")
+    else:  # eval scores masks after its warm-up only: on this flight, nothing
+        print(f"next: `onboard replay {rec} --roi gt --out {res}`, then `onboard eval {rec} {res}` "
+              f"(masks are scored after a {SEGMENTATION_WARMUP_FRAMES}-frame warm-up: fly longer "
+              f"for them)")
     return 0
+
+
+#: `onboard eval --masks` scores the frames after this many (segmentation_eval's default)
+SEGMENTATION_WARMUP_FRAMES = 30
+
+# SimConfig's fields by the flags that set them, for its messages
+_FLAGS = {"texture_m_per_px": "--texture-m-per-px", "height_m": "--height-m",
+          "n_distractors": "--distractors", "brightness_change": "--brightness-change",
+          "seconds": "--seconds", "log_start_s": "--log-start-s", "log_path": "--log"}
+
+
+def _as_flags(message: str) -> str:
+    """SimConfig's message with the field it names as the flag the user typed."""
+    field, _, rest = message.partition(" ")
+    return f"{_FLAGS[field]} {rest}" if field in _FLAGS else message
 
 
 def _remove_flight(out: Path) -> None:
