@@ -297,8 +297,8 @@ class Engine:
         A frame whose work raises (a bug that some input found) does not end the flight: it is
         reported with the error in its status and skipped as a corrupt frame is (the next frame
         pairs with the last good one).  The background model is kept over it unless the frame
-        had restarted it (`_keep_background`).  The exception stays in `last_error` (None after a frame that went through) for the adapter's log; `errors`
-        counts them.  A replay meets the same exception at the same frame and reports it alike.
+        had restarted it (`_keep_background`).  The exception stays in `last_error` (None after
+        a frame that went through) for the adapter's log; `errors` counts them.  A replay meets the same exception at the same frame and reports it alike.
 
         An operator's command that the failed frame had taken is kept for the next frame, once:
         it used to be lost with the frame, and the operator saw neither a track nor a reason.  If

@@ -105,8 +105,8 @@ def ground_side_px(camera: CameraModel, roll_rad: float, pitch_rad: float) -> tu
     """(a, b, c) such that the ray through pixel (u, v) points below the horizon iff a·u + b·v + c > 0.
 
     a·u + b·v + c is the downward (NED) component of the ray K⁻¹·(u, v, 1) turned into NED by the
-    attitude, so the horizon is the image line where it is zero (the image of the plane at
-    infinity's line, Sec. 4.1.1.1).  Yaw and the mount turn the view about the vertical and do not
+    attitude, so the horizon is the image line where it is zero (the vanishing line of the
+    ground plane of Sec. 4.1.1.1).  Yaw and the mount turn the view about the vertical and do not
     change it."""
     r_ned_from_cam = rotation_ned_from_body(roll_rad, pitch_rad, 0.0) @ rotation_body_from_camera(
         camera.mount_yaw_rad
