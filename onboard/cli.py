@@ -7,6 +7,7 @@ the parser and turns a :class:`~onboard.errors.UserError` into one clear line an
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from pathlib import Path
 
@@ -220,8 +221,21 @@ def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def _glue_negative_values(argv: list[str]) -> list[str]:
+    """`--roi -50,-50,10,10` as `--roi=-50,-50,10,10`: argparse takes a value that starts with
+    '-' (and is no plain number) for an option, and answered "expected one argument" rather
+    than what is wrong with the box."""
+    out: list[str] = []
+    for arg in argv:
+        if out and out[-1] == "--roi" and re.fullmatch(r"-\d[\d.,\s-]*", arg):
+            out[-1] = f"--roi={arg}"
+        else:
+            out.append(arg)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
+    argv = _glue_negative_values(sys.argv[1:] if argv is None else list(argv))
     parser = build_parser(argv[0] if argv else None)
     args, unknown = parser.parse_known_args(argv)
     if unknown:  # the verb's own usage, not the list of verbs that parse_args would print

@@ -301,10 +301,12 @@ def test_eval_says_when_the_results_cover_part_of_the_recording(flight, tmp_path
 
 @pytest.mark.parametrize("args,word", [(("--roi", ""), "--roi is empty"),
                                        (("--roi", "gt", "--roi-frame", "500"), "in view in frames"),
-                                       (("--bogus",), "usage: onboard replay")])
+                                       (("--bogus",), "usage: onboard replay"),
+                                       (("--roi", "-50,-50,10,10"), "is not inside the")])
 def test_replay_flags_that_did_nothing_or_said_too_little(flight, tmp_path, args, word):
     # --roi "" (an unset shell variable) replayed with no target and rc 0; an unknown flag
-    # printed the list of verbs rather than replay's usage
+    # printed the list of verbs rather than replay's usage; a box left of the image was "expected
+    # one argument" (argparse took it for an option)
     done = replay(flight, tmp_path, *args)
     assert done.returncode == 2, done.stdout + done.stderr
     assert word in done.stderr and "Traceback" not in done.stderr, done.stderr
