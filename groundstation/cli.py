@@ -241,7 +241,7 @@ async def run_review(args) -> int:
     http = _http(args.http, args.token)
     flight = load_review(args.flight)
     print(f"groundstation: {args.flight}: {len(flight.results)} frames, {len(flight.images)} images"
-          + ("" if flight.complete else " (log truncated)"), flush=True)
+          + ("" if flight.complete else " (log truncated or damaged: what could be read)"), flush=True)
     server = WebServer(ReviewBackend(flight), host=http[0], port=http[1], token=args.token)
     stop = _stop_event()
     try:

@@ -120,10 +120,9 @@ class ReviewFlight:
 def load_review(path: Path | str, *, max_image_bytes: int = DEFAULT_MAX_IMAGE_BYTES) -> ReviewFlight:
     """Results, camera size, frame JPEGs and plans of a flight log (raises UserError)."""
     from mcap.records import Channel, Message
-    from mcap.stream_reader import StreamReader
 
     from onboard.adapters.mcap_log import TOPIC_FRAME, TOPIC_IMAGE
-    from onboard.adapters.mcap_replay import read_flight_mcap
+    from onboard.adapters.mcap_replay import log_records, read_flight_mcap
 
     path = Path(path)
     flight = read_flight_mcap(path)  # raises UserError for a missing file
@@ -134,7 +133,8 @@ def load_review(path: Path | str, *, max_image_bytes: int = DEFAULT_MAX_IMAGE_BY
         raise UserError(f"{path}: no /results in this MCAP log (is it a teletrack flight log?)")
     results = sorted((page_result(d) for d in flight.results), key=lambda r: r["frame"])
     size = None if flight.camera is None else (flight.camera.width_px, flight.camera.height_px)
-    review = ReviewFlight(path, results, size, complete=flight.complete)
+    # a damaged chunk's frames are missing from the review as from a cut log's tail
+    review = ReviewFlight(path, results, size, complete=flight.complete and not flight.damage)
 
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
@@ -143,34 +143,32 @@ def load_review(path: Path | str, *, max_image_bytes: int = DEFAULT_MAX_IMAGE_BY
     for file in flight.files:
         channels: dict[int, str] = {}
         try:
-            with open(file, "rb") as f:
-                for rec in StreamReader(f, validate_crcs=True, record_size_limit=1 << 30).records:
-                    if isinstance(rec, Channel):
-                        channels[rec.id] = rec.topic
-                    elif isinstance(rec, Message):
-                        topic = channels.get(rec.channel_id)
-                        if topic == TOPIC_IMAGE:
-                            img = CompressedImage()
-                            img.ParseFromString(rec.data)
-                            jpeg_by_seq = {rec.sequence: bytes(img.data)}
-                        elif topic == TOPIC_FRAME:
-                            info = json.loads(rec.data)
-                            index = int(info["index"])
-                            review.plans[index] = info.get("plan")
-                            jpeg = jpeg_by_seq.pop(rec.sequence, None)
-                            if jpeg is None or index % review.image_stride:
-                                continue
-                            review.images[index] = jpeg
-                            kept_bytes += len(jpeg)
-                            while kept_bytes > max_image_bytes and len(review.images) > 1:
-                                # too long a flight for memory: keep every other remaining frame
-                                review.image_stride *= 2
-                                for k in [k for k in review.images if k % review.image_stride]:
-                                    kept_bytes -= len(review.images.pop(k))
+            # the replay's reader: past a damaged chunk to the ones after it, as the results are
+            for rec in log_records(file):
+                if isinstance(rec, Channel):
+                    channels[rec.id] = rec.topic
+                elif isinstance(rec, Message):
+                    topic = channels.get(rec.channel_id)
+                    if topic == TOPIC_IMAGE:
+                        img = CompressedImage()
+                        img.ParseFromString(rec.data)
+                        jpeg_by_seq = {rec.sequence: bytes(img.data)}
+                    elif topic == TOPIC_FRAME:
+                        info = json.loads(rec.data)
+                        index = int(info["index"])
+                        review.plans[index] = info.get("plan")
+                        jpeg = jpeg_by_seq.pop(rec.sequence, None)
+                        if jpeg is None or index % review.image_stride:
+                            continue
+                        review.images[index] = jpeg
+                        kept_bytes += len(jpeg)
+                        while kept_bytes > max_image_bytes and len(review.images) > 1:
+                            # too long a flight for memory: keep every other remaining frame
+                            review.image_stride *= 2
+                            for k in [k for k in review.images if k % review.image_stride]:
+                                kept_bytes -= len(review.images.pop(k))
         except OSError as e:
             raise UserError(f"cannot read {file}: {e}") from None
-        except Exception:  # noqa: BLE001 - a damaged tail ends the log there (as mcap_replay does)
-            pass
     return review
 
 

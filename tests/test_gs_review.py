@@ -94,6 +94,30 @@ def test_long_flights_keep_every_kth_image_and_truncated_logs_open(flight_log, t
     assert g.results == load_review(path).results[: len(g.results)]
 
 
+def test_a_damaged_chunk_costs_the_review_its_frames_only(flight_log, tmp_path):
+    # the review read the images with a reader that stopped at the damage: every frame after it
+    # had its result but no image; now it reads as the replay does, past the damaged chunk
+    import io
+
+    from mcap.reader import make_reader
+
+    path, results, jpegs, _ = flight_log
+    data = bytearray(path.read_bytes())
+    chunks = sorted(make_reader(io.BytesIO(bytes(data))).get_summary().chunk_indexes,
+                    key=lambda c: c.chunk_start_offset)
+    middle = chunks[len(chunks) // 2]
+    for i in range(middle.chunk_start_offset + 100, middle.chunk_start_offset + 300):
+        data[i] ^= 0xA5
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    f = load_review(damaged)
+    assert not f.complete  # the page says the log is damaged
+    assert 0 < len(f.results) < len(results) and 0 < len(f.images) < len(jpegs)
+    after = [k for k in f.images if k > max(f.frames[: len(f.frames) // 2])]
+    assert after and all(f.images[k] == jpegs[k] for k in f.images)
+    assert max(f.images) == max(jpegs)  # the last frames' images, after the damage, are there
+
+
 @pytest.fixture
 def review_server(flight_log):
     loop = StationThread()

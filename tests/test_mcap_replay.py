@@ -371,3 +371,95 @@ def test_a_log_from_before_the_complete_record_replays_without_the_attitude_rate
     # an old log whose TOML set the flag keeps it
     config = _logged_config(tmp_path, {"sync": {"attitude_rates": True}})
     assert engine_config_from_log(config).sync.attitude_rates is True
+
+
+def _chunks_with_records(data: bytes) -> list[tuple[int, list]]:
+    """(start offset, records) for every chunk of a complete log, in file order."""
+    reader = make_reader(io.BytesIO(data))
+    out = []
+    for ci in sorted(reader.get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset):
+        rec = next(StreamReader(io.BytesIO(data[ci.chunk_start_offset :]), skip_magic=True, emit_chunks=True).records)
+        out.append((ci.chunk_start_offset, breakup_chunk(rec)))
+    return out
+
+
+@pytest.mark.parametrize("which", ["frames", "image only"])
+def test_a_damaged_chunk_is_skipped_named_and_the_chunks_after_it_replay(golden, tmp_path, which):
+    """A log with its footer and summary and 200 bytes flipped inside one chunk in the middle: that
+    chunk is skipped and named with what it held, every other chunk's frames replay (the reader
+    stopped at the damage and said the log was cut short, losing the half after it).  An image in
+    the damaged chunk whose frame record is in the next one is a lost frame too, and is counted."""
+    import json
+
+    from onboard.adapters.mcap_replay import replay_mcap_file
+    from onboard.replay import ReplayOptions
+
+    path, live = golden
+    data = path.read_bytes()
+    summary = make_reader(io.BytesIO(data)).get_summary()
+    topic = {cid: ch.topic for cid, ch in summary.channels.items()}
+    chunks = _chunks_with_records(data)
+
+    def topics(records):
+        return {topic[r.channel_id] for r in records if isinstance(r, Message)}
+
+    middle = [n for n, (_, recs) in enumerate(chunks) if len(chunks) // 4 <= n < len(chunks) * 3 // 4
+              and (topics(recs) == {"/camera/image"} if which == "image only" else "/camera/frame" in topics(recs))]
+    n = middle[0]
+    offset, lost_records = chunks[n]
+    frame_of = {r.sequence: json.loads(r.data)["index"] for _, recs in chunks for r in recs
+                if isinstance(r, Message) and topic[r.channel_id] == "/camera/frame"}
+    lost = {frame_of[r.sequence] for r in lost_records
+            if isinstance(r, Message) and topic[r.channel_id] in ("/camera/frame", "/camera/image")}
+    assert lost
+    bad = bytearray(data)
+    for i in range(offset + 100, offset + 300):  # inside the chunk's compressed records
+        bad[i] ^= 0xA5
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(bad))
+
+    flight = read_flight_mcap(damaged)
+    assert flight.complete and flight.camera == CAMERA and not flight.cut_short
+    assert len(flight.damage) == 1
+    assert f"chunk {n + 1} of {len(chunks)} at byte offset {offset} is damaged" in flight.damage[0]
+    assert f"{len(lost)} camera frame" in flight.damage[0]
+    lost_inputs = {r.sequence for r in lost_records if isinstance(r, Message)
+                   and topic[r.channel_id] in ("/camera/frame", "/mavlink/raw", "/operator/command")}
+    assert flight.input_count == read_flight_mcap(path).input_count - len(lost_inputs)
+    # every other chunk's frames come back, with their own indices (the gap shows)
+    kept = [i.frame.index if isinstance(i, ReplayFrame) else i.index for i in iter_engine_inputs(damaged)
+            if isinstance(i, (ReplayFrame, CorruptFrame))]
+    assert kept == [r.frame for r in live if r.frame not in lost]
+
+    notes: list[str] = []
+    replayed = replay_mcap_file(damaged, ReplayOptions(), on_note=notes.append)
+    assert [r.frame for r in replayed] == kept
+    assert not [x for x in notes if "cut short" in x], notes
+    assert [x for x in notes if f"chunk {n + 1} of {len(chunks)}" in x and "skipped" in x], notes
+    strip = lambda r: {k: v for k, v in r.to_json_dict().items() if k != "ms"}  # noqa: E731
+    again = replay_mcap_file(damaged, ReplayOptions())  # deterministic
+    assert [strip(r) for r in again] == [strip(r) for r in replayed]
+    # up to the damage the replay is the intact log's
+    whole = [strip(r) for r in replay_mcap_file(path, ReplayOptions()) if r.frame < min(lost)]
+    assert [strip(r) for r in replayed[: len(whole)]] == whole
+
+
+def test_a_log_cut_before_its_first_frame_is_an_error_not_an_empty_replay(golden, tmp_path):
+    """Cut to 5000 bytes (the attachments and a telemetry-only chunk): the replay had 'no frames',
+    exited 0 and wrote an empty results file; now it is an error that says why, and writes nothing."""
+    from onboard.adapters.mcap_replay import replay_mcap_file
+    from onboard.cli import main
+    from onboard.errors import UserError
+    from onboard.replay import ReplayOptions
+
+    path, _ = golden
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[:5000])
+    flight = read_flight_mcap(cut)
+    assert flight.camera == CAMERA and flight.input_count > 0  # telemetry came, frames did not
+    assert not [i for i in iter_engine_inputs(cut) if isinstance(i, (ReplayFrame, CorruptFrame))]
+    with pytest.raises(UserError, match="no camera frames in the MCAP log .* cut short"):
+        replay_mcap_file(cut, ReplayOptions())
+    out = tmp_path / "results.jsonl"
+    assert main(["replay", str(cut), "--out", str(out), "--no-progress"]) == 2
+    assert not out.exists()

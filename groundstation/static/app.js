@@ -354,7 +354,7 @@ async function startReview() {
     $("play").textContent = "❚❚";
     step();
   });
-  $("mode").textContent = `review: ${review.file}` + (review.complete ? "" : " (truncated log)");
+  $("mode").textContent = `review: ${review.file}` + (review.complete ? "" : " (log truncated or damaged)");
   requestReviewFrame(0);
 }
 

@@ -2,9 +2,14 @@
 
 Theory of operation
 -------------------
-Records are read sequentially with mcap's ``StreamReader`` (CRCs checked) instead of the indexed
-reader, because a log cut by a power loss has no summary or footer: reading stops quietly at the first
-incomplete or corrupt record, so a truncated log yields everything up to its last complete chunk.
+A log whose summary section can be trusted (it ends with MCAP's footer, the summary's CRC matches, it
+indexes every chunk, attachment and metadata record) is read by that index, record by record in file
+order: a damaged chunk (bad CRC, does not decompress, bad records) or attachment is skipped and named
+(`McapFlight.damage`, how many inputs of which kind went with it, from the chunk's message index), and
+the chunks after it are read as usual.  Any other log (one cut by a power loss has no summary or
+footer) is read sequentially with mcap's ``StreamReader`` (CRCs checked): reading stops at the first
+incomplete or corrupt record, so a truncated log yields everything up to its last complete chunk
+(`McapFlight.cut_short` names a file that ends without its footer).
 
 Inputs come back in engine-input sequence order (the MCAP ``sequence`` field the logger stamps on each
 input; one writer writes them in that order, and the reader checks it).  Each input becomes what the
@@ -34,14 +39,32 @@ Public API
 
 from __future__ import annotations
 
+import io
 import json
+import os
 import re
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
-from mcap.records import Attachment, Channel, Message, Metadata
-from mcap.stream_reader import StreamReader
+from mcap.opcode import Opcode
+from mcap.reader import SeekingReader
+from mcap.records import (
+    Attachment,
+    AttachmentIndex,
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Message,
+    MessageIndex,
+    Metadata,
+    MetadataIndex,
+)
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
+from mcap.summary import Summary
 from mcap.writer import MCAP0_MAGIC
 
 from onboard.adapters.mcap_log import (
@@ -82,7 +105,10 @@ class McapFlight:
     metadata: dict
     results: tuple[dict, ...] = field(repr=False)
     input_count: int
-    complete: bool  # every file ended with its footer (no truncation)
+    complete: bool  # every file was read to its end (no truncation, no damage that stopped the read)
+    # what a damaged log lost, a sentence each, in file order (a skipped chunk: which, why, its inputs)
+    damage: tuple[str, ...] = ()
+    cut_short: tuple[Path, ...] = ()  # the files that end without MCAP's footer (truncated)
 
 
 def flight_files(path: str | Path) -> list[Path]:
@@ -107,10 +133,223 @@ class _Scan:
     camera: CameraModel | None = None
     config: dict = field(default_factory=dict)
     metadata: dict = field(default_factory=dict)
+    damage: list[str] = field(default_factory=list)
+    cut_short: list[Path] = field(default_factory=list)
+
+
+_RECORD_LIMIT = 1 << 30
+_FOOTER_SIZE = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, summary_offset_start, summary_crc
+# what an input topic's messages are called in a damaged chunk's note; the image and the frame record
+# of one camera frame share its log time (`McapLogger.log_frame`), so a frame counts once
+_INPUT_KINDS = ((TOPIC_FRAME, "camera frame"), (TOPIC_MAVLINK, "MAVLink read"),
+                (TOPIC_TELEMETRY, "telemetry event"), (TOPIC_COMMAND, "operator command"))
+
+
+class _Damaged(Exception):
+    """A record found damaged by a check of our own (its own text says how)."""
+
+
+def _counted(n: int, what: str) -> str:
+    return f"{n} {what}" + ("" if n == 1 else "s")
+
+
+def _why(exc: BaseException) -> str:
+    """Why a record could not be read, in words (deterministic: from the exception alone)."""
+    if isinstance(exc, CRCValidationError):
+        return "its CRC does not match its data"
+    if isinstance(exc, _Damaged):
+        return str(exc)
+    if type(exc).__module__.startswith("zstandard") or "lz4" in type(exc).__module__:
+        return f"it does not decompress: {exc}"
+    return f"its records do not parse: {type(exc).__name__}" + (f": {exc}" if str(exc) else "")
+
+
+def _usable_summary(f: Any, size: int) -> tuple[bool, Summary | None]:
+    """(whether the file ends with MCAP's footer and closing magic, its summary when it can be
+    trusted to read the data section by: the summary's CRC matches, every chunk it indexes lies
+    in the data section, and it indexes every chunk, attachment and metadata record)."""
+    tail_size = _FOOTER_SIZE + len(MCAP0_MAGIC)
+    if size < len(MCAP0_MAGIC) + tail_size:
+        return False, None
+    f.seek(size - tail_size)
+    tail = f.read(tail_size)
+    if tail[-len(MCAP0_MAGIC):] != MCAP0_MAGIC or tail[0] != Opcode.FOOTER:
+        return False, None
+    try:
+        footer = next(StreamReader(io.BytesIO(tail[:_FOOTER_SIZE]), skip_magic=True).records)
+    except Exception:  # noqa: BLE001 - a footer that does not parse is no footer
+        return False, None
+    if not isinstance(footer, Footer):
+        return False, None
+    data_end = size - tail_size  # where the footer starts
+    if not len(MCAP0_MAGIC) < footer.summary_start < data_end:
+        return True, None
+    if footer.summary_crc:
+        f.seek(footer.summary_start)
+        covered = f.read(data_end + _FOOTER_SIZE - 4 - footer.summary_start)  # through the footer's
+        if zlib.crc32(covered) != footer.summary_crc:                          # summary_offset_start
+            return True, None
+    try:
+        f.seek(0)
+        summary = SeekingReader(f, record_size_limit=_RECORD_LIMIT).get_summary()
+    except Exception:  # noqa: BLE001 - an unreadable summary: read the data section in sequence
+        return True, None
+    if summary is None or not summary.chunk_indexes:
+        return True, None
+    stats = summary.statistics
+    if stats is not None and (stats.chunk_count != len(summary.chunk_indexes)
+                              or stats.attachment_count != len(summary.attachment_indexes)
+                              or stats.metadata_count != len(summary.metadata_indexes)):
+        return True, None  # records the index does not point to would be missed
+    for index in (*summary.chunk_indexes, *summary.attachment_indexes, *summary.metadata_indexes):
+        offset, length = ((index.chunk_start_offset, index.chunk_length) if isinstance(index, ChunkIndex)
+                          else (index.offset, index.length))
+        if not (len(MCAP0_MAGIC) <= offset and offset + length <= footer.summary_start):
+            return True, None
+    return True, summary
+
+
+def _record_at(f: Any, offset: int, length: int, kind: type) -> tuple[Any, bytes]:
+    """The one record of type `kind` that fills `length` bytes at `offset`, and those bytes."""
+    f.seek(offset)
+    data = f.read(length)
+    if len(data) != length:
+        raise _Damaged("it runs past the end of the file")
+    stream = io.BytesIO(data)
+    try:
+        rec = next(StreamReader(stream, skip_magic=True, emit_chunks=True,
+                                record_size_limit=_RECORD_LIMIT).records)
+    except Exception as exc:  # noqa: BLE001
+        raise _Damaged(f"its record does not parse ({type(exc).__name__})") from None
+    if not isinstance(rec, kind) or stream.tell() != length:
+        raise _Damaged(f"it is not one {kind.__name__} record of {length} bytes")
+    return rec, data
+
+
+def _chunk_inputs(f: Any, ci: ChunkIndex, channels: dict[int, Channel]) -> str:
+    """`its K inputs (…)` of a chunk, from the message index records after it; says so when those
+    are damaged too."""
+    unknown = "its inputs, how many unknown (its message index is damaged too),"
+    if not ci.message_index_offsets:
+        return "no inputs (it holds no messages),"
+    start = min(ci.message_index_offsets.values())
+    f.seek(start)
+    block = f.read(ci.message_index_length)
+    stream = io.BytesIO(block)
+    found: dict[int, MessageIndex] = {}
+    try:
+        records = StreamReader(stream, skip_magic=True, record_size_limit=_RECORD_LIMIT).records
+        while stream.tell() < len(block):
+            rec = next(records)
+            if not isinstance(rec, MessageIndex):
+                return unknown
+            found[rec.channel_id] = rec
+    except Exception:  # noqa: BLE001
+        return unknown
+    if set(found) != set(ci.message_index_offsets) or any(
+            cid not in channels or any(o >= ci.uncompressed_size for _, o in mi.records)
+            for cid, mi in found.items()):
+        return unknown
+    times: dict[str, set[int]] = {}
+    for cid, mi in found.items():
+        topic = channels[cid].topic
+        topic = TOPIC_FRAME if topic == TOPIC_IMAGE else topic
+        times.setdefault(topic, set()).update(t for t, _ in mi.records)
+    counts: dict[str, int] = {TOPIC_FRAME: len(times.get(TOPIC_FRAME, ()))}
+    for cid, mi in found.items():
+        topic = channels[cid].topic
+        if topic in (TOPIC_MAVLINK, TOPIC_TELEMETRY, TOPIC_COMMAND):
+            counts[topic] = counts.get(topic, 0) + len(mi.records)
+    parts = [_counted(counts[t], what) for t, what in _INPUT_KINDS if counts.get(t)]
+    total = sum(counts.values())
+    if not total:
+        return "no inputs (only logged results),"
+    return f"its {_counted(total, 'input')} ({', '.join(parts)})"
+
+
+def _indexed_records(f: Any, path: Path, summary: Summary, scan: _Scan) -> Iterator[Any]:
+    """The data section's records by the summary's index, in file order; a damaged chunk,
+    attachment or metadata record is skipped and named in `scan.damage`."""
+    # the summary's channels first: a skipped chunk that declared a channel costs only its messages
+    yield from (summary.channels[cid] for cid in sorted(summary.channels))
+    chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    entries: list[tuple[int, int, Any]] = [(ci.chunk_start_offset, n, ci) for n, ci in enumerate(chunks, 1)]
+    entries += [(a.offset, 0, a) for a in summary.attachment_indexes]
+    entries += [(m.offset, 0, m) for m in summary.metadata_indexes]
+    entries.sort(key=lambda e: e[0])
+    for offset, n, index in entries:
+        if isinstance(index, ChunkIndex):
+            try:
+                chunk, _ = _record_at(f, offset, index.chunk_length, Chunk)
+                records = breakup_chunk(chunk, validate_crc=True)
+            except Exception as exc:  # noqa: BLE001 - skip this chunk, go on with the next
+                scan.damage.append(f"{path.name}: chunk {n} of {len(chunks)} at byte offset {offset} "
+                                   f"is damaged ({_why(exc)}): "
+                                   f"{_chunk_inputs(f, index, summary.channels)} skipped")
+                continue
+            yield from records
+        elif isinstance(index, AttachmentIndex):
+            try:
+                rec, data = _record_at(f, offset, index.length, Attachment)
+                crc = int.from_bytes(data[-4:], "little")
+                if crc and zlib.crc32(data[9:-4]) != crc:
+                    raise _Damaged("its CRC does not match its data")
+            except Exception as exc:  # noqa: BLE001
+                scan.damage.append(f"{path.name}: the attachment {index.name} at byte offset {offset} "
+                                   f"is damaged ({_why(exc)}): not read")
+                continue
+            yield rec
+        elif isinstance(index, MetadataIndex):
+            try:
+                rec, _ = _record_at(f, offset, index.length, Metadata)
+            except Exception as exc:  # noqa: BLE001
+                scan.damage.append(f"{path.name}: the metadata {index.name} at byte offset {offset} "
+                                   f"is damaged ({_why(exc)}): not read")
+                continue
+            yield rec
+
+
+def _streamed_records(f: Any, path: Path, size: int, has_footer: bool, scan: _Scan) -> Iterator[Any]:
+    """Every record up to the first incomplete/corrupt one, in sequence."""
+    at = 0  # where the record being read starts
+    data_end = False  # the data section's end (DataEnd, its CRC checked) was read
+    try:
+        for rec in StreamReader(f, validate_crcs=True, emit_chunks=True,
+                                record_size_limit=_RECORD_LIMIT).records:
+            if isinstance(rec, Chunk):
+                yield from breakup_chunk(rec, validate_crc=True)
+            else:
+                yield rec
+            at = f.tell()
+            data_end = data_end or isinstance(rec, DataEnd)
+        return  # footer and closing magic read
+    except Exception as exc:  # noqa: BLE001 - any damage in the tail ends the log there
+        if has_footer and data_end:
+            return  # the summary section is damaged: every record of the flight was read
+        if not has_footer:
+            scan.complete = False
+            scan.cut_short.append(path)
+        elif isinstance(exc, CRCValidationError) and isinstance(exc.record, DataEnd):
+            # every chunk's own CRC matched and every record came: something between them changed
+            scan.damage.append(f"{path.name}: the data section's CRC does not match (a record outside "
+                               f"the chunks is damaged; every chunk's CRC matched, every record was read)")
+        else:
+            scan.complete = False
+            scan.damage.append(f"{path.name} is damaged at byte offset {at} ({_why(exc)}) and has no "
+                               f"usable summary to go on past it: its last {size - at} bytes were not "
+                               f"read")
+
+
+def log_records(path: Path) -> Iterator[Any]:
+    """Every record of one log file that can be read, as a replay reads them (a damaged chunk
+    skipped, a cut log read to its last complete chunk); for readers of other topics (the ground
+    station's review reads the frames' images)."""
+    return _records(Path(path), _Scan())
 
 
 def _records(path: Path, scan: _Scan) -> Iterator[Any]:
-    """Every record up to the first incomplete/corrupt one; `scan.complete` says if the footer came."""
+    """Every record of the file that can be read (see the module docstring); `scan` is told what
+    was lost."""
     try:
         with open(path, "rb") as f:
             # the opening magic first: a file that is no MCAP at all is named as such, not read
@@ -120,16 +359,13 @@ def _records(path: Path, scan: _Scan) -> Iterator[Any]:
             if not MCAP0_MAGIC.startswith(head):
                 raise UserError(f"{path} is not an MCAP file (it does not start with MCAP's "
                                 f"magic bytes)")
+            size = os.fstat(f.fileno()).st_size
+            has_footer, summary = _usable_summary(f, size)
             f.seek(0)
-            intact = False
-            try:
-                for rec in StreamReader(f, validate_crcs=True, record_size_limit=1 << 30).records:
-                    yield rec
-                intact = True  # footer and closing magic read
-            except Exception:  # noqa: BLE001 - any damage in the tail ends the log there
-                pass
-            if not intact:
-                scan.complete = False
+            if summary is not None:
+                yield from _indexed_records(f, path, summary, scan)
+            else:
+                yield from _streamed_records(f, path, size, has_footer, scan)
     except OSError as e:
         raise UserError(f"cannot read MCAP log {path}: {e}") from None
 
@@ -178,6 +414,8 @@ def read_flight_mcap(path: str | Path | Sequence[str | Path]) -> McapFlight:
         results=tuple(results),
         input_count=len(seqs),
         complete=scan.complete,
+        damage=tuple(scan.damage),
+        cut_short=tuple(scan.cut_short),
     )
 
 
@@ -274,9 +512,12 @@ def _require_camera(flight: McapFlight) -> None:
     """UserError unless the log carries its camera model, which a replay cannot go without."""
     if flight.camera is not None:
         return
-    if not flight.complete:
+    if flight.files[0] in flight.cut_short:
         raise UserError(f"MCAP log {flight.files[0]} is cut short before its camera.json "
                         f"attachment ({flight.files[0].stat().st_size} bytes): nothing to replay")
+    if flight.damage:
+        raise UserError(f"MCAP log {flight.files[0]} has no readable camera.json attachment: "
+                        + "; ".join(flight.damage))
     raise UserError(f"MCAP log {flight.files[0]} has no camera.json attachment")
 
 
@@ -452,11 +693,13 @@ def replay_mcap_file(
     if config.sync.smooth:
         inputs = _telemetry_ahead(inputs, feed_lookahead_us(config.sync), engine.sync.clock_step_from,
                                   config.sync.timebase)
+    frames_fed = 0
     try:
         for item, notes in inputs:
             if not isinstance(item, (ReplayFrame, CorruptFrame)):
                 feed_engine(engine, item)
                 continue
+            frames_fed += 1
             index = item.frame.index if isinstance(item, ReplayFrame) else item.index
             if roi is not None and index == roi_frame:
                 engine.feed(SelectTarget(roi, frame_index=index))
@@ -473,7 +716,24 @@ def replay_mcap_file(
     finally:
         if bar is not None:
             bar.close()
-    if on_note is not None and not flight.complete:
+    if not frames_fed:  # an empty results file would read as a flight that was replayed
+        name = flight.files[0]
+        if flight.cut_short:
+            why = (f"it is cut short ({name.stat().st_size} bytes; it ends without MCAP's footer) "
+                   f"before its first complete chunk of camera frames")
+        elif flight.damage:
+            why = "the damaged records held them all: " + "; ".join(flight.damage)
+        else:
+            why = "it holds none"
+        raise UserError(f"no camera frames in the MCAP log {name} to replay: {why}")
+    if on_note is not None:
+        # not silent: a damaged chunk's inputs are named where it was skipped
+        for what in flight.damage:
+            on_note(f"the log is damaged: {what}")
+        if flight.damage:
+            on_note("replayed what could be read of the damaged log: "
+                    + (f"{len(out)} frames, the last frame {out[-1].frame}" if out else "no frames"))
+    if on_note is not None and flight.cut_short:
         # not silent: what was lost is the tail after the last intact chunk
         on_note("the log is cut short (it ends without MCAP's footer: the service was stopped "
                 "hard, the power went or the disk filled): replayed what was intact, "
