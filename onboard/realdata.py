@@ -21,6 +21,14 @@ pairs that are scored, :func:`realcheck` also does a two-fold *hold-out*: fit on
 the pairs, score the second half, and the other way round.  The baseline is identity (no motion
 model).
 
+A fit needs telemetry *at* the frames: past the log's ends the sync holds the last pose (stale), the
+score no longer depends on the offset, and the search stops wherever its grid starts or ends.  So
+:func:`realcheck` first measures how much of the frames' span the telemetry covers (both on Unix
+UTC: the tlog's receive times, the camera's file names; they differ by the offset) and refuses a set
+where no scored pair can be brought inside it by any offset searched; it warns when the coverage is
+partial, and when the fitted offset lies at or beyond an end of the search grid (a fit at the bound
+is no fit).
+
 Frames are loaded once: grey, contrast-stretched (1–99 %), downscaled (``scale``, INTER_AREA) and
 undistorted with the published 5-coefficient model through a cached ``cv2.initUndistortRectifyMap``
 at the working size (the coefficients act on normalised coordinates, so they hold at any scale), so
@@ -40,6 +48,7 @@ import functools
 import json
 import math
 import re
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Literal, Sequence
@@ -54,6 +63,7 @@ from onboard.core.sync import SyncConfig, TelemetrySync, post_flight_clock
 from onboard.core.timebase import OfflineClockMap
 from onboard.core.types import (
     AltitudeSample,
+    AttitudeSample,
     CameraModel,
     ClockSample,
     Pose,
@@ -132,6 +142,8 @@ class RealCheckReport:
     flatten: bool
     skipped_pairs: tuple[int, ...] = ()
     live_height: dict | None = None  # `streamed_height_figures`
+    coverage: dict | None = None  # `telemetry_coverage`
+    warnings: tuple[str, ...] = ()
 
     def mean(self, model: str) -> float:
         vals = [getattr(p, model) for p in self.pairs]
@@ -160,6 +172,8 @@ class RealCheckReport:
                                for k, v in self.height_sources.items()},
             "holdout": list(self.holdout),
             "live_height": self.live_height,
+            "coverage": self.coverage,
+            "warnings": list(self.warnings),
             "skipped_pairs": {"pairs": list(self.skipped_pairs),
                               "why": f"frames more than {MAX_PAIR_GAP_S} s apart"},
             "note": "offset and mount are estimated from the same images that are scored; "
@@ -286,7 +300,11 @@ def load_dataset(
         if not log.is_file():
             raise UserError(f"{root} has no flight.tlog (telemetry); frames-only sets cannot be "
                             "checked against telemetry")
-        events = read_tlog(log).events
+        contents = read_tlog(log)
+        unreadable = contents.unreadable_reason()  # before any "no height source": a file problem
+        if unreadable is not None:
+            raise UserError(f"{log}: {unreadable}")
+        events = contents.events
     return RealDataset(
         name=root.name, paths=tuple(p for _, p in found), t_us=tuple(t for t, _ in found),
         images=tuple(images), camera=camera, scale=scale, events=events,
@@ -443,6 +461,80 @@ def format_streamed_height(h: dict | None) -> str:
             f"horizontal velocity on {h['velocity_rejected']})")
 
 
+# ------------------------------------------------------------------------------------ coverage
+
+
+def _utc(t_us: int, *, date: bool = True) -> str:
+    t = dt.datetime.fromtimestamp(t_us * 1e-6, tz=dt.timezone.utc)
+    return t.strftime("%Y-%m-%d %H:%M:%S.%f" if date else "%H:%M:%S.%f")[:-4]
+
+
+def _utc_span(a_us: int, b_us: int) -> str:
+    same_day = _utc(a_us)[:10] == _utc(b_us)[:10]
+    return f"{_utc(a_us)}–{_utc(b_us, date=not same_day)} UTC"
+
+
+def telemetry_coverage(ds: RealDataset, max_offset_s: float) -> dict | None:
+    """How much of the frames' span the telemetry's poses cover, on Unix UTC (tlog receive time vs
+    camera time), and which scored pairs some offset within ±`max_offset_s` brings wholly inside.
+
+    The telemetry span is where attitude *and* position exist (a pose needs both); None when the
+    log has no such stretch.  `fraction` is at offset 0: the clocks differ by tenths of a second.
+    """
+    att = [e.recv_us for e in ds.events if isinstance(e, AttitudeSample)]
+    pos = [e.recv_us for e in ds.events if isinstance(e, PositionSample)]
+    if not att or not pos or max(min(att), min(pos)) > min(max(att), max(pos)):
+        return None
+    lo, hi = max(min(att), min(pos)), min(max(att), max(pos))
+    f0, f1 = ds.t_us[0], ds.t_us[-1]
+    span_s = (f1 - f0) * 1e-6
+    covered_s = max(0.0, (min(f1, hi) - max(f0, lo)) * 1e-6)
+    reach_us = int(round(max_offset_s * 1e6))
+    # pair (a, b) fits inside [lo, hi] at offset o when lo - a <= o <= hi - b, with |o| <= reach
+    reachable = [k for k in usable_pairs(ds)
+                 if max(lo - ds.t_us[k - 1], -reach_us) <= min(hi - ds.t_us[k], reach_us)]
+    return {
+        "telemetry_utc_us": [lo, hi], "frames_utc_us": [f0, f1],
+        "telemetry_utc": _utc_span(lo, hi), "frames_utc": _utc_span(f0, f1),
+        "frames_span_s": round(span_s, 3), "covered_s": round(covered_s, 3),
+        "fraction": round(covered_s / span_s, 4) if span_s > 0 else (1.0 if lo <= f0 <= hi else 0.0),
+        "max_offset_s": max_offset_s, "reachable_pairs": reachable,
+        "scored_pairs": len(usable_pairs(ds)),
+    }
+
+
+def _coverage_error(root: Path | str, cov: dict) -> str:
+    """The one line for a set whose telemetry no offset searched brings over a scored pair."""
+    lo, hi = cov["telemetry_utc_us"]
+    f0, f1 = cov["frames_utc_us"]
+    if cov["covered_s"] <= 0:
+        where = (f"they start {(f0 - hi) * 1e-6:.1f} s after its end" if f0 > hi
+                 else f"they end {(lo - f1) * 1e-6:.1f} s before its start")
+        how = f"covers none of the frames ({where})"
+    else:
+        how = (f"covers {100 * cov['fraction']:.0f} % of the frames' {cov['frames_span_s']:.1f} s "
+               f"but no pair of frames to score")
+    return (f"{root}: the telemetry {how}: flight.tlog has attitude and position "
+            f"{cov['telemetry_utc']} (receive time), the frames span {cov['frames_utc']} (camera "
+            f"time); the offset search reaches only ±{cov['max_offset_s']:g} s")
+
+
+def format_coverage(cov: dict | None) -> str:
+    if cov is None:
+        return "  telemetry coverage: the log has no stretch with both attitude and position"
+    return (f"  telemetry covers {100 * cov['fraction']:.0f} % of the frames' "
+            f"{cov['frames_span_s']:.1f} s at offset 0 (telemetry {cov['telemetry_utc']} receive "
+            f"time, frames {cov['frames_utc']} camera time); {len(cov['reachable_pairs'])}/"
+            f"{cov['scored_pairs']} scored pairs within it at some offset of ±{cov['max_offset_s']:g} s")
+
+
+def offset_at_edge(offset_s: float, offsets_s: Sequence[float]) -> bool:
+    """Whether a fitted offset lies at or beyond an end of the coarse grid: the refinement may step
+    past it, but a maximum there was not bracketed by the search, so it says nothing of the clocks."""
+    lo, hi = min(offsets_s), max(offsets_s)
+    return offset_s <= lo + 1e-9 or offset_s >= hi - 1e-9
+
+
 # -------------------------------------------------------------------------------------- scores
 
 
@@ -528,13 +620,17 @@ def _refine(objective: Callable[[EgoParams], float], best: EgoParams, best_val: 
     return best, best_val
 
 
+#: The coarse grid of clock offsets (s) that `fit_ego_params` searches by default.
+OFFSETS_S: tuple[float, ...] = tuple(np.round(np.arange(-1.5, 1.5001, 0.1), 3))
+
+
 def fit_ego_params(
     ds: RealDataset,
     poses: PoseSource,
     pairs: Sequence[int] | None = None,
     *,
     height_source: HeightSource = "relative",
-    offsets_s: Sequence[float] = tuple(np.round(np.arange(-1.5, 1.5001, 0.1), 3)),
+    offsets_s: Sequence[float] = OFFSETS_S,
     mounts_deg: Sequence[float] = (0.0, 90.0, 180.0, 270.0),
     coarse_levels: int = 2,
     refine_levels: int = 1,
@@ -586,10 +682,26 @@ def realcheck(
     """Fit offset + mount per (height source, telemetry clock), keep the best, score every pair;
     two-fold hold-out.  Clock "boot": samples on the autopilot time mapped by the sync's
     ClockMapper; "recv": on the ground station's receive time (jittery, but immune to a mapping
-    error)."""
+    error).  Refuses (UserError) a set whose telemetry no searched offset brings over a scored
+    pair of frames; warns on partial coverage and on an offset at an end of the search."""
     ds = load_dataset(root, camera_params=camera_params, scale=scale, flatten=flatten)
-    sources = {c: PoseSource(ds.events, clock=c) for c in clocks}
     fit_kwargs = dict(fit_kwargs or {})
+    grid = tuple(fit_kwargs.get("offsets_s", OFFSETS_S))
+    coverage = telemetry_coverage(ds, max(abs(o) for o in grid))
+    if coverage is None:
+        raise UserError(f"{root}: flight.tlog has no stretch with both attitude and position "
+                        "(a pose needs both)")
+    if not coverage["reachable_pairs"]:
+        raise UserError(_coverage_error(root, coverage))
+    warnings: list[str] = []
+    if coverage["fraction"] < 1.0:
+        beyond = [k for k in usable_pairs(ds) if k not in coverage["reachable_pairs"]]
+        warnings.append(f"the telemetry covers only {100 * coverage['fraction']:.0f} % of the "
+                        f"frames' {coverage['frames_span_s']:.1f} s: outside it the poses are held "
+                        "stale and those pairs' scores mean little"
+                        + (" (pairs " + ", ".join(f"{k - 1}-{k}" for k in beyond)
+                           + " beyond it at any offset searched)" if beyond else ""))
+    sources = {c: PoseSource(ds.events, clock=c) for c in clocks}
     fits: dict[str, tuple[EgoParams, float]] = {}
     have = available_height_sources(ds.events)
     for clock in clocks:
@@ -600,6 +712,10 @@ def realcheck(
     if not fits:
         raise UserError(f"{root}: the telemetry has none of the height sources {list(height_sources)}")
     params = fits[max(fits, key=lambda s: fits[s][1])][0]
+    if offset_at_edge(params.offset_s, grid):
+        warnings.append(f"offset {params.offset_s:+.2f} s is at an end of its search "
+                        f"({min(grid):+.2f}..{max(grid):+.2f} s): a fit at the bound is no fit; the "
+                        "clocks differ by more, or the telemetry does not cover the frames")
     poses = sources[params.clock]
     usable = usable_pairs(ds)
     skipped = tuple(k for k in range(1, len(ds.images)) if k not in usable)
@@ -611,6 +727,9 @@ def realcheck(
         for fit_on, test_on in (halves, halves[::-1]):
             p, _ = fit_ego_params(ds, poses, fit_on, height_source=params.height_source, **fit_kwargs)
             p = dataclasses.replace(p, clock=params.clock)
+            if offset_at_edge(p.offset_s, grid):
+                warnings.append(f"hold-out fit on pairs {fit_on[0]}..{fit_on[-1]}: offset "
+                                f"{p.offset_s:+.2f} s is at an end of its search: no fit")
             scored = [score_pair(ds, poses, k, p) for k in test_on]
             folds.append({
                 "fit_pairs": fit_on, "test_pairs": test_on,
@@ -626,6 +745,7 @@ def realcheck(
         holdout=tuple(folds),
         scale=scale, flatten=flatten, skipped_pairs=skipped,
         live_height=streamed_height_figures(ds.events),
+        coverage=coverage, warnings=tuple(warnings),
     )
 
 
@@ -638,8 +758,9 @@ def format_report(r: RealCheckReport) -> str:
         f"{r.params.mount_yaw_deg:.1f}°, height from {r.params.height_source}, telemetry clock "
         f"{r.params.clock} "
         f"(scale {r.scale}, flatten {r.flatten})",
-        "  pair   dt_s  identity  similarity  attitude",
     ]
+    lines += [f"  WARNING: {w}" for w in r.warnings]
+    lines += [format_coverage(r.coverage), "  pair   dt_s  identity  similarity  attitude"]
     for p in r.pairs:
         lines.append(f"  {p.index - 1:2d}-{p.index:<2d} {p.dt_s:5.2f}   {p.identity:7.4f}   "
                      f"{p.similarity:9.4f}  {p.attitude:8.4f}")
@@ -702,6 +823,8 @@ def _run(args: argparse.Namespace) -> int:
         doc = report.to_json_dict()
         doc["method2"] = m2
         print(json.dumps(doc, indent=1))
+        for w in report.warnings:  # on the terminal too: a script may keep only the figures
+            print(f"warning: {w}", file=sys.stderr)
     else:
         print(format_report(report))
         if m2 is not None:

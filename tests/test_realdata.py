@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from onboard.adapters.tlog import read_tlog
+from onboard.adapters.tlog import iter_tlog_packets, read_tlog, write_tlog
 from onboard.errors import UserError
 from onboard.realdata import (
     EgoParams,
@@ -18,7 +18,9 @@ from onboard.realdata import (
     frame_time_us,
     load_camera_params,
     load_dataset,
+    format_report,
     format_streamed_height,
+    realcheck,
     score_pair,
     streamed_height_figures,
     usable_pairs,
@@ -169,3 +171,84 @@ def test_a_real_log_with_its_climb_rate_sign_flipped_is_caught():
 def test_realcheck_without_relative_altitude_says_so_for_the_live_height():
     assert streamed_height_figures([]) is None
     assert "no relative altitude" in format_streamed_height(None)
+
+
+# --------------------------------------------------------------------------------------------
+# telemetry that cannot be fitted: refused or warned, never reported as figures
+
+
+def _frames_with_tlog(tmp_path: Path, name: str, tlog: bytes) -> tuple[Path, Path]:
+    """The frames of a real set (linked) with another flight.tlog; and the set's camera params."""
+    src = _need(name)
+    root = tmp_path / name
+    root.mkdir()
+    for p in src.iterdir():
+        if p.suffix.lower() in (".png", ".jpg"):
+            (root / p.name).symlink_to(p)
+    (root / "flight.tlog").write_bytes(tlog)
+    return root, REAL / "camera-params" / "ChameleonArecort_params.json"
+
+
+def _tlog_until(tmp_path: Path, name: str, end_us: int) -> bytes:
+    """The set's tlog up to receive time `end_us`, as a tlog."""
+    out = tmp_path / "cut.tlog"
+    write_tlog(out, ((t, p) for t, p in iter_tlog_packets(_need(name) / "flight.tlog") if t <= end_us))
+    return out.read_bytes()
+
+
+def test_realcheck_refuses_telemetry_that_ends_before_the_frames(tmp_path):
+    # The reviewer's case: the first 30 kB of cuav-2016-11-12's tlog end a minute before the first
+    # frame.  Past its end every pose is the last one held, the score no longer depends on the
+    # offset, and the fit used to report "offset +1.50 s" (its grid's end) and "mount yaw 260°".
+    head = (_need("cuav-2016-11-12") / "flight.tlog").read_bytes()[:30_000]
+    root, params = _frames_with_tlog(tmp_path, "cuav-2016-11-12", head)
+    with pytest.raises(UserError) as ei:
+        realcheck(root, camera_params=params, holdout=False)
+    msg = str(ei.value)
+    assert "\n" not in msg
+    assert "the telemetry covers none of the frames (they start 61.7 s after its end)" in msg
+    assert "2016-11-12 23:45:46.66–23:45:47.08 UTC (receive time)" in msg
+    assert "the frames span 2016-11-12 23:46:48.76–23:46:53.37 UTC (camera time)" in msg
+
+
+def test_realcheck_warns_when_the_telemetry_covers_part_of_the_frames(tmp_path):
+    # cut 0.5 s after frame 4 (23:46:52.13): the last pair (to 23:46:53.37) is out of reach of a
+    # ±0.2 s search, the others are fitted
+    end = frame_time_us("raw2016111223465213Z.png") + 500_000
+    cut = _tlog_until(tmp_path, "cuav-2016-11-12", end)
+    root, params = _frames_with_tlog(tmp_path, "cuav-2016-11-12", cut)
+    r = realcheck(root, camera_params=params, holdout=False, height_sources=("relative",),
+                  clocks=("recv",), fit_kwargs={"offsets_s": (-0.2, 0.0, 0.2), "mounts_deg": (0.0,),
+                                                "rounds": 1})
+    assert r.coverage["fraction"] == pytest.approx(0.755, abs=0.01)
+    assert r.coverage["reachable_pairs"] == [2, 3]
+    assert r.warnings == ("the telemetry covers only 76 % of the frames' 4.6 s: outside it the poses "
+                          "are held stale and those pairs' scores mean little (pairs 3-4 beyond it "
+                          "at any offset searched)",)
+    assert "\n  WARNING: the telemetry covers only 76 %" in format_report(r)
+
+
+def test_realcheck_warns_when_the_offset_lands_at_an_end_of_its_search(tmp_path):
+    # cuav-2016-11-12's offset is about -0.4 s (range/recv: -0.02 s): searched over +0.5..+0.7 s
+    # only, the fit ends at or past the grid's end, which the report must not pass off as a fit
+    root = _need("cuav-2016-11-12")
+    r = realcheck(root, holdout=False, height_sources=("relative",), clocks=("recv",),
+                  fit_kwargs={"offsets_s": (0.5, 0.6, 0.7), "mounts_deg": (0.0,), "rounds": 1})
+    assert r.params.offset_s >= 0.7 and r.coverage["fraction"] == 1.0
+    assert [w for w in r.warnings if "is at an end of its search (+0.50..+0.70 s)" in w], r.warnings
+    text = format_report(r)
+    assert "  WARNING: offset " in text and "a fit at the bound is no fit" in text
+    assert "telemetry covers 100 % of the frames' 4.6 s" in text
+
+
+@pytest.mark.parametrize("blob, why", [
+    (b"", "no MAVLink messages could be read: the file is empty (0 bytes)"),
+    (np.random.default_rng(3).bytes(200_000),
+     "no MAVLink messages could be read from its 200000 bytes (0 records, "),
+])
+def test_realcheck_of_an_unreadable_tlog_says_so_before_the_height_sources(tmp_path, blob, why):
+    root, params = _frames_with_tlog(tmp_path, "cuav-2016-11-12", blob)
+    with pytest.raises(UserError) as ei:
+        realcheck(root, camera_params=params, holdout=False)
+    assert str(ei.value).startswith(f"{root / 'flight.tlog'}: {why}")
+    assert "height sources" not in str(ei.value)

@@ -16,7 +16,7 @@ from onboard.adapters.recording import (
     load_camera_toml,
     load_recording,
 )
-from onboard.adapters.tlog import write_tlog
+from onboard.adapters.tlog import iter_tlog_packets, write_tlog
 from onboard.core.types import Frame
 from onboard.errors import UserError
 
@@ -232,7 +232,21 @@ def test_tlog_without_position_or_attitude(tmp_path):
     _tlog(root / "telemetry.tlog", attitude=False)
     assert _err(root) == "telemetry.tlog: no attitude (ATTITUDE or ATTITUDE_QUATERNION) messages"
     (root / "telemetry.tlog").write_bytes(b"\x00" * 100)
-    assert "telemetry.tlog: no telemetry messages could be read" in _err(root)
+    assert _err(root) == ("telemetry.tlog: no MAVLink messages could be read from its 100 bytes "
+                          "(0 records, 100 bytes not framed as records)")
+    (root / "telemetry.tlog").write_bytes(b"")
+    assert _err(root) == "telemetry.tlog: no MAVLink messages could be read: the file is empty (0 bytes)"
+
+
+def test_raw_mavlink_stream_saved_as_tlog_is_named(tmp_path):
+    # a serial capture saved as .tlog: the packets, but not the 8-byte timestamp before each
+    root = make_recording(tmp_path / "r")
+    raw = b"".join(pkt for _, pkt in iter_tlog_packets(root / "telemetry.tlog"))
+    (root / "telemetry.tlog").write_bytes(raw)
+    msg = _err(root)
+    assert msg.startswith(f"telemetry.tlog: no MAVLink messages could be read from its {len(raw)} bytes")
+    assert "it looks like a raw MAVLink stream" in msg and "8-byte big-endian" in msg
+    assert "\n" not in msg
 
 
 def test_frame_times_must_overlap_telemetry(tmp_path):

@@ -134,6 +134,41 @@ def test_missing_and_empty_files(tmp_path):
     assert j.events == () and j.stats.skipped_bytes + j.stats.truncated_tail_bytes == 1024
 
 
+def test_a_file_with_no_message_says_why_in_bytes_and_records(tmp_path):
+    assert read_tlog(_write(tmp_path / "ok.tlog", _packets(2))).unreadable_reason() is None
+    (tmp_path / "empty.tlog").write_bytes(b"")
+    assert read_tlog(tmp_path / "empty.tlog").unreadable_reason() == (
+        "no MAVLink messages could be read: the file is empty (0 bytes)")
+    (tmp_path / "random.tlog").write_bytes(np.random.default_rng(5).bytes(200_000))
+    why = read_tlog(tmp_path / "random.tlog").unreadable_reason()
+    # random bytes hold ~1500 magic bytes, but no packet with a good CRC: not a raw stream
+    assert why.startswith("no MAVLink messages could be read from its 200000 bytes (0 records, ")
+    assert "raw MAVLink stream" not in why
+
+
+def test_a_raw_mavlink_stream_saved_as_tlog_is_named(tmp_path):
+    # the packets without the 8-byte timestamps before each: what a serial capture saved as .tlog is
+    (tmp_path / "raw.tlog").write_bytes(b"".join(pkt for _, pkt in _packets(10)))
+    t = read_tlog(tmp_path / "raw.tlog")
+    assert t.events == () and t.raw_stream_packets == 20
+    why = t.unreadable_reason()
+    assert "looks like a raw MAVLink stream (20 packets parse as one" in why
+    assert "without the 8-byte big-endian Unix-microsecond timestamp" in why
+    # a raw stream after a few good records is still a tlog with damage, not a raw stream
+    (tmp_path / "mixed.tlog").write_bytes((tmp_path / "raw.tlog").read_bytes()
+                                          + _write(tmp_path / "a.tlog", _packets(2)).read_bytes())
+    assert read_tlog(tmp_path / "mixed.tlog").unreadable_reason() is None
+
+
+def test_the_real_log_stripped_of_its_timestamps_is_named_a_raw_stream(tmp_path):
+    path = REAL / "cuav-2016-11-12" / "flight.tlog"
+    if not path.is_file():
+        pytest.skip(f"real data not found at {path} (../shared is absent in a fresh clone)")
+    (tmp_path / "raw.tlog").write_bytes(b"".join(pkt for _, pkt in iter_tlog_packets(path)))
+    why = read_tlog(tmp_path / "raw.tlog").unreadable_reason()
+    assert why is not None and "looks like a raw MAVLink stream" in why
+
+
 # --------------------------------------------------------------------------------------------
 # real logs (CanberraUAV, ../shared/data/real)
 

@@ -6,7 +6,8 @@ Theory of operation
 and raises :class:`onboard.errors.UserError` naming the problem: missing files, camera.toml keys and
 values, frames.csv header / integers / order, the number of frames against the rows of frames.csv
 (never silently dropped: the message says how many frames have no time, or how many rows no frame),
-an unreadable video, a frame size that disagrees with camera.toml, a tlog without attitude or position,
+an unreadable video, a frame size that disagrees with camera.toml, a tlog that gives no MAVLink message
+(empty, garbage, a raw MAVLink stream without the tlog's timestamps), a tlog without attitude or position,
 frame times that do not overlap the telemetry at all (usually a unit slip).
 
 ``iter_frames(recording)`` then decodes lazily, pairing the k-th image with the k-th row of
@@ -323,6 +324,9 @@ def load_recording(folder: Path | str) -> Recording:
             f"{source.path.name} frames are {w}x{h} but {CAMERA_TOML} says {camera.width_px}x{camera.height_px}"
         )
     tlog = read_tlog(f / TELEMETRY)
+    unreadable = tlog.unreadable_reason()  # empty, garbage or a raw stream: not "no attitude"
+    if unreadable is not None:
+        raise UserError(f"{TELEMETRY}: {unreadable}")
     if not tlog.events:
         raise UserError(f"{TELEMETRY}: no telemetry messages could be read ({tlog.stats.records} records)")
     _check_telemetry(tlog, TELEMETRY)

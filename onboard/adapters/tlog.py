@@ -13,6 +13,11 @@ where a plausible timestamp + magic starts a record that is followed by another 
 ends the file exactly), and counts the bytes it skipped.  A record cut by the end of the file is
 counted as ``truncated_tail_bytes``.  Nothing here raises on bad bytes.
 
+A file that gives no message at all says why (:meth:`TlogContents.unreadable_reason`): empty, garbage,
+or — the common slip — a raw MAVLink byte stream saved as ``.tlog``, without the timestamps.  The
+framer cannot tell that from garbage (no plausible timestamp anywhere), so the bytes are then read
+once more as a bare stream by pymavlink's own parser: packets with a good CRC there mean a raw stream.
+
 Receive times are the *ground station's* clock; in a recording they are the companion time base
 (DESIGN.md "external recording").  Events are sorted by receive time (stable) because ground stations
 interleave what they sent with what they received and their timestamps are not always monotonic.
@@ -90,6 +95,41 @@ class TlogContents:
     last_recv_us: int | None
     system_id: int | None = None
     other_system_messages: int = 0
+    size_bytes: int = 0
+    raw_stream_packets: int = 0  # `raw_mavlink_packets`, looked for only when no record decoded
+
+    @property
+    def messages(self) -> int:
+        """Every message decoded, of any system (unknown ids and rejects excluded)."""
+        return sum(self.message_counts.values()) + self.other_system_messages
+
+    def unreadable_reason(self) -> str | None:
+        """One line (without the file name) on why no MAVLink message could be read, or None when
+        some were.  Callers say this before any "no attitude/height" message, which would otherwise
+        blame the flight for what is a broken or mis-saved file."""
+        if self.messages:
+            return None
+        if self.size_bytes == 0:
+            return "no MAVLink messages could be read: the file is empty (0 bytes)"
+        head = f"no MAVLink messages could be read from its {self.size_bytes} bytes"
+        if self.raw_stream_packets >= RAW_STREAM_MIN_PACKETS:
+            return (f"{head} ({self.stats.records} tlog records): it looks like a raw MAVLink stream "
+                    f"({self.raw_stream_packets} packets parse as one in its first "
+                    f"{min(self.size_bytes, RAW_PROBE_BYTES)} bytes) without the 8-byte big-endian "
+                    "Unix-microsecond timestamp a tlog has before each packet")
+        st = self.stats
+        parts = [f"{st.records} records"]
+        if st.skipped_bytes:
+            parts.append(f"{st.skipped_bytes} bytes not framed as records")
+        if st.bad_crc:
+            parts.append(f"{st.bad_crc} with a bad CRC")
+        if st.unknown:
+            parts.append(f"{st.unknown} of message ids the dialect does not know")
+        if st.bad_data:
+            parts.append(f"{st.bad_data} malformed")
+        if st.truncated_tail_bytes:
+            parts.append(f"{st.truncated_tail_bytes} bytes of a cut last record")
+        return f"{head} ({', '.join(parts)})"
 
     @property
     def duration_s(self) -> float:
@@ -205,6 +245,22 @@ def write_tlog(path: Path | str, records: Iterable[tuple[int, bytes]]) -> int:
     return count
 
 
+#: How much of a file the raw-stream probe reads: a raw stream shows itself in its first packets,
+#: and pymavlink's pure-Python parser need not walk a whole large file to say so.
+RAW_PROBE_BYTES = 1 << 16
+#: Good-CRC packets that make a raw stream: random bytes give one by chance about once in 65 536
+#: candidate headers (CRC-16 with the message's CRC_EXTRA), i.e. ~0.01 in a probe.
+RAW_STREAM_MIN_PACKETS = 3
+
+
+def raw_mavlink_packets(data: bytes, dialect: ModuleType | None = None) -> int:
+    """Packets with a good CRC (known ids only: unknown ones cannot be checked) that pymavlink's
+    stream parser finds in the first RAW_PROBE_BYTES of `data` read as a bare MAVLink byte stream."""
+    decoder = MavlinkStreamDecoder(dialect)
+    decoder.feed(bytes(data[:RAW_PROBE_BYTES]), 0)
+    return decoder.stats.packets - decoder.stats.unknown
+
+
 _VEHICLE_TYPES = ("ATTITUDE", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "GPS_RAW_INT")
 
 
@@ -267,6 +323,7 @@ def read_tlog(
         bad_crc=ds.bad_crc,
         bad_data=ds.bad_data,
     )
+    raw = raw_mavlink_packets(data, dialect) if not decoded_all else 0
     return TlogContents(
         path=p,
         events=tuple(events),
@@ -277,4 +334,6 @@ def read_tlog(
         last_recv_us=last,
         system_id=vehicle,
         other_system_messages=others,
+        size_bytes=len(data),
+        raw_stream_packets=raw,
     )
