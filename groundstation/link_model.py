@@ -87,6 +87,7 @@ class LinkModel:
     stats: LinkStats = field(default_factory=LinkStats)
     vehicle: VehicleTelemetry = field(default_factory=VehicleTelemetry)
     tracking: CameraTracking | None = None
+    tracking_s: float | None = None  # when `tracking` was heard
     command: CommandRecord | None = None
     last_packet_s: float | None = None
     last_vehicle_s: float | None = None
@@ -128,7 +129,14 @@ class LinkModel:
 
     def on_tracking(self, tracking: CameraTracking, now_s: float) -> None:
         self.last_vehicle_s = now_s
-        self.tracking = tracking
+        self.tracking, self.tracking_s = tracking, now_s
+
+    def tracking_fresh(self, now_s: float) -> bool:
+        """Whether the camera's tracking status (a 5 Hz stream) was heard within `lost_after_s`.
+        A restarted camera streams nothing until asked again, and its last word before the
+        restart ("active") held the page at "tracking" for good."""
+        return (self.tracking is not None and self.tracking_s is not None
+                and now_s - self.tracking_s <= self.lost_after_s)
 
     def on_command(self, record: CommandRecord) -> None:
         self.command = record
@@ -181,9 +189,9 @@ class LinkModel:
             out.append({"kind": "vehicle", "text": "VEHICLE LINK: no MAVLink heard from the vehicle"})
         return out
 
-    def tracking_state(self) -> str:
-        if self.tracking is not None and self.tracking.status != "idle":
-            return "tracking" if self.tracking.status == "active" else "lost"
+    def tracking_state(self, now_s: float) -> str:
+        if self.tracking_fresh(now_s) and self.tracking.status != "idle":  # type: ignore[union-attr]
+            return "tracking" if self.tracking.status == "active" else "lost"  # type: ignore[union-attr]
         if self.result is None:
             return "unknown"
         return "tracking" if self.result.track is not None else "idle"
@@ -232,8 +240,8 @@ class LinkModel:
                 "frame": self.preview.frame, "t_us": self.preview.t_us, "bytes": len(self.preview.jpeg),
             },
             "image_size": None if self.image_size is None else list(self.image_size),
-            "tracking_state": self.tracking_state(),
-            "camera_tracking": None if self.tracking is None else {
+            "tracking_state": self.tracking_state(now_s),
+            "camera_tracking": None if not self.tracking_fresh(now_s) else {  # type: ignore[union-attr]
                 "status": self.tracking.status, "mode": self.tracking.mode,
                 "rect": None if self.tracking.rect is None else list(self.tracking.rect),
                 "point": None if self.tracking.point is None else list(self.tracking.point),

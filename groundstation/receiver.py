@@ -19,6 +19,7 @@ Both are thin asyncio datagram shells around sans-I/O codecs:
 from __future__ import annotations
 
 import asyncio
+import ipaddress
 import math
 import time
 from dataclasses import dataclass
@@ -85,6 +86,11 @@ class Endpoint:
         host, sep, port_s = rest.rpartition(":")
         if not sep or not host:
             raise ValueError(f"vehicle endpoint must be [udpin:|udpout:]HOST:PORT, got {text!r}")
+        if ":" in host and not _is_ipv6(host):
+            # "tcp:127.0.0.1:5760" was taken for the host "tcp:127.0.0.1", and commands timed out
+            raise ValueError(f"vehicle endpoint must be udpout:HOST:PORT or udpin:HOST:PORT (the "
+                             f"ground station speaks MAVLink over UDP), got {text!r}")
+        host = host[1:-1] if host.startswith("[") and host.endswith("]") else host  # [::1]
         try:
             port = int(port_s)
         except ValueError:
@@ -92,6 +98,13 @@ class Endpoint:
         if not 0 < port < 65536:
             raise ValueError(f"vehicle endpoint port must be 1..65535, got {port}")
         return cls(mode, host, port)
+
+
+def _is_ipv6(host: str) -> bool:
+    try:
+        return isinstance(ipaddress.ip_address(host.strip("[]")), ipaddress.IPv6Address)
+    except ValueError:
+        return False
 
 
 _TRACK_STATUS = {
@@ -159,7 +172,7 @@ class VehicleLink(asyncio.DatagramProtocol):
         self.peer: tuple[str, int] | None = (
             (endpoint.host, endpoint.port) if endpoint.mode == "udpout" else None)
         self.camera_heard = False
-        self.status_streaming = False
+        self.status_heard_s: float | None = None  # the last CAMERA_TRACKING_IMAGE_STATUS
         self.sent = 0
 
     # ---------------------------------------------------------------------------- asyncio
@@ -193,7 +206,7 @@ class VehicleLink(asyncio.DatagramProtocol):
         if msg.get_srcComponent() == self.sender.target_component:
             self.camera_heard = True
             if t == "CAMERA_TRACKING_IMAGE_STATUS":
-                self.status_streaming = True
+                self.status_heard_s = now
                 self.model.on_tracking(tracking_from(msg), now)
                 return
             if t == "CAMERA_INFORMATION":
@@ -201,6 +214,14 @@ class VehicleLink(asyncio.DatagramProtocol):
         fields = vehicle_fields(msg)
         if fields is not None:
             self.model.on_vehicle(now, **fields)
+
+    @property
+    def status_streaming(self) -> bool:
+        """Whether the camera's 5 Hz tracking status is coming (heard within the model's
+        `lost_after_s`).  Asked for until it comes, and again when it stops: a camera that
+        restarted streams nothing until asked, and it was asked only once."""
+        return (self.status_heard_s is not None
+                and self.clock() - self.status_heard_s <= self.model.lost_after_s)
 
     async def run(self, period_s: float = 1.0) -> None:
         """Heartbeat, and ask the camera for its size and tracking stream until it answers."""

@@ -305,6 +305,10 @@ class LinkStats:
 
 
 _DUP_WINDOW = 4096  # sequence numbers remembered for duplicate/reorder detection
+# Duplicates in a row that mean the sender started its numbering again (a link duplicates a
+# datagram now and then, not dozens on end): a restarted sender that numbered from where an old
+# session had been would be dropped until it passed the old session's last number.
+_RESTART_DUPLICATES = 32
 
 
 def _opt_float(v) -> float | None:
@@ -394,6 +398,7 @@ class WireDecoder:
         self._max_seq: int | None = None
         self._seen: set[int] = set()
         self._seen_order: list[int] = []
+        self._duplicate_run = 0  # duplicates since the last datagram accepted
         self._max_in_flight = max(1, max_previews_in_flight)
         # frame -> (t_us, count, {index: bytes})
         self._partial: dict[int, tuple[int, int, dict[int, bytes]]] = {}
@@ -417,7 +422,12 @@ class WireDecoder:
             return True
         if seq in self._seen:
             self.stats.duplicates += 1
+            self._duplicate_run += 1
+            if self._duplicate_run >= _RESTART_DUPLICATES:
+                self._restart(seq)
+                return True
             return False
+        self._duplicate_run = 0
         diff = (seq - self._max_seq) % _SEQ_MOD
         if diff >= _SEQ_MOD // 2:
             diff -= _SEQ_MOD  # signed distance
@@ -438,6 +448,7 @@ class WireDecoder:
 
     def _restart(self, seq: int) -> None:
         self.stats.restarts += 1
+        self._duplicate_run = 0
         self._max_seq = seq
         self._seen.clear()
         self._seen_order.clear()

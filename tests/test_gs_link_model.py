@@ -90,6 +90,55 @@ def test_endpoints():
     assert Endpoint.parse("udpout:127.0.0.1:14550") == Endpoint("udpout", "127.0.0.1", 14550)
     assert Endpoint.parse("udpin:0.0.0.0:14551") == Endpoint("udpin", "0.0.0.0", 14551)
     assert Endpoint.parse("127.0.0.1:5760") == Endpoint("udpout", "127.0.0.1", 5760)
-    for bad in ("udpout:host", "udpin:h:0", "udpin:h:99999", ":14550", "h:p"):
+    assert Endpoint.parse("udpout:[::1]:14550") == Endpoint("udpout", "::1", 14550)
+    for bad in ("udpout:host", "udpin:h:0", "udpin:h:99999", ":14550", "h:p", "tcp:127.0.0.1:5760",
+                "serial:/dev/ttyUSB0:57600"):
         with pytest.raises(ValueError):
             Endpoint.parse(bad)
+
+
+def test_a_camera_tracking_status_that_stopped_is_not_the_state():
+    # a restarted camera streams no CAMERA_TRACKING_IMAGE_STATUS until asked again; its last
+    # "active" held the page at "tracking" for good, over results that had no track
+    model = LinkModel()
+    model.on_tracking(CameraTracking("active", "rectangle", (0.1, 0.2, 0.3, 0.4), None), 10.0)
+    model.on_message(ResultMessage(frame=1, t_us=1, prev_from_cur=None, track=None, score=None,
+                                   window=None, objects=(), ms=1.0, status="ok"), 10.0)
+    assert model.snapshot(10.5)["tracking_state"] == "tracking"
+    later = model.snapshot(10.0 + model.lost_after_s + 0.1)
+    assert later["tracking_state"] == "idle" and later["camera_tracking"] is None
+
+
+def test_the_camera_is_asked_again_for_its_tracking_status_when_it_stops():
+    # asked only until the first status came: a camera restarted after that was never asked again
+    import asyncio
+
+    from groundstation.commands import CommandSender
+    from groundstation.receiver import VehicleLink
+
+    now = [0.0]
+    sender = CommandSender(target_system=1)
+    link = VehicleLink(LinkModel(), sender, Endpoint.parse("udpout:127.0.0.1:9"), clock=lambda: now[0])
+    sent: list[bytes] = []
+    link.transmit = sent.append  # type: ignore[method-assign]
+    status = mavlink.MAVLink_camera_tracking_image_status_message(
+        mavlink.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE, mavlink.CAMERA_TRACKING_MODE_RECTANGLE, 1,
+        0.0, 0.0, 0.0, 0.1, 0.2, 0.3, 0.4, 0)
+    camera = mavlink.MAVLink(None, srcSystem=1, srcComponent=sender.target_component)
+    datagram = status.pack(camera)
+
+    def asks() -> int:  # datagrams one turn of the link's loop sends
+        sent.clear()
+
+        async def one_turn():
+            task = asyncio.ensure_future(link.run(period_s=10.0))
+            await asyncio.sleep(0)
+            task.cancel()
+        asyncio.run(one_turn())
+        return len(sent)
+
+    before = asks()  # heartbeat, camera information, the tracking stream
+    link.datagram_received(datagram, ("127.0.0.1", 9))
+    assert link.status_streaming and asks() == before - 1
+    now[0] += link.model.lost_after_s + 0.5  # the camera went quiet (restarted)
+    assert not link.status_streaming and asks() == before

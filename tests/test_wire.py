@@ -200,3 +200,22 @@ def test_preview_latest_wins_and_buffer_is_bounded():
 def test_preview_too_large_is_refused():
     with pytest.raises(ValueError, match="fragments"):
         WireEncoder().preview(PreviewMessage(frame=0, t_us=0, jpeg=b"x" * (PREVIEW_FRAGMENT_BYTES * 600)))
+
+
+@pytest.mark.parametrize("restart_at", ["zero", "random"])
+def test_a_restarted_sender_is_heard_at_once_or_within_a_few_datagrams(restart_at):
+    # the service numbered from 0 again after a restart: the ground station had seen 0..1785 and
+    # dropped the new session as duplicates until it passed 1785 (blind ~1 min); the service now
+    # starts from a random number, a jump the receiver takes as a restart at once, and a run of
+    # duplicates is taken as one too
+    dec = WireDecoder()
+    old = WireEncoder()
+    for i in range(1786):
+        dec.feed(old.status(_status(i)))
+    # (a fixed draw: one within 2**20 above the old session's last number reads as loss instead)
+    new = WireEncoder() if restart_at == "zero" else WireEncoder(first_seq=0x9E3779B9)
+    heard = [len(dec.feed(new.status(_status(i)))) for i in range(100)]
+    first = heard.index(1)
+    assert dec.stats.restarts == 1
+    assert first == (31 if restart_at == "zero" else 0), first
+    assert all(heard[first:])

@@ -28,6 +28,7 @@ Public API
 from __future__ import annotations
 
 import asyncio
+import secrets
 import threading
 from dataclasses import dataclass
 
@@ -82,7 +83,11 @@ class Downlink:
         self.local = local
         self.preview_period_us = int(round(1e6 / preview_fps))
         self.stats = DownlinkStats()
-        self._encoder = WireEncoder()
+        # a random first number per session: a restarted service's 0, 1, 2 ... were the last
+        # session's, which the ground station dropped as duplicates (blind for as many datagrams
+        # as the last session sent, up to the 4096 it remembers); from a random start the
+        # receiver sees the jump of a restart
+        self._encoder = WireEncoder(first_seq=secrets.randbits(32))
         self._lock = threading.Lock()
         self._result: ResultMessage | None = None
         self._status: StatusMessage | None = None
