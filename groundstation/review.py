@@ -130,6 +130,9 @@ def load_review(path: Path | str, *, max_image_bytes: int = DEFAULT_MAX_IMAGE_BY
         if not flight.complete:
             raise UserError(f"{path}: the log is cut short before its first /results message "
                             f"({path.stat().st_size} bytes): nothing to review")
+        if flight.camera is not None:  # the service's own log (its camera.json), before a frame
+            raise UserError(f"{path}: the service stopped before its first result "
+                            f"({flight.input_count} inputs logged): nothing to review")
         raise UserError(f"{path}: no /results in this MCAP log (is it a teletrack flight log?)")
     results = sorted((page_result(d) for d in flight.results), key=lambda r: r["frame"])
     size = None if flight.camera is None else (flight.camera.width_px, flight.camera.height_px)

@@ -294,3 +294,18 @@ def test_review_keeps_the_newer_preview_when_an_older_one_lands_late(review_serv
         page.wait_for_timeout(500)
         shown = page.evaluate(preview_frame)
     assert shown == "12"
+
+
+def test_review_names_a_folder_and_a_log_stopped_before_its_first_frame(flight_log, tmp_path):
+    # a folder was "no such MCAP log"; the service's own log of a flight stopped before its first
+    # frame was "is it a teletrack flight log?"
+    from onboard.errors import UserError
+
+    _, _, _, camera = flight_log
+    with pytest.raises(UserError, match="is a folder, not an MCAP log"):
+        load_review(tmp_path)
+    early = tmp_path / "early.mcap"
+    with McapLogger(early, camera=camera):
+        pass
+    with pytest.raises(UserError, match="stopped before its first result"):
+        load_review(early)

@@ -114,6 +114,9 @@ class McapFlight:
 def flight_files(path: str | Path) -> list[Path]:
     """`NAME.mcap` then `NAME_001.mcap`, `NAME_002.mcap` … as the logger rotates them."""
     p = Path(path)
+    if p.is_dir():
+        raise UserError(f"{p} is a folder, not an MCAP log (the service writes "
+                        f"flight-YYYYMMDD-HHMMSS.mcap into its [log] dir)")
     if not p.is_file():
         raise UserError(f"no such MCAP log: {p}")
     m = re.fullmatch(r"(.*)_(\d{3})", p.stem)
