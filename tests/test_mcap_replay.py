@@ -463,3 +463,22 @@ def test_a_log_cut_before_its_first_frame_is_an_error_not_an_empty_replay(golden
     out = tmp_path / "results.jsonl"
     assert main(["replay", str(cut), "--out", str(out), "--no-progress"]) == 2
     assert not out.exists()
+
+
+def test_a_frame_logged_as_the_service_stopped_is_not_replayed(tmp_path):
+    """The service logs a frame before it processes it; stopped in between, the log has a frame
+    with no result, and the replay gave one result more than the flight had (1726 against 1725
+    live on a loopback run).  A finished log's frames after its last result are left out, said."""
+    from onboard.adapters.mcap_replay import replay_mcap_file
+    from onboard.replay import ReplayOptions
+
+    path = tmp_path / "stopped.mcap"
+    live, logger = _run_live(_flight_inputs(), path)
+    frame = Frame(index=12, t_us=live[-1].t_us + 100_000, image=np.zeros((CAMERA.height_px,
+                                                                           CAMERA.width_px, 3), np.uint8))
+    logger.log_frame(frame, frame_for_engine_and_log(frame.image)[1])  # then SIGTERM: no result
+    logger.close()
+    notes: list[str] = []
+    replayed = replay_mcap_file(path, ReplayOptions(), on_note=notes.append)
+    assert [r.frame for r in replayed] == [r.frame for r in live]
+    assert any("1 frame logged as the service stopped (frame 12)" in n for n in notes), notes

@@ -696,14 +696,23 @@ def replay_mcap_file(
     if config.sync.smooth:
         inputs = _telemetry_ahead(inputs, feed_lookahead_us(config.sync), engine.sync.clock_step_from,
                                   config.sync.timebase)
+    # A log the service finished (its footer, nothing damaged) holds a result for every frame it
+    # processed; a frame logged after its last result came in as it stopped, and was never
+    # processed: replaying it gave one result more than the flight had (1726 against 1725).
+    last_live = (max(int(r.get("frame", -1)) for r in flight.results)
+                 if flight.results and flight.complete and not flight.damage else None)
+    never_processed: list[int] = []
     frames_fed = 0
     try:
         for item, notes in inputs:
             if not isinstance(item, (ReplayFrame, CorruptFrame)):
                 feed_engine(engine, item)
                 continue
-            frames_fed += 1
             index = item.frame.index if isinstance(item, ReplayFrame) else item.index
+            if last_live is not None and index > last_live:
+                never_processed.append(index)
+                continue
+            frames_fed += 1
             if roi is not None and index == roi_frame:
                 engine.feed(SelectTarget(roi, frame_index=index))
             start = time.perf_counter()
@@ -729,6 +738,10 @@ def replay_mcap_file(
         else:
             why = "it holds none"
         raise UserError(f"no camera frames in the MCAP log {name} to replay: {why}")
+    if on_note is not None and never_processed:
+        on_note(f"{_counted(len(never_processed), 'frame')} logged as the service stopped "
+                f"(frame {never_processed[0]}" + (f"..{never_processed[-1]}" if len(never_processed) > 1
+                                                 else "") + ") had no result in the flight: not replayed")
     if on_note is not None:
         # not silent: a damaged chunk's inputs are named where it was skipped
         for what in flight.damage:
