@@ -43,13 +43,20 @@ def _parser() -> argparse.ArgumentParser:
     key.add_argument("--signing-key-file", type=Path, metavar="F",
                      help="file with the signing key (64 hex digits or 32 raw bytes)")
     r.add_argument("--signing-link-id", type=int, default=1, help="MAVLink 2 signing link id (default 1)")
-    r.add_argument("--token", help="access token for the page (required off 127.0.0.1)")
+    r.add_argument("--token", help="access token for the page, at least 8 characters (required when "
+                                   "--http is not 127.0.0.1); open the page with ?token=TOKEN")
+    r.add_argument("--print-token", action="store_true",
+                   help="print the page's URL with the token's value (by default it is left out: "
+                        "the line goes to the journal under systemd)")
     r.add_argument("--image-size", metavar="WxH",
                    help="onboard image size for overlays when the camera does not report it")
     v = sub.add_parser("review", help="post-flight review of an MCAP flight log")
     v.add_argument("flight", type=Path, metavar="FLIGHT.mcap")
     v.add_argument("--http", default=DEFAULT_HTTP, metavar="HOST:PORT")
-    v.add_argument("--token")
+    v.add_argument("--token", help="access token for the page, at least 8 characters (required when "
+                                   "--http is not 127.0.0.1); open the page with ?token=TOKEN")
+    v.add_argument("--print-token", action="store_true",
+                   help="print the page's URL with the token's value (left out by default)")
     return p
 
 
@@ -113,9 +120,14 @@ def _http(text: str, token: str | None) -> tuple[str, int]:
     return host, port
 
 
-async def _serve(server, stop: asyncio.Event) -> None:
+def _page_line(server, show_token: bool) -> str:
+    """The 'page at' line: the token's value only when asked (it would land in the journal)."""
+    return f"groundstation: page at {server.display_url(show_token=show_token)}"
+
+
+async def _serve(server, stop: asyncio.Event, show_token: bool = False) -> None:
     await server.start()
-    print(f"groundstation: page at {server.url}", flush=True)
+    print(_page_line(server, show_token), flush=True)
     try:
         await stop.wait()
     finally:
@@ -225,7 +237,7 @@ async def run_live(args) -> int:
     print(f"groundstation: downlink on udp {listen[0]}:{station.downlink.port}"
           + (f", vehicle {link.endpoint.mode}:{link.endpoint.host}:{link.endpoint.port}"
              + (" (signed)" if key else "") if link else ", no vehicle link (view only)"), flush=True)
-    print(f"groundstation: page at {station.server.url}", flush=True)
+    print(_page_line(station.server, args.print_token), flush=True)
     stop = _stop_event()
     try:
         await stop.wait()
@@ -241,11 +253,11 @@ async def run_review(args) -> int:
     http = _http(args.http, args.token)
     flight = load_review(args.flight)
     print(f"groundstation: {args.flight}: {len(flight.results)} frames, {len(flight.images)} images"
-          + ("" if flight.complete else " (log truncated or damaged: what could be read)"), flush=True)
+          + ("" if flight.complete else " (log cut short, still being written, or damaged: what could be read)"), flush=True)
     server = WebServer(ReviewBackend(flight), host=http[0], port=http[1], token=args.token)
     stop = _stop_event()
     try:
-        await _serve(server, stop)
+        await _serve(server, stop, args.print_token)
     except OSError as e:
         raise UserError(f"--http {args.http}: {e.strerror or e}") from None
     return 0

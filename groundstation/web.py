@@ -22,9 +22,18 @@ Safety (issue 5):
   constant time.
 * on a loopback bind the ``Host`` header must name the loopback (defeats DNS rebinding: a page
   from elsewhere cannot make the browser talk to us under its own name).
-* commands are POSTs with ``Content-Type: application/json`` (a cross-site form cannot send that
-  without a CORS preflight, which we never grant) and every value is validated server-side by
-  :mod:`groundstation.commands` before anything is sent.
+* every ``/api/`` request that is not a GET or HEAD (the commands, ``/api/stop`` included) must
+  have ``Content-Type: application/json`` (415 otherwise: a cross-site form cannot send that
+  without a CORS preflight, which we never grant; a bodiless stop used to slip through) and, when
+  it carries an ``Origin`` header, the page's own origin: ``http://`` plus the ``Host`` the request
+  came to (403 otherwise; a browser sends Origin with every cross-site POST, so a page elsewhere
+  cannot fire a command even with a guessed token).  Every value is validated server-side by
+  :mod:`groundstation.commands` before anything is sent, and, once the camera has said its image
+  size, a box the onboard would refuse (too small, too large: the onboard's own rule,
+  :func:`onboard.camera_component.roi_problem` / ``point_roi``) is refused here with the reason
+  (400), which the page shows; the onboard's DENIED would say only "denied".
+* :attr:`WebServer.url` holds the token (tests open the page with it); what is printed (to the
+  journal, under systemd) is :meth:`WebServer.display_url`, which does not, unless asked.
 """
 
 from __future__ import annotations
@@ -119,7 +128,7 @@ class Request:
     body: bytes = b""
 
     def json(self) -> Any:
-        if self.headers.get("content-type", "").split(";")[0].strip() != "application/json":
+        if not _is_json(self):
             raise HttpError(415, "commands must be sent as application/json")
         try:
             return json.loads(self.body.decode("utf-8") or "null")
@@ -131,6 +140,10 @@ class Request:
             return int(self.query[name])
         except (KeyError, ValueError):
             raise HttpError(400, f"query parameter {name} must be an integer") from None
+
+
+def _is_json(request: Request) -> bool:
+    return request.headers.get("content-type", "").split(";")[0].strip().lower() == "application/json"
 
 
 @dataclass(slots=True)
@@ -189,8 +202,13 @@ class WebServer:
 
     @property
     def url(self) -> str:
+        """The page's address with the token: to open, not to print (see `display_url`)."""
+        return self.display_url(show_token=True)
+
+    def display_url(self, *, show_token: bool = False) -> str:
+        """The page's address for a log line: the token's value only when `show_token`."""
         host = f"[{self.host}]" if ":" in self.host else self.host
-        q = f"?token={self.token}" if self.token else ""
+        q = "" if not self.token else f"?token={self.token}" if show_token else "?token=<the --token value>"
         return f"http://{host}:{self.port}/{q}"
 
     # ---------------------------------------------------------------------------- connection
@@ -296,11 +314,38 @@ class WebServer:
         name = host.rsplit(":", 1)[0].strip("[]") if not host.startswith("[") else host[1:].split("]")[0]
         return is_loopback(name)
 
+    @staticmethod
+    def _origin_problem(request: Request) -> str | None:
+        """Why a state-changing request may be cross-site, or None: an ``Origin`` that is not
+        ``http://`` + the ``Host`` it came to (scheme, host and port; absent: not a browser's
+        cross-site request, which always carries one)."""
+        origin = request.headers.get("origin")
+        if origin is None:
+            return None
+        host = request.headers.get("host", "")
+        try:
+            o, h = urlsplit(origin.strip()), urlsplit("//" + host.strip())
+            same = (o.scheme.lower() == "http" and not o.path.strip("/") and o.hostname is not None
+                    and h.hostname is not None and o.hostname == h.hostname
+                    and (o.port or 80) == (h.port or 80))
+        except ValueError:  # a port that is no number
+            same = False
+        if same:
+            return None
+        return f"cross-origin request refused: Origin {origin!r} is not this page's (http://{host})"
+
     async def _dispatch(self, request: Request) -> Response:
         try:
             if not self._host_ok(request):
                 return error_response(421, "Host header must name the loopback address")
             if request.path.startswith("/api/"):
+                if request.method not in ("GET", "HEAD"):  # state-changing: the commands
+                    why = self._origin_problem(request)
+                    if why is not None:
+                        return error_response(403, why)
+                    if not _is_json(request):
+                        return error_response(415, "commands must be sent as application/json "
+                                                   "(Content-Type: application/json, {} for stop)")
                 if not self._authorised(request):
                     return error_response(401, "missing or wrong token")
                 response = await self.backend.handle(request)
@@ -358,6 +403,24 @@ class LiveBackend:
             return await self._command(path, request)
         return None
 
+    def _onboard_would_refuse(self, name: str, params: tuple[float, ...]) -> str | None:
+        """Why the onboard camera component would deny this box (its own rule and default limits),
+        or None; only once its image size is known (CAMERA_INFORMATION or --image-size).  Its
+        DENIED carries no reason the page sees, so the operator learns it here."""
+        size = self.model.image_size
+        if size is None:
+            return None
+        from onboard.camera_component import point_roi, roi_problem
+
+        w, h = size
+        if name == "track_rectangle":
+            why = roi_problem(*params, width_px=w, height_px=h)
+            return None if why is None else f"{why} in the {w}x{h} image"
+        if name == "track_point":
+            _, why = point_roi(*params, width_px=w, height_px=h)
+            return None if why is None else f"{why} in the {w}x{h} image"
+        return None
+
     async def _events(self, writer: asyncio.StreamWriter) -> None:
         """The snapshot, up to 10 times a second, the newest only: one goes out when the one
         before the last has been delivered.  Written on a timer alone, the snapshots queued behind
@@ -380,7 +443,9 @@ class LiveBackend:
             await asyncio.sleep(SSE_PERIOD_S)
 
     async def _command(self, path: str, request: Request) -> Response:
-        body = request.json() if path != "/api/stop" else (request.json() if request.body else {})
+        body = request.json()  # always JSON (the Content-Type is the cross-site guard)
+        if path == "/api/stop" and not request.body:
+            body = {}  # a stop needs no parameters: an empty body is `{}`
         if not isinstance(body, dict):
             return error_response(400, "body must be a JSON object")
         from .commands import validate_point, validate_rectangle
@@ -398,6 +463,9 @@ class LiveBackend:
             shown = body.get("frame")  # the preview the operator drew on (None: not said)
             if shown is not None and (isinstance(shown, bool) or not isinstance(shown, int) or shown < 0):
                 raise CommandError(f"frame must be a preview's frame index (an integer >= 0), got {shown!r}")
+            why = self._onboard_would_refuse(name, params)
+            if why is not None:
+                raise CommandError(f"{name.replace('_', ' ')} refused: {why}")
         except CommandError as e:
             return error_response(400, str(e))
         if self.sender is None or self.transmit is None:

@@ -48,6 +48,19 @@ Protocol (MAVLink camera protocol v2, https://mavlink.io/en/services/camera.html
   anything else addressed to us               UNSUPPORTED
   ========================================  ==============================================
 
+  A point selects a square box of side 2·radius·W pixels (radius is normalised to the image
+  width), at least `min_roi_px` (radius 0, a click, gives the smallest box), shifted to lie inside
+  the image: a click at the edge selects the box touching that edge.  Only a point outside 0..1, a
+  NaN or negative radius or a box larger than the trackable size is refused.  Sizes are checked in
+  pixels with a tolerance of 1e-3 px, so a box of exactly the minimum is not refused by rounding
+  (MAVLink params are float32).
+
+  Every DENIED for a bad ROI is followed by a STATUSTEXT (MAV_SEVERITY_WARNING) naming the
+  reason, e.g. ``rectangle denied: too small (2.0x3.0 px, min 4)`` — the camera protocol's
+  COMMAND_ACK has no text, and result_param2 would need an enum documented for the command;
+  STATUSTEXT is what ground stations show the operator.  The same checks are module functions
+  (:func:`roi_problem`, :func:`point_roi`) so a ground station can refuse with the reason first.
+
   Why DENIED for a bad ROI: the MAVLink spec defines MAV_RESULT_DENIED as "the command is supported
   but one or more parameter values are invalid" and FAILED as "valid, but execution failed" — a zero,
   negative, NaN, outside-the-image or absurdly large (more than `max_roi_fraction` of the image in
@@ -77,6 +90,63 @@ CAMERA_INFORMATION_ID = mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION
 DEFAULT_STATUS_INTERVAL_US = 200_000
 MIN_STATUS_INTERVAL_US = 10_000
 NAN = float("nan")
+MIN_ROI_PX = 4.0  # the smallest box a selection gives or may be
+MAX_ROI_FRACTION = 0.5  # the largest, as a fraction of the image in either direction (the engine's)
+_PX_TOLERANCE = 1e-3  # float32 params times the width are not exact: 4 px came out 3.99998
+_COMMAND_WORDS = {mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE: "rectangle",  # STATUSTEXT holds 50 bytes
+                  mavlink.MAV_CMD_CAMERA_TRACK_POINT: "point"}
+
+
+def _finite(*vals: Any) -> bool:
+    return all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in vals)
+
+
+def roi_problem(x1: float, y1: float, x2: float, y2: float, *, width_px: int, height_px: int,
+                min_roi_px: float = MIN_ROI_PX, max_roi_fraction: float = MAX_ROI_FRACTION) -> str | None:
+    """Why a normalised rectangle (top-left x1, y1, bottom-right x2, y2) is refused, or None."""
+    if not _finite(x1, y1, x2, y2):
+        return "non-finite coordinate"
+    if min(x1, y1, x2, y2) < 0.0 or max(x1, y1, x2, y2) > 1.0:
+        return "outside the image (not in 0..1)"
+    return _size_problem((x2 - x1) * width_px, (y2 - y1) * height_px, width_px=width_px,
+                         height_px=height_px, min_roi_px=min_roi_px, max_roi_fraction=max_roi_fraction)
+
+
+def _size_problem(w_px: float, h_px: float, *, width_px: int, height_px: int, min_roi_px: float,
+                  max_roi_fraction: float) -> str | None:
+    if w_px <= 0 or h_px <= 0:
+        return "empty or inverted rectangle"
+    if w_px < min_roi_px - _PX_TOLERANCE or h_px < min_roi_px - _PX_TOLERANCE:
+        return f"too small ({w_px:.1f}x{h_px:.1f} px, min {min_roi_px:g})"
+    if (w_px > max_roi_fraction * width_px + _PX_TOLERANCE
+            or h_px > max_roi_fraction * height_px + _PX_TOLERANCE):
+        return "larger than the trackable size"
+    return None
+
+
+def point_roi(x: float, y: float, radius: float, *, width_px: int, height_px: int,
+              min_roi_px: float = MIN_ROI_PX, max_roi_fraction: float = MAX_ROI_FRACTION,
+              ) -> tuple[tuple[float, float, float], None] | tuple[None, str]:
+    """The box a point selects (see the module docstring): ``((cx, cy, side_px), None)`` with the
+    box's normalised centre, shifted inside the image, and its side in pixels; or ``(None, why)``."""
+    if not _finite(x, y, radius):
+        return None, "non-finite coordinate or radius"
+    if not (0.0 <= x <= 1.0 and 0.0 <= y <= 1.0):
+        return None, "outside the image (not in 0..1)"
+    if radius < 0:
+        return None, "negative radius"
+    side_px = max(2.0 * radius * width_px, float(min_roi_px))
+    problem = _size_problem(side_px, side_px, width_px=width_px, height_px=height_px,
+                            min_roi_px=min_roi_px, max_roi_fraction=max_roi_fraction)
+    if problem is not None:
+        return None, problem
+    if side_px > width_px or side_px > height_px:  # only with max_roi_fraction > 1
+        return None, "larger than the image"
+    half_w, half_h = side_px / (2 * width_px), side_px / (2 * height_px)
+    # shifted, not cut: a click at the edge keeps the size it asked for and touches the edge
+    cx = min(max(float(x), half_w), 1.0 - half_w)
+    cy = min(max(float(y), half_h), 1.0 - half_h)
+    return (cx, cy, side_px), None
 
 
 @dataclass(slots=True)
@@ -130,8 +200,8 @@ class CameraComponent:
         component_id: int = mavlink.MAV_COMP_ID_CAMERA,
         heartbeat_hz: float = 1.0,
         identity: CameraIdentity = CameraIdentity(),
-        max_roi_fraction: float = 0.5,
-        min_roi_px: float = 4.0,
+        max_roi_fraction: float = MAX_ROI_FRACTION,
+        min_roi_px: float = MIN_ROI_PX,
     ) -> None:
         self.system_id = system_id
         self.component_id = component_id
@@ -268,6 +338,11 @@ class CameraComponent:
         setattr(self.stats, counter, getattr(self.stats, counter) + 1)
         return mavlink.MAVLink_command_ack_message(command, result, 0, 0, 0, 0)
 
+    @staticmethod
+    def status_text(text: str, severity: int = mavlink.MAV_SEVERITY_WARNING) -> Any:
+        """A STATUSTEXT for the operator (one chunk: at most 50 bytes, cut there)."""
+        return mavlink.MAVLink_statustext_message(severity, text.encode("ascii", "replace")[:50])
+
     def _command(self, cmd: int, p: tuple[float, ...], now_us: int) -> Outcome:
         out = Outcome()
         if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
@@ -290,13 +365,14 @@ class CameraComponent:
                     self._next_status_us = now_us
             out.messages.append(self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED))
         elif cmd == mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE:
-            box = self._rect_box(p[0], p[1], p[2], p[3])
-            out.extend(self._select(cmd, box, mavlink.CAMERA_TRACKING_MODE_RECTANGLE, p[6],
+            box, why = self._rect_box(p[0], p[1], p[2], p[3])
+            out.extend(self._select(cmd, box, why, mavlink.CAMERA_TRACKING_MODE_RECTANGLE, p[6],
                                     rect=(p[0], p[1], p[2], p[3])))
         elif cmd == mavlink.MAV_CMD_CAMERA_TRACK_POINT:
-            box = self._point_box(p[0], p[1], p[2])
-            out.extend(self._select(cmd, box, mavlink.CAMERA_TRACKING_MODE_POINT, p[6],
-                                    point=(p[0], p[1], p[2])))
+            box, centre, why = self._point_box(p[0], p[1], p[2])
+            # the point reported is the selected box's centre: the click, unless shifted inside
+            out.extend(self._select(cmd, box, why, mavlink.CAMERA_TRACKING_MODE_POINT, p[6],
+                                    point=None if centre is None else (*centre, p[2])))
         elif cmd == mavlink.MAV_CMD_CAMERA_STOP_TRACKING:
             self.mode = mavlink.CAMERA_TRACKING_MODE_NONE
             self._point = self._rect = None
@@ -316,11 +392,12 @@ class CameraComponent:
             return int(param7) - 1
         return self.shown_frame
 
-    def _select(self, cmd: int, box: Box | None, mode: int, param7: float, *, rect=None,
-                point=None) -> Outcome:
+    def _select(self, cmd: int, box: Box | None, why: str | None, mode: int, param7: float, *,
+                rect=None, point=None) -> Outcome:
         out = Outcome()
         if box is None:
             out.messages.append(self._ack(cmd, mavlink.MAV_RESULT_DENIED))
+            out.messages.append(self.status_text(f"{_COMMAND_WORDS.get(cmd, str(cmd))} denied: {why}"))
             return out
         self.mode, self.lost = mode, False
         self._rect = tuple(float(v) for v in rect) if rect else None
@@ -344,35 +421,28 @@ class CameraComponent:
 
     def roi_problem(self, x1: float, y1: float, x2: float, y2: float) -> str | None:
         """Why a normalised rectangle is refused, or None."""
-        vals = (x1, y1, x2, y2)
-        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in vals):
-            return "non-finite coordinate"
-        if min(vals) < 0.0 or max(vals) > 1.0:
-            return "outside the image (coordinates must be in 0..1)"
-        w_px, h_px = (x2 - x1) * self.width_px, (y2 - y1) * self.height_px
-        if w_px <= 0 or h_px <= 0:
-            return "empty or inverted rectangle"
-        if w_px < self.min_roi_px or h_px < self.min_roi_px:
-            return f"too small ({w_px:.1f}x{h_px:.1f} px)"
-        if (x2 - x1) > self.max_roi_fraction or (y2 - y1) > self.max_roi_fraction:
-            return "larger than the trackable size"
-        return None
+        return roi_problem(x1, y1, x2, y2, width_px=self.width_px, height_px=self.height_px,
+                           min_roi_px=self.min_roi_px, max_roi_fraction=self.max_roi_fraction)
 
-    def _rect_box(self, x1: float, y1: float, x2: float, y2: float) -> Box | None:
-        if self.roi_problem(x1, y1, x2, y2) is not None:
-            return None
+    def _rect_box(self, x1: float, y1: float, x2: float, y2: float) -> tuple[Box | None, str | None]:
+        why = self.roi_problem(x1, y1, x2, y2)
+        if why is not None:
+            return None, why
         return Box(x1 * self.width_px - 0.5, y1 * self.height_px - 0.5,
-                   (x2 - x1) * self.width_px, (y2 - y1) * self.height_px)
+                   (x2 - x1) * self.width_px, (y2 - y1) * self.height_px), None
 
-    def _point_box(self, x: float, y: float, radius: float) -> Box | None:
-        """A point with a radius (normalised to the image width; 0 = one pixel) → a square box,
-        at least `min_roi_px` wide, which must lie inside the image."""
-        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (x, y, radius)) or radius < 0:
-            return None
-        half_w = max(radius * self.width_px, self.min_roi_px / 2) / self.width_px
-        half_h = half_w * self.width_px / self.height_px
-        x1, y1, x2, y2 = x - half_w, y - half_h, x + half_w, y + half_h
-        return self._rect_box(x1, y1, x2, y2)
+    def _point_box(self, x: float, y: float, radius: float
+                   ) -> tuple[Box | None, tuple[float, float] | None, str | None]:
+        """A point with a radius (normalised to the image width; 0 = the smallest box) → a square
+        box, at least `min_roi_px` wide, shifted to lie inside the image (:func:`point_roi`), and
+        its normalised centre; or (None, None, why)."""
+        roi, why = point_roi(x, y, radius, width_px=self.width_px, height_px=self.height_px,
+                             min_roi_px=self.min_roi_px, max_roi_fraction=self.max_roi_fraction)
+        if roi is None:
+            return None, None, why
+        cx, cy, side = roi
+        box = Box(cx * self.width_px - 0.5 - side / 2, cy * self.height_px - 0.5 - side / 2, side, side)
+        return box, (cx, cy), None
 
     def _boot_ms(self, now_us: int) -> int:
         return max(0, (now_us - self.start_us) // 1000) & 0xFFFFFFFF

@@ -116,21 +116,91 @@ def test_a_track_command_before_anything_was_sent_starts_on_the_next_frame():
     assert sel.frame_index is None and c.stats.selections_stamped == 0
 
 
-@pytest.mark.parametrize("roi", [
-    (0.2, 0.2, 0.2, 0.3),            # zero width
-    (0.3, 0.3, 0.2, 0.4),            # inverted (negative width)
-    (float("nan"), 0.2, 0.3, 0.3),   # NaN
-    (0.9, 0.9, 1.2, 1.1),            # outside the image
-    (-0.1, 0.1, 0.1, 0.2),           # negative coordinate
-    (0.0, 0.0, 1.0, 1.0),            # absurdly large (whole image)
-    (0.5, 0.5, 0.501, 0.501),        # below 4 px
+@pytest.mark.parametrize("roi, why", [
+    ((0.2, 0.2, 0.2, 0.3), "empty"),              # zero width
+    ((0.3, 0.3, 0.2, 0.4), "empty"),              # inverted (negative width)
+    ((float("nan"), 0.2, 0.3, 0.3), "non-finite"),
+    ((0.9, 0.9, 1.2, 1.1), "outside the image"),
+    ((-0.1, 0.1, 0.1, 0.2), "outside the image"),  # negative coordinate
+    ((0.0, 0.0, 1.0, 1.0), "larger than"),         # absurdly large (whole image)
+    ((0.5, 0.5, 0.501, 0.501), "too small"),       # below 4 px
 ])
-def test_bad_rectangles_are_denied_without_a_command(roi):
+def test_bad_rectangles_are_denied_without_a_command(roi, why):
     c = _component()
     out = c.receive(_cmd(mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, *roi), 0)
-    assert [m.result for m in out.messages] == [mavlink.MAV_RESULT_DENIED]
+    ack, text = out.messages
+    assert (ack.get_type(), ack.result) == ("COMMAND_ACK", mavlink.MAV_RESULT_DENIED)
+    # the reason, for the operator: a STATUSTEXT after the ack (as it arrives over the link)
+    text = _wire(text, mavlink.MAVLink(None, srcSystem=1, srcComponent=100))
+    assert text.severity == mavlink.MAV_SEVERITY_WARNING
+    assert text.text.startswith("rectangle denied: ") and why in text.text, text.text
     assert out.commands == [] and c.stats.commands_denied == 1
     assert _wire(c.tracking_status()).tracking_status == mavlink.CAMERA_TRACKING_STATUS_FLAGS_IDLE
+
+
+def test_a_rectangle_of_exactly_the_minimum_size_is_accepted():
+    # 4 px in normalised coordinates: (x2 - x1) * W comes out 3.99999... in floating point
+    for x1 in (0.1, 0.3, 0.7):
+        c = _component()
+        out = c.receive(_cmd(mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, x1, 0.5, x1 + 4 / W, 0.5 + 4 / H), 0)
+        assert out.messages[0].result == mavlink.MAV_RESULT_ACCEPTED, x1
+        assert out.commands[0].box.w_px == pytest.approx(4.0, abs=1e-3)
+
+
+@pytest.mark.parametrize("size", [(640, 480), (320, 240), (752, 480), (1920, 1080)])
+@pytest.mark.parametrize("radius", [0.0, 0.001, 0.003, 0.007])
+def test_a_point_with_a_small_radius_selects_the_smallest_box(size, radius):
+    # radius 0 is a click: the smallest box (4 px), not a refusal; the clamped 4 px box used to
+    # fail its own size check by rounding ("too small (4.0x4.0 px)")
+    w, h = size
+    c = CameraComponent(system_id=1, width_px=w, height_px=h, start_us=0)
+    out = c.receive(_cmd(mavlink.MAV_CMD_CAMERA_TRACK_POINT, 0.5, 0.5, radius), 0)
+    assert [m.get_type() for m in out.messages] == ["COMMAND_ACK"]
+    assert out.messages[0].result == mavlink.MAV_RESULT_ACCEPTED
+    (sel,) = out.commands
+    side = max(4.0, 2 * radius * w)
+    assert (sel.box.w_px, sel.box.h_px) == pytest.approx((side, side))
+    assert (sel.box.cx_px, sel.box.cy_px) == pytest.approx((0.5 * w - 0.5, 0.5 * h - 0.5))
+
+
+@pytest.mark.parametrize("x, y, left, top", [
+    (0.01, 0.5, True, None), (0.0, 0.0, True, True), (1.0, 1.0, False, False), (0.999, 0.002, False, True),
+])
+def test_a_point_at_the_edge_selects_the_box_touching_the_edge(x, y, left, top):
+    # the page's click (radius 0.02) near the edge: the box is shifted inside, not refused
+    c = _component()
+    out = c.receive(_cmd(mavlink.MAV_CMD_CAMERA_TRACK_POINT, x, y, 0.02), 0)
+    assert out.messages[0].result == mavlink.MAV_RESULT_ACCEPTED and len(out.messages) == 1
+    b = out.commands[0].box
+    assert (b.w_px, b.h_px) == pytest.approx((0.04 * W, 0.04 * W))  # the size asked for, kept
+    # edges: x_px is the left pixel's centre, so the image's left edge is x_px = -0.5
+    lo_x, hi_x, lo_y, hi_y = b.x_px + 0.5, b.x_px + 0.5 + b.w_px, b.y_px + 0.5, b.y_px + 0.5 + b.h_px
+    assert lo_x >= -1e-9 and hi_x <= W + 1e-9 and lo_y >= -1e-9 and hi_y <= H + 1e-9
+    assert (lo_x == pytest.approx(0.0)) if left else (hi_x == pytest.approx(W))
+    if top is not None:
+        assert (lo_y == pytest.approx(0.0)) if top else (hi_y == pytest.approx(H))
+    else:
+        assert b.cy_px == pytest.approx(y * H - 0.5)
+    # the status reports the selected box's centre
+    st = _wire(c.tracking_status())
+    assert st.point_x == pytest.approx((lo_x + hi_x) / 2 / W, abs=1e-6)
+    assert st.point_y == pytest.approx((lo_y + hi_y) / 2 / H, abs=1e-6)
+
+
+@pytest.mark.parametrize("point, why", [
+    ((0.5, 0.5, -1.0), "negative radius"),
+    ((0.5, 0.5, float("nan")), "non-finite"),
+    ((1.2, 0.5, 0.0), "outside the image"),
+    ((0.5, -0.1, 0.0), "outside the image"),
+    ((0.5, 0.5, 0.3), "larger than"),
+])
+def test_bad_points_are_denied_with_the_reason(point, why):
+    c = _component()
+    out = c.receive(_cmd(mavlink.MAV_CMD_CAMERA_TRACK_POINT, *point), 0)
+    ack, text = out.messages
+    assert ack.result == mavlink.MAV_RESULT_DENIED and out.commands == []
+    text = _wire(text, mavlink.MAVLink(None, srcSystem=1, srcComponent=100))
+    assert text.text.startswith("point denied: ") and why in text.text, text.text
 
 
 def test_track_point_and_stop():
@@ -170,3 +240,15 @@ def test_addressing_and_unsupported_commands():
     assert out.messages[0].result == mavlink.MAV_RESULT_UNSUPPORTED
     # a broadcast we do not handle is silently ignored (it was meant for someone else)
     assert c.receive(_cmd(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, target_component=0), 0).messages == []
+
+
+def test_every_refusal_reason_fits_one_statustext():
+    from onboard.camera_component import point_roi, roi_problem
+
+    reasons = {roi_problem(*roi, width_px=W, height_px=H) for roi in (
+        (0.2, 0.2, 0.2, 0.3), (float("nan"), 0, 0, 0), (-1, 0, 0, 0), (0, 0, 1, 1), (0.5, 0.5, 0.5001, 0.9))}
+    reasons |= {point_roi(*pt, width_px=W, height_px=H)[1] for pt in (
+        (0.5, 0.5, -1), (0.5, 0.5, float("inf")), (2, 0, 0), (0.5, 0.5, 0.4))}
+    assert None not in reasons and len(reasons) == 7  # two are shared
+    for why in reasons:
+        assert len(f"rectangle denied: {why}".encode()) <= 50, why

@@ -157,8 +157,17 @@ def test_rectangle_point_stop_are_acked_signed(link):
     status, r = _post(port, "/api/stop", {})
     assert status == 200 and r["result"] == "accepted"
     assert isinstance(onboard._pending[-1], StopTracking)
-    # too large for the tracker: the component answers DENIED and the page is told so
+    # too large for the tracker: once the camera has said its size the station refuses it with
+    # the onboard's own reason (the component's DENIED would say only "denied"), sending nothing
+    _wait_for_image_size(port)
+    acks = len(_tracking_acks(onboard))
     status, r = _post(port, "/api/track/rectangle", {"x1": 0.0, "y1": 0.0, "x2": 0.9, "y2": 0.9})
+    assert status == 400 and "larger than the trackable size" in r["error"], r
+    assert len(_tracking_acks(onboard)) == acks
+    # what the station cannot foresee (here a camera with a lower limit) the component DENIEs,
+    # and the page is told so
+    onboard.component.max_roi_fraction = 0.08
+    status, r = _post(port, "/api/track/rectangle", {"x1": 0.0, "y1": 0.0, "x2": 0.1, "y2": 0.1})
     assert status == 200 and r["result"] == "denied"
     assert onboard.rejected == 0 and onboard.mav.signing.goodsig_count >= 4
     assert st.sender.mav.signing.goodsig_count >= 4  # the acks came back signed too
@@ -175,6 +184,42 @@ def test_rectangle_point_stop_are_acked_signed(link):
     assert s["camera_tracking"]["status"] == "idle"
     assert s["command"]["name"] == "track_rectangle" and s["command"]["result"] == "denied"
     assert s["commands"] == {"enabled": True, "signing": True}
+
+
+def _wait_for_image_size(port: int) -> None:
+    deadline = time.monotonic() + 5
+    while _state(port)["image_size"] is None:
+        assert time.monotonic() < deadline, "the camera never said its image size"
+        time.sleep(0.02)
+
+
+def test_a_click_selects_the_smallest_box_or_the_one_touching_the_edge(link):
+    # the API's default radius is 0 (a click): the onboard's 4 px minimum box, which used to be
+    # refused by rounding ("too small (4.0x4.0 px)"); a click near the edge, refused too, now
+    # selects the box of the size asked for, shifted inside the image
+    onboard, st = link()
+    port = st.server.port
+    for body in ({"x": 0.5, "y": 0.5}, {"x": 0.5, "y": 0.5, "radius": 0.003}, {"x": 0.5, "y": 0.5, "radius": 0.0}):
+        status, r = _post(port, "/api/track/point", body)
+        assert status == 200 and r["result"] == "accepted", (body, r)
+        box = onboard._pending[-1].box
+        side = max(4.0, 2 * body.get("radius", 0.0) * 752)
+        assert (box.w_px, box.h_px) == pytest.approx((side, side), abs=1e-3)
+        assert (box.cx_px, box.cy_px) == pytest.approx((0.5 * 752 - 0.5, 0.5 * 480 - 0.5), abs=1e-3)
+    status, r = _post(port, "/api/track/point", {"x": 0.01, "y": 0.5, "radius": 0.02})  # the page's click
+    assert status == 200 and r["result"] == "accepted", r
+    box = onboard._pending[-1].box
+    assert box.x_px + 0.5 == pytest.approx(0.0, abs=1e-3) and box.w_px == pytest.approx(0.04 * 752, abs=1e-3)
+    status, r = _post(port, "/api/track/point", {"x": 1.0, "y": 1.0})
+    assert status == 200 and r["result"] == "accepted", r
+    box = onboard._pending[-1].box
+    assert (box.x_px + 0.5 + box.w_px, box.y_px + 0.5 + box.h_px) == pytest.approx((752, 480), abs=1e-3)
+    # a point whose box cannot be tracked is refused with the reason, before it is sent
+    _wait_for_image_size(port)
+    acks = len(_tracking_acks(onboard))
+    status, r = _post(port, "/api/track/point", {"x": 0.5, "y": 0.5, "radius": 0.3})
+    assert status == 400 and r["error"].startswith("track point refused: larger than the trackable size"), r
+    assert len(_tracking_acks(onboard)) == acks and len(onboard._pending) == 5
 
 
 def test_the_page_names_the_preview_it_drew_on(link):
@@ -220,10 +265,50 @@ def test_page_commands_are_validated_server_side(link, path, body, status, why):
     assert onboard._pending == [] and _tracking_acks(onboard) == []
 
 
+def _raw_post(port: int, path: str, body: bytes = b"", headers: dict | None = None):
+    c = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    try:
+        c.request("POST", path, body=body, headers=headers or {})
+        r = c.getresponse()
+        return r.status, json.loads(r.read() or b"{}")
+    finally:
+        c.close()
+
+
 def test_commands_need_json_content_type(link):
     onboard, st = link()
-    got, r = _post(st.server.port, "/api/stop", b"{}", content_type="application/x-www-form-urlencoded")
+    port = st.server.port
+    got, r = _post(port, "/api/stop", b"{}", content_type="application/x-www-form-urlencoded")
     assert got == 415 and _tracking_acks(onboard) == []
+    # a stop with no body (what a cross-site form or a bare `curl -X POST` sends) was accepted
+    for headers in ({}, {"Content-Type": "text/plain"}, {"Content-Type": "application/x-www-form-urlencoded"},
+                    {"Content-Type": "multipart/form-data; boundary=x"}):
+        got, r = _raw_post(port, "/api/stop", b"", headers)
+        assert got == 415 and "application/json" in r["error"], (headers, got, r)
+    for path in ("/api/track/point", "/api/track/rectangle"):
+        got, r = _raw_post(port, path, b'{"x": 0.5, "y": 0.5}', {"Content-Type": "text/plain"})
+        assert got == 415, path
+    assert _tracking_acks(onboard) == [] and onboard._pending == []
+    # the page's own stop: JSON, `{}` or empty
+    got, r = _raw_post(port, "/api/stop", b"", {"Content-Type": "application/json"})
+    assert got == 200 and r["result"] == "accepted"
+    got, r = _raw_post(port, "/api/stop", b"{}", {"Content-Type": "application/json; charset=utf-8",
+                                                  "Origin": f"http://127.0.0.1:{port}"})
+    assert got == 200 and r["result"] == "accepted"
+
+
+@pytest.mark.parametrize("origin", ["http://evil.example", "http://127.0.0.1:1", "https://127.0.0.1:{port}",
+                                    "http://localhost:{port}", "null", "http://127.0.0.1:{port}.evil.example"])
+def test_commands_from_another_origin_are_refused(link, origin):
+    # a page elsewhere can POST JSON-less requests cross-site (and JSON ones under a permissive
+    # preflight); its browser always names it in Origin
+    onboard, st = link()
+    port = st.server.port
+    for path, body in (("/api/stop", b"{}"), ("/api/track/point", b'{"x": 0.5, "y": 0.5}')):
+        got, r = _raw_post(port, path, body, {"Content-Type": "application/json",
+                                              "Origin": origin.format(port=port)})
+        assert got == 403 and "cross-origin" in r["error"], (path, got, r)
+    assert _tracking_acks(onboard) == [] and onboard._pending == []
 
 
 def test_vehicle_telemetry_over_the_link_reaches_the_page(link):

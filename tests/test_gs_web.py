@@ -122,7 +122,86 @@ def test_token_is_required_when_configured(server):
     assert status == 200 and json.loads(body)["mode"] == "live"
     assert _request(port, "GET", "/api/state", headers={"Authorization": "Bearer s3cret-token"})[0] == 200
     assert _request(port, "POST", "/api/stop", headers={"Content-Type": "application/json"}, body=b"{}")[0] == 401
-    assert server.server.url.endswith("/?token=s3cret-token")
+    assert server.server.url.endswith("/?token=s3cret-token")  # to open the page with
+    # what is printed (the journal, under systemd) does not hold the token's value unless asked
+    assert "s3cret-token" not in server.server.display_url()
+    assert server.server.display_url().endswith("/?token=<the --token value>")
+    assert server.server.display_url(show_token=True) == server.server.url
+
+
+def test_the_printed_page_url_leaves_the_token_out():
+    import select
+    import time
+
+    def page_line(*extra):
+        with subprocess.Popen([sys.executable, "-m", "groundstation.cli", "run", "--listen", "127.0.0.1:0",
+                               "--http", "127.0.0.1:0", "--token", "s3cret-token", *extra],
+                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True) as p:
+            try:
+                deadline = time.monotonic() + 30
+                while time.monotonic() < deadline:
+                    if select.select([p.stdout], [], [], 1.0)[0]:
+                        line = p.stdout.readline()
+                        if "page at" in line or not line:
+                            return line
+                return ""
+            finally:
+                p.terminate()
+                p.wait(10)
+
+    line = page_line()
+    assert "page at http://127.0.0.1:" in line and "s3cret-token" not in line, line
+    assert "?token=<the --token value>" in line
+    assert page_line("--print-token").rstrip().endswith("/?token=s3cret-token")
+
+
+def test_token_help_says_its_minimum_length(capsys):
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "--token TOKEN access token for the page, at least 8 characters" in out
+    assert "--print-token" in out
+
+
+@pytest.fixture
+def open_server():
+    """A station on the loopback without a token (the default)."""
+    loop = StationThread()
+    st = loop.call(open_live_station(listen=("127.0.0.1", 0), http=("127.0.0.1", 0)))
+    try:
+        yield st
+    finally:
+        loop.call(st.close())
+        loop.stop()
+
+
+def test_commands_cannot_be_sent_cross_site(server, open_server):
+    # a stop with an empty body and any Content-Type was taken, from any Origin: a page elsewhere
+    # could stop the track (with no token configured, or a token it had learned)
+    for st, auth in ((open_server, ""), (server, "?token=s3cret-token")):
+        port = st.server.port
+        for headers in ({"Origin": "http://evil.example"}, {"Origin": "http://evil.example", "Content-Type": "text/plain"},
+                        {"Origin": "http://evil.example", "Content-Type": "application/json"},
+                        {"Origin": f"http://127.0.0.1:{port + 1}", "Content-Type": "application/json"}):
+            for path in ("/api/stop", "/api/track/point", "/api/track/rectangle"):
+                status, body, _ = _request(port, "POST", path + auth, headers=headers, body=b"")
+                assert status == 403 and "cross-origin" in json.loads(body)["error"], (path, headers, status)
+        # no Origin, but not JSON: refused by its type (a form, or a bare `curl -X POST`)
+        for headers in ({}, {"Content-Type": "application/x-www-form-urlencoded"}, {"Content-Type": "text/plain"}):
+            status, body, _ = _request(port, "POST", "/api/stop" + auth, headers=headers, body=b"")
+            assert status == 415 and "application/json" in json.loads(body)["error"], (headers, status)
+        # the page's own request gets through these checks (then: no vehicle link configured)
+        for origin in (f"http://127.0.0.1:{port}", None):
+            headers = {"Content-Type": "application/json", **({"Origin": origin} if origin else {})}
+            for body in (b"{}", b""):
+                status, answer, _ = _request(port, "POST", "/api/stop" + auth, headers=headers, body=body)
+                assert status == 503 and "--vehicle" in json.loads(answer)["error"], (origin, body, status)
+        status, answer, _ = _request(port, "POST", "/api/stop" + auth, headers={
+            "Content-Type": "application/json", "Host": f"localhost:{port}", "Origin": f"http://localhost:{port}"},
+            body=b"{}")
+        assert status == 503
+        # reads stay as they were
+        assert _request(port, "GET", "/api/state" + auth, headers={"Origin": "http://evil.example"})[0] == 200
 
 
 def test_host_header_static_files_and_limits(server):
