@@ -61,12 +61,20 @@ except ImportError:  # pragma: no cover - other platforms see asyncio's buffer o
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 MAX_HEADER_BYTES = 16 * 1024
 MAX_BODY_BYTES = 16 * 1024
+# A request (or the next one on a kept-alive connection) must come whole within this: a client
+# that sends a few bytes and stops held a connection open for good, and a handful of them would
+# hold the operator's page out.
+REQUEST_TIMEOUT_S = 30.0
+# Connections at once (a page uses a few: the state stream, previews, commands); more are turned
+# away with 503 instead of costing the ground station memory and file descriptors.
+MAX_CONNECTIONS = 64
 SSE_PERIOD_S = 0.1
 _STATIC_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
                  ".css": "text/css; charset=utf-8"}
 _REASONS = {200: "OK", 204: "No Content", 400: "Bad Request", 401: "Unauthorized", 403: "Forbidden",
             404: "Not Found", 405: "Method Not Allowed", 413: "Payload Too Large",
-            415: "Unsupported Media Type", 421: "Misdirected Request", 431: "Request Header Fields Too Large",
+            408: "Request Timeout", 415: "Unsupported Media Type", 421: "Misdirected Request",
+            431: "Request Header Fields Too Large",
             500: "Internal Server Error", 503: "Service Unavailable"}
 
 
@@ -214,11 +222,22 @@ class WebServer:
     # ---------------------------------------------------------------------------- connection
 
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        if len(self._writers) >= MAX_CONNECTIONS:
+            try:
+                await self._write(writer, error_response(503, "too many connections"), keep_alive=False)
+            except ConnectionError:
+                pass
+            writer.close()
+            return
         self._writers.add(writer)
         try:
             while True:
                 try:
-                    request = await self._read_request(reader)
+                    async with asyncio.timeout(REQUEST_TIMEOUT_S):
+                        request = await self._read_request(reader)
+                except TimeoutError:  # idle, or sent too slowly: either way the connection goes
+                    await self._write(writer, error_response(408, "request timeout"), keep_alive=False)
+                    return
                 except HttpError as e:
                     await self._write(writer, error_response(e.status, e.message), keep_alive=False)
                     return

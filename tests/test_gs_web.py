@@ -130,20 +130,23 @@ def test_token_is_required_when_configured(server):
 
 
 def test_the_printed_page_url_leaves_the_token_out():
-    import select
-    import time
+    import queue
+    import threading
 
     def page_line(*extra):
         with subprocess.Popen([sys.executable, "-m", "groundstation.cli", "run", "--listen", "127.0.0.1:0",
                                "--http", "127.0.0.1:0", "--token", "s3cret-token", *extra],
                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True) as p:
+            # a thread reads the lines: select() on the pipe misses a line already in the
+            # text reader's buffer (both lines come in one read)
+            lines: queue.Queue[str] = queue.Queue()
+            threading.Thread(target=lambda: [lines.put(x) for x in p.stdout], daemon=True).start()
             try:
-                deadline = time.monotonic() + 30
-                while time.monotonic() < deadline:
-                    if select.select([p.stdout], [], [], 1.0)[0]:
-                        line = p.stdout.readline()
-                        if "page at" in line or not line:
-                            return line
+                while True:
+                    line = lines.get(timeout=30)
+                    if "page at" in line:
+                        return line
+            except queue.Empty:
                 return ""
             finally:
                 p.terminate()
@@ -240,6 +243,33 @@ def test_server_survives_malformed_requests(server):
             s.sendall(raw)
             reply = s.recv(4096)
             assert reply.startswith(b"HTTP/1.1 4"), (raw, reply[:40])
+    assert _request(port, "GET", "/api/state?token=s3cret-token")[0] == 200
+
+
+def test_a_request_sent_too_slowly_or_too_many_connections_are_turned_away(server, monkeypatch):
+    # a client that sent half a request held its connection open for good (> 45 s measured), and
+    # nothing bounded how many such connections there were
+    import socket
+    import time
+
+    import groundstation.web as web
+
+    monkeypatch.setattr(web, "REQUEST_TIMEOUT_S", 0.5)
+    monkeypatch.setattr(web, "MAX_CONNECTIONS", 3)
+    port = server.server.port
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as slow:
+        slow.sendall(b"GET /api/state HTTP/1.1\r\nHost: 127.0.0.1")  # and then nothing
+        start = time.monotonic()
+        reply = slow.recv(4096)
+        assert reply.startswith(b"HTTP/1.1 408") and time.monotonic() - start < 3, reply[:40]
+    held = [socket.create_connection(("127.0.0.1", port), timeout=5) for _ in range(3)]
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=5) as extra:
+            assert extra.recv(4096).startswith(b"HTTP/1.1 503")
+    finally:
+        for s in held:
+            s.close()
+    time.sleep(0.7)  # the held ones time out and go
     assert _request(port, "GET", "/api/state?token=s3cret-token")[0] == 200
 
 
