@@ -48,6 +48,15 @@ STATUS (about once a second, from the duties task): fps, budget misses, drops, l
 what the budget runs now, and the image size (so the ground can scale boxes without
 CAMERA_INFORMATION).
 
+Journal (``onboard.service``): a start line (link, camera, downlink, the MCAP file written), every
+100 frames the latency and budget, and a stop line with the same figures to one decimal and the
+MCAP file again.  No attitude telemetry for ``TELEMETRY_QUIET_S`` (no autopilot at all, a router
+that died, streams never started) is a warning, once, then one reminder a minute while it lasts and
+an INFO line when it is back: the frames say "stale attitude" in their status, which the journal
+would otherwise never show.  A ground address that does not resolve leaves the service running
+without the downlink (:mod:`onboard.adapters.downlink` retries); a MAVLink port that another process
+holds at start-up ends it with one line and exit status 2 (:class:`~onboard.adapters.mavlink.MavlinkLink`).
+
 systemd: ``READY=1`` after the first processed frame and ``WATCHDOG=1`` only after processed frames
 (rate-limited to twice per watchdog period), so a camera or engine that stalls gets the unit restarted.
 """
@@ -74,13 +83,16 @@ from onboard.adapters.retry_log import RetryWarnings
 from onboard.camera_component import CameraComponent
 from onboard.config import ServiceConfig
 from onboard.core.budget import FrameBudget
-from onboard.core.types import Command, FrameResult
+from onboard.core.types import AttitudeSample, Command, FrameResult
+from onboard.errors import UserError
 
 log = logging.getLogger("onboard.service")
 TICK_S = 0.02
 STATUS_PERIOD_US = 1_000_000
 MAVSDK_RETRY_S = 2.0  # after a MAVSDK telemetry failure (no autopilot within its timeout, an error)
 INBOX_MAX = 20_000  # link messages waiting for their frame (~20 s of 1 kHz telemetry)
+TELEMETRY_QUIET_S = 3.0  # no ATTITUDE for this long: a journal warning (the frames say "stale attitude")
+TELEMETRY_REMINDER_S = 60.0  # while it lasts, at most one reminder this often
 
 _THREAD_LIMITS: list[Any] = []
 
@@ -212,6 +224,11 @@ class DownlinkSink:
     def send_status(self, status: Any) -> None:
         self.downlink.publish_status(status)
 
+    @property
+    def state(self) -> str:
+        """ "up", or "down: <why>" (e.g. the ground's host name does not resolve yet)."""
+        return self.downlink.state
+
     def close(self) -> None:
         self.downlink.close()
 
@@ -304,6 +321,8 @@ class ServiceSummary:
     # was left running (`onboard run` then exits without waiting for it)
     warm_up_abandoned: bool = False
     engine_errors: int = 0  # frames skipped because the engine's work raised (logged, and in their status)
+    log_files: tuple[str, ...] = ()  # the MCAP files written (several when the log rotated)
+    downlink_state: str = "off"  # "off", "up", "down: <why>"
 
 
 def _pct(values: list[float], q: float) -> float | None:
@@ -320,6 +339,19 @@ def _pct(values: list[float], q: float) -> float | None:
 
 class _Stopped(Exception):
     pass
+
+
+def log_files(service_log: Any) -> tuple[str, ...]:
+    """The files a flight log writes (McapLogger's `state.files`), () for another log."""
+    state = getattr(service_log, "state", None)
+    return tuple(getattr(state, "files", ()) or ())
+
+
+def describe_log(files: tuple[str, ...], *, mcap: bool) -> str:
+    if not files:
+        return "log on" if mcap else "no MCAP log ([log] mcap = false)"
+    more = len(files) - 1
+    return f"log {files[0]}" + (f" and {more} more file{'s' if more > 1 else ''}" if more else "")
 
 
 def frame_problem(image: Any, camera: Any) -> str | None:
@@ -409,6 +441,14 @@ class Service:
         self._recent: deque[tuple[int, float]] = deque(maxlen=256)  # (sent_us, latency_ms)
         self._mode = "starting"
         self._next_status_us = 0
+        # the journal's word on the attitude telemetry (see TELEMETRY_QUIET_S)
+        self.telemetry_quiet_us = int(TELEMETRY_QUIET_S * 1e6)
+        self.telemetry_reminder_us = int(TELEMETRY_REMINDER_S * 1e6)
+        self._last_attitude_us: int | None = None
+        self._quiet_since_us: int | None = None  # warned: quiet since then
+        self._quiet_warned_us = 0
+        self._attitudes = 0  # ATTITUDE samples received
+        self._attitudes_at_warning = 0
 
     def _default_engine(self, camera: Any) -> Any:
         from onboard.core.engine import Engine
@@ -425,6 +465,9 @@ class Service:
     def _queue_input(self, recv_us: int, raw: bytes | None, events: list[Any]) -> None:
         if raw is None and not events:
             return
+        if any(isinstance(e, AttitudeSample) for e in events):
+            self._last_attitude_us = recv_us
+            self._attitudes += 1
         if len(self._inbox) >= INBOX_MAX:  # compute has stalled for many seconds: oldest go
             self._inbox.popleft()
             self.inbox_dropped += 1
@@ -445,9 +488,36 @@ class Service:
             # a new peer: say who we are now rather than at the next 1 Hz tick
             self._send([self.component.heartbeat()])
 
+    def _telemetry_source(self) -> str:
+        m = self.config.mavlink
+        return f"mavsdk {m.mavsdk_url}" if m.source == "mavsdk" else f"mavlink {m.connection}"
+
+    def _watch_telemetry(self, now_us: int) -> None:
+        """A journal warning when no ATTITUDE came for `telemetry_quiet_us` (once, then at most one
+        reminder per `telemetry_reminder_us`), and an INFO line when it is back."""
+        last = self._last_attitude_us
+        if self._quiet_since_us is not None:  # warned
+            if self._attitudes != self._attitudes_at_warning:
+                log.info("attitude telemetry on %s is back (none for %.1f s)", self._telemetry_source(),
+                         ((last or now_us) - self._quiet_since_us) / 1e6)
+                self._quiet_since_us = None
+            elif now_us - self._quiet_warned_us >= self.telemetry_reminder_us:
+                self._quiet_warned_us = now_us
+                log.warning("still no attitude telemetry on %s (for %.0f s): frames report stale attitude",
+                            self._telemetry_source(), (now_us - self._quiet_since_us) / 1e6)
+            return
+        since = self.start_us if last is None else last
+        if now_us - since >= self.telemetry_quiet_us:
+            self._quiet_since_us, self._quiet_warned_us = since, now_us
+            self._attitudes_at_warning = self._attitudes
+            log.warning("no attitude telemetry on %s for %.1f s%s: frames report stale attitude",
+                        self._telemetry_source(), (now_us - since) / 1e6,
+                        " (none since the start)" if last is None else "")
+
     async def _duties(self) -> None:
         while True:
             now_us = companion_now_us()
+            self._watch_telemetry(now_us)
             self._send(self.component.tick(now_us).messages)
             if self.downlink is not None and now_us >= self._next_status_us:
                 self._next_status_us = now_us + STATUS_PERIOD_US
@@ -623,9 +693,11 @@ class Service:
             log.debug("frame %d latency %.1f ms compute %.1f ms status %s",
                       result.frame, latency_ms, compute_us / 1000.0, result.status)
             if self.frames % 100 == 0:
-                log.info("%d frames, latency p50 %.1f ms, %d budget misses, %d dropped",
+                down = "" if self.downlink is None or self.downlink.state == "up" else \
+                    f"; downlink {self.downlink.state}"
+                log.info("%d frames, latency p50 %.1f ms, %d budget misses, %d dropped%s",
                          self.frames, _pct(self.latencies_ms[-100:], 50), self.budget.stats.misses,
-                         self.slot.dropped)
+                         self.slot.dropped, down)
 
     # ------------------------------------------------------------------------------- running
 
@@ -653,22 +725,44 @@ class Service:
                     w.cancel()
             raise _Stopped
 
-        source.start()
+        cfg = self.config
+        refused = source_started = False
         try:
             async with asyncio.TaskGroup() as tg:
+                tg.create_task(stopper(), name="stopper")
+                tg.create_task(process(), name="process")  # the worker loads the engine meanwhile
                 tg.create_task(self.link.run(), name="link")
+                if cfg.mavlink.transport == "udpin":
+                    # a port another process holds ends the start (the link raises
+                    # EndpointRefused after a few tries) before the camera runs and the flight log
+                    # gets anything; otherwise a bind settles at once (open, or failed and retried
+                    # meanwhile: an address this host has not got yet).  A TCP connect or a serial
+                    # open may take long: the camera does not wait for them.
+                    await self.link.settled.wait()
+                source.start()
+                source_started = True
+                log.info("started: %s, camera %s %dx%d @ %g fps, %s, %s", self._telemetry_source(),
+                         cfg.camera.source, self.camera.width_px, self.camera.height_px, self.camera.fps,
+                         f"downlink {cfg.downlink.host}:{cfg.downlink.port}" if self.downlink else "no downlink",
+                         describe_log(log_files(self.log), mcap=self.mcap))
                 tg.create_task(self._duties(), name="duties")
-                tg.create_task(process(), name="process")
                 if self.downlink is not None:
+                    # never raises: a ground host that does not resolve yet leaves the downlink
+                    # down (said once in the journal), and its task retries
                     await self.downlink.downlink.start()
                     tg.create_task(self.downlink.downlink.run(), name="downlink")
-                if self.config.mavlink.source == "mavsdk":
+                if cfg.mavlink.source == "mavsdk":
                     tg.create_task(self._mavsdk(), name="mavsdk")
-                tg.create_task(stopper(), name="stopper")
         except* _Stopped:
             pass
+        except* UserError as group:
+            # a configuration the service cannot run with, found once running (the MAVLink port
+            # another process holds): one line and exit status 2 from the CLI, not a traceback
+            refused = True
+            raise group.exceptions[0] from None
         finally:
-            await asyncio.to_thread(source.stop)
+            if source_started:
+                await asyncio.to_thread(source.stop)
             # A stop during the first start's compile (17-36 s on the 2-core dev VM, minutes on a
             # small board) does not wait for it: `systemctl stop` would hang that long, and be
             # killed at TimeoutStopSec.  Nothing the worker does there touches the logs or the
@@ -678,6 +772,8 @@ class Service:
             self.warm_up_abandoned = abandon
             self._executor.shutdown(wait=not abandon, cancel_futures=abandon)
             self.log.close()
+            if refused:
+                self._remove_empty_log()
             if self.downlink is not None:
                 self.downlink.close()
             for sink in self.sinks:
@@ -685,6 +781,18 @@ class Service:
                 if close:
                     close()
         return self.summary()
+
+    def _remove_empty_log(self) -> None:
+        """A start refused for its configuration logged nothing: no file of it is left behind
+        (systemd restarts the unit, and each start would leave one)."""
+        state = getattr(self.log, "state", None)
+        if state is None or getattr(state, "inputs", 1) != 0:
+            return
+        for f in log_files(self.log):
+            try:
+                Path(f).unlink()
+            except OSError:
+                pass
 
     def summary(self) -> ServiceSummary:
         st = self.component.stats
@@ -701,7 +809,8 @@ class Service:
             tracker_only_frames=self.budget.stats.tracker_only, thinned_frames=self.budget.stats.thinned,
             previews_sent=self.previews_sent, selections_on_past_frames=self.selections_on_past_frames,
             warm_up_ms=self.warm_up_ms, warm_up_abandoned=self.warm_up_abandoned,
-            engine_errors=int(getattr(self._engine, "errors", 0)))
+            engine_errors=int(getattr(self._engine, "errors", 0)), log_files=log_files(self.log),
+            downlink_state="off" if self.downlink is None else self.downlink.state)
 
 
 async def run_service(config: ServiceConfig, *, stop: asyncio.Event,

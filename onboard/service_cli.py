@@ -9,8 +9,12 @@ import os
 import signal
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from onboard.config import load_config
+
+if TYPE_CHECKING:  # the service is imported by the verb that runs it, not by the CLI
+    from onboard.service import ServiceSummary
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -32,32 +36,62 @@ def _check(args: argparse.Namespace) -> int:
     return 0
 
 
+def _ms(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.1f} ms"
+
+
+def stop_line(s: ServiceSummary) -> str:
+    """The journal's last word on a run: counts, latency to one decimal ("n/a" without frames),
+    the MCAP files written, and the downlink when it was not up."""
+    from onboard.service import describe_log
+
+    parts = [f"stopped: {s.frames} frames, {s.budget_misses} budget misses, {s.dropped_frames} dropped",
+             f"latency p50 {_ms(s.latency_p50_ms)} p99 {_ms(s.latency_p99_ms)}"]
+    if s.engine_errors:
+        parts.append(f"{s.engine_errors} skipped by engine errors")
+    if s.downlink_state not in ("up", "off"):
+        parts.append(f"downlink {s.downlink_state}")
+    parts.append(describe_log(s.log_files, mcap=bool(s.log_files)))
+    return ", ".join(parts)
+
+
+def _exit_now(status: int) -> None:
+    """Exit without joining the engine worker, which is still compiling the kernels."""
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)
+
+
 def _run(args: argparse.Namespace) -> int:
+    from onboard.errors import UserError
     from onboard.service import ServiceSummary, run_service
 
     cfg = load_config(args.config)
     logging.basicConfig(level=args.log_level, format="%(levelname)s %(name)s: %(message)s")
+    services: list = []
 
     async def main() -> ServiceSummary:
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-        s = await run_service(cfg, stop=stop)
-        logging.getLogger("onboard.service").info(
-            "stopped: %d frames, %d budget misses, %d dropped, latency p50 %s ms p99 %s ms%s",
-            s.frames, s.budget_misses, s.dropped_frames, s.latency_p50_ms, s.latency_p99_ms,
-            f", {s.engine_errors} skipped by engine errors" if s.engine_errors else "")
+        s = await run_service(cfg, stop=stop, started=services.append)
+        logging.getLogger("onboard.service").info("%s", stop_line(s))
         return s
 
-    summary = asyncio.run(main())
+    try:
+        summary = asyncio.run(main())
+    except UserError as exc:
+        # refused once running (a MAVLink port another process holds): the CLI's one line, exit 2
+        if services and services[0].warm_up_abandoned:
+            print(f"onboard: error: {exc}", file=sys.stderr)
+            _exit_now(2)
+        raise
     if summary.warm_up_abandoned:
         # the engine worker is still compiling; the interpreter would join it at exit
         logging.getLogger("onboard.service").warning(
             "stopped during the first compile of the kernels: not waiting for it (the next start "
             "compiles them again)")
-        logging.shutdown()
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(0)
+        _exit_now(0)
     return 0

@@ -101,3 +101,59 @@ def test_publish_from_worker_thread():
         assert ground.messages == [_result(9)]
 
     asyncio.run(_with_link(body))
+
+
+def test_a_ground_host_that_does_not_resolve_leaves_the_downlink_down_until_it_does(monkeypatch, caplog):
+    """`[downlink] host` a name that does not resolve yet (DNS or /etc/hosts not up at boot): the
+    downlink does not raise, says why in `state` and once in the journal, retries every
+    `retry_s`, and sends the newest result once the name resolves."""
+    import logging
+    import socket
+
+    real_getaddrinfo = socket.getaddrinfo
+    dns_up = threading.Event()
+
+    def getaddrinfo(host, *args, **kwargs):  # the resolver asyncio calls: a name that comes up later
+        if host == "ground.test":
+            if not dns_up.is_set():
+                raise socket.gaierror(socket.EAI_NONAME, "Name or service not known")
+            host = "127.0.0.1"
+        return real_getaddrinfo(host, *args, **kwargs)
+
+    monkeypatch.setattr(socket, "getaddrinfo", getaddrinfo)
+    caplog.set_level(logging.INFO, logger="onboard.adapters.downlink")
+
+    async def main():
+        loop = asyncio.get_running_loop()
+        transport, ground = await loop.create_datagram_endpoint(_Ground, local_addr=("127.0.0.1", 0))
+        port = transport.get_extra_info("sockname")[1]
+        link = Downlink(("ground.test", port), retry_s=0.05)
+        try:
+            assert await link.start() is False  # not an exception that ends the service
+            assert not link.up
+            assert link.state == "down: host ground.test does not resolve (Name or service not known)"
+            task = asyncio.create_task(link.run())
+            for f in range(3):
+                link.publish_result(_result(f))
+                await asyncio.sleep(0.06)  # a retry in between each
+            assert ground.messages == [] and link.stats.connect_failures >= 3
+            dns_up.set()
+            await _settle(ground, 1)
+            assert link.up and link.state == "up"
+            assert ground.messages == [_result(2)]  # the newest, no backlog
+            link.publish_result(_result(3))
+            await _settle(ground, 2)
+            assert ground.messages[-1] == _result(3)
+            task.cancel()
+        finally:
+            link.close()
+            transport.close()
+
+    asyncio.run(main())
+    lines = [(r.levelname, r.getMessage()) for r in caplog.records]
+    warnings = [m for lvl, m in lines if lvl == "WARNING"]
+    assert len(warnings) == 1, lines  # once, not once per retry
+    assert warnings[0].startswith("downlink to ground.test:") and warnings[0].endswith(
+        " down: host ground.test does not resolve (Name or service not known); nothing goes to the "
+        "ground until it is up (retrying every 0.05 s)"), warnings
+    assert any(lvl == "INFO" and "back after" in m for lvl, m in lines), lines

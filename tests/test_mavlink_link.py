@@ -1,12 +1,15 @@
 """The MAVLink link over real UDP sockets on 127.0.0.1: stamping, stream requests, signing."""
 
 import asyncio
+import logging
 import socket
 
+import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from onboard.adapters.mavlink import MavlinkLink, companion_now_us
+from onboard.adapters.mavlink import STARTUP_TAKEN_TRIES, EndpointRefused, MavlinkLink, companion_now_us
 from onboard.config import MavlinkConfig
+from onboard.errors import UserError
 
 KEY = bytes(range(32))
 PEERS: list = []
@@ -152,3 +155,61 @@ def test_signing_refuses_unsigned_wrong_key_and_replay_across_restart(tmp_path):
         assert link2.mav.signing.timestamp > link.mav.signing.timestamp - 1
 
     asyncio.run(main())
+
+
+def test_a_udpin_port_another_process_holds_at_start_up_is_a_configuration_error(caplog):
+    """Two services (or the service and a router) on one udpin port: the second used to log one
+    'lost: Address already in use' and run on for good without telemetry.  Now a few tries
+    `reconnect_s` apart (a previous instance may still be closing it), then a UserError naming the
+    port, which `onboard run` prints as one line with exit status 2."""
+    caplog.set_level(logging.INFO, logger="onboard.adapters.mavlink")
+    holder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the other process
+    holder.bind(("127.0.0.1", 0))
+    port = holder.getsockname()[1]
+
+    async def main():
+        link = _run_link(port, [], cfg={"reconnect_s": 0.05})
+        with pytest.raises(EndpointRefused) as caught:
+            await asyncio.wait_for(link.run(), 3.0)
+        return link, caught.value
+
+    try:
+        link, err = asyncio.run(main())
+    finally:
+        holder.close()
+    assert isinstance(err, UserError) and not link.ever_up
+    assert link.stats.connects == STARTUP_TAKEN_TRIES
+    msg = str(err)
+    assert "\n" not in msg
+    assert msg.startswith(f"[mavlink] connection udpin:127.0.0.1:{port}: port {port} on 127.0.0.1 is taken "), msg
+    assert "another process owns this port" in msg
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert warnings == [f"mavlink udpin:127.0.0.1:{port}: port {port} on 127.0.0.1 is taken ([Errno 98] "
+                        f"Address already in use); trying {STARTUP_TAKEN_TRIES - 1} more times, then giving up"]
+
+
+def test_a_udpin_port_freed_during_the_start_up_tries_is_taken():
+    """The transient case: the port's holder (a previous instance stopping) lets go within the
+    tries; the link comes up and stays up."""
+    holder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    holder.bind(("127.0.0.1", 0))
+    port = holder.getsockname()[1]
+
+    async def main():
+        got: list = []
+        link = _run_link(port, got, cfg={"reconnect_s": 0.05})
+        task = asyncio.create_task(link.run())
+        await asyncio.sleep(0.08)
+        assert not link.connected.is_set()
+        holder.close()
+        await asyncio.wait_for(link.connected.wait(), 2.0)
+        Peer(port).send(mavlink.MAVLink_attitude_message(1, 0, 0, 0, 0, 0, 0))
+        await _until(lambda: len(got) == 1)
+        assert not task.done()
+        await _cancel(task)
+        assert link.ever_up
+
+    try:
+        asyncio.run(main())
+    finally:
+        holder.close()

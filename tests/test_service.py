@@ -4,6 +4,7 @@ and systemd notification."""
 import asyncio
 import hashlib
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -182,3 +183,148 @@ def test_mavproxy_discovers_camera_and_drives_tracking_with_signed_commands(tmp_
     lines = (tmp_path / "results.jsonl").read_text().splitlines()
     assert len(lines) == summary.frames
     assert (tmp_path / "state" / "signing.json").exists()
+
+
+# ------------------------------------------------------------------------------------ journal, no autopilot
+
+
+class _NoCamera:
+    """A frame source that gives no frame: these tests are about the link side."""
+
+    def start(self) -> None:
+        pass
+
+    def stop(self) -> None:
+        pass
+
+
+def _quiet_config(tmp_path, port, **sections):
+    return config_from_dict({
+        "mavlink": {"connection": f"udpin:127.0.0.1:{port}", "request_streams": False},
+        "camera": {"source": str(tmp_path / "none.avi"), "width": 160, "height": 120, "fps": 15.0},
+        "log": {"mcap": False, "state_dir": str(tmp_path / "state")},
+        **sections,
+    }, base_dir=str(tmp_path))
+
+
+def test_the_journal_says_when_attitude_telemetry_stops_and_when_it_is_back(tmp_path, caplog, compiled_kernels):
+    """No autopilot, or telemetry that stops: a warning once (not only "stale attitude" in each
+    frame's status), at most one reminder per reminder period, and a line when it is back."""
+    import logging
+    import time
+
+    caplog.set_level(logging.INFO, logger="onboard.service")
+    port = _free_port()
+    services = []
+
+    def started(service):
+        service.telemetry_quiet_us = 300_000  # 3 s in flight
+        service.telemetry_reminder_us = 700_000  # 1 min in flight
+        services.append(service)
+
+    def said(text, level="WARNING"):
+        return [r.getMessage() for r in caplog.records if r.levelname == level and text in r.getMessage()]
+
+    ap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+
+    async def attitude_for(seconds):
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            ap.sendto(mavlink.MAVLink_attitude_message(int(time.monotonic() * 1e3) % 2**32, 0.1, 0.0, 1.0,
+                                                       0, 0, 0).pack(mav), ("127.0.0.1", port))
+            await asyncio.sleep(0.02)
+
+    async def until(pred, timeout_s):
+        async with asyncio.timeout(timeout_s):
+            while not pred():
+                await asyncio.sleep(0.01)
+
+    async def main():
+        stop = asyncio.Event()
+        task = asyncio.create_task(run_service(_quiet_config(tmp_path, port), stop=stop, started=started,
+                                               frame_source=lambda slot: _NoCamera(),
+                                               engine_factory=lambda camera: object()))
+        try:
+            await until(lambda: said("no attitude telemetry"), 3.0)  # none since the start
+            await attitude_for(0.4)
+            await until(lambda: said("attitude telemetry on", "INFO"), 1.0)
+            n_back = len(said("is back", "INFO"))
+            await until(lambda: len(said("no attitude telemetry")) == 2, 2.0)  # stopped again
+            await asyncio.sleep(1.0)  # ~50 duty ticks: one reminder, not a line a tick
+        finally:
+            stop.set()
+            await asyncio.wait_for(task, 20)
+        return n_back
+
+    try:
+        n_back = asyncio.run(main())
+    finally:
+        ap.close()
+    quiet = said("no attitude telemetry")
+    assert re.fullmatch(rf"no attitude telemetry on mavlink udpin:127\.0\.0\.1:{port} for 0\.\d s \(none "
+                        r"since the start\): frames report stale attitude", quiet[0]), quiet
+    assert "none since the start" not in quiet[1]
+    assert n_back == 1 and said("is back", "INFO")[0].startswith(
+        f"attitude telemetry on mavlink udpin:127.0.0.1:{port} is back (none for "), said("is back", "INFO")
+    assert 1 <= len(said("still no attitude telemetry")) <= 2  # reminders: the 0.7 s period, not 20 ms
+
+
+def test_a_ground_host_that_does_not_resolve_leaves_the_service_running(tmp_path, monkeypatch, caplog):
+    """`[downlink] host` that does not resolve: the service ran into an ExceptionGroup
+    (socket.gaierror) and exited; now it runs without the downlink and says why."""
+    import logging
+
+    real_getaddrinfo = socket.getaddrinfo
+
+    def getaddrinfo(host, *args, **kwargs):  # the resolver, without depending on this host's DNS
+        if host == "nosuchhost.invalid":
+            raise socket.gaierror(socket.EAI_NONAME, "Name or service not known")
+        return real_getaddrinfo(host, *args, **kwargs)
+
+    monkeypatch.setattr(socket, "getaddrinfo", getaddrinfo)
+    caplog.set_level(logging.INFO, logger="onboard")
+    port = _free_port()
+    services = []
+
+    async def main():
+        stop = asyncio.Event()
+        task = asyncio.create_task(run_service(
+            _quiet_config(tmp_path, port, downlink={"enabled": True, "host": "nosuchhost.invalid", "port": 14600}),
+            stop=stop, started=services.append, frame_source=lambda slot: _NoCamera(),
+            engine_factory=lambda camera: object()))
+        async with asyncio.timeout(5):
+            while not (services and services[0].link.connected.is_set()
+                       and services[0].downlink.state != "starting"):
+                await asyncio.sleep(0.01)
+        await asyncio.sleep(0.2)
+        assert not task.done()  # running, without the ground
+        stop.set()
+        return await asyncio.wait_for(task, 20)
+
+    summary = asyncio.run(main())
+    why = "host nosuchhost.invalid does not resolve (Name or service not known)"
+    assert summary.downlink_state == f"down: {why}"
+    warnings = [r.getMessage() for r in caplog.records
+                if r.levelname == "WARNING" and r.name == "onboard.adapters.downlink"]
+    assert len(warnings) == 1 and f"downlink to nosuchhost.invalid:14600 down: {why}" in warnings[0], warnings
+
+
+def test_the_stop_line_rounds_to_one_decimal_and_names_the_log():
+    from onboard.service import ServiceSummary
+    from onboard.service_cli import stop_line
+
+    fields = dict(frames=932, budget_misses=227, dropped_frames=79, latency_p50_ms=25.973499999999998,
+                  latency_p99_ms=63.335480000000004, compute_p50_ms=12.0, background_skipped=0,
+                  commands_accepted=0, commands_denied=0, commands_refused_signing=0, heartbeats_sent=5,
+                  status_sent=0, telemetry_events=0, first_heartbeat_s=0.5,
+                  log_files=("/var/log/teletrack/flight-20250101-000000.mcap",), downlink_state="up")
+    assert stop_line(ServiceSummary(**fields)) == (
+        "stopped: 932 frames, 227 budget misses, 79 dropped, latency p50 26.0 ms p99 63.3 ms, "
+        "log /var/log/teletrack/flight-20250101-000000.mcap")
+    none = {**fields, "frames": 0, "latency_p50_ms": None, "latency_p99_ms": None, "log_files": (),
+            "downlink_state": "down: host g.invalid does not resolve (Name or service not known)"}
+    assert stop_line(ServiceSummary(**none)) == (
+        "stopped: 0 frames, 227 budget misses, 79 dropped, latency p50 n/a p99 n/a, "
+        "downlink down: host g.invalid does not resolve (Name or service not known), "
+        "no MCAP log ([log] mcap = false)")

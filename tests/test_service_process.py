@@ -8,6 +8,7 @@ the clock: the component says hello while the engine is still loading (MAV_STATE
 later STANDBY/ACTIVE."""
 
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -208,3 +209,99 @@ def test_a_stop_during_the_first_compile_does_not_wait_for_it(tmp_path):
     assert rc == 0, out[-2000:]
     assert "stopped during the first compile" in out, out[-2000:]
     assert took_s < 10.0, out[-2000:]
+
+
+def _flight_config(tmp_path: Path, port: int, extra: str = "") -> Path:
+    rec = tmp_path / "flight"
+    generate(rec, SimConfig(scenario="hover", rig="320x256", seconds=1.0, seed=1, video_codec="MJPG"))
+    cam = [l for l in (rec / "camera.toml").read_text().splitlines() if l and not l.startswith("#")]
+    path = tmp_path / "onboard.toml"
+    path.write_text(
+        f'[mavlink]\nconnection = "udpin:127.0.0.1:{port}"\nrequest_streams = false\n{extra}'
+        f'[camera]\nsource = "{rec / "video.avi"}"\nloop = true\n' + "\n".join(cam) + "\n"
+        f'[log]\ndir = "{tmp_path / "logs"}"\nstate_dir = "{tmp_path / "state"}"\n')
+    return path
+
+
+def _free_udp_port() -> int:
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()
+    return port
+
+
+def test_onboard_run_without_ground_or_autopilot_runs_and_says_so(tmp_path, compiled_kernels):
+    """The reviewer's loopback runs: a `[downlink] host` that does not resolve ended `onboard run`
+    with rc 1 and an ExceptionGroup traceback; no autopilot showed only in each frame's status;
+    neither the start nor the stop line named the MCAP log; the stop line read
+    `latency p50 25.973499999999998 ms`.  Now it runs, and the journal says each once."""
+    config = _flight_config(tmp_path, _free_udp_port())
+    config.write_text(config.read_text() + '[downlink]\nenabled = true\nhost = "nosuchhost.invalid"\nport = 14600\n')
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    notify.bind(str(tmp_path / "notify"))
+    notify.settimeout(90.0)
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "NOTIFY_SOCKET": str(tmp_path / "notify")}
+    t_start = time.monotonic()
+    proc = subprocess.Popen([sys.executable, "-m", "onboard.cli", "run", "--config", str(config),
+                             "--log-level", "INFO"],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        ready = b""
+        while not ready.startswith(b"READY=1"):  # after the first processed frame
+            ready = notify.recv(256)
+        # past the 3 s without attitude telemetry, with frames processed
+        time.sleep(max(1.0, t_start + 4.0 - time.monotonic()))
+        assert proc.poll() is None, proc.stdout.read()[-3000:]
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(30)
+        out = proc.stdout.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        notify.close()
+        proc.stdout.close()
+    print(out)
+    assert rc == 0 and "Traceback" not in out, out[-3000:]
+    lines = out.splitlines()
+    mcap = list((tmp_path / "logs").glob("flight-*.mcap"))
+    assert len(mcap) == 1
+    started = [l for l in lines if l.startswith("INFO onboard.service: started: ")]
+    assert len(started) == 1 and started[0].endswith(f", downlink nosuchhost.invalid:14600, log {mcap[0]}"), started
+    down = [l for l in lines if "does not resolve" in l and l.startswith("WARNING")]
+    assert len(down) == 1, out[-3000:]
+    assert down[0].startswith("WARNING onboard.adapters.downlink: downlink to nosuchhost.invalid:14600 down: "
+                              "host nosuchhost.invalid does not resolve ("), down
+    quiet = [l for l in lines if "no attitude telemetry" in l]
+    assert len(quiet) == 1 and quiet[0].startswith("WARNING onboard.service: no attitude telemetry on mavlink "
+                                                   "udpin:127.0.0.1:"), out[-3000:]
+    stopped = [l for l in lines if l.startswith("INFO onboard.service: stopped: ")]
+    assert len(stopped) == 1, out[-3000:]
+    assert re.search(r" latency p50 \d+\.\d ms p99 \d+\.\d ms, downlink down: host nosuchhost\.invalid does "
+                     r"not resolve \(.+\), log " + re.escape(str(mcap[0])) + "$", stopped[0]), stopped
+
+
+def test_onboard_run_refuses_a_mavlink_port_another_process_holds(tmp_path):
+    """Two services on one `udpin:` endpoint: the second logged one WARNING 'lost: [Errno 98]
+    Address already in use' and ran on without telemetry.  Now it is a configuration error once
+    a few tries (`reconnect_s` apart) found the port still taken: one line, exit status 2, no
+    traceback, and no empty flight log left behind by each restart."""
+    holder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the process that owns the port
+    holder.bind(("127.0.0.1", 0))
+    port = holder.getsockname()[1]
+    config = _flight_config(tmp_path, port, extra="reconnect_s = 0.1\n")
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    try:
+        proc = subprocess.run([sys.executable, "-m", "onboard.cli", "run", "--config", str(config)],
+                              env=env, capture_output=True, text=True, timeout=60)
+    finally:
+        holder.close()
+    assert proc.returncode == 2, (proc.stdout + proc.stderr)[-3000:]
+    assert "Traceback" not in proc.stderr + proc.stdout, proc.stderr[-3000:]
+    errors = [l for l in proc.stderr.splitlines() if l.startswith("onboard: error:")]
+    assert errors == [l for l in proc.stderr.splitlines() if "error" in l.lower()], proc.stderr
+    assert len(errors) == 1 and errors[0].startswith(
+        f"onboard: error: [mavlink] connection udpin:127.0.0.1:{port}: port {port} on 127.0.0.1 is taken "
+        f"([Errno 98] Address already in use), still after "), errors
+    assert not list((tmp_path / "logs").glob("*.mcap"))

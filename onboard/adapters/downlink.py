@@ -16,10 +16,17 @@ those frames.  `make_preview_jpeg` downsizes the frame for the link.
 `publish_*` may be called from any thread (the compute worker): the slot is set under a lock and the
 sender woken with `loop.call_soon_threadsafe`.
 
+**The ground's address.**  `[downlink] host` may be a name, and a name may not resolve yet when the
+service starts (the vehicle's DNS or its /etc/hosts entry comes up later, a modem is still dialling).
+That is no reason to stop: `start()` never raises on it; the downlink is then *down*, `state` says
+why ("down: host ... does not resolve: ..."), the journal says so once (and once more when it comes
+up), and `run()` tries again every `retry_s` (5 s).  Meanwhile the slots keep only the newest of
+each kind, so what goes out first once the link is up is current, never a backlog.
+
 Public API
     make_preview_jpeg(image, *, max_width_px=320, quality=60) -> bytes
-    Downlink(remote=(host, port), *, preview_fps=3.0, local=None)
-      await .start(); await .run(); .close()
+    Downlink(remote=(host, port), *, preview_fps=3.0, local=None, retry_s=5.0)
+      await .start() -> bool (up?); await .run(); .close(); .up; .state
       .publish_result(ResultMessage); .publish_status(StatusMessage)
       .wants_preview(t_us) -> bool; .publish_preview(PreviewMessage)
       .stats -> DownlinkStats
@@ -28,14 +35,21 @@ Public API
 from __future__ import annotations
 
 import asyncio
+import logging
+import math
 import secrets
+import socket
 import threading
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from onboard.adapters.retry_log import RetryWarnings
 from onboard.wire import PreviewMessage, ResultMessage, StatusMessage, WireEncoder
+
+log = logging.getLogger(__name__)
+RETRY_S = 5.0  # between attempts to resolve/open the ground's address while the downlink is down
 
 
 def make_preview_jpeg(image: np.ndarray, *, max_width_px: int = 320, quality: int = 60) -> bytes:
@@ -57,6 +71,7 @@ class DownlinkStats:
     previews: int = 0
     replaced: int = 0  # published but overwritten before it could be sent
     send_errors: int = 0
+    connect_failures: int = 0  # attempts to resolve/open the ground's address that failed
 
 
 class _Protocol(asyncio.DatagramProtocol):
@@ -76,11 +91,19 @@ class Downlink:
         *,
         preview_fps: float = 3.0,
         local: tuple[str, int] | None = None,
+        retry_s: float = RETRY_S,
     ) -> None:
         if not (0 < preview_fps <= 30):
             raise ValueError(f"preview_fps must be in (0, 30], got {preview_fps}")
+        if not retry_s > 0:
+            raise ValueError(f"retry_s must be positive, got {retry_s}")
         self.remote = remote
         self.local = local
+        self.retry_s = float(retry_s)
+        self.state = "starting"  # "up", or "down: <why>"
+        # once when it goes down, once when it is back (no reminders: `state` and the ground's
+        # own "no data" say it meanwhile)
+        self._warnings = RetryWarnings(log, f"downlink to {remote[0]}:{remote[1]}", every_s=math.inf)
         self.preview_period_us = int(round(1e6 / preview_fps))
         self.stats = DownlinkStats()
         # a random first number per session: a restarted service's 0, 1, 2 ... were the last
@@ -97,12 +120,36 @@ class Downlink:
         self._wake: asyncio.Event | None = None
         self._transport: asyncio.DatagramTransport | None = None
 
-    async def start(self) -> None:
-        self._loop = asyncio.get_running_loop()
-        self._wake = asyncio.Event()
-        self._transport, _ = await self._loop.create_datagram_endpoint(
-            lambda: _Protocol(self.stats), remote_addr=self.remote, local_addr=self.local
-        )
+    @property
+    def up(self) -> bool:
+        return self._transport is not None
+
+    async def start(self) -> bool:
+        """Open the socket to the ground; False (and `state` says why) when it cannot be opened
+        yet, e.g. the host name does not resolve: `run()` then tries again every `retry_s`."""
+        if self._loop is None:
+            self._loop = asyncio.get_running_loop()
+            self._wake = asyncio.Event()
+        if self._transport is not None:
+            return True
+        host, port = self.remote
+        try:
+            self._transport, _ = await self._loop.create_datagram_endpoint(
+                lambda: _Protocol(self.stats), remote_addr=self.remote, local_addr=self.local
+            )
+        except socket.gaierror as exc:
+            why = f"host {host} does not resolve ({exc.strerror or exc})"
+        except OSError as exc:  # no route, no such local address: as transient as a name
+            why = f"cannot open {host}:{port} ({exc.strerror or exc})"
+        else:
+            self.state = "up"
+            self._warnings.recovered()
+            return True
+        self.stats.connect_failures += 1
+        self.state = f"down: {why}"
+        self._warnings.failed(f"downlink to {host}:{port} down: {why}; nothing goes to the ground "
+                              f"until it is up (retrying every {self.retry_s:g} s)")
+        return False
 
     def close(self) -> None:
         if self._transport is not None:
@@ -160,9 +207,12 @@ class Downlink:
         return taken
 
     def send_pending(self) -> int:
-        """Send whatever the slots hold now; returns the number of datagrams sent."""
-        if self._transport is None:
+        """Send whatever the slots hold now; returns the number of datagrams sent (0 while the
+        downlink is down: the slots keep the newest of each kind)."""
+        if self._loop is None:
             raise RuntimeError("Downlink.start() first")
+        if self._transport is None:
+            return 0
         result, status, preview = self._take()
         grams: list[bytes] = []
         if result is not None:
@@ -186,12 +236,14 @@ class Downlink:
         return len(grams)
 
     async def run(self) -> None:
-        """Send until cancelled (one task under the service's TaskGroup)."""
-        if self._transport is None:
-            await self.start()
-        assert self._wake is not None
+        """Send until cancelled (one task under the service's TaskGroup); while the ground's
+        address cannot be opened, try again every `retry_s`."""
         try:
             while True:
+                if self._transport is None and not await self.start():
+                    await asyncio.sleep(self.retry_s)
+                    continue
+                assert self._wake is not None
                 await self._wake.wait()
                 self._wake.clear()
                 self.send_pending()

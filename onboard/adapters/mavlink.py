@@ -24,6 +24,15 @@ it).  The signing timestamp and the per-stream timestamps are saved in the state
 (``signing.json``) every 10 s and on exit, so they survive restarts and a packet recorded before a
 restart is still a replay after it.
 
+**A port another process holds.**  A ``udpin`` port that is taken when the service starts is a
+configuration error, not a loss: another process (a second instance, MAVProxy, mavlink-router,
+MAVSDK) owns the autopilot's link, and retrying would run the camera on, silently, without
+telemetry or commands for the whole flight.  The link tries `STARTUP_TAKEN_TRIES` times
+(`reconnect_s` apart: a previous instance still closing its socket is the one transient case),
+then ends with :class:`EndpointRefused` (a ``UserError``: ``onboard run`` prints one line and exits
+with status 2, and systemd shows it).  Once the link has been up, any loss is retried for as long
+as the service runs (its journal lines rate-limited by ``RetryWarnings``).
+
 **Streams.**  On the first HEARTBEAT of an autopilot (and again every 30 s in case it rebooted) the
 link asks for ATTITUDE at `attitude_hz`, GLOBAL_POSITION_INT at `position_hz`, GPS_RAW_INT and
 SYSTEM_TIME with MAV_CMD_SET_MESSAGE_INTERVAL, plus REQUEST_DATA_STREAM for autopilots that ignore it.
@@ -36,6 +45,7 @@ same events through MAVSDK (4.x, ``mavsdk.asyncio``) for setups where MAVSDK alr
 from __future__ import annotations
 
 import asyncio
+import errno
 import hashlib
 import json
 import logging
@@ -54,6 +64,7 @@ from onboard.adapters.mavlink_decode import MavlinkStreamDecoder, event_from_mes
 from onboard.adapters.retry_log import RetryWarnings
 from onboard.config import MavlinkConfig
 from onboard.core.types import AttitudeSample, PositionSample, TelemetryEvent
+from onboard.errors import UserError
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +76,12 @@ SIGNED_ONLY = frozenset({
 SIGNING_EPOCH_S = 1420070400  # MAVLink signing timestamps count 10 µs units from 2015-01-01
 UDP_PEER_TIMEOUT_US = 10_000_000
 STREAM_REQUEST_EVERY_US = 30_000_000
+STARTUP_TAKEN_TRIES = 5  # a udpin port still taken after this many tries at start-up: EndpointRefused
+
+
+class EndpointRefused(UserError):
+    """The MAVLink endpoint cannot be opened at start-up for a reason retrying will not fix
+    (the udpin port is another process's): a configuration error."""
 
 
 def companion_now_us() -> int:
@@ -200,6 +217,10 @@ class MavlinkLink:
         self._autopilot: tuple[int, int] | None = None
         self._last_request_us = 0
         self.connected = asyncio.Event()
+        self.ever_up = False  # the endpoint has been opened once (later failures are losses)
+        # the start is settled: the endpoint is open, or failed in a way that is retried for as long
+        # as the service runs (not a port another process holds, which raises EndpointRefused)
+        self.settled = asyncio.Event()
         self._retries = RetryWarnings(log, f"mavlink {config.connection}")
 
     # ------------------------------------------------------------------------------- sending
@@ -259,12 +280,27 @@ class MavlinkLink:
     async def run(self) -> None:
         """Connect, read until the link is lost, wait `reconnect_s`, repeat (until cancelled)."""
         saver = asyncio.create_task(self._save_signing_periodically()) if self.signing else None
+        refused = 0  # start-up tries that found the port taken
         try:
             while True:
                 try:
                     await self._run_once()
                 except (OSError, EOFError) as exc:
-                    self._retries.failed(f"mavlink {self.config.connection} lost: {exc}")
+                    why = self._refused_at_start(exc)
+                    if why is None:
+                        self.settled.set()
+                        self._retries.failed(f"mavlink {self.config.connection} lost: {exc}")
+                    else:
+                        refused += 1
+                        if refused >= STARTUP_TAKEN_TRIES:
+                            raise EndpointRefused(
+                                f"[mavlink] connection {self.config.connection}: {why}, still after "
+                                f"{refused} tries {self.config.reconnect_s:g} s apart; another "
+                                f"process owns this port (a second onboard service, MAVProxy, "
+                                f"mavlink-router, MAVSDK): give this service a port of its own") from None
+                        self._retries.failed(
+                            f"mavlink {self.config.connection}: {why}; trying "
+                            f"{STARTUP_TAKEN_TRIES - 1} more times, then giving up")
                 finally:
                     self._send_raw = None
                     self.connected.clear()
@@ -280,7 +316,21 @@ class MavlinkLink:
             await asyncio.sleep(10.0)
             self.signing.save()
 
+    def _refused_at_start(self, exc: BaseException) -> str | None:
+        """Why the endpoint cannot be opened at start-up, when retrying will not help; None for a
+        loss (or a failure that may pass: an address not configured yet, a device not there yet)."""
+        if self.ever_up or self.config.transport != "udpin" or not isinstance(exc, OSError):
+            return None
+        host, port = self.config.endpoint()
+        if exc.errno == errno.EADDRINUSE:
+            return f"port {port} on {host} is taken ({exc})"
+        if exc.errno == errno.EACCES:
+            return f"port {port} on {host} may not be opened by this user ({exc})"
+        return None
+
     def _link_up(self) -> None:
+        self.ever_up = True
+        self.settled.set()
         self.connected.set()
         self._retries.recovered()
 
