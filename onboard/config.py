@@ -383,6 +383,26 @@ def _is_host(host: str) -> bool:
             and not labels[-1].isdigit())
 
 
+def folder_problems(cfg: ServiceConfig) -> list[str]:
+    """Why the service could not make or write its folders (`[log] dir` when it logs, `state_dir`),
+    one line each naming the key; [] when it can.  Tried as `onboard replay` tries its output
+    (`errors.check_writable`: made and taken away again, nothing left behind).  Not part of
+    loading (a replay loads a flight log's config on another machine); `onboard check-config` and
+    `onboard run` ask.  Before, `dir = "/proc/nope"` passed the check and `run` said only
+    "/proc/nope: No such file or directory"."""
+    from .errors import UserError, check_writable
+
+    out = []
+    for key, value, used in (("dir", cfg.log.dir, cfg.log.mcap), ("state_dir", cfg.log.state_dir, True)):
+        if not used:
+            continue
+        try:
+            check_writable(cfg.path(value) / ".teletrack-write-check")
+        except UserError as exc:
+            out.append(f"[log] {key} = {value!r}: {exc}")
+    return out
+
+
 def _build(cls: type, table: dict[str, Any], section: str, name: str) -> Any:
     """cls(**table) with every key and value checked against cls's fields (recursing into
     nested dataclass fields given as sub-tables)."""

@@ -27,8 +27,18 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     check.set_defaults(func=_check)
 
 
+def _check_folders(cfg) -> None:
+    from onboard.config import folder_problems
+    from onboard.errors import UserError
+
+    problems = folder_problems(cfg)
+    if problems:
+        raise UserError(f"{problems[0]}" + (f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""))
+
+
 def _check(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)  # raises UserError naming the bad key/value
+    _check_folders(cfg)
     cam = cfg.camera.model()
     print(f"{args.config}: ok — mavlink {cfg.mavlink.connection} (system {cfg.mavlink.system_id}, "
           f"component {cfg.mavlink.component_id}, signing {'on' if cfg.mavlink.key_bytes(Path(cfg.base_dir)) else 'off'}), "
@@ -68,6 +78,7 @@ def _run(args: argparse.Namespace) -> int:
     from onboard.service import ServiceSummary, run_service
 
     cfg = load_config(args.config)
+    _check_folders(cfg)
     logging.basicConfig(level=args.log_level, format="%(levelname)s %(name)s: %(message)s")
     services: list = []
 

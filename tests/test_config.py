@@ -184,3 +184,23 @@ def test_non_hex_signing_key_says_where_without_showing_it():
                    "character 1 is not hexadecimal (the key is not shown)")
     assert key not in msg and "ab" * 4 not in msg
     assert "character 10 is not hexadecimal" in _err({"mavlink": {"signing_key": "ab" * 4 + "cg" + "ab" * 27}})
+
+
+@pytest.mark.parametrize("key", ["dir", "state_dir"])
+def test_check_config_names_a_log_folder_the_service_cannot_make(tmp_path, key, capsys):
+    # `dir = "/proc/nope"` passed the check; `run` then said only "/proc/nope: No such file or
+    # directory".  A folder under a file cannot be made by anyone, root included.
+    import argparse
+
+    from onboard import service_cli
+
+    (tmp_path / "a-file").write_text("")
+    (tmp_path / "onboard.toml").write_text(f'[log]\n{key} = "a-file/logs"\n')
+    parser = argparse.ArgumentParser()
+    service_cli.add_parser(parser.add_subparsers())
+    for verb in (["check-config", str(tmp_path / "onboard.toml")],
+                 ["run", "--config", str(tmp_path / "onboard.toml")]):
+        args = parser.parse_args(verb)
+        with pytest.raises(UserError, match=rf"\[log\] {key} = 'a-file/logs': .* is not a folder"):
+            args.func(args)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file", "onboard.toml"]  # nothing made
