@@ -88,6 +88,7 @@ class LinkModel:
     vehicle: VehicleTelemetry = field(default_factory=VehicleTelemetry)
     tracking: CameraTracking | None = None
     tracking_s: float | None = None  # when `tracking` was heard
+    camera_text: tuple[str, float] | None = None  # the camera's last STATUSTEXT, when heard
     command: CommandRecord | None = None
     last_packet_s: float | None = None
     last_vehicle_s: float | None = None
@@ -140,6 +141,17 @@ class LinkModel:
 
     def on_command(self, record: CommandRecord) -> None:
         self.command = record
+
+    def on_camera_text(self, text: str, now_s: float) -> None:
+        """A STATUSTEXT of the camera component: the reason that follows its DENIED of a box."""
+        self.camera_text = (text, now_s)
+
+    def command_reason(self) -> str | None:
+        """The camera's word on the last command, when it refused it (a STATUSTEXT after it)."""
+        c, t = self.command, self.camera_text
+        if c is None or t is None or c.result in ("pending", "accepted") or t[1] < c.sent_s:
+            return None
+        return t[0]
 
     def on_image_size(self, width_px: int, height_px: int) -> None:
         if width_px > 0 and height_px > 0:
@@ -265,6 +277,7 @@ class LinkModel:
                 "result": self.command.result,
                 "attempts": self.command.attempts,
                 "age_s": round(now_s - self.command.sent_s, 3),
+                "reason": self.command_reason(),
             },
             "alarms": self.alarms(now_s),
         }

@@ -211,6 +211,9 @@ class VehicleLink(asyncio.DatagramProtocol):
                 return
             if t == "CAMERA_INFORMATION":
                 self.model.on_image_size(msg.resolution_h, msg.resolution_v)
+            if t == "STATUSTEXT":  # the reason the camera gives after a DENIED
+                text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("ascii", "replace")
+                self.model.on_camera_text(text.rstrip("\x00").strip(), now)
         fields = vehicle_fields(msg)
         if fields is not None:
             self.model.on_vehicle(now, **fields)

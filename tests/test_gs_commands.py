@@ -184,6 +184,11 @@ def test_rectangle_point_stop_are_acked_signed(link):
     assert s["camera_tracking"]["status"] == "idle"
     assert s["command"]["name"] == "track_rectangle" and s["command"]["result"] == "denied"
     assert s["commands"] == {"enabled": True, "signing": True}
+    # and why: the component's STATUSTEXT after its DENIED reaches the page (it said "denied" alone)
+    deadline = time.monotonic() + 5
+    while _state(port)["command"].get("reason") is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert "rectangle denied: larger than the trackable size" in _state(port)["command"]["reason"]
 
 
 def _wait_for_image_size(port: int) -> None:

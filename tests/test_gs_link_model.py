@@ -142,3 +142,16 @@ def test_the_camera_is_asked_again_for_its_tracking_status_when_it_stops():
     assert link.status_streaming and asks() == before - 1
     now[0] += link.model.lost_after_s + 0.5  # the camera went quiet (restarted)
     assert not link.status_streaming and asks() == before
+
+
+def test_the_cameras_reason_goes_with_the_command_it_refused():
+    from groundstation.link_model import CommandRecord
+
+    model = LinkModel()
+    model.on_camera_text("rectangle denied: too small (2.0x3.0 px, min 4)", 0.5)  # an older one
+    model.on_command(CommandRecord("track_point", (0.5, 0.5, 0.0), "denied", 1.0, 1.1))
+    assert model.snapshot(1.2)["command"]["reason"] is None
+    model.on_camera_text("point denied: larger than the trackable size", 1.15)
+    assert model.snapshot(1.2)["command"]["reason"] == "point denied: larger than the trackable size"
+    model.on_command(CommandRecord("track_point", (0.5, 0.5, 0.01), "accepted", 2.0, 2.1))
+    assert model.snapshot(2.2)["command"]["reason"] is None

@@ -135,7 +135,7 @@ function renderPanel(s) {
   el.classList.toggle("hidden", alarms.length === 0);
   el.dataset.kinds = alarms.map((a) => a.kind).join(",");
   // the server's last command, unless the page failed to send a newer one: that line stays
-  if (s.command && commandKey(s.command) !== unsentOver) { unsentOver = null; showAck(s.command.name, s.command.result); }
+  if (s.command && commandKey(s.command) !== unsentOver) { unsentOver = null; showAck(s.command.name, s.command.result, s.command.reason); }
 }
 
 // A command the page could not send, or the server refused, is newer than the server's last one,
@@ -144,9 +144,9 @@ function renderPanel(s) {
 let unsentOver = null;
 const commandKey = (c) => JSON.stringify(c ? [c.name, c.params, c.result, c.attempts] : null);
 
-function showAck(name, result) {
+function showAck(name, result, reason) {
   const el = $("ack");
-  el.textContent = `${name.replaceAll("_", " ")}: ${result}`;
+  el.textContent = `${name.replaceAll("_", " ")}: ${result}` + (reason ? ` (${reason})` : "");
   el.className = "ack " + (result === "accepted" ? "accepted" : result === "pending" ? "pending" : "bad");
 }
 
