@@ -247,6 +247,8 @@ class LinkModel:
                 "latency_p99_ms": _finite_or_none(s.latency_p99_ms),
                 "budget_mode": s.budget_mode,
                 "background_skipped": s.background_skipped,
+                # the last STATUS before the link went: kept, but the page does not show it as now
+                "stale": self.link_lost(now_s),
             },
             "preview": None if self.preview is None else {
                 "frame": self.preview.frame, "t_us": self.preview.t_us, "bytes": len(self.preview.jpeg),

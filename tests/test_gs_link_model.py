@@ -155,3 +155,13 @@ def test_the_cameras_reason_goes_with_the_command_it_refused():
     assert model.snapshot(1.2)["command"]["reason"] == "point denied: larger than the trackable size"
     model.on_command(CommandRecord("track_point", (0.5, 0.5, 0.01), "accepted", 2.0, 2.1))
     assert model.snapshot(2.2)["command"]["reason"] is None
+
+
+def test_the_onboard_status_is_marked_stale_when_the_link_is_lost():
+    # after a stop the page went on showing fps 30 and log "recording" beside LINK LOST
+    model = LinkModel()
+    model.on_message(StatusMessage(t_us=1, fps=30.0, budget_misses=0, dropped_frames=0, log_state="recording",
+                                   log_alarm=False, log_dropped=0), 1.0)
+    assert model.snapshot(1.5)["onboard"]["stale"] is False
+    later = model.snapshot(1.0 + model.lost_after_s + 0.1)
+    assert later["onboard"]["stale"] is True and later["link"]["lost"]

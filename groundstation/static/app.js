@@ -116,7 +116,7 @@ function renderPanel(s) {
   setText("yaw", r && r.yaw_deg !== null ? fmt(r.yaw_deg, 1, "°") :
           (s.vehicle ? fmt(s.vehicle.yaw_deg, 1, "°") : "–"));
   if (s.mode !== "live") return;
-  const onboard = s.onboard;
+  const onboard = s.onboard && !s.onboard.stale ? s.onboard : null;  // the last STATUS is not now
   setText("fps", fmt(s.fps, 1, " fps") + (onboard && onboard.fps !== null ? ` (onboard ${fmt(onboard.fps, 1)})` : ""));
   setText("budget", onboard ? `${onboard.budget_misses} (dropped ${onboard.dropped_frames})` :
           (r && r.budget_flags.length ? r.budget_flags.join(", ") : "–"));
