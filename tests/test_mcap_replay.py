@@ -434,6 +434,11 @@ def test_a_damaged_chunk_is_skipped_named_and_the_chunks_after_it_replay(golden,
     notes: list[str] = []
     replayed = replay_mcap_file(damaged, ReplayOptions(), on_note=notes.append)
     assert [r.frame for r in replayed] == kept
+    # the first frame after the gap says so (its motion spans the lost frames); no other does
+    marked = [r for r in replayed if "lost with a damaged chunk" in r.status]
+    after_gap = min(r.frame for r in replayed if r.frame > max(lost))
+    assert [r.frame for r in marked] == [after_gap], [(r.frame, r.status) for r in marked]
+    assert f"{len(lost)} frame{'s' if len(lost) > 1 else ''} before it lost" in marked[0].status
     assert not [x for x in notes if "cut short" in x], notes
     assert [x for x in notes if f"chunk {n + 1} of {len(chunks)}" in x and "skipped" in x], notes
     strip = lambda r: {k: v for k, v in r.to_json_dict().items() if k != "ms"}  # noqa: E731

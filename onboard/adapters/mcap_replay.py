@@ -109,6 +109,8 @@ class McapFlight:
     # what a damaged log lost, a sentence each, in file order (a skipped chunk: which, why, its inputs)
     damage: tuple[str, ...] = ()
     cut_short: tuple[Path, ...] = ()  # the files that end without MCAP's footer (truncated)
+    # capture times (µs) of the camera frames that damaged chunks held, where their index says
+    lost_frames_us: tuple[int, ...] = ()
 
 
 def flight_files(path: str | Path) -> list[Path]:
@@ -138,6 +140,7 @@ class _Scan:
     metadata: dict = field(default_factory=dict)
     damage: list[str] = field(default_factory=list)
     cut_short: list[Path] = field(default_factory=list)
+    lost_frames_us: set[int] = field(default_factory=set)  # capture times of frames in damaged chunks
 
 
 _RECORD_LIMIT = 1 << 30
@@ -229,12 +232,12 @@ def _record_at(f: Any, offset: int, length: int, kind: type) -> tuple[Any, bytes
     return rec, data
 
 
-def _chunk_inputs(f: Any, ci: ChunkIndex, channels: dict[int, Channel]) -> str:
-    """`its K inputs (…)` of a chunk, from the message index records after it; says so when those
-    are damaged too."""
-    unknown = "its inputs, how many unknown (its message index is damaged too),"
+def _chunk_inputs(f: Any, ci: ChunkIndex, channels: dict[int, Channel]) -> tuple[str, set[int]]:
+    """`its K inputs (…)` of a chunk, from the message index records after it (says so when those
+    are damaged too), and the log times (ns) of the camera frames it held."""
+    unknown = "its inputs, how many unknown (its message index is damaged too),", set()
     if not ci.message_index_offsets:
-        return "no inputs (it holds no messages),"
+        return "no inputs (it holds no messages),", set()
     start = min(ci.message_index_offsets.values())
     f.seek(start)
     block = f.read(ci.message_index_length)
@@ -265,9 +268,10 @@ def _chunk_inputs(f: Any, ci: ChunkIndex, channels: dict[int, Channel]) -> str:
             counts[topic] = counts.get(topic, 0) + len(mi.records)
     parts = [_counted(counts[t], what) for t, what in _INPUT_KINDS if counts.get(t)]
     total = sum(counts.values())
+    frames_ns = times.get(TOPIC_FRAME, set())
     if not total:
-        return "no inputs (only logged results),"
-    return f"its {_counted(total, 'input')} ({', '.join(parts)})"
+        return "no inputs (only logged results),", frames_ns
+    return f"its {_counted(total, 'input')} ({', '.join(parts)})", frames_ns
 
 
 def _indexed_records(f: Any, path: Path, summary: Summary, scan: _Scan) -> Iterator[Any]:
@@ -286,9 +290,10 @@ def _indexed_records(f: Any, path: Path, summary: Summary, scan: _Scan) -> Itera
                 chunk, _ = _record_at(f, offset, index.chunk_length, Chunk)
                 records = breakup_chunk(chunk, validate_crc=True)
             except Exception as exc:  # noqa: BLE001 - skip this chunk, go on with the next
+                held, frames_ns = _chunk_inputs(f, index, summary.channels)
                 scan.damage.append(f"{path.name}: chunk {n} of {len(chunks)} at byte offset {offset} "
-                                   f"is damaged ({_why(exc)}): "
-                                   f"{_chunk_inputs(f, index, summary.channels)} skipped")
+                                   f"is damaged ({_why(exc)}): {held} skipped")
+                scan.lost_frames_us.update(t // 1000 for t in frames_ns)
                 continue
             yield from records
         elif isinstance(index, AttachmentIndex):
@@ -419,6 +424,7 @@ def read_flight_mcap(path: str | Path | Sequence[str | Path]) -> McapFlight:
         complete=scan.complete,
         damage=tuple(scan.damage),
         cut_short=tuple(scan.cut_short),
+        lost_frames_us=tuple(sorted(scan.lost_frames_us)),
     )
 
 
@@ -702,6 +708,9 @@ def replay_mcap_file(
     last_live = (max(int(r.get("frame", -1)) for r in flight.results)
                  if flight.results and flight.complete and not flight.damage else None)
     never_processed: list[int] = []
+    # the frames of damaged chunks: the first frame after them says so in its status (its motion
+    # spans them, as after frames the camera dropped)
+    lost_us, lost_next = flight.lost_frames_us, 0
     frames_fed = 0
     try:
         for item, notes in inputs:
@@ -712,6 +721,13 @@ def replay_mcap_file(
             if last_live is not None and index > last_live:
                 never_processed.append(index)
                 continue
+            t_us = item.frame.t_us if isinstance(item, ReplayFrame) else item.t_us
+            gone = 0
+            while lost_next < len(lost_us) and lost_us[lost_next] < t_us:
+                gone, lost_next = gone + 1, lost_next + 1
+            if gone:
+                notes = (*(notes or ()), f"{_counted(gone, 'frame')} before it lost with a damaged "
+                                         f"chunk of the log")
             frames_fed += 1
             if roi is not None and index == roi_frame:
                 engine.feed(SelectTarget(roi, frame_index=index))
