@@ -33,22 +33,36 @@ def vm_mb(pid: int, field: str = "VmHWM") -> float:
 
 
 
-@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs Linux /proc")
-def test_onboard_run_process_memory_and_first_heartbeat(tmp_path):
+def _flight_config(tmp_path: Path, port: int, extra: str = "",
+                   sim: SimConfig = SimConfig(scenario="hover", rig="320x256", seconds=1.0, seed=1,
+                                              video_codec="MJPG")) -> Path:
+    """tmp_path/onboard.toml for a sim flight (tmp_path/flight, looped) on udpin `port`."""
     rec = tmp_path / "flight"
-    generate(rec, SimConfig(scenario="hover", seconds=3.0, seed=4, video_codec="MJPG"))
-    auto = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    auto.bind(("127.0.0.1", 0))
+    generate(rec, sim)
+    cam = [l for l in (rec / "camera.toml").read_text().splitlines() if l and not l.startswith("#")]
+    path = tmp_path / "onboard.toml"
+    path.write_text(
+        f'[mavlink]\nconnection = "udpin:127.0.0.1:{port}"\nrequest_streams = false\n{extra}'
+        f'[camera]\nsource = "{rec / "video.avi"}"\nloop = true\n' + "\n".join(cam) + "\n"
+        f'[log]\ndir = "{tmp_path / "logs"}"\nstate_dir = "{tmp_path / "state"}"\n')
+    return path
+
+
+def _free_udp_port() -> int:
     probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     probe.bind(("127.0.0.1", 0))
     port = probe.getsockname()[1]
     probe.close()
-    cam = (rec / "camera.toml").read_text().replace("fps = ", "fps = ").splitlines()
-    cam = [l for l in cam if l and not l.startswith("#")]
-    (tmp_path / "onboard.toml").write_text(
-        f'[mavlink]\nconnection = "udpin:127.0.0.1:{port}"\nrequest_streams = false\n'
-        f'[camera]\nsource = "{rec / "video.avi"}"\nloop = true\n' + "\n".join(cam) + "\n"
-        f'[log]\ndir = "{tmp_path / "logs"}"\nstate_dir = "{tmp_path / "state"}"\n')
+    return port
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs Linux /proc")
+def test_onboard_run_process_memory_and_first_heartbeat(tmp_path):
+    rec = tmp_path / "flight"
+    auto = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    auto.bind(("127.0.0.1", 0))
+    port = _free_udp_port()
+    _flight_config(tmp_path, port, sim=SimConfig(scenario="hover", seconds=3.0, seed=4, video_codec="MJPG"))
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     t_start = time.monotonic()
     proc = subprocess.Popen([sys.executable, "-m", "onboard.cli", "run", "--config",
@@ -162,17 +176,8 @@ def test_a_stop_during_the_first_compile_does_not_wait_for_it(tmp_path):
     """systemd stops a unit with SIGTERM and kills it at TimeoutStopSec; a first start compiles
     numba's kernels for 17-36 s here (minutes on a Raspberry Pi).  Stopped while it compiles
     (an empty NUMBA_CACHE_DIR: a fresh install), the service exits at once and cleanly."""
-    rec = tmp_path / "flight"
-    generate(rec, SimConfig(scenario="hover", rig="320x256", seconds=1.0, seed=1, video_codec="MJPG"))
-    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    probe.bind(("127.0.0.1", 0))
-    port = probe.getsockname()[1]
-    probe.close()
-    cam = [l for l in (rec / "camera.toml").read_text().splitlines() if l and not l.startswith("#")]
-    (tmp_path / "onboard.toml").write_text(
-        f'[mavlink]\nconnection = "udpin:127.0.0.1:{port}"\nrequest_streams = false\n'
-        f'[camera]\nsource = "{rec / "video.avi"}"\nloop = true\n' + "\n".join(cam) + "\n"
-        f'[log]\ndir = "{tmp_path / "logs"}"\nstate_dir = "{tmp_path / "state"}"\n')
+    port = _free_udp_port()
+    _flight_config(tmp_path, port)
     env = {**os.environ, "PYTHONPATH": str(ROOT), "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
     proc = subprocess.Popen([sys.executable, "-m", "onboard.cli", "run", "--config",
                              str(tmp_path / "onboard.toml"), "--log-level", "INFO"],
@@ -209,26 +214,6 @@ def test_a_stop_during_the_first_compile_does_not_wait_for_it(tmp_path):
     assert rc == 0, out[-2000:]
     assert "stopped during the first compile" in out, out[-2000:]
     assert took_s < 10.0, out[-2000:]
-
-
-def _flight_config(tmp_path: Path, port: int, extra: str = "") -> Path:
-    rec = tmp_path / "flight"
-    generate(rec, SimConfig(scenario="hover", rig="320x256", seconds=1.0, seed=1, video_codec="MJPG"))
-    cam = [l for l in (rec / "camera.toml").read_text().splitlines() if l and not l.startswith("#")]
-    path = tmp_path / "onboard.toml"
-    path.write_text(
-        f'[mavlink]\nconnection = "udpin:127.0.0.1:{port}"\nrequest_streams = false\n{extra}'
-        f'[camera]\nsource = "{rec / "video.avi"}"\nloop = true\n' + "\n".join(cam) + "\n"
-        f'[log]\ndir = "{tmp_path / "logs"}"\nstate_dir = "{tmp_path / "state"}"\n')
-    return path
-
-
-def _free_udp_port() -> int:
-    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    probe.bind(("127.0.0.1", 0))
-    port = probe.getsockname()[1]
-    probe.close()
-    return port
 
 
 def test_onboard_run_without_ground_or_autopilot_runs_and_says_so(tmp_path, compiled_kernels):
