@@ -490,8 +490,9 @@ def telemetry_coverage(ds: RealDataset, max_offset_s: float) -> dict | None:
     span_s = (f1 - f0) * 1e-6
     covered_s = max(0.0, (min(f1, hi) - max(f0, lo)) * 1e-6)
     reach_us = int(round(max_offset_s * 1e6))
+    scored = usable_pairs(ds)
     # pair (a, b) fits inside [lo, hi] at offset o when lo - a <= o <= hi - b, with |o| <= reach
-    reachable = [k for k in usable_pairs(ds)
+    reachable = [k for k in scored
                  if max(lo - ds.t_us[k - 1], -reach_us) <= min(hi - ds.t_us[k], reach_us)]
     return {
         "telemetry_utc_us": [lo, hi], "frames_utc_us": [f0, f1],
@@ -499,7 +500,7 @@ def telemetry_coverage(ds: RealDataset, max_offset_s: float) -> dict | None:
         "frames_span_s": round(span_s, 3), "covered_s": round(covered_s, 3),
         "fraction": round(covered_s / span_s, 4) if span_s > 0 else (1.0 if lo <= f0 <= hi else 0.0),
         "max_offset_s": max_offset_s, "reachable_pairs": reachable,
-        "scored_pairs": len(usable_pairs(ds)),
+        "scored_pairs": len(scored),
     }
 
 
@@ -693,9 +694,10 @@ def realcheck(
                         "(a pose needs both)")
     if not coverage["reachable_pairs"]:
         raise UserError(_coverage_error(root, coverage))
+    usable = usable_pairs(ds)
     warnings: list[str] = []
     if coverage["fraction"] < 1.0:
-        beyond = [k for k in usable_pairs(ds) if k not in coverage["reachable_pairs"]]
+        beyond = [k for k in usable if k not in coverage["reachable_pairs"]]
         warnings.append(f"the telemetry covers only {100 * coverage['fraction']:.0f} % of the "
                         f"frames' {coverage['frames_span_s']:.1f} s: outside it the poses are held "
                         "stale and those pairs' scores mean little"
@@ -717,7 +719,6 @@ def realcheck(
                         f"({min(grid):+.2f}..{max(grid):+.2f} s): a fit at the bound is no fit; the "
                         "clocks differ by more, or the telemetry does not cover the frames")
     poses = sources[params.clock]
-    usable = usable_pairs(ds)
     skipped = tuple(k for k in range(1, len(ds.images)) if k not in usable)
     pairs = tuple(score_pair(ds, poses, k, params) for k in usable)
     folds: list[dict] = []
