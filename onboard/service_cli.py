@@ -33,7 +33,7 @@ def _check_folders(cfg) -> None:
 
     problems = folder_problems(cfg)
     if problems:
-        raise UserError(f"{problems[0]}" + (f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""))
+        raise UserError(problems[0] + (f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""))
 
 
 def _check(args: argparse.Namespace) -> int:
