@@ -119,10 +119,8 @@ class ReviewFlight:
 
 def load_review(path: Path | str, *, max_image_bytes: int = DEFAULT_MAX_IMAGE_BYTES) -> ReviewFlight:
     """Results, camera size, frame JPEGs and plans of a flight log (raises UserError)."""
-    from mcap.records import Channel, Message
-
     from onboard.adapters.mcap_log import TOPIC_FRAME, TOPIC_IMAGE
-    from onboard.adapters.mcap_replay import log_records, read_flight_mcap
+    from onboard.adapters.mcap_replay import log_messages, read_flight_mcap
 
     path = Path(path)
     flight = read_flight_mcap(path)  # raises UserError for a missing file
@@ -144,34 +142,26 @@ def load_review(path: Path | str, *, max_image_bytes: int = DEFAULT_MAX_IMAGE_BY
     jpeg_by_seq: dict[int, bytes] = {}
     kept_bytes = 0
     for file in flight.files:
-        channels: dict[int, str] = {}
-        try:
-            # the replay's reader: past a damaged chunk to the ones after it, as the results are
-            for rec in log_records(file):
-                if isinstance(rec, Channel):
-                    channels[rec.id] = rec.topic
-                elif isinstance(rec, Message):
-                    topic = channels.get(rec.channel_id)
-                    if topic == TOPIC_IMAGE:
-                        img = CompressedImage()
-                        img.ParseFromString(rec.data)
-                        jpeg_by_seq = {rec.sequence: bytes(img.data)}
-                    elif topic == TOPIC_FRAME:
-                        info = json.loads(rec.data)
-                        index = int(info["index"])
-                        review.plans[index] = info.get("plan")
-                        jpeg = jpeg_by_seq.pop(rec.sequence, None)
-                        if jpeg is None or index % review.image_stride:
-                            continue
-                        review.images[index] = jpeg
-                        kept_bytes += len(jpeg)
-                        while kept_bytes > max_image_bytes and len(review.images) > 1:
-                            # too long a flight for memory: keep every other remaining frame
-                            review.image_stride *= 2
-                            for k in [k for k in review.images if k % review.image_stride]:
-                                kept_bytes -= len(review.images.pop(k))
-        except OSError as e:
-            raise UserError(f"cannot read {file}: {e}") from None
+        # the replay's reader: past a damaged chunk to the ones after it, as the results are
+        for topic, rec in log_messages(file):
+            if topic == TOPIC_IMAGE:
+                img = CompressedImage()
+                img.ParseFromString(rec.data)
+                jpeg_by_seq = {rec.sequence: bytes(img.data)}
+            elif topic == TOPIC_FRAME:
+                info = json.loads(rec.data)
+                index = int(info["index"])
+                review.plans[index] = info.get("plan")
+                jpeg = jpeg_by_seq.pop(rec.sequence, None)
+                if jpeg is None or index % review.image_stride:
+                    continue
+                review.images[index] = jpeg
+                kept_bytes += len(jpeg)
+                while kept_bytes > max_image_bytes and len(review.images) > 1:
+                    # too long a flight for memory: keep every other remaining frame
+                    review.image_stride *= 2
+                    for k in [k for k in review.images if k % review.image_stride]:
+                        kept_bytes -= len(review.images.pop(k))
     return review
 
 

@@ -348,11 +348,11 @@ def _streamed_records(f: Any, path: Path, size: int, has_footer: bool, scan: _Sc
                                f"read")
 
 
-def log_records(path: Path) -> Iterator[Any]:
-    """Every record of one log file that can be read, as a replay reads them (a damaged chunk
-    skipped, a cut log read to its last complete chunk); for readers of other topics (the ground
-    station's review reads the frames' images)."""
-    return _records(Path(path), _Scan())
+def log_messages(path: Path) -> Iterator[tuple[str, Message]]:
+    """(topic, message) of every message of one log file that can be read, as a replay reads
+    them (a damaged chunk skipped, a cut log read to its last complete chunk); for readers of
+    other topics (the ground station's review reads the frames' images)."""
+    return _messages([Path(path)], _Scan())
 
 
 def _records(path: Path, scan: _Scan) -> Iterator[Any]:
