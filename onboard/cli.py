@@ -1,7 +1,8 @@
 """`onboard run | check-config | replay | eval | sim | demo | bench | realcheck | faults`.
 
 Each feature module registers its own verb (``add_parser(subparsers)``); this module only builds
-the parser and turns a :class:`~onboard.errors.UserError` into one clear line and exit status 2.
+the parser and turns a :class:`~onboard.errors.UserError` into one clear line and exit status 2
+(75 for a refusal that may clear by itself: a MAVLink port another process holds).
 """
 
 from __future__ import annotations
@@ -244,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except UserError as exc:
         print(f"onboard: error: {exc}", file=sys.stderr)
-        return 2
+        return exc.exit_status
     except OSError as exc:
         if exc.filename is None:
             raise

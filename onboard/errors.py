@@ -1,10 +1,21 @@
 """Errors a user can act on: the CLI prints them as one line and exits non-zero."""
 
+import os
 from pathlib import Path
 
 
+EXIT_USAGE = 2  # bad input or configuration: systemd does not restart it (RestartPreventExitStatus)
+EXIT_TEMPFAIL = os.EX_TEMPFAIL  # 75: refused for now by something outside (a port another process holds)
+
+
 class UserError(Exception):
-    """Bad input from the user (recording, config, ROI, log): the message names the problem."""
+    """Bad input from the user (recording, config, ROI, log): the message names the problem.
+
+    `exit_status` is what the CLI exits with: 2 for input that stays bad until someone edits it;
+    a subclass for a refusal that may clear by itself says 75 (EX_TEMPFAIL), which the unit
+    restarts."""
+
+    exit_status = EXIT_USAGE
 
 
 def check_writable(path: Path) -> None:

@@ -55,7 +55,9 @@ that died, streams never started) is a warning, once, then one reminder a minute
 an INFO line when it is back: the frames say "stale attitude" in their status, which the journal
 would otherwise never show.  A ground address that does not resolve leaves the service running
 without the downlink (:mod:`onboard.adapters.downlink` retries); a MAVLink port that another process
-holds at start-up ends it with one line and exit status 2 (:class:`~onboard.adapters.mavlink.MavlinkLink`).
+holds at start-up ends it with one line and exit status 75, EX_TEMPFAIL
+(:class:`~onboard.adapters.mavlink.MavlinkLink`); a bad config exits with 2, which the unit does not
+restart.
 
 systemd: ``READY=1`` after the first processed frame and ``WATCHDOG=1`` only after processed frames
 (rate-limited to twice per watchdog period), so a camera or engine that stalls gets the unit restarted.
@@ -757,7 +759,7 @@ class Service:
             pass
         except* UserError as group:
             # a configuration the service cannot run with, found once running (the MAVLink port
-            # another process holds): one line and exit status 2 from the CLI, not a traceback
+            # another process holds): one line and the error's exit status from the CLI, not a traceback
             refused = True
             raise group.exceptions[0] from None
         finally:

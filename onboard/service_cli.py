@@ -94,10 +94,11 @@ def _run(args: argparse.Namespace) -> int:
     try:
         summary = asyncio.run(main())
     except UserError as exc:
-        # refused once running (a MAVLink port another process holds): the CLI's one line, exit 2
+        # refused once running (a MAVLink port another process holds): the CLI's one line and
+        # the error's exit status (75 for that port: the unit restarts it)
         if services and services[0].warm_up_abandoned:
             print(f"onboard: error: {exc}", file=sys.stderr)
-            _exit_now(2)
+            _exit_now(exc.exit_status)
         raise
     if summary.warm_up_abandoned:
         # the engine worker is still compiling; the interpreter would join it at exit

@@ -270,8 +270,9 @@ def test_onboard_run_without_ground_or_autopilot_runs_and_says_so(tmp_path, comp
 def test_onboard_run_refuses_a_mavlink_port_another_process_holds(tmp_path):
     """Two services on one `udpin:` endpoint: the second logged one WARNING 'lost: [Errno 98]
     Address already in use' and ran on without telemetry.  Now it is a configuration error once
-    a few tries (`reconnect_s` apart) found the port still taken: one line, exit status 2, no
-    traceback, and no empty flight log left behind by each restart."""
+    a few tries (`reconnect_s` apart) found the port still taken: one line, exit status 75
+    (EX_TEMPFAIL, which the unit restarts, unlike a bad config's 2), no traceback, and no empty
+    flight log left behind by each restart."""
     holder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the process that owns the port
     holder.bind(("127.0.0.1", 0))
     port = holder.getsockname()[1]
@@ -282,7 +283,7 @@ def test_onboard_run_refuses_a_mavlink_port_another_process_holds(tmp_path):
                               env=env, capture_output=True, text=True, timeout=60)
     finally:
         holder.close()
-    assert proc.returncode == 2, (proc.stdout + proc.stderr)[-3000:]
+    assert proc.returncode == 75, (proc.stdout + proc.stderr)[-3000:]
     assert "Traceback" not in proc.stderr + proc.stdout, proc.stderr[-3000:]
     errors = [l for l in proc.stderr.splitlines() if l.startswith("onboard: error:")]
     assert errors == [l for l in proc.stderr.splitlines() if "error" in l.lower()], proc.stderr

@@ -34,6 +34,19 @@ def test_unit_has_notify_watchdog_restart_user_and_hardening():
     assert "run --config" in s["ExecStart"][0]
 
 
+def test_unit_restarts_a_taken_port_but_not_a_bad_config():
+    """A config error exited 2 and was restarted every 2 s for ever, repeating its line in the
+    journal; a port another process holds may clear by itself, so it must exit with a status the
+    unit still restarts."""
+    from onboard.adapters.mavlink import EndpointRefused
+    from onboard.errors import UserError
+
+    s = _service_section()
+    prevented = {int(v) for v in " ".join(s["RestartPreventExitStatus"]).split()}
+    assert UserError("bad key").exit_status in prevented
+    assert EndpointRefused("port taken").exit_status not in prevented | {0}
+
+
 def test_systemd_analyze_verify(tmp_path):
     exe = shutil.which("systemd-analyze")
     if exe is None:

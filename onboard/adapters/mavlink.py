@@ -30,8 +30,9 @@ MAVSDK) owns the autopilot's link, and retrying would run the camera on, silentl
 telemetry or commands for the whole flight.  The link tries `STARTUP_TAKEN_TRIES` times
 (`reconnect_s` apart: a previous instance still closing its socket is the one transient case),
 then ends with :class:`EndpointRefused` (a ``UserError``: ``onboard run`` prints one line and exits
-with status 2, and systemd shows it).  Once the link has been up, any loss is retried for as long
-as the service runs (its journal lines rate-limited by ``RetryWarnings``).
+with status 75, EX_TEMPFAIL, which the unit restarts, as it does not restart a bad config's 2).
+Once the link has been up, any loss is retried for as long as the service runs (its journal lines
+rate-limited by ``RetryWarnings``).
 
 **Streams.**  On the first HEARTBEAT of an autopilot (and again every 30 s in case it rebooted) the
 link asks for ATTITUDE at `attitude_hz`, GLOBAL_POSITION_INT at `position_hz`, GPS_RAW_INT and
@@ -64,7 +65,7 @@ from onboard.adapters.mavlink_decode import MavlinkStreamDecoder, event_from_mes
 from onboard.adapters.retry_log import RetryWarnings
 from onboard.config import MavlinkConfig
 from onboard.core.types import AttitudeSample, PositionSample, TelemetryEvent
-from onboard.errors import UserError
+from onboard.errors import EXIT_TEMPFAIL, UserError
 
 log = logging.getLogger(__name__)
 
@@ -80,8 +81,12 @@ STARTUP_TAKEN_TRIES = 5  # a udpin port still taken after this many tries at sta
 
 
 class EndpointRefused(UserError):
-    """The MAVLink endpoint cannot be opened at start-up for a reason retrying will not fix
-    (the udpin port is another process's): a configuration error."""
+    """The MAVLink endpoint cannot be opened at start-up for a reason retrying soon will not fix
+    (the udpin port is another process's): a configuration error, mostly.  It exits with 75
+    (EX_TEMPFAIL), not 2, because the holder may go away (a previous instance, a MAVProxy that
+    is stopped): the unit restarts on 75 and not on 2."""
+
+    exit_status = EXIT_TEMPFAIL
 
 
 def companion_now_us() -> int:
