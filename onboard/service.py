@@ -749,9 +749,9 @@ class Service:
                          describe_log(log_files(self.log), mcap=self.mcap))
                 tg.create_task(self._duties(), name="duties")
                 if self.downlink is not None:
-                    # never raises: a ground host that does not resolve yet leaves the downlink
-                    # down (said once in the journal), and its task retries
-                    await self.downlink.downlink.start()
+                    # its task opens it, and never raises: a ground host that does not resolve
+                    # yet leaves the downlink down (said once in the journal) and is retried; a
+                    # lookup that hangs holds up nothing else (it was awaited here, before MAVSDK)
                     tg.create_task(self.downlink.downlink.run(), name="downlink")
                 if cfg.mavlink.source == "mavsdk":
                     tg.create_task(self._mavsdk(), name="mavsdk")

@@ -6,6 +6,7 @@ import asyncio
 import threading
 
 import numpy as np
+import pytest
 
 from onboard.adapters.downlink import Downlink, make_preview_jpeg
 from onboard.wire import PreviewMessage, ResultMessage, StatusMessage, WireDecoder
@@ -101,6 +102,44 @@ def test_publish_from_worker_thread():
         assert ground.messages == [_result(9)]
 
     asyncio.run(_with_link(body))
+
+
+def test_a_lookup_that_hangs_does_not_hold_up_the_stop(monkeypatch):
+    """A DNS server that does not answer: asyncio's lookup ran on the loop's default executor,
+    which `asyncio.run` joins on the way out, so a stop waited for the resolver to give up
+    (10-30 s of glibc retries, for ever behind a hung NSS module).  Now the lookup's thread is
+    left behind: the loop ends while the lookup still hangs, and the cancelled start is quiet."""
+    import socket
+
+    real_getaddrinfo = socket.getaddrinfo
+    release, finished = threading.Event(), threading.Event()
+    calls = []
+
+    def getaddrinfo(host, *args, **kwargs):
+        if host == "hangs.test":
+            calls.append(host)
+            release.wait(10)  # a resolver that does not answer
+            finished.set()
+            raise socket.gaierror(socket.EAI_AGAIN, "Temporary failure in name resolution")
+        return real_getaddrinfo(host, *args, **kwargs)
+
+    monkeypatch.setattr(socket, "getaddrinfo", getaddrinfo)
+
+    async def main():
+        link = Downlink(("hangs.test", 14600), retry_s=0.01)
+        task = asyncio.create_task(link.run())
+        await asyncio.sleep(0.2)  # many retry periods: the hanging lookup is not started again
+        assert link.state == "starting" and not link.up
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+
+    try:
+        asyncio.run(main())
+        assert not finished.is_set(), "the stop waited for the lookup"
+        assert calls == ["hangs.test"]
+    finally:
+        release.set()
 
 
 def test_a_ground_host_that_does_not_resolve_leaves_the_downlink_down_until_it_does(monkeypatch, caplog):
