@@ -213,3 +213,37 @@ def test_a_udpin_port_freed_during_the_start_up_tries_is_taken():
         asyncio.run(main())
     finally:
         holder.close()
+
+
+def test_a_udpout_host_name_is_looked_up_once_off_the_loop(monkeypatch):
+    """`udpout:NAME:PORT`: each datagram went out as `sendto(buf, (NAME, port))`, which looks the
+    name up again on the event loop's own thread (a DNS that hangs would have stalled the camera
+    and the commands).  Now the link looks it up once per connection, on a thread of its own,
+    and sends to the number: here a name only the patched resolver knows."""
+    real_getaddrinfo = socket.getaddrinfo
+    lookups = []
+
+    def getaddrinfo(host, *args, **kwargs):
+        if host == "autopilot.test":
+            lookups.append(host)
+            host = "127.0.0.1"
+        return real_getaddrinfo(host, *args, **kwargs)
+
+    monkeypatch.setattr(socket, "getaddrinfo", getaddrinfo)
+
+    async def main():
+        ap = Peer(_free_port())  # the autopilot's end, listening
+        port = ap.sock.getsockname()[1]
+        link = MavlinkLink(MavlinkConfig(connection=f"udpout:autopilot.test:{port}"),
+                           on_message=lambda m, t: None)
+        task = asyncio.create_task(link.run())
+        await asyncio.wait_for(link.connected.wait(), 3)
+        for _ in range(5):
+            link.send(_stop_cmd())
+        got = []
+        await _until(lambda: got.extend(m for m in ap.received() if m.get_type() == "COMMAND_LONG")
+                     or len(got) >= 5)
+        await _cancel(task)
+        assert len(got) == 5 and lookups == ["autopilot.test"], (len(got), lookups)
+
+    asyncio.run(main())

@@ -20,8 +20,8 @@ sender woken with `loop.call_soon_threadsafe`.
 service starts (the vehicle's DNS or its /etc/hosts entry comes up later, a modem is still dialling).
 That is no reason to stop: `start()` never raises on it; the downlink is then *down*, `state` says
 why ("down: host ... does not resolve: ..."), the journal says so once (and once more when it comes
-up), and `run()` tries again every `retry_s` (5 s).  The name is looked up on a daemon thread of
-the downlink's own, so a lookup that hangs never holds up the service's stop.  Meanwhile the slots keep only the newest of
+up), and `run()` tries again every `retry_s` (5 s).  The name is looked up on a daemon thread
+(:mod:`onboard.adapters.lookup`), so a lookup that hangs never holds up the service's stop.  Meanwhile the slots keep only the newest of
 each kind, so what goes out first once the link is up is current, never a backlog.
 
 Public API
@@ -46,19 +46,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from onboard.adapters.lookup import NameLookup
 from onboard.adapters.retry_log import RetryWarnings
 from onboard.wire import PreviewMessage, ResultMessage, StatusMessage, WireEncoder
 
 log = logging.getLogger(__name__)
 RETRY_S = 5.0  # between attempts to resolve/open the ground's address while the downlink is down
-
-
-def _settle(future: asyncio.Future, outcome: object) -> None:
-    if not future.done():
-        if isinstance(outcome, BaseException):
-            future.set_exception(outcome)
-        else:
-            future.set_result(outcome)
 
 
 def make_preview_jpeg(image: np.ndarray, *, max_width_px: int = 320, quality: int = 60) -> bytes:
@@ -128,7 +121,7 @@ class Downlink:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._wake: asyncio.Event | None = None
         self._transport: asyncio.DatagramTransport | None = None
-        self._lookups: dict[tuple[str, int], asyncio.Future] = {}
+        self._look_up = NameLookup(socket.SOCK_DGRAM)
 
     @property
     def up(self) -> bool:
@@ -144,8 +137,8 @@ class Downlink:
             return True
         host, port = self.remote
         try:
-            remote = await self._resolved(self.remote)
-            local = None if self.local is None else await self._resolved(self.local)
+            remote = await self._look_up(self.remote)
+            local = None if self.local is None else await self._look_up(self.local)
             self._transport, _ = await self._loop.create_datagram_endpoint(
                 lambda: _Protocol(self.stats), remote_addr=remote, local_addr=local
             )
@@ -162,42 +155,6 @@ class Downlink:
         self._warnings.failed(f"downlink to {host}:{port} down: {why}; nothing goes to the ground "
                               f"until it is up (retrying every {self.retry_s:g} s)")
         return False
-
-    async def _resolved(self, address: tuple[str, int]) -> tuple[str, int]:
-        """`address` with its host name looked up on a daemon thread of its own.
-
-        asyncio looks names up on the loop's default executor, which ``asyncio.run`` joins on
-        the way out: a lookup that hangs (a DNS server that does not answer, 10-30 s of glibc
-        retries, longer behind other NSS modules) held up the service's stop as long.  A daemon
-        thread is left behind instead.  One lookup at a time: the retries of a hanging one wait
-        for it rather than pile up threads."""
-        host, port = address
-        try:
-            socket.inet_pton(socket.AF_INET6 if ":" in host else socket.AF_INET, host)
-            return address  # a numeric address: nothing to look up
-        except OSError:
-            pass
-        pending = self._lookups.get(address)
-        if pending is None or pending.done():  # each start looks up afresh: the address may move
-            pending = self._lookups[address] = self._loop.create_future()
-            # read, so that a failure nobody awaits any more (a stop) is not logged at exit
-            pending.add_done_callback(lambda f: f.cancelled() or f.exception())
-            loop = self._loop
-
-            def look_up() -> None:
-                try:
-                    info = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
-                    outcome: tuple | BaseException = info[0][4][:2]
-                except BaseException as exc:  # handed to the awaiting task, which names it
-                    outcome = exc
-                try:
-                    loop.call_soon_threadsafe(_settle, pending, outcome)
-                except RuntimeError:  # the loop closed meanwhile: the service has stopped
-                    pass
-
-            threading.Thread(target=look_up, name=f"resolve {host}", daemon=True).start()
-        # shielded: a cancelled start (the service stopping) must not cancel the shared lookup
-        return await asyncio.shield(pending)
 
     def close(self) -> None:
         if self._transport is not None:

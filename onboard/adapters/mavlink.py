@@ -52,6 +52,7 @@ import json
 import logging
 import math
 import os
+import socket
 import threading
 import time
 from collections import deque
@@ -61,6 +62,7 @@ from typing import Any, AsyncIterator, Callable, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from onboard.adapters.lookup import NameLookup
 from onboard.adapters.mavlink_decode import MavlinkStreamDecoder, event_from_message
 from onboard.adapters.retry_log import RetryWarnings
 from onboard.config import MavlinkConfig
@@ -227,6 +229,7 @@ class MavlinkLink:
         # as the service runs (not a port another process holds, which raises EndpointRefused)
         self.settled = asyncio.Event()
         self._retries = RetryWarnings(log, f"mavlink {config.connection}")
+        self._look_up_udp, self._look_up_tcp = NameLookup(socket.SOCK_DGRAM), NameLookup(socket.SOCK_STREAM)
 
     # ------------------------------------------------------------------------------- sending
 
@@ -351,7 +354,9 @@ class MavlinkLink:
 
     async def _run_udp(self, *, listen: bool) -> None:
         loop = asyncio.get_running_loop()
-        host, port = self.config.endpoint()
+        # numeric from here on: `transport.sendto(buf, (name, port))` looked the name up on the
+        # loop's thread for every datagram (a DNS that hangs would have stalled the camera)
+        host, port = await self._look_up_udp(self.config.endpoint())
         fixed = None if listen else (host, port)
 
         def on_data(data: bytes, addr: Any, recv_us: int) -> None:
@@ -379,7 +384,7 @@ class MavlinkLink:
             transport.close()
 
     async def _run_tcp(self) -> None:
-        host, port = self.config.endpoint()
+        host, port = await self._look_up_tcp(self.config.endpoint())
         reader, writer = await asyncio.open_connection(host, port)
 
         def send_raw(buf: bytes) -> bool:

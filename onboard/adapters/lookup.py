@@ -1,0 +1,69 @@
+"""Host names looked up without the event loop's default executor.
+
+asyncio looks a name up (``create_datagram_endpoint``, ``open_connection``) on the loop's default
+executor, which ``asyncio.run`` joins on the way out: a lookup that hangs (a DNS server that does
+not answer: 10-30 s of glibc retries, for ever behind a hung NSS module) held up the service's
+stop for as long.  A plain ``sock.sendto(data, (name, port))`` is worse: it looks the name up on
+the loop's own thread, for every datagram.  :class:`NameLookup` runs each lookup on a daemon
+thread of its own, which a stop leaves behind, and hands back a numeric address.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import threading
+
+
+def _numeric(host: str) -> bool:
+    try:
+        socket.inet_pton(socket.AF_INET6 if ":" in host else socket.AF_INET, host)
+    except OSError:
+        return False
+    return True
+
+
+def _settle(future: asyncio.Future, outcome: object) -> None:
+    if not future.done():
+        if isinstance(outcome, BaseException):
+            future.set_exception(outcome)
+        else:
+            future.set_result(outcome)
+
+
+class NameLookup:
+    """``await lookup((host, port))`` -> (numeric host, port); raises ``socket.gaierror``.
+
+    One lookup per address at a time: a caller that retries while one hangs waits for that one
+    rather than start another thread.  Each lookup once the last has ended is made afresh, since
+    the address may have moved.  Cancelling the awaiting task leaves the lookup running (it is
+    shared) and its outcome unread without a warning."""
+
+    def __init__(self, kind: socket.SocketKind = socket.SOCK_DGRAM) -> None:
+        self.kind = kind
+        self._pending: dict[tuple[str, int], asyncio.Future] = {}
+
+    async def __call__(self, address: tuple[str, int]) -> tuple[str, int]:
+        host, port = address
+        if _numeric(host):
+            return address
+        pending = self._pending.get(address)
+        if pending is None or pending.done():
+            loop = asyncio.get_running_loop()
+            pending = self._pending[address] = loop.create_future()
+            # read, so that a failure nobody awaits any more (a stop) is not logged at exit
+            pending.add_done_callback(lambda f: f.cancelled() or f.exception())
+            kind = self.kind
+
+            def look_up() -> None:
+                try:
+                    outcome: object = tuple(socket.getaddrinfo(host, port, type=kind)[0][4][:2])
+                except BaseException as exc:  # handed to the awaiting task, which names it
+                    outcome = exc
+                try:
+                    loop.call_soon_threadsafe(_settle, pending, outcome)
+                except RuntimeError:  # the loop has closed meanwhile: the service has stopped
+                    pass
+
+            threading.Thread(target=look_up, name=f"look up {host}", daemon=True).start()
+        return await asyncio.shield(pending)
