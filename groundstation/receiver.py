@@ -9,6 +9,7 @@ Both are thin asyncio datagram shells around sans-I/O codecs:
   hands the decoded messages to the :class:`~groundstation.link_model.LinkModel` with the monotonic
   receive time.  Nothing a datagram contains can raise out of it.
 * :class:`VehicleLink` carries MAVLink to the vehicle (``udpout:HOST:PORT`` sends to a fixed peer,
+  its name looked up off the loop and retried until it resolves,
   ``udpin:HOST:PORT`` listens and answers whoever spoke last), parses with the
   :class:`~groundstation.commands.CommandSender`'s codec (signature-checked when a key is set),
   resolves COMMAND_ACKs, and turns vehicle telemetry into plain values for the model (pymavlink
@@ -21,12 +22,15 @@ from __future__ import annotations
 import asyncio
 import ipaddress
 import math
+import socket
+import sys
 import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from onboard.adapters.lookup import NameLookup
 from onboard.wire import WireDecoder
 
 from .commands import CommandSender
@@ -169,8 +173,11 @@ class VehicleLink(asyncio.DatagramProtocol):
         self.endpoint = endpoint
         self.clock = clock
         self.transport: asyncio.DatagramTransport | None = None
-        self.peer: tuple[str, int] | None = (
-            (endpoint.host, endpoint.port) if endpoint.mode == "udpout" else None)
+        # udpout: the number `run()` looks the host up to (a name in `sendto` was looked up on
+        # the loop's thread for every datagram, and one that did not resolve was dropped unsaid)
+        self.peer: tuple[str, int] | None = None
+        self.peer_problem: str | None = None  # why udpout's host has no number yet
+        self._look_up = NameLookup(socket.SOCK_DGRAM)
         self.camera_heard = False
         self.status_heard_s: float | None = None  # the last CAMERA_TRACKING_IMAGE_STATUS
         self.sent = 0
@@ -226,8 +233,27 @@ class VehicleLink(asyncio.DatagramProtocol):
         return (self.status_heard_s is not None
                 and self.clock() - self.status_heard_s <= self.model.lost_after_s)
 
+    async def _find_peer(self, period_s: float) -> None:
+        """udpout: look the host up until it resolves (said once on stderr, and when it does)."""
+        while self.peer is None:
+            try:
+                self.peer = await self._look_up((self.endpoint.host, self.endpoint.port))
+            except OSError as exc:
+                if self.peer_problem is None:
+                    self.peer_problem = f"host {self.endpoint.host} does not resolve ({exc.strerror or exc})"
+                    print(f"groundstation: warning: --vehicle udpout:{self.endpoint.host}:{self.endpoint.port}: "
+                          f"{self.peer_problem}; nothing goes to the vehicle until it does (retrying "
+                          f"every {period_s:g} s)", file=sys.stderr, flush=True)
+                await asyncio.sleep(period_s)
+        if self.peer_problem is not None:
+            print(f"groundstation: --vehicle {self.endpoint.host} resolves now ({self.peer[0]})",
+                  file=sys.stderr, flush=True)
+            self.peer_problem = None
+
     async def run(self, period_s: float = 1.0) -> None:
         """Heartbeat, and ask the camera for its size and tracking stream until it answers."""
+        if self.endpoint.mode == "udpout":
+            await self._find_peer(period_s)
         while True:
             self.transmit(self.sender.heartbeat())
             if self.model.image_size is None:

@@ -153,3 +153,41 @@ def test_link_loss_alarm_and_recovery(station):
     assert [a["kind"] for a in s["alarms"]] == ["degraded"]
     assert "stale attitude" in s["alarms"][0]["text"]
     assert s["link"]["lost_datagrams"] == 0
+
+
+def test_a_vehicle_host_name_is_looked_up_off_the_loop_and_retried(monkeypatch, capsys):
+    """`--vehicle udpout:NAME:PORT`: each datagram went to (NAME, port), looked up again on the
+    loop's thread, and a name that did not resolve (yet) dropped every heartbeat and command
+    without a word.  Now the name is looked up off the loop, said once while it does not resolve,
+    retried, and the vehicle hears the station as soon as it does."""
+    real_getaddrinfo = socket.getaddrinfo
+    dns_up = []
+
+    def getaddrinfo(host, *args, **kwargs):
+        if host == "vehicle.test":
+            if not dns_up:
+                raise socket.gaierror(socket.EAI_NONAME, "Name or service not known")
+            host = "127.0.0.1"
+        return real_getaddrinfo(host, *args, **kwargs)
+
+    monkeypatch.setattr(socket, "getaddrinfo", getaddrinfo)
+    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    vehicle.bind(("127.0.0.1", 0))
+    vehicle.settimeout(5)
+    loop = StationThread()
+    st = loop.call(open_live_station(listen=("127.0.0.1", 0), http=("127.0.0.1", 0),
+                                     vehicle=f"udpout:vehicle.test:{vehicle.getsockname()[1]}"))
+    try:
+        time.sleep(1.5)  # a retry or two while the name does not resolve
+        warned = [l for l in capsys.readouterr().err.splitlines() if "vehicle.test" in l]
+        assert warned == [f"groundstation: warning: --vehicle udpout:vehicle.test:{vehicle.getsockname()[1]}: "
+                          "host vehicle.test does not resolve (Name or service not known); nothing goes "
+                          "to the vehicle until it does (retrying every 1 s)"], warned
+        dns_up.append(True)
+        data, _ = vehicle.recvfrom(4096)  # the station's heartbeat, once the name resolves
+        assert data[0] in (0xFD, 0xFE)
+        assert "groundstation: --vehicle vehicle.test resolves now (127.0.0.1)" in capsys.readouterr().err
+    finally:
+        vehicle.close()
+        loop.call(st.close())
+        loop.stop()
