@@ -12,6 +12,7 @@ from onboard.core.geometry import (
     ground_sampling_distance_m,
     image_from_ground,
     prev_from_cur,
+    prev_from_cur_rotation,
     rotation_body_from_camera,
     rotation_ned_from_body,
     sky_fraction,
@@ -183,3 +184,40 @@ def test_the_share_of_the_image_above_the_horizon():
     a0, b0, c0 = ground_side_px(cam, 0.0, 0.0)
     assert a0 * cam.cx_px + b0 * cam.cy_px + c0 == pytest.approx(1.0)
     assert sky_fraction(camera(180.0), 0.0, theta) == pytest.approx(sky_fraction(cam, 0.0, theta))
+
+
+def _pixel_of_direction(cam: CameraModel, p: Pose, azimuth_rad: float, elevation_rad: float) -> np.ndarray:
+    """Where a direction (a star, a far balloon) appears: NED ray -> camera -> pixel."""
+    ray_ned = np.array([math.cos(elevation_rad) * math.cos(azimuth_rad),
+                        math.cos(elevation_rad) * math.sin(azimuth_rad), -math.sin(elevation_rad)])
+    r_ned_from_cam = rotation_ned_from_body(p.roll_rad, p.pitch_rad, p.yaw_rad) @ rotation_body_from_camera(
+        cam.mount_yaw_rad)
+    x = cam.K @ (r_ned_from_cam.T @ ray_ned)
+    assert x[2] > 0  # in front of the camera
+    return x[:2] / x[2]
+
+
+def test_what_is_far_away_moves_with_the_turn_alone():
+    cam = camera()
+    # a pure 90° yaw at nadir: no translation, so the ground's homography is the turn's
+    np.testing.assert_allclose(prev_from_cur_rotation(cam, pose(yaw=0.0), pose(yaw=math.pi / 2)),
+                               prev_from_cur(cam, pose(yaw=0.0), pose(yaw=math.pi / 2), "attitude"),
+                               atol=1e-9)
+    # a 1 m northward move at 10 m, and a 10 % climb: the ground moves, the sky does not
+    for cur in (pose(n=1.0), pose(h=11.0)):
+        np.testing.assert_allclose(prev_from_cur_rotation(cam, pose(), cur), np.eye(3), atol=1e-12)
+        assert not np.allclose(prev_from_cur(cam, pose(), cur, "attitude"), np.eye(3), atol=1e-3)
+    # nose up 80° (the top of the image is sky), turning and moving 3 m: a direction 5° above
+    # the horizon is carried exactly, where the ground's homography sends it 12 px off
+    prev = pose(pitch=math.radians(80.0), yaw=0.3)
+    cur = pose(n=3.0, e=-1.0, h=12.0, roll=0.05, pitch=math.radians(78.0), yaw=0.36)
+    azimuth, elevation = 0.33, math.radians(5.0)
+    seen_prev = _pixel_of_direction(cam, prev, azimuth, elevation)
+    seen_cur = _pixel_of_direction(cam, cur, azimuth, elevation)
+    a, b, c = ground_side_px(cam, cur.roll_rad, cur.pitch_rad)
+    assert a * seen_cur[0] + b * seen_cur[1] + c < 0  # above the horizon, inside the image
+    assert 0 <= seen_cur[0] < cam.width_px and 0 <= seen_cur[1] < cam.height_px
+    np.testing.assert_allclose(apply_homography(prev_from_cur_rotation(cam, prev, cur), seen_cur[None]),
+                               seen_prev[None], atol=1e-9)
+    ground = apply_homography(prev_from_cur(cam, prev, cur, "attitude"), seen_cur[None])
+    assert np.linalg.norm(ground - seen_prev) > 10.0

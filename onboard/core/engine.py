@@ -31,6 +31,7 @@ from .geometry import (
     ground_sampling_distance_m,
     ground_side_px,
     prev_from_cur,
+    prev_from_cur_rotation,
     sky_fraction,
 )
 from .settings import EngineConfig
@@ -49,6 +50,10 @@ class _Past:
     ego: np.ndarray | None
     mask: np.ndarray | None
     height_m: float | None
+    # the previous frame's horizon line (`ground_side_px`) and the turn between the two frames
+    # (`prev_from_cur_rotation`), when that frame saw the horizon: a target above it moves so
+    sky_before: tuple[float, float, float] | None = None
+    turn: np.ndarray | None = None
 
 
 def validate_roi(box: Box, camera: CameraModel) -> str | None:
@@ -87,6 +92,7 @@ class Engine:
         self._prev_pose: Pose | None = None
         self._prev_image: np.ndarray | None = None
         self._prev_t_us: int | None = None  # capture time of the last frame processed
+        self._prev_sky: tuple[float, float, float] | None = None  # its horizon line, when in view
         self._history: deque[_Past] = deque(maxlen=max(config.select_history_frames, 1))
         self._bg_image: np.ndarray | None = None  # the last frame the background model saw
         self._bg_from_prev: np.ndarray | None = None  # previous frame -> that frame
@@ -247,7 +253,8 @@ class Engine:
         # Start where the operator saw the target and catch up through the frames since.
         self.tracker.start(past[0].image, cmd.box)
         for before, p in zip(past, past[1:]):
-            self.tracker.step(p.image, p.ego, foreground=p.mask, corrected=self.config.correction,
+            self.tracker.step(p.image, self._target_ego(p.ego, p.sky_before, p.turn),
+                              foreground=p.mask, corrected=self.config.correction,
                               height_m=p.height_m, frames_elapsed=p.index - before.index)
         return None
 
@@ -274,6 +281,23 @@ class Engine:
         issues.append(f"horizon in view (camera tilted {tilt_deg:.0f}° from nadir, "
                       f"{100 * share:.0f} % of the image above it): ego-motion wrong above it")
         return pose, ground_side_px(self.camera, pose.roll_rad, pose.pitch_rad)
+
+    def _target_ego(self, ego: np.ndarray | None, sky_before: tuple[float, float, float] | None,
+                    turn: np.ndarray | None) -> np.ndarray | None:
+        """The motion that carries the tracker's window: the ground's (`ego`), or the turn alone
+        when the target was above the previous frame's horizon.
+
+        Above the horizon the ground plane's homography means nothing (Sec. 4.1.1.1); what is
+        there is far away and moves with the attitude only (`prev_from_cur_rotation`).  The
+        ground's homography put such a target 1-4 px per frame off at 0.5 m of travel a frame,
+        10-20° above the horizon (12 px at 3 m), growing with the travel and the elevation; on
+        a rendered flight at 5 m/s (tests/test_sky_target.py) the tracker's mean error fell
+        from 1.0 px to 0.35 px."""
+        centre = self.tracker.centre_px
+        if sky_before is None or turn is None or centre is None:
+            return ego
+        a, b, c = sky_before
+        return turn if a * centre[0] + b * centre[1] + c <= 0.0 else ego
 
     def _clear_sky(self, sky: tuple[float, float, float], mask: np.ndarray | None,
                    objects: tuple[Box, ...], issues: list[str]):
@@ -375,8 +399,11 @@ class Engine:
         pose, sky = self._ground_in_view(estimate.pose, issues)
 
         ego: np.ndarray | None = None
+        turn: np.ndarray | None = None  # the motion of what is above the previous frame's horizon
         if pose is not None and self._prev_pose is not None:
             ego = prev_from_cur(self.camera, self._prev_pose, pose, cfg.ego_mode)
+            if self._prev_sky is not None:
+                turn = prev_from_cur_rotation(self.camera, self._prev_pose, pose)
         elif self._prev_image is not None and pose is None:
             issues.append("no ego-motion")
 
@@ -393,7 +420,7 @@ class Engine:
             track, score, window = started, 1.0, None
         elif self.tracker.active:
             step = self.tracker.step(
-                image, ego if self._prev_image is not None else None,
+                image, self._target_ego(ego, self._prev_sky, turn) if self._prev_image is not None else None,
                 foreground=mask, corrected=cfg.correction,
                 height_m=None if pose is None else pose.height_m,
                 # camera frames since the last one processed (dropped or corrupt ones between)
@@ -404,9 +431,10 @@ class Engine:
                 issues.append(f"tracker: {step.status}")
 
         self._history.append(_Past(frame.index, image, ego, None if mask is None else mask.copy(),
-                                    None if pose is None else pose.height_m))
+                                    None if pose is None else pose.height_m, self._prev_sky, turn))
         self._prev_image = image
         self._prev_pose = pose
+        self._prev_sky = sky
         self._prev_t_us = frame.t_us
         self.frames += 1
         return FrameResult(

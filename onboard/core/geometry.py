@@ -94,6 +94,22 @@ def prev_from_cur_attitude(camera: CameraModel, prev: Pose, cur: Pose) -> np.nda
     return _normalised(h_prev @ np.linalg.inv(h_cur))
 
 
+def prev_from_cur_rotation(camera: CameraModel, prev: Pose, cur: Pose) -> np.ndarray:
+    """The homography of directions: current pixel -> previous pixel for what is far away.
+
+    ``K · R_cam_from_ned(prev) · R_ned_from_cam(cur) · K⁻¹``, the plane-induced homography of
+    Sec. 4.1.1.1 with the plane moved to infinity (the infinite homography H∞: the camera's
+    translation no longer matters, only its turn).  It is the motion of what lies above the
+    horizon, where the ground plane's homography means nothing (`corner_ray_depressions_rad`):
+    a target in the sky moves with the attitude alone."""
+    def r_cam_from_ned(pose: Pose) -> np.ndarray:
+        return (rotation_ned_from_body(pose.roll_rad, pose.pitch_rad, pose.yaw_rad)
+                @ rotation_body_from_camera(camera.mount_yaw_rad)).T
+
+    k = camera.K
+    return _normalised(k @ r_cam_from_ned(prev) @ r_cam_from_ned(cur).T @ np.linalg.inv(k))
+
+
 def ground_sampling_distance_m(camera: CameraModel, height_m: float) -> float:
     """r_c of eq. 4.4: metres of ground per pixel, W_m / W_img with W_m = 2h·tan(FOV_W)."""
     fov_w_rad = math.atan(camera.width_px / (2.0 * camera.fx_px))  # eq. 4.3 in pixel units

@@ -84,6 +84,11 @@ class TargetTracker:
     def active(self) -> bool:
         return self._active
 
+    @property
+    def centre_px(self) -> tuple[float, float] | None:
+        """Where the target is in the last frame tracked (None when inactive)."""
+        return (float(self._x[0]), float(self._x[2])) if self._active else None
+
     # ----------------------------------------------------------------------------------------
     def start(self, image: np.ndarray, box: Box) -> None:
         """Take the operator's box in `image` as the target (its model is the box's covariance)."""
