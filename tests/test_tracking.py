@@ -187,6 +187,26 @@ def test_unknown_ego_motion_is_reported(yaw_flight: Flight) -> None:
     assert tracker.step(yaw_flight.frames[2], yaw_flight.ego[2]).status == "inactive"
 
 
+@pytest.mark.parametrize("scale, why", [
+    (83.0, r"lost: target grew to \d+x\d+ px, larger than half the image"),
+    (1 / 8.0, r"lost: target shrank to \d\.\dx\d\.\d px, smaller than 4x4"),
+])
+def test_a_target_the_ego_motion_blows_up_or_shrinks_away_is_lost(yaw_flight: Flight, scale, why) -> None:
+    """A height sample 1000 m off, then 12 m: the ego-motion's scale made a 16 px target 1333 px
+    on a 160 px image, searched for 7 s a frame in 8.6 GB, every frame "ok".  Now the operator's
+    own limits hold for the carried target too."""
+    import re
+
+    tracker = TargetTracker(CAMERA)
+    tracker.start(yaw_flight.frames[0], yaw_flight.truth[0])
+    centre = np.array([CAMERA.cx_px, CAMERA.cy_px])
+    # prev_from_cur of a climb/descent by `scale` about the principal point
+    zoom = np.array([[1 / scale, 0, centre[0] * (1 - 1 / scale)], [0, 1 / scale, centre[1] * (1 - 1 / scale)],
+                     [0, 0, 1.0]])
+    st = tracker.step(yaw_flight.frames[1], zoom)
+    assert re.fullmatch(why, st.status) and st.box is None and not tracker.active, st.status
+
+
 def test_climb_and_drift_with_foreground_mask() -> None:
     flight = fly(generated_texture(2), n=30, yaw_deg_total=30.0, yaw_frames=29, east_m_s=1.0, climb_m_s=1.0, walk_m_s=1.0)
     ious, steps = run(flight, use_masks=True)

@@ -143,6 +143,10 @@ class TargetTracker:
         if corrected and prev_from_cur is not None:
             self._apply_ego_motion(np.asarray(prev_from_cur, dtype=float))
             scales = cfg.scales_with_ego
+            why = self._size_problem()
+            if why is not None:
+                self._active = False
+                return TrackStep(box=None, score=None, window=None, status=f"lost: {why}")
         elif corrected:
             notes.append("no ego-motion: window not corrected")
 
@@ -204,6 +208,9 @@ class TargetTracker:
             if self._low >= cfg.lost_after_frames:
                 self._active = False
                 status = "lost: low score for too long"
+        if self._active and (why := self._size_problem()) is not None:  # grown or shrunk by the search
+            self._active = False
+            return TrackStep(box=None, score=score, window=window, status=f"lost: {why}")
         self._bound_speed(height_m)
         if predicted and cfg.heading_from_walk:
             self._turn_with_walk(height_m)
@@ -211,6 +218,20 @@ class TargetTracker:
         w, h = extent(self._size[0], self._size[1], self._theta)
         box = Box.centred(float(self._x[0]), float(self._x[2]), w, h)
         return TrackStep(box=box, score=score, window=window, status="; ".join([status, *notes]))
+
+    def _size_problem(self) -> str | None:
+        """Why the target, carried by the ego-motion's scale, can no longer be tracked: the
+        operator's limits (at least 4x4 px, at most half the image, `validate_roi`).  A height
+        sample 1000 m off made a 16 px target 1333 px on a 160 px image: 8.6 GB and 7 s a frame
+        of search, every frame "ok"."""
+        w_px, h_px = float(self._size[0]), float(self._size[1])
+        if not (math.isfinite(w_px) and math.isfinite(h_px)):
+            return "the ego-motion made the target's size non-finite"
+        if w_px > self.camera.width_px / 2 or h_px > self.camera.height_px / 2:
+            return f"target grew to {w_px:.0f}x{h_px:.0f} px, larger than half the image"
+        if w_px < 4 or h_px < 4:
+            return f"target shrank to {w_px:.1f}x{h_px:.1f} px, smaller than 4x4"
+        return None
 
     # ----------------------------------------------------------------------------------------
     def _apply_ego_motion(self, prev_from_cur: np.ndarray) -> None:
