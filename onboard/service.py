@@ -85,6 +85,7 @@ from onboard.adapters.retry_log import RetryWarnings
 from onboard.camera_component import CameraComponent
 from onboard.config import ServiceConfig
 from onboard.core.budget import FrameBudget
+from onboard.core.frame_check import frame_problem
 from onboard.core.types import AttitudeSample, Command, FrameResult
 from onboard.errors import UserError
 
@@ -354,23 +355,6 @@ def describe_log(files: tuple[str, ...], *, mcap: bool) -> str:
         return "log on" if mcap else "no MCAP log ([log] mcap = false)"
     more = len(files) - 1
     return f"log {files[0]}" + (f" and {more} more file{'s' if more > 1 else ''}" if more else "")
-
-
-def frame_problem(image: Any, camera: Any) -> str | None:
-    """Why a captured image cannot be processed (None if it can): the engine and the JPEG log take
-    8-bit grey or BGR images of the camera's size."""
-    import numpy as np
-
-    if not isinstance(image, np.ndarray):
-        return f"not an image ({type(image).__name__})"
-    if image.dtype != np.uint8:
-        return f"pixels are {image.dtype}, not uint8"
-    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3)):
-        return f"shape {image.shape} is not grey or BGR"
-    if image.shape[0] != camera.height_px or image.shape[1] != camera.width_px:
-        return (f"size {image.shape[1]}x{image.shape[0]} is not the camera's "
-                f"{camera.width_px}x{camera.height_px}")
-    return None
 
 
 class Service:

@@ -3,7 +3,7 @@ size, empty, float pixels, right-size garbage), a burst at twice the rate."""
 
 from onboard import faults
 from onboard.core.types import CameraModel
-from onboard.service import frame_problem
+from onboard.core.frame_check import frame_problem
 
 import numpy as np
 

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .frame_check import frame_problem
 from .geometry import (
     corner_ray_depressions_rad,
     ground_sampling_distance_m,
@@ -93,6 +94,11 @@ class Engine:
         self._prev_image: np.ndarray | None = None
         self._prev_t_us: int | None = None  # capture time of the last frame processed
         self._prev_sky: tuple[float, float, float] | None = None  # its horizon line, when in view
+        self._prev_colour: bool | None = None  # whether it was BGR (False: grey)
+        # telemetry samples whose `sync.add` raised: all told, and since the last frame said so
+        self.telemetry_errors = 0
+        self._telemetry_refused = 0
+        self._telemetry_error = ""
         self._history: deque[_Past] = deque(maxlen=max(config.select_history_frames, 1))
         self._bg_image: np.ndarray | None = None  # the last frame the background model saw
         self._bg_from_prev: np.ndarray | None = None  # previous frame -> that frame
@@ -116,7 +122,12 @@ class Engine:
         if isinstance(event, (SelectTarget, StopTracking)):
             self._pending = event
             return []
-        self.sync.add(event)  # type: ignore[arg-type]
+        try:
+            self.sync.add(event)  # type: ignore[arg-type]
+        except Exception as exc:  # noqa: BLE001 - a sample the sync cannot take must not end the flight
+            self.telemetry_errors += 1
+            self._telemetry_refused += 1
+            self._telemetry_error = f"{type(exc).__name__}: {(str(exc).strip().splitlines() or [''])[0][:120]}"
         return []
 
     def report_corrupt_frame(self, index: int, t_us: int, reason: str) -> FrameResult:
@@ -379,15 +390,21 @@ class Engine:
     def _process_frame(self, frame: Frame, plan: WorkPlan) -> FrameResult:
         cfg = self.config
         image = frame.image
+        why = frame_problem(image, self.camera)
+        if why is not None:
+            return self.report_corrupt_frame(frame.index, frame.t_us, why)
         if image.ndim == 3 and image.shape[2] == 1:
             image = image[:, :, 0]  # a grey camera's (H, W, 1): the grey path takes (H, W)
         issues: list[str] = []
-        if image.shape[0] != self.camera.height_px or image.shape[1] != self.camera.width_px:
-            return self.report_corrupt_frame(
-                frame.index, frame.t_us,
-                f"size {image.shape[1]}x{image.shape[0]} is not the camera's "
-                f"{self.camera.width_px}x{self.camera.height_px}",
-            )
+        if self._telemetry_refused:
+            issues.append(f"{self._telemetry_refused} telemetry samples refused ({self._telemetry_error})")
+            self._telemetry_refused = 0
+        colour = image.ndim == 3
+        if self._prev_colour is not None and colour != self._prev_colour and self._bg_from_prev is not None:
+            # a grey frame amid colour ones (a camera renegotiating) flooded the mask with 33
+            # objects, "ok": the model learned colour.  No motion to it: it restarts
+            issues.append(f"frames turned {'colour' if colour else 'grey'}")
+            self._bg_from_prev = None
         if self._prev_t_us is not None and frame.t_us <= self._prev_t_us:
             # a camera or a companion clock stepped back: the pose is still looked up at the
             # frame's own time, but its stamp, and so its pose, may be wrong
@@ -396,13 +413,22 @@ class Engine:
                           else "frame stamped with the previous frame's time")
         estimate = self.sync.pose_at(frame.t_us)
         issues.extend(estimate.issues)
-        pose, sky = self._ground_in_view(estimate.pose, issues)
+        pose = estimate.pose
+        if pose is not None and not all(math.isfinite(v) for v in (
+                pose.north_m, pose.east_m, pose.height_m, pose.roll_rad, pose.pitch_rad, pose.yaw_rad)):
+            issues.append("pose not finite (telemetry out of range)")  # never published, never paired
+            pose = None
+        pose, sky = self._ground_in_view(pose, issues)
 
         ego: np.ndarray | None = None
         turn: np.ndarray | None = None  # the motion of what is above the previous frame's horizon
         if pose is not None and self._prev_pose is not None:
-            ego = prev_from_cur(self.camera, self._prev_pose, pose, cfg.ego_mode)
-            if self._prev_sky is not None:
+            with np.errstate(over="ignore", invalid="ignore"):  # said below when it overflows
+                ego = prev_from_cur(self.camera, self._prev_pose, pose, cfg.ego_mode)
+            if not np.isfinite(ego).all():  # finite poses, but far enough apart to overflow
+                issues.append("ego-motion not finite (telemetry out of range)")
+                ego = None
+            elif self._prev_sky is not None:
                 turn = prev_from_cur_rotation(self.camera, self._prev_pose, pose)
         elif self._prev_image is not None and pose is None:
             issues.append("no ego-motion")
@@ -435,6 +461,7 @@ class Engine:
         self._prev_image = image
         self._prev_pose = pose
         self._prev_sky = sky
+        self._prev_colour = colour
         self._prev_t_us = frame.t_us
         self.frames += 1
         return FrameResult(

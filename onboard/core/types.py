@@ -43,12 +43,20 @@ class CameraModel:
     fps: float = 15.0
 
     def __post_init__(self) -> None:
+        # whole sizes and finite numbers: a 160.5 px width made every frame "corrupt", an
+        # infinite focal length or a NaN principal point every frame an engine error
+        if not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+                   for v in (self.width_px, self.height_px)):
+            raise ValueError(f"camera size must be whole pixels, got {self.width_px}x{self.height_px}")
         if self.width_px <= 0 or self.height_px <= 0:
             raise ValueError(f"camera size must be positive, got {self.width_px}x{self.height_px}")
-        if not (self.fx_px > 0 and self.fy_px > 0):
-            raise ValueError(f"focal lengths must be positive, got fx={self.fx_px} fy={self.fy_px}")
-        if not (self.fps > 0):
-            raise ValueError(f"fps must be positive, got {self.fps}")
+        if not (0 < self.fx_px < math.inf and 0 < self.fy_px < math.inf):
+            raise ValueError(f"focal lengths must be positive and finite, got fx={self.fx_px} fy={self.fy_px}")
+        if not (math.isfinite(self.cx_px) and math.isfinite(self.cy_px) and math.isfinite(self.mount_yaw_rad)):
+            raise ValueError(f"principal point and mount must be finite, got cx={self.cx_px} cy={self.cy_px} "
+                             f"mount={self.mount_yaw_rad}")
+        if not (0 < self.fps < math.inf):
+            raise ValueError(f"fps must be positive and finite, got {self.fps}")
 
     @classmethod
     def from_sensor(
@@ -63,6 +71,8 @@ class CameraModel:
         fps: float = 15.0,
     ) -> "CameraModel":
         """Intrinsics from lens and sensor size (thesis eq. 4.3: FOV_W = atan(W_sensor / 2f))."""
+        if not (sensor_width_mm > 0 and sensor_height_mm > 0):
+            raise ValueError(f"sensor size must be positive, got {sensor_width_mm}x{sensor_height_mm} mm")
         fx = focal_length_mm * width_px / sensor_width_mm
         fy = focal_length_mm * height_px / sensor_height_mm
         return cls(
@@ -180,11 +190,23 @@ TelemetryEvent = Union[
 
 @dataclass(frozen=True, slots=True, eq=False)
 class Frame:
-    """One camera frame; `image` is HxWx3 uint8 BGR (or HxW gray), never modified by the core."""
+    """One camera frame; `image` is HxWx3 uint8 BGR (or HxW gray), never modified by the core.
+
+    `index` and `t_us` are stored as Python ints: a numpy int64 stamp went into the results,
+    which then could not be written as JSON, and a NaN stamp into a published result."""
 
     index: int
     t_us: int
     image: np.ndarray
+
+    def __post_init__(self) -> None:
+        for name in ("index", "t_us"):
+            value = getattr(self, name)
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+                raise TypeError(f"frame {name} must be a number, got {type(value).__name__}")
+            if isinstance(value, (float, np.floating)) and not math.isfinite(value):
+                raise ValueError(f"frame {name} must be finite, got {value}")
+            object.__setattr__(self, name, int(value))
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,0 +1,130 @@
+"""Hostile inputs at the engine's door, each with a visible reason and the flight going on:
+frames the core cannot read, a grey frame amid colour ones, telemetry that overflows the
+geometry, a telemetry sample the sync cannot take, stamps that are not Python ints."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from onboard.core.engine import Engine, EngineConfig
+from onboard.core.types import AttitudeSample, Box, CameraModel, Frame, PositionSample, SelectTarget
+
+CAMERA = CameraModel(160, 128, 408.0, 408.0, 79.5, 63.5, fps=10)
+GROUND = cv2.GaussianBlur((np.random.default_rng(0).random((128, 160, 3)) * 255).astype(np.uint8), (5, 5), 1.5)
+T0_US = 1_760_000_000_000_000
+
+
+def _scene(k: int) -> np.ndarray:
+    """A hover over still ground, with one red walker moving 2 px a frame."""
+    img = GROUND.copy()
+    img[60:76, 30 + 2 * k:40 + 2 * k] = (20, 20, 200)
+    return img
+
+
+def _fix(t_us: int, height_m: float = 12.0) -> PositionSample:
+    return PositionSample(t_us, None, 47.0, 8.0, 400.0 + height_m, height_m, "fused")
+
+
+def _fly(n_frames: int, *, image=_scene, height_m=lambda k: 12.0, engine: Engine | None = None,
+         select: int | None = None) -> tuple[Engine, list]:
+    engine = engine or Engine(CAMERA, EngineConfig())
+    out = []
+    for k in range(n_frames):
+        for t in range(T0_US + (k - 1) * 100_000 + 20_000, T0_US + k * 100_000 + 20_000, 20_000):
+            engine.feed(AttitudeSample(t, None, 0.0, 0.0, 0.0, (0.0, 0.0, 0.0)))
+            if (t - T0_US) % 100_000 == 0:
+                engine.feed(_fix(t, height_m(k)))
+        if select == k:
+            engine.feed(SelectTarget(Box(30 + 2 * k, 58, 12, 20)))
+        out += engine.feed(Frame(k, T0_US + k * 100_000, image(k)))
+    return engine, out
+
+
+@pytest.mark.parametrize("bad, why", [
+    (lambda img: img.astype(np.float32) / 255, "pixels are float32, not uint8"),
+    (lambda img: img.astype(np.uint16) * 257, "pixels are uint16, not uint8"),
+    (lambda img: img[:, :, :2].copy(), "shape (128, 160, 2) is not grey or BGR"),
+    (lambda img: img.reshape(-1), "shape (61440,) is not grey or BGR"),
+])
+def test_a_frame_the_core_cannot_read_is_a_corrupt_frame_not_ok_nor_a_bug(bad, why):
+    """A float frame in 0..1 and a 16-bit one went through every stage "ok" and found nothing;
+    a 2-channel one raised in OpenCV and counted as a bug.  Now they are corrupt frames, said
+    so, and the next frame pairs with the last good one."""
+    engine, out = _fly(14, image=lambda k: bad(_scene(k)) if k == 10 else _scene(k))
+    assert out[10].status == f"corrupt frame: {why}" and out[10].prev_from_cur is None
+    assert engine.errors == 0
+    assert out[11].status == "ok" and out[11].prev_from_cur is not None
+    assert all(len(r.objects) == 1 for r in out[11:]), [r.objects for r in out[11:]]
+
+
+def test_a_grey_frame_amid_colour_ones_restarts_the_model_and_says_why():
+    """The model learned colour; a grey frame (a camera renegotiating) flooded the mask with
+    33 objects and said "ok"."""
+    _, out = _fly(16, image=lambda k: cv2.cvtColor(_scene(k), cv2.COLOR_BGR2GRAY) if k == 10 else _scene(k))
+    assert out[10].status.startswith("frames turned grey; background model restarted"), out[10].status
+    assert out[11].status.startswith("frames turned colour; background model restarted"), out[11].status
+    assert all(len(r.objects) <= 1 for r in out[10:]), [len(r.objects) for r in out[10:]]
+
+
+def test_telemetry_that_overflows_the_geometry_is_said_and_never_published():
+    """A relative altitude of 1e308 m: the ego-motion overflowed to NaN and inf, published as
+    such with "ok" on the next frame (json with allow_nan=False refused the result)."""
+    _, out = _fly(8, height_m=lambda k: 1e308 if k == 3 else 12.0, select=1)
+    for r in out:
+        json.dumps(r.to_json_dict(), allow_nan=False)  # raises on a NaN or an inf
+    said = [r.status for r in out if "not finite (telemetry out of range)" in r.status]
+    assert said, [r.status for r in out]
+    assert all(r.prev_from_cur is None or all(map(math.isfinite, r.prev_from_cur)) for r in out)
+
+
+def test_a_telemetry_sample_the_sync_cannot_take_is_counted_and_said_once():
+    engine = Engine(CAMERA, EngineConfig())
+    _fly(5, engine=engine)
+    real_add = engine.sync.add
+
+    def add(event):  # a fault injected where a real one could surface (an overflow in a filter)
+        if isinstance(event, PositionSample) and event.recv_us == T0_US + 5 * 100_000:
+            raise OverflowError("(34, 'Numerical result out of range')")
+        real_add(event)
+
+    engine.sync.add = add
+    for t in range(T0_US + 4 * 100_000 + 20_000, T0_US + 5 * 100_000 + 20_000, 20_000):
+        engine.feed(AttitudeSample(t, None, 0.0, 0.0, 0.0, (0.0, 0.0, 0.0)))
+        if (t - T0_US) % 100_000 == 0:
+            engine.feed(_fix(t))  # raises inside the sync: not out of Engine.feed
+    first = engine.feed(Frame(5, T0_US + 5 * 100_000, _scene(5)))[0]
+    second = engine.feed(Frame(6, T0_US + 6 * 100_000, _scene(6)))[0]
+    assert first.status == "1 telemetry samples refused (OverflowError: (34, 'Numerical result out of range'))"
+    assert second.status == "ok" and engine.telemetry_errors == 1
+
+
+def test_numpy_stamps_become_python_ints_and_a_nan_stamp_is_refused():
+    frame = Frame(np.int64(4), np.int64(T0_US), _scene(0))
+    assert type(frame.index) is int and type(frame.t_us) is int
+    json.dumps(Engine(CAMERA, EngineConfig()).feed(frame)[0].to_json_dict())
+    with pytest.raises(ValueError, match="frame t_us must be finite, got nan"):
+        Frame(1, float("nan"), _scene(0))
+
+
+@pytest.mark.parametrize("fields, why", [
+    (dict(width_px=160.5), "camera size must be whole pixels"),
+    (dict(fx_px=math.inf), "focal lengths must be positive and finite"),
+    (dict(cx_px=math.nan), "principal point and mount must be finite"),
+    (dict(mount_yaw_rad=math.inf), "principal point and mount must be finite"),
+    (dict(fps=math.inf), "fps must be positive and finite"),
+])
+def test_a_camera_model_that_could_not_work_is_refused_where_it_is_made(fields, why):
+    """Each of these was taken, and every frame then failed: "corrupt frame: ... 160.5x128",
+    an engine error (ZeroDivisionError, NaN to integer), or "horizon in view" for cx = NaN."""
+    import dataclasses
+
+    with pytest.raises(ValueError, match=why):
+        dataclasses.replace(CAMERA, **fields)
+    with pytest.raises(ValueError, match="sensor size must be positive"):
+        CameraModel.from_sensor(width_px=160, height_px=128, focal_length_mm=3.5, sensor_width_mm=0.0,
+                                sensor_height_mm=2.88)
