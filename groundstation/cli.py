@@ -229,7 +229,12 @@ async def open_live_station(*, listen: tuple[str, int], http: tuple[str, int], v
 async def run_live(args) -> int:
     listen = _listen(args.listen)
     http = _http(args.http, args.token)
+    if not 0 <= args.signing_link_id <= 255:  # it went out masked to 8 bits: 999 as 231
+        raise UserError(f"--signing-link-id must be 0..255, got {args.signing_link_id}")
     key = _key(args)
+    if key is not None and not args.vehicle:
+        flag = "--signing-key-file" if args.signing_key_file else "--signing-key"
+        raise UserError(f"{flag} needs --vehicle (signing is for the command link)")
     station = await open_live_station(
         listen=listen, http=http, vehicle=args.vehicle, vehicle_sysid=args.vehicle_sysid, key=key,
         link_id=args.signing_link_id, token=args.token, image_size=_image_size(args.image_size))

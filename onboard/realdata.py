@@ -262,7 +262,8 @@ def load_dataset(
     """
     root = Path(root)
     if not root.is_dir():
-        raise UserError(f"dataset folder not found: {root}")
+        raise UserError(f"{root} is not a folder (a dataset is a folder of frames and its tlog)"
+                        if root.exists() else f"dataset folder not found: {root}")
     if not 0.05 <= scale <= 1.0:
         raise UserError(f"scale must be in [0.05, 1], got {scale}")
     found = sorted(
@@ -781,7 +782,10 @@ def format_report(r: RealCheckReport) -> str:
             f"{f['test_pairs'][0]}..{f['test_pairs'][-1]}: identity {tm['identity']:.4f} "
             f"similarity {tm['similarity']:.4f} attitude {tm['attitude']:.4f} "
             f"(attitude wins {f['test_wins_attitude']}/{len(f['test_pairs'])})")
-    lines.append("  note: offset and mount are estimated from these same images (see hold-out)")
+    lines.append("  note: offset and mount are estimated from these same images"
+                 + (" (see hold-out)" if r.holdout else
+                    f" (no hold-out: {len(r.pairs)} pairs, it needs 4)" if len(r.pairs) < 4 else
+                    " (no hold-out: --no-holdout)"))
     lines.append(format_streamed_height(r.live_height))
     return "\n".join(lines)
 

@@ -22,7 +22,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     run.add_argument("--config", required=True, metavar="F", help="service config (TOML)")
     run.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     run.set_defaults(func=_run)
-    check = subparsers.add_parser("check-config", help="load and check a service config, print it")
+    check = subparsers.add_parser("check-config", help="load and check a service config, print a one-line summary of it")
     check.add_argument("config", metavar="F")
     check.set_defaults(func=_check)
 

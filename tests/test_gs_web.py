@@ -36,11 +36,27 @@ def test_cli_refuses_open_bind_without_token_and_bad_input(capsys):
                       [["run", "--signing-key", "zz", "--vehicle", "udpout:127.0.0.1:9"], "hex"],
                       [["run", "--signing-key", "00" * 32, "--signing-key-file", "k"], "not allowed"],
                       [["run", "--image-size", "big"], "WxH"],
+                      # masked to 8 bits on the wire before: 999 went out as 231
+                      [["run", "--signing-link-id", "999", "--vehicle", "udpout:127.0.0.1:9"],
+                       "--signing-link-id must be 0..255, got 999"],
+                      [["run", "--signing-link-id", "-4"], "--signing-link-id must be 0..255, got -4"],
                       [["review", "/nonexistent/flight.mcap"], "no such MCAP"],
                       [["fly"], "invalid choice"]):
         assert main(argv) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and why in err[0], (argv, err)
+
+
+def test_a_signing_key_without_a_vehicle_names_the_flag_given(tmp_path, capsys):
+    key = tmp_path / "sign.key"
+    key.write_text("ab" * 32 + "\n")
+    key.chmod(0o600)
+    assert main(["run", "--signing-key-file", str(key), "--listen", "127.0.0.1:0", "--http", "127.0.0.1:0"]) == 2
+    assert capsys.readouterr().err.strip() == (
+        "groundstation: error: --signing-key-file needs --vehicle (signing is for the command link)")
+    assert main(["run", "--signing-key", "ab" * 32, "--listen", "127.0.0.1:0", "--http", "127.0.0.1:0"]) == 2
+    assert capsys.readouterr().err.strip() == (
+        "groundstation: error: --signing-key needs --vehicle (signing is for the command link)")
 
 
 def test_cli_refuses_a_signing_key_file_open_to_every_user(tmp_path, capsys):

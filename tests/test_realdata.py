@@ -239,6 +239,16 @@ def test_realcheck_warns_when_the_offset_lands_at_an_end_of_its_search(tmp_path)
     text = format_report(r)
     assert "  WARNING: offset " in text and "a fit at the bound is no fit" in text
     assert "telemetry covers 100 % of the frames' 4.6 s" in text
+    # and no "(see hold-out)" pointing at a hold-out that is not there
+    assert "  note: offset and mount are estimated from these same images (no hold-out: 3 pairs, it needs 4)" in text
+
+
+def test_a_file_given_as_the_dataset_is_named_as_not_a_folder(tmp_path):
+    # it said "dataset folder not found" for a file that is there
+    f = tmp_path / "flight.tlog"
+    f.write_bytes(b"")
+    with pytest.raises(UserError, match=f"^{f} is not a folder \\(a dataset is a folder of frames and its tlog\\)$"):
+        load_dataset(f)
 
 
 @pytest.mark.parametrize("blob, why", [

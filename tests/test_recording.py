@@ -180,6 +180,13 @@ def test_two_videos_are_ambiguous(tmp_path):
     assert "more than one video file (video.avi, video.mp4)" in _err(root)
 
 
+def test_a_video_and_a_frames_folder_are_ambiguous(tmp_path):
+    # the video was read and frames/ ignored without a word (a frames/ of black images: normal results)
+    root = make_recording(tmp_path / "r", kind="avi")
+    (root / "frames").mkdir()
+    assert _err(root) == f"recording {root}: both video.avi and frames/ hold its frames; keep one"
+
+
 @pytest.mark.parametrize(
     "text, expected",
     [

@@ -307,6 +307,9 @@ def load_recording(folder: Path | str) -> Recording:
     has_frames_dir = (f / FRAMES_DIR).is_dir()
     if video is None and not has_frames_dir:
         missing.append(f"video.* or {FRAMES_DIR}/")
+    if video is not None and has_frames_dir:
+        # which one the frames are was a silent choice (the video); two videos are refused alike
+        raise UserError(f"recording {f}: both {video.name} and {FRAMES_DIR}/ hold its frames; keep one")
     if missing:
         raise UserError(f"recording {f}: missing {', '.join(missing)}")
     camera = load_camera_toml(f / CAMERA_TOML)
