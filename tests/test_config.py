@@ -128,6 +128,30 @@ def test_example_config_loads_and_check_config_cli(capsys):
     assert "ok" in capsys.readouterr().out
 
 
+def test_the_example_holds_every_deployment_key_with_its_default():
+    """README: "every key is in the example, with its meaning".  The deployment sections' keys
+    are all there, set or commented out (mavsdk_url, heartbeat_hz, fx..cy, pace, loop, ema_alpha
+    and results_jsonl were missing); a commented-out one shows its default (but for the key
+    and the calibration, which are examples)."""
+    import dataclasses
+    import re
+    import tomllib
+
+    text = (ROOT / "systemd" / "onboard.example.toml").read_text()
+    doc = tomllib.loads(text)
+    defaults = ServiceConfig()
+    for section in ("mavlink", "camera", "budget", "downlink", "log"):
+        body = text.split(f"[{section}]\n", 1)[1].split("\n[", 1)[0]
+        commented = {m.group(1): tomllib.loads(f"v = {m.group(2)}")["v"]
+                     for m in re.finditer(r"^# (\w+) = (\S+)$", body, re.MULTILINE)}
+        for f in dataclasses.fields(getattr(defaults, section)):
+            assert f.name in doc[section] or f.name in commented, f"[{section}] {f.name} not in the example"
+            if f.name in commented and f.name not in ("signing_key", "signing_key_file", "fx", "fy"):
+                assert commented[f.name] == getattr(getattr(defaults, section), f.name), (section, f.name)
+    # the values the example sets for a vehicle differ from the desk defaults on purpose
+    assert doc["log"]["dir"] == "/var/log/teletrack"
+
+
 def test_camera_lens_and_sensor_errors_name_the_key():
     """A zero sensor size divided by zero in CameraModel.from_sensor (a traceback), and a negative
     focal length was reported in derived pixels (fx=-608.69...), not as the key the user wrote."""
