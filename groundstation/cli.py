@@ -259,6 +259,8 @@ async def run_review(args) -> int:
     flight = load_review(args.flight)
     print(f"groundstation: {args.flight}: {len(flight.results)} frames, {len(flight.images)} images"
           + ("" if flight.complete else " (log cut short, still being written, or damaged: what could be read)"), flush=True)
+    for line in flight.damage:  # which chunk, why, and what it held, as the replay names them
+        print(f"groundstation: damaged: {line}", flush=True)
     server = WebServer(ReviewBackend(flight), host=http[0], port=http[1], token=args.token)
     stop = _stop_event()
     try:

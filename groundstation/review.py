@@ -84,6 +84,7 @@ class ReviewFlight:
     plans: dict[int, dict | None] = field(default_factory=dict)
     complete: bool = True
     image_stride: int = 1
+    damage: tuple[str, ...] = ()  # the reader's sentence for each damaged chunk it skipped
 
     @property
     def frames(self) -> list[int]:
@@ -135,7 +136,8 @@ def load_review(path: Path | str, *, max_image_bytes: int = DEFAULT_MAX_IMAGE_BY
     results = sorted((page_result(d) for d in flight.results), key=lambda r: r["frame"])
     size = None if flight.camera is None else (flight.camera.width_px, flight.camera.height_px)
     # a damaged chunk's frames are missing from the review as from a cut log's tail
-    review = ReviewFlight(path, results, size, complete=flight.complete and not flight.damage)
+    review = ReviewFlight(path, results, size, complete=flight.complete and not flight.damage,
+                          damage=flight.damage)
 
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 

@@ -112,6 +112,10 @@ def test_a_damaged_chunk_costs_the_review_its_frames_only(flight_log, tmp_path):
     damaged.write_bytes(bytes(data))
     f = load_review(damaged)
     assert not f.complete  # the page says the log is damaged
+    # named as the replay names it (the console prints these lines)
+    assert len(f.damage) == 1 and f.damage[0].startswith(
+        f"damaged.mcap: chunk {chunks.index(middle) + 1} of {len(chunks)} at byte offset "
+        f"{middle.chunk_start_offset} is damaged ("), f.damage
     assert 0 < len(f.results) < len(results) and 0 < len(f.images) < len(jpegs)
     after = [k for k in f.images if k > max(f.frames[: len(f.frames) // 2])]
     assert after and all(f.images[k] == jpegs[k] for k in f.images)
