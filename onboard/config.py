@@ -345,9 +345,10 @@ def _check_semantics(cfg: ServiceConfig, name: str) -> None:
 # empty window)
 _SYNC_POSITIVE = ("stale_attitude_us", "stale_position_us", "stale_height_us", "history_s",
                   "height_sigma_m", "vertical_velocity_sigma_m_s", "fused_sigma_m", "gps_sigma_m",
-                  "velocity_sigma_m_s", "accel_sigma_m_s2")
+                  "velocity_sigma_m_s", "accel_sigma_m_s2", "max_ahead_us", "max_climb_m_s",
+                  "max_height_m")
 _SYNC_NON_NEGATIVE = ("lookahead_us", "attitude_fit_us", "attitude_gyro_fit_us", "climb_check_us",
-                      "velocity_check_us", "gate_reset_us")
+                      "velocity_check_us", "gate_reset_us", "height_jump_margin_m")
 # [sync.timebase]: a bucket of 0 divides by zero, a step of 0 calls every jitter a clock step
 _TIMEBASE_POSITIVE = ("bucket_us", "step_us")
 _TIMEBASE_NON_NEGATIVE = ("reboot_jump_us", "prompt_us", "offline_tolerance_us")

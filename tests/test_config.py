@@ -171,7 +171,8 @@ def test_empty_camera_source_is_refused():
 
 
 @pytest.mark.parametrize("key,value", [("stale_attitude_us", -1), ("stale_attitude_us", 0),
-                                       ("stale_position_us", 0), ("history_s", -1.0), ("gps_sigma_m", 0.0)])
+                                       ("stale_position_us", 0), ("history_s", -1.0), ("gps_sigma_m", 0.0),
+                                       ("max_ahead_us", 0), ("max_climb_m_s", 0.0), ("max_height_m", -1.0)])
 def test_sync_limits_that_must_be_positive(key, value):
     """A stale limit of 0 (or less) was accepted: every attitude sample would then be stale."""
     word = "integer" if isinstance(value, int) else "number"

@@ -71,15 +71,44 @@ def test_a_grey_frame_amid_colour_ones_restarts_the_model_and_says_why():
     assert all(len(r.objects) <= 1 for r in out[10:]), [len(r.objects) for r in out[10:]]
 
 
-def test_telemetry_that_overflows_the_geometry_is_said_and_never_published():
+def test_a_height_beyond_physics_is_refused_by_the_sync_and_nothing_non_finite_is_published():
     """A relative altitude of 1e308 m: the ego-motion overflowed to NaN and inf, published as
     such with "ok" on the next frame (json with allow_nan=False refused the result)."""
     _, out = _fly(8, height_m=lambda k: 1e308 if k == 3 else 12.0, select=1)
     for r in out:
         json.dumps(r.to_json_dict(), allow_nan=False)  # raises on a NaN or an inf
-    said = [r.status for r in out if "not finite (telemetry out of range)" in r.status]
-    assert said, [r.status for r in out]
-    assert all(r.prev_from_cur is None or all(map(math.isfinite, r.prev_from_cur)) for r in out)
+    assert [r.status for r in out[3:6]] == ["height glitch rejected (1e+308 m jump, relative)"] * 3
+
+
+@pytest.mark.parametrize("bad, why", [
+    (dict(height_m=1e308), "ego-motion not finite (telemetry out of range)"),
+    (dict(north_m=math.nan), "pose not finite (telemetry out of range); no ego-motion"),
+])
+def test_a_pose_that_would_publish_non_finite_values_is_stopped_at_the_engine(bad, why):
+    """The engine's own guard, behind the sync's limits: a pose the sync let through (injected
+    here: the sync refuses such values itself) that is not finite, or whose ego-motion
+    overflows, is never published nor paired with the next frame."""
+    import dataclasses
+
+    engine = Engine(CAMERA, EngineConfig())
+    real_pose_at = engine.sync.pose_at
+
+    def pose_at(t_us):
+        estimate = real_pose_at(t_us)
+        if t_us == T0_US + 3 * 100_000:
+            return dataclasses.replace(estimate, pose=dataclasses.replace(estimate.pose, **bad))
+        return estimate
+
+    engine.sync.pose_at = pose_at
+    with np.errstate(over="ignore", invalid="ignore"):
+        _, out = _fly(6, select=1, engine=engine)
+    for r in out:
+        json.dumps(r.to_json_dict(), allow_nan=False)
+    assert out[3].status.startswith(why) and out[3].prev_from_cur is None, out[3].status
+    # the frame after it has no motion from that pose either (none, or one that overflows too);
+    # the one after that pairs two good poses again
+    assert out[4].prev_from_cur is None and out[4].status != "ok", out[4].status
+    assert out[5].status == "ok" and all(map(math.isfinite, out[5].prev_from_cur))
 
 
 def test_a_telemetry_sample_the_sync_cannot_take_is_counted_and_said_once():

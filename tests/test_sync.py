@@ -803,3 +803,221 @@ def test_the_slerp_between_samples_is_scipys(components, s):
     ours = Rotation.from_quat(_slerp(q[0], q[1], s))
     theirs = Slerp([0.0, 1.0], Rotation.from_quat(q))([s])[0]
     assert np.linalg.norm((ours.inv() * theirs).as_rotvec()) < 1e-9
+
+
+# ------------------------------------------------------------------ corrupt and missing telemetry
+# A hover-then-stop flight at 12 m: 50 Hz attitude, 10 Hz fused fixes flying north at 3 m/s for
+# 1 s then holding, each with its relative altitude; companion receive times only.
+
+
+def _stop_north_m(t_us: int) -> float:
+    return 3.0 * min(t_us * 1e-6, 1.0)
+
+
+def _fused(t_us: int, north_m: float = 0.0, height_m: float = 12.0, **kw) -> PositionSample:
+    lat, lon = geodetic(north_m, 0.0)
+    return PositionSample(OFFSET_US + t_us, None, lat, lon, ALT0 + height_m, height_m, "fused", **kw)
+
+
+def _hover(sync, seconds: float, *, fix=None, attitude=None, start_us: int = 0):
+    """Feed the flight to `sync` in receive order; `fix(k, t_us)` / `attitude(k, t_us)` may
+    replace the k-th sample (the default: the truth)."""
+    fix = fix or (lambda k, t: _fused(t, _stop_north_m(t)))
+    attitude = attitude or (lambda k, t: AttitudeSample(OFFSET_US + t, None, 0.0, 0.0, 0.0))
+    n_fix = 0
+    for k in range(int(seconds * 50)):
+        t = start_us + k * 20_000
+        sync.add(attitude(k, t))
+        if k % 5 == 0:
+            sync.add(fix(n_fix, t))
+            n_fix += 1
+
+
+@pytest.mark.parametrize("stamp_us", [lambda t: t + 3_600_000_000, lambda t: 2**62 - OFFSET_US],
+                         ids=["an hour ahead", "at 2**62"])
+def test_a_fix_stamped_far_ahead_is_refused_and_said(stamp_us):
+    """One fix received an hour ahead of the rest (or at 2**62 µs): taken, it froze the position
+    (every later fix out of order: 7 m off after 4 s) or made every look-up raise LinAlgError in
+    the smoother.  Refused, counted and said for a second; the time line does not move."""
+    sync = TelemetrySync()
+    _hover(sync, 4.0, fix=lambda k, t: (_fused(stamp_us(t)) if k == 3
+                                         else _fused(t, _stop_north_m(t))))
+    assert sync.counts["future_rejected"] == 1
+    assert sync._latest_t_us == OFFSET_US + 3_980_000  # the last sample's, not the refused one's
+    for t in (350_000, 1_500_000, 3_970_000):
+        est = sync.pose_at(OFFSET_US + t)
+        assert est.pose.north_m == pytest.approx(_stop_north_m(t), abs=0.3)
+    said = [i for i in sync.pose_at(OFFSET_US + 350_000).issues if i.startswith("future-stamped")]
+    assert said and "fused sample rejected" in said[0]
+    assert not any("future" in i for i in sync.pose_at(OFFSET_US + 3_000_000).issues)
+
+
+def test_an_attitude_sample_stamped_far_ahead_is_refused():
+    sync = TelemetrySync()
+    _hover(sync, 2.0, attitude=lambda k, t: AttitudeSample(
+        OFFSET_US + (t if k != 20 else 3_600_000_000), None, 0.0, 0.0, 0.1 * t * 1e-6))
+    assert sync.counts["future_rejected"] == 1
+    est = sync.pose_at(OFFSET_US + 1_960_000)
+    assert est.pose.yaw_rad == pytest.approx(0.196, abs=1e-3)
+    assert not any("stale attitude" in i for i in est.issues)
+
+
+def test_telemetry_that_moves_on_together_after_a_silence_is_taken():
+    """A link back after a minute of silence (or the companion clock stepped forward): every
+    stream jumps together, the second sample confirms the first's jump, and the telemetry is
+    taken from there on (one sample lost)."""
+    sync = TelemetrySync()
+    _hover(sync, 2.0)
+    _hover(sync, 2.0, start_us=62_000_000)
+    assert sync.counts["future_rejected"] == 1
+    est = sync.pose_at(OFFSET_US + 63_500_000)
+    assert not any("stale" in i for i in est.issues)
+    assert est.pose.north_m == pytest.approx(3.0, abs=0.05)
+
+
+@pytest.mark.parametrize("bad_m", [3.0, 120.0, 1e9])
+def test_a_corrupt_height_sample_is_rejected_and_named(bad_m):
+    """One relative altitude of 3 m, 120 m or 1e9 m amid 12 m at 10 Hz: the height filters
+    restarted on any jump, so the frame's scale was off by 4x-1e8x and the track lost with no
+    reason given.  Faster than 30 m/s (or beyond 20 km) it is a glitch: rejected and named."""
+    sync = TelemetrySync()
+    _hover(sync, 3.0, fix=lambda k, t: _fused(t, _stop_north_m(t), bad_m if k == 12 else 12.0))
+    for t in range(1_000_000, 2_980_000, 30_000):
+        assert sync.height_at(t + OFFSET_US)[0] == pytest.approx(12.0, abs=0.01)
+    assert any(i.startswith("height glitch rejected") and i.endswith("relative)")
+               for i in sync.pose_at(OFFSET_US + 1_230_000).issues)
+    assert not any("glitch" in i for i in sync.pose_at(OFFSET_US + 2_900_000).issues)
+    if bad_m > 20_000:
+        assert sync.counts["height_rejected"] == 1
+
+
+@pytest.mark.parametrize("smooth", [False, True])
+def test_a_height_step_that_the_next_sample_confirms_is_taken(smooth):
+    """An EKF altitude reset steps the relative altitude 12 -> 6 m at 10 Hz: impossible as a
+    climb, so held as a glitch until the next sample agrees; then the filter restarts on the
+    first stepped sample, at its own time, and the glitch is no longer said."""
+    sync = TelemetrySync(SyncConfig(smooth=smooth))
+    _hover(sync, 3.0, fix=lambda k, t: _fused(t, _stop_north_m(t), 6.0 if k >= 12 else 12.0))
+    assert sync.height_at(OFFSET_US + 1_150_000)[0] == pytest.approx(12.0, abs=0.01)
+    for t in range(1_200_000, 2_980_000, 30_000):
+        assert sync.height_at(OFFSET_US + t)[0] == pytest.approx(6.0, abs=0.01)
+    assert not any("glitch" in i for i in sync.pose_at(OFFSET_US + 1_250_000).issues)
+    assert sync._height_filters["relative"].rejected_glitches == 0
+
+
+@pytest.mark.parametrize("h_acc_m", [float("nan"), float("inf"), 1e200, -1.0, 0.0])
+def test_a_corrupt_horizontal_accuracy_is_no_accuracy(h_acc_m):
+    """h_acc NaN made the fused state NaN for good (max(nan, 0.05) is nan), 1e200 raised
+    OverflowError out of `add`: not finite, not positive or absurd, it is unknown."""
+    clean, bad = TelemetrySync(), TelemetrySync()
+    _hover(clean, 2.0)
+    _hover(bad, 2.0, fix=lambda k, t: _fused(t, _stop_north_m(t), h_acc_m=h_acc_m if k == 4 else None))
+    for t in (300_000, 900_000, 1_970_000):
+        assert bad.pose_at(OFFSET_US + t).pose.north_m == pytest.approx(
+            clean.pose_at(OFFSET_US + t).pose.north_m, abs=1e-9)
+
+
+_ANY_FLOAT = st.one_of(st.floats(allow_nan=True, allow_infinity=True),
+                       st.sampled_from([0.0, -1.0, 1e10, 1e300, -1e308, 2.0**62, 91.0, 181.0]))
+_ANY_INT = st.one_of(st.integers(-2**63, 2**63 - 1),
+                     st.sampled_from([0, -1, OFFSET_US + 3_600_000_000, 2**62]))
+
+
+def _any_sample(draw, t_us: int):
+    """A well-typed sample near t with any field possibly corrupt."""
+    f = lambda v: draw(st.one_of(st.just(v), _ANY_FLOAT))  # noqa: E731
+    i = lambda v: draw(st.one_of(st.just(v), _ANY_INT))  # noqa: E731
+    boot = draw(st.one_of(st.none(), st.just(t_us), _ANY_INT))
+    lat, lon = geodetic(0.3 * t_us * 1e-6, 0.0)
+    kind = draw(st.sampled_from(["attitude", "fused", "gps", "range", "altitude", "home", "clock"]))
+    recv = i(OFFSET_US + t_us)
+    if kind == "attitude":
+        rates = draw(st.one_of(st.none(), st.just((f(0.0), f(0.0), f(0.1)))))
+        return AttitudeSample(recv, boot, f(0.01), f(0.02), f(0.1), rates)
+    if kind in ("fused", "gps"):
+        return PositionSample(recv, boot, f(lat), f(lon), f(ALT0 + 12.0), f(12.0), kind, i(3),
+                              f(1.0), f(0.3), f(0.0), f(0.0))
+    if kind == "range":
+        return RangeSample(recv, boot, f(12.0))
+    if kind == "altitude":
+        return AltitudeSample(recv, boot, f(ALT0 + 12.0))
+    if kind == "home":
+        return HomeSample(recv, f(LAT0), f(LON0), f(ALT0))
+    from onboard.core.types import ClockSample
+
+    return ClockSample(recv, i(t_us))
+
+
+@given(st.data(), st.booleans())
+@settings(max_examples=40, deadline=None)
+def test_add_never_raises_and_no_pose_is_nan_whatever_the_fields(data, smooth):
+    sync = TelemetrySync(SyncConfig(smooth=smooth))
+    for k in range(60):
+        t = k * 50_000
+        sync.add(_any_sample(data.draw, t))
+        if k % 10 == 9:
+            for q in (OFFSET_US + t, OFFSET_US + t - 70_000, OFFSET_US + t + 3_600_000_000,
+                      data.draw(_ANY_INT)):
+                pose = sync.pose_at(q).pose
+                if pose is not None:
+                    assert all(math.isfinite(v) for v in (pose.north_m, pose.east_m, pose.height_m,
+                                                          pose.roll_rad, pose.pitch_rad, pose.yaw_rad))
+    for f in (*sync._filters.values(), *sync._height_filters.values()):
+        assert all(np.all(np.isfinite(x)) for x in f.xs)
+
+
+def test_a_gap_in_the_fixes_is_said():
+    """8 s without a fix: the cubic between the fixes around it overshot to 9 m where the vehicle
+    had stopped at 3 m, and nothing said so.  Between samples farther apart than the stale limit
+    the pose says "position gap" / "height gap", as the attitude says "attitude gap"."""
+    sync = TelemetrySync()
+    _hover(sync, 10.0, fix=lambda k, t: _fused(t, _stop_north_m(t)) if not 10 < k < 90 else
+           AttitudeSample(OFFSET_US + t + 1, None, 0.0, 0.0, 0.0))
+    issues = sync.pose_at(OFFSET_US + 5_000_000).issues
+    assert "position gap (8000 ms, fused)" in issues and "height gap (8000 ms, relative)" in issues
+    assert sync.pose_at(OFFSET_US + 9_550_000).issues == ()
+
+
+def test_extrapolation_past_the_telemetry_stops_at_the_stale_limit():
+    """A frame stamped far beyond the telemetry was extrapolated at constant velocity (1.4e13 m
+    north for a frame stamped 2**62; a height 12 -> 3612 m an hour after a 1 m/s climb): carried
+    for the stale limit (1 s) and then held, still said stale."""
+    sync = TelemetrySync()
+    lat0, lon0 = geodetic(0.0, 0.0)
+    for k in range(40):
+        t = k * 100_000
+        lat, lon = geodetic(3.0 * t * 1e-6, 0.0)
+        h = 12.0 + 1.0 * t * 1e-6
+        sync.add(AttitudeSample(OFFSET_US + t, None, 0.0, 0.0, 0.0))
+        sync.add(PositionSample(OFFSET_US + t, None, lat, lon, ALT0 + h, h, "fused",
+                                vn_m_s=3.0, ve_m_s=0.0, vd_m_s=-1.0))
+    last_us = 3_900_000
+    for t in (last_us + 3_600_000_000, 2**62):
+        est = sync.pose_at(OFFSET_US + t if t < 2**61 else t)
+        assert est.pose.north_m == pytest.approx(3.0 * (last_us * 1e-6 + 1.0), abs=0.05)
+        assert est.pose.height_m == pytest.approx(12.0 + last_us * 1e-6 + 1.0, abs=0.05)
+        assert any("stale position" in i for i in est.issues)
+        assert any("stale height" in i for i in est.issues)
+
+
+@pytest.mark.parametrize("angles", [(0.0, 0.0, 1e10), (1e300, 0.0, 0.0), (0.0, -7.0, 0.0)])
+def test_attitude_angles_beyond_a_full_turn_are_refused(angles):
+    """A yaw of 1e10 rad was taken as a heading, a roll of 1e300 as a 125° tilt."""
+    sync = TelemetrySync()
+    sync.add(AttitudeSample(0, None, 0.1, 0.2, 0.3))
+    sync.add(AttitudeSample(10_000, None, *angles))
+    assert sync.counts["rejected"] == 1
+    assert sync.attitude_at(10_000)[0] == pytest.approx((0.1, 0.2, 0.3), abs=1e-9)
+    sync.add(AttitudeSample(20_000, None, 0.0, 0.0, 2 * math.pi))  # a yaw in [0, 2π) is fine
+    assert sync.counts["rejected"] == 1
+
+
+def test_each_buffer_is_trimmed_to_the_history_by_itself():
+    """The attitude buffer's length decided for all: with no attitude stream 300 s of fixes
+    and heights were all kept (history_s = 120: 1200 at 10 Hz)."""
+    sync = TelemetrySync()
+    for k in range(3000):
+        sync.add(_fused(k * 100_000))
+    for buffer in (sync._filters["fused"].t_us, sync._heights["relative"].t_us,
+                   sync._height_filters["relative"].t_us):
+        assert 1200 <= len(buffer) <= 1212  # trimmed once a second, one sample before the horizon

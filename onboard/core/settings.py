@@ -68,7 +68,18 @@ class SyncConfig:
     gate_sigma: float = 5.0
     gate_reset_fixes: int = 5
     gate_reset_us: int = 3_000_000
-    history_s: float = 120.0
+    history_s: float = 120.0  # each buffer keeps this much before the latest telemetry (live)
+    # A sample stamped more than this ahead of all the telemetry before it is refused as a corrupt
+    # time unless the next one confirms the jump (a link back after a gap, a companion clock
+    # stepped forward): taken, one stamped an hour ahead froze the position (every later fix out
+    # of order), one at 2**62 µs made the smoother's matrices singular.
+    max_ahead_us: int = 10_000_000
+    # An altitude (relative, baro, GPS) jump faster than max_climb_m_s (a multirotor climbs or
+    # sinks at well under it) plus height_jump_margin_m is a glitch until the next sample confirms
+    # it (a real step, e.g. an EKF altitude reset); the rangefinder may step (a roof), it is exempt.
+    max_climb_m_s: float = 30.0
+    height_jump_margin_m: float = 2.0
+    max_height_m: float = 20_000.0  # a height or altitude beyond ±this is corrupt (refused)
     timebase: TimebaseConfig = TimebaseConfig()
 
 

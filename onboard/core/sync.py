@@ -30,7 +30,17 @@ instead (:func:`post_flight_clock`).
   constant-velocity Kalman filter (relative altitude's with GLOBAL_POSITION_INT.vz) predicted to t,
   RTS-smoothed with ``smooth``; ``height="latest"`` interpolates, holding the latest sample.
 
-Every reason a pose is not fresh is listed in ``PoseEstimate.issues`` (never silently replaced).
+Every reason a pose is not fresh is listed in ``PoseEstimate.issues`` (never silently replaced):
+stale samples (past the last one the state is extrapolated for the stale limit, then held), gaps
+(samples around t farther apart than the stale limit), glitches rejected shortly before t.
+
+What ``add`` refuses (counted in ``counts``, never raised): values that are not finite or beyond
+physics (angles beyond a full turn, heights beyond ``max_height_m``, velocities beyond
+`MAX_SPEED_M_S`; an accuracy that is not finite, not positive or absurd is taken as unknown);
+altitude jumps faster than ``max_climb_m_s`` that the next sample does not confirm; and a sample
+stamped more than ``max_ahead_us`` ahead of the telemetry before it, unless the next sample
+confirms the jump (said in the issues for a second, and leaving the time line and the trim
+horizon where they were).
 """
 
 from __future__ import annotations
@@ -76,14 +86,37 @@ class PoseEstimate:
     issues: tuple[str, ...]
 
 
+#: A fix's reported accuracy beyond this (or not finite, or not positive) is no accuracy: the
+#: filter's own sigma is used.  Squared as given, a NaN poisoned the state for good and 1e200
+#: raised OverflowError out of `TelemetrySync.add`.
+MAX_SIGMA_M = 1000.0
+
+#: Across a gap in the fixes longer than this the filter restarts on the next fix instead of
+#: predicting across it: a constant velocity says nothing over a day, and over ~1e12 s the
+#: prediction's covariance no longer inverts (the smoother raised LinAlgError on every look-up).
+MAX_PREDICT_S = 86_400.0
+
+
 class _KinematicFilter:
     """Constant-velocity Kalman filter over `dims`-axis fixes (north/east, or height), keeping its
-    history for look-ups."""
+    history for look-ups.
+
+    With `max_speed_m_s` (the altitudes) a jump beyond the chi-square gate is also held against
+    physics: one faster than max_speed_m_s over the time since the last accepted fix, plus
+    `jump_margin_m`, is rejected as a glitch unless the next fix confirms it (lies within the same
+    bound of it), and then the filter restarts on the held fix, a real step.  A jump within the
+    bound restarts at once, as without it (`gate_reset_fixes`, `gate_reset_us`).
+    """
 
     def __init__(self, sigma_m: float, velocity_sigma_m_s: float, accel_sigma_m_s2: float,
                  gate_sigma: float = 5.0, gate_reset_fixes: int = 5,
-                 gate_reset_us: int = 3_000_000, dims: int = 2) -> None:
+                 gate_reset_us: int = 3_000_000, dims: int = 2, *,
+                 max_speed_m_s: float | None = None, jump_margin_m: float = 0.0) -> None:
         self._dims = dims
+        self._max_speed_m_s = max_speed_m_s
+        self._jump_margin_m = jump_margin_m
+        # the fix last rejected as a physically impossible jump: (t_us, position, velocity)
+        self.held: tuple[int, np.ndarray, tuple[float, ...] | None] | None = None
         self._gate_reset_us = gate_reset_us
         self._rejected_since_us: int | None = None
         self._gate2 = gate_sigma**2
@@ -118,22 +151,36 @@ class _KinematicFilter:
         return x, np.diag([r_pos] * n + [25.0] * n)
 
     def add(self, t_us: int, pos: tuple[float, ...], vel: tuple[float, ...] | None,
-            sigma_m: float | None) -> None:
+            sigma_m: float | None) -> list[tuple[int, tuple[float, ...]]]:
+        """Filter one fix; the fixes a raw series of the same samples should hold: none for a
+        glitch, the held fix and this one where this one confirms a step, else this one (an
+        out-of-order fix too: the filter drops it, the raw series may place it)."""
+        taken = [(t_us, tuple(pos))]
         if self.t_us and t_us <= self.t_us[-1]:
             self.rejected_out_of_order += 1
-            return
+            return taken
         n = self._dims
         z_pos = np.asarray(pos, dtype=float)
+        if sigma_m is not None and not 0.0 < sigma_m <= MAX_SIGMA_M:  # NaN fails too
+            sigma_m = None
         r_pos = self._r_pos if sigma_m is None else max(sigma_m, 0.05) ** 2
         if not self.t_us:
             x, p = self._initial(z_pos, None, r_pos)
             f, q = self._transition(0.0)
+        elif (t_us - self.t_us[-1]) * 1e-6 > MAX_PREDICT_S:
+            f, q = self._transition(0.0)
+            x, p = self._initial(z_pos, vel, r_pos)
+            self.held = None
+            self._append(t_us, x, p, f, q, restart=True)
+            return taken
         else:
             f, q = self._transition((t_us - self.t_us[-1]) * 1e-6)
             x, p = predict(self.xs[-1], self.ps[-1], f, q)
             innov = z_pos - x[:n]
             s_pos = p[:n, :n] + r_pos * np.eye(n)
             d2 = float(innov @ np.linalg.solve(s_pos, innov))
+            if d2 > self._gate2 and self._max_speed_m_s is not None:
+                return self._physical_gate(t_us, z_pos, vel, r_pos, f, q)
             if d2 > self._gate2:
                 self._rejected_run += 1
                 if self._rejected_since_us is None:
@@ -142,16 +189,23 @@ class _KinematicFilter:
                         or t_us - self._rejected_since_us < self._gate_reset_us):
                     self.rejected_glitches += 1
                     self.rejections.append((t_us, float(np.linalg.norm(innov))))
-                    return
+                    return []
                 # persistent: the position really moved (e.g. a GPS reset).  Restart the state on
                 # this fix, keeping the history before it for look-ups of earlier times.
                 self._rejected_run = 0
                 self._rejected_since_us = None
                 x, p = self._initial(z_pos, vel, r_pos)
                 self._append(t_us, x, p, f, q, restart=True)
-                return
+                return taken
             self._rejected_run = 0
             self._rejected_since_us = None
+        self.held = None
+        self._update(t_us, x, p, z_pos, vel, r_pos, f, q)
+        return taken
+
+    def _update(self, t_us: int, x: np.ndarray, p: np.ndarray, z_pos: np.ndarray,
+                vel: tuple[float, ...] | None, r_pos: float, f: np.ndarray, q: np.ndarray) -> None:
+        n = self._dims
         if vel is None:
             h = np.eye(n, 2 * n)
             x, p = update(x, p, z_pos, r_pos * np.eye(n), h)
@@ -159,6 +213,58 @@ class _KinematicFilter:
             z = np.concatenate([z_pos, vel])
             x, p = update(x, p, z, np.diag([r_pos] * n + [self._r_vel] * n), np.eye(2 * n))
         self._append(t_us, x, p, f, q)
+
+    def _reachable(self, t0_us: int, z0: np.ndarray, t1_us: int, z1: np.ndarray) -> bool:
+        """Whether z1 at t1 lies within max_speed_m_s (plus the margin) of z0 at t0."""
+        bound_m = self._max_speed_m_s * abs(t1_us - t0_us) * 1e-6 + self._jump_margin_m
+        return float(np.max(np.abs(z1 - z0))) <= bound_m
+
+    def _physical_gate(self, t_us: int, z_pos: np.ndarray, vel: tuple[float, ...] | None,
+                       r_pos: float, f: np.ndarray, q: np.ndarray) -> list[tuple[int, tuple[float, ...]]]:
+        """A fix beyond the chi-square gate, with a speed bound.  Where it confirms the fix held
+        before it (lies within the bound of it), the step happened there: restart on that one, at
+        its own time, and update with this one.  Else restart on it where the jump from the last
+        fix taken is physically possible (a step the constant-velocity model would overshoot),
+        else reject it and hold it."""
+        taken = [(t_us, tuple(float(v) for v in z_pos))]
+        jump_m = float(np.linalg.norm(z_pos - self.xs[-1][:self._dims]))
+        held = self.held
+        if held is not None and self._reachable(held[0], held[1], t_us, z_pos):
+            t0_us, z0, vel0 = held
+            self.held = None
+            k = bisect.bisect_left(self.rejections, (t0_us,))
+            if k < len(self.rejections) and self.rejections[k][0] == t0_us:
+                del self.rejections[k]  # a step, not a glitch
+                self.rejected_glitches -= 1
+            f0, q0 = self._transition((t0_us - self.t_us[-1]) * 1e-6)
+            x0, p0 = self._initial(z0, vel0, r_pos)
+            self._append(t0_us, x0, p0, f0, q0, restart=True)
+            f1, q1 = self._transition((t_us - t0_us) * 1e-6)
+            x1, p1 = predict(x0, p0, f1, q1)
+            self._update(t_us, x1, p1, z_pos, vel, r_pos, f1, q1)
+            return [(t0_us, tuple(float(v) for v in z0))] + taken
+        if self._reachable(self.t_us[-1], self.xs[-1][:self._dims], t_us, z_pos):
+            self.held = None
+            x, p = self._initial(z_pos, vel, r_pos)
+            self._append(t_us, x, p, f, q, restart=True)
+            return taken
+        self.held = (t_us, z_pos, vel)
+        self.refuse(t_us, jump_m)
+        return []
+
+    def refuse(self, t_us: int, jump_m: float) -> None:
+        """Count a fix rejected as a glitch (here, or by the caller: an impossible value) and keep
+        it for the issues of the look-ups after it (`rejection_before`)."""
+        self.rejected_glitches += 1
+        bisect.insort(self.rejections, (t_us, jump_m))
+
+    def span_at(self, t_us: int) -> int:
+        """The time between the fixes that `at` interpolates t between (µs); 0 where it does not
+        interpolate (t after the last fix, before the first, or across a restart)."""
+        k = bisect.bisect_right(self.t_us, t_us) - 1
+        if k < 0 or k + 1 >= len(self.t_us) or self.restarts[k + 1]:
+            return 0
+        return self.t_us[k + 1] - self.t_us[k]
 
     def _append(self, t_us: int, x: np.ndarray, p: np.ndarray, f: np.ndarray, q: np.ndarray,
                 restart: bool = False) -> None:
@@ -190,8 +296,13 @@ class _KinematicFilter:
             return self.rejections[k]
         return None
 
-    def at(self, t_us: int, smooth: bool) -> tuple[np.ndarray, int] | None:
+    def at(self, t_us: int, smooth: bool,
+           max_extrapolate_us: int | None = None) -> tuple[np.ndarray, int] | None:
         """(position, age_us) at t, or None before the first fix.
+
+        After the last fix (or a restart) the state is carried at its velocity for at most
+        `max_extrapolate_us`, then held: unbounded, a frame stamped far beyond the telemetry put
+        the vehicle 1.4e13 m north (the age still says how stale it is).
 
         Live (``smooth=False``) t is usually after the last fix and the state there is predicted
         to t.  Where the fix after t has already arrived (a fast stream, a frame processed late)
@@ -207,6 +318,7 @@ class _KinematicFilter:
             return None
         n = self._dims
         dt0 = (t_us - self.t_us[k]) * 1e-6
+        ahead_s = dt0 if max_extrapolate_us is None else min(dt0, max_extrapolate_us * 1e-6)
         bracketed = k + 1 < len(self.t_us) and not self.restarts[k + 1]
         if smooth and len(self.xs) > 1:
             # RTS runs backwards: the smoothed states from k on need only the filtered ones from k
@@ -220,12 +332,12 @@ class _KinematicFilter:
             xs = states[k - first:k - first + 2]
             if bracketed:
                 return self._blend(xs[0], xs[1], k, dt0), 0
-            return xs[0][:n] + xs[0][n:] * dt0, int(t_us - self.t_us[k])
+            return xs[0][:n] + xs[0][n:] * ahead_s, int(t_us - self.t_us[k])
         if bracketed:
             xs, _ = self._rts(k, k + 2)
             return self._blend(xs[0], xs[1], k, dt0), 0
         x = self.xs[k]
-        return x[:n] + x[n:] * dt0, int(t_us - self.t_us[k])
+        return x[:n] + x[n:] * ahead_s, int(t_us - self.t_us[k])
 
     def _rts(self, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
         """Rauch–Tung–Striebel smoothed states and covariances of fixes lo..hi-1.
@@ -295,10 +407,27 @@ class _Series:
         a = (t_us - t0) / (t1 - t0)
         return (1 - a) * self.v[k - 1] + a * self.v[k], 0
 
+    def span_at(self, t_us: int) -> int:
+        """The time between the samples `at` interpolates t between (µs), 0 outside them."""
+        k = bisect.bisect_right(self.t_us, t_us)
+        if k == 0 or k == len(self.t_us):
+            return 0
+        return self.t_us[k] - self.t_us[k - 1]
+
 
 #: Body rates beyond this (2000°/s, the full scale of the gyros autopilots carry) are a corrupt
 #: packet's: the sample's angles are used without them.
 MAX_BODY_RATE_RAD_S = 35.0
+
+#: A velocity (vn, ve, vd) beyond this (540 km/h) is a corrupt field's: the fix is used without
+#: it.  Raw GPS velocities are not checked against the fixes, and one of 1e308 m/s overflowed
+#: the filter's state into NaN for good.
+MAX_SPEED_M_S = 150.0
+
+#: Attitude angles beyond this are a corrupt packet's (ATTITUDE's are within ±π, a yaw in
+#: [0, 2π) is allowed): a yaw of 1e10 rad was taken as a valid heading, a roll of 1e300 as a
+#: 125° tilt.
+MAX_ANGLE_RAD = 2.0 * math.pi
 
 
 def _qmul(a: tuple, b: tuple) -> tuple[float, float, float, float]:
@@ -352,6 +481,14 @@ def _slerp(q0, q1, s: float) -> np.ndarray:
     return np.array(_qmul(a, _qexp((s * v[0], s * v[1], s * v[2]))))
 
 
+def _kind(event: TelemetryEvent) -> str:
+    """What a sample is, for the issues: its stream's name."""
+    if isinstance(event, PositionSample):
+        return event.source
+    return {AttitudeSample: "attitude", RangeSample: "range", AltitudeSample: "altitude",
+            HomeSample: "home", ClockSample: "clock"}.get(type(event), type(event).__name__)
+
+
 class TelemetrySync:
     """Owns the telemetry buffers; ``add`` events, ask ``pose_at`` capture times."""
 
@@ -376,10 +513,15 @@ class TelemetrySync:
         # A height step (a rangefinder over a roof, an EKF altitude reset) is the height the
         # camera has: beyond the gate the filter restarts on the new value at once, where a
         # constant-velocity filter would overshoot (12 -> 6 m: down to 4.8 m, a second to settle).
+        # An altitude (not the rangefinder's range, which steps over a roof) that jumps faster than
+        # a multirotor climbs is held as a glitch until the next sample confirms it: restarted on
+        # at once, one corrupt sample (3 m or 120 m amid 12 m) lost the track with no reason given.
         self._height_filters = {
             name: _KinematicFilter(sigma, config.vertical_velocity_sigma_m_s,
                                    config.accel_sigma_m_s2, gate_sigma=config.height_gate_sigma,
-                                   gate_reset_fixes=1, gate_reset_us=0, dims=1)
+                                   gate_reset_fixes=1, gate_reset_us=0, dims=1,
+                                   max_speed_m_s=None if name == "range" else config.max_climb_m_s,
+                                   jump_margin_m=config.height_jump_margin_m)
             for name, sigma in (("relative", config.height_sigma_m), ("range", config.height_sigma_m),
                                 ("altitude", config.height_sigma_m), ("gps_altitude", config.gps_sigma_m))
         }
@@ -392,8 +534,15 @@ class TelemetrySync:
         self._fused_track: list[tuple[int, float, float, tuple[float, float] | None]] = []
         self.counts = {"attitude": 0, "fused": 0, "gps": 0, "range": 0, "altitude": 0,
                        "home": 0, "clock": 0, "rejected": 0, "climb_rejected": 0,
-                       "velocity_rejected": 0, "rates_rejected": 0}
+                       "velocity_rejected": 0, "rates_rejected": 0, "future_rejected": 0,
+                       "height_rejected": 0}
+        # the latest receive time of the telemetry taken: the reference of the far-ahead gate and
+        # of the trim horizon, which a sample refused as far ahead does not move
         self._latest_t_us = 0
+        self._ahead_held_us: int | None = None  # receive time of the last sample refused as far ahead
+        # (reference time, how far ahead in µs, what) of each sample refused as far ahead
+        self._future_rejections: list[tuple[int, int, str]] = []
+        self._trimmed_to_us = 0  # the horizon of the last trim
 
     # -------------------------------------------------------------------------------- input
 
@@ -419,6 +568,10 @@ class TelemetrySync:
             f.rejections = [(t + step_us, jump) for t, jump in f.rejections]
         for series in (*self._heights.values(), *self._height_filters.values()):
             series.t_us = [t + step_us for t in series.t_us]
+        for f in self._height_filters.values():
+            f.rejections = [(t + step_us, jump) for t, jump in f.rejections]
+            if f.held is not None:
+                f.held = (f.held[0] + step_us, *f.held[1:])
         self._climbs = [(t + step_us, c) for t, c in self._climbs]
         self._fused_track = [(t + step_us, n, e, v) for t, n, e, v in self._fused_track]
 
@@ -434,25 +587,42 @@ class TelemetrySync:
         return self._origin
 
     def add(self, event: TelemetryEvent) -> None:
+        """Take one sample.  Never raises for a well-typed sample, whatever its values: what is
+        not finite, beyond physics, or stamped far ahead of the rest is refused and counted
+        (``counts``), and said in the issues of the poses after it where it matters."""
+        recv_us = getattr(event, "recv_us", 0)
+        if self._received_far_ahead(recv_us, _kind(event)):
+            return
+        taken = True  # False: refused as stamped far ahead, which must not move the time line
         if isinstance(event, AttitudeSample):
-            self._add_attitude(event)
+            taken = self._add_attitude(event)
         elif isinstance(event, PositionSample):
-            self._add_position(event)
+            taken = self._add_position(event)
         elif isinstance(event, RangeSample):
             if math.isfinite(event.distance_m) and event.distance_m > 0:
-                self._add_height("range", self._stamp(event.recv_us, event.boot_us), event.distance_m)
-                self.counts["range"] += 1
+                t = self._stamp(event.recv_us, event.boot_us)
+                taken = not self._stamped_far_ahead(t, event.recv_us, "range")
+                if taken:
+                    self._add_height("range", t, event.distance_m)
+                    self.counts["range"] += 1
             else:
                 self.counts["rejected"] += 1
         elif isinstance(event, AltitudeSample):
             if not math.isfinite(event.alt_m):
                 self.counts["rejected"] += 1
                 return
-            if self._takeoff_alt_m is None:
-                self._takeoff_alt_m = event.alt_m
-            self._add_height("altitude", self._stamp(event.recv_us, event.boot_us), event.alt_m)
-            self.counts["altitude"] += 1
+            t = self._stamp(event.recv_us, event.boot_us)
+            taken = not self._stamped_far_ahead(t, event.recv_us, "altitude")
+            if taken:
+                if self._takeoff_alt_m is None and abs(event.alt_m) <= self.config.max_height_m:
+                    self._takeoff_alt_m = event.alt_m
+                self._add_height("altitude", t, event.alt_m)
+                self.counts["altitude"] += 1
         elif isinstance(event, HomeSample):
+            if not (abs(event.lat_deg) <= 90.0 and abs(event.lon_deg) <= 180.0
+                    and abs(event.alt_m) <= self.config.max_height_m):  # NaN fails too
+                self.counts["rejected"] += 1
+                return
             self.counts["home"] += 1
             self._home_alt_m = event.alt_m
             if self._origin is None:
@@ -460,18 +630,53 @@ class TelemetrySync:
         elif isinstance(event, ClockSample):
             self.counts["clock"] += 1
             self._observe(event.recv_us, event.boot_us)
-        self._latest_t_us = max(self._latest_t_us, getattr(event, "recv_us", 0))
+        if taken:
+            self._latest_t_us = max(self._latest_t_us, recv_us)
         self._trim()
 
-    def _add_attitude(self, s: AttitudeSample) -> None:
-        if not all(math.isfinite(v) for v in (s.roll_rad, s.pitch_rad, s.yaw_rad)):
+    def _received_far_ahead(self, recv_us: int, kind: str) -> bool:
+        """Whether a sample received more than ``max_ahead_us`` after all the telemetry before it
+        is refused: a corrupt receive time (a tlog's stamp, an adapter's) froze the position
+        (every fix after it out of order).  A jump that the next sample confirms (received within
+        the same bound of it) is taken: a link back after a gap, the companion clock stepped
+        forward; one sample is lost there."""
+        limit = self.config.max_ahead_us
+        if self._latest_t_us == 0 or recv_us <= self._latest_t_us + limit:
+            self._ahead_held_us = None
+            return False
+        held, self._ahead_held_us = self._ahead_held_us, recv_us
+        if held is not None and abs(recv_us - held) <= limit:
+            self._ahead_held_us = None
+            return False
+        self._refuse_future(self._latest_t_us, recv_us - self._latest_t_us, kind)
+        return True
+
+    def _stamped_far_ahead(self, t_us: int, recv_us: int, kind: str) -> bool:
+        """Whether a sample whose autopilot time maps more than ``max_ahead_us`` after its own
+        receipt (and after all the telemetry before it) is refused: a capture cannot follow its
+        receipt, so the boot time is corrupt; no confirmation (the clock mapper has seen the pair
+        and resets on a real jump of the autopilot's clock)."""
+        ref_us = max(recv_us, self._latest_t_us)
+        if t_us <= ref_us + self.config.max_ahead_us:
+            return False
+        self._refuse_future(ref_us, t_us - ref_us, kind)
+        return True
+
+    def _refuse_future(self, ref_us: int, ahead_us: int, kind: str) -> None:
+        self.counts["future_rejected"] += 1
+        bisect.insort(self._future_rejections, (ref_us, ahead_us, kind))
+
+    def _add_attitude(self, s: AttitudeSample) -> bool:
+        if not all(abs(v) <= MAX_ANGLE_RAD for v in (s.roll_rad, s.pitch_rad, s.yaw_rad)):  # NaN fails
             self.counts["rejected"] += 1
-            return
+            return True
         t = self._stamp(s.recv_us, s.boot_us)
+        if self._stamped_far_ahead(t, s.recv_us, "attitude"):
+            return False
         q = Rotation.from_euler("ZYX", [s.yaw_rad, s.pitch_rad, s.roll_rad]).as_quat()
         k = bisect.bisect_right(self._att_t, t)
         if k > 0 and self._att_t[k - 1] == t:
-            return  # duplicate packet
+            return True  # duplicate packet
         self._att_t.insert(k, t)
         self._att_q.insert(k, q)
         w = s.body_rates_rad_s
@@ -480,23 +685,31 @@ class TelemetrySync:
             self.counts["rates_rejected"] += 1
         self._att_w.insert(k, w)
         self.counts["attitude"] += 1
+        return True
 
-    def _add_position(self, s: PositionSample) -> None:
+    def _add_position(self, s: PositionSample) -> bool:
+        # an altitude beyond physics is refused as a height (`_add_height`, named), but the
+        # first fix's sets the origin's, from which the north/east offsets are taken
+        sane_alt = abs(s.alt_m) <= self.config.max_height_m  # NaN fails too
         if s.fix_type < self.config.min_fix_type or not (
-            math.isfinite(s.lat_deg) and math.isfinite(s.lon_deg) and math.isfinite(s.alt_m)
+            abs(s.lat_deg) <= 90.0 and abs(s.lon_deg) <= 180.0  # NaN fails too
+            and math.isfinite(s.alt_m) and (sane_alt or self._origin is not None)
         ) or (s.lat_deg == 0.0 and s.lon_deg == 0.0):
             self.counts["rejected"] += 1
-            return
+            return True
+        t = self._stamp(s.recv_us, s.boot_us)
+        if self._stamped_far_ahead(t, s.recv_us, s.source):
+            return False
         if self._origin is None:
             self._origin = (s.lat_deg, s.lon_deg, s.alt_m)
         lat0, lon0, alt0 = self._origin
         north_m, east_m, _ = pymap3d.geodetic2ned(s.lat_deg, s.lon_deg, alt0, lat0, lon0, alt0)
-        t = self._stamp(s.recv_us, s.boot_us)
         vel = None
-        if s.vn_m_s is not None and s.ve_m_s is not None and math.isfinite(s.vn_m_s) and math.isfinite(
-            s.ve_m_s
-        ):
-            vel = (s.vn_m_s, s.ve_m_s)
+        if s.vn_m_s is not None and s.ve_m_s is not None:
+            if abs(s.vn_m_s) <= MAX_SPEED_M_S and abs(s.ve_m_s) <= MAX_SPEED_M_S:  # NaN fails too
+                vel = (s.vn_m_s, s.ve_m_s)
+            elif math.isfinite(s.vn_m_s) and math.isfinite(s.ve_m_s):
+                self.counts["velocity_rejected"] += 1
         north_m, east_m = float(north_m), float(east_m)
         reported = vel
         if s.source == "fused" and vel is not None and not self._velocity_agrees(t, north_m, east_m, vel):
@@ -511,14 +724,20 @@ class TelemetrySync:
         self.counts[s.source] += 1
         if s.source == "fused" and s.relative_alt_m is not None and math.isfinite(s.relative_alt_m):
             climb = None if s.vd_m_s is None or not math.isfinite(s.vd_m_s) else -s.vd_m_s
+            if climb is not None and abs(climb) > MAX_SPEED_M_S:
+                self.counts["climb_rejected"] += 1
+                climb = None
+            if abs(s.relative_alt_m) > self.config.max_height_m:
+                climb = None  # refused with the height (`_add_height`): nothing to check it by
             if climb is not None and not self._climb_agrees(t, s.relative_alt_m, climb):
                 self.counts["climb_rejected"] += 1
                 climb = None
             self._add_height("relative", t, s.relative_alt_m, climb)
         if s.source == "gps":
-            if self._takeoff_gps_alt_m is None:
+            if self._takeoff_gps_alt_m is None and sane_alt:
                 self._takeoff_gps_alt_m = s.alt_m
             self._add_height("gps_altitude", t, s.alt_m)
+        return True
 
     def _velocity_agrees(self, t_us: int, north_m: float, east_m: float,
                          vel: tuple[float, float]) -> bool:
@@ -592,23 +811,38 @@ class TelemetrySync:
 
     def _add_height(self, source: str, t_us: int, value_m: float,
                     climb_m_s: float | None = None) -> None:
-        self._heights[source].add(t_us, value_m)
-        self._height_filters[source].add(t_us, (value_m,), None if climb_m_s is None else (climb_m_s,),
-                                         None)
+        """One height sample into its source's filter and, where the filter takes it (not a
+        glitch; a held one once confirmed), its raw series.  Beyond ±``max_height_m`` it is
+        refused outright and named as a glitch (1e9 m amid 12 m was taken as the height)."""
+        height_filter = self._height_filters[source]
+        if not abs(value_m) <= self.config.max_height_m:
+            self.counts["height_rejected"] += 1
+            last_m = float(height_filter.xs[-1][0]) if height_filter.xs else 0.0
+            height_filter.refuse(t_us, abs(value_m - last_m))
+            return
+        for t_i, (v_i,) in height_filter.add(t_us, (value_m,),
+                                             None if climb_m_s is None else (climb_m_s,), None):
+            self._heights[source].add(t_i, v_i)
 
     def _trim(self) -> None:
+        """Drop what is older than ``history_s`` before the latest telemetry, each buffer by its
+        own times: the attitude buffer's length used to decide for all, so with no attitude
+        stream the fixes and heights grew without bound.  Once per second of telemetry, so that
+        an add does not shift every list."""
         if self.config.smooth:
             return  # post-flight: keep the whole flight for the smoother
         horizon = self._latest_t_us - int(self.config.history_s * 1e6)
-        if horizon <= 0:
+        if horizon <= 0 or horizon - self._trimmed_to_us < 1_000_000:
             return
+        self._trimmed_to_us = horizon
         k = bisect.bisect_left(self._att_t, horizon)
-        if k > 1000:
+        if k > 1:
             del self._att_t[: k - 1], self._att_q[: k - 1], self._att_w[: k - 1]
-            for f in self._filters.values():
-                f.trim_before(horizon)
-            for series in (*self._heights.values(), *self._height_filters.values()):
-                series.trim_before(horizon)
+        for f in self._filters.values():
+            f.trim_before(horizon)
+        for series in (*self._heights.values(), *self._height_filters.values()):
+            series.trim_before(horizon)
+        del self._future_rejections[: bisect.bisect_left(self._future_rejections, (horizon,))]
 
     # ------------------------------------------------------------------------------- queries
 
@@ -784,30 +1018,42 @@ class TelemetrySync:
         return np.array(points[0])
 
     def position_at(self, t_us: int) -> tuple[tuple[float, float] | None, list[str]]:
+        """(north, east) at t and the issues found.  A source is fresh where its last fix before
+        t is within ``stale_position_us`` and, where t lies between two fixes, those are no
+        farther apart: across a longer gap the interpolant is a guess (a cubic between fixes 8 s
+        apart overshot to 9 m where the vehicle had stopped at 3 m), said as "position gap".
+        Past the last fix the state is extrapolated for at most the stale limit, then held."""
         cfg = self.config
         order = {"auto": ("fused", "gps"), "fused": ("fused",), "gps": ("gps",)}[cfg.position_source]
         fallback_issue: list[str] = []
         best = None
         for source in order:
-            found = self._filters[source].at(t_us, cfg.smooth)
+            position_filter = self._filters[source]
+            found = position_filter.at(t_us, cfg.smooth, cfg.stale_position_us)
             if found is None:
                 continue
             pos, age = found
             north, east = float(pos[0]), float(pos[1])
-            rej = self._filters[source].rejection_before(t_us, cfg.stale_position_us)
+            rej = position_filter.rejection_before(t_us, cfg.stale_position_us)
             if rej is not None:
                 fallback_issue.append(f"GPS glitch rejected ({rej[1]:.0f} m jump, {source})")
-            if age <= cfg.stale_position_us:
+            span = position_filter.span_at(t_us)
+            if age <= cfg.stale_position_us and span <= cfg.stale_position_us:
                 if source != order[0] and self._filters[order[0]].t_us:
                     fallback_issue.append(f"position from {source} ({order[0]} stale)")
                 return (north, east), fallback_issue
             if best is None:
-                best = (north, east, age, source)
+                why = (f"stale position ({age / 1000:.0f} ms, {source})" if age > cfg.stale_position_us
+                       else f"position gap ({span / 1000:.0f} ms, {source})")
+                best = (north, east, why)
         if best is None:
             return None, ["no position"]
-        return (best[0], best[1]), [f"stale position ({best[2] / 1000:.0f} ms, {best[3]})"]
+        return (best[0], best[1]), [best[2]]
 
     def height_at(self, t_us: int) -> tuple[float | None, list[str]]:
+        """Height above take-off at t and the issues found: the first source in DESIGN.md's order
+        that is fresh (its sample before t within ``stale_height_us``, and not interpolated across
+        a longer gap: "height gap"); a glitch its filter rejected shortly before t is named."""
         cfg = self.config
         candidates: list[tuple[str, str, float]] = [("relative", "relative", 0.0), ("range", "range", 0.0)]
         ref = self._home_alt_m if self._home_alt_m is not None else self._takeoff_alt_m
@@ -816,29 +1062,50 @@ class TelemetrySync:
         gps_ref = self._home_alt_m if self._home_alt_m is not None else self._takeoff_gps_alt_m
         if gps_ref is not None:
             candidates.append(("gps altitude", "gps_altitude", gps_ref))
-        stale: tuple[float, int, str] | None = None
+        stale: tuple[float, str] | None = None
+        glitches: list[str] = []
         for name, key, base in candidates:
             found = self._heights[key].at(t_us)
             if found is None:
                 continue
             value, age = found
+            span = self._heights[key].span_at(t_us)
+            height_filter = self._height_filters[key]
             if cfg.height == "kalman":
-                filtered = self._height_filters[key].at(t_us, cfg.smooth)
+                filtered = height_filter.at(t_us, cfg.smooth, cfg.stale_height_us)
                 if filtered is not None:  # None: t is before the first sample
                     value, age = float(filtered[0][0]), filtered[1]
-            if age <= cfg.stale_height_us:
-                return value - base, []
+                    span = height_filter.span_at(t_us)
+            rej = height_filter.rejection_before(t_us, cfg.stale_height_us)
+            if rej is not None:
+                glitches.append(f"height glitch rejected ({rej[1]:.3g} m jump, {name})")
+            if age <= cfg.stale_height_us and span <= cfg.stale_height_us:
+                return value - base, glitches
             if stale is None:
-                stale = (value - base, age, name)
+                why = (f"stale height ({age / 1000:.0f} ms, {name})" if age > cfg.stale_height_us
+                       else f"height gap ({span / 1000:.0f} ms, {name})")
+                stale = (value - base, why)
         if stale is None:
-            return None, ["no height"]
-        return stale[0], [f"stale height ({stale[1] / 1000:.0f} ms, {stale[2]})"]
+            return None, glitches + ["no height"]
+        return stale[0], glitches + [stale[1]]
+
+    def _future_issues(self, t_us: int) -> list[str]:
+        """The samples refused as stamped far ahead within ``stale_position_us`` of t (by the
+        time of the telemetry they arrived after), one line per stream."""
+        within = self.config.stale_position_us
+        lo = bisect.bisect_left(self._future_rejections, (t_us - within,))
+        hi = bisect.bisect_right(self._future_rejections, (t_us + within, math.inf))
+        latest: dict[str, int] = {}
+        for _, ahead_us, kind in self._future_rejections[lo:hi]:
+            latest[kind] = ahead_us
+        return [f"future-stamped {kind} sample rejected ({ahead_us * 1e-6:.3g} s ahead)"
+                for kind, ahead_us in latest.items()]
 
     def pose_at(self, t_us: int) -> PoseEstimate:
         att, issues = self.attitude_at(t_us)
         pos, pos_issues = self.position_at(t_us)
         height, h_issues = self.height_at(t_us)
-        issues = list(dict.fromkeys(issues + pos_issues + h_issues))  # each reason once
+        issues = list(dict.fromkeys(issues + pos_issues + h_issues + self._future_issues(t_us)))
         if height is not None and not height > 0.5:
             issues.append(f"height {height:.1f} m too low for ground geometry")
             height = None
