@@ -11,6 +11,7 @@ segmentation passes alternate with the baseline's `--repeats` times and keep the
 from __future__ import annotations
 
 import json
+import math
 import sys
 import tempfile
 import time
@@ -21,13 +22,53 @@ import numpy as np
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("bench", help="per-frame time of sync + ego + tracker (+ segmentation)")
-    p.add_argument("--seconds", type=float, default=6.0, help="length of the synthetic flight")
+    p.add_argument("--seconds", type=float, default=6.0,
+                   help=f"length of the synthetic flights (default 6; at least "
+                        f"{min_seconds(segment=True):g}, or {min_seconds(segment=False):g} with "
+                        f"--no-segment)")
     p.add_argument("--no-segment", action="store_true", help="skip the background-model figures")
     p.add_argument("--repeats", type=int, default=3,
                    help="timed passes of the segmentation figures, alternating with the baseline's; "
                         "the lowest median is kept (default 3)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=run)
+
+
+#: the rigs each figure flies (tracking; segmentation), and the most seconds a flight may have
+TRACKING_RIG = "752x480"
+SEGMENTATION_RIGS = ("512x512", "752x480")
+MAX_SECONDS = 600.0  # SimConfig's bound
+#: frames a flight needs for a figure: the first is not timed (nothing before it to warp from),
+#: and a median and a 95th percentile need at least one timed frame
+MIN_FRAMES = 2
+
+
+def min_seconds(*, segment: bool) -> float:
+    """The shortest --seconds whose flights all hold MIN_FRAMES frames (to the 1/100 s)."""
+    from .sim.config import RIGS
+
+    rigs = (TRACKING_RIG, *SEGMENTATION_RIGS) if segment else (TRACKING_RIG,)
+    return max(math.ceil(100.0 * MIN_FRAMES / RIGS[r].fps) / 100.0 for r in rigs)
+
+
+def check_seconds(seconds: float, *, segment: bool) -> None:
+    """UserError unless a `seconds` flight gives every figure frames to time.
+
+    Before, --seconds 0 (or -2) was SimConfig's ValueError as a traceback, and a flight of one
+    frame (--seconds 0.1) an IndexError from the percentile of nothing, after the flight was
+    generated."""
+    from .errors import UserError
+    from .sim.config import RIGS, frame_count
+
+    rigs = (TRACKING_RIG, *SEGMENTATION_RIGS) if segment else (TRACKING_RIG,)
+    fits = 0.0 < seconds <= MAX_SECONDS and all(  # NaN fails every comparison: refused too
+        frame_count(seconds, RIGS[r].fps) >= MIN_FRAMES for r in rigs)
+    if not fits:
+        slowest = min(RIGS[r].fps for r in rigs)
+        raise UserError(
+            f"--seconds must be in [{min_seconds(segment=segment):g}, {MAX_SECONDS:g}]"
+            f"{'' if segment else ' with --no-segment'} (the figures time the frames after a "
+            f"flight's first: {MIN_FRAMES} frames at {slowest:g} fps at least), got {seconds:g}")
 
 
 def _stage(text: str) -> None:
@@ -72,18 +113,20 @@ def run(args) -> int:
 
     if args.repeats < 1:
         raise UserError(f"--repeats must be at least 1, got {args.repeats}")
+    check_seconds(args.seconds, segment=not args.no_segment)
 
     single_thread_compute()  # one core: OpenCV and BLAS on this thread, as the live service runs
     report: dict = {}
     with tempfile.TemporaryDirectory(prefix="teletrack-bench-") as tmp:
         rec = Path(tmp) / "flight-752"
-        _stage(f"sync + ego + tracker: flying a {args.seconds:g} s hover-yaw at 752x480, then timing it")
-        generate(rec, SimConfig(scenario="hover-yaw", rig="752x480", seconds=args.seconds, seed=7))
+        _stage(f"sync + ego + tracker: flying a {args.seconds:g} s hover-yaw at {TRACKING_RIG}, "
+               f"then timing it")
+        generate(rec, SimConfig(scenario="hover-yaw", rig=TRACKING_RIG, seconds=args.seconds, seed=7))
         report["tracking_752x480"] = bench_tracking(rec)
         if not args.no_segment:
             from .baselines import measure_segmentation
 
-            for rig in ("512x512", "752x480"):
+            for rig in SEGMENTATION_RIGS:
                 seg_rec = Path(tmp) / f"flight-seg-{rig}"
                 _stage(f"segmentation at {rig}: flying a {args.seconds:g} s transit, then "
                        f"{args.repeats} pass{'' if args.repeats == 1 else 'es'} of Method 2 alternating "
@@ -100,12 +143,15 @@ def run(args) -> int:
     for key, seg in report.items():
         if not key.startswith("segmentation_"):
             continue
+        if seg["scored_frames"]:
+            f1 = (f"F1 {seg['f1']:.2f} vs classical {seg['classical_f1']:.2f} (pooled over pixels "
+                  f"{seg['f1_pooled']:.2f} vs {seg['classical_f1_pooled']:.2f})")
+        else:  # a short flight: the masks are scored after the model's warm-up only
+            f1 = "F1 not scored: no frame after the warm-up (a longer --seconds scores it)"
         print(f"background + warp + refinement @{seg['size']}, one core: median "
               f"{seg['total_median_ms']:.2f} ms (model {seg['background_median_ms']:.2f} ms, "
               f"refinement {seg['refine_median_ms']:.2f} ms); classical ORB workflow "
               f"{seg['classical_orb_median_ms']:.2f} ms -> {seg['ratio_vs_orb']:.2f} x ORB; "
               f"memory floor {seg['floor_ms']:.2f} ms -> {seg['total_median_ms'] / seg['floor_ms']:.1f} x floor; "
-              f"then blobs {seg['blobs_median_ms']:.2f} ms; F1 {seg['f1']:.2f} vs classical "
-              f"{seg['classical_f1']:.2f} (pooled over pixels {seg['f1_pooled']:.2f} vs "
-              f"{seg['classical_f1_pooled']:.2f})")
+              f"then blobs {seg['blobs_median_ms']:.2f} ms; {f1}")
     return 0

@@ -8,7 +8,9 @@ the parser and turns a :class:`~onboard.errors.UserError` into one clear line an
 from __future__ import annotations
 
 import argparse
+import os
 import re
+import select
 import sys
 from pathlib import Path
 
@@ -235,7 +237,49 @@ def _glue_negative_values(argv: list[str]) -> list[str]:
     return out
 
 
+#: what a shell reports for a program that SIGPIPE ended (128 + 13), as `yes | head -1` does
+EXIT_SIGPIPE = 141
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one verb; its status (0, 1 where the verb says what failed, 2 bad input, 75 a refusal
+    that may clear by itself, 130 interrupted, 141 a reader of stdout that went away)."""
+    try:
+        try:
+            status = _main(argv)
+        except SystemExit:  # argparse's --help or usage line, printed
+            sys.stdout.flush()
+            raise
+        sys.stdout.flush()  # a reader that went away shows here, not as Python exits
+        return status
+    except BrokenPipeError:
+        # `onboard eval … | head -1`: the reader took what it wanted and closed the pipe.
+        # Python's recipe (library/signal.html, "Note on SIGPIPE"): point stdout at devnull, so
+        # that the flush as Python exits does not fail again, and end quietly; the status is
+        # the shell's for a program SIGPIPE ended, as a C tool's would be.  A broken pipe that
+        # is not stdout (a socket, a child's stdin) is a fault to see, not a reader done.
+        if not _stdout_is_gone():
+            raise
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+        return EXIT_SIGPIPE
+
+
+def _stdout_is_gone() -> bool:
+    """True when stdout is a pipe (or socket) whose reader has closed it."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, ValueError, OSError):  # replaced by a test's capture, or closed
+        return False
+    if not hasattr(select, "poll"):  # no poll (Windows): the recipe's plain answer
+        return True
+    poller = select.poll()
+    poller.register(fd, select.POLLOUT)
+    return any(events & (select.POLLERR | select.POLLHUP) for _, events in poller.poll(0))
+
+
+def _main(argv: list[str] | None) -> int:
     argv = _glue_negative_values(sys.argv[1:] if argv is None else list(argv))
     parser = build_parser(argv[0] if argv else None)
     args, unknown = parser.parse_known_args(argv)

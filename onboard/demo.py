@@ -95,6 +95,7 @@ def run(args) -> int:
     from .evaluate import format_report
     from .replay import ReplayOptions
     from .sim import SimConfig
+    from .sim.cli import as_flags
     from .sim.live import run_live
 
     if not 0.1 <= args.speed <= 4.0:
@@ -105,7 +106,12 @@ def run(args) -> int:
         config = SimConfig(scenario=args.scenario, seconds=args.seconds, seed=args.seed,
                            rig=args.rig)
     except ValueError as exc:
-        raise UserError(str(exc)) from None
+        raise UserError(as_flags(str(exc))) from None
+    # the operator selects on a frame of the flight: later, the selection waited for a frame that
+    # never came and the run scored no target
+    if not 0.0 <= args.select_after < args.seconds:
+        raise UserError(f"--select-after must be in [0, {args.seconds:g}) (seconds into the "
+                        f"--seconds {args.seconds:g} flight), got {args.select_after:g}")
     made = ensure_flight(recording, config)
     print(f"{'generated' if made else 'reusing'} {args.seconds:g} s '{args.scenario}' flight -> {recording}")
     print("flying it live on 127.0.0.1: simulated autopilot + camera -> service -> downlink, MCAP log"

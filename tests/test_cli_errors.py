@@ -410,3 +410,152 @@ def test_replay_turns_the_attitude_rates_on_or_off_or_leaves_them_to_the_log():
         args = build_parser().parse_args(argv)
         assert engine_config_from_args(args).sync.attitude_rates is rates
         assert args.attitude_rates is told  # None: an MCAP log's own record decides
+
+
+# ------------------------------------------------------------------ new-user review: more verbs
+
+
+def onboard(*argv: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "onboard.cli", *argv], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def one_error_line(done: subprocess.CompletedProcess) -> str:
+    """The one line a refused command says on stderr (exit 2, no traceback)."""
+    assert done.returncode == 2, done.stdout + done.stderr
+    lines = [l for l in done.stderr.splitlines() if l.strip()]
+    assert len(lines) == 1 and lines[0].startswith("onboard: error: "), done.stderr
+    return lines[0]
+
+
+def test_fault_report_in_a_new_folder_is_written(tmp_path, capsys):
+    """check_writable tries the report's folders and takes them away again: the suite makes them
+    when it writes (it ran its faults, then failed "No such file or directory", table lost)."""
+    from onboard.cli import main
+
+    report = tmp_path / "new" / "deeper" / "faults.md"
+    assert main(["faults", "--only", "bad-rois", "--report", str(report)]) == 0
+    assert "| abuse | bad ROIs" in report.read_text()
+    assert "1 of 1 faults handled" in capsys.readouterr().out
+
+
+def test_fault_table_is_printed_before_the_report_is_written(tmp_path, capsys, monkeypatch):
+    import errno
+    from pathlib import Path as P
+
+    from onboard.cli import main
+
+    report = tmp_path / "faults.md"
+    real_write = P.write_text
+
+    def disk_full(self, *a, **k):
+        if self == report:
+            raise OSError(errno.ENOSPC, "No space left on device", str(self))
+        return real_write(self, *a, **k)
+
+    monkeypatch.setattr(P, "write_text", disk_full)
+    assert main(["faults", "--only", "bad-rois", "--report", str(report)]) == 2
+    out, err = capsys.readouterr()
+    assert "| abuse | bad ROIs" in out and "1 of 1 faults handled" in out  # the run is not lost
+    assert f"{report}: No space left on device" in err
+
+
+@pytest.mark.parametrize("only,words", [
+    ("bogus", ["--only bogus: no fault's name contains it", "gps-dropout", "sigkill"]),
+    ("gps,bogus,typo", ["--only bogus, typo: no fault's name contains them"]),
+    ("soak", ["soak: with --long only"]),
+    (",", ["--only names no fault"]),  # an unset variable: it would have run the whole suite
+])
+def test_fault_suite_refuses_a_name_no_fault_has(only, words):
+    """A typo ran nothing, said "0 of 0 faults handled as intended" and exited 0: CI green."""
+    done = onboard("faults", "--only", only)
+    line = one_error_line(done)
+    assert "fault:" not in done.stderr and done.stdout == ""  # no fault was run
+    for word in words:
+        assert word in line, line
+
+
+@pytest.mark.parametrize("argv,word", [
+    (["--seconds", "0"], "--seconds must be in [0.25, 600] (the figures time the frames after a "
+                         "flight's first: 2 frames at 8 fps at least), got 0"),
+    (["--seconds", "-2"], "--seconds must be in [0.25, 600] "),
+    (["--seconds", "nan"], "got nan"),
+    (["--seconds", "0.1", "--no-segment"], "--seconds must be in [0.14, 600] with --no-segment "),
+    (["--seconds", "0.2"], "--seconds must be in [0.25, 600] "),  # tracking's 3 frames, 1 at 8 fps
+])
+def test_bench_refuses_a_flight_with_no_frames_to_time(argv, word):
+    """--seconds 0 was SimConfig's ValueError, --seconds 0.1 an IndexError after the flight."""
+    line = one_error_line(onboard("bench", *argv))
+    assert word in line, line
+
+
+def test_bench_runs_at_its_shortest_flight(tmp_path):
+    from onboard.bench import check_seconds, min_seconds
+    from onboard.errors import UserError
+
+    for segment in (False, True):
+        shortest = min_seconds(segment=segment)
+        check_seconds(shortest, segment=segment)  # the bound the message gives works …
+        with pytest.raises(UserError):
+            check_seconds(shortest - 0.01, segment=segment)  # … and is the least that does
+    done = onboard("bench", "--seconds", f"{min_seconds(segment=False):g}", "--no-segment")
+    assert done.returncode == 0, done.stderr
+    assert "over 1 frames" in done.stdout, done.stdout
+
+
+def test_sim_refuses_more_distractors_than_the_labels_hold(tmp_path):
+    """gt/masks.npz labels are uint8 (id + 1): 255 distractors was an OverflowError that left
+    video.avi and an empty gt/ behind, which blocked the rerun without --overwrite."""
+    out = tmp_path / "sx"
+    line = one_error_line(onboard("sim", str(out), "--distractors", "255", "--seconds", "1"))
+    assert "--distractors must be in [0, 254]" in line and "got 255" in line, line
+    assert not out.exists()
+    # a flight already there stays as it was: the flags are checked before --overwrite
+    generate(out, SimConfig(scenario="hover", seconds=0.5, seed=5, rig="320x256", n_distractors=0))
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    one_error_line(onboard("sim", str(out), "--overwrite", "--distractors", "1000"))
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    # the most the labels hold works: the target and 254 others, labels 1..255
+    most = tmp_path / "most"
+    done = onboard("sim", str(most), "--distractors", "254", "--seconds", "0.5", "--rig", "320x256")
+    assert done.returncode == 0, done.stderr
+    assert "255 pedestrians" in done.stdout, done.stdout
+
+
+def test_sim_names_seed_when_it_is_negative(tmp_path):
+    line = one_error_line(onboard("sim", str(tmp_path / "s"), "--seed", "-1"))
+    assert line == "onboard: error: --seed must be a whole number >= 0, got -1"
+    assert not (tmp_path / "s").exists()
+
+
+def test_a_reader_that_closes_early_ends_the_verb_quietly(flight, tmp_path):
+    """`onboard eval REC REC/results.jsonl | head -1` was a BrokenPipeError traceback."""
+    assert replay(flight, tmp_path, "--no-segment").returncode == 0
+    proc = subprocess.Popen([sys.executable, "-m", "onboard.cli", "eval", str(flight),
+                             str(tmp_path / "r.jsonl")], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    proc.stdout.close()  # the reader is gone before the verb prints its first line
+    err = proc.stderr.read().decode()
+    proc.stderr.close()
+    assert proc.wait(timeout=120) == 141, err  # as a shell reports a program SIGPIPE ended
+    assert err == ""
+    # the same verb into a reader that stays prints it all and exits 0
+    done = onboard("eval", str(flight), str(tmp_path / "r.jsonl"))
+    assert done.returncode == 0 and "recording" in done.stdout, done.stderr
+
+
+def test_a_broken_pipe_that_is_not_stdout_is_not_hidden(monkeypatch):
+    """Only stdout's reader going away is quiet: a socket's broken pipe stays a traceback."""
+    import argparse
+
+    from onboard import cli
+
+    def verb(args):
+        raise BrokenPipeError(32, "Broken pipe")
+
+    parser = argparse.ArgumentParser()
+    parser.set_defaults(func=verb)
+    parser.verb_parsers = {}
+    monkeypatch.setattr(cli, "build_parser", lambda verb=None: parser)
+    with pytest.raises(BrokenPipeError):
+        cli.main([])

@@ -70,3 +70,18 @@ def test_relabel_composes_the_true_ego_motion_over_dropped_frames():
     assert live_gt.boxes[2] == gt.boxes[4]
     assert live_gt.ego[2][0, 2] == 2 + 3 + 4  # current pixel -> frame 1 goes through 3 and 2
     assert live_gt.ego[3][0, 2] == 5
+
+
+def test_demo_names_a_bad_seed_or_selection_time(tmp_path):
+    """--seed -1 was numpy's traceback; --select-after -1 (or past the flight) was accepted and
+    the operator waited for a frame that never came."""
+    for flags, said in ((["--seed", "-1"], "--seed must be a whole number >= 0, got -1"),
+                        (["--select-after", "-1"],
+                         "--select-after must be in [0, 3) (seconds into the --seconds 3 flight), got -1"),
+                        (["--select-after", "3"], "--select-after must be in [0, 3)"),
+                        (["--seconds", "0"], "--seconds must be in (0, 600], got 0")):
+        proc = _demo(tmp_path, *flags)
+        assert proc.returncode == 2, proc.stdout + proc.stderr
+        lines = proc.stderr.splitlines()
+        assert len(lines) == 1 and lines[0].startswith(f"onboard: error: {said}"), proc.stderr
+    assert not (tmp_path / "flight").exists()  # refused before the flight is generated

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Callable
 
+from onboard.errors import UserError
 from onboard.faults.abuse import fault_bad_configs, fault_bad_rois, fault_fuzz_mavlink, fault_fuzz_wire
 from onboard.faults.camera import fault_camera
 from onboard.faults.data import fault_disk_full, fault_kill, fault_truncated_mcap
@@ -62,11 +63,36 @@ def all_faults(tmp: Path, *, long: bool = False) -> list[tuple[str, Callable[[],
     return items
 
 
+def check_only(only: str | None, *, long: bool = False) -> None:
+    """UserError unless every comma-separated part of `only` is in some fault's name.
+
+    Before, a typo (``--only bogus``) ran nothing and reported "0 of 0 faults handled as
+    intended" with exit status 0: a green CI step that tested nothing."""
+    if only is None:
+        return
+    parts = [o.strip() for o in only.split(",")]
+    names = [name for name, _ in all_faults(Path("unused"), long=long)]
+    if not any(parts):  # an unset shell variable: it would have run the whole suite
+        raise UserError(f"--only names no fault; the faults are {', '.join(names)}")
+    unknown = [o for o in parts if o and not any(o in name for name in names)]
+    if unknown:
+        long_only = [o for o in unknown if not long and any(
+            o in name for name, _ in all_faults(Path("unused"), long=True))]
+        hint = f" ({', '.join(long_only)}: with --long only)" if long_only else ""
+        raise UserError(f"--only {', '.join(unknown)}: no fault's name contains "
+                        f"{'it' if len(unknown) == 1 else 'them'}{hint}; the faults are "
+                        f"{', '.join(names)}")
+
+
 def run_faults(tmp: Path, *, long: bool = False, only: str | None = None,
                progress: Callable[[str], None] = lambda s: None) -> list[FaultRow]:
+    """Run every fault, or those whose name contains a part of `only` (comma-separated; a part
+    in no fault's name is a UserError, before any fault runs)."""
+    check_only(only, long=long)
+    parts = [o.strip() for o in only.split(",") if o.strip()] if only is not None else []
     rows = []
     for name, thunk in all_faults(tmp, long=long):
-        if only and not any(o and o in name for o in only.split(",")):
+        if parts and not any(o in name for o in parts):
             continue
         progress(name)
         try:
@@ -94,13 +120,15 @@ def _run_cli(args: argparse.Namespace) -> int:
     from onboard.errors import check_writable
 
     logging.basicConfig(level=logging.ERROR)
+    check_only(args.only, long=args.long)  # before the minutes of the suite, not after
     if args.report:
-        check_writable(args.report)  # before the minutes of the suite, not after
+        check_writable(args.report)  # the check makes its folders and takes them away again
     with tempfile.TemporaryDirectory(prefix="teletrack-faults-") as d:
         rows = run_faults(Path(d), long=args.long, only=args.only,
                           progress=lambda n: print(f"fault: {n}", file=sys.stderr, flush=True))
     table = render_table(rows, title="Fault injection report" + (" (--long)" if args.long else ""))
+    print(table, flush=True)  # first: a report that cannot be written must not cost the table
     if args.report:
+        args.report.parent.mkdir(parents=True, exist_ok=True)
         args.report.write_text(table, encoding="utf-8")
-    print(table)
     return 0 if all(r.ok for r in rows) else 1

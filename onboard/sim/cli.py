@@ -9,7 +9,7 @@ from pathlib import Path
 
 from onboard.errors import UserError
 
-from .config import DEFAULT_TEXTURE_M_PER_PX, RIGS, SCENARIOS, VIDEO_CODECS, SimConfig
+from .config import DEFAULT_TEXTURE_M_PER_PX, MAX_DISTRACTORS, RIGS, SCENARIOS, VIDEO_CODECS, SimConfig
 
 OUR_FILES = ("video.avi", "frames.csv", "telemetry.tlog", "camera.toml", "frames", "gt")
 
@@ -37,7 +37,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--gps-only", action="store_true", help="omit GLOBAL_POSITION_INT")
     p.add_argument("--brightness-change", type=float, default=0.0,
                    help="relative gain change over the flight (0.2: ends 20%% brighter)")
-    p.add_argument("--distractors", type=int, default=3, help="pedestrians besides the target")
+    p.add_argument("--distractors", type=int, default=3,
+                   help=f"pedestrians besides the target (0 to {MAX_DISTRACTORS})")
     p.add_argument("--log", type=Path, help="ArduCopter dataflash log for --scenario log")
     p.add_argument("--log-start-s", type=float, default=18.0,
                    help="segment start in seconds after take-off (--scenario log)")
@@ -61,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
             gps_only=args.gps_only, brightness_change=args.brightness_change,
             n_distractors=args.distractors, log_path=args.log, log_start_s=args.log_start_s)
     except ValueError as exc:
-        raise UserError(_as_flags(str(exc))) from None
+        raise UserError(as_flags(str(exc))) from None
     if out.is_dir() and any(out.iterdir()):
         if not args.overwrite:
             raise UserError(f"output folder {out} is not empty (use --overwrite to replace a flight)")
@@ -69,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         summary = generate(out, config)
     except ValueError as exc:
-        raise UserError(_as_flags(str(exc))) from exc
+        raise UserError(as_flags(str(exc))) from exc
     print(summary.line())
     rec, res, masks = (shlex.quote(str(p)) for p in (out, out / "results.jsonl", out / "masks"))
     if summary.n_frames > SEGMENTATION_WARMUP_FRAMES:
@@ -88,11 +89,13 @@ SEGMENTATION_WARMUP_FRAMES = 30
 # SimConfig's fields by the flags that set them, for its messages
 _FLAGS = {"texture_m_per_px": "--texture-m-per-px", "height_m": "--height-m",
           "n_distractors": "--distractors", "brightness_change": "--brightness-change",
-          "seconds": "--seconds", "log_start_s": "--log-start-s", "log_path": "--log"}
+          "seconds": "--seconds", "log_start_s": "--log-start-s", "log_path": "--log",
+          "seed": "--seed"}
 
 
-def _as_flags(message: str) -> str:
-    """SimConfig's message with the field it names as the flag the user typed."""
+def as_flags(message: str) -> str:
+    """SimConfig's message with the field it names as the flag the user typed (`onboard sim`'s
+    flags; `onboard demo` shares --seconds and --seed)."""
     field, _, rest = message.partition(" ")
     return f"{_FLAGS[field]} {rest}" if field in _FLAGS else message
 

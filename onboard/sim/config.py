@@ -8,7 +8,9 @@ target size the source method was built for (DESIGN.md, "hard parts").  Three mo
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from numbers import Integral
 from pathlib import Path
 from typing import Literal
 
@@ -24,6 +26,8 @@ SCENARIOS: tuple[str, ...] = ("hover", "hover-yaw", "transit", "climb", "log")
 DEFAULT_IMAGERY = Path(__file__).resolve().parents[1] / "data" / "aukerman-crop.jpg"
 DEFAULT_TEXTURE_M_PER_PX = 0.05
 DEFAULT_LOG = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "flights" / "arducopter-log171.bin"
+#: gt/masks.npz labels are uint8, label = id + 1 (0 background): the target and at most 254 others
+MAX_DISTRACTORS = 254
 
 
 @dataclass(frozen=True, slots=True)
@@ -65,6 +69,11 @@ RIGS: dict[str, Rig] = {
 }
 
 
+def frame_count(seconds: float, fps: float) -> int:
+    """Frames in a flight of `seconds` at `fps` (at least one): what `generate` writes."""
+    return max(1, int(math.floor(seconds * fps)))
+
+
 @dataclass(frozen=True, slots=True)
 class SimConfig:
     """Everything that decides a synthetic flight; the same config and seed give the same bytes.
@@ -101,6 +110,9 @@ class SimConfig:
             raise ValueError(f"unknown scenario {self.scenario!r} (one of {', '.join(SCENARIOS)})")
         if self.rig not in RIGS:
             raise ValueError(f"unknown rig {self.rig!r} (one of {', '.join(RIGS)})")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, Integral) or self.seed < 0:
+            # numpy's SeedSequence said "expected non-negative integer", naming no flag
+            raise ValueError(f"seed must be a whole number >= 0, got {self.seed}")
         if not (0.0 < self.seconds <= 600.0):
             raise ValueError(f"seconds must be in (0, 600], got {self.seconds}")
         if self.video_codec not in VIDEO_CODECS:
@@ -109,8 +121,10 @@ class SimConfig:
             raise ValueError(f"texture_m_per_px must be positive, got {self.texture_m_per_px}")
         if not (2.0 <= self.height_m <= 200.0):
             raise ValueError(f"height_m must be in [2, 200], got {self.height_m}")
-        if self.n_distractors < 0:
-            raise ValueError(f"n_distractors must be >= 0, got {self.n_distractors}")
+        if not 0 <= self.n_distractors <= MAX_DISTRACTORS:
+            raise ValueError(f"n_distractors must be in [0, {MAX_DISTRACTORS}] (gt/masks.npz labels "
+                             f"are uint8: the target and {MAX_DISTRACTORS} others), "
+                             f"got {self.n_distractors}")
         if not (-0.9 < self.brightness_change < 2.0):
             raise ValueError(f"brightness_change must be in (-0.9, 2), got {self.brightness_change}")
 

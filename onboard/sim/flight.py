@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 from dataclasses import asdict
 from pathlib import Path
 
@@ -35,7 +34,7 @@ import numpy as np
 from onboard.core.geometry import prev_from_cur
 from onboard.errors import UserError
 
-from .config import DEFAULT_IMAGERY, DEFAULT_LOG, RIGS, SimConfig, SimSummary
+from .config import DEFAULT_IMAGERY, DEFAULT_LOG, RIGS, SimConfig, SimSummary, frame_count
 from .render import load_texture, render_ground
 from .telemetry import Clock, Home, TelemetryErrors, build_packets, write_tlog
 from .trajectory import from_dataflash, scripted
@@ -74,7 +73,7 @@ def generate(out_dir: Path, config: SimConfig) -> SimSummary:
         boot_us_at_t0=int(rng_clock.integers(60_000_000, 600_000_000)),
         drift_ppm=config.clock_drift_ppm,
     )
-    n_frames = max(1, int(math.floor(config.seconds * rig.fps)))
+    n_frames = frame_count(config.seconds, rig.fps)
     frame_t_s = np.arange(n_frames) / rig.fps + rng_frames.normal(0.0, 200e-6, n_frames)
     frame_t_s[0] = 0.0
     frame_t_us = [clock.companion_us(float(t)) for t in frame_t_s]
