@@ -38,15 +38,46 @@ Protocol (MAVLink camera protocol v2, https://mavlink.io/en/services/camera.html
   IMAGE_STATUS)
   MAV_CMD_REQUEST_MESSAGE(HEARTBEAT)          ACCEPTED, then a HEARTBEAT
   MAV_CMD_REQUEST_MESSAGE(other)              DENIED (we do not provide that message)
-  MAV_CMD_REQUEST_CAMERA_INFORMATION (old)    ACCEPTED, then CAMERA_INFORMATION
+  MAV_CMD_REQUEST_CAMERA_INFORMATION (old)    param1 1: ACCEPTED, then CAMERA_INFORMATION;
+                                              0: ACCEPTED, nothing sent ("no action");
+                                              anything else DENIED (the spec: invalid)
   MAV_CMD_SET_MESSAGE_INTERVAL(275, us)       ACCEPTED; streams status every `us` (-1 stops,
-                                              0 = default 5 Hz; below 10 ms is raised to 10 ms)
+                                              0 = default 5 Hz; an interval below 20 ms,
+                                              the service's tick, streams at 20 ms); other
+                                              negative intervals and a NaN DENIED
   MAV_CMD_SET_MESSAGE_INTERVAL(other)         DENIED
-  MAV_CMD_CAMERA_TRACK_RECTANGLE(x1,y1,x2,y2) ACCEPTED and SelectTarget, or DENIED (bad ROI)
-  MAV_CMD_CAMERA_TRACK_POINT(x,y,radius)      ACCEPTED and SelectTarget, or DENIED (bad ROI)
-  MAV_CMD_CAMERA_STOP_TRACKING                ACCEPTED and StopTracking
+  MAV_CMD_CAMERA_TRACK_RECTANGLE(x1,y1,x2,y2) ACCEPTED and SelectTarget, or DENIED (bad ROI,
+                                              or another camera's id in param5)
+  MAV_CMD_CAMERA_TRACK_POINT(x,y,radius)      ACCEPTED and SelectTarget, or DENIED (bad ROI,
+                                              or another camera's id in param4)
+  MAV_CMD_CAMERA_STOP_TRACKING                ACCEPTED and StopTracking, or DENIED (another
+                                              camera's id in param1)
   anything else addressed to us               UNSUPPORTED
   ========================================  ==============================================
+
+  A broadcast (target_component 0) the camera does not serve gets no answer at all: a command
+  we do not support, MAV_CMD_REQUEST_MESSAGE / SET_MESSAGE_INTERVAL for a message we do not
+  provide, a track or stop command for another camera.  It is another component's to answer (the
+  autopilot's), and our DENIED or UNSUPPORTED would race its real answer; addressed to our
+  component id the same commands get the answers above.
+
+  The target camera id (TRACK_POINT param4, TRACK_RECTANGLE param5, STOP_TRACKING param1; 0 = all
+  cameras, 1-6 a camera attached to the autopilot, 7-255 a camera component id): 0 and NaN (what
+  MAVSDK sends) mean every camera, so us; our own component id means us; any other finite value
+  names another camera: silence on a broadcast, DENIED with a STATUSTEXT when addressed to us.
+
+  Retransmissions: a sender whose COMMAND_ACK was lost sends the command again (COMMAND_LONG with
+  confirmation 1-255, or, as MAVSDK 4.1 does, the same command with confirmation 0; QGroundControl
+  up to 3 times).  Carried out again, a track command would start a new selection on the frame
+  shown *now* and move the operator's box.  So the component keeps each sender's (system,
+  component) last command — message type, command id and all params except confirmation (NaN
+  equal to NaN) — with its COMMAND_ACK for `retransmit_window_us`: 4 s of companion time after the
+  last copy, each copy renewing it (MAVSDK 4.1 resends after 0.5 s, measured; our ground station
+  after its `ack_timeout_s`, 1 s; any client retrying less than 4 s apart is matched).  A repeat
+  of a track command inside that window gets the stored ACK alone: no new SelectTarget (counted
+  in ``stats.commands_repeated``).  A different command or different params is a new command; the
+  other commands are idempotent and simply carried out again (a REQUEST_MESSAGE repeated sends
+  its message again: the message may be what was lost).
 
   A point selects a square box of side 2·radius·W pixels (radius is normalised to the image
   width), at least `min_roi_px` (radius 0, a click, gives the smallest box), shifted to lie inside
@@ -65,11 +96,18 @@ Protocol (MAVLink camera protocol v2, https://mavlink.io/en/services/camera.html
   but one or more parameter values are invalid" and FAILED as "valid, but execution failed" — a zero,
   negative, NaN, outside-the-image or absurdly large (more than `max_roi_fraction` of the image in
   either direction, default one half, the engine's own limit) region is an invalid parameter.
-  FAILED is kept for a valid command the service cannot carry out now (no camera frame seen yet).
+  FAILED and TEMPORARILY_REJECTED are not used: a track command before the first camera frame is
+  ACCEPTED and starts on the next frame the engine gets (``frame_index`` None), which it can do
+  (a client that selects right after discovery, as MAVProxy's and MAVSDK's do in our tests, must
+  not be refused while the engine warms up).
 
 * CAMERA_TRACKING_IMAGE_STATUS: tracking_status IDLE/ACTIVE/ERROR (ERROR when the last result lost
   the target), mode NONE/POINT/RECTANGLE, target_data IN_STATUS, coordinates normalised 0..1, NaN
   for whatever is unknown (point fields in rectangle mode and vice versa, everything when idle).
+  The tracker's box may reach over the image's edge: the rectangle reported is its intersection
+  with the image, the point its centre clamped into the image, so every field stays in 0..1.
+  (CAMERA_TRACKING_STATUS_FLAGS_COASTING is not set for a low-score frame: the flags are a bitmask,
+  and ACTIVE|COASTING is read as an error by ground stations that compare the value, ours included.)
 
 Normalised image coordinates: 0 is the image's left/top *edge*, 1 its right/bottom edge; with the
 pixel-centre convention of DESIGN.md, x_px = x_norm·W − 0.5.
@@ -88,13 +126,24 @@ from onboard.core.types import Box, Command, FrameResult, SelectTarget, StopTrac
 TRACKING_STATUS_ID = mavlink.MAVLINK_MSG_ID_CAMERA_TRACKING_IMAGE_STATUS
 CAMERA_INFORMATION_ID = mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION
 DEFAULT_STATUS_INTERVAL_US = 200_000
-MIN_STATUS_INTERVAL_US = 10_000
+# the stream's floor: the service ticks the component every 20 ms (onboard.service.TICK_S), so a
+# shorter interval could not be kept; it is accepted and streams at this one
+MIN_STATUS_INTERVAL_US = 20_000
+RETRANSMIT_WINDOW_US = 4_000_000  # a repeat of a sender's last command this soon is a retransmission
 NAN = float("nan")
 MIN_ROI_PX = 4.0  # the smallest box a selection gives or may be
 MAX_ROI_FRACTION = 0.5  # the largest, as a fraction of the image in either direction (the engine's)
 _PX_TOLERANCE = 1e-3  # float32 params times the width are not exact: 4 px came out 3.99998
 _COMMAND_WORDS = {mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE: "rectangle",  # STATUSTEXT holds 50 bytes
-                  mavlink.MAV_CMD_CAMERA_TRACK_POINT: "point"}
+                  mavlink.MAV_CMD_CAMERA_TRACK_POINT: "point",
+                  mavlink.MAV_CMD_CAMERA_STOP_TRACKING: "stop"}
+# where each camera command carries its target camera id (0-based param index)
+_CAMERA_ID_PARAM = {mavlink.MAV_CMD_CAMERA_TRACK_POINT: 3, mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE: 4,
+                    mavlink.MAV_CMD_CAMERA_STOP_TRACKING: 0}
+# commands a repeat of which must not be carried out again (a new selection on another frame)
+_NOT_IDEMPOTENT = frozenset({mavlink.MAV_CMD_CAMERA_TRACK_POINT, mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE})
+# what MAV_CMD_REQUEST_MESSAGE can ask us for (`_requested`)
+PROVIDED_MESSAGES = frozenset({CAMERA_INFORMATION_ID, TRACKING_STATUS_ID, mavlink.MAVLINK_MSG_ID_HEARTBEAT})
 
 
 def _finite(*vals: Any) -> bool:
@@ -167,6 +216,8 @@ class ComponentStats:
     commands_denied: int = 0
     commands_unsupported: int = 0
     commands_failed: int = 0
+    commands_repeated: int = 0  # retransmissions answered with the stored ACK, not carried out again
+    commands_ignored: int = 0  # broadcasts for another component, not answered
     status_sent: int = 0
     heartbeats_sent: int = 0
     selections_stamped: int = 0  # track commands that named the preview they were drawn on
@@ -180,6 +231,25 @@ class CameraIdentity:
     focal_length_mm: float = NAN
     sensor_width_mm: float = NAN
     sensor_height_mm: float = NAN
+
+
+@dataclass(slots=True)
+class _LastCommand:
+    """A sender's last command: what identifies a retransmission of it, and what it was answered."""
+
+    key: tuple
+    ack: Any | None
+    at_us: int
+
+
+def _param_key(v: float) -> Any:
+    """A param as it identifies a command (NaN equal to NaN, unlike floats)."""
+    f = float(v)
+    return "nan" if math.isnan(f) else f
+
+
+def _clamp01(v: float) -> float:
+    return min(max(v, 0.0), 1.0)
 
 
 def _fixed_bytes(text: str, n: int) -> list[int]:
@@ -202,6 +272,7 @@ class CameraComponent:
         identity: CameraIdentity = CameraIdentity(),
         max_roi_fraction: float = MAX_ROI_FRACTION,
         min_roi_px: float = MIN_ROI_PX,
+        retransmit_window_us: int = RETRANSMIT_WINDOW_US,
     ) -> None:
         self.system_id = system_id
         self.component_id = component_id
@@ -212,6 +283,8 @@ class CameraComponent:
         self.identity = identity
         self.max_roi_fraction = max_roi_fraction
         self.min_roi_px = min_roi_px
+        self.retransmit_window_us = retransmit_window_us
+        self._last_commands: dict[tuple[int, int], _LastCommand] = {}  # by sender (system, component)
         self.stats = ComponentStats()
         self.frames_seen = 0
         self.booting = False  # the service's engine is still loading (HEARTBEAT says MAV_STATE_BOOT)
@@ -252,17 +325,47 @@ class CameraComponent:
             p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
         else:  # COMMAND_INT: x, y are int32 (scaled) positions; params 1-4 are what we use
             p = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
-        broadcast = msg.target_component == 0
-        out = self._command(int(msg.command), p, now_us)
-        if broadcast and out.messages and out.messages[0].get_type() == "COMMAND_ACK" and (
-            out.messages[0].result == mavlink.MAV_RESULT_UNSUPPORTED
-        ):
-            return Outcome()  # a broadcast we do not handle is not ours to refuse
-        src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
+        cmd = int(msg.command)
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        key = (mtype, cmd, tuple(_param_key(v) for v in p))  # confirmation left out: it counts repeats
+        last = self._last_commands.get(src)
+        if (last is not None and last.key == key and last.ack is not None and cmd in _NOT_IDEMPOTENT
+                and 0 <= now_us - last.at_us <= self.retransmit_window_us):
+            last.at_us = now_us  # a client retrying every 3 s still matches on its third try
+            self.stats.commands_repeated += 1
+            return Outcome(messages=[last.ack])
+        if msg.target_component == 0 and not self._serves(cmd, p):
+            # a broadcast we do not serve is another component's to answer (see the module docstring)
+            self.stats.commands_ignored += 1
+            out = Outcome()
+        else:
+            out = self._command(cmd, p, now_us)
+        ack = None
         for m in out.messages:
             if m.get_type() == "COMMAND_ACK":
-                m.target_system, m.target_component = src_sys, src_comp
+                m.target_system, m.target_component = src
+                ack = m
+        self._last_commands[src] = _LastCommand(key, ack, now_us)
+        if len(self._last_commands) > 64:  # senders come and go: keep those of the last window
+            self._last_commands = {s: c for s, c in self._last_commands.items()
+                                   if 0 <= now_us - c.at_us <= self.retransmit_window_us}
         return out
+
+    def _serves(self, cmd: int, p: tuple[float, ...]) -> bool:
+        """Whether a command is ours to answer when broadcast (see the module docstring)."""
+        if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            return _is_int(p[0]) and int(p[0]) in PROVIDED_MESSAGES
+        if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            return _is_int(p[0]) and int(p[0]) == TRACKING_STATUS_ID
+        if cmd in _CAMERA_ID_PARAM:
+            return self.other_camera(p[_CAMERA_ID_PARAM[cmd]]) is None
+        return cmd == mavlink.MAV_CMD_REQUEST_CAMERA_INFORMATION
+
+    def other_camera(self, camera_id: float) -> int | float | None:
+        """The camera a target camera id names when that is not us (None: us, or all cameras)."""
+        if not _finite(camera_id) or camera_id == 0 or camera_id == self.component_id:
+            return None
+        return int(camera_id) if float(camera_id).is_integer() else float(camera_id)
 
     def on_frame(self) -> None:
         self.frames_seen += 1
@@ -289,10 +392,11 @@ class CameraComponent:
         b = result.track
         x1, y1 = (b.x_px + 0.5) / self.width_px, (b.y_px + 0.5) / self.height_px
         x2, y2 = x1 + b.w_px / self.width_px, y1 + b.h_px / self.height_px
+        # the status is normalised 0..1: the box's part inside the image, its centre kept inside
         if self.mode == mavlink.CAMERA_TRACKING_MODE_POINT and self._point is not None:
-            self._point = ((x1 + x2) / 2, (y1 + y2) / 2, self._point[2])
+            self._point = (_clamp01((x1 + x2) / 2), _clamp01((y1 + y2) / 2), self._point[2])
         else:
-            self._rect = (x1, y1, x2, y2)
+            self._rect = (_clamp01(x1), _clamp01(y1), _clamp01(x2), _clamp01(y2))
 
     # ------------------------------------------------------------------------------- outputs
 
@@ -345,22 +449,32 @@ class CameraComponent:
 
     def _command(self, cmd: int, p: tuple[float, ...], now_us: int) -> Outcome:
         out = Outcome()
-        if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
+        if cmd in _CAMERA_ID_PARAM and (other := self.other_camera(p[_CAMERA_ID_PARAM[cmd]])) is not None:
+            out.messages.append(self._ack(cmd, mavlink.MAV_RESULT_DENIED))
+            out.messages.append(self.status_text(
+                f"{_COMMAND_WORDS[cmd]} denied: for camera {other:g}, not {self.component_id}"))
+        elif cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
             reply = self._requested(p[0], now_us)
             out.messages.append(self._ack(cmd, mavlink.MAV_RESULT_DENIED if reply is None
                                           else mavlink.MAV_RESULT_ACCEPTED))
             if reply is not None:
                 out.messages.append(reply)
         elif cmd == mavlink.MAV_CMD_REQUEST_CAMERA_INFORMATION:
-            out.messages += [self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED), self.camera_information(now_us)]
+            if p[0] in (0, 1):  # the spec: 1 asks for it, 0 is "no action", anything else is invalid
+                out.messages.append(self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED))
+                if p[0] == 1:
+                    out.messages.append(self.camera_information(now_us))
+            else:
+                out.messages.append(self._ack(cmd, mavlink.MAV_RESULT_DENIED))
         elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
-            ok = _is_int(p[0]) and int(p[0]) == TRACKING_STATUS_ID and math.isfinite(p[1])
+            interval = p[1]
+            ok = (_is_int(p[0]) and int(p[0]) == TRACKING_STATUS_ID and math.isfinite(interval)
+                  and (interval >= 0 or interval == -1))  # -1 alone means "stop"
             if ok:
-                interval = int(p[1])
-                if interval < 0:
+                if interval == -1:
                     self.status_interval_us = None
                 else:
-                    self.status_interval_us = max(interval or DEFAULT_STATUS_INTERVAL_US,
+                    self.status_interval_us = max(int(interval) or DEFAULT_STATUS_INTERVAL_US,
                                                   MIN_STATUS_INTERVAL_US)
                     self._next_status_us = now_us
             out.messages.append(self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED))

@@ -82,7 +82,7 @@ from typing import Any, Callable, Protocol
 from onboard.adapters.camera import CameraReader, FrameSource, NewestFrameSlot
 from onboard.adapters.mavlink import LinkTelemetry, MavlinkLink, MavsdkTelemetry, companion_now_us
 from onboard.adapters.retry_log import RetryWarnings
-from onboard.camera_component import CameraComponent
+from onboard.camera_component import CameraComponent, CameraIdentity
 from onboard.config import ServiceConfig
 from onboard.core.budget import FrameBudget
 from onboard.core.frame_check import frame_problem
@@ -370,10 +370,16 @@ class Service:
         self.log = service_log or NullLog()
         self.watchdog = watchdog or Watchdog()
         self.start_us = companion_now_us()
+        cam = config.camera
+        # CAMERA_INFORMATION's lens and sensor: as configured, NaN (unknown) for a camera given in
+        # pixels (fx > 0 wins, as in CameraSection.model)
+        identity = CameraIdentity() if cam.fx > 0 else CameraIdentity(
+            focal_length_mm=float(cam.focal_length_mm), sensor_width_mm=float(cam.sensor_width_mm),
+            sensor_height_mm=float(cam.sensor_height_mm))
         self.component = CameraComponent(
             system_id=config.mavlink.system_id, component_id=config.mavlink.component_id,
             width_px=self.camera.width_px, height_px=self.camera.height_px, start_us=self.start_us,
-            heartbeat_hz=config.mavlink.heartbeat_hz)
+            heartbeat_hz=config.mavlink.heartbeat_hz, identity=identity)
         self.component.booting = True  # until _prepare has loaded the engine
         self.telemetry = LinkTelemetry()
         key = config.mavlink.key_bytes(Path(config.base_dir))

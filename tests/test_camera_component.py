@@ -252,3 +252,211 @@ def test_every_refusal_reason_fits_one_statustext():
     assert None not in reasons and len(reasons) == 7  # two are shared
     for why in reasons:
         assert len(f"rectangle denied: {why}".encode()) <= 50, why
+
+
+# ------------------------------------------------------------------------------- compliance review 4
+
+
+def _cmd_from(command, *params, confirmation=0, target_component=100, src=(255, 190)):
+    p = list(params) + [0.0] * (7 - len(params))
+    return _wire(mavlink.MAVLink_command_long_message(1, target_component, command, confirmation, *p),
+                 mavlink.MAVLink(None, srcSystem=src[0], srcComponent=src[1]))
+
+
+def _acks(out):
+    return [(m.command, m.result) for m in out.messages if m.get_type() == "COMMAND_ACK"]
+
+
+@pytest.mark.parametrize("command, params", [
+    (mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, (0.25, 0.5, 0.3, 0.55)),
+    (mavlink.MAV_CMD_CAMERA_TRACK_POINT, (0.5, 0.5, 0.02, float("nan"))),  # MAVSDK: camera id NaN
+])
+def test_a_retransmitted_track_command_is_acked_again_but_not_carried_out_again(command, params):
+    # the ACK was lost; the client sends the command again, with confirmation 1.. (the MAVLink
+    # command protocol, QGC) or, as MAVSDK 4.1 does, the same command with confirmation 0.  It used
+    # to start a new selection on the frame shown now, moving the operator's box
+    c = _component()
+    ground_has_had(c, 5, previews=(4,))
+    first = c.receive(_cmd_from(command, *params), 10_000_000)
+    assert _acks(first) == [(command, mavlink.MAV_RESULT_ACCEPTED)] and len(first.commands) == 1
+    c.on_preview(9)  # the operator's picture moved on meanwhile
+    for t_us, confirmation in ((10_500_000, 0), (11_500_000, 1), (14_000_000, 2), (17_500_000, 3)):
+        again = c.receive(_cmd_from(command, *params, confirmation=confirmation), t_us)
+        assert _acks(again) == [(command, mavlink.MAV_RESULT_ACCEPTED)], t_us
+        assert again.commands == [], t_us
+        ack = _wire(again.messages[0], mavlink.MAVLink(None, srcSystem=1, srcComponent=100))
+        assert (ack.target_system, ack.target_component) == (255, 190)
+    assert c.stats.commands_repeated == 4 and c.stats.commands_accepted == 1
+    # long after the last copy: a new command
+    (sel,) = c.receive(_cmd_from(command, *params), 17_500_000 + 4_000_001).commands
+    assert sel.frame_index == 9
+
+
+def test_a_different_command_params_or_sender_is_a_new_command():
+    c = _component()
+    rect = (0.25, 0.5, 0.3, 0.55)
+    R, P, X = (mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, mavlink.MAV_CMD_CAMERA_TRACK_POINT,
+               mavlink.MAV_CMD_CAMERA_STOP_TRACKING)
+    assert len(c.receive(_cmd_from(R, *rect), 0).commands) == 1
+    assert len(c.receive(_cmd_from(R, 0.25, 0.5, 0.3, 0.56), 100_000).commands) == 1  # other params
+    assert len(c.receive(_cmd_from(R, *rect), 200_000).commands) == 1  # params back: new again
+    assert len(c.receive(_cmd_from(R, *rect, src=(254, 190)), 300_000).commands) == 1  # other sender
+    assert c.receive(_cmd_from(R, *rect), 400_000).commands == []  # repeat of (255, 190)'s last
+    # track, stop, the same track: the operator selected the same box again
+    assert c.receive(_cmd_from(X), 500_000).commands == [StopTracking()]
+    assert len(c.receive(_cmd_from(R, *rect), 600_000).commands) == 1
+    assert len(c.receive(_cmd_from(P, 0.5, 0.5, 0.02), 700_000).commands) == 1
+    # a repeated stop is carried out again (it is idempotent), as a repeated request is answered
+    assert c.receive(_cmd_from(X), 800_000).commands == [StopTracking()]
+    assert c.receive(_cmd_from(X), 900_000).commands == [StopTracking()]
+    req = _cmd_from(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION)
+    for t in (1_000_000, 1_100_000):
+        assert [m.get_type() for m in c.receive(req, t).messages] == ["COMMAND_ACK", "CAMERA_INFORMATION"]
+    assert c.stats.commands_repeated == 1
+
+
+def test_a_retransmitted_denied_track_command_gets_its_denial_again():
+    c = _component()
+    bad = (0.2, 0.2, 0.2, 0.3)
+    assert _acks(c.receive(_cmd_from(mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, *bad), 0)) == [
+        (mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, mavlink.MAV_RESULT_DENIED)]
+    out = c.receive(_cmd_from(mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, *bad, confirmation=1), 500_000)
+    assert _acks(out) == [(mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, mavlink.MAV_RESULT_DENIED)]
+    assert out.commands == [] and c.stats.commands_denied == 1
+
+
+@pytest.mark.parametrize("command, params", [
+    (mavlink.MAV_CMD_REQUEST_MESSAGE, (mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION,)),
+    (mavlink.MAV_CMD_REQUEST_MESSAGE, (float("nan"),)),
+    (mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (mavlink.MAVLINK_MSG_ID_ATTITUDE, 100_000)),
+])
+def test_a_broadcast_request_for_a_message_we_do_not_provide_is_not_answered(command, params):
+    # the autopilot answers it; our DENIED raced its real answer
+    c = _component()
+    assert c.receive(_cmd(command, *params, target_component=0), 0).messages == []
+    assert c.stats.commands_denied == 0 and c.stats.commands_ignored == 1
+    # addressed to the camera, it is refused as before
+    assert _acks(c.receive(_cmd(command, *params), 0)) == [(command, mavlink.MAV_RESULT_DENIED)]
+
+
+def test_a_broadcast_request_for_what_we_provide_is_answered():
+    c = _component()
+    out = c.receive(_cmd(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION,
+                         target_component=0), 0)
+    assert [m.get_type() for m in out.messages] == ["COMMAND_ACK", "CAMERA_INFORMATION"]
+    out = c.receive(_cmd(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, TRACKING_ID, -5, target_component=0), 0)
+    assert _acks(out) == [(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAV_RESULT_DENIED)]  # ours, bad
+
+
+TRACKING_ID = mavlink.MAVLINK_MSG_ID_CAMERA_TRACKING_IMAGE_STATUS
+RECT = (0.25, 0.5, 0.3, 0.55)
+
+
+@pytest.mark.parametrize("command, params", [
+    (mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, RECT + (101,)),        # param5
+    (mavlink.MAV_CMD_CAMERA_TRACK_POINT, (0.5, 0.5, 0.02, 101)),    # param4
+    (mavlink.MAV_CMD_CAMERA_TRACK_POINT, (0.5, 0.5, 0.02, 3)),      # a camera on the autopilot
+    (mavlink.MAV_CMD_CAMERA_STOP_TRACKING, (101,)),                  # param1
+])
+def test_a_command_for_another_camera_id_is_not_carried_out(command, params):
+    c = _component()
+    c.receive(_cmd(mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, 0.1, 0.1, 0.2, 0.2), 0)  # we track
+    # broadcast: silently ignored (camera 101 answers it)
+    out = c.receive(_cmd(command, *params, target_component=0), 100_000)
+    assert out.messages == [] and out.commands == []
+    assert _wire(c.tracking_status()).rec_top_x == pytest.approx(0.1)  # our tracking untouched
+    # addressed to us: DENIED with the reason
+    out = c.receive(_cmd(command, *params), 200_000)
+    assert _acks(out) == [(command, mavlink.MAV_RESULT_DENIED)] and out.commands == []
+    text = _wire(out.messages[1], mavlink.MAVLink(None, srcSystem=1, srcComponent=100)).text
+    assert "denied: for camera" in text and str(int(params[-1])) in text, text
+    assert _wire(c.tracking_status()).tracking_mode == mavlink.CAMERA_TRACKING_MODE_RECTANGLE
+
+
+@pytest.mark.parametrize("camera_id", [0.0, float("nan"), 100.0])
+def test_camera_id_zero_nan_or_ours_means_us(camera_id):
+    c = _component()
+    for target in (0, 100):
+        out = c.receive(_cmd(mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, *RECT, camera_id,
+                             target_component=target), target)
+        assert _acks(out) == [(mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, mavlink.MAV_RESULT_ACCEPTED)]
+        assert len(out.commands) == 1
+        out = c.receive(_cmd(mavlink.MAV_CMD_CAMERA_STOP_TRACKING, camera_id, target_component=target), target)
+        assert out.commands == [StopTracking()]
+
+
+def test_the_status_stays_normalised_when_the_box_reaches_over_the_edge():
+    from onboard.core.types import Box, FrameResult
+
+    c = CameraComponent(system_id=1, width_px=320, height_px=256, start_us=0)
+    c.receive(_cmd(mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, 0.0, 0.0, 0.2, 0.2), 0)
+    c.on_result(FrameResult(1, 0, None, Box(-20.0, -10.0, 64.0, 51.0), 0.5, None, (), 0.0, "ok"))
+    st = _wire(c.tracking_status())
+    assert (st.rec_top_x, st.rec_top_y) == (0.0, 0.0)  # the part inside the image
+    assert st.rec_bottom_x == pytest.approx((-20 + 0.5 + 64) / 320) and st.rec_bottom_y == pytest.approx(41.5 / 256)
+    c.on_result(FrameResult(2, 0, None, Box(300.0, 240.0, 64.0, 51.0), 0.5, None, (), 0.0, "ok"))
+    st = _wire(c.tracking_status())
+    assert st.rec_top_x == pytest.approx(300.5 / 320) and st.rec_top_y == pytest.approx(240.5 / 256)
+    assert (st.rec_bottom_x, st.rec_bottom_y) == (1.0, 1.0)
+    c.receive(_cmd(mavlink.MAV_CMD_CAMERA_TRACK_POINT, 0.02, 0.02, 0.05), 0)
+    c.on_result(FrameResult(3, 0, None, Box(-40.0, -40.0, 32.0, 32.0), 0.5, None, (), 0.0, "ok"))
+    st = _wire(c.tracking_status())
+    assert (st.point_x, st.point_y) == (0.0, 0.0) and st.radius == pytest.approx(0.05)
+    for v in (st.rec_top_x, st.rec_top_y, st.rec_bottom_x, st.rec_bottom_y):
+        assert math.isnan(v)
+
+
+def test_camera_information_carries_the_identity_it_is_given():
+    from onboard.camera_component import CameraIdentity
+
+    c = CameraComponent(system_id=1, width_px=W, height_px=H, start_us=0,
+                        identity=CameraIdentity(focal_length_mm=3.5, sensor_width_mm=3.68, sensor_height_mm=2.76))
+    info = _wire(c.camera_information(0))
+    assert (info.focal_length, info.sensor_size_h, info.sensor_size_v) == pytest.approx((3.5, 3.68, 2.76))
+
+
+def test_set_message_interval_only_minus_one_stops_and_the_floor_is_the_tick():
+    c = _component()
+    S = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+    assert _acks(c.receive(_cmd(S, TRACKING_ID, 100_000), 0)) == [(S, mavlink.MAV_RESULT_ACCEPTED)]
+    for bad in (-2, -0.5, -1e6, float("nan"), float("-inf")):
+        assert _acks(c.receive(_cmd(S, TRACKING_ID, bad), 0)) == [(S, mavlink.MAV_RESULT_DENIED)], bad
+        assert c.status_interval_us == 100_000, bad  # the stream goes on as it was
+    c.receive(_cmd(S, TRACKING_ID, 0), 0)
+    assert c.status_interval_us == 200_000  # 0: the default rate
+    # below the floor (the service's 20 ms tick): accepted, streamed at the floor
+    from onboard.camera_component import MIN_STATUS_INTERVAL_US
+    from onboard.service import TICK_S
+
+    assert MIN_STATUS_INTERVAL_US == round(TICK_S * 1e6) == 20_000
+    assert _acks(c.receive(_cmd(S, TRACKING_ID, 1_000), 10_000_000)) == [(S, mavlink.MAV_RESULT_ACCEPTED)]
+    assert c.status_interval_us == 20_000
+    n = sum(m.get_type() == "CAMERA_TRACKING_IMAGE_STATUS"
+            for t in range(10_000_000, 11_000_000, 10_000) for m in c.tick(t).messages)
+    assert n == 50
+    c.receive(_cmd(S, TRACKING_ID, -1), 0)
+    assert c.status_interval_us is None
+
+
+def test_a_track_command_before_the_first_frame_is_accepted_as_the_docstring_says():
+    import onboard.camera_component as cc
+
+    c = _component()
+    out = c.receive(_cmd(mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, *RECT), 0)
+    assert _acks(out) == [(mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, mavlink.MAV_RESULT_ACCEPTED)]
+    assert out.commands[0].frame_index is None  # the next frame
+    # the docstring used to promise FAILED for "no camera frame seen yet", which was never sent
+    assert "no camera frame seen yet" not in cc.__doc__
+    assert "FAILED and TEMPORARILY_REJECTED are not used" in cc.__doc__
+
+
+def test_request_camera_information_param1():
+    c = _component()
+    R = mavlink.MAV_CMD_REQUEST_CAMERA_INFORMATION
+    out = c.receive(_cmd(R, 1), 0)
+    assert [m.get_type() for m in out.messages] == ["COMMAND_ACK", "CAMERA_INFORMATION"]
+    out = c.receive(_cmd(R, 0), 0)  # "no action"
+    assert _acks(out) == [(R, mavlink.MAV_RESULT_ACCEPTED)] and len(out.messages) == 1
+    for bad in (2, 0.5, -1, float("nan")):
+        out = c.receive(_cmd(R, bad), 0)
+        assert _acks(out) == [(R, mavlink.MAV_RESULT_DENIED)] and len(out.messages) == 1, bad

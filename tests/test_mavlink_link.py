@@ -247,3 +247,81 @@ def test_a_udpout_host_name_is_looked_up_once_off_the_loop(monkeypatch):
         assert len(got) == 5 and lookups == ["autopilot.test"], (len(got), lookups)
 
     asyncio.run(main())
+
+
+def _heartbeat():
+    return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3)
+
+
+@pytest.mark.parametrize("signed", [True, False])
+def test_only_a_sender_of_a_valid_frame_becomes_a_udp_peer(tmp_path, signed):
+    """Any datagram made its sender a peer, before it was decoded or its signature checked: 200
+    sockets sending one garbage byte to a signed service each got its heartbeats (an amplifier).
+    Now a sender is a peer once a valid MAVLink frame came from it; with signing on, not one whose
+    signature failed (a wrong key, a replay).  An unsigned frame still counts: an unsigned
+    ground station must discover the camera (tests/test_mavsdk_interop.py), unsigned telemetry
+    is accepted."""
+    async def main():
+        port, got = _free_port(), []
+        link = _run_link(port, got, **({"key": KEY, "state_dir": tmp_path} if signed else {}))
+        task = asyncio.create_task(link.run())
+        await link.connected.wait()
+        garbage = [Peer(port) for _ in range(20)]
+        for g in garbage:
+            g.sock.sendto(b"\x00", g.addr)
+        half = Peer(port)  # a frame cut short: its CRC cannot check
+        half.sock.sendto(bytes(_heartbeat().pack(half.mav))[:-3], half.addr)
+        bad_crc = Peer(port)
+        buf = bytearray(_heartbeat().pack(bad_crc.mav))
+        buf[-1] ^= 0xFF
+        bad_crc.resend(bytes(buf))
+        good = Peer(port, key=KEY if signed else None)
+        unsigned, wrong, replay = Peer(port), Peer(port, key=bytes(32)), Peer(port)
+        good_buf = good.send(_heartbeat())
+        unsigned.send(_heartbeat())
+        wrong.send(_heartbeat())
+        await _until(lambda: len(got) >= 3)
+        replay.resend(good_buf)  # someone else replaying the good peer's frame
+        await asyncio.sleep(0.1)
+        assert link.send(mavlink.MAVLink_heartbeat_message(30, 8, 0, 0, 4, 3))
+        await asyncio.sleep(0.1)
+        heard = {id(p) for p in PEERS if any(m.get_type() == "HEARTBEAT" for m in p.received())}
+        peers = set(link._peers)
+        await _cancel(task)
+        expected = [good, unsigned] if signed else [good, unsigned, wrong, replay]
+        assert heard == {id(p) for p in expected}
+        assert peers == {p.sock.getsockname() for p in expected}
+
+    asyncio.run(main())
+
+
+def test_udp_peers_that_went_quiet_are_pruned(monkeypatch):
+    import onboard.adapters.mavlink as link_module
+
+    monkeypatch.setattr(link_module, "UDP_PEER_TIMEOUT_US", 300_000)
+
+    async def main():
+        port, got = _free_port(), []
+        link = _run_link(port, got)
+        task = asyncio.create_task(link.run())
+        await link.connected.wait()
+        quiet, talking = Peer(port), Peer(port)
+        quiet.send(_heartbeat())
+        talking.send(_heartbeat())
+        await _until(lambda: len(got) == 2)
+        assert len(link._peers) == 2
+        await asyncio.sleep(0.2)
+        talking.send(_heartbeat())
+        await asyncio.sleep(0.15)  # quiet's last frame is now over 0.3 s old, talking's 0.15 s
+        assert link.send(_heartbeat())
+        await asyncio.sleep(0.05)
+        peers = set(link._peers)
+        quiet_heard, talking_heard = quiet.received(), talking.received()
+        await asyncio.sleep(0.3)
+        alone = link.send(_heartbeat())
+        await _cancel(task)
+        assert peers == {talking.sock.getsockname()}  # pruned, not only skipped
+        assert not quiet_heard and talking_heard
+        assert not alone and link._peers == {}
+
+    asyncio.run(main())

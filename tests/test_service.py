@@ -328,3 +328,32 @@ def test_the_stop_line_rounds_to_one_decimal_and_names_the_log():
         "stopped: 0 frames, 227 budget misses, 79 dropped, latency p50 n/a p99 n/a, "
         "downlink down: host g.invalid does not resolve (Name or service not known), "
         "no MCAP log ([log] mcap = false)")
+
+
+@pytest.mark.parametrize("camera, expected", [
+    ({"focal_length_mm": 4.4, "sensor_width_mm": 6.17, "sensor_height_mm": 4.55}, (4.4, 6.17, 4.55)),
+    ({}, (3.5, 3.68, 2.76)),  # the section's defaults are a lens and a sensor too
+    ({"fx": 200.0, "fy": 200.0, "focal_length_mm": 4.4}, None),  # in pixels: no lens, no sensor
+])
+def test_camera_information_reports_the_configured_lens_and_sensor(tmp_path, camera, expected):
+    """CAMERA_INFORMATION said NaN for focal length and sensor size although [camera] gave them:
+    the service built its camera component without them."""
+    from onboard.service import Service
+
+    cfg = config_from_dict({
+        "mavlink": {"connection": f"udpin:127.0.0.1:{_free_port()}", "request_streams": False},
+        "camera": {"source": "none.avi", "width": 160, "height": 120, "fps": 15.0, **camera},
+        "log": {"mcap": False, "state_dir": str(tmp_path / "state")},
+    }, base_dir=str(tmp_path))
+    svc = Service(cfg, engine_factory=lambda camera: object())
+    try:
+        info = svc.component.camera_information(svc.start_us)
+        info = mavlink.MAVLink(None).decode(bytearray(info.pack(mavlink.MAVLink(None, srcSystem=1, srcComponent=100))))
+    finally:
+        svc._executor.shutdown(wait=False)
+    got = (info.focal_length, info.sensor_size_h, info.sensor_size_v)
+    if expected is None:
+        assert all(np.isnan(v) for v in got), got
+    else:
+        assert got == pytest.approx(expected), got
+    assert (info.resolution_h, info.resolution_v) == (160, 120)

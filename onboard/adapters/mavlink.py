@@ -24,6 +24,15 @@ it).  The signing timestamp and the per-stream timestamps are saved in the state
 (``signing.json``) every 10 s and on exit, so they survive restarts and a packet recorded before a
 restart is still a replay after it.
 
+**UDP peers.**  A ``udpin`` link sends to every address a valid MAVLink frame (CRC good, a known
+message) came from in the last `UDP_PEER_TIMEOUT_US` (10 s); peers quiet for longer are pruned.
+Garbage or a frame with a bad CRC makes no peer — any datagram used to, so whoever sent one byte
+got the heartbeats and the status stream — and with signing on neither does a frame whose
+signature fails (wrong key, replay).  An *unsigned* valid frame still makes a peer with signing
+on: telemetry may be unsigned (an autopilot behind a router, whose stream requests go back the
+same way), and a ground station that cannot sign (MAVSDK 4.x) must still discover the camera
+from its heartbeats (``tests/test_mavsdk_interop.py``); its commands are refused all the same.
+
 **A port another process holds.**  A ``udpin`` port that is taken when the service starts is a
 configuration error, not a loss: another process (a second instance, MAVProxy, mavlink-router,
 MAVSDK) owns the autopilot's link, and retrying would run the camera on, silently, without
@@ -89,6 +98,12 @@ class EndpointRefused(UserError):
     is stopped): the unit restarts on 75 and not on 2."""
 
     exit_status = EXIT_TEMPFAIL
+
+
+def _carries_signature(msg: Any) -> bool:
+    """Whether a decoded MAVLink 2 frame came with a signature block (valid or not)."""
+    header = getattr(msg, "_header", None)
+    return bool(getattr(header, "incompat_flags", 0) & mavlink.MAVLINK_IFLAG_SIGNED)
 
 
 def companion_now_us() -> int:
@@ -252,11 +267,19 @@ class MavlinkLink:
 
     # ------------------------------------------------------------------------------- receiving
 
-    def feed(self, data: bytes, recv_us: int) -> None:
-        """Bytes from the transport, already stamped: decode, dispatch, and watch for the autopilot."""
+    def feed(self, data: bytes, recv_us: int, peer: Any = None) -> None:
+        """Bytes from the transport, already stamped: decode, dispatch, and watch for the autopilot.
+
+        `peer`: the UDP address the bytes came from; it becomes a peer (we send to it) with a
+        message from it that decoded (CRC good, a known message) and, with signing on, was either
+        correctly signed (pymavlink's ``get_signed()``: our check passed, not a replay) or carried
+        no signature at all; a signature that failed makes no peer.  Registered before the
+        message is dispatched, so the answer to it reaches it."""
         self.stats.bytes_in += len(data)
         for msg, t_us in self.decoder.feed(data, recv_us):
             self.stats.messages_in += 1
+            if peer is not None and (self.signing is None or msg.get_signed() or not _carries_signature(msg)):
+                self._peers[peer] = t_us
             if msg.get_type() == "HEARTBEAT" and msg.type not in (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_CAMERA) \
                     and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
                 self._on_autopilot(msg.get_srcSystem(), msg.get_srcComponent(), t_us)
@@ -360,8 +383,8 @@ class MavlinkLink:
         fixed = None if listen else (host, port)
 
         def on_data(data: bytes, addr: Any, recv_us: int) -> None:
-            self._peers[addr] = recv_us
-            self.feed(data, recv_us)
+            # not every sender is a peer: only one a valid frame came from (see `feed`)
+            self.feed(data, recv_us, peer=addr)
 
         kw = {"local_addr": (host, port)} if listen else {"local_addr": ("0.0.0.0" if host != "127.0.0.1" else "127.0.0.1", 0)}
         transport, proto = await loop.create_datagram_endpoint(lambda: _UdpProtocol(on_data), **kw)
@@ -371,7 +394,9 @@ class MavlinkLink:
                 transport.sendto(buf, fixed)
                 return True
             now = companion_now_us()
-            peers = [a for a, t in self._peers.items() if now - t < UDP_PEER_TIMEOUT_US]
+            if any(now - t >= UDP_PEER_TIMEOUT_US for t in self._peers.values()):  # gone quiet
+                self._peers = {a: t for a, t in self._peers.items() if now - t < UDP_PEER_TIMEOUT_US}
+            peers = list(self._peers)
             for a in peers:
                 transport.sendto(buf, a)
             return bool(peers)
