@@ -312,8 +312,8 @@ def measure(shared: Path | None = None, *, n_frames: int = 40, gps_error_px: flo
                 f_m2.append(segmentation_scores(mask, seq.labels[k]))
                 f_cl.append(segmentation_scores(mask_cl, seq.labels[k]))
         out["f1"][label] = {
-            "method2_prf": tuple(float(v) for v in np.mean(f_m2, axis=0)),
-            "classical_orb_prf": tuple(float(v) for v in np.mean(f_cl, axis=0)),
+            "method2_prf": _nanmean_rows(f_m2),
+            "classical_orb_prf": _nanmean_rows(f_cl),
         }
     return out
 
@@ -387,8 +387,9 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
     best = {key: min(float(np.median(r[key])) for r in runs) for key in ("bg", "ref", "tot", "blob")}
     orb = min(float(np.median(c["orb"])) for c in classical)
     m2, cl = runs[0], classical[0]
-    mean_m2 = np.mean(m2["scores"], axis=0) if m2["scores"] else (float("nan"),) * 3
-    mean_cl = np.mean(cl["scores"], axis=0) if cl["scores"] else (float("nan"),) * 3
+    # NaN-aware: a frame's undefined ratios are NaN (`similarity.scores_from_counts`)
+    mean_m2 = _nanmean_rows(m2["scores"])
+    mean_cl = _nanmean_rows(cl["scores"])
     return {
         "size": f"{w_px}x{h_px}",
         "frames": len(m2["tot"]),
@@ -408,6 +409,13 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
         "classical_f1_pooled": pooled_f1(cl["counts"]),
         "scored_frames": len(m2["scores"]),
     }
+
+
+def _nanmean_rows(scores: list[tuple[float, float, float]]) -> tuple[float, float, float]:
+    """Per-column means of (precision, recall, F1) rows over the frames where each is defined."""
+    arr = np.asarray(scores, dtype=float).reshape(-1, 3)
+    return tuple(float(c[np.isfinite(c)].mean()) if np.isfinite(c).any() else float("nan")
+                 for c in arr.T)
 
 
 def classical_figures(recording: Path, *, warmup: int = 30) -> dict:

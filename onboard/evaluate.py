@@ -1,13 +1,16 @@
 """`onboard eval`: the thesis's figures (Tables 4.1, 4.2; Sec. 2.4.1.8) against ground truth.
 
-* Perfect-tracker window (Table 4.1): the ground-truth box of frame t-1 gives a search window twice
-  its size; the window is carried to frame t by the *system's* ego-motion (the results'
-  ``prev_from_cur``) and compared with frame t's ground truth: overlap J (eq. 4.14) with the window
-  the ground truth implies, containment C (eq. 4.15) of the ground-truth box.  The same without
-  correction (the window stays put) is reported beside it.
-* Tracker (Table 4.2): overlap O_k (eq. 2.1) of the tracked box with the ground truth and PASCAL
-  (eq. 2.2, O_k > 0.5), over the frames from the target's selection on where it is visible; the
-  Δ-factor is PASCAL over the baseline's PASCAL.
+* Perfect-tracker window (Table 4.1): the ground-truth box of the last frame processed before t
+  (t-1, unless the engine skipped frames) gives a search window twice its size; the window is
+  carried to frame t by the *system's* ego-motion (the results' ``prev_from_cur``) and compared
+  with frame t's ground truth: overlap J (eq. 4.14) with the window the ground truth implies,
+  containment C (eq. 4.15) of the ground-truth box.  The same without correction (the window
+  stays put) is reported beside it.
+* Tracker (Table 4.2): overlap O_k (eq. 2.1) of the tracked box, clipped to the image as the
+  ground truth is, with the ground truth and PASCAL (eq. 2.2, O_k > 0.5), over the frames after
+  the target's selection where it is visible or a track is reported (a false track: O_k = 0);
+  the selection frame, which reports the operator's box back, is not scored.  The Δ-factor is
+  PASCAL over the baseline's PASCAL.
 * Ego reprojection error: per frame, the mean distance in pixels between a grid of current-frame
   pixels mapped by the estimated and by the true ``prev_from_cur``; median and p95 over frames.
 """
@@ -137,13 +140,22 @@ def _inside(box: Box, camera: CameraModel, margin_px: float = 1.0) -> bool:
 
 def window_figures(results: list[dict], gt: GroundTruth, camera: CameraModel) -> dict:
     """Table 4.1 over frame pairs whose target is wholly in view in both frames (a box clipped by
-    the image border is not the target's footprint, so no window can be expected to contain it)."""
-    by_frame = {r["frame"]: r for r in results}
+    the image border is not the target's footprint, so no window can be expected to contain it).
+
+    A pair is (last processed frame, frame): a frame the engine skipped (`frame_was_skipped`:
+    corrupt, an engine error) holds no motion and is no pair, and the next frame's
+    ``prev_from_cur`` goes back to the last frame processed, so its window is built from that
+    frame's box (:func:`relabel` composes the truth the same way)."""
     j_c, c_c, j_u, c_u = [], [], [], []
-    for k, box in gt.boxes.items():
-        prev = gt.boxes.get(k - 1)
-        r = by_frame.get(k)
-        if prev is None or r is None or not (_inside(prev, camera) and _inside(box, camera)):
+    prev_frame = None  # the last frame the engine processed
+    for r in results:
+        if frame_was_skipped(str(r.get("status", ""))):
+            continue
+        k, i = r["frame"], prev_frame
+        prev_frame = k
+        box = gt.boxes.get(k)
+        prev = None if i is None else gt.boxes.get(i)
+        if prev is None or box is None or not (_inside(prev, camera) and _inside(box, camera)):
             continue
         window_prev = search_window(prev)
         window_truth = search_window(box)
@@ -161,24 +173,74 @@ def window_figures(results: list[dict], gt: GroundTruth, camera: CameraModel) ->
     }
 
 
-def tracker_figures(results: list[dict], gt: GroundTruth) -> dict:
-    started = [r["frame"] for r in results if r.get("track") is not None]
+def clip_to_image(box: Box, width_px: int, height_px: int) -> Box:
+    """`box` clipped to the image's extent [-0.5, W-0.5] x [-0.5, H-0.5] (DESIGN.md: pixel
+    coordinates have their origin at the top-left pixel's centre), as the simulator clips the
+    ground-truth boxes; a box wholly outside becomes an empty one."""
+    x0, y0 = max(box.x_px, -0.5), max(box.y_px, -0.5)
+    x1 = min(box.x_px + box.w_px, width_px - 0.5)
+    y1 = min(box.y_px + box.h_px, height_px - 0.5)
+    return Box(x0, y0, max(x1 - x0, 0.0), max(y1 - y0, 0.0))
+
+
+def _is_selection(r: dict) -> bool:
+    """The engine's result for the frame a target was started on: it reports the operator's box
+    back as the track, with score 1.0 and no search window (`Engine.process_frame`); a tracker
+    step that finds a box always reports the window it searched."""
+    return r.get("track") is not None and r.get("window") is None and r.get("score") == 1.0
+
+
+def tracker_figures(results: list[dict], gt: GroundTruth,
+                    image_px: tuple[int, int] | None = None) -> dict:
+    """Table 4.2: overlap O_k (eq. 2.1) and PASCAL (eq. 2.2, the share of the K frames with
+    O_k > 0.5) from the target's selection on.
+
+    * The frames are scored from the selection frame on: the first one the engine marks as a
+      start (:func:`_is_selection`), else the first with a track or a search window.  It and any
+      later start (a new selection) are left out: they report the operator's own box back
+      (O ~ 1), a free success for corrected and baseline alike.  A track lost right after the
+      selection costs the frames since (O = 0), not the frames before a later box.
+    * A frame counts in K when the target is visible (O = 0 without a track) or when a track is
+      reported while the target is out of view: a false track, TP = 0, hence O = 0
+      (``false_tracks``).  A frame with neither is left out.
+    * With `image_px` (W, H), the track box is clipped to the image extent first, as the
+      ground-truth box is (:func:`clip_to_image`)."""
+    marked = [r for r in results if _is_selection(r)]
+    # without the engine's mark (a file of another origin, a target picked on an older frame and
+    # carried forward): from the first frame the tracker was active, left out if it has a track
+    # but no window (the operator's box reported back)
+    started = marked or [r for r in results
+                         if r.get("track") is not None or r.get("window") is not None]
     if not started:
-        return {"frames": 0, "overlap": None, "pascal": None, "selected": False}
-    first = min(started)
+        return {"frames": 0, "overlap": None, "overlap_sd": None, "pascal": None,
+                "false_tracks": 0, "selection_frame": None, "selected": False}
+    start = started[0]
+    first = start["frame"]
     overlaps = []
+    false_tracks = 0
     for r in results:
         k = r["frame"]
-        if k < first or k not in gt.boxes:
+        if k < first or _is_selection(r) or (
+                r is start and r.get("track") is not None and r.get("window") is None):
             continue
         track = _box(r.get("track"))
-        overlaps.append(0.0 if track is None else overlap(track, gt.boxes[k]))
+        if track is not None and image_px is not None:
+            track = clip_to_image(track, *image_px)
+        truth = gt.boxes.get(k)
+        if truth is None:
+            if track is not None:
+                false_tracks += 1
+                overlaps.append(0.0)
+            continue
+        overlaps.append(0.0 if track is None else overlap(track, truth))
     arr = np.array(overlaps)
     return {
         "frames": len(overlaps),
         "overlap": float(arr.mean()) if len(arr) else None,
         "overlap_sd": float(arr.std()) if len(arr) else None,
         "pascal": float((arr > 0.5).mean()) if len(arr) else None,
+        "false_tracks": false_tracks,
+        "selection_frame": first,
         "selected": True,
     }
 
@@ -218,7 +280,7 @@ def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = N
 
         report["registration_mssim"] = registration_figures(recording, results_path)
     if baseline is not None:
-        add_baseline_tracker(report, baseline, gt)
+        add_baseline_tracker(report, baseline, gt, camera)
     return report
 
 
@@ -258,6 +320,7 @@ def results_figures(results: list[dict], gt: GroundTruth, camera: CameraModel) -
     errs = ego_errors_px(processed, processed_gt, camera)
     return {
         "frames": len(results),
+        "image_px": [camera.width_px, camera.height_px],
         "degraded_frames": sum(1 for r in results if r.get("status") != "ok"),
         "ego_px": {
             "frames": len(errs),
@@ -265,13 +328,18 @@ def results_figures(results: list[dict], gt: GroundTruth, camera: CameraModel) -
             "p95": float(np.percentile(errs, 95)) if errs else None,
         },
         "window": window_figures(processed, processed_gt, camera),
-        "tracker": tracker_figures(processed, processed_gt),
+        "tracker": tracker_figures(processed, processed_gt,
+                                   (camera.width_px, camera.height_px)),
     }
 
 
-def add_baseline_tracker(report: dict, baseline: list[dict], gt: GroundTruth) -> None:
-    """The baseline run's tracker figures into `report`, and PASCAL's ratio of ours to it."""
-    base = tracker_figures(*relabel(baseline, gt))
+def add_baseline_tracker(report: dict, baseline: list[dict], gt: GroundTruth,
+                         camera: CameraModel | None = None) -> None:
+    """The baseline run's tracker figures into `report`, and PASCAL's ratio of ours to it; the
+    tracks are clipped to `camera`'s image, or to the size `report`'s own run was scored at."""
+    image_px = (report.get("image_px") if camera is None
+                else (camera.width_px, camera.height_px))
+    base = tracker_figures(*relabel(baseline, gt), None if image_px is None else tuple(image_px))
     report["baseline_tracker"] = base
     p, b = report["tracker"]["pascal"], base["pascal"]
     report["delta"] = None if p is None or not b else p / b
@@ -316,20 +384,26 @@ def format_report(report: dict) -> str:
     t = report["tracker"]
     lines.append(f"  tracker                  overlap {f(t['overlap'], True)}   "
                  f"PASCAL {f(t['pascal'], True)}   ({t['frames']} frames"
+                 + (f", {t['false_tracks']} of them false tracks (no target in view)"
+                    if t.get("false_tracks") else "")
                  + (": no target was selected; replay with --roi X,Y,W,H or --roi gt)"
                     if not t["selected"] else ")"))
     if "segmentation" in report:
         g = report["segmentation"]
         lines.append("  segmentation             " + "   ".join(
-            f"{k} {f(g[k])}" for k in ("precision", "recall", "f1", "f1_pooled"))
+            f"{k} {f(g.get(k))}" for k in ("precision", "recall", "f1", "precision_pooled",
+                                           "recall_pooled", "f1_pooled"))
             + f"   ({g['frames']} frames after a {g['warmup']}-frame warm-up"
+            + (f", {g['frames_without_gt_foreground']} without foreground in the truth"
+               if g.get("frames_without_gt_foreground") else "")
             + (f"; {g['missing_masks']} without a mask file, not scored)" if g["missing_masks"]
                else f": the recording has {g['labelled_frames']}, none after it)"
                if g.get("labelled_frames", g["warmup"] + 1) <= g["warmup"] else ")"))
     if "classical" in report:
         c = report["classical"]
         lines.append("  classical workflow       " + "   ".join(
-            f"{k} {f(c[k])}" for k in ("precision", "recall", "f1", "f1_pooled"))
+            f"{k} {f(c.get(k))}" for k in ("precision", "recall", "f1", "precision_pooled",
+                                           "recall_pooled", "f1_pooled"))
             + "   (ORB + RANSAC, full-frame warp, MOG2; the same frames and speck removal)")
         lines.append(f"    F1 ours / classical    {f(c['f1_ratio'], digits=2)} x   pooled "
                      f"{f(c['f1_pooled_ratio'], digits=2)} x   per frame: classical "
@@ -348,7 +422,8 @@ def format_report(report: dict) -> str:
     if "baseline_tracker" in report:
         b = report["baseline_tracker"]
         lines.append(f"  baseline                 overlap {f(b['overlap'], True)}   "
-                     f"PASCAL {f(b['pascal'], True)}   Δ-factor (PASCAL over the "
+                     f"PASCAL {f(b['pascal'], True)}   ({b['frames']} frames, "
+                     f"{b.get('false_tracks', 0)} false tracks)   Δ-factor (PASCAL over the "
                      f"baseline's) {f(report['delta'])}")
     return "\n".join(lines)
 

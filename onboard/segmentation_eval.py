@@ -122,21 +122,39 @@ def load_gt_ego(recording: Path) -> dict[int, np.ndarray]:
 
 
 def _prf_summary(scores: list[tuple[float, float, float]], counts: np.ndarray) -> dict:
-    """Per-frame means of precision/recall/F1, and the F1 of the pixels pooled over the frames."""
-    if not scores:
-        return {"precision": None, "recall": None, "f1": None, "f1_pooled": None, "frames": 0}
-    from onboard.core.similarity import pooled_f1
+    """Per-frame means of precision/recall/F1 over the frames where each is defined (NaN-aware:
+    `similarity.scores_from_counts` makes an undefined ratio NaN), the precision, recall and F1 of
+    the pixels pooled over the frames, and the number of frames without ground-truth foreground
+    (recall undefined)."""
+    from onboard.core.similarity import pooled_f1, pooled_scores
 
-    p, r, f = (float(v) for v in np.mean(scores, axis=0))
-    return {"precision": p, "recall": r, "f1": f, "f1_pooled": pooled_f1(counts), "frames": len(scores)}
+    if not scores:
+        return {"precision": None, "recall": None, "f1": None, "precision_pooled": None,
+                "recall_pooled": None, "f1_pooled": None, "frames": 0,
+                "frames_without_gt_foreground": 0}
+    arr = np.asarray(scores, dtype=float).reshape(-1, 3)
+    p, r, f = (_nanmean(arr[:, i]) for i in range(3))
+    p_pooled, r_pooled, _ = pooled_scores(counts)
+    return {"precision": p, "recall": r, "f1": f, "precision_pooled": p_pooled,
+            "recall_pooled": r_pooled, "f1_pooled": pooled_f1(counts), "frames": len(scores),
+            "frames_without_gt_foreground": int(np.isnan(arr[:, 1]).sum())}
+
+
+def _nanmean(v: np.ndarray) -> float:
+    """Mean of the finite entries; NaN when there are none (without numpy's warning)."""
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if v.size else float("nan")
 
 
 def segmentation_figures(recording: Path, masks_dir: Path, *, warmup: int = 30) -> dict:
     """Pixel precision/recall/F1 of ``DIR/{k:06d}.png`` masks against gt/masks.npz after `warmup`.
 
-    Precision, recall and `f1` are means over frames (`similarity.segmentation_scores`'s
-    conventions for empty frames); `f1_pooled` is the F1 of all scored pixels together
-    (`similarity.pooled_f1`).  A frame after the warm-up without a mask file counts as missing
+    Precision, recall and `f1` are means over the frames where each is defined
+    (`similarity.segmentation_scores`: precision is undefined in a frame where nothing is
+    predicted, recall in one without ground-truth foreground, F1 in one with neither);
+    `precision_pooled`, `recall_pooled` and `f1_pooled` are those of all scored pixels together
+    (`similarity.pooled_scores`), and `frames_without_gt_foreground` counts the scored frames
+    with nobody in them.  A frame after the warm-up without a mask file counts as missing
     (reported, not scored).
     """
     from onboard.core.similarity import pixel_counts, scores_from_counts
@@ -195,6 +213,20 @@ def _results_egos(results_path: Path) -> dict[int, np.ndarray | None]:
     return out
 
 
+def _composed_truth(truth: dict[int, np.ndarray], before: int, frame: int) -> np.ndarray | None:
+    """The true prev_from_cur from frame `frame` back to frame `before` (< `frame`): the
+    single-frame steps of gt/ego.csv composed over the frames between, which a sequence that
+    skipped a corrupt frame pairs (as `evaluate.relabel` composes them:
+    H(before <- frame) = H_{before+1} ... H_frame); None where a step is missing."""
+    h = np.eye(3)
+    for m in range(before + 1, frame + 1):
+        step = truth.get(m)
+        if step is None:
+            return None
+        h = h @ step
+    return h
+
+
 def registration_table(
     frames, egos, bounds, *, truth: dict[int, np.ndarray] | None = None,
     indices=None, pairs: int | None = None, results: list | None = None,
@@ -222,8 +254,8 @@ def registration_table(
         prev, cur = frames[k - 1], frames[k]
         bound = bounds[k] if bounds[k] is not None else 0.05 * max(cur.shape[:2])
         cands: dict[str, np.ndarray | None] = {"identity": np.eye(3)}
-        frame_id = k if indices is None else indices[k]
-        cands["truth"] = None if truth is None else truth.get(frame_id)
+        cands["truth"] = None if truth is None else _composed_truth(
+            truth, k - 1 if indices is None else indices[k - 1], k if indices is None else indices[k])
         tel = egos[k]
         cands["telemetry"] = tel
         for on, key in (("colour", "tel+dft_colour"), ("gradient", "tel+dft_gradient")):

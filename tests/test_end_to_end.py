@@ -41,7 +41,11 @@ def test_hover_yaw_corrected_beats_baseline(hover_yaw, tmp_path):
     assert report["window"]["C"] >= 0.995
     assert report["window"]["C"] >= report["window"]["C_uncorrected"]
     assert report["tracker"]["pascal"] >= 0.8
-    assert report["delta"] >= 1.5
+    # the Δ-factor; a baseline that keeps the target on no frame after its selection (PASCAL 0,
+    # the selection frame's free success no longer counted) has none: ours over 0
+    base = report["baseline_tracker"]["pascal"]
+    assert report["tracker"]["pascal"] >= 1.5 * base
+    assert report["delta"] is None if base == 0 else report["delta"] >= 1.5
 
 
 def test_telemetry_only_ego_motion(hover_yaw, tmp_path):
@@ -346,3 +350,114 @@ def test_eval_scores_a_run_that_dropped_frames_over_the_frames_it_skipped(hover_
     one_frame = ego_errors_px(read_results(tmp_path / "dropped.jsonl"), load_ground_truth(hover_yaw),
                               rec.camera)
     assert max(one_frame) > 5 * reports["dropped"]["ego_px"]["p95"]
+
+
+# --- Known answers of `onboard eval`'s tracker (Table 4.2) and window (Table 4.1) figures, on
+# hand-made results whose scores are worked out by hand in the comments.
+
+def _gt(boxes: dict, n: int):
+    from onboard.core.types import Box
+    from onboard.evaluate import GroundTruth
+
+    return GroundTruth({k: Box(*b) for k, b in boxes.items()}, {}, n)
+
+
+def _row(k, track=None, *, window=(0.0, 0.0, 1.0, 1.0), score=0.9, status="ok", ego=None):
+    # a tracker step that finds a box reports the window it searched and its score
+    return {"frame": k, "track": None if track is None else list(track),
+            "window": None if window is None else list(window), "score": score,
+            "status": status, "prev_from_cur": ego}
+
+
+def _selected(k, box):
+    # the engine's result for the frame a target was started on: the operator's box, score 1.0,
+    # no window (Engine.process_frame)
+    return _row(k, box, window=None, score=1.0)
+
+
+def test_tracker_counts_a_track_while_the_target_is_out_of_view_as_overlap_0():
+    # eq. 2.1: a track with no target in view has TP = 0, so O = 0, and it is one of the K frames
+    # of eq. 2.2; a frame with neither a track nor a target is not.
+    from onboard.evaluate import tracker_figures
+
+    b = (10.0, 10.0, 10.0, 10.0)
+    gt = _gt({0: b, 1: b, 2: b, 6: b}, 7)  # out of view on frames 3, 4, 5
+    results = [_selected(0, b), _row(1, b), _row(2, b), _row(3, (40, 40, 10, 10)),
+               _row(4, (40, 40, 10, 10)), _row(5, None), _row(6, b)]
+    t = tracker_figures(results, gt)
+    # K = frames 1, 2, 3, 4, 6 with O = 1, 1, 0, 0, 1 (frame 0 is the selection)
+    assert t["frames"] == 5 and t["false_tracks"] == 2, t
+    assert t["overlap"] == pytest.approx(0.6) and t["pascal"] == pytest.approx(0.6), t
+
+
+def test_tracker_clips_the_track_box_to_the_image_as_the_truth_is():
+    # 100x80 image, extent [-0.5, 99.5] x [-0.5, 79.5]: the simulator's truth boxes are clipped
+    # to it; an unclipped track box of the same target overlaps them by less than 1.
+    from onboard.evaluate import tracker_figures
+
+    gt = _gt({0: (40, 40, 10, 10), 1: (95, 10, 4.5, 10), 2: (-0.5, 20, 6.5, 10),
+              3: (40, 75, 10, 4.5)}, 4)
+    results = [_selected(0, (40, 40, 10, 10)),
+               _row(1, (95, 10, 10, 10)),    # unclipped O = 45/100 = 0.45
+               _row(2, (-4, 20, 10, 10)),    # unclipped O = 65/100 = 0.65
+               _row(3, (40, 75, 10, 8))]     # unclipped O = 45/80 = 0.5625
+    t = tracker_figures(results, gt, (100, 80))
+    assert t["frames"] == 3 and t["overlap"] == pytest.approx(1.0) and t["pascal"] == 1.0, t
+    unclipped = tracker_figures(results, gt)
+    assert unclipped["overlap"] == pytest.approx((0.45 + 0.65 + 0.5625) / 3)
+    assert unclipped["pascal"] == pytest.approx(2 / 3)
+
+
+def test_tracker_leaves_the_selection_frame_out_and_scores_from_it_on():
+    # frames 0, 1 before the selection at 2 are not scored; 2 reports the operator's own box
+    # (a free O = 1) and is not scored; the track is lost on 3 (O = 0), found on 4 (O = 1) and
+    # on 5 at (15, 10, 10, 10) against (10, 10, 10, 10): O = 50 / 150 = 1/3.
+    from onboard.evaluate import add_baseline_tracker, tracker_figures
+
+    b = (10.0, 10.0, 10.0, 10.0)
+    gt = _gt({k: b for k in range(6)}, 6)
+    corrected = [_row(0, window=None, score=None), _row(1, window=None, score=None),
+                 _selected(2, b), _row(3, None, status="tracker: lost: no candidate fits"),
+                 _row(4, b), _row(5, (15, 10, 10, 10))]
+    t = tracker_figures(corrected, gt)
+    assert t["selection_frame"] == 2 and t["frames"] == 3, t
+    assert t["overlap"] == pytest.approx(4 / 9) and t["pascal"] == pytest.approx(1 / 3), t
+    # the Δ-factor: ours 1/3 over a baseline that keeps the target on frames 3 and 4: 2/3 once
+    # its own selection frame is out, 0.5; with the selection frames scored it was (2/4) / (3/4)
+    baseline = [_row(0, window=None, score=None), _row(1, window=None, score=None),
+                _selected(2, b), _row(3, b), _row(4, b), _row(5, None)]
+    report = {"tracker": t, "image_px": [100, 80]}
+    add_baseline_tracker(report, baseline, gt)
+    assert report["baseline_tracker"]["pascal"] == pytest.approx(2 / 3)
+    assert report["delta"] == pytest.approx(0.5)
+    # without the engine's mark (a hand-made file): from the first frame with a track, that
+    # frame left out as the operator's box
+    unmarked = [dict(r, window=None, score=None) for r in corrected]
+    u = tracker_figures(unmarked, gt)
+    assert u["selection_frame"] == 2 and u["frames"] == 3 and u["pascal"] == pytest.approx(1 / 3)
+
+
+def test_window_pairs_after_a_skipped_frame_go_back_to_the_last_processed_frame():
+    # the ground moves 4 px a frame to the left under a still target: truth box x = 100 - 4k;
+    # prev_from_cur = T(4, 0) per frame.  Frame 2 is corrupt (skipped); frame 3's transform goes
+    # back to frame 1 (T(8, 0)).  Pairs (0,1), (1,3), (3,4): the exact ego-motion carries each
+    # window onto the truth's, J = C = 1.  Uncorrected, the window stays on the previous box:
+    # J = 720/880, 640/960, 720/880 (C = 1 each).
+    from onboard.core.types import CameraModel
+    from onboard.evaluate import relabel, window_figures
+
+    def t(dx):
+        return [1.0, 0, dx, 0, 1.0, 0, 0, 0, 1.0]
+
+    camera = CameraModel(320, 240, 300.0, 300.0, 159.5, 119.5)
+    gt = _gt({k: (100.0 - 4 * k, 100.0, 20.0, 10.0) for k in range(5)}, 5)
+    results = [_row(0), _row(1, ego=t(4)), _row(2, status="corrupt frame: truncated"),
+               _row(3, ego=t(8)), _row(4, ego=t(4))]
+    w = window_figures(*relabel(results, gt), camera)
+    assert w["frames"] == 3, w
+    assert w["J"] == pytest.approx(1.0) and w["C"] == pytest.approx(1.0), w
+    assert w["J_uncorrected"] == pytest.approx((720 / 880 * 2 + 640 / 960) / 3), w
+    assert w["C_uncorrected"] == pytest.approx(1.0), w
+    # a frame dropped (not in the results at all) is spanned the same way
+    dropped = [r for r in results if r["frame"] != 2]
+    assert window_figures(*relabel(dropped, gt), camera) == w

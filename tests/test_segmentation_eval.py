@@ -279,3 +279,82 @@ def test_results_transforms_after_a_dropped_frame_are_not_scored_as_one_frame_pa
     egos = _results_egos(path)
     assert egos[0] is None and egos[3] is None  # frame 3's transform goes back to frame 1
     assert egos[1][0, 2] == 2.0 and egos[4][0, 2] == 2.0
+
+
+def test_registration_truth_is_composed_over_a_skipped_frame():
+    # frames cut from one texture at x offsets 0, 3, 6, 9: the true prev_from_cur of each frame
+    # is T(3, 0) (gt/ego.csv).  Frame 1 was corrupt and skipped, so the sequence pairs (0, 2),
+    # whose truth is T(3, 0) T(3, 0) = T(6, 0): an integer shift, warped exactly, MSSIM 1.
+    import cv2
+    import numpy as np
+
+    from onboard.segmentation_eval import registration_table
+
+    rng = np.random.default_rng(0)
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (64, 120)), (0, 0), 1.5).astype(np.uint8)
+    frames = [tex[:, o:o + 96].copy() for o in (0, 6, 9)]   # frames 0, 2, 3
+    step = np.array([[1.0, 0, 3.0], [0, 1.0, 0], [0, 0, 1.0]])
+    truth = {k: step for k in range(1, 4)}
+    out = registration_table(frames, [None] * 3, [None] * 3, truth=truth, indices=(0, 2, 3))
+    assert out["pairs"] == 2 and out["failures"]["truth"] == 0, out
+    assert out["mean_mssim"]["truth"] == pytest.approx(1.0, abs=1e-9), out
+    # a step missing from gt/ego.csv: no truth for the pair, counted as a failure
+    out = registration_table(frames, [None] * 3, [None] * 3, truth={1: step, 3: step},
+                             indices=(0, 2, 3))
+    assert out["failures"]["truth"] == 1 and out["mean_mssim"]["truth"] == pytest.approx(1.0)
+
+
+def test_segmentation_scores_leave_undefined_ratios_out_of_the_means(tmp_path):
+    # five hand-made 8x8 frames (TP, FP, FN) -> (precision, recall, F1), NaN where undefined:
+    #   0: 10 fg pixels found exactly    (10, 0, 0)  -> (1, 1, 1)
+    #   1: nobody, nothing predicted     (0, 0, 0)   -> (nan, nan, nan)   (was 1, 1, 1)
+    #   2: 10 fg pixels, none predicted  (0, 0, 10)  -> (nan, 0, 0)       (was 1, 0, 0)
+    #   3: nobody, 5 pixels predicted    (0, 5, 0)   -> (0, nan, 0)       (was 0, 1, 0)
+    #   4: 10 fg pixels, 20 predicted    (10, 10, 0) -> (1/2, 1, 2/3)
+    # means: precision (1 + 0 + 1/2) / 3 = 1/2, recall (1 + 0 + 1) / 3 = 2/3, F1
+    # (1 + 0 + 0 + 2/3) / 4 = 5/12; pooled (20, 15, 10): precision 4/7, recall 2/3, F1 8/13
+    import cv2
+    import numpy as np
+
+    from onboard.core.similarity import pixel_counts, scores_from_counts, segmentation_scores
+
+    labels = np.zeros((5, 8, 8), np.uint8)
+    preds = np.zeros((5, 8, 8), np.uint8)
+    for k in (0, 2, 4):
+        labels[k].flat[:10] = 1
+    preds[0].flat[:10] = 255
+    preds[3].flat[30:35] = 255
+    preds[4].flat[:20] = 255
+    rec = tmp_path / "rec"
+    (rec / "gt").mkdir(parents=True)
+    np.savez_compressed(rec / "gt" / "masks.npz", labels=labels)
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    for k in range(5):
+        cv2.imwrite(str(masks / f"{k:06d}.png"), preds[k])
+    assert np.isnan(segmentation_scores(preds[1], labels[1])).all()
+    p, r, f = scores_from_counts(pixel_counts(preds[2], labels[2]))
+    assert np.isnan(p) and (r, f) == (0.0, 0.0)
+    p, r, f = scores_from_counts(pixel_counts(preds[3], labels[3]))
+    assert np.isnan(r) and (p, f) == (0.0, 0.0)
+    figs = segmentation_figures(rec, masks, warmup=0)
+    assert figs["frames"] == 5 and figs["frames_without_gt_foreground"] == 2, figs
+    assert figs["precision"] == pytest.approx(1 / 2) and figs["recall"] == pytest.approx(2 / 3)
+    assert figs["f1"] == pytest.approx(5 / 12), figs
+    assert figs["precision_pooled"] == pytest.approx(4 / 7), figs
+    assert figs["recall_pooled"] == pytest.approx(2 / 3), figs
+    assert figs["f1_pooled"] == pytest.approx(8 / 13), figs
+    # every frame empty in truth and prediction: nothing to average, NaN (JSON null), no warning
+    empty = tmp_path / "empty"
+    (empty / "gt").mkdir(parents=True)
+    np.savez_compressed(empty / "gt" / "masks.npz", labels=np.zeros_like(labels))
+    blank = tmp_path / "blank"
+    blank.mkdir()
+    for k in range(5):
+        cv2.imwrite(str(blank / f"{k:06d}.png"), np.zeros((8, 8), np.uint8))
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        figs = segmentation_figures(empty, blank, warmup=0)
+    assert figs["frames_without_gt_foreground"] == 5
+    assert all(np.isnan(figs[k]) for k in ("precision", "recall", "f1", "f1_pooled")), figs

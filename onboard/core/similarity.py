@@ -9,7 +9,8 @@ frame whose source lies outside the previous frame (and a margin of half the SSI
 them) are excluded, so a large motion is not rewarded or punished for the empty border.
 
 Segmentation is scored per pixel against a ground-truth label image (0 = background, i > 0 = object
-i): precision, recall and F1 of the foreground.
+i): precision, recall and F1 of the foreground, NaN where a ratio is undefined (nothing predicted,
+no foreground in the truth).
 """
 
 from __future__ import annotations
@@ -57,8 +58,10 @@ def registration_mssim(
 def segmentation_scores(pred_mask: np.ndarray, gt_labels: np.ndarray) -> tuple[float, float, float]:
     """Pixel precision, recall and F1 of a foreground mask against ground-truth labels.
 
-    Conventions for empty sets: precision is 1 when nothing is predicted, recall is 1 when there is
-    no ground-truth foreground; F1 is their harmonic mean (0 when both are 0).
+    An undefined ratio is NaN: precision when nothing is predicted, recall when there is no
+    ground-truth foreground, and F1 = 2TP / (2TP + FP + FN) when there is neither (a frame
+    with nobody in it and nothing predicted has nothing to score; average with a NaN-aware
+    mean).
     """
     return scores_from_counts(pixel_counts(pred_mask, gt_labels))
 
@@ -74,12 +77,18 @@ def pixel_counts(pred_mask: np.ndarray, gt_labels: np.ndarray) -> np.ndarray:
 
 
 def scores_from_counts(counts: np.ndarray) -> tuple[float, float, float]:
-    """`segmentation_scores` of one frame's (TP, FP, FN) `pixel_counts`."""
+    """`segmentation_scores` of (TP, FP, FN) `pixel_counts` (NaN where a ratio is undefined)."""
     tp, fp, fn = (float(v) for v in counts)
-    precision = tp / (tp + fp) if tp + fp else 1.0
-    recall = tp / (tp + fn) if tp + fn else 1.0
-    f1 = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
+    nan = float("nan")
+    precision = tp / (tp + fp) if tp + fp else nan
+    recall = tp / (tp + fn) if tp + fn else nan
+    f1 = 2 * tp / (2 * tp + fp + fn) if tp + fp + fn else nan
     return precision, recall, f1
+
+
+def pooled_scores(counts: np.ndarray) -> tuple[float, float, float]:
+    """Precision, recall and F1 of (TP, FP, FN) counts summed over a sequence (`pooled_f1`)."""
+    return scores_from_counts(counts)
 
 
 def pooled_f1(counts: np.ndarray) -> float:
@@ -89,5 +98,4 @@ def pooled_f1(counts: np.ndarray) -> float:
     false alarm there costs a few pixels, not a whole frame (and an empty prediction there does
     not earn a perfect frame).  NaN when there is nothing to score.
     """
-    tp, fp, fn = (float(v) for v in counts)
-    return 2 * tp / (2 * tp + fp + fn) if tp + fp + fn > 0 else float("nan")
+    return pooled_scores(counts)[2]
