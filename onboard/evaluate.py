@@ -170,6 +170,8 @@ def window_figures(results: list[dict], gt: GroundTruth, camera: CameraModel) ->
         "frames": len(j_c),
         "J": _mean(j_c), "C": _mean(c_c), "C_min": min(c_c) if c_c else None,
         "J_uncorrected": _mean(j_u), "C_uncorrected": _mean(c_u),
+        # Tables 4.1 and 4.2 give x̄ ± σ (population σ over the pairs, as numpy's std)
+        "J_sd": _sd(j_c), "C_sd": _sd(c_c), "J_uncorrected_sd": _sd(j_u), "C_uncorrected_sd": _sd(c_u),
     }
 
 
@@ -247,6 +249,10 @@ def tracker_figures(results: list[dict], gt: GroundTruth,
 
 def _mean(v: list[float]) -> float | None:
     return float(np.mean(v)) if v else None
+
+
+def _sd(v: list[float]) -> float | None:
+    return float(np.std(v)) if v else None
 
 
 def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = None, *,
@@ -379,10 +385,14 @@ def format_report(report: dict) -> str:
     lines.append(f"  ego reprojection error   median {f(e['median'])} px   p95 {f(e['p95'])} px   "
                  f"({e['frames']} frames)")
     w = report["window"]
-    lines.append(f"  perfect-tracker window   J {f(w['J'], True)}   C {f(w['C'], True)}   "
-                 f"(uncorrected: J {f(w['J_uncorrected'], True)}   C {f(w['C_uncorrected'], True)})")
+    def pm(mean, sd):  # the tables' x̄ ± σ
+        return f(mean, True) + ("" if sd is None or mean is None else f" ± {100 * sd:.1f}")
+
+    lines.append(f"  perfect-tracker window   J {pm(w['J'], w.get('J_sd'))}   C {pm(w['C'], w.get('C_sd'))}   "
+                 f"(uncorrected: J {pm(w['J_uncorrected'], w.get('J_uncorrected_sd'))}   "
+                 f"C {pm(w['C_uncorrected'], w.get('C_uncorrected_sd'))})")
     t = report["tracker"]
-    lines.append(f"  tracker                  overlap {f(t['overlap'], True)}   "
+    lines.append(f"  tracker                  overlap {pm(t['overlap'], t.get('overlap_sd'))}   "
                  f"PASCAL {f(t['pascal'], True)}   ({t['frames']} frames"
                  + (f", {t['false_tracks']} of them false tracks (no target in view)"
                     if t.get("false_tracks") else "")

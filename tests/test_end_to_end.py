@@ -458,6 +458,9 @@ def test_window_pairs_after_a_skipped_frame_go_back_to_the_last_processed_frame(
     assert w["J"] == pytest.approx(1.0) and w["C"] == pytest.approx(1.0), w
     assert w["J_uncorrected"] == pytest.approx((720 / 880 * 2 + 640 / 960) / 3), w
     assert w["C_uncorrected"] == pytest.approx(1.0), w
+    # Tables 4.1-4.2's x̄ ± σ: σ over the same pairs
+    assert w["J_sd"] == pytest.approx(0.0, abs=1e-12) and w["C_uncorrected_sd"] == pytest.approx(0.0, abs=1e-12)
+    assert w["J_uncorrected_sd"] == pytest.approx(float(np.std([720 / 880, 720 / 880, 640 / 960]))), w
     # a frame dropped (not in the results at all) is spanned the same way
     dropped = [r for r in results if r["frame"] != 2]
     assert window_figures(*relabel(dropped, gt), camera) == w
