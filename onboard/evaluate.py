@@ -431,7 +431,7 @@ def format_report(report: dict) -> str:
             lines.append(f"    {k:<28} {f(v, digits=5)}{note}")
     if "baseline_tracker" in report:
         b = report["baseline_tracker"]
-        lines.append(f"  baseline                 overlap {f(b['overlap'], True)}   "
+        lines.append(f"  baseline                 overlap {pm(b['overlap'], b.get('overlap_sd'))}   "
                      f"PASCAL {f(b['pascal'], True)}   ({b['frames']} frames, "
                      f"{b.get('false_tracks', 0)} false tracks)   Δ-factor (PASCAL over the "
                      f"baseline's) {f(report['delta'])}")

@@ -46,6 +46,13 @@ def test_hover_yaw_corrected_beats_baseline(hover_yaw, tmp_path):
     base = report["baseline_tracker"]["pascal"]
     assert report["tracker"]["pascal"] >= 1.5 * base
     assert report["delta"] is None if base == 0 else report["delta"] >= 1.5
+    # the report's lines give Tables 4.1-4.2's x̄ ± σ, the baseline's too
+    from onboard.evaluate import format_report
+
+    text = format_report(report)
+    for line in ("perfect-tracker window", "tracker   ", "baseline   "):
+        shown = [ln for ln in text.splitlines() if ln.strip().startswith(line.strip())]
+        assert shown and " ± " in shown[0], (line, text)
 
 
 def test_telemetry_only_ego_motion(hover_yaw, tmp_path):
