@@ -38,6 +38,7 @@ from .geometry import (
 from .settings import EngineConfig
 from .sync import TelemetrySync
 from .timebase import ClockMapper, OfflineClockMap
+from .tracking import MAX_TARGET_FRACTION, MIN_TARGET_PX
 from .types import (SKIPPED_FRAME_STATUSES, Box, CameraModel, Frame, FrameResult, Pose, SelectTarget,
                     StopTracking, WorkPlan)
 
@@ -57,13 +58,18 @@ class _Past:
     turn: np.ndarray | None = None
 
 
+def _first_line(exc: BaseException, limit: int) -> str:
+    """An exception's message as a status can hold it: its first line, at most `limit` chars."""
+    return (str(exc).strip().splitlines() or [""])[0][:limit]
+
+
 def validate_roi(box: Box, camera: CameraModel) -> str | None:
     """Why a target box cannot be tracked, or None if it can."""
     if not box.is_finite():
         return "ROI has a non-finite coordinate"
-    if box.w_px < 4 or box.h_px < 4:
+    if box.w_px < MIN_TARGET_PX or box.h_px < MIN_TARGET_PX:
         return f"ROI {box.w_px:g}x{box.h_px:g} px is too small (at least 4x4)"
-    if box.w_px > camera.width_px / 2 or box.h_px > camera.height_px / 2:
+    if box.w_px > camera.width_px * MAX_TARGET_FRACTION or box.h_px > camera.height_px * MAX_TARGET_FRACTION:
         return f"ROI {box.w_px:g}x{box.h_px:g} px is larger than half the image"
     if box.x_px < 0 or box.y_px < 0 or box.x_px + box.w_px > camera.width_px or (
         box.y_px + box.h_px > camera.height_px
@@ -127,7 +133,7 @@ class Engine:
         except Exception as exc:  # noqa: BLE001 - a sample the sync cannot take must not end the flight
             self.telemetry_errors += 1
             self._telemetry_refused += 1
-            self._telemetry_error = f"{type(exc).__name__}: {(str(exc).strip().splitlines() or [''])[0][:120]}"
+            self._telemetry_error = f"{type(exc).__name__}: {_first_line(exc, 120)}"
         return []
 
     def report_corrupt_frame(self, index: int, t_us: int, reason: str) -> FrameResult:
@@ -348,8 +354,7 @@ class Engine:
             self.last_error = exc
             self.errors += 1
             self._keep_background(background_before)
-            first_line = (str(exc).strip().splitlines() or [""])[0][:160]
-            status = (f"{SKIPPED_FRAME_STATUSES[1]}{type(exc).__name__}: {first_line}); "
+            status = (f"{SKIPPED_FRAME_STATUSES[1]}{type(exc).__name__}: {_first_line(exc, 160)}); "
                       "frame skipped")
             if command is not None and self._pending is None:  # this frame had taken it
                 what = "target selection" if isinstance(command, SelectTarget) else "stop tracking"

@@ -55,6 +55,11 @@ from .types import Box, CameraModel
 from .window import local_similarity, rotated_aabb, rotated_ellipse_aabb
 
 _MARGIN_PX = 2  # extra patch border so the Sobel derivatives of the window are not border-made
+# the target's size limits, for the operator's box (`engine.validate_roi`) and for the target the
+# ego-motion carries (`TargetTracker._size_problem`): at least this many pixels a side, and at
+# most this fraction of the image either way
+MIN_TARGET_PX = 4.0
+MAX_TARGET_FRACTION = 0.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -92,7 +97,7 @@ class TargetTracker:
     # ----------------------------------------------------------------------------------------
     def start(self, image: np.ndarray, box: Box) -> None:
         """Take the operator's box in `image` as the target (its model is the box's covariance)."""
-        if not box.is_finite() or box.w_px < 4 or box.h_px < 4:
+        if not box.is_finite() or box.w_px < MIN_TARGET_PX or box.h_px < MIN_TARGET_PX:
             raise ValueError(f"target box too small or not finite: {box}")
         self._size = np.array([box.w_px, box.h_px], dtype=float)
         self._theta = 0.0  # footprint orientation in the image (yaw turns and the target's own)
@@ -227,9 +232,10 @@ class TargetTracker:
         w_px, h_px = float(self._size[0]), float(self._size[1])
         if not (math.isfinite(w_px) and math.isfinite(h_px)):
             return "the ego-motion made the target's size non-finite"
-        if w_px > self.camera.width_px / 2 or h_px > self.camera.height_px / 2:
+        if (w_px > self.camera.width_px * MAX_TARGET_FRACTION
+                or h_px > self.camera.height_px * MAX_TARGET_FRACTION):
             return f"target grew to {w_px:.0f}x{h_px:.0f} px, larger than half the image"
-        if w_px < 4 or h_px < 4:
+        if w_px < MIN_TARGET_PX or h_px < MIN_TARGET_PX:
             return f"target shrank to {w_px:.1f}x{h_px:.1f} px, smaller than 4x4"
         return None
 
