@@ -126,7 +126,7 @@ def _prf_summary(scores: list[tuple[float, float, float]], counts: np.ndarray) -
     `similarity.scores_from_counts` makes an undefined ratio NaN), the precision, recall and F1 of
     the pixels pooled over the frames, and the number of frames without ground-truth foreground
     (recall undefined)."""
-    from onboard.core.similarity import pooled_f1, pooled_scores
+    from onboard.core.similarity import scores_from_counts
 
     if not scores:
         return {"precision": None, "recall": None, "f1": None, "precision_pooled": None,
@@ -134,9 +134,9 @@ def _prf_summary(scores: list[tuple[float, float, float]], counts: np.ndarray) -
                 "frames_without_gt_foreground": 0}
     arr = np.asarray(scores, dtype=float).reshape(-1, 3)
     p, r, f = (_nanmean(arr[:, i]) for i in range(3))
-    p_pooled, r_pooled, _ = pooled_scores(counts)
+    p_pooled, r_pooled, f_pooled = scores_from_counts(counts)  # the pooled F1 is `pooled_f1`'s
     return {"precision": p, "recall": r, "f1": f, "precision_pooled": p_pooled,
-            "recall_pooled": r_pooled, "f1_pooled": pooled_f1(counts), "frames": len(scores),
+            "recall_pooled": r_pooled, "f1_pooled": f_pooled, "frames": len(scores),
             "frames_without_gt_foreground": int(np.isnan(arr[:, 1]).sum())}
 
 
@@ -153,8 +153,8 @@ def segmentation_figures(recording: Path, masks_dir: Path, *, warmup: int = 30) 
     (`similarity.segmentation_scores`: precision is undefined in a frame where nothing is
     predicted, recall in one without ground-truth foreground, F1 in one with neither);
     `precision_pooled`, `recall_pooled` and `f1_pooled` are those of all scored pixels together
-    (`similarity.pooled_scores`), and `frames_without_gt_foreground` counts the scored frames
-    with nobody in them.  A frame after the warm-up without a mask file counts as missing
+    (`similarity.scores_from_counts` of the summed counts), and `frames_without_gt_foreground`
+    counts the scored frames with nobody in them.  A frame after the warm-up without a mask file counts as missing
     (reported, not scored).
     """
     from onboard.core.similarity import pixel_counts, scores_from_counts

@@ -86,16 +86,12 @@ def scores_from_counts(counts: np.ndarray) -> tuple[float, float, float]:
     return precision, recall, f1
 
 
-def pooled_scores(counts: np.ndarray) -> tuple[float, float, float]:
-    """Precision, recall and F1 of (TP, FP, FN) counts summed over a sequence (`pooled_f1`)."""
-    return scores_from_counts(counts)
-
-
 def pooled_f1(counts: np.ndarray) -> float:
     """F1 of (TP, FP, FN) counts summed over a sequence (CDnet's "overall" F-measure).
 
     Unlike the mean of per-frame F1, a frame with nobody in it weighs by its pixels: a speck of
     false alarm there costs a few pixels, not a whole frame (and an empty prediction there does
-    not earn a perfect frame).  NaN when there is nothing to score.
+    not earn a perfect frame).  NaN when there is nothing to score.  (`scores_from_counts` of the
+    summed counts gives the pooled precision and recall beside it.)
     """
-    return pooled_scores(counts)[2]
+    return scores_from_counts(counts)[2]
