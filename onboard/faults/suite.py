@@ -63,13 +63,14 @@ def all_faults(tmp: Path, *, long: bool = False) -> list[tuple[str, Callable[[],
     return items
 
 
-def check_only(only: str | None, *, long: bool = False) -> None:
-    """UserError unless every comma-separated part of `only` is in some fault's name.
+def check_only(only: str | None, *, long: bool = False) -> list[str]:
+    """The comma-separated parts of `only` (none: every fault); UserError unless each is in some
+    fault's name.
 
     Before, a typo (``--only bogus``) ran nothing and reported "0 of 0 faults handled as
     intended" with exit status 0: a green CI step that tested nothing."""
     if only is None:
-        return
+        return []
     parts = [o.strip() for o in only.split(",")]
     names = [name for name, _ in all_faults(Path("unused"), long=long)]
     if not any(parts):  # an unset shell variable: it would have run the whole suite
@@ -82,14 +83,14 @@ def check_only(only: str | None, *, long: bool = False) -> None:
         raise UserError(f"--only {', '.join(unknown)}: no fault's name contains "
                         f"{'it' if len(unknown) == 1 else 'them'}{hint}; the faults are "
                         f"{', '.join(names)}")
+    return [o for o in parts if o]
 
 
 def run_faults(tmp: Path, *, long: bool = False, only: str | None = None,
                progress: Callable[[str], None] = lambda s: None) -> list[FaultRow]:
     """Run every fault, or those whose name contains a part of `only` (comma-separated; a part
     in no fault's name is a UserError, before any fault runs)."""
-    check_only(only, long=long)
-    parts = [o.strip() for o in only.split(",") if o.strip()] if only is not None else []
+    parts = check_only(only, long=long)
     rows = []
     for name, thunk in all_faults(tmp, long=long):
         if parts and not any(o in name for o in parts):
