@@ -21,8 +21,9 @@ service starts (the vehicle's DNS or its /etc/hosts entry comes up later, a mode
 That is no reason to stop: `start()` never raises on it; the downlink is then *down*, `state` says
 why ("down: host ... does not resolve: ..."), the journal says so once (and once more when it comes
 up), and `run()` tries again every `retry_s` (5 s).  The name is looked up on a daemon thread
-(:mod:`onboard.adapters.lookup`), so a lookup that hangs never holds up the service's stop.  Meanwhile the slots keep only the newest of
-each kind, so what goes out first once the link is up is current, never a backlog.
+(:mod:`onboard.adapters.lookup`), so a lookup that hangs never holds up the service's stop.
+Meanwhile the slots keep only the newest of each kind, so what goes out first once the link is
+up is current, never a backlog.
 
 Public API
     make_preview_jpeg(image, *, max_width_px=320, quality=60) -> bytes

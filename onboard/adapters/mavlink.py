@@ -244,7 +244,8 @@ class MavlinkLink:
         # as the service runs (not a port another process holds, which raises EndpointRefused)
         self.settled = asyncio.Event()
         self._retries = RetryWarnings(log, f"mavlink {config.connection}")
-        self._look_up_udp, self._look_up_tcp = NameLookup(socket.SOCK_DGRAM), NameLookup(socket.SOCK_STREAM)
+        # the endpoint's host name (udpin/udpout/tcp), looked up off the loop
+        self._look_up = NameLookup(socket.SOCK_STREAM if config.transport == "tcp" else socket.SOCK_DGRAM)
 
     # ------------------------------------------------------------------------------- sending
 
@@ -379,7 +380,7 @@ class MavlinkLink:
         loop = asyncio.get_running_loop()
         # numeric from here on: `transport.sendto(buf, (name, port))` looked the name up on the
         # loop's thread for every datagram (a DNS that hangs would have stalled the camera)
-        host, port = await self._look_up_udp(self.config.endpoint())
+        host, port = await self._look_up(self.config.endpoint())
         fixed = None if listen else (host, port)
 
         def on_data(data: bytes, addr: Any, recv_us: int) -> None:
@@ -409,7 +410,7 @@ class MavlinkLink:
             transport.close()
 
     async def _run_tcp(self) -> None:
-        host, port = await self._look_up_tcp(self.config.endpoint())
+        host, port = await self._look_up(self.config.endpoint())
         reader, writer = await asyncio.open_connection(host, port)
 
         def send_raw(buf: bytes) -> bool:
