@@ -7,6 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from skimage.metrics import structural_similarity
 
 from onboard.baselines import synthetic_sequence, texture
 from onboard.core.geometry import apply_homography
@@ -94,6 +95,20 @@ def test_mssim_prefers_true_transform_and_ignores_border():
     bad = registration_mssim(prev, cur, true @ translation(2.0, 0.0))
     assert good > 0.9 and bad < good - 0.1
     assert np.isnan(registration_mssim(prev, cur, translation(5000.0, 0.0)))
+
+
+def test_mssim_is_wang_et_al_s_over_whole_windows():
+    # Table 4.3's MSSIM: an 11x11 Gaussian window (sigma 1.5), population statistics, and only
+    # windows wholly inside the image. skimage's mean crops the same 5 px band at the border.
+    rng = np.random.default_rng(3)
+    prev = rng.integers(0, 256, (60, 90), dtype=np.uint8)
+    cur = np.clip(prev + rng.normal(0.0, 25.0, prev.shape), 0, 255).astype(np.uint8)
+    wang = structural_similarity(cur.astype(float), prev.astype(float), gaussian_weights=True,
+                                 sigma=1.5, use_sample_covariance=False, data_range=255.0)
+    assert registration_mssim(prev, cur, np.eye(3)) == pytest.approx(wang, abs=1e-12)
+    uniform = structural_similarity(cur.astype(float), prev.astype(float), win_size=7,
+                                    data_range=255.0)
+    assert abs(wang - uniform) > 1e-3  # the two windows are told apart on this pair
 
 
 def test_similarity_fit_removes_yaw_and_scale_error():

@@ -2,11 +2,13 @@
 
 Theory of operation
 -------------------
-Registration quality is the mean structural similarity (MSSIM, Wang et al.) between the current frame
-and the previous frame warped onto it by `prev_from_cur` — the thesis chose MSSIM for its sensitivity
-to small translations, rotations and scalings.  Only the overlap is scored: pixels of the current
-frame whose source lies outside the previous frame (and a margin of half the SSIM window around
-them) are excluded, so a large motion is not rewarded or punished for the empty border.
+Registration quality is the mean structural similarity (MSSIM, Wang et al. 2004) between the current
+frame and the previous frame warped onto it by `prev_from_cur` — the thesis chose MSSIM for its
+sensitivity to small translations, rotations and scalings.  It is Wang et al.'s definition, the one
+Table 4.3 reports: an 11×11 Gaussian window of σ = 1.5 px, population statistics (not sample ones),
+K1 = 0.01, K2 = 0.03, and only windows that lie wholly inside the image.  Only the overlap is
+scored: pixels of the current frame whose window reaches outside the previous frame's footprint
+are excluded, so a large motion is not rewarded or punished for the empty border.
 
 Segmentation is scored per pixel against a ground-truth label image (0 = background, i > 0 = object
 i): precision, recall and F1 of the foreground, NaN where a ratio is undefined (nothing predicted,
@@ -19,7 +21,9 @@ import cv2
 import numpy as np
 from skimage.metrics import structural_similarity
 
-SSIM_WINDOW_PX = 7
+#: Wang et al.'s window: a Gaussian of σ = 1.5 px cut at 3.5 σ, 11×11 pixels.
+SSIM_SIGMA_PX = 1.5
+SSIM_WINDOW_PX = 11
 
 
 def _gray(image: np.ndarray) -> np.ndarray:
@@ -45,12 +49,15 @@ def registration_mssim(
         np.ones(prev_g.shape, np.uint8), m, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
         borderMode=cv2.BORDER_CONSTANT,
     )
-    # Drop the band where an SSIM window straddles the border of the overlap.
-    valid = cv2.erode(valid, np.ones((SSIM_WINDOW_PX, SSIM_WINDOW_PX), np.uint8))
+    # Drop the band where a window straddles the overlap's border or the image's own (Wang et
+    # al. filter 'valid': skimage would reflect the image there).
+    valid = cv2.erode(valid, np.ones((SSIM_WINDOW_PX, SSIM_WINDOW_PX), np.uint8),
+                      borderType=cv2.BORDER_CONSTANT, borderValue=0)
     if not valid.any():
         return float("nan")
     _, ssim_map = structural_similarity(
-        cur_g, warped, win_size=SSIM_WINDOW_PX, data_range=255.0, full=True
+        cur_g, warped, win_size=SSIM_WINDOW_PX, gaussian_weights=True, sigma=SSIM_SIGMA_PX,
+        use_sample_covariance=False, data_range=255.0, full=True,
     )
     return float(ssim_map[valid > 0].mean())
 
