@@ -27,8 +27,9 @@ def _replay_parser(subparsers) -> None:
                                  "recording's ground-truth target box (gt/boxes.csv) at --roi-frame, "
                                  "by default where it first lies wholly in the image")
     p.add_argument("--roi-frame", type=int, default=None,
-                   help="frame index the ROI refers to (default 0; with --roi gt, the first frame "
-                        "with the whole target in view)")
+                   help="frame number the ROI refers to, as frames.csv or the log numbers it "
+                        "(default: the first frame; with --roi gt, the first frame with the whole "
+                        "target in view)")
     p.add_argument("--ego", choices=("similarity", "attitude"), default="attitude",
                    help="ego-motion model: the thesis's similarity or the full-attitude homography")
     p.add_argument("--no-correction", action="store_true",
@@ -85,7 +86,7 @@ def _roi_from_args(args):
     """
     from .replay import parse_roi
 
-    frame = 0 if args.roi_frame is None else args.roi_frame
+    frame = args.roi_frame  # None: the first frame replayed
     if args.roi is not None and not args.roi.strip():
         # an unset shell variable in a script: the replay ran with no target and said nothing
         raise UserError("--roi is empty: give X,Y,W,H (pixels) or gt")

@@ -51,7 +51,8 @@ def feed_lookahead_us(sync: SyncConfig) -> int:
 @dataclass(frozen=True, slots=True)
 class ReplayOptions:
     roi: Box | None = None
-    roi_frame: int = 0
+    # the frame number (frames.csv's, the log's) the ROI is drawn on; None: the first frame
+    roi_frame: int | None = None
     engine: EngineConfig = EngineConfig()
     # --attitude-rates / --no-attitude-rates for an MCAP log, whose own record (or age) decides
     # otherwise (`mcap_replay.engine_config_from_log`); a recording runs `engine` as it is
@@ -172,10 +173,13 @@ def replay_recording(folder: Path, options: ReplayOptions, *,
         why = validate_roi(options.roi, camera)
         if why is not None:
             raise UserError(why)
-        if not 0 <= options.roi_frame < len(recording.frame_times_us):
+        first, last = recording.first_frame, recording.first_frame + recording.frame_count - 1
+        if options.roi_frame is not None and not first <= options.roi_frame <= last:
+            # frames.csv's own numbers: an ffmpeg export numbers from 1, and an index counted
+            # from 0 there matched no frame, so the target was never selected and nothing said so
             raise UserError(
-                f"--roi-frame {options.roi_frame} is outside the recording's "
-                f"{len(recording.frame_times_us)} frames"
+                f"--roi-frame {options.roi_frame} is not a frame of the recording: frames.csv "
+                f"numbers its {recording.frame_count} frames {first}..{last}"
             )
     # as the live service and the MCAP replay run: OpenCV's worker threads make the background
     # model's results vary from run to run, and on a 2-core machine they contend with the frame
@@ -200,10 +204,13 @@ def replay_recording(folder: Path, options: ReplayOptions, *,
                                lookahead_us=feed_lookahead_us(sync_config),
                                clock_step_from=engine.sync.clock_step_from if sync_config.smooth else None,
                                timebase=sync_config.timebase)
+        selection = options.roi
         for ev in events:
             if isinstance(ev, (Frame, CorruptFrame)):
-                if options.roi is not None and ev.index == options.roi_frame:
-                    engine.feed(SelectTarget(options.roi, frame_index=ev.index))
+                if selection is not None and (options.roi_frame is None
+                                              or ev.index >= options.roi_frame):
+                    engine.feed(SelectTarget(selection, frame_index=options.roi_frame))
+                    selection = None
                 start = time.perf_counter()
                 if isinstance(ev, CorruptFrame):
                     result = engine.report_corrupt_frame(ev.index, ev.t_us, ev.reason)

@@ -559,3 +559,31 @@ def test_a_broken_pipe_that_is_not_stdout_is_not_hidden(monkeypatch):
     monkeypatch.setattr(cli, "build_parser", lambda verb=None: parser)
     with pytest.raises(BrokenPipeError):
         cli.main([])
+
+
+def renumber_from_one(rec: Path) -> None:
+    """frames.csv numbered from 1, as an ffmpeg %06d export numbers its frames."""
+    lines = (rec / "frames.csv").read_text().splitlines()
+    rows = [line.split(",") for line in lines[1:] if line.strip()]
+    (rec / "frames.csv").write_text(
+        lines[0] + "\n" + "".join(f"{int(f) + 1},{t}\n" for f, t in rows))
+
+
+def test_roi_frame_is_the_recordings_own_frame_number(flight, tmp_path):
+    import json
+
+    rec = broken(flight, tmp_path, renumber_from_one)
+    box = next(line for line in (flight / "gt" / "boxes.csv").read_text().splitlines()[1:]
+               if line.split(",")[1] == "0")  # frame,id,x,y,w,h: the target on frame 0
+    roi = ",".join(box.split(",")[2:6])
+    n = len((flight / "frames.csv").read_text().splitlines()) - 1
+    for extra, picked in (((), 1), (("--roi-frame", str(n)), n)):
+        done = replay(rec, tmp_path, "--roi", roi, *extra)
+        assert done.returncode == 0, done.stderr
+        rows = [json.loads(line) for line in (tmp_path / "r.jsonl").read_text().splitlines()]
+        assert rows[0]["frame"] == 1
+        # the target starts on the frame the ROI was drawn on (before: never, and no word of it)
+        tracked = [r["frame"] for r in rows if r["track"] is not None]
+        assert tracked and tracked[0] == picked, (extra, tracked)
+    done = replay(rec, tmp_path, "--roi", roi, "--roi-frame", "0")
+    assert done.returncode == 2 and f"1..{n}" in done.stderr, done.stderr

@@ -487,3 +487,20 @@ def test_a_frame_logged_as_the_service_stopped_is_not_replayed(tmp_path):
     replayed = replay_mcap_file(path, ReplayOptions(), on_note=notes.append)
     assert [r.frame for r in replayed] == [r.frame for r in live]
     assert any("1 frame logged as the service stopped (frame 12)" in n for n in notes), notes
+
+
+def test_a_replay_roi_on_a_frame_the_log_has_not_is_refused_or_carried_to_the_next(golden):
+    from onboard.adapters.mcap_replay import replay_mcap_file
+    from onboard.errors import UserError
+    from onboard.replay import ReplayOptions
+
+    path, live = golden
+    frames = [r.frame for r in live]
+    box = Box(60.0, 40.0, 20.0, 20.0)
+    with pytest.raises(UserError, match=f"{frames[0]}..{frames[-1]}"):
+        replay_mcap_file(path, ReplayOptions(roi=box, roi_frame=frames[-1] + 1))
+    # the corrupt frame of the golden flight: the selection waits for the next frame, and says so
+    corrupt = next(r.frame for r in live if "corrupt" in r.status)
+    replayed = replay_mcap_file(path, ReplayOptions(roi=box, roi_frame=corrupt))
+    after = next(r for r in replayed if r.frame > corrupt)
+    assert after.track is not None and f"picked on frame {corrupt}" in after.status, after.status

@@ -113,6 +113,16 @@ class McapFlight:
     lost_frames_us: tuple[int, ...] = ()
 
 
+def _check_roi_frame(roi_frame: int | None, flight: McapFlight) -> None:
+    """A replay-time ROI on a frame past the flight's last result would select nothing, silently."""
+    frames = [int(r["frame"]) for r in flight.results if isinstance(r.get("frame"), int)]
+    if roi_frame is None or not frames:
+        return
+    if not min(frames) <= roi_frame <= max(frames):
+        raise UserError(f"--roi-frame {roi_frame} is not a frame of the log: its results number "
+                        f"frames {min(frames)}..{max(frames)}")
+
+
 def flight_files(path: str | Path) -> list[Path]:
     """`NAME.mcap` then `NAME_001.mcap`, `NAME_002.mcap` … as the logger rotates them."""
     p = Path(path)
@@ -664,7 +674,8 @@ def replay_mcap_file(
     the logged live ones in every field but ``ms`` (the live process must also run OpenCV
     single-threaded, as :func:`onboard.service.single_thread_compute` makes it).  `options` is a
     :class:`onboard.replay.ReplayOptions`; with an ROI it is fed as SelectTarget before frame
-    ``roi_frame`` (a replay-time selection: the results then differ from the live ones on purpose).
+    ``roi_frame`` (a replay-time selection: the results then differ from the live ones on purpose;
+    None: the first frame), or before the first frame after it when the log does not hold it.
     `on_note` is told what the replay says of the log as a whole (an old log's engine settings)."""
     import dataclasses
     import time
@@ -677,11 +688,12 @@ def replay_mcap_file(
                                     attitude_rates=getattr(options, "attitude_rates", None),
                                     on_note=on_note)
     roi = getattr(options, "roi", None)
-    roi_frame = getattr(options, "roi_frame", 0)
+    roi_frame = getattr(options, "roi_frame", None)
     if roi is not None:
         why = validate_roi(roi, flight.camera)
         if why is not None:
             raise UserError(why)
+        _check_roi_frame(roi_frame, flight)
     # OpenCV's own worker threads make the background model's results vary from run to run
     # (measured: frame 1 of a live flight gave 33, 38 or 64 objects); one thread is reproducible.
     # The BLAS runs single-threaded too, as live (faster on a 2-core companion; same results).
@@ -729,8 +741,10 @@ def replay_mcap_file(
                 notes = (*(notes or ()), f"{_counted(gone, 'frame')} before it lost with a damaged "
                                          f"chunk of the log")
             frames_fed += 1
-            if roi is not None and index == roi_frame:
-                engine.feed(SelectTarget(roi, frame_index=index))
+            if roi is not None and (roi_frame is None or index >= roi_frame):
+                # a frame the log lacks (dropped live): the engine applies it to the next, and says so
+                engine.feed(SelectTarget(roi, frame_index=roi_frame))
+                roi = None
             start = time.perf_counter()
             results = feed_engine(engine, item)
             ms = (time.perf_counter() - start) * 1e3
