@@ -102,7 +102,7 @@ def test_a_frame_whose_work_raises_is_skipped_and_the_flight_goes_on(transit, wh
             len(ref.objects), 1)
 
     found = [found_as_unbroken(r, ref) for r, ref in zip(results[k:k + 5], reference[k:k + 5])]
-    assert after.status == "ok", after.status
+    assert after.status == f"ego-motion from frame {hit.frame - 1} (1 frame skipped)", after.status
     assert min(found) > 0.8, found  # (0.86-1.0 when measured; 0, then 0.67-0.86 restarted)
     assert all(r.status == "ok" and r.prev_from_cur is not None for r in results[k + 1:]), \
         {r.status for r in results[k + 1:]}
@@ -133,11 +133,13 @@ def test_one_corrupt_frame_does_not_lose_the_target(transit):
     engine.process_frame = torn_at_bad
     results = _fly(transit, engine)
     assert results[bad].status == "corrupt frame: truncated JPEG" and results[bad].track is None
-    later = results[bad + 1:]
+    # the motion after the gap spans it, and says so (a reader takes row k as k -> k-1)
+    assert results[bad + 1].status == f"ego-motion from frame {bad - 1} (1 frame skipped)"
+    later = results[bad + 2:]
     assert all(r.status == "ok" and r.prev_from_cur is not None for r in later), {r.status for r in later}
-    assert min(overlap(r.track, ref.track) for r, ref in zip(later, reference[bad + 1:])) > 0.7
+    assert min(overlap(r.track, ref.track) for r, ref in zip(results[bad + 1:], reference[bad + 1:])) > 0.7
     # the model was carried across the gap, not restarted: the walkers are still found at once
-    assert all(r.objects for r in later[:3])
+    assert all(r.objects for r in results[bad + 1:bad + 4])
     # eval scores the motion after the gap against the truth over both frames it spans
     from onboard.evaluate import ego_errors_px, load_ground_truth, relabel
 

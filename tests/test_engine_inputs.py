@@ -58,7 +58,7 @@ def test_a_frame_the_core_cannot_read_is_a_corrupt_frame_not_ok_nor_a_bug(bad, w
     engine, out = _fly(14, image=lambda k: bad(_scene(k)) if k == 10 else _scene(k))
     assert out[10].status == f"corrupt frame: {why}" and out[10].prev_from_cur is None
     assert engine.errors == 0
-    assert out[11].status == "ok" and out[11].prev_from_cur is not None
+    assert out[11].status == "ego-motion from frame 9 (1 frame skipped)" and out[11].prev_from_cur is not None
     assert all(len(r.objects) == 1 for r in out[11:]), [r.objects for r in out[11:]]
 
 

@@ -101,6 +101,7 @@ class Engine:
         self._prev_t_us: int | None = None  # capture time of the last frame processed
         self._prev_sky: tuple[float, float, float] | None = None  # its horizon line, when in view
         self._prev_colour: bool | None = None  # whether it was BGR (False: grey)
+        self._skipped_since_prev = 0  # frames reported skipped (corrupt, engine error) since it
         # telemetry samples whose `sync.add` raised: all told, and since the last frame said so
         self.telemetry_errors = 0
         self._telemetry_refused = 0
@@ -146,6 +147,8 @@ class Engine:
         return self._skipped_frame(index, t_us, f"{SKIPPED_FRAME_STATUSES[0]}{reason}")
 
     def _skipped_frame(self, index: int, t_us: int, status: str) -> FrameResult:
+        if self._prev_image is not None:
+            self._skipped_since_prev += 1
         return FrameResult(
             frame=index, t_us=t_us, prev_from_cur=None, track=None, score=None, window=None,
             objects=(), ms=0.0, status=status,
@@ -437,6 +440,12 @@ class Engine:
                 turn = prev_from_cur_rotation(self.camera, self._prev_pose, pose)
         elif self._prev_image is not None and pose is None:
             issues.append("no ego-motion")
+        if ego is not None and self._skipped_since_prev and self._history:
+            # DESIGN.md reads row k as k -> k-1: a reader that takes it so must hear that this
+            # one spans the frames skipped since the last one processed
+            skipped = self._skipped_since_prev
+            issues.append(f"ego-motion from frame {self._history[-1].index} ({skipped} frame"
+                          f"{'s' if skipped > 1 else ''} skipped)")
 
         mask = None
         objects: tuple[Box, ...] = ()
@@ -468,6 +477,7 @@ class Engine:
         self._prev_sky = sky
         self._prev_colour = colour
         self._prev_t_us = frame.t_us
+        self._skipped_since_prev = 0
         self.frames += 1
         return FrameResult(
             frame=frame.index,
