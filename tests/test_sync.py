@@ -317,7 +317,22 @@ def test_height_sources_in_design_order():
     sync.add(RangeSample(10, None, 15.0))
     assert sync.height_at(10)[0] == pytest.approx(15.0)  # rangefinder beats altitude
     sync.add(PositionSample(10, None, lat, lon, ALT0 + 12, 12.0, "fused"))
-    assert sync.height_at(10)[0] == pytest.approx(12.0)  # relative_alt beats all
+    assert sync.height_at(10) == (pytest.approx(12.0), [])  # relative_alt beats all
+
+
+def test_a_height_taken_from_the_next_source_says_so():
+    """GLOBAL_POSITION_INT gone: the height came from the baro minus home with no word of it,
+    while the position's fallback was named ("position from gps (fused stale)")."""
+    cfg = SyncConfig()
+    sync = TelemetrySync(cfg)
+    lat, lon = geodetic(0, 0)
+    sync.add(HomeSample(0, LAT0, LON0, ALT0))
+    sync.add(PositionSample(0, None, lat, lon, ALT0 + 12, 12.0, "fused"))
+    later = cfg.stale_height_us + 500_000
+    sync.add(AltitudeSample(later, None, ALT0 + 12.4))
+    height, issues = sync.height_at(later)
+    assert height == pytest.approx(12.4)
+    assert issues == ["height from altitude (relative stale)"]
 
 
 def _frame_heights(mode, *, climb_m_s, noise_m, vd_noise_m_s=0.05, with_vd=True, seed=0, fps=8.0,

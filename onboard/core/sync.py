@@ -1062,7 +1062,7 @@ class TelemetrySync:
         gps_ref = self._home_alt_m if self._home_alt_m is not None else self._takeoff_gps_alt_m
         if gps_ref is not None:
             candidates.append(("gps altitude", "gps_altitude", gps_ref))
-        stale: tuple[float, str] | None = None
+        stale: tuple[float, str, str] | None = None  # (height, why, source) of the first stale one
         glitches: list[str] = []
         for name, key, base in candidates:
             found = self._heights[key].at(t_us)
@@ -1080,11 +1080,14 @@ class TelemetrySync:
             if rej is not None:
                 glitches.append(f"height glitch rejected ({rej[1]:.3g} m jump, {name})")
             if age <= cfg.stale_height_us and span <= cfg.stale_height_us:
+                if stale is not None:
+                    # another source's datum: a few per cent of scale that must not pass unsaid
+                    glitches.append(f"height from {name} ({stale[2]} stale)")
                 return value - base, glitches
             if stale is None:
                 why = (f"stale height ({age / 1000:.0f} ms, {name})" if age > cfg.stale_height_us
                        else f"height gap ({span / 1000:.0f} ms, {name})")
-                stale = (value - base, why)
+                stale = (value - base, why, name)
         if stale is None:
             return None, glitches + ["no height"]
         return stale[0], glitches + [stale[1]]
