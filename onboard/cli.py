@@ -30,30 +30,36 @@ def _replay_parser(subparsers) -> None:
                    help="frame number the ROI refers to, as frames.csv or the log numbers it "
                         "(default: the first frame; with --roi gt, the first frame with the whole "
                         "target in view)")
-    p.add_argument("--ego", choices=("similarity", "attitude"), default="attitude",
-                   help="ego-motion model: the thesis's similarity or the full-attitude homography")
+    # The choices default to None so that a flag given at its default still counts on an MCAP
+    # log, whose own record is what a replay without it runs (`engine_given`).
+    p.add_argument("--ego", choices=("similarity", "attitude"), default=None,
+                   help="ego-motion model: the thesis's similarity or the full-attitude homography "
+                        "(default attitude; an MCAP log: as it was flown)")
     p.add_argument("--no-correction", action="store_true",
                    help="baseline: same tracker, search window not corrected by the ego-motion")
-    p.add_argument("--attitude", choices=("fit", "slerp", "latest"), default="fit",
-                   help="attitude at the frame time: local fit over the samples around it (default), "
-                        "interpolated between the two nearest, or the latest sample (the thesis)")
+    p.add_argument("--attitude", choices=("fit", "slerp", "latest"), default=None,
+                   help="attitude at the frame time: local fit over the samples around it (default; "
+                        "an MCAP log: as it was flown), interpolated between the two nearest, or "
+                        "the latest sample (the thesis)")
     p.add_argument("--attitude-rates", action=argparse.BooleanOptionalAction, default=None,
                    help="the local fit along ATTITUDE's body rates (default; an MCAP log: as it "
                         "was flown), or without them: a polynomial through the angles, slerp "
                         "between sparse samples")
-    p.add_argument("--height", choices=("kalman", "latest"), default="kalman",
+    p.add_argument("--height", choices=("kalman", "latest"), default=None,
                    help="height at the frame time: each source's Kalman filter predicted to it "
-                        "(default), or interpolated with the latest sample held (the thesis)")
-    p.add_argument("--position", choices=("auto", "fused", "gps"), default="auto",
-                   help="position source (auto: fused estimate, raw GPS as fallback)")
+                        "(default; an MCAP log: as it was flown), or interpolated with the latest "
+                        "sample held (the thesis)")
+    p.add_argument("--position", choices=("auto", "fused", "gps"), default=None,
+                   help="position source (auto, the default: fused estimate, raw GPS as fallback; "
+                        "an MCAP log: as it was flown)")
     p.add_argument("--smooth", action="store_true",
                    help="post-flight: feed the telemetry of the 2 s after each frame before it, "
                         "RTS-smooth position and height, fit the attitude across the frame time; "
                         "a recording's autopilot clock is mapped with the whole log")
     seg = p.add_mutually_exclusive_group()
-    seg.add_argument("--segment", dest="segment", action="store_true", default=True,
-                     help="run the background model (default)")
-    seg.add_argument("--no-segment", dest="segment", action="store_false",
+    seg.add_argument("--segment", dest="segment", action="store_true", default=None,
+                     help="run the background model (default; an MCAP log: as it was flown)")
+    seg.add_argument("--no-segment", dest="segment", action="store_false", default=None,
                      help="skip the background model and its refinement")
     p.add_argument("--no-refine", action="store_true", help="telemetry-only ego-motion (no DFT)")
     p.add_argument("--masks", type=Path, help="write foreground masks as DIR/NNNNNN.png")
@@ -66,14 +72,27 @@ def engine_config_from_args(args):
     from .core.engine import EngineConfig
     from .core.sync import SyncConfig
 
+    engine, sync = EngineConfig(), SyncConfig()
     return EngineConfig(
-        ego_mode=args.ego,
+        ego_mode=engine.ego_mode if args.ego is None else args.ego,
         correction=not args.no_correction,
-        segment=args.segment,
+        segment=engine.segment if args.segment is None else args.segment,
         refine=not args.no_refine,
-        sync=SyncConfig(attitude=args.attitude, height=args.height, position_source=args.position,
+        sync=SyncConfig(attitude=sync.attitude if args.attitude is None else args.attitude,
+                        height=sync.height if args.height is None else args.height,
+                        position_source=(sync.position_source if args.position is None
+                                         else args.position),
                         smooth=args.smooth, attitude_rates=args.attitude_rates is not False),
     )
+
+
+def engine_given(args) -> frozenset[str]:
+    """The engine fields the command line set, as `EngineConfig` paths ("sync.height"): on an
+    MCAP log these win even where they equal today's default (`--ego attitude` on a flight
+    flown with similarity); the store-true flags can only differ from it, which already wins."""
+    given = {"ego_mode": args.ego, "segment": args.segment, "sync.attitude": args.attitude,
+             "sync.height": args.height, "sync.position_source": args.position}
+    return frozenset(k for k, v in given.items() if v is not None)
 
 
 def _roi_from_args(args):
@@ -151,8 +170,12 @@ def _run_replay(args) -> int:
         roi=roi,
         roi_frame=roi_frame,
         engine=engine_config_from_args(args),
+        engine_given=engine_given(args),
         attitude_rates=args.attitude_rates,
     )
+    if args.masks is not None and args.segment is False:
+        # it wrote no mask and said nothing: the masks are the background model's
+        raise UserError("--masks needs the background model: drop --no-segment")
     # where the results and masks go is checked before the replay, which can take minutes
     refuse_writing_over(args.recording, args.out, args.masks)
     check_writable(args.out)

@@ -54,6 +54,9 @@ class ReplayOptions:
     # the frame number (frames.csv's, the log's) the ROI is drawn on; None: the first frame
     roi_frame: int | None = None
     engine: EngineConfig = EngineConfig()
+    # the `engine` fields the command line set ("sync.height"): on an MCAP log they win even at
+    # today's default (`cli.engine_given`)
+    engine_given: frozenset[str] = frozenset()
     # --attitude-rates / --no-attitude-rates for an MCAP log, whose own record (or age) decides
     # otherwise (`mcap_replay.engine_config_from_log`); a recording runs `engine` as it is
     attitude_rates: bool | None = None

@@ -587,3 +587,9 @@ def test_roi_frame_is_the_recordings_own_frame_number(flight, tmp_path):
         assert tracked and tracked[0] == picked, (extra, tracked)
     done = replay(rec, tmp_path, "--roi", roi, "--roi-frame", "0")
     assert done.returncode == 2 and f"1..{n}" in done.stderr, done.stderr
+
+
+def test_masks_without_the_background_model_are_refused(flight, tmp_path):
+    done = replay(flight, tmp_path, "--no-segment", "--masks", str(tmp_path / "m"))
+    assert done.returncode == 2 and "--no-segment" in done.stderr, done.stderr
+    assert not (tmp_path / "m").exists()

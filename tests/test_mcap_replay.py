@@ -347,6 +347,28 @@ def test_a_log_records_every_engine_setting_and_its_replay_runs_them_whatever_th
     assert replayed.gps_error_m == 4.0
 
 
+def test_a_flag_given_at_todays_default_still_wins_on_a_log(tmp_path):
+    """`--ego attitude` on a flight flown with similarity replayed it with similarity: only what
+    differed from EngineConfig() counted, so a log could not be switched back to the defaults."""
+    from onboard.adapters.mcap_log import engine_record
+    from onboard.adapters.mcap_replay import engine_config_from_log
+    from onboard.cli import build_parser, engine_config_from_args, engine_given
+    from onboard.core.settings import SyncConfig
+
+    flown = EngineConfig(ego_mode="similarity", segment=False, sync=SyncConfig(height="latest"))
+    config = _logged_config(tmp_path, {"mavlink": "udpin:0.0.0.0:14550", **engine_record(flown)})
+
+    def replayed(*flags):
+        args = build_parser().parse_args(["replay", "f.mcap", "--out", "r.jsonl", *flags])
+        return engine_config_from_log(config, engine_config_from_args(args), given=engine_given(args))
+
+    plain = replayed()
+    assert (plain.ego_mode, plain.segment, plain.sync.height) == ("similarity", False, "latest")
+    back = replayed("--ego", "attitude", "--segment", "--height", "kalman")
+    assert (back.ego_mode, back.segment, back.sync.height) == ("attitude", True, "kalman")
+    assert back.sync.attitude == flown.sync.attitude  # what was not given stays as flown
+
+
 def test_a_log_from_before_the_complete_record_replays_without_the_attitude_rates(tmp_path):
     from onboard.adapters.mcap_replay import engine_config_from_log
     from onboard.core.settings import SyncConfig

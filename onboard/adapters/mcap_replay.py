@@ -574,6 +574,7 @@ def result_mismatches(replayed: Sequence[FrameResult], logged: Sequence[dict]) -
 
 
 def engine_config_from_log(config: dict, override: Any = None, *,
+                           given: frozenset[str] = frozenset(),
                            attitude_rates: bool | None = None,
                            on_note: Callable[[str], None] | None = None) -> Any:
     """The EngineConfig the live service ran with, from the log's ``config.json``.
@@ -585,7 +586,8 @@ def engine_config_from_log(config: dict, override: Any = None, *,
     Fields of `override` (the CLI's EngineConfig) that differ from EngineConfig() (what the CLI
     gives when no flag is passed; a test holds the two equal) win, field by field within
     ``sync``, ``tracker`` and ``background`` too, so ``--no-correction`` on a log still gives the
-    baseline while a plain replay is exact.  `attitude_rates` (the CLI's ``--attitude-rates`` /
+    baseline while a plain replay is exact; so do the fields named in `given` ("sync.height",
+    what the command line set) even where they equal the default.  `attitude_rates` (the CLI's ``--attitude-rates`` /
     ``--no-attitude-rates``; None: as the log says) wins over both."""
     import dataclasses
 
@@ -607,27 +609,32 @@ def engine_config_from_log(config: dict, override: Any = None, *,
     except UserError as exc:
         raise UserError(f"MCAP log engine config: {exc}") from None
     if override is not None:
-        base = _changed_over(base, override, EngineConfig())
+        base = _changed_over(base, override, EngineConfig(), given)
     if attitude_rates is not None:
         base = dataclasses.replace(base, sync=dataclasses.replace(base.sync, attitude_rates=attitude_rates))
     return base
 
 
-def _changed_over(base: Any, override: Any, default: Any) -> Any:
-    """`base` with each field where `override` differs from `default` taken from `override`;
-    nested configs field by field (a None one in `base` or `default` stands for its defaults)."""
+def _changed_over(base: Any, override: Any, default: Any, given: frozenset[str] = frozenset(),
+                  prefix: str = "") -> Any:
+    """`base` with each field where `override` differs from `default`, or that `given` names
+    (dotted paths), taken from `override`; nested configs field by field (a None one in `base` or
+    `default` stands for its defaults)."""
     import dataclasses
 
     changed = {}
     for f in dataclasses.fields(override):
         new, old = getattr(override, f.name), getattr(default, f.name)
-        if new == old:
+        path = prefix + f.name
+        nested = new is not None and dataclasses.is_dataclass(new) and not isinstance(new, type)
+        if new == old and path not in given and not (
+                nested and any(g.startswith(path + ".") for g in given)):
             continue
         here = getattr(base, f.name)
-        if new is not None and dataclasses.is_dataclass(new) and not isinstance(new, type):
+        if nested:
             blank = type(new)()
             changed[f.name] = _changed_over(here if here is not None else blank, new,
-                                            old if old is not None else blank)
+                                            old if old is not None else blank, given, path + ".")
         else:
             changed[f.name] = new
     return dataclasses.replace(base, **changed) if changed else base
@@ -685,6 +692,7 @@ def replay_mcap_file(
     flight = read_flight_mcap(path)
     _require_camera(flight)
     config = engine_config_from_log(flight.config, getattr(options, "engine", None),
+                                    given=getattr(options, "engine_given", frozenset()),
                                     attitude_rates=getattr(options, "attitude_rates", None),
                                     on_note=on_note)
     roi = getattr(options, "roi", None)
