@@ -19,7 +19,8 @@ Tasks (all under one ``asyncio.TaskGroup``; any failure ends them all and is re-
   budget (:mod:`onboard.core.budget`, allowance ``period − lookahead``) for a WorkPlan; runs
   ``engine.feed(event)`` for each event then ``engine.process_frame(frame, plan)`` in ONE worker
   thread (a single-thread executor: the engine is single-threaded); publishes the result (tracking
-  status, downlink, log) and, 2–5 times a second, a PREVIEW of the frame the engine saw.  Frames that
+  status, downlink, results file, log; the downlink and the log with the latest position fix the
+  engine was fed, :class:`VehicleFix`) and, 2–5 times a second, a PREVIEW of the frame the engine saw.  Frames that
   arrived meanwhile were replaced in the slot, never queued; the result's status says how many were
   dropped before it and what the budget skipped (these notes are logged with the frame, so replay
   gives the same status).  Latency is capture (``frame.t_us``, stamped at grab) to result published;
@@ -69,6 +70,7 @@ import asyncio
 import dataclasses
 import json
 import logging
+import math
 import os
 import socket
 import statistics
@@ -86,7 +88,7 @@ from onboard.camera_component import CameraComponent, CameraIdentity
 from onboard.config import ServiceConfig
 from onboard.core.budget import FrameBudget
 from onboard.core.frame_check import frame_problem
-from onboard.core.types import AttitudeSample, Command, FrameResult
+from onboard.core.types import AttitudeSample, Command, FrameResult, PositionSample
 from onboard.errors import UserError
 
 log = logging.getLogger("onboard.service")
@@ -160,7 +162,8 @@ def warm_up_compute(camera: Any, config: Any) -> None:
 
 
 class ResultSink(Protocol):
-    """Where results go besides the tracking status (downlink, results.jsonl)."""
+    """Where results go besides the tracking status, the downlink and `[log] results_jsonl`
+    (tests and the fault rig collect them)."""
 
     def send(self, result: FrameResult) -> None: ...
 
@@ -174,7 +177,8 @@ class ServiceLog(Protocol):
 
     def log_mavlink(self, packet: bytes, recv_us: int) -> None: ...
 
-    def log_result(self, result: FrameResult, *, latency_ms: float | None = None) -> None: ...
+    def log_result(self, result: FrameResult, *, latency_ms: float | None = None, lat_deg: float | None = None,
+                   lon_deg: float | None = None, alt_m: float | None = None) -> None: ...
 
     def log_command(self, command: Command, recv_us: int) -> None: ...
 
@@ -188,7 +192,8 @@ class NullLog:
     def log_mavlink(self, packet: bytes, recv_us: int) -> None:
         pass
 
-    def log_result(self, result: FrameResult, *, latency_ms: float | None = None) -> None:
+    def log_result(self, result: FrameResult, *, latency_ms: float | None = None, lat_deg: float | None = None,
+                   lon_deg: float | None = None, alt_m: float | None = None) -> None:
         pass
 
     def log_command(self, command: Command, recv_us: int) -> None:
@@ -207,10 +212,12 @@ class DownlinkSink:
         self.downlink = Downlink((host, port))
 
     def send(self, result: FrameResult, *, latency_ms: float | None = None,
-             budget_flags: tuple[str, ...] = ()) -> None:
+             budget_flags: tuple[str, ...] = (), lat_deg: float | None = None,
+             lon_deg: float | None = None) -> None:
         from onboard.wire import result_message
 
-        self.downlink.publish_result(result_message(result, budget_flags=budget_flags, latency_ms=latency_ms))
+        self.downlink.publish_result(result_message(result, budget_flags=budget_flags, latency_ms=latency_ms,
+                                                    lat_deg=lat_deg, lon_deg=lon_deg))
 
     def wants_preview(self, t_us: int) -> bool:
         return self.downlink.wants_preview(t_us)
@@ -236,19 +243,96 @@ class DownlinkSink:
         self.downlink.close()
 
 
+def results_record(result: FrameResult, *, latency_ms: float | None = None) -> dict:
+    """A live result as its results.jsonl line has it: DESIGN.md's keys and, live, `latency_ms`
+    (capture -> result sent, rounded as the MCAP's /results has it)."""
+    d = result.to_json_dict()
+    if latency_ms is not None:
+        d["latency_ms"] = round(float(latency_ms), 3)
+    return d
+
+
+def _json_finite(v: Any) -> Any:
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _json_finite(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_json_finite(x) for x in v]
+    return v
+
+
+def results_line(record: dict) -> str:
+    """One results.jsonl line (no newline) of a result's record (`results_record`, or a row of
+    the MCAP's /results): the pose left out, as DESIGN.md's schema has none, and a number that
+    is not finite written as null.  Why null: json.dumps writes NaN as a bare ``NaN``, which is
+    not JSON (``onboard replay`` refuses to write one, strict readers refuse to read one), and
+    ``allow_nan=False`` alone would raise in the service and end the flight."""
+    return json.dumps(_json_finite({k: v for k, v in record.items() if k != "pose"}), allow_nan=False)
+
+
 class JsonlSink:
-    """results.jsonl lines (DESIGN.md schema) appended to a file."""
+    """`[log] results_jsonl`: results.jsonl lines (`results_line`, with the live `latency_ms`).
+
+    Appended to, never rewritten: systemd restarts the service mid-flight (the watchdog, a crash)
+    and each start wiped the lines of the runs before it.  A restart's lines follow on, told apart
+    by their frame numbers (from 0 again) and `t_us`.  A line cut short by a power loss is ended
+    first, so that it stays one bad line and the next run's first line stays whole."""
 
     def __init__(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = path.open("w", encoding="utf-8")
+        self._f = path.open("a", encoding="utf-8")
+        if self._f.tell() > 0 and not _ends_with_newline(path):
+            self._f.write("\n")
 
-    def send(self, result: FrameResult) -> None:
-        self._f.write(json.dumps(result.to_json_dict()) + "\n")
+    def send(self, result: FrameResult, *, latency_ms: float | None = None) -> None:
+        self._f.write(results_line(results_record(result, latency_ms=latency_ms)) + "\n")
         self._f.flush()
 
     def close(self) -> None:
         self._f.close()
+
+
+def _ends_with_newline(path: Path) -> bool:
+    with path.open("rb") as f:
+        f.seek(-1, os.SEEK_END)
+        return f.read(1) == b"\n"
+
+
+class VehicleFix:
+    """The vehicle's position for the downlink (`lat_deg`, `lon_deg`) and the log's
+    /vehicle/location: the latest fix the engine was fed, as the sync chooses its source.
+
+    The engine keeps position only as north/east about its origin; the fixes themselves pass
+    through the service on their way to it (`Service._take_inputs`), so they are read there.
+    The sync's rules, so that the ground is shown no fix the engine refused: `position_source`
+    (auto: GLOBAL_POSITION_INT, else GPS_RAW_INT), `min_fix_type`, lat/lon in range and not
+    0/0 (no fix), and a fix older than `stale_position_us` at the frame's capture time is none
+    (the ground shows "unknown", not a position minutes old)."""
+
+    def __init__(self, sync: Any) -> None:
+        self.order = {"auto": ("fused", "gps"), "fused": ("fused",), "gps": ("gps",)}[sync.position_source]
+        self.min_fix_type = int(sync.min_fix_type)
+        self.stale_us = int(sync.stale_position_us)
+        self._latest: dict[str, PositionSample] = {}
+
+    def feed(self, events: list[Any]) -> None:
+        for e in events:
+            if isinstance(e, PositionSample) and e.fix_type >= self.min_fix_type and (
+                    abs(e.lat_deg) <= 90.0 and abs(e.lon_deg) <= 180.0  # NaN fails too
+                    and not (e.lat_deg == 0.0 and e.lon_deg == 0.0)):
+                last = self._latest.get(e.source)
+                if last is None or e.recv_us >= last.recv_us:
+                    self._latest[e.source] = e
+
+    def at(self, t_us: int) -> tuple[float, float, float | None] | None:
+        """(lat_deg, lon_deg, alt_m above mean sea level or None) at capture time `t_us`."""
+        for source in self.order:
+            fix = self._latest.get(source)
+            if fix is not None and t_us - fix.recv_us <= self.stale_us:
+                alt = fix.alt_m if math.isfinite(fix.alt_m) else None
+                return float(fix.lat_deg), float(fix.lon_deg), alt
+        return None
 
 
 # --------------------------------------------------------------------------------------------
@@ -405,10 +489,13 @@ class Service:
 
             stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime(self.start_us / 1e6))
             # every setting of the core, so that a replay of the log runs the engine the flight
-            # ran whatever the replaying software's defaults (`mcap_replay.engine_config_from_log`)
+            # ran whatever the replaying software's defaults (`mcap_replay.engine_config_from_log`).
+            # never_overwrite: a companion without a real-time clock boots to the same saved time,
+            # and a restart can come within the second: the name is then flight-STAMP-2.mcap …
             self.log = McapLogger(config.path(config.log.dir) / f"flight-{stamp}.mcap", camera=self.camera,
                                   config={"mavlink": config.mavlink.connection, "camera": config.camera.source,
-                                          **engine_record(config.engine_config())})
+                                          **engine_record(config.engine_config())},
+                                  never_overwrite=True)
         elif service_log is not None:
             self.mcap = True
         self.downlink = DownlinkSink(config.downlink.host, config.downlink.port) if config.downlink.enabled else None
@@ -441,6 +528,9 @@ class Service:
         self._quiet_warned_us = 0
         self._attitudes = 0  # ATTITUDE samples received
         self._attitudes_at_warning = 0
+        self.fix = VehicleFix(config.engine_config().sync)
+        # last: nothing after it can fail and leave the file open
+        self.results_file = JsonlSink(config.path(config.log.results_jsonl)) if config.log.results_jsonl else None
 
     def _default_engine(self, camera: Any) -> Any:
         from onboard.core.engine import Engine
@@ -668,13 +758,21 @@ class Service:
             result = dataclasses.replace(result, ms=compute_us / 1000.0,
                                          status=status_with_notes(result.status, notes))
             self.component.on_result(result)
-            for sink in self.sinks:
-                sink.send(result)
+            self.fix.feed(events)
+            fix = self.fix.at(frame.t_us)
+            lat_deg, lon_deg, alt_m = (None, None, None) if fix is None else fix
+            # the latency is known before any output, so that the results file has it too; the
+            # ground's is sent first (the operator waits for it, the files do not)
             sent_us = companion_now_us()
             latency_ms = (sent_us - frame.t_us) / 1000.0
             if self.downlink is not None:
-                self.downlink.send(result, latency_ms=latency_ms, budget_flags=tuple(decision.notes))
-            self.log.log_result(result, latency_ms=latency_ms)
+                self.downlink.send(result, latency_ms=latency_ms, budget_flags=tuple(decision.notes),
+                                   lat_deg=lat_deg, lon_deg=lon_deg)
+            for sink in self.sinks:
+                sink.send(result)
+            if self.results_file is not None:
+                self.results_file.send(result, latency_ms=latency_ms)
+            self.log.log_result(result, latency_ms=latency_ms, lat_deg=lat_deg, lon_deg=lon_deg, alt_m=alt_m)
             self.latencies_ms.append(latency_ms)
             self._recent.append((sent_us, latency_ms))
             self.compute_ms.append(compute_us / 1000.0)
@@ -772,6 +870,8 @@ class Service:
                 close = getattr(sink, "close", None)
                 if close:
                     close()
+            if self.results_file is not None:
+                self.results_file.close()
         return self.summary()
 
     def _remove_empty_log(self) -> None:
@@ -816,9 +916,6 @@ async def run_service(config: ServiceConfig, *, stop: asyncio.Event,
     `engine_factory(camera)` defaults to the core Engine with the config's engine sections;
     `frame_source(slot)` to the OpenCV CameraReader; `started(service)` is called once everything is
     built (tests and the demo use it to reach counters)."""
-    sinks = tuple(sinks)
-    if config.log.results_jsonl:
-        sinks = sinks + (JsonlSink(config.path(config.log.results_jsonl)),)
     service = Service(config, engine_factory=engine_factory, frame_source=frame_source, sinks=sinks,
                       service_log=service_log, watchdog=watchdog)
     if started is not None:

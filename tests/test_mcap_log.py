@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+from pathlib import Path
 
 import numpy as np
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
@@ -11,7 +12,7 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from onboard.adapters.mcap_log import McapLogger, decode_jpeg, frame_for_engine_and_log
-from onboard.adapters.mcap_replay import ReplayFrame, iter_engine_inputs, read_flight_mcap
+from onboard.adapters.mcap_replay import ReplayFrame, flight_files, iter_engine_inputs, read_flight_mcap
 from onboard.core.types import AttitudeSample, Box, CameraModel, Frame, FrameResult, Pose, SelectTarget
 
 CAMERA = CameraModel(width_px=64, height_px=48, fx_px=60.0, fy_px=60.0, cx_px=31.5, cy_px=23.5)
@@ -121,3 +122,51 @@ def test_log_after_close_is_counted_and_alarmed():
     log.close()
     log.log_telemetry(_att(1))
     assert log.state.dropped == 1 and log.state.alarm
+
+
+def test_annotations_use_foxglove_pixel_origin():
+    """Foxglove's ImageAnnotations put (0, 0) at the top-left corner of the top-left pixel, the
+    project's boxes at that pixel's centre: drawn unshifted, every box sat half a pixel up and left
+    of the target in Foxglove (the ground station's page already shifted its own)."""
+    buf = io.BytesIO()
+    log = McapLogger(buf, camera=CAMERA)
+    r = FrameResult(0, 1_000_000, None, Box(10, 20, 8, 4), 0.9, None, (), 3.0, "ok")
+    log.log_result(r)
+    log.close()
+    reader = make_reader(io.BytesIO(buf.getvalue()), decoder_factories=[DecoderFactory()])
+    (_, _, _, ann), = reader.iter_decoded_messages(topics=["/results/annotations"])
+    corners = [(p.x, p.y) for p in ann.points[0].points]
+    assert corners == [(10.5, 20.5), (18.5, 20.5), (18.5, 24.5), (10.5, 24.5)]
+
+
+def _frames_log(path, n: int, seed: int = 0, **kw) -> McapLogger:
+    log = McapLogger(path, camera=CAMERA, chunk_size=2048, **kw)
+    for k in range(n):
+        image, jpeg = frame_for_engine_and_log(_image(seed + k))
+        log.log_frame(Frame(k, 1_000_000 + k * 100_000, image), jpeg)
+    log.close()
+    return log
+
+
+def test_never_overwrite_takes_a_free_name_and_keeps_its_rotations(tmp_path):
+    """The service named its log by the second and opened it "wb": a companion with no real-time
+    clock that booted to the same saved time wrote over an earlier flight (and its rotations)."""
+    path = tmp_path / "flight-20250101-000000.mcap"
+    first = _frames_log(path, 30, rotate_bytes=20_000, never_overwrite=True)
+    assert first.state.files[0] == str(path) and len(first.state.files) >= 3
+    before = {f: (tmp_path / f).read_bytes() for f in first.state.files}
+    second = _frames_log(path, 30, seed=100, rotate_bytes=20_000, never_overwrite=True)
+    assert all(Path(f).read_bytes() == b for f, b in before.items())  # the first flight is whole
+    second_path = tmp_path / "flight-20250101-000000-2.mcap"
+    assert second.state.files[0] == str(second_path)
+    assert second.state.files[1] == str(tmp_path / "flight-20250101-000000-2_001.mcap")
+    # the replay follows each flight's own rotations, not the other's
+    assert [str(f) for f in flight_files(path)] == list(first.state.files)
+    assert [str(f) for f in flight_files(second_path)] == list(second.state.files)
+    frames = [i.frame.index for i in iter_engine_inputs(second_path) if isinstance(i, ReplayFrame)]
+    assert frames == list(range(30))
+    # a rotation left behind without its first file still blocks the name
+    (tmp_path / "orphan_001.mcap").write_bytes(b"x")
+    third = _frames_log(tmp_path / "orphan.mcap", 1, never_overwrite=True)
+    assert third.state.files == (str(tmp_path / "orphan-2.mcap"),)
+    assert (tmp_path / "orphan_001.mcap").read_bytes() == b"x"

@@ -3,6 +3,7 @@ and systemd notification."""
 
 import asyncio
 import hashlib
+import json
 import os
 import re
 import shutil
@@ -357,3 +358,197 @@ def test_camera_information_reports_the_configured_lens_and_sensor(tmp_path, cam
     else:
         assert got == pytest.approx(expected), got
     assert (info.resolution_h, info.resolution_v) == (160, 120)
+
+
+# ------------------------------------------------------------------------------------ outputs
+
+
+def _result(frame: int, *, track=None, score=0.9):
+    from onboard.core.types import Box, FrameResult
+
+    return FrameResult(frame, 1_000_000 + frame * 66_667, None, track or Box(10, 10, 8, 8), score,
+                       None, (), 3.0, "ok")
+
+
+def _strict(line: str) -> dict:
+    """json.loads that refuses NaN/Infinity, as JSON does (Python's json takes them)."""
+    def refuse(word):
+        raise ValueError(f"not JSON: {word}")
+
+    return json.loads(line, parse_constant=refuse)
+
+
+def test_results_jsonl_is_appended_to_by_a_restart(tmp_path):
+    """`[log] results_jsonl` was opened "w" at every start: a watchdog restart mid-flight wiped
+    the lines written before it.  A restart's lines follow on (frame numbers from 0 again), and a
+    line a power cut left unfinished does not swallow the next run's first line."""
+    from onboard.service import JsonlSink
+
+    path = tmp_path / "results.jsonl"
+    first = JsonlSink(path)
+    for k in range(3):
+        first.send(_result(k), latency_ms=40.0)
+    first.close()
+    with open(path, "a", encoding="utf-8") as f:
+        f.write('{"frame": 3, "t_us"')  # the power went mid-line
+    again = JsonlSink(path)
+    again.send(_result(0), latency_ms=41.5)
+    again.close()
+    lines = path.read_text().splitlines()
+    assert [_strict(ln)["frame"] for ln in lines[:3]] == [0, 1, 2] and lines[3] == '{"frame": 3, "t_us"'
+    assert _strict(lines[4]) == {**_result(0).to_json_dict(), "latency_ms": 41.5}
+
+
+def test_a_nan_in_a_result_is_written_as_null_not_as_invalid_json(tmp_path):
+    """The results file's writer had no allow_nan=False: a NaN box or score went out as a bare
+    NaN, which is not JSON (`onboard replay` refuses to write one); allow_nan=False alone would
+    have raised and ended the service.  The demo's results-live.jsonl is written the same way."""
+    from onboard.core.types import Box
+    from onboard.demo import _write_jsonl
+    from onboard.service import JsonlSink
+
+    bad = _result(0, track=Box(float("nan"), 10, 8, 8), score=float("nan"))
+    path = tmp_path / "results.jsonl"
+    sink = JsonlSink(path)
+    sink.send(bad, latency_ms=float("inf"))
+    sink.close()
+    d = _strict(path.read_text())
+    assert d["track"] == [None, 10, 8, 8] and d["score"] is None and d["latency_ms"] is None
+    _write_jsonl(tmp_path / "demo.jsonl", [{**bad.to_json_dict(), "latency_ms": 40.0, "pose": {"height_m": 1.0}}])
+    assert _strict((tmp_path / "demo.jsonl").read_text()) == {**d, "latency_ms": 40.0}  # and no pose
+
+
+def test_the_flight_log_never_writes_over_an_earlier_flight(tmp_path):
+    """Log names are flight-YYYYmmdd-HHMMSS.mcap: a companion without a real-time clock boots to
+    the same saved time (and a restart can come within the second), and the file was opened "wb"
+    over the earlier flight's."""
+    import time
+
+    from onboard.adapters.mavlink import companion_now_us
+    from onboard.service import Service
+
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    now_s = companion_now_us() / 1e6
+    earlier = [logs / f"flight-{time.strftime('%Y%m%d-%H%M%S', time.gmtime(now_s + d))}.mcap" for d in (0, 1)]
+    for f in earlier:  # this second's name and the next's: the service is built within them
+        f.write_bytes(b"an earlier flight")
+    cfg = config_from_dict({
+        "mavlink": {"connection": f"udpin:127.0.0.1:{_free_port()}", "request_streams": False},
+        "camera": {"source": "none.avi", "width": 160, "height": 120, "fps": 15.0},
+        "log": {"dir": str(logs), "state_dir": str(tmp_path / "state")},
+    }, base_dir=str(tmp_path))
+    svc = Service(cfg, engine_factory=lambda camera: object())
+    try:
+        svc.log.close()
+    finally:
+        svc._executor.shutdown(wait=False)
+    written = Path(svc.log.state.files[0])
+    assert written.parent == logs and written not in earlier and written.stem.endswith("-2")
+    assert all(f.read_bytes() == b"an earlier flight" for f in earlier)
+
+
+def test_live_results_carry_latency_and_the_vehicle_position(tmp_path, compiled_kernels):
+    """The live service against a simulated autopilot (ATTITUDE 50 Hz, GLOBAL_POSITION_INT 10 Hz)
+    and camera, with the downlink, `[log] results_jsonl` and the MCAP log on.  The results file
+    had no `latency_ms` (written before the latency was known); the downlink's lat_deg/lon_deg
+    were always null and /vehicle/location never written, though the fixes went through the
+    service to the engine."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    from onboard.adapters.mavlink import companion_now_us
+    from onboard.adapters.mcap_replay import read_flight_mcap
+    from onboard.faults.flight import CAMERA, HOME_ALT_M, HOME_LAT_DEG, HOME_LON_DEG, HoverFlight
+    from onboard.faults.live_rig import LiveAutopilot, SyntheticCamera
+    from onboard.service import results_line
+    from onboard.wire import ResultMessage, WireDecoder
+
+    port, dl_port = _free_port(), _free_port()
+    ground = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    ground.bind(("127.0.0.1", dl_port))
+    ground.setblocking(False)
+    ap_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    cfg = config_from_dict({
+        "mavlink": {"connection": f"udpin:127.0.0.1:{port}", "request_streams": False},
+        "camera": {"width": CAMERA.width_px, "height": CAMERA.height_px, "fx": CAMERA.fx_px, "fps": CAMERA.fps},
+        "downlink": {"enabled": True, "port": dl_port},
+        "log": {"dir": str(tmp_path / "logs"), "state_dir": str(tmp_path / "state"),
+                "results_jsonl": str(tmp_path / "results.jsonl")},
+    }, base_dir=str(tmp_path))
+    decoder = WireDecoder()
+    down: list[ResultMessage] = []
+    services = []
+
+    def drain_ground():
+        while True:
+            try:
+                data = ground.recv(65536)
+            except BlockingIOError:
+                return
+            down.extend(m for m in decoder.feed(data) if isinstance(m, ResultMessage))
+
+    async def main():
+        flight = HoverFlight(t0_us=companion_now_us())
+        ap = LiveAutopilot(flight, lambda b: ap_sock.sendto(b, ("127.0.0.1", port)))
+        stop = asyncio.Event()
+        svc = asyncio.create_task(run_service(
+            cfg, stop=stop, started=services.append,
+            frame_source=lambda slot: SyntheticCamera(slot, flight, seconds=120.0)))
+        ap_task = asyncio.create_task(ap.run())
+        try:
+            async with asyncio.timeout(90):
+                while not (services and services[0].frames >= 25):
+                    drain_ground()
+                    await asyncio.sleep(0.02)
+        finally:
+            stop.set()
+            ap_task.cancel()
+        summary = await asyncio.wait_for(svc, 30)
+        await asyncio.sleep(0.1)
+        drain_ground()
+        return summary
+
+    try:
+        summary = asyncio.run(main())
+    finally:
+        ground.close()
+        ap_sock.close()
+    lines = (tmp_path / "results.jsonl").read_text().splitlines()
+    assert len(lines) == summary.frames
+    rows = [_strict(ln) for ln in lines]
+    assert all(r["latency_ms"] > 0 for r in rows)
+    # the same lines as the demo writes from the MCAP's /results: one latency, one writer
+    logged = read_flight_mcap(summary.log_files[0]).results
+    assert lines == [results_line(r) for r in logged]
+
+    located = [m for m in down if m.lat_deg is not None]
+    assert down and len(located) >= len(down) // 2 and all(m.lat_deg is not None for m in down[-5:])
+    assert all(m.lat_deg == pytest.approx(HOME_LAT_DEG, abs=1e-3) and m.lon_deg == pytest.approx(HOME_LON_DEG)
+               for m in located)
+    with open(summary.log_files[0], "rb") as f:
+        fixes = [d for _, _, _, d in make_reader(f, decoder_factories=[DecoderFactory()])
+                 .iter_decoded_messages(topics=["/vehicle/location"])]
+    assert len(fixes) >= len(logged) // 2
+    assert all(fx.latitude == pytest.approx(HOME_LAT_DEG, abs=1e-3) and fx.longitude == pytest.approx(HOME_LON_DEG)
+               and fx.altitude == pytest.approx(HOME_ALT_M + 12.0) for fx in fixes)
+
+
+def test_the_vehicle_position_follows_the_syncs_choice_of_fix():
+    """GLOBAL_POSITION_INT first, GPS_RAW_INT while it is stale; no fix (fix type, 0/0) and a
+    fix older than the stale limit are not a position."""
+    from onboard.core.settings import SyncConfig
+    from onboard.core.types import PositionSample
+    from onboard.service import VehicleFix
+
+    def fix(recv_us, lat, source="fused", fix_type=3, lon=8.0):
+        return PositionSample(recv_us, None, lat, lon, 500.0, 10.0, source, fix_type=fix_type)
+
+    v = VehicleFix(SyncConfig())  # stale_position_us 1 s
+    assert v.at(0) is None
+    v.feed([fix(1_000_000, 47.0), fix(1_100_000, 47.5, "gps"), fix(1_200_000, 0.0, lon=0.0),
+            fix(1_300_000, 46.0, fix_type=1)])
+    assert v.at(1_500_000) == (47.0, 8.0, 500.0)  # the fused one: neither the 0/0 nor the 2D fix
+    assert v.at(2_050_000) == (47.5, 8.0, 500.0)  # fused stale: raw GPS
+    assert v.at(2_200_000) is None
+    assert VehicleFix(SyncConfig(position_source="gps")).at(0) is None

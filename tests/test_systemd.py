@@ -1,5 +1,6 @@
 """The systemd unit: notify type with a watchdog, restart, hardening; verified by systemd-analyze."""
 
+import os
 import shutil
 import subprocess
 import sys
@@ -10,17 +11,21 @@ import pytest
 UNIT = Path(__file__).resolve().parents[1] / "systemd" / "teletrack-onboard.service"
 
 
-def _service_section() -> dict[str, list[str]]:
+def _section(name: str) -> dict[str, list[str]]:
     out: dict[str, list[str]] = {}
     section = None
     for line in UNIT.read_text().splitlines():
         line = line.strip()
         if line.startswith("[") and line.endswith("]"):
             section = line[1:-1]
-        elif section == "Service" and "=" in line and not line.startswith("#"):
+        elif section == name and "=" in line and not line.startswith("#"):
             k, v = line.split("=", 1)
             out.setdefault(k, []).append(v)
     return out
+
+
+def _service_section() -> dict[str, list[str]]:
+    return _section("Service")
 
 
 def test_unit_has_notify_watchdog_restart_user_and_hardening():
@@ -58,3 +63,25 @@ def test_systemd_analyze_verify(tmp_path):
     r = subprocess.run([exe, "verify", str(unit)], capture_output=True, text=True, timeout=60)
     problems = [ln for ln in (r.stdout + r.stderr).splitlines() if UNIT.name in ln or "Unknown" in ln]
     assert r.returncode == 0 and not problems, r.stdout + r.stderr
+
+
+def test_unit_keeps_opencv_quiet_when_no_camera_opens():
+    """With no camera, each open attempt (one a second) put ~12 lines of OpenCV's V4L2/FFMPEG
+    probing into the journal, and at OPENCV_LOG_LEVEL=ERROR still one of its Orbbec backend;
+    the service's own line says it once a minute.  Checked on OpenCV itself, with the unit's
+    environment."""
+    unit_env = dict(v.split("=", 1) for v in _service_section()["Environment"])
+    assert unit_env["OPENCV_LOG_LEVEL"] == "ERROR"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("OPENCV_")} | unit_env
+    if Path("/dev/video99").exists():
+        pytest.skip("this machine has a /dev/video99")
+    probe = "import cv2; assert not cv2.VideoCapture(99).isOpened()"  # a device index, as [camera] source = "0"
+    r = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout + r.stderr == "", r.stdout + r.stderr
+
+
+def test_unit_documentation_is_something_installed():
+    """Documentation= named file:///usr/share/doc/teletrack/DESIGN.md, which nothing installs
+    (`pip install` puts no docs there): `systemctl help` opened nothing."""
+    for uri in _section("Unit").get("Documentation", []):
+        assert not uri.startswith("file:"), uri

@@ -30,7 +30,8 @@ topic                       encoding                 content
 /operator/command           json                      SelectTarget / StopTracking
 /results                    json                      FrameResult.to_json_dict() + pose
                                                       + latency_ms (capture -> published, live)
-/results/annotations        protobuf ImageAnnotations target, window, objects
+/results/annotations        protobuf ImageAnnotations target, window, objects (Foxglove's pixel
+                                                      origin: +0.5 px, see `_box_loop`)
 /vehicle/location           protobuf LocationFix      vehicle position when known
 ==========================  ======================  =============================================
 
@@ -42,14 +43,18 @@ Durability: chunks are small and a chunk is closed whenever the data time passes
 last one (``flush_interval_us``), so a power cut loses at most the last second; ``flush()`` does it on
 demand (the service may call it from a 1 s timer when inputs stop).  Rotation by size and/or data time
 writes ``NAME_001.mcap``, ``NAME_002.mcap`` … beside ``NAME.mcap``; the engine-input sequence goes on
-across files.  Disk floor: when free space drops below ``min_free_bytes`` the logger finishes the
+across files.  ``never_overwrite`` (the service's flight logs): when ``NAME.mcap`` or a rotation of it
+is on disk the log is ``NAME-2.mcap`` (then ``-3`` …; never ``_NNN``, the rotations' suffix), and
+every file is created exclusively, so an earlier flight is never written over (``state.files``
+names what was written).  Disk floor: when free space drops below ``min_free_bytes`` the logger finishes the
 file, stops, and raises ``alarm``; later inputs are counted in ``dropped`` (tracking goes on — the
 logger never raises into the caller after construction).  ``close()`` (SIGTERM path) finishes cleanly.
 
 Public API
     frame_for_engine_and_log(image, *, quality=90) -> (engine_image, jpeg_bytes)
     McapLogger(output: path | binary stream, *, camera=None, config=None, rotate_bytes=None,
-               rotate_us=None, min_free_bytes=200 MB, flush_interval_us=1_000_000, free_bytes=None)
+               rotate_us=None, min_free_bytes=200 MB, flush_interval_us=1_000_000, free_bytes=None,
+               never_overwrite=False)
       .log_frame(frame, jpeg, *, plan=None, notes=())   frame.image is what the engine saw; notes:
                                                   the service's status notes (budget, drops)
       .log_corrupt_frame(index, t_us, reason, *, notes=())
@@ -63,6 +68,7 @@ Public API
 from __future__ import annotations
 
 import dataclasses
+import glob
 import json
 import shutil
 import threading
@@ -242,8 +248,10 @@ class McapLogger:
         flush_interval_us: int = 1_000_000,
         chunk_size: int = 256 * 1024,
         free_bytes: Callable[[], int] | None = None,
+        never_overwrite: bool = False,
     ) -> None:
         self._lock = threading.Lock()
+        self._never_overwrite = bool(never_overwrite)
         self._camera = camera
         self._config = dict(config or {})
         self._rotate_bytes = rotate_bytes
@@ -429,8 +437,14 @@ class McapLogger:
     def _open(self) -> None:
         if self._base is not None:
             n = len(self._files)
-            path = self._base if n == 0 else self._base.with_name(f"{self._base.stem}_{n:03d}{self._base.suffix}")
-            self._file = open(path, "wb")
+            if n == 0 and self._never_overwrite:
+                self._file, self._base = _create_free(self._base)
+                path = self._base
+            else:
+                path = self._base if n == 0 else _rotation(self._base, n)
+                # a rotation of a name chosen free is free; one that is not stops the log (a
+                # write error) rather than write over another flight's file
+                self._file = open(path, "xb" if self._never_overwrite else "wb")
             self._files.append(str(path))
             raw: IO[bytes] = self._file
         else:
@@ -484,16 +498,48 @@ class McapLogger:
         self._alarm = True
 
 
+def _rotation(base: Path, n: int) -> Path:
+    """The `n`-th rotation of `base`: NAME_001.mcap … (what `mcap_replay.flight_files` follows)."""
+    return base.with_name(f"{base.stem}_{n:03d}{base.suffix}")
+
+
+def _taken(base: Path) -> bool:
+    """`base` or a rotation of it is on disk (a later rotation would land on it)."""
+    pattern = glob.escape(base.stem) + "_[0-9][0-9][0-9]" + glob.escape(base.suffix)
+    return base.exists() or next(base.parent.glob(pattern), None) is not None
+
+
+def _create_free(base: Path) -> tuple[IO[bytes], Path]:
+    """`base`, else NAME-2, NAME-3 … (its suffix), the first free of it and its rotations,
+    created exclusively (another process may take the name between the look and the open)."""
+    for k in range(1, 10_000):
+        path = base if k == 1 else base.with_name(f"{base.stem}-{k}{base.suffix}")
+        if _taken(path):
+            continue
+        try:
+            return open(path, "xb"), path
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"no free name for {base} (NAME-2 … NAME-9999 are taken)")
+
+
 def _dumps(d: Any) -> bytes:
     return json.dumps(d, separators=(",", ":")).encode()
+
+
+#: Foxglove's image annotations put (0, 0) at the top-left CORNER of the top-left pixel; the
+#: project's pixels (DESIGN.md "Conventions") at its CENTRE: a box drawn unshifted sat half a pixel
+#: up and left of the target (the ground station's page shifts its boxes the same way).
+FOXGLOVE_PIXEL_OFFSET_PX = 0.5
 
 
 def _box_loop(b: Box, rgba: tuple[float, float, float, float], t_us: int, thickness: float = 2.0) -> PointsAnnotation:
     p = PointsAnnotation(type=PointsAnnotation.Type.LINE_LOOP, thickness=thickness)
     _stamp(p, t_us)
+    d = FOXGLOVE_PIXEL_OFFSET_PX
     for x, y in ((b.x_px, b.y_px), (b.x_px + b.w_px, b.y_px), (b.x_px + b.w_px, b.y_px + b.h_px), (b.x_px, b.y_px + b.h_px)):
         pt = p.points.add()
-        pt.x, pt.y = float(x), float(y)
+        pt.x, pt.y = float(x) + d, float(y) + d
     p.outline_color.r, p.outline_color.g, p.outline_color.b, p.outline_color.a = rgba
     return p
 
