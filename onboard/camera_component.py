@@ -29,7 +29,12 @@ Protocol (MAVLink camera protocol v2, https://mavlink.io/en/services/camera.html
   a worker thread, so compute cannot starve it.  system_status: MAV_STATE_BOOT while `booting`
   (the service sets it until its engine is loaded and warmed up: the link says hello first),
   then STANDBY until the first frame, then ACTIVE.
-* COMMAND_LONG / COMMAND_INT addressed to us (our system id or 0, our component or 0):
+* COMMAND_LONG / COMMAND_INT addressed to us (our system id or 0, our component or 0).  Only our
+  own system id, even when the autopilot's is another (``[mavlink] system_id`` not set to it):
+  an answer to a command for system 2 would come from system 1, which MAVSDK and our ground
+  station (``groundstation.commands``) do not match to the command, and a camera answering for
+  two systems is two cameras to a ground station.  The link says the mismatch once instead,
+  naming both ids and the key (``adapters.mavlink.TelemetrySources``):
 
   ========================================  ==============================================
   MAV_CMD_REQUEST_MESSAGE(CAMERA_INFORMATION) ACCEPTED, then CAMERA_INFORMATION with

@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import ipaddress
+import logging
 import math
 import re
 import string
@@ -32,6 +33,8 @@ from typing import Any, Literal
 from onboard.core.settings import BackgroundConfig, EngineConfig, SyncConfig, TrackerConfig
 from onboard.core.types import CameraModel
 from onboard.errors import UserError
+
+log = logging.getLogger(__name__)
 
 # --------------------------------------------------------------------------------------------
 # Sections
@@ -226,7 +229,18 @@ def load_config(path: str | Path) -> ServiceConfig:
         doc = tomllib.loads(raw.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise UserError(f"{p.name}: not valid TOML: {exc}") from None
-    return config_from_dict(doc, name=p.name, base_dir=str(p.resolve().parent))
+    cfg = config_from_dict(doc, name=p.name, base_dir=str(p.resolve().parent))
+    if cfg.mavlink.signing_key:
+        # the key in the config is as secret as in a key file, and `sudo cp` leaves the config
+        # 644: refused the same way (a 644 key file was refused while the same key inline passed)
+        try:
+            problem = key_file_problem(p)
+        except OSError as exc:
+            raise UserError(f"{p}: cannot read config: {exc.strerror}") from None
+        if problem is not None:
+            raise UserError(f"{p.name}: [mavlink] signing_key: the key is in the config, and {problem}; "
+                            f"or move the key to a signing_key_file of its own")
+    return cfg
 
 
 def config_from_dict(doc: dict[str, Any], *, name: str = "config", base_dir: str = ".") -> ServiceConfig:
@@ -252,6 +266,15 @@ def config_from_dict(doc: dict[str, Any], *, name: str = "config", base_dir: str
     return cfg
 
 
+#: A serial device with the baud glued on (pymavlink's "DEV:BAUD", MAVProxy's "DEV,BAUD"); a
+#: /dev/serial/by-path name has colons too, but never digits alone after the last one.
+_GLUED_BAUD = re.compile(r"(.+)[:,](\d+)")
+
+#: How far the image's width/height may be from the sensor's before fx and fy disagree by more
+#: than a rounded datasheet explains (a 1/2.3" sensor is 6.17x4.55 mm, 1.7 % off 4:3); the
+#: common frame shapes (4:3, 3:2, 5:4, 16:9) are 6.7 % or more apart.
+ASPECT_TOLERANCE = 0.05
+
 #: The connection schemes MAVSDK 4 takes (udp:// and tcp:// are its deprecated spellings).
 _MAVSDK_SCHEMES = ("udpin", "udpout", "tcpin", "tcpout", "serial", "serial_flowcontrol", "udp", "tcp")
 
@@ -262,7 +285,18 @@ def _check_semantics(cfg: ServiceConfig, name: str) -> None:
     if m.transport not in ("serial", "udpin", "udpout", "tcp"):
         raise UserError(f'{where} connection: expected "serial:DEV", "udpin:HOST:PORT", '
                         f'"udpout:HOST:PORT" or "tcp:HOST:PORT", got {_show(m.connection)}')
-    if m.transport != "serial":
+    if m.transport == "serial":
+        glued = _GLUED_BAUD.fullmatch(m.device())
+        if glued:
+            # pymavlink's habit ("/dev/ttyAMA0:921600", mavproxy's --master "/dev/ttyAMA0,921600"):
+            # the service would try to open a device of that name, and say only "No such file"
+            raise UserError(f'{where} connection: the baud goes in its own key, not after the device: '
+                            f'connection = "serial:{glued[1]}" and baud = {glued[2]}, '
+                            f'got {_show(m.connection)}')
+        if not m.device():
+            raise UserError(f'{where} connection: expected "serial:DEV" (e.g. "serial:/dev/serial0"), '
+                            f'got {_show(m.connection)}')
+    else:
         try:
             host, port = m.endpoint()
         except ValueError:
@@ -316,6 +350,8 @@ def _check_semantics(cfg: ServiceConfig, name: str) -> None:
         c.model()
     except ValueError as exc:
         raise UserError(f"{name}: [camera]: {exc}") from None
+    if not c.fx > 0:
+        _check_aspect(c, name)
     if not c.reconnect_s > 0:
         raise UserError(f"{name}: [camera] reconnect_s: expected a positive number, got {c.reconnect_s}")
     if c.fourcc and (len(c.fourcc) != 4 or not c.fourcc.isascii() or not c.fourcc.isprintable()):
@@ -336,6 +372,27 @@ def _check_semantics(cfg: ServiceConfig, name: str) -> None:
     sync = _build(SyncConfig, dict(cfg.sync), "[sync]", name)  # checked already: no error here
     _check_signs(sync, f"{name}: [sync]", _SYNC_POSITIVE, _SYNC_NON_NEGATIVE)
     _check_signs(sync.timebase, f"{name}: [sync.timebase]", _TIMEBASE_POSITIVE, _TIMEBASE_NON_NEGATIVE)
+
+
+def _check_aspect(c: CameraSection, name: str) -> None:
+    """Refuse a frame whose shape is not the sensor's: from_sensor gives fx = f·W/sensor_w and
+    fy = f·H/sensor_h, so 1280x720 on a 3.68x2.76 mm (4:3) sensor makes fx 33 % larger than fy
+    (pixels 33 % taller than wide), and every ground distance along one of the image's axes is
+    off by that.
+    The sensor size must be the area that mode reads out (a 16:9 mode crops a 4:3 sensor), or
+    the intrinsics given in pixels (fx, fy) from a calibration."""
+    image = c.width / c.height
+    sensor = c.sensor_width_mm / c.sensor_height_mm
+    apart = max(image / sensor, sensor / image) - 1.0  # = how much larger fx is than fy, or fy than fx
+    if apart <= ASPECT_TOLERANCE:
+        return
+    raise UserError(
+        f"{name}: [camera]: the frame's aspect ratio is not the sensor's: width/height = "
+        f"{c.width}/{c.height} = {image:.3f}, sensor_width_mm/sensor_height_mm = "
+        f"{c.sensor_width_mm:g}/{c.sensor_height_mm:g} = {sensor:.3f} (fx and fy would differ by "
+        f"{apart * 100:.0f} %); give the sensor's active area in that mode "
+        f"(a 16:9 mode of a 4:3 sensor reads a crop: e.g. sensor_height_mm = "
+        f"{c.sensor_width_mm / image:.3g}), or fx and fy in pixels from a calibration")
 
 
 # [sync] durations and noise levels that only make sense > 0: a stale limit of 0 calls every
@@ -385,23 +442,49 @@ def _is_host(host: str) -> bool:
 
 
 def folder_problems(cfg: ServiceConfig) -> list[str]:
-    """Why the service could not make or write its folders (`[log] dir` when it logs, `state_dir`),
-    one line each naming the key; [] when it can.  Tried as `onboard replay` tries its output
-    (`errors.check_writable`: made and taken away again, nothing left behind).  Not part of
-    loading (a replay loads a flight log's config on another machine); `onboard check-config` and
-    `onboard run` ask.  Before, `dir = "/proc/nope"` passed the check and `run` said only
-    "/proc/nope: No such file or directory"."""
+    """Why the service could not make or write its folders (`[log] dir` when it logs, `state_dir`)
+    and its `results_jsonl` file, one line each naming the key; [] when it can.  Tried as
+    `onboard replay` tries its output (`errors.check_writable`: made and taken away again,
+    nothing left behind).  Not part of loading (a replay loads a flight log's config on another
+    machine); `onboard check-config` and `onboard run` ask.  Before, `dir = "/proc/nope"` passed
+    the check and `run` said only "/proc/nope: No such file or directory"; a `results_jsonl` the
+    service cannot write passed too, and `run` failed on it.
+
+    A relative path is the config file's folder's (`ServiceConfig.path`), not the current
+    folder's: under the unit that is /etc/teletrack, read-only to the service
+    (ProtectSystem=strict), while its working directory is /var/lib/teletrack.  A relative
+    `results_jsonl` is said (a warning on the log, once per check) when the two differ, and a
+    problem with a relative path names where it resolved."""
     from .errors import UserError, check_writable
 
     out = []
-    for key, value, used in (("dir", cfg.log.dir, cfg.log.mcap), ("state_dir", cfg.log.state_dir, True)):
+    for key, value, used, probe in (
+            ("dir", cfg.log.dir, cfg.log.mcap, True), ("state_dir", cfg.log.state_dir, True, True),
+            ("results_jsonl", cfg.log.results_jsonl, bool(cfg.log.results_jsonl), False)):
         if not used:
             continue
+        where = cfg.path(value)
         try:
-            check_writable(cfg.path(value) / ".teletrack-write-check")
+            # a folder is tried with a file in it; the results file is tried itself
+            check_writable(where / ".teletrack-write-check" if probe else where)
         except UserError as exc:
-            out.append(f"[log] {key} = {value!r}: {exc}")
+            out.append(f"[log] {key} = {value!r}: {exc}" + _relative_note(cfg, value))
+            continue
+        if key == "results_jsonl" and _relative_note(cfg, value):
+            log.warning("[log] results_jsonl = %r is relative: it is written to %s%s", value, where,
+                        _relative_note(cfg, value))
     return out
+
+
+def _relative_note(cfg: ServiceConfig, value: str) -> str:
+    """Why a relative path resolved where it did, when that is not the current folder's ("" else)."""
+    if Path(value).is_absolute():
+        return ""
+    base = Path(cfg.base_dir).resolve()
+    if base == Path.cwd().resolve():
+        return ""
+    return (f" (a relative path in the config is taken from the config's folder, {base}, not from "
+            f"the current one; give an absolute path)")
 
 
 def _build(cls: type, table: dict[str, Any], section: str, name: str) -> Any:

@@ -229,3 +229,123 @@ def test_check_config_names_a_log_folder_the_service_cannot_make(tmp_path, key, 
         with pytest.raises(UserError, match=rf"\[log\] {key} = 'a-file/logs': .* is not a folder"):
             args.func(args)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file", "onboard.toml"]  # nothing made
+
+
+@pytest.mark.parametrize("glued", ["/dev/ttyAMA0:921600", "/dev/ttyAMA0,921600"])
+def test_a_serial_device_with_the_baud_glued_on_is_refused_with_the_syntax(glued):
+    """pymavlink's `/dev/ttyAMA0:921600` (MAVProxy's `,921600`) passed the check; the service then
+    tried to open a device of that name and said "lost: No such file or directory"."""
+    assert _err({"mavlink": {"connection": f"serial:{glued}"}}) == (
+        'onboard.toml: [mavlink] connection: the baud goes in its own key, not after the device: '
+        f'connection = "serial:/dev/ttyAMA0" and baud = 921600, got "serial:{glued}"')
+    # a udev by-path name has colons, but never digits alone after the last one
+    by_path = "/dev/serial/by-path/platform-xhci-hcd.0-usb-0:1:1.0-port0"
+    assert config_from_dict({"mavlink": {"connection": f"serial:{by_path}"}}).mavlink.device() == by_path
+    assert "expected \"serial:DEV\"" in _err({"mavlink": {"connection": "serial:"}})
+
+
+def _check_config(path: Path) -> int:
+    import argparse
+
+    from onboard import service_cli
+
+    parser = argparse.ArgumentParser()
+    service_cli.add_parser(parser.add_subparsers())
+    args = parser.parse_args(["check-config", str(path)])
+    return args.func(args)
+
+
+def test_check_config_names_a_results_jsonl_the_service_cannot_write(tmp_path, monkeypatch):
+    """`[log] results_jsonl` was not checked (only `dir` and `state_dir`): one under a file, or a
+    folder, passed, and `run` failed on it."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "a-file").write_text("")
+    (tmp_path / "a-folder").mkdir()
+    for value, why in (("a-file/results.jsonl", "is not a folder"), ("a-folder", "Is a directory")):
+        (tmp_path / "onboard.toml").write_text(f'[log]\nmcap = false\nresults_jsonl = "{value}"\n')
+        with pytest.raises(UserError, match=rf"\[log\] results_jsonl = '{value}': cannot write .*{why}"):
+            _check_config(tmp_path / "onboard.toml")
+    (tmp_path / "onboard.toml").write_text('[log]\nmcap = false\nresults_jsonl = "out/results.jsonl"\n')
+    assert _check_config(tmp_path / "onboard.toml") == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file", "a-folder", "onboard.toml"]  # nothing made
+
+
+def test_a_relative_results_jsonl_is_said_where_it_goes(tmp_path, monkeypatch, caplog):
+    """A relative path is the config's folder's (/etc/teletrack), not the working directory's (the
+    unit's /var/lib/teletrack): said once by the check when the two differ; not said when they do
+    not, nor for an absolute path.  Unwritable, the line names the folder it was taken from."""
+    import logging
+
+    caplog.set_level(logging.WARNING, logger="onboard.config")
+    etc = tmp_path / "etc"
+    etc.mkdir()
+    (tmp_path / "var").mkdir()
+    config = etc / "onboard.toml"
+    config.write_text('[log]\nmcap = false\nstate_dir = "%s"\nresults_jsonl = "results.jsonl"\n' % (tmp_path / "var"))
+    monkeypatch.chdir(tmp_path / "var")
+    assert _check_config(config) == 0
+    said = [r.getMessage() for r in caplog.records]
+    assert said == [f"[log] results_jsonl = 'results.jsonl' is relative: it is written to {etc / 'results.jsonl'} "
+                    f"(a relative path in the config is taken from the config's folder, {etc}, not from the "
+                    f"current one; give an absolute path)"], said
+    caplog.clear()
+    monkeypatch.chdir(etc)
+    assert _check_config(config) == 0 and not caplog.records
+    config.write_text('[log]\nmcap = false\nstate_dir = "%s"\nresults_jsonl = "%s"\n'
+                      % (tmp_path / "var", tmp_path / "var" / "results.jsonl"))
+    monkeypatch.chdir(tmp_path)
+    assert _check_config(config) == 0 and not caplog.records
+    (etc / "a-file").write_text("")
+    config.write_text('[log]\nmcap = false\nstate_dir = "%s"\nresults_jsonl = "a-file/r.jsonl"\n' % (tmp_path / "var"))
+    with pytest.raises(UserError, match=rf"is not a folder \(a relative path in the config is taken from the "
+                                        rf"config's folder, {etc}, not from the current one"):
+        _check_config(config)
+
+
+@pytest.mark.parametrize("size, sensor", [((1280, 720), (3.68, 2.76)), ((640, 480), (6.4, 3.6)),
+                                          ((1280, 1024), (3.68, 2.76))])
+def test_a_frame_whose_aspect_ratio_is_not_the_sensors_is_refused(size, sensor):
+    """1280x720 with a 3.68x2.76 mm (4:3) sensor passed: fx and fy then differ by 33 % and every
+    ground distance along one image axis is off by that.  Refused, naming both ratios and the
+    fix, as the config's other checks refuse (5:4 against 4:3, 6.7 % apart, too)."""
+    (w, h), (sw, sh) = size, sensor
+    msg = _err({"camera": {"width": w, "height": h, "sensor_width_mm": sw, "sensor_height_mm": sh}})
+    assert msg.startswith(f"onboard.toml: [camera]: the frame's aspect ratio is not the sensor's: width/height = "
+                          f"{w}/{h} = {w / h:.3f}, sensor_width_mm/sensor_height_mm = {sw:g}/{sh:g} = "
+                          f"{sw / sh:.3f} (fx and fy would differ by "), msg
+    assert "sensor's active area in that mode" in msg and "fx and fy in pixels" in msg
+
+
+def test_aspect_ratio_check_example_and_tolerance():
+    msg = _err({"camera": {"width": 1280, "height": 720, "sensor_width_mm": 3.68, "sensor_height_mm": 2.76}})
+    assert "(fx and fy would differ by 33 %)" in msg and "sensor_height_mm = 2.07" in msg
+    # a datasheet's 1/2.3" sensor is 6.17x4.55 mm, 1.7 % off 4:3: not a mistake worth refusing
+    config_from_dict({"camera": {"width": 4000, "height": 3000, "sensor_width_mm": 6.17, "sensor_height_mm": 4.55}})
+    # the crop a 16:9 mode reads, or intrinsics in pixels: accepted
+    config_from_dict({"camera": {"width": 1280, "height": 720, "sensor_width_mm": 3.68, "sensor_height_mm": 2.07}})
+    config_from_dict({"camera": {"width": 1280, "height": 720, "fx": 1000.0, "fy": 1000.0}})
+
+
+@pytest.mark.parametrize("mode", [0o644, 0o604])
+def test_an_inline_signing_key_in_a_config_every_user_can_read_is_refused(tmp_path, mode):
+    """The same key in a 644 key file was refused, inline in a 644 config (as `sudo cp` leaves
+    /etc/teletrack/onboard.toml) it passed.  Refused the same way, by load (check-config and run)."""
+    key = "cd" * 32
+    config = tmp_path / "onboard.toml"
+    config.write_text(f'[mavlink]\nsigning_key = "{key}"\n[log]\nmcap = false\nstate_dir = "{tmp_path}"\n')
+    config.chmod(mode)
+    with pytest.raises(UserError) as e:
+        load_config(config)
+    assert str(e.value) == (f"onboard.toml: [mavlink] signing_key: the key is in the config, and {config} is "
+                            f"open to every user (mode {mode:04o}): chmod 600 it (or 640, for the group that "
+                            f"runs the service); or move the key to a signing_key_file of its own")
+    with pytest.raises(UserError, match="signing_key: the key is in the config"):
+        _check_config(config)
+    assert key not in str(e.value)
+    config.chmod(0o640)
+    assert load_config(config).mavlink.key_bytes() == bytes.fromhex(key)
+    assert _check_config(config) == 0
+    # without a key in it, a config may be read by all
+    config.write_text("[mavlink]\nsystem_id = 1\n")
+    config.chmod(0o644)
+    load_config(config)

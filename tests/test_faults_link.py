@@ -32,10 +32,19 @@ def test_serial_device_vanishing_and_reappearing_reconnects(tmp_path, caplog):
     # regression: the serial reader's error callback referenced `exc` after its except block ended
     # (NameError on the loop), so a vanished port was never reconnected
     caplog.set_level(logging.ERROR, logger="asyncio")
+    caplog.set_level(logging.WARNING, logger="onboard.adapters.mavlink")
     row = faults.fault_serial_vanish(tmp_path, OUTAGE_S)
     _check(row)
     assert row.figures["connects"] >= 2
     assert not [r for r in caplog.records if r.name == "asyncio"], caplog.text
+    # the journal tells the two apart: the open port went ("lost"), and its device was not there
+    # to open again ("cannot open"; every try used to say "lost: No such file or directory")
+    said = [r.getMessage() for r in caplog.records if r.name == "onboard.adapters.mavlink"
+            and r.levelname == "WARNING" and r.getMessage().startswith("mavlink serial:")]
+    lost = [w for w in said if " lost: " in w]
+    cannot = [w for w in said if " cannot open: " in w]
+    assert len(lost) == 1 and cannot and "No such file or directory" in cannot[0], said
+    assert said.index(lost[0]) < said.index(cannot[0])
 
 
 def test_tcp_link_loss_and_reconnect(tmp_path):

@@ -3,6 +3,7 @@
 import asyncio
 import logging
 import socket
+from pathlib import Path
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
@@ -325,3 +326,262 @@ def test_udp_peers_that_went_quiet_are_pruned(monkeypatch):
         assert not alone and link._peers == {}
 
     asyncio.run(main())
+
+
+def _autopilot_heartbeat():
+    return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                             0, 0, 4, 3)
+
+
+def _attitude(roll_rad=0.1):
+    return mavlink.MAVLink_attitude_message(1234, roll_rad, -0.2, 1.5, 0, 0, 0)
+
+
+def _warnings(caplog):
+    return [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+
+
+def _stream_targets(peer):
+    return {(m.target_system, m.target_component) for m in peer.received()
+            if m.get_type() in ("COMMAND_LONG", "REQUEST_DATA_STREAM")}
+
+
+def test_an_autopilot_of_another_system_than_system_id_is_said_once(caplog):
+    """An autopilot whose system id is not `[mavlink] system_id` (1 by default): the camera
+    heartbeats as (1, 100), so QGroundControl shows a vehicle of its own, and a command to
+    (2, 100) was dropped without a word.  Now one warning, at its first HEARTBEAT, naming both ids
+    and the key; its telemetry is still taken (it is the only autopilot) and its streams asked."""
+    caplog.set_level(logging.INFO, logger="onboard.adapters.mavlink")
+
+    async def main():
+        port, got = _free_port(), []
+        link = _run_link(port, got)
+        task = asyncio.create_task(link.run())
+        await link.connected.wait()
+        ap = Peer(port, sysid=2, compid=1)
+        for _ in range(3):
+            ap.send(_autopilot_heartbeat())
+        ap.send(_attitude())
+        await _until(lambda: len(got) == 4)
+        await asyncio.sleep(0.05)
+        await _cancel(task)
+        return got, _stream_targets(ap)
+
+    got, asked = asyncio.run(main())
+    said = [w for w in _warnings(caplog) if "system_id" in w]
+    assert len(said) == 1, _warnings(caplog)
+    assert ("the autopilot is system 2, but [mavlink] system_id = 1" in said[0]
+            and "set [mavlink] system_id = 2" in said[0] and "not answered" in said[0]), said[0]
+    assert got[-1][0].get_type() == "ATTITUDE" and asked == {(2, 1)}
+
+
+def test_telemetry_only_from_the_autopilot_locked_onto(caplog):
+    """A router joins a second vehicle and a gimbal that sends ATTITUDE: their telemetry went
+    into the ego-motion with ours.  Now only the autopilot locked onto is dispatched (so only it
+    reaches the flight log); the rest is counted and said once per source, not per message.  The
+    second vehicle's HEARTBEAT neither takes the lock nor gets the stream requests."""
+    caplog.set_level(logging.INFO, logger="onboard.adapters.mavlink")
+
+    async def main():
+        port, got = _free_port(), []
+        link = _run_link(port, got)
+        task = asyncio.create_task(link.run())
+        await link.connected.wait()
+        ours, other = Peer(port, sysid=1, compid=1), Peer(port, sysid=2, compid=1)
+        gimbal = Peer(port, sysid=1, compid=mavlink.MAV_COMP_ID_GIMBAL)
+        gcs = Peer(port)
+        ours.send(_autopilot_heartbeat())
+        await _until(lambda: len(got) >= 1)
+        other.send(_autopilot_heartbeat())
+        gimbal.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GIMBAL, mavlink.MAV_AUTOPILOT_INVALID,
+                                                      0, 0, 4, 3))
+        for _ in range(5):
+            other.send(_attitude(0.9))
+            gimbal.send(_attitude(0.7))
+            other.send(mavlink.MAVLink_global_position_int_message(1, 410000000, -815000000, 312000,
+                                                                   12000, 0, 0, 0, 0))
+            ours.send(_attitude(0.1))
+        gcs.send(_stop_cmd())  # commands come from anyone: not telemetry
+        await _until(lambda: len(got) >= 1 + 2 + 5 + 1)
+        await asyncio.sleep(0.05)
+        await _cancel(task)
+        return link, got, _stream_targets(ours)
+
+    link, got, asked = asyncio.run(main())
+    attitudes = [m for m, _ in got if m.get_type() == "ATTITUDE"]
+    assert len(attitudes) == 5 and all(m.get_srcSystem() == 1 and m.get_srcComponent() == 1
+                                       and m.roll == pytest.approx(0.1) for m in attitudes)
+    assert not [m for m, _ in got if m.get_type() == "GLOBAL_POSITION_INT"]
+    assert [m.get_type() for m, _ in got].count("COMMAND_LONG") == 1
+    assert link.stats.telemetry_ignored == 15
+    ignored = [w for w in _warnings(caplog) if "ignoring telemetry" in w]
+    assert len(ignored) == 2, ignored
+    assert any("from system 2 component 1 (ATTITUDE first)" in w for w in ignored)
+    assert any(f"from system 1 component {mavlink.MAV_COMP_ID_GIMBAL} (ATTITUDE first)" in w for w in ignored)
+    assert all("the autopilot followed, system 1 component 1" in w for w in ignored)
+    assert not [w for w in _warnings(caplog) if "system_id" in w]  # ours is system 1: nothing to say
+    assert asked == {(1, 1)}  # what every peer of the udpin link heard: asked of ours alone
+
+
+def test_before_any_heartbeat_the_first_sender_of_attitude_is_followed_until_an_autopilot_is_heard(caplog):
+    """Before an autopilot's HEARTBEAT (1 Hz; ATTITUDE comes at up to 100) the first sender of
+    attitude is taken for the vehicle; a ground station that said what it is cannot be it, and a
+    gimbal followed so far is dropped once its HEARTBEAT says what it is.  When an autopilot's
+    HEARTBEAT comes it takes over, and the sender followed so far is ignored."""
+    caplog.set_level(logging.INFO, logger="onboard.adapters.mavlink")
+
+    async def main():
+        port, got = _free_port(), []
+        link = _run_link(port, got)
+        task = asyncio.create_task(link.run())
+        await link.connected.wait()
+        gcs, first, second, ap = (Peer(port, sysid=255, compid=190), Peer(port, sysid=1, compid=1),
+                                  Peer(port, sysid=7, compid=1), Peer(port, sysid=1, compid=2))
+        gcs.send(_heartbeat())
+        await _until(lambda: len(got) >= 1)
+        gcs.send(_attitude(0.5))  # a ground station's: never the vehicle
+        gcs.send(mavlink.MAVLink_system_time_message(1_760_000_000_000_000, 5000))  # whose? not known yet
+        await asyncio.sleep(0.05)
+        gimbal = Peer(port, sysid=1, compid=mavlink.MAV_COMP_ID_GIMBAL)
+        gimbal.send(_attitude(0.7))
+        gimbal.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GIMBAL, mavlink.MAV_AUTOPILOT_INVALID,
+                                                      0, 0, 4, 3))
+        await _until(lambda: len(got) >= 3)
+        gimbal.send(_attitude(0.7))
+        first.send(_attitude(0.1))
+        await _until(lambda: len(got) >= 4)
+        second.send(_attitude(0.2))
+        first.send(_attitude(0.1))
+        await _until(lambda: len(got) >= 5)
+        ap.send(_autopilot_heartbeat())
+        await _until(lambda: len(got) >= 6)
+        first.send(_attitude(0.1))
+        ap.send(_attitude(0.3))
+        await _until(lambda: len(got) >= 7)
+        await asyncio.sleep(0.05)
+        await _cancel(task)
+        return link, got
+
+    link, got = asyncio.run(main())
+    rolls = [(m.get_srcSystem(), m.get_srcComponent(), round(m.roll, 3)) for m, _ in got if m.get_type() == "ATTITUDE"]
+    assert rolls == [(1, mavlink.MAV_COMP_ID_GIMBAL, 0.7), (1, 1, 0.1), (1, 1, 0.1), (1, 2, 0.3)]
+    assert link.stats.telemetry_ignored == 5
+    assert link.sources.locked == (1, 2)
+    assert any("following the autopilot system 1 component 2 (its HEARTBEAT); the telemetry of "
+               "system 1 component 1 is ignored from now on" in w for w in _warnings(caplog))
+
+
+def test_an_autopilot_of_system_id_takes_over_from_another_vehicle_heard_first(caplog):
+    """Two vehicles on one router, the other one's HEARTBEAT heard first: the link followed it
+    (and would have for the whole flight).  An autopilot of our own `system_id` takes over, and
+    is asked for the streams."""
+    caplog.set_level(logging.INFO, logger="onboard.adapters.mavlink")
+
+    async def main():
+        port, got = _free_port(), []
+        link = _run_link(port, got)
+        task = asyncio.create_task(link.run())
+        await link.connected.wait()
+        other, ours = Peer(port, sysid=2, compid=1), Peer(port, sysid=1, compid=1)
+        other.send(_autopilot_heartbeat())
+        await _until(lambda: len(got) >= 1)
+        ours.send(_autopilot_heartbeat())
+        await _until(lambda: len(got) >= 2)
+        other.send(_autopilot_heartbeat())  # heard again: stays ignored
+        other.send(_attitude(0.9))
+        ours.send(_attitude(0.1))
+        await _until(lambda: len(got) >= 4)
+        await asyncio.sleep(0.05)
+        await _cancel(task)
+        return link, got, _stream_targets(ours)
+
+    link, got, asked_ours = asyncio.run(main())
+    assert [(m.get_srcSystem(), m.get_type()) for m, _ in got][-1] == (1, "ATTITUDE")
+    assert link.sources.locked == (1, 1) and link.stats.telemetry_ignored == 1
+    assert asked_ours == {(1, 1)}
+
+
+def test_a_serial_port_that_never_opened_is_not_lost_but_cannot_be_opened(tmp_path, caplog):
+    """`mavlink serial:/dev/ttyAMA0 lost: ... No such file or directory`: the port had never been
+    open.  A port that does not open says "cannot open"."""
+    caplog.set_level(logging.INFO, logger="onboard.adapters.mavlink")
+    device = tmp_path / "ttyAMA0"
+
+    async def main():
+        link = MavlinkLink(MavlinkConfig(connection=f"serial:{device}", reconnect_s=0.05),
+                           on_message=lambda m, t: None)
+        task = asyncio.create_task(link.run())
+        await _until(lambda: link.stats.connects >= 3)
+        await _cancel(task)
+
+    asyncio.run(main())
+    said = _warnings(caplog)
+    assert said and all(" lost" not in w for w in said), said
+    assert said[0].startswith(f"mavlink serial:{device} cannot open: ") and "No such file or directory" in said[0]
+    assert "dialout" not in said[0]
+
+
+def test_a_serial_port_refused_for_its_permissions_names_the_fix(tmp_path):
+    """A serial console holding the port (root:tty, 620) or a user not in `dialout`: Permission
+    denied, with nothing said about what to do.  The line names both.  A real tty with a serial
+    console's mode, opened by an unprivileged process (a fork that dropped to `nobody` when the
+    tests run as root)."""
+    import json
+    import os
+    import pwd
+
+    import serial  # noqa: F401  (imported before the fork: the child cannot read the venv as nobody)
+
+    master, slave = os.openpty()
+    name = os.ttyname(slave)
+    os.close(slave)
+    os.chmod(name, 0o620 if os.geteuid() == 0 else 0o000)
+    if os.geteuid() == 0:
+        try:
+            nobody = pwd.getpwnam("nobody")
+        except KeyError:
+            pytest.skip("no user nobody to open the port as")
+    rd, wr = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: an unprivileged process trying the port
+        status = 1
+        try:
+            os.close(rd)
+            if os.geteuid() == 0:
+                os.setgroups([])
+                os.setgid(nobody.pw_gid)
+                os.setuid(nobody.pw_uid)
+            lines: list[str] = []
+
+            class Keep(logging.Handler):
+                def emit(self, record):
+                    lines.append(record.getMessage())
+
+            logger = logging.getLogger("onboard.adapters.mavlink")
+            logger.addHandler(Keep())
+            logger.setLevel(logging.WARNING)
+
+            async def main():
+                link = MavlinkLink(MavlinkConfig(connection=f"serial:{name}", reconnect_s=0.05),
+                                   on_message=lambda m, t: None)
+                task = asyncio.create_task(link.run())
+                await _until(lambda: link.stats.connects >= 2)
+                await _cancel(task)
+
+            asyncio.run(main())
+            os.write(wr, json.dumps(lines).encode())
+            status = 0
+        finally:
+            os._exit(status)
+    os.close(wr)
+    with os.fdopen(rd) as f:
+        out = f.read()
+    _, status = os.waitpid(pid, 0)
+    os.close(master)
+    assert status == 0 and out, out
+    said = json.loads(out)
+    assert len(said) == 1, said
+    line = said[0]
+    assert line.startswith(f"mavlink serial:{name} cannot open: ") and "Permission denied" in line, line
+    assert "`dialout` group" in line and "serial console" in line
+    assert f"serial-getty@{Path(name).name}" in line

@@ -33,6 +33,10 @@ on: telemetry may be unsigned (an autopilot behind a router, whose stream reques
 same way), and a ground station that cannot sign (MAVSDK 4.x) must still discover the camera
 from its heartbeats (``tests/test_mavsdk_interop.py``); its commands are refused all the same.
 
+**Opening.**  A failure to open the endpoint (a serial device missing or not ours, a TCP peer
+refusing) is logged as "cannot open", a failure of an open one as "lost"; a serial port refused
+for its permissions names the fix (the ``dialout`` group, a serial console holding it).
+
 **A port another process holds.**  A ``udpin`` port that is taken when the service starts is a
 configuration error, not a loss: another process (a second instance, MAVProxy, mavlink-router,
 MAVSDK) owns the autopilot's link, and retrying would run the camera on, silently, without
@@ -43,9 +47,20 @@ with status 75, EX_TEMPFAIL, which the unit restarts, as it does not restart a b
 Once the link has been up, any loss is retried for as long as the service runs (its journal lines
 rate-limited by ``RetryWarnings``).
 
-**Streams.**  On the first HEARTBEAT of an autopilot (and again every 30 s in case it rebooted) the
-link asks for ATTITUDE at `attitude_hz`, GLOBAL_POSITION_INT at `position_hz`, GPS_RAW_INT and
-SYSTEM_TIME with MAV_CMD_SET_MESSAGE_INTERVAL, plus REQUEST_DATA_STREAM for autopilots that ignore it.
+**Whose telemetry.**  A router joins every system and component on it; only the autopilot the
+link has locked onto (:class:`TelemetrySources`: the first autopilot HEARTBEAT, one of our own
+`system_id` first; before any, the first sender of ATTITUDE / GLOBAL_POSITION_INT) has its
+telemetry dispatched.  The rest is counted (``telemetry_ignored``) and said once per source; an
+autopilot of another system than `system_id` is said once, naming both ids and the key.
+
+**Streams.**  With `request_streams` (the default), on the first HEARTBEAT of the autopilot followed
+(and again every 30 s in case it rebooted) the link asks for ATTITUDE at `attitude_hz`,
+GLOBAL_POSITION_INT at `position_hz`, GPS_RAW_INT at `gps_hz` and SYSTEM_TIME at `system_time_hz`
+with MAV_CMD_SET_MESSAGE_INTERVAL, plus REQUEST_DATA_STREAM (EXTRA1, POSITION, EXTENDED_STATUS at
+those rates) for autopilots that ignore it.  This changes the autopilot's rates on that port: on
+ArduPilot REQUEST_DATA_STREAM overrides the port's SRn_* parameters until it reboots, and behind a
+router the streams reach every endpoint (a telemetry radio included).  ``request_streams = false``
+leaves the rates to the autopilot's own settings (README, "Telemetry rates").
 
 **Telemetry sources.**  :class:`TelemetrySource` is the seam: an async iterator of
 ``(recv_us, event)``.  :class:`LinkTelemetry` is fed by this link; :class:`MavsdkTelemetry` reads the
@@ -72,7 +87,7 @@ from typing import Any, AsyncIterator, Callable, Protocol
 from pymavlink.dialects.v20 import common as mavlink
 
 from onboard.adapters.lookup import NameLookup
-from onboard.adapters.mavlink_decode import MavlinkStreamDecoder, event_from_message
+from onboard.adapters.mavlink_decode import HANDLED_TYPES, MavlinkStreamDecoder, event_from_message
 from onboard.adapters.retry_log import RetryWarnings
 from onboard.config import MavlinkConfig
 from onboard.core.types import AttitudeSample, PositionSample, TelemetryEvent
@@ -89,6 +104,18 @@ SIGNING_EPOCH_S = 1420070400  # MAVLink signing timestamps count 10 µs units fr
 UDP_PEER_TIMEOUT_US = 10_000_000
 STREAM_REQUEST_EVERY_US = 30_000_000
 STARTUP_TAKEN_TRIES = 5  # a udpin port still taken after this many tries at start-up: EndpointRefused
+
+#: HEARTBEAT types that are never the vehicle's autopilot, whatever their `autopilot` field says
+#: (a MAVLink gimbal or ADS-B receiver may fill it in): ground stations and peripherals.
+NOT_AUTOPILOT_TYPES = frozenset(
+    getattr(mavlink, f"MAV_TYPE_{name}") for name in (
+        "GCS", "ANTENNA_TRACKER", "ONBOARD_CONTROLLER", "GIMBAL", "ADSB", "CAMERA", "CHARGING_STATION",
+        "FLARM", "SERVO", "ODID", "BATTERY", "PARACHUTE", "LOG", "OSD", "IMU", "GPS", "WINCH",
+        "ILLUMINATOR", "GRIPPER") if hasattr(mavlink, f"MAV_TYPE_{name}"))
+#: Telemetry that only a vehicle sends: before any autopilot's HEARTBEAT, the first sender of one
+#: of these is taken for the vehicle (the messages the tlog reader's vote counts).
+VEHICLE_TELEMETRY = frozenset({"ATTITUDE", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "GPS_RAW_INT"})
+IGNORED_SOURCES_NAMED = 8  # sources whose telemetry is ignored said by name; more only counted
 
 
 class EndpointRefused(UserError):
@@ -125,6 +152,7 @@ class LinkStats:
     refused_unsigned: int = 0
     refused_bad_signature: int = 0
     refused_replay: int = 0
+    telemetry_ignored: int = 0  # telemetry not from the autopilot followed (see TelemetrySources)
 
     @property
     def refused(self) -> int:
@@ -200,6 +228,116 @@ class SigningGuard:
 
 
 # --------------------------------------------------------------------------------------------
+# Whose telemetry
+
+
+class TelemetrySources:
+    """Which sender's telemetry the link passes on: one autopilot's, the one it locked onto.
+
+    A router (mavlink-router, MAVProxy) joins every MAVLink system and component on it: a second
+    vehicle, a gimbal or a companion sending ATTITUDE or GLOBAL_POSITION_INT would otherwise be
+    mixed into the ego-motion with ours.  The tlog reader votes on the vehicle after the fact;
+    live, the link locks on:
+
+    * a HEARTBEAT from an autopilot (``autopilot`` not MAV_AUTOPILOT_INVALID, ``type`` not a
+      ground station or a peripheral, `NOT_AUTOPILOT_TYPES`) locks onto its (system, component).
+      One of our own `system_id` wins over one of another system (two vehicles on a router: the
+      other may be heard first); otherwise the first heard stays, for as long as the process runs
+      (a vehicle whose id changes needs a restart: whatever autopilot speaks next could be
+      another vehicle, and stale telemetry is flagged in every result, a foreign one would not be);
+    * before any autopilot's HEARTBEAT (it comes at 1 Hz, ATTITUDE at up to 100), the first
+      sender of vehicle telemetry (`VEHICLE_TELEMETRY`) that has not said it is a ground station
+      or a peripheral is followed until a HEARTBEAT names the autopilot (or says the sender is
+      a peripheral after all: then the next sender is taken); other telemetry before
+      then (SYSTEM_TIME, TIMESYNC...) says nothing of whose it is and is dropped, as it repeats;
+    * everything else that would become a telemetry event (`HANDLED_TYPES`) is ignored: counted
+      (`LinkStats.telemetry_ignored`) and said once per source, the first
+      `IGNORED_SOURCES_NAMED` by name.
+
+    An autopilot of another system than `system_id` is said once, as a warning naming both ids
+    and the key: the camera heartbeats as `system_id`, so a ground station shows it as a vehicle
+    of its own, and commands for the autopilot's system are not ours (see camera_component)."""
+
+    NONE, FIRST_TELEMETRY, OTHER_SYSTEM, OUR_SYSTEM = range(4)  # how the lock was taken, weakest first
+
+    def __init__(self, system_id: int, what: str) -> None:
+        self.system_id, self.what = system_id, what
+        self.locked: tuple[int, int] | None = None
+        self.rank = self.NONE
+        self._not_autopilots: set[tuple[int, int]] = set()
+        self._named: set[tuple[int, int]] = set()
+        self._unnamed_said = False
+        self._other_system_said = False
+
+    def heartbeat(self, msg: Any) -> bool:
+        """Take a HEARTBEAT into account; whether it is the followed autopilot's."""
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if msg.type in NOT_AUTOPILOT_TYPES or msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
+            if len(self._not_autopilots) < 1024:  # bounded: a router carries a few dozen at most
+                self._not_autopilots.add(src)
+            if src == self.locked and self.rank == self.FIRST_TELEMETRY:
+                log.info("%s: system %d component %d is not an autopilot (its HEARTBEAT): its "
+                         "telemetry is not followed", self.what, *src)
+                self.locked, self.rank = None, self.NONE
+            return False
+        rank = self.OUR_SYSTEM if src[0] == self.system_id else self.OTHER_SYSTEM
+        if src == self.locked:
+            if rank > self.rank:  # the sender followed so far is the autopilot
+                self._lock(src, rank)
+            return True
+        if rank <= self.rank:
+            return False
+        self._lock(src, rank)
+        return True
+
+    def _lock(self, src: tuple[int, int], rank: int, mtype: str = "") -> None:
+        before, self.locked, self.rank = self.locked, src, rank
+        sysid, compid = src
+        if rank == self.FIRST_TELEMETRY:
+            log.info("%s: no autopilot HEARTBEAT yet: taking telemetry from system %d component %d, "
+                     "the first to send %s, until one is heard", self.what, sysid, compid, mtype)
+        elif before is not None and before != src:
+            log.warning("%s: following the autopilot system %d component %d (its HEARTBEAT); the "
+                        "telemetry of system %d component %d is ignored from now on", self.what,
+                        sysid, compid, *before)
+        else:
+            log.info("%s: following the autopilot system %d component %d", self.what, sysid, compid)
+        if rank == self.OTHER_SYSTEM and not self._other_system_said:
+            self._other_system_said = True
+            log.warning(
+                "%s: the autopilot is system %d, but [mavlink] system_id = %d: the camera component "
+                "heartbeats as system %d, so ground stations show it as a vehicle of its own, and "
+                "commands to system %d's camera are not answered; set [mavlink] system_id = %d (or "
+                "the autopilot's SYSID_THISMAV / MAV_SYS_ID to %d)", self.what, sysid,
+                self.system_id, self.system_id, sysid, sysid, self.system_id)
+
+    def accepts(self, msg: Any, mtype: str) -> bool:
+        """Whether telemetry message `msg` (of type `mtype`, one of HANDLED_TYPES) is passed on."""
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if src == self.locked:
+            return True
+        if self.locked is None and mtype in VEHICLE_TELEMETRY and src not in self._not_autopilots:
+            self._lock(src, self.FIRST_TELEMETRY, mtype)
+            return True
+        if self.locked is not None:
+            self._say_ignored(src, mtype)
+        return False
+
+    def _say_ignored(self, src: tuple[int, int], mtype: str) -> None:
+        if src in self._named:
+            return
+        if len(self._named) < IGNORED_SOURCES_NAMED:
+            self._named.add(src)
+            log.warning("%s: ignoring telemetry from system %d component %d (%s first): it is not "
+                        "the autopilot followed, system %d component %d (said once per source; "
+                        "counted in telemetry_ignored)", self.what, *src, mtype, *self.locked)
+        elif not self._unnamed_said:
+            self._unnamed_said = True
+            log.warning("%s: ignoring telemetry from more than %d other sources; the others are only "
+                        "counted (telemetry_ignored)", self.what, IGNORED_SOURCES_NAMED)
+
+
+# --------------------------------------------------------------------------------------------
 # Transports (each: async context, `send(bytes)`, chunks pushed to a callback)
 
 
@@ -236,7 +374,8 @@ class MavlinkLink:
             state_file=None if state_dir is None else Path(state_dir) / "signing.json", stats=self.stats)
         self._send_raw: Callable[[bytes], bool] | None = None
         self._peers: dict[Any, int] = {}
-        self._autopilot: tuple[int, int] | None = None
+        self.sources = TelemetrySources(config.system_id, f"mavlink {config.connection}")
+        self._requested_from: tuple[int, int] | None = None  # the autopilot last asked for streams
         self._last_request_us = 0
         self.connected = asyncio.Event()
         self.ever_up = False  # the endpoint has been opened once (later failures are losses)
@@ -275,22 +414,32 @@ class MavlinkLink:
         message from it that decoded (CRC good, a known message) and, with signing on, was either
         correctly signed (pymavlink's ``get_signed()``: our check passed, not a replay) or carried
         no signature at all; a signature that failed makes no peer.  Registered before the
-        message is dispatched, so the answer to it reaches it."""
+        message is dispatched, so the answer to it reaches it.
+
+        Telemetry (what ``event_from_message`` turns into events) from any sender but the
+        autopilot the link follows (`TelemetrySources`) is not dispatched at all: counted in
+        ``stats.telemetry_ignored``.  Dropped here rather than by the consumer, so the flight log,
+        which records what was dispatched, replays to the same events."""
         self.stats.bytes_in += len(data)
         for msg, t_us in self.decoder.feed(data, recv_us):
             self.stats.messages_in += 1
             if peer is not None and (self.signing is None or msg.get_signed() or not _carries_signature(msg)):
                 self._peers[peer] = t_us
-            if msg.get_type() == "HEARTBEAT" and msg.type not in (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_CAMERA) \
-                    and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
-                self._on_autopilot(msg.get_srcSystem(), msg.get_srcComponent(), t_us)
+            mtype = msg.get_type()
+            if mtype == "HEARTBEAT":
+                if self.sources.heartbeat(msg):
+                    self._on_autopilot(msg.get_srcSystem(), msg.get_srcComponent(), t_us)
+            elif mtype in HANDLED_TYPES and not self.sources.accepts(msg, mtype):
+                self.stats.telemetry_ignored += 1
+                continue
             self.on_message(msg, t_us)
 
     def _on_autopilot(self, sysid: int, compid: int, now_us: int) -> None:
-        first = self._autopilot is None
-        self._autopilot = (sysid, compid)
-        if self.config.request_streams and (first or now_us - self._last_request_us > STREAM_REQUEST_EVERY_US):
-            self._last_request_us = now_us
+        """A HEARTBEAT of the autopilot followed: ask it for the streams, at once when it is new
+        (the first, or one that took over), and again every 30 s in case it rebooted."""
+        new = self._requested_from != (sysid, compid)
+        if self.config.request_streams and (new or now_us - self._last_request_us > STREAM_REQUEST_EVERY_US):
+            self._requested_from, self._last_request_us = (sysid, compid), now_us
             self.request_streams(sysid, compid)
 
     def request_streams(self, sysid: int, compid: int) -> None:
@@ -321,7 +470,10 @@ class MavlinkLink:
                     why = self._refused_at_start(exc)
                     if why is None:
                         self.settled.set()
-                        self._retries.failed(f"mavlink {self.config.connection} lost: {exc}")
+                        # "lost" only for an endpoint that was open: a serial port that never
+                        # opened was logged as "lost: No such file or directory"
+                        self._retries.failed(f"mavlink {self.config.connection} lost: {exc}"
+                                             if self.connected.is_set() else self._cannot_open(exc))
                     else:
                         refused += 1
                         if refused >= STARTUP_TAKEN_TRIES:
@@ -347,6 +499,17 @@ class MavlinkLink:
         while True:
             await asyncio.sleep(10.0)
             self.signing.save()
+
+    def _cannot_open(self, exc: BaseException) -> str:
+        """The retry line for an endpoint that did not open, with the fix where it is known."""
+        line = f"mavlink {self.config.connection} cannot open: {exc}"
+        if self.config.transport == "serial" and getattr(exc, "errno", None) in (errno.EACCES, errno.EPERM):
+            line += (f"; the service's user must be in the `dialout` group (the unit adds it: "
+                     f"SupplementaryGroups=dialout; a shell user: `sudo usermod -aG dialout USER`, "
+                     f"then log in again), and no serial console may hold {self.config.device()} "
+                     f"(`systemctl status serial-getty@{Path(self.config.device()).resolve().name}`; on a "
+                     f"Raspberry Pi raspi-config: Serial Port, login shell off, hardware on)")
+        return line
 
     def _refused_at_start(self, exc: BaseException) -> str | None:
         """Why the endpoint cannot be opened at start-up, when retrying will not help; None for a
