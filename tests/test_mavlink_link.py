@@ -114,6 +114,45 @@ def test_stamps_once_on_receipt_and_requests_streams():
     asyncio.run(main())
 
 
+@pytest.mark.parametrize("acks", [True, False])
+def test_the_deprecated_stream_request_goes_only_to_an_autopilot_that_did_not_accept_the_intervals(
+        acks, monkeypatch):
+    """REQUEST_DATA_STREAM went out with every SET_MESSAGE_INTERVAL, and on ArduPilot it sets the
+    port's SRn_* parameters, the integrator's own rates.  Now only to an autopilot that has not
+    ACKed SET_MESSAGE_INTERVAL ACCEPTED by a HEARTBEAT some time after it was asked."""
+    import onboard.adapters.mavlink as link_module
+
+    monkeypatch.setattr(link_module, "STREAM_FALLBACK_AFTER_US", 200_000)
+
+    async def main():
+        port, got = _free_port(), []
+        link = _run_link(port, got)
+        task = asyncio.create_task(link.run())
+        await link.connected.wait()
+        ap = Peer(port, sysid=1, compid=1)
+        ap.send(_autopilot_heartbeat())
+        asked: list = []
+        await _until(lambda: asked.extend(ap.received()) or any(
+            m.get_type() == "COMMAND_LONG" for m in asked))
+        if acks:
+            for m in asked:
+                if m.get_type() == "COMMAND_LONG":
+                    ap.send(mavlink.MAVLink_command_ack_message(m.command, mavlink.MAV_RESULT_ACCEPTED,
+                                                                0, 0, 1, 100))
+            await _until(lambda: link.interval_accepted)
+        await asyncio.sleep(0.3)  # past the fallback's wait
+        for _ in range(2):
+            ap.send(_autopilot_heartbeat())
+            await asyncio.sleep(0.1)
+        asked += ap.received()
+        await _cancel(task)
+        return [m.get_type() for m in asked]
+
+    kinds = asyncio.run(main())
+    assert kinds.count("COMMAND_LONG") == 4
+    assert kinds.count("REQUEST_DATA_STREAM") == (0 if acks else 3), kinds
+
+
 def test_signing_refuses_unsigned_wrong_key_and_replay_across_restart(tmp_path):
     async def main():
         port = _free_port()

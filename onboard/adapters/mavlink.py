@@ -56,10 +56,13 @@ autopilot of another system than `system_id` is said once, naming both ids and t
 **Streams.**  With `request_streams` (the default), on the first HEARTBEAT of the autopilot followed
 (and again every 30 s in case it rebooted) the link asks for ATTITUDE at `attitude_hz`,
 GLOBAL_POSITION_INT at `position_hz`, GPS_RAW_INT at `gps_hz` and SYSTEM_TIME at `system_time_hz`
-with MAV_CMD_SET_MESSAGE_INTERVAL, plus REQUEST_DATA_STREAM (EXTRA1, POSITION, EXTENDED_STATUS at
-those rates) for autopilots that ignore it.  This changes the autopilot's rates on that port: on
-ArduPilot REQUEST_DATA_STREAM overrides the port's SRn_* parameters until it reboots, and behind a
-router the streams reach every endpoint (a telemetry radio included).  ``request_streams = false``
+with MAV_CMD_SET_MESSAGE_INTERVAL; only when the autopilot has not accepted that within
+``STREAM_FALLBACK_AFTER_US`` (an old autopilot, a link that loses the ACK) the deprecated
+REQUEST_DATA_STREAM (EXTRA1, POSITION, EXTENDED_STATUS at those rates) follows.  This changes the
+autopilot's rates on that port: behind a router the streams reach every endpoint (a telemetry
+radio included), and on ArduPilot REQUEST_DATA_STREAM sets the port's SRn_* parameters (it was
+sent every time until 2026-12-25; SET_MESSAGE_INTERVAL, which ArduPilot and PX4 accept, leaves
+them alone).  ``request_streams = false``
 leaves the rates to the autopilot's own settings (README, "Telemetry rates").
 
 **Telemetry sources.**  :class:`TelemetrySource` is the seam: an async iterator of
@@ -103,6 +106,9 @@ SIGNED_ONLY = frozenset({
 SIGNING_EPOCH_S = 1420070400  # MAVLink signing timestamps count 10 µs units from 2015-01-01
 UDP_PEER_TIMEOUT_US = 10_000_000
 STREAM_REQUEST_EVERY_US = 30_000_000
+# REQUEST_DATA_STREAM goes out only when SET_MESSAGE_INTERVAL was not accepted within this long (an
+# autopilot answers a COMMAND_LONG within a few hundred ms, at 1 Hz HEARTBEATs it is looked at then)
+STREAM_FALLBACK_AFTER_US = 1_500_000
 STARTUP_TAKEN_TRIES = 5  # a udpin port still taken after this many tries at start-up: EndpointRefused
 
 #: HEARTBEAT types that are never the vehicle's autopilot, whatever their `autopilot` field says
@@ -377,6 +383,9 @@ class MavlinkLink:
         self.sources = TelemetrySources(config.system_id, f"mavlink {config.connection}")
         self._requested_from: tuple[int, int] | None = None  # the autopilot last asked for streams
         self._last_request_us = 0
+        # when REQUEST_DATA_STREAM is due unless SET_MESSAGE_INTERVAL is accepted first (None: not)
+        self._fallback_due_us: int | None = None
+        self.interval_accepted = False  # the autopilot followed ACKed SET_MESSAGE_INTERVAL ACCEPTED
         self.connected = asyncio.Event()
         self.ever_up = False  # the endpoint has been opened once (later failures are losses)
         # the start is settled: the endpoint is open, or failed in a way that is retried for as long
@@ -426,6 +435,10 @@ class MavlinkLink:
             if peer is not None and (self.signing is None or msg.get_signed() or not _carries_signature(msg)):
                 self._peers[peer] = t_us
             mtype = msg.get_type()
+            if (mtype == "COMMAND_ACK" and msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+                    and msg.result == mavlink.MAV_RESULT_ACCEPTED
+                    and (msg.get_srcSystem(), msg.get_srcComponent()) == self._requested_from):
+                self.interval_accepted = True
             if mtype == "HEARTBEAT":
                 if self.sources.heartbeat(msg):
                     self._on_autopilot(msg.get_srcSystem(), msg.get_srcComponent(), t_us)
@@ -439,8 +452,15 @@ class MavlinkLink:
         (the first, or one that took over), and again every 30 s in case it rebooted."""
         new = self._requested_from != (sysid, compid)
         if self.config.request_streams and (new or now_us - self._last_request_us > STREAM_REQUEST_EVERY_US):
+            if new:
+                self.interval_accepted = False
             self._requested_from, self._last_request_us = (sysid, compid), now_us
             self.request_streams(sysid, compid)
+            self._fallback_due_us = now_us + STREAM_FALLBACK_AFTER_US
+        elif self._fallback_due_us is not None and now_us >= self._fallback_due_us:
+            self._fallback_due_us = None
+            if not self.interval_accepted:
+                self.request_data_streams(sysid, compid)
 
     def request_streams(self, sysid: int, compid: int) -> None:
         c = self.config
@@ -450,7 +470,11 @@ class MavlinkLink:
                            (mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, c.system_time_hz)):
             self.send(mavlink.MAVLink_command_long_message(
                 sysid, compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 1e6 / hz, 0, 0, 0, 0, 0))
-        # fallback for autopilots without SET_MESSAGE_INTERVAL (rates are whole Hz)
+
+    def request_data_streams(self, sysid: int, compid: int) -> None:
+        """The deprecated stream request, for an autopilot that did not accept SET_MESSAGE_INTERVAL
+        (rates in whole Hz; on ArduPilot it sets the port's SRn_* parameters)."""
+        c = self.config
         for stream, hz in ((mavlink.MAV_DATA_STREAM_EXTRA1, c.attitude_hz),
                            (mavlink.MAV_DATA_STREAM_POSITION, c.position_hz),
                            (mavlink.MAV_DATA_STREAM_EXTENDED_STATUS, c.gps_hz)):
