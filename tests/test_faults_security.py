@@ -18,3 +18,21 @@ def test_systemd_hardening(tmp_path):
     row = faults.fault_systemd_hardening(tmp_path)
     assert row.figures["missing"] == []
     assert row.figures["exposure"] is None or row.figures["exposure"] <= 5.0
+
+
+def test_the_installed_unit_is_checked_first_and_none_is_a_row_not_a_harness_error(tmp_path, monkeypatch):
+    """On a vehicle the package is installed outside the checkout: the check read the checkout's
+    unit and ended in a harness error (FileNotFoundError); it reads the installed unit first."""
+    from onboard.faults import security
+
+    installed = tmp_path / "teletrack-onboard.service"
+    installed.write_text(security.UNIT.read_text().replace("ProtectHome=yes", "ProtectHome=no"))
+    assert security.unit_to_check(installed, tmp_path / "none") == installed
+    monkeypatch.setattr(security, "INSTALLED_UNIT", installed)
+    (tmp_path / "work").mkdir()
+    row = security.fault_systemd_hardening(tmp_path / "work")
+    assert not row.ok and row.figures["missing"] == ["ProtectHome=yes"] and str(installed) in row.did
+    monkeypatch.setattr(security, "INSTALLED_UNIT", tmp_path / "absent")
+    monkeypatch.setattr(security, "UNIT", tmp_path / "absent-too")
+    row = security.fault_systemd_hardening(tmp_path / "work")
+    assert not row.ok and "no unit to check" in row.did

@@ -102,6 +102,17 @@ def fault_secrets_in_log(tmp: Path) -> FaultRow:
 
 
 UNIT = Path(__file__).resolve().parents[2] / "systemd" / "teletrack-onboard.service"
+#: The unit as installed (README, "On a vehicle"): what runs there, checked before the checkout's.
+INSTALLED_UNIT = Path("/etc/systemd/system/teletrack-onboard.service")
+
+
+def unit_to_check(installed: Path | None = None, checkout: Path | None = None) -> Path | None:
+    """The unit file the check reads: the installed one, else the repository's (a `pip install`
+    outside the checkout has neither beside the package: None)."""
+    for path in (installed or INSTALLED_UNIT, checkout or UNIT):
+        if path.is_file():
+            return path
+    return None
 HARDENING = {"ProtectSystem": "strict", "ProtectHome": "yes", "PrivateTmp": "yes", "NoNewPrivileges": "yes",
              "ProtectKernelTunables": "yes", "ProtectKernelModules": "yes", "ProtectControlGroups": "yes",
              "RestrictSUIDSGID": "yes", "CapabilityBoundingSet": "", "LockPersonality": "yes"}
@@ -112,9 +123,16 @@ def fault_systemd_hardening(tmp: Path) -> FaultRow:
     import subprocess
     import sys
 
+    unit_path = unit_to_check()
+    if unit_path is None:
+        # was a harness error (FileNotFoundError) on a vehicle whose package is not the checkout
+        return FaultRow("security", "systemd unit hardening",
+                        f"no unit to check: neither {INSTALLED_UNIT} nor the checkout's "
+                        f"systemd/{UNIT.name} is there (install the unit, README step 3)",
+                        "n/a", False, {"missing": None, "exposure": None})
     values: dict[str, str] = {}
     section = None
-    for line in UNIT.read_text().splitlines():
+    for line in unit_path.read_text().splitlines():
         line = line.strip()
         if line.startswith("["):
             section = line
@@ -127,8 +145,9 @@ def fault_systemd_hardening(tmp: Path) -> FaultRow:
     exposure = None
     exe = shutil.which("systemd-analyze")
     if exe:
-        text = UNIT.read_text().replace("/opt/teletrack/venv/bin/onboard", sys.executable + " -m onboard.cli")
-        unit = tmp / UNIT.name
+        text = unit_path.read_text().replace("/opt/teletrack/venv/bin/onboard",
+                                             sys.executable + " -m onboard.cli")
+        unit = tmp / unit_path.name
         unit.write_text(text)
         r = subprocess.run([exe, "security", "--offline=yes", str(unit)], capture_output=True, text=True, timeout=60)
         import re
@@ -137,6 +156,7 @@ def fault_systemd_hardening(tmp: Path) -> FaultRow:
         exposure = float(m.group(1)) if m else None
     ok = not missing and (exposure is None or exposure <= 5.0)
     return FaultRow("security", "systemd unit hardening",
+                    f"{unit_path}: "
                     f"{len(HARDENING) - len([m for m in missing if '=' in m])}/{len(HARDENING)} directives hold"
                     + (f", missing {missing}" if missing else "")
                     + (f"; systemd-analyze security --offline exposure {exposure}" if exposure is not None
