@@ -39,7 +39,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--http", default=DEFAULT_HTTP, metavar="HOST:PORT",
                    help=f"web page address (default {DEFAULT_HTTP}; anything else needs --token)")
     key = r.add_mutually_exclusive_group()
-    key.add_argument("--signing-key", metavar="HEX", help="MAVLink 2 signing key, 64 hex digits")
+    key.add_argument("--signing-key", metavar="HEX",
+                     help="MAVLink 2 signing key, 64 hex digits (every user of this machine can read "
+                          "a command line: prefer --signing-key-file)")
     key.add_argument("--signing-key-file", type=Path, metavar="F",
                      help="file with the signing key (64 hex digits or 32 raw bytes)")
     r.add_argument("--signing-link-id", type=int, default=1, help="MAVLink 2 signing link id (default 1)")
@@ -82,6 +84,10 @@ def _image_size(text: str | None) -> tuple[int, int] | None:
     if w <= 0 or h <= 0:
         raise UserError(f"--image-size must be positive, got {text!r}")
     return w, h
+
+
+KEY_ON_COMMAND_LINE = ("groundstation: --signing-key is visible to every user of this machine "
+                       "while it runs (ps); --signing-key-file F (mode 600) keeps it to you")
 
 
 def _key(args) -> bytes | None:
@@ -235,6 +241,9 @@ async def run_live(args) -> int:
     if key is not None and not args.vehicle:
         flag = "--signing-key-file" if args.signing_key_file else "--signing-key"
         raise UserError(f"{flag} needs --vehicle (signing is for the command link)")
+    if args.signing_key:
+        # a command line is in /proc/PID/cmdline, which every user reads (`ps -ef`)
+        print(KEY_ON_COMMAND_LINE, file=sys.stderr)
     station = await open_live_station(
         listen=listen, http=http, vehicle=args.vehicle, vehicle_sysid=args.vehicle_sysid, key=key,
         link_id=args.signing_link_id, token=args.token, image_size=_image_size(args.image_size))

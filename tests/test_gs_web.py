@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import http.client
 import json
+import socket
 import subprocess
 import sys
 
@@ -342,3 +343,16 @@ def test_the_state_stream_stays_fresh_behind_a_slow_reader(server):
     finally:
         c.close()
     assert rate_hz > 8.0, rate_hz
+
+
+def test_a_key_on_the_command_line_is_warned_about(capsys):
+    """Any user of the ground machine reads a command line (`ps -ef`): the operator is told to use
+    a key file when the station starts with one."""
+    port = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    port.bind(("127.0.0.1", 0))
+    try:  # a port held: the station stops right after the key is taken, with its own error
+        main(["run", "--signing-key", "ab" * 32, "--vehicle", "udpout:127.0.0.1:9",
+              "--listen", f"127.0.0.1:{port.getsockname()[1]}", "--http", "127.0.0.1:0"])
+    finally:
+        port.close()
+    assert "--signing-key-file F (mode 600)" in capsys.readouterr().err
