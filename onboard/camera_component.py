@@ -28,7 +28,8 @@ Protocol (MAVLink camera protocol v2, https://mavlink.io/en/services/camera.html
   `heartbeat_hz` from ``tick``.  The service runs ``tick`` on the event loop while compute runs in
   a worker thread, so compute cannot starve it.  system_status: MAV_STATE_BOOT while `booting`
   (the service sets it until its engine is loaded and warmed up: the link says hello first),
-  then STANDBY until the first frame, then ACTIVE.
+  then STANDBY until the first frame, then ACTIVE; CRITICAL while no result has come for
+  ``FRAMES_STOPPED_US`` (a camera unplugged, a stalled pipeline), ACTIVE again with the next.
 * COMMAND_LONG / COMMAND_INT addressed to us (our system id or 0, our component or 0).  Only our
   own system id, even when the autopilot's is another (``[mavlink] system_id`` not set to it):
   an answer to a command for system 2 would come from system 1, which MAVSDK and our ground
@@ -134,6 +135,9 @@ DEFAULT_STATUS_INTERVAL_US = 200_000
 # the stream's floor: the service ticks the component every 20 ms (onboard.service.TICK_S), so a
 # shorter interval could not be kept; it is accepted and streams at this one
 MIN_STATUS_INTERVAL_US = 20_000
+# no result for this long after frames flowed (capture time against now): the camera or the
+# pipeline stopped, and HEARTBEAT says MAV_STATE_CRITICAL until results come again
+FRAMES_STOPPED_US = 3_000_000
 RETRANSMIT_WINDOW_US = 4_000_000  # a repeat of a sender's last command this soon is a retransmission
 NAN = float("nan")
 MIN_ROI_PX = 4.0  # the smallest box a selection gives or may be
@@ -303,6 +307,7 @@ class CameraComponent:
         self._rect: tuple[float, float, float, float] | None = None  # normalised x1, y1, x2, y2
         self.last_preview_frame: int | None = None
         self.last_result_frame: int | None = None
+        self.last_result_t_us: int | None = None  # capture time of the newest result
 
     # ------------------------------------------------------------------------------- inputs
 
@@ -310,7 +315,7 @@ class CameraComponent:
         """Periodic duties: heartbeat and the streamed tracking status."""
         out = Outcome()
         if now_us >= self._next_heartbeat_us:
-            out.messages.append(self.heartbeat())
+            out.messages.append(self.heartbeat(now_us))
             # schedule from the due time, not from now, so a late tick does not drift the rate
             self._next_heartbeat_us = max(self._next_heartbeat_us + self.heartbeat_period_us,
                                           now_us - self.heartbeat_period_us // 2)
@@ -388,6 +393,7 @@ class CameraComponent:
         """Update what CAMERA_TRACKING_IMAGE_STATUS reports from the engine's newest result."""
         self.frames_seen = max(self.frames_seen, 1)
         self.last_result_frame = int(result.frame)
+        self.last_result_t_us = int(result.t_us)
         if self.mode == mavlink.CAMERA_TRACKING_MODE_NONE:
             return
         if result.track is None or not result.track.is_finite():
@@ -405,12 +411,19 @@ class CameraComponent:
 
     # ------------------------------------------------------------------------------- outputs
 
-    def heartbeat(self) -> Any:
+    def heartbeat(self, now_us: int | None = None) -> Any:
+        """HEARTBEAT; at `now_us` (companion µs) frames that stopped for `FRAMES_STOPPED_US` make
+        it MAV_STATE_CRITICAL (a ground station showed a camera whose frames had stopped ACTIVE)."""
         self.stats.heartbeats_sent += 1
         if self.booting:
             state = mavlink.MAV_STATE_BOOT
+        elif not self.frames_seen:
+            state = mavlink.MAV_STATE_STANDBY
+        elif (now_us is not None and self.last_result_t_us is not None
+              and now_us - self.last_result_t_us > FRAMES_STOPPED_US):
+            state = mavlink.MAV_STATE_CRITICAL
         else:
-            state = mavlink.MAV_STATE_ACTIVE if self.frames_seen else mavlink.MAV_STATE_STANDBY
+            state = mavlink.MAV_STATE_ACTIVE
         return mavlink.MAVLink_heartbeat_message(
             mavlink.MAV_TYPE_CAMERA, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, state, 3)
 
@@ -533,7 +546,7 @@ class CameraComponent:
         if int(msg_id) == TRACKING_STATUS_ID:
             return self.tracking_status()
         if int(msg_id) == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
-            return self.heartbeat()
+            return self.heartbeat(now_us)
         return None
 
     # ------------------------------------------------------------------------------- ROI checks

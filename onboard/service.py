@@ -568,7 +568,7 @@ class Service:
         self._send(out.messages)
         if self.first_heartbeat_s is None:
             # a new peer: say who we are now rather than at the next 1 Hz tick
-            self._send([self.component.heartbeat()])
+            self._send([self.component.heartbeat(companion_now_us())])
 
     def _telemetry_source(self) -> str:
         m = self.config.mavlink

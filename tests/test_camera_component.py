@@ -50,6 +50,22 @@ def test_heartbeat_says_boot_while_the_engine_loads_then_standby_then_active():
     assert c.heartbeat().system_status == mavlink.MAV_STATE_ACTIVE
 
 
+def test_heartbeat_says_critical_while_the_frames_have_stopped():
+    """A camera unplugged mid-flight: the HEARTBEAT stayed ACTIVE, so a ground station showed
+    a healthy camera whose tracking status had frozen."""
+    from onboard.camera_component import FRAMES_STOPPED_US
+    from onboard.core.types import FrameResult
+
+    c = _component()
+    c.on_result(FrameResult(7, 1_000_000, None, None, None, None, (), 1.0, "ok"))
+    assert c.heartbeat(1_000_000 + FRAMES_STOPPED_US).system_status == mavlink.MAV_STATE_ACTIVE
+    late = 1_000_001 + FRAMES_STOPPED_US
+    assert c.heartbeat(late).system_status == mavlink.MAV_STATE_CRITICAL
+    assert c.tick(late).messages[0].system_status == mavlink.MAV_STATE_CRITICAL
+    c.on_result(FrameResult(8, late, None, None, None, None, (), 1.0, "ok"))
+    assert c.heartbeat(late + 100_000).system_status == mavlink.MAV_STATE_ACTIVE
+
+
 def test_request_camera_information_advertises_tracking():
     c = _component()
     out = c.receive(_cmd(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION), 2_000_000)
