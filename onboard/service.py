@@ -410,6 +410,7 @@ class ServiceSummary:
     engine_errors: int = 0  # frames skipped because the engine's work raised (logged, and in their status)
     log_files: tuple[str, ...] = ()  # the MCAP files written (several when the log rotated)
     downlink_state: str = "off"  # "off", "up", "down: <why>"
+    telemetry_ignored: int = 0  # telemetry from senders other than the autopilot followed
 
 
 def _pct(values: list[float], q: float) -> float | None:
@@ -902,7 +903,8 @@ class Service:
             previews_sent=self.previews_sent, selections_on_past_frames=self.selections_on_past_frames,
             warm_up_ms=self.warm_up_ms, warm_up_abandoned=self.warm_up_abandoned,
             engine_errors=int(getattr(self._engine, "errors", 0)), log_files=log_files(self.log),
-            downlink_state="off" if self.downlink is None else self.downlink.state)
+            downlink_state="off" if self.downlink is None else self.downlink.state,
+            telemetry_ignored=self.link.stats.telemetry_ignored)
 
 
 async def run_service(config: ServiceConfig, *, stop: asyncio.Event,
