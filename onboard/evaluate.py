@@ -263,6 +263,11 @@ def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = N
     the classical workflow's on the same frames beside them (`baselines.classical_figures`)."""
     from .adapters.recording import load_camera_toml
 
+    if (registration and masks_dir is None and baseline_path is None and recording.is_dir()
+            and not (recording / "gt" / "boxes.csv").is_file()):
+        # Table 4.3 needs no truth (a real recording has none): it was refused for the missing
+        # gt/boxes.csv that only the tracker's figures need
+        return _registration_only(recording, results_path)
     gt = load_ground_truth(recording)
     camera = load_camera_toml(recording / "camera.toml")
     results = read_results(results_path)
@@ -288,6 +293,18 @@ def evaluate(recording: Path, results_path: Path, baseline_path: Path | None = N
     if baseline is not None:
         add_baseline_tracker(report, baseline, gt, camera)
     return report
+
+
+def _registration_only(recording: Path, results_path: Path) -> dict:
+    """`evaluate` of a recording without ground truth: the results' counts and Table 4.3."""
+    from .segmentation_eval import registration_figures
+
+    results = read_results(results_path)
+    recording_frames = _check_results_fit(recording, results_path, results)
+    return {"recording": str(recording), "recording_frames": recording_frames,
+            "frames": len(results), "ground_truth": False,
+            "degraded_frames": sum(1 for r in results if r.get("status") != "ok"),
+            "registration_mssim": registration_figures(recording, results_path)}
 
 
 def _check_results_fit(recording: Path, results_path: Path, results: list[dict]) -> int | None:
@@ -380,7 +397,11 @@ def format_report(report: dict) -> str:
     of = (f" of its {report['recording_frames']}" if report.get("recording_frames") is not None
           and report["recording_frames"] != report["frames"] else "")
     lines = [f"recording {report['recording']}: {report['frames']}{of} frames "
-             f"({report['degraded_frames']} degraded)"]
+             f"({report['degraded_frames']} degraded)"
+             + ("; no ground truth (gt/): the registration alone" if report.get("ground_truth") is False
+                else "")]
+    if "ego_px" not in report:
+        return "\n".join(lines + _registration_lines(report, f))
     e = report["ego_px"]
     lines.append(f"  ego reprojection error   median {f(e['median'])} px   p95 {f(e['p95'])} px   "
                  f"({e['frames']} frames)")
@@ -419,16 +440,7 @@ def format_report(report: dict) -> str:
                      f"{f(c['f1_pooled_ratio'], digits=2)} x   per frame: classical "
                      f"{f(c['ms_median'], digits=1)} ms (one core, now), engine "
                      f"{f(c['engine_ms_median'], digits=1)} ms (whole step, as replayed)")
-    if "registration_mssim" in report:
-        reg = report["registration_mssim"]
-        lines.append(f"  registration (Table 4.3: mean MSSIM of the warped previous frame, "
-                     f"{reg['pairs']} pairs; telemetry from {reg['telemetry_source']}; "
-                     f"'results' is what the results file reports)")
-        for k, v in reg["mean_mssim"].items():
-            # five decimals: the methods differ in the fourth on good ground
-            failed = reg["failures"].get(k, 0)
-            note = f"   ({failed} failed; {f(reg['mean_mssim_failures_as_identity'][k], digits=5)} counting them as no motion)" if failed else ""
-            lines.append(f"    {k:<28} {f(v, digits=5)}{note}")
+    lines += _registration_lines(report, f)
     if "baseline_tracker" in report:
         b = report["baseline_tracker"]
         lines.append(f"  baseline                 overlap {pm(b['overlap'], b.get('overlap_sd'))}   "
@@ -436,6 +448,21 @@ def format_report(report: dict) -> str:
                      f"{b.get('false_tracks', 0)} false tracks)   Δ-factor (PASCAL over the "
                      f"baseline's) {f(report['delta'])}")
     return "\n".join(lines)
+
+
+def _registration_lines(report: dict, f) -> list[str]:
+    if "registration_mssim" not in report:
+        return []
+    reg = report["registration_mssim"]
+    lines = [f"  registration (Table 4.3: mean MSSIM of the warped previous frame, "
+             f"{reg['pairs']} pairs; telemetry from {reg['telemetry_source']}; "
+             f"'results' is what the results file reports)"]
+    for k, v in reg["mean_mssim"].items():
+        # five decimals: the methods differ in the fourth on good ground
+        failed = reg["failures"].get(k, 0)
+        note = f"   ({failed} failed; {f(reg['mean_mssim_failures_as_identity'][k], digits=5)} counting them as no motion)" if failed else ""
+        lines.append(f"    {k:<28} {f(v, digits=5)}{note}")
+    return lines
 
 
 def add_parser(subparsers) -> None:

@@ -204,6 +204,21 @@ def test_eval_verb_prints_the_registration_table(hover, tmp_path):
     assert all(len(v.split(".")[1]) == 5 for v in rows.values()), out.stdout
     assert float(rows["results"]) == pytest.approx(float(rows["tel+dft_gradient"]), abs=2e-5)
     assert float(rows["telemetry"]) < float(rows["results"])
+    # a recording without ground truth (a real one) gets the same table, without its truth row;
+    # it was refused for the missing gt/boxes.csv that only the tracker's figures need
+    import shutil
+
+    real = tmp_path / "real"
+    shutil.copytree(hover, real, ignore=shutil.ignore_patterns("gt"))
+    out = subprocess.run(run + ["eval", str(real), str(results), "--registration"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "no ground truth" in out.stdout.splitlines()[0], out.stdout
+    bare = {line.split()[0]: line.split()[1] for line in out.stdout.splitlines()[-9:]}
+    assert "truth" not in bare and bare["results"] == rows["results"], out.stdout
+    without = subprocess.run(run + ["eval", str(real), str(results)], capture_output=True, text=True,
+                             timeout=120)
+    assert without.returncode == 2 and "no ground truth" in without.stderr  # nothing to score
 
 
 def test_eval_json_of_a_flight_with_nobody_in_view_says_null_not_nan(tmp_path):
