@@ -320,6 +320,23 @@ def test_height_sources_in_design_order():
     assert sync.height_at(10) == (pytest.approx(12.0), [])  # relative_alt beats all
 
 
+def test_a_log_begun_in_flight_without_home_says_why_its_height_is_low():
+    """A tlog a ground station began after take-off, with no HOME_POSITION and no relative
+    altitude: the first baro altitude is the take-off's, every frame is "too low", and it said
+    only that, blaming the height."""
+    sync = TelemetrySync()
+    lat, lon = geodetic(0, 0)
+    sync.add(AttitudeSample(0, None, 0, 0, 0))
+    sync.add(PositionSample(0, None, lat, lon, ALT0 + 30, None, "gps"))
+    sync.add(AltitudeSample(0, None, ALT0 + 30.0))
+    issues = sync.pose_at(10).issues
+    assert any("too low" in i and f"first altitude in the telemetry, {ALT0 + 30:.0f} m" in i
+               and "no HOME_POSITION" in i for i in issues), issues
+    sync.add(HomeSample(20, LAT0, LON0, ALT0))
+    sync.add(AltitudeSample(30, None, ALT0 + 30.0))
+    assert sync.pose_at(30).pose.height_m == pytest.approx(30.0)
+
+
 def test_a_height_taken_from_the_next_source_says_so():
     """GLOBAL_POSITION_INT gone: the height came from the baro minus home with no word of it,
     while the position's fallback was named ("position from gps (fused stale)")."""

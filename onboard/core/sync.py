@@ -1104,13 +1104,27 @@ class TelemetrySync:
         return [f"future-stamped {kind} sample rejected ({ahead_us * 1e-6:.3g} s ahead)"
                 for kind, ahead_us in latest.items()]
 
+    def _first_altitude_note(self, t_us: int) -> str:
+        """Why a height is low when it is the altitude above the log's first one: a tlog that a
+        ground station began in flight, with no HOME_POSITION and no relative altitude, has
+        its first altitude taken for the take-off's, and every frame said only "too low"."""
+        if self._home_alt_m is not None or self._takeoff_alt_m is None:
+            return ""
+        for key in ("relative", "range"):  # absolute heights, the first sources tried
+            found = self._heights[key].at(t_us)
+            if found is not None and found[1] <= self.config.stale_height_us:
+                return ""
+        return (f" (above the first altitude in the telemetry, {self._takeoff_alt_m:.0f} m, taken "
+                f"for the take-off's: no HOME_POSITION and no relative altitude)")
+
     def pose_at(self, t_us: int) -> PoseEstimate:
         att, issues = self.attitude_at(t_us)
         pos, pos_issues = self.position_at(t_us)
         height, h_issues = self.height_at(t_us)
         issues = list(dict.fromkeys(issues + pos_issues + h_issues + self._future_issues(t_us)))
         if height is not None and not height > 0.5:
-            issues.append(f"height {height:.1f} m too low for ground geometry")
+            issues.append(f"height {height:.1f} m too low for ground geometry"
+                          + self._first_altitude_note(t_us))
             height = None
         if att is None or pos is None or height is None:
             return PoseEstimate(None, tuple(issues))
