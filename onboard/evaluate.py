@@ -20,7 +20,7 @@ from __future__ import annotations
 import csv
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -483,24 +483,14 @@ def _run(args) -> int:
     report = evaluate(args.recording, args.results, args.baseline, masks_dir=args.masks,
                       registration=args.registration, classical=args.classical)
     if args.json:
-        print(json.dumps(_finite(report), indent=2, allow_nan=False, default=_json_default))
+        from .json_finite import finite
+
+        print(json.dumps(finite(report), indent=2, allow_nan=False, default=_json_default))
     else:
         print(format_report(report))
     return 0
 
 
-def _finite(v):
-    """The report with every NaN or infinity as None (JSON null): a figure with nothing to score
-    (a pooled F1 over frames with nobody in them) is NaN, which JSON has no word for."""
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    if isinstance(v, dict):
-        return {k: _finite(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_finite(x) for x in v]
-    if hasattr(v, "__dataclass_fields__"):
-        return _finite(asdict(v))
-    return v
 
 
 def _json_default(v):

@@ -252,23 +252,15 @@ def results_record(result: FrameResult, *, latency_ms: float | None = None) -> d
     return d
 
 
-def _json_finite(v: Any) -> Any:
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    if isinstance(v, dict):
-        return {k: _json_finite(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_json_finite(x) for x in v]
-    return v
-
-
 def results_line(record: dict) -> str:
     """One results.jsonl line (no newline) of a result's record (`results_record`, or a row of
     the MCAP's /results): the pose left out, as DESIGN.md's schema has none, and a number that
     is not finite written as null.  Why null: json.dumps writes NaN as a bare ``NaN``, which is
     not JSON (``onboard replay`` refuses to write one, strict readers refuse to read one), and
     ``allow_nan=False`` alone would raise in the service and end the flight."""
-    return json.dumps(_json_finite({k: v for k, v in record.items() if k != "pose"}), allow_nan=False)
+    from onboard.json_finite import finite
+
+    return json.dumps(finite({k: v for k, v in record.items() if k != "pose"}), allow_nan=False)
 
 
 class JsonlSink:

@@ -419,6 +419,12 @@ def test_a_nan_in_a_result_is_written_as_null_not_as_invalid_json(tmp_path):
     assert d["track"] == [None, 10, 8, 8] and d["score"] is None and d["latency_ms"] is None
     _write_jsonl(tmp_path / "demo.jsonl", [{**bad.to_json_dict(), "latency_ms": 40.0, "pose": {"height_m": 1.0}}])
     assert _strict((tmp_path / "demo.jsonl").read_text()) == {**d, "latency_ms": 40.0}  # and no pose
+    # and a replay's results.jsonl, which raised on it after the whole replay
+    from onboard.replay import write_results
+
+    write_results(tmp_path / "replayed.jsonl", [bad])
+    assert _strict((tmp_path / "replayed.jsonl").read_text()) == {
+        k: v for k, v in d.items() if k != "latency_ms"}
 
 
 def test_the_flight_log_never_writes_over_an_earlier_flight(tmp_path):
