@@ -5,17 +5,27 @@ Theory of operation
 :func:`load_review` reads a log written by :mod:`onboard.adapters.mcap_log` once, up front: the
 logged results and camera come from :func:`onboard.adapters.mcap_replay.read_flight_mcap` (the
 project's reader: rotations, truncated tails); the frame JPEGs (``/camera/image``, paired with
-``/camera/frame`` by their shared engine-input sequence number) and the WorkPlan each frame got are
-read with the same tolerant ``StreamReader`` pass, keeping at most ``max_image_bytes`` of JPEG (when a
+``/camera/frame`` by their shared engine-input sequence number), the WorkPlan each frame got and the
+vehicle's position (``/vehicle/location``, written with its result at the result's time) are read
+with the same tolerant ``StreamReader`` pass, keeping at most ``max_image_bytes`` of JPEG (when a
 long flight exceeds it, every k-th frame is kept and the page shows the nearest earlier one).
 
 :class:`ReviewBackend` serves it: ``GET /api/review/meta`` (frame list, image size and the per-frame
-series the page plots: score, window containment, compute time, latency when logged, budget skips,
+series the page plots: score, window offset, compute time, latency when logged, budget skips,
 degraded frames), ``GET /api/review/frame?i=N`` (one frame's result, page format) and ``GET
 /api/review/preview.jpg?i=N``.
 
-Window containment of frame k is area(track ∩ window) / area(track): the fraction of the reported
-target box inside the corrected search window (1 while the target is where the window expected it).
+Window offset of frame k (:func:`window_offset`): how far the reported target sits from the centre
+of its search window, as a fraction of the room the window leaves it on that axis (0: where the
+ego-corrected prediction put the window; 1: the box's edge on the window's edge, the search could
+not have followed further).  Not area(track ∩ window) / area(track), which this page once plotted as
+"window containment": the tracker searches only inside its window, so that was 1.0 on every frame,
+and it shared a name with ``onboard eval``'s C, the ground-truth target's containment.
+
+Budget: the page counts the frames whose work the budget skipped (the logged WorkPlan, else the
+status notes), not the service's "budget misses" (compute over the budget period less the
+lookahead, `onboard.core.budget`): the log holds the compute time and the lookahead but not
+``[budget] period_ms``, so the review cannot tell which period the service counted against.
 """
 
 from __future__ import annotations
@@ -39,13 +49,21 @@ def _box(b) -> list[float] | None:
     return [float(v) for v in b]
 
 
-def containment(track: list[float] | None, window: list[float] | None) -> float | None:
-    """area(track ∩ window) / area(track), or None when either is missing."""
-    if track is None or window is None or track[2] <= 0 or track[3] <= 0:
+def window_offset(track: list[float] | None, window: list[float] | None) -> float | None:
+    """The target's offset from its search window's centre, per axis over the room the window
+    leaves it there ((window side − box side) / 2), the larger of the two; None when either box is
+    missing or the window leaves no room.  It rises when the ego-corrected prediction (the window's
+    centre) falls behind the target, before the target is lost to the window's edge."""
+    if track is None or window is None:
         return None
-    ix = max(0.0, min(track[0] + track[2], window[0] + window[2]) - max(track[0], window[0]))
-    iy = max(0.0, min(track[1] + track[3], window[1] + window[3]) - max(track[1], window[1]))
-    return round(ix * iy / (track[2] * track[3]), 4)
+    worst = 0.0
+    for axis in (0, 1):
+        room = (window[axis + 2] - track[axis + 2]) / 2.0
+        if room <= 0:
+            return None
+        off = (track[axis] + track[axis + 2] / 2.0) - (window[axis] + window[axis + 2] / 2.0)
+        worst = max(worst, abs(off) / room)
+    return round(worst, 4)
 
 
 def _num(v) -> float | None:
@@ -68,7 +86,7 @@ def page_result(d: dict) -> dict:
         "status": str(d.get("status", "")),
         "height_m": _num(pose.get("height_m")),
         "yaw_deg": None if yaw is None else round(math.degrees(yaw), 2),
-        "lat_deg": None,
+        "lat_deg": None,  # from /vehicle/location, paired by load_review (not in the results line)
         "lon_deg": None,
         "budget_flags": [],
         "latency_ms": _num(d.get("latency_ms")),
@@ -101,6 +119,7 @@ class ReviewFlight:
         return (keys[i], self.images[keys[i]]) if i >= 0 else None
 
     def series(self) -> dict:
+        # frames the budget took work from, not its misses (module doc: the log lacks the period)
         budget = []
         for r in self.results:
             plan = self.plans.get(r["frame"])
@@ -110,17 +129,17 @@ class ReviewFlight:
             "frame": self.frames,
             "t_s": [None if r["t_us"] is None else (r["t_us"] - self.results[0]["t_us"]) / 1e6 for r in self.results],
             "score": [r["score"] for r in self.results],
-            "containment": [containment(r["track"], r["window"]) for r in self.results],
+            "window_offset": [window_offset(r["track"], r["window"]) for r in self.results],
             "ms": [r["ms"] for r in self.results],
             "latency_ms": [r["latency_ms"] for r in self.results],
-            "budget": budget,
+            "budget_skipped": budget,
             "degraded": [0 if r["status"] == "ok" else 1 for r in self.results],
         }
 
 
 def load_review(path: Path | str, *, max_image_bytes: int = DEFAULT_MAX_IMAGE_BYTES) -> ReviewFlight:
     """Results, camera size, frame JPEGs and plans of a flight log (raises UserError)."""
-    from onboard.adapters.mcap_log import TOPIC_FRAME, TOPIC_IMAGE
+    from onboard.adapters.mcap_log import TOPIC_FRAME, TOPIC_IMAGE, TOPIC_LOCATION
     from onboard.adapters.mcap_replay import log_messages, read_flight_mcap
 
     path = Path(path)
@@ -140,8 +159,10 @@ def load_review(path: Path | str, *, max_image_bytes: int = DEFAULT_MAX_IMAGE_BY
                           damage=flight.damage)
 
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from foxglove_schemas_protobuf.LocationFix_pb2 import LocationFix
 
     jpeg_by_seq: dict[int, bytes] = {}
+    fix_at: dict[int, tuple[float | None, float | None]] = {}  # result t_us -> (lat, lon)
     kept_bytes = 0
     for file in flight.files:
         # the replay's reader: past a damaged chunk to the ones after it, as the results are
@@ -150,6 +171,12 @@ def load_review(path: Path | str, *, max_image_bytes: int = DEFAULT_MAX_IMAGE_BY
                 img = CompressedImage()
                 img.ParseFromString(rec.data)
                 jpeg_by_seq = {rec.sequence: bytes(img.data)}
+            elif topic == TOPIC_LOCATION:
+                fix = LocationFix()
+                fix.ParseFromString(rec.data)
+                # logged with its result, at the result's time: that time pairs them (a log from
+                # before the topic, or a frame without a fix, leaves the position unknown)
+                fix_at[rec.log_time // 1000] = (_num(fix.latitude), _num(fix.longitude))
             elif topic == TOPIC_FRAME:
                 info = json.loads(rec.data)
                 index = int(info["index"])
@@ -164,6 +191,8 @@ def load_review(path: Path | str, *, max_image_bytes: int = DEFAULT_MAX_IMAGE_BY
                     review.image_stride *= 2
                     for k in [k for k in review.images if k % review.image_stride]:
                         kept_bytes -= len(review.images.pop(k))
+    for r in review.results:
+        r["lat_deg"], r["lon_deg"] = fix_at.get(r["t_us"], (None, None))
     return review
 
 
@@ -208,7 +237,7 @@ class ReviewBackend:
                 "result": r,
                 "preview": None if img is None else {"frame": img[0], "bytes": len(img[1])},
                 "image_size": None if f.image_size is None else list(f.image_size),
-                "containment": containment(r["track"], r["window"]),
+                "window_offset": window_offset(r["track"], r["window"]),
                 "plan": f.plans.get(r["frame"]),
             })
         if request.path == "/api/review/preview.jpg":

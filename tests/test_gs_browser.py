@@ -110,6 +110,8 @@ def test_drag_select_acked_and_tracked(flight, compiled_kernels):
                 page.wait_for_function("document.getElementById('track-box').textContent !== ''", timeout=1_000)
                 shown_s = time.monotonic() - released
                 assert page.locator("#tracking-state").inner_text() == "tracking"
+                # the position sent with the result (gs_loopback's fix), on the page as in review
+                assert page.locator("#position").inner_text() == "47.400000, 8.500000"
                 ARTIFACTS.mkdir(exist_ok=True)
                 page.wait_for_timeout(300)
                 page.screenshot(path=str(ARTIFACTS / "gs_browser_live.png"))

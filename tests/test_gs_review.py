@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from groundstation.cli import main
-from groundstation.review import ReviewBackend, containment, load_review
+from groundstation.review import ReviewBackend, load_review, window_offset
 from groundstation.web import WebServer
 from gs_loopback import StationThread, load_gt_boxes, sim_events
 from onboard.adapters.mcap_log import McapLogger, frame_for_engine_and_log
@@ -22,6 +22,11 @@ from onboard.core.engine import Engine, WorkPlan
 from onboard.core.types import Box, Frame, SelectTarget
 
 ROI_FRAME = 3
+FIX_FRAME = 2  # the vehicle's position is logged from this frame on (none before: no fix yet)
+
+
+def _fix(index: int) -> tuple[float, float]:
+    return 47.3977419 + 1e-6 * index, 8.5455938 - 2e-6 * index
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +53,11 @@ def flight_log(tmp_path_factory):
             plan = WorkPlan(segment=ev.index % 5 != 4)  # every fifth frame: background skipped (budget)
             log.log_frame(frame, jpeg, plan=plan)
             result = replace(engine.process_frame(frame, plan), ms=5.0 + ev.index)
-            log.log_result(result)
+            if ev.index >= FIX_FRAME:
+                lat, lon = _fix(ev.index)
+                log.log_result(result, lat_deg=lat, lon_deg=lon, alt_m=488.0)
+            else:
+                log.log_result(result)
             jpegs[ev.index] = jpeg
             results.append(result)
     return path, results, jpegs, camera
@@ -63,19 +72,33 @@ def test_load_review_reads_results_images_and_plans(flight_log):
     s = f.series()
     assert s["score"][:ROI_FRAME] == [None] * ROI_FRAME
     assert all(isinstance(v, float) for v in s["score"][ROI_FRAME:])
-    assert s["budget"] == [1 if r.frame % 5 == 4 else 0 for r in results]
+    # named for what it counts: frames the budget took work from, not the service's budget misses
+    assert "budget" not in s
+    assert s["budget_skipped"] == [1 if r.frame % 5 == 4 else 0 for r in results]
     assert s["ms"] == [5.0 + r.frame for r in results]
-    c = [v for v in s["containment"] if v is not None]
+    assert "containment" not in s  # the tracker's box in its own window: 1.0 on every frame
+    c = [v for v in s["window_offset"] if v is not None]
     # (the selection frame itself has no search window yet)
-    assert len(c) >= len(results) - ROI_FRAME - 1 and all(0.0 <= v <= 1.0 for v in c)
-    assert np.median(c) > 0.9  # the window is corrected onto the target
+    assert len(c) >= len(results) - ROI_FRAME - 1 and all(v >= 0.0 for v in c)
+    assert np.median(c) < 0.5  # the corrected window is centred near the target ...
+    assert len(set(c)) > len(c) // 2  # ... and the offset says how near, frame by frame
 
 
-def test_containment():
-    assert containment([0, 0, 10, 10], [0, 0, 20, 20]) == 1.0
-    assert containment([15, 0, 10, 10], [0, 0, 20, 20]) == 0.5
-    assert containment([30, 0, 10, 10], [0, 0, 20, 20]) == 0.0
-    assert containment(None, [0, 0, 1, 1]) is None
+def test_window_offset_is_the_targets_offset_over_the_windows_room():
+    assert window_offset([5, 5, 10, 10], [0, 0, 20, 20]) == 0.0  # centred
+    assert window_offset([10, 5, 10, 10], [0, 0, 20, 20]) == 1.0  # at the window's right edge
+    assert window_offset([5, 2.5, 10, 10], [0, 0, 20, 20]) == 0.5  # half way up
+    assert window_offset([0, 0, 20, 20], [0, 0, 20, 20]) is None  # no room to move in
+    assert window_offset(None, [0, 0, 1, 1]) is None
+
+
+def test_review_has_the_vehicles_position_where_the_log_has_it(flight_log):
+    # the review said "unknown" on every frame although the log has /vehicle/location
+    path, results, _, _ = flight_log
+    f = load_review(path)
+    for r in f.results:
+        want = _fix(r["frame"]) if r["frame"] >= FIX_FRAME else (None, None)
+        assert (r["lat_deg"], r["lon_deg"]) == want, r["frame"]
 
 
 def test_long_flights_keep_every_kth_image_and_truncated_logs_open(flight_log, tmp_path):
@@ -161,6 +184,7 @@ def test_review_endpoints_scrub_through_the_flight(review_server, flight_log):
         assert got["result"]["status"] == r.status
         assert got["preview"]["frame"] == r.frame
         assert got["plan"]["segment"] == (r.frame % 5 != 4)
+        assert got["result"]["lat_deg"] == (_fix(r.frame)[0] if r.frame >= FIX_FRAME else None)
         status, jpeg, headers = _get(port, f"/api/review/preview.jpg?i={r.frame}")
         assert status == 200 and jpeg == jpegs[r.frame] and headers["Content-Type"] == "image/jpeg"
         img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
@@ -222,17 +246,26 @@ def test_review_page_in_the_browser(review_server, flight_log):
     _, results, _, camera = flight_log
     with _review_page(review_server) as page:
         assert page.locator("#timeline").get_attribute("max") == str(len(results) - 1)
+        assert page.locator("#position").inner_text() == "unknown"  # frame 0: no fix logged yet
         last = results[-1]
         page.locator("#timeline").fill(str(len(results) - 1))  # scrub to the end
         page.wait_for_function(f"document.body.dataset.reviewFrame === '{last.frame}'", timeout=5_000)
         assert page.locator("#frame").inner_text() == str(last.frame)
         assert page.locator("#track-box").inner_text() == ", ".join(f"{v:.0f}" for v in last.track.as_list())
         assert page.locator("#plots").is_visible() and not page.locator("#stop").is_visible()
-        # the log's frame rate over the last second, and the budget misses so far
+        # the log's frame rate over the last second, and the frames the budget skipped work on so
+        # far, under that name (the page called them "budget misses", the service's name for
+        # frames over the latency allowance: 73 here against the service's 12 on a demo flight)
         fps = float(page.locator("#fps").inner_text().split()[0])
         assert fps == pytest.approx(camera.fps, rel=0.1), fps
         skipped = sum(1 for r in results if r.frame % 5 == 4)  # the fixture's budget plans
-        assert page.locator("#budget").inner_text().startswith(f"{skipped} so far"), skipped
+        budget_row = page.locator("#budget").locator("xpath=..")
+        assert budget_row.locator("th").inner_text() == "work skipped (budget)"
+        assert page.locator("#budget").inner_text().startswith(f"{skipped} frames so far"), skipped
+        # the vehicle's position from the log's /vehicle/location, as the live page has it
+        lat, lon = _fix(last.frame)
+        assert page.locator("#position").inner_text() == f"{lat:.6f}, {lon:.6f}"
+        assert "containment" not in page.locator("#plots").inner_html()
         # the score plot has drawn a line (non-black pixels beyond the label)
         lit = page.evaluate("""() => { const c = document.getElementById('plot-score');
             const d = c.getContext('2d').getImageData(0, 20, c.width, c.height - 20).data;

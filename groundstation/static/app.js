@@ -115,6 +115,11 @@ function renderPanel(s) {
           (s.vehicle ? fmt(s.vehicle.altitude_m, 1, " m") : "–"));
   setText("yaw", r && r.yaw_deg !== null ? fmt(r.yaw_deg, 1, "°") :
           (s.vehicle ? fmt(s.vehicle.yaw_deg, 1, "°") : "–"));
+  // the frame's own fix (live: the one sent with the result; review: the log's /vehicle/location),
+  // else the vehicle's last; a log from before that topic has neither
+  const fix = r && r.lat_deg !== null && r.lon_deg !== null ? [r.lat_deg, r.lon_deg] :
+    (s.vehicle && s.vehicle.lat_deg !== null && s.vehicle.lon_deg !== null ? [s.vehicle.lat_deg, s.vehicle.lon_deg] : null);
+  setText("position", fix ? `${fix[0].toFixed(6)}, ${fix[1].toFixed(6)}` : "unknown");
   if (s.mode !== "live") return;
   const onboard = s.onboard && !s.onboard.stale ? s.onboard : null;  // the last STATUS is not now
   setText("fps", fmt(s.fps, 1, " fps") + (onboard && onboard.fps !== null ? ` (onboard ${fmt(onboard.fps, 1)})` : ""));
@@ -265,7 +270,7 @@ function drawPlots(pos) {
   for (const el of document.querySelectorAll(".plot")) {
     const key = el.dataset.series;
     let vals = review.series[key];
-    if (key === "budget") vals = vals.map((v, i) => v + 0.5 * review.series.degraded[i]);
+    if (key === "budget_skipped") vals = vals.map((v, i) => v + 0.5 * review.series.degraded[i]);
     plot(el, vals, pos);
   }
 }
@@ -280,7 +285,9 @@ function reviewRate(pos) {
   return pos > i && t[pos] > t[i] ? (pos - i) / (t[pos] - t[i]) : null;
 }
 
-let reviewMissesSoFar = [];  // budget misses up to and including each frame of the log
+// frames the budget took work from, up to and including each frame of the log: not the service's
+// budget misses (compute over the period less the lookahead), whose period the log does not hold
+let reviewSkippedSoFar = [];
 
 // One frame's fetch at a time, the newest position wanted next: where a fetch takes longer than
 // the flight's frame gap (a slow link), playing and scrubbing skip the frames in between and keep
@@ -319,9 +326,10 @@ function showReviewFrame(pos, f) {
   const frame = review.series.frame[pos];
   last = f;
   renderPanel(f);
-  const rate = reviewRate(pos), misses = reviewMissesSoFar[pos];
+  const rate = reviewRate(pos), skipped = reviewSkippedSoFar[pos];
   setText("fps", rate === null ? "–" : fmt(rate, 1, " fps"));
-  setText("budget", `${misses} so far` + (review.series.budget[pos] ? " (this frame skipped)" : ""));
+  setText("budget", `${skipped} frame${skipped === 1 ? "" : "s"} so far` +
+          (review.series.budget_skipped[pos] ? " (this one too)" : ""));
   $("frame-label").textContent = `frame ${frame} (${pos + 1}/${review.frames})  t = ${fmt(review.series.t_s[pos], 2, " s")}`;
   if (f.preview && f.preview.frame !== imageFrame) loadImage(api("/api/review/preview.jpg", { i: f.preview.frame }), f.preview.frame);
   draw();
@@ -331,8 +339,8 @@ function showReviewFrame(pos, f) {
 
 async function startReview() {
   review = await (await fetch(api("/api/review/meta"))).json();
-  let misses = 0;  // once, not a sum over the flight's frames at every frame shown
-  reviewMissesSoFar = review.series.budget.map((v) => (misses += v));
+  let skipped = 0;  // once, not a sum over the flight's frames at every frame shown
+  reviewSkippedSoFar = review.series.budget_skipped.map((v) => (skipped += v));
   for (const el of document.querySelectorAll(".live-only")) el.classList.add("hidden");
   for (const el of document.querySelectorAll(".review-only")) el.classList.remove("hidden");
   const tl = $("timeline");
