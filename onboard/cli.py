@@ -58,10 +58,23 @@ def _replay_parser(subparsers) -> None:
                         "a recording's autopilot clock is mapped with the whole log")
     seg = p.add_mutually_exclusive_group()
     seg.add_argument("--segment", dest="segment", action="store_true", default=None,
-                     help="run the background model (default; an MCAP log: as it was flown)")
+                     help="run the background model (default; an MCAP log: as it was flown, on "
+                          "the frames the live frame budget gave it; --no-budget: on every frame)")
     seg.add_argument("--no-segment", dest="segment", action="store_false", default=None,
                      help="skip the background model and its refinement")
     p.add_argument("--no-refine", action="store_true", help="telemetry-only ego-motion (no DFT)")
+    p.add_argument("--no-budget", action="store_true",
+                   help="an MCAP log: give every frame the full work (background model and its "
+                        "registration) that the live frame budget may have skipped, the careful "
+                        "post-flight pass; the results then differ from the live ones")
+    p.add_argument("--time-offset-s", type=float, default=None, metavar="S",
+                   help="a recording folder whose camera clock is not the tlog's: each frame's "
+                        "capture time is frames.csv t_us + S seconds (tlog = camera + S, the "
+                        "offset `onboard realcheck` reports); the results' t_us are the shifted "
+                        "times")
+    p.add_argument("--system-id", type=int, default=None, metavar="N",
+                   help="a recording folder: take the telemetry of MAVLink system N (default: "
+                        "the system that sent the most attitude/position messages)")
     p.add_argument("--masks", type=Path, help="write foreground masks as DIR/NNNNNN.png")
     p.add_argument("--out", type=Path, required=True, help="results.jsonl to write")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -163,19 +176,36 @@ def refuse_writing_over(recording: Path, out: Path, masks: Path | None) -> None:
 
 
 def _run_replay(args) -> int:
-    from .replay import ReplayOptions, replay_recording, write_mask, write_results
+    import math
+
+    from .replay import (ReplayOptions, refuse_options_for, replay_recording, write_mask,
+                         write_results)
 
     roi, roi_frame = _roi_from_args(args)
+    offset_s = args.time_offset_s
+    if offset_s is not None and not math.isfinite(offset_s):
+        raise UserError(f"--time-offset-s must be a finite number of seconds, got {offset_s}")
+    if args.system_id is not None and not 1 <= args.system_id <= 255:
+        raise UserError(f"--system-id must be a MAVLink system id 1..255, got {args.system_id}")
     options = ReplayOptions(
         roi=roi,
         roi_frame=roi_frame,
         engine=engine_config_from_args(args),
         engine_given=engine_given(args),
         attitude_rates=args.attitude_rates,
+        time_offset_us=0 if offset_s is None else int(round(offset_s * 1e6)),
+        system_id=args.system_id,
+        ignore_budget=args.no_budget,
     )
+    # before the outputs are checked (and their folders made): a flag this kind of input cannot
+    # honour is refused, not ignored
+    refuse_options_for(options, mcap=args.recording.suffix == ".mcap")
     if args.masks is not None and args.segment is False:
         # it wrote no mask and said nothing: the masks are the background model's
         raise UserError("--masks needs the background model: drop --no-segment")
+    if args.no_budget and args.segment is False:
+        # nothing left for it to add: the budget only ever skips the background model's work
+        raise UserError("--no-budget gives every frame the background model: drop --no-segment")
     # where the results and masks go is checked before the replay, which can take minutes
     refuse_writing_over(args.recording, args.out, args.masks)
     check_writable(args.out)

@@ -60,6 +60,31 @@ class ReplayOptions:
     # --attitude-rates / --no-attitude-rates for an MCAP log, whose own record (or age) decides
     # otherwise (`mcap_replay.engine_config_from_log`); a recording runs `engine` as it is
     attitude_rates: bool | None = None
+    # a recording only: added to frames.csv's t_us, the tlog's clock = the camera's + this
+    # (--time-offset-s, realcheck's sign); an MCAP log's frame times are the service's own
+    time_offset_us: int = 0
+    # a recording only: the MAVLink system whose telemetry poses the frames (None: the vote,
+    # `tlog.read_tlog`); an MCAP log's telemetry is what the service fed
+    system_id: int | None = None
+    # an MCAP log only (--no-budget): every frame gets the full work the config allows, not the
+    # logged WorkPlan the live frame budget chose; a recording is never budgeted
+    ignore_budget: bool = False
+
+
+def refuse_options_for(options: object, *, mcap: bool) -> None:
+    """UserError for an option that the kind of input cannot honour, so it is not silently
+    ignored: a recording has no frame budget to lift (every frame gets the full work already); an
+    MCAP log's frame times are the service's own capture times on its telemetry's clock, and its
+    telemetry is what the service fed, from the system it took."""
+    if not mcap and getattr(options, "ignore_budget", False):
+        raise UserError("--no-budget is for an MCAP log: a recording folder's replay has no frame "
+                        "budget, every frame already gets the full work")
+    if mcap and getattr(options, "time_offset_us", 0):
+        raise UserError("--time-offset-s is for a recording folder: an MCAP log's frame times are "
+                        "the service's own, already on its telemetry's clock")
+    if mcap and getattr(options, "system_id", None) is not None:
+        raise UserError("--system-id is for a recording folder's tlog: an MCAP log's telemetry is "
+                        "what the service fed, from the system it took")
 
 
 def parse_roi(text: str) -> Box:
@@ -162,11 +187,21 @@ def replay_recording(folder: Path, options: ReplayOptions, *,
     """Run the engine over an external recording (DESIGN.md layout).
 
     `on_note`: told, as a sentence, what the operator should know of the recording as a whole:
-    without ``smooth``, that its telemetry clock mapped as live strays from the whole log's
-    mapping (:func:`live_clock_note`)."""
-    from .adapters.recording import CorruptFrame, iter_frames, load_recording
+    the frame-time offset applied (:func:`time_offset_note`), which MAVLink system the telemetry
+    came from when several sent it (`recording.vehicle_system_note`), and without ``smooth``,
+    that its telemetry clock mapped as live strays from the whole log's mapping
+    (:func:`live_clock_note`)."""
+    from .adapters.recording import CorruptFrame, iter_frames, load_recording, vehicle_system_note
 
-    recording = load_recording(folder)
+    refuse_options_for(options, mcap=False)
+    recording = load_recording(folder, time_offset_us=options.time_offset_us,
+                               system_id=options.system_id)
+    if on_note is not None and options.time_offset_us:
+        on_note(time_offset_note(options.time_offset_us))
+    if on_note is not None:
+        note = vehicle_system_note(recording.telemetry, asked=options.system_id is not None)
+        if note is not None:
+            on_note(note)
     if on_note is not None and not options.engine.sync.smooth:
         note = live_clock_note(recording.telemetry.events, options.engine.sync.timebase)
         if note is not None:
@@ -231,6 +266,15 @@ def replay_recording(folder: Path, options: ReplayOptions, *,
         if bar is not None:
             bar.close()
     return results
+
+
+def time_offset_note(offset_us: int) -> str:
+    """What a replay with ``--time-offset-s`` says: the offset used, and that the results' t_us
+    carry it (they are the frames' times on the telemetry's clock, as live; `onboard eval`
+    matches results by frame number, so a shifted t_us scores the same)."""
+    return (f"note: frame times are frames.csv's t_us {offset_us / 1e6:+.6f} s "
+            f"(--time-offset-s: the tlog's clock = the camera's + the offset); the results' t_us "
+            f"are those shifted times, on the tlog's clock")
 
 
 def live_clock_note(events, config: TimebaseConfig = TimebaseConfig()) -> str | None:

@@ -593,3 +593,111 @@ def test_masks_without_the_background_model_are_refused(flight, tmp_path):
     done = replay(flight, tmp_path, "--no-segment", "--masks", str(tmp_path / "m"))
     assert done.returncode == 2 and "--no-segment" in done.stderr, done.stderr
     assert not (tmp_path / "m").exists()
+
+
+# ------------------------------------------------------------ the camera's clock, the vehicle, the budget
+
+
+@pytest.fixture(scope="module")
+def yawing(tmp_path_factory) -> Path:
+    """A turning flight: a clock offset or another vehicle's attitude shows in its ego-motion."""
+    out = tmp_path_factory.mktemp("yaw") / "flight"
+    generate(out, SimConfig(scenario="hover-yaw", seconds=1.5, seed=5, rig="320x256", n_distractors=0))
+    return out
+
+
+def rows_of(path: Path) -> list[dict]:
+    import json
+
+    return [{k: v for k, v in json.loads(line).items() if k != "ms"}
+            for line in path.read_text().splitlines()]
+
+
+def camera_clock(rec: Path, offset_us: int) -> None:
+    """frames.csv stamped by a camera clock `offset_us` behind the tlog's (tlog = camera + offset)."""
+    lines = (rec / "frames.csv").read_text().splitlines()
+    rows = [line.split(",") for line in lines[1:] if line.strip()]
+    (rec / "frames.csv").write_text(lines[0] + "\n" + "".join(f"{f},{int(t) - offset_us}\n" for f, t in rows))
+
+
+def test_a_camera_clock_offset_is_given_and_said(yawing, tmp_path):
+    # 300 ms off the tlog's clock replayed as "ok" with an ego-motion 11 px off; with the offset
+    # realcheck reports (tlog = camera + 0.3 s) the replay is the one on the tlog's own clock
+    assert replay(yawing, tmp_path, "--no-segment").returncode == 0
+    truth = rows_of(tmp_path / "r.jsonl")
+    rec = broken(yawing, tmp_path, lambda r: camera_clock(r, 300_000))
+    assert replay(rec, tmp_path, "--no-segment").returncode == 0
+    assert [r["prev_from_cur"] for r in rows_of(tmp_path / "r.jsonl")] != [r["prev_from_cur"] for r in truth]
+    done = replay(rec, tmp_path, "--no-segment", "--time-offset-s", "0.3")
+    assert done.returncode == 0, done.stderr
+    # every field equal, t_us included: the results' times are on the tlog's clock, as live
+    assert rows_of(tmp_path / "r.jsonl") == truth
+    assert "note: frame times are frames.csv's t_us +0.300000 s (--time-offset-s" in done.stdout, done.stdout
+
+
+@pytest.mark.parametrize("args,word", [
+    (("--time-offset-s", "nan"), "--time-offset-s must be a finite number"),
+    (("--system-id", "0"), "--system-id must be a MAVLink system id 1..255"),
+    (("--no-budget",), "--no-budget is for an MCAP log"),
+])
+def test_replay_flags_a_recording_cannot_honour_are_refused(flight, tmp_path, args, word):
+    done = replay(flight, tmp_path, *args)
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert one_error_line(done).startswith(f"onboard: error: {word}"), done.stderr
+    assert not (tmp_path / "r.jsonl").exists()
+
+
+@pytest.mark.parametrize("args,word", [
+    (("--time-offset-s", "0.3"), "--time-offset-s is for a recording folder"),
+    (("--system-id", "1"), "--system-id is for a recording folder"),
+    (("--no-budget", "--no-segment"), "--no-budget gives every frame the background model"),
+])
+def test_replay_flags_an_mcap_log_cannot_honour_are_refused(tmp_path, args, word):
+    log = tmp_path / "flight.mcap"
+    log.write_bytes(b"\x89MCAP0\r\n")  # refused before the log is read
+    done = replay(log, tmp_path, *args)
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert one_error_line(done).startswith(f"onboard: error: {word}"), done.stderr
+    assert not (tmp_path / "r.jsonl").exists()
+
+
+def second_vehicle(rec: Path) -> None:
+    """A second vehicle (system 2) on the ground station: its own positions, and attitude at twice
+    the rate of ours (so it wins the vote), turning the other way."""
+    from pymavlink.dialects.v20 import common
+
+    rx, tx = common.MAVLink(None), common.MAVLink(None, srcSystem=2, srcComponent=1)
+    records = []
+    for recv_us, pkt in iter_tlog_packets(rec / "telemetry.tlog"):
+        records.append((recv_us, pkt))
+        for m in rx.parse_buffer(pkt) or []:
+            if m.get_type() == "GLOBAL_POSITION_INT":
+                g = tx.global_position_int_encode(m.time_boot_ms, m.lat + 50, m.lon, m.alt,
+                                                  m.relative_alt, m.vx, m.vy, m.vz, m.hdg)
+                records.append((recv_us + 1, bytes(g.pack(tx))))
+            elif m.get_type() == "ATTITUDE":
+                for k in (0, 1):
+                    a = tx.attitude_encode(m.time_boot_ms + 2 * k, m.roll, m.pitch, 1.0 - m.yaw, 0, 0,
+                                           -m.yawspeed)
+                    records.append((recv_us + 2000 * k + 1, bytes(a.pack(tx))))
+    write_tlog(rec / "telemetry.tlog", records)
+
+
+def test_the_vehicle_of_a_tlog_with_two_is_said_and_can_be_picked(yawing, tmp_path):
+    # the second vehicle won the vote and its ego-motion was used without a word
+    assert replay(yawing, tmp_path, "--no-segment").returncode == 0
+    truth = rows_of(tmp_path / "r.jsonl")
+    rec = broken(yawing, tmp_path, second_vehicle)
+    done = replay(rec, tmp_path, "--no-segment")
+    assert done.returncode == 0, done.stderr
+    assert "note: telemetry.tlog holds the attitude/position of 2 systems: used system 2 (" in done.stdout
+    assert rows_of(tmp_path / "r.jsonl") != truth
+    done = replay(rec, tmp_path, "--no-segment", "--system-id", "1")
+    assert done.returncode == 0, done.stderr
+    assert rows_of(tmp_path / "r.jsonl") == truth
+    assert "used system 1 (" in done.stdout and "--system-id), not 2 (" in done.stdout, done.stdout
+    done = replay(rec, tmp_path, "--no-segment", "--system-id", "3")
+    assert done.returncode == 2, done.stdout + done.stderr
+    line = one_error_line(done)
+    assert "--system-id 3: telemetry.tlog holds no message of system 3" in line, line
+    assert "vehicle telemetry: 2 (" in line and "), 1 (" in line, line

@@ -86,11 +86,17 @@ def _flight_inputs(n_frames: int = 12, seed: int = 1):
     return items
 
 
-def _run_live(items, out) -> tuple[list, McapLogger]:
-    """What the service does: log each input right before feeding it, then log the result."""
+def _run_live(items, out, *, config: dict | None = None,
+              budget_notes: bool = False) -> tuple[list, McapLogger]:
+    """What the service does: log each input right before feeding it, then log the result.
+    `budget_notes`: a reduced plan is logged with the budget's notes, and the live status carries
+    them, as the service publishes it (`status_with_notes`)."""
+    from onboard.core.budget import SKIP_BACKGROUND, SKIP_REFINE, status_with_notes
+
     engine = Engine(CAMERA, EngineConfig())
     decoder = MavlinkStreamDecoder()
-    logger = McapLogger(out, camera=CAMERA, config={"engine": {"ego_mode": "attitude"}}, chunk_size=4096)
+    logger = McapLogger(out, camera=CAMERA, config=config or {"engine": {"ego_mode": "attitude"}},
+                        chunk_size=4096)
     results = []
     for kind, payload, t_us in items:
         if kind == "mav":
@@ -111,8 +117,13 @@ def _run_live(items, out) -> tuple[list, McapLogger]:
             index, raw, plan = payload
             image, jpeg = frame_for_engine_and_log(raw)
             frame = Frame(index=index, t_us=t_us, image=image)
-            logger.log_frame(frame, jpeg, plan=plan)
+            notes: tuple[str, ...] = ()
+            if budget_notes and plan is not None:
+                notes = (SKIP_BACKGROUND,) if not plan.segment else (SKIP_REFINE,) if not plan.refine else ()
+            logger.log_frame(frame, jpeg, plan=plan, notes=notes)
             out_results = [engine.process_frame(frame, plan)] if plan else engine.feed(frame)
+            out_results = [dataclasses.replace(r, status=status_with_notes(r.status, notes))
+                           for r in out_results]
         for r in out_results:
             r = dataclasses.replace(r, ms=1.5)
             logger.log_result(r, lat_deg=LAT0, lon_deg=LON0)
@@ -526,3 +537,73 @@ def test_a_replay_roi_on_a_frame_the_log_has_not_is_refused_or_carried_to_the_ne
     replayed = replay_mcap_file(path, ReplayOptions(roi=box, roi_frame=corrupt))
     after = next(r for r in replayed if r.frame > corrupt)
     assert after.track is not None and f"picked on frame {corrupt}" in after.status, after.status
+
+
+@pytest.fixture(scope="module")
+def budgeted(tmp_path_factory):
+    """A flight whose frame 4 the live budget left without the background model (its plan and the
+    budget's note logged, as the service logs them), with the complete engine record."""
+    from onboard.adapters.mcap_log import engine_record
+    from onboard.service import single_thread_compute
+
+    single_thread_compute()  # as live and as the replay: OpenCV's threads vary the background model
+    path = tmp_path_factory.mktemp("budget") / "flight.mcap"
+    live, logger = _run_live(_flight_inputs(), path, config=engine_record(EngineConfig()),
+                             budget_notes=True)
+    logger.close()
+    return path, live
+
+
+def test_no_budget_gives_every_frame_the_full_work_and_says_the_results_differ(budgeted, tmp_path):
+    """--segment left the frames the live budget skipped without the background model: the logged
+    plan was always re-applied.  --no-budget is the careful post-flight pass; a plain replay stays
+    exact."""
+    from onboard.adapters.mcap_replay import replay_mcap_file
+    from onboard.cli import main
+    from onboard.replay import ReplayOptions
+
+    path, live = budgeted
+    skipped = next(r.frame for r in live if "background skipped (budget)" in r.status)
+
+    def run(**kw):
+        masks, notes = {}, []
+        out = replay_mcap_file(path, ReplayOptions(**kw), on_note=notes.append,
+                               on_result=lambda r: masks.__setitem__(r.frame, r.mask))
+        return out, masks, notes
+
+    plain, masks, notes = run()
+    assert result_mismatches(plain, list(read_flight_mcap(path).results)) == []
+    assert masks[skipped] is None and not [n for n in notes if "--no-budget" in n]
+    full, masks, notes = run(ignore_budget=True)
+    by_frame = {r.frame: r for r in full}
+    assert masks[skipped] is not None and all(m is not None for f, m in masks.items()
+                                              if "corrupt" not in by_frame[f].status)
+    assert "background skipped" not in by_frame[skipped].status  # it was not: a false note
+    assert result_mismatches(full, list(read_flight_mcap(path).results)) != []
+    assert notes == ["--no-budget: every frame got the full work; the live frame budget had left "
+                     "some out on 1 frame, so the results are not expected to equal the live ones"]
+    # the command line says it with the replay's other notes
+    out = tmp_path / "r.jsonl"
+    assert main(["replay", str(path), "--out", str(out), "--no-progress", "--no-budget"]) == 0
+    assert len(out.read_text().splitlines()) == len(live)
+
+
+def test_a_replay_roi_says_when_the_logs_own_operator_command_replaces_it(golden):
+    """--roi on a log: the log's own selection at frame 3 replaced the replay-time target, as it
+    did live; the track jumped to the operator's target and nothing said so."""
+    from onboard.adapters.mcap_replay import replay_mcap_file
+    from onboard.replay import ReplayOptions
+
+    path, live = golden
+    notes: list[str] = []
+    replayed = replay_mcap_file(path, ReplayOptions(roi=Box(20.0, 20.0, 20.0, 20.0), roi_frame=1),
+                                on_note=notes.append)
+    assert replayed[3].track == live[3].track  # the operator's target, from frame 3 on
+    said = [n for n in notes if "--roi" in n]
+    assert said == ["the log's own operator target selection replaced the --roi target at frame 3 "
+                    "(1 more operator command after it): the replay-time target holds only until "
+                    "the log's next command"], notes
+    notes.clear()
+    replay_mcap_file(path, ReplayOptions(roi=Box(20.0, 20.0, 20.0, 20.0), roi_frame=10),
+                     on_note=notes.append)
+    assert not [n for n in notes if "--roi" in n]  # no operator command after frame 10

@@ -15,6 +15,7 @@ from onboard.adapters.recording import (
     iter_frames,
     load_camera_toml,
     load_recording,
+    vehicle_system_note,
 )
 from onboard.adapters.tlog import iter_tlog_packets, write_tlog
 from onboard.core.types import Frame
@@ -262,6 +263,73 @@ def test_frame_times_must_overlap_telemetry(tmp_path):
     rows = ["frame,t_us"] + [f"{k},{T0 // 1000 + 100 * k}" for k in range(N)]
     (root / "frames.csv").write_text("\n".join(rows) + "\n")
     assert "do not overlap telemetry.tlog times" in _err(root)
+
+
+def test_a_time_offset_puts_the_frames_on_the_tlogs_clock(tmp_path):
+    """frames.csv stamped by the camera's own clock: t_us + the offset is the capture time the
+    tlog knows (tlog = camera + offset); the overlap check is made on the shifted times."""
+    root = make_recording(tmp_path / "r")
+    offset_us = 3_600_000_000  # an hour: a camera clock left on another time zone's hour
+    rows = ["frame,t_us"] + [f"{k},{T0 - offset_us + 100_000 * k}" for k in range(N)]
+    (root / "frames.csv").write_text("\n".join(rows) + "\n")
+    assert "do not overlap telemetry.tlog times" in _err(root)
+    rec = load_recording(root, time_offset_us=offset_us)
+    assert rec.frame_times_us == tuple(T0 + 100_000 * k for k in range(N))
+    assert rec.time_offset_us == offset_us
+    assert [f.t_us for f in iter_frames(rec)] == list(rec.frame_times_us)
+    with pytest.raises(UserError, match=r"frames.csv times \+ -3600.000000 s \(--time-offset-s\)"):
+        load_recording(root, time_offset_us=-offset_us)
+
+
+def _second_vehicle(root: Path, *, position: bool = True) -> None:
+    """A second vehicle (system 2) on the ground station, sending attitude at twice the rate."""
+    mav = apm.MAVLink(None, srcSystem=2, srcComponent=1)
+    gcs = apm.MAVLink(None, srcSystem=255, srcComponent=190)
+    recs = list(iter_tlog_packets(root / "telemetry.tlog"))
+    for i in range(40):
+        t = T0 - 200_000 + 50_000 * i + 5
+        recs.append((t, bytes(mav.attitude_encode(50 * i, 0, 0, 2.0, 0, 0, 0).pack(mav))))
+        if position and i % 4 == 0:
+            recs.append((t + 1, bytes(mav.global_position_int_encode(
+                50 * i, 473_987_420, 85_455_940, 500_000, 12_000, 0, 0, 0, 0).pack(mav))))
+    recs.append((T0, bytes(gcs.heartbeat_encode(6, 8, 0, 0, 0).pack(gcs))))
+    write_tlog(root / "telemetry.tlog", sorted(recs, key=lambda r: r[0]))
+
+
+def test_the_vehicle_is_named_when_several_systems_sent_telemetry(tmp_path):
+    root = make_recording(tmp_path / "r")
+    assert vehicle_system_note(load_recording(root).telemetry) is None  # one vehicle: nothing to say
+    _second_vehicle(root)
+    voted = load_recording(root).telemetry
+    note = vehicle_system_note(voted)
+    assert voted.system_id == 2 and note is not None
+    assert "used system 2 (50 messages, the most), not 1 (30)" in note and "--system-id" in note
+    asked = load_recording(root, system_id=1).telemetry
+    assert asked.system_id == 1
+    assert "used system 1 (30 messages, --system-id), not 2 (50)" in vehicle_system_note(asked, asked=True)
+
+
+def test_a_second_vehicle_without_position_that_won_the_vote_is_named(tmp_path):
+    # "no position" alone blamed the flight: it was the other vehicle's telemetry that was read
+    root = make_recording(tmp_path / "r")
+    _second_vehicle(root, position=False)
+    assert _err(root) == ("telemetry.tlog: no position (no GLOBAL_POSITION_INT or GPS_RAW_INT "
+                          "messages) of system 2 (also sent by 1: --system-id N picks the vehicle)")
+    assert load_recording(root, system_id=1).telemetry.system_id == 1
+
+
+@pytest.mark.parametrize("system_id, expected", [
+    (3, "--system-id 3: telemetry.tlog holds no message of system 3; the systems that sent vehicle "
+        "telemetry: 2 (50 attitude/position messages), 1 (30); system 255 sent other messages only"),
+    (255, "--system-id 255: telemetry.tlog holds no attitude or position of system 255 (only 1 "
+          "other messages); the systems that sent vehicle telemetry: 2 (50"),
+])
+def test_a_system_id_that_sent_no_telemetry_names_those_that_did(tmp_path, system_id, expected):
+    root = make_recording(tmp_path / "r")
+    _second_vehicle(root)
+    with pytest.raises(UserError) as ei:
+        load_recording(root, system_id=system_id)
+    assert str(ei.value).startswith(expected) and "\n" not in str(ei.value), str(ei.value)
 
 
 @pytest.mark.parametrize(

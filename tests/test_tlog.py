@@ -123,6 +123,23 @@ def test_other_systems_give_no_events(tmp_path):
     assert len(read_tlog(tmp_path / "f.tlog", system_id=7).events) == 4
 
 
+def test_every_systems_messages_are_counted_so_a_replay_can_say_which_vehicle_it_took(tmp_path):
+    # a second vehicle sending attitude at twice the rate won the vote, and nothing said so
+    gcs = apm.MAVLink(None, srcSystem=255, srcComponent=190)
+    other = [(T0 + 1, bytes(gcs.heartbeat_encode(6, 8, 0, 0, 0).pack(gcs)))]
+    second = apm.MAVLink(None, srcSystem=2, srcComponent=1)
+    fast = [(T0 + 50_000 * i + 7, bytes(second.attitude_encode(1000 + 50 * i, 0, 0, 1.0, 0, 0, 0).pack(second)))
+            for i in range(25)]
+    path = _write(tmp_path / "two.tlog", _packets(10) + other + fast)
+    t = read_tlog(path)
+    assert t.system_id == 2  # the vote, as before: the most attitude/position messages
+    assert t.vehicle_messages == {1: 20, 2: 25} and t.vehicle_systems == (2, 1)
+    assert t.system_messages == {1: 20, 255: 1, 2: 25}
+    asked = read_tlog(path, system_id=1)
+    assert asked.system_id == 1 and asked.vehicle_messages == t.vehicle_messages
+    assert len(asked.events) == 20
+
+
 def test_missing_and_empty_files(tmp_path):
     with pytest.raises(UserError, match="not found"):
         read_tlog(tmp_path / "nope.tlog")

@@ -683,12 +683,22 @@ def replay_mcap_file(
     :class:`onboard.replay.ReplayOptions`; with an ROI it is fed as SelectTarget before frame
     ``roi_frame`` (a replay-time selection: the results then differ from the live ones on purpose;
     None: the first frame), or before the first frame after it when the log does not hold it.
-    `on_note` is told what the replay says of the log as a whole (an old log's engine settings)."""
+    `on_note` is told what the replay says of the log as a whole (an old log's engine settings).
+
+    ``options.ignore_budget`` (``--no-budget``): every frame gets the full work the config allows
+    instead of the logged WorkPlan, and the budget's notes ("background skipped (budget)") are
+    left out of the statuses, which would be false: the careful post-flight pass, no longer
+    expected to equal the live results, and a note says on how many frames.  With an ROI, a
+    logged operator command that comes after it replaces the replay-time target as it did live,
+    and a note says at which frame (the track jumped to the operator's target without a word)."""
     import dataclasses
     import time
 
     from onboard.core.engine import Engine, validate_roi
+    from onboard.replay import refuse_options_for
 
+    refuse_options_for(options, mcap=True)
+    ignore_budget = bool(getattr(options, "ignore_budget", False))
     flight = read_flight_mcap(path)
     _require_camera(flight)
     config = engine_config_from_log(flight.config, getattr(options, "engine", None),
@@ -715,7 +725,7 @@ def replay_mcap_file(
 
         bar = tqdm(total=len(flight.results) or None, unit="frame", desc=Path(path).name)
     out: list[FrameResult] = []
-    from onboard.core.budget import status_with_notes
+    from onboard.core.budget import SKIP_BACKGROUND, SKIP_REFINE, status_with_notes
     from onboard.replay import feed_lookahead_us
 
     inputs = _inputs_with_notes(flight.files)
@@ -732,9 +742,16 @@ def replay_mcap_file(
     # spans them, as after frames the camera dropped)
     lost_us, lost_next = flight.lost_frames_us, 0
     frames_fed = 0
+    lifted = 0  # frames whose logged plan left work out, given the full work (--no-budget)
+    roi_fed = False
+    # the log's own operator commands after the replay-time ROI: (what, the frame it took effect on)
+    overridden: list[list] = []
     try:
         for item, notes in inputs:
             if not isinstance(item, (ReplayFrame, CorruptFrame)):
+                if roi_fed and isinstance(item, (SelectTarget, StopTracking)):
+                    overridden.append(["target selection" if isinstance(item, SelectTarget)
+                                       else "stop tracking", None])
                 feed_engine(engine, item)
                 continue
             index = item.frame.index if isinstance(item, ReplayFrame) else item.index
@@ -752,7 +769,18 @@ def replay_mcap_file(
             if roi is not None and (roi_frame is None or index >= roi_frame):
                 # a frame the log lacks (dropped live): the engine applies it to the next, and says so
                 engine.feed(SelectTarget(roi, frame_index=roi_frame))
-                roi = None
+                roi, roi_fed = None, True
+            for entry in overridden:
+                if entry[1] is None:
+                    entry[1] = index  # the engine takes a command with the next frame
+            if ignore_budget and isinstance(item, ReplayFrame):
+                plan = item.plan or {}
+                # counted only where the config does more than the logged plan did
+                if config.segment and (not plan.get("segment", True)
+                                       or (config.refine and not plan.get("refine", True))):
+                    lifted += 1
+                item = dataclasses.replace(item, plan=None)
+                notes = tuple(n for n in notes or () if n not in (SKIP_BACKGROUND, SKIP_REFINE))
             start = time.perf_counter()
             results = feed_engine(engine, item)
             ms = (time.perf_counter() - start) * 1e3
@@ -776,6 +804,18 @@ def replay_mcap_file(
         else:
             why = "it holds none"
         raise UserError(f"no camera frames in the MCAP log {name} to replay: {why}")
+    if on_note is not None and ignore_budget:
+        on_note(f"--no-budget: every frame got the full work; the live frame budget had left some "
+                f"out on {_counted(lifted, 'frame')}, so the results are not expected to equal "
+                f"the live ones" if lifted else
+                "--no-budget: the live frame budget had left no work out on any frame, so "
+                "there was nothing to add")
+    if on_note is not None and overridden:
+        (what, at), more = overridden[0], len(overridden) - 1
+        where = f"at frame {at}" if at is not None else "after the last frame"
+        on_note(f"the log's own operator {what} replaced the --roi target {where}"
+                + (f" ({more} more operator command{'s' if more > 1 else ''} after it)" if more else "")
+                + ": the replay-time target holds only until the log's next command")
     if on_note is not None and never_processed:
         on_note(f"{_counted(len(never_processed), 'frame')} logged as the service stopped "
                 f"(frame {never_processed[0]}" + (f"..{never_processed[-1]}" if len(never_processed) > 1

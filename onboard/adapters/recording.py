@@ -70,12 +70,18 @@ class VideoSource:
 
 @dataclass(frozen=True, slots=True)
 class Recording:
+    """An opened recording.  `frame_times_us` are the capture times on the telemetry's clock:
+    frames.csv's t_us + `time_offset_us` (0 unless the camera's clock was not the tlog's,
+    ``onboard replay --time-offset-s``), so everything downstream poses a frame at the time the
+    tlog knows it by."""
+
     folder: Path
     camera: CameraModel
     frame_times_us: tuple[int, ...]
     telemetry: TlogContents
     video: VideoSource
     first_frame: int = 0
+    time_offset_us: int = 0
 
     @property
     def frame_count(self) -> int:
@@ -289,16 +295,64 @@ def _probe_frames_dir(folder: Path, first: int, n: int) -> tuple[int, int, int]:
 
 
 def _check_telemetry(tlog: TlogContents, name: str) -> None:
+    # when several systems sent vehicle telemetry, which one was read: a second vehicle that won
+    # the vote with attitude alone gave "no position", and the flight was blamed
+    whose = ""
+    if len(tlog.vehicle_systems) > 1:
+        others = ", ".join(str(s) for s in tlog.vehicle_systems if s != tlog.system_id)
+        whose = f" of system {tlog.system_id} (also sent by {others}: --system-id N picks the vehicle)"
     if not any(isinstance(e, AttitudeSample) for e in tlog.events):
-        raise UserError(f"{name}: no attitude (ATTITUDE or ATTITUDE_QUATERNION) messages")
+        raise UserError(f"{name}: no attitude (ATTITUDE or ATTITUDE_QUATERNION) messages{whose}")
     if not any(isinstance(e, PositionSample) and e.fix_type >= 3 for e in tlog.events):
         has_any = any(isinstance(e, PositionSample) for e in tlog.events)
         why = "only GPS_RAW_INT without a 3D fix" if has_any else "no GLOBAL_POSITION_INT or GPS_RAW_INT messages"
-        raise UserError(f"{name}: no position ({why})")
+        raise UserError(f"{name}: no position ({why}){whose}")
 
 
-def load_recording(folder: Path | str) -> Recording:
-    """Open and check a recording folder (DESIGN.md contract); UserError names any problem."""
+def _check_system(tlog: TlogContents, system_id: int) -> None:
+    """UserError unless `system_id` sent attitude/position, naming the systems that did: an id
+    absent from the log gave "no attitude", which blamed the flight for a mistyped id."""
+    if system_id in tlog.vehicle_messages:
+        return
+    present = ", ".join(f"{s} ({tlog.vehicle_messages[s]}{' attitude/position messages' if k == 0 else ''})"
+                        for k, s in enumerate(tlog.vehicle_systems)) or "none"
+    quiet = sorted(set(tlog.system_messages) - set(tlog.vehicle_messages))
+    rest = (f"; system{'s' if len(quiet) > 1 else ''} {', '.join(map(str, quiet))} sent other "
+            f"messages only" if quiet else "")
+    what = (f"no attitude or position of system {system_id} (only "
+            f"{tlog.system_messages[system_id]} other messages)"
+            if system_id in tlog.system_messages else f"no message of system {system_id}")
+    raise UserError(f"--system-id {system_id}: {TELEMETRY} holds {what}; the systems that sent "
+                    f"vehicle telemetry: {present}{rest}")
+
+
+def vehicle_system_note(tlog: TlogContents, *, asked: bool = False) -> str | None:
+    """A note naming the system the telemetry was taken from when more than one system sent
+    attitude/position (two vehicles on one ground station); None when only one did.
+
+    Without it the vote went silently to a second vehicle sending attitude at twice the rate,
+    and its ego-motion was 32 px off with every frame "ok".  `asked`: `tlog.system_id` was given
+    (``--system-id``) rather than voted."""
+    others = [s for s in tlog.vehicle_systems if s != tlog.system_id]
+    if not others:
+        return None
+    n = tlog.vehicle_messages.get(tlog.system_id, 0) if tlog.system_id is not None else 0
+    how = "--system-id" if asked else "the most"
+    rest = ", ".join(f"{s} ({tlog.vehicle_messages[s]})" for s in others)
+    return (f"note: {TELEMETRY} holds the attitude/position of {len(others) + 1} systems: used "
+            f"system {tlog.system_id} ({n} messages, {how}), not {rest}; --system-id N picks the "
+            f"vehicle")
+
+
+def load_recording(folder: Path | str, *, time_offset_us: int = 0,
+                   system_id: int | None = None) -> Recording:
+    """Open and check a recording folder (DESIGN.md contract); UserError names any problem.
+
+    `time_offset_us` is added to frames.csv's times (the tlog's clock = the camera's + the
+    offset, the sign realcheck reports), before the overlap check, so a recording whose camera
+    ran on its own clock is checked and replayed on the tlog's.  `system_id`: the MAVLink system
+    whose telemetry is used (None: the one that sent the most attitude/position); one that sent
+    none is refused, naming those that did."""
     f = Path(folder)
     if not f.is_dir():
         raise UserError(f"recording folder not found: {f}")
@@ -314,6 +368,8 @@ def load_recording(folder: Path | str) -> Recording:
         raise UserError(f"recording {f}: missing {', '.join(missing)}")
     camera = load_camera_toml(f / CAMERA_TOML)
     first, times = load_frame_times(f / FRAMES_CSV)
+    if time_offset_us:
+        times = tuple(t + time_offset_us for t in times)
     if video is not None:
         count, w, h = _probe_video(video)
         source = VideoSource("video", video, count, w, h)
@@ -326,21 +382,25 @@ def load_recording(folder: Path | str) -> Recording:
         raise UserError(
             f"{source.path.name} frames are {w}x{h} but {CAMERA_TOML} says {camera.width_px}x{camera.height_px}"
         )
-    tlog = read_tlog(f / TELEMETRY)
+    tlog = read_tlog(f / TELEMETRY, system_id=system_id)
     unreadable = tlog.unreadable_reason()  # empty, garbage or a raw stream: not "no attitude"
     if unreadable is not None:
         raise UserError(f"{TELEMETRY}: {unreadable}")
+    if system_id is not None:
+        _check_system(tlog, system_id)
     if not tlog.events:
         raise UserError(f"{TELEMETRY}: no telemetry messages could be read ({tlog.stats.records} records)")
     _check_telemetry(tlog, TELEMETRY)
     lo, hi = tlog.first_recv_us, tlog.last_recv_us
     assert lo is not None and hi is not None
     if times[-1] < lo - TIME_OVERLAP_SLACK_US or times[0] > hi + TIME_OVERLAP_SLACK_US:
+        shifted = f" + {time_offset_us / 1e6:+.6f} s (--time-offset-s)" if time_offset_us else ""
         raise UserError(
-            f"{FRAMES_CSV} times {times[0]}..{times[-1]} do not overlap {TELEMETRY} times {lo}..{hi}"
-            " (both must be companion Unix microseconds)"
+            f"{FRAMES_CSV} times{shifted} {times[0]}..{times[-1]} do not overlap {TELEMETRY} times"
+            f" {lo}..{hi} (both must be companion Unix microseconds)"
         )
-    return Recording(folder=f, camera=camera, frame_times_us=times, telemetry=tlog, video=source, first_frame=first)
+    return Recording(folder=f, camera=camera, frame_times_us=times, telemetry=tlog, video=source,
+                     first_frame=first, time_offset_us=time_offset_us)
 
 
 def iter_frames(recording: Recording) -> Iterator[Frame | CorruptFrame]:

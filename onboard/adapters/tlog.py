@@ -83,7 +83,10 @@ class TlogContents:
     `message_counts` counts every decoded message of that system by type; `rejected_counts` counts
     its telemetry messages whose values were invalid (e.g. no position yet, out-of-range rangefinder)
     and gave no event; `other_system_messages` counts what other systems (ground stations, other
-    vehicles) sent, which gives no events.
+    vehicles) sent, which gives no events.  `system_messages` counts the decoded messages of every
+    system id, `vehicle_messages` their attitude/position messages (the vote that picks the
+    vehicle): a second vehicle on the link is told apart from the ground station by these, so a
+    replay can say which one it took (a vote lost to a vehicle sending twice the rate was silent).
     """
 
     path: Path
@@ -97,6 +100,13 @@ class TlogContents:
     other_system_messages: int = 0
     size_bytes: int = 0
     raw_stream_packets: int = 0  # `raw_mavlink_packets`, looked for only when no record decoded
+    system_messages: dict[int, int] = field(default_factory=dict, hash=False)
+    vehicle_messages: dict[int, int] = field(default_factory=dict, hash=False)
+
+    @property
+    def vehicle_systems(self) -> tuple[int, ...]:
+        """The system ids that sent attitude/position, most messages first (as the vote ranks them)."""
+        return tuple(s for s, _ in Counter(self.vehicle_messages).most_common())
 
     @property
     def messages(self) -> int:
@@ -264,12 +274,20 @@ def raw_mavlink_packets(data: bytes, dialect: ModuleType | None = None) -> int:
 _VEHICLE_TYPES = ("ATTITUDE", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "GPS_RAW_INT")
 
 
-def _vehicle_system(msgs: list[tuple[object, int]]) -> int | None:
-    """The system id that sent the most attitude/position messages (the vehicle we fly)."""
+def _system_votes(msgs: list[tuple[object, int]]) -> tuple[Counter[int], Counter[int]]:
+    """(messages per system id, attitude/position messages per system id)."""
+    everything: Counter[int] = Counter()
     votes: Counter[int] = Counter()
     for msg, _ in msgs:
+        src = msg.get_srcSystem()  # type: ignore[attr-defined]
+        everything[src] += 1
         if msg.get_type() in _VEHICLE_TYPES:  # type: ignore[attr-defined]
-            votes[msg.get_srcSystem()] += 1  # type: ignore[attr-defined]
+            votes[src] += 1
+    return everything, votes
+
+
+def _vehicle_system(votes: Counter[int]) -> int | None:
+    """The system id that sent the most attitude/position messages (the vehicle we fly)."""
     return votes.most_common(1)[0][0] if votes else None
 
 
@@ -298,7 +316,8 @@ def read_tlog(
         decoded = decoder.decode_packet(packet, recv_us)
         if decoded is not None:
             decoded_all.append(decoded)
-    vehicle = system_id if system_id is not None else _vehicle_system(decoded_all)
+    per_system, votes = _system_votes(decoded_all)
+    vehicle = system_id if system_id is not None else _vehicle_system(votes)
     others = 0
     for msg, recv_us in decoded_all:
         if msg.get_srcSystem() != vehicle:  # type: ignore[attr-defined]
@@ -336,4 +355,6 @@ def read_tlog(
         other_system_messages=others,
         size_bytes=len(data),
         raw_stream_packets=raw,
+        system_messages=dict(per_system),
+        vehicle_messages=dict(votes),
     )
