@@ -464,6 +464,8 @@ def folder_problems(cfg: ServiceConfig) -> list[str]:
         if not used:
             continue
         where = cfg.path(value)
+        if not probe and where.exists() and not where.is_file() and not where.is_dir():
+            continue  # a pipe or a device (a consumer reading live): opening it to try may block
         try:
             # a folder is tried with a file in it; the results file is tried itself
             check_writable(where / ".teletrack-write-check" if probe else where)

@@ -274,7 +274,8 @@ class JsonlSink:
     def __init__(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         self._f = path.open("a", encoding="utf-8")
-        if self._f.tell() > 0 and not _ends_with_newline(path):
+        # a pipe or /dev/stdout (a consumer reading the lines live) cannot seek: nothing to end
+        if self._f.seekable() and self._f.tell() > 0 and not _ends_with_newline(path):
             self._f.write("\n")
 
     def send(self, result: FrameResult, *, latency_ms: float | None = None) -> None:
@@ -476,6 +477,9 @@ class Service:
         # events: a frame takes the prefix received up to its capture time + lookahead
         self._inbox: deque[tuple[int, bytes | None, list[Any]]] = deque()
         self.inbox_dropped = 0
+        # before the flight log: one that fails to open left a header-only MCAP behind, a new
+        # one at every restart of the unit
+        self.results_file = JsonlSink(config.path(config.log.results_jsonl)) if config.log.results_jsonl else None
         self.mcap = service_log is None and config.log.mcap
         if self.mcap:
             from onboard.adapters.mcap_log import McapLogger, engine_record
@@ -522,8 +526,6 @@ class Service:
         self._attitudes = 0  # ATTITUDE samples received
         self._attitudes_at_warning = 0
         self.fix = VehicleFix(config.engine_config().sync)
-        # last: nothing after it can fail and leave the file open
-        self.results_file = JsonlSink(config.path(config.log.results_jsonl)) if config.log.results_jsonl else None
 
     def _default_engine(self, camera: Any) -> Any:
         from onboard.core.engine import Engine

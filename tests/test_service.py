@@ -561,3 +561,27 @@ def test_the_vehicle_position_follows_the_syncs_choice_of_fix():
     assert v.at(2_050_000) == (47.5, 8.0, 500.0)  # fused stale: raw GPS
     assert v.at(2_200_000) is None
     assert VehicleFix(SyncConfig(position_source="gps")).at(0) is None
+
+
+def test_results_jsonl_may_be_a_pipe(tmp_path):
+    """A results file that is a FIFO (a consumer reading the lines live): the append mode's
+    tell() raised at start-up, the unit restarted it every 2 s, and each start left a stub MCAP.
+    check-config does not open it to try (a FIFO without a reader blocks the open)."""
+    import threading
+
+    from onboard.config import folder_problems
+    from onboard.service import JsonlSink
+
+    fifo = tmp_path / "results.fifo"
+    os.mkfifo(fifo)
+    cfg = config_from_dict({"log": {"dir": str(tmp_path / "logs"), "results_jsonl": str(fifo)}},
+                           base_dir=str(tmp_path))
+    assert folder_problems(cfg) == []
+    got: list[bytes] = []
+    reader = threading.Thread(target=lambda: got.append(fifo.read_bytes()))
+    reader.start()
+    sink = JsonlSink(fifo)
+    sink.send(_result(0), latency_ms=40.0)
+    sink.close()
+    reader.join(10)
+    assert _strict(got[0].decode()) == {**_result(0).to_json_dict(), "latency_ms": 40.0}
