@@ -60,7 +60,7 @@ def stop_line(s: ServiceSummary) -> str:
     if s.engine_errors:
         parts.append(f"{s.engine_errors} skipped by engine errors")
     if s.telemetry_ignored:
-        parts.append(f"{s.telemetry_ignored} telemetry messages from other senders ignored")
+        parts.append(f"{s.telemetry_ignored} telemetry messages not from the autopilot followed")
     if s.downlink_state not in ("up", "off"):
         parts.append(f"downlink {s.downlink_state}")
     parts.append(describe_log(s.log_files, mcap=bool(s.log_files)))

@@ -114,7 +114,7 @@ def test_stamps_once_on_receipt_and_requests_streams():
     asyncio.run(main())
 
 
-@pytest.mark.parametrize("acks", [True, False])
+@pytest.mark.parametrize("acks", [True, False, "to a ground station"])
 def test_the_deprecated_stream_request_goes_only_to_an_autopilot_that_did_not_accept_the_intervals(
         acks, monkeypatch):
     """REQUEST_DATA_STREAM went out with every SET_MESSAGE_INTERVAL, and on ArduPilot it sets the
@@ -135,11 +135,14 @@ def test_the_deprecated_stream_request_goes_only_to_an_autopilot_that_did_not_ac
         await _until(lambda: asked.extend(ap.received()) or any(
             m.get_type() == "COMMAND_LONG" for m in asked))
         if acks:
+            # the answer to our requests, or (on a router) to a ground station's (255, 190)
+            to = (1, 100) if acks is True else (255, 190)
             for m in asked:
                 if m.get_type() == "COMMAND_LONG":
                     ap.send(mavlink.MAVLink_command_ack_message(m.command, mavlink.MAV_RESULT_ACCEPTED,
-                                                                0, 0, 1, 100))
-            await _until(lambda: link.interval_accepted)
+                                                                0, 0, *to))
+            if acks is True:
+                await _until(lambda: link.interval_accepted)
         await asyncio.sleep(0.3)  # past the fallback's wait
         for _ in range(2):
             ap.send(_autopilot_heartbeat())
@@ -150,7 +153,7 @@ def test_the_deprecated_stream_request_goes_only_to_an_autopilot_that_did_not_ac
 
     kinds = asyncio.run(main())
     assert kinds.count("COMMAND_LONG") == 4
-    assert kinds.count("REQUEST_DATA_STREAM") == (0 if acks else 3), kinds
+    assert kinds.count("REQUEST_DATA_STREAM") == (0 if acks is True else 3), kinds
 
 
 def test_signing_refuses_unsigned_wrong_key_and_replay_across_restart(tmp_path):
@@ -508,6 +511,37 @@ def test_before_any_heartbeat_the_first_sender_of_attitude_is_followed_until_an_
     assert link.sources.locked == (1, 2)
     assert any("following the autopilot system 1 component 2 (its HEARTBEAT); the telemetry of "
                "system 1 component 1 is ignored from now on" in w for w in _warnings(caplog))
+
+
+def test_the_autopilots_telemetry_before_the_lock_is_held_for_it_not_dropped():
+    """Before the first ATTITUDE or HEARTBEAT, the autopilot's HOME_POSITION, SYSTEM_TIME and
+    VFR_HUD were dropped (and counted as "from other senders"): ArduPilot sends HOME_POSITION
+    when home is set or asked, and without it the height was measured from the first altitude
+    for the rest of the flight.  Held, and released in order to the sender that takes the lock;
+    another sender's held telemetry is ignored then."""
+    async def main():
+        port, got = _free_port(), []
+        link = _run_link(port, got)
+        task = asyncio.create_task(link.run())
+        await link.connected.wait()
+        ap, other = Peer(port, sysid=1, compid=1), Peer(port, sysid=3, compid=1)
+        ap.send(mavlink.MAVLink_home_position_message(473_977_000, 85_456_000, 488_000, 0, 0, 0,
+                                                      [1, 0, 0, 0], 0, 0, 0))
+        other.send(mavlink.MAVLink_system_time_message(1_760_000_000_000_000, 4000))
+        ap.send(mavlink.MAVLink_system_time_message(1_760_000_000_000_000, 5000))
+        await asyncio.sleep(0.1)
+        assert got == []  # held: no lock yet
+        ap.send(_attitude())
+        await _until(lambda: len(got) >= 3)
+        await asyncio.sleep(0.05)
+        await _cancel(task)
+        return link, got
+
+    link, got = asyncio.run(main())
+    assert [m.get_type() for m, _ in got] == ["HOME_POSITION", "SYSTEM_TIME", "ATTITUDE"]
+    assert all(m.get_srcSystem() == 1 for m, _ in got)
+    assert [t for _, t in got] == sorted(t for _, t in got)  # their own receive times, in order
+    assert link.stats.telemetry_ignored == 1  # system 3's SYSTEM_TIME
 
 
 def test_an_autopilot_of_system_id_takes_over_from_another_vehicle_heard_first(caplog):

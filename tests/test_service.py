@@ -330,8 +330,8 @@ def test_the_stop_line_rounds_to_one_decimal_and_names_the_log():
         "downlink down: host g.invalid does not resolve (Name or service not known), "
         "no MCAP log ([log] mcap = false)")
     ignored = {**fields, "telemetry_ignored": 12}
-    assert "79 dropped, latency p50 26.0 ms p99 63.3 ms, 12 telemetry messages from other senders " \
-           "ignored, log " in stop_line(ServiceSummary(**ignored))
+    assert "79 dropped, latency p50 26.0 ms p99 63.3 ms, 12 telemetry messages not from the " \
+           "autopilot followed, log " in stop_line(ServiceSummary(**ignored))
 
 
 @pytest.mark.parametrize("camera, expected", [

@@ -122,6 +122,9 @@ NOT_AUTOPILOT_TYPES = frozenset(
 #: of these is taken for the vehicle (the messages the tlog reader's vote counts).
 VEHICLE_TELEMETRY = frozenset({"ATTITUDE", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "GPS_RAW_INT"})
 IGNORED_SOURCES_NAMED = 8  # sources whose telemetry is ignored said by name; more only counted
+#: Telemetry held before any lock (HOME_POSITION, SYSTEM_TIME, VFR_HUD… before the first ATTITUDE
+#: or HEARTBEAT), released to the sender that takes the lock; more than this is ignored.
+PRE_LOCK_HELD = 64
 
 
 class EndpointRefused(UserError):
@@ -255,7 +258,10 @@ class TelemetrySources:
       sender of vehicle telemetry (`VEHICLE_TELEMETRY`) that has not said it is a ground station
       or a peripheral is followed until a HEARTBEAT names the autopilot (or says the sender is
       a peripheral after all: then the next sender is taken); other telemetry before
-      then (SYSTEM_TIME, TIMESYNC...) says nothing of whose it is and is dropped, as it repeats;
+      then (HOME_POSITION, SYSTEM_TIME, VFR_HUD...) says nothing of whose it is: it is held
+      (`PRE_LOCK_HELD` messages) and released, in order, to the sender that takes the lock
+      (ArduPilot sends HOME_POSITION when home is set or asked: dropped, the height's reference
+      was the first altitude for the rest of the flight);
     * everything else that would become a telemetry event (`HANDLED_TYPES`) is ignored: counted
       (`LinkStats.telemetry_ignored`) and said once per source, the first
       `IGNORED_SOURCES_NAMED` by name.
@@ -274,6 +280,7 @@ class TelemetrySources:
         self._named: set[tuple[int, int]] = set()
         self._unnamed_said = False
         self._other_system_said = False
+        self._held: list[tuple[Any, int]] = []  # telemetry before any lock (see `hold`)
 
     def heartbeat(self, msg: Any) -> bool:
         """Take a HEARTBEAT into account; whether it is the followed autopilot's."""
@@ -317,17 +324,33 @@ class TelemetrySources:
                 "the autopilot's SYSID_THISMAV / MAV_SYS_ID to %d)", self.what, sysid,
                 self.system_id, self.system_id, sysid, sysid, self.system_id)
 
-    def accepts(self, msg: Any, mtype: str) -> bool:
-        """Whether telemetry message `msg` (of type `mtype`, one of HANDLED_TYPES) is passed on."""
+    def accepts(self, msg: Any, mtype: str) -> bool | None:
+        """Whether telemetry message `msg` (of type `mtype`, one of HANDLED_TYPES) is passed on;
+        None: no lock yet and it does not take one, so it waits (`hold`)."""
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         if src == self.locked:
             return True
-        if self.locked is None and mtype in VEHICLE_TELEMETRY and src not in self._not_autopilots:
-            self._lock(src, self.FIRST_TELEMETRY, mtype)
-            return True
+        if self.locked is None and src not in self._not_autopilots:
+            if mtype in VEHICLE_TELEMETRY:
+                self._lock(src, self.FIRST_TELEMETRY, mtype)
+                return True
+            return None
         if self.locked is not None:
             self._say_ignored(src, mtype)
         return False
+
+    def hold(self, msg: Any, t_us: int) -> bool:
+        """Keep a message `accepts` could not place yet; False when the hold is full."""
+        if len(self._held) >= PRE_LOCK_HELD:
+            return False
+        self._held.append((msg, t_us))
+        return True
+
+    def release(self) -> tuple[list[tuple[Any, int]], int]:
+        """(the held messages of the sender now locked onto, in order; how many of others')."""
+        held, self._held = self._held, []
+        mine = [(m, t) for m, t in held if (m.get_srcSystem(), m.get_srcComponent()) == self.locked]
+        return mine, len(held) - len(mine)
 
     def _say_ignored(self, src: tuple[int, int], mtype: str) -> None:
         if src in self._named:
@@ -437,14 +460,29 @@ class MavlinkLink:
             mtype = msg.get_type()
             if (mtype == "COMMAND_ACK" and msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
                     and msg.result == mavlink.MAV_RESULT_ACCEPTED
-                    and (msg.get_srcSystem(), msg.get_srcComponent()) == self._requested_from):
+                    and (msg.get_srcSystem(), msg.get_srcComponent()) == self._requested_from
+                    # ours, not a ground station's on the same router (0: a sender that fills none)
+                    and msg.target_system in (0, self.config.system_id)
+                    and msg.target_component in (0, self.config.component_id)):
                 self.interval_accepted = True
+            unlocked = self.sources.locked is None
             if mtype == "HEARTBEAT":
                 if self.sources.heartbeat(msg):
                     self._on_autopilot(msg.get_srcSystem(), msg.get_srcComponent(), t_us)
-            elif mtype in HANDLED_TYPES and not self.sources.accepts(msg, mtype):
-                self.stats.telemetry_ignored += 1
-                continue
+            elif mtype in HANDLED_TYPES:
+                verdict = self.sources.accepts(msg, mtype)
+                if verdict is None:
+                    if not self.sources.hold(msg, t_us):
+                        self.stats.telemetry_ignored += 1
+                    continue
+                if not verdict:
+                    self.stats.telemetry_ignored += 1
+                    continue
+            if unlocked and self.sources.locked is not None:
+                mine, others = self.sources.release()
+                self.stats.telemetry_ignored += others
+                for held, held_us in mine:  # before the message that took the lock: in order
+                    self.on_message(held, held_us)
             self.on_message(msg, t_us)
 
     def _on_autopilot(self, sysid: int, compid: int, now_us: int) -> None:
