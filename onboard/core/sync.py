@@ -529,6 +529,7 @@ class TelemetrySync:
         self._home_alt_m: float | None = None
         self._takeoff_alt_m: float | None = None
         self._takeoff_gps_alt_m: float | None = None
+        self._height_source: str | None = None  # the source of the last height_at (for its notes)
         self._climbs: list[tuple[int, float]] = []  # (t_us, climb m/s) of the last ~2 s, checked
         # (t_us, north_m, east_m, reported (vn, ve) or None) of the fused fixes the filter took, last ~2 s
         self._fused_track: list[tuple[int, float, float, tuple[float, float] | None]] = []
@@ -1083,13 +1084,16 @@ class TelemetrySync:
                 if stale is not None:
                     # another source's datum: a few per cent of scale that must not pass unsaid
                     glitches.append(f"height from {name} ({stale[2]} stale)")
+                self._height_source = name
                 return value - base, glitches
             if stale is None:
                 why = (f"stale height ({age / 1000:.0f} ms, {name})" if age > cfg.stale_height_us
                        else f"height gap ({span / 1000:.0f} ms, {name})")
                 stale = (value - base, why, name)
         if stale is None:
+            self._height_source = None
             return None, glitches + ["no height"]
+        self._height_source = stale[2]
         return stale[0], glitches + [stale[1]]
 
     def _future_issues(self, t_us: int) -> list[str]:
@@ -1104,18 +1108,19 @@ class TelemetrySync:
         return [f"future-stamped {kind} sample rejected ({ahead_us * 1e-6:.3g} s ahead)"
                 for kind, ahead_us in latest.items()]
 
-    def _first_altitude_note(self, t_us: int) -> str:
-        """Why a height is low when it is the altitude above the log's first one: a tlog that a
-        ground station began in flight, with no HOME_POSITION and no relative altitude, has
-        its first altitude taken for the take-off's, and every frame said only "too low"."""
-        if self._home_alt_m is not None or self._takeoff_alt_m is None:
+    def _first_altitude_note(self, source: str | None) -> str:
+        """Why a height is low when it is the altitude above the telemetry's first one (`source`,
+        what `height_at` took it from): a tlog a ground station began in flight, with no
+        HOME_POSITION and no (fresh) relative altitude, has its first altitude taken for the
+        take-off's, and every frame said only "too low"."""
+        if self._home_alt_m is not None:
             return ""
-        for key in ("relative", "range"):  # absolute heights, the first sources tried
-            found = self._heights[key].at(t_us)
-            if found is not None and found[1] <= self.config.stale_height_us:
-                return ""
-        return (f" (above the first altitude in the telemetry, {self._takeoff_alt_m:.0f} m, taken "
-                f"for the take-off's: no HOME_POSITION and no relative altitude)")
+        ref = {"altitude": self._takeoff_alt_m, "gps altitude": self._takeoff_gps_alt_m}.get(source or "")
+        if ref is None:
+            return ""
+        relative = "stale" if self._heights["relative"].t_us else "none"
+        return (f" (above the first {source} in the telemetry, {ref:.0f} m, taken for the "
+                f"take-off's: no HOME_POSITION, relative altitude {relative})")
 
     def pose_at(self, t_us: int) -> PoseEstimate:
         att, issues = self.attitude_at(t_us)
@@ -1124,7 +1129,7 @@ class TelemetrySync:
         issues = list(dict.fromkeys(issues + pos_issues + h_issues + self._future_issues(t_us)))
         if height is not None and not height > 0.5:
             issues.append(f"height {height:.1f} m too low for ground geometry"
-                          + self._first_altitude_note(t_us))
+                          + self._first_altitude_note(self._height_source))
             height = None
         if att is None or pos is None or height is None:
             return PoseEstimate(None, tuple(issues))
