@@ -298,10 +298,12 @@ class VehicleFix:
 
     The engine keeps position only as north/east about its origin; the fixes themselves pass
     through the service on their way to it (`Service._take_inputs`), so they are read there.
-    The sync's rules, so that the ground is shown no fix the engine refused: `position_source`
-    (auto: GLOBAL_POSITION_INT, else GPS_RAW_INT), `min_fix_type`, lat/lon in range and not
-    0/0 (no fix), and a fix older than `stale_position_us` at the frame's capture time is none
-    (the ground shows "unknown", not a position minutes old)."""
+    The sync's main rules, for what the ground is shown: `position_source` (auto:
+    GLOBAL_POSITION_INT, else GPS_RAW_INT), `min_fix_type`, lat/lon in range and not 0/0 (no
+    fix), and a fix received more than `stale_position_us` before the frame's capture time is
+    none (the ground shows "unknown", not a position minutes old).  Not all of them: the sync
+    also refuses a fix stamped far ahead or an altitude out of range, which are shown here (the
+    position of a display, not of the ego-motion)."""
 
     def __init__(self, sync: Any) -> None:
         self.order = {"auto": ("fused", "gps"), "fused": ("fused",), "gps": ("gps",)}[sync.position_source]

@@ -343,7 +343,9 @@ class McapLogger:
         t = result.t_us
         records = [(TOPIC_RESULTS, _dumps(d)), (TOPIC_ANNOTATIONS, _annotations(result).SerializeToString())]
         if lat_deg is not None and lon_deg is not None:
-            fix = LocationFix(frame_id="vehicle", latitude=lat_deg, longitude=lon_deg, altitude=alt_m or 0.0)
+            # an unknown altitude is NaN, not 0 (sea level); 0.0 was also what `or` made of it
+            fix = LocationFix(frame_id="vehicle", latitude=lat_deg, longitude=lon_deg,
+                              altitude=float("nan") if alt_m is None else alt_m)
             _stamp(fix, t)
             records.append((TOPIC_LOCATION, fix.SerializeToString()))
         self._write(records, t, sequence=None)
