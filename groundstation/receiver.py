@@ -188,10 +188,14 @@ class VehicleLink(asyncio.DatagramProtocol):
         self.transport = transport
 
     def datagram_received(self, data: bytes, addr) -> None:  # type: ignore[override]
-        if self.endpoint.mode == "udpin":
-            self.peer = addr
         now = self.clock()
-        for msg in self.sender.parse(data):
+        msgs = list(self.sender.parse(data))
+        # udpin: answer where the vehicle speaks from; any datagram (a port scan, a stray
+        # ground tool) used to take the commands' address over
+        if self.endpoint.mode == "udpin" and any(
+                m.get_srcSystem() == self.sender.target_system for m in msgs):
+            self.peer = addr
+        for msg in msgs:
             self._handle(msg, now)
 
     def error_received(self, exc: Exception) -> None:  # type: ignore[override]

@@ -165,3 +165,45 @@ def test_the_onboard_status_is_marked_stale_when_the_link_is_lost():
     assert model.snapshot(1.5)["onboard"]["stale"] is False
     later = model.snapshot(1.0 + model.lost_after_s + 0.1)
     assert later["onboard"]["stale"] is True and later["link"]["lost"]
+
+
+def test_a_stray_datagram_does_not_take_the_udpin_commands_address():
+    """`--vehicle udpin:`: the commands went to whoever sent the last datagram, so a port scan or
+    another ground tool took them over.  Only a datagram with a MAVLink message of the vehicle's
+    system moves the address."""
+    import asyncio
+    import socket
+
+    from groundstation.commands import CommandSender
+    from groundstation.receiver import open_vehicle_link
+
+    async def main():
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+        probe.close()
+        sender = CommandSender(target_system=1)
+        link = await open_vehicle_link(LinkModel(), sender, Endpoint.parse(f"udpin:127.0.0.1:{port}"))
+        vehicle, stray, other = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(3))
+        try:
+            for s in (vehicle, stray, other):
+                s.bind(("127.0.0.1", 0))
+            camera = mavlink.MAVLink(None, srcSystem=1, srcComponent=sender.target_component)
+            hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_CAMERA, mavlink.MAV_AUTOPILOT_INVALID,
+                                                   0, 0, mavlink.MAV_STATE_ACTIVE, 3)
+            vehicle.sendto(hb.pack(camera), ("127.0.0.1", port))
+            await asyncio.sleep(0.1)
+            assert link.peer == vehicle.getsockname()
+            stray.sendto(b"\x00" * 20, ("127.0.0.1", port))  # not MAVLink
+            gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)  # another system's
+            other.sendto(mavlink.MAVLink_heartbeat_message(
+                mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3).pack(gcs), ("127.0.0.1", port))
+            await asyncio.sleep(0.1)
+            return link.peer, vehicle.getsockname()
+        finally:
+            link.transport.close()
+            for s in (vehicle, stray, other):
+                s.close()
+
+    peer, vehicle = asyncio.run(main())
+    assert peer == vehicle
