@@ -162,6 +162,10 @@ class LogSection:
     mcap: bool = True
     state_dir: str = "state"  # signing timestamps survive restarts here
     results_jsonl: str = ""  # optional: also write results.jsonl lines here
+    # a new NAME_001.mcap … each this many MB (0: one file a run); the log stops, and tracking goes
+    # on, when the disk's free space falls below min_free_mb (a 752x480 flight logs ~1 MB a second)
+    rotate_mb: float = 0.0
+    min_free_mb: float = 200.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -364,6 +368,13 @@ def _check_semantics(cfg: ServiceConfig, name: str) -> None:
         raise UserError(f"{name}: [budget] headroom: expected a number in (0, 1], got {b.headroom}")
     if not 0 < b.ema_alpha <= 1:
         raise UserError(f"{name}: [budget] ema_alpha: expected a number in (0, 1], got {b.ema_alpha}")
+    for key in ("rotate_mb", "min_free_mb"):
+        value = getattr(cfg.log, key)
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+            raise UserError(f"{name}: [log] {key}: expected a number of megabytes >= 0, got {value!r}")
+    if 0 < cfg.log.rotate_mb < 1:
+        raise UserError(f"{name}: [log] rotate_mb: expected 0 (no rotation) or at least 1 MB, "
+                        f"got {cfg.log.rotate_mb}")
     if not (0 < cfg.downlink.port < 65536):
         raise UserError(f"{name}: [downlink] port: expected 1..65535, got {cfg.downlink.port}")
     if cfg.downlink.enabled and not _is_host(cfg.downlink.host):

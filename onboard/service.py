@@ -494,7 +494,9 @@ class Service:
             self.log = McapLogger(config.path(config.log.dir) / f"flight-{stamp}.mcap", camera=self.camera,
                                   config={"mavlink": config.mavlink.connection, "camera": config.camera.source,
                                           **engine_record(config.engine_config())},
-                                  never_overwrite=True)
+                                  never_overwrite=True,
+                                  rotate_bytes=int(config.log.rotate_mb * 1e6) or None,
+                                  min_free_bytes=int(config.log.min_free_mb * 1e6))
         elif service_log is not None:
             self.mcap = True
         self.downlink = DownlinkSink(config.downlink.host, config.downlink.port) if config.downlink.enabled else None

@@ -349,3 +349,25 @@ def test_an_inline_signing_key_in_a_config_every_user_can_read_is_refused(tmp_pa
     config.write_text("[mavlink]\nsystem_id = 1\n")
     config.chmod(0o644)
     load_config(config)
+
+
+def test_the_log_rotation_and_disk_floor_are_configured_and_checked(tmp_path):
+    """A flight logs ~1 MB a second at 752x480: the file's size and the disk floor the logger
+    already had (rotation by size, the 200 MB floor) could not be set from the config."""
+    assert "rotate_mb" in _err({"log": {"rotate_mb": -1}})
+    assert "min_free_mb" in _err({"log": {"min_free_mb": float("nan")}})
+    assert "at least 1 MB" in _err({"log": {"rotate_mb": 0.5}})
+    from onboard.service import Service
+
+    cfg = config_from_dict({
+        "mavlink": {"connection": "udpin:127.0.0.1:9", "request_streams": False},
+        "camera": {"source": "none.avi", "width": 160, "height": 120, "fps": 15.0},
+        "log": {"dir": str(tmp_path / "logs"), "state_dir": str(tmp_path / "state"),
+                "rotate_mb": 50, "min_free_mb": 500},
+    }, base_dir=str(tmp_path))
+    svc = Service(cfg, engine_factory=lambda camera: object())
+    try:
+        assert (svc.log._rotate_bytes, svc.log._min_free) == (50_000_000, 500_000_000)
+    finally:
+        svc.log.close()
+        svc._executor.shutdown(wait=False)
