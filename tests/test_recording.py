@@ -263,6 +263,7 @@ def test_frame_times_must_overlap_telemetry(tmp_path):
     rows = ["frame,t_us"] + [f"{k},{T0 // 1000 + 100 * k}" for k in range(N)]
     (root / "frames.csv").write_text("\n".join(rows) + "\n")
     assert "do not overlap telemetry.tlog times" in _err(root)
+    assert "local time" not in _err(root)  # a unit slip is no time zone
 
 
 def test_a_time_offset_puts_the_frames_on_the_tlogs_clock(tmp_path):
@@ -273,6 +274,8 @@ def test_a_time_offset_puts_the_frames_on_the_tlogs_clock(tmp_path):
     rows = ["frame,t_us"] + [f"{k},{T0 - offset_us + 100_000 * k}" for k in range(N)]
     (root / "frames.csv").write_text("\n".join(rows) + "\n")
     assert "do not overlap telemetry.tlog times" in _err(root)
+    # an hour apart: the message says so, and which offset puts them back
+    assert "-1.0 h apart: a camera clock on local time? --time-offset-s 3600" in _err(root)
     rec = load_recording(root, time_offset_us=offset_us)
     assert rec.frame_times_us == tuple(T0 + 100_000 * k for k in range(N))
     assert rec.time_offset_us == offset_us

@@ -294,6 +294,18 @@ def _probe_frames_dir(folder: Path, first: int, n: int) -> tuple[int, int, int]:
 # the recording
 
 
+def _zone_hint(times: tuple[int, ...], lo_us: int, hi_us: int) -> str:
+    """A hint when the frames sit a whole number of hours (or half hours) from the telemetry:
+    a camera clock on local time against the tlog's UTC, not a unit slip."""
+    gap_us = (times[0] + times[-1]) / 2 - (lo_us + hi_us) / 2
+    half_hours = gap_us / 1.8e9
+    span_us = max(hi_us - lo_us, times[-1] - times[0])
+    if 1 <= abs(round(half_hours)) <= 28 and abs(gap_us - round(half_hours) * 1.8e9) <= span_us / 2 + 60e6:
+        return (f"; they are {gap_us / 3.6e9:+.1f} h apart: a camera clock on local time? "
+                f"--time-offset-s {-round(half_hours) * 1800} shifts the frames by that")
+    return ""
+
+
 def _check_telemetry(tlog: TlogContents, name: str) -> None:
     # when several systems sent vehicle telemetry, which one was read: a second vehicle that won
     # the vote with attitude alone gave "no position", and the flight was blamed
@@ -397,7 +409,7 @@ def load_recording(folder: Path | str, *, time_offset_us: int = 0,
         shifted = f" + {time_offset_us / 1e6:+.6f} s (--time-offset-s)" if time_offset_us else ""
         raise UserError(
             f"{FRAMES_CSV} times{shifted} {times[0]}..{times[-1]} do not overlap {TELEMETRY} times"
-            f" {lo}..{hi} (both must be companion Unix microseconds)"
+            f" {lo}..{hi} (both must be companion Unix microseconds){_zone_hint(times, lo, hi)}"
         )
     return Recording(folder=f, camera=camera, frame_times_us=times, telemetry=tlog, video=source,
                      first_frame=first, time_offset_us=time_offset_us)
