@@ -23,9 +23,9 @@ not have followed further).  Not area(track ∩ window) / area(track), which thi
 and it shared a name with ``onboard eval``'s C, the ground-truth target's containment.
 
 Budget: the page counts the frames whose work the budget skipped (the logged WorkPlan, else the
-status notes), not the service's "budget misses" (compute over the budget period less the
-lookahead, `onboard.core.budget`): the log holds the compute time and the lookahead but not
-``[budget] period_ms``, so the review cannot tell which period the service counted against.
+status notes) and, beside them, the service's "budget misses" (compute over the budget period
+less the lookahead, `onboard.core.budget`), from the period and lookahead a log records in its
+config (``frame_budget``, since 2026-12-25; an older log has no miss count).
 """
 
 from __future__ import annotations
@@ -103,6 +103,9 @@ class ReviewFlight:
     complete: bool = True
     image_stride: int = 1
     damage: tuple[str, ...] = ()  # the reader's sentence for each damaged chunk it skipped
+    # compute over this is a budget miss (the log's frame_budget: period − lookahead; None: a log
+    # from before 2026-12-25, which does not say)
+    miss_over_us: int | None = None
 
     @property
     def frames(self) -> list[int]:
@@ -133,8 +136,20 @@ class ReviewFlight:
             "ms": [r["ms"] for r in self.results],
             "latency_ms": [r["latency_ms"] for r in self.results],
             "budget_skipped": budget,
+            # the service's own count: the frames whose compute ran over period − lookahead
+            "budget_miss": None if self.miss_over_us is None else [
+                int(r["ms"] is not None and r["ms"] * 1000.0 > self.miss_over_us) for r in self.results],
             "degraded": [0 if r["status"] == "ok" else 1 for r in self.results],
         }
+
+
+def _miss_over_us(config: dict) -> int | None:
+    """The compute time over which the service counted a budget miss, from the log's config."""
+    b = config.get("frame_budget") if isinstance(config, dict) else None
+    try:
+        return int(b["period_us"]) - int(b["lookahead_us"])
+    except (TypeError, KeyError, ValueError):
+        return None
 
 
 def load_review(path: Path | str, *, max_image_bytes: int = DEFAULT_MAX_IMAGE_BYTES) -> ReviewFlight:
@@ -156,7 +171,7 @@ def load_review(path: Path | str, *, max_image_bytes: int = DEFAULT_MAX_IMAGE_BY
     size = None if flight.camera is None else (flight.camera.width_px, flight.camera.height_px)
     # a damaged chunk's frames are missing from the review as from a cut log's tail
     review = ReviewFlight(path, results, size, complete=flight.complete and not flight.damage,
-                          damage=flight.damage)
+                          damage=flight.damage, miss_over_us=_miss_over_us(flight.config))
 
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
     from foxglove_schemas_protobuf.LocationFix_pb2 import LocationFix

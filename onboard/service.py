@@ -493,7 +493,11 @@ class Service:
             # and a restart can come within the second: the name is then flight-STAMP-2.mcap …
             self.log = McapLogger(config.path(config.log.dir) / f"flight-{stamp}.mcap", camera=self.camera,
                                   config={"mavlink": config.mavlink.connection, "camera": config.camera.source,
-                                          **engine_record(config.engine_config())},
+                                          **engine_record(config.engine_config()),
+                                          # what a budget miss is measured against (the review
+                                          # counts them as the service does: compute > period − lookahead)
+                                          "frame_budget": {"period_us": period_us,
+                                                           "lookahead_us": self.lookahead_us}},
                                   never_overwrite=True,
                                   rotate_bytes=int(config.log.rotate_mb * 1e6) or None,
                                   min_free_bytes=int(config.log.min_free_mb * 1e6))

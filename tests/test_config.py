@@ -368,6 +368,8 @@ def test_the_log_rotation_and_disk_floor_are_configured_and_checked(tmp_path):
     svc = Service(cfg, engine_factory=lambda camera: object())
     try:
         assert (svc.log._rotate_bytes, svc.log._min_free) == (50_000_000, 500_000_000)
+        # and what a budget miss is measured against, for the review's count
+        assert set(svc.log._config["frame_budget"]) == {"period_us", "lookahead_us"}
     finally:
         svc.log.close()
         svc._executor.shutdown(wait=False)

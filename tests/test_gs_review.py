@@ -38,7 +38,10 @@ def flight_log(tmp_path_factory):
     engine = Engine(camera)
     jpegs: dict[int, bytes] = {}
     results = []
-    with McapLogger(path, camera=camera) as log:
+    # the budget the service records: a miss is compute over 30 ms (the flight's frames take
+    # 5 + frame ms, so frames 26.. miss)
+    with McapLogger(path, camera=camera,
+                    config={"frame_budget": {"period_us": 40_000, "lookahead_us": 10_000}}) as log:
         for ev in events:
             if not isinstance(ev, Frame):
                 log.log_telemetry(ev)
@@ -75,6 +78,11 @@ def test_load_review_reads_results_images_and_plans(flight_log):
     # named for what it counts: frames the budget took work from, not the service's budget misses
     assert "budget" not in s
     assert s["budget_skipped"] == [1 if r.frame % 5 == 4 else 0 for r in results]
+    # and the service's own budget misses, from the period and lookahead the log records
+    assert s["budget_miss"] == [int(5.0 + r.frame > 30.0) for r in results]
+    from groundstation.review import _miss_over_us
+
+    assert _miss_over_us({}) is None and _miss_over_us({"frame_budget": "x"}) is None  # older logs
     assert s["ms"] == [5.0 + r.frame for r in results]
     assert "containment" not in s  # the tracker's box in its own window: 1.0 on every frame
     c = [v for v in s["window_offset"] if v is not None]
@@ -262,6 +270,8 @@ def test_review_page_in_the_browser(review_server, flight_log):
         budget_row = page.locator("#budget").locator("xpath=..")
         assert budget_row.locator("th").inner_text() == "work skipped (budget)"
         assert page.locator("#budget").inner_text().startswith(f"{skipped} frames so far"), skipped
+        misses = sum(1 for r in results if 5.0 + r.frame > 30.0)  # the service's count, as logged
+        assert page.locator("#budget").inner_text().endswith(f"; {misses} budget misses"), misses
         # the vehicle's position from the log's /vehicle/location, as the live page has it
         lat, lon = _fix(last.frame)
         assert page.locator("#position").inner_text() == f"{lat:.6f}, {lon:.6f}"

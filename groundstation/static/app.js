@@ -285,9 +285,10 @@ function reviewRate(pos) {
   return pos > i && t[pos] > t[i] ? (pos - i) / (t[pos] - t[i]) : null;
 }
 
-// frames the budget took work from, up to and including each frame of the log: not the service's
-// budget misses (compute over the period less the lookahead), whose period the log does not hold
+// frames the budget took work from, up to and including each frame of the log (its own count, not
+// the service's budget misses, which follow where the log records their period)
 let reviewSkippedSoFar = [];
+let reviewMissesSoFar = null;  // the service's budget misses up to each frame (null: not in the log)
 
 // One frame's fetch at a time, the newest position wanted next: where a fetch takes longer than
 // the flight's frame gap (a slow link), playing and scrubbing skip the frames in between and keep
@@ -329,7 +330,9 @@ function showReviewFrame(pos, f) {
   const rate = reviewRate(pos), skipped = reviewSkippedSoFar[pos];
   setText("fps", rate === null ? "–" : fmt(rate, 1, " fps"));
   setText("budget", `${skipped} frame${skipped === 1 ? "" : "s"} so far` +
-          (review.series.budget_skipped[pos] ? " (this one too)" : ""));
+          (review.series.budget_skipped[pos] ? " (this one too)" : "") +
+          (reviewMissesSoFar ? `; ${reviewMissesSoFar[pos]} budget miss` +
+           `${reviewMissesSoFar[pos] === 1 ? "" : "es"}` : ""));
   $("frame-label").textContent = `frame ${frame} (${pos + 1}/${review.frames})  t = ${fmt(review.series.t_s[pos], 2, " s")}`;
   if (f.preview && f.preview.frame !== imageFrame) loadImage(api("/api/review/preview.jpg", { i: f.preview.frame }), f.preview.frame);
   draw();
@@ -341,6 +344,8 @@ async function startReview() {
   review = await (await fetch(api("/api/review/meta"))).json();
   let skipped = 0;  // once, not a sum over the flight's frames at every frame shown
   reviewSkippedSoFar = review.series.budget_skipped.map((v) => (skipped += v));
+  let missed = 0;  // the service's own count, where the log says what it was measured against
+  reviewMissesSoFar = review.series.budget_miss ? review.series.budget_miss.map((v) => (missed += v)) : null;
   for (const el of document.querySelectorAll(".live-only")) el.classList.add("hidden");
   for (const el of document.querySelectorAll(".review-only")) el.classList.remove("hidden");
   const tl = $("timeline");
