@@ -529,7 +529,6 @@ class TelemetrySync:
         self._home_alt_m: float | None = None
         self._takeoff_alt_m: float | None = None
         self._takeoff_gps_alt_m: float | None = None
-        self._height_source: str | None = None  # the source of the last height_at (for its notes)
         self._climbs: list[tuple[int, float]] = []  # (t_us, climb m/s) of the last ~2 s, checked
         # (t_us, north_m, east_m, reported (vn, ve) or None) of the fused fixes the filter took, last ~2 s
         self._fused_track: list[tuple[int, float, float, tuple[float, float] | None]] = []
@@ -1055,6 +1054,11 @@ class TelemetrySync:
         """Height above take-off at t and the issues found: the first source in DESIGN.md's order
         that is fresh (its sample before t within ``stale_height_us``, and not interpolated across
         a longer gap: "height gap"); a glitch its filter rejected shortly before t is named."""
+        height, issues, _ = self._height(t_us)
+        return height, issues
+
+    def _height(self, t_us: int) -> tuple[float | None, list[str], str | None]:
+        """`height_at` and the name of the source the height came from (None: none)."""
         cfg = self.config
         candidates: list[tuple[str, str, float]] = [("relative", "relative", 0.0), ("range", "range", 0.0)]
         ref = self._home_alt_m if self._home_alt_m is not None else self._takeoff_alt_m
@@ -1084,17 +1088,14 @@ class TelemetrySync:
                 if stale is not None:
                     # another source's datum: a few per cent of scale that must not pass unsaid
                     glitches.append(f"height from {name} ({stale[2]} stale)")
-                self._height_source = name
-                return value - base, glitches
+                return value - base, glitches, name
             if stale is None:
                 why = (f"stale height ({age / 1000:.0f} ms, {name})" if age > cfg.stale_height_us
                        else f"height gap ({span / 1000:.0f} ms, {name})")
                 stale = (value - base, why, name)
         if stale is None:
-            self._height_source = None
-            return None, glitches + ["no height"]
-        self._height_source = stale[2]
-        return stale[0], glitches + [stale[1]]
+            return None, glitches + ["no height"], None
+        return stale[0], glitches + [stale[1]], stale[2]
 
     def _future_issues(self, t_us: int) -> list[str]:
         """The samples refused as stamped far ahead within ``stale_position_us`` of t (by the
@@ -1125,11 +1126,11 @@ class TelemetrySync:
     def pose_at(self, t_us: int) -> PoseEstimate:
         att, issues = self.attitude_at(t_us)
         pos, pos_issues = self.position_at(t_us)
-        height, h_issues = self.height_at(t_us)
+        height, h_issues, height_source = self._height(t_us)
         issues = list(dict.fromkeys(issues + pos_issues + h_issues + self._future_issues(t_us)))
         if height is not None and not height > 0.5:
             issues.append(f"height {height:.1f} m too low for ground geometry"
-                          + self._first_altitude_note(self._height_source))
+                          + self._first_altitude_note(height_source))
             height = None
         if att is None or pos is None or height is None:
             return PoseEstimate(None, tuple(issues))
