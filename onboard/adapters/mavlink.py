@@ -90,7 +90,8 @@ from typing import Any, AsyncIterator, Callable, Protocol
 from pymavlink.dialects.v20 import common as mavlink
 
 from onboard.adapters.lookup import NameLookup
-from onboard.adapters.mavlink_decode import HANDLED_TYPES, MavlinkStreamDecoder, event_from_message
+from onboard.adapters.mavlink_decode import (HANDLED_TYPES, VEHICLE_TYPES, MavlinkStreamDecoder,
+                                              event_from_message)
 from onboard.adapters.retry_log import RetryWarnings
 from onboard.config import MavlinkConfig
 from onboard.core.types import AttitudeSample, PositionSample, TelemetryEvent
@@ -118,9 +119,6 @@ NOT_AUTOPILOT_TYPES = frozenset(
         "GCS", "ANTENNA_TRACKER", "ONBOARD_CONTROLLER", "GIMBAL", "ADSB", "CAMERA", "CHARGING_STATION",
         "FLARM", "SERVO", "ODID", "BATTERY", "PARACHUTE", "LOG", "OSD", "IMU", "GPS", "WINCH",
         "ILLUMINATOR", "GRIPPER") if hasattr(mavlink, f"MAV_TYPE_{name}"))
-#: Telemetry that only a vehicle sends: before any autopilot's HEARTBEAT, the first sender of one
-#: of these is taken for the vehicle (the messages the tlog reader's vote counts).
-VEHICLE_TELEMETRY = frozenset({"ATTITUDE", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "GPS_RAW_INT"})
 IGNORED_SOURCES_NAMED = 8  # sources whose telemetry is ignored said by name; more only counted
 #: Telemetry held before any lock (HOME_POSITION, SYSTEM_TIME, VFR_HUD… before the first ATTITUDE
 #: or HEARTBEAT), released to the sender that takes the lock; more than this is ignored.
@@ -255,7 +253,7 @@ class TelemetrySources:
       (a vehicle whose id changes needs a restart: whatever autopilot speaks next could be
       another vehicle, and stale telemetry is flagged in every result, a foreign one would not be);
     * before any autopilot's HEARTBEAT (it comes at 1 Hz, ATTITUDE at up to 100), the first
-      sender of vehicle telemetry (`VEHICLE_TELEMETRY`) that has not said it is a ground station
+      sender of vehicle telemetry (`VEHICLE_TYPES`) that has not said it is a ground station
       or a peripheral is followed until a HEARTBEAT names the autopilot (or says the sender is
       a peripheral after all: then the next sender is taken); other telemetry before
       then (HOME_POSITION, SYSTEM_TIME, VFR_HUD...) says nothing of whose it is: it is held
@@ -331,7 +329,7 @@ class TelemetrySources:
         if src == self.locked:
             return True
         if self.locked is None and src not in self._not_autopilots:
-            if mtype in VEHICLE_TELEMETRY:
+            if mtype in VEHICLE_TYPES:
                 self._lock(src, self.FIRST_TELEMETRY, mtype)
                 return True
             return None

@@ -375,6 +375,11 @@ _HANDLERS: dict[str, Callable[[Any, int], TelemetryEvent | None]] = {
 
 #: Message types :func:`event_from_message` turns into events.
 HANDLED_TYPES: frozenset[str] = frozenset(_HANDLERS)
+#: The messages only the vehicle sends, whose sender is the vehicle: a tlog's vote on which
+#: system is the vehicle counts them (`tlog.read_tlog`), and live, before any autopilot HEARTBEAT,
+#: the first sender of one is taken for it (`mavlink.TelemetrySources`).
+VEHICLE_TYPES: frozenset[str] = frozenset({"ATTITUDE", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT",
+                                           "GPS_RAW_INT"})
 
 
 def message_type(msg: Any) -> str:

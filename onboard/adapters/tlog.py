@@ -35,7 +35,7 @@ from typing import Iterable, Iterator
 from onboard.core.types import TelemetryEvent
 from onboard.errors import UserError
 
-from .mavlink_decode import HANDLED_TYPES, MavlinkStreamDecoder, event_from_message
+from .mavlink_decode import HANDLED_TYPES, VEHICLE_TYPES, MavlinkStreamDecoder, event_from_message
 
 MAGIC_V1 = 0xFE
 MAGIC_V2 = 0xFD
@@ -271,7 +271,6 @@ def raw_mavlink_packets(data: bytes, dialect: ModuleType | None = None) -> int:
     return decoder.stats.packets - decoder.stats.unknown
 
 
-_VEHICLE_TYPES = ("ATTITUDE", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "GPS_RAW_INT")
 
 
 def _system_votes(msgs: list[tuple[object, int]]) -> tuple[Counter[int], Counter[int]]:
@@ -281,7 +280,7 @@ def _system_votes(msgs: list[tuple[object, int]]) -> tuple[Counter[int], Counter
     for msg, _ in msgs:
         src = msg.get_srcSystem()  # type: ignore[attr-defined]
         everything[src] += 1
-        if msg.get_type() in _VEHICLE_TYPES:  # type: ignore[attr-defined]
+        if msg.get_type() in VEHICLE_TYPES:  # type: ignore[attr-defined]
             votes[src] += 1
     return everything, votes
 
