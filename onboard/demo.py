@@ -84,7 +84,7 @@ def figures(recording: Path, results: list[dict], baseline: list[dict] | None = 
 
 def _write_jsonl(path: Path, rows: list[dict]) -> None:
     """The rows as `[log] results_jsonl` writes its lines (the same function: no pose, no NaN)."""
-    from .service import results_line
+    from .results_jsonl import results_line
 
     with open(path, "w", encoding="utf-8") as fh:
         for r in rows:

@@ -291,13 +291,13 @@ def live_clock_note(events, config: TimebaseConfig = TimebaseConfig()) -> str | 
 
 
 def write_results(path: Path, results: Iterable[FrameResult]) -> None:
-    """results.jsonl, DESIGN.md's schema; a number that is not finite as null (`json_finite`), as
-    the live service writes it (it raised here, after the whole replay)."""
-    from .json_finite import finite
+    """results.jsonl, DESIGN.md's schema, as the live service writes it (`results_line`: a
+    number that is not finite as null; it raised here, after the whole replay)."""
+    from .results_jsonl import results_line, results_record
 
     with open(path, "w", encoding="utf-8") as fh:
         for r in results:
-            fh.write(json.dumps(finite(r.to_json_dict()), allow_nan=False) + "\n")
+            fh.write(results_line(results_record(r)) + "\n")
 
 
 def write_mask(folder: Path, result: FrameResult) -> None:

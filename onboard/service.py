@@ -68,7 +68,6 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-import json
 import logging
 import math
 import os
@@ -90,6 +89,7 @@ from onboard.core.budget import FrameBudget
 from onboard.core.frame_check import frame_problem
 from onboard.core.types import AttitudeSample, Command, FrameResult, PositionSample
 from onboard.errors import UserError
+from onboard.results_jsonl import results_line, results_record
 
 log = logging.getLogger("onboard.service")
 TICK_S = 0.02
@@ -241,26 +241,6 @@ class DownlinkSink:
 
     def close(self) -> None:
         self.downlink.close()
-
-
-def results_record(result: FrameResult, *, latency_ms: float | None = None) -> dict:
-    """A live result as its results.jsonl line has it: DESIGN.md's keys and, live, `latency_ms`
-    (capture -> result sent, rounded as the MCAP's /results has it)."""
-    d = result.to_json_dict()
-    if latency_ms is not None:
-        d["latency_ms"] = round(float(latency_ms), 3)
-    return d
-
-
-def results_line(record: dict) -> str:
-    """One results.jsonl line (no newline) of a result's record (`results_record`, or a row of
-    the MCAP's /results): the pose left out, as DESIGN.md's schema has none, and a number that
-    is not finite written as null.  Why null: json.dumps writes NaN as a bare ``NaN``, which is
-    not JSON (``onboard replay`` refuses to write one, strict readers refuse to read one), and
-    ``allow_nan=False`` alone would raise in the service and end the flight."""
-    from onboard.json_finite import finite
-
-    return json.dumps(finite({k: v for k, v in record.items() if k != "pose"}), allow_nan=False)
 
 
 class JsonlSink:

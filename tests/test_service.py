@@ -470,7 +470,7 @@ def test_live_results_carry_latency_and_the_vehicle_position(tmp_path, compiled_
     from onboard.adapters.mcap_replay import read_flight_mcap
     from onboard.faults.flight import CAMERA, HOME_ALT_M, HOME_LAT_DEG, HOME_LON_DEG, HoverFlight
     from onboard.faults.live_rig import LiveAutopilot, SyntheticCamera
-    from onboard.service import results_line
+    from onboard.results_jsonl import results_line
     from onboard.wire import ResultMessage, WireDecoder
 
     port, dl_port = _free_port(), _free_port()

@@ -100,6 +100,7 @@ from onboard.core.types import (
     SelectTarget,
     StopTracking,
 )
+from onboard.results_jsonl import results_record
 
 FORMAT_VERSION = "1"
 JPEG_QUALITY = 90
@@ -335,11 +336,9 @@ class McapLogger:
         alt_m: float | None = None,
     ) -> None:
         """Results are outputs: not sequenced, but logged losslessly like inputs."""
-        d = result.to_json_dict()
+        d = results_record(result, latency_ms=latency_ms)  # the results line's, latency and all
         p = result.pose
         d["pose"] = None if p is None else {f.name: getattr(p, f.name) for f in dataclasses.fields(p)}
-        if latency_ms is not None:
-            d["latency_ms"] = round(float(latency_ms), 3)
         t = result.t_us
         records = [(TOPIC_RESULTS, _dumps(d)), (TOPIC_ANNOTATIONS, _annotations(result).SerializeToString())]
         if lat_deg is not None and lon_deg is not None:
