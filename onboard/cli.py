@@ -178,8 +178,7 @@ def refuse_writing_over(recording: Path, out: Path, masks: Path | None) -> None:
 def _run_replay(args) -> int:
     import math
 
-    from .replay import (ReplayOptions, refuse_options_for, replay_recording, write_mask,
-                         write_results)
+    from .replay import ReplayOptions, replay_recording, write_mask, write_results
 
     roi, roi_frame = _roi_from_args(args)
     offset_s = args.time_offset_s
@@ -197,9 +196,6 @@ def _run_replay(args) -> int:
         system_id=args.system_id,
         ignore_budget=args.no_budget,
     )
-    # before the outputs are checked (and their folders made): a flag this kind of input cannot
-    # honour is refused, not ignored
-    refuse_options_for(options, mcap=args.recording.suffix == ".mcap")
     if args.masks is not None and args.segment is False:
         # it wrote no mask and said nothing: the masks are the background model's
         raise UserError("--masks needs the background model: drop --no-segment")

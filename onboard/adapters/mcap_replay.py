@@ -744,14 +744,16 @@ def replay_mcap_file(
     frames_fed = 0
     lifted = 0  # frames whose logged plan left work out, given the full work (--no-budget)
     roi_fed = False
-    # the log's own operator commands after the replay-time ROI: (what, the frame it took effect on)
-    overridden: list[list] = []
+    # the log's own operator commands after the replay-time ROI: how many, the first's kind, and
+    # the frame it took effect on (the engine takes a command with the next frame)
+    overrides, override_what, override_at = 0, "", None
     try:
         for item, notes in inputs:
             if not isinstance(item, (ReplayFrame, CorruptFrame)):
                 if roi_fed and isinstance(item, (SelectTarget, StopTracking)):
-                    overridden.append(["target selection" if isinstance(item, SelectTarget)
-                                       else "stop tracking", None])
+                    overrides += 1
+                    override_what = override_what or (
+                        "target selection" if isinstance(item, SelectTarget) else "stop tracking")
                 feed_engine(engine, item)
                 continue
             index = item.frame.index if isinstance(item, ReplayFrame) else item.index
@@ -770,9 +772,8 @@ def replay_mcap_file(
                 # a frame the log lacks (dropped live): the engine applies it to the next, and says so
                 engine.feed(SelectTarget(roi, frame_index=roi_frame))
                 roi, roi_fed = None, True
-            for entry in overridden:
-                if entry[1] is None:
-                    entry[1] = index  # the engine takes a command with the next frame
+            if overrides and override_at is None:
+                override_at = index
             if ignore_budget and isinstance(item, ReplayFrame):
                 plan = item.plan or {}
                 # counted only where the config does more than the logged plan did
@@ -810,10 +811,10 @@ def replay_mcap_file(
                 f"the live ones" if lifted else
                 "--no-budget: the live frame budget had left no work out on any frame, so "
                 "there was nothing to add")
-    if on_note is not None and overridden:
-        (what, at), more = overridden[0], len(overridden) - 1
-        where = f"at frame {at}" if at is not None else "after the last frame"
-        on_note(f"the log's own operator {what} replaced the --roi target {where}"
+    if on_note is not None and overrides:
+        more = overrides - 1
+        where = f"at frame {override_at}" if override_at is not None else "after the last frame"
+        on_note(f"the log's own operator {override_what} replaced the --roi target {where}"
                 + (f" ({more} more operator command{'s' if more > 1 else ''} after it)" if more else "")
                 + ": the replay-time target holds only until the log's next command")
     if on_note is not None and never_processed:
