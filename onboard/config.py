@@ -474,18 +474,18 @@ def folder_problems(cfg: ServiceConfig) -> list[str]:
             ("results_jsonl", cfg.log.results_jsonl, bool(cfg.log.results_jsonl), False)):
         if not used:
             continue
-        where = cfg.path(value)
+        where, relative = cfg.path(value), _relative_note(cfg, value)
         if not probe and where.exists() and not where.is_file() and not where.is_dir():
             continue  # a pipe or a device (a consumer reading live): opening it to try may block
         try:
             # a folder is tried with a file in it; the results file is tried itself
             check_writable(where / ".teletrack-write-check" if probe else where)
         except UserError as exc:
-            out.append(f"[log] {key} = {value!r}: {exc}" + _relative_note(cfg, value))
+            out.append(f"[log] {key} = {value!r}: {exc}" + relative)
             continue
-        if key == "results_jsonl" and _relative_note(cfg, value):
+        if key == "results_jsonl" and relative:
             log.warning("[log] results_jsonl = %r is relative: it is written to %s%s", value, where,
-                        _relative_note(cfg, value))
+                        relative)
     return out
 
 

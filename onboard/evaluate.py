@@ -303,8 +303,13 @@ def _registration_only(recording: Path, results_path: Path) -> dict:
     recording_frames = _check_results_fit(recording, results_path, results)
     return {"recording": str(recording), "recording_frames": recording_frames,
             "frames": len(results), "ground_truth": False,
-            "degraded_frames": sum(1 for r in results if r.get("status") != "ok"),
+            "degraded_frames": _degraded_frames(results),
             "registration_mssim": registration_figures(recording, results_path)}
+
+
+def _degraded_frames(results: list[dict]) -> int:
+    """The results whose status is not "ok" (DESIGN.md: it says why the frame is degraded)."""
+    return sum(1 for r in results if r.get("status") != "ok")
 
 
 def _check_results_fit(recording: Path, results_path: Path, results: list[dict]) -> int | None:
@@ -344,7 +349,7 @@ def results_figures(results: list[dict], gt: GroundTruth, camera: CameraModel) -
     return {
         "frames": len(results),
         "image_px": [camera.width_px, camera.height_px],
-        "degraded_frames": sum(1 for r in results if r.get("status") != "ok"),
+        "degraded_frames": _degraded_frames(results),
         "ego_px": {
             "frames": len(errs),
             "median": float(np.median(errs)) if errs else None,
