@@ -87,6 +87,7 @@ from onboard.camera_component import CameraComponent, CameraIdentity
 from onboard.config import ServiceConfig
 from onboard.core.budget import FrameBudget
 from onboard.core.frame_check import frame_problem
+from onboard.core.settings import POSITION_SOURCES
 from onboard.core.types import AttitudeSample, Command, FrameResult, PositionSample
 from onboard.errors import UserError
 from onboard.results_jsonl import results_line, results_record
@@ -286,16 +287,14 @@ class VehicleFix:
     position of a display, not of the ego-motion)."""
 
     def __init__(self, sync: Any) -> None:
-        self.order = {"auto": ("fused", "gps"), "fused": ("fused",), "gps": ("gps",)}[sync.position_source]
+        self.order = POSITION_SOURCES[sync.position_source]
         self.min_fix_type = int(sync.min_fix_type)
         self.stale_us = int(sync.stale_position_us)
         self._latest: dict[str, PositionSample] = {}
 
     def feed(self, events: list[Any]) -> None:
         for e in events:
-            if isinstance(e, PositionSample) and e.fix_type >= self.min_fix_type and (
-                    abs(e.lat_deg) <= 90.0 and abs(e.lon_deg) <= 180.0  # NaN fails too
-                    and not (e.lat_deg == 0.0 and e.lon_deg == 0.0)):
+            if isinstance(e, PositionSample) and e.is_fix(self.min_fix_type):
                 last = self._latest.get(e.source)
                 if last is None or e.recv_us >= last.recv_us:
                     self._latest[e.source] = e

@@ -18,6 +18,11 @@ from .geometry import EgoMode
 from .timebase import TimebaseConfig
 
 
+#: The position sources tried, in order, for each `SyncConfig.position_source` (DESIGN.md: the
+#: fused estimate, GLOBAL_POSITION_INT, before the raw GPS_RAW_INT).
+POSITION_SOURCES = {"auto": ("fused", "gps"), "fused": ("fused",), "gps": ("gps",)}
+
+
 @dataclass(frozen=True, slots=True)
 class SyncConfig:
     # A frame is processed once telemetry received up to capture + lookahead is in (live: the

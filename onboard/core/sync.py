@@ -55,7 +55,7 @@ from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import predict, rts_smoother, update
 from scipy.spatial.transform import Rotation
 
-from .settings import SyncConfig
+from .settings import POSITION_SOURCES, SyncConfig
 from .timebase import ClockMapper, OfflineClockMap, fit_offline
 from .types import (
     AltitudeSample,
@@ -691,10 +691,8 @@ class TelemetrySync:
         # an altitude beyond physics is refused as a height (`_add_height`, named), but the
         # first fix's sets the origin's, from which the north/east offsets are taken
         sane_alt = abs(s.alt_m) <= self.config.max_height_m  # NaN fails too
-        if s.fix_type < self.config.min_fix_type or not (
-            abs(s.lat_deg) <= 90.0 and abs(s.lon_deg) <= 180.0  # NaN fails too
-            and math.isfinite(s.alt_m) and (sane_alt or self._origin is not None)
-        ) or (s.lat_deg == 0.0 and s.lon_deg == 0.0):
+        if not s.is_fix(self.config.min_fix_type) or not (
+                math.isfinite(s.alt_m) and (sane_alt or self._origin is not None)):
             self.counts["rejected"] += 1
             return True
         t = self._stamp(s.recv_us, s.boot_us)
@@ -1024,7 +1022,7 @@ class TelemetrySync:
         apart overshot to 9 m where the vehicle had stopped at 3 m), said as "position gap".
         Past the last fix the state is extrapolated for at most the stale limit, then held."""
         cfg = self.config
-        order = {"auto": ("fused", "gps"), "fused": ("fused",), "gps": ("gps",)}[cfg.position_source]
+        order = POSITION_SOURCES[cfg.position_source]
         fallback_issue: list[str] = []
         best = None
         for source in order:

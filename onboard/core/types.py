@@ -141,6 +141,12 @@ class PositionSample:
     ve_m_s: float | None = None
     vd_m_s: float | None = None
 
+    def is_fix(self, min_fix_type: int) -> bool:
+        """Whether it says where the vehicle is: a fix of at least `min_fix_type`, latitude and
+        longitude in range (NaN fails too), and not 0/0 (a receiver without a fix)."""
+        return (self.fix_type >= min_fix_type and abs(self.lat_deg) <= 90.0
+                and abs(self.lon_deg) <= 180.0 and not (self.lat_deg == 0.0 and self.lon_deg == 0.0))
+
 
 @dataclass(frozen=True, slots=True)
 class RangeSample:
