@@ -1,6 +1,7 @@
 """The MAVLink link over real UDP sockets on 127.0.0.1: stamping, stream requests, signing."""
 
 import asyncio
+import contextlib
 import logging
 import socket
 from pathlib import Path
@@ -87,21 +88,31 @@ def _run_link(port, got, **kw):
     return MavlinkLink(cfg, on_message=lambda m, t: got.append((m, t)), **kw)
 
 
+@contextlib.asynccontextmanager
+async def _running_link(**kw):
+    """A link on a free udpin port, running and connected: (its port, the messages it
+    dispatched, the link); cancelled on the way out."""
+    port, got = _free_port(), []
+    link = _run_link(port, got, **kw)
+    task = asyncio.create_task(link.run())
+    try:
+        await link.connected.wait()
+        yield port, got, link
+    finally:
+        await _cancel(task)
+
+
 def test_stamps_once_on_receipt_and_requests_streams():
     async def main():
-        port, got = _free_port(), []
-        link = _run_link(port, got)
-        task = asyncio.create_task(link.run())
-        await link.connected.wait()
-        ap = Peer(port, sysid=1, compid=1)
-        before = companion_now_us()
-        ap.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
-                                                  0, 0, 4, 3))
-        ap.send(mavlink.MAVLink_attitude_message(1234, 0.1, -0.2, 1.5, 0, 0, 0))
-        await _until(lambda: len(got) == 2)
-        after = companion_now_us()
-        await asyncio.sleep(0.05)
-        await _cancel(task)
+        async with _running_link() as (port, got, link):
+            ap = Peer(port, sysid=1, compid=1)
+            before = companion_now_us()
+            ap.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                                      0, 0, 4, 3))
+            ap.send(mavlink.MAVLink_attitude_message(1234, 0.1, -0.2, 1.5, 0, 0, 0))
+            await _until(lambda: len(got) == 2)
+            after = companion_now_us()
+            await asyncio.sleep(0.05)
         assert all(before <= t <= after for _, t in got)
         assert got[1][0].get_type() == "ATTITUDE"
         reqs = [m for m in ap.received() if m.get_type() == "COMMAND_LONG"]
@@ -125,30 +136,26 @@ def test_the_deprecated_stream_request_goes_only_to_an_autopilot_that_did_not_ac
     monkeypatch.setattr(link_module, "STREAM_FALLBACK_AFTER_US", 200_000)
 
     async def main():
-        port, got = _free_port(), []
-        link = _run_link(port, got)
-        task = asyncio.create_task(link.run())
-        await link.connected.wait()
-        ap = Peer(port, sysid=1, compid=1)
-        ap.send(_autopilot_heartbeat())
-        asked: list = []
-        await _until(lambda: asked.extend(ap.received()) or any(
-            m.get_type() == "COMMAND_LONG" for m in asked))
-        if acks:
-            # the answer to our requests, or (on a router) to a ground station's (255, 190)
-            to = (1, 100) if acks is True else (255, 190)
-            for m in asked:
-                if m.get_type() == "COMMAND_LONG":
-                    ap.send(mavlink.MAVLink_command_ack_message(m.command, mavlink.MAV_RESULT_ACCEPTED,
-                                                                0, 0, *to))
-            if acks is True:
-                await _until(lambda: link.interval_accepted)
-        await asyncio.sleep(0.3)  # past the fallback's wait
-        for _ in range(2):
+        async with _running_link() as (port, got, link):
+            ap = Peer(port, sysid=1, compid=1)
             ap.send(_autopilot_heartbeat())
-            await asyncio.sleep(0.1)
-        asked += ap.received()
-        await _cancel(task)
+            asked: list = []
+            await _until(lambda: asked.extend(ap.received()) or any(
+                m.get_type() == "COMMAND_LONG" for m in asked))
+            if acks:
+                # the answer to our requests, or (on a router) to a ground station's (255, 190)
+                to = (1, 100) if acks is True else (255, 190)
+                for m in asked:
+                    if m.get_type() == "COMMAND_LONG":
+                        ap.send(mavlink.MAVLink_command_ack_message(m.command, mavlink.MAV_RESULT_ACCEPTED,
+                                                                    0, 0, *to))
+                if acks is True:
+                    await _until(lambda: link.interval_accepted)
+            await asyncio.sleep(0.3)  # past the fallback's wait
+            for _ in range(2):
+                ap.send(_autopilot_heartbeat())
+                await asyncio.sleep(0.1)
+            asked += ap.received()
         return [m.get_type() for m in asked]
 
     kinds = asyncio.run(main())
@@ -305,32 +312,28 @@ def test_only_a_sender_of_a_valid_frame_becomes_a_udp_peer(tmp_path, signed):
     ground station must discover the camera (tests/test_mavsdk_interop.py), unsigned telemetry
     is accepted."""
     async def main():
-        port, got = _free_port(), []
-        link = _run_link(port, got, **({"key": KEY, "state_dir": tmp_path} if signed else {}))
-        task = asyncio.create_task(link.run())
-        await link.connected.wait()
-        garbage = [Peer(port) for _ in range(20)]
-        for g in garbage:
-            g.sock.sendto(b"\x00", g.addr)
-        half = Peer(port)  # a frame cut short: its CRC cannot check
-        half.sock.sendto(bytes(_heartbeat().pack(half.mav))[:-3], half.addr)
-        bad_crc = Peer(port)
-        buf = bytearray(_heartbeat().pack(bad_crc.mav))
-        buf[-1] ^= 0xFF
-        bad_crc.resend(bytes(buf))
-        good = Peer(port, key=KEY if signed else None)
-        unsigned, wrong, replay = Peer(port), Peer(port, key=bytes(32)), Peer(port)
-        good_buf = good.send(_heartbeat())
-        unsigned.send(_heartbeat())
-        wrong.send(_heartbeat())
-        await _until(lambda: len(got) >= 3)
-        replay.resend(good_buf)  # someone else replaying the good peer's frame
-        await asyncio.sleep(0.1)
-        assert link.send(mavlink.MAVLink_heartbeat_message(30, 8, 0, 0, 4, 3))
-        await asyncio.sleep(0.1)
-        heard = {id(p) for p in PEERS if any(m.get_type() == "HEARTBEAT" for m in p.received())}
-        peers = set(link._peers)
-        await _cancel(task)
+        async with _running_link(**({"key": KEY, "state_dir": tmp_path} if signed else {})) as (port, got, link):
+            garbage = [Peer(port) for _ in range(20)]
+            for g in garbage:
+                g.sock.sendto(b"\x00", g.addr)
+            half = Peer(port)  # a frame cut short: its CRC cannot check
+            half.sock.sendto(bytes(_heartbeat().pack(half.mav))[:-3], half.addr)
+            bad_crc = Peer(port)
+            buf = bytearray(_heartbeat().pack(bad_crc.mav))
+            buf[-1] ^= 0xFF
+            bad_crc.resend(bytes(buf))
+            good = Peer(port, key=KEY if signed else None)
+            unsigned, wrong, replay = Peer(port), Peer(port, key=bytes(32)), Peer(port)
+            good_buf = good.send(_heartbeat())
+            unsigned.send(_heartbeat())
+            wrong.send(_heartbeat())
+            await _until(lambda: len(got) >= 3)
+            replay.resend(good_buf)  # someone else replaying the good peer's frame
+            await asyncio.sleep(0.1)
+            assert link.send(mavlink.MAVLink_heartbeat_message(30, 8, 0, 0, 4, 3))
+            await asyncio.sleep(0.1)
+            heard = {id(p) for p in PEERS if any(m.get_type() == "HEARTBEAT" for m in p.received())}
+            peers = set(link._peers)
         expected = [good, unsigned] if signed else [good, unsigned, wrong, replay]
         assert heard == {id(p) for p in expected}
         assert peers == {p.sock.getsockname() for p in expected}
@@ -344,25 +347,21 @@ def test_udp_peers_that_went_quiet_are_pruned(monkeypatch):
     monkeypatch.setattr(link_module, "UDP_PEER_TIMEOUT_US", 300_000)
 
     async def main():
-        port, got = _free_port(), []
-        link = _run_link(port, got)
-        task = asyncio.create_task(link.run())
-        await link.connected.wait()
-        quiet, talking = Peer(port), Peer(port)
-        quiet.send(_heartbeat())
-        talking.send(_heartbeat())
-        await _until(lambda: len(got) == 2)
-        assert len(link._peers) == 2
-        await asyncio.sleep(0.2)
-        talking.send(_heartbeat())
-        await asyncio.sleep(0.15)  # quiet's last frame is now over 0.3 s old, talking's 0.15 s
-        assert link.send(_heartbeat())
-        await asyncio.sleep(0.05)
-        peers = set(link._peers)
-        quiet_heard, talking_heard = quiet.received(), talking.received()
-        await asyncio.sleep(0.3)
-        alone = link.send(_heartbeat())
-        await _cancel(task)
+        async with _running_link() as (port, got, link):
+            quiet, talking = Peer(port), Peer(port)
+            quiet.send(_heartbeat())
+            talking.send(_heartbeat())
+            await _until(lambda: len(got) == 2)
+            assert len(link._peers) == 2
+            await asyncio.sleep(0.2)
+            talking.send(_heartbeat())
+            await asyncio.sleep(0.15)  # quiet's last frame is now over 0.3 s old, talking's 0.15 s
+            assert link.send(_heartbeat())
+            await asyncio.sleep(0.05)
+            peers = set(link._peers)
+            quiet_heard, talking_heard = quiet.received(), talking.received()
+            await asyncio.sleep(0.3)
+            alone = link.send(_heartbeat())
         assert peers == {talking.sock.getsockname()}  # pruned, not only skipped
         assert not quiet_heard and talking_heard
         assert not alone and link._peers == {}
@@ -396,17 +395,13 @@ def test_an_autopilot_of_another_system_than_system_id_is_said_once(caplog):
     caplog.set_level(logging.INFO, logger="onboard.adapters.mavlink")
 
     async def main():
-        port, got = _free_port(), []
-        link = _run_link(port, got)
-        task = asyncio.create_task(link.run())
-        await link.connected.wait()
-        ap = Peer(port, sysid=2, compid=1)
-        for _ in range(3):
-            ap.send(_autopilot_heartbeat())
-        ap.send(_attitude())
-        await _until(lambda: len(got) == 4)
-        await asyncio.sleep(0.05)
-        await _cancel(task)
+        async with _running_link() as (port, got, link):
+            ap = Peer(port, sysid=2, compid=1)
+            for _ in range(3):
+                ap.send(_autopilot_heartbeat())
+            ap.send(_attitude())
+            await _until(lambda: len(got) == 4)
+            await asyncio.sleep(0.05)
         return got, _stream_targets(ap)
 
     got, asked = asyncio.run(main())
@@ -425,28 +420,24 @@ def test_telemetry_only_from_the_autopilot_locked_onto(caplog):
     caplog.set_level(logging.INFO, logger="onboard.adapters.mavlink")
 
     async def main():
-        port, got = _free_port(), []
-        link = _run_link(port, got)
-        task = asyncio.create_task(link.run())
-        await link.connected.wait()
-        ours, other = Peer(port, sysid=1, compid=1), Peer(port, sysid=2, compid=1)
-        gimbal = Peer(port, sysid=1, compid=mavlink.MAV_COMP_ID_GIMBAL)
-        gcs = Peer(port)
-        ours.send(_autopilot_heartbeat())
-        await _until(lambda: len(got) >= 1)
-        other.send(_autopilot_heartbeat())
-        gimbal.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GIMBAL, mavlink.MAV_AUTOPILOT_INVALID,
-                                                      0, 0, 4, 3))
-        for _ in range(5):
-            other.send(_attitude(0.9))
-            gimbal.send(_attitude(0.7))
-            other.send(mavlink.MAVLink_global_position_int_message(1, 410000000, -815000000, 312000,
-                                                                   12000, 0, 0, 0, 0))
-            ours.send(_attitude(0.1))
-        gcs.send(_stop_cmd())  # commands come from anyone: not telemetry
-        await _until(lambda: len(got) >= 1 + 2 + 5 + 1)
-        await asyncio.sleep(0.05)
-        await _cancel(task)
+        async with _running_link() as (port, got, link):
+            ours, other = Peer(port, sysid=1, compid=1), Peer(port, sysid=2, compid=1)
+            gimbal = Peer(port, sysid=1, compid=mavlink.MAV_COMP_ID_GIMBAL)
+            gcs = Peer(port)
+            ours.send(_autopilot_heartbeat())
+            await _until(lambda: len(got) >= 1)
+            other.send(_autopilot_heartbeat())
+            gimbal.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GIMBAL, mavlink.MAV_AUTOPILOT_INVALID,
+                                                          0, 0, 4, 3))
+            for _ in range(5):
+                other.send(_attitude(0.9))
+                gimbal.send(_attitude(0.7))
+                other.send(mavlink.MAVLink_global_position_int_message(1, 410000000, -815000000, 312000,
+                                                                       12000, 0, 0, 0, 0))
+                ours.send(_attitude(0.1))
+            gcs.send(_stop_cmd())  # commands come from anyone: not telemetry
+            await _until(lambda: len(got) >= 1 + 2 + 5 + 1)
+            await asyncio.sleep(0.05)
         return link, got, _stream_targets(ours)
 
     link, got, asked = asyncio.run(main())
@@ -473,35 +464,31 @@ def test_before_any_heartbeat_the_first_sender_of_attitude_is_followed_until_an_
     caplog.set_level(logging.INFO, logger="onboard.adapters.mavlink")
 
     async def main():
-        port, got = _free_port(), []
-        link = _run_link(port, got)
-        task = asyncio.create_task(link.run())
-        await link.connected.wait()
-        gcs, first, second, ap = (Peer(port, sysid=255, compid=190), Peer(port, sysid=1, compid=1),
-                                  Peer(port, sysid=7, compid=1), Peer(port, sysid=1, compid=2))
-        gcs.send(_heartbeat())
-        await _until(lambda: len(got) >= 1)
-        gcs.send(_attitude(0.5))  # a ground station's: never the vehicle
-        gcs.send(mavlink.MAVLink_system_time_message(1_760_000_000_000_000, 5000))  # whose? not known yet
-        await asyncio.sleep(0.05)
-        gimbal = Peer(port, sysid=1, compid=mavlink.MAV_COMP_ID_GIMBAL)
-        gimbal.send(_attitude(0.7))
-        gimbal.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GIMBAL, mavlink.MAV_AUTOPILOT_INVALID,
-                                                      0, 0, 4, 3))
-        await _until(lambda: len(got) >= 3)
-        gimbal.send(_attitude(0.7))
-        first.send(_attitude(0.1))
-        await _until(lambda: len(got) >= 4)
-        second.send(_attitude(0.2))
-        first.send(_attitude(0.1))
-        await _until(lambda: len(got) >= 5)
-        ap.send(_autopilot_heartbeat())
-        await _until(lambda: len(got) >= 6)
-        first.send(_attitude(0.1))
-        ap.send(_attitude(0.3))
-        await _until(lambda: len(got) >= 7)
-        await asyncio.sleep(0.05)
-        await _cancel(task)
+        async with _running_link() as (port, got, link):
+            gcs, first, second, ap = (Peer(port, sysid=255, compid=190), Peer(port, sysid=1, compid=1),
+                                      Peer(port, sysid=7, compid=1), Peer(port, sysid=1, compid=2))
+            gcs.send(_heartbeat())
+            await _until(lambda: len(got) >= 1)
+            gcs.send(_attitude(0.5))  # a ground station's: never the vehicle
+            gcs.send(mavlink.MAVLink_system_time_message(1_760_000_000_000_000, 5000))  # whose? not known yet
+            await asyncio.sleep(0.05)
+            gimbal = Peer(port, sysid=1, compid=mavlink.MAV_COMP_ID_GIMBAL)
+            gimbal.send(_attitude(0.7))
+            gimbal.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GIMBAL, mavlink.MAV_AUTOPILOT_INVALID,
+                                                          0, 0, 4, 3))
+            await _until(lambda: len(got) >= 3)
+            gimbal.send(_attitude(0.7))
+            first.send(_attitude(0.1))
+            await _until(lambda: len(got) >= 4)
+            second.send(_attitude(0.2))
+            first.send(_attitude(0.1))
+            await _until(lambda: len(got) >= 5)
+            ap.send(_autopilot_heartbeat())
+            await _until(lambda: len(got) >= 6)
+            first.send(_attitude(0.1))
+            ap.send(_attitude(0.3))
+            await _until(lambda: len(got) >= 7)
+            await asyncio.sleep(0.05)
         return link, got
 
     link, got = asyncio.run(main())
@@ -520,21 +507,17 @@ def test_the_autopilots_telemetry_before_the_lock_is_held_for_it_not_dropped():
     for the rest of the flight.  Held, and released in order to the sender that takes the lock;
     another sender's held telemetry is ignored then."""
     async def main():
-        port, got = _free_port(), []
-        link = _run_link(port, got)
-        task = asyncio.create_task(link.run())
-        await link.connected.wait()
-        ap, other = Peer(port, sysid=1, compid=1), Peer(port, sysid=3, compid=1)
-        ap.send(mavlink.MAVLink_home_position_message(473_977_000, 85_456_000, 488_000, 0, 0, 0,
-                                                      [1, 0, 0, 0], 0, 0, 0))
-        other.send(mavlink.MAVLink_system_time_message(1_760_000_000_000_000, 4000))
-        ap.send(mavlink.MAVLink_system_time_message(1_760_000_000_000_000, 5000))
-        await asyncio.sleep(0.1)
-        assert got == []  # held: no lock yet
-        ap.send(_attitude())
-        await _until(lambda: len(got) >= 3)
-        await asyncio.sleep(0.05)
-        await _cancel(task)
+        async with _running_link() as (port, got, link):
+            ap, other = Peer(port, sysid=1, compid=1), Peer(port, sysid=3, compid=1)
+            ap.send(mavlink.MAVLink_home_position_message(473_977_000, 85_456_000, 488_000, 0, 0, 0,
+                                                          [1, 0, 0, 0], 0, 0, 0))
+            other.send(mavlink.MAVLink_system_time_message(1_760_000_000_000_000, 4000))
+            ap.send(mavlink.MAVLink_system_time_message(1_760_000_000_000_000, 5000))
+            await asyncio.sleep(0.1)
+            assert got == []  # held: no lock yet
+            ap.send(_attitude())
+            await _until(lambda: len(got) >= 3)
+            await asyncio.sleep(0.05)
         return link, got
 
     link, got = asyncio.run(main())
@@ -551,21 +534,17 @@ def test_an_autopilot_of_system_id_takes_over_from_another_vehicle_heard_first(c
     caplog.set_level(logging.INFO, logger="onboard.adapters.mavlink")
 
     async def main():
-        port, got = _free_port(), []
-        link = _run_link(port, got)
-        task = asyncio.create_task(link.run())
-        await link.connected.wait()
-        other, ours = Peer(port, sysid=2, compid=1), Peer(port, sysid=1, compid=1)
-        other.send(_autopilot_heartbeat())
-        await _until(lambda: len(got) >= 1)
-        ours.send(_autopilot_heartbeat())
-        await _until(lambda: len(got) >= 2)
-        other.send(_autopilot_heartbeat())  # heard again: stays ignored
-        other.send(_attitude(0.9))
-        ours.send(_attitude(0.1))
-        await _until(lambda: len(got) >= 4)
-        await asyncio.sleep(0.05)
-        await _cancel(task)
+        async with _running_link() as (port, got, link):
+            other, ours = Peer(port, sysid=2, compid=1), Peer(port, sysid=1, compid=1)
+            other.send(_autopilot_heartbeat())
+            await _until(lambda: len(got) >= 1)
+            ours.send(_autopilot_heartbeat())
+            await _until(lambda: len(got) >= 2)
+            other.send(_autopilot_heartbeat())  # heard again: stays ignored
+            other.send(_attitude(0.9))
+            ours.send(_attitude(0.1))
+            await _until(lambda: len(got) >= 4)
+            await asyncio.sleep(0.05)
         return link, got, _stream_targets(ours)
 
     link, got, asked_ours = asyncio.run(main())
