@@ -553,20 +553,25 @@ def test_an_autopilot_of_system_id_takes_over_from_another_vehicle_heard_first(c
     assert asked_ours == {(1, 1)}
 
 
+def _try_serial(device, *, tries: int) -> None:
+    """Run a serial link on `device` until it has tried to open it `tries` times."""
+    async def main():
+        link = MavlinkLink(MavlinkConfig(connection=f"serial:{device}", reconnect_s=0.05),
+                           on_message=lambda m, t: None)
+        task = asyncio.create_task(link.run())
+        await _until(lambda: link.stats.connects >= tries)
+        await _cancel(task)
+
+    asyncio.run(main())
+
+
 def test_a_serial_port_that_never_opened_is_not_lost_but_cannot_be_opened(tmp_path, caplog):
     """`mavlink serial:/dev/ttyAMA0 lost: ... No such file or directory`: the port had never been
     open.  A port that does not open says "cannot open"."""
     caplog.set_level(logging.INFO, logger="onboard.adapters.mavlink")
     device = tmp_path / "ttyAMA0"
 
-    async def main():
-        link = MavlinkLink(MavlinkConfig(connection=f"serial:{device}", reconnect_s=0.05),
-                           on_message=lambda m, t: None)
-        task = asyncio.create_task(link.run())
-        await _until(lambda: link.stats.connects >= 3)
-        await _cancel(task)
-
-    asyncio.run(main())
+    _try_serial(device, tries=3)
     said = _warnings(caplog)
     assert said and all(" lost" not in w for w in said), said
     assert said[0].startswith(f"mavlink serial:{device} cannot open: ") and "No such file or directory" in said[0]
@@ -613,14 +618,7 @@ def test_a_serial_port_refused_for_its_permissions_names_the_fix(tmp_path):
             logger.addHandler(Keep())
             logger.setLevel(logging.WARNING)
 
-            async def main():
-                link = MavlinkLink(MavlinkConfig(connection=f"serial:{name}", reconnect_s=0.05),
-                                   on_message=lambda m, t: None)
-                task = asyncio.create_task(link.run())
-                await _until(lambda: link.stats.connects >= 2)
-                await _cancel(task)
-
-            asyncio.run(main())
+            _try_serial(name, tries=2)
             os.write(wr, json.dumps(lines).encode())
             status = 0
         finally:
