@@ -227,7 +227,21 @@ def test_segment_mask_finds_blobs_and_drops_speckle():
     _, boxes = segment_mask(mask, min_area_px=30)
     assert len(boxes) == 2
     assert (boxes[0].w_px, boxes[0].h_px) == (30.0, 15.0) or (boxes[0].w_px, boxes[0].h_px) == (15.0, 25.0)
-    assert {(b.x_px, b.y_px) for b in boxes} == {(20.0, 10.0), (70.0, 60.0)}
+    # DESIGN.md's origin is the top-left pixel's centre: pixels 20..34 span 19.5..34.5
+    assert {(b.x_px, b.y_px) for b in boxes} == {(19.5, 9.5), (69.5, 59.5)}
+
+
+def test_a_blob_box_is_centred_on_its_pixels_and_slices_back_to_them():
+    from onboard.core.blobs import pixel_span
+
+    mask = np.zeros((60, 80), np.uint8)
+    mask[12:37, 30:45] = 255
+    clean, (box,) = segment_mask(mask, min_area_px=30, close_px=1)
+    ys, xs = np.nonzero(clean)
+    assert (box.cx_px, box.cy_px) == (xs.mean(), ys.mean()) == (37.0, 24.0)
+    x0, y0, x1, y1 = pixel_span(box)
+    assert (x0, y0, x1, y1) == (30, 12, 45, 37)
+    assert clean[y0:y1, x0:x1].all() and clean.sum() == clean[y0:y1, x0:x1].sum()
 
 
 def test_segment_mask_drops_specks_from_the_mask_too():
@@ -237,7 +251,7 @@ def test_segment_mask_drops_specks_from_the_mask_too():
     mask[60:64, 70:74] = 255          # a 16 px speck
     mask[90, 5:60] = 255              # a 1 px thin edge
     clean, boxes = segment_mask(mask, min_area_px=30)
-    assert len(boxes) == 1 and (boxes[0].x_px, boxes[0].w_px) == (20.0, 19.0)
+    assert len(boxes) == 1 and (boxes[0].x_px, boxes[0].w_px) == (19.5, 19.0)
     assert np.array_equal(clean[:50], mask[:50])      # the kept object, pixel for pixel
     assert not clean[50:].any()                        # speck and edge gone
     assert set(np.unique(clean)) <= {0, 255}

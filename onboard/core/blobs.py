@@ -5,7 +5,11 @@ Theory of operation
 The mixture's mask is speckled by sensor noise and by residual misalignment on strong edges.  A
 closing joins the fragments of one pedestrian (limbs, shadow), connected components label the
 objects, and components smaller than `min_area_px` or thinner than `min_side_px` are dropped.  Boxes
-are axis-aligned in current-frame pixels, top-left corner and size (types.Box).
+are axis-aligned in current-frame pixels, top-left corner and size (types.Box), with DESIGN.md's
+origin at the top-left pixel's centre: a component whose pixels are columns 10..19 spans x = 9.5 to
+19.5, the box [9.5, y, 10, h] (OpenCV's statistics, [10, y, 10, h], count pixel indices, and put
+the box half a pixel right of and below the ground truth's and the track's).  `pixel_span` turns
+a box back into the array slice of the pixels whose centres it holds.
 
 The dropped components are specks, and they are dropped from the mask as well (`segment_mask`):
 the mask the pipeline reports is the one its objects come from.  A pedestrian is ~190-260 px on
@@ -35,6 +39,13 @@ from .types import Box
 
 
 SPECK_AREA_RANGE_PX = (4, 30)
+
+
+def pixel_span(box: Box) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1): the slice [y0:y1, x0:x1] of the pixels whose centres lie inside `box`
+    (pixel-centre origin), for a box of whole pixels such as a component's; not clipped."""
+    x0, y0 = math.ceil(box.x_px), math.ceil(box.y_px)
+    return x0, y0, math.floor(box.x_px + box.w_px) + 1, math.floor(box.y_px + box.h_px) + 1
 
 
 def speck_area_px(ground_sampling_distance_m: float | None, min_object_m2: float) -> int:
@@ -110,5 +121,7 @@ def label_objects(
     else:
         clean[keep[labels] & raw] = 255
     order = kept[np.argsort(-area[kept], kind="stable")][:max_objects]
-    boxes = tuple(Box(*(float(v) for v in stats[i, :4])) for i in order)
+    # statistics count pixel indices; a box's edges lie half a pixel outside its pixels' centres
+    boxes = tuple(Box(float(stats[i, 0]) - 0.5, float(stats[i, 1]) - 0.5,
+                      float(stats[i, 2]), float(stats[i, 3])) for i in order)
     return Labelled(clean, boxes, labels, tuple(int(i) for i in order))

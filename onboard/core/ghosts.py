@@ -48,7 +48,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .blobs import Labelled, label_objects
+from .blobs import Labelled, label_objects, pixel_span
 
 _RING_IN_PX = 2    # the band starts this far outside the blob (its blurred edge is neither)
 _RING_OUT_PX = 5   # and ends this far out
@@ -105,9 +105,9 @@ def drop_ghosts(model, image_bgr: np.ndarray, objects: Labelled, *, ghost_ratio:
         if n >= _MAX_TESTED:
             kept.append(box)
             continue
-        x0, y0 = max(int(box.x_px) - pad, 0), max(int(box.y_px) - pad, 0)
-        x1 = min(int(box.x_px + box.w_px) + pad, width)
-        y1 = min(int(box.y_px + box.h_px) + pad, height)
+        bx0, by0, bx1, by1 = pixel_span(box)
+        x0, y0 = max(bx0 - pad, 0), max(by0 - pad, 0)
+        x1, y1 = min(bx1 + pad, width), min(by1 + pad, height)
         labels = objects.labels[y0:y1, x0:x1]
         blob = labels == label
         frame = image_bgr[y0:y1, x0:x1]
