@@ -68,6 +68,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import itertools
 import logging
 import math
 import os
@@ -78,7 +79,7 @@ from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, Protocol, Sequence
 
 from onboard.adapters.camera import CameraReader, FrameSource, NewestFrameSlot
 from onboard.adapters.mavlink import LinkTelemetry, MavlinkLink, MavsdkTelemetry, companion_now_us
@@ -172,11 +173,14 @@ class ResultSink(Protocol):
 class ServiceLog(Protocol):
     """The flight log (``onboard.adapters.mcap_log.McapLogger`` when [log] mcap = true, else
     :class:`NullLog`).  Inputs are logged in the worker thread, right before the engine gets them, in
-    the order it gets them (raw MAVLink packets, then commands, then the frame)."""
+    the order it gets them (the link's inputs — a raw MAVLink packet, or a TelemetryEvent from a
+    source without packets, MAVSDK — then commands, then the frame)."""
 
     def log_frame(self, frame: Any, jpeg: bytes, *, plan: Any = None, notes: tuple[str, ...] = ()) -> None: ...
 
     def log_mavlink(self, packet: bytes, recv_us: int) -> None: ...
+
+    def log_telemetry(self, event: Any) -> None: ...
 
     def log_result(self, result: FrameResult, *, latency_ms: float | None = None, lat_deg: float | None = None,
                    lon_deg: float | None = None, alt_m: float | None = None) -> None: ...
@@ -191,6 +195,9 @@ class NullLog:
         pass
 
     def log_mavlink(self, packet: bytes, recv_us: int) -> None:
+        pass
+
+    def log_telemetry(self, event: Any) -> None:
         pass
 
     def log_result(self, result: FrameResult, *, latency_ms: float | None = None, lat_deg: float | None = None,
@@ -250,21 +257,46 @@ class JsonlSink:
     Appended to, never rewritten: systemd restarts the service mid-flight (the watchdog, a crash)
     and each start wiped the lines of the runs before it.  A restart's lines follow on, told apart
     by their frame numbers (from 0 again) and `t_us`.  A line cut short by a power loss is ended
-    first, so that it stays one bad line and the next run's first line stays whole."""
+    first, so that it stays one bad line and the next run's first line stays whole.
+
+    A line that cannot be written (the card full, or remounted read-only after I/O errors, which
+    a Pi's SD card does) is dropped, counted in `dropped_lines` and said in the journal (once,
+    then once a minute), and the flight goes on: this file is a convenience beside the flight
+    log, and its write ended the service (and, restarted, every next start at its first line).
+    Each line is one unbuffered write, so a failure leaves no half line in a buffer to come out
+    later; one cut short is ended before the next line, as after a power loss."""
 
     def __init__(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = path.open("a", encoding="utf-8")
+        self.path = path
+        self._f = path.open("ab", buffering=0)
         # a pipe or /dev/stdout (a consumer reading the lines live) cannot seek: nothing to end
-        if self._f.seekable() and self._f.tell() > 0 and not _ends_with_newline(path):
-            self._f.write("\n")
+        self._cut = self._f.seekable() and self._f.tell() > 0 and not _ends_with_newline(path)
+        self.dropped_lines = 0
+        self._warnings = RetryWarnings(log, f"results file {path}")
 
     def send(self, result: FrameResult, *, latency_ms: float | None = None) -> None:
-        self._f.write(results_line(results_record(result, latency_ms=latency_ms)) + "\n")
-        self._f.flush()
+        line = (results_line(results_record(result, latency_ms=latency_ms)) + "\n").encode("utf-8")
+        data = (b"\n" + line) if self._cut else line
+        try:
+            written = self._f.write(data)
+        except OSError as exc:
+            written = 0
+            # one message for the run of failures (RetryWarnings logs each new message at once)
+            self._warnings.failed(f"results file {self.path}: lines not written ({exc}); "
+                                  "they are dropped and counted, the flight log goes on")
+        if written == len(data):
+            self._cut = False
+            self._warnings.recovered()
+            return
+        self.dropped_lines += 1
+        self._cut = self._cut or written > 0
 
     def close(self) -> None:
-        self._f.close()
+        try:
+            self._f.close()
+        except OSError as exc:  # nothing is buffered: a close error loses nothing more
+            log.warning("results file %s: %s", self.path, exc)
 
 
 def _ends_with_newline(path: Path) -> bool:
@@ -344,7 +376,9 @@ class Watchdog:
         if not self.ready:
             self.ready = True
             sd_notify("READY=1\nSTATUS=processing frames", env=self.env)
-        if now_us - self._last_us >= self.min_gap_us:
+        # a negative gap: the clock stepped back (NTP, chrony); waiting it out starved systemd
+        gap_us = now_us - self._last_us
+        if gap_us >= self.min_gap_us or gap_us < 0:
             self._last_us = now_us
             if sd_notify("WATCHDOG=1", env=self.env):
                 self.pings += 1
@@ -385,14 +419,20 @@ class ServiceSummary:
     log_files: tuple[str, ...] = ()  # the MCAP files written (several when the log rotated)
     downlink_state: str = "off"  # "off", "up", "down: <why>"
     telemetry_ignored: int = 0  # telemetry from senders other than the autopilot followed
+    results_lines_dropped: int = 0  # [log] results_jsonl lines that could not be written
 
 
-def _pct(values: list[float], q: float) -> float | None:
+#: frames whose latency and compute time the stop line's percentiles are taken over (the last
+#: ones): 100 000 is 55 min at 30 fps, 3 MB each
+RUN_STATS_FRAMES = 100_000
+
+
+def _pct(values: Sequence[float], q: float) -> float | None:
     if not values:
         return None
     if len(values) == 1:
         return values[0]
-    return statistics.quantiles(values, n=100, method="inclusive")[int(q) - 1]
+    return statistics.quantiles(list(values), n=100, method="inclusive")[int(q) - 1]
 
 
 # --------------------------------------------------------------------------------------------
@@ -485,8 +525,10 @@ class Service:
         self.downlink = DownlinkSink(config.downlink.host, config.downlink.port) if config.downlink.enabled else None
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="engine")
         self._engine: Any = None
-        self.latencies_ms: list[float] = []
-        self.compute_ms: list[float] = []
+        # the run's figures for the stop line, over its last RUN_STATS_FRAMES frames: a unit up for
+        # days at 30 fps kept every frame's two floats (~170 MB a day)
+        self.latencies_ms: deque[float] = deque(maxlen=RUN_STATS_FRAMES)
+        self.compute_ms: deque[float] = deque(maxlen=RUN_STATS_FRAMES)
         self.frames = 0
         self.background_skipped = 0
         self.telemetry_events = 0
@@ -583,7 +625,8 @@ class Service:
             now_us = companion_now_us()
             self._watch_telemetry(now_us)
             self._send(self.component.tick(now_us).messages)
-            if self.downlink is not None and now_us >= self._next_status_us:
+            # a due time more than a period ahead: the clock stepped back; send now, not after the step
+            if self.downlink is not None and not 0 < self._next_status_us - now_us <= STATUS_PERIOD_US:
                 self._next_status_us = now_us + STATUS_PERIOD_US
                 self.downlink.send_status(self.status_message(now_us))
             await asyncio.sleep(TICK_S)
@@ -603,16 +646,13 @@ class Service:
                             self.config.mavlink.mavsdk_url, type(exc).__name__, exc, MAVSDK_RETRY_S)
             await asyncio.sleep(MAVSDK_RETRY_S)
 
-    def _take_inputs(self, deadline_us: int) -> tuple[list[tuple[bytes, int]], list[Any]]:
-        """Link inputs received up to `deadline_us`, in arrival order: raw packets and their events."""
-        raw: list[tuple[bytes, int]] = []
-        events: list[Any] = []
+    def _take_inputs(self, deadline_us: int) -> list[tuple[int, bytes | None, list[Any]]]:
+        """Link inputs received up to `deadline_us`, in arrival order: (recv_us, the raw packet or
+        None for a source without packets (MAVSDK), its events)."""
+        taken: list[tuple[int, bytes | None, list[Any]]] = []
         while self._inbox and self._inbox[0][0] <= deadline_us:
-            recv_us, packet, evs = self._inbox.popleft()
-            if packet is not None:
-                raw.append((packet, recv_us))
-            events.extend(evs)
-        return raw, events
+            taken.append(self._inbox.popleft())
+        return taken
 
     def status_message(self, now_us: int) -> Any:
         """The STATUS datagram: rates and counters of the last second, log health, image size."""
@@ -634,17 +674,22 @@ class Service:
 
     # ------------------------------------------------------------------------------- compute side
 
-    def _work(self, raw: list[tuple[bytes, int]], events: list[Any], commands: list[tuple[Command, int]],
+    def _work(self, inputs: list[tuple[int, bytes | None, list[Any]]], commands: list[tuple[Command, int]],
               frame: Any, plan: Any, notes: tuple[str, ...]) -> tuple[FrameResult, int, Any]:
         """In the worker thread: the engine's whole life is on this one thread.  Inputs are logged
-        right before the engine gets them, in the same order, so a replay of the log is exact."""
+        right before the engine gets them, in the same order, so a replay of the log is exact: a
+        raw packet as /mavlink/raw (the replay decodes it as the link did), the events of a
+        source without packets (MAVSDK) each as /engine/telemetry."""
         if self._engine is None:
             self._engine = self.engine_factory(self.camera)
         t0 = time.perf_counter_ns()
-        for packet, recv_us in raw:
-            self.log.log_mavlink(packet, recv_us)
-        for e in events:
-            self._engine.feed(e)
+        for recv_us, packet, events in inputs:
+            if packet is not None:
+                self.log.log_mavlink(packet, recv_us)
+            for e in events:
+                if packet is None:
+                    self.log.log_telemetry(e)
+                self._engine.feed(e)
         for c, recv_us in commands:
             self.log.log_command(c, recv_us)
             self._engine.feed(c)
@@ -720,10 +765,13 @@ class Service:
             dropped = self.slot.dropped - self._dropped_seen  # replaced before this one was taken
             self._dropped_seen = self.slot.dropped
             deadline_us = frame.t_us + self.lookahead_us
-            wait_s = (deadline_us - companion_now_us()) / 1e6
+            # never more than the lookahead: after the clock stepped back (NTP, chrony, a GPS time
+            # source) a frame stamped before the step looks that far ahead, and was waited for
+            wait_s = min((deadline_us - companion_now_us()) / 1e6, self.lookahead_us / 1e6)
             if wait_s > 0:
                 await asyncio.sleep(wait_s)  # the telemetry around the capture time is still coming
-            raw, events = self._take_inputs(deadline_us)
+            inputs = self._take_inputs(deadline_us)
+            events = [e for _, _, evs in inputs for e in evs]
             commands, self._commands = self._commands, []
             self.telemetry_events += len(events)
             decision = self.budget.plan()
@@ -731,7 +779,7 @@ class Service:
             if dropped:
                 notes.append(f"{dropped} frame{'s' if dropped > 1 else ''} dropped (late)")
             result, compute_us, seen = await loop.run_in_executor(
-                self._executor, self._work, raw, events, commands, frame, decision.plan, tuple(notes))
+                self._executor, self._work, inputs, commands, frame, decision.plan, tuple(notes))
             self.budget.record(decision.plan, compute_us, reason=decision.reason)
             self._mode = decision.reason if decision.reason != "fits" else (
                 "full" if decision.plan.refine else "no registration")
@@ -768,7 +816,8 @@ class Service:
                 down = "" if self.downlink is None or self.downlink.state == "up" else \
                     f"; downlink {self.downlink.state}"
                 log.info("%d frames, latency p50 %.1f ms, %d budget misses, %d dropped%s",
-                         self.frames, _pct(self.latencies_ms[-100:], 50), self.budget.stats.misses,
+                         self.frames, _pct(list(itertools.islice(reversed(self.latencies_ms), 100)), 50),
+                         self.budget.stats.misses,
                          self.slot.dropped, down)
 
     # ------------------------------------------------------------------------------- running
@@ -885,7 +934,8 @@ class Service:
             warm_up_ms=self.warm_up_ms, warm_up_abandoned=self.warm_up_abandoned,
             engine_errors=int(getattr(self._engine, "errors", 0)), log_files=log_files(self.log),
             downlink_state="off" if self.downlink is None else self.downlink.state,
-            telemetry_ignored=self.link.stats.telemetry_ignored)
+            telemetry_ignored=self.link.stats.telemetry_ignored,
+            results_lines_dropped=0 if self.results_file is None else self.results_file.dropped_lines)
 
 
 async def run_service(config: ServiceConfig, *, stop: asyncio.Event,

@@ -61,6 +61,8 @@ def stop_line(s: ServiceSummary) -> str:
         parts.append(f"{s.engine_errors} skipped by engine errors")
     if s.telemetry_ignored:
         parts.append(f"{s.telemetry_ignored} telemetry messages not from the autopilot followed")
+    if s.results_lines_dropped:
+        parts.append(f"{s.results_lines_dropped} results_jsonl lines not written")
     if s.downlink_state not in ("up", "off"):
         parts.append(f"downlink {s.downlink_state}")
     parts.append(describe_log(s.log_files, mcap=bool(s.log_files)))

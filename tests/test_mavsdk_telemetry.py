@@ -178,6 +178,21 @@ def test_the_service_runs_on_mavsdk_telemetry_from_a_real_autopilot_peer(tmp_pat
     assert not any(w in r["status"] for r in after for w in ("attitude", "position", "height"))
     print("frames", len(rows), "from the first with ego-motion", len(after), "statuses",
           sorted({r["status"] for r in rows}))
+    # the flight log holds MAVSDK's telemetry (it held none: a log of no use to a replay), and its
+    # replay gives the live results again
+    from onboard.adapters.mcap_replay import read_flight_mcap, replay_mcap_file, result_mismatches
+    from onboard.replay import ReplayOptions
+
+    from mcap.reader import make_reader
+
+    [log_file] = summary.log_files
+    flight = read_flight_mcap(log_file)
+    with open(log_file, "rb") as f:
+        logged = sum(1 for _ in make_reader(f).iter_messages(topics=["/engine/telemetry"]))
+    assert logged == summary.telemetry_events > 100
+    replayed = replay_mcap_file(log_file, ReplayOptions())
+    assert sum(r.prev_from_cur is not None for r in replayed) == len(after)
+    assert result_mismatches(replayed, list(flight.results)) == []
 
 
 def test_a_mavsdk_link_that_fails_is_retried_and_the_service_keeps_running(tmp_path, compiled_kernels, caplog):

@@ -585,3 +585,95 @@ def test_results_jsonl_may_be_a_pipe(tmp_path):
     sink.close()
     reader.join(10)
     assert _strict(got[0].decode()) == {**_result(0).to_json_dict(), "latency_ms": 40.0}
+
+
+class _FrameBurst:
+    """A frame source of `n` small frames at `fps` (the first stamped `first_ahead_us` ahead of the
+    clock), then the end of the source, as a file camera ends."""
+
+    def __init__(self, slot, n: int = 20, fps: float = 30.0, first_ahead_us: int = 0) -> None:
+        import threading
+
+        self.slot, self.n, self.fps, self.first_ahead_us = slot, n, fps, first_ahead_us
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+
+    def _run(self) -> None:
+        import time
+
+        from onboard.adapters.mavlink import companion_now_us
+        from onboard.core.types import Frame
+
+        rng = np.random.default_rng(1)
+        try:
+            for k in range(self.n):
+                if self._stop.is_set():
+                    break
+                image = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+                self.slot.put(Frame(k, companion_now_us() + (self.first_ahead_us if k == 0 else 0), image))
+                time.sleep(1.0 / self.fps)
+        finally:
+            self.slot.close()
+
+
+def _run_burst(cfg, **burst):
+    services = []
+
+    async def main():
+        stop = asyncio.Event()
+        return await asyncio.wait_for(run_service(cfg, stop=stop, started=services.append,
+                                                  frame_source=lambda slot: _FrameBurst(slot, **burst)), 20)
+
+    return asyncio.run(main()), services[0]
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="no /dev/full on this system")
+def test_a_results_file_on_a_full_disk_drops_its_lines_and_the_flight_goes_on(tmp_path, caplog, compiled_kernels):
+    """`[log] results_jsonl` on a full card (or one remounted read-only): the write's OSError ended
+    the service, and a restarted unit again at its first line.  The lines are dropped, counted in
+    the stop line and said once in the journal; every frame is still processed."""
+    import logging
+
+    from onboard.service_cli import stop_line
+
+    caplog.set_level(logging.INFO, logger="onboard")
+    summary, _ = _run_burst(_quiet_config(tmp_path, _free_port(), log={
+        "mcap": False, "state_dir": str(tmp_path / "state"), "results_jsonl": "/dev/full"}))
+    assert summary.frames == 20 and summary.results_lines_dropped == 20
+    said = [r.getMessage() for r in caplog.records if "results file /dev/full" in r.getMessage()]
+    assert len(said) == 1 and "No space left on device" in said[0], said
+    assert "20 results_jsonl lines not written" in stop_line(summary)
+
+
+def test_a_frame_stamped_ahead_by_a_clock_step_is_not_waited_for(tmp_path, compiled_kernels):
+    """The wall clock stepped back (NTP, chrony, a GPS time source) between a frame's capture and
+    its processing: the service waited out the step (here 60 s) for telemetry "still to come"
+    before it took the frame; it waits at most the lookahead."""
+    import time
+
+    t0 = time.monotonic()
+    summary, _ = _run_burst(_quiet_config(tmp_path, _free_port()), first_ahead_us=60_000_000)
+    assert summary.frames >= 1 and time.monotonic() - t0 < 15.0
+
+
+def test_the_watchdog_is_fed_after_the_clock_steps_back(tmp_path):
+    """A backward step of the clock left the last ping "in the future": no WATCHDOG=1 until the
+    clock caught up, and systemd killed the unit after WatchdogSec."""
+    path = str(tmp_path / "notify")
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as srv:
+        srv.bind(path)
+        srv.settimeout(2)
+        wd = Watchdog({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "2000000"})
+        wd.frame_done(1_000_000_000)
+        wd.frame_done(1_000_000_000 - 600_000_000)  # ten minutes back
+        wd.frame_done(1_000_000_000 - 600_000_000 + 1_100_000)
+        msgs = [srv.recv(100).decode() for _ in range(3)]
+    assert msgs[0].startswith("READY=1") and msgs[1:] == ["WATCHDOG=1", "WATCHDOG=1"]
+    assert wd.pings == 3
