@@ -46,7 +46,7 @@ class MavlinkConfig:
 
     `connection`: ``serial:/dev/serial0`` (with `baud`), ``udpin:HOST:PORT`` (listen, reply to every
     peer heard, e.g. a mavlink-router endpoint), ``udpout:HOST:PORT`` (send to a fixed peer) or
-    ``tcp:HOST:PORT`` (client).  `system_id` is the vehicle's system id (a camera component shares it);
+    ``tcp:HOST:PORT`` (client); an IPv6 HOST as ``[::1]`` (or ``::1``).  `system_id` is the vehicle's system id (a camera component shares it);
     `component_id` 100 is MAV_COMP_ID_CAMERA.  `source` "pymavlink" reads telemetry from the same link;
     "mavsdk" reads it through MAVSDK from `mavsdk_url` while commands still use the link.
     """
@@ -73,9 +73,14 @@ class MavlinkConfig:
         return self.connection.split(":", 1)[0]
 
     def endpoint(self) -> tuple[str, int]:
-        """(host, port) of a udpin/udpout/tcp connection."""
+        """(host, port) of a udpin/udpout/tcp connection.  An IPv6 address comes without the
+        brackets of ``[::1]:14550`` (the usual spelling, which the ground station's
+        ``Endpoint.parse`` takes too): looked up with them it was "Name or service not known",
+        retried for ever.  ``::1:14550`` is the same address (the port is after the last colon)."""
         _, rest = self.connection.split(":", 1)
         host, port = rest.rsplit(":", 1)
+        if host.startswith("[") and host.endswith("]"):
+            host = host[1:-1]
         return host, int(port)
 
     def device(self) -> str:
@@ -283,6 +288,13 @@ ASPECT_TOLERANCE = 0.05
 _MAVSDK_SCHEMES = ("udpin", "udpout", "tcpin", "tcpout", "serial", "serial_flowcontrol", "udp", "tcp")
 
 
+def _is_ipv6(host: str) -> bool:
+    try:
+        return isinstance(ipaddress.ip_address(host), ipaddress.IPv6Address)
+    except ValueError:
+        return False
+
+
 def _check_semantics(cfg: ServiceConfig, name: str) -> None:
     m = cfg.mavlink
     where = f"{name}: [mavlink]"
@@ -308,6 +320,12 @@ def _check_semantics(cfg: ServiceConfig, name: str) -> None:
                             f"got {_show(m.connection)}") from None
         if not (0 < port < 65536) or not host:
             raise UserError(f"{where} connection: port must be 1..65535, got {_show(m.connection)}")
+        if ":" in host and not _is_ipv6(host) or "[" in host or "]" in host:
+            # "udpout:tcp:127.0.0.1:5760" looked up the host "tcp:127.0.0.1" for ever; a colon
+            # in HOST is only an IPv6 address's (as the ground station's Endpoint.parse has it)
+            raise UserError(f"{where} connection: expected HOST:PORT after {m.transport}: with a "
+                            f"host name, an IPv4 address or an IPv6 address (as [::1]:PORT), "
+                            f"got {_show(m.connection)}")
     if m.source == "mavsdk":
         # MAVSDK's own URL syntax, not pymavlink's: "udpin:0.0.0.0:14540" is refused by MAVSDK at
         # connect time (CONNECTION_URL_INVALID), after the service has started

@@ -60,6 +60,24 @@ def test_connection_and_signing_key_checks():
     assert cfg.mavlink.endpoint() == ("127.0.0.1", 14550)
 
 
+def test_an_ipv6_host_is_taken_with_or_without_its_brackets():
+    """`udpout:[::1]:14550`, which the ground station's `Endpoint.parse` takes, was looked up
+    with its brackets ("Name or service not known", retried for ever).  The brackets are not the
+    address; a colon in HOST is only an IPv6 address's: "udpout:tcp:127.0.0.1:5760" (a host
+    "tcp:127.0.0.1") is refused at load, as the ground station refuses it."""
+    def endpoint(connection):
+        return config_from_dict({"mavlink": {"connection": connection}}).mavlink.endpoint()
+
+    assert endpoint("udpout:[::1]:14550") == endpoint("udpout:::1:14550") == ("::1", 14550)
+    assert endpoint("udpin:[::]:14550") == ("::", 14550)
+    assert endpoint("tcp:[fe80::1%eth0]:5760") == ("fe80::1%eth0", 5760)  # a link-local one's interface
+    assert endpoint("udpout:gcs.local:14550") == ("gcs.local", 14550)
+    for bad in ("udpout:tcp:127.0.0.1:5760", "udpout:[::1:14550", "tcp:::1]:5760"):
+        assert _err({"mavlink": {"connection": bad}}) == (
+            f"onboard.toml: [mavlink] connection: expected HOST:PORT after {bad.split(':')[0]}: with a "
+            f'host name, an IPv4 address or an IPv6 address (as [::1]:PORT), got "{bad}"')
+
+
 def test_camera_fourcc_is_four_characters_or_empty():
     assert 'fourcc: expected four characters such as "MJPG"' in _err({"camera": {"fourcc": "MJPEG"}})
     assert config_from_dict({"camera": {"fourcc": "MJPG"}}).camera.fourcc == "MJPG"

@@ -299,6 +299,173 @@ def test_a_udpout_host_name_is_looked_up_once_off_the_loop(monkeypatch):
     asyncio.run(main())
 
 
+def _ipv6_loopback_problem() -> str | None:
+    """Why a UDP socket cannot be opened on ::1 here (IPv6 off in the kernel or the sandbox)."""
+    try:
+        with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as s:
+            s.bind(("::1", 0))
+    except OSError as exc:
+        return f"no IPv6 loopback (::1) on this machine: {exc}"
+    return None
+
+
+needs_ipv6 = pytest.mark.skipif(_ipv6_loopback_problem() is not None, reason=str(_ipv6_loopback_problem()))
+
+
+def _v6_received(sock: socket.socket, codec) -> list:
+    out = []
+    while True:
+        try:
+            data, _ = sock.recvfrom(4096)
+        except BlockingIOError:
+            return out
+        out += codec.parse_buffer(data) or []
+
+
+@needs_ipv6
+@pytest.mark.parametrize("host", ["[::1]", "::1", "gcs6.test"])
+def test_udpout_to_an_ipv6_peer_delivers(host, monkeypatch):
+    """`udpout:` to an IPv6 peer: the socket was bound to 0.0.0.0 (AF_INET), which cannot send
+    to ::1; asyncio hands that failure to `error_received`, which said nothing, so `send()`
+    returned True and `stats.sent` counted every heartbeat while none left.  `[::1]:PORT` was
+    looked up with its brackets ("Name or service not known", for ever).  Now the socket is
+    opened in the family of the address looked up, for an address as for a name that has only
+    IPv6 ones (a ground station's AAAA name; a dual-stack name gives its IPv4 address, below)."""
+    real_getaddrinfo = socket.getaddrinfo
+
+    def getaddrinfo(name, *args, **kwargs):
+        if name == "gcs6.test":
+            return real_getaddrinfo("::1", *args, **kwargs)
+        return real_getaddrinfo(name, *args, **kwargs)
+
+    monkeypatch.setattr(socket, "getaddrinfo", getaddrinfo)
+    gcs = socket.socket(socket.AF_INET6, socket.SOCK_DGRAM)
+    gcs.bind(("::1", 0))
+    gcs.setblocking(False)
+    port = gcs.getsockname()[1]
+
+    async def main():
+        link = MavlinkLink(MavlinkConfig(connection=f"udpout:{host}:{port}"), on_message=lambda m, t: None)
+        task = asyncio.create_task(link.run())
+        await asyncio.wait_for(link.connected.wait(), 3)
+        sent = [link.send(_stop_cmd()) for _ in range(5)]
+        got: list = []
+        codec = mavlink.MAVLink(None)
+        await _until(lambda: got.extend(m for m in _v6_received(gcs, codec) if m.get_type() == "COMMAND_LONG")
+                     or len(got) >= 5)
+        await _cancel(task)
+        return link, sent, got
+
+    try:
+        link, sent, got = asyncio.run(main())
+    finally:
+        gcs.close()
+    assert sent == [True] * 5 and len(got) == 5
+    assert (link.stats.sent, link.stats.send_errors) == (5, 0)
+
+
+@needs_ipv6
+def test_udpin_on_an_ipv6_address_answers_its_peers():
+    """`udpin:[::1]:PORT` binds an IPv6 socket (the brackets are not the address) and answers a
+    peer heard on it, whose address is IPv6's four-tuple."""
+    with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as probe:
+        probe.bind(("::1", 0))
+        port = probe.getsockname()[1]
+    gcs = socket.socket(socket.AF_INET6, socket.SOCK_DGRAM)
+    gcs.bind(("::1", 0))
+    gcs.setblocking(False)
+
+    async def main():
+        got: list = []
+        link = MavlinkLink(MavlinkConfig(connection=f"udpin:[::1]:{port}"),
+                           on_message=lambda m, t: got.append(m))
+        task = asyncio.create_task(link.run())
+        await asyncio.wait_for(link.connected.wait(), 3)
+        gcs.sendto(bytes(_heartbeat().pack(mavlink.MAVLink(None, srcSystem=255, srcComponent=190))), ("::1", port))
+        await _until(lambda: len(got) == 1)
+        sent = link.send(mavlink.MAVLink_heartbeat_message(30, 8, 0, 0, 4, 3))
+        heard: list = []
+        codec = mavlink.MAVLink(None)
+        await _until(lambda: heard.extend(_v6_received(gcs, codec)) or heard)
+        peers = [a[:2] for a in link._peers]
+        await _cancel(task)
+        return link, sent, heard, peers
+
+    gcs_addr = gcs.getsockname()[:2]
+    try:
+        link, sent, heard, peers = asyncio.run(main())
+    finally:
+        gcs.close()
+    assert sent and [m.get_type() for m in heard] == ["HEARTBEAT"]
+    assert peers == [gcs_addr] and link.stats.send_errors == 0
+
+
+def test_a_datagram_the_system_refuses_is_counted_and_said_once_not_sent(caplog):
+    """asyncio reports a `sendto` that fails to the protocol's `error_received`, not to the
+    caller: it was logged at debug level and the datagram counted as sent.  Now it is counted in
+    `send_errors`, `send()` returns False, and the first one is said as a warning.  Here a
+    broadcast address, which a socket without SO_BROADCAST may not send to (EACCES)."""
+    caplog.set_level(logging.DEBUG, logger="onboard.adapters.mavlink")
+    connection = f"udpout:255.255.255.255:{_free_port()}"
+
+    async def main():
+        link = MavlinkLink(MavlinkConfig(connection=connection), on_message=lambda m, t: None)
+        task = asyncio.create_task(link.run())
+        await asyncio.wait_for(link.connected.wait(), 3)
+        sent = [link.send(_stop_cmd()) for _ in range(3)]
+        await asyncio.sleep(0.05)
+        await _cancel(task)
+        return link, sent
+
+    link, sent = asyncio.run(main())
+    assert sent == [False] * 3
+    s = link.stats
+    assert (s.sent, s.send_errors, s.send_dropped) == (0, 3, 0)
+    said = _warnings(caplog)
+    assert len(said) == 1, said
+    assert said[0].startswith(f"mavlink {connection}: a datagram could not be sent (") and "send_errors" in said[0]
+
+
+def test_signing_state_that_cannot_be_saved_is_said_once_and_tried_again(tmp_path, monkeypatch, caplog):
+    """A state directory that cannot be written (a read-only or missing mount; here a file where
+    the directory should be, which stops root too): the first OSError ended the periodic saver
+    for the rest of the flight ("Task exception was never retrieved"), and the save on the way
+    out raised out of the cancelled link, so the service's stop became an ExceptionGroup.  Now it
+    is said once, the saver goes on and saves once the directory can be written, and a stop while
+    it cannot is a plain cancellation."""
+    import shutil
+
+    import onboard.adapters.mavlink as link_module
+
+    monkeypatch.setattr(link_module, "SIGNING_SAVE_EVERY_S", 0.02)
+    caplog.set_level(logging.INFO, logger="onboard.adapters.mavlink")
+    blocked = tmp_path / "state"
+    blocked.write_text("not a directory")
+    state_dir = blocked / "mavlink"
+
+    def signing_warnings():
+        return [w for w in _warnings(caplog) if w.startswith(f"signing state {state_dir / 'signing.json'}")]
+
+    async def main():
+        async with _running_link(key=KEY, state_dir=state_dir) as (_port, _got, link):
+            await asyncio.sleep(0.2)  # some ten saves, each failing
+            said_while_blocked = signing_warnings()
+            blocked.unlink()  # the directory can be written now: the next save makes it
+            await _until(lambda: (state_dir / "signing.json").exists())
+            # and cannot again at the stop: the save on the way out fails
+            shutil.rmtree(blocked)
+            blocked.write_text("not a directory")
+        return link, said_while_blocked
+
+    link, said_while_blocked = asyncio.run(main())  # the stop raised OSError
+    assert len(said_while_blocked) == 1, said_while_blocked
+    assert "cannot be saved" in said_while_blocked[0] and "Not a directory" in said_while_blocked[0]
+    assert any(r.getMessage().startswith(f"signing state {state_dir / 'signing.json'}: back after ")
+               for r in caplog.records)
+    assert len(signing_warnings()) == 2  # the failure at the stop: a new run of failures, said
+    assert not link.signing.save()  # still blocked: False, not an exception
+
+
 def _heartbeat():
     return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3)
 
@@ -635,3 +802,26 @@ def test_a_serial_port_refused_for_its_permissions_names_the_fix(tmp_path):
     assert line.startswith(f"mavlink serial:{name} cannot open: ") and "Permission denied" in line, line
     assert "`dialout` group" in line and "serial console" in line
     assert f"serial-getty@{Path(name).name}" in line
+
+
+def test_a_name_with_ipv4_and_ipv6_addresses_is_reached_on_ipv4(monkeypatch):
+    """`localhost` on a dual-stack Debian answers ::1 first; the ground stations (QGroundControl,
+    MAVProxy, ours) listen on IPv4 by default, so a name's IPv4 address is the one used."""
+    from onboard.adapters.lookup import NameLookup
+
+    real_getaddrinfo = socket.getaddrinfo
+
+    def getaddrinfo(name, *args, **kwargs):
+        if name == "dual.test":  # AAAA first, as glibc sorts a dual-stack answer
+            return real_getaddrinfo("::1", *args, **kwargs) + real_getaddrinfo("127.0.0.1", *args, **kwargs)
+        if name == "only6.test":
+            return real_getaddrinfo("::1", *args, **kwargs)
+        return real_getaddrinfo(name, *args, **kwargs)
+
+    monkeypatch.setattr(socket, "getaddrinfo", getaddrinfo)
+
+    async def main():
+        look_up = NameLookup()
+        return await look_up(("dual.test", 14550)), await look_up(("only6.test", 14550))
+
+    assert asyncio.run(main()) == (("127.0.0.1", 14550), ("::1", 14550))

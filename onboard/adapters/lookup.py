@@ -6,6 +6,11 @@ not answer: 10-30 s of glibc retries, for ever behind a hung NSS module) held up
 stop for as long.  A plain ``sock.sendto(data, (name, port))`` is worse: it looks the name up on
 the loop's own thread, for every datagram.  :class:`NameLookup` runs each lookup on a daemon
 thread of its own, which a stop leaves behind, and hands back a numeric address.
+
+A name with both IPv4 and IPv6 addresses gives its IPv4 one: ``localhost`` on a dual-stack
+Debian or Ubuntu answers ``::1`` first, and the MAVLink ground stations (QGroundControl,
+MAVProxy, Mission Planner) and our own listen on IPv4 by default.  An IPv6 peer is reached
+by its address, or by a name that has only IPv6 ones.
 """
 
 from __future__ import annotations
@@ -21,6 +26,12 @@ def _numeric(host: str) -> bool:
     except OSError:
         return False
     return True
+
+
+def _preferred(answers: list) -> tuple[str, int]:
+    """The first IPv4 answer of a getaddrinfo, else its first (module docstring)."""
+    v4 = [a for a in answers if a[0] == socket.AF_INET]
+    return tuple((v4 or answers)[0][4][:2])  # type: ignore[return-value]
 
 
 def _settle(future: asyncio.Future, outcome: object) -> None:
@@ -57,7 +68,7 @@ class NameLookup:
 
             def look_up() -> None:
                 try:
-                    outcome: object = tuple(socket.getaddrinfo(host, port, type=kind)[0][4][:2])
+                    outcome: object = _preferred(socket.getaddrinfo(host, port, type=kind))
                 except BaseException as exc:  # handed to the awaiting task, which names it
                     outcome = exc
                 try:

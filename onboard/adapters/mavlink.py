@@ -22,7 +22,9 @@ minute behind our timestamp).  We check the signature *before* pymavlink updates
 timestamp, so a forged packet cannot push a stream's timestamp ahead (pymavlink's own order would let
 it).  The signing timestamp and the per-stream timestamps are saved in the state directory
 (``signing.json``) every 10 s and on exit, so they survive restarts and a packet recorded before a
-restart is still a replay after it.
+restart is still a replay after it.  A state directory that cannot be written (read-only, missing,
+full) is said once and tried again at the next save: the link and the service's stop go on (the
+first failure used to end the saver for the rest of the flight, and the stop with a traceback).
 
 **UDP peers.**  A ``udpin`` link sends to every address a valid MAVLink frame (CRC good, a known
 message) came from in the last `UDP_PEER_TIMEOUT_US` (10 s); peers quiet for longer are pruned.
@@ -32,6 +34,14 @@ signature fails (wrong key, replay).  An *unsigned* valid frame still makes a pe
 on: telemetry may be unsigned (an autopilot behind a router, whose stream requests go back the
 same way), and a ground station that cannot sign (MAVSDK 4.x) must still discover the camera
 from its heartbeats (``tests/test_mavsdk_interop.py``); its commands are refused all the same.
+
+**IPv6.**  ``udpin``/``udpout``/``tcp`` take an IPv6 address as ``::1`` or ``[::1]`` (the brackets
+are stripped by :meth:`MavlinkConfig.endpoint`), and a name whose lookup answers an IPv6 address
+first.  The UDP socket is opened in the family of the looked-up address: a ``udpout`` socket bound
+to 0.0.0.0 (AF_INET) could not send to an IPv6 peer, and asyncio hands such a failure to
+``error_received``, not to the caller, so every heartbeat was counted as sent and none left.  A
+datagram the system refuses (an address of another family, a broadcast address, no route) is
+counted in ``LinkStats.send_errors``, not in ``sent``, and said once per link.
 
 **Opening.**  A failure to open the endpoint (a serial device missing or not ours, a TCP peer
 refusing) is logged as "cannot open", a failure of an open one as "lost"; a serial port refused
@@ -111,6 +121,7 @@ STREAM_REQUEST_EVERY_US = 30_000_000
 # autopilot answers a COMMAND_LONG within a few hundred ms, at 1 Hz HEARTBEATs it is looked at then)
 STREAM_FALLBACK_AFTER_US = 1_500_000
 STARTUP_TAKEN_TRIES = 5  # a udpin port still taken after this many tries at start-up: EndpointRefused
+SIGNING_SAVE_EVERY_S = 10.0  # signing.json is saved this often while the link runs (and on exit)
 
 #: HEARTBEAT types that are never the vehicle's autopilot, whatever their `autopilot` field says
 #: (a MAVLink gimbal or ADS-B receiver may fill it in): ground stations and peripherals.
@@ -156,6 +167,9 @@ class LinkStats:
     messages_in: int = 0
     sent: int = 0
     send_dropped: int = 0  # nothing to send to (not connected, no peer yet)
+    # datagrams the system refused to send (asyncio's `error_received`: an address of another
+    # family, a broadcast address, no route); not in `sent`
+    send_errors: int = 0
     refused_unsigned: int = 0
     refused_bad_signature: int = 0
     refused_replay: int = 0
@@ -174,6 +188,8 @@ class SigningGuard:
         if len(key) != 32:
             raise ValueError("a MAVLink signing key is 32 bytes")
         self.codec, self.key, self.state_file, self.stats = codec, key, state_file, stats
+        # a state directory that cannot be written is said once, not at every save (every 10 s)
+        self._save_warnings = RetryWarnings(log, f"signing state {state_file}", every_s=math.inf)
         s = codec.signing
         s.secret_key = key
         s.sign_outgoing = True
@@ -222,16 +238,30 @@ class SigningGuard:
             log.warning("ignoring unreadable signing state %s: %s", self.state_file, exc)
             return 0, {}
 
-    def save(self) -> None:
+    def save(self) -> bool:
+        """Write the timestamps to `state_file`; False (said once per run of failures) when it
+        cannot be written.  Never raises OSError: it runs in the periodic saver, which one
+        failure ended for the rest of the flight, and in the link's `finally`, where it turned
+        the service's stop into an error.  The next save tries again (a directory mounted late,
+        a disk that was full)."""
         if self.state_file is None:
-            return
+            return True
         s = self.codec.signing
         doc = {"timestamp": int(s.timestamp),
                "streams": {",".join(map(str, k)): int(t) for k, t in s.stream_timestamps.items()}}
-        self.state_file.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.state_file.with_suffix(".tmp")
-        tmp.write_text(json.dumps(doc))
-        os.replace(tmp, self.state_file)  # atomic: a crash leaves the old or the new file
+        try:
+            self.state_file.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(json.dumps(doc))
+            os.replace(tmp, self.state_file)  # atomic: a crash leaves the old or the new file
+        except OSError as exc:
+            self._save_warnings.failed(
+                f"signing state {self.state_file} cannot be saved ({exc}): a signed packet heard "
+                f"since the last save could be replayed after a restart; trying again at the next "
+                f"save (every {SIGNING_SAVE_EVERY_S:g} s and on exit)")
+            return False
+        self._save_warnings.recovered()
+        return True
 
 
 # --------------------------------------------------------------------------------------------
@@ -369,15 +399,19 @@ class TelemetrySources:
 
 
 class _UdpProtocol(asyncio.DatagramProtocol):
-    def __init__(self, on_data: Callable[[bytes, Any, int], None]) -> None:
+    def __init__(self, on_data: Callable[[bytes, Any, int], None],
+                 on_error: Callable[[Exception], None]) -> None:
         self.on_data = on_data
+        self.on_error = on_error
         self.lost: asyncio.Future = asyncio.get_running_loop().create_future()
 
     def datagram_received(self, data: bytes, addr: Any) -> None:
         self.on_data(data, addr, companion_now_us())  # stamped once, here
 
-    def error_received(self, exc: Exception) -> None:  # ICMP port unreachable etc.: keep going
-        log.debug("udp error: %s", exc)
+    def error_received(self, exc: Exception) -> None:
+        # asyncio's `transport.sendto` reports a refused datagram here, not to its caller (on
+        # an unconnected socket, Linux reports no ICMP errors): keep going, but count and say it
+        self.on_error(exc)
 
     def connection_lost(self, exc: Exception | None) -> None:
         if not self.lost.done():
@@ -413,6 +447,7 @@ class MavlinkLink:
         # as the service runs (not a port another process holds, which raises EndpointRefused)
         self.settled = asyncio.Event()
         self._retries = RetryWarnings(log, f"mavlink {config.connection}")
+        self._send_error_said = False  # a refused UDP datagram is said once per link, then counted
         # the endpoint's host name (udpin/udpout/tcp), looked up off the loop
         self._look_up = NameLookup(socket.SOCK_STREAM if config.transport == "tcp" else socket.SOCK_DGRAM)
 
@@ -424,16 +459,29 @@ class MavlinkLink:
         return buf
 
     def send(self, msg: Any) -> bool:
-        """Pack and send now; False (and counted) when there is no one to send to."""
+        """Pack and send now; False (and counted) when there is no one to send to or the system
+        refused the datagram (counted in `send_errors` by `_udp_error`, not again here)."""
         if self._send_raw is None:
             self.stats.send_dropped += 1
             return False
+        errors = self.stats.send_errors
         ok = self._send_raw(self.encode(msg))
         if ok:
             self.stats.sent += 1
-        else:
+        elif self.stats.send_errors == errors:
             self.stats.send_dropped += 1
         return ok
+
+    def _udp_error(self, exc: Exception) -> None:
+        """A datagram the system refused (see `_UdpProtocol.error_received`)."""
+        self.stats.send_errors += 1
+        if self._send_error_said:
+            log.debug("mavlink %s: udp error: %s", self.config.connection, exc)
+            return
+        self._send_error_said = True
+        log.warning("mavlink %s: a datagram could not be sent (%s); nothing may reach the peer: "
+                    "said once, further failures are only counted (send_errors)",
+                    self.config.connection, exc)
 
     # ------------------------------------------------------------------------------- receiving
 
@@ -557,8 +605,8 @@ class MavlinkLink:
 
     async def _save_signing_periodically(self) -> None:
         while True:
-            await asyncio.sleep(10.0)
-            self.signing.save()
+            await asyncio.sleep(SIGNING_SAVE_EVERY_S)
+            self.signing.save()  # a failure is said (once) by the guard and tried again next time
 
     def _cannot_open(self, exc: BaseException) -> str:
         """The retry line for an endpoint that did not open, with the fix where it is known."""
@@ -605,25 +653,37 @@ class MavlinkLink:
         # loop's thread for every datagram (a DNS that hangs would have stalled the camera)
         host, port = await self._look_up(self.config.endpoint())
         fixed = None if listen else (host, port)
+        # the socket in the family of the address looked up: an AF_INET socket cannot send to an
+        # IPv6 peer, and asyncio said so only to `error_received` (every datagram "sent", none left)
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
 
         def on_data(data: bytes, addr: Any, recv_us: int) -> None:
             # not every sender is a peer: only one a valid frame came from (see `feed`)
             self.feed(data, recv_us, peer=addr)
 
-        kw = {"local_addr": (host, port)} if listen else {"local_addr": ("0.0.0.0" if host != "127.0.0.1" else "127.0.0.1", 0)}
-        transport, proto = await loop.create_datagram_endpoint(lambda: _UdpProtocol(on_data), **kw)
+        if listen:
+            local = (host, port)
+        else:  # any port; on the loopback only for a peer on it (nothing else can reach the socket)
+            local = ({"127.0.0.1": "127.0.0.1", "::1": "::1"}.get(host)
+                     or ("::" if family == socket.AF_INET6 else "0.0.0.0"), 0)
+        transport, proto = await loop.create_datagram_endpoint(
+            lambda: _UdpProtocol(on_data, self._udp_error), local_addr=local, family=family)
+
+        def sendto(buf: bytes, addr: Any) -> bool:
+            """Whether the system took the datagram: asyncio reports a refusal to `_udp_error`
+            from inside `transport.sendto` (one that fails later, once queued, is only counted)."""
+            errors = self.stats.send_errors
+            transport.sendto(buf, addr)
+            return self.stats.send_errors == errors
 
         def send_raw(buf: bytes) -> bool:
             if fixed is not None:
-                transport.sendto(buf, fixed)
-                return True
+                return sendto(buf, fixed)
             now = companion_now_us()
             if any(now - t >= UDP_PEER_TIMEOUT_US for t in self._peers.values()):  # gone quiet
                 self._peers = {a: t for a, t in self._peers.items() if now - t < UDP_PEER_TIMEOUT_US}
-            peers = list(self._peers)
-            for a in peers:
-                transport.sendto(buf, a)
-            return bool(peers)
+            went = [sendto(buf, a) for a in list(self._peers)]  # every peer, not up to a refusal
+            return any(went)
 
         self._send_raw = send_raw
         self._link_up()
