@@ -420,6 +420,7 @@ class ServiceSummary:
     downlink_state: str = "off"  # "off", "up", "down: <why>"
     telemetry_ignored: int = 0  # telemetry from senders other than the autopilot followed
     results_lines_dropped: int = 0  # [log] results_jsonl lines that could not be written
+    link_send_errors: int = 0  # MAVLink datagrams the system refused to send (LinkStats.send_errors)
 
 
 #: frames whose latency and compute time the stop line's percentiles are taken over (the last
@@ -935,7 +936,8 @@ class Service:
             engine_errors=int(getattr(self._engine, "errors", 0)), log_files=log_files(self.log),
             downlink_state="off" if self.downlink is None else self.downlink.state,
             telemetry_ignored=self.link.stats.telemetry_ignored,
-            results_lines_dropped=0 if self.results_file is None else self.results_file.dropped_lines)
+            results_lines_dropped=0 if self.results_file is None else self.results_file.dropped_lines,
+            link_send_errors=int(getattr(self.link.stats, "send_errors", 0)))
 
 
 async def run_service(config: ServiceConfig, *, stop: asyncio.Event,

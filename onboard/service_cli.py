@@ -61,6 +61,8 @@ def stop_line(s: ServiceSummary) -> str:
         parts.append(f"{s.engine_errors} skipped by engine errors")
     if s.telemetry_ignored:
         parts.append(f"{s.telemetry_ignored} telemetry messages not from the autopilot followed")
+    if s.link_send_errors:
+        parts.append(f"{s.link_send_errors} MAVLink datagrams refused by the system")
     if s.results_lines_dropped:
         parts.append(f"{s.results_lines_dropped} results_jsonl lines not written")
     if s.downlink_state not in ("up", "off"):

@@ -332,6 +332,9 @@ def test_the_stop_line_rounds_to_one_decimal_and_names_the_log():
     ignored = {**fields, "telemetry_ignored": 12}
     assert "79 dropped, latency p50 26.0 ms p99 63.3 ms, 12 telemetry messages not from the " \
            "autopilot followed, log " in stop_line(ServiceSummary(**ignored))
+    refused = {**fields, "link_send_errors": 3, "results_lines_dropped": 2}
+    assert "3 MAVLink datagrams refused by the system, 2 results_jsonl lines not written, log " \
+        in stop_line(ServiceSummary(**refused))
 
 
 @pytest.mark.parametrize("camera, expected", [
