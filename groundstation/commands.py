@@ -28,7 +28,13 @@ must carry a valid signature.
 It has no socket and reads no clock: ``send`` takes a ``transmit(bytes)`` callable and waits on an
 asyncio future that :meth:`CommandSender.on_message` resolves when the matching COMMAND_ACK arrives;
 unanswered commands are re-sent (``confirmation`` incremented, as the MAVLink command protocol asks)
-up to ``retries`` times, then reported as ``"timeout"``.
+up to ``retries`` times, then reported as ``"timeout"``.  A command sent while one of the same kind
+still waits (the operator drew a second box before the first was ACKed) supersedes it: the first
+``send`` returns at once with ``"superseded"``, and the next COMMAND_ACK for that command answers the
+newer one (COMMAND_ACK names the command, not which instance of it).
+
+Every packet carries the next MAVLink sequence number (mod 256), as ``MAVLink.send`` would advance
+it; pymavlink's ``pack``, which is all we call, does not.
 """
 
 from __future__ import annotations
@@ -54,6 +60,12 @@ RESULT_NAMES = {
     mavlink.MAV_RESULT_IN_PROGRESS: "in progress",
     getattr(mavlink, "MAV_RESULT_CANCELLED", 6): "cancelled",
 }
+#: the result of a command that a newer one of the same kind replaced before it was ACKed
+SUPERSEDED = "superseded"
+# what `send` resolves a superseded command's future with: not a MAV_RESULT, so that no ACK can
+# be mistaken for it (cancelling the future instead raised CancelledError in the waiting task,
+# which the web server took for its own cancellation and closed the request unanswered)
+_SUPERSEDED = object()
 COMMAND_NAMES = {
     mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE: "track_rectangle",
     mavlink.MAV_CMD_CAMERA_TRACK_POINT: "track_point",
@@ -127,7 +139,7 @@ def signing_timestamp(unix_s: float) -> int:
 class AckResult:
     command: int
     name: str
-    result: str  # one of RESULT_NAMES values, or "timeout"
+    result: str  # one of RESULT_NAMES values, "timeout" or SUPERSEDED
     attempts: int
     result_code: int | None = None
 
@@ -174,7 +186,13 @@ class CommandSender:
     # ---------------------------------------------------------------------------- encoding
 
     def pack(self, msg: Any) -> bytes:
-        return msg.pack(self.mav)
+        """One packet (signed when a key is set), with the next sequence number: pymavlink's
+        ``pack`` leaves ``mav.seq`` as it is (only ``MAVLink.send`` advances it), so every packet
+        went out as seq 0 and a receiver's loss count (mavutil, MAVProxy, an autopilot's link
+        statistics) took 255 packets lost for each one received."""
+        buf = bytes(msg.pack(self.mav))
+        self.mav.seq = (self.mav.seq + 1) % 256
+        return buf
 
     def command_long(self, command: int, params: tuple[float, ...], confirmation: int = 0) -> bytes:
         p = list(params) + [0.0] * (7 - len(params))
@@ -224,12 +242,13 @@ class CommandSender:
 
     async def send(self, command: int, params: tuple[float, ...],
                    transmit: Callable[[bytes], None]) -> AckResult:
-        """Send a command and wait for its COMMAND_ACK (re-sending on silence)."""
+        """Send a command and wait for its COMMAND_ACK (re-sending on silence); a newer command of
+        the same kind ends the wait with SUPERSEDED (see the module docstring)."""
         name = COMMAND_NAMES.get(command, str(command))
         loop = asyncio.get_running_loop()
         old = self._waiting.get(command)
         if old is not None and not old.done():
-            old.cancel()  # a newer command of the same kind supersedes the old one
+            old.set_result(_SUPERSEDED)  # its sender answers now, not after all its retries
         fut = loop.create_future()
         self._waiting[command] = fut
         try:
@@ -239,6 +258,8 @@ class CommandSender:
                     code = await asyncio.wait_for(asyncio.shield(fut), self.ack_timeout_s)
                 except asyncio.TimeoutError:
                     continue
+                if code is _SUPERSEDED:
+                    return AckResult(command, name, SUPERSEDED, attempt + 1)
                 return AckResult(command, name, RESULT_NAMES.get(code, f"result {code}"), attempt + 1, code)
             return AckResult(command, name, "timeout", self.retries + 1)
         finally:

@@ -9,12 +9,15 @@ Both are thin asyncio datagram shells around sans-I/O codecs:
   hands the decoded messages to the :class:`~groundstation.link_model.LinkModel` with the monotonic
   receive time.  Nothing a datagram contains can raise out of it.
 * :class:`VehicleLink` carries MAVLink to the vehicle (``udpout:HOST:PORT`` sends to a fixed peer,
-  its name looked up off the loop and retried until it resolves,
+  its name looked up off the loop and retried until it resolves, from a socket of the peer's
+  address family (IPv4 or IPv6, reopened if a name's number turns out to be of the other),
   ``udpin:HOST:PORT`` listens and answers whoever spoke last), parses with the
   :class:`~groundstation.commands.CommandSender`'s codec (signature-checked when a key is set),
   resolves COMMAND_ACKs, and turns vehicle telemetry into plain values for the model (pymavlink
   types stop here).  It sends a GCS HEARTBEAT once a second and asks the camera for
   CAMERA_INFORMATION (image size) and a 5 Hz CAMERA_TRACKING_IMAGE_STATUS stream until it answers.
+  A datagram the socket refuses to send is counted in ``send_errors``, not in ``sent``, and each
+  kind of refusal is said once on stderr.
 """
 
 from __future__ import annotations
@@ -180,7 +183,10 @@ class VehicleLink(asyncio.DatagramProtocol):
         self._look_up = NameLookup(socket.SOCK_DGRAM)
         self.camera_heard = False
         self.status_heard_s: float | None = None  # the last CAMERA_TRACKING_IMAGE_STATUS
-        self.sent = 0
+        self.sent = 0  # datagrams the socket took
+        self.send_errors = 0  # datagrams it refused (or errors it reported after taking them)
+        self.send_problem: str | None = None  # the latest of those, in words
+        self._send_problems_said: set[tuple[str, int | None]] = set()
 
     # ---------------------------------------------------------------------------- asyncio
 
@@ -199,13 +205,49 @@ class VehicleLink(asyncio.DatagramProtocol):
             self._handle(msg, now)
 
     def error_received(self, exc: Exception) -> None:  # type: ignore[override]
-        pass  # the peer is not listening (yet): the vehicle alarm shows it
+        """asyncio hands a send the socket refused here, not to the sender (an IPv6 peer from an
+        IPv4 socket, a broadcast address, no route to the host, a firewall).  This used to pass,
+        while `sent` counted every such datagram and the station looked as if it spoke to the
+        vehicle; now it is counted in `send_errors` and each kind is said once on stderr (not on
+        every heartbeat, for as long as it lasts).  A peer that is not listening (yet) does not
+        come here on Linux (ICMP errors reach only a connected socket): the vehicle alarm shows it."""
+        self.send_errors += 1
+        self.send_problem = str(getattr(exc, "strerror", None) or exc)
+        kind = (type(exc).__name__, getattr(exc, "errno", None))
+        if kind not in self._send_problems_said:
+            self._send_problems_said.add(kind)
+            to = "the vehicle" if self.peer is None else _address_text(self.peer)
+            print(f"groundstation: warning: --vehicle {_endpoint_text(self.endpoint)}: cannot send to "
+                  f"{to} ({self.send_problem}); such datagrams are dropped and counted, and this is "
+                  f"said only once", file=sys.stderr, flush=True)
 
-    def transmit(self, data: bytes) -> None:
+    def transmit(self, data: bytes) -> bool:
+        """Send one datagram to the peer: True when the socket took it, False (and not counted in
+        `sent`) when there is no socket or peer yet, or the socket refused it."""
         if self.transport is None or self.peer is None or self.transport.is_closing():
-            return
+            return False
+        errors = self.send_errors
+        # a refusal comes back through error_received before sendto returns
         self.transport.sendto(data, self.peer)
+        if self.send_errors != errors:
+            return False
         self.sent += 1
+        return True
+
+    async def _open_socket(self, peer_host: str | None = None) -> None:
+        """udpout: (re)open the socket, of `peer_host`'s address family (a number; None: IPv4,
+        the guess for a name not looked up yet).  It was always bound to 0.0.0.0, and an IPv6 peer
+        (``udpout:[::1]:P``, a name whose first answer is IPv6) was sent nothing, silently."""
+        family, local_host = _socket_for(peer_host, self.endpoint.host)
+        old = self.transport
+        loop = asyncio.get_running_loop()
+        await loop.create_datagram_endpoint(lambda: self, local_addr=(local_host, 0), family=family)
+        if old is not None and old is not self.transport:
+            old.close()
+
+    def _socket_family(self) -> int | None:
+        sock = None if self.transport is None else self.transport.get_extra_info("socket")
+        return None if sock is None else sock.family
 
     # ---------------------------------------------------------------------------- messages
 
@@ -238,10 +280,11 @@ class VehicleLink(asyncio.DatagramProtocol):
                 and self.clock() - self.status_heard_s <= self.model.lost_after_s)
 
     async def _find_peer(self, period_s: float) -> None:
-        """udpout: look the host up until it resolves (said once on stderr, and when it does)."""
+        """udpout: look the host up until it resolves (said once on stderr, and when it does), and
+        send from a socket of its number's family (see `_open_socket`)."""
         while self.peer is None:
             try:
-                self.peer = await self._look_up((self.endpoint.host, self.endpoint.port))
+                peer = await self._look_up((self.endpoint.host, self.endpoint.port))
             except OSError as exc:
                 if self.peer_problem is None:
                     self.peer_problem = f"host {self.endpoint.host} does not resolve ({exc.strerror or exc})"
@@ -249,6 +292,19 @@ class VehicleLink(asyncio.DatagramProtocol):
                           f"{self.peer_problem}; nothing goes to the vehicle until it does (retrying "
                           f"every {period_s:g} s)", file=sys.stderr, flush=True)
                 await asyncio.sleep(period_s)
+                continue
+            family, _ = _socket_for(peer[0], self.endpoint.host)
+            current = self._socket_family()
+            if current is not None and current != family:
+                # a name opened as IPv4 (the guess) whose number is IPv6: from that socket nothing
+                # would leave.  Reopened before the peer is set, so that no datagram (a command
+                # from the page meanwhile) is tried from the old one.
+                try:
+                    await self._open_socket(peer[0])
+                except OSError as exc:  # IPv6 off on this host: each send's error says it, counted
+                    print(f"groundstation: warning: --vehicle {_endpoint_text(self.endpoint)}: cannot "
+                          f"open a socket for {peer[0]} ({exc.strerror or exc})", file=sys.stderr, flush=True)
+            self.peer = peer
         if self.peer_problem is not None:
             print(f"groundstation: --vehicle {self.endpoint.host} resolves now ({self.peer[0]})",
                   file=sys.stderr, flush=True)
@@ -268,14 +324,47 @@ class VehicleLink(asyncio.DatagramProtocol):
             await asyncio.sleep(period_s)
 
 
+def _numeric_host(host: str) -> bool:
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        return False
+    return True
+
+
+def _socket_for(peer_host: str | None, endpoint_host: str) -> tuple[int, str]:
+    """udpout: the address family and local address for a socket that sends to `peer_host` (a
+    number; None: not looked up yet, taken for IPv4): its family's loopback for a peer on the
+    loopback, so that nothing from the network reaches the socket, else any address."""
+    if peer_host is None:
+        return socket.AF_INET, "127.0.0.1" if endpoint_host == "localhost" else "0.0.0.0"
+    ip = ipaddress.ip_address(peer_host)
+    if ip.version == 6:
+        return socket.AF_INET6, "::1" if ip.is_loopback else "::"
+    return socket.AF_INET, "127.0.0.1" if ip.is_loopback else "0.0.0.0"
+
+
+def _address_text(address: tuple) -> str:
+    host, port = address[0], address[1]
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+
+
+def _endpoint_text(endpoint: Endpoint) -> str:
+    return f"{endpoint.mode}:{_address_text((endpoint.host, endpoint.port))}"
+
+
 async def open_vehicle_link(model: LinkModel, sender: CommandSender, endpoint: Endpoint,
                             clock: Clock = time.monotonic) -> VehicleLink:
+    """The link, its socket open: udpin bound to the endpoint; udpout of the peer's address family
+    when the host is a number (the peer is known at once), else IPv4 until `run` has looked the name
+    up (which does not hold the start up, and reopens the socket if the number is IPv6)."""
     loop = asyncio.get_running_loop()
+    link = VehicleLink(model, sender, endpoint, clock)
     if endpoint.mode == "udpin":
-        _, proto = await loop.create_datagram_endpoint(
-            lambda: VehicleLink(model, sender, endpoint, clock), local_addr=(endpoint.host, endpoint.port))
+        await loop.create_datagram_endpoint(lambda: link, local_addr=(endpoint.host, endpoint.port))
+    elif _numeric_host(endpoint.host):
+        link.peer = (endpoint.host, endpoint.port)
+        await link._open_socket(endpoint.host)
     else:
-        _, proto = await loop.create_datagram_endpoint(
-            lambda: VehicleLink(model, sender, endpoint, clock),
-            local_addr=("127.0.0.1" if endpoint.host in ("127.0.0.1", "localhost") else "0.0.0.0", 0))
-    return proto  # type: ignore[return-value]
+        await link._open_socket(None)
+    return link

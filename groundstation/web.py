@@ -12,8 +12,10 @@ Live routes: ``GET /api/state`` (the :class:`~groundstation.link_model.LinkModel
 ``GET /api/events`` (the same snapshot as Server-Sent Events, 10 per second), ``GET
 /api/preview.jpg`` (newest preview), ``POST /api/track/rectangle`` ``{x1, y1, x2, y2, frame?}``,
 ``POST /api/track/point`` ``{x, y, radius?, frame?}``, ``POST /api/stop`` — each command answers
-with its COMMAND_ACK result once the vehicle has answered (or timed out).  ``frame`` is the index
-of the preview the operator drew on (the page sends it; `commands.with_shown_frame`).
+with its COMMAND_ACK result once the vehicle has answered (or timed out), or with ``"superseded"``
+as soon as a newer command of the same kind replaces it unanswered (a second box drawn before the
+first was ACKed: the newer request carries the outcome; the page shows that one).  ``frame`` is the
+index of the preview the operator drew on (the page sends it; `commands.with_shown_frame`).
 
 Safety (issue 5):
 

@@ -8,13 +8,16 @@ from __future__ import annotations
 import asyncio
 import http.client
 import json
+import socket
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from groundstation.cli import open_live_station
-from groundstation.commands import CommandError, CommandSender, parse_key, validate_point, validate_rectangle
+from groundstation.commands import (SUPERSEDED, CommandError, CommandSender, parse_key, validate_point,
+                                    validate_rectangle)
 from gs_loopback import LoopbackOnboard, StationThread
 from onboard.config import key_from_file_bytes
 from onboard.core.types import CameraModel, SelectTarget, StopTracking
@@ -91,7 +94,110 @@ def test_unsigned_reply_is_rejected_when_signing():
     assert sender.rejected == 1
 
 
+def test_every_packet_carries_the_next_sequence_number():
+    """pymavlink's `pack` leaves `mav.seq` as it is (only `MAVLink.send` advances it): every
+    heartbeat, request and command went out as seq 0.  Now each packet has the next number, round
+    past 255 to 0, signed packets too (the signature covers the sequence number)."""
+    plain, signed = CommandSender(target_system=1), CommandSender(target_system=1, key=KEY, initial_timestamp=1000)
+    for sender, key in ((plain, None), (signed, KEY)):
+        rx = mavlink.MAVLink(None)
+        rx.signing.secret_key = key
+        kinds = (sender.heartbeat, lambda: sender.request_message(259),
+                 lambda: sender.set_message_interval(263, 200_000),
+                 lambda: sender.command_long(mavlink.MAV_CMD_CAMERA_STOP_TRACKING, ()))
+        seqs = [rx.parse_char(bytearray(kinds[i % 4]())).get_seq() for i in range(600)]  # past 255, twice
+        assert seqs == [i % 256 for i in range(600)], seqs[:8]
+        assert rx.total_receive_errors == 0
+    assert signed.mav.signing.timestamp > 1000
+
+
 # ------------------------------------------------------------------------------------ over UDP
+
+
+def test_a_receiver_counts_no_loss_in_the_stations_packets():
+    """What seq 0 on every packet did to a receiver: pymavlink's mavutil (as MAVProxy, mavlink-router
+    and an autopilot's link statistics) counted 255 packets lost for each one received from the
+    station.  The station's own traffic (heartbeat, requests, commands and their re-sends) over
+    UDP to a mavutil connection: consecutive numbers, no loss counted."""
+    from pymavlink import mavutil
+
+    vehicle = mavutil.mavlink_connection("udpin:127.0.0.1:0")  # answers no command
+    loop = StationThread()
+    st = loop.call(open_live_station(listen=("127.0.0.1", 0), http=("127.0.0.1", 0),
+                                     vehicle=f"udpout:127.0.0.1:{vehicle.port.getsockname()[1]}"))
+    st.sender.ack_timeout_s = 0.1
+    try:
+        for _ in range(3):
+            status, r = _post(st.server.port, "/api/stop", {})
+            assert status == 200 and r["result"] == "timeout" and r["attempts"] == 3, r
+        seqs = []
+        deadline = time.monotonic() + 5
+        while len(seqs) < 12 and time.monotonic() < deadline:
+            m = vehicle.recv_match(blocking=True, timeout=0.5)
+            if m is not None and m.get_srcSystem() == 255:
+                seqs.append(m.get_seq())
+        assert len(seqs) >= 12, seqs  # 3 from the link's first turn, 9 for the three stops
+        assert seqs == [(seqs[0] + i) % 256 for i in range(len(seqs))], seqs
+        assert vehicle.mav_loss == 0
+    finally:
+        loop.call(st.close())
+        loop.stop()
+        vehicle.close()
+
+
+def _command_long(vehicle: socket.socket, codec, command: int, param1: float):
+    """The next COMMAND_LONG `command` with `param1` the vehicle's socket receives, and from where
+    (heartbeats and requests in between are skipped)."""
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline:
+        data, addr = vehicle.recvfrom(4096)
+        for m in codec.parse_buffer(data) or []:
+            if m.get_type() == "COMMAND_LONG" and m.command == command and m.param1 == pytest.approx(param1):
+                return m, addr
+    raise AssertionError(f"command {command} (param1 {param1}) never reached the vehicle")
+
+
+def test_a_second_box_before_the_first_is_acked_answers_the_first_superseded():
+    """The operator draws a box, then another before the vehicle ACKed the first: the first
+    request got no answer at all (the sender cancelled the first's wait, the web server took the
+    CancelledError for its own and closed the connection), and the page saw a network error.  Now
+    the first answers at once with "superseded" and the vehicle's ACK answers the second.  The
+    vehicle is a plain UDP socket on 127.0.0.1 that ACKs only when the test says so."""
+    rect = mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE
+    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    vehicle.bind(("127.0.0.1", 0))
+    vehicle.settimeout(5)
+    codec = mavlink.MAVLink(None)
+    loop = StationThread()
+    st = loop.call(open_live_station(listen=("127.0.0.1", 0), http=("127.0.0.1", 0),
+                                     vehicle=f"udpout:127.0.0.1:{vehicle.getsockname()[1]}"))
+    st.sender.ack_timeout_s = 5.0  # no re-send of the first while the test draws the second
+    port = st.server.port
+    first_box = {"x1": 0.1, "y1": 0.1, "x2": 0.2, "y2": 0.2}
+    second_box = {"x1": 0.5, "y1": 0.5, "x2": 0.6, "y2": 0.6}
+    try:
+        with ThreadPoolExecutor(2) as pool:
+            first = pool.submit(_post, port, "/api/track/rectangle", first_box)
+            _command_long(vehicle, codec, rect, 0.1)  # out, and unanswered
+            second = pool.submit(_post, port, "/api/track/rectangle", second_box)
+            status, r = first.result(timeout=5)
+            assert status == 200, r
+            assert r["result"] == SUPERSEDED and not r["accepted"] and r["attempts"] == 1, r
+            assert r["params"] == pytest.approx([0.1, 0.1, 0.2, 0.2])
+            msg, station = _command_long(vehicle, codec, rect, 0.5)
+            camera = mavlink.MAVLink(None, srcSystem=1, srcComponent=mavlink.MAV_COMP_ID_CAMERA)
+            vehicle.sendto(mavlink.MAVLink_command_ack_message(
+                rect, mavlink.MAV_RESULT_ACCEPTED, 0, 0, 255, 190).pack(camera), station)
+            status, r = second.result(timeout=5)
+            assert status == 200 and r["result"] == "accepted" and r["accepted"], r
+        # the page's line is the second box's: the first's answer did not overwrite it
+        s = _state(port)
+        assert s["command"]["result"] == "accepted"
+        assert s["command"]["params"] == pytest.approx([0.5, 0.5, 0.6, 0.6])
+    finally:
+        loop.call(st.close())
+        loop.stop()
+        vehicle.close()
 
 
 def _post(port: int, path: str, body, content_type: str = "application/json"):

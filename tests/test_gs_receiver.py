@@ -1,5 +1,6 @@
 """Ground-station receiver over real UDP sockets on 127.0.0.1, observed through the HTTP state endpoint:
-loss, reordering, duplicates, garbage, preview reassembly, link-loss alarm and its recovery."""
+loss, reordering, duplicates, garbage, preview reassembly, link-loss alarm and its recovery; and the
+vehicle link's sending: a name looked up and retried, an IPv6 vehicle (on ::1), a refused send."""
 
 from __future__ import annotations
 
@@ -9,8 +10,10 @@ import random
 import socket
 import time
 import zlib
+from concurrent.futures import ThreadPoolExecutor
 
 import pytest
+from pymavlink.dialects.v20 import common as mavlink
 
 from groundstation.cli import open_live_station
 from gs_loopback import StationThread
@@ -189,5 +192,106 @@ def test_a_vehicle_host_name_is_looked_up_off_the_loop_and_retried(monkeypatch, 
         assert "groundstation: --vehicle vehicle.test resolves now (127.0.0.1)" in capsys.readouterr().err
     finally:
         vehicle.close()
+        loop.call(st.close())
+        loop.stop()
+
+
+def _ipv6_loopback_problem() -> str | None:
+    """Why this host has no usable IPv6 loopback (a container with IPv6 off), or None."""
+    try:
+        with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as a, \
+                socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as b:
+            a.bind(("::1", 0))
+            b.settimeout(1)
+            b.bind(("::1", 0))
+            a.sendto(b"x", b.getsockname())
+            b.recvfrom(16)
+    except OSError as exc:
+        return f"no usable IPv6 loopback ::1 here ({exc.strerror or exc})"
+    return None
+
+
+def _post_stop(st):
+    c = http.client.HTTPConnection("127.0.0.1", st.server.port, timeout=10)
+    try:
+        c.request("POST", "/api/stop", body=b"{}", headers={"Content-Type": "application/json"})
+        r = c.getresponse()
+        return r.status, json.loads(r.read())
+    finally:
+        c.close()
+
+
+@pytest.mark.parametrize("host", ["[::1]", "vehicle6.test"], ids=["ipv6-number", "name-resolving-to-ipv6"])
+def test_udpout_to_an_ipv6_vehicle_reaches_it_and_hears_its_ack(host, monkeypatch):
+    """`--vehicle udpout:[::1]:P`, or a name whose first answer is IPv6 (`localhost` on a dual-stack
+    Debian host, a ground station's mDNS/AAAA name): the socket was always IPv4 (bound to 0.0.0.0),
+    every datagram to the IPv6 peer failed inside asyncio, unsaid, while `sent` counted it.  Now the
+    socket is of the peer's family (a name's reopened once it resolves): the heartbeat arrives, and a
+    command is ACKed by the vehicle over the same path."""
+    why = _ipv6_loopback_problem()
+    if why is not None:
+        pytest.skip(why)
+    real_getaddrinfo = socket.getaddrinfo
+
+    def getaddrinfo(name, *args, **kwargs):  # this host's resolver knows no AAAA name
+        return real_getaddrinfo("::1" if name == "vehicle6.test" else name, *args, **kwargs)
+
+    monkeypatch.setattr(socket, "getaddrinfo", getaddrinfo)
+    vehicle = socket.socket(socket.AF_INET6, socket.SOCK_DGRAM)
+    vehicle.bind(("::1", 0))
+    vehicle.settimeout(5)
+    loop = StationThread()
+    st = loop.call(open_live_station(listen=("127.0.0.1", 0), http=("127.0.0.1", 0),
+                                     vehicle=f"udpout:{host}:{vehicle.getsockname()[1]}"))
+    st.sender.ack_timeout_s = 5.0  # answered by the test, not re-sent meanwhile
+    codec = mavlink.MAVLink(None)
+    try:
+        data, _ = vehicle.recvfrom(4096)  # the station's heartbeat (it used to time out here)
+        assert [m.get_type() for m in codec.parse_buffer(data)] == ["HEARTBEAT"]
+        with ThreadPoolExecutor(1) as pool:
+            stop = pool.submit(_post_stop, st)
+            while True:  # the stop among the heartbeats and requests
+                data, station = vehicle.recvfrom(4096)
+                if any(m.get_type() == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_CAMERA_STOP_TRACKING
+                       for m in codec.parse_buffer(data) or []):
+                    break
+            camera = mavlink.MAVLink(None, srcSystem=1, srcComponent=mavlink.MAV_COMP_ID_CAMERA)
+            vehicle.sendto(mavlink.MAVLink_command_ack_message(
+                mavlink.MAV_CMD_CAMERA_STOP_TRACKING, mavlink.MAV_RESULT_ACCEPTED, 0, 0, 255, 190).pack(camera),
+                station)
+            status, r = stop.result(timeout=10)
+        assert status == 200 and r["result"] == "accepted", r
+        assert st.link.transport.get_extra_info("socket").family == socket.AF_INET6
+        assert st.link.sent >= 2 and st.link.send_errors == 0
+    finally:
+        vehicle.close()
+        loop.call(st.close())
+        loop.stop()
+
+
+def test_a_datagram_the_socket_refuses_is_counted_not_sent_and_said_once(capsys):
+    """asyncio hands a send the socket refuses to the protocol's `error_received`, which passed:
+    `sent` counted the datagram and the station looked as if it spoke to the vehicle.  Here the
+    kernel refuses every one for real (a broadcast address, from a socket without SO_BROADCAST):
+    none is counted as sent, each is counted as an error, and stderr says so once, not once per
+    heartbeat and command."""
+    loop = StationThread()
+    st = loop.call(open_live_station(listen=("127.0.0.1", 0), http=("127.0.0.1", 0),
+                                     vehicle="udpout:255.255.255.255:14550"))
+    st.sender.ack_timeout_s = 0.1
+    try:
+        for _ in range(2):
+            status, r = _post_stop(st)
+            assert status == 200 and r["result"] == "timeout" and r["attempts"] == 3, r
+        link = st.link
+        assert link.sent == 0
+        assert link.send_errors >= 3 + 6  # the link's first turn, then two stops sent three times each
+        assert link.send_problem
+        assert link.transmit(st.sender.heartbeat()) is False
+        warned = [line for line in capsys.readouterr().err.splitlines() if "255.255.255.255" in line]
+        assert warned == [f"groundstation: warning: --vehicle udpout:255.255.255.255:14550: cannot send to "
+                          f"255.255.255.255:14550 ({link.send_problem}); such datagrams are dropped and "
+                          f"counted, and this is said only once"], warned
+    finally:
         loop.call(st.close())
         loop.stop()

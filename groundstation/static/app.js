@@ -189,6 +189,9 @@ async function post(path, body) {
   try { data = await res.json(); } catch (e) { /* empty */ }
   // refused before it went out (a bad box, no link): kept like an unsent one
   if (!res.ok) { showFailed(path, data.error || `HTTP ${res.status}`); return; }
+  // a newer box replaced this one before the vehicle answered: the newer one's line (pending,
+  // then its ack) is the one that matters, not this one's shown as a failure in between
+  if (data.result === "superseded") return;
   showAck(data.command, data.result);
 }
 
