@@ -11,8 +11,11 @@ and a recording's samples are stamped with the whole log's clock mapping
 
 from __future__ import annotations
 
+import contextlib
 import heapq
 import json
+import math
+import os
 import time
 from collections import deque
 from dataclasses import dataclass, replace
@@ -20,6 +23,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
 import cv2
+import numpy as np
 
 from .core.engine import Engine, EngineConfig, validate_roi
 from .core.sync import SyncConfig, clock_pairs, post_flight_clock
@@ -190,12 +194,20 @@ def replay_recording(folder: Path, options: ReplayOptions, *,
     the frame-time offset applied (:func:`time_offset_note`), which MAVLink system the telemetry
     came from when several sent it (`recording.vehicle_system_note`), and without ``smooth``,
     that its telemetry clock mapped as live strays from the whole log's mapping
-    (:func:`live_clock_note`)."""
-    from .adapters.recording import CorruptFrame, iter_frames, load_recording, vehicle_system_note
+    (:func:`live_clock_note`), and what a damaged telemetry.tlog lost (`tlog.damage_note`)."""
+    from .adapters.recording import (TELEMETRY, CorruptFrame, iter_frames, load_recording,
+                                     vehicle_system_note)
+    from .adapters.tlog import damage_note
 
     refuse_options_for(options, mcap=False)
     recording = load_recording(folder, time_offset_us=options.time_offset_us,
                                system_id=options.system_id)
+    if on_note is not None:
+        # bad CRCs, garbage and a cut tail were counted by the framer and said nowhere: 8 % of
+        # the packets gone was "0 degraded" with no word
+        note = damage_note(recording.telemetry.stats, TELEMETRY)
+        if note is not None:
+            on_note(note)
     if on_note is not None and options.time_offset_us:
         on_note(time_offset_note(options.time_offset_us))
     if on_note is not None:
@@ -292,28 +304,58 @@ def live_clock_note(events, config: TimebaseConfig = TimebaseConfig()) -> str | 
 
 def write_results(path: Path, results: Iterable[FrameResult]) -> None:
     """results.jsonl, DESIGN.md's schema, as the live service writes it (`results_line`: a
-    number that is not finite as null; it raised here, after the whole replay)."""
+    number that is not finite as null; it raised here, after the whole replay).
+
+    Written to ``PATH.part`` beside it and moved over `path` once whole: a disk that filled
+    left a results file cut mid-line (and a traceback), which `onboard eval` then refused or,
+    cut at a line's end, scored as a shorter replay.  Now `path` is either the whole new file or
+    what it was before, and the failure is a UserError ("cannot write PATH: No space left on
+    device").  A target that is not a regular file (/dev/null, /dev/full, a pipe, a process
+    substitution's /dev/fd/N) cannot be replaced by a rename, and a rename would put a file in
+    place of a symlink rather than write through it (/dev/stdout is one, to whatever stdout is):
+    those are written directly, as before, with the same UserError."""
     from .results_jsonl import results_line, results_record
 
-    with open(path, "w", encoding="utf-8") as fh:
-        for r in results:
-            fh.write(results_line(results_record(r)) + "\n")
+    target = Path(path)
+    direct = target.is_symlink() or (target.exists() and not target.is_file())
+    part = target if direct else target.with_name(target.name + ".part")
+    try:
+        with open(part, "w", encoding="utf-8") as fh:  # a write error may surface at close
+            for r in results:
+                fh.write(results_line(results_record(r)) + "\n")
+        if not direct:
+            os.replace(part, target)
+    except OSError as exc:
+        raise UserError(f"cannot write {path}: {exc.strerror or exc}") from None
+    finally:
+        if not direct:  # what a failed write left (after the move there is nothing left)
+            with contextlib.suppress(OSError):
+                part.unlink(missing_ok=True)
 
 
 def write_mask(folder: Path, result: FrameResult) -> None:
     """The frame's mask as ``folder/{frame:06d}.png`` (DESIGN.md), the folder made with the first
-    mask; UserError when it cannot be written (a full disk: cv2.imwrite only returns False, and
-    the masks after it were lost without a word)."""
+    mask; UserError when it cannot be written.
+
+    Encoded in memory and written by Python, which raises on a full disk: cv2.imwrite never
+    checks the fclose that a small PNG's bytes reach the disk in, so on a full disk it returned
+    True and left 0-byte masks, "0 degraded", rc 0 (and `onboard eval` later counted them as
+    missing)."""
     if result.mask is None:
         return
     path = folder / f"{result.frame:06d}.png"
-    if not cv2.imwrite(str(path), result.mask):
+    ok, png = cv2.imencode(".png", result.mask)
+    if not ok:
+        raise UserError(f"cannot encode the mask {path} as PNG")
+    data = png.tobytes()
+    try:
         try:
+            path.write_bytes(data)
+        except FileNotFoundError:  # the first mask: its folder is made now
             folder.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise UserError(f"cannot write the mask {path}: {exc.strerror}") from None
-        if not cv2.imwrite(str(path), result.mask):
-            raise UserError(f"cannot write the mask {path}")
+            path.write_bytes(data)
+    except OSError as exc:
+        raise UserError(f"cannot write the mask {path}: {exc.strerror or exc}") from None
 
 
 def read_results(path: Path) -> list[dict]:
@@ -343,11 +385,18 @@ def read_results(path: Path) -> list[dict]:
 
 def _result_row_problem(row: object) -> str | None:
     """What makes `row` no results line, for the fields that the figures read; None if fine.
-    Only `frame` is required, so a hand-made file of transforms alone is scored too."""
+    Only `frame` is required, so a hand-made file of transforms alone is scored too.
+
+    Numbers must be finite: json.loads takes a bare NaN or Infinity (no writer of ours emits
+    them, `results_line` writes null), and a NaN track was scored as a lost track, a NaN
+    `prev_from_cur` ended `onboard eval` in a traceback.  `prev_from_cur` must be invertible as
+    well: the window figures carry a box forward with its inverse (a matrix of zeros was
+    ``LinAlgError: Singular matrix``)."""
 
     def numbers(v: object, n: int) -> bool:
         return isinstance(v, list) and len(v) == n and all(
-            isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+            for x in v)
 
     if not isinstance(row, dict):
         return "not a JSON object"
@@ -356,10 +405,22 @@ def _result_row_problem(row: object) -> str | None:
         return "'frame' must be the frame's number"
     for key, n in (("prev_from_cur", 9), ("track", 4), ("window", 4)):
         if row.get(key) is not None and not numbers(row[key], n):
-            return f"'{key}' must be null or {n} numbers"
+            return f"'{key}' must be null or {n} finite numbers"
+    h = row.get("prev_from_cur")
+    if h is not None and _singular(np.reshape(np.asarray(h, dtype=float), (3, 3))):
+        return f"'prev_from_cur' {h} is singular: a homography between two frames has an inverse"
     objects = row.get("objects", [])
     if not isinstance(objects, list) or not all(numbers(o, 4) for o in objects):
-        return "'objects' must be a list of [x, y, w, h] boxes"
+        return "'objects' must be a list of [x, y, w, h] boxes of finite numbers"
     if not isinstance(row.get("status", ""), str):
         return "'status' must be a string"
     return None
+
+
+def _singular(h: np.ndarray) -> bool:
+    """True when the 3x3 `h` has no usable inverse.  Judged by its singular values' ratio, not by
+    its determinant, so that a homography's arbitrary scale (any multiple maps the same) does
+    not decide it; 1e-12 leaves room for translations of many thousand pixels (a condition
+    number near 1e8)."""
+    s = np.linalg.svd(h, compute_uv=False)
+    return not s[-1] > s[0] * 1e-12

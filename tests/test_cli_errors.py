@@ -166,6 +166,94 @@ def test_a_mask_that_cannot_be_written_is_an_error_not_a_lost_file(tmp_path):
         write_mask(blocker / "masks", result)
 
 
+def test_a_homography_at_any_scale_or_with_a_large_shift_is_a_results_line():
+    """Singular is judged by the singular values' ratio, not the determinant: a homography
+    means the same at any scale, and a shift of thousands of pixels is still one."""
+    from onboard.replay import _result_row_problem
+
+    for h in ([1e-5, 0, 0, 0, 1e-5, 0, 0, 0, 1e-5], [1, 0, 5000, 0, 1, -8000, 0, 0, 1],
+              [0.9, -0.1, 30, 0.1, 0.9, -12, 1e-4, 0, 1]):
+        assert _result_row_problem({"frame": 0, "prev_from_cur": h}) is None, h
+
+
+def test_a_replay_onto_a_full_disk_is_one_line(flight, tmp_path):
+    # the results were written after the whole replay and a full disk was a traceback (an
+    # OSError from write or close names no file, so the CLI's net let it through)
+    done = subprocess.run([sys.executable, "-m", "onboard.cli", "replay", str(flight), "--out",
+                           "/dev/full", "--no-segment", "--no-progress"],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert done.stderr.strip() == "onboard: error: cannot write /dev/full: No space left on device"
+
+
+def test_results_that_cannot_be_written_whole_keep_the_previous_file(tmp_path):
+    """A disk that fills mid-file left results cut mid-line; now the previous file stays and
+    nothing is left beside it."""
+    import errno
+    import os
+
+    from onboard.core.types import FrameResult
+    from onboard.errors import UserError
+    from onboard.replay import read_results, write_results
+
+    def result(k: int) -> FrameResult:
+        return FrameResult(frame=k, t_us=k, prev_from_cur=None, track=None, score=None, window=None,
+                           objects=(), ms=1.0, status="ok")
+
+    out = tmp_path / "r.jsonl"
+    write_results(out, [result(0), result(1)])
+    before = out.read_bytes()
+    assert [r["frame"] for r in read_results(out)] == [0, 1]
+
+    def filling():
+        yield result(0)
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))  # what write() raises on a full disk
+
+    with pytest.raises(UserError, match=f"cannot write {out}: No space left on device"):
+        write_results(out, filling())
+    assert out.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.jsonl"]
+    # a symlink is written through, not replaced by a file
+    link = tmp_path / "link.jsonl"
+    link.symlink_to(out)
+    write_results(link, [result(5)])
+    assert link.is_symlink() and [r["frame"] for r in read_results(out)] == [5]
+
+
+def test_a_mask_on_a_full_disk_is_an_error_not_an_empty_file(tmp_path):
+    """cv2.imwrite returns True for a small PNG on a full disk (the failing fclose goes
+    unchecked) and the masks were 0-byte files; /dev/full fails the same way."""
+    from onboard.core.types import FrameResult
+    from onboard.errors import UserError
+    from onboard.replay import write_mask
+
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    (masks / "000003.png").symlink_to("/dev/full")
+    result = FrameResult(frame=3, t_us=0, prev_from_cur=None, track=None, score=None, window=None,
+                         objects=(), ms=1.0, status="ok", mask=np.zeros((4, 4), np.uint8))
+    with pytest.raises(UserError, match="cannot write the mask .*000003.png: No space left on device"):
+        write_mask(masks, result)
+    (masks / "000003.png").unlink()
+    write_mask(masks, result)  # and a mask that can be written is a PNG of it
+    import cv2
+
+    assert np.array_equal(cv2.imread(str(masks / "000003.png"), cv2.IMREAD_UNCHANGED), result.mask)
+
+
+def test_replay_masks_onto_a_full_disk_fail_the_replay(flight, tmp_path):
+    # it said "N frames -> … (0 degraded)", rc 0, with every mask 0 bytes
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    n = len((flight / "frames.csv").read_text().splitlines()) - 1
+    for k in range(n):
+        (masks / f"{k:06d}.png").symlink_to("/dev/full")
+    done = replay(flight, tmp_path, "--masks", str(masks))
+    assert done.returncode == 2, done.stdout + done.stderr
+    line = one_error_line(done)
+    assert "cannot write the mask" in line and "No space left on device" in line, line
+
+
 def test_fault_suite_refuses_an_unwritable_report_before_it_runs(tmp_path):
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder")
@@ -317,7 +405,21 @@ def test_replay_flags_that_did_nothing_or_said_too_little(flight, tmp_path, args
                                        ("[1, 2]", "JSON object"),
                                        ('{"frame": 1, "track": [1, 2, 3]}', "'track'"),
                                        ('{"frame": 1, "prev_from_cur": [1, 0, 0]}', "'prev_from_cur'"),
-                                       ('{"frame": 1, "objects": [[1, 2]]}', "'objects'")])
+                                       ('{"frame": 1, "objects": [[1, 2]]}', "'objects'"),
+                                       # json.loads takes NaN and Infinity: a traceback in the
+                                       # window figures, or a NaN track scored as a lost one
+                                       ('{"frame": 1, "prev_from_cur": [NaN, 0, 0, 0, 1, 0, 0, 0, 1]}',
+                                        "'prev_from_cur' must be null or 9 finite numbers"),
+                                       ('{"frame": 1, "prev_from_cur": [1, 0, Infinity, 0, 1, 0, 0, 0, 1]}',
+                                        "'prev_from_cur' must be null or 9 finite numbers"),
+                                       ('{"frame": 1, "track": [1, NaN, 3, 4]}',
+                                        "'track' must be null or 4 finite numbers"),
+                                       ('{"frame": 1, "objects": [[1, 2, -Infinity, 4]]}', "'objects'"),
+                                       # LinAlgError: Singular matrix, from inverting it
+                                       ('{"frame": 1, "prev_from_cur": [0, 0, 0, 0, 0, 0, 0, 0, 0]}',
+                                        "is singular"),
+                                       ('{"frame": 1, "prev_from_cur": [1, 0, 0, 0, 1, 0, 0, 0, 0]}',
+                                        "is singular")])
 def test_eval_names_a_results_line_that_breaks_the_schema(flight, tmp_path, line, word):
     good = '{"frame": 0, "prev_from_cur": null, "track": null, "objects": [], "status": "ok"}'
     (tmp_path / "bad.jsonl").write_text(good + "\n" + line + "\n")

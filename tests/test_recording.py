@@ -132,6 +132,49 @@ def test_replay_names_the_frames_it_skipped(tmp_path, capsys):
     assert line.endswith("; 1 skipped, corrupt or an engine error: frame 2)"), line
 
 
+def test_replay_says_what_a_damaged_tlog_lost(tmp_path):
+    from onboard.core.engine import EngineConfig
+    from onboard.replay import ReplayOptions, replay_recording
+
+    root = make_recording(tmp_path / "r")
+    clean: list[str] = []
+    replay_recording(root, ReplayOptions(engine=EngineConfig()), on_note=clean.append)
+    assert not any("damaged" in n for n in clean), clean
+    # four records with a flipped payload byte (a bad CRC each): replayed as "0 degraded" with
+    # no word that their telemetry was dropped
+    recs = list(iter_tlog_packets(root / "telemetry.tlog"))
+    for k in (3, 10, 17, 24):
+        t, pkt = recs[k]
+        recs[k] = (t, pkt[:12] + bytes([pkt[12] ^ 0xFF]) + pkt[13:])
+    write_tlog(root / "telemetry.tlog", recs)
+    notes: list[str] = []
+    replay_recording(root, ReplayOptions(engine=EngineConfig()), on_note=notes.append)
+    damaged = [n for n in notes if n.startswith("note: telemetry.tlog is damaged: ")]
+    assert len(damaged) == 1 and f"4 of {len(recs)} records with a bad CRC" in damaged[0], notes
+
+
+def test_camera_toml_in_another_encoding_is_named_and_a_bom_is_read_past(tmp_path):
+    # Latin-1 was tomllib's UnicodeDecodeError traceback; a BOM "Invalid statement (at line 1,
+    # column 1)"
+    root = make_recording(tmp_path / "r")
+    (root / "camera.toml").write_bytes("# caf\u00e9\n".encode("latin-1") + CAMERA.encode())
+    msg = _err(root)
+    assert msg.startswith("camera.toml: not UTF-8 text") and "0xe9 on line 1" in msg, msg
+    (root / "camera.toml").write_bytes(b"\xef\xbb\xbf" + CAMERA.encode())
+    assert load_recording(root).camera.width_px == W
+
+
+def test_a_stray_quote_in_a_long_frames_csv_is_named(tmp_path):
+    # the quote took the rest of the file into one field: _csv.Error (field larger than field
+    # limit) as a traceback
+    root = make_recording(tmp_path / "r")
+    rows = ["frame,t_us"] + [f"{k},{T0 + 100_000 * k}" for k in range(10_000)]
+    rows[3] = '"' + rows[3]
+    (root / "frames.csv").write_text("\n".join(rows) + "\n")
+    msg = _err(root)
+    assert msg.startswith("frames.csv line 4: not CSV (") and "quote" in msg, msg
+
+
 def test_camera_toml_with_pixel_intrinsics(tmp_path):
     p = tmp_path / "camera.toml"
     p.write_text("width = 640\nheight = 480\nfx = 500\nfy = 510.5\nmount_yaw_deg = 0\nfps = 15\n")

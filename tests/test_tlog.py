@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as apm
 
-from onboard.adapters.tlog import FramingStats, iter_tlog_packets, read_tlog, write_tlog
+from onboard.adapters.tlog import FramingStats, damage_note, iter_tlog_packets, read_tlog, write_tlog
 from onboard.core.types import AttitudeSample, ClockSample, PositionSample, RangeSample
 from onboard.errors import UserError
 
@@ -98,6 +98,33 @@ def test_corrupt_payload_byte_is_a_bad_crc_not_an_exception(tmp_path):
     recs[3] = (ts, bytes(broken))
     t = read_tlog(_write(tmp_path / "e.tlog", recs))
     assert t.stats.bad_crc == 1 and t.stats.records == 8 and len(t.events) == 7
+
+
+def test_damage_note_names_what_was_lost(tmp_path):
+    """Bad CRCs, skipped bytes and a cut tail were counted and said nowhere."""
+    clean = read_tlog(_write(tmp_path / "clean.tlog", _packets(4)))
+    assert damage_note(clean.stats, "telemetry.tlog") is None
+    recs = _packets(6)
+    ts, pkt = recs[3]
+    recs[3] = (ts, pkt[:12] + bytes([pkt[12] ^ 0x55]) + pkt[13:])
+    blob = b"".join(struct.pack(">Q", t) + p for t, p in recs)
+    blob = blob[:60] + b"junk" * 5 + blob[60:-7]  # garbage inside, and the last record cut
+    path = tmp_path / "damaged.tlog"
+    path.write_bytes(blob)
+    st = read_tlog(path).stats
+    assert st.skipped_bytes and st.bad_crc == 1 and st.truncated_tail_bytes
+    note = damage_note(st, "flight.tlog")
+    assert note.startswith("note: flight.tlog is damaged: ") and "\n" not in note, note
+    assert f"{st.skipped_bytes} bytes not framed as records ({st.resyncs} resync" in note, note
+    assert f"1 of {st.records} records with a bad CRC" in note, note
+    assert f"a last record cut short ({st.truncated_tail_bytes} bytes at its end)" in note, note
+    assert "receive times have no CRC" in note, note
+    # a ground station killed mid-write: a cut tail only, and nothing to say of the rest
+    cut = tmp_path / "cut.tlog"
+    write_tlog(cut, _packets(4))
+    cut.write_bytes(cut.read_bytes()[:-5])
+    note = damage_note(read_tlog(cut).stats, "telemetry.tlog")
+    assert "a last record cut short" in note and "bad CRC" not in note and "no CRC" not in note, note
 
 
 def test_signed_mavlink2_packets_are_framed(tmp_path):

@@ -115,18 +115,29 @@ def load_camera_toml(path: Path | str) -> CameraModel:
     ``focal_length_mm`` + ``sensor_width_mm`` + ``sensor_height_mm`` (thesis eq. 4.3) or ``fx``, ``fy``
     (pixels) with optional ``cx``, ``cy`` (default: the image centre, (W-1)/2, (H-1)/2).  An unknown
     key, a missing one or a wrong value is a UserError naming it.
+
+    TOML is UTF-8: a file in another encoding (Latin-1 "café" in a comment) is a UserError naming
+    it, not tomllib's UnicodeDecodeError traceback; a UTF-8 BOM (Windows editors write one) is
+    read past, where tomllib called it "Invalid statement (at line 1, column 1)".
     """
     p = Path(path)
     where = p.name
     if not p.is_file():
         raise UserError(f"camera file not found: {p}")
     try:
-        with open(p, "rb") as fh:
-            doc = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"{where}: not valid TOML: {exc}") from exc
+        raw = p.read_bytes()
     except OSError as exc:
         raise UserError(f"cannot read {p}: {exc.strerror or exc}") from exc
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = raw.count(b"\n", 0, exc.start) + 1
+        raise UserError(f"{where}: not UTF-8 text (TOML is UTF-8): byte 0x{raw[exc.start]:02x} "
+                        f"on line {line} ({exc.reason}); save it as UTF-8") from None
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise UserError(f"{where}: not valid TOML: {exc}") from exc
     unknown = sorted(set(doc) - _KNOWN)
     if unknown:
         raise UserError(f"{where}: unknown key {', '.join(unknown)} (known: {', '.join(sorted(_KNOWN))})")
@@ -174,6 +185,24 @@ def load_camera_toml(path: Path | str) -> CameraModel:
 # frames.csv
 
 
+def _csv_rows(path: Path, text: str) -> list[list[str]]:
+    """The rows of a CSV file's `text`; UserError naming the line where a row that is not CSV
+    starts.  A stray opening quote takes the rest of the file into one field, and in a long
+    file that ended in ``_csv.Error: field larger than field limit (131072)``."""
+    reader = csv.reader(text.splitlines())
+    rows: list[list[str]] = []
+    while True:
+        start = reader.line_num + 1  # a quoted field may run on: the error is met lines later
+        try:
+            row = next(reader)
+        except StopIteration:
+            return rows
+        except csv.Error as exc:
+            raise UserError(f"{path.name} line {start}: not CSV ({exc}): a quote that is never "
+                            f"closed?") from None
+        rows.append(row)
+
+
 def load_frame_times(path: Path) -> tuple[int, tuple[int, ...]]:
     """frames.csv -> (first frame number, capture times).  Frames must count up by one; times must be
     integers (µs) and strictly increasing."""
@@ -183,7 +212,7 @@ def load_frame_times(path: Path) -> tuple[int, tuple[int, ...]]:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise UserError(f"cannot read {path}: {exc}") from exc
-    rows = list(csv.reader(text.splitlines()))
+    rows = _csv_rows(path, text)
     if not rows or [c.strip() for c in rows[0]] != ["frame", "t_us"]:
         got = ",".join(rows[0]) if rows else "an empty file"
         raise UserError(f"{path.name}: header must be 'frame,t_us', got {got!r}")

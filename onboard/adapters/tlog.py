@@ -75,6 +75,36 @@ class TlogStats:
         )
 
 
+def damage_note(stats: TlogStats, name: str) -> str | None:
+    """A note on what a damaged tlog lost, for a verb that goes on with the rest of it (a replay,
+    realcheck); None when `stats` are clean.  `name` is the file as the note names it
+    ("telemetry.tlog", "flight.tlog").
+
+    The framer and the decoder count every fault (:class:`TlogStats`) and nothing said them: 40
+    flipped bytes (28 bad CRCs, 198 bytes skipped) replayed as "0 degraded", and a cuav log with
+    2000 flips changed realcheck's figures without a word.  Unknown message ids are not damage
+    (a dialect the decoder lacks).  Where bytes were flipped rather than cut, the records kept
+    may be hit too: a record's 8-byte receive time has no CRC, so a flipped one moves its packet.
+    """
+    if stats.clean:
+        return None
+    parts: list[str] = []
+    if stats.skipped_bytes:
+        parts.append(f"{stats.skipped_bytes} bytes not framed as records "
+                     f"({stats.resyncs} resync{'s' if stats.resyncs != 1 else ''})")
+    if stats.bad_crc:
+        parts.append(f"{stats.bad_crc} of {stats.records} records with a bad CRC "
+                     f"({100 * stats.bad_crc / max(stats.records, 1):.0f} %)")
+    if stats.bad_data:
+        parts.append(f"{stats.bad_data} malformed packet{'s' if stats.bad_data != 1 else ''}")
+    if stats.truncated_tail_bytes:
+        parts.append(f"a last record cut short ({stats.truncated_tail_bytes} bytes at its end)")
+    note = f"note: {name} is damaged: {', '.join(parts)}; the telemetry in them is missing"
+    if stats.skipped_bytes or stats.bad_crc or stats.bad_data:
+        note += " (and receive times have no CRC: those of the records kept may be off too)"
+    return note
+
+
 @dataclass(frozen=True, slots=True)
 class TlogContents:
     """Everything read from one tlog.
