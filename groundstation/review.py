@@ -160,6 +160,13 @@ def load_review(path: Path | str, *, max_image_bytes: int = DEFAULT_MAX_IMAGE_BY
     path = Path(path)
     flight = read_flight_mcap(path)  # raises UserError for a missing file
     if not flight.results:
+        if flight.damage:
+            # not "the service stopped": the messages were logged, in the chunks that were skipped
+            # (named as the replay names them); a cut tail may have held some too
+            cut = " (or in its cut-off end)" if flight.cut_short else ""
+            raise UserError(f"{path}: no /results message could be read: the damaged part of the "
+                            f"log held every one{cut}: " + "; ".join(flight.damage)
+                            + ": nothing to review")
         if not flight.complete:
             raise UserError(f"{path}: the log is cut short before its first /results message "
                             f"({path.stat().st_size} bytes): nothing to review")

@@ -356,3 +356,26 @@ def test_review_names_a_folder_and_a_log_stopped_before_its_first_frame(flight_l
         pass
     with pytest.raises(UserError, match="stopped before its first result"):
         load_review(early)
+
+
+def test_review_blames_the_damage_when_damaged_chunks_held_every_result(flight_log, tmp_path, capsys):
+    # it said "the service stopped before its first result": the results were logged, in chunks
+    # the reader had to skip; say so and name them, as the replay does
+    import io
+
+    from mcap.reader import make_reader
+
+    path = flight_log[0]
+    data = bytearray(path.read_bytes())
+    chunks = sorted(make_reader(io.BytesIO(bytes(data))).get_summary().chunk_indexes,
+                    key=lambda c: c.chunk_start_offset)
+    for c in chunks:  # one byte inside every chunk's records: every chunk's CRC fails
+        data[c.chunk_start_offset + c.chunk_length - 8] ^= 0xFF
+    damaged = tmp_path / "all_chunks.mcap"
+    damaged.write_bytes(bytes(data))
+    assert main(["review", str(damaged), "--http", "127.0.0.1:0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "damaged part of the log held every one" in err[0], err
+    assert "stopped before its first result" not in err[0]
+    assert f"chunk {len(chunks)} of {len(chunks)} at byte offset {chunks[-1].chunk_start_offset} " \
+           f"is damaged" in err[0], err

@@ -9,6 +9,7 @@ import argparse
 import csv
 import json
 import math
+import re
 import struct
 from pathlib import Path
 
@@ -369,6 +370,114 @@ def test_cli_writes_a_flight_and_refuses_bad_input(tmp_path, capsys):
     neg = _parser().parse_args(["sim", str(tmp_path / "h"), "--seconds", "-1"])
     with pytest.raises(UserError, match="seconds"):
         neg.func(neg)
+
+
+@pytest.mark.parametrize("start", ["-100", "nan", "inf", "-0.5"])
+def test_cli_refuses_a_log_start_that_is_not_seconds_after_take_off(tmp_path, start):
+    # -100 and nan were an IndexError from the splines of an empty sample array; -0.5 was a
+    # trajectory on the ground before take-off, without a word
+    args = _parser().parse_args(["sim", str(tmp_path / "f"), "--scenario", "log", "--seconds", "1",
+                                 f"--log-start-s={start}"])
+    with pytest.raises(UserError, match=r"^--log-start-s must be a finite number of seconds >= 0 "
+                                        r"\(after take-off\), got "):
+        args.func(args)
+    assert not (tmp_path / "f").exists()
+
+
+@pytest.mark.parametrize("start, seconds", [("131.4", "1"), ("1e9", "1"), ("0", "200")])
+def test_cli_names_the_logs_usable_span_for_a_segment_outside_it(tmp_path, start, seconds):
+    if not LOG.is_file():
+        pytest.skip(f"real ArduCopter log not present at {LOG} (../shared/data is not in this checkout)")
+    args = _parser().parse_args(["sim", str(tmp_path / "f"), "--scenario", "log", "--rig", "320x256",
+                                 "--seconds", seconds, "--log-start-s", start, "--log", str(LOG)])
+    with pytest.raises(UserError) as ei:
+        args.func(args)
+    # log171: take-off, then ACRO 134.4 s later; 2 s of telemetry either side of the frames
+    span = (f"{LOG} is airborne with a GPS fix and attitude from 0.0 to 134.4 s after take-off, "
+            f"and the telemetry needs 2 s of that either side of the frames")
+    if seconds == "200":
+        assert str(ei.value) == f"--seconds 200 is too long a flight for the log: {span}"
+    else:
+        assert str(ei.value) == (f"--log-start-s must be in [0.0, 131.3] for a 1 s flight: {span}; "
+                                 f"got {float(start)}")
+    assert not (tmp_path / "f").exists()
+    # the bounds it names are accepted
+    args = _parser().parse_args(["sim", str(tmp_path / "g"), "--scenario", "log", "--rig", "320x256",
+                                 "--seconds", "1", "--log-start-s", "131.3", "--log", str(LOG)])
+    assert args.func(args) == 0
+
+
+FULL = Path("/dev/full")  # every write fails with ENOSPC, as on a full disk: no mount, no root
+
+
+@pytest.mark.parametrize("name", ["video.avi", "frames.csv", "telemetry.tlog", "camera.toml",
+                                  "gt/boxes.csv", "gt/ego.csv", "gt/masks.npz", "gt/meta.json",
+                                  "frames/000002.png"])
+def test_a_disk_that_fills_mid_flight_leaves_no_half_flight(tmp_path, name):
+    # it was an OSError traceback (frames.csv, after a video cut short without a word) and a
+    # folder that looked like a flight; an early PNG left empty was not noticed at all
+    if not FULL.exists():
+        pytest.skip("no /dev/full on this machine")
+    out = tmp_path / "flight"
+    (out / Path(name).parent).mkdir(parents=True, exist_ok=True)
+    (out / name).symlink_to(FULL)
+    (tmp_path / "mine.txt").write_text("not the sim's")
+    png = name.startswith("frames/")
+    with pytest.raises(UserError, match=rf"^cannot write the flight to {out}: "
+                                        rf"(No space left on device|video.avi is cut short \(is the "
+                                        rf"disk full\?\)); what was written of it is removed$"):
+        generate(out, SimConfig(scenario="hover", rig="320x256", seconds=0.5, png=png))
+    assert list(out.iterdir()) == []  # the folder was there before: it stays, empty
+    assert (tmp_path / "mine.txt").read_text() == "not the sim's"
+
+
+@pytest.mark.parametrize("png, limit_bytes, why", [
+    (False, 300_000, r"video.avi is cut short \(is the disk full\?\)"),  # the video: ~1.1 MB
+    (True, 100_000, "File too large"),  # a frame's PNG: ~150 kB
+])
+def test_cli_on_a_file_size_limit_says_so_and_removes_the_folders_it_made(tmp_path, png, limit_bytes, why):
+    # RLIMIT_FSIZE (a quota's way to fail, settable without root): a write past it fails, inside
+    # OpenCV's video writer (which does not say) or Python's (EFBIG)
+    import resource
+    import signal
+    import subprocess
+    import sys
+
+    def limit():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # the write fails instead of killing us
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+
+    out = tmp_path / "a" / "b"
+    done = subprocess.run([sys.executable, "-m", "onboard.cli", "sim", str(out), "--scenario", "hover",
+                           "--rig", "320x256", "--seconds", "1", *(["--png"] if png else [])],
+                          capture_output=True, text=True, timeout=120, preexec_fn=limit)
+    assert done.returncode == 2, done.stderr
+    err = [line for line in done.stderr.splitlines() if "WARN" not in line]  # FFmpeg's own lines
+    assert len(err) == 1 and re.match(rf"onboard: error: cannot write the flight to {out}: .*{why}.*; "
+                                      rf"what was written of it is removed$", err[0]), done.stderr
+    assert done.stdout == "" and list(tmp_path.iterdir()) == []  # a/ and a/b/ were made for it
+
+
+def test_cli_overwrite_says_the_previous_flight_is_gone_when_the_new_one_fails(tmp_path, monkeypatch):
+    # --overwrite removes the previous flight before writing the new one (its space may be what
+    # the new one needs): a failed write must not read as if the old one were still there
+    from onboard.sim import flight
+
+    out = tmp_path / "f"
+    args = _parser().parse_args(["sim", str(out), "--scenario", "hover", "--seconds", "0.5",
+                                 "--rig", "320x256"])
+    assert args.func(args) == 0
+    (out / "notes.txt").write_text("mine")
+
+    def full(out_dir, config):
+        raise UserError(f"cannot write the flight to {out_dir}: No space left on device; what was "
+                        f"written of it is removed")
+
+    monkeypatch.setattr(flight, "generate", full)
+    again = _parser().parse_args(["sim", str(out), "--scenario", "hover", "--overwrite"])
+    with pytest.raises(UserError, match=r"removed \(--overwrite had removed the previous flight\)$"):
+        again.func(again)
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
 
 
 # ------------------------------------------------------------------------------------ render

@@ -11,9 +11,6 @@ from onboard.errors import UserError
 
 from .config import DEFAULT_TEXTURE_M_PER_PX, MAX_DISTRACTORS, RIGS, SCENARIOS, VIDEO_CODECS, SimConfig
 
-OUR_FILES = ("video.avi", "frames.csv", "telemetry.tlog", "camera.toml", "frames", "gt")
-
-
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
         "sim", help="write a synthetic flight with exact ground truth",
@@ -47,7 +44,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .flight import generate
+    from .flight import generate, remove_flight
 
     out: Path = args.out
     if out.exists() and not out.is_dir():
@@ -63,14 +60,20 @@ def run(args: argparse.Namespace) -> int:
             n_distractors=args.distractors, log_path=args.log, log_start_s=args.log_start_s)
     except ValueError as exc:
         raise UserError(as_flags(str(exc))) from None
+    replaced = False
     if out.is_dir() and any(out.iterdir()):
         if not args.overwrite:
             raise UserError(f"output folder {out} is not empty (use --overwrite to replace a flight)")
-        _remove_flight(out)
+        remove_flight(out)
+        replaced = True
     try:
         summary = generate(out, config)
     except ValueError as exc:
         raise UserError(as_flags(str(exc))) from exc
+    except UserError as exc:  # a failed write: the previous flight is not there to fall back on
+        if replaced:
+            raise UserError(f"{exc} (--overwrite had removed the previous flight)") from None
+        raise
     print(summary.line())
     rec, res, masks = (shlex.quote(str(p)) for p in (out, out / "results.jsonl", out / "masks"))
     if summary.n_frames > SEGMENTATION_WARMUP_FRAMES:
@@ -98,15 +101,3 @@ def as_flags(message: str) -> str:
     flags; `onboard demo` shares --seconds and --seed)."""
     field, _, rest = message.partition(" ")
     return f"{_FLAGS[field]} {rest}" if field in _FLAGS else message
-
-
-def _remove_flight(out: Path) -> None:
-    """Delete only what a previous `sim` wrote (never the user's other files)."""
-    import shutil
-
-    for name in OUR_FILES:
-        path = out / name
-        if path.is_dir():
-            shutil.rmtree(path)
-        elif path.exists():
-            path.unlink()

@@ -127,6 +127,10 @@ class SimConfig:
                              f"got {self.n_distractors}")
         if not (-0.9 < self.brightness_change < 2.0):
             raise ValueError(f"brightness_change must be in (-0.9, 2), got {self.brightness_change}")
+        if not (math.isfinite(self.log_start_s) and self.log_start_s >= 0.0):
+            # counted from take-off; the log's own span is checked where it is read (from_dataflash)
+            raise ValueError(f"log_start_s must be a finite number of seconds >= 0 (after take-off), "
+                             f"got {self.log_start_s}")
 
 
 @dataclass(frozen=True, slots=True)

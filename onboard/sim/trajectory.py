@@ -187,16 +187,35 @@ def from_dataflash(path: Path, start_s: float, seconds: float, height_m: float,
             gps.append((ts, m.Lat, m.Lng, m.Alt))
         elif ty == "ATT":
             att.append((ts, m.Roll, m.Pitch, m.Yaw))
-    if takeoff_s is None or not gps:
+    if takeoff_s is None or not gps or not att:
         raise ValueError(f"{path}: no airborne GPS-fixed segment found")
+    # The usable span: from take-off (or the first GPS fix and attitude, if later) to ACRO (or
+    # the last fix and attitude), less the margin the telemetry needs either side of the frames.
+    # Outside it the splines below had nothing to fit ("too many indices" from an empty array)
+    # or extrapolated a trajectory nobody flew; before take-off the vehicle stood on the ground.
+    span_from_s = max(gps[0][0], att[0][0]) - takeoff_s  # negative: fixed before take-off
+    span_to_s = min(end_s, gps[-1][0], att[-1][0]) - takeoff_s
+    first_s = max(0.0, span_from_s + margin_s)
+    last_s = span_to_s - margin_s - seconds
+    if not first_s <= start_s <= last_s:  # also NaN
+        span = (f"{path} is airborne with a GPS fix and attitude from {max(span_from_s, 0.0):.1f} "
+                f"to {span_to_s:.1f} s after take-off, and the telemetry needs {margin_s:g} s of "
+                f"that either side of the frames")
+        if last_s < first_s:
+            raise ValueError(f"seconds {seconds:g} is too long a flight for the log: {span}")
+        # the bounds rounded inwards, so that the numbers shown are accepted
+        raise ValueError(f"log_start_s must be in [{math.ceil(first_s * 10) / 10:.1f}, "
+                         f"{math.floor(last_s * 10) / 10:.1f}] for a {seconds:g} s flight: {span}; "
+                         f"got {start_s}")
     t0 = takeoff_s + start_s
     lo, hi = t0 - margin_s, t0 + seconds + margin_s
-    if hi > end_s:
-        raise ValueError(
-            f"{path}: segment {start_s}+{seconds} s after take-off runs past the usable window "
-            f"({end_s - takeoff_s:.0f} s)")
     g = np.array([r for r in gps if lo - 1 <= r[0] <= hi + 1])
     a = np.array([r for r in att if lo - 1 <= r[0] <= hi + 1])
+    if len(g) < 4 or len(a) < 4:  # a gap in the fix (or the log) inside the usable span
+        around = f"{start_s - margin_s - 1:.1f}..{start_s + seconds + margin_s + 1:.1f} s after take-off"
+        raise ValueError(f"log_start_s {start_s}: {path} has {len(g)} GPS-fixed positions and "
+                         f"{len(a)} attitudes {around}, too few to follow (a cubic spline needs 4 "
+                         f"of each): a gap in its GPS fix or attitude")
     home = gps[next(i for i, r in enumerate(gps) if r[0] >= takeoff_s)]
     n, e, d = pymap3d.geodetic2ned(g[:, 1], g[:, 2], g[:, 3], home[1], home[2], home[3])
     t = np.arange(-margin_s, seconds + margin_s, 1.0 / RATE_HZ)
