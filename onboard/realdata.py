@@ -56,7 +56,7 @@ from typing import Callable, Literal, Sequence
 import cv2
 import numpy as np
 
-from onboard.adapters.tlog import read_tlog
+from onboard.adapters.tlog import damage_note, read_tlog
 from onboard.core.geometry import prev_from_cur
 from onboard.core.similarity import registration_mssim
 from onboard.core.sync import SyncConfig, TelemetrySync, post_flight_clock
@@ -127,6 +127,8 @@ class RealDataset:
     scale: float
     events: tuple[TelemetryEvent, ...]
     distortion: tuple[float, ...]
+    # what a damaged flight.tlog lost (`tlog.damage_note`); None when it framed cleanly
+    telemetry_damage: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -189,21 +191,52 @@ def frame_time_us(name: str) -> int:
     m = _FRAME_NAME.search(name)
     if m is None:
         raise UserError(f"frame name {name!r} has no YYYYMMDDhhmmssccZ time stamp")
-    t = dt.datetime.strptime(m.group(1), "%Y%m%d%H%M%S").replace(tzinfo=dt.timezone.utc)
+    try:
+        t = dt.datetime.strptime(m.group(1), "%Y%m%d%H%M%S").replace(tzinfo=dt.timezone.utc)
+    except ValueError:  # a month 13, a 30 February, a second 60: the name is not a capture time
+        raise UserError(f"frame name {name!r}: {m.group(1)} is not a date and time "
+                        f"(YYYYMMDDhhmmss, UTC)") from None
     return int(round(t.timestamp())) * 1_000_000 + int(m.group(2)) * 10_000
 
 
+# How many distortion coefficients OpenCV's model takes (none: no distortion; then k1 k2 p1 p2,
+# k3, k4..k6, s1..s4, tx ty); any other count is refused by cv2.initUndistortRectifyMap.
+_DISTORTION_COUNTS = (0, 4, 5, 8, 12, 14)
+
+
+def _camera_params_problem(k: np.ndarray, d: np.ndarray) -> str | None:
+    """Why K, D cannot undistort a frame (None: they can).  Checked here rather than left to OpenCV
+    and CameraModel, whose errors ("newCameraMatrix*R is singular", an assertion on
+    distCoeffs.size()) came out as tracebacks far from the file that caused them."""
+    if not np.all(np.isfinite(k)):
+        return f"K must be finite numbers, got {k.tolist()}"
+    # [[fx, skew, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0: invertible (det = fx·fy)
+    if not (k[0, 0] > 0 and k[1, 1] > 0) or k[1, 0] != 0 or k[2].tolist() != [0.0, 0.0, 1.0]:
+        return f"K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, got {k.tolist()}"
+    if d.size not in _DISTORTION_COUNTS:
+        *most, last = map(str, _DISTORTION_COUNTS[1:])
+        return f"D must hold {', '.join(most)} or {last} distortion coefficients (or none), got {d.size}"
+    if not np.all(np.isfinite(d)):
+        return f"D must be finite numbers, got {d.tolist()}"
+    return None
+
+
 def load_camera_params(path: Path) -> tuple[np.ndarray, np.ndarray, int, int]:
-    """(K, D, width, height) from a cuav camera-params JSON."""
+    """(K, D, width, height) from a cuav camera-params JSON (UserError unless K is a camera matrix
+    and D a distortion vector OpenCV takes)."""
     try:
         doc = json.loads(Path(path).read_text())
         k = np.array(doc["K"], dtype=np.float64).reshape(3, 3)
         d = np.array(doc["D"], dtype=np.float64).ravel()
-        return k, d, int(doc["xresolution"]), int(doc["yresolution"])
+        width_px, height_px = int(doc["xresolution"]), int(doc["yresolution"])
     except FileNotFoundError:
         raise UserError(f"camera parameters not found: {path}") from None
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+    except (OSError, ValueError, KeyError, TypeError, OverflowError) as exc:  # Overflow: an inf size
         raise UserError(f"camera parameters {path} are not a cuav params file: {exc}") from None
+    problem = _camera_params_problem(k, d)
+    if problem is not None:
+        raise UserError(f"camera parameters {path} are not a cuav params file: {problem}")
+    return k, d, width_px, height_px
 
 
 _UNDISTORT_MAPS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
@@ -296,6 +329,7 @@ def load_dataset(
     camera = CameraModel(width_px=size[0], height_px=size[1], fx_px=float(ks[0, 0]),
                          fy_px=float(ks[1, 1]), cx_px=float(ks[0, 2]), cy_px=float(ks[1, 2]))
     events: tuple[TelemetryEvent, ...] = ()
+    damage = None
     if tlog:
         log = root / "flight.tlog"
         if not log.is_file():
@@ -306,10 +340,11 @@ def load_dataset(
         if unreadable is not None:
             raise UserError(f"{log}: {unreadable}")
         events = contents.events
+        damage = damage_note(contents.stats, log.name)
     return RealDataset(
         name=root.name, paths=tuple(p for _, p in found), t_us=tuple(t for t, _ in found),
         images=tuple(images), camera=camera, scale=scale, events=events,
-        distortion=tuple(float(v) for v in d),
+        distortion=tuple(float(v) for v in d), telemetry_damage=damage,
     )
 
 
@@ -697,6 +732,10 @@ def realcheck(
         raise UserError(_coverage_error(root, coverage))
     usable = usable_pairs(ds)
     warnings: list[str] = []
+    if ds.telemetry_damage is not None:
+        # the fit and the scores change with what a damaged log lost (on a cut of cuav-2018-08-05
+        # with 2000 flipped bytes: "beats on 1" pair instead of 3), and nothing said why
+        warnings.append(ds.telemetry_damage.removeprefix("note: "))
     if coverage["fraction"] < 1.0:
         beyond = [k for k in usable if k not in coverage["reachable_pairs"]]
         warnings.append(f"the telemetry covers only {100 * coverage['fraction']:.0f} % of the "
@@ -810,6 +849,10 @@ def _run(args: argparse.Namespace) -> int:
 
     root = Path(args.dataset_dir)
     if not (root / "flight.tlog").is_file():
+        if args.no_method2 and root.is_dir():  # (a missing folder: real_figures names it)
+            # Method 2 is all a frames-only set supports: without it this printed Method 2 anyway
+            raise UserError(f"{root} has no flight.tlog, so Method 2 is all realcheck can run on "
+                            f"it, and --no-method2 turns that off: nothing to check")
         # frames only: nothing to check the telemetry against, but the refinement (from the
         # identity, within a quarter of the frame) and the background model still run
         m2 = real_figures(root, scale=args.scale, camera_params=args.camera_params)

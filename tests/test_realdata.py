@@ -55,6 +55,69 @@ def test_camera_params_errors_are_user_errors(tmp_path):
         load_camera_params(bad)
 
 
+@pytest.mark.parametrize("name", ["2018132401182626Z.jpg",   # month 13
+                                  "2018023001000000Z.jpg",   # 30 February
+                                  "2018080524000000Z.png"])  # hour 24
+def test_a_frame_name_with_an_impossible_date_is_a_user_error(name):
+    # it was strptime's ValueError ("unconverted data remains: 826") as a traceback
+    with pytest.raises(UserError, match=f"^frame name '{name}': {name[:14]} is not a date and time"):
+        frame_time_us(name)
+
+
+_PARAMS = {"xresolution": 1640, "yresolution": 1232, "lens": 3.0, "version": 0, "sensorwidth": 3.68,
+           "K": [[1329.49, 0.0, 809.95], [0.0, 1329.34, 618.55], [0.0, 0.0, 1.0]],
+           "D": [[0.166, -0.223, -0.0038, 0.0024, -0.608]]}
+
+
+@pytest.mark.parametrize("change, why", [
+    # each came out of OpenCV or CameraModel as a traceback
+    ({"K": [[0, 0, 0], [0, 0, 0], [0, 0, 1]]},
+     r"K must be \[\[fx, s, cx\], \[0, fy, cy\], \[0, 0, 1\]\] with fx, fy > 0"),
+    ({"K": [[1329.49, 0, 809.95], [1329.34, 0, 618.55], [0, 0, 1]]}, "K must be"),  # singular, fy = 0
+    ({"K": [[400, 0, 800], [1, 400, 600], [0, 0, 2]]}, "K must be"),
+    ({"K": [[float("nan")] * 3] * 3}, "K must be finite numbers"),
+    ({"D": [[0.1]]}, "D must hold 4, 5, 8, 12 or 14 distortion coefficients \\(or none\\), got 1"),
+    ({"D": [0.1, float("inf"), 0, 0]}, "D must be finite numbers"),
+    ({"xresolution": float("inf")}, "cannot convert float infinity to integer"),
+])
+def test_camera_params_that_cannot_undistort_are_user_errors(tmp_path, change, why):
+    import json
+
+    path = tmp_path / "params.json"
+    path.write_text(json.dumps(dict(_PARAMS, **change)))  # NaN/Infinity: json reads them back
+    with pytest.raises(UserError, match=f"^camera parameters {path} are not a cuav params file: .*{why}"):
+        load_camera_params(path)
+    good = tmp_path / "good.json"
+    good.write_text(json.dumps(_PARAMS))
+    k, d, w, h = load_camera_params(good)
+    assert (w, h, d.size) == (1640, 1232, 5) and k[2].tolist() == [0, 0, 1]
+    good.write_text(json.dumps(dict(_PARAMS, D=[])))  # no distortion: OpenCV takes an empty D
+    assert load_camera_params(good)[1].size == 0
+
+
+def test_realcheck_no_method2_on_a_frames_only_set_has_nothing_to_check(tmp_path, capsys):
+    # without flight.tlog Method 2 is all there is to run: --no-method2 was ignored (rc 0)
+    import shutil
+
+    from onboard.cli import main
+
+    path = REAL / "cuav-2018-08-24"
+    if not path.is_dir():
+        pytest.skip(f"real data {path} is absent (it lives in ../shared next to the project)")
+    (tmp_path / "camera-params").mkdir()
+    for p in (REAL / "camera-params").iterdir():
+        shutil.copy(p, tmp_path / "camera-params")
+    root = tmp_path / "set"
+    root.mkdir()
+    for p in sorted(path.glob("*Z.jpg"))[:3]:
+        shutil.copy(p, root)
+    assert main(["realcheck", str(root), "--no-method2"]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err == (f"onboard: error: {root} has no flight.tlog, so Method 2 is all "
+                                 f"realcheck can run on it, and --no-method2 turns that off: nothing "
+                                 f"to check\n")
+
+
 @pytest.fixture(scope="module")
 def pi_2018():
     ds = load_dataset(_need("cuav-2018-08-05"), scale=0.25)
@@ -226,6 +289,25 @@ def test_realcheck_warns_when_the_telemetry_covers_part_of_the_frames(tmp_path):
                           "are held stale and those pairs' scores mean little (pairs 3-4 beyond it "
                           "at any offset searched)",)
     assert "\n  WARNING: the telemetry covers only 76 %" in format_report(r)
+
+
+def test_realcheck_warns_when_its_tlog_is_damaged(tmp_path):
+    """A damaged flight.tlog (bad CRCs, bytes that frame as no record) changed realcheck's fit and
+    scores without a word: the framer counted it all and nothing said it."""
+    import random
+
+    log = bytearray((_need("cuav-2016-11-12") / "flight.tlog").read_bytes())
+    rnd = random.Random(5)
+    for _ in range(400):
+        k = rnd.randrange(len(log))
+        log[k] ^= 0xFF
+    root, params = _frames_with_tlog(tmp_path, "cuav-2016-11-12", bytes(log))
+    r = realcheck(root, camera_params=params, holdout=False, height_sources=("relative",),
+                  clocks=("recv",), fit_kwargs={"offsets_s": (-0.2, 0.0, 0.2), "mounts_deg": (0.0,),
+                                                "rounds": 1})
+    [damage] = [w for w in r.warnings if w.startswith("flight.tlog is damaged: ")]
+    assert "records with a bad CRC" in damage and "the telemetry in them is missing" in damage
+    assert "\n  WARNING: flight.tlog is damaged: " in format_report(r)
 
 
 def test_realcheck_warns_when_the_offset_lands_at_an_end_of_its_search(tmp_path):
