@@ -26,10 +26,12 @@ Protocol (MAVLink camera protocol v2, https://mavlink.io/en/services/camera.html
 
 * HEARTBEAT, MAV_TYPE_CAMERA, MAV_AUTOPILOT_INVALID, from (vehicle system id, component 100), at
   `heartbeat_hz` from ``tick``.  The service runs ``tick`` on the event loop while compute runs in
-  a worker thread, so compute cannot starve it.  system_status: MAV_STATE_BOOT while `booting`
-  (the service sets it until its engine is loaded and warmed up: the link says hello first),
-  then STANDBY until the first frame, then ACTIVE; CRITICAL while no result has come for
-  ``FRAMES_STOPPED_US`` (a camera unplugged, a stalled pipeline), ACTIVE again with the next.
+  a worker thread, so compute cannot starve it; a step of the companion clock either way (NTP,
+  GPS time) neither silences it nor sends a burst (``tick``).  system_status: MAV_STATE_BOOT
+  while `booting` (the service sets it until its engine is loaded and warmed up: the link says
+  hello first), then STANDBY until the first frame, then ACTIVE; CRITICAL while no result has
+  come for ``FRAMES_STOPPED_US`` (a camera unplugged, a stalled pipeline), ACTIVE again with the
+  next.
 * COMMAND_LONG / COMMAND_INT addressed to us (our system id or 0, our component or 0).  Only our
   own system id, even when the autopilot's is another (``[mavlink] system_id`` not set to it):
   an answer to a command for system 2 would come from system 1, which MAVSDK and our ground
@@ -312,16 +314,27 @@ class CameraComponent:
     # ------------------------------------------------------------------------------- inputs
 
     def tick(self, now_us: int) -> Outcome:
-        """Periodic duties: heartbeat and the streamed tracking status."""
+        """Periodic duties: heartbeat and the streamed tracking status.
+
+        `now_us` is the companion's wall clock, which NTP, chrony or a GPS time source may step
+        either way mid-flight.  Stepped back by X, the due times stood X ahead and nothing was
+        sent for X (measured: no HEARTBEAT in the minute after a 10-min step back; a ground station
+        drops a camera after a few seconds without one); so a due time more than one period
+        ahead of now is due now.
+        Stepped forward, a duty is sent once and its schedule restarts from now, not a burst
+        catching up the periods "missed" (`_next_due`)."""
         out = Outcome()
+        if self._next_heartbeat_us - now_us > self.heartbeat_period_us:
+            self._next_heartbeat_us = now_us  # the clock stepped back
         if now_us >= self._next_heartbeat_us:
             out.messages.append(self.heartbeat(now_us))
-            # schedule from the due time, not from now, so a late tick does not drift the rate
-            self._next_heartbeat_us = max(self._next_heartbeat_us + self.heartbeat_period_us,
-                                          now_us - self.heartbeat_period_us // 2)
-        if self.status_interval_us is not None and now_us >= self._next_status_us:
-            out.messages.append(self.tracking_status())
-            self._next_status_us = max(self._next_status_us + self.status_interval_us, now_us)
+            self._next_heartbeat_us = _next_due(self._next_heartbeat_us, self.heartbeat_period_us, now_us)
+        if self.status_interval_us is not None:
+            if self._next_status_us - now_us > self.status_interval_us:
+                self._next_status_us = now_us  # the clock stepped back
+            if now_us >= self._next_status_us:
+                out.messages.append(self.tracking_status())
+                self._next_status_us = _next_due(self._next_status_us, self.status_interval_us, now_us)
         return out
 
     def receive(self, msg: Any, now_us: int) -> Outcome:
@@ -578,6 +591,15 @@ class CameraComponent:
 
     def _boot_ms(self, now_us: int) -> int:
         return max(0, (now_us - self.start_us) // 1000) & 0xFFFFFFFF
+
+
+def _next_due(due_us: int, period_us: int, now_us: int) -> int:
+    """When a periodic duty due at `due_us` and sent at `now_us` is due next: a period after its
+    due time, so a tick a little late does not drift the rate; a period after now when that is
+    already past (a stalled loop, or the clock stepped forward), so the next tick does not send
+    it again to catch up."""
+    next_us = due_us + period_us
+    return next_us if next_us > now_us else now_us + period_us
 
 
 def _is_int(v: float) -> bool:

@@ -476,3 +476,25 @@ def test_request_camera_information_param1():
     for bad in (2, 0.5, -1, float("nan")):
         out = c.receive(_cmd(R, bad), 0)
         assert _acks(out) == [(R, mavlink.MAV_RESULT_DENIED)] and len(out.messages) == 1, bad
+
+
+@pytest.mark.parametrize("step_us", [-600_000_000, -1_500_000, 600_000_000])
+def test_a_step_of_the_clock_neither_silences_nor_bursts_the_periodic_messages(step_us):
+    """tick() runs on the companion's wall clock, which NTP/chrony/GPS time may step: stepped
+    back 10 min, no HEARTBEAT or status went out for 10 min (the ground dropped the camera);
+    stepped forward, the heartbeat went out twice in 20 ms."""
+    c = _component()
+    c.receive(_cmd(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, TRACKING_ID, 100_000), 1_000_000)
+
+    def sent(start_us, seconds):
+        types = [m.get_type() for t in range(start_us, start_us + seconds * 1_000_000, 20_000)
+                 for m in c.tick(t).messages]
+        return types.count("HEARTBEAT"), types.count("CAMERA_TRACKING_IMAGE_STATUS")
+
+    assert sent(1_000_000, 3) == (3, 30)  # 1 Hz and 10 Hz; both due next at 4 s
+    stepped_us = 4_000_000 + step_us
+    # every step here leaves both overdue or more than a period ahead: sent now, once
+    assert sorted(m.get_type() for m in c.tick(stepped_us).messages) == \
+        ["CAMERA_TRACKING_IMAGE_STATUS", "HEARTBEAT"]
+    # then on rate from the step (the 3 s after it): no gap, no second one catching up
+    assert sent(stepped_us + 20_000, 3) == (3, 30)

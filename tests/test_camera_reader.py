@@ -168,3 +168,100 @@ def test_the_configured_pixel_format_is_asked_for_first(monkeypatch):
     assert order[0] == cv2.CAP_PROP_FOURCC
     assert device.requested[cv2.CAP_PROP_FOURCC] == cv2.VideoWriter_fourcc(*"MJPG")
     assert reader.stats.granted == "1280x720@30"
+
+
+def _video(path, n: int, w: int = 64, h: int = 48) -> None:
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 15, (w, h))
+    for k in range(n):
+        out.write(np.full((h, w, 3), 10 * k % 256, np.uint8))
+    out.release()
+
+
+class RaisingCapture:
+    """A real ``cv2.VideoCapture`` whose retrieve() raises cv2.error after `good` frames, as
+    GStreamer's does on a caps renegotiation ("unsupported format")."""
+
+    def __init__(self, path, good: int | None) -> None:
+        self.cap = cv2.VideoCapture(str(path))
+        self.good = good
+
+    def __getattr__(self, name):
+        return getattr(self.cap, name)
+
+    def retrieve(self):
+        if self.good is not None:
+            if self.good == 0:
+                raise cv2.error("OpenCV(4.10.0) cap_gstreamer.cpp:1134: error: (-210:Unsupported "
+                                "format or combination of formats) unsupported format in function "
+                                "'retrieveFrame'\n")
+            self.good -= 1
+        return self.cap.retrieve()
+
+
+def _watched_slot(loop: asyncio.AbstractEventLoop) -> tuple[NewestFrameSlot, list]:
+    """A slot that notes when it is closed (the service reads a closed slot as the camera's end)."""
+    slot = NewestFrameSlot(loop)
+    closes = []
+    original_close = slot.close
+    slot.close = lambda: (closes.append(time.monotonic()), original_close())
+    return slot, closes
+
+
+def _wait(condition, timeout_s: float = 5.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.01)
+
+
+def test_a_capture_that_raises_is_reopened_not_ended(monkeypatch, tmp_path, caplog):
+    """cv2.error out of retrieve() ended the capture thread; its slot closed as at a file's end,
+    and the service stopped with exit 0 mid-flight (systemd does not restart a clean exit)."""
+    _video(tmp_path / "video.avi", 30)
+    opens = []
+    monkeypatch.setattr(camera_mod, "open_capture",
+                        lambda source: opens.append(1) or RaisingCapture(tmp_path / "video.avi", good=4))
+    config = CameraSection(source="videotestsrc ! videoconvert ! appsink", width=64, height=48,
+                           fps=30.0, reconnect_s=0.05)
+    loop = asyncio.new_event_loop()
+    try:
+        slot, closes = _watched_slot(loop)
+        reader = CameraReader(config, slot)
+        with caplog.at_level(logging.WARNING, logger="onboard.adapters.camera"):
+            reader.start()
+            _wait(lambda: reader.stats.frames >= 12)
+            assert reader.stats.frames >= 12, reader.stats  # frames after each raise: reopened
+            assert closes == []
+            reader.stop()
+        assert len(closes) == 1  # stop() closes it
+    finally:
+        loop.close()
+    assert len(opens) >= 3
+    assert reader.stats.read_failures >= 2 and not reader.file_ended
+    assert reader.stats.last_error.startswith("retrieve() raised cv2.error: OpenCV(4.10.0)")
+    raised = [r.getMessage() for r in caplog.records if "raised" in r.getMessage()]
+    assert len(raised) == 1, raised  # said once, not at each reopening
+    assert raised[0].endswith("unsupported format in function 'retrieveFrame'; closed it, "
+                              "reopening every 0.05 s"), raised
+
+
+@pytest.mark.parametrize("good, file_ended", [(None, True), (4, False)])
+def test_only_a_file_played_to_its_end_is_a_file_end(monkeypatch, tmp_path, good, file_ended):
+    """The slot closes for a file without loop either way; `file_ended` tells the service which."""
+    _video(tmp_path / "video.avi", 10)
+    monkeypatch.setattr(camera_mod, "open_capture",
+                        lambda source: RaisingCapture(source, good=good))
+    config = CameraSection(source=str(tmp_path / "video.avi"), width=64, height=48, fps=30.0,
+                           reconnect_s=0.05)
+    loop = asyncio.new_event_loop()
+    try:
+        slot, closes = _watched_slot(loop)
+        reader = CameraReader(config, slot)
+        reader.start()
+        _wait(lambda: closes)
+        assert len(closes) == 1
+        assert reader.file_ended is file_ended
+        assert reader.stats.frames == (10 if good is None else good)
+        assert reader.stats.opened == 1  # the broken file is not played again from its start
+        reader.stop()
+    finally:
+        loop.close()

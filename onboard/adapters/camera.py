@@ -21,6 +21,17 @@ the replaced ones are counted, so compute never works on a queue of stale frames
 containing "!", opened with ``cv2.CAP_GSTREAMER``).  A failed open or read closes the capture, waits
 `reconnect_s` and opens it again; a file that ends is reopened only with `loop`, else the reader stops
 and the slot is closed.  With `pace`, a file is delivered at the configured fps like a live camera.
+
+An exception from OpenCV (``cv2.error`` out of ``grab()``, ``retrieve()`` or the opening, e.g.
+GStreamer's "unsupported format" after a caps renegotiation) is a failed read like a False return:
+counted in ``stats.read_failures``, kept in ``stats.last_error``, warned of once per kind (then a
+line a minute, :class:`~onboard.adapters.retry_log.RetryWarnings`), and the capture reopened after
+`reconnect_s`.  It used to end the capture thread, whose closed slot read as a file's end: the
+service stopped with exit 0 mid-flight, which systemd's ``Restart=on-failure`` does not restart.
+A file without `loop` is not reopened (it would play again from its first frame): the reader stops
+there, and that is not the file's end.  The slot is closed at :meth:`CameraReader.stop`, at a file's
+end, and when the thread ends any other way; :attr:`CameraReader.file_ended` tells the file's end
+from the others (the service must not take a dead capture thread for a finished camera).
 """
 
 from __future__ import annotations
@@ -109,7 +120,13 @@ class CameraStats:
     driver_stamped: int = 0   # frames stamped with the driver's buffer timestamp
     grab_stamped: int = 0     # frames stamped when grab() returned (no believable driver stamp)
     granted: str = ""         # the mode a device granted, "WxH@fps" ("" for files and streams)
+    last_error: str = ""      # the last exception from OpenCV, "retrieve() raised cv2.error: ..."
 
+
+#: A capture that has delivered frames for this long since it opened is back: a read failing
+#: after that starts a new run of failures, warned of at once.  One failing sooner (a camera that
+#: raises every few frames, reopened each time) is the same run: a line a minute, not one a reopen.
+READS_RECOVERED_S = 10.0
 
 #: A driver timestamp older than this when grab() returns is not believed.  A V4L2 queue holds a
 #: few buffers (4 at 30 fps: 133 ms); a stamp a second old is another clock or a stale buffer.
@@ -178,8 +195,40 @@ def _backend(cap: cv2.VideoCapture) -> str:
         return ""
 
 
+def _kind(exc: Exception) -> str:
+    """An exception's type as a reader of the journal knows it: "cv2.error", not "error"."""
+    kind = type(exc)
+    return kind.__qualname__ if kind.__module__ == "builtins" else f"{kind.__module__}.{kind.__qualname__}"
+
+
+def _raised(call: str, exc: Exception) -> str:
+    """What a capture call raised, on one line ("retrieve() raised cv2.error: ..."): OpenCV's
+    messages end in a newline and some span several."""
+    text = " ".join(str(exc).split())
+    return f"{call}() raised {_kind(exc)}: {text}" if text else f"{call}() raised {_kind(exc)}"
+
+
+def _release(cap: cv2.VideoCapture | None) -> None:
+    """Close a capture that may be broken: its release() raising must not end the reader."""
+    if cap is None:
+        return
+    try:
+        cap.release()
+    except Exception as exc:
+        log.debug("camera release() raised %s: %s", _kind(exc), exc)
+
+
 class CameraReader:
-    """Capture thread feeding a NewestFrameSlot."""
+    """Capture thread feeding a NewestFrameSlot.
+
+    A failed open, a failed read and an exception from OpenCV are retried (the capture reopened
+    after `reconnect_s`); the thread ends, closing the slot, only on :meth:`stop`, at the end of
+    a file source without `loop`, when OpenCV raises on such a file (reopened, it would play
+    again from its start), or on an exception outside the capture calls (a bug).
+    :attr:`file_ended` tells the file's end from the others: a slot closed while `file_ended` is
+    False and nobody called :meth:`stop` is a failure, not a source that ran out, and the service
+    must not stop as if the flight's camera had finished.
+    """
 
     def __init__(self, config: CameraSection, slot: NewestFrameSlot) -> None:
         self.config = config
@@ -188,6 +237,17 @@ class CameraReader:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="camera", daemon=True)
         self._index = 0
+        self._file_ended = False
+
+    @property
+    def file_ended(self) -> bool:
+        """True once a file source without `loop` played to its end (a read gave no frame) and
+        the reader closed the slot for that reason: the one normal end of the source besides
+        :meth:`stop`.  False while the reader runs, after :meth:`stop`, and when the thread ended
+        any other way: OpenCV raising on a file without `loop` (``stats.last_error`` says what;
+        reopening it would play it again from its first frame), or an exception outside the
+        capture calls."""
+        return self._file_ended
 
     def start(self) -> None:
         self._thread.start()
@@ -201,49 +261,90 @@ class CameraReader:
         is_file = _is_file(src)
         is_device = _is_device(src)
         period_s = 1.0 / self.config.fps
+        reconnect_s = self.config.reconnect_s
         last_pos_ms = 0.0
         retries = RetryWarnings(log, f"camera {src!r}")
+        # reads of an opened capture fail on their own schedule: a camera that opens and then
+        # raises on every frame (a GStreamer caps change) would otherwise be said at each reopen,
+        # every `reconnect_s`, the opening's warner being reset by every successful open
+        read_retries = RetryWarnings(log, f"camera {src!r} frames")
         try:
             while not self._stop.is_set():
-                cap = open_capture(src)
-                if not cap.isOpened():
-                    cap.release()
-                    # a device node comes and goes with its USB cable, so a missing path is
-                    # retried too, but named: "did not open" alone sent users to codecs
-                    why = " (no such file)" if is_file and not os.path.exists(src) else ""
+                # OpenCV raises (cv2.error) from its calls as well as returning False: GStreamer's
+                # "unsupported format" after a caps renegotiation comes out of retrieve().  Raised
+                # through this thread it ended it, the slot closing as at a file's end, and the
+                # service stopped with exit 0, which systemd's Restart=on-failure does not restart.
+                # So every call on the capture is a read that may fail: the capture is closed and
+                # opened again after `reconnect_s`, as for a read that returns nothing.
+                failure: str | None = None  # what raised, as "grab() raised cv2.error: ..."
+                raised: Exception | None = None
+                step = "open"
+                cap = None
+                try:
+                    cap = open_capture(src)
+                    opened = cap.isOpened()
+                except Exception as exc:
+                    failure, raised = _raised(step, exc), exc
+                    opened = False
+                if not opened:
+                    _release(cap)
+                    if failure is not None:
+                        self._read_failed(failure, raised)
+                        why = f" ({failure})"
+                    else:
+                        # a device node comes and goes with its USB cable, so a missing path is
+                        # retried too, but named: "did not open" alone sent users to codecs
+                        why = " (no such file)" if is_file and not os.path.exists(src) else ""
                     retries.failed(f"camera {src!r} did not open{why}; retrying every "
-                                   f"{self.config.reconnect_s:g} s")
-                    self._stop.wait(self.config.reconnect_s)
+                                   f"{reconnect_s:g} s")
+                    self._stop.wait(reconnect_s)
                     continue
                 retries.recovered()
                 self.stats.opened += 1
-                if is_device:
-                    self._granted(src, request_mode(cap, self.config))
-                # only V4L2's POS_MSEC is a capture clock; a file's or a stream's is its position
-                driver_stamps = _backend(cap) == "V4L2"
-                next_s = time.monotonic()
+                next_s = opened_s = time.monotonic()
                 ended = False
-                while not self._stop.is_set():
+                try:
+                    if is_device:
+                        step = "set"
+                        self._granted(src, request_mode(cap, self.config))
+                    # only V4L2's POS_MSEC is a capture clock; a file's or a stream's is its position
+                    driver_stamps = _backend(cap) == "V4L2"
+                except Exception as exc:
+                    failure, raised = _raised(step, exc), exc
+                while failure is None and not self._stop.is_set():
                     if is_file and self.config.pace:
                         delay = next_s - time.monotonic()
                         if delay > 0:
                             self._stop.wait(delay)
                         next_s = max(next_s + period_s, time.monotonic() - period_s)
-                    if not cap.grab():
-                        ended = True
+                    try:
+                        step = "grab"
+                        if not cap.grab():
+                            ended = True
+                            break
+                        t_us = companion_now_us()  # capture time on the companion clock, at grab
+                        driver_us = None
+                        if driver_stamps:
+                            # a driver stamp that does not move forward is a repeated or stale
+                            # buffer's: compared with the driver's own last stamp, exactly
+                            # (against the frame before's grab stamp, late when the thread was
+                            # starved, the frames after would fall back one after the other)
+                            step = "get"
+                            pos_ms = cap.get(cv2.CAP_PROP_POS_MSEC)
+                            if pos_ms > last_pos_ms:
+                                driver_us = driver_capture_us(pos_ms, time.monotonic_ns() // 1000, t_us)
+                                if driver_us is not None:
+                                    last_pos_ms = pos_ms
+                        step = "retrieve"
+                        ok, image = cap.retrieve()
+                    except Exception as exc:
+                        failure, raised = _raised(step, exc), exc
                         break
-                    t_us = companion_now_us()  # capture time on the companion clock, at grab
-                    driver_us = None
-                    if driver_stamps:
-                        # a driver stamp that does not move forward is a repeated or stale
-                        # buffer's: compared with the driver's own last stamp, exactly (against
-                        # the frame before's grab stamp, late when the thread was starved, the
-                        # frames after would fall back one after the other)
-                        pos_ms = cap.get(cv2.CAP_PROP_POS_MSEC)
-                        if pos_ms > last_pos_ms:
-                            driver_us = driver_capture_us(pos_ms, time.monotonic_ns() // 1000, t_us)
-                            if driver_us is not None:
-                                last_pos_ms = pos_ms
+                    if not ok or image is None:
+                        ended = True
+                        if is_file:  # a live source's is counted below, with its reopening
+                            self.stats.read_failures += 1
+                        break
                     if driver_us is not None:
                         t_us = driver_us
                         self.stats.driver_stamped += 1
@@ -252,23 +353,41 @@ class CameraReader:
                     if self.stats.frames == 0:
                         log.info("camera %s: frames stamped %s", src, "by the driver" if driver_us
                                  is not None else "when grab() returns")
-                    ok, image = cap.retrieve()
-                    if not ok or image is None:
-                        self.stats.read_failures += 1
-                        ended = True
-                        break
+                    if time.monotonic() - opened_s >= READS_RECOVERED_S:
+                        read_retries.recovered()
+                    # outside the try: the slot's failure is not the camera's, reopening would
+                    # not mend it, and the thread ends on it (file_ended stays False)
                     self.slot.put(Frame(self._index, t_us, image))
                     self._index += 1
                     self.stats.frames += 1
-                cap.release()
-                if ended and is_file and not self.config.loop:
+                _release(cap)
+                if failure is not None:
+                    self._read_failed(failure, raised)
+                    if is_file and not self.config.loop:
+                        # reopened, the file would play again from its first frame: the frames
+                        # already processed a second time, and a broken frame for ever
+                        log.error("camera %r: %s; the file is not read further", src, failure)
+                        return
+                    read_retries.failed(f"camera {src!r}: {failure}; closed it, reopening every "
+                                        f"{reconnect_s:g} s")
+                    self._stop.wait(reconnect_s)
+                elif ended and is_file and not self.config.loop:
+                    self._file_ended = True
                     return
-                if ended and not is_file:
+                elif ended and not is_file:
                     self.stats.read_failures += 1
-                    log.warning("camera %r read failed; reopening in %.1f s", src, self.config.reconnect_s)
-                    self._stop.wait(self.config.reconnect_s)
+                    read_retries.failed(f"camera {src!r} read failed; reopening every "
+                                        f"{reconnect_s:g} s")
+                    self._stop.wait(reconnect_s)
         finally:
             self.slot.close()
+
+    def _read_failed(self, failure: str, raised: Exception | None) -> None:
+        """Count an exception from OpenCV as a failed read, and keep its text for the status
+        (the warning is said once per kind by the caller; the traceback goes to debug)."""
+        self.stats.read_failures += 1
+        self.stats.last_error = failure
+        log.debug("camera %r: %s", self.config.source, failure, exc_info=raised)
 
     def _granted(self, src: str, mode: tuple[int, int, float]) -> None:
         width, height, fps = mode
