@@ -90,7 +90,7 @@ from onboard.core.budget import FrameBudget
 from onboard.core.frame_check import frame_problem
 from onboard.core.settings import POSITION_SOURCES
 from onboard.core.types import AttitudeSample, Command, FrameResult, PositionSample
-from onboard.errors import UserError
+from onboard.errors import EXIT_TEMPFAIL, UserError
 from onboard.results_jsonl import results_line, results_record
 
 log = logging.getLogger("onboard.service")
@@ -444,6 +444,14 @@ class _Stopped(Exception):
     pass
 
 
+class CameraEnded(UserError):
+    """The camera's capture thread ended while the service ran, not at the end of a file: the
+    service exits with EX_TEMPFAIL, which the unit (Restart=on-failure) restarts, rather than
+    stopping cleanly without its camera."""
+
+    exit_status = EXIT_TEMPFAIL
+
+
 def log_files(service_log: Any) -> tuple[str, ...]:
     """The files a flight log writes (McapLogger's `state.files`), () for another log."""
     state = getattr(service_log, "state", None)
@@ -539,6 +547,8 @@ class Service:
         self._engine_errors_logged: set[str] = set()
         self._engine_error_repeats = RetryWarnings(log, "engine")
         self.slot: NewestFrameSlot | None = None
+        self._source: Any = None  # the frame source `run` started
+        self._stop_event = asyncio.Event()  # `run`'s stop
         self.previews_sent = 0
         self.warm_up_ms: float | None = None
         self._preparing = False  # the worker is in _prepare (read by the loop thread on stop)
@@ -762,7 +772,13 @@ class Service:
         while True:
             frame = await self.slot.get()
             if frame is None:
-                return  # camera exhausted (a file without loop)
+                if getattr(self._source, "file_ended", True) or self._stop_event.is_set():
+                    return  # camera exhausted (a file without loop), or the service stops
+                # the capture thread ended some other way: an exit 0 here was a clean stop to
+                # systemd (Restart=on-failure), and the flight went on without the service
+                last = getattr(getattr(self._source, "stats", None), "last_error", None)
+                raise CameraEnded(f"camera {self.config.camera.source}: the capture ended"
+                                  + (f" ({last})" if last else "") + "; exiting for a restart")
             dropped = self.slot.dropped - self._dropped_seen  # replaced before this one was taken
             self._dropped_seen = self.slot.dropped
             deadline_us = frame.t_us + self.lookahead_us
@@ -827,7 +843,8 @@ class Service:
         single_thread_compute()
         loop = asyncio.get_running_loop()
         self.slot = NewestFrameSlot(loop)
-        source = self.frame_source_factory(self.slot)
+        source = self._source = self.frame_source_factory(self.slot)
+        self._stop_event = stop
         camera_done = asyncio.Event()
 
         async def process() -> None:

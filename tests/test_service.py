@@ -680,3 +680,32 @@ def test_the_watchdog_is_fed_after_the_clock_steps_back(tmp_path):
         msgs = [srv.recv(100).decode() for _ in range(3)]
     assert msgs[0].startswith("READY=1") and msgs[1:] == ["WATCHDOG=1", "WATCHDOG=1"]
     assert wd.pings == 3
+
+
+def test_a_camera_whose_capture_ends_mid_flight_exits_for_a_restart(tmp_path, compiled_kernels):
+    """The capture thread ended (an OpenCV exception it could not recover from) and the service
+    took it for the end of a file: a clean exit, which systemd's Restart=on-failure does not
+    restart, and the flight went on without the service.  Only a file played to its end
+    (`CameraReader.file_ended`) ends the service cleanly; anything else is EX_TEMPFAIL."""
+    from onboard.service import CameraEnded
+
+    class _DyingCapture(_FrameBurst):
+        file_ended = False
+
+        class stats:
+            last_error = "retrieve() raised cv2.error: unsupported format"
+
+    services = []
+
+    async def main():
+        stop = asyncio.Event()
+        return await asyncio.wait_for(run_service(
+            _quiet_config(tmp_path, _free_port()), stop=stop, started=services.append,
+            frame_source=lambda slot: _DyingCapture(slot, n=5)), 20)
+
+    with pytest.raises(CameraEnded) as ei:
+        asyncio.run(main())
+    assert ei.value.exit_status == os.EX_TEMPFAIL
+    assert str(ei.value) == (f"camera {tmp_path / 'none.avi'}: the capture ended (retrieve() raised "
+                             "cv2.error: unsupported format); exiting for a restart")
+    assert services[0].frames == 5
