@@ -237,7 +237,7 @@ class VehicleLink(asyncio.DatagramProtocol):
     async def _open_socket(self, peer_host: str | None = None) -> None:
         """udpout: (re)open the socket, of `peer_host`'s address family (a number; None: IPv4,
         the guess for a name not looked up yet).  It was always bound to 0.0.0.0, and an IPv6 peer
-        (``udpout:[::1]:P``, a name whose first answer is IPv6) was sent nothing, silently."""
+        (``udpout:[::1]:P``, a name with only IPv6 addresses) was sent nothing, silently."""
         family, local_host = _socket_for(peer_host, self.endpoint.host)
         old = self.transport
         loop = asyncio.get_running_loop()

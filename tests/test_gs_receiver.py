@@ -223,8 +223,8 @@ def _post_stop(st):
 
 @pytest.mark.parametrize("host", ["[::1]", "vehicle6.test"], ids=["ipv6-number", "name-resolving-to-ipv6"])
 def test_udpout_to_an_ipv6_vehicle_reaches_it_and_hears_its_ack(host, monkeypatch):
-    """`--vehicle udpout:[::1]:P`, or a name whose first answer is IPv6 (`localhost` on a dual-stack
-    Debian host, a ground station's mDNS/AAAA name): the socket was always IPv4 (bound to 0.0.0.0),
+    """`--vehicle udpout:[::1]:P`, or a name with only IPv6 addresses (a vehicle's mDNS/AAAA name;
+    one with both is reached on IPv4, `lookup.NameLookup`): the socket was always IPv4 (bound to 0.0.0.0),
     every datagram to the IPv6 peer failed inside asyncio, unsaid, while `sent` counted it.  Now the
     socket is of the peer's family (a name's reopened once it resolves): the heartbeat arrives, and a
     command is ACKed by the vehicle over the same path."""

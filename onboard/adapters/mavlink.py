@@ -36,8 +36,8 @@ same way), and a ground station that cannot sign (MAVSDK 4.x) must still discove
 from its heartbeats (``tests/test_mavsdk_interop.py``); its commands are refused all the same.
 
 **IPv6.**  ``udpin``/``udpout``/``tcp`` take an IPv6 address as ``::1`` or ``[::1]`` (the brackets
-are stripped by :meth:`MavlinkConfig.endpoint`), and a name whose lookup answers an IPv6 address
-first.  The UDP socket is opened in the family of the looked-up address: a ``udpout`` socket bound
+are stripped by :meth:`MavlinkConfig.endpoint`), and a name that has only IPv6 addresses (one with
+both is reached on IPv4, `lookup.NameLookup`).  The UDP socket is opened in the family of the looked-up address: a ``udpout`` socket bound
 to 0.0.0.0 (AF_INET) could not send to an IPv6 peer, and asyncio hands such a failure to
 ``error_received``, not to the caller, so every heartbeat was counted as sent and none left.  A
 datagram the system refuses (an address of another family, a broadcast address, no route) is
