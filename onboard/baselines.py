@@ -369,21 +369,21 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
     """
     from onboard.core.background import BackgroundConfig
     from onboard.core.similarity import pooled_f1
-    from onboard.segmentation_eval import load_labels, telemetry_sequence
+    from onboard.segmentation_eval import load_frame_labels, telemetry_sequence
 
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
     cv2.setNumThreads(1)
+    first, labels = load_frame_labels(Path(recording))  # refused before the frames are decoded
     seq = telemetry_sequence(Path(recording), max_frames=max_frames)
-    labels = load_labels(Path(recording))
     h_px, w_px = seq.frames[0].shape[:2]
     runs, classical = [], []
     # Separate passes, not interleaved frame by frame: run between our frames, ORB would evict
     # the model (8 MB per buffer at 512x512) from the caches and charge us its memory traffic.
     for _ in range(repeats):
-        runs.append(_method2_pass(seq, labels, warmup))
+        runs.append(_method2_pass(seq, labels, warmup, first))
         classical.append(_classical_pass(
-            zip(seq.indices, seq.frames, _speck_floors(seq.gsd_m)), labels, warmup))
+            zip(seq.indices, seq.frames, _speck_floors(seq.gsd_m)), labels, warmup, first))
     best = {key: min(float(np.median(r[key])) for r in runs) for key in ("bg", "ref", "tot", "blob")}
     orb = min(float(np.median(c["orb"])) for c in classical)
     m2, cl = runs[0], classical[0]
@@ -428,9 +428,9 @@ def classical_figures(recording: Path, *, warmup: int = 30) -> dict:
     `_prf_summary` figures plus ``ms_median`` / ``ms_p95`` (the workflow's step; the first frame,
     which only starts MOG2, is not timed).
     """
-    from onboard.segmentation_eval import _prf_summary, load_labels, telemetry_frames
+    from onboard.segmentation_eval import _prf_summary, load_frame_labels, telemetry_frames
 
-    labels = load_labels(Path(recording))
+    first, labels = load_frame_labels(Path(recording))
     # one stream read twice in lockstep (zip takes a row, then its floor): tee holds one row
     rows, for_floors = itertools.tee(telemetry_frames(Path(recording)))
     floors = _speck_floors(row[4] for row in for_floors)
@@ -438,7 +438,7 @@ def classical_figures(recording: Path, *, warmup: int = 30) -> dict:
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
-        out = _classical_pass(frames, labels, warmup)
+        out = _classical_pass(frames, labels, warmup, first)
     finally:
         cv2.setNumThreads(threads)
     figures = _prf_summary(out["scores"], out["counts"])
@@ -450,12 +450,16 @@ def classical_figures(recording: Path, *, warmup: int = 30) -> dict:
     return figures
 
 
-def _score(out: dict, mask: np.ndarray, labels: np.ndarray, frame_id: int, warmup: int) -> None:
-    """Add one frame's per-frame scores and pixel counts to a pass's `out` (after the warm-up)."""
+def _score(out: dict, mask: np.ndarray, labels: np.ndarray, position: int, warmup: int) -> None:
+    """Add one frame's per-frame scores and pixel counts to a pass's `out` (after the warm-up).
+
+    `position` is the frame's row in frames.csv, not its frame number: ``labels[k]`` is the k-th
+    frame's truth (`segmentation_eval.load_frame_labels`), and a recording numbered from 10 was
+    scored against the labels of the frame ten later, as `segmentation_figures` pairs them."""
     from onboard.core.similarity import pixel_counts, scores_from_counts
 
-    if warmup <= frame_id < labels.shape[0]:
-        counts = pixel_counts(mask, labels[frame_id])
+    if warmup <= position < labels.shape[0]:
+        counts = pixel_counts(mask, labels[position])
         out["scores"].append(scores_from_counts(counts))
         out["counts"] += counts
 
@@ -473,8 +477,9 @@ def _speck_floors(gsds_m: Iterable[float | None]) -> Iterator[int]:
         yield speck_area_px(gsd, min_object_m2)
 
 
-def _method2_pass(seq, labels: np.ndarray, warmup: int) -> dict:
-    """One timed pass of refinement + background model (+ blobs) over the frames, scored."""
+def _method2_pass(seq, labels: np.ndarray, warmup: int, first_frame: int = 0) -> dict:
+    """One timed pass of refinement + background model (+ blobs) over the frames, scored;
+    `first_frame` is frames.csv's first frame number (`labels[0]` is its truth)."""
     from onboard.core.background import BackgroundModel
     from onboard.core.ghosts import foreground_objects
     from onboard.core.registration import boxes_in_current, refine_translation
@@ -503,15 +508,16 @@ def _method2_pass(seq, labels: np.ndarray, warmup: int) -> dict:
             out["bg"].append((t2 - t1) * 1e3)
             out["tot"].append((t2 - t0) * 1e3)
             out["blob"].append((t3 - t2) * 1e3)
-        _score(out, mask, labels, seq.indices[k], warmup)
+        _score(out, mask, labels, seq.indices[k] - first_frame, warmup)
     return out
 
 
-def _classical_pass(frames, labels: np.ndarray, warmup: int) -> dict:
+def _classical_pass(frames, labels: np.ndarray, warmup: int, first_frame: int = 0) -> dict:
     """One timed pass of the classical ORB workflow over `frames`, scored like ours.
 
-    `frames`: (frame index, image, speck floor in pixels) in order; an iterable, so a long
-    recording can stream through.
+    `frames`: (frame number, image, speck floor in pixels) in order; an iterable, so a long
+    recording can stream through.  `first_frame` is frames.csv's first frame number: frame k's
+    truth is ``labels[k - first_frame]``.
     """
     from onboard.core.blobs import segment_mask
 
@@ -524,5 +530,5 @@ def _classical_pass(frames, labels: np.ndarray, warmup: int) -> dict:
         if n > 0:
             out["orb"].append((t1 - t0) * 1e3)
         mask, _ = segment_mask(mask, min_area_px=floor)
-        _score(out, mask, labels, k, warmup)
+        _score(out, mask, labels, k - first_frame, warmup)
     return out

@@ -20,6 +20,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,6 +40,103 @@ class GroundTruth:
     frames: int
 
 
+BOX_COLUMNS = ("frame", "id", "x", "y", "w", "h", "visible")
+EGO_COLUMNS = ("frame",) + tuple(f"h{i}" for i in range(9))
+
+
+def _gt_rows(path: Path, columns: tuple[str, ...]) -> Iterator[tuple[int, str, list[str]]]:
+    """(line number, the line as read, its `columns` values) per row of a ground-truth CSV.
+
+    A UserError names the file (and the line) where the text cannot be these rows: not UTF-8, a
+    header without `columns` (in any order, others beside them), a row short of the header's
+    fields, or a quoted field running on over lines: a stray quote takes the lines after it into
+    one field (in a long file, the csv module's ``field larger than field limit``).  A UTF-8 BOM
+    (Excel's "CSV UTF-8") is read past, and blank lines are skipped, as load_frame_times does."""
+    done = 0  # the last line read whole: a record the csv module cannot split starts after it
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            reader = csv.reader(fh)
+            header = next(reader, None)
+            names = [c.strip() for c in header or ()]
+            missing = [c for c in columns if c not in names]
+            if not header:
+                raise UserError(f"{path} is empty: its header must hold {','.join(columns)}")
+            if missing:
+                raise UserError(f"{path}: header must hold {','.join(columns)} ("
+                                f"{','.join(missing)} missing), got {','.join(header)!r}")
+            at = [names.index(c) for c in columns]
+            done = reader.line_num
+            for row in reader:
+                start, done = done + 1, reader.line_num
+                if not any(c.strip() for c in row):
+                    continue
+                text = ",".join(row)
+                if done > start:  # a quoted field ran over the line's end, into the next lines
+                    raise UserError(f"{path} line {start}: a quote opens a field that runs on to "
+                                    f"line {done}: a stray quote?")
+                if len(row) < len(names):
+                    raise UserError(f"{path} line {start}: {len(row)} fields where the header "
+                                    f"has {len(names)} ({','.join(names)}), got {text!r}")
+                yield start, text, [row[i] for i in at]
+    except csv.Error as exc:
+        raise UserError(f"{path} line {done + 1}: not CSV ({exc}): a stray quote?") from None
+    except UnicodeDecodeError:
+        raise UserError(f"{path} is not UTF-8 text") from None
+    except OSError as exc:
+        raise UserError(f"cannot read {path}: {exc.strerror}") from None
+
+
+def load_boxes(path: Path, *, target_id: int = 0) -> tuple[dict[int, Box], int]:
+    """gt/boxes.csv -> (the target's box per frame where it is visible, frames: 1 + the last frame
+    number listed).  A row that is not a box (a word, a blank field, visible 1.0 or 2, NaN or inf,
+    a negative width or height) or a second row for one object in one frame is a UserError
+    naming its line: scored, a NaN box changed J and C without a word."""
+    boxes: dict[int, Box] = {}
+    seen: set[tuple[int, int]] = set()
+    frames = 0
+    for line, text, (frame, oid, *xywh, visible) in _gt_rows(path, BOX_COLUMNS):
+        try:
+            k, i, vis = int(frame), int(oid), int(visible)
+            x, y, w, h = (float(v) for v in xywh)
+        except ValueError:
+            raise UserError(f"{path} line {line}: frame, id and visible must be integers and "
+                            f"x, y, w, h numbers (pixels), got {text!r}") from None
+        if not all(map(math.isfinite, (x, y, w, h))) or w < 0 or h < 0:
+            raise UserError(f"{path} line {line}: x, y, w, h must be finite pixels with w, h >= 0, "
+                            f"got {text!r}")
+        if vis not in (0, 1):
+            raise UserError(f"{path} line {line}: visible must be 0 or 1, got {text!r}")
+        if (k, i) in seen:
+            raise UserError(f"{path} line {line}: a second row for object {i} in frame {k}")
+        seen.add((k, i))
+        frames = max(frames, k + 1)
+        if i == target_id and vis:
+            boxes[k] = Box(x, y, w, h)
+    return boxes, frames
+
+
+def load_gt_ego(recording: Path) -> dict[int, np.ndarray]:
+    """gt/ego.csv -> the true prev_from_cur per frame number ({} without the file); eval's ego
+    error and the registration table's "truth" row (`segmentation_eval`) both read it here.  A
+    row that is not nine finite numbers is a UserError naming its line."""
+    path = Path(recording) / "gt" / "ego.csv"
+    ego: dict[int, np.ndarray] = {}
+    if not path.is_file():
+        return ego
+    for line, text, (frame, *h) in _gt_rows(path, EGO_COLUMNS):
+        try:
+            k, values = int(frame), [float(v) for v in h]
+        except ValueError:
+            raise UserError(f"{path} line {line}: frame must be an integer and h0..h8 numbers, "
+                            f"got {text!r}") from None
+        if not all(map(math.isfinite, values)):
+            raise UserError(f"{path} line {line}: h0..h8 must be finite, got {text!r}")
+        if k in ego:
+            raise UserError(f"{path} line {line}: a second row for frame {k}")
+        ego[k] = np.array(values).reshape(3, 3)
+    return ego
+
+
 def load_ground_truth(recording: Path, *, target_id: int = 0) -> GroundTruth:
     gt = recording / "gt"
     path = gt / "boxes.csv"
@@ -49,25 +147,8 @@ def load_ground_truth(recording: Path, *, target_id: int = 0) -> GroundTruth:
                         f"a folder's ground truth (gt/boxes.csv)")
     if not path.is_file():
         raise UserError(f"{recording} has no ground truth ({path} is missing)")
-    boxes: dict[int, Box] = {}
-    frames = 0
-    with open(path, newline="") as fh:
-        reader = csv.DictReader(fh)
-        need = {"frame", "id", "x", "y", "w", "h", "visible"}
-        if not need <= set(reader.fieldnames or ()):
-            raise UserError(f"{path}: header must be frame,id,x,y,w,h,visible")
-        for row in reader:
-            k = int(row["frame"])
-            frames = max(frames, k + 1)
-            if int(row["id"]) == target_id and int(row["visible"]):
-                boxes[k] = Box(float(row["x"]), float(row["y"]), float(row["w"]), float(row["h"]))
-    ego: dict[int, np.ndarray] = {}
-    ego_path = gt / "ego.csv"
-    if ego_path.is_file():
-        with open(ego_path, newline="") as fh:
-            for row in csv.DictReader(fh):
-                ego[int(row["frame"])] = np.array([float(row[f"h{i}"]) for i in range(9)]).reshape(3, 3)
-    return GroundTruth(boxes, ego, frames)
+    boxes, frames = load_boxes(path, target_id=target_id)
+    return GroundTruth(boxes, load_gt_ego(recording), frames)
 
 
 def operator_pick(recording: Path, *, margin_px: float = 2.0) -> tuple[int, Box]:

@@ -19,7 +19,6 @@ plain dicts for ``onboard eval`` / ``onboard bench`` to print.
 
 from __future__ import annotations
 
-import csv
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -102,23 +101,87 @@ def telemetry_sequence(recording: Path, *, gps_error_m: float = 2.5,
 
 
 def load_labels(recording: Path) -> np.ndarray:
+    """gt/masks.npz's ``labels``: frames×H×W integers (DESIGN.md; 0 background, i object i).
+
+    What is not that is a UserError naming the file: a cut or damaged file, one that is no .npz
+    (text; a single .npy saved under the name, which np.load opens as an array), pickled objects
+    (never loaded: a pickle runs code), no ``labels``, or labels of another shape or of floats (a
+    0.5 mask was scored > 0 nowhere: recall 0.005, without a word)."""
+    import tokenize
+    import zipfile
+    import zlib
+
     path = recording / "gt" / "masks.npz"
     if not path.is_file():
         raise UserError(f"{recording} has no ground-truth masks ({path} is missing)")
-    with np.load(path) as data:
-        if "labels" not in data:
-            raise UserError(f"{path} has no 'labels' array")
-        return data["labels"]
+    # what numpy and zipfile raise on a damaged archive, member or .npy header (found by flipping
+    # bytes: a flag flipped reads as encryption or an unknown method, RuntimeError and
+    # NotImplementedError; numpy tokenizes the header as Python: TokenError, SyntaxError)
+    damaged = (OSError, ValueError, EOFError, RuntimeError, zipfile.BadZipFile, zlib.error,
+               tokenize.TokenError, SyntaxError)
+    try:
+        # opened here, not by np.load: it leaves its file open when the archive is refused
+        with open(path, "rb") as fh:
+            head = fh.read(6)
+            if not head:
+                raise UserError(f"{path} is empty")
+            if head == b"\x93NUMPY":  # np.load opens it as the array, not as the npz's archive
+                raise UserError(f"{path} is a single .npy array, not an .npz holding a 'labels' "
+                                f"array (np.savez_compressed(path, labels=labels))")
+            if not head.startswith(b"PK"):  # np.load would try a pickle: "pickled data"
+                raise UserError(f"{path} is not an .npz (a zip of .npy arrays, as "
+                                f"np.savez_compressed writes): it starts with {head!r}")
+            fh.seek(0)
+            with np.load(fh, allow_pickle=False) as data:
+                if "labels" not in data:
+                    raise UserError(f"{path} has no 'labels' array (it holds "
+                                    f"{', '.join(data.files) or 'none'})")
+                labels = data["labels"]  # read and inflated here: a damaged member fails here
+    except damaged as exc:  # also objects, which allow_pickle=False leaves unread: a pickle runs code
+        if isinstance(exc, OSError) and exc.errno is not None:  # the disk's, not the file's
+            raise UserError(f"cannot read {path}: {exc.strerror}") from None
+        raise UserError(f"{path} is a damaged or cut .npz, or holds objects ({exc})") from None
+    if labels.ndim != 3 or labels.dtype.kind not in "uib":
+        raise UserError(f"{path}: 'labels' must be frames×H×W integers (0 background, i object i), "
+                        f"got shape {labels.shape} of {labels.dtype}")
+    return labels
+
+
+def load_frame_labels(recording: Path) -> tuple[int, np.ndarray]:
+    """(first frame number, labels) of a recording: ``labels[k]`` is the truth of frames.csv's
+    k-th row, whose frame number is first + k (DESIGN.md: labels are frames×H×W), so the mask
+    ``replay --masks`` wrote for it is ``{first + k:06d}.png``.  A flight of `onboard sim` numbers
+    its frames from 0, and position and number agree; a recording numbered from 10 was scored
+    against the labels of the frame ten later (F1 0.022 for 0.927).
+
+    Labels for another number of frames than frames.csv lists, or of another size than
+    camera.toml's image, are a UserError: which frame a label belongs to, or which pixel, would
+    be a guess.  Without frames.csv (hand-made truth) the frames are numbered from 0."""
+    from onboard.adapters.recording import FRAMES_CSV, load_camera_toml, load_frame_times
+
+    recording = Path(recording)
+    labels = load_labels(recording)
+    path = recording / "gt" / "masks.npz"
+    first = 0
+    if (recording / FRAMES_CSV).is_file():
+        first, times = load_frame_times(recording / FRAMES_CSV)
+        if labels.shape[0] != len(times):
+            raise UserError(f"{path} holds labels of {labels.shape[0]} frames, {FRAMES_CSV} lists "
+                            f"{len(times)}: labels[k] is the truth of its k-th frame")
+    if (recording / "camera.toml").is_file():
+        camera = load_camera_toml(recording / "camera.toml")
+        if labels.shape[1:] != (camera.height_px, camera.width_px):
+            raise UserError(f"{path}: its labels are {labels.shape[2]}x{labels.shape[1]}, "
+                            f"camera.toml's image is {camera.width_px}x{camera.height_px}")
+    return first, labels
 
 
 def load_gt_ego(recording: Path) -> dict[int, np.ndarray]:
-    path = recording / "gt" / "ego.csv"
-    ego: dict[int, np.ndarray] = {}
-    if path.is_file():
-        with open(path, newline="") as fh:
-            for row in csv.DictReader(fh):
-                ego[int(row["frame"])] = np.array([float(row[f"h{i}"]) for i in range(9)]).reshape(3, 3)
-    return ego
+    """gt/ego.csv's true prev_from_cur per frame number ({} without it): `evaluate.load_gt_ego`,
+    the one loader eval's ego error reads too."""
+    from onboard.evaluate import load_gt_ego as load
+
+    return load(Path(recording))
 
 
 def _prf_summary(scores: list[tuple[float, float, float]], counts: np.ndarray) -> dict:
@@ -147,7 +210,8 @@ def _nanmean(v: np.ndarray) -> float:
 
 
 def segmentation_figures(recording: Path, masks_dir: Path, *, warmup: int = 30) -> dict:
-    """Pixel precision/recall/F1 of ``DIR/{k:06d}.png`` masks against gt/masks.npz after `warmup`.
+    """Pixel precision/recall/F1 of ``DIR/{frame:06d}.png`` masks against gt/masks.npz after the
+    first `warmup` frames of frames.csv (`load_frame_labels`: the k-th label is the k-th frame's).
 
     Precision, recall and `f1` are means over the frames where each is defined
     (`similarity.segmentation_scores`: precision is undefined in a frame where nothing is
@@ -159,13 +223,14 @@ def segmentation_figures(recording: Path, masks_dir: Path, *, warmup: int = 30) 
     """
     from onboard.core.similarity import pixel_counts, scores_from_counts
 
-    labels = load_labels(Path(recording))
+    first, labels = load_frame_labels(Path(recording))
     masks_dir = Path(masks_dir)
     if not masks_dir.is_dir():
         raise UserError(f"masks folder {masks_dir} does not exist")
     scores, missing, counts = [], 0, np.zeros(3)
     for k in range(warmup, labels.shape[0]):
-        path = masks_dir / f"{k:06d}.png"
+        # labels[k] is frames.csv's k-th frame; its mask is named by that frame's number
+        path = masks_dir / f"{first + k:06d}.png"
         mask = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
         if mask is None:
             missing += 1

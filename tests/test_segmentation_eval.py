@@ -373,3 +373,184 @@ def test_segmentation_scores_leave_undefined_ratios_out_of_the_means(tmp_path):
         figs = segmentation_figures(empty, blank, warmup=0)
     assert figs["frames_without_gt_foreground"] == 5
     assert all(np.isnan(figs[k]) for k in ("precision", "recall", "f1", "f1_pooled")), figs
+
+
+# ---------------------------------------------------------------- gt/masks.npz as a user may have it
+
+
+def _labels_rec(tmp_path: Path, write) -> Path:
+    """A hand-made truth folder (no frames.csv or camera.toml) whose gt/masks.npz `write` makes."""
+    rec = tmp_path / "rec"
+    (rec / "gt").mkdir(parents=True)
+    write(rec / "gt" / "masks.npz")
+    return rec
+
+
+def _npz(**arrays):
+    import numpy as np
+
+    return lambda path: np.savez_compressed(path, **arrays)
+
+
+def _bytes(data: bytes):
+    return lambda path: path.write_bytes(data)
+
+
+def _cut_npz(path: Path) -> None:
+    import numpy as np
+
+    np.savez_compressed(path, labels=np.random.default_rng(0).integers(0, 3, (5, 64, 64), np.uint8))
+    path.write_bytes(path.read_bytes()[:3000])  # of 6.3 kB
+
+
+def _npy_under_npz_name(path: Path) -> None:
+    import numpy as np
+
+    with open(path, "wb") as fh:  # np.save would append .npy to the name
+        np.save(fh, np.zeros((5, 8, 8), np.uint8))
+
+
+def _pickled_labels(path: Path) -> None:
+    import numpy as np
+
+    np.savez_compressed(path, labels=np.array([None, 1], dtype=object))
+
+
+def _damaged_member(path: Path) -> None:
+    import numpy as np
+
+    np.savez_compressed(path, labels=np.random.default_rng(0).integers(0, 3, (5, 64, 64), np.uint8))
+    b = bytearray(path.read_bytes())
+    for at in range(200, len(b) - 200, 97):  # inside the deflated labels.npy
+        b[at] ^= 0xFF
+    path.write_bytes(bytes(b))
+
+
+MASKS_NPZ_CASES = {
+    # each was a traceback (zipfile.BadZipFile, numpy's ValueError about pickled data, TypeError on
+    # `with` of an ndarray, IndexError while the shape message was built) or a silent score
+    "cut": (_cut_npz, "damaged or cut"),
+    "empty file": (_bytes(b""), "is empty"),
+    "text": (_bytes(b"hello\n"), r"is not an \.npz .*starts with b'hello"),
+    "a .npy": (_npy_under_npz_name, r"single \.npy array"),
+    "pickled objects": (_pickled_labels, "holds objects"),
+    "damaged inside": (_damaged_member, "damaged or cut"),
+    "no labels": (_npz(other=[0, 1]), "no 'labels' array .*other"),
+    "2-D labels": (_npz(labels=[[0, 1], [1, 0]]), r"frames×H×W integers.*\(2, 2\)"),
+    "4-D labels": (_npz(labels=[[[[0, 1, 2]]]]), r"frames×H×W integers.*\(1, 1, 1, 3\)"),
+    "float labels": (_npz(labels=[[[0.5, 0.0]]]), "frames×H×W integers.*float64"),
+}
+
+
+@pytest.mark.parametrize("case", MASKS_NPZ_CASES)
+def test_a_masks_npz_that_is_not_labels_is_refused_naming_it(case, tmp_path):
+    write, message = MASKS_NPZ_CASES[case]
+    rec = _labels_rec(tmp_path, write)
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    with pytest.raises(UserError, match=message) as err:
+        segmentation_figures(rec, masks, warmup=0)
+    assert "masks.npz" in str(err.value)
+
+
+def test_a_mask_of_another_size_than_the_labels_says_both_sizes(tmp_path):
+    # the 2-D labels above crashed while this message was built (labels.shape[2]); 4-D ones gave
+    # "is 320x256, labels are 320x256"
+    import cv2
+    import numpy as np
+
+    rec = _labels_rec(tmp_path, _npz(labels=np.zeros((2, 8, 6), np.uint8)))
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    for k in range(2):
+        cv2.imwrite(str(masks / f"{k:06d}.png"), np.zeros((8, 12), np.uint8))
+    with pytest.raises(UserError, match=r"000000\.png is 12x8, labels are 6x8"):
+        segmentation_figures(rec, masks, warmup=0)
+
+
+# ---------------------------------------------------------------- labels by frames.csv's row
+
+
+def _renumber(rec: Path, out: Path, shift: int) -> Path:
+    """A copy of `rec` whose frames.csv, gt/boxes.csv and gt/ego.csv number the frames from
+    `shift` (the times, video and gt/masks.npz as they were)."""
+    import csv
+    import shutil
+
+    shutil.copytree(rec, out)
+    for name in ("frames.csv", "gt/boxes.csv", "gt/ego.csv"):
+        with open(out / name, newline="") as fh:
+            rows = list(csv.reader(fh))
+        for row in rows[1:]:
+            row[0] = str(int(row[0]) + shift)
+        with open(out / name, "w", newline="") as fh:
+            csv.writer(fh).writerows(rows)
+    return out
+
+
+@pytest.fixture(scope="module")
+def short_transit(tmp_path_factory) -> Path:
+    rec = tmp_path_factory.mktemp("transit") / "rec"
+    generate(rec, SimConfig(scenario="transit", rig="320x256", seconds=1.0, seed=3))  # 9 frames
+    return rec
+
+
+def test_a_recording_numbered_from_10_scores_as_numbered_from_0(short_transit, tmp_path):
+    # `replay --masks` names each mask by its frame number; labels[k] is frames.csv's k-th
+    # frame.  Scored by position against masks named 0.., the flight renumbered from 10 found no
+    # mask (f1 0.022 on a 4 s one where a few were 10 frames on), and the classical workflow's
+    # labels[frame number] ran past the labels' end: 0 frames scored
+    from onboard.baselines import classical_figures, measure_segmentation
+
+    shifted = _renumber(short_transit, tmp_path / "from10", 10)
+    figures = {}
+    for name, rec in (("from0", short_transit), ("from10", shifted)):
+        masks = tmp_path / f"masks_{name}"
+        masks.mkdir()
+        replay_recording(rec, ReplayOptions(engine=EngineConfig()),
+                         on_result=lambda r: write_mask(masks, r))
+        figures[name] = (segmentation_figures(rec, masks, warmup=3),
+                         classical_figures(rec, warmup=3), measure_segmentation(rec, warmup=3))
+    assert sorted(p.name for p in (tmp_path / "masks_from10").iterdir())[0] == "000010.png"
+    (ours0, classical0, bench0), (ours10, classical10, bench10) = figures["from0"], figures["from10"]
+    assert ours10["missing_masks"] == 0 and ours10["frames"] == ours0["frames"] == 6, ours10
+    assert ours0["f1"] > 0.8, ours0  # 0.95 measured: a fair flight to compare on
+    assert ours10["f1"] == ours0["f1"] and ours10["f1_pooled"] == ours0["f1_pooled"], ours10
+    assert classical10["frames"] == classical0["frames"] == 6, classical10
+    assert classical10["f1"] == classical0["f1"], (classical10, classical0)
+    assert bench10["scored_frames"] == bench0["scored_frames"] == 6, bench10
+    assert bench10["f1"] == bench0["f1"] == ours0["f1"], (bench10, bench0)
+    assert bench10["classical_f1"] == bench0["classical_f1"], (bench10, bench0)
+
+
+def test_labels_for_another_number_of_frames_than_frames_csv_are_refused(short_transit, tmp_path):
+    # with fewer labels than frames it said "the recording has 10" of a recording of 36 frames
+    import numpy as np
+
+    from onboard.baselines import classical_figures, measure_segmentation
+
+    rec = _renumber(short_transit, tmp_path / "rec", 0)
+    with np.load(rec / "gt" / "masks.npz") as data:
+        np.savez_compressed(rec / "gt" / "masks.npz", labels=data["labels"][:5])
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    for figures in (lambda: segmentation_figures(rec, masks, warmup=0),
+                    lambda: classical_figures(rec, warmup=0),
+                    lambda: measure_segmentation(rec, warmup=0)):
+        with pytest.raises(UserError, match=r"masks\.npz holds labels of 5 frames, frames\.csv "
+                                            r"lists 9"):
+            figures()
+
+
+def test_labels_of_another_size_than_the_camera_are_refused(short_transit, tmp_path):
+    # the classical workflow's masks are the frame's size: pixel_counts raised ValueError on them
+    import numpy as np
+
+    from onboard.baselines import classical_figures
+
+    rec = _renumber(short_transit, tmp_path / "rec", 0)
+    with np.load(rec / "gt" / "masks.npz") as data:
+        np.savez_compressed(rec / "gt" / "masks.npz", labels=data["labels"][:, :100])
+    with pytest.raises(UserError, match=r"masks\.npz: its labels are 320x100, camera\.toml's "
+                                        r"image is 320x256"):
+        classical_figures(rec, warmup=0)
