@@ -79,6 +79,78 @@ def test_clock_mapper_follows_a_companion_step_backwards():
     assert abs(m.to_companion(7_000_000) - (7_000_000 + 1_990_000_000)) < 1000
 
 
+def test_clock_mapper_drops_one_pair_off_its_line_and_confirms_a_real_jump():
+    """One pair whose autopilot time is corrupt (an hour ahead, or back to 0 as a bridge's stray
+    time_boot_ms) read as a companion step back or a reboot at once, restarting the estimate
+    and moving every buffered time by the jump.  It is held; the next pair, back on the old
+    line, makes it an outlier; a real step or reboot is confirmed by the pair after it."""
+    for bad_boot in (5_000_000 + 3_600_000_000, 0):
+        m = ClockMapper()
+        for b in range(0, 5_000_000, 10_000):
+            m.observe(b + 2_000_000_000 + 300, b)
+        assert m.observe(5_000_000 + 2_000_000_000 + 300, bad_boot) is False
+        assert m.observe(5_010_000 + 2_000_000_000 + 300, 5_010_000) is True
+        assert (m.outliers, m.resets, m.companion_steps_us) == (1, 0, 0)
+        assert m.to_companion(5_010_000) == 5_010_000 + 2_000_000_000 + 300
+    # a duplicate of the held pair confirms nothing; a later pair on its line does
+    m = ClockMapper()
+    for b in range(0, 5_000_000, 10_000):
+        m.observe(b + 2_000_000_000 + 300, b)
+    assert m.observe(5_000_000 + 1_990_000_000 + 300, 5_000_000) is False
+    assert m.observe(5_000_000 + 1_990_000_000 + 300, 5_000_000) is False
+    assert m.observe(5_010_000 + 1_990_000_000 + 300, 5_010_000) is True
+    assert (m.outliers, m.resets, m.companion_steps_us) == (0, 1, -10_000_000)
+
+
+def test_one_corrupt_autopilot_time_leaves_the_pose_and_the_buffers_alone():
+    """The sync took one sample whose time_boot_ms was an hour ahead for a companion clock
+    step back: every buffered sample moved back an hour, the next frames were posed on a
+    vehicle flying backwards ("GPS glitch rejected") and 5-100 px off while saying "ok".  Now
+    that sample alone is refused, and said."""
+    clean, hit = TelemetrySync(), TelemetrySync()
+    feed_flight(clean)
+    hit.add(HomeSample(OFFSET_US, LAT0, LON0, ALT0))
+    events = []
+    feed_flight(_Collect(events))
+    bad_at = next(i for i, e in enumerate(events) if isinstance(e, AttitudeSample) and e.boot_us == 5_000_000)
+    events[bad_at] = dataclasses.replace(events[bad_at], boot_us=5_000_000 + 3_600_000_000)
+    for e in events:
+        hit.add(e)
+    t = OFFSET_US + 5_033_000
+    a, b = clean.pose_at(t), hit.pose_at(t)
+    assert hit._att_t[-1] == clean._att_t[-1]  # nothing moved
+    assert b.pose.north_m == pytest.approx(a.pose.north_m, abs=1e-6)
+    assert b.pose.yaw_rad == pytest.approx(a.pose.yaw_rad, abs=1e-6)
+    assert hit.clock.outliers == 1 and hit.clock.resets == clean.clock.resets
+    assert any(i.startswith("future-stamped attitude sample rejected (3.6e+03 s ahead)") for i in b.issues), b.issues
+
+
+class _Collect:
+    """A stand-in sync that keeps what `feed_flight` adds (HomeSample aside)."""
+
+    def __init__(self, events):
+        self.events = events
+
+    def add(self, event):
+        if not isinstance(event, HomeSample):
+            self.events.append(event)
+
+
+def test_the_buffers_are_trimmed_after_the_companion_clock_steps_back():
+    """After a step back of the companion clock (found through the autopilot times), the trim's
+    horizon stayed on the old time line until the new clock caught up with it: nothing was
+    trimmed for as long as the step (10 min: the attitude buffer 221 s long 210 s after)."""
+    cfg = SyncConfig(history_s=10.0)
+    sync = TelemetrySync(cfg)
+    step_us = -600_000_000
+    for k in range(6000):  # 60 s of 100 Hz attitude, the clock stepped back at 20 s
+        t = k * 10_000
+        recv = OFFSET_US + t + (step_us if t >= 20_000_000 else 0)
+        sync.add(AttitudeSample(recv, t, 0.0, 0.0, 0.0))
+    span_s = (sync._att_t[-1] - sync._att_t[0]) * 1e-6
+    assert sync.clock.resets == 1 and 9.0 <= span_s <= 12.0, span_s
+
+
 def test_clock_mapper_does_not_read_a_growing_latency_as_clock_drift():
     # A link whose backlog builds up (a saturated serial port, a radio buffering): the latency
     # grows from 2 ms to 0.4 s over 20 s, 20 000 ppm.  Unbounded, the line through the bucket
@@ -99,7 +171,14 @@ def test_clock_mapper_says_which_pair_would_step_it_without_changing():
         m.observe(b + 2_000_000_000 + 300, b)
     assert m.step_from(5_000_000 + 2_000_000_000 + 900, 5_000_000) is None  # a late packet
     assert m.step_from(500 + 2_000_000_000, 0) is None  # a reboot restarts, it does not step
-    assert m.step_from(5_000_000 + 1_990_000_000 + 300, 5_000_000) == 5_000_000  # back 10 s
+    # back 10 s: the pair that announces it is held, and the next on its line confirms it from there
+    assert m.step_from(5_000_000 + 1_990_000_000 + 300, 5_000_000) is None
+    back = ClockMapper()
+    for b in range(0, 5_000_000, 10_000):
+        back.observe(b + 2_000_000_000 + 300, b)
+    assert back.observe(5_000_000 + 1_990_000_000 + 300, 5_000_000) is False
+    assert back.step_from(5_010_000 + 1_990_000_000 + 300, 5_010_000) == 5_000_000
+    assert back.companion_steps_us == 0 and back.resets == 0
     assert m.companion_steps_us == 0 and m.resets == 0
     for b in range(5_000_000, 6_000_000, 10_000):  # a forward step: seen when its bucket is whole
         assert m.step_from(b + 2_003_000_000 + 300, b) is None

@@ -535,7 +535,7 @@ class TelemetrySync:
         self.counts = {"attitude": 0, "fused": 0, "gps": 0, "range": 0, "altitude": 0,
                        "home": 0, "clock": 0, "rejected": 0, "climb_rejected": 0,
                        "velocity_rejected": 0, "rates_rejected": 0, "future_rejected": 0,
-                       "height_rejected": 0}
+                       "height_rejected": 0, "clock_held": 0}
         # the latest receive time of the telemetry taken: the reference of the far-ahead gate and
         # of the trim horizon, which a sample refused as far ahead does not move
         self._latest_t_us = 0
@@ -546,34 +546,55 @@ class TelemetrySync:
 
     # -------------------------------------------------------------------------------- input
 
-    def _stamp(self, recv_us: int, boot_us: int | None) -> int:
+    def _stamp(self, recv_us: int, boot_us: int | None, kind: str) -> int | None:
+        """The sample's companion time; None when its autopilot time is held by the clock
+        mapper (a reboot or a companion-clock step back the next pair must confirm): the sample
+        is refused, and said when on the mapping it would have had it lies far ahead (a corrupt
+        autopilot time, which the next pair then does not confirm)."""
         if boot_us is None:
             return recv_us
-        self._observe(recv_us, boot_us)
+        if not self._observe(recv_us, boot_us):
+            self.counts["clock_held"] += 1
+            if self.clock.ready:
+                self._stamped_far_ahead(self.clock.to_companion(boot_us), recv_us, kind)
+            return None
         return self.clock.to_companion(boot_us)
 
-    def _observe(self, recv_us: int, boot_us: int) -> None:
+    def _observe(self, recv_us: int, boot_us: int) -> bool:
+        """Feed the clock mapper one pair (False: it holds it) and carry a companion-clock step
+        it detects into the buffers."""
         before = self.clock.companion_steps_us
-        self.clock.observe(recv_us, boot_us)
+        taken = self.clock.observe(recv_us, boot_us)
         step = self.clock.companion_steps_us - before
         if step:
             self._shift_times(step)
+        return taken is not False  # the post-flight map holds nothing (it returns None)
 
     def _shift_times(self, step_us: int) -> None:
         """The companion clock jumped by `step_us`: move what is buffered onto the new time line
         (frames are stamped on the same, stepped clock)."""
         self._att_t = [t + step_us for t in self._att_t]
-        for f in self._filters.values():
-            f.t_us = [t + step_us for t in f.t_us]
-            f.rejections = [(t + step_us, jump) for t, jump in f.rejections]
-        for series in (*self._heights.values(), *self._height_filters.values()):
+        for series in self._heights.values():
             series.t_us = [t + step_us for t in series.t_us]
-        for f in self._height_filters.values():
+        for f in (*self._filters.values(), *self._height_filters.values()):
+            f.t_us = [t + step_us for t in f.t_us]
             f.rejections = [(t + step_us, jump) for t, jump in f.rejections]
             if f.held is not None:
                 f.held = (f.held[0] + step_us, *f.held[1:])
+            if f._rejected_since_us is not None:
+                f._rejected_since_us += step_us
         self._climbs = [(t + step_us, c) for t, c in self._climbs]
         self._fused_track = [(t + step_us, n, e, v) for t, n, e, v in self._fused_track]
+        self._future_rejections = [(t + step_us, ahead, kind) for t, ahead, kind in self._future_rejections]
+        if step_us < 0:
+            # Receive times too: after a step back the latest one was on the old line, and the
+            # trim's horizon (latest − history) stayed there until the clock caught up — nothing
+            # was trimmed meanwhile (a 10 min step: the attitude buffer 221 s long after 210 s).
+            # After a step forward the samples that revealed it have already moved them.
+            self._latest_t_us += step_us
+            self._trimmed_to_us += step_us
+            if self._ahead_held_us is not None:
+                self._ahead_held_us += step_us
 
     def clock_step_from(self, event: TelemetryEvent) -> int | None:
         """If adding `event` would detect a companion-clock step, the autopilot time from which
@@ -600,8 +621,8 @@ class TelemetrySync:
             taken = self._add_position(event)
         elif isinstance(event, RangeSample):
             if math.isfinite(event.distance_m) and event.distance_m > 0:
-                t = self._stamp(event.recv_us, event.boot_us)
-                taken = not self._stamped_far_ahead(t, event.recv_us, "range")
+                t = self._stamp(event.recv_us, event.boot_us, "range")
+                taken = t is not None and not self._stamped_far_ahead(t, event.recv_us, "range")
                 if taken:
                     self._add_height("range", t, event.distance_m)
                     self.counts["range"] += 1
@@ -611,8 +632,8 @@ class TelemetrySync:
             if not math.isfinite(event.alt_m):
                 self.counts["rejected"] += 1
                 return
-            t = self._stamp(event.recv_us, event.boot_us)
-            taken = not self._stamped_far_ahead(t, event.recv_us, "altitude")
+            t = self._stamp(event.recv_us, event.boot_us, "altitude")
+            taken = t is not None and not self._stamped_far_ahead(t, event.recv_us, "altitude")
             if taken:
                 if self._takeoff_alt_m is None and abs(event.alt_m) <= self.config.max_height_m:
                     self._takeoff_alt_m = event.alt_m
@@ -670,8 +691,8 @@ class TelemetrySync:
         if not all(abs(v) <= MAX_ANGLE_RAD for v in (s.roll_rad, s.pitch_rad, s.yaw_rad)):  # NaN fails
             self.counts["rejected"] += 1
             return True
-        t = self._stamp(s.recv_us, s.boot_us)
-        if self._stamped_far_ahead(t, s.recv_us, "attitude"):
+        t = self._stamp(s.recv_us, s.boot_us, "attitude")
+        if t is None or self._stamped_far_ahead(t, s.recv_us, "attitude"):
             return False
         q = Rotation.from_euler("ZYX", [s.yaw_rad, s.pitch_rad, s.roll_rad]).as_quat()
         k = bisect.bisect_right(self._att_t, t)
@@ -695,8 +716,8 @@ class TelemetrySync:
                 math.isfinite(s.alt_m) and (sane_alt or self._origin is not None)):
             self.counts["rejected"] += 1
             return True
-        t = self._stamp(s.recv_us, s.boot_us)
-        if self._stamped_far_ahead(t, s.recv_us, s.source):
+        t = self._stamp(s.recv_us, s.boot_us, s.source)
+        if t is None or self._stamped_far_ahead(t, s.recv_us, s.source):
             return False
         if self._origin is None:
             self._origin = (s.lat_deg, s.lon_deg, s.alt_m)

@@ -11,7 +11,13 @@ minima.  SYSTEM_TIME / TIMESYNC pairs enter the same way (they are just more pai
 
 A reboot of the autopilot (boot time running backwards by more than ``reboot_jump_us``) or a jump of
 the companion clock (the offset moving by more than ``step_us`` at once) restarts the estimate and
-is counted, so frames across it are reported rather than mis-stamped.
+is counted, so frames across it are reported rather than mis-stamped.  A pair that would read as a
+reboot or a step back is held until the next pair confirms it (on the same new line, later in
+autopilot time); one that the next pair does not confirm is an outlier, dropped and counted
+(`ClockMapper.outliers`).  Why: one sample with a corrupt autopilot time (a bit flip, a bridge's
+stray ``time_boot_ms``) read as the companion clock stepping back moved every buffered sample by
+the jump, and the frames after it said "ok" 5–100 px off for seconds.  A real step or reboot
+costs the one pair (and its sample) that announced it, as a forward jump of the receive times does.
 
 Post-flight the whole log is known, and :func:`fit_offline` maps it with hindsight
 (:class:`OfflineClockMap`): one bounded-drift line per stretch between reboots and companion-clock
@@ -70,6 +76,8 @@ class ClockMapper:
         self._fit: tuple[float, float, float] | None = None  # (boot_ref, offset_at_ref, drift)
         self.resets = 0
         self.pairs = 0
+        self.outliers = 0  # pairs that read as a reboot or a step back and that the next did not confirm
+        self._held: tuple[int, int] | None = None  # such a pair, awaiting the next
         # Sum of the companion-clock steps detected so far (µs): whoever holds times already
         # mapped shifts them by the change, so old and new samples stay on one time line.
         self.companion_steps_us = 0
@@ -78,7 +86,41 @@ class ClockMapper:
     def ready(self) -> bool:
         return bool(self._bucket_diff)
 
-    def observe(self, recv_us: int, boot_us: int) -> None:
+    def observe(self, recv_us: int, boot_us: int) -> bool:
+        """Take one (companion receive time, autopilot time) pair; False when it is held: a
+        reboot or a step back that the next pair must confirm (module docstring), so that the
+        sample it came with has no time yet."""
+        if self._jumps(recv_us, boot_us):
+            held = self._held
+            if held is not None and self._confirms(held, recv_us, boot_us):
+                self._held = None
+                self._take(*held)
+                self._take(recv_us, boot_us)
+                return True
+            if held is not None and boot_us > held[1]:
+                self.outliers += 1  # replaced by a later pair that does not confirm it
+            if held is None or boot_us > held[1]:
+                self._held = (recv_us, boot_us)
+            return False
+        if self._held is not None:
+            self._held = None
+            self.outliers += 1
+        self._take(recv_us, boot_us)
+        return True
+
+    def _jumps(self, recv_us: int, boot_us: int) -> bool:
+        """Whether this pair reads as a reboot or a companion-clock step back."""
+        return self._reboots(boot_us) or self._steps_back(recv_us - boot_us, boot_us)
+
+    def _confirms(self, held: tuple[int, int], recv_us: int, boot_us: int) -> bool:
+        """Whether a pair that jumps as `held` did is on held's line: later in autopilot time
+        (a duplicate, or a message of the same millisecond, proves nothing) and within `step_us`
+        of its receive-minus-autopilot difference."""
+        held_recv, held_boot = held
+        return (boot_us > held_boot and not self._config.is_reboot(held_boot, boot_us)
+                and abs((recv_us - boot_us) - (held_recv - held_boot)) <= self._config.step_us)
+
+    def _take(self, recv_us: int, boot_us: int) -> None:
         cfg = self._config
         if self._reboots(boot_us):
             self._restart()  # autopilot rebooted
@@ -115,11 +157,15 @@ class ClockMapper:
         already mapped), the autopilot time from which the pairs came on the stepped clock: this
         pair's for a step back, the start of the bucket whose minimum rose for a step forward.
         None otherwise; the mapper is not changed.  Post-flight, the frames captured before it
-        are processed before this pair, on the time line they were stamped on."""
+        are processed before this pair, on the time line they were stamped on.  A step back is
+        detected by the pair that confirms a held one (`observe`): from the held pair's time."""
         if self._reboots(boot_us):
             return None
         if self._steps_back(recv_us - boot_us, boot_us):
-            return boot_us
+            held = self._held
+            if held is not None and self._confirms(held, recv_us, boot_us) and not self._reboots(held[1]):
+                return held[1]
+            return None
         bucket_us = self._config.bucket_us
         if self._bucket_ids and self._bucket_ids[-1] != boot_us // bucket_us and self._stepped_forward():
             return self._bucket_ids[-1] * bucket_us
