@@ -1,9 +1,11 @@
 """Hostile inputs at the engine's door, each with a visible reason and the flight going on:
 frames the core cannot read, a grey frame amid colour ones, telemetry that overflows the
-geometry, a telemetry sample the sync cannot take, stamps that are not Python ints."""
+geometry, a telemetry sample the sync cannot take, stamps that are not Python ints, a camera too
+small to track in, target selections for a frame not captured yet or lost on the held frames."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -31,16 +33,24 @@ def _fix(t_us: int, height_m: float = 12.0) -> PositionSample:
 
 
 def _fly(n_frames: int, *, image=_scene, height_m=lambda k: 12.0, engine: Engine | None = None,
-         select: int | None = None) -> tuple[Engine, list]:
+         select: int | None = None, north_m_s: float = 0.0,
+         commands: dict[int, list] | None = None) -> tuple[Engine, list]:
+    """`commands`: events fed just before the frame of each key (after its telemetry)."""
     engine = engine or Engine(CAMERA, EngineConfig())
     out = []
     for k in range(n_frames):
         for t in range(T0_US + (k - 1) * 100_000 + 20_000, T0_US + k * 100_000 + 20_000, 20_000):
             engine.feed(AttitudeSample(t, None, 0.0, 0.0, 0.0, (0.0, 0.0, 0.0)))
             if (t - T0_US) % 100_000 == 0:
-                engine.feed(_fix(t, height_m(k)))
+                fix = _fix(t, height_m(k))
+                if north_m_s:
+                    lat_deg = 47.0 + north_m_s * (t - T0_US) / 1e6 / 111_195.0
+                    fix = dataclasses.replace(fix, lat_deg=lat_deg)
+                engine.feed(fix)
         if select == k:
             engine.feed(SelectTarget(Box(30 + 2 * k, 58, 12, 20)))
+        for command in (commands or {}).get(k, []):
+            engine.feed(command)
         out += engine.feed(Frame(k, T0_US + k * 100_000, image(k)))
     return engine, out
 
@@ -111,6 +121,77 @@ def test_a_pose_that_would_publish_non_finite_values_is_stopped_at_the_engine(ba
     assert out[5].status == "ok" and all(map(math.isfinite, out[5].prev_from_cur))
 
 
+@pytest.mark.parametrize("config", [EngineConfig(segment=False), EngineConfig()])
+def test_the_frame_after_one_without_a_pose_says_it_has_no_ego_motion(config):
+    """Only a missing pose on the frame itself was named: the frame after one without a pose
+    (stale telemetry, the ground out of view) had prev_from_cur null and said "ok" with Method 2
+    off (or only "background skipped (budget)" when the budget skipped it)."""
+    from onboard.core.types import WorkPlan
+
+    engine = Engine(CAMERA, config)
+    real_pose_at = engine.sync.pose_at
+
+    def pose_at(t_us):  # frame 3's attitude missing (injected; a stale one gives the same)
+        estimate = real_pose_at(t_us)
+        if t_us == T0_US + 3 * 100_000:
+            return dataclasses.replace(estimate, pose=None, issues=("no attitude",))
+        return estimate
+
+    engine.sync.pose_at = pose_at
+    engine.feed = lambda ev: ([engine.process_frame(ev, WorkPlan(segment=False, refine=False))]
+                              if isinstance(ev, Frame) else Engine.feed(engine, ev))
+    _, out = _fly(6, engine=engine)
+    skipped = "" if config.segment is False else "; background skipped (budget)"
+    assert [(r.status, r.prev_from_cur is None) for r in out[2:]] == [
+        ("ok" if not skipped else skipped[2:], False),
+        ("no attitude; no ego-motion" + skipped, True),  # the wording it always had
+        ("no ego-motion (previous frame had no pose)" + skipped, True),
+        ("ok" if not skipped else skipped[2:], False),
+    ]
+
+
+def test_a_target_lost_while_carried_from_the_frame_it_was_picked_on_says_so():
+    """A pick on an older, held frame is carried through the frames since; a loss there left the
+    tracker stopped and the frame said "ok" with no track, the pick gone without a word (a loss
+    on the frame's own step says "tracker: lost: ...")."""
+    box = Box(30, 100, 12, 20)  # near the bottom edge, which a flight north moves it across
+    config = EngineConfig(refine=False)  # telemetry-only ego-motion: 34 px a frame at 12 m
+    _, out = _fly(8, engine=Engine(CAMERA, config), north_m_s=10.0,
+                  commands={6: [SelectTarget(box, frame_index=2)]})
+    assert out[6].track is None and out[6].status == (
+        "tracker: lost: window left the image (on frame 4, carrying the target from frame 2, "
+        "where it was picked)")
+    assert out[7].status == "ok" and out[7].track is None  # said once: then nothing is tracked
+    # a pick carried through the held frames without a loss goes on as before
+    _, out = _fly(8, commands={6: [SelectTarget(Box(34, 58, 12, 20), frame_index=2)]})
+    assert all(r.status == "ok" and r.track is not None for r in out[6:]), [r.status for r in out[6:]]
+
+
+def test_a_target_picked_on_a_frame_not_captured_yet_waits_a_while_and_says_so_then_is_refused():
+    """A selection for a frame ahead of the flight's was held until that frame came, without a
+    word: one from another numbering (camera indices restarted after a reconnect) waited forever,
+    every frame "ok" with no track."""
+    far = 10**9
+    engine, out = _fly(8, commands={3: [SelectTarget(Box(36, 58, 12, 20), frame_index=far)]})
+    assert out[3].status == (f"target refused: picked on frame {far}, {far - 3} frames ahead of "
+                             "this one (not captured yet)") and out[3].track is None
+    assert all(r.status == "ok" and r.track is None for r in out[4:]) and engine._pending is None
+    # a few frames ahead (within the frames the engine holds back): it waits, said, and starts there
+    box = Box(30 + 2 * 5, 58, 12, 20)
+    _, out = _fly(8, commands={3: [SelectTarget(box, frame_index=5)]})
+    assert [r.status for r in out[3:5]] == ["target selection waiting for frame 5"] * 2
+    assert out[5].status == "ok" and out[5].track == box
+    assert all(r.status == "ok" and r.track is not None for r in out[6:])
+    ahead = EngineConfig().select_history_frames
+    _, out = _fly(4, commands={2: [SelectTarget(box, frame_index=2 + ahead + 1)]})
+    assert out[2].status.startswith(f"target refused: picked on frame {2 + ahead + 1}, {ahead + 1} frames")
+    # fed before the flight (a replay's or an evaluation's pick into its recording): it waits
+    # for its frame, however far in, as it always did
+    _, out = _fly(40, commands={0: [SelectTarget(Box(30 + 2 * 35, 58, 12, 20), frame_index=35)]})
+    assert all(r.status == "ok" and r.track is None for r in out[:35])
+    assert out[35].track == Box(30 + 2 * 35, 58, 12, 20)
+
+
 def test_a_telemetry_sample_the_sync_cannot_take_is_counted_and_said_once():
     engine = Engine(CAMERA, EngineConfig())
     _fly(5, engine=engine)
@@ -146,6 +227,10 @@ def test_numpy_stamps_become_python_ints_and_a_nan_stamp_is_refused():
     (dict(cx_px=math.nan), "principal point and mount must be finite"),
     (dict(mount_yaw_rad=math.inf), "principal point and mount must be finite"),
     (dict(fps=math.inf), "fps must be positive and finite"),
+    # OpenCV's assertion on the registration window's size, on every frame after the first
+    (dict(width_px=1), r"at least 8x8 px \(no target fits in a smaller image\), got 1x128"),
+    (dict(height_px=1), "camera size must be at least 8x8 px"),
+    (dict(width_px=64, height_px=7), "camera size must be at least 8x8 px"),
 ])
 def test_a_camera_model_that_could_not_work_is_refused_where_it_is_made(fields, why):
     """Each of these was taken, and every frame then failed: "corrupt frame: ... 160.5x128",
@@ -157,3 +242,21 @@ def test_a_camera_model_that_could_not_work_is_refused_where_it_is_made(fields, 
     with pytest.raises(ValueError, match="sensor size must be positive"):
         CameraModel.from_sensor(width_px=160, height_px=128, focal_length_mm=3.5, sensor_width_mm=0.0,
                                 sensor_height_mm=2.88)
+
+
+def test_the_smallest_camera_taken_fits_the_smallest_target_and_runs():
+    """The minimum is what the tracker needs (its smallest box within its largest share of the
+    image); such a camera's frames are processed, degraded at worst, never an engine error."""
+    from onboard.core.tracking import MAX_TARGET_FRACTION, MIN_TARGET_PX
+    from onboard.core.types import MIN_CAMERA_SIDE_PX
+
+    assert MIN_CAMERA_SIDE_PX * MAX_TARGET_FRACTION >= MIN_TARGET_PX
+    assert (MIN_CAMERA_SIDE_PX - 1) * MAX_TARGET_FRACTION < MIN_TARGET_PX
+    rng = np.random.default_rng(1)
+    for w_px, h_px in [(8, 8), (8, 64), (200, 8)]:
+        camera = CameraModel(w_px, h_px, 400.0, 400.0, (w_px - 1) / 2, (h_px - 1) / 2, fps=10)
+        engine = Engine(camera, EngineConfig())
+        _, out = _fly(6, engine=engine, north_m_s=1.0,
+                      image=lambda k: (rng.random((h_px, w_px, 3)) * 255).astype(np.uint8),
+                      commands={2: [SelectTarget(Box(0, 0, 4, 4))]})
+        assert engine.errors == 0 and out[2].track == Box(0, 0, 4, 4), [r.status for r in out]

@@ -95,6 +95,9 @@ class Engine:
         self.tracker = TargetTracker(camera, config.tracker or TrackerConfig())
         self._background = None
         self._pending: SelectTarget | StopTracking | None = None
+        # whether `_pending` came before any frame was processed (a replay's or evaluation's pick
+        # into the recording it is about to feed), which may name a frame far ahead (`_apply_command`)
+        self._pending_before_flight = False
         self._retrying: SelectTarget | StopTracking | None = None  # kept after an engine error
         self._prev_pose: Pose | None = None
         self._prev_image: np.ndarray | None = None
@@ -128,6 +131,7 @@ class Engine:
             return [self.process_frame(event)]
         if isinstance(event, (SelectTarget, StopTracking)):
             self._pending = event
+            self._pending_before_flight = self.frames == 0
             return []
         try:
             self.sync.add(event)  # type: ignore[arg-type]
@@ -255,6 +259,26 @@ class Engine:
             self.tracker.stop()
             return None
         if cmd.frame_index is not None and frame.index < cmd.frame_index:
+            ahead = cmd.frame_index - frame.index
+            if self._pending_before_flight:
+                # fed before the flight's first frame: a replay or an evaluation picking on a frame
+                # of the recording it is about to feed (`operator_pick`, `bench`), which may be
+                # any way in; it waits for that frame without a word, as it always did
+                return None
+            # Fed during the flight, a pick names a frame the operator saw: the service stamps it
+            # with a frame that went to the ground (`camera_component.drawn_frame`), which is never
+            # ahead of the last frame processed.  One far ahead comes from another numbering (the
+            # camera's indices restarted after a reconnect, a log's commands replayed on another
+            # flight): held silently it waited forever, every frame "ok" with no track, and the
+            # operator's pick was lost without a word.  It is refused when it is further ahead
+            # than the engine holds frames back (`select_history_frames`), and until then each
+            # frame says that it waits.
+            if ahead > max(1, self.config.select_history_frames):
+                self._pending = None
+                issues.append(f"target refused: picked on frame {cmd.frame_index}, {ahead} frames "
+                              f"ahead of this one (not captured yet)")
+            else:
+                issues.append(f"target selection waiting for frame {cmd.frame_index}")
             return None
         self._pending = None
         why = validate_roi(cmd.box, self.camera)
@@ -273,9 +297,16 @@ class Engine:
         # Start where the operator saw the target and catch up through the frames since.
         self.tracker.start(past[0].image, cmd.box)
         for before, p in zip(past, past[1:]):
-            self.tracker.step(p.image, self._target_ego(p.ego, p.sky_before, p.turn),
-                              foreground=p.mask, corrected=self.config.correction,
-                              height_m=p.height_m, frames_elapsed=p.index - before.index)
+            step = self.tracker.step(p.image, self._target_ego(p.ego, p.sky_before, p.turn),
+                                     foreground=p.mask, corrected=self.config.correction,
+                                     height_m=p.height_m, frames_elapsed=p.index - before.index)
+            if not self.tracker.active:
+                # lost on a held frame: this frame has no step of its own to say so, and said
+                # "ok" with no track, so the operator's pick vanished without a word.  (A degraded
+                # step that keeps the target is not named: the held frames' results are out.)
+                issues.append(f"tracker: {step.status} (on frame {p.index}, carrying the target "
+                              f"from frame {cmd.frame_index}, where it was picked)")
+                break
         return None
 
     def _ground_in_view(self, pose: Pose | None, issues: list[str]
@@ -438,8 +469,11 @@ class Engine:
                 ego = None
             elif self._prev_sky is not None:
                 turn = prev_from_cur_rotation(self.camera, self._prev_pose, pose)
-        elif self._prev_image is not None and pose is None:
-            issues.append("no ego-motion")
+        elif self._prev_image is not None:
+            # either pose missing leaves no ego-motion: the frame after one with no pose (stale
+            # telemetry, no ground in view, a pose not finite) used to say "ok" with prev_from_cur
+            # null when nothing else happened to mention it
+            issues.append("no ego-motion" if pose is None else "no ego-motion (previous frame had no pose)")
         if ego is not None and self._skipped_since_prev and self._history:
             # DESIGN.md reads row k as k -> k-1: a reader that takes it so must hear that this
             # one spans the frames skipped since the last one processed

@@ -24,6 +24,15 @@ import numpy as np
 # --------------------------------------------------------------------------------------------
 # Camera
 
+#: The smallest camera side the pipeline can work with.  The smallest target the tracker takes
+#: (`tracking.MIN_TARGET_PX`, 4 px a side) must fit within the largest share of the image it
+#: takes (`tracking.MAX_TARGET_FRACTION`, half of it either way): below 8 px every operator's
+#: box is refused.  It also keeps clear of the registration's limits below it: its raised-cosine
+#: window (`cv2.createHanningWindow`) needs 2 px a side, the 5x5 Sobel pass 3 px
+#: (`gradient.MIN_SIDE_PX`).  A 1 px wide or high camera used to be taken, and every frame after
+#: the first was then an engine error (OpenCV's assertion on the window size).
+MIN_CAMERA_SIDE_PX = 8
+
 
 @dataclass(frozen=True, slots=True)
 class CameraModel:
@@ -50,6 +59,9 @@ class CameraModel:
             raise ValueError(f"camera size must be whole pixels, got {self.width_px}x{self.height_px}")
         if self.width_px <= 0 or self.height_px <= 0:
             raise ValueError(f"camera size must be positive, got {self.width_px}x{self.height_px}")
+        if self.width_px < MIN_CAMERA_SIDE_PX or self.height_px < MIN_CAMERA_SIDE_PX:
+            raise ValueError(f"camera size must be at least {MIN_CAMERA_SIDE_PX}x{MIN_CAMERA_SIDE_PX} px "
+                             f"(no target fits in a smaller image), got {self.width_px}x{self.height_px}")
         if not (0 < self.fx_px < math.inf and 0 < self.fy_px < math.inf):
             raise ValueError(f"focal lengths must be positive and finite, got fx={self.fx_px} fy={self.fy_px}")
         if not (math.isfinite(self.cx_px) and math.isfinite(self.cy_px) and math.isfinite(self.mount_yaw_rad)):
