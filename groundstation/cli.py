@@ -247,9 +247,11 @@ async def run_live(args) -> int:
     station = await open_live_station(
         listen=listen, http=http, vehicle=args.vehicle, vehicle_sysid=args.vehicle_sysid, key=key,
         link_id=args.signing_link_id, token=args.token, image_size=_image_size(args.image_size))
+    from .receiver import endpoint_text
+
     link = station.link
     print(f"groundstation: downlink on udp {listen[0]}:{station.downlink.port}"
-          + (f", vehicle {link.endpoint.mode}:{link.endpoint.host}:{link.endpoint.port}"
+          + (f", vehicle {endpoint_text(link.endpoint)}"
              + (" (signed)" if key else "") if link else ", no vehicle link (view only)"), flush=True)
     print(_page_line(station.server, args.print_token), flush=True)
     stop = _stop_event()

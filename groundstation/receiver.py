@@ -217,7 +217,7 @@ class VehicleLink(asyncio.DatagramProtocol):
         if kind not in self._send_problems_said:
             self._send_problems_said.add(kind)
             to = "the vehicle" if self.peer is None else _address_text(self.peer)
-            print(f"groundstation: warning: --vehicle {_endpoint_text(self.endpoint)}: cannot send to "
+            print(f"groundstation: warning: --vehicle {endpoint_text(self.endpoint)}: cannot send to "
                   f"{to} ({self.send_problem}); such datagrams are dropped and counted, and this is "
                   f"said only once", file=sys.stderr, flush=True)
 
@@ -302,7 +302,7 @@ class VehicleLink(asyncio.DatagramProtocol):
                 try:
                     await self._open_socket(peer[0])
                 except OSError as exc:  # IPv6 off on this host: each send's error says it, counted
-                    print(f"groundstation: warning: --vehicle {_endpoint_text(self.endpoint)}: cannot "
+                    print(f"groundstation: warning: --vehicle {endpoint_text(self.endpoint)}: cannot "
                           f"open a socket for {peer[0]} ({exc.strerror or exc})", file=sys.stderr, flush=True)
             self.peer = peer
         if self.peer_problem is not None:
@@ -349,7 +349,8 @@ def _address_text(address: tuple) -> str:
     return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
 
 
-def _endpoint_text(endpoint: Endpoint) -> str:
+def endpoint_text(endpoint: Endpoint) -> str:
+    """``udpout:HOST:PORT`` as given on the command line (an IPv6 host in brackets)."""
     return f"{endpoint.mode}:{_address_text((endpoint.host, endpoint.port))}"
 
 

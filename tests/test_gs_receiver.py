@@ -295,3 +295,11 @@ def test_a_datagram_the_socket_refuses_is_counted_not_sent_and_said_once(capsys)
     finally:
         loop.call(st.close())
         loop.stop()
+
+
+def test_an_ipv6_endpoint_is_written_with_its_brackets():
+    """The start line printed `vehicle udpout:::1:14555` for `--vehicle udpout:[::1]:14555`."""
+    from groundstation.receiver import Endpoint, endpoint_text
+
+    assert endpoint_text(Endpoint.parse("udpout:[::1]:14555")) == "udpout:[::1]:14555"
+    assert endpoint_text(Endpoint.parse("udpin:0.0.0.0:14550")) == "udpin:0.0.0.0:14550"
