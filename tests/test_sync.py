@@ -125,6 +125,24 @@ def test_one_corrupt_autopilot_time_leaves_the_pose_and_the_buffers_alone():
     assert any(i.startswith("future-stamped attitude sample rejected (3.6e+03 s ahead)") for i in b.issues), b.issues
 
 
+def test_a_sample_whose_autopilot_time_is_off_its_clock_is_dropped_and_said():
+    """An autopilot time 0.6 s ahead (not far enough ahead to be refused as future-stamped) or an
+    hour behind: held as a possible step back or reboot, then an outlier — dropped, and said."""
+    for jump_us in (600_000, -3_600_000_000):
+        sync = TelemetrySync()
+        sync.add(HomeSample(OFFSET_US, LAT0, LON0, ALT0))
+        events = []
+        feed_flight(_Collect(events))
+        bad_at = next(i for i, e in enumerate(events) if isinstance(e, AttitudeSample) and e.boot_us == 5_000_000)
+        events[bad_at] = dataclasses.replace(events[bad_at], boot_us=5_000_000 + jump_us)
+        for e in events:
+            sync.add(e)
+        assert sync.clock.outliers == 1 and sync.clock.resets == 0
+        issues = sync.pose_at(OFFSET_US + 5_033_000).issues
+        assert "1 telemetry sample with an autopilot time off its clock dropped" in issues, issues
+        assert sync.pose_at(OFFSET_US + 9_000_000).issues == ()
+
+
 class _Collect:
     """A stand-in sync that keeps what `feed_flight` adds (HomeSample aside)."""
 

@@ -543,6 +543,10 @@ class TelemetrySync:
         # (reference time, how far ahead in µs, what) of each sample refused as far ahead
         self._future_rejections: list[tuple[int, int, str]] = []
         self._trimmed_to_us = 0  # the horizon of the last trim
+        # receive-time references of the samples whose autopilot time the clock mapper held and
+        # the next pair did not confirm (an outlier, dropped), unless said as far ahead already
+        self._clock_outliers: list[int] = []
+        self._held_said = False  # the sample held now was said as stamped far ahead
 
     # -------------------------------------------------------------------------------- input
 
@@ -555,19 +559,21 @@ class TelemetrySync:
             return recv_us
         if not self._observe(recv_us, boot_us):
             self.counts["clock_held"] += 1
-            if self.clock.ready:
-                self._stamped_far_ahead(self.clock.to_companion(boot_us), recv_us, kind)
+            self._held_said = self.clock.ready and self._stamped_far_ahead(
+                self.clock.to_companion(boot_us), recv_us, kind)
             return None
         return self.clock.to_companion(boot_us)
 
     def _observe(self, recv_us: int, boot_us: int) -> bool:
         """Feed the clock mapper one pair (False: it holds it) and carry a companion-clock step
         it detects into the buffers."""
-        before = self.clock.companion_steps_us
+        before, outliers = self.clock.companion_steps_us, getattr(self.clock, "outliers", 0)
         taken = self.clock.observe(recv_us, boot_us)
         step = self.clock.companion_steps_us - before
         if step:
             self._shift_times(step)
+        if getattr(self.clock, "outliers", 0) > outliers and not self._held_said:
+            self._clock_outliers.append(max(recv_us, self._latest_t_us))  # in order: receive times
         return taken is not False  # the post-flight map holds nothing (it returns None)
 
     def _shift_times(self, step_us: int) -> None:
@@ -586,6 +592,7 @@ class TelemetrySync:
         self._climbs = [(t + step_us, c) for t, c in self._climbs]
         self._fused_track = [(t + step_us, n, e, v) for t, n, e, v in self._fused_track]
         self._future_rejections = [(t + step_us, ahead, kind) for t, ahead, kind in self._future_rejections]
+        self._clock_outliers = [t + step_us for t in self._clock_outliers]
         if step_us < 0:
             # Receive times too: after a step back the latest one was on the old line, and the
             # trim's horizon (latest − history) stayed there until the clock caught up — nothing
@@ -862,6 +869,7 @@ class TelemetrySync:
         for series in (*self._heights.values(), *self._height_filters.values()):
             series.trim_before(horizon)
         del self._future_rejections[: bisect.bisect_left(self._future_rejections, (horizon,))]
+        del self._clock_outliers[: bisect.bisect_left(self._clock_outliers, horizon)]
 
     # ------------------------------------------------------------------------------- queries
 
@@ -1125,8 +1133,14 @@ class TelemetrySync:
         latest: dict[str, int] = {}
         for _, ahead_us, kind in self._future_rejections[lo:hi]:
             latest[kind] = ahead_us
-        return [f"future-stamped {kind} sample rejected ({ahead_us * 1e-6:.3g} s ahead)"
-                for kind, ahead_us in latest.items()]
+        lines = [f"future-stamped {kind} sample rejected ({ahead_us * 1e-6:.3g} s ahead)"
+                 for kind, ahead_us in latest.items()]
+        off = (bisect.bisect_right(self._clock_outliers, t_us + within)
+               - bisect.bisect_left(self._clock_outliers, t_us - within))
+        if off:
+            lines.append(f"{off} telemetry sample{'s' if off > 1 else ''} with an autopilot time off "
+                         "its clock dropped")
+        return lines
 
     def _first_altitude_note(self, source: str | None) -> str:
         """Why a height is low when it is the altitude above the telemetry's first one (`source`,
