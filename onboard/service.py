@@ -279,18 +279,19 @@ class JsonlSink:
         line = (results_line(results_record(result, latency_ms=latency_ms)) + "\n").encode("utf-8")
         data = (b"\n" + line) if self._cut else line
         try:
-            written = self._f.write(data)
+            written = self._f.write(data) or 0  # None: a non-blocking pipe that is full
+            why = None if written == len(data) else "written in part"
         except OSError as exc:
-            written = 0
-            # one message for the run of failures (RetryWarnings logs each new message at once)
-            self._warnings.failed(f"results file {self.path}: lines not written ({exc}); "
-                                  "they are dropped and counted, the flight log goes on")
-        if written == len(data):
+            written, why = 0, str(exc)
+        if why is None:
             self._cut = False
             self._warnings.recovered()
             return
         self.dropped_lines += 1
         self._cut = self._cut or written > 0
+        # one message for the run of failures (RetryWarnings logs each new message at once)
+        self._warnings.failed(f"results file {self.path}: lines not written ({why}); "
+                              "they are dropped and counted, the flight log goes on")
 
     def close(self) -> None:
         try:

@@ -649,10 +649,12 @@ def test_a_results_file_on_a_full_disk_drops_its_lines_and_the_flight_goes_on(tm
     caplog.set_level(logging.INFO, logger="onboard")
     summary, _ = _run_burst(_quiet_config(tmp_path, _free_port(), log={
         "mcap": False, "state_dir": str(tmp_path / "state"), "results_jsonl": "/dev/full"}))
-    assert summary.frames == 20 and summary.results_lines_dropped == 20
+    # (a frame put while the worker still warms up may be replaced by the next: dropped, counted)
+    assert summary.frames + summary.dropped_frames == 20 and summary.frames >= 10
+    assert summary.results_lines_dropped == summary.frames
     said = [r.getMessage() for r in caplog.records if "results file /dev/full" in r.getMessage()]
     assert len(said) == 1 and "No space left on device" in said[0], said
-    assert "20 results_jsonl lines not written" in stop_line(summary)
+    assert f"{summary.frames} results_jsonl lines not written" in stop_line(summary)
 
 
 def test_a_frame_stamped_ahead_by_a_clock_step_is_not_waited_for(tmp_path, compiled_kernels):
@@ -708,4 +710,4 @@ def test_a_camera_whose_capture_ends_mid_flight_exits_for_a_restart(tmp_path, co
     assert ei.value.exit_status == os.EX_TEMPFAIL
     assert str(ei.value) == (f"camera {tmp_path / 'none.avi'}: the capture ended (retrieve() raised "
                              "cv2.error: unsupported format); exiting for a restart")
-    assert services[0].frames == 5
+    assert services[0].frames + services[0].slot.dropped == 5 and services[0].frames >= 1

@@ -102,6 +102,37 @@ def test_clock_mapper_drops_one_pair_off_its_line_and_confirms_a_real_jump():
     assert (m.outliers, m.resets, m.companion_steps_us) == (0, 1, -10_000_000)
 
 
+def test_a_corrupt_time_followed_by_a_reboot_does_not_hold_the_clock_for_good():
+    """A held far-ahead pair could be replaced only by a later one: a reboot right after it (all
+    its pairs earlier than the corrupt one) left every pair held, all timed telemetry refused."""
+    m = ClockMapper()
+    offset = 1_700_000_000_000_000
+    t = 0
+    for b in range(0, 60_000_000, 20_000):
+        t = b
+        m.observe(offset + t + 300, b)
+    assert m.observe(offset + t + 20_300, 2**31 * 1000) is False  # bit 31 of time_boot_ms
+    taken = [m.observe(offset + t + 40_000 + b + 300, b) for b in range(0, 20_000_000, 20_000)]
+    assert sum(taken) == len(taken) - 1 and (m.resets, m.outliers) == (1, 1)
+
+
+@pytest.mark.parametrize("jump_us", [600_000, 3_600_000_000])
+def test_post_flight_one_corrupt_time_moves_neither_the_line_nor_the_stretches(jump_us):
+    """Post-flight the fit put its line under every bucket minimum, the corrupt pair's too: one
+    pair 0.6 s off mapped the whole flight 0.6 s early, one an hour ahead split the log as a
+    reboot.  The pairs the online mapper drops as outliers are left out of the fit."""
+    offset = 1_700_000_000_000_000
+    pairs = [(offset + b + 300 + (b % 7) * 100, b) for b in range(0, 60_000_000, 20_000)]
+    pairs[1500] = (pairs[1500][0], pairs[1500][1] + jump_us)
+    off = fit_offline(pairs)
+    assert [len(seg) for seg in off.segments] == [1]
+    for k, (recv, boot) in enumerate(pairs):
+        assert off.observe(recv, boot) is (k != 1500)
+        if k != 1500:
+            assert abs(off.to_companion(boot) - (offset + boot)) < 2_000
+    assert (off.resets, off.companion_steps_us, off.outliers) == (0, 0, 1)
+
+
 def test_one_corrupt_autopilot_time_leaves_the_pose_and_the_buffers_alone():
     """The sync took one sample whose time_boot_ms was an hour ahead for a companion clock
     step back: every buffered sample moved back an hour, the next frames were posed on a

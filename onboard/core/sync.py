@@ -574,7 +574,7 @@ class TelemetrySync:
             self._shift_times(step)
         if getattr(self.clock, "outliers", 0) > outliers and not self._held_said:
             self._clock_outliers.append(max(recv_us, self._latest_t_us))  # in order: receive times
-        return taken is not False  # the post-flight map holds nothing (it returns None)
+        return taken
 
     def _shift_times(self, step_us: int) -> None:
         """The companion clock jumped by `step_us`: move what is buffered onto the new time line
@@ -657,7 +657,8 @@ class TelemetrySync:
                 self._origin = (event.lat_deg, event.lon_deg, event.alt_m)
         elif isinstance(event, ClockSample):
             self.counts["clock"] += 1
-            self._observe(event.recv_us, event.boot_us)
+            if not self._observe(event.recv_us, event.boot_us):
+                self._held_said = True  # a clock pair carries no sample: none dropped to say
         if taken:
             self._latest_t_us = max(self._latest_t_us, recv_us)
         self._trim()

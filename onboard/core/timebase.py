@@ -97,9 +97,13 @@ class ClockMapper:
                 self._take(*held)
                 self._take(recv_us, boot_us)
                 return True
-            if held is not None and boot_us > held[1]:
-                self.outliers += 1  # replaced by a later pair that does not confirm it
-            if held is None or boot_us > held[1]:
+            if held is None or boot_us != held[1]:
+                # another jump that does not confirm the held one replaces it (a duplicate
+                # proves nothing either way): a corrupt far-ahead time followed by a real reboot
+                # or step back, with only a later pair allowed to replace it, held every pair
+                # after it for good
+                if held is not None:
+                    self.outliers += 1
                 self._held = (recv_us, boot_us)
             return False
         if self._held is not None:
@@ -373,12 +377,16 @@ class OfflineClockMap:
     """
 
     def __init__(self, segments: tuple[tuple[ClockLine, ...], ...],
-                 config: TimebaseConfig = TimebaseConfig()) -> None:
+                 config: TimebaseConfig = TimebaseConfig(), *,
+                 outliers: frozenset[tuple[int, int]] = frozenset()) -> None:
         if not segments or not all(segments):
             raise ValueError("an offline clock map needs at least one line per segment")
         self.segments = segments
         self._config = config
         self._online = ClockMapper(config)
+        self._outlier_pairs = outliers  # the log's pairs the online mapper left out (`without_outliers`)
+        self.outliers = 0
+        self._outlier_pending = False
         self._segment = 0
         self._line = 0
         self._last_boot_us: int | None = None
@@ -406,7 +414,18 @@ class OfflineClockMap:
         cur, nxt = lines[self._line], lines[self._line + 1]
         return nxt if abs(diff - nxt.diff_us(boot_us)) < abs(diff - cur.diff_us(boot_us)) else None
 
-    def observe(self, recv_us: int, boot_us: int) -> None:
+    def observe(self, recv_us: int, boot_us: int) -> bool:
+        """As :meth:`ClockMapper.observe`, with hindsight: False for one of the log's outliers
+        (counted at the next pair, as the online mapper counts it), which moves nothing (one
+        taken for a reboot would have moved the map onto the next stretch); a real step or
+        reboot is taken from its first pair, where the online mapper holds that pair."""
+        self._online.observe(recv_us, boot_us)  # for `online_gap_us`
+        if self._outlier_pending:
+            self._outlier_pending = False
+            self.outliers += 1
+        if (recv_us, boot_us) in self._outlier_pairs:
+            self._outlier_pending = True
+            return False
         if self._reboots(boot_us):
             self._segment = min(self._segment + 1, len(self.segments) - 1)
             self._line = 0
@@ -417,9 +436,9 @@ class OfflineClockMap:
                 self.companion_steps_us += int(round(nxt.diff_us(boot_us) - self.line.diff_us(boot_us)))
                 self._line += 1
                 self.resets += 1
-        self._online.observe(recv_us, boot_us)
         self.pairs += 1
         self._last_boot_us = boot_us
+        return True
 
     def step_from(self, recv_us: int, boot_us: int) -> int | None:
         """As :meth:`ClockMapper.step_from`: this pair's autopilot time if it takes the next line."""
@@ -448,6 +467,38 @@ class OfflineClockMap:
         return live if abs(live - hindsight) <= self._config.offline_tolerance_us else hindsight
 
 
+def without_outliers(pairs: Iterable[tuple[int, int]], config: TimebaseConfig = TimebaseConfig()
+                     ) -> tuple[list[tuple[int, int]], frozenset[tuple[int, int]]]:
+    """The pairs, in receive order, less those the online mapper drops as outliers (a reboot or
+    step back that the next pair did not confirm) and a last one it still holds: post-flight one
+    pair 0.6 s off pulled its bucket's minimum, and the whole flight's line under it, 0.6 s early
+    (and one far ahead split the log as a reboot).  -> (the pairs kept, the pairs left out)."""
+    mapper = ClockMapper(config)
+    out: list[tuple[int, int] | None] = []
+    left_out: set[tuple[int, int]] = set()
+    held_at: int | None = None  # index in `out` of the pair the mapper holds
+    for recv_us, boot_us in pairs:
+        pair = (int(recv_us), int(boot_us))
+        outliers = mapper.outliers
+        taken = mapper.observe(*pair)
+        if mapper.outliers > outliers and held_at is not None:
+            left_out.add(out[held_at])  # type: ignore[arg-type]
+            out[held_at] = None
+            held_at = None
+        if taken:
+            held_at = None  # the held pair, if any, was confirmed: it stays
+            out.append(pair)
+        elif held_at is None and mapper._held == pair:
+            held_at = len(out)
+            out.append(pair)
+        # else: a duplicate of the held pair, or another the mapper did not take: not fitted
+        # (nor left out of the mapping: it is the held pair's twin)
+    if held_at is not None:
+        left_out.add(out[held_at])  # type: ignore[arg-type]
+        out[held_at] = None
+    return [p for p in out if p is not None], frozenset(left_out)
+
+
 def fit_offline(pairs: Iterable[tuple[int, int]], config: TimebaseConfig = TimebaseConfig()
                 ) -> OfflineClockMap | None:
     """The whole log's clock mapping from its (recv_us, boot_us) pairs in receive order.
@@ -458,7 +509,8 @@ def fit_offline(pairs: Iterable[tuple[int, int]], config: TimebaseConfig = Timeb
     """
     segments: list[list[tuple[int, int]]] = []
     last: int | None = None
-    for recv_us, boot_us in pairs:
+    kept, left_out = without_outliers(pairs, config)
+    for recv_us, boot_us in kept:
         if last is None or config.is_reboot(last, boot_us):
             segments.append([])
         segments[-1].append((int(recv_us), int(boot_us)))
@@ -474,7 +526,7 @@ def fit_offline(pairs: Iterable[tuple[int, int]], config: TimebaseConfig = Timeb
             boot, diff = _bucket_minima(a[i:j, 1], a[i:j, 0] - a[i:j, 1], config.bucket_us)
             lines.append(_stretch_line(boot, diff.astype(float), config))
         fitted.append(tuple(lines))
-    return OfflineClockMap(tuple(fitted), config)
+    return OfflineClockMap(tuple(fitted), config, outliers=left_out)
 
 
 def live_clock_strays(pairs: Iterable[tuple[int, int]], config: TimebaseConfig = TimebaseConfig()
