@@ -441,8 +441,9 @@ class OfflineClockMap:
         return True
 
     def step_from(self, recv_us: int, boot_us: int) -> int | None:
-        """As :meth:`ClockMapper.step_from`: this pair's autopilot time if it takes the next line."""
-        if self._reboots(boot_us):
+        """As :meth:`ClockMapper.step_from`: this pair's autopilot time if it takes the next line
+        (never an outlier's, which `observe` does not take)."""
+        if self._reboots(boot_us) or (recv_us, boot_us) in self._outlier_pairs:
             return None
         return boot_us if self._next_line(recv_us, boot_us) is not None else None
 
