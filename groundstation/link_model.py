@@ -15,7 +15,13 @@ Alarms (``snapshot()["alarms"]``, each ``{"kind", "text"}``):
 * ``log``       — the onboard reports its MCAP log in trouble;
 * ``vehicle``   — a vehicle endpoint is configured and nothing heard from it for ``lost_after_s``.
 
-The link-lost alarm clears by itself with the next valid datagram.
+The link-lost alarm clears by itself with the next valid datagram.  While it is up nothing from the
+downlink is now: :meth:`LinkModel.tracking_state` says ``"unknown"`` unless the camera's own status
+(the vehicle link) is heard, and the page greys the rest.
+
+The last :data:`PREVIEWS_KEPT` previews and :data:`RESULTS_KEPT` results are kept by frame: the web
+server serves the preview the page asked for (:meth:`LinkModel.preview_for`), and the snapshot's
+``preview.result`` is the previewed frame's own result, whose boxes the page draws over it.
 """
 
 from __future__ import annotations
@@ -29,6 +35,13 @@ from onboard.wire import LinkStats, PreviewMessage, ResultMessage, StatusMessage
 LINK_LOST_AFTER_S = 1.5
 RATE_WINDOW_S = 2.0
 LOSS_WINDOW_S = 5.0
+# Previews kept by frame, so the page gets the very picture it was told of (`preview_for`): the
+# newest one served for "frame N" was up to 9 frames newer behind an 800 ms link, and the box drawn
+# on it was sent as drawn on N.  16 previews cover a few seconds of the usual preview rates.
+PREVIEWS_KEPT = 16
+# Results kept by frame, to draw over a preview the boxes of its own frame, not the newest's
+# (previews come every few frames and arrive after their result).
+RESULTS_KEPT = 64
 
 
 @dataclass(frozen=True, slots=True)
@@ -95,6 +108,8 @@ class LinkModel:
     results_received: int = 0
     degraded_received: int = 0
     _result_times: deque = field(default_factory=lambda: deque(maxlen=512))
+    _previews: deque = field(default_factory=lambda: deque(maxlen=PREVIEWS_KEPT))
+    _results: deque = field(default_factory=lambda: deque(maxlen=RESULTS_KEPT))
     _loss_history: deque = field(default_factory=lambda: deque(maxlen=256))
 
     # ---------------------------------------------------------------------------- inputs
@@ -115,12 +130,22 @@ class LinkModel:
             if msg.status != "ok":
                 self.degraded_received += 1
             self._result_times.append(now_s)
+            self._results.append(msg)
         elif isinstance(msg, PreviewMessage):
             self.preview, self.preview_s = msg, now_s
+            self._previews.append(msg)
         elif isinstance(msg, StatusMessage):
             self.status = msg
             if msg.width_px > 0 and msg.height_px > 0:  # the onboard says its image size itself
                 self.on_image_size(msg.width_px, msg.height_px)
+
+    def preview_for(self, frame: int) -> PreviewMessage | None:
+        """The preview of `frame`, while it is kept (None: never received, or no longer kept)."""
+        return next((p for p in reversed(self._previews) if p.frame == frame), None)
+
+    def result_for(self, frame: int) -> ResultMessage | None:
+        """The result of `frame`, while it is kept."""
+        return next((r for r in reversed(self._results) if r.frame == frame), None)
 
     def on_vehicle(self, now_s: float, **fields: float | int | None) -> None:
         """Vehicle telemetry fields (names of :class:`VehicleTelemetry`)."""
@@ -204,7 +229,10 @@ class LinkModel:
     def tracking_state(self, now_s: float) -> str:
         if self.tracking_fresh(now_s) and self.tracking.status != "idle":  # type: ignore[union-attr]
             return "tracking" if self.tracking.status == "active" else "lost"  # type: ignore[union-attr]
-        if self.result is None:
+        # the last result is not now: with the downlink gone (and the camera's own status not
+        # heard) nothing says whether the target is still tracked, and "tracking" in green over a
+        # frozen picture read as if it were
+        if self.result is None or self.link_lost(now_s):
             return "unknown"
         return "tracking" if self.result.track is not None else "idle"
 
@@ -252,6 +280,10 @@ class LinkModel:
             },
             "preview": None if self.preview is None else {
                 "frame": self.preview.frame, "t_us": self.preview.t_us, "bytes": len(self.preview.jpeg),
+                "age_s": None if self.preview_s is None else round(now_s - self.preview_s, 3),
+                # the boxes of the previewed frame itself (None: its result not received or no
+                # longer kept): the page draws these over the picture, the newest in the panel
+                "result": None if (pr := self.result_for(self.preview.frame)) is None else result_dict(pr),
             },
             "image_size": None if self.image_size is None else list(self.image_size),
             "tracking_state": self.tracking_state(now_s),

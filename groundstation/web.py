@@ -10,7 +10,8 @@ run``, :class:`groundstation.review.ReviewBackend` for ``groundstation review``)
 
 Live routes: ``GET /api/state`` (the :class:`~groundstation.link_model.LinkModel` snapshot),
 ``GET /api/events`` (the same snapshot as Server-Sent Events, 10 per second), ``GET
-/api/preview.jpg`` (newest preview), ``POST /api/track/rectangle`` ``{x1, y1, x2, y2, frame?}``,
+/api/preview.jpg?f=N`` (frame N's preview while the model keeps it, 404 after; without ``f`` the
+newest; ``X-Frame-Index`` names the frame either way), ``POST /api/track/rectangle`` ``{x1, y1, x2, y2, frame?}``,
 ``POST /api/track/point`` ``{x, y, radius?, frame?}``, ``POST /api/stop`` — each command answers
 with its COMMAND_ACK result once the vehicle has answered (or timed out), or with ``"superseded"``
 as soon as a newer command of the same kind replaces it unanswered (a second box drawn before the
@@ -414,9 +415,17 @@ class LiveBackend:
             return Response(200, b"", "text/event-stream", {"Cache-Control": "no-store"},
                             stream=self._events)
         if path == "/api/preview.jpg" and method == "GET":
-            p = self.model.preview
-            if p is None:
-                return error_response(404, "no preview received yet")
+            # ?f=N: that frame's preview, never a newer one under N's name (the page labels the
+            # picture N and the operator's box names N); 404 once it is no longer kept, and the
+            # page takes the next.  Without f: the newest.
+            if "f" in request.query:
+                p = self.model.preview_for(request.number("f"))
+                if p is None:
+                    return error_response(404, "no preview of that frame (not received, or no longer kept)")
+            else:
+                p = self.model.preview
+                if p is None:
+                    return error_response(404, "no preview received yet")
             return Response(200, p.jpeg, "image/jpeg", {"X-Frame-Index": str(p.frame)})
         if path in ("/api/track/rectangle", "/api/track/point", "/api/stop"):
             if method != "POST":

@@ -6,13 +6,18 @@ ground station; the operator drags a rectangle over the target on the preview; t
 arrive signed and be acked, the page must show the ack and the live box within a second, and the
 tracked box must overlap the simulator's ground truth afterwards.  A screenshot is kept under
 tests/artifacts/ (git-ignored).
+
+The tests after it drive the page through conditions that go wrong (a touch drag, a lost link, a slow
+preview, stopped previews, an unreachable server, a command on its way) over a synthetic downlink.
 """
 
 from __future__ import annotations
 
 import asyncio
+import re
 import statistics
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -170,3 +175,309 @@ def test_drag_select_acked_and_tracked(flight, compiled_kernels):
         if onboard is not None:
             onboard.close()
         loop.stop()
+
+
+# ------------------------------------------------------------------------------------------------
+# The page when conditions go wrong.  A synthetic downlink fed straight into the station's model on
+# its own loop (results every frame, a JPEG preview every `preview_every` frames, 10 a second), with
+# switches, so each condition is exact; the vehicle endpoint is a port nobody answers on (commands
+# go out and time out, the vehicle alarm is up).  Every wait polls with a timeout.
+
+class _Feed:
+    """The synthetic downlink (see above); its switches are read on the station's loop."""
+
+    def __init__(self, st, size=(320, 240)):
+        import cv2
+        import numpy as np
+
+        self.st, self.size = st, size
+        self.paused = False      # nothing arrives: the link is lost
+        self.previews = True     # False: results go on, previews stop
+        self.preview_every = 1
+        self.frame = 0
+        self.lost_before = 0     # datagrams lost before this session's window (an old outage)
+        self.received = 0
+        w, h = size
+        self.jpegs = [cv2.imencode(".jpg", np.full((h, w, 3), 40 * i, np.uint8))[1].tobytes() for i in range(4)]
+
+    async def run(self):
+        from onboard.wire import LinkStats, PreviewMessage, ResultMessage
+
+        m = self.st.model
+        while True:
+            if not self.paused:
+                f, now = self.frame, time.monotonic()
+                # each frame's track box is its own, so the page's overlay names the frame it is of
+                m.on_message(ResultMessage(frame=f, t_us=f * 100_000, prev_from_cur=None,
+                                           track=(10.0 + f % 50, 20.0, 30.0, 20.0), score=0.9,
+                                           window=(0.0, 0.0, 100.0, 80.0), objects=(), ms=5.0, status="ok",
+                                           latency_ms=20.0, lat_deg=47.4, lon_deg=8.5), now)
+                self.received += 1
+                if self.previews and f % self.preview_every == 0:
+                    m.on_message(PreviewMessage(f, f * 100_000, self.jpegs[f % 4]), now)
+                    self.received += 1
+                m.on_datagram(now, LinkStats(received=self.received + self.lost_before, lost=self.lost_before))
+                self.frame += 1
+            await asyncio.sleep(0.1)
+
+
+@pytest.fixture
+def fed():
+    from gs_loopback import free_udp_port
+
+    loop = StationThread()
+    st = loop.call(open_live_station(listen=("127.0.0.1", 0), http=("127.0.0.1", 0),
+                                     vehicle=f"udpout:127.0.0.1:{free_udp_port()}", image_size=(320, 240)))
+    feed = _Feed(st)
+
+    async def start():
+        st.tasks.append(asyncio.get_running_loop().create_task(feed.run()))
+
+    loop.call(start())
+    try:
+        yield loop, st, feed
+    finally:
+        loop.call(st.close())
+        loop.stop()
+
+
+@contextmanager
+def _page(url, **context):
+    sync_playwright = _playwright()
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=BROWSER_ARGS, timeout=20_000)
+        try:
+            ctx = browser.new_context(bypass_csp=True, **({"viewport": {"width": 1280, "height": 800}} | context))
+            page = ctx.new_page()
+            errors = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(url, timeout=10_000)
+            yield page
+            assert errors == [], errors
+        finally:
+            browser.close()
+
+
+def _pump_until(page, pred, timeout_s, what):
+    """`_wait_until` for a condition Playwright's own callbacks feed (routes, responses): the sync
+    API runs them only while it is called, not during a time.sleep."""
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        page.wait_for_timeout(50)
+
+
+def _js(page, expr, timeout_ms=5_000):
+    page.wait_for_function(expr, timeout=timeout_ms)
+
+
+def test_a_touch_drag_selects_and_a_cancelled_drag_sends_nothing(fed):
+    # the canvas had touch-action: auto: the browser took a touch drag for a pan and cancelled it
+    # (pointercancel), which the page did not handle: nothing sent, a red box left, and the preview
+    # frozen for good ("held until the drag ends")
+    _, st, feed = fed
+    with _page(st.server.url, viewport={"width": 390, "height": 844}, is_mobile=True, has_touch=True) as page:
+        posts = []
+        page.on("request", lambda r: posts.append(r.url) if r.method == "POST" else None)
+        _js(page, "Number(document.getElementById('preview').dataset.frame) >= 2")
+        cdp = page.context.new_cdp_session(page)
+        bb = page.locator("#preview").bounding_box()
+        x0, y0 = bb["x"] + bb["width"] * 0.3, bb["y"] + bb["height"] * 0.3
+        cdp.send("Input.dispatchTouchEvent", {"type": "touchStart", "touchPoints": [{"x": x0, "y": y0}]})
+        for i in range(1, 11):
+            cdp.send("Input.dispatchTouchEvent", {"type": "touchMove", "touchPoints": [{"x": x0 + 6 * i, "y": y0 + 5 * i}]})
+        cdp.send("Input.dispatchTouchEvent", {"type": "touchEnd", "touchPoints": []})
+        _js(page, "document.getElementById('ack').textContent.startsWith('track rectangle')")
+        assert page.evaluate("drag") is None
+        assert len([u for u in posts if "/api/track/rectangle" in u]) == 1
+    with _page(st.server.url) as page:
+        # a drag the browser cancels (or whose capture is lost): dropped, and the picture moves on
+        posts = []
+        page.on("request", lambda r: posts.append(r.url) if r.method == "POST" else None)
+        _js(page, "Number(document.getElementById('preview').dataset.frame) >= 1")
+        bb = page.locator("#preview").bounding_box()
+        page.mouse.move(bb["x"] + 50, bb["y"] + 50)
+        page.mouse.down()
+        page.mouse.move(bb["x"] + 150, bb["y"] + 120, steps=4)
+        held = int(page.evaluate("document.getElementById('preview').dataset.frame"))
+        _js(page, f"document.getElementById('frame').textContent > '' && Number(document.getElementById('frame').textContent) > {held} + 2")
+        assert int(page.evaluate("document.getElementById('preview').dataset.frame")) == held  # held while drawing
+        page.evaluate("document.getElementById('preview').dispatchEvent(new PointerEvent('pointercancel', { pointerId: 1 }))")
+        assert page.evaluate("drag") is None
+        _js(page, f"Number(document.getElementById('preview').dataset.frame) > {held}")
+        page.mouse.up()
+        page.wait_for_timeout(300)  # a POST would have gone at once
+        assert posts == []
+    with _page(st.server.url) as page:
+        # Escape calls a mouse drag off: releasing it then sends nothing
+        posts = []
+        page.on("request", lambda r: posts.append(r.url) if r.method == "POST" else None)
+        _js(page, "Number(document.getElementById('preview').dataset.frame) >= 1")
+        bb = page.locator("#preview").bounding_box()
+        page.mouse.move(bb["x"] + 50, bb["y"] + 50)
+        page.mouse.down()
+        page.mouse.move(bb["x"] + 150, bb["y"] + 120, steps=4)
+        page.keyboard.press("Escape")
+        assert page.evaluate("drag") is None
+        page.mouse.up()
+        page.wait_for_timeout(300)  # a POST would have gone at once
+        assert posts == []
+        # the keyboard alone selects: Tab to the picture, arrows aim, Enter sends the point there
+        bodies = []
+        page.on("request", lambda r: bodies.append(r.post_data_json) if "/api/track/point" in r.url else None)
+        assert page.evaluate("document.getElementById('preview').tabIndex") == 0  # reachable by Tab
+        page.locator("#preview").focus()
+        for _ in range(3):
+            page.keyboard.press("Shift+ArrowRight")
+        page.keyboard.press("Enter")
+        _pump_until(page, lambda: bodies, 5, "the point command")
+        assert bodies[0]["x"] == pytest.approx(0.5 + 120 / 320, abs=1e-6) and bodies[0]["y"] == pytest.approx(0.5)
+        assert isinstance(bodies[0]["frame"], int)  # the picture aimed on, as with the mouse
+        assert page.evaluate("getComputedStyle(document.getElementById('preview')).touchAction") == "none"
+
+
+def _cell(page, cell_id):
+    return page.evaluate(f"(() => {{ const e = document.getElementById('{cell_id}'); return [e.textContent, e.className]; }})()")
+
+
+def test_a_lost_link_shows_the_last_values_as_stale_and_the_recent_loss(fed):
+    # the red alarm was up, yet "tracking" and "status ok" stayed green beside it, the boxes in full
+    # colour on the frozen picture; and the loss was the session's total, yellow for minutes after
+    # one outage on a link that was fine again
+    loop, st, feed = fed
+    feed.lost_before = 5_000  # an old outage: the session's loss is high, the last 5 s' is nil
+    with _page(st.server.url) as page:
+        _js(page, "document.getElementById('tracking-state').textContent === 'tracking'")
+        assert _cell(page, "tracking-state")[1] == "ok" and _cell(page, "status") == ["ok", "ok"]
+        _js(page, "document.getElementById('loss').textContent.startsWith('0.0 % (last 5 s)')")
+        loss = _cell(page, "loss")
+        assert "session" in loss[0] and loss[1] == "", loss
+        feed.paused = True
+        _js(page, "document.body.classList.contains('stale')")
+        _js(page, "document.getElementById('tracking-state').textContent === 'unknown (link lost)'")
+        for cell in ("tracking-state", "status", "score", "track-box", "frame", "latency", "position"):
+            assert _cell(page, cell)[1] == "stale", (cell, _cell(page, cell))
+        assert " s ago)" in _cell(page, "frame")[0] and _cell(page, "status")[0].startswith("ok (last, ")
+        assert _cell(page, "age")[1] == "bad"
+        # the vehicle is not heard either (nobody answers on its port): commands would not get through
+        assert _cell(page, "cmd-link") == ["enabled, unsigned – vehicle not heard", "bad"]
+        feed.paused = False
+        _js(page, "!document.body.classList.contains('stale')")
+        _js(page, "document.getElementById('tracking-state').textContent === 'tracking'")
+        assert _cell(page, "status") == ["ok", "ok"]
+
+
+def test_the_picture_is_the_frame_it_is_labelled_with(fed):
+    # /api/preview.jpg?f=N served the newest preview: on a slow link every picture was a newer one
+    # than the page labelled it (and the box drawn on it named): 31 of 31 behind 800 ms
+    _, st, feed = fed
+    with _page(st.server.url) as page:
+        served = []
+
+        def slow(route):
+            time.sleep(0.35)  # the station's feed runs on: 3 newer previews by then
+            route.continue_()
+
+        page.on("response", lambda r: served.append(
+            (r.url.split("f=")[1].split("&")[0], r.status, r.headers.get("x-frame-index")))
+            if "/api/preview.jpg" in r.url else None)
+        page.route("**/api/preview.jpg*", slow)
+        _pump_until(page, lambda: len([s for s in served if s[1] == 200]) >= 4, 20, "four previews")
+        page.unroute("**/api/preview.jpg*")
+        ok = [s for s in served if s[1] == 200]
+        assert all(f == x for f, _, x in ok), served
+        shown = page.evaluate("document.getElementById('preview').dataset.frame")
+        assert shown in {f for f, _, _ in ok} or int(shown) > int(ok[-1][0]), (shown, served)
+
+
+def test_the_boxes_are_the_pictures_own_and_an_old_picture_is_said_to_be(fed):
+    # previews come every few frames: the newest result's boxes were drawn over an older picture
+    # (off the target by the motion in between); previews that stopped left a 3 s old picture under
+    # live numbers with nothing to say so
+    _, st, feed = fed
+    feed.preview_every = 3
+    with _page(st.server.url) as page:
+        _js(page, "Number(document.getElementById('preview').dataset.frame) >= 3")
+        pairs = []
+        for _ in range(10):
+            pairs.append(page.evaluate("(() => { const c = document.getElementById('preview');"
+                                       " return [c.dataset.frame, c.dataset.overlayFrame, document.getElementById('frame').textContent]; })()"))
+            page.wait_for_timeout(70)
+        assert all(p[0] == p[1] for p in pairs), pairs
+        assert any(p[2] != p[0] for p in pairs), pairs  # the panel has the newest result meanwhile
+        assert _cell(page, "picture")[1] == ""
+        feed.previews = False
+        _js(page, "document.getElementById('picture').className === 'warn'")
+        assert " s old" in _cell(page, "picture")[0]
+        _js(page, "document.getElementById('picture').className === 'bad'", timeout_ms=8_000)
+        feed.previews = True
+        _js(page, "document.getElementById('picture').className === ''")
+
+
+def test_an_unreachable_server_is_said_and_the_first_state_is_retried(fed):
+    # a failed first /api/state left the page at "connecting…" for good (an uncaught error); with the
+    # state stream gone the panel kept "last packet 0.22 s" in green
+    _, st, feed = fed
+    sync_playwright = _playwright()
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=BROWSER_ARGS, timeout=20_000)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 800}, bypass_csp=True)
+            errors = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            tries = {"state": 0}
+
+            def first_fails(route):
+                tries["state"] += 1
+                route.abort("connectionreset") if tries["state"] == 1 else route.continue_()
+
+            page.route("**/api/state*", first_fails)
+            page.route("**/api/events*", lambda route: route.abort("connectionreset"))
+            page.goto(st.server.url, timeout=10_000)
+            _js(page, "document.getElementById('mode').textContent === 'live'", timeout_ms=10_000)
+            assert tries["state"] >= 2
+            _js(page, "document.getElementById('age').textContent.includes('server unreachable')")
+            assert _cell(page, "age")[1] == "bad"
+            assert page.evaluate("document.body.classList.contains('stale')")
+            assert "SERVER UNREACHABLE" in page.locator("#alarm").inner_text()
+            page.unroute("**/api/events*")  # the stream reconnects by itself
+            _js(page, "document.getElementById('age').className === 'ok'", timeout_ms=15_000)
+            assert not page.evaluate("document.body.classList.contains('stale')")
+            assert "SERVER UNREACHABLE" not in page.locator("#alarm").inner_text()
+            assert errors == [], errors
+        finally:
+            browser.close()
+
+
+def test_the_ack_line_is_the_commands_own(fed):
+    # a fresh page showed the last session's "accepted" as if it were now; a new box showed the
+    # previous one's "accepted" until the server had recorded the new POST
+    loop, st, feed = fed
+    from groundstation.link_model import CommandRecord
+
+    async def old_command():
+        st.model.on_command(CommandRecord("track_rectangle", (0.1, 0.1, 0.2, 0.2), "accepted",
+                                          time.monotonic() - 90, time.monotonic() - 89.9))
+
+    loop.call(old_command())
+    with _page(st.server.url) as page:
+        _js(page, "document.getElementById('ack').textContent.startsWith('track rectangle: accepted')")
+        assert re.fullmatch(r"track rectangle: accepted – 9\d s ago", page.locator("#ack").inner_text())
+        assert page.evaluate("document.getElementById('ack').className") == "ack old"
+        held = []
+        page.route("**/api/track/rectangle*", lambda route: held.append(route))  # on its way, slowly
+        bb = page.locator("#preview").bounding_box()
+        page.mouse.move(bb["x"] + 50, bb["y"] + 50)
+        page.mouse.down()
+        page.mouse.move(bb["x"] + 150, bb["y"] + 120, steps=4)
+        page.mouse.up()
+        _pump_until(page, lambda: held, 5, "the POST")
+        ticks = page.evaluate("""() => new Promise((done) => { const seen = [];
+            const t = setInterval(() => { seen.push(document.getElementById('ack').textContent);
+                if (seen.length === 8) { clearInterval(t); done(seen); } }, 75); })""")
+        assert all(t == "command: pending" for t in ticks), ticks  # ten state updates came meanwhile
+        held[0].continue_()
+        # the server has it now: its own record (pending), then its end (nobody answers: timeout)
+        _js(page, "document.getElementById('ack').textContent === 'track rectangle: pending'")
+        _js(page, "document.getElementById('ack').textContent.startsWith('track rectangle: timeout')", timeout_ms=10_000)

@@ -105,6 +105,9 @@ def test_a_camera_tracking_status_that_stopped_is_not_the_state():
     model.on_message(ResultMessage(frame=1, t_us=1, prev_from_cur=None, track=None, score=None,
                                    window=None, objects=(), ms=1.0, status="ok"), 10.0)
     assert model.snapshot(10.5)["tracking_state"] == "tracking"
+    # the downlink goes on (a lost one would make it "unknown")
+    model.on_message(ResultMessage(frame=2, t_us=2, prev_from_cur=None, track=None, score=None,
+                                   window=None, objects=(), ms=1.0, status="ok"), 11.0)
     later = model.snapshot(10.0 + model.lost_after_s + 0.1)
     assert later["tracking_state"] == "idle" and later["camera_tracking"] is None
 
@@ -207,3 +210,41 @@ def test_a_stray_datagram_does_not_take_the_udpin_commands_address():
 
     peer, vehicle = asyncio.run(main())
     assert peer == vehicle
+
+
+def test_a_lost_link_does_not_leave_the_last_result_as_the_tracking_state():
+    # with the downlink gone (and no camera status heard) the page showed "tracking" in green
+    # beside LINK LOST, from a result seconds old
+    m = LinkModel()
+    m.on_message(_r(3), 1.0)
+    assert m.tracking_state(1.5) == "tracking"
+    assert m.tracking_state(1.0 + m.lost_after_s + 0.1) == "unknown"
+    assert m.snapshot(5.0)["tracking_state"] == "unknown"
+    # the camera's own status (the vehicle link) is now, downlink or not
+    m.on_tracking(CameraTracking("active", "rectangle", (0.1, 0.1, 0.2, 0.2)), 4.9)
+    assert m.tracking_state(5.0) == "tracking"
+    m.on_message(_r(4, track=None), 6.45)
+    assert m.tracking_state(6.5) == "idle"  # the camera's status too old; the link back
+
+
+def test_previews_are_kept_by_frame_with_their_own_frames_result():
+    from onboard.wire import PreviewMessage
+
+    from groundstation.link_model import PREVIEWS_KEPT
+
+    m = LinkModel()
+    for f in range(60):
+        m.on_message(_r(f, track=(float(f), 0.0, 5.0, 5.0)), 1.0 + f / 10)
+        if f % 3 == 0:  # previews every third frame, as the real service sends them
+            m.on_message(PreviewMessage(f, f * 100, bytes([f])), 1.05 + f / 10)
+    m.on_message(_r(60), 7.1)
+    assert m.preview_for(57).jpeg == bytes([57]) and m.preview_for(58) is None
+    assert m.preview_for(57 - 3 * PREVIEWS_KEPT) is None  # no longer kept
+    assert m.preview_for(57 - 3 * (PREVIEWS_KEPT - 1)) is not None
+    s = m.snapshot(7.2)
+    # the newest result is frame 60; the picture is frame 57, drawn with frame 57's boxes
+    assert s["result"]["frame"] == 60
+    assert s["preview"]["frame"] == 57 and s["preview"]["result"]["track"] == [57.0, 0.0, 5.0, 5.0]
+    assert s["preview"]["age_s"] == pytest.approx(7.2 - (1.05 + 5.7), abs=1e-3)
+    m.on_message(PreviewMessage(500, 0, b"x"), 7.3)  # its result never came
+    assert m.snapshot(7.3)["preview"]["result"] is None

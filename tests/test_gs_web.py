@@ -356,3 +356,34 @@ def test_a_key_on_the_command_line_is_warned_about(capsys):
     finally:
         port.close()
     assert "--signing-key-file F (mode 600)" in capsys.readouterr().err
+
+
+def test_a_preview_is_served_for_the_frame_asked_for():
+    # /api/preview.jpg?f=N served the newest preview: behind an 800 ms link every picture the page
+    # labelled N (and the box drawn on it named N) was up to 9 frames newer
+    import time
+
+    from onboard.wire import PreviewMessage
+
+    loop = StationThread()
+    st = loop.call(open_live_station(listen=("127.0.0.1", 0), http=("127.0.0.1", 0)))
+    try:
+        async def feed():  # on the station's loop: the only one that touches the model
+            for f in range(5):
+                st.model.on_message(PreviewMessage(f, f * 100, b"jpeg-%d" % f), time.monotonic())
+
+        loop.call(feed())
+        _check_previews_by_frame(st.server.port, {})
+    finally:
+        loop.call(st.close())
+        loop.stop()
+
+
+def _check_previews_by_frame(port, auth):
+    status, body, headers = _request(port, "GET", "/api/preview.jpg?f=2", headers=auth)
+    assert status == 200 and body == b"jpeg-2" and headers["X-Frame-Index"] == "2"
+    status, body, headers = _request(port, "GET", "/api/preview.jpg", headers=auth)  # the newest
+    assert status == 200 and body == b"jpeg-4" and headers["X-Frame-Index"] == "4"
+    status, body, _ = _request(port, "GET", "/api/preview.jpg?f=7", headers=auth)  # never received
+    assert status == 404 and "no preview of that frame" in json.loads(body)["error"]
+    assert _request(port, "GET", "/api/preview.jpg?f=x", headers=auth)[0] == 400

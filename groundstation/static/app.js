@@ -21,6 +21,11 @@ let imageFrame = null;
 let last = null;          // last state / frame answer
 let drag = null;          // {x0, y0, x1, y1} in canvas pixels while selecting
 let review = null;        // review meta
+let serverDown = false;   // the state stream broke: everything shown is the last state, not now
+// Live: results by frame, so a preview gets its own frame's boxes.  Previews come every few frames
+// and after their result; the newest result's boxes over an older picture sat off the target.
+const overlayOf = new Map();
+const OVERLAYS_KEPT = 64;
 
 // ------------------------------------------------------------------------------------ drawing
 
@@ -50,7 +55,8 @@ function draw() {
     ctx.fillStyle = "#666"; ctx.font = `${Math.round(h / 24)}px sans-serif`;
     ctx.fillText("no preview from the onboard yet (overlays only)", w * 0.03, h * 0.06);
   }
-  const r = last && last.result;
+  const r = overlayResult();
+  canvas.dataset.overlayFrame = r ? String(r.frame) : "";
   if (r) {
     for (const o of r.objects || []) strokeBox(o, "#0cf", [4, 3]);
     strokeBox(r.window, "#fc0", [8, 4]);
@@ -60,23 +66,76 @@ function draw() {
   if (ct && ct.rect && !(r && r.track)) {
     strokeBox([ct.rect[0] * w - 0.5, ct.rect[1] * h - 0.5, (ct.rect[2] - ct.rect[0]) * w, (ct.rect[3] - ct.rect[1]) * h], "#0a0", [2, 2]);
   }
+  const note = canvasNote();
+  if (note) {
+    // the picture is not now: dimmed under a line that says why, so it is not read as live
+    if (note.dim) { ctx.fillStyle = "rgba(0,0,0,0.45)"; ctx.fillRect(0, 0, w, h); }
+    ctx.fillStyle = note.colour; ctx.font = `bold ${Math.round(h / 20)}px sans-serif`;
+    ctx.fillText(note.text, w * 0.03, h * 0.08);
+  }
+  if (aim) {
+    const a = Math.max(8, w / 40);
+    ctx.strokeStyle = "#f33"; ctx.lineWidth = 2; ctx.beginPath();
+    ctx.moveTo(aim.x - a, aim.y); ctx.lineTo(aim.x + a, aim.y); ctx.moveTo(aim.x, aim.y - a); ctx.lineTo(aim.x, aim.y + a);
+    ctx.stroke();
+  }
   if (drag) {
     ctx.strokeStyle = "#f33"; ctx.lineWidth = 2;
     ctx.strokeRect(Math.min(drag.x0, drag.x1), Math.min(drag.y0, drag.y1), Math.abs(drag.x1 - drag.x0), Math.abs(drag.y1 - drag.y0));
   }
 }
 
+// The boxes to draw over the picture: live, those of the picture's own frame when known, else the
+// newest (canvasNote says they are newer than the picture); review: the frame's own.
+function overlayResult() {
+  const newest = last && last.result;
+  if (mode !== "live" || imageFrame === null) return newest;
+  return overlayOf.get(imageFrame) || newest;
+}
+
+function rememberOverlay(r) {
+  if (!r || overlayOf.has(r.frame)) return;
+  overlayOf.set(r.frame, r);
+  while (overlayOf.size > OVERLAYS_KEPT) overlayOf.delete(overlayOf.keys().next().value);
+}
+
+// How old the picture on screen is (s), live: the capture-time gap to the newest result, plus how
+// long nothing has come at all.  Previews that stopped while results went on left a 3 s old
+// picture under live numbers with nothing to say so.
+function pictureAge() {
+  if (mode !== "live" || !last || imageT === null) return null;
+  const r = last.result, L = last.link;
+  const gap = r && r.t_us !== null && r.t_us !== undefined ? Math.max(0, (r.t_us - imageT) / 1e6) : 0;
+  return gap + (L && L.lost && L.age_s !== null ? L.age_s : 0);
+}
+const PICTURE_STALE_S = 1.0, PICTURE_OLD_S = 3.0;
+
+// The line over the picture when it is not live (null: it is)
+function canvasNote() {
+  if (mode !== "live" || !last) return null;
+  const age = pictureAge();
+  const old = age === null ? "" : ` – picture ${fmt(age, 1)} s old`;
+  if (serverDown) return { text: "GROUND STATION SERVER UNREACHABLE – last picture, not live", colour: "#f66", dim: true };
+  if (last.link && last.link.lost) return { text: "LINK LOST" + (old || " – last picture") + ", not live", colour: "#f66", dim: true };
+  if (age !== null && age > PICTURE_STALE_S) return { text: `picture ${fmt(age, 1)} s old`, colour: age > PICTURE_OLD_S ? "#f66" : "#fc6", dim: false };
+  const r = overlayResult();
+  if (r && imageFrame !== null && r.frame !== imageFrame) return { text: `boxes of frame ${r.frame}, picture frame ${imageFrame}`, colour: "#fc6", dim: false };
+  return null;
+}
+
 let heldImage = null;      // a preview that arrived during a drag: shown when the drag ends
 let loadingFrame = null;
 let imageRequests = 0, shownRequest = 0;  // previews numbered in the order they were asked for
 
-function showImage(img, frame, seq) {
-  image = img; imageFrame = frame; shownRequest = seq;
+let imageT = null;         // the shown preview's capture time (µs), live
+
+function showImage(img, frame, seq, t_us = null) {
+  image = img; imageFrame = frame; shownRequest = seq; imageT = t_us;
   canvas.dataset.frame = String(frame);  // the frame the operator sees (and the commands name)
   draw();
 }
 
-function loadImage(url, frame) {
+function loadImage(url, frame, t_us = null) {
   if (frame === loadingFrame) return;
   loadingFrame = frame;
   const seq = ++imageRequests;
@@ -87,7 +146,7 @@ function loadImage(url, frame) {
     // picture on screen (or the one held) would put an older preview back under newer overlays
     if (seq <= shownRequest || (heldImage && heldImage.seq > seq)) return;
     // the operator is drawing on the picture on screen: it stays until the drag ends
-    if (drag) heldImage = { img, frame, seq }; else showImage(img, frame, seq);
+    if (drag) heldImage = { img, frame, seq, t_us }; else showImage(img, frame, seq, t_us);
   };
   img.onerror = () => { if (loadingFrame === frame) loadingFrame = null; };
   img.src = url;
@@ -103,44 +162,87 @@ function setText(id, text, cls) {
 
 function renderPanel(s) {
   const r = s.result;
-  setText("tracking-state", s.tracking_state || (r && r.track ? "tracking" : "idle"),
-          (s.tracking_state === "lost") ? "bad" : (s.tracking_state === "tracking" ? "ok" : ""));
-  setText("score", r ? fmt(r.score, 3) : "–");
-  setText("track-box", r && r.track ? r.track.map((v) => v.toFixed(0)).join(", ") : "");
-  setText("frame", r ? String(r.frame) : "–");
-  setText("status", r ? r.status : "–", r && r.status !== "ok" ? "warn" : "ok");
-  setText("ms", r ? fmt(r.ms, 1, " ms") : "–");
-  setText("latency", r ? fmt(r.latency_ms, 0, " ms") : "–");
-  setText("alt", r && r.height_m !== null ? fmt(r.height_m, 1, " m") :
-          (s.vehicle ? fmt(s.vehicle.altitude_m, 1, " m") : "–"));
-  setText("yaw", r && r.yaw_deg !== null ? fmt(r.yaw_deg, 1, "°") :
-          (s.vehicle ? fmt(s.vehicle.yaw_deg, 1, "°") : "–"));
+  const live = s.mode === "live";
+  // live, with the downlink gone (or the page's own server): every value the downlink brought is
+  // the last one heard, not now; greyed ("stale") and aged, and nothing in green.  The red alarm
+  // alone left "tracking" and "status ok" in green beside it.
+  const lost = live && !!(s.link && s.link.lost);
+  const dlStale = lost || (live && serverDown);
+  const ago = serverDown ? " (last; server unreachable)" :
+    lost ? ` (last, ${s.link.age_s === null ? "never heard" : fmt(s.link.age_s, 1) + " s ago"})` : "";
+  const vehicleSilent = live && (serverDown || (s.alarms || []).some((a) => a.kind === "vehicle"));
+  document.body.classList.toggle("stale", dlStale);
+  const dl = (cls) => (dlStale ? "stale" : cls);
+  // the camera's own status (5 Hz, the vehicle link) is now even with the downlink gone
+  const ts = s.tracking_state || (r && r.track ? "tracking" : "idle");
+  const trackStale = live && (serverDown || (lost && !s.camera_tracking));
+  setText("tracking-state", ts === "unknown" && lost ? "unknown (link lost)" : ts + (trackStale ? ago : ""),
+          trackStale ? "stale" : ts === "lost" ? "bad" : ts === "tracking" ? "ok" : "");
+  setText("score", r ? fmt(r.score, 3) : "–", dl(""));
+  setText("track-box", r && r.track ? r.track.map((v) => v.toFixed(0)).join(", ") : "", dl(""));  // units: the row's label
+  setText("frame", r ? String(r.frame) + ago : "–", dl(""));
+  setText("status", r ? r.status + ago : "–", dl(r && r.status !== "ok" ? "warn" : "ok"));
+  setText("ms", r ? fmt(r.ms, 1, " ms") : "–", dl(""));
+  setText("latency", r ? fmt(r.latency_ms, 0, " ms") : "–", dl(""));
+  // the frame's own values, else the vehicle's; live with the downlink gone, the vehicle's while it
+  // is heard (they are now), else whichever is known, greyed
+  const v = s.vehicle;
+  const vehicleFirst = lost && v && !vehicleSilent;
+  const pick = (fromR, fromV) => {
+    const a = [r && fromR(r) !== null ? { v: fromR(r), stale: dlStale } : null,
+               v && fromV(v) !== null ? { v: fromV(v), stale: vehicleSilent } : null];
+    return (vehicleFirst ? a[1] || a[0] : a[0] || a[1]) || null;
+  };
+  const alt = pick((x) => x.height_m, (x) => x.altitude_m);
+  setText("alt", alt ? fmt(alt.v, 1, " m") : "–", alt && alt.stale ? "stale" : "");
+  const yaw = pick((x) => x.yaw_deg, (x) => x.yaw_deg);
+  setText("yaw", yaw ? fmt(yaw.v, 1, "°") : "–", yaw && yaw.stale ? "stale" : "");
   // the frame's own fix (live: the one sent with the result; review: the log's /vehicle/location),
   // else the vehicle's last; a log from before that topic has neither
-  const fix = r && r.lat_deg !== null && r.lon_deg !== null ? [r.lat_deg, r.lon_deg] :
-    (s.vehicle && s.vehicle.lat_deg !== null && s.vehicle.lon_deg !== null ? [s.vehicle.lat_deg, s.vehicle.lon_deg] : null);
-  setText("position", fix ? `${fix[0].toFixed(6)}, ${fix[1].toFixed(6)}` : "unknown");
-  if (s.mode !== "live") return;
+  const fix = pick((x) => (x.lat_deg !== null && x.lon_deg !== null ? [x.lat_deg, x.lon_deg] : null),
+                   (x) => (x.lat_deg !== null && x.lon_deg !== null ? [x.lat_deg, x.lon_deg] : null));
+  setText("position", fix ? `${fix.v[0].toFixed(6)}, ${fix.v[1].toFixed(6)}` : "unknown", fix && fix.stale ? "stale" : "");
+  if (!live) return;
   const onboard = s.onboard && !s.onboard.stale ? s.onboard : null;  // the last STATUS is not now
-  setText("fps", fmt(s.fps, 1, " fps") + (onboard && onboard.fps !== null ? ` (onboard ${fmt(onboard.fps, 1)})` : ""));
+  setText("fps", fmt(s.fps, 1, " fps") + (onboard && onboard.fps !== null ? ` (onboard ${fmt(onboard.fps, 1)})` : ""),
+          serverDown ? "stale" : "");
   setText("budget", onboard ? `${onboard.budget_misses} (dropped ${onboard.dropped_frames})` :
-          (r && r.budget_flags.length ? r.budget_flags.join(", ") : "–"));
+          (r && r.budget_flags.length ? r.budget_flags.join(", ") : "–"), dl(""));
   const L = s.link;
-  setText("age", L.age_s === null ? "never" : fmt(L.age_s, 2, " s"), L.lost ? "bad" : "ok");
-  setText("loss", `${(100 * L.loss).toFixed(1)} % (${L.lost_datagrams} lost, ${L.bad} bad, ${L.duplicates} dup, ${L.reordered} late)`,
-          L.loss > 0.05 ? "warn" : "");
-  const v = s.vehicle;
-  setText("gps", v.gps_fix === null ? "–" : `fix ${v.gps_fix}` + (v.satellites !== null ? `, ${v.satellites} sats` : ""));
+  // the age is the server's: with the server gone it stops counting, and a frozen "0.22 s" in
+  // green read as a live link
+  if (serverDown) setText("age", "unknown: ground station server unreachable", "bad");
+  else setText("age", L.age_s === null ? "never" : fmt(L.age_s, 2, " s"), L.lost ? "bad" : "ok");
+  const age = pictureAge();
+  setText("picture", imageFrame === null ? "none yet" : `frame ${imageFrame}` + (age === null ? "" : `, ${fmt(age, 1)} s old`),
+          age === null ? "" : age > PICTURE_OLD_S ? "bad" : age > PICTURE_STALE_S ? "warn" : "");
+  // the last 5 s is what the link does now; the session's total stayed high (and yellow) for
+  // minutes after one outage on a link that was fine again
+  const rl = L.recent_loss;
+  setText("loss", (rl === null || rl === undefined ? "–" : `${(100 * rl).toFixed(1)} %`) + " (last 5 s); " +
+          `session ${(100 * L.loss).toFixed(1)} % (${L.lost_datagrams} lost, ${L.bad} bad, ${L.duplicates} dup, ${L.reordered} late)`,
+          serverDown ? "stale" : rl !== null && rl !== undefined && rl > 0.05 ? "warn" : "");
+  const vc = vehicleSilent ? "stale" : "";
+  setText("gps", v.gps_fix === null ? "–" : `fix ${v.gps_fix}` + (v.satellites !== null ? `, ${v.satellites} sats` : ""), vc);
   setText("battery", v.battery_pct === null && v.battery_v === null ? "–" :
-          [v.battery_pct !== null ? `${v.battery_pct.toFixed(0)} %` : null, v.battery_v !== null ? `${v.battery_v.toFixed(2)} V` : null].filter(Boolean).join(", "));
-  setText("cmd-link", s.commands.enabled ? (s.commands.signing ? "enabled, signed" : "enabled, unsigned") : "off (no --vehicle)");
-  const alarms = s.alarms || [];
+          [v.battery_pct !== null ? `${v.battery_pct.toFixed(0)} %` : null, v.battery_v !== null ? `${v.battery_v.toFixed(2)} V` : null].filter(Boolean).join(", "), vc);
+  // "enabled" with the vehicle silent read as if a command would get through
+  setText("cmd-link", !s.commands.enabled ? "off (no --vehicle)" :
+          (s.commands.signing ? "enabled, signed" : "enabled, unsigned") + (vehicleSilent ? " – vehicle not heard" : ""),
+          s.commands.enabled && vehicleSilent ? "bad" : "");
+  const alarms = (serverDown ? [{ kind: "server", text: "GROUND STATION SERVER UNREACHABLE (last state shown)" }] : [])
+    .concat(s.alarms || []);
   const el = $("alarm");
   el.textContent = alarms.map((a) => a.text).join("  •  ");
   el.classList.toggle("hidden", alarms.length === 0);
   el.dataset.kinds = alarms.map((a) => a.kind).join(",");
-  // the server's last command, unless the page failed to send a newer one: that line stays
-  if (s.command && commandKey(s.command) !== unsentOver) { unsentOver = null; showAck(s.command.name, s.command.result, s.command.reason); }
+  // the server's last command, unless the page failed to send a newer one (that line stays), or
+  // the page has one on its way that the server has not recorded yet: its record is then the one
+  // before, whose "accepted" read as the new box's (a command sent before our newest POST is not
+  // ours: its age is more than the time since that POST)
+  const c = s.command;
+  const ours = c && (postStarted === null || c.age_s * 1000 <= performance.now() - postStarted + 50);
+  if (c && ours && commandKey(c) !== unsentOver) { unsentOver = null; showAck(c.name, c.result, c.reason, c.age_s); }
 }
 
 // A command the page could not send, or the server refused, is newer than the server's last one,
@@ -149,18 +251,27 @@ function renderPanel(s) {
 let unsentOver = null;
 const commandKey = (c) => JSON.stringify(c ? [c.name, c.params, c.result, c.attempts] : null);
 
-function showAck(name, result, reason) {
+// A result older than this is said to be old (after a reload, the last session's "denied" was
+// shown as if it were the answer to something just done)
+const ACK_OLD_S = 10;
+
+function showAck(name, result, reason, age_s = null) {
   const el = $("ack");
-  el.textContent = `${name.replaceAll("_", " ")}: ${result}` + (reason ? ` (${reason})` : "");
-  el.className = "ack " + (result === "accepted" ? "accepted" : result === "pending" ? "pending" : "bad");
+  const old = age_s !== null && age_s !== undefined && result !== "pending" && age_s > ACK_OLD_S;
+  el.textContent = `${name.replaceAll("_", " ")}: ${result}` + (reason ? ` (${reason})` : "") +
+    (old ? ` – ${age_s < 120 ? Math.round(age_s) + " s" : Math.round(age_s / 60) + " min"} ago` : "");
+  el.className = "ack " + (old ? "old" : result === "accepted" ? "accepted" : result === "pending" ? "pending" : "bad");
 }
 
 // ------------------------------------------------------------------------------------ live
 
 function onLiveState(s) {
   last = s;
+  rememberOverlay(s.result);
+  if (s.preview) rememberOverlay(s.preview.result);
   renderPanel(s);
-  if (s.preview && s.preview.frame !== imageFrame) loadImage(api("/api/preview.jpg", { f: s.preview.frame }), s.preview.frame);
+  // the server answers ?f= with that frame's preview or 404 (never a newer one under N's name)
+  if (s.preview && s.preview.frame !== imageFrame) loadImage(api("/api/preview.jpg", { f: s.preview.frame }), s.preview.frame, s.preview.t_us);
   draw();
 }
 
@@ -174,8 +285,21 @@ function showFailed(path, why) {
   showAck(COMMAND_OF_PATH[path], why);
 }
 
+// performance.now() of the newest POST not yet answered (null: none): until the server has recorded
+// it, its last command is the one before (renderPanel)
+let postStarted = null;
+
 async function post(path, body) {
   unsentOver = null;
+  const started = postStarted = performance.now();
+  try {
+    await postAndShow(path, body);
+  } finally {
+    if (postStarted === started) postStarted = null;  // a newer one's still on its way: it holds
+  }
+}
+
+async function postAndShow(path, body) {
   let res;
   try {
     res = await fetch(api(path), { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
@@ -201,10 +325,12 @@ function canvasPoint(ev) {
 }
 
 canvas.addEventListener("pointerdown", (ev) => {
-  if (mode !== "live") return;
+  if (mode !== "live" || ev.button > 0) return;
   const [x, y] = canvasPoint(ev);
   drag = { x0: x, y0: y, x1: x, y1: y };
-  canvas.setPointerCapture(ev.pointerId);
+  // a pointer already gone (lifted as it came down) cannot be captured: the drag still ends with
+  // its pointerup or pointercancel
+  try { canvas.setPointerCapture(ev.pointerId); } catch (e) { /* not captured */ }
 });
 canvas.addEventListener("pointermove", (ev) => {
   if (!drag) return;
@@ -215,6 +341,14 @@ canvas.addEventListener("pointerup", (ev) => {
   if (!drag) return;
   [drag.x1, drag.y1] = canvasPoint(ev);
   const d = drag; drag = null;
+  select(d);
+  showHeld();
+  draw();
+});
+
+// Send the selection `d` ({x0, y0, x1, y1}, canvas pixels): a point where it is (nearly) one, else
+// the rectangle
+function select(d) {
   const W = canvas.width, H = canvas.height;
   const clamp = (v) => Math.min(1, Math.max(0, v));
   // the preview drawn on, so the onboard starts the target there (none shown: it decides)
@@ -228,18 +362,65 @@ canvas.addEventListener("pointerup", (ev) => {
       x2: clamp(Math.max(d.x0, d.x1) / W), y2: clamp(Math.max(d.y0, d.y1) / H), ...shown,
     });
   }
-  if (heldImage) { showImage(heldImage.img, heldImage.frame, heldImage.seq); heldImage = null; }
+}
+
+// the preview that came during the drag, now that it is over
+function showHeld() {
+  if (heldImage) { showImage(heldImage.img, heldImage.frame, heldImage.seq, heldImage.t_us); heldImage = null; }
+}
+
+// A drag the browser took over (pointercancel: a touch it took for a pan or zoom) or whose pointer
+// capture was lost, or that the operator called off (Escape): nothing is sent, the red box goes and
+// the held preview is shown.  Without it a cancelled touch left the drag open for good: no command,
+// a red box, and every new preview held "until the drag ends".  After pointerup drag is already
+// null: lostpointercapture then does nothing.
+function cancelDrag() {
+  if (!drag) return;
+  drag = null;
+  showHeld();
   draw();
+}
+canvas.addEventListener("pointercancel", cancelDrag);
+canvas.addEventListener("lostpointercapture", cancelDrag);
+document.addEventListener("keydown", (ev) => {
+  if (ev.key === "Escape") { cancelDrag(); if (aim) { aim = null; draw(); } }
 });
+
+// Keyboard selection (the canvas takes the focus: Tab): the arrow keys move a crosshair (Shift:
+// ten times as far), Enter or Space selects the point under it on the picture shown, as a click
+// does.  Without it a keyboard-only operator (or one whose trackpad failed) could stop tracking but
+// never start it.
+let aim = null;  // {x, y} in canvas pixels while aiming by keyboard
+const AIM_STEP_PX = 4;
+canvas.addEventListener("keydown", (ev) => {
+  if (mode !== "live") return;
+  const step = AIM_STEP_PX * (ev.shiftKey ? 10 : 1);
+  const move = { ArrowLeft: [-step, 0], ArrowRight: [step, 0], ArrowUp: [0, -step], ArrowDown: [0, step] }[ev.key];
+  if (move) {
+    aim = aim || { x: canvas.width / 2, y: canvas.height / 2 };
+    aim.x = Math.min(canvas.width - 1, Math.max(0, aim.x + move[0]));
+    aim.y = Math.min(canvas.height - 1, Math.max(0, aim.y + move[1]));
+    ev.preventDefault();  // not a page scroll
+    draw();
+  } else if ((ev.key === "Enter" || ev.key === " ") && aim) {
+    ev.preventDefault();
+    select({ x0: aim.x, y0: aim.y, x1: aim.x, y1: aim.y });
+  }
+});
+canvas.addEventListener("blur", () => { if (aim) { aim = null; draw(); } });
 $("stop").addEventListener("click", () => { showAck("stop_tracking", "pending"); post("/api/stop", {}); });
 
 function startLive() {
-  const es = new EventSource(api("/api/events"));
-  es.onmessage = (ev) => onLiveState(JSON.parse(ev.data));
+  const es = new EventSource(api("/api/events"));  // reconnects by itself
+  es.onmessage = (ev) => { serverDown = false; onLiveState(JSON.parse(ev.data)); };
   es.onerror = () => {
+    // the last state stays on screen, marked as the last (renderPanel, canvasNote): its ages are
+    // the server's and stop counting
+    serverDown = true;
+    if (last) renderPanel(last);
     const el = $("alarm");
-    el.textContent = "GROUND STATION SERVER UNREACHABLE";
-    el.classList.remove("hidden");
+    if (!last) { el.textContent = "GROUND STATION SERVER UNREACHABLE"; el.classList.remove("hidden"); }
+    draw();
   };
 }
 
@@ -344,7 +525,8 @@ function showReviewFrame(pos, f) {
 }
 
 async function startReview() {
-  review = await (await fetch(api("/api/review/meta"))).json();
+  review = await fetchRetrying("/api/review/meta");
+  if (review === null) return;
   let skipped = 0;  // once, not a sum over the flight's frames at every frame shown
   reviewSkippedSoFar = review.series.budget_skipped.map((v) => (skipped += v));
   let missed = 0;  // the service's own count, where the log says what it was measured against
@@ -376,10 +558,26 @@ async function startReview() {
 
 // ------------------------------------------------------------------------------------ start
 
+// GET a JSON answer, retrying (0.5 s, doubling to 5 s) while the server cannot be reached or
+// answers an error, and saying so: a station restarting, or one dropped connection, left the page
+// at "connecting…" for good with an uncaught error.  null: the token is wrong (said, no retry).
+async function fetchRetrying(path) {
+  for (let wait = 500; ; wait = Math.min(5000, wait * 2)) {
+    try {
+      const res = await fetch(api(path));
+      if (res.status === 401) { $("mode").textContent = "access token missing or wrong (open the URL with ?token=…)"; return null; }
+      if (res.ok) return await res.json();
+      $("mode").textContent = `connecting… (HTTP ${res.status}, retrying)`;
+    } catch (e) {
+      $("mode").textContent = "connecting… (ground station server unreachable, retrying)";
+    }
+    await new Promise((done) => setTimeout(done, wait));
+  }
+}
+
 (async () => {
-  const res = await fetch(api("/api/state"));
-  if (res.status === 401) { $("mode").textContent = "access token missing or wrong (open the URL with ?token=…)"; return; }
-  const s = await res.json();
+  const s = await fetchRetrying("/api/state");
+  if (s === null) return;
   mode = s.mode;
   document.body.dataset.mode = mode;
   if (mode === "review") { startReview(); return; }
