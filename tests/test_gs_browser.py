@@ -272,6 +272,19 @@ def _js(page, expr, timeout_ms=5_000):
     page.wait_for_function(expr, timeout=timeout_ms)
 
 
+def _start_mouse_drag(page) -> list:
+    """Press the mouse on the preview and drag it partway (not released); -> the URLs of the
+    POSTs the page sends from then on."""
+    posts: list = []
+    page.on("request", lambda r: posts.append(r.url) if r.method == "POST" else None)
+    _js(page, "Number(document.getElementById('preview').dataset.frame) >= 1")
+    bb = page.locator("#preview").bounding_box()
+    page.mouse.move(bb["x"] + 50, bb["y"] + 50)
+    page.mouse.down()
+    page.mouse.move(bb["x"] + 150, bb["y"] + 120, steps=4)
+    return posts
+
+
 def test_a_touch_drag_selects_and_a_cancelled_drag_sends_nothing(fed):
     # the canvas had touch-action: auto: the browser took a touch drag for a pan and cancelled it
     # (pointercancel), which the page did not handle: nothing sent, a red box left, and the preview
@@ -293,13 +306,7 @@ def test_a_touch_drag_selects_and_a_cancelled_drag_sends_nothing(fed):
         assert len([u for u in posts if "/api/track/rectangle" in u]) == 1
     with _page(st.server.url) as page:
         # a drag the browser cancels (or whose capture is lost): dropped, and the picture moves on
-        posts = []
-        page.on("request", lambda r: posts.append(r.url) if r.method == "POST" else None)
-        _js(page, "Number(document.getElementById('preview').dataset.frame) >= 1")
-        bb = page.locator("#preview").bounding_box()
-        page.mouse.move(bb["x"] + 50, bb["y"] + 50)
-        page.mouse.down()
-        page.mouse.move(bb["x"] + 150, bb["y"] + 120, steps=4)
+        posts = _start_mouse_drag(page)
         held = int(page.evaluate("document.getElementById('preview').dataset.frame"))
         _js(page, f"document.getElementById('frame').textContent > '' && Number(document.getElementById('frame').textContent) > {held} + 2")
         assert int(page.evaluate("document.getElementById('preview').dataset.frame")) == held  # held while drawing
@@ -311,13 +318,7 @@ def test_a_touch_drag_selects_and_a_cancelled_drag_sends_nothing(fed):
         assert posts == []
     with _page(st.server.url) as page:
         # Escape calls a mouse drag off: releasing it then sends nothing
-        posts = []
-        page.on("request", lambda r: posts.append(r.url) if r.method == "POST" else None)
-        _js(page, "Number(document.getElementById('preview').dataset.frame) >= 1")
-        bb = page.locator("#preview").bounding_box()
-        page.mouse.move(bb["x"] + 50, bb["y"] + 50)
-        page.mouse.down()
-        page.mouse.move(bb["x"] + 150, bb["y"] + 120, steps=4)
+        posts = _start_mouse_drag(page)
         page.keyboard.press("Escape")
         assert page.evaluate("drag") is None
         page.mouse.up()
