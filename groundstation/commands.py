@@ -19,7 +19,11 @@ two track commands carry the frame index of the preview the operator drew on, pl
 (reserved in both, 0 by default: "not given"), so the onboard starts the target on that frame
 rather than on the newest preview it sent (which may have reached the operator mid-drag, or not
 at all yet); a camera that does not know the extension ignores a reserved param, and an index a
-float32 cannot hold exactly is left out.
+float32 cannot hold exactly is left out.  A second extension tells a command from the one it
+replaced: each track command carries its own number in param6 (reserved too), and our camera
+echoes it in its COMMAND_ACK's result_param2, so a late ACK of the box it replaced is not taken
+for this box's (COMMAND_ACK names only the command).  An ACK whose result_param2 is 0 (a camera
+without the extension) answers whichever is waiting, as before.
 
 With a key, outgoing packets are signed (``mav.signing``: secret key, link id, timestamp in 10 µs
 units since 2015-01-01, as pymavlink's ``mavutil.setup_signing`` sets it) and incoming packets
@@ -90,6 +94,9 @@ def _coordinate(name: str, v: Any) -> float:
 
 #: float32 holds every integer up to 2**24 exactly (12 days of 15 fps frames)
 _MAX_STAMPED_FRAME = 2**24 - 2
+#: the track commands' numbers in param6 (1.., whole in a float32)
+_MAX_INSTANCE = 2**24
+TRACK_COMMANDS = (mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, mavlink.MAV_CMD_CAMERA_TRACK_POINT)
 
 
 def with_shown_frame(params: tuple[float, ...], shown_frame: int | None) -> tuple[float, ...]:
@@ -180,6 +187,8 @@ class CommandSender:
             self.mav.signing.timestamp = initial_timestamp
             self.mav.signing.allow_unsigned_callback = None  # unsigned packets are rejected
         self._waiting: dict[int, asyncio.Future] = {}
+        self._instance: dict[int, int] = {}  # the number in param6 of the track command waiting
+        self._instances = 0
         self.rejected = 0  # packets dropped for a bad/missing signature or CRC
         self.acks = 0
 
@@ -232,6 +241,9 @@ class CommandSender:
             return None
         fut = self._waiting.get(int(msg.command))
         self.acks += 1
+        echoed = int(getattr(msg, "result_param2", 0) or 0)
+        if echoed and fut is not None and echoed != self._instance.get(int(msg.command)):
+            return None  # the late answer to a command this one replaced (module docstring)
         if msg.result == mavlink.MAV_RESULT_IN_PROGRESS:
             return None  # keep waiting for the final answer
         if fut is not None and not fut.done():
@@ -251,6 +263,11 @@ class CommandSender:
             old.set_result(_SUPERSEDED)  # its sender answers now, not after all its retries
         fut = loop.create_future()
         self._waiting[command] = fut
+        if command in TRACK_COMMANDS:
+            self._instances = self._instances % _MAX_INSTANCE + 1
+            self._instance[command] = self._instances
+            params = tuple(params) + (0.0,) * (6 - len(params))
+            params = params[:5] + (float(self._instances),) + params[6:]
         try:
             for attempt in range(self.retries + 1):
                 transmit(self.command_long(command, params, confirmation=attempt))

@@ -14,8 +14,10 @@ component which frames went to the ground (``on_preview(index)`` for each PREVIE
 ground station draws on that — and ``on_result`` for each result); each SelectTarget carries
 ``frame_index`` = the last preview's frame, else the last result's frame, else None (nothing shown
 yet: the next frame).  The engine keeps the last frames and starts the tracker on that one.  Our
-ground station says which preview it drew on (param7 = frame + 1, reserved in both track commands
-and 0 by default; `groundstation.commands`): a preview sent while the operator was dragging, or
+ground station numbers each track command in param6 (reserved, 0 by default), which the
+COMMAND_ACK's result_param2 echoes, so that it can tell this answer from a late one to the box
+this one replaced.  It also says which preview it drew on (param7 = frame + 1, reserved in both
+track commands and 0 by default; `groundstation.commands`): a preview sent while the operator was dragging, or
 still on its way, would put the box on a frame the operator never saw (a walker moves ~20 px in
 one preview interval, more than its box: measured, the tracker then learns the ground).  That
 index is used when it names a frame that went to the ground (at most the last preview's or
@@ -96,7 +98,7 @@ Protocol (MAVLink camera protocol v2, https://mavlink.io/en/services/camera.html
 
   Every DENIED for a bad ROI is followed by a STATUSTEXT (MAV_SEVERITY_WARNING) naming the
   reason, e.g. ``rectangle denied: too small (2.0x3.0 px, min 4)`` — the camera protocol's
-  COMMAND_ACK has no text, and result_param2 would need an enum documented for the command;
+  COMMAND_ACK has no text, and its result_param2 carries the command's number (below);
   STATUSTEXT is what ground stations show the operator.  The same checks are module functions
   (:func:`roi_problem`, :func:`point_roi`) so a ground station can refuse with the reason first.
 
@@ -153,6 +155,7 @@ _CAMERA_ID_PARAM = {mavlink.MAV_CMD_CAMERA_TRACK_POINT: 3, mavlink.MAV_CMD_CAMER
                     mavlink.MAV_CMD_CAMERA_STOP_TRACKING: 0}
 # commands a repeat of which must not be carried out again (a new selection on another frame)
 _NOT_IDEMPOTENT = frozenset({mavlink.MAV_CMD_CAMERA_TRACK_POINT, mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE})
+_TRACK_COMMANDS = _NOT_IDEMPOTENT
 # what MAV_CMD_REQUEST_MESSAGE can ask us for (`_requested`)
 PROVIDED_MESSAGES = frozenset({CAMERA_INFORMATION_ID, TRACKING_STATUS_ID, mavlink.MAVLINK_MSG_ID_HEARTBEAT})
 
@@ -367,6 +370,10 @@ class CameraComponent:
         for m in out.messages:
             if m.get_type() == "COMMAND_ACK":
                 m.target_system, m.target_component = src
+                if cmd in _TRACK_COMMANDS and _is_int(p[5]) and 1 <= p[5] <= 2**24:
+                    # our ground station numbers each track command in param6 (reserved): echoed,
+                    # it tells this answer from a late one to the box it replaced
+                    m.result_param2 = int(p[5])
                 ack = m
         self._last_commands[src] = _LastCommand(key, ack, now_us)
         if len(self._last_commands) > 64:  # senders come and go: keep those of the last window

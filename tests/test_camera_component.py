@@ -331,6 +331,30 @@ def test_a_different_command_params_or_sender_is_a_new_command():
     assert c.stats.commands_repeated == 1
 
 
+def test_the_ack_of_a_numbered_track_command_echoes_its_number():
+    """Our ground station numbers each track command in param6 (reserved); the ACK's
+    result_param2 echoes it, so a late ACK of a box the operator replaced is not taken for the
+    new box's.  A command without a number (QGroundControl's 0, MAVSDK's NaN) gets 0 as before;
+    the same box sent again under a new number is a new selection, not a retransmission."""
+    c = _component()
+    ground_has_had(c, 5, previews=(4,))
+    R = mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE
+    rect = (0.25, 0.5, 0.3, 0.55)
+
+    def ack(out):
+        (m,) = [m for m in out.messages if m.get_type() == "COMMAND_ACK"]
+        return _wire(m, mavlink.MAVLink(None, srcSystem=1, srcComponent=100))
+
+    first = c.receive(_cmd_from(R, *rect, 0.0, 7.0), 1_000_000)
+    assert ack(first).result_param2 == 7 and len(first.commands) == 1
+    again = c.receive(_cmd_from(R, *rect, 0.0, 8.0), 1_100_000)  # the same box, drawn again
+    assert ack(again).result_param2 == 8 and len(again.commands) == 1
+    for k, unnumbered in enumerate((0.0, float("nan"), 2.5, -1.0)):
+        out = c.receive(_cmd_from(mavlink.MAV_CMD_CAMERA_TRACK_POINT, 0.5, 0.5, 0.02, 0.0, 0.0, unnumbered),
+                        2_000_000 + k * 100_000)
+        assert ack(out).result_param2 == 0, unnumbered
+
+
 def test_a_retransmitted_denied_track_command_gets_its_denial_again():
     c = _component()
     bad = (0.2, 0.2, 0.2, 0.3)

@@ -178,16 +178,23 @@ def test_a_second_box_before_the_first_is_acked_answers_the_first_superseded():
     try:
         with ThreadPoolExecutor(2) as pool:
             first = pool.submit(_post, port, "/api/track/rectangle", first_box)
-            _command_long(vehicle, codec, rect, 0.1)  # out, and unanswered
+            first_msg, _ = _command_long(vehicle, codec, rect, 0.1)  # out, and unanswered
             second = pool.submit(_post, port, "/api/track/rectangle", second_box)
             status, r = first.result(timeout=5)
             assert status == 200, r
             assert r["result"] == SUPERSEDED and not r["accepted"] and r["attempts"] == 1, r
             assert r["params"] == pytest.approx([0.1, 0.1, 0.2, 0.2])
             msg, station = _command_long(vehicle, codec, rect, 0.5)
+            # each box carries its own number in param6, which our camera echoes in result_param2
+            assert first_msg.param6 >= 1 and msg.param6 == first_msg.param6 + 1
             camera = mavlink.MAVLink(None, srcSystem=1, srcComponent=mavlink.MAV_COMP_ID_CAMERA)
+            # the first box's answer, late: DENIED, and not the second box's (it was taken for it)
             vehicle.sendto(mavlink.MAVLink_command_ack_message(
-                rect, mavlink.MAV_RESULT_ACCEPTED, 0, 0, 255, 190).pack(camera), station)
+                rect, mavlink.MAV_RESULT_DENIED, 0, int(first_msg.param6), 255, 190).pack(camera), station)
+            time.sleep(0.3)
+            assert not second.done()
+            vehicle.sendto(mavlink.MAVLink_command_ack_message(
+                rect, mavlink.MAV_RESULT_ACCEPTED, 0, int(msg.param6), 255, 190).pack(camera), station)
             status, r = second.result(timeout=5)
             assert status == 200 and r["result"] == "accepted" and r["accepted"], r
         # the page's line is the second box's: the first's answer did not overwrite it
