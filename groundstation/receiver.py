@@ -23,7 +23,6 @@ Both are thin asyncio datagram shells around sans-I/O codecs:
 from __future__ import annotations
 
 import asyncio
-import ipaddress
 import math
 import socket
 import sys
@@ -33,7 +32,7 @@ from typing import Any, Callable
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from onboard.adapters.lookup import NameLookup
+from onboard.adapters.lookup import NameLookup, is_ipv6, is_numeric, udp_socket_for
 from onboard.wire import WireDecoder
 
 from .commands import CommandSender
@@ -93,7 +92,7 @@ class Endpoint:
         host, sep, port_s = rest.rpartition(":")
         if not sep or not host:
             raise ValueError(f"vehicle endpoint must be [udpin:|udpout:]HOST:PORT, got {text!r}")
-        if ":" in host and not _is_ipv6(host):
+        if ":" in host and not is_ipv6(host):
             # "tcp:127.0.0.1:5760" was taken for the host "tcp:127.0.0.1", and commands timed out
             raise ValueError(f"vehicle endpoint must be udpout:HOST:PORT or udpin:HOST:PORT (the "
                              f"ground station speaks MAVLink over UDP), got {text!r}")
@@ -105,13 +104,6 @@ class Endpoint:
         if not 0 < port < 65536:
             raise ValueError(f"vehicle endpoint port must be 1..65535, got {port}")
         return cls(mode, host, port)
-
-
-def _is_ipv6(host: str) -> bool:
-    try:
-        return isinstance(ipaddress.ip_address(host.strip("[]")), ipaddress.IPv6Address)
-    except ValueError:
-        return False
 
 
 _TRACK_STATUS = {
@@ -324,24 +316,13 @@ class VehicleLink(asyncio.DatagramProtocol):
             await asyncio.sleep(period_s)
 
 
-def _numeric_host(host: str) -> bool:
-    try:
-        ipaddress.ip_address(host)
-    except ValueError:
-        return False
-    return True
-
-
 def _socket_for(peer_host: str | None, endpoint_host: str) -> tuple[int, str]:
     """udpout: the address family and local address for a socket that sends to `peer_host` (a
     number; None: not looked up yet, taken for IPv4): its family's loopback for a peer on the
     loopback, so that nothing from the network reaches the socket, else any address."""
     if peer_host is None:
         return socket.AF_INET, "127.0.0.1" if endpoint_host == "localhost" else "0.0.0.0"
-    ip = ipaddress.ip_address(peer_host)
-    if ip.version == 6:
-        return socket.AF_INET6, "::1" if ip.is_loopback else "::"
-    return socket.AF_INET, "127.0.0.1" if ip.is_loopback else "0.0.0.0"
+    return udp_socket_for(peer_host)
 
 
 def _address_text(address: tuple) -> str:
@@ -363,7 +344,7 @@ async def open_vehicle_link(model: LinkModel, sender: CommandSender, endpoint: E
     link = VehicleLink(model, sender, endpoint, clock)
     if endpoint.mode == "udpin":
         await loop.create_datagram_endpoint(lambda: link, local_addr=(endpoint.host, endpoint.port))
-    elif _numeric_host(endpoint.host):
+    elif is_numeric(endpoint.host):
         link.peer = (endpoint.host, endpoint.port)
         await link._open_socket(endpoint.host)
     else:

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from onboard.adapters.lookup import is_ipv6
 from onboard.core.settings import BackgroundConfig, EngineConfig, SyncConfig, TrackerConfig
 from onboard.core.types import CameraModel
 from onboard.errors import UserError
@@ -288,13 +289,6 @@ ASPECT_TOLERANCE = 0.05
 _MAVSDK_SCHEMES = ("udpin", "udpout", "tcpin", "tcpout", "serial", "serial_flowcontrol", "udp", "tcp")
 
 
-def _is_ipv6(host: str) -> bool:
-    try:
-        return isinstance(ipaddress.ip_address(host), ipaddress.IPv6Address)
-    except ValueError:
-        return False
-
-
 def _check_semantics(cfg: ServiceConfig, name: str) -> None:
     m = cfg.mavlink
     where = f"{name}: [mavlink]"
@@ -320,7 +314,7 @@ def _check_semantics(cfg: ServiceConfig, name: str) -> None:
                             f"got {_show(m.connection)}") from None
         if not (0 < port < 65536) or not host:
             raise UserError(f"{where} connection: port must be 1..65535, got {_show(m.connection)}")
-        if ":" in host and not _is_ipv6(host) or "[" in host or "]" in host:
+        if ":" in host and not is_ipv6(host) or "[" in host or "]" in host:
             # "udpout:tcp:127.0.0.1:5760" looked up the host "tcp:127.0.0.1" for ever; a colon
             # in HOST is only an IPv6 address's (as the ground station's Endpoint.parse has it)
             raise UserError(f"{where} connection: expected HOST:PORT after {m.transport}: with a "

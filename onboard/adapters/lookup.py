@@ -16,16 +16,40 @@ by its address, or by a name that has only IPv6 ones.
 from __future__ import annotations
 
 import asyncio
+import ipaddress
 import socket
 import threading
 
 
-def _numeric(host: str) -> bool:
+def is_numeric(host: str) -> bool:
+    """Whether `host` is an IPv4 or IPv6 address (not a name to look up)."""
     try:
         socket.inet_pton(socket.AF_INET6 if ":" in host else socket.AF_INET, host)
     except OSError:
         return False
     return True
+
+
+def is_ipv6(host: str) -> bool:
+    """Whether `host` is an IPv6 address, with or without the brackets of ``[::1]:PORT``."""
+    try:
+        return isinstance(ipaddress.ip_address(host.strip("[]")), ipaddress.IPv6Address)
+    except ValueError:
+        return False
+
+
+def udp_socket_for(peer_host: str) -> tuple[int, str]:
+    """(address family, local address) of a UDP socket that sends to the numeric `peer_host`:
+    the peer's family (an AF_INET socket cannot send to an IPv6 peer, and asyncio says so only to
+    `error_received`), bound to that family's loopback for a peer on the loopback (nothing from
+    the network then reaches the socket), else to any address."""
+    try:
+        loopback = ipaddress.ip_address(peer_host).is_loopback
+    except ValueError:  # a form inet_pton takes and ipaddress does not
+        loopback = False
+    if ":" in peer_host:
+        return socket.AF_INET6, "::1" if loopback else "::"
+    return socket.AF_INET, "127.0.0.1" if loopback else "0.0.0.0"
 
 
 def _preferred(answers: list) -> tuple[str, int]:
@@ -56,7 +80,7 @@ class NameLookup:
 
     async def __call__(self, address: tuple[str, int]) -> tuple[str, int]:
         host, port = address
-        if _numeric(host):
+        if is_numeric(host):
             return address
         pending = self._pending.get(address)
         if pending is None or pending.done():

@@ -99,7 +99,7 @@ from typing import Any, AsyncIterator, Callable, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from onboard.adapters.lookup import NameLookup
+from onboard.adapters.lookup import NameLookup, udp_socket_for
 from onboard.adapters.mavlink_decode import (HANDLED_TYPES, VEHICLE_TYPES, MavlinkStreamDecoder,
                                               event_from_message)
 from onboard.adapters.retry_log import RetryWarnings
@@ -653,19 +653,15 @@ class MavlinkLink:
         # loop's thread for every datagram (a DNS that hangs would have stalled the camera)
         host, port = await self._look_up(self.config.endpoint())
         fixed = None if listen else (host, port)
-        # the socket in the family of the address looked up: an AF_INET socket cannot send to an
-        # IPv6 peer, and asyncio said so only to `error_received` (every datagram "sent", none left)
-        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        # the socket in the family of the address looked up (an AF_INET one sent nothing to an
+        # IPv6 peer, every datagram "sent"); udpout on the loopback only for a peer on it
+        family, any_local = udp_socket_for(host)
 
         def on_data(data: bytes, addr: Any, recv_us: int) -> None:
             # not every sender is a peer: only one a valid frame came from (see `feed`)
             self.feed(data, recv_us, peer=addr)
 
-        if listen:
-            local = (host, port)
-        else:  # any port; on the loopback only for a peer on it (nothing else can reach the socket)
-            local = ({"127.0.0.1": "127.0.0.1", "::1": "::1"}.get(host)
-                     or ("::" if family == socket.AF_INET6 else "0.0.0.0"), 0)
+        local = (host, port) if listen else (any_local, 0)
         transport, proto = await loop.create_datagram_endpoint(
             lambda: _UdpProtocol(on_data, self._udp_error), local_addr=local, family=family)
 
