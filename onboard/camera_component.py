@@ -327,17 +327,15 @@ class CameraComponent:
         Stepped forward, a duty is sent once and its schedule restarts from now, not a burst
         catching up the periods "missed" (`_next_due`)."""
         out = Outcome()
-        if self._next_heartbeat_us - now_us > self.heartbeat_period_us:
-            self._next_heartbeat_us = now_us  # the clock stepped back
-        if now_us >= self._next_heartbeat_us:
+        due = _due_now(self._next_heartbeat_us, self.heartbeat_period_us, now_us)
+        if due is not None:
             out.messages.append(self.heartbeat(now_us))
-            self._next_heartbeat_us = _next_due(self._next_heartbeat_us, self.heartbeat_period_us, now_us)
+            self._next_heartbeat_us = due
         if self.status_interval_us is not None:
-            if self._next_status_us - now_us > self.status_interval_us:
-                self._next_status_us = now_us  # the clock stepped back
-            if now_us >= self._next_status_us:
+            due = _due_now(self._next_status_us, self.status_interval_us, now_us)
+            if due is not None:
                 out.messages.append(self.tracking_status())
-                self._next_status_us = _next_due(self._next_status_us, self.status_interval_us, now_us)
+                self._next_status_us = due
         return out
 
     def receive(self, msg: Any, now_us: int) -> Outcome:
@@ -598,6 +596,15 @@ class CameraComponent:
 
     def _boot_ms(self, now_us: int) -> int:
         return max(0, (now_us - self.start_us) // 1000) & 0xFFFFFFFF
+
+
+def _due_now(due_us: int, period_us: int, now_us: int) -> int | None:
+    """If a periodic duty due at `due_us` is to be sent at `now_us`, when it is due next
+    (`_next_due`); else None.  A due time more than a period ahead is due now: the clock stepped
+    back (`CameraComponent.tick`)."""
+    if due_us - now_us > period_us:
+        due_us = now_us
+    return _next_due(due_us, period_us, now_us) if now_us >= due_us else None
 
 
 def _next_due(due_us: int, period_us: int, now_us: int) -> int:
