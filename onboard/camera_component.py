@@ -132,6 +132,7 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink
 
 from onboard.core.types import Box, Command, FrameResult, SelectTarget, StopTracking
+from onboard.elapsed import Elapsed
 
 TRACKING_STATUS_ID = mavlink.MAVLINK_MSG_ID_CAMERA_TRACKING_IMAGE_STATUS
 CAMERA_INFORMATION_ID = mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION
@@ -313,6 +314,7 @@ class CameraComponent:
         self.last_preview_frame: int | None = None
         self.last_result_frame: int | None = None
         self.last_result_t_us: int | None = None  # capture time of the newest result
+        self._since_result: Elapsed | None = None  # time since then, a clock step back not freezing it
 
     # ------------------------------------------------------------------------------- inputs
 
@@ -412,6 +414,10 @@ class CameraComponent:
         self.frames_seen = max(self.frames_seen, 1)
         self.last_result_frame = int(result.frame)
         self.last_result_t_us = int(result.t_us)
+        if self._since_result is None:
+            self._since_result = Elapsed(result.t_us)
+        else:
+            self._since_result.restart(result.t_us)
         if self.mode == mavlink.CAMERA_TRACKING_MODE_NONE:
             return
         if result.track is None or not result.track.is_finite():
@@ -431,14 +437,16 @@ class CameraComponent:
 
     def heartbeat(self, now_us: int | None = None) -> Any:
         """HEARTBEAT; at `now_us` (companion µs) frames that stopped for `FRAMES_STOPPED_US` make
-        it MAV_STATE_CRITICAL (a ground station showed a camera whose frames had stopped ACTIVE)."""
+        it MAV_STATE_CRITICAL (a ground station showed a camera whose frames had stopped ACTIVE).
+        The wait is counted by :class:`~onboard.elapsed.Elapsed`: after the clock stepped back, the
+        difference from the last capture time was negative and a stop went unsaid for the step."""
         self.stats.heartbeats_sent += 1
         if self.booting:
             state = mavlink.MAV_STATE_BOOT
         elif not self.frames_seen:
             state = mavlink.MAV_STATE_STANDBY
-        elif (now_us is not None and self.last_result_t_us is not None
-              and now_us - self.last_result_t_us > FRAMES_STOPPED_US):
+        elif (now_us is not None and self._since_result is not None
+              and self._since_result.at(now_us) > FRAMES_STOPPED_US):
             state = mavlink.MAV_STATE_CRITICAL
         else:
             state = mavlink.MAV_STATE_ACTIVE

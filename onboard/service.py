@@ -90,6 +90,7 @@ from onboard.core.budget import FrameBudget
 from onboard.core.frame_check import frame_problem
 from onboard.core.settings import POSITION_SOURCES
 from onboard.core.types import AttitudeSample, Command, FrameResult, PositionSample
+from onboard.elapsed import Elapsed
 from onboard.errors import EXIT_TEMPFAIL, UserError
 from onboard.results_jsonl import results_line, results_record
 
@@ -561,9 +562,10 @@ class Service:
         # the journal's word on the attitude telemetry (see TELEMETRY_QUIET_S)
         self.telemetry_quiet_us = int(TELEMETRY_QUIET_S * 1e6)
         self.telemetry_reminder_us = int(TELEMETRY_REMINDER_S * 1e6)
-        self._last_attitude_us: int | None = None
-        self._quiet_since_us: int | None = None  # warned: quiet since then
-        self._quiet_warned_us = 0
+        # counted by Elapsed, so a clock stepped back does not hold the warning back for the step
+        self._attitude_quiet = Elapsed(self.start_us)  # since the last ATTITUDE, or the start
+        self._quiet_for_us = 0  # the count at the last look
+        self._warned: Elapsed | None = None  # warned: time since the warning or its last reminder
         self._attitudes = 0  # ATTITUDE samples received
         self._attitudes_at_warning = 0
         self.fix = VehicleFix(config.engine_config().sync)
@@ -584,7 +586,7 @@ class Service:
         if raw is None and not events:
             return
         if any(isinstance(e, AttitudeSample) for e in events):
-            self._last_attitude_us = recv_us
+            self._attitude_quiet.restart(recv_us)
             self._attitudes += 1
         if len(self._inbox) >= INBOX_MAX:  # compute has stalled for many seconds: oldest go
             self._inbox.popleft()
@@ -613,24 +615,26 @@ class Service:
     def _watch_telemetry(self, now_us: int) -> None:
         """A journal warning when no ATTITUDE came for `telemetry_quiet_us` (once, then at most one
         reminder per `telemetry_reminder_us`), and an INFO line when it is back."""
-        last = self._last_attitude_us
-        if self._quiet_since_us is not None:  # warned
+        if self._warned is not None:
             if self._attitudes != self._attitudes_at_warning:
                 log.info("attitude telemetry on %s is back (none for %.1f s)", self._telemetry_source(),
-                         ((last or now_us) - self._quiet_since_us) / 1e6)
-                self._quiet_since_us = None
-            elif now_us - self._quiet_warned_us >= self.telemetry_reminder_us:
-                self._quiet_warned_us = now_us
+                         self._quiet_for_us / 1e6)
+                self._warned = None
+            elif self._warned.at(now_us) >= self.telemetry_reminder_us:
+                self._warned.restart(now_us)
+                self._quiet_for_us = self._attitude_quiet.at(now_us)
                 log.warning("still no attitude telemetry on %s (for %.0f s): frames report stale attitude",
-                            self._telemetry_source(), (now_us - self._quiet_since_us) / 1e6)
+                            self._telemetry_source(), self._quiet_for_us / 1e6)
+            else:
+                self._quiet_for_us = self._attitude_quiet.at(now_us)
             return
-        since = self.start_us if last is None else last
-        if now_us - since >= self.telemetry_quiet_us:
-            self._quiet_since_us, self._quiet_warned_us = since, now_us
+        self._quiet_for_us = self._attitude_quiet.at(now_us)
+        if self._quiet_for_us >= self.telemetry_quiet_us:
+            self._warned = Elapsed(now_us)
             self._attitudes_at_warning = self._attitudes
             log.warning("no attitude telemetry on %s for %.1f s%s: frames report stale attitude",
-                        self._telemetry_source(), (now_us - since) / 1e6,
-                        " (none since the start)" if last is None else "")
+                        self._telemetry_source(), self._quiet_for_us / 1e6,
+                        " (none since the start)" if not self._attitudes else "")
 
     async def _duties(self) -> None:
         while True:

@@ -522,3 +522,30 @@ def test_a_step_of_the_clock_neither_silences_nor_bursts_the_periodic_messages(s
         ["CAMERA_TRACKING_IMAGE_STATUS", "HEARTBEAT"]
     # then on rate from the step (the 3 s after it): no gap, no second one catching up
     assert sent(stepped_us + 20_000, 3) == (3, 30)
+
+
+def test_heartbeat_says_critical_when_the_frames_stop_after_the_clock_stepped_back():
+    """The clock stepped back 10 min (NTP), then the camera was unplugged: the last result's
+    capture time stood 10 min ahead of the clock, and the HEARTBEAT said ACTIVE for those 10 min."""
+    from onboard.camera_component import FRAMES_STOPPED_US
+    from onboard.core.types import FrameResult
+
+    c = _component()
+    t_us = 700_000_000
+    c.on_result(FrameResult(7, t_us, None, None, None, None, (), 1.0, "ok"))
+    stepped = t_us - 600_000_000
+    states = [c.heartbeat(stepped + k * 1_000_000).system_status for k in range(6)]
+    assert states[:4] == [mavlink.MAV_STATE_ACTIVE] * 4  # 0..3 s since the step: not yet
+    assert states[4:] == [mavlink.MAV_STATE_CRITICAL] * 2
+    assert (FRAMES_STOPPED_US // 1_000_000) == 3
+
+
+def test_elapsed_counts_only_forward_moves():
+    from onboard.elapsed import Elapsed
+
+    e = Elapsed(1_000)
+    assert e.at(1_500) == 500
+    assert e.at(200) == 500  # stepped back: nothing added, the count goes on from here
+    assert e.at(700) == 1_000
+    e.restart(5_000)
+    assert e.at(4_000) == 0 and e.at(4_250) == 250

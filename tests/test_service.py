@@ -271,6 +271,25 @@ def test_the_journal_says_when_attitude_telemetry_stops_and_when_it_is_back(tmp_
     assert 1 <= len(said("still no attitude telemetry")) <= 2  # reminders: the 0.7 s period, not 20 ms
 
 
+def test_the_journal_warns_of_quiet_telemetry_after_the_clock_stepped_back(tmp_path, caplog):
+    """NTP stepped the clock back 10 min, then the autopilot went quiet: the last ATTITUDE's receive
+    time stood 10 min ahead, and the warning came 10 min late."""
+    import logging
+
+    from onboard.core.types import AttitudeSample
+    from onboard.service import Service
+
+    caplog.set_level(logging.INFO, logger="onboard.service")
+    service = Service(_quiet_config(tmp_path, _free_port()))
+    t_us = service.start_us + 1_000_000
+    service._queue_input(t_us, None, [AttitudeSample(t_us, None, 0.0, 0.0, 0.0, (0.0, 0.0, 0.0))])
+    stepped = t_us - 600_000_000
+    for k in range(41):  # 4 s of 0.1 s duty ticks after the step
+        service._watch_telemetry(stepped + k * 100_000)
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warned) == 1 and " for 3.0 s: frames report stale attitude" in warned[0], warned
+
+
 def test_a_ground_host_that_does_not_resolve_leaves_the_service_running(tmp_path, monkeypatch, caplog):
     """`[downlink] host` that does not resolve: the service ran into an ExceptionGroup
     (socket.gaierror) and exited; now it runs without the downlink and says why."""
