@@ -37,3 +37,15 @@ def test_companion_clock_steps_forward_and_back():
         row = faults.fault_clock_step(step)
         assert row.figures["clock_resets"] >= 1
         assert row.figures["recovery_s"] is not None and row.figures["recovery_s"] <= 1.5, row
+
+
+def test_the_first_frame_after_a_telemetry_gap_says_its_ego_motion_spans_it():
+    """The first fresh pose after 1.85 s without telemetry was paired with the previous frame's
+    held one: 22.4 px of ego-motion error, status "ok"."""
+    row = faults.fault_telemetry_gap(1.85)
+    f = row.figures
+    assert f["frames_over_1px"] >= 1 and f["max_ego_error_px"] > 10.0  # the fault is really there
+    assert f["unflagged_over_1px"] == 0
+    assert f["first_after"].startswith("ego-motion against the previous frame's stale pose (stale attitude (")
+    assert f["recovery_s"] is not None and f["recovery_s"] <= 1.0
+    assert row.ok, row

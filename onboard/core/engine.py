@@ -469,6 +469,12 @@ class Engine:
                 ego = None
             elif self._prev_sky is not None:
                 turn = prev_from_cur_rotation(self.camera, self._prev_pose, pose)
+            stale = _stale_issues(self._prev_pose.issues)
+            if ego is not None and stale and not _stale_issues(pose.issues):
+                # a fresh pose against the previous frame's held one: the motion of the whole gap
+                # lands on this frame, which said "ok" (measured after a 1.5 s reboot gap: 43° of
+                # yaw and 1.3 m off; at 4 Hz attitude, 6.9° on each frame after a stale one)
+                issues.append(f"ego-motion against the previous frame's stale pose ({'; '.join(stale)})")
         elif self._prev_image is not None:
             # either pose missing leaves no ego-motion: the frame after one with no pose (stale
             # telemetry, no ground in view, a pose not finite) used to say "ok" with prev_from_cur
@@ -526,3 +532,9 @@ class Engine:
             pose=pose,
             mask=mask,
         )
+
+
+def _stale_issues(issues: tuple[str, ...]) -> list[str]:
+    """The pose issues (`sync.PoseEstimate`) that say a value was not measured near the frame's
+    time (held past its stream's last sample, or interpolated over a gap): "stale …", "… gap (…)"."""
+    return [i for i in issues if i.startswith("stale ") or " gap (" in i]

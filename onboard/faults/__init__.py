@@ -58,7 +58,7 @@ from onboard.faults.soak import fault_soak
 from onboard.faults.suite import add_parser, all_faults, run_faults
 from onboard.faults.telemetry import (
     SLOW_CAMERA, fault_autopilot_reboot, fault_clock_step, fault_gps_dropout, fault_gps_glitch,
-    fault_packet_disorder,
+    fault_packet_disorder, fault_telemetry_gap,
 )
 
 __all__ = [
@@ -70,8 +70,8 @@ __all__ = [
     "degraded_by_data", "frame_accounting", "run_live", "PtyAutopilotLink", "TcpAutopilotLink",
     "UdpAutopilotLink", "MavsdkUdpAutopilotLink",
     # faults by group, with their tables
-    "SLOW_CAMERA", "fault_gps_dropout", "fault_gps_glitch", "fault_packet_disorder", "fault_autopilot_reboot",
-    "fault_clock_step", "fault_tcp_link_loss", "fault_udp_link_loss", "fault_serial_vanish",
+    "SLOW_CAMERA", "fault_gps_dropout", "fault_gps_glitch", "fault_telemetry_gap", "fault_packet_disorder",
+    "fault_autopilot_reboot", "fault_clock_step", "fault_tcp_link_loss", "fault_udp_link_loss", "fault_serial_vanish",
     "fault_mavsdk_link_loss",
     "CORRUPT_KINDS", "fault_camera", "BAD_CONFIGS", "fault_fuzz_mavlink", "fault_fuzz_wire", "fault_bad_rois",
     "fault_bad_configs", "KEY", "UNIT", "HARDENING", "fault_signing", "fault_secrets_in_log",

@@ -18,6 +18,7 @@ from onboard.faults.security import fault_secrets_in_log, fault_signing, fault_s
 from onboard.faults.soak import fault_soak
 from onboard.faults.telemetry import (
     fault_autopilot_reboot, fault_clock_step, fault_gps_dropout, fault_gps_glitch, fault_packet_disorder,
+    fault_telemetry_gap,
 )
 
 
@@ -37,6 +38,7 @@ def all_faults(tmp: Path, *, long: bool = False) -> list[tuple[str, Callable[[],
     items: list[tuple[str, Callable[[], FaultRow]]] = [
         ("gps-dropout", lambda: fault_gps_dropout(10.0)),
         ("gps-glitch", lambda: fault_gps_glitch(30.0)),
+        ("telemetry-gap", fault_telemetry_gap),
         ("packet-disorder", fault_packet_disorder),
         ("autopilot-reboot", fault_autopilot_reboot),
         ("clock-step-forward", lambda: fault_clock_step(2.0)),

@@ -1,5 +1,5 @@
-"""Telemetry faults on the flight rig, in simulated time: GPS dropout and glitch, packet disorder,
-autopilot reboot, companion clock steps."""
+"""Telemetry faults on the flight rig, in simulated time: GPS dropout and glitch, all telemetry
+lost for a while, packet disorder, autopilot reboot, companion clock steps."""
 
 from __future__ import annotations
 
@@ -64,6 +64,33 @@ def fault_gps_dropout(outage_s: float = 10.0) -> FaultRow:
                     "no frame; positions only", ok,
                     {"frames_flagged": flagged, "outage_frames": len(during), "recovery_s": rec,
                      "max_ego_error_px": _max_err(run, during)})
+
+
+def fault_telemetry_gap(gap_s: float = 1.85) -> FaultRow:
+    """Every stream stops for `gap_s` (an autopilot reboot, a radio or router dropout), ending
+    between two frames: the first fresh pose is paired with the previous frame's held one, and
+    the whole gap's motion lands on that frame.  Telemetry-only ego-motion (no segmentation), so
+    the image refinement does not hide a wrong pair."""
+    from onboard.core.engine import EngineConfig
+
+    f = HoverFlight(camera=SLOW_CAMERA, speed_m_s=2.0)
+    a, b, total = 2.0, 2.0 + gap_s, 6.0
+    pk = [p for p in f.packets(total) if not f.t0_us + a * 1e6 <= p.recv_us < f.t0_us + b * 1e6]
+    run = fly(f, pk, total, engine_config=dataclasses.replace(EngineConfig(), segment=False))
+    ks = _window(run, a, b + 1.0)
+    bad = [k for k in ks if run.ego_error_px[k] is not None and run.ego_error_px[k] > 1.0]
+    unflagged_bad = [k for k in bad if run.results[k].status == "ok"]
+    rec = _recovery_s(run, b)
+    ok = not unflagged_bad and rec is not None and rec <= 1.0
+    first = next((run.results[k].status for k in ks if "previous frame's stale pose" in run.results[k].status), "")
+    return FaultRow("telemetry", f"all telemetry lost for {gap_s:g} s (reboot, radio dropout)",
+                    f"{_flagged(run, ks)} frames flagged; {len(bad)} with > 1 px ego error (max "
+                    f"{_max_err(run, ks):.1f} px), {len(unflagged_bad)} of them unflagged; the first "
+                    f"after it: {first[:70]!r}; recovered {rec if rec is None else f'{rec:.1f}'} s after",
+                    "telemetry of the gap", ok,
+                    {"frames_over_1px": len(bad), "unflagged_over_1px": len(unflagged_bad),
+                     "max_ego_error_px": _max_err(run, ks), "recovery_s": rec,
+                     "first_after": first})
 
 
 def fault_gps_glitch(jump_m: float = 30.0, dur_s: float = 1.0) -> FaultRow:
