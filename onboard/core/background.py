@@ -11,18 +11,22 @@ Pixels of the current frame whose source lies outside the previous frame are *ne
 thesis prescribes, they take the variance and weight of the nearest existing model (the source
 position clamped to the previous frame, i.e. the nearest model along the border) and the mean of
 their dominant component is set to the current pixel — so they start out as background and are not
-flagged.
+flagged.  (The thesis's sentence opens "It is assumed that the newly introduced pixels belong to the
+foreground" and ends that they "most probably belong to the portion of distributions that represent
+the background"; the model follows the initialisation it describes and that stated effect.)
 
 Then the ordinary mixture update runs with a high learning rate α (the model follows the moving
-background and absorbs residual misalignment quickly, thesis p. 119), set per frame from a time
-constant at the camera's frame rate (`BackgroundConfig.alpha`: α = 1/(τ·fps), τ = 1.8 s):
+background and absorbs residual misalignment quickly, thesis Sec. 4.3.2 and 4.5), set per frame
+from a time constant at the camera's frame rate (`BackgroundConfig.alpha`: α = 1/(τ·fps), τ = 1.8 s):
 
 * match: component k matches when |x − μ_k|²/3 < λ² σ²_k (per-channel RMS distance within λσ);
 * ordering by weight (as in Zivkovic's MOG2; Stauffer–Grimson's w/σ gives the same order almost
   everywhere at a high learning rate and costs a square root per component);
 * background components: those whose heavier siblings weigh less than T in total;
 * foreground: the pixel matches no background component;
-* the heaviest matching component moves towards x with ρ = min(1, α / w_k); weights decay by (1 − α);
+* the heaviest matching component moves towards x with ρ = min(1, α / w_k), Zivkovic's MOG2 rate,
+  in place of Stauffer–Grimson's ρ = α·η(x | μ_k, σ_k) (the thesis gives no ρ); weights decay
+  by (1 − α);
 * start-up (`BackgroundConfig.fast_start`): each pixel counts its updates since it was
   initialised (its *age*: the first frame, a newly exposed pixel, a ghost re-learned), and its
   dominant component learns at ρ = max(min(1, α / w_0), 1/(n+1)) at its n-th update, i.e. its mean

@@ -2,12 +2,14 @@
 
 The thesis refines the telemetry's translation by registering the warped previous frame onto the
 current one with "Efficient subpixel image registration algorithms" (Guizar-Sicairos et al.):
-the peak of the phase correlation, then a matrix-multiply DFT upsampled around it.
-`dft_register` is that algorithm for one pair and gives skimage's result (a test holds them
-equal); `dft_register_stack` registers all of a frame's tiles in one call and adds what the
-tiles need: a spectral weight for the sub-pixel step, the half-whitened step checked against
-the whitened one, and a parabola between the upsampled samples.  Pure: arrays in, arrays out;
-the caches below hold deterministic kernels only.
+the FFT peak of the cross-correlation, then a matrix-multiply DFT upsampled around it.  We apply
+that upsampled-DFT refinement to the phase correlation (the whitened cross-power spectrum), as
+skimage's default ``normalization="phase"`` does; [85] itself correlates the plain spectra.
+`dft_register` is that for one pair and gives skimage's result (a test holds them equal);
+`dft_register_stack` registers all of a frame's tiles in one call and adds what the tiles need:
+a spectral weight for the sub-pixel step, the half-whitened step checked against the whitened
+one, and a parabola between the upsampled samples.  Pure: arrays in, arrays out; the caches
+below hold deterministic kernels only.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ MAX_WEIGHTING_DISAGREEMENT_PX = 0.2
 
 
 def dft_register(reference: np.ndarray, moving: np.ndarray, *, upsample: int = 20) -> tuple[np.ndarray, float]:
-    """Guizar-Sicairos sub-pixel registration with phase normalisation (thesis [85]).
+    """Guizar-Sicairos sub-pixel refinement (thesis [85]) applied to the phase correlation.
 
     Same algorithm and result as ``skimage.registration.phase_cross_correlation(reference, moving,
     upsample_factor=upsample, normalization="phase")`` (a test holds them equal): FFT peak, then a

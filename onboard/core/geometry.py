@@ -19,7 +19,10 @@ The *similarity* mode is the thesis's own (eqs. 4.3–4.8, 4.12), with its slips
   (4.7);
 * the scale of prev_from_cur is h_cur / h_prev = 1 / r_h — eq. 4.12 as printed puts r_h = h_prev/h_cur
   there, which is the cur_from_prev scale (right for the window in 4.10, wrong in S);
-* roll and pitch are ignored (orthogonality assumption).
+* roll and pitch are ignored (orthogonality assumption);
+* the yaw change is wrapped first and takes its sign from the wrapped difference: eq. 4.6 as
+  printed takes the sign of the raw difference, so 5° -> 355° would give +10° where the yaw
+  turned by -10°.
 
 With roll = pitch = 0 the two modes agree exactly; a test holds them to that.
 """
@@ -37,7 +40,7 @@ EgoMode = Literal["similarity", "attitude"]
 
 
 def wrap_angle_rad(angle_rad: float) -> float:
-    """Wrap to [-pi, pi): the thesis's eq. 4.6 in radians."""
+    """Wrap to [-pi, pi): eq. 4.6 in radians, with its sign taken from the wrapped difference."""
     return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
 
 

@@ -15,15 +15,17 @@ sample's noise leaves (a few tenths of a pixel at the corners):
    changes (Table 4.3: DFT on gradients beats DFT on colour under a brightness change), or the
    luminance for ``on="colour"`` (the thesis's comparison); a uint8 crop's gradient and window
    are one numba pass (`gradient.windowed_gradient`, the same bits as `gradient_magnitude`);
-3. Guizar-Sicairos DFT registration (`dft.py`: upsampled matrix-multiply DFT around the FFT peak;
-   our own batched implementation, held equal to `skimage.registration.phase_cross_correlation`
-   by a test) gives each region's residual shift (dx, dy), its sub-pixel step weighted towards the
-   frequencies that move with the scene (`band_cpp`), for the tiles half-whitened (checked
-   against the whitened step, which a tile holding two motions keeps), and read between the
-   1/`upsample` px samples by a parabola; each previous-frame region is read at whole pixels at
-   its centre, and each tile's shift belongs to its texture's centroid (`_register_crops`); the
-   tile shifts give a small similarity plus keystone (the yaw, altitude-ratio and tilt residual
-   as well as the translation), and when all five tiles agree, the full homography (`tile_fit.py`);
+3. Guizar-Sicairos DFT registration (`dft.py`: [85]'s upsampled matrix-multiply DFT around the
+   FFT peak, applied to the phase correlation, i.e. the whitened cross-power spectrum, where [85]
+   correlates the plain one; our own batched implementation, held equal to
+   `skimage.registration.phase_cross_correlation` by a test) gives each region's residual shift
+   (dx, dy), its sub-pixel step weighted towards the frequencies that move with the scene
+   (`band_cpp`), for the tiles half-whitened (checked against the whitened step, which a tile
+   holding two motions keeps), and read between the 1/`upsample` px samples by a parabola; each
+   previous-frame region is read at whole pixels at its centre, and each tile's shift belongs to
+   its texture's centroid (`_register_crops`); the tile shifts give a small similarity plus
+   keystone (the yaw, altitude-ratio and tilt residual as well as the translation), and when all
+   five tiles agree, the full homography (`tile_fit.py`);
 4. the shift is accepted only when |dx| and |dy| are within the GPS error bound (2.5 m / r_c,
    computed by the caller) and the correlation peak stands out of the noise; otherwise the telemetry
    alone is kept (thesis: "the translation correction will solely rely on the GPS").

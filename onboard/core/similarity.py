@@ -4,11 +4,13 @@ Theory of operation
 -------------------
 Registration quality is the mean structural similarity (MSSIM, Wang et al. 2004) between the current
 frame and the previous frame warped onto it by `prev_from_cur` — the thesis chose MSSIM for its
-sensitivity to small translations, rotations and scalings.  It is Wang et al.'s definition, the one
-Table 4.3 reports: an 11×11 Gaussian window of σ = 1.5 px, population statistics (not sample ones),
-K1 = 0.01, K2 = 0.03, and only windows that lie wholly inside the image.  Only the overlap is
-scored: pixels of the current frame whose window reaches outside the previous frame's footprint
-are excluded, so a large motion is not rewarded or punished for the empty border.
+sensitivity to small translations, rotations and scalings.  The thesis cites Wang et al. [258] but
+states none of the parameters, so these are Wang et al.'s standard ones: an 11×11 Gaussian window of
+σ = 1.5 px, population statistics (not sample ones), K1 = 0.01, K2 = 0.03, and only windows that
+lie wholly inside the image.  A colour frame is scored on its luma (the thesis does not say how it
+scored colour either).  Only the overlap is scored: pixels of the current frame whose window
+reaches outside the previous frame's footprint are excluded, so a large motion is not rewarded
+or punished for the empty border.
 
 Segmentation is scored per pixel against a ground-truth label image (0 = background, i > 0 = object
 i): precision, recall and F1 of the foreground, NaN where a ratio is undefined (nothing predicted,

@@ -12,10 +12,18 @@ centre, and the local Jacobian J of that inverse map at the centre carries the r
 * scale = sqrt(|det J|)                  (= r_h of 4.10 for the similarity),
 * rotation = atan2(J10 - J01, J00 + J11)  (the rotation of the closest similarity to J).
 
-Doing it this way fixes eq. 4.11 as printed (with Δφ = 0 it maps c to (-c_x, -c_y + ...) instead of
-returning the input), rotates about the principal point rather than W/2, H/2, gets the direction
-that undoes the ego-motion from the same homography the background model uses, and works unchanged
-for the full-attitude (plane-induced) homography.
+Doing it this way fixes eq. 4.11 as printed (with Δφ = 0 it gives c' = (-c_x, -c_x), so the
+centre keeps w_x but its y becomes o_y + c_x: the second component has c_x and c_y swapped),
+rotates about the principal point rather than W/2, H/2, gets the direction that undoes the
+ego-motion from the same homography the background model uses, and works unchanged for the
+full-attitude (plane-induced) homography.
+
+The direction matters because the thesis is not consistent about it.  Eq. 4.7's Δx, Δy are the
+translation of S (4.12), which maps current pixels to previous ones (4.13); eq. 4.9 adds the same
+Δx, Δy to the previous window to get the current one, and 4.11 (second component fixed) turns the
+centre by S's own rotation.  So 4.9 and 4.11 move the window the way S moves pixels, while the
+window needs the inverse map: flying towards image-up, a static target moves down the image, and
+4.9 as printed moves the window up.  (4.10's r_h is already the window's direction.)
 
 Angles are in image coordinates (x right, y down): a positive ``rotation_rad`` turns image content
 from +x towards +y, i.e. clockwise as seen on the screen.  A vehicle yawing right (clockwise seen
@@ -69,8 +77,9 @@ def local_similarity(cur_from_prev: np.ndarray, x_px: float, y_px: float) -> tup
 def correct_box(box: Box, prev_from_cur: np.ndarray) -> CorrectedBox:
     """Carry a box (or search window) of the previous frame into the current frame.
 
-    Eq. 4.9 (shift), 4.10 (scale by r_h) and 4.11 (rotation about the principal point, in the
-    direction that undoes the ego-motion), all from one homography; see the module docstring.
+    Eq. 4.9 (shift), 4.10 (scale by r_h) and 4.11 (rotation about the principal point), all from
+    one homography and in the direction that undoes the ego-motion: ``inv(prev_from_cur)``, not
+    the S direction that 4.9 and 4.11 as printed use; see the module docstring.
     """
     h = np.asarray(prev_from_cur, dtype=float)
     if h.shape != (3, 3) or not np.all(np.isfinite(h)):
