@@ -157,20 +157,42 @@ def test_vfr_hud_home_system_time():
     assert c == ClockSample(RECV, 70_960_000)
 
 
-def test_timesync_request_from_autopilot_is_its_clock():
-    assert ev(M.timesync_encode(0, 1_192_134_244_001)) == ClockSample(RECV, 1_192_134_244)
+@pytest.mark.parametrize("replies", [False, True])
+def test_timesync_request_from_autopilot_is_its_clock(replies):
+    msg = roundtrip(M.timesync_encode(0, 1_192_134_244_001))
+    assert event_from_message(msg, RECV, timesync_replies=replies) == ClockSample(RECV, 1_192_134_244)
+    assert ev(M.timesync_encode(0, 1_192_134_244_001)) == ClockSample(RECV, 1_192_134_244)  # the default
 
 
-def test_timesync_reply_to_our_request_uses_round_trip_midpoint():
-    sent_us = RECV - 20_000  # our request left 20 ms before the reply arrived
-    e = ev(M.timesync_encode(55_000_000_000, sent_us * 1000))
+def test_timesync_reply_to_the_recorders_request_uses_round_trip_midpoint():
+    """Where the receiver sent the request itself (an external tlog: MAVProxy, QGroundControl send
+    TIMESYNC and stamp the tlog on their clock), a reply echoing a recent ts1 is its round trip."""
+    sent_us = RECV - 20_000  # the recorder's request left 20 ms before the reply arrived
+    msg = roundtrip(M.timesync_encode(55_000_000_000, sent_us * 1000))
+    e = event_from_message(msg, RECV, timesync_replies=True)
     assert e == ClockSample(RECV - 10_000, 55_000_000)
 
 
-def test_timesync_from_ground_station_or_foreign_reply_is_ignored():
+def test_timesync_reply_on_the_live_path_is_never_ours():
+    """The live link sends no TIMESYNC request, so a reply is an answer to someone else's (a
+    ground station's behind a router, on a Unix clock like ours): the old rule took one echoing a
+    ts1 within 5 s as ours and biased the clock mapping by tens of ms.  The default (live, and the
+    MCAP replay of a live log) gives None for every reply."""
+    for sent_us in (RECV - 100_000, RECV - 20_000, RECV, RECV - 4_000_000):
+        msg = roundtrip(M.timesync_encode(55_000_000_000, sent_us * 1000))
+        assert event_from_message(msg, RECV) is None
+        assert event_from_message(msg, RECV, timesync_replies=False) is None
+
+
+@pytest.mark.parametrize("replies", [False, True])
+def test_timesync_from_ground_station_or_foreign_reply_is_ignored(replies):
     gcs = _codec(255)
-    assert ev(gcs.timesync_encode(0, 1_000_000_000), sysid=255) is None
-    assert ev(M.timesync_encode(55_000_000_000, 123_000)) is None  # echoes someone else's clock
+    msg = roundtrip(gcs.timesync_encode(0, 1_000_000_000), sysid=255)
+    assert event_from_message(msg, RECV, timesync_replies=replies) is None
+    far = roundtrip(M.timesync_encode(55_000_000_000, 123_000))  # echoes someone else's clock
+    assert event_from_message(far, RECV, timesync_replies=replies) is None
+    late = roundtrip(M.timesync_encode(55_000_000_000, (RECV - 6_000_000) * 1000))  # > 5 s round trip
+    assert event_from_message(late, RECV, timesync_replies=replies) is None
 
 
 def test_unhandled_and_malformed_messages_give_none():

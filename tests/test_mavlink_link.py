@@ -825,3 +825,134 @@ def test_a_name_with_ipv4_and_ipv6_addresses_is_reached_on_ipv4(monkeypatch):
         return await look_up(("dual.test", 14550)), await look_up(("only6.test", 14550))
 
     assert asyncio.run(main()) == (("127.0.0.1", 14550), ("::1", 14550))
+
+
+def test_a_rebooted_autopilot_is_asked_for_its_streams_again_at_its_next_heartbeat(monkeypatch, caplog):
+    """A reboot forgets the rates SET_MESSAGE_INTERVAL set: ArduCopter comes back at its port's
+    default (4 Hz of ATTITUDE), and the link asked again only when its 30 s timer fired, so frames
+    stayed degraded ("stale attitude", "attitude gap") that long.  Now a step back of the followed
+    autopilot's time_boot_ms is a reboot: the requests go out at its next HEARTBEAT (1 Hz, real
+    time here), and as it has ACKed nothing since, the REQUEST_DATA_STREAM fallback follows too.
+    A packet 200 ms out of order is no reboot."""
+    import onboard.adapters.mavlink as link_module
+
+    monkeypatch.setattr(link_module, "STREAM_FALLBACK_AFTER_US", 200_000)
+    caplog.set_level(logging.INFO, logger="onboard.adapters.mavlink")
+    hb = _autopilot_heartbeat
+
+    async def main():
+        async with _running_link() as (port, got, link):
+            ap = Peer(port, sysid=1, compid=1)
+            heard: list = []  # (companion time it arrived, message) of what the autopilot was sent
+
+            def listen():
+                now = companion_now_us()
+                heard.extend((now, m) for m in ap.received())
+
+            async def fly(seconds, boot_ms, hz, *, heartbeat_at=()):
+                """ATTITUDE at `hz` from `boot_ms` on, HEARTBEATs `heartbeat_at` s in, for `seconds`."""
+                t0, due = asyncio.get_running_loop().time(), sorted(heartbeat_at)
+                while (el := asyncio.get_running_loop().time() - t0) < seconds:
+                    if due and el >= due[0]:
+                        due.pop(0)
+                        ap.send(hb())
+                    ap.send(mavlink.MAVLink_attitude_message(boot_ms + int(el * 1000), 0.1, 0, 0, 0, 0, 0))
+                    await asyncio.sleep(1 / hz)
+                    listen()
+                    for _, m in heard[-20:]:  # ACK every SET_MESSAGE_INTERVAL at once, as ArduPilot does
+                        if m.get_type() == "COMMAND_LONG" and not getattr(m, "_acked", False):
+                            m._acked = True
+                            ap.send(mavlink.MAVLink_command_ack_message(m.command, mavlink.MAV_RESULT_ACCEPTED,
+                                                                        0, 0, 1, 100))
+
+            ap.send(hb())
+            await fly(1.05, 600_000, 50, heartbeat_at=(1.0,))  # up 10 min, 50 Hz as asked
+            await _until(lambda: link.interval_accepted)
+            ap.send(mavlink.MAVLink_attitude_message(600_850, 0.1, 0, 0, 0, 0, 0))  # 200 ms late: disorder
+            ap.send(hb())  # which, were it taken for a reboot, would have the streams asked for now
+            await asyncio.sleep(0.1)
+            listen()
+            before = [m for _, m in heard if m.get_type() == "COMMAND_LONG"]
+            # the reboot: 0.3 s of silence, then 4 Hz ATTITUDE from boot, a HEARTBEAT each second
+            await asyncio.sleep(0.3)
+            rebooted_at = companion_now_us()
+            await fly(2.3, 1_500, 4, heartbeat_at=(0.5, 1.5))
+            listen()
+            await asyncio.sleep(0.05)
+            listen()
+        return link, before, heard, rebooted_at
+
+    link, before, heard, rebooted_at = asyncio.run(main())
+    assert len(before) == 4  # the first HEARTBEAT's requests only: the late packet was no reboot
+    again = [(t, m) for t, m in heard if m.get_type() == "COMMAND_LONG" and t > rebooted_at]
+    assert len(again) == 4, [m.get_type() for _, m in heard]
+    assert {int(m.param1) for _, m in again} == {int(m.param1) for m in before}
+    assert all((m.target_system, m.target_component) == (1, 1) for _, m in again)
+    assert again[0][0] - rebooted_at < 2_000_000  # its next HEARTBEAT, not 30 s on
+    assert link.reboots_seen == 1
+    assert any("rebooted" in r.getMessage() for r in caplog.records)
+
+
+def test_a_rebooted_autopilot_that_acks_nothing_gets_the_fallback_again(monkeypatch):
+    """After a reboot `interval_accepted` is reset: an autopilot that does not ACK the new
+    SET_MESSAGE_INTERVAL gets REQUEST_DATA_STREAM (the old `interval_accepted`, from before the
+    reboot, kept the fallback from ever going out)."""
+    import onboard.adapters.mavlink as link_module
+
+    monkeypatch.setattr(link_module, "STREAM_FALLBACK_AFTER_US", 200_000)
+
+    async def main():
+        async with _running_link() as (port, got, link):
+            ap = Peer(port, sysid=1, compid=1)
+            ap.send(_autopilot_heartbeat())
+            ap.send(mavlink.MAVLink_attitude_message(600_000, 0.1, 0, 0, 0, 0, 0))
+            asked: list = []
+            await _until(lambda: asked.extend(ap.received()) or len(asked) >= 4)
+            for m in asked:  # the first requests are ACKed
+                ap.send(mavlink.MAVLink_command_ack_message(m.command, mavlink.MAV_RESULT_ACCEPTED, 0, 0, 1, 100))
+            await _until(lambda: link.interval_accepted)
+            ap.send(mavlink.MAVLink_system_time_message(0, 2_000))  # rebooted: 2 s since boot
+            await asyncio.sleep(0.1)
+            ap.send(_autopilot_heartbeat())  # asks again, acked by no one
+            await asyncio.sleep(0.3)  # past the fallback's wait
+            ap.send(_autopilot_heartbeat())
+            await asyncio.sleep(0.1)
+            asked.extend(ap.received())
+        return link, [m.get_type() for m in asked]
+
+    link, kinds = asyncio.run(main())
+    assert kinds == ["COMMAND_LONG"] * 8 + ["REQUEST_DATA_STREAM"] * 3, kinds
+    assert link.reboots_seen == 1 and not link.interval_accepted
+
+
+def test_the_live_link_takes_the_autopilots_timesync_requests_not_replies():
+    """Nothing in the service sends TIMESYNC, so a reply on the link (an autopilot behind a router
+    answering a ground station's request, echoing its Unix-ns clock 100 ms ago) is not ours: the
+    old decode took it as our round trip and moved the clock mapping by 50 ms, every frame "ok".
+    The autopilot's own requests (its clock since boot) are still samples."""
+    from onboard.adapters.mavlink import LinkTelemetry
+    from onboard.core.types import ClockSample
+
+    async def main():
+        tele = LinkTelemetry()
+        port = _free_port()
+        link = MavlinkLink(MavlinkConfig(connection=f"udpin:127.0.0.1:{port}"), on_message=tele.on_message)
+        task = asyncio.create_task(link.run())
+        try:
+            await link.connected.wait()
+            ap = Peer(port, sysid=1, compid=1)
+            ap.send(_autopilot_heartbeat())
+            gcs_sent_ns = (companion_now_us() - 100_000) * 1000
+            ap.send(mavlink.MAVLink_timesync_message(42_000_000_000, gcs_sent_ns))  # a reply to the GCS
+            ap.send(mavlink.MAVLink_timesync_message(0, 42_050_000_000))  # the autopilot's request
+            ap.send(_attitude())
+            await _until(lambda: link.stats.messages_in >= 4)
+            await asyncio.sleep(0.05)
+        finally:
+            await _cancel(task)
+        return tele.drain()
+
+    events = [e for _, e in asyncio.run(main())]
+    clocks = [e for e in events if isinstance(e, ClockSample)]
+    assert len(clocks) == 1 and clocks[0].boot_us == 42_050_000
+    assert len(events) == 2  # and the ATTITUDE

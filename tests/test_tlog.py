@@ -50,6 +50,25 @@ def test_round_trip_records_and_events(tmp_path):
     assert t.system_id == 1
 
 
+def test_timesync_of_a_recorder_that_asked_is_kept_in_a_tlog(tmp_path):
+    """A tlog's recorder (MAVProxy, QGroundControl) sends TIMESYNC requests itself and stamps the
+    tlog on its own clock, so the autopilot's reply echoing the recorder's recent ts1 is a
+    round-trip sample on the tlog's clock (unlike on the live link, which asks nothing and drops
+    every reply); the autopilot's own requests are one-way samples here as everywhere."""
+    gcs = apm.MAVLink(None, srcSystem=255, srcComponent=190)
+    ap = apm.MAVLink(None, srcSystem=1, srcComponent=1)
+    asked_us = T0 + 150_000
+    recs = _packets(3) + [
+        (asked_us, bytes(gcs.timesync_encode(0, asked_us * 1000).pack(gcs))),  # the recorder's request
+        (asked_us + 40_000, bytes(ap.timesync_encode(1_234_000_000, asked_us * 1000).pack(ap))),  # its reply
+        (T0 + 250_000, bytes(ap.timesync_encode(0, 1_300_000_123).pack(ap))),  # the autopilot's request
+    ]
+    t = read_tlog(_write(tmp_path / "ts.tlog", sorted(recs)))
+    assert t.message_counts["TIMESYNC"] == 2 and t.system_id == 1
+    assert t.events_of(ClockSample) == (ClockSample(asked_us + 20_000, 1_234_000),
+                                        ClockSample(T0 + 250_000, 1_300_000))
+
+
 def test_events_sorted_by_receive_time_stably(tmp_path):
     recs = _packets(3)
     # a ground station wrote the 3rd record with an earlier time, and two records share a time

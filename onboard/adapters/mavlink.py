@@ -63,8 +63,10 @@ link has locked onto (:class:`TelemetrySources`: the first autopilot HEARTBEAT, 
 telemetry dispatched.  The rest is counted (``telemetry_ignored``) and said once per source; an
 autopilot of another system than `system_id` is said once, naming both ids and the key.
 
-**Streams.**  With `request_streams` (the default), on the first HEARTBEAT of the autopilot followed
-(and again every 30 s in case it rebooted) the link asks for ATTITUDE at `attitude_hz`,
+**Streams.**  With `request_streams` (the default), on the first HEARTBEAT of the autopilot followed,
+at its first HEARTBEAT after a reboot (its ATTITUDE / ATTITUDE_QUATERNION / SYSTEM_TIME
+``time_boot_ms`` gone back by more than `REBOOT_BACKSTEP_MS`: a reboot forgets the rates), and
+again every 30 s in case a reboot went unseen, the link asks for ATTITUDE at `attitude_hz`,
 GLOBAL_POSITION_INT at `position_hz`, GPS_RAW_INT at `gps_hz` and SYSTEM_TIME at `system_time_hz`
 with MAV_CMD_SET_MESSAGE_INTERVAL; only when the autopilot has not accepted that within
 ``STREAM_FALLBACK_AFTER_US`` (an old autopilot, a link that loses the ACK) the deprecated
@@ -117,6 +119,12 @@ SIGNED_ONLY = frozenset({
 SIGNING_EPOCH_S = 1420070400  # MAVLink signing timestamps count 10 µs units from 2015-01-01
 UDP_PEER_TIMEOUT_US = 10_000_000
 STREAM_REQUEST_EVERY_US = 30_000_000
+#: The followed autopilot's time_boot_ms going back by more than this is a reboot (which forgets the
+#: rates asked for): they are asked again at its next HEARTBEAT, not up to 30 s later.  Far above
+#: what packet disorder on a router reorders by (ms), far below a reboot's time since boot.
+REBOOT_BACKSTEP_MS = 1000
+#: The telemetry whose time_boot_ms is watched for that (cheap: one attribute, one comparison).
+BOOT_CLOCK_TYPES = frozenset({"ATTITUDE", "ATTITUDE_QUATERNION", "SYSTEM_TIME"})
 # REQUEST_DATA_STREAM goes out only when SET_MESSAGE_INTERVAL was not accepted within this long (an
 # autopilot answers a COMMAND_LONG within a few hundred ms, at 1 Hz HEARTBEATs it is looked at then)
 STREAM_FALLBACK_AFTER_US = 1_500_000
@@ -441,6 +449,10 @@ class MavlinkLink:
         # when REQUEST_DATA_STREAM is due unless SET_MESSAGE_INTERVAL is accepted first (None: not)
         self._fallback_due_us: int | None = None
         self.interval_accepted = False  # the autopilot followed ACKed SET_MESSAGE_INTERVAL ACCEPTED
+        # the followed autopilot's latest time_boot_ms (BOOT_CLOCK_TYPES) and whose it was
+        self._boot_ms: tuple[tuple[int, int], int] | None = None
+        self._rebooted = False  # it rebooted since the streams were last asked for: ask again
+        self.reboots_seen = 0
         self.connected = asyncio.Event()
         self.ever_up = False  # the endpoint has been opened once (later failures are losses)
         # the start is settled: the endpoint is open, or failed in a way that is retried for as long
@@ -524,6 +536,8 @@ class MavlinkLink:
                 if not verdict:
                     self.stats.telemetry_ignored += 1
                     continue
+                if mtype in BOOT_CLOCK_TYPES:
+                    self._watch_boot(msg)
             if unlocked and self.sources.locked is not None:
                 mine, others = self.sources.release()
                 self.stats.telemetry_ignored += others
@@ -531,13 +545,38 @@ class MavlinkLink:
                     self.on_message(held, held_us)
             self.on_message(msg, t_us)
 
+    def _watch_boot(self, msg: Any) -> None:
+        """Telemetry of the autopilot followed with a time_boot_ms: a step back of more than
+        `REBOOT_BACKSTEP_MS` is a reboot, and the streams are asked for again at its next HEARTBEAT
+        (with the fallback, as for a new autopilot: the rebooted one has ACKed nothing yet)."""
+        ms = getattr(msg, "time_boot_ms", None)
+        if ms is None:
+            return
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        seen = self._boot_ms
+        if seen is not None and seen[0] == src and ms >= seen[1] - REBOOT_BACKSTEP_MS:
+            if ms > seen[1]:
+                self._boot_ms = (src, ms)
+            return
+        self._boot_ms = (src, ms)
+        if seen is not None and seen[0] == src:
+            self.reboots_seen += 1
+            self._rebooted = True  # the next HEARTBEAT asks, whatever `_last_request_us` says
+            self.interval_accepted = False  # so the fallback follows unless it ACKs again
+            log.info("mavlink %s: the autopilot system %d component %d rebooted (time since boot "
+                     "%.1f s, was %.1f s): asking for its streams again", self.config.connection,
+                     *src, ms / 1000, seen[1] / 1000)
+
     def _on_autopilot(self, sysid: int, compid: int, now_us: int) -> None:
         """A HEARTBEAT of the autopilot followed: ask it for the streams, at once when it is new
-        (the first, or one that took over), and again every 30 s in case it rebooted."""
+        (the first, or one that took over) or rebooted (`_watch_boot`), and again every 30 s in
+        case a reboot went unseen."""
         new = self._requested_from != (sysid, compid)
-        if self.config.request_streams and (new or now_us - self._last_request_us > STREAM_REQUEST_EVERY_US):
+        if self.config.request_streams and (new or self._rebooted
+                                            or now_us - self._last_request_us > STREAM_REQUEST_EVERY_US):
             if new:
                 self.interval_accepted = False
+            self._rebooted = False
             self._requested_from, self._last_request_us = (sysid, compid), now_us
             self.request_streams(sysid, compid)
             self._fallback_due_us = now_us + STREAM_FALLBACK_AFTER_US
@@ -772,7 +811,8 @@ class LinkTelemetry:
         self.dropped = 0
 
     def on_message(self, msg: Any, recv_us: int) -> None:
-        event = event_from_message(msg, recv_us)
+        # the link sends no TIMESYNC request: every TIMESYNC reply on it is someone else's
+        event = event_from_message(msg, recv_us, timesync_replies=False)
         if event is None:
             return
         if len(self._queue) == self._queue.maxlen:

@@ -12,6 +12,8 @@ Two sans-I/O pieces, shared by the tlog reader and the live MAVLink adapter:
 * :func:`event_from_message` turns one pymavlink message into one core event of
   :mod:`onboard.core.types` (or ``None`` when the message is of no use or its values are invalid).
   The pymavlink object stops here: nothing downstream sees foreign types (STYLE.md habit 5).
+  Its keyword ``timesync_replies`` says whether the receiver sent TIMESYNC requests itself (an
+  external tlog's recorder did; the live link does not), i.e. whether a TIMESYNC reply can be its own.
 
 Units: MAVLink integers are converted here, once (1e-7 deg, mm, cm/s, cm, ms).  Autopilot times go into
 ``boot_us`` (autopilot microseconds since boot); the companion time ``recv_us`` is the caller's.  The
@@ -330,20 +332,26 @@ def _system_time(msg: Any, recv_us: int) -> ClockSample | None:
     return ClockSample(recv_us, int(ms) * 1000)
 
 
-# A TIMESYNC reply is only trusted when its echoed request time is this close before the receipt.
+# A TIMESYNC reply is only trusted (``timesync_replies=True``) when its echoed request time is this
+# close before the receipt.
 TIMESYNC_MAX_ROUND_TRIP_US = 5_000_000
 
 
-def _timesync(msg: Any, recv_us: int) -> ClockSample | None:
+def _timesync(msg: Any, recv_us: int, replies: bool = False) -> ClockSample | None:
     """TIMESYNC (tc1, ts1 in nanoseconds).
 
     * A *request* (tc1 == 0) sent by the autopilot carries its own clock in ts1 (ArduPilot and PX4:
       time since boot).  It is a one-way sample like SYSTEM_TIME: ``ClockSample(recv_us, ts1 / 1000)``.
+      Taken on every path.
     * A *reply* (tc1 != 0) from the autopilot carries its clock in tc1 and echoes the requester's ts1.
-      When ts1 is on our clock (ns) and lies within 5 s before the receipt, the reply answers our own
-      request: the autopilot stamped tc1 about half-way through the round trip, so the sample is
-      ``ClockSample((ts1/1000 + recv_us) / 2, tc1 / 1000)``.  Other replies (to someone else's
-      request) say nothing about our clock and give None.
+      It is a sample only with `replies` (see :func:`event_from_message`): then, when ts1 is on the
+      receiver's clock (ns) and lies within 5 s before the receipt, it is taken to answer the
+      receiver's own request: the autopilot stamped tc1 about half-way through the round trip, so the
+      sample is ``ClockSample((ts1/1000 + recv_us) / 2, tc1 / 1000)``.  Without `replies` (the live
+      link, which sends no TIMESYNC request, and the replay of its log), every reply answers someone
+      else's request (a ground station's, behind a router) and gives None: one echoing a recent ts1
+      on a Unix clock like ours used to bias the clock mapping by half the difference of the two
+      legs' latencies (50 ms measured), every frame "ok".
     * Anything sent by a ground station (system id 255) carries the ground station's clock: None.
     """
     src = msg.get_srcSystem() if hasattr(msg, "get_srcSystem") else None
@@ -354,6 +362,8 @@ def _timesync(msg: Any, recv_us: int) -> ClockSample | None:
         return None
     if tc1 == 0:
         return ClockSample(recv_us, int(ts1) // 1000) if ts1 > 0 else None
+    if not replies:
+        return None
     sent_us = int(ts1) // 1000
     if tc1 > 0 and 0 <= recv_us - sent_us <= TIMESYNC_MAX_ROUND_TRIP_US:
         return ClockSample((sent_us + recv_us) // 2, int(tc1) // 1000)
@@ -394,8 +404,17 @@ def message_type(msg: Any) -> str:
     return name
 
 
-def event_from_message(msg: Any, recv_us: int) -> TelemetryEvent | None:
+def event_from_message(msg: Any, recv_us: int, *, timesync_replies: bool = False) -> TelemetryEvent | None:
     """One pymavlink message -> one core event, or None (not a telemetry message, or invalid values).
+
+    `timesync_replies`: whether a TIMESYNC *reply* (tc1 != 0) that echoes a ts1 up to 5 s before
+    `recv_us` is taken as the answer to the receiver's own request (a round-trip clock sample; see
+    :func:`_timesync`).  Only true where the receiver did send requests, on the clock of `recv_us`:
+    an external tlog (MAVProxy, QGroundControl send TIMESYNC and stamp the tlog on their own clock,
+    ``tlog.read_tlog``).  False (the default) for the live link (``mavlink.LinkTelemetry``), which
+    sends no TIMESYNC, and for whatever must decode as live did (the MCAP replay of a live flight,
+    the simulated flights of ``onboard.faults``): there every reply is someone else's and gives None.
+    The autopilot's TIMESYNC *requests* (tc1 == 0) are samples either way.
 
     Never raises on odd values: a message whose fields are missing or of the wrong type gives None.
     """
@@ -403,6 +422,8 @@ def event_from_message(msg: Any, recv_us: int) -> TelemetryEvent | None:
     if handler is None:
         return None
     try:
+        if handler is _timesync:
+            return _timesync(msg, int(recv_us), timesync_replies)
         return handler(msg, int(recv_us))
     except (TypeError, ValueError, OverflowError, AttributeError):
         return None

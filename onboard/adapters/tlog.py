@@ -354,7 +354,9 @@ def read_tlog(
             continue
         mtype = msg.get_type()  # type: ignore[attr-defined]
         counts[mtype] += 1
-        ev = event_from_message(msg, recv_us)
+        # the recorder (MAVProxy, QGroundControl) sends TIMESYNC requests itself and stamps the tlog on
+        # its own clock: a reply echoing a recent ts1 answers it (a round-trip sample on that clock)
+        ev = event_from_message(msg, recv_us, timesync_replies=True)
         if ev is not None:
             events.append(ev)
         elif mtype in HANDLED_TYPES:
