@@ -92,6 +92,8 @@ from onboard.core.settings import POSITION_SOURCES
 from onboard.core.types import AttitudeSample, Command, FrameResult, PositionSample
 from onboard.elapsed import Elapsed
 from onboard.errors import EXIT_TEMPFAIL, UserError
+from onboard.kernel_warm_up import WarmUpStopped
+from onboard.kernel_warm_up import stop_child as stop_child_warm_up
 from onboard.results_jsonl import results_line, results_record
 
 log = logging.getLogger("onboard.service")
@@ -121,13 +123,37 @@ def single_thread_compute() -> None:
         _THREAD_LIMITS.append(threadpool_limits(limits=1, user_api="blas"))
 
 
-def warm_up_compute(camera: Any, config: Any) -> None:
+_WARMED: list[bool] = []  # this process has run warm_up_compute to the end once
+
+
+def warm_up_compute(camera: Any, config: Any, *, apart: bool = False) -> None:
     """Run every piece of per-frame work once on synthetic images, on throwaway objects.
 
     The first frame of each kind pays for lazy imports, FFT plans, kernel caches and first
     allocations (measured ~100-200 ms against ~40 ms later), which would count as a budget miss and,
     worse, an estimate the budget must unlearn.  Nothing here touches the flight's engine, so the
-    results (and an exact replay) do not change."""
+    results (and an exact replay) do not change.
+
+    `apart` (the service): the first warm-up of the process runs in a child process first
+    (`kernel_warm_up`), so that a start that has to compile numba's kernels leaves the compiler's
+    ~145 MB in the child; this process then loads them from the cache."""
+    if apart and not _WARMED:
+        from onboard.kernel_warm_up import warm_up_in_child
+
+        t0 = time.perf_counter()
+        why = warm_up_in_child(camera, config)
+        if why is not None:
+            log.warning("the compute warm-up in a child process failed (%s): warming up in the "
+                        "service's own process, which keeps the compiler's memory if it compiles", why)
+        elif time.perf_counter() - t0 > 5.0:
+            log.info("numba's kernels compiled in a child process in %.0f s (a first start of this "
+                     "build); loaded from its cache from now on", time.perf_counter() - t0)
+    _warm_up_here(camera, config)
+    if not _WARMED:
+        _WARMED.append(True)
+
+
+def _warm_up_here(camera: Any, config: Any) -> None:
     import numpy as np
 
     from onboard.core.background import BackgroundConfig, BackgroundModel
@@ -749,7 +775,9 @@ class Service:
                 self._engine = self.engine_factory(self.camera)
             t0 = time.perf_counter()
             try:
-                warm_up_compute(self.camera, self.config.engine_config())
+                warm_up_compute(self.camera, self.config.engine_config(), apart=True)
+            except WarmUpStopped:
+                return  # the service is stopping (`run`'s finally killed the child)
             except Exception as exc:  # noqa: BLE001 - a failed warm-up only costs a slow first frame
                 log.warning("compute warm-up failed (%s: %s); the first frames will be slow",
                             type(exc).__name__, exc)
@@ -914,6 +942,8 @@ class Service:
             # compiles again.
             abandon = self._preparing
             self.warm_up_abandoned = abandon
+            if abandon:
+                stop_child_warm_up()
             self._executor.shutdown(wait=not abandon, cancel_futures=abandon)
             self.log.close()
             if refused:

@@ -730,3 +730,25 @@ def test_a_camera_whose_capture_ends_mid_flight_exits_for_a_restart(tmp_path, co
     assert str(ei.value) == (f"camera {tmp_path / 'none.avi'}: the capture ended (retrieve() raised "
                              "cv2.error: unsupported format); exiting for a restart")
     assert services[0].frames + services[0].slot.dropped == 5 and services[0].frames >= 1
+
+
+def test_a_first_start_compiles_the_kernels_in_a_child_process(tmp_path):
+    """A start that compiled numba's kernels in the service kept ~145 MB more resident for the
+    rest of its run (VmRSS 490-496 MB against 345-368 MB).  With an empty kernel cache the
+    service's warm-up now has a child compile them: the service itself compiles nothing, and
+    loads them from the cache the child wrote."""
+    cache = tmp_path / "numba"
+    cache.mkdir()
+    script = (
+        "from numba.core import event\n"
+        "from onboard.core.settings import EngineConfig\n"
+        "from onboard.core.types import CameraModel\n"
+        "from onboard.service import warm_up_compute\n"
+        "with event.install_recorder('numba:compile') as rec:\n"
+        "    warm_up_compute(CameraModel(160, 120, 150.0, 150.0, 79.5, 59.5), EngineConfig(), apart=True)\n"
+        "print('compiled here', len(rec.buffer))\n")
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
+    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "compiled here 0", done.stdout + done.stderr
+    assert list(cache.rglob("*.nbc"))  # written by the child

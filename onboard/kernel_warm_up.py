@@ -1,0 +1,108 @@
+"""numba's kernels compiled in a short-lived child process, so that the service never holds the
+compiler.
+
+numba compiles the kernels on their first call when its on-disk cache (``cache=True``;
+``NUMBA_CACHE_DIR`` under the systemd unit) has none for this build, as on the first start after
+an install or an upgrade.  A service that compiled them itself kept about 145 MB more resident
+for the rest of its run: LLVM's and numba's compiler state (752×480 on one core, 2026-12-25:
+VmRSS 498–500 MB after a compiling start against 350–355 MB with the compile in the child).
+The cache is shared between processes, so a child that compiles and exits leaves the service
+only the cached machine code to load.  With a warm cache the child costs about 1 s of start-up
+(its imports and the loads), once per process; when it cannot run, the service compiles in its
+own process as before and says so.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+import threading
+from typing import Any
+
+_lock = threading.Lock()
+_child: subprocess.Popen[str] | None = None
+_stopped = False  # stop_child killed it
+
+
+class WarmUpStopped(Exception):
+    """The service stopped while the child was warming up (`stop_child`)."""
+
+
+def warm_up_in_child(camera: Any, engine_config: Any, *, timeout_s: float = 1800.0) -> str | None:
+    """Run `compile_kernels(camera, engine_config)` in a child Python and wait for it.
+
+    Returns None when it ran to the end, else why it did not (the caller's in-process warm-up
+    then compiles what the child did not); raises WarmUpStopped when `stop_child` killed it."""
+    from onboard.config import engine_sections
+
+    global _child, _stopped
+    _stopped = False
+    payload = json.dumps({"camera": dataclasses.asdict(camera), "engine": engine_sections(engine_config)})
+    try:
+        with _lock:
+            _child = subprocess.Popen([sys.executable, "-m", "onboard.kernel_warm_up"], stdin=subprocess.PIPE,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        child = _child
+        try:
+            _, err = child.communicate(payload, timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            child.kill()
+            child.communicate()
+            return f"it took over {timeout_s:.0f} s"
+    except OSError as exc:
+        return f"{type(exc).__name__}: {exc}"
+    finally:
+        with _lock:
+            _child = None
+    if _stopped:
+        raise WarmUpStopped()
+    if child.returncode != 0:
+        lines = [line for line in err.strip().splitlines() if line.strip()]
+        return f"exit status {child.returncode}: {lines[-1] if lines else 'no output'}"
+    return None
+
+
+def stop_child() -> None:
+    """Kill a warm-up child still running (the service stopping during a first start's compile);
+    numba writes its cache files whole, so the next start compiles again."""
+    global _stopped
+    with _lock:
+        if _child is not None and _child.poll() is None:
+            _stopped = True
+            _child.kill()
+
+
+def compile_kernels(camera: Any, engine_config: Any) -> None:
+    """Call every numba kernel a flight can call once, so that each is compiled or loaded from
+    the cache: the background model's, every path (`background.warm_up`), and the one-pass
+    gradient of the registration's tiles (`refine_translation` on two frames of the camera's
+    size).  The rest of `service.warm_up_compute` (FFT plans, OpenCV, the tracker) compiles
+    nothing, so the child leaves it to the service."""
+    import cv2
+    import numpy as np
+
+    from onboard.core.background import BackgroundConfig
+    from onboard.core.background import warm_up as warm_up_background
+    from onboard.core.registration import refine_translation
+
+    warm_up_background(engine_config.background or BackgroundConfig())
+    h, w = camera.height_px, camera.width_px
+    small = np.random.default_rng(0).integers(0, 255, (max(h // 8, 2), max(w // 8, 2), 3), dtype=np.uint8)
+    a = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+    refine_translation(a, np.roll(a, (2, 3), axis=(0, 1)), np.eye(3), bound_px=20.0)
+
+
+def main() -> None:
+    """The child: the camera and the engine's sections as JSON on stdin (`warm_up_in_child`)."""
+    doc = json.loads(sys.stdin.read())
+    from onboard.config import config_from_dict
+    from onboard.core.types import CameraModel
+
+    compile_kernels(CameraModel(**doc["camera"]),
+                    config_from_dict(doc["engine"], name="warm-up").engine_config())
+
+
+if __name__ == "__main__":
+    main()
