@@ -169,8 +169,11 @@ class LogSection:
     state_dir: str = "state"  # signing timestamps survive restarts here
     results_jsonl: str = ""  # optional: also write results.jsonl lines here
     # a new NAME_001.mcap … each this many MB (0: one file a run); the log stops, and tracking goes
-    # on, when the disk's free space falls below min_free_mb (a 752x480 flight logs ~1 MB a second)
-    rotate_mb: float = 0.0
+    # on, when the disk's free space falls below min_free_mb (a 752x480 flight logs ~1-2.3 MB a
+    # second).  Not 0 by default: the MCAP writer keeps ~800 B per chunk of an open file until it
+    # closes it, for the file's index (9 chunks a second at 752x480 and 30 fps: ~26 MB an hour of
+    # resident memory for an always-on unit), and FAT32 cards and sticks refuse a file past 4 GiB.
+    rotate_mb: float = 1024.0
     min_free_mb: float = 200.0
 
 

@@ -391,3 +391,19 @@ def test_the_log_rotation_and_disk_floor_are_configured_and_checked(tmp_path):
     finally:
         svc.log.close()
         svc._executor.shutdown(wait=False)
+
+
+def test_the_default_log_rotates_before_its_index_or_a_fat32_card_would_grow_too_large(tmp_path):
+    """With `rotate_mb = 0` (the former default) one file stayed open for the unit's uptime, and
+    the MCAP writer keeps ~800 B of index per chunk of an open file until it closes it (~26 MB an
+    hour at 752x480 and 30 fps); FAT32 refuses a file past 4 GiB.  The service's log rotates."""
+    from onboard.service import Service
+
+    cfg = config_from_dict({"mavlink": {"connection": "udpin:127.0.0.1:14550"},
+                            "log": {"dir": str(tmp_path / "logs"), "state_dir": str(tmp_path / "state")}},
+                           base_dir=str(tmp_path))
+    service = Service(cfg)
+    try:
+        assert 0 < service.log._rotate_bytes < 4 * 2**30
+    finally:
+        service.log.close()
