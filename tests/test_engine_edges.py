@@ -37,3 +37,29 @@ def test_the_walk_is_bounded_to_the_fastest_pedestrian_in_pixels(height_m, vmax_
     tracker._x = np.array([80.0, 0.1, 60.0, 0.1])  # slower than the bound: untouched
     tracker._bound_speed(height_m)
     np.testing.assert_allclose(tracker._x, [80.0, 0.1, 60.0, 0.1])
+
+
+@pytest.mark.parametrize("start", [Box(60.0, 40.0, 20.0, 16.0), Box(61.5, 40.5, 20.0, 16.0)])
+def test_a_still_target_is_measured_where_it_is_to_the_pixel_centre(start):
+    """The best candidate's centre is x + (w - 1)/2 in pixel indices (DESIGN.md's pixel-centre
+    origin); x + w/2 measured a still target half a pixel right of and below itself."""
+    from onboard.baselines import texture
+    from onboard.core.tracking import TrackerConfig
+
+    image = texture(120, 160, seed=3)
+    tracker = TargetTracker(CAMERA, TrackerConfig(motion_prior=False))  # the box is the measurement
+    tracker.start(image, start)
+    step = tracker.step(image, np.eye(3), height_m=10.0)
+    assert step.status == "ok" and step.box == start
+
+
+def test_the_track_is_lost_on_the_configured_low_score_frame():
+    from onboard.baselines import texture
+    from onboard.core.tracking import TrackerConfig
+
+    image = texture(120, 160, seed=3)
+    tracker = TargetTracker(CAMERA, TrackerConfig(min_score=1.1, lost_after_frames=3))  # every score low
+    tracker.start(image, Box(60.0, 40.0, 20.0, 16.0))
+    statuses = [tracker.step(image, np.eye(3), height_m=10.0).status for _ in range(3)]
+    assert statuses == ["low-score", "low-score", "lost: low score for too long"]
+    assert not tracker.active
