@@ -178,7 +178,7 @@ def refuse_writing_over(recording: Path, out: Path, masks: Path | None) -> None:
 def _run_replay(args) -> int:
     import math
 
-    from .replay import ReplayOptions, replay_recording, write_mask, write_results
+    from .replay import ReplayOptions, ResultsFile, replay_recording
 
     roi, roi_frame = _roi_from_args(args)
     offset_s = args.time_offset_s
@@ -205,33 +205,27 @@ def _run_replay(args) -> int:
     # where the results and masks go is checked before the replay, which can take minutes
     refuse_writing_over(args.recording, args.out, args.masks)
     check_writable(args.out)
-    on_result = None
     if args.masks is not None:
         check_writable(args.masks / ".teletrack-write-check")
-        on_result = lambda r: write_mask(args.masks, r)  # noqa: E731
     progress = not args.no_progress and sys.stderr.isatty()
     notes: list[str] = []  # what the replay says of the recording as a whole
     if args.recording.suffix == ".mcap":
-        from .adapters.mcap_replay import replay_mcap_file
-
-        results = replay_mcap_file(args.recording, options, on_result=on_result, progress=progress,
-                                   on_note=notes.append)
+        from .adapters.mcap_replay import replay_mcap_file as replay
     else:
         if not args.recording.is_dir():
             raise UserError(f"recording {args.recording} is not a folder (nor a .mcap file)")
-        results = replay_recording(args.recording, options, on_result=on_result, progress=progress,
-                                   on_note=notes.append)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    write_results(args.out, results)
-    from .core.types import frame_was_skipped
-
-    degraded = sum(1 for r in results if r.status != "ok")
-    counts = f"{degraded} degraded"
-    skipped = [str(r.frame) for r in results if frame_was_skipped(r.status)]
-    if skipped:
-        shown = ", ".join(skipped[:5]) + (", …" if len(skipped) > 5 else "")
-        counts += f"; {len(skipped)} skipped, corrupt or an engine error: frame {shown}"
-    print(f"{len(results)} frames -> {args.out} ({counts})")
+        replay = replay_recording
+    # each result's line (and mask) is written as it comes, to OUT.part, moved over --out when the
+    # replay is done: the results were held until the end (~10 KB a frame, +0.9 GB an hour)
+    with ResultsFile(args.out, masks=args.masks, make_folders=True) as sink:
+        replay(args.recording, options, on_result=sink.add, progress=progress,
+               on_note=notes.append, keep_results=False)
+    counts = f"{sink.degraded} degraded"
+    if sink.skipped:
+        shown = ", ".join(str(k) for k in sink.skipped_first) + (
+            ", …" if sink.skipped > len(sink.skipped_first) else "")
+        counts += f"; {sink.skipped} skipped, corrupt or an engine error: frame {shown}"
+    print(f"{sink.count} frames -> {args.out} ({counts})")
     for note in notes:
         print(note)
     return 0

@@ -187,8 +187,14 @@ def telemetry_ahead(entries: Iterable[object], lookahead_us: int, *,
 def replay_recording(folder: Path, options: ReplayOptions, *,
                      on_result: Callable[[FrameResult], None] | None = None,
                      progress: bool = False,
-                     on_note: Callable[[str], None] | None = None) -> list[FrameResult]:
+                     on_note: Callable[[str], None] | None = None,
+                     keep_results: bool = True) -> list[FrameResult]:
     """Run the engine over an external recording (DESIGN.md layout).
+
+    Each result goes to `on_result` (mask included) as it is produced.  `keep_results`: also
+    return them all (masks left out); False returns an empty list and holds nothing per frame,
+    for a caller that writes each result as it comes (`onboard replay`, :class:`ResultsFile`):
+    the list grew by some KB a frame, a GB over an hour's flight.
 
     `on_note`: told, as a sentence, what the operator should know of the recording as a whole:
     the frame-time offset applied (:func:`time_offset_note`), which MAVLink system the telemetry
@@ -269,7 +275,8 @@ def replay_recording(folder: Path, options: ReplayOptions, *,
                 result = replace(result, ms=(time.perf_counter() - start) * 1e3)
                 if on_result is not None:
                     on_result(result)
-                results.append(replace(result, mask=None))  # masks go to disk, not to memory
+                if keep_results:
+                    results.append(replace(result, mask=None))  # masks go to disk, not to memory
                 if bar is not None:
                     bar.update(1)
             else:
@@ -313,24 +320,126 @@ def write_results(path: Path, results: Iterable[FrameResult]) -> None:
     device").  A target that is not a regular file (/dev/null, /dev/full, a pipe, a process
     substitution's /dev/fd/N) cannot be replaced by a rename, and a rename would put a file in
     place of a symlink rather than write through it (/dev/stdout is one, to whatever stdout is):
-    those are written directly, as before, with the same UserError."""
-    from .results_jsonl import results_line, results_record
-
-    target = Path(path)
-    direct = target.is_symlink() or (target.exists() and not target.is_file())
-    part = target if direct else target.with_name(target.name + ".part")
+    those are written directly, as before, with the same UserError.  :class:`ResultsFile`
+    writes the same file a result at a time."""
+    sink = ResultsFile(path)
     try:
-        with open(part, "w", encoding="utf-8") as fh:  # a write error may surface at close
-            for r in results:
-                fh.write(results_line(results_record(r)) + "\n")
-        if not direct:
-            os.replace(part, target)
-    except OSError as exc:
+        for r in results:
+            sink.add(r)
+    except OSError as exc:  # from `results` itself (a write's own error is a UserError already)
+        sink.discard()
         raise UserError(f"cannot write {path}: {exc.strerror or exc}") from None
-    finally:
-        if not direct:  # what a failed write left (after the move there is nothing left)
+    except BaseException:
+        sink.discard()
+        raise
+    sink.commit()
+
+
+class ResultsFile:
+    """`onboard replay --out PATH [--masks DIR]`, written as the replay goes: each result's line
+    (and its mask) when the result comes, so a replay holds no results in memory (it held them
+    all until the end: ~10 KB a frame, +0.9 GB for an hour at 30 fps, and an OOM lost them all).
+
+    The lines go to ``PATH.part`` (flushed line by line) and :meth:`commit` moves it over `path`
+    once the replay is done, so `path` is either the whole new file or what it was before: a
+    replay that fails or is interrupted (:meth:`discard`, which the ``with`` block calls on an
+    exception) leaves the previous file and nothing beside it.  A target that is not a regular
+    file, or a symlink, is written directly (see :func:`write_results`).  The file is opened with
+    the first result (or at the commit, an empty file), and `make_folders` makes `path`'s
+    folders then (taken away again by :meth:`discard`).  A write error is a UserError ("cannot
+    write PATH: …"), a mask that cannot be written too (`write_mask`).
+
+    Counts for the summary line: `count`, `degraded` (status not "ok"), `skipped` (frames the
+    engine skipped, `frame_was_skipped`) and the first :data:`SKIPPED_SHOWN` of them."""
+
+    SKIPPED_SHOWN = 5
+
+    def __init__(self, path: Path, *, masks: Path | None = None, make_folders: bool = False) -> None:
+        self.path = path
+        self.masks = masks
+        target = Path(path)
+        self._target = target
+        self._direct = target.is_symlink() or (target.exists() and not target.is_file())
+        self.part = target if self._direct else target.with_name(target.name + ".part")
+        self._make_folders = make_folders
+        self._made: list[Path] = []  # folders made for the file, deepest first
+        self._fh = None
+        self.count = 0
+        self.degraded = 0
+        self.skipped = 0
+        self.skipped_first: list[int] = []
+        self.last_frame: int | None = None
+
+    def __enter__(self) -> "ResultsFile":
+        return self
+
+    def __exit__(self, kind, exc, tb) -> None:
+        if kind is None:
+            self.commit()
+        else:
+            self.discard()
+
+    def _fail(self, exc: OSError) -> UserError:
+        return UserError(f"cannot write {self.path}: {exc.strerror or exc}")
+
+    def _open(self) -> None:
+        if self._make_folders:
+            self._made = [folder for folder in self._target.parents if not folder.exists()]
+            self._target.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = open(self.part, "w", encoding="utf-8")
+
+    def add(self, result: FrameResult) -> None:
+        """Write one result's line (its mask first, with `masks`), and count it."""
+        from .core.types import frame_was_skipped
+        from .results_jsonl import results_line, results_record
+
+        if self.masks is not None:
+            write_mask(self.masks, result)
+        line = results_line(results_record(result)) + "\n"
+        try:
+            if self._fh is None:
+                self._open()
+            self._fh.write(line)
+            self._fh.flush()  # on disk as it comes (a write error shows here, not at the end)
+        except OSError as exc:
+            raise self._fail(exc) from None
+        self.count += 1
+        self.last_frame = result.frame
+        if result.status != "ok":
+            self.degraded += 1
+        if frame_was_skipped(result.status):
+            self.skipped += 1
+            if len(self.skipped_first) < self.SKIPPED_SHOWN:
+                self.skipped_first.append(result.frame)
+
+    def commit(self) -> None:
+        """Close the file and move it over `path` (UserError when it cannot be written whole)."""
+        try:
+            if self._fh is None:  # no result: an empty file, as write_results([]) wrote
+                self._open()
+            fh, self._fh = self._fh, None
+            fh.close()  # a write error may surface at close
+            if not self._direct:
+                os.replace(self.part, self._target)
+        except OSError as exc:
+            self.discard()
+            raise self._fail(exc) from None
+
+    def discard(self) -> None:
+        """Close and remove the part file (and the folders made for it); `path` is left as it was."""
+        if self._fh is not None:
+            fh, self._fh = self._fh, None
             with contextlib.suppress(OSError):
-                part.unlink(missing_ok=True)
+                fh.close()
+        if not self._direct:
+            with contextlib.suppress(OSError):
+                self.part.unlink(missing_ok=True)
+        for folder in self._made:
+            try:
+                folder.rmdir()
+            except OSError:  # not empty (the masks went there): leave it
+                break
+        self._made = []
 
 
 def write_mask(folder: Path, result: FrameResult) -> None:

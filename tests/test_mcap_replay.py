@@ -607,3 +607,124 @@ def test_a_replay_roi_says_when_the_logs_own_operator_command_replaces_it(golden
     replay_mcap_file(path, ReplayOptions(roi=Box(20.0, 20.0, 20.0, 20.0), roi_frame=10),
                      on_note=notes.append)
     assert not [n for n in notes if "--roi" in n]  # no operator command after frame 10
+
+
+# --------------------------------------------------------------------------------------------
+# `onboard replay --out`: written as the replay goes (it held every result until the end)
+
+
+def _without_ms_lines(path) -> list[dict]:
+    from onboard.replay import read_results
+
+    return [{k: v for k, v in row.items() if k != "ms"} for row in read_results(path)]
+
+
+def test_the_logged_results_are_read_for_their_frames_only(golden):
+    """The replay read every logged /results row and held them all through the replay (~5 KB a
+    frame); it needs only their count and frame range."""
+    path, live = golden
+    whole = read_flight_mcap(path)
+    light = read_flight_mcap(path, keep_results=False)
+    assert light.results == () and len(whole.results) == len(live) == 12
+    assert light.result_count == whole.result_count == 12
+    assert light.result_frames == whole.result_frames == (live[0].frame, live[-1].frame)
+    assert light.input_count == whole.input_count
+    assert (light.complete, light.damage, light.lost_frames_us) == (whole.complete, whole.damage,
+                                                                    whole.lost_frames_us)
+
+
+def test_a_replay_writes_each_result_as_it_comes_and_keeps_none(golden, tmp_path):
+    """The results file grows with each result while the replay runs (PATH.part, flushed line by
+    line) and PATH is what it was until the replay is done; the replay returns no list."""
+    from onboard.adapters.mcap_replay import replay_mcap_file
+    from onboard.replay import ReplayOptions, ResultsFile, write_results
+
+    path, live = golden
+    out = tmp_path / "results.jsonl"
+    out.write_text("the previous replay\n")
+    part = tmp_path / "results.jsonl.part"
+    masks = tmp_path / "masks"
+    seen: list[tuple[int, int, str]] = []  # (lines in the part file, masks on disk, results file)
+    with ResultsFile(out, masks=masks) as sink:
+        def on_result(r):
+            sink.add(r)
+            seen.append((len(part.read_text().splitlines()), len(list(masks.glob("*.png")))
+                         if masks.exists() else 0, out.read_text()))
+
+        kept = replay_mcap_file(path, ReplayOptions(), on_result=on_result, keep_results=False)
+    assert kept == []
+    assert [n for n, _, _ in seen] == list(range(1, len(live) + 1))
+    assert seen[-1][1] > 0 and all(a <= b for (_, a, _), (_, b, _) in zip(seen, seen[1:]))
+    assert {text for _, _, text in seen} == {"the previous replay\n"}
+    assert not part.exists() and (sink.count, sink.last_frame) == (len(live), live[-1].frame)
+    # the same file as the replay's list written whole (but "ms", a measured time)
+    whole = tmp_path / "whole.jsonl"
+    write_results(whole, replay_mcap_file(path, ReplayOptions()))
+    assert _without_ms_lines(out) == _without_ms_lines(whole)
+    assert sink.degraded == sum(r.status != "ok" for r in live)
+
+
+def test_a_replay_that_fails_midway_keeps_the_previous_file_and_streamed_what_it_had(golden, tmp_path):
+    """A mask that cannot be written stops the replay at its frame: the results file is the
+    previous one and nothing is left beside it; a results target written directly (a symlink, as
+    /dev/stdout is) already has every result before that frame: the replay wrote as it went
+    (it wrote nothing before its end)."""
+    from onboard.cli import main
+
+    path, live = golden
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    with_mask = [r.frame for r in live if "corrupt" not in r.status and r.frame != 4]
+    stop = with_mask[-3]  # a frame with a mask, results before and after it
+    (masks / f"{stop:06d}.png").symlink_to("/dev/full")
+    out = tmp_path / "r.jsonl"
+    out.write_text("the previous replay\n")
+    assert main(["replay", str(path), "--out", str(out), "--masks", str(masks), "--no-progress"]) == 2
+    assert out.read_text() == "the previous replay\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["masks", "r.jsonl"]
+    through = tmp_path / "through.jsonl"
+    through.write_text("")
+    link = tmp_path / "link.jsonl"
+    link.symlink_to(through)
+    assert main(["replay", str(path), "--out", str(link), "--masks", str(masks), "--no-progress"]) == 2
+    assert [row["frame"] for row in _without_ms_lines(through)] == [r.frame for r in live
+                                                                    if r.frame < stop]
+
+
+def test_the_replay_verb_writes_the_replays_results_and_counts_them(golden, tmp_path, capsys):
+    """`onboard replay LOG --out` (streamed) gives the lines the replay's list gives, and the
+    summary line counts the frames, the degraded and the skipped ones as before."""
+    from onboard.adapters.mcap_replay import replay_mcap_file
+    from onboard.cli import main
+    from onboard.core.types import frame_was_skipped
+    from onboard.replay import ReplayOptions, write_results
+
+    path, live = golden
+    out = tmp_path / "deep" / "r.jsonl"  # its folder made as it writes
+    assert main(["replay", str(path), "--out", str(out), "--no-progress"]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    replayed = replay_mcap_file(path, ReplayOptions())
+    whole = tmp_path / "whole.jsonl"
+    write_results(whole, replayed)
+    assert _without_ms_lines(out) == _without_ms_lines(whole)
+    skipped = [r.frame for r in replayed if frame_was_skipped(r.status)]
+    degraded = sum(r.status != "ok" for r in replayed)
+    assert skipped and printed[0] == (
+        f"{len(replayed)} frames -> {out} ({degraded} degraded; {len(skipped)} skipped, corrupt or "
+        f"an engine error: frame {', '.join(map(str, skipped))})")
+    assert sorted(p.name for p in out.parent.iterdir()) == ["r.jsonl"]
+
+
+def test_an_interrupted_replay_leaves_no_part_file_nor_the_folders_made_for_it(tmp_path):
+    from onboard.core.types import FrameResult
+    from onboard.replay import ResultsFile
+
+    result = FrameResult(frame=0, t_us=0, prev_from_cur=None, track=None, score=None, window=None,
+                         objects=(), ms=1.0, status="ok")
+    out = tmp_path / "a" / "b" / "r.jsonl"
+    with pytest.raises(KeyboardInterrupt):
+        with ResultsFile(out, make_folders=True) as sink:
+            sink.add(result)
+            assert (out.parent / "r.jsonl.part").is_file()
+            raise KeyboardInterrupt
+    assert list(tmp_path.iterdir()) == []

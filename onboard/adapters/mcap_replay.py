@@ -27,12 +27,14 @@ live engine was fed:
 
 Public API
     flight_files(path) -> list[Path]                     the file and its rotations, in order
-    read_flight_mcap(path) -> McapFlight                 camera, config, logged results, counts
+    read_flight_mcap(path, keep_results=True) -> McapFlight
+                                                         camera, config, logged results, counts
     iter_engine_inputs(path) -> Iterator[ReplayFrame | CorruptFrame | TelemetryEvent | Command]
     feed_engine(engine, item) -> list[FrameResult]       dispatch one input like the live service
     replay_mcap(path, *, engine_factory) -> list[FrameResult]
-    replay_mcap_file(path, options, *, on_result=None, progress=False) -> list[FrameResult]
+    replay_mcap_file(path, options, *, on_result=None, progress=False, keep_results=True)
                                                          the CLI's replay: config from the log
+                                                         (-> list[FrameResult]; [] unless kept)
     engine_config_from_log(config, override=None) -> EngineConfig
     result_mismatches(replayed, logged) -> list[str]     all fields but "ms" and "latency_ms"
 """
@@ -103,7 +105,7 @@ class McapFlight:
     camera: CameraModel | None
     config: dict
     metadata: dict
-    results: tuple[dict, ...] = field(repr=False)
+    results: tuple[dict, ...] = field(repr=False)  # () when read with keep_results=False
     input_count: int
     complete: bool  # every file was read to its end (no truncation, no damage that stopped the read)
     # what a damaged log lost, a sentence each, in file order (a skipped chunk: which, why, its inputs)
@@ -111,16 +113,20 @@ class McapFlight:
     cut_short: tuple[Path, ...] = ()  # the files that end without MCAP's footer (truncated)
     # capture times (µs) of the camera frames that damaged chunks held, where their index says
     lost_frames_us: tuple[int, ...] = ()
+    # of the logged results, kept whether or not the rows are: how many, and the lowest and
+    # highest frame number among them (None: no result numbers a frame)
+    result_count: int = 0
+    result_frames: tuple[int, int] | None = None
 
 
 def _check_roi_frame(roi_frame: int | None, flight: McapFlight) -> None:
     """A replay-time ROI on a frame past the flight's last result would select nothing, silently."""
-    frames = [int(r["frame"]) for r in flight.results if isinstance(r.get("frame"), int)]
-    if roi_frame is None or not frames:
+    if roi_frame is None or flight.result_frames is None:
         return
-    if not min(frames) <= roi_frame <= max(frames):
+    first, last = flight.result_frames
+    if not first <= roi_frame <= last:
         raise UserError(f"--roi-frame {roi_frame} is not a frame of the log: its results number "
-                        f"frames {min(frames)}..{max(frames)}")
+                        f"frames {first}..{last}")
 
 
 def flight_files(path: str | Path) -> list[Path]:
@@ -413,28 +419,49 @@ def _paths(path: str | Path | Sequence[str | Path]) -> list[Path]:
     return [Path(p) for p in path]
 
 
-def read_flight_mcap(path: str | Path | Sequence[str | Path]) -> McapFlight:
-    """Camera model, config and logged results (frame order) of a flight; images are not kept."""
+def read_flight_mcap(path: str | Path | Sequence[str | Path], *, keep_results: bool = True) -> McapFlight:
+    """Camera model, config and logged results (frame order) of a flight; images are not kept.
+
+    `keep_results=False` (a replay, which needs only how many results and their frame numbers'
+    range, `result_count` and `result_frames`) keeps no row: ``results`` is empty and the read
+    holds nothing per frame (every row, ~5 KB a frame, was held through the whole replay), and
+    `input_count` counts the inputs as they come in sequence order (a set of every sequence
+    number otherwise; the same count for a log whose inputs are in order, which a replay
+    requires)."""
     paths = _paths(path)
     scan = _Scan()
     results: list[dict] = []
     seqs: set[int] = set()
+    inputs, last_seq = 0, None
+    count, first, last = 0, None, None
     for topic, msg in _messages(paths, scan):
         if topic == TOPIC_RESULTS:
-            results.append(json.loads(msg.data))
+            row = json.loads(msg.data)
+            count += 1
+            frame = row.get("frame") if isinstance(row, dict) else None
+            if isinstance(frame, int):
+                first = frame if first is None else min(first, frame)
+                last = frame if last is None else max(last, frame)
+            if keep_results:
+                results.append(row)
         elif topic in (TOPIC_FRAME, TOPIC_MAVLINK, TOPIC_TELEMETRY, TOPIC_COMMAND):
-            seqs.add(msg.sequence)
+            if keep_results:
+                seqs.add(msg.sequence)
+            elif msg.sequence != last_seq:
+                inputs, last_seq = inputs + 1, msg.sequence
     return McapFlight(
         files=tuple(paths),
         camera=scan.camera,
         config=scan.config,
         metadata=scan.metadata,
         results=tuple(results),
-        input_count=len(seqs),
+        input_count=len(seqs) if keep_results else inputs,
         complete=scan.complete,
         damage=tuple(scan.damage),
         cut_short=tuple(scan.cut_short),
         lost_frames_us=tuple(sorted(scan.lost_frames_us)),
+        result_count=count,
+        result_frames=None if first is None else (first, last),
     )
 
 
@@ -672,8 +699,15 @@ def replay_mcap_file(
     on_result: Callable[[FrameResult], None] | None = None,
     progress: bool = False,
     on_note: Callable[[str], None] | None = None,
+    keep_results: bool = True,
 ) -> list[FrameResult]:
     """`onboard replay FLIGHT.mcap`: the logged inputs through a fresh Engine, results as published.
+
+    Each result goes to `on_result` (mask included) as it is produced; `keep_results`: also
+    return them all (masks left out).  With False the list is empty and the replay holds nothing
+    per frame (`onboard replay` writes each result as it comes, `onboard.replay.ResultsFile`):
+    the logged results are read for their count and frame range only
+    (``read_flight_mcap(keep_results=False)``).
 
     The engine config comes from the log (:func:`engine_config_from_log`, CLI changes on top); the
     status of each result gets the notes the live service logged with its frame (budget skips,
@@ -699,7 +733,7 @@ def replay_mcap_file(
 
     refuse_options_for(options, mcap=True)
     ignore_budget = bool(getattr(options, "ignore_budget", False))
-    flight = read_flight_mcap(path)
+    flight = read_flight_mcap(path, keep_results=False)  # the rows are not needed, only their frames
     _require_camera(flight)
     config = engine_config_from_log(flight.config, getattr(options, "engine", None),
                                     given=getattr(options, "engine_given", frozenset()),
@@ -723,8 +757,9 @@ def replay_mcap_file(
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(flight.results) or None, unit="frame", desc=Path(path).name)
-    out: list[FrameResult] = []
+        bar = tqdm(total=flight.result_count or None, unit="frame", desc=Path(path).name)
+    out: list[FrameResult] = []  # with keep_results only
+    replayed, last_replayed = 0, None  # how many results, the last one's frame
     from onboard.core.budget import SKIP_BACKGROUND, SKIP_REFINE, status_with_notes
     from onboard.replay import feed_lookahead_us
 
@@ -735,9 +770,10 @@ def replay_mcap_file(
     # A log the service finished (its footer, nothing damaged) holds a result for every frame it
     # processed; a frame logged after its last result came in as it stopped, and was never
     # processed: replaying it gave one result more than the flight had (1726 against 1725).
-    last_live = (max(int(r.get("frame", -1)) for r in flight.results)
-                 if flight.results and flight.complete and not flight.damage else None)
-    never_processed: list[int] = []
+    last_live = ((flight.result_frames[1] if flight.result_frames is not None else -1)
+                 if flight.result_count and flight.complete and not flight.damage else None)
+    # the frames after it: how many, the first and the last
+    never_processed, never_first, never_last = 0, None, None
     # the frames of damaged chunks: the first frame after them says so in its status (its motion
     # spans them, as after frames the camera dropped)
     lost_us, lost_next = flight.lost_frames_us, 0
@@ -758,7 +794,9 @@ def replay_mcap_file(
                 continue
             index = item.frame.index if isinstance(item, ReplayFrame) else item.index
             if last_live is not None and index > last_live:
-                never_processed.append(index)
+                never_processed += 1
+                never_first = index if never_first is None else never_first
+                never_last = index
                 continue
             t_us = item.frame.t_us if isinstance(item, ReplayFrame) else item.t_us
             gone = 0
@@ -789,7 +827,9 @@ def replay_mcap_file(
                 r = dataclasses.replace(r, ms=ms, status=status_with_notes(r.status, notes or ()))
                 if on_result is not None:
                     on_result(r)
-                out.append(dataclasses.replace(r, mask=None))
+                replayed, last_replayed = replayed + 1, r.frame
+                if keep_results:
+                    out.append(dataclasses.replace(r, mask=None))
                 if bar is not None:
                     bar.update(1)
     finally:
@@ -818,19 +858,19 @@ def replay_mcap_file(
                 + (f" ({more} more operator command{'s' if more > 1 else ''} after it)" if more else "")
                 + ": the replay-time target holds only until the log's next command")
     if on_note is not None and never_processed:
-        on_note(f"{_counted(len(never_processed), 'frame')} logged as the service stopped "
-                f"(frame {never_processed[0]}" + (f"..{never_processed[-1]}" if len(never_processed) > 1
-                                                 else "") + ") had no result in the flight: not replayed")
+        on_note(f"{_counted(never_processed, 'frame')} logged as the service stopped "
+                f"(frame {never_first}" + (f"..{never_last}" if never_processed > 1
+                                           else "") + ") had no result in the flight: not replayed")
     if on_note is not None:
         # not silent: a damaged chunk's inputs are named where it was skipped
         for what in flight.damage:
             on_note(f"the log is damaged: {what}")
         if flight.damage:
             on_note("replayed what could be read of the damaged log: "
-                    + (f"{len(out)} frames, the last frame {out[-1].frame}" if out else "no frames"))
+                    + (f"{replayed} frames, the last frame {last_replayed}" if replayed else "no frames"))
     if on_note is not None and flight.cut_short:
         # not silent: what was lost is the tail after the last intact chunk
         on_note("the log is cut short (it ends without MCAP's footer: the service was stopped "
                 "hard, the power went or the disk filled): replayed what was intact, "
-                + (f"{len(out)} frames, the last frame {out[-1].frame}" if out else "no frames"))
+                + (f"{replayed} frames, the last frame {last_replayed}" if replayed else "no frames"))
     return out
