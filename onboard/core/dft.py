@@ -5,7 +5,8 @@ current one with "Efficient subpixel image registration algorithms" (Guizar-Sica
 the FFT peak of the cross-correlation, then a matrix-multiply DFT upsampled around it.  We apply
 that upsampled-DFT refinement to the phase correlation (the whitened cross-power spectrum), as
 skimage's default ``normalization="phase"`` does; [85] itself correlates the plain spectra.
-`dft_register` is that for one pair and gives skimage's result (a test holds them equal);
+`dft_register` is that for one pair and gives skimage's result on images without energy at
+the Nyquist frequency of an even side (a test holds them equal on a ground texture; see there);
 `dft_register_stack` registers all of a frame's tiles in one call and adds what the tiles need:
 a spectral weight for the sub-pixel step, the half-whitened step checked against the whitened
 one, and a parabola between the upsampled samples.  Pure: arrays in, arrays out; the caches
@@ -28,10 +29,15 @@ MAX_WEIGHTING_DISAGREEMENT_PX = 0.2
 def dft_register(reference: np.ndarray, moving: np.ndarray, *, upsample: int = 20) -> tuple[np.ndarray, float]:
     """Guizar-Sicairos sub-pixel refinement (thesis [85]) applied to the phase correlation.
 
-    Same algorithm and result as ``skimage.registration.phase_cross_correlation(reference, moving,
-    upsample_factor=upsample, normalization="phase")`` (a test holds them equal): FFT peak, then a
-    matrix-multiply DFT upsampled ×`upsample` in a 1.5-pixel neighbourhood; also returns the
-    peak-to-RMS ratio of the correlation surface as a confidence figure.
+    Same algorithm as ``skimage.registration.phase_cross_correlation(reference, moving,
+    upsample_factor=upsample, normalization="phase")``: FFT peak, then a matrix-multiply DFT
+    upsampled ×`upsample` in a 1.5-pixel neighbourhood; also returns the peak-to-RMS ratio of the
+    correlation surface as a confidence figure.  The same result on ground textures (a test holds
+    them equal); on white noise with an even side it picks a neighbour of skimage's upsampled peak
+    (one 1/`upsample` step) for 1-9 of 10 seeds, more at a finer `upsample` (64×64, 48×80 and
+    64×63, upsample 10-100, measured 2026-12-25).  This takes the real part of the upsampled sum,
+    skimage its magnitude; at a sub-pixel offset the Nyquist terms of an even side make the sum
+    complex, and the two can peak one step apart.
     Returns ((row, col) shift that registers `moving` onto `reference`, peak ratio).
     """
     pairs = np.stack([np.asarray(reference, np.float32), np.asarray(moving, np.float32)])
