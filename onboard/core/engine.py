@@ -535,6 +535,8 @@ class Engine:
 
 
 def _stale_issues(issues: tuple[str, ...]) -> list[str]:
-    """The pose issues (`sync.PoseEstimate`) that say a value was not measured near the frame's
-    time (held past its stream's last sample, or interpolated over a gap): "stale …", "… gap (…)"."""
-    return [i for i in issues if i.startswith("stale ") or " gap (" in i]
+    """The pose issues (`sync.PoseEstimate`) that say a value was held past its stream's last
+    sample: "stale …".  Not "… gap (…)": a value interpolated between samples on both sides of a
+    gap was right where this was measured (the GPS dropout's first frames after the fix: 0.02 px
+    of ego-motion error, flagged "ok" before and then as against a stale pose)."""
+    return [i for i in issues if i.startswith("stale ")]
