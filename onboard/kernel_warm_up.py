@@ -8,70 +8,75 @@ for the rest of its run: LLVM's and numba's compiler state (752×480 on one core
 VmRSS 498–500 MB after a compiling start against 350–355 MB with the compile in the child).
 The cache is shared between processes, so a child that compiles and exits leaves the service
 only the cached machine code to load.  With a warm cache the child costs about 1 s of start-up
-(its imports and the loads), once per process; when it cannot run, the service compiles in its
-own process as before and says so.
+(its imports and the loads), once per process; when it fails, the service compiles in its own
+process as before and says so.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import signal
 import subprocess
 import sys
 import threading
 from typing import Any
 
-_lock = threading.Lock()
-_child: subprocess.Popen[str] | None = None
-_stopped = False  # stop_child killed it
-
-
 class WarmUpStopped(Exception):
-    """The service stopped while the child was warming up (`stop_child`)."""
+    """The service stopped while its child was warming up (`WarmUpChild.stop`, or the stop's
+    SIGTERM/SIGINT reaching the child too: systemd signals the whole unit)."""
 
 
-def warm_up_in_child(camera: Any, engine_config: Any, *, timeout_s: float = 1800.0) -> str | None:
-    """Run `compile_kernels(camera, engine_config)` in a child Python and wait for it.
+class WarmUpChild:
+    """The child process of one service's warm-up: `run` starts it and waits, `stop` (from the
+    service's stop, any thread) kills it, or keeps it from starting."""
 
-    Returns None when it ran to the end, else why it did not (the caller's in-process warm-up
-    then compiles what the child did not); raises WarmUpStopped when `stop_child` killed it."""
-    from onboard.config import engine_sections
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._proc: subprocess.Popen[str] | None = None
+        self._stopped = False
 
-    global _child, _stopped
-    _stopped = False
-    payload = json.dumps({"camera": dataclasses.asdict(camera), "engine": engine_sections(engine_config)})
-    try:
-        with _lock:
-            _child = subprocess.Popen([sys.executable, "-m", "onboard.kernel_warm_up"], stdin=subprocess.PIPE,
-                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        child = _child
+    def run(self, camera: Any, engine_config: Any, *, timeout_s: float = 1800.0) -> str | None:
+        """Run `compile_kernels(camera, engine_config)` in a child Python and wait for it.
+
+        Returns None when it ran to the end, else why it did not (the caller's in-process
+        warm-up then compiles what the child did not: a child that crashed, one killed by the
+        kernel's OOM killer); raises WarmUpStopped when the service is stopping."""
+        from onboard.config import engine_sections
+
+        payload = json.dumps({"camera": dataclasses.asdict(camera), "engine": engine_sections(engine_config)})
         try:
-            _, err = child.communicate(payload, timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            child.kill()
-            child.communicate()
-            return f"it took over {timeout_s:.0f} s"
-    except OSError as exc:
-        return f"{type(exc).__name__}: {exc}"
-    finally:
-        with _lock:
-            _child = None
-    if _stopped:
-        raise WarmUpStopped()
-    if child.returncode != 0:
-        lines = [line for line in err.strip().splitlines() if line.strip()]
-        return f"exit status {child.returncode}: {lines[-1] if lines else 'no output'}"
-    return None
+            with self._lock:
+                if self._stopped:
+                    raise WarmUpStopped()
+                self._proc = proc = subprocess.Popen(
+                    [sys.executable, "-m", "onboard.kernel_warm_up"], stdin=subprocess.PIPE,
+                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            try:
+                _, err = proc.communicate(payload, timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.communicate()
+                return f"it took over {timeout_s:.0f} s"
+        except OSError as exc:
+            return f"{type(exc).__name__}: {exc}"
+        finally:
+            with self._lock:
+                self._proc = None
+        if self._stopped or proc.returncode in (-signal.SIGTERM, -signal.SIGINT):
+            raise WarmUpStopped()
+        if proc.returncode != 0:
+            lines = [line for line in err.strip().splitlines() if line.strip()]
+            return f"exit status {proc.returncode}: {lines[-1] if lines else 'no output'}"
+        return None
 
-
-def stop_child() -> None:
-    """Kill a warm-up child still running (the service stopping during a first start's compile);
-    numba writes its cache files whole, so the next start compiles again."""
-    global _stopped
-    with _lock:
-        if _child is not None and _child.poll() is None:
-            _stopped = True
-            _child.kill()
+    def stop(self) -> None:
+        """Kill the child if it runs, and start none from now on (numba writes its cache files
+        whole, so the next start compiles again)."""
+        with self._lock:
+            self._stopped = True
+            if self._proc is not None and self._proc.poll() is None:
+                self._proc.kill()
 
 
 def compile_kernels(camera: Any, engine_config: Any) -> None:

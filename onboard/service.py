@@ -92,8 +92,7 @@ from onboard.core.settings import POSITION_SOURCES
 from onboard.core.types import AttitudeSample, Command, FrameResult, PositionSample
 from onboard.elapsed import Elapsed
 from onboard.errors import EXIT_TEMPFAIL, UserError
-from onboard.kernel_warm_up import WarmUpStopped
-from onboard.kernel_warm_up import stop_child as stop_child_warm_up
+from onboard.kernel_warm_up import WarmUpChild, WarmUpStopped
 from onboard.results_jsonl import results_line, results_record
 
 log = logging.getLogger("onboard.service")
@@ -126,7 +125,7 @@ def single_thread_compute() -> None:
 _WARMED: list[bool] = []  # this process has run warm_up_compute to the end once
 
 
-def warm_up_compute(camera: Any, config: Any, *, apart: bool = False) -> None:
+def warm_up_compute(camera: Any, config: Any, *, child: WarmUpChild | None = None) -> None:
     """Run every piece of per-frame work once on synthetic images, on throwaway objects.
 
     The first frame of each kind pays for lazy imports, FFT plans, kernel caches and first
@@ -134,14 +133,13 @@ def warm_up_compute(camera: Any, config: Any, *, apart: bool = False) -> None:
     worse, an estimate the budget must unlearn.  Nothing here touches the flight's engine, so the
     results (and an exact replay) do not change.
 
-    `apart` (the service): the first warm-up of the process runs in a child process first
-    (`kernel_warm_up`), so that a start that has to compile numba's kernels leaves the compiler's
-    ~145 MB in the child; this process then loads them from the cache."""
-    if apart and not _WARMED:
-        from onboard.kernel_warm_up import warm_up_in_child
-
+    `child` (the service's): the first warm-up of the process has that child process compile
+    numba's kernels first (`kernel_warm_up`), so that a start that has to compile them leaves the
+    compiler's ~145 MB in the child; this process then loads them from the cache.  WarmUpStopped
+    when the service stops meanwhile."""
+    if child is not None and not _WARMED:
         t0 = time.perf_counter()
-        why = warm_up_in_child(camera, config)
+        why = child.run(camera, config)
         if why is not None:
             log.warning("the compute warm-up in a child process failed (%s): warming up in the "
                         "service's own process, which keeps the compiler's memory if it compiles", why)
@@ -580,6 +578,7 @@ class Service:
         self.previews_sent = 0
         self.warm_up_ms: float | None = None
         self._preparing = False  # the worker is in _prepare (read by the loop thread on stop)
+        self._warm_up_child = WarmUpChild()  # the kernels' compile, in a child (stopped with us)
         self.warm_up_abandoned = False
         self.selections_on_past_frames = 0
         self._recent: deque[tuple[int, float]] = deque(maxlen=256)  # (sent_us, latency_ms)
@@ -775,9 +774,9 @@ class Service:
                 self._engine = self.engine_factory(self.camera)
             t0 = time.perf_counter()
             try:
-                warm_up_compute(self.camera, self.config.engine_config(), apart=True)
+                warm_up_compute(self.camera, self.config.engine_config(), child=self._warm_up_child)
             except WarmUpStopped:
-                return  # the service is stopping (`run`'s finally killed the child)
+                return  # the service is stopping (`run`'s finally stopped the child)
             except Exception as exc:  # noqa: BLE001 - a failed warm-up only costs a slow first frame
                 log.warning("compute warm-up failed (%s: %s); the first frames will be slow",
                             type(exc).__name__, exc)
@@ -942,8 +941,7 @@ class Service:
             # compiles again.
             abandon = self._preparing
             self.warm_up_abandoned = abandon
-            if abandon:
-                stop_child_warm_up()
+            self._warm_up_child.stop()  # one still running, or about to start
             self._executor.shutdown(wait=not abandon, cancel_futures=abandon)
             self.log.close()
             if refused:

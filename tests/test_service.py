@@ -743,12 +743,50 @@ def test_a_first_start_compiles_the_kernels_in_a_child_process(tmp_path):
         "from numba.core import event\n"
         "from onboard.core.settings import EngineConfig\n"
         "from onboard.core.types import CameraModel\n"
+        "from onboard.kernel_warm_up import WarmUpChild\n"
         "from onboard.service import warm_up_compute\n"
         "with event.install_recorder('numba:compile') as rec:\n"
-        "    warm_up_compute(CameraModel(160, 120, 150.0, 150.0, 79.5, 59.5), EngineConfig(), apart=True)\n"
+        "    warm_up_compute(CameraModel(160, 120, 150.0, 150.0, 79.5, 59.5), EngineConfig(),\n"
+        "                    child=WarmUpChild())\n"
         "print('compiled here', len(rec.buffer))\n")
     env = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
     done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "compiled here 0", done.stdout + done.stderr
     assert list(cache.rglob("*.nbc"))  # written by the child
+
+
+def test_a_stopped_warm_up_child_is_a_stop_not_a_failure():
+    """systemd signals the whole unit on a stop: the child's SIGTERM read as a failed warm-up, a
+    warning and then a compile in the service's own process.  A stop before the child starts
+    keeps it from starting."""
+    import signal
+    import threading
+    import time
+
+    from onboard.core.settings import EngineConfig
+    from onboard.core.types import CameraModel
+    from onboard.kernel_warm_up import WarmUpChild, WarmUpStopped
+
+    camera = CameraModel(160, 120, 150.0, 150.0, 79.5, 59.5)
+    early = WarmUpChild()
+    early.stop()
+    with pytest.raises(WarmUpStopped):
+        early.run(camera, EngineConfig())
+    child = WarmUpChild()
+    got: list = []
+
+    def run():
+        try:
+            got.append(child.run(camera, EngineConfig()))
+        except WarmUpStopped as exc:
+            got.append(exc)
+
+    worker = threading.Thread(target=run)
+    worker.start()
+    deadline = time.monotonic() + 10
+    while child._proc is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    child._proc.send_signal(signal.SIGTERM)  # as systemd's stop does, before the service's own
+    worker.join(30)
+    assert len(got) == 1 and isinstance(got[0], WarmUpStopped), got
