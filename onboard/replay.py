@@ -318,10 +318,9 @@ def write_results(path: Path, results: Iterable[FrameResult]) -> None:
     cut at a line's end, scored as a shorter replay.  Now `path` is either the whole new file or
     what it was before, and the failure is a UserError ("cannot write PATH: No space left on
     device").  A target that is not a regular file (/dev/null, /dev/full, a pipe, a process
-    substitution's /dev/fd/N) cannot be replaced by a rename, and a rename would put a file in
-    place of a symlink rather than write through it (/dev/stdout is one, to whatever stdout is):
-    those are written directly, as before, with the same UserError.  :class:`ResultsFile`
-    writes the same file a result at a time."""
+    substitution's /dev/fd/N, /dev/stdout to one of them) cannot be replaced by a rename: it is
+    written directly, with the same UserError.  A symlink to a file: that file is replaced, and
+    the link kept.  :class:`ResultsFile` writes the same file a result at a time."""
     sink = ResultsFile(path)
     try:
         for r in results:
@@ -343,8 +342,9 @@ class ResultsFile:
     The lines go to ``PATH.part`` (flushed line by line) and :meth:`commit` moves it over `path`
     once the replay is done, so `path` is either the whole new file or what it was before: a
     replay that fails or is interrupted (:meth:`discard`, which the ``with`` block calls on an
-    exception) leaves the previous file and nothing beside it.  A target that is not a regular
-    file, or a symlink, is written directly (see :func:`write_results`).  The file is opened with
+    exception) leaves the previous file and nothing beside it.  A symlink's file is the one
+    replaced (the link stays); a target that is not a regular file (/dev/null, a pipe) is written
+    directly.  The file is opened with
     the first result (or at the commit, an empty file), and `make_folders` makes `path`'s
     folders then (taken away again by :meth:`discard`).  A write error is a UserError ("cannot
     write PATH: …"), a mask that cannot be written too (`write_mask`).
@@ -358,8 +358,13 @@ class ResultsFile:
         self.path = path
         self.masks = masks
         target = Path(path)
+        # not a regular file (/dev/null, a pipe, /dev/stdout's terminal): written directly
+        self._direct = target.exists() and not target.is_file()
+        if not self._direct:
+            # a symlink's file is the one replaced, and the link kept: writing through the link
+            # as it went left a half file there when the replay stopped midway
+            target = Path(os.path.realpath(target))
         self._target = target
-        self._direct = target.is_symlink() or (target.exists() and not target.is_file())
         self.part = target if self._direct else target.with_name(target.name + ".part")
         self._make_folders = make_folders
         self._made: list[Path] = []  # folders made for the file, deepest first

@@ -664,11 +664,10 @@ def test_a_replay_writes_each_result_as_it_comes_and_keeps_none(golden, tmp_path
     assert sink.degraded == sum(r.status != "ok" for r in live)
 
 
-def test_a_replay_that_fails_midway_keeps_the_previous_file_and_streamed_what_it_had(golden, tmp_path):
+def test_a_replay_that_fails_midway_keeps_the_previous_file_through_a_symlink_too(golden, tmp_path):
     """A mask that cannot be written stops the replay at its frame: the results file is the
-    previous one and nothing is left beside it; a results target written directly (a symlink, as
-    /dev/stdout is) already has every result before that frame: the replay wrote as it went
-    (it wrote nothing before its end)."""
+    previous one and nothing is left beside it; so is a symlink's file, and the link stays (the
+    streamed replay wrote through the link as it went, and left a half file there)."""
     from onboard.cli import main
 
     path, live = golden
@@ -683,12 +682,15 @@ def test_a_replay_that_fails_midway_keeps_the_previous_file_and_streamed_what_it
     assert out.read_text() == "the previous replay\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["masks", "r.jsonl"]
     through = tmp_path / "through.jsonl"
-    through.write_text("")
+    through.write_text("the previous replay\n")
     link = tmp_path / "link.jsonl"
     link.symlink_to(through)
     assert main(["replay", str(path), "--out", str(link), "--masks", str(masks), "--no-progress"]) == 2
-    assert [row["frame"] for row in _without_ms_lines(through)] == [r.frame for r in live
-                                                                    if r.frame < stop]
+    assert through.read_text() == "the previous replay\n" and link.is_symlink()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link.jsonl", "masks", "r.jsonl", "through.jsonl"]
+    assert main(["replay", str(path), "--out", str(link), "--no-progress"]) == 0
+    assert link.is_symlink() and [row["frame"] for row in _without_ms_lines(through)] == [
+        r.frame for r in live]
 
 
 def test_the_replay_verb_writes_the_replays_results_and_counts_them(golden, tmp_path, capsys):
