@@ -730,3 +730,28 @@ def test_an_interrupted_replay_leaves_no_part_file_nor_the_folders_made_for_it(t
             assert (out.parent / "r.jsonl.part").is_file()
             raise KeyboardInterrupt
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_log_decodes_timesync_replies_as_the_build_that_wrote_it(tmp_path):
+    """Since 2026-12-25 the live link takes no TIMESYNC reply (it sends no request: behind a
+    router, a ground station's answered request moved the clock map).  A log says so in its
+    config; a log without the key was written by a build that took them, and its replay must
+    still take them to give that flight's results."""
+    from onboard.adapters.mcap_log import engine_record
+    from onboard.adapters.mcap_replay import iter_engine_inputs
+    from onboard.core.types import ClockSample
+
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    t_us = 1_760_000_000_000_000
+    reply = mav.timesync_encode(42_000_000_000, (t_us - 100_000) * 1000).pack(mav)  # echoes 100 ms ago
+    request = mav.timesync_encode(0, 42_050_000_000).pack(mav)  # the autopilot's own clock
+    clocks = {}
+    for name, config in (("new", engine_record(EngineConfig())), ("old", {"engine": {}})):
+        path = tmp_path / f"{name}.mcap"
+        logger = McapLogger(path, camera=CAMERA, config=config)
+        logger.log_mavlink(reply, t_us)
+        logger.log_mavlink(request, t_us + 1_000)
+        logger.close()
+        clocks[name] = [e.boot_us for e in iter_engine_inputs(path) if isinstance(e, ClockSample)]
+    assert clocks["new"] == [42_050_000]  # the request only, as the live link decodes now
+    assert clocks["old"] == [42_000_000, 42_050_000]  # the reply too, as the old link did

@@ -126,14 +126,20 @@ _JSON_SCHEMA_OBJECT = b'{"type": "object"}'
 #: config.json's mark of a log that records every field of the core's sections
 #: (`onboard.config.engine_sections`), not only those its TOML set.
 ENGINE_RECORD_KEY, ENGINE_RECORD_COMPLETE = "engine_record", "complete"
+#: Whether the live link took a TIMESYNC reply as a clock sample (`mavlink_decode.event_from_message`):
+#: false since 2026-12-25; a log without the key was written by a build that did, and its replay
+#: decodes as that build did, so that it still gives the flight's results.
+TIMESYNC_REPLIES_KEY = "mavlink_timesync_replies"
 
 
 def engine_record(engine: Any) -> dict[str, Any]:
     """What a flight log's config.json holds of the engine: `engine`'s four sections with every
-    field set, and the mark that says so (read back by `mcap_replay.engine_config_from_log`)."""
+    field set, and the mark that says so (read back by `mcap_replay.engine_config_from_log`);
+    and how the link decoded TIMESYNC (`TIMESYNC_REPLIES_KEY`, read back by the replay)."""
     from onboard.config import engine_sections
 
-    return {**engine_sections(engine), ENGINE_RECORD_KEY: ENGINE_RECORD_COMPLETE}
+    return {**engine_sections(engine), ENGINE_RECORD_KEY: ENGINE_RECORD_COMPLETE,
+            TIMESYNC_REPLIES_KEY: False}
 
 
 def _software_version() -> str:

@@ -73,6 +73,7 @@ from onboard.adapters.mcap_log import (
     ENGINE_RECORD_COMPLETE,
     ENGINE_RECORD_KEY,
     TELEMETRY_TYPES,
+    TIMESYNC_REPLIES_KEY,
     TOPIC_COMMAND,
     TOPIC_FRAME,
     TOPIC_IMAGE,
@@ -516,8 +517,10 @@ def _inputs_with_notes(path: str | Path | Sequence[str | Path]) -> Iterator[tupl
         last_seq = seq
         if topic == TOPIC_MAVLINK:
             recv_us = msg.publish_time // 1000
+            # as the build that wrote the log decoded (`mcap_log.TIMESYNC_REPLIES_KEY`)
+            replies = bool(scan.config.get(TIMESYNC_REPLIES_KEY, True)) if scan.config else True
             for m, t in decoder.feed(msg.data, recv_us):
-                ev = event_from_message(m, t)
+                ev = event_from_message(m, t, timesync_replies=replies)
                 if ev is not None:
                     yield ev, None
         elif topic == TOPIC_TELEMETRY:
