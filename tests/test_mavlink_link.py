@@ -151,7 +151,7 @@ def test_the_deprecated_stream_request_goes_only_to_an_autopilot_that_did_not_ac
                                                                     0, 0, *to))
                 if acks is True:
                     await _until(lambda: link.interval_accepted)
-            await asyncio.sleep(0.3)  # past the fallback's wait
+            await asyncio.sleep(0.6)  # past the fallback's wait (0.2 s here), with room for a loaded CI
             for _ in range(2):
                 ap.send(_autopilot_heartbeat())
                 await asyncio.sleep(0.1)
@@ -914,7 +914,7 @@ def test_a_rebooted_autopilot_that_acks_nothing_gets_the_fallback_again(monkeypa
             ap.send(mavlink.MAVLink_system_time_message(0, 2_000))  # rebooted: 2 s since boot
             await asyncio.sleep(0.1)
             ap.send(_autopilot_heartbeat())  # asks again, acked by no one
-            await asyncio.sleep(0.3)  # past the fallback's wait
+            await asyncio.sleep(0.6)  # past the fallback's wait (0.2 s here), with room for a loaded CI
             ap.send(_autopilot_heartbeat())
             await asyncio.sleep(0.1)
             asked.extend(ap.received())
