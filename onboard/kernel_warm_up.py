@@ -22,6 +22,7 @@ import sys
 import threading
 from typing import Any
 
+
 class WarmUpStopped(Exception):
     """The service stopped while its child was warming up (`WarmUpChild.stop`, or the stop's
     SIGTERM/SIGINT reaching the child too: systemd signals the whole unit)."""
@@ -100,7 +101,7 @@ def compile_kernels(camera: Any, engine_config: Any) -> None:
 
 
 def main() -> None:
-    """The child: the camera and the engine's sections as JSON on stdin (`warm_up_in_child`)."""
+    """The child: the camera and the engine's sections as JSON on stdin (`WarmUpChild.run`)."""
     doc = json.loads(sys.stdin.read())
     from onboard.config import config_from_dict
     from onboard.core.types import CameraModel
