@@ -633,6 +633,18 @@ class Service:
             # a new peer: say who we are now rather than at the next 1 Hz tick
             self._send([self.component.heartbeat(companion_now_us())])
 
+    def _other_system_note(self) -> str | None:
+        """A frame note while the telemetry followed is another system's than [mavlink] system_id
+        (on a router, a second vehicle heard before ours; or system_id set wrong), its autopilot
+        or, before any HEARTBEAT, the first sender of telemetry: its poses say nothing of which
+        vehicle they are, and the journal said so once only.  Logged with the frame, so a replay
+        says it too."""
+        sources = getattr(self.link, "sources", None)
+        if (self.config.mavlink.source != "pymavlink" or sources is None or sources.locked is None
+                or sources.locked[0] == sources.system_id):
+            return None
+        return f"telemetry from system {sources.locked[0]}, not [mavlink] system_id {sources.system_id}"
+
     def _telemetry_source(self) -> str:
         m = self.config.mavlink
         return f"mavsdk {m.mavsdk_url}" if m.source == "mavsdk" else f"mavlink {m.connection}"
@@ -827,6 +839,8 @@ class Service:
             notes = list(decision.notes)
             if dropped:
                 notes.append(f"{dropped} frame{'s' if dropped > 1 else ''} dropped (late)")
+            if (other := self._other_system_note()) is not None:
+                notes.append(other)
             result, compute_us, seen = await loop.run_in_executor(
                 self._executor, self._work, inputs, commands, frame, decision.plan, tuple(notes))
             self.budget.record(decision.plan, compute_us, reason=decision.reason)

@@ -790,3 +790,17 @@ def test_a_stopped_warm_up_child_is_a_stop_not_a_failure():
     child._proc.send_signal(signal.SIGTERM)  # as systemd's stop does, before the service's own
     worker.join(30)
     assert len(got) == 1 and isinstance(got[0], WarmUpStopped), got
+
+
+def test_each_frame_says_when_the_telemetry_is_another_systems_autopilot(tmp_path, compiled_kernels):
+    """[mavlink] system_id 2, the autopilot system 1 (a second vehicle on a router heard before
+    ours, or the key set wrong): the link follows it, and its poses were used with every frame
+    "ok" and one journal warning.  Each frame now says whose telemetry it is."""
+    from onboard.faults import UdpAutopilotLink, run_live
+
+    run = run_live(tmp_path, UdpAutopilotLink(), seconds=2.0, mav={"system_id": 2})
+    assert len(run.results) >= 10
+    note = "telemetry from system 1, not [mavlink] system_id 2"
+    posed = [r for r in run.results if r.pose is not None]  # once its telemetry came, that is
+    assert len(posed) >= 10 and all(note in r.status for r in posed), [r.status for r in posed[:5]]
+    assert run.results[-1].status == note  # nothing else wrong with the frame
