@@ -80,13 +80,25 @@ class WarmUpChild:
                 self._proc.kill()
 
 
+def warm_up_frames(camera: Any) -> tuple[Any, Any]:
+    """Two textured uint8 colour frames of the camera's size, the second the first moved by
+    (3, 2) px: what the warm-ups feed the per-frame work (`compile_kernels`,
+    `service.warm_up_compute`)."""
+    import cv2
+    import numpy as np
+
+    h, w = camera.height_px, camera.width_px
+    small = np.random.default_rng(0).integers(0, 255, (max(h // 8, 2), max(w // 8, 2), 3), dtype=np.uint8)
+    a = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+    return a, np.roll(a, (2, 3), axis=(0, 1))
+
+
 def compile_kernels(camera: Any, engine_config: Any) -> None:
     """Call every numba kernel a flight can call once, so that each is compiled or loaded from
     the cache: the background model's, every path (`background.warm_up`), and the one-pass
     gradient of the registration's tiles (`refine_translation` on two frames of the camera's
     size).  The rest of `service.warm_up_compute` (FFT plans, OpenCV, the tracker) compiles
     nothing, so the child leaves it to the service."""
-    import cv2
     import numpy as np
 
     from onboard.core.background import BackgroundConfig
@@ -94,10 +106,8 @@ def compile_kernels(camera: Any, engine_config: Any) -> None:
     from onboard.core.registration import refine_translation
 
     warm_up_background(engine_config.background or BackgroundConfig())
-    h, w = camera.height_px, camera.width_px
-    small = np.random.default_rng(0).integers(0, 255, (max(h // 8, 2), max(w // 8, 2), 3), dtype=np.uint8)
-    a = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
-    refine_translation(a, np.roll(a, (2, 3), axis=(0, 1)), np.eye(3), bound_px=20.0)
+    a, b = warm_up_frames(camera)
+    refine_translation(a, b, np.eye(3), bound_px=20.0)
 
 
 def main() -> None:

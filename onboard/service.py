@@ -92,7 +92,7 @@ from onboard.core.settings import POSITION_SOURCES
 from onboard.core.types import AttitudeSample, Command, FrameResult, PositionSample
 from onboard.elapsed import Elapsed
 from onboard.errors import EXIT_TEMPFAIL, UserError
-from onboard.kernel_warm_up import WarmUpChild, WarmUpStopped
+from onboard.kernel_warm_up import WarmUpChild, WarmUpStopped, warm_up_frames
 from onboard.results_jsonl import results_line, results_record
 
 log = logging.getLogger("onboard.service")
@@ -162,12 +162,7 @@ def _warm_up_here(camera: Any, config: Any) -> None:
     from onboard.core.types import Box
 
     h, w = camera.height_px, camera.width_px
-    rng = np.random.default_rng(0)
-    small = rng.integers(0, 255, (max(h // 8, 2), max(w // 8, 2), 3), dtype=np.uint8)
-    import cv2
-
-    a = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
-    b = np.roll(a, (2, 3), axis=(0, 1))
+    a, b = warm_up_frames(camera)
     eye = np.eye(3)
     for _ in range(2):
         refine_translation(a, b, eye, bound_px=20.0)
