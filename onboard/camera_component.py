@@ -313,8 +313,7 @@ class CameraComponent:
         self._rect: tuple[float, float, float, float] | None = None  # normalised x1, y1, x2, y2
         self.last_preview_frame: int | None = None
         self.last_result_frame: int | None = None
-        self.last_result_t_us: int | None = None  # capture time of the newest result
-        self._since_result: Elapsed | None = None  # time since then, a clock step back not freezing it
+        self._since_result: Elapsed | None = None  # since the newest result's capture time
 
     # ------------------------------------------------------------------------------- inputs
 
@@ -413,7 +412,6 @@ class CameraComponent:
         """Update what CAMERA_TRACKING_IMAGE_STATUS reports from the engine's newest result."""
         self.frames_seen = max(self.frames_seen, 1)
         self.last_result_frame = int(result.frame)
-        self.last_result_t_us = int(result.t_us)
         if self._since_result is None:
             self._since_result = Elapsed(result.t_us)
         else:

@@ -634,8 +634,8 @@ class Service:
         or, before any HEARTBEAT, the first sender of telemetry: its poses say nothing of which
         vehicle they are, and the journal said so once only.  Logged with the frame, so a replay
         says it too."""
-        sources = getattr(self.link, "sources", None)
-        if (self.config.mavlink.source != "pymavlink" or sources is None or sources.locked is None
+        sources = self.link.sources
+        if (self.config.mavlink.source != "pymavlink" or sources.locked is None
                 or sources.locked[0] == sources.system_id):
             return None
         return f"telemetry from system {sources.locked[0]}, not [mavlink] system_id {sources.system_id}"
@@ -647,26 +647,24 @@ class Service:
     def _watch_telemetry(self, now_us: int) -> None:
         """A journal warning when no ATTITUDE came for `telemetry_quiet_us` (once, then at most one
         reminder per `telemetry_reminder_us`), and an INFO line when it is back."""
+        quiet_us = self._attitude_quiet.at(now_us)
         if self._warned is not None:
             if self._attitudes != self._attitudes_at_warning:
+                # the count at the look before: the ATTITUDE that ended the quiet restarted it
                 log.info("attitude telemetry on %s is back (none for %.1f s)", self._telemetry_source(),
                          self._quiet_for_us / 1e6)
                 self._warned = None
             elif self._warned.at(now_us) >= self.telemetry_reminder_us:
                 self._warned.restart(now_us)
-                self._quiet_for_us = self._attitude_quiet.at(now_us)
                 log.warning("still no attitude telemetry on %s (for %.0f s): frames report stale attitude",
-                            self._telemetry_source(), self._quiet_for_us / 1e6)
-            else:
-                self._quiet_for_us = self._attitude_quiet.at(now_us)
-            return
-        self._quiet_for_us = self._attitude_quiet.at(now_us)
-        if self._quiet_for_us >= self.telemetry_quiet_us:
+                            self._telemetry_source(), quiet_us / 1e6)
+        elif quiet_us >= self.telemetry_quiet_us:
             self._warned = Elapsed(now_us)
             self._attitudes_at_warning = self._attitudes
             log.warning("no attitude telemetry on %s for %.1f s%s: frames report stale attitude",
-                        self._telemetry_source(), self._quiet_for_us / 1e6,
+                        self._telemetry_source(), quiet_us / 1e6,
                         " (none since the start)" if not self._attitudes else "")
+        self._quiet_for_us = quiet_us
 
     async def _duties(self) -> None:
         while True:
