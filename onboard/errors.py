@@ -28,7 +28,7 @@ def check_writable(path: Path) -> None:
     folders when it writes.
     """
     existed = path.exists()
-    made = [folder for folder in path.parents if not folder.exists()]  # deepest first
+    made = missing_folders(path)
     try:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -41,8 +41,20 @@ def check_writable(path: Path) -> None:
         if not existed:
             path.unlink(missing_ok=True)
     finally:
-        for folder in made:
-            try:
-                folder.rmdir()
-            except OSError:  # not made after all, or not empty: leave it
-                break
+        remove_made_folders(made)
+
+
+def missing_folders(path: Path) -> list[Path]:
+    """The folders above `path` that do not exist, deepest first (what `remove_made_folders`
+    takes away again once they are made)."""
+    return [folder for folder in path.parents if not folder.exists()]
+
+
+def remove_made_folders(made: list[Path]) -> None:
+    """Remove the folders `missing_folders` named, deepest first, up to the first one that is
+    not empty (something else was written there) or was not made after all."""
+    for folder in made:
+        try:
+            folder.rmdir()
+        except OSError:
+            break

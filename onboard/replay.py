@@ -29,7 +29,7 @@ from .core.engine import Engine, EngineConfig, validate_roi
 from .core.sync import SyncConfig, clock_pairs, post_flight_clock
 from .core.timebase import TimebaseConfig, live_clock_strays
 from .core.types import Box, Frame, FrameResult, SelectTarget
-from .errors import UserError
+from .errors import UserError, missing_folders, remove_made_folders
 
 DEFAULT_LOOKAHEAD_US = SyncConfig().lookahead_us
 
@@ -389,7 +389,7 @@ class ResultsFile:
 
     def _open(self) -> None:
         if self._make_folders:
-            self._made = [folder for folder in self._target.parents if not folder.exists()]
+            self._made = missing_folders(self._target)
             self._target.parent.mkdir(parents=True, exist_ok=True)
         self._fh = open(self.part, "w", encoding="utf-8")
 
@@ -439,11 +439,7 @@ class ResultsFile:
         if not self._direct:
             with contextlib.suppress(OSError):
                 self.part.unlink(missing_ok=True)
-        for folder in self._made:
-            try:
-                folder.rmdir()
-            except OSError:  # not empty (the masks went there): leave it
-                break
+        remove_made_folders(self._made)  # not empty (the masks went there): left
         self._made = []
 
 
