@@ -164,6 +164,15 @@ def test_camera_toml_in_another_encoding_is_named_and_a_bom_is_read_past(tmp_pat
     assert load_recording(root).camera.width_px == W
 
 
+def test_frames_csv_saved_by_excel_with_a_bom_and_crlf_is_read(tmp_path):
+    # the BOM read as part of the header: "header must be 'frame,t_us', got '\ufeffframe,t_us'"
+    root = make_recording(tmp_path / "r")
+    text = (root / "frames.csv").read_text()
+    (root / "frames.csv").write_bytes(b"\xef\xbb\xbf" + text.replace("\n", "\r\n").encode())
+    rec = load_recording(root)
+    assert len(rec.frame_times_us) == N and rec.frame_times_us[0] == T0
+
+
 def test_a_stray_quote_in_a_long_frames_csv_is_named(tmp_path):
     # the quote took the rest of the file into one field: _csv.Error (field larger than field
     # limit) as a traceback

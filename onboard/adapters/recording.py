@@ -209,7 +209,8 @@ def load_frame_times(path: Path) -> tuple[int, tuple[int, ...]]:
     if not path.is_file():
         raise UserError(f"missing {path.name} in {path.parent}")
     try:
-        text = path.read_text(encoding="utf-8")
+        # utf-8-sig: Excel's "CSV UTF-8" starts with a BOM, which read as part of "frame"
+        text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as exc:
         raise UserError(f"cannot read {path}: {exc}") from exc
     rows = _csv_rows(path, text)
