@@ -373,7 +373,6 @@ class ResultsFile:
         self.degraded = 0
         self.skipped = 0
         self.skipped_first: list[int] = []
-        self.last_frame: int | None = None
 
     def __enter__(self) -> "ResultsFile":
         return self
@@ -409,7 +408,6 @@ class ResultsFile:
         except OSError as exc:
             raise self._fail(exc) from None
         self.count += 1
-        self.last_frame = result.frame
         if result.status != "ok":
             self.degraded += 1
         if frame_was_skipped(result.status):
