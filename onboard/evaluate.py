@@ -195,7 +195,9 @@ def relabel(results: list[dict], gt: GroundTruth) -> tuple[list[dict], GroundTru
             h = h @ gt.ego[m]
         if ok:
             ego[j] = h
-    return [dict(r, frame=j) for j, r in enumerate(results)], GroundTruth(boxes, ego, len(order))
+    # `recorded_frame` keeps the camera's number for what is reported (the selection frame)
+    return ([dict(r, frame=j, recorded_frame=k) for j, (r, k) in enumerate(zip(results, order))],
+            GroundTruth(boxes, ego, len(order)))
 
 
 def ego_errors_px(results: list[dict], gt: GroundTruth, camera: CameraModel) -> list[float]:
@@ -323,7 +325,8 @@ def tracker_figures(results: list[dict], gt: GroundTruth,
         "overlap_sd": float(arr.std()) if len(arr) else None,
         "pascal": float((arr > 0.5).mean()) if len(arr) else None,
         "false_tracks": false_tracks,
-        "selection_frame": first,
+        # the camera's frame number (relabel's results keep it beside their processing index)
+        "selection_frame": int(start.get("recorded_frame", first)),
         "selected": True,
     }
 

@@ -444,6 +444,19 @@ def test_tracker_leaves_the_selection_frame_out_and_scores_from_it_on():
     assert u["selection_frame"] == 2 and u["frames"] == 3 and u["pascal"] == pytest.approx(1 / 3)
 
 
+def test_the_selection_frame_is_the_cameras_frame_number_on_a_run_that_dropped_frames():
+    # a live run's results skip its dropped frames (0, 3, 5, 7 here): relabel numbers them 0..n-1
+    # to pair the truth, and the selection on camera frame 5 was reported as 2
+    from onboard.evaluate import relabel, tracker_figures
+
+    b = (10.0, 10.0, 10.0, 10.0)
+    gt = _gt({k: b for k in range(8)}, 8)
+    results = [_row(0, window=None, score=None), _row(3, window=None, score=None),
+               _selected(5, b), _row(7, b)]
+    t = tracker_figures(*relabel(results, gt))
+    assert t["selection_frame"] == 5 and t["frames"] == 1 and t["pascal"] == 1.0, t
+
+
 def test_window_pairs_after_a_skipped_frame_go_back_to_the_last_processed_frame():
     # the ground moves 4 px a frame to the left under a still target: truth box x = 100 - 4k;
     # prev_from_cur = T(4, 0) per frame.  Frame 2 is corrupt (skipped); frame 3's transform goes
