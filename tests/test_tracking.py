@@ -274,3 +274,20 @@ def test_dropped_frames_are_predicted_over_the_time_they_span(tmp_path: Path) ->
             for r in engine.feed(ev) if r.frame > pick and r.frame in gt.boxes]
     assert len(ious) >= 40
     assert np.mean(np.array(ious) > 0.5) >= 0.8, np.round(ious, 2)
+
+
+def test_a_target_carried_off_the_image_is_lost_not_tracked_on_the_replicated_border():
+    # A target at the top edge, the ground moved 16 px up: its box lies wholly above the image.
+    # The search there matches the border rows the patch replicates, and the step said "ok"
+    # (score ~0.9) with the box at y = -16 on every frame after.
+    ground = generated_texture(1)[: CAMERA.height_px, : CAMERA.width_px].copy()
+    tracker = TargetTracker(CAMERA)
+    tracker.start(ground, Box(300.0, 0.0, 12.0, 12.0))
+    moved_up = np.roll(ground, -16, axis=0)
+    step = tracker.step(moved_up, np.array([[1.0, 0, 0], [0, 1.0, 16.0], [0, 0, 1.0]]))
+    assert step.box is None and step.status == "lost: target left the image", step
+    assert tracker.step(moved_up, np.eye(3)).status == "inactive"
+    # half of it still inside (its centre on the top row): tracked
+    tracker.start(ground, Box(300.0, 0.0, 12.0, 12.0))
+    step = tracker.step(np.roll(ground, -6, axis=0), np.array([[1.0, 0, 0], [0, 1.0, 6.0], [0, 0, 1.0]]))
+    assert step.box is not None and step.status == "ok", step

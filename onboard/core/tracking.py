@@ -222,6 +222,11 @@ class TargetTracker:
         extent = rotated_ellipse_aabb if cfg.footprint == "ellipse" else rotated_aabb
         w, h = extent(self._size[0], self._size[1], self._theta)
         box = Box.centred(float(self._x[0]), float(self._x[2]), w, h)
+        if not self._centre_in_image(box):
+            # more than half of it beyond the edge: the search there matches the border pixels
+            # the patch replicates, and a box wholly above a 512² image came back "ok" at 0.9
+            self._active = False
+            return TrackStep(box=None, score=score, window=window, status="lost: target left the image")
         return TrackStep(box=box, score=score, window=window, status="; ".join([status, *notes]))
 
     def _size_problem(self) -> str | None:
@@ -338,6 +343,11 @@ class TargetTracker:
         speed = float(np.hypot(*v))
         if speed > vmax:
             self._x[[1, 3]] = v * (vmax / speed)
+
+    def _centre_in_image(self, box: Box) -> bool:
+        # pixel centres run 0..W-1: the image covers -0.5..W-0.5
+        return (-0.5 <= box.cx_px <= self.camera.width_px - 0.5
+                and -0.5 <= box.cy_px <= self.camera.height_px - 0.5)
 
     def _overlaps_image(self, box: Box) -> bool:
         return (
