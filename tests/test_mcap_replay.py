@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import json
 import math
 
 import numpy as np
@@ -588,6 +589,20 @@ def test_no_budget_gives_every_frame_the_full_work_and_says_the_results_differ(b
     assert len(out.read_text().splitlines()) == len(live)
 
 
+def test_no_segment_on_a_log_leaves_out_the_live_budgets_notes_on_the_work_it_does_not_do(budgeted, tmp_path):
+    """--no-segment on a log said "background skipped (budget)" on the frames the live budget
+    had skipped and "ok" on the others, with the same work done on all: 63 of 65 degraded."""
+    from onboard.cli import main
+
+    path, live = budgeted
+    assert any("background skipped (budget)" in r.status for r in live)
+    out = tmp_path / "r.jsonl"
+    assert main(["replay", str(path), "--out", str(out), "--no-progress", "--no-segment"]) == 0
+    statuses = [json.loads(line)["status"] for line in out.read_text().splitlines()]
+    assert len(statuses) == len(live)
+    assert not [s for s in statuses if "skipped (budget)" in s], statuses
+
+
 def test_a_replay_roi_says_when_the_logs_own_operator_command_replaces_it(golden):
     """--roi on a log: the log's own selection at frame 3 replaced the replay-time target, as it
     did live; the track jumped to the operator's target and nothing said so."""
@@ -656,7 +671,7 @@ def test_a_replay_writes_each_result_as_it_comes_and_keeps_none(golden, tmp_path
     assert [n for n, _, _ in seen] == list(range(1, len(live) + 1))
     assert seen[-1][1] > 0 and all(a <= b for (_, a, _), (_, b, _) in zip(seen, seen[1:]))
     assert {text for _, _, text in seen} == {"the previous replay\n"}
-    assert not part.exists() and (sink.count, sink.last_frame) == (len(live), live[-1].frame)
+    assert not part.exists() and (sink.count, json.loads(out.read_text().splitlines()[-1])["frame"]) == (len(live), live[-1].frame)
     # the same file as the replay's list written whole (but "ms", a measured time)
     whole = tmp_path / "whole.jsonl"
     write_results(whole, replay_mcap_file(path, ReplayOptions()))

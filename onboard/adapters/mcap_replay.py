@@ -781,6 +781,10 @@ def replay_mcap_file(
     # spans them, as after frames the camera dropped)
     lost_us, lost_next = flight.lost_frames_us, 0
     frames_fed = 0
+    # the budget's notes on work this replay's config does not do at all (--no-segment): the live
+    # budget's reasons, not this replay's, on frames alike with or without them
+    moot = ((SKIP_BACKGROUND, SKIP_REFINE) if not config.segment
+            else (SKIP_REFINE,) if not config.refine else ())
     lifted = 0  # frames whose logged plan left work out, given the full work (--no-budget)
     roi_fed = False
     # the log's own operator commands after the replay-time ROI: how many, the first's kind, and
@@ -823,6 +827,8 @@ def replay_mcap_file(
                     lifted += 1
                 item = dataclasses.replace(item, plan=None)
                 notes = tuple(n for n in notes or () if n not in (SKIP_BACKGROUND, SKIP_REFINE))
+            elif moot and notes:
+                notes = tuple(n for n in notes if n not in moot)
             start = time.perf_counter()
             results = feed_engine(engine, item)
             ms = (time.perf_counter() - start) * 1e3
