@@ -549,3 +549,24 @@ def test_elapsed_counts_only_forward_moves():
     assert e.at(700) == 1_000
     e.restart(5_000)
     assert e.at(4_000) == 0 and e.at(4_250) == 250
+
+
+@pytest.mark.parametrize("command, params", [
+    (mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, (0.0, 0.0, 0.05, 0.05)),     # the top-left corner
+    (mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, (0.3, 0.0, 0.35, 0.06)),     # the top edge
+    (mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, (0.95, 0.94, 1.0, 1.0)),     # the bottom-right corner
+    (mavlink.MAV_CMD_CAMERA_TRACK_POINT, (0.0, 0.0, 0.02)),               # a click in the corner
+    (mavlink.MAV_CMD_CAMERA_TRACK_POINT, (1.0, 1.0, 0.02)),
+])
+def test_a_box_at_the_image_edge_that_the_camera_accepts_the_engine_tracks(command, params):
+    # the camera acked the top and left edges "accepted" with x = x1·W − 0.5 = −0.5, and the
+    # engine then refused them ("ROI [-0.5, -0.5, ...] is not inside the image"), said on one
+    # frame's status only
+    from onboard.core.engine import validate_roi
+    from onboard.core.types import CameraModel
+
+    camera = CameraModel.from_sensor(width_px=W, height_px=H, focal_length_mm=3.5, sensor_width_mm=4.8,
+                                     sensor_height_mm=3.6, fps=15.0)
+    out = _component().receive(_cmd(command, *params), 0)
+    assert out.messages[0].result == mavlink.MAV_RESULT_ACCEPTED
+    assert validate_roi(out.commands[0].box, camera) is None, out.commands[0].box

@@ -63,6 +63,10 @@ def _first_line(exc: BaseException, limit: int) -> str:
     return (str(exc).strip().splitlines() or [""])[0][:limit]
 
 
+#: float32 MAVLink parameters: a box edge at the image edge comes back a few 1e-5 px over it
+_EDGE_TOLERANCE_PX = 1e-3
+
+
 def validate_roi(box: Box, camera: CameraModel) -> str | None:
     """Why a target box cannot be tracked, or None if it can."""
     if not box.is_finite():
@@ -71,8 +75,13 @@ def validate_roi(box: Box, camera: CameraModel) -> str | None:
         return f"ROI {box.w_px:g}x{box.h_px:g} px is too small (at least 4x4)"
     if box.w_px > camera.width_px * MAX_TARGET_FRACTION or box.h_px > camera.height_px * MAX_TARGET_FRACTION:
         return f"ROI {box.w_px:g}x{box.h_px:g} px is larger than half the image"
-    if box.x_px < 0 or box.y_px < 0 or box.x_px + box.w_px > camera.width_px or (
-        box.y_px + box.h_px > camera.height_px
+    # Pixel centres are whole numbers, so the image spans -0.5..W-0.5: the operator's box at the
+    # top or left edge (the camera component's x = x1·W − 0.5) starts at −0.5, and a check from 0
+    # refused it after the COMMAND_ACK had said "accepted".  Up to W, H on the right and bottom,
+    # as before: half a pixel over is harmless and a box to W was always taken.
+    if box.x_px < -0.5 - _EDGE_TOLERANCE_PX or box.y_px < -0.5 - _EDGE_TOLERANCE_PX or (
+        box.x_px + box.w_px > camera.width_px + _EDGE_TOLERANCE_PX) or (
+        box.y_px + box.h_px > camera.height_px + _EDGE_TOLERANCE_PX
     ):
         return (
             f"ROI {box.as_list()} is not inside the {camera.width_px}x{camera.height_px} image"
