@@ -112,6 +112,12 @@ def load_boxes(path: Path, *, target_id: int = 0) -> tuple[dict[int, Box], int]:
         frames = max(frames, k + 1)
         if i == target_id and vis:
             boxes[k] = Box(x, y, w, h)
+    ids = sorted({i for _, i in seen})
+    if ids and target_id not in ids:
+        # ids counted from 1 (masks.npz's labels are id + 1): scored as "no target in view", every
+        # track a false one, PASCAL 0 % with exit 0
+        raise UserError(f"{path}: no rows for object {target_id}, the target (ids {ids[0]}..{ids[-1]} "
+                        f"listed): the target is id {target_id}, the others 1, 2, ...")
     return boxes, frames
 
 

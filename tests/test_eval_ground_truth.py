@@ -53,6 +53,15 @@ def _stray_quote_in_a_long_file(rec: Path) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
+def _ids_from_one(rec: Path) -> None:
+    # DESIGN's masks read "i = object i": a third-party gt numbered its objects from 1, and eval
+    # scored it as the target never in view (PASCAL 0 %, every track a false one, exit 0)
+    path = rec / "gt" / "boxes.csv"
+    head, *rows = path.read_text().splitlines()
+    rows = [",".join([f, str(int(i) + 1), *rest]) for f, i, *rest in (r.split(",") for r in rows)]
+    path.write_text("\n".join([head, *rows]) + "\n")
+
+
 EGO_ROW = "1," + ",".join(["1.0", "0.0", "0.0", "0.0", "1.0", "0.0", "0.0", "0.0"])  # h8 follows
 
 CASES = {
@@ -77,6 +86,7 @@ CASES = {
     "not UTF-8": (_text("boxes.csv", b"frame,id,x,y,w,h,visible\n0,0,1,2,3,4,1 # caf\xe9\n"),
                   r"boxes\.csv is not UTF-8"),
     "an empty boxes.csv": (_text("boxes.csv", b""), r"boxes\.csv is empty"),
+    "ids from 1": (_ids_from_one, r"boxes\.csv: no rows for object 0, the target \(ids 1\.\.\d listed\)"),
     "ego without h0..h8": (_text("ego.csv", b"frame,a,b\n1,2,3\n"), r"ego\.csv: header .*h0,h1"),
     "ego short row": (_line("ego.csv", 3, "0,h1"), r"ego\.csv line 3: 2 fields"),
     "ego a word": (_line("ego.csv", 3, EGO_ROW + ",abc"), r"ego\.csv line 3: .*numbers"),
