@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy import ndimage
 
 from .types import Box
 
@@ -112,16 +113,30 @@ def label_objects(
     keep[0] = False  # the background label
     kept = np.flatnonzero(keep)
     clean = np.zeros(raw.shape, np.uint8)
+    # Each box is that of the object's own (raw) pixels, not of its closed component: OpenCV's
+    # closing treats beyond the image as foreground when it erodes, so a blob at the edge kept
+    # the 1-2 px its dilation had grown into the border, and its box reached past its mask.
+    spans: dict[int, tuple[int, int, int, int]] = {}  # label -> (x, y, w, h) of its raw pixels
     if len(kept) <= 16:
         # a few objects: fill each inside its own box (a full-frame lookup costs ~0.6 ms at 512²)
         for i in kept:
             x, y, w, h = (int(v) for v in stats[i, :4])
             inside = (labels[y : y + h, x : x + w] == i) & raw[y : y + h, x : x + w]
             clean[y : y + h, x : x + w][inside] = 255
+            cols, rows = np.flatnonzero(inside.any(axis=0)), np.flatnonzero(inside.any(axis=1))
+            if len(cols):
+                spans[int(i)] = (x + int(cols[0]), y + int(rows[0]),
+                                 int(cols[-1] - cols[0]) + 1, int(rows[-1] - rows[0]) + 1)
     else:
-        clean[keep[labels] & raw] = 255
-    order = kept[np.argsort(-area[kept], kind="stable")][:max_objects]
-    # statistics count pixel indices; a box's edges lie half a pixel outside its pixels' centres
-    boxes = tuple(Box(float(stats[i, 0]) - 0.5, float(stats[i, 1]) - 0.5,
-                      float(stats[i, 2]), float(stats[i, 3])) for i in order)
-    return Labelled(clean, boxes, labels, tuple(int(i) for i in order))
+        own = keep[labels] & raw
+        clean[own] = 255
+        for i, found in enumerate(ndimage.find_objects(np.where(own, labels, 0)), start=1):
+            if found is not None:
+                ys, xs = found
+                spans[i] = (xs.start, ys.start, xs.stop - xs.start, ys.stop - ys.start)
+    order = [int(i) for i in kept[np.argsort(-area[kept], kind="stable")] if int(i) in spans]
+    order = order[:max_objects]
+    # pixel indices; a box's edges lie half a pixel outside its pixels' centres
+    boxes = tuple(Box(spans[i][0] - 0.5, spans[i][1] - 0.5, float(spans[i][2]), float(spans[i][3]))
+                  for i in order)
+    return Labelled(clean, boxes, labels, tuple(order))
