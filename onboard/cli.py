@@ -75,7 +75,9 @@ def _replay_parser(subparsers) -> None:
     p.add_argument("--system-id", type=int, default=None, metavar="N",
                    help="a recording folder: take the telemetry of MAVLink system N (default: "
                         "the system that sent the most attitude/position messages)")
-    p.add_argument("--masks", type=Path, help="write foreground masks as DIR/NNNNNN.png")
+    p.add_argument("--masks", type=Path, metavar="DIR",
+                   help="write foreground masks as DIR/NNNNNN.png (frame number), for the "
+                   "frames the background model ran on; a frame without one says why in its status")
     p.add_argument("--out", type=Path, required=True, help="results.jsonl to write")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_run_replay)
