@@ -276,7 +276,33 @@ def config_from_dict(doc: dict[str, Any], *, name: str = "config", base_dir: str
             kw[key] = tuple(sorted(value.items()))
     cfg = ServiceConfig(**kw)
     _check_semantics(cfg, name)
+    if "camera" in doc or "budget" in doc:
+        # a service's config; the core's sections alone (a flight log's config.json, the warm-up
+        # child's) have no frame period of their own, and the default camera's refused replays
+        problem = lookahead_problem(cfg)
+        if problem is not None:
+            raise UserError(f"{name}: {problem}")
     return cfg
+
+
+def lookahead_problem(cfg: ServiceConfig) -> str | None:
+    """Why the service cannot run with this [sync] lookahead_us (it waits that long for each
+    frame's telemetry, so it must be below the frame period), or None.  Checked at load, so that
+    `onboard check-config` refuses what `onboard run` refused: any camera of 100 fps or more
+    with the default 10 ms."""
+    sync = dict(cfg.sync)
+    lookahead_us = int(sync.get("lookahead_us", SyncConfig().lookahead_us))
+    b, c = cfg.budget, cfg.camera
+    if b.period_ms > 0:
+        period_us, source = int(b.period_ms * 1000), f"[budget] period_ms {b.period_ms:g}"
+    else:
+        period_us, source = int(round(1e6 / c.fps)), f"[camera] fps {c.fps:g}"
+    if 0 <= lookahead_us < period_us:
+        return None
+    default = "" if "lookahead_us" in sync else " (the default)"
+    return (f"{source} gives a frame period of {period_us} us, not above [sync] lookahead_us "
+            f"{lookahead_us}{default}: lower lookahead_us"
+            + ("" if b.period_ms > 0 else " or set [budget] period_ms"))
 
 
 #: A serial device with the baud glued on (pymavlink's "DEV:BAUD", MAVProxy's "DEV,BAUD"); a
@@ -287,6 +313,11 @@ _GLUED_BAUD = re.compile(r"(.+)[:,](\d+)")
 #: than a rounded datasheet explains (a 1/2.3" sensor is 6.17x4.55 mm, 1.7 % off 4:3); the
 #: common frame shapes (4:3, 3:2, 5:4, 16:9) are 6.7 % or more apart.
 ASPECT_TOLERANCE = 0.05
+
+#: The highest rate a [mavlink] *_hz key may ask for.  Above it no autopilot delivers (ArduPilot
+#: sends a stream at most once per main-loop run, 400 Hz on a Copter; PX4's ATTITUDE follows its
+#: ~250 Hz attitude estimate), and past 65535 Hz REQUEST_DATA_STREAM cannot carry the rate at all.
+MAX_RATE_HZ = 1000.0
 
 #: The connection schemes MAVSDK 4 takes (udp:// and tcp:// are its deprecated spellings).
 _MAVSDK_SCHEMES = ("udpin", "udpout", "tcpin", "tcpout", "serial", "serial_flowcontrol", "udp", "tcp")
@@ -353,13 +384,28 @@ def _check_semantics(cfg: ServiceConfig, name: str) -> None:
                             f"{len(m.signing_key)} characters")
         if m.signing_key_file:
             raise UserError(f"{where}: give signing_key or signing_key_file, not both")
-    for k in ("attitude_hz", "position_hz", "gps_hz", "system_time_hz", "heartbeat_hz", "reconnect_s"):
-        if not getattr(m, k) > 0:
-            raise UserError(f"{where} {k}: expected a positive number, got {getattr(m, k)}")
+    for k in ("attitude_hz", "position_hz", "gps_hz", "system_time_hz", "heartbeat_hz"):
+        if not 0 < getattr(m, k) <= MAX_RATE_HZ:
+            raise UserError(f"{where} {k}: expected 0 < hz <= {MAX_RATE_HZ:g}, got {getattr(m, k)}")
+    if not m.reconnect_s > 0:
+        raise UserError(f"{where} reconnect_s: expected a positive number, got {m.reconnect_s}")
     c = cfg.camera
     if not c.source.strip():
         raise UserError(f'{name}: [camera] source: expected a device index ("0"), a file, an RTSP URL '
                         f'or a GStreamer pipeline, got {_show(c.source)}')
+    # fx <= 0 meant "use the lens and sensor", so a negative fx, an fy or a cx/cy off the image
+    # passed and were silently ignored (or, off the image, put the principal point there)
+    if c.fx < 0:
+        raise UserError(f"{name}: [camera] fx: expected a focal length in pixels > 0 (or 0: from the "
+                        f"lens and sensor), got {c.fx}")
+    if c.fy < 0 or (c.fy > 0 and not c.fx > 0):
+        raise UserError(f"{name}: [camera] fy: expected > 0 with fx (or 0: the same as fx), got {c.fy}"
+                        + ("" if c.fx > 0 else " without fx"))
+    for k, size, dim in (("cx", c.width, "width"), ("cy", c.height, "height")):
+        v = getattr(c, k)
+        if v != -1.0 and not 0 <= v <= size - 1:
+            raise UserError(f"{name}: [camera] {k}: expected a pixel of the image, 0..{size - 1} "
+                            f"([camera] {dim} {size}), or -1 for its centre, got {v}")
     # named here, not by CameraModel: its messages are in derived pixels (fx=-608.7) or none at all
     # (a zero sensor size divided by zero); the lens and sensor only count without fx
     for k in ("fps", *(("focal_length_mm", "sensor_width_mm", "sensor_height_mm") if not c.fx > 0 else ())):
@@ -479,7 +525,8 @@ def folder_problems(cfg: ServiceConfig) -> list[str]:
     A relative path is the config file's folder's (`ServiceConfig.path`), not the current
     folder's: under the unit that is /etc/teletrack, read-only to the service
     (ProtectSystem=strict), while its working directory is /var/lib/teletrack.  A relative
-    `results_jsonl` is said (a warning on the log, once per check) when the two differ, and a
+    path (`results_jsonl`, `dir`, `state_dir`, their defaults too) is said (a warning on the
+    log, once per check) when the two differ, and a
     problem with a relative path names where it resolved."""
     from .errors import UserError, check_writable
 
@@ -498,10 +545,30 @@ def folder_problems(cfg: ServiceConfig) -> list[str]:
         except UserError as exc:
             out.append(f"[log] {key} = {value!r}: {exc}" + relative)
             continue
-        if key == "results_jsonl" and relative:
-            log.warning("[log] results_jsonl = %r is relative: it is written to %s%s", value, where,
-                        relative)
+        if relative:
+            # the defaults of dir and state_dir ("logs", "state") are relative too: under the unit
+            # they are in /etc/teletrack, read-only there, and the start failed on them
+            default = " (the default)" if value == getattr(LogSection(), key) else ""
+            log.warning("[log] %s = %r%s is relative: it is written %s %s%s", key, value, default,
+                        "to" if key == "results_jsonl" else "in", where, relative)
     return out
+
+
+def camera_source_warning(cfg: ServiceConfig) -> str | None:
+    """A line for `onboard check-config` when [camera] source is a file that is not there (a
+    warning, not an error: it may be copied there later), else None.  The service waits for it
+    (retried every reconnect_s), and under the unit the start timed out and restarted for ever.
+    A device node (/dev/...) comes and goes with its cable; a URL, a pipeline or an index is not
+    a file."""
+    src = cfg.camera.source.strip()
+    if (src.isdigit() or "!" in src or "://" in src or re.match(r"[A-Za-z][\w+.-]*:", src)
+            or src.startswith("/dev/") or Path(src).exists()):
+        return None
+    where = "" if Path(src).is_absolute() else (
+        f" (a relative source is opened from the service's working directory, here {Path.cwd()}; "
+        f"/var/lib/teletrack under the unit)")
+    return (f"[camera] source = {src!r}: no such file{where}; the service waits for it, retrying "
+            f"every [camera] reconnect_s = {cfg.camera.reconnect_s:g} s")
 
 
 def _relative_note(cfg: ServiceConfig, value: str) -> str:

@@ -407,3 +407,96 @@ def test_the_default_log_rotates_before_its_index_or_a_fat32_card_would_grow_too
         assert 0 < service.log._rotate_bytes < 4 * 2**30
     finally:
         service.log.close()
+
+
+def test_a_lookahead_not_below_the_frame_period_is_refused_at_load(tmp_path):
+    """`check-config` passed `[camera] fps = 120` (a frame period of 8333 us under the default
+    10 ms lookahead) and `lookahead_us = 100000` at 15 fps; `onboard run` then exited 2 naming a
+    key the user never set, and not the file.  Refused at load, naming the file and both sides;
+    a flight log's engine sections alone (no frame period of their own) are not checked."""
+    assert _err({"camera": {"fps": 120.0}}) == (
+        "onboard.toml: [camera] fps 120 gives a frame period of 8333 us, not above [sync] "
+        "lookahead_us 10000 (the default): lower lookahead_us or set [budget] period_ms")
+    assert _err({"camera": {"fps": 15.0}, "sync": {"lookahead_us": 100_000}}) == (
+        "onboard.toml: [camera] fps 15 gives a frame period of 66667 us, not above [sync] "
+        "lookahead_us 100000: lower lookahead_us or set [budget] period_ms")
+    assert _err({"budget": {"period_ms": 5.0}}) == (
+        "onboard.toml: [budget] period_ms 5 gives a frame period of 5000 us, not above [sync] "
+        "lookahead_us 10000 (the default): lower lookahead_us")
+    config_from_dict({"camera": {"fps": 120.0}, "sync": {"lookahead_us": 5_000}})
+    config_from_dict({"camera": {"fps": 120.0}, "budget": {"period_ms": 20.0}})
+    config_from_dict({"sync": {"lookahead_us": 100_000}})  # a log's engine sections
+    (tmp_path / "fps120.toml").write_text("[camera]\nfps = 120.0\n")
+    with pytest.raises(UserError, match=r"^fps120\.toml: \[camera\] fps 120 "):
+        _check_config(tmp_path / "fps120.toml")
+
+
+def test_stream_rates_have_an_upper_bound():
+    """`attitude_hz = 100000` passed the check, then REQUEST_DATA_STREAM's uint16 rate raised
+    struct.error in the link and the other streams were never asked for."""
+    for key in ("attitude_hz", "position_hz", "gps_hz", "system_time_hz", "heartbeat_hz"):
+        assert _err({"mavlink": {key: 100000.0}}) == (
+            f"onboard.toml: [mavlink] {key}: expected 0 < hz <= 1000, got 100000.0")
+        assert _err({"mavlink": {key: 0.0}}) == f"onboard.toml: [mavlink] {key}: expected 0 < hz <= 1000, got 0.0"
+    config_from_dict({"mavlink": {"attitude_hz": 1000.0, "system_time_hz": 0.5}})
+
+
+def test_camera_intrinsics_that_would_be_ignored_or_off_the_image_are_refused():
+    """`fx = -5` fell back to the lens and sensor, `fy` without `fx` was ignored, and `cx = 5000`
+    at width 640 put the principal point off the image: all passed the check."""
+    assert _err({"camera": {"fx": -5.0}}) == ("onboard.toml: [camera] fx: expected a focal length in "
+                                              "pixels > 0 (or 0: from the lens and sensor), got -5.0")
+    assert _err({"camera": {"fy": 500.0}}) == ("onboard.toml: [camera] fy: expected > 0 with fx (or 0: "
+                                               "the same as fx), got 500.0 without fx")
+    assert "[camera] fy: expected > 0 with fx" in _err({"camera": {"fx": 500.0, "fy": -1.0}})
+    assert _err({"camera": {"fx": 500.0, "cx": 5000.0}}) == (
+        "onboard.toml: [camera] cx: expected a pixel of the image, 0..639 ([camera] width 640), "
+        "or -1 for its centre, got 5000.0")
+    assert "[camera] cy: expected a pixel of the image, 0..479" in _err({"camera": {"fx": 500.0, "cy": -3.0}})
+    cam = config_from_dict({"camera": {"fx": 500.0, "cx": 320.0, "cy": 240.0}}).camera.model()
+    assert (cam.fy_px, cam.cx_px, cam.cy_px) == (500.0, 320.0, 240.0)
+
+
+def test_check_config_warns_of_a_camera_file_that_is_not_there(tmp_path, monkeypatch, caplog):
+    """A file source that does not exist passed in silence; the service then waited for it, and
+    under the unit the start timed out and restarted for ever.  A warning (the file may come
+    later), not an error; a device node, an index, a URL or a pipeline is not warned of."""
+    import logging
+
+    caplog.set_level(logging.WARNING, logger="onboard.config")
+    monkeypatch.chdir(tmp_path)
+    config = tmp_path / "onboard.toml"
+    state = f'[log]\nmcap = false\nstate_dir = "{tmp_path / "state"}"\n'
+    config.write_text(f'[camera]\nsource = "{tmp_path / "video.mp4"}"\n' + state)
+    assert _check_config(config) == 0
+    assert [r.getMessage() for r in caplog.records] == [
+        f"[camera] source = '{tmp_path / 'video.mp4'}': no such file; the service waits for it, "
+        f"retrying every [camera] reconnect_s = 1 s"]
+    (tmp_path / "video.mp4").write_bytes(b"")
+    for source in (str(tmp_path / "video.mp4"), "0", "/dev/video7", "rtsp://10.0.0.5/cam",
+                   "videotestsrc ! appsink"):
+        caplog.clear()
+        config.write_text(f'[camera]\nsource = "{source}"\n' + state)
+        assert _check_config(config) == 0 and not caplog.records, source
+
+
+def test_check_config_warns_of_relative_default_log_folders(tmp_path, monkeypatch, caplog):
+    """A minimal config (no [log]) left `dir` and `state_dir` at "logs" and "state", taken from
+    the config's folder: /etc/teletrack, read-only under the unit, whose start then exited 2.
+    The check said nothing (it warned only of a relative results_jsonl)."""
+    import logging
+
+    caplog.set_level(logging.WARNING, logger="onboard.config")
+    etc, var = tmp_path / "etc", tmp_path / "var"
+    etc.mkdir()
+    var.mkdir()
+    config = etc / "onboard.toml"
+    config.write_text('[camera]\nsource = "0"\n')
+    monkeypatch.chdir(var)
+    assert _check_config(config) == 0
+    note = (f"(a relative path in the config is taken from the config's folder, {etc}, not from the "
+            f"current one; give an absolute path)")
+    assert [r.getMessage() for r in caplog.records] == [
+        f"[log] dir = 'logs' (the default) is relative: it is written in {etc / 'logs'} {note}",
+        f"[log] state_dir = 'state' (the default) is relative: it is written in {etc / 'state'} {note}"]
+    assert sorted(p.name for p in etc.iterdir()) == ["onboard.toml"]  # nothing made
