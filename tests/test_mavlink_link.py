@@ -956,3 +956,33 @@ def test_the_live_link_takes_the_autopilots_timesync_requests_not_replies():
     clocks = [e for e in events if isinstance(e, ClockSample)]
     assert len(clocks) == 1 and clocks[0].boot_us == 42_050_000
     assert len(events) == 2  # and the ATTITUDE
+
+
+def test_a_rate_no_request_can_carry_does_not_end_the_other_requests(monkeypatch, caplog):
+    """`attitude_hz = 100000` (which the config now refuses) raised struct.error in the
+    REQUEST_DATA_STREAM fallback (a uint16 rate): a traceback from the loop's callback, and
+    POSITION and EXTENDED_STATUS were never asked for.  The rate is capped at what the field
+    holds; a value that is no rate at all (NaN) is said once and only that stream is skipped."""
+    import onboard.adapters.mavlink as link_module
+
+    monkeypatch.setattr(link_module, "STREAM_FALLBACK_AFTER_US", 200_000)
+
+    async def main(cfg):
+        async with _running_link(cfg=cfg) as (port, got, link):
+            ap = Peer(port, sysid=1, compid=1)
+            ap.send(_autopilot_heartbeat())
+            await asyncio.sleep(0.6)  # past the fallback's wait (0.2 s here); nothing is ACKed
+            ap.send(_autopilot_heartbeat())
+            await asyncio.sleep(0.2)
+            return ap.received()
+
+    asked = asyncio.run(main({"attitude_hz": 100_000.0}))
+    streams = {m.req_stream_id: m.req_message_rate for m in asked if m.get_type() == "REQUEST_DATA_STREAM"}
+    assert streams == {mavlink.MAV_DATA_STREAM_EXTRA1: 65535, mavlink.MAV_DATA_STREAM_POSITION: 10,
+                       mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: 5}, asked
+    caplog.set_level(logging.WARNING, logger="onboard.adapters.mavlink")
+    asked = asyncio.run(main({"attitude_hz": float("nan")}))
+    kinds = [m.get_type() for m in asked]
+    assert kinds.count("COMMAND_LONG") == 3 and kinds.count("REQUEST_DATA_STREAM") == 2, kinds
+    bad = [r.getMessage() for r in caplog.records if "attitude_hz" in r.getMessage()]
+    assert len(bad) == 1 and "[mavlink] attitude_hz = nan is not a rate in Hz" in bad[0], bad

@@ -449,6 +449,7 @@ class MavlinkLink:
         # when REQUEST_DATA_STREAM is due unless SET_MESSAGE_INTERVAL is accepted first (None: not)
         self._fallback_due_us: int | None = None
         self.interval_accepted = False  # the autopilot followed ACKed SET_MESSAGE_INTERVAL ACCEPTED
+        self._bad_rates_said: set[str] = set()  # [mavlink] *_hz keys that are no rate, said once
         # the followed autopilot's latest time_boot_ms (BOOT_CLOCK_TYPES) and whose it was
         self._boot_ms: tuple[tuple[int, int], int] | None = None
         self._rebooted = False  # it rebooted since the streams were last asked for: ask again
@@ -586,22 +587,41 @@ class MavlinkLink:
                 self.request_data_streams(sysid, compid)
 
     def request_streams(self, sysid: int, compid: int) -> None:
-        c = self.config
-        for msg_id, hz in ((mavlink.MAVLINK_MSG_ID_ATTITUDE, c.attitude_hz),
-                           (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, c.position_hz),
-                           (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, c.gps_hz),
-                           (mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, c.system_time_hz)):
-            self.send(mavlink.MAVLink_command_long_message(
-                sysid, compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 1e6 / hz, 0, 0, 0, 0, 0))
+        for key, msg_id in (("attitude_hz", mavlink.MAVLINK_MSG_ID_ATTITUDE),
+                            ("position_hz", mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT),
+                            ("gps_hz", mavlink.MAVLINK_MSG_ID_GPS_RAW_INT),
+                            ("system_time_hz", mavlink.MAVLINK_MSG_ID_SYSTEM_TIME)):
+            hz = self._rate(key)
+            if hz is not None:
+                # at least 1 us: an interval of 0 is the autopilot's default rate, not the fastest
+                self.send(mavlink.MAVLink_command_long_message(
+                    sysid, compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, max(1.0, 1e6 / hz),
+                    0, 0, 0, 0, 0))
 
     def request_data_streams(self, sysid: int, compid: int) -> None:
         """The deprecated stream request, for an autopilot that did not accept SET_MESSAGE_INTERVAL
         (rates in whole Hz; on ArduPilot it sets the port's SRn_* parameters)."""
-        c = self.config
-        for stream, hz in ((mavlink.MAV_DATA_STREAM_EXTRA1, c.attitude_hz),
-                           (mavlink.MAV_DATA_STREAM_POSITION, c.position_hz),
-                           (mavlink.MAV_DATA_STREAM_EXTENDED_STATUS, c.gps_hz)):
-            self.send(mavlink.MAVLink_request_data_stream_message(sysid, compid, stream, max(1, round(hz)), 1))
+        for key, stream in (("attitude_hz", mavlink.MAV_DATA_STREAM_EXTRA1),
+                            ("position_hz", mavlink.MAV_DATA_STREAM_POSITION),
+                            ("gps_hz", mavlink.MAV_DATA_STREAM_EXTENDED_STATUS)):
+            hz = self._rate(key)
+            if hz is not None:
+                # the rate is a uint16: 100000 Hz raised struct.error, and the streams after it
+                # were never asked for
+                rate = min(0xFFFF, max(1, round(hz)))
+                self.send(mavlink.MAVLink_request_data_stream_message(sysid, compid, stream, rate, 1))
+
+    def _rate(self, key: str) -> float | None:
+        """[mavlink] `key` in Hz, or None (said once) when it is no rate: the config check
+        refuses it, a config built around that check must not end the other requests."""
+        hz = getattr(self.config, key)
+        if isinstance(hz, (int, float)) and math.isfinite(hz) and hz > 0:
+            return float(hz)
+        if key not in self._bad_rates_said:
+            self._bad_rates_said.add(key)
+            log.warning("mavlink %s: [mavlink] %s = %r is not a rate in Hz: that stream is not asked "
+                        "for", self.config.connection, key, hz)
+        return None
 
     # ------------------------------------------------------------------------------- running
 
