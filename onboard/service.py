@@ -12,7 +12,7 @@ Tasks (all under one ``asyncio.TaskGroup``; any failure ends them all and is re-
   behind compute, so compute cannot starve the heartbeat.
 * **camera** — a capture thread (:mod:`onboard.adapters.camera`) fills a newest-frame slot.
 * **process** — takes the newest frame captured at ``t``; waits until the companion clock reaches
-  ``t + lookahead`` (``SyncConfig.lookahead_us``, 20 ms by default) so the telemetry *around* the
+  ``t + lookahead`` (``SyncConfig.lookahead_us``, 10 ms by default) so the telemetry *around* the
   capture time is in and the attitude is interpolated, not extrapolated; takes the telemetry received
   up to ``t + lookahead`` (in arrival order; later packets wait for the next frame — exactly the merge
   offline replay does, ``onboard.replay.merged_events``) and the operator's commands; asks the frame
@@ -85,7 +85,7 @@ from onboard.adapters.camera import CameraReader, FrameSource, NewestFrameSlot
 from onboard.adapters.mavlink import LinkTelemetry, MavlinkLink, MavsdkTelemetry, companion_now_us
 from onboard.adapters.retry_log import RetryWarnings
 from onboard.camera_component import CameraComponent, CameraIdentity
-from onboard.config import ServiceConfig
+from onboard.config import ServiceConfig, lookahead_problem
 from onboard.core.budget import FrameBudget
 from onboard.core.frame_check import frame_problem
 from onboard.core.settings import POSITION_SOURCES
@@ -442,6 +442,9 @@ class ServiceSummary:
     telemetry_ignored: int = 0  # telemetry from senders other than the autopilot followed
     results_lines_dropped: int = 0  # [log] results_jsonl lines that could not be written
     link_send_errors: int = 0  # MAVLink datagrams the system refused to send (LinkStats.send_errors)
+    mcap: bool = False  # the run had a flight log ([log] mcap, or one given to run_service)
+    log_state: str = ""  # the flight log's LogState.state at the stop ("stopped: <why>", ...)
+    corrupt_frames: int = 0  # frames not processed: wrong size or pixel format (`frame_problem`)
 
 
 #: frames whose latency and compute time the stop line's percentiles are taken over (the last
@@ -479,11 +482,25 @@ def log_files(service_log: Any) -> tuple[str, ...]:
     return tuple(getattr(state, "files", ()) or ())
 
 
-def describe_log(files: tuple[str, ...], *, mcap: bool) -> str:
+def describe_log(files: tuple[str, ...], *, mcap: bool, state: str = "") -> str:
+    """The start and stop lines' word on the flight log.  `mcap`: [log] mcap as configured (a
+    log stopped before its first file was called "[log] mcap = false"); `state`: the logger's
+    (LogState.state), so that a log that stopped is not taken for the whole flight's."""
+    if state.startswith("stopped: "):
+        why = state[len("stopped: "):]
+        if not files:
+            return f"log stopped: {why} before its first file"
+        more = len(files) - 1
+        return f"log stopped: {why} after {files[-1]}" + (f" ({more + 1} files)" if more else "")
     if not files:
         return "log on" if mcap else "no MCAP log ([log] mcap = false)"
     more = len(files) - 1
     return f"log {files[0]}" + (f" and {more} more file{'s' if more > 1 else ''}" if more else "")
+
+
+def log_state(service_log: Any) -> str:
+    """The flight log's state ("recording", "closed", "stopped: <why>"), "" for another log."""
+    return str(getattr(getattr(service_log, "state", None), "state", "") or "")
 
 
 class Service:
@@ -517,11 +534,10 @@ class Service:
         b = config.budget
         period_us = int(b.period_ms * 1000) if b.period_ms > 0 else self.camera.frame_period_us
         self.lookahead_us = int(config.engine_config().sync.lookahead_us)
-        if not 0 <= self.lookahead_us < period_us:
-            from onboard.errors import UserError
-
-            raise UserError(f"[sync] lookahead_us {self.lookahead_us} must be below the frame period "
-                            f"({period_us} us)")
+        # checked at load (`config.lookahead_problem`); here too for a config built without
+        # a [camera] or [budget] table, which load does not check against the frame period
+        if (problem := lookahead_problem(config)) is not None:
+            raise UserError(problem)
         self.budget = FrameBudget(period_us, lookahead_us=self.lookahead_us, headroom=b.headroom)
         self._commands: list[tuple[Command, int]] = []
         # link messages in arrival order, each with its raw bytes (for the log) and its telemetry
@@ -549,7 +565,8 @@ class Service:
                                                            "lookahead_us": self.lookahead_us}},
                                   never_overwrite=True,
                                   rotate_bytes=int(config.log.rotate_mb * 1e6) or None,
-                                  min_free_bytes=int(config.log.min_free_mb * 1e6))
+                                  min_free_bytes=int(config.log.min_free_mb * 1e6),
+                                  floor_name=f"[log] min_free_mb = {config.log.min_free_mb:g}")
         elif service_log is not None:
             self.mcap = True
         self.downlink = DownlinkSink(config.downlink.host, config.downlink.port) if config.downlink.enabled else None
@@ -567,6 +584,10 @@ class Service:
         self._dropped_seen = 0
         self._engine_errors_logged: set[str] = set()
         self._engine_error_repeats = RetryWarnings(log, "engine")
+        # frames the engine cannot take (a source of another size than [camera] width/height):
+        # each one's status said so, the journal did not, and the 100-frame line looked healthy
+        self.corrupt_frames = 0
+        self._corrupt_warnings = RetryWarnings(log, "corrupt frames")
         self.slot: NewestFrameSlot | None = None
         self._source: Any = None  # the frame source `run` started
         self._stop_event = asyncio.Event()  # `run`'s stop
@@ -741,6 +762,8 @@ class Service:
             self._engine.feed(c)
         why = frame_problem(frame.image, self.camera)
         if why is not None:
+            self.corrupt_frames += 1
+            self._corrupt_warnings.failed(self._corrupt_message(frame.image, why))
             # a camera can hand over a broken frame (renegotiated caps, a torn read): report it as
             # the engine's degraded result and log it as corrupt rather than let it end the service
             log_corrupt = getattr(self.log, "log_corrupt_frame", None)
@@ -759,6 +782,18 @@ class Service:
         if error is not None:
             self._log_engine_error(frame.index, error)
         return result, (time.perf_counter_ns() - t0) // 1000, frame.image
+
+    def _corrupt_message(self, image: Any, why: str) -> str:
+        """The journal's line for frames the engine cannot take; the same for every such frame
+        (no frame number), so that RetryWarnings says it once, then once a minute."""
+        msg = f"camera {self.config.camera.source}: frames not processed: {why}"
+        shape = getattr(image, "shape", ())
+        w, h = self.camera.width_px, self.camera.height_px
+        if len(shape) >= 2 and (shape[1], shape[0]) != (w, h):
+            msg += (f" ([camera] width = {w}, height = {h}): set them to the source's "
+                    f"{shape[1]}x{shape[0]}, or have the source scale its frames to {w}x{h} (GStreamer: "
+                    f"videoscale ! video/x-raw,width={w},height={h})")
+        return msg + "; each such frame is counted, and its result says so"
 
     def _log_engine_error(self, index: int, error: Exception) -> None:
         """The engine skipped a frame whose work raised (its result says so): each kind of error
@@ -871,10 +906,11 @@ class Service:
             if self.frames % 100 == 0:
                 down = "" if self.downlink is None or self.downlink.state == "up" else \
                     f"; downlink {self.downlink.state}"
-                log.info("%d frames, latency p50 %.1f ms, %d budget misses, %d dropped%s",
+                corrupt = f", {self.corrupt_frames} corrupt (not processed)" if self.corrupt_frames else ""
+                log.info("%d frames, latency p50 %.1f ms, %d budget misses, %d dropped%s%s",
                          self.frames, _pct(list(itertools.islice(reversed(self.latencies_ms), 100)), 50),
                          self.budget.stats.misses,
-                         self.slot.dropped, down)
+                         self.slot.dropped, corrupt, down)
 
     # ------------------------------------------------------------------------------- running
 
@@ -922,7 +958,7 @@ class Service:
                 log.info("started: %s, camera %s %dx%d @ %g fps, %s, %s", self._telemetry_source(),
                          cfg.camera.source, self.camera.width_px, self.camera.height_px, self.camera.fps,
                          f"downlink {cfg.downlink.host}:{cfg.downlink.port}" if self.downlink else "no downlink",
-                         describe_log(log_files(self.log), mcap=self.mcap))
+                         describe_log(log_files(self.log), mcap=self.mcap, state=log_state(self.log)))
                 tg.create_task(self._duties(), name="duties")
                 if self.downlink is not None:
                     # its task opens it, and never raises: a ground host that does not resolve
@@ -991,6 +1027,7 @@ class Service:
             previews_sent=self.previews_sent, selections_on_past_frames=self.selections_on_past_frames,
             warm_up_ms=self.warm_up_ms, warm_up_abandoned=self.warm_up_abandoned,
             engine_errors=int(getattr(self._engine, "errors", 0)), log_files=log_files(self.log),
+            mcap=self.mcap, log_state=log_state(self.log), corrupt_frames=self.corrupt_frames,
             downlink_state="off" if self.downlink is None else self.downlink.state,
             telemetry_ignored=self.link.stats.telemetry_ignored,
             results_lines_dropped=0 if self.results_file is None else self.results_file.dropped_lines,

@@ -18,12 +18,21 @@ if TYPE_CHECKING:  # the service is imported by the verb that runs it, not by th
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    run = subparsers.add_parser("run", help="run the live on-board service (MAVLink camera component)")
+    run = subparsers.add_parser(
+        "run", help="run the live on-board service (MAVLink camera component)",
+        epilog="exit status: 0 stopped (SIGINT/SIGTERM, or a file camera ended); 2 a bad config "
+               "(the unit does not restart it); 75 refused for now, e.g. a MAVLink port another "
+               "process holds (the unit restarts it)")
     run.add_argument("--config", required=True, metavar="F", help="service config (TOML)")
-    run.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    run.add_argument("--log-level", default="INFO", type=str.upper, metavar="LEVEL",
+                     choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+                     help="least severe journal lines shown: DEBUG, INFO (default), WARNING or ERROR")
     run.set_defaults(func=_run)
     check = subparsers.add_parser("check-config", help="load and check a service config, print a one-line summary of it")
-    check.add_argument("config", metavar="F")
+    check.add_argument("config", metavar="F",
+                       help="service config (TOML) to check, as the service loads it; [log] dir, "
+                            "state_dir and results_jsonl are tried by writing a probe file in them, "
+                            "removed again with any folder made for it (nothing is left behind)")
     check.set_defaults(func=_check)
 
 
@@ -37,8 +46,12 @@ def _check_folders(cfg) -> None:
 
 
 def _check(args: argparse.Namespace) -> int:
+    from onboard.config import camera_source_warning
+
     cfg = load_config(args.config)  # raises UserError naming the bad key/value
     _check_folders(cfg)
+    if (warning := camera_source_warning(cfg)) is not None:
+        logging.getLogger("onboard.config").warning("%s", warning)
     cam = cfg.camera.model()
     print(f"{args.config}: ok — mavlink {cfg.mavlink.connection} (system {cfg.mavlink.system_id}, "
           f"component {cfg.mavlink.component_id}, signing {'on' if cfg.mavlink.key_bytes(Path(cfg.base_dir)) else 'off'}), "
@@ -57,6 +70,8 @@ def stop_line(s: ServiceSummary) -> str:
 
     parts = [f"stopped: {s.frames} frames, {s.budget_misses} budget misses, {s.dropped_frames} dropped",
              f"latency p50 {_ms(s.latency_p50_ms)} p99 {_ms(s.latency_p99_ms)}"]
+    if s.corrupt_frames:
+        parts.append(f"{s.corrupt_frames} corrupt frames not processed")
     if s.engine_errors:
         parts.append(f"{s.engine_errors} skipped by engine errors")
     if s.telemetry_ignored:
@@ -67,7 +82,7 @@ def stop_line(s: ServiceSummary) -> str:
         parts.append(f"{s.results_lines_dropped} results_jsonl lines not written")
     if s.downlink_state not in ("up", "off"):
         parts.append(f"downlink {s.downlink_state}")
-    parts.append(describe_log(s.log_files, mcap=bool(s.log_files)))
+    parts.append(describe_log(s.log_files, mcap=s.mcap, state=s.log_state))
     return ", ".join(parts)
 
 
@@ -79,7 +94,22 @@ def _exit_now(status: int) -> None:
     os._exit(status)
 
 
+#: OpenCV's own logging, set as the unit sets it unless the user did: without a camera, each
+#: open attempt (one a second) printed ~12 lines of V4L2/FFMPEG/Orbbec probing to the terminal
+#: of an `onboard run` by hand; the service's own line says it once a minute.
+OPENCV_QUIET = {"OPENCV_LOG_LEVEL": "ERROR", "OPENCV_VIDEOIO_PRIORITY_OBSENSOR": "0"}
+
+
+def quiet_opencv(env: dict | None = None) -> None:
+    """Set `OPENCV_QUIET` in `env` (os.environ) where unset; before cv2 is imported, which
+    reads them (the run path imports it with onboard.service)."""
+    target = os.environ if env is None else env
+    for key, value in OPENCV_QUIET.items():
+        target.setdefault(key, value)
+
+
 def _run(args: argparse.Namespace) -> int:
+    quiet_opencv()  # before onboard.service, which imports cv2
     from onboard.errors import UserError
     from onboard.service import ServiceSummary, run_service
 

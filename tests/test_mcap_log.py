@@ -170,3 +170,47 @@ def test_never_overwrite_takes_a_free_name_and_keeps_its_rotations(tmp_path):
     third = _frames_log(tmp_path / "orphan.mcap", 1, never_overwrite=True)
     assert third.state.files == (str(tmp_path / "orphan-2.mcap"),)
     assert (tmp_path / "orphan_001.mcap").read_bytes() == b"x"
+
+
+def test_a_log_that_stops_says_so_once_naming_why_the_file_and_the_floor(tmp_path, caplog):
+    """The log stopping (below the floor at the start or mid-flight, a write error) was said
+    nowhere but in the downlink's STATUS: the journal stayed silent while tracking went on."""
+    import logging
+
+    caplog.set_level(logging.WARNING, logger="onboard.adapters.mcap_log")
+
+    def said():
+        return [r.getMessage() for r in caplog.records if r.name == "onboard.adapters.mcap_log"]
+
+    McapLogger(tmp_path / "a.mcap", min_free_bytes=10**8, free_bytes=lambda: 10**6,
+               floor_name="[log] min_free_mb = 100").log_telemetry(_att(1))
+    assert said() == ["flight log stopped: free disk space 1 MB below floor 100 MB (the floor is "
+                      "[log] min_free_mb = 100), before its first file; tracking goes on, later "
+                      "inputs are not logged"]
+    caplog.clear()
+    free = [10**9]
+    log = McapLogger(tmp_path / "b.mcap", min_free_bytes=10**8, free_bytes=lambda: free[0],
+                     floor_name="[log] min_free_mb = 100")
+    for k in range(60):
+        if k == 20:
+            free[0] = 10**7
+        log.log_telemetry(_att(k * 100_000))
+    log.close()
+    assert said() == [f"flight log stopped: free disk space 10 MB below floor 100 MB (the floor is "
+                      f"[log] min_free_mb = 100), after {tmp_path / 'b.mcap'}; tracking goes on, "
+                      f"later inputs are not logged"]
+    caplog.clear()
+
+    class Full(io.BytesIO):
+        def write(self, b):
+            if self.tell() > 2000:
+                raise OSError(28, "No space left on device")
+            return super().write(b)
+
+    log = McapLogger(Full(), flush_interval_us=1)
+    for k in range(50):
+        log.log_telemetry(_att(k * 1000))
+    log.close()
+    assert log.state.state == "stopped: write error: [Errno 28] No space left on device"
+    assert said() == ["flight log stopped: write error: [Errno 28] No space left on device, after "
+                      "<stream>; tracking goes on, later inputs are not logged"], said()

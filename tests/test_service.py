@@ -613,10 +613,12 @@ class _FrameBurst:
     """A frame source of `n` small frames at `fps` (the first stamped `first_ahead_us` ahead of the
     clock), then the end of the source, as a file camera ends."""
 
-    def __init__(self, slot, n: int = 20, fps: float = 30.0, first_ahead_us: int = 0) -> None:
+    def __init__(self, slot, n: int = 20, fps: float = 30.0, first_ahead_us: int = 0,
+                 size: tuple[int, int] = (160, 120)) -> None:
         import threading
 
         self.slot, self.n, self.fps, self.first_ahead_us = slot, n, fps, first_ahead_us
+        self.size = size  # (width, height) of the frames, the config's 160x120 unless told
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -638,7 +640,7 @@ class _FrameBurst:
             for k in range(self.n):
                 if self._stop.is_set():
                     break
-                image = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+                image = rng.integers(0, 255, (self.size[1], self.size[0], 3), dtype=np.uint8)
                 self.slot.put(Frame(k, companion_now_us() + (self.first_ahead_us if k == 0 else 0), image))
                 time.sleep(1.0 / self.fps)
         finally:
@@ -804,3 +806,46 @@ def test_each_frame_says_when_the_telemetry_is_another_systems_autopilot(tmp_pat
     posed = [r for r in run.results if r.pose is not None]  # once its telemetry came, that is
     assert len(posed) >= 10 and all(note in r.status for r in posed), [r.status for r in posed[:5]]
     assert run.results[-1].status == note  # nothing else wrong with the frame
+
+
+def test_a_stopped_flight_log_is_said_as_stopped_in_the_stop_line():
+    """A log stopped before its first file (below `[log] min_free_mb` at the start) read "no
+    MCAP log ([log] mcap = false)" with mcap = true, and one stopped mid-flight "log FILE", as if
+    the file held the whole flight."""
+    from onboard.service import ServiceSummary, describe_log
+    from onboard.service_cli import stop_line
+
+    fields = dict(frames=10, budget_misses=0, dropped_frames=0, latency_p50_ms=20.0, latency_p99_ms=30.0,
+                  compute_p50_ms=12.0, background_skipped=0, commands_accepted=0, commands_denied=0,
+                  commands_refused_signing=0, heartbeats_sent=5, status_sent=0, telemetry_events=0,
+                  first_heartbeat_s=0.5, mcap=True)
+    floor = "stopped: free disk space 2 MB below floor 200 MB"
+    assert stop_line(ServiceSummary(**fields, log_state=floor)).endswith(
+        ", log stopped: free disk space 2 MB below floor 200 MB before its first file")
+    assert stop_line(ServiceSummary(**fields, log_state=floor, log_files=("/l/a.mcap", "/l/a_001.mcap"))).endswith(
+        ", log stopped: free disk space 2 MB below floor 200 MB after /l/a_001.mcap (2 files)")
+    assert stop_line(ServiceSummary(**fields, log_state="closed", log_files=("/l/a.mcap",))).endswith(", log /l/a.mcap")
+    assert describe_log((), mcap=True, state=floor) == (
+        "log stopped: free disk space 2 MB below floor 200 MB before its first file")  # the start line
+    assert describe_log((), mcap=True, state="recording") == "log on"
+
+
+def test_frames_of_another_size_than_the_config_are_said_and_counted(tmp_path, caplog, compiled_kernels):
+    """A source giving 320x240 to a config of 160x120: every frame was "corrupt frame: size ..." in
+    its result, while the journal stayed silent and the 100-frame and stop lines looked healthy.
+    One warning naming both sizes and the keys (repeats held back, as retries are), and a count."""
+    import logging
+
+    from onboard.service_cli import stop_line
+
+    caplog.set_level(logging.INFO, logger="onboard.service")
+    summary, _ = _run_burst(_quiet_config(tmp_path, _free_port()), size=(320, 240), n=115, fps=50.0)
+    assert summary.frames >= 100 and summary.corrupt_frames == summary.frames
+    said = [r.getMessage() for r in caplog.records if r.levelname == "WARNING" and "not processed" in r.getMessage()]
+    assert said == [f"camera {tmp_path / 'none.avi'}: frames not processed: size 320x240 is not the camera's "
+                    "160x120 ([camera] width = 160, height = 120): set them to the source's 320x240, or have "
+                    "the source scale its frames to 160x120 (GStreamer: videoscale ! "
+                    "video/x-raw,width=160,height=120); each such frame is counted, and its result says so"], said
+    assert f", {summary.frames} corrupt frames not processed, " in stop_line(summary)
+    periodic = [r.getMessage() for r in caplog.records if r.getMessage().startswith("100 frames, ")]
+    assert len(periodic) == 1 and ", 100 corrupt (not processed)" in periodic[0], periodic

@@ -291,3 +291,35 @@ def test_onboard_run_refuses_a_mavlink_port_another_process_holds(tmp_path):
         f"onboard: error: [mavlink] connection udpin:127.0.0.1:{port}: port {port} on 127.0.0.1 is taken "
         f"([Errno 98] Address already in use), still after "), errors
     assert not list((tmp_path / "logs").glob("*.mcap"))
+
+
+@pytest.mark.skipif(Path("/dev/video99").exists(), reason="this machine has a /dev/video99")
+def test_onboard_run_by_hand_keeps_opencv_quiet_without_a_camera(tmp_path, compiled_kernels):
+    """The unit sets OPENCV_LOG_LEVEL and OPENCV_VIDEOIO_PRIORITY_OBSENSOR; `onboard run` by hand
+    (the integrator's first run, before the unit) printed ~12 lines of OpenCV's V4L2/FFMPEG/Orbbec
+    probing a second while no camera opened.  The run sets them where the user did not; the
+    service's own line says it."""
+    from onboard.service_cli import quiet_opencv
+
+    config = _flight_config(tmp_path, _free_udp_port())
+    config.write_text(re.sub(r'source = ".*"', 'source = "99"', config.read_text()))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("OPENCV_")} | {"PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-m", "onboard.cli", "run", "--config", str(config)],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        time.sleep(4.0)  # three or four open attempts, reconnect_s (1 s) apart
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(30)
+        out = proc.stdout.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        proc.stdout.close()
+    assert rc == 0, out[-3000:]
+    assert "camera '99' did not open" in out, out[-3000:]
+    noise = [l for l in out.splitlines() if not re.match(r"(INFO|WARNING|ERROR) onboard", l)]
+    assert noise == [], out[-3000:]
+    mine = {"OPENCV_LOG_LEVEL": "DEBUG"}
+    quiet_opencv(mine)  # what the user set stays
+    assert mine == {"OPENCV_LOG_LEVEL": "DEBUG", "OPENCV_VIDEOIO_PRIORITY_OBSENSOR": "0"}

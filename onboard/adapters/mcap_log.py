@@ -47,7 +47,8 @@ across files.  ``never_overwrite`` (the service's flight logs): when ``NAME.mcap
 is on disk the log is ``NAME-2.mcap`` (then ``-3`` …; never ``_NNN``, the rotations' suffix), and
 every file is created exclusively, so an earlier flight is never written over (``state.files``
 names what was written).  Disk floor: when free space drops below ``min_free_bytes`` the logger finishes the
-file, stops, and raises ``alarm``; later inputs are counted in ``dropped`` (tracking goes on — the
+file, stops, raises ``alarm`` and says so once (a WARNING on this module's logger, naming why, the
+file and the floor's key, `floor_name`); later inputs are counted in ``dropped`` (tracking goes on — the
 logger never raises into the caller after construction).  ``close()`` (SIGTERM path) finishes cleanly.
 
 Public API
@@ -70,6 +71,7 @@ from __future__ import annotations
 import dataclasses
 import glob
 import json
+import logging
 import shutil
 import threading
 import zlib
@@ -101,6 +103,8 @@ from onboard.core.types import (
     StopTracking,
 )
 from onboard.results_jsonl import results_record
+
+log = logging.getLogger(__name__)
 
 FORMAT_VERSION = "1"
 JPEG_QUALITY = 90
@@ -256,8 +260,10 @@ class McapLogger:
         chunk_size: int = 256 * 1024,
         free_bytes: Callable[[], int] | None = None,
         never_overwrite: bool = False,
+        floor_name: str = "min_free_bytes",
     ) -> None:
         self._lock = threading.Lock()
+        self._floor_name = floor_name  # how the warning names the floor (the service's config key)
         self._never_overwrite = bool(never_overwrite)
         self._camera = camera
         self._config = dict(config or {})
@@ -289,8 +295,8 @@ class McapLogger:
         self._channels: dict[str, int] = {}
         self._file_start_us: int | None = None
         self._last_flush_us: int | None = None
-        if self._free() < self._min_free:
-            self._stop(f"free disk space {self._free() / 1e6:.0f} MB below floor {self._min_free / 1e6:.0f} MB")
+        if (free := self._free()) < self._min_free:
+            self._stop(self._below_floor(free))
         else:
             self._open()
 
@@ -416,7 +422,7 @@ class McapLogger:
                 self._file_flush()
                 free = self._free()
                 if free < self._min_free:
-                    self._stop(f"free disk space {free / 1e6:.0f} MB below floor {self._min_free / 1e6:.0f} MB")
+                    self._stop(self._below_floor(free))
         except OSError as e:
             self._dropped += 1
             self._stop(f"write error: {e}")
@@ -436,7 +442,7 @@ class McapLogger:
             self._finish()
             free = self._free()
             if free < self._min_free:
-                self._stop(f"free disk space {free / 1e6:.0f} MB below floor {self._min_free / 1e6:.0f} MB")
+                self._stop(self._below_floor(free))
                 return
             self._open()
             self._file_start_us = t_us
@@ -487,8 +493,8 @@ class McapLogger:
             w.finish()
             self._file_flush()
         except OSError as e:
-            self._state = f"stopped: write error: {e}"
-            self._alarm = True
+            if not self._state.startswith("stopped"):  # else the reason `_stop` gave stands
+                self._stopped(f"write error: {e}")
         if self._out is not None:
             self._bytes_done += self._out.count
             self._out = None
@@ -500,9 +506,23 @@ class McapLogger:
             self._file = None
 
     def _stop(self, why: str) -> None:
+        self._stopped(why)
         self._finish()
+
+    def _below_floor(self, free: int) -> str:
+        return f"free disk space {free / 1e6:.0f} MB below floor {self._min_free / 1e6:.0f} MB"
+
+    def _stopped(self, why: str) -> None:
+        """The log stops for good: said once in the journal, which was silent (the state and the
+        alarm reach only the downlink's STATUS, off in the example config), while the flight goes on."""
+        first = not self._state.startswith("stopped")
         self._state = f"stopped: {why}"
         self._alarm = True
+        if first:
+            after = f"after {self._files[-1]}" if self._files else "before its first file"
+            floor = f" (the floor is {self._floor_name})" if why.startswith("free disk space") else ""
+            log.warning("flight log stopped: %s%s, %s; tracking goes on, later inputs are not logged",
+                        why, floor, after)
 
 
 def _rotation(base: Path, n: int) -> Path:
