@@ -85,3 +85,11 @@ def test_unit_documentation_is_something_installed():
     (`pip install` puts no docs there): `systemctl help` opened nothing."""
     for uri in _section("Unit").get("Documentation", []):
         assert not uri.startswith("file:"), uri
+
+
+def test_unit_lets_a_jetson_csi_camera_reach_its_daemon_under_private_tmp():
+    """nvarguscamerasrc talks to nvargus-daemon over /tmp/argus_socket; PrivateTmp=yes gave the
+    service an empty /tmp, so a Jetson's CSI camera never opened.  Bound in, ignored where absent."""
+    s = _service_section()
+    assert s["PrivateTmp"] == ["yes"]
+    assert "-/tmp/argus_socket" in " ".join(s.get("BindPaths", [])).split()
