@@ -8,10 +8,17 @@ telemetry to :class:`LinkModel` together with the ground station's monotonic tim
 renders.  Everything time-dependent (age of the last packet, the link-lost alarm, frame rate) is a
 function of that ``now_s``, so tests drive the model with made-up times and get exact answers.
 
-Alarms (``snapshot()["alarms"]``, each ``{"kind", "text"}``):
+Alarms (``snapshot()["alarms"]``, each ``{"kind", "level", "text"}``; ``level`` "alarm" is the red
+banner, "info" a yellow note):
 
 * ``link``      — no datagram for more than ``lost_after_s`` (1.5 s), or none ever;
-* ``degraded``  — the newest result's status is not ``"ok"`` (the onboard says why);
+* ``degraded``  — the newest result's status names a problem that changes what the operator may
+  trust (stale telemetry, no ground, a refused target, an engine error, ...): ``level`` "alarm";
+* ``budget``    — its status names only what the frame budget left out or the frames dropped late
+  (routine on a busy companion computer, up most of a flight there): ``level`` "info", not the red
+  banner, or the banner up all the time taught the operator to ignore it;
+* ``restart``   — the onboard service restarted (its sequence numbers or frame numbers went back):
+  the old run's target is gone, until the operator selects again or the new run tracks;
 * ``log``       — the onboard reports its MCAP log in trouble;
 * ``vehicle``   — a vehicle endpoint is configured and nothing heard from it for ``lost_after_s``.
 
@@ -42,6 +49,15 @@ PREVIEWS_KEPT = 16
 # Results kept by frame, to draw over a preview the boxes of its own frame, not the newest's
 # (previews come every few frames and arrive after their result).
 RESULTS_KEPT = 64
+# Status clauses that say only what the frame budget left out (onboard.core.budget's notes, the
+# service's "N frames dropped (late)"): routine on a loaded companion computer, not a reason to
+# distrust the frame (onboard.faults.live_rig.degraded_by_data draws the same line).
+BUDGET_WORDS = ("(budget)", "dropped (late)")
+# The engine's word on a pick, which comes after the camera's ACK "accepted" and in one frame's
+# status only (gone 1/15 s later): kept as the outcome of the last command (`command_outcome`).
+OUTCOME_PREFIXES = (("target refused", "refused"), ("target selection waiting", "waiting"),
+                    ("target picked on frame", "late"))
+RESTART_TEXT = "ONBOARD RESTARTED: the old target is lost, select again"
 
 
 @dataclass(frozen=True, slots=True)
@@ -107,6 +123,13 @@ class LinkModel:
     last_vehicle_s: float | None = None
     results_received: int = 0
     degraded_received: int = 0
+    result_s: float | None = None  # when `result` arrived
+    # the engine's word on the last pick after its ACK: (kind, text), kind "refused" | "waiting" |
+    # "late" (applied to a later frame than drawn on) | "restart" (the onboard restarted since);
+    # None: nothing said (applied as drawn)
+    command_outcome: tuple[str, str] | None = None
+    restarted_s: float | None = None  # when the onboard was last seen to restart (None: never)
+    runs: int = 0  # restarts seen (`_new_run`): the page drops its frame-keyed boxes and picture
     _result_times: deque = field(default_factory=lambda: deque(maxlen=512))
     _previews: deque = field(default_factory=lambda: deque(maxlen=PREVIEWS_KEPT))
     _results: deque = field(default_factory=lambda: deque(maxlen=RESULTS_KEPT))
@@ -115,7 +138,11 @@ class LinkModel:
     # ---------------------------------------------------------------------------- inputs
 
     def on_datagram(self, now_s: float, stats: LinkStats) -> None:
-        """Any datagram arrived (valid or not); `stats` is the decoder's running count."""
+        """Any datagram arrived (valid or not); `stats` is the decoder's running count.  The
+        receiver calls it before it hands on the datagram's messages, so a restart the decoder saw
+        in this datagram drops the old run before the new run's first message comes."""
+        if stats.restarts > self.stats.restarts:
+            self._new_run(now_s)
         self.stats = replace(stats)
         self._loss_history.append((now_s, stats.lost, stats.received - stats.bad - stats.duplicates))
 
@@ -123,9 +150,16 @@ class LinkModel:
         """A valid downlink message: it proves the link is alive."""
         self.last_packet_s = now_s
         if isinstance(msg, ResultMessage):
+            # an older frame captured later, or one far older than any reordering: the onboard's
+            # frame numbers started again (a restart the decoder did not see, e.g. one datagram of
+            # the new run so far; a rebooted companion computer's clock starts again too)
+            r = self.result
+            if r is not None and msg.frame < r.frame and (msg.t_us > r.t_us or msg.frame < r.frame - 1000):
+                self._new_run(now_s)
             # a reordered older result must not replace the newest one on screen
-            if self.result is None or msg.frame >= self.result.frame or msg.frame < self.result.frame - 1000:
-                self.result = msg
+            if self.result is None or msg.frame >= self.result.frame:
+                self.result, self.result_s = msg, now_s
+            self._note_outcome(msg, now_s)
             self.results_received += 1
             if msg.status != "ok":
                 self.degraded_received += 1
@@ -138,6 +172,43 @@ class LinkModel:
             self.status = msg
             if msg.width_px > 0 and msg.height_px > 0:  # the onboard says its image size itself
                 self.on_image_size(msg.width_px, msg.height_px)
+
+    def _new_run(self, now_s: float) -> None:
+        """The onboard service restarted: its target, its results and previews (kept by frame
+        number, which starts again) are the old run's.  Kept, the page said "tracking" over the
+        new run's idle camera and drew the old run's boxes of frame N over the new run's frame N
+        until the new numbers passed the old (a crash at frame 999 held it 66 s)."""
+        self.result = self.result_s = self.preview = self.preview_s = None
+        self._results.clear()
+        self._previews.clear()
+        self._result_times.clear()
+        # the last pick's "accepted" (green on the ack line) is void with the target it started
+        c = self.command
+        self.command_outcome = (None if c is None or c.name == "stop_tracking"
+                                else ("restart", "the onboard restarted: target lost"))
+        self.restarted_s = now_s
+        self.runs += 1
+
+    def restart_notice(self) -> bool:
+        """Whether to say the onboard restarted: until the operator sends a command after it, or
+        the new run tracks a target."""
+        return (self.restarted_s is not None
+                and (self.command is None or self.command.sent_s < self.restarted_s)
+                and (self.result is None or self.result.track is None))
+
+    def _note_outcome(self, msg: ResultMessage, now_s: float) -> None:
+        """Keep the engine's word on the last pick (see OUTCOME_PREFIXES)."""
+        c = self.command
+        if c is None or c.name == "stop_tracking" or now_s < c.sent_s:
+            return
+        for clause in msg.status.split("; "):
+            for prefix, kind in OUTCOME_PREFIXES:
+                if clause.startswith(prefix):
+                    self.command_outcome = (kind, clause)
+                    return
+        # waiting no more and nothing said: the pick was applied on the frame it waited for
+        if self.command_outcome is not None and self.command_outcome[0] == "waiting":
+            self.command_outcome = None
 
     def preview_for(self, frame: int) -> PreviewMessage | None:
         """The preview of `frame`, while it is kept (None: never received, or no longer kept)."""
@@ -165,6 +236,8 @@ class LinkModel:
                 and now_s - self.tracking_s <= self.lost_after_s)
 
     def on_command(self, record: CommandRecord) -> None:
+        if self.command is None or record.sent_s != self.command.sent_s:  # a new one, not its ACK
+            self.command_outcome = None
         self.command = record
 
     def on_camera_text(self, text: str, now_s: float) -> None:
@@ -213,22 +286,43 @@ class LinkModel:
         out: list[dict] = []
         age = self.age_s(now_s)
         if age is None:
-            out.append({"kind": "link", "text": "LINK LOST: nothing received from the onboard yet"})
+            out.append({"kind": "link", "level": "alarm", "text": "LINK LOST: nothing received from the onboard yet"})
         elif age > self.lost_after_s:
-            out.append({"kind": "link", "text": f"LINK LOST: no packet for {age:.1f} s"})
-        if self.result is not None and self.result.status != "ok" and not self.link_lost(now_s):
-            out.append({"kind": "degraded", "text": f"DEGRADED frame {self.result.frame}: {self.result.status}"})
+            out.append({"kind": "link", "level": "alarm", "text": f"LINK LOST: no packet for {age:.1f} s"})
+        if self.restart_notice():
+            out.append({"kind": "restart", "level": "alarm", "text": RESTART_TEXT})
+        r = self.result
+        if r is not None and r.status != "ok" and not self.link_lost(now_s):
+            clauses = [c for c in r.status.split("; ") if c and c != "ok"]
+            budget = [c for c in clauses if any(w in c for w in BUDGET_WORDS)]
+            serious = [c for c in clauses if c not in budget]
+            if serious:
+                out.append({"kind": "degraded", "level": "alarm",
+                            "text": f"DEGRADED frame {r.frame}: {'; '.join(serious)}"})
+            if budget:
+                out.append({"kind": "budget", "level": "info", "text": f"frame {r.frame}: {'; '.join(budget)}"})
         if self.status is not None and self.status.log_alarm:
-            out.append({"kind": "log", "text": f"LOG: {self.status.log_state} ({self.status.log_dropped} dropped)"})
+            out.append({"kind": "log", "level": "alarm",
+                        "text": f"LOG: {self.status.log_state} ({self.status.log_dropped} dropped)"})
         if self.vehicle_configured and (
             self.last_vehicle_s is None or now_s - self.last_vehicle_s > self.lost_after_s
         ):
-            out.append({"kind": "vehicle", "text": "VEHICLE LINK: no MAVLink heard from the vehicle"})
-        return out
+            out.append({"kind": "vehicle", "level": "alarm", "text": "VEHICLE LINK: no MAVLink heard from the vehicle"})
+        # the red ones first: the header keeps to one line, and what overflows it is cut
+        return sorted(out, key=lambda a: a["level"] != "alarm")
 
     def tracking_state(self, now_s: float) -> str:
-        if self.tracking_fresh(now_s) and self.tracking.status != "idle":  # type: ignore[union-attr]
-            return "tracking" if self.tracking.status == "active" else "lost"  # type: ignore[union-attr]
+        # the camera's own status, while heard, is now; "idle" included: the camera tracks nothing
+        # (it never was asked, or was stopped, or restarted), whatever the last result's track
+        # says (a restarted service's old result said "tracking" over an idle camera) -- unless
+        # that "idle" came before the last pick was sent: its next status (5 Hz) says "active",
+        # and the pick's first tracked result can come before it
+        if self.tracking_fresh(now_s):
+            status, heard_s = self.tracking.status, self.tracking_s  # type: ignore[union-attr]
+            c = self.command
+            picked_since = c is not None and c.name != "stop_tracking" and c.sent_s > heard_s  # type: ignore[operator]
+            if status != "idle" or not picked_since:
+                return {"idle": "idle", "active": "tracking"}.get(status, "lost")
         # the last result is not now: with the downlink gone (and the camera's own status not
         # heard) nothing says whether the target is still tracked, and "tracking" in green over a
         # frozen picture read as if it were
@@ -256,11 +350,19 @@ class LinkModel:
                 "duplicates": st.duplicates,
                 "restarts": st.restarts,
                 "loss": round(st.lost / expected, 4) if expected > 0 else 0.0,
-                "recent_loss": self.recent_loss(now_s),
+                # unknown while the link is lost: loss is counted from the gaps a later datagram
+                # closes, and read "0.0 %" all through a total outage
+                "recent_loss": None if self.link_lost(now_s) else self.recent_loss(now_s),
                 "previews": st.previews,
                 "previews_incomplete": st.previews_incomplete,
             },
             "result": None if r is None else result_dict(r),
+            # how long ago the newest result arrived: with its latency (capture -> send) and the
+            # capture-time gap to the picture, how old the picture on screen is (the page's
+            # pictureAge)
+            "result_age_s": None if self.result_s is None else round(now_s - self.result_s, 3),
+            "run": self.runs,
+            "restart_notice": self.restart_notice(),
             "results_received": self.results_received,
             "degraded_received": self.degraded_received,
             "fps": round(self.fps(now_s), 2),
@@ -312,6 +414,9 @@ class LinkModel:
                 "attempts": self.command.attempts,
                 "age_s": round(now_s - self.command.sent_s, 3),
                 "reason": self.command_reason(),
+                # the engine's word after the ACK (see command_outcome), e.g. "target refused: ..."
+                "outcome": None if self.command_outcome is None else self.command_outcome[1],
+                "outcome_kind": None if self.command_outcome is None else self.command_outcome[0],
             },
             "alarms": self.alarms(now_s),
         }

@@ -55,9 +55,12 @@ class DownlinkReceiver(asyncio.DatagramProtocol):
 
     def datagram_received(self, data: bytes, addr) -> None:  # type: ignore[override]
         now = self.clock()
-        for msg in self.decoder.feed(data):
-            self.model.on_message(msg, now)
+        msgs = self.decoder.feed(data)
+        # the counts first: a restart the decoder saw in this datagram drops the old run's results
+        # before the new run's first message is kept (LinkModel.on_datagram)
         self.model.on_datagram(now, self.decoder.stats)
+        for msg in msgs:
+            self.model.on_message(msg, now)
 
     def error_received(self, exc: Exception) -> None:  # type: ignore[override]
         pass  # ICMP errors on UDP are not the receiver's business; loss shows in the model

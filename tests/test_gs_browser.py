@@ -197,6 +197,13 @@ class _Feed:
         self.frame = 0
         self.lost_before = 0     # datagrams lost before this session's window (an old outage)
         self.received = 0
+        self.status = "ok"       # every result's status
+        self.status_once = None  # the next result's status only (then `status` again)
+        self.latency_ms = 20.0
+        self.track = True        # False: no track (none selected, or lost)
+        self.pose = None         # (height_m, yaw_rad) sent with each result
+        self.restarts = 0        # the decoder's count: the onboard restarted (see restart())
+        self.t0_us = 0           # capture times go on across a restart; frame numbers start again
         w, h = size
         self.jpegs = [cv2.imencode(".jpg", np.full((h, w, 3), 40 * i, np.uint8))[1].tobytes() for i in range(4)]
 
@@ -207,18 +214,29 @@ class _Feed:
         while True:
             if not self.paused:
                 f, now = self.frame, time.monotonic()
+                t_us = self.t0_us + f * 100_000
+                status, self.status_once = self.status_once or self.status, None
+                height_m, yaw_rad = self.pose or (None, None)
+                m.on_datagram(now, LinkStats(received=self.received + self.lost_before, lost=self.lost_before,
+                                             restarts=self.restarts))
                 # each frame's track box is its own, so the page's overlay names the frame it is of
-                m.on_message(ResultMessage(frame=f, t_us=f * 100_000, prev_from_cur=None,
-                                           track=(10.0 + f % 50, 20.0, 30.0, 20.0), score=0.9,
-                                           window=(0.0, 0.0, 100.0, 80.0), objects=(), ms=5.0, status="ok",
-                                           latency_ms=20.0, lat_deg=47.4, lon_deg=8.5), now)
+                m.on_message(ResultMessage(frame=f, t_us=t_us, prev_from_cur=None,
+                                           track=(10.0 + f % 50, 20.0, 30.0, 20.0) if self.track else None,
+                                           score=0.9, window=(0.0, 0.0, 100.0, 80.0), objects=(), ms=5.0,
+                                           status=status, latency_ms=self.latency_ms, lat_deg=47.4, lon_deg=8.5,
+                                           height_m=height_m, yaw_rad=yaw_rad), now)
                 self.received += 1
                 if self.previews and f % self.preview_every == 0:
-                    m.on_message(PreviewMessage(f, f * 100_000, self.jpegs[f % 4]), now)
+                    m.on_message(PreviewMessage(f, t_us, self.jpegs[f % 4]), now)
                     self.received += 1
-                m.on_datagram(now, LinkStats(received=self.received + self.lost_before, lost=self.lost_before))
                 self.frame += 1
             await asyncio.sleep(0.1)
+
+    def restart(self, track=False):
+        """The onboard service restarts: the decoder counts it, frame numbers start at 0 again."""
+        self.t0_us += (self.frame + 100) * 100_000
+        self.frame, self.track = 0, track
+        self.restarts += 1
 
 
 @pytest.fixture
@@ -361,6 +379,9 @@ def test_a_lost_link_shows_the_last_values_as_stale_and_the_recent_loss(fed):
             assert _cell(page, cell)[1] == "stale", (cell, _cell(page, cell))
         assert " s ago)" in _cell(page, "frame")[0] and _cell(page, "status")[0].startswith("ok (last, ")
         assert _cell(page, "age")[1] == "bad"
+        # the loss is not known while nothing comes: "0.0 %" read all through a total outage
+        _js(page, "document.getElementById('loss').textContent.startsWith('unknown (link lost) (last 5 s)')")
+        assert _cell(page, "loss")[1] == "stale"
         # the vehicle is not heard either (nobody answers on its port): commands would not get through
         assert _cell(page, "cmd-link") == ["enabled, unsigned – vehicle not heard", "bad"]
         feed.paused = False
@@ -482,3 +503,127 @@ def test_the_ack_line_is_the_commands_own(fed):
         # the server has it now: its own record (pending), then its end (nobody answers: timeout)
         _js(page, "document.getElementById('ack').textContent === 'track rectangle: pending'")
         _js(page, "document.getElementById('ack').textContent.startsWith('track rectangle: timeout')", timeout_ms=10_000)
+
+
+def _on_loop(loop, fn):
+    """Run `fn` on the station's loop (the feed and the model live there)."""
+    async def call():
+        return fn()
+    return loop.call(call())
+
+
+def test_an_onboard_restart_drops_the_old_runs_boxes_and_says_so(fed):
+    # after a restart the page said "tracking" in green over the new run's idle camera, and drew
+    # the old run's boxes of frame N over the new run's picture N (a green box on empty grass) until
+    # the new frame numbers passed the old
+    loop, st, feed = fed
+    with _page(st.server.url) as page:
+        _js(page, "Number(document.getElementById('preview').dataset.frame) >= 30", timeout_ms=10_000)
+        assert _cell(page, "tracking-state") == ["tracking", "ok"]
+        restart_us = _on_loop(loop, lambda: (feed.restart(), feed.t0_us)[1])
+        _js(page, "document.getElementById('tracking-state').textContent.startsWith('idle (onboard restarted')")
+        assert _cell(page, "tracking-state")[1] == "bad"
+        assert "restart" in page.evaluate("document.getElementById('alarm').dataset.kinds")
+        assert "select again" in page.locator("#alarm").inner_text()
+        _js(page, "Number(document.getElementById('preview').dataset.frame) >= 2")
+        for _ in range(8):  # the picture's boxes are the new run's own (none: nothing tracked)
+            shown = page.evaluate("""(() => { const f = Number(document.getElementById('preview').dataset.frame);
+                const r = overlayOf.get(f); return [f, r ? r.t_us : null, r ? r.track : null, overlayOf.size]; })()""")
+            assert shown[1] is not None and shown[1] >= restart_us and shown[2] is None, shown
+            assert shown[3] < 30, shown  # the old run's are gone
+            page.wait_for_timeout(70)
+        # the new run tracks (selected again): said as usual
+        _on_loop(loop, lambda: setattr(feed, "track", True))
+        _js(page, "document.getElementById('tracking-state').textContent === 'tracking'")
+        assert "restart" not in page.evaluate("document.getElementById('alarm').dataset.kinds")
+
+
+def test_the_ack_line_keeps_the_engines_word_and_says_another_pages_box_replaced_ours(fed):
+    loop, st, feed = fed
+    from groundstation.link_model import CommandRecord
+
+    with _page(st.server.url) as page:
+        _js(page, "Number(document.getElementById('preview').dataset.frame) >= 2")
+        # a box refused here names the command once ("track rectangle: track rectangle refused: …")
+        bb = page.locator("#preview").bounding_box()
+        sx = bb["width"] / 320
+        page.mouse.move(bb["x"] + 100 * sx, bb["y"] + 100 * sx)
+        page.mouse.down()
+        page.mouse.move(bb["x"] + 103 * sx, bb["y"] + 108 * sx, steps=3)
+        page.mouse.up()
+        _js(page, "document.getElementById('ack').textContent.includes('too small')")
+        assert page.locator("#ack").inner_text().startswith("track rectangle: refused: too small"), \
+            page.locator("#ack").inner_text()
+        # the camera said "accepted"; the engine then refused it in one frame's status (on screen
+        # 1/15 s): that word stays on the ack line, in red
+        def accepted_then_refused():
+            now = time.monotonic()
+            st.model.on_command(CommandRecord("track_rectangle", (0.0, 0.0, 0.1, 0.1), "accepted", now, now))
+            feed.status_once = "target refused: ROI [300.0, -0.0, 40.0, 30.0] is not inside the 320x240 image"
+        _on_loop(loop, accepted_then_refused)
+        _js(page, "document.getElementById('ack').textContent.includes('then target refused: ROI [300.0')")
+        page.wait_for_timeout(500)  # five frames later, "ok" each
+        assert page.locator("#ack").inner_text().startswith("track rectangle: accepted, then target refused")
+        assert page.evaluate("document.getElementById('ack').className") == "ack bad"
+        # the box on its way is drawn dashed until its answer; another page's newer box replaced it:
+        # this page showed that box's "accepted" as its own
+        held = []
+        page.route("**/api/track/rectangle*", lambda route: held.append(route))
+        page.mouse.move(bb["x"] + 50, bb["y"] + 50)
+        page.mouse.down()
+        page.mouse.move(bb["x"] + 150, bb["y"] + 120, steps=4)
+        page.mouse.up()
+        _pump_until(page, lambda: held, 5, "the POST")
+        assert page.evaluate("pendingBox !== null && drag === null")
+
+        def another_page():
+            now = time.monotonic()
+            st.model.on_command(CommandRecord("track_rectangle", (0.5, 0.5, 0.6, 0.6), "accepted", now, now))
+        _on_loop(loop, another_page)
+        page.wait_for_timeout(200)
+        held[0].fulfill(status=200, content_type="application/json",
+                        body='{"command": "track_rectangle", "params": [], "result": "superseded", '
+                             '"attempts": 1, "accepted": false}')
+        _js(page, "document.getElementById('ack').textContent.includes('replaced by a newer selection')")
+        assert page.evaluate("pendingBox") is None
+        page.wait_for_timeout(400)  # state updates with the other page's "accepted" meanwhile
+        assert page.locator("#ack").inner_text() == (
+            "track rectangle: replaced by a newer selection (another page)")
+
+
+def test_the_pictures_age_counts_the_onboard_latency_and_the_header_keeps_to_one_line(fed):
+    loop, st, feed = fed
+    with _page(st.server.url, viewport={"width": 1024, "height": 800}) as page:
+        _js(page, "Number(document.getElementById('preview').dataset.frame) >= 2")
+        top = page.locator("#preview").bounding_box()["y"]
+        # a 2.5 s capture -> send latency: the picture is that old at least
+        _on_loop(loop, lambda: setattr(feed, "latency_ms", 2500.0))
+        _js(page, "document.getElementById('picture').className === 'warn'")
+        assert _cell(page, "latency") == ["2500 ms", "warn"]
+        _on_loop(loop, lambda: setattr(feed, "latency_ms", 3500.0))
+        _js(page, "document.getElementById('picture').className === 'bad'")
+        assert _cell(page, "latency")[1] == "bad"
+        _on_loop(loop, lambda: setattr(feed, "latency_ms", 20.0))
+        # the frame budget's routine notes: a yellow note, not the red banner
+        _on_loop(loop, lambda: setattr(feed, "status", "background skipped (budget); 1 frame dropped (late)"))
+        _js(page, "document.getElementById('alarm').dataset.kinds.includes('budget')")
+        # (the vehicle alarm is up beside it: nobody answers on the vehicle's port)
+        assert page.evaluate("document.getElementById('alarm').dataset.kinds") == "vehicle,budget"
+        assert page.evaluate("document.querySelector('#alarm .note').textContent").endswith(
+            "background skipped (budget); 1 frame dropped (late)")
+        assert page.evaluate("""(() => { showAlarms([{ kind: "budget", level: "info", text: "x" }]);
+            return document.getElementById('alarm').className; })()""") == "alarm info"  # notes alone: yellow
+        # stale telemetry: red, long enough to wrap the header, which stays one line; the values the
+        # frame's status calls stale are marked so
+        long = "; ".join(["stale attitude (7809 ms)", "stale height (7826 ms, baro)",
+                          "stale position (7900 ms, gps)", "background skipped (budget)"] * 3)
+        _on_loop(loop, lambda: (setattr(feed, "pose", (11.9, 0.2356)), setattr(feed, "status", long)))
+        _js(page, "document.getElementById('alarm').dataset.kinds.startsWith('degraded')")
+        assert page.evaluate("document.querySelector('#alarm span').className") == ""  # red
+        assert page.evaluate("document.getElementById('alarm').title").startswith("DEGRADED frame ")
+        assert page.locator("#preview").bounding_box()["y"] == top
+        _js(page, "document.getElementById('alt').textContent.includes('stale')")
+        assert _cell(page, "alt") == ["11.9 m (stale 7.8 s)", "stale"]
+        assert _cell(page, "yaw") == ["13.5° (stale 7.8 s)", "stale"]
+        # a drag begun beside the picture selects no text
+        assert page.evaluate("getComputedStyle(document.querySelector('main')).userSelect") == "none"

@@ -24,7 +24,7 @@ def test_link_lost_after_threshold_and_recovers():
     m.on_message(_r(0), 10.0)
     assert not m.link_lost(11.5) and m.alarms(11.5) == []
     assert m.link_lost(11.51)
-    assert m.alarms(12.0) == [{"kind": "link", "text": "LINK LOST: no packet for 2.0 s"}]
+    assert m.alarms(12.0) == [{"kind": "link", "level": "alarm", "text": "LINK LOST: no packet for 2.0 s"}]
     m.on_message(_r(1), 12.0)
     assert not m.link_lost(12.0)
 
@@ -248,3 +248,154 @@ def test_previews_are_kept_by_frame_with_their_own_frames_result():
     assert s["preview"]["age_s"] == pytest.approx(7.2 - (1.05 + 5.7), abs=1e-3)
     m.on_message(PreviewMessage(500, 0, b"x"), 7.3)  # its result never came
     assert m.snapshot(7.3)["preview"]["result"] is None
+
+
+def _tracked_run(m: LinkModel, frames=range(100, 114), t0_s: float = 1.0) -> None:
+    """An onboard run that tracks: a result of each frame (t_us = frame), a preview of every third."""
+    from onboard.wire import PreviewMessage
+
+    for f in frames:
+        m.on_message(_r(f), t0_s + f / 100)
+        if f % 3 == 0:
+            m.on_message(PreviewMessage(f, f, bytes([f % 256])), t0_s + f / 100)
+
+
+def test_an_onboard_restart_drops_the_old_runs_result_and_says_so():
+    # after a restart the page kept the old run's result ("tracking", frame 113) and drew its
+    # boxes of frame N over the new run's picture N until the new numbers passed 113; the camera's
+    # own fresh "idle" lost to the old result's track
+    m = LinkModel()
+    _tracked_run(m)
+    m.on_tracking(CameraTracking("active", "rectangle", (0.1, 0.1, 0.2, 0.2)), 2.1)
+    assert m.snapshot(2.2)["tracking_state"] == "tracking" and m.snapshot(2.2)["run"] == 0
+    # the decoder saw the sequence numbers start again
+    m.on_datagram(5.0, LinkStats(received=50, restarts=1))
+    m.on_tracking(CameraTracking("idle", "none"), 5.0)
+    m.on_message(ResultMessage(frame=6, t_us=10_000, prev_from_cur=None, track=None, score=None,
+                               window=None, objects=(), ms=1.0, status="ok"), 5.0)
+    s = m.snapshot(5.1)
+    assert s["result"]["frame"] == 6 and s["run"] == 1
+    assert m.result_for(105) is None and m.preview_for(105) is None and s["preview"] is None
+    assert s["tracking_state"] == "idle" and s["restart_notice"]
+    assert [a["kind"] for a in s["alarms"]] == ["restart"] and "select again" in s["alarms"][0]["text"]
+    # said until the operator selects again
+    from groundstation.link_model import CommandRecord
+
+    m.on_command(CommandRecord("track_rectangle", (0.1, 0.1, 0.2, 0.2), "pending", 5.5))
+    assert not m.snapshot(5.6)["restart_notice"] and m.alarms(5.6) == []
+
+
+def test_a_restart_voids_the_last_picks_accepted():
+    from groundstation.link_model import CommandRecord
+
+    m = LinkModel()
+    m.on_command(CommandRecord("track_rectangle", (0.1, 0.1, 0.2, 0.2), "accepted", 0.5, 0.6))
+    _tracked_run(m)
+    m.on_datagram(5.0, LinkStats(received=50, restarts=1))
+    c = m.snapshot(5.1)["command"]
+    assert c["result"] == "accepted" and c["outcome_kind"] == "restart" and "restarted" in c["outcome"]
+
+
+def test_an_older_frame_captured_later_is_a_new_run():
+    # the decoder need not see the restart (a few datagrams of the new run so far): a result of an
+    # older frame captured after the newest is the new run's, not a reordered one
+    m = LinkModel()
+    _tracked_run(m)
+    m.on_message(ResultMessage(frame=5, t_us=5_000, prev_from_cur=None, track=None, score=None,
+                               window=None, objects=(), ms=1.0, status="ok"), 3.0)
+    assert m.result.frame == 5 and m.result_for(113) is None and m.runs == 1
+    m.on_message(_r(4), 3.1)  # a reordered one of the new run (captured earlier): not a restart
+    assert m.result.frame == 5 and m.runs == 1 and m.result_for(4) is not None
+    _tracked_run(m, range(2000, 2010))
+    m.on_message(_r(3), 4.0)  # a rebooted computer: its clock starts again with the frames
+    assert m.result.frame == 3 and m.runs == 2
+
+
+def test_a_fresh_idle_camera_status_wins_over_the_results_track():
+    m = LinkModel()
+    m.on_message(_r(3), 1.0)
+    m.on_tracking(CameraTracking("idle", "none"), 1.0)
+    assert m.tracking_state(1.1) == "idle"
+    assert m.tracking_state(1.0 + m.lost_after_s + 0.1) == "unknown"  # neither is now
+    # an "idle" from before a pick: the pick's first tracked result comes before the camera's next
+    # status ("active")
+    from groundstation.link_model import CommandRecord
+
+    m.on_command(CommandRecord("track_rectangle", (0.1, 0.1, 0.2, 0.2), "accepted", 3.0, 3.05))
+    m.on_tracking(CameraTracking("idle", "none"), 2.9)
+    m.on_message(_r(4), 3.1)
+    assert m.tracking_state(3.1) == "tracking"
+    m.on_tracking(CameraTracking("idle", "none"), 3.2)  # heard after it: the camera tracks nothing
+    assert m.tracking_state(3.2) == "idle"
+
+
+def test_the_engines_word_on_a_pick_stays_with_the_command():
+    # "target refused: ..." came after the camera's "accepted", in one frame's status: on screen
+    # for 1/15 s, and "accepted" stayed in green over a pick the engine had refused
+    from groundstation.link_model import CommandRecord
+
+    m = LinkModel()
+    m.on_message(_r(10), 1.0)
+    rec = CommandRecord("track_rectangle", (0.0, 0.0, 0.1, 0.1), "pending", 1.05)
+    m.on_command(rec)
+    m.on_message(_r(11, "target refused: ROI [-0.5, -0.5, 30.08, 30.08] is not inside the 752x480 image; "
+                        "background skipped (budget)", track=None), 1.1)
+    m.on_command(CommandRecord(rec.name, rec.params, "accepted", rec.sent_s, 1.12))  # its ACK
+    for f in range(12, 20):
+        m.on_message(_r(f, track=None), 1.1 + f / 100)
+    c = m.snapshot(1.5)["command"]
+    assert c["result"] == "accepted" and c["outcome_kind"] == "refused"
+    assert c["outcome"].startswith("target refused: ROI [-0.5")
+    # a new pick: its own word, waiting while it waits, then nothing (applied as drawn)
+    m.on_command(CommandRecord("track_point", (0.5, 0.5, 0.02), "accepted", 2.0, 2.1))
+    assert m.snapshot(2.1)["command"]["outcome"] is None
+    m.on_message(_r(21, "target selection waiting for frame 22"), 2.2)
+    assert m.snapshot(2.2)["command"]["outcome_kind"] == "waiting"
+    m.on_message(_r(22), 2.3)
+    assert m.snapshot(2.3)["command"]["outcome"] is None
+    m.on_command(CommandRecord("track_point", (0.5, 0.5, 0.02), "accepted", 3.0, 3.1))
+    m.on_message(_r(40, "target picked on frame 30, no longer held: applied to frame 40"), 3.2)
+    m.on_message(_r(41), 3.3)
+    assert m.snapshot(3.3)["command"]["outcome_kind"] == "late"
+
+
+def test_budget_notes_are_a_note_not_the_red_alarm():
+    # the frame budget's routine skips raised the same red DEGRADED banner as stale telemetry
+    m = LinkModel()
+    m.on_message(_r(1, "background skipped (budget); 2 frames dropped (late)"), 1.0)
+    assert m.alarms(1.0) == [{"kind": "budget", "level": "info",
+                              "text": "frame 1: background skipped (budget); 2 frames dropped (late)"}]
+    m.on_message(_r(2, "registration skipped (budget); stale attitude (1342 ms)"), 1.1)
+    assert m.alarms(1.1) == [
+        {"kind": "degraded", "level": "alarm", "text": "DEGRADED frame 2: stale attitude (1342 ms)"},
+        {"kind": "budget", "level": "info", "text": "frame 2: registration skipped (budget)"}]
+
+
+def test_the_recent_loss_is_unknown_while_the_link_is_lost():
+    # counted from the gaps a later datagram closes: "0.0 %" all through a total outage
+    m = LinkModel()
+    m.on_message(_r(1), 1.0)
+    m.on_datagram(1.0, LinkStats(received=10))
+    m.on_message(_r(2), 1.5)
+    m.on_datagram(1.5, LinkStats(received=20))
+    assert m.snapshot(1.6)["link"]["recent_loss"] == 0.0
+    assert m.snapshot(4.0)["link"]["recent_loss"] is None
+
+
+def test_a_restart_the_decoder_sees_keeps_the_new_runs_first_message():
+    # the receiver handed the new run's first message on before the counts that said "restart":
+    # the new run's first preview went with the old run's
+    from onboard.wire import PreviewMessage, WireEncoder
+
+    from groundstation.receiver import DownlinkReceiver
+
+    rx = DownlinkReceiver(LinkModel(), clock=lambda: 1.0)
+    old = WireEncoder()
+    for f in range(100, 110):
+        rx.datagram_received(old.result(_r(f)), ("127.0.0.1", 1))
+    new = WireEncoder(first_seq=0x9E3779B9)  # a jump the decoder takes for a restart at once
+    for d in new.preview(PreviewMessage(0, 20_000, b"jpeg")):
+        rx.datagram_received(d, ("127.0.0.1", 1))
+    m = rx.model
+    assert m.stats.restarts == 1 and m.result is None and m.result_for(105) is None
+    assert m.preview is not None and m.preview.frame == 0 and m.preview_for(0) is not None

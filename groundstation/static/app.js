@@ -79,9 +79,13 @@ function draw() {
     ctx.moveTo(aim.x - a, aim.y); ctx.lineTo(aim.x + a, aim.y); ctx.moveTo(aim.x, aim.y - a); ctx.lineTo(aim.x, aim.y + a);
     ctx.stroke();
   }
-  if (drag) {
-    ctx.strokeStyle = "#f33"; ctx.lineWidth = 2;
-    ctx.strokeRect(Math.min(drag.x0, drag.x1), Math.min(drag.y0, drag.y1), Math.abs(drag.x1 - drag.x0), Math.abs(drag.y1 - drag.y0));
+  // the box on its way, dashed, until its answer: it went on release, and for the seconds an ACK
+  // took (4 s to a timeout) nothing showed what was pending
+  for (const [d, dash] of [[pendingBox, [6, 4]], [drag, []]]) {
+    if (!d) continue;
+    ctx.setLineDash(dash); ctx.strokeStyle = "#f33"; ctx.lineWidth = 2;
+    ctx.strokeRect(Math.min(d.x0, d.x1), Math.min(d.y0, d.y1), Math.abs(d.x1 - d.x0), Math.abs(d.y1 - d.y0));
+    ctx.setLineDash([]);
   }
 }
 
@@ -99,15 +103,20 @@ function rememberOverlay(r) {
   while (overlayOf.size > OVERLAYS_KEPT) overlayOf.delete(overlayOf.keys().next().value);
 }
 
-// How old the picture on screen is (s), live: the capture-time gap to the newest result, plus how
-// long nothing has come at all.  Previews that stopped while results went on left a 3 s old
-// picture under live numbers with nothing to say so.
+// How old the picture on screen is (s), live: the capture-time gap to the newest result, that
+// result's on-board latency (capture -> send) and the time since it arrived.  Previews that
+// stopped while results went on left a 3 s old picture under live numbers with nothing to say so;
+// without the latency a picture 3.7 s old on a loaded companion computer read "0.4 s old".
 function pictureAge() {
   if (mode !== "live" || !last || imageT === null) return null;
   const r = last.result, L = last.link;
   const gap = r && r.t_us !== null && r.t_us !== undefined ? Math.max(0, (r.t_us - imageT) / 1e6) : 0;
-  return gap + (L && L.lost && L.age_s !== null ? L.age_s : 0);
+  const latency = r && r.latency_ms !== null && r.latency_ms !== undefined ? r.latency_ms / 1000 : 0;
+  const since = last.result_age_s !== null && last.result_age_s !== undefined ? last.result_age_s
+    : (L && L.lost && L.age_s !== null ? L.age_s : 0);
+  return gap + latency + since;
 }
+const ageClass = (age_s) => (age_s === null ? "" : age_s > PICTURE_OLD_S ? "bad" : age_s > PICTURE_STALE_S ? "warn" : "");
 const PICTURE_STALE_S = 1.0, PICTURE_OLD_S = 3.0;
 
 // The line over the picture when it is not live (null: it is)
@@ -176,27 +185,37 @@ function renderPanel(s) {
   // the camera's own status (5 Hz, the vehicle link) is now even with the downlink gone
   const ts = s.tracking_state || (r && r.track ? "tracking" : "idle");
   const trackStale = live && (serverDown || (lost && !s.camera_tracking));
-  setText("tracking-state", ts === "unknown" && lost ? "unknown (link lost)" : ts + (trackStale ? ago : ""),
-          trackStale ? "stale" : ts === "lost" ? "bad" : ts === "tracking" ? "ok" : "");
+  const restarted = live && s.restart_notice && ts !== "tracking";
+  setText("tracking-state", ts === "unknown" && lost ? "unknown (link lost)" :
+          ts + (restarted ? " (onboard restarted: target lost, select again)" : "") + (trackStale ? ago : ""),
+          trackStale ? "stale" : ts === "lost" || restarted ? "bad" : ts === "tracking" ? "ok" : "");
   setText("score", r ? fmt(r.score, 3) : "–", dl(""));
   setText("track-box", r && r.track ? r.track.map((v) => v.toFixed(0)).join(", ") : "", dl(""));  // units: the row's label
   setText("frame", r ? String(r.frame) + ago : "–", dl(""));
   setText("status", r ? r.status + ago : "–", dl(r && r.status !== "ok" ? "warn" : "ok"));
   setText("ms", r ? fmt(r.ms, 1, " ms") : "–", dl(""));
-  setText("latency", r ? fmt(r.latency_ms, 0, " ms") : "–", dl(""));
+  // coloured as the picture's age is: the latency alone makes a picture that old
+  setText("latency", r ? fmt(r.latency_ms, 0, " ms") : "–",
+          dl(live && r && r.latency_ms !== null ? ageClass(r.latency_ms / 1000) : ""));
   // the frame's own values, else the vehicle's; live with the downlink gone, the vehicle's while it
   // is heard (they are now), else whichever is known, greyed
   const v = s.vehicle;
   const vehicleFirst = lost && v && !vehicleSilent;
   const pick = (fromR, fromV) => {
-    const a = [r && fromR(r) !== null ? { v: fromR(r), stale: dlStale } : null,
+    const a = [r && fromR(r) !== null ? { v: fromR(r), stale: dlStale, ofFrame: true } : null,
                v && fromV(v) !== null ? { v: fromV(v), stale: vehicleSilent } : null];
     return (vehicleFirst ? a[1] || a[0] : a[0] || a[1]) || null;
   };
-  const alt = pick((x) => x.height_m, (x) => x.altitude_m);
-  setText("alt", alt ? fmt(alt.v, 1, " m") : "–", alt && alt.stale ? "stale" : "");
-  const yaw = pick((x) => x.yaw_deg, (x) => x.yaw_deg);
-  setText("yaw", yaw ? fmt(yaw.v, 1, "°") : "–", yaw && yaw.stale ? "stale" : "");
+  // the frame's value from telemetry its status calls stale ("stale height (7826 ms, …)"): the
+  // last one heard, held; shown as fresh beside that status it read as now
+  const staleFor = (x, what) => {
+    const m = x && x.ofFrame && r.status ? r.status.match(new RegExp(`stale ${what} \\((\\d+) ms`)) : null;
+    return m ? ` (stale ${fmt(Number(m[1]) / 1000, 1)} s)` : "";
+  };
+  const alt = pick((x) => x.height_m, (x) => x.altitude_m), altStale = staleFor(alt, "height");
+  setText("alt", alt ? fmt(alt.v, 1, " m") + altStale : "–", alt && (alt.stale || altStale) ? "stale" : "");
+  const yaw = pick((x) => x.yaw_deg, (x) => x.yaw_deg), yawStale = staleFor(yaw, "attitude");
+  setText("yaw", yaw ? fmt(yaw.v, 1, "°") + yawStale : "–", yaw && (yaw.stale || yawStale) ? "stale" : "");
   // the frame's own fix (live: the one sent with the result; review: the log's /vehicle/location),
   // else the vehicle's last; a log from before that topic has neither
   const fix = pick((x) => (x.lat_deg !== null && x.lon_deg !== null ? [x.lat_deg, x.lon_deg] : null),
@@ -204,7 +223,8 @@ function renderPanel(s) {
   setText("position", fix ? `${fix.v[0].toFixed(6)}, ${fix.v[1].toFixed(6)}` : "unknown", fix && fix.stale ? "stale" : "");
   if (!live) return;
   const onboard = s.onboard && !s.onboard.stale ? s.onboard : null;  // the last STATUS is not now
-  setText("fps", fmt(s.fps, 1, " fps") + (onboard && onboard.fps !== null ? ` (onboard ${fmt(onboard.fps, 1)})` : ""),
+  // the rate results arrive, not the camera's: a catch-up burst read "26.3 fps" on a 15 fps camera
+  setText("fps", fmt(s.fps, 1, " results/s arriving") + (onboard && onboard.fps !== null ? ` (onboard ${fmt(onboard.fps, 1)} fps)` : ""),
           serverDown ? "stale" : "");
   setText("budget", onboard ? `${onboard.budget_misses} (dropped ${onboard.dropped_frames})` :
           (r && r.budget_flags.length ? r.budget_flags.join(", ") : "–"), dl(""));
@@ -215,13 +235,15 @@ function renderPanel(s) {
   else setText("age", L.age_s === null ? "never" : fmt(L.age_s, 2, " s"), L.lost ? "bad" : "ok");
   const age = pictureAge();
   setText("picture", imageFrame === null ? "none yet" : `frame ${imageFrame}` + (age === null ? "" : `, ${fmt(age, 1)} s old`),
-          age === null ? "" : age > PICTURE_OLD_S ? "bad" : age > PICTURE_STALE_S ? "warn" : "");
+          ageClass(age));
   // the last 5 s is what the link does now; the session's total stayed high (and yellow) for
   // minutes after one outage on a link that was fine again
+  // with the link lost the loss is not known (it is counted from the gaps a later datagram
+  // closes): "0.0 %" read through a total outage
   const rl = L.recent_loss;
-  setText("loss", (rl === null || rl === undefined ? "–" : `${(100 * rl).toFixed(1)} %`) + " (last 5 s); " +
+  setText("loss", (L.lost ? "unknown (link lost)" : rl === null || rl === undefined ? "–" : `${(100 * rl).toFixed(1)} %`) + " (last 5 s); " +
           `session ${(100 * L.loss).toFixed(1)} % (${L.lost_datagrams} lost, ${L.bad} bad, ${L.duplicates} dup, ${L.reordered} late)`,
-          serverDown ? "stale" : rl !== null && rl !== undefined && rl > 0.05 ? "warn" : "");
+          serverDown || L.lost ? "stale" : rl !== null && rl !== undefined && rl > 0.05 ? "warn" : "");
   const vc = vehicleSilent ? "stale" : "";
   setText("gps", v.gps_fix === null ? "–" : `fix ${v.gps_fix}` + (v.satellites !== null ? `, ${v.satellites} sats` : ""), vc);
   setText("battery", v.battery_pct === null && v.battery_v === null ? "–" :
@@ -232,17 +254,39 @@ function renderPanel(s) {
           s.commands.enabled && vehicleSilent ? "bad" : "");
   const alarms = (serverDown ? [{ kind: "server", text: "GROUND STATION SERVER UNREACHABLE (last state shown)" }] : [])
     .concat(s.alarms || []);
-  const el = $("alarm");
-  el.textContent = alarms.map((a) => a.text).join("  •  ");
-  el.classList.toggle("hidden", alarms.length === 0);
-  el.dataset.kinds = alarms.map((a) => a.kind).join(",");
+  showAlarms(alarms);
   // the server's last command, unless the page failed to send a newer one (that line stays), or
   // the page has one on its way that the server has not recorded yet: its record is then the one
   // before, whose "accepted" read as the new box's (a command sent before our newest POST is not
   // ours: its age is more than the time since that POST)
   const c = s.command;
   const ours = c && (postStarted === null || c.age_s * 1000 <= performance.now() - postStarted + 50);
-  if (c && ours && commandKey(c) !== unsentOver) { unsentOver = null; showAck(c.name, c.result, c.reason, c.age_s); }
+  // another page's box replaced ours: its record (sent before that answer) is not our box's
+  if (c && replacedAt !== null && performance.now() - c.age_s * 1000 <= replacedAt + 50) return;
+  if (c && ours && commandKey(c) !== unsentOver) {
+    unsentOver = null; replacedAt = null;
+    showAck(c.name, c.result, c.reason, c.age_s, c.outcome, c.outcome_kind);
+  }
+}
+
+// performance.now() when another page's newer box replaced ours (null: none since our last POST)
+let replacedAt = null;
+
+// The header's alarms: red while any is an alarm, yellow for notes alone (the frame budget's
+// routine skips raised the same red banner as stale telemetry, nearly all flight on a busy
+// companion computer).  One line (style.css): the whole text in the title.
+function showAlarms(alarms) {
+  const el = $("alarm");
+  el.replaceChildren(...alarms.flatMap((a, i) => {
+    const span = document.createElement("span");
+    span.className = a.level === "info" ? "note" : "";
+    span.textContent = a.text;
+    return i ? [document.createTextNode("  •  "), span] : [span];
+  }));
+  el.title = alarms.map((a) => a.text).join("\n");
+  el.classList.toggle("hidden", alarms.length === 0);
+  el.classList.toggle("info", alarms.length > 0 && alarms.every((a) => a.level === "info"));
+  el.dataset.kinds = alarms.map((a) => a.kind).join(",");
 }
 
 // A command the page could not send, or the server refused, is newer than the server's last one,
@@ -255,17 +299,36 @@ const commandKey = (c) => JSON.stringify(c ? [c.name, c.params, c.result, c.atte
 // shown as if it were the answer to something just done)
 const ACK_OLD_S = 10;
 
-function showAck(name, result, reason, age_s = null) {
+// `outcome`: the engine's word on an accepted pick (link_model.command_outcome), which came in one
+// frame's status only: "accepted" stood in green over a pick the engine had refused
+function showAck(name, result, reason, age_s = null, outcome = null, outcomeKind = null) {
   const el = $("ack");
+  const label = name.replaceAll("_", " ");
   const old = age_s !== null && age_s !== undefined && result !== "pending" && age_s > ACK_OLD_S;
-  el.textContent = `${name.replaceAll("_", " ")}: ${result}` + (reason ? ` (${reason})` : "") +
+  // a refusal names the command itself ("track point refused: …"): not twice
+  const said = result.startsWith(label + " ") ? result.slice(label.length + 1) : result;
+  el.textContent = `${label}: ${said}` + (reason ? ` (${reason})` : "") + (outcome ? `, then ${outcome}` : "") +
     (old ? ` – ${age_s < 120 ? Math.round(age_s) + " s" : Math.round(age_s / 60) + " min"} ago` : "");
-  el.className = "ack " + (old ? "old" : result === "accepted" ? "accepted" : result === "pending" ? "pending" : "bad");
+  const cls = outcome ? (outcomeKind === "refused" || outcomeKind === "restart" ? "bad" : "pending") :
+    result === "accepted" ? "accepted" : result === "pending" ? "pending" : "bad";
+  el.className = "ack " + (old ? "old" : cls);
 }
 
 // ------------------------------------------------------------------------------------ live
 
+// the onboard's run (link_model.runs): its frame numbers start again after a restart, and the old
+// run's boxes of frame N were drawn over the new run's picture N (a green box on empty grass)
+let liveRun = null;
+function newRun() {
+  overlayOf.clear();
+  image = null; imageFrame = null; imageT = null; heldImage = null; loadingFrame = null;
+  shownRequest = imageRequests;  // a preview of the old run still on its way is not shown
+  canvas.dataset.frame = "";
+}
+
 function onLiveState(s) {
+  if (liveRun !== null && s.run !== liveRun) newRun();
+  liveRun = s.run;
   last = s;
   rememberOverlay(s.result);
   if (s.preview) rememberOverlay(s.preview.result);
@@ -288,18 +351,21 @@ function showFailed(path, why) {
 // performance.now() of the newest POST not yet answered (null: none): until the server has recorded
 // it, its last command is the one before (renderPanel)
 let postStarted = null;
+let pendingBox = null;  // the box (canvas pixels) of the newest POST, drawn dashed until answered
 
-async function post(path, body) {
-  unsentOver = null;
+async function post(path, body, box = null) {
+  unsentOver = null; replacedAt = null;
   const started = postStarted = performance.now();
+  pendingBox = box;
+  draw();
   try {
-    await postAndShow(path, body);
+    await postAndShow(path, body, started);
   } finally {
-    if (postStarted === started) postStarted = null;  // a newer one's still on its way: it holds
+    if (postStarted === started) { postStarted = null; pendingBox = null; draw(); }  // a newer one's still on its way: it holds
   }
 }
 
-async function postAndShow(path, body) {
+async function postAndShow(path, body, started) {
   let res;
   try {
     res = await fetch(api(path), { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
@@ -313,38 +379,48 @@ async function postAndShow(path, body) {
   try { data = await res.json(); } catch (e) { /* empty */ }
   // refused before it went out (a bad box, no link): kept like an unsent one
   if (!res.ok) { showFailed(path, data.error || `HTTP ${res.status}`); return; }
-  // a newer box replaced this one before the vehicle answered: the newer one's line (pending,
-  // then its ack) is the one that matters, not this one's shown as a failure in between
-  if (data.result === "superseded") return;
+  // a newer box replaced this one before the vehicle answered: ours, the newer one's line
+  // (pending, then its ack) is the one that matters, not this one's shown as a failure in between;
+  // another page's, this page showed that box's "accepted" as its own
+  if (data.result === "superseded") {
+    if (postStarted !== started) return;
+    replacedAt = performance.now();
+    showAck(data.command, "replaced by a newer selection (another page)");
+    return;
+  }
   showAck(data.command, data.result);
 }
 
-function canvasPoint(ev) {
-  const rect = canvas.getBoundingClientRect();
+// `rect`: the canvas's place when the drag began; the box is drawn on the picture where it was
+// then (a header that grew during the drag moved the canvas and cut the box sent)
+function canvasPoint(ev, rect = canvas.getBoundingClientRect()) {
   return [(ev.clientX - rect.left) / rect.width * canvas.width, (ev.clientY - rect.top) / rect.height * canvas.height];
 }
 
 canvas.addEventListener("pointerdown", (ev) => {
   if (mode !== "live" || ev.button > 0) return;
-  const [x, y] = canvasPoint(ev);
-  drag = { x0: x, y0: y, x1: x, y1: y };
+  const rect = canvas.getBoundingClientRect();
+  const [x, y] = canvasPoint(ev, rect);
+  drag = { x0: x, y0: y, x1: x, y1: y, rect };
   // a pointer already gone (lifted as it came down) cannot be captured: the drag still ends with
   // its pointerup or pointercancel
   try { canvas.setPointerCapture(ev.pointerId); } catch (e) { /* not captured */ }
 });
 canvas.addEventListener("pointermove", (ev) => {
   if (!drag) return;
-  [drag.x1, drag.y1] = canvasPoint(ev);
+  [drag.x1, drag.y1] = canvasPoint(ev, drag.rect);
   draw();
 });
 canvas.addEventListener("pointerup", (ev) => {
   if (!drag) return;
-  [drag.x1, drag.y1] = canvasPoint(ev);
+  [drag.x1, drag.y1] = canvasPoint(ev, drag.rect);
   const d = drag; drag = null;
   select(d);
   showHeld();
   draw();
 });
+
+const POINT_RADIUS = 0.02;
 
 // Send the selection `d` ({x0, y0, x1, y1}, canvas pixels): a point where it is (nearly) one, else
 // the rectangle
@@ -355,12 +431,14 @@ function select(d) {
   const shown = imageFrame === null ? {} : { frame: imageFrame };
   showAck("command", "pending");
   if (Math.abs(d.x1 - d.x0) < 4 && Math.abs(d.y1 - d.y0) < 4) {
-    post("/api/track/point", { x: clamp(d.x0 / W), y: clamp(d.y0 / H), radius: 0.02, ...shown });
+    const r = POINT_RADIUS * W;  // the square the onboard makes of a point (onboard point_roi)
+    post("/api/track/point", { x: clamp(d.x0 / W), y: clamp(d.y0 / H), radius: POINT_RADIUS, ...shown },
+         { x0: d.x0 - r, y0: d.y0 - r, x1: d.x0 + r, y1: d.y0 + r });
   } else {
     post("/api/track/rectangle", {
       x1: clamp(Math.min(d.x0, d.x1) / W), y1: clamp(Math.min(d.y0, d.y1) / H),
       x2: clamp(Math.max(d.x0, d.x1) / W), y2: clamp(Math.max(d.y0, d.y1) / H), ...shown,
-    });
+    }, { x0: d.x0, y0: d.y0, x1: d.x1, y1: d.y1 });
   }
 }
 
