@@ -35,7 +35,11 @@ def check_writable(path: Path) -> None:
             with open(path, "a"):
                 pass
         except (FileExistsError, NotADirectoryError) as exc:  # a file where a folder must be
-            raise UserError(f"cannot write {path}: {exc.filename} is not a folder") from None
+            # the file in the way, not the path the error names (for /etc/passwd/x/f, mkdir
+            # names /etc/passwd/x, where /etc/passwd is the file)
+            blocker = next((p for p in reversed(path.parents) if p.exists() and not p.is_dir()),
+                           exc.filename)
+            raise UserError(f"cannot write {path}: {blocker} is not a folder") from None
         except OSError as exc:
             raise UserError(f"cannot write {path}: {exc.strerror}") from None
         if not existed:

@@ -42,7 +42,8 @@ def _check_folders(cfg) -> None:
 
     problems = folder_problems(cfg)
     if problems:
-        raise UserError(problems[0] + (f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""))
+        # all of them: "(and 1 more)" hid the second until the first was fixed and the check rerun
+        raise UserError("; ".join(problems))
 
 
 def _check(args: argparse.Namespace) -> int:

@@ -249,6 +249,26 @@ def test_check_config_names_a_log_folder_the_service_cannot_make(tmp_path, key, 
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file", "onboard.toml"]  # nothing made
 
 
+def test_every_folder_problem_is_named_and_the_file_in_the_way_is_the_one_said(tmp_path):
+    """Two folders that cannot be made were "the first (and 1 more)", the second hidden until the
+    first was fixed; and for a-file/logs/x the error named a-file/logs, not a-file, as not a folder."""
+    import argparse
+
+    from onboard import service_cli
+
+    (tmp_path / "a-file").write_text("")
+    (tmp_path / "onboard.toml").write_text('[log]\ndir = "a-file/logs/x"\nstate_dir = "a-file/state"\n')
+    parser = argparse.ArgumentParser()
+    service_cli.add_parser(parser.add_subparsers())
+    args = parser.parse_args(["check-config", str(tmp_path / "onboard.toml")])
+    with pytest.raises(UserError) as err:
+        args.func(args)
+    msg = str(err.value)
+    assert "[log] dir = 'a-file/logs/x'" in msg and "[log] state_dir = 'a-file/state'" in msg, msg
+    assert "more)" not in msg and f"{tmp_path / 'a-file'} is not a folder" in msg, msg
+    assert f"{tmp_path / 'a-file' / 'logs'} is not a folder" not in msg, msg
+
+
 @pytest.mark.parametrize("glued", ["/dev/ttyAMA0:921600", "/dev/ttyAMA0,921600"])
 def test_a_serial_device_with_the_baud_glued_on_is_refused_with_the_syntax(glued):
     """pymavlink's `/dev/ttyAMA0:921600` (MAVProxy's `,921600`) passed the check; the service then
