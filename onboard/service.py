@@ -293,6 +293,7 @@ class JsonlSink:
         # a pipe or /dev/stdout (a consumer reading the lines live) cannot seek: nothing to end
         self._cut = self._f.seekable() and self._f.tell() > 0 and not _ends_with_newline(path)
         self.dropped_lines = 0
+        self._run_why: str | None = None  # the first reason of the failures since the last line written
         self._warnings = RetryWarnings(log, f"results file {path}")
 
     def send(self, result: FrameResult, *, latency_ms: float | None = None) -> None:
@@ -305,12 +306,15 @@ class JsonlSink:
             written, why = 0, str(exc)
         if why is None:
             self._cut = False
+            self._run_why = None
             self._warnings.recovered()
             return
         self.dropped_lines += 1
         self._cut = self._cut or written > 0
-        # one message for the run of failures (RetryWarnings logs each new message at once)
-        self._warnings.failed(f"results file {self.path}: lines not written ({why}); "
+        # one message for the run of failures, with its first reason: RetryWarnings logs each new
+        # message at once, and a card filling up said "written in part", then "No space left"
+        self._run_why = self._run_why or why
+        self._warnings.failed(f"results file {self.path}: lines not written ({self._run_why}); "
                               "they are dropped and counted, the flight log goes on")
 
     def close(self) -> None:

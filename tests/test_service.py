@@ -678,6 +678,40 @@ def test_a_results_file_on_a_full_disk_drops_its_lines_and_the_flight_goes_on(tm
     assert f"{summary.frames} results_jsonl lines not written" in stop_line(summary)
 
 
+def test_a_results_file_filling_up_is_said_once_with_its_first_reason(tmp_path, caplog):
+    """A card filling up cuts one line short ("written in part"), then refuses the next (ENOSPC):
+    two journal lines for one run of failures, where the README says once."""
+    import errno
+    import logging
+
+    from onboard.core.types import FrameResult
+    from onboard.service import JsonlSink
+
+    class Filling:
+        def __init__(self):
+            self.calls = 0
+
+        def write(self, data):
+            self.calls += 1
+            if self.calls == 1:
+                return len(data) // 2
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def close(self):
+            pass
+
+    caplog.set_level(logging.INFO, logger="onboard")
+    sink = JsonlSink(tmp_path / "results.jsonl")
+    sink._f.close()
+    sink._f = Filling()
+    result = FrameResult(frame=0, t_us=1, prev_from_cur=None, track=None, score=None, window=None,
+                         objects=(), ms=1.0, status="ok")
+    for _ in range(3):
+        sink.send(result)
+    said = [r.getMessage() for r in caplog.records if "results file" in r.getMessage()]
+    assert sink.dropped_lines == 3 and len(said) == 1 and "written in part" in said[0], said
+
+
 def test_a_frame_stamped_ahead_by_a_clock_step_is_not_waited_for(tmp_path, compiled_kernels):
     """The wall clock stepped back (NTP, chrony, a GPS time source) between a frame's capture and
     its processing: the service waited out the step (here 60 s) for telemetry "still to come"
