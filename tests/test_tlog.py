@@ -362,3 +362,77 @@ def test_damage_is_accounted_for(tmp_path_factory, garbage, where, cut):
     read_tlog(path)  # decodes whatever was framed without raising
     if not garbage and not cut:
         assert got == _RECS
+
+
+# --------------------------------------------------------------------------------------------
+# whose telemetry: one (system, component), as the live link locks it
+
+
+def _heartbeat(sysid: int, compid: int, mav_type: int, autopilot: int, t_us: int) -> tuple[int, bytes]:
+    mav = apm.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+    return t_us, bytes(mav.heartbeat_encode(mav_type, autopilot, 0, 0, 0).pack(mav))
+
+
+def _gimbal_attitude(n: int, *, compid: int = 154) -> list[tuple[int, bytes]]:
+    """A gimbal (or companion) of system 1 sending its own ATTITUDE (yaw 0.3) just before the
+    autopilot's, with the same time_boot_ms: mixed in, 25 px of ego-motion error, every frame ok."""
+    mav = apm.MAVLink(None, srcSystem=1, srcComponent=compid)
+    return [(T0 + 100_000 * i - 1, bytes(mav.attitude_encode(1000 + 100 * i, 0, 0, 0.3, 0, 0, 0).pack(mav)))
+            for i in range(n)]
+
+
+def test_a_gimbal_of_the_vehicles_own_system_is_not_mixed_into_its_attitude(tmp_path):
+    recs = (_packets(10) + _gimbal_attitude(10)
+            + [_heartbeat(1, 1, apm.MAV_TYPE_QUADROTOR, apm.MAV_AUTOPILOT_ARDUPILOTMEGA, T0 + 5),
+               _heartbeat(1, 154, apm.MAV_TYPE_GIMBAL, apm.MAV_AUTOPILOT_INVALID, T0 + 6)])
+    t = read_tlog(_write(tmp_path / "g.tlog", sorted(recs, key=lambda r: r[0])))
+    assert (t.system_id, t.component_id, t.autopilot) == (1, 1, True)
+    yaws = [e.yaw_rad for e in t.events_of(AttitudeSample)]
+    assert yaws == pytest.approx([0.01 * i for i in range(10)])  # the autopilot's only
+    assert t.ignored_components == {154: (10, apm.MAV_TYPE_GIMBAL)}
+    assert t.message_counts["ATTITUDE"] == 10 and t.vehicle_messages == {1: 20}
+    # --system-id names the system; its component is locked the same way
+    asked = read_tlog(tmp_path / "g.tlog", system_id=1)
+    assert asked.component_id == 1 and len(asked.events_of(AttitudeSample)) == 10
+
+
+def test_an_autopilot_heartbeat_wins_over_a_louder_component(tmp_path):
+    # the gimbal sends 30 ATTITUDE, the autopilot 20 attitude/position: the HEARTBEAT decides
+    loud = _gimbal_attitude(30, compid=154)
+    recs = _packets(10) + loud + [_heartbeat(1, 1, apm.MAV_TYPE_HEXAROTOR, apm.MAV_AUTOPILOT_PX4, T0 + 5)]
+    t = read_tlog(_write(tmp_path / "a.tlog", sorted(recs, key=lambda r: r[0])))
+    assert (t.component_id, t.autopilot) == (1, True) and t.ignored_components == {154: (30, None)}
+    # a component that says it is a peripheral loses to one that says nothing
+    recs = _packets(10) + loud + [_heartbeat(1, 154, apm.MAV_TYPE_GIMBAL, apm.MAV_AUTOPILOT_GENERIC, T0 + 5)]
+    t = read_tlog(_write(tmp_path / "b.tlog", sorted(recs, key=lambda r: r[0])))
+    assert (t.component_id, t.autopilot) == (1, False)
+
+
+def test_without_any_heartbeat_the_component_with_the_most_telemetry_is_taken(tmp_path):
+    mav = apm.MAVLink(None, srcSystem=1, srcComponent=191)  # a companion: positions 30 m off
+    companion = [(T0 + 100_000 * i + 900, bytes(mav.global_position_int_encode(
+        1000 + 100 * i, 473_980_120, 85_455_940, 500_000, 12_000, 0, 0, 0, 0).pack(mav))) for i in range(3)]
+    t = read_tlog(_write(tmp_path / "c.tlog", sorted(_packets(10) + companion, key=lambda r: r[0])))
+    assert (t.system_id, t.component_id, t.autopilot) == (1, 1, False)
+    assert len(t.events_of(PositionSample)) == 10 and t.ignored_components == {191: (3, None)}
+
+
+def test_a_tied_vote_between_two_vehicles_is_known(tmp_path):
+    t = read_tlog(_write(tmp_path / "t.tlog", sorted(_packets(5, sysid=2) + _packets(5), key=lambda r: r[0])))
+    assert t.system_id == 2 and t.tied_systems == (1,)  # the first heard, which nothing says is right
+    assert read_tlog(tmp_path / "t.tlog", system_id=1).tied_systems == ()
+    assert read_tlog(_write(tmp_path / "u.tlog", _packets(5) + _packets(4, sysid=2))).tied_systems == ()
+
+
+def test_a_tlog_whose_recorder_clock_was_never_set_is_named(tmp_path):
+    # a Pi or an embedded ground station without RTC/NTP: 1970 + 1000 s, called a raw MAVLink
+    # stream "without the 8-byte timestamp" the records do have
+    recs = [(1_000_000_000 + t - T0, pkt) for t, pkt in _packets(10)]
+    t = read_tlog(_write(tmp_path / "1970.tlog", recs))
+    why = t.unreadable_reason()
+    assert "raw MAVLink stream" not in why, why
+    assert ("receive times before 2000 (the first at 1970-01-01 00:16:40 UTC, 1000 s after 1970): "
+            "the recorder's clock was not set (20 packets frame as records with them)") in why, why
+    # a raw stream is still one
+    (tmp_path / "raw.tlog").write_bytes(b"".join(pkt for _, pkt in _packets(10)))
+    assert "raw MAVLink stream" in read_tlog(tmp_path / "raw.tlog").unreadable_reason()

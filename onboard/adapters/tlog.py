@@ -14,9 +14,14 @@ ends the file exactly), and counts the bytes it skipped.  A record cut by the en
 counted as ``truncated_tail_bytes``.  Nothing here raises on bad bytes.
 
 A file that gives no message at all says why (:meth:`TlogContents.unreadable_reason`): empty, garbage,
-or — the common slip — a raw MAVLink byte stream saved as ``.tlog``, without the timestamps.  The
-framer cannot tell that from garbage (no plausible timestamp anywhere), so the bytes are then read
-once more as a bare stream by pymavlink's own parser: packets with a good CRC there mean a raw stream.
+a recorder whose clock was never set (records that frame, with receive times before 2000), or — the
+common slip — a raw MAVLink byte stream saved as ``.tlog``, without the timestamps.  The framer
+cannot tell those from garbage (no plausible timestamp anywhere), so the bytes are then framed once
+more without the plausibility check, and read as a bare stream by pymavlink's own parser: packets
+with a good CRC there mean an unset clock, or a raw stream.
+
+Whose telemetry: one (system, component), as the live link locks it (`read_tlog`): a gimbal or a
+companion of the vehicle's own system sending ATTITUDE is dropped and counted, not mixed in.
 
 Receive times are the *ground station's* clock; in a recording they are the companion time base
 (DESIGN.md "external recording").  Events are sorted by receive time (stable) because ground stations
@@ -28,14 +33,20 @@ from __future__ import annotations
 import struct
 from collections import Counter
 from dataclasses import dataclass, field
+from datetime import datetime, timezone
 from pathlib import Path
 from types import ModuleType
 from typing import Iterable, Iterator
 
+from pymavlink.dialects.v20.common import MAV_AUTOPILOT_INVALID, enums
+
 from onboard.core.types import TelemetryEvent
 from onboard.errors import UserError
 
+from .mavlink import NOT_AUTOPILOT_TYPES
 from .mavlink_decode import HANDLED_TYPES, VEHICLE_TYPES, MavlinkStreamDecoder, event_from_message
+
+_MAV_TYPES = enums["MAV_TYPE"]
 
 MAGIC_V1 = 0xFE
 MAGIC_V2 = 0xFD
@@ -109,14 +120,17 @@ def damage_note(stats: TlogStats, name: str) -> str | None:
 class TlogContents:
     """Everything read from one tlog.
 
-    `events` are the core telemetry events of the vehicle `system_id`, sorted by `recv_us` (stable);
-    `message_counts` counts every decoded message of that system by type; `rejected_counts` counts
-    its telemetry messages whose values were invalid (e.g. no position yet, out-of-range rangefinder)
-    and gave no event; `other_system_messages` counts what other systems (ground stations, other
-    vehicles) sent, which gives no events.  `system_messages` counts the decoded messages of every
-    system id, `vehicle_messages` their attitude/position messages (the vote that picks the
-    vehicle): a second vehicle on the link is told apart from the ground station by these, so a
-    replay can say which one it took (a vote lost to a vehicle sending twice the rate was silent).
+    `events` are the core telemetry events of the vehicle, system `system_id` component
+    `component_id`, sorted by `recv_us` (stable); `message_counts` counts every decoded message of
+    that sender by type; `rejected_counts` counts its telemetry messages whose values were invalid
+    (e.g. no position yet, out-of-range rangefinder) and gave no event; `other_system_messages`
+    counts what every other sender (ground stations, other vehicles, our own gimbal) sent, which
+    gives no events.  `system_messages` counts the decoded messages of every system id,
+    `vehicle_messages` the attitude/position messages of each system's best component (the vote
+    that picks the vehicle), most first: a second vehicle on the link is told
+    apart from the ground station by these, so a replay can say which one it took (a vote lost to
+    a vehicle sending twice the rate was silent).  `ignored_components`: per other component of
+    the vehicle's system, (its telemetry messages dropped, its HEARTBEAT's MAV_TYPE or None).
     """
 
     path: Path
@@ -132,11 +146,17 @@ class TlogContents:
     raw_stream_packets: int = 0  # `raw_mavlink_packets`, looked for only when no record decoded
     system_messages: dict[int, int] = field(default_factory=dict, hash=False)
     vehicle_messages: dict[int, int] = field(default_factory=dict, hash=False)
+    component_id: int | None = None
+    autopilot: bool = False  # `component_id` sent an autopilot's HEARTBEAT
+    tied_systems: tuple[int, ...] = ()  # systems the vote could not tell from `system_id`
+    ignored_components: dict[int, tuple[int, int | None]] = field(default_factory=dict, hash=False)
+    unset_clock_records: int = 0  # `_unset_clock_records`, looked for only when no record decoded
+    unset_clock_first_us: int | None = None
 
     @property
     def vehicle_systems(self) -> tuple[int, ...]:
         """The system ids that sent attitude/position, most messages first (as the vote ranks them)."""
-        return tuple(s for s, _ in Counter(self.vehicle_messages).most_common())
+        return tuple(self.vehicle_messages)
 
     @property
     def messages(self) -> int:
@@ -152,6 +172,13 @@ class TlogContents:
         if self.size_bytes == 0:
             return "no MAVLink messages could be read: the file is empty (0 bytes)"
         head = f"no MAVLink messages could be read from its {self.size_bytes} bytes"
+        if self.unset_clock_records >= RAW_STREAM_MIN_PACKETS and self.unset_clock_first_us is not None:
+            when = datetime.fromtimestamp(self.unset_clock_first_us / 1e6, timezone.utc)
+            return (f"{head} ({self.stats.records} tlog records): its records have receive times "
+                    f"before 2000 (the first at {when:%Y-%m-%d %H:%M:%S} UTC, "
+                    f"{self.unset_clock_first_us // 1_000_000} s after 1970): the recorder's clock was "
+                    f"not set ({self.unset_clock_records} packets frame as records with them); a "
+                    "replay needs the Unix times the frames were taken on")
         if self.raw_stream_packets >= RAW_STREAM_MIN_PACKETS:
             return (f"{head} ({self.stats.records} tlog records): it looks like a raw MAVLink stream "
                     f"({self.raw_stream_packets} packets parse as one in its first "
@@ -303,21 +330,71 @@ def raw_mavlink_packets(data: bytes, dialect: ModuleType | None = None) -> int:
 
 
 
-def _system_votes(msgs: list[tuple[object, int]]) -> tuple[Counter[int], Counter[int]]:
-    """(messages per system id, attitude/position messages per system id)."""
-    everything: Counter[int] = Counter()
-    votes: Counter[int] = Counter()
+def _unset_clock_records(data: bytes, dialect: ModuleType | None = None) -> tuple[int, int | None]:
+    """(packets with a good CRC, the first receive time) of the records that frame from the start
+    of `data` (its first RAW_PROBE_BYTES) with receive times before 2000, which the framer takes
+    for garbage: a recorder whose clock was never set (a Pi or an embedded ground station without
+    RTC or NTP: 1970 + 1000 s) wrote them, and a whole such tlog was called a raw MAVLink stream,
+    its timestamps missing, when they are there and wrong."""
+    decoder = MavlinkStreamDecoder(dialect)
+    pos, n, good, first = 0, min(len(data), RAW_PROBE_BYTES), 0, None
+    while pos + 9 <= n:
+        ts = _TS.unpack_from(data, pos)[0]
+        plen = _packet_length(data, pos + 8)
+        if ts >= MIN_PLAUSIBLE_US or plen is None:
+            break
+        if decoder.decode_packet(bytes(data[pos + 8 : pos + 8 + plen]), ts) is not None:
+            good += 1
+            first = ts if first is None else first
+        pos += 8 + plen
+    return good, first
+
+
+Source = tuple[int, int]  # (system id, component id) of a MAVLink sender
+
+
+@dataclass(slots=True)
+class _Heard:
+    """Who sent what in a tlog: the facts the vehicle's (system, component) is chosen from."""
+
+    per_system: Counter[int] = field(default_factory=Counter)  # every message
+    votes: Counter[Source] = field(default_factory=Counter)  # attitude/position, first heard first
+    autopilots: set[Source] = field(default_factory=set)  # an autopilot's HEARTBEAT
+    peripherals: dict[Source, int] = field(default_factory=dict)  # a GCS/gimbal/...: its MAV_TYPE
+
+    def rank(self, src: Source) -> tuple[bool, bool, int]:
+        """How strongly `src` is the vehicle's autopilot, as the live link ranks it
+        (`mavlink.TelemetrySources`): an autopilot HEARTBEAT first, then a sender that never
+        said it is a peripheral; the most attitude/position messages last (a tie: the first
+        heard, as `max` keeps the first)."""
+        return src in self.autopilots, src not in self.peripherals, self.votes[src]
+
+    def best_of(self, system: int) -> Source | None:
+        cands = [src for src in self.votes if src[0] == system]
+        return max(cands, key=self.rank) if cands else None
+
+
+def _hear(msgs: list[tuple[object, int]]) -> _Heard:
+    heard = _Heard()
     for msg, _ in msgs:
-        src = msg.get_srcSystem()  # type: ignore[attr-defined]
-        everything[src] += 1
-        if msg.get_type() in VEHICLE_TYPES:  # type: ignore[attr-defined]
-            votes[src] += 1
-    return everything, votes
+        src = (msg.get_srcSystem(), msg.get_srcComponent())  # type: ignore[attr-defined]
+        heard.per_system[src[0]] += 1
+        mtype = msg.get_type()  # type: ignore[attr-defined]
+        if mtype in VEHICLE_TYPES:
+            heard.votes[src] += 1
+        elif mtype == "HEARTBEAT":  # the live lock's test of an autopilot (TelemetrySources.heartbeat)
+            mav_type, autopilot = msg.type, msg.autopilot  # type: ignore[attr-defined]
+            if mav_type in NOT_AUTOPILOT_TYPES or autopilot == MAV_AUTOPILOT_INVALID:
+                heard.peripherals[src] = mav_type
+            else:
+                heard.autopilots.add(src)
+    return heard
 
 
-def _vehicle_system(votes: Counter[int]) -> int | None:
-    """The system id that sent the most attitude/position messages (the vehicle we fly)."""
-    return votes.most_common(1)[0][0] if votes else None
+def mav_type_name(mav_type: int) -> str:
+    """What a component's HEARTBEAT says it is: "GIMBAL" for MAV_TYPE_GIMBAL (26)."""
+    entry = _MAV_TYPES.get(mav_type)
+    return entry.name.removeprefix("MAV_TYPE_") if entry is not None else f"MAV_TYPE {mav_type}"
 
 
 def read_tlog(
@@ -325,10 +402,13 @@ def read_tlog(
 ) -> TlogContents:
     """Read a whole tlog into core events.  Raises UserError only when the file is missing/unreadable.
 
-    Only messages from one MAVLink system become events: `system_id`, or by default the one that sent
-    the most attitude/position messages.  A tlog also holds what the ground station sent (its
-    HEARTBEATs, TIMESYNC replies on *its* clock), and a second vehicle's positions must never be
-    mixed into ours.
+    Only messages from one MAVLink sender, a (system, component), become events, as on the live
+    link (`mavlink.TelemetrySources`): the system `system_id`, or by default the one whose
+    component (below) sent the most attitude/position messages (a tie: the first heard), and of
+    that system its best component (`_Heard.rank`: an autopilot HEARTBEAT, then the most).  A tlog also holds what the ground station sent (its
+    HEARTBEATs, TIMESYNC replies on *its* clock); a second vehicle's positions must never be mixed
+    into ours, nor a gimbal's or a companion's of our own system: a gimbal (component 154) sending
+    ATTITUDE at the autopilot's rate was 25 px of ego-motion error with every frame "ok".
     """
     p = Path(path)
     data = _read_bytes(p)
@@ -345,14 +425,30 @@ def read_tlog(
         decoded = decoder.decode_packet(packet, recv_us)
         if decoded is not None:
             decoded_all.append(decoded)
-    per_system, votes = _system_votes(decoded_all)
-    vehicle = system_id if system_id is not None else _vehicle_system(votes)
+    heard = _hear(decoded_all)
+    best: dict[int, Source] = {s: b for s in dict.fromkeys(src[0] for src in heard.votes)
+                               if (b := heard.best_of(s)) is not None}
+    if system_id is not None:
+        lock = best.get(system_id)
+        vehicle = system_id
+    else:  # between systems (vehicles) the count alone, as before: the louder vehicle wins
+        lock = max(best.values(), key=heard.votes.__getitem__) if best else None
+        vehicle = lock[0] if lock is not None else None
+    component = lock[1] if lock is not None else None  # None: none of `vehicle` (nothing to pick)
+    tied = () if system_id is not None or lock is None else tuple(
+        s for s, b in best.items() if s != vehicle and heard.votes[b] == heard.votes[lock])
     others = 0
+    ignored: Counter[int] = Counter()
     for msg, recv_us in decoded_all:
+        mtype = msg.get_type()  # type: ignore[attr-defined]
         if msg.get_srcSystem() != vehicle:  # type: ignore[attr-defined]
             others += 1
             continue
-        mtype = msg.get_type()  # type: ignore[attr-defined]
+        if component is not None and msg.get_srcComponent() != component:  # type: ignore[attr-defined]
+            others += 1
+            if mtype in HANDLED_TYPES:
+                ignored[msg.get_srcComponent()] += 1  # type: ignore[attr-defined]
+            continue
         counts[mtype] += 1
         # the recorder (MAVProxy, QGroundControl) sends TIMESYNC requests itself and stamps the tlog on
         # its own clock: a reply echoing a recent ts1 answers it (a round-trip sample on that clock)
@@ -374,6 +470,9 @@ def read_tlog(
         bad_data=ds.bad_data,
     )
     raw = raw_mavlink_packets(data, dialect) if not decoded_all else 0
+    unset = _unset_clock_records(data, dialect) if not decoded_all else (0, None)
+    # the systems, ranked as the vote ranks them (sorted is stable: a tie keeps the first heard)
+    ranked = sorted(best, key=lambda s: heard.votes[best[s]], reverse=True)
     return TlogContents(
         path=p,
         events=tuple(events),
@@ -386,6 +485,12 @@ def read_tlog(
         other_system_messages=others,
         size_bytes=len(data),
         raw_stream_packets=raw,
-        system_messages=dict(per_system),
-        vehicle_messages=dict(votes),
+        system_messages=dict(heard.per_system),
+        vehicle_messages={s: heard.votes[best[s]] for s in ranked},
+        component_id=component,
+        autopilot=lock in heard.autopilots,
+        tied_systems=tied,
+        ignored_components={c: (n, heard.peripherals.get((vehicle, c))) for c, n in ignored.items()},
+        unset_clock_records=unset[0],
+        unset_clock_first_us=unset[1],
     )
