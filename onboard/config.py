@@ -416,7 +416,7 @@ def _check_semantics(cfg: ServiceConfig, name: str) -> None:
     except ValueError as exc:
         raise UserError(f"{name}: [camera]: {exc}") from None
     if not c.fx > 0:
-        _check_aspect(c, name)
+        check_aspect(c, name)
     if not c.reconnect_s > 0:
         raise UserError(f"{name}: [camera] reconnect_s: expected a positive number, got {c.reconnect_s}")
     if c.fourcc and (len(c.fourcc) != 4 or not c.fourcc.isascii() or not c.fourcc.isprintable()):
@@ -446,7 +446,7 @@ def _check_semantics(cfg: ServiceConfig, name: str) -> None:
     _check_signs(sync.timebase, f"{name}: [sync.timebase]", _TIMEBASE_POSITIVE, _TIMEBASE_NON_NEGATIVE)
 
 
-def _check_aspect(c: CameraSection, name: str) -> None:
+def check_aspect(c: CameraSection, name: str) -> None:
     """Refuse a frame whose shape is not the sensor's: from_sensor gives fx = f·W/sensor_w and
     fy = f·H/sensor_h, so 1280x720 on a 3.68x2.76 mm (4:3) sensor makes fx 33 % larger than fy
     (pixels 33 % taller than wide), and every ground distance along one of the image's axes is

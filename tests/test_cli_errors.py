@@ -55,6 +55,16 @@ def shorten_frames(rec: Path) -> None:
     (rec / "frames.csv").write_text("\n".join(lines[:-3]) + "\n")
 
 
+def unset_clock(rec: Path) -> None:
+    """The tlog of a recorder whose clock was never set (1970 + 1000 s), frames.csv on it too."""
+    recs = list(iter_tlog_packets(rec / "telemetry.tlog"))
+    shift = recs[0][0] - 1_000_000_000
+    write_tlog(rec / "telemetry.tlog", [(t - shift, pkt) for t, pkt in recs])
+    lines = (rec / "frames.csv").read_text().splitlines()
+    rows = [line.split(",") for line in lines[1:]]
+    (rec / "frames.csv").write_text("\n".join(lines[:1] + [f"{k},{int(t) - shift}" for k, t in rows]) + "\n")
+
+
 CASES = {
     "missing camera.toml": (lambda r: (r / "camera.toml").unlink(), "camera.toml"),
     "missing frames.csv": (lambda r: (r / "frames.csv").unlink(), "frames.csv"),
@@ -67,6 +77,10 @@ CASES = {
     "frames.csv shorter than video": (shorten_frames, "frames.csv"),
     "bad camera value": (lambda r: (r / "camera.toml").write_text(
         (r / "camera.toml").read_text().replace("fps = ", "fps = -")), "fps"),
+    "tlog clock never set": (unset_clock, "the recorder's clock was not set"),
+    "camera aspect ratio": (lambda r: (r / "camera.toml").write_text(
+        (r / "camera.toml").read_text().replace("sensor_height_mm = ", "sensor_height_mm = 2.1 #")),
+        "camera.toml: the frame's aspect ratio is not the sensor's"),
 }
 
 

@@ -18,12 +18,13 @@ from onboard.adapters.recording import (
     vehicle_system_note,
 )
 from onboard.adapters.tlog import iter_tlog_packets, write_tlog
-from onboard.core.types import Frame
+from onboard.core.types import AttitudeSample, Frame
 from onboard.errors import UserError
 
 W, H, N = 64, 48, 6
 T0 = 1_700_000_000_000_000
-CAMERA = f"width = {W}\nheight = {H}\nfocal_length_mm = 3.5\nsensor_width_mm = 4.512\nsensor_height_mm = 2.88\nmount_yaw_deg = 180.0\nfps = 10\n"
+# a 4:3 sensor area for the 4:3 frame (4.512 x 2.88 mm, 1.57, is refused like check-config refuses it)
+CAMERA = f"width = {W}\nheight = {H}\nfocal_length_mm = 3.5\nsensor_width_mm = 4.512\nsensor_height_mm = 3.384\nmount_yaw_deg = 180.0\nfps = 10\n"
 
 
 def _image(k: int) -> np.ndarray:
@@ -250,7 +251,9 @@ def test_a_video_and_a_frames_folder_are_ambiguous(tmp_path):
         ("frame,t_us\n0,10\n1,20,30\n", "line 3: expected 2 columns"),
         ("frame,t_us\n0,10\n1,5\n", "line 3: out-of-order time t_us=5 for frame 1"),
         ("frame,t_us\n0,10\n1,10\n", "line 3: duplicate time t_us=10 for frame 1"),
-        ("frame,t_us\n0,10\n2,20\n", "line 3: frame 2 out of order (expected 1)"),
+        ("frame,t_us\n0,10\n2,20\n", "line 3: frame 2 after 0: frames.csv numbers its frames one by one, without gaps"),
+        ("frame,t_us\n0,10\n1,20\n1,30\n", "line 4: frame 1 out of order (expected 2)"),
+        ("frame,t_us\n0,10\n2,20\n1,30\n", "line 3: frame 2 out of order (expected 1)"),  # a swap
     ],
 )
 def test_bad_frames_csv(tmp_path, text, expected):
@@ -281,8 +284,8 @@ def test_png_count_mismatch_names_the_files(tmp_path):
 
 def test_frame_size_must_match_camera(tmp_path):
     root = make_recording(tmp_path / "r")
-    (root / "camera.toml").write_text(CAMERA.replace(f"width = {W}", "width = 640"))
-    assert _err(root) == f"frames frames are {W}x{H} but camera.toml says 640x{H}"
+    (root / "camera.toml").write_text(CAMERA.replace(f"width = {W}", "width = 640").replace(f"height = {H}", "height = 480"))
+    assert _err(root) == f"frames frames are {W}x{H} but camera.toml says 640x480"
 
 
 def test_tlog_without_position_or_attitude(tmp_path):
@@ -396,7 +399,7 @@ def test_a_system_id_that_sent_no_telemetry_names_those_that_did(tmp_path, syste
         (lambda s: s.replace(f"width = {W}", "width = -3"), "width must be a positive integer (pixels), got -3"),
         (lambda s: s.replace(f"width = {W}", "width = 64.5"), "width must be a positive integer (pixels), got 64.5"),
         (lambda s: s.replace("mount_yaw_deg = 180.0\n", ""), "missing key mount_yaw_deg"),
-        (lambda s: s.replace("sensor_height_mm = 2.88\n", ""), "missing key sensor_height_mm"),
+        (lambda s: s.replace("sensor_height_mm = 3.384\n", ""), "missing key sensor_height_mm"),
         (lambda s: s + "fx = 500\n", "give either focal_length_mm"),
         (lambda s: s.replace("focal_length_mm = 3.5", "focal_length_mm = nan"), "focal_length_mm must be a positive number"),
         (lambda s: s + "[camera\n", "not valid TOML"),
@@ -417,3 +420,154 @@ def test_camera_toml_without_intrinsics(tmp_path):
     p.write_text("width = 64\nheight = 48\nfx = 50\nmount_yaw_deg = 0\nfps = 10\n")
     with pytest.raises(UserError, match="missing key fy"):
         load_camera_toml(p)
+
+
+# --------------------------------------------------------------------------------------------
+# camera.toml checked as check-config checks [camera]
+
+
+@pytest.mark.parametrize("edit, expected", [
+    # a 16:9-cropped mode given the 4:3 sensor's full height: fy 33 % off fx, 7.0 px of error, all "ok"
+    (lambda s: s.replace("sensor_height_mm = 3.384", "sensor_height_mm = 4.512"),
+     "camera.toml: the frame's aspect ratio is not the sensor's: width/height = 64/48 = 1.333, "
+     "sensor_width_mm/sensor_height_mm = 4.512/4.512 = 1.000 (fx and fy would differ by 33 %)"),
+    (lambda s: s.replace("focal_length_mm = 3.5\nsensor_width_mm = 4.512\nsensor_height_mm = 3.384\n",
+                         "fx = 50\nfy = 50\ncx = 315\ncy = 23.5\n"),
+     "camera.toml: cx = 315 is not a pixel of the image, 0..63 (width 64); leave it out for the image centre"),
+    (lambda s: s.replace("focal_length_mm = 3.5\nsensor_width_mm = 4.512\nsensor_height_mm = 3.384\n",
+                         "fx = 50\nfy = 50\ncy = -1\n"),
+     "camera.toml: cy = -1 is not a pixel of the image, 0..47 (height 48)"),
+    (lambda s: s.replace("focal_length_mm = 3.5\nsensor_width_mm = 4.512\nsensor_height_mm = 3.384\n",
+                         "fx = 400\nfy = 40\n"),
+     "camera.toml: fx = 400 and fy = 40 differ by a factor of 10.00: square pixels have fx = fy"),
+])
+def test_camera_toml_intrinsics_that_cannot_be_the_frames_are_refused(tmp_path, edit, expected):
+    root = make_recording(tmp_path / "r")
+    (root / "camera.toml").write_text(edit(CAMERA))
+    msg = _err(root)
+    assert msg.startswith(expected) and "\n" not in msg and "[camera]" not in msg, msg
+
+
+def test_camera_toml_keeps_a_stretched_calibration_and_the_edge_pixels(tmp_path):
+    # an anamorphic recording (1440x1080 of a 16:9 view) is fy/fx 1.33 from a calibration
+    p = tmp_path / "camera.toml"
+    p.write_text("width = 1440\nheight = 1080\nfx = 900\nfy = 1200\ncx = 0\ncy = 1079\nmount_yaw_deg = 0\nfps = 25\n")
+    cam = load_camera_toml(p)
+    assert (cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px) == (900.0, 1200.0, 0.0, 1079.0)
+
+
+# --------------------------------------------------------------------------------------------
+# a damaged stretch of video longer than 16 frames
+
+
+def _long_video(root: Path, n: int, bad: range) -> None:
+    """An n-frame MJPG recording whose frames `bad` are zeroed (undecodable)."""
+    (root / "frames.csv").write_text("\n".join(["frame,t_us"] + [f"{k},{T0 + 20_000 * k}" for k in range(n)]) + "\n")
+    w = cv2.VideoWriter(str(root / "video.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (W, H))
+    for k in range(n):
+        w.write(_image(k % N))
+    w.release()
+    data = bytearray((root / "video.avi").read_bytes())
+    soi = [i for i in range(len(data) - 1) if data[i] == 0xFF and data[i + 1] == 0xD8]
+    assert len(soi) == n
+    soi.append(len(data) + 8)  # the last frame's JPEG ends before the index (its 8-byte header)
+    for k in bad:
+        end = soi[k + 1] - 8 if k + 1 < n else data.rfind(b"idx1")
+        data[soi[k]:end] = bytes(end - soi[k])
+    (root / "video.avi").write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("bad", [range(5, 25), range(0, 20)], ids=["middle", "head"])
+def test_a_damaged_stretch_of_video_is_read_through(tmp_path, bad):
+    # 20 zeroed frames were taken as the end of the video (cut at 16): the 24 good frames after
+    # them were "cannot decode video frame N (video ended early)"; a head of 20 refused the video
+    n = 40
+    root = make_recording(tmp_path / "r", kind="avi")
+    _long_video(root, n, bad)
+    frames = list(iter_frames(load_recording(root)))
+    assert [f.index for f in frames] == list(range(n))
+    corrupt = [f for f in frames if isinstance(f, CorruptFrame)]
+    assert [f.index for f in corrupt] == list(bad)
+    assert all(f.reason == f"cannot decode video frame {f.index}" for f in corrupt), corrupt[0]
+    good = [f for f in frames if isinstance(f, Frame)]
+    assert [f.index for f in good] == [k for k in range(n) if k not in bad]
+    means = [float(f.image[30:, :].mean()) for f in good]
+    assert means == pytest.approx([20 + 35 * (f.index % N) for f in good], abs=3)  # the right frames
+
+
+# --------------------------------------------------------------------------------------------
+# frames that lie wholly outside the telemetry
+
+
+def test_frames_wholly_after_the_tlog_within_the_slack_are_refused(tmp_path):
+    # 50 s after the tlog's last record: within the 60 s slack, and replayed as 54 "stale
+    # attitude (50028 ms)" frames (24.6 px off) with no line saying none had telemetry
+    root = make_recording(tmp_path / "r")
+    last = T0 - 200_000 + 100_000 * 14 + 20  # _tlog's last record (a VFR_HUD)
+    rows = ["frame,t_us"] + [f"{k},{last + 50_000_000 + 100_000 * k}" for k in range(N)]
+    (root / "frames.csv").write_text("\n".join(rows) + "\n")
+    assert _err(root) == (
+        f"frames.csv times {last + 50_000_000}..{last + 50_000_000 + 100_000 * (N - 1)} lie wholly "
+        f"outside telemetry.tlog times {T0 - 200_000}..{last}: every frame is 50.0 s or more after "
+        f"its last record, so none has telemetry (a tlog of another session, or cut short? a camera "
+        f"clock off the tlog's: --time-offset-s S adds S to the frame times)")
+    rows_before = ["frame,t_us"] + [f"{k},{T0 - 50_200_000 - 100_000 * (N - k)}" for k in range(N)]
+    (root / "frames.csv").write_text("\n".join(rows_before) + "\n")
+    assert "every frame is 50.1 s or more before its first record" in _err(root)
+    # one frame inside is a partial overlap, replayed (the frames outside say stale per frame)
+    rows[1] = f"0,{last}"
+    (root / "frames.csv").write_text("\n".join(rows) + "\n")
+    assert load_recording(root).frame_count == N
+
+
+# --------------------------------------------------------------------------------------------
+# whose telemetry: the vehicle's own other components
+
+
+def test_a_gimbal_of_the_vehicle_is_ignored_and_said(tmp_path):
+    root = make_recording(tmp_path / "r")
+    ap = apm.MAVLink(None, srcSystem=1, srcComponent=1)
+    gimbal = apm.MAVLink(None, srcSystem=1, srcComponent=154)
+    recs = list(iter_tlog_packets(root / "telemetry.tlog"))
+    recs.append((T0 - 150_000, bytes(ap.heartbeat_encode(2, 3, 0, 0, 0).pack(ap))))
+    recs.append((T0 - 150_000, bytes(gimbal.heartbeat_encode(apm.MAV_TYPE_GIMBAL, 8, 0, 0, 0).pack(gimbal))))
+    for i in range(15):
+        t = T0 - 200_000 + 100_000 * i - 1  # just before the autopilot's, same time_boot_ms
+        recs.append((t, bytes(gimbal.attitude_encode(100 * i, 0, 0, 0.3, 0, 0, 0).pack(gimbal))))
+    write_tlog(root / "telemetry.tlog", sorted(recs, key=lambda r: r[0]))
+    tlog = load_recording(root).telemetry
+    assert [e.yaw_rad for e in tlog.events if isinstance(e, AttitudeSample)] == pytest.approx([0.1] * 15)
+    assert vehicle_system_note(tlog) == (
+        "note: telemetry.tlog: used system 1 component 1 (an autopilot by its HEARTBEAT, as live) "
+        "and ignored the telemetry of its other components: 15 messages of component 154 (GIMBAL)")
+    _second_vehicle(root)  # and a second vehicle too: one note says both
+    note = vehicle_system_note(load_recording(root, system_id=1).telemetry, asked=True)
+    assert note.startswith("note: telemetry.tlog holds the attitude/position of 2 systems: used system 1 "
+                           "(30 messages, --system-id), not 2 (50); --system-id N picks the vehicle; "
+                           "used system 1 component 1 ("), note
+
+
+def test_a_tied_vote_is_said_as_a_tie(tmp_path):
+    root = make_recording(tmp_path / "r")
+    mav = apm.MAVLink(None, srcSystem=2, srcComponent=1)
+    recs = list(iter_tlog_packets(root / "telemetry.tlog"))
+    for i in range(15):  # as many attitude/position messages as system 1, each heard just after
+        t = T0 - 200_000 + 100_000 * i + 1
+        recs.append((t, bytes(mav.attitude_encode(100 * i, 0, 0, 2.0, 0, 0, 0).pack(mav))))
+        recs.append((t + 10, bytes(mav.global_position_int_encode(
+            100 * i, 473_987_420, 85_455_940, 500_000, 12_000, 0, 0, 0, 0).pack(mav))))
+    write_tlog(root / "telemetry.tlog", sorted(recs, key=lambda r: r[0]))
+    tlog = load_recording(root).telemetry
+    assert vehicle_system_note(tlog) == (
+        "note: telemetry.tlog holds the attitude/position of 2 systems: used system 1 (30 messages, "
+        "as many as 2: a tie, the first heard), not 2 (30); a tie cannot tell the vehicle: "
+        "--system-id N picks it")
+
+
+def test_a_tlog_on_an_unset_clock_is_named(tmp_path):
+    root = make_recording(tmp_path / "r")
+    recs = [(t - T0 + 1_000_000_000, pkt) for t, pkt in iter_tlog_packets(root / "telemetry.tlog")]
+    write_tlog(root / "telemetry.tlog", recs)
+    msg = _err(root)
+    assert "receive times before 2000 (the first at 1970-01-01 00:16:39 UTC, 999 s after 1970): " \
+           "the recorder's clock was not set" in msg and "raw MAVLink" not in msg, msg

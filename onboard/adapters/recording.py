@@ -11,10 +11,12 @@ an unreadable video, a frame size that disagrees with camera.toml, a tlog that g
 frame times that do not overlap the telemetry at all (usually a unit slip).
 
 ``iter_frames(recording)`` then decodes lazily, pairing the k-th image with the k-th row of
-frames.csv.  A single undecodable frame (a corrupt JPEG in an MJPG stream, an unreadable PNG) does not
+frames.csv.  An undecodable frame (a corrupt JPEG in an MJPG stream, an unreadable PNG) does not
 end the replay: it is yielded as :class:`CorruptFrame` so the engine can report that frame as
-degraded.  A video that turns out to hold *more* frames than frames.csv (its header lied at load)
-raises UserError when the surplus is met.
+degraded, and a video is read on through any damaged stretch up to its frame count (what
+frames.csv's rows were matched against); only past it do 16 failures in a row end it.  A video
+that turns out to hold *more* frames than frames.csv (its header lied at load) raises UserError
+when the surplus is met.
 """
 
 from __future__ import annotations
@@ -29,10 +31,11 @@ from typing import Iterator, Literal
 import cv2
 import numpy as np
 
+from onboard.config import CameraSection, check_aspect
 from onboard.core.types import AttitudeSample, CameraModel, Frame, PositionSample
 from onboard.errors import UserError
 
-from .tlog import TlogContents, read_tlog
+from .tlog import TlogContents, mav_type_name, read_tlog
 
 FRAMES_CSV = "frames.csv"
 TELEMETRY = "telemetry.tlog"
@@ -40,8 +43,14 @@ CAMERA_TOML = "camera.toml"
 FRAMES_DIR = "frames"
 # Frame times may lie this far outside the telemetry span before we call it a mismatch.
 TIME_OVERLAP_SLACK_US = 60_000_000
-# Consecutive undecodable frames after which a video is taken to have ended.
+# Consecutive undecodable frames past the container's frame count (which frames.csv's rows
+# match) after which a video is taken to have ended.  Within the count a damaged stretch is read
+# through: cut at 16, 20 zeroed MJPG frames lost the 24 good ones after them as "ended early".
 _MAX_CONSECUTIVE_FAILURES = 16
+# fy/fx of camera.toml's pixel form beyond which it is refused as a slip: a calibration of square
+# pixels gives 1 within about 1 %, an anamorphic recording (1440x1080 of a 16:9 view, PAL DV 16:9)
+# at most ~1.46; fy = 40 with fx = 400 was accepted.
+MAX_PIXEL_ASPECT = 1.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -163,6 +172,13 @@ def load_camera_toml(path: Path | str) -> CameraModel:
         if absent:
             raise UserError(f"{where}: missing key {', '.join(absent)}")
         vals = {k: _number(where, k, doc[k], positive=True) for k in _SENSOR_KEYS}
+        # as check-config checks [camera]: a 16:9 frame on the 4:3 sensor's full height made fy 33 %
+        # smaller than fx, and the replay 7.0 px off (0.39 px right) with every frame "ok"
+        try:
+            check_aspect(CameraSection(width=width, height=height, sensor_width_mm=vals["sensor_width_mm"],
+                                        sensor_height_mm=vals["sensor_height_mm"]), where)
+        except UserError as exc:  # its "[camera]" table is the service config's, not camera.toml's
+            raise UserError(str(exc).replace(f"{where}: [camera]: ", f"{where}: ", 1)) from None
         return CameraModel.from_sensor(
             width_px=width, height_px=height, mount_yaw_deg=mount, fps=fps, **vals
         )
@@ -175,6 +191,16 @@ def load_camera_toml(path: Path | str) -> CameraModel:
     fy = _number(where, "fy", doc["fy"], positive=True)
     cx = _number(where, "cx", doc["cx"], positive=False) if "cx" in doc else (width - 1) / 2.0
     cy = _number(where, "cy", doc["cy"], positive=False) if "cy" in doc else (height - 1) / 2.0
+    # the principal point typed x10 (cx = 1595 on a 320-pixel frame) replayed 359 px off: the
+    # same bound check-config puts on [camera] cx, cy
+    for k, v, size, dim in (("cx", cx, width, "width"), ("cy", cy, height, "height")):
+        if not 0 <= v <= size - 1:
+            raise UserError(f"{where}: {k} = {v:g} is not a pixel of the image, 0..{size - 1} "
+                            f"({dim} {size}); leave it out for the image centre")
+    if max(fx / fy, fy / fx) > MAX_PIXEL_ASPECT:
+        raise UserError(f"{where}: fx = {fx:g} and fy = {fy:g} differ by a factor of "
+                        f"{max(fx / fy, fy / fx):.2f}: square pixels have fx = fy (within ~1 %), a "
+                        f"stretched frame at most {MAX_PIXEL_ASPECT:g}; a typo?")
     return CameraModel(
         width_px=width, height_px=height, fx_px=fx, fy_px=fy, cx_px=cx, cy_px=cy,
         mount_yaw_rad=math.radians(mount), fps=fps,
@@ -201,6 +227,16 @@ def _csv_rows(path: Path, text: str) -> list[list[str]]:
             raise UserError(f"{path.name} line {start}: not CSV ({exc}): a quote that is never "
                             f"closed?") from None
         rows.append(row)
+
+
+def _frame_numbers(rows: list[list[str]]) -> set[int]:
+    numbers = set()
+    for row in rows:
+        try:
+            numbers.add(int(row[0]))
+        except (IndexError, ValueError):
+            pass
+    return numbers
 
 
 def load_frame_times(path: Path) -> tuple[int, tuple[int, ...]]:
@@ -233,6 +269,10 @@ def load_frame_times(path: Path) -> tuple[int, tuple[int, ...]]:
         if first is None:
             first = frame
         expected = first + len(times)
+        if frame > expected and expected not in _frame_numbers(rows[lineno:]):
+            # a gap (no row of frame `expected` follows): "out of order" sent one looking for a swap
+            raise UserError(f"{path.name} line {lineno}: frame {frame} after {expected - 1}: "
+                            f"{path.name} numbers its frames one by one, without gaps")
         if frame != expected:
             raise UserError(f"{path.name} line {lineno}: frame {frame} out of order (expected {expected})")
         if times and t_us <= times[-1]:
@@ -280,15 +320,17 @@ def _probe_video(path: Path) -> tuple[int, int, int]:
     try:
         if not cap.isOpened():
             raise UserError(f"cannot open video {path.name}: OpenCV does not read it (wrong format or corrupt)")
+        count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
         image = None
-        for _ in range(_MAX_CONSECUTIVE_FAILURES):
+        # the first decodable frame, looked for through the container's count: a head of 20
+        # undecodable frames, given up on at 16, refused a video whose other 34 frames decode
+        for _ in range(max(count, _MAX_CONSECUTIVE_FAILURES)):
             ok, img = cap.read()
             if ok and img is not None:
                 image = img
                 break
         if image is None:
             raise UserError(f"cannot decode video {path.name}: no frame could be read")
-        count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
     finally:
         cap.release()
     if count <= 0:  # container gives no count (raw streams): count by grabbing
@@ -368,22 +410,47 @@ def _check_system(tlog: TlogContents, system_id: int) -> None:
                     f"vehicle telemetry: {present}{rest}")
 
 
+def _components_note(tlog: TlogContents) -> str | None:
+    """What the vehicle's own other components (a gimbal, a companion) sent that was ignored:
+    mixed in, a gimbal's ATTITUDE was 25 px of error with every frame "ok"."""
+    if not tlog.ignored_components:
+        return None
+    why = ("an autopilot by its HEARTBEAT, as live" if tlog.autopilot
+           else "no autopilot HEARTBEAT: the one with the most attitude/position messages")
+    rest = ", ".join(f"{n} messages of component {c}{f' ({mav_type_name(t)})' if t is not None else ''}"
+                     for c, (n, t) in sorted(tlog.ignored_components.items()))
+    return (f"used system {tlog.system_id} component {tlog.component_id} ({why}) and ignored the "
+            f"telemetry of its other components: {rest}")
+
+
 def vehicle_system_note(tlog: TlogContents, *, asked: bool = False) -> str | None:
     """A note naming the system the telemetry was taken from when more than one system sent
-    attitude/position (two vehicles on one ground station); None when only one did.
+    attitude/position (two vehicles on one ground station), and the component when other
+    components of that system sent telemetry too; None when there is nothing to say.
 
     Without it the vote went silently to a second vehicle sending attitude at twice the rate,
     and its ego-motion was 32 px off with every frame "ok".  `asked`: `tlog.system_id` was given
-    (``--system-id``) rather than voted."""
+    (``--system-id``) rather than voted.  A tie (two vehicles at the same rate) is said as one:
+    the first heard won it, which in a tlog written in another order was the other vehicle."""
+    parts: list[str] = []
     others = [s for s in tlog.vehicle_systems if s != tlog.system_id]
-    if not others:
-        return None
-    n = tlog.vehicle_messages.get(tlog.system_id, 0) if tlog.system_id is not None else 0
-    how = "--system-id" if asked else "the most"
-    rest = ", ".join(f"{s} ({tlog.vehicle_messages[s]})" for s in others)
-    return (f"note: {TELEMETRY} holds the attitude/position of {len(others) + 1} systems: used "
-            f"system {tlog.system_id} ({n} messages, {how}), not {rest}; --system-id N picks the "
-            f"vehicle")
+    if others:
+        n = tlog.vehicle_messages.get(tlog.system_id, 0) if tlog.system_id is not None else 0
+        if asked:
+            how = "--system-id"
+        elif tlog.tied_systems:
+            how = f"as many as {', '.join(map(str, tlog.tied_systems))}: a tie, the first heard"
+        else:
+            how = "the most"
+        rest = ", ".join(f"{s} ({tlog.vehicle_messages[s]})" for s in others)
+        pick = ("a tie cannot tell the vehicle: --system-id N picks it" if tlog.tied_systems and not asked
+                else "--system-id N picks the vehicle")
+        parts.append(f"{TELEMETRY} holds the attitude/position of {len(others) + 1} systems: used "
+                     f"system {tlog.system_id} ({n} messages, {how}), not {rest}; {pick}")
+    components = _components_note(tlog)
+    if components is not None:
+        parts.append(components if parts else f"{TELEMETRY}: {components}")
+    return f"note: {'; '.join(parts)}" if parts else None
 
 
 def load_recording(folder: Path | str, *, time_offset_us: int = 0,
@@ -435,11 +502,22 @@ def load_recording(folder: Path | str, *, time_offset_us: int = 0,
     _check_telemetry(tlog, TELEMETRY)
     lo, hi = tlog.first_recv_us, tlog.last_recv_us
     assert lo is not None and hi is not None
+    shifted = f" + {time_offset_us / 1e6:+.6f} s (--time-offset-s)" if time_offset_us else ""
     if times[-1] < lo - TIME_OVERLAP_SLACK_US or times[0] > hi + TIME_OVERLAP_SLACK_US:
-        shifted = f" + {time_offset_us / 1e6:+.6f} s (--time-offset-s)" if time_offset_us else ""
         raise UserError(
             f"{FRAMES_CSV} times{shifted} {times[0]}..{times[-1]} do not overlap {TELEMETRY} times"
             f" {lo}..{hi} (both must be companion Unix microseconds){_zone_hint(times, lo, hi)}"
+        )
+    if times[0] > hi or times[-1] < lo:
+        # within the slack but not one frame inside the telemetry: frames 50 s after the tlog's end
+        # replayed as 54 "stale attitude (50028 ms)" frames, 24.6 px off, and no line said why
+        gap_us = times[0] - hi if times[0] > hi else lo - times[-1]
+        where = "after its last" if times[0] > hi else "before its first"
+        raise UserError(
+            f"{FRAMES_CSV} times{shifted} {times[0]}..{times[-1]} lie wholly outside {TELEMETRY} "
+            f"times {lo}..{hi}: every frame is {gap_us / 1e6:.1f} s or more {where} record, so none "
+            f"has telemetry (a tlog of another session, or cut short? a camera clock off the tlog's: "
+            f"--time-offset-s S adds S to the frame times)"
         )
     return Recording(folder=f, camera=camera, frame_times_us=times, telemetry=tlog, video=source,
                      first_frame=first, time_offset_us=time_offset_us)
@@ -480,7 +558,9 @@ def _iter_video(rec: Recording) -> Iterator[Frame | CorruptFrame]:
             if not ok or img is None:
                 pending.append(k)
                 k += 1
-                if len(pending) >= _MAX_CONSECUTIVE_FAILURES or k >= n + _MAX_CONSECUTIVE_FAILURES:
+                # within frames.csv's rows (the container's count: load_recording matched them) a
+                # failure is a damaged frame and reading goes on; only past them may it be the end
+                if k >= n and (len(pending) >= _MAX_CONSECUTIVE_FAILURES or k >= n + _MAX_CONSECUTIVE_FAILURES):
                     break
                 continue
             if k >= n:
