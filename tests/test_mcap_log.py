@@ -214,3 +214,26 @@ def test_a_log_that_stops_says_so_once_naming_why_the_file_and_the_floor(tmp_pat
     assert log.state.state == "stopped: write error: [Errno 28] No space left on device"
     assert said() == ["flight log stopped: write error: [Errno 28] No space left on device, after "
                       "<stream>; tracking goes on, later inputs are not logged"], said()
+
+
+def test_a_write_error_finishing_a_rotated_file_stops_the_log_as_it_says(tmp_path):
+    # the rotation's finish failed (EIO): the warning, the alarm and the state said "stopped",
+    # and the next file was opened and logged on, 0 inputs dropped
+    log = McapLogger(tmp_path / "f.mcap", rotate_us=1_000_000, free_bytes=lambda: 10**12)
+    for k in range(5):
+        log.log_telemetry(_att(k * 100_000))
+    out, flush, failed = log._out, log._out.flush, []
+
+    def flaky():
+        if not failed:
+            failed.append(True)
+            raise OSError(5, "Input/output error")
+        return flush()
+
+    out.flush = flaky
+    for k in range(5, 40):
+        log.log_telemetry(_att(k * 100_000))
+    st = log.state
+    assert st.state.startswith("stopped: write error") and st.alarm, st
+    assert [Path(f).name for f in st.files] == ["f.mcap"] and st.dropped == 30, st
+    log.close()

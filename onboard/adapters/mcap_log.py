@@ -440,6 +440,10 @@ class McapLogger:
         too_old = self._rotate_us is not None and t_us - self._file_start_us >= self._rotate_us
         if too_big or too_old:
             self._finish()
+            if self._state.startswith("stopped"):
+                # the finish failed (a write error): stopped, as it said; opening the next file
+                # logged on under a "stopped" warning, alarm and stop line
+                return
             free = self._free()
             if free < self._min_free:
                 self._stop(self._below_floor(free))
