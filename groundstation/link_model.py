@@ -178,15 +178,22 @@ class LinkModel:
         number, which starts again) are the old run's.  Kept, the page said "tracking" over the
         new run's idle camera and drew the old run's boxes of frame N over the new run's frame N
         until the new numbers passed the old (a crash at frame 999 held it 66 s)."""
+        c = self.command
+        picked = (c is not None and c.name != "stop_tracking" and c.result in ("pending", "accepted")
+                  and (self.command_outcome is None or self.command_outcome[0] != "refused"))
+        # a target to lose: the old run tracked one, the camera said so, or a pick stood; a restart
+        # before any pick or after Stop raised the red notice until the next command (all flight)
+        had_target = picked or (self.result is not None and self.result.track is not None) or (
+            self.tracking_fresh(now_s) and self.tracking is not None and self.tracking.status != "idle")
         self.result = self.result_s = self.preview = self.preview_s = None
         self._results.clear()
         self._previews.clear()
         self._result_times.clear()
-        # the last pick's "accepted" (green on the ack line) is void with the target it started
-        c = self.command
-        self.command_outcome = (None if c is None or c.name == "stop_tracking"
-                                else ("restart", "the onboard restarted: target lost"))
-        self.restarted_s = now_s
+        if had_target:
+            # the last pick's "accepted" (green on the ack line) is void with the target it started
+            if picked:
+                self.command_outcome = ("restart", "the onboard restarted: target lost")
+            self.restarted_s = now_s
         self.runs += 1
 
     def restart_notice(self) -> bool:

@@ -296,6 +296,30 @@ def test_a_restart_voids_the_last_picks_accepted():
     assert c["result"] == "accepted" and c["outcome_kind"] == "restart" and "restarted" in c["outcome"]
 
 
+def test_a_restart_with_no_target_to_lose_raises_no_notice():
+    # before any pick, after Stop, or after a refused pick the red "ONBOARD RESTARTED: the old
+    # target is lost" stood until the operator's next command: all flight if none came
+    from groundstation.link_model import CommandRecord
+
+    for command in (None, CommandRecord("stop_tracking", (), "accepted", 0.5, 0.6),
+                    CommandRecord("track_rectangle", (0.1, 0.1, 0.2, 0.2), "denied", 0.5, 0.6)):
+        m = LinkModel()
+        if command is not None:
+            m.on_command(command)
+        for f in range(3):  # results with no track
+            m.on_message(ResultMessage(frame=100 + f, t_us=1_000_000 + f, prev_from_cur=None, track=None,
+                                       score=None, window=None, objects=(), ms=1.0, status="ok"), 1.0 + f)
+        m.on_tracking(CameraTracking("idle", "none"), 3.0)
+        m.on_datagram(5.0, LinkStats(received=50, restarts=1))
+        m.on_message(ResultMessage(frame=6, t_us=10_000, prev_from_cur=None, track=None, score=None,
+                                   window=None, objects=(), ms=1.0, status="ok"), 5.0)
+        s = m.snapshot(5.1)
+        # the old run's frames are dropped all the same
+        assert s["run"] == 1 and s["result"]["frame"] == 6 and m.result_for(101) is None, command
+        assert not s["restart_notice"] and [a["kind"] for a in s["alarms"]] == [], (command, s["alarms"])
+        assert s["command"] is None or s["command"]["outcome"] is None, command
+
+
 def test_an_older_frame_captured_later_is_a_new_run():
     # the decoder need not see the restart (a few datagrams of the new run so far): a result of an
     # older frame captured after the newest is the new run's, not a reordered one
