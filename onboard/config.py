@@ -403,6 +403,9 @@ def _check_semantics(cfg: ServiceConfig, name: str) -> None:
                         + ("" if c.fx > 0 else " without fx"))
     for k, size, dim in (("cx", c.width, "width"), ("cy", c.height, "height")):
         v = getattr(c, k)
+        if v != -1.0 and not c.fx > 0:  # the lens-and-sensor form puts it at the centre regardless
+            raise UserError(f"{name}: [camera] {k}: given without fx, where it is not used (the lens "
+                            f"and sensor put it at the image centre): give fx too, or leave {k} out")
         if v != -1.0 and not 0 <= v <= size - 1:
             raise UserError(f"{name}: [camera] {k}: expected a pixel of the image, 0..{size - 1} "
                             f"([camera] {dim} {size}), or -1 for its centre, got {v}")

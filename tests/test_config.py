@@ -473,6 +473,9 @@ def test_camera_intrinsics_that_would_be_ignored_or_off_the_image_are_refused():
         "onboard.toml: [camera] cx: expected a pixel of the image, 0..639 ([camera] width 640), "
         "or -1 for its centre, got 5000.0")
     assert "[camera] cy: expected a pixel of the image, 0..479" in _err({"camera": {"fx": 500.0, "cy": -3.0}})
+    assert _err({"camera": {"cx": 300.0}}) == (
+        "onboard.toml: [camera] cx: given without fx, where it is not used (the lens and sensor put "
+        "it at the image centre): give fx too, or leave cx out")
     cam = config_from_dict({"camera": {"fx": 500.0, "cx": 320.0, "cy": 240.0}}).camera.model()
     assert (cam.fy_px, cam.cx_px, cam.cy_px) == (500.0, 320.0, 240.0)
 
