@@ -6,14 +6,16 @@ Theory of operation
 logged results and camera come from :func:`onboard.adapters.mcap_replay.read_flight_mcap` (the
 project's reader: rotations, truncated tails); the frame JPEGs (``/camera/image``, paired with
 ``/camera/frame`` by their shared engine-input sequence number), the WorkPlan each frame got and the
-vehicle's position (``/vehicle/location``, written with its result at the result's time) are read
-with the same tolerant ``StreamReader`` pass, keeping at most ``max_image_bytes`` of JPEG (when a
-long flight exceeds it, every k-th frame is kept and the page shows the nearest earlier one).
+vehicle's position (``/vehicle/location``, written with its result at the result's time) and the
+operator's commands (``/operator/command``) are read with the same tolerant ``StreamReader`` pass,
+keeping at most ``max_image_bytes`` of JPEG (when a long flight exceeds it, every k-th frame is
+kept and the page shows the nearest earlier one).
 
 :class:`ReviewBackend` serves it: ``GET /api/review/meta`` (frame list, image size and the per-frame
 series the page plots: score, window offset, compute time, latency when logged, budget skips,
-degraded frames), ``GET /api/review/frame?i=N`` (one frame's result, page format) and ``GET
-/api/review/preview.jpg?i=N``.
+degraded frames; the timeline's marks: the operator's commands and the engine's word on them,
+:meth:`ReviewFlight.marks`), ``GET /api/review/frame?i=N`` (one frame's result, page format) and
+``GET /api/review/preview.jpg?i=N``.
 
 Window offset of frame k (:func:`window_offset`): how far the reported target sits from the centre
 of its search window, as a fraction of the room the window leaves it on that axis (0: where the
@@ -38,6 +40,7 @@ from pathlib import Path
 
 from onboard.errors import UserError
 
+from .link_model import OUTCOME_PREFIXES
 from .web import HttpError, Request, Response, error_response, json_response
 
 DEFAULT_MAX_IMAGE_BYTES = 256 * 1024 * 1024
@@ -106,6 +109,10 @@ class ReviewFlight:
     # compute over this is a budget miss (the log's frame_budget: period − lookahead; None: a log
     # from before 2026-12-25, which does not say)
     miss_over_us: int | None = None
+    # the operator's commands in log order: {kind: "select" | "stop", t_us (received), box,
+    # picked_frame (the frame the operator drew on), frame (the first frame fed after it, which
+    # the engine took it with; None: the log has no frame after it)}
+    commands: list[dict] = field(default_factory=list)
 
     @property
     def frames(self) -> list[int]:
@@ -142,6 +149,36 @@ class ReviewFlight:
             "degraded": [0 if r["status"] == "ok" else 1 for r in self.results],
         }
 
+    def marks(self) -> dict:
+        """The timeline's marks: ``commands`` (see the field) at the frame that took each, and
+        ``outcomes``, the engine's word on a pick (link_model.OUTCOME_PREFIXES: refused, waiting,
+        applied late), which is in one frame's status only; a clause said on consecutive frames (a
+        pick waiting for its frame) is one mark of ``frames`` frames.  ``pos``: the timeline's
+        position (index into the results)."""
+        frames, t0 = self.frames, self.results[0]["t_us"]
+
+        def t_s(t_us):
+            return None if t_us is None or t0 is None else round((t_us - t0) / 1e6, 3)
+
+        commands = []
+        for c in self.commands:
+            # one after the log's last frame (the flight ended, the log was cut) goes at its end
+            at = len(frames) if c["frame"] is None else bisect.bisect_left(frames, c["frame"])
+            commands.append({**c, "pos": min(at, len(frames) - 1), "t_s": t_s(c["t_us"])})
+        outcomes: list[dict] = []
+        for pos, r in enumerate(self.results):
+            for clause in r["status"].split("; "):
+                kind = next((k for prefix, k in OUTCOME_PREFIXES if clause.startswith(prefix)), None)
+                if kind is None:
+                    continue
+                run = next((o for o in reversed(outcomes) if o["text"] == clause), None)
+                if run is not None and run["pos"] + run["frames"] == pos:
+                    run["frames"] += 1
+                else:
+                    outcomes.append({"kind": kind, "text": clause, "frame": r["frame"], "pos": pos,
+                                     "t_s": t_s(r["t_us"]), "frames": 1})
+        return {"commands": commands, "outcomes": outcomes}
+
 
 def _miss_over_us(config: dict) -> int | None:
     """The compute time over which the service counted a budget miss, from the log's config."""
@@ -154,7 +191,7 @@ def _miss_over_us(config: dict) -> int | None:
 
 def load_review(path: Path | str, *, max_image_bytes: int = DEFAULT_MAX_IMAGE_BYTES) -> ReviewFlight:
     """Results, camera size, frame JPEGs and plans of a flight log (raises UserError)."""
-    from onboard.adapters.mcap_log import TOPIC_FRAME, TOPIC_IMAGE, TOPIC_LOCATION
+    from onboard.adapters.mcap_log import TOPIC_COMMAND, TOPIC_FRAME, TOPIC_IMAGE, TOPIC_LOCATION
     from onboard.adapters.mcap_replay import log_messages, read_flight_mcap
 
     path = Path(path)
@@ -186,6 +223,7 @@ def load_review(path: Path | str, *, max_image_bytes: int = DEFAULT_MAX_IMAGE_BY
     jpeg_by_seq: dict[int, bytes] = {}
     fix_at: dict[int, tuple[float | None, float | None]] = {}  # result t_us -> (lat, lon)
     kept_bytes = 0
+    untaken: list[dict] = []  # commands no frame has come after yet
     for file in flight.files:
         # the replay's reader: past a damaged chunk to the ones after it, as the results are
         for topic, rec in log_messages(file):
@@ -199,9 +237,21 @@ def load_review(path: Path | str, *, max_image_bytes: int = DEFAULT_MAX_IMAGE_BY
                 # logged with its result, at the result's time: that time pairs them (a log from
                 # before the topic, or a frame without a fix, leaves the position unknown)
                 fix_at[rec.log_time // 1000] = (_num(fix.latitude), _num(fix.longitude))
+            elif topic == TOPIC_COMMAND:
+                d = json.loads(rec.data)
+                kind = {"SelectTarget": "select", "StopTracking": "stop"}.get(d.get("type"))
+                if kind is not None:
+                    untaken.append({"kind": kind, "t_us": d.get("recv_us"), "frame": None,
+                                    "box": _box(d.get("box")), "picked_frame": d.get("frame_index")})
+                    review.commands.append(untaken[-1])
             elif topic == TOPIC_FRAME:
                 info = json.loads(rec.data)
                 index = int(info["index"])
+                # the engine takes a command with the next frame fed (inputs are logged in the
+                # order they were fed): that frame is the command's place on the timeline
+                for c in untaken:
+                    c["frame"] = index
+                untaken.clear()
                 review.plans[index] = info.get("plan")
                 jpeg = jpeg_by_seq.pop(rec.sequence, None)
                 if jpeg is None or index % review.image_stride:
@@ -237,6 +287,7 @@ class ReviewBackend:
             "image_stride": f.image_stride,
             "image_size": None if f.image_size is None else list(f.image_size),
             "series": f.series(),
+            **f.marks(),
         }
 
     async def handle(self, request: Request) -> Response | None:

@@ -18,8 +18,8 @@ from groundstation.review import ReviewBackend, load_review, window_offset
 from groundstation.web import WebServer
 from gs_loopback import StationThread, load_gt_boxes, sim_events
 from onboard.adapters.mcap_log import McapLogger, frame_for_engine_and_log
-from onboard.core.engine import Engine, WorkPlan
-from onboard.core.types import Box, Frame, SelectTarget
+from onboard.core.engine import Engine, EngineConfig, WorkPlan
+from onboard.core.types import Box, Frame, SelectTarget, StopTracking
 
 ROI_FRAME = 3
 FIX_FRAME = 2  # the vehicle's position is logged from this frame on (none before: no fix yet)
@@ -153,16 +153,89 @@ def test_a_damaged_chunk_costs_the_review_its_frames_only(flight_log, tmp_path):
     assert max(f.images) == max(jpegs)  # the last frames' images, after the damage, are there
 
 
-@pytest.fixture
-def review_server(flight_log):
+# The operator's commands of `command_log` (before the frame they are logged ahead of) and the
+# engine's word on each; the engine holds 4 frames back, so a pick on frame 15 is gone by frame 24.
+PICK = Box(300.0, 200.0, 40.0, 30.0)
+COMMANDS = {5: SelectTarget(Box(740.0, 200.0, 40.0, 30.0), frame_index=4),  # off the right edge
+            10: SelectTarget(PICK, frame_index=60),  # far ahead: another numbering
+            12: SelectTarget(PICK, frame_index=13),  # waits one frame, then is applied
+            20: StopTracking(),
+            24: SelectTarget(PICK, frame_index=15)}  # older than the frames held: applied late
+
+
+@pytest.fixture(scope="module")
+def command_log(flight_log, tmp_path_factory):
+    """The flight's frames again, with operator commands: refused, waiting, late, a stop, and one
+    logged after the last frame (the flight ended before a frame took it)."""
+    _, results, jpegs, camera = flight_log
+    path = tmp_path_factory.mktemp("gs_review_commands") / "commands.mcap"
+    engine = Engine(camera, EngineConfig(select_history_frames=4))
+    logged = []
+    with McapLogger(path, camera=camera) as log:
+        for r in results:
+            if r.frame in COMMANDS:
+                log.log_command(COMMANDS[r.frame], r.t_us)
+                engine.feed(COMMANDS[r.frame])
+            image = cv2.imdecode(np.frombuffer(jpegs[r.frame], np.uint8), cv2.IMREAD_COLOR)
+            frame = Frame(r.frame, r.t_us, image)
+            log.log_frame(frame, jpegs[r.frame])
+            logged.append(engine.process_frame(frame, WorkPlan()))
+            log.log_result(logged[-1])
+        log.log_command(StopTracking(), results[-1].t_us + 1000)
+    return path, logged
+
+
+def test_review_meta_lists_the_commands_and_the_engines_word_on_them(command_log, flight_log):
+    # the review showed no selection, stop or refusal: an edge refusal, in one frame's status, was
+    # found only by scrubbing to that frame
+    path, results = command_log
+    meta = ReviewBackend(load_review(path)).meta()
+    pos = {r.frame: i for i, r in enumerate(results)}
+    t_s = {r.frame: round((r.t_us - results[0].t_us) / 1e6, 3) for r in results}
+    got = [(c["kind"], c["frame"], c["pos"], c["t_s"], c["box"], c["picked_frame"])
+           for c in meta["commands"]]
+    assert got == [
+        ("select", 5, pos[5], t_s[5], [740.0, 200.0, 40.0, 30.0], 4),
+        ("select", 10, pos[10], t_s[10], PICK.as_list(), 60),
+        ("select", 12, pos[12], t_s[12], PICK.as_list(), 13),
+        ("stop", 20, pos[20], t_s[20], None, None),
+        ("select", 24, pos[24], t_s[24], PICK.as_list(), 15),
+        # taken by no frame of the log: at its end
+        ("stop", None, len(results) - 1, round(t_s[results[-1].frame] + 0.001, 3), None, None),
+    ], got
+    words = [(o["kind"], o["frame"], o["pos"], o["frames"]) for o in meta["outcomes"]]
+    assert words == [("refused", 5, pos[5], 1), ("refused", 10, pos[10], 1), ("waiting", 12, pos[12], 1),
+                     ("late", 24, pos[24], 1)], words
+    texts = [o["text"] for o in meta["outcomes"]]
+    assert texts[0] == "target refused: ROI [740.0, 200.0, 40.0, 30.0] is not inside the 752x480 image"
+    assert texts[1].startswith("target refused: picked on frame 60, 50 frames ahead")
+    assert texts[2] == "target selection waiting for frame 13"
+    assert texts[3] == "target picked on frame 15, no longer held: applied to frame 24"
+    # each is the frame's own status clause, not a copy of it
+    for o in meta["outcomes"]:
+        assert o["text"] in results[o["pos"]].status.split("; ")
+    # the first fixture's one selection, on the frame it was taken with, which the engine took silently
+    meta = ReviewBackend(load_review(flight_log[0])).meta()
+    assert [(c["kind"], c["frame"]) for c in meta["commands"]] == [("select", ROI_FRAME)]
+    assert meta["outcomes"] == []
+
+
+@contextlib.contextmanager
+def _serving(path):
     loop = StationThread()
-    server = WebServer(ReviewBackend(load_review(flight_log[0])), host="127.0.0.1", port=0)
+    server = WebServer(ReviewBackend(load_review(path)), host="127.0.0.1", port=0)
     loop.call(server.start())
     try:
         yield server
     finally:
         loop.call(server.close())
         loop.stop()
+
+
+@pytest.fixture
+def review_server(flight_log):
+    with _serving(flight_log[0]) as server:
+        yield server
 
 
 def _get(port, path):
@@ -283,6 +356,38 @@ def test_review_page_in_the_browser(review_server, flight_log):
         assert lit > 50
         ARTIFACTS.mkdir(exist_ok=True)
         page.screenshot(path=str(ARTIFACTS / "gs_browser_review.png"))
+        # the operator's selection is a mark on the timeline: what, when and the box in its
+        # tooltip, and a click goes to the frame that took it
+        marks = page.locator("#marks .mark")
+        assert marks.count() == 1
+        pick = results[ROI_FRAME]
+        t = (pick.t_us - results[0].t_us) / 1e6
+        assert marks.get_attribute("title") == (
+            f"target selection at t = {t:.2f} s, taken with frame {ROI_FRAME}: box "
+            + ", ".join(f"{v:.0f}" for v in pick.track.as_list()) + f" px (drawn on frame {ROI_FRAME})")
+        marks.click()
+        page.wait_for_function(f"document.body.dataset.reviewFrame === '{ROI_FRAME}'", timeout=5_000)
+        assert page.locator("#timeline").input_value() == str(ROI_FRAME)
+
+
+def test_review_page_marks_the_engines_refusal_on_the_timeline(command_log):
+    # an edge refusal is in its one frame's status only: a red mark under the timeline says it, and
+    # a click on it shows that frame
+    path, results = command_log
+    with _serving(path) as server, _review_page(server) as page:
+        assert page.locator("#marks .mark.cmd").count() == 6
+        refusals = page.locator("#marks .mark.word.refused")
+        assert refusals.count() == 2 and page.locator("#marks .mark.word").count() == 4
+        first = refusals.first
+        assert "target refused: ROI [740.0, 200.0, 40.0, 30.0] is not inside" in first.get_attribute("title")
+        first.click()
+        page.wait_for_function("document.body.dataset.reviewFrame === '5'", timeout=5_000)
+        assert "target refused: ROI" in page.locator("#status").inner_text()
+        # under the slider's thumb at its frame (both at 5 of the flight's frames, within 2 px)
+        track = page.locator("#timeline").bounding_box()
+        mark = first.bounding_box()
+        want = track["x"] + 8 + 5 / (len(results) - 1) * (track["width"] - 16)
+        assert abs(mark["x"] + mark["width"] / 2 - want) < 2, (mark, track)
 
 
 def test_review_plays_at_the_flights_pace_over_a_slow_link(review_server, flight_log):
@@ -308,7 +413,8 @@ def test_review_plays_at_the_flights_pace_over_a_slow_link(review_server, flight
         _network(page)
         page.locator("#timeline").fill("6")
         page.wait_for_function("document.body.dataset.reviewFrame === '6'", timeout=5_000)
-        assert not page.locator("#alarm").is_visible()
+        # paused on 6 already, the wait above passes before frame 6's fetch clears the alarm
+        page.locator("#alarm").wait_for(state="hidden", timeout=5_000)
     print("shown over the slow link:", shown)
     # 2.5 s of a 15 fps flight is ~37 frames (the flight has 30: it wraps) in ~5 fetches
     assert len(shown) >= 3, shown

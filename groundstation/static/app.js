@@ -602,6 +602,33 @@ function showReviewFrame(pos, f) {
   document.body.dataset.reviewFrame = String(frame);
 }
 
+// The timeline's marks (meta.commands, meta.outcomes): the operator's commands, and the engine's
+// word on a pick, which is in one frame's status only (a refusal was found only by scrubbing onto
+// its frame); the tooltip says what and when, a click goes to its frame.
+function drawMarks() {
+  const box = $("marks"), at = (pos) => (review.frames > 1 ? pos / (review.frames - 1) * 100 : 50);
+  const when = (m) => `t = ${fmt(m.t_s, 2, " s")}`;
+  const marks = [
+    ...review.commands.map((c) => [c, "cmd " + c.kind, (c.kind === "select" ? "target selection" : "stop tracking") +
+      ` at ${when(c)}, ` + (c.frame === null ? "after the log's last frame" : `taken with frame ${c.frame}`) +
+      (c.box ? `: box ${c.box.map((v) => v.toFixed(0)).join(", ")} px` : "") +
+      (c.picked_frame !== null && c.picked_frame !== undefined ? ` (drawn on frame ${c.picked_frame})` : "")]),
+    ...review.outcomes.map((o) => [o, "word " + o.kind, `frame ${o.frame}, ${when(o)}: ${o.text}` +
+      (o.frames > 1 ? ` (on ${o.frames} frames)` : "")]),
+  ];
+  for (const [m, cls, text] of marks) {
+    const b = document.createElement("button");
+    b.type = "button";
+    b.className = "mark " + cls;
+    b.style.left = `${at(m.pos)}%`;
+    b.title = text;
+    b.setAttribute("aria-label", text);
+    b.dataset.pos = String(m.pos);
+    b.addEventListener("click", () => { $("timeline").value = String(m.pos); requestReviewFrame(m.pos); });
+    box.appendChild(b);
+  }
+}
+
 async function startReview() {
   review = await fetchRetrying("/api/review/meta");
   if (review === null) return;
@@ -614,6 +641,7 @@ async function startReview() {
   const tl = $("timeline");
   tl.max = String(review.frames - 1);
   tl.addEventListener("input", () => requestReviewFrame(Number(tl.value)));
+  drawMarks();
   // Play at the flight's own pace: each step waits the capture-time gap to the next result
   // (a frame dropped live is a longer wait), within 20-500 ms.
   let timer = null;
