@@ -13,6 +13,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -306,11 +307,20 @@ def test_onboard_run_by_hand_keeps_opencv_quiet_without_a_camera(tmp_path, compi
     env = {k: v for k, v in os.environ.items() if not k.startswith("OPENCV_")} | {"PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen([sys.executable, "-m", "onboard.cli", "run", "--config", str(config)],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
+    reader.start()
     try:
-        time.sleep(4.0)  # three or four open attempts, reconnect_s (1 s) apart
+        # the first open attempt comes after the start-up (longer on a loaded machine), then
+        # two or three more, reconnect_s (1 s) apart
+        deadline = time.monotonic() + 60.0
+        while not any("did not open" in line for line in lines) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        time.sleep(3.0)
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(30)
-        out = proc.stdout.read()
+        reader.join(10)
+        out = "".join(lines)
     finally:
         if proc.poll() is None:
             proc.kill()
