@@ -417,6 +417,14 @@ def test_without_any_heartbeat_the_component_with_the_most_telemetry_is_taken(tm
     assert len(t.events_of(PositionSample)) == 10 and t.ignored_components == {191: (3, None)}
 
 
+def test_without_any_heartbeat_a_loud_gimbal_does_not_outvote_the_autopilots_positions(tmp_path):
+    # a gimbal's 30 ATTITUDE against the autopilot's 10 + 10 attitude/position: the gimbal won the
+    # count, all the autopilot's telemetry was dropped, and the recording refused for "no position"
+    t = read_tlog(_write(tmp_path / "g.tlog", sorted(_packets(10) + _gimbal_attitude(30), key=lambda r: r[0])))
+    assert (t.system_id, t.component_id, t.autopilot) == (1, 1, False)
+    assert len(t.events_of(PositionSample)) == 10 and t.ignored_components == {154: (30, None)}
+
+
 def test_a_tied_vote_between_two_vehicles_is_known(tmp_path):
     t = read_tlog(_write(tmp_path / "t.tlog", sorted(_packets(5, sysid=2) + _packets(5), key=lambda r: r[0])))
     assert t.system_id == 2 and t.tied_systems == (1,)  # the first heard, which nothing says is right

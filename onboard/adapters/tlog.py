@@ -361,13 +361,17 @@ class _Heard:
     votes: Counter[Source] = field(default_factory=Counter)  # attitude/position, first heard first
     autopilots: set[Source] = field(default_factory=set)  # an autopilot's HEARTBEAT
     peripherals: dict[Source, int] = field(default_factory=dict)  # a GCS/gimbal/...: its MAV_TYPE
+    positions: set[Source] = field(default_factory=set)  # sent a position (GLOBAL_POSITION_INT, GPS_RAW_INT)
 
-    def rank(self, src: Source) -> tuple[bool, bool, int]:
+    def rank(self, src: Source) -> tuple[bool, bool, bool, int]:
         """How strongly `src` is the vehicle's autopilot, as the live link ranks it
         (`mavlink.TelemetrySources`): an autopilot HEARTBEAT first, then a sender that never
-        said it is a peripheral; the most attitude/position messages last (a tie: the first
+        said it is a peripheral, then one that sent positions too (without HEARTBEATs a gimbal's
+        50 Hz ATTITUDE outvoted the autopilot's attitude and position, and the recording was
+        refused for "no position"); the most attitude/position messages last (a tie: the first
         heard, as `max` keeps the first)."""
-        return src in self.autopilots, src not in self.peripherals, self.votes[src]
+        return (src in self.autopilots, src not in self.peripherals, src in self.positions,
+                self.votes[src])
 
     def best_of(self, system: int) -> Source | None:
         cands = [src for src in self.votes if src[0] == system]
@@ -382,6 +386,8 @@ def _hear(msgs: list[tuple[object, int]]) -> _Heard:
         mtype = msg.get_type()  # type: ignore[attr-defined]
         if mtype in VEHICLE_TYPES:
             heard.votes[src] += 1
+            if mtype in ("GLOBAL_POSITION_INT", "GPS_RAW_INT"):
+                heard.positions.add(src)
         elif mtype == "HEARTBEAT":  # the live lock's test of an autopilot (TelemetrySources.heartbeat)
             mav_type, autopilot = msg.type, msg.autopilot  # type: ignore[attr-defined]
             if mav_type in NOT_AUTOPILOT_TYPES or autopilot == MAV_AUTOPILOT_INVALID:
