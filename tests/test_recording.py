@@ -17,7 +17,7 @@ from onboard.adapters.recording import (
     load_recording,
     vehicle_system_note,
 )
-from onboard.adapters.tlog import iter_tlog_packets, write_tlog
+from onboard.adapters.tlog import iter_tlog_packets, read_tlog, write_tlog
 from onboard.core.types import AttitudeSample, Frame
 from onboard.errors import UserError
 
@@ -317,7 +317,7 @@ def test_frame_times_must_overlap_telemetry(tmp_path):
     # milliseconds instead of microseconds: a classic slip
     rows = ["frame,t_us"] + [f"{k},{T0 // 1000 + 100 * k}" for k in range(N)]
     (root / "frames.csv").write_text("\n".join(rows) + "\n")
-    assert "do not overlap telemetry.tlog times" in _err(root)
+    assert "do not overlap the vehicle's telemetry.tlog times" in _err(root)
     assert "local time" not in _err(root)  # a unit slip is no time zone
 
 
@@ -328,7 +328,7 @@ def test_a_time_offset_puts_the_frames_on_the_tlogs_clock(tmp_path):
     offset_us = 3_600_000_000  # an hour: a camera clock left on another time zone's hour
     rows = ["frame,t_us"] + [f"{k},{T0 - offset_us + 100_000 * k}" for k in range(N)]
     (root / "frames.csv").write_text("\n".join(rows) + "\n")
-    assert "do not overlap telemetry.tlog times" in _err(root)
+    assert "do not overlap the vehicle's telemetry.tlog times" in _err(root)
     # an hour apart: the message says so, and which offset puts them back
     assert "-1.0 h apart: a camera clock on local time? --time-offset-s 3600" in _err(root)
     rec = load_recording(root, time_offset_us=offset_us)
@@ -503,14 +503,21 @@ def test_frames_wholly_after_the_tlog_within_the_slack_are_refused(tmp_path):
     # 50 s after the tlog's last record: within the 60 s slack, and replayed as 54 "stale
     # attitude (50028 ms)" frames (24.6 px off) with no line saying none had telemetry
     root = make_recording(tmp_path / "r")
-    last = T0 - 200_000 + 100_000 * 14 + 20  # _tlog's last record (a VFR_HUD)
+    events = read_tlog(root / "telemetry.tlog").events
+    first, last = events[0].recv_us, events[-1].recv_us  # the vehicle's telemetry
+    # a ground station logging on after the vehicle went quiet: its HEARTBEATs are no telemetry
+    gcs = apm.MAVLink(None, srcSystem=255, srcComponent=190)
+    recs = list(iter_tlog_packets(root / "telemetry.tlog"))
+    recs.append((last + 55_000_000, bytes(gcs.heartbeat_encode(apm.MAV_TYPE_GCS, apm.MAV_AUTOPILOT_INVALID,
+                                                               0, 0, 0).pack(gcs))))
+    write_tlog(root / "telemetry.tlog", recs)
     rows = ["frame,t_us"] + [f"{k},{last + 50_000_000 + 100_000 * k}" for k in range(N)]
     (root / "frames.csv").write_text("\n".join(rows) + "\n")
     assert _err(root) == (
         f"frames.csv times {last + 50_000_000}..{last + 50_000_000 + 100_000 * (N - 1)} lie wholly "
-        f"outside telemetry.tlog times {T0 - 200_000}..{last}: every frame is 50.0 s or more after "
-        f"its last record, so none has telemetry (a tlog of another session, or cut short? a camera "
-        f"clock off the tlog's: --time-offset-s S adds S to the frame times)")
+        f"outside the vehicle's telemetry.tlog times {first}..{last}: every frame is 50.0 s or more "
+        f"after its last record, so none has telemetry (a tlog of another session, or cut short? a "
+        f"camera clock off the tlog's: --time-offset-s S adds S to the frame times)")
     rows_before = ["frame,t_us"] + [f"{k},{T0 - 50_200_000 - 100_000 * (N - k)}" for k in range(N)]
     (root / "frames.csv").write_text("\n".join(rows_before) + "\n")
     assert "every frame is 50.1 s or more before its first record" in _err(root)

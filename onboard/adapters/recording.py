@@ -500,13 +500,14 @@ def load_recording(folder: Path | str, *, time_offset_us: int = 0,
     if not tlog.events:
         raise UserError(f"{TELEMETRY}: no telemetry messages could be read ({tlog.stats.records} records)")
     _check_telemetry(tlog, TELEMETRY)
-    lo, hi = tlog.first_recv_us, tlog.last_recv_us
-    assert lo is not None and hi is not None
+    # the vehicle's telemetry, not every record: a ground station logging on after the vehicle
+    # went quiet (its own HEARTBEATs) let frames 50 s past the last attitude through
+    lo, hi = tlog.events[0].recv_us, tlog.events[-1].recv_us
     shifted = f" + {time_offset_us / 1e6:+.6f} s (--time-offset-s)" if time_offset_us else ""
     if times[-1] < lo - TIME_OVERLAP_SLACK_US or times[0] > hi + TIME_OVERLAP_SLACK_US:
         raise UserError(
-            f"{FRAMES_CSV} times{shifted} {times[0]}..{times[-1]} do not overlap {TELEMETRY} times"
-            f" {lo}..{hi} (both must be companion Unix microseconds){_zone_hint(times, lo, hi)}"
+            f"{FRAMES_CSV} times{shifted} {times[0]}..{times[-1]} do not overlap the vehicle's "
+            f"{TELEMETRY} times {lo}..{hi} (both must be companion Unix microseconds){_zone_hint(times, lo, hi)}"
         )
     if times[0] > hi or times[-1] < lo:
         # within the slack but not one frame inside the telemetry: frames 50 s after the tlog's end
@@ -514,8 +515,8 @@ def load_recording(folder: Path | str, *, time_offset_us: int = 0,
         gap_us = times[0] - hi if times[0] > hi else lo - times[-1]
         where = "after its last" if times[0] > hi else "before its first"
         raise UserError(
-            f"{FRAMES_CSV} times{shifted} {times[0]}..{times[-1]} lie wholly outside {TELEMETRY} "
-            f"times {lo}..{hi}: every frame is {gap_us / 1e6:.1f} s or more {where} record, so none "
+            f"{FRAMES_CSV} times{shifted} {times[0]}..{times[-1]} lie wholly outside the vehicle's "
+            f"{TELEMETRY} times {lo}..{hi}: every frame is {gap_us / 1e6:.1f} s or more {where} record, so none "
             f"has telemetry (a tlog of another session, or cut short? a camera clock off the tlog's: "
             f"--time-offset-s S adds S to the frame times)"
         )
