@@ -55,8 +55,10 @@ RESULTS_KEPT = 64
 BUDGET_WORDS = ("(budget)", "dropped (late)")
 # The engine's word on a pick, which comes after the camera's ACK "accepted" and in one frame's
 # status only (gone 1/15 s later): kept as the outcome of the last command (`command_outcome`).
+# "tracker: lost" too: a pick at the edge, accepted, lost five frames later as the target left the
+# image, left the ack line green "accepted" beside a red "lost" whose reason was gone next frame.
 OUTCOME_PREFIXES = (("target refused", "refused"), ("target selection waiting", "waiting"),
-                    ("target picked on frame", "late"))
+                    ("target picked on frame", "late"), ("tracker: lost", "lost"))
 RESTART_TEXT = "ONBOARD RESTARTED: the old target is lost, select again"
 
 
@@ -180,7 +182,7 @@ class LinkModel:
         until the new numbers passed the old (a crash at frame 999 held it 66 s)."""
         c = self.command
         picked = (c is not None and c.name != "stop_tracking" and c.result in ("pending", "accepted")
-                  and (self.command_outcome is None or self.command_outcome[0] != "refused"))
+                  and (self.command_outcome is None or self.command_outcome[0] not in ("refused", "lost")))
         # a target to lose: the old run tracked one, the camera said so, or a pick stood; a restart
         # before any pick or after Stop raised the red notice until the next command (all flight)
         had_target = picked or (self.result is not None and self.result.track is not None) or (

@@ -322,6 +322,11 @@ def test_a_touch_drag_selects_and_a_cancelled_drag_sends_nothing(fed):
         _js(page, "document.getElementById('ack').textContent.startsWith('track rectangle')")
         assert page.evaluate("drag") is None
         assert len([u for u in posts if "/api/track/rectangle" in u]) == 1
+        # a long mode text (the token's, a truncated review log's) pushed the one-line header, and
+        # the page, sideways: 540-571 px on this 390 px screen; on a phone the header wraps
+        page.evaluate("document.getElementById('mode').textContent = "
+                      "'access token missing or wrong (open the URL with ?token=…)'")
+        assert page.evaluate("document.documentElement.scrollWidth") <= 390
     with _page(st.server.url) as page:
         # a drag the browser cancels (or whose capture is lost): dropped, and the picture moves on
         posts = _start_mouse_drag(page)

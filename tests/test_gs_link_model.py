@@ -320,6 +320,24 @@ def test_a_restart_with_no_target_to_lose_raises_no_notice():
         assert s["command"] is None or s["command"]["outcome"] is None, command
 
 
+def test_a_pick_lost_after_its_ack_says_so_on_the_ack_line_and_a_restart_then_is_no_loss():
+    # a pick at the edge, accepted, lost five frames later ("target left the image"): the ack line
+    # stayed green "accepted" beside a red "lost" whose reason was gone the next frame; a restart
+    # after that said "ONBOARD RESTARTED: the old target is lost" of a target already lost
+    from groundstation.link_model import CommandRecord
+
+    m = LinkModel()
+    m.on_command(CommandRecord("track_rectangle", (0.0, 0.0, 0.05, 0.05), "accepted", 0.5, 0.6))
+    for f, status in enumerate(["ok", "ok", "tracker: lost: target left the image", "ok"]):
+        m.on_message(ResultMessage(frame=100 + f, t_us=1_000_000 + f, prev_from_cur=None, track=None,
+                                   score=None, window=None, objects=(), ms=1.0, status=status), 1.0 + f)
+    c = m.snapshot(4.1)["command"]
+    assert (c["result"], c["outcome_kind"], c["outcome"]) == (
+        "accepted", "lost", "tracker: lost: target left the image"), c
+    m.on_datagram(5.0, LinkStats(received=50, restarts=1))
+    assert not m.restart_notice()
+
+
 def test_an_older_frame_captured_later_is_a_new_run():
     # the decoder need not see the restart (a few datagrams of the new run so far): a result of an
     # older frame captured after the newest is the new run's, not a reordered one

@@ -309,7 +309,7 @@ function showAck(name, result, reason, age_s = null, outcome = null, outcomeKind
   const said = result.startsWith(label + " ") ? result.slice(label.length + 1) : result;
   el.textContent = `${label}: ${said}` + (reason ? ` (${reason})` : "") + (outcome ? `, then ${outcome}` : "") +
     (old ? ` – ${age_s < 120 ? Math.round(age_s) + " s" : Math.round(age_s / 60) + " min"} ago` : "");
-  const cls = outcome ? (outcomeKind === "refused" || outcomeKind === "restart" ? "bad" : "pending") :
+  const cls = outcome ? (outcomeKind === "refused" || outcomeKind === "restart" || outcomeKind === "lost" ? "bad" : "pending") :
     result === "accepted" ? "accepted" : result === "pending" ? "pending" : "bad";
   el.className = "ack " + (old ? "old" : cls);
 }
