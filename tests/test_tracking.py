@@ -285,7 +285,7 @@ def test_a_target_carried_off_the_image_is_lost_not_tracked_on_the_replicated_bo
     tracker.start(ground, Box(300.0, 0.0, 12.0, 12.0))
     moved_up = np.roll(ground, -16, axis=0)
     step = tracker.step(moved_up, np.array([[1.0, 0, 0], [0, 1.0, 16.0], [0, 0, 1.0]]))
-    assert step.box is None and step.status == "lost: target left the image", step
+    assert step.box is None and step.score is None and step.status == "lost: target left the image", step
     assert tracker.step(moved_up, np.eye(3)).status == "inactive"
     # half of it still inside (its centre on the top row): tracked
     tracker.start(ground, Box(300.0, 0.0, 12.0, 12.0))

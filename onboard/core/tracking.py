@@ -226,7 +226,7 @@ class TargetTracker:
             # more than half of it beyond the edge: the search there matches the border pixels
             # the patch replicates, and a box wholly above a 512² image came back "ok" at 0.9
             self._active = False
-            return TrackStep(box=None, score=score, window=window, status="lost: target left the image")
+            return TrackStep(box=None, score=None, window=window, status="lost: target left the image")
         return TrackStep(box=box, score=score, window=window, status="; ".join([status, *notes]))
 
     def _size_problem(self) -> str | None:
