@@ -159,7 +159,7 @@ def test_a_target_lost_while_carried_from_the_frame_it_was_picked_on_says_so():
     _, out = _fly(8, engine=Engine(CAMERA, config), north_m_s=10.0,
                   commands={6: [SelectTarget(box, frame_index=2)]})
     assert out[6].track is None and out[6].status == (
-        "tracker: lost: target left the image (on frame 3, carrying the target from frame 2, "
+        "tracker: lost: window left the image (on frame 4, carrying the target from frame 2, "
         "where it was picked)")
     assert out[7].status == "ok" and out[7].track is None  # said once: then nothing is tracked
     # a pick carried through the held frames without a loss goes on as before

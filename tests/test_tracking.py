@@ -276,17 +276,27 @@ def test_dropped_frames_are_predicted_over_the_time_they_span(tmp_path: Path) ->
     assert np.mean(np.array(ious) > 0.5) >= 0.8, np.round(ious, 2)
 
 
-def test_a_target_carried_off_the_image_is_lost_not_tracked_on_the_replicated_border():
+def test_a_target_carried_off_the_image_is_not_tracked_on_the_replicated_border_and_found_again():
     # A target at the top edge, the ground moved 16 px up: its box lies wholly above the image.
-    # The search there matches the border rows the patch replicates, and the step said "ok"
-    # (score ~0.9) with the box at y = -16 on every frame after.
+    # The search there matched the border rows the patch replicates, and the step said "ok"
+    # (score ~0.9) with the box at y = -16 on every frame after; lost there for good, a target the
+    # vehicle's motion brought back (an 8 s 512² transit, seed 3) was not found again.
     ground = generated_texture(1)[: CAMERA.height_px, : CAMERA.width_px].copy()
-    tracker = TargetTracker(CAMERA)
+    up16 = np.array([[1.0, 0, 0], [0, 1.0, 16.0], [0, 0, 1.0]])
+    tracker = TargetTracker(CAMERA, TrackerConfig(motion_prior=False))
     tracker.start(ground, Box(300.0, 0.0, 12.0, 12.0))
     moved_up = np.roll(ground, -16, axis=0)
-    step = tracker.step(moved_up, np.array([[1.0, 0, 0], [0, 1.0, 16.0], [0, 0, 1.0]]))
-    assert step.box is None and step.score is None and step.status == "lost: target left the image", step
-    assert tracker.step(moved_up, np.eye(3)).status == "inactive"
+    step = tracker.step(moved_up, up16)
+    assert (step.box, step.score, step.status) == (None, None, "target out of view (1 frame)"), step
+    assert tracker.step(moved_up, np.eye(3)).status == "target out of view (2 frames)"
+    # the ground comes back: carried by the ego-motion, the target is found where it was
+    step = tracker.step(ground, np.linalg.inv(up16))
+    assert step.status == "ok" and abs(step.box.x_px - 300.0) < 2 and abs(step.box.y_px) < 2, step
+    # out for longer than the walk is predicted (max_predict_frames): lost
+    tracker.step(moved_up, up16)
+    steps = [tracker.step(moved_up, np.eye(3)).status for _ in range(TrackerConfig().max_predict_frames)]
+    assert steps[-2] == f"target out of view ({TrackerConfig().max_predict_frames} frames)", steps
+    assert steps[-1] == "lost: target left the image" and tracker.step(ground, np.eye(3)).status == "inactive"
     # half of it still inside (its centre on the top row): tracked
     tracker.start(ground, Box(300.0, 0.0, 12.0, 12.0))
     step = tracker.step(np.roll(ground, -6, axis=0), np.array([[1.0, 0, 0], [0, 1.0, 6.0], [0, 0, 1.0]]))
