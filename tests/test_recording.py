@@ -234,6 +234,18 @@ def test_two_videos_are_ambiguous(tmp_path):
     assert "more than one video file (video.avi, video.mp4)" in _err(root)
 
 
+def test_a_cameras_sidecar_files_beside_the_video_are_not_videos(tmp_path):
+    # DJI writes a .SRT (its telemetry as subtitles) beside every video: copied along as
+    # video.srt it was "more than one video file (video.avi, video.srt)"
+    root = make_recording(tmp_path / "r", kind="avi")
+    (root / "video.SRT").write_text("1\n00:00:00,000 --> 00:00:00,033\nF/2.8, SS 500\n")
+    (root / "video.thm").write_bytes(b"\xff\xd8")
+    assert load_recording(root).video.path.name == "video.avi"
+    png = make_recording(tmp_path / "p")
+    (png / "video.srt").write_text("")
+    assert load_recording(png).video.kind == "frames"
+
+
 def test_a_video_and_a_frames_folder_are_ambiguous(tmp_path):
     # the video was read and frames/ ignored without a word (a frames/ of black images: normal results)
     root = make_recording(tmp_path / "r", kind="avi")

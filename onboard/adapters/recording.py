@@ -291,8 +291,15 @@ def load_frame_times(path: Path) -> tuple[int, tuple[int, ...]]:
 # images
 
 
+#: Files a camera writes beside its video that are not one: DJI's telemetry subtitles (.srt), its
+#: low-resolution proxy (.lrf) and thumbnail (.thm), GoPro's (.thm, .lrv); copied along as
+#: video.srt they made "more than one video file (video.avi, video.srt)".
+SIDECAR_SUFFIXES = frozenset({".srt", ".lrf", ".lrv", ".thm", ".txt", ".json", ".xml"})
+
+
 def _find_video(folder: Path) -> Path | None:
-    cands = sorted(p for p in folder.glob("video.*") if p.is_file())
+    cands = sorted(p for p in folder.glob("video.*")
+                   if p.is_file() and p.suffix.lower() not in SIDECAR_SUFFIXES)
     if len(cands) > 1:
         raise UserError(f"{folder}: more than one video file ({', '.join(p.name for p in cands)}); keep one")
     return cands[0] if cands else None
