@@ -444,3 +444,20 @@ def test_a_tlog_whose_recorder_clock_was_never_set_is_named(tmp_path):
     # a raw stream is still one
     (tmp_path / "raw.tlog").write_bytes(b"".join(pkt for _, pkt in _packets(10)))
     assert "raw MAVLink stream" in read_tlog(tmp_path / "raw.tlog").unreadable_reason()
+
+
+def test_a_file_of_another_format_given_as_the_tlog_is_named(tmp_path):
+    # a DataFlash .BIN, a ULog, a gzipped or zipped tlog: "2981888 bytes not framed as records"
+    import gzip
+
+    tlog = _write(tmp_path / "t.tlog", _packets(10)).read_bytes()
+    cases = {"log.bin": (b"\xa3\x95\x80\x80" + bytes(200), "an ArduPilot DataFlash log"),
+             "log.ulg": (b"ULog\x01\x12\x35" + bytes(200), "a PX4 ULog"),
+             "t.tlog.gz": (gzip.compress(tlog), "gzip-compressed, not a MAVLink tlog: gunzip it first")}
+    for name, (data, said) in cases.items():
+        (tmp_path / name).write_bytes(data)
+        why = read_tlog(tmp_path / name).unreadable_reason()
+        assert said in why and "not a MAVLink tlog" in why, (name, why)
+    real = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "flights" / "arducopter-log171.bin"
+    if real.is_file():
+        assert "an ArduPilot DataFlash log" in read_tlog(real).unreadable_reason()

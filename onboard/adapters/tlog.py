@@ -116,6 +116,15 @@ def damage_note(stats: TlogStats, name: str) -> str | None:
     return note
 
 
+_GCS_TLOG = "; a replay reads the tlog a ground station (QGroundControl, MAVProxy) records"
+#: Files given as a tlog that are another format, by their first bytes: (magic, what, what to do).
+OTHER_FORMATS = (
+    (b"\xa3\x95", "an ArduPilot DataFlash log (the autopilot's .BIN)", _GCS_TLOG),
+    (b"ULog", "a PX4 ULog (.ulg)", _GCS_TLOG),
+    (b"\x1f\x8b", "gzip-compressed", ": gunzip it first"),
+    (b"PK\x03\x04", "a zip archive", ": unzip it first"),
+)
+
 @dataclass(frozen=True, slots=True)
 class TlogContents:
     """Everything read from one tlog.
@@ -150,6 +159,7 @@ class TlogContents:
     autopilot: bool = False  # `component_id` sent an autopilot's HEARTBEAT
     tied_systems: tuple[int, ...] = ()  # systems the vote could not tell from `system_id`
     ignored_components: dict[int, tuple[int, int | None]] = field(default_factory=dict, hash=False)
+    head_bytes: bytes = b""  # the file's first bytes: what other format it is (`unreadable_reason`)
     unset_clock_records: int = 0  # `_unset_clock_records`, looked for only when no record decoded
     unset_clock_first_us: int | None = None
 
@@ -184,6 +194,10 @@ class TlogContents:
                     f"({self.raw_stream_packets} packets parse as one in its first "
                     f"{min(self.size_bytes, RAW_PROBE_BYTES)} bytes) without the 8-byte big-endian "
                     "Unix-microsecond timestamp a tlog has before each packet")
+        for magic, what, advice in OTHER_FORMATS:
+            if self.head_bytes.startswith(magic):
+                # "2981888 bytes not framed as records" named no cause for a file of another kind
+                return f"{head}: it is {what}, not a MAVLink tlog{advice}"
         st = self.stats
         parts = [f"{st.records} records"]
         if st.skipped_bytes:
@@ -490,6 +504,7 @@ def read_tlog(
         system_id=vehicle,
         other_system_messages=others,
         size_bytes=len(data),
+        head_bytes=bytes(data[:8]),
         raw_stream_packets=raw,
         system_messages=dict(heard.per_system),
         vehicle_messages={s: heard.votes[best[s]] for s in ranked},
