@@ -102,8 +102,9 @@ from typing import Any, AsyncIterator, Callable, Protocol
 from pymavlink.dialects.v20 import common as mavlink
 
 from onboard.adapters.lookup import NameLookup, udp_socket_for
-from onboard.adapters.mavlink_decode import (HANDLED_TYPES, VEHICLE_TYPES, MavlinkStreamDecoder,
-                                              event_from_message)
+from onboard.adapters.mavlink_decode import (HANDLED_TYPES, VEHICLE_TYPES,
+                                              MavlinkStreamDecoder, event_from_message,
+                                              is_autopilot_heartbeat)
 from onboard.adapters.retry_log import RetryWarnings
 from onboard.config import MavlinkConfig
 from onboard.core.types import AttitudeSample, PositionSample, TelemetryEvent
@@ -131,13 +132,6 @@ STREAM_FALLBACK_AFTER_US = 1_500_000
 STARTUP_TAKEN_TRIES = 5  # a udpin port still taken after this many tries at start-up: EndpointRefused
 SIGNING_SAVE_EVERY_S = 10.0  # signing.json is saved this often while the link runs (and on exit)
 
-#: HEARTBEAT types that are never the vehicle's autopilot, whatever their `autopilot` field says
-#: (a MAVLink gimbal or ADS-B receiver may fill it in): ground stations and peripherals.
-NOT_AUTOPILOT_TYPES = frozenset(
-    getattr(mavlink, f"MAV_TYPE_{name}") for name in (
-        "GCS", "ANTENNA_TRACKER", "ONBOARD_CONTROLLER", "GIMBAL", "ADSB", "CAMERA", "CHARGING_STATION",
-        "FLARM", "SERVO", "ODID", "BATTERY", "PARACHUTE", "LOG", "OSD", "IMU", "GPS", "WINCH",
-        "ILLUMINATOR", "GRIPPER") if hasattr(mavlink, f"MAV_TYPE_{name}"))
 IGNORED_SOURCES_NAMED = 8  # sources whose telemetry is ignored said by name; more only counted
 #: Telemetry held before any lock (HOME_POSITION, SYSTEM_TIME, VFR_HUD… before the first ATTITUDE
 #: or HEARTBEAT), released to the sender that takes the lock; more than this is ignored.
@@ -321,7 +315,7 @@ class TelemetrySources:
     def heartbeat(self, msg: Any) -> bool:
         """Take a HEARTBEAT into account; whether it is the followed autopilot's."""
         src = (msg.get_srcSystem(), msg.get_srcComponent())
-        if msg.type in NOT_AUTOPILOT_TYPES or msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
+        if not is_autopilot_heartbeat(msg):
             if len(self._not_autopilots) < 1024:  # bounded: a router carries a few dozen at most
                 self._not_autopilots.add(src)
             if src == self.locked and self.rank == self.FIRST_TELEMETRY:

@@ -391,6 +391,21 @@ HANDLED_TYPES: frozenset[str] = frozenset(_HANDLERS)
 VEHICLE_TYPES: frozenset[str] = frozenset({"ATTITUDE", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT",
                                            "GPS_RAW_INT"})
 
+#: HEARTBEAT types that are never the vehicle's autopilot, whatever their `autopilot` field says
+#: (a MAVLink gimbal or ADS-B receiver may fill it in): ground stations and peripherals.
+NOT_AUTOPILOT_TYPES = frozenset(
+    getattr(_default_dialect, f"MAV_TYPE_{name}") for name in (
+        "GCS", "ANTENNA_TRACKER", "ONBOARD_CONTROLLER", "GIMBAL", "ADSB", "CAMERA", "CHARGING_STATION",
+        "FLARM", "SERVO", "ODID", "BATTERY", "PARACHUTE", "LOG", "OSD", "IMU", "GPS", "WINCH",
+        "ILLUMINATOR", "GRIPPER") if hasattr(_default_dialect, f"MAV_TYPE_{name}"))
+
+
+def is_autopilot_heartbeat(msg: Any) -> bool:
+    """Whether a HEARTBEAT is an autopilot's: not a ground station's or a peripheral's type
+    (`NOT_AUTOPILOT_TYPES`), nor MAV_AUTOPILOT_INVALID.  The live link locks onto its sender
+    (`mavlink.TelemetrySources`), and a tlog's reader ranks its component first (`tlog._hear`)."""
+    return msg.type not in NOT_AUTOPILOT_TYPES and msg.autopilot != _default_dialect.MAV_AUTOPILOT_INVALID
+
 
 def message_type(msg: Any) -> str:
     """Canonical type name: upper case, without a ``MAVLINK_MSG_ID_`` / ``MAVLink_`` prefix or ``_message``."""

@@ -38,13 +38,13 @@ from pathlib import Path
 from types import ModuleType
 from typing import Iterable, Iterator
 
-from pymavlink.dialects.v20.common import MAV_AUTOPILOT_INVALID, enums
+from pymavlink.dialects.v20.common import enums
 
 from onboard.core.types import TelemetryEvent
 from onboard.errors import UserError
 
-from .mavlink import NOT_AUTOPILOT_TYPES
-from .mavlink_decode import HANDLED_TYPES, VEHICLE_TYPES, MavlinkStreamDecoder, event_from_message
+from .mavlink_decode import (HANDLED_TYPES, VEHICLE_TYPES, MavlinkStreamDecoder, event_from_message,
+                             is_autopilot_heartbeat)
 
 _MAV_TYPES = enums["MAV_TYPE"]
 
@@ -402,12 +402,11 @@ def _hear(msgs: list[tuple[object, int]]) -> _Heard:
             heard.votes[src] += 1
             if mtype in ("GLOBAL_POSITION_INT", "GPS_RAW_INT"):
                 heard.positions.add(src)
-        elif mtype == "HEARTBEAT":  # the live lock's test of an autopilot (TelemetrySources.heartbeat)
-            mav_type, autopilot = msg.type, msg.autopilot  # type: ignore[attr-defined]
-            if mav_type in NOT_AUTOPILOT_TYPES or autopilot == MAV_AUTOPILOT_INVALID:
-                heard.peripherals[src] = mav_type
-            else:
+        elif mtype == "HEARTBEAT":  # the live lock's test of an autopilot
+            if is_autopilot_heartbeat(msg):
                 heard.autopilots.add(src)
+            else:
+                heard.peripherals[src] = msg.type  # type: ignore[attr-defined]
     return heard
 
 
