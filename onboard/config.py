@@ -418,8 +418,9 @@ def _check_semantics(cfg: ServiceConfig, name: str) -> None:
         c.model()
     except ValueError as exc:
         raise UserError(f"{name}: [camera]: {exc}") from None
-    if not c.fx > 0:
-        check_aspect(c, name)
+    if not c.fx > 0 and (why := aspect_problem(c.width, c.height, c.sensor_width_mm,
+                                               c.sensor_height_mm)) is not None:
+        raise UserError(f"{name}: [camera]: {why}")
     if not c.reconnect_s > 0:
         raise UserError(f"{name}: [camera] reconnect_s: expected a positive number, got {c.reconnect_s}")
     if c.fourcc and (len(c.fourcc) != 4 or not c.fourcc.isascii() or not c.fourcc.isprintable()):
@@ -449,25 +450,24 @@ def _check_semantics(cfg: ServiceConfig, name: str) -> None:
     _check_signs(sync.timebase, f"{name}: [sync.timebase]", _TIMEBASE_POSITIVE, _TIMEBASE_NON_NEGATIVE)
 
 
-def check_aspect(c: CameraSection, name: str) -> None:
-    """Refuse a frame whose shape is not the sensor's: from_sensor gives fx = f·W/sensor_w and
+def aspect_problem(width: int, height: int, sensor_width_mm: float, sensor_height_mm: float) -> str | None:
+    """Why a frame's shape is not the sensor's, or None: from_sensor gives fx = f·W/sensor_w and
     fy = f·H/sensor_h, so 1280x720 on a 3.68x2.76 mm (4:3) sensor makes fx 33 % larger than fy
     (pixels 33 % taller than wide), and every ground distance along one of the image's axes is
-    off by that.
+    off by that.  For [camera] (check-config, the service) and a recording's camera.toml.
     The sensor size must be the area that mode reads out (a 16:9 mode crops a 4:3 sensor), or
     the intrinsics given in pixels (fx, fy) from a calibration."""
-    image = c.width / c.height
-    sensor = c.sensor_width_mm / c.sensor_height_mm
+    image = width / height
+    sensor = sensor_width_mm / sensor_height_mm
     apart = max(image / sensor, sensor / image) - 1.0  # = how much larger fx is than fy, or fy than fx
     if apart <= ASPECT_TOLERANCE:
-        return
-    raise UserError(
-        f"{name}: [camera]: the frame's aspect ratio is not the sensor's: width/height = "
-        f"{c.width}/{c.height} = {image:.3f}, sensor_width_mm/sensor_height_mm = "
-        f"{c.sensor_width_mm:g}/{c.sensor_height_mm:g} = {sensor:.3f} (fx and fy would differ by "
-        f"{apart * 100:.0f} %); give the sensor's active area in that mode "
-        f"(a 16:9 mode of a 4:3 sensor reads a crop: e.g. sensor_height_mm = "
-        f"{c.sensor_width_mm / image:.3g}), or fx and fy in pixels from a calibration")
+        return None
+    return (f"the frame's aspect ratio is not the sensor's: width/height = "
+            f"{width}/{height} = {image:.3f}, sensor_width_mm/sensor_height_mm = "
+            f"{sensor_width_mm:g}/{sensor_height_mm:g} = {sensor:.3f} (fx and fy would differ by "
+            f"{apart * 100:.0f} %); give the sensor's active area in that mode "
+            f"(a 16:9 mode of a 4:3 sensor reads a crop: e.g. sensor_height_mm = "
+            f"{sensor_width_mm / image:.3g}), or fx and fy in pixels from a calibration")
 
 
 # [sync] durations and noise levels that only make sense > 0: a stale limit of 0 calls every

@@ -31,7 +31,7 @@ from typing import Iterator, Literal
 import cv2
 import numpy as np
 
-from onboard.config import CameraSection, check_aspect
+from onboard.config import aspect_problem
 from onboard.core.types import AttitudeSample, CameraModel, Frame, PositionSample
 from onboard.errors import UserError
 
@@ -174,11 +174,9 @@ def load_camera_toml(path: Path | str) -> CameraModel:
         vals = {k: _number(where, k, doc[k], positive=True) for k in _SENSOR_KEYS}
         # as check-config checks [camera]: a 16:9 frame on the 4:3 sensor's full height made fy 33 %
         # smaller than fx, and the replay 7.0 px off (0.39 px right) with every frame "ok"
-        try:
-            check_aspect(CameraSection(width=width, height=height, sensor_width_mm=vals["sensor_width_mm"],
-                                        sensor_height_mm=vals["sensor_height_mm"]), where)
-        except UserError as exc:  # its "[camera]" table is the service config's, not camera.toml's
-            raise UserError(str(exc).replace(f"{where}: [camera]: ", f"{where}: ", 1)) from None
+        why = aspect_problem(width, height, vals["sensor_width_mm"], vals["sensor_height_mm"])
+        if why is not None:
+            raise UserError(f"{where}: {why}")
         return CameraModel.from_sensor(
             width_px=width, height_px=height, mount_yaw_deg=mount, fps=fps, **vals
         )
