@@ -421,7 +421,7 @@ def _components_note(tlog: TlogContents) -> str | None:
     if not tlog.ignored_components:
         return None
     why = ("an autopilot by its HEARTBEAT, as live" if tlog.autopilot
-           else "no autopilot HEARTBEAT: the one with the most attitude/position messages")
+           else "no autopilot HEARTBEAT: one that sent positions, with the most attitude/position messages")
     rest = ", ".join(f"{n} messages of component {c}{f' ({mav_type_name(t)})' if t is not None else ''}"
                      for c, (n, t) in sorted(tlog.ignored_components.items()))
     return (f"used system {tlog.system_id} component {tlog.component_id} ({why}) and ignored the "
