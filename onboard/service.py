@@ -494,8 +494,7 @@ def describe_log(files: tuple[str, ...], *, mcap: bool, state: str = "") -> str:
         why = state[len("stopped: "):]
         if not files:
             return f"log stopped: {why} before its first file"
-        more = len(files) - 1
-        return f"log stopped: {why} after {files[-1]}" + (f" ({more + 1} files)" if more else "")
+        return f"log stopped: {why} after {files[-1]}" + (f" ({len(files)} files)" if len(files) > 1 else "")
     if not files:
         return "log on" if mcap else "no MCAP log ([log] mcap = false)"
     more = len(files) - 1
