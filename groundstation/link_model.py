@@ -62,6 +62,14 @@ OUTCOME_PREFIXES = (("target refused", "refused"), ("target selection waiting", 
 RESTART_TEXT = "ONBOARD RESTARTED: the old target is lost, select again"
 
 
+def pick_outcomes(status: str) -> list[tuple[str, str]]:
+    """(kind, clause) for each clause of a result's status that is the engine's word on a pick
+    (`OUTCOME_PREFIXES`), in the status's order: the live ack line keeps the first, the review's
+    timeline marks them all."""
+    return [(kind, clause) for clause in status.split("; ")
+            for prefix, kind in OUTCOME_PREFIXES if clause.startswith(prefix)]
+
+
 @dataclass(frozen=True, slots=True)
 class VehicleTelemetry:
     """What the vehicle's own MAVLink told us (None: not sent)."""
@@ -210,11 +218,10 @@ class LinkModel:
         c = self.command
         if c is None or c.name == "stop_tracking" or now_s < c.sent_s:
             return
-        for clause in msg.status.split("; "):
-            for prefix, kind in OUTCOME_PREFIXES:
-                if clause.startswith(prefix):
-                    self.command_outcome = (kind, clause)
-                    return
+        said = pick_outcomes(msg.status)
+        if said:
+            self.command_outcome = said[0]
+            return
         # waiting no more and nothing said: the pick was applied on the frame it waited for
         if self.command_outcome is not None and self.command_outcome[0] == "waiting":
             self.command_outcome = None

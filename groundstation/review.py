@@ -40,7 +40,7 @@ from pathlib import Path
 
 from onboard.errors import UserError
 
-from .link_model import OUTCOME_PREFIXES
+from .link_model import pick_outcomes
 from .web import HttpError, Request, Response, error_response, json_response
 
 DEFAULT_MAX_IMAGE_BYTES = 256 * 1024 * 1024
@@ -151,8 +151,8 @@ class ReviewFlight:
 
     def marks(self) -> dict:
         """The timeline's marks: ``commands`` (see the field) at the frame that took each, and
-        ``outcomes``, the engine's word on a pick (link_model.OUTCOME_PREFIXES: refused, waiting,
-        applied late), which is in one frame's status only; a clause said on consecutive frames (a
+        ``outcomes``, the engine's word on a pick (link_model.pick_outcomes: refused, waiting,
+        applied late, lost), which is in one frame's status only; a clause said on consecutive frames (a
         pick waiting for its frame) is one mark of ``frames`` frames.  ``pos``: the timeline's
         position (index into the results)."""
         frames, t0 = self.frames, self.results[0]["t_us"]
@@ -167,10 +167,7 @@ class ReviewFlight:
             commands.append({**c, "pos": min(at, len(frames) - 1), "t_s": t_s(c["t_us"])})
         outcomes: list[dict] = []
         for pos, r in enumerate(self.results):
-            for clause in r["status"].split("; "):
-                kind = next((k for prefix, k in OUTCOME_PREFIXES if clause.startswith(prefix)), None)
-                if kind is None:
-                    continue
+            for kind, clause in pick_outcomes(r["status"]):
                 run = next((o for o in reversed(outcomes) if o["text"] == clause), None)
                 if run is not None and run["pos"] + run["frames"] == pos:
                     run["frames"] += 1
