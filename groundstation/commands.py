@@ -99,10 +99,17 @@ _MAX_INSTANCE = 2**24
 TRACK_COMMANDS = (mavlink.MAV_CMD_CAMERA_TRACK_RECTANGLE, mavlink.MAV_CMD_CAMERA_TRACK_POINT)
 
 
+def stamped_frame(shown_frame: int | None) -> int | None:
+    """The frame a track command's param7 names (`with_shown_frame`), or None: not stamped."""
+    if shown_frame is None or not 0 <= shown_frame <= _MAX_STAMPED_FRAME:
+        return None
+    return shown_frame
+
+
 def with_shown_frame(params: tuple[float, ...], shown_frame: int | None) -> tuple[float, ...]:
     """Command params with the operator's preview frame in param7 (frame + 1; see the module
     docstring); unchanged when there is none or it is beyond what param7 holds exactly."""
-    if shown_frame is None or not 0 <= shown_frame <= _MAX_STAMPED_FRAME:
+    if stamped_frame(shown_frame) is None:
         return params
     return tuple(params) + (0.0,) * (6 - len(params)) + (float(shown_frame + 1),)
 

@@ -34,6 +34,7 @@ server serves the preview the page asked for (:meth:`LinkModel.preview_for`), an
 from __future__ import annotations
 
 import math
+import re
 from collections import deque
 from dataclasses import dataclass, field, replace
 
@@ -70,6 +71,18 @@ def pick_outcomes(status: str) -> list[tuple[str, str]]:
             for prefix, kind in OUTCOME_PREFIXES if clause.startswith(prefix)]
 
 
+# Where the engine's word names the frame its pick was drawn on (onboard.core.engine: "target
+# refused: ... (picked on frame N)", "waiting for frame N", "... picked on frame N, no longer
+# held", a loss "(picked on frame N)").
+_PICK_FRAME = re.compile(r"(?:picked on|waiting for) frame (\d+)")
+
+
+def picked_frame(clause: str) -> int | None:
+    """The frame of the pick an outcome clause is about (None: it does not say)."""
+    m = _PICK_FRAME.search(clause)
+    return None if m is None else int(m.group(1))
+
+
 @dataclass(frozen=True, slots=True)
 class VehicleTelemetry:
     """What the vehicle's own MAVLink told us (None: not sent)."""
@@ -104,6 +117,8 @@ class CommandRecord:
     sent_s: float
     done_s: float | None = None
     attempts: int = 1
+    # the preview frame the box was drawn on, as param7 told the onboard (None: not stamped)
+    shown_frame: int | None = None
 
 
 def _finite_or_none(v: float | None) -> float | None:
@@ -218,7 +233,10 @@ class LinkModel:
         c = self.command
         if c is None or c.name == "stop_tracking" or now_s < c.sent_s:
             return
-        said = pick_outcomes(msg.status)
+        # A word on another pick is not this one's: a refusal or a loss of pick A that arrives
+        # after pick B was sent showed on B's ack line ("refused" beside the target B tracked).
+        said = [(kind, clause) for kind, clause in pick_outcomes(msg.status)
+                if c.shown_frame is None or picked_frame(clause) in (None, c.shown_frame)]
         if said:
             self.command_outcome = said[0]
             return

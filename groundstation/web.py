@@ -478,7 +478,7 @@ class LiveBackend:
             body = {}  # a stop needs no parameters: an empty body is `{}`
         if not isinstance(body, dict):
             return error_response(400, "body must be a JSON object")
-        from .commands import validate_point, validate_rectangle
+        from .commands import stamped_frame, validate_point, validate_rectangle
 
         try:
             if path == "/api/track/rectangle":
@@ -500,7 +500,8 @@ class LiveBackend:
             return error_response(400, str(e))
         if self.sender is None or self.transmit is None:
             return error_response(503, "no vehicle endpoint configured (--vehicle): commands cannot be sent")
-        record = CommandRecord(name, params, "pending", self.clock())
+        record = CommandRecord(name, params, "pending", self.clock(),
+                               shown_frame=None if name == "stop_tracking" else stamped_frame(shown))
         self.model.on_command(record)
         if name == "track_rectangle":
             ack: AckResult = await self.sender.track_rectangle(*params, self.transmit, shown_frame=shown)

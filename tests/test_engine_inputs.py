@@ -159,12 +159,34 @@ def test_a_target_lost_while_carried_from_the_frame_it_was_picked_on_says_so():
     _, out = _fly(8, engine=Engine(CAMERA, config), north_m_s=10.0,
                   commands={6: [SelectTarget(box, frame_index=2)]})
     assert out[6].track is None and out[6].status == (
-        "tracker: lost: window left the image (on frame 4, carrying the target from frame 2, "
-        "where it was picked)")
+        "tracker: lost: window left the image (on frame 4, carrying the target picked on frame 2)")
     assert out[7].status == "ok" and out[7].track is None  # said once: then nothing is tracked
     # a pick carried through the held frames without a loss goes on as before
     _, out = _fly(8, commands={6: [SelectTarget(Box(34, 58, 12, 20), frame_index=2)]})
     assert all(r.status == "ok" and r.track is not None for r in out[6:]), [r.status for r in out[6:]]
+
+
+def test_the_engines_word_on_a_pick_names_the_frame_it_was_picked_on():
+    """The ground shows the engine's word on a pick beside its last command: a refusal or a loss
+    of an earlier pick that arrives after the next one was sent showed on the new one, until
+    each such clause named its pick's frame, which the ground compares with the one it drew on
+    (`groundstation.link_model.picked_frame`)."""
+    from groundstation.link_model import pick_outcomes, picked_frame
+
+    outside = Box(150, 58, 40, 20)
+    box = Box(30, 100, 12, 20)
+    _, out = _fly(8, engine=Engine(CAMERA, EngineConfig(refine=False)), north_m_s=10.0,
+                  commands={2: [SelectTarget(outside, frame_index=1)], 4: [SelectTarget(box, frame_index=4)]})
+    said = [(r.frame, kind, picked_frame(clause)) for r in out for kind, clause in pick_outcomes(r.status)]
+    assert said == [(2, "refused", 1), (6, "lost", 4)], [r.status for r in out]
+    assert out[2].status.endswith(" is not inside the 160x128 image (picked on frame 1)")
+    assert out[6].status == "tracker: lost: window left the image (picked on frame 4)"
+    # the other outcome clauses name it already
+    for clause, frame in (("target selection waiting for frame 22", 22),
+                          ("target picked on frame 30, no longer held: applied to frame 40", 30),
+                          ("target refused: picked on frame 60, 50 frames ahead of this one", 60),
+                          ("tracker: lost: low score for too long", None)):
+        assert picked_frame(clause) == frame
 
 
 def test_a_target_picked_on_a_frame_not_captured_yet_waits_a_while_and_says_so_then_is_refused():

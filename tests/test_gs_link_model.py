@@ -401,6 +401,31 @@ def test_the_engines_word_on_a_pick_stays_with_the_command():
     assert m.snapshot(3.3)["command"]["outcome_kind"] == "late"
 
 
+def test_the_engines_word_on_an_earlier_pick_is_not_shown_on_the_next_one():
+    # the refusal of pick A (drawn on frame 10) reached the ground after pick B (frame 14) was
+    # sent: the ack line said "accepted, then target refused" over the target B tracked
+    from groundstation.link_model import CommandRecord
+
+    m = LinkModel()
+    m.on_message(_r(14), 1.0)
+    m.on_command(CommandRecord("track_rectangle", (0.4, 0.4, 0.5, 0.5), "accepted", 1.0, 1.05,
+                               shown_frame=14))
+    m.on_message(_r(15, "target refused: ROI [740.0, 200.0, 40.0, 30.0] is not inside the 752x480 "
+                        "image (picked on frame 10)", track=None), 1.1)
+    m.on_message(_r(16, "tracker: lost: low score for too long (picked on frame 10)", track=None), 1.2)
+    assert m.snapshot(1.2)["command"]["outcome"] is None
+    # B's own word is kept, and one that names no pick (an onboard older than this) counts too
+    m.on_message(_r(17, "tracker: lost: target left the image (picked on frame 14)", track=None), 1.3)
+    assert m.snapshot(1.3)["command"]["outcome"] == "tracker: lost: target left the image (picked on frame 14)"
+    m.on_command(CommandRecord("track_point", (0.5, 0.5, 0.02), "accepted", 2.0, 2.1, shown_frame=20))
+    m.on_message(_r(21, "tracker: lost: low score for too long", track=None), 2.2)
+    assert m.snapshot(2.2)["command"]["outcome_kind"] == "lost"
+    # a pick the ground could not stamp (no preview yet) takes any word, as before
+    m.on_command(CommandRecord("track_point", (0.5, 0.5, 0.02), "accepted", 3.0, 3.1))
+    m.on_message(_r(30, "target refused: ROI [1.0, 1.0, 0.0, 0.0] is empty (picked on frame 3)"), 3.2)
+    assert m.snapshot(3.2)["command"]["outcome_kind"] == "refused"
+
+
 def test_budget_notes_are_a_note_not_the_red_alarm():
     # the frame budget's routine skips raised the same red DEGRADED banner as stale telemetry
     m = LinkModel()

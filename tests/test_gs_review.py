@@ -207,7 +207,8 @@ def test_review_meta_lists_the_commands_and_the_engines_word_on_them(command_log
     assert words == [("refused", 5, pos[5], 1), ("refused", 10, pos[10], 1), ("waiting", 12, pos[12], 1),
                      ("late", 24, pos[24], 1)], words
     texts = [o["text"] for o in meta["outcomes"]]
-    assert texts[0] == "target refused: ROI [740.0, 200.0, 40.0, 30.0] is not inside the 752x480 image"
+    assert texts[0] == ("target refused: ROI [740.0, 200.0, 40.0, 30.0] is not inside the 752x480 image "
+                        "(picked on frame 4)")
     assert texts[1].startswith("target refused: picked on frame 60, 50 frames ahead")
     assert texts[2] == "target selection waiting for frame 13"
     assert texts[3] == "target picked on frame 15, no longer held: applied to frame 24"

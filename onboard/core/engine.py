@@ -108,6 +108,9 @@ class Engine:
         # into the recording it is about to feed), which may name a frame far ahead (`_apply_command`)
         self._pending_before_flight = False
         self._retrying: SelectTarget | StopTracking | None = None  # kept after an engine error
+        # the frame the tracked target was picked on, named in its loss: the ground matches the
+        # engine's word on a pick to its own by that frame (`groundstation.link_model`)
+        self._target_picked_frame: int | None = None
         self._prev_pose: Pose | None = None
         self._prev_image: np.ndarray | None = None
         self._prev_t_us: int | None = None  # capture time of the last frame processed
@@ -266,6 +269,7 @@ class Engine:
         if isinstance(cmd, StopTracking):
             self._pending = None
             self.tracker.stop()
+            self._target_picked_frame = None
             return None
         if cmd.frame_index is not None and frame.index < cmd.frame_index:
             ahead = cmd.frame_index - frame.index
@@ -292,8 +296,12 @@ class Engine:
         self._pending = None
         why = validate_roi(cmd.box, self.camera)
         if why is not None:
-            issues.append(f"target refused: {why}")
+            # which pick: a refusal that reaches the ground after the operator's next pick is
+            # not that one's (the ground compares the frame with the one it drew on)
+            issues.append(f"target refused: {why}" if cmd.frame_index is None else
+                          f"target refused: {why} (picked on frame {cmd.frame_index})")
             return None
+        self._target_picked_frame = frame.index if cmd.frame_index is None else cmd.frame_index
         past = [p for p in self._history if cmd.frame_index is not None and p.index >= cmd.frame_index]
         if cmd.frame_index is None or cmd.frame_index >= frame.index:
             self.tracker.start(image, cmd.box)
@@ -314,7 +322,7 @@ class Engine:
                 # "ok" with no track, so the operator's pick vanished without a word.  (A degraded
                 # step that keeps the target is not named: the held frames' results are out.)
                 issues.append(f"tracker: {step.status} (on frame {p.index}, carrying the target "
-                              f"from frame {cmd.frame_index}, where it was picked)")
+                              f"picked on frame {cmd.frame_index})")
                 break
         return None
 
@@ -516,7 +524,9 @@ class Engine:
                 frames_elapsed=frame.index - self._history[-1].index if self._history else 1,
             )
             track, score, window = step.box, step.score, step.window
-            if step.status != "ok":
+            if step.status.startswith("lost") and self._target_picked_frame is not None:
+                issues.append(f"tracker: {step.status} (picked on frame {self._target_picked_frame})")
+            elif step.status != "ok":
                 issues.append(f"tracker: {step.status}")
 
         self._history.append(_Past(frame.index, image, ego, None if mask is None else mask.copy(),
