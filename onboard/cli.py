@@ -210,7 +210,16 @@ def _run_replay(args) -> int:
     if args.masks is not None:
         check_writable(args.masks / ".teletrack-write-check")
     progress = not args.no_progress and sys.stderr.isatty()
-    notes: list[str] = []  # what the replay says of the recording as a whole
+    notes: list[str] = []  # what the replay says of the recording as a whole, once it is done
+
+    def note(text: str) -> None:
+        # what is known before the first frame (which vehicle, the tlog's damage, the offset)
+        # is said then: it came after a long replay, which the analyst had waited through
+        if sink.count == 0:
+            print(text, flush=True)
+        else:
+            notes.append(text)
+
     if args.recording.suffix == ".mcap":
         from .adapters.mcap_replay import replay_mcap_file as replay
     else:
@@ -221,7 +230,7 @@ def _run_replay(args) -> int:
     # replay is done: the results were held until the end (~10 KB a frame, +0.9 GB an hour)
     with ResultsFile(args.out, masks=args.masks, make_folders=True) as sink:
         replay(args.recording, options, on_result=sink.add, progress=progress,
-               on_note=notes.append, keep_results=False)
+               on_note=note, keep_results=False)
     counts = f"{sink.degraded} degraded"
     if sink.skipped:
         shown = ", ".join(str(k) for k in sink.skipped_first) + (

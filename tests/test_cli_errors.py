@@ -748,7 +748,10 @@ def test_a_camera_clock_offset_is_given_and_said(yawing, tmp_path):
     assert done.returncode == 0, done.stderr
     # every field equal, t_us included: the results' times are on the tlog's clock, as live
     assert rows_of(tmp_path / "r.jsonl") == truth
-    assert "note: frame times are frames.csv's t_us +0.300000 s (--time-offset-s" in done.stdout, done.stdout
+    lines = done.stdout.splitlines()
+    assert lines[0].startswith("note: frame times are frames.csv's t_us +0.300000 s (--time-offset-s"), lines
+    # said before the replay's first frame, not after the whole replay: the summary comes last
+    assert lines[-1].startswith(f"{len(truth)} frames -> "), lines
 
 
 @pytest.mark.parametrize("args,word", [
