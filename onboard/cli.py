@@ -334,12 +334,66 @@ def _stdout_is_gone() -> bool:
     return any(events & (select.POLLERR | select.POLLHUP) for _, events in poller.poll(0))
 
 
+class _WatchedStdout:
+    """sys.stdout while a verb runs, noting the write that failed: the verbs' prints name no file,
+    so a full disk or an I/O error under stdout was an OSError like any other.  A reader gone
+    (BrokenPipeError) is `main`'s to handle."""
+
+    def __init__(self, real) -> None:
+        self.real = real
+        self.failed: OSError | None = None
+
+    def write(self, text: str) -> int:
+        try:
+            return self.real.write(text)
+        except BrokenPipeError:
+            raise
+        except OSError as exc:
+            self.failed = exc
+            raise
+
+    def flush(self) -> None:
+        try:
+            self.real.flush()
+        except BrokenPipeError:
+            raise
+        except OSError as exc:
+            self.failed = exc
+            raise
+
+    def __getattr__(self, name: str):
+        return getattr(self.real, name)
+
+
 def _main(argv: list[str] | None) -> int:
     argv = _glue_negative_values(sys.argv[1:] if argv is None else list(argv))
     parser = build_parser(argv[0] if argv else None)
     args, unknown = parser.parse_known_args(argv)
     if unknown:  # the verb's own usage, not the list of verbs that parse_args would print
         parser.verb_parsers[args.verb].error(f"unrecognized arguments: {' '.join(unknown)}")
+    guard = _WatchedStdout(sys.stdout)
+    sys.stdout = guard
+    try:
+        status = _run_verb(args)
+        sys.stdout.flush()  # what the verb printed last is still in the buffer
+        return status
+    except OSError as exc:
+        if exc is not guard.failed:
+            raise
+        # `onboard eval … > /dev/full`: a traceback that named no file.  The verb's own files
+        # are written, or named by their own error; what it had to say could not be
+        sys.stdout = guard.real
+        devnull = os.open(os.devnull, os.O_WRONLY)  # Python's flush at exit would fail again
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+        print(f"onboard: error: cannot write to standard output: {exc.strerror}", file=sys.stderr)
+        return 1
+    finally:
+        if sys.stdout is guard:
+            sys.stdout = guard.real
+
+
+def _run_verb(args) -> int:
     try:
         return int(args.func(args) or 0)
     except UserError as exc:

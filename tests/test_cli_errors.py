@@ -660,6 +660,19 @@ def test_a_reader_that_closes_early_ends_the_verb_quietly(flight, tmp_path):
     assert done.returncode == 0 and "recording" in done.stdout, done.stderr
 
 
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs Linux's /dev/full")
+def test_a_stdout_that_cannot_be_written_is_one_error_line(flight, tmp_path):
+    """`onboard replay … > /dev/full` was an OSError traceback that named no file."""
+    for verb in (["replay", str(flight), "--out", str(tmp_path / "r.jsonl"), "--no-progress",
+                  "--no-segment"], ["eval", str(flight), str(tmp_path / "r.jsonl"), "--no-classical"]):
+        with open("/dev/full", "w") as full:
+            done = subprocess.run([sys.executable, "-m", "onboard.cli", *verb], stdout=full,
+                                  stderr=subprocess.PIPE, text=True, timeout=120)
+        assert (done.returncode, done.stderr) == (
+            1, "onboard: error: cannot write to standard output: No space left on device\n"), verb
+        assert len((tmp_path / "r.jsonl").read_text().splitlines()) > 0  # its own file is written
+
+
 def test_a_broken_pipe_that_is_not_stdout_is_not_hidden(monkeypatch):
     """Only stdout's reader going away is quiet: a socket's broken pipe stays a traceback."""
     import argparse
