@@ -119,6 +119,9 @@ class CommandRecord:
     attempts: int = 1
     # the preview frame the box was drawn on, as param7 told the onboard (None: not stamped)
     shown_frame: int | None = None
+    # the page that sent it (its own random name; None: not said), so that another page's
+    # command is not shown as this page's (two operators' tabs, or a tablet beside a laptop)
+    page: str | None = None
 
 
 def _finite_or_none(v: float | None) -> float | None:
@@ -446,6 +449,7 @@ class LinkModel:
                 "params": [_finite_or_none(p) for p in self.command.params],
                 "result": self.command.result,
                 "attempts": self.command.attempts,
+                "page": self.command.page,
                 "age_s": round(now_s - self.command.sent_s, 3),
                 "reason": self.command_reason(),
                 # the engine's word after the ACK (see command_outcome), e.g. "target refused: ..."

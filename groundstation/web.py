@@ -72,6 +72,7 @@ REQUEST_TIMEOUT_S = 30.0
 # away with 503 instead of costing the ground station memory and file descriptors.
 MAX_CONNECTIONS = 64
 SSE_PERIOD_S = 0.1
+PAGE_NAME_MAX = 64  # a command's `page` (the page's own random name, see link_model.CommandRecord)
 _STATIC_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
                  ".css": "text/css; charset=utf-8"}
 _REASONS = {200: "OK", 204: "No Content", 400: "Bad Request", 401: "Unauthorized", 403: "Forbidden",
@@ -491,6 +492,10 @@ class LiveBackend:
             else:
                 params, name = (), "stop_tracking"
             shown = body.get("frame")  # the preview the operator drew on (None: not said)
+            page = body.get("page")  # the sending page's own name (None: not said)
+            if page is not None and not (isinstance(page, str) and 0 < len(page) <= PAGE_NAME_MAX):
+                raise CommandError(f"page must be a page's name (a string of 1..{PAGE_NAME_MAX} "
+                                   f"characters), got {str(page)[:40]!r}")
             if shown is not None and (isinstance(shown, bool) or not isinstance(shown, int) or shown < 0):
                 raise CommandError(f"frame must be a preview's frame index (an integer >= 0), got {shown!r}")
             why = self._onboard_would_refuse(name, params)
@@ -501,7 +506,8 @@ class LiveBackend:
         if self.sender is None or self.transmit is None:
             return error_response(503, "no vehicle endpoint configured (--vehicle): commands cannot be sent")
         record = CommandRecord(name, params, "pending", self.clock(),
-                               shown_frame=None if name == "stop_tracking" else stamped_frame(shown))
+                               shown_frame=None if name == "stop_tracking" else stamped_frame(shown),
+                               page=page)
         self.model.on_command(record)
         if name == "track_rectangle":
             ack: AckResult = await self.sender.track_rectangle(*params, self.transmit, shown_frame=shown)

@@ -596,6 +596,42 @@ def test_the_ack_line_keeps_the_engines_word_and_says_another_pages_box_replaced
             "track rectangle: replaced by a newer selection (another page)")
 
 
+def test_another_pages_command_is_said_to_be_another_pages(fed):
+    # two pages on one station: after A's box was accepted, B's box (the vehicle's newest
+    # command) showed on A as "track rectangle: accepted", as if it were A's own
+    loop, st, feed = fed
+    from groundstation.link_model import CommandRecord
+
+    with _page(st.server.url) as page:
+        _js(page, "Number(document.getElementById('preview').dataset.frame) >= 2")
+        own = page.evaluate("PAGE_NAME")
+        assert re.fullmatch(r"[0-9a-f]{16}", own), own
+
+        def command(sender):
+            now = time.monotonic()
+            st.model.on_command(CommandRecord("track_rectangle", (0.1, 0.1, 0.2, 0.2), "accepted", now, now,
+                                              page=sender))
+        _on_loop(loop, lambda: command(own))
+        _js(page, "document.getElementById('ack').textContent === 'track rectangle: accepted'")
+        _on_loop(loop, lambda: command("0123456789abcdef"))
+        _js(page, "document.getElementById('ack').textContent === 'track rectangle (another page): accepted'")
+        _on_loop(loop, lambda: command(None))  # a page that does not say: shown as before
+        _js(page, "document.getElementById('ack').textContent === 'track rectangle: accepted'")
+        # its name stays over a reload of the tab, and goes with each command it sends
+        page.reload()
+        _js(page, "Number(document.getElementById('preview').dataset.frame) >= 2")
+        assert page.evaluate("PAGE_NAME") == own
+        bodies = []
+        page.route("**/api/stop*", lambda route: (bodies.append(route.request.post_data_json),
+                                                  route.fulfill(status=200, content_type="application/json",
+                                                                body='{"command": "stop_tracking", "params": [], '
+                                                                     '"result": "accepted", "attempts": 1, '
+                                                                     '"accepted": true}')))
+        page.click("#stop")
+        _pump_until(page, lambda: bodies, 5, "the stop POST")
+        assert bodies[0] == {"page": own}
+
+
 def test_the_pictures_age_counts_the_onboard_latency_and_the_header_keeps_to_one_line(fed):
     loop, st, feed = fed
     with _page(st.server.url, viewport={"width": 1024, "height": 800}) as page:

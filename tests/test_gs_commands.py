@@ -359,6 +359,31 @@ def test_the_page_names_the_preview_it_drew_on(link):
     assert len(onboard._pending) == 3 and onboard.component.stats.selections_stamped == 2
 
 
+def test_a_command_keeps_the_page_and_the_frame_it_was_drawn_on(link):
+    # the state named no sender: a second page's box showed on the first as its own "accepted"
+    # (the page says "(another page)"; test_gs_browser); and the frame is what the engine's word
+    # on the pick is matched with (link_model.picked_frame)
+    from test_camera_component import ground_has_had
+
+    onboard, st = link()
+    ground_has_had(onboard.component, 12, previews=(3, 7))
+    body = {"x1": 0.5, "y1": 0.5, "x2": 0.55, "y2": 0.56}
+    status, r = _post(st.server.port, "/api/track/rectangle", {**body, "frame": 3, "page": "tab-a"})
+    assert status == 200 and r["result"] == "accepted", r
+    c = _state(st.server.port)["command"]
+    assert (c["name"], c["page"], c["result"]) == ("track_rectangle", "tab-a", "accepted")
+    assert st.model.command.shown_frame == 3
+    status, r = _post(st.server.port, "/api/stop", {"page": "tab-b"})
+    assert status == 200 and _state(st.server.port)["command"]["page"] == "tab-b"
+    assert st.model.command.shown_frame is None
+    status, r = _post(st.server.port, "/api/track/rectangle", body)  # an older page: not said
+    assert status == 200 and _state(st.server.port)["command"]["page"] is None
+    for bad in ("", "x" * 65, 7, ["tab"]):
+        status, r = _post(st.server.port, "/api/track/rectangle", {**body, "page": bad})
+        assert status == 400 and r["error"].startswith("page must be a page's name"), (bad, r)
+    assert len(onboard._pending) == 3
+
+
 def test_wrong_key_times_out_and_nothing_reaches_the_engine(link):
     onboard, st = link(ground_key=bytes(32))
     status, r = _post(st.server.port, "/api/track/rectangle", {"x1": 0.5, "y1": 0.5, "x2": 0.55, "y2": 0.56})

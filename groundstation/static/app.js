@@ -265,7 +265,7 @@ function renderPanel(s) {
   if (c && replacedAt !== null && performance.now() - c.age_s * 1000 <= replacedAt + 50) return;
   if (c && ours && commandKey(c) !== unsentOver) {
     unsentOver = null; replacedAt = null;
-    showAck(c.name, c.result, c.reason, c.age_s, c.outcome, c.outcome_kind);
+    showAck(c.name, c.result, c.reason, c.age_s, c.outcome, c.outcome_kind, !!c.page && c.page !== PAGE_NAME);
   }
 }
 
@@ -301,12 +301,15 @@ const ACK_OLD_S = 10;
 
 // `outcome`: the engine's word on an accepted pick (link_model.command_outcome), which came in one
 // frame's status only: "accepted" stood in green over a pick the engine had refused
-function showAck(name, result, reason, age_s = null, outcome = null, outcomeKind = null) {
+// `other`: the command came from another page (its `page` is not ours): the ack line said its
+// "accepted" as if it were this page's box
+function showAck(name, result, reason, age_s = null, outcome = null, outcomeKind = null, other = false) {
   const el = $("ack");
-  const label = name.replaceAll("_", " ");
+  const label = name.replaceAll("_", " ") + (other ? " (another page)" : "");
   const old = age_s !== null && age_s !== undefined && result !== "pending" && age_s > ACK_OLD_S;
   // a refusal names the command itself ("track point refused: …"): not twice
-  const said = result.startsWith(label + " ") ? result.slice(label.length + 1) : result;
+  const bare = name.replaceAll("_", " ");
+  const said = result.startsWith(bare + " ") ? result.slice(bare.length + 1) : result;
   el.textContent = `${label}: ${said}` + (reason ? ` (${reason})` : "") + (outcome ? `, then ${outcome}` : "") +
     (old ? ` – ${age_s < 120 ? Math.round(age_s) + " s" : Math.round(age_s / 60) + " min"} ago` : "");
   const cls = outcome ? (outcomeKind === "refused" || outcomeKind === "restart" || outcomeKind === "lost" ? "bad" : "pending") :
@@ -353,7 +356,19 @@ function showFailed(path, why) {
 let postStarted = null;
 let pendingBox = null;  // the box (canvas pixels) of the newest POST, drawn dashed until answered
 
+// This page's own name, sent with each command (link_model.CommandRecord.page), kept over a
+// reload of this tab (sessionStorage), not shared with other tabs
+const PAGE_NAME = (() => {
+  const fresh = () => Array.from(crypto.getRandomValues(new Uint8Array(8)), (b) => b.toString(16).padStart(2, "0")).join("");
+  try {
+    let name = sessionStorage.getItem("teletrack-page");
+    if (!name) { name = fresh(); sessionStorage.setItem("teletrack-page", name); }
+    return name;
+  } catch (e) { return fresh(); }  // storage refused (a private window's settings): this load's own
+})();
+
 async function post(path, body, box = null) {
+  body = { ...body, page: PAGE_NAME };
   unsentOver = null; replacedAt = null;
   const started = postStarted = performance.now();
   pendingBox = box;
