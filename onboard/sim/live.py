@@ -452,9 +452,13 @@ async def _run_live(folder: Path, out_dir: Path, *, speed: float, select_after_s
     # The kernels first (numba compiles them on a first run, ~20 s, then loads them from its cache
     # in under a second): a real service starts before take-off, and a flight whose clock ran
     # during the compile would be mostly dropped frames.  The service's own warm-up is then free.
+    # The compile runs in a child process, as the service's does: in this one it kept the
+    # compiler's ~150 MB for the whole flight (the demo's peak RSS 515 MB on a fresh install
+    # against 365 MB with the cache warm).
+    from onboard.kernel_warm_up import WarmUpChild
     from onboard.service import warm_up_compute
 
-    await asyncio.to_thread(warm_up_compute, camera, cfg.engine_config())
+    await asyncio.to_thread(warm_up_compute, camera, cfg.engine_config(), child=WarmUpChild())
     ground = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the ground station's downlink port
     ground.bind(("127.0.0.1", dl_port))
     t_start = time.monotonic()
