@@ -449,6 +449,9 @@ class ServiceSummary:
     mcap: bool = False  # the run had a flight log ([log] mcap, or one given to run_service)
     log_state: str = ""  # the flight log's LogState.state at the stop ("stopped: <why>", ...)
     corrupt_frames: int = 0  # frames not processed: wrong size or pixel format (`frame_problem`)
+    # reads of the camera that failed (the camera then reopened: CameraStats.read_failures),
+    # warned of in the journal once a minute and counted nowhere else
+    camera_read_failures: int = 0
 
 
 #: frames whose latency and compute time the stop line's percentiles are taken over (the last
@@ -1034,7 +1037,8 @@ class Service:
             downlink_state="off" if self.downlink is None else self.downlink.state,
             telemetry_ignored=self.link.stats.telemetry_ignored,
             results_lines_dropped=0 if self.results_file is None else self.results_file.dropped_lines,
-            link_send_errors=int(getattr(self.link.stats, "send_errors", 0)))
+            link_send_errors=int(getattr(self.link.stats, "send_errors", 0)),
+            camera_read_failures=int(getattr(getattr(self._source, "stats", None), "read_failures", 0)))
 
 
 async def run_service(config: ServiceConfig, *, stop: asyncio.Event,

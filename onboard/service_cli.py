@@ -73,6 +73,8 @@ def stop_line(s: ServiceSummary) -> str:
              f"latency p50 {_ms(s.latency_p50_ms)} p99 {_ms(s.latency_p99_ms)}"]
     if s.corrupt_frames:
         parts.append(f"{s.corrupt_frames} corrupt frames not processed")
+    if s.camera_read_failures:
+        parts.append(f"{s.camera_read_failures} camera reads failed (reopened)")
     if s.engine_errors:
         parts.append(f"{s.engine_errors} skipped by engine errors")
     if s.telemetry_ignored:

@@ -354,6 +354,9 @@ def test_the_stop_line_rounds_to_one_decimal_and_names_the_log():
     refused = {**fields, "link_send_errors": 3, "results_lines_dropped": 2}
     assert "3 MAVLink datagrams refused by the system, 2 results_jsonl lines not written, log " \
         in stop_line(ServiceSummary(**refused))
+    reopened = {**fields, "corrupt_frames": 4, "camera_read_failures": 3}
+    assert "4 corrupt frames not processed, 3 camera reads failed (reopened), log " \
+        in stop_line(ServiceSummary(**reopened))
 
 
 @pytest.mark.parametrize("camera, expected", [
@@ -751,6 +754,7 @@ def test_a_camera_whose_capture_ends_mid_flight_exits_for_a_restart(tmp_path, co
 
         class stats:
             last_error = "retrieve() raised cv2.error: unsupported format"
+            read_failures = 2  # the reads that failed before it (each reopened the camera)
 
     services = []
 
@@ -766,6 +770,8 @@ def test_a_camera_whose_capture_ends_mid_flight_exits_for_a_restart(tmp_path, co
     assert str(ei.value) == (f"camera {tmp_path / 'none.avi'}: the capture ended (retrieve() raised "
                              "cv2.error: unsupported format); exiting for a restart")
     assert services[0].frames + services[0].slot.dropped == 5 and services[0].frames >= 1
+    # counted in the stop line too: only the journal's once-a-minute warning said so
+    assert services[0].summary().camera_read_failures == 2
 
 
 def test_a_first_start_compiles_the_kernels_in_a_child_process(tmp_path):
