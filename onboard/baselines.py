@@ -367,14 +367,22 @@ def measure_segmentation(recording: Path, *, warmup: int = 30, max_frames: int |
     median: on a shared or virtualised machine a neighbour's load only ever adds time, and the
     alternation lets both sides see the same spells of it.  The masks are the same every time.
     """
-    from onboard.core.background import BackgroundConfig
-    from onboard.core.similarity import pooled_f1
-    from onboard.segmentation_eval import load_frame_labels, telemetry_sequence
+    from onboard.segmentation_eval import load_frame_labels
 
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
     cv2.setNumThreads(1)
     first, labels = load_frame_labels(Path(recording))  # refused before the frames are decoded
+    with labels:
+        return _bench_passes(recording, first, labels, warmup, max_frames, repeats)
+
+
+def _bench_passes(recording: Path, first: int, labels, warmup: int, max_frames: int | None,
+                  repeats: int) -> dict:
+    from onboard.core.background import BackgroundConfig
+    from onboard.core.similarity import pooled_f1
+    from onboard.segmentation_eval import telemetry_sequence
+
     seq = telemetry_sequence(Path(recording), max_frames=max_frames)
     h_px, w_px = seq.frames[0].shape[:2]
     runs, classical = [], []
@@ -441,6 +449,7 @@ def classical_figures(recording: Path, *, warmup: int = 30) -> dict:
         out = _classical_pass(frames, labels, warmup, first)
     finally:
         cv2.setNumThreads(threads)
+        labels.close()
     figures = _prf_summary(out["scores"], out["counts"])
     figures.update({
         "warmup": warmup,

@@ -100,25 +100,113 @@ def telemetry_sequence(recording: Path, *, gps_error_m: float = 2.5,
                              gps_error_m, rec.camera.fps)
 
 
-def load_labels(recording: Path) -> np.ndarray:
-    """gt/masks.npz's ``labels``: frames×H×W integers (DESIGN.md; 0 background, i object i).
+class FrameLabels:
+    """gt/masks.npz's ``labels`` read one frame at a time: ``labels[k]`` is frame k's H×W array,
+    ``shape``, ``dtype`` and ``len`` as the array's (`open_labels`).
 
-    What is not that is a UserError naming the file: a cut or damaged file, one that is no .npz
-    (text; a single .npy saved under the name, which np.load opens as an array), pickled objects
-    (never loaded: a pickle runs code), no ``labels``, or labels of another shape or of floats (a
-    0.5 mask was scored > 0 nowhere: recall 0.005, without a word)."""
+    The whole array was inflated into memory, frames×H×W bytes (~0.35 MB a frame at 752×480:
+    2.2 GB for a 10-minute flight at 10 fps) to score one frame at a time.  Frames are read in
+    order through the member (zipfile seeks forward by inflating, backward by starting again);
+    `close` (or the end of a ``with``) lets the file go."""
+
+    def __init__(self, path: Path, member: str, shape: tuple[int, ...], dtype: np.dtype,
+                 data_offset: int) -> None:
+        import zipfile
+
+        self.path, self.shape, self.dtype, self.ndim = path, shape, dtype, len(shape)
+        self._frame_bytes = int(np.prod(shape[1:])) * dtype.itemsize
+        self._offset = data_offset
+        self._name = member
+        self._fh = open(path, "rb")
+        try:
+            self._zip = zipfile.ZipFile(self._fh)
+            self._member = self._zip.open(member)
+        except BaseException:
+            self._fh.close()
+            raise
+        self._pos = 0  # of the member's stream
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, k: int) -> np.ndarray:
+        import operator
+
+        k = operator.index(k)
+        if not 0 <= k < self.shape[0]:
+            raise IndexError(f"frame {k} of {self.shape[0]} labelled frames")
+        try:
+            at = self._offset + k * self._frame_bytes
+            if at < self._pos:  # back: from the start again (a deflated member has no index)
+                self._member.close()
+                self._member, self._pos = self._zip.open(self._name), 0
+            # forward a frame at a time: ZipExtFile.seek reads up to 16 MB at once
+            while self._pos < at:
+                skipped = len(self._member.read(min(at - self._pos, max(self._frame_bytes, 1 << 16))))
+                if not skipped:
+                    break
+                self._pos += skipped
+            data = self._member.read(self._frame_bytes)
+            self._pos += len(data)
+        except _DAMAGED as exc:
+            raise UserError(f"{self.path} is a damaged .npz: its labels of frame {k} cannot be "
+                            f"read ({exc})") from None
+        if len(data) != self._frame_bytes:
+            raise UserError(f"{self.path} is cut: its labels end before frame {k}")
+        return np.frombuffer(data, dtype=self.dtype).reshape(self.shape[1:])
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        whole = np.stack([self[k] for k in range(self.shape[0])]) if self.shape[0] else \
+            np.zeros(self.shape, self.dtype)
+        return whole if dtype is None else whole.astype(dtype)
+
+    def close(self) -> None:
+        self._member.close()
+        self._zip.close()
+        self._fh.close()
+
+    def __enter__(self) -> "FrameLabels":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        fh = getattr(self, "_fh", None)
+        if fh is not None and not fh.closed:
+            self.close()
+
+
+def _damaged_kinds() -> tuple[type[BaseException], ...]:
+    """What numpy and zipfile raise on a damaged archive, member or .npy header (found by flipping
+    bytes: a flag flipped reads as encryption or an unknown method, RuntimeError and
+    NotImplementedError; numpy tokenizes the header as Python: TokenError, SyntaxError)."""
     import tokenize
     import zipfile
     import zlib
 
+    return (OSError, ValueError, EOFError, RuntimeError, zipfile.BadZipFile, zlib.error,
+            tokenize.TokenError, SyntaxError)
+
+
+_DAMAGED = _damaged_kinds()
+
+
+def open_labels(recording: Path) -> FrameLabels:
+    """gt/masks.npz's ``labels`` (frames×H×W integers; DESIGN.md: 0 background, i object i), read
+    a frame at a time (:class:`FrameLabels`).
+
+    What is not that is a UserError naming the file: a cut or damaged file, one that is no .npz
+    (text; a single .npy saved under the name, which np.load opens as an array), pickled objects
+    (never loaded: a pickle runs code), no ``labels``, or labels of another shape or of floats (a
+    0.5 mask was scored > 0 nowhere: recall 0.005, without a word).  The member is read through
+    once here, its CRC checked, so a damaged one is refused before any work, as when it was
+    loaded whole."""
+    import zipfile
+
     path = recording / "gt" / "masks.npz"
     if not path.is_file():
         raise UserError(f"{recording} has no ground-truth masks ({path} is missing)")
-    # what numpy and zipfile raise on a damaged archive, member or .npy header (found by flipping
-    # bytes: a flag flipped reads as encryption or an unknown method, RuntimeError and
-    # NotImplementedError; numpy tokenizes the header as Python: TokenError, SyntaxError)
-    damaged = (OSError, ValueError, EOFError, RuntimeError, zipfile.BadZipFile, zlib.error,
-               tokenize.TokenError, SyntaxError)
     try:
         # opened here, not by np.load: it leaves its file open when the archive is refused
         with open(path, "rb") as fh:
@@ -132,22 +220,78 @@ def load_labels(recording: Path) -> np.ndarray:
                 raise UserError(f"{path} is not an .npz (a zip of .npy arrays, as "
                                 f"np.savez_compressed writes): it starts with {head!r}")
             fh.seek(0)
-            with np.load(fh, allow_pickle=False) as data:
-                if "labels" not in data:
-                    raise UserError(f"{path} has no 'labels' array (it holds "
-                                    f"{', '.join(data.files) or 'none'})")
-                labels = data["labels"]  # read and inflated here: a damaged member fails here
-    except damaged as exc:  # also objects, which allow_pickle=False leaves unread: a pickle runs code
+            with zipfile.ZipFile(fh) as archive:
+                names = archive.namelist()
+                if "labels.npy" not in names:
+                    held = [n[:-4] for n in names if n.endswith(".npy")]
+                    raise UserError(f"{path} has no 'labels' array (it holds {', '.join(held) or 'none'})")
+                with archive.open("labels.npy") as member:
+                    version = np.lib.format.read_magic(member)
+                    if version == (1, 0):
+                        shape, fortran, dtype = np.lib.format.read_array_header_1_0(member)
+                    elif version == (2, 0):
+                        shape, fortran, dtype = np.lib.format.read_array_header_2_0(member)
+                    else:
+                        raise ValueError(f".npy format version {version[0]}.{version[1]}")
+                    if dtype.hasobject:  # a pickle runs code: never read
+                        raise ValueError("Object arrays cannot be loaded when allow_pickle=False")
+                    offset = member.tell()
+                    frame_bytes = int(np.prod(shape[1:])) * dtype.itemsize if len(shape) == 3 else 0
+                    # through to the end (the CRC is checked there): a damaged member fails here
+                    read = 0
+                    while chunk := member.read(max(frame_bytes, 1 << 16)):
+                        read += len(chunk)
+    except _DAMAGED as exc:  # also objects, which are never read: a pickle runs code
         if isinstance(exc, OSError) and exc.errno is not None:  # the disk's, not the file's
             raise UserError(f"cannot read {path}: {exc.strerror}") from None
         raise UserError(f"{path} is a damaged or cut .npz, or holds objects ({exc})") from None
-    if labels.ndim != 3 or labels.dtype.kind not in "uib":
+    if len(shape) != 3 or dtype.kind not in "uib":
         raise UserError(f"{path}: 'labels' must be frames×H×W integers (0 background, i object i), "
-                        f"got shape {labels.shape} of {labels.dtype}")
-    return labels
+                        f"got shape {shape} of {dtype}")
+    if read != int(np.prod(shape)) * dtype.itemsize:
+        raise UserError(f"{path} is a damaged or cut .npz: its labels hold {read} bytes, not the "
+                        f"{int(np.prod(shape)) * dtype.itemsize} of {shape} {dtype}")
+    if fortran:  # column-major: a frame is not one run of bytes; rare enough to read whole
+        with np.load(path, allow_pickle=False) as data:
+            whole = data["labels"]
+        return _WholeLabels(whole)  # type: ignore[return-value]
+    return FrameLabels(path, "labels.npy", tuple(shape), dtype, offset)
 
 
-def load_frame_labels(recording: Path) -> tuple[int, np.ndarray]:
+class _WholeLabels:
+    """A column-major `labels` array, read whole, behind FrameLabels' interface."""
+
+    def __init__(self, array: np.ndarray) -> None:
+        self._array = np.ascontiguousarray(array)
+        self.shape, self.dtype, self.ndim = self._array.shape, self._array.dtype, 3
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, k: int) -> np.ndarray:
+        return self._array[k]
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        return self._array if dtype is None else self._array.astype(dtype)
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self) -> "_WholeLabels":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        pass
+
+
+def load_labels(recording: Path) -> np.ndarray:
+    """gt/masks.npz's ``labels``, whole in memory (`open_labels`, which reads a frame at a time,
+    says what is refused)."""
+    with open_labels(recording) as labels:
+        return np.asarray(labels)
+
+
+def load_frame_labels(recording: Path) -> tuple[int, FrameLabels]:
     """(first frame number, labels) of a recording: ``labels[k]`` is the truth of frames.csv's
     k-th row, whose frame number is first + k (DESIGN.md: labels are frames×H×W), so the mask
     ``replay --masks`` wrote for it is ``{first + k:06d}.png``.  A flight of `onboard sim` numbers
@@ -160,19 +304,23 @@ def load_frame_labels(recording: Path) -> tuple[int, np.ndarray]:
     from onboard.adapters.recording import FRAMES_CSV, load_camera_toml, load_frame_times
 
     recording = Path(recording)
-    labels = load_labels(recording)
+    labels = open_labels(recording)
     path = recording / "gt" / "masks.npz"
     first = 0
-    if (recording / FRAMES_CSV).is_file():
-        first, times = load_frame_times(recording / FRAMES_CSV)
-        if labels.shape[0] != len(times):
-            raise UserError(f"{path} holds labels of {labels.shape[0]} frames, {FRAMES_CSV} lists "
-                            f"{len(times)}: labels[k] is the truth of its k-th frame")
-    if (recording / "camera.toml").is_file():
-        camera = load_camera_toml(recording / "camera.toml")
-        if labels.shape[1:] != (camera.height_px, camera.width_px):
-            raise UserError(f"{path}: its labels are {labels.shape[2]}x{labels.shape[1]}, "
-                            f"camera.toml's image is {camera.width_px}x{camera.height_px}")
+    try:
+        if (recording / FRAMES_CSV).is_file():
+            first, times = load_frame_times(recording / FRAMES_CSV)
+            if labels.shape[0] != len(times):
+                raise UserError(f"{path} holds labels of {labels.shape[0]} frames, {FRAMES_CSV} "
+                                f"lists {len(times)}: labels[k] is the truth of its k-th frame")
+        if (recording / "camera.toml").is_file():
+            camera = load_camera_toml(recording / "camera.toml")
+            if labels.shape[1:] != (camera.height_px, camera.width_px):
+                raise UserError(f"{path}: its labels are {labels.shape[2]}x{labels.shape[1]}, "
+                                f"camera.toml's image is {camera.width_px}x{camera.height_px}")
+    except BaseException:
+        labels.close()
+        raise
     return first, labels
 
 
@@ -221,10 +369,14 @@ def segmentation_figures(recording: Path, masks_dir: Path, *, warmup: int = 30) 
     counts the scored frames with nobody in them.  A frame after the warm-up without a mask file counts as missing
     (reported, not scored).
     """
+    first, labels = load_frame_labels(Path(recording))
+    with labels:
+        return _score_masks(first, labels, Path(masks_dir), warmup)
+
+
+def _score_masks(first: int, labels: FrameLabels, masks_dir: Path, warmup: int) -> dict:
     from onboard.core.similarity import pixel_counts, scores_from_counts
 
-    first, labels = load_frame_labels(Path(recording))
-    masks_dir = Path(masks_dir)
     if not masks_dir.is_dir():
         raise UserError(f"masks folder {masks_dir} does not exist")
     scores, missing, counts = [], 0, np.zeros(3)

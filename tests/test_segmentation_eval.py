@@ -453,6 +453,34 @@ def test_a_masks_npz_that_is_not_labels_is_refused_naming_it(case, tmp_path):
     assert "masks.npz" in str(err.value)
 
 
+@pytest.mark.parametrize("save", ["savez_compressed", "savez", "fortran"])
+def test_the_labels_are_read_a_frame_at_a_time(save, tmp_path):
+    # the whole array was inflated to score one frame at a time: frames×H×W bytes, 2.2 GB for a
+    # 10-minute 752×480 flight at 10 fps
+    import tracemalloc
+
+    import numpy as np
+
+    from onboard.segmentation_eval import open_labels
+
+    labels = np.random.default_rng(1).integers(0, 4, (120, 240, 320), np.uint8)  # 9.2 MB
+    rec = _labels_rec(tmp_path, lambda path: getattr(np, save.replace("fortran", "savez"))(
+        path, labels=np.asfortranarray(labels) if save == "fortran" else labels))
+    tracemalloc.start()
+    try:
+        with open_labels(rec) as lazy:
+            assert (lazy.shape, lazy.dtype, len(lazy)) == (labels.shape, labels.dtype, 120)
+            assert all(np.array_equal(lazy[k], labels[k]) for k in range(120))
+            assert np.array_equal(lazy[7], labels[7]) and np.array_equal(lazy[119], labels[119])  # back, on
+            peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    if save != "fortran":  # column-major frames are no run of bytes: read whole, as before
+        assert peak < labels.nbytes / 4, peak
+    with pytest.raises(IndexError):
+        open_labels(rec)[120]
+
+
 def test_a_mask_of_another_size_than_the_labels_says_both_sizes(tmp_path):
     # the 2-D labels above crashed while this message was built (labels.shape[2]); 4-D ones gave
     # "is 320x256, labels are 320x256"
