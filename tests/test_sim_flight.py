@@ -552,3 +552,57 @@ def test_the_attitude_rates_are_the_body_rates_a_gyro_measures():
     got = np.stack([s["roll_rate_rad_s"], s["pitch_rate_rad_s"], s["yaw_rate_rad_s"]], axis=1)
     assert np.abs(body[:, 2]).max() > 1.0  # a real yaw sweep
     np.testing.assert_allclose(got, body, atol=2e-3)
+
+
+def test_the_labels_are_written_a_frame_at_a_time_as_savez_compressed_writes_them(tmp_path):
+    # the frames×H×W array was held to the end of the flight (+0.35 MB a frame at 752×480)
+    import tracemalloc
+
+    from onboard.segmentation_eval import open_labels
+    from onboard.sim.flight import LabelsWriter
+
+    rng = np.random.default_rng(2)
+    frames = [rng.integers(0, 3, (240, 320), np.uint8) for _ in range(4)]
+    (tmp_path / "gt").mkdir()
+    tracemalloc.start()
+    try:
+        with LabelsWriter(tmp_path / "gt" / "masks.npz", (100, 240, 320)) as masks:
+            for k in range(100):
+                masks.write(frames[k % 4])
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 100 * 240 * 320 / 10, peak  # 7.7 MB of labels
+    with np.load(tmp_path / "gt" / "masks.npz") as data:
+        assert data.files == ["labels"]
+        assert np.array_equal(data["labels"], np.stack([frames[k % 4] for k in range(100)]))
+    with open_labels(tmp_path) as labels:
+        assert np.array_equal(labels[99], frames[3])
+    with pytest.raises(ValueError, match="1 frames of labels written, not 2"):
+        with LabelsWriter(tmp_path / "short.npz", (2, 240, 320)) as masks:
+            masks.write(frames[0])
+    with pytest.raises(ValueError, match="not one more uint8 frame"):
+        with LabelsWriter(tmp_path / "wrong.npz", (2, 240, 320)) as masks:
+            masks.write(frames[0][:10])
+
+
+def test_labels_that_cannot_be_written_leave_no_flight(tmp_path, monkeypatch):
+    """A full disk under gt/masks.npz, far into the flight (it is written as the frames come):
+    one UserError, no half flight, and no file left open (pytest fails on one)."""
+    import errno
+    import os
+
+    from onboard.sim import flight as sim_flight
+
+    real_write = sim_flight.LabelsWriter.write
+
+    def filling(self, frame_labels):
+        if self.written == 5:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real_write(self, frame_labels)
+
+    monkeypatch.setattr(sim_flight.LabelsWriter, "write", filling)
+    out = tmp_path / "f"
+    with pytest.raises(UserError, match=f"cannot write the flight to {out}: No space left on device"):
+        generate(out, SimConfig(scenario="hover", seconds=1.0, seed=1, rig="320x256", n_distractors=0))
+    assert not out.exists()

@@ -105,6 +105,53 @@ def _video_is_whole(path: Path) -> bool:
     return at == size and size > 0
 
 
+class LabelsWriter:
+    """gt/masks.npz written a frame at a time: the file `np.savez_compressed(path, labels=labels)`
+    writes (a deflated ``labels.npy`` in a zip), without the frames×H×W array in memory, which
+    grew by H×W bytes a frame (+0.35 MB at 752×480, ~3 GB for a 10-minute flight)."""
+
+    def __init__(self, path: Path, shape: tuple[int, int, int]) -> None:
+        import zipfile
+
+        self.shape, self.written = shape, 0
+        self._zip = zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, allowZip64=True)
+        try:
+            self._member = self._zip.open("labels.npy", "w", force_zip64=True)
+            np.lib.format.write_array_header_1_0(
+                self._member, {"descr": np.lib.format.dtype_to_descr(np.dtype(np.uint8)),
+                               "fortran_order": False, "shape": shape})
+        except BaseException:
+            self._let_go()
+            raise
+
+    def write(self, frame_labels: np.ndarray) -> None:
+        if self.written >= self.shape[0] or frame_labels.shape != self.shape[1:] or frame_labels.dtype != np.uint8:
+            raise ValueError(f"labels of frame {self.written}: {frame_labels.shape} {frame_labels.dtype}, "
+                             f"not one more uint8 frame of {self.shape}")
+        self._member.write(np.ascontiguousarray(frame_labels).tobytes())
+        self.written += 1
+
+    def __enter__(self) -> "LabelsWriter":
+        return self
+
+    def __exit__(self, kind, exc, tb) -> None:
+        try:
+            self._member.close()
+            self._zip.close()
+        except BaseException:
+            self._let_go()
+            raise
+        if kind is None and self.written != self.shape[0]:
+            raise ValueError(f"{self.written} frames of labels written, not {self.shape[0]}")
+
+    def _let_go(self) -> None:
+        """Close the file whatever state the archive is in (a write failed: the flight is
+        removed, `_whole_flight_or_none`); the archive's own close then does nothing."""
+        fp, self._zip.fp = self._zip.fp, None
+        if fp is not None:
+            fp.close()
+
+
 def generate(out_dir: Path, config: SimConfig) -> SimSummary:
     """Write the flight to `out_dir` (created; our files in it are overwritten).
 
@@ -158,38 +205,42 @@ def generate(out_dir: Path, config: SimConfig) -> SimSummary:
             if config.video_codec == "MJPG":
                 writer.set(cv2.VIDEOWRITER_PROP_QUALITY, 95)
 
-        labels = np.zeros((n_frames, camera.height_px, camera.width_px), dtype=np.uint8)
-        poses = []
-        box_rows = []
-        target_visible = 0
-        draw_order = sorted(walkers, key=lambda w: -w.id)  # target (id 0) last: never occluded
-        for k in range(n_frames):
-            t_s = float(frame_t_s[k])
-            pose = traj.pose(t_s, frame_t_us[k])
-            poses.append(pose)
-            ground, img_from_ground = render_ground(camera, pose, texture)
-            img = ground.astype(np.float32)
-            drawn = {w.id: draw_walker(img, labels[k], w, t_s, img_from_ground) for w in draw_order}
-            for wid in sorted(drawn):
-                d = drawn[wid]
-                visible = int(bool((labels[k] == wid + 1).any())) if d.visible else 0
-                box_rows.append((k, wid, *(round(v, 3) for v in d.box), visible))
-                target_visible += int(wid == 0 and visible)
-            gain = 1.0 + config.brightness_change * _smoothstep(k / max(n_frames - 1, 1))
-            img *= np.float32(gain)
-            if config.noise_grey > 0:
-                img += rng_noise.standard_normal(img.shape, dtype=np.float32) * np.float32(config.noise_grey)
-            frame = np.clip(np.rint(img), 0, 255).astype(np.uint8)
-            if writer is not None:
-                writer.write(frame)
-            else:
-                png = out_dir / "frames" / f"{k:06d}.png"
-                # encoded here and written by Python, which raises on a full disk: imwrite's
-                # libpng left a small PNG empty there and still returned True
-                ok, encoded = cv2.imencode(".png", frame)
-                if not ok:
-                    raise UserError(f"cannot encode the frame {png}")
-                png.write_bytes(encoded.tobytes())
+        with LabelsWriter(out_dir / "gt" / "masks.npz",
+                          (n_frames, camera.height_px, camera.width_px)) as masks:
+            labels_k = np.zeros((camera.height_px, camera.width_px), dtype=np.uint8)
+            poses = []
+            box_rows = []
+            target_visible = 0
+            draw_order = sorted(walkers, key=lambda w: -w.id)  # target (id 0) last: never occluded
+            for k in range(n_frames):
+                t_s = float(frame_t_s[k])
+                pose = traj.pose(t_s, frame_t_us[k])
+                poses.append(pose)
+                ground, img_from_ground = render_ground(camera, pose, texture)
+                img = ground.astype(np.float32)
+                labels_k.fill(0)
+                drawn = {w.id: draw_walker(img, labels_k, w, t_s, img_from_ground) for w in draw_order}
+                masks.write(labels_k)
+                for wid in sorted(drawn):
+                    d = drawn[wid]
+                    visible = int(bool((labels_k == wid + 1).any())) if d.visible else 0
+                    box_rows.append((k, wid, *(round(v, 3) for v in d.box), visible))
+                    target_visible += int(wid == 0 and visible)
+                gain = 1.0 + config.brightness_change * _smoothstep(k / max(n_frames - 1, 1))
+                img *= np.float32(gain)
+                if config.noise_grey > 0:
+                    img += rng_noise.standard_normal(img.shape, dtype=np.float32) * np.float32(config.noise_grey)
+                frame = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+                if writer is not None:
+                    writer.write(frame)
+                else:
+                    png = out_dir / "frames" / f"{k:06d}.png"
+                    # encoded here and written by Python, which raises on a full disk: imwrite's
+                    # libpng left a small PNG empty there and still returned True
+                    ok, encoded = cv2.imencode(".png", frame)
+                    if not ok:
+                        raise UserError(f"cannot encode the frame {png}")
+                    png.write_bytes(encoded.tobytes())
         if writer is not None:
             writer.release()
             if not _video_is_whole(out_dir / "video.avi"):
@@ -226,8 +277,6 @@ def generate(out_dir: Path, config: SimConfig) -> SimSummary:
             for k in range(1, n_frames):
                 h = prev_from_cur(camera, poses[k - 1], poses[k], "attitude")
                 w.writerow([k] + [repr(float(v)) for v in h.ravel()])
-
-        np.savez_compressed(out_dir / "gt" / "masks.npz", labels=labels)
 
         meta = {
             "scenario": config.scenario,
