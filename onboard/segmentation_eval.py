@@ -63,7 +63,8 @@ def telemetry_frames(recording, *, max_frames: int | None = None
     from onboard.replay import DEFAULT_LOOKAHEAD_US, merged_events
 
     rec = recording if isinstance(recording, Recording) else load_recording(recording)
-    engine = Engine(rec.camera, EngineConfig(segment=False, refine=False))
+    # no pick is made here: the 30 frames the engine holds back for one were 23 MB at 512²
+    engine = Engine(rec.camera, EngineConfig(segment=False, refine=False, select_history_frames=1))
     n = 0
     for ev in merged_events(rec.telemetry.events, iter_frames(rec), lookahead_us=DEFAULT_LOOKAHEAD_US):
         if isinstance(ev, CorruptFrame):
@@ -444,6 +445,71 @@ def _composed_truth(truth: dict[int, np.ndarray], before: int, frame: int) -> np
     return h
 
 
+class _RegistrationRows:
+    """The MSSIM of each registration method's transform, one consecutive pair at a time
+    (`registration_table`, `registration_figures`)."""
+
+    def __init__(self, *, truth: bool, results: bool) -> None:
+        self.truth, self.names = truth, REGISTRATION_ROWS + (("results",) if results else ())
+        self.rows: dict[str, list[float]] = {k: [] for k in self.names}
+        # the same, with a failed registration scored as no motion model at all (the identity)
+        self.fallback: dict[str, list[float]] = {k: [] for k in self.names}
+        self.failures = {k: 0 for k in self.names}
+        self.pairs = 0
+
+    def add(self, prev: np.ndarray, cur: np.ndarray, tel: np.ndarray | None, bound: float | None,
+            truth_h: np.ndarray | None, result_h: np.ndarray | None = None) -> None:
+        from onboard.baselines import feature_homography
+        from onboard.core.registration import refine_translation
+        from onboard.core.similarity import registration_mssim
+
+        self.pairs += 1
+        bound = bound if bound is not None else 0.05 * max(cur.shape[:2])
+        cands: dict[str, np.ndarray | None] = {"identity": np.eye(3), "truth": truth_h, "telemetry": tel}
+        for on, key in (("colour", "tel+dft_colour"), ("gradient", "tel+dft_gradient")):
+            cands[key] = None if tel is None else refine_translation(
+                prev, cur, tel, bound_px=bound, on=on).prev_from_cur
+        for method in ("orb", "sift"):
+            h = feature_homography(prev, cur, method)
+            cands[method] = h
+            cands[f"{method}+dft_gradient"] = None if h is None else refine_translation(
+                prev, cur, h, bound_px=bound).prev_from_cur
+        if "results" in self.names:
+            cands["results"] = result_h
+        ident = registration_mssim(prev, cur, np.eye(3))
+        for key, h in cands.items():
+            if h is None:
+                if not (key == "truth" and not self.truth):
+                    self.failures[key] += 1
+                    self.fallback[key].append(ident if math.isfinite(ident) else 0.0)
+                continue
+            v = ident if key == "identity" else registration_mssim(prev, cur, h)
+            if math.isfinite(v):
+                self.rows[key].append(v)
+                self.fallback[key].append(v)
+            else:
+                self.failures[key] += 1
+                self.fallback[key].append(ident if math.isfinite(ident) else 0.0)
+
+    def table(self) -> dict:
+        mean = {k: (float(np.mean(v)) if v else None) for k, v in self.rows.items()}
+        with_fail = {k: (float(np.mean(v)) if v else None) for k, v in self.fallback.items()}
+        if not self.truth:
+            mean.pop("truth")
+            with_fail.pop("truth")
+        return {"mean_mssim": mean, "mean_mssim_failures_as_identity": with_fail,
+                "failures": self.failures, "pairs": self.pairs}
+
+
+def _pair_positions(n: int, pairs: int | None) -> list[int]:
+    """The positions k of the pairs (k - 1, k) scored among `n` frames: all, or `pairs` of them
+    spread evenly."""
+    ks = list(range(1, n))
+    if pairs is not None and len(ks) > pairs:
+        ks = [ks[int(i)] for i in np.linspace(0, len(ks) - 1, pairs)]
+    return ks
+
+
 def registration_table(
     frames, egos, bounds, *, truth: dict[int, np.ndarray] | None = None,
     indices=None, pairs: int | None = None, results: list | None = None,
@@ -454,79 +520,46 @@ def registration_table(
     `bounds[k]` the refinement bound in pixels.  `results[k]`, when given, is the prev_from_cur a
     results file reports for frame k (refined when the run refined), scored as the row "results".
     """
-    from onboard.baselines import feature_homography
-    from onboard.core.registration import refine_translation
-    from onboard.core.similarity import registration_mssim
-
-    names = REGISTRATION_ROWS + (("results",) if results is not None else ())
-    rows: dict[str, list[float]] = {k: [] for k in names}
-    # the same, with a failed registration scored as no motion model at all (the identity)
-    fallback: dict[str, list[float]] = {k: [] for k in names}
-    failures = {k: 0 for k in names}
-    n = len(frames)
-    ks = list(range(1, n))
-    if pairs is not None and len(ks) > pairs:
-        ks = [ks[int(i)] for i in np.linspace(0, len(ks) - 1, pairs)]
-    for k in ks:
-        prev, cur = frames[k - 1], frames[k]
-        bound = bounds[k] if bounds[k] is not None else 0.05 * max(cur.shape[:2])
-        cands: dict[str, np.ndarray | None] = {"identity": np.eye(3)}
-        cands["truth"] = None if truth is None else _composed_truth(
+    acc = _RegistrationRows(truth=truth is not None, results=results is not None)
+    for k in _pair_positions(len(frames), pairs):
+        truth_h = None if truth is None else _composed_truth(
             truth, k - 1 if indices is None else indices[k - 1], k if indices is None else indices[k])
-        tel = egos[k]
-        cands["telemetry"] = tel
-        for on, key in (("colour", "tel+dft_colour"), ("gradient", "tel+dft_gradient")):
-            cands[key] = None if tel is None else refine_translation(
-                prev, cur, tel, bound_px=bound, on=on).prev_from_cur
-        for method in ("orb", "sift"):
-            h = feature_homography(prev, cur, method)
-            cands[method] = h
-            cands[f"{method}+dft_gradient"] = None if h is None else refine_translation(
-                prev, cur, h, bound_px=bound).prev_from_cur
-        if results is not None:
-            cands["results"] = results[k]
-        ident = registration_mssim(prev, cur, np.eye(3))
-        for key, h in cands.items():
-            if h is None:
-                if not (key == "truth" and truth is None):
-                    failures[key] += 1
-                    fallback[key].append(ident if math.isfinite(ident) else 0.0)
-                continue
-            v = ident if key == "identity" else registration_mssim(prev, cur, h)
-            if math.isfinite(v):
-                rows[key].append(v)
-                fallback[key].append(v)
-            else:
-                failures[key] += 1
-                fallback[key].append(ident if math.isfinite(ident) else 0.0)
-    mean = {k: (float(np.mean(v)) if v else None) for k, v in rows.items()}
-    with_fail = {k: (float(np.mean(v)) if v else None) for k, v in fallback.items()}
-    if truth is None:
-        mean.pop("truth")
-        with_fail.pop("truth")
-    return {"mean_mssim": mean, "mean_mssim_failures_as_identity": with_fail,
-            "failures": failures, "pairs": len(ks)}
+        acc.add(frames[k - 1], frames[k], egos[k], bounds[k], truth_h,
+                None if results is None else results[k])
+    return acc.table()
 
 
 def registration_figures(recording: Path, results_path: Path | None = None, *,
-                         pairs: int | None = None) -> dict:
+                         pairs: int | None = None, gps_error_m: float = 2.5) -> dict:
     """Table 4.3-style mean MSSIM of the registrations of a recording's consecutive frames.
 
     The telemetry transform is always the telemetry alone, from a segment-off engine run over the
     recording; the transform a results file (`results_path`, results.jsonl of a replay) reports
     is scored as one more row, "results" (a refining replay reports the refined transform, so it
     stands for telemetry + gradient DFT as flown).  `pairs` subsamples the pairs evenly (None:
-    all).
+    all).  The frames stream through, two at a time: every decoded frame was held (~1.1 MB a
+    frame at 752×480), to score pairs a few of which `pairs` kept.
     """
+    from onboard.adapters.recording import CorruptFrame, iter_frames, load_recording
+
     recording = Path(recording)
-    seq = telemetry_sequence(recording)
-    reported = None
-    if results_path is not None:
-        by_frame = _results_egos(Path(results_path))
-        reported = [by_frame.get(i) for i in seq.indices]
+    rec = load_recording(recording)
+    by_frame = None if results_path is None else _results_egos(Path(results_path))
     truth = load_gt_ego(recording) or None
-    out = registration_table(seq.frames, list(seq.prev_from_cur), seq.bound_px, truth=truth,
-                             indices=seq.indices, pairs=pairs, results=reported)
+    if pairs is None:
+        wanted = None
+    else:  # spread over the frames the run will decode (corrupt ones are skipped): counted first
+        decoded = sum(1 for f in iter_frames(rec) if not isinstance(f, CorruptFrame))
+        wanted = set(_pair_positions(decoded, pairs))
+    acc = _RegistrationRows(truth=truth is not None, results=by_frame is not None)
+    prev = None
+    for position, (index, image, ego, _h, gsd) in enumerate(telemetry_frames(rec)):
+        if prev is not None and (wanted is None or position in wanted):
+            truth_h = None if truth is None else _composed_truth(truth, prev[0], index)
+            acc.add(prev[1], image, ego, None if gsd is None else gps_error_m / gsd, truth_h,
+                    None if by_frame is None else by_frame.get(index))
+        prev = (index, image)
+    out = acc.table()
     out["telemetry_source"] = "engine (segment off)"
     return out
 

@@ -48,6 +48,28 @@ def test_registration_figures_rank_the_methods(hover):
     assert m["tel+dft_gradient"] > m["identity"] - 0.05, m
 
 
+def test_registration_figures_hold_two_frames_not_the_flight(hover, tmp_path):
+    # every decoded frame was held (~1.1 MB a frame at 752x480) to score the few pairs `pairs`
+    # kept: the 3 s flight's 45 frames of 512x512 peaked 12 MB above a 1 s flight's 15 (OpenCV
+    # allocates the frames: tracemalloc does not see them, the process's peak RSS does)
+    import subprocess
+    import sys
+
+    short = tmp_path / "short"
+    generate(short, SimConfig(scenario="hover", rig="512x512", seconds=1.0, seed=3))
+    script = ("import resource, sys\n"
+              "from onboard.segmentation_eval import registration_figures\n"
+              "assert registration_figures(sys.argv[1], pairs=2)['pairs'] == 2\n"
+              "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)\n")
+    peaks_kb = []
+    for rec in (short, hover):
+        done = subprocess.run([sys.executable, "-c", script, str(rec)], capture_output=True, text=True,
+                              timeout=300)
+        assert done.returncode == 0, done.stderr
+        peaks_kb.append(int(done.stdout.split()[-1]))
+    assert peaks_kb[1] - peaks_kb[0] < 6_000, peaks_kb
+
+
 def test_registration_figures_score_a_refining_replay_as_its_own_row(hover, tmp_path):
     # a refining replay reports the refined transform: it is the "results" row, and the
     # "telemetry" row stays the telemetry alone (not the replay's refined transform)
