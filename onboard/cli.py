@@ -211,14 +211,19 @@ def _run_replay(args) -> int:
         check_writable(args.masks / ".teletrack-write-check")
     progress = not args.no_progress and sys.stderr.isatty()
     notes: list[str] = []  # what the replay says of the recording as a whole, once it is done
+    unsaid: list[OSError] = []  # a note's print that failed (stdout gone or full): raised after
 
     def note(text: str) -> None:
         # what is known before the first frame (which vehicle, the tlog's damage, the offset)
-        # is said then: it came after a long replay, which the analyst had waited through
-        if sink.count == 0:
-            print(text, flush=True)
-        else:
-            notes.append(text)
+        # is said then: it came after a long replay, which the analyst had waited through.  A
+        # print that fails must not end the replay, whose results would go with it
+        if sink.count == 0 and not unsaid:
+            try:
+                print(text, flush=True)
+                return
+            except OSError as exc:
+                unsaid.append(exc)
+        notes.append(text)
 
     if args.recording.suffix == ".mcap":
         from .adapters.mcap_replay import replay_mcap_file as replay
@@ -231,6 +236,8 @@ def _run_replay(args) -> int:
     with ResultsFile(args.out, masks=args.masks, make_folders=True) as sink:
         replay(args.recording, options, on_result=sink.add, progress=progress,
                on_note=note, keep_results=False)
+    if unsaid:  # the results are in place: now `main` says why stdout took nothing
+        raise unsaid[0]
     counts = f"{sink.degraded} degraded"
     if sink.skipped:
         shown = ", ".join(str(k) for k in sink.skipped_first) + (

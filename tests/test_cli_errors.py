@@ -655,6 +655,17 @@ def test_a_reader_that_closes_early_ends_the_verb_quietly(flight, tmp_path):
     proc.stderr.close()
     assert proc.wait(timeout=120) == 141, err  # as a shell reports a program SIGPIPE ended
     assert err == ""
+    # a replay whose note, said before its first frame, meets the closed pipe still writes its
+    # results (`| true` took them along)
+    out = tmp_path / "noted.jsonl"
+    proc = subprocess.Popen([sys.executable, "-m", "onboard.cli", "replay", str(flight), "--out", str(out),
+                             "--no-progress", "--no-segment", "--time-offset-s", "0.001"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    proc.stderr.close()
+    assert proc.wait(timeout=120) == 141 and err == "", err
+    assert len(out.read_text().splitlines()) == len(rows_of(tmp_path / "r.jsonl"))
     # the same verb into a reader that stays prints it all and exits 0
     done = onboard("eval", str(flight), str(tmp_path / "r.jsonl"))
     assert done.returncode == 0 and "recording" in done.stdout, done.stderr
@@ -663,8 +674,12 @@ def test_a_reader_that_closes_early_ends_the_verb_quietly(flight, tmp_path):
 @pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs Linux's /dev/full")
 def test_a_stdout_that_cannot_be_written_is_one_error_line(flight, tmp_path):
     """`onboard replay … > /dev/full` was an OSError traceback that named no file."""
-    for verb in (["replay", str(flight), "--out", str(tmp_path / "r.jsonl"), "--no-progress",
-                  "--no-segment"], ["eval", str(flight), str(tmp_path / "r.jsonl"), "--no-classical"]):
+    replay_args = ["replay", str(flight), "--out", str(tmp_path / "r.jsonl"), "--no-progress", "--no-segment"]
+    # the last with a note said before its first frame: that print failing took the results along
+    for verb in (replay_args, ["eval", str(flight), str(tmp_path / "r.jsonl"), "--no-classical"],
+                 [*replay_args, "--time-offset-s", "0.001"]):
+        if verb[0] == "replay":
+            (tmp_path / "r.jsonl").unlink(missing_ok=True)
         with open("/dev/full", "w") as full:
             done = subprocess.run([sys.executable, "-m", "onboard.cli", *verb], stdout=full,
                                   stderr=subprocess.PIPE, text=True, timeout=120)
