@@ -617,6 +617,15 @@ def test_another_pages_command_is_said_to_be_another_pages(fed):
         _js(page, "document.getElementById('ack').textContent === 'track rectangle (another page): accepted'")
         _on_loop(loop, lambda: command(None))  # a page that does not say: shown as before
         _js(page, "document.getElementById('ack').textContent === 'track rectangle: accepted'")
+        # a tab opened from this one (as "Duplicate tab" does, it starts with a copy of this tab's
+        # sessionStorage) is another page: the two had one name
+        with page.context.expect_page() as opened:
+            page.evaluate("window.open(location.href)")
+        second = opened.value
+        second.wait_for_load_state()
+        _js(second, "typeof PAGE_NAME === 'string'")
+        assert re.fullmatch(r"[0-9a-f]{16}", second.evaluate("PAGE_NAME")) and second.evaluate("PAGE_NAME") != own
+        second.close()
         # its name stays over a reload of the tab, and goes with each command it sends
         page.reload()
         _js(page, "Number(document.getElementById('preview').dataset.frame) >= 2")

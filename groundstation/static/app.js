@@ -357,11 +357,13 @@ let postStarted = null;
 let pendingBox = null;  // the box (canvas pixels) of the newest POST, drawn dashed until answered
 
 // This page's own name, sent with each command (link_model.CommandRecord.page), kept over a
-// reload of this tab (sessionStorage), not shared with other tabs
+// reload of this tab (sessionStorage) and only then: a duplicated tab, or one opened from this
+// page, starts with a copy of this tab's sessionStorage, and the two had one name
 const PAGE_NAME = (() => {
   const fresh = () => Array.from(crypto.getRandomValues(new Uint8Array(8)), (b) => b.toString(16).padStart(2, "0")).join("");
   try {
-    let name = sessionStorage.getItem("teletrack-page");
+    const nav = performance.getEntriesByType("navigation")[0];
+    let name = nav && nav.type === "reload" ? sessionStorage.getItem("teletrack-page") : null;
     if (!name) { name = fresh(); sessionStorage.setItem("teletrack-page", name); }
     return name;
   } catch (e) { return fresh(); }  // storage refused (a private window's settings): this load's own
