@@ -162,6 +162,10 @@ class LinkModel:
     _previews: deque = field(default_factory=lambda: deque(maxlen=PREVIEWS_KEPT))
     _results: deque = field(default_factory=lambda: deque(maxlen=RESULTS_KEPT))
     _loss_history: deque = field(default_factory=lambda: deque(maxlen=256))
+    # the frames this run's picks were stamped with (`CommandRecord.shown_frame`): a word on a
+    # pick naming one of them is that pick's; one naming a frame none was stamped with is the
+    # last pick's, which the onboard stamped itself (param7 named a frame it had not sent)
+    _stamps: deque = field(default_factory=lambda: deque(maxlen=64))
 
     # ---------------------------------------------------------------------------- inputs
 
@@ -217,6 +221,7 @@ class LinkModel:
         self._results.clear()
         self._previews.clear()
         self._result_times.clear()
+        self._stamps.clear()
         if had_target:
             # the last pick's "accepted" (green on the ack line) is void with the target it started
             if picked:
@@ -239,7 +244,8 @@ class LinkModel:
         # A word on another pick is not this one's: a refusal or a loss of pick A that arrives
         # after pick B was sent showed on B's ack line ("refused" beside the target B tracked).
         said = [(kind, clause) for kind, clause in pick_outcomes(msg.status)
-                if c.shown_frame is None or picked_frame(clause) in (None, c.shown_frame)]
+                if c.shown_frame is None or picked_frame(clause) in (None, c.shown_frame)
+                or picked_frame(clause) not in self._stamps]
         if said:
             self.command_outcome = said[0]
             return
@@ -275,6 +281,8 @@ class LinkModel:
     def on_command(self, record: CommandRecord) -> None:
         if self.command is None or record.sent_s != self.command.sent_s:  # a new one, not its ACK
             self.command_outcome = None
+            if record.shown_frame is not None:
+                self._stamps.append(record.shown_frame)
         self.command = record
 
     def on_camera_text(self, text: str, now_s: float) -> None:

@@ -407,6 +407,9 @@ def test_the_engines_word_on_an_earlier_pick_is_not_shown_on_the_next_one():
     from groundstation.link_model import CommandRecord
 
     m = LinkModel()
+    m.on_message(_r(10), 0.5)
+    m.on_command(CommandRecord("track_rectangle", (0.1, 0.1, 0.2, 0.2), "accepted", 0.5, 0.55,
+                               shown_frame=10))
     m.on_message(_r(14), 1.0)
     m.on_command(CommandRecord("track_rectangle", (0.4, 0.4, 0.5, 0.5), "accepted", 1.0, 1.05,
                                shown_frame=14))
@@ -424,6 +427,12 @@ def test_the_engines_word_on_an_earlier_pick_is_not_shown_on_the_next_one():
     m.on_command(CommandRecord("track_point", (0.5, 0.5, 0.02), "accepted", 3.0, 3.1))
     m.on_message(_r(30, "target refused: ROI [1.0, 1.0, 0.0, 0.0] is empty (picked on frame 3)"), 3.2)
     assert m.snapshot(3.2)["command"]["outcome_kind"] == "refused"
+    # one the onboard stamped itself (param7 named a frame it had not sent: its camera's numbers
+    # restarted) names a frame no pick of ours was stamped with: it is the last pick's
+    m.on_command(CommandRecord("track_rectangle", (0.2, 0.2, 0.3, 0.35), "accepted", 4.0, 4.1,
+                               shown_frame=104))
+    m.on_message(_r(6, "tracker: lost: window left the image (picked on frame 4)", track=None), 4.2)
+    assert m.snapshot(4.2)["command"]["outcome_kind"] == "lost"
 
 
 def test_budget_notes_are_a_note_not_the_red_alarm():
