@@ -453,8 +453,8 @@ async def _run_live(folder: Path, out_dir: Path, *, speed: float, select_after_s
     # in under a second): a real service starts before take-off, and a flight whose clock ran
     # during the compile would be mostly dropped frames.  The service's own warm-up is then free.
     # The compile runs in a child process, as the service's does: in this one it kept the
-    # compiler's ~150 MB for the whole flight (the demo's peak RSS 515 MB on a fresh install
-    # against 365 MB with the cache warm).
+    # compiler's ~150 MB for the whole flight (the demo's peak RSS with an empty numba cache:
+    # 564 MB compiling here, 419 MB with the compile in the child).
     from onboard.kernel_warm_up import WarmUpChild
     from onboard.service import warm_up_compute
 
