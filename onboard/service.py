@@ -13,7 +13,8 @@ Tasks (all under one ``asyncio.TaskGroup``; any failure ends them all and is re-
 * **camera** — a capture thread (:mod:`onboard.adapters.camera`) fills a newest-frame slot.
 * **process** — takes the newest frame captured at ``t``; waits until the companion clock reaches
   ``t + lookahead`` (``SyncConfig.lookahead_us``, 10 ms by default) so the telemetry *around* the
-  capture time is in and the attitude is interpolated, not extrapolated; takes the telemetry received
+  capture time is in and the attitude is interpolated, not extrapolated (the worker thread, idle
+  meanwhile, does the frame's JPEG round trip for the log then, `Service._encode`); takes the telemetry received
   up to ``t + lookahead`` (in arrival order; later packets wait for the next frame — exactly the merge
   offline replay does, ``onboard.replay.merged_events``) and the operator's commands; asks the frame
   budget (:mod:`onboard.core.budget`, allowance ``period − lookahead``) for a WorkPlan; runs
@@ -747,12 +748,25 @@ class Service:
 
     # ------------------------------------------------------------------------------- compute side
 
+    def _encode(self, image: Any) -> tuple[Any, bytes] | None:
+        """In the worker thread, during the frame's telemetry wait (the engine is idle then): the
+        JPEG round trip the log needs (`frame_for_engine_and_log`), which took 2.6 ms of each
+        frame's latency after the wait.  None where `_work` should do it (no log, a frame the
+        engine cannot take: its check is `_work`'s)."""
+        if not self.mcap or frame_problem(image, self.camera) is not None:
+            return None
+        from onboard.adapters.mcap_log import frame_for_engine_and_log
+
+        return frame_for_engine_and_log(image)
+
     def _work(self, inputs: list[tuple[int, bytes | None, list[Any]]], commands: list[tuple[Command, int]],
-              frame: Any, plan: Any, notes: tuple[str, ...]) -> tuple[FrameResult, int, Any]:
+              frame: Any, plan: Any, notes: tuple[str, ...],
+              encoded: tuple[Any, bytes] | None = None) -> tuple[FrameResult, int, Any]:
         """In the worker thread: the engine's whole life is on this one thread.  Inputs are logged
         right before the engine gets them, in the same order, so a replay of the log is exact: a
         raw packet as /mavlink/raw (the replay decodes it as the link did), the events of a
-        source without packets (MAVSDK) each as /engine/telemetry."""
+        source without packets (MAVSDK) each as /engine/telemetry.  `encoded`: the frame's JPEG
+        round trip, done during the wait (`_encode`)."""
         if self._engine is None:
             self._engine = self.engine_factory(self.camera)
         t0 = time.perf_counter_ns()
@@ -780,7 +794,8 @@ class Service:
         if self.mcap:
             from onboard.adapters.mcap_log import frame_for_engine_and_log
 
-            image, jpeg = frame_for_engine_and_log(frame.image)  # the engine sees what the log holds
+            # the engine sees what the log holds
+            image, jpeg = encoded if encoded is not None else frame_for_engine_and_log(frame.image)
             frame = dataclasses.replace(frame, image=image)
             self.log.log_frame(frame, jpeg, plan=plan, notes=notes)
         result = self._engine.process_frame(frame, plan)
@@ -863,8 +878,13 @@ class Service:
             # never more than the lookahead: after the clock stepped back (NTP, chrony, a GPS time
             # source) a frame stamped before the step looks that far ahead, and was waited for
             wait_s = min((deadline_us - companion_now_us()) / 1e6, self.lookahead_us / 1e6)
+            encoding = loop.run_in_executor(self._executor, self._encode, frame.image)
             if wait_s > 0:
                 await asyncio.sleep(wait_s)  # the telemetry around the capture time is still coming
+            try:
+                encoded = await encoding
+            except ValueError:  # an image cv2 cannot encode: `_work` meets it as before
+                encoded = None
             inputs = self._take_inputs(deadline_us)
             events = [e for _, _, evs in inputs for e in evs]
             commands, self._commands = self._commands, []
@@ -876,7 +896,7 @@ class Service:
             if (other := self._other_system_note()) is not None:
                 notes.append(other)
             result, compute_us, seen = await loop.run_in_executor(
-                self._executor, self._work, inputs, commands, frame, decision.plan, tuple(notes))
+                self._executor, self._work, inputs, commands, frame, decision.plan, tuple(notes), encoded)
             self.budget.record(decision.plan, compute_us, reason=decision.reason)
             self._mode = decision.reason if decision.reason != "fits" else (
                 "full" if decision.plan.refine else "no registration")
