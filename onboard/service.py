@@ -883,7 +883,7 @@ class Service:
                 await asyncio.sleep(wait_s)  # the telemetry around the capture time is still coming
             try:
                 encoded = await encoding
-            except ValueError:  # an image cv2 cannot encode: `_work` meets it as before
+            except Exception:  # noqa: BLE001 - an image cv2 cannot encode: `_work` meets it as before
                 encoded = None
             inputs = self._take_inputs(deadline_us)
             events = [e for _, _, evs in inputs for e in evs]

@@ -726,9 +726,12 @@ def test_the_replay_verb_writes_the_replays_results_and_counts_them(golden, tmp_
     assert _without_ms_lines(out) == _without_ms_lines(whole)
     skipped = [r.frame for r in replayed if frame_was_skipped(r.status)]
     degraded = sum(r.status != "ok" for r in replayed)
-    assert skipped and printed[0] == (
+    summary = [k for k, line in enumerate(printed) if " frames -> " in line]
+    assert skipped and len(summary) == 1 and printed[summary[0]] == (
         f"{len(replayed)} frames -> {out} ({degraded} degraded; {len(skipped)} skipped, corrupt or "
         f"an engine error: frame {', '.join(map(str, skipped))})")
+    # what the replay knows of the log before its first frame is said before it
+    assert printed[0].startswith("the log predates the complete engine record"), printed
     assert sorted(p.name for p in out.parent.iterdir()) == ["r.jsonl"]
 
 
