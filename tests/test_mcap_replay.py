@@ -7,6 +7,7 @@ import dataclasses
 import io
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -137,12 +138,16 @@ def _engine_factory(camera, config):
     return Engine(camera, EngineConfig())
 
 
-@pytest.fixture(scope="module")
-def golden(tmp_path_factory):
-    path = tmp_path_factory.mktemp("flight") / "flight.mcap"
+def logged_flight(path: Path) -> tuple[Path, list]:
+    """The live engine over `_flight_inputs`, logged to `path`: (path, its live results)."""
     live, logger = _run_live(_flight_inputs(), path)
     logger.close()
     return path, live
+
+
+@pytest.fixture(scope="module")
+def golden(tmp_path_factory):
+    return logged_flight(tmp_path_factory.mktemp("flight") / "flight.mcap")
 
 
 def test_replay_reproduces_live_results(golden):

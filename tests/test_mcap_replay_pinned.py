@@ -27,15 +27,12 @@ from onboard.adapters.mcap_replay import (
 from onboard.core.types import Box, Frame, FrameResult, SelectTarget
 from onboard.errors import UserError
 from onboard.replay import ReplayOptions
-from test_mcap_replay import CAMERA, _chunks_with_records, _flight_inputs, _run_live
+from test_mcap_replay import CAMERA, _chunks_with_records, _flight_inputs, _run_live, logged_flight
 
 
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory):
-    path = tmp_path_factory.mktemp("pinned") / "flight.mcap"
-    live, logger = _run_live(_flight_inputs(), path)
-    logger.close()
-    return path, live
+    return logged_flight(tmp_path_factory.mktemp("pinned") / "flight.mcap")
 
 
 def test_a_replay_roi_on_the_logs_first_frame_is_taken(flight):
