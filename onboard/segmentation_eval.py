@@ -20,6 +20,9 @@ plain dicts for ``onboard eval`` / ``onboard bench`` to print.
 from __future__ import annotations
 
 import math
+import tokenize
+import zipfile
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -112,8 +115,6 @@ class FrameLabels:
 
     def __init__(self, path: Path, member: str, shape: tuple[int, ...], dtype: np.dtype,
                  data_offset: int) -> None:
-        import zipfile
-
         self.path, self.shape, self.dtype, self.ndim = path, shape, dtype, len(shape)
         self._frame_bytes = int(np.prod(shape[1:])) * dtype.itemsize
         self._offset = data_offset
@@ -178,19 +179,11 @@ class FrameLabels:
             self.close()
 
 
-def _damaged_kinds() -> tuple[type[BaseException], ...]:
-    """What numpy and zipfile raise on a damaged archive, member or .npy header (found by flipping
-    bytes: a flag flipped reads as encryption or an unknown method, RuntimeError and
-    NotImplementedError; numpy tokenizes the header as Python: TokenError, SyntaxError)."""
-    import tokenize
-    import zipfile
-    import zlib
-
-    return (OSError, ValueError, EOFError, RuntimeError, zipfile.BadZipFile, zlib.error,
+#: What numpy and zipfile raise on a damaged archive, member or .npy header (found by flipping
+#: bytes: a flag flipped reads as encryption or an unknown method, RuntimeError and
+#: NotImplementedError; numpy tokenizes the header as Python: TokenError, SyntaxError).
+_DAMAGED = (OSError, ValueError, EOFError, RuntimeError, zipfile.BadZipFile, zlib.error,
             tokenize.TokenError, SyntaxError)
-
-
-_DAMAGED = _damaged_kinds()
 
 
 def open_labels(recording: Path) -> FrameLabels:
@@ -203,8 +196,6 @@ def open_labels(recording: Path) -> FrameLabels:
     0.5 mask was scored > 0 nowhere: recall 0.005, without a word).  The member is read through
     once here, its CRC checked, so a damaged one is refused before any work, as when it was
     loaded whole."""
-    import zipfile
-
     path = recording / "gt" / "masks.npz"
     if not path.is_file():
         raise UserError(f"{recording} has no ground-truth masks ({path} is missing)")
@@ -236,8 +227,11 @@ def open_labels(recording: Path) -> FrameLabels:
                         raise ValueError(f".npy format version {version[0]}.{version[1]}")
                     if dtype.hasobject:  # a pickle runs code: never read
                         raise ValueError("Object arrays cannot be loaded when allow_pickle=False")
+                    if len(shape) != 3 or dtype.kind not in "uib":  # before a read through it
+                        raise UserError(f"{path}: 'labels' must be frames×H×W integers (0 background, "
+                                        f"i object i), got shape {shape} of {dtype}")
                     offset = member.tell()
-                    frame_bytes = int(np.prod(shape[1:])) * dtype.itemsize if len(shape) == 3 else 0
+                    frame_bytes = int(np.prod(shape[1:])) * dtype.itemsize
                     # through to the end (the CRC is checked there): a damaged member fails here
                     read = 0
                     while chunk := member.read(max(frame_bytes, 1 << 16)):
@@ -246,9 +240,6 @@ def open_labels(recording: Path) -> FrameLabels:
         if isinstance(exc, OSError) and exc.errno is not None:  # the disk's, not the file's
             raise UserError(f"cannot read {path}: {exc.strerror}") from None
         raise UserError(f"{path} is a damaged or cut .npz, or holds objects ({exc})") from None
-    if len(shape) != 3 or dtype.kind not in "uib":
-        raise UserError(f"{path}: 'labels' must be frames×H×W integers (0 background, i object i), "
-                        f"got shape {shape} of {dtype}")
     if read != int(np.prod(shape)) * dtype.itemsize:
         raise UserError(f"{path} is a damaged or cut .npz: its labels hold {read} bytes, not the "
                         f"{int(np.prod(shape)) * dtype.itemsize} of {shape} {dtype}")
