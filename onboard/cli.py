@@ -322,10 +322,16 @@ def main(argv: list[str] | None = None) -> int:
         # is not stdout (a socket, a child's stdin) is a fault to see, not a reader done.
         if not _stdout_is_gone():
             raise
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())
-        os.close(devnull)
+        _stdout_to_devnull()
         return EXIT_SIGPIPE
+
+
+def _stdout_to_devnull() -> None:
+    """Point stdout's file descriptor at devnull: what could not be written is dropped, and the
+    flush as Python exits does not fail again."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)
 
 
 def _stdout_is_gone() -> bool:
@@ -351,17 +357,14 @@ class _WatchedStdout:
         self.failed: OSError | None = None
 
     def write(self, text: str) -> int:
-        try:
-            return self.real.write(text)
-        except BrokenPipeError:
-            raise
-        except OSError as exc:
-            self.failed = exc
-            raise
+        return self._noting(self.real.write, text)
 
     def flush(self) -> None:
+        self._noting(self.real.flush)
+
+    def _noting(self, call, *args):
         try:
-            self.real.flush()
+            return call(*args)
         except BrokenPipeError:
             raise
         except OSError as exc:
@@ -390,9 +393,7 @@ def _main(argv: list[str] | None) -> int:
         # `onboard eval … > /dev/full`: a traceback that named no file.  The verb's own files
         # are written, or named by their own error; what it had to say could not be
         sys.stdout = guard.real
-        devnull = os.open(os.devnull, os.O_WRONLY)  # Python's flush at exit would fail again
-        os.dup2(devnull, sys.stdout.fileno())
-        os.close(devnull)
+        _stdout_to_devnull()
         print(f"onboard: error: cannot write to standard output: {exc.strerror}", file=sys.stderr)
         return 1
     finally:
