@@ -244,14 +244,19 @@ class LinkModel:
         # A word on another pick is not this one's: a refusal or a loss of pick A that arrives
         # after pick B was sent showed on B's ack line ("refused" beside the target B tracked).
         said = [(kind, clause) for kind, clause in pick_outcomes(msg.status)
-                if c.shown_frame is None or picked_frame(clause) in (None, c.shown_frame)
-                or picked_frame(clause) not in self._stamps]
+                if self._about_pick(clause, c)]
         if said:
             self.command_outcome = said[0]
             return
         # waiting no more and nothing said: the pick was applied on the frame it waited for
         if self.command_outcome is not None and self.command_outcome[0] == "waiting":
             self.command_outcome = None
+
+    def _about_pick(self, clause: str, c: CommandRecord) -> bool:
+        """Whether an outcome clause may be about pick `c`: it names no frame, or c's, or one no
+        pick of this run was stamped with (the onboard re-stamped c); c unstamped takes any."""
+        frame = picked_frame(clause)
+        return c.shown_frame is None or frame is None or frame == c.shown_frame or frame not in self._stamps
 
     def preview_for(self, frame: int) -> PreviewMessage | None:
         """The preview of `frame`, while it is kept (None: never received, or no longer kept)."""

@@ -305,10 +305,10 @@ const ACK_OLD_S = 10;
 // "accepted" as if it were this page's box
 function showAck(name, result, reason, age_s = null, outcome = null, outcomeKind = null, other = false) {
   const el = $("ack");
-  const label = name.replaceAll("_", " ") + (other ? " (another page)" : "");
+  const bare = name.replaceAll("_", " ");
+  const label = bare + (other ? " (another page)" : "");
   const old = age_s !== null && age_s !== undefined && result !== "pending" && age_s > ACK_OLD_S;
   // a refusal names the command itself ("track point refused: …"): not twice
-  const bare = name.replaceAll("_", " ");
   const said = result.startsWith(bare + " ") ? result.slice(bare.length + 1) : result;
   el.textContent = `${label}: ${said}` + (reason ? ` (${reason})` : "") + (outcome ? `, then ${outcome}` : "") +
     (old ? ` – ${age_s < 120 ? Math.round(age_s) + " s" : Math.round(age_s / 60) + " min"} ago` : "");
