@@ -125,6 +125,7 @@ OTHER_FORMATS = (
     (b"PK\x03\x04", "a zip archive", ": unzip it first"),
 )
 
+
 @dataclass(frozen=True, slots=True)
 class TlogContents:
     """Everything read from one tlog.
